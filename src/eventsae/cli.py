@@ -1,0 +1,45 @@
+"""The ``eventsae`` command: one sub-command per pipeline stage.
+
+Each stage module exposes ``register(app)``, which adds its commands; heavy imports
+happen inside the command functions so that ``eventsae --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+
+import typer
+
+app = typer.Typer(
+    name="eventsae",
+    help="Event-grounded sparse-autoencoder interpretability for vision-language-action policies.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Stage modules, in pipeline order. Each defines register(app: typer.Typer).
+COMMAND_MODULES = [
+    "eventsae.policies.cli",
+    "eventsae.recording",
+]
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging.")) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _register_all() -> None:
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(app)
+
+
+def main() -> None:
+    _register_all()
+    app()
+
+
+if __name__ == "__main__":
+    main()

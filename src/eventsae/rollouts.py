@@ -1,0 +1,135 @@
+"""Rollout storage: per-step episode tables, camera frames and simulator states.
+
+Layout of ``<run>/rollouts/``::
+
+    episodes/episode_XXXXXX.parquet   one row per env step of that episode
+    frames.zarr/episode_XXXXXX        uint8 [T, H, W, 3], the image the policy saw at step t
+    states.zarr/episode_XXXXXX        float64 [T, S], full simulator state before step t
+
+The parquet file of an episode is written last (atomically), so an episode is
+visible exactly when its parquet file exists; frames and states of an episode
+without a parquet file are leftovers of a killed run and are overwritten.
+
+Episode table columns, one row per step t (the observation at t and the action
+taken from it):
+    episode, task, instruction, variation, seed, t,
+    ee_x, ee_y, ee_z            end-effector position (m)
+    gripper                     gripper opening in [0, 1] (1 = open)
+    gripper_action              commanded gripper action in [-1, 1] (positive closes)
+    action                      list<float32> of the full action taken at t
+    success                     latched: the task has succeeded at some step <= t
+    obj_x, obj_y, obj_z         main object position (from the simulator)
+    goal_x, goal_y, goal_z      goal position
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+from eventsae.rundir import RunDirError, atomic_write_bytes
+
+_EP = re.compile(r"^episode_(\d+)\.parquet$")
+STEP_COLUMNS = (
+    "episode", "task", "instruction", "variation", "seed", "t",
+    "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "action", "success",
+    "obj_x", "obj_y", "obj_z", "goal_x", "goal_y", "goal_z",
+)
+
+
+def episode_name(episode: int) -> str:
+    return f"episode_{episode:06d}"
+
+
+def rollouts_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / "rollouts"
+
+
+class RolloutWriter:
+    """Writes complete episodes into ``<run>/rollouts``."""
+
+    def __init__(self, root: Path, *, frame_shape: tuple[int, int, int], state_dim: int):
+        self.root = Path(root)
+        (self.root / "episodes").mkdir(parents=True, exist_ok=True)
+        self.frames = zarr.open_group(self.root / "frames.zarr", mode="a")
+        self.states = zarr.open_group(self.root / "states.zarr", mode="a")
+        self.frame_shape = tuple(frame_shape)
+        self.state_dim = int(state_dim)
+
+    def has_episode(self, episode: int) -> bool:
+        return (self.root / "episodes" / f"{episode_name(episode)}.parquet").exists()
+
+    def write_episode(self, episode: int, steps: dict[str, np.ndarray | list], frames: np.ndarray, states: np.ndarray) -> None:
+        """Write one finished episode: ``steps`` columns of length T, frames [T,H,W,3], states [T,S]."""
+        name = episode_name(episode)
+        if self.has_episode(episode):
+            raise RunDirError(f"{self.root}: {name} is already recorded")
+        T = len(steps["t"])
+        if frames.shape[0] != T or tuple(frames.shape[1:]) != self.frame_shape or frames.dtype != np.uint8:
+            raise ValueError(f"{name}: frames {frames.shape} {frames.dtype}, expected ({T}, {self.frame_shape}) uint8")
+        if states.shape != (T, self.state_dim):
+            raise ValueError(f"{name}: states {states.shape}, expected ({T}, {self.state_dim})")
+        H, W, C = self.frame_shape
+        self.frames.create_array(name, shape=frames.shape, chunks=(min(T, 64), H, W, C), dtype="uint8", overwrite=True)[...] = frames
+        self.states.create_array(name, shape=states.shape, chunks=(T, self.state_dim), dtype="float64", overwrite=True)[...] = states
+        cols = {}
+        for key in STEP_COLUMNS:
+            if key not in steps:
+                raise ValueError(f"{name}: step table lacks column {key!r}")
+            val = steps[key]
+            if key == "action":
+                arr = np.asarray(val, dtype=np.float32)
+                cols[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
+            else:
+                cols[key] = pa.array(np.asarray(val) if not isinstance(val, list) else val)
+        sink = pa.BufferOutputStream()
+        pq.write_table(pa.table(cols), sink)
+        atomic_write_bytes(self.root / "episodes" / f"{name}.parquet", sink.getvalue().to_pybytes())
+
+
+class Rollouts:
+    """Read access to recorded rollouts."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        if not (self.root / "episodes").exists():
+            raise RunDirError(f"{self.root} holds no recorded rollouts (no episodes/ folder)")
+
+    @classmethod
+    def open(cls, run_dir: Path) -> "Rollouts":
+        return cls(rollouts_dir(run_dir))
+
+    def episodes(self) -> list[int]:
+        return sorted(int(m.group(1)) for f in (self.root / "episodes").iterdir() if (m := _EP.match(f.name)))
+
+    def steps(self, episodes: list[int] | None = None) -> pd.DataFrame:
+        """Per-step table of the given (default: all committed) episodes, sorted by (episode, t)."""
+        eps = self.episodes() if episodes is None else episodes
+        if not eps:
+            raise RunDirError(f"{self.root}: no complete episodes recorded")
+        tables = [pq.read_table(self.root / "episodes" / f"{episode_name(e)}.parquet") for e in eps]
+        return pa.concat_tables(tables).to_pandas().sort_values(["episode", "t"], kind="stable").reset_index(drop=True)
+
+    def episode_table(self) -> pd.DataFrame:
+        """One row per episode: episode, task, instruction, variation, seed, length, success."""
+        df = self.steps()
+        g = df.groupby("episode", sort=True)
+        out = g.agg(task=("task", "first"), instruction=("instruction", "first"), variation=("variation", "first"),
+                    seed=("seed", "first"), length=("t", "size"), success=("success", "max"))
+        return out.reset_index()
+
+    def frames(self, episode: int) -> np.ndarray:
+        """uint8 [T, H, W, 3]."""
+        g = zarr.open_group(self.root / "frames.zarr", mode="r")
+        return np.asarray(g[episode_name(episode)][...])
+
+    def states(self, episode: int) -> np.ndarray:
+        """float64 [T, S] full simulator states (see eventsae.envs for restoring one)."""
+        g = zarr.open_group(self.root / "states.zarr", mode="r")
+        return np.asarray(g[episode_name(episode)][...])
