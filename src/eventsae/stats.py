@@ -1,0 +1,272 @@
+"""Statistics for closed-loop trials: intervals, paired deltas, permutation p-values, finer metrics.
+
+The paper reports bare success-rate means; here every success rate (SR) carries a
+95% Wilson score interval, every paired change in SR a 95% interval computed from
+the shared episode seeds, and every ranking-versus-random-alive comparison a
+permutation p-value.
+
+Conventions: success arrays are 0/1 (bool or int) aligned by episode seed, so
+``cond[s]`` and ``base[s]`` are the outcomes of the same (task, seed, variation)
+under a condition and under the baseline. Deltas are ``cond - base`` (negative =
+the condition lowers success).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+from scipy import stats as _st
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with a two-sided confidence interval."""
+
+    estimate: float
+    low: float
+    high: float
+    n: int
+    method: str
+
+    def as_dict(self, name: str) -> dict:
+        """``{name: estimate, name_lo: low, name_hi: high}`` for table rows."""
+        return {name: self.estimate, f"{name}_lo": self.low, f"{name}_hi": self.high}
+
+
+def _binary(x, name: str) -> np.ndarray:
+    arr = np.asarray(x)
+    if arr.dtype == bool:
+        return arr.astype(np.int64)
+    if arr.size and not np.all((arr == 0) | (arr == 1)):
+        raise ValueError(f"{name} must hold 0/1 outcomes, got values {np.unique(arr)[:5]}")
+    return arr.astype(np.int64)
+
+
+def _z(confidence: float) -> float:
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    return float(_st.norm.ppf(0.5 + confidence / 2))
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> Interval:
+    """Wilson score interval for a binomial proportion ``successes / n``.
+
+    Uses :meth:`scipy.stats.binomtest(...).proportion_ci(method="wilson")`.
+    ``n == 0`` gives NaNs (no trials, no estimate).
+    """
+    successes, n = int(successes), int(n)
+    if n < 0 or not 0 <= successes <= max(n, 0):
+        raise ValueError(f"need 0 <= successes <= n, got successes={successes}, n={n}")
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "wilson")
+    ci = _st.binomtest(successes, n).proportion_ci(confidence_level=confidence, method="wilson")
+    return Interval(successes / n, float(ci.low), float(ci.high), n, "wilson")
+
+
+def success_rate(outcomes, confidence: float = 0.95) -> Interval:
+    """SR of 0/1 outcomes with its Wilson interval."""
+    y = _binary(outcomes, "outcomes")
+    return wilson_interval(int(y.sum()), int(y.size), confidence)
+
+
+def _wilson_bounds(k: int, n: int, z: float) -> tuple[float, float]:
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def paired_delta_interval(cond, base, confidence: float = 0.95) -> Interval:
+    """Interval for ``SR(cond) - SR(base)`` from paired 0/1 outcomes over shared seeds.
+
+    Newcombe's hybrid score interval for paired proportions (Newcombe 1998, method 10):
+    Wilson limits for each margin combined with the phi correlation of the 2x2 table.
+    It stays informative at 0% and 100% and when every pair agrees, where a normal
+    interval on the per-seed differences collapses to zero width.
+    """
+    y1, y0 = _binary(cond, "cond"), _binary(base, "base")
+    if y1.shape != y0.shape or y1.ndim != 1:
+        raise ValueError(f"paired outcomes must be 1-D of equal length, got {y1.shape} and {y0.shape}")
+    n = int(y1.size)
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "newcombe-paired")
+    z = _z(confidence)
+    a = int(np.sum((y1 == 1) & (y0 == 1)))
+    b = int(np.sum((y1 == 1) & (y0 == 0)))
+    c = int(np.sum((y1 == 0) & (y0 == 1)))
+    d = n - a - b - c
+    p1, p0 = (a + b) / n, (a + c) / n
+    l1, u1 = _wilson_bounds(a + b, n, z)
+    l0, u0 = _wilson_bounds(a + c, n, z)
+    denom = (a + b) * (c + d) * (a + c) * (b + d)
+    phi = (a * d - b * c) / math.sqrt(denom) if denom > 0 else 0.0
+    theta = p1 - p0
+    lo = theta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u0 - p0) + (u0 - p0) ** 2))
+    hi = theta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p0 - l0) + (p0 - l0) ** 2))
+    return Interval(theta, max(-1.0, lo), min(1.0, hi), n, "newcombe-paired")
+
+
+def paired_mean_delta_interval(cond, base, confidence: float = 0.95, n_resamples: int = 4000, seed: int = 0) -> Interval:
+    """Interval for the mean over K conditions of ``SR(cond_k) - SR(base)``, paired by seed.
+
+    ``cond`` is [K, n] (K conditions, e.g. the top-K features of a ranking, each run on
+    the same n seeds as the baseline ``base`` [n]). The per-seed statistic is
+    ``mean_k cond[k, s] - base[s]``; seeds are resampled with replacement (percentile
+    bootstrap, ``scipy.stats.bootstrap``), which keeps every seed's K outcomes together.
+    With K = 1 and 0/1 outcomes prefer :func:`paired_delta_interval`.
+    """
+    y1 = np.atleast_2d(np.asarray(cond, dtype=np.float64))
+    y0 = np.asarray(base, dtype=np.float64)
+    if y1.shape[1] != y0.shape[0] or y0.ndim != 1:
+        raise ValueError(f"cond must be [K, n] and base [n] with the same n, got {y1.shape} and {y0.shape}")
+    d = y1.mean(axis=0) - y0
+    n = int(d.size)
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "seed-bootstrap")
+    est = float(d.mean())
+    if n == 1 or np.all(d == d[0]):
+        # Every resample has the same mean; the bootstrap interval is the point itself.
+        return Interval(est, est, est, n, "seed-bootstrap")
+    res = _st.bootstrap((d,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
+                        method="percentile", rng=np.random.default_rng(seed))
+    return Interval(est, float(res.confidence_interval.low), float(res.confidence_interval.high), n, "seed-bootstrap")
+
+
+def _n_assignments(n1: int, n2: int) -> int:
+    return math.comb(n1 + n2, n1)
+
+
+def feature_permutation_pvalue(ranking_deltas, random_deltas, *, alternative: str = "less",
+                               n_resamples: int = 20000, seed: int = 0) -> float:
+    """p-value that a ranking's features move SR more than random-alive features.
+
+    Inputs are per-feature ΔSR values (one per top-K feature). Under the null the
+    ranking's labels are exchangeable with random-alive's; the statistic is
+    ``mean(ranking) - mean(random)``. ``alternative="less"`` (default) tests that the
+    ranking lowers SR more. Exact over all label assignments when there are at most
+    ``n_resamples`` of them (e.g. K = 3 + 3 gives 20, so p >= 0.05), else Monte Carlo.
+    """
+    x = np.asarray(ranking_deltas, dtype=np.float64)
+    y = np.asarray(random_deltas, dtype=np.float64)
+    if x.size == 0 or y.size == 0:
+        raise ValueError("feature_permutation_pvalue needs at least one feature on each side")
+    if _n_assignments(x.size, y.size) <= n_resamples:
+        # Exact enumeration (scipy would also do this; done here to avoid its float tie issues).
+        pooled = np.concatenate([x, y])
+        obs = x.mean() - y.mean()
+        stats_ = []
+        for idx in combinations(range(pooled.size), x.size):
+            mask = np.zeros(pooled.size, bool)
+            mask[list(idx)] = True
+            stats_.append(pooled[mask].mean() - pooled[~mask].mean())
+        s = np.asarray(stats_)
+        tol = 1e-12 * max(1.0, abs(obs))
+        if alternative == "less":
+            return float(np.mean(s <= obs + tol))
+        if alternative == "greater":
+            return float(np.mean(s >= obs - tol))
+        if alternative == "two-sided":
+            return float(np.mean(np.abs(s) >= abs(obs) - tol))
+        raise ValueError(f"alternative must be less, greater or two-sided, got {alternative!r}")
+    res = _st.permutation_test((x, y), lambda a, b, axis: a.mean(axis=axis) - b.mean(axis=axis),
+                               permutation_type="independent", vectorized=True, n_resamples=n_resamples,
+                               alternative=alternative, rng=np.random.default_rng(seed))
+    return float(res.pvalue)
+
+
+def paired_signflip_pvalue(cond_mean, other_mean, *, alternative: str = "less",
+                           n_resamples: int = 20000, seed: int = 0) -> float:
+    """Seed-level paired permutation (sign-flip) p-value for ``mean(cond - other)``.
+
+    ``cond_mean`` and ``other_mean`` are per-seed outcomes (e.g. a ranking's mean
+    success over its K features at each seed, and random-alive's). Tests whether the
+    difference exceeds rollout-to-rollout noise for these particular features.
+    """
+    x = np.asarray(cond_mean, dtype=np.float64)
+    y = np.asarray(other_mean, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError(f"paired per-seed arrays must be 1-D of equal nonzero length, got {x.shape}, {y.shape}")
+    if np.all(x == y):
+        return 1.0
+    res = _st.permutation_test((x, y), lambda a, b, axis: (a - b).mean(axis=axis), permutation_type="samples",
+                               vectorized=True, n_resamples=n_resamples, alternative=alternative,
+                               rng=np.random.default_rng(seed))
+    return float(res.pvalue)
+
+
+# ---------------------------------------------------------------------------------------
+# Finer behaviour metrics than binary success.
+
+
+def steps_to_success(success) -> int | None:
+    """Number of env steps until success first latched (1-based), None if never.
+
+    ``success`` is the latched flag after each step, shape [T].
+    """
+    s = np.asarray(success, dtype=bool)
+    hit = np.flatnonzero(s)
+    return int(hit[0]) + 1 if hit.size else None
+
+
+def final_distance(pos, goal) -> float:
+    """Euclidean distance between the final position [3] (or last row of [T,3]) and the goal [3]."""
+    p = np.asarray(pos, dtype=np.float64)
+    g = np.asarray(goal, dtype=np.float64)
+    p = p[-1] if p.ndim == 2 else p
+    g = g[-1] if g.ndim == 2 else g
+    return float(np.linalg.norm(p - g))
+
+
+def _pad_to(path: np.ndarray, n: int) -> np.ndarray:
+    if path.shape[0] >= n:
+        return path[:n]
+    return np.concatenate([path, np.repeat(path[-1:], n - path.shape[0], axis=0)])
+
+
+def path_divergence(path, baseline_path) -> tuple[float, float]:
+    """(mean, max) pointwise distance between two end-effector paths [T,3] and [T',3].
+
+    The shorter path (a rollout that ended early at success) is held at its final
+    position up to the longer one's length, so a rollout that stops where the baseline
+    stopped has divergence 0.
+    """
+    a = np.asarray(path, dtype=np.float64)
+    b = np.asarray(baseline_path, dtype=np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or not len(a) or not len(b):
+        raise ValueError(f"paths must be non-empty [T, D] arrays of the same D, got {a.shape} and {b.shape}")
+    n = max(len(a), len(b))
+    dist = np.linalg.norm(_pad_to(a, n) - _pad_to(b, n), axis=1)
+    return float(dist.mean()), float(dist.max())
+
+
+def mean_interval(values, confidence: float = 0.95, n_resamples: int = 4000, seed: int = 0) -> Interval:
+    """Mean of a continuous metric with a percentile-bootstrap interval (NaNs dropped)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "bootstrap")
+    est = float(v.mean())
+    if v.size == 1 or np.all(v == v[0]):
+        return Interval(est, est, est, int(v.size), "bootstrap")
+    res = _st.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples, method="percentile",
+                        rng=np.random.default_rng(seed))
+    return Interval(est, float(res.confidence_interval.low), float(res.confidence_interval.high), int(v.size), "bootstrap")
+
+
+__all__ = [
+    "Interval",
+    "wilson_interval",
+    "success_rate",
+    "paired_delta_interval",
+    "paired_mean_delta_interval",
+    "feature_permutation_pvalue",
+    "paired_signflip_pvalue",
+    "steps_to_success",
+    "final_distance",
+    "path_divergence",
+    "mean_interval",
+]

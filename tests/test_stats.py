@@ -1,0 +1,111 @@
+import math
+
+import numpy as np
+import pytest
+
+from eventsae import stats
+
+
+def test_wilson_known_values():
+    # Reference values of the Wilson score interval (z = 1.959964).
+    iv = stats.wilson_interval(8, 10)
+    assert iv.estimate == pytest.approx(0.8)
+    assert iv.low == pytest.approx(0.4902, abs=1e-4)
+    assert iv.high == pytest.approx(0.9433, abs=1e-4)
+    iv0 = stats.wilson_interval(0, 10)
+    assert iv0.low == pytest.approx(0.0, abs=1e-12)
+    assert iv0.high == pytest.approx(0.2775, abs=1e-4)
+    assert math.isnan(stats.wilson_interval(0, 0).estimate)
+    with pytest.raises(ValueError):
+        stats.wilson_interval(11, 10)
+
+
+def test_success_rate_rejects_non_binary():
+    with pytest.raises(ValueError, match="0/1"):
+        stats.success_rate([0, 1, 2])
+
+
+def test_paired_interval_is_informative_when_all_pairs_agree():
+    y = np.ones(20, int)
+    iv = stats.paired_delta_interval(y, y)
+    assert iv.estimate == 0.0
+    assert iv.low < -0.05 and iv.high >= 0.0  # a t-interval on zero differences would be [0, 0]
+
+
+def test_paired_interval_coverage_by_simulation():
+    """Newcombe's paired interval covers the true delta about 95% of the time (correlated pairs)."""
+    rng = np.random.default_rng(0)
+    n, reps = 40, 800
+    p_base, p_cond, rho_u = 0.8, 0.6, 0.5
+    true_delta = p_cond - p_base
+    cover = 0
+    for _ in range(reps):
+        u_shared = rng.random(n)
+        u1 = np.where(rng.random(n) < rho_u, u_shared, rng.random(n))
+        u0 = np.where(rng.random(n) < rho_u, u_shared, rng.random(n))
+        cond, base = (u1 < p_cond).astype(int), (u0 < p_base).astype(int)
+        iv = stats.paired_delta_interval(cond, base)
+        cover += iv.low <= true_delta <= iv.high
+    assert 0.92 <= cover / reps <= 0.99
+
+
+def test_paired_interval_is_narrower_than_unpaired_for_correlated_pairs():
+    rng = np.random.default_rng(1)
+    base = (rng.random(100) < 0.7).astype(int)
+    cond = base.copy()
+    flip = rng.choice(100, 8, replace=False)
+    cond[flip] = 0
+    paired = stats.paired_delta_interval(cond, base)
+    w1, w0 = stats.success_rate(cond), stats.success_rate(base)
+    unpaired_width = (w1.high - w1.low) + (w0.high - w0.low)
+    assert paired.high - paired.low < 0.6 * unpaired_width
+    assert paired.estimate == pytest.approx(cond.mean() - base.mean())
+    assert paired.high < 0.0  # the drop is detected
+
+
+def test_paired_mean_delta_bootstrap():
+    base = np.array([1, 1, 1, 1, 0, 1, 1, 1, 1, 1] * 3)
+    cond = np.stack([np.zeros(30), base, np.zeros(30)])  # two features kill success, one does nothing
+    iv = stats.paired_mean_delta_interval(cond, base, seed=3)
+    assert iv.estimate == pytest.approx(-(2 / 3) * base.mean())
+    assert iv.low <= iv.estimate <= iv.high
+    assert iv.high < 0
+    again = stats.paired_mean_delta_interval(cond, base, seed=3)
+    assert (again.low, again.high) == (iv.low, iv.high)
+
+
+def test_feature_permutation_exact_and_monte_carlo():
+    ranking = [-0.5, -0.4, -0.6]
+    random = [0.0, -0.02, 0.02]
+    assert stats.feature_permutation_pvalue(ranking, random) == pytest.approx(1 / 20)
+    assert stats.feature_permutation_pvalue(random, ranking) == pytest.approx(1.0)
+    # Large K: Monte Carlo, seeded.
+    rng = np.random.default_rng(0)
+    r1, r2 = rng.normal(-1, 0.3, 40), rng.normal(0, 0.3, 40)
+    p = stats.feature_permutation_pvalue(r1, r2, n_resamples=2000, seed=1)
+    assert p < 0.01
+    assert p == stats.feature_permutation_pvalue(r1, r2, n_resamples=2000, seed=1)
+    p_null = stats.feature_permutation_pvalue(r2[:20], r2[20:], n_resamples=2000, seed=1)
+    assert p_null > 0.05
+
+
+def test_signflip_pvalue():
+    x = np.array([0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], float)
+    y = np.ones(16)
+    assert stats.paired_signflip_pvalue(x, y, seed=0) < 0.01
+    assert stats.paired_signflip_pvalue(y, y) == 1.0
+
+
+def test_finer_metrics():
+    assert stats.steps_to_success([False, False, True, True]) == 3
+    assert stats.steps_to_success([False, False]) is None
+    assert stats.final_distance([[0, 0, 0], [3, 4, 0]], [0, 0, 0]) == pytest.approx(5.0)
+    a = np.array([[0, 0, 0], [1, 0, 0]], float)
+    assert stats.path_divergence(a, a) == (0.0, 0.0)
+    b = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0]], float)
+    assert stats.path_divergence(a, b) == (0.0, 0.0)  # early stop held at the final position
+    c = b + np.array([0, 1.0, 0])
+    mean, mx = stats.path_divergence(a, c)
+    assert mean == pytest.approx(1.0) and mx == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        stats.path_divergence(np.zeros((0, 3)), a)
