@@ -1,0 +1,105 @@
+"""``eventsae policy``: train, evaluate and list the built-in VLAs."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import typer
+
+log = logging.getLogger(__name__)
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+policy_app = typer.Typer(help="Train, evaluate and list VLA policies.", no_args_is_help=True)
+
+
+def _load_train_config(config: str):
+    from eventsae.policies.train import TrainConfig
+
+    path = Path(config)
+    if not path.exists():
+        builtin = CONFIGS / f"{config}.json"
+        if not builtin.exists():
+            raise typer.BadParameter(f"no config file {config!r} and no built-in config of that name "
+                                     f"(built-in: {', '.join(p.stem for p in CONFIGS.glob('*.json'))})")
+        path = builtin
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+        data = yaml.safe_load(text)
+    else:
+        data = json.loads(text)
+    return TrainConfig(**data)
+
+
+@policy_app.command("train")
+def train_cmd(
+    config: str = typer.Option(..., "--config", "-c", help="Train-config file (JSON/YAML) or built-in name: token-vla, flow-vla."),
+    out: Path = typer.Option(..., "--out", "-o", help="Checkpoint folder to write."),
+    steps: int = typer.Option(None, help="Override the number of optimiser steps."),
+    demos_per_task: int = typer.Option(None, help="Override demonstrations per task."),
+    eval_episodes: int = typer.Option(None, help="Held-out episodes per task for the success rates (0 = skip)."),
+    demo_cache: Path = typer.Option(Path(".cache/eventsae/demos"), help="Folder caching collected demonstrations."),
+) -> None:
+    """Collect expert demonstrations, train a policy and measure its success rates."""
+    from rich.progress import Progress
+
+    from eventsae.policies.pipeline import train_and_evaluate
+
+    cfg = _load_train_config(config)
+    updates = {k: v for k, v in {"steps": steps, "demos_per_task": demos_per_task, "eval_episodes": eval_episodes}.items() if v is not None}
+    cfg = cfg.model_copy(update=updates)
+    with Progress() as progress:
+        metrics = train_and_evaluate(cfg, out, demo_cache=demo_cache, progress=progress)
+    typer.echo(json.dumps({k: v for k, v in metrics.items() if k != "history"}, indent=2))
+
+
+@policy_app.command("eval")
+def eval_cmd(
+    policy: str = typer.Option(..., "--policy", "-p", help="Built-in policy name or checkpoint folder."),
+    episodes: int = typer.Option(20, help="Held-out episodes per task."),
+    suite: str = typer.Option(None, help="Suite (default: the policy's own)."),
+    batch_size: int = typer.Option(10, help="Environments stepped together."),
+    write: bool = typer.Option(False, help="Store the rates in the checkpoint's metrics.json."),
+) -> None:
+    """Measure per-task success rates with 95% Wilson intervals on held-out variations."""
+    from rich.progress import Progress
+
+    from eventsae.envs.suites import get_suite
+    from eventsae.policies.base import load_policy, resolve_policy_path
+    from eventsae.policies.evaluate import evaluate_policy, policies_markdown
+    from eventsae.rundir import atomic_write_json
+
+    pol = load_policy(policy)
+    tasks = get_suite(suite or pol.config.suite)
+    with Progress() as progress:
+        bar = progress.add_task("evaluating", total=len(tasks) * episodes)
+        done = {}
+
+        def cb(task, n, total):
+            done[task] = n
+            progress.update(bar, completed=sum(done.values()), description=f"{task} {n}/{total}")
+
+        metrics = evaluate_policy(pol, tasks, episodes, batch_size=batch_size, progress=cb)
+    typer.echo(policies_markdown(pol.config.name or policy, metrics, f"eventsae policy eval --policy {policy} --episodes {episodes}"))
+    if write:
+        folder = resolve_policy_path(policy)
+        old = json.loads((folder / "metrics.json").read_text()) if (folder / "metrics.json").exists() else {}
+        old["eval"] = metrics
+        atomic_write_json(folder / "metrics.json", old)
+
+
+@policy_app.command("list")
+def list_cmd() -> None:
+    """List the built-in policies with their measured mean success."""
+    from eventsae.policies.base import ASSETS, builtin_policy_names
+
+    for name in builtin_policy_names():
+        m = ASSETS / name / "metrics.json"
+        sr = json.loads(m.read_text()).get("eval", {}).get("mean_sr") if m.exists() else None
+        typer.echo(f"{name}\t{'mean SR %.1f%%' % (100 * sr) if sr is not None else 'not evaluated'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(policy_app, name="policy")

@@ -1,0 +1,94 @@
+"""OpenVLA-like token VLA.
+
+Sequence of one forward: [16 image patch tokens][text_len instruction tokens][1 state token]
+then the action tokens. Actions are 4 discrete tokens (256 bins over [-1, 1] per
+dimension), decoded greedily one token per forward call with the KV cache:
+call 0 runs the prefix and predicts action token 0; call j (1..3) feeds action token j-1
+and predicts token j. Module paths follow OpenVLA: ``language_model.model.layers.<L>``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import LlamaConfig, LlamaForCausalLM
+
+from eventsae.policies.base import Policy, PolicyConfig
+from eventsae.policies.common import ImageStem, bin_centres, encode_instructions
+from eventsae.sites import ForwardInfo
+
+
+class TokenVLA(Policy):
+    kind = "token"
+    streams = ("backbone",)
+
+    def __init__(self, config: PolicyConfig, tokenizer, scaler, instructions):
+        super().__init__(config, tokenizer, scaler, instructions)
+        c = config
+        self.n_text_vocab = tokenizer.get_vocab_size()
+        self.vision = ImageStem(c.d_model, c.image_size)
+        self.state_proj = nn.Linear(c.state_dim, c.d_model)
+        self.language_model = LlamaForCausalLM(LlamaConfig(
+            vocab_size=self.n_text_vocab + c.action_bins, hidden_size=c.d_model, intermediate_size=c.d_ff,
+            num_hidden_layers=c.n_layers, num_attention_heads=c.n_heads, num_key_value_heads=c.n_kv_heads,
+            head_dim=c.head_dim, max_position_embeddings=256, rms_norm_eps=1e-5, tie_word_embeddings=False,
+            attention_dropout=0.0, bos_token_id=None, eos_token_id=None, pad_token_id=None,
+        ))
+        kinds = ["image"] * self.vision.n_tokens + ["text"] * c.text_len + ["state"]
+        self.prefix_kinds = np.array(kinds)
+        self.register_buffer("centres", bin_centres(c.action_bins), persistent=False)
+
+    def layer_paths(self, stream: str) -> str:
+        return "language_model.model.layers"
+
+    def stream_dim(self, stream: str) -> int:
+        return self.config.d_model
+
+    @property
+    def prefix_len(self) -> int:
+        return len(self.prefix_kinds)
+
+    def embed_prefix(self, images: torch.Tensor, text_ids: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """[B, prefix_len, d] from images uint8 [B,H,W,3], text ids [B, text_len], state [B, state_dim]."""
+        emb = self.language_model.model.embed_tokens
+        return torch.cat([self.vision(images), emb(text_ids), self.state_proj(state)[:, None]], dim=1)
+
+    def action_token_ids(self, bins: torch.Tensor) -> torch.Tensor:
+        return bins + self.n_text_vocab
+
+    def action_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        return logits[..., self.n_text_vocab:]
+
+    def training_logits(self, images, text_ids, state, action_bins) -> torch.Tensor:
+        """Teacher-forced logits over action bins [B, action_dim, bins]."""
+        prefix = self.embed_prefix(images, text_ids, state)
+        act_emb = self.language_model.model.embed_tokens(self.action_token_ids(action_bins[:, :-1]))
+        out = self.language_model(inputs_embeds=torch.cat([prefix, act_emb], dim=1))
+        P = prefix.shape[1]
+        return self.action_logits(out.logits[:, P - 1:])
+
+    @torch.inference_mode()
+    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+        B = len(obs.instruction)
+        slots = np.arange(B) if slots is None else np.asarray(slots)
+        images = torch.from_numpy(np.ascontiguousarray(obs.image))
+        text = encode_instructions(self.tokenizer, list(obs.instruction), self.config.text_len)
+        prefix = self.embed_prefix(images, text, self.state_tensor(obs))
+        step = int(obs.step)
+        self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots)
+        try:
+            out = self.language_model(inputs_embeds=prefix, use_cache=True)
+            cache = out.cache if hasattr(out, "cache") else out.past_key_values
+            bins = []
+            for j in range(self.config.action_dim):
+                b = self.action_logits(out.logits[:, -1]).argmax(-1)
+                bins.append(b)
+                if j + 1 < self.config.action_dim:
+                    self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
+                                                         token_positions=np.array([self.prefix_len + j]))
+                    tok = self.language_model.model.embed_tokens(self.action_token_ids(b))[:, None]
+                    out = self.language_model(inputs_embeds=tok, cache=cache, use_cache=True)
+        finally:
+            self._info.pop("backbone", None)
+        return self.centres[torch.stack(bins, 1)].numpy().astype(np.float32)

@@ -1,0 +1,136 @@
+"""Behaviour-cloning training of the built-in VLAs on scripted-expert demonstrations.
+
+Demonstrations come from :func:`eventsae.demos.collect_demos` (expert + injected noise,
+every visited state labelled with the clean expert action). The token VLA is trained
+with cross-entropy on its 4 action tokens (targets softened over neighbouring bins so
+the loss knows that bins are ordered); the flow VLA with the flow-matching loss on
+action chunks taken from consecutive expert labels of the same episode.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import BaseModel, Field
+
+from eventsae.policies.base import Policy, PolicyConfig, build_policy, state_vector
+from eventsae.policies.common import StateScaler, build_instruction_tokenizer, discretise, encode_instructions, random_shift
+
+log = logging.getLogger(__name__)
+
+
+class TrainConfig(BaseModel):
+    """Everything that determines a trained policy."""
+
+    policy: PolicyConfig
+    demos_per_task: int = 40
+    noise_std: float = 0.3
+    clean_fraction: float = 0.25
+    steps: int = 6000
+    batch_size: int = 64
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    warmup: int = 200
+    shift_pad: int = 3
+    label_sigma_bins: float = 1.5
+    seed: int = 0
+    threads: int = 2
+    eval_episodes: int = 20
+    demo_cache: str | None = None
+    log_every: int = 100
+    max_minutes: float | None = Field(None, description="Stop early after this many minutes of training")
+
+
+class DemoArrays(BaseModel, arbitrary_types_allowed=True):
+    """Flat training arrays (N steps): see :func:`demo_arrays`."""
+
+    image: np.ndarray      # uint8 [N, H, W, 3]
+    state_raw: np.ndarray  # float32 [N, state_dim]
+    action: np.ndarray     # float32 [N, A]
+    chunk_index: np.ndarray  # int64 [N, chunk_len] rows of the next chunk_len labels (clamped to episode end)
+    task: np.ndarray       # object [N] task names
+
+
+def chunk_indices(episode: np.ndarray, chunk_len: int) -> np.ndarray:
+    """Rows i..i+H-1 for steps sorted by (episode, t), clamped to the last row of i's episode -> int64 [N, H]."""
+    N = len(episode)
+    ends = np.flatnonzero(np.r_[episode[1:] != episode[:-1], True])
+    last_of = np.repeat(ends, np.diff(np.r_[-1, ends]))
+    idx = np.arange(N)[:, None] + np.arange(chunk_len)[None, :]
+    return np.minimum(idx, last_of[:, None])
+
+
+def _lr_at(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    frac = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
+
+
+def soft_bin_targets(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:
+    """Gaussian-smoothed one-hot targets [..., n_bins] centred on integer ``bins``."""
+    grid = torch.arange(n_bins, dtype=torch.float32)
+    w = torch.exp(-0.5 * ((grid - bins[..., None].float()) / max(sigma, 1e-3)) ** 2)
+    return w / w.sum(-1, keepdim=True)
+
+
+def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str, list[str]], progress=None) -> tuple[Policy, dict]:
+    """Train a policy from scratch; returns (policy, training log)."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)
+    rng = np.random.default_rng(cfg.seed)
+    all_instr = sorted({s for v in instruction_sets.values() for s in v})
+    tokenizer = build_instruction_tokenizer(all_instr)
+    scaler = StateScaler.fit(demos.state_raw)
+    policy = build_policy(cfg.policy, tokenizer, scaler, all_instr)
+    policy.train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
+    state_all = torch.from_numpy(scaler(demos.state_raw))
+    images_all = torch.from_numpy(demos.image)
+    actions_all = torch.from_numpy(demos.action.astype(np.float32)).clamp(-1, 1)
+    chunk_idx = torch.from_numpy(demos.chunk_index)
+    tasks = demos.task
+    # Pre-tokenise every paraphrase of every task; sample one per example.
+    tok_cache = {t: encode_instructions(tokenizer, v, cfg.policy.text_len) for t, v in instruction_sets.items()}
+    gen = torch.Generator().manual_seed(cfg.seed)
+    N = len(tasks)
+    history = []
+    t0 = time.time()
+    ema = None
+    for step in range(cfg.steps):
+        if cfg.max_minutes is not None and time.time() - t0 > 60 * cfg.max_minutes:
+            log.warning("stopping at step %d after %.1f minutes (max_minutes)", step, cfg.max_minutes)
+            break
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, cfg)
+        rows = rng.integers(0, N, cfg.batch_size)
+        images = random_shift(images_all[rows], cfg.shift_pad, gen)
+        text = torch.stack([tok_cache[tasks[r]][rng.integers(len(tok_cache[tasks[r]]))] for r in rows])
+        state = state_all[rows]
+        if cfg.policy.kind == "token":
+            bins = discretise(actions_all[rows], cfg.policy.action_bins)
+            logits = policy.training_logits(images, text, state, bins)
+            target = soft_bin_targets(bins, cfg.policy.action_bins, cfg.label_sigma_bins)
+            loss = -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
+        else:
+            chunks = actions_all[chunk_idx[rows, : cfg.policy.flow.chunk_len]]
+            loss = policy.training_loss(images, text, state, chunks, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        if step % cfg.log_every == 0 or step == cfg.steps - 1:
+            history.append({"step": step, "loss": float(ema), "lr": _lr_at(step, cfg), "seconds": time.time() - t0})
+            log.debug("step %d loss %.4f", step, ema)
+        if progress is not None:
+            progress(step + 1, cfg.steps, float(ema))
+    policy.eval()
+    return policy, {"history": history, "train_seconds": time.time() - t0, "steps_done": step + 1, "n_examples": int(N)}

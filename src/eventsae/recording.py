@@ -1,0 +1,255 @@
+"""``eventsae record``: closed-loop rollouts with per-token activations.
+
+For every task of the suite, episodes run in batches on a vectorised env with one
+batched policy forward per step (see :mod:`eventsae.rollout_loop`). Each finished
+episode is written at once: its step table, frames and simulator states to
+``rollouts/`` and, for every requested site, its per-token activation rows to
+``activations/<site>/`` (see :mod:`eventsae.store`). Memory therefore holds at most
+one batch of episodes. Re-running resumes: episodes already complete everywhere are
+skipped, and a batch that was cut off is replayed (episodes are deterministic in
+(task, variation, seed)) writing only what is missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import typer
+from pydantic import BaseModel, Field
+
+from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
+from eventsae.sites import ForwardInfo, SiteError
+
+log = logging.getLogger(__name__)
+
+RECORD_VARIATION_OFFSET = 50_000  # record episodes use held-out variations apart from the policy-eval ones
+
+
+class RecordConfig(BaseModel):
+    """What ``eventsae record`` records."""
+
+    policy: str = "token-vla"
+    suite: str = "default"
+    tasks: list[str] | None = Field(None, description="Subset of the suite's tasks (default: all)")
+    episodes_per_task: int = 10
+    sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
+    token_kinds: list[str] | None = Field(None, description="Only store rows of these token kinds (default: all)")
+    activation_dtype: str = "float16"
+    batch_size: int = 10
+    image_size: int = 64
+    seed: int = 0
+    threads: int = 2
+
+
+def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[tuple[int, str, int, int]]:
+    """(episode id, task, variation, seed) for every episode of the run, in order."""
+    from eventsae.envs.suites import EVAL_VARIATIONS
+
+    plan = []
+    for ti, task in enumerate(tasks):
+        for i in range(cfg.episodes_per_task):
+            ep = ti * cfg.episodes_per_task + i
+            var = EVAL_VARIATIONS[(RECORD_VARIATION_OFFSET + cfg.seed * 1_000_003 + ep) % len(EVAL_VARIATIONS)]
+            plan.append((ep, task, int(var), int(cfg.seed * 1_000_003 + 20_000 + ep)))
+    return plan
+
+
+class _SiteBuffers:
+    """Per-slot accumulation of captured rows for one batch."""
+
+    def __init__(self, sites: list[str], kinds: set[str] | None, dtype: np.dtype):
+        self.sites = sites
+        self.kinds = kinds
+        self.dtype = dtype
+        self.rows: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
+        self.index: dict[tuple[str, int], dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
+
+    def __call__(self, site: str, hidden: torch.Tensor, info: ForwardInfo) -> None:
+        kinds = np.asarray(info.token_kinds)
+        keep = np.ones(len(kinds), bool) if self.kinds is None else np.isin(kinds, list(self.kinds))
+        if not keep.any():
+            return
+        h = hidden.to(torch.float32).numpy()[:, keep].astype(self.dtype)  # [B, S', d]
+        pos = info.positions()[keep]
+        offs = np.asarray(info.action_offsets)[keep]
+        kinds = kinds[keep]
+        S = len(kinds)
+        for b, slot in enumerate(np.asarray(info.batch_slots)):
+            key = (site, int(slot))
+            self.rows[key].append(h[b])
+            ix = self.index[key]
+            ix["step"].append(np.full(S, info.step))
+            ix["call"].append(np.full(S, info.call))
+            ix["denoise_step"].append(np.full(S, info.denoise_step))
+            ix["token_pos"].append(pos)
+            ix["token_kind"].append(kinds)
+            ix["action_offset"].append(offs)
+            ix["aligned_step"].append(info.step + np.maximum(offs, 0))
+
+    def pop(self, site: str, slot: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        rows = self.rows.pop((site, slot), [])
+        ix = self.index.pop((site, slot), {})
+        if not rows:
+            return np.zeros((0, 0), self.dtype), {}
+        return np.concatenate(rows), {k: np.concatenate(v) for k, v in ix.items()}
+
+
+def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
+    """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input."""
+    from eventsae.envs.metaworld import MetaWorldBatchEnv
+    from eventsae.envs.suites import get_suite
+    from eventsae.policies.base import load_policy
+    from eventsae.rollout_loop import run_episodes
+    from eventsae.rollouts import RolloutWriter, rollouts_dir
+    from eventsae.sites import capture, resolve_site
+    from eventsae.store import ActivationWriter, site_dir
+
+    torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)
+    run_dir = Path(run_dir)
+    suite_tasks = get_suite(cfg.suite)
+    tasks = cfg.tasks or suite_tasks
+    unknown = [t for t in tasks if t not in suite_tasks]
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
+    policy = load_policy(cfg.policy)
+    for site in cfg.sites:
+        resolve_site(policy, site)  # SiteError listing the valid sites
+    if cfg.activation_dtype not in ("float16", "float32"):
+        raise ValueError(f"activation_dtype must be float16 or float32, got {cfg.activation_dtype!r}")
+    root = rollouts_dir(run_dir)
+    stage_cfg = cfg.model_dump()
+    stage_cfg["policy_name"] = policy.config.name or str(cfg.policy)
+    prepare_stage(root, stage_cfg, ignore_keys=("threads", "batch_size"))
+    if is_complete(root):
+        log.info("record: %s is complete, skipping", root)
+        from eventsae.rundir import read_json
+        return read_json(root / "COMPLETE.json")
+    plan = episode_plan(cfg, tasks)
+    probe = MetaWorldBatchEnv(tasks[0], 1, image_size=cfg.image_size)
+    state_dim = probe.state_dim
+    probe.close()
+    writer = RolloutWriter(root, frame_shape=(cfg.image_size, cfg.image_size, 3), state_dim=state_dim)
+    site_writers = {s: ActivationWriter(site_dir(run_dir, s), site=s, dim=policy.site_dim(s), dtype=cfg.activation_dtype,
+                                        extra_meta={"policy": stage_cfg["policy_name"]}) for s in cfg.sites}
+    kinds = set(cfg.token_kinds) if cfg.token_kinds else None
+    t0 = time.time()
+    n_steps = 0
+    n_new = 0
+    done_eps = 0
+    for task in tasks:
+        task_plan = [p for p in plan if p[1] == task]
+        for b0 in range(0, len(task_plan), cfg.batch_size):
+            batch = task_plan[b0:b0 + cfg.batch_size]
+            todo = [p for p in batch if not writer.has_episode(p[0]) or any(not w.has_episode(p[0]) for w in site_writers.values())]
+            if not todo:
+                done_eps += len(batch)
+                if progress:
+                    progress(done_eps, len(plan), task)
+                continue
+            # Replay the whole batch so that the batch composition (and so every number) is the same as in an uninterrupted run.
+            env = MetaWorldBatchEnv(task, len(batch), image_size=cfg.image_size)
+            bufs = _SiteBuffers(cfg.sites, kinds, np.dtype(cfg.activation_dtype))
+            steps_buf: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+            frames_buf: dict[int, list[np.ndarray]] = defaultdict(list)
+            states_buf: dict[int, list[np.ndarray]] = defaultdict(list)
+
+            def on_step(obs, actions, active, states, success_after, _batch=batch):
+                for r, slot in enumerate(active):
+                    ep, _task, var, seed = _batch[slot]
+                    sb = steps_buf[slot]
+                    sb["t"].append(obs.step)
+                    sb["ee"].append(obs.ee_pos[r])
+                    sb["gripper"].append(float(obs.gripper[r]))
+                    sb["obj"].append(obs.obj_pos[r])
+                    sb["goal"].append(obs.goal_pos[r])
+                    sb["action"].append(actions[r])
+                    sb["success"].append(bool(success_after[r]))
+                    frames_buf[slot].append(obs.image[r])
+                    states_buf[slot].append(states[r])
+
+            def on_end(slot, result, _batch=batch):
+                nonlocal n_new, n_steps, done_eps
+                ep, task_, var, seed = _batch[slot]
+                sb = steps_buf.pop(slot, None)
+                frames = frames_buf.pop(slot, [])
+                states = states_buf.pop(slot, [])
+                done_eps += 1
+                if sb is None or not sb["t"]:
+                    raise RunDirError(f"episode {ep} ({task_}) ended without a single step")
+                T = len(sb["t"])
+                n_steps += T
+                if not writer.has_episode(ep):
+                    ee, obj, goal = np.stack(sb["ee"]), np.stack(sb["obj"]), np.stack(sb["goal"])
+                    act = np.stack(sb["action"]).astype(np.float32)
+                    steps = {"episode": np.full(T, ep, np.int32), "task": [task_] * T, "instruction": [result.instruction] * T,
+                             "variation": np.full(T, var, np.int64), "seed": np.full(T, seed, np.int64),
+                             "t": np.asarray(sb["t"], np.int32), "ee_x": ee[:, 0], "ee_y": ee[:, 1], "ee_z": ee[:, 2],
+                             "gripper": np.asarray(sb["gripper"], np.float32), "gripper_action": act[:, -1], "action": act,
+                             "success": np.asarray(sb["success"]), "obj_x": obj[:, 0], "obj_y": obj[:, 1], "obj_z": obj[:, 2],
+                             "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
+                    writer.write_episode(ep, steps, np.stack(frames).astype(np.uint8), np.stack(states))
+                    n_new += 1
+                for site, w in site_writers.items():
+                    rows, index = bufs.pop(site, slot)
+                    if not w.has_episode(ep):
+                        if rows.shape[0] == 0:
+                            raise SiteError(f"site {site} never fired during episode {ep} ({task_})")
+                        w.write_episode(ep, rows, index)
+                if progress:
+                    progress(done_eps, len(plan), task_)
+
+            try:
+                with capture(policy, cfg.sites, bufs):
+                    run_episodes(env, policy, [p[2] for p in batch], [p[3] for p in batch],
+                                 on_step=on_step, on_episode_end=on_end, want_states=True)
+            finally:
+                env.close()
+    summary = {"episodes": len(plan), "new_episodes": n_new, "env_steps_recorded_this_run": n_steps,
+               "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
+    mark_complete(root, summary)
+    return summary
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("record")
+    def record_cmd(
+        run: Path = typer.Option(..., "--run", "-r", help="Run directory."),
+        policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder."),
+        suite: str = typer.Option("default", help="Task suite: default or mt10."),
+        tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
+        episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
+        site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
+        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token kinds (repeatable)."),
+        dtype: str = typer.Option("float16", help="Activation dtype on disk: float16 or float32."),
+        batch_size: int = typer.Option(10, help="Environments stepped together."),
+        seed: int = typer.Option(0, help="Seed of the episode plan."),
+    ) -> None:
+        """Run episodes with a policy and record rollouts and per-token activations."""
+        from rich.progress import Progress
+
+        cfg = RecordConfig(policy=policy, suite=suite, tasks=tasks.split(",") if tasks else None, episodes_per_task=episodes,
+                           sites=list(site), token_kinds=list(token_kind) or None, activation_dtype=dtype,
+                           batch_size=batch_size, seed=seed)
+        with Progress() as prog:
+            bar = prog.add_task("recording", total=None)
+
+            def cb(done, total, task):
+                prog.update(bar, completed=done, total=total, description=f"recording {task}")
+
+            summary = record(run, cfg, progress=cb)
+        typer.echo(f"recorded {summary['episodes']} episodes into {run} ({summary['new_episodes']} new)")
+
+    @app.command("sites")
+    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder.")) -> None:
+        """List a policy's hook sites with their dimensions."""
+        from eventsae.policies.base import load_policy
+
+        pol = load_policy(policy)
+        for s in pol.sites():
+            typer.echo(f"{s}\td={pol.site_dim(s)}\t{pol.site_module_path(s)}")
