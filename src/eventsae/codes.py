@@ -1,0 +1,445 @@
+"""Per-timestep SAE codes z[episode, t, feature] from per-token activations.
+
+An SAE is applied per token (per activation row); the rankings of Appendix D need one
+code vector per (episode, env step t). This module encodes the rows of one site's
+activation store, streamed from disk in chunks, and aggregates them per step:
+
+``mode="kind_mean"`` (default)
+    mean of the codes of the rows of one token kind (``token_kind``, default
+    ``"action"``) that describe step t;
+``mode="mean"``
+    mean of the codes of all rows that describe step t;
+``mode="last"``
+    the code of the latest row that describes step t (largest
+    (step, call, denoise_step, token_pos)), i.e. the last token of the last forward.
+
+Which rows describe step t: with ``align="aligned"`` (default) a row describes env
+step ``aligned_step``; for action-expert rows that is ``t + j`` for offset j of a
+chunk queried at step t (rows whose t + j falls past the episode's last step are
+dropped and counted), for every other row it is the step of its forward call. With
+``align="step"`` rows describe the step of their forward call. ``denoise_step="last"``
+keeps only rows of the final denoising step (plus rows without one); an int keeps
+that step only. Steps that no selected row describes (a policy that replans every H
+steps, aligned by ``step``) hold the previous step's code (``missing="hold"``; steps
+before the first described one take the first code) or raise (``missing="error"``).
+
+The episode's steps are t = 0 .. T_e - 1 with T_e = 1 + the largest ``step`` of any of
+its rows. Codes are averaged after encoding (mean of per-token codes, not the code of
+a mean activation), so a feature fires at step t exactly when it fires on some
+selected row of step t.
+
+Output, ``<run>/codes/<site>/<tag>/`` (tag names the aggregation)::
+
+    config.json, COMPLETE.json
+    codes.zarr      float32|float16 [n_steps_total, m], chunks (steps, features)
+    index.parquet   row, episode, t   (rows grouped by episode, t ascending)
+    episodes.parquet episode, start, length, n_rows_used, n_rows_dropped, n_steps_filled
+    features.npz    n_episodes_firing int32 [m], alive bool [m]
+
+A feature is *alive* when it fires (code > 0) at some step of at least one episode.
+The array is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+import zarr
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from eventsae import rundir
+from eventsae.rundir import RunDirError
+from eventsae.store import TOKEN_KINDS, ActivationStore, site_dir
+
+log = logging.getLogger(__name__)
+
+
+class SAELike(Protocol):
+    """What codes and interventions need from an SAE (see :mod:`eventsae.sae`)."""
+
+    d_in: int
+    d_sae: int
+    W_dec: torch.Tensor  # [d_sae, d_in]
+    metadata: dict
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor: ...  # [..., d_in] -> [..., d_sae]
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor: ...  # [..., d_sae] -> [..., d_in]
+
+
+class AggregationConfig(BaseModel):
+    """How per-token codes become one code per env step (see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["kind_mean", "mean", "last"] = "kind_mean"
+    token_kind: str | None = "action"
+    denoise_step: Literal["all", "last"] | int = "all"
+    align: Literal["aligned", "step"] = "aligned"
+    missing: Literal["hold", "error"] = "hold"
+
+    @field_validator("token_kind")
+    @classmethod
+    def _kind(cls, v):
+        if v is not None and v not in TOKEN_KINDS:
+            raise ValueError(f"token_kind must be one of {TOKEN_KINDS} or None, got {v!r}")
+        return v
+
+    def model_post_init(self, __context) -> None:
+        if self.mode == "kind_mean" and self.token_kind is None:
+            raise ValueError("aggregation mode 'kind_mean' needs a token_kind")
+
+    @property
+    def tag(self) -> str:
+        """Folder name: e.g. ``kind_mean-action-aligned-dall``."""
+        parts = [self.mode]
+        if self.mode == "kind_mean":
+            parts.append(str(self.token_kind))
+        parts += [self.align, f"d{self.denoise_step}"]
+        if self.missing != "hold":
+            parts.append(self.missing)
+        return "-".join(parts)
+
+    @classmethod
+    def parse(cls, text: str) -> "AggregationConfig":
+        """From a CLI string: ``kind_mean:action``, ``mean``, ``last`` with optional
+        ``,align=step,denoise=last,missing=error``."""
+        head, *opts = text.split(",")
+        mode, _, kind = head.partition(":")
+        kw: dict = {"mode": mode}
+        if kind:
+            kw["token_kind"] = kind
+        elif mode != "kind_mean":
+            kw["token_kind"] = None
+        for opt in opts:
+            key, _, val = opt.partition("=")
+            key = {"denoise": "denoise_step"}.get(key, key)
+            kw[key] = int(val) if key == "denoise_step" and val.lstrip("-").isdigit() else val
+        return cls(**kw)
+
+
+class CodesConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    site: str
+    aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
+    dtype: Literal["float32", "float16"] = "float32"
+    read_rows: int = Field(16384, gt=0, description="activation rows read and encoded per pass")
+    encode_batch: int = Field(4096, gt=0)
+    step_chunk: int = Field(512, gt=0, description="zarr chunk length along steps")
+    feature_chunk: int = Field(4096, gt=0, description="zarr chunk width along features")
+
+
+def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:
+    return Path(run_dir) / "codes" / site / aggregation.tag
+
+
+def check_sae_matches_store(sae: SAELike, store: ActivationStore) -> None:
+    """Raise a ValueError naming both when the SAE does not belong to the store's site."""
+    if int(sae.d_in) != store.dim:
+        raise ValueError(f"SAE d_in={sae.d_in} does not match the activations at {store.path} (dim {store.dim})")
+    sae_site = (getattr(sae, "metadata", None) or {}).get("site")
+    if sae_site is not None and sae_site != store.site:
+        raise ValueError(f"SAE was trained at site {sae_site!r}, the activations at {store.path} are of {store.site!r}")
+
+
+@dataclass
+class _EpisodePlan:
+    episode: int
+    length: int
+    rows: np.ndarray  # global rows selected, [n]
+    slots: np.ndarray  # step t each selected row contributes to, [n]
+    n_dropped: int
+
+
+def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int) -> _EpisodePlan:
+    length = int(idx["step"].max()) + 1
+    keep = np.ones(len(idx), bool)
+    if agg.mode == "kind_mean":
+        keep &= idx["token_kind"].to_numpy() == agg.token_kind
+    den = idx["denoise_step"].to_numpy()
+    if agg.denoise_step == "last":
+        has = den >= 0
+        if has.any():
+            keep &= ~has | (den == den[has].max())
+    elif agg.denoise_step != "all":
+        keep &= den == int(agg.denoise_step)
+    t = (idx["aligned_step"] if agg.align == "aligned" else idx["step"]).to_numpy().astype(np.int64)
+    if np.any(t[keep] < 0):
+        raise RunDirError(f"episode {episode}: negative {agg.align} step in the activation index")
+    beyond = keep & (t >= length)
+    n_dropped = int(beyond.sum())
+    keep &= ~beyond
+    sel = np.flatnonzero(keep)
+    rows = idx["row"].to_numpy()[sel].astype(np.int64)
+    slots = t[sel]
+    if agg.mode == "last" and sel.size:
+        # Latest row per step: lexicographic (step, call, denoise_step, token_pos), last wins.
+        keys = [idx[c].to_numpy()[sel] for c in ("token_pos", "denoise_step", "call", "step")]
+        order = np.lexsort(keys + [slots])
+        s_sorted = slots[order]
+        last = np.r_[s_sorted[1:] != s_sorted[:-1], True]
+        rows, slots = rows[order][last], s_sorted[last]
+    return _EpisodePlan(episode, length, rows, slots, n_dropped)
+
+
+def _encode(sae: SAELike, x: np.ndarray, batch: int) -> torch.Tensor:
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(x), batch):
+            z = sae.encode(torch.from_numpy(np.ascontiguousarray(x[s : s + batch], dtype=np.float32)))
+            out.append(z.float())
+    return torch.cat(out) if out else torch.zeros((0, int(sae.d_sae)))
+
+
+def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: CodesConfig) -> tuple[np.ndarray, int]:
+    m = int(sae.d_sae)
+    total = torch.zeros((plan.length, m), dtype=torch.float32)
+    # Rows are sorted; read them in groups of read_rows through zarr's orthogonal
+    # selection, which decodes only the chunks that hold a selected row.
+    order = np.argsort(plan.rows, kind="stable")
+    rows, slots = plan.rows[order], plan.slots[order]
+    for s in range(0, rows.size, cfg.read_rows):
+        r = rows[s : s + cfg.read_rows]
+        x = np.asarray(rows_arr.get_orthogonal_selection((r, slice(None))), dtype=np.float32)
+        z = _encode(sae, x, cfg.encode_batch)
+        total.index_add_(0, torch.from_numpy(slots[s : s + cfg.read_rows]), z)
+    count = np.bincount(slots, minlength=plan.length)
+    codes = total.numpy()
+    have = count > 0
+    codes[have] /= count[have, None]
+    n_filled = int((~have).sum())
+    if n_filled:
+        if cfg.aggregation.missing == "error" or not have.any():
+            missing = np.flatnonzero(~have)[:10].tolist()
+            raise RunDirError(
+                f"episode {plan.episode}: steps {missing} have no activation rows under aggregation "
+                f"{cfg.aggregation.tag!r}" + ("" if have.any() else " (no step has any)")
+            )
+        # Hold the last described step; steps before the first described one take the first.
+        src = np.where(have, np.arange(plan.length), -1)
+        src = np.maximum.accumulate(src)
+        src[src < 0] = np.flatnonzero(have)[0]
+        codes = codes[src]
+    return codes, n_filled
+
+
+def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, progress: bool = True) -> Path:
+    """Encode and aggregate one site's activations; returns the codes folder.
+
+    Skips when the folder is already complete with the same config; raises
+    :class:`RunDirError` when it holds another config.
+    """
+    store = ActivationStore.open(site_dir(run_dir, cfg.site))
+    check_sae_matches_store(sae, store)
+    out = codes_dir(run_dir, cfg.site, cfg.aggregation)
+    config = cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
+                                                    "metadata": dict(getattr(sae, "metadata", {}) or {})}}
+    rundir.prepare_stage(out, config, ignore_keys=("read_rows", "encode_batch"))
+    if rundir.is_complete(out):
+        log.info("codes for %s (%s) are complete; skipping", cfg.site, cfg.aggregation.tag)
+        return out
+    episodes = store.episodes()
+    if not episodes:
+        raise RunDirError(f"{store.path}: no committed episodes to encode")
+    cols = ["row", "step", "call", "denoise_step", "token_pos", "token_kind", "aligned_step"]
+    lengths = {e: int(store.index([e], ["step"])["step"].max()) + 1 for e in episodes}
+    n_total = sum(lengths.values())
+    m = int(sae.d_sae)
+    tmp = out / "codes.zarr.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    arr = zarr.create_array(tmp, shape=(n_total, m), chunks=(min(cfg.step_chunk, n_total), min(cfg.feature_chunk, m)),
+                            dtype=cfg.dtype, fill_value=0)
+    rows_arr = zarr.open_array(store.path / "rows.zarr", mode="r")
+    fire_eps = np.zeros(m, np.int32)
+    ep_rows, idx_ep, idx_t = [], [], []
+    buf: list[np.ndarray] = []
+    buf_start = written = 0
+
+    def flush(final: bool) -> None:
+        nonlocal buf, buf_start, written
+        if not buf:
+            return
+        block = np.concatenate(buf)
+        n_write = len(block) if final else (len(block) // cfg.step_chunk) * cfg.step_chunk
+        if n_write:
+            arr[buf_start : buf_start + n_write] = block[:n_write].astype(cfg.dtype)
+            written += n_write
+        buf = [block[n_write:]] if n_write < len(block) else []
+        buf_start += n_write
+
+    from rich.progress import Progress
+
+    start = 0
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task(f"codes {cfg.site}", total=len(episodes))
+        for e in episodes:
+            idx = store.index([e], cols)
+            plan = _plan_episode(idx, cfg.aggregation, e)
+            codes, n_filled = _episode_codes(plan, rows_arr, sae, cfg)
+            if not np.all(np.isfinite(codes)):
+                raise RunDirError(f"episode {e}: SAE codes at {cfg.site} are not finite")
+            fire_eps += (codes > 0).any(axis=0)
+            buf.append(codes)
+            if sum(len(b) for b in buf) >= cfg.step_chunk:
+                flush(False)
+            ep_rows.append((e, start, plan.length, int(plan.rows.size), plan.n_dropped, n_filled))
+            idx_ep.append(np.full(plan.length, e, np.int32))
+            idx_t.append(np.arange(plan.length, dtype=np.int32))
+            start += plan.length
+            bar.advance(task)
+    flush(True)
+    assert written == n_total, (written, n_total)
+    ep_df = pd.DataFrame(ep_rows, columns=["episode", "start", "length", "n_rows_used", "n_rows_dropped", "n_steps_filled"])
+    index = pa.table({"row": np.arange(n_total, dtype=np.int64), "episode": np.concatenate(idx_ep), "t": np.concatenate(idx_t)})
+    _write_parquet(out / "index.parquet", index)
+    _write_parquet(out / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
+    _write_npz(out / "features.npz", n_episodes_firing=fire_eps, alive=fire_eps > 0)
+    final = out / "codes.zarr"
+    if final.exists():
+        shutil.rmtree(final)
+    tmp.rename(final)
+    summary = {"n_steps": n_total, "n_episodes": len(episodes), "n_features": m, "n_alive": int((fire_eps > 0).sum()),
+               "n_rows_dropped": int(ep_df["n_rows_dropped"].sum()), "n_steps_filled": int(ep_df["n_steps_filled"].sum())}
+    rundir.mark_complete(out, summary)
+    log.info("codes %s: %s", cfg.site, summary)
+    return out
+
+
+def _write_parquet(path: Path, table: pa.Table) -> None:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    rundir.atomic_write_bytes(path, sink.getvalue().to_pybytes())
+
+
+def _write_npz(path: Path, **arrays) -> None:
+    import io
+
+    bio = io.BytesIO()
+    np.savez(bio, **arrays)
+    rundir.atomic_write_bytes(path, bio.getvalue())
+
+
+class CodesStore:
+    """Read access to one folder written by :func:`compute_codes` (or :func:`write_codes`)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not rundir.is_complete(self.path):
+            raise RunDirError(f"{self.path} holds no complete per-timestep codes (no COMPLETE.json)")
+        self.array = zarr.open_array(self.path / "codes.zarr", mode="r")
+        self.episodes = pq.read_table(self.path / "episodes.parquet").to_pandas()
+        with np.load(self.path / "features.npz") as f:
+            self.n_episodes_firing = f["n_episodes_firing"]
+            self.alive = f["alive"]
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.array.shape[0])
+
+    @property
+    def n_features(self) -> int:
+        return int(self.array.shape[1])
+
+    @property
+    def feature_chunk(self) -> int:
+        return int(self.array.chunks[1])
+
+    def read(self, start: int, stop: int, f0: int = 0, f1: int | None = None) -> np.ndarray:
+        """Codes of steps [start, stop) and features [f0, f1) as float32."""
+        return np.asarray(self.array[start:stop, f0:f1], dtype=np.float32)
+
+    def episode_codes(self, episode: int) -> np.ndarray:
+        """float32 [T_e, m] codes of one episode."""
+        row = self.episodes.loc[self.episodes["episode"] == episode]
+        if row.empty:
+            raise KeyError(f"{self.path}: no codes for episode {episode}")
+        s, n = int(row["start"].iloc[0]), int(row["length"].iloc[0])
+        return self.read(s, s + n)
+
+    def episode_means(self, feature_block: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(episodes [E], mean code over each episode's steps [E, m]), streamed by feature block."""
+        fb = feature_block or self.feature_chunk
+        eps = self.episodes["episode"].to_numpy()
+        starts = self.episodes["start"].to_numpy()
+        lengths = self.episodes["length"].to_numpy()
+        out = np.zeros((len(eps), self.n_features), np.float32)
+        for f0 in range(0, self.n_features, fb):
+            f1 = min(f0 + fb, self.n_features)
+            for s in range(0, self.n_steps, 4096):
+                block = self.read(s, min(s + 4096, self.n_steps), f0, f1)
+                sel = (starts < s + len(block)) & (starts + lengths > s)
+                for i in np.flatnonzero(sel):
+                    a, b = max(starts[i], s) - s, min(starts[i] + lengths[i], s + len(block)) - s
+                    out[i, f0:f1] += block[a:b].sum(axis=0)
+        return eps, out / lengths[:, None]
+
+
+def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "float32", step_chunk: int = 512,
+                feature_chunk: int = 4096, config: dict | None = None) -> Path:
+    """Write per-timestep codes given directly as {episode: [T_e, m]} (tests, benchmarks, imports).
+
+    Produces the same layout as :func:`compute_codes`.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    items = sorted(episodes.items())
+    m = items[0][1].shape[1]
+    n_total = sum(len(v) for _, v in items)
+    tmp = path / "codes.zarr.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    arr = zarr.create_array(tmp, shape=(n_total, m), chunks=(min(step_chunk, n_total), min(feature_chunk, m)), dtype=dtype,
+                            fill_value=0)
+    start = 0
+    rows, fire = [], np.zeros(m, np.int32)
+    for e, z in items:
+        if z.ndim != 2 or z.shape[1] != m:
+            raise ValueError(f"episode {e}: codes shape {z.shape}, expected (T, {m})")
+        arr[start : start + len(z)] = z.astype(dtype)
+        fire += (z > 0).any(axis=0)
+        rows.append((e, start, len(z), 0, 0, 0))
+        start += len(z)
+    ep_df = pd.DataFrame(rows, columns=["episode", "start", "length", "n_rows_used", "n_rows_dropped", "n_steps_filled"])
+    index = pa.table({"row": np.arange(n_total, dtype=np.int64),
+                      "episode": np.concatenate([np.full(len(z), e, np.int32) for e, z in items]),
+                      "t": np.concatenate([np.arange(len(z), dtype=np.int32) for _, z in items])})
+    _write_parquet(path / "index.parquet", index)
+    _write_parquet(path / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
+    _write_npz(path / "features.npz", n_episodes_firing=fire, alive=fire > 0)
+    if (path / "codes.zarr").exists():
+        shutil.rmtree(path / "codes.zarr")
+    tmp.rename(path / "codes.zarr")
+    rundir.atomic_write_json(path / "config.json", {"config": config or {"source": "write_codes"}})
+    rundir.mark_complete(path, {"n_steps": n_total, "n_features": m})
+    return path
+
+
+class RawActivations(torch.nn.Module):
+    """The identity "SAE": codes are the raw hidden states (for raw-hidden-state probes)."""
+
+    def __init__(self, d: int, site: str | None = None):
+        super().__init__()
+        self.d_in = self.d_sae = int(d)
+        self.W_dec = torch.eye(self.d_in)
+        self.metadata = {"site": site} if site else {}
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return z
+
+
+__all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "codes_dir",
+           "check_sae_matches_store", "compute_codes", "write_codes"]

@@ -1,0 +1,261 @@
+"""A toy world for exercising the experiment engine without a simulator or a VLA.
+
+``ToyEnv``: a batch of point robots in 3-D that must bring the end effector within
+``radius`` of a goal. Task ``reach-right`` puts the goal ~0.35 m along +x, task
+``reach-up`` ~0.35 m along +y. Each slot draws its start, goal and process noise from
+its own generator seeded by (seed, variation), so an episode does not depend on the
+batch it runs in.
+
+``ToyPolicy``: a hand-wired two-block torch "backbone" over three tokens
+(state, text = goal, action query). Block 0 writes the goal offset (goal - ee) into
+dims 0..2 of the action token and a few irrelevant "busy" features into dims 5..8;
+block 1 writes only into dims 9..15. The action reads dims 0..2 of the action token.
+Hook sites: ``backbone.blocks.{0,1}.hook_resid_post`` and ``...hook_mlp_out``.
+
+``toy_sae``: an SAE with a known dictionary for that hidden space: feature 2k is +e_k,
+2k+1 is -e_k for every dim k (so m = 2 d), encoder = ReLU of the projection with a
+small threshold. On ``reach-right`` zeroing feature 0 (+x) on the action token stops
+all motion towards the goal (success -> 0) while zeroing the others barely matters.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from eventsae.sites import ForwardInfo
+
+TOY_D = 16
+TOY_TASKS = {"reach-right": np.array([0.35, 0.0, 0.0]), "reach-up": np.array([0.0, 0.35, 0.0])}
+FEATURE_PLUS_X = 0  # +e_0 in toy_sae
+FEATURE_PLUS_Y = 2
+
+
+@dataclass
+class ToyObservation:
+    image: np.ndarray  # uint8 [B, 8, 8, 3]
+    proprio: np.ndarray  # float32 [B, 4]
+    ee_pos: np.ndarray  # [B, 3]
+    gripper: np.ndarray  # [B]
+    obj_pos: np.ndarray  # [B, 3] (the carried object: the end effector)
+    goal_pos: np.ndarray  # [B, 3]
+    success: np.ndarray  # bool [B], latched
+    step: int
+    instruction: list[str]
+    task: str
+
+
+class ToyEnv:
+    """Vectorised point-robot reaching; see the module docstring."""
+
+    def __init__(self, task: str, n: int, *, max_steps: int = 30, speed: float = 0.05, radius: float = 0.04,
+                 noise: float = 0.003, step_delay: float = 0.0):
+        if task not in TOY_TASKS:
+            raise ValueError(f"unknown toy task {task!r}; tasks: {sorted(TOY_TASKS)}")
+        self.task, self.n, self.max_steps = task, int(n), int(max_steps)
+        self.speed, self.radius, self.noise, self.step_delay = speed, radius, noise, step_delay
+        self._rngs: list[np.random.Generator] = []
+
+    def _obs(self) -> ToyObservation:
+        img = np.zeros((self.n, 8, 8, 3), np.uint8)
+        return ToyObservation(
+            image=img,
+            proprio=np.concatenate([self.ee, self.grip[:, None]], axis=1).astype(np.float32),
+            ee_pos=self.ee.copy(), gripper=self.grip.copy(), obj_pos=self.ee.copy(), goal_pos=self.goal.copy(),
+            success=self.success.copy(), step=self.t, instruction=[f"move to the {self.task.split('-')[1]} goal"] * self.n,
+            task=self.task,
+        )
+
+    def reset(self, variations, seeds) -> ToyObservation:
+        seeds = list(seeds)
+        variations = list(variations) if variations is not None else [0] * len(seeds)
+        if len(seeds) != self.n or len(variations) != self.n:
+            raise ValueError(f"ToyEnv({self.task}, n={self.n}) reset with {len(seeds)} seeds, {len(variations)} variations")
+        self._rngs = [np.random.default_rng([int(s), int(v)]) for s, v in zip(seeds, variations)]
+        offset = TOY_TASKS[self.task]
+        starts, goals = [], []
+        for rng in self._rngs:
+            start = rng.uniform(-0.05, 0.05, 3)
+            jitter = np.array([rng.uniform(0, 0.1), rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02)])
+            if self.task == "reach-up":
+                jitter = jitter[[1, 0, 2]]
+            starts.append(start)
+            goals.append(start + offset + jitter)
+        self.ee, self.goal = np.array(starts), np.array(goals)
+        self.grip = np.ones(self.n)
+        self.success = np.zeros(self.n, bool)
+        self.t = 0
+        return self._obs()
+
+    def step(self, actions) -> ToyObservation:
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.n, 4) or not np.all(np.isfinite(a)):
+            raise ValueError(f"ToyEnv.step: actions must be finite [{self.n}, 4], got {a.shape}")
+        if self.step_delay:
+            time.sleep(self.step_delay)
+        noise = np.stack([rng.normal(0, self.noise, 3) for rng in self._rngs])
+        self.ee = self.ee + self.speed * np.clip(a[:, :3], -1, 1) + noise
+        self.grip = (np.clip(a[:, 3], -1, 1) + 1) / 2
+        self.success |= np.linalg.norm(self.ee - self.goal, axis=1) < self.radius
+        self.t += 1
+        return self._obs()
+
+
+def make_toy_env(task: str, n: int, **kwargs) -> ToyEnv:
+    return ToyEnv(task, n, **kwargs)
+
+
+class _Mix(nn.Module):
+    """Writes (state + text) dims 0..2 into the action token: goal - ee."""
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(h)
+        out[:, 2, :3] = h[:, 0, :3] + h[:, 1, :3]
+        return out
+
+
+class _BusyMLP(nn.Module):
+    """A fixed MLP writing bounded, task-irrelevant values into dims ``dst`` of every token."""
+
+    def __init__(self, dst: slice, seed: int):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        n_out = dst.stop - dst.start
+        self.dst = dst
+        self.lin = nn.Linear(TOY_D, n_out)
+        with torch.no_grad():
+            self.lin.weight.copy_(torch.randn(n_out, TOY_D, generator=g) * 2.0)
+            self.lin.bias.copy_(torch.randn(n_out, generator=g) * 0.5)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(h)
+        out[..., self.dst] = 0.3 * torch.tanh(self.lin(h))
+        return out
+
+
+class _Block(nn.Module):
+    def __init__(self, mix: bool, dst: slice, seed: int):
+        super().__init__()
+        self.mix = _Mix() if mix else None
+        self.mlp = _BusyMLP(dst, seed)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        if self.mix is not None:
+            h = h + self.mix(h)
+        return h + self.mlp(h)
+
+
+class _Backbone(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.blocks = nn.ModuleList([_Block(True, slice(5, 9), 0), _Block(False, slice(9, 16), 1)])
+
+
+class _Net(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.backbone = _Backbone()
+
+
+class ToyPolicy:
+    """The hooked toy policy (see the module docstring); deterministic, batched."""
+
+    TOKEN_KINDS = np.array(["state", "text", "action"])
+
+    def __init__(self, gain: float = 10.0):
+        self.net = _Net().eval()
+        self.gain = gain
+        self._t = 0
+        self._n = 0
+
+    # HookedPolicy protocol
+    def sites(self) -> list[str]:
+        return [f"backbone.blocks.{i}.{h}" for i in range(2) for h in ("hook_resid_post", "hook_mlp_out")]
+
+    def site_module_path(self, site: str) -> str:
+        _, _, layer, hook = site.split(".")
+        return f"backbone.blocks.{layer}" + (".mlp" if hook == "hook_mlp_out" else "")
+
+    def root_module(self) -> nn.Module:
+        return self.net
+
+    def site_dim(self, site: str) -> int:
+        return TOY_D
+
+    def forward_info(self, stream: str) -> ForwardInfo:
+        return ForwardInfo(stream="backbone", step=self._t, call=0, token_kinds=self.TOKEN_KINDS,
+                           action_offsets=np.full(3, -1), batch_slots=np.arange(self._n))
+
+    # Runner protocol
+    def reset(self, n: int) -> None:
+        self._n, self._t = int(n), 0
+
+    def embed(self, obs) -> torch.Tensor:
+        ee = torch.as_tensor(np.asarray(obs.ee_pos), dtype=torch.float32)
+        goal = torch.as_tensor(np.asarray(obs.goal_pos), dtype=torch.float32)
+        b = ee.shape[0]
+        h = torch.zeros(b, 3, TOY_D)
+        h[:, 0, :3] = -ee
+        h[:, 0, 3] = 1.0
+        h[:, 1, :3] = goal
+        h[:, 2, 4] = 1.0
+        return h
+
+    def hidden(self, obs) -> torch.Tensor:
+        """Final hidden states [B, 3, d]."""
+        h = self.embed(obs)
+        self._n = h.shape[0]
+        for block in self.net.backbone.blocks:
+            h = block(h)
+        return h
+
+    def act(self, obs) -> np.ndarray:
+        with torch.inference_mode():
+            h = self.hidden(obs)
+        move = torch.clamp(self.gain * h[:, 2, :3], -1, 1)
+        actions = torch.cat([move, torch.zeros(move.shape[0], 1)], dim=1).numpy()
+        self._t += 1
+        return actions
+
+
+def make_toy_policy() -> ToyPolicy:
+    return ToyPolicy()
+
+
+class ToySAE(nn.Module):
+    """SAE with a given dictionary ``W_dec`` [m, d]: z = ReLU(W_dec (x - b_dec)) where > threshold."""
+
+    def __init__(self, W_dec: torch.Tensor, *, b_dec: torch.Tensor | None = None, threshold: float = 1e-3, site: str | None = None):
+        super().__init__()
+        self.W_dec = nn.Parameter(torch.as_tensor(W_dec, dtype=torch.float32), requires_grad=False)
+        self.b_dec = nn.Parameter(torch.zeros(self.W_dec.shape[1]) if b_dec is None else torch.as_tensor(b_dec, dtype=torch.float32),
+                                  requires_grad=False)
+        self.threshold = float(threshold)
+        self.d_sae, self.d_in = self.W_dec.shape
+        self.metadata = {"site": site} if site else {}
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        pre = (x.to(self.W_dec.dtype) - self.b_dec) @ self.W_dec.T
+        return torch.where(pre > self.threshold, pre, torch.zeros_like(pre))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return z @ self.W_dec + self.b_dec
+
+
+def signed_basis(d: int) -> torch.Tensor:
+    """[2d, d] dictionary: row 2k = +e_k, row 2k+1 = -e_k."""
+    eye = torch.eye(d)
+    return torch.stack([eye, -eye], dim=1).reshape(2 * d, d)
+
+
+def toy_sae(site: str = "backbone.blocks.0.hook_resid_post") -> ToySAE:
+    """The planted SAE for the toy policy's hidden space at ``site``."""
+    return ToySAE(signed_basis(TOY_D), site=site)
+
+
+__all__ = ["ToyEnv", "ToyObservation", "ToyPolicy", "ToySAE", "make_toy_env", "make_toy_policy", "signed_basis", "toy_sae",
+           "TOY_D", "TOY_TASKS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y"]

@@ -1,0 +1,155 @@
+import numpy as np
+import pytest
+import torch
+
+from eventsae import rundir
+from eventsae.codes import AggregationConfig, CodesConfig, CodesStore, RawActivations, compute_codes
+from eventsae.experiments.toy import ToySAE, signed_basis
+from eventsae.rundir import RunDirError
+from eventsae.store import ActivationWriter, site_dir
+
+SITE = "expert.blocks.0.hook_resid_post"
+D = 4
+
+
+def _write_store(run, episodes):
+    w = ActivationWriter(site_dir(run, SITE), site=SITE, dim=D, dtype="float32", chunk_rows=16)
+    for e, (rows, idx) in episodes.items():
+        w.write_episode(e, rows, idx)
+
+
+def _episode(n_steps, chunk=2, n_prefix=2, seed=0):
+    """Per step t: n_prefix 'text' rows (call 0) then `chunk` action rows with offsets j = 0..chunk-1."""
+    rng = np.random.default_rng(seed)
+    rows, cols = [], {k: [] for k in ("step", "call", "denoise_step", "token_pos", "token_kind", "action_offset", "aligned_step")}
+    for t in range(n_steps):
+        for p in range(n_prefix):
+            rows.append(rng.normal(size=D))
+            for k, v in zip(cols, (t, 0, -1, p, "text", -1, t)):
+                cols[k].append(v)
+        for j in range(chunk):
+            rows.append(rng.normal(size=D))
+            for k, v in zip(cols, (t, 0, 0, n_prefix + j, "action", j, t + j)):
+                cols[k].append(v)
+    return np.array(rows, np.float32), {k: np.array(v) for k, v in cols.items()}
+
+
+def _sae():
+    return ToySAE(signed_basis(D), threshold=0.0, site=SITE)  # m = 8: +e_k, -e_k
+
+
+def _manual_codes(rows, idx, sae, pick, n_steps):
+    z = sae.encode(torch.from_numpy(rows)).numpy()
+    out = np.zeros((n_steps, z.shape[1]), np.float32)
+    for t in range(n_steps):
+        sel = pick(t)
+        out[t] = z[sel].mean(axis=0)
+    return out
+
+
+def test_kind_mean_aligns_action_rows_by_t_plus_j(tmp_path):
+    rows, idx = _episode(6, chunk=3)
+    _write_store(tmp_path, {0: (rows, idx)})
+    sae = _sae()
+    out = compute_codes(tmp_path, sae, CodesConfig(site=SITE, read_rows=5, encode_batch=3), progress=False)
+    cs = CodesStore(out)
+    got = cs.episode_codes(0)
+    kinds, aligned = idx["token_kind"], idx["aligned_step"]
+    want = _manual_codes(rows, idx, sae, lambda t: (kinds == "action") & (aligned == t), 6)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    ep = cs.episodes.iloc[0]
+    # offsets 1, 2 at step 5 and offset 2 at step 4 fall past the last step: dropped and counted
+    assert ep["n_rows_dropped"] == 3 and ep["length"] == 6
+    assert rundir.read_json(out / "COMPLETE.json")["n_rows_dropped"] == 3
+
+
+def test_mean_all_and_step_alignment(tmp_path):
+    rows, idx = _episode(4, chunk=2)
+    _write_store(tmp_path, {3: (rows, idx)})
+    sae = _sae()
+    agg = AggregationConfig(mode="mean", token_kind=None, align="step")
+    cs = CodesStore(compute_codes(tmp_path, sae, CodesConfig(site=SITE, aggregation=agg), progress=False))
+    want = _manual_codes(rows, idx, sae, lambda t: idx["step"] == t, 4)
+    np.testing.assert_allclose(cs.episode_codes(3), want, rtol=1e-6, atol=1e-6)
+
+
+def test_last_token_mode(tmp_path):
+    rows, idx = _episode(3, chunk=2)
+    _write_store(tmp_path, {0: (rows, idx)})
+    sae = _sae()
+    agg = AggregationConfig(mode="last", token_kind=None, align="step")
+    cs = CodesStore(compute_codes(tmp_path, sae, CodesConfig(site=SITE, aggregation=agg), progress=False))
+    z = sae.encode(torch.from_numpy(rows)).numpy()
+    last_rows = [np.flatnonzero(idx["step"] == t).max() for t in range(3)]
+    np.testing.assert_allclose(cs.episode_codes(0), z[last_rows], rtol=1e-6)
+
+
+def test_missing_steps_hold_or_error(tmp_path):
+    # A policy that replans every 2 steps: forward calls only at t = 0, 2, 4 but the episode has 6 steps.
+    rows, idx = _episode(6, chunk=1, n_prefix=1)
+    keep = np.isin(idx["step"], [0, 2, 4]) | (idx["step"] == 5)
+    keep &= ~((idx["step"] == 5) & (idx["token_kind"] == "action"))
+    rows, idx = rows[keep], {k: v[keep] for k, v in idx.items()}
+    _write_store(tmp_path, {0: (rows, idx)})
+    sae = _sae()
+    agg = AggregationConfig(mode="kind_mean", token_kind="action", align="step")
+    cs = CodesStore(compute_codes(tmp_path, sae, CodesConfig(site=SITE, aggregation=agg), progress=False))
+    z = cs.episode_codes(0)
+    np.testing.assert_array_equal(z[1], z[0])
+    np.testing.assert_array_equal(z[3], z[2])
+    np.testing.assert_array_equal(z[5], z[4])
+    assert int(cs.episodes.iloc[0]["n_steps_filled"]) == 3
+    agg_err = AggregationConfig(mode="kind_mean", token_kind="action", align="step", missing="error")
+    with pytest.raises(RunDirError, match=r"steps \[1, 3, 5\]"):
+        compute_codes(tmp_path, sae, CodesConfig(site=SITE, aggregation=agg_err), progress=False)
+
+
+def test_alive_counts_episodes_and_dtype(tmp_path):
+    rng = np.random.default_rng(0)
+    rows0, idx0 = _episode(5, seed=1)
+    rows1, idx1 = _episode(5, seed=2)
+    rows0[:, 3] = np.abs(rows0[:, 3]) + 0.1  # dim 3 positive in episode 0 only
+    rows1[:, 3] = -np.abs(rows1[:, 3]) - 0.1
+    _write_store(tmp_path, {0: (rows0, idx0), 1: (rows1, idx1)})
+    sae = _sae()
+    cs = CodesStore(compute_codes(tmp_path, sae, CodesConfig(site=SITE, dtype="float16"), progress=False))
+    assert cs.array.dtype == np.float16
+    assert cs.n_episodes_firing[6] == 1 and cs.n_episodes_firing[7] == 1  # +e3 fires only in ep 0, -e3 only in ep 1
+    assert cs.alive.all()
+    eps, means = cs.episode_means(feature_block=3)
+    np.testing.assert_allclose(means[0], cs.episode_codes(0).mean(axis=0), rtol=1e-6)
+    assert means[0, 7] == 0 and means[1, 6] == 0
+    assert list(eps) == [0, 1]
+    del rng
+
+
+def test_rejects_mismatched_sae_and_other_config(tmp_path):
+    rows, idx = _episode(3)
+    _write_store(tmp_path, {0: (rows, idx)})
+    with pytest.raises(ValueError, match="d_in=5"):
+        compute_codes(tmp_path, ToySAE(signed_basis(5), site=SITE), CodesConfig(site=SITE), progress=False)
+    with pytest.raises(ValueError, match="trained at site"):
+        compute_codes(tmp_path, ToySAE(signed_basis(D), site="backbone.blocks.1.hook_resid_post"), CodesConfig(site=SITE),
+                      progress=False)
+    compute_codes(tmp_path, _sae(), CodesConfig(site=SITE), progress=False)
+    with pytest.raises(RunDirError, match="different config"):
+        compute_codes(tmp_path, _sae(), CodesConfig(site=SITE, dtype="float16"), progress=False)
+
+
+def test_raw_activations_identity(tmp_path):
+    rows, idx = _episode(3)
+    _write_store(tmp_path, {0: (rows, idx)})
+    agg = AggregationConfig(mode="mean", token_kind=None, align="step")
+    cs = CodesStore(compute_codes(tmp_path, RawActivations(D, SITE), CodesConfig(site=SITE, aggregation=agg), progress=False))
+    want = np.stack([rows[idx["step"] == t].mean(axis=0) for t in range(3)])
+    np.testing.assert_allclose(cs.episode_codes(0), want, rtol=1e-6)
+
+
+def test_aggregation_parse_and_tag():
+    a = AggregationConfig.parse("kind_mean:action,align=step,denoise=last")
+    assert a.mode == "kind_mean" and a.token_kind == "action" and a.align == "step" and a.denoise_step == "last"
+    assert AggregationConfig.parse("mean").token_kind is None
+    assert AggregationConfig.parse("kind_mean:image,denoise=3").denoise_step == 3
+    assert a.tag == "kind_mean-action-step-dlast"
+    with pytest.raises(ValueError):
+        AggregationConfig.parse("kind_mean:pixels")
