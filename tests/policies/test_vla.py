@@ -1,0 +1,148 @@
+import numpy as np
+import pytest
+import torch
+
+from eventsae.policies.base import PolicyError, load_policy
+from eventsae.policies.common import discretise, encode_instructions
+from eventsae.sites import SiteError, SiteRecorder, capture, patch
+
+
+
+def test_token_vla_site_contract(obs4, tiny_policy):
+    pol = tiny_policy("token")
+    assert pol.sites() == [f"backbone.blocks.{L}.{h}" for L in range(2) for h in ("hook_resid_post", "hook_mlp_out")]
+    rec = SiteRecorder()
+    with capture(pol, pol.sites(), rec):
+        pol.act(obs4)
+    P = 16 + 12 + 1
+    expected = []
+    for call in range(4):
+        S = P if call == 0 else 1
+        for L in range(2):
+            expected += [(f"backbone.blocks.{L}.hook_mlp_out", (4, S, 32), call), (f"backbone.blocks.{L}.hook_resid_post", (4, S, 32), call)]
+    assert [(f.site, f.shape, f.call) for f in rec.fired] == expected
+
+
+def test_flow_vla_site_contract(obs4, tiny_policy):
+    pol = tiny_policy("flow")
+    # The last backbone block feeds nothing the expert reads, so it is not a site.
+    assert "backbone.blocks.1.hook_resid_post" not in pol.sites()
+    assert "expert.blocks.1.hook_resid_post" in pol.sites()
+    pol.reset(4)
+    rec = SiteRecorder()
+    with capture(pol, pol.sites(), rec):
+        pol.act(obs4)
+    P = 16 + 12 + 10
+    H, N = pol.config.flow.chunk_len, pol.config.flow.denoise_steps
+    expected = [("backbone.blocks.0.hook_mlp_out", (4, P, 32), -1), ("backbone.blocks.0.hook_resid_post", (4, P, 32), -1)]
+    for k in range(N):
+        for L in range(2):
+            expected += [(f"expert.blocks.{L}.hook_mlp_out", (4, H, 16), k), (f"expert.blocks.{L}.hook_resid_post", (4, H, 16), k)]
+    assert [(f.site, f.shape, f.denoise_step) for f in rec.fired] == expected
+    # The next execute_steps - 1 steps run open-loop from the queue: no forward at all.
+    rec2 = SiteRecorder()
+    with capture(pol, pol.sites(), rec2):
+        for _ in range(pol.config.flow.execute_steps - 1):
+            pol.act(obs4)
+    assert rec2.fired == []
+
+
+def test_unknown_site_lists_valid_ones(tiny_policy):
+    pol = tiny_policy("token")
+    with pytest.raises(SiteError, match="valid sites: backbone.blocks.0.hook_resid_post"):
+        with capture(pol, ["expert.blocks.0.hook_resid_post"], SiteRecorder()):
+            pass
+    with pytest.raises(SiteError, match="malformed"):
+        with capture(pol, ["layer3"], SiteRecorder()):
+            pass
+
+
+def test_hooks_are_removed_even_on_error(obs4, tiny_policy):
+    pol = tiny_policy("token")
+    module = pol.get_submodule(pol.site_module_path("backbone.blocks.0.hook_resid_post"))
+    with pytest.raises(RuntimeError):
+        with capture(pol, ["backbone.blocks.0.hook_resid_post"], SiteRecorder()):
+            raise RuntimeError("boom")
+    with pytest.raises(RuntimeError):
+        with patch(pol, "backbone.blocks.0.hook_resid_post", lambda h, info: h * 0):
+            raise RuntimeError("boom")
+    assert len(module._forward_hooks) == 0
+
+
+def test_token_vla_kv_cache_decoding_matches_full_forward(tiny_policy, make_obs):
+    pol = tiny_policy("token", seed=3)
+    obs = make_obs(6, seed=1)
+    actions = pol.act(obs)
+    bins = discretise(torch.from_numpy(actions), 256)
+    text = encode_instructions(pol.tokenizer, obs.instruction, pol.config.text_len)
+    with torch.no_grad():
+        logits = pol.training_logits(torch.from_numpy(obs.image), text, pol.state_tensor(obs), bins)
+    assert torch.equal(logits.argmax(-1), bins)
+
+
+def test_patch_changes_actions_and_identity_patch_does_not(obs4, tiny_policy):
+    pol = tiny_policy("token", seed=1)
+    base = pol.act(obs4)
+    with patch(pol, "backbone.blocks.1.hook_resid_post", lambda h, info: h):
+        same = pol.act(obs4)
+    np.testing.assert_array_equal(base, same)
+    with patch(pol, "backbone.blocks.1.hook_resid_post", lambda h, info: h + 50.0 * torch.randn_like(h)):
+        moved = pol.act(obs4)
+    assert not np.array_equal(base, moved)
+
+
+def test_patch_one_token_kind_only(obs4, tiny_policy):
+    pol = tiny_policy("token", seed=2)
+    seen = []
+
+    def only_action(h, info):
+        mask = torch.from_numpy(info.kind_mask("action"))
+        seen.append(int(mask.sum()))
+        return torch.where(mask[None, :, None], torch.zeros_like(h), h)
+
+    with patch(pol, "backbone.blocks.0.hook_resid_post", only_action):
+        pol.act(obs4)
+    assert seen == [0, 1, 1, 1]
+
+
+def test_flow_vla_is_reproducible_from_seeds_and_cache_is_restored(obs4, tiny_policy):
+    pol = tiny_policy("flow", seed=4)
+    pol.reset(4, seeds=[1, 2, 3, 4])
+    a = pol.act(obs4)
+    pol.reset(4, seeds=[1, 2, 3, 4])
+    b = pol.act(obs4)
+    np.testing.assert_array_equal(a, b)
+    pol.reset(4, seeds=[9, 2, 3, 4])
+    c = pol.act(obs4)
+    assert not np.array_equal(a[0], c[0]) and np.array_equal(a[1:], c[1:])
+    with torch.no_grad():
+        text = encode_instructions(pol.tokenizer, obs4.instruction, pol.config.text_len)
+        cache = pol.prefix_cache(pol.embed_prefix(torch.from_numpy(obs4.image), text, pol.state_tensor(obs4)))
+        x, t = torch.randn(4, 8, 4), torch.full((4,), 0.5)
+        v1 = pol.velocity(x, t, cache)
+        cache.crop(-8)
+        assert cache.get_seq_length() == pol.prefix_len
+        v2 = pol.velocity(x, t, cache)
+    torch.testing.assert_close(v1, v2)
+
+
+@pytest.mark.parametrize("kind", ["token", "flow"])
+def test_checkpoint_roundtrip_and_mismatch(tmp_path, kind, obs4, tiny_policy):
+    pol = tiny_policy(kind, seed=5)
+    pol.save(tmp_path / "ckpt")
+    pol.reset(4, seeds=[0, 1, 2, 3])
+    a = pol.act(obs4)
+    loaded = load_policy(tmp_path / "ckpt")
+    loaded.reset(4, seeds=[0, 1, 2, 3])
+    np.testing.assert_array_equal(a, loaded.act(obs4))
+    import json
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    meta["policy"]["d_ff"] = 48
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(PolicyError, match="do not match config.json"):
+        load_policy(tmp_path / "ckpt")
+
+
+def test_unknown_policy_error():
+    with pytest.raises(PolicyError, match="unknown policy 'nope'"):
+        load_policy("nope")
