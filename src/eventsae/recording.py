@@ -43,6 +43,7 @@ class RecordConfig(BaseModel):
     batch_size: int = 10
     image_size: int = 64
     seed: int = 0
+    max_steps: int | None = Field(None, description="Cap on episode length (default: the task's max_steps)")
     threads: int = 2
 
 
@@ -207,7 +208,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
             try:
                 with capture(policy, cfg.sites, bufs):
                     run_episodes(env, policy, [p[2] for p in batch], [p[3] for p in batch],
-                                 on_step=on_step, on_episode_end=on_end, want_states=True)
+                                 on_step=on_step, on_episode_end=on_end, want_states=True,
+                                 max_steps=cfg.max_steps)
             finally:
                 env.close()
     summary = {"episodes": len(plan), "new_episodes": n_new, "env_steps_recorded_this_run": n_steps,
