@@ -143,7 +143,18 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
     n_steps = 0
     n_new = 0
     done_eps = 0
+    envs: dict[int, object] = {}
+
+    def env_for(task: str, n: int):
+        # Building Meta-World envs costs seconds: reuse one per (task, batch size).
+        if n not in envs:
+            envs[n] = MetaWorldBatchEnv(task, n, image_size=cfg.image_size)
+        return envs[n]
+
     for task in tasks:
+        for e in envs.values():
+            e.close()
+        envs.clear()
         task_plan = [p for p in plan if p[1] == task]
         for b0 in range(0, len(task_plan), cfg.batch_size):
             batch = task_plan[b0:b0 + cfg.batch_size]
@@ -154,7 +165,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
                     progress(done_eps, len(plan), task)
                 continue
             # Replay the whole batch so that the batch composition (and so every number) is the same as in an uninterrupted run.
-            env = MetaWorldBatchEnv(task, len(batch), image_size=cfg.image_size)
+            env = env_for(task, len(batch))
             bufs = _SiteBuffers(cfg.sites, kinds, np.dtype(cfg.activation_dtype))
             steps_buf: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
             frames_buf: dict[int, list[np.ndarray]] = defaultdict(list)
@@ -205,13 +216,12 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
                 if progress:
                     progress(done_eps, len(plan), task_)
 
-            try:
-                with capture(policy, cfg.sites, bufs):
-                    run_episodes(env, policy, [p[2] for p in batch], [p[3] for p in batch],
-                                 on_step=on_step, on_episode_end=on_end, want_states=True,
-                                 max_steps=cfg.max_steps)
-            finally:
-                env.close()
+            with capture(policy, cfg.sites, bufs):
+                run_episodes(env, policy, [p[2] for p in batch], [p[3] for p in batch],
+                             on_step=on_step, on_episode_end=on_end, want_states=True,
+                             max_steps=cfg.max_steps)
+    for e in envs.values():
+        e.close()
     summary = {"episodes": len(plan), "new_episodes": n_new, "env_steps_recorded_this_run": n_steps,
                "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
     mark_complete(root, summary)

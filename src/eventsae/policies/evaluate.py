@@ -28,15 +28,18 @@ def evaluate_policy(policy, tasks: list[str], n_episodes: int, *, batch_size: in
         seeds = eval_seeds(ti, n_episodes)
         variations = [EVAL_VARIATIONS[(ti * 7919 + i) % len(EVAL_VARIATIONS)] for i in range(n_episodes)]
         results = []
-        for b0 in range(0, n_episodes, batch_size):
-            vs, ss = variations[b0:b0 + batch_size], seeds[b0:b0 + batch_size]
-            env = MetaWorldBatchEnv(task, len(vs), image_size=image_size)
-            try:
-                results += run_episodes(env, policy, vs, ss)
-            finally:
-                env.close()
-            if progress is not None:
-                progress(task, len(results), n_episodes)
+        envs: dict[int, MetaWorldBatchEnv] = {}
+        try:
+            for b0 in range(0, n_episodes, batch_size):
+                vs, ss = variations[b0:b0 + batch_size], seeds[b0:b0 + batch_size]
+                if len(vs) not in envs:  # building envs costs seconds: reuse per batch size
+                    envs[len(vs)] = MetaWorldBatchEnv(task, len(vs), image_size=image_size)
+                results += run_episodes(envs[len(vs)], policy, vs, ss)
+                if progress is not None:
+                    progress(task, len(results), n_episodes)
+        finally:
+            for e in envs.values():
+                e.close()
         succ = np.array([r.success for r in results])
         env_steps += sum(r.steps for r in results)
         ci = wilson_interval(int(succ.sum()), len(succ))
