@@ -357,7 +357,10 @@ class CodesStore:
 
     def read(self, start: int, stop: int, f0: int = 0, f1: int | None = None) -> np.ndarray:
         """Codes of steps [start, stop) and features [f0, f1) as float32."""
-        return np.asarray(self.array[start:stop, f0:f1], dtype=np.float32)
+        block = self.array[start:stop, f0:f1]
+        if block.dtype == np.float16:
+            return torch.from_numpy(np.ascontiguousarray(block)).float().numpy()  # faster than numpy's half cast
+        return np.asarray(block, dtype=np.float32)
 
     def episode_codes(self, episode: int) -> np.ndarray:
         """float32 [T_e, m] codes of one episode."""

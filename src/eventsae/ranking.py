@@ -1,0 +1,516 @@
+"""The four feature rankings of the paper (Section 3.4, Appendix D) and their overlaps.
+
+Inputs: per-timestep SAE codes z[rho, t, f] (:mod:`eventsae.codes`) and the keyframe
+events of ``<run>/events/clusters.parquet`` (episode, task, t, rank, cluster,
+recurring). The retained clusters R are the recurring ones (a cluster is keyed by
+(task, cluster id)).
+
+Event-aligned (Eq. per-event-score, score-matrix, r-event)::
+
+    s_i^q(f) = max( sum_d (z_{f,d}^(i) - mean_d z_{f,d}^(i)) q(d), 0 ),  d in -w..w
+    A[r, f]  = mean_{e in E_r} max_q mean_{i in C_{r,e}} s_i^q(f)
+    R_event(f) = mean_r A[r, f]
+
+with q in {pulse, step-up, step-down}, each mean-centred and l2-normalised.
+Because every template is mean-centred, sum_d (z_d - zbar) q(d) = sum_d z_d q(d)
+exactly, so the fast path projects the raw window; :func:`reference_scores` applies
+the formula literally and the tests check the two agree.
+
+Window-mean::
+
+    B[r, f] = mean_{e in E_r} mean_{i in C_{r,e}} mean_d z_{f,d}^(i)
+    R_window(f) = sum_r n_r B[r, f] / sum_r n_r          (n_r = events of cluster r)
+
+Task-mean: R_task(f) = mean over all (episode, t) of z[., t, f].
+Random-alive: K features drawn uniformly (seeded) from the alive features that none of
+the other three top-K lists contains.
+
+Events near an episode edge (t - w < 0 or t + w > T_e - 1): ``edge="clamp"`` (default)
+repeats the first/last step of the episode for the offsets that fall outside, as if
+the robot held its state; ``edge="drop"`` leaves such events out. Both are counted in
+the summary; n_r counts the events actually scored.
+
+Scoring streams the codes from disk in tiles of (episodes totalling at most
+``block_steps`` steps) x (``block_features`` features) and is vectorised over every
+event and feature of a tile, so memory is bounded by the tile and the score matrices.
+
+Outputs, ``<run>/rankings/<site>/``: ``scores.npz`` (A, B [R, m] float32; R_event,
+R_window, R_task [m]; alive [m]), ``clusters.parquet`` (the rows of A and B with task,
+label phrase and phase, n_events, n_episodes), ``features.parquet``, ``rankings.json``,
+``overlap.csv``/``overlap.md`` (paper tab:ranking-overlap), ``heatmap.csv`` (rows
+clusters with labels, columns top features by R_event, cells A).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+from dataclasses import dataclass
+from itertools import combinations
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae import rundir
+from eventsae.codes import AggregationConfig, CodesStore
+from eventsae.rundir import RunDirError
+
+log = logging.getLogger(__name__)
+
+RANKINGS = ("event_aligned", "window_mean", "task_mean", "random_alive")
+RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
+                  "random_alive": "Random-alive"}
+TEMPLATE_NAMES = ("pulse", "step_up", "step_down")
+
+
+class RankConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    site: str
+    k: int = Field(5, gt=0, description="top-K features per ranking")
+    w: int = Field(5, gt=0, description="window radius")
+    aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
+    edge: Literal["clamp", "drop"] = "clamp"
+    recurring_only: bool = True
+    seed: int = Field(0, description="seed of the random-alive draw")
+    heatmap_features: int = Field(30, ge=0, description="columns of the heatmap (top features by R_event)")
+    block_steps: int = Field(4096, gt=0, description="steps per tile (whole episodes)")
+    block_features: int = Field(4096, gt=0)
+    event_batch: int = Field(128, gt=0, description="events projected at once inside a tile")
+    inner_features: int = Field(1024, gt=0, description="columns of a tile scored at once (cache blocking)")
+
+
+def templates(w: int) -> np.ndarray:
+    """[3, 2w+1] pulse, step-up, step-down; each mean-centred and l2-normalised."""
+    d = np.arange(-w, w + 1, dtype=np.float64)
+    pulse = 1.0 - np.abs(d) / (w + 1)
+    up = np.where(d < 0, -1.0, 1.0)
+    q = np.stack([pulse, up, -up])
+    q -= q.mean(axis=1, keepdims=True)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q
+
+
+# ---------------------------------------------------------------------------------------
+# Events
+
+
+def events_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / "events"
+
+
+def load_events(run_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
+    """(events, cluster_table or None, labels) from ``<run>/events``."""
+    root = events_dir(run_dir)
+    path = root / "clusters.parquet"
+    if not path.exists():
+        raise RunDirError(f"{path} not found: run the events stage first")
+    events = pd.read_parquet(path)
+    need = {"episode", "task", "t", "cluster", "recurring"}
+    if missing := need - set(events.columns):
+        raise RunDirError(f"{path} lacks columns {sorted(missing)}")
+    table = pd.read_parquet(root / "cluster_table.parquet") if (root / "cluster_table.parquet").exists() else None
+    labels = rundir.read_json(root / "labels.json") if (root / "labels.json").exists() else {}
+    return events, table, labels
+
+
+@dataclass
+class PreparedEvents:
+    """Events sorted by (step block, cluster, episode) with their window rows."""
+
+    table: pd.DataFrame  # scored events: episode, task, cluster, t, r (cluster row), g (group), block
+    rows: np.ndarray  # int64 [n_events, 2w+1] global code rows of each window
+    clusters: pd.DataFrame  # one row per retained cluster r: task, cluster, n_events, n_episodes
+    group_cluster: np.ndarray  # [n_groups] cluster row of each (cluster, episode) group
+    group_count: np.ndarray  # [n_groups] events in each group
+    blocks: list[tuple[int, int]]  # step ranges [s0, s1) of the step blocks
+    n_dropped_edge: int
+    n_clamped_edge: int
+    n_not_recurring: int
+
+
+def _step_blocks(episodes: pd.DataFrame, block_steps: int) -> tuple[list[tuple[int, int]], dict[int, int]]:
+    """Contiguous ranges of whole episodes, each at most block_steps steps (or one episode)."""
+    blocks: list[tuple[int, int]] = []
+    of_episode: dict[int, int] = {}
+    s0 = None
+    end = 0
+    for e, start, length in episodes[["episode", "start", "length"]].itertuples(index=False):
+        start, length = int(start), int(length)
+        if s0 is None:
+            s0 = start
+        elif start + length - s0 > block_steps:
+            blocks.append((s0, end))
+            s0 = start
+        end = start + length
+        of_episode[int(e)] = len(blocks)
+    if s0 is not None:
+        blocks.append((s0, end))
+    return blocks, of_episode
+
+
+def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str = "clamp", recurring_only: bool = True,
+                   block_steps: int = 4096) -> PreparedEvents:
+    ev = events.copy()
+    n_all = len(ev)
+    if recurring_only:
+        ev = ev[ev["recurring"].astype(bool)]
+    n_not_recurring = n_all - len(ev)
+    if ev.empty:
+        raise RunDirError("no events to score: every event belongs to a non-recurring cluster" if n_all else "no events")
+    ep_tab = codes.episodes.set_index("episode")
+    unknown = sorted(set(ev["episode"].astype(int)) - set(ep_tab.index.astype(int)))
+    if unknown:
+        raise RunDirError(f"events reference episodes {unknown[:10]} that have no codes in {codes.path}")
+    start = ep_tab.loc[ev["episode"].to_numpy(), "start"].to_numpy().astype(np.int64)
+    length = ep_tab.loc[ev["episode"].to_numpy(), "length"].to_numpy().astype(np.int64)
+    t = ev["t"].to_numpy().astype(np.int64)
+    bad = (t < 0) | (t >= length)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise RunDirError(f"event at episode {int(ev['episode'].iloc[i])} t={int(t[i])} lies outside the episode "
+                          f"(length {int(length[i])}); events and codes come from different rollouts?")
+    near = (t - w < 0) | (t + w > length - 1)
+    n_near = int(near.sum())
+    if edge == "drop":
+        keep = ~near
+        ev, start, length, t = ev[keep], start[keep], length[keep], t[keep]
+        if ev.empty:
+            raise RunDirError(f"every event lies within w={w} steps of an episode edge; use edge='clamp'")
+    elif edge != "clamp":
+        raise ValueError(f"edge must be 'clamp' or 'drop', got {edge!r}")
+    ev = ev.assign(episode=ev["episode"].astype(int), task=ev["task"].astype(str), cluster=ev["cluster"].astype(str),
+                   _start=start, _t=t)
+    blocks, block_of = _step_blocks(codes.episodes, block_steps)
+    ev["block"] = ev["episode"].map(block_of).to_numpy()
+    # Clusters in a fixed order: by task, then cluster id.
+    keys = ev[["task", "cluster"]].drop_duplicates().sort_values(["task", "cluster"]).reset_index(drop=True)
+    keys["r"] = np.arange(len(keys))
+    ev = ev.merge(keys, on=["task", "cluster"], how="left")
+    ev = ev.sort_values(["block", "r", "episode", "_t"], kind="stable").reset_index(drop=True)
+    offs = np.arange(-w, w + 1)
+    local = ev["_t"].to_numpy()[:, None] + offs[None, :]
+    ln = ep_tab.loc[ev["episode"].to_numpy(), "length"].to_numpy()[:, None]
+    local = np.clip(local, 0, ln - 1)
+    rows = ev["_start"].to_numpy()[:, None] + local
+    gkey = ev["r"].to_numpy() * (int(ev["episode"].max()) + 1) + ev["episode"].to_numpy()
+    new_group = np.r_[True, gkey[1:] != gkey[:-1]]
+    ev["g"] = np.cumsum(new_group) - 1
+    grp = ev.groupby("g", sort=True).agg(r=("r", "first"), n=("t", "size"))
+    cl = ev.groupby("r", sort=True).agg(task=("task", "first"), cluster=("cluster", "first"), n_events=("t", "size"),
+                                        n_episodes=("episode", "nunique")).reset_index()
+    table = ev[["episode", "task", "cluster", "t", "r", "g", "block"]].copy()
+    return PreparedEvents(table=table, rows=rows.astype(np.int64), clusters=cl, group_cluster=grp["r"].to_numpy(),
+                          group_count=grp["n"].to_numpy(), blocks=blocks,
+                          n_dropped_edge=n_near if edge == "drop" else 0, n_clamped_edge=n_near if edge == "clamp" else 0,
+                          n_not_recurring=n_not_recurring)
+
+
+# ---------------------------------------------------------------------------------------
+# Scoring
+
+
+@dataclass
+class Scores:
+    A: np.ndarray  # [R, m] event-aligned cluster scores
+    B: np.ndarray  # [R, m] window-mean cluster scores
+    R_event: np.ndarray  # [m]
+    R_window: np.ndarray  # [m]
+    R_task: np.ndarray  # [m]
+    alive: np.ndarray  # bool [m]
+    clusters: pd.DataFrame  # rows of A and B
+
+
+def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: int):
+    """Yield (block index, float32 tile [s1 - s0, f1 - f0]) reading the next tile in a background thread."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        nxt = pool.submit(codes.read, *blocks[0], f0, f1) if blocks else None
+        for b in range(len(blocks)):
+            tile = nxt.result()
+            nxt = pool.submit(codes.read, *blocks[b + 1], f0, f1) if b + 1 < len(blocks) else None
+            yield b, tile
+
+
+def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_features: int = 4096, event_batch: int = 128,
+                   inner_features: int = 1024, progress: bool = False) -> Scores:
+    """A, B, R_event, R_window, R_task for every feature, streamed tile by tile.
+
+    Per tile (a step block x ``block_features`` features, read while the previous tile is
+    scored) and per ``inner_features`` columns of it (so a batch of windows stays in
+    cache): gather the windows of ``event_batch`` events [n, 2w+1, f], project them on
+    the three templates plus a uniform 1/(2w+1) row (the window mean) in one matmul,
+    clamp the template rows at 0, and sum them per (cluster, episode) group with a sparse
+    indicator product. Per block the group sums become episode means, the max over
+    templates, and are added to the cluster sums of A and B.
+    """
+    import scipy.sparse as sp
+
+    L = 2 * w + 1
+    q4 = np.vstack([templates(w), np.full((1, L), 1.0 / L)]).astype(np.float32)  # [4, L]
+    m, R = codes.n_features, len(prep.clusters)
+    A_sum = np.zeros((R, m), np.float64)
+    B_sum = np.zeros((R, m), np.float64)
+    task_sum = np.zeros(m, np.float64)
+    col_max = np.full(m, -np.inf, np.float32)
+    ev_block = prep.table["block"].to_numpy()
+    ev_group = prep.table["g"].to_numpy()
+    block_ev = [np.flatnonzero(ev_block == b) for b in range(len(prep.blocks))]
+    n_eps_r = prep.clusters["n_episodes"].to_numpy().astype(np.float64)
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task("scoring", total=len(prep.blocks) * -(-m // block_features))
+        for f0 in range(0, m, block_features):
+            f1 = min(f0 + block_features, m)
+            fb = f1 - f0
+            for b, tile in _iter_tiles(codes, prep.blocks, f0, f1):
+                s0 = prep.blocks[b][0]
+                task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
+                np.maximum(col_max[f0:f1], tile.max(axis=0), out=col_max[f0:f1])
+                idx = block_ev[b]
+                if idx.size == 0:
+                    bar.advance(task)
+                    continue
+                g_lo, g_hi = int(ev_group[idx[0]]), int(ev_group[idx[-1]]) + 1
+                acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
+                local_rows = prep.rows[idx] - s0
+                local_g = ev_group[idx] - g_lo
+                for c0 in range(0, fb, inner_features):
+                    c1 = min(c0 + inner_features, fb)
+                    cols = np.ascontiguousarray(tile[:, c0:c1])
+                    for s in range(0, idx.size, event_batch):
+                        win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
+                        proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
+                        np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
+                        gs = local_g[s : s + event_batch]
+                        n = gs.size
+                        ind = sp.csr_matrix((np.ones(n, np.float32), (gs - gs[0], np.arange(n))), shape=(int(gs[-1] - gs[0]) + 1, n))
+                        acc[gs[0] : gs[-1] + 1, :, c0:c1] += (ind @ proj.reshape(n, -1)).reshape(-1, 4, c1 - c0)
+                acc /= prep.group_count[g_lo:g_hi].astype(np.float32)[:, None, None]
+                best = acc[:, :3].max(axis=1)  # [g, fb]: best template of each episode's mean score
+                r_of = prep.group_cluster[g_lo:g_hi]
+                to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(R, r_of.size))
+                A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
+                B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
+                bar.advance(task)
+    A = (A_sum / n_eps_r[:, None]).astype(np.float32)
+    B = (B_sum / n_eps_r[:, None]).astype(np.float32)
+    n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
+    return Scores(A=A, B=B, R_event=A.astype(np.float64).mean(axis=0), R_window=(n_r[:, None] * B).sum(axis=0) / n_r.sum(),
+                  R_task=task_sum / codes.n_steps, alive=col_max > 0, clusters=prep.clusters)
+
+
+def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
+                     *, w: int, edge: str = "clamp", features: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The Appendix D formulas applied literally, one feature at a time (slow; a reference).
+
+    ``z`` [n_steps, m] dense codes; ``events`` with episode, task, cluster, t (already
+    filtered to retained clusters). Loops over features in Python; per feature it is
+    vectorised over events only. Returns A, B ([R, len(features)]), R_event, R_window,
+    R_task and the cluster keys, clusters ordered by (task, cluster).
+    """
+    q = templates(w)
+    feats = np.arange(z.shape[1]) if features is None else np.asarray(features)
+    ev = events.assign(task=events["task"].astype(str), cluster=events["cluster"].astype(str)).reset_index(drop=True)
+    t = ev["t"].to_numpy().astype(int)
+    L = np.array([episode_length[int(e)] for e in ev["episode"]])
+    S = np.array([episode_start[int(e)] for e in ev["episode"]])
+    if edge == "drop":
+        keep = (t - w >= 0) & (t + w <= L - 1)
+        ev, t, L, S = ev[keep].reset_index(drop=True), t[keep], L[keep], S[keep]
+    rows = S[:, None] + np.clip(t[:, None] + np.arange(-w, w + 1)[None, :], 0, L[:, None] - 1)
+    keys = sorted(set(zip(ev["task"], ev["cluster"])))
+    A = np.zeros((len(keys), feats.size))
+    B = np.zeros((len(keys), feats.size))
+    n_r = np.zeros(len(keys))
+    groups = {key: ev.index[(ev["task"] == key[0]) & (ev["cluster"] == key[1])].to_numpy() for key in keys}
+    for j, f in enumerate(feats):
+        win = z[rows, f].astype(np.float64)  # [n_ev, L]
+        centred = win - win.mean(axis=1, keepdims=True)
+        s = np.maximum(centred @ q.T, 0.0)  # [n_ev, 3]
+        wmean = win.mean(axis=1)
+        for r, key in enumerate(keys):
+            idx = groups[key]
+            eps = ev.loc[idx, "episode"].to_numpy()
+            per_ep_a, per_ep_b = [], []
+            for e in np.unique(eps):
+                sel = idx[eps == e]
+                per_ep_a.append(s[sel].mean(axis=0).max())
+                per_ep_b.append(wmean[sel].mean())
+            A[r, j] = np.mean(per_ep_a)
+            B[r, j] = np.mean(per_ep_b)
+            n_r[r] = idx.size
+    return {"A": A, "B": B, "R_event": A.mean(axis=0), "R_window": (n_r[:, None] * B).sum(axis=0) / n_r.sum(),
+            "R_task": z[:, feats].astype(np.float64).mean(axis=0), "keys": keys}
+
+
+# ---------------------------------------------------------------------------------------
+# Rankings
+
+
+def top_k(scores: np.ndarray, alive: np.ndarray, k: int) -> list[int]:
+    """Indices of the k highest-scoring alive features (ties: lower index first)."""
+    cand = np.flatnonzero(alive)
+    if cand.size < k:
+        raise ValueError(f"only {cand.size} alive features, cannot pick top {k}")
+    order = np.lexsort((cand, -np.asarray(scores, dtype=np.float64)[cand]))
+    return [int(f) for f in cand[order[:k]]]
+
+
+def random_alive(alive: np.ndarray, exclude, k: int, seed: int) -> list[int]:
+    """k features drawn uniformly without replacement from alive features not in ``exclude``."""
+    pool = np.setdiff1d(np.flatnonzero(alive), np.asarray(sorted(set(int(f) for f in exclude)), dtype=np.int64))
+    if pool.size < k:
+        raise ValueError(f"only {pool.size} alive features remain after excluding the informed rankings; need {k}")
+    rng = np.random.default_rng(seed)
+    return [int(f) for f in rng.choice(pool, size=k, replace=False)]
+
+
+def make_rankings(scores: Scores, k: int, seed: int) -> dict[str, list[int]]:
+    out = {"event_aligned": top_k(scores.R_event, scores.alive, k),
+           "window_mean": top_k(scores.R_window, scores.alive, k),
+           "task_mean": top_k(scores.R_task, scores.alive, k)}
+    out["random_alive"] = random_alive(scores.alive, set().union(*out.values()), k, seed)
+    return out
+
+
+def overlap_table(rankings: dict[str, list[int]], k: int | None = None) -> pd.DataFrame:
+    """% of K shared between each pair of rankings (paper tab:ranking-overlap), one row."""
+    names = [n for n in RANKINGS if n in rankings]
+    kk = k or len(rankings[names[0]])
+    row = {}
+    for a, b in combinations(names, 2):
+        shared = len(set(rankings[a][:kk]) & set(rankings[b][:kk]))
+        row[f"{RANKING_TITLES[a]} ∩ {RANKING_TITLES[b]}"] = 100.0 * shared / kk
+    return pd.DataFrame([row])
+
+
+def heatmap_frame(scores: Scores, labels: dict, n_features: int) -> pd.DataFrame:
+    """Rows = clusters with task, label phrase and phase; columns f<id> = A[r, f] for top features by R_event."""
+    cl = scores.clusters
+    if n_features and scores.alive.any():
+        cols = top_k(scores.R_event, scores.alive, min(n_features, int(scores.alive.sum())))
+    else:
+        cols = []
+    meta = pd.DataFrame({
+        "task": cl["task"].to_numpy(), "cluster": cl["cluster"].to_numpy(),
+        "phrase": [labels.get(c, {}).get("phrase", "") for c in cl["cluster"]],
+        "phase": [labels.get(c, {}).get("phase", "") for c in cl["cluster"]],
+        "n_events": cl["n_events"].to_numpy(), "n_episodes": cl["n_episodes"].to_numpy(),
+    })
+    vals = pd.DataFrame(scores.A[:, cols], columns=[f"f{c}" for c in cols])
+    return pd.concat([meta, vals], axis=1)
+
+
+def rankings_dir(run_dir: Path, site: str) -> Path:
+    return Path(run_dir) / "rankings" / site
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = ".1f") -> str:
+    """A GitHub-style Markdown table (no optional dependency)."""
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(str(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for row in df.itertuples(index=False):
+        cells = [format(v, floatfmt) if isinstance(v, (float, np.floating)) and np.isfinite(v) else str(v) for v in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _npz_bytes(**arrays) -> bytes:
+    bio = io.BytesIO()
+    np.savez(bio, **arrays)
+    return bio.getvalue()
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    bio = io.BytesIO()
+    df.to_parquet(bio, index=False)
+    return bio.getvalue()
+
+
+def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, progress: bool = True) -> Path:
+    """Score and rank one site's features; writes ``<run>/rankings/<site>/`` and returns it.
+
+    ``codes`` defaults to ``<run>/codes/<site>/<aggregation tag>`` (see :mod:`eventsae.codes`).
+    """
+    from eventsae.codes import codes_dir
+
+    out = rankings_dir(run_dir, cfg.site)
+    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("block_steps", "block_features", "event_batch", "inner_features"),
+                         seeds={"random_alive": cfg.seed})
+    if rundir.is_complete(out):
+        log.info("rankings for %s are complete; skipping", cfg.site)
+        return out
+    if codes is None:
+        cdir = codes_dir(run_dir, cfg.site, cfg.aggregation)
+        if not rundir.is_complete(cdir):
+            raise RunDirError(f"no per-timestep codes at {cdir}: run `eventsae codes --run {run_dir} --site {cfg.site}` first")
+        codes = CodesStore(cdir)
+    events, table, labels = load_events(run_dir)
+    prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
+                          block_steps=cfg.block_steps)
+    scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
+                            inner_features=cfg.inner_features, progress=progress)
+    ranks = make_rankings(scores, cfg.k, cfg.seed)
+    clusters = scores.clusters.assign(
+        phrase=[labels.get(c, {}).get("phrase", "") for c in scores.clusters["cluster"]],
+        phase=[labels.get(c, {}).get("phase", "") for c in scores.clusters["cluster"]])
+    if table is not None and {"task", "cluster", "coverage"} <= set(table.columns):
+        cov = table.assign(task=table["task"].astype(str), cluster=table["cluster"].astype(str))[["task", "cluster", "coverage"]]
+        clusters = clusters.merge(cov, on=["task", "cluster"], how="left")
+    feats = pd.DataFrame({"feature": np.arange(codes.n_features), "alive": scores.alive, "R_event": scores.R_event,
+                          "R_window": scores.R_window, "R_task": scores.R_task})
+    rundir.atomic_write_bytes(out / "scores.npz", _npz_bytes(A=scores.A, B=scores.B, R_event=scores.R_event,
+                                                             R_window=scores.R_window, R_task=scores.R_task, alive=scores.alive))
+    rundir.atomic_write_bytes(out / "clusters.parquet", _parquet_bytes(clusters.drop(columns=["r"], errors="ignore")))
+    rundir.atomic_write_bytes(out / "features.parquet", _parquet_bytes(feats))
+    rundir.atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
+    ov = overlap_table(ranks, cfg.k)
+    rundir.atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
+    rundir.atomic_write_text(out / "overlap.md", markdown_table(ov))
+    rundir.atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
+    summary = {"n_events_scored": len(prep.table), "n_events_not_recurring": prep.n_not_recurring,
+               "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
+               "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
+               "codes": str(codes.path)}
+    rundir.mark_complete(out, summary)
+    log.info("rankings %s: %s", cfg.site, json.dumps(summary))
+    return out
+
+
+@dataclass
+class RankingResult:
+    """Read access to a rankings folder."""
+
+    path: Path
+    rankings: dict[str, list[int]]
+    k: int
+    A: np.ndarray
+    B: np.ndarray
+    R_event: np.ndarray
+    R_window: np.ndarray
+    R_task: np.ndarray
+    alive: np.ndarray
+    clusters: pd.DataFrame
+
+    @classmethod
+    def open(cls, path: Path) -> "RankingResult":
+        path = Path(path)
+        if not rundir.is_complete(path):
+            raise RunDirError(f"{path} holds no complete rankings (no COMPLETE.json)")
+        meta = rundir.read_json(path / "rankings.json")
+        with np.load(path / "scores.npz") as s:
+            arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
+        return cls(path=path, rankings={k: meta[k] for k in RANKINGS}, k=int(meta["k"]),
+                   clusters=pd.read_parquet(path / "clusters.parquet"), **arrays)
+
+
+__all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "templates", "load_events",
+           "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "make_rankings",
+           "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]

@@ -1,0 +1,236 @@
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eventsae import rundir
+from eventsae.codes import AggregationConfig, CodesStore, codes_dir, write_codes
+from eventsae.ranking import (RankConfig, RankingResult, make_rankings, overlap_table, prepare_events, random_alive, rank,
+                              reference_scores, score_features, templates)
+from eventsae.rundir import RunDirError
+
+W = 5
+
+
+def _codes_from(tmp_path, episodes, **kw):
+    return CodesStore(write_codes(tmp_path / "codes", episodes, **kw))
+
+
+def _ev(rows):
+    return pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"])
+
+
+def test_templates_are_centred_unit_and_shaped():
+    q = templates(W)
+    np.testing.assert_allclose(q.sum(axis=1), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1)
+    assert np.argmax(q[0]) == W  # pulse peaks at delta = 0
+    assert (q[1, :W] < 0).all() and (q[1, W:] > 0).all()  # step-up: -1 before, +1 from delta = 0
+    np.testing.assert_allclose(q[2], -q[1])
+
+
+def _literal_A(z, starts, lengths, events, w, feature):
+    """Triple loop over events, templates and offsets: Eq. (per-event-score) and (score-matrix) verbatim."""
+    d = np.arange(-w, w + 1)
+    raw = [1 - np.abs(d) / (w + 1), np.where(d < 0, -1.0, 1.0), -np.where(d < 0, -1.0, 1.0)]
+    qs = []
+    for q in raw:
+        q = q - q.mean()
+        qs.append(q / np.sqrt((q ** 2).sum()))
+    out = {}
+    for (task, cl), grp in events.groupby(["task", "cluster"]):
+        per_episode = []
+        for e, g in grp.groupby("episode"):
+            best = -np.inf
+            for q in qs:
+                vals = []
+                for t in g["t"]:
+                    win = [z[starts[e] + min(max(t + dd, 0), lengths[e] - 1), feature] for dd in d]
+                    mean = sum(win) / len(win)
+                    vals.append(max(sum((x - mean) * qq for x, qq in zip(win, q)), 0.0))
+                best = max(best, sum(vals) / len(vals))
+            per_episode.append(best)
+        out[(task, cl)] = sum(per_episode) / len(per_episode)
+    return out
+
+
+@pytest.mark.parametrize("edge", ["clamp", "drop"])
+def test_fast_scores_match_reference_and_literal_formula(tmp_path, edge):
+    rng = np.random.default_rng(0)
+    m = 37
+    eps = {}
+    for e in range(7):
+        T = int(rng.integers(20, 40))
+        z = np.where(rng.random((T, m)) < 0.3, rng.gamma(2.0, 1.0, (T, m)), 0.0).astype(np.float32)
+        eps[e] = z
+    rows = []
+    for e, z in eps.items():
+        task = "a" if e < 4 else "b"
+        for _ in range(int(rng.integers(2, 6))):
+            rows.append((e, task, int(rng.integers(0, len(z))), f"{task}{int(rng.integers(0, 3))}", True))
+    rows.append((0, "a", 3, "a-rare", False))  # non-recurring: ignored
+    events = _ev(rows)
+    codes = _codes_from(tmp_path, eps, step_chunk=16, feature_chunk=8)
+    prep = prepare_events(events, codes, w=W, edge=edge, block_steps=50)
+    assert len(prep.blocks) > 2
+    s = score_features(codes, prep, w=W, block_features=8, event_batch=3, inner_features=3)
+    z = codes.read(0, codes.n_steps)
+    starts = dict(zip(codes.episodes["episode"], codes.episodes["start"]))
+    lengths = dict(zip(codes.episodes["episode"], codes.episodes["length"]))
+    ref = reference_scores(z, starts, lengths, events[events["recurring"]], w=W, edge=edge)
+    assert [tuple(x) for x in s.clusters[["task", "cluster"]].itertuples(index=False)] == ref["keys"]
+    np.testing.assert_allclose(s.A, ref["A"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(s.B, ref["B"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.R_event, ref["R_event"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(s.R_window, ref["R_window"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.R_task, ref["R_task"], rtol=1e-5)
+    if edge == "clamp":
+        lit = _literal_A(z, starts, lengths, events[events["recurring"]], W, feature=5)
+        for r, key in enumerate(ref["keys"]):
+            assert s.A[r, 5] == pytest.approx(lit[key], rel=1e-5, abs=1e-6)
+        assert prep.n_clamped_edge > 0 and prep.n_dropped_edge == 0
+    else:
+        assert prep.n_dropped_edge > 0
+        assert len(prep.table) == int((events["recurring"]).sum()) - prep.n_dropped_edge
+
+
+def _planted(T=60, n_eps=6, seed=0):
+    """Episodes with two clusters (c_early at t=15, c_late at t=40) and planted feature shapes."""
+    rng = np.random.default_rng(seed)
+    names = ["pulse", "step_up", "step_down", "constant", "noise", "plateau", "dead"]
+    eps = {}
+    for e in range(n_eps):
+        z = np.zeros((T, len(names)), np.float32)
+        t = np.arange(T)
+        for te in (15, 40):
+            z[:, 0] += np.exp(-0.5 * ((t - te) / 1.0) ** 2) * 2.0  # pulse at each event
+            z[:, 1] += (t >= te) * 1.0  # staircase: step-up at each event
+            z[:, 2] += (t < te) * 1.0  # step-down at each event
+        z[:, 3] = 3.0  # constant high
+        z[:, 4] = rng.gamma(1.0, 0.1, T)  # noise
+        z[:, 5] = np.where(np.abs(t - 40) <= 12, 1.5, 0.0)  # wide plateau around c_late: flat inside the window
+        eps[e] = z
+    rows = [(e, "task", te, c, True) for e in range(n_eps) for te, c in ((15, "c_early"), (40, "c_late"))]
+    return names, eps, _ev(rows)
+
+
+def test_each_ranking_orders_planted_shapes_by_its_formula(tmp_path):
+    names, eps, events = _planted()
+    codes = _codes_from(tmp_path, eps)
+    prep = prepare_events(events, codes, w=W)
+    s = score_features(codes, prep, w=W)
+    f = {n: i for i, n in enumerate(names)}
+    ev_order = list(np.argsort(-s.R_event))
+    # Event-aligned: the temporal shapes beat every magnitude-only feature; constant and plateau score 0.
+    for shape in ("pulse", "step_up", "step_down"):
+        for other in ("constant", "noise", "plateau", "dead"):
+            assert s.R_event[f[shape]] > s.R_event[f[other]] + 0.5, (shape, other)
+    assert s.R_event[f["constant"]] == pytest.approx(0, abs=1e-6)
+    assert s.R_event[f["plateau"]] == pytest.approx(0, abs=1e-6)
+    assert set(ev_order[:3]) == {f["pulse"], f["step_up"], f["step_down"]}
+    # Task-mean: the constant feature is on top.
+    assert int(np.argmax(s.R_task)) == f["constant"]
+    # Window-mean: magnitude near events (the step-up staircase is high at both windows, > constant 3? no: 1 and 2)
+    assert int(np.argmax(s.R_window)) == f["constant"]
+    assert s.R_window[f["plateau"]] > s.R_window[f["noise"]]
+    # Alive: the dead feature is excluded everywhere.
+    assert not s.alive[f["dead"]]
+    ranks = make_rankings(s, k=2, seed=0)
+    assert f["dead"] not in sum(ranks.values(), [])
+    assert ranks["task_mean"][0] == f["constant"]
+
+
+def test_window_mean_weights_clusters_by_size_event_aligned_uniformly(tmp_path):
+    """g_big lives in the 3-event cluster, g_small in the 1-event cluster, with equal shape and size."""
+    T = 80
+    big_t, small_t = (10, 30, 50), (70,)
+    eps = {}
+    for e in range(4):
+        z = np.zeros((T, 4), np.float32)
+        for te in big_t:
+            z[te, 0] = 1.0  # pulse in the big cluster
+            z[te - 2 : te + 3, 2] = 1.0  # window activation in the big cluster
+        for te in small_t:
+            z[te, 1] = 1.0
+            z[te - 2 : te + 3, 3] = 1.0
+        eps[e] = z
+    rows = [(e, "t", te, "big", True) for e in range(4) for te in big_t] + \
+           [(e, "t", te, "small", True) for e in range(4) for te in small_t]
+    codes = _codes_from(tmp_path, eps)
+    s = score_features(codes, prepare_events(_ev(rows), codes, w=W), w=W)
+    assert s.R_event[0] == pytest.approx(s.R_event[1], rel=1e-6)  # clusters averaged uniformly
+    assert s.R_window[2] == pytest.approx(3 * s.R_window[3], rel=1e-6)  # weights n_r = 12 vs 4
+    assert s.B[0, 2] == pytest.approx(s.B[1, 3])  # same cluster-level score
+
+
+def test_episodes_weighted_equally_and_best_template_per_episode(tmp_path):
+    T = 60
+    eps = {e: np.zeros((T, 4), np.float32) for e in range(2)}
+    rows = [(0, "t", te, "c", True) for te in (10, 25, 40)] + [(1, "t", 30, "c", True)]
+    for te in (10, 25, 40):
+        eps[0][te, 0] = 1.0  # f0: pulses at all three events of episode 0
+    eps[1][30, 1] = 1.0  # f1: one pulse at the single event of episode 1
+    eps[0][:, 2] = np.r_[np.zeros(10), np.ones(15), np.full(15, 2), np.full(20, 3)]  # f2: up-steps in ep 0 ...
+    eps[1][:, 2] = np.r_[np.ones(30), np.zeros(30)]  # ... and a step-down in ep 1
+    eps[0][:, 3] = eps[0][:, 2]
+    eps[1][:, 3] = np.r_[np.zeros(30), np.ones(30)]  # f3: up-steps in both episodes
+    codes = _codes_from(tmp_path, eps)
+    s = score_features(codes, prepare_events(_ev(rows), codes, w=W), w=W)
+    assert s.A[0, 0] == pytest.approx(s.A[0, 1], rel=1e-6)  # 3 events of ep 0 count as much as 1 event of ep 1
+    assert s.A[0, 2] == pytest.approx(s.A[0, 3], rel=1e-6)  # best template chosen per episode
+
+
+def test_random_alive_excludes_and_is_seeded():
+    alive = np.zeros(100, bool)
+    alive[:60] = True
+    exclude = set(range(10))
+    a = random_alive(alive, exclude, 5, seed=1)
+    assert a == random_alive(alive, exclude, 5, seed=1)
+    assert a != random_alive(alive, exclude, 5, seed=2)
+    draws = set().union(*(random_alive(alive, exclude, 5, seed=s) for s in range(200)))
+    assert draws == set(range(10, 60))  # uniform over the pool, never excluded or dead
+    with pytest.raises(ValueError, match="only 0 alive"):
+        random_alive(alive, set(range(60)), 1, seed=0)
+
+
+def test_overlap_table():
+    ranks = {"event_aligned": [1, 2, 3, 4], "window_mean": [3, 4, 5, 6], "task_mean": [3, 4, 5, 7], "random_alive": [8, 9, 10, 11]}
+    ov = overlap_table(ranks).iloc[0]
+    assert ov["Event-aligned ∩ Window-mean"] == 50.0
+    assert ov["Window-mean ∩ Task-mean"] == 75.0
+    assert ov["Event-aligned ∩ Random-alive"] == 0.0
+
+
+def test_rank_stage_writes_outputs_and_validates(tmp_path, events_writer):
+    names, eps, events = _planted()
+    agg = AggregationConfig()
+    write_codes(codes_dir(tmp_path, "backbone.blocks.0.hook_resid_post", agg), eps)
+    events_writer(tmp_path, pd.concat([events, _ev([(0, "task", 2, "c_rare", False)])]),
+                  labels={"c_early": {"phrase": "approach the block", "phase": "approach"}})
+    cfg = RankConfig(site="backbone.blocks.0.hook_resid_post", k=2, heatmap_features=4)
+    out = rank(tmp_path, cfg, progress=False)
+    res = RankingResult.open(out)
+    assert set(res.rankings["event_aligned"]) <= {0, 1, 2}
+    assert res.A.shape == (2, len(names))
+    assert not set(res.rankings["random_alive"]) & set(sum((res.rankings[k] for k in ("event_aligned", "window_mean", "task_mean")), []))
+    heat = pd.read_csv(out / "heatmap.csv")
+    assert list(heat["cluster"]) == ["c_early", "c_late"] and heat.loc[0, "phase"] == "approach"
+    assert heat.shape[1] == 6 + 4
+    assert (out / "overlap.md").read_text().startswith("| Event-aligned")
+    summary = json.loads((out / "COMPLETE.json").read_text())
+    assert summary["n_events_not_recurring"] == 1 and summary["n_clusters"] == 2
+    assert rank(tmp_path, cfg, progress=False) == out  # complete: skipped
+    with pytest.raises(RunDirError, match="different config"):
+        rank(tmp_path, cfg.model_copy(update={"k": 3}), progress=False)
+
+
+def test_events_must_match_codes(tmp_path):
+    _, eps, events = _planted()
+    codes = _codes_from(tmp_path, eps)
+    with pytest.raises(RunDirError, match=r"episodes \[99\]"):
+        prepare_events(pd.concat([events, _ev([(99, "task", 3, "c_late", True)])]), codes, w=W)
+    with pytest.raises(RunDirError, match="t=500"):
+        prepare_events(pd.concat([events, _ev([(0, "task", 500, "c_late", True)])]), codes, w=W)
+    with pytest.raises(RunDirError, match="codes"):
+        rank(tmp_path / "other", RankConfig(site="backbone.blocks.0.hook_resid_post"), progress=False)
