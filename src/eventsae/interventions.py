@@ -1,0 +1,262 @@
+"""Interventions on a hook site's hidden state (paper Sections 3.1, 3.5; Appendices H, K).
+
+Each intervention is a callable ``(hidden [B, S, d], info: ForwardInfo) -> hidden'``
+for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
+(``token_kind``; other tokens pass through unchanged):
+
+* :class:`Reconstruction`: x' = Dec(Enc(x)) (the "Hooked SR" fidelity hook).
+* :class:`LatentEdit`: residual-preserving edit, z'_i = alpha z_i for i in S,
+  x' = x + Dec(z') - Dec(z). For the affine SAE decoder Dec(z) = z W_dec + b_dec the
+  difference is computed exactly as ((alpha - 1) z_S) W_dec[S], which touches only the
+  edited features. alpha = 0 zeroes them, 0 < alpha < 1 suppresses, alpha > 1 amplifies.
+  alpha = 1 short-circuits: the hook returns the hidden state object unchanged, so the
+  policy's actions are bit-identical to running without a hook (the computed path
+  gives x + 0 too; see the tests, which check both).
+* :class:`DecoderSteering`: x' = x + alpha d_i with d_i the decoder row of feature i,
+  recording per trial rho = ||alpha d_i|| / ||x||, cos(x, v) before and after, ||x|| and
+  ||x'||; :meth:`DecoderSteering.random_control` builds the norm-matched random
+  unit-vector control (seeded): x' = x + (|alpha| ||d_i||) r.
+* :func:`joint_dropout`: zero N features drawn (seeded) among the active ones together.
+
+Every intervention records per-slot diagnostics (:class:`Diagnostics`): the number of
+tokens it edited and the mean relative update ||x' - x|| / ||x||, plus the steering
+quantities above. The runner reads them per trial (one env slot = one trial).
+
+Validation happens at construction (feature indices, alpha, token kind) and in
+:func:`validate_for_policy` (SAE site and width against the policy's site), before any
+rollout starts.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import defaultdict
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from eventsae.sites import ForwardInfo, SiteError
+from eventsae.store import TOKEN_KINDS
+
+log = logging.getLogger(__name__)
+
+
+class InterventionError(ValueError):
+    """An intervention cannot be built as asked (bad feature, alpha, token kind, SAE/site mismatch)."""
+
+
+def _sae_site(sae) -> str | None:
+    meta = getattr(sae, "metadata", None) or {}
+    return meta.get("site") or getattr(sae, "site", None)
+
+
+def validate_for_policy(sae, policy, site: str) -> None:
+    """Raise :class:`InterventionError` unless ``sae`` belongs to ``policy``'s ``site``.
+
+    Checks that the policy exposes the site, that the SAE was trained at that site (when
+    the SAE records its site), and that its d_in equals the site's width (when the policy
+    reports it through ``site_dim``).
+    """
+    sites = policy.sites()
+    if site not in sites:
+        raise InterventionError(f"policy has no site {site!r}; valid sites: {', '.join(sites)}")
+    sae_site = _sae_site(sae)
+    if sae_site is None:
+        log.warning("SAE for %s does not record its site; only its width is checked", site)
+    elif sae_site != site:
+        raise InterventionError(f"SAE was trained at site {sae_site!r} but is being applied at {site!r}")
+    site_dim = getattr(policy, "site_dim", None)
+    if site_dim is not None:
+        d = int(site_dim(site))
+        if int(sae.d_in) != d:
+            raise InterventionError(f"SAE d_in={sae.d_in} does not match the width {d} of site {site!r}")
+
+
+def check_features(sae, features: Iterable[int]) -> list[int]:
+    feats = [int(f) for f in features]
+    m = int(sae.d_sae)
+    bad = [f for f in feats if not 0 <= f < m]
+    if bad:
+        raise InterventionError(f"feature indices {bad[:10]} out of range for an SAE with d_sae={m}")
+    if len(set(feats)) != len(feats):
+        raise InterventionError(f"feature set {feats} has duplicates")
+    return feats
+
+
+def check_alpha(alpha: float) -> float:
+    try:
+        a = float(alpha)
+    except (TypeError, ValueError) as exc:
+        raise InterventionError(f"alpha must be a finite number, got {alpha!r}") from exc
+    if not math.isfinite(a):
+        raise InterventionError(f"alpha must be finite, got {alpha!r}")
+    return a
+
+
+def check_token_kind(kind: str | None) -> str | None:
+    if kind is not None and kind not in TOKEN_KINDS:
+        raise InterventionError(f"token_kind must be one of {TOKEN_KINDS} or None (all tokens), got {kind!r}")
+    return kind
+
+
+class Diagnostics:
+    """Per env slot sums of token-level quantities; :meth:`summary` gives per-slot means."""
+
+    def __init__(self) -> None:
+        self._sums: dict[int, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+
+    def reset(self) -> None:
+        self._sums.clear()
+
+    def add(self, slots: np.ndarray, **per_row: torch.Tensor) -> None:
+        """``per_row[name]``: [B, S'] values for the edited tokens of each batch row."""
+        for name, val in per_row.items():
+            sums = val.double().sum(dim=1).cpu().numpy()
+            for slot, v in zip(np.asarray(slots), sums):
+                self._sums[int(slot)][name] += float(v)
+        any_val = next(iter(per_row.values()))
+        for slot in np.asarray(slots):
+            self._sums[int(slot)]["n_tokens"] += any_val.shape[1]
+
+    def summary(self) -> dict[int, dict[str, float]]:
+        out = {}
+        for slot, sums in self._sums.items():
+            n = sums.get("n_tokens", 0.0)
+            out[slot] = {"n_tokens": int(n), **{f"mean_{k}": (v / n if n else math.nan) for k, v in sums.items() if k != "n_tokens"}}
+        return out
+
+
+class _Base:
+    """Token selection, dtype handling and diagnostics shared by every intervention."""
+
+    def __init__(self, token_kind: str | None):
+        self.token_kind = check_token_kind(token_kind)
+        self.diagnostics = Diagnostics()
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:  # x float32 [B, S', d]
+        raise NotImplementedError
+
+    def _record(self, slots: np.ndarray, x: torch.Tensor, new: torch.Tensor) -> None:
+        nx = x.norm(dim=-1)
+        rel = (new - x).norm(dim=-1) / nx.clamp_min(1e-12)
+        self.diagnostics.add(slots, rel_update=rel, edited=(rel > 0).double())
+
+    def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
+        with torch.no_grad():
+            slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
+            if self.token_kind is None:
+                x = hidden.float()
+                new = self._edit(x)
+                self._record(slots, x, new)
+                return new.to(hidden.dtype)
+            mask = torch.from_numpy(np.asarray(info.kind_mask(self.token_kind), dtype=bool))
+            if mask.numel() != hidden.shape[1]:
+                raise SiteError(f"ForwardInfo lists {mask.numel()} tokens, the hidden state has {hidden.shape[1]}")
+            if not bool(mask.any()):
+                return hidden
+            x = hidden[:, mask].float()
+            new = self._edit(x)
+            self._record(slots, x, new)
+            out = hidden.clone()
+            out[:, mask] = new.to(hidden.dtype)
+            return out
+
+
+class Reconstruction(_Base):
+    """x' = Dec(Enc(x))."""
+
+    def __init__(self, sae, token_kind: str | None = None):
+        super().__init__(token_kind)
+        self.sae = sae
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:
+        return self.sae.decode(self.sae.encode(x)).float()
+
+
+class LatentEdit(_Base):
+    """Residual-preserving edit x' = x + Dec(z') - Dec(z), z'_S = alpha z_S (see module docstring)."""
+
+    def __init__(self, sae, features: Sequence[int], alpha: float, token_kind: str | None = None, *,
+                 short_circuit_identity: bool = True):
+        super().__init__(token_kind)
+        self.sae = sae
+        self.features = check_features(sae, features)
+        if not self.features:
+            raise InterventionError("a latent edit needs at least one feature")
+        self.alpha = check_alpha(alpha)
+        self.short_circuit_identity = short_circuit_identity
+        self._idx = torch.tensor(self.features, dtype=torch.long)
+        self._W = sae.W_dec.detach()[self._idx].float()  # [|S|, d]
+
+    def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
+        if self.alpha == 1.0 and self.short_circuit_identity:
+            return hidden
+        return super().__call__(hidden, info)
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:
+        z_s = self.sae.encode(x)[..., self._idx].float()  # [B, S', |S|]
+        return x + ((self.alpha - 1.0) * z_s) @ self._W
+
+
+def sample_active_features(active: np.ndarray, n: int, seed: int) -> list[int]:
+    """n features drawn uniformly without replacement (seeded) from the boolean mask ``active``."""
+    pool = np.flatnonzero(np.asarray(active, dtype=bool))
+    if pool.size < n:
+        raise InterventionError(f"only {pool.size} active features; cannot drop {n}")
+    return sorted(int(f) for f in np.random.default_rng(seed).choice(pool, size=n, replace=False))
+
+
+def joint_dropout(sae, active: np.ndarray, n: int, seed: int, token_kind: str | None = None) -> LatentEdit:
+    """Zero ``n`` active features (drawn with ``seed``) together: a latent edit with alpha = 0."""
+    if np.asarray(active).shape != (int(sae.d_sae),):
+        raise InterventionError(f"active mask has shape {np.asarray(active).shape}, the SAE has d_sae={sae.d_sae}")
+    return LatentEdit(sae, sample_active_features(active, n, seed), 0.0, token_kind)
+
+
+class DecoderSteering(_Base):
+    """x' = x + alpha v with v a feature's decoder row (or, for the control, a scaled random unit vector)."""
+
+    def __init__(self, sae, feature: int, alpha: float, token_kind: str | None = None, *, direction: torch.Tensor | None = None):
+        super().__init__(token_kind)
+        self.feature = check_features(sae, [feature])[0]
+        self.alpha = check_alpha(alpha)
+        d_i = sae.W_dec.detach()[self.feature].float()
+        self.direction = d_i if direction is None else torch.as_tensor(direction, dtype=torch.float32)
+        if self.direction.shape != d_i.shape:
+            raise InterventionError(f"steering direction has shape {tuple(self.direction.shape)}, expected {tuple(d_i.shape)}")
+        self._unit = self.direction / self.direction.norm().clamp_min(1e-12)
+
+    @classmethod
+    def random_control(cls, sae, feature: int, alpha: float, seed: int, token_kind: str | None = None) -> "DecoderSteering":
+        """Norm-matched control: a random unit vector r (seeded), update (|alpha| ||d_i||) r."""
+        alpha = check_alpha(alpha)
+        feature = check_features(sae, [feature])[0]
+        g = torch.Generator().manual_seed(int(seed))
+        r = torch.randn(int(sae.d_in), generator=g)
+        r = r / r.norm()
+        scale = abs(alpha) * float(sae.W_dec.detach()[feature].float().norm())
+        ctl = cls(sae, feature, 1.0, token_kind, direction=scale * r)
+        return ctl
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.alpha * self.direction
+
+    def _record(self, slots: np.ndarray, x: torch.Tensor, new: torch.Tensor) -> None:
+        nx, nn_ = x.norm(dim=-1), new.norm(dim=-1)
+        upd = float((self.alpha * self.direction).norm())
+        self.diagnostics.add(
+            slots,
+            rel_update=torch.full_like(nx, upd) / nx.clamp_min(1e-12),
+            rho=torch.full_like(nx, upd) / nx.clamp_min(1e-12),
+            cos_before=(x @ self._unit) / nx.clamp_min(1e-12),
+            cos_after=(new @ self._unit) / nn_.clamp_min(1e-12),
+            norm_before=nx,
+            norm_after=nn_,
+            edited=torch.ones_like(nx, dtype=torch.float64),
+        )
+
+
+__all__ = ["InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "DecoderSteering", "joint_dropout",
+           "sample_active_features", "validate_for_policy", "check_features", "check_alpha", "check_token_kind"]

@@ -1,0 +1,161 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_D, ToyEnv, ToyPolicy, ToySAE, signed_basis, toy_sae
+from eventsae.interventions import (DecoderSteering, InterventionError, LatentEdit, Reconstruction, joint_dropout,
+                                    sample_active_features, validate_for_policy)
+from eventsae.sites import ForwardInfo, patch
+
+SITE = "backbone.blocks.0.hook_resid_post"
+
+
+def _info(b, kinds=("state", "text", "action"), slots=None):
+    return ForwardInfo(stream="backbone", step=0, call=0, token_kinds=np.array(kinds), action_offsets=np.full(len(kinds), -1),
+                       batch_slots=np.arange(b) if slots is None else np.asarray(slots))
+
+
+def _general_sae(d=6, m=10, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    W = torch.randn(m, d, generator=g)
+    W = W / W.norm(dim=1, keepdim=True)
+    return ToySAE(W, b_dec=torch.randn(d, generator=g) * 0.1, threshold=0.05, site=SITE)
+
+
+def test_reconstruction_with_exact_dictionary():
+    sae = ToySAE(signed_basis(4), threshold=0.0)
+    x = torch.tensor([[[0.5, -1.0, 2.0, 0.0]]])
+    out = Reconstruction(sae)(x, _info(1, ("action",)))
+    torch.testing.assert_close(out, x)
+
+
+def test_latent_edit_equals_formula_with_bias_and_overcomplete_dictionary():
+    sae = _general_sae()
+    x = torch.randn(3, 4, 6, generator=torch.Generator().manual_seed(1))
+    S, alpha = [1, 4, 7], 0.3
+    z = sae.encode(x)
+    zp = z.clone()
+    zp[..., S] *= alpha
+    want = x + sae.decode(zp) - sae.decode(z)
+    got = LatentEdit(sae, S, alpha)(x, _info(3, ("action",) * 4))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    # alpha = 0 on the +x feature of the signed basis removes exactly the positive part of dim 0
+    sb = ToySAE(signed_basis(4), threshold=0.0)
+    v = torch.tensor([[[0.7, 0.2, -0.1, 0.0], [-0.4, 0.0, 0.0, 0.3]]])
+    out = LatentEdit(sb, [0], 0.0)(v, _info(1, ("action", "action")))
+    torch.testing.assert_close(out, torch.tensor([[[0.0, 0.2, -0.1, 0.0], [-0.4, 0.0, 0.0, 0.3]]]))
+    amp = LatentEdit(sb, [0], 2.0)(v, _info(1, ("action", "action")))
+    assert amp[0, 0, 0].item() == pytest.approx(1.4)
+
+
+def test_edit_applies_to_one_token_kind_only():
+    sae = ToySAE(signed_basis(4), threshold=0.0)
+    x = torch.ones(2, 3, 4)
+    out = LatentEdit(sae, [0], 0.0, token_kind="action")(x, _info(2))
+    assert torch.equal(out[:, :2], x[:, :2])  # state and text tokens untouched, bit for bit
+    assert torch.equal(out[:, 2, 0], torch.zeros(2))
+    assert torch.equal(out[:, 2, 1:], x[:, 2, 1:])
+    # a kind absent from the forward pass leaves the tensor itself in place
+    img = LatentEdit(sae, [0], 0.0, token_kind="image")
+    assert img(x, _info(2)) is x
+
+
+@pytest.mark.parametrize("short_circuit", [True, False])
+def test_alpha_one_is_bit_identical_to_no_hook(short_circuit):
+    """Actions of the toy policy over a rollout with alpha = 1 equal the no-hook actions bit for bit."""
+    def rollout(hook):
+        env, pol = ToyEnv("reach-right", 6), ToyPolicy()
+        obs = env.reset([0] * 6, list(range(6)))
+        pol.reset(6)
+        acts = []
+        for _ in range(12):
+            if hook is None:
+                a = pol.act(obs)
+            else:
+                with patch(pol, SITE, hook):
+                    a = pol.act(obs)
+            acts.append(a)
+            obs = env.step(a)
+        return np.stack(acts)
+
+    base = rollout(None)
+    edit = LatentEdit(toy_sae(SITE), [FEATURE_PLUS_X, 5, 9], 1.0, short_circuit_identity=short_circuit)
+    same = rollout(edit)
+    assert base.dtype == same.dtype and np.array_equal(base.view(np.uint32), same.view(np.uint32))
+    # and the test can fail: alpha slightly off 1 changes the actions
+    off = rollout(LatentEdit(toy_sae(SITE), [FEATURE_PLUS_X], 0.9))
+    assert not np.array_equal(base, off)
+
+
+def test_steering_diagnostics_per_slot():
+    d = 4
+    sae = ToySAE(signed_basis(d) * 2.0, threshold=0.0)  # decoder rows of norm 2
+    x = torch.zeros(2, 1, d)
+    x[0, 0] = torch.tensor([3.0, 4.0, 0, 0])  # ||x|| = 5, cos(x, +e0) = 0.6
+    x[1, 0] = torch.tensor([0, 10.0, 0, 0])  # ||x|| = 10, cos = 0
+    st = DecoderSteering(sae, 0, alpha=1.5)  # update 1.5 * (2, 0, 0, 0) = (3, 0, 0, 0)
+    out = st(x, _info(2, ("action",), slots=[4, 7]))
+    torch.testing.assert_close(out[0, 0], torch.tensor([6.0, 4.0, 0, 0]))
+    diag = st.diagnostics.summary()
+    assert set(diag) == {4, 7}
+    assert diag[4]["mean_rho"] == pytest.approx(3 / 5)
+    assert diag[7]["mean_rho"] == pytest.approx(3 / 10)
+    assert diag[4]["mean_cos_before"] == pytest.approx(0.6)
+    assert diag[4]["mean_cos_after"] == pytest.approx(6 / math.hypot(6, 4))
+    assert diag[7]["mean_cos_after"] == pytest.approx(3 / math.hypot(3, 10))
+    assert diag[4]["mean_norm_before"] == pytest.approx(5) and diag[4]["mean_norm_after"] == pytest.approx(math.hypot(6, 4))
+    assert diag[4]["n_tokens"] == 1
+
+
+def test_random_control_is_norm_matched_and_seeded():
+    sae = _general_sae(d=32, m=40)
+    alpha = -3.0
+    ctl = DecoderSteering.random_control(sae, 5, alpha, seed=11)
+    upd = ctl.alpha * ctl.direction
+    assert float(upd.norm()) == pytest.approx(abs(alpha) * float(sae.W_dec[5].norm()), rel=1e-6)
+    again = DecoderSteering.random_control(sae, 5, alpha, seed=11)
+    other = DecoderSteering.random_control(sae, 5, alpha, seed=12)
+    assert torch.equal(again.direction, ctl.direction) and not torch.equal(other.direction, ctl.direction)
+    cos = float(ctl.direction @ sae.W_dec[5] / (ctl.direction.norm() * sae.W_dec[5].norm()))
+    assert abs(cos) < 0.7
+
+
+def test_joint_dropout_draws_active_features_per_seed():
+    sae = ToySAE(signed_basis(8), threshold=0.0)
+    active = np.zeros(16, bool)
+    active[[0, 2, 3, 5, 8, 9, 12, 15]] = True
+    a = joint_dropout(sae, active, 4, seed=0)
+    b = joint_dropout(sae, active, 4, seed=1)
+    assert set(a.features) <= set(np.flatnonzero(active)) and len(a.features) == 4
+    assert a.features == joint_dropout(sae, active, 4, seed=0).features
+    assert a.features != b.features
+    assert a.alpha == 0.0
+    x = torch.rand(1, 2, 8) + 0.1
+    out = a(x, _info(1, ("action", "action")))
+    z = sae.encode(out)
+    assert torch.all(z[..., a.features] == 0)
+    with pytest.raises(InterventionError, match="only 8 active"):
+        sample_active_features(active, 9, 0)
+
+
+def test_validation_errors():
+    sae = toy_sae(SITE)
+    pol = ToyPolicy()
+    validate_for_policy(sae, pol, SITE)
+    with pytest.raises(InterventionError, match="out of range"):
+        LatentEdit(sae, [2 * TOY_D], 0.0)
+    with pytest.raises(InterventionError, match="out of range"):
+        DecoderSteering(sae, -1, 1.0)
+    for bad in (float("nan"), float("inf"), "x"):
+        with pytest.raises(InterventionError, match="alpha"):
+            LatentEdit(sae, [0], bad)
+    with pytest.raises(InterventionError, match="token_kind"):
+        LatentEdit(sae, [0], 0.0, token_kind="pixels")
+    with pytest.raises(InterventionError, match="trained at site"):
+        validate_for_policy(toy_sae("backbone.blocks.1.hook_resid_post"), pol, SITE)
+    with pytest.raises(InterventionError, match="d_in=8"):
+        validate_for_policy(ToySAE(signed_basis(8), site=SITE), pol, SITE)
+    with pytest.raises(InterventionError, match="no site"):
+        validate_for_policy(sae, pol, "backbone.blocks.7.hook_resid_post")
