@@ -1,0 +1,169 @@
+"""Task suites of the embedded Meta-World world, with language instructions.
+
+Each task has a :class:`TaskSpec`: a few paraphrased instructions, the episode length
+``max_steps`` and a skill label. ``max_steps`` was chosen from the clean scripted
+expert on held-out variations (docs/benchmarks.md, section "Simulator"): a margin over
+the slowest successful expert episode, so episodes stay short.
+
+Variations
+----------
+A *variation index* ``v >= 0`` fixes a task's object and goal placement. It is mapped
+to Meta-World's own random reset vector (``rand_vec``) by running the task's own
+sampling code (uniform over ``_random_reset_space``, with the task's rejection rule)
+on a generator seeded with ``SeedSequence([crc32(task name), v])``. Any non-negative
+index works, so there are as many held-out variations as wanted; the same index gives
+the same placement on every machine. Indices are split into disjoint ranges:
+``TRAIN_VARIATIONS`` (demonstrations, policy training) and ``EVAL_VARIATIONS``
+(held-out: success rates, recording, interventions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+TRAIN_VARIATIONS = range(0, 100_000)
+"""Variation indices used for demonstrations and training."""
+
+EVAL_VARIATIONS = range(100_000, 200_000)
+"""Held-out variation indices (never used for training)."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task of the embedded world."""
+
+    name: str                      # Meta-World task name, e.g. "push-v3"
+    instructions: tuple[str, ...]  # >= 3 paraphrases; instruction_for picks one by seed
+    max_steps: int                 # episode length (env steps)
+    skill: str                     # reach / push / pick-place / drawer / button / window / door / insert
+
+
+# max_steps: see docs/benchmarks.md ("Simulator") for the expert figures they come from.
+_SPECS: dict[str, TaskSpec] = {
+    s.name: s
+    for s in (
+        TaskSpec("reach-v3", (
+            "reach the red goal",
+            "move the gripper to the goal position",
+            "put the gripper at the target",
+            "go to the red target point",
+        ), 80, "reach"),
+        TaskSpec("push-v3", (
+            "push the puck to the goal",
+            "slide the puck onto the green target",
+            "shove the puck over to the goal",
+            "move the puck to the target by pushing it",
+        ), 120, "push"),
+        TaskSpec("pick-place-v3", (
+            "pick up the puck and place it at the goal",
+            "grasp the puck and put it on the blue target",
+            "lift the puck and move it to the goal",
+            "pick the puck up and set it at the target",
+        ), 150, "pick-place"),
+        TaskSpec("drawer-open-v3", (
+            "open the drawer",
+            "pull the drawer open",
+            "slide the drawer out",
+            "grab the handle and pull out the drawer",
+        ), 120, "drawer"),
+        TaskSpec("drawer-close-v3", (
+            "close the drawer",
+            "push the drawer shut",
+            "slide the drawer closed",
+            "push the open drawer back in",
+        ), 120, "drawer"),
+        TaskSpec("button-press-topdown-v3", (
+            "press the button from the top",
+            "push the red button down",
+            "press down on the button",
+            "hit the button from above",
+        ), 120, "button"),
+        TaskSpec("window-open-v3", (
+            "open the window",
+            "slide the window open",
+            "push the window sideways to open it",
+            "move the window handle to open the window",
+        ), 150, "window"),
+        TaskSpec("window-close-v3", (
+            "close the window",
+            "slide the window shut",
+            "push the window sideways to close it",
+            "move the window handle to close the window",
+        ), 150, "window"),
+        TaskSpec("door-open-v3", (
+            "open the door",
+            "pull the door open",
+            "swing the door open by its handle",
+            "grab the handle and open the door",
+        ), 150, "door"),
+        TaskSpec("peg-insert-side-v3", (
+            "insert the peg into the hole",
+            "put the peg in the hole from the side",
+            "pick up the peg and push it into the hole",
+            "slide the peg sideways into the hole",
+        ), 150, "insert"),
+    )
+}
+
+SUITES: dict[str, list[str]] = {
+    # One task per skill family: reach, push, pick-place, drawer, button, window.
+    "default": [
+        "reach-v3",
+        "push-v3",
+        "pick-place-v3",
+        "drawer-open-v3",
+        "button-press-topdown-v3",
+        "window-open-v3",
+    ],
+    # Meta-World's MT10 task set.
+    "mt10": [
+        "reach-v3",
+        "push-v3",
+        "pick-place-v3",
+        "door-open-v3",
+        "drawer-open-v3",
+        "drawer-close-v3",
+        "button-press-topdown-v3",
+        "peg-insert-side-v3",
+        "window-open-v3",
+        "window-close-v3",
+    ],
+}
+
+
+def task_names() -> list[str]:
+    """Every task of the embedded world, sorted."""
+    return sorted(_SPECS)
+
+
+def get_suite(name: str) -> list[str]:
+    """Task names of suite ``name``; an unknown suite is a ValueError listing the valid ones."""
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; valid suites: {', '.join(sorted(SUITES))}")
+    return list(SUITES[name])
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The :class:`TaskSpec` of ``task``; an unknown task is a ValueError listing the valid ones."""
+    try:
+        return _SPECS[task]
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(task_names())}") from None
+
+
+def instruction_index(task: str, seed: int) -> int:
+    """Index of the paraphrase that episode ``seed`` of ``task`` uses (``seed mod #paraphrases``)."""
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"{task}: episode seed must be >= 0, got {seed}")
+    return seed % len(task_spec(task).instructions)
+
+
+def instruction_for(task: str, seed: int) -> str:
+    """The instruction of episode ``seed`` of ``task``: paraphrases cycle with the seed."""
+    return task_spec(task).instructions[instruction_index(task, seed)]
+
+
+def all_instructions(tasks: list[str] | None = None) -> dict[str, list[str]]:
+    """task -> its paraphrases (for building tokenizers), for ``tasks`` or every task."""
+    return {t: list(task_spec(t).instructions) for t in (tasks if tasks is not None else task_names())}

@@ -1,0 +1,62 @@
+import pytest
+
+from eventsae.envs import (
+    EVAL_VARIATIONS,
+    SUITES,
+    TRAIN_VARIATIONS,
+    get_suite,
+    instruction_for,
+    instruction_index,
+    task_names,
+    task_spec,
+)
+
+
+def test_default_suite_spans_the_skills():
+    tasks = get_suite("default")
+    assert len(tasks) >= 6
+    skills = {task_spec(t).skill for t in tasks}
+    assert {"reach", "push", "pick-place", "drawer", "button"} <= skills
+    assert skills & {"window", "door"}
+
+
+def test_mt10_is_metaworlds_mt10():
+    from metaworld.env_dict import MT10_V3
+
+    assert sorted(get_suite("mt10")) == sorted(MT10_V3)
+
+
+def test_specs_have_paraphrases_and_lengths():
+    seen = set()
+    for name in {t for suite in SUITES.values() for t in suite}:
+        spec = task_spec(name)
+        assert spec.name == name
+        assert len(spec.instructions) >= 3
+        assert len(set(spec.instructions)) == len(spec.instructions)
+        assert 10 <= spec.max_steps <= 500
+        assert not seen & set(spec.instructions), "two tasks share an instruction"
+        seen |= set(spec.instructions)
+
+
+def test_unknown_names_list_the_valid_ones():
+    with pytest.raises(ValueError, match="valid tasks:.*reach-v3"):
+        task_spec("reach-v9")
+    with pytest.raises(ValueError, match="valid suites:.*default.*mt10"):
+        get_suite("nope")
+
+
+def test_instruction_is_a_deterministic_function_of_the_seed():
+    spec = task_spec("push-v3")
+    k = len(spec.instructions)
+    assert [instruction_for("push-v3", s) for s in range(k)] == list(spec.instructions)
+    assert instruction_for("push-v3", 7) == instruction_for("push-v3", 7 + k)
+    assert instruction_index("push-v3", 5) == 5 % k
+    with pytest.raises(ValueError):
+        instruction_for("push-v3", -1)
+
+
+def test_train_and_eval_variations_are_disjoint():
+    assert set(TRAIN_VARIATIONS[:1000]).isdisjoint(EVAL_VARIATIONS[:1000])
+    assert TRAIN_VARIATIONS.stop <= EVAL_VARIATIONS.start
+    assert len(EVAL_VARIATIONS) > 50  # beyond Meta-World's 50 stored variations
+    assert task_names() == sorted(task_names())
