@@ -106,19 +106,27 @@ class Diagnostics:
 
     def __init__(self) -> None:
         self._sums: dict[int, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+        # Slots whose trial is still running; None = all. The runner sets it before each
+        # step so that steps taken after a slot's success (while others run on) don't count.
+        self.active_slots: set[int] | None = None
 
     def reset(self) -> None:
         self._sums.clear()
+        self.active_slots = None
 
     def add(self, slots: np.ndarray, **per_row: torch.Tensor) -> None:
         """``per_row[name]``: [B, S'] values for the edited tokens of each batch row."""
+        slots = [int(s) for s in np.asarray(slots)]
+        keep = [i for i, s in enumerate(slots) if self.active_slots is None or s in self.active_slots]
+        if not keep:
+            return
         for name, val in per_row.items():
             sums = val.double().sum(dim=1).cpu().numpy()
-            for slot, v in zip(np.asarray(slots), sums):
-                self._sums[int(slot)][name] += float(v)
-        any_val = next(iter(per_row.values()))
-        for slot in np.asarray(slots):
-            self._sums[int(slot)]["n_tokens"] += any_val.shape[1]
+            for i in keep:
+                self._sums[slots[i]][name] += float(sums[i])
+        n_tok = next(iter(per_row.values())).shape[1]
+        for i in keep:
+            self._sums[slots[i]]["n_tokens"] += n_tok
 
     def summary(self) -> dict[int, dict[str, float]]:
         out = {}

@@ -258,4 +258,24 @@ def toy_sae(site: str = "backbone.blocks.0.hook_resid_post") -> ToySAE:
 
 
 __all__ = ["ToyEnv", "ToyObservation", "ToyPolicy", "ToySAE", "make_toy_env", "make_toy_policy", "signed_basis", "toy_sae",
-           "TOY_D", "TOY_TASKS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y"]
+           "TOY_D", "TOY_TASKS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y",
+           "TOY_SITE", "toy_engine", "toy_factories"]
+
+
+TOY_SITE = "backbone.blocks.0.hook_resid_post"
+
+
+def toy_engine(n_seeds: int = 12, tasks=("reach-right",), batch_size: int = 6, **kw):
+    """An EngineConfig for the toy world (seeds 100, 101, ...)."""
+    from eventsae.experiments.trials import EngineConfig
+
+    return EngineConfig(env="toy", policy="toy", saes={TOY_SITE: "toy-signed-basis"}, tasks=list(tasks),
+                        seeds=list(range(100, 100 + n_seeds)), batch_size=batch_size, **kw)
+
+
+def toy_factories(step_delay: float = 0.0) -> dict:
+    """Picklable env/policy/SAE factories of the toy world (``run_trials(**toy_factories())``)."""
+    import functools
+
+    env = functools.partial(make_toy_env, step_delay=step_delay) if step_delay else make_toy_env
+    return {"env_factory": env, "policy_factory": make_toy_policy, "sae_factory": toy_sae}

@@ -1,0 +1,149 @@
+"""The trial database: ``<run>/experiments/trials.sqlite``.
+
+One row per finished trial, keyed by (condition, task, seed, variation). The file is
+in WAL mode and every batch of trials is written in one transaction, so a sweep killed
+at any moment leaves only whole committed batches; a restart runs the rest. A
+duplicate key raises instead of overwriting, so no trial is ever recorded twice.
+
+Tables::
+
+    meta(key, value)            format version, engine config (JSON) and its hash
+    conditions(id, spec)        the JSON spec of each condition id
+    trials(condition, task, seed, variation, success, steps, steps_to_success,
+           final_ee_goal_dist, final_obj_goal_dist, ee_path BLOB float32 [T+1, 3],
+           diagnostics JSON, batch, elapsed_s)
+
+Opening a database written under a different engine config raises
+:class:`~eventsae.rundir.RunDirError` naming the differing keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import pandas as pd
+
+from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
+from eventsae.rundir import RunDirError, _diff_keys
+
+DB_FORMAT = 1
+TABLE_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "steps_to_success", "final_ee_goal_dist",
+                 "final_obj_goal_dist", "diagnostics"]
+
+
+def db_path(run_dir: Path) -> Path:
+    return Path(run_dir) / "experiments" / "trials.sqlite"
+
+
+def config_hash(engine: EngineConfig) -> str:
+    return hashlib.sha256(json.dumps(engine.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
+
+
+class TrialDB:
+    def __init__(self, path: Path, conn: sqlite3.Connection, engine: EngineConfig):
+        self.path, self.conn, self.engine = Path(path), conn, engine
+
+    @classmethod
+    def open(cls, path: Path, engine: EngineConfig | None = None) -> "TrialDB":
+        """Open (creating when ``engine`` is given and the file is new) and validate the config."""
+        path = Path(path)
+        if not path.exists() and engine is None:
+            raise RunDirError(f"{path}: no trial database (run an experiment first)")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        conn = sqlite3.connect(str(path), timeout=60, isolation_level=None)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        conn.execute("CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        conn.execute("CREATE TABLE IF NOT EXISTS conditions(id TEXT PRIMARY KEY, spec TEXT NOT NULL)")
+        conn.execute(
+            "CREATE TABLE IF NOT EXISTS trials(condition TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL, "
+            "variation INTEGER NOT NULL, success INTEGER NOT NULL, steps INTEGER NOT NULL, steps_to_success INTEGER, "
+            "final_ee_goal_dist REAL, final_obj_goal_dist REAL, ee_path BLOB, diagnostics TEXT, batch TEXT, elapsed_s REAL, "
+            "PRIMARY KEY(condition, task, seed, variation))"
+        )
+        meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
+        if meta:
+            if int(meta.get("format", -1)) != DB_FORMAT:
+                raise RunDirError(f"{path}: trial database format {meta.get('format')}, expected {DB_FORMAT}")
+            stored = EngineConfig(**json.loads(meta["engine"]))
+            if engine is not None and config_hash(stored) != config_hash(engine):
+                diff = _diff_keys(stored.model_dump(mode="json"), engine.model_dump(mode="json"))
+                raise RunDirError(f"{path} was written with a different engine config (keys differ: {', '.join(diff)}); "
+                                  "use a new run directory or the original config")
+            engine = stored
+        elif engine is None:
+            raise RunDirError(f"{path}: trial database has no engine config")
+        else:
+            with conn:
+                conn.execute("BEGIN")
+                conn.executemany("INSERT INTO meta VALUES (?, ?)", [("format", str(DB_FORMAT)),
+                                                                   ("engine", json.dumps(engine.model_dump(mode="json"), sort_keys=True)),
+                                                                   ("engine_hash", config_hash(engine))])
+        return cls(path, conn, engine)
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> "TrialDB":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def register(self, conditions: Iterable[Condition]) -> None:
+        rows = [(c.id, c.spec()) for c in conditions]
+        existing = dict(self.conn.execute("SELECT id, spec FROM conditions").fetchall())
+        for cid, spec in rows:
+            if cid in existing and existing[cid] != spec:
+                raise RunDirError(f"{self.path}: condition {cid!r} is recorded with spec {existing[cid]}, now {spec}")
+        self.conn.execute("BEGIN")
+        self.conn.executemany("INSERT OR IGNORE INTO conditions VALUES (?, ?)", rows)
+        self.conn.execute("COMMIT")
+
+    def conditions(self) -> dict[str, Condition]:
+        return {cid: Condition(**json.loads(spec)) for cid, spec in self.conn.execute("SELECT id, spec FROM conditions")}
+
+    def done_keys(self) -> set[tuple[str, str, int, int]]:
+        return set(self.conn.execute("SELECT condition, task, seed, variation FROM trials").fetchall())
+
+    def write(self, results: list[TrialResult]) -> None:
+        """Insert a batch of results in one transaction (all or nothing)."""
+        rows = [(r.condition, r.task, int(r.seed), int(r.variation), int(bool(r.success)), int(r.steps),
+                 None if r.steps_to_success is None else int(r.steps_to_success), float(r.final_ee_goal_dist),
+                 float(r.final_obj_goal_dist), np.asarray(r.ee_path, np.float32).tobytes(),
+                 json.dumps(r.diagnostics, sort_keys=True), r.batch, float(r.elapsed_s)) for r in results]
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.executemany("INSERT INTO trials VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+        self.conn.execute("COMMIT")
+
+    def trials(self, conditions: Iterable[str] | None = None, *, with_paths: bool = False) -> pd.DataFrame:
+        """Trial rows (sorted by condition, task, seed, variation); ``ee_path`` as [T+1, 3] arrays if asked."""
+        cols = TABLE_COLUMNS + (["ee_path"] if with_paths else [])
+        sql = f"SELECT {', '.join(cols)} FROM trials"
+        params: list = []
+        if conditions is not None:
+            conds = list(conditions)
+            sql += f" WHERE condition IN ({', '.join('?' * len(conds))})"
+            params = conds
+        sql += " ORDER BY condition, task, seed, variation"
+        df = pd.read_sql_query(sql, self.conn, params=params)
+        df["success"] = df["success"].astype(bool)
+        df["diagnostics"] = df["diagnostics"].map(lambda s: json.loads(s) if s else {})
+        if with_paths:
+            df["ee_path"] = df["ee_path"].map(lambda b: np.frombuffer(b, np.float32).reshape(-1, 3))
+        return df
+
+    def count(self) -> int:
+        return int(self.conn.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
+
+
+__all__ = ["TrialDB", "db_path", "config_hash", "DB_FORMAT", "TABLE_COLUMNS"]

@@ -1,0 +1,77 @@
+"""Run a sweep of trials into the trial database, resumably.
+
+    summary = run_trials(db_path(run), engine, requests, env_factory=..., policy_factory=...,
+                         sae_factory=..., executor=LocalExecutor())
+
+``requests`` are conditions (run on every task of the engine) or (condition, tasks)
+pairs; the baseline is added on every task used. Batches whose trials are all in the
+database are skipped; the rest run (locally or on Ray) and are committed batch by
+batch, so killing the sweep at any moment and running it again loses no finished
+batch, repeats none, and ends with the same table as an uninterrupted sweep.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from eventsae.experiments.db import TrialDB
+from eventsae.experiments.executors import Executor, LocalExecutor
+from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
+from eventsae.experiments.trials import Batch, Condition, EngineConfig, Request, TrialResult, normalise_requests, plan_batches
+from eventsae.rundir import RunDirError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SweepSummary:
+    n_trials: int  # trials the requests ask for
+    n_done_before: int  # of those, already in the database
+    n_run: int  # run now
+    n_batches_run: int
+
+
+def run_trials(path: Path, engine: EngineConfig, requests: Sequence[Condition | Request], *, env_factory: EnvFactory,
+               policy_factory: PolicyFactory, sae_factory: SAEFactory | None = None, executor: Executor | None = None,
+               progress: bool = True) -> SweepSummary:
+    conds = [c for c, _ in normalise_requests(requests, engine)]
+    batches = plan_batches(engine, requests)
+    with TrialDB.open(path, engine) as db:
+        db.register(conds)
+        done = db.done_keys()
+        todo: list[Batch] = []
+        n_before = 0
+        for b in batches:
+            keys = b.trial_keys()
+            have = sum(k in done for k in keys)
+            n_before += have
+            if have == 0:
+                todo.append(b)
+            elif have != len(keys):
+                raise RunDirError(f"{path}: batch {b.key} is partly recorded ({have}/{len(keys)} trials); "
+                                  "the database was written with other batches - use a new run directory")
+        n_total = sum(len(b.seeds) for b in batches)
+        log.info("sweep: %d trials requested, %d already recorded, %d batches to run", n_total, n_before, len(todo))
+        if not todo:
+            return SweepSummary(n_total, n_before, 0, 0)
+        from rich.progress import Progress
+
+        n_run = 0
+        with Progress(disable=not progress, transient=True) as bar:
+            task = bar.add_task("trials", total=sum(len(b.seeds) for b in todo))
+
+            def on_done(batch: Batch, results: list[TrialResult]) -> None:
+                nonlocal n_run
+                db.write(results)
+                n_run += len(results)
+                bar.advance(task, len(results))
+
+            (executor or LocalExecutor()).run(todo, conds, on_done, env_factory=env_factory, policy_factory=policy_factory,
+                                              sae_factory=sae_factory, engine=engine)
+        return SweepSummary(n_total, n_before, n_run, len(todo))
+
+
+__all__ = ["run_trials", "SweepSummary"]

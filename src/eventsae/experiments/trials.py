@@ -1,0 +1,200 @@
+"""Trial specifications: conditions, the engine config, batches and results.
+
+A *trial* is (condition, task, episode seed, variation) -> outcome. Every condition
+runs on the same (seed, variation) list as the baseline (paired design): the engine
+config fixes that list once per database, and :func:`plan_batches` crosses it with
+every requested (condition, tasks) pair. Batches are a fixed partition of a
+condition's trials on one task into chunks of ``batch_size`` seeds, so a resumed
+sweep re-runs exactly the batches that never committed, with the same composition.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from eventsae.store import TOKEN_KINDS
+
+ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random"]
+
+
+class Condition(BaseModel):
+    """One intervention setting. Two conditions with equal fields are the same trials.
+
+    kind          what to do at ``site``: nothing (baseline), Dec(Enc(x)) (reconstruction),
+                  x + Dec(z') - Dec(z) with z'_S = alpha z_S (latent_edit; dropout is a
+                  latent edit with alpha = 0 on features drawn with ``seed``), x + alpha d_i
+                  (steer, one feature), norm-matched random unit vector (steer_random,
+                  direction drawn with ``seed``).
+    token_kind    edit only tokens of this kind (None = all tokens).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: ConditionKind
+    site: str | None = None
+    features: tuple[int, ...] = ()
+    alpha: float = 1.0
+    token_kind: str | None = None
+    seed: int = 0
+
+    @field_validator("token_kind")
+    @classmethod
+    def _tk(cls, v):
+        if v is not None and v not in TOKEN_KINDS:
+            raise ValueError(f"token_kind must be one of {TOKEN_KINDS} or None, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.kind == "baseline":
+            if self.site or self.features or self.token_kind:
+                raise ValueError("a baseline condition takes no site, features or token kind")
+            return self
+        if not self.site:
+            raise ValueError(f"condition {self.kind!r} needs a site")
+        if self.kind in ("latent_edit", "dropout") and not self.features:
+            raise ValueError(f"condition {self.kind!r} needs features")
+        if self.kind in ("steer", "steer_random") and len(self.features) != 1:
+            raise ValueError(f"condition {self.kind!r} steers exactly one feature, got {list(self.features)}")
+        if self.kind == "reconstruction" and self.features:
+            raise ValueError("a reconstruction condition takes no features")
+        if not np.isfinite(self.alpha):
+            raise ValueError(f"alpha must be finite, got {self.alpha}")
+        return self
+
+    @property
+    def id(self) -> str:
+        """Stable, readable id (database key)."""
+        if self.kind == "baseline":
+            return "baseline"
+        parts = [self.kind, self.site or ""]
+        if self.features:
+            feats = ",".join(map(str, self.features))
+            if len(feats) > 60:
+                feats = f"{len(self.features)}f-" + hashlib.sha1(feats.encode()).hexdigest()[:10]
+            parts.append(f"f={feats}")
+        if self.kind in ("latent_edit", "steer", "steer_random"):
+            parts.append(f"a={self.alpha:g}")
+        if self.kind in ("dropout", "steer_random"):
+            parts.append(f"s={self.seed}")
+        parts.append(f"tk={self.token_kind or 'all'}")
+        return "|".join(parts)
+
+    def spec(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True)
+
+
+BASELINE = Condition(kind="baseline")
+
+
+class EngineConfig(BaseModel):
+    """What every trial of one database shares. A database written under another
+    engine config is refused (see :class:`eventsae.experiments.db.TrialDB`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    env: str = Field(description="identity of the env factory, e.g. 'metaworld' or 'toy'")
+    policy: str = Field(description="identity of the policy, e.g. a checkpoint name")
+    saes: dict[str, str] = Field(default_factory=dict, description="site -> identity of the SAE used there")
+    tasks: list[str]
+    seeds: list[int] = Field(description="episode seeds, shared by every task and condition")
+    variations: list[int] | None = Field(None, description="variation of each seed (default: 0 for all)")
+    max_steps: int | None = Field(None, gt=0, description="steps per episode (default: the env's max_steps)")
+    batch_size: int = Field(16, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not self.tasks:
+            raise ValueError("engine config needs at least one task")
+        if not self.seeds:
+            raise ValueError("engine config needs at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError("episode seeds must be distinct")
+        if self.variations is not None and len(self.variations) != len(self.seeds):
+            raise ValueError(f"{len(self.variations)} variations for {len(self.seeds)} seeds")
+        return self
+
+    def episodes(self) -> list[tuple[int, int]]:
+        """(seed, variation) pairs, in order."""
+        var = self.variations or [0] * len(self.seeds)
+        return list(zip(self.seeds, var))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Trials of one condition on one task, run together on one vectorised env."""
+
+    condition: Condition
+    task: str
+    seeds: tuple[int, ...]
+    variations: tuple[int, ...]
+    index: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.condition.id}#{self.task}#{self.index}"
+
+    def trial_keys(self) -> list[tuple[str, str, int, int]]:
+        return [(self.condition.id, self.task, s, v) for s, v in zip(self.seeds, self.variations)]
+
+
+@dataclass
+class TrialResult:
+    condition: str
+    task: str
+    seed: int
+    variation: int
+    success: bool
+    steps: int  # env steps executed for this trial (until success, else max_steps)
+    steps_to_success: int | None
+    final_ee_goal_dist: float
+    final_obj_goal_dist: float
+    ee_path: np.ndarray  # float32 [steps + 1, 3]
+    diagnostics: dict = field(default_factory=dict)
+    batch: str = ""
+    elapsed_s: float = 0.0
+
+
+Request = tuple[Condition, Sequence[str] | None]
+
+
+def normalise_requests(requests: Sequence[Condition | Request], engine: EngineConfig) -> list[tuple[Condition, tuple[str, ...]]]:
+    """(condition, tasks) pairs with tasks merged per condition; the baseline always runs on every task used."""
+    merged: dict[str, tuple[Condition, set[str]]] = {}
+    for req in requests:
+        cond, tasks = (req, None) if isinstance(req, Condition) else req
+        tasks = list(engine.tasks) if tasks is None else list(tasks)
+        unknown = sorted(set(tasks) - set(engine.tasks))
+        if unknown:
+            raise ValueError(f"condition {cond.id} asks for tasks {unknown} outside the engine's tasks {engine.tasks}")
+        if cond.id in merged:
+            merged[cond.id][1].update(tasks)
+        else:
+            merged[cond.id] = (cond, set(tasks))
+    used = set().union(*(t for _, t in merged.values())) if merged else set(engine.tasks)
+    base = merged.pop(BASELINE.id, (BASELINE, set()))
+    out = [(BASELINE, tuple(t for t in engine.tasks if t in used | base[1]))]
+    out += [(c, tuple(t for t in engine.tasks if t in ts)) for c, ts in merged.values()]
+    return out
+
+
+def plan_batches(engine: EngineConfig, requests: Sequence[Condition | Request]) -> list[Batch]:
+    """Every (condition, task) crossed with the engine's episodes, chunked into batches."""
+    eps = engine.episodes()
+    out = []
+    for cond, tasks in normalise_requests(requests, engine):
+        for task in tasks:
+            for i in range(0, len(eps), engine.batch_size):
+                chunk = eps[i : i + engine.batch_size]
+                out.append(Batch(cond, task, tuple(s for s, _ in chunk), tuple(v for _, v in chunk), i // engine.batch_size))
+    return out
+
+
+__all__ = ["Condition", "ConditionKind", "BASELINE", "EngineConfig", "Batch", "TrialResult", "Request", "plan_batches",
+           "normalise_requests"]

@@ -1,0 +1,137 @@
+"""Runs batches of trials: one policy instance, cached envs and SAEs (one per Ray actor)."""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import logging
+import time
+
+import numpy as np
+import torch
+
+from eventsae import interventions as iv
+from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
+from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
+from eventsae.sites import patch
+from eventsae.stats import final_distance
+
+log = logging.getLogger(__name__)
+
+
+def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
+    """The intervention callable of a condition, validated against the policy (None for the baseline)."""
+    if cond.kind == "baseline":
+        return None
+    iv.validate_for_policy(sae, policy, cond.site)
+    if cond.kind == "reconstruction":
+        return iv.Reconstruction(sae, cond.token_kind)
+    if cond.kind in ("latent_edit", "dropout"):
+        alpha = 0.0 if cond.kind == "dropout" else cond.alpha
+        return iv.LatentEdit(sae, cond.features, alpha, cond.token_kind)
+    if cond.kind == "steer":
+        return iv.DecoderSteering(sae, cond.features[0], cond.alpha, cond.token_kind)
+    if cond.kind == "steer_random":
+        return iv.DecoderSteering.random_control(sae, cond.features[0], cond.alpha, cond.seed, cond.token_kind)
+    raise iv.InterventionError(f"unknown condition kind {cond.kind!r}")
+
+
+class TrialWorker:
+    """Holds one policy; ``run_batch`` rolls a batch out on a vectorised env."""
+
+    def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, sae_factory: SAEFactory | None,
+                 engine: EngineConfig, torch_threads: int | None = None):
+        if torch_threads:
+            torch.set_num_threads(int(torch_threads))
+        self.env_factory, self.policy_factory, self.sae_factory = env_factory, policy_factory, sae_factory
+        self.engine = engine
+        self._policy = None
+        self._saes: dict[str, object] = {}
+        self._envs: dict[tuple[str, int], object] = {}
+
+    @property
+    def policy(self):
+        if self._policy is None:
+            self._policy = self.policy_factory()
+        return self._policy
+
+    def sae(self, site: str):
+        if site not in self._saes:
+            if self.sae_factory is None:
+                raise iv.InterventionError(f"a condition at {site!r} needs an SAE but no SAE factory was given")
+            self._saes[site] = self.sae_factory(site)
+        return self._saes[site]
+
+    def validate(self, conditions: list[Condition]) -> int:
+        """Build every condition's intervention once (raises on bad input); returns how many."""
+        for c in conditions:
+            build_intervention(c, self.sae(c.site) if c.site else None, self.policy)
+        return len(conditions)
+
+    def _env(self, task: str, n: int):
+        key = (task, n)
+        if key not in self._envs:
+            self._envs[key] = self.env_factory(task, n)
+        return self._envs[key]
+
+    def _reset_policy(self, n: int, seeds: list[int]) -> None:
+        reset = self.policy.reset
+        try:
+            takes_seeds = "seeds" in inspect.signature(reset).parameters
+        except (TypeError, ValueError):
+            takes_seeds = False
+        reset(n, seeds=seeds) if takes_seeds else reset(n)
+
+    def run_batch(self, batch: Batch) -> list[TrialResult]:
+        t0 = time.perf_counter()
+        n = len(batch.seeds)
+        cond = batch.condition
+        intervention = build_intervention(cond, self.sae(cond.site) if cond.site else None, self.policy)
+        env = self._env(batch.task, n)
+        max_steps = self.engine.max_steps or int(env.max_steps)
+        obs = env.reset(list(batch.variations), list(batch.seeds))
+        self._reset_policy(n, list(batch.seeds))
+        ee = [np.asarray(obs.ee_pos, np.float64)]
+        obj = [np.asarray(obs.obj_pos, np.float64)]
+        goal = [np.asarray(obs.goal_pos, np.float64)]
+        success = np.asarray(obs.success, bool).copy()
+        first = np.where(success, 0, -1)
+        ctx = patch(self.policy, cond.site, intervention) if intervention is not None else contextlib.nullcontext()
+        steps_run = 0
+        with ctx:
+            for t in range(max_steps):
+                if success.all():
+                    break
+                if intervention is not None:
+                    intervention.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success)}
+                actions = np.asarray(self.policy.act(obs))
+                if not np.all(np.isfinite(actions)):
+                    bad = int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
+                    raise RuntimeError(f"policy returned non-finite actions under {cond.id} on {batch.task} "
+                                       f"(seed {batch.seeds[bad]}, step {t})")
+                obs = env.step(actions)
+                steps_run = t + 1
+                ee.append(np.asarray(obs.ee_pos, np.float64))
+                obj.append(np.asarray(obs.obj_pos, np.float64))
+                goal.append(np.asarray(obs.goal_pos, np.float64))
+                now = np.asarray(obs.success, bool)
+                first[now & ~success] = t + 1
+                success |= now
+        ee_a, obj_a, goal_a = np.stack(ee), np.stack(obj), np.stack(goal)  # [T+1, B, 3]
+        diag = intervention.diagnostics.summary() if intervention is not None else {}
+        elapsed = time.perf_counter() - t0
+        out = []
+        for i, (seed, var) in enumerate(zip(batch.seeds, batch.variations)):
+            end = int(first[i]) if first[i] >= 0 else steps_run
+            out.append(TrialResult(
+                condition=cond.id, task=batch.task, seed=int(seed), variation=int(var), success=bool(first[i] >= 0),
+                steps=end, steps_to_success=int(first[i]) if first[i] >= 0 else None,
+                final_ee_goal_dist=final_distance(ee_a[end, i], goal_a[end, i]),
+                final_obj_goal_dist=final_distance(obj_a[end, i], goal_a[end, i]),
+                ee_path=ee_a[: end + 1, i].astype(np.float32), diagnostics=diag.get(i, {}), batch=batch.key,
+                elapsed_s=elapsed / n,
+            ))
+        return out
+
+
+__all__ = ["TrialWorker", "build_intervention"]

@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+
+from eventsae.experiments.db import TrialDB, db_path
+from eventsae.experiments.runner import run_trials
+from eventsae.experiments.toy import FEATURE_PLUS_X
+from eventsae.experiments.trials import BASELINE, Condition, plan_batches
+from eventsae.interventions import InterventionError
+from eventsae.rundir import RunDirError
+
+from eventsae.experiments.toy import TOY_SITE as SITE
+from eventsae.experiments.toy import toy_engine
+from eventsae.experiments.toy import toy_factories as factories
+
+
+def _zero(f, tk="action"):
+    return Condition(kind="latent_edit", site=SITE, features=(f,), alpha=0.0, token_kind=tk)
+
+
+def test_planted_feature_is_causal_and_others_are_not(tmp_path):
+    engine = toy_engine()
+    conds = [_zero(FEATURE_PLUS_X), _zero(5), _zero(11), _zero(FEATURE_PLUS_X, tk="state"),
+             Condition(kind="reconstruction", site=SITE)]
+    s = run_trials(db_path(tmp_path), engine, conds, progress=False, **factories())
+    assert s.n_run == 12 * 6 and s.n_done_before == 0
+    with TrialDB.open(db_path(tmp_path)) as db:
+        df = db.trials()
+    sr = df.groupby("condition")["success"].mean()
+    assert sr["baseline"] == 1.0
+    assert sr[_zero(FEATURE_PLUS_X).id] == 0.0  # the planted direction carries all +x motion
+    assert sr[_zero(5).id] == 1.0 and sr[_zero(11).id] == 1.0  # other features do not matter
+    assert sr[_zero(FEATURE_PLUS_X, "state").id] == 1.0  # state tokens do not feed the action
+    assert sr[Condition(kind="reconstruction", site=SITE).id] == 1.0
+    zero = df[df["condition"] == _zero(FEATURE_PLUS_X).id]
+    base = df[df["condition"] == "baseline"]
+    assert (zero["steps"] == 30).all() and zero["steps_to_success"].isna().all()
+    assert (zero["final_ee_goal_dist"].to_numpy() > base["final_ee_goal_dist"].to_numpy() + 0.2).all()
+    assert base["steps_to_success"].between(3, 20).all()
+    d = zero["diagnostics"].iloc[0]
+    assert d["n_tokens"] == 30 and 0 < d["mean_rel_update"] < 1
+
+
+def test_alpha_one_rollouts_equal_baseline(tmp_path):
+    engine = toy_engine(n_seeds=6)
+    ident = Condition(kind="latent_edit", site=SITE, features=(FEATURE_PLUS_X, 4), alpha=1.0)
+    run_trials(db_path(tmp_path), engine, [ident], progress=False, **factories())
+    with TrialDB.open(db_path(tmp_path)) as db:
+        df = db.trials(with_paths=True)
+    a, b = df[df["condition"] == "baseline"], df[df["condition"] == ident.id]
+    for pa, pb in zip(a["ee_path"], b["ee_path"]):
+        assert np.array_equal(pa, pb)
+
+
+def test_resume_skips_done_batches_and_rejects_other_config(tmp_path):
+    engine = toy_engine(n_seeds=8, batch_size=4)
+    p = db_path(tmp_path)
+    s1 = run_trials(p, engine, [_zero(3)], progress=False, **factories())
+    assert (s1.n_run, s1.n_done_before) == (16, 0)
+    s2 = run_trials(p, engine, [_zero(3), _zero(FEATURE_PLUS_X)], progress=False, **factories())
+    assert (s2.n_done_before, s2.n_run, s2.n_batches_run) == (16, 8, 2)
+    s3 = run_trials(p, engine, [_zero(3), _zero(FEATURE_PLUS_X)], progress=False, **factories())
+    assert s3.n_run == 0
+    with TrialDB.open(p) as db:
+        assert db.count() == 24
+    with pytest.raises(RunDirError, match="keys differ: seeds"):
+        run_trials(p, toy_engine(n_seeds=9, batch_size=4), [_zero(3)], progress=False, **factories())
+    with pytest.raises(RunDirError, match="batch_size"):
+        TrialDB.open(p, toy_engine(n_seeds=8, batch_size=2))
+
+
+def test_bad_input_fails_before_any_rollout(tmp_path):
+    engine = toy_engine(n_seeds=4)
+    p = db_path(tmp_path)
+    with pytest.raises(InterventionError, match="out of range"):
+        run_trials(p, engine, [_zero(999)], progress=False, **factories())
+    with pytest.raises(InterventionError, match="trained at site"):
+        run_trials(p, engine, [Condition(kind="reconstruction", site="backbone.blocks.1.hook_resid_post")], progress=False,
+                   env_factory=factories()["env_factory"], policy_factory=factories()["policy_factory"],
+                   sae_factory=lambda site: factories()["sae_factory"](SITE))
+    with pytest.raises(InterventionError, match="no site"):
+        run_trials(p, engine, [Condition(kind="reconstruction", site="backbone.blocks.5.hook_resid_post")], progress=False,
+                   **factories())
+    with pytest.raises(ValueError, match="alpha"):
+        Condition(kind="latent_edit", site=SITE, features=(1,), alpha=float("nan"))
+    with pytest.raises(ValueError, match="outside the engine"):
+        plan_batches(engine, [(_zero(1), ["reach-up"])])
+    with TrialDB.open(p) as db:
+        assert db.count() == 0  # nothing ran
+
+
+def test_paired_batches_share_seeds():
+    engine = toy_engine(n_seeds=10, tasks=("reach-right", "reach-up"), batch_size=4)
+    batches = plan_batches(engine, [(_zero(1), ["reach-up"])])
+    by = {}
+    for b in batches:
+        by.setdefault((b.condition.id, b.task), []).extend(b.seeds)
+    assert by[("baseline", "reach-up")] == by[(_zero(1).id, "reach-up")] == list(range(100, 110))
+    assert ("baseline", "reach-right") not in by  # baseline runs where conditions run
+    assert BASELINE.id == "baseline"
