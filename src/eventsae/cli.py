@@ -21,6 +21,7 @@ app = typer.Typer(
 
 # Stage modules, in pipeline order. Each defines register(app: typer.Typer).
 COMMAND_MODULES = [
+    "eventsae.demos",
     "eventsae.policies.cli",
     "eventsae.recording",
 ]

@@ -22,30 +22,18 @@ from __future__ import annotations
 import atexit
 import copy
 import logging
-import os
 import weakref
 from typing import Sequence
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from eventsae.envs.gl import gl_backend  # sets MUJOCO_GL before mujoco is imported
 
-
-def gl_backend() -> str:
-    """The OpenGL backend to use: $MUJOCO_GL, else ``glfw`` with a display, else ``egl``."""
-    backend = os.environ.get("MUJOCO_GL", "").strip().lower()
-    if backend:
-        return backend
-    return "glfw" if os.environ.get("DISPLAY") else "egl"
-
-
-# Must happen before mujoco is first imported so that mujoco's own renderers (and
-# gymnasium's) pick the same headless backend.
-os.environ.setdefault("MUJOCO_GL", gl_backend())
-
-import mujoco  # noqa: E402
+import mujoco  # noqa: E402  (after eventsae.envs.gl)
 
 from eventsae.envs.base import CameraConfig  # noqa: E402
+
+log = logging.getLogger(__name__)
 
 _GL_HINT = (
     "headless machines need EGL (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "
