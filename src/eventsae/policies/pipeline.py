@@ -36,13 +36,19 @@ def demo_arrays(demo_sets: list, cfg: TrainConfig) -> DemoArrays:
 
 
 def collect_suite_demos(cfg: TrainConfig, tasks: list[str], demo_cache: Path | None, progress=None) -> list:
-    from eventsae.demos import load_or_collect_demos
+    from eventsae.demos import cached_demos, collect_demos
+    from eventsae.envs.suites import TRAIN_VARIATIONS
 
     sets = []
     for ti, task in enumerate(tasks):
-        sets.append(load_or_collect_demos(task, n_episodes=cfg.demos_per_task, noise_std=cfg.noise_std,
-                                          clean_fraction=cfg.clean_fraction, image_size=cfg.policy.image_size,
-                                          seed=cfg.seed + 1000 * ti, cache_dir=demo_cache))
+        n = cfg.demos_per_task
+        variations = [TRAIN_VARIATIONS[(cfg.seed * 100_003 + 1000 * ti + i) % len(TRAIN_VARIATIONS)] for i in range(n)]
+        seeds = [cfg.seed * 100_003 + 1000 * ti + i for i in range(n)]
+        kwargs = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.policy.image_size)
+        if demo_cache is not None:
+            sets.append(cached_demos(Path(demo_cache), task, variations, seeds, **kwargs))
+        else:
+            sets.append(collect_demos(task, variations, seeds, **kwargs))
         if progress is not None:
             progress(ti + 1, len(tasks), task)
     return sets
