@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "eventsae.demos",
     "eventsae.policies.cli",
     "eventsae.recording",
+    "eventsae.sae.cli",
 ]
 
 

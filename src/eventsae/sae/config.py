@@ -1,0 +1,173 @@
+"""Typed SAE training configuration and the rules that fill its defaults.
+
+The paper's settings (``tab:hparams-sae``) are for 1e8-row activation sets of
+d = 1024..4096. The embedded default records d = 64..256 and ~1e5..1e6 rows, so
+fields left at ``None`` are derived from the store by :func:`resolve_config`:
+
+==================  =========================================================
+field               rule when left unset
+==================  =========================================================
+k                   64 (paper) when d >= 1024, else max(8, d // 16)
+d_sae               paper size at d >= 1024 (8x for a token-VLA backbone, 1x for
+                    the flow VLA's backbone and expert); 8x below (small d
+                    leaves no room for a sparse code in a 1x dictionary)
+batch_size          clamp(n_train // 256, 1024, 40000)  (paper: 40000)
+steps               clamp(ceil(epochs * n_train / batch_size), 200, paper steps)
+                    with epochs = 10 (paper: 4k token VLA, 10k flow VLA)
+warmup_steps        min(1000, steps // 10)  (paper: 1000)
+lr                  paper lr at the paper's batch size; scaled by
+                    sqrt(40000 / batch_size) up to 4x for smaller batches
+dead_window_tokens  min(10M, max(4 * batch_size, n_train // 2))  (paper: 10M)
+==================  =========================================================
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+PAPER_BATCH = 40_000
+PAPER_DEAD_WINDOW = 10_000_000
+
+# Per-stream settings of tab:hparams-sae.
+PRESETS: dict[str, dict] = {
+    "openvla": {"lr": 5e-5, "steps": 4000, "expansion": 8},
+    "pi05_backbone": {"lr": 1e-4, "steps": 10_000, "expansion": 1},
+    "pi05_expert": {"lr": 1e-4, "steps": 10_000, "expansion": 1},
+}
+SMALL_D = 1024
+SMALL_EXPANSION = 8
+
+
+class SAEConfigError(ValueError):
+    """An SAE configuration that cannot be trained (k >= d_sae, bad sizes, ...)."""
+
+
+class SAETrainConfig(BaseModel):
+    """Settings of one BatchTopK SAE training run. ``None`` means "derive from the store"."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    preset: Literal["auto", "openvla", "pi05_backbone", "pi05_expert"] = "auto"
+    d_sae: int | None = Field(None, gt=0)
+    k: int | None = Field(None, gt=0)
+    batch_size: int | None = Field(None, gt=0)
+    steps: int | None = Field(None, gt=0)
+    epochs: float = Field(10.0, gt=0)
+    lr: float | None = Field(None, gt=0)
+    warmup_steps: int | None = Field(None, ge=0)
+    decay_start: float = Field(0.8, ge=0, le=1, description="fraction of training after which the lr decays linearly to 0")
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float | None = Field(1.0, gt=0)
+    aux_coef: float = Field(1 / 32, ge=0, description="lambda_aux; 0 switches AuxK off")
+    k_aux: int | None = Field(None, gt=0, description="cap on dead latents used by AuxK (default d/2)")
+    dead_window_tokens: int | None = Field(None, gt=0)
+    threshold_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of the inference threshold")
+    threshold_start: int | None = Field(None, ge=0, description="step the threshold EMA starts (default: warmup_steps)")
+    token_kind: Literal["image", "text", "state", "action"] | None = None
+    eval_fraction: float = Field(0.1, gt=0, lt=1, description="fraction of episodes held out (calibration + evaluation)")
+    max_eval_rows: int = Field(200_000, gt=0)
+    norm_sample_rows: int = Field(65_536, gt=0, description="rows used for the normalisation scale and b_dec init")
+    block_rows: int = Field(2048, gt=0, description="contiguous rows read at once (shuffling unit)")
+    shuffle_bytes: int = Field(256 * 2**20, gt=0, description="size of the in-memory shuffle buffer")
+    checkpoint_every: int | None = Field(None, gt=0, description="steps between checkpoints (default: steps // 20, >= 10)")
+    log_every: int | None = Field(None, gt=0)
+    seed: int = 0
+    threads: int | None = Field(None, gt=0)
+
+
+class ResolvedSAEConfig(BaseModel):
+    """Every field of :class:`SAETrainConfig` filled in for one site."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    site: str
+    preset: str
+    d_in: int
+    d_sae: int
+    k: int
+    batch_size: int
+    steps: int
+    lr: float
+    warmup_steps: int
+    decay_start_step: int
+    adam_betas: tuple[float, float]
+    grad_clip: float | None
+    aux_coef: float
+    k_aux: int
+    dead_window_tokens: int
+    threshold_beta: float
+    threshold_start: int
+    token_kind: str | None
+    eval_fraction: float
+    max_eval_rows: int
+    norm_sample_rows: int
+    block_rows: int
+    shuffle_bytes: int
+    checkpoint_every: int
+    log_every: int
+    seed: int
+
+
+def pick_preset(site: str, policy: str | None, preset: str) -> str:
+    """Map a site (and the recorded policy's name) to a row of tab:hparams-sae."""
+    if preset != "auto":
+        return preset
+    stream = site.split(".", 1)[0]
+    if stream == "expert":
+        return "pi05_expert"
+    name = (policy or "").lower()
+    if stream == "backbone" and not any(s in name for s in ("flow", "pi0", "smolvla")):
+        return "openvla"
+    return "pi05_backbone"
+
+
+def resolve_config(cfg: SAETrainConfig, *, site: str, d_in: int, n_train: int, policy: str | None = None) -> ResolvedSAEConfig:
+    """Fill the derived defaults (module docstring) for a site with ``n_train`` training rows."""
+    if n_train <= 0:
+        raise SAEConfigError(f"site {site}: no training rows")
+    preset = pick_preset(site, policy, cfg.preset)
+    p = PRESETS[preset]
+    k = cfg.k if cfg.k is not None else (64 if d_in >= SMALL_D else max(8, d_in // 16))
+    expansion = p["expansion"] if d_in >= SMALL_D else SMALL_EXPANSION
+    d_sae = cfg.d_sae if cfg.d_sae is not None else int(expansion * d_in)
+    if k >= d_sae:
+        raise SAEConfigError(f"site {site}: k = {k} must be smaller than the dictionary size d_sae = {d_sae}")
+    batch = cfg.batch_size if cfg.batch_size is not None else int(min(PAPER_BATCH, max(1024, n_train // 256)))
+    steps = cfg.steps if cfg.steps is not None else int(min(p["steps"], max(200, math.ceil(cfg.epochs * n_train / batch))))
+    warmup = cfg.warmup_steps if cfg.warmup_steps is not None else min(1000, steps // 10)
+    if warmup >= steps:
+        raise SAEConfigError(f"site {site}: warmup_steps = {warmup} must be smaller than steps = {steps}")
+    lr = cfg.lr if cfg.lr is not None else p["lr"] * min(4.0, math.sqrt(PAPER_BATCH / batch))
+    dead = cfg.dead_window_tokens if cfg.dead_window_tokens is not None else int(min(PAPER_DEAD_WINDOW, max(4 * batch, n_train // 2)))
+    k_aux = cfg.k_aux if cfg.k_aux is not None else max(1, d_in // 2)
+    return ResolvedSAEConfig(
+        site=site,
+        preset=preset,
+        d_in=d_in,
+        d_sae=d_sae,
+        k=k,
+        batch_size=batch,
+        steps=steps,
+        lr=lr,
+        warmup_steps=warmup,
+        decay_start_step=max(warmup, int(cfg.decay_start * steps)),
+        adam_betas=cfg.adam_betas,
+        grad_clip=cfg.grad_clip,
+        aux_coef=cfg.aux_coef,
+        k_aux=k_aux,
+        dead_window_tokens=dead,
+        threshold_beta=cfg.threshold_beta,
+        threshold_start=cfg.threshold_start if cfg.threshold_start is not None else warmup,
+        token_kind=cfg.token_kind,
+        eval_fraction=cfg.eval_fraction,
+        max_eval_rows=cfg.max_eval_rows,
+        norm_sample_rows=cfg.norm_sample_rows,
+        block_rows=cfg.block_rows,
+        shuffle_bytes=cfg.shuffle_bytes,
+        checkpoint_every=cfg.checkpoint_every if cfg.checkpoint_every is not None else max(10, steps // 20),
+        log_every=cfg.log_every if cfg.log_every is not None else max(1, min(50, steps // 100)),
+        seed=cfg.seed,
+    )
