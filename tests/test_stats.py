@@ -63,15 +63,37 @@ def test_paired_interval_is_narrower_than_unpaired_for_correlated_pairs():
     assert paired.high < 0.0  # the drop is detected
 
 
-def test_paired_mean_delta_bootstrap():
+def test_paired_mean_delta_interval_methods():
     base = np.array([1, 1, 1, 1, 0, 1, 1, 1, 1, 1] * 3)
     cond = np.stack([np.zeros(30), base, np.zeros(30)])  # two features kill success, one does nothing
-    iv = stats.paired_mean_delta_interval(cond, base, seed=3)
-    assert iv.estimate == pytest.approx(-(2 / 3) * base.mean())
-    assert iv.low <= iv.estimate <= iv.high
-    assert iv.high < 0
-    again = stats.paired_mean_delta_interval(cond, base, seed=3)
-    assert (again.low, again.high) == (iv.low, iv.high)
+    for method in ("newcombe", "bootstrap"):
+        iv = stats.paired_mean_delta_interval(cond, base, method=method, seed=3)
+        assert iv.estimate == pytest.approx(-(2 / 3) * base.mean())
+        assert iv.low <= iv.estimate <= iv.high and iv.high < 0
+    again = stats.paired_mean_delta_interval(cond, base, method="bootstrap", seed=3)
+    assert again.low == stats.paired_mean_delta_interval(cond, base, method="bootstrap", seed=3).low
+    # K = 1 reduces to Newcombe's paired interval
+    rng = np.random.default_rng(2)
+    y, b = (rng.random(25) < 0.6).astype(int), (rng.random(25) < 0.8).astype(int)
+    one, ref = stats.paired_mean_delta_interval(y[None], b), stats.paired_delta_interval(y, b)
+    assert (one.low, one.high) == pytest.approx((ref.low, ref.high))
+    # every seed giving the same difference: the bootstrap collapses, the score interval does not
+    flat = stats.paired_mean_delta_interval(np.stack([np.zeros(20), np.ones(20)]), np.ones(20))
+    assert flat.estimate == -0.5 and flat.low < -0.55 and -0.5 < flat.high < -0.2
+
+
+def test_paired_mean_delta_coverage_by_simulation():
+    rng = np.random.default_rng(5)
+    n, K, reps = 30, 3, 600
+    p_feat = np.array([0.3, 0.7, 0.9])
+    cover = 0
+    for _ in range(reps):
+        u = rng.random(n)  # a shared per-seed difficulty correlates all conditions with the baseline
+        base = (np.where(rng.random(n) < 0.5, u, rng.random(n)) < 0.85).astype(int)
+        cond = np.stack([(np.where(rng.random(n) < 0.5, u, rng.random(n)) < p).astype(int) for p in p_feat])
+        iv = stats.paired_mean_delta_interval(cond, base)
+        cover += iv.low <= p_feat.mean() - 0.85 <= iv.high
+    assert 0.93 <= cover / reps <= 0.995
 
 
 def test_feature_permutation_exact_and_monte_carlo():
@@ -109,3 +131,12 @@ def test_finer_metrics():
     assert mean == pytest.approx(1.0) and mx == pytest.approx(1.0)
     with pytest.raises(ValueError):
         stats.path_divergence(np.zeros((0, 3)), a)
+
+
+def test_mean_success_rate_uses_seed_count():
+    y = np.stack([np.ones(10), np.zeros(10)])
+    iv = stats.mean_success_rate(y)
+    ref = stats.wilson_interval(5, 10)
+    assert iv.estimate == 0.5 and (iv.low, iv.high) == pytest.approx((ref.low, ref.high))
+    one = stats.mean_success_rate(np.ones((1, 8)))
+    assert (one.low, one.high) == pytest.approx((stats.wilson_interval(8, 8).low, 1.0))

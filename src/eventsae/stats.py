@@ -72,7 +72,25 @@ def success_rate(outcomes, confidence: float = 0.95) -> Interval:
     return wilson_interval(int(y.sum()), int(y.size), confidence)
 
 
-def _wilson_bounds(k: int, n: int, z: float) -> tuple[float, float]:
+def mean_success_rate(outcomes, confidence: float = 0.95) -> Interval:
+    """SR averaged over K conditions run on the same n seeds, outcomes [K, n].
+
+    The interval is Wilson's at n (the independent seeds) for the per-seed mean success,
+    not at K n: the K conditions share their seeds, so they are not independent trials.
+    With K = 1 it equals :func:`success_rate`.
+    """
+    y = np.atleast_2d(np.asarray(outcomes, dtype=np.float64))
+    if np.any((y < 0) | (y > 1)):
+        raise ValueError("outcomes must lie in [0, 1]")
+    n = y.shape[1]
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "wilson-seeds")
+    p = float(y.mean())
+    lo, hi = _wilson_bounds(p * n, n, _z(confidence))
+    return Interval(p, lo, hi, n, "wilson-seeds")
+
+
+def _wilson_bounds(k: float, n: int, z: float) -> tuple[float, float]:
     p = k / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
@@ -99,37 +117,59 @@ def paired_delta_interval(cond, base, confidence: float = 0.95) -> Interval:
     b = int(np.sum((y1 == 1) & (y0 == 0)))
     c = int(np.sum((y1 == 0) & (y0 == 1)))
     d = n - a - b - c
-    p1, p0 = (a + b) / n, (a + c) / n
-    l1, u1 = _wilson_bounds(a + b, n, z)
-    l0, u0 = _wilson_bounds(a + c, n, z)
     denom = (a + b) * (c + d) * (a + c) * (b + d)
     phi = (a * d - b * c) / math.sqrt(denom) if denom > 0 else 0.0
+    lo, hi = _hybrid_score((a + b) / n, (a + c) / n, n, phi, z)
+    return Interval((b - c) / n, lo, hi, n, "newcombe-paired")
+
+
+def _hybrid_score(p1: float, p0: float, n: int, phi: float, z: float) -> tuple[float, float]:
+    """Newcombe's method-10 limits for p1 - p0 from Wilson margins at n and correlation phi."""
+    l1, u1 = _wilson_bounds(p1 * n, n, z)
+    l0, u0 = _wilson_bounds(p0 * n, n, z)
     theta = p1 - p0
     lo = theta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u0 - p0) + (u0 - p0) ** 2))
     hi = theta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p0 - l0) + (p0 - l0) ** 2))
-    return Interval(theta, max(-1.0, lo), min(1.0, hi), n, "newcombe-paired")
+    return max(-1.0, lo), min(1.0, hi)
 
 
-def paired_mean_delta_interval(cond, base, confidence: float = 0.95, n_resamples: int = 4000, seed: int = 0) -> Interval:
+def paired_mean_delta_interval(cond, base, confidence: float = 0.95, method: str = "newcombe", n_resamples: int = 4000,
+                               seed: int = 0) -> Interval:
     """Interval for the mean over K conditions of ``SR(cond_k) - SR(base)``, paired by seed.
 
     ``cond`` is [K, n] (K conditions, e.g. the top-K features of a ranking, each run on
-    the same n seeds as the baseline ``base`` [n]). The per-seed statistic is
-    ``mean_k cond[k, s] - base[s]``; seeds are resampled with replacement (percentile
-    bootstrap, ``scipy.stats.bootstrap``), which keeps every seed's K outcomes together.
-    With K = 1 and 0/1 outcomes prefer :func:`paired_delta_interval`.
+    the same n seeds as the baseline ``base`` [n]); the estimate is
+    ``mean_s (mean_k cond[k, s] - base[s])``.
+
+    ``method="newcombe"`` (default) extends Newcombe's paired hybrid score interval to
+    the per-seed mean ybar_s = mean_k cond[k, s]: Wilson limits for mean(ybar) and for
+    SR(base), each at n (the seeds, conservatively not K n), combined with the Pearson
+    correlation of ybar and base. With K = 1 it is exactly :func:`paired_delta_interval`,
+    and like it it keeps a nonzero width when every seed gives the same difference.
+    ``method="bootstrap"`` resamples seeds (percentile, ``scipy.stats.bootstrap``); it
+    collapses to a point in that degenerate case.
     """
     y1 = np.atleast_2d(np.asarray(cond, dtype=np.float64))
     y0 = np.asarray(base, dtype=np.float64)
-    if y1.shape[1] != y0.shape[0] or y0.ndim != 1:
+    if y0.ndim != 1 or y1.shape[1] != y0.shape[0]:
         raise ValueError(f"cond must be [K, n] and base [n] with the same n, got {y1.shape} and {y0.shape}")
-    d = y1.mean(axis=0) - y0
+    if np.any((y1 < 0) | (y1 > 1)) or np.any((y0 < 0) | (y0 > 1)):
+        raise ValueError("outcomes must lie in [0, 1]")
+    ybar = y1.mean(axis=0)
+    d = ybar - y0
     n = int(d.size)
     if n == 0:
-        return Interval(math.nan, math.nan, math.nan, 0, "seed-bootstrap")
+        return Interval(math.nan, math.nan, math.nan, 0, method)
     est = float(d.mean())
+    if method == "newcombe":
+        phi = 0.0
+        if ybar.std() > 0 and y0.std() > 0:
+            phi = float(np.corrcoef(ybar, y0)[0, 1])
+        lo, hi = _hybrid_score(float(ybar.mean()), float(y0.mean()), n, phi, _z(confidence))
+        return Interval(est, lo, hi, n, "newcombe-paired-mean")
+    if method != "bootstrap":
+        raise ValueError(f"method must be 'newcombe' or 'bootstrap', got {method!r}")
     if n == 1 or np.all(d == d[0]):
-        # Every resample has the same mean; the bootstrap interval is the point itself.
         return Interval(est, est, est, n, "seed-bootstrap")
     res = _st.bootstrap((d,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
                         method="percentile", rng=np.random.default_rng(seed))
@@ -261,6 +301,7 @@ __all__ = [
     "Interval",
     "wilson_interval",
     "success_rate",
+    "mean_success_rate",
     "paired_delta_interval",
     "paired_mean_delta_interval",
     "feature_permutation_pvalue",

@@ -1,0 +1,138 @@
+"""The experiment definitions on the toy world, with rankings planted so that the answers are known.
+
+Rankings come from ``rank()`` on synthetic codes in which feature 0 (+x) pulses at the
+reach-right events and feature 2 (+y) at the reach-up events (so they top the
+event-aligned ranking), while features 9 and 13 are constant and high (so they top
+task-mean and window-mean). In the toy policy +x carries all motion on reach-right and
++y on reach-up; features 9 and 13 never fire on the real hidden states.
+"""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eventsae.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.experiments import definitions as D
+from eventsae.experiments.db import TrialDB, db_path
+from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
+from eventsae.ranking import RankConfig, RankingResult, rank, rankings_dir
+
+MLP_SITE = "backbone.blocks.0.hook_mlp_out"
+
+
+def _write_events(run, rows):
+    ev = pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"])
+    ev["rank"] = 0
+    (run / "events").mkdir(parents=True, exist_ok=True)
+    ev.to_parquet(run / "events" / "clusters.parquet", index=False)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    rng = np.random.default_rng(0)
+    m, T = 32, 40
+    eps, rows = {}, []
+    for e in range(8):
+        task = "reach-right" if e < 4 else "reach-up"
+        z = (rng.random((T, m)) < 0.2) * rng.gamma(1.0, 0.05, (T, m))
+        t = np.arange(T)
+        f = 0 if task == "reach-right" else 2
+        for te in (10, 28):
+            z[:, f] += 2.0 * np.exp(-0.5 * (t - te) ** 2)
+            rows.append((e, task, te, f"{task}-c{te}", True))
+        z[:, 9] += 5.0
+        z[:, 13] += 4.0
+        eps[e] = z.astype(np.float32)
+    _write_events(run, rows)
+    for site in (TOY_SITE, MLP_SITE):
+        write_codes(codes_dir(run, site, AggregationConfig()), eps)
+        rank(run, RankConfig(site=site, k=2), progress=False)
+    rk = RankingResult.open(rankings_dir(run, TOY_SITE))
+    assert set(rk.rankings["event_aligned"]) == {0, 2}
+    assert rk.rankings["task_mean"] == [9, 13] and rk.rankings["window_mean"] == [9, 13]
+    engine = toy_engine(n_seeds=10, tasks=("reach-right", "reach-up"), batch_size=10)
+    return {"run": run, "rk": rk, "engine": engine}
+
+
+def _run(world, plan, **kw):
+    return D.run_experiment(world["run"], plan, world["engine"], progress=False, **toy_factories(), **kw)
+
+
+def test_zero_out_tables(world):
+    plan = D.plan_zero_out(D.ZeroOutConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
+    t = _run(world, plan)
+    per = t["zero_out_per_feature"].drop_duplicates("feature").set_index("feature")  # 9, 13 are in two rankings
+    assert per.loc[0, "delta_sr"] == pytest.approx(-0.5) and per.loc[0, "delta_sr_hi"] < 0
+    assert per.loc[2, "delta_sr"] == pytest.approx(-0.5)
+    assert per.loc[9, "delta_sr"] == 0 and per.loc[9, "delta_sr_lo"] < 0 < per.loc[9, "delta_sr_hi"]
+    assert per.loc[0, "final_obj_goal_dist"] > per.loc[9, "final_obj_goal_dist"] + 0.1
+    assert per.loc[0, "path_divergence"] > 0.05 and per.loc[9, "path_divergence"] == 0
+    s = t["zero_out_summary"].set_index("ranking")
+    assert s.loc["event_aligned", "sr"] == pytest.approx(0.5) and s.loc["event_aligned", "baseline_sr"] == 1.0
+    assert s.loc["event_aligned", "delta_sr"] == pytest.approx(-0.5)
+    assert s.loc["event_aligned", "delta_sr_hi"] < 0
+    assert s.loc["task_mean", "delta_sr"] == 0 and s.loc["random_alive", "delta_sr"] == 0
+    assert s.loc["event_aligned", "p_vs_random_features"] == pytest.approx(1 / 6)  # exact: C(4, 2) = 6 assignments
+    assert s.loc["event_aligned", "p_vs_random_seeds"] < 0.01
+    assert np.isnan(s.loc["random_alive", "p_vs_random_features"])
+    out = D.experiment_dir(world["run"], "zero_out")
+    md = (out / "zero_out_summary.md").read_text()
+    assert "Event-aligned" in md and "-50.0 [" in md
+    assert json.loads((out / "plan.json").read_text())["layout"][0]["ranking"] == "event_aligned"
+
+
+def test_alpha_sweep_is_monotone_and_reuses_baseline(world):
+    plan = D.plan_alpha_sweep(D.AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0.0, 0.1, 0.5, 1.0],
+                                                 rankings=["event_aligned", "random_alive"]), world["engine"], world["rk"])
+    assert {item["condition"] for item in plan.layout if item["alpha"] == 1.0} == {"baseline"}
+    t = _run(world, plan)["alpha_sweep"]
+    ev = t[t["ranking"] == "event_aligned"].sort_values("alpha")
+    assert list(ev["delta_sr"].round(3)) == sorted(ev["delta_sr"].round(3))  # SR recovers as alpha -> 1
+    assert ev["delta_sr"].iloc[0] == pytest.approx(-0.5) and ev["delta_sr"].iloc[-1] == 0
+    assert (D.experiment_dir(world["run"], "alpha_sweep") / "alpha_sweep.png").stat().st_size > 1000
+
+
+def test_target_offtarget(world):
+    plan = D.plan_target_offtarget(D.TargetOffTargetConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
+    assert {(i["task"], i["feature"]) for i in plan.layout} == {("reach-right", 0), ("reach-up", 2)}
+    t = _run(world, plan)
+    s = t["target_offtarget"].iloc[0]
+    assert s["event_clusters"] == 4 and s["target_sr"] == 0.0 and s["offtarget_sr"] == 1.0
+    assert s["delta_target_hi"] < 0
+
+
+def test_joint_dropout_and_steering(world):
+    plan = D.plan_joint_dropout(D.JointDropoutConfig(sites=[TOY_SITE], n_features=6, seeds=[0, 1, 2]), world["engine"],
+                                {TOY_SITE: world["rk"].alive})
+    feats = [tuple(i["features"]) for i in plan.layout]
+    assert len(set(feats)) == 3 and all(len(f) == 6 for f in feats)
+    jd = _run(world, plan)["joint_dropout"].iloc[0]
+    assert jd["n_seeds"] == 3 and 0 <= jd["dropout_sr_mean"] <= 1 and jd["delta_sr_lo"] <= jd["delta_sr"] <= jd["delta_sr_hi"]
+    plan = D.plan_steering(D.SteeringConfig(site=TOY_SITE, feature=0, alpha=2.0, random_seeds=[0, 1], token_kind="action"),
+                           world["engine"])
+    st = _run(world, plan)["steering"].set_index("intervention")
+    dv, rnd = st.loc["Decoder vector d_i"], st.loc["Random unit vector r"]
+    assert dv["rho"] > 1 and dv["cos_after"] > dv["cos_before"]
+    assert rnd["cos_after"] > rnd["cos_before"]
+    assert dv["sr"] < 1.0  # pushing +x breaks reach-up
+
+
+def test_hook_sites_and_fidelity(world):
+    rks = {s: RankingResult.open(rankings_dir(world["run"], s)) for s in (TOY_SITE, MLP_SITE)}
+    plan = D.plan_hook_sites(D.HookSitesConfig(sites=[TOY_SITE, MLP_SITE], k=2, token_kind="action"), world["engine"], rks)
+    t = _run(world, plan)
+    hs = t["hook_sites"].set_index("site")
+    assert hs.loc[TOY_SITE, "topk_sr_mean"] < hs.loc[MLP_SITE, "topk_sr_mean"]  # +x/+y never appear in the MLP output
+    assert hs.loc[MLP_SITE, "hooked_sr"] == 1.0
+    assert (D.experiment_dir(world["run"], "hook_sites") / "hook_sites.png").exists()
+    fid = _run(world, D.plan_fidelity(D.FidelityConfig(sites=[TOY_SITE]), world["engine"]),
+               offline={TOY_SITE: {"fve": 0.99, "alive_frac": 0.5, "l0": 7.0}})["fidelity"].iloc[0]
+    assert fid["raw_sr"] == 1.0 and fid["hooked_sr"] == 1.0 and fid["raw_sr_lo"] < 1.0 and fid["alive_pct"] == 50.0
+    with TrialDB.open(db_path(world["run"])) as db:
+        df = db.trials()
+    assert not df.duplicated(["condition", "task", "seed", "variation"]).any()
+    # the baseline was run once and shared by every experiment
+    assert (df["condition"] == "baseline").sum() == 20
