@@ -196,23 +196,29 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
                     raise RunDirError(f"episode {ep} ({task_}) ended without a single step")
                 T = len(sb["t"])
                 n_steps += T
-                if not writer.has_episode(ep):
-                    ee, obj, goal = np.stack(sb["ee"]), np.stack(sb["obj"]), np.stack(sb["goal"])
-                    act = np.stack(sb["action"]).astype(np.float32)
-                    steps = {"episode": np.full(T, ep, np.int32), "task": [task_] * T, "instruction": [result.instruction] * T,
-                             "variation": np.full(T, var, np.int64), "seed": np.full(T, seed, np.int64),
-                             "t": np.asarray(sb["t"], np.int32), "ee_x": ee[:, 0], "ee_y": ee[:, 1], "ee_z": ee[:, 2],
-                             "gripper": np.asarray(sb["gripper"], np.float32), "gripper_action": act[:, -1], "action": act,
-                             "success": np.asarray(sb["success"]), "obj_x": obj[:, 0], "obj_y": obj[:, 1], "obj_z": obj[:, 2],
-                             "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
-                    writer.write_episode(ep, steps, np.stack(frames).astype(np.uint8), np.stack(states))
-                    n_new += 1
-                for site, w in site_writers.items():
-                    rows, index = bufs.pop(site, slot)
-                    if not w.has_episode(ep):
-                        if rows.shape[0] == 0:
-                            raise SiteError(f"site {site} never fired during episode {ep} ({task_})")
-                        w.write_episode(ep, rows, index)
+                try:
+                    if not writer.has_episode(ep):
+                        ee, obj, goal = np.stack(sb["ee"]), np.stack(sb["obj"]), np.stack(sb["goal"])
+                        act = np.stack(sb["action"]).astype(np.float32)
+                        steps = {"episode": np.full(T, ep, np.int32), "task": [task_] * T, "instruction": [result.instruction] * T,
+                                 "variation": np.full(T, var, np.int64), "seed": np.full(T, seed, np.int64),
+                                 "t": np.asarray(sb["t"], np.int32), "ee_x": ee[:, 0], "ee_y": ee[:, 1], "ee_z": ee[:, 2],
+                                 "gripper": np.asarray(sb["gripper"], np.float32), "gripper_action": act[:, -1], "action": act,
+                                 "success": np.asarray(sb["success"]), "obj_x": obj[:, 0], "obj_y": obj[:, 1], "obj_z": obj[:, 2],
+                                 "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
+                        writer.write_episode(ep, steps, np.stack(frames).astype(np.uint8), np.stack(states))
+                        n_new += 1
+                    for site, w in site_writers.items():
+                        rows, index = bufs.pop(site, slot)
+                        if not w.has_episode(ep):
+                            if rows.shape[0] == 0:
+                                raise SiteError(f"site {site} never fired during episode {ep} ({task_})")
+                            w.write_episode(ep, rows, index)
+                except OSError as exc:
+                    raise RunDirError(
+                        f"writing episode {ep} ({task_}) into {run_dir} failed: {exc}. Episodes already recorded are intact "
+                        "and this one is not visible; fix the cause (e.g. free disk space) and re-run to resume."
+                    ) from exc
                 if progress:
                     progress(done_eps, len(plan), task_)
 

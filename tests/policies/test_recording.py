@@ -113,3 +113,32 @@ def test_killed_recording_resumes_to_the_same_result(tmp_path, flow_ckpt):
             ia, ib = sa.index([ep]), sb.index([ep])
             np.testing.assert_allclose(sa.read_rows(ia.row.values), sb.read_rows(ib.row.values), atol=2e-2, rtol=1e-2)
             assert ia.drop(columns=["row"]).reset_index(drop=True).equals(ib.drop(columns=["row"]).reset_index(drop=True))
+
+
+def test_full_disk_mid_episode_is_reported_and_resumable(tmp_path, flow_ckpt, monkeypatch):
+    import errno
+
+    import eventsae.store as store_mod
+
+    real = store_mod.atomic_write_bytes
+    calls = {"n": 0}
+
+    def failing(path, data):
+        calls["n"] += 1
+        if "episode_000001" in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, data)
+
+    monkeypatch.setattr(store_mod, "atomic_write_bytes", failing)
+    with pytest.raises(RunDirError, match="episode 1 .*No space left on device.*re-run to resume"):
+        record(tmp_path / "run", _cfg(flow_ckpt))
+    # Episode 0 is intact everywhere; episode 1 is not visible in the failing store.
+    assert ActivationStore.open(tmp_path / "run" / "activations" / SITES_FLOW[0]).episodes() == [0]
+    monkeypatch.setattr(store_mod, "atomic_write_bytes", real)
+    record(tmp_path / "run", _cfg(flow_ckpt))
+    record(tmp_path / "ref", _cfg(flow_ckpt))
+    for site in SITES_FLOW:
+        a = ActivationStore.open(tmp_path / "run" / "activations" / site)
+        b = ActivationStore.open(tmp_path / "ref" / "activations" / site)
+        assert a.episodes() == b.episodes() == [0, 1] and a.n_rows == b.n_rows
+        np.testing.assert_array_equal(a.read(0, a.n_rows), b.read(0, b.n_rows))
