@@ -1,0 +1,65 @@
+"""Run-directory bookkeeping and the activation store."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eventsae.rundir import RunDirError, prepare_stage
+from eventsae.store import INDEX_COLUMNS, ActivationStore, ActivationWriter
+
+
+def _index(n, kind="image"):
+    cols = {k: np.zeros(n, np.int32) for k in INDEX_COLUMNS[2:]}
+    cols["token_kind"] = np.array([kind] * n)
+    return cols
+
+
+def test_prepare_stage_resume_and_refusals(tmp_path):
+    assert prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 2}}) is False
+    assert prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 2}}) is True
+    with pytest.raises(RunDirError, match="keys differ: b.c"):
+        prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 3}})
+    meta = json.loads((tmp_path / "s" / "config.json").read_text())
+    meta["format_version"] = 999
+    (tmp_path / "s" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(RunDirError, match="format version 999"):
+        prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 2}})
+    (tmp_path / "s" / "config.json").write_text("{not json")
+    with pytest.raises(RunDirError, match="corrupt"):
+        prepare_stage(tmp_path / "s", {"a": 1})
+
+
+def test_store_roundtrip_and_uncommitted_rows_are_dropped(tmp_path):
+    rng = np.random.default_rng(0)
+    w = ActivationWriter(tmp_path / "site", site="backbone.blocks.0.hook_resid_post", dim=6, dtype="float32", chunk_rows=4)
+    data = {e: rng.standard_normal((3 + e, 6)).astype(np.float32) for e in range(3)}
+    for e, rows in data.items():
+        w.write_episode(e, rows, _index(len(rows)))
+    # A writer killed after appending rows but before committing the index: rows past the commit.
+    w._arr.resize((w.n_rows + 5, 6))
+    w._arr[w.n_rows:] = 1.0
+    s = ActivationStore.open(tmp_path / "site")
+    assert s.n_rows == 3 + 4 + 5 and s.episodes() == [0, 1, 2]
+    w2 = ActivationWriter(tmp_path / "site", site="backbone.blocks.0.hook_resid_post", dim=6, dtype="float32")
+    assert w2._arr.shape[0] == 12
+    np.testing.assert_array_equal(s.read(0, 12), np.concatenate([data[0], data[1], data[2]]))
+    idx = s.index([1])
+    np.testing.assert_array_equal(s.read_rows(idx.row.values[::-1]), data[1][::-1])
+    with pytest.raises(IndexError, match="outside the committed range"):
+        s.read(0, 13)
+
+
+def test_store_bad_input(tmp_path):
+    w = ActivationWriter(tmp_path / "site", site="s", dim=4)
+    with pytest.raises(ValueError, match="expected \\(n, 4\\)"):
+        w.write_episode(0, np.zeros((3, 5)), _index(3))
+    bad = np.zeros((3, 4))
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="episode 0 row 1 is not finite"):
+        w.write_episode(0, bad, _index(3))
+    w.write_episode(0, np.zeros((3, 4)), _index(3))
+    with pytest.raises(RunDirError, match="already recorded"):
+        w.write_episode(0, np.zeros((3, 4)), _index(3))
+    with pytest.raises(RunDirError, match="dim=4"):
+        ActivationWriter(tmp_path / "site", site="s", dim=8)
