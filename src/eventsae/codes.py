@@ -202,19 +202,24 @@ def _encode(sae: SAELike, x: np.ndarray, batch: int) -> torch.Tensor:
 
 
 def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: CodesConfig) -> tuple[np.ndarray, int]:
+    import scipy.sparse as sp
+
     m = int(sae.d_sae)
-    total = torch.zeros((plan.length, m), dtype=torch.float32)
+    total = np.zeros((plan.length, m), dtype=np.float32)
     # Rows are sorted; read them in groups of read_rows through zarr's orthogonal
-    # selection, which decodes only the chunks that hold a selected row.
+    # selection, which decodes only the chunks that hold a selected row. The per-step sum
+    # is a sparse (step x row) indicator product: single-threaded and fast at any size.
     order = np.argsort(plan.rows, kind="stable")
     rows, slots = plan.rows[order], plan.slots[order]
     for s in range(0, rows.size, cfg.read_rows):
         r = rows[s : s + cfg.read_rows]
         x = np.asarray(rows_arr.get_orthogonal_selection((r, slice(None))), dtype=np.float32)
-        z = _encode(sae, x, cfg.encode_batch)
-        total.index_add_(0, torch.from_numpy(slots[s : s + cfg.read_rows]), z)
+        z = _encode(sae, x, cfg.encode_batch).numpy()
+        sl = slots[s : s + cfg.read_rows]
+        ind = sp.csr_matrix((np.ones(sl.size, np.float32), (sl, np.arange(sl.size))), shape=(plan.length, sl.size))
+        total += ind @ z
     count = np.bincount(slots, minlength=plan.length)
-    codes = total.numpy()
+    codes = total
     have = count > 0
     codes[have] /= count[have, None]
     n_filled = int((~have).sum())
@@ -233,15 +238,18 @@ def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: 
     return codes, n_filled
 
 
-def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, progress: bool = True) -> Path:
+def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | None = None, progress: bool = True) -> Path:
     """Encode and aggregate one site's activations; returns the codes folder.
+
+    ``out`` overrides the folder (default :func:`codes_dir`), e.g. for raw hidden states
+    through :class:`RawActivations`.
 
     Skips when the folder is already complete with the same config; raises
     :class:`RunDirError` when it holds another config.
     """
     store = ActivationStore.open(site_dir(run_dir, cfg.site))
     check_sae_matches_store(sae, store)
-    out = codes_dir(run_dir, cfg.site, cfg.aggregation)
+    out = Path(out) if out is not None else codes_dir(run_dir, cfg.site, cfg.aggregation)
     config = cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
                                                     "metadata": dict(getattr(sae, "metadata", {}) or {})}}
     rundir.prepare_stage(out, config, ignore_keys=("read_rows", "encode_batch"))

@@ -28,9 +28,13 @@ def probe_balanced_accuracy(X: np.ndarray, y: np.ndarray, *, folds: int = 5, C: 
     if counts.min() < folds:
         raise ValueError(f"success probes need at least {folds} successes and {folds} failures for {folds}-fold "
                          f"stratified CV; got {counts[1]} successes and {counts[0]} failures")
-    model = make_pipeline(StandardScaler(), LogisticRegression(penalty="l2", C=C, max_iter=2000))
+    model = make_pipeline(StandardScaler(), LogisticRegression(C=C, max_iter=2000))  # default penalty: L2
     cv = StratifiedKFold(n_splits=folds, shuffle=True, random_state=seed)
-    return cross_val_score(model, X, y, cv=cv, scoring="balanced_accuracy")
+    from threadpoolctl import threadpool_limits
+
+    # Small problems: BLAS threads only add contention on shared cores.
+    with threadpool_limits(limits=1):
+        return cross_val_score(model, X, y, cv=cv, scoring="balanced_accuracy")
 
 
 def success_probes(sae_codes: np.ndarray, raw_hidden: np.ndarray | None, tasks, success, *, folds: int = 5, C: float = 1.0,
