@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "eventsae.policies.cli",
     "eventsae.recording",
     "eventsae.sae.cli",
+    "eventsae.experiments.cli",
 ]
 
 

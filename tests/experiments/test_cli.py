@@ -1,0 +1,42 @@
+"""`eventsae rank` and `eventsae evaluate` on the toy world."""
+
+import json
+
+import numpy as np
+import pandas as pd
+from typer.testing import CliRunner
+
+from eventsae.cli import _register_all, app
+from eventsae.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.experiments.toy import TOY_SITE
+
+
+def test_rank_and_evaluate_commands(tmp_path):
+    rng = np.random.default_rng(1)
+    eps, rows = {}, []
+    for e in range(6):
+        z = (rng.random((30, 32)) < 0.2) * rng.gamma(1.0, 0.05, (30, 32))
+        z[:, 0] += 2.0 * np.exp(-0.5 * (np.arange(30) - 12) ** 2)  # +x pulses at the event
+        z[:, 9] += 5.0
+        eps[e] = z.astype(np.float32)
+        rows.append((e, "reach-right", 12, "c0", True))
+    write_codes(codes_dir(tmp_path, TOY_SITE, AggregationConfig()), eps)
+    (tmp_path / "events").mkdir()
+    pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]).to_parquet(tmp_path / "events" / "clusters.parquet")
+    _register_all()
+    runner = CliRunner()
+    res = runner.invoke(app, ["rank", "--run", str(tmp_path), "--site", TOY_SITE, "--k", "2", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    ranks = json.loads((tmp_path / "rankings" / TOY_SITE / "rankings.json").read_text())
+    assert ranks["event_aligned"][0] == 0 and ranks["task_mean"][0] == 9
+    res = runner.invoke(app, ["evaluate", "zero-out", "--run", str(tmp_path), "--site", TOY_SITE, "--world", "toy",
+                              "--episodes", "6", "--batch-size", "6", "--token-kind", "action", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "Event-aligned" in res.output and "-100.0 [" in res.output  # +x zero-out: every reach fails
+    summary = pd.read_csv(tmp_path / "experiments" / "zero_out" / "zero_out_summary.csv").set_index("ranking")
+    assert summary.loc["event_aligned", "delta_sr"] == -0.5  # +x kills it, the second feature does not
+    res = runner.invoke(app, ["evaluate", "zero-out", "--run", str(tmp_path), "--site", TOY_SITE, "--world", "toy",
+                              "--episodes", "7", "--no-progress"])
+    assert res.exit_code != 0 and "different engine config" in str(res.exception)
+    res = runner.invoke(app, ["evaluate", "bogus", "--run", str(tmp_path), "--site", TOY_SITE])
+    assert res.exit_code != 0
