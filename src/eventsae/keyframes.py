@@ -1,0 +1,725 @@
+"""Kinematic keyframes: exact AWE waypoints of end-effector trajectories (paper Sec. 3.2).
+
+``awe_waypoints(positions, eta)`` returns the *smallest* set of waypoints such that
+every frame between two consecutive waypoints (the start, index 0, being implicit) lies
+within ``eta`` of the reconstruction between them:
+
+* ``metric="geometric"`` (default, the original AWE position-only metric): the distance
+  from the frame's position to the straight segment joining the two waypoints;
+* ``metric="time"``: the distance to the time-linear interpolation between them
+  (frame k of a segment (i, j) is compared with p_i + (k - i) / (j - i) (p_j - p_i)).
+
+A waypoint set is a path 0 -> w_1 -> ... -> T-1 in the graph whose edges (i, j) are the
+feasible shortcuts, so the smallest set is a shortest path. It is found by breadth-first
+search, layer by layer; among shortest paths, every index takes the *earliest*
+predecessor of the previous layer ("ties go to the earliest predecessor"), which is the
+same tie rule as the plain O(T^3) dynamic programme ``awe_waypoints_bruteforce``.
+
+Testing every candidate edge exactly would cost O(T^3). Two things keep it cheap:
+
+1. A sound horizon per start index i. A feasible segment (i, j) passes within eta of
+   every frame k in between, so (geometric) the direction of p_j - p_i lies in the cone
+   around p_k - p_i of half-angle asin(eta / |p_k - p_i|); (time) the mean velocity
+   (p_j - p_i) / (j - i) lies in the ball around (p_k - p_i) / (k - i) of radius
+   eta / (k - i). Once two such cones are disjoint (geometric; the tightest cone so far
+   is compared with each new one) or the bounding boxes of the balls have an empty
+   intersection (time), no later j is feasible from i and the scan from i stops. These
+   rules only prune, with a small slack so that rounding can never prune a feasible edge.
+2. Cheap exact rejection before full checks: each candidate edge is first tested at a few
+   frames (the tightest-cone frame, the farthest frame from p_i, the middle frame) with
+   the same error kernel that the full check uses; for each unreached j only the earliest
+   surviving predecessor is checked in full, then the next, and so on.
+
+Feasibility is always decided by ``_segment_errors``, one elementwise kernel shared
+with the brute-force reference, so both agree bit for bit at ties (err == eta counts as
+within).
+
+The stage ``run_keyframes`` applies this to every recorded episode and writes
+``<run>/events/keyframes.parquet``; its bookkeeping lives in
+``<run>/events/stages/keyframes/`` (config.json, failures.json, COMPLETE.json).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+log = logging.getLogger(__name__)
+
+Metric = Literal["geometric", "time"]
+_METRICS = ("geometric", "time")
+
+
+
+# --------------------------------------------------------------------------- kernel
+
+
+def _segment_errors(cols: tuple[np.ndarray, ...], i: np.ndarray, j: np.ndarray, k: np.ndarray, metric: str) -> np.ndarray:
+    """Reconstruction error of frames k for segments (i, j); i, j, k int arrays of one shape.
+
+    ``cols`` holds the trajectory one coordinate per array ([T] each). Only elementwise
+    IEEE operations are used (no reductions whose order could depend on the array
+    shape), so a value does not depend on how the calls are batched.
+    """
+    if metric == "time":
+        s = (k - i) / (j - i)
+        acc = None
+        for c in cols:
+            a = c[i]
+            e = c[k] - (a + s * (c[j] - a))
+            acc = e * e if acc is None else acc + e * e
+        return np.sqrt(acc)
+    us, ws = [], []
+    den = num = None
+    for c in cols:
+        a = c[i]
+        u = c[j] - a
+        w = c[k] - a
+        us.append(u)
+        ws.append(w)
+        den = u * u if den is None else den + u * u
+        num = w * u if num is None else num + w * u
+    t = np.zeros(np.broadcast_shapes(np.shape(num), np.shape(den)))
+    np.divide(num, den, out=t, where=den > 0)
+    np.clip(t, 0.0, 1.0, out=t)
+    acc = None
+    for u, w in zip(us, ws):
+        e = w - t * u
+        acc = e * e if acc is None else acc + e * e
+    return np.sqrt(acc)
+
+
+def _validate(positions: np.ndarray, eta: float, metric: str) -> np.ndarray:
+    P = np.asarray(positions, dtype=np.float64)
+    if P.ndim == 1:
+        P = P[:, None]
+    if P.ndim != 2:
+        raise ValueError(f"positions must be (T, D), got shape {np.shape(positions)}")
+    if metric not in _METRICS:
+        raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
+    if not np.isfinite(eta) or eta < 0:
+        raise ValueError(f"eta must be a finite number >= 0, got {eta!r}")
+    bad = ~np.isfinite(P).all(axis=1)
+    if bad.any():
+        steps = np.flatnonzero(bad)
+        raise ValueError(
+            f"positions hold NaN or infinite values at {steps.size} of {len(P)} steps (first: {steps[:5].tolist()})"
+        )
+    return P
+
+
+def _backtrack(pred: np.ndarray) -> np.ndarray:
+    out = []
+    j = len(pred) - 1
+    while j > 0:
+        out.append(j)
+        j = int(pred[j])
+    return np.asarray(out[::-1], dtype=np.int64)
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def awe_waypoints_bruteforce(positions: np.ndarray, eta: float, metric: Metric = "geometric") -> np.ndarray:
+    """Exact minimal waypoints by the plain O(T^3) dynamic programme (reference for tests).
+
+    dist[j] = min over feasible i < j of dist[i] + 1, with the smallest such i as
+    predecessor; the waypoints are the path back from T-1 (index 0 excluded).
+    """
+    P = _validate(positions, eta, metric)
+    T = len(P)
+    if T <= 1:
+        return np.empty(0, dtype=np.int64)
+    cols = tuple(np.ascontiguousarray(P[:, d]) for d in range(P.shape[1]))
+    dist = np.full(T, np.iinfo(np.int64).max, dtype=np.int64)
+    pred = np.full(T, -1, dtype=np.int64)
+    dist[0] = 0
+    for j in range(1, T):
+        for i in range(j):
+            if j - i > 1:
+                k = np.arange(i + 1, j)
+                err = _segment_errors(cols, np.full_like(k, i), np.full_like(k, j), k, metric)
+                if err.max() > eta:
+                    continue
+            if dist[i] + 1 < dist[j]:
+                dist[j] = dist[i] + 1
+                pred[j] = i
+    return _backtrack(pred)
+
+
+def max_reconstruction_error(positions: np.ndarray, waypoints: Sequence[int], metric: Metric = "geometric") -> float:
+    """Largest error of any frame against the reconstruction from ``waypoints`` (0 implicit)."""
+    P = _validate(positions, 0.0, metric)
+    cols = tuple(np.ascontiguousarray(P[:, d]) for d in range(P.shape[1]))
+    w = np.unique(np.concatenate([[0], np.asarray(waypoints, dtype=np.int64)]))
+    worst = 0.0
+    for a, b in zip(w[:-1], w[1:]):
+        if b - a > 1:
+            k = np.arange(a + 1, b)
+            worst = max(worst, float(_segment_errors(cols, np.full_like(k, a), np.full_like(k, b), k, metric).max()))
+    return worst
+
+
+# --------------------------------------------------------------------------- fast exact search
+
+_GRANULARITY = 32  # scanned offsets per doubling of the offset (horizon scans are strided)
+_FIRST_BLOCK = 16
+_FIRST_CELLS = 4096  # the first block of a scan covers about this many (scan x offset) cells
+_MAX_BLOCK = 512
+_CELLS = 1 << 21  # bound on (rows x columns) cells per vectorised step
+_N_VIOLATORS = 4
+_STRIDE_SAMPLES = 16
+_REF_RATIO = 1.5  # the reference direction e is the first frame farther than this many budgets
+_GROUP_RADIUS = 0.25
+
+
+def _scan_offsets(n: int) -> np.ndarray:
+    """Offsets 1..n scanned for horizons: every offset up to _GRANULARITY, then a step of d // _GRANULARITY."""
+    out, d = [], 1
+    while d <= n:
+        out.append(d)
+        d += max(1, d // _GRANULARITY)
+    return np.asarray(out, dtype=np.int64)
+
+
+def _orthonormal_complement(E: np.ndarray) -> np.ndarray:
+    """For unit rows E [n, D] (D >= 2), an orthonormal basis of their complements, [n, D-1, D]."""
+    n, D = E.shape
+    if D == 2:
+        return np.stack([-E[:, 1], E[:, 0]], axis=1)[:, None, :]
+    # Gram-Schmidt from the standard vector least aligned with e
+    h = np.zeros_like(E)
+    h[np.arange(n), np.argmin(np.abs(E), axis=1)] = 1.0
+    f1 = h - (h * E).sum(axis=1, keepdims=True) * E
+    f1 /= np.linalg.norm(f1, axis=1, keepdims=True)
+    if D == 3:
+        return np.stack([f1, np.cross(E, f1)], axis=1)
+    Q, _ = np.linalg.qr(np.concatenate([E[:, :, None], f1[:, :, None], _standard_fill(E, f1)], axis=2))
+    return Q[:, :, 1:].transpose(0, 2, 1)
+
+
+def _standard_fill(E: np.ndarray, f1: np.ndarray) -> np.ndarray:
+    """D-2 standard basis vectors completing (e, f1) to a basis (D >= 4), [n, D, D-2]."""
+    n, D = E.shape
+    # drop the two standard vectors most aligned with span(e, f1)
+    score = E * E + f1 * f1
+    order = np.argsort(score, axis=1)[:, : D - 2]
+    out = np.zeros((n, D, D - 2))
+    out[np.arange(n)[:, None], order, np.arange(D - 2)[None, :]] = 1.0
+    return out
+
+
+def _horizons(
+    P: np.ndarray, apex: np.ndarray, start: np.ndarray, eta_c: np.ndarray, metric: str, offsets: np.ndarray,
+    limit: np.ndarray | None = None,
+) -> np.ndarray:
+    """Sound horizons: for each scan (apex point a [D], first frame s, budget eta_c), a frame
+    index beyond which no j can close a feasible segment.
+
+    A scan stands for segments (i, j) whose start p_i lies within rho of the apex, with
+    eta_c >= eta + rho, checked on frames k >= s (all of them in (i, j)): the segment
+    [a, p_j] is within rho of [p_i, p_j], so the frames are within eta_c of it.
+
+    Geometric: a feasible (i, j) has p_j - p_i inside every cone (apex p_i, axis p_k - p_i,
+    half-angle asin(eta / |p_k - p_i|)), k in (i, j). Cones narrower than 30 degrees are
+    mapped by the gnomonic projection about a reference direction e (the first such
+    cone's axis) onto a plane, where the exact range of each cone's image along each
+    coordinate is [tan(psi - delta), tan(psi + delta)]; the scan stops at the first frame
+    whose cone is disjoint from e's cone or makes the running intersection of these boxes
+    empty. Time: (p_j - p_i) / (j - i) lies in every ball around (p_k - p_i) / (k - i) of
+    radius eta / (k - i); the scan stops when the running intersection of the balls'
+    bounding boxes is empty. Only frames at ``offsets`` are used (fewer constraints: still
+    sound). Scans end at ``limit`` (frame index, default T-1). Arrays are kept per coordinate ([rows, offsets] each) for fast elementwise work.
+    """
+    T, D = P.shape
+    cols = [np.ascontiguousarray(P[:, c]) for c in range(D)]
+    n = start.size
+    eta_c = np.broadcast_to(np.asarray(eta_c, dtype=np.float64), (n,))
+    limit = np.full(n, T - 1, dtype=np.int64) if limit is None else np.minimum(limit, T - 1)
+    reach = limit.copy()
+    geometric = metric == "geometric"
+    m = D - 1 if geometric else D
+    lo = np.full((m, n), -np.inf)
+    hi = np.full((m, n), np.inf)
+    if geometric:
+        e_set = np.zeros(n, dtype=bool)
+        e_frame = np.full(n, T, dtype=np.int64)  # frame whose direction is e
+        E = np.zeros((n, D))
+        Fb = np.zeros((n, m, D))
+        sin_e = np.zeros(n)
+        cos_e = np.ones(n)
+    active = np.arange(n)
+    pos, B = 0, int(np.clip(_FIRST_CELLS // max(n, 1), _FIRST_BLOCK, _MAX_BLOCK))
+    while active.size and pos < offsets.size:
+        d = offsets[pos : pos + B]
+        J = start[active, None] + (d[None, :] - 1)
+        inb = J <= limit[active, None]
+        Jc = np.minimum(J, T - 1)
+        A = apex[active]
+        V = [cols[c][Jc] - A[:, c, None] for c in range(D)]
+        ec = eta_c[active][:, None]
+        if geometric:
+            r2 = V[0] * V[0]
+            for v in V[1:]:
+                r2 = r2 + v * v
+            r = np.sqrt(r2)
+            big = inb & (r > _REF_RATIO * ec)
+            need = ~e_set[active] & big.any(axis=1)
+            if need.any():
+                rows_n = active[need]
+                c0 = np.argmax(big[need], axis=1)
+                r0 = r[need, c0]
+                e = np.stack([v[need, c0] for v in V], axis=1) / r0[:, None]
+                E[rows_n] = e
+                Fb[rows_n] = _orthonormal_complement(e)
+                sin_e[rows_n] = eta_c[rows_n] / r0
+                cos_e[rows_n] = np.sqrt(1.0 - sin_e[rows_n] ** 2)
+                e_set[rows_n] = True
+                e_frame[rows_n] = J[need, c0]
+            # only frames from e's own frame on: e's cone must be among the constraints
+            valid = inb & (r > ec) & (J >= e_frame[active][:, None])
+            Ea, Fa = E[active], Fb[active]
+            x = V[0] * Ea[:, 0, None]
+            for c in range(1, D):
+                x = x + V[c] * Ea[:, c, None]
+            rs = np.where(valid, r, 1.0)
+            s_k = ec / rs
+            c_k = np.sqrt(np.maximum(1.0 - s_k * s_k, 0.0))
+            stop = valid & (x / rs < c_k * cos_e[active][:, None] - s_k * sin_e[active][:, None] - 1e-12)
+            # the whole cone must lie in the open hemisphere around e for the projection
+            valid &= x * c_k - np.sqrt(np.maximum(rs * rs - x * x, 0.0)) * s_k > 1e-12 * rs
+            xs = np.where(valid, x, 1.0)
+            x2 = xs * xs - ec * ec
+            empty = np.zeros_like(stop)
+            for k in range(m):
+                y = V[0] * Fa[:, k, 0, None]
+                for c in range(1, D):
+                    y = y + V[c] * Fa[:, k, c, None]
+                q = x2 + y * y
+                t = y / xs
+                tau = ec / np.sqrt(np.where(q > 0, q, 1.0))
+                den_lo = 1.0 + t * tau
+                den_hi = 1.0 - t * tau
+                rep = valid & (q > 0) & (den_lo > 1e-9) & (den_hi > 1e-9)
+                lo_k = np.where(rep, (t - tau) / np.where(rep, den_lo, 1.0) - 1e-12, -np.inf)
+                hi_k = np.where(rep, (t + tau) / np.where(rep, den_hi, 1.0) + 1e-12, np.inf)
+                lo_acc = np.maximum.accumulate(np.concatenate([lo[k, active, None], lo_k], axis=1), axis=1)
+                hi_acc = np.minimum.accumulate(np.concatenate([hi[k, active, None], hi_k], axis=1), axis=1)
+                empty |= lo_acc[:, 1:] > hi_acc[:, 1:]
+                lo[k, active] = lo_acc[:, -1]
+                hi[k, active] = hi_acc[:, -1]
+        else:
+            stop = np.zeros(inb.shape, dtype=bool)
+            empty = np.zeros_like(stop)
+            rho = ec / d[None, :]
+            for k in range(m):
+                v = V[k] / d[None, :]
+                lo_k = np.where(inb, v - rho, -np.inf)
+                hi_k = np.where(inb, v + rho, np.inf)
+                lo_acc = np.maximum.accumulate(np.concatenate([lo[k, active, None], lo_k], axis=1), axis=1)
+                hi_acc = np.minimum.accumulate(np.concatenate([hi[k, active, None], hi_k], axis=1), axis=1)
+                empty |= lo_acc[:, 1:] > hi_acc[:, 1:]
+                lo[k, active] = lo_acc[:, -1]
+                hi[k, active] = hi_acc[:, -1]
+        stop = inb & (stop | empty)
+        has = stop.any(axis=1)
+        first = np.argmax(stop, axis=1)
+        reach[active[has]] = J[has, first[has]] - 1
+        active = active[~has & (J[:, -1] < limit[active])]
+        pos += d.size
+        B = min(2 * B, _MAX_BLOCK, max(1, _CELLS // max(active.size, 1)))
+    return reach
+
+
+def _check(cols, ci, cj, eta, metric) -> tuple[np.ndarray, np.ndarray]:
+    """Full check of segments (ci, cj): (feasible [n] bool, worst frame [n], -1 where feasible).
+
+    A strided pass over at most _STRIDE_SAMPLES frames per segment rejects most
+    infeasible segments before the frame-by-frame pass.
+    """
+    ok = np.ones(ci.shape, dtype=bool)
+    worst = np.full(ci.shape, -1, dtype=np.int64)
+    lengths = cj - ci - 1
+    long_ = np.flatnonzero(lengths > _STRIDE_SAMPLES)
+    if long_.size:
+        stride = lengths[long_] // _STRIDE_SAMPLES
+        K = ci[long_, None] + 1 + stride[:, None] * np.arange(_STRIDE_SAMPLES)[None, :]
+        I = np.broadcast_to(ci[long_, None], K.shape)
+        Jb = np.broadcast_to(cj[long_, None], K.shape)
+        err = _segment_errors(cols, I, Jb, K, metric)
+        bad = err.max(axis=1) > eta
+        ok[long_[bad]] = False
+        worst[long_[bad]] = K[bad, np.argmax(err[bad], axis=1)]
+    todo = np.flatnonzero((lengths > 0) & ok)
+    if todo.size == 0:
+        return ok, worst
+    # segments sharing a start: one [segments x frames] block each, no per-frame gathers
+    todo = todo[np.argsort(ci[todo], kind="stable")]
+    _, first, counts = np.unique(ci[todo], return_index=True, return_counts=True)
+    ragged = []
+    for f, c in zip(first.tolist(), counts.tolist()):
+        grp = todo[f : f + c]
+        if c < 8:
+            ragged.append(grp)
+            continue
+        i0 = int(ci[grp[0]])
+        grp = grp[np.argsort(cj[grp])]
+        nk_all = int(cj[grp[-1]]) - i0 - 1
+        # chunks of segments of similar length keep the padded block close to the triangle
+        step = max(1, min(64, _CELLS // max(nk_all, 1)))
+        for r0 in range(0, grp.size, step):
+            sub = grp[r0 : r0 + step]
+            jj = cj[sub]
+            k = np.arange(i0 + 1, int(jj[-1]))[None, :]
+            err = _segment_errors(cols, np.full((sub.size, 1), i0), jj[:, None], k, metric)
+            err = np.where(k < jj[:, None], err, -np.inf)
+            mx = err.max(axis=1)
+            good = mx <= eta
+            ok[sub] = good
+            if not good.all():
+                worst[sub[~good]] = k[0, np.argmax(err[~good], axis=1)]
+    if not ragged:
+        return ok, worst
+    todo = np.concatenate(ragged)
+    start = 0
+    while start < todo.size:
+        csum = np.cumsum(lengths[todo[start:]])
+        stop = start + max(1, int(np.searchsorted(csum, _CELLS, side="right")))
+        sel = todo[start:stop]
+        L = lengths[sel]
+        offs = np.concatenate([[0], np.cumsum(L)[:-1]])
+        total = int(L.sum())
+        seg = np.repeat(np.arange(sel.size), L)
+        k = np.arange(total) - offs[seg] + ci[sel][seg] + 1
+        err = _segment_errors(cols, ci[sel][seg], cj[sel][seg], k, metric)
+        mx = np.maximum.reduceat(err, offs)
+        good = mx <= eta
+        ok[sel] = good
+        bad = ~good
+        if bad.any():
+            at = np.minimum.reduceat(np.where(err == mx[seg], np.arange(total), total), offs)
+            worst[sel[bad]] = k[at[bad]]
+        start = stop
+    return ok, worst
+
+
+def _pass_samples(cols, I, J, samples, eta, metric) -> np.ndarray:
+    """Exact kernel at a few frames per segment (I, J) (same shapes); False where one exceeds eta."""
+    ok = np.ones(I.shape, dtype=bool)
+    for s in samples:
+        m = ok & (s > I) & (s < J)
+        if m.any():
+            idx = np.nonzero(m)
+            ok[idx] = _segment_errors(cols, I[idx], J[idx], s[idx], metric) <= eta
+    return ok
+
+
+def _layer_members(cols, Ps, Pr, F, reach_F, cand, eta, eta_c, metric, offsets) -> np.ndarray:
+    """Which candidates j have a feasible segment from some frontier row (any one will do).
+
+    Rows are tried nearest first (shortest checks). Candidates that fail their nearest
+    row get a backward horizon: a scan from p_j towards earlier frames (on the reversed
+    trajectory ``Pr``) bounds the earliest start b_j, so only rows in (b_j, j) remain. The
+    worst frame of each failed check is kept per j and tested first against the next rows.
+    """
+    T = len(Ps)
+    member = np.zeros(cand.size, dtype=bool)
+    p = np.searchsorted(F, cand) - 1  # index into F of the next row to try, descending
+    lowest = np.full(cand.size, -1, dtype=np.int64)  # rows must be > lowest
+    viol = np.full((cand.size, _N_VIOLATORS), -1, dtype=np.int64)
+    open_ = np.flatnonzero(p >= 0)
+    width, rnd = 1, 0
+    while open_.size:
+        if rnd == 1 and open_.size * F.size > _FIRST_CELLS:
+            # backward horizons of the candidates still open after their nearest row
+            jj = cand[open_]
+            rev = _horizons(Pr, Ps[jj], T - jj, np.full(jj.size, eta_c), metric, offsets, limit=np.full(jj.size, T - 1 - int(F[0])))
+            lowest[open_] = T - 2 - rev
+            open_ = open_[F[np.maximum(p[open_], 0)] > lowest[open_]]
+            if not open_.size:
+                break
+        w = max(1, min(width, _CELLS // open_.size))
+        Wi = p[open_, None] - np.arange(w)[None, :]
+        okw = Wi >= 0
+        Wc = np.maximum(Wi, 0)
+        I = F[Wc]
+        Jb = np.broadcast_to(cand[open_, None], I.shape)
+        okw &= (reach_F[Wc] >= Jb) & (I > lowest[open_, None])
+        samples = [(I + Jb) // 2] + [np.broadcast_to(viol[open_, v, None], I.shape) for v in range(_N_VIOLATORS)]
+        okw[okw] = _pass_samples(cols, I[okw], Jb[okw], [s[okw] for s in samples], eta, metric)
+        has = okw.any(axis=1)
+        first = np.argmax(okw, axis=1)
+        none = open_[~has]
+        p[none] -= w
+        sel = open_[has]
+        if sel.size:
+            ii = I[has, first[has]]
+            ok, worst = _check(cols, ii, cand[sel], eta, metric)
+            member[sel[ok]] = True
+            failed = sel[~ok]
+            viol[failed, 1:] = viol[failed, :-1]
+            viol[failed, 0] = worst[~ok]
+            p[failed] = Wi[has][~ok, first[has][~ok]] - 1
+        keep = ~member[open_] & (p[open_] >= 0)
+        open_ = open_[keep]
+        open_ = open_[F[np.maximum(p[open_], 0)] > lowest[open_]]
+        width *= 4
+        rnd += 1
+    return member
+
+
+def _earliest_pred(cols, F, reach_F, j, eta, metric) -> int:
+    """The earliest row i of the layer F with a feasible segment (i, j)."""
+    cand = F[(F < j) & (reach_F >= j)]
+    viol: list[int] = []
+    for s in range(0, cand.size, 64):
+        I = cand[s : s + 64]
+        J = np.full_like(I, j)
+        samples = [(I + J) // 2] + [np.full_like(I, v) for v in viol[-_N_VIOLATORS:]]
+        idx = np.flatnonzero(_pass_samples(cols, I, J, samples, eta, metric))
+        for c in range(0, idx.size, 8):
+            sub = I[idx[c : c + 8]]
+            ok, worst = _check(cols, sub, np.full_like(sub, j), eta, metric)
+            if ok.any():
+                return int(sub[np.argmax(ok)])
+            viol.extend(worst.tolist())
+    raise AssertionError(f"no predecessor found for frame {j}; this is a bug")  # pragma: no cover
+
+
+def _group_rows(P: np.ndarray, F: np.ndarray, radius: float) -> list[tuple[int, int, float]]:
+    """Split the sorted rows F into runs whose points lie within ``radius`` of the run's
+    first point: [(first position in F, end position in F (exclusive), max distance)]."""
+    pts = P[F]
+    out = []
+    a = 0
+    while a < F.size:
+        dd = np.sqrt(((pts[a:] - pts[a]) ** 2).sum(axis=1))
+        far = np.flatnonzero(dd > radius)
+        b = a + (int(far[0]) if far.size else F.size - a)
+        out.append((a, b, float(dd[: b - a].max())))
+        a = b
+    return out
+
+
+def _layer_horizons(Ps, F, eta, eta_c, metric, offsets) -> np.ndarray:
+    """Sound horizon of every row of the layer F (sorted).
+
+    Geometric: one scan per group of nearby rows (apex = the group's first point, budget
+    eta + the group's radius, frames after the group's last row). Time: one scan per row
+    with the ball rule (time-feasible segments are also geometric-feasible, but the ball
+    rule is much tighter for them).
+    """
+    if metric == "time":
+        return _horizons(Ps, Ps[F], F + 1, np.full(F.size, eta_c), metric, offsets)
+    if _GROUP_RADIUS <= 0:
+        return _horizons(Ps, Ps[F], F + 1, np.full(F.size, eta_c), metric, offsets)
+    groups = _group_rows(Ps, F, _GROUP_RADIUS * eta)
+    first = np.array([F[a] for a, _, _ in groups])
+    last = np.array([F[b - 1] for _, b, _ in groups])
+    rho = np.array([g[2] for g in groups])
+    eta_g = eta_c + rho * (1 + 1e-9) + 1e-12 * float(np.abs(Ps).max())
+    hz = _horizons(Ps, Ps[first], last + 1, eta_g, metric, offsets)
+    sizes = np.array([b - a for a, b, _ in groups])
+    return np.repeat(hz, sizes)
+
+
+def _shortest_path(P: np.ndarray, eta: float, metric: str) -> np.ndarray:
+    T = len(P)
+    cols = tuple(np.ascontiguousarray(P[:, d]) for d in range(P.shape[1]))
+    Ps = P if P.shape[1] >= 2 else np.concatenate([P, np.zeros_like(P)], axis=1)
+    # slack for the pruning rules only (never for the decision): covers rounding
+    eta_c = eta * (1 + 1e-9) + 1e-12 * float(np.abs(P).max()) + 1e-300
+    Pr = Ps[::-1].copy()
+    offsets = _scan_offsets(T - 1)
+    dist = np.full(T, -1, dtype=np.int64)
+    reach = np.full(T, -1, dtype=np.int64)
+    dist[0] = 0
+    layers = [np.zeros(1, dtype=np.int64)]
+    while dist[T - 1] < 0:
+        F = layers[-1]
+        reach[F] = _layer_horizons(Ps, F, eta, eta_c, metric, offsets)
+        hi = int(reach[F].max())
+        cand = np.arange(int(F[0]) + 1, hi + 1)
+        cand = cand[dist[cand] < 0]
+        member = _layer_members(cols, Ps, Pr, F, reach[F], cand, eta, eta_c, metric, offsets)
+        new = cand[member]
+        if new.size == 0:  # pragma: no cover - (i, i+1) is always feasible
+            raise AssertionError("AWE search stalled; this is a bug")
+        dist[new] = len(layers)
+        layers.append(new)
+    # backtrack with the earliest predecessor of the previous layer
+    path = [T - 1]
+    for L in range(dist[T - 1] - 1, 0, -1):
+        F = layers[L]
+        path.append(_earliest_pred(cols, F, reach[F], path[-1], eta, metric))
+    return np.asarray(path[::-1], dtype=np.int64)
+
+
+def awe_waypoints(
+    positions: np.ndarray,
+    eta: float,
+    metric: Metric = "geometric",
+    *,
+    force: Sequence[int] | None = None,
+) -> np.ndarray:
+    """Exact minimal AWE waypoints of a trajectory.
+
+    positions: float [T, D] (or [T]); eta: error budget (same unit as positions).
+    Returns the sorted waypoint indices, int64 [W]: index 0 (the implicit start) is not
+    returned, T-1 always is (for T >= 2). ``force``: indices that must be waypoints
+    (e.g. gripper open/close changes); the result is then the smallest set containing
+    them, found by solving each piece between forced indices exactly.
+    Raises ValueError for NaN/inf positions, a bad shape, eta < 0 or an unknown metric.
+    """
+    P = _validate(positions, eta, metric)
+    T = len(P)
+    if T <= 1:
+        return np.empty(0, dtype=np.int64)
+    cuts = [0, T - 1]
+    if force is not None:
+        f = np.asarray(list(force), dtype=np.int64)
+        if f.size and (f.min() < 0 or f.max() > T - 1):
+            raise ValueError(f"forced waypoints must lie in [0, {T - 1}], got {f.min()}..{f.max()}")
+        cuts = sorted(set(cuts) | set(f.tolist()))
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if b - a == 1:
+            out.append(np.array([b], dtype=np.int64))
+        else:
+            out.append(_shortest_path(P[a : b + 1], eta, metric) + a)
+    return np.concatenate(out)
+
+
+# --------------------------------------------------------------------------- stage
+
+
+class KeyframesConfig(BaseModel):
+    """Config of the ``keyframes`` stage."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    eta: float = Field(0.05, ge=0, description="AWE error budget (m), paper tab:hparams-clustering")
+    metric: Metric = "geometric"
+    gripper_waypoints: bool = Field(False, description="force waypoints where the commanded gripper action flips")
+    strict: bool = Field(False, description="fail the stage on any bad episode instead of recording it and going on")
+
+
+def gripper_changes(gripper_action: np.ndarray) -> np.ndarray:
+    """Steps t >= 1 at which the commanded gripper (positive = close) flips open<->closed."""
+    closed = np.asarray(gripper_action, dtype=np.float64) > 0
+    return np.flatnonzero(closed[1:] != closed[:-1]) + 1
+
+
+def keyframes_path(run_dir: Path) -> Path:
+    return Path(run_dir) / "events" / "keyframes.parquet"
+
+
+def stage_dir(run_dir: Path, name: str) -> Path:
+    """Bookkeeping folder of one events-family stage: ``<run>/events/stages/<name>``."""
+    return Path(run_dir) / "events" / "stages" / name
+
+
+KEYFRAME_COLUMNS = (
+    "episode", "task", "instruction", "variation", "seed", "success", "t", "rank", "T", "progress",
+    "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "forced",
+)
+
+
+def episode_keyframes(ep, config: KeyframesConfig) -> tuple[list[dict], list[str]]:
+    """Keyframe rows of one episode's step table (sorted by t); returns (rows, warnings)."""
+    warnings: list[str] = []
+    e = int(ep["episode"].iloc[0])
+    T = len(ep)
+    t_col = ep["t"].to_numpy()
+    if not np.array_equal(t_col, np.arange(T)):
+        raise ValueError(f"episode {e}: steps are not t = 0..{T - 1} without gaps")
+    P = ep[["ee_x", "ee_y", "ee_z"]].to_numpy(dtype=np.float64)
+    bad = ~np.isfinite(P).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"episode {e}: end-effector position is NaN/inf at {int(bad.sum())} steps (first t = {np.flatnonzero(bad)[:5].tolist()})"
+        )
+    if T < 2:
+        warnings.append(f"episode {e}: only {T} step(s); it has no keyframes")
+        return [], warnings
+    force = gripper_changes(ep["gripper_action"].to_numpy()) if config.gripper_waypoints else None
+    wps = awe_waypoints(P, config.eta, config.metric, force=force)
+    forced = set(force.tolist()) if force is not None else set()
+    first = ep.iloc[0]
+    success = bool(ep["success"].astype(bool).max())
+    rows = []
+    for rank, t in enumerate(wps.tolist()):
+        s = ep.iloc[t]
+        rows.append({
+            "episode": e, "task": str(first["task"]), "instruction": str(first["instruction"]),
+            "variation": int(first["variation"]), "seed": int(first["seed"]), "success": success,
+            "t": int(t), "rank": rank, "T": T, "progress": t / T,
+            "ee_x": float(s["ee_x"]), "ee_y": float(s["ee_y"]), "ee_z": float(s["ee_z"]),
+            "gripper": float(s["gripper"]), "gripper_action": float(s["gripper_action"]),
+            "forced": t in forced,
+        })
+    return rows, warnings
+
+
+def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
+    """The ``keyframes`` stage: AWE waypoints of every recorded episode -> keyframes.parquet."""
+    import pandas as pd
+    from rich.progress import track
+
+    from eventsae.rollouts import Rollouts
+    from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, is_complete, mark_complete, prepare_stage
+
+    config = config or KeyframesConfig()
+    run_dir = Path(run_dir)
+    sdir = stage_dir(run_dir, "keyframes")
+    out = keyframes_path(run_dir)
+    prepare_stage(sdir, config.model_dump())
+    if is_complete(sdir) and out.exists():
+        log.info("keyframes: %s is complete, skipping", out)
+        return out
+    steps = Rollouts.open(run_dir).steps()
+    rows: list[dict] = []
+    failures: list[dict] = []
+    warnings: list[str] = []
+    groups = list(steps.groupby("episode", sort=True))
+    for e, ep in track(groups, description="AWE keyframes", transient=True):
+        try:
+            r, w = episode_keyframes(ep, config)
+        except ValueError as exc:
+            if config.strict:
+                raise
+            failures.append({"episode": int(e), "error": str(exc)})
+            log.warning("keyframes: %s", exc)
+            continue
+        rows.extend(r)
+        warnings.extend(w)
+        for msg in w:
+            log.warning("keyframes: %s", msg)
+    if not rows:
+        atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
+        raise RunDirError(f"{run_dir}: no episode yielded keyframes ({len(failures)} failed); see {sdir / 'failures.json'}")
+    df = pd.DataFrame(rows, columns=list(KEYFRAME_COLUMNS))
+    _write_parquet(out, df)
+    atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
+    n_eps = len(groups) - len(failures)
+    mark_complete(sdir, {
+        "episodes": n_eps, "keyframes": len(df), "keyframes_per_rollout": len(df) / max(n_eps, 1),
+        "failed_episodes": [f["episode"] for f in failures],
+    })
+    log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), out)
+    return out
+
+
+def _write_parquet(path: Path, df) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from eventsae.rundir import atomic_write_bytes
+
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), sink)
+    atomic_write_bytes(Path(path), sink.getvalue().to_pybytes())
