@@ -5,7 +5,8 @@ events per episode, 4 tasks x 10 clusters), codes stored as zarr on disk with
 ~128 active features per step (SAE codes are sparse). Compared, in the same run:
 
 * fast   ``eventsae.ranking.score_features``: tiles of (episodes, 4096 features),
-         vectorised over every event and feature of a tile;
+         vectorised over every event and feature of a tile; run with 1 and 2 threads
+         (feature blocks in parallel), the faster is used for the ratio;
 * loop   a plain numpy loop over features (per feature: gather its event windows,
          centre, project on the three templates, clamp, group means) - the obvious
          implementation. It is timed on the first ``--loop-features`` features with the
@@ -129,16 +130,20 @@ def main() -> None:
     print(f"read all codes once (decompress to float32 tiles): {io_s:.2f}s")
 
     prep = prepare_events(events, codes, w=w, block_steps=4096)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
-    s = score_features(codes, prep, w=w, block_features=4096)
-    fast_s = time.perf_counter() - t0
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"fast  score_features: {fast_s:.2f}s  (process max RSS {rss1 / 1e3:.0f} MB, {rss0 / 1e3:.0f} MB before)")
+    times = {}
+    for workers in (1, 2):
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        t0 = time.perf_counter()
+        s = score_features(codes, prep, w=w, block_features=4096, workers=workers)
+        times[workers] = time.perf_counter() - t0
+        rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        print(f"fast  score_features, {workers} thread(s): {times[workers]:.2f}s  "
+              f"(process max RSS {rss1 / 1e3:.0f} MB, {rss0 / 1e3:.0f} MB before)")
+    fast_s = min(times.values())
     if args.trace_memory:
         # Second run under tracemalloc (slower, so not timed): peak of numpy allocations.
         tracemalloc.start()
-        score_features(codes, prep, w=w, block_features=4096)
+        score_features(codes, prep, w=w, block_features=4096, workers=2)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         print(f"      peak traced numpy memory during scoring: {peak / 1e6:.0f} MB "

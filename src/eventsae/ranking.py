@@ -82,6 +82,7 @@ class RankConfig(BaseModel):
     block_features: int = Field(4096, gt=0)
     event_batch: int = Field(128, gt=0, description="events projected at once inside a tile")
     inner_features: int = Field(1024, gt=0, description="columns of a tile scored at once (cache blocking)")
+    workers: int = Field(2, gt=0, description="threads scoring feature blocks in parallel")
 
 
 def templates(w: int) -> np.ndarray:
@@ -238,7 +239,7 @@ def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: i
 
 
 def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_features: int = 4096, event_batch: int = 128,
-                   inner_features: int = 1024, progress: bool = False) -> Scores:
+                   inner_features: int = 1024, workers: int = 1, progress: bool = False) -> Scores:
     """A, B, R_event, R_window, R_task for every feature, streamed tile by tile.
 
     Per tile (a step block x ``block_features`` features, read while the previous tile is
@@ -247,7 +248,8 @@ def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_fea
     the three templates plus a uniform 1/(2w+1) row (the window mean) in one matmul,
     clamp the template rows at 0, and sum them per (cluster, episode) group with a sparse
     indicator product. Per block the group sums become episode means, the max over
-    templates, and are added to the cluster sums of A and B.
+    templates, and are added to the cluster sums of A and B. ``workers`` > 1 scores
+    feature blocks in threads (memory grows by one tile and accumulator per worker).
     """
     import scipy.sparse as sp
 
@@ -264,41 +266,57 @@ def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_fea
     n_eps_r = prep.clusters["n_episodes"].to_numpy().astype(np.float64)
     from rich.progress import Progress
 
+    def score_block(f0: int, f1: int, advance) -> None:
+        """Columns [f0, f1) of every output: disjoint per call, so blocks can run in threads."""
+        fb = f1 - f0
+        for b, tile in _iter_tiles(codes, prep.blocks, f0, f1):
+            s0 = prep.blocks[b][0]
+            task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
+            np.maximum(col_max[f0:f1], tile.max(axis=0), out=col_max[f0:f1])
+            idx = block_ev[b]
+            if idx.size == 0:
+                advance()
+                continue
+            g_lo, g_hi = int(ev_group[idx[0]]), int(ev_group[idx[-1]]) + 1
+            acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
+            local_rows = prep.rows[idx] - s0
+            local_g = ev_group[idx] - g_lo
+            for c0 in range(0, fb, inner_features):
+                c1 = min(c0 + inner_features, fb)
+                cols = np.ascontiguousarray(tile[:, c0:c1])
+                for s in range(0, idx.size, event_batch):
+                    win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
+                    proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
+                    np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
+                    gs = local_g[s : s + event_batch]
+                    n = gs.size
+                    ind = sp.csr_matrix((np.ones(n, np.float32), (gs - gs[0], np.arange(n))), shape=(int(gs[-1] - gs[0]) + 1, n))
+                    acc[gs[0] : gs[-1] + 1, :, c0:c1] += (ind @ proj.reshape(n, -1)).reshape(-1, 4, c1 - c0)
+            acc /= prep.group_count[g_lo:g_hi].astype(np.float32)[:, None, None]
+            best = acc[:, :3].max(axis=1)  # [g, fb]: best template of each episode's mean score
+            r_of = prep.group_cluster[g_lo:g_hi]
+            to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(R, r_of.size))
+            A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
+            B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
+            advance()
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    ranges = [(f0, min(f0 + block_features, m)) for f0 in range(0, m, block_features)]
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("scoring", total=len(prep.blocks) * -(-m // block_features))
-        for f0 in range(0, m, block_features):
-            f1 = min(f0 + block_features, m)
-            fb = f1 - f0
-            for b, tile in _iter_tiles(codes, prep.blocks, f0, f1):
-                s0 = prep.blocks[b][0]
-                task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
-                np.maximum(col_max[f0:f1], tile.max(axis=0), out=col_max[f0:f1])
-                idx = block_ev[b]
-                if idx.size == 0:
-                    bar.advance(task)
-                    continue
-                g_lo, g_hi = int(ev_group[idx[0]]), int(ev_group[idx[-1]]) + 1
-                acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
-                local_rows = prep.rows[idx] - s0
-                local_g = ev_group[idx] - g_lo
-                for c0 in range(0, fb, inner_features):
-                    c1 = min(c0 + inner_features, fb)
-                    cols = np.ascontiguousarray(tile[:, c0:c1])
-                    for s in range(0, idx.size, event_batch):
-                        win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
-                        proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
-                        np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
-                        gs = local_g[s : s + event_batch]
-                        n = gs.size
-                        ind = sp.csr_matrix((np.ones(n, np.float32), (gs - gs[0], np.arange(n))), shape=(int(gs[-1] - gs[0]) + 1, n))
-                        acc[gs[0] : gs[-1] + 1, :, c0:c1] += (ind @ proj.reshape(n, -1)).reshape(-1, 4, c1 - c0)
-                acc /= prep.group_count[g_lo:g_hi].astype(np.float32)[:, None, None]
-                best = acc[:, :3].max(axis=1)  # [g, fb]: best template of each episode's mean score
-                r_of = prep.group_cluster[g_lo:g_hi]
-                to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(R, r_of.size))
-                A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
-                B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
-                bar.advance(task)
+        task = bar.add_task("scoring", total=len(prep.blocks) * len(ranges))
+
+        def advance() -> None:
+            bar.advance(task)
+
+        if workers <= 1 or len(ranges) == 1:
+            for f0, f1 in ranges:
+                score_block(f0, f1, advance)
+        else:
+            # numpy gathers/matmuls, scipy sparse products and zarr decoding release the GIL.
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                for fut in [pool.submit(score_block, f0, f1, advance) for f0, f1 in ranges]:
+                    fut.result()
     A = (A_sum / n_eps_r[:, None]).astype(np.float32)
     B = (B_sum / n_eps_r[:, None]).astype(np.float32)
     n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
@@ -442,7 +460,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     from eventsae.codes import codes_dir
 
     out = rankings_dir(run_dir, cfg.site)
-    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("block_steps", "block_features", "event_batch", "inner_features"),
+    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers"),
                          seeds={"random_alive": cfg.seed})
     if rundir.is_complete(out):
         log.info("rankings for %s are complete; skipping", cfg.site)
@@ -456,7 +474,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
     scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
-                            inner_features=cfg.inner_features, progress=progress)
+                            inner_features=cfg.inner_features, workers=cfg.workers, progress=progress)
     ranks = make_rankings(scores, cfg.k, cfg.seed)
     clusters = scores.clusters.assign(
         phrase=[labels.get(c, {}).get("phrase", "") for c in scores.clusters["cluster"]],

@@ -74,7 +74,7 @@ def test_fast_scores_match_reference_and_literal_formula(tmp_path, edge):
     codes = _codes_from(tmp_path, eps, step_chunk=16, feature_chunk=8)
     prep = prepare_events(events, codes, w=W, edge=edge, block_steps=50)
     assert len(prep.blocks) > 2
-    s = score_features(codes, prep, w=W, block_features=8, event_batch=3, inner_features=3)
+    s = score_features(codes, prep, w=W, block_features=8, event_batch=3, inner_features=3, workers=2)
     z = codes.read(0, codes.n_steps)
     starts = dict(zip(codes.episodes["episode"], codes.episodes["start"]))
     lengths = dict(zip(codes.episodes["episode"], codes.episodes["length"]))
