@@ -42,3 +42,20 @@ def write_store(run: Path, x: np.ndarray, *, site: str = SITE, episode_len: int 
 @pytest.fixture
 def run_dir(tmp_path: Path) -> Path:
     return tmp_path / "run"
+
+
+@pytest.fixture(scope="session")
+def make_planted():
+    """The :func:`planted` helper (test modules cannot import conftest under importlib import mode)."""
+    return planted
+
+
+@pytest.fixture(scope="session")
+def make_store():
+    """The :func:`write_store` helper."""
+    return write_store
+
+
+@pytest.fixture(scope="session")
+def site() -> str:
+    return SITE

@@ -320,6 +320,11 @@ class SiteRows:
             rows = rows[np.sort(rng.choice(len(rows), n, replace=False))]
         return rows
 
+    def check_heldout(self) -> None:
+        """Read every calibration and evaluation row once (NaN/inf errors before training starts)."""
+        for _ in self.iter_spans(self.calib_spans + self.eval_spans, 65536):
+            pass
+
     def close(self) -> None:
         if self._pool is not None:
             for fut in self._pending.values():

@@ -19,9 +19,12 @@ from dataclasses import dataclass
 
 import torch
 
-# CSR support is flagged "beta" by torch; the ops used here are stable on CPU.
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-warnings.filterwarnings("ignore", message="Sparse invariant checks are implicitly disabled")
+
+
+def _csr(crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    with warnings.catch_warnings():  # torch flags CSR as "beta"; the CPU ops used here are stable
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, vals, shape, check_invariants=False)
 
 _STRIDES = (61, 59, 53, 47, 43, 41, 37, 31)
 
@@ -109,11 +112,10 @@ class SparseCode:
 
     def csr(self, vals: torch.Tensor | None = None) -> torch.Tensor:
         v = self.vals if vals is None else vals
-        return torch.sparse_csr_tensor(self.crow, self.col_idx, v, self.shape, check_invariants=False)
+        return _csr(self.crow, self.col_idx, v, self.shape)
 
     def transposed(self, vals: torch.Tensor) -> torch.Tensor:
-        return torch.sparse_csr_tensor(self.t_crow, self.t_col_idx, vals[self.to_t], (self.shape[1], self.shape[0]),
-                                       check_invariants=False)
+        return _csr(self.t_crow, self.t_col_idx, vals[self.to_t], (self.shape[1], self.shape[0]))
 
     def matmul(self, dense: torch.Tensor) -> torch.Tensor:
         """Z @ dense, [B, m] @ [m, n] -> [B, n]."""

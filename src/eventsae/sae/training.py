@@ -18,6 +18,7 @@ z in raw units; see :mod:`eventsae.sae.model`).
 
 from __future__ import annotations
 
+import hashlib
 import io
 import logging
 import math
@@ -40,6 +41,8 @@ log = logging.getLogger("eventsae.sae")
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "eventsae-batchtopk-checkpoint"
 CHECKPOINT_VERSION = 1
+# checkpoint.pt = magic + SHA-256 of the payload + torch.save payload, so damage anywhere is detected.
+CHECKPOINT_MAGIC = b"EVSAECK1"
 PARAM_NAMES = ("W_enc", "b_enc", "W_dec", "b_dec")
 
 
@@ -184,12 +187,19 @@ class BatchTopKTrainer:
     def save(self, path: Path) -> None:
         buf = io.BytesIO()
         torch.save(self.state_dict(), buf)
-        atomic_write_bytes(path, buf.getvalue())
+        payload = buf.getvalue()
+        atomic_write_bytes(path, CHECKPOINT_MAGIC + hashlib.sha256(payload).digest() + payload)
 
     @classmethod
     def load(cls, path: Path, cfg: ResolvedSAEConfig) -> "BatchTopKTrainer":
+        data = Path(path).read_bytes()
+        head = len(CHECKPOINT_MAGIC)
+        payload = data[head + 32:]
+        if data[:head] != CHECKPOINT_MAGIC or hashlib.sha256(payload).digest() != data[head:head + 32]:
+            raise CheckpointError(f"{path} is damaged (checksum mismatch or not an eventsae checkpoint); "
+                                  "delete it to restart training")
         try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
+            state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
         except Exception as exc:  # unpickling a damaged file raises many types
             raise CheckpointError(f"{path} is damaged and cannot be read ({type(exc).__name__}: {exc}); "
                                   "delete it to restart training") from exc
@@ -288,6 +298,8 @@ def train_site(
         if is_complete(out):
             log.info("sae %s: complete, skipping", site)
             return read_json(out / "diagnostics.json")
+        if not (out / CHECKPOINT).exists():
+            rows.check_heldout()
         with _log_to(out / "train.log"):
             trainer = _train(rows, cfg, out, progress=progress, callback=callback)
             t0 = time.perf_counter()
