@@ -51,3 +51,24 @@ def test_sparse_gradients_match_autograd_with_and_without_auxk():
             torch.testing.assert_close(res.grads[n], q[n].grad, rtol=1e-4, atol=1e-4)
         assert res.nnz == k * B
         assert (res.aux_loss > 0) == (aux > 0)
+
+
+def test_adam_matches_torch_optim_adam():
+    from eventsae.sae.training import Adam
+
+    g = torch.Generator().manual_seed(3)
+    ours = {"a": torch.randn(5, 4, generator=g), "b": torch.randn(7, generator=g)}
+    ref = [torch.nn.Parameter(t.clone()) for t in ours.values()]
+    opt = torch.optim.Adam(ref, lr=1e-2, betas=(0.9, 0.99))
+    adam = Adam(ours, (0.9, 0.99))
+    for step in range(5):
+        grads = {"a": torch.randn(5, 4, generator=g), "b": torch.randn(7, generator=g)}
+        lr = 1e-2 * (step + 1) / 5
+        for p, gr in zip(ref, grads.values()):
+            p.grad = gr.clone()
+        for group in opt.param_groups:
+            group["lr"] = lr
+        opt.step()
+        adam.step(ours, grads, lr)
+    for p, t in zip(ref, ours.values()):
+        torch.testing.assert_close(t, p.detach(), rtol=1e-6, atol=1e-7)

@@ -236,12 +236,12 @@ def write_outputs(out: Path, diag: dict[str, Any], history: list[dict]) -> None:
 
 def plot_history(history: list[dict], *, title: str = "") -> bytes:
     """PNG bytes of loss, FVE, L0 and dead fraction against the step."""
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 2, figsize=(9, 6), constrained_layout=True)
+    fig = Figure(figsize=(9, 6))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 2)
     steps = [h["step"] for h in history]
     panels = [("loss", "loss (normalised units)", True), ("fve", "FVE (batch)", False), ("l0", "L0 (batch top-k)", False),
               ("dead_fraction", "dead fraction", False)]
@@ -253,7 +253,7 @@ def plot_history(history: list[dict], *, title: str = "") -> bytes:
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
     fig.suptitle(title)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.09, top=0.92, wspace=0.28, hspace=0.32)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
+    fig.savefig(buf, format="png", dpi=90)
     return buf.getvalue()

@@ -66,6 +66,41 @@ def geometric_median(points: torch.Tensor, iters: int = 100, tol: float = 1e-6) 
     return guess
 
 
+class Adam:
+    """Adam (Kingma & Ba, bias-corrected; the update torch.optim.Adam makes with its defaults).
+
+    Written out because constructing a torch.optim optimiser imports torch._dynamo, which
+    costs seconds per process on these CPUs, while the update itself is three lines."""
+
+    def __init__(self, params: dict[str, torch.Tensor], betas: tuple[float, float], eps: float = 1e-8):
+        self.betas, self.eps, self.t = betas, eps, 0
+        self.m = {n: torch.zeros_like(p) for n, p in params.items()}
+        self.v = {n: torch.zeros_like(p) for n, p in params.items()}
+
+    @torch.no_grad()
+    def step(self, params: dict[str, torch.Tensor], grads: dict[str, torch.Tensor], lr: float) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        c1, c2 = 1 - b1**self.t, 1 - b2**self.t
+        for n, p in params.items():
+            g = grads[n]
+            self.m[n].mul_(b1).add_(g, alpha=1 - b1)
+            self.v[n].mul_(b2).addcmul_(g, g, value=1 - b2)
+            denom = (self.v[n] / c2).sqrt_().add_(self.eps)
+            p.addcdiv_(self.m[n], denom, value=-lr / c1)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "m": {n: t.clone() for n, t in self.m.items()}, "v": {n: t.clone() for n, t in self.v.items()}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.t = int(state["t"])
+        for key in ("m", "v"):
+            for n, t in getattr(self, key).items():
+                if tuple(state[key][n].shape) != tuple(t.shape):
+                    raise ValueError(f"Adam state {key}[{n}] has shape {tuple(state[key][n].shape)}, expected {tuple(t.shape)}")
+                t.copy_(state[key][n])
+
+
 class BatchTopKTrainer:
     """Parameters, optimiser and running statistics of one SAE; ``step`` trains on a raw batch."""
 
@@ -76,13 +111,13 @@ class BatchTopKTrainer:
         gen = torch.Generator().manual_seed(cfg.seed)
         W_dec = torch.randn(m, d, generator=gen)
         W_dec /= W_dec.norm(dim=1, keepdim=True)
-        self.params: dict[str, torch.nn.Parameter] = {
-            "W_enc": torch.nn.Parameter(W_dec.clone()),
-            "b_enc": torch.nn.Parameter(torch.zeros(m)),
-            "W_dec": torch.nn.Parameter(W_dec),
-            "b_dec": torch.nn.Parameter(torch.zeros(d) if b_dec_init is None else b_dec_init.to(torch.float32).clone()),
+        self.params: dict[str, torch.Tensor] = {
+            "W_enc": W_dec.clone(),
+            "b_enc": torch.zeros(m),
+            "W_dec": W_dec,
+            "b_dec": torch.zeros(d) if b_dec_init is None else b_dec_init.to(torch.float32).clone(),
         }
-        self.optimizer = torch.optim.Adam([self.params[n] for n in PARAM_NAMES], lr=cfg.lr, betas=cfg.adam_betas)
+        self.optimizer = Adam(self.params, cfg.adam_betas)
         self.step_count = 0
         self.tokens_since_fired = torch.zeros(m, dtype=torch.int64)
         self.threshold_ema = -1.0  # normalised units; < 0 until the EMA starts
@@ -103,7 +138,7 @@ class BatchTopKTrainer:
         c = self.cfg
         x = torch.as_tensor(x_raw, dtype=torch.float32) / self.scale
         B = x.shape[0]
-        p = {n: t.data for n, t in self.params.items()}
+        p = self.params
         dead = self.dead_mask()
         res = sparse_step(p, x, c.k, dead=dead, aux_coef=c.aux_coef, k_aux=c.k_aux)
         loss = res.sse / B + res.aux_loss
@@ -112,16 +147,13 @@ class BatchTopKTrainer:
         g = res.grads
         W_dec = p["W_dec"]
         g["W_dec"] -= (g["W_dec"] * W_dec).sum(1, keepdim=True) * W_dec  # keep rows on the unit sphere
-        for n in PARAM_NAMES:
-            self.params[n].grad = g[n]
         if c.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_([self.params[n] for n in PARAM_NAMES], c.grad_clip)
+            norm = math.sqrt(sum(float(g[n].pow(2).sum()) for n in PARAM_NAMES))
+            if norm > c.grad_clip:
+                for n in PARAM_NAMES:
+                    g[n].mul_(c.grad_clip / (norm + 1e-6))
         lr = self.lr_at(self.step_count)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
-        self.optimizer.step()
-        for n in PARAM_NAMES:
-            self.params[n].grad = None
+        self.optimizer.step(self.params, g, lr)
         with torch.no_grad():
             W_dec.div_(W_dec.norm(dim=1, keepdim=True).clamp_min(1e-12))
         self.tokens_since_fired += B
@@ -151,7 +183,7 @@ class BatchTopKTrainer:
             "config": self.cfg.model_dump(mode="json"),
             "step": self.step_count,
             "scale": self.scale,
-            "params": {n: self.params[n].data.clone() for n in PARAM_NAMES},
+            "params": {n: self.params[n].clone() for n in PARAM_NAMES},
             "optimizer": self.optimizer.state_dict(),
             "tokens_since_fired": self.tokens_since_fired.clone(),
             "threshold_ema": self.threshold_ema,
@@ -172,7 +204,9 @@ class BatchTopKTrainer:
                 t = state["params"][n]
                 if tuple(t.shape) != shape:
                     raise CheckpointError(f"{where}: {n} has shape {tuple(t.shape)}, the site needs {shape}")
-                trainer.params[n].data.copy_(t)
+                if not torch.isfinite(t).all():
+                    raise CheckpointError(f"{where}: {n} holds NaN or inf")
+                trainer.params[n].copy_(t)
             trainer.optimizer.load_state_dict(state["optimizer"])
             trainer.step_count = int(state["step"])
             trainer.tokens_since_fired = state["tokens_since_fired"].to(torch.int64).clone()
@@ -214,10 +248,10 @@ class BatchTopKTrainer:
         c, s = self.cfg, self.scale
         sae = BatchTopKSAE(c.d_in, c.d_sae, c.k, metadata=metadata)
         with torch.no_grad():
-            sae.W_enc.copy_(self.params["W_enc"].data.t())
-            sae.b_enc.copy_(self.params["b_enc"].data * s)
-            sae.W_dec.copy_(self.params["W_dec"].data)
-            sae.b_dec.copy_(self.params["b_dec"].data * s)
+            sae.W_enc.copy_(self.params["W_enc"].t())
+            sae.b_enc.copy_(self.params["b_enc"] * s)
+            sae.W_dec.copy_(self.params["W_dec"])
+            sae.b_dec.copy_(self.params["b_dec"] * s)
             sae.threshold.fill_(max(threshold_norm, 0.0) * s)
         return sae.eval()
 
