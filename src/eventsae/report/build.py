@@ -1,0 +1,175 @@
+"""``eventsae report``: assemble ``<run>/report/`` from the stage outputs.
+
+Layout of ``<run>/report/``::
+
+    index.html          the self-contained page (figures embedded as base64 PNG)
+    tables/<id>.csv     numbers (SR as fractions, *_lo/*_hi 95% interval columns)
+    tables/<id>.md      the same rows formatted (SR in %, ΔSR in pp, "value [lo, hi]")
+    tables.md           every table in one Markdown file
+    figures/<id>.png    every figure, and the same as .svg
+    manifest.json       sections (ok / not run + reason), figures and tables with their files
+
+The folder is built under a temporary name and swapped in at the end, so a report
+is always complete or absent.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae import __version__, rundir
+from eventsae.report import figures as F
+from eventsae.report import tables as T
+from eventsae.report.collect import RunData
+from eventsae.report.html import Section, headline_html, page
+
+log = logging.getLogger(__name__)
+
+
+class ReportConfig(BaseModel):
+    """What the report shows."""
+
+    model_config = ConfigDict(extra="forbid")
+    title: str = "eventsae report"
+    bundle_rows: int = Field(6, ge=1, description="recurring clusters shown as keyframe-bundle strips, per policy")
+    heatmap_sites: list[str] | None = Field(None, description="sites with heatmaps (default: each policy's main site)")
+
+
+def report_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / "report"
+
+
+def _reasons(run: RunData, experiments: list[str], stage_hint: str) -> str:
+    """Why a section is empty: recorded skip reasons, else which stage to run."""
+    notes = []
+    for sub in run.subruns:
+        for name in experiments:
+            r = sub.skipped(name)
+            if r:
+                notes.append(f"{sub.label}: {r}")
+    return "; ".join(notes) if notes else stage_hint
+
+
+def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
+    tabs = {name: fn(run) for name, fn in T.BUILDERS.items()}
+    figs_heat, figs_space, figs_bundle, figs_pair = [], [], [], []
+    gallery_notes = []
+    for sub in run.subruns:
+        sites = cfg.heatmap_sites or ([sub.primary_site] if sub.primary_site else sub.ranked_sites()[:1])
+        for site in sites:
+            if site in sub.ranked_sites():
+                f = F.heatmap_figure(sub, site)
+                if f:
+                    figs_heat.append(f)
+        if (f := F.cluster_space_figure(sub)):
+            figs_space.append(f)
+        if (f := F.bundles_figure(sub, cfg.bundle_rows)):
+            figs_bundle.append(f)
+        if (f := F.paired_frames_figure(sub)):
+            figs_pair.append(f)
+        else:
+            g = rundir.read_json(sub.experiment_dir("gallery") / "gallery.json") if (sub.experiment_dir("gallery") / "gallery.json").exists() else None
+            if g and g.get("note"):
+                gallery_notes.append(f"{sub.label}: {g['note']}")
+    heads = T.headline(run)
+    has_head = any(h.get("raw_sr") or h["zero_out"] for h in heads)
+    t = lambda name: [tabs[name]] if tabs.get(name) is not None else []  # noqa: E731
+    secs = [
+        Section("summary", "Headline numbers",
+                "Success rates (SR) with 95% Wilson intervals and changes in SR (ΔSR) with paired 95% intervals over the "
+                "shared episode seeds; p-values test each ranking against the random-alive control.",
+                extra_html=headline_html(heads) if has_head else "",
+                not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
+        Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"),
+                not_run=_reasons(run, ["fidelity"], "no SAEs trained (eventsae sae train)")),
+        Section("events", "Keyframes and event clusters", tables=t("event_stats"), figures=figs_space + figs_bundle,
+                not_run="no keyframes or event clusters (eventsae keyframes, eventsae events)"),
+        Section("heatmaps", "Event-feature heatmaps", figures=figs_heat,
+                not_run="no rankings (eventsae rank)"),
+        Section("overlap", "Ranking overlap", tables=t("ranking_overlap"), not_run="no rankings (eventsae rank)"),
+        Section("zero-out", "Zero-out per ranking", tables=t("zero_out"),
+                not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
+        Section("topk", "Per-feature top-K", tables=t("topk"), figures=[f for f in [F.topk_bars_figure(run)] if f],
+                not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
+        Section("alpha", "Dose-response (α sweep)", figures=[f for f in [F.alpha_sweep_figure(run)] if f], tables=t("alpha_sweep"),
+                not_run=_reasons(run, ["alpha_sweep"], "no α sweep (eventsae evaluate alpha-sweep)")),
+        Section("target-offtarget", "Target / off-target", tables=t("target_offtarget"),
+                not_run=_reasons(run, ["target_offtarget"], "no target/off-target probe (eventsae evaluate target-offtarget)")),
+        Section("joint-dropout", "Joint dropout", tables=t("joint_dropout"),
+                not_run=_reasons(run, ["joint_dropout"], "no joint dropout (eventsae evaluate joint-dropout)")),
+        Section("steering", "Decoder steering vs random control", tables=t("steering"),
+                not_run=_reasons(run, ["steering"], "no steering experiment (eventsae evaluate steering)")),
+        Section("probes", "Success-prediction probes", tables=t("probes"),
+                not_run=_reasons(run, ["probes"], "no probes (eventsae evaluate probes)")),
+        Section("hook-sites", "Hook-site comparison", tables=t("hook_sites"), figures=[f for f in [F.hook_sites_figure(run)] if f],
+                not_run=_reasons(run, ["hook_sites"], "no hook-site comparison (eventsae evaluate hook-sites)")),
+        Section("gallery", "Paired rollouts of the strongest features", figures=figs_pair,
+                not_run="; ".join(gallery_notes) or _reasons(run, ["gallery"], "no paired rollouts (eventsae demo --stage experiments)")),
+        Section("timings", "Wall time per stage", tables=t("timings"), not_run="no timings (the run was not made by eventsae demo)"),
+    ]
+    return secs
+
+
+def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:
+    """Write ``<run>/report/`` (see the module docstring); returns the path of index.html."""
+    cfg = cfg or ReportConfig()
+    run_dir = Path(run_dir)
+    run = RunData.open(run_dir)
+    sections = build_sections(run, cfg)
+    final = report_dir(run_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=".report.", dir=run_dir))
+    try:
+        (tmp / "tables").mkdir()
+        (tmp / "figures").mkdir()
+        manifest = {"generated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "run": str(run_dir.resolve()),
+                    "eventsae_version": __version__, "git_sha": rundir.git_sha(), "policies": [s.label for s in run.subruns],
+                    "sections": [], "figures": [], "tables": []}
+        all_md = [f"# {cfg.title}\n"]
+        for s in sections:
+            manifest["sections"].append({"id": s.id, "title": s.title, "status": s.status,
+                                         "note": s.not_run if s.empty else "", "figures": [f.id for f in s.figures],
+                                         "tables": [t.id for t in s.tables]})
+            for t in s.tables:
+                disp = t.display()
+                md = T.markdown(disp)
+                (tmp / "tables" / f"{t.id}.csv").write_text(t.data.to_csv(index=False))
+                (tmp / "tables" / f"{t.id}.md").write_text(f"### {t.title}\n\n{md}\n{t.caption}\n")
+                all_md.append(f"## {t.title}\n\n{md}\n{t.caption}\n")
+                manifest["tables"].append({"id": t.id, "title": t.title, "section": s.id, "rows": int(len(t.data)),
+                                           "csv": f"tables/{t.id}.csv", "md": f"tables/{t.id}.md", "missing": t.missing})
+            for f in s.figures:
+                (tmp / "figures" / f"{f.id}.png").write_bytes(f.png)
+                (tmp / "figures" / f"{f.id}.svg").write_bytes(f.svg)
+                manifest["figures"].append({"id": f.id, "title": f.title, "section": s.id, "png": f"figures/{f.id}.png",
+                                            "svg": f"figures/{f.id}.svg"})
+        ids = [f["id"] for f in manifest["figures"]]
+        if len(ids) != len(set(ids)):
+            raise RuntimeError(f"duplicate figure ids in the report: {ids}")
+        meta = f"{run_dir.resolve()} · policies: {', '.join(s.label for s in run.subruns)} · generated {manifest['generated']}"
+        footer = f"eventsae {__version__}" + (f" · git {manifest['git_sha'][:10]}" if manifest["git_sha"] else "")
+        cfg_json = json.dumps(run.demo_config, indent=2, sort_keys=True) if run.demo_config else ""
+        (tmp / "index.html").write_text(page(cfg.title, meta, sections, cfg_json, footer), encoding="utf-8")
+        (tmp / "tables.md").write_text("\n".join(all_md))
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        old = None
+        if final.exists():
+            old = final.with_name(f".report.old.{tmp.name.split('.')[-1]}")
+            final.rename(old)
+        tmp.rename(final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("report: %d figures, %d tables -> %s", len(manifest["figures"]), len(manifest["tables"]), final / "index.html")
+    return final / "index.html"
+
+
+__all__ = ["ReportConfig", "build_report", "build_sections", "report_dir"]

@@ -1,0 +1,234 @@
+"""Read what the pipeline stages wrote into a run directory, for the report.
+
+A run directory holds one *sub-run* per policy (``<run>/<label>/`` with rollouts/,
+activations/, sae/, events/, rankings/, experiments/, as ``eventsae demo`` writes
+it), or is itself a single sub-run (a run built with the stage commands). Every
+reader here returns ``None`` when the stage's output is absent, so the report can
+say "not run" instead of failing; a file that exists but cannot be read raises.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from eventsae import rundir
+from eventsae.rundir import RunDirError
+
+log = logging.getLogger(__name__)
+
+STAGE_MARKERS = ("rollouts", "activations", "sae", "events", "rankings", "experiments")
+
+
+def _read_csv(path: Path) -> pd.DataFrame | None:
+    if not path.exists():
+        return None
+    try:
+        return pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return pd.DataFrame()
+    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise RunDirError(f"{path} is not a readable CSV table ({exc})") from exc
+
+
+def _read_parquet(path: Path) -> pd.DataFrame | None:
+    if not path.exists():
+        return None
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # pyarrow raises several error types for corrupt files
+        raise RunDirError(f"{path} is not a readable parquet table ({exc})") from exc
+
+
+def _read_json(path: Path):
+    return rundir.read_json(path) if path.exists() else None
+
+
+@dataclass
+class SubRun:
+    """One policy's part of a run directory."""
+
+    root: Path
+    label: str
+    main_site: str | None = None  # from the demo config, when known
+
+    # ------------------------------------------------------------------ identity
+    @cached_property
+    def record_config(self) -> dict:
+        meta = _read_json(self.root / "rollouts" / "config.json")
+        return (meta or {}).get("config", {})
+
+    @property
+    def policy_name(self) -> str:
+        return str(self.record_config.get("policy_name") or self.record_config.get("policy") or self.label)
+
+    @property
+    def suite(self) -> str:
+        return str(self.record_config.get("suite", "default"))
+
+    # ------------------------------------------------------------------ rollouts
+    @cached_property
+    def episodes(self) -> pd.DataFrame | None:
+        """One row per recorded episode (episode, task, instruction, variation, seed, length, success)."""
+        if not (self.root / "rollouts" / "episodes").exists():
+            return None
+        from eventsae.rollouts import Rollouts
+
+        try:
+            return Rollouts.open(self.root).episode_table()
+        except RunDirError:
+            return None
+
+    def frames(self, episode: int) -> np.ndarray:
+        from eventsae.rollouts import Rollouts
+
+        return Rollouts.open(self.root).frames(int(episode))
+
+    # ------------------------------------------------------------------ SAEs
+    def sae_sites(self) -> list[str]:
+        root = self.root / "sae"
+        if not root.exists():
+            return []
+        return sorted(p.name for p in root.iterdir() if (p / "diagnostics.json").exists())
+
+    def sae_diagnostics(self, site: str) -> dict | None:
+        return _read_json(self.root / "sae" / site / "diagnostics.json")
+
+    # ------------------------------------------------------------------ events
+    @cached_property
+    def keyframes(self) -> pd.DataFrame | None:
+        return _read_parquet(self.root / "events" / "keyframes.parquet")
+
+    @cached_property
+    def clusters(self) -> pd.DataFrame | None:
+        """Clustered events: one row per keyframe event (episode, task, t, cluster, recurring, ...)."""
+        return _read_parquet(self.root / "events" / "clusters.parquet")
+
+    @cached_property
+    def cluster_table(self) -> pd.DataFrame | None:
+        return _read_parquet(self.root / "events" / "cluster_table.parquet")
+
+    @cached_property
+    def labels(self) -> dict | None:
+        return _read_json(self.root / "events" / "labels.json")
+
+    def label_of(self, cluster) -> dict:
+        lab = (self.labels or {}).get(str(cluster)) or {}
+        return lab if isinstance(lab, dict) else {}
+
+    # ------------------------------------------------------------------ rankings
+    def ranked_sites(self) -> list[str]:
+        root = self.root / "rankings"
+        if not root.exists():
+            return []
+        return sorted(p.name for p in root.iterdir() if rundir.is_complete(p))
+
+    def rankings(self, site: str) -> dict | None:
+        return _read_json(self.root / "rankings" / site / "rankings.json")
+
+    def heatmap(self, site: str) -> pd.DataFrame | None:
+        return _read_csv(self.root / "rankings" / site / "heatmap.csv")
+
+    def overlap(self, site: str) -> pd.DataFrame | None:
+        return _read_csv(self.root / "rankings" / site / "overlap.csv")
+
+    @property
+    def primary_site(self) -> str | None:
+        """The site the closed-loop experiments centre on: the demo's main site, else the zero-out site."""
+        if self.main_site:
+            return self.main_site
+        plan = self.plan("zero_out")
+        if plan and plan.get("meta", {}).get("site"):
+            return plan["meta"]["site"]
+        ranked = self.ranked_sites()
+        return ranked[0] if ranked else None
+
+    # ------------------------------------------------------------------ experiments
+    def experiment_dir(self, name: str) -> Path:
+        return self.root / "experiments" / name
+
+    def plan(self, name: str) -> dict | None:
+        return _read_json(self.experiment_dir(name) / "plan.json")
+
+    def table(self, experiment: str, table: str) -> pd.DataFrame | None:
+        return _read_csv(self.experiment_dir(experiment) / f"{table}.csv")
+
+    def skipped(self, experiment: str) -> str | None:
+        """The recorded reason an experiment was not run (``SKIPPED.json``), if any."""
+        meta = _read_json(self.experiment_dir(experiment) / "SKIPPED.json")
+        return None if meta is None else str(meta.get("reason", "skipped"))
+
+    def probe_tables(self) -> dict[str, pd.DataFrame]:
+        root = self.experiment_dir("probes")
+        if not root.exists():
+            return {}
+        return {p.stem: _read_csv(p) for p in sorted(root.glob("*.csv"))}
+
+    def gallery(self) -> list[dict]:
+        """Paired baseline / intervention rollouts saved by :mod:`eventsae.report.gallery`."""
+        root = self.experiment_dir("gallery")
+        index = _read_json(root / "gallery.json")
+        if not index:
+            return []
+        out = []
+        for item in index.get("items", []):
+            path = root / item["file"]
+            if not path.exists():
+                raise RunDirError(f"{root / 'gallery.json'} names {item['file']}, which is missing")
+            with np.load(path) as f:
+                out.append({**item, "baseline_frames": f["baseline_frames"], "intervention_frames": f["intervention_frames"],
+                            "baseline_steps": f["baseline_steps"], "intervention_steps": f["intervention_steps"]})
+        return out
+
+    def has_any(self) -> bool:
+        return any((self.root / m).exists() for m in STAGE_MARKERS)
+
+
+@dataclass
+class RunData:
+    """A run directory as the report sees it."""
+
+    root: Path
+    subruns: list[SubRun]
+    demo_config: dict | None
+    timings: dict | None
+
+    @classmethod
+    def open(cls, run_dir: Path) -> "RunData":
+        root = Path(run_dir)
+        if not root.is_dir():
+            raise RunDirError(f"{root} is not a run directory (it does not exist)")
+        demo_meta = _read_json(root / "demo" / "config.json")
+        demo_cfg = (demo_meta or {}).get("config")
+        timings = _read_json(root / "demo" / "timings.json")
+        subs: list[SubRun] = []
+        if demo_cfg:
+            for p in demo_cfg.get("policies", []):
+                label = p.get("label") or p["policy"]
+                sites = p.get("sites") or []
+                subs.append(SubRun(root / label, label, sites[0] if sites else None))
+        else:
+            own = SubRun(root, root.name)
+            if own.has_any():
+                subs.append(own)
+            else:
+                for child in sorted(p for p in root.iterdir() if p.is_dir() and p.name not in ("report", "demo")):
+                    sub = SubRun(child, child.name)
+                    if sub.has_any():
+                        subs.append(sub)
+        if not subs:
+            raise RunDirError(f"{root} holds no pipeline outputs (no rollouts/, sae/, events/, rankings/ or experiments/)")
+        return cls(root=root, subruns=subs, demo_config=demo_cfg, timings=timings)
+
+
+def dumps(obj) -> str:
+    return json.dumps(obj, indent=2, sort_keys=True, default=str)
+
+
+__all__ = ["RunData", "SubRun"]

@@ -1,0 +1,438 @@
+"""The report's tables, built from the stage outputs of every sub-run.
+
+Each builder returns a :class:`ReportTable`: ``data`` holds numbers (success rates
+as fractions, with ``*_lo``/``*_hi`` 95% interval columns) and is what the CSV file
+holds; ``display()`` collapses each (value, lo, hi) triple into one
+"value [lo, hi]" cell (SR in %, deltas in percentage points) for Markdown and HTML.
+A builder returns ``None`` when no sub-run has the data, and lists the sub-runs
+that lack it in ``missing`` otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from eventsae.report.collect import RunData, SubRun
+
+RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
+                  "random_alive": "Random-alive"}
+RANKING_ORDER = list(RANKING_TITLES)
+
+# Column -> displayed header.
+HEADERS = {
+    "policy": "Policy", "site": "Site", "sae_size": "SAE size", "fve": "FVE", "alive_pct": "Alive %", "l0": "Avg L0",
+    "raw_sr": "Raw SR (%)", "hooked_sr": "Hooked SR (%)", "delta_sr": "ΔSR (pp)", "n_trials": "Trials/condition",
+    "suite": "Suite", "episodes": "Rollouts", "keyframes": "Keyframes", "keyframes_per_rollout": "Keyframes/rollout",
+    "clusters": "Clusters", "recurring": "Recurring", "ranking": "Ranking", "K": "K", "baseline_sr": "Baseline SR (%)",
+    "sr": "SR (%)", "p_vs_random_features": "p vs random (features)", "p_vs_random_seeds": "p vs random (seeds)",
+    "path_divergence": "Path divergence (m)", "steps_to_success": "Steps to success", "rank": "Rank", "feature": "Feature",
+    "alpha": "α", "event_clusters": "Event clusters", "target_sr": "Target SR (%)", "offtarget_sr": "Off-target SR (%)",
+    "delta_target": "ΔSR target (pp)", "delta_offtarget": "ΔSR off-target (pp)", "n_features": "Features dropped",
+    "n_seeds": "Seeds", "dropout_sr_mean": "Dropout SR (%)", "dropout_sr_sd": "SD over seeds (pp)",
+    "per_seed_sr": "SR per seed", "intervention": "Intervention", "rho": "E[ρ]", "cos_before": "E[c_before]",
+    "cos_after": "E[c_after]", "norm_x": "‖x‖", "norm_x_after": "‖x′‖", "input": "Probe input",
+    "balanced_accuracy": "Balanced accuracy", "std": "SD over folds", "n_success": "Successes", "n_episodes": "Rollouts",
+    "stage": "Stage", "seconds": "Wall time (s)", "status": "Status", "hooked_topk_sr": "Top-K zero-out SR (%)",
+    "topk_sr_mean": "Top-K zero-out SR (%)", "topk_sr_sd_features": "SD over features (pp)", "hooked_sr_site": "Hooked SR (%)",
+    "cluster": "Cluster", "task": "Task", "off_task": "Off-target task", "score": "Score",
+}
+PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features"}
+PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean"}
+
+
+@dataclass
+class ReportTable:
+    id: str
+    title: str
+    data: pd.DataFrame
+    caption: str = ""
+    missing: list[str] = field(default_factory=list)  # sub-runs without this data
+
+    def display(self) -> pd.DataFrame:
+        return display_frame(self.data)
+
+
+def _is_delta(col: str) -> bool:
+    return col.startswith("delta")
+
+
+def _fmt_interval(v, lo, hi, delta: bool) -> str:
+    if v is None or not np.isfinite(v):
+        return "not run"
+    if delta:
+        s = f"{100 * v:+.1f}"
+        return s if not (np.isfinite(lo) and np.isfinite(hi)) else f"{s} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    s = f"{100 * v:.1f}"
+    return s if not (np.isfinite(lo) and np.isfinite(hi)) else f"{s} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _fmt_scalar(col: str, v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if col in PERCENT_COLUMNS:
+            return f"{100 * v:.1f}"
+        if col in PERCENT_POINT_COLUMNS:
+            return f"{100 * v:.1f}"
+        if col.startswith("p_"):
+            return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
+        if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std"):
+            return f"{v:.3f}"
+        if col == "alpha":
+            return f"{v:g}"
+        if v.is_integer() and abs(v) < 1e6 and col not in ("rho", "seconds"):
+            return str(int(v))
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def display_frame(df: pd.DataFrame) -> pd.DataFrame:
+    """Strings for people: interval triples merged, percentages, readable headers."""
+    out: dict[str, list[str]] = {}
+    skip: set[str] = set()
+    for col in df.columns:
+        if col in skip:
+            continue
+        lo, hi = f"{col}_lo", f"{col}_hi"
+        head = HEADERS.get(col, col)
+        if lo in df.columns and hi in df.columns:
+            out[head] = [_fmt_interval(v, a, b, _is_delta(col)) for v, a, b in zip(df[col], df[lo], df[hi])]
+            skip |= {lo, hi}
+        elif col == "ranking":
+            out[head] = [RANKING_TITLES.get(str(v), str(v)) for v in df[col]]
+        else:
+            out[head] = [_fmt_scalar(col, v) for v in df[col]]
+    return pd.DataFrame(out)
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """GitHub-style Markdown of an already formatted frame."""
+    cols = [str(c) for c in df.columns]
+    esc = lambda s: str(s).replace("|", "\\|").replace("\n", " ")  # noqa: E731
+    lines = ["| " + " | ".join(esc(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for row in df.itertuples(index=False):
+        lines.append("| " + " | ".join(esc(v) for v in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame | None:
+    frames = [f for f in frames if f is not None and len(f)]
+    return pd.concat(frames, ignore_index=True) if frames else None
+
+
+def _with_keys(df: pd.DataFrame, **keys) -> pd.DataFrame:
+    df = df.copy()
+    for i, (k, v) in enumerate(keys.items()):
+        if k in df.columns:
+            df = df.drop(columns=[k])
+        df.insert(i, k, v)
+    return df
+
+
+def _ordered_rankings(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
+    if "ranking" not in df.columns:
+        return df
+    df = df.assign(_r=df["ranking"].map({r: i for i, r in enumerate(RANKING_ORDER)}).fillna(99))
+    return df.sort_values(by=[c for c in by if c in df.columns] + ["_r"], kind="stable").drop(columns="_r").reset_index(drop=True)
+
+
+def _experiment_site(sub: SubRun, name: str) -> str | None:
+    plan = sub.plan(name)
+    return (plan or {}).get("meta", {}).get("site")
+
+
+# ---------------------------------------------------------------------------------------
+# Builders
+
+
+def fidelity_table(run: RunData) -> ReportTable | None:
+    """tab:setup: SAE size, FVE (held-out episodes), alive %, L0 at the inference threshold, raw and hooked SR."""
+    rows, missing = [], []
+    for sub in run.subruns:
+        closed = sub.table("fidelity", "fidelity")
+        closed = closed.set_index("site") if closed is not None and len(closed) else None
+        sites = list(dict.fromkeys(sub.sae_sites() + (list(closed.index) if closed is not None else [])))
+        if not sites:
+            missing.append(sub.label)
+            continue
+        for site in sites:
+            diag = sub.sae_diagnostics(site) or {}
+            row = {"policy": sub.label, "site": site,
+                   "sae_size": f"{diag['d_in']}→{diag['d_sae']}" if "d_in" in diag else "",
+                   "fve": diag.get("fve", np.nan), "alive_pct": 100 * diag["alive_fraction"] if "alive_fraction" in diag else np.nan,
+                   "l0": diag.get("l0_inference", np.nan)}
+            c = closed.loc[site] if closed is not None and site in closed.index else None
+            if c is not None and not np.isfinite(row["fve"]):
+                row.update(fve=c.get("fve", np.nan), alive_pct=c.get("alive_pct", np.nan), l0=c.get("l0", np.nan))
+            for key in ("raw_sr", "hooked_sr", "delta_sr"):
+                for suf in ("", "_lo", "_hi"):
+                    row[key + suf] = float(c[key + suf]) if c is not None and key + suf in c else np.nan
+            row["n_trials"] = int(c["n"]) if c is not None and "n" in c else np.nan
+            rows.append(row)
+    if not rows:
+        return None
+    return ReportTable("sae_fidelity", "SAE fidelity", pd.DataFrame(rows), missing=missing, caption=(
+        "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
+        "row, average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
+        "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
+        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
+
+
+def event_stats_table(run: RunData) -> ReportTable | None:
+    """tab:event-stats: keyframes per rollout, task-local clusters, recurring clusters."""
+    rows, missing = [], []
+    for sub in run.subruns:
+        kf, cl, ct = sub.keyframes, sub.clusters, sub.cluster_table
+        if kf is None and cl is None:
+            missing.append(sub.label)
+            continue
+        eps = sub.episodes
+        n_eps = len(eps) if eps is not None else (kf["episode"].nunique() if kf is not None else cl["episode"].nunique())
+        row = {"policy": sub.label, "suite": sub.suite, "episodes": int(n_eps),
+               "keyframes": int(len(kf)) if kf is not None else np.nan,
+               "keyframes_per_rollout": len(kf) / max(n_eps, 1) if kf is not None else np.nan}
+        if ct is not None and {"task", "cluster"} <= set(ct.columns):
+            row["clusters"] = int(ct[["task", "cluster"]].astype(str).drop_duplicates().shape[0])
+            row["recurring"] = int(ct.loc[ct["recurring"].astype(bool), ["task", "cluster"]].astype(str).drop_duplicates().shape[0]) \
+                if "recurring" in ct.columns else np.nan
+        elif cl is not None:
+            keys = cl[["task", "cluster"]].astype(str)
+            row["clusters"] = int(keys.drop_duplicates().shape[0])
+            row["recurring"] = int(keys[cl["recurring"].astype(bool).to_numpy()].drop_duplicates().shape[0])
+        else:
+            row["clusters"] = row["recurring"] = np.nan
+        rows.append(row)
+    if not rows:
+        return None
+    return ReportTable("event_stats", "Keyframes and event clusters", pd.DataFrame(rows), missing=missing, caption=(
+        "AWE keyframes per rollout, task-local event clusters of the suite, and the recurring ones (covering at least "
+        "half of the task's episodes), which feed the rankings."))
+
+
+def zero_out_table(run: RunData) -> ReportTable | None:
+    """tab:causal-results-summary with intervals and p-values against random-alive."""
+    frames, missing = [], []
+    keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
+            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success"]
+    for sub in run.subruns:
+        df = sub.table("zero_out", "zero_out_summary")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        df = df[[c for c in keep if c in df.columns]]
+        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "zero_out") or ""))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
+        "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
+        "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
+        "paired 95% interval; p-values test whether the ranking's features lower SR more than random-alive's "
+        "(permutation over features; sign-flip over seeds). Path divergence: mean distance of the end-effector path "
+        "from the paired baseline rollout."))
+
+
+def overlap_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        got = False
+        for site in sub.ranked_sites():
+            df = sub.overlap(site)
+            if df is not None and len(df):
+                frames.append(_with_keys(df, policy=sub.label, site=site))
+                got = True
+        if not got:
+            missing.append(sub.label)
+    data = _concat(frames)
+    if data is None:
+        return None
+    data = data.rename(columns=lambda c: c if c in ("policy", "site") else f"{c} (%)")
+    return ReportTable("ranking_overlap", "Ranking overlap", data, missing=missing, caption=(
+        "Top-K features shared by two rankings, as a percentage of K. Random-alive shares none by construction."))
+
+
+def topk_table(run: RunData) -> ReportTable | None:
+    """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
+    frames, missing = [], []
+    keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence"]
+    for sub in run.subruns:
+        df = sub.table("zero_out", "zero_out_per_feature")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
+                                 site=_experiment_site(sub, "zero_out") or ""))
+    data = _concat(frames)
+    if data is None:
+        return None
+    data = _ordered_rankings(data, ["policy", "site"])
+    data = data.sort_values(["policy", "site"], kind="stable").reset_index(drop=True)
+    return ReportTable("topk", "Per-feature top-K zero-out", data, missing=missing, caption=(
+        "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."))
+
+
+def alpha_sweep_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("alpha_sweep", "alpha_sweep")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "alpha_sweep") or ""))
+    data = _concat(frames)
+    if data is None:
+        return None
+    data = data.sort_values("alpha", kind="stable")
+    data = _ordered_rankings(data, ["policy", "site"])
+    return ReportTable("alpha_sweep", "Soft intervention: α sweep", data, missing=missing, caption=(
+        "z'_i = α z_i on each top-K feature in turn; α = 0 is zero-out and α = 1 the identity. SR is the mean over the "
+        "K features."))
+
+
+def target_offtarget_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("target_offtarget", "target_offtarget")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "target_offtarget") or ""))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("target_offtarget", "Target / off-target zero-out", data, missing=missing, caption=(
+        "For up to a few event clusters per task, the cluster's highest-scoring feature is zeroed on the task that "
+        "selected it (target) and on one other task of the suite (off-target). A task-specific feature lowers target SR "
+        "more than off-target SR."))
+
+
+def joint_dropout_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("joint_dropout", "joint_dropout")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
+        frames.append(_with_keys(df[cols], policy=sub.label))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
+        "All of N randomly drawn active features zeroed at once, for several draws (seeds). Dropout SR is the mean over "
+        "draws with its SD; ΔSR carries a paired interval over the shared episode seeds."))
+
+
+def steering_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    keep = ["intervention", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "rho", "cos_before", "cos_after",
+            "norm_x", "norm_x_after", "path_divergence"]
+    for sub in run.subruns:
+        df = sub.table("steering", "steering")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        plan = sub.plan("steering") or {}
+        meta = plan.get("meta", {})
+        feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
+        frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label, site=meta.get("site", ""),
+                                 feature=feat if feat is not None else np.nan, alpha=meta.get("alpha", np.nan)))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("steering", "Decoder-vector steering against a random control", data, missing=missing, caption=(
+        "x' = x + α d_i for the top event-aligned feature, against a random unit vector with the same update norm. "
+        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."))
+
+
+def probes_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        tabs = sub.probe_tables()
+        if not tabs:
+            missing.append(sub.label)
+            continue
+        for site, df in tabs.items():
+            if df is not None and len(df):
+                frames.append(_with_keys(df, policy=sub.label, site=site))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("probes", "Success-prediction probes", data, missing=missing, caption=(
+        "Balanced accuracy of L2 logistic regression predicting rollout success from mean-pooled inputs (stratified "
+        "cross-validation): SAE codes, raw hidden states with the same token aggregation, task identity only, and SAE "
+        "codes with shuffled labels (chance reference)."))
+
+
+def hook_sites_table(run: RunData) -> ReportTable | None:
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("hook_sites", "hook_sites")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        frames.append(_with_keys(df, policy=sub.label))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("hook_sites", "Hook-site comparison", data, missing=missing, caption=(
+        "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer."))
+
+
+def timings_table(run: RunData) -> ReportTable | None:
+    t = run.timings or {}
+    stages = t.get("stages") or []
+    if not stages:
+        return None
+    rows = [{"policy": s.get("policy", ""), "stage": s["stage"], "seconds": float(s.get("seconds", np.nan)),
+             "status": s.get("status", "")} for s in stages]
+    return ReportTable("timings", "Wall time per stage", pd.DataFrame(rows), caption=(
+        "Seconds each stage took when it ran (from <run>/demo/timings.json); 'skipped' stages were complete already."))
+
+
+BUILDERS = {
+    "sae_fidelity": fidelity_table, "event_stats": event_stats_table, "zero_out": zero_out_table,
+    "ranking_overlap": overlap_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
+    "target_offtarget": target_offtarget_table, "joint_dropout": joint_dropout_table, "steering": steering_table,
+    "probes": probes_table, "hook_sites": hook_sites_table, "timings": timings_table,
+}
+
+
+def headline(run: RunData) -> list[dict]:
+    """Per sub-run: raw SR, hooked SR per site and ΔSR per ranking with intervals (numbers, for the summary)."""
+    out = []
+    for sub in run.subruns:
+        item: dict = {"policy": sub.label, "hooked": [], "zero_out": []}
+        fid = sub.table("fidelity", "fidelity")
+        if fid is not None and len(fid):
+            r = fid.iloc[0]
+            item["raw_sr"] = [float(r["raw_sr"]), float(r["raw_sr_lo"]), float(r["raw_sr_hi"])]
+            item["n_trials"] = int(r["n"]) if "n" in r else None
+            for _, r in fid.iterrows():
+                item["hooked"].append({"site": r["site"], "sr": [float(r["hooked_sr"]), float(r["hooked_sr_lo"]), float(r["hooked_sr_hi"])]})
+        zo = sub.table("zero_out", "zero_out_summary")
+        if zo is not None and len(zo):
+            item["zero_out_site"] = _experiment_site(sub, "zero_out")
+            for _, r in _ordered_rankings(zo, []).iterrows():
+                item["zero_out"].append({"ranking": r["ranking"], "sr": float(r["sr"]),
+                                         "delta_sr": [float(r["delta_sr"]), float(r["delta_sr_lo"]), float(r["delta_sr_hi"])],
+                                         "p_vs_random": float(r["p_vs_random_features"]) if "p_vs_random_features" in r else None})
+        out.append(item)
+    return out
+
+
+def dumps(obj) -> str:
+    return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
+
+
+__all__ = ["ReportTable", "BUILDERS", "display_frame", "markdown", "headline", "RANKING_TITLES"]

@@ -1,0 +1,141 @@
+"""The report on a toy-world run built by the real stage functions (see conftest.py)."""
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eventsae.experiments.toy import FEATURE_PLUS_X, FEATURE_PLUS_Y
+from eventsae.report import build_report
+from eventsae.report.tables import display_frame, markdown
+from eventsae.rundir import RunDirError
+
+EXPECTED_FIGURES = {"heatmap-toy-a", "heatmap-toy-b", "cluster-space-toy-a", "cluster-space-toy-b", "bundles-toy-a",
+                    "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a"}
+EXPECTED_TABLES = {"sae_fidelity", "event_stats", "zero_out", "ranking_overlap", "topk", "alpha_sweep", "target_offtarget",
+                   "joint_dropout", "steering", "probes", "timings"}
+
+
+@pytest.fixture(scope="module")
+def report(toy_run):
+    index = build_report(toy_run)
+    return index, json.loads((index.parent / "manifest.json").read_text())
+
+
+def test_report_has_every_table_and_figure_with_files(report):
+    index, manifest = report
+    root = index.parent
+    assert {f["id"] for f in manifest["figures"]} == EXPECTED_FIGURES
+    assert {t["id"] for t in manifest["tables"]} == EXPECTED_TABLES
+    for f in manifest["figures"]:
+        assert (root / f["png"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert b"<svg" in (root / f["svg"]).read_bytes()[:2000]
+    for t in manifest["tables"]:
+        df = pd.read_csv(root / t["csv"])
+        assert len(df) == t["rows"] > 0
+        md = (root / t["md"]).read_text()
+        assert md.count("\n| ") >= t["rows"]  # header + one line per row
+    status = {s["id"]: s["status"] for s in manifest["sections"]}
+    assert status["hook-sites"] == "not run" and status["zero-out"] == "ok" and status["gallery"] == "ok"
+
+
+def test_planted_causal_feature_shows_up_in_the_tables(report):
+    """Zeroing +x stops every reach-right rollout (half of the trials): ΔSR = -50 pp; +y the same for reach-up."""
+    index, _ = report
+    top = pd.read_csv(index.parent / "tables" / "topk.csv")
+    for f in (FEATURE_PLUS_X, FEATURE_PLUS_Y):
+        rows = top[top["feature"] == f]
+        if len(rows):
+            assert np.allclose(rows["delta_sr"], -0.5) and (rows["delta_sr_hi"] < 0).all()
+    assert (top["feature"] == FEATURE_PLUS_X).any()
+    others = top[~top["feature"].isin([FEATURE_PLUS_X, FEATURE_PLUS_Y])]
+    assert (others["delta_sr"] == 0).all()
+    md = (index.parent / "tables" / "topk.md").read_text()
+    assert "-50.0 [" in md
+    fid = pd.read_csv(index.parent / "tables" / "sae_fidelity.csv").set_index("policy")
+    assert fid.loc["toy-a", "hooked_sr"] == fid.loc["toy-a", "raw_sr"]  # the toy SAE reconstructs exactly
+    assert np.isnan(fid.loc["toy-b", "hooked_sr"])  # no closed-loop run for toy-b
+    html = index.read_text()
+    assert "Not run for: toy-b" in html
+
+
+def test_page_is_self_contained(report):
+    index, manifest = report
+    html = index.read_text()
+    assert not re.search(r"https?://", html)
+    srcs = re.findall(r'\bsrc="([^"]*)"', html)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert len(re.findall(r"<img data-figure=", html)) == len(manifest["figures"])
+    assert "<script" not in html
+    assert all(h.startswith(("#", "tables/", "figures/", "data:")) for h in re.findall(r'\bhref="([^"]*)"', html))
+
+
+def test_sections_without_data_say_not_run(toy_run_copy):
+    for sub in ("toy-a", "toy-b"):
+        shutil.rmtree(toy_run_copy / sub / "experiments", ignore_errors=True)
+        shutil.rmtree(toy_run_copy / sub / "rankings")
+    (toy_run_copy / "toy-a" / "experiments" / "probes").mkdir(parents=True)
+    (toy_run_copy / "toy-a" / "experiments" / "probes" / "SKIPPED.json").write_text(
+        json.dumps({"reason": "only 2 failed rollouts; 5-fold probes need 5"}))
+    index = build_report(toy_run_copy)
+    manifest = json.loads((index.parent / "manifest.json").read_text())
+    status = {s["id"]: (s["status"], s["note"]) for s in manifest["sections"]}
+    for sec in ("summary", "heatmaps", "overlap", "zero-out", "topk", "alpha", "steering", "gallery"):
+        assert status[sec][0] == "not run", sec
+    assert status["events"][0] == "ok" and status["fidelity"][0] == "ok"
+    assert "only 2 failed rollouts" in status["probes"][1]
+    html = index.read_text()
+    assert html.count('class="not-run"') >= 8
+    assert "toy-a: only 2 failed rollouts; 5-fold probes need 5" in html
+
+
+def test_rebuilding_replaces_the_report_atomically(toy_run_copy):
+    index = build_report(toy_run_copy)
+    (index.parent / "stale.txt").write_text("old")
+    index2 = build_report(toy_run_copy)
+    assert index2 == index and not (index.parent / "stale.txt").exists()
+    assert not [p for p in toy_run_copy.iterdir() if p.name.startswith(".report")]
+
+
+def test_bad_input_names_what_and_where(tmp_path, toy_run_copy):
+    with pytest.raises(RunDirError, match="does not exist"):
+        build_report(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunDirError, match="holds no pipeline outputs"):
+        build_report(tmp_path / "empty")
+    before = build_report(toy_run_copy).parent.joinpath("manifest.json").read_text()
+    bad = toy_run_copy / "toy-a" / "experiments" / "zero_out" / "zero_out_summary.csv"
+    bad.write_bytes(b"\xff\xfe\x00garbage\n\x00\x01")
+    with pytest.raises(RunDirError, match="zero_out_summary.csv"):
+        build_report(toy_run_copy)
+    assert (toy_run_copy / "report" / "manifest.json").read_text() == before  # the last good report is kept whole
+    assert not [p for p in toy_run_copy.iterdir() if p.name.startswith(".report")]
+
+
+def test_display_merges_intervals_and_formats_percentages():
+    df = pd.DataFrame({"ranking": ["event_aligned"], "sr": [0.5], "sr_lo": [0.25], "sr_hi": [0.75], "delta_sr": [-0.25],
+                       "delta_sr_lo": [-0.5], "delta_sr_hi": [np.nan], "p_vs_random_features": [0.0004]})
+    out = display_frame(df)
+    assert list(out.columns) == ["Ranking", "SR (%)", "ΔSR (pp)", "p vs random (features)"]
+    assert out.iloc[0].tolist() == ["Event-aligned", "50.0 [25.0, 75.0]", "-25.0", "4.0e-04"]
+    assert markdown(out).splitlines()[2] == "| Event-aligned | 50.0 [25.0, 75.0] | -25.0 | 4.0e-04 |"
+
+
+def test_report_in_headless_chromium(report, report_browser, tmp_path):
+    reason = report_browser.chromium_or_skip_reason()
+    if reason:
+        pytest.skip(reason)
+    index, manifest = report
+    got = report_browser.inspect_report(index, screenshot=tmp_path / "shot.png")
+    errors = [m for m in got["console"] if m["type"] in ("error", "warning")]
+    assert not errors and not got["page_errors"] and not got["failed_requests"], (errors, got["page_errors"])
+    assert all(u.startswith(("file://", "data:")) for u in got["requests"]), got["requests"]
+    figs = got["figures"]
+    assert sorted(f["id"] for f in figs) == sorted(f["id"] for f in manifest["figures"])
+    assert all(f["complete"] and f["w"] > 100 and f["h"] > 50 for f in figs), figs
+    assert sorted(got["tables"]) == sorted(t["id"] for t in manifest["tables"])
+    assert dict(got["sections"])["hook-sites"] == "not run"
+    assert (tmp_path / "shot.png").stat().st_size > 10_000
