@@ -143,6 +143,19 @@ def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:
     return Path(run_dir) / "codes" / site / aggregation.tag
 
 
+def sae_fingerprint(sae: SAELike) -> str:
+    """Short hash of the SAE's decoder (and encoder when present): codes of another SAE are another stage."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("W_dec", "b_dec", "W_enc", "b_enc", "threshold"):
+        t = getattr(sae, name, None)
+        if isinstance(t, torch.Tensor):
+            h.update(name.encode())
+            h.update(t.detach().float().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def check_sae_matches_store(sae: SAELike, store: ActivationStore) -> None:
     """Raise a ValueError naming both when the SAE does not belong to the store's site."""
     if int(sae.d_in) != store.dim:
@@ -251,7 +264,8 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     check_sae_matches_store(sae, store)
     out = Path(out) if out is not None else codes_dir(run_dir, cfg.site, cfg.aggregation)
     config = cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
-                                                    "metadata": dict(getattr(sae, "metadata", {}) or {})}}
+                                                    "site": (getattr(sae, "metadata", None) or {}).get("site"),
+                                                    "fingerprint": sae_fingerprint(sae)}}
     rundir.prepare_stage(out, config, ignore_keys=("read_rows", "encode_batch"))
     if rundir.is_complete(out):
         log.info("codes for %s (%s) are complete; skipping", cfg.site, cfg.aggregation.tag)
@@ -452,5 +466,5 @@ class RawActivations(torch.nn.Module):
         return z
 
 
-__all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "codes_dir",
+__all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "codes_dir", "sae_fingerprint",
            "check_sae_matches_store", "compute_codes", "write_codes"]

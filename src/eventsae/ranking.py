@@ -82,7 +82,7 @@ class RankConfig(BaseModel):
     block_features: int = Field(4096, gt=0)
     event_batch: int = Field(128, gt=0, description="events projected at once inside a tile")
     inner_features: int = Field(1024, gt=0, description="columns of a tile scored at once (cache blocking)")
-    workers: int = Field(2, gt=0, description="threads scoring feature blocks in parallel")
+    workers: int = Field(1, gt=0, description="threads scoring feature blocks in parallel (2 was slower than 1 on the shared 2-core test machine; see docs/benchmarks.md)")
 
 
 def templates(w: int) -> np.ndarray:
@@ -460,16 +460,20 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     from eventsae.codes import codes_dir
 
     out = rankings_dir(run_dir, cfg.site)
-    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers"),
-                         seeds={"random_alive": cfg.seed})
-    if rundir.is_complete(out):
-        log.info("rankings for %s are complete; skipping", cfg.site)
-        return out
     if codes is None:
         cdir = codes_dir(run_dir, cfg.site, cfg.aggregation)
         if not rundir.is_complete(cdir):
             raise RunDirError(f"no per-timestep codes at {cdir}: run `eventsae codes --run {run_dir} --site {cfg.site}` first")
         codes = CodesStore(cdir)
+    # The codes' own config (SAE fingerprint, aggregation) is part of this stage's config,
+    # so rankings of other codes are refused rather than silently reused.
+    codes_cfg = rundir.read_json(codes.path / "config.json").get("config", {})
+    rundir.prepare_stage(out, cfg.model_dump(mode="json") | {"codes": codes_cfg},
+                         ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers"),
+                         seeds={"random_alive": cfg.seed})
+    if rundir.is_complete(out):
+        log.info("rankings for %s are complete; skipping", cfg.site)
+        return out
     events, table, labels = load_events(run_dir)
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
