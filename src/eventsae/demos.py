@@ -389,11 +389,14 @@ def register(app) -> None:
     ) -> None:
         from eventsae.envs.suites import EVAL_VARIATIONS, get_suite
 
-        typer.echo("| task | expert success | steps to success: median | p95 | max | max_steps |")
-        typer.echo("|---|---|---|---|---|---|")
+        from eventsae.envs.suites import max_steps_for
+
+        typer.echo("| task | expert success | steps to success: median | p95 | max | rule 1.5x max | max_steps |")
+        typer.echo("|---|---|---|---|---|---|---|")
         for task in get_suite(suite):
             s = expert_stats(task, EVAL_VARIATIONS[:episodes], max_steps=max_steps).summary()
+            rule = max_steps_for(s["steps_max"]) if s["successes"] else "-"
             typer.echo(f"| {task} | {s['successes']}/{s['episodes']} | {s['steps_median']:.0f} | "
-                       f"{s['steps_p95']:.0f} | {s['steps_max']} | {task_spec(task).max_steps} |")
+                       f"{s['steps_p95']:.0f} | {s['steps_max']} | {rule} | {task_spec(task).max_steps} |")
 
     app.add_typer(demos_app, name="demos")

@@ -7,6 +7,7 @@ from eventsae.envs import (
     get_suite,
     instruction_for,
     instruction_index,
+    max_steps_for,
     task_names,
     task_spec,
 )
@@ -60,3 +61,9 @@ def test_train_and_eval_variations_are_disjoint():
     assert TRAIN_VARIATIONS.stop <= EVAL_VARIATIONS.start
     assert len(EVAL_VARIATIONS) > 50  # beyond Meta-World's 50 stored variations
     assert task_names() == sorted(task_names())
+
+
+def test_max_steps_rule():
+    assert [max_steps_for(n) for n in (60, 76, 84, 20)] == [90, 120, 130, 30]
+    for name in get_suite("default"):
+        assert task_spec(name).max_steps % 10 == 0

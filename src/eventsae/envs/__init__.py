@@ -15,6 +15,7 @@ from eventsae.envs.suites import (
     get_suite,
     instruction_for,
     instruction_index,
+    max_steps_for,
     task_names,
     task_spec,
 )
@@ -30,5 +31,6 @@ def make_env(task: str, n: int, **kwargs) -> "BatchEnv":
 __all__ = [
     "BatchEnv", "CameraConfig", "Observation", "TaskSpec", "SUITES", "TRAIN_VARIATIONS", "EVAL_VARIATIONS",
     "get_suite", "task_spec", "task_names", "instruction_for", "instruction_index", "all_instructions",
+    "max_steps_for",
     "make_env", "gl_backend",
 ]

@@ -38,7 +38,8 @@ class TaskSpec:
     skill: str                     # reach / push / pick-place / drawer / button / window / door / insert
 
 
-# max_steps: see docs/benchmarks.md ("Simulator") for the expert figures they come from.
+# max_steps = max_steps_for(slowest successful clean-expert episode over 100 held-out
+# variations, measured with `eventsae demos expert-stats`); figures in docs/benchmarks.md.
 _SPECS: dict[str, TaskSpec] = {
     s.name: s
     for s in (
@@ -47,7 +48,7 @@ _SPECS: dict[str, TaskSpec] = {
             "move the gripper to the goal position",
             "put the gripper at the target",
             "go to the red target point",
-        ), 80, "reach"),
+        ), 130, "reach"),
         TaskSpec("push-v3", (
             "push the puck to the goal",
             "slide the puck onto the green target",
@@ -59,13 +60,13 @@ _SPECS: dict[str, TaskSpec] = {
             "grasp the puck and put it on the blue target",
             "lift the puck and move it to the goal",
             "pick the puck up and set it at the target",
-        ), 150, "pick-place"),
+        ), 90, "pick-place"),
         TaskSpec("drawer-open-v3", (
             "open the drawer",
             "pull the drawer open",
             "slide the drawer out",
             "grab the handle and pull out the drawer",
-        ), 120, "drawer"),
+        ), 140, "drawer"),
         TaskSpec("drawer-close-v3", (
             "close the drawer",
             "push the drawer shut",
@@ -89,21 +90,27 @@ _SPECS: dict[str, TaskSpec] = {
             "slide the window shut",
             "push the window sideways to close it",
             "move the window handle to close the window",
-        ), 150, "window"),
+        ), 140, "window"),
         TaskSpec("door-open-v3", (
             "open the door",
             "pull the door open",
             "swing the door open by its handle",
             "grab the handle and open the door",
-        ), 150, "door"),
+        ), 190, "door"),
         TaskSpec("peg-insert-side-v3", (
             "insert the peg into the hole",
             "put the peg in the hole from the side",
             "pick up the peg and push it into the hole",
             "slide the peg sideways into the hole",
-        ), 150, "insert"),
+        ), 390, "insert"),
     )
 }
+
+def max_steps_for(slowest_expert_steps: int) -> int:
+    """Episode length rule: 1.5x the slowest successful expert episode, rounded up to 10 steps
+    (learned policies are slower than the expert; shorter episodes keep everything fast)."""
+    return 10 * -(-3 * int(slowest_expert_steps) // 20)  # ceil(1.5 n / 10) * 10 in integers
+
 
 SUITES: dict[str, list[str]] = {
     # One task per skill family: reach, push, pick-place, drawer, button, window.
