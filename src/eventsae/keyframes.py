@@ -124,8 +124,25 @@ def _backtrack(pred: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- reference
 
 
+def feasibility_matrix(positions: np.ndarray, eta: float, metric: Metric = "geometric") -> np.ndarray:
+    """bool [T, T]: entry (i, j), i < j, says whether every frame strictly between is within
+    eta of the reconstruction between i and j. O(T^3) work (reference for tests)."""
+    P = _validate(positions, eta, metric)
+    T = len(P)
+    cols = tuple(np.ascontiguousarray(P[:, d]) for d in range(P.shape[1]))
+    feas = np.zeros((T, T), dtype=bool)
+    for i in range(T - 1):
+        j = np.arange(i + 1, T)[:, None]
+        k = np.arange(i + 1, T)[None, :]
+        err = _segment_errors(cols, np.full((1, 1), i), j, k, metric)
+        err = np.where(k < j, err, -np.inf)
+        feas[i, i + 1 :] = err.max(axis=1) <= eta
+    return feas
+
+
 def awe_waypoints_bruteforce(positions: np.ndarray, eta: float, metric: Metric = "geometric") -> np.ndarray:
-    """Exact minimal waypoints by the plain O(T^3) dynamic programme (reference for tests).
+    """Exact minimal waypoints by the plain dynamic programme over all O(T^2) segments,
+    each checked on all its frames (O(T^3); reference for tests and benchmarks).
 
     dist[j] = min over feasible i < j of dist[i] + 1, with the smallest such i as
     predecessor; the waypoints are the path back from T-1 (index 0 excluded).
@@ -134,20 +151,14 @@ def awe_waypoints_bruteforce(positions: np.ndarray, eta: float, metric: Metric =
     T = len(P)
     if T <= 1:
         return np.empty(0, dtype=np.int64)
-    cols = tuple(np.ascontiguousarray(P[:, d]) for d in range(P.shape[1]))
-    dist = np.full(T, np.iinfo(np.int64).max, dtype=np.int64)
+    feas = feasibility_matrix(P, eta, metric)
+    dist = np.zeros(T, dtype=np.int64)
     pred = np.full(T, -1, dtype=np.int64)
-    dist[0] = 0
     for j in range(1, T):
-        for i in range(j):
-            if j - i > 1:
-                k = np.arange(i + 1, j)
-                err = _segment_errors(cols, np.full_like(k, i), np.full_like(k, j), k, metric)
-                if err.max() > eta:
-                    continue
-            if dist[i] + 1 < dist[j]:
-                dist[j] = dist[i] + 1
-                pred[j] = i
+        i = np.flatnonzero(feas[:j, j])
+        best = dist[i].min()
+        pred[j] = i[np.argmax(dist[i] == best)]  # smallest i among the ties
+        dist[j] = best + 1
     return _backtrack(pred)
 
 
@@ -173,6 +184,7 @@ _MAX_BLOCK = 512
 _CELLS = 1 << 21  # bound on (rows x columns) cells per vectorised step
 _N_VIOLATORS = 4
 _STRIDE_SAMPLES = 16
+_SMALL_T = 48  # shorter pieces use the plain O(T^3) programme, which is faster there
 _REF_RATIO = 1.5  # the reference direction e is the first frame farther than this many budgets
 _GROUP_RADIUS = 0.25
 
@@ -418,57 +430,92 @@ def _pass_samples(cols, I, J, samples, eta, metric) -> np.ndarray:
     return ok
 
 
-def _layer_members(cols, Ps, Pr, F, reach_F, cand, eta, eta_c, metric, offsets) -> np.ndarray:
-    """Which candidates j have a feasible segment from some frontier row (any one will do).
+def _layer_members(cols, F, reach_F, groups, cand, eta, metric) -> np.ndarray:
+    """Which candidates j have a feasible segment from some row of the layer F (any one will do).
 
-    Rows are tried nearest first (shortest checks). Candidates that fail their nearest
-    row get a backward horizon: a scan from p_j towards earlier frames (on the reversed
-    trajectory ``Pr``) bounds the earliest start b_j, so only rows in (b_j, j) remain. The
-    worst frame of each failed check is kept per j and tested first against the next rows.
+    Each j first tries its nearest row (the shortest check); the worst frame of a failed
+    check is kept. For the rest, whole groups of nearby rows are ruled out at once: a
+    frame k after the group that is farther than eta + rho from the segment (apex, p_j) is
+    farther than eta from the segment of every row within rho of the apex. The rows of
+    the surviving groups are then tried nearest first, testing a few frames (the worst
+    frames of the failed checks of that j first) before each full check.
     """
-    T = len(Ps)
     member = np.zeros(cand.size, dtype=bool)
-    p = np.searchsorted(F, cand) - 1  # index into F of the next row to try, descending
-    lowest = np.full(cand.size, -1, dtype=np.int64)  # rows must be > lowest
+    p0 = np.searchsorted(F, cand) - 1
     viol = np.full((cand.size, _N_VIOLATORS), -1, dtype=np.int64)
-    open_ = np.flatnonzero(p >= 0)
-    width, rnd = 1, 0
-    while open_.size:
-        if rnd == 1 and open_.size * F.size > _FIRST_CELLS:
-            # backward horizons of the candidates still open after their nearest row
-            jj = cand[open_]
-            rev = _horizons(Pr, Ps[jj], T - jj, np.full(jj.size, eta_c), metric, offsets, limit=np.full(jj.size, T - 1 - int(F[0])))
-            lowest[open_] = T - 2 - rev
-            open_ = open_[F[np.maximum(p[open_], 0)] > lowest[open_]]
-            if not open_.size:
-                break
-        w = max(1, min(width, _CELLS // open_.size))
-        Wi = p[open_, None] - np.arange(w)[None, :]
-        okw = Wi >= 0
-        Wc = np.maximum(Wi, 0)
-        I = F[Wc]
-        Jb = np.broadcast_to(cand[open_, None], I.shape)
-        okw &= (reach_F[Wc] >= Jb) & (I > lowest[open_, None])
-        samples = [(I + Jb) // 2] + [np.broadcast_to(viol[open_, v, None], I.shape) for v in range(_N_VIOLATORS)]
-        okw[okw] = _pass_samples(cols, I[okw], Jb[okw], [s[okw] for s in samples], eta, metric)
-        has = okw.any(axis=1)
-        first = np.argmax(okw, axis=1)
-        none = open_[~has]
-        p[none] -= w
-        sel = open_[has]
-        if sel.size:
-            ii = I[has, first[has]]
-            ok, worst = _check(cols, ii, cand[sel], eta, metric)
-            member[sel[ok]] = True
-            failed = sel[~ok]
-            viol[failed, 1:] = viol[failed, :-1]
-            viol[failed, 0] = worst[~ok]
-            p[failed] = Wi[has][~ok, first[has][~ok]] - 1
-        keep = ~member[open_] & (p[open_] >= 0)
-        open_ = open_[keep]
-        open_ = open_[F[np.maximum(p[open_], 0)] > lowest[open_]]
+    idx = np.flatnonzero(p0 >= 0)
+    idx = idx[reach_F[p0[idx]] >= cand[idx]]
+    if idx.size:
+        I0, J0 = F[p0[idx]], cand[idx]
+        sm = _pass_samples(cols, I0, J0, [(I0 + J0) // 2], eta, metric)
+        ok, worst = _check(cols, I0[sm], J0[sm], eta, metric)
+        member[idx[sm][ok]] = True
+        viol[idx[sm][~ok], 0] = worst[~ok]
+    open_ = np.flatnonzero(~member & (p0 >= 1))
+    if not open_.size:
+        return member
+    ga, gb, grho = groups
+    g_reach = reach_F[ga]
+    pj, pr = [], []
+    step = max(1, _CELLS // ga.size)
+    for c0 in range(0, open_.size, step):
+        o = open_[c0 : c0 + step]
+        # groups with a row before j's nearest row, and a horizon reaching j
+        jo, go = np.nonzero((ga[None, :] < p0[o][:, None]) & (g_reach[None, :] >= cand[o][:, None]))
+        J = cand[o][jo]
+        A = F[ga[go]]
+        last = F[np.minimum(gb[go], p0[o][jo]) - 1]  # last row of the group that can be used
+        alive = np.ones(jo.size, dtype=bool)
+        span = J - last - 1
+        strided = [last + 1 + (span * q) // _STRIDE_SAMPLES for q in range(1, _STRIDE_SAMPLES)]
+        for k in [viol[o][jo, 0], (A + J) // 2, *strided]:
+            m = alive & (k > last) & (k < J)
+            if m.any():
+                w = np.flatnonzero(m)
+                err = _segment_errors(cols, A[w], J[w], k[w], metric)
+                alive[w[err > eta + grho[go[w]]]] = False
+        jo, go = jo[alive], go[alive]
+        # expand the surviving groups into rows (positions < p0[j])
+        n_rows = np.minimum(gb[go], p0[o][jo]) - ga[go]
+        rows = np.repeat(ga[go], n_rows) + (np.arange(n_rows.sum()) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows))
+        pj.append(np.repeat(o[jo], n_rows))
+        pr.append(rows)
+    pj = np.concatenate(pj)
+    pr = np.concatenate(pr)
+    if not pj.size:
+        return member
+    order = np.lexsort((-pr, pj))  # by j, nearest row first
+    pj, pr = pj[order], pr[order]
+    groups_j, g_start = np.unique(pj, return_index=True)
+    g_len = np.diff(np.append(g_start, pj.size))
+    g_of = np.repeat(np.arange(groups_j.size), g_len)
+    rank = np.arange(pj.size) - g_start[g_of]
+    ptr = np.zeros(groups_j.size, dtype=np.int64)
+    g_open = np.ones(groups_j.size, dtype=bool)
+    width = 4
+    while g_open.any():
+        sel = np.flatnonzero(g_open[g_of] & (rank >= ptr[g_of]) & (rank < ptr[g_of] + width))
+        I, J = F[pr[sel]], cand[pj[sel]]
+        V = viol[pj[sel]]
+        okw = _pass_samples(cols, I, J, [V[:, v] for v in range(_N_VIOLATORS)] + [(I + J) // 2], eta, metric)
+        surv = sel[okw]
+        first_of = np.full(groups_j.size, -1, dtype=np.int64)
+        uniq, at = np.unique(g_of[surv], return_index=True)
+        first_of[uniq] = surv[at]
+        touched = np.unique(g_of[sel])
+        ptr[touched[first_of[touched] < 0]] += width
+        has = touched[first_of[touched] >= 0]
+        if has.size:
+            q = first_of[has]
+            ok, worst = _check(cols, F[pr[q]], cand[pj[q]], eta, metric)
+            member[pj[q[ok]]] = True
+            g_open[has[ok]] = False
+            jv = pj[q[~ok]]
+            viol[jv, 1:] = viol[jv, :-1]
+            viol[jv, 0] = worst[~ok]
+            ptr[has[~ok]] = rank[q[~ok]] + 1
+        g_open &= ptr < g_len
         width *= 4
-        rnd += 1
     return member
 
 
@@ -505,26 +552,24 @@ def _group_rows(P: np.ndarray, F: np.ndarray, radius: float) -> list[tuple[int, 
     return out
 
 
-def _layer_horizons(Ps, F, eta, eta_c, metric, offsets) -> np.ndarray:
-    """Sound horizon of every row of the layer F (sorted).
+def _layer_horizons(Ps, F, eta, eta_c, metric, offsets):
+    """Sound horizons of the rows of the layer F (sorted), and the row groups they came from.
 
     Geometric: one scan per group of nearby rows (apex = the group's first point, budget
-    eta + the group's radius, frames after the group's last row). Time: one scan per row
-    with the ball rule (time-feasible segments are also geometric-feasible, but the ball
-    rule is much tighter for them).
+    eta + the group's radius rho, frames after the group's last row). Time: one scan per
+    row with the ball rule (much tighter for time-linear segments); groups are single rows.
+    Returns (reach [|F|], groups [(start, end) positions in F, apex row, rho] as arrays).
     """
-    if metric == "time":
-        return _horizons(Ps, Ps[F], F + 1, np.full(F.size, eta_c), metric, offsets)
-    if _GROUP_RADIUS <= 0:
-        return _horizons(Ps, Ps[F], F + 1, np.full(F.size, eta_c), metric, offsets)
+    if metric == "time" or _GROUP_RADIUS <= 0:
+        reach = _horizons(Ps, Ps[F], F + 1, np.full(F.size, eta_c), metric, offsets)
+        pos = np.arange(F.size)
+        return reach, (pos, pos + 1, np.zeros(F.size))
     groups = _group_rows(Ps, F, _GROUP_RADIUS * eta)
-    first = np.array([F[a] for a, _, _ in groups])
-    last = np.array([F[b - 1] for _, b, _ in groups])
-    rho = np.array([g[2] for g in groups])
-    eta_g = eta_c + rho * (1 + 1e-9) + 1e-12 * float(np.abs(Ps).max())
-    hz = _horizons(Ps, Ps[first], last + 1, eta_g, metric, offsets)
-    sizes = np.array([b - a for a, b, _ in groups])
-    return np.repeat(hz, sizes)
+    a = np.array([g[0] for g in groups])
+    b = np.array([g[1] for g in groups])
+    rho = np.array([g[2] for g in groups]) * (1 + 1e-9) + 1e-12 * float(np.abs(Ps).max())
+    hz = _horizons(Ps, Ps[F[a]], F[b - 1] + 1, eta_c + rho, metric, offsets)
+    return np.repeat(hz, b - a), (a, b, rho)
 
 
 def _shortest_path(P: np.ndarray, eta: float, metric: str) -> np.ndarray:
@@ -533,7 +578,6 @@ def _shortest_path(P: np.ndarray, eta: float, metric: str) -> np.ndarray:
     Ps = P if P.shape[1] >= 2 else np.concatenate([P, np.zeros_like(P)], axis=1)
     # slack for the pruning rules only (never for the decision): covers rounding
     eta_c = eta * (1 + 1e-9) + 1e-12 * float(np.abs(P).max()) + 1e-300
-    Pr = Ps[::-1].copy()
     offsets = _scan_offsets(T - 1)
     dist = np.full(T, -1, dtype=np.int64)
     reach = np.full(T, -1, dtype=np.int64)
@@ -541,11 +585,11 @@ def _shortest_path(P: np.ndarray, eta: float, metric: str) -> np.ndarray:
     layers = [np.zeros(1, dtype=np.int64)]
     while dist[T - 1] < 0:
         F = layers[-1]
-        reach[F] = _layer_horizons(Ps, F, eta, eta_c, metric, offsets)
+        reach[F], groups = _layer_horizons(Ps, F, eta, eta_c, metric, offsets)
         hi = int(reach[F].max())
         cand = np.arange(int(F[0]) + 1, hi + 1)
         cand = cand[dist[cand] < 0]
-        member = _layer_members(cols, Ps, Pr, F, reach[F], cand, eta, eta_c, metric, offsets)
+        member = _layer_members(cols, F, reach[F], groups, cand, eta, metric)
         new = cand[member]
         if new.size == 0:  # pragma: no cover - (i, i+1) is always feasible
             raise AssertionError("AWE search stalled; this is a bug")
@@ -589,6 +633,8 @@ def awe_waypoints(
     for a, b in zip(cuts[:-1], cuts[1:]):
         if b - a == 1:
             out.append(np.array([b], dtype=np.int64))
+        elif b - a < _SMALL_T:
+            out.append(awe_waypoints_bruteforce(P[a : b + 1], eta, metric) + a)
         else:
             out.append(_shortest_path(P[a : b + 1], eta, metric) + a)
     return np.concatenate(out)
