@@ -4,7 +4,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae import rundir
 from eventsae.codes import AggregationConfig, CodesStore, codes_dir, write_codes
 from eventsae.ranking import (RankConfig, RankingResult, make_rankings, overlap_table, prepare_events, random_alive, rank,
                               reference_scores, score_features, templates)
@@ -131,7 +130,7 @@ def test_each_ranking_orders_planted_shapes_by_its_formula(tmp_path):
     assert set(ev_order[:3]) == {f["pulse"], f["step_up"], f["step_down"]}
     # Task-mean: the constant feature is on top.
     assert int(np.argmax(s.R_task)) == f["constant"]
-    # Window-mean: magnitude near events (the step-up staircase is high at both windows, > constant 3? no: 1 and 2)
+    # Window-mean: magnitude near events; the constant (3.0) beats the staircases (1 and 2 near the events).
     assert int(np.argmax(s.R_window)) == f["constant"]
     assert s.R_window[f["plateau"]] > s.R_window[f["noise"]]
     # Alive: the dead feature is excluded everywhere.
