@@ -25,7 +25,9 @@ COMMAND_MODULES = [
     "eventsae.policies.cli",
     "eventsae.recording",
     "eventsae.sae.cli",
+    "eventsae.events.cli",
     "eventsae.experiments.cli",
+    "eventsae.demo",
 ]
 
 

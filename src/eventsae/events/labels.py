@@ -1,0 +1,289 @@
+"""Cluster labels (phrase + phase): the offline kinematic labeller and the ``annotate`` stage.
+
+Phases are the closed set of the paper (adapted from Robo2VLM): pre_grasp, immobilization,
+contact, detach, post_grasp, transition.
+
+Kinematic labeller (default, no network). Per keyframe event at step t, with a window of
+w steps, the commanded gripper (positive closes), the end-effector speed and its distance
+to the object:
+
+1. the gripper starts closing within w steps of t                      -> immobilization
+2. the gripper starts opening within w steps of t                      -> detach
+3. the gripper is closed at t (holding), or the end effector is within
+   ``contact_radius`` of the object                                   -> contact
+4. before the first engagement (first close, else first contact) and
+   approaching the object (distance falling by > approach_eps over the
+   window; without object positions: moving)                           -> pre_grasp
+5. after the last release (last open, else last contact)               -> post_grasp
+6. otherwise (pauses, moves between phases)                            -> transition
+
+A cluster takes the majority phase of its events (ties: the order above); its phrase
+combines a phase description with the task instruction.
+
+``run_annotate`` writes ``<run>/events/labels.json`` = {cluster: {"phrase", "phase",
+"source"}} (``source`` is "kinematic" or "vlm:<model>"), the same under
+``labels_<backend>.json``, and ``labels_failures.json`` listing the clusters that got
+no label and why. A stage with failures is not marked complete, so a re-run retries
+them (valid VLM replies come from the cache).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae.events.vlm import PHASES
+
+log = logging.getLogger(__name__)
+
+PHASE_TEXT = {
+    "pre_grasp": "approaching the object",
+    "immobilization": "closing the gripper on the object",
+    "contact": "moving the object in contact",
+    "detach": "releasing the object",
+    "post_grasp": "retreating after the interaction",
+    "transition": "moving between phases",
+}
+
+
+class KinematicConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    window: int = Field(5, ge=0, description="steps around the keyframe that count as 'at' the event")
+    contact_radius: float = Field(0.05, ge=0, description="end effector within this of the object: contact (m)")
+    approach_eps: float = Field(0.005, ge=0, description="distance drop over the window that counts as approaching (m)")
+    min_speed: float = Field(1e-4, ge=0, description="speed (m/step) below which the arm counts as still")
+
+
+class VLMConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    base_url: str = "http://127.0.0.1:8000/v1"
+    model: str = ""
+    api_key: str | None = Field(None, exclude=True, description="prefer api_key_env; never written to config.json")
+    api_key_env: str | None = "OPENAI_API_KEY"
+    n_clips: int = Field(4, ge=1, description="exemplar sequences per cluster, from distinct episodes")
+    image_scale: int = Field(2, ge=1)
+    timeout_s: float = Field(60.0, gt=0)
+    max_attempts: int = Field(3, ge=1)
+    backoff_s: float = Field(1.0, ge=0)
+    max_backoff_s: float = Field(30.0, ge=0)
+    temperature: float = 0.0
+    max_tokens: int = Field(200, ge=1)
+
+
+class AnnotateConfig(BaseModel):
+    """Config of the ``annotate`` stage."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    backend: Literal["kinematic", "vlm"] = "kinematic"
+    only_recurring: bool = Field(False, description="label only recurring clusters")
+    kinematic: KinematicConfig = Field(default_factory=KinematicConfig)
+    vlm: VLMConfig = Field(default_factory=VLMConfig)
+
+
+# --------------------------------------------------------------------------- kinematic labeller
+
+
+def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> list[str]:
+    """Phase of each keyframe time in one episode's step table (sorted by t)."""
+    from eventsae.keyframes import gripper_changes
+
+    T = len(ep)
+    g = ep["gripper_action"].to_numpy(dtype=np.float64)
+    closed = g > 0
+    changes = gripper_changes(g)
+    closes = changes[closed[changes]]
+    opens = changes[~closed[changes]]
+    ee = ep[["ee_x", "ee_y", "ee_z"]].to_numpy(dtype=np.float64)
+    speed = np.linalg.norm(np.diff(ee, axis=0, prepend=ee[:1]), axis=1)
+    have_obj = all(c in ep for c in ("obj_x", "obj_y", "obj_z"))
+    if have_obj:
+        obj = ep[["obj_x", "obj_y", "obj_z"]].to_numpy(dtype=np.float64)
+        have_obj = bool(np.isfinite(obj).all())
+    dist = np.linalg.norm(ee - obj, axis=1) if have_obj else None
+    near = dist <= cfg.contact_radius if have_obj else np.zeros(T, dtype=bool)
+    engaged = np.flatnonzero(closed | near)
+    first_engage = int(closes[0]) if closes.size else (int(engaged[0]) if engaged.size else T)
+    last_release = int(opens[-1]) if opens.size else (int(engaged[-1]) if engaged.size else -1)
+    w = cfg.window
+    out = []
+    for t in np.asarray(times, dtype=np.int64).tolist():
+        a, b = max(0, t - w), min(T - 1, t + w)
+        if closes.size and np.any(np.abs(closes - t) <= w):
+            out.append("immobilization")
+        elif opens.size and np.any(np.abs(opens - t) <= w):
+            out.append("detach")
+        elif closed[t] or near[t]:
+            out.append("contact")
+        elif t < first_engage and (
+            (dist[a] - dist[b] > cfg.approach_eps) if have_obj else (speed[a : b + 1].max() > cfg.min_speed)
+        ):
+            out.append("pre_grasp")
+        elif t > last_release >= 0:
+            out.append("post_grasp")
+        else:
+            out.append("transition")
+    return out
+
+
+def _phrase(phase: str, instruction: str, holding: bool) -> str:
+    text = PHASE_TEXT[phase]
+    if phase == "contact":
+        text = "carrying the grasped object" if holding else "pushing against the object"
+    return f"{text} ({instruction})" if instruction else text
+
+
+def kinematic_labels(events: pd.DataFrame, steps: pd.DataFrame, cfg: KinematicConfig) -> tuple[dict[str, dict[str, Any]], pd.DataFrame]:
+    """Labels of every cluster in ``events`` (needs episode, t, cluster, instruction) from the
+    per-step table; returns (labels, events with a ``phase`` column)."""
+    events = events.copy()
+    events["phase"] = ""
+    by_ep = {e: g.sort_values("t") for e, g in steps.groupby("episode")}
+    for e, idx in events.groupby("episode").indices.items():
+        if e not in by_ep:
+            raise ValueError(f"episode {e}: no step table for its keyframes")
+        events.loc[events.index[idx], "phase"] = event_phases(by_ep[e], events["t"].to_numpy()[idx], cfg)
+    holding = np.zeros(len(events), dtype=bool)
+    for e, idx in events.groupby("episode").indices.items():
+        g = by_ep[e]["gripper_action"].to_numpy()
+        holding[idx] = g[events["t"].to_numpy()[idx]] > 0
+    events["holding"] = holding
+    labels = {}
+    for cid, g in events.groupby("cluster", sort=True):
+        votes = Counter(g["phase"])
+        phase = max(PHASES, key=lambda p: (votes.get(p, 0), -PHASES.index(p)))
+        instr = str(g["instruction"].mode().iloc[0]) if "instruction" in g else ""
+        labels[cid] = {"phrase": _phrase(phase, instr, bool(g["holding"].mean() > 0.5)), "phase": phase,
+                       "source": "kinematic", "votes": {p: int(votes[p]) for p in PHASES if votes.get(p)}}
+    return labels, events.drop(columns=["holding"])
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def _exemplars(events: pd.DataFrame, desc: np.ndarray | None, n: int) -> pd.DataFrame:
+    """Up to n events of one cluster from distinct episodes, nearest to the cluster's mean descriptor first."""
+    if desc is not None:
+        c = desc.mean(axis=0)
+        order = np.argsort(-(desc @ c), kind="stable")
+    else:
+        order = np.lexsort((events["t"].to_numpy(), events["episode"].to_numpy()))
+    picked, seen = [], set()
+    for i in order:
+        e = int(events["episode"].iloc[i])
+        if e not in seen:
+            seen.add(e)
+            picked.append(i)
+        if len(picked) == n:
+            break
+    return events.iloc[picked]
+
+
+def _tag(backend: str, model: str) -> str:
+    return "kinematic" if backend == "kinematic" else "vlm_" + re.sub(r"[^A-Za-z0-9._-]+", "_", model)
+
+
+def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[str, Any]:
+    """The ``annotate`` stage: a phrase and phase per event cluster -> labels.json."""
+    from rich.progress import track
+
+    from eventsae.events.bundles import strip_indices, upscale
+    from eventsae.events.vlm import ChatClient, build_messages, build_prompt, request_label
+    from eventsae.keyframes import stage_dir
+    from eventsae.rollouts import Rollouts
+    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
+
+    config = config or AnnotateConfig()
+    run_dir = Path(run_dir)
+    out = run_dir / "events"
+    cpath = out / "clusters.parquet"
+    if not cpath.exists():
+        raise RunDirError(f"{cpath} does not exist; run `eventsae events --run {run_dir}` first")
+    if config.backend == "vlm" and not config.vlm.model:
+        raise ValueError("the vlm backend needs a model name (--model)")
+    tag = _tag(config.backend, config.vlm.model)
+    sdir = stage_dir(run_dir, f"annotate_{tag}")
+    cfg_dump = config.model_dump()
+    if config.backend == "kinematic":
+        cfg_dump.pop("vlm")
+    else:
+        cfg_dump.pop("kinematic")
+    prepare_stage(sdir, cfg_dump, ignore_keys=())
+    own = out / f"labels_{tag}.json"
+    if is_complete(sdir) and own.exists():
+        log.info("annotate: %s is complete, skipping", sdir)
+        atomic_write_json(out / "labels.json", read_json(own))
+        return read_json(sdir / "COMPLETE.json")
+    events = pd.read_parquet(cpath)
+    table = pd.read_parquet(out / "cluster_table.parquet")
+    if config.only_recurring:
+        keep = set(table.loc[table["recurring"], "cluster"])
+        events = events[events["cluster"].isin(keep)]
+        table = table[table["recurring"]]
+    rollouts = Rollouts.open(run_dir)
+    labels: dict[str, dict[str, Any]] = {}
+    failures: dict[str, dict[str, Any]] = {}
+    if config.backend == "kinematic":
+        steps = rollouts.steps(sorted(events["episode"].unique().tolist()))
+        labels, _ = kinematic_labels(events, steps, config.kinematic)
+    else:
+        vc = config.vlm
+        api_key = vc.api_key or (os.environ.get(vc.api_key_env) if vc.api_key_env else None)
+        desc_path = out / "descriptors.npy"
+        all_desc = np.load(desc_path) if desc_path.exists() else None
+        full_events = pd.read_parquet(cpath)
+        client = ChatClient(vc.base_url, vc.model, api_key=api_key, timeout_s=vc.timeout_s, temperature=vc.temperature,
+                            max_tokens=vc.max_tokens)
+        cache_dir = out / "vlm_cache"
+        down: str | None = None
+        frames_cache: dict[int, np.ndarray] = {}
+        try:
+            for row in track(list(table.itertuples(index=False)), description="VLM cluster labels", transient=True):
+                cid = row.cluster
+                if down is not None:
+                    failures[cid] = {"error": f"not attempted: {down}", "attempts": 0}
+                    continue
+                m = (full_events["cluster"] == cid).to_numpy()
+                sub = full_events[m]
+                ex = _exemplars(sub, all_desc[m] if all_desc is not None and len(all_desc) == len(full_events) else None, vc.n_clips)
+                clips = []
+                for r in ex.itertuples(index=False):
+                    if r.episode not in frames_cache:
+                        frames_cache[r.episode] = rollouts.frames(int(r.episode))
+                    fr = frames_cache[r.episode]
+                    clips.append(list(upscale(fr[strip_indices(r.t, len(fr))], vc.image_scale)))
+                instr = str(sub["instruction"].mode().iloc[0])
+                prompt = build_prompt(instr, cid, float(row.coverage), len(clips), len(clips[0]))
+                res = request_label(client, build_messages(prompt, clips), max_attempts=vc.max_attempts,
+                                    backoff_s=vc.backoff_s, max_backoff_s=vc.max_backoff_s, cache_dir=cache_dir)
+                if res.label is not None:
+                    labels[cid] = {**res.label, "source": f"vlm:{vc.model}"}
+                else:
+                    failures[cid] = {"error": res.errors[-1] if res.errors else "no reply", "attempts": res.attempts,
+                                     "errors": res.errors}
+                    log.warning("annotate: cluster %s got no label: %s", cid, failures[cid]["error"])
+                    if res.connection_only:
+                        down = f"endpoint {vc.base_url} unreachable ({failures[cid]['error']})"
+        finally:
+            client.close()
+    atomic_write_json(own, labels)
+    atomic_write_json(out / "labels.json", labels)
+    atomic_write_json(out / "labels_failures.json", failures)
+    summary = {"backend": config.backend, "source": "kinematic" if config.backend == "kinematic" else f"vlm:{config.vlm.model}",
+               "clusters": int(len(table)), "labelled": len(labels), "failed": sorted(failures)}
+    if failures:
+        log.warning("annotate: %d of %d clusters got no label; see %s (re-run to retry)", len(failures), len(table),
+                    out / "labels_failures.json")
+    else:
+        mark_complete(sdir, summary)
+    return summary

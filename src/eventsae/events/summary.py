@@ -1,0 +1,123 @@
+"""The paper's event statistics (tab:event-stats) and the cluster-space figure (fig:cluster-space)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring")
+
+
+def run_source(run_dir: Path) -> tuple[str, str]:
+    """(source policy, suite) of a run: ``<run>/rollouts/config.json`` -> config.policy_name /
+    config.policy and config.suite, falling back to the run folder's name and "default"."""
+    run_dir = Path(run_dir)
+    source, suite = run_dir.resolve().name, "default"
+    path = run_dir / "rollouts" / "config.json"
+    if path.exists():
+        try:
+            cfg = json.loads(path.read_text()).get("config", {})
+        except (json.JSONDecodeError, AttributeError):
+            cfg = {}
+        pol = cfg.get("policy_name") or cfg.get("policy")
+        if isinstance(pol, dict):
+            pol = pol.get("name") or pol.get("kind")
+        if pol:
+            source = Path(str(pol)).name if "/" in str(pol) else str(pol)
+        if cfg.get("suite"):
+            suite = str(cfg["suite"])
+    return source, suite
+
+
+def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, source: str, suite: str) -> pd.DataFrame:
+    """One row of tab:event-stats: keyframes per rollout, clusters (all tasks), recurring."""
+    return pd.DataFrame([{
+        "source": source, "suite": suite, "episodes": int(n_episodes), "keyframes": int(len(events)),
+        "keyframes_per_rollout": float(len(events) / max(n_episodes, 1)),
+        "clusters": int(len(clusters)), "recurring": int(clusters["recurring"].sum()) if len(clusters) else 0,
+    }], columns=list(STATS_COLUMNS))
+
+
+def event_stats_by_task(events: pd.DataFrame, clusters: pd.DataFrame, episodes_per_task: dict[str, int]) -> pd.DataFrame:
+    rows = []
+    for task in sorted(episodes_per_task):
+        n = episodes_per_task[task]
+        c = clusters[clusters["task"] == task] if len(clusters) else clusters
+        rows.append({"task": task, "episodes": n, "keyframes": int((events["task"] == task).sum()),
+                     "keyframes_per_rollout": float((events["task"] == task).sum() / max(n, 1)),
+                     "clusters": int(len(c)), "recurring": int(c["recurring"].sum()) if len(c) else 0})
+    return pd.DataFrame(rows)
+
+
+def combine_event_stats(run_dirs: list[Path]) -> pd.DataFrame:
+    """tab:event-stats over several runs (one policy each): their event_stats.csv rows stacked."""
+    frames = []
+    for r in run_dirs:
+        path = Path(r) / "events" / "event_stats.csv"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} does not exist; run `eventsae events --run {r}` first")
+        frames.append(pd.read_csv(path))
+    return pd.concat(frames, ignore_index=True)
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = ".2f") -> str:
+    def cell(v):
+        if isinstance(v, (float, np.floating)):
+            return format(float(v), floatfmt)
+        return str(v)
+
+    head = "| " + " | ".join(df.columns) + " |"
+    sep = "| " + " | ".join("---:" if pd.api.types.is_numeric_dtype(df[c]) else "---" for c in df.columns) + " |"
+    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, sep, *body]) + "\n"
+
+
+def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path: Path, *, max_paths: int = 8, dpi: int = 120) -> Path:
+    """fig:cluster-space: keyframes in end-effector position space, one 3-D panel per task,
+    one colour per recurring cluster (non-recurring ones as grey crosses), with a few
+    episodes' paths faintly behind. Written as PNG (and SVG beside it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eventsae.rundir import atomic_write_bytes
+
+    tasks = sorted(events["task"].unique())
+    ncol = min(3, max(1, len(tasks)))
+    nrow = int(np.ceil(len(tasks) / ncol))
+    fig = plt.figure(figsize=(4.2 * ncol, 3.8 * nrow))
+    cmap = plt.get_cmap("tab20")
+    for n, task in enumerate(tasks):
+        ax = fig.add_subplot(nrow, ncol, n + 1, projection="3d")
+        ev = events[events["task"] == task]
+        if steps is not None:
+            for e in ev["episode"].unique()[:max_paths]:
+                s = steps[steps["episode"] == e]
+                ax.plot(s["ee_x"], s["ee_y"], s["ee_z"], color="0.8", lw=0.6, zorder=0)
+        rec = ev[ev["recurring"]]
+        for i, (cid, g) in enumerate(rec.groupby("cluster", sort=True)):
+            ax.scatter(g["ee_x"], g["ee_y"], g["ee_z"], s=14, color=cmap(i % 20), label=cid.split("/")[-1], depthshade=False)
+        other = ev[~ev["recurring"]]
+        if len(other):
+            ax.scatter(other["ee_x"], other["ee_y"], other["ee_z"], s=10, marker="x", color="0.5", label="non-recurring", depthshade=False)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("x", fontsize=7)
+        ax.set_ylabel("y", fontsize=7)
+        ax.set_zlabel("z", fontsize=7)
+        ax.tick_params(labelsize=6)
+        if ev["cluster"].nunique() <= 12:
+            ax.legend(fontsize=5, loc="upper left", ncol=2)
+    fig.suptitle("Keyframe event clusters in end-effector position space", fontsize=10)
+    fig.tight_layout()
+    import io
+
+    for ext in ("png", "svg"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, dpi=dpi)
+        atomic_write_bytes(Path(path).with_suffix(f".{ext}"), buf.getvalue())
+    plt.close(fig)
+    return Path(path).with_suffix(".png")
