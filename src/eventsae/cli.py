@@ -27,7 +27,6 @@ COMMAND_MODULES = [
     "eventsae.sae.cli",
     "eventsae.events.cli",
     "eventsae.experiments.cli",
-    "eventsae.demo",
 ]
 
 
