@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "eventsae.sae.cli",
     "eventsae.events.cli",
     "eventsae.experiments.cli",
+    "eventsae.demo",
 ]
 
 

@@ -115,6 +115,10 @@ class SubRun:
         return _read_parquet(self.root / "events" / "cluster_table.parquet")
 
     @cached_property
+    def event_stats(self) -> pd.DataFrame | None:
+        return _read_csv(self.root / "events" / "event_stats.csv")
+
+    @cached_property
     def labels(self) -> dict | None:
         return _read_json(self.root / "events" / "labels.json")
 

@@ -196,6 +196,13 @@ def event_stats_table(run: RunData) -> ReportTable | None:
         if kf is None and cl is None:
             missing.append(sub.label)
             continue
+        own = sub.event_stats
+        if own is not None and len(own):  # the events stage's own tab:event-stats row
+            r = own.iloc[0]
+            rows.append({"policy": sub.label, "suite": r.get("suite", sub.suite), "episodes": int(r["episodes"]),
+                         "keyframes": int(r["keyframes"]), "keyframes_per_rollout": float(r["keyframes_per_rollout"]),
+                         "clusters": int(r["clusters"]), "recurring": int(r["recurring"])})
+            continue
         eps = sub.episodes
         n_eps = len(eps) if eps is not None else (kf["episode"].nunique() if kf is not None else cl["episode"].nunique())
         row = {"policy": sub.label, "suite": sub.suite, "episodes": int(n_eps),

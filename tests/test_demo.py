@@ -1,0 +1,175 @@
+"""``eventsae demo``: profiles, config checks, and the whole pipeline on tiny policies in Meta-World."""
+
+import importlib.util
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from eventsae import rundir
+from eventsae.demo import (STAGES, DemoConfig, ExperimentSettings, PolicyPlan, RecordSettings, load_config, profile_config,
+                           run_demo, stage_done)
+from eventsae.rundir import RunDirError
+
+TASKS = ["reach-v3", "drawer-open-v3"]
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_profiles_follow_the_protocols():
+    quick, paper = profile_config("quick"), profile_config("paper")
+    assert [p.policy for p in quick.policies] == [p.policy for p in paper.policies] == ["token-vla", "flow-vla"]
+    assert {p.policy: p.k for p in paper.policies} == {"token-vla": 5, "flow-vla": 3}
+    assert paper.record.episodes_per_task == paper.experiments.episodes_per_task == 50
+    assert paper.experiments.alphas == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert paper.experiments.joint_dropout_features == 16 and paper.experiments.joint_dropout_seeds == [0, 1, 2]
+    assert paper.sae == {}  # SAE sizes and steps from the paper's rules (eventsae.sae.config)
+    assert quick.record.episodes_per_task < paper.record.episodes_per_task
+    assert quick.experiments.episodes_per_task < paper.experiments.episodes_per_task
+    assert sum(len(p.sites) for p in quick.policies) < sum(len(p.sites) for p in paper.policies)
+    assert all(p.k < q.k for p, q in zip(quick.policies, paper.policies))
+    with pytest.raises(ValueError, match="unknown profile"):
+        profile_config("huge")
+
+
+def test_config_file_merges_over_the_profile_and_bad_fields_are_named(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("record:\n  episodes_per_task: 3\nsae:\n  steps: 20\n")
+    cfg = load_config("quick", f)
+    assert cfg.record.episodes_per_task == 3 and cfg.sae["steps"] == 20
+    assert cfg.record.batch_size == profile_config("quick").record.batch_size  # untouched fields stay
+    f.write_text("sae:\n  stepz: 20\n")
+    with pytest.raises(ValueError, match="stepz"):
+        load_config("quick", f)
+    f.write_text("events:\n  clustering:\n    distance_threshold: -1\n")
+    with pytest.raises(ValueError, match="distance_threshold"):
+        load_config("quick", f)
+    with pytest.raises(ValueError, match="hook_sites"):
+        PolicyPlan(policy="token-vla", sites=["backbone.blocks.0.hook_resid_post"], k=2,
+                   hook_sites=["backbone.blocks.1.hook_mlp_out", "backbone.blocks.0.hook_resid_post"])
+    with pytest.raises(ValueError, match="labels repeat"):
+        DemoConfig(policies=[PolicyPlan(policy="token-vla", sites=["a"], k=1), PolicyPlan(policy="token-vla", sites=["b"], k=1)])
+
+
+def test_a_run_directory_refuses_another_config(tmp_path):
+    from eventsae.demo import prepare_run
+
+    cfg = profile_config("quick")
+    prepare_run(tmp_path, cfg)
+    prepare_run(tmp_path, cfg.model_copy(update={"threads": 1}))  # threads do not change results
+    other = cfg.model_copy(update={"record": RecordSettings(episodes_per_task=1)})
+    with pytest.raises(RunDirError, match="record.episodes_per_task"):
+        prepare_run(tmp_path, other)
+    with pytest.raises(ValueError, match="unknown stages"):
+        run_demo(tmp_path, cfg, stages=["recrod"])
+
+
+def test_print_config_round_trips(tmp_path):
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    res = CliRunner().invoke(app, ["demo", "--profile", "paper", "--print-config"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    (tmp_path / "c.json").write_text(json.dumps(data))
+    assert load_config("quick", tmp_path / "c.json") == profile_config("paper")
+
+
+# ---------------------------------------------------------------------------------------
+# The whole pipeline on tiny random policies (real stages, real Meta-World)
+
+
+def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
+    return DemoConfig(
+        profile="test", tasks=TASKS,
+        policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2,
+                             sites=["backbone.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"]),
+                  PolicyPlan(policy=str(ckpts["flow"]), label="tiny-flow", k=2,
+                             sites=["expert.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"])],
+        record=RecordSettings(episodes_per_task=4, batch_size=4, max_steps=30),
+        sae={"steps": 40, "batch_size": 512, "max_eval_rows": 5000, "norm_sample_rows": 2048},
+        keyframes={"eta": 0.005},
+        events={"encoder": {"name": "pixels"}, "clip_radius": 2, "image_scale": 1,
+                "clustering": {"distance_threshold": 0.6, "coverage_threshold": 0.25}},
+        experiments=ExperimentSettings(episodes_per_task=2, batch_size=2, max_steps=15, alphas=[0.0, 0.5, 1.0],
+                                       alpha_rankings=["event_aligned", "random_alive"], target_offtarget_clusters_per_task=1,
+                                       joint_dropout_features=4, joint_dropout_seeds=[0], probe_folds=2, gallery_features=1,
+                                       gallery_frames=3, offline_rows=5000),
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpts(tmp_path_factory):
+    pol = _load("policies_conftest", Path(__file__).parent / "policies" / "conftest.py")
+    root = tmp_path_factory.mktemp("tiny_ckpts")
+    out = {}
+    for kind in ("token", "flow"):
+        out[kind] = root / f"tiny-{kind}"
+        pol.tiny_policy(kind, seed=1).save(out[kind])
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
+    cfg = tiny_config(tiny_ckpts)
+    run = tmp_path / "run"
+    out = run_demo(run, cfg, stages=["record", "sae"])
+    assert out["report"] is None
+    assert all(stage_done(run, cfg, p, s) for p in cfg.policies for s in ("record", "sae"))
+    assert not any(stage_done(run, cfg, p, "keyframes") for p in cfg.policies)
+    out = run_demo(run, cfg)  # the rest; record and sae are skipped
+    t = {(e["policy"], e["stage"]): e for e in out["timings"]}
+    assert t[("tiny-token", "record")]["status"] == "skipped" and t[("tiny-token", "record")]["seconds"] > 0
+    assert t[("tiny-flow", "experiments")]["status"] == "ran"
+    for p in cfg.policies:
+        sub = run / p.name
+        for stage in STAGES[:-1]:
+            assert stage_done(run, cfg, p, stage), (p.name, stage)
+        assert (sub / "experiments" / "trials.sqlite").exists()
+        for name in ("fidelity", "zero_out", "alpha_sweep", "joint_dropout", "steering"):
+            assert list((sub / "experiments" / name).glob("*.csv")), name
+    timings = rundir.read_json(run / "demo" / "timings.json")
+    assert {e["stage"] for e in timings["stages"]} == set(STAGES)
+    manifest = json.loads((run / "report" / "manifest.json").read_text())
+    status = {s["id"]: s for s in manifest["sections"]}
+    for sec in ("summary", "fidelity", "events", "heatmaps", "overlap", "zero-out", "topk", "alpha", "joint-dropout",
+                "steering", "timings"):
+        assert status[sec]["status"] == "ok", (sec, status[sec])
+    # random tiny policies rarely succeed: a probe without both outcomes is recorded as not run, with the reason
+    for p in cfg.policies:
+        skipped = run / p.name / "experiments" / "probes" / "SKIPPED.json"
+        assert skipped.exists() or list((run / p.name / "experiments" / "probes").glob("*.csv"))
+    # a second run skips everything and rebuilds the same report
+    again = run_demo(run, cfg)
+    assert all(e["status"] == "skipped" for e in again["timings"] if e["stage"] != "report")
+    browser = _load("report_browser", Path(__file__).parent / "report" / "browser.py")
+    if browser.chromium_or_skip_reason() is None:
+        got = browser.inspect_report(run / "report" / "index.html")
+        assert not [m for m in got["console"] if m["type"] == "error"] and not got["page_errors"]
+        assert len(got["figures"]) == len(manifest["figures"]) and all(f["w"] > 0 for f in got["figures"])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("EVENTSAE_QUICK_DEMO_TEST"), reason="set EVENTSAE_QUICK_DEMO_TEST=1: the quick "
+                    "profile with the built-in policies takes ~20 minutes on 2 cores")
+def test_quick_profile_end_to_end(tmp_path):
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    res = CliRunner().invoke(app, ["demo", "--run", str(tmp_path / "demo")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "demo" / "report" / "index.html").exists()
+    manifest = json.loads((tmp_path / "demo" / "report" / "manifest.json").read_text())
+    assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering"} <= {t["id"] for t in manifest["tables"]}
+    shutil.rmtree(tmp_path / "demo")
