@@ -13,7 +13,8 @@ background load hits them alike):
 Steps/s counts env steps (one env advanced by one action, image rendered) over the
 stepping loop only; construction and reset are reported apart.
 
-    PYTHONPATH=src .venv/bin/python benchmarks/bench_env.py [--suite default] [--n 8] [--steps 40]
+    PYTHONPATH=src .venv/bin/python benchmarks/bench_env.py [--suite default] [--n 8] [--steps 40] [--rounds 2]
+    PYTHONPATH=src .venv/bin/python benchmarks/bench_env.py --info   # camera scale, triangle counts
 """
 
 from __future__ import annotations
@@ -79,6 +80,28 @@ def bench_gymnasium(task: str, n: int, steps: int, size: int) -> tuple[float, fl
     return n * steps / dt, setup
 
 
+def camera_and_mesh_info(size: int) -> None:
+    """Apparent scale of the default free camera vs Meta-World's named cameras, and triangle counts."""
+    from eventsae.envs import CameraConfig
+    from eventsae.envs.render import render_model
+
+    centre = np.array([0.0, 0.65, 0.02])  # a puck on the table
+    pts = centre + np.array([[-0.05, 0, 0], [0.05, 0, 0], [0, -0.05, 0], [0, 0.05, 0]])
+    print(f"pixels per 10 cm at {centre.tolist()} in a {size}x{size} image (x, y):")
+    cams = [("free (default)", CameraConfig())] + [
+        (name, CameraConfig(name=name)) for name in ("corner", "corner2", "corner3", "topview")]
+    for label, cam in cams:
+        with MetaWorldBatchEnv("push-v3", 1, image_size=size, camera=cam) as env:
+            env.reset([0], [0])
+            uv = env.project(pts)
+            print(f"  {label:15s} {np.linalg.norm(uv[1] - uv[0]):.1f}, {np.linalg.norm(uv[3] - uv[2]):.1f}")
+    with MetaWorldBatchEnv("push-v3", 1, render=False) as env:
+        m = env._envs[0].model
+        for faces in (None, 1000):
+            rm = render_model(m, env._envs[0].model_name, faces, size)
+            print(f"  triangles drawn, mesh_max_faces={faces}: {int(rm.mesh_facenum.sum())}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="default")
@@ -87,34 +110,43 @@ def main() -> None:
     ap.add_argument("--baseline-n", type=int, default=1)
     ap.add_argument("--baseline-steps", type=int, default=15)
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds over the suite")
+    ap.add_argument("--info", action="store_true", help="only print camera scales and triangle counts")
     args = ap.parse_args()
+    if args.info:
+        camera_and_mesh_info(args.image_size)
+        return
 
     tasks = get_suite(args.suite)
     names = ["eventsae", "eventsae-fullmesh", "no-render", "gymnasium"]
     rates: dict[str, list[float]] = {k: [] for k in names}
     setups: dict[str, list[float]] = {k: [] for k in names}
-    for task in tasks:
-        for name in names:
-            if name == "eventsae":
-                r, s = bench_ours(task, args.n, args.steps, args.image_size)
-            elif name == "eventsae-fullmesh":
-                r, s = bench_ours(task, args.n, args.steps, args.image_size, mesh_max_faces=None)
-            elif name == "no-render":
-                r, s = bench_ours(task, args.n, args.steps, args.image_size, render=False)
-            else:
-                r, s = bench_gymnasium(task, args.baseline_n, args.baseline_steps, args.image_size)
-            rates[name].append(r)
-            setups[name].append(s)
-        print(f"{task:26s} " + "  ".join(f"{k} {rates[k][-1]:7.1f}/s" for k in names), flush=True)
+    for rnd in range(args.rounds):
+        for task in tasks:
+            for name in names:
+                if name == "eventsae":
+                    r, s = bench_ours(task, args.n, args.steps, args.image_size)
+                elif name == "eventsae-fullmesh":
+                    r, s = bench_ours(task, args.n, args.steps, args.image_size, mesh_max_faces=None)
+                elif name == "no-render":
+                    r, s = bench_ours(task, args.n, args.steps, args.image_size, render=False)
+                else:
+                    r, s = bench_gymnasium(task, args.baseline_n, args.baseline_steps, args.image_size)
+                rates[name].append(r)
+                setups[name].append(s)
+            print(f"round {rnd} {task:26s} " + "  ".join(f"{k} {rates[k][-1]:7.1f}/s" for k in names), flush=True)
 
-    base = float(np.mean(rates["gymnasium"]))
-    print(f"\n{platform.node()} | {args.suite} suite ({len(tasks)} tasks) | {args.image_size}x{args.image_size} | "
-          f"batch {args.n} x {args.steps} steps (baseline {args.baseline_n} x {args.baseline_steps})")
-    print("| variant | env steps/s (mean over tasks) | min task | x gymnasium default render | setup s/batch |")
-    print("|---|---|---|---|---|")
+    base = np.asarray(rates["gymnasium"])
+    print(f"\n{platform.node()} | {args.suite} suite ({len(tasks)} tasks) x {args.rounds} rounds | "
+          f"{args.image_size}x{args.image_size} | batch {args.n} x {args.steps} steps "
+          f"(baseline {args.baseline_n} x {args.baseline_steps})")
+    print("Medians over (task, round); the ratio is taken per (task, round), back to back, then the median.")
+    print("| variant | env steps/s median | min | max | x gymnasium default render (median) | setup s/batch |")
+    print("|---|---|---|---|---|---|")
     for k in names:
-        m = float(np.mean(rates[k]))
-        print(f"| {k} | {m:.1f} | {min(rates[k]):.1f} | {m / base:.1f}x | {np.mean(setups[k]):.2f} |")
+        r = np.asarray(rates[k])
+        print(f"| {k} | {np.median(r):.1f} | {r.min():.1f} | {r.max():.1f} | {np.median(r / base):.1f}x | "
+              f"{np.median(setups[k]):.2f} |")
 
 
 if __name__ == "__main__":
