@@ -95,6 +95,19 @@ def camera_and_mesh_info(size: int) -> None:
             env.reset([0], [0])
             uv = env.project(pts)
             print(f"  {label:15s} {np.linalg.norm(uv[1] - uv[0]):.1f}, {np.linalg.norm(uv[3] - uv[2]):.1f}")
+    print("projected end effector, fingers (5 cm below), object and goal over 8 expert episodes per task:")
+    for task in get_suite("default"):
+        with MetaWorldBatchEnv(task, 8, image_size=size) as env:
+            obs = env.reset(list(EVAL_VARIATIONS[:8]), [0] * 8)
+            pts = [obs.goal_pos]
+            while True:
+                pts += [obs.ee_pos, obs.ee_pos - np.float32([0, 0, 0.05]), obs.obj_pos]
+                if obs.success.all() or obs.step >= env.max_steps:
+                    break
+                obs = env.step(env.expert_actions())
+            uv = env.project(np.concatenate(pts).astype(np.float64))
+            print(f"  {task:26s} columns {uv[:, 0].min():5.1f}-{uv[:, 0].max():5.1f}  "
+                  f"rows {uv[:, 1].min():5.1f}-{uv[:, 1].max():5.1f}  (image {size}x{size})")
     with MetaWorldBatchEnv("push-v3", 1, render=False) as env:
         m = env._envs[0].model
         for faces in (None, 1000):

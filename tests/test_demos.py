@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 import eventsae.demos as demos_mod
-from eventsae.demos import DemoSet, _noise_schedule, cached_demos, collect_demos, demo_cache_key, expert_stats
+from eventsae.demos import (
+    DemoConfig,
+    DemoSet,
+    _noise_schedule,
+    cached_demos,
+    collect_demos,
+    demo_cache_key,
+    expert_stats,
+    suite_demos,
+)
 from eventsae.envs import task_spec
 from eventsae.envs.metaworld import MetaWorldBatchEnv
 
@@ -118,3 +127,16 @@ def test_noise_schedule():
         _noise_schedule(3, -0.1, 0.0)
     with pytest.raises(ValueError, match="valid tasks"):
         collect_demos("nope-v3", [0], [0], noise_std=0.1)
+
+
+def test_suite_demos_from_config(tmp_path):
+    cfg = DemoConfig(tasks=["reach-v3"], episodes=2, noise_std=0.2, clean_fraction=0.5, image_size=16,
+                     steps_after_success=0, n_envs=2)
+    d = suite_demos(cfg, tmp_path)
+    assert d.n_episodes == 2 and list(d.episode_variation) == [0, 1] and list(d.episode_seed) == [0, 1]
+    assert list(d.episode_noise_std) == [0.2, 0.0]
+    assert len(list(tmp_path.glob("demos_reach-v3_*.npz"))) == 1
+    again = suite_demos(cfg, tmp_path)
+    np.testing.assert_array_equal(again.action, d.action)
+    with pytest.raises(ValueError):
+        DemoConfig(episodes=0)

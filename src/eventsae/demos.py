@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae.envs.base import CameraConfig
 from eventsae.envs.suites import instruction_index, task_spec
@@ -348,6 +349,51 @@ def expert_stats(task: str, variations: Sequence[int], *, max_steps: int = 500, 
     return ExpertStats(task, len(variations), len(steps), np.asarray(steps, np.int64))
 
 
+class DemoConfig(BaseModel):
+    """Demonstrations for a suite: ``episodes`` per task on TRAIN_VARIATIONS[first_variation:...],
+    episode seeds ``seed + k``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    suite: str = "default"
+    tasks: list[str] | None = Field(None, description="Overrides the suite's task list")
+    episodes: int = Field(40, ge=1)
+    first_variation: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0)
+    noise_std: float = Field(0.3, ge=0)
+    clean_fraction: float = Field(0.25, ge=0, le=1)
+    steps_after_success: int = Field(10, ge=0)
+    image_size: int = Field(64, ge=8)
+    camera: CameraConfig | None = None
+    n_envs: int = Field(16, ge=1)
+
+    def task_list(self) -> list[str]:
+        from eventsae.envs.suites import get_suite
+
+        return list(self.tasks) if self.tasks is not None else get_suite(self.suite)
+
+
+def suite_demos(cfg: DemoConfig, cache_dir: Path | None = None,
+                progress: Callable[[int], None] | None = None) -> DemoSet:
+    """Demonstrations of every task of ``cfg`` in one DemoSet (cached per task when ``cache_dir``)."""
+    from eventsae.envs.suites import TRAIN_VARIATIONS
+
+    start = cfg.first_variation
+    if start + cfg.episodes > len(TRAIN_VARIATIONS):
+        raise ValueError(f"variations {start}..{start + cfg.episodes - 1} leave TRAIN_VARIATIONS")
+    variations = list(TRAIN_VARIATIONS[start:start + cfg.episodes])
+    seeds = [cfg.seed + k for k in range(cfg.episodes)]
+    kw = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.image_size,
+              camera=cfg.camera, steps_after_success=cfg.steps_after_success, n_envs=cfg.n_envs, progress=progress)
+    sets = []
+    for task in cfg.task_list():
+        if cache_dir is not None:
+            sets.append(cached_demos(cache_dir, task, variations, seeds, **kw))
+        else:
+            sets.append(collect_demos(task, variations, seeds, **kw))
+    return DemoSet.concat(sets)
+
+
 def register(app) -> None:
     """CLI: ``eventsae demos collect`` and ``eventsae demos expert-stats``."""
     import typer
@@ -363,20 +409,15 @@ def register(app) -> None:
         clean_fraction: float = typer.Option(0.25, help="Fraction of noise-free episodes"),
         image_size: int = typer.Option(64),
         seed: int = typer.Option(0, help="Episode seeds are seed + k"),
+        cache: Path | None = typer.Option(None, help="Cache folder for per-task demo files"),
     ) -> None:
         from rich.progress import Progress
 
-        from eventsae.envs.suites import TRAIN_VARIATIONS, get_suite
-
-        tasks = get_suite(suite)
-        sets = []
+        cfg = DemoConfig(suite=suite, episodes=episodes, noise_std=noise_std, clean_fraction=clean_fraction,
+                         image_size=image_size, seed=seed)
         with Progress() as bar:
-            job = bar.add_task("demos", total=episodes * len(tasks))
-            for task in tasks:
-                sets.append(collect_demos(task, TRAIN_VARIATIONS[:episodes], [seed + k for k in range(episodes)],
-                                          noise_std=noise_std, clean_fraction=clean_fraction, image_size=image_size,
-                                          progress=lambda k: bar.advance(job, k)))
-        demos = DemoSet.concat(sets)
+            job = bar.add_task("demos", total=cfg.episodes * len(cfg.task_list()))
+            demos = suite_demos(cfg, cache, progress=lambda k: bar.advance(job, k))
         demos.save(out)
         typer.echo(f"{demos.n_episodes} episodes, {demos.n_steps} steps, "
                    f"success {demos.episode_success.mean():.1%} -> {out}")
