@@ -166,6 +166,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
                 continue
             # Replay the whole batch so that the batch composition (and so every number) is the same as in an uninterrupted run.
             env = env_for(task, len(batch))
+            writer.state_dim = env.state_dim  # the simulator state's size differs between tasks
             bufs = _SiteBuffers(cfg.sites, kinds, np.dtype(cfg.activation_dtype))
             steps_buf: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
             frames_buf: dict[int, list[np.ndarray]] = defaultdict(list)
