@@ -130,7 +130,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
                 if len(frames) != T:
                     raise ValueError(f"episode {e}: {len(frames)} frames recorded but {T} steps")
             except Exception as exc:  # missing or corrupt frames of one episode: record and go on
-                msg = str(exc) if str(e) in str(exc) else f"episode {e}: frames unreadable ({exc})"
+                msg = str(exc) if isinstance(exc, ValueError) else f"episode {e}: frames unreadable ({type(exc).__name__}: {exc})"
                 failures.append({"episode": int(e), "error": msg})
                 log.warning("events: %s", msg)
                 keep[idx] = False
