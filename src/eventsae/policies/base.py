@@ -36,6 +36,9 @@ class FlowConfig(BaseModel):
     chunk_len: int = 8
     execute_steps: int = 4
     denoise_steps: int = 5
+    # What the expert's head outputs: "velocity" (eps - a, as pi0) or "sample" (the clean chunk a;
+    # the same flow, with velocity (x_t - a_hat) / t). "sample" trains to precise actions much faster.
+    prediction: Literal["velocity", "sample"] = "velocity"
 
 
 class PolicyConfig(BaseModel):

@@ -62,6 +62,10 @@ class FlowVLA(Policy):
         self.action_pos = nn.Parameter(torch.zeros(1, c.flow.chunk_len, de))
         nn.init.normal_(self.action_pos, std=0.02)
         self.action_out_proj = nn.Linear(de, c.action_dim)
+        # State tokens share the bin vocabulary across dimensions; this embedding says which
+        # dimension a token encodes (rotary positions alone are relative).
+        self.state_pos = nn.Parameter(torch.zeros(1, c.state_dim, c.d_model))
+        nn.init.normal_(self.state_pos, std=0.02)
         kinds = ["image"] * self.vision.n_tokens + ["text"] * c.text_len + ["state"] * c.state_dim
         self.prefix_kinds = np.array(kinds)
         self._queues: dict[int, list[np.ndarray]] = {}
@@ -86,18 +90,25 @@ class FlowVLA(Policy):
     def embed_prefix(self, images, text_ids, state) -> torch.Tensor:
         emb = self.paligemma_with_expert.paligemma.embed_tokens
         state_ids = discretise(state, self.config.state_bins) + self.n_text_vocab
-        return torch.cat([self.vision(images), emb(text_ids), emb(state_ids)], dim=1)
+        return torch.cat([self.vision(images), emb(text_ids), emb(state_ids) + self.state_pos], dim=1)
 
     def prefix_cache(self, prefix: torch.Tensor):
         out = self.paligemma_with_expert.paligemma(inputs_embeds=prefix, use_cache=True)
         return out.cache if hasattr(out, "cache") else out.past_key_values
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache) -> torch.Tensor:
-        """Predicted velocity [B, H, A] for noisy chunk x_t [B, H, A] at flow time t [B]."""
+    def expert_output(self, x_t: torch.Tensor, t: torch.Tensor, cache) -> torch.Tensor:
+        """The expert head's output [B, H, A] for noisy chunk x_t [B, H, A] at flow time t [B]."""
         de = self.config.flow.expert_d_model
         h = self.action_in_proj(x_t) + self.time_mlp(time_features(t, de))[:, None] + self.action_pos[:, : x_t.shape[1]]
         out = self.paligemma_with_expert.gemma_expert(inputs_embeds=h, cache=cache, use_cache=True)
         return self.action_out_proj(out.last_hidden_state)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache) -> torch.Tensor:
+        """Predicted velocity d x_t / d t [B, H, A] (eps - a for the path x_t = t eps + (1 - t) a)."""
+        out = self.expert_output(x_t, t, cache)
+        if self.config.flow.prediction == "velocity":
+            return out
+        return (x_t - out) / t[:, None, None].clamp_min(1e-3)
 
     def training_loss(self, images, text_ids, state, chunks, generator=None) -> torch.Tensor:
         """Flow-matching loss for target chunks [B, H, A]."""
@@ -106,8 +117,9 @@ class FlowVLA(Policy):
         t = torch.distributions.Beta(1.5, 1.0).sample((B,)) * 0.999 + 0.001
         eps = torch.randn(chunks.shape, generator=generator)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * chunks
-        v = self.velocity(x_t, t, cache)
-        return torch.nn.functional.mse_loss(v, eps - chunks)
+        out = self.expert_output(x_t, t, cache)
+        target = eps - chunks if self.config.flow.prediction == "velocity" else chunks
+        return torch.nn.functional.mse_loss(out, target)
 
     def reset(self, n: int, seeds: list[int] | None = None) -> None:
         self._queues = {i: [] for i in range(n)}
