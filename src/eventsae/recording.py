@@ -61,40 +61,48 @@ def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[tuple[int, str, in
 
 
 class _SiteBuffers:
-    """Per-slot accumulation of captured rows for one batch."""
+    """Captured rows of one batch, kept as one block per hook firing.
+
+    A firing appends its whole [B, S, d] block (one cheap append on the hot path); rows
+    are split per environment slot only once, when that slot's episode ends.
+    """
 
     def __init__(self, sites: list[str], kinds: set[str] | None, dtype: np.dtype):
         self.sites = sites
         self.kinds = kinds
         self.dtype = dtype
-        self.rows: dict[tuple[str, int], list[np.ndarray]] = defaultdict(list)
-        self.index: dict[tuple[str, int], dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
+        self.blocks: dict[str, list[tuple]] = defaultdict(list)
 
     def __call__(self, site: str, hidden: torch.Tensor, info: ForwardInfo) -> None:
         kinds = np.asarray(info.token_kinds)
-        keep = np.ones(len(kinds), bool) if self.kinds is None else np.isin(kinds, list(self.kinds))
-        if not keep.any():
+        keep = None if self.kinds is None else np.isin(kinds, list(self.kinds))
+        if keep is not None and not keep.any():
             return
-        h = hidden.to(torch.float32).numpy()[:, keep].astype(self.dtype)  # [B, S', d]
-        pos = info.positions()[keep]
-        offs = np.asarray(info.action_offsets)[keep]
-        kinds = kinds[keep]
-        S = len(kinds)
-        for b, slot in enumerate(np.asarray(info.batch_slots)):
-            key = (site, int(slot))
-            self.rows[key].append(h[b])
-            ix = self.index[key]
-            ix["step"].append(np.full(S, info.step))
-            ix["call"].append(np.full(S, info.call))
-            ix["denoise_step"].append(np.full(S, info.denoise_step))
-            ix["token_pos"].append(pos)
-            ix["token_kind"].append(kinds)
-            ix["action_offset"].append(offs)
-            ix["aligned_step"].append(info.step + np.maximum(offs, 0))
+        h = hidden.detach().to(torch.float32).numpy().astype(self.dtype)  # [B, S, d]
+        pos, offs = info.positions(), np.asarray(info.action_offsets)
+        if keep is not None:
+            h, pos, offs, kinds = h[:, keep], pos[keep], offs[keep], kinds[keep]
+        self.blocks[site].append((np.asarray(info.batch_slots), h, pos, kinds, offs, info.step, info.call, info.denoise_step))
 
     def pop(self, site: str, slot: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        rows = self.rows.pop((site, slot), [])
-        ix = self.index.pop((site, slot), {})
+        rows, ix = [], defaultdict(list)
+        remaining = []
+        for block in self.blocks.get(site, []):
+            slots, h, pos, kinds, offs, step, call, dstep = block
+            hit = np.flatnonzero(slots == slot)
+            if hit.size:
+                S = len(kinds)
+                rows.append(h[hit[0]])
+                ix["step"].append(np.full(S, step))
+                ix["call"].append(np.full(S, call))
+                ix["denoise_step"].append(np.full(S, dstep))
+                ix["token_pos"].append(pos)
+                ix["token_kind"].append(kinds)
+                ix["action_offset"].append(offs)
+                ix["aligned_step"].append(step + np.maximum(offs, 0))
+            if (slots != slot).any():
+                remaining.append(block)
+        self.blocks[site] = remaining  # blocks no slot needs any more are freed
         if not rows:
             return np.zeros((0, 0), self.dtype), {}
         return np.concatenate(rows), {k: np.concatenate(v) for k, v in ix.items()}
