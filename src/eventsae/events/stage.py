@@ -10,7 +10,7 @@ and writes under ``<run>/events/``:
     descriptors.npy                    float32 [events, d], rows in clusters.parquet order
     event_stats.csv / .md              tab:event-stats row of this run (source policy, suite)
     event_stats_by_task.csv
-    cluster_space.png / .svg           fig:cluster-space
+    cluster_space.png                  fig:cluster-space
     stages/events/                     config.json, warnings.json, failures.json, COMPLETE.json
 """
 

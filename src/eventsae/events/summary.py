@@ -78,7 +78,7 @@ def markdown_table(df: pd.DataFrame, floatfmt: str = ".2f") -> str:
 def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path: Path, *, max_paths: int = 8, dpi: int = 120) -> Path:
     """fig:cluster-space: keyframes in end-effector position space, one 3-D panel per task,
     one colour per recurring cluster (non-recurring ones as grey crosses), with a few
-    episodes' paths faintly behind. Written as PNG (and SVG beside it)."""
+    episodes' paths faintly behind. Written as PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,9 +115,8 @@ def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path:
     fig.tight_layout()
     import io
 
-    for ext in ("png", "svg"):
-        buf = io.BytesIO()
-        fig.savefig(buf, format=ext, dpi=dpi)
-        atomic_write_bytes(Path(path).with_suffix(f".{ext}"), buf.getvalue())
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
+    atomic_write_bytes(Path(path).with_suffix(".png"), buf.getvalue())
     return Path(path).with_suffix(".png")
