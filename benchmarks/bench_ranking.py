@@ -69,7 +69,18 @@ def generate(path: Path, n_eps: int, T: int, m: int, active: int, ev_per_ep: int
     return pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"])
 
 
-def loop_scores(codes: CodesStore, prep, w: int, n_feat: int) -> tuple[np.ndarray, np.ndarray, float]:
+class FeatureSlice:
+    """Features [f0, f1) of a CodesStore, with the interface score_features reads."""
+
+    def __init__(self, codes: CodesStore, f0: int, f1: int):
+        self.codes, self.f0, self.f1 = codes, f0, f1
+        self.n_steps, self.n_features, self.episodes, self.path = codes.n_steps, f1 - f0, codes.episodes, codes.path
+
+    def read(self, start, stop, a=0, b=None):
+        return self.codes.read(start, stop, self.f0 + a, self.f0 + (self.n_features if b is None else b))
+
+
+def loop_scores(codes, prep, w: int, n_feat: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Plain per-feature loop on features [0, n_feat): returns (A, B, seconds of compute)."""
     q = templates(w)
     blocks = [codes.read(s0, s1, 0, n_feat) for s0, s1 in prep.blocks]
@@ -97,12 +108,42 @@ def loop_scores(codes: CodesStore, prep, w: int, n_feat: int) -> tuple[np.ndarra
     return A, B, time.perf_counter() - t0
 
 
+def interleaved(codes: CodesStore, events: pd.DataFrame, w: int, m: int, n_loop: int) -> None:
+    prep = prepare_events(events, codes, w=w, block_steps=4096)
+    tot = {"fast": 0.0, "loop": 0.0, "read": 0.0}
+    ratios = []
+    for f0 in range(0, m, 4096):
+        view = FeatureSlice(codes, f0, min(f0 + 4096, m))
+        t0 = time.perf_counter()
+        s = score_features(view, prep, w=w, block_features=4096)
+        fast = time.perf_counter() - t0
+        A, _, loop = loop_scores(view, prep, w, n_loop)
+        t0 = time.perf_counter()
+        for s0, s1 in prep.blocks:
+            view.read(s0, s1)
+        read = time.perf_counter() - t0
+        loop_full = loop * view.n_features / n_loop + read
+        ratios.append(loop_full / fast)
+        tot["fast"] += fast
+        tot["loop"] += loop_full
+        tot["read"] += read
+        print(f"features [{f0}, {f0 + view.n_features}): fast {fast:.1f}s | loop {loop:.1f}s on {n_loop} -> "
+              f"{loop_full:.1f}s with read {read:.1f}s | ratio {ratios[-1]:.1f}x | max|dA| {np.abs(A - s.A[:, :n_loop]).max():.1e}",
+              flush=True)
+    print(f"total: fast {tot['fast']:.1f}s, loop (extrapolated + read) {tot['loop']:.1f}s, read {tot['read']:.1f}s; "
+          f"ratio of totals {tot['loop'] / tot['fast']:.1f}x, per-block ratios median {np.median(ratios):.1f}x "
+          f"(min {min(ratios):.1f}x, max {max(ratios):.1f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="m=4096, 2,000 events: a quick check")
     ap.add_argument("--loop-features", type=int, default=512)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float16"], help="codes dtype on disk")
     ap.add_argument("--trace-memory", action="store_true", help="rerun the fast path under tracemalloc for its peak")
+    ap.add_argument("--interleaved", action="store_true",
+                    help="per 4096-feature block: time fast, then the loop on 512 of its features, then a plain read "
+                         "(pairs measured minutes apart on a loaded machine are not comparable)")
     ap.add_argument("--keep", type=Path, default=None, help="folder to keep (and reuse) the generated codes")
     args = ap.parse_args()
     m, n_eps, T, per_ep = (4096, 100, 80, 20) if args.small else (32768, 1000, 80, 20)
@@ -122,6 +163,9 @@ def main() -> None:
     print(f"codes: {codes.n_steps} steps x {m} features ({args.dtype} zarr, {sum(f.stat().st_size for f in (cpath / 'codes.zarr').rglob('*') if f.is_file()) / 1e6:.0f} MB on disk); "
           f"{len(events)} events; generated/loaded in {gen_s:.1f}s")
 
+    if args.interleaved:
+        interleaved(codes, events, w, m, args.loop_features)
+        return
     t0 = time.perf_counter()
     for f0 in range(0, m, 4096):
         for s0 in range(0, codes.n_steps, 4096):
