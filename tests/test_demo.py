@@ -71,6 +71,20 @@ def test_a_run_directory_refuses_another_config(tmp_path):
         run_demo(tmp_path, cfg, stages=["recrod"])
 
 
+def test_timings_keep_the_time_a_stage_took_when_it_ran(tmp_path):
+    from eventsae.demo import Timings
+
+    t = Timings(tmp_path)
+    t.record("token-vla", "record", 12.5, "ran", "36 episodes")
+    t.record("token-vla", "sae", 3.0, "failed")
+    t = Timings(tmp_path)  # reloaded from timings.json
+    t.record("token-vla", "record", 0.0, "skipped", "36 episodes")
+    t.record("token-vla", "sae", 7.25, "ran")
+    data = rundir.read_json(tmp_path / "demo" / "timings.json")
+    assert [(e["stage"], e["status"], e["seconds"]) for e in data["stages"]] == [("record", "skipped", 12.5), ("sae", "ran", 7.25)]
+    assert data["seconds_ran_total"] == 7.25
+
+
 def test_print_config_round_trips(tmp_path):
     from typer.testing import CliRunner
 
@@ -96,7 +110,7 @@ def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
                   PolicyPlan(policy=str(ckpts["flow"]), label="tiny-flow", k=2,
                              sites=["expert.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"])],
         record=RecordSettings(episodes_per_task=4, batch_size=4, max_steps=30),
-        sae={"steps": 40, "batch_size": 512, "max_eval_rows": 5000, "norm_sample_rows": 2048},
+        sae={"steps": 200, "batch_size": 256, "max_eval_rows": 5000, "norm_sample_rows": 2048},
         keyframes={"eta": 0.005},
         events={"encoder": {"name": "pixels"}, "clip_radius": 2, "image_scale": 1,
                 "clustering": {"distance_threshold": 0.6, "coverage_threshold": 0.25}},

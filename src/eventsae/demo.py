@@ -109,6 +109,7 @@ class ExperimentSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     episodes_per_task: int = Field(50, gt=0, description="episode seeds per task, shared by every condition")
+    tasks: list[str] | None = Field(None, description="tasks of the closed-loop trials (default: every recorded task)")
     seed_base: int = 0
     batch_size: int = Field(10, gt=0)
     max_steps: int | None = Field(None, gt=0)
@@ -173,9 +174,21 @@ class DemoConfig(BaseModel):
         bad = [n for n in names if n in ("demo", "report") or "/" in n]
         if bad:
             raise ValueError(f"policy labels {bad} are reserved or not folder names")
+        from eventsae.envs.suites import get_suite
+
+        suite = get_suite(self.suite)
+        for what, tasks in (("tasks", self.tasks), ("experiments.tasks", self.experiments.tasks)):
+            unknown = [t for t in tasks or [] if t not in suite]
+            if unknown:
+                raise ValueError(f"{what}: {unknown} are not tasks of suite {self.suite!r} ({', '.join(suite)})")
+        if self.tasks and self.experiments.tasks and not set(self.experiments.tasks) <= set(self.tasks):
+            raise ValueError(f"experiments.tasks {self.experiments.tasks} must be among the recorded tasks {self.tasks}")
         return self
 
 
+# Closed-loop trials of the quick profile: three of the six default tasks with short episodes on which both
+# built-in policies mostly succeed, so that a drop under an intervention is visible.
+QUICK_TRIAL_TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3"]
 TOKEN_SITES = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post"]
 FLOW_SITES = ["expert.blocks.3.hook_resid_post", "backbone.blocks.1.hook_resid_post"]
 
@@ -185,12 +198,13 @@ def profile_config(name: str) -> DemoConfig:
     if name == "quick":
         return DemoConfig(
             profile="quick",
-            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3),
+            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=6, batch_size=6),
             sae={"steps": 300, "batch_size": 4096, "max_eval_rows": 50_000, "norm_sample_rows": 16_384},
             rank=RankSettings(heatmap_features=20),
             experiments=ExperimentSettings(episodes_per_task=4, batch_size=4, alphas=[0.0, 0.5, 1.0],
+                                           tasks=QUICK_TRIAL_TASKS,
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0], probe_folds=3,
                                            gallery_features=1, offline_rows=50_000),
@@ -426,7 +440,7 @@ class Experiments:
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
             env=f"metaworld:image_size={size}", policy=str(plan.policy),
-            saes={s: _sae_identity(self.sub, s) for s in plan.sites}, tasks=_tasks(cfg), seeds=seeds,
+            saes={s: _sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or _tasks(cfg)), seeds=seeds,
             variations=[int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds],
             max_steps=self.x.max_steps, batch_size=self.x.batch_size)
         self.executor = LocalExecutor()
@@ -676,7 +690,6 @@ def run_demo(run_dir: Path, cfg: DemoConfig, *, stages: list[str] | None = None,
         t0 = time.perf_counter()
         report = build_report(run_dir, ReportConfig(**cfg.report))
         timings.record("", "report", time.perf_counter() - t0, "ran", str(report))
-        build_report(run_dir, ReportConfig(**cfg.report))  # once more so that the report's timing table includes itself
     return {"report": report, "timings": [timings.entries[k] for k in timings.order], "results": results}
 
 

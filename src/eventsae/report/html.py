@@ -81,7 +81,7 @@ def e(text) -> str:
     return html.escape(str(text), quote=True)
 
 
-def table_html(t: ReportTable) -> str:
+def table_html(t: ReportTable, heading: bool = True) -> str:
     df = t.display()
     cols = list(df.columns)
     head = "".join(f'<th class="txt">{e(c)}</th>' if c in TEXT_COLUMNS else f"<th>{e(c)}</th>" for c in cols)
@@ -96,7 +96,8 @@ def table_html(t: ReportTable) -> str:
              f'<a href="tables/{e(t.id)}.md">tables/{e(t.id)}.md</a></div>')
     missing = f'<p class="note">Not run for: {e(", ".join(t.missing))}.</p>' if t.missing else ""
     cap = f'<p class="note">{e(t.caption)}</p>' if t.caption else ""
-    return (f'<h3>{e(t.title)}</h3>{cap}<div class="table-wrap"><table class="data" data-table="{e(t.id)}">'
+    head_html = f"<h3>{e(t.title)}</h3>" if heading else ""
+    return (f'{head_html}{cap}<div class="table-wrap"><table class="data" data-table="{e(t.id)}">'
             f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{missing}{files}")
 
 
@@ -117,7 +118,7 @@ def section_html(s: Section) -> str:
     parts.append(s.extra_html)
     for n in s.notes:
         parts.append(f'<p class="note">{e(n)}</p>')
-    parts += [table_html(t) for t in s.tables]
+    parts += [table_html(t, heading=t.title != s.title) for t in s.tables]
     parts += [figure_html(f) for f in s.figures]
     parts.append("</section>")
     return "".join(parts)
@@ -167,7 +168,7 @@ def headline_html(items: list[dict]) -> str:
 
 def page(title: str, meta_line: str, sections: list[Section], config_json: str, footer: str) -> str:
     off = ' class="off"'
-    nav = "".join(f'<a href="#{e(s.id)}"{off if s.empty else ""}>{e(s.title)}</a>' for s in sections)
+    nav = " ".join(f'<a href="#{e(s.id)}"{off if s.empty else ""}>{e(s.title)}</a>' for s in sections)
     body = "".join(section_html(s) for s in sections)
     details = (f"<details><summary>Configuration of this run</summary><pre>{e(config_json)}</pre></details>"
                if config_json else "")

@@ -404,7 +404,8 @@ def timings_table(run: RunData) -> ReportTable | None:
     rows = [{"policy": s.get("policy", ""), "stage": s["stage"], "seconds": float(s.get("seconds", np.nan)),
              "status": s.get("status", "")} for s in stages]
     return ReportTable("timings", "Wall time per stage", pd.DataFrame(rows), caption=(
-        "Seconds each stage took when it ran (from <run>/demo/timings.json); 'skipped' stages were complete already."))
+        "Seconds each stage took when it ran (from <run>/demo/timings.json); 'skipped' stages were complete already and "
+        "show the time of the run that made them. The report's own build appears from the next build on."))
 
 
 BUILDERS = {
