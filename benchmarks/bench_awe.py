@@ -74,12 +74,18 @@ def published_dp(P: np.ndarray, eta: float) -> list[int]:
 
 
 def timed(fn, *a, repeat: int = 1, **kw):
-    best, out = float("inf"), None
+    """(best wall seconds, CPU seconds of that call, result) over ``repeat`` calls.
+
+    CPU time is reported beside wall time because the machine is shared: it moves much
+    less with other jobs' load (all methods here run on one thread)."""
+    best, cpu, out = float("inf"), float("inf"), None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn(*a, **kw)
-        best = min(best, time.perf_counter() - t)
-    return best, out
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        if dt < best:
+            best, cpu = dt, dc
+    return best, cpu, out
 
 
 def main() -> None:
@@ -94,24 +100,24 @@ def main() -> None:
     args = ap.parse_args()
     print(f"# AWE benchmark: {platform.node()} {platform.processor() or platform.machine()}, eta={args.eta}, metric={args.metric}")
     print(f"# {time.strftime('%Y-%m-%d %H:%M')}")
-    print(f"{'traj':9s} {'T':>6s} {'method':11s} {'seconds':>10s} {'waypoints':>9s} {'max err':>8s} {'ratio':>9s}")
+    print(f"{'traj':9s} {'T':>6s} {'method':11s} {'wall s':>9s} {'cpu s':>9s} {'waypoints':>9s} {'max err':>8s} {'cpu ratio':>9s}")
     awe_waypoints(walk(100, np.random.default_rng(0)), args.eta)  # warm-up (imports, first calls)
     for name, gen in (("scripted", scripted), ("walk", walk)):
         for T in args.T:
             P = gen(T, np.random.default_rng(args.seed + T))
-            t_ours, w = timed(awe_waypoints, P, args.eta, args.metric, repeat=args.repeat if T <= 1000 else 1)
+            t_ours, c_ours, w = timed(awe_waypoints, P, args.eta, args.metric, repeat=args.repeat if T <= 1000 else 1)
             err = max_reconstruction_error(P, w, args.metric)
-            print(f"{name:9s} {T:6d} {'exact-fast':11s} {t_ours:10.4f} {len(w):9d} {err:8.4f} {'1.0':>9s}")
+            print(f"{name:9s} {T:6d} {'exact-fast':11s} {t_ours:9.4f} {c_ours:9.4f} {len(w):9d} {err:8.4f} {'1':>9s}", flush=True)
             if T <= args.bruteforce_T:
-                t_bf, wb = timed(awe_waypoints_bruteforce, P, args.eta, args.metric)
+                t_bf, c_bf, wb = timed(awe_waypoints_bruteforce, P, args.eta, args.metric)
                 same = "same" if np.array_equal(w, wb) else "DIFFERENT"
-                print(f"{name:9s} {T:6d} {'bruteforce':11s} {t_bf:10.4f} {len(wb):9d} "
-                      f"{max_reconstruction_error(P, wb, args.metric):8.4f} {t_bf / t_ours:8.0f}x  ({same} waypoints)")
+                print(f"{name:9s} {T:6d} {'bruteforce':11s} {t_bf:9.4f} {c_bf:9.4f} {len(wb):9d} "
+                      f"{max_reconstruction_error(P, wb, args.metric):8.4f} {c_bf / c_ours:8.0f}x  ({same} waypoints)", flush=True)
             if args.metric == "geometric" and T == args.published_T:
-                t_pub, wp = timed(published_dp, P, args.eta)
+                t_pub, c_pub, wp = timed(published_dp, P, args.eta)
                 perr = max_reconstruction_error(P, wp)
-                print(f"{name:9s} {T:6d} {'published':11s} {t_pub:10.4f} {len(wp):9d} {perr:8.4f} {t_pub / t_ours:8.0f}x  "
-                      f"({'within' if perr <= args.eta else 'OVER'} budget; minimum is {len(w)})")
+                print(f"{name:9s} {T:6d} {'published':11s} {t_pub:9.4f} {c_pub:9.4f} {len(wp):9d} {perr:8.4f} {c_pub / c_ours:8.0f}x  "
+                      f"({'within' if perr <= args.eta else 'OVER'} budget; minimum is {len(w)})", flush=True)
 
 
 if __name__ == "__main__":

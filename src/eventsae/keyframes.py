@@ -544,9 +544,14 @@ def _group_rows(P: np.ndarray, F: np.ndarray, radius: float) -> list[tuple[int, 
     out = []
     a = 0
     while a < F.size:
-        dd = np.sqrt(((pts[a:] - pts[a]) ** 2).sum(axis=1))
-        far = np.flatnonzero(dd > radius)
-        b = a + (int(far[0]) if far.size else F.size - a)
+        w = 64
+        while True:  # look ahead in growing windows until a row leaves the radius
+            dd = np.sqrt(((pts[a : a + w] - pts[a]) ** 2).sum(axis=1))
+            far = np.flatnonzero(dd > radius)
+            if far.size or a + w >= F.size:
+                break
+            w *= 4
+        b = a + (int(far[0]) if far.size else dd.size)
         out.append((a, b, float(dd[: b - a].max())))
         a = b
     return out

@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import typer
 from typer.testing import CliRunner
 
-from eventsae.cli import _register_all, app
+from eventsae.events.cli import register
 
 
 def test_commands_end_to_end(pick_place_run, tmp_path):
-    _register_all()
+    app = typer.Typer()
+    register(app)  # only this package's commands: importing every stage would dominate the test
     runner = CliRunner()
     runs = []
     for seed, policy in ((0, "token-vla"), (1, "flow-vla")):
@@ -46,3 +48,9 @@ def _vlm_cfg(tmp_path):
     p = tmp_path / "vlm.json"
     p.write_text(json.dumps({"vlm": {"max_attempts": 1, "timeout_s": 2, "backoff_s": 0}}))
     return p
+
+
+def test_commands_are_registered_in_the_eventsae_app():
+    from eventsae import cli
+
+    assert "eventsae.events.cli" in cli.COMMAND_MODULES

@@ -90,6 +90,9 @@ def test_encoder_registry_and_batching():
     out = encode_batched(enc, frames, batch_size=3)
     assert out.shape == (7, 12) and out.dtype == np.float32
     np.testing.assert_allclose(out, PixelEncoder(2).encode(frames), rtol=1e-6)
+    np.testing.assert_allclose(out[0, :3], frames[0, :4, :4].reshape(-1, 3).mean(axis=0) / 255, rtol=1e-5)  # top-left bin
+    odd = PixelEncoder(3).encode(frames[:, :7, :5])  # sizes that do not divide: overlapping bins, still the mean
+    np.testing.assert_allclose(odd[0, :3], frames[0, :3, :2].reshape(-1, 3).mean(axis=0) / 255, rtol=1e-5)
     with pytest.raises(ValueError, match="uint8"):
         encode_batched(enc, frames.astype(np.float32), 3)
 

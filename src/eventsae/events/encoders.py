@@ -91,11 +91,17 @@ class PixelEncoder:
         self.dim = self.size * self.size * 3
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
-        import torch
-        import torch.nn.functional as F
-
-        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
-        return F.adaptive_avg_pool2d(x, self.size).flatten(1).numpy()
+        x = np.asarray(frames, dtype=np.float32) / 255.0
+        N, H, W, C = x.shape
+        # adaptive average pooling: bin b covers [floor(b*H/s), ceil((b+1)*H/s))
+        out = np.empty((N, self.size, self.size, C), dtype=np.float32)
+        rows = [(b * H // self.size, -(-(b + 1) * H // self.size)) for b in range(self.size)]
+        cols = [(b * W // self.size, -(-(b + 1) * W // self.size)) for b in range(self.size)]
+        for i, (r0, r1) in enumerate(rows):
+            band = x[:, r0:r1].mean(axis=1)
+            for j, (c0, c1) in enumerate(cols):
+                out[:, i, j] = band[:, c0:c1].mean(axis=1)
+        return out.reshape(N, -1)
 
 
 @register_encoder("pixels")
