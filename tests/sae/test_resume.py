@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 import eventsae
 from eventsae.sae import SAETrainConfig, train_site
 
-CFG = dict(d_sae=48, k=3, steps=60, batch_size=256, lr=5e-3, threads=1, checkpoint_every=10, seed=7)
+CFG = dict(d_sae=48, k=3, steps=60, batch_size=256, lr=5e-3, threads=1, checkpoint_every=10, log_every=3, seed=7)
 
 
 def _weights(run: Path, site: str) -> dict[str, torch.Tensor]:

@@ -1,5 +1,6 @@
 """The sparse training step against dense references."""
 
+import pytest
 import torch
 
 from eventsae.sae.sparse import batch_topk_select, dense_reference_loss, sparse_step
@@ -53,22 +54,23 @@ def test_sparse_gradients_match_autograd_with_and_without_auxk():
         assert (res.aux_loss > 0) == (aux > 0)
 
 
-def test_adam_matches_torch_optim_adam():
+@pytest.mark.parametrize("fused", [True, False])
+def test_adam_matches_torch_optim_adam(fused):
     from eventsae.sae.training import Adam
 
     g = torch.Generator().manual_seed(3)
     ours = {"a": torch.randn(5, 4, generator=g), "b": torch.randn(7, generator=g)}
     ref = [torch.nn.Parameter(t.clone()) for t in ours.values()]
     opt = torch.optim.Adam(ref, lr=1e-2, betas=(0.9, 0.99))
-    adam = Adam(ours, (0.9, 0.99))
+    adam = Adam(ours, (0.9, 0.99), fused=fused)
     for step in range(5):
         grads = {"a": torch.randn(5, 4, generator=g), "b": torch.randn(7, generator=g)}
-        lr = 1e-2 * (step + 1) / 5
+        lr, scale = 1e-2 * (step + 1) / 5, [1.0, 0.3][step % 2]  # scale: a gradient-clipping factor
         for p, gr in zip(ref, grads.values()):
-            p.grad = gr.clone()
+            p.grad = gr.clone() * scale
         for group in opt.param_groups:
             group["lr"] = lr
         opt.step()
-        adam.step(ours, grads, lr)
+        adam.step(ours, grads, lr, grad_scale=scale)
     for p, t in zip(ref, ours.values()):
         torch.testing.assert_close(t, p.detach(), rtol=1e-6, atol=1e-7)

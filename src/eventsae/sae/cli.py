@@ -78,7 +78,9 @@ def eval_cmd(
     """Recompute the diagnostics of trained SAEs (writes diagnostics.json) and print them."""
     from eventsae.sae.training import evaluate_site
 
-    sites = site or sorted(p.name for p in (run / "sae").iterdir() if (p / "cfg.json").exists()) if (run / "sae").exists() else site
+    sites = site
+    if not sites and (run / "sae").exists():
+        sites = sorted(p.name for p in (run / "sae").iterdir() if (p / "cfg.json").exists())
     if not sites:
         raise typer.BadParameter(f"{run} has no trained SAEs (run `eventsae sae train` first)")
     for s in sites:

@@ -67,27 +67,42 @@ def geometric_median(points: torch.Tensor, iters: int = 100, tol: float = 1e-6) 
 
 
 class Adam:
-    """Adam (Kingma & Ba, bias-corrected; the update torch.optim.Adam makes with its defaults).
+    """Adam (Kingma & Ba, bias-corrected): the update torch.optim.Adam makes with its defaults.
 
-    Written out because constructing a torch.optim optimiser imports torch._dynamo, which
-    costs seconds per process on these CPUs, while the update itself is three lines."""
+    Not torch.optim.Adam itself: constructing a torch.optim optimiser imports
+    torch._dynamo, seconds per process on these CPUs. The update runs torch's fused
+    kernel (``torch._fused_adam_``, one pass over p, g, m, v; it also takes the
+    gradient-clipping factor) when this torch has it, else the same update in
+    separate tensor ops; the tests check both against torch.optim.Adam."""
 
-    def __init__(self, params: dict[str, torch.Tensor], betas: tuple[float, float], eps: float = 1e-8):
+    def __init__(self, params: dict[str, torch.Tensor], betas: tuple[float, float], eps: float = 1e-8, *, fused: bool | None = None):
         self.betas, self.eps, self.t = betas, eps, 0
+        self.fused = hasattr(torch, "_fused_adam_") if fused is None else fused
         self.m = {n: torch.zeros_like(p) for n, p in params.items()}
         self.v = {n: torch.zeros_like(p) for n, p in params.items()}
 
     @torch.no_grad()
-    def step(self, params: dict[str, torch.Tensor], grads: dict[str, torch.Tensor], lr: float) -> None:
+    def step(self, params: dict[str, torch.Tensor], grads: dict[str, torch.Tensor], lr: float, grad_scale: float = 1.0) -> None:
+        """p -= Adam(grad_scale * g); the grads may be overwritten."""
         b1, b2 = self.betas
         self.t += 1
+        names = list(params)
+        if self.fused:
+            steps = [torch.tensor(float(self.t)) for _ in names]  # the step count after this update
+            torch._fused_adam_([params[n] for n in names], [grads[n] for n in names], [self.m[n] for n in names],
+                               [self.v[n] for n in names], [], steps, lr=lr, beta1=b1, beta2=b2, weight_decay=0.0,
+                               eps=self.eps, amsgrad=False, maximize=False,
+                               grad_scale=None if grad_scale == 1.0 else torch.tensor(1.0 / grad_scale), found_inf=None)
+            return
         c1, c2 = 1 - b1**self.t, 1 - b2**self.t
-        for n, p in params.items():
+        for n in names:
             g = grads[n]
+            if grad_scale != 1.0:
+                g.mul_(grad_scale)
             self.m[n].mul_(b1).add_(g, alpha=1 - b1)
             self.v[n].mul_(b2).addcmul_(g, g, value=1 - b2)
             denom = (self.v[n] / c2).sqrt_().add_(self.eps)
-            p.addcdiv_(self.m[n], denom, value=-lr / c1)
+            params[n].addcdiv_(self.m[n], denom, value=-lr / c1)
 
     def state_dict(self) -> dict[str, Any]:
         return {"t": self.t, "m": {n: t.clone() for n, t in self.m.items()}, "v": {n: t.clone() for n, t in self.v.items()}}
@@ -122,6 +137,7 @@ class BatchTopKTrainer:
         self.tokens_since_fired = torch.zeros(m, dtype=torch.int64)
         self.threshold_ema = -1.0  # normalised units; < 0 until the EMA starts
         self.history: list[dict[str, float]] = []
+        self.pending: list[dict[str, float]] = []  # per-step stats since the last history row
 
     def lr_at(self, step: int) -> float:
         c = self.cfg
@@ -146,14 +162,14 @@ class BatchTopKTrainer:
             raise FloatingPointError(f"site {c.site}: training loss became {loss} at step {self.step_count}; lower the lr")
         g = res.grads
         W_dec = p["W_dec"]
-        g["W_dec"] -= (g["W_dec"] * W_dec).sum(1, keepdim=True) * W_dec  # keep rows on the unit sphere
+        g["W_dec"].addcmul_(W_dec, (g["W_dec"] * W_dec).sum(1, keepdim=True), value=-1.0)  # keep rows on the unit sphere
+        scale = 1.0
         if c.grad_clip is not None:
-            norm = math.sqrt(sum(float(g[n].pow(2).sum()) for n in PARAM_NAMES))
+            norm = math.sqrt(sum(float(torch.linalg.vector_norm(g[n])) ** 2 for n in PARAM_NAMES))
             if norm > c.grad_clip:
-                for n in PARAM_NAMES:
-                    g[n].mul_(c.grad_clip / (norm + 1e-6))
+                scale = c.grad_clip / (norm + 1e-6)
         lr = self.lr_at(self.step_count)
-        self.optimizer.step(self.params, g, lr)
+        self.optimizer.step(self.params, g, lr, grad_scale=scale)
         with torch.no_grad():
             W_dec.div_(W_dec.norm(dim=1, keepdim=True).clamp_min(1e-12))
         self.tokens_since_fired += B
@@ -188,6 +204,7 @@ class BatchTopKTrainer:
             "tokens_since_fired": self.tokens_since_fired.clone(),
             "threshold_ema": self.threshold_ema,
             "history": list(self.history),
+            "pending": list(self.pending),
         }
 
     @classmethod
@@ -212,6 +229,7 @@ class BatchTopKTrainer:
             trainer.tokens_since_fired = state["tokens_since_fired"].to(torch.int64).clone()
             trainer.threshold_ema = float(state["threshold_ema"])
             trainer.history = list(state["history"])
+            trainer.pending = list(state["pending"])
         except CheckpointError:
             raise
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
@@ -370,8 +388,6 @@ def _train(rows: SiteRows, cfg: ResolvedSAEConfig, out: Path, *, progress: bool,
         trainer = _initial_trainer(rows, cfg)
         log.info("sae %s: training d=%d -> m=%d, k=%d, batch %d, %d steps on %d rows (scale %.4g)", cfg.site, cfg.d_in,
                  cfg.d_sae, cfg.k, cfg.batch_size, cfg.steps, rows.n_train, trainer.scale)
-    # Statistics since the last log row, averaged into one history row.
-    acc: list[dict[str, float]] = []
     t_start, rows_done = time.perf_counter(), 0
     with _progress_display(progress) as bar:
         task = bar.add_task(f"SAE {cfg.site}", total=cfg.steps, completed=trainer.step_count, stats="")
@@ -379,13 +395,13 @@ def _train(rows: SiteRows, cfg: ResolvedSAEConfig, out: Path, *, progress: bool,
             x = rows.batch(trainer.step_count, cfg.batch_size)
             stats = trainer.step(x)
             rows_done += len(x)
-            acc.append(stats)
+            trainer.pending.append(stats)
             step = trainer.step_count
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                row = {key: float(np.mean([a[key] for a in acc])) for key in stats}
+            if step % cfg.log_every == 0 or step == cfg.steps:  # one history row: the mean since the last one
+                row = {key: float(np.mean([a[key] for a in trainer.pending])) for key in stats}
                 row.update(step=step, lr=stats["lr"], threshold=stats["threshold"], dead_fraction=stats["dead_fraction"])
                 trainer.history.append(row)
-                acc = []
+                trainer.pending = []
                 text = f"loss {row['loss']:.4g}  FVE {row['fve']:.3f}  L0 {row['l0']:.1f}  dead {row['dead_fraction']:.3f}"
                 bar.update(task, completed=step, stats=text)
                 if step % max(1, cfg.steps // 10) < cfg.log_every or step == cfg.steps:
