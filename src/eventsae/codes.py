@@ -23,9 +23,10 @@ that step only. Steps that no selected row describes (a policy that replans ever
 steps, aligned by ``step``) hold the previous step's code (``missing="hold"``; steps
 before the first described one take the first code) or raise (``missing="error"``).
 
-The episode's steps are t = 0 .. T_e - 1 with T_e = 1 + the largest ``step`` of any of
-its rows. Codes are averaged after encoding (mean of per-token codes, not the code of
-a mean activation), so a feature fires at step t exactly when it fires on some
+The episode's steps are t = 0 .. T_e - 1 with T_e the recorded episode length
+(``<run>/rollouts``), or 1 + the largest ``step`` of any of its rows when no rollouts
+were recorded. Codes are averaged after encoding (mean of per-token codes, not the
+code of a mean activation), so a feature fires at step t exactly when it fires on some
 selected row of step t.
 
 Output, ``<run>/codes/<site>/<tag>/`` (tag names the aggregation)::
@@ -174,8 +175,11 @@ class _EpisodePlan:
     n_dropped: int
 
 
-def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int) -> _EpisodePlan:
-    length = int(idx["step"].max()) + 1
+def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int, length: int | None = None) -> _EpisodePlan:
+    last = int(idx["step"].max())
+    length = last + 1 if length is None else int(length)
+    if last >= length:
+        raise RunDirError(f"episode {episode}: activation rows at step {last} but the recorded episode has {length} steps")
     keep = np.ones(len(idx), bool)
     if agg.mode == "kind_mean":
         keep &= idx["token_kind"].to_numpy() == agg.token_kind
@@ -251,6 +255,23 @@ def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: 
     return codes, n_filled
 
 
+def _recorded_lengths(run_dir: Path) -> dict[int, int]:
+    """{episode: T} from ``<run>/rollouts`` when the run recorded rollouts (else empty).
+
+    A policy that plans every H steps (the flow VLA's action chunks) has no rows at the
+    episode's last steps, so 1 + its largest row step would cut the episode short.
+    """
+    from eventsae.rollouts import Rollouts, rollouts_dir
+
+    if not (rollouts_dir(run_dir) / "episodes").exists():
+        return {}
+    try:
+        table = Rollouts.open(run_dir).episode_table()
+    except RunDirError:
+        return {}
+    return {int(e): int(n) for e, n in zip(table["episode"], table["length"])}
+
+
 def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | None = None, progress: bool = True) -> Path:
     """Encode and aggregate one site's activations; returns the codes folder.
 
@@ -274,7 +295,8 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     if not episodes:
         raise RunDirError(f"{store.path}: no committed episodes to encode")
     cols = ["row", "step", "call", "denoise_step", "token_pos", "token_kind", "aligned_step"]
-    lengths = {e: int(store.index([e], ["step"])["step"].max()) + 1 for e in episodes}
+    recorded = _recorded_lengths(run_dir)
+    lengths = {e: recorded.get(e, int(store.index([e], ["step"])["step"].max()) + 1) for e in episodes}
     n_total = sum(lengths.values())
     m = int(sae.d_sae)
     tmp = out / "codes.zarr.tmp"
@@ -307,7 +329,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
         task = bar.add_task(f"codes {cfg.site}", total=len(episodes))
         for e in episodes:
             idx = store.index([e], cols)
-            plan = _plan_episode(idx, cfg.aggregation, e)
+            plan = _plan_episode(idx, cfg.aggregation, e, lengths[e])
             codes, n_filled = _episode_codes(plan, rows_arr, sae, cfg)
             if not np.all(np.isfinite(codes)):
                 raise RunDirError(f"episode {e}: SAE codes at {cfg.site} are not finite")
