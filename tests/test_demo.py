@@ -105,7 +105,7 @@ def test_print_config_round_trips(tmp_path):
 def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
     return DemoConfig(
         profile="test", tasks=TASKS,
-        policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2,
+        policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2, token_kind="action",
                              sites=["backbone.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"]),
                   PolicyPlan(policy=str(ckpts["flow"]), label="tiny-flow", k=2,
                              sites=["expert.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"])],
@@ -117,7 +117,7 @@ def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
         experiments=ExperimentSettings(episodes_per_task=2, batch_size=2, max_steps=15, alphas=[0.0, 0.5, 1.0],
                                        alpha_rankings=["event_aligned", "random_alive"], target_offtarget_clusters_per_task=1,
                                        joint_dropout_features=4, joint_dropout_seeds=[0], probe_folds=2, gallery_features=1,
-                                       gallery_frames=3, offline_rows=5000),
+                                       gallery_frames=3),
     )
 
 

@@ -64,6 +64,10 @@ class PolicyPlan(BaseModel):
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
         "where the site has action-token rows, else mean over all tokens"))
     hook_sites: list[str] = Field(default_factory=list, description="two sites of one layer for the hook-site comparison")
+    token_kind: Literal["image", "text", "state", "action"] | None = Field(None, description=(
+        "train the SAEs on rows of this token kind only and edit only these tokens in the experiments (None: all); "
+        "the token VLA uses action, as the paper's OpenVLA SAEs were trained on action-token forwards"))
+    sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
 
     @property
     def name(self) -> str:
@@ -113,7 +117,6 @@ class ExperimentSettings(BaseModel):
     seed_base: int = 0
     batch_size: int = Field(10, gt=0)
     max_steps: int | None = Field(None, gt=0)
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
     fidelity: bool = True
     zero_out: bool = True
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
@@ -132,7 +135,6 @@ class ExperimentSettings(BaseModel):
     probe_folds: int = Field(5, ge=2)
     gallery_features: int = Field(2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
     gallery_frames: int = Field(6, ge=2)
-    offline_rows: int = Field(200_000, gt=0, description="activation rows for the fidelity table's offline metrics")
     seed: int = Field(0, description="seed of the bootstrap, permutation tests and samplings")
 
 
@@ -164,6 +166,8 @@ class DemoConfig(BaseModel):
         from eventsae.sae.config import SAETrainConfig
 
         SAETrainConfig(**self.sae)  # each raises naming the bad field
+        for p in self.policies:
+            SAETrainConfig(**{**self.sae, **p.sae})
         KeyframesConfig(**self.keyframes)
         EventsConfig(**self.events)
         AnnotateConfig(**self.labels)
@@ -198,7 +202,7 @@ def profile_config(name: str) -> DemoConfig:
     if name == "quick":
         return DemoConfig(
             profile="quick",
-            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2),
+            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind="action"),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=6, batch_size=6),
             sae={"steps": 300, "batch_size": 4096, "max_eval_rows": 50_000, "norm_sample_rows": 16_384},
@@ -207,12 +211,12 @@ def profile_config(name: str) -> DemoConfig:
                                            tasks=QUICK_TRIAL_TASKS,
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0], probe_folds=3,
-                                           gallery_features=1, offline_rows=50_000),
+                                           gallery_features=1),
         )
     if name == "paper":
         return DemoConfig(
             profile="paper",
-            policies=[PolicyPlan(policy="token-vla", k=5, sites=[f"backbone.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
+            policies=[PolicyPlan(policy="token-vla", k=5, token_kind="action", sites=[f"backbone.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + ["backbone.blocks.3.hook_mlp_out"],
                                  hook_sites=["backbone.blocks.3.hook_resid_post", "backbone.blocks.3.hook_mlp_out"]),
                       PolicyPlan(policy="flow-vla", k=3, sites=[f"expert.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
@@ -330,6 +334,16 @@ def stage_record(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> s
     return f"{len(eps)} episodes, SR {100 * eps['success'].mean():.0f}%"
 
 
+def sae_config(cfg: DemoConfig, plan: PolicyPlan):
+    """The SAETrainConfig of a policy's sites: the demo's ``sae``, the policy's token kind, the policy's ``sae``."""
+    from eventsae.sae.config import SAETrainConfig
+
+    fields = {"threads": cfg.threads, **cfg.sae}
+    if plan.token_kind:
+        fields["token_kind"] = plan.token_kind
+    return SAETrainConfig(**{**fields, **plan.sae})
+
+
 def stage_sae(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
     from eventsae.sae.config import SAETrainConfig
     from eventsae.sae.training import train_site
@@ -337,7 +351,7 @@ def stage_sae(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
     sub = sub_run(run_dir, plan)
     parts = []
     for site in plan.sites:
-        d = train_site(sub, site, SAETrainConfig(**{"threads": cfg.threads, **cfg.sae}), progress=True)
+        d = train_site(sub, site, sae_config(cfg, plan), progress=True)
         parts.append(f"{site}: FVE {d['fve']:.3f}, L0 {d['l0_inference']:.1f}, alive {100 * d['alive_fraction']:.0f}%")
     return "; ".join(parts)
 
@@ -464,8 +478,13 @@ class Experiments:
         if self.x.steering_alpha is not None:
             return float(self.x.steering_alpha)
         store = ActivationStore.open(site_dir(self.sub, site))
-        n = store.n_rows
-        rows = np.sort(np.random.default_rng(self.x.seed).choice(n, size=min(n, 20_000), replace=False))
+        idx = store.index(columns=["row", "token_kind"])
+        if self.plan.token_kind:
+            idx = idx[idx["token_kind"] == self.plan.token_kind]
+        if idx.empty:
+            raise RunDirError(f"{store.path}: no rows of token kind {self.plan.token_kind!r} to scale the steering α by")
+        pool = idx["row"].to_numpy()
+        rows = np.sort(np.random.default_rng(self.x.seed).choice(pool, size=min(len(pool), 20_000), replace=False))
         x = store.read_rows(rows)
         return float(self.x.steering_rho * np.linalg.norm(x, axis=1).mean())
 
@@ -473,13 +492,13 @@ class Experiments:
         """Run one experiment; returns a one-line result. Raises _Skip when the data cannot support it."""
         from eventsae.experiments import definitions as D
 
-        x, site, tk = self.x, self.plan.main_site, self.x.token_kind
+        x, site, tk = self.x, self.plan.main_site, self.plan.token_kind
         if name == "fidelity":
-            from eventsae.experiments.cli import load_site_sae
-            from eventsae.store import ActivationStore, site_dir
-
-            offline = {s: D.sae_offline_metrics(ActivationStore.open(site_dir(self.sub, s)), load_site_sae(str(self.sub), s),
-                                                max_rows=x.offline_rows, seed=x.seed) for s in self.plan.sites}
+            # offline metrics from the SAE stage's diagnostics: held-out episodes, the SAE's own token kind
+            offline = {}
+            for s in self.plan.sites:
+                d = rundir.read_json(self.sub / "sae" / s / "diagnostics.json")
+                offline[s] = {"fve": d["fve"], "alive_frac": d["alive_fraction"], "l0": d["l0_inference"]}
             t = self._run(D.plan_fidelity(D.FidelityConfig(sites=list(self.plan.sites), token_kind=tk, seed=x.seed), self.engine),
                           offline=offline, seeded=False)["fidelity"]
             r = t.iloc[0]
@@ -572,7 +591,8 @@ def stage_experiments(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console)
     for name in ex.enabled():
         d = experiment_dir(ex.sub, name)
         if rundir.is_complete(d):
-            results.append(f"{name}: done")
+            done = rundir.read_json(d / "COMPLETE.json")
+            results.append(f"{name}: " + (f"not run ({done['skipped']})" if "skipped" in done else done.get("result", "done")))
             continue
         console.print(f"    [bold]{plan.name}[/] · experiment [cyan]{name}[/]")
         t0 = time.perf_counter()
@@ -588,7 +608,10 @@ def stage_experiments(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console)
         rundir.mark_complete(d, {"result": msg, "seconds": round(time.perf_counter() - t0, 2)})
         console.print(f"      {msg}  [dim]({time.perf_counter() - t0:.0f} s)[/]")
         results.append(f"{name}: {msg}")
-    return f"{len(results)} experiments"
+    head = [r for r in results if r.startswith(("fidelity:", "zero_out:"))]
+    skipped = [r.split(":")[0] for r in results if "not run (" in r]
+    tail = f"; not run: {', '.join(skipped)}" if skipped else ""
+    return f"{len(results)} experiments" + (f" ({'; '.join(head)})" if head else "") + tail
 
 
 def enabled_experiments(cfg: DemoConfig, plan: PolicyPlan) -> list[str]:

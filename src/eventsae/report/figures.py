@@ -144,8 +144,8 @@ def heatmap_figure(sub: SubRun, site: str) -> ReportFigure | None:
     fig.colorbar(im, cax=ax_c, label="event-aligned score A[r, f]")
     handles = [Patch(color=tcolor[t], label=_task_short(t)) for t in tasks]
     handles += [Patch(color=PHASE_COLORS.get(p, "#d9d9d9"), label=p or "unlabelled") for p in phases_present]
-    fig.legend(handles=handles, loc="upper center", ncol=min(6, len(handles)), frameon=False, bbox_to_anchor=(0.5, -0.01))
-    fig.suptitle(f"{sub.label} · {site}")
+    ax.set_title(f"{sub.label} · {site}", pad=6)
+    fig.legend(handles=handles, loc="lower center", ncol=min(8, len(handles)), frameon=False, bbox_to_anchor=(0.5, 0.97))
     return _render(fig, f"heatmap-{sub.label}", f"Event-feature heatmap: {sub.label}", "heatmaps",
                    f"Rows: recurring event clusters of {sub.label} (label phrase), grouped by task and phase (side strips); "
                    f"columns: the top features at {site} by event-aligned score; cell: A[r, f].")
@@ -250,11 +250,12 @@ def bundles_figure(sub: SubRun, max_rows: int = 6) -> ReportFigure | None:
                 for s in ax.spines.values():
                     s.set_edgecolor(PHASE_COLORS.get(phase, "#444444"))
                     s.set_linewidth(2)
-        head = f"{_task_short(r['task'])} · cluster {r['cluster']}: {phrase or 'no label'}"
-        head += f"  [{phase}]" if phase else ""
-        head += f"  · coverage {100 * r['coverage']:.0f}% · episode {r['episode']}, t = {r['t']}"
-        axes[i, 0].set_title(_short(head, 110), loc="left", fontsize=7, x=0)
-    fig.subplots_adjust(hspace=0.55, wspace=0.05)
+        cid = str(r["cluster"])
+        name = cid if str(r["task"]) in cid else f"{_task_short(r['task'])} · {cid}"
+        head = f"{name}: {phrase or 'no label'}" + (f"  [{phase}]" if phase else "")
+        sub_head = f"coverage {100 * r['coverage']:.0f}% of the task's episodes · shown: episode {r['episode']}, t = {r['t']}"
+        axes[i, 0].set_title(_short(head, 95) + "\n" + sub_head, loc="left", fontsize=7, x=0, linespacing=1.4)
+    fig.subplots_adjust(hspace=0.75, wspace=0.05)
     return _render(fig, f"bundles-{sub.label}", f"Keyframe bundles of recurring clusters: {sub.label}", "events",
                    "One keyframe bundle per recurring cluster: frames at offsets −4, −2, 0, +2, +4 around the keyframe "
                    "(clamped at the episode ends), with the cluster's label phrase, phase and episode coverage.")

@@ -88,6 +88,8 @@ def _fmt_scalar(col: str, v) -> str:
             return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
         if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std"):
             return f"{v:.3f}"
+        if col in ("alive_pct", "l0", "keyframes_per_rollout", "seconds"):
+            return f"{v:.1f}" if col != "keyframes_per_rollout" else f"{v:.2f}"
         if col == "alpha":
             return f"{v:g}"
         if v.is_integer() and abs(v) < 1e6 and col not in ("rho", "seconds"):
@@ -161,7 +163,8 @@ def fidelity_table(run: RunData) -> ReportTable | None:
     for sub in run.subruns:
         closed = sub.table("fidelity", "fidelity")
         closed = closed.set_index("site") if closed is not None and len(closed) else None
-        sites = list(dict.fromkeys(sub.sae_sites() + (list(closed.index) if closed is not None else [])))
+        # the closed-loop table lists the sites in the run's order (main site first)
+        sites = list(dict.fromkeys((list(closed.index) if closed is not None else []) + sub.sae_sites()))
         if not sites:
             missing.append(sub.label)
             continue
