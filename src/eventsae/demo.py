@@ -205,7 +205,8 @@ def profile_config(name: str) -> DemoConfig:
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind="action"),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=6, batch_size=6),
-            sae={"steps": 300, "batch_size": 4096, "max_eval_rows": 50_000, "norm_sample_rows": 16_384},
+            # SAE sizes, batch and steps from eventsae.sae.config's rules for a small store (~200 steps of 1024 rows)
+            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384},
             rank=RankSettings(heatmap_features=20),
             experiments=ExperimentSettings(episodes_per_task=4, batch_size=4, alphas=[0.0, 0.5, 1.0],
                                            tasks=QUICK_TRIAL_TASKS,
