@@ -14,9 +14,10 @@ d_sae               paper size at d >= 1024 (8x for a token-VLA backbone, 1x for
 batch_size          clamp(n_train // 256, 1024, 40000)  (paper: 40000)
 steps               clamp(ceil(epochs * n_train / batch_size), 200, paper steps)
                     with epochs = 10 (paper: 4k token VLA, 10k flow VLA)
-warmup_steps        min(1000, steps // 10)  (paper: 1000)
-lr                  paper lr at the paper's batch size; scaled by
-                    sqrt(40000 / batch_size) up to 4x for smaller batches
+warmup_steps        min(1000, steps // 4)  (paper: 1000 of 4k / 10k)
+lr                  paper lr * sqrt(paper rows / rows this run sees), rows =
+                    batch_size * steps (sqrt batch-size scaling times sqrt
+                    shortfall in steps), at most 5e-3; the paper lr at paper scale
 dead_window_tokens  min(10M, max(4 * batch_size, n_train // 2))  (paper: 10M)
 ==================  =========================================================
 """
@@ -39,6 +40,8 @@ PRESETS: dict[str, dict] = {
 }
 SMALL_D = 1024
 SMALL_EXPANSION = 8
+# Adam lr ceiling for short runs in normalised units (E||x||^2 = d); see docs/sae.md for the sweep.
+MAX_SMALL_LR = 5e-3
 
 
 class SAEConfigError(ValueError):
@@ -70,7 +73,7 @@ class SAETrainConfig(BaseModel):
     eval_fraction: float = Field(0.1, gt=0, lt=1, description="fraction of episodes held out (calibration + evaluation)")
     max_eval_rows: int = Field(200_000, gt=0)
     norm_sample_rows: int = Field(65_536, gt=0, description="rows used for the normalisation scale and b_dec init")
-    block_rows: int = Field(2048, gt=0, description="contiguous rows read at once (shuffling unit)")
+    block_rows: int | None = Field(None, gt=0, description="rows read at once, rounded to the store's chunks (default: one chunk)")
     shuffle_bytes: int = Field(256 * 2**20, gt=0, description="size of the in-memory shuffle buffer")
     checkpoint_every: int | None = Field(None, gt=0, description="steps between checkpoints (default: steps // 20, >= 10)")
     log_every: int | None = Field(None, gt=0)
@@ -104,7 +107,7 @@ class ResolvedSAEConfig(BaseModel):
     eval_fraction: float
     max_eval_rows: int
     norm_sample_rows: int
-    block_rows: int
+    block_rows: int | None
     shuffle_bytes: int
     checkpoint_every: int
     log_every: int
@@ -137,10 +140,11 @@ def resolve_config(cfg: SAETrainConfig, *, site: str, d_in: int, n_train: int, p
         raise SAEConfigError(f"site {site}: k = {k} must be smaller than the dictionary size d_sae = {d_sae}")
     batch = cfg.batch_size if cfg.batch_size is not None else int(min(PAPER_BATCH, max(1024, n_train // 256)))
     steps = cfg.steps if cfg.steps is not None else int(min(p["steps"], max(200, math.ceil(cfg.epochs * n_train / batch))))
-    warmup = cfg.warmup_steps if cfg.warmup_steps is not None else min(1000, steps // 10)
+    warmup = cfg.warmup_steps if cfg.warmup_steps is not None else min(1000, steps // 4)
     if warmup >= steps:
         raise SAEConfigError(f"site {site}: warmup_steps = {warmup} must be smaller than steps = {steps}")
-    lr = cfg.lr if cfg.lr is not None else p["lr"] * min(4.0, math.sqrt(PAPER_BATCH / batch))
+    paper_rows = PAPER_BATCH * p["steps"]
+    lr = cfg.lr if cfg.lr is not None else max(p["lr"], min(MAX_SMALL_LR, p["lr"] * math.sqrt(paper_rows / (batch * steps))))
     dead = cfg.dead_window_tokens if cfg.dead_window_tokens is not None else int(min(PAPER_DEAD_WINDOW, max(4 * batch, n_train // 2)))
     k_aux = cfg.k_aux if cfg.k_aux is not None else max(1, d_in // 2)
     return ResolvedSAEConfig(
