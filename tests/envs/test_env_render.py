@@ -52,3 +52,17 @@ def test_simplified_meshes_render_like_full_meshes(env):
     img = env.observe().image[0].astype(int)
     differs = np.abs(img - ref).max(-1) > 40
     assert differs.mean() < 0.02, f"{differs.mean():.3%} of the pixels differ"
+
+
+def test_interpreter_exit_after_rendering_prints_no_gl_errors():
+    """Contexts are freed before the GL display goes away at exit (mujoco.egl is imported lazily)."""
+    import subprocess
+    import sys
+
+    code = ("from eventsae.envs import make_env\n"
+            "env = make_env('reach-v3', 2)\n"
+            "print(env.reset([0, 1], [0, 1]).image.shape)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "(2, 64, 64, 3)" in out.stdout
+    assert "Error" not in out.stderr and "Traceback" not in out.stderr, out.stderr

@@ -58,14 +58,25 @@ def _gl_context(width: int, height: int):
 
 
 _LIVE: "weakref.WeakSet[BatchRenderer]" = weakref.WeakSet()
+_HOOKED = False
 
 
-@atexit.register
 def _close_all() -> None:
-    # Registered after mujoco.egl's own atexit hook, so it runs first: contexts are freed
-    # while the EGL display still exists (otherwise interpreter exit prints EGL errors).
     for r in list(_LIVE):
-        r.close()
+        try:
+            r.close()
+        except Exception:  # interpreter shutdown: the GL display may already be gone
+            pass
+
+
+def _register_close_all() -> None:
+    # Registered once the GL module (mujoco.egl, imported lazily by _gl_context) has
+    # registered its own atexit hook, so this one runs first: contexts are freed while the
+    # EGL display still exists (otherwise interpreter exit prints EGL errors).
+    global _HOOKED
+    if not _HOOKED:
+        atexit.register(_close_all)
+        _HOOKED = True
 
 
 _DECIMATED: dict[tuple[str, int], list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {}
@@ -166,6 +177,7 @@ class BatchRenderer:
         self._buf = np.empty((self.size, self.size, 3), np.uint8)
         self.fovy = float(model.vis.global_.fovy if camera.name is None else model.cam_fovy[self._cam.fixedcamid])
         _LIVE.add(self)
+        _register_close_all()
 
     def render(self, model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray,
                markers: Sequence[tuple[np.ndarray, float, Sequence[float]]] = ()) -> np.ndarray:
