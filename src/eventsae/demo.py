@@ -115,7 +115,9 @@ class ExperimentSettings(BaseModel):
     episodes_per_task: int = Field(50, gt=0, description="episode seeds per task, shared by every condition")
     tasks: list[str] | None = Field(None, description="tasks of the closed-loop trials (default: every recorded task)")
     seed_base: int = 0
-    batch_size: int = Field(10, gt=0)
+    batch_size: int = Field(10, gt=0, description="trials of one condition on one task per batch")
+    group_rows: int | None = Field(48, gt=0, description=(
+        "env rows stepped together: batches of several conditions on one task share one policy forward per step"))
     max_steps: int | None = Field(None, gt=0)
     fidelity: bool = True
     zero_out: bool = True
@@ -457,7 +459,7 @@ class Experiments:
             env=f"metaworld:image_size={size}", policy=str(plan.policy),
             saes={s: _sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or _tasks(cfg)), seeds=seeds,
             variations=[int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds],
-            max_steps=self.x.max_steps, batch_size=self.x.batch_size)
+            max_steps=self.x.max_steps, batch_size=self.x.batch_size, group_rows=self.x.group_rows)
         self.executor = LocalExecutor()
 
     def rankings(self, site: str):

@@ -17,6 +17,8 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
   ||x'||; :meth:`DecoderSteering.random_control` builds the norm-matched random
   unit-vector control (seeded): x' = x + (|alpha| ||d_i||) r.
 * :func:`joint_dropout`: zero N features drawn (seeded) among the active ones together.
+* :class:`SlotRouter`: several interventions at one site in one batch, each on its own
+  env slots (grouped trials of several conditions share one policy forward).
 
 Every intervention records per-slot diagnostics (:class:`Diagnostics`): the number of
 tokens it edited and the mean relative update ||x' - x|| / ||x||, plus the steering
@@ -266,5 +268,36 @@ class DecoderSteering(_Base):
         )
 
 
-__all__ = ["InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "DecoderSteering", "joint_dropout",
+class SlotRouter:
+    """Apply each of several interventions to its own rows of a batch; other rows pass through.
+
+    ``routes``: (first slot, number of slots, intervention). Rows are chosen by their env
+    slot (``info.batch_slots``); an intervention sees only its rows, with slots renumbered
+    from 0, so its diagnostics are per trial of its own batch.
+    """
+
+    def __init__(self, routes: Sequence[tuple[int, int, object]]):
+        self.routes = [(int(a), int(n), fn) for a, n, fn in routes]
+
+    def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
+        from dataclasses import replace
+
+        slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
+        out = hidden
+        for start, n, fn in self.routes:
+            rows = np.flatnonzero((slots >= start) & (slots < start + n))
+            if rows.size == 0:
+                continue
+            idx = torch.from_numpy(rows)
+            sub = hidden.index_select(0, idx)
+            new = fn(sub, replace(info, batch_slots=slots[rows] - start))
+            if new is sub:
+                continue  # identity (e.g. alpha = 1): leave the rows untouched
+            if out is hidden:
+                out = hidden.clone()
+            out[idx] = new.to(hidden.dtype)
+        return out
+
+
+__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "DecoderSteering", "joint_dropout",
            "sample_active_features", "validate_for_policy", "check_features", "check_alpha", "check_token_kind"]

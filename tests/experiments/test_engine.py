@@ -97,3 +97,57 @@ def test_paired_batches_share_seeds():
     assert by[("baseline", "reach-up")] == by[(_zero(1).id, "reach-up")] == list(range(100, 110))
     assert ("baseline", "reach-right") not in by  # baseline runs where conditions run
     assert BASELINE.id == "baseline"
+
+
+def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path):
+    """Batches of several conditions stepped together give each trial the outcome it has alone."""
+    from eventsae.experiments.trials import plan_groups
+
+    conds = [_zero(FEATURE_PLUS_X), _zero(5), Condition(kind="reconstruction", site=SITE),
+             Condition(kind="steer", site=SITE, features=(FEATURE_PLUS_X,), alpha=-3.0, token_kind="action")]
+    alone, grouped = toy_engine(n_seeds=8, batch_size=4), toy_engine(n_seeds=8, batch_size=4, group_rows=16)
+    groups = plan_groups(grouped, plan_batches(grouped, conds))
+    assert [sum(len(b.seeds) for b in g) for g in groups] == [16, 16, 8]  # 10 batches of 4 rows
+    assert len(plan_groups(alone, plan_batches(alone, conds))) == 10
+    s = run_trials(db_path(tmp_path / "g"), grouped, conds, progress=False, **factories())
+    assert (s.n_run, s.n_batches_run) == (40, 10)
+    run_trials(db_path(tmp_path / "a"), alone, conds, progress=False, **factories())
+    with TrialDB.open(db_path(tmp_path / "g")) as db:
+        g = db.trials(with_paths=True)
+    with TrialDB.open(db_path(tmp_path / "a")) as db:
+        a = db.trials(with_paths=True)
+    assert list(g["condition"]) == list(a["condition"]) and list(g["seed"]) == list(a["seed"])
+    assert list(g["success"]) == list(a["success"]) and list(g["steps"]) == list(a["steps"])
+    for pg, pa in zip(g["ee_path"], a["ee_path"]):
+        np.testing.assert_allclose(pg, pa, atol=1e-5)
+    for dg, da in zip(g["diagnostics"], a["diagnostics"]):  # per-trial diagnostics, not mixed across conditions
+        assert dg.keys() == da.keys()
+        for k in dg:
+            assert dg[k] == pytest.approx(da[k], rel=1e-4, abs=1e-6)
+    sr = g.groupby("condition")["success"].mean()
+    assert sr[_zero(FEATURE_PLUS_X).id] == 0.0 and sr["baseline"] == 1.0 and sr[_zero(5).id] == 1.0
+    with pytest.raises(ValueError, match="group_rows = 2 is smaller"):
+        toy_engine(batch_size=4, group_rows=2)
+
+
+def test_slot_router_edits_only_its_rows():
+    import torch
+
+    from eventsae.interventions import SlotRouter
+    from eventsae.sites import ForwardInfo
+
+    def add(c):
+        def fn(h, info):
+            fn.seen = list(info.batch_slots)
+            return h + c
+        return fn
+
+    first, second, ident = add(1.0), add(10.0), (lambda h, info: h)
+    router = SlotRouter([(0, 2, first), (4, 2, second), (2, 2, ident)])
+    h = torch.zeros(6, 3, 2)
+    info = ForwardInfo("backbone", 0, 0, np.array(["text"] * 3), np.full(3, -1), np.array([5, 0, 1, 2, 3, 4]))
+    out = router(h, info)
+    assert out[:, 0, 0].tolist() == [10.0, 1.0, 1.0, 0.0, 0.0, 10.0]
+    assert first.seen == [0, 1] and second.seen == [1, 0]  # slots renumbered per route
+    assert h.abs().sum() == 0  # the input is not modified in place
+    assert router(h, ForwardInfo("backbone", 0, 0, np.array(["text"] * 3), np.full(3, -1), np.array([2, 3, 2, 3, 2, 3]))) is h

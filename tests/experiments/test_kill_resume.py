@@ -19,13 +19,13 @@ from eventsae.experiments.runner import run_trials
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
 from eventsae.experiments.trials import Condition
 run, delay = sys.argv[1], float(sys.argv[2])
-engine = toy_engine(n_seeds=8, tasks=("reach-right", "reach-up"), batch_size=4)
+engine = toy_engine(n_seeds=8, tasks=("reach-right", "reach-up"), batch_size=4, group_rows=12)
 conds = [Condition(kind="latent_edit", site=TOY_SITE, features=(f,), alpha=a, token_kind="action")
          for f in (0, 2, 7) for a in (0.0, 0.5)]
 s = run_trials(db_path(run), engine, conds, progress=False, **toy_factories(step_delay=delay))
 print(json.dumps(s.__dict__))
 """
-# 7 conditions x 2 tasks x 2 batches of 4 seeds = 28 batches, 112 trials.
+# 7 conditions x 2 tasks x 2 batches of 4 seeds = 28 batches, 112 trials, run in groups of up to 3 batches.
 N_TRIALS = 112
 
 
@@ -64,7 +64,7 @@ def test_sigkill_mid_sweep_then_restart_matches_uninterrupted(tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     before = _count(db_path(killed))
-    assert 12 <= before < N_TRIALS and before % 4 == 0  # whole batches only
+    assert 12 <= before < N_TRIALS and before % 4 == 0  # whole batches only (groups commit at once)
     restart = _run(killed, delay=0.0)
     out, err = restart.communicate(timeout=300)
     assert restart.returncode == 0, err

@@ -125,7 +125,9 @@ def register(app: typer.Typer) -> None:
         tasks: Optional[str] = typer.Option(None, help="Comma-separated tasks (default: the recorded ones)."),
         episodes: int = typer.Option(50, help="Episodes (seeds) per task, shared by every condition."),
         seed_base: int = typer.Option(0, help="First episode seed."),
-        batch_size: int = typer.Option(16, help="Envs per batch."),
+        batch_size: int = typer.Option(16, help="Envs per batch (trials of one condition on one task)."),
+        group_rows: Optional[int] = typer.Option(None, help="Env rows stepped together: batches of several conditions on "
+                                                            "one task share one policy forward (default: one batch)."),
         max_steps: Optional[int] = typer.Option(None, help="Cap on episode length."),
         image_size: Optional[int] = typer.Option(None, help="Image size (default: the recorded one)."),
         token_kind: Optional[str] = typer.Option(None, help="Edit only tokens of this kind (default: all)."),
@@ -183,7 +185,7 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"--world must be metaworld or toy, got {world!r}")
         engine = EngineConfig(env=env_id, policy=policy_id, saes=saes, tasks=list(task_list),
                               seeds=list(range(seed_base, seed_base + episodes)), variations=variations,
-                              max_steps=max_steps, batch_size=batch_size)
+                              max_steps=max_steps, batch_size=batch_size, group_rows=group_rows)
         if executor not in ("local", "ray"):
             raise typer.BadParameter(f"--executor must be local or ray, got {executor!r}")
         ex = RayExecutor(workers, address=ray_address) if executor == "ray" else LocalExecutor()

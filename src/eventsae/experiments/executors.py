@@ -1,10 +1,14 @@
 """Executors: where batches of trials run.
 
-``LocalExecutor`` runs batches in this process on one worker (the default).
-``RayExecutor`` runs the same batches on a Ray cluster (``pip install eventsae[ray]``):
+Executors take groups of batches (:func:`~eventsae.experiments.trials.plan_groups`;
+a group's batches share one vectorised env) and call ``on_done(group, results per batch)``
+as each group finishes.
+
+``LocalExecutor`` runs groups in this process on one worker (the default).
+``RayExecutor`` runs the same groups on a Ray cluster (``pip install eventsae[ray]``):
 one :class:`~eventsae.experiments.worker.TrialWorker` actor per worker, each with its
-own policy instance, kept busy with up to ``inflight`` batches; results come back to
-the driver, which alone writes the database, batch by batch as they finish.
+own policy instance, kept busy with up to ``inflight`` groups; results come back to
+the driver, which alone writes the database, group by group as they finish.
 
 Both validate every condition on a worker (building each intervention against the
 real policy and SAEs) before the first rollout, so bad input fails fast.
@@ -21,26 +25,26 @@ from eventsae.experiments.worker import TrialWorker
 
 log = logging.getLogger(__name__)
 
-OnDone = Callable[[Batch, list[TrialResult]], None]
+OnDone = Callable[[list[Batch], list[list[TrialResult]]], None]
 
 
 class Executor(Protocol):
-    def run(self, batches: Sequence[Batch], conditions: Sequence[Condition], on_done: OnDone, *,
+    def run(self, groups: Sequence[list[Batch]], conditions: Sequence[Condition], on_done: OnDone, *,
             env_factory: EnvFactory, policy_factory: PolicyFactory, sae_factory: SAEFactory | None,
             engine: EngineConfig) -> None: ...
 
 
 class LocalExecutor:
-    """In-process, one batch at a time."""
+    """In-process, one group at a time."""
 
     def __init__(self, torch_threads: int | None = None):
         self.torch_threads = torch_threads
 
-    def run(self, batches, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
+    def run(self, groups, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
         worker = TrialWorker(env_factory, policy_factory, sae_factory, engine, self.torch_threads)
         worker.validate(list(conditions))
-        for b in batches:
-            on_done(b, worker.run_batch(b))
+        for g in groups:
+            on_done(g, worker.run_group(g))
 
 
 class RayExecutor:
@@ -69,7 +73,7 @@ class RayExecutor:
             raise RuntimeError("the ray executor needs Ray: pip install 'eventsae[ray]'") from exc
         return ray
 
-    def run(self, batches, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
+    def run(self, groups, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
         ray = self._ray()
         started = False
         if not ray.is_initialized():
@@ -77,13 +81,13 @@ class RayExecutor:
             started = True
         actor_cls = ray.remote(num_cpus=self.cpus)(TrialWorker)
         actors = [actor_cls.remote(env_factory, policy_factory, sae_factory, engine, self.torch_threads)
-                  for _ in range(min(self.num_workers, max(1, len(batches))))]
+                  for _ in range(min(self.num_workers, max(1, len(groups))))]
         try:
             try:
                 ray.get(actors[0].validate.remote(list(conditions)))
             except ray.exceptions.RayTaskError as err:
                 raise err.as_instanceof_cause() from None
-            queue = list(batches)
+            queue = list(groups)
             pending: dict = {}
             free = {i: self.inflight for i in range(len(actors))}
 
@@ -91,7 +95,7 @@ class RayExecutor:
                 for i in free:
                     while free[i] > 0 and queue:
                         b = queue.pop(0)
-                        pending[actors[i].run_batch.remote(b)] = (i, b)
+                        pending[actors[i].run_group.remote(b)] = (i, b)
                         free[i] -= 1
 
             submit()

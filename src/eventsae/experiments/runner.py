@@ -5,9 +5,10 @@
 
 ``requests`` are conditions (run on every task of the engine) or (condition, tasks)
 pairs; the baseline is added on every task used. Batches whose trials are all in the
-database are skipped; the rest run (locally or on Ray) and are committed batch by
-batch, so killing the sweep at any moment and running it again loses no finished
-batch, repeats none, and ends with the same table as an uninterrupted sweep.
+database are skipped; the rest run (locally or on Ray) in groups
+(:func:`~eventsae.experiments.trials.plan_groups`), each group committed in one
+transaction, so killing the sweep at any moment and running it again loses no finished
+group, repeats none, and ends with the same table as an uninterrupted sweep.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Sequence
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.executors import Executor, LocalExecutor
 from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
-from eventsae.experiments.trials import Batch, Condition, EngineConfig, Request, TrialResult, normalise_requests, plan_batches
+from eventsae.experiments.trials import Batch, Condition, EngineConfig, Request, TrialResult, normalise_requests, plan_batches, plan_groups
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -42,36 +43,43 @@ def run_trials(path: Path, engine: EngineConfig, requests: Sequence[Condition | 
     with TrialDB.open(path, engine) as db:
         db.register(conds)
         done = db.done_keys()
-        todo: list[Batch] = []
+        todo: list[list[Batch]] = []
         n_before = 0
-        for b in batches:
-            keys = b.trial_keys()
-            have = sum(k in done for k in keys)
-            n_before += have
-            if have == 0:
-                todo.append(b)
-            elif have != len(keys):
-                raise RunDirError(f"{path}: batch {b.key} is partly recorded ({have}/{len(keys)} trials); "
-                                  "the database was written with other batches - use a new run directory")
+        for group in plan_groups(engine, batches):
+            run = []
+            for b in group:
+                keys = b.trial_keys()
+                have = sum(k in done for k in keys)
+                n_before += have
+                if have == 0:
+                    run.append(b)
+                elif have != len(keys):
+                    raise RunDirError(f"{path}: batch {b.key} is partly recorded ({have}/{len(keys)} trials); "
+                                      "the database was written with other batches - use a new run directory")
+            if run:
+                todo.append(run)
         n_total = sum(len(b.seeds) for b in batches)
-        log.info("sweep: %d trials requested, %d already recorded, %d batches to run", n_total, n_before, len(todo))
+        n_todo = sum(len(b.seeds) for g in todo for b in g)
+        log.info("sweep: %d trials requested, %d already recorded, %d to run in %d groups", n_total, n_before, n_todo,
+                 len(todo))
         if not todo:
             return SweepSummary(n_total, n_before, 0, 0)
         from rich.progress import Progress
 
         n_run = 0
         with Progress(disable=not progress, transient=True) as bar:
-            task = bar.add_task("trials", total=sum(len(b.seeds) for b in todo))
+            task = bar.add_task("trials", total=n_todo)
 
-            def on_done(batch: Batch, results: list[TrialResult]) -> None:
+            def on_done(group: list[Batch], results: list[list[TrialResult]]) -> None:
                 nonlocal n_run
-                db.write(results)
-                n_run += len(results)
-                bar.advance(task, len(results))
+                flat = [r for rs in results for r in rs]
+                db.write(flat)  # one transaction per group
+                n_run += len(flat)
+                bar.advance(task, len(flat))
 
             (executor or LocalExecutor()).run(todo, conds, on_done, env_factory=env_factory, policy_factory=policy_factory,
                                               sae_factory=sae_factory, engine=engine)
-        return SweepSummary(n_total, n_before, n_run, len(todo))
+        return SweepSummary(n_total, n_before, n_run, sum(len(g) for g in todo))
 
 
 __all__ = ["run_trials", "SweepSummary"]

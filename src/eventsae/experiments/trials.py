@@ -6,6 +6,14 @@ config fixes that list once per database, and :func:`plan_batches` crosses it wi
 every requested (condition, tasks) pair. Batches are a fixed partition of a
 condition's trials on one task into chunks of ``batch_size`` seeds, so a resumed
 sweep re-runs exactly the batches that never committed, with the same composition.
+
+Batches of one task are run together in *groups* of up to ``group_rows`` env rows
+(:func:`plan_groups`): one vectorised env and one batched policy forward per step for
+several conditions, each condition's intervention applied to its own rows only
+(:class:`eventsae.interventions.SlotRouter`). For small policies a forward costs about
+the same for 4 rows as for 40, so grouping divides the policy's share of the time. The
+partition into groups is a function of the sweep's plan alone and a group commits all
+its batches at once, so a resumed sweep runs the same groups as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -107,9 +115,14 @@ class EngineConfig(BaseModel):
     variations: list[int] | None = Field(None, description="variation of each seed (default: 0 for all)")
     max_steps: int | None = Field(None, gt=0, description="steps per episode (default: the env's max_steps)")
     batch_size: int = Field(16, gt=0)
+    group_rows: int | None = Field(None, gt=0, description=(
+        "env rows stepped together: batches of one task (several conditions) share one vectorised env and one "
+        "policy forward per step (default: batch_size, one batch at a time)"))
 
     @model_validator(mode="after")
     def _check(self):
+        if self.group_rows is not None and self.group_rows < self.batch_size:
+            raise ValueError(f"group_rows = {self.group_rows} is smaller than batch_size = {self.batch_size}")
         if not self.tasks:
             raise ValueError("engine config needs at least one task")
         if not self.seeds:
@@ -196,5 +209,21 @@ def plan_batches(engine: EngineConfig, requests: Sequence[Condition | Request]) 
     return out
 
 
+def plan_groups(engine: EngineConfig, batches: Sequence[Batch]) -> list[list[Batch]]:
+    """Partition ``batches`` (a sweep's full plan) into groups run together: batches of one task,
+    in plan order, up to ``engine.group_rows`` rows per group."""
+    cap = engine.group_rows or engine.batch_size
+    groups: list[list[Batch]] = []
+    open_: dict[str, list[Batch]] = {}
+    for b in batches:
+        g = open_.get(b.task)
+        if g is None or sum(len(x.seeds) for x in g) + len(b.seeds) > cap:
+            g = []
+            groups.append(g)
+            open_[b.task] = g
+        g.append(b)
+    return groups
+
+
 __all__ = ["Condition", "ConditionKind", "BASELINE", "EngineConfig", "Batch", "TrialResult", "Request", "plan_batches",
-           "normalise_requests"]
+           "plan_groups", "normalise_requests"]

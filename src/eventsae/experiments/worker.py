@@ -13,6 +13,7 @@ import torch
 from eventsae import interventions as iv
 from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
 from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
+from eventsae.interventions import SlotRouter
 from eventsae.sites import patch
 from eventsae.stats import final_distance
 
@@ -37,7 +38,7 @@ def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
 
 
 class TrialWorker:
-    """Holds one policy; ``run_batch`` rolls a batch out on a vectorised env."""
+    """Holds one policy; ``run_group`` rolls batches of one task out together on a vectorised env."""
 
     def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, sae_factory: SAEFactory | None,
                  engine: EngineConfig, torch_threads: int | None = None):
@@ -71,8 +72,15 @@ class TrialWorker:
     def _env(self, task: str, n: int):
         key = (task, n)
         if key not in self._envs:
+            while len(self._envs) >= self.MAX_CACHED_ENVS:  # groups of many sizes: keep memory bounded
+                old_key = next(iter(self._envs))
+                old = self._envs.pop(old_key)
+                if hasattr(old, "close"):
+                    old.close()
             self._envs[key] = self.env_factory(task, n)
         return self._envs[key]
+
+    MAX_CACHED_ENVS = 4
 
     def _reset_policy(self, n: int, seeds: list[int]) -> None:
         reset = self.policy.reset
@@ -83,32 +91,57 @@ class TrialWorker:
         reset(n, seeds=seeds) if takes_seeds else reset(n)
 
     def run_batch(self, batch: Batch) -> list[TrialResult]:
+        return self.run_group([batch])[0]
+
+    def run_group(self, batches: list[Batch]) -> list[list[TrialResult]]:
+        """Roll out batches of one task together (rows in order); returns each batch's results.
+
+        One vectorised env holds every row; each step is one policy forward for all of them,
+        with each batch's intervention applied to its own rows at its site
+        (:class:`~eventsae.interventions.SlotRouter`).
+        """
         t0 = time.perf_counter()
-        n = len(batch.seeds)
-        cond = batch.condition
-        intervention = build_intervention(cond, self.sae(cond.site) if cond.site else None, self.policy)
-        env = self._env(batch.task, n)
+        if not batches:
+            return []
+        task = batches[0].task
+        if any(b.task != task for b in batches):
+            raise ValueError(f"a group runs batches of one task; got {sorted({b.task for b in batches})}")
+        sizes = [len(b.seeds) for b in batches]
+        starts = np.cumsum([0] + sizes[:-1])
+        n = int(sum(sizes))
+        seeds = [int(s) for b in batches for s in b.seeds]
+        variations = [int(v) for b in batches for v in b.variations]
+        ivs = [build_intervention(b.condition, self.sae(b.condition.site) if b.condition.site else None, self.policy)
+               for b in batches]
+        routes: dict[str, list] = {}
+        for b, start, size, fn in zip(batches, starts, sizes, ivs):
+            if fn is not None:
+                routes.setdefault(b.condition.site, []).append((int(start), size, fn))
+        env = self._env(task, n)
         max_steps = self.engine.max_steps or int(env.max_steps)
-        obs = env.reset(list(batch.variations), list(batch.seeds))
-        self._reset_policy(n, list(batch.seeds))
+        obs = env.reset(variations, seeds)
+        self._reset_policy(n, seeds)
         ee = [np.asarray(obs.ee_pos, np.float64)]
         obj = [np.asarray(obs.obj_pos, np.float64)]
         goal = [np.asarray(obs.goal_pos, np.float64)]
         success = np.asarray(obs.success, bool).copy()
         first = np.where(success, 0, -1)
-        ctx = patch(self.policy, cond.site, intervention) if intervention is not None else contextlib.nullcontext()
         steps_run = 0
-        with ctx:
+        with contextlib.ExitStack() as stack:
+            for site, rs in routes.items():
+                stack.enter_context(patch(self.policy, site, rs[0][2] if len(rs) == 1 and n == rs[0][1] else SlotRouter(rs)))
             for t in range(max_steps):
                 if success.all():
                     break
-                if intervention is not None:
-                    intervention.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success)}
+                for start, size, fn in zip(starts, sizes, ivs):
+                    if fn is not None:
+                        fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
                 actions = np.asarray(self.policy.act(obs))
                 if not np.all(np.isfinite(actions)):
                     bad = int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
-                    raise RuntimeError(f"policy returned non-finite actions under {cond.id} on {batch.task} "
-                                       f"(seed {batch.seeds[bad]}, step {t})")
+                    b = int(np.searchsorted(starts, bad, side="right") - 1)
+                    raise RuntimeError(f"policy returned non-finite actions under {batches[b].condition.id} on {task} "
+                                       f"(seed {seeds[bad]}, step {t})")
                 obs = env.step(actions)
                 steps_run = t + 1
                 ee.append(np.asarray(obs.ee_pos, np.float64))
@@ -117,20 +150,24 @@ class TrialWorker:
                 now = np.asarray(obs.success, bool)
                 first[now & ~success] = t + 1
                 success |= now
-        ee_a, obj_a, goal_a = np.stack(ee), np.stack(obj), np.stack(goal)  # [T+1, B, 3]
-        diag = intervention.diagnostics.summary() if intervention is not None else {}
+        ee_a, obj_a, goal_a = np.stack(ee), np.stack(obj), np.stack(goal)  # [T+1, n, 3]
         elapsed = time.perf_counter() - t0
         out = []
-        for i, (seed, var) in enumerate(zip(batch.seeds, batch.variations)):
-            end = int(first[i]) if first[i] >= 0 else steps_run
-            out.append(TrialResult(
-                condition=cond.id, task=batch.task, seed=int(seed), variation=int(var), success=bool(first[i] >= 0),
-                steps=end, steps_to_success=int(first[i]) if first[i] >= 0 else None,
-                final_ee_goal_dist=final_distance(ee_a[end, i], goal_a[end, i]),
-                final_obj_goal_dist=final_distance(obj_a[end, i], goal_a[end, i]),
-                ee_path=ee_a[: end + 1, i].astype(np.float32), diagnostics=diag.get(i, {}), batch=batch.key,
-                elapsed_s=elapsed / n,
-            ))
+        for b, start, fn in zip(batches, starts, ivs):
+            diag = fn.diagnostics.summary() if fn is not None else {}
+            res = []
+            for j, (seed, var) in enumerate(zip(b.seeds, b.variations)):
+                i = int(start) + j
+                end = int(first[i]) if first[i] >= 0 else steps_run
+                res.append(TrialResult(
+                    condition=b.condition.id, task=task, seed=int(seed), variation=int(var), success=bool(first[i] >= 0),
+                    steps=end, steps_to_success=int(first[i]) if first[i] >= 0 else None,
+                    final_ee_goal_dist=final_distance(ee_a[end, i], goal_a[end, i]),
+                    final_obj_goal_dist=final_distance(obj_a[end, i], goal_a[end, i]),
+                    ee_path=ee_a[: end + 1, i].astype(np.float32), diagnostics=diag.get(j, {}), batch=b.key,
+                    elapsed_s=elapsed / n,
+                ))
+            out.append(res)
         return out
 
 
