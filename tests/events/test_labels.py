@@ -88,3 +88,24 @@ def test_annotate_stage_kinematic(pick_place_run):
     (run / "events" / "labels.json").write_text("{}")
     assert run_annotate(run, AnnotateConfig())["labelled"] == len(clusters)
     assert json.loads((run / "events" / "labels.json").read_text()) == labels
+
+
+def test_closed_gripper_far_from_the_object_is_no_grasp():
+    # reach / button press: the gripper is commanded closed from step 0; the object sits 0.3 m away
+    T = 50
+    ee = np.stack([np.linspace(-0.2, 0.1, T), np.full(T, 0.6), np.full(T, 0.2)], axis=1)
+    obj = np.tile([0.0, 0.9, 0.02], (T, 1))
+    g = -np.ones(T)
+    g[1:] = 1.0  # closes at t = 1, far from the object
+    ep = _table(ee, g, obj)
+    got = event_phases(ep, np.array([3, 25, 45]), KinematicConfig(window=3))
+    assert "immobilization" not in got and "contact" not in got
+    steps = ep.assign(episode=0)
+    events = pd.DataFrame({"episode": 0, "t": [25, 30], "instruction": "reach the goal", "cluster": "r/c00"})
+    labels, _ = kinematic_labels(events, steps, KinematicConfig())
+    assert "grasped" not in labels["r/c00"]["phrase"]
+    # pressing a button: closed gripper in contact, object not lifted -> pushing, not carrying
+    obj2 = ee.copy()
+    obj2[:, 2] -= 0.01
+    labels2, _ = kinematic_labels(events, _table(ee, g, obj2).assign(episode=0), KinematicConfig())
+    assert labels2["r/c00"]["phase"] == "contact" and labels2["r/c00"]["phrase"].startswith("pushing against the object")

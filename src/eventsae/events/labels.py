@@ -9,16 +9,25 @@ to the object:
 
 1. the gripper starts closing within w steps of t                      -> immobilization
 2. the gripper starts opening within w steps of t                      -> detach
-3. the gripper is closed at t (holding), or the end effector is within
-   ``contact_radius`` of the object                                   -> contact
+3. the end effector is within ``contact_radius`` of the object at t
+   (without object positions: the gripper is closed at t)              -> contact
 4. before the first engagement (first close, else first contact) and
    approaching the object (distance falling by > approach_eps over the
    window; without object positions: moving)                           -> pre_grasp
 5. after the last release (last open, else last contact)               -> post_grasp
 6. otherwise (pauses, moves between phases)                            -> transition
 
+With object positions, a gripper change counts (rules 1, 2, and the engagement times of
+4, 5) only when the end effector is within ``contact_radius`` of the object inside the
+window: several Meta-World experts keep the gripper closed from the first step without
+grasping anything (reach, button press), and a closed gripper far from the object is
+no grasp.
+
 A cluster takes the majority phase of its events (ties: the order above); its phrase
-combines a phase description with the task instruction.
+combines a phase description with the task instruction. A contact cluster reads
+"carrying the grasped object" when most of its events hold the object (gripper closed,
+in contact, object lifted by more than ``lift_eps`` above its start), else "pushing
+against the object".
 
 ``run_annotate`` writes ``<run>/events/labels.json`` = {cluster: {"phrase", "phase",
 "source"}} (``source`` is "kinematic" or "vlm:<model>"), the same under
@@ -61,6 +70,7 @@ class KinematicConfig(BaseModel):
     contact_radius: float = Field(0.05, ge=0, description="end effector within this of the object: contact (m)")
     approach_eps: float = Field(0.005, ge=0, description="distance drop over the window that counts as approaching (m)")
     min_speed: float = Field(1e-4, ge=0, description="speed (m/step) below which the arm counts as still")
+    lift_eps: float = Field(0.01, ge=0, description="object height above its start that counts as lifted (m)")
 
 
 class VLMConfig(BaseModel):
@@ -106,16 +116,24 @@ def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> l
     opens = changes[~closed[changes]]
     ee = ep[["ee_x", "ee_y", "ee_z"]].to_numpy(dtype=np.float64)
     speed = np.linalg.norm(np.diff(ee, axis=0, prepend=ee[:1]), axis=1)
-    have_obj = all(c in ep for c in ("obj_x", "obj_y", "obj_z"))
-    if have_obj:
-        obj = ep[["obj_x", "obj_y", "obj_z"]].to_numpy(dtype=np.float64)
-        have_obj = bool(np.isfinite(obj).all())
+    obj = _object_positions(ep)
+    have_obj = obj is not None
     dist = np.linalg.norm(ee - obj, axis=1) if have_obj else None
-    near = dist <= cfg.contact_radius if have_obj else np.zeros(T, dtype=bool)
-    engaged = np.flatnonzero(closed | near)
+    w = cfg.window
+    if have_obj:
+        near = dist <= cfg.contact_radius
+
+        def near_window(t: int) -> bool:
+            return bool(near[max(0, t - w) : t + w + 1].any())
+
+        closes = np.array([c for c in closes if near_window(int(c))], dtype=np.int64)
+        opens = np.array([o for o in opens if near_window(int(o))], dtype=np.int64)
+        contact = near
+    else:
+        contact = closed
+    engaged = np.flatnonzero(contact)
     first_engage = int(closes[0]) if closes.size else (int(engaged[0]) if engaged.size else T)
     last_release = int(opens[-1]) if opens.size else (int(engaged[-1]) if engaged.size else -1)
-    w = cfg.window
     out = []
     for t in np.asarray(times, dtype=np.int64).tolist():
         a, b = max(0, t - w), min(T - 1, t + w)
@@ -123,7 +141,7 @@ def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> l
             out.append("immobilization")
         elif opens.size and np.any(np.abs(opens - t) <= w):
             out.append("detach")
-        elif closed[t] or near[t]:
+        elif contact[t]:
             out.append("contact")
         elif t < first_engage and (
             (dist[a] - dist[b] > cfg.approach_eps) if have_obj else (speed[a : b + 1].max() > cfg.min_speed)
@@ -134,6 +152,28 @@ def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> l
         else:
             out.append("transition")
     return out
+
+
+def _object_positions(ep: pd.DataFrame) -> np.ndarray | None:
+    """Object positions [T, 3] of a step table, or None when it has none (or not finite)."""
+    if not all(c in ep for c in ("obj_x", "obj_y", "obj_z")):
+        return None
+    obj = ep[["obj_x", "obj_y", "obj_z"]].to_numpy(dtype=np.float64)
+    return obj if np.isfinite(obj).all() else None
+
+
+def event_holding(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> np.ndarray:
+    """Whether the gripper holds the object at each time: closed, in contact and the object lifted
+    (without object positions: closed) -> bool [len(times)]."""
+    t = np.asarray(times, dtype=np.int64)
+    closed = ep["gripper_action"].to_numpy(dtype=np.float64)[t] > 0
+    obj = _object_positions(ep)
+    if obj is None:
+        return closed
+    ee = ep[["ee_x", "ee_y", "ee_z"]].to_numpy(dtype=np.float64)
+    near = np.linalg.norm(ee[t] - obj[t], axis=1) <= cfg.contact_radius
+    lifted = obj[t, 2] - obj[0, 2] > cfg.lift_eps
+    return closed & near & lifted
 
 
 def _phrase(phase: str, instruction: str, holding: bool) -> str:
@@ -155,8 +195,7 @@ def kinematic_labels(events: pd.DataFrame, steps: pd.DataFrame, cfg: KinematicCo
         events.loc[events.index[idx], "phase"] = event_phases(by_ep[e], events["t"].to_numpy()[idx], cfg)
     holding = np.zeros(len(events), dtype=bool)
     for e, idx in events.groupby("episode").indices.items():
-        g = by_ep[e]["gripper_action"].to_numpy()
-        holding[idx] = g[events["t"].to_numpy()[idx]] > 0
+        holding[idx] = event_holding(by_ep[e], events["t"].to_numpy()[idx], cfg)
     events["holding"] = holding
     labels = {}
     for cid, g in events.groupby("cluster", sort=True):
