@@ -146,3 +146,38 @@ def test_checkpoint_roundtrip_and_mismatch(tmp_path, kind, obs4, tiny_policy):
 def test_unknown_policy_error():
     with pytest.raises(PolicyError, match="unknown policy 'nope'"):
         load_policy("nope")
+
+
+def test_flow_vla_state_paths(obs4, tiny_policy, tmp_path):
+    """Fourier state-token embeddings are smooth in the bin value; state_to_expert feeds the state to the expert."""
+    from eventsae.policies.common import discretise
+
+    pol = tiny_policy("flow", seed=6, state_token_embedding="fourier")
+    pol.config.flow.state_to_expert = True
+    pol = type(pol)(pol.config, pol.tokenizer, pol.scaler, pol.instructions).eval()
+    lookup = tiny_policy("flow", seed=6)
+    images = torch.from_numpy(obs4.image[:1]).repeat(3, 1, 1, 1)
+    text = encode_instructions(pol.tokenizer, list(obs4.instruction[:1]) * 3, pol.config.text_len)
+    base = torch.zeros(1, pol.config.state_dim)
+    one_bin = base + 2.0 / pol.config.state_bins
+    far = base + 0.8
+    state = torch.cat([base, one_bin, far])
+    assert discretise(state, pol.config.state_bins)[:, 0].tolist() == [128, 129, 230]
+    P = pol.vision.n_tokens + pol.config.text_len
+    for p, smooth in ((pol, True), (lookup, False)):
+        with torch.no_grad():
+            emb = p.embed_prefix(images, text, state)[:, P:]
+        near, away = (emb[1] - emb[0]).norm(), (emb[2] - emb[0]).norm()
+        assert (near < 0.5 * away) == smooth  # lookup rows are unrelated: near ~ away
+    with torch.no_grad():
+        cache = pol.prefix_cache(pol.embed_prefix(images[:2], text[:2], base.repeat(2, 1)))
+        x, t = torch.randn(2, 8, 4), torch.full((2,), 0.5)
+        out = pol.expert_output(x, t, cache, torch.cat([base, far]))
+    assert not torch.allclose(out[0], out[1])  # same prefix, same noise: the expert reads the state directly
+    with pytest.raises(ValueError, match="pass state"):
+        pol.expert_output(x, t, cache)
+    pol.save(tmp_path / "ckpt")
+    pol.reset(4, seeds=[0, 1, 2, 3])
+    loaded = load_policy(tmp_path / "ckpt")
+    loaded.reset(4, seeds=[0, 1, 2, 3])
+    np.testing.assert_array_equal(pol.act(obs4), loaded.act(obs4))

@@ -66,3 +66,16 @@ def inspect_report(index: Path, *, screenshot: Path | None = None, width: int = 
     finally:
         shutil.rmtree(profile, ignore_errors=True)
     return out
+
+
+if __name__ == "__main__":  # python tests/report/browser.py runs/demo/report/index.html docs/report-screenshot.png
+    import json
+    import sys
+
+    if len(sys.argv) != 3:
+        sys.exit("usage: python tests/report/browser.py REPORT_INDEX_HTML SCREENSHOT_PNG")
+    reason = chromium_or_skip_reason()
+    if reason:
+        sys.exit(reason)
+    got = inspect_report(Path(sys.argv[1]), screenshot=Path(sys.argv[2]))
+    print(json.dumps({k: got[k] for k in ("title", "console", "page_errors", "failed_requests", "figures", "not_run")}, indent=1))

@@ -39,6 +39,11 @@ class FlowConfig(BaseModel):
     # What the expert's head outputs: "velocity" (eps - a, as pi0) or "sample" (the clean chunk a;
     # the same flow, with velocity (x_t - a_hat) / t). "sample" trains to precise actions much faster.
     prediction: Literal["velocity", "sample"] = "velocity"
+    # Also give the action expert the continuous state, projected and added to every action
+    # token's input (as pi0 feeds its state token to the expert), besides the discretised state
+    # tokens of the prefix. Without it the small expert reads goal and object positions only
+    # through the prefix's KV cache, and not precisely enough for reaching and pushing.
+    state_to_expert: bool = False
 
 
 class PolicyConfig(BaseModel):
@@ -58,6 +63,11 @@ class PolicyConfig(BaseModel):
     action_dim: int = 4
     action_bins: int = 256
     state_bins: int = 256
+    # How a discretised state token is embedded. "lookup": one learned row per bin of a shared
+    # vocabulary (each bin learned on its own, so rarely visited bins stay imprecise);
+    # "fourier": a learned linear map of Fourier features of the bin's centre value, so
+    # neighbouring bins get neighbouring embeddings (flow VLA only).
+    state_token_embedding: Literal["lookup", "fourier"] = "lookup"
     state_inputs: list[str] = Field(default_factory=lambda: ["proprio", "goal_pos"])
     flow: FlowConfig = Field(default_factory=FlowConfig)
 

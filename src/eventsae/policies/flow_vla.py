@@ -20,9 +20,23 @@ from torch import nn
 from transformers import GemmaConfig, GemmaModel
 
 from eventsae.policies.base import Policy, PolicyConfig
-from eventsae.policies.common import ImageStem, discretise, encode_instructions
+from eventsae.policies.common import ImageStem, bin_centres, discretise, encode_instructions
 from eventsae.rollout_loop import take_rows
 from eventsae.sites import ForwardInfo
+
+
+STATE_FOURIER_FREQS = 16
+
+
+def value_features(v: torch.Tensor, n_freqs: int = STATE_FOURIER_FREQS) -> torch.Tensor:
+    """Fourier features of values in [-1, 1]: [...] -> [..., 2 * n_freqs + 1].
+
+    Frequencies are geometric from 1/2 to 64 cycles over [-1, 1], so the highest resolves one
+    bin of 256 and the lowest keeps the map monotone over the whole range.
+    """
+    freqs = torch.logspace(math.log10(0.5), math.log10(64.0), n_freqs)
+    ang = v[..., None] * freqs * math.pi
+    return torch.cat([v[..., None], ang.sin(), ang.cos()], dim=-1)
 
 
 def time_features(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -62,10 +76,14 @@ class FlowVLA(Policy):
         self.action_pos = nn.Parameter(torch.zeros(1, c.flow.chunk_len, de))
         nn.init.normal_(self.action_pos, std=0.02)
         self.action_out_proj = nn.Linear(de, c.action_dim)
+        if c.flow.state_to_expert:
+            self.expert_state_proj = nn.Linear(c.state_dim, de)
         # State tokens share the bin vocabulary across dimensions; this embedding says which
         # dimension a token encodes (rotary positions alone are relative).
         self.state_pos = nn.Parameter(torch.zeros(1, c.state_dim, c.d_model))
         nn.init.normal_(self.state_pos, std=0.02)
+        if c.state_token_embedding == "fourier":
+            self.state_value_embed = nn.Linear(2 * STATE_FOURIER_FREQS + 1, c.d_model)
         kinds = ["image"] * self.vision.n_tokens + ["text"] * c.text_len + ["state"] * c.state_dim
         self.prefix_kinds = np.array(kinds)
         self._queues: dict[int, list[np.ndarray]] = {}
@@ -88,24 +106,34 @@ class FlowVLA(Policy):
         return len(self.prefix_kinds)
 
     def embed_prefix(self, images, text_ids, state) -> torch.Tensor:
+        """[B, prefix_len, d] from images uint8 [B,H,W,3], text ids [B, text_len], scaled state [B, state_dim]."""
         emb = self.paligemma_with_expert.paligemma.embed_tokens
-        state_ids = discretise(state, self.config.state_bins) + self.n_text_vocab
-        return torch.cat([self.vision(images), emb(text_ids), emb(state_ids) + self.state_pos], dim=1)
+        bins = discretise(state, self.config.state_bins)  # [B, state_dim]
+        if self.config.state_token_embedding == "fourier":
+            state_emb = self.state_value_embed(value_features(bin_centres(self.config.state_bins)[bins]))
+        else:
+            state_emb = emb(bins + self.n_text_vocab)
+        return torch.cat([self.vision(images), emb(text_ids), state_emb + self.state_pos], dim=1)
 
     def prefix_cache(self, prefix: torch.Tensor):
         out = self.paligemma_with_expert.paligemma(inputs_embeds=prefix, use_cache=True)
         return out.cache if hasattr(out, "cache") else out.past_key_values
 
-    def expert_output(self, x_t: torch.Tensor, t: torch.Tensor, cache) -> torch.Tensor:
-        """The expert head's output [B, H, A] for noisy chunk x_t [B, H, A] at flow time t [B]."""
+    def expert_output(self, x_t: torch.Tensor, t: torch.Tensor, cache, state: torch.Tensor | None = None) -> torch.Tensor:
+        """The expert head's output [B, H, A] for noisy chunk x_t [B, H, A] at flow time t [B]
+        (``state`` [B, state_dim], scaled, when the config feeds it to the expert)."""
         de = self.config.flow.expert_d_model
         h = self.action_in_proj(x_t) + self.time_mlp(time_features(t, de))[:, None] + self.action_pos[:, : x_t.shape[1]]
+        if self.config.flow.state_to_expert:
+            if state is None:
+                raise ValueError("this flow VLA feeds the state to its action expert: pass state")
+            h = h + self.expert_state_proj(state.float())[:, None]
         out = self.paligemma_with_expert.gemma_expert(inputs_embeds=h, cache=cache, use_cache=True)
         return self.action_out_proj(out.last_hidden_state)
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache) -> torch.Tensor:
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cache, state: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted velocity d x_t / d t [B, H, A] (eps - a for the path x_t = t eps + (1 - t) a)."""
-        out = self.expert_output(x_t, t, cache)
+        out = self.expert_output(x_t, t, cache, state)
         if self.config.flow.prediction == "velocity":
             return out
         return (x_t - out) / t[:, None, None].clamp_min(1e-3)
@@ -117,7 +145,7 @@ class FlowVLA(Policy):
         t = torch.distributions.Beta(1.5, 1.0).sample((B,)) * 0.999 + 0.001
         eps = torch.randn(chunks.shape, generator=generator)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * chunks
-        out = self.expert_output(x_t, t, cache)
+        out = self.expert_output(x_t, t, cache, state)
         target = eps - chunks if self.config.flow.prediction == "velocity" else chunks
         return torch.nn.functional.mse_loss(out, target)
 
@@ -137,7 +165,8 @@ class FlowVLA(Policy):
         H, N = c.flow.chunk_len, c.flow.denoise_steps
         self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots)
         try:
-            cache = self.prefix_cache(self.embed_prefix(images, text, self.state_tensor(obs)))
+            state = self.state_tensor(obs)
+            cache = self.prefix_cache(self.embed_prefix(images, text, state))
             P = self.prefix_len
             noise = [torch.randn((H, c.action_dim), generator=self._gens.setdefault(int(s), torch.Generator().manual_seed(int(s) + 7919)))
                      for s in slots]
@@ -147,7 +176,7 @@ class FlowVLA(Policy):
                 t = torch.full((B,), 1.0 - k / N)
                 self._info["expert"] = ForwardInfo("expert", step, 0, kinds, offsets, slots, denoise_step=k,
                                                    token_positions=np.arange(P, P + H))
-                v = self.velocity(x, t, cache)
+                v = self.velocity(x, t, cache, state)
                 cache.crop(-H)  # drop the chunk tokens, keep the prefix
                 x = x - v / N
         finally:
