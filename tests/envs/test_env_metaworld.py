@@ -158,3 +158,20 @@ def test_unknown_task_lists_valid_names():
         MetaWorldBatchEnv("push-v3", 0)
     with pytest.raises(ValueError, match="camera"):
         MetaWorldBatchEnv("push-v3", 1, camera=CameraConfig(name="no-such-camera"))
+
+
+def test_inactive_envs_hold_still(push_env):
+    obs = push_env.reset([0, 1], [0, 1])
+    before = push_env.get_states()
+    a = np.tile([[1.0, 0.0, 0.0, 0.0]], (2, 1))
+    active = np.array([True, False])
+    out = push_env.step(a, active=active)
+    after = push_env.get_states()
+    # columns 0-3: variation, seed, step, success; the step counter advances for every env
+    assert np.array_equal(after[1, 4:], before[1, 4:]) and np.array_equal(out.image[1], obs.image[1])
+    assert not np.array_equal(after[0, 4:], before[0, 4:])
+    assert out.step == 1 and (after[:, 2] == 1).all()
+    a[1] = np.nan  # an inactive env's action is not used
+    push_env.step(a, active=active)
+    with pytest.raises(ValueError, match="active must be a bool mask"):
+        push_env.step(a, active=np.array([True]))

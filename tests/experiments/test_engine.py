@@ -109,8 +109,24 @@ def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path):
     groups = plan_groups(grouped, plan_batches(grouped, conds))
     assert [sum(len(b.seeds) for b in g) for g in groups] == [16, 16, 8]  # 10 batches of 4 rows
     assert len(plan_groups(alone, plan_batches(alone, conds))) == 10
-    s = run_trials(db_path(tmp_path / "g"), grouped, conds, progress=False, **factories())
+    sizes = []
+    f = factories()
+    make_policy = f["policy_factory"]
+
+    def counting_policy():
+        pol = make_policy()
+        act = pol.act
+
+        def counted(obs, slots=None):
+            sizes.append(len(obs.instruction))
+            return act(obs, slots=slots)
+
+        pol.act = counted
+        return pol
+
+    s = run_trials(db_path(tmp_path / "g"), grouped, conds, progress=False, **{**f, "policy_factory": counting_policy})
     assert (s.n_run, s.n_batches_run) == (40, 10)
+    assert max(sizes) == 16 and min(sizes) < 8  # decided rows leave the policy batch
     run_trials(db_path(tmp_path / "a"), alone, conds, progress=False, **factories())
     with TrialDB.open(db_path(tmp_path / "g")) as db:
         g = db.trials(with_paths=True)

@@ -66,8 +66,11 @@ class BatchEnv(Protocol):
         """Start one episode per env: env i gets ``variations[i]`` and ``seeds[i]``."""
         ...
 
-    def step(self, actions: np.ndarray) -> Observation:
-        """Apply actions float [B, action_dim] in [-1, 1]; returns the observation at t + 1."""
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Observation:
+        """Apply actions float [B, action_dim] in [-1, 1]; returns the observation at t + 1.
+
+        Optional ``active`` bool [B]: simulate only these envs (the others hold still); an
+        env may omit the argument, and callers then step every env."""
         ...
 
     def observe(self) -> Observation:

@@ -158,23 +158,33 @@ class MetaWorldBatchEnv:
             self._render(i)
         return self.observe()
 
-    def step(self, actions: np.ndarray) -> Observation:
-        """Apply ``actions`` float [B, 4] (clipped to [-1, 1]: dx, dy, dz, gripper; positive closes)."""
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Observation:
+        """Apply ``actions`` float [B, 4] (clipped to [-1, 1]: dx, dy, dz, gripper; positive closes).
+
+        ``active`` (bool [B], optional): only these envs are simulated and rendered; the others
+        keep their state and image (an episode whose outcome is already decided) while the
+        step counter of every env advances.
+        """
         t = self._common_step("step")
         if t >= self.max_steps:
             raise RuntimeError(f"{self.task}: episode is over (t = {t} = max_steps); call reset")
         a = np.asarray(actions, np.float64)
         if a.shape != (self.n, self.action_dim):
             raise ValueError(f"{self.task}: actions must have shape ({self.n}, {self.action_dim}), got {a.shape}")
-        bad = ~np.isfinite(a).all(axis=1)
+        run = np.ones(self.n, bool) if active is None else np.asarray(active, bool)
+        if run.shape != (self.n,):
+            raise ValueError(f"{self.task}: active must be a bool mask of shape ({self.n},), got {run.shape}")
+        bad = ~np.isfinite(a).all(axis=1) & run
         if bad.any():
             raise ValueError(f"{self.task}: non-finite actions for envs {np.flatnonzero(bad).tolist()} at t = {t}")
         a = np.clip(a, -1.0, 1.0)
         for i, env in enumerate(self._envs):
+            self._t[i] += 1
+            if not run[i]:
+                continue
             obs, _, _, _, info = env.step(a[i])
             self._obs[i] = obs
             self._success[i] |= bool(info["success"])
-            self._t[i] += 1
             self._render(i)
         return self.observe()
 

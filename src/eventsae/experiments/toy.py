@@ -91,15 +91,17 @@ class ToyEnv:
         self.t = 0
         return self._obs()
 
-    def step(self, actions) -> ToyObservation:
+    def step(self, actions, active=None) -> ToyObservation:
+        """``active`` (bool [n], optional): only these envs move (the others hold still)."""
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.n, 4) or not np.all(np.isfinite(a)):
             raise ValueError(f"ToyEnv.step: actions must be finite [{self.n}, 4], got {a.shape}")
+        run = np.ones(self.n, bool) if active is None else np.asarray(active, bool)
         if self.step_delay:
             time.sleep(self.step_delay)
-        noise = np.stack([rng.normal(0, self.noise, 3) for rng in self._rngs])
-        self.ee = self.ee + self.speed * np.clip(a[:, :3], -1, 1) + noise
-        self.grip = (np.clip(a[:, 3], -1, 1) + 1) / 2
+        for i in np.flatnonzero(run):  # per-env noise streams: an env's path does not depend on the others
+            self.ee[i] = self.ee[i] + self.speed * np.clip(a[i, :3], -1, 1) + self._rngs[i].normal(0, self.noise, 3)
+            self.grip[i] = (np.clip(a[i, 3], -1, 1) + 1) / 2
         self.success |= np.linalg.norm(self.ee - self.goal, axis=1) < self.radius
         self.t += 1
         return self._obs()
@@ -171,6 +173,7 @@ class ToyPolicy:
         self.gain = gain
         self._t = 0
         self._n = 0
+        self._slots: np.ndarray | None = None
 
     # HookedPolicy protocol
     def sites(self) -> list[str]:
@@ -188,7 +191,8 @@ class ToyPolicy:
 
     def forward_info(self, stream: str) -> ForwardInfo:
         return ForwardInfo(stream="backbone", step=self._t, call=0, token_kinds=self.TOKEN_KINDS,
-                           action_offsets=np.full(3, -1), batch_slots=np.arange(self._n))
+                           action_offsets=np.full(3, -1),
+                           batch_slots=np.arange(self._n) if self._slots is None else self._slots)
 
     # Runner protocol
     def reset(self, n: int) -> None:
@@ -213,7 +217,9 @@ class ToyPolicy:
             h = block(h)
         return h
 
-    def act(self, obs) -> np.ndarray:
+    def act(self, obs, slots=None) -> np.ndarray:
+        """Actions [B, 4]; ``slots``: which env slot each row is (default 0..B-1)."""
+        self._slots = None if slots is None else np.asarray(slots)
         with torch.inference_mode():
             h = self.hidden(obs)
         move = torch.clamp(self.gain * h[:, 2, :3], -1, 1)

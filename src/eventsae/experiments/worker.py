@@ -14,6 +14,7 @@ from eventsae import interventions as iv
 from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
 from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
 from eventsae.interventions import SlotRouter
+from eventsae.rollout_loop import take_rows
 from eventsae.sites import patch
 from eventsae.stats import final_distance
 
@@ -82,13 +83,16 @@ class TrialWorker:
 
     MAX_CACHED_ENVS = 4
 
+    @staticmethod
+    def _takes(fn, name: str) -> bool:
+        try:
+            return name in inspect.signature(fn).parameters
+        except (TypeError, ValueError):
+            return False
+
     def _reset_policy(self, n: int, seeds: list[int]) -> None:
         reset = self.policy.reset
-        try:
-            takes_seeds = "seeds" in inspect.signature(reset).parameters
-        except (TypeError, ValueError):
-            takes_seeds = False
-        reset(n, seeds=seeds) if takes_seeds else reset(n)
+        reset(n, seeds=seeds) if self._takes(reset, "seeds") else reset(n)
 
     def run_batch(self, batch: Batch) -> list[TrialResult]:
         return self.run_group([batch])[0]
@@ -127,6 +131,10 @@ class TrialWorker:
         success = np.asarray(obs.success, bool).copy()
         first = np.where(success, 0, -1)
         steps_run = 0
+        # Rows whose outcome is decided (success latched) leave the policy batch and the
+        # simulation when the policy takes slots and the env an active mask.
+        subset_policy = self._takes(self.policy.act, "slots")
+        subset_env = self._takes(env.step, "active")
         with contextlib.ExitStack() as stack:
             for site, rs in routes.items():
                 stack.enter_context(patch(self.policy, site, rs[0][2] if len(rs) == 1 and n == rs[0][1] else SlotRouter(rs)))
@@ -136,13 +144,19 @@ class TrialWorker:
                 for start, size, fn in zip(starts, sizes, ivs):
                     if fn is not None:
                         fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
-                actions = np.asarray(self.policy.act(obs))
+                live = np.flatnonzero(~success)
+                if subset_policy and live.size < n:
+                    part = np.asarray(self.policy.act(take_rows(obs, live), slots=live))
+                    actions = np.zeros((n, part.shape[1]), part.dtype)  # decided rows: not simulated
+                    actions[live] = part
+                else:
+                    actions = np.asarray(self.policy.act(obs))
                 if not np.all(np.isfinite(actions)):
                     bad = int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
                     b = int(np.searchsorted(starts, bad, side="right") - 1)
                     raise RuntimeError(f"policy returned non-finite actions under {batches[b].condition.id} on {task} "
                                        f"(seed {seeds[bad]}, step {t})")
-                obs = env.step(actions)
+                obs = env.step(actions, active=~success) if subset_env else env.step(actions)
                 steps_run = t + 1
                 ee.append(np.asarray(obs.ee_pos, np.float64))
                 obj.append(np.asarray(obs.obj_pos, np.float64))
