@@ -41,9 +41,28 @@ def _register_all() -> None:
         importlib.import_module(name).register(app)
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that name bad input (what and where): printed as one line, without a traceback."""
+    from eventsae.interventions import InterventionError
+    from eventsae.policies.base import PolicyError
+    from eventsae.rundir import RunDirError
+    from eventsae.sae.config import SAEConfigError
+    from eventsae.sae.data import SAEDataError
+    from eventsae.sae.files import SAEFormatError
+    from eventsae.sites import SiteError
+
+    return (RunDirError, SiteError, PolicyError, InterventionError, SAEConfigError, SAEDataError, SAEFormatError)
+
+
 def main() -> None:
     _register_all()
-    app()
+    try:
+        app()
+    except Exception as exc:
+        if not isinstance(exc, _user_errors()) or logging.getLogger().isEnabledFor(logging.DEBUG):
+            raise  # a bug, or --verbose: the full traceback
+        typer.echo(f"error: {exc}", err=True)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

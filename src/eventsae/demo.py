@@ -116,8 +116,10 @@ class ExperimentSettings(BaseModel):
     tasks: list[str] | None = Field(None, description="tasks of the closed-loop trials (default: every recorded task)")
     seed_base: int = 0
     batch_size: int = Field(10, gt=0, description="trials of one condition on one task per batch")
-    group_rows: int | None = Field(48, gt=0, description=(
-        "env rows stepped together: batches of several conditions on one task share one policy forward per step"))
+    group_rows: int | None = Field(None, gt=0, description=(
+        "env rows stepped together: batches of several conditions on one task share one policy forward per step "
+        "(default: one batch at a time; on 2 CPU cores grouping the built-in policies is no faster, see "
+        "docs/benchmarks.md 'Closed-loop trials')"))
     max_steps: int | None = Field(None, gt=0)
     fidelity: bool = True
     zero_out: bool = True
@@ -206,11 +208,11 @@ def profile_config(name: str) -> DemoConfig:
             profile="quick",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind="action"),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
-            record=RecordSettings(episodes_per_task=6, batch_size=6),
+            record=RecordSettings(episodes_per_task=8, batch_size=8),
             # SAE sizes, batch and steps from eventsae.sae.config's rules for a small store (~200 steps of 1024 rows)
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384},
             rank=RankSettings(heatmap_features=20),
-            experiments=ExperimentSettings(episodes_per_task=4, batch_size=4, alphas=[0.0, 0.5, 1.0],
+            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
                                            tasks=QUICK_TRIAL_TASKS,
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0], probe_folds=3,

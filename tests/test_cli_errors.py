@@ -1,0 +1,18 @@
+"""Bad input reaches the user as one line naming what is wrong, without a traceback (unless --verbose)."""
+
+import subprocess
+import sys
+
+
+def _eventsae(*args):
+    return subprocess.run([sys.executable, "-m", "eventsae.cli", *args], capture_output=True, text=True, timeout=180)
+
+
+def test_bad_input_is_one_line_and_verbose_shows_the_traceback(tmp_path):
+    out = _eventsae("sites", "--policy", "nope")
+    assert out.returncode == 1
+    assert out.stderr.strip().startswith("error: unknown policy 'nope'") and "Traceback" not in out.stderr
+    missing = _eventsae("keyframes", "--run", str(tmp_path / "absent"))
+    assert missing.returncode != 0 and "Traceback" not in missing.stderr and str(tmp_path / "absent") in missing.stderr
+    verbose = _eventsae("--verbose", "sites", "--policy", "nope")
+    assert verbose.returncode == 1 and "Traceback" in verbose.stderr and "PolicyError" in verbose.stderr
