@@ -132,7 +132,6 @@ def tiny_ckpts(tmp_path_factory):
     return out
 
 
-@pytest.mark.slow
 def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     cfg = tiny_config(tiny_ckpts)
     run = tmp_path / "run"
@@ -174,7 +173,7 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("EVENTSAE_QUICK_DEMO_TEST"), reason="set EVENTSAE_QUICK_DEMO_TEST=1: the quick "
-                    "profile with the built-in policies takes ~20 minutes on 2 cores")
+                    "profile with the built-in policies takes ~15 minutes on 2 cores")
 def test_quick_profile_end_to_end(tmp_path):
     from typer.testing import CliRunner
 
