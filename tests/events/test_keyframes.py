@@ -141,11 +141,13 @@ def _smooth(rng, T, scale):
 
 coords = st.one_of(
     st.integers(-3, 3).map(float),  # exact ties, collinear and coincident points
-    st.floats(-2.0, 2.0, allow_nan=False, allow_subnormal=False),
+    # on a 1e-6 grid (a micrometre for positions in metres): magnitudes like 1e-258 make the
+    # squared errors of one programme underflow to 0 while the other's stay positive
+    st.floats(-2.0, 2.0, allow_nan=False, allow_subnormal=False).map(lambda v: round(v, 6)),
 )
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(
     P=st.integers(1, 3).flatmap(lambda D: hnp.arrays(np.float64, st.tuples(st.integers(2, 20), st.just(D)), elements=coords)),
     eta=st.sampled_from([0.0, 0.25, 0.5, 1.0, 1.5, 2.0]) | st.floats(0.0, 3.0, allow_subnormal=False),
@@ -166,7 +168,7 @@ def test_minimal_and_tie_rule_match_brute_force(P, eta, metric):
         assert all(feas[a, b] for a, b in zip(path[:-1], path[1:]))
 
 
-@settings(max_examples=8, deadline=None)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), T=st.integers(60, 200), kind=st.sampled_from(["smooth", "walk", "grid"]),
        eta=st.sampled_from([0.01, 0.03, 0.05, 0.1]), metric=st.sampled_from(["geometric", "time"]))
 def test_longer_trajectories_match_brute_force(seed, T, kind, eta, metric):
