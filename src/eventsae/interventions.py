@@ -34,6 +34,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import defaultdict
+from dataclasses import replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -280,8 +281,6 @@ class SlotRouter:
         self.routes = [(int(a), int(n), fn) for a, n, fn in routes]
 
     def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
-        from dataclasses import replace
-
         slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
         out = hidden
         for start, n, fn in self.routes:
