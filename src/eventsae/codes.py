@@ -5,8 +5,9 @@ code vector per (episode, env step t). This module encodes the rows of one site'
 activation store, streamed from disk in chunks, and aggregates them per step:
 
 ``mode="kind_mean"`` (default)
-    mean of the codes of the rows of one token kind (``token_kind``, default
-    ``"action"``) that describe step t;
+    mean of the codes of the rows of one token set (``token_kind``: a token kind, default
+    ``"action"``, or ``"predicts_action"``, every row whose output predicts an action)
+    that describe step t;
 ``mode="mean"``
     mean of the codes of all rows that describe step t;
 ``mode="last"``
@@ -59,7 +60,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae import rundir
 from eventsae.rundir import RunDirError
-from eventsae.store import TOKEN_KINDS, ActivationStore, site_dir
+from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask
 
 log = logging.getLogger(__name__)
 
@@ -91,8 +92,8 @@ class AggregationConfig(BaseModel):
     @field_validator("token_kind")
     @classmethod
     def _kind(cls, v):
-        if v is not None and v not in TOKEN_KINDS:
-            raise ValueError(f"token_kind must be one of {TOKEN_KINDS} or None, got {v!r}")
+        if v is not None and v not in TOKEN_SETS:
+            raise ValueError(f"token_kind must be one of {TOKEN_SETS} or None, got {v!r}")
         return v
 
     def model_post_init(self, __context) -> None:
@@ -182,7 +183,7 @@ def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int, lengt
         raise RunDirError(f"episode {episode}: activation rows at step {last} but the recorded episode has {length} steps")
     keep = np.ones(len(idx), bool)
     if agg.mode == "kind_mean":
-        keep &= idx["token_kind"].to_numpy() == agg.token_kind
+        keep &= token_set_mask(idx, agg.token_kind, where=f"episode {episode}")
     den = idx["denoise_step"].to_numpy()
     if agg.denoise_step == "last":
         has = den >= 0
@@ -295,6 +296,8 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     if not episodes:
         raise RunDirError(f"{store.path}: no committed episodes to encode")
     cols = ["row", "step", "call", "denoise_step", "token_pos", "token_kind", "aligned_step"]
+    if cfg.aggregation.mode == "kind_mean" and cfg.aggregation.token_kind == PREDICTS_ACTION:
+        cols.append(PREDICTS_ACTION)
     recorded = _recorded_lengths(run_dir)
     lengths = {e: recorded.get(e, int(store.index([e], ["step"])["step"].max()) + 1) for e in episodes}
     n_total = sum(lengths.values())

@@ -64,7 +64,7 @@ class PolicyPlan(BaseModel):
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
         "where the site has action-token rows, else mean over all tokens"))
     hook_sites: list[str] = Field(default_factory=list, description="two sites of one layer for the hook-site comparison")
-    token_kind: Literal["image", "text", "state", "action"] | None = Field(None, description=(
+    token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = Field(None, description=(
         "train the SAEs on rows of this token kind only and edit only these tokens in the experiments (None: all); "
         "the token VLA uses action, as the paper's OpenVLA SAEs were trained on action-token forwards"))
     sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
@@ -407,6 +407,8 @@ def site_aggregation(sub: Path, plan: PolicyPlan, site: str):
     eps = store.episodes()
     if not eps:
         raise RunDirError(f"{store.path}: no recorded episodes")
+    if plan.token_kind:  # the SAE's own token set
+        return AggregationConfig(mode="kind_mean", token_kind=plan.token_kind)
     kinds = set(store.index([eps[0]], ["token_kind"])["token_kind"].astype(str))
     return AggregationConfig(mode="kind_mean", token_kind="action") if "action" in kinds else AggregationConfig(mode="mean", token_kind=None)
 
@@ -483,9 +485,10 @@ class Experiments:
         if self.x.steering_alpha is not None:
             return float(self.x.steering_alpha)
         store = ActivationStore.open(site_dir(self.sub, site))
-        idx = store.index(columns=["row", "token_kind"])
-        if self.plan.token_kind:
-            idx = idx[idx["token_kind"] == self.plan.token_kind]
+        from eventsae.store import token_set_columns, token_set_mask
+
+        idx = store.index(columns=["row", *token_set_columns(self.plan.token_kind)])
+        idx = idx[token_set_mask(idx, self.plan.token_kind, where=str(store.path))]
         if idx.empty:
             raise RunDirError(f"{store.path}: no rows of token kind {self.plan.token_kind!r} to scale the steering α by")
         pool = idx["row"].to_numpy()

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from eventsae.sites import ForwardInfo, SiteError
-from eventsae.store import TOKEN_KINDS
+from eventsae.store import TOKEN_SETS
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +99,8 @@ def check_alpha(alpha: float) -> float:
 
 
 def check_token_kind(kind: str | None) -> str | None:
-    if kind is not None and kind not in TOKEN_KINDS:
-        raise InterventionError(f"token_kind must be one of {TOKEN_KINDS} or None (all tokens), got {kind!r}")
+    if kind is not None and kind not in TOKEN_SETS:
+        raise InterventionError(f"token_kind must be one of {TOKEN_SETS} or None (all tokens), got {kind!r}")
     return kind
 
 

@@ -38,7 +38,8 @@ class RecordConfig(BaseModel):
     tasks: list[str] | None = Field(None, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = 10
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
-    token_kinds: list[str] | None = Field(None, description="Only store rows of these token kinds (default: all)")
+    token_kinds: list[str] | None = Field(None, description=(
+        "Only store rows of these token sets: token kinds or predicts_action (default: all)"))
     activation_dtype: str = "float16"
     batch_size: int = 10
     image_size: int = 64
@@ -75,20 +76,23 @@ class _SiteBuffers:
 
     def __call__(self, site: str, hidden: torch.Tensor, info: ForwardInfo) -> None:
         kinds = np.asarray(info.token_kinds)
-        keep = None if self.kinds is None else np.isin(kinds, list(self.kinds))
+        predicts = (np.zeros(len(kinds), bool) if info.predicts_action is None
+                    else np.asarray(info.predicts_action, dtype=bool))
+        keep = None if self.kinds is None else np.logical_or.reduce([info.kind_mask(k) for k in self.kinds])
         if keep is not None and not keep.any():
             return
         h = hidden.detach().to(torch.float32).numpy().astype(self.dtype)  # [B, S, d]
         pos, offs = info.positions(), np.asarray(info.action_offsets)
         if keep is not None:
-            h, pos, offs, kinds = h[:, keep], pos[keep], offs[keep], kinds[keep]
-        self.blocks[site].append((np.asarray(info.batch_slots), h, pos, kinds, offs, info.step, info.call, info.denoise_step))
+            h, pos, offs, kinds, predicts = h[:, keep], pos[keep], offs[keep], kinds[keep], predicts[keep]
+        self.blocks[site].append((np.asarray(info.batch_slots), h, pos, kinds, offs, predicts, info.step, info.call,
+                                  info.denoise_step))
 
     def pop(self, site: str, slot: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         rows, ix = [], defaultdict(list)
         remaining = []
         for block in self.blocks.get(site, []):
-            slots, h, pos, kinds, offs, step, call, dstep = block
+            slots, h, pos, kinds, offs, predicts, step, call, dstep = block
             hit = np.flatnonzero(slots == slot)
             if hit.size:
                 S = len(kinds)
@@ -100,6 +104,7 @@ class _SiteBuffers:
                 ix["token_kind"].append(kinds)
                 ix["action_offset"].append(offs)
                 ix["aligned_step"].append(step + np.maximum(offs, 0))
+                ix["predicts_action"].append(predicts)
             if (slots != slot).any():
                 remaining.append(block)
         self.blocks[site] = remaining  # blocks no slot needs any more are freed
@@ -129,6 +134,11 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
     policy = load_policy(cfg.policy)
     for site in cfg.sites:
         resolve_site(policy, site)  # SiteError listing the valid sites
+    from eventsae.store import TOKEN_SETS
+
+    bad_sets = [k for k in cfg.token_kinds or [] if k not in TOKEN_SETS]
+    if bad_sets:
+        raise ValueError(f"token kinds {bad_sets} are not token sets; valid: {', '.join(TOKEN_SETS)}")
     if cfg.activation_dtype not in ("float16", "float32"):
         raise ValueError(f"activation_dtype must be float16 or float32, got {cfg.activation_dtype!r}")
     root = rollouts_dir(run_dir)
@@ -252,7 +262,7 @@ def register(app: typer.Typer) -> None:
         tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
         episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
         site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
-        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token kinds (repeatable)."),
+        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token sets (repeatable): image, text, state, action, predicts_action."),
         dtype: str = typer.Option("float16", help="Activation dtype on disk: float16 or float32."),
         batch_size: int = typer.Option(10, help="Environments stepped together."),
         seed: int = typer.Option(0, help="Seed of the episode plan."),

@@ -64,6 +64,9 @@ class ForwardInfo:
     token_kinds: length-S array of "image" | "text" | "state" | "action".
     action_offsets: length-S int array, offset j in the action chunk or -1.
     batch_slots: length-B int array, which environment slot each batch row is.
+    predicts_action: length-S bool array, whether a token's output predicts an action (the
+      position whose next token is an action token, the prefix's last one included; an
+      action-expert token); None when the policy does not say.
     """
 
     stream: str
@@ -74,6 +77,7 @@ class ForwardInfo:
     batch_slots: np.ndarray
     denoise_step: int = -1
     token_positions: np.ndarray | None = None
+    predicts_action: np.ndarray | None = None
 
     def positions(self) -> np.ndarray:
         if self.token_positions is not None:
@@ -81,9 +85,14 @@ class ForwardInfo:
         return np.arange(len(self.token_kinds))
 
     def kind_mask(self, kind: str | None) -> np.ndarray:
-        """Boolean (S,) mask of the tokens of ``kind`` (all tokens when None)."""
+        """Boolean (S,) mask of the tokens of a token set: a kind, ``predicts_action``, or all (None)."""
         if kind is None:
             return np.ones(len(self.token_kinds), dtype=bool)
+        if kind == "predicts_action":
+            if self.predicts_action is None:
+                raise SiteError(f"stream {self.stream!r}: the policy does not publish which tokens predict actions "
+                                "(ForwardInfo.predicts_action), so the token set 'predicts_action' cannot be selected")
+            return np.asarray(self.predicts_action, dtype=bool)
         return np.asarray(self.token_kinds) == kind
 
 

@@ -21,6 +21,9 @@ Index columns (all int32 unless noted):
     token_pos      position of the token in the sequence of that call
     token_kind     "image" | "text" | "state" | "action" (string)
     action_offset  offset j inside an action chunk (-1 when not applicable)
+    predicts_action  1 when the row's output predicts an action (an autoregressive position
+                   whose next token is an action token, the prefix's last one included; an
+                   action-expert token), 0 when not, -1 when the writer did not say (int8)
     aligned_step   env step the row describes: step + action_offset for action-expert
                    rows, else step
 """
@@ -42,6 +45,9 @@ import zarr
 from eventsae.rundir import FORMAT_VERSION, RunDirError, atomic_write_bytes, atomic_write_json, read_json
 
 TOKEN_KINDS = ("image", "text", "state", "action")
+# Token sets a stage can select rows by: a token kind, or every row that predicts an action.
+PREDICTS_ACTION = "predicts_action"
+TOKEN_SETS = TOKEN_KINDS + (PREDICTS_ACTION,)
 INDEX_COLUMNS = (
     "row",
     "episode",
@@ -52,8 +58,41 @@ INDEX_COLUMNS = (
     "token_kind",
     "action_offset",
     "aligned_step",
+    "predicts_action",
 )
 _EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
+
+
+def token_set_columns(token_set: str | None) -> list[str]:
+    """Index columns needed to select the rows of ``token_set`` (None: all rows)."""
+    if token_set is None:
+        return []
+    return [PREDICTS_ACTION] if token_set == PREDICTS_ACTION else ["token_kind"]
+
+
+def token_set_mask(index: "pd.DataFrame | pa.Table", token_set: str | None, where: str = "") -> np.ndarray:
+    """Boolean mask over the rows of an index table selecting ``token_set``.
+
+    ``token_set``: None (all rows), a token kind, or ``predicts_action``. A store recorded
+    before the ``predicts_action`` column existed cannot answer the latter: RunDirError.
+    """
+    n = index.num_rows if isinstance(index, pa.Table) else len(index)
+    if token_set is None:
+        return np.ones(n, dtype=bool)
+    if token_set not in TOKEN_SETS:
+        raise ValueError(f"token set must be one of {TOKEN_SETS} or None (all rows), got {token_set!r}")
+    col = PREDICTS_ACTION if token_set == PREDICTS_ACTION else "token_kind"
+    names = index.column_names if isinstance(index, pa.Table) else list(index.columns)
+    if col not in names:
+        raise RunDirError(f"{where or 'activation index'}: no {col!r} column; re-record the site to select {token_set!r} rows")
+    values = index.column(col).to_numpy(zero_copy_only=False) if isinstance(index, pa.Table) else index[col].to_numpy()
+    if token_set == PREDICTS_ACTION:
+        values = np.asarray(values)
+        if (values < 0).any():
+            raise RunDirError(f"{where or 'activation index'}: the recorder did not say which rows predict actions "
+                              f"(predicts_action = -1); cannot select {token_set!r} rows")
+        return values.astype(bool)
+    return np.asarray(values) == token_set
 
 
 def episode_file(episode: int) -> str:
@@ -211,13 +250,15 @@ class ActivationWriter:
         self._arr.resize((start + n, self.dim))
         self._arr[start : start + n] = rows.astype(self._arr.dtype)
         cols = {"row": np.arange(start, start + n, dtype=np.int64), "episode": np.full(n, episode, np.int32)}
+        if PREDICTS_ACTION not in index:  # a writer that does not know: -1, which selecting predicts_action refuses
+            index = {**index, PREDICTS_ACTION: np.full(n, -1, np.int8)}
         for name in INDEX_COLUMNS[2:]:
             if name not in index:
                 raise ValueError(f"index for episode {episode} lacks column {name!r}")
             col = np.asarray(index[name])
             if len(col) != n:
                 raise ValueError(f"index column {name!r} has {len(col)} entries for {n} rows")
-            cols[name] = col.astype(str) if name == "token_kind" else col.astype(np.int32)
+            cols[name] = col.astype(str) if name == "token_kind" else col.astype(np.int8 if name == PREDICTS_ACTION else np.int32)
         table = pa.table(cols).replace_schema_metadata({"row_start": str(start), "row_stop": str(start + n)})
         sink = pa.BufferOutputStream()
         pq.write_table(table, sink)
@@ -238,4 +279,5 @@ def site_summary(store: ActivationStore) -> dict:
             "token_kinds": {k: int(v) for k, v in idx["token_kind"].value_counts().items()} if len(idx) else {}}
 
 
-__all__ = ["ActivationStore", "ActivationWriter", "INDEX_COLUMNS", "TOKEN_KINDS", "site_dir", "list_sites", "site_summary", "json"]
+__all__ = ["ActivationStore", "ActivationWriter", "INDEX_COLUMNS", "TOKEN_KINDS", "TOKEN_SETS", "PREDICTS_ACTION",
+           "token_set_mask", "token_set_columns", "site_dir", "list_sites", "site_summary", "json"]

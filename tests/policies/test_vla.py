@@ -181,3 +181,35 @@ def test_flow_vla_state_paths(obs4, tiny_policy, tmp_path):
     loaded = load_policy(tmp_path / "ckpt")
     loaded.reset(4, seeds=[0, 1, 2, 3])
     np.testing.assert_array_equal(pol.act(obs4), loaded.act(obs4))
+
+
+def test_predicts_action_token_set_reaches_action_token_0(obs4, tiny_policy):
+    """An edit on the rows that predict action tokens changes dx (token 0); one on action-kind rows cannot."""
+    from eventsae.interventions import LatentEdit
+    from eventsae.sae.model import BatchTopKSAE
+
+    pol = tiny_policy("token", seed=3)
+    seen = []
+
+    def record(h, info):
+        seen.append(info.kind_mask("predicts_action").copy())
+        return h
+
+    with patch(pol, "backbone.blocks.1.hook_resid_post", record):
+        base = pol.act(obs4)
+    # prefix call: only its last position predicts (action token 0); each action call's one row predicts the next token
+    assert seen[0].sum() == 1 and seen[0][-1] and all(m.tolist() == [True] for m in seen[1:])
+    assert len(seen) == pol.config.action_dim
+
+    torch.manual_seed(0)
+    d = pol.config.d_model
+    sae = BatchTopKSAE(d_in=d, d_sae=4 * d, k=4)
+    with torch.no_grad():
+        sae.W_dec.copy_(torch.nn.functional.normalize(torch.randn(4 * d, d), dim=1))
+        sae.W_enc.copy_(sae.W_dec.T * 5.0)  # every feature fires strongly on these states
+    feats = list(range(4 * d))
+    for kind, reaches_dx in (("action", False), ("predicts_action", True), (None, True)):
+        edit = LatentEdit(sae, feats, alpha=-20.0, token_kind=kind)
+        with patch(pol, "backbone.blocks.1.hook_resid_post", edit):
+            moved = pol.act(obs4)
+        assert (not np.array_equal(moved[:, 0], base[:, 0])) == reaches_dx, kind

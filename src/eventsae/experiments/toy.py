@@ -191,7 +191,7 @@ class ToyPolicy:
 
     def forward_info(self, stream: str) -> ForwardInfo:
         return ForwardInfo(stream="backbone", step=self._t, call=0, token_kinds=self.TOKEN_KINDS,
-                           action_offsets=np.full(3, -1),
+                           action_offsets=np.full(3, -1), predicts_action=self.TOKEN_KINDS == "action",
                            batch_slots=np.arange(self._n) if self._slots is None else self._slots)
 
     # Runner protocol

@@ -26,7 +26,7 @@ from typing import Literal, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from eventsae.store import TOKEN_KINDS
+from eventsae.store import TOKEN_SETS
 
 ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random"]
 
@@ -54,8 +54,8 @@ class Condition(BaseModel):
     @field_validator("token_kind")
     @classmethod
     def _tk(cls, v):
-        if v is not None and v not in TOKEN_KINDS:
-            raise ValueError(f"token_kind must be one of {TOKEN_KINDS} or None, got {v!r}")
+        if v is not None and v not in TOKEN_SETS:
+            raise ValueError(f"token_kind must be one of {TOKEN_SETS} or None, got {v!r}")
         return v
 
     @model_validator(mode="after")

@@ -163,7 +163,9 @@ class FlowVLA(Policy):
         text = encode_instructions(self.tokenizer, list(obs.instruction), c.text_len)
         step = int(obs.step)
         H, N = c.flow.chunk_len, c.flow.denoise_steps
-        self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots)
+        # No backbone token predicts an action directly (the expert reads the prefix's KV cache).
+        self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots,
+                                             predicts_action=np.zeros(self.prefix_len, dtype=bool))
         try:
             state = self.state_tensor(obs)
             cache = self.prefix_cache(self.embed_prefix(images, text, state))
@@ -175,7 +177,7 @@ class FlowVLA(Policy):
             for k in range(N):
                 t = torch.full((B,), 1.0 - k / N)
                 self._info["expert"] = ForwardInfo("expert", step, 0, kinds, offsets, slots, denoise_step=k,
-                                                   token_positions=np.arange(P, P + H))
+                                                   token_positions=np.arange(P, P + H), predicts_action=np.ones(H, dtype=bool))
                 v = self.velocity(x, t, cache, state)
                 cache.crop(-H)  # drop the chunk tokens, keep the prefix
                 x = x - v / N

@@ -37,6 +37,8 @@ class TokenVLA(Policy):
         ))
         kinds = ["image"] * self.vision.n_tokens + ["text"] * c.text_len + ["state"]
         self.prefix_kinds = np.array(kinds)
+        # The prefix's last position predicts action token 0 (dx); every action call predicts the next token.
+        self.prefix_predicts = np.arange(len(kinds)) == len(kinds) - 1
         self.register_buffer("centres", bin_centres(c.action_bins), persistent=False)
 
     def layer_paths(self, stream: str) -> str:
@@ -76,7 +78,8 @@ class TokenVLA(Policy):
         text = encode_instructions(self.tokenizer, list(obs.instruction), self.config.text_len)
         prefix = self.embed_prefix(images, text, self.state_tensor(obs))
         step = int(obs.step)
-        self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots)
+        self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots,
+                                             predicts_action=self.prefix_predicts)
         try:
             out = self.language_model(inputs_embeds=prefix, use_cache=True)
             cache = out.cache if hasattr(out, "cache") else out.past_key_values
@@ -86,7 +89,8 @@ class TokenVLA(Policy):
                 bins.append(b)
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
-                                                         token_positions=np.array([self.prefix_len + j]))
+                                                         token_positions=np.array([self.prefix_len + j]),
+                                                         predicts_action=np.array([True]))
                     tok = self.language_model.model.embed_tokens(self.action_token_ids(b))[:, None]
                     out = self.language_model(inputs_embeds=tok, cache=cache, use_cache=True)
         finally:

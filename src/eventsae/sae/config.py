@@ -69,7 +69,7 @@ class SAETrainConfig(BaseModel):
     dead_window_tokens: int | None = Field(None, gt=0)
     threshold_beta: float = Field(0.99, gt=0, lt=1, description="EMA factor of the inference threshold")
     threshold_start: int | None = Field(None, ge=0, description="step the threshold EMA starts (default: warmup_steps)")
-    token_kind: Literal["image", "text", "state", "action"] | None = None
+    token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = None
     eval_fraction: float = Field(0.1, gt=0, lt=1, description="fraction of episodes held out (calibration + evaluation)")
     max_eval_rows: int = Field(200_000, gt=0)
     norm_sample_rows: int = Field(65_536, gt=0, description="rows used for the normalisation scale and b_dec init")

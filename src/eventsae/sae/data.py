@@ -25,7 +25,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
-from eventsae.store import ActivationStore, episode_file
+from eventsae.store import ActivationStore, episode_file, token_set_columns, token_set_mask
 
 
 class SAEDataError(ValueError):
@@ -134,11 +134,13 @@ class SiteRows:
             return np.ones(stop - start, dtype=bool)
         cached = self._mask_cache  # read once: the prefetch thread may replace it
         if cached is None or cached[0] != episode:
-            t = pq.read_table(self.path / "index" / episode_file(episode), columns=["row", "token_kind"])
+            path = self.path / "index" / episode_file(episode)
+            cols = ["row"] + [c for c in token_set_columns(self.token_kind) if c in pq.read_schema(path).names]
+            t = pq.read_table(path, columns=cols)
             rows = t.column("row").to_numpy()
-            kinds = t.column("token_kind").to_numpy(zero_copy_only=False)
+            mask = token_set_mask(t, self.token_kind, where=str(path))
             order = np.argsort(rows, kind="stable")
-            cached = (episode, int(rows.min()) if rows.size else 0, np.asarray(kinds[order] == self.token_kind))
+            cached = (episode, int(rows.min()) if rows.size else 0, np.asarray(mask[order]))
             self._mask_cache = cached
         _, first, mask = cached
         return mask[start - first: stop - first]
