@@ -140,3 +140,49 @@ def test_mean_success_rate_uses_seed_count():
     assert iv.estimate == 0.5 and (iv.low, iv.high) == pytest.approx((ref.low, ref.high))
     one = stats.mean_success_rate(np.ones((1, 8)))
     assert (one.low, one.high) == pytest.approx((stats.wilson_interval(8, 8).low, 1.0))
+
+
+def test_paired_change_pvalue_is_exact_mcnemar_for_one_condition():
+    from scipy.stats import binomtest
+
+    from eventsae.stats import paired_change_pvalue
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        base = rng.integers(0, 2, 30)
+        cond = np.where(rng.random(30) < 0.3, 1 - base, base)
+        b = int(((cond == 1) & (base == 0)).sum())
+        c = int(((cond == 0) & (base == 1)).sum())
+        expect = 1.0 if b + c == 0 else binomtest(c, b + c, 0.5, alternative="greater").pvalue
+        assert paired_change_pvalue(cond, base) == pytest.approx(expect, abs=1e-12)
+    # concordant pairs carry no information: adding agreeing seeds leaves p unchanged
+    base = np.array([1] * 6)
+    cond = np.array([0] * 5 + [1])
+    p = paired_change_pvalue(cond, base)
+    assert p == pytest.approx(0.5 ** 5)
+    assert paired_change_pvalue(np.r_[cond, np.ones(40, int)], np.r_[base, np.ones(40, int)]) == pytest.approx(p)
+    assert paired_change_pvalue(np.ones(10), np.ones(10)) == 1.0
+
+
+def test_detectable_drop_has_the_power_it_claims():
+    from eventsae.stats import detectable_drop, paired_change_pvalue, pairs_for_drop
+
+    n, s = 30, 27
+    mde = detectable_drop(n, s)
+    assert 0 < mde < 0.3
+    assert detectable_drop(60, 54) < mde < detectable_drop(15, 14)
+    # simulate the model at the claimed drop: about 80% of designs reject at 5%
+    rng = np.random.default_rng(0)
+    q = mde * n / s
+    base = np.r_[np.ones(s, int), np.zeros(n - s, int)]
+    hits = 0
+    for _ in range(600):
+        cond = base * (rng.random(n) >= q)
+        hits += paired_change_pvalue(cond, base) <= 0.05
+    assert 0.74 <= hits / 600 <= 0.9
+    # at half the drop the power is far lower
+    hits_half = sum(paired_change_pvalue(base * (rng.random(n) >= q / 2), base) <= 0.05 for _ in range(600))
+    assert hits_half / 600 < 0.55
+    assert detectable_drop(n, 0) == float("inf")
+    k = pairs_for_drop(0.25, 1.0)
+    assert detectable_drop(k, k) <= 0.25 < detectable_drop(k - 1, k - 1)

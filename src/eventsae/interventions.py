@@ -131,11 +131,28 @@ class Diagnostics:
         for i in keep:
             self._sums[slots[i]]["n_tokens"] += n_tok
 
+    def add_forward(self, slots: np.ndarray, reached: torch.Tensor) -> None:
+        """Count one intervened forward pass per batch row; ``reached`` [B] bool: the edit changed a token of it."""
+        r = reached.cpu().numpy()
+        for i, s in enumerate(int(x) for x in np.asarray(slots)):
+            if self.active_slots is None or s in self.active_slots:
+                self._sums[s]["_forwards"] += 1
+                self._sums[s]["_forwards_reached"] += float(r[i])
+
     def summary(self) -> dict[int, dict[str, float]]:
+        """Per slot: ``n_tokens``, ``mean_<name>`` of every per-token quantity (``mean_edited`` is the
+        fraction of edited token rows the edit changed: its row-level reach), and ``n_forwards`` with
+        ``forward_reach``, the fraction of intervened forward passes where it changed some token."""
         out = {}
         for slot, sums in self._sums.items():
             n = sums.get("n_tokens", 0.0)
-            out[slot] = {"n_tokens": int(n), **{f"mean_{k}": (v / n if n else math.nan) for k, v in sums.items() if k != "n_tokens"}}
+            row = {"n_tokens": int(n), **{f"mean_{k}": (v / n if n else math.nan) for k, v in sums.items()
+                                          if k != "n_tokens" and not k.startswith("_")}}
+            if "_forwards" in sums:
+                nf = sums["_forwards"]
+                row["n_forwards"] = int(nf)
+                row["forward_reach"] = sums["_forwards_reached"] / nf if nf else math.nan
+            out[slot] = row
         return out
 
 
@@ -151,8 +168,9 @@ class _Base:
 
     def _record(self, slots: np.ndarray, x: torch.Tensor, new: torch.Tensor) -> None:
         nx = x.norm(dim=-1)
-        rel = (new - x).norm(dim=-1) / nx.clamp_min(1e-12)
+        rel = (new - x).norm(dim=-1) / nx.clamp_min(1e-12)  # [B, S']
         self.diagnostics.add(slots, rel_update=rel, edited=(rel > 0).double())
+        self.diagnostics.add_forward(slots, (rel > 0).any(dim=1))
 
     def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
         with torch.no_grad():
@@ -267,6 +285,7 @@ class DecoderSteering(_Base):
             norm_after=nn_,
             edited=torch.ones_like(nx, dtype=torch.float64),
         )
+        self.diagnostics.add_forward(slots, torch.ones(nx.shape[0], dtype=torch.bool))
 
 
 class SlotRouter:

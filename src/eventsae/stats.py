@@ -238,6 +238,100 @@ def paired_signflip_pvalue(cond_mean, other_mean, *, alternative: str = "less",
     return float(res.pvalue)
 
 
+def paired_change_pvalue(cond, base, *, alternative: str = "less", n_resamples: int = 20000, seed: int = 0) -> float:
+    """p-value that a condition changes SR against its paired baseline, from the discordant pairs.
+
+    ``cond`` is [n] or [K, n] outcomes (K conditions on the baseline's n seeds), ``base`` [n].
+    The statistic is the mean over seeds of d_s = mean_k cond[k, s] - base[s]; under the null
+    each d_s is symmetric about 0, so its sign flips freely (the sign-flip test). Seeds with
+    d_s = 0 carry no information and drop out, so the power follows the discordant pairs:
+    with K = 1 this is the exact McNemar test (a binomial test on the discordant pairs). Exact
+    over all sign patterns for up to 16 nonzero d_s, else Monte Carlo with ``n_resamples``.
+    ``alternative="less"``: the condition lowers SR. No discordant pair gives p = 1.
+    """
+    y1 = np.atleast_2d(np.asarray(cond, dtype=np.float64))
+    y0 = np.asarray(base, dtype=np.float64)
+    if y0.ndim != 1 or y1.shape[1] != y0.shape[0]:
+        raise ValueError(f"cond must be [n] or [K, n] and base [n] with the same n, got {y1.shape} and {y0.shape}")
+    d = y1.mean(axis=0) - y0
+    d = d[np.abs(d) > 1e-12]
+    if d.size == 0:
+        return 1.0
+    obs = float(d.sum())
+    if d.size <= 16:
+        signs = 1 - 2 * ((np.arange(2 ** d.size)[:, None] >> np.arange(d.size)[None, :]) & 1)
+        sums = signs @ d
+    else:
+        rng = np.random.default_rng(seed)
+        sums = np.concatenate([[obs], (rng.choice([-1.0, 1.0], size=(n_resamples, d.size)) @ d)])
+    tol = 1e-9 * max(1.0, abs(obs))
+    if alternative == "less":
+        return float(np.mean(sums <= obs + tol))
+    if alternative == "greater":
+        return float(np.mean(sums >= obs - tol))
+    if alternative == "two-sided":
+        return float(np.mean(np.abs(sums) >= abs(obs) - tol))
+    raise ValueError(f"alternative must be less, greater or two-sided, got {alternative!r}")
+
+
+def _mcnemar_critical(n_max: int, alpha: float) -> np.ndarray:
+    """c*[m]: the fewest one-sided discordant failures among m discordant pairs significant at alpha."""
+    out = np.full(n_max + 1, np.inf)
+    for m in range(1, n_max + 1):
+        tail = _st.binom.sf(np.arange(m + 1) - 1, m, 0.5)  # P(X >= c), c = 0..m
+        ok = np.flatnonzero(tail <= alpha)
+        if ok.size:
+            out[m] = ok[0]
+    return out
+
+
+def detectable_drop(n_pairs: int, base_successes: int, *, alpha: float = 0.05, power: float = 0.8,
+                    reverse_rate: float = 0.0) -> float:
+    """The smallest SR drop (a fraction, > 0) that a paired design detects with ``power`` at one-sided ``alpha``.
+
+    Model: the condition turns each of the ``base_successes`` baseline successes into a failure
+    independently with probability q, and each baseline failure into a success with probability
+    ``reverse_rate``; the drop is q * base_successes / n_pairs. The test is the exact McNemar
+    test (:func:`paired_change_pvalue` with K = 1). Returns inf when even q = 1 lacks the power
+    (too few baseline successes).
+    """
+    n, s = int(n_pairs), int(base_successes)
+    if n <= 0 or not 0 <= s <= n:
+        raise ValueError(f"need 0 <= base_successes <= n_pairs and n_pairs > 0, got {s} of {n}")
+    if not 0 < alpha < 1 or not 0 < power < 1:
+        raise ValueError(f"alpha and power must lie in (0, 1), got {alpha}, {power}")
+    f = n - s
+    crit = _mcnemar_critical(n, alpha)
+    c_vals = np.arange(s + 1)
+    b_vals = np.arange(f + 1)
+    pb = _st.binom.pmf(b_vals, f, reverse_rate) if f else np.ones(1)
+
+    def pw(q: float) -> float:
+        pc = _st.binom.pmf(c_vals, s, q)
+        m = c_vals[:, None] + b_vals[None, :]
+        need = crit[np.minimum(m, n)]
+        hit = c_vals[:, None] >= need
+        return float((pc[:, None] * pb[None, :] * hit).sum())
+
+    if s == 0 or pw(1.0) < power:
+        return math.inf
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if pw(mid) >= power else (mid, hi)
+    return hi * s / n
+
+
+def pairs_for_drop(drop: float, base_sr: float, *, alpha: float = 0.05, power: float = 0.8, max_pairs: int = 2000) -> int:
+    """The fewest paired trials whose :func:`detectable_drop` is at most ``drop`` at baseline SR ``base_sr``."""
+    if not 0 < drop <= base_sr <= 1:
+        raise ValueError(f"need 0 < drop <= base_sr <= 1, got drop={drop}, base_sr={base_sr}")
+    for n in range(1, max_pairs + 1):
+        if detectable_drop(n, int(round(base_sr * n)), alpha=alpha, power=power) <= drop + 1e-12:
+            return n
+    raise ValueError(f"more than {max_pairs} pairs needed to detect a {drop:.3f} drop at baseline SR {base_sr:.3f}")
+
+
 # ---------------------------------------------------------------------------------------
 # Finer behaviour metrics than binary success.
 
@@ -283,6 +377,19 @@ def path_divergence(path, baseline_path) -> tuple[float, float]:
     return float(dist.mean()), float(dist.max())
 
 
+def action_change(actions, baseline_actions) -> float:
+    """Mean per-step ||a_t - a'_t|| between two executed action sequences [T, A] and [T', A],
+    over the steps both ran (NaN when they share none)."""
+    a = np.asarray(actions, dtype=np.float64)
+    b = np.asarray(baseline_actions, dtype=np.float64)
+    n = min(len(a), len(b))
+    if n == 0:
+        return math.nan
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"action sequences must be [T, A] arrays of the same A, got {a.shape} and {b.shape}")
+    return float(np.linalg.norm(a[:n] - b[:n], axis=1).mean())
+
+
 def mean_interval(values, confidence: float = 0.95, n_resamples: int = 4000, seed: int = 0) -> Interval:
     """Mean of a continuous metric with a percentile-bootstrap interval (NaNs dropped)."""
     v = np.asarray(values, dtype=np.float64)
@@ -306,8 +413,12 @@ __all__ = [
     "paired_mean_delta_interval",
     "feature_permutation_pvalue",
     "paired_signflip_pvalue",
+    "paired_change_pvalue",
+    "detectable_drop",
+    "pairs_for_drop",
     "steps_to_success",
     "final_distance",
     "path_divergence",
+    "action_change",
     "mean_interval",
 ]

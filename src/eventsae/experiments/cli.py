@@ -142,7 +142,18 @@ def register(app: typer.Typer) -> None:
         aggregation: str = typer.Option("kind_mean:action", help="Codes aggregation (probes)."),
         seed: int = typer.Option(0, help="Seed of sampling and tests."),
         executor: str = typer.Option("local", help="local | ray"),
-        ray_address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start a local one)."),
+        ray_address: Optional[str] = typer.Option(
+            None, help="Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or "
+                       "ray://HOST:PORT; Ray's own TLS or network isolation, see the README). Default: a private "
+                       "local Ray reachable on 127.0.0.1 only, stopped afterwards (RAY_ADDRESS is not used)."),
+        ray_dashboard: bool = typer.Option(
+            False, "--ray-dashboard/--no-ray-dashboard",
+            help="Start Ray's dashboard for the private local Ray, on 127.0.0.1 (needs pip install 'ray\\[default]')."),
+        ray_allow_nonloopback: bool = typer.Option(
+            False, "--ray-allow-nonloopback",
+            help="Run even if a service of the private local Ray listens beyond 127.0.0.1, i.e. is reachable "
+                 "from the network without authentication, so anyone who reaches it can run code as you "
+                 "(default: eventsae names the service, stops Ray and refuses)."),
         workers: int = typer.Option(2, help="Ray workers (one policy each)."),
         progress: bool = typer.Option(True, "--progress/--no-progress"),
     ) -> None:
@@ -188,7 +199,13 @@ def register(app: typer.Typer) -> None:
                               max_steps=max_steps, batch_size=batch_size, group_rows=group_rows)
         if executor not in ("local", "ray"):
             raise typer.BadParameter(f"--executor must be local or ray, got {executor!r}")
-        ex = RayExecutor(workers, address=ray_address) if executor == "ray" else LocalExecutor()
+        if executor == "ray":
+            if ray_address and ray_dashboard:
+                raise typer.BadParameter("--ray-dashboard is for the private local Ray; a cluster has its own")
+            ex = RayExecutor(workers, address=ray_address, dashboard=ray_dashboard,
+                             allow_nonloopback=ray_allow_nonloopback)
+        else:
+            ex = LocalExecutor()
 
         def rk(s):
             return RankingResult.open(rankings_dir(run, s))

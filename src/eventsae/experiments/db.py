@@ -11,7 +11,7 @@ Tables::
     conditions(id, spec)        the JSON spec of each condition id
     trials(condition, task, seed, variation, success, steps, steps_to_success,
            final_ee_goal_dist, final_obj_goal_dist, ee_path BLOB float32 [T+1, 3],
-           diagnostics JSON, batch, elapsed_s)
+           diagnostics JSON, batch, elapsed_s, actions BLOB float32 [T, action_dim], action_dim)
 
 Opening a database written under a different engine config raises
 :class:`~eventsae.rundir.RunDirError` naming the differing keys.
@@ -31,7 +31,7 @@ import pandas as pd
 from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
 from eventsae.rundir import RunDirError, _diff_keys
 
-DB_FORMAT = 1
+DB_FORMAT = 2  # 2: the executed actions of every trial (actions, action_dim)
 TABLE_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "steps_to_success", "final_ee_goal_dist",
                  "final_obj_goal_dist", "diagnostics"]
 
@@ -64,12 +64,14 @@ class TrialDB:
             "CREATE TABLE IF NOT EXISTS trials(condition TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL, "
             "variation INTEGER NOT NULL, success INTEGER NOT NULL, steps INTEGER NOT NULL, steps_to_success INTEGER, "
             "final_ee_goal_dist REAL, final_obj_goal_dist REAL, ee_path BLOB, diagnostics TEXT, batch TEXT, elapsed_s REAL, "
+            "actions BLOB, action_dim INTEGER, "
             "PRIMARY KEY(condition, task, seed, variation))"
         )
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         if meta:
             if int(meta.get("format", -1)) != DB_FORMAT:
-                raise RunDirError(f"{path}: trial database format {meta.get('format')}, expected {DB_FORMAT}")
+                raise RunDirError(f"{path}: trial database format {meta.get('format')}, expected {DB_FORMAT} "
+                                  "(written by an older eventsae; run the experiments in a new run directory)")
             stored = EngineConfig(**json.loads(meta["engine"]))
             if engine is not None and config_hash(stored) != config_hash(engine):
                 diff = _diff_keys(stored.model_dump(mode="json"), engine.model_dump(mode="json"))
@@ -116,18 +118,22 @@ class TrialDB:
         rows = [(r.condition, r.task, int(r.seed), int(r.variation), int(bool(r.success)), int(r.steps),
                  None if r.steps_to_success is None else int(r.steps_to_success), float(r.final_ee_goal_dist),
                  float(r.final_obj_goal_dist), np.asarray(r.ee_path, np.float32).tobytes(),
-                 json.dumps(r.diagnostics, sort_keys=True), r.batch, float(r.elapsed_s)) for r in results]
+                 json.dumps(r.diagnostics, sort_keys=True), r.batch, float(r.elapsed_s),
+                 None if r.actions is None else np.asarray(r.actions, np.float32).tobytes(),
+                 None if r.actions is None else (int(np.shape(r.actions)[1]) if np.ndim(r.actions) == 2 else 0))
+                for r in results]
         self.conn.execute("BEGIN IMMEDIATE")
         try:
-            self.conn.executemany("INSERT INTO trials VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
+            self.conn.executemany("INSERT INTO trials VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
         self.conn.execute("COMMIT")
 
     def trials(self, conditions: Iterable[str] | None = None, *, with_paths: bool = False) -> pd.DataFrame:
-        """Trial rows (sorted by condition, task, seed, variation); ``ee_path`` as [T+1, 3] arrays if asked."""
-        cols = TABLE_COLUMNS + (["ee_path"] if with_paths else [])
+        """Trial rows (sorted by condition, task, seed, variation); with ``with_paths``, ``ee_path`` as [T+1, 3]
+        and ``actions`` as [T, action_dim] arrays (None for trials recorded without them)."""
+        cols = TABLE_COLUMNS + (["ee_path", "actions", "action_dim"] if with_paths else [])
         sql = f"SELECT {', '.join(cols)} FROM trials"
         params: list = []
         if conditions is not None:
@@ -140,6 +146,9 @@ class TrialDB:
         df["diagnostics"] = df["diagnostics"].map(lambda s: json.loads(s) if s else {})
         if with_paths:
             df["ee_path"] = df["ee_path"].map(lambda b: np.frombuffer(b, np.float32).reshape(-1, 3))
+            df["actions"] = [None if b is None else np.frombuffer(b, np.float32).reshape(-1, max(int(a or 1), 1))
+                             for b, a in zip(df["actions"], df["action_dim"])]
+            df = df.drop(columns=["action_dim"])
         return df
 
     def count(self) -> int:

@@ -98,11 +98,42 @@ def _finer(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequence[st
     sub = df[df["condition"].isin(conds)]
     div = [stats.path_divergence(p, base.loc[(t, s, v), "ee_path"])[0]
            for t, s, v, p in sub[["task", "seed", "variation", "ee_path"]].itertuples(index=False)]
+    dact = []
+    if "actions" in sub:
+        for t, s, v, a in sub[["task", "seed", "variation", "actions"]].itertuples(index=False):
+            b = base.loc[(t, s, v), "actions"]
+            if a is not None and b is not None:
+                dact.append(stats.action_change(a, b))
     sts = sub["steps_to_success"].dropna()
     return {"steps_to_success": float(sts.mean()) if len(sts) else np.nan,
             "final_obj_goal_dist": float(sub["final_obj_goal_dist"].mean()),
             "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),
-            "path_divergence": float(np.mean(div)) if div else np.nan}
+            "path_divergence": float(np.mean(div)) if div else np.nan,
+            "action_change": float(np.nanmean(dact)) if dact and np.isfinite(dact).any() else np.nan,
+            **edit_reach(sub)}
+
+
+def edit_reach(trials: pd.DataFrame) -> dict:
+    """How far an intervention reached, over trials' per-trial diagnostics.
+
+    forward_reach: fraction of intervened forward passes (per env row) in which the edit changed
+    a token; row_reach: fraction of edited token rows it changed; rel_update: mean ||x' - x|| / ||x||
+    over edited token rows. NaN for conditions that record no diagnostics (the baseline).
+    """
+    diags = [d for d in trials["diagnostics"] if d]
+    if not diags:
+        return {"forward_reach": np.nan, "row_reach": np.nan, "rel_update": np.nan}
+    nf = np.array([d.get("n_forwards", 0) for d in diags], float)
+    fr = np.array([d.get("forward_reach", np.nan) for d in diags], float)
+    nt = np.array([d.get("n_tokens", 0) for d in diags], float)
+    rr = np.array([d.get("mean_edited", np.nan) for d in diags], float)
+    ru = np.array([d.get("mean_rel_update", np.nan) for d in diags], float)
+
+    def wmean(v, w):
+        ok = np.isfinite(v) & (w > 0)
+        return float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else 0.0
+
+    return {"forward_reach": wmean(fr, nf), "row_reach": wmean(rr, nt), "rel_update": wmean(ru, nt)}
 
 
 def _sr_cols(name: str, y) -> dict:

@@ -170,6 +170,7 @@ class TrialResult:
     final_obj_goal_dist: float
     ee_path: np.ndarray  # float32 [steps + 1, 3]
     diagnostics: dict = field(default_factory=dict)
+    actions: np.ndarray | None = None  # float32 [steps, action_dim], the actions executed
     batch: str = ""
     elapsed_s: float = 0.0
 

@@ -131,6 +131,7 @@ class TrialWorker:
         success = np.asarray(obs.success, bool).copy()
         first = np.where(success, 0, -1)
         steps_run = 0
+        acts: list[np.ndarray] = []
         # Rows whose outcome is decided (success latched) leave the policy batch and the
         # simulation when the policy takes slots and the env an active mask.
         subset_policy = self._takes(self.policy.act, "slots")
@@ -156,6 +157,7 @@ class TrialWorker:
                     b = int(np.searchsorted(starts, bad, side="right") - 1)
                     raise RuntimeError(f"policy returned non-finite actions under {batches[b].condition.id} on {task} "
                                        f"(seed {seeds[bad]}, step {t})")
+                acts.append(np.asarray(actions, np.float32))
                 obs = env.step(actions, active=~success) if subset_env else env.step(actions)
                 steps_run = t + 1
                 ee.append(np.asarray(obs.ee_pos, np.float64))
@@ -165,6 +167,7 @@ class TrialWorker:
                 first[now & ~success] = t + 1
                 success |= now
         ee_a, obj_a, goal_a = np.stack(ee), np.stack(obj), np.stack(goal)  # [T+1, n, 3]
+        act_a = np.stack(acts) if acts else np.zeros((0, n, int(getattr(env, "action_dim", 0) or 0)), np.float32)  # [T, n, A]
         elapsed = time.perf_counter() - t0
         out = []
         for b, start, fn in zip(batches, starts, ivs):
@@ -179,6 +182,7 @@ class TrialWorker:
                     final_ee_goal_dist=final_distance(ee_a[end, i], goal_a[end, i]),
                     final_obj_goal_dist=final_distance(obj_a[end, i], goal_a[end, i]),
                     ee_path=ee_a[: end + 1, i].astype(np.float32), diagnostics=diag.get(j, {}), batch=b.key,
+                    actions=act_a[:end, i].astype(np.float32),
                     elapsed_s=elapsed / n,
                 ))
             out.append(res)
