@@ -106,6 +106,16 @@ def _down_url():
     return f"http://127.0.0.1:{port}/v1"
 
 
+def test_scripted_server_listens_on_loopback_only(server):
+    psutil = pytest.importorskip("psutil")
+    s = server([("ok", GOOD)])
+    port = s.httpd.server_address[1]
+    mine = [c for c in psutil.Process().net_connections(kind="inet")
+            if c.status == psutil.CONN_LISTEN and c.laddr.port == port]
+    assert [c.laddr.ip for c in mine] == ["127.0.0.1"], mine
+    assert s.base_url.startswith("http://127.0.0.1:")
+
+
 FRAME = np.zeros((8, 8, 3), dtype=np.uint8)
 MESSAGES = build_messages("label this", [[FRAME] * 5, [FRAME + 50] * 5])
 

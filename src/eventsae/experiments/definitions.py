@@ -136,6 +136,14 @@ def edit_reach(trials: pd.DataFrame) -> dict:
     return {"forward_reach": wmean(fr, nf), "row_reach": wmean(rr, nt), "rel_update": wmean(ru, nt)}
 
 
+def _power_cols(Y, base, seed: int = 0) -> dict:
+    """p-value of the change against the paired baseline (sign-flip; exact McNemar for one condition)
+    and the smallest drop the design detects (80% power, one-sided 5%)."""
+    base = np.asarray(base)
+    return {"p_vs_baseline": stats.paired_change_pvalue(Y, base, alternative="two-sided", seed=seed),
+            "detectable_drop": stats.detectable_drop(int(base.size), int(base.sum())) if base.size else np.nan}
+
+
 def _sr_cols(name: str, y) -> dict:
     """SR with its Wilson interval; for [K, n] outcomes the mean over K with Wilson at the n seeds."""
     y = np.asarray(y)
@@ -247,7 +255,7 @@ def tables_fidelity(db: TrialDB, plan: ExperimentPlan, offline: dict[str, dict] 
         off = (offline or {}).get(item["site"], {})
         rows.append({"site": item["site"], "fve": off.get("fve", np.nan), "alive_pct": 100 * off.get("alive_frac", np.nan),
                      "l0": off.get("l0", np.nan), **_sr_cols("raw_sr", base), **_sr_cols("hooked_sr", Y[0]),
-                     **d.as_dict("delta_sr"), "n": int(base.size)})
+                     **d.as_dict("delta_sr"), "n": int(base.size), **_power_cols(Y, base)})
     return {"fidelity": pd.DataFrame(rows)}
 
 
@@ -295,7 +303,7 @@ def _ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[
         per_seed_mean[key] = Y.mean(axis=0)
         d = stats.paired_mean_delta_interval(Y, base, seed=seed)
         rows.append({**dict(zip(group_keys, key)), "K": len(g), **_sr_cols("baseline_sr", base), **_sr_cols("sr", Y),
-                     **d.as_dict("delta_sr"), **_finer(trials_p, list(g["condition"]))})
+                     **d.as_dict("delta_sr"), **_power_cols(Y, base, seed), **_finer(trials_p, list(g["condition"]))})
     out = pd.DataFrame(rows)
     # p-values against random-alive (at the same values of the other group keys)
     p_feat, p_seed = [], []
@@ -323,7 +331,8 @@ def tables_zero_out(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[st
     for item in plan.layout:
         Y, base, _ = paired_outcomes(trials, [item["condition"]])
         per.append({"ranking": item["ranking"], "rank": item["rank"], "feature": item["feature"], **_sr_cols("sr", Y[0]),
-                    **stats.paired_delta_interval(Y[0], base).as_dict("delta_sr"), **_finer(trials_p, item["condition"])})
+                    **stats.paired_delta_interval(Y[0], base).as_dict("delta_sr"), **_power_cols(Y[0], base, seed),
+                    **_finer(trials_p, item["condition"])})
     return {"zero_out_summary": summary, "zero_out_per_feature": pd.DataFrame(per)}
 
 
@@ -465,6 +474,7 @@ def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: di
 
 def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
     trials = db.trials()
+    trials_p = db.trials(with_paths=True)
     lay = pd.DataFrame(plan.layout)
     rows = []
     for site, g in lay.groupby("site", sort=False):
@@ -473,7 +483,8 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
         rows.append({"site": site, "n_features": len(g["features"].iloc[0]), "n_seeds": len(g), **_sr_cols("baseline_sr", base),
                      "dropout_sr_mean": float(per_seed.mean()), "dropout_sr_sd": float(per_seed.std(ddof=1)) if len(g) > 1 else np.nan,
                      **_sr_cols("dropout_sr_pooled", Y), **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr"),
-                     "per_seed_sr": json.dumps([round(float(v), 4) for v in per_seed])})
+                     **_power_cols(Y, base, seed), "per_seed_sr": json.dumps([round(float(v), 4) for v in per_seed]),
+                     **_finer(trials_p, list(g["condition"]))})
     return {"joint_dropout": pd.DataFrame(rows)}
 
 

@@ -40,9 +40,13 @@ HEADERS = {
     "stage": "Stage", "seconds": "Wall time (s)", "status": "Status", "hooked_topk_sr": "Top-K zero-out SR (%)",
     "topk_sr_mean": "Top-K zero-out SR (%)", "topk_sr_sd_features": "SD over features (pp)", "hooked_sr_site": "Hooked SR (%)",
     "cluster": "Cluster", "task": "Task", "off_task": "Off-target task", "score": "Score",
+    "p_vs_baseline": "p vs baseline", "detectable_drop": "Detectable drop (pp)", "forward_reach": "Edit reach (forwards %)",
+    "row_reach": "Edit reach (rows %)", "rel_update": "‖Δx‖/‖x‖", "action_change": "‖Δa‖ per step",
 }
-PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features"}
-PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean"}
+# Reach diagnostics shown with every intervention table (when the experiment recorded them).
+REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop"]
+PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop"}
+PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach"}
 
 
 @dataclass
@@ -99,8 +103,13 @@ def _fmt_scalar(col: str, v) -> str:
 
 
 def display_frame(df: pd.DataFrame) -> pd.DataFrame:
-    """Strings for people: interval triples merged, percentages, readable headers."""
+    """Strings for people: interval triples merged, percentages, readable headers.
+
+    A row whose edit never changed a token (``forward_reach`` == 0) shows "no reach" in place of
+    its ΔSR: the edit did not fire, so its "+0.0" would be no result at all.
+    """
     out: dict[str, list[str]] = {}
+    no_reach = (np.asarray(df["forward_reach"], dtype=float) == 0) if "forward_reach" in df.columns else np.zeros(len(df), bool)
     skip: set[str] = set()
     for col in df.columns:
         if col in skip:
@@ -108,7 +117,8 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
         lo, hi = f"{col}_lo", f"{col}_hi"
         head = HEADERS.get(col, col)
         if lo in df.columns and hi in df.columns:
-            out[head] = [_fmt_interval(v, a, b, _is_delta(col)) for v, a, b in zip(df[col], df[lo], df[hi])]
+            out[head] = [("no reach" if nr and _is_delta(col) else _fmt_interval(v, a, b, _is_delta(col)))
+                         for v, a, b, nr in zip(df[col], df[lo], df[hi], no_reach)]
             skip |= {lo, hi}
         elif col == "ranking":
             out[head] = [RANKING_TITLES.get(str(v), str(v)) for v in df[col]]
@@ -233,7 +243,7 @@ def zero_out_table(run: RunData) -> ReportTable | None:
     """tab:causal-results-summary with intervals and p-values against random-alive."""
     frames, missing = [], []
     keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
-            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success"]
+            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success", *REACH_COLUMNS]
     for sub in run.subruns:
         df = sub.table("zero_out", "zero_out_summary")
         if df is None or not len(df):
@@ -249,7 +259,11 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
         "paired 95% interval; p-values test whether the ranking's features lower SR more than random-alive's "
         "(permutation over features; sign-flip over seeds). Path divergence: mean distance of the end-effector path "
-        "from the paired baseline rollout."))
+        "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
+        "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
+        "action change against the paired baseline; p vs baseline: sign-flip test over seeds (exact McNemar for one "
+        "feature); detectable drop: the smallest ΔSR these pairs detect with 80% power at one-sided 5%. A ranking whose "
+        "features never fire shows \"no reach\"."))
 
 
 def overlap_table(run: RunData) -> ReportTable | None:
@@ -274,7 +288,8 @@ def overlap_table(run: RunData) -> ReportTable | None:
 def topk_table(run: RunData) -> ReportTable | None:
     """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
     frames, missing = [], []
-    keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence"]
+    keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
+            *REACH_COLUMNS]
     for sub in run.subruns:
         df = sub.table("zero_out", "zero_out_per_feature")
         if df is None or not len(df):
