@@ -186,3 +186,19 @@ def test_quick_profile_end_to_end(tmp_path):
     manifest = json.loads((tmp_path / "demo" / "report" / "manifest.json").read_text())
     assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering"} <= {t["id"] for t in manifest["tables"]}
     shutil.rmtree(tmp_path / "demo")
+
+
+def test_intervention_site_is_chosen_by_hooked_sr_with_the_stated_tie_rule():
+    import pandas as pd
+
+    from eventsae.demo import choose_site
+
+    sites = ["backbone.blocks.0.hook_resid_post", "backbone.blocks.3.hook_resid_post", "expert.blocks.1.hook_resid_post"]
+    t = pd.DataFrame({"site": sites, "hooked_sr": [0.5, 0.9, 0.7], "fve": [0.99, 0.9, 0.95]})
+    c = choose_site(t, sites)
+    assert c["site"] == sites[1] and [x["site"] for x in c["candidates"]] == sites and "Hooked SR" in c["rule"]
+    # a tie in Hooked SR goes to the higher FVE, then to the first listed
+    t["hooked_sr"] = [0.9, 0.9, 0.9]
+    assert choose_site(t, sites)["site"] == sites[0]
+    t["fve"] = [0.9, 0.9, 0.9]
+    assert choose_site(t, sites[::-1])["site"] == sites[2]

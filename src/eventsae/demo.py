@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 from typing import Callable, Literal
 
+import numpy as np
 import typer
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -57,8 +58,9 @@ class PolicyPlan(BaseModel):
     model_config = ConfigDict(extra="forbid")
     policy: str = Field(description="built-in policy name or checkpoint folder")
     label: str | None = Field(None, description="sub-run folder name (default: the policy's name)")
-    sites: list[str] = Field(min_length=1, description="recorded sites with an SAE each; the first is the main site "
-                                                       "(rankings, zero-out, α sweep, target/off-target, steering)")
+    sites: list[str] = Field(min_length=1, description=(
+        "recorded sites with an SAE each; the intervention site (zero-out, α sweep, target/off-target, steering) is the "
+        "one with the highest Hooked SR in the fidelity experiment (ties: higher FVE, then the first listed)"))
     k: int = Field(gt=0, description="top-K features per ranking")
     aggregation: dict[str, str] = Field(default_factory=dict, description=(
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
@@ -466,6 +468,16 @@ class Experiments:
             max_steps=self.x.max_steps, batch_size=self.x.batch_size, group_rows=self.x.group_rows)
         self.executor = LocalExecutor()
 
+    @property
+    def main_site(self) -> str:
+        """The intervention site: chosen by Hooked SR once the fidelity experiment ran (see :func:`choose_site`)."""
+        choice = self.sub / "experiments" / SITE_CHOICE_FILE
+        if choice.exists():
+            return rundir.read_json(choice)["site"]
+        if len(self.plan.sites) == 1 or not self.x.fidelity:
+            return self.plan.main_site
+        raise RunDirError(f"{self.sub}: the intervention site is chosen by Hooked SR; run the fidelity experiment first")
+
     def rankings(self, site: str):
         from eventsae.ranking import RankingResult, rankings_dir
 
@@ -500,7 +512,8 @@ class Experiments:
         """Run one experiment; returns a one-line result. Raises _Skip when the data cannot support it."""
         from eventsae.experiments import definitions as D
 
-        x, site, tk = self.x, self.plan.main_site, self.plan.token_kind
+        x, tk = self.x, self.plan.token_kind
+        site = self.main_site if name != "fidelity" else self.plan.main_site
         if name == "fidelity":
             # offline metrics from the SAE stage's diagnostics: held-out episodes, the SAE's own token kind
             offline = {}
@@ -509,10 +522,12 @@ class Experiments:
                 offline[s] = {"fve": d["fve"], "alive_frac": d["alive_fraction"], "l0": d["l0_inference"]}
             t = self._run(D.plan_fidelity(D.FidelityConfig(sites=list(self.plan.sites), token_kind=tk, seed=x.seed), self.engine),
                           offline=offline, seeded=False)["fidelity"]
+            choice = choose_site(t, list(self.plan.sites))
+            rundir.atomic_write_json(self.sub / "experiments" / SITE_CHOICE_FILE, choice)
             r = t.iloc[0]
             return (f"raw SR {100 * r['raw_sr']:.0f}%; hooked SR " +
                     ", ".join(f"{s.split('.blocks.')[0]}.{s.split('.blocks.')[1].split('.')[0]} {100 * h:.0f}%"
-                              for s, h in zip(t["site"], t["hooked_sr"])))
+                              for s, h in zip(t["site"], t["hooked_sr"])) + f"; intervention site {choice['site']}")
         if name == "zero_out":
             t = self._run(D.plan_zero_out(D.ZeroOutConfig(site=site, k=self.plan.k, token_kind=tk, seed=x.seed), self.engine,
                                           self.rankings(site)))["zero_out_summary"].set_index("ranking")
@@ -585,6 +600,28 @@ class Experiments:
 
     def enabled(self) -> list[str]:
         return enabled_experiments(self.cfg, self.plan)
+
+
+SITE_CHOICE_FILE = "site_choice.json"
+SITE_RULE = ("the recorded site with the highest Hooked SR (SR under the reconstruction hook); ties go to the higher "
+             "offline FVE, then to the site listed first in the config")
+
+
+def choose_site(fidelity: "pd.DataFrame", sites: list[str]) -> dict:
+    """The intervention site by Hooked SR (paper Section 3.1), with the tie rule of :data:`SITE_RULE`.
+
+    ``fidelity``: the fidelity table (columns site, hooked_sr, fve). Returns the choice, the rule
+    and every candidate's numbers, as written to ``experiments/site_choice.json``.
+    """
+    t = fidelity.set_index("site")
+    missing = [s for s in sites if s not in t.index]
+    if missing:
+        raise RunDirError(f"the fidelity table lacks sites {missing}")
+    order = {s: i for i, s in enumerate(sites)}
+    fve = lambda s: float(t.loc[s, "fve"]) if np.isfinite(t.loc[s, "fve"]) else -np.inf  # noqa: E731
+    best = sorted(sites, key=lambda s: (-float(t.loc[s, "hooked_sr"]), -fve(s), order[s]))[0]
+    return {"site": best, "rule": SITE_RULE,
+            "candidates": [{"site": s, "hooked_sr": float(t.loc[s, "hooked_sr"]), "fve": float(t.loc[s, "fve"])} for s in sites]}
 
 
 class _Skip(Exception):

@@ -183,3 +183,41 @@ def test_private_ray_settings_cannot_be_overridden():
     with pytest.raises(ValueError, match="private local Ray only"):
         RayExecutor(1, address="auto", dashboard=True)
     assert RayExecutor(1, address="local").address is None  # "local" is the private Ray, not a bare ray.init
+
+
+def test_cli_documents_and_passes_the_ray_flags(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    runner = CliRunner()
+    res = runner.invoke(app, ["evaluate", "--help"], env={"COLUMNS": "250", "TERM": "dumb"})
+    assert res.exit_code == 0, res.output
+    for flag in ("--ray-address", "--ray-dashboard", "--ray-allow-nonloopback"):
+        assert flag in res.output
+    assert "127.0.0.1" in res.output and "run code as you" in res.output
+
+    made = []
+
+    class Built(Exception):
+        pass
+
+    class FakeRay:
+        def __init__(self, workers, **kw):
+            made.append((workers, kw))
+            raise Built
+
+    monkeypatch.setattr(executors, "RayExecutor", FakeRay)
+    base = ["evaluate", "zero-out", "--run", str(tmp_path), "--site", TOY_SITE, "--world", "toy", "--executor", "ray"]
+    res = runner.invoke(app, base + ["--workers", "3"])
+    assert isinstance(res.exception, Built)
+    res = runner.invoke(app, base + ["--ray-dashboard", "--ray-allow-nonloopback"])
+    assert isinstance(res.exception, Built)
+    res = runner.invoke(app, base + ["--ray-address", "ray://head:10001"])
+    assert isinstance(res.exception, Built)
+    assert made == [(3, {"address": None, "dashboard": False, "allow_nonloopback": False}),
+                    (2, {"address": None, "dashboard": True, "allow_nonloopback": True}),
+                    (2, {"address": "ray://head:10001", "dashboard": False, "allow_nonloopback": False})]
+    res = runner.invoke(app, base + ["--ray-address", "auto", "--ray-dashboard"])
+    assert res.exit_code != 0 and "private local Ray" in res.output and len(made) == 3

@@ -87,7 +87,7 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
                 "shared episode seeds; p-values test each ranking against the random-alive control.",
                 extra_html=headline_html(heads) if has_head else "",
                 not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
-        Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"),
+        Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"), notes=_site_choice_notes(run),
                 not_run=_reasons(run, ["fidelity"], "no SAEs trained (eventsae sae train)")),
         Section("events", "Keyframes and event clusters", tables=t("event_stats"), figures=figs_space + figs_bundle,
                 not_run="no keyframes or event clusters (eventsae keyframes, eventsae events)"),
@@ -115,6 +115,18 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
         Section("timings", "Wall time per stage", tables=t("timings"), not_run="no timings (the run was not made by eventsae demo)"),
     ]
     return secs
+
+
+def _site_choice_notes(run: RunData) -> list[str]:
+    """One line per policy: which site the experiments intervene at, and why."""
+    notes = []
+    for sub in run.subruns:
+        choice = sub.site_choice
+        if not choice:
+            continue
+        cands = ", ".join(f"{c['site']} {100 * c['hooked_sr']:.1f}%" for c in choice.get("candidates", []))
+        notes.append(f"{sub.label}: the experiments intervene at {choice['site']}, {choice['rule']} (Hooked SR: {cands}).")
+    return notes
 
 
 def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:

@@ -143,8 +143,16 @@ class SubRun:
         return _read_csv(self.root / "rankings" / site / "overlap.csv")
 
     @property
+    def site_choice(self) -> dict | None:
+        """The demo's choice of intervention site by Hooked SR (``experiments/site_choice.json``), if made."""
+        return _read_json(self.root / "experiments" / "site_choice.json")
+
+    @property
     def primary_site(self) -> str | None:
-        """The site the closed-loop experiments centre on: the demo's main site, else the zero-out site."""
+        """The site the closed-loop experiments centre on: the one chosen by Hooked SR, else the demo's first
+        site, else the zero-out site."""
+        if self.site_choice:
+            return str(self.site_choice["site"])
         if self.main_site:
             return self.main_site
         plan = self.plan("zero_out")
