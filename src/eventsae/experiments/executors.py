@@ -192,7 +192,7 @@ class _PrivateRay:
 
     def _refuse(self, what: str, exposed: list[Listener]) -> None:
         names = "".join(f"\n  {x}" for x in exposed)
-        risk = ("Ray's services have no authentication: anyone who can reach them can run code as you.")
+        risk = "Ray's services have no authentication: anyone who can reach them can run code as you."
         if self.allow:
             new = [x for x in exposed if x not in self.warned]
             self.warned.update(exposed)
