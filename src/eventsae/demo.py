@@ -629,9 +629,17 @@ class _Skip(Exception):
 
 
 def stage_experiments(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+    ex = Experiments(run_dir, cfg, plan)
+    try:
+        return _run_experiments(ex, console)
+    finally:
+        ex.executor.close()  # the worker's envs, kept across the experiments
+
+
+def _run_experiments(ex: "Experiments", console) -> str:
     from eventsae.experiments.definitions import experiment_dir
 
-    ex = Experiments(run_dir, cfg, plan)
+    plan = ex.plan
     results = []
     for name in ex.enabled():
         d = experiment_dir(ex.sub, name)

@@ -167,3 +167,41 @@ def test_slot_router_edits_only_its_rows():
     assert first.seen == [0, 1] and second.seen == [1, 0]  # slots renumbered per route
     assert h.abs().sum() == 0  # the input is not modified in place
     assert router(h, ForwardInfo("backbone", 0, 0, np.array(["text"] * 3), np.full(3, -1), np.array([2, 3, 2, 3, 2, 3]))) is h
+
+
+def test_reach_and_action_change_are_recorded_and_zero_for_a_feature_that_never_fires(tmp_path):
+    from eventsae.experiments.definitions import _finer
+
+    engine = toy_engine(n_seeds=4)
+    fires, dead = _zero(FEATURE_PLUS_X), _zero(20, tk=None)  # feature 20 (+e_10) never fires at block 0's output
+    run_trials(db_path(tmp_path), engine, [fires, dead], progress=False, **factories())
+    with TrialDB.open(db_path(tmp_path)) as db:
+        df = db.trials(with_paths=True)
+    f, d = _finer(df, fires.id), _finer(df, dead.id)
+    assert f["forward_reach"] > 0.9 and f["row_reach"] > 0 and f["rel_update"] > 0 and f["action_change"] > 0
+    assert d["forward_reach"] == 0 and d["action_change"] == 0
+    acts = df[df["condition"] == "baseline"]["actions"].iloc[0]
+    assert acts.ndim == 2 and len(acts) == df[df["condition"] == "baseline"]["steps"].iloc[0]
+
+
+def test_local_executor_keeps_its_worker_across_sweeps(tmp_path):
+    from eventsae.experiments.executors import LocalExecutor
+
+    engine = toy_engine(n_seeds=4)
+    fac = factories()
+    built = []
+    env_factory = fac["env_factory"]
+
+    def counting_env_factory(task, n):
+        built.append((task, n))
+        return env_factory(task, n)
+
+    fac["env_factory"] = counting_env_factory
+    ex = LocalExecutor()
+    run_trials(db_path(tmp_path), engine, [_zero(3)], progress=False, executor=ex, **fac)
+    n_first = len(built)
+    run_trials(db_path(tmp_path), engine, [_zero(5)], progress=False, executor=ex, **fac)
+    assert n_first > 0 and len(built) == n_first  # the second sweep reuses the envs
+    ex.close()
+    run_trials(db_path(tmp_path), engine, [_zero(7)], progress=False, executor=ex, **fac)
+    assert len(built) == 2 * n_first

@@ -39,16 +39,38 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """In-process, one group at a time."""
+    """In-process, one group at a time.
+
+    The worker (its policy, SAEs and vectorised envs) is kept between sweeps run with the same
+    factories and engine config, so a study of several experiments builds each env batch and
+    loads the policy once, not once per experiment. :meth:`close` frees it.
+    """
 
     def __init__(self, torch_threads: int | None = None):
         self.torch_threads = torch_threads
+        self._worker: TrialWorker | None = None
+        self._key: tuple | None = None
+
+    def _worker_for(self, env_factory, policy_factory, sae_factory, engine) -> TrialWorker:
+        key = (id(env_factory), id(policy_factory), id(sae_factory), engine.model_dump_json())
+        if self._worker is None or self._key != key:
+            self.close()
+            self._worker = TrialWorker(env_factory, policy_factory, sae_factory, engine, self.torch_threads)
+            self._key = key
+            # keep the factories alive so that their ids cannot be reused by other objects
+            self._factories = (env_factory, policy_factory, sae_factory)
+        return self._worker
 
     def run(self, groups, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
-        worker = TrialWorker(env_factory, policy_factory, sae_factory, engine, self.torch_threads)
+        worker = self._worker_for(env_factory, policy_factory, sae_factory, engine)
         worker.validate(list(conditions))
         for g in groups:
             on_done(g, worker.run_group(g))
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
+        self._worker, self._key = None, None
 
 
 class RayExposureError(RuntimeError):

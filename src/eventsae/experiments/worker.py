@@ -81,7 +81,15 @@ class TrialWorker:
             self._envs[key] = self.env_factory(task, n)
         return self._envs[key]
 
-    MAX_CACHED_ENVS = 4
+    # Enough for every task of the default suite at one batch size (a study reuses one worker across sweeps).
+    MAX_CACHED_ENVS = 8
+
+    def close(self) -> None:
+        """Close the cached envs."""
+        for env in self._envs.values():
+            if hasattr(env, "close"):
+                env.close()
+        self._envs.clear()
 
     @staticmethod
     def _takes(fn, name: str) -> bool:
