@@ -39,6 +39,20 @@ def test_profiles_follow_the_protocols():
         profile_config("huge")
 
 
+def test_profiles_trial_every_task_with_the_power_they_claim():
+    from eventsae.envs.suites import get_suite
+    from eventsae.stats import detectable_drop
+
+    n_tasks = len(get_suite("default"))
+    for name, drop in (("quick", 0.25), ("standard", 0.15)):
+        cfg = profile_config(name)
+        assert cfg.tasks is None and cfg.experiments.tasks is None  # trials on every task the rankings come from
+        n = n_tasks * cfg.experiments.episodes_per_task
+        # the smallest drop detected with 80% power (exact McNemar, one-sided 5%), at any baseline SR >= 50%
+        assert all(detectable_drop(n, round(sr * n)) <= drop for sr in (0.5, 0.75, 1.0)), name
+        assert {p.policy: p.token_kind for p in cfg.policies}["token-vla"] == "predicts_action"
+
+
 def test_config_file_merges_over_the_profile_and_bad_fields_are_named(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("record:\n  episodes_per_task: 3\nsae:\n  steps: 20\n")

@@ -196,34 +196,55 @@ class DemoConfig(BaseModel):
         return self
 
 
-# Closed-loop trials of the quick profile: three of the six default tasks with short episodes on which both
-# built-in policies mostly succeed, so that a drop under an intervention is visible.
-QUICK_TRIAL_TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3"]
 TOKEN_SITES = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post"]
 FLOW_SITES = ["expert.blocks.3.hook_resid_post", "backbone.blocks.1.hook_resid_post"]
+# The token VLA's SAEs and edits use every row that predicts an action token: the prefix's last position
+# (action token 0) and each autoregressive action forward (the paper's OpenVLA rows). "action" rows alone
+# would miss token 0, which no edit could then reach.
+TOKEN_SET = "predicts_action"
+PROFILES = ("quick", "standard", "paper")
 
 
 def profile_config(name: str) -> DemoConfig:
-    """The ``quick`` (2 CPU cores, well under 20 minutes) or ``paper`` (the paper's protocol sizes) profile."""
+    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes, powered
+    for a 15 pp drop) or ``paper`` (the paper's protocol sizes).
+
+    Closed-loop trials run on every recorded task (the rankings are suite-level, so their features come from
+    every task's clusters). Seeds per task: enough pairs that the exact McNemar test detects a 25 pp (quick) or
+    15 pp (standard) drop with 80% power at one-sided 5% (:func:`eventsae.stats.pairs_for_drop`: 26 and 44
+    pairs; 6 tasks x 5 and x 8 seeds give 30 and 48).
+    """
     if name == "quick":
         return DemoConfig(
             profile="quick",
-            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind="action"),
+            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=8, batch_size=8),
             # SAE sizes, batch and steps from eventsae.sae.config's rules for a small store (~200 steps of 1024 rows)
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384},
             rank=RankSettings(heatmap_features=20),
-            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
-                                           tasks=QUICK_TRIAL_TASKS,
+            experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0], probe_folds=3,
                                            gallery_features=1),
         )
+    if name == "standard":
+        return DemoConfig(
+            profile="standard",
+            policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
+                      PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3)],
+            record=RecordSettings(episodes_per_task=16, batch_size=8),
+            sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768},
+            rank=RankSettings(heatmap_features=30),
+            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
+                                           alpha_rankings=["event_aligned", "random_alive"],
+                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
+                                           steering=False, probe_folds=3, gallery_features=0),
+        )
     if name == "paper":
         return DemoConfig(
             profile="paper",
-            policies=[PolicyPlan(policy="token-vla", k=5, token_kind="action", sites=[f"backbone.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
+            policies=[PolicyPlan(policy="token-vla", k=5, token_kind=TOKEN_SET, sites=[f"backbone.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + ["backbone.blocks.3.hook_mlp_out"],
                                  hook_sites=["backbone.blocks.3.hook_resid_post", "backbone.blocks.3.hook_mlp_out"]),
                       PolicyPlan(policy="flow-vla", k=3, sites=[f"expert.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
@@ -231,7 +252,7 @@ def profile_config(name: str) -> DemoConfig:
             record=RecordSettings(episodes_per_task=50, batch_size=10),
             experiments=ExperimentSettings(episodes_per_task=50, batch_size=10, hook_sites=True),
         )
-    raise ValueError(f"unknown profile {name!r}; profiles: quick, paper")
+    raise ValueError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)}")
 
 
 def _deep_merge(base: dict, over: dict) -> dict:
@@ -262,7 +283,7 @@ def load_config(profile: str = "quick", path: Path | None = None) -> DemoConfig:
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping of demo config fields")
     base = data.get("profile", profile)
-    cfg = profile_config(base) if base in ("quick", "paper") else profile_config(profile)
+    cfg = profile_config(base) if base in PROFILES else profile_config(profile)
     return DemoConfig(**_deep_merge(cfg.model_dump(mode="json"), data))
 
 
@@ -816,7 +837,8 @@ def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo_cmd(
         run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
-        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min) or paper (the paper's protocol sizes)."),
+        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
+                                                  "powered for a 15 pp drop) or paper (the paper's protocol sizes)."),
         config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
                                                            "(a saved <run>/demo/config.json reproduces a run)."),
         stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),
