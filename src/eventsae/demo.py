@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 
 STAGES = ("record", "sae", "keyframes", "events", "labels", "rank", "experiments", "report")
 POLICY_STAGES = STAGES[:-1]
-EXPERIMENTS = ("fidelity", "zero_out", "alpha_sweep", "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes",
+EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes",
                "gallery")
 
 
@@ -544,6 +544,9 @@ class Experiments:
             t = self._run(D.plan_fidelity(D.FidelityConfig(sites=list(self.plan.sites), token_kind=tk, seed=x.seed), self.engine),
                           offline=offline, seeded=False)["fidelity"]
             choice = choose_site(t, list(self.plan.sites))
+            streams = sorted({site_stream(s) for s in self.plan.sites})
+            choice["per_stream"] = {st: choose_site(t, [s for s in self.plan.sites if site_stream(s) == st])["site"]
+                                    for st in streams}
             rundir.atomic_write_json(self.sub / "experiments" / SITE_CHOICE_FILE, choice)
             r = t.iloc[0]
             return (f"raw SR {100 * r['raw_sr']:.0f}%; hooked SR " +
@@ -553,6 +556,22 @@ class Experiments:
             t = self._run(D.plan_zero_out(D.ZeroOutConfig(site=site, k=self.plan.k, token_kind=tk, seed=x.seed), self.engine,
                                           self.rankings(site)))["zero_out_summary"].set_index("ranking")
             return ", ".join(f"{n} ΔSR {100 * t.loc[n, 'delta_sr']:+.1f} pp" for n in t.index)
+        if name == "zero_out_streams":
+            # the paper reports each stream (pi0.5 PG and AE) at its own layer: a zero-out at every other stream's
+            # best site by Hooked SR, into experiments/zero_out__<stream>/
+            choice = rundir.read_json(self.sub / "experiments" / SITE_CHOICE_FILE)
+            main_stream = site_stream(choice["site"])
+            others = {st: s for st, s in choice.get("per_stream", {}).items() if st != main_stream}
+            if not others:
+                raise _Skip("every recorded site is in one stream")
+            parts = []
+            for stream, s in sorted(others.items()):
+                p = D.plan_zero_out(D.ZeroOutConfig(site=s, k=self.plan.k, token_kind=tk, seed=x.seed), self.engine,
+                                    self.rankings(s))
+                p.name = f"zero_out__{stream}"
+                t = self._run(p)["zero_out_summary"].set_index("ranking")
+                parts.append(f"{s}: " + ", ".join(f"{n} ΔSR {100 * t.loc[n, 'delta_sr']:+.1f} pp" for n in t.index))
+            return "; ".join(parts)
         if name == "alpha_sweep":
             t = self._run(D.plan_alpha_sweep(D.AlphaSweepConfig(site=site, k=self.plan.k, token_kind=tk, seed=x.seed,
                                                                 alphas=list(x.alphas), rankings=list(x.alpha_rankings)),
@@ -628,6 +647,10 @@ SITE_RULE = ("the recorded site with the highest Hooked SR (SR under the reconst
              "offline FVE, then to the site listed first in the config")
 
 
+def site_stream(site: str) -> str:
+    return site.split(".", 1)[0]
+
+
 def choose_site(fidelity: "pd.DataFrame", sites: list[str]) -> dict:
     """The intervention site by Hooked SR (paper Section 3.1), with the tie rule of :data:`SITE_RULE`.
 
@@ -691,7 +714,9 @@ def _run_experiments(ex: "Experiments", console) -> str:
 def enabled_experiments(cfg: DemoConfig, plan: PolicyPlan) -> list[str]:
     """The experiments the config switches on for a policy, in running order."""
     x = cfg.experiments
-    on = {"fidelity": x.fidelity, "zero_out": x.zero_out, "alpha_sweep": bool(x.alphas),
+    streams = {site_stream(s) for s in plan.sites}
+    on = {"fidelity": x.fidelity, "zero_out": x.zero_out, "zero_out_streams": x.zero_out and x.fidelity and len(streams) > 1,
+          "alpha_sweep": bool(x.alphas),
           "target_offtarget": x.target_offtarget_clusters_per_task > 0, "joint_dropout": bool(x.joint_dropout_seeds),
           "steering": x.steering, "hook_sites": x.hook_sites and len(plan.hook_sites) == 2, "probes": x.probes,
           "gallery": x.zero_out and x.gallery_features > 0}

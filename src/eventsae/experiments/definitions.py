@@ -609,8 +609,13 @@ PLANNERS: dict[str, Callable] = {"fidelity": plan_fidelity, "zero_out": plan_zer
 def tables_for(db: TrialDB, plan: ExperimentPlan, **kw) -> dict[str, pd.DataFrame]:
     fn = {"fidelity": tables_fidelity, "zero_out": tables_zero_out, "alpha_sweep": tables_alpha_sweep,
           "target_offtarget": tables_target_offtarget, "joint_dropout": tables_joint_dropout, "steering": tables_steering,
-          "hook_sites": tables_hook_sites}[plan.name]
+          "hook_sites": tables_hook_sites}[experiment_kind(plan.name)]
     return fn(db, plan, **kw)
+
+
+def experiment_kind(name: str) -> str:
+    """The experiment an instance name runs: ``zero_out__expert`` (a zero-out at another stream's site) -> ``zero_out``."""
+    return name.split("__", 1)[0]
 
 
 TITLES = {"fidelity": "SAE fidelity (tab:setup)", "zero_out_summary": "Zero-out per ranking (tab:causal-results-summary)",
@@ -630,7 +635,7 @@ def run_experiment(run_dir: Path, plan: ExperimentPlan, engine: EngineConfig, *,
     rundir.atomic_write_json(out / "plan.json", {"name": plan.name, "layout": plan.layout, "meta": plan.meta})
     with TrialDB.open(db_path(run_dir), engine) as db:
         kw = dict(table_kwargs or {})
-        if plan.name == "fidelity":
+        if experiment_kind(plan.name) == "fidelity":
             kw["offline"] = offline
         tables = tables_for(db, plan, **kw)
     for name, df in tables.items():

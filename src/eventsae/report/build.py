@@ -125,7 +125,10 @@ def _site_choice_notes(run: RunData) -> list[str]:
         if not choice:
             continue
         cands = ", ".join(f"{c['site']} {100 * c['hooked_sr']:.1f}%" for c in choice.get("candidates", []))
-        notes.append(f"{sub.label}: the experiments intervene at {choice['site']}, {choice['rule']} (Hooked SR: {cands}).")
+        per = choice.get("per_stream") or {}
+        more = [s for s in per.values() if s != choice["site"]]
+        tail = f" Zero-out also runs at each other stream's best site: {', '.join(more)}." if more else ""
+        notes.append(f"{sub.label}: the experiments intervene at {choice['site']}, {choice['rule']} (Hooked SR: {cands}).{tail}")
     return notes
 
 

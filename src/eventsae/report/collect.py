@@ -168,6 +168,14 @@ class SubRun:
     def plan(self, name: str) -> dict | None:
         return _read_json(self.experiment_dir(name) / "plan.json")
 
+    def instances(self, kind: str) -> list[str]:
+        """Experiment folders of one kind: ``zero_out`` first, then ``zero_out__<stream>`` (other streams' sites)."""
+        root = self.root / "experiments"
+        if not root.exists():
+            return []
+        extra = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith(kind + "__"))
+        return ([kind] if (root / kind).is_dir() else []) + extra
+
     def table(self, experiment: str, table: str) -> pd.DataFrame | None:
         return _read_csv(self.experiment_dir(experiment) / f"{table}.csv")
 

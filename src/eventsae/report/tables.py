@@ -245,12 +245,16 @@ def zero_out_table(run: RunData) -> ReportTable | None:
     keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
             "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success", *REACH_COLUMNS]
     for sub in run.subruns:
-        df = sub.table("zero_out", "zero_out_summary")
-        if df is None or not len(df):
+        found = False
+        for name in sub.instances("zero_out"):
+            df = sub.table(name, "zero_out_summary")
+            if df is None or not len(df):
+                continue
+            found = True
+            df = df[[c for c in keep if c in df.columns]]
+            frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, name) or ""))
+        if not found:
             missing.append(sub.label)
-            continue
-        df = df[[c for c in keep if c in df.columns]]
-        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "zero_out") or ""))
     data = _concat(frames)
     if data is None:
         return None
@@ -291,12 +295,16 @@ def topk_table(run: RunData) -> ReportTable | None:
     keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
             *REACH_COLUMNS]
     for sub in run.subruns:
-        df = sub.table("zero_out", "zero_out_per_feature")
-        if df is None or not len(df):
+        found = False
+        for name in sub.instances("zero_out"):
+            df = sub.table(name, "zero_out_per_feature")
+            if df is None or not len(df):
+                continue
+            found = True
+            frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
+                                     site=_experiment_site(sub, name) or ""))
+        if not found:
             missing.append(sub.label)
-            continue
-        frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
-                                 site=_experiment_site(sub, "zero_out") or ""))
     data = _concat(frames)
     if data is None:
         return None
