@@ -22,12 +22,19 @@ def test_small_data_rules():
     c = resolve_config(SAETrainConfig(), site="expert.blocks.0.hook_resid_post", d_in=128, n_train=300_000)
     assert (c.k, c.d_sae, c.batch_size) == (8, 1024, 1171)
     assert c.steps == math.ceil(10 * 300_000 / 1171) and c.warmup_steps == c.steps // 4
-    assert c.lr == pytest.approx(1e-4 * math.sqrt(40_000 * 10_000 / (1171 * c.steps)))
+    assert c.lr == 4e-3  # d < 1024: one lr whatever the batch, steps and dictionary (docs/sae.md)
     assert c.dead_window_tokens == 150_000
     tiny = resolve_config(SAETrainConfig(), site="expert.blocks.0.hook_resid_post", d_in=64, n_train=5_000)
     assert (tiny.k, tiny.d_sae, tiny.batch_size, tiny.steps) == (8, 512, 1024, 200)
-    assert tiny.lr == pytest.approx(1e-4 * math.sqrt(40_000 * 10_000 / (1024 * 200)))
-    fewer = resolve_config(SAETrainConfig(steps=20), site="expert.blocks.0.hook_resid_post", d_in=64, n_train=5_000)
+    assert tiny.lr == 4e-3
+    ov = resolve_config(SAETrainConfig(d_sae=384, k=5, batch_size=2048, steps=1500), site="backbone.blocks.3.hook_resid_post",
+                        d_in=96, n_train=3_000_000, policy="token-vla")
+    assert ov.lr == 4e-3  # the sqrt rule gave 3.6e-4 here
+    # d >= 1024 on less than paper-size data: sqrt scaling of the paper lr, at most 5e-3
+    mid = resolve_config(SAETrainConfig(), site="expert.blocks.0.hook_resid_post", d_in=1024, n_train=1_000_000)
+    assert mid.lr == pytest.approx(1e-4 * math.sqrt(40_000 * 10_000 / (mid.batch_size * mid.steps)))
+    fewer = resolve_config(SAETrainConfig(steps=20), site="expert.blocks.0.hook_resid_post", d_in=1024, n_train=5_000)
     assert fewer.lr == 5e-3  # the ceiling
+    assert resolve_config(SAETrainConfig(lr=1e-3), site="expert.blocks.0.hook_resid_post", d_in=64, n_train=5_000).lr == 1e-3
     with pytest.raises(SAEConfigError, match="k = 600 must be smaller"):
         resolve_config(SAETrainConfig(k=600), site="expert.blocks.0.hook_resid_post", d_in=64, n_train=5_000)

@@ -129,3 +129,22 @@ def test_normalisation_is_folded_into_the_exported_weights(make_planted):
     torch.testing.assert_close(z, s * z_n, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(sae.decode(z), s * xhat_n, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(sae.W_dec, p["W_dec"])  # decoder rows stay unit directions in raw units
+
+
+def test_default_lr_recovers_a_planted_dictionary(tmp_path, make_planted, make_store):
+    """resolve_config's lr (the user sets d_sae, k, batch and steps only) trains a planted dictionary to recovery.
+
+    128 unit directions in d = 64, 4 active per row, 30k rows, d_sae 256, k 4, 300 steps of 1024.
+    Measured: lr 4e-3 recovers 95% at FVE 0.94; the old rule (paper lr * sqrt(paper rows / rows seen), 1.1e-3
+    here) recovered 73% at FVE 0.76, so this fails under it."""
+    run = tmp_path / "run"
+    x, D, _ = make_planted(30_000, 64, 128, 4, noise=0.01, seed=0)
+    make_store(run, x)
+    cfg = SAETrainConfig(d_sae=256, k=4, batch_size=1024, steps=300, threads=1)
+    diag = train_site(run, SITE, cfg)
+    sae = load_sae(run / "sae" / SITE)
+    default = resolve_config(cfg, site=SITE, d_in=64, n_train=diag["n_train_rows"], policy="token-vla")
+    assert sae.metadata["config"]["lr"] == default.lr
+    recovered = float(((torch.from_numpy(D) @ sae.W_dec.T).max(1).values > 0.9).float().mean())
+    assert recovered >= 0.85, recovered
+    assert diag["fve"] >= 0.90, diag["fve"]

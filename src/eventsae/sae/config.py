@@ -15,9 +15,12 @@ batch_size          clamp(n_train // 256, 1024, 40000)  (paper: 40000)
 steps               clamp(ceil(epochs * n_train / batch_size), 200, paper steps)
                     with epochs = 10 (paper: 4k token VLA, 10k flow VLA)
 warmup_steps        min(1000, steps // 4)  (paper: 1000 of 4k / 10k)
-lr                  paper lr * sqrt(paper rows / rows this run sees), rows =
-                    batch_size * steps (sqrt batch-size scaling times sqrt
-                    shortfall in steps), at most 5e-3; the paper lr at paper scale
+lr                  d < 1024: 4e-3 (normalised units, E||x||^2 = d), whatever
+                    the batch, steps and dictionary size (docs/sae.md has the
+                    sweep, benchmarks/sweep_sae_lr.py reproduces it);
+                    d >= 1024: paper lr * sqrt(paper rows / rows this run sees),
+                    rows = batch_size * steps, at most 5e-3; the paper lr at
+                    paper scale
 dead_window_tokens  min(10M, max(4 * batch_size, n_train // 2))  (paper: 10M)
 ==================  =========================================================
 """
@@ -40,7 +43,10 @@ PRESETS: dict[str, dict] = {
 }
 SMALL_D = 1024
 SMALL_EXPANSION = 8
-# Adam lr ceiling for short runs in normalised units (E||x||^2 = d); see docs/sae.md for the sweep.
+# Adam lr at d < SMALL_D in normalised units (E||x||^2 = d), from the planted-dictionary sweep of
+# benchmarks/sweep_sae_lr.py (4e-3 and 8e-3 alike on every shape, 2e-3 and below worse on some); see docs/sae.md.
+SMALL_D_LR = 4e-3
+# Adam lr ceiling of the sqrt rule (d >= SMALL_D runs on less than paper-size data).
 MAX_SMALL_LR = 5e-3
 
 
@@ -143,8 +149,12 @@ def resolve_config(cfg: SAETrainConfig, *, site: str, d_in: int, n_train: int, p
     warmup = cfg.warmup_steps if cfg.warmup_steps is not None else min(1000, steps // 4)
     if warmup >= steps:
         raise SAEConfigError(f"site {site}: warmup_steps = {warmup} must be smaller than steps = {steps}")
-    paper_rows = PAPER_BATCH * p["steps"]
-    lr = cfg.lr if cfg.lr is not None else max(p["lr"], min(MAX_SMALL_LR, p["lr"] * math.sqrt(paper_rows / (batch * steps))))
+    if cfg.lr is not None:
+        lr = cfg.lr
+    elif d_in < SMALL_D:
+        lr = SMALL_D_LR
+    else:  # sqrt batch-size scaling times sqrt shortfall in steps: the paper lr at paper scale
+        lr = max(p["lr"], min(MAX_SMALL_LR, p["lr"] * math.sqrt(PAPER_BATCH * p["steps"] / (batch * steps))))
     dead = cfg.dead_window_tokens if cfg.dead_window_tokens is not None else int(min(PAPER_DEAD_WINDOW, max(4 * batch, n_train // 2)))
     k_aux = cfg.k_aux if cfg.k_aux is not None else max(1, d_in // 2)
     return ResolvedSAEConfig(
