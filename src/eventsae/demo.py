@@ -220,8 +220,9 @@ def profile_config(name: str) -> DemoConfig:
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=8, batch_size=8),
-            # SAE sizes, batch and steps from eventsae.sae.config's rules for a small store (~200 steps of 1024 rows)
-            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384},
+            # SAE sizes and batch from eventsae.sae.config's rules for a small store; 20 epochs instead of 10 (a 1k-row
+            # batch store of ~14k rows at 10 epochs left 82% of the token VLA's dictionary dead)
+            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 20},
             rank=RankSettings(heatmap_features=20),
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
@@ -234,7 +235,7 @@ def profile_config(name: str) -> DemoConfig:
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3)],
             record=RecordSettings(episodes_per_task=16, batch_size=8),
-            sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768},
+            sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
             experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
