@@ -119,7 +119,7 @@ def test_print_config_round_trips(tmp_path):
 def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
     return DemoConfig(
         profile="test", tasks=TASKS,
-        policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2, token_kind="action",
+        policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2, token_kind="predicts_action",
                              sites=["backbone.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"]),
                   PolicyPlan(policy=str(ckpts["flow"]), label="tiny-flow", k=2,
                              sites=["expert.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"])],
