@@ -13,8 +13,9 @@ same trials into separate databases; the outcomes must agree.
     MUJOCO_GL=egl python benchmarks/bench_trials.py [--policy token-vla] [--task reach-v3]
         [--conditions 8] [--seeds 4] [--repeat 2]
 
-Prints trials/s and env steps/s of each, the ratio, and whether the success table
-matches.
+Prints trials/s and env steps/s of each, the ratio, whether the success table matches, and
+both against the simulator alone (the same env batch stepped with random actions, rendering on, no
+policy and no SAE) measured in the same run.
 """
 
 from __future__ import annotations
@@ -95,12 +96,34 @@ def main() -> None:
                 times[name].append(dt)
                 tables[name] = df
                 steps[name] = int(df["steps"].sum())
-    names = list(engines)
+    # Simulator alone, side by side: the same env rows stepped for the same number of env steps with
+    # random actions (rendering on, no policy, no SAE), built once as the engine's cached workers are.
+    from eventsae.envs import make_env as _make_env
+
+    n_env_steps = steps[names[0]] if (names := list(engines)) else 0
+    env = _make_env(args.task, args.seeds, image_size=64)
+    rng = np.random.default_rng(0)
+    sim_times = []
+    for _ in range(args.repeat):
+        env.reset([int(EVAL_VARIATIONS[s]) for s in seeds], seeds)
+        t0 = time.perf_counter()
+        done = 0
+        while done < n_env_steps:
+            env.step(rng.uniform(-1, 1, (args.seeds, env.action_dim)).astype(np.float32))
+            done += args.seeds
+            if done % (args.seeds * args.max_steps) == 0:
+                env.reset([int(EVAL_VARIATIONS[s]) for s in seeds], seeds)
+        sim_times.append(time.perf_counter() - t0)
+    env.close()
+    sim_rate = n_env_steps / min(sim_times)
     best = {k: min(v) for k, v in times.items()}
     for k in names:
         print(f"  {k:>24}: {best[k]:7.1f} s (runs: {', '.join(f'{t:.1f}' for t in times[k])})  "
               f"{rows / best[k]:6.2f} trials/s  {steps[k] / best[k]:7.1f} trial steps/s")
     print(f"  grouped / one batch at a time: {best[names[0]] / best[names[1]]:.2f}x")
+    print(f"  {'simulator alone':>24}: {sim_rate:7.1f} env steps/s (batch {args.seeds}, random actions, {n_env_steps} steps)")
+    for k in names:
+        print(f"  engine ({k}) / simulator alone: {steps[k] / best[k] / sim_rate:.2f}x")
     a, b = (tables[k].sort_values(["condition", "task", "seed"]).reset_index(drop=True) for k in names)
     same = bool((a["success"].to_numpy() == b["success"].to_numpy()).all())
     print(f"  success per trial identical: {same}; SR {a['success'].mean():.3f} vs {b['success'].mean():.3f}; "
