@@ -16,3 +16,11 @@ def test_bad_input_is_one_line_and_verbose_shows_the_traceback(tmp_path):
     assert missing.returncode != 0 and "Traceback" not in missing.stderr and str(tmp_path / "absent") in missing.stderr
     verbose = _eventsae("--verbose", "sites", "--policy", "nope")
     assert verbose.returncode == 1 and "Traceback" in verbose.stderr and "PolicyError" in verbose.stderr
+
+
+def test_unknown_token_set_is_refused_before_anything_is_written(tmp_path):
+    run = tmp_path / "run"
+    out = _eventsae("record", "--run", str(run), "--policy", "token-vla", "--site", "backbone.blocks.3.hook_resid_post",
+                    "--token-kind", "bogus", "--episodes", "1", "--tasks", "reach-v3")
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "--token-kind" in out.stderr
+    assert "predicts_action" in out.stderr and not run.exists()

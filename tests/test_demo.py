@@ -6,6 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from eventsae import rundir
@@ -164,6 +165,18 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
         assert (sub / "experiments" / "trials.sqlite").exists()
         for name in ("fidelity", "zero_out", "alpha_sweep", "joint_dropout", "steering"):
             assert list((sub / "experiments" / name).glob("*.csv")), name
+    # the intervention site is chosen by Hooked SR; the flow policy's other stream gets its own zero-out
+    for p in cfg.policies:
+        choice = rundir.read_json(run / p.name / "experiments" / "site_choice.json")
+        assert choice["site"] in p.sites and set(choice["per_stream"]) == {s.split(".")[0] for s in p.sites}
+        assert rundir.read_json(run / p.name / "experiments" / "zero_out" / "plan.json")["meta"]["site"] == choice["site"]
+    flow_choice = rundir.read_json(run / "tiny-flow" / "experiments" / "site_choice.json")
+    other = [st for st in flow_choice["per_stream"] if flow_choice["per_stream"][st] != flow_choice["site"]]
+    assert len(other) == 1 and (run / "tiny-flow" / "experiments" / f"zero_out__{other[0]}" / "zero_out_summary.csv").exists()
+    assert not list((run / "tiny-token" / "experiments").glob("zero_out__*"))  # one stream: nothing more
+    zo = pd.read_csv(run / "report" / "tables" / "zero_out.csv")
+    assert set(zo[zo["policy"] == "tiny-flow"]["site"]) == set(flow_choice["per_stream"].values())
+    assert {"forward_reach", "action_change", "p_vs_baseline", "detectable_drop"} <= set(zo.columns)
     timings = rundir.read_json(run / "demo" / "timings.json")
     assert {e["stage"] for e in timings["stages"]} == set(STAGES)
     manifest = json.loads((run / "report" / "manifest.json").read_text())

@@ -63,3 +63,27 @@ def test_store_bad_input(tmp_path):
         w.write_episode(0, np.zeros((3, 4)), _index(3))
     with pytest.raises(RunDirError, match="dim=4"):
         ActivationWriter(tmp_path / "site", site="s", dim=8)
+
+
+def test_predicts_action_token_set_is_stored_and_refused_when_unknown(tmp_path):
+    import numpy as np
+    import pytest
+
+    from eventsae.rundir import RunDirError
+    from eventsae.store import ActivationStore, ActivationWriter, token_set_mask
+
+    w = ActivationWriter(tmp_path / "s", site="backbone.blocks.0.hook_resid_post", dim=2, dtype="float32")
+    base = {"step": np.zeros(3), "call": np.zeros(3), "denoise_step": np.full(3, -1), "token_pos": np.arange(3),
+            "token_kind": np.array(["image", "state", "action"]), "action_offset": np.full(3, -1),
+            "aligned_step": np.zeros(3)}
+    w.write_episode(0, np.ones((3, 2)), {**base, "predicts_action": np.array([0, 1, 1])})
+    w.write_episode(1, np.ones((3, 2)), base)  # a writer that does not say which rows predict
+    idx = ActivationStore.open(tmp_path / "s").index()
+    e0, e1 = idx[idx.episode == 0], idx[idx.episode == 1]
+    assert token_set_mask(e0, "predicts_action").tolist() == [False, True, True]
+    assert token_set_mask(e0, "action").tolist() == [False, False, True]
+    assert token_set_mask(e1, None).all()
+    with pytest.raises(RunDirError, match="did not say which rows predict"):
+        token_set_mask(e1, "predicts_action")
+    with pytest.raises(ValueError, match="token set must be one of"):
+        token_set_mask(e0, "bogus")

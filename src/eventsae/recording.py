@@ -270,6 +270,12 @@ def register(app: typer.Typer) -> None:
         """Run episodes with a policy and record rollouts and per-token activations."""
         from rich.progress import Progress
 
+        from eventsae.store import TOKEN_SETS
+
+        bad = [k for k in token_kind if k not in TOKEN_SETS]
+        if bad:
+            raise typer.BadParameter(f"{bad} are not token sets; valid: {', '.join(TOKEN_SETS)}", param_hint="--token-kind")
+
         cfg = RecordConfig(policy=policy, suite=suite, tasks=tasks.split(",") if tasks else None, episodes_per_task=episodes,
                            sites=list(site), token_kinds=list(token_kind) or None, activation_dtype=dtype,
                            batch_size=batch_size, seed=seed)

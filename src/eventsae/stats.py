@@ -180,6 +180,18 @@ def _n_assignments(n1: int, n2: int) -> int:
     return math.comb(n1 + n2, n1)
 
 
+def _tail_pvalue(null: np.ndarray, obs: float, alternative: str, rel_tol: float) -> float:
+    """Fraction of a null distribution at least as extreme as ``obs`` (ties within a relative tolerance count)."""
+    tol = rel_tol * max(1.0, abs(obs))
+    if alternative == "less":
+        return float(np.mean(null <= obs + tol))
+    if alternative == "greater":
+        return float(np.mean(null >= obs - tol))
+    if alternative == "two-sided":
+        return float(np.mean(np.abs(null) >= abs(obs) - tol))
+    raise ValueError(f"alternative must be less, greater or two-sided, got {alternative!r}")
+
+
 def feature_permutation_pvalue(ranking_deltas, random_deltas, *, alternative: str = "less",
                                n_resamples: int = 20000, seed: int = 0) -> float:
     """p-value that a ranking's features move SR more than random-alive features.
@@ -203,15 +215,7 @@ def feature_permutation_pvalue(ranking_deltas, random_deltas, *, alternative: st
             mask = np.zeros(pooled.size, bool)
             mask[list(idx)] = True
             stats_.append(pooled[mask].mean() - pooled[~mask].mean())
-        s = np.asarray(stats_)
-        tol = 1e-12 * max(1.0, abs(obs))
-        if alternative == "less":
-            return float(np.mean(s <= obs + tol))
-        if alternative == "greater":
-            return float(np.mean(s >= obs - tol))
-        if alternative == "two-sided":
-            return float(np.mean(np.abs(s) >= abs(obs) - tol))
-        raise ValueError(f"alternative must be less, greater or two-sided, got {alternative!r}")
+        return _tail_pvalue(np.asarray(stats_), float(obs), alternative, 1e-12)
     res = _st.permutation_test((x, y), lambda a, b, axis: a.mean(axis=axis) - b.mean(axis=axis),
                                permutation_type="independent", vectorized=True, n_resamples=n_resamples,
                                alternative=alternative, rng=np.random.default_rng(seed))
@@ -264,14 +268,7 @@ def paired_change_pvalue(cond, base, *, alternative: str = "less", n_resamples: 
     else:
         rng = np.random.default_rng(seed)
         sums = np.concatenate([[obs], (rng.choice([-1.0, 1.0], size=(n_resamples, d.size)) @ d)])
-    tol = 1e-9 * max(1.0, abs(obs))
-    if alternative == "less":
-        return float(np.mean(sums <= obs + tol))
-    if alternative == "greater":
-        return float(np.mean(sums >= obs - tol))
-    if alternative == "two-sided":
-        return float(np.mean(np.abs(sums) >= abs(obs) - tol))
-    raise ValueError(f"alternative must be less, greater or two-sided, got {alternative!r}")
+    return _tail_pvalue(sums, obs, alternative, 1e-9)
 
 
 def _mcnemar_critical(n_max: int, alpha: float) -> np.ndarray:

@@ -139,3 +139,15 @@ def test_report_in_headless_chromium(report, report_browser, tmp_path):
     assert sorted(got["tables"]) == sorted(t["id"] for t in manifest["tables"])
     assert dict(got["sections"])["hook-sites"] == "not run"
     assert (tmp_path / "shot.png").stat().st_size > 10_000
+
+
+def test_an_edit_that_never_fired_shows_no_reach_instead_of_a_delta():
+    import pandas as pd
+
+    from eventsae.report.tables import display_frame
+
+    df = pd.DataFrame({"ranking": ["event_aligned", "random_alive"], "delta_sr": [0.0, -0.1], "delta_sr_lo": [-0.1, -0.2],
+                       "delta_sr_hi": [0.1, 0.0], "forward_reach": [0.0, 0.4]})
+    out = display_frame(df)
+    assert out["ΔSR (pp)"].tolist() == ["no reach", "-10.0 [-20.0, +0.0]"]
+    assert out["Edit reach (forwards %)"].tolist() == ["0.0", "40.0"]

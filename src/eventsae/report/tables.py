@@ -239,22 +239,29 @@ def event_stats_table(run: RunData) -> ReportTable | None:
         "half of the task's episodes), which feed the rankings."))
 
 
-def zero_out_table(run: RunData) -> ReportTable | None:
-    """tab:causal-results-summary with intervals and p-values against random-alive."""
+def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd.DataFrame], list[str]]:
+    """One frame per zero-out instance (the main site, then other streams' sites) of every sub-run, and the
+    labels of sub-runs without any."""
     frames, missing = [], []
-    keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
-            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success", *REACH_COLUMNS]
     for sub in run.subruns:
         found = False
         for name in sub.instances("zero_out"):
-            df = sub.table(name, "zero_out_summary")
+            df = sub.table(name, table)
             if df is None or not len(df):
                 continue
             found = True
-            df = df[[c for c in keep if c in df.columns]]
-            frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, name) or ""))
+            frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
+                                     site=_experiment_site(sub, name) or ""))
         if not found:
             missing.append(sub.label)
+    return frames, missing
+
+
+def zero_out_table(run: RunData) -> ReportTable | None:
+    """tab:causal-results-summary with intervals and p-values against random-alive."""
+    keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
+            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success", *REACH_COLUMNS]
+    frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
     data = _concat(frames)
     if data is None:
         return None
@@ -291,20 +298,9 @@ def overlap_table(run: RunData) -> ReportTable | None:
 
 def topk_table(run: RunData) -> ReportTable | None:
     """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
-    frames, missing = [], []
     keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
             *REACH_COLUMNS]
-    for sub in run.subruns:
-        found = False
-        for name in sub.instances("zero_out"):
-            df = sub.table(name, "zero_out_per_feature")
-            if df is None or not len(df):
-                continue
-            found = True
-            frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
-                                     site=_experiment_site(sub, name) or ""))
-        if not found:
-            missing.append(sub.label)
+    frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
     data = _concat(frames)
     if data is None:
         return None
