@@ -2,7 +2,7 @@
 
 Baselines, measured in the same run on the same trajectories:
 
-* ``bruteforce``: ``eventsae.keyframes.awe_waypoints_bruteforce``, the exact dynamic
+* ``bruteforce``: ``eventsae.events.keyframes.awe_waypoints_bruteforce``, the exact dynamic
   programme over all O(T^2) segments, each checked on all its frames with numpy (O(T^3)).
 * ``published``: the dynamic programme of the AWE release (``dp_waypoint_selection`` with
   ``pos_only_geometric_waypoint_trajectory``), re-implemented here with the same recurrence
@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from eventsae.keyframes import awe_waypoints, awe_waypoints_bruteforce, max_reconstruction_error
+from eventsae.events.keyframes import awe_waypoints, awe_waypoints_bruteforce, max_reconstruction_error
 
 
 def scripted(T: int, rng: np.random.Generator, n_targets: int = 8, noise: float = 0.002) -> np.ndarray:

@@ -4,7 +4,7 @@ Default scale: m = 32,768 features, 20,000 events (1,000 episodes x 80 steps, 20
 events per episode, 4 tasks x 10 clusters), codes stored as zarr on disk with
 ~128 active features per step (SAE codes are sparse). Compared, in the same run:
 
-* fast   ``eventsae.ranking.score_features``: tiles of (episodes, 4096 features),
+* fast   ``eventsae.ranking.scoring.score_features``: tiles of (episodes, 4096 features),
          vectorised over every event and feature of a tile; run with 1 and 2 threads
          (feature blocks in parallel), the faster is used for the ratio;
 * loop   a plain numpy loop over features (per feature: gather its event windows,
@@ -33,12 +33,12 @@ import pandas as pd
 import zarr
 
 from eventsae import rundir
-from eventsae.codes import CodesStore, _write_npz, _write_parquet
-from eventsae.ranking import prepare_events, score_features, templates
+from eventsae.ranking.codes import CodesStore, _write_npz, _write_parquet
+from eventsae.ranking.scoring import prepare_events, score_features, templates
 
 
 def generate(path: Path, n_eps: int, T: int, m: int, active: int, ev_per_ep: int, dtype: str, seed: int = 0) -> pd.DataFrame:
-    """Write a codes folder in the layout of eventsae.codes and return the events table."""
+    """Write a codes folder in the layout of eventsae.ranking.codes and return the events table."""
     import pyarrow as pa
 
     rng = np.random.default_rng(seed)

@@ -21,8 +21,8 @@ import torch
 
 
 def _policy(name: str):
-    from eventsae.policies.base import PolicyConfig, build_policy, builtin_policy_names, load_policy
-    from eventsae.policies.cli import _load_train_config
+    from eventsae.policies.base import build_policy, builtin_policy_names, load_policy
+    from eventsae.cli.policies import _load_train_config
     from eventsae.policies.common import StateScaler, build_instruction_tokenizer
     from eventsae.envs.suites import all_instructions, get_suite
 

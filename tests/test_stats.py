@@ -84,7 +84,7 @@ def test_paired_mean_delta_interval_methods():
 
 def test_paired_mean_delta_coverage_by_simulation():
     rng = np.random.default_rng(5)
-    n, K, reps = 30, 3, 600
+    n, reps = 30, 600
     p_feat = np.array([0.3, 0.7, 0.9])
     cover = 0
     for _ in range(reps):

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import typer
 from pydantic import BaseModel, Field
 
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
@@ -251,48 +250,3 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
                "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
     mark_complete(root, summary)
     return summary
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("record")
-    def record_cmd(
-        run: Path = typer.Option(..., "--run", "-r", help="Run directory."),
-        policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder."),
-        suite: str = typer.Option("default", help="Task suite: default or mt10."),
-        tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
-        episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
-        site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
-        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token sets (repeatable): image, text, state, action, predicts_action."),
-        dtype: str = typer.Option("float16", help="Activation dtype on disk: float16 or float32."),
-        batch_size: int = typer.Option(10, help="Environments stepped together."),
-        seed: int = typer.Option(0, help="Seed of the episode plan."),
-    ) -> None:
-        """Run episodes with a policy and record rollouts and per-token activations."""
-        from rich.progress import Progress
-
-        from eventsae.store import TOKEN_SETS
-
-        bad = [k for k in token_kind if k not in TOKEN_SETS]
-        if bad:
-            raise typer.BadParameter(f"{bad} are not token sets; valid: {', '.join(TOKEN_SETS)}", param_hint="--token-kind")
-
-        cfg = RecordConfig(policy=policy, suite=suite, tasks=tasks.split(",") if tasks else None, episodes_per_task=episodes,
-                           sites=list(site), token_kinds=list(token_kind) or None, activation_dtype=dtype,
-                           batch_size=batch_size, seed=seed)
-        with Progress() as prog:
-            bar = prog.add_task("recording", total=None)
-
-            def cb(done, total, task):
-                prog.update(bar, completed=done, total=total, description=f"recording {task}")
-
-            summary = record(run, cfg, progress=cb)
-        typer.echo(f"recorded {summary['episodes']} episodes into {run} ({summary['new_episodes']} new)")
-
-    @app.command("sites")
-    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder.")) -> None:
-        """List a policy's hook sites with their dimensions."""
-        from eventsae.policies.base import load_policy
-
-        pol = load_policy(policy)
-        for s in pol.sites():
-            typer.echo(f"{s}\td={pol.site_dim(s)}\t{pol.site_module_path(s)}")

@@ -8,7 +8,6 @@ closed) and the object, so that visual descriptors separate the phases.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 

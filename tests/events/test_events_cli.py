@@ -8,7 +8,7 @@ import pandas as pd
 import typer
 from typer.testing import CliRunner
 
-from eventsae.events.cli import register
+from eventsae.cli.events import register
 
 
 def test_commands_end_to_end(pick_place_run, tmp_path):
@@ -53,4 +53,4 @@ def _vlm_cfg(tmp_path):
 def test_commands_are_registered_in_the_eventsae_app():
     from eventsae import cli
 
-    assert "eventsae.events.cli" in cli.COMMAND_MODULES
+    assert "eventsae.cli.events" in cli.COMMAND_MODULES

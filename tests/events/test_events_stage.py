@@ -28,7 +28,7 @@ from eventsae.events.encoders import (
     register_encoder,
 )
 from eventsae.events.stage import EventsConfig, run_events
-from eventsae.keyframes import KeyframesConfig, run_keyframes, stage_dir
+from eventsae.events.keyframes import KeyframesConfig, run_keyframes, stage_dir
 from eventsae.rundir import RunDirError
 
 

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from eventsae.keyframes import (
+from eventsae.events.keyframes import (
     KeyframesConfig,
     _shortest_path,
     awe_waypoints,

@@ -10,7 +10,7 @@ import pytest
 
 from eventsae.events.labels import PHASES, AnnotateConfig, KinematicConfig, event_phases, kinematic_labels, run_annotate
 from eventsae.events.stage import EventsConfig, run_events
-from eventsae.keyframes import run_keyframes, stage_dir
+from eventsae.events.keyframes import run_keyframes, stage_dir
 from events_synth import pick_place_episode
 
 

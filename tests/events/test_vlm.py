@@ -28,7 +28,7 @@ from eventsae.events.vlm import (
     parse_reply,
     request_label,
 )
-from eventsae.keyframes import run_keyframes, stage_dir
+from eventsae.events.keyframes import run_keyframes, stage_dir
 
 GOOD = json.dumps({"phrase": "closing the gripper on the block", "phase": "immobilization"})
 

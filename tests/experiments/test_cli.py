@@ -7,7 +7,7 @@ import pandas as pd
 from typer.testing import CliRunner
 
 from eventsae.cli import _register_all, app
-from eventsae.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 from eventsae.experiments.toy import TOY_SITE
 
 

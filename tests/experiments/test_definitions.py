@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 from eventsae.experiments import definitions as D
 from eventsae.experiments.db import TrialDB, db_path
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
-from eventsae.ranking import RankConfig, RankingResult, rank, rankings_dir
+from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
 
 MLP_SITE = "backbone.blocks.0.hook_mlp_out"
 

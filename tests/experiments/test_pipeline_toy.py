@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae.codes import CodesConfig, CodesStore, RawActivations, compute_codes
+from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
 from eventsae.experiments import definitions as D
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_D, TOY_SITE, ToyEnv, ToyPolicy, toy_engine, toy_factories, toy_sae
-from eventsae.ranking import RankConfig, RankingResult, rank, rankings_dir
+from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
 from eventsae.sites import capture
 from eventsae.store import ActivationStore, ActivationWriter, site_dir
 

@@ -15,7 +15,6 @@ The plant (:class:`PlantedDx`, permanent hooks on the built-in ``token-vla``):
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -88,12 +87,12 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     from eventsae.envs import make_env
     from eventsae.events.stage import EventsConfig, run_events
     from eventsae.experiments import definitions as D
-    from eventsae.experiments.cli import _sae_identity, load_site_sae
+    from eventsae.experiments.context import load_site_sae, sae_identity
     from eventsae.experiments.trials import EngineConfig
-    from eventsae.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.events.keyframes import KeyframesConfig, run_keyframes
     from eventsae.policies import base as policy_base
-    from eventsae.ranking import RankConfig, RankingResult, rank, rankings_dir
-    from eventsae.codes import AggregationConfig, CodesConfig, compute_codes, CodesStore, codes_dir
+    from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
+    from eventsae.ranking.codes import AggregationConfig, CodesConfig, compute_codes, CodesStore, codes_dir
     from eventsae.recording import RecordConfig, record
     from eventsae.report import build_report
     from eventsae.sae.config import SAETrainConfig
@@ -127,7 +126,7 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     assert found, f"planted feature {planted} not in any informed top-3: {rk.rankings}"
 
     seeds = list(range(6))
-    engine = EngineConfig(env="metaworld:image_size=64", policy="planted-token-vla", saes={SITE: _sae_identity(run, SITE)},
+    engine = EngineConfig(env="metaworld:image_size=64", policy="planted-token-vla", saes={SITE: sae_identity(run, SITE)},
                           tasks=TASKS, seeds=seeds, variations=[1000 + s for s in seeds], batch_size=6)
     factories = {"env_factory": functools.partial(make_env, image_size=64), "policy_factory": planted_policy,
                  "sae_factory": functools.partial(load_site_sae, str(run))}

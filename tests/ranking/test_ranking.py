@@ -4,8 +4,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae.codes import AggregationConfig, CodesStore, codes_dir, write_codes
-from eventsae.ranking import (RankConfig, RankingResult, make_rankings, overlap_table, prepare_events, random_alive, rank,
+from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir, write_codes
+from eventsae.ranking.scoring import (RankConfig, RankingResult, make_rankings, overlap_table, prepare_events, random_alive, rank,
                               reference_scores, score_features, templates)
 from eventsae.rundir import RunDirError
 

@@ -1,6 +1,6 @@
 """Behavioural events: keyframe bundles, task-local event clusters and their labels.
 
-Stages (commands): ``keyframes`` (eventsae.keyframes), ``events`` (events.stage),
+Stages (commands): ``keyframes`` (eventsae.events.keyframes), ``events`` (events.stage),
 ``annotate`` (events.labels). Parts: bundles (strips, clips, metadata), encoders
 (pluggable visual encoders), clustering (descriptors, clusters), summary (tab:event-stats,
 fig:cluster-space), vlm (OpenAI-compatible labelling client).

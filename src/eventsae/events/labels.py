@@ -106,7 +106,7 @@ class AnnotateConfig(BaseModel):
 
 def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> list[str]:
     """Phase of each keyframe time in one episode's step table (sorted by t)."""
-    from eventsae.keyframes import gripper_changes
+    from eventsae.events.keyframes import gripper_changes
 
     T = len(ep)
     g = ep["gripper_action"].to_numpy(dtype=np.float64)
@@ -238,7 +238,7 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
 
     from eventsae.events.bundles import strip_indices, upscale
     from eventsae.events.vlm import ChatClient, build_messages, build_prompt, request_label
-    from eventsae.keyframes import stage_dir
+    from eventsae.events.keyframes import stage_dir
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
 

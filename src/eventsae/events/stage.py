@@ -69,7 +69,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
 
     from eventsae.events.encoders import encode_batched, make_encoder
     from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, markdown_table, run_source
-    from eventsae.keyframes import _write_parquet, keyframes_path, stage_dir
+    from eventsae.events.keyframes import _write_parquet, keyframes_path, stage_dir
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, atomic_write_text, is_complete, mark_complete, prepare_stage, read_json
 

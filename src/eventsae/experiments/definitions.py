@@ -41,7 +41,7 @@ from eventsae.experiments.db import TrialDB, db_path
 from eventsae.experiments.executors import Executor
 from eventsae.experiments.runner import run_trials
 from eventsae.experiments.trials import BASELINE, Condition, EngineConfig, Request
-from eventsae.ranking import RANKING_TITLES, RANKINGS, RankingResult, markdown_table, rankings_dir
+from eventsae.ranking.scoring import RANKING_TITLES, RANKINGS, RankingResult, markdown_table, rankings_dir
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -659,7 +659,7 @@ class ProbesConfig(BaseModel):
 
 
 def run_probes(run_dir: Path, name: str, sae_codes, raw_codes, episodes: pd.DataFrame, cfg: ProbesConfig) -> pd.DataFrame:
-    """Probe table from two :class:`~eventsae.codes.CodesStore` (SAE codes, raw hidden) and an episode table
+    """Probe table from two :class:`~eventsae.ranking.codes.CodesStore` (SAE codes, raw hidden) and an episode table
     (episode, task, success), written to ``<run>/experiments/probes/<name>.{csv,md}``."""
     from eventsae.experiments.probes import success_probes
 

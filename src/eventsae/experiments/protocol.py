@@ -64,6 +64,6 @@ class PolicyLike(Protocol):
 
 EnvFactory = Callable[[str, int], EnvLike]
 PolicyFactory = Callable[[], PolicyLike]
-SAEFactory = Callable[[str], object]  # site -> SAE (eventsae.codes.SAELike)
+SAEFactory = Callable[[str], object]  # site -> SAE (eventsae.ranking.codes.SAELike)
 
 __all__ = ["ObservationLike", "EnvLike", "PolicyLike", "EnvFactory", "PolicyFactory", "SAEFactory"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import time
@@ -36,7 +35,7 @@ def demo_arrays(demo_sets: list, cfg: TrainConfig) -> DemoArrays:
 
 
 def collect_suite_demos(cfg: TrainConfig, tasks: list[str], demo_cache: Path | None, progress=None) -> list:
-    from eventsae.demos import cached_demos, collect_demos
+    from eventsae.policies.expert_demos import cached_demos, collect_demos
     from eventsae.envs.suites import TRAIN_VARIATIONS
 
     sets = []

@@ -1,6 +1,6 @@
 """Behaviour-cloning training of the built-in VLAs on scripted-expert demonstrations.
 
-Demonstrations come from :func:`eventsae.demos.collect_demos` (expert + injected noise,
+Demonstrations come from :func:`eventsae.policies.expert_demos.collect_demos` (expert + injected noise,
 every visited state labelled with the clean expert action). The token VLA is trained
 with cross-entropy on its 4 action tokens (targets softened over neighbouring bins so
 the loss knows that bins are ordered); the flow VLA with the flow-matching loss on
@@ -9,17 +9,15 @@ action chunks taken from consecutive expert labels of the same episode.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from pydantic import BaseModel, Field
 
-from eventsae.policies.base import Policy, PolicyConfig, build_policy, state_vector
+from eventsae.policies.base import Policy, PolicyConfig, build_policy
 from eventsae.policies.common import StateScaler, build_instruction_tokenizer, discretise, encode_instructions, random_shift
 
 log = logging.getLogger(__name__)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import io
 import logging
-import textwrap
 from dataclasses import dataclass
 
 import numpy as np

@@ -21,13 +21,13 @@ app = typer.Typer(
 
 # Stage modules, in pipeline order. Each defines register(app: typer.Typer).
 COMMAND_MODULES = [
-    "eventsae.demos",
-    "eventsae.policies.cli",
-    "eventsae.recording",
-    "eventsae.sae.cli",
-    "eventsae.events.cli",
-    "eventsae.experiments.cli",
-    "eventsae.demo",
+    "eventsae.cli.expert_demos",
+    "eventsae.cli.policies",
+    "eventsae.cli.record",
+    "eventsae.cli.sae",
+    "eventsae.cli.events",
+    "eventsae.cli.evaluate",
+    "eventsae.cli.study",
 ]
 
 

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
-from eventsae.demo import (STAGES, DemoConfig, ExperimentSettings, PolicyPlan, RecordSettings, load_config, profile_config,
+from eventsae.study import (STAGES, StudyConfig, ExperimentSettings, PolicyPlan, RecordSettings, load_config, profile_config,
                            run_demo, stage_done)
 from eventsae.rundir import RunDirError
 
@@ -70,11 +70,11 @@ def test_config_file_merges_over_the_profile_and_bad_fields_are_named(tmp_path):
         PolicyPlan(policy="token-vla", sites=["backbone.blocks.0.hook_resid_post"], k=2,
                    hook_sites=["backbone.blocks.1.hook_mlp_out", "backbone.blocks.0.hook_resid_post"])
     with pytest.raises(ValueError, match="labels repeat"):
-        DemoConfig(policies=[PolicyPlan(policy="token-vla", sites=["a"], k=1), PolicyPlan(policy="token-vla", sites=["b"], k=1)])
+        StudyConfig(policies=[PolicyPlan(policy="token-vla", sites=["a"], k=1), PolicyPlan(policy="token-vla", sites=["b"], k=1)])
 
 
 def test_a_run_directory_refuses_another_config(tmp_path):
-    from eventsae.demo import prepare_run
+    from eventsae.study import prepare_run
 
     cfg = profile_config("quick")
     prepare_run(tmp_path, cfg)
@@ -87,7 +87,7 @@ def test_a_run_directory_refuses_another_config(tmp_path):
 
 
 def test_timings_keep_the_time_a_stage_took_when_it_ran(tmp_path):
-    from eventsae.demo import Timings
+    from eventsae.study import Timings
 
     t = Timings(tmp_path)
     t.record("token-vla", "record", 12.5, "ran", "36 episodes")
@@ -117,8 +117,8 @@ def test_print_config_round_trips(tmp_path):
 # The whole pipeline on tiny random policies (real stages, real Meta-World)
 
 
-def tiny_config(ckpts: dict[str, Path]) -> DemoConfig:
-    return DemoConfig(
+def tiny_config(ckpts: dict[str, Path]) -> StudyConfig:
+    return StudyConfig(
         profile="test", tasks=TASKS,
         policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2, token_kind="predicts_action",
                              sites=["backbone.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"]),
@@ -218,7 +218,7 @@ def test_quick_profile_end_to_end(tmp_path):
 def test_intervention_site_is_chosen_by_hooked_sr_with_the_stated_tie_rule():
     import pandas as pd
 
-    from eventsae.demo import choose_site
+    from eventsae.study import choose_site
 
     sites = ["backbone.blocks.0.hook_resid_post", "backbone.blocks.3.hook_resid_post", "expert.blocks.1.hook_resid_post"]
     t = pd.DataFrame({"site": sites, "hooked_sr": [0.5, 0.9, 0.7], "fve": [0.99, 0.9, 0.95]})

@@ -58,7 +58,7 @@ def register(app: typer.Typer) -> None:
         """Exact AWE keyframes of every episode -> <run>/events/keyframes.parquet."""
         import pandas as pd
 
-        from eventsae.keyframes import KeyframesConfig, run_keyframes
+        from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 
         d = _load(config)
         for k, v in (("eta", eta), ("metric", metric), ("gripper_waypoints", gripper_waypoints), ("strict", strict)):

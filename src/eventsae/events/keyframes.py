@@ -722,7 +722,7 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     from rich.progress import track
 
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, is_complete, mark_complete, prepare_stage
+    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage
 
     config = config or KeyframesConfig()
     run_dir = Path(run_dir)

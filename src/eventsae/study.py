@@ -5,10 +5,10 @@ the demo runs, in a sub-run ``<run>/<label>/``::
 
     record       rollouts/, activations/<site>/          eventsae.recording.record
     sae          sae/<site>/                               eventsae.sae.train_site
-    keyframes    events/keyframes.parquet                  eventsae.keyframes.run_keyframes
+    keyframes    events/keyframes.parquet                  eventsae.events.keyframes.run_keyframes
     events       events/bundles/, clusters.parquet, ...    eventsae.events
     labels       events/labels.json                        eventsae.events (kinematic labeller by default)
-    rank         codes/<site>/, rankings/<site>/           eventsae.codes.compute_codes, eventsae.ranking.rank
+    rank         codes/<site>/, rankings/<site>/           eventsae.ranking.codes.compute_codes, eventsae.ranking.scoring.rank
     experiments  experiments/trials.sqlite, experiments/<name>/   eventsae.experiments.definitions
 
 and then ``report`` writes ``<run>/report/`` (:mod:`eventsae.report`). Every stage
@@ -16,7 +16,7 @@ is a function call in this process; each one skips when its COMPLETE marker is
 there, so re-running the demo resumes where it stopped. ``--stage`` runs chosen
 stages only, with the same config.
 
-Configs are typed (:class:`DemoConfig`); ``quick`` and ``paper`` are the two
+Configs are typed (:class:`StudyConfig`); ``quick`` and ``paper`` are the two
 profiles (:func:`profile_config`). The resolved config is saved to
 ``<run>/demo/config.json``; a later run of the same directory must use the same
 config (else it is refused, naming the keys that differ). Wall time per stage goes to
@@ -31,14 +31,16 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Callable, Literal
+from typing import TYPE_CHECKING, Callable, Literal
 
 import numpy as np
-import typer
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae import rundir
 from eventsae.rundir import RunDirError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +146,7 @@ class ExperimentSettings(BaseModel):
     seed: int = Field(0, description="seed of the bootstrap, permutation tests and samplings")
 
 
-class DemoConfig(BaseModel):
+class StudyConfig(BaseModel):
     """Everything ``eventsae demo`` does. Sub-configs of stages are those stages' own typed configs."""
 
     model_config = ConfigDict(extra="forbid")
@@ -155,7 +157,7 @@ class DemoConfig(BaseModel):
     policies: list[PolicyPlan]
     record: RecordSettings = Field(default_factory=RecordSettings)
     sae: dict = Field(default_factory=dict, description="eventsae.sae.SAETrainConfig fields")
-    keyframes: dict = Field(default_factory=dict, description="eventsae.keyframes.KeyframesConfig fields")
+    keyframes: dict = Field(default_factory=dict, description="eventsae.events.keyframes.KeyframesConfig fields")
     events: dict = Field(default_factory=dict, description="eventsae.events.stage.EventsConfig fields")
     labels: dict = Field(default_factory=dict, description="eventsae.events.labels.AnnotateConfig fields (default: the "
                                                            "offline kinematic labeller)")
@@ -167,7 +169,7 @@ class DemoConfig(BaseModel):
     def _check(self):
         from eventsae.events.labels import AnnotateConfig
         from eventsae.events.stage import EventsConfig
-        from eventsae.keyframes import KeyframesConfig
+        from eventsae.events.keyframes import KeyframesConfig
         from eventsae.report import ReportConfig
         from eventsae.sae.config import SAETrainConfig
 
@@ -205,7 +207,7 @@ TOKEN_SET = "predicts_action"
 PROFILES = ("quick", "standard", "paper")
 
 
-def profile_config(name: str) -> DemoConfig:
+def profile_config(name: str) -> StudyConfig:
     """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes, powered
     for a 15 pp drop) or ``paper`` (the paper's protocol sizes).
 
@@ -215,7 +217,7 @@ def profile_config(name: str) -> DemoConfig:
     pairs; 6 tasks x 5 and x 8 seeds give 30 and 48).
     """
     if name == "quick":
-        return DemoConfig(
+        return StudyConfig(
             profile="quick",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
@@ -230,7 +232,7 @@ def profile_config(name: str) -> DemoConfig:
                                            gallery_features=1),
         )
     if name == "standard":
-        return DemoConfig(
+        return StudyConfig(
             profile="standard",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3)],
@@ -243,7 +245,7 @@ def profile_config(name: str) -> DemoConfig:
                                            steering=False, probe_folds=3, gallery_features=0),
         )
     if name == "paper":
-        return DemoConfig(
+        return StudyConfig(
             profile="paper",
             policies=[PolicyPlan(policy="token-vla", k=5, token_kind=TOKEN_SET, sites=[f"backbone.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + ["backbone.blocks.3.hook_mlp_out"],
@@ -263,7 +265,7 @@ def _deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
-def load_config(profile: str = "quick", path: Path | None = None) -> DemoConfig:
+def load_config(profile: str = "quick", path: Path | None = None) -> StudyConfig:
     """A profile, with the fields of a YAML/JSON file (``--config``) merged over it.
 
     A file that names its own ``profile`` is merged over that profile instead, so a
@@ -285,7 +287,7 @@ def load_config(profile: str = "quick", path: Path | None = None) -> DemoConfig:
         raise ValueError(f"{path} must hold a mapping of demo config fields")
     base = data.get("profile", profile)
     cfg = profile_config(base) if base in PROFILES else profile_config(profile)
-    return DemoConfig(**_deep_merge(cfg.model_dump(mode="json"), data))
+    return StudyConfig(**_deep_merge(cfg.model_dump(mode="json"), data))
 
 
 # ---------------------------------------------------------------------------------------
@@ -329,7 +331,7 @@ def sub_run(run_dir: Path, plan: PolicyPlan) -> Path:
     return Path(run_dir) / plan.name
 
 
-def _record_config(cfg: DemoConfig, plan: PolicyPlan):
+def _record_config(cfg: StudyConfig, plan: PolicyPlan):
     from eventsae.recording import RecordConfig
 
     r = cfg.record
@@ -338,13 +340,13 @@ def _record_config(cfg: DemoConfig, plan: PolicyPlan):
                         batch_size=r.batch_size, image_size=r.image_size, seed=r.seed, max_steps=r.max_steps, threads=cfg.threads)
 
 
-def _tasks(cfg: DemoConfig) -> list[str]:
+def _tasks(cfg: StudyConfig) -> list[str]:
     from eventsae.envs.suites import get_suite
 
     return list(cfg.tasks or get_suite(cfg.suite))
 
 
-def stage_record(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+def stage_record(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from eventsae.recording import record
@@ -363,7 +365,7 @@ def stage_record(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> s
     return f"{len(eps)} episodes, SR {100 * eps['success'].mean():.0f}%"
 
 
-def sae_config(cfg: DemoConfig, plan: PolicyPlan):
+def sae_config(cfg: StudyConfig, plan: PolicyPlan):
     """The SAETrainConfig of a policy's sites: the demo's ``sae``, the policy's token kind, the policy's ``sae``."""
     from eventsae.sae.config import SAETrainConfig
 
@@ -373,8 +375,7 @@ def sae_config(cfg: DemoConfig, plan: PolicyPlan):
     return SAETrainConfig(**{**fields, **plan.sae})
 
 
-def stage_sae(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.sae.config import SAETrainConfig
+def stage_sae(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     from eventsae.sae.training import train_site
 
     sub = sub_run(run_dir, plan)
@@ -385,32 +386,32 @@ def stage_sae(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
     return "; ".join(parts)
 
 
-def stage_keyframes(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+def stage_keyframes(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     import pandas as pd
 
-    from eventsae.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 
     out = run_keyframes(sub_run(run_dir, plan), KeyframesConfig(**cfg.keyframes))
     kf = pd.read_parquet(out)
     return f"{len(kf) / max(kf['episode'].nunique(), 1):.2f} keyframes per rollout"
 
 
-def stage_events(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+def stage_events(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     from eventsae.events.stage import EventsConfig, run_events
 
     done = run_events(sub_run(run_dir, plan), EventsConfig(**cfg.events))
     return ", ".join(f"{k} {v}" for k, v in done.items() if isinstance(v, (int, float)) and not isinstance(v, bool))
 
 
-def _annotate_dir(sub: Path, cfg: DemoConfig) -> Path:
+def _annotate_dir(sub: Path, cfg: StudyConfig) -> Path:
     from eventsae.events.labels import AnnotateConfig, _tag
-    from eventsae.keyframes import stage_dir
+    from eventsae.events.keyframes import stage_dir
 
     a = AnnotateConfig(**cfg.labels)
     return stage_dir(sub, f"annotate_{_tag(a.backend, a.vlm.model)}")
 
 
-def stage_labels(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+def stage_labels(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     from eventsae.events.labels import AnnotateConfig, run_annotate
 
     done = run_annotate(sub_run(run_dir, plan), AnnotateConfig(**cfg.labels))
@@ -422,7 +423,7 @@ def stage_labels(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> s
 
 def site_aggregation(sub: Path, plan: PolicyPlan, site: str):
     """The token aggregation of a site's codes: the configured one, else kind_mean:action when action rows exist, else mean."""
-    from eventsae.codes import AggregationConfig
+    from eventsae.ranking.codes import AggregationConfig
     from eventsae.store import ActivationStore, site_dir
 
     if site in plan.aggregation:
@@ -438,8 +439,8 @@ def site_aggregation(sub: Path, plan: PolicyPlan, site: str):
 
 
 def _codes(sub: Path, plan: PolicyPlan, site: str):
-    from eventsae.codes import CodesConfig, CodesStore, codes_dir, compute_codes
-    from eventsae.experiments.cli import load_site_sae
+    from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
+    from eventsae.experiments.context import load_site_sae
 
     agg = site_aggregation(sub, plan, site)
     out = codes_dir(sub, site, agg)
@@ -448,8 +449,8 @@ def _codes(sub: Path, plan: PolicyPlan, site: str):
     return CodesStore(out), agg
 
 
-def stage_rank(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.ranking import RankConfig, rank
+def stage_rank(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
+    from eventsae.ranking.scoring import RankConfig, rank
 
     sub = sub_run(run_dir, plan)
     out = []
@@ -468,10 +469,10 @@ def stage_rank(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str
 class Experiments:
     """The closed-loop experiments of one sub-run, sharing one engine config and trial database."""
 
-    def __init__(self, run_dir: Path, cfg: DemoConfig, plan: PolicyPlan):
+    def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
         from eventsae.envs import make_env
         from eventsae.envs.suites import EVAL_VARIATIONS
-        from eventsae.experiments.cli import EVALUATE_VARIATION_OFFSET, _sae_identity, load_site_sae
+        from eventsae.experiments.context import EVALUATE_VARIATION_OFFSET, load_site_sae, sae_identity
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.trials import EngineConfig
         from eventsae.policies.base import load_policy
@@ -485,7 +486,7 @@ class Experiments:
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
             env=f"metaworld:image_size={size}", policy=str(plan.policy),
-            saes={s: _sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or _tasks(cfg)), seeds=seeds,
+            saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or _tasks(cfg)), seeds=seeds,
             variations=[int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds],
             max_steps=self.x.max_steps, batch_size=self.x.batch_size, group_rows=self.x.group_rows)
         self.executor = LocalExecutor()
@@ -501,7 +502,7 @@ class Experiments:
         raise RunDirError(f"{self.sub}: the intervention site is chosen by Hooked SR; run the fidelity experiment first")
 
     def rankings(self, site: str):
-        from eventsae.ranking import RankingResult, rankings_dir
+        from eventsae.ranking.scoring import RankingResult, rankings_dir
 
         return RankingResult.open(rankings_dir(self.sub, site))
 
@@ -616,7 +617,7 @@ class Experiments:
         return self.rankings(site).alive
 
     def _probes(self) -> str:
-        from eventsae.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
+        from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
         from eventsae.experiments import definitions as D
         from eventsae.rollouts import Rollouts
         from eventsae.store import ActivationStore, site_dir
@@ -673,7 +674,7 @@ class _Skip(Exception):
     """An experiment the recorded data cannot support; the reason goes to SKIPPED.json and the report."""
 
 
-def stage_experiments(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, console) -> str:
+def stage_experiments(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
     ex = Experiments(run_dir, cfg, plan)
     try:
         return _run_experiments(ex, console)
@@ -712,7 +713,7 @@ def _run_experiments(ex: "Experiments", console) -> str:
     return f"{len(results)} experiments" + (f" ({'; '.join(head)})" if head else "") + tail
 
 
-def enabled_experiments(cfg: DemoConfig, plan: PolicyPlan) -> list[str]:
+def enabled_experiments(cfg: StudyConfig, plan: PolicyPlan) -> list[str]:
     """The experiments the config switches on for a policy, in running order."""
     x = cfg.experiments
     streams = {site_stream(s) for s in plan.sites}
@@ -724,7 +725,7 @@ def enabled_experiments(cfg: DemoConfig, plan: PolicyPlan) -> list[str]:
     return [n for n in EXPERIMENTS if on[n]]
 
 
-def stage_done(run_dir: Path, cfg: DemoConfig, plan: PolicyPlan, stage: str) -> bool:
+def stage_done(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, stage: str) -> bool:
     """Whether a stage's COMPLETE markers are all there (so the demo skips it)."""
     sub = sub_run(run_dir, plan)
     if stage == "record":
@@ -753,13 +754,13 @@ STAGE_FUNCS: dict[str, Callable] = {"record": stage_record, "sae": stage_sae, "k
 # Orchestration
 
 
-def prepare_run(run_dir: Path, cfg: DemoConfig) -> None:
+def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
     """Create or validate ``<run>/demo/config.json`` (a different config is refused, naming the keys)."""
     rundir.prepare_stage(Path(run_dir) / "demo", cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
                          seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed})
 
 
-def run_demo(run_dir: Path, cfg: DemoConfig, *, stages: list[str] | None = None, policies: list[str] | None = None,
+def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None, policies: list[str] | None = None,
              console=None) -> dict:
     """Run the pipeline (all stages, or ``stages``) for every policy (or those labelled in ``policies``).
 
@@ -855,53 +856,5 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     return t, h
 
 
-# ---------------------------------------------------------------------------------------
-# CLI
-
-
-def register(app: typer.Typer) -> None:
-    @app.command("demo")
-    def demo_cmd(
-        run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
-        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
-                                                  "powered for a 15 pp drop) or paper (the paper's protocol sizes)."),
-        config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
-                                                           "(a saved <run>/demo/config.json reproduces a run)."),
-        stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),
-        policy: list[str] = typer.Option([], "--policy", help="Run only these policies (their labels; repeatable)."),
-        print_config: bool = typer.Option(False, "--print-config", help="Print the resolved config as JSON and exit."),
-    ) -> None:
-        """The whole study end to end: record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
-        from rich.console import Console
-
-        try:
-            cfg = load_config(profile, config)
-        except (ValueError, OSError) as exc:
-            raise typer.BadParameter(str(exc)) from exc
-        if print_config:
-            typer.echo(json.dumps(cfg.model_dump(mode="json"), indent=2))
-            return
-        console = Console()
-        console.print(f"[bold]eventsae demo[/] · profile [cyan]{cfg.profile}[/] · run {run} · policies "
-                      f"{', '.join(p.name for p in cfg.policies)}")
-        t0 = time.perf_counter()
-        out = run_demo(run, cfg, stages=list(stage) or None, policies=list(policy) or None, console=console)
-        stages_t, head_t = summary_tables(run, out["timings"])
-        console.print(stages_t)
-        console.print(head_t)
-        console.print(f"this invocation: {time.perf_counter() - t0:.0f} s")
-        if out["report"]:
-            console.print(f"report: [bold]{out['report']}[/]")
-
-    @app.command("report")
-    def report_cmd(run: Path = typer.Option(..., "--run", "-r", help="Run directory.")) -> None:
-        """Write <run>/report/: index.html (self-contained), tables as CSV and Markdown, figures as PNG and SVG."""
-        from eventsae.report import ReportConfig, build_report
-
-        meta = Path(run) / "demo" / "config.json"
-        fields = rundir.read_json(meta)["config"].get("report", {}) if meta.exists() else {}
-        typer.echo(str(build_report(run, ReportConfig(**fields))))
-
-
-__all__ = ["DemoConfig", "PolicyPlan", "RecordSettings", "RankSettings", "ExperimentSettings", "STAGES",
-           "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables", "register"]
+__all__ = ["StudyConfig", "PolicyPlan", "RecordSettings", "RankSettings", "ExperimentSettings", "STAGES",
+           "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables"]

@@ -1,6 +1,6 @@
 """The four feature rankings of the paper (Section 3.4, Appendix D) and their overlaps.
 
-Inputs: per-timestep SAE codes z[rho, t, f] (:mod:`eventsae.codes`) and the keyframe
+Inputs: per-timestep SAE codes z[rho, t, f] (:mod:`eventsae.ranking.codes`) and the keyframe
 events of ``<run>/events/clusters.parquet`` (episode, task, t, rank, cluster,
 recurring). The retained clusters R are the recurring ones (a cluster is keyed by
 (task, cluster id)).
@@ -56,7 +56,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import rundir
-from eventsae.codes import AggregationConfig, CodesStore
+from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -455,9 +455,9 @@ def _parquet_bytes(df: pd.DataFrame) -> bytes:
 def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, progress: bool = True) -> Path:
     """Score and rank one site's features; writes ``<run>/rankings/<site>/`` and returns it.
 
-    ``codes`` defaults to ``<run>/codes/<site>/<aggregation tag>`` (see :mod:`eventsae.codes`).
+    ``codes`` defaults to ``<run>/codes/<site>/<aggregation tag>`` (see :mod:`eventsae.ranking.codes`).
     """
-    from eventsae.codes import codes_dir
+    from eventsae.ranking.codes import codes_dir
 
     out = rankings_dir(run_dir, cfg.site)
     if codes is None:

@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-import eventsae.demos as demos_mod
-from eventsae.demos import (
-    DemoConfig,
+import eventsae.policies.expert_demos as demos_mod
+from eventsae.policies.expert_demos import (
+    ExpertDemoConfig,
     DemoSet,
     _noise_schedule,
     cached_demos,
@@ -130,7 +130,7 @@ def test_noise_schedule():
 
 
 def test_suite_demos_from_config(tmp_path):
-    cfg = DemoConfig(tasks=["reach-v3"], episodes=2, noise_std=0.2, clean_fraction=0.5, image_size=16,
+    cfg = ExpertDemoConfig(tasks=["reach-v3"], episodes=2, noise_std=0.2, clean_fraction=0.5, image_size=16,
                      steps_after_success=0, n_envs=2)
     d = suite_demos(cfg, tmp_path)
     assert d.n_episodes == 2 and list(d.episode_variation) == [0, 1] and list(d.episode_seed) == [0, 1]
@@ -139,4 +139,4 @@ def test_suite_demos_from_config(tmp_path):
     again = suite_demos(cfg, tmp_path)
     np.testing.assert_array_equal(again.action, d.action)
     with pytest.raises(ValueError):
-        DemoConfig(episodes=0)
+        ExpertDemoConfig(episodes=0)

@@ -6,7 +6,6 @@ Heavy imports happen inside the commands.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -14,62 +13,26 @@ from typing import Optional
 
 import typer
 
+from eventsae.experiments.context import (
+    EVALUATE_VARIATION_OFFSET,
+    ensure_codes,
+    load_site_sae,
+    recorded_config,
+    sae_identity,
+)
+
 log = logging.getLogger(__name__)
 
 EXPERIMENTS = ("fidelity", "zero-out", "alpha-sweep", "target-offtarget", "joint-dropout", "steering", "hook-sites", "probes")
-EVALUATE_VARIATION_OFFSET = 80_000  # evaluation episodes use held-out variations apart from record (50_000) ones
-
-
-# ---------------------------------------------------------------------------------------
-# Picklable factories (Ray workers rebuild them by reference)
-
-
-def load_site_sae(run_dir: str, site: str):
-    """The SAE trained for ``site`` in ``<run>/sae/<site>``."""
-    from eventsae.sae.files import load_sae
-    from eventsae.sae.training import sae_dir
-
-    return load_sae(sae_dir(Path(run_dir), site), site=site)
-
-
-def _sae_identity(run_dir: Path, site: str) -> str:
-    from eventsae.sae.training import sae_dir
-
-    folder = sae_dir(run_dir, site)
-    h = hashlib.sha256()
-    files = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix in (".json", ".safetensors", ".pt"))
-    if not files:
-        raise typer.BadParameter(f"no SAE at {folder} (train it with `eventsae sae train --run {run_dir} --site {site}`)")
-    for p in files:
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
-    return f"{folder}:{h.hexdigest()[:16]}"
-
-
-def _record_config(run_dir: Path) -> dict:
-    p = Path(run_dir) / "rollouts" / "config.json"
-    if not p.exists():
-        return {}
-    return json.loads(p.read_text()).get("config", {})
 
 
 def _aggregation(text: str):
-    from eventsae.codes import AggregationConfig
+    from eventsae.ranking.codes import AggregationConfig
 
     try:
         return AggregationConfig.parse(text)
     except ValueError as exc:
         raise typer.BadParameter(f"--aggregation {text!r}: {exc}") from exc
-
-
-def _ensure_codes(run: Path, site: str, agg, dtype: str = "float32", progress: bool = True):
-    from eventsae import rundir
-    from eventsae.codes import CodesConfig, CodesStore, codes_dir, compute_codes
-
-    out = codes_dir(run, site, agg)
-    if not rundir.is_complete(out):
-        compute_codes(run, load_site_sae(str(run), site), CodesConfig(site=site, aggregation=agg, dtype=dtype), progress=progress)
-    return CodesStore(out)
 
 
 def _csv_list(text: str | None, cast=str) -> list | None:
@@ -88,7 +51,7 @@ def register(app: typer.Typer) -> None:
         """Per-timestep SAE codes z[episode, t, feature] from the recorded activations."""
         agg = _aggregation(aggregation)
         for s in site:
-            store = _ensure_codes(run, s, agg, dtype, progress)
+            store = ensure_codes(run, s, agg, dtype, progress)
             typer.echo(f"{s}: {store.n_steps} steps x {store.n_features} features ({int(store.alive.sum())} alive) -> {store.path}")
 
     @app.command("rank")
@@ -104,10 +67,10 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, "--progress/--no-progress"),
     ) -> None:
         """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
-        from eventsae.ranking import RankConfig, rank
+        from eventsae.ranking.scoring import RankConfig, rank
 
         agg = _aggregation(aggregation)
-        codes = _ensure_codes(run, site, agg, progress=progress)
+        codes = ensure_codes(run, site, agg, progress=progress)
         out = rank(run, RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge, seed=seed, heatmap_features=heatmap_features),
                    codes=codes, progress=progress)
         ranks = json.loads((out / "rankings.json").read_text())
@@ -161,11 +124,11 @@ def register(app: typer.Typer) -> None:
         from eventsae.experiments import definitions as D
         from eventsae.experiments.executors import LocalExecutor, RayExecutor
         from eventsae.experiments.trials import EngineConfig
-        from eventsae.ranking import RankingResult, markdown_table, rankings_dir
+        from eventsae.ranking.scoring import RankingResult, markdown_table, rankings_dir
 
         if experiment not in EXPERIMENTS:
             raise typer.BadParameter(f"unknown experiment {experiment!r}; choose from {', '.join(EXPERIMENTS)}")
-        rec = _record_config(run)
+        rec = recorded_config(run)
         if experiment == "probes":
             _probes(run, site, _aggregation(aggregation), seed, progress)
             return
@@ -189,7 +152,7 @@ def register(app: typer.Typer) -> None:
                      "sae_factory": functools.partial(load_site_sae, str(run))}
             env_id, policy_id = f"metaworld:image_size={size}", str(pol)
             task_list = _csv_list(tasks) or rec.get("tasks") or get_suite(rec.get("suite", "default"))
-            saes = {s: _sae_identity(run, s) for s in site}
+            saes = {s: sae_identity(run, s) for s in site}
             variations = [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)])
                           for s in range(seed_base, seed_base + episodes)]
         else:
@@ -245,15 +208,15 @@ def register(app: typer.Typer) -> None:
 
     def _probes(run: Path, sites: list[str], agg, seed: int, progress: bool) -> None:
         from eventsae import rundir
-        from eventsae.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
+        from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
         from eventsae.experiments import definitions as D
-        from eventsae.ranking import markdown_table
+        from eventsae.ranking.scoring import markdown_table
         from eventsae.rollouts import Rollouts
         from eventsae.store import ActivationStore, site_dir
 
         episodes = Rollouts.open(run).episode_table()
         for s in sites:
-            codes = _ensure_codes(run, s, agg, progress=progress)
+            codes = ensure_codes(run, s, agg, progress=progress)
             raw_dir = codes_dir(run, s, agg).parent / f"raw-{agg.tag}"
             if not rundir.is_complete(raw_dir):
                 dim = ActivationStore.open(site_dir(run, s)).dim

@@ -23,7 +23,7 @@ def flow_ckpt(tmp_path_factory):
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("pol_conftest", Path(__file__).with_name("conftest.py"))
+    spec = importlib.util.spec_from_file_location("pol_conftest", Path(__file__).parent / "policies" / "conftest.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     path = tmp_path_factory.mktemp("ckpt") / "tiny-flow"

@@ -1,0 +1,5 @@
+"""``python -m eventsae.cli``."""
+
+from eventsae.cli import main
+
+main()

@@ -1,0 +1,62 @@
+"""``eventsae demo`` (the whole study) and ``eventsae report``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+
+from eventsae import rundir
+from eventsae.study import STAGES, load_config, run_demo, summary_tables
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("demo")
+    def demo_cmd(
+        run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
+        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
+                                                  "powered for a 15 pp drop) or paper (the paper's protocol sizes)."),
+        config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
+                                                           "(a saved <run>/demo/config.json reproduces a run)."),
+        stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),
+        policy: list[str] = typer.Option([], "--policy", help="Run only these policies (their labels; repeatable)."),
+        print_config: bool = typer.Option(False, "--print-config", help="Print the resolved config as JSON and exit."),
+    ) -> None:
+        """The whole study end to end: record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
+        from rich.console import Console
+
+        try:
+            cfg = load_config(profile, config)
+        except (ValueError, OSError) as exc:
+            raise typer.BadParameter(str(exc)) from exc
+        if print_config:
+            typer.echo(json.dumps(cfg.model_dump(mode="json"), indent=2))
+            return
+        console = Console()
+        console.print(f"[bold]eventsae demo[/] · profile [cyan]{cfg.profile}[/] · run {run} · policies "
+                      f"{', '.join(p.name for p in cfg.policies)}")
+        t0 = time.perf_counter()
+        out = run_demo(run, cfg, stages=list(stage) or None, policies=list(policy) or None, console=console)
+        stages_t, head_t = summary_tables(run, out["timings"])
+        console.print(stages_t)
+        console.print(head_t)
+        console.print(f"this invocation: {time.perf_counter() - t0:.0f} s")
+        if out["report"]:
+            console.print(f"report: [bold]{out['report']}[/]")
+
+    @app.command("report")
+    def report_cmd(run: Path = typer.Option(..., "--run", "-r", help="Run directory.")) -> None:
+        """Write <run>/report/: index.html (self-contained), tables as CSV and Markdown, figures as PNG and SVG."""
+        from eventsae.report import ReportConfig, build_report
+
+        meta = Path(run) / "demo" / "config.json"
+        fields = rundir.read_json(meta)["config"].get("report", {}) if meta.exists() else {}
+        typer.echo(str(build_report(run, ReportConfig(**fields))))
+
+

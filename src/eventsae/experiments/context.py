@@ -1,0 +1,78 @@
+"""What the experiments share: the run's SAEs, codes and recorded config, and the evaluation seeds.
+
+The factories here are module-level functions so that Ray workers can rebuild them by reference.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from eventsae.rundir import RunDirError
+
+EVALUATE_VARIATION_OFFSET = 80_000  # evaluation episodes use held-out variations apart from record (50_000) ones
+
+
+def load_site_sae(run_dir: str, site: str):
+    """The SAE trained for ``site`` in ``<run>/sae/<site>``."""
+    from eventsae.sae.files import load_sae
+    from eventsae.sae.training import sae_dir
+
+    return load_sae(sae_dir(Path(run_dir), site), site=site)
+
+
+def sae_identity(run_dir: Path, site: str) -> str:
+    """``<folder>:<sha256 of its SAE files>``: pins the trial database to the SAE it was run with."""
+    from eventsae.sae.training import sae_dir
+
+    folder = sae_dir(run_dir, site)
+    h = hashlib.sha256()
+    files = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix in (".json", ".safetensors", ".pt"))
+    if not files:
+        raise RunDirError(f"no SAE at {folder} (train it with `eventsae sae train --run {run_dir} --site {site}`)")
+    for p in files:
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return f"{folder}:{h.hexdigest()[:16]}"
+
+
+def recorded_config(run_dir: Path) -> dict:
+    """The record stage's config of a run ({} when the run has no recording)."""
+    p = Path(run_dir) / "rollouts" / "config.json"
+    if not p.exists():
+        return {}
+    return json.loads(p.read_text()).get("config", {})
+
+
+def evaluation_variations(seeds) -> list[int]:
+    """The held-out Meta-World variation of each evaluation episode seed."""
+    from eventsae.envs.suites import EVAL_VARIATIONS
+
+    return [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds]
+
+
+def ensure_codes(run: Path, site: str, agg, dtype: str = "float32", progress: bool = True):
+    """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read)."""
+    from eventsae import rundir
+    from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
+
+    out = codes_dir(run, site, agg)
+    if not rundir.is_complete(out):
+        compute_codes(run, load_site_sae(str(run), site), CodesConfig(site=site, aggregation=agg, dtype=dtype),
+                      progress=progress)
+    return CodesStore(out)
+
+
+def ensure_raw_codes(run: Path, site: str, agg, progress: bool = True):
+    """The raw activations aggregated like the codes (the probes' baseline input), computed once."""
+    from eventsae import rundir
+    from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
+    from eventsae.store import ActivationStore, site_dir
+
+    raw_dir = codes_dir(run, site, agg).parent / f"raw-{agg.tag}"
+    if not rundir.is_complete(raw_dir):
+        dim = ActivationStore.open(site_dir(run, site)).dim
+        compute_codes(run, RawActivations(dim, site), CodesConfig(site=site, aggregation=agg), out=raw_dir,
+                      progress=progress)
+    return CodesStore(raw_dir)
