@@ -82,7 +82,7 @@ def test_a_run_directory_refuses_another_config(tmp_path):
     other = cfg.model_copy(update={"record": RecordSettings(episodes_per_task=1)})
     with pytest.raises(RunDirError, match="record.episodes_per_task"):
         prepare_run(tmp_path, other)
-    with pytest.raises(ValueError, match="unknown stages"):
+    with pytest.raises(ValueError, match="unknown stage"):
         run_demo(tmp_path, cfg, stages=["recrod"])
 
 

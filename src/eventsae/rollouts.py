@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError, atomic_write_bytes
 
 _EP = re.compile(r"^episode_(\d+)\.parquet$")
@@ -48,7 +49,7 @@ def episode_name(episode: int) -> str:
 
 
 def rollouts_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / "rollouts"
+    return RunLayout(run_dir).rollouts
 
 
 class RolloutWriter:

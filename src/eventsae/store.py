@@ -42,6 +42,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import FORMAT_VERSION, RunDirError, atomic_write_bytes, atomic_write_json, read_json
 
 TOKEN_KINDS = ("image", "text", "state", "action")
@@ -100,7 +101,7 @@ def episode_file(episode: int) -> str:
 
 
 def site_dir(run_dir: Path, site: str) -> Path:
-    return Path(run_dir) / "activations" / site
+    return RunLayout(run_dir).activations(site)
 
 
 @dataclass

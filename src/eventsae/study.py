@@ -31,12 +31,14 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae import rundir
+from eventsae.layout import RunLayout
+from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage, plan_codes
 from eventsae.rundir import RunDirError
 
 if TYPE_CHECKING:
@@ -44,8 +46,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-STAGES = ("record", "sae", "keyframes", "events", "labels", "rank", "experiments", "report")
-POLICY_STAGES = STAGES[:-1]
+STAGES = STAGE_NAMES  # the stage table is eventsae.pipeline.STAGES
 EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes",
                "gallery")
 
@@ -164,6 +165,12 @@ class StudyConfig(BaseModel):
     rank: RankSettings = Field(default_factory=RankSettings)
     experiments: ExperimentSettings = Field(default_factory=ExperimentSettings)
     report: dict = Field(default_factory=dict, description="eventsae.report.ReportConfig fields")
+
+    def task_list(self) -> list[str]:
+        """The recorded tasks: ``tasks``, else every task of the suite."""
+        from eventsae.envs.suites import get_suite
+
+        return list(self.tasks or get_suite(self.suite))
 
     @model_validator(mode="after")
     def _check(self):
@@ -298,7 +305,7 @@ class Timings:
     """``<run>/demo/timings.json``: the latest wall time and status of every (policy, stage)."""
 
     def __init__(self, run_dir: Path):
-        self.path = Path(run_dir) / "demo" / "timings.json"
+        self.path = RunLayout(run_dir).study_timings
         old = rundir.read_json(self.path) if self.path.exists() else {}
         self.entries: dict[tuple[str, str], dict] = {(e["policy"], e["stage"]): e for e in old.get("stages", [])}
         self.order = [(e["policy"], e["stage"]) for e in old.get("stages", [])]
@@ -328,142 +335,8 @@ class Timings:
 
 
 def sub_run(run_dir: Path, plan: PolicyPlan) -> Path:
-    return Path(run_dir) / plan.name
-
-
-def _record_config(cfg: StudyConfig, plan: PolicyPlan):
-    from eventsae.recording import RecordConfig
-
-    r = cfg.record
-    return RecordConfig(policy=plan.policy, suite=cfg.suite, tasks=cfg.tasks, episodes_per_task=r.episodes_per_task,
-                        sites=list(plan.sites), token_kinds=r.token_kinds, activation_dtype=r.activation_dtype,
-                        batch_size=r.batch_size, image_size=r.image_size, seed=r.seed, max_steps=r.max_steps, threads=cfg.threads)
-
-
-def _tasks(cfg: StudyConfig) -> list[str]:
-    from eventsae.envs.suites import get_suite
-
-    return list(cfg.tasks or get_suite(cfg.suite))
-
-
-def stage_record(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from eventsae.recording import record
-    from eventsae.rollouts import Rollouts
-
-    sub = sub_run(run_dir, plan)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=True) as bar:
-        task = bar.add_task("recording", total=None)
-
-        def cb(done, total, name):
-            bar.update(task, completed=done, total=total, description=f"recording {name}")
-
-        record(sub, _record_config(cfg, plan), progress=cb)
-    eps = Rollouts.open(sub).episode_table()
-    return f"{len(eps)} episodes, SR {100 * eps['success'].mean():.0f}%"
-
-
-def sae_config(cfg: StudyConfig, plan: PolicyPlan):
-    """The SAETrainConfig of a policy's sites: the demo's ``sae``, the policy's token kind, the policy's ``sae``."""
-    from eventsae.sae.config import SAETrainConfig
-
-    fields = {"threads": cfg.threads, **cfg.sae}
-    if plan.token_kind:
-        fields["token_kind"] = plan.token_kind
-    return SAETrainConfig(**{**fields, **plan.sae})
-
-
-def stage_sae(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.sae.training import train_site
-
-    sub = sub_run(run_dir, plan)
-    parts = []
-    for site in plan.sites:
-        d = train_site(sub, site, sae_config(cfg, plan), progress=True)
-        parts.append(f"{site}: FVE {d['fve']:.3f}, L0 {d['l0_inference']:.1f}, alive {100 * d['alive_fraction']:.0f}%")
-    return "; ".join(parts)
-
-
-def stage_keyframes(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    import pandas as pd
-
-    from eventsae.events.keyframes import KeyframesConfig, run_keyframes
-
-    out = run_keyframes(sub_run(run_dir, plan), KeyframesConfig(**cfg.keyframes))
-    kf = pd.read_parquet(out)
-    return f"{len(kf) / max(kf['episode'].nunique(), 1):.2f} keyframes per rollout"
-
-
-def stage_events(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.events.stage import EventsConfig, run_events
-
-    done = run_events(sub_run(run_dir, plan), EventsConfig(**cfg.events))
-    return ", ".join(f"{k} {v}" for k, v in done.items() if isinstance(v, (int, float)) and not isinstance(v, bool))
-
-
-def _annotate_dir(sub: Path, cfg: StudyConfig) -> Path:
-    from eventsae.events.labels import AnnotateConfig, _tag
-    from eventsae.events.keyframes import stage_dir
-
-    a = AnnotateConfig(**cfg.labels)
-    return stage_dir(sub, f"annotate_{_tag(a.backend, a.vlm.model)}")
-
-
-def stage_labels(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.events.labels import AnnotateConfig, run_annotate
-
-    done = run_annotate(sub_run(run_dir, plan), AnnotateConfig(**cfg.labels))
-    msg = f"{done['labelled']} of {done['clusters']} clusters labelled ({done['source']})"
-    if done.get("failed"):
-        msg += f"; no label for {len(done['failed'])} (see events/labels_failures.json; re-run to retry)"
-    return msg
-
-
-def site_aggregation(sub: Path, plan: PolicyPlan, site: str):
-    """The token aggregation of a site's codes: the configured one, else kind_mean:action when action rows exist, else mean."""
-    from eventsae.ranking.codes import AggregationConfig
-    from eventsae.store import ActivationStore, site_dir
-
-    if site in plan.aggregation:
-        return AggregationConfig.parse(plan.aggregation[site])
-    store = ActivationStore.open(site_dir(sub, site))
-    eps = store.episodes()
-    if not eps:
-        raise RunDirError(f"{store.path}: no recorded episodes")
-    if plan.token_kind:  # the SAE's own token set
-        return AggregationConfig(mode="kind_mean", token_kind=plan.token_kind)
-    kinds = set(store.index([eps[0]], ["token_kind"])["token_kind"].astype(str))
-    return AggregationConfig(mode="kind_mean", token_kind="action") if "action" in kinds else AggregationConfig(mode="mean", token_kind=None)
-
-
-def _codes(sub: Path, plan: PolicyPlan, site: str):
-    from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
-    from eventsae.experiments.context import load_site_sae
-
-    agg = site_aggregation(sub, plan, site)
-    out = codes_dir(sub, site, agg)
-    if not rundir.is_complete(out):
-        compute_codes(sub, load_site_sae(str(sub), site), CodesConfig(site=site, aggregation=agg), progress=True)
-    return CodesStore(out), agg
-
-
-def stage_rank(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    from eventsae.ranking.scoring import RankConfig, rank
-
-    sub = sub_run(run_dir, plan)
-    out = []
-    for site in plan.sites:
-        codes, agg = _codes(sub, plan, site)
-        r = cfg.rank
-        path = rank(sub, RankConfig(site=site, k=plan.k, w=r.w, aggregation=agg, edge=r.edge, seed=r.seed,
-                                    heatmap_features=r.heatmap_features), codes=codes, progress=True)
-        done = rundir.read_json(path / "COMPLETE.json")
-        if site == plan.main_site:
-            ranks = rundir.read_json(path / "rankings.json")
-            out.append(f"{site}: {done.get('n_alive')} alive, event-aligned top-{plan.k} {ranks['event_aligned']}")
-    return "; ".join(out)
+    """A policy's sub-run folder in a study's run directory."""
+    return RunLayout(run_dir).sub_run(plan.name).root
 
 
 class Experiments:
@@ -486,7 +359,7 @@ class Experiments:
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
             env=f"metaworld:image_size={size}", policy=str(plan.policy),
-            saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or _tasks(cfg)), seeds=seeds,
+            saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or cfg.task_list()), seeds=seeds,
             variations=[int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds],
             max_steps=self.x.max_steps, batch_size=self.x.batch_size, group_rows=self.x.group_rows)
         self.executor = LocalExecutor()
@@ -630,7 +503,7 @@ class Experiments:
                         f"at least {folds} of each (record more episodes)")
         out = []
         for site in self.plan.sites:
-            codes, agg = _codes(self.sub, self.plan, site)
+            codes, agg = plan_codes(RunLayout(self.sub), self.plan, site)
             raw_dir = codes_dir(self.sub, site, agg).parent / f"raw-{agg.tag}"
             if not rundir.is_complete(raw_dir):
                 dim = ActivationStore.open(site_dir(self.sub, site)).dim
@@ -726,28 +599,9 @@ def enabled_experiments(cfg: StudyConfig, plan: PolicyPlan) -> list[str]:
 
 
 def stage_done(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, stage: str) -> bool:
-    """Whether a stage's COMPLETE markers are all there (so the demo skips it)."""
-    sub = sub_run(run_dir, plan)
-    if stage == "record":
-        return rundir.is_complete(sub / "rollouts")
-    if stage == "sae":
-        return all(rundir.is_complete(sub / "sae" / s) for s in plan.sites)
-    if stage == "keyframes":
-        return rundir.is_complete(sub / "events" / "stages" / "keyframes") and (sub / "events" / "keyframes.parquet").exists()
-    if stage == "events":
-        return rundir.is_complete(sub / "events" / "stages" / "events")
-    if stage == "labels":
-        return rundir.is_complete(_annotate_dir(sub, cfg)) and (sub / "events" / "labels.json").exists()
-    if stage == "rank":
-        return all(rundir.is_complete(sub / "rankings" / s) for s in plan.sites)
-    if stage == "experiments":
-        return all(rundir.is_complete(sub / "experiments" / n) for n in enabled_experiments(cfg, plan))
-    raise ValueError(f"unknown stage {stage!r}")
-
-
-STAGE_FUNCS: dict[str, Callable] = {"record": stage_record, "sae": stage_sae, "keyframes": stage_keyframes,
-                                    "events": stage_events, "labels": stage_labels, "rank": stage_rank,
-                                    "experiments": stage_experiments}
+    """Whether a policy stage's outputs are all there (so the study skips it)."""
+    st = get_stage(stage)
+    return st.is_done(RunLayout(sub_run(run_dir, plan)), st.configure(cfg, plan))
 
 
 # ---------------------------------------------------------------------------------------
@@ -756,7 +610,7 @@ STAGE_FUNCS: dict[str, Callable] = {"record": stage_record, "sae": stage_sae, "k
 
 def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
     """Create or validate ``<run>/demo/config.json`` (a different config is refused, naming the keys)."""
-    rundir.prepare_stage(Path(run_dir) / "demo", cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
+    rundir.prepare_stage(RunLayout(run_dir).study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
                          seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed})
 
 
@@ -772,9 +626,8 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
     console = console or Console()
     run_dir = Path(run_dir)
     stages = list(stages or STAGES)
-    bad = [s for s in stages if s not in STAGES]
-    if bad:
-        raise ValueError(f"unknown stages {bad}; stages: {', '.join(STAGES)}")
+    for name in stages:
+        get_stage(name)  # a ValueError naming the stages
     plans = cfg.policies
     if policies:
         unknown = sorted(set(policies) - {p.name for p in plans})
@@ -786,11 +639,14 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
     torch.set_flush_denormal(True)
     timings = Timings(run_dir)
     results: dict[tuple[str, str], str] = {}
-    todo = [s for s in POLICY_STAGES if s in stages]
+    todo = [s for s in POLICY_STAGES if s.name in stages]
     for pi, plan in enumerate(plans):
-        for si, stage in enumerate(todo):
+        layout = RunLayout(sub_run(run_dir, plan))
+        for si, st in enumerate(todo):
+            stage = st.name
+            stage_cfg = st.configure(cfg, plan)
             head = f"[{pi + 1}/{len(plans)}] [bold]{plan.name}[/] · stage {si + 1}/{len(todo)} [cyan]{stage}[/]"
-            if stage_done(run_dir, cfg, plan, stage):
+            if st.is_done(layout, stage_cfg):
                 console.print(f"{head}  [dim]complete, skipped[/]")
                 timings.record(plan.name, stage, 0.0, "skipped", timings.entries.get((plan.name, stage), {}).get("result", ""))
                 results[(plan.name, stage)] = "complete (skipped)"
@@ -798,7 +654,7 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
             console.rule(head, align="left")
             t0 = time.perf_counter()
             try:
-                msg = STAGE_FUNCS[stage](run_dir, cfg, plan, console)
+                msg = st.run(layout, stage_cfg, console).summary
             except BaseException:
                 timings.record(plan.name, stage, time.perf_counter() - t0, "failed")
                 raise
@@ -808,11 +664,10 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
             console.print(f"  [green]done[/] in {dt:.1f} s: {msg}")
     report = None
     if "report" in stages:
-        from eventsae.report import ReportConfig, build_report
-
+        st = get_stage("report")
         console.rule("[bold]report[/]", align="left")
         t0 = time.perf_counter()
-        report = build_report(run_dir, ReportConfig(**cfg.report))
+        report = Path(st.run(RunLayout(run_dir), st.configure(cfg, None), console).summary)
         timings.record("", "report", time.perf_counter() - t0, "ran", str(report))
     return {"report": report, "timings": [timings.entries[k] for k in timings.order], "results": results}
 

@@ -28,7 +28,8 @@ from eventsae.events.encoders import (
     register_encoder,
 )
 from eventsae.events.stage import EventsConfig, run_events
-from eventsae.events.keyframes import KeyframesConfig, run_keyframes, stage_dir
+from eventsae.layout import RunLayout
+from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 from eventsae.rundir import RunDirError
 
 
@@ -241,7 +242,7 @@ def test_events_stage_recovers_planted_phases(pick_place_run):
     desc = np.load(run / "events" / "descriptors.npy")
     assert desc.shape[0] == len(ev) and np.allclose(np.linalg.norm(desc, axis=1), 1, atol=1e-5)
     # complete: a re-run skips; a changed clustering config is refused
-    assert run_events(run, EventsConfig(**FAST)) == json.loads((stage_dir(run, "events") / "COMPLETE.json").read_text())
+    assert run_events(run, EventsConfig(**FAST)) == json.loads((RunLayout(run).events_stage("events") / "COMPLETE.json").read_text())
     with pytest.raises(RunDirError, match="distance_threshold"):
         run_events(run, EventsConfig(**FAST, clustering={"distance_threshold": 0.3}))
 
@@ -275,7 +276,7 @@ def test_events_stage_bad_input(pick_place_run, tmp_path):
     assert summary["failed_episodes"] == [1]
     ev = pd.read_parquet(run / "events" / "clusters.parquet")
     assert 1 not in set(ev.episode) and 100 in set(ev.episode)
-    warns = json.loads((stage_dir(run, "events") / "warnings.json").read_text())["warnings"]
+    warns = json.loads((RunLayout(run).events_stage("events") / "warnings.json").read_text())["warnings"]
     assert any("episode 100" in m and "clamped" in m for m in warns)
-    fails = json.loads((stage_dir(run, "events") / "failures.json").read_text())["failures"]
+    fails = json.loads((RunLayout(run).events_stage("events") / "failures.json").read_text())["failures"]
     assert fails[0]["episode"] == 1 and "episode 1" in fails[0]["error"]

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from eventsae.layout import RunLayout
 from eventsae.events.keyframes import (
     KeyframesConfig,
     _shortest_path,
@@ -19,10 +20,8 @@ from eventsae.events.keyframes import (
     awe_waypoints_bruteforce,
     feasibility_matrix,
     gripper_changes,
-    keyframes_path,
     max_reconstruction_error,
     run_keyframes,
-    stage_dir,
 )
 
 
@@ -199,7 +198,7 @@ def test_long_trajectory_result_is_valid():
 def test_keyframes_stage_on_planted_episodes(pick_place_run):
     run, truth = pick_place_run(n_episodes=3)
     out = run_keyframes(run, KeyframesConfig())
-    assert out == keyframes_path(run)
+    assert out == RunLayout(run).keyframes
     df = pd.read_parquet(out)
     for col in ("episode", "task", "instruction", "success", "t", "rank", "T", "progress", "ee_x", "gripper"):
         assert col in df.columns
@@ -211,7 +210,7 @@ def test_keyframes_stage_on_planted_episodes(pick_place_run):
         # every planted corner with a real turn has a keyframe within a few frames
         for c in info["bounds"][[1, 2, 4, 5, 6]]:
             assert np.min(np.abs(ep["t"].to_numpy() - c)) <= 3, (e, c, ep["t"].tolist())
-    assert json.loads((stage_dir(run, "keyframes") / "COMPLETE.json").read_text())["episodes"] == len(truth)
+    assert json.loads((RunLayout(run).events_stage("keyframes") / "COMPLETE.json").read_text())["episodes"] == len(truth)
     # a second run skips, a different config is refused
     mtime = out.stat().st_mtime_ns
     run_keyframes(run, KeyframesConfig())
@@ -248,7 +247,7 @@ def test_keyframes_stage_records_bad_episodes_and_goes_on(tmp_path):
     write_episode(w, 3, "pick-place", "pick it", ee[:1], opening[:1], g[:1], obj[:1], goal)  # a single step
     df = pd.read_parquet(run_keyframes(tmp_path, KeyframesConfig()))
     assert sorted(df.episode.unique().tolist()) == [0, 2]
-    fails = json.loads((stage_dir(tmp_path, "keyframes") / "failures.json").read_text())
+    fails = json.loads((RunLayout(tmp_path).events_stage("keyframes") / "failures.json").read_text())
     assert fails["failures"][0]["episode"] == 1 and "episode 1" in fails["failures"][0]["error"] and "t = [7]" in fails["failures"][0]["error"]
     assert any("episode 3" in m for m in fails["warnings"])
     import shutil

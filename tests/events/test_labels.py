@@ -10,7 +10,8 @@ import pytest
 
 from eventsae.events.labels import PHASES, AnnotateConfig, KinematicConfig, event_phases, kinematic_labels, run_annotate
 from eventsae.events.stage import EventsConfig, run_events
-from eventsae.events.keyframes import run_keyframes, stage_dir
+from eventsae.layout import RunLayout
+from eventsae.events.keyframes import run_keyframes
 from events_synth import pick_place_episode
 
 
@@ -83,7 +84,7 @@ def test_annotate_stage_kinematic(pick_place_run):
     # the phases planted in every episode show up among the clusters' labels
     assert {"pre_grasp", "post_grasp"} <= {v["phase"] for v in labels.values()}
     assert json.loads((run / "events" / "labels_failures.json").read_text()) == {}
-    assert (stage_dir(run, "annotate_kinematic") / "COMPLETE.json").exists()
+    assert (RunLayout(run).events_stage("annotate_kinematic") / "COMPLETE.json").exists()
     # complete: a re-run skips and restores labels.json from labels_kinematic.json
     (run / "events" / "labels.json").write_text("{}")
     assert run_annotate(run, AnnotateConfig())["labelled"] == len(clusters)

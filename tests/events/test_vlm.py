@@ -28,7 +28,8 @@ from eventsae.events.vlm import (
     parse_reply,
     request_label,
 )
-from eventsae.events.keyframes import run_keyframes, stage_dir
+from eventsae.layout import RunLayout
+from eventsae.events.keyframes import run_keyframes
 
 GOOD = json.dumps({"phrase": "closing the gripper on the block", "phase": "immobilization"})
 
@@ -237,19 +238,19 @@ def test_annotate_with_a_vlm_records_failures_and_resumes_from_cache(server, clu
     assert labels[first] == {**parse_reply(GOOD), "source": "vlm:tiny-vlm"}
     assert second in fails and fails[second]["attempts"] == 2 and second not in labels
     assert len(labels) == n - 1 and summary["failed"] == [second]
-    assert not (stage_dir(run, "annotate_vlm_tiny-vlm") / "COMPLETE.json").exists()
+    assert not (RunLayout(run).events_stage("annotate_vlm_tiny-vlm") / "COMPLETE.json").exists()
     req = s.requests[0]
     assert req["headers"]["Authorization"] == "Bearer k123"
     content = req["body"]["messages"][0]["content"]
     assert f"Cluster id: {first}" in content[0]["text"] and len([c for c in content if c["type"] == "image_url"]) == 2 * 5
-    assert "k123" not in (stage_dir(run, "annotate_vlm_tiny-vlm") / "config.json").read_text()
+    assert "k123" not in (RunLayout(run).events_stage("annotate_vlm_tiny-vlm") / "config.json").read_text()
     # the endpoint recovers: a re-run asks only for the failed cluster (the rest comes from the cache)
     before = len(s.requests)
     s.script = [("ok", GOOD)]
     summary2 = run_annotate(run, cfg)
     assert summary2["failed"] == [] and len(s.requests) == before + 1
     assert len(json.loads((run / "events" / "labels.json").read_text())) == n
-    assert (stage_dir(run, "annotate_vlm_tiny-vlm") / "COMPLETE.json").exists()
+    assert (RunLayout(run).events_stage("annotate_vlm_tiny-vlm") / "COMPLETE.json").exists()
 
 
 def test_annotate_with_the_endpoint_down(clustered_run):

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from eventsae.layout import RunLayout
 
 sae_app = typer.Typer(help="BatchTopK SAEs per hook site: train, evaluate.", no_args_is_help=True)
 
@@ -79,8 +80,9 @@ def eval_cmd(
     from eventsae.sae.training import evaluate_site
 
     sites = site
-    if not sites and (run / "sae").exists():
-        sites = sorted(p.name for p in (run / "sae").iterdir() if (p / "cfg.json").exists())
+    sae_root = RunLayout(run).sae_root
+    if not sites and sae_root.exists():
+        sites = sorted(p.name for p in sae_root.iterdir() if (p / "cfg.json").exists())
     if not sites:
         raise typer.BadParameter(f"{run} has no trained SAEs (run `eventsae sae train` first)")
     for s in sites:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from eventsae.layout import RunLayout
 from eventsae import rundir
 from eventsae.study import STAGES, load_config, run_demo, summary_tables
 
@@ -55,7 +56,7 @@ def register(app: typer.Typer) -> None:
         """Write <run>/report/: index.html (self-contained), tables as CSV and Markdown, figures as PNG and SVG."""
         from eventsae.report import ReportConfig, build_report
 
-        meta = Path(run) / "demo" / "config.json"
+        meta = RunLayout(run).study_config
         fields = rundir.read_json(meta)["config"].get("report", {}) if meta.exists() else {}
         typer.echo(str(build_report(run, ReportConfig(**fields))))
 

@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import atomic_write_bytes, atomic_write_json
 
 STRIP_OFFSETS = (-4, -2, 0, 2, 4)
@@ -64,7 +65,7 @@ _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
 def bundle_dir(run_dir: Path, task: str, episode: int, t: int) -> Path:
-    return Path(run_dir) / "events" / "bundles" / _SAFE.sub("_", task) / f"ep{int(episode):06d}_t{int(t):04d}"
+    return RunLayout(run_dir).bundles / _SAFE.sub("_", task) / f"ep{int(episode):06d}_t{int(t):04d}"
 
 
 def write_bundle(

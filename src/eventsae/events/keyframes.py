@@ -47,6 +47,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from eventsae.layout import RunLayout
 
 log = logging.getLogger(__name__)
 
@@ -665,15 +666,6 @@ def gripper_changes(gripper_action: np.ndarray) -> np.ndarray:
     return np.flatnonzero(closed[1:] != closed[:-1]) + 1
 
 
-def keyframes_path(run_dir: Path) -> Path:
-    return Path(run_dir) / "events" / "keyframes.parquet"
-
-
-def stage_dir(run_dir: Path, name: str) -> Path:
-    """Bookkeeping folder of one events-family stage: ``<run>/events/stages/<name>``."""
-    return Path(run_dir) / "events" / "stages" / name
-
-
 KEYFRAME_COLUMNS = (
     "episode", "task", "instruction", "variation", "seed", "success", "t", "rank", "T", "progress",
     "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "forced",
@@ -726,8 +718,8 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
 
     config = config or KeyframesConfig()
     run_dir = Path(run_dir)
-    sdir = stage_dir(run_dir, "keyframes")
-    out = keyframes_path(run_dir)
+    sdir = RunLayout(run_dir).events_stage("keyframes")
+    out = RunLayout(run_dir).keyframes
     prepare_stage(sdir, config.model_dump())
     if is_complete(sdir) and out.exists():
         log.info("keyframes: %s is complete, skipping", out)

@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.layout import RunLayout
 from eventsae.events.vlm import PHASES
 
 log = logging.getLogger(__name__)
@@ -228,8 +229,16 @@ def _exemplars(events: pd.DataFrame, desc: np.ndarray | None, n: int) -> pd.Data
     return events.iloc[picked]
 
 
-def _tag(backend: str, model: str) -> str:
-    return "kinematic" if backend == "kinematic" else "vlm_" + re.sub(r"[^A-Za-z0-9._-]+", "_", model)
+def annotate_tag(config: AnnotateConfig) -> str:
+    """The labeller's name in file names: ``kinematic`` or ``vlm_<model>``."""
+    if config.backend == "kinematic":
+        return "kinematic"
+    return "vlm_" + re.sub(r"[^A-Za-z0-9._-]+", "_", config.vlm.model)
+
+
+def annotate_stage_dir(run_dir: Path, config: AnnotateConfig) -> Path:
+    """The annotate stage's bookkeeping folder for this labeller."""
+    return RunLayout(run_dir).events_stage(f"annotate_{annotate_tag(config)}")
 
 
 def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[str, Any]:
@@ -238,33 +247,33 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
 
     from eventsae.events.bundles import strip_indices, upscale
     from eventsae.events.vlm import ChatClient, build_messages, build_prompt, request_label
-    from eventsae.events.keyframes import stage_dir
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or AnnotateConfig()
     run_dir = Path(run_dir)
-    out = run_dir / "events"
-    cpath = out / "clusters.parquet"
+    lay = RunLayout(run_dir)
+    out = lay.events
+    cpath = lay.clusters
     if not cpath.exists():
         raise RunDirError(f"{cpath} does not exist; run `eventsae events --run {run_dir}` first")
     if config.backend == "vlm" and not config.vlm.model:
         raise ValueError("the vlm backend needs a model name (--model)")
-    tag = _tag(config.backend, config.vlm.model)
-    sdir = stage_dir(run_dir, f"annotate_{tag}")
+    tag = annotate_tag(config)
+    sdir = annotate_stage_dir(run_dir, config)
     cfg_dump = config.model_dump()
     if config.backend == "kinematic":
         cfg_dump.pop("vlm")
     else:
         cfg_dump.pop("kinematic")
     prepare_stage(sdir, cfg_dump, ignore_keys=())
-    own = out / f"labels_{tag}.json"
+    own = lay.labels_of(tag)
     if is_complete(sdir) and own.exists():
         log.info("annotate: %s is complete, skipping", sdir)
-        atomic_write_json(out / "labels.json", read_json(own))
+        atomic_write_json(lay.labels, read_json(own))
         return read_json(sdir / "COMPLETE.json")
     events = pd.read_parquet(cpath)
-    table = pd.read_parquet(out / "cluster_table.parquet")
+    table = pd.read_parquet(lay.cluster_table)
     if config.only_recurring:
         keep = set(table.loc[table["recurring"], "cluster"])
         events = events[events["cluster"].isin(keep)]
@@ -278,7 +287,7 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     else:
         vc = config.vlm
         api_key = vc.api_key or (os.environ.get(vc.api_key_env) if vc.api_key_env else None)
-        desc_path = out / "descriptors.npy"
+        desc_path = lay.descriptors
         all_desc = np.load(desc_path) if desc_path.exists() else None
         full_events = pd.read_parquet(cpath)
         client = ChatClient(vc.base_url, vc.model, api_key=api_key, timeout_s=vc.timeout_s, temperature=vc.temperature,
@@ -316,13 +325,13 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
         finally:
             client.close()
     atomic_write_json(own, labels)
-    atomic_write_json(out / "labels.json", labels)
-    atomic_write_json(out / "labels_failures.json", failures)
+    atomic_write_json(lay.labels, labels)
+    atomic_write_json(lay.labels_failures, failures)
     summary = {"backend": config.backend, "source": "kinematic" if config.backend == "kinematic" else f"vlm:{config.vlm.model}",
                "clusters": int(len(table)), "labelled": len(labels), "failed": sorted(failures)}
     if failures:
         log.warning("annotate: %d of %d clusters got no label; see %s (re-run to retry)", len(failures), len(table),
-                    out / "labels_failures.json")
+                    lay.labels_failures)
     else:
         mark_complete(sdir, summary)
     return summary

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.layout import RunLayout
 from eventsae.events.bundles import STRIP_OFFSETS, bundle_complete, bundle_dir, strip_indices, write_bundle
 from eventsae.events.clustering import (
     ClusterConfig,
@@ -69,21 +70,22 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
 
     from eventsae.events.encoders import encode_batched, make_encoder
     from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, markdown_table, run_source
-    from eventsae.events.keyframes import _write_parquet, keyframes_path, stage_dir
+    from eventsae.events.keyframes import _write_parquet
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, atomic_write_text, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or EventsConfig()
     run_dir = Path(run_dir)
-    sdir = stage_dir(run_dir, "events")
-    kf_path = keyframes_path(run_dir)
+    lay = RunLayout(run_dir)
+    sdir = lay.events_stage("events")
+    kf_path = lay.keyframes
     if not kf_path.exists():
         raise RunDirError(f"{kf_path} does not exist; run `eventsae keyframes --run {run_dir}` first")
     prepare_stage(sdir, config.model_dump(), ignore_keys=("batch_size",))
     if is_complete(sdir):
         log.info("events: %s is complete, skipping", sdir)
         return read_json(sdir / "COMPLETE.json")
-    out = run_dir / "events"
+    out = lay.events
     kf = pd.read_parquet(kf_path)
     if config.episodes != "all":
         kf = kf[kf["success"] == (config.episodes == "success")]
@@ -185,14 +187,14 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     cols = ["episode", "task", "instruction", "success", "t", "rank", "T", "progress", "cluster", "recurring", "bundle",
             "ee_x", "ee_y", "ee_z", "gripper", "gripper_action"]
     events = events[[c for c in cols if c in events.columns]]
-    _write_parquet(out / "clusters.parquet", events)
-    _write_parquet(out / "cluster_table.parquet", table)
+    _write_parquet(lay.clusters, events)
+    _write_parquet(lay.cluster_table, table)
     atomic_write_text(out / "cluster_table.csv", table.to_csv(index=False))
     import io
 
     buf = io.BytesIO()
     np.save(buf, desc.astype(np.float32))
-    atomic_write_bytes(out / "descriptors.npy", buf.getvalue())
+    atomic_write_bytes(lay.descriptors, buf.getvalue())
 
     if config.write_bundles:  # give each bundle its cluster
         for row in events.itertuples(index=False):
@@ -205,7 +207,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     source, suite = run_source(run_dir)
     eps_per_task = events.groupby("task")["episode"].nunique().to_dict()
     stats = event_stats(events, table, events["episode"].nunique(), source, suite)
-    atomic_write_text(out / "event_stats.csv", stats.to_csv(index=False))
+    atomic_write_text(lay.event_stats, stats.to_csv(index=False))
     atomic_write_text(out / "event_stats.md", markdown_table(stats))
     atomic_write_text(out / "event_stats_by_task.csv", event_stats_by_task(events, table, eps_per_task).to_csv(index=False))
     if config.figure:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from eventsae.layout import RunLayout
 
 STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring")
 
@@ -16,7 +17,7 @@ def run_source(run_dir: Path) -> tuple[str, str]:
     config.policy and config.suite, falling back to the run folder's name and "default"."""
     run_dir = Path(run_dir)
     source, suite = run_dir.resolve().name, "default"
-    path = run_dir / "rollouts" / "config.json"
+    path = RunLayout(run_dir).rollouts_config
     if path.exists():
         try:
             cfg = json.loads(path.read_text()).get("config", {})
@@ -56,7 +57,7 @@ def combine_event_stats(run_dirs: list[Path]) -> pd.DataFrame:
     """tab:event-stats over several runs (one policy each): their event_stats.csv rows stacked."""
     frames = []
     for r in run_dirs:
-        path = Path(r) / "events" / "event_stats.csv"
+        path = RunLayout(r).event_stats
         if not path.exists():
             raise FileNotFoundError(f"{path} does not exist; run `eventsae events --run {r}` first")
         frames.append(pd.read_csv(path))

@@ -9,6 +9,7 @@ import hashlib
 import json
 from pathlib import Path
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
 EVALUATE_VARIATION_OFFSET = 80_000  # evaluation episodes use held-out variations apart from record (50_000) ones
@@ -39,7 +40,7 @@ def sae_identity(run_dir: Path, site: str) -> str:
 
 def recorded_config(run_dir: Path) -> dict:
     """The record stage's config of a run ({} when the run has no recording)."""
-    p = Path(run_dir) / "rollouts" / "config.json"
+    p = RunLayout(run_dir).rollouts_config
     if not p.exists():
         return {}
     return json.loads(p.read_text()).get("config", {})
@@ -67,10 +68,10 @@ def ensure_codes(run: Path, site: str, agg, dtype: str = "float32", progress: bo
 def ensure_raw_codes(run: Path, site: str, agg, progress: bool = True):
     """The raw activations aggregated like the codes (the probes' baseline input), computed once."""
     from eventsae import rundir
-    from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
+    from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.store import ActivationStore, site_dir
 
-    raw_dir = codes_dir(run, site, agg).parent / f"raw-{agg.tag}"
+    raw_dir = RunLayout(run).raw_codes(site, agg.tag)
     if not rundir.is_complete(raw_dir):
         dim = ActivationStore.open(site_dir(run, site)).dim
         compute_codes(run, RawActivations(dim, site), CodesConfig(site=site, aggregation=agg), out=raw_dir,

@@ -58,6 +58,7 @@ import torch
 import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from eventsae.layout import RunLayout
 from eventsae import rundir
 from eventsae.rundir import RunDirError
 from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask
@@ -142,7 +143,7 @@ class CodesConfig(BaseModel):
 
 
 def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:
-    return Path(run_dir) / "codes" / site / aggregation.tag
+    return RunLayout(run_dir).codes(site, aggregation.tag)
 
 
 def sae_fingerprint(sae: SAELike) -> str:

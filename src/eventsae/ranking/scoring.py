@@ -55,6 +55,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.layout import RunLayout
 from eventsae import rundir
 from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rundir import RunDirError
@@ -101,21 +102,21 @@ def templates(w: int) -> np.ndarray:
 
 
 def events_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / "events"
+    return RunLayout(run_dir).events
 
 
 def load_events(run_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
     """(events, cluster_table or None, labels) from ``<run>/events``."""
-    root = events_dir(run_dir)
-    path = root / "clusters.parquet"
+    lay = RunLayout(run_dir)
+    path = lay.clusters
     if not path.exists():
         raise RunDirError(f"{path} not found: run the events stage first")
     events = pd.read_parquet(path)
     need = {"episode", "task", "t", "cluster", "recurring"}
     if missing := need - set(events.columns):
         raise RunDirError(f"{path} lacks columns {sorted(missing)}")
-    table = pd.read_parquet(root / "cluster_table.parquet") if (root / "cluster_table.parquet").exists() else None
-    labels = rundir.read_json(root / "labels.json") if (root / "labels.json").exists() else {}
+    table = pd.read_parquet(lay.cluster_table) if lay.cluster_table.exists() else None
+    labels = rundir.read_json(lay.labels) if lay.labels.exists() else {}
     return events, table, labels
 
 
@@ -427,7 +428,7 @@ def heatmap_frame(scores: Scores, labels: dict, n_features: int) -> pd.DataFrame
 
 
 def rankings_dir(run_dir: Path, site: str) -> Path:
-    return Path(run_dir) / "rankings" / site
+    return RunLayout(run_dir).rankings(site)
 
 
 def markdown_table(df: pd.DataFrame, floatfmt: str = ".1f") -> str:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.layout import RunLayout
 from eventsae import __version__, rundir
 from eventsae.report import figures as F
 from eventsae.report import tables as T
@@ -43,7 +44,7 @@ class ReportConfig(BaseModel):
 
 
 def report_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / "report"
+    return RunLayout(run_dir).report
 
 
 def _reasons(run: RunData, experiments: list[str], stage_hint: str) -> str:

@@ -19,12 +19,10 @@ import numpy as np
 import pandas as pd
 
 from eventsae import rundir
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
-
-STAGE_MARKERS = ("rollouts", "activations", "sae", "events", "rankings", "experiments")
-
 
 def _read_csv(path: Path) -> pd.DataFrame | None:
     if not path.exists():
@@ -58,10 +56,14 @@ class SubRun:
     label: str
     main_site: str | None = None  # from the demo config, when known
 
+    @property
+    def layout(self) -> RunLayout:
+        return RunLayout(self.root)
+
     # ------------------------------------------------------------------ identity
     @cached_property
     def record_config(self) -> dict:
-        meta = _read_json(self.root / "rollouts" / "config.json")
+        meta = _read_json(self.layout.rollouts_config)
         return (meta or {}).get("config", {})
 
     @property
@@ -76,7 +78,7 @@ class SubRun:
     @cached_property
     def episodes(self) -> pd.DataFrame | None:
         """One row per recorded episode (episode, task, instruction, variation, seed, length, success)."""
-        if not (self.root / "rollouts" / "episodes").exists():
+        if not self.layout.episodes.exists():
             return None
         from eventsae.rollouts import Rollouts
 
@@ -92,35 +94,35 @@ class SubRun:
 
     # ------------------------------------------------------------------ SAEs
     def sae_sites(self) -> list[str]:
-        root = self.root / "sae"
+        root = self.layout.sae_root
         if not root.exists():
             return []
         return sorted(p.name for p in root.iterdir() if (p / "diagnostics.json").exists())
 
     def sae_diagnostics(self, site: str) -> dict | None:
-        return _read_json(self.root / "sae" / site / "diagnostics.json")
+        return _read_json(self.layout.sae_diagnostics(site))
 
     # ------------------------------------------------------------------ events
     @cached_property
     def keyframes(self) -> pd.DataFrame | None:
-        return _read_parquet(self.root / "events" / "keyframes.parquet")
+        return _read_parquet(self.layout.keyframes)
 
     @cached_property
     def clusters(self) -> pd.DataFrame | None:
         """Clustered events: one row per keyframe event (episode, task, t, cluster, recurring, ...)."""
-        return _read_parquet(self.root / "events" / "clusters.parquet")
+        return _read_parquet(self.layout.clusters)
 
     @cached_property
     def cluster_table(self) -> pd.DataFrame | None:
-        return _read_parquet(self.root / "events" / "cluster_table.parquet")
+        return _read_parquet(self.layout.cluster_table)
 
     @cached_property
     def event_stats(self) -> pd.DataFrame | None:
-        return _read_csv(self.root / "events" / "event_stats.csv")
+        return _read_csv(self.layout.event_stats)
 
     @cached_property
     def labels(self) -> dict | None:
-        return _read_json(self.root / "events" / "labels.json")
+        return _read_json(self.layout.labels)
 
     def label_of(self, cluster) -> dict:
         lab = (self.labels or {}).get(str(cluster)) or {}
@@ -128,24 +130,24 @@ class SubRun:
 
     # ------------------------------------------------------------------ rankings
     def ranked_sites(self) -> list[str]:
-        root = self.root / "rankings"
+        root = self.layout.rankings_root
         if not root.exists():
             return []
         return sorted(p.name for p in root.iterdir() if rundir.is_complete(p))
 
     def rankings(self, site: str) -> dict | None:
-        return _read_json(self.root / "rankings" / site / "rankings.json")
+        return _read_json(self.layout.rankings(site) / "rankings.json")
 
     def heatmap(self, site: str) -> pd.DataFrame | None:
-        return _read_csv(self.root / "rankings" / site / "heatmap.csv")
+        return _read_csv(self.layout.rankings(site) / "heatmap.csv")
 
     def overlap(self, site: str) -> pd.DataFrame | None:
-        return _read_csv(self.root / "rankings" / site / "overlap.csv")
+        return _read_csv(self.layout.rankings(site) / "overlap.csv")
 
     @property
     def site_choice(self) -> dict | None:
         """The demo's choice of intervention site by Hooked SR (``experiments/site_choice.json``), if made."""
-        return _read_json(self.root / "experiments" / "site_choice.json")
+        return _read_json(self.layout.site_choice)
 
     @property
     def primary_site(self) -> str | None:
@@ -163,14 +165,14 @@ class SubRun:
 
     # ------------------------------------------------------------------ experiments
     def experiment_dir(self, name: str) -> Path:
-        return self.root / "experiments" / name
+        return self.layout.experiment(name)
 
     def plan(self, name: str) -> dict | None:
         return _read_json(self.experiment_dir(name) / "plan.json")
 
     def instances(self, kind: str) -> list[str]:
         """Experiment folders of one kind: ``zero_out`` first, then ``zero_out__<stream>`` (other streams' sites)."""
-        root = self.root / "experiments"
+        root = self.layout.experiments
         if not root.exists():
             return []
         extra = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith(kind + "__"))
@@ -207,7 +209,7 @@ class SubRun:
         return out
 
     def has_any(self) -> bool:
-        return any((self.root / m).exists() for m in STAGE_MARKERS)
+        return any(p.exists() for p in self.layout.stage_folders)
 
 
 @dataclass
@@ -224,21 +226,21 @@ class RunData:
         root = Path(run_dir)
         if not root.is_dir():
             raise RunDirError(f"{root} is not a run directory (it does not exist)")
-        demo_meta = _read_json(root / "demo" / "config.json")
+        demo_meta = _read_json(RunLayout(root).study_config)
         demo_cfg = (demo_meta or {}).get("config")
-        timings = _read_json(root / "demo" / "timings.json")
+        timings = _read_json(RunLayout(root).study_timings)
         subs: list[SubRun] = []
         if demo_cfg:
             for p in demo_cfg.get("policies", []):
-                label = p.get("label") or p["policy"]
+                label = p.get("label") or Path(p["policy"]).name  # as PolicyPlan.name
                 sites = p.get("sites") or []
-                subs.append(SubRun(root / label, label, sites[0] if sites else None))
+                subs.append(SubRun(RunLayout(root).sub_run(label).root, label, sites[0] if sites else None))
         else:
             own = SubRun(root, root.name)
             if own.has_any():
                 subs.append(own)
             else:
-                for child in sorted(p for p in root.iterdir() if p.is_dir() and p.name not in ("report", "demo")):
+                for child in sorted(p for p in root.iterdir() if p.is_dir() and p not in (RunLayout(root).report, RunLayout(root).study)):
                     sub = SubRun(child, child.name)
                     if sub.has_any():
                         subs.append(sub)

@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.layout import RunLayout
 from eventsae import rundir
 from eventsae.rundir import RunDirError
 
@@ -38,7 +39,7 @@ class GalleryConfig(BaseModel):
 
 
 def gallery_dir(sub_run: Path) -> Path:
-    return Path(sub_run) / "experiments" / "gallery"
+    return RunLayout(sub_run).gallery
 
 
 def _pick_key(trials: pd.DataFrame, cond: str) -> tuple[tuple[str, int, int], str]:
@@ -91,8 +92,8 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
 
     sub_run = Path(sub_run)
     out = gallery_dir(sub_run)
-    per_path = sub_run / "experiments" / "zero_out" / "zero_out_per_feature.csv"
-    plan_path = sub_run / "experiments" / "zero_out" / "plan.json"
+    per_path = RunLayout(sub_run).experiment("zero_out") / "zero_out_per_feature.csv"
+    plan_path = RunLayout(sub_run).experiment("zero_out") / "plan.json"
     if not per_path.exists() or not plan_path.exists():
         raise RunDirError(f"{per_path.parent}: no zero-out results to pick features from (run the zero-out experiment first)")
     per = pd.read_csv(per_path)

@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
 from eventsae.sae.config import ResolvedSAEConfig, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
@@ -51,7 +52,7 @@ class CheckpointError(RunDirError):
 
 
 def sae_dir(run_dir: Path, site: str) -> Path:
-    return Path(run_dir) / "sae" / site
+    return RunLayout(run_dir).sae(site)
 
 
 def geometric_median(points: torch.Tensor, iters: int = 100, tol: float = 1e-6) -> torch.Tensor:

@@ -1,0 +1,177 @@
+"""The run directory: every path of a run, named once.
+
+A run (or, in a study, each policy's sub-run ``<run>/<label>/``) holds::
+
+    rollouts/                   config.json, COMPLETE.json, episodes/episode_<id>.parquet (+ frames, sim states)
+    activations/<site>/         meta.json, index parquet, rows.zarr             (eventsae.store)
+    sae/<site>/                 SAE weights, diagnostics.json                   (eventsae.sae)
+    events/                     keyframes.parquet, bundles/, clusters.parquet, cluster_table.parquet,
+                                event_stats.csv, labels.json, stages/<stage>/   (eventsae.events)
+    codes/<site>/<agg>/         per-step SAE codes                              (eventsae.ranking.codes)
+    rankings/<site>/            rankings.json, features.parquet, heatmap.csv    (eventsae.ranking.scoring)
+    experiments/                trials.sqlite, site_choice.json, <experiment>/  (eventsae.experiments)
+
+and a study's top level adds ``demo/`` (config.json, timings.json) and ``report/``.
+:class:`RunLayout` is the only place these paths are joined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """The paths of one run directory (nothing is created or checked here)."""
+
+    root: Path
+
+    def __init__(self, root: Path | str):
+        object.__setattr__(self, "root", Path(root))
+
+    # -- a study's sub-runs and its own files ------------------------------------------------------
+
+    def sub_run(self, label: str) -> RunLayout:
+        """The sub-run of one policy of a study: ``<run>/<label>/``."""
+        return RunLayout(self.root / label)
+
+    @property
+    def stage_folders(self) -> tuple[Path, ...]:
+        """The folders the pipeline's stages write (one exists once a stage has run)."""
+        return (self.rollouts, self.activations_root, self.sae_root, self.events, self.rankings_root, self.experiments)
+
+    @property
+    def study(self) -> Path:
+        """The study's own folder (config.json, timings.json)."""
+        return self.root / "demo"
+
+    @property
+    def study_config(self) -> Path:
+        return self.study / "config.json"
+
+    @property
+    def study_timings(self) -> Path:
+        return self.study / "timings.json"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report"
+
+    # -- record ------------------------------------------------------------------------------------
+
+    @property
+    def rollouts(self) -> Path:
+        return self.root / "rollouts"
+
+    @property
+    def rollouts_config(self) -> Path:
+        return self.rollouts / "config.json"
+
+    @property
+    def episodes(self) -> Path:
+        """One parquet file per episode (and its frames and sim states)."""
+        return self.rollouts / "episodes"
+
+    @property
+    def activations_root(self) -> Path:
+        return self.root / "activations"
+
+    def activations(self, site: str) -> Path:
+        return self.activations_root / site
+
+    # -- SAE ---------------------------------------------------------------------------------------
+
+    @property
+    def sae_root(self) -> Path:
+        return self.root / "sae"
+
+    def sae(self, site: str) -> Path:
+        return self.sae_root / site
+
+    def sae_diagnostics(self, site: str) -> Path:
+        return self.sae(site) / "diagnostics.json"
+
+    # -- events ------------------------------------------------------------------------------------
+
+    @property
+    def events(self) -> Path:
+        return self.root / "events"
+
+    @property
+    def keyframes(self) -> Path:
+        return self.events / "keyframes.parquet"
+
+    def events_stage(self, name: str) -> Path:
+        """Bookkeeping folder of one events-family stage (keyframes, events, annotate_<backend>)."""
+        return self.events / "stages" / name
+
+    @property
+    def bundles(self) -> Path:
+        return self.events / "bundles"
+
+    @property
+    def clusters(self) -> Path:
+        return self.events / "clusters.parquet"
+
+    @property
+    def cluster_table(self) -> Path:
+        return self.events / "cluster_table.parquet"
+
+    @property
+    def descriptors(self) -> Path:
+        """Event descriptors [n_events, d] (npy), rows in clusters.parquet order."""
+        return self.events / "descriptors.npy"
+
+    @property
+    def event_stats(self) -> Path:
+        return self.events / "event_stats.csv"
+
+    @property
+    def labels(self) -> Path:
+        return self.events / "labels.json"
+
+    def labels_of(self, labeller: str) -> Path:
+        """One labeller's own labels (``labels.json`` is a copy of the latest one's)."""
+        return self.events / f"labels_{labeller}.json"
+
+    @property
+    def labels_failures(self) -> Path:
+        return self.events / "labels_failures.json"
+
+    # -- codes and rankings ------------------------------------------------------------------------
+
+    def codes(self, site: str, aggregation_tag: str) -> Path:
+        return self.root / "codes" / site / aggregation_tag
+
+    def raw_codes(self, site: str, aggregation_tag: str) -> Path:
+        """Raw activations aggregated like the codes (the probes' baseline input)."""
+        return self.root / "codes" / site / f"raw-{aggregation_tag}"
+
+    @property
+    def rankings_root(self) -> Path:
+        return self.root / "rankings"
+
+    def rankings(self, site: str) -> Path:
+        return self.rankings_root / site
+
+    # -- experiments -------------------------------------------------------------------------------
+
+    @property
+    def experiments(self) -> Path:
+        return self.root / "experiments"
+
+    def experiment(self, name: str) -> Path:
+        return self.experiments / name
+
+    @property
+    def trials_db(self) -> Path:
+        return self.experiments / "trials.sqlite"
+
+    @property
+    def site_choice(self) -> Path:
+        return self.experiments / "site_choice.json"
+
+    @property
+    def gallery(self) -> Path:
+        return self.experiment("gallery")
