@@ -33,7 +33,8 @@ import pandas as pd
 import zarr
 
 from eventsae import rundir
-from eventsae.ranking.codes import CodesStore, _write_npz, _write_parquet
+from eventsae.io import atomic_write_npz, atomic_write_parquet
+from eventsae.ranking.codes import CodesStore
 from eventsae.ranking.scoring import prepare_events, score_features, templates
 
 
@@ -56,10 +57,10 @@ def generate(path: Path, n_eps: int, T: int, m: int, active: int, ev_per_ep: int
     starts = np.arange(n_eps) * T
     ep = pd.DataFrame({"episode": np.arange(n_eps), "start": starts, "length": T, "n_rows_used": 0, "n_rows_dropped": 0,
                        "n_steps_filled": 0})
-    _write_parquet(path / "episodes.parquet", pa.Table.from_pandas(ep, preserve_index=False))
-    _write_parquet(path / "index.parquet", pa.table({"row": np.arange(n), "episode": np.repeat(np.arange(n_eps), T),
+    atomic_write_parquet(path / "episodes.parquet", pa.Table.from_pandas(ep, preserve_index=False))
+    atomic_write_parquet(path / "index.parquet", pa.table({"row": np.arange(n), "episode": np.repeat(np.arange(n_eps), T),
                                                      "t": np.tile(np.arange(T), n_eps)}))
-    _write_npz(path / "features.npz", n_episodes_firing=fire.astype(np.int32), alive=fire)
+    atomic_write_npz(path / "features.npz", n_episodes_firing=fire.astype(np.int32), alive=fire)
     rundir.mark_complete(path, {})
     tasks = np.arange(n_eps) % 4
     rows = []

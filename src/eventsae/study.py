@@ -9,7 +9,7 @@ the demo runs, in a sub-run ``<run>/<label>/``::
     events       events/bundles/, clusters.parquet, ...    eventsae.events
     labels       events/labels.json                        eventsae.events (kinematic labeller by default)
     rank         codes/<site>/, rankings/<site>/           eventsae.ranking.codes.compute_codes, eventsae.ranking.scoring.rank
-    experiments  experiments/trials.sqlite, experiments/<name>/   eventsae.experiments.definitions
+    experiments  experiments/trials.sqlite, experiments/<name>/   eventsae.experiments.registry
 
 and then ``report`` writes ``<run>/report/`` (:mod:`eventsae.report`). Every stage
 is a function call in this process; each one skips when its COMPLETE marker is
@@ -26,29 +26,25 @@ config (else it is refused, naming the keys that differ). Wall time per stage go
 from __future__ import annotations
 
 import datetime as _dt
-import functools
 import json
 import logging
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae import rundir
 from eventsae.layout import RunLayout
-from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage, plan_codes
+# the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
+from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
+from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
+from eventsae.ranking import RankOptions
 from eventsae.rundir import RunDirError
-
-if TYPE_CHECKING:
-    import pandas as pd
 
 log = logging.getLogger(__name__)
 
 STAGES = STAGE_NAMES  # the stage table is eventsae.pipeline.STAGES
-EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes",
-               "gallery")
 
 
 # ---------------------------------------------------------------------------------------
@@ -105,12 +101,7 @@ class RecordSettings(BaseModel):
     seed: int = 0
 
 
-class RankSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    w: int = Field(5, gt=0, description="window radius")
-    edge: Literal["clamp", "drop"] = "clamp"
-    heatmap_features: int = Field(30, ge=0)
-    seed: int = Field(0, description="seed of the random-alive draw")
+RankSettings = RankOptions  # the study's rank section is eventsae rank's options
 
 
 class ExperimentSettings(BaseModel):
@@ -339,265 +330,6 @@ def sub_run(run_dir: Path, plan: PolicyPlan) -> Path:
     return RunLayout(run_dir).sub_run(plan.name).root
 
 
-class Experiments:
-    """The closed-loop experiments of one sub-run, sharing one engine config and trial database."""
-
-    def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
-        from eventsae.envs import make_env
-        from eventsae.envs.suites import EVAL_VARIATIONS
-        from eventsae.experiments.context import EVALUATE_VARIATION_OFFSET, load_site_sae, sae_identity
-        from eventsae.experiments.executors import LocalExecutor
-        from eventsae.experiments.trials import EngineConfig
-        from eventsae.policies.base import load_policy
-
-        self.sub, self.cfg, self.plan, self.x = sub_run(run_dir, plan), cfg, plan, cfg.experiments
-        rec = rundir.read_json(self.sub / "rollouts" / "config.json")["config"]
-        size = int(rec.get("image_size", cfg.record.image_size))
-        seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))
-        self.factories = {"env_factory": functools.partial(make_env, image_size=size),
-                          "policy_factory": functools.partial(load_policy, plan.policy),
-                          "sae_factory": functools.partial(load_site_sae, str(self.sub))}
-        self.engine = EngineConfig(
-            env=f"metaworld:image_size={size}", policy=str(plan.policy),
-            saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or cfg.task_list()), seeds=seeds,
-            variations=[int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds],
-            max_steps=self.x.max_steps, batch_size=self.x.batch_size, group_rows=self.x.group_rows)
-        self.executor = LocalExecutor()
-
-    @property
-    def main_site(self) -> str:
-        """The intervention site: chosen by Hooked SR once the fidelity experiment ran (see :func:`choose_site`)."""
-        choice = self.sub / "experiments" / SITE_CHOICE_FILE
-        if choice.exists():
-            return rundir.read_json(choice)["site"]
-        if len(self.plan.sites) == 1 or not self.x.fidelity:
-            return self.plan.main_site
-        raise RunDirError(f"{self.sub}: the intervention site is chosen by Hooked SR; run the fidelity experiment first")
-
-    def rankings(self, site: str):
-        from eventsae.ranking.scoring import RankingResult, rankings_dir
-
-        return RankingResult.open(rankings_dir(self.sub, site))
-
-    def _run(self, plan, offline=None, seeded: bool = True) -> dict:
-        from eventsae.experiments import definitions as D
-
-        return D.run_experiment(self.sub, plan, self.engine, executor=self.executor, progress=True, offline=offline,
-                                table_kwargs={"seed": self.x.seed} if seeded else None, **self.factories)
-
-    def steering_alpha(self, site: str) -> float:
-        import numpy as np
-
-        from eventsae.store import ActivationStore, site_dir
-
-        if self.x.steering_alpha is not None:
-            return float(self.x.steering_alpha)
-        store = ActivationStore.open(site_dir(self.sub, site))
-        from eventsae.store import token_set_columns, token_set_mask
-
-        idx = store.index(columns=["row", *token_set_columns(self.plan.token_kind)])
-        idx = idx[token_set_mask(idx, self.plan.token_kind, where=str(store.path))]
-        if idx.empty:
-            raise RunDirError(f"{store.path}: no rows of token kind {self.plan.token_kind!r} to scale the steering α by")
-        pool = idx["row"].to_numpy()
-        rows = np.sort(np.random.default_rng(self.x.seed).choice(pool, size=min(len(pool), 20_000), replace=False))
-        x = store.read_rows(rows)
-        return float(self.x.steering_rho * np.linalg.norm(x, axis=1).mean())
-
-    def run(self, name: str) -> str:
-        """Run one experiment; returns a one-line result. Raises _Skip when the data cannot support it."""
-        from eventsae.experiments import definitions as D
-
-        x, tk = self.x, self.plan.token_kind
-        site = self.main_site if name != "fidelity" else self.plan.main_site
-        if name == "fidelity":
-            # offline metrics from the SAE stage's diagnostics: held-out episodes, the SAE's own token kind
-            offline = {}
-            for s in self.plan.sites:
-                d = rundir.read_json(self.sub / "sae" / s / "diagnostics.json")
-                offline[s] = {"fve": d["fve"], "alive_frac": d["alive_fraction"], "l0": d["l0_inference"]}
-            t = self._run(D.plan_fidelity(D.FidelityConfig(sites=list(self.plan.sites), token_kind=tk, seed=x.seed), self.engine),
-                          offline=offline, seeded=False)["fidelity"]
-            choice = choose_site(t, list(self.plan.sites))
-            streams = sorted({site_stream(s) for s in self.plan.sites})
-            choice["per_stream"] = {st: choose_site(t, [s for s in self.plan.sites if site_stream(s) == st])["site"]
-                                    for st in streams}
-            rundir.atomic_write_json(self.sub / "experiments" / SITE_CHOICE_FILE, choice)
-            r = t.iloc[0]
-            return (f"raw SR {100 * r['raw_sr']:.0f}%; hooked SR " +
-                    ", ".join(f"{s.split('.blocks.')[0]}.{s.split('.blocks.')[1].split('.')[0]} {100 * h:.0f}%"
-                              for s, h in zip(t["site"], t["hooked_sr"])) + f"; intervention site {choice['site']}")
-        if name == "zero_out":
-            t = self._run(D.plan_zero_out(D.ZeroOutConfig(site=site, k=self.plan.k, token_kind=tk, seed=x.seed), self.engine,
-                                          self.rankings(site)))["zero_out_summary"].set_index("ranking")
-            return ", ".join(f"{n} ΔSR {100 * t.loc[n, 'delta_sr']:+.1f} pp" for n in t.index)
-        if name == "zero_out_streams":
-            # the paper reports each stream (pi0.5 PG and AE) at its own layer: a zero-out at every other stream's
-            # best site by Hooked SR, into experiments/zero_out__<stream>/
-            choice = rundir.read_json(self.sub / "experiments" / SITE_CHOICE_FILE)
-            main_stream = site_stream(choice["site"])
-            others = {st: s for st, s in choice.get("per_stream", {}).items() if st != main_stream}
-            if not others:
-                raise _Skip("every recorded site is in one stream")
-            parts = []
-            for stream, s in sorted(others.items()):
-                p = D.plan_zero_out(D.ZeroOutConfig(site=s, k=self.plan.k, token_kind=tk, seed=x.seed), self.engine,
-                                    self.rankings(s))
-                p.name = f"zero_out__{stream}"
-                t = self._run(p)["zero_out_summary"].set_index("ranking")
-                parts.append(f"{s}: " + ", ".join(f"{n} ΔSR {100 * t.loc[n, 'delta_sr']:+.1f} pp" for n in t.index))
-            return "; ".join(parts)
-        if name == "alpha_sweep":
-            t = self._run(D.plan_alpha_sweep(D.AlphaSweepConfig(site=site, k=self.plan.k, token_kind=tk, seed=x.seed,
-                                                                alphas=list(x.alphas), rankings=list(x.alpha_rankings)),
-                                             self.engine, self.rankings(site)))["alpha_sweep"]
-            return f"{t['alpha'].nunique()} α values × {t['ranking'].nunique()} rankings"
-        if name == "target_offtarget":
-            if len(self.engine.tasks) < 2:
-                raise _Skip("the target/off-target probe needs at least two tasks")
-            t = self._run(D.plan_target_offtarget(D.TargetOffTargetConfig(
-                site=site, clusters_per_task=x.target_offtarget_clusters_per_task, token_kind=tk, seed=x.seed),
-                self.engine, self.rankings(site)), seeded=False)["target_offtarget"].iloc[0]
-            return f"{int(t['event_clusters'])} clusters: target SR {100 * t['target_sr']:.0f}%, off-target {100 * t['offtarget_sr']:.0f}%"
-        if name == "joint_dropout":
-            sites = list(self.plan.sites)
-            t = self._run(D.plan_joint_dropout(D.JointDropoutConfig(sites=sites, n_features=x.joint_dropout_features,
-                                                                    seeds=list(x.joint_dropout_seeds), token_kind=tk),
-                                               self.engine, {s: self._alive_for_dropout(s) for s in sites}))["joint_dropout"]
-            return ", ".join(f"{s}: ΔSR {100 * d:+.1f} pp" for s, d in zip(t["site"], t["delta_sr"]))
-        if name == "steering":
-            alpha = self.steering_alpha(site)
-            t = self._run(D.plan_steering(D.SteeringConfig(site=site, alpha=alpha, random_seeds=list(x.steering_random_seeds),
-                                                           token_kind=tk), self.engine, self.rankings(site)))["steering"]
-            return f"α = {alpha:.3g}: " + ", ".join(f"{i} SR {100 * s:.0f}%" for i, s in zip(t["intervention"], t["sr"]))
-        if name == "hook_sites":
-            hs = list(self.plan.hook_sites)
-            t = self._run(D.plan_hook_sites(D.HookSitesConfig(sites=hs, k=self.plan.k, token_kind=tk), self.engine,
-                                            {s: self.rankings(s) for s in hs}), seeded=False)["hook_sites"]
-            return ", ".join(f"{s}: top-K SR {100 * v:.0f}%" for s, v in zip(t["site"], t["topk_sr_mean"]))
-        if name == "probes":
-            return self._probes()
-        if name == "gallery":
-            from eventsae.report.gallery import GalleryConfig, build_gallery
-
-            out = build_gallery(self.sub, self.engine, GalleryConfig(n_features=x.gallery_features, n_frames=x.gallery_frames),
-                                **self.factories)
-            g = rundir.read_json(out / "gallery.json")
-            return f"{len(g['items'])} paired rollouts" + (f" ({g['note']})" if g.get("note") else "")
-        raise ValueError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
-
-    def _alive_for_dropout(self, site: str):
-        return self.rankings(site).alive
-
-    def _probes(self) -> str:
-        from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
-        from eventsae.experiments import definitions as D
-        from eventsae.rollouts import Rollouts
-        from eventsae.store import ActivationStore, site_dir
-
-        episodes = Rollouts.open(self.sub).episode_table()
-        n_ok, n_fail = int(episodes["success"].sum()), int((~episodes["success"].astype(bool)).sum())
-        folds = self.x.probe_folds
-        if min(n_ok, n_fail) < folds:
-            raise _Skip(f"{n_ok} successful and {n_fail} failed recorded rollouts; {folds}-fold stratified probes need "
-                        f"at least {folds} of each (record more episodes)")
-        out = []
-        for site in self.plan.sites:
-            codes, agg = plan_codes(RunLayout(self.sub), self.plan, site)
-            raw_dir = codes_dir(self.sub, site, agg).parent / f"raw-{agg.tag}"
-            if not rundir.is_complete(raw_dir):
-                dim = ActivationStore.open(site_dir(self.sub, site)).dim
-                compute_codes(self.sub, RawActivations(dim, site), CodesConfig(site=site, aggregation=agg), out=raw_dir, progress=True)
-            df = D.run_probes(self.sub, site, codes, CodesStore(raw_dir), episodes,
-                              D.ProbesConfig(folds=folds, seed=self.x.seed)).set_index("input")
-            out.append(f"{site}: SAE {df.loc['SAE', 'balanced_accuracy']:.2f} vs raw {df.loc['Raw hidden', 'balanced_accuracy']:.2f}")
-        return "; ".join(out)
-
-    def enabled(self) -> list[str]:
-        return enabled_experiments(self.cfg, self.plan)
-
-
-SITE_CHOICE_FILE = "site_choice.json"
-SITE_RULE = ("the recorded site with the highest Hooked SR (SR under the reconstruction hook); ties go to the higher "
-             "offline FVE, then to the site listed first in the config")
-
-
-def site_stream(site: str) -> str:
-    return site.split(".", 1)[0]
-
-
-def choose_site(fidelity: "pd.DataFrame", sites: list[str]) -> dict:
-    """The intervention site by Hooked SR (paper Section 3.1), with the tie rule of :data:`SITE_RULE`.
-
-    ``fidelity``: the fidelity table (columns site, hooked_sr, fve). Returns the choice, the rule
-    and every candidate's numbers, as written to ``experiments/site_choice.json``.
-    """
-    t = fidelity.set_index("site")
-    missing = [s for s in sites if s not in t.index]
-    if missing:
-        raise RunDirError(f"the fidelity table lacks sites {missing}")
-    order = {s: i for i, s in enumerate(sites)}
-    fve = lambda s: float(t.loc[s, "fve"]) if np.isfinite(t.loc[s, "fve"]) else -np.inf  # noqa: E731
-    best = sorted(sites, key=lambda s: (-float(t.loc[s, "hooked_sr"]), -fve(s), order[s]))[0]
-    return {"site": best, "rule": SITE_RULE,
-            "candidates": [{"site": s, "hooked_sr": float(t.loc[s, "hooked_sr"]), "fve": float(t.loc[s, "fve"])} for s in sites]}
-
-
-class _Skip(Exception):
-    """An experiment the recorded data cannot support; the reason goes to SKIPPED.json and the report."""
-
-
-def stage_experiments(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:
-    ex = Experiments(run_dir, cfg, plan)
-    try:
-        return _run_experiments(ex, console)
-    finally:
-        ex.executor.close()  # the worker's envs, kept across the experiments
-
-
-def _run_experiments(ex: "Experiments", console) -> str:
-    from eventsae.experiments.definitions import experiment_dir
-
-    plan = ex.plan
-    results = []
-    for name in ex.enabled():
-        d = experiment_dir(ex.sub, name)
-        if rundir.is_complete(d):
-            done = rundir.read_json(d / "COMPLETE.json")
-            results.append(f"{name}: " + (f"not run ({done['skipped']})" if "skipped" in done else done.get("result", "done")))
-            continue
-        console.print(f"    [bold]{plan.name}[/] · experiment [cyan]{name}[/]")
-        t0 = time.perf_counter()
-        try:
-            msg = ex.run(name)
-        except _Skip as skip:
-            log.warning("%s: %s not run: %s", plan.name, name, skip)
-            rundir.atomic_write_json(d / "SKIPPED.json", {"reason": str(skip)})
-            rundir.mark_complete(d, {"skipped": str(skip)})
-            results.append(f"{name}: not run ({skip})")
-            continue
-        (d / "SKIPPED.json").unlink(missing_ok=True)
-        rundir.mark_complete(d, {"result": msg, "seconds": round(time.perf_counter() - t0, 2)})
-        console.print(f"      {msg}  [dim]({time.perf_counter() - t0:.0f} s)[/]")
-        results.append(f"{name}: {msg}")
-    head = [r for r in results if r.startswith(("fidelity:", "zero_out:"))]
-    skipped = [r.split(":")[0] for r in results if "not run (" in r]
-    tail = f"; not run: {', '.join(skipped)}" if skipped else ""
-    return f"{len(results)} experiments" + (f" ({'; '.join(head)})" if head else "") + tail
-
-
-def enabled_experiments(cfg: StudyConfig, plan: PolicyPlan) -> list[str]:
-    """The experiments the config switches on for a policy, in running order."""
-    x = cfg.experiments
-    streams = {site_stream(s) for s in plan.sites}
-    on = {"fidelity": x.fidelity, "zero_out": x.zero_out, "zero_out_streams": x.zero_out and x.fidelity and len(streams) > 1,
-          "alpha_sweep": bool(x.alphas),
-          "target_offtarget": x.target_offtarget_clusters_per_task > 0, "joint_dropout": bool(x.joint_dropout_seeds),
-          "steering": x.steering, "hook_sites": x.hook_sites and len(plan.hook_sites) == 2, "probes": x.probes,
-          "gallery": x.zero_out and x.gallery_features > 0}
-    return [n for n in EXPERIMENTS if on[n]]
-
-
 def stage_done(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, stage: str) -> bool:
     """Whether a policy stage's outputs are all there (so the study skips it)."""
     st = get_stage(stage)
@@ -676,6 +408,7 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     """Rich tables: stage by stage (status, wall time, result) and the headline numbers."""
     from rich.table import Table
 
+    from eventsae.io import format_interval
     from eventsae.report.collect import RunData
     from eventsae.report.tables import RANKING_TITLES, headline
 
@@ -694,10 +427,10 @@ def summary_tables(run_dir: Path, timings: list[dict]):
         h.add_column(c, overflow="fold")
 
     def pct(v):
-        return f"{100 * v[0]:.1f}% [{100 * v[1]:.1f}, {100 * v[2]:.1f}]"
+        return format_interval(*v, unit="%")
 
     def pp(v):
-        return f"{100 * v[0]:+.1f} pp [{100 * v[1]:+.1f}, {100 * v[2]:+.1f}]"
+        return format_interval(*v, delta=True, unit=" pp")
 
     try:
         heads = headline(RunData.open(run_dir))

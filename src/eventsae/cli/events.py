@@ -131,11 +131,12 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, help="Write the combined table here (.csv or .md)."),
     ) -> None:
         """tab:event-stats over several runs (source policy x suite rows)."""
-        from eventsae.events.summary import combine_event_stats, markdown_table
+        from eventsae.events.summary import combine_event_stats
+        from eventsae.io import markdown_table
         from eventsae.rundir import atomic_write_text
 
         df = combine_event_stats(list(run))
-        text = markdown_table(df)
+        text = markdown_table(df, ".2f", right_align_numbers=True)
         if out is not None:
             atomic_write_text(out, df.to_csv(index=False) if out.suffix == ".csv" else text)
         typer.echo(text)

@@ -47,6 +47,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from eventsae.io import atomic_write_parquet
 from eventsae.layout import RunLayout
 
 log = logging.getLogger(__name__)
@@ -746,7 +747,7 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
         atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
         raise RunDirError(f"{run_dir}: no episode yielded keyframes ({len(failures)} failed); see {sdir / 'failures.json'}")
     df = pd.DataFrame(rows, columns=list(KEYFRAME_COLUMNS))
-    _write_parquet(out, df)
+    atomic_write_parquet(out, df)
     atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
     n_eps = len(groups) - len(failures)
     mark_complete(sdir, {
@@ -755,14 +756,3 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     })
     log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), out)
     return out
-
-
-def _write_parquet(path: Path, df) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from eventsae.rundir import atomic_write_bytes
-
-    sink = pa.BufferOutputStream()
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), sink)
-    atomic_write_bytes(Path(path), sink.getvalue().to_pybytes())

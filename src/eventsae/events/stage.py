@@ -69,8 +69,8 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     from rich.progress import Progress
 
     from eventsae.events.encoders import encode_batched, make_encoder
-    from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, markdown_table, run_source
-    from eventsae.events.keyframes import _write_parquet
+    from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
+    from eventsae.io import atomic_write_parquet, markdown_table
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, atomic_write_text, is_complete, mark_complete, prepare_stage, read_json
 
@@ -187,8 +187,8 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     cols = ["episode", "task", "instruction", "success", "t", "rank", "T", "progress", "cluster", "recurring", "bundle",
             "ee_x", "ee_y", "ee_z", "gripper", "gripper_action"]
     events = events[[c for c in cols if c in events.columns]]
-    _write_parquet(lay.clusters, events)
-    _write_parquet(lay.cluster_table, table)
+    atomic_write_parquet(lay.clusters, events)
+    atomic_write_parquet(lay.cluster_table, table)
     atomic_write_text(out / "cluster_table.csv", table.to_csv(index=False))
     import io
 
@@ -208,7 +208,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     eps_per_task = events.groupby("task")["episode"].nunique().to_dict()
     stats = event_stats(events, table, events["episode"].nunique(), source, suite)
     atomic_write_text(lay.event_stats, stats.to_csv(index=False))
-    atomic_write_text(out / "event_stats.md", markdown_table(stats))
+    atomic_write_text(out / "event_stats.md", markdown_table(stats, ".2f", right_align_numbers=True))
     atomic_write_text(out / "event_stats_by_task.csv", event_stats_by_task(events, table, eps_per_task).to_csv(index=False))
     if config.figure:
         steps = rollouts.steps(sorted(events["episode"].unique().tolist()))

@@ -64,18 +64,6 @@ def combine_event_stats(run_dirs: list[Path]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def markdown_table(df: pd.DataFrame, floatfmt: str = ".2f") -> str:
-    def cell(v):
-        if isinstance(v, (float, np.floating)):
-            return format(float(v), floatfmt)
-        return str(v)
-
-    head = "| " + " | ".join(df.columns) + " |"
-    sep = "| " + " | ".join("---:" if pd.api.types.is_numeric_dtype(df[c]) else "---" for c in df.columns) + " |"
-    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-    return "\n".join([head, sep, *body]) + "\n"
-
-
 def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path: Path, *, max_paths: int = 8, dpi: int = 120) -> Path:
     """fig:cluster-space: keyframes in end-effector position space, one 3-D panel per task,
     one colour per recurring cluster (non-recurring ones as grey crosses), with a few

@@ -48,7 +48,7 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -58,25 +58,14 @@ import torch
 import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from eventsae.io import atomic_write_npz, atomic_write_parquet
 from eventsae.layout import RunLayout
 from eventsae import rundir
+from eventsae.protocols import SAELike
 from eventsae.rundir import RunDirError
 from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask
 
 log = logging.getLogger(__name__)
-
-
-class SAELike(Protocol):
-    """What codes and interventions need from an SAE (see :mod:`eventsae.sae`)."""
-
-    d_in: int
-    d_sae: int
-    W_dec: torch.Tensor  # [d_sae, d_in]
-    metadata: dict
-
-    def encode(self, x: torch.Tensor) -> torch.Tensor: ...  # [..., d_in] -> [..., d_sae]
-
-    def decode(self, z: torch.Tensor) -> torch.Tensor: ...  # [..., d_sae] -> [..., d_in]
 
 
 class AggregationConfig(BaseModel):
@@ -350,9 +339,9 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     assert written == n_total, (written, n_total)
     ep_df = pd.DataFrame(ep_rows, columns=["episode", "start", "length", "n_rows_used", "n_rows_dropped", "n_steps_filled"])
     index = pa.table({"row": np.arange(n_total, dtype=np.int64), "episode": np.concatenate(idx_ep), "t": np.concatenate(idx_t)})
-    _write_parquet(out / "index.parquet", index)
-    _write_parquet(out / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
-    _write_npz(out / "features.npz", n_episodes_firing=fire_eps, alive=fire_eps > 0)
+    atomic_write_parquet(out / "index.parquet", index)
+    atomic_write_parquet(out / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
+    atomic_write_npz(out / "features.npz", n_episodes_firing=fire_eps, alive=fire_eps > 0)
     final = out / "codes.zarr"
     if final.exists():
         shutil.rmtree(final)
@@ -362,20 +351,6 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     rundir.mark_complete(out, summary)
     log.info("codes %s: %s", cfg.site, summary)
     return out
-
-
-def _write_parquet(path: Path, table: pa.Table) -> None:
-    sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
-    rundir.atomic_write_bytes(path, sink.getvalue().to_pybytes())
-
-
-def _write_npz(path: Path, **arrays) -> None:
-    import io
-
-    bio = io.BytesIO()
-    np.savez(bio, **arrays)
-    rundir.atomic_write_bytes(path, bio.getvalue())
 
 
 class CodesStore:
@@ -465,9 +440,9 @@ def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "fl
     index = pa.table({"row": np.arange(n_total, dtype=np.int64),
                       "episode": np.concatenate([np.full(len(z), e, np.int32) for e, z in items]),
                       "t": np.concatenate([np.arange(len(z), dtype=np.int32) for _, z in items])})
-    _write_parquet(path / "index.parquet", index)
-    _write_parquet(path / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
-    _write_npz(path / "features.npz", n_episodes_firing=fire, alive=fire > 0)
+    atomic_write_parquet(path / "index.parquet", index)
+    atomic_write_parquet(path / "episodes.parquet", pa.Table.from_pandas(ep_df, preserve_index=False))
+    atomic_write_npz(path / "features.npz", n_episodes_firing=fire, alive=fire > 0)
     if (path / "codes.zarr").exists():
         shutil.rmtree(path / "codes.zarr")
     tmp.rename(path / "codes.zarr")

@@ -43,42 +43,35 @@ clusters with labels, columns top features by R_event, cells A).
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from eventsae.io import atomic_write_npz, atomic_write_parquet, markdown_table
 from eventsae.layout import RunLayout
 from eventsae import rundir
+from eventsae.ranking import RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
 
-RANKINGS = ("event_aligned", "window_mean", "task_mean", "random_alive")
-RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
-                  "random_alive": "Random-alive"}
 TEMPLATE_NAMES = ("pulse", "step_up", "step_down")
 
 
-class RankConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RankConfig(RankOptions):
+    """One site's ranking: the user-facing :class:`~eventsae.ranking.RankOptions` and how to compute it."""
 
     site: str
     k: int = Field(5, gt=0, description="top-K features per ranking")
-    w: int = Field(5, gt=0, description="window radius")
     aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
-    edge: Literal["clamp", "drop"] = "clamp"
     recurring_only: bool = True
-    seed: int = Field(0, description="seed of the random-alive draw")
-    heatmap_features: int = Field(30, ge=0, description="columns of the heatmap (top features by R_event)")
     block_steps: int = Field(4096, gt=0, description="steps per tile (whole episodes)")
     block_features: int = Field(4096, gt=0)
     event_batch: int = Field(128, gt=0, description="events projected at once inside a tile")
@@ -431,28 +424,6 @@ def rankings_dir(run_dir: Path, site: str) -> Path:
     return RunLayout(run_dir).rankings(site)
 
 
-def markdown_table(df: pd.DataFrame, floatfmt: str = ".1f") -> str:
-    """A GitHub-style Markdown table (no optional dependency)."""
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(str(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for row in df.itertuples(index=False):
-        cells = [format(v, floatfmt) if isinstance(v, (float, np.floating)) and np.isfinite(v) else str(v) for v in row]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _npz_bytes(**arrays) -> bytes:
-    bio = io.BytesIO()
-    np.savez(bio, **arrays)
-    return bio.getvalue()
-
-
-def _parquet_bytes(df: pd.DataFrame) -> bytes:
-    bio = io.BytesIO()
-    df.to_parquet(bio, index=False)
-    return bio.getvalue()
-
-
 def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, progress: bool = True) -> Path:
     """Score and rank one site's features; writes ``<run>/rankings/<site>/`` and returns it.
 
@@ -489,10 +460,10 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         clusters = clusters.merge(cov, on=["task", "cluster"], how="left")
     feats = pd.DataFrame({"feature": np.arange(codes.n_features), "alive": scores.alive, "R_event": scores.R_event,
                           "R_window": scores.R_window, "R_task": scores.R_task})
-    rundir.atomic_write_bytes(out / "scores.npz", _npz_bytes(A=scores.A, B=scores.B, R_event=scores.R_event,
-                                                             R_window=scores.R_window, R_task=scores.R_task, alive=scores.alive))
-    rundir.atomic_write_bytes(out / "clusters.parquet", _parquet_bytes(clusters.drop(columns=["r"], errors="ignore")))
-    rundir.atomic_write_bytes(out / "features.parquet", _parquet_bytes(feats))
+    atomic_write_npz(out / "scores.npz", A=scores.A, B=scores.B, R_event=scores.R_event, R_window=scores.R_window,
+                     R_task=scores.R_task, alive=scores.alive)
+    atomic_write_parquet(out / "clusters.parquet", clusters.drop(columns=["r"], errors="ignore"))
+    atomic_write_parquet(out / "features.parquet", feats)
     rundir.atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
     ov = overlap_table(ranks, cfg.k)
     rundir.atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))

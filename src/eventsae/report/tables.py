@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from eventsae.io import format_interval, markdown_table
+from eventsae.ranking import RANKING_TITLES
 from eventsae.report.collect import RunData, SubRun
 
-RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
-                  "random_alive": "Random-alive"}
 RANKING_ORDER = list(RANKING_TITLES)
 
 # Column -> displayed header.
@@ -65,16 +65,6 @@ def _is_delta(col: str) -> bool:
     return col.startswith("delta")
 
 
-def _fmt_interval(v, lo, hi, delta: bool) -> str:
-    if v is None or not np.isfinite(v):
-        return "not run"
-    if delta:
-        s = f"{100 * v:+.1f}"
-        return s if not (np.isfinite(lo) and np.isfinite(hi)) else f"{s} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
-    s = f"{100 * v:.1f}"
-    return s if not (np.isfinite(lo) and np.isfinite(hi)) else f"{s} [{100 * lo:.1f}, {100 * hi:.1f}]"
-
-
 def _fmt_scalar(col: str, v) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"
@@ -117,7 +107,7 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
         lo, hi = f"{col}_lo", f"{col}_hi"
         head = HEADERS.get(col, col)
         if lo in df.columns and hi in df.columns:
-            out[head] = [("no reach" if nr and _is_delta(col) else _fmt_interval(v, a, b, _is_delta(col)))
+            out[head] = [("no reach" if nr and _is_delta(col) else format_interval(v, a, b, delta=_is_delta(col), missing="not run"))
                          for v, a, b, nr in zip(df[col], df[lo], df[hi], no_reach)]
             skip |= {lo, hi}
         elif col == "ranking":
@@ -129,12 +119,7 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
 
 def markdown(df: pd.DataFrame) -> str:
     """GitHub-style Markdown of an already formatted frame."""
-    cols = [str(c) for c in df.columns]
-    esc = lambda s: str(s).replace("|", "\\|").replace("\n", " ")  # noqa: E731
-    lines = ["| " + " | ".join(esc(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for row in df.itertuples(index=False):
-        lines.append("| " + " | ".join(esc(v) for v in row) + " |")
-    return "\n".join(lines) + "\n"
+    return markdown_table(df, floatfmt=None)
 
 
 def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame | None:
