@@ -1,9 +1,10 @@
 """Hook sites: stable names, capture and patch context managers.
 
-A site is named ``<stream>.blocks.<L>.<hook>``: stream ``vision``, ``backbone`` or
-``expert``; hook ``hook_resid_post`` (the block's output, after the residual
-addition) or ``hook_mlp_out`` (the MLP's output, before it is added back). Each
-policy maps site names to module paths (:meth:`HookedPolicy.site_module_path`).
+A site is named ``<stream>.blocks.<L>.<hook>``: a stream the policy declares
+(``Policy.streams``, e.g. ``backbone`` and ``expert``); hook ``hook_resid_post`` (the
+block's output, after the residual addition) or ``hook_mlp_out`` (the MLP's output,
+before it is added back). Each policy maps site names to module paths
+(:meth:`eventsae.protocols.HookedPolicy.site_module_path`).
 
 Before running a stream's forward pass, a policy publishes a :class:`ForwardInfo`
 describing the tokens of that pass (token kinds, action offsets, env step, call and
@@ -19,14 +20,17 @@ from __future__ import annotations
 import contextlib
 import re
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
 
-STREAMS = ("vision", "backbone", "expert")
+from eventsae.protocols import HookedPolicy
+
 HOOKS = ("hook_resid_post", "hook_mlp_out")
-_SITE_RE = re.compile(r"^(vision|backbone|expert)\.blocks\.(\d+)\.(hook_resid_post|hook_mlp_out)$")
+_STREAM = r"[a-z][a-z0-9_]*"
+STREAM_NAME = re.compile(rf"^{_STREAM}$")  # what a policy may declare as a stream
+_SITE_RE = re.compile(rf"^({_STREAM})\.blocks\.(\d+)\.(hook_resid_post|hook_mlp_out)$")
 
 
 class SiteError(ValueError):
@@ -48,8 +52,8 @@ class Site:
         m = _SITE_RE.match(name)
         if not m:
             raise SiteError(
-                f"malformed site name {name!r}: expected <stream>.blocks.<L>.<hook> with stream in "
-                f"{STREAMS} and hook in {HOOKS}"
+                f"malformed site name {name!r}: expected <stream>.blocks.<L>.<hook> with a lower-case stream "
+                f"name (one the policy declares, e.g. backbone) and hook in {HOOKS}"
             )
         return cls(m.group(1), int(m.group(2)), m.group(3))
 
@@ -96,24 +100,31 @@ class ForwardInfo:
         return np.asarray(self.token_kinds) == kind
 
 
-class HookedPolicy(Protocol):
-    """What capture and patch need from a policy."""
+def declared_streams(policy: HookedPolicy) -> tuple[str, ...]:
+    """The streams a policy declares (``policy.streams``), else the streams its site names use, in order."""
+    streams = getattr(policy, "streams", None)
+    if streams:
+        return tuple(streams)
+    return tuple(dict.fromkeys(Site.parse(s).stream for s in policy.sites()))
 
-    def sites(self) -> list[str]: ...
 
-    def site_module_path(self, site: str) -> str: ...
-
-    def root_module(self) -> torch.nn.Module: ...
-
-    def forward_info(self, stream: str) -> ForwardInfo: ...
+def check_site(policy: HookedPolicy, site: str) -> Site:
+    """The parsed site; SiteError naming the declared streams or the valid sites if the policy lacks it."""
+    parsed = Site.parse(site)
+    valid = policy.sites()
+    streams = declared_streams(policy)
+    name = getattr(getattr(policy, "config", None), "name", "") or type(policy).__name__
+    if parsed.stream not in streams:
+        raise SiteError(f"policy {name} has no stream {parsed.stream!r} (site {site!r}); declared streams: "
+                        f"{', '.join(streams)}; valid sites: {', '.join(valid)}")
+    if site not in valid:
+        raise SiteError(f"policy {name} has no site {site!r}; valid sites: {', '.join(valid)}")
+    return parsed
 
 
 def resolve_site(policy: HookedPolicy, site: str) -> tuple[Site, torch.nn.Module]:
-    """The parsed site and the module it hooks; SiteError listing valid sites if absent."""
-    parsed = Site.parse(site)
-    valid = policy.sites()
-    if site not in valid:
-        raise SiteError(f"policy has no site {site!r}; valid sites: {', '.join(valid)}")
+    """The parsed site and the module it hooks; SiteError naming the valid streams and sites if absent."""
+    parsed = check_site(policy, site)
     path = policy.site_module_path(site)
     try:
         module = policy.root_module().get_submodule(path)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from eventsae.envs.base import Observation
-from eventsae.policies.base import PolicyConfig, build_policy
+from eventsae.policies.base import build_policy, policy_config
 from eventsae.policies.common import StateScaler, build_instruction_tokenizer
 
 INSTR = ["reach the goal", "push the puck to the goal", "open the drawer"]
@@ -24,8 +24,8 @@ def tiny_policy(kind: str, seed: int = 0, **over):
 
     torch.manual_seed(seed)
     inputs = ["proprio", "goal_pos"] if kind == "token" else ["proprio", "obj_pos", "goal_pos"]
-    cfg = PolicyConfig(kind=kind, name=f"tiny-{kind}", d_model=32, n_layers=2, n_heads=2, n_kv_heads=1 if kind == "flow" else 2,
-                       head_dim=16, d_ff=64, state_inputs=inputs, **over)
+    cfg = policy_config(dict(kind=kind, name=f"tiny-{kind}", d_model=32, n_layers=2, n_heads=2,
+                             n_kv_heads=1 if kind == "flow" else 2, head_dim=16, d_ff=64, state_inputs=inputs, **over))
     if kind == "flow":
         cfg.flow.expert_d_model = 16
         cfg.flow.expert_d_ff = 32

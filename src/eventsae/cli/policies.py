@@ -9,20 +9,19 @@ from pathlib import Path
 import typer
 
 log = logging.getLogger(__name__)
-CONFIGS = Path(__file__).resolve().parent / "configs"
 
 policy_app = typer.Typer(help="Train, evaluate and list VLA policies.", no_args_is_help=True)
 
 
 def _load_train_config(config: str):
-    from eventsae.policies.train import TrainConfig
+    from eventsae.policies.train import TRAIN_CONFIGS, TrainConfig
 
     path = Path(config)
     if not path.exists():
-        builtin = CONFIGS / f"{config}.json"
+        builtin = TRAIN_CONFIGS / f"{config}.json"
         if not builtin.exists():
             raise typer.BadParameter(f"no config file {config!r} and no built-in config of that name "
-                                     f"(built-in: {', '.join(p.stem for p in CONFIGS.glob('*.json'))})")
+                                     f"(built-in: {', '.join(sorted(p.stem for p in TRAIN_CONFIGS.glob('*.json')))})")
         path = builtin
     text = path.read_text()
     if path.suffix in (".yaml", ".yml"):

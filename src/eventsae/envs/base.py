@@ -1,17 +1,20 @@
-"""The environment interface every eventsae stage codes against.
+"""The built-in environments' data types: the batched :class:`Observation` and the camera.
 
-A :class:`BatchEnv` steps ``n`` environments of one task together (synchronously: they
-share the step index ``t``). Observations are batched numpy arrays; actions are
-float [B, action_dim] in [-1, 1].
+The env interface itself, :class:`~eventsae.protocols.BatchEnv` (re-exported here), lives in
+:mod:`eventsae.protocols`: a batch env steps ``n`` environments of one task together
+(synchronously: they share the step index ``t``). Observations are batched numpy arrays;
+actions are float [B, action_dim] in [-1, 1].
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae.protocols import BatchEnv, EnvFactory
 
 
 @dataclass
@@ -51,43 +54,12 @@ class CameraConfig(BaseModel):
     flip_vertical: bool = False
 
 
-@runtime_checkable
-class BatchEnv(Protocol):
-    """A batch of ``n`` environments of one task, stepped together."""
+def meta_world_env_factory(image_size: int = 64, **kwargs) -> EnvFactory:
+    """The default env factory of the stages that simulate: ``(task, n) ->`` a batch of Meta-World envs
+    rendering ``image_size`` x ``image_size`` frames (``kwargs`` go to ``MetaWorldBatchEnv`` too)."""
+    from eventsae.envs import make_env
 
-    task: str
-    n: int
-    action_dim: int
-    max_steps: int
-    image_size: int
-    state_dim: int
+    return functools.partial(make_env, image_size=image_size, **kwargs)
 
-    def reset(self, variations: Sequence[int], seeds: Sequence[int]) -> Observation:
-        """Start one episode per env: env i gets ``variations[i]`` and ``seeds[i]``."""
-        ...
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Observation:
-        """Apply actions float [B, action_dim] in [-1, 1]; returns the observation at t + 1.
-
-        Optional ``active`` bool [B]: simulate only these envs (the others hold still); an
-        env may omit the argument, and callers then step every env."""
-        ...
-
-    def observe(self) -> Observation:
-        """The observation at the current step (after reset, step or set_state)."""
-        ...
-
-    def get_states(self) -> np.ndarray:
-        """float64 [B, state_dim]: full simulator state of every env at the current step."""
-        ...
-
-    def set_state(self, i: int, state: np.ndarray) -> None:
-        """Restore env i to a state from :meth:`get_states` so the rollout restarts from it."""
-        ...
-
-    def expert_actions(self) -> np.ndarray:
-        """float32 [B, action_dim]: the scripted expert's action for the current state."""
-        ...
-
-    def close(self) -> None:
-        ...
+__all__ = ["BatchEnv", "CameraConfig", "Observation", "meta_world_env_factory"]

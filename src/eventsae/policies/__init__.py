@@ -1,15 +1,33 @@
-"""Built-in VLA policies and the policy interface.
+"""Built-in VLA policies, the policy registry and the policy base class.
 
-Two small VLAs trained by the project on scripted-expert demonstrations:
+Two small VLAs trained by the project on scripted-expert demonstrations, one package each
+(``configuration.py`` + ``modeling.py``), registered by kind with
+:func:`~eventsae.policies.base.register_policy`:
 
-* :class:`~eventsae.policies.token_vla.TokenVLA` (OpenVLA-like): image patch tokens +
+* ``token``: :class:`~eventsae.policies.token_vla.TokenVLA` (OpenVLA-like): image patch tokens +
   instruction tokens + a proprio token -> Llama decoder -> 4 action tokens (256 bins
   each), decoded autoregressively with a KV cache.
-* :class:`~eventsae.policies.flow_vla.FlowVLA` (pi0.5-like): a Gemma prefix backbone
+* ``flow``: :class:`~eventsae.policies.flow_vla.FlowVLA` (pi0.5-like): a Gemma prefix backbone
   over image, instruction and discretised state tokens, whose KV cache is read by a
   smaller Gemma action expert that denoises an action chunk by flow matching.
+
+Importing this package registers both; another kind registers itself when its module is
+imported, and :func:`load_policy` then loads its checkpoints by the kind in config.json.
 """
 
-from eventsae.policies.base import Policy, load_policy, builtin_policy_names
+from eventsae.policies.base import (
+    Policy,
+    PolicyConfig,
+    PolicyError,
+    build_policy,
+    builtin_policy_names,
+    load_policy,
+    policy_class,
+    policy_config,
+    register_policy,
+    registered_kinds,
+)
+from eventsae.policies import flow_vla, token_vla  # noqa: E402,F401  registers the built-in kinds
 
-__all__ = ["Policy", "load_policy", "builtin_policy_names"]
+__all__ = ["Policy", "PolicyConfig", "PolicyError", "build_policy", "builtin_policy_names", "load_policy",
+           "policy_class", "policy_config", "register_policy", "registered_kinds"]

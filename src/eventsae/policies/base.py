@@ -1,18 +1,31 @@
-"""Policy interface, configs and checkpoint files of the built-in VLAs.
+"""The policy base class, the policy registry and checkpoint files.
 
-A checkpoint is a folder::
+A policy kind is registered with its config class::
 
-    config.json        {"policy": PolicyConfig, "train": TrainConfig | null, "state_scaler": ..., "instructions": [...]}
+    @register_policy("token", config=TokenVLAConfig)
+    class TokenVLA(Policy):
+        streams = ("backbone",)
+        ...
+
+and a checkpoint is a folder::
+
+    config.json        {"policy": <the kind's config>, "train": TrainConfig | null,
+                        "state_scaler": ..., "instructions": [...]}
     tokenizer.json     the instruction tokenizer (``tokenizers``)
     model.safetensors  weights
     metrics.json       measured success rates (written by ``eventsae policy eval``)
+
+:func:`load_policy` builds the class registered for ``config.json``'s ``policy.kind``.
+This module imports no policy: the built-ins register themselves when
+:mod:`eventsae.policies` is imported (which importing this module always does first).
 """
 
 from __future__ import annotations
 
 import json
+from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Callable, ClassVar, TypeVar
 
 import numpy as np
 import torch
@@ -23,33 +36,20 @@ from torch import nn
 
 from eventsae.policies.common import StateScaler
 from eventsae.rundir import atomic_write_bytes, atomic_write_json
-from eventsae.sites import ForwardInfo, Site, SiteError
+from eventsae.sites import STREAM_NAME, ForwardInfo, Site, SiteError, check_site
+
+if TYPE_CHECKING:
+    from eventsae.policies.common import ImitationBatch
+    from eventsae.policies.train import TrainConfig
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "policies"
 STATE_INPUTS = {"proprio": 4, "obj_pos": 3, "goal_pos": 3}
 
 
-class FlowConfig(BaseModel):
-    expert_d_model: int = 64
-    expert_d_ff: int = 128
-    expert_heads: int = 4
-    chunk_len: int = 8
-    execute_steps: int = 4
-    denoise_steps: int = 5
-    # What the expert's head outputs: "velocity" (eps - a, as pi0) or "sample" (the clean chunk a;
-    # the same flow, with velocity (x_t - a_hat) / t). "sample" trains to precise actions much faster.
-    prediction: Literal["velocity", "sample"] = "velocity"
-    # Also give the action expert the continuous state, projected and added to every action
-    # token's input (as pi0 feeds its state token to the expert), besides the discretised state
-    # tokens of the prefix. Without it the small expert reads goal and object positions only
-    # through the prefix's KV cache, and not precisely enough for reaching and pushing.
-    state_to_expert: bool = False
-
-
 class PolicyConfig(BaseModel):
-    """Architecture of a built-in VLA."""
+    """Architecture fields every built-in VLA shares; each kind's config subclasses it and fixes ``kind``."""
 
-    kind: Literal["token", "flow"]
+    kind: str
     name: str = ""
     suite: str = "default"
     image_size: int = 64
@@ -63,17 +63,16 @@ class PolicyConfig(BaseModel):
     action_dim: int = 4
     action_bins: int = 256
     state_bins: int = 256
-    # How a discretised state token is embedded. "lookup": one learned row per bin of a shared
-    # vocabulary (each bin learned on its own, so rarely visited bins stay imprecise);
-    # "fourier": a learned linear map of Fourier features of the bin's centre value, so
-    # neighbouring bins get neighbouring embeddings (flow VLA only).
-    state_token_embedding: Literal["lookup", "fourier"] = "lookup"
     state_inputs: list[str] = Field(default_factory=lambda: ["proprio", "goal_pos"])
-    flow: FlowConfig = Field(default_factory=FlowConfig)
 
     @property
     def state_dim(self) -> int:
         return sum(STATE_INPUTS[k] for k in self.state_inputs)
+
+    @property
+    def action_chunk_len(self) -> int:
+        """Consecutive demonstration actions one training example needs (1: a single action)."""
+        return 1
 
 
 class PolicyError(RuntimeError):
@@ -90,16 +89,37 @@ def state_vector(obs, inputs: list[str]) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
-class Policy(nn.Module):
-    """Base of the built-in VLAs.
+class Policy(nn.Module, ABC):
+    """Base of the built-in VLAs (it satisfies :class:`eventsae.protocols.PolicyLike`).
 
     ``act(obs, slots)`` maps an Observation batch (B rows) to actions float32 [B, action_dim];
     ``slots`` says which environment slot each row is (default 0..B-1) so per-episode
     state (action queues, noise generators) survives batches whose rows change.
+
+    A concrete subclass declares ``streams`` (its hookable streams, e.g. ``("backbone",)``)
+    and implements the abstract methods; both are checked when the class is created. Pass
+    ``abstract=True`` in the class statement for an intermediate base class. The
+    :func:`register_policy` decorator sets ``kind`` and ``config_class``.
     """
 
-    kind: str = ""
-    streams: tuple[str, ...] = ()
+    kind: ClassVar[str] = ""
+    config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+    streams: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, abstract: bool = False, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if abstract:
+            return
+        streams = cls.streams
+        if not isinstance(streams, tuple) or not streams or not all(isinstance(s, str) and STREAM_NAME.match(s)
+                                                                    for s in streams):
+            raise TypeError(f"policy class {cls.__name__} must declare streams as a non-empty tuple of lower-case "
+                            f"names, e.g. streams = ('backbone',); got {streams!r}")
+        missing = sorted(name for name in Policy.__abstractmethods__
+                         if getattr(getattr(cls, name, None), "__isabstractmethod__", False))
+        if missing:
+            raise TypeError(f"policy class {cls.__name__} does not implement {', '.join(missing)} "
+                            "(pass abstract=True in the class statement for a base class)")
 
     def __init__(self, config: PolicyConfig, tokenizer: Tokenizer, scaler: StateScaler, instructions: list[str]):
         super().__init__()
@@ -109,24 +129,24 @@ class Policy(nn.Module):
         self.instructions = list(instructions)
         self._info: dict[str, ForwardInfo] = {}
 
-    # --- hook-site protocol (eventsae.sites.HookedPolicy) ---
+    # --- hook-site protocol (eventsae.protocols.HookedPolicy) ---
+    @abstractmethod
     def layer_paths(self, stream: str) -> str:
-        raise NotImplementedError
+        """Dotted path of the module list holding ``stream``'s blocks."""
 
     def n_layers(self, stream: str) -> int:
         return self.config.n_layers
 
+    @abstractmethod
     def stream_dim(self, stream: str) -> int:
-        raise NotImplementedError
+        """Width d of ``stream``'s hidden states."""
 
     def sites(self) -> list[str]:
         return [f"{s}.blocks.{layer}.{hook}" for s in self.streams for layer in range(self.n_layers(s))
                 for hook in ("hook_resid_post", "hook_mlp_out")]
 
     def site_module_path(self, site: str) -> str:
-        parsed = Site.parse(site)
-        if site not in self.sites():
-            raise SiteError(f"policy {self.config.name or self.kind} has no site {site!r}; valid sites: {', '.join(self.sites())}")
+        parsed = check_site(self, site)
         path = f"{self.layer_paths(parsed.stream)}.{parsed.layer}"
         return path + (".mlp" if parsed.hook == "hook_mlp_out" else "")
 
@@ -145,11 +165,17 @@ class Policy(nn.Module):
     def reset(self, n: int, seeds: list[int] | None = None) -> None:
         """Start new episodes in ``n`` slots (seeds make stochastic decoding reproducible)."""
 
+    @abstractmethod
     def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
-        raise NotImplementedError
+        """Actions float32 [B, action_dim] for the B rows of ``obs``."""
 
     def state_tensor(self, obs) -> torch.Tensor:
         return torch.from_numpy(self.scaler(state_vector(obs, self.config.state_inputs)))
+
+    # --- training (eventsae.policies.train) ---
+    @abstractmethod
+    def imitation_loss(self, batch: ImitationBatch, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+        """Scalar behaviour-cloning loss of one batch of demonstration steps."""
 
     # --- files ---
     def save(self, folder: Path, train_config: dict | None = None) -> None:
@@ -166,19 +192,70 @@ class Policy(nn.Module):
         tmp.replace(folder / "model.safetensors")
 
 
-def _policy_class(kind: str):
-    if kind == "token":
-        from eventsae.policies.token_vla import TokenVLA
-        return TokenVLA
-    if kind == "flow":
-        from eventsae.policies.flow_vla import FlowVLA
-        return FlowVLA
-    raise PolicyError(f"unknown policy kind {kind!r}; valid: token, flow")
+# --- the registry ---
+
+_REGISTRY: dict[str, type[Policy]] = {}
+PolicyClass = TypeVar("PolicyClass", bound=type[Policy])
+
+
+def register_policy(kind: str, *, config: type[PolicyConfig]) -> Callable[[PolicyClass], PolicyClass]:
+    """Class decorator: register a :class:`Policy` subclass as ``kind``, configured by ``config``.
+
+    ``config`` subclasses :class:`PolicyConfig` with ``kind`` defaulting to ``kind`` (so a
+    saved config.json names it). Registering another class under a taken kind is an error.
+    """
+    if not (isinstance(config, type) and issubclass(config, PolicyConfig)):
+        raise TypeError(f"register_policy({kind!r}): config must be a PolicyConfig subclass, got {config!r}")
+    default_kind = config.model_fields["kind"].default
+    if default_kind != kind:
+        raise TypeError(f"register_policy({kind!r}): {config.__name__}.kind must default to {kind!r}, "
+                        f"got {default_kind!r}")
+
+    def decorate(cls: PolicyClass) -> PolicyClass:
+        if not (isinstance(cls, type) and issubclass(cls, Policy)):
+            raise TypeError(f"register_policy({kind!r}) decorates Policy subclasses, not {cls!r}")
+        taken = _REGISTRY.get(kind)
+        if taken is not None and (taken.__module__, taken.__qualname__) != (cls.__module__, cls.__qualname__):
+            raise PolicyError(f"policy kind {kind!r} is already registered to {taken.__module__}.{taken.__qualname__}")
+        cls.kind = kind
+        cls.config_class = config
+        _REGISTRY[kind] = cls
+        return cls
+
+    return decorate
+
+
+def registered_kinds() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def policy_class(kind: str) -> type[Policy]:
+    """The class registered for ``kind``; PolicyError naming the registered kinds otherwise."""
+    if kind not in _REGISTRY:
+        raise PolicyError(f"unknown policy kind {kind!r}; registered kinds: {', '.join(registered_kinds())} (a policy "
+                          "of another kind registers itself with @register_policy when its module is imported)")
+    return _REGISTRY[kind]
+
+
+def policy_config(data: dict | PolicyConfig) -> PolicyConfig:
+    """Validate a policy config (a dict with ``kind``, e.g. config.json's ``policy``) with its kind's config class."""
+    if isinstance(data, PolicyConfig):
+        data = data.model_dump()
+    if not isinstance(data, dict) or "kind" not in data:
+        raise PolicyError(f"a policy config needs a 'kind' ({', '.join(registered_kinds())}); got {data!r}")
+    return policy_class(data["kind"]).config_class(**data)
 
 
 def build_policy(config: PolicyConfig, tokenizer: Tokenizer, scaler: StateScaler, instructions: list[str]) -> Policy:
-    return _policy_class(config.kind)(config, tokenizer, scaler, instructions)
+    """A freshly initialised policy of ``config.kind``."""
+    cls = policy_class(config.kind)
+    if not isinstance(config, cls.config_class):
+        raise PolicyError(f"a {config.kind!r} policy needs a {cls.config_class.__name__}, got a "
+                          f"{type(config).__name__} (build it with policy_config)")
+    return cls(config, tokenizer, scaler, instructions)
 
+
+# --- checkpoint folders ---
 
 def builtin_policy_names() -> list[str]:
     if not ASSETS.exists():
@@ -199,13 +276,15 @@ def resolve_policy_path(name_or_path: str | Path) -> Path:
 
 
 def load_policy(name_or_path: str | Path) -> Policy:
-    """Load a built-in policy by name (``token-vla``, ``flow-vla``) or a checkpoint folder."""
+    """Load a built-in policy by name (``token-vla``, ``flow-vla``) or a checkpoint folder of a registered kind."""
     folder = resolve_policy_path(name_or_path)
     try:
         meta = json.loads((folder / "config.json").read_text())
-        config = PolicyConfig(**meta["policy"])
+        config = policy_config(meta["policy"])
         tokenizer = Tokenizer.from_file(str(folder / "tokenizer.json"))
         scaler = StateScaler.from_dict(meta["state_scaler"])
+    except PolicyError as exc:
+        raise PolicyError(f"{folder}: {exc}") from exc
     except (OSError, KeyError, ValueError) as exc:
         raise PolicyError(f"{folder}: unreadable policy checkpoint config ({exc})") from exc
     policy = build_policy(config, tokenizer, scaler, meta.get("instructions", []))
@@ -213,16 +292,21 @@ def load_policy(name_or_path: str | Path) -> Policy:
         state = load_file(str(folder / "model.safetensors"))
     except Exception as exc:  # safetensors raises its own error types
         raise PolicyError(f"{folder}/model.safetensors cannot be read ({exc})") from exc
-    expected = policy.state_dict()
+    _check_weights(folder, policy.state_dict(), state)
+    policy.load_state_dict(state)
+    policy.eval()
+    return policy
+
+
+def _check_weights(folder: Path, expected: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> None:
+    """PolicyError naming missing, unexpected and mis-shaped tensors of a checkpoint."""
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     wrong = sorted(k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
     if missing or unexpected or wrong:
+        shapes = [(k, tuple(state[k].shape), tuple(expected[k].shape)) for k in wrong[:5]]
         detail = "; ".join(filter(None, [
             f"missing {missing[:5]}" if missing else "", f"unexpected {unexpected[:5]}" if unexpected else "",
-            f"shape mismatch {[(k, tuple(state[k].shape), tuple(expected[k].shape)) for k in wrong[:5]]}" if wrong else "",
+            f"shape mismatch {shapes}" if wrong else "",
         ]))
         raise PolicyError(f"{folder}: weights do not match config.json ({detail})")
-    policy.load_state_dict(state)
-    policy.eval()
-    return policy

@@ -1,8 +1,9 @@
-"""Pieces shared by the built-in VLAs: instruction tokenizer, image stem, state scaling."""
+"""Pieces shared by the built-in VLAs: instruction tokenizer, image stem, state scaling, training batches."""
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -105,3 +106,14 @@ def discretise(x: np.ndarray | torch.Tensor, bins: int = 256) -> torch.Tensor:
 
 def bin_centres(bins: int = 256) -> torch.Tensor:
     return (torch.arange(bins, dtype=torch.float32) + 0.5) / bins * 2.0 - 1.0
+
+
+@dataclass
+class ImitationBatch:
+    """One behaviour-cloning batch of B demonstration steps (see :mod:`eventsae.policies.train`)."""
+
+    images: torch.Tensor  # uint8 [B, H, W, 3], augmented
+    text_ids: torch.Tensor  # int64 [B, text_len]
+    state: torch.Tensor  # float32 [B, state_dim], scaled to [-1, 1]
+    actions: torch.Tensor  # float32 [B, action_dim] in [-1, 1]: the expert's action at the step
+    action_chunks: torch.Tensor  # float32 [B, action_chunk_len, action_dim]: it and the next ones of its episode

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
 from eventsae.rollout_loop import run_episodes
 from eventsae.stats import wilson_interval
 
@@ -15,12 +16,16 @@ def eval_seeds(task_index: int, n_episodes: int, base_seed: int = 10_000) -> lis
     return [base_seed + 1000 * task_index + i for i in range(n_episodes)]
 
 
-def evaluate_policy(policy, tasks: list[str], n_episodes: int, *, batch_size: int = 10, image_size: int = 64,
-                    progress=None) -> dict:
-    """Success per task over ``n_episodes`` held-out episodes -> {"tasks": {task: {...}}, "mean_sr": ...}."""
-    from eventsae.envs.metaworld import MetaWorldBatchEnv
+def evaluate_policy(policy: PolicyLike, tasks: list[str], n_episodes: int, *, batch_size: int = 10,
+                    image_size: int = 64, progress=None, env_factory: EnvFactory | None = None) -> dict:
+    """Success per task over ``n_episodes`` held-out episodes -> {"tasks": {task: {...}}, "mean_sr": ...}.
+
+    ``env_factory(task, n)`` builds the batch envs; default: Meta-World rendering ``image_size`` frames.
+    """
+    from eventsae.envs.base import meta_world_env_factory
     from eventsae.envs.suites import EVAL_VARIATIONS
 
+    env_factory = env_factory or meta_world_env_factory(image_size)
     out: dict = {"tasks": {}}
     t0 = time.time()
     env_steps = 0
@@ -28,12 +33,12 @@ def evaluate_policy(policy, tasks: list[str], n_episodes: int, *, batch_size: in
         seeds = eval_seeds(ti, n_episodes)
         variations = [EVAL_VARIATIONS[(ti * 7919 + i) % len(EVAL_VARIATIONS)] for i in range(n_episodes)]
         results = []
-        envs: dict[int, MetaWorldBatchEnv] = {}
+        envs: dict[int, RolloutEnv] = {}
         try:
             for b0 in range(0, n_episodes, batch_size):
                 vs, ss = variations[b0:b0 + batch_size], seeds[b0:b0 + batch_size]
                 if len(vs) not in envs:  # building envs costs seconds: reuse per batch size
-                    envs[len(vs)] = MetaWorldBatchEnv(task, len(vs), image_size=image_size)
+                    envs[len(vs)] = env_factory(task, len(vs))
                 results += run_episodes(envs[len(vs)], policy, vs, ss)
                 if progress is not None:
                     progress(task, len(results), n_episodes)

@@ -26,7 +26,7 @@ def demo_arrays(demo_sets: list, cfg: TrainConfig) -> DemoArrays:
         images.append(np.asarray(ds.image)[order])
         states.append(np.concatenate(parts, axis=1))
         actions.append(np.asarray(ds.action, np.float32)[order])
-        chunks.append(chunk_indices(ep[order], cfg.policy.flow.chunk_len) + offset)
+        chunks.append(chunk_indices(ep[order], cfg.policy.action_chunk_len) + offset)
         task = np.asarray(ds.task, dtype=object)
         tasks.append(task[order] if task.ndim and task.shape[0] == len(ep) else np.full(len(ep), str(ds.task), dtype=object))
         offset += len(ep)

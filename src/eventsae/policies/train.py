@@ -1,10 +1,11 @@
 """Behaviour-cloning training of the built-in VLAs on scripted-expert demonstrations.
 
 Demonstrations come from :func:`eventsae.policies.expert_demos.collect_demos` (expert + injected noise,
-every visited state labelled with the clean expert action). The token VLA is trained
-with cross-entropy on its 4 action tokens (targets softened over neighbouring bins so
-the loss knows that bins are ordered); the flow VLA with the flow-matching loss on
-action chunks taken from consecutive expert labels of the same episode.
+every visited state labelled with the clean expert action). Each policy kind defines its
+loss (:meth:`~eventsae.policies.base.Policy.imitation_loss`): the token VLA cross-entropy on
+its 4 action tokens (targets softened over neighbouring bins so the loss knows that bins
+are ordered); the flow VLA the flow-matching loss on action chunks taken from consecutive
+expert labels of the same episode.
 """
 
 from __future__ import annotations
@@ -12,21 +13,29 @@ from __future__ import annotations
 import logging
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializeAsAny, field_validator
 
-from eventsae.policies.base import Policy, PolicyConfig, build_policy
-from eventsae.policies.common import StateScaler, build_instruction_tokenizer, discretise, encode_instructions, random_shift
+from eventsae.policies.base import Policy, PolicyConfig, build_policy, policy_config
+from eventsae.policies.common import (
+    ImitationBatch,
+    StateScaler,
+    build_instruction_tokenizer,
+    encode_instructions,
+    random_shift,
+)
 
 log = logging.getLogger(__name__)
+TRAIN_CONFIGS = Path(__file__).resolve().parent / "configs"  # built-in train configs, <policy name>.json
 
 
 class TrainConfig(BaseModel):
     """Everything that determines a trained policy."""
 
-    policy: PolicyConfig
+    policy: SerializeAsAny[PolicyConfig]  # validated by its kind's registered config class
     demos_per_task: int = 40
     noise_std: float = 0.3
     clean_fraction: float = 0.25
@@ -44,6 +53,11 @@ class TrainConfig(BaseModel):
     log_every: int = 100
     max_minutes: float | None = Field(None, description="Stop early after this many minutes of training")
 
+    @field_validator("policy", mode="before")
+    @classmethod
+    def _policy_of_its_kind(cls, value):
+        return policy_config(value)
+
 
 class DemoArrays(BaseModel, arbitrary_types_allowed=True):
     """Flat training arrays (N steps): see :func:`demo_arrays`."""
@@ -51,7 +65,7 @@ class DemoArrays(BaseModel, arbitrary_types_allowed=True):
     image: np.ndarray      # uint8 [N, H, W, 3]
     state_raw: np.ndarray  # float32 [N, state_dim]
     action: np.ndarray     # float32 [N, A]
-    chunk_index: np.ndarray  # int64 [N, chunk_len] rows of the next chunk_len labels (clamped to episode end)
+    chunk_index: np.ndarray  # int64 [N, action_chunk_len] rows of the next labels (clamped to episode end)
     task: np.ndarray       # object [N] task names
 
 
@@ -71,14 +85,8 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
 
 
-def soft_bin_targets(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:
-    """Gaussian-smoothed one-hot targets [..., n_bins] centred on integer ``bins``."""
-    grid = torch.arange(n_bins, dtype=torch.float32)
-    w = torch.exp(-0.5 * ((grid - bins[..., None].float()) / max(sigma, 1e-3)) ** 2)
-    return w / w.sum(-1, keepdim=True)
-
-
-def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str, list[str]], progress=None) -> tuple[Policy, dict]:
+def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str, list[str]],
+                 progress=None) -> tuple[Policy, dict]:
     """Train a policy from scratch; returns (policy, training log)."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
@@ -111,15 +119,9 @@ def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str
         rows = rng.integers(0, N, cfg.batch_size)
         images = random_shift(images_all[rows], cfg.shift_pad, gen)
         text = torch.stack([tok_cache[tasks[r]][rng.integers(len(tok_cache[tasks[r]]))] for r in rows])
-        state = state_all[rows]
-        if cfg.policy.kind == "token":
-            bins = discretise(actions_all[rows], cfg.policy.action_bins)
-            logits = policy.training_logits(images, text, state, bins)
-            target = soft_bin_targets(bins, cfg.policy.action_bins, cfg.label_sigma_bins)
-            loss = -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
-        else:
-            chunks = actions_all[chunk_idx[rows, : cfg.policy.flow.chunk_len]]
-            loss = policy.training_loss(images, text, state, chunks, generator=gen)
+        batch = ImitationBatch(images=images, text_ids=text, state=state_all[rows], actions=actions_all[rows],
+                               action_chunks=actions_all[chunk_idx[rows, : cfg.policy.action_chunk_len]])
+        loss = policy.imitation_loss(batch, cfg, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)

@@ -9,21 +9,34 @@ and predicts token j. Module paths follow OpenVLA: ``language_model.model.layers
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
-from eventsae.policies.base import Policy, PolicyConfig
-from eventsae.policies.common import ImageStem, bin_centres, encode_instructions
+from eventsae.policies.base import Policy, register_policy
+from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
+from eventsae.policies.token_vla.configuration import TokenVLAConfig
 from eventsae.sites import ForwardInfo
 
+if TYPE_CHECKING:
+    from eventsae.policies.train import TrainConfig
 
+
+def soft_bin_targets(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:
+    """Gaussian-smoothed one-hot targets [..., n_bins] centred on integer ``bins``."""
+    grid = torch.arange(n_bins, dtype=torch.float32)
+    w = torch.exp(-0.5 * ((grid - bins[..., None].float()) / max(sigma, 1e-3)) ** 2)
+    return w / w.sum(-1, keepdim=True)
+
+
+@register_policy("token", config=TokenVLAConfig)
 class TokenVLA(Policy):
-    kind = "token"
     streams = ("backbone",)
 
-    def __init__(self, config: PolicyConfig, tokenizer, scaler, instructions):
+    def __init__(self, config: TokenVLAConfig, tokenizer, scaler, instructions):
         super().__init__(config, tokenizer, scaler, instructions)
         c = config
         self.n_text_vocab = tokenizer.get_vocab_size()
@@ -69,6 +82,14 @@ class TokenVLA(Policy):
         out = self.language_model(inputs_embeds=torch.cat([prefix, act_emb], dim=1))
         P = prefix.shape[1]
         return self.action_logits(out.logits[:, P - 1:])
+
+    def imitation_loss(self, batch: ImitationBatch, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+        """Cross-entropy of the teacher-forced action tokens against targets softened over
+        ``train.label_sigma_bins`` neighbouring bins (bins are ordered)."""
+        bins = discretise(batch.actions, self.config.action_bins)
+        logits = self.training_logits(batch.images, batch.text_ids, batch.state, bins)
+        target = soft_bin_targets(bins, self.config.action_bins, train.label_sigma_bins)
+        return -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
 
     @torch.inference_mode()
     def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:

@@ -13,16 +13,21 @@ a chunk run open-loop. Module paths follow openpi/LeRobot:
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
 from transformers import GemmaConfig, GemmaModel
 
-from eventsae.policies.base import Policy, PolicyConfig
-from eventsae.policies.common import ImageStem, bin_centres, discretise, encode_instructions
+from eventsae.policies.base import Policy, register_policy
+from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
+from eventsae.policies.flow_vla.configuration import FlowVLAConfig
 from eventsae.rollout_loop import take_rows
 from eventsae.sites import ForwardInfo
+
+if TYPE_CHECKING:
+    from eventsae.policies.train import TrainConfig
 
 
 STATE_FOURIER_FREQS = 16
@@ -48,7 +53,7 @@ def time_features(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class PaliGemmaWithExpert(nn.Module):
-    def __init__(self, c: PolicyConfig, vocab: int):
+    def __init__(self, c: FlowVLAConfig, vocab: int):
         super().__init__()
         common = dict(num_hidden_layers=c.n_layers, num_key_value_heads=c.n_kv_heads, head_dim=c.head_dim,
                       max_position_embeddings=256, rms_norm_eps=1e-6, attention_dropout=0.0,
@@ -60,11 +65,11 @@ class PaliGemmaWithExpert(nn.Module):
                                                    num_attention_heads=c.flow.expert_heads, **common))
 
 
+@register_policy("flow", config=FlowVLAConfig)
 class FlowVLA(Policy):
-    kind = "flow"
     streams = ("backbone", "expert")
 
-    def __init__(self, config: PolicyConfig, tokenizer, scaler, instructions):
+    def __init__(self, config: FlowVLAConfig, tokenizer, scaler, instructions):
         super().__init__(config, tokenizer, scaler, instructions)
         c = config
         self.n_text_vocab = tokenizer.get_vocab_size()
@@ -148,6 +153,10 @@ class FlowVLA(Policy):
         out = self.expert_output(x_t, t, cache, state)
         target = eps - chunks if self.config.flow.prediction == "velocity" else chunks
         return torch.nn.functional.mse_loss(out, target)
+
+    def imitation_loss(self, batch: ImitationBatch, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+        """Flow-matching loss on the batch's action chunks."""
+        return self.training_loss(batch.images, batch.text_ids, batch.state, batch.action_chunks, generator=generator)
 
     def reset(self, n: int, seeds: list[int] | None = None) -> None:
         self._queues = {i: [] for i in range(n)}
