@@ -78,6 +78,43 @@ def test_unknown_site_and_task_fail_before_any_rollout(tmp_path, flow_ckpt):
     assert not (tmp_path / "run" / "rollouts").exists()
 
 
+class _CountingEnv:
+    """A Meta-World batch env that counts its steps (everything else is the wrapped env's)."""
+
+    def __init__(self, env):
+        self.env, self.steps = env, 0
+
+    def step(self, actions, active=None):
+        self.steps += 1
+        return self.env.step(actions, active=active)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+def test_record_builds_its_envs_with_the_given_factory(tmp_path, flow_ckpt):
+    from eventsae.envs.base import meta_world_env_factory
+
+    meta_world = meta_world_env_factory(image_size=64)
+    built: list[tuple[str, int, _CountingEnv]] = []
+
+    def counting(task: str, n: int):
+        built.append((task, n, _CountingEnv(meta_world(task, n))))
+        return built[-1][2]
+
+    record(tmp_path / "run", _cfg(flow_ckpt, episodes_per_task=3, max_steps=5), env_factory=counting)
+    # a 1-env probe for the state size, then one env per batch size: 2, then the last episode alone
+    assert [(task, n) for task, n, _ in built] == [("reach-v3", 1), ("reach-v3", 2), ("reach-v3", 1)]
+    steps = Rollouts.open(tmp_path / "run").steps()
+    assert [env.steps for _, _, env in built] == [0, 5, 5] and len(steps) == 3 * 5
+
+    def small_frames(task: str, n: int):
+        return meta_world_env_factory(image_size=32)(task, n)
+
+    with pytest.raises(ValueError, match="rendering 32x32 frames, but the record config asks for image_size=64"):
+        record(tmp_path / "run2", _cfg(flow_ckpt), env_factory=small_frames)
+
+
 def test_killed_recording_resumes_to_the_same_result(tmp_path, flow_ckpt):
     cfg = _cfg(flow_ckpt, episodes_per_task=4, max_steps=20, tasks=["reach-v3", "push-v3"])
     record(tmp_path / "ref", cfg)

@@ -21,12 +21,14 @@ import numpy as np
 import torch
 from pydantic import BaseModel, Field
 
+from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
 
 log = logging.getLogger(__name__)
 
 RECORD_VARIATION_OFFSET = 50_000  # record episodes use held-out variations apart from the policy-eval ones
+PlannedEpisode = tuple[int, str, int, int]  # (episode id, task, variation, seed)
 
 
 class RecordConfig(BaseModel):
@@ -47,7 +49,7 @@ class RecordConfig(BaseModel):
     threads: int = 2
 
 
-def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[tuple[int, str, int, int]]:
+def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[PlannedEpisode]:
     """(episode id, task, variation, seed) for every episode of the run, in order."""
     from eventsae.envs.suites import EVAL_VARIATIONS
 
@@ -112,14 +114,159 @@ class _SiteBuffers:
         return np.concatenate(rows), {k: np.concatenate(v) for k, v in ix.items()}
 
 
-def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
-    """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input."""
-    from eventsae.envs.metaworld import MetaWorldBatchEnv
+def _check_inputs(cfg: RecordConfig, policy: PolicyLike) -> None:
+    """Raise SiteError/ValueError on sites, token sets or a dtype the run cannot record."""
+    from eventsae.sites import resolve_site
+    from eventsae.store import TOKEN_SETS
+
+    for site in cfg.sites:
+        resolve_site(policy, site)  # SiteError listing the valid streams and sites
+    bad_sets = [k for k in cfg.token_kinds or [] if k not in TOKEN_SETS]
+    if bad_sets:
+        raise ValueError(f"token kinds {bad_sets} are not token sets; valid: {', '.join(TOKEN_SETS)}")
+    if cfg.activation_dtype not in ("float16", "float32"):
+        raise ValueError(f"activation_dtype must be float16 or float32, got {cfg.activation_dtype!r}")
+
+
+def _step_table(ep: int, task: str, variation: int, seed: int, instruction: str, sb: dict[str, list]) -> dict:
+    """The step table of one finished episode (T rows) from its per-step buffers."""
+    T = len(sb["t"])
+    ee, obj, goal = np.stack(sb["ee"]), np.stack(sb["obj"]), np.stack(sb["goal"])
+    act = np.stack(sb["action"]).astype(np.float32)
+    return {"episode": np.full(T, ep, np.int32), "task": [task] * T, "instruction": [instruction] * T,
+            "variation": np.full(T, variation, np.int64), "seed": np.full(T, seed, np.int64),
+            "t": np.asarray(sb["t"], np.int32), "ee_x": ee[:, 0], "ee_y": ee[:, 1], "ee_z": ee[:, 2],
+            "gripper": np.asarray(sb["gripper"], np.float32), "gripper_action": act[:, -1], "action": act,
+            "success": np.asarray(sb["success"]), "obj_x": obj[:, 0], "obj_y": obj[:, 1], "obj_z": obj[:, 2],
+            "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
+
+
+class _BatchRecorder:
+    """Buffers of one batch of episodes (one per env slot); writes each episode as soon as it ends.
+
+    ``on_step`` / ``on_end`` are the callbacks of :func:`eventsae.rollout_loop.run_episodes`.
+    """
+
+    def __init__(self, run: _RunRecorder, batch: list[PlannedEpisode], bufs: _SiteBuffers):
+        self.run, self.batch, self.bufs = run, batch, bufs
+        self.steps: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+        self.frames: dict[int, list[np.ndarray]] = defaultdict(list)
+        self.states: dict[int, list[np.ndarray]] = defaultdict(list)
+
+    def on_step(self, obs, actions, active, states, success_after) -> None:
+        for r, slot in enumerate(active):
+            sb = self.steps[slot]
+            sb["t"].append(obs.step)
+            sb["ee"].append(obs.ee_pos[r])
+            sb["gripper"].append(float(obs.gripper[r]))
+            sb["obj"].append(obs.obj_pos[r])
+            sb["goal"].append(obs.goal_pos[r])
+            sb["action"].append(actions[r])
+            sb["success"].append(bool(success_after[r]))
+            self.frames[slot].append(obs.image[r])
+            self.states[slot].append(states[r])
+
+    def on_end(self, slot, result) -> None:
+        run = self.run
+        ep, task, var, seed = self.batch[slot]
+        sb = self.steps.pop(slot, None)
+        frames = self.frames.pop(slot, [])
+        states = self.states.pop(slot, [])
+        run.done_eps += 1
+        if sb is None or not sb["t"]:
+            raise RunDirError(f"episode {ep} ({task}) ended without a single step")
+        run.n_steps += len(sb["t"])
+        try:
+            if not run.writer.has_episode(ep):
+                steps = _step_table(ep, task, var, seed, result.instruction, sb)
+                run.writer.write_episode(ep, steps, np.stack(frames).astype(np.uint8), np.stack(states))
+                run.n_new += 1
+            for site, w in run.site_writers.items():
+                rows, index = self.bufs.pop(site, slot)
+                if not w.has_episode(ep):
+                    if rows.shape[0] == 0:
+                        raise SiteError(f"site {site} never fired during episode {ep} ({task})")
+                    w.write_episode(ep, rows, index)
+        except OSError as exc:
+            raise RunDirError(
+                f"writing episode {ep} ({task}) into {run.run_dir} failed: {exc}. Episodes already recorded are intact "
+                "and this one is not visible; fix the cause (e.g. free disk space) and re-run to resume."
+            ) from exc
+        run.report(task)
+
+
+class _RunRecorder:
+    """The writers of one record run and its counters; records batch after batch."""
+
+    def __init__(self, run_dir: Path, cfg: RecordConfig, policy: PolicyLike, writer, site_writers: dict, n_planned: int,
+                 progress):
+        self.run_dir, self.cfg, self.policy = run_dir, cfg, policy
+        self.writer, self.site_writers = writer, site_writers
+        self.n_planned, self.progress = n_planned, progress
+        self.kinds = set(cfg.token_kinds) if cfg.token_kinds else None
+        self.n_steps = self.n_new = self.done_eps = 0
+
+    def report(self, task: str) -> None:
+        if self.progress:
+            self.progress(self.done_eps, self.n_planned, task)
+
+    def needs(self, batch: list[PlannedEpisode]) -> bool:
+        """Whether some episode of the batch is missing from the rollouts or a site's store."""
+        return any(not self.writer.has_episode(ep) or any(not w.has_episode(ep) for w in self.site_writers.values())
+                   for ep, *_ in batch)
+
+    def skip(self, batch: list[PlannedEpisode], task: str) -> None:
+        self.done_eps += len(batch)
+        self.report(task)
+
+    def record_batch(self, env: RolloutEnv, batch: list[PlannedEpisode]) -> None:
+        """Roll the whole batch out on ``env`` (of len(batch) envs) and write what is missing."""
+        from eventsae.rollout_loop import run_episodes
+        from eventsae.sites import capture
+
+        self.writer.state_dim = env.state_dim  # the simulator state's size differs between tasks
+        bufs = _SiteBuffers(self.cfg.sites, self.kinds, np.dtype(self.cfg.activation_dtype))
+        rec = _BatchRecorder(self, batch, bufs)
+        with capture(self.policy, self.cfg.sites, bufs):
+            run_episodes(env, self.policy, [p[2] for p in batch], [p[3] for p in batch],
+                         on_step=rec.on_step, on_episode_end=rec.on_end, want_states=True,
+                         max_steps=self.cfg.max_steps)
+
+
+def _record_tasks(run: _RunRecorder, plan: list[PlannedEpisode], tasks: list[str],
+                  env_factory: EnvFactory) -> None:
+    """Every batch of every task, on envs built by ``env_factory`` (one per batch size, per task)."""
+    cfg = run.cfg
+    for task in tasks:
+        envs: dict[int, RolloutEnv] = {}  # building an env may cost seconds: reuse one per batch size
+        try:
+            task_plan = [p for p in plan if p[1] == task]
+            for b0 in range(0, len(task_plan), cfg.batch_size):
+                batch = task_plan[b0:b0 + cfg.batch_size]
+                if not run.needs(batch):
+                    run.skip(batch, task)
+                    continue
+                # Replay the whole batch so that the batch composition (and so every number) is the same as in an
+                # uninterrupted run.
+                if len(batch) not in envs:
+                    envs[len(batch)] = env_factory(task, len(batch))
+                run.record_batch(envs[len(batch)], batch)
+        finally:
+            for e in envs.values():
+                e.close()
+
+
+def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: EnvFactory | None = None) -> dict:
+    """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input.
+
+    ``env_factory(task, n)`` builds the batch envs (a :class:`~eventsae.protocols.RolloutEnv`
+    rendering ``cfg.image_size`` frames); default: Meta-World (:func:`~eventsae.envs.base.meta_world_env_factory`).
+    """
+    from eventsae.envs.base import meta_world_env_factory
     from eventsae.envs.suites import get_suite
     from eventsae.policies.base import load_policy
-    from eventsae.rollout_loop import run_episodes
     from eventsae.rollouts import RolloutWriter, rollouts_dir
-    from eventsae.sites import capture, resolve_site
+    from eventsae.rundir import read_json
     from eventsae.store import ActivationWriter, site_dir
 
     torch.set_num_threads(cfg.threads)
@@ -131,122 +278,32 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None) -> dict:
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
     policy = load_policy(cfg.policy)
-    for site in cfg.sites:
-        resolve_site(policy, site)  # SiteError listing the valid sites
-    from eventsae.store import TOKEN_SETS
-
-    bad_sets = [k for k in cfg.token_kinds or [] if k not in TOKEN_SETS]
-    if bad_sets:
-        raise ValueError(f"token kinds {bad_sets} are not token sets; valid: {', '.join(TOKEN_SETS)}")
-    if cfg.activation_dtype not in ("float16", "float32"):
-        raise ValueError(f"activation_dtype must be float16 or float32, got {cfg.activation_dtype!r}")
+    _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
     stage_cfg = cfg.model_dump()
     stage_cfg["policy_name"] = policy.config.name or str(cfg.policy)
     prepare_stage(root, stage_cfg, ignore_keys=("threads", "batch_size"))
     if is_complete(root):
         log.info("record: %s is complete, skipping", root)
-        from eventsae.rundir import read_json
         return read_json(root / "COMPLETE.json")
+    env_factory = env_factory or meta_world_env_factory(cfg.image_size)
     plan = episode_plan(cfg, tasks)
-    probe = MetaWorldBatchEnv(tasks[0], 1, image_size=cfg.image_size)
-    state_dim = probe.state_dim
-    probe.close()
+    probe = env_factory(tasks[0], 1)
+    try:
+        state_dim, image_size = probe.state_dim, probe.image_size
+    finally:
+        probe.close()
+    if image_size != cfg.image_size:
+        raise ValueError(f"env_factory builds envs rendering {image_size}x{image_size} frames, but the record config "
+                         f"asks for image_size={cfg.image_size}")
     writer = RolloutWriter(root, frame_shape=(cfg.image_size, cfg.image_size, 3), state_dim=state_dim)
-    site_writers = {s: ActivationWriter(site_dir(run_dir, s), site=s, dim=policy.site_dim(s), dtype=cfg.activation_dtype,
-                                        extra_meta={"policy": stage_cfg["policy_name"]}) for s in cfg.sites}
-    kinds = set(cfg.token_kinds) if cfg.token_kinds else None
+    site_writers = {s: ActivationWriter(site_dir(run_dir, s), site=s, dim=policy.site_dim(s),
+                                        dtype=cfg.activation_dtype, extra_meta={"policy": stage_cfg["policy_name"]})
+                    for s in cfg.sites}
     t0 = time.time()
-    n_steps = 0
-    n_new = 0
-    done_eps = 0
-    envs: dict[int, object] = {}
-
-    def env_for(task: str, n: int):
-        # Building Meta-World envs costs seconds: reuse one per (task, batch size).
-        if n not in envs:
-            envs[n] = MetaWorldBatchEnv(task, n, image_size=cfg.image_size)
-        return envs[n]
-
-    for task in tasks:
-        for e in envs.values():
-            e.close()
-        envs.clear()
-        task_plan = [p for p in plan if p[1] == task]
-        for b0 in range(0, len(task_plan), cfg.batch_size):
-            batch = task_plan[b0:b0 + cfg.batch_size]
-            todo = [p for p in batch if not writer.has_episode(p[0]) or any(not w.has_episode(p[0]) for w in site_writers.values())]
-            if not todo:
-                done_eps += len(batch)
-                if progress:
-                    progress(done_eps, len(plan), task)
-                continue
-            # Replay the whole batch so that the batch composition (and so every number) is the same as in an uninterrupted run.
-            env = env_for(task, len(batch))
-            writer.state_dim = env.state_dim  # the simulator state's size differs between tasks
-            bufs = _SiteBuffers(cfg.sites, kinds, np.dtype(cfg.activation_dtype))
-            steps_buf: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
-            frames_buf: dict[int, list[np.ndarray]] = defaultdict(list)
-            states_buf: dict[int, list[np.ndarray]] = defaultdict(list)
-
-            def on_step(obs, actions, active, states, success_after, _batch=batch):
-                for r, slot in enumerate(active):
-                    ep, _task, var, seed = _batch[slot]
-                    sb = steps_buf[slot]
-                    sb["t"].append(obs.step)
-                    sb["ee"].append(obs.ee_pos[r])
-                    sb["gripper"].append(float(obs.gripper[r]))
-                    sb["obj"].append(obs.obj_pos[r])
-                    sb["goal"].append(obs.goal_pos[r])
-                    sb["action"].append(actions[r])
-                    sb["success"].append(bool(success_after[r]))
-                    frames_buf[slot].append(obs.image[r])
-                    states_buf[slot].append(states[r])
-
-            def on_end(slot, result, _batch=batch):
-                nonlocal n_new, n_steps, done_eps
-                ep, task_, var, seed = _batch[slot]
-                sb = steps_buf.pop(slot, None)
-                frames = frames_buf.pop(slot, [])
-                states = states_buf.pop(slot, [])
-                done_eps += 1
-                if sb is None or not sb["t"]:
-                    raise RunDirError(f"episode {ep} ({task_}) ended without a single step")
-                T = len(sb["t"])
-                n_steps += T
-                try:
-                    if not writer.has_episode(ep):
-                        ee, obj, goal = np.stack(sb["ee"]), np.stack(sb["obj"]), np.stack(sb["goal"])
-                        act = np.stack(sb["action"]).astype(np.float32)
-                        steps = {"episode": np.full(T, ep, np.int32), "task": [task_] * T, "instruction": [result.instruction] * T,
-                                 "variation": np.full(T, var, np.int64), "seed": np.full(T, seed, np.int64),
-                                 "t": np.asarray(sb["t"], np.int32), "ee_x": ee[:, 0], "ee_y": ee[:, 1], "ee_z": ee[:, 2],
-                                 "gripper": np.asarray(sb["gripper"], np.float32), "gripper_action": act[:, -1], "action": act,
-                                 "success": np.asarray(sb["success"]), "obj_x": obj[:, 0], "obj_y": obj[:, 1], "obj_z": obj[:, 2],
-                                 "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
-                        writer.write_episode(ep, steps, np.stack(frames).astype(np.uint8), np.stack(states))
-                        n_new += 1
-                    for site, w in site_writers.items():
-                        rows, index = bufs.pop(site, slot)
-                        if not w.has_episode(ep):
-                            if rows.shape[0] == 0:
-                                raise SiteError(f"site {site} never fired during episode {ep} ({task_})")
-                            w.write_episode(ep, rows, index)
-                except OSError as exc:
-                    raise RunDirError(
-                        f"writing episode {ep} ({task_}) into {run_dir} failed: {exc}. Episodes already recorded are intact "
-                        "and this one is not visible; fix the cause (e.g. free disk space) and re-run to resume."
-                    ) from exc
-                if progress:
-                    progress(done_eps, len(plan), task_)
-
-            with capture(policy, cfg.sites, bufs):
-                run_episodes(env, policy, [p[2] for p in batch], [p[3] for p in batch],
-                             on_step=on_step, on_episode_end=on_end, want_states=True,
-                             max_steps=cfg.max_steps)
-    for e in envs.values():
-        e.close()
-    summary = {"episodes": len(plan), "new_episodes": n_new, "env_steps_recorded_this_run": n_steps,
+    run = _RunRecorder(run_dir, cfg, policy, writer, site_writers, len(plan), progress)
+    _record_tasks(run, plan, tasks, env_factory)
+    summary = {"episodes": len(plan), "new_episodes": run.n_new, "env_steps_recorded_this_run": run.n_steps,
                "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
     mark_complete(root, summary)
     return summary

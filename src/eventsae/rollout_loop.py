@@ -14,6 +14,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from eventsae.protocols import PolicyLike, RolloutEnv
+
 
 def take_rows(obs, rows: Sequence[int] | np.ndarray):
     """An Observation restricted to ``rows`` (every per-row array or list field is indexed)."""
@@ -53,7 +55,7 @@ EndCallback = Callable[[int, "EpisodeResult"], None]
 """on_episode_end(slot, result): called once per slot as soon as its episode is over."""
 
 
-def run_episodes(env, policy, variations: Sequence[int], seeds: Sequence[int], *,
+def run_episodes(env: RolloutEnv, policy: PolicyLike, variations: Sequence[int], seeds: Sequence[int], *,
                  on_step: StepCallback | None = None, on_episode_end: EndCallback | None = None,
                  want_states: bool = False, max_steps: int | None = None) -> list[EpisodeResult]:
     """Run one episode per env slot; returns results in slot order."""
