@@ -13,10 +13,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
-from eventsae.experiments import definitions as D
 from eventsae.experiments.db import TrialDB, db_path
+from eventsae.experiments.defs.alpha_sweep import AlphaSweepConfig, plan_alpha_sweep
+from eventsae.experiments.defs.fidelity import FidelityConfig, plan_fidelity
+from eventsae.experiments.defs.hook_sites import HookSitesConfig, plan_hook_sites
+from eventsae.experiments.defs.joint_dropout import JointDropoutConfig, plan_joint_dropout
+from eventsae.experiments.defs.steering import SteeringConfig, plan_steering
+from eventsae.experiments.defs.target_offtarget import TargetOffTargetConfig, plan_target_offtarget
+from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
+from eventsae.layout import RunLayout
+from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
 
 MLP_SITE = "backbone.blocks.0.hook_mlp_out"
@@ -58,11 +66,11 @@ def world(tmp_path_factory):
 
 
 def _run(world, plan, **kw):
-    return D.run_experiment(world["run"], plan, world["engine"], progress=False, **toy_factories(), **kw)
+    return run_experiment(world["run"], plan, world["engine"], progress=False, **toy_factories(), **kw)
 
 
 def test_zero_out_tables(world):
-    plan = D.plan_zero_out(D.ZeroOutConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
+    plan = plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
     t = _run(world, plan)
     per = t["zero_out_per_feature"].drop_duplicates("feature").set_index("feature")  # 9, 13 are in two rankings
     assert per.loc[0, "delta_sr"] == pytest.approx(-0.5) and per.loc[0, "delta_sr_hi"] < 0
@@ -78,25 +86,25 @@ def test_zero_out_tables(world):
     assert s.loc["event_aligned", "p_vs_random_features"] == pytest.approx(1 / 6)  # exact: C(4, 2) = 6 assignments
     assert s.loc["event_aligned", "p_vs_random_seeds"] < 0.01
     assert np.isnan(s.loc["random_alive", "p_vs_random_features"])
-    out = D.experiment_dir(world["run"], "zero_out")
+    out = RunLayout(world["run"]).experiment("zero_out")
     md = (out / "zero_out_summary.md").read_text()
     assert "Event-aligned" in md and "-50.0 [" in md
     assert json.loads((out / "plan.json").read_text())["layout"][0]["ranking"] == "event_aligned"
 
 
 def test_alpha_sweep_is_monotone_and_reuses_baseline(world):
-    plan = D.plan_alpha_sweep(D.AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0.0, 0.1, 0.5, 1.0],
-                                                 rankings=["event_aligned", "random_alive"]), world["engine"], world["rk"])
+    plan = plan_alpha_sweep(AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0.0, 0.1, 0.5, 1.0],
+                                             rankings=["event_aligned", "random_alive"]), world["engine"], world["rk"])
     assert {item["condition"] for item in plan.layout if item["alpha"] == 1.0} == {"baseline"}
     t = _run(world, plan)["alpha_sweep"]
     ev = t[t["ranking"] == "event_aligned"].sort_values("alpha")
     assert list(ev["delta_sr"].round(3)) == sorted(ev["delta_sr"].round(3))  # SR recovers as alpha -> 1
     assert ev["delta_sr"].iloc[0] == pytest.approx(-0.5) and ev["delta_sr"].iloc[-1] == 0
-    assert (D.experiment_dir(world["run"], "alpha_sweep") / "alpha_sweep.png").stat().st_size > 1000
+    assert (RunLayout(world["run"]).experiment("alpha_sweep") / "alpha_sweep.png").stat().st_size > 1000
 
 
 def test_target_offtarget(world):
-    plan = D.plan_target_offtarget(D.TargetOffTargetConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
+    plan = plan_target_offtarget(TargetOffTargetConfig(site=TOY_SITE, token_kind="action"), world["engine"], world["rk"])
     assert {(i["task"], i["feature"]) for i in plan.layout} == {("reach-right", 0), ("reach-up", 2)}
     t = _run(world, plan)
     s = t["target_offtarget"].iloc[0]
@@ -105,14 +113,14 @@ def test_target_offtarget(world):
 
 
 def test_joint_dropout_and_steering(world):
-    plan = D.plan_joint_dropout(D.JointDropoutConfig(sites=[TOY_SITE], n_features=6, seeds=[0, 1, 2]), world["engine"],
-                                {TOY_SITE: world["rk"].alive})
+    plan = plan_joint_dropout(JointDropoutConfig(sites=[TOY_SITE], n_features=6, seeds=[0, 1, 2]), world["engine"],
+                              {TOY_SITE: world["rk"].alive})
     feats = [tuple(i["features"]) for i in plan.layout]
     assert len(set(feats)) == 3 and all(len(f) == 6 for f in feats)
     jd = _run(world, plan)["joint_dropout"].iloc[0]
     assert jd["n_seeds"] == 3 and 0 <= jd["dropout_sr_mean"] <= 1 and jd["delta_sr_lo"] <= jd["delta_sr"] <= jd["delta_sr_hi"]
-    plan = D.plan_steering(D.SteeringConfig(site=TOY_SITE, feature=0, alpha=2.0, random_seeds=[0, 1], token_kind="action"),
-                           world["engine"])
+    plan = plan_steering(SteeringConfig(site=TOY_SITE, feature=0, alpha=2.0, random_seeds=[0, 1], token_kind="action"),
+                         world["engine"])
     st = _run(world, plan)["steering"].set_index("intervention")
     dv, rnd = st.loc["Decoder vector d_i"], st.loc["Random unit vector r"]
     assert dv["rho"] > 1 and dv["cos_after"] > dv["cos_before"]
@@ -122,13 +130,13 @@ def test_joint_dropout_and_steering(world):
 
 def test_hook_sites_and_fidelity(world):
     rks = {s: RankingResult.open(rankings_dir(world["run"], s)) for s in (TOY_SITE, MLP_SITE)}
-    plan = D.plan_hook_sites(D.HookSitesConfig(sites=[TOY_SITE, MLP_SITE], k=2, token_kind="action"), world["engine"], rks)
+    plan = plan_hook_sites(HookSitesConfig(sites=[TOY_SITE, MLP_SITE], k=2, token_kind="action"), world["engine"], rks)
     t = _run(world, plan)
     hs = t["hook_sites"].set_index("site")
     assert hs.loc[TOY_SITE, "topk_sr_mean"] < hs.loc[MLP_SITE, "topk_sr_mean"]  # +x/+y never appear in the MLP output
     assert hs.loc[MLP_SITE, "hooked_sr"] == 1.0
-    assert (D.experiment_dir(world["run"], "hook_sites") / "hook_sites.png").exists()
-    fid = _run(world, D.plan_fidelity(D.FidelityConfig(sites=[TOY_SITE]), world["engine"]),
+    assert (RunLayout(world["run"]).experiment("hook_sites") / "hook_sites.png").exists()
+    fid = _run(world, plan_fidelity(FidelityConfig(sites=[TOY_SITE]), world["engine"]),
                offline={TOY_SITE: {"fve": 0.99, "alive_frac": 0.5, "l0": 7.0}})["fidelity"].iloc[0]
     assert fid["raw_sr"] == 1.0 and fid["hooked_sr"] == 1.0 and fid["raw_sr_lo"] < 1.0 and fid["alive_pct"] == 50.0
     with TrialDB.open(db_path(world["run"])) as db:

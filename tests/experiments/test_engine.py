@@ -170,14 +170,14 @@ def test_slot_router_edits_only_its_rows():
 
 
 def test_reach_and_action_change_are_recorded_and_zero_for_a_feature_that_never_fires(tmp_path):
-    from eventsae.experiments.definitions import _finer
+    from eventsae.experiments.tables import finer_columns
 
     engine = toy_engine(n_seeds=4)
     fires, dead = _zero(FEATURE_PLUS_X), _zero(20, tk=None)  # feature 20 (+e_10) never fires at block 0's output
     run_trials(db_path(tmp_path), engine, [fires, dead], progress=False, **factories())
     with TrialDB.open(db_path(tmp_path)) as db:
         df = db.trials(with_paths=True)
-    f, d = _finer(df, fires.id), _finer(df, dead.id)
+    f, d = finer_columns(df, fires.id), finer_columns(df, dead.id)
     assert f["forward_reach"] > 0.9 and f["row_reach"] > 0 and f["rel_update"] > 0 and f["action_change"] > 0
     assert d["forward_reach"] == 0 and d["action_change"] == 0
     acts = df[df["condition"] == "baseline"]["actions"].iloc[0]

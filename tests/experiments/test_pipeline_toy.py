@@ -6,9 +6,21 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from eventsae.experiments.defs.fidelity import sae_offline_metrics
+from eventsae.experiments.defs.probes import ProbesConfig, run_probes
+from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+from eventsae.experiments.run import run_experiment
+from eventsae.experiments.toy import (
+    FEATURE_PLUS_X,
+    TOY_D,
+    TOY_SITE,
+    ToyEnv,
+    ToyPolicy,
+    toy_engine,
+    toy_factories,
+    toy_sae,
+)
 from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
-from eventsae.experiments import definitions as D
-from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_D, TOY_SITE, ToyEnv, ToyPolicy, toy_engine, toy_factories, toy_sae
 from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
 from eventsae.sites import capture
 from eventsae.store import ActivationStore, ActivationWriter, site_dir
@@ -49,7 +61,7 @@ def test_record_codes_rank_zero_out_probe(tmp_path):
     episodes = _record(run)
     assert 8 <= episodes["success"].sum() <= 32  # both outcomes present
     store = ActivationStore.open(site_dir(run, TOY_SITE))
-    off = D.sae_offline_metrics(store, toy_sae(TOY_SITE))
+    off = sae_offline_metrics(store, toy_sae(TOY_SITE))
     assert off["fve"] > 0.999 and 0 < off["alive_frac"] < 1 and off["l0"] > 3
 
     codes = CodesStore(compute_codes(run, toy_sae(TOY_SITE), CodesConfig(site=TOY_SITE), progress=False))
@@ -65,8 +77,8 @@ def test_record_codes_rank_zero_out_probe(tmp_path):
     assert FEATURE_PLUS_X in rk.rankings["task_mean"]  # the goal-offset direction is the next largest
 
     engine = toy_engine(n_seeds=8)
-    t = D.run_experiment(run, D.plan_zero_out(D.ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), engine,
-                         progress=False, **toy_factories())
+    t = run_experiment(run, plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), engine,
+                       progress=False, **toy_factories())
     per = t["zero_out_per_feature"]
     plus_x = per[per["feature"] == FEATURE_PLUS_X].iloc[0]
     assert plus_x["sr"] == 0.0 and plus_x["delta_sr"] == -1.0
@@ -74,7 +86,7 @@ def test_record_codes_rank_zero_out_probe(tmp_path):
 
     raw = CodesStore(compute_codes(run, RawActivations(TOY_D, TOY_SITE), CodesConfig(site=TOY_SITE),
                                    out=run / "codes" / TOY_SITE / "raw", progress=False))
-    probes = D.run_probes(run, TOY_SITE, codes, raw, episodes, D.ProbesConfig()).set_index("input")
+    probes = run_probes(run, TOY_SITE, codes, raw, episodes, ProbesConfig()).set_index("input")
     assert probes.loc["SAE", "balanced_accuracy"] > 0.8
     assert probes.loc["Raw hidden", "balanced_accuracy"] > 0.8
     assert probes.loc["Task-id only", "balanced_accuracy"] == pytest.approx(0.5)  # one task: no information

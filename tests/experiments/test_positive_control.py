@@ -86,7 +86,8 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
 
     from eventsae.envs import make_env
     from eventsae.events.stage import EventsConfig, run_events
-    from eventsae.experiments import definitions as D
+    from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+    from eventsae.experiments.run import run_experiment
     from eventsae.experiments.context import load_site_sae, sae_identity
     from eventsae.experiments.trials import EngineConfig
     from eventsae.events.keyframes import KeyframesConfig, run_keyframes
@@ -130,8 +131,8 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
                           tasks=TASKS, seeds=seeds, variations=[1000 + s for s in seeds], batch_size=6)
     factories = {"env_factory": functools.partial(make_env, image_size=64), "policy_factory": planted_policy,
                  "sae_factory": functools.partial(load_site_sae, str(run))}
-    t = D.run_experiment(run, D.plan_zero_out(D.ZeroOutConfig(site=SITE, k=3, token_kind="predicts_action"), engine, rk),
-                         engine, progress=False, **factories)
+    t = run_experiment(run, plan_zero_out(ZeroOutConfig(site=SITE, k=3, token_kind="predicts_action"), engine, rk),
+                       engine, progress=False, **factories)
     per = t["zero_out_per_feature"].drop_duplicates("feature").set_index("feature")
     row = per.loc[planted]
     assert row["delta_sr_hi"] < 0, f"planted feature's ΔSR interval does not exclude 0: {row.to_dict()}"

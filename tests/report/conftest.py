@@ -20,7 +20,14 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
-from eventsae.experiments import definitions as D
+from eventsae.experiments.defs.alpha_sweep import AlphaSweepConfig, plan_alpha_sweep
+from eventsae.experiments.defs.fidelity import FidelityConfig, plan_fidelity, sae_offline_metrics
+from eventsae.experiments.defs.joint_dropout import JointDropoutConfig, plan_joint_dropout
+from eventsae.experiments.defs.probes import ProbesConfig, run_probes
+from eventsae.experiments.defs.steering import SteeringConfig, plan_steering
+from eventsae.experiments.defs.target_offtarget import TargetOffTargetConfig, plan_target_offtarget
+from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_D, TOY_SITE, ToyEnv, ToyPolicy, make_toy_policy, toy_engine, toy_sae
 
 TASKS = ["reach-right", "reach-up"]
@@ -147,19 +154,19 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     rk = RankingResult.open(rankings_dir(sub, TOY_SITE))
     engine = toy_engine(n_seeds=6, tasks=TASKS, batch_size=6, max_steps=9)
     facts = {"env_factory": make_dot_env, "policy_factory": make_toy_policy, "sae_factory": toy_sae}
-    run = functools.partial(D.run_experiment, sub, engine=engine, progress=False, **facts)
-    off = {TOY_SITE: D.sae_offline_metrics(ActivationStore.open(site_dir(sub, TOY_SITE)), toy_sae(TOY_SITE))}
-    run(D.plan_fidelity(D.FidelityConfig(sites=[TOY_SITE]), engine), offline=off)
-    run(D.plan_zero_out(D.ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), table_kwargs={"seed": 0})
-    run(D.plan_alpha_sweep(D.AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0, 0.5, 1]), engine, rk),
+    run = functools.partial(run_experiment, sub, engine=engine, progress=False, **facts)
+    off = {TOY_SITE: sae_offline_metrics(ActivationStore.open(site_dir(sub, TOY_SITE)), toy_sae(TOY_SITE))}
+    run(plan_fidelity(FidelityConfig(sites=[TOY_SITE]), engine), offline=off)
+    run(plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), table_kwargs={"seed": 0})
+    run(plan_alpha_sweep(AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0, 0.5, 1]), engine, rk),
         table_kwargs={"seed": 0})
-    run(D.plan_target_offtarget(D.TargetOffTargetConfig(site=TOY_SITE, clusters_per_task=1, token_kind="action"), engine, rk))
-    run(D.plan_joint_dropout(D.JointDropoutConfig(sites=[TOY_SITE], n_features=3, seeds=[0, 1]), engine, {TOY_SITE: rk.alive}),
+    run(plan_target_offtarget(TargetOffTargetConfig(site=TOY_SITE, clusters_per_task=1, token_kind="action"), engine, rk))
+    run(plan_joint_dropout(JointDropoutConfig(sites=[TOY_SITE], n_features=3, seeds=[0, 1]), engine, {TOY_SITE: rk.alive}),
         table_kwargs={"seed": 0})
-    run(D.plan_steering(D.SteeringConfig(site=TOY_SITE, alpha=0.5), engine, rk), table_kwargs={"seed": 0})
+    run(plan_steering(SteeringConfig(site=TOY_SITE, alpha=0.5), engine, rk), table_kwargs={"seed": 0})
     raw = CodesStore(compute_codes(sub, RawActivations(TOY_D, TOY_SITE), CodesConfig(site=TOY_SITE),
                                    out=sub / "codes" / TOY_SITE / "raw", progress=False))
-    D.run_probes(sub, TOY_SITE, codes, raw, Rollouts.open(sub).episode_table(), D.ProbesConfig(folds=2))
+    run_probes(sub, TOY_SITE, codes, raw, Rollouts.open(sub).episode_table(), ProbesConfig(folds=2))
     build_gallery(sub, engine, GalleryConfig(n_features=1, n_frames=4), **facts)
 
 

@@ -43,6 +43,7 @@ def _register_all() -> None:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Errors that name bad input (what and where): printed as one line, without a traceback."""
+    from eventsae.experiments.registry import ExperimentError
     from eventsae.interventions import InterventionError
     from eventsae.policies.base import PolicyError
     from eventsae.rundir import RunDirError
@@ -51,7 +52,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from eventsae.sae.files import SAEFormatError
     from eventsae.sites import SiteError
 
-    return (RunDirError, SiteError, PolicyError, InterventionError, SAEConfigError, SAEDataError, SAEFormatError)
+    return (RunDirError, SiteError, PolicyError, InterventionError, SAEConfigError, SAEDataError, SAEFormatError,
+            ExperimentError)
 
 
 def main() -> None:

@@ -1,29 +1,33 @@
 """``eventsae codes``, ``eventsae rank`` and ``eventsae evaluate <experiment>``.
 
-Heavy imports happen inside the commands.
+``evaluate`` has one sub-command per experiment of :mod:`eventsae.experiments.registry` (in its running order),
+built on first use: the options every experiment shares (run, sites, world, engine, executor) and then the
+experiment's own, one per field of its Config. Heavy imports happen inside the commands.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import logging
+import types
+import typing
 from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperGroup
 
-from eventsae.experiments.context import (
-    EVALUATE_VARIATION_OFFSET,
-    ensure_codes,
-    load_site_sae,
-    recorded_config,
-    sae_identity,
-)
+from eventsae.experiments.context import ensure_codes
 
 log = logging.getLogger(__name__)
 
-EXPERIMENTS = ("fidelity", "zero-out", "alpha-sweep", "target-offtarget", "joint-dropout", "steering", "hook-sites", "probes")
+EVALUATE_HELP = (
+    "Run one of the paper's closed-loop experiments into <run>/experiments/<name>/ and print its tables. "
+    "Names take hyphens or underscores (zero-out = zero_out). Each experiment's own options are the fields of its "
+    "Config; the engine options (episodes, batch size, ...) default to the study's `experiments` settings, so a run "
+    "with no options repeats what `eventsae demo` runs. See `eventsae evaluate <name> --help`.")
 
 
 def _aggregation(text: str):
@@ -35,192 +39,300 @@ def _aggregation(text: str):
         raise typer.BadParameter(f"--aggregation {text!r}: {exc}") from exc
 
 
-def _csv_list(text: str | None, cast=str) -> list | None:
-    return None if text is None else [cast(x) for x in text.split(",") if x.strip()]
+def _csv_list(text: str | None) -> list[str] | None:
+    return None if text is None else [x.strip() for x in text.split(",") if x.strip()]
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("codes")
-    def codes_cmd(
-        run: Path = typer.Option(..., "--run", help="Run directory."),
-        site: list[str] = typer.Option(..., "--site", help="Hook site (repeatable)."),
-        aggregation: str = typer.Option("kind_mean:action", help="kind_mean:<kind> | mean | last [,align=step,denoise=last,missing=error]"),
-        dtype: str = typer.Option("float32", help="float32 | float16"),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
-    ) -> None:
-        """Per-timestep SAE codes z[episode, t, feature] from the recorded activations."""
-        agg = _aggregation(aggregation)
-        for s in site:
-            store = ensure_codes(run, s, agg, dtype, progress)
-            typer.echo(f"{s}: {store.n_steps} steps x {store.n_features} features ({int(store.alive.sum())} alive) -> {store.path}")
+    app.command("codes")(codes_cmd)
+    app.command("rank")(rank_cmd)
+    evaluate_app = typer.Typer(cls=ExperimentCommands, help=EVALUATE_HELP, no_args_is_help=True)
+    evaluate_app.callback()(lambda: None)
+    app.add_typer(evaluate_app, name="evaluate")
 
-    @app.command("rank")
-    def rank_cmd(
-        run: Path = typer.Option(..., "--run", help="Run directory."),
-        site: str = typer.Option(..., "--site", help="Hook site."),
-        k: int = typer.Option(5, "--k", help="Top-K features per ranking."),
-        w: int = typer.Option(5, "--w", help="Window radius."),
-        aggregation: str = typer.Option("kind_mean:action", help="Token aggregation of the codes (see `eventsae codes`)."),
-        edge: str = typer.Option("clamp", help="Events near an episode edge: clamp | drop."),
-        seed: int = typer.Option(0, help="Seed of the random-alive draw."),
-        heatmap_features: int = typer.Option(30, help="Columns of the heatmap."),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
-    ) -> None:
-        """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
-        from eventsae.ranking.scoring import RankConfig, rank
 
-        agg = _aggregation(aggregation)
-        codes = ensure_codes(run, site, agg, progress=progress)
-        out = rank(run, RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge, seed=seed, heatmap_features=heatmap_features),
-                   codes=codes, progress=progress)
-        ranks = json.loads((out / "rankings.json").read_text())
-        for name in ("event_aligned", "window_mean", "task_mean", "random_alive"):
-            typer.echo(f"{name:14s} {ranks[name]}")
-        typer.echo((out / "overlap.md").read_text())
+def codes_cmd(
+    run: Path = typer.Option(..., "--run", help="Run directory."),
+    site: list[str] = typer.Option(..., "--site", help="Hook site (repeatable)."),
+    aggregation: str = typer.Option("kind_mean:action",
+                                    help="kind_mean:<kind> | mean | last [,align=step,denoise=last,missing=error]"),
+    dtype: str = typer.Option("float32", help="float32 | float16"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+) -> None:
+    """Per-timestep SAE codes z[episode, t, feature] from the recorded activations."""
+    agg = _aggregation(aggregation)
+    for s in site:
+        store = ensure_codes(run, s, agg, dtype, progress)
+        typer.echo(f"{s}: {store.n_steps} steps x {store.n_features} features ({int(store.alive.sum())} alive) "
+                   f"-> {store.path}")
 
-    @app.command("evaluate")
-    def evaluate_cmd(
-        experiment: str = typer.Argument(..., help=" | ".join(EXPERIMENTS)),
-        run: Path = typer.Option(..., "--run", help="Run directory."),
-        site: list[str] = typer.Option(..., "--site", help="Hook site (repeatable for fidelity, joint-dropout, hook-sites)."),
-        world: str = typer.Option("metaworld", help="metaworld | toy (the engine's built-in test world)."),
-        policy: Optional[str] = typer.Option(None, help="Policy (default: the one the run recorded with)."),
-        tasks: Optional[str] = typer.Option(None, help="Comma-separated tasks (default: the recorded ones)."),
-        episodes: int = typer.Option(50, help="Episodes (seeds) per task, shared by every condition."),
-        seed_base: int = typer.Option(0, help="First episode seed."),
-        batch_size: int = typer.Option(16, help="Envs per batch (trials of one condition on one task)."),
-        group_rows: Optional[int] = typer.Option(None, help="Env rows stepped together: batches of several conditions on "
-                                                            "one task share one policy forward (default: one batch)."),
-        max_steps: Optional[int] = typer.Option(None, help="Cap on episode length."),
-        image_size: Optional[int] = typer.Option(None, help="Image size (default: the recorded one)."),
-        token_kind: Optional[str] = typer.Option(None, help="Edit only tokens of this kind (default: all)."),
-        k: Optional[int] = typer.Option(None, help="Top-K per ranking (default: the rankings' K)."),
-        alphas: str = typer.Option("0,0.25,0.5,0.75,1", help="alpha-sweep values."),
-        alpha: float = typer.Option(150.0, help="steering alpha."),
-        feature: Optional[int] = typer.Option(None, help="steering feature (default: top event-aligned)."),
-        random_seeds: str = typer.Option("0", help="steering random-control seeds."),
-        n_drop: int = typer.Option(16, help="joint-dropout features."),
-        dropout_seeds: str = typer.Option("0,1,2", help="joint-dropout seeds."),
-        clusters_per_task: int = typer.Option(3, help="target-offtarget clusters per task."),
-        aggregation: str = typer.Option("kind_mean:action", help="Codes aggregation (probes)."),
-        seed: int = typer.Option(0, help="Seed of sampling and tests."),
-        executor: str = typer.Option("local", help="local | ray"),
-        ray_address: Optional[str] = typer.Option(
-            None, help="Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or "
-                       "ray://HOST:PORT; Ray's own TLS or network isolation, see the README). Default: a private "
-                       "local Ray reachable on 127.0.0.1 only, stopped afterwards (RAY_ADDRESS is not used)."),
-        ray_dashboard: bool = typer.Option(
-            False, "--ray-dashboard/--no-ray-dashboard",
-            help="Start Ray's dashboard for the private local Ray, on 127.0.0.1 (needs pip install 'ray\\[default]')."),
-        ray_allow_nonloopback: bool = typer.Option(
-            False, "--ray-allow-nonloopback",
-            help="Run even if a service of the private local Ray listens beyond 127.0.0.1, i.e. is reachable "
-                 "from the network without authentication, so anyone who reaches it can run code as you "
-                 "(default: eventsae names the service, stops Ray and refuses)."),
-        workers: int = typer.Option(2, help="Ray workers (one policy each)."),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
-    ) -> None:
-        """Run one of the paper's closed-loop experiments into <run>/experiments/ and print its tables."""
-        from eventsae.experiments import definitions as D
-        from eventsae.experiments.executors import LocalExecutor, RayExecutor
-        from eventsae.experiments.trials import EngineConfig
-        from eventsae.ranking.scoring import RankingResult, markdown_table, rankings_dir
 
-        if experiment not in EXPERIMENTS:
-            raise typer.BadParameter(f"unknown experiment {experiment!r}; choose from {', '.join(EXPERIMENTS)}")
+def rank_cmd(
+    run: Path = typer.Option(..., "--run", help="Run directory."),
+    site: str = typer.Option(..., "--site", help="Hook site."),
+    k: int = typer.Option(5, "--k", help="Top-K features per ranking."),
+    w: int = typer.Option(5, "--w", help="Window radius."),
+    aggregation: str = typer.Option("kind_mean:action", help="Token aggregation of the codes (see `eventsae codes`)."),
+    edge: str = typer.Option("clamp", help="Events near an episode edge: clamp | drop."),
+    seed: int = typer.Option(0, help="Seed of the random-alive draw."),
+    heatmap_features: int = typer.Option(30, help="Columns of the heatmap."),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+) -> None:
+    """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
+    from eventsae.ranking.scoring import RankConfig, rank
+
+    agg = _aggregation(aggregation)
+    codes = ensure_codes(run, site, agg, progress=progress)
+    cfg = RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge, seed=seed, heatmap_features=heatmap_features)
+    out = rank(run, cfg, codes=codes, progress=progress)
+    ranks = json.loads((out / "rankings.json").read_text())
+    for name in ("event_aligned", "window_mean", "task_mean", "random_alive"):
+        typer.echo(f"{name:14s} {ranks[name]}")
+    typer.echo((out / "overlap.md").read_text())
+
+
+# ---------------------------------------------------------------------------------------
+# evaluate: one sub-command per registered experiment
+
+
+def command_name(name: str) -> str:
+    """The CLI spelling of an experiment name: ``zero_out`` -> ``zero-out``."""
+    return name.replace("_", "-")
+
+
+class ExperimentCommands(TyperGroup):
+    """``evaluate``'s sub-commands: the registry's experiments, each built on first use (hyphens or underscores)."""
+
+    def list_commands(self, ctx) -> list[str]:
+        from eventsae.experiments.registry import EXPERIMENTS
+
+        return [command_name(n) for n in EXPERIMENTS]
+
+    def get_command(self, ctx, cmd_name: str):
+        from eventsae.experiments.registry import EXPERIMENTS, get_experiment
+
+        name = cmd_name.replace("-", "_")
+        return experiment_command(get_experiment(name)) if name in EXPERIMENTS else None
+
+    def resolve_command(self, ctx, args):
+        cmd = self.get_command(ctx, args[0])
+        if cmd is None:
+            names = ", ".join(self.list_commands(ctx))
+            typer.echo(f"error: unknown experiment {args[0]!r}; experiments: {names}", err=True)
+            raise typer.Exit(2)
+        return cmd.name, cmd, args[1:]
+
+
+def experiment_command(spec):
+    """The ``evaluate`` sub-command of one experiment spec (built once per name)."""
+    return _command_for(spec.name)
+
+
+@functools.cache
+def _command_for(name: str):
+    from eventsae.experiments.registry import get_experiment
+
+    spec = get_experiment(name)
+    params = _shared_options(spec) + _config_options(spec)
+
+    def command(**values) -> None:
+        _run_experiment_command(spec, values)
+
+    command.__signature__ = inspect.Signature(params)
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    app = typer.Typer(add_completion=False)
+    app.command(name=command_name(spec.name), help=(
+        f"{spec.title}\n\nOptions under 'Run and engine' are shared by every experiment; those under "
+        f"'{command_name(spec.name)}' are this experiment's own (the fields of {spec.Config.__name__}).")
+    )(command)
+    return typer.main.get_command(app)
+
+
+SITE_FIELDS = ("site", "sites")
+ENGINE_PANEL = "Run and engine"
+
+
+def _option(name: str, annotation, default, *decls: str, help: str, panel: str = ENGINE_PANEL,
+            **kw) -> inspect.Parameter:
+    """A keyword parameter of a generated command, with its typer option (shown under ``panel``)."""
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation,
+                             default=typer.Option(default, *decls, help=help, rich_help_panel=panel, **kw))
+
+
+def _site_help(spec) -> str:
+    fields = spec.Config.model_fields
+    if not spec.needs_engine:
+        return "Hook site (repeatable): the sites of the experiment."
+    if "sites" in fields:
+        return "Hook site (repeatable): the sites of the experiment, each with its SAE in the engine."
+    if "site" in fields:
+        return ("Hook site (repeatable): the experiment's site is the first; all are the engine's SAEs (experiments "
+                "sharing one trial database name the same sites).")
+    return "Hook site (repeatable): the engine's SAEs, as in the experiments whose trials this one reads."
+
+
+def _shared_options(spec) -> list[inspect.Parameter]:
+    """The options every experiment command has; the engine's defaults are the study's ExperimentSettings'."""
+    from eventsae.experiments.registry import study_default
+
+    head = [_option("run", Path, ..., "--run", help="Run directory."),
+            _option("site", list[str], ..., "--site", help=_site_help(spec))]
+    tail = [_option("progress", bool, True, "--progress/--no-progress", help="Progress bars.")]
+    if not spec.needs_engine:
+        return head + tail
+    engine = [
+        _option("world", str, "metaworld", "--world", help="metaworld | toy (the engine's built-in test world)."),
+        _option("policy", Optional[str], None, "--policy", help="Policy (default: the one the run recorded with)."),
+        _option("tasks", Optional[str], None, "--tasks", help="Comma-separated tasks (default: the recorded ones)."),
+        _option("episodes", int, study_default("episodes_per_task"), "--episodes",
+                help="Episodes (seeds) per task, shared by every condition."),
+        _option("seed_base", int, study_default("seed_base"), "--seed-base", help="First episode seed."),
+        _option("batch_size", int, study_default("batch_size"), "--batch-size",
+                help="Envs per batch (trials of one condition on one task)."),
+        _option("group_rows", Optional[int], study_default("group_rows"), "--group-rows", help=(
+            "Env rows stepped together: batches of several conditions on one task share one policy forward "
+            "(default: one batch).")),
+        _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
+        _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one)."),
+        _option("executor", str, "local", "--executor", help="local | ray"),
+        _option("ray_address", Optional[str], None, "--ray-address", help=(
+            "Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or ray://HOST:PORT; Ray's own "
+            "TLS or network isolation, see the README). Default: a private local Ray reachable on 127.0.0.1 only, "
+            "stopped afterwards (RAY_ADDRESS is not used).")),
+        _option("ray_dashboard", bool, False, "--ray-dashboard/--no-ray-dashboard", help=(
+            "Start Ray's dashboard for the private local Ray, on 127.0.0.1 (needs pip install 'ray\\[default]').")),
+        _option("ray_allow_nonloopback", bool, False, "--ray-allow-nonloopback", help=(
+            "Run even if a service of the private local Ray listens beyond 127.0.0.1, i.e. is reachable from the "
+            "network without authentication, so anyone who reaches it can run code as you (default: eventsae names "
+            "the service, stops Ray and refuses).")),
+        _option("workers", int, 2, "--workers", help="Ray workers (one policy each)."),
+    ]
+    return head + engine + tail
+
+
+def _unwrap_optional(tp):
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(rest) == 1:
+            return rest[0]
+    return tp
+
+
+def _is_list(field) -> bool:
+    return typing.get_origin(_unwrap_optional(field.annotation)) is list
+
+
+def _config_options(spec) -> list[inspect.Parameter]:
+    """One option per field of the spec's Config (but its site(s)): ``--field-name``, lists comma-separated.
+
+    Options left out are left to the Config, so its defaults (shown in the help) apply.
+    """
+    from eventsae.experiments.registry import ExperimentError
+
+    shared = {p.name for p in _shared_options(spec)}
+    out = []
+    for name, field in spec.Config.model_fields.items():
+        if name in SITE_FIELDS:
+            continue
+        if name in shared:
+            raise ExperimentError(f"{spec.Config.__name__}.{name} clashes with a shared option of `eventsae evaluate`")
+        tp = _unwrap_optional(field.annotation)
+        flag = name.replace("_", "-").lower()
+        decls = [f"--{flag}/--no-{flag}"] if tp is bool else [f"--{flag}", *spec.cli_aliases.get(name, ())]
+        annotation = Optional[tp] if tp in (int, float, str, bool) else Optional[str]
+        default = None if field.is_required() else field.get_default(call_default_factory=True)
+        shown = ",".join(map(str, default)) if isinstance(default, list) else default
+        help = (field.description or name.replace("_", " ")) + (" (comma-separated)" if _is_list(field) else "")
+        help += "" if shown is None else f" [default: {shown}]"
+        out.append(_option(name, annotation, ... if field.is_required() else None, *decls, help=help,
+                           panel=command_name(spec.name), show_default=False))
+    return out
+
+
+def _config(spec, given: dict, sites: list[str]):
+    """The spec's Config from the options given (others keep the Config's defaults) and ``--site``."""
+    from pydantic import ValidationError
+
+    fields = spec.Config.model_fields
+    values = {k: _csv_list(v) if _is_list(fields[k]) else v for k, v in given.items() if v is not None}
+    if "sites" in fields:
+        values["sites"] = list(sites)
+    elif "site" in fields:
+        values["site"] = sites[0]
+    try:
+        return spec.Config(**values)
+    except ValidationError as exc:
+        problems = [f"--{command_name(str(e['loc'][0])).lower()}: {e['msg']}" for e in exc.errors()]
+        raise typer.BadParameter("; ".join(problems)) from exc
+
+
+def _trial_setting(run: Path, sites: list[str], o: dict):
+    """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
+    from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
+    from eventsae.experiments.executors import LocalExecutor, RayExecutor
+    from eventsae.experiments.run import TrialSetting
+    from eventsae.experiments.trials import EngineConfig
+
+    seeds = list(range(o["seed_base"], o["seed_base"] + o["episodes"]))
+    if o["world"] == "toy":
+        from eventsae.experiments.toy import toy_factories
+
+        facts, env_id, policy_id = toy_factories(), "toy", "toy"
+        task_list = _csv_list(o["tasks"]) or ["reach-right"]
+        saes = {s: "toy-signed-basis" for s in sites}
+        variations = None
+    elif o["world"] == "metaworld":
+        from eventsae.envs import make_env
+        from eventsae.envs.suites import get_suite
+        from eventsae.policies.base import load_policy
+
         rec = recorded_config(run)
-        if experiment == "probes":
-            _probes(run, site, _aggregation(aggregation), seed, progress)
-            return
-        if world == "toy":
-            from eventsae.experiments.toy import toy_factories
+        pol = o["policy"] or rec.get("policy") or "token-vla"
+        size = o["image_size"] or int(rec.get("image_size", 64))
+        facts = {"env_factory": functools.partial(make_env, image_size=size),
+                 "policy_factory": functools.partial(load_policy, pol),
+                 "sae_factory": functools.partial(load_site_sae, str(run))}
+        env_id, policy_id = f"metaworld:image_size={size}", str(pol)
+        task_list = _csv_list(o["tasks"]) or rec.get("tasks") or get_suite(rec.get("suite", "default"))
+        saes = {s: sae_identity(run, s) for s in sites}
+        variations = evaluation_variations(seeds)
+    else:
+        raise typer.BadParameter(f"--world must be metaworld or toy, got {o['world']!r}")
+    engine = EngineConfig(env=env_id, policy=policy_id, saes=saes, tasks=list(task_list), seeds=seeds,
+                          variations=variations, max_steps=o["max_steps"], batch_size=o["batch_size"],
+                          group_rows=o["group_rows"])
+    if o["executor"] == "ray":
+        if o["ray_address"] and o["ray_dashboard"]:
+            raise typer.BadParameter("--ray-dashboard is for the private local Ray; a cluster has its own")
+        ex = RayExecutor(o["workers"], address=o["ray_address"], dashboard=o["ray_dashboard"],
+                         allow_nonloopback=o["ray_allow_nonloopback"])
+    elif o["executor"] == "local":
+        ex = LocalExecutor()
+    else:
+        raise typer.BadParameter(f"--executor must be local or ray, got {o['executor']!r}")
+    return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"])
 
-            facts = toy_factories()
-            env_id, policy_id = "toy", "toy"
-            task_list = _csv_list(tasks) or ["reach-right"]
-            saes = {s: "toy-signed-basis" for s in site}
-            variations = None
-        elif world == "metaworld":
-            from eventsae.envs import make_env
-            from eventsae.envs.suites import EVAL_VARIATIONS, get_suite
-            from eventsae.policies.base import load_policy
 
-            pol = policy or rec.get("policy") or "token-vla"
-            size = image_size or int(rec.get("image_size", 64))
-            facts = {"env_factory": functools.partial(make_env, image_size=size),
-                     "policy_factory": functools.partial(load_policy, pol),
-                     "sae_factory": functools.partial(load_site_sae, str(run))}
-            env_id, policy_id = f"metaworld:image_size={size}", str(pol)
-            task_list = _csv_list(tasks) or rec.get("tasks") or get_suite(rec.get("suite", "default"))
-            saes = {s: sae_identity(run, s) for s in site}
-            variations = [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)])
-                          for s in range(seed_base, seed_base + episodes)]
-        else:
-            raise typer.BadParameter(f"--world must be metaworld or toy, got {world!r}")
-        engine = EngineConfig(env=env_id, policy=policy_id, saes=saes, tasks=list(task_list),
-                              seeds=list(range(seed_base, seed_base + episodes)), variations=variations,
-                              max_steps=max_steps, batch_size=batch_size, group_rows=group_rows)
-        if executor not in ("local", "ray"):
-            raise typer.BadParameter(f"--executor must be local or ray, got {executor!r}")
-        if executor == "ray":
-            if ray_address and ray_dashboard:
-                raise typer.BadParameter("--ray-dashboard is for the private local Ray; a cluster has its own")
-            ex = RayExecutor(workers, address=ray_address, dashboard=ray_dashboard,
-                             allow_nonloopback=ray_allow_nonloopback)
-        else:
-            ex = LocalExecutor()
+def _run_experiment_command(spec, values: dict) -> None:
+    """Build the Config and the trial setting, run the experiment, print its tables."""
+    from eventsae.experiments.run import TrialSetting, run_planned
+    from eventsae.experiments.tables import formatted
+    from eventsae.io import markdown_table
+    from eventsae.layout import RunLayout
 
-        def rk(s):
-            return RankingResult.open(rankings_dir(run, s))
-
-        s0 = site[0]
-        offline = None
-        if experiment == "fidelity":
-            plan = D.plan_fidelity(D.FidelityConfig(sites=site, token_kind=token_kind, seed=seed), engine)
-            if world != "toy":
-                from eventsae.store import ActivationStore, site_dir
-
-                offline = {s: D.sae_offline_metrics(ActivationStore.open(site_dir(run, s)), facts["sae_factory"](s), seed=seed)
-                           for s in site if (site_dir(run, s) / "meta.json").exists()}
-        elif experiment == "zero-out":
-            plan = D.plan_zero_out(D.ZeroOutConfig(site=s0, k=k, token_kind=token_kind, seed=seed), engine, rk(s0))
-        elif experiment == "alpha-sweep":
-            plan = D.plan_alpha_sweep(D.AlphaSweepConfig(site=s0, k=k, token_kind=token_kind, seed=seed,
-                                                         alphas=_csv_list(alphas, float)), engine, rk(s0))
-        elif experiment == "target-offtarget":
-            plan = D.plan_target_offtarget(D.TargetOffTargetConfig(site=s0, clusters_per_task=clusters_per_task,
-                                                                   token_kind=token_kind, seed=seed), engine, rk(s0))
-        elif experiment == "joint-dropout":
-            plan = D.plan_joint_dropout(D.JointDropoutConfig(sites=site, n_features=n_drop, seeds=_csv_list(dropout_seeds, int),
-                                                             token_kind=token_kind), engine, {s: rk(s).alive for s in site})
-        elif experiment == "steering":
-            plan = D.plan_steering(D.SteeringConfig(site=s0, feature=feature, alpha=alpha, random_seeds=_csv_list(random_seeds, int),
-                                                    token_kind=token_kind), engine, None if feature is not None else rk(s0))
-        else:  # hook-sites
-            plan = D.plan_hook_sites(D.HookSitesConfig(sites=site, k=k or 5, token_kind=token_kind), engine, {s: rk(s) for s in site})
-        tables = D.run_experiment(run, plan, engine, executor=ex, progress=progress, offline=offline,
-                                  table_kwargs={"seed": seed} if experiment in ("zero-out", "alpha-sweep", "joint-dropout", "steering") else None,
-                                  **facts)
-        for name, df in tables.items():
-            typer.echo(f"\n{D.TITLES.get(name, name)}\n")
-            typer.echo(markdown_table(D.formatted(df), floatfmt=".3g"))
-        typer.echo(f"tables in {D.experiment_dir(run, plan.name)}")
-
-    def _probes(run: Path, sites: list[str], agg, seed: int, progress: bool) -> None:
-        from eventsae import rundir
-        from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, codes_dir, compute_codes
-        from eventsae.experiments import definitions as D
-        from eventsae.ranking.scoring import markdown_table
-        from eventsae.rollouts import Rollouts
-        from eventsae.store import ActivationStore, site_dir
-
-        episodes = Rollouts.open(run).episode_table()
-        for s in sites:
-            codes = ensure_codes(run, s, agg, progress=progress)
-            raw_dir = codes_dir(run, s, agg).parent / f"raw-{agg.tag}"
-            if not rundir.is_complete(raw_dir):
-                dim = ActivationStore.open(site_dir(run, s)).dim
-                compute_codes(run, RawActivations(dim, s), CodesConfig(site=s, aggregation=agg), out=raw_dir, progress=progress)
-            df = D.run_probes(run, s, codes, CodesStore(raw_dir), episodes, D.ProbesConfig(seed=seed))
-            typer.echo(f"\nSuccess probes at {s}\n")
-            typer.echo(markdown_table(df, floatfmt=".3f"))
+    run, sites = values.pop("run"), list(values.pop("site"))
+    cfg = _config(spec, {k: values.pop(k) for k in list(values) if k in spec.Config.model_fields}, sites)
+    if spec.needs_engine:
+        setting = _trial_setting(run, sites, values)
+    else:
+        setting = TrialSetting(run=run, engine=None, progress=values["progress"])
+    try:
+        tables = spec.cli(setting, cfg) if spec.cli is not None else run_planned(spec, setting, cfg)[1]
+    finally:
+        if setting.executor is not None:
+            setting.executor.close()
+    for name, df in tables.items():
+        typer.echo(f"\n{spec.table_titles.get(name, name)}\n")
+        typer.echo(markdown_table(formatted(df), floatfmt=".3g"))
+    layout = RunLayout(run)
+    typer.echo(f"tables in {layout.experiment(spec.name) if spec.plan is not None else layout.experiments}")

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError, _diff_keys
 
 DB_FORMAT = 2  # 2: the executed actions of every trial (actions, action_dim)
@@ -37,7 +38,7 @@ TABLE_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "
 
 
 def db_path(run_dir: Path) -> Path:
-    return Path(run_dir) / "experiments" / "trials.sqlite"
+    return RunLayout(run_dir).trials_db
 
 
 def config_hash(engine: EngineConfig) -> str:

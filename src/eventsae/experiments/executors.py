@@ -37,6 +37,10 @@ class Executor(Protocol):
             env_factory: EnvFactory, policy_factory: PolicyFactory, sae_factory: SAEFactory | None,
             engine: EngineConfig) -> None: ...
 
+    def close(self) -> None:
+        """Free the workers (their policies and envs)."""
+        ...
+
 
 class LocalExecutor:
     """In-process, one group at a time.

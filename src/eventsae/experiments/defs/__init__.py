@@ -1,0 +1,1 @@
+"""One module per closed-loop experiment, each registering its spec (see :mod:`eventsae.experiments.registry`)."""

@@ -1,0 +1,32 @@
+"""Gallery: paired baseline / zero-out replays of the features whose zero-out lowered SR most (for the report).
+
+No trials of its own: it reads the zero-out experiment's tables and trials (see :mod:`eventsae.report.gallery`).
+"""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from eventsae import rundir
+from eventsae.experiments.registry import ExperimentSpec, register_experiment
+from eventsae.experiments.run import TrialSetting
+from eventsae.report.gallery import GalleryConfig, build_gallery
+
+
+def _study(ex) -> str:
+    cfg = GalleryConfig(n_features=ex.x.gallery_features, n_frames=ex.x.gallery_frames)
+    out = build_gallery(ex.sub, ex.engine, cfg, **ex.factories)
+    g = rundir.read_json(out / "gallery.json")
+    return f"{len(g['items'])} paired rollouts" + (f" ({g['note']})" if g.get("note") else "")
+
+
+def _cli(setting: TrialSetting, cfg: GalleryConfig) -> dict[str, pd.DataFrame]:
+    out = build_gallery(setting.run, setting.engine, cfg, **setting.factories)
+    return {"gallery": pd.DataFrame(rundir.read_json(out / "gallery.json")["items"])}
+
+
+SPEC = register_experiment(ExperimentSpec(
+    name="gallery",
+    title="Paired baseline / zero-out replays of the strongest features (reads the zero-out experiment).",
+    Config=GalleryConfig, study=_study, cli=_cli, table_titles={"gallery": "Paired rollouts (frames in the folder)"},
+    enabled=lambda x, plan: x.zero_out and x.gallery_features > 0))

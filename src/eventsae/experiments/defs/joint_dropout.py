@@ -1,0 +1,80 @@
+"""Joint dropout of random active features (tab:pg-active-drop16): N features drawn from the alive set, zeroed
+together."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae import stats
+from eventsae.experiments.db import TrialDB
+from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment, study_default
+from eventsae.experiments.run import run_planned
+from eventsae.experiments.tables import finer_columns, paired_outcomes, power_columns, site_rankings, sr_columns
+from eventsae.experiments.trials import Condition, EngineConfig
+
+
+class JointDropoutConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sites: list[str]
+    n_features: int = Field(study_default("joint_dropout_features"), gt=0, description="features dropped together")
+    seeds: list[int] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
+                             description="seeds of the feature draws, one condition each")
+    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
+    seed: int = Field(study_default("seed"), description="seed of the bootstrap and sign-flip tests")
+
+
+def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: dict[str, np.ndarray]) -> ExperimentPlan:
+    """``active[site]``: bool [m], the features active in the recorded rollouts (the alive set)."""
+    from eventsae.interventions import sample_active_features
+
+    reqs, layout = [], []
+    for site in cfg.sites:
+        for s in cfg.seeds:
+            feats = tuple(sample_active_features(active[site], cfg.n_features, s))
+            c = Condition(kind="dropout", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
+            reqs.append(c)
+            layout.append({"site": site, "seed": s, "features": list(feats), "condition": c.id})
+    return ExperimentPlan("joint_dropout", reqs, layout)
+
+
+def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
+    trials = db.trials()
+    trials_p = db.trials(with_paths=True)
+    lay = pd.DataFrame(plan.layout)
+    rows = []
+    for site, g in lay.groupby("site", sort=False):
+        Y, base, _ = paired_outcomes(trials, list(g["condition"]))
+        per_seed = Y.mean(axis=1)
+        rows.append({"site": site, "n_features": len(g["features"].iloc[0]), "n_seeds": len(g),
+                     **sr_columns("baseline_sr", base), "dropout_sr_mean": float(per_seed.mean()),
+                     "dropout_sr_sd": float(per_seed.std(ddof=1)) if len(g) > 1 else np.nan,
+                     **sr_columns("dropout_sr_pooled", Y),
+                     **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr"),
+                     **power_columns(Y, base, seed), "per_seed_sr": json.dumps([round(float(v), 4) for v in per_seed]),
+                     **finer_columns(trials_p, list(g["condition"]))})
+    return {"joint_dropout": pd.DataFrame(rows)}
+
+
+def _study(ex) -> str:
+    x = ex.x
+    cfg = JointDropoutConfig(sites=list(ex.plan.sites), n_features=x.joint_dropout_features,
+                             seeds=list(x.joint_dropout_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
+    t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
+    return ", ".join(f"{s}: ΔSR {100 * d:+.1f} pp" for s, d in zip(t["site"], t["delta_sr"]))
+
+
+def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> ExperimentPlan:
+    return plan_joint_dropout(cfg, engine, {s: site_rankings(run, s).alive for s in cfg.sites})
+
+
+SPEC = register_experiment(ExperimentSpec(
+    name="joint_dropout", title="Joint dropout of random active features (tab:pg-active-drop16).",
+    Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
+    table_titles={"joint_dropout": "Joint dropout of random active features"},
+    cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",)},
+    enabled=lambda x, plan: bool(x.joint_dropout_seeds)))

@@ -1,0 +1,118 @@
+"""The closed-loop experiments by name: :data:`EXPERIMENTS` is the one list of them, in running order.
+
+Each experiment is a module ``eventsae.experiments.defs.<name>`` that registers one :class:`ExperimentSpec` with
+:func:`register_experiment`: its typed ``Config``, how it plans trials in a run (``plan``), turns the trial database
+into tables (``tables``), draws its figure (``figure``), runs inside the study (``study``: the Config from the
+study's settings) and from ``eventsae evaluate <name>`` (``cli``: the Config from the command's options, which are
+generated from the Config's fields). :func:`get_experiment` imports the module on first use, so importing this
+registry (as the study and the CLI do) stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Mapping
+
+from pydantic import BaseModel
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from eventsae.experiments.run import TrialSetting
+    from eventsae.experiments.study_runner import StudyExperiments
+    from eventsae.experiments.trials import EngineConfig, Request
+    from eventsae.study import ExperimentSettings, PolicyPlan
+
+# Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
+EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
+               "steering", "hook_sites", "probes", "gallery")
+
+
+class ExperimentError(ValueError):
+    """An experiment asked of data or options that cannot support it (named in the message)."""
+
+
+class ExperimentSkipped(ExperimentError):
+    """An experiment the recorded data cannot support; the study records the reason and goes on."""
+
+
+@dataclass
+class ExperimentPlan:
+    """The trial requests of one experiment and the ``layout`` its tables read (one entry per table cell group,
+    each with the ``condition`` id it reads and its labels)."""
+
+    name: str
+    requests: list[Request]
+    layout: list[dict]
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """One experiment: what it is configured by, how it plans, tabulates and runs (see the module docstring).
+
+    ``plan(run, cfg, engine)``: the plan in run directory ``run`` (reading its rankings, activations); None for an
+    experiment without trials of its own. ``tables(db, plan, **table_kwargs)``: table name -> frame.
+    ``figure(tables, out_dir)``: optional. ``study(ex)``: runs it in the study, returns a one-line result (raises
+    :class:`ExperimentSkipped`). ``enabled(settings, policy_plan)``: whether the study's config switches it on.
+    ``cli(setting, cfg)``: runs it from ``eventsae evaluate``, returns its tables (default: plan, trials, tables).
+    ``cli_aliases``: field -> extra option names kept from earlier versions of the command.
+    """
+
+    name: str
+    title: str
+    Config: type[BaseModel]
+    study: Callable[[StudyExperiments], str]
+    enabled: Callable[[ExperimentSettings, PolicyPlan], bool]
+    plan: Callable[[Path, Any, EngineConfig], ExperimentPlan] | None = None
+    tables: Callable[..., dict[str, pd.DataFrame]] | None = None
+    figure: Callable[[dict[str, pd.DataFrame], Path], None] | None = None
+    table_titles: Mapping[str, str] = field(default_factory=dict)
+    seeded_tables: bool = False  # the tables take the Config's seed (bootstrap and permutation tests)
+    cli: Callable[[TrialSetting, Any], dict[str, pd.DataFrame]] | None = None
+    needs_engine: bool = True  # False: `eventsae evaluate` runs it without an engine config (no SAE identities)
+    cli_aliases: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+
+_SPECS: dict[str, ExperimentSpec] = {}
+
+
+def register_experiment(spec: ExperimentSpec) -> ExperimentSpec:
+    """Add ``spec`` under its name, which must be listed in :data:`EXPERIMENTS` (and is its module's name)."""
+    if spec.name not in EXPERIMENTS:
+        raise ExperimentError(f"experiment {spec.name!r} is not listed in eventsae.experiments.registry.EXPERIMENTS")
+    if spec.name in _SPECS and _SPECS[spec.name] is not spec:
+        raise ExperimentError(f"experiment {spec.name!r} is registered twice")
+    _SPECS[spec.name] = spec
+    return spec
+
+
+def get_experiment(name: str) -> ExperimentSpec:
+    """The spec of experiment ``name`` (underscore spelling), importing its module on first use."""
+    if name not in EXPERIMENTS:
+        raise ExperimentError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
+    if name not in _SPECS:
+        importlib.import_module(f"eventsae.experiments.defs.{name}")
+    return _SPECS[name]
+
+
+def experiment_kind(name: str) -> str:
+    """The experiment an instance name runs: ``zero_out__expert`` (a zero-out at another stream's site) ->
+    ``zero_out``."""
+    return name.split("__", 1)[0]
+
+
+def study_default(name: str):
+    """The default of field ``name`` of the study's :class:`~eventsae.study.ExperimentSettings`.
+
+    Experiment Configs take their defaults from there, so that ``eventsae evaluate`` and the study agree.
+    """
+    from eventsae.study import ExperimentSettings
+
+    return ExperimentSettings.model_fields[name].get_default(call_default_factory=True)
+
+
+__all__ = ["EXPERIMENTS", "ExperimentError", "ExperimentSkipped", "ExperimentPlan", "ExperimentSpec",
+           "register_experiment", "get_experiment", "experiment_kind", "study_default"]

@@ -1,0 +1,177 @@
+"""What the experiments' tables share: pairing with the baseline, interval and power columns, formatting, writing.
+
+Beyond the paper's bare means every success rate carries a 95% Wilson interval (``*_lo``/``*_hi`` columns),
+every delta SR a paired 95% interval over the shared episode seeds, and every ranking a p-value against
+random-alive; trials also report steps to success (successful trials), final object-goal distance and divergence
+of the end-effector path from the paired baseline rollout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from eventsae import stats
+from eventsae.experiments.registry import ExperimentError
+from eventsae.experiments.trials import BASELINE, Condition
+from eventsae.io import atomic_write_bytes, atomic_write_text, markdown_table
+from eventsae.layout import RunLayout
+from eventsae.ranking.scoring import RankingResult
+from eventsae.rundir import RunDirError
+
+
+def paired_outcomes(trials: pd.DataFrame, conds: Sequence[str], tasks: Sequence[str] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, pd.MultiIndex]:
+    """(Y [len(conds), n], y_base [n], keys): outcomes of each condition and of the baseline on shared keys.
+
+    Raises when a condition lacks any (task, seed, variation) the baseline has on those tasks
+    (the paired design requires every condition on every baseline seed).
+    """
+    df = trials if tasks is None else trials[trials["task"].isin(list(tasks))]
+    base = df[df["condition"] == BASELINE.id].set_index(["task", "seed", "variation"])["success"].sort_index()
+    if base.empty:
+        raise RunDirError(f"no baseline trials on tasks {list(tasks) if tasks else 'any'}")
+    rows = []
+    for c in conds:
+        s = df[df["condition"] == c].set_index(["task", "seed", "variation"])["success"]
+        missing = base.index.difference(s.index)
+        if len(missing):
+            raise RunDirError(f"condition {c} lacks {len(missing)} of the baseline's trials (e.g. {missing[0]}); "
+                              "run the experiment to completion first")
+        rows.append(s.reindex(base.index).to_numpy())
+    Y = np.array(rows, dtype=int).reshape(len(conds), len(base))
+    return Y, base.to_numpy().astype(int), base.index
+
+
+def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequence[str] | None = None) -> dict:
+    """Mean steps to success (successful trials), final distances, path divergence from the paired baseline."""
+    conds = [cond] if isinstance(cond, str) else list(cond)
+    df = trials_p if tasks is None else trials_p[trials_p["task"].isin(list(tasks))]
+    base = df[df["condition"] == BASELINE.id].set_index(["task", "seed", "variation"])
+    sub = df[df["condition"].isin(conds)]
+    div = [stats.path_divergence(p, base.loc[(t, s, v), "ee_path"])[0]
+           for t, s, v, p in sub[["task", "seed", "variation", "ee_path"]].itertuples(index=False)]
+    dact = []
+    if "actions" in sub:
+        for t, s, v, a in sub[["task", "seed", "variation", "actions"]].itertuples(index=False):
+            b = base.loc[(t, s, v), "actions"]
+            if a is not None and b is not None:
+                dact.append(stats.action_change(a, b))
+    sts = sub["steps_to_success"].dropna()
+    return {"steps_to_success": float(sts.mean()) if len(sts) else np.nan,
+            "final_obj_goal_dist": float(sub["final_obj_goal_dist"].mean()),
+            "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),
+            "path_divergence": float(np.mean(div)) if div else np.nan,
+            "action_change": float(np.nanmean(dact)) if dact and np.isfinite(dact).any() else np.nan,
+            **edit_reach(sub)}
+
+
+def edit_reach(trials: pd.DataFrame) -> dict:
+    """How far an intervention reached, over trials' per-trial diagnostics.
+
+    forward_reach: fraction of intervened forward passes (per env row) in which the edit changed
+    a token; row_reach: fraction of edited token rows it changed; rel_update: mean ||x' - x|| / ||x||
+    over edited token rows. NaN for conditions that record no diagnostics (the baseline).
+    """
+    diags = [d for d in trials["diagnostics"] if d]
+    if not diags:
+        return {"forward_reach": np.nan, "row_reach": np.nan, "rel_update": np.nan}
+    nf = np.array([d.get("n_forwards", 0) for d in diags], float)
+    fr = np.array([d.get("forward_reach", np.nan) for d in diags], float)
+    nt = np.array([d.get("n_tokens", 0) for d in diags], float)
+    rr = np.array([d.get("mean_edited", np.nan) for d in diags], float)
+    ru = np.array([d.get("mean_rel_update", np.nan) for d in diags], float)
+
+    def wmean(v, w):
+        ok = np.isfinite(v) & (w > 0)
+        return float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else 0.0
+
+    return {"forward_reach": wmean(fr, nf), "row_reach": wmean(rr, nt), "rel_update": wmean(ru, nt)}
+
+
+def power_columns(Y, base, seed: int = 0) -> dict:
+    """p-value of the change against the paired baseline (sign-flip; exact McNemar for one condition)
+    and the smallest drop the design detects (80% power, one-sided 5%)."""
+    base = np.asarray(base)
+    return {"p_vs_baseline": stats.paired_change_pvalue(Y, base, alternative="two-sided", seed=seed),
+            "detectable_drop": stats.detectable_drop(int(base.size), int(base.sum())) if base.size else np.nan}
+
+
+def sr_columns(name: str, y) -> dict:
+    """SR with its Wilson interval; for [K, n] outcomes the mean over K with Wilson at the n seeds."""
+    y = np.asarray(y)
+    if y.ndim == 2 and y.shape[0] > 1:
+        return stats.mean_success_rate(y).as_dict(name)
+    return stats.success_rate(y.ravel()).as_dict(name)
+
+
+def _pct(est, lo, hi) -> str:
+    if not np.isfinite(est):
+        return "n/a"
+    return f"{100 * est:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _pp(est, lo, hi) -> str:
+    if not np.isfinite(est):
+        return "n/a"
+    return f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def formatted(df: pd.DataFrame) -> pd.DataFrame:
+    """Collapse (x, x_lo, x_hi) column triples into one "value [lo, hi]" string column (in %, pp for deltas)."""
+    out = pd.DataFrame(index=df.index)
+    skip = set()
+    for c in df.columns:
+        if c in skip:
+            continue
+        if f"{c}_lo" in df.columns and f"{c}_hi" in df.columns:
+            f = _pp if c.startswith("delta") else _pct
+            out[c] = [f(a, b, d) for a, b, d in zip(df[c], df[f"{c}_lo"], df[f"{c}_hi"])]
+            skip |= {f"{c}_lo", f"{c}_hi"}
+        else:
+            out[c] = df[c]
+    return out
+
+
+def write_table(out_dir: Path, name: str, df: pd.DataFrame, title: str = "") -> None:
+    """``<name>.csv`` (numbers) and ``<name>.md`` (formatted), written atomically."""
+    atomic_write_text(Path(out_dir) / f"{name}.csv", df.to_csv(index=False))
+    md = (f"### {title}\n\n" if title else "") + markdown_table(formatted(df), floatfmt=".3g")
+    atomic_write_text(Path(out_dir) / f"{name}.md", md)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write a matplotlib figure atomically (format from the suffix, 150 dpi) and close it."""
+    import io
+
+    bio = io.BytesIO()
+    fig.savefig(bio, format=Path(path).suffix.lstrip(".") or "png", dpi=150)
+    atomic_write_bytes(Path(path), bio.getvalue())
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def zero_condition(site: str, f: int, token_kind: str | None, alpha: float = 0.0) -> Condition:
+    """Scale feature ``f`` at ``site`` by ``alpha`` (0: zero-out) on the edited tokens."""
+    return Condition(kind="latent_edit", site=site, features=(int(f),), alpha=float(alpha), token_kind=token_kind)
+
+
+def site_rankings(run_dir: Path, site: str) -> RankingResult:
+    """The rank stage's result for ``site`` in ``<run>/rankings/<site>``."""
+    return RankingResult.open(RunLayout(run_dir).rankings(site))
+
+
+def top_ranked(rk: RankingResult, names: Sequence[str], k: int | None) -> dict[str, list[int]]:
+    """The top-``k`` features of each ranking in ``names`` (default k: the rankings' own K)."""
+    kk = k or rk.k
+    if kk > rk.k:
+        raise ExperimentError(f"asked for top-{kk} but {rk.path} holds top-{rk.k} rankings")
+    return {n: rk.rankings[n][:kk] for n in names}
+
+
+__all__ = ["paired_outcomes", "finer_columns", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
+           "save_figure", "zero_condition", "site_rankings", "top_ranked"]
