@@ -21,14 +21,14 @@ import torch
 
 
 def _policy(name: str):
-    from eventsae.policies.base import build_policy, builtin_policy_names, load_policy
-    from eventsae.cli.policies import _load_train_config
-    from eventsae.policies.common import StateScaler, build_instruction_tokenizer
     from eventsae.envs.suites import all_instructions, get_suite
+    from eventsae.policies.base import build_policy, builtin_policy_names, load_policy
+    from eventsae.policies.common import StateScaler, build_instruction_tokenizer
+    from eventsae.policies.train import load_train_config
 
     if name in builtin_policy_names():
         return load_policy(name), "trained checkpoint"
-    cfg = _load_train_config(name).policy
+    cfg = load_train_config(name).policy
     instr = sorted({s for v in all_instructions(get_suite(cfg.suite)).values() for s in v})
     pol = build_policy(cfg, build_instruction_tokenizer(instr), StateScaler(np.full(cfg.state_dim, -1), np.ones(cfg.state_dim)), instr)
     return pol.eval(), "random init (no checkpoint yet)"
@@ -52,7 +52,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     from eventsae.envs.metaworld import MetaWorldBatchEnv
-    from eventsae.recording import _SiteBuffers
+    from eventsae.recording import SiteBuffers
     from eventsae.sites import capture
 
     env = MetaWorldBatchEnv(args.task, args.envs)
@@ -64,12 +64,12 @@ def main() -> None:
                         ("flow-vla", ["backbone.blocks.1.hook_resid_post", "expert.blocks.3.hook_resid_post"])]:
         pol, origin = _policy(name)
         pol.reset(args.envs, seeds)
-        plain = run(env, args.steps, lambda obs: pol.act(obs), seeds)
+        plain = run(env, args.steps, pol.act, seeds)
         rows.append((f"{name} ({origin})", plain, "policy"))
         pol.reset(args.envs, seeds)
-        bufs = _SiteBuffers(sites, None, np.dtype("float16"))
+        bufs = SiteBuffers(sites, None, np.dtype("float16"))
         with capture(pol, sites, bufs):
-            cap = run(env, args.steps, lambda obs: pol.act(obs), seeds)
+            cap = run(env, args.steps, pol.act, seeds)
         rows.append((f"{name} + capture at 2 sites", cap, f"capture cost {100 * (plain / cap - 1):.0f}% over the policy alone"))
     env.close()
     print(f"{'configuration':45s} {'steps/s':>9s} {'x simulator':>12s}  note")

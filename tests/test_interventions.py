@@ -5,8 +5,15 @@ import pytest
 import torch
 
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_D, ToyEnv, ToyPolicy, ToySAE, signed_basis, toy_sae
-from eventsae.interventions import (DecoderSteering, InterventionError, LatentEdit, Reconstruction, joint_dropout,
-                                    sample_active_features, validate_for_policy)
+from eventsae.interventions import (
+    DecoderSteering,
+    InterventionError,
+    LatentEdit,
+    Reconstruction,
+    joint_dropout,
+    sample_active_features,
+    validate_for_policy,
+)
 from eventsae.sites import ForwardInfo, patch
 
 SITE = "backbone.blocks.0.hook_resid_post"

@@ -62,7 +62,7 @@ def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[PlannedEpisode]:
     return plan
 
 
-class _SiteBuffers:
+class SiteBuffers:
     """Captured rows of one batch, kept as one block per hook firing.
 
     A firing appends its whole [B, S, d] block (one cheap append on the hot path); rows
@@ -147,7 +147,7 @@ class _BatchRecorder:
     ``on_step`` / ``on_end`` are the callbacks of :func:`eventsae.rollout_loop.run_episodes`.
     """
 
-    def __init__(self, run: _RunRecorder, batch: list[PlannedEpisode], bufs: _SiteBuffers):
+    def __init__(self, run: _RunRecorder, batch: list[PlannedEpisode], bufs: SiteBuffers):
         self.run, self.batch, self.bufs = run, batch, bufs
         self.steps: dict[int, dict[str, list]] = defaultdict(lambda: defaultdict(list))
         self.frames: dict[int, list[np.ndarray]] = defaultdict(list)
@@ -225,7 +225,7 @@ class _RunRecorder:
         from eventsae.sites import capture
 
         self.writer.state_dim = env.state_dim  # the simulator state's size differs between tasks
-        bufs = _SiteBuffers(self.cfg.sites, self.kinds, np.dtype(self.cfg.activation_dtype))
+        bufs = SiteBuffers(self.cfg.sites, self.kinds, np.dtype(self.cfg.activation_dtype))
         rec = _BatchRecorder(self, batch, bufs)
         with capture(self.policy, self.cfg.sites, bufs):
             run_episodes(env, self.policy, [p[2] for p in batch], [p[3] for p in batch],

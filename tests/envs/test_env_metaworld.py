@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from eventsae.envs import BatchEnv, CameraConfig, EVAL_VARIATIONS
+from eventsae.envs import EVAL_VARIATIONS, BatchEnv, CameraConfig
 from eventsae.envs.metaworld import MetaWorldBatchEnv
 
 

@@ -13,7 +13,7 @@ from eventsae.rollouts import RolloutWriter
 
 # the tests run with --import-mode=importlib: make the helper module importable
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from events_synth import H, TASKS, W, pick_place_episode, write_episode
+from events_synth import TASKS, H, W, pick_place_episode, write_episode
 
 
 @pytest.fixture

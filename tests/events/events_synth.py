@@ -8,7 +8,6 @@ closed) and the object, so that visual descriptors separate the phases.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from eventsae.rollouts import RolloutWriter

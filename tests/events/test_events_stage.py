@@ -27,9 +27,9 @@ from eventsae.events.encoders import (
     make_encoder,
     register_encoder,
 )
+from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 from eventsae.events.stage import EventsConfig, run_events
 from eventsae.layout import RunLayout
-from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 from eventsae.rundir import RunDirError
 
 
@@ -225,7 +225,7 @@ def test_events_stage_recovers_planted_phases(pick_place_run):
         for r, g in sub.groupby("rank"):
             assert g["cluster"].nunique() == 1, (task, r, g["cluster"].tolist())
         # keyframes whose strips differ in gripper state are never merged
-        for cid, g in sub.groupby("cluster"):
+        for _cid, g in sub.groupby("cluster"):
             assert g["gripper"].round().nunique() == 1 or g["rank"].nunique() == 1
         t = table[table.task == task]
         assert 3 <= len(t) <= sub.groupby("episode").size().max()
@@ -259,9 +259,9 @@ def test_events_stage_figure_and_fallback_source(pick_place_run):
 
 def test_events_stage_bad_input(pick_place_run, tmp_path):
     import zarr
+    from events_synth import pick_place_episode, write_episode
 
     from eventsae.rollouts import RolloutWriter, episode_name
-    from events_synth import pick_place_episode, write_episode
 
     with pytest.raises(RunDirError, match="eventsae keyframes"):
         run_events(tmp_path / "nothing", EventsConfig(**FAST))

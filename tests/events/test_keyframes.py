@@ -12,7 +12,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from eventsae.layout import RunLayout
 from eventsae.events.keyframes import (
     KeyframesConfig,
     _shortest_path,
@@ -23,6 +22,7 @@ from eventsae.events.keyframes import (
     max_reconstruction_error,
     run_keyframes,
 )
+from eventsae.layout import RunLayout
 
 
 def polyline(corners, step):
@@ -231,9 +231,9 @@ def test_keyframes_stage_forces_gripper_changes(pick_place_run):
 
 
 def test_keyframes_stage_records_bad_episodes_and_goes_on(tmp_path):
-    from eventsae.rollouts import RolloutWriter
-
     from events_synth import pick_place_episode, write_episode
+
+    from eventsae.rollouts import RolloutWriter
 
     rng = np.random.default_rng(0)
     w = RolloutWriter(tmp_path / "rollouts", frame_shape=(32, 32, 3), state_dim=2)

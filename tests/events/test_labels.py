@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from events_synth import pick_place_episode
 
+from eventsae.events.keyframes import run_keyframes
 from eventsae.events.labels import PHASES, AnnotateConfig, KinematicConfig, event_phases, kinematic_labels, run_annotate
 from eventsae.events.stage import EventsConfig, run_events
 from eventsae.layout import RunLayout
-from eventsae.events.keyframes import run_keyframes
-from events_synth import pick_place_episode
 
 
 def _table(ee, g_action, obj=None):

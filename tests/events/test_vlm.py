@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from eventsae.events.keyframes import run_keyframes
 from eventsae.events.labels import AnnotateConfig, run_annotate
 from eventsae.events.stage import EventsConfig, run_events
 from eventsae.events.vlm import (
@@ -29,7 +30,6 @@ from eventsae.events.vlm import (
     request_label,
 )
 from eventsae.layout import RunLayout
-from eventsae.events.keyframes import run_keyframes
 
 GOOD = json.dumps({"phrase": "closing the gripper on the block", "phase": "immobilization"})
 

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 import eventsae.policies.expert_demos as demos_mod
+from eventsae.envs import task_spec
+from eventsae.envs.metaworld import MetaWorldBatchEnv
 from eventsae.policies.expert_demos import (
-    ExpertDemoConfig,
     DemoSet,
+    ExpertDemoConfig,
     _noise_schedule,
     cached_demos,
     collect_demos,
@@ -16,8 +18,6 @@ from eventsae.policies.expert_demos import (
     expert_stats,
     suite_demos,
 )
-from eventsae.envs import task_spec
-from eventsae.envs.metaworld import MetaWorldBatchEnv
 
 KW = dict(image_size=32, max_steps=25, steps_after_success=3)
 

@@ -7,7 +7,6 @@ from eventsae.policies.common import discretise, encode_instructions
 from eventsae.sites import SiteError, SiteRecorder, capture, patch
 
 
-
 def test_token_vla_site_contract(obs4, tiny_policy):
     pol = tiny_policy("token")
     assert pol.sites() == [f"backbone.blocks.{L}.{h}" for L in range(2) for h in ("hook_resid_post", "hook_mlp_out")]

@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from eventsae import rundir
-from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, RawActivations, compute_codes
 from eventsae.experiments.toy import ToySAE, signed_basis
+from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, RawActivations, compute_codes
 from eventsae.rundir import RunDirError
 from eventsae.store import ActivationWriter, site_dir
 

@@ -5,8 +5,18 @@ import pandas as pd
 import pytest
 
 from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir, write_codes
-from eventsae.ranking.scoring import (RankConfig, RankingResult, make_rankings, overlap_table, prepare_events, random_alive, rank,
-                              reference_scores, score_features, templates)
+from eventsae.ranking.scoring import (
+    RankConfig,
+    RankingResult,
+    make_rankings,
+    overlap_table,
+    prepare_events,
+    random_alive,
+    rank,
+    reference_scores,
+    score_features,
+    templates,
+)
 from eventsae.rundir import RunDirError
 
 W = 5

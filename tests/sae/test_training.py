@@ -95,7 +95,7 @@ def test_auxk_revives_latents_dead_at_initialisation(aux_coef, make_planted):
     g = torch.Generator().manual_seed(0)
     X = torch.from_numpy(x)
     fired = torch.zeros(64, dtype=torch.bool)
-    for step in range(400):
+    for _ in range(400):
         stats = tr.step(X[torch.randint(0, len(x), (1024,), generator=g)])
     sae = tr.export(tr.threshold_ema)
     z = sae.encode(X[:4000])

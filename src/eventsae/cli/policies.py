@@ -13,25 +13,6 @@ log = logging.getLogger(__name__)
 policy_app = typer.Typer(help="Train, evaluate and list VLA policies.", no_args_is_help=True)
 
 
-def _load_train_config(config: str):
-    from eventsae.policies.train import TRAIN_CONFIGS, TrainConfig
-
-    path = Path(config)
-    if not path.exists():
-        builtin = TRAIN_CONFIGS / f"{config}.json"
-        if not builtin.exists():
-            raise typer.BadParameter(f"no config file {config!r} and no built-in config of that name "
-                                     f"(built-in: {', '.join(sorted(p.stem for p in TRAIN_CONFIGS.glob('*.json')))})")
-        path = builtin
-    text = path.read_text()
-    if path.suffix in (".yaml", ".yml"):
-        import yaml
-        data = yaml.safe_load(text)
-    else:
-        data = json.loads(text)
-    return TrainConfig(**data)
-
-
 @policy_app.command("train")
 def train_cmd(
     config: str = typer.Option(..., "--config", "-c", help="Train-config file (JSON/YAML) or built-in name: token-vla, flow-vla."),
@@ -45,8 +26,9 @@ def train_cmd(
     from rich.progress import Progress
 
     from eventsae.policies.pipeline import train_and_evaluate
+    from eventsae.policies.train import load_train_config
 
-    cfg = _load_train_config(config)
+    cfg = load_train_config(config)
     updates = {k: v for k, v in {"steps": steps, "demos_per_task": demos_per_task, "eval_episodes": eval_episodes}.items() if v is not None}
     cfg = cfg.model_copy(update=updates)
     with Progress() as progress:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+
 from eventsae.layout import RunLayout
 
 sae_app = typer.Typer(help="BatchTopK SAEs per hook site: train, evaluate.", no_args_is_help=True)

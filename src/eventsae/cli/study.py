@@ -8,10 +8,9 @@ from pathlib import Path
 
 import typer
 
-from eventsae.layout import RunLayout
 from eventsae import rundir
+from eventsae.layout import RunLayout
 from eventsae.study import STAGES, load_config, run_demo, summary_tables
-
 
 # ---------------------------------------------------------------------------------------
 # CLI

@@ -4,8 +4,8 @@
 sets it before MuJoCo is loaded.
 """
 
-from eventsae.envs.gl import gl_backend  # first: sets MUJOCO_GL before anything imports mujoco
 from eventsae.envs.base import BatchEnv, CameraConfig, Observation
+from eventsae.envs.gl import gl_backend  # first: sets MUJOCO_GL before anything imports mujoco
 from eventsae.envs.suites import (
     EVAL_VARIATIONS,
     SUITES,

@@ -32,13 +32,12 @@ import warnings
 import zlib
 from typing import Sequence
 
+import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
 from eventsae.envs.base import CameraConfig, Observation
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import instruction_for, task_spec
-
-import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 
 log = logging.getLogger(__name__)
 

@@ -25,13 +25,11 @@ import logging
 import weakref
 from typing import Sequence
 
+import mujoco  # noqa: E402  (after eventsae.envs.gl)
 import numpy as np
 
-from eventsae.envs.gl import gl_backend  # sets MUJOCO_GL before mujoco is imported
-
-import mujoco  # noqa: E402  (after eventsae.envs.gl)
-
 from eventsae.envs.base import CameraConfig  # noqa: E402
+from eventsae.envs.gl import gl_backend  # sets MUJOCO_GL before mujoco is imported
 
 log = logging.getLogger(__name__)
 

@@ -99,7 +99,8 @@ def descriptors(visual: np.ndarray, state: np.ndarray, progress: np.ndarray, cfg
 
 def cluster_labels(desc: np.ndarray, threshold: float, linkage: str = "average") -> np.ndarray:
     """Agglomerative clustering of unit rows at a cosine-distance threshold -> labels [N] (0-based)."""
-    from scipy.cluster.hierarchy import fcluster, linkage as scipy_linkage
+    from scipy.cluster.hierarchy import fcluster
+    from scipy.cluster.hierarchy import linkage as scipy_linkage
     from scipy.spatial.distance import pdist
 
     n = len(desc)

@@ -47,6 +47,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
 from eventsae.io import atomic_write_parquet
 from eventsae.layout import RunLayout
 

@@ -49,8 +49,8 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae.layout import RunLayout
 from eventsae.events.vlm import PHASES
+from eventsae.layout import RunLayout
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,6 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae.layout import RunLayout
 from eventsae.events.bundles import STRIP_OFFSETS, bundle_complete, bundle_dir, strip_indices, write_bundle
 from eventsae.events.clustering import (
     ClusterConfig,
@@ -35,6 +34,7 @@ from eventsae.events.clustering import (
     state_vectors,
     strip_vectors,
 )
+from eventsae.layout import RunLayout
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,16 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
     from eventsae.io import atomic_write_parquet, markdown_table
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, atomic_write_bytes, atomic_write_json, atomic_write_text, is_complete, mark_complete, prepare_stage, read_json
+    from eventsae.rundir import (
+        RunDirError,
+        atomic_write_bytes,
+        atomic_write_json,
+        atomic_write_text,
+        is_complete,
+        mark_complete,
+        prepare_stage,
+        read_json,
+    )
 
     config = config or EventsConfig()
     run_dir = Path(run_dir)

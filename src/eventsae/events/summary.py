@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from eventsae.layout import RunLayout
 
 STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring")

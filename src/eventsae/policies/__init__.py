@@ -15,6 +15,7 @@ Importing this package registers both; another kind registers itself when its mo
 imported, and :func:`load_policy` then loads its checkpoints by the kind in config.json.
 """
 
+from eventsae.policies import flow_vla, token_vla  # noqa: E402,F401  registers the built-in kinds
 from eventsae.policies.base import (
     Policy,
     PolicyConfig,
@@ -27,7 +28,6 @@ from eventsae.policies.base import (
     register_policy,
     registered_kinds,
 )
-from eventsae.policies import flow_vla, token_vla  # noqa: E402,F401  registers the built-in kinds
 
 __all__ = ["Policy", "PolicyConfig", "PolicyError", "build_policy", "builtin_policy_names", "load_policy",
            "policy_class", "policy_config", "register_policy", "registered_kinds"]

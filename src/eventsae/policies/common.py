@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers
+from torch import nn
 
 PAD, UNK = "[PAD]", "[UNK]"
 

@@ -35,8 +35,8 @@ def demo_arrays(demo_sets: list, cfg: TrainConfig) -> DemoArrays:
 
 
 def collect_suite_demos(cfg: TrainConfig, tasks: list[str], demo_cache: Path | None, progress=None) -> list:
-    from eventsae.policies.expert_demos import cached_demos, collect_demos
     from eventsae.envs.suites import TRAIN_VARIATIONS
+    from eventsae.policies.expert_demos import cached_demos, collect_demos
 
     sets = []
     for ti, task in enumerate(tasks):

@@ -134,3 +134,26 @@ def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str
             progress(step + 1, cfg.steps, float(ema))
     policy.eval()
     return policy, {"history": history, "train_seconds": time.time() - t0, "steps_done": step + 1, "n_examples": int(N)}
+
+
+def load_train_config(config: str) -> TrainConfig:
+    """A train config from a JSON/YAML file, or a built-in one by name (``token-vla``, ``flow-vla``)."""
+    import json
+
+    from eventsae.policies.base import PolicyError
+
+    path = Path(config)
+    if not path.exists():
+        builtin = TRAIN_CONFIGS / f"{config}.json"
+        if not builtin.exists():
+            names = ", ".join(sorted(p.stem for p in TRAIN_CONFIGS.glob("*.json")))
+            raise PolicyError(f"--config: no config file {config!r} and no built-in config of that name (built-in: {names})")
+        path = builtin
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text)
+    else:
+        data = json.loads(text)
+    return TrainConfig(**data)

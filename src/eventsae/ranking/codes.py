@@ -58,9 +58,9 @@ import torch
 import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from eventsae import rundir
 from eventsae.io import atomic_write_npz, atomic_write_parquet
 from eventsae.layout import RunLayout
-from eventsae import rundir
 from eventsae.protocols import SAELike
 from eventsae.rundir import RunDirError
 from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask

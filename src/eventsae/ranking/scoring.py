@@ -53,9 +53,9 @@ import numpy as np
 import pandas as pd
 from pydantic import Field
 
+from eventsae import rundir
 from eventsae.io import atomic_write_npz, atomic_write_parquet, markdown_table
 from eventsae.layout import RunLayout
-from eventsae import rundir
 from eventsae.ranking import RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rundir import RunDirError

@@ -24,8 +24,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae.layout import RunLayout
 from eventsae import __version__, rundir
+from eventsae.layout import RunLayout
 from eventsae.report import figures as F
 from eventsae.report import tables as T
 from eventsae.report.collect import RunData

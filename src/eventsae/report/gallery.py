@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae.layout import RunLayout
 from eventsae import rundir
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)

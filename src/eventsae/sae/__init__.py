@@ -6,7 +6,7 @@
     x_hat = sae.decode(z)
 """
 
-from eventsae.sae.config import SAEConfigError, SAETrainConfig, ResolvedSAEConfig, resolve_config
+from eventsae.sae.config import ResolvedSAEConfig, SAEConfigError, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
 from eventsae.sae.files import SAEFormatError, load_dictionary_learning, load_sae, load_saelens, save_saelens
 from eventsae.sae.model import BatchTopKSAE

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 import torch
 
 
-
 def _csr(crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
     with warnings.catch_warnings():  # torch flags CSR as "beta"; the CPU ops used here are stable
         warnings.simplefilter("ignore", UserWarning)
