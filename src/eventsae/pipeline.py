@@ -298,13 +298,13 @@ def _experiments_configure(study: StudyConfig, plan: PolicyPlan) -> ExperimentsS
 
 
 def _experiments_run(layout: RunLayout, cfg: ExperimentsStageConfig, console) -> StageResult:
-    from eventsae.study import stage_experiments
+    from eventsae.experiments.study_runner import stage_experiments
 
     return StageResult(stage_experiments(layout.root.parent, cfg.study, cfg.plan, console))
 
 
 def _experiments_done(layout: RunLayout, cfg: ExperimentsStageConfig) -> bool:
-    from eventsae.study import enabled_experiments
+    from eventsae.experiments.study_runner import enabled_experiments
 
     return all(rundir.is_complete(layout.experiment(n)) for n in enabled_experiments(cfg.study, cfg.plan))
 
