@@ -192,7 +192,7 @@ def test_cli_documents_and_passes_the_ray_flags(tmp_path, monkeypatch):
 
     _register_all()
     runner = CliRunner()
-    res = runner.invoke(app, ["evaluate", "--help"], env={"COLUMNS": "250", "TERM": "dumb"})
+    res = runner.invoke(app, ["evaluate", "zero-out", "--help"], env={"COLUMNS": "250", "TERM": "dumb"})
     assert res.exit_code == 0, res.output
     for flag in ("--ray-address", "--ray-dashboard", "--ray-allow-nonloopback"):
         assert flag in res.output

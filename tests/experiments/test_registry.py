@@ -94,7 +94,7 @@ def test_the_study_runs_registered_experiments_in_registry_order():
 
 def test_evaluate_defaults_are_the_study_defaults():
     x = ExperimentSettings()
-    params = {p.name: p for p in experiment_command(get_experiment("steering")).params}
+    params = {p.name: p for p in experiment_command("steering").params}
     assert params["batch_size"].default == x.batch_size == 10 and params["episodes"].default == x.episodes_per_task
     steering = get_experiment("steering").Config(site=TOY_SITE)
     assert steering.rho == x.steering_rho == 1.54 and steering.alpha is None

@@ -109,10 +109,10 @@ class ExperimentCommands(TyperGroup):
         return [command_name(n) for n in EXPERIMENTS]
 
     def get_command(self, ctx, cmd_name: str):
-        from eventsae.experiments.registry import EXPERIMENTS, get_experiment
+        from eventsae.experiments.registry import EXPERIMENTS
 
         name = cmd_name.replace("-", "_")
-        return experiment_command(get_experiment(name)) if name in EXPERIMENTS else None
+        return experiment_command(name) if name in EXPERIMENTS else None
 
     def resolve_command(self, ctx, args):
         cmd = self.get_command(ctx, args[0])
@@ -123,13 +123,9 @@ class ExperimentCommands(TyperGroup):
         return cmd.name, cmd, args[1:]
 
 
-def experiment_command(spec):
-    """The ``evaluate`` sub-command of one experiment spec (built once per name)."""
-    return _command_for(spec.name)
-
-
 @functools.cache
-def _command_for(name: str):
+def experiment_command(name: str):
+    """The ``evaluate`` sub-command of experiment ``name`` (underscore spelling), built once."""
     from eventsae.experiments.registry import get_experiment
 
     spec = get_experiment(name)

@@ -286,6 +286,9 @@ class RayExecutor:
             raise ValueError("dashboard applies to the private local Ray only; a cluster's dashboard is its own")
         self.dashboard, self.allow_nonloopback = dashboard, allow_nonloopback
 
+    def close(self) -> None:
+        """Nothing to free: each :meth:`run` shuts down the Ray it started (and its actors)."""
+
     @staticmethod
     def _ray():
         try:
