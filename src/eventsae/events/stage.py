@@ -16,9 +16,10 @@ and writes under ``<run>/events/``:
 
 from __future__ import annotations
 
+import io
 import logging
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -35,6 +36,10 @@ from eventsae.events.clustering import (
     strip_vectors,
 )
 from eventsae.layout import RunLayout
+
+if TYPE_CHECKING:
+    from eventsae.events.encoders import VisualEncoder
+    from eventsae.rollouts import Rollouts
 
 log = logging.getLogger(__name__)
 
@@ -64,24 +69,16 @@ class EventsConfig(BaseModel):
     figure: bool = True
 
 
+# columns of clusters.parquet, in this order (those the keyframes carry)
+_EVENT_COLUMNS = ["episode", "task", "instruction", "success", "t", "rank", "T", "progress", "cluster", "recurring",
+                  "bundle", "ee_x", "ee_y", "ee_z", "gripper", "gripper_action"]
+
+
 def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, Any]:
     """Run the ``events`` stage on a run directory; returns the completion summary."""
-    from rich.progress import Progress
-
-    from eventsae.events.encoders import encode_batched, make_encoder
-    from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
-    from eventsae.io import atomic_write_parquet, markdown_table
+    from eventsae.events.encoders import make_encoder
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import (
-        RunDirError,
-        atomic_write_bytes,
-        atomic_write_json,
-        atomic_write_text,
-        is_complete,
-        mark_complete,
-        prepare_stage,
-        read_json,
-    )
+    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or EventsConfig()
     run_dir = Path(run_dir)
@@ -95,91 +92,170 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
         log.info("events: %s is complete, skipping", sdir)
         return read_json(sdir / "COMPLETE.json")
     out = lay.events
+    kf = _read_keyframes(kf_path, config)
+    rollouts = Rollouts.open(run_dir)
+    encoder = make_encoder(config.encoder.name, **config.encoder.options)
+    strips = _StripPass(run_dir, kf, config, _FrameQueue(encoder, config.batch_size))
+    strips.run(rollouts)
+    warnings, failures = strips.warnings, strips.failures
+    if not strips.keep.any():
+        atomic_write_json(sdir / "failures.json", {"failures": failures})
+        raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / 'failures.json'}")
+    frame_emb = strips.queue.embeddings()
+    kf = kf[strips.keep].reset_index(drop=True)
+    strip_rows = strips.strip_rows[strips.keep]
+    bundles = [b for b, k in zip(strips.bundles, strips.keep) if k]
+
+    desc, events, table, cwarn = _describe_and_cluster(kf, frame_emb, strip_rows, config, kf_path)
+    warnings.extend(cwarn)
+    events["bundle"] = bundles
+    events = events[[c for c in _EVENT_COLUMNS if c in events.columns]]
+    _write_clusters(lay, events, table, desc, config.write_bundles)
+    source, suite = _write_stats(run_dir, lay, events, table, rollouts, config.figure)
+    atomic_write_json(sdir / "warnings.json", {"warnings": warnings})
+    atomic_write_json(sdir / "failures.json", {"failures": failures})
+    summary = {"events": int(len(events)), "episodes": int(events["episode"].nunique()), "clusters": int(len(table)),
+               "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,
+               "source": source, "suite": suite, "failed_episodes": [f["episode"] for f in failures],
+               "warnings": len(warnings)}
+    mark_complete(sdir, summary)
+    log.info("events: %d events, %d clusters (%d recurring) -> %s", summary["events"], summary["clusters"], summary["recurring"], out)
+    return summary
+
+
+def _read_keyframes(kf_path: Path, config: EventsConfig) -> pd.DataFrame:
+    """The keyframes of the episodes ``config.episodes`` selects, sorted by (task, episode, t)."""
+    from eventsae.rundir import RunDirError
+
     kf = pd.read_parquet(kf_path)
     if config.episodes != "all":
         kf = kf[kf["success"] == (config.episodes == "success")]
     if kf.empty:
         raise RunDirError(f"{kf_path}: no keyframes among the {config.episodes!r} episodes")
-    kf = kf.sort_values(["task", "episode", "t"], kind="stable").reset_index(drop=True)
-    rollouts = Rollouts.open(run_dir)
-    offsets = np.asarray(config.offsets, dtype=np.int64)
-    span = int(offsets.max() - offsets.min() + 1)
-    warnings: list[str] = []
-    failures: list[dict[str, Any]] = []
-    encoder = make_encoder(config.encoder.name, **config.encoder.options)
+    return kf.sort_values(["task", "episode", "t"], kind="stable").reset_index(drop=True)
 
-    # frames of every strip, embedded in batches; one embedding per distinct (episode, frame)
-    frame_rows: dict[tuple[int, int], int] = {}  # (episode, frame) -> row of frame_emb
-    n_queued = 0
-    buffer: list[np.ndarray] = []
-    buffered = 0
-    chunks: list[np.ndarray] = []
-    strip_rows = np.zeros((len(kf), len(offsets)), dtype=np.int64)
-    keep = np.ones(len(kf), dtype=bool)
-    bundles = [""] * len(kf)
 
-    def flush(final: bool = False) -> None:
+class _FrameQueue:
+    """Strip frames waiting for the encoder, embedded in whole batches of ``batch_size`` (the rest at the end)."""
+
+    def __init__(self, encoder: VisualEncoder, batch_size: int) -> None:
+        self.encoder = encoder
+        self.batch_size = batch_size
+        self.buffer: list[np.ndarray] = []
+        self.buffered = 0
+        self.chunks: list[np.ndarray] = []
+
+    def add(self, frames: np.ndarray) -> None:
+        self.buffer.append(frames)
+        self.buffered += len(frames)
+        if self.buffered >= self.batch_size:
+            self.flush()
+
+    def flush(self, final: bool = False) -> None:
         """Embed the buffered frames in whole batches (all of them when final)."""
-        nonlocal buffer, buffered
-        if not buffer:
-            return
-        frames = np.concatenate(buffer)
-        take = len(frames) if final else (len(frames) // config.batch_size) * config.batch_size
-        if take:
-            chunks.append(encode_batched(encoder, frames[:take], config.batch_size))
-        buffer = [frames[take:]] if take < len(frames) else []
-        buffered = len(frames) - take
+        from eventsae.events.encoders import encode_batched
 
-    groups = list(kf.groupby("episode", sort=False).indices.items())
-    with Progress(transient=True) as progress:
-        bar = progress.add_task("keyframe bundles + strip embeddings", total=len(groups))
-        for e, idx in groups:
-            ep = kf.iloc[idx]
-            T = int(ep["T"].iloc[0])
-            try:
-                frames = rollouts.frames(int(e))
-                if len(frames) != T:
-                    raise ValueError(f"episode {e}: {len(frames)} frames recorded but {T} steps")
-            except Exception as exc:  # missing or corrupt frames of one episode: record and go on
-                msg = str(exc) if isinstance(exc, ValueError) else f"episode {e}: frames unreadable ({type(exc).__name__}: {exc})"
-                failures.append({"episode": int(e), "error": msg})
-                log.warning("events: %s", msg)
-                keep[idx] = False
+        if not self.buffer:
+            return
+        frames = np.concatenate(self.buffer)
+        take = len(frames) if final else (len(frames) // self.batch_size) * self.batch_size
+        if take:
+            self.chunks.append(encode_batched(self.encoder, frames[:take], self.batch_size))
+        self.buffer = [frames[take:]] if take < len(frames) else []
+        self.buffered = len(frames) - take
+
+    def embeddings(self) -> np.ndarray:
+        """[frames queued, dim]: the embeddings in the order the frames were queued."""
+        return np.concatenate(self.chunks) if self.chunks else np.zeros((0, self.encoder.dim), dtype=np.float32)
+
+
+class _StripPass:
+    """Keyframe bundles and strip frames, episode by episode; one embedding per distinct (episode, frame).
+
+    After :meth:`run`: ``strip_rows`` [keyframes, offsets] rows of the queue's embeddings,
+    ``bundles`` each keyframe's bundle folder (relative to ``<run>/events``), ``keep``
+    False for the keyframes of episodes whose frames could not be read (see ``failures``).
+    """
+
+    def __init__(self, run_dir: Path, kf: pd.DataFrame, config: EventsConfig, queue: _FrameQueue) -> None:
+        self.run_dir = run_dir
+        self.out = RunLayout(run_dir).events
+        self.kf = kf
+        self.config = config
+        self.offsets = np.asarray(config.offsets, dtype=np.int64)
+        self.span = int(self.offsets.max() - self.offsets.min() + 1)
+        self.queue = queue
+        self.warnings: list[str] = []
+        self.failures: list[dict[str, Any]] = []
+        self.frame_rows: dict[tuple[int, int], int] = {}  # (episode, frame) -> row of the queue's embeddings
+        self.n_queued = 0
+        self.strip_rows = np.zeros((len(kf), len(self.offsets)), dtype=np.int64)
+        self.keep = np.ones(len(kf), dtype=bool)
+        self.bundles = [""] * len(kf)
+
+    def run(self, rollouts: Rollouts) -> None:
+        from rich.progress import Progress
+
+        groups = list(self.kf.groupby("episode", sort=False).indices.items())
+        with Progress(transient=True) as progress:
+            bar = progress.add_task("keyframe bundles + strip embeddings", total=len(groups))
+            for e, idx in groups:
+                self._episode(rollouts, e, idx)
                 progress.advance(bar)
-                continue
-            if T < span:
-                warnings.append(f"episode {e}: {T} steps, fewer than the strip's {span}; strip frames are clamped (repeated)")
-            new = []
-            for r, row in zip(idx, ep.itertuples(index=False)):
-                si = strip_indices(row.t, T, offsets)
-                for c, f in enumerate(si.tolist()):
-                    key = (int(e), f)
-                    if key not in frame_rows:
-                        frame_rows[key] = n_queued
-                        n_queued += 1
-                        new.append(f)
-                    strip_rows[r, c] = frame_rows[key]
-                bdir = bundle_dir(run_dir, row.task, row.episode, row.t)
-                bundles[r] = str(bdir.relative_to(out))
-                if config.write_bundles and not bundle_complete(bdir):
-                    meta = {"task": row.task, "instruction": row.instruction, "episode": int(row.episode),
-                            "success": bool(row.success), "rank": int(row.rank), "progress": float(row.progress)}
-                    write_bundle(bdir, frames, row.t, meta, offsets=config.offsets, clip_radius=config.clip_radius,
-                                 fps=config.clip_fps, scale=config.image_scale)
-            if new:
-                buffer.append(frames[np.asarray(new)])
-                buffered += len(new)
-                if buffered >= config.batch_size:
-                    flush()
-            progress.advance(bar)
-        flush(final=True)
-    if not keep.any():
-        atomic_write_json(sdir / "failures.json", {"failures": failures})
-        raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / 'failures.json'}")
-    frame_emb = np.concatenate(chunks) if chunks else np.zeros((0, encoder.dim), dtype=np.float32)
-    kf = kf[keep].reset_index(drop=True)
-    strip_rows = strip_rows[keep]
-    bundles = [b for b, k in zip(bundles, keep) if k]
+            self.queue.flush(final=True)
+
+    def _episode(self, rollouts: Rollouts, e: Any, idx: np.ndarray) -> None:
+        ep = self.kf.iloc[idx]
+        T = int(ep["T"].iloc[0])
+        frames = self._frames(rollouts, e, T)
+        if frames is None:
+            self.keep[idx] = False
+            return
+        if T < self.span:
+            self.warnings.append(f"episode {e}: {T} steps, fewer than the strip's {self.span}; strip frames are clamped (repeated)")
+        new = []
+        for r, row in zip(idx, ep.itertuples(index=False)):
+            si = strip_indices(row.t, T, self.offsets)
+            for c, f in enumerate(si.tolist()):
+                key = (int(e), f)
+                if key not in self.frame_rows:
+                    self.frame_rows[key] = self.n_queued
+                    self.n_queued += 1
+                    new.append(f)
+                self.strip_rows[r, c] = self.frame_rows[key]
+            self._bundle(r, row, frames)
+        if new:
+            self.queue.add(frames[np.asarray(new)])
+
+    def _frames(self, rollouts: Rollouts, e: Any, T: int) -> np.ndarray | None:
+        """Episode e's T frames, or None (recorded in ``failures``) when they are missing or corrupt."""
+        try:
+            frames = rollouts.frames(int(e))
+            if len(frames) != T:
+                raise ValueError(f"episode {e}: {len(frames)} frames recorded but {T} steps")
+        except Exception as exc:  # missing or corrupt frames of one episode: record and go on
+            msg = str(exc) if isinstance(exc, ValueError) else f"episode {e}: frames unreadable ({type(exc).__name__}: {exc})"
+            self.failures.append({"episode": int(e), "error": msg})
+            log.warning("events: %s", msg)
+            return None
+        return frames
+
+    def _bundle(self, r: int, row: Any, frames: np.ndarray) -> None:
+        """Keyframe r's bundle folder, written unless bundles are off or it is complete."""
+        config = self.config
+        bdir = bundle_dir(self.run_dir, row.task, row.episode, row.t)
+        self.bundles[r] = str(bdir.relative_to(self.out))
+        if config.write_bundles and not bundle_complete(bdir):
+            meta = {"task": row.task, "instruction": row.instruction, "episode": int(row.episode),
+                    "success": bool(row.success), "rank": int(row.rank), "progress": float(row.progress)}
+            write_bundle(bdir, frames, row.t, meta, offsets=config.offsets, clip_radius=config.clip_radius,
+                         fps=config.clip_fps, scale=config.image_scale)
+
+
+def _describe_and_cluster(kf: pd.DataFrame, frame_emb: np.ndarray, strip_rows: np.ndarray, config: EventsConfig,
+                          kf_path: Path) -> tuple[np.ndarray, pd.DataFrame, pd.DataFrame, list[str]]:
+    """(descriptors, events, cluster table, warnings): each keyframe's descriptor and its task-local cluster."""
+    from eventsae.rundir import RunDirError
 
     dcfg = config.descriptor
     missing = [c for c in dcfg.state_columns if c not in kf.columns]
@@ -190,22 +266,24 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     p = progress_vectors(kf["progress"].to_numpy(), dcfg.progress_encoding)
     desc = descriptors(v, s, p, dcfg)
     events, table, cwarn = cluster_events(kf, desc, config.clustering)
-    warnings.extend(cwarn)
-    events["bundle"] = bundles
+    return desc, events, table, cwarn
 
-    cols = ["episode", "task", "instruction", "success", "t", "rank", "T", "progress", "cluster", "recurring", "bundle",
-            "ee_x", "ee_y", "ee_z", "gripper", "gripper_action"]
-    events = events[[c for c in cols if c in events.columns]]
+
+def _write_clusters(lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, desc: np.ndarray,
+                    write_bundles: bool) -> None:
+    """clusters.parquet, cluster_table.parquet/.csv, descriptors.npy, and each bundle's cluster in its meta.json."""
+    from eventsae.io import atomic_write_parquet
+    from eventsae.rundir import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+
+    out = lay.events
     atomic_write_parquet(lay.clusters, events)
     atomic_write_parquet(lay.cluster_table, table)
     atomic_write_text(out / "cluster_table.csv", table.to_csv(index=False))
-    import io
-
     buf = io.BytesIO()
     np.save(buf, desc.astype(np.float32))
     atomic_write_bytes(lay.descriptors, buf.getvalue())
 
-    if config.write_bundles:  # give each bundle its cluster
+    if write_bundles:  # give each bundle its cluster
         for row in events.itertuples(index=False):
             mp = out / row.bundle / "meta.json"
             if mp.exists():
@@ -213,21 +291,22 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
                 meta.update(cluster=row.cluster, recurring=bool(row.recurring))
                 atomic_write_json(mp, meta)
 
+
+def _write_stats(run_dir: Path, lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, rollouts: Rollouts,
+                 figure: bool) -> tuple[str, str]:
+    """event_stats.csv/.md, event_stats_by_task.csv and (when figure) cluster_space.png; returns (source, suite)."""
+    from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
+    from eventsae.io import markdown_table
+    from eventsae.rundir import atomic_write_text
+
+    out = lay.events
     source, suite = run_source(run_dir)
     eps_per_task = events.groupby("task")["episode"].nunique().to_dict()
     stats = event_stats(events, table, events["episode"].nunique(), source, suite)
     atomic_write_text(lay.event_stats, stats.to_csv(index=False))
     atomic_write_text(out / "event_stats.md", markdown_table(stats, ".2f", right_align_numbers=True))
     atomic_write_text(out / "event_stats_by_task.csv", event_stats_by_task(events, table, eps_per_task).to_csv(index=False))
-    if config.figure:
+    if figure:
         steps = rollouts.steps(sorted(events["episode"].unique().tolist()))
         cluster_space_figure(events, steps, out / "cluster_space.png")
-    atomic_write_json(sdir / "warnings.json", {"warnings": warnings})
-    atomic_write_json(sdir / "failures.json", {"failures": failures})
-    summary = {"events": int(len(events)), "episodes": int(events["episode"].nunique()), "clusters": int(len(table)),
-               "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,
-               "source": source, "suite": suite, "failed_episodes": [f["episode"] for f in failures],
-               "warnings": len(warnings)}
-    mark_complete(sdir, summary)
-    log.info("events: %d events, %d clusters (%d recurring) -> %s", summary["events"], summary["clusters"], summary["recurring"], out)
-    return summary
+    return source, suite
