@@ -10,9 +10,18 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
-from eventsae.study import (STAGES, StudyConfig, ExperimentSettings, PolicyPlan, RecordSettings, load_config, profile_config,
-                           run_demo, stage_done)
 from eventsae.rundir import RunDirError
+from eventsae.study import (
+    STAGES,
+    ExperimentSettings,
+    PolicyPlan,
+    RecordSettings,
+    StudyConfig,
+    load_config,
+    profile_config,
+    run_demo,
+    stage_done,
+)
 
 TASKS = ["reach-v3", "drawer-open-v3"]
 

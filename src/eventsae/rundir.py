@@ -48,7 +48,7 @@ def read_json(path: Path) -> Any:
         raise RunDirError(f"{path} is not valid JSON ({exc}); the file is corrupt") from exc
 
 
-def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+def diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         out: list[str] = []
         for key in sorted(set(a) | set(b)):
@@ -56,7 +56,7 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
             if key not in a or key not in b:
                 out.append(sub)
             else:
-                out.extend(_diff_keys(a[key], b[key], sub))
+                out.extend(diff_keys(a[key], b[key], sub))
         return out
     return [] if a == b else [prefix or "<root>"]
 
@@ -87,7 +87,7 @@ def prepare_stage(
             )
         old = {k: v for k, v in meta.get("config", {}).items() if k not in ignore}
         new = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignore}
-        diff = _diff_keys(old, new)
+        diff = diff_keys(old, new)
         if diff:
             raise RunDirError(
                 f"{stage_dir} was written with a different config (keys differ: {', '.join(diff)}). "

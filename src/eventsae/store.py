@@ -268,7 +268,7 @@ class ActivationWriter:
 
 
 def list_sites(run_dir: Path) -> list[str]:
-    root = Path(run_dir) / "activations"
+    root = RunLayout(run_dir).activations_root
     if not root.exists():
         return []
     return sorted(p.name for p in root.iterdir() if (p / "meta.json").exists())

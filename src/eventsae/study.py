@@ -35,9 +35,10 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae import rundir
-from eventsae.layout import RunLayout
+
 # the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
 from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
+from eventsae.layout import RunLayout
 from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
 from eventsae.ranking import RankOptions
 from eventsae.rundir import RunDirError
@@ -165,9 +166,9 @@ class StudyConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
+        from eventsae.events.keyframes import KeyframesConfig
         from eventsae.events.labels import AnnotateConfig
         from eventsae.events.stage import EventsConfig
-        from eventsae.events.keyframes import KeyframesConfig
         from eventsae.report import ReportConfig
         from eventsae.sae.config import SAETrainConfig
 

@@ -7,8 +7,8 @@ import pandas as pd
 from typer.testing import CliRunner
 
 from eventsae.cli import _register_all, app
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 from eventsae.experiments.toy import TOY_SITE
+from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 
 
 def test_rank_and_evaluate_commands(tmp_path):

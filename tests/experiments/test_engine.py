@@ -3,14 +3,12 @@ import pytest
 
 from eventsae.experiments.db import TrialDB, db_path
 from eventsae.experiments.runner import run_trials
-from eventsae.experiments.toy import FEATURE_PLUS_X
+from eventsae.experiments.toy import FEATURE_PLUS_X, toy_engine
+from eventsae.experiments.toy import TOY_SITE as SITE
+from eventsae.experiments.toy import toy_factories as factories
 from eventsae.experiments.trials import BASELINE, Condition, plan_batches
 from eventsae.interventions import InterventionError
 from eventsae.rundir import RunDirError
-
-from eventsae.experiments.toy import TOY_SITE as SITE
-from eventsae.experiments.toy import toy_engine
-from eventsae.experiments.toy import toy_factories as factories
 
 
 def _zero(f, tk="action"):

@@ -80,7 +80,7 @@ def record_toy(sub: Path, n_eps: int = 12, max_steps: int = 7, seed0: int = 0) -
         pol.reset(n_eps)
         hist = {k: [] for k in ("ee", "obj", "goal", "img", "act", "succ")}
         with capture(pol, [TOY_SITE], sink):
-            for t in range(max_steps):
+            for _ in range(max_steps):
                 a = pol.act(obs)
                 hist["ee"].append(obs.ee_pos.copy())
                 hist["obj"].append(obs.obj_pos.copy())
@@ -136,8 +136,8 @@ def write_sae_diagnostics(sub: Path, alive: np.ndarray) -> None:
 
 
 def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
-    from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.events.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
     from eventsae.report.gallery import GalleryConfig, build_gallery
     from eventsae.rollouts import Rollouts

@@ -20,6 +20,7 @@ import typer
 from typer.core import TyperGroup
 
 from eventsae.experiments.context import ensure_codes
+from eventsae.ranking import DEFAULT_K, RANKINGS, RankOptions
 
 log = logging.getLogger(__name__)
 
@@ -67,15 +68,18 @@ def codes_cmd(
                    f"-> {store.path}")
 
 
+_RANK_DEFAULTS = RankOptions().model_dump()  # the study's rank section and this command share one set of defaults
+
+
 def rank_cmd(
     run: Path = typer.Option(..., "--run", help="Run directory."),
     site: str = typer.Option(..., "--site", help="Hook site."),
-    k: int = typer.Option(5, "--k", help="Top-K features per ranking."),
-    w: int = typer.Option(5, "--w", help="Window radius."),
+    k: int = typer.Option(DEFAULT_K, "--k", help="Top-K features per ranking."),
+    w: int = typer.Option(_RANK_DEFAULTS["w"], "--w", help="Window radius."),
     aggregation: str = typer.Option("kind_mean:action", help="Token aggregation of the codes (see `eventsae codes`)."),
-    edge: str = typer.Option("clamp", help="Events near an episode edge: clamp | drop."),
-    seed: int = typer.Option(0, help="Seed of the random-alive draw."),
-    heatmap_features: int = typer.Option(30, help="Columns of the heatmap."),
+    edge: str = typer.Option(_RANK_DEFAULTS["edge"], help="Events near an episode edge: clamp | drop."),
+    seed: int = typer.Option(_RANK_DEFAULTS["seed"], help="Seed of the random-alive draw."),
+    heatmap_features: int = typer.Option(_RANK_DEFAULTS["heatmap_features"], help="Columns of the heatmap."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
@@ -86,7 +90,7 @@ def rank_cmd(
     cfg = RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge, seed=seed, heatmap_features=heatmap_features)
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
-    for name in ("event_aligned", "window_mean", "task_mean", "random_alive"):
+    for name in RANKINGS:
         typer.echo(f"{name:14s} {ranks[name]}")
     typer.echo((out / "overlap.md").read_text())
 

@@ -12,6 +12,8 @@ from typing import Any, Optional
 
 import typer
 
+from eventsae.layout import RunLayout
+
 
 def _load(path: Path | None) -> dict[str, Any]:
     if path is None:
@@ -98,7 +100,7 @@ def register(app: typer.Typer) -> None:
         _set(d, "batch_size", batch_size)
         s = run_events(run, EventsConfig(**d))
         typer.echo(f"{s['events']} events in {s['clusters']} clusters ({s['recurring']} recurring) "
-                   f"over {s['episodes']} episodes -> {Path(run) / 'events'}")
+                   f"over {s['episodes']} episodes -> {RunLayout(run).events}")
 
     @app.command("annotate")
     def annotate_cmd(
@@ -121,7 +123,7 @@ def register(app: typer.Typer) -> None:
         _set(d, "only_recurring", only_recurring)
         s = run_annotate(run, AnnotateConfig(**d))
         typer.echo(f"labelled {s['labelled']} of {s['clusters']} clusters ({s['source']})"
-                   + (f"; {len(s['failed'])} failed, see {Path(run) / 'events' / 'labels_failures.json'}" if s["failed"] else ""))
+                   + (f"; {len(s['failed'])} failed, see {RunLayout(run).labels_failures}" if s["failed"] else ""))
         if s["failed"]:
             raise typer.Exit(code=1)
 

@@ -30,7 +30,7 @@ import pandas as pd
 
 from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
 from eventsae.layout import RunLayout
-from eventsae.rundir import RunDirError, _diff_keys
+from eventsae.rundir import RunDirError, diff_keys
 
 DB_FORMAT = 2  # 2: the executed actions of every trial (actions, action_dim)
 TABLE_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "steps_to_success", "final_ee_goal_dist",
@@ -75,7 +75,7 @@ class TrialDB:
                                   "(written by an older eventsae; run the experiments in a new run directory)")
             stored = EngineConfig(**json.loads(meta["engine"]))
             if engine is not None and config_hash(stored) != config_hash(engine):
-                diff = _diff_keys(stored.model_dump(mode="json"), engine.model_dump(mode="json"))
+                diff = diff_keys(stored.model_dump(mode="json"), engine.model_dump(mode="json"))
                 raise RunDirError(f"{path} was written with a different engine config (keys differ: {', '.join(diff)}); "
                                   "use a new run directory or the original config")
             engine = stored

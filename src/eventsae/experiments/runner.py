@@ -21,7 +21,16 @@ from typing import Sequence
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.executors import Executor, LocalExecutor
 from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
-from eventsae.experiments.trials import Batch, Condition, EngineConfig, Request, TrialResult, normalise_requests, plan_batches, plan_groups
+from eventsae.experiments.trials import (
+    Batch,
+    Condition,
+    EngineConfig,
+    Request,
+    TrialResult,
+    normalise_requests,
+    plan_batches,
+    plan_groups,
+)
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)

@@ -17,7 +17,7 @@ import pandas as pd
 from eventsae import stats
 from eventsae.experiments.registry import ExperimentError
 from eventsae.experiments.trials import BASELINE, Condition
-from eventsae.io import atomic_write_bytes, atomic_write_text, markdown_table
+from eventsae.io import atomic_write_bytes, atomic_write_text, format_interval, markdown_table
 from eventsae.layout import RunLayout
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
@@ -108,18 +108,6 @@ def sr_columns(name: str, y) -> dict:
     return stats.success_rate(y.ravel()).as_dict(name)
 
 
-def _pct(est, lo, hi) -> str:
-    if not np.isfinite(est):
-        return "n/a"
-    return f"{100 * est:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
-
-
-def _pp(est, lo, hi) -> str:
-    if not np.isfinite(est):
-        return "n/a"
-    return f"{100 * est:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
-
-
 def formatted(df: pd.DataFrame) -> pd.DataFrame:
     """Collapse (x, x_lo, x_hi) column triples into one "value [lo, hi]" string column (in %, pp for deltas)."""
     out = pd.DataFrame(index=df.index)
@@ -128,8 +116,8 @@ def formatted(df: pd.DataFrame) -> pd.DataFrame:
         if c in skip:
             continue
         if f"{c}_lo" in df.columns and f"{c}_hi" in df.columns:
-            f = _pp if c.startswith("delta") else _pct
-            out[c] = [f(a, b, d) for a, b, d in zip(df[c], df[f"{c}_lo"], df[f"{c}_hi"])]
+            delta = c.startswith("delta")
+            out[c] = [format_interval(a, b, d, delta=delta) for a, b, d in zip(df[c], df[f"{c}_lo"], df[f"{c}_hi"])]
             skip |= {f"{c}_lo", f"{c}_hi"}
         else:
             out[c] = df[c]

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 RANKINGS = ("event_aligned", "window_mean", "task_mean", "random_alive")
 RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
                   "random_alive": "Random-alive"}
+DEFAULT_K = 5  # top-K features per ranking, where a caller does not set it (a study sets it per policy)
 
 
 class RankOptions(BaseModel):
@@ -26,4 +27,4 @@ class RankOptions(BaseModel):
     seed: int = Field(0, description="seed of the random-alive draw")
 
 
-__all__ = ["RANKINGS", "RANKING_TITLES", "RankOptions"]
+__all__ = ["DEFAULT_K", "RANKINGS", "RANKING_TITLES", "RankOptions"]

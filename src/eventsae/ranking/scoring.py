@@ -56,7 +56,7 @@ from pydantic import Field
 from eventsae import rundir
 from eventsae.io import atomic_write_npz, atomic_write_parquet, markdown_table
 from eventsae.layout import RunLayout
-from eventsae.ranking import RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
+from eventsae.ranking import DEFAULT_K, RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rundir import RunDirError
 
@@ -69,7 +69,7 @@ class RankConfig(RankOptions):
     """One site's ranking: the user-facing :class:`~eventsae.ranking.RankOptions` and how to compute it."""
 
     site: str
-    k: int = Field(5, gt=0, description="top-K features per ranking")
+    k: int = Field(DEFAULT_K, gt=0, description="top-K features per ranking")
     aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
     recurring_only: bool = True
     block_steps: int = Field(4096, gt=0, description="steps per tile (whole episodes)")
