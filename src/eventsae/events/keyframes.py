@@ -260,13 +260,7 @@ def _horizons(
     m = D - 1 if geometric else D
     lo = np.full((m, n), -np.inf)
     hi = np.full((m, n), np.inf)
-    if geometric:
-        e_set = np.zeros(n, dtype=bool)
-        e_frame = np.full(n, T, dtype=np.int64)  # frame whose direction is e
-        E = np.zeros((n, D))
-        Fb = np.zeros((n, m, D))
-        sin_e = np.zeros(n)
-        cos_e = np.ones(n)
+    cones = _Cones(n, T, D, m) if geometric else None
     active = np.arange(n)
     pos, B = 0, int(np.clip(_FIRST_CELLS // max(n, 1), _FIRST_BLOCK, _MAX_BLOCK))
     while active.size and pos < offsets.size:
@@ -277,69 +271,10 @@ def _horizons(
         A = apex[active]
         V = [cols[c][Jc] - A[:, c, None] for c in range(D)]
         ec = eta_c[active][:, None]
-        if geometric:
-            r2 = V[0] * V[0]
-            for v in V[1:]:
-                r2 = r2 + v * v
-            r = np.sqrt(r2)
-            big = inb & (r > _REF_RATIO * ec)
-            need = ~e_set[active] & big.any(axis=1)
-            if need.any():
-                rows_n = active[need]
-                c0 = np.argmax(big[need], axis=1)
-                r0 = r[need, c0]
-                e = np.stack([v[need, c0] for v in V], axis=1) / r0[:, None]
-                E[rows_n] = e
-                Fb[rows_n] = _orthonormal_complement(e)
-                sin_e[rows_n] = eta_c[rows_n] / r0
-                cos_e[rows_n] = np.sqrt(1.0 - sin_e[rows_n] ** 2)
-                e_set[rows_n] = True
-                e_frame[rows_n] = J[need, c0]
-            # only frames from e's own frame on: e's cone must be among the constraints
-            valid = inb & (r > ec) & (J >= e_frame[active][:, None])
-            Ea, Fa = E[active], Fb[active]
-            x = V[0] * Ea[:, 0, None]
-            for c in range(1, D):
-                x = x + V[c] * Ea[:, c, None]
-            rs = np.where(valid, r, 1.0)
-            s_k = ec / rs
-            c_k = np.sqrt(np.maximum(1.0 - s_k * s_k, 0.0))
-            stop = valid & (x / rs < c_k * cos_e[active][:, None] - s_k * sin_e[active][:, None] - 1e-12)
-            # the whole cone must lie in the open hemisphere around e for the projection
-            valid &= x * c_k - np.sqrt(np.maximum(rs * rs - x * x, 0.0)) * s_k > 1e-12 * rs
-            xs = np.where(valid, x, 1.0)
-            x2 = xs * xs - ec * ec
-            empty = np.zeros_like(stop)
-            for k in range(m):
-                y = V[0] * Fa[:, k, 0, None]
-                for c in range(1, D):
-                    y = y + V[c] * Fa[:, k, c, None]
-                q = x2 + y * y
-                t = y / xs
-                tau = ec / np.sqrt(np.where(q > 0, q, 1.0))
-                den_lo = 1.0 + t * tau
-                den_hi = 1.0 - t * tau
-                rep = valid & (q > 0) & (den_lo > 1e-9) & (den_hi > 1e-9)
-                lo_k = np.where(rep, (t - tau) / np.where(rep, den_lo, 1.0) - 1e-12, -np.inf)
-                hi_k = np.where(rep, (t + tau) / np.where(rep, den_hi, 1.0) + 1e-12, np.inf)
-                lo_acc = np.maximum.accumulate(np.concatenate([lo[k, active, None], lo_k], axis=1), axis=1)
-                hi_acc = np.minimum.accumulate(np.concatenate([hi[k, active, None], hi_k], axis=1), axis=1)
-                empty |= lo_acc[:, 1:] > hi_acc[:, 1:]
-                lo[k, active] = lo_acc[:, -1]
-                hi[k, active] = hi_acc[:, -1]
+        if cones is not None:
+            stop, empty = _geometric_stops(cones, V, J, inb, ec, eta_c, active, lo, hi)
         else:
-            stop = np.zeros(inb.shape, dtype=bool)
-            empty = np.zeros_like(stop)
-            rho = ec / d[None, :]
-            for k in range(m):
-                v = V[k] / d[None, :]
-                lo_k = np.where(inb, v - rho, -np.inf)
-                hi_k = np.where(inb, v + rho, np.inf)
-                lo_acc = np.maximum.accumulate(np.concatenate([lo[k, active, None], lo_k], axis=1), axis=1)
-                hi_acc = np.minimum.accumulate(np.concatenate([hi[k, active, None], hi_k], axis=1), axis=1)
-                empty |= lo_acc[:, 1:] > hi_acc[:, 1:]
-                lo[k, active] = lo_acc[:, -1]
-                hi[k, active] = hi_acc[:, -1]
+            stop, empty = _time_stops(V, d, inb, ec, active, lo, hi)
         stop = inb & (stop | empty)
         has = stop.any(axis=1)
         first = np.argmax(stop, axis=1)
@@ -348,6 +283,103 @@ def _horizons(
         pos += d.size
         B = min(2 * B, _MAX_BLOCK, max(1, _CELLS // max(active.size, 1)))
     return reach
+
+
+class _Cones:
+    """Per geometric scan: the reference direction e, a basis of its complement and e's cone (see _horizons)."""
+
+    def __init__(self, n: int, T: int, D: int, m: int) -> None:
+        self.e_set = np.zeros(n, dtype=bool)
+        self.e_frame = np.full(n, T, dtype=np.int64)  # frame whose direction is e
+        self.E = np.zeros((n, D))
+        self.Fb = np.zeros((n, m, D))
+        self.sin_e = np.zeros(n)
+        self.cos_e = np.ones(n)
+
+    def set_reference(self, active: np.ndarray, V: list[np.ndarray], J: np.ndarray, r: np.ndarray, big: np.ndarray,
+                      eta_c: np.ndarray) -> None:
+        """Scans without e yet take as e the direction of their first frame farther than _REF_RATIO budgets."""
+        need = ~self.e_set[active] & big.any(axis=1)
+        if need.any():
+            rows_n = active[need]
+            c0 = np.argmax(big[need], axis=1)
+            r0 = r[need, c0]
+            e = np.stack([v[need, c0] for v in V], axis=1) / r0[:, None]
+            self.E[rows_n] = e
+            self.Fb[rows_n] = _orthonormal_complement(e)
+            self.sin_e[rows_n] = eta_c[rows_n] / r0
+            self.cos_e[rows_n] = np.sqrt(1.0 - self.sin_e[rows_n] ** 2)
+            self.e_set[rows_n] = True
+            self.e_frame[rows_n] = J[need, c0]
+
+
+def _intersect_boxes(lo: np.ndarray, hi: np.ndarray, k: int, active: np.ndarray, lo_k: np.ndarray,
+                     hi_k: np.ndarray) -> np.ndarray:
+    """Coordinate k of the running box intersections of the active scans, updated in lo, hi with one block
+    [rows, offsets] of ranges; True where the intersection so far is empty."""
+    lo_acc = np.maximum.accumulate(np.concatenate([lo[k, active, None], lo_k], axis=1), axis=1)
+    hi_acc = np.minimum.accumulate(np.concatenate([hi[k, active, None], hi_k], axis=1), axis=1)
+    empty = lo_acc[:, 1:] > hi_acc[:, 1:]
+    lo[k, active] = lo_acc[:, -1]
+    hi[k, active] = hi_acc[:, -1]
+    return empty
+
+
+def _geometric_stops(cones: _Cones, V: list[np.ndarray], J: np.ndarray, inb: np.ndarray, ec: np.ndarray,
+                     eta_c: np.ndarray, active: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One block of the geometric scans: (stop, empty) [rows, offsets], a frame's cone disjoint from e's cone, and
+    the gnomonic boxes' running intersection empty."""
+    D, m = len(V), lo.shape[0]
+    r2 = V[0] * V[0]
+    for v in V[1:]:
+        r2 = r2 + v * v
+    r = np.sqrt(r2)
+    big = inb & (r > _REF_RATIO * ec)
+    cones.set_reference(active, V, J, r, big, eta_c)
+    # only frames from e's own frame on: e's cone must be among the constraints
+    valid = inb & (r > ec) & (J >= cones.e_frame[active][:, None])
+    Ea, Fa = cones.E[active], cones.Fb[active]
+    x = V[0] * Ea[:, 0, None]
+    for c in range(1, D):
+        x = x + V[c] * Ea[:, c, None]
+    rs = np.where(valid, r, 1.0)
+    s_k = ec / rs
+    c_k = np.sqrt(np.maximum(1.0 - s_k * s_k, 0.0))
+    stop = valid & (x / rs < c_k * cones.cos_e[active][:, None] - s_k * cones.sin_e[active][:, None] - 1e-12)
+    # the whole cone must lie in the open hemisphere around e for the projection
+    valid &= x * c_k - np.sqrt(np.maximum(rs * rs - x * x, 0.0)) * s_k > 1e-12 * rs
+    xs = np.where(valid, x, 1.0)
+    x2 = xs * xs - ec * ec
+    empty = np.zeros_like(stop)
+    for k in range(m):
+        y = V[0] * Fa[:, k, 0, None]
+        for c in range(1, D):
+            y = y + V[c] * Fa[:, k, c, None]
+        q = x2 + y * y
+        t = y / xs
+        tau = ec / np.sqrt(np.where(q > 0, q, 1.0))
+        den_lo = 1.0 + t * tau
+        den_hi = 1.0 - t * tau
+        rep = valid & (q > 0) & (den_lo > 1e-9) & (den_hi > 1e-9)
+        lo_k = np.where(rep, (t - tau) / np.where(rep, den_lo, 1.0) - 1e-12, -np.inf)
+        hi_k = np.where(rep, (t + tau) / np.where(rep, den_hi, 1.0) + 1e-12, np.inf)
+        empty |= _intersect_boxes(lo, hi, k, active, lo_k, hi_k)
+    return stop, empty
+
+
+def _time_stops(V: list[np.ndarray], d: np.ndarray, inb: np.ndarray, ec: np.ndarray, active: np.ndarray,
+                lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One block of the time scans: (stop, empty) [rows, offsets]; stop is all False (only the balls' bounding
+    boxes stop a time scan), empty where their running intersection is empty."""
+    stop = np.zeros(inb.shape, dtype=bool)
+    empty = np.zeros_like(stop)
+    rho = ec / d[None, :]
+    for k in range(lo.shape[0]):
+        v = V[k] / d[None, :]
+        lo_k = np.where(inb, v - rho, -np.inf)
+        hi_k = np.where(inb, v + rho, np.inf)
+        empty |= _intersect_boxes(lo, hi, k, active, lo_k, hi_k)
+    return stop, empty
 
 
 def _check(cols, ci, cj, eta, metric) -> tuple[np.ndarray, np.ndarray]:
