@@ -57,7 +57,7 @@ class PolicyPlan(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     policy: str = Field(description="built-in policy name or checkpoint folder")
-    label: str | None = Field(None, description="sub-run folder name (default: the policy's name)")
+    label: str | None = Field(default=None, description="sub-run folder name (default: the policy's name)")
     sites: list[str] = Field(min_length=1, description=(
         "recorded sites with an SAE each; the intervention site (zero-out, α sweep, target/off-target, steering) is the "
         "one with the highest Hooked SR in the fidelity experiment (ties: higher FVE, then the first listed)"))
@@ -66,7 +66,7 @@ class PolicyPlan(BaseModel):
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
         "where the site has action-token rows, else mean over all tokens"))
     hook_sites: list[str] = Field(default_factory=list, description="two sites of one layer for the hook-site comparison")
-    token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = Field(None, description=(
+    token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = Field(default=None, description=(
         "train the SAEs on rows of this token kind only and edit only these tokens in the experiments (None: all); "
         "the token VLA uses action, as the paper's OpenVLA SAEs were trained on action-token forwards"))
     sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
@@ -93,12 +93,12 @@ class PolicyPlan(BaseModel):
 
 class RecordSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    episodes_per_task: int = Field(50, gt=0)
-    batch_size: int = Field(10, gt=0)
+    episodes_per_task: int = Field(default=50, gt=0)
+    batch_size: int = Field(default=10, gt=0)
     image_size: int = 64
     activation_dtype: Literal["float16", "float32"] = "float16"
     token_kinds: list[str] | None = None
-    max_steps: int | None = Field(None, gt=0)
+    max_steps: int | None = Field(default=None, gt=0)
     seed: int = 0
 
 
@@ -109,34 +109,34 @@ class ExperimentSettings(BaseModel):
     """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
 
     model_config = ConfigDict(extra="forbid")
-    episodes_per_task: int = Field(50, gt=0, description="episode seeds per task, shared by every condition")
-    tasks: list[str] | None = Field(None, description="tasks of the closed-loop trials (default: every recorded task)")
+    episodes_per_task: int = Field(default=50, gt=0, description="episode seeds per task, shared by every condition")
+    tasks: list[str] | None = Field(default=None, description="tasks of the closed-loop trials (default: every recorded task)")
     seed_base: int = 0
-    batch_size: int = Field(10, gt=0, description="trials of one condition on one task per batch")
-    group_rows: int | None = Field(None, gt=0, description=(
+    batch_size: int = Field(default=10, gt=0, description="trials of one condition on one task per batch")
+    group_rows: int | None = Field(default=None, gt=0, description=(
         "env rows stepped together: batches of several conditions on one task share one policy forward per step "
         "(default: one batch at a time; on 2 CPU cores grouping the built-in policies is no faster, see "
         "docs/benchmarks.md 'Closed-loop trials')"))
-    max_steps: int | None = Field(None, gt=0)
+    max_steps: int | None = Field(default=None, gt=0)
     fidelity: bool = True
     zero_out: bool = True
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
     alpha_rankings: list[str] = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
-    target_offtarget_clusters_per_task: int = Field(3, ge=0, description="0: no target/off-target probe")
-    joint_dropout_features: int = Field(16, gt=0)
+    target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
+    joint_dropout_features: int = Field(default=16, gt=0)
     joint_dropout_seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
     steering: bool = True
-    steering_rho: float = Field(1.54, gt=0, description=(
+    steering_rho: float = Field(default=1.54, gt=0, description=(
         "α = rho × mean ‖x‖ at the site, so that the update is rho times the typical hidden-state norm (the paper's "
         "α = 150 gave rho = 1.54 on OpenVLA)"))
-    steering_alpha: float | None = Field(None, description="a fixed α instead of steering_rho")
+    steering_alpha: float | None = Field(default=None, description="a fixed α instead of steering_rho")
     steering_random_seeds: list[int] = Field(default_factory=lambda: [0])
     hook_sites: bool = False
     probes: bool = True
-    probe_folds: int = Field(5, ge=2)
-    gallery_features: int = Field(2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
-    gallery_frames: int = Field(6, ge=2)
-    seed: int = Field(0, description="seed of the bootstrap, permutation tests and samplings")
+    probe_folds: int = Field(default=5, ge=2)
+    gallery_features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
+    gallery_frames: int = Field(default=6, ge=2)
+    seed: int = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
 
 
 class StudyConfig(BaseModel):
@@ -145,8 +145,8 @@ class StudyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     profile: str = "quick"
     suite: str = "default"
-    tasks: list[str] | None = Field(None, description="subset of the suite's tasks (default: all)")
-    threads: int = Field(2, gt=0, description="torch CPU threads")
+    tasks: list[str] | None = Field(default=None, description="subset of the suite's tasks (default: all)")
+    threads: int = Field(default=2, gt=0, description="torch CPU threads")
     policies: list[PolicyPlan]
     record: RecordSettings = Field(default_factory=RecordSettings)
     sae: dict = Field(default_factory=dict, description="eventsae.sae.SAETrainConfig fields")

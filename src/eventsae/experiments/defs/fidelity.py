@@ -27,9 +27,9 @@ from eventsae.rundir import RunDirError
 class FidelityConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sites: list[str]
-    token_kind: str | None = Field(None, description="reconstruct only tokens of this kind (default: all)")
-    offline_rows: int = Field(200_000, gt=0, description="activation rows sampled for FVE / L0 / alive")
-    seed: int = Field(study_default("seed"), description="seed of the sampled activation rows")
+    token_kind: str | None = Field(default=None, description="reconstruct only tokens of this kind (default: all)")
+    offline_rows: int = Field(default=200_000, gt=0, description="activation rows sampled for FVE / L0 / alive")
+    seed: int = Field(default=study_default("seed"), description="seed of the sampled activation rows")
 
 
 def sae_offline_metrics(store, sae, *, max_rows: int = 200_000, seed: int = 0, batch: int = 8192) -> dict:

@@ -27,8 +27,8 @@ from eventsae.ranking.scoring import RankingResult
 class HookSitesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sites: list[str] = Field(description="e.g. backbone.blocks.L.hook_resid_post and backbone.blocks.L.hook_mlp_out")
-    k: int | None = Field(5, gt=0, description="event-aligned top-K zeroed per site")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
+    k: int | None = Field(default=5, gt=0, description="event-aligned top-K zeroed per site")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
 
 
 def plan_hook_sites(cfg: HookSitesConfig, engine: EngineConfig, rankings: dict[str, RankingResult]) -> ExperimentPlan:

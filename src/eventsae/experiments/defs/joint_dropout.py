@@ -21,11 +21,11 @@ from eventsae.experiments.trials import Condition, EngineConfig
 class JointDropoutConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sites: list[str]
-    n_features: int = Field(study_default("joint_dropout_features"), gt=0, description="features dropped together")
+    n_features: int = Field(default=study_default("joint_dropout_features"), gt=0, description="features dropped together")
     seeds: list[int] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
                              description="seeds of the feature draws, one condition each")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(study_default("seed"), description="seed of the bootstrap and sign-flip tests")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
 
 
 def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: dict[str, np.ndarray]) -> ExperimentPlan:

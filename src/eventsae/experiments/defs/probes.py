@@ -26,10 +26,10 @@ from eventsae.rundir import RunDirError
 class ProbesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sites: list[str] = Field(default_factory=list, description="sites whose codes are probed")
-    folds: int = Field(study_default("probe_folds"), description="stratified cross-validation folds")
-    C: float = Field(1.0, description="inverse L2 strength of the logistic regression")
-    seed: int = Field(study_default("seed"), description="seed of the folds and of the shuffled-label reference")
-    aggregation: str = Field("kind_mean:action", description=(
+    folds: int = Field(default=study_default("probe_folds"), description="stratified cross-validation folds")
+    C: float = Field(default=1.0, description="inverse L2 strength of the logistic regression")
+    seed: int = Field(default=study_default("seed"), description="seed of the folds and of the shuffled-label reference")
+    aggregation: str = Field(default="kind_mean:action", description=(
         "token aggregation of the codes (see `eventsae codes`); the study uses each site's aggregation of its rank "
         "stage"))
 

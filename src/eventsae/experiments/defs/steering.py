@@ -27,15 +27,15 @@ from eventsae.rundir import RunDirError
 class SteeringConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     site: str
-    feature: int | None = Field(None, description="default: the top event-aligned feature")
-    alpha: float | None = Field(study_default("steering_alpha"), description="a fixed α (default: rho × mean ‖x‖)")
-    rho: float = Field(study_default("steering_rho"), gt=0, description=(
+    feature: int | None = Field(default=None, description="default: the top event-aligned feature")
+    alpha: float | None = Field(default=study_default("steering_alpha"), description="a fixed α (default: rho × mean ‖x‖)")
+    rho: float = Field(default=study_default("steering_rho"), gt=0, description=(
         "α = rho × mean ‖x‖ of the site's recorded activations (of the edited token kind), so that the update is "
         "rho times the typical hidden-state norm"))
     random_seeds: list[int] = Field(default_factory=lambda: study_default("steering_random_seeds"),
                                     description="seeds of the random unit vectors, one control each")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(study_default("seed"), description="seed of the norm sample and of the bootstrap")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: int = Field(default=study_default("seed"), description="seed of the norm sample and of the bootstrap")
 
 
 def site_norm_alpha(run_dir: Path, site: str, token_kind: str | None, rho: float, seed: int) -> float:

@@ -29,10 +29,10 @@ from eventsae.rundir import RunDirError
 class TargetOffTargetConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     site: str
-    clusters_per_task: int = Field(study_default("target_offtarget_clusters_per_task"), gt=0,
+    clusters_per_task: int = Field(default=study_default("target_offtarget_clusters_per_task"), gt=0,
                                    description="event clusters drawn per task")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(study_default("seed"), description="seed of the cluster and off-task draws")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: int = Field(default=study_default("seed"), description="seed of the cluster and off-task draws")
 
 
 def plan_target_offtarget(cfg: TargetOffTargetConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:

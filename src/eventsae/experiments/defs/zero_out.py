@@ -30,10 +30,10 @@ from eventsae.ranking.scoring import RankingResult
 class ZeroOutConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     site: str
-    k: int | None = Field(None, gt=0, description="top-K per ranking (default: the rankings' K)")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
+    k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
     rankings: list[str] = Field(default_factory=lambda: list(RANKINGS), description="rankings whose top-K are zeroed")
-    seed: int = Field(study_default("seed"), description="seed of the bootstrap and permutation tests")
+    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
 
 
 def plan_zero_out(cfg: ZeroOutConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:

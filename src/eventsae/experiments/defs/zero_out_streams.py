@@ -25,9 +25,9 @@ from eventsae.rundir import RunDirError
 
 class ZeroOutStreamsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    k: int | None = Field(None, gt=0, description="top-K per ranking (default: the rankings' K)")
-    token_kind: str | None = Field(None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(study_default("seed"), description="seed of the bootstrap and permutation tests")
+    k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
+    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
 
 
 def other_stream_sites(run_dir) -> dict[str, str]:
