@@ -45,9 +45,11 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pandas as pd
@@ -233,7 +235,8 @@ def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: i
 
 
 def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_features: int = 4096, event_batch: int = 128,
-                   inner_features: int = 1024, workers: int = 1, progress: bool = False) -> Scores:
+                   inner_features: int = 1024, workers: int = 1,
+                   progress: Callable[[int, int], None] | None = None) -> Scores:
     """A, B, R_event, R_window, R_task for every feature, streamed tile by tile.
 
     Per tile (a step block x ``block_features`` features, read while the previous tile is
@@ -244,78 +247,107 @@ def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_fea
     indicator product. Per block the group sums become episode means, the max over
     templates, and are added to the cluster sums of A and B. ``workers`` > 1 scores
     feature blocks in threads (memory grows by one tile and accumulator per worker).
+    ``progress(done, total)``, if given, is called after each tile is scored (total: step
+    blocks x feature blocks), from the scoring threads but never two calls at once.
     """
-    import scipy.sparse as sp
-
-    L = 2 * w + 1
-    q4 = np.vstack([templates(w), np.full((1, L), 1.0 / L)]).astype(np.float32)  # [4, L]
-    m, R = codes.n_features, len(prep.clusters)
-    A_sum = np.zeros((R, m), np.float64)
-    B_sum = np.zeros((R, m), np.float64)
-    task_sum = np.zeros(m, np.float64)
-    col_max = np.full(m, -np.inf, np.float32)
-    ev_block = prep.table["block"].to_numpy()
-    ev_group = prep.table["g"].to_numpy()
-    block_ev = [np.flatnonzero(ev_block == b) for b in range(len(prep.blocks))]
-    n_eps_r = prep.clusters["n_episodes"].to_numpy().astype(np.float64)
-    from rich.progress import Progress
-
-    def score_block(f0: int, f1: int, advance) -> None:
-        """Columns [f0, f1) of every output: disjoint per call, so blocks can run in threads."""
-        fb = f1 - f0
-        for b, tile in _iter_tiles(codes, prep.blocks, f0, f1):
-            s0 = prep.blocks[b][0]
-            task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
-            np.maximum(col_max[f0:f1], tile.max(axis=0), out=col_max[f0:f1])
-            idx = block_ev[b]
-            if idx.size == 0:
-                advance()
-                continue
-            g_lo, g_hi = int(ev_group[idx[0]]), int(ev_group[idx[-1]]) + 1
-            acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
-            local_rows = prep.rows[idx] - s0
-            local_g = ev_group[idx] - g_lo
-            for c0 in range(0, fb, inner_features):
-                c1 = min(c0 + inner_features, fb)
-                cols = np.ascontiguousarray(tile[:, c0:c1])
-                for s in range(0, idx.size, event_batch):
-                    win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
-                    proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
-                    np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
-                    gs = local_g[s : s + event_batch]
-                    n = gs.size
-                    ind = sp.csr_matrix((np.ones(n, np.float32), (gs - gs[0], np.arange(n))), shape=(int(gs[-1] - gs[0]) + 1, n))
-                    acc[gs[0] : gs[-1] + 1, :, c0:c1] += (ind @ proj.reshape(n, -1)).reshape(-1, 4, c1 - c0)
-            acc /= prep.group_count[g_lo:g_hi].astype(np.float32)[:, None, None]
-            best = acc[:, :3].max(axis=1)  # [g, fb]: best template of each episode's mean score
-            r_of = prep.group_cluster[g_lo:g_hi]
-            to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(R, r_of.size))
-            A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
-            B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
-            advance()
-
     from concurrent.futures import ThreadPoolExecutor
 
+    scorer = _TileScorer(codes, prep, w=w, event_batch=event_batch, inner_features=inner_features)
+    m = codes.n_features
     ranges = [(f0, min(f0 + block_features, m)) for f0 in range(0, m, block_features)]
-    with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("scoring", total=len(prep.blocks) * len(ranges))
+    advance = _progress_counter(progress, len(prep.blocks) * len(ranges))
+    if workers <= 1 or len(ranges) == 1:
+        for f0, f1 in ranges:
+            scorer.score_block(f0, f1, advance)
+    else:
+        # numpy gathers/matmuls, scipy sparse products and zarr decoding release the GIL.
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for fut in [pool.submit(scorer.score_block, f0, f1, advance) for f0, f1 in ranges]:
+                fut.result()
+    return scorer.scores()
 
-        def advance() -> None:
-            bar.advance(task)
 
-        if workers <= 1 or len(ranges) == 1:
-            for f0, f1 in ranges:
-                score_block(f0, f1, advance)
-        else:
-            # numpy gathers/matmuls, scipy sparse products and zarr decoding release the GIL.
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                for fut in [pool.submit(score_block, f0, f1, advance) for f0, f1 in ranges]:
-                    fut.result()
-    A = (A_sum / n_eps_r[:, None]).astype(np.float32)
-    B = (B_sum / n_eps_r[:, None]).astype(np.float32)
-    n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
-    return Scores(A=A, B=B, R_event=A.astype(np.float64).mean(axis=0), R_window=(n_r[:, None] * B).sum(axis=0) / n_r.sum(),
-                  R_task=task_sum / codes.n_steps, alive=col_max > 0, clusters=prep.clusters)
+def _progress_counter(progress: Callable[[int, int], None] | None, total: int) -> Callable[[], None]:
+    """A thread-safe ``advance()`` that counts the tiles scored and reports progress(done, total)."""
+    lock = threading.Lock()
+    done = 0
+
+    def advance() -> None:
+        nonlocal done
+        if progress is None:
+            return
+        with lock:
+            done += 1
+            progress(done, total)
+
+    return advance
+
+
+class _TileScorer:
+    """The numeric kernel of :func:`score_features`: the sums of A and B per cluster, R_task and each feature's max."""
+
+    def __init__(self, codes: CodesStore, prep: PreparedEvents, *, w: int, event_batch: int, inner_features: int) -> None:
+        self.codes, self.prep = codes, prep
+        self.event_batch, self.inner_features = event_batch, inner_features
+        L = 2 * w + 1
+        self.q4 = np.vstack([templates(w), np.full((1, L), 1.0 / L)]).astype(np.float32)  # [4, L]
+        m, self.R = codes.n_features, len(prep.clusters)
+        self.A_sum = np.zeros((self.R, m), np.float64)
+        self.B_sum = np.zeros((self.R, m), np.float64)
+        self.task_sum = np.zeros(m, np.float64)
+        self.col_max = np.full(m, -np.inf, np.float32)
+        ev_block = prep.table["block"].to_numpy()
+        self.ev_group = prep.table["g"].to_numpy()
+        self.block_ev = [np.flatnonzero(ev_block == b) for b in range(len(prep.blocks))]
+        self.n_eps_r = prep.clusters["n_episodes"].to_numpy().astype(np.float64)
+
+    def score_block(self, f0: int, f1: int, advance: Callable[[], None]) -> None:
+        """Columns [f0, f1) of every output: disjoint per call, so blocks can run in threads."""
+        for b, tile in _iter_tiles(self.codes, self.prep.blocks, f0, f1):
+            self.task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
+            np.maximum(self.col_max[f0:f1], tile.max(axis=0), out=self.col_max[f0:f1])
+            idx = self.block_ev[b]
+            if idx.size:
+                self._score_events(b, tile, idx, f0, f1)
+            advance()
+
+    def _score_events(self, b: int, tile: np.ndarray, idx: np.ndarray, f0: int, f1: int) -> None:
+        """Add the events idx of step block b (their columns [f0, f1) in ``tile``) to the cluster sums."""
+        import scipy.sparse as sp
+
+        prep, q4, ev_group, event_batch = self.prep, self.q4, self.ev_group, self.event_batch
+        fb = f1 - f0
+        s0 = prep.blocks[b][0]
+        g_lo, g_hi = int(ev_group[idx[0]]), int(ev_group[idx[-1]]) + 1
+        acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
+        local_rows = prep.rows[idx] - s0
+        local_g = ev_group[idx] - g_lo
+        for c0 in range(0, fb, self.inner_features):
+            c1 = min(c0 + self.inner_features, fb)
+            cols = np.ascontiguousarray(tile[:, c0:c1])
+            for s in range(0, idx.size, event_batch):
+                win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
+                proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
+                np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
+                gs = local_g[s : s + event_batch]
+                n = gs.size
+                ind = sp.csr_matrix((np.ones(n, np.float32), (gs - gs[0], np.arange(n))), shape=(int(gs[-1] - gs[0]) + 1, n))
+                acc[gs[0] : gs[-1] + 1, :, c0:c1] += (ind @ proj.reshape(n, -1)).reshape(-1, 4, c1 - c0)
+        acc /= prep.group_count[g_lo:g_hi].astype(np.float32)[:, None, None]
+        best = acc[:, :3].max(axis=1)  # [g, fb]: best template of each episode's mean score
+        r_of = prep.group_cluster[g_lo:g_hi]
+        to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(self.R, r_of.size))
+        self.A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
+        self.B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
+
+    def scores(self) -> Scores:
+        """The scores from the sums, once every block is scored."""
+        prep, n_eps_r = self.prep, self.n_eps_r
+        A = (self.A_sum / n_eps_r[:, None]).astype(np.float32)
+        B = (self.B_sum / n_eps_r[:, None]).astype(np.float32)
+        n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
+        return Scores(A=A, B=B, R_event=A.astype(np.float64).mean(axis=0), R_window=(n_r[:, None] * B).sum(axis=0) / n_r.sum(),
+                      R_task=self.task_sum / self.codes.n_steps, alive=self.col_max > 0, clusters=prep.clusters)
 
 
 def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
@@ -449,8 +481,16 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     events, table, labels = load_events(run_dir)
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
-    scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
-                            inner_features=cfg.inner_features, workers=cfg.workers, progress=progress)
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task("scoring", total=None)
+
+        def show(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
+                                inner_features=cfg.inner_features, workers=cfg.workers, progress=show)
     ranks = make_rankings(scores, cfg.k, cfg.seed)
     clusters = scores.clusters.assign(
         phrase=[labels.get(c, {}).get("phrase", "") for c in scores.clusters["cluster"]],
