@@ -124,6 +124,19 @@ def _planted(T=60, n_eps=6, seed=0):
     return names, eps, _ev(rows)
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_score_features_reports_progress_through_a_plain_callback(tmp_path, workers):
+    _, eps, events = _planted()
+    codes = _codes_from(tmp_path, eps, step_chunk=16, feature_chunk=2)
+    prep = prepare_events(events, codes, w=W, block_steps=100)
+    calls = []
+    s = score_features(codes, prep, w=W, block_features=2, workers=workers, progress=lambda done, total: calls.append((done, total)))
+    total = len(prep.blocks) * 4  # 7 features in blocks of 2
+    assert calls == [(i, total) for i in range(1, total + 1)]
+    quiet = score_features(codes, prep, w=W, block_features=2, workers=workers)
+    np.testing.assert_array_equal(s.A, quiet.A)
+
+
 def test_each_ranking_orders_planted_shapes_by_its_formula(tmp_path):
     names, eps, events = _planted()
     codes = _codes_from(tmp_path, eps)
