@@ -305,7 +305,7 @@ class Timings:
     def record(self, policy: str, stage: str, seconds: float, status: str, result: str = "") -> None:
         key = (policy, stage)
         prev = self.entries.get(key)
-        entry = {"policy": policy, "stage": stage, "status": status, "result": result,
+        entry: dict = {"policy": policy, "stage": stage, "status": status, "result": result,
                  "at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
         if status == "skipped" and prev and prev.get("status") in ("ran", "skipped"):
             entry["seconds"] = prev.get("seconds")  # the time it took when it ran
@@ -400,7 +400,8 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
         st = get_stage("report")
         console.rule("[bold]report[/]", align="left")
         t0 = time.perf_counter()
-        report = Path(st.run(RunLayout(run_dir), st.configure(cfg, None), console).summary)
+        # the run-scoped report stage is configured without a policy
+        report = Path(st.run(RunLayout(run_dir), st.configure(cfg, None), console).summary)  # pyright: ignore[reportArgumentType]
         timings.record("", "report", time.perf_counter() - t0, "ran", str(report))
     return {"report": report, "timings": [timings.entries[k] for k in timings.order], "results": results}
 

@@ -6,14 +6,16 @@ import contextlib
 import inspect
 import logging
 import time
+from typing import cast
 
 import numpy as np
 import torch
 
 from eventsae import interventions as iv
-from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
+from eventsae.experiments.protocol import EnvFactory, EnvLike, PolicyFactory, SAEFactory
 from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
 from eventsae.interventions import SlotRouter
+from eventsae.protocols import SAELike
 from eventsae.rollout_loop import take_rows
 from eventsae.sites import patch
 from eventsae.stats import final_distance
@@ -25,7 +27,7 @@ def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
     """The intervention callable of a condition, validated against the policy (None for the baseline)."""
     if cond.kind == "baseline":
         return None
-    iv.validate_for_policy(sae, policy, cond.site)
+    iv.validate_for_policy(sae, policy, cast(str, cond.site))  # every condition but the baseline has a site
     if cond.kind == "reconstruction":
         return iv.Reconstruction(sae, cond.token_kind)
     if cond.kind in ("latent_edit", "dropout"):
@@ -48,8 +50,8 @@ class TrialWorker:
         self.env_factory, self.policy_factory, self.sae_factory = env_factory, policy_factory, sae_factory
         self.engine = engine
         self._policy = None
-        self._saes: dict[str, object] = {}
-        self._envs: dict[tuple[str, int], object] = {}
+        self._saes: dict[str, SAELike] = {}
+        self._envs: dict[tuple[str, int], EnvLike] = {}
 
     @property
     def policy(self):
@@ -128,7 +130,7 @@ class TrialWorker:
         routes: dict[str, list] = {}
         for b, start, size, fn in zip(batches, starts, sizes, ivs):
             if fn is not None:
-                routes.setdefault(b.condition.site, []).append((int(start), size, fn))
+                routes.setdefault(cast(str, b.condition.site), []).append((int(start), size, fn))  # not the baseline
         env = self._env(task, n)
         max_steps = self.engine.max_steps or int(env.max_steps)
         obs = env.reset(variations, seeds)
