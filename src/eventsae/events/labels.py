@@ -43,7 +43,7 @@ import os
 import re
 from collections import Counter
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -51,6 +51,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae.events.vlm import PHASES
 from eventsae.layout import RunLayout
+
+if TYPE_CHECKING:
+    from eventsae.rollouts import Rollouts
 
 log = logging.getLogger(__name__)
 
@@ -243,17 +246,12 @@ def annotate_stage_dir(run_dir: Path, config: AnnotateConfig) -> Path:
 
 def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[str, Any]:
     """The ``annotate`` stage: a phrase and phase per event cluster -> labels.json."""
-    from rich.progress import track
-
-    from eventsae.events.bundles import strip_indices, upscale
-    from eventsae.events.vlm import ChatClient, build_messages, build_prompt, request_label
     from eventsae.rollouts import Rollouts
     from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or AnnotateConfig()
     run_dir = Path(run_dir)
     lay = RunLayout(run_dir)
-    out = lay.events
     cpath = lay.clusters
     if not cpath.exists():
         raise RunDirError(f"{cpath} does not exist; run `eventsae events --run {run_dir}` first")
@@ -285,45 +283,7 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
         steps = rollouts.steps(sorted(events["episode"].unique().tolist()))
         labels, _ = kinematic_labels(events, steps, config.kinematic)
     else:
-        vc = config.vlm
-        api_key = vc.api_key or (os.environ.get(vc.api_key_env) if vc.api_key_env else None)
-        desc_path = lay.descriptors
-        all_desc = np.load(desc_path) if desc_path.exists() else None
-        full_events = pd.read_parquet(cpath)
-        client = ChatClient(vc.base_url, vc.model, api_key=api_key, timeout_s=vc.timeout_s, temperature=vc.temperature,
-                            max_tokens=vc.max_tokens)
-        cache_dir = out / "vlm_cache"
-        down: str | None = None
-        frames_cache: dict[int, np.ndarray] = {}
-        try:
-            for row in track(list(table.itertuples(index=False)), description="VLM cluster labels", transient=True):
-                cid = row.cluster
-                if down is not None:
-                    failures[cid] = {"error": f"not attempted: {down}", "attempts": 0}
-                    continue
-                m = (full_events["cluster"] == cid).to_numpy()
-                sub = full_events[m]
-                ex = _exemplars(sub, all_desc[m] if all_desc is not None and len(all_desc) == len(full_events) else None, vc.n_clips)
-                clips = []
-                for r in ex.itertuples(index=False):
-                    if r.episode not in frames_cache:
-                        frames_cache[r.episode] = rollouts.frames(int(r.episode))
-                    fr = frames_cache[r.episode]
-                    clips.append(list(upscale(fr[strip_indices(r.t, len(fr))], vc.image_scale)))
-                instr = str(sub["instruction"].mode().iloc[0])
-                prompt = build_prompt(instr, cid, float(row.coverage), len(clips), len(clips[0]))
-                res = request_label(client, build_messages(prompt, clips), max_attempts=vc.max_attempts,
-                                    backoff_s=vc.backoff_s, max_backoff_s=vc.max_backoff_s, cache_dir=cache_dir)
-                if res.label is not None:
-                    labels[cid] = {**res.label, "source": f"vlm:{vc.model}"}
-                else:
-                    failures[cid] = {"error": res.errors[-1] if res.errors else "no reply", "attempts": res.attempts,
-                                     "errors": res.errors}
-                    log.warning("annotate: cluster %s got no label: %s", cid, failures[cid]["error"])
-                    if res.connection_only:
-                        down = f"endpoint {vc.base_url} unreachable ({failures[cid]['error']})"
-        finally:
-            client.close()
+        labels, failures = _vlm_labels(lay, config.vlm, table, rollouts)
     atomic_write_json(own, labels)
     atomic_write_json(lay.labels, labels)
     atomic_write_json(lay.labels_failures, failures)
@@ -335,3 +295,63 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     else:
         mark_complete(sdir, summary)
     return summary
+
+
+def _vlm_labels(lay: RunLayout, vc: VLMConfig, table: pd.DataFrame,
+                rollouts: Rollouts) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """(labels, failures) of the clusters of ``table``, each from a VLM shown strips of its exemplars; once the
+    endpoint is found unreachable, the clusters left are failures, not attempted."""
+    from rich.progress import track
+
+    from eventsae.events.vlm import ChatClient, build_messages, build_prompt, request_label
+
+    labels: dict[str, dict[str, Any]] = {}
+    failures: dict[str, dict[str, Any]] = {}
+    api_key = vc.api_key or (os.environ.get(vc.api_key_env) if vc.api_key_env else None)
+    desc_path = lay.descriptors
+    all_desc = np.load(desc_path) if desc_path.exists() else None
+    full_events = pd.read_parquet(lay.clusters)
+    client = ChatClient(vc.base_url, vc.model, api_key=api_key, timeout_s=vc.timeout_s, temperature=vc.temperature,
+                        max_tokens=vc.max_tokens)
+    cache_dir = lay.events / "vlm_cache"
+    down: str | None = None
+    frames_cache: dict[int, np.ndarray] = {}
+    try:
+        for row in track(list(table.itertuples(index=False)), description="VLM cluster labels", transient=True):
+            cid = row.cluster
+            if down is not None:
+                failures[cid] = {"error": f"not attempted: {down}", "attempts": 0}
+                continue
+            m = (full_events["cluster"] == cid).to_numpy()
+            sub = full_events[m]
+            ex = _exemplars(sub, all_desc[m] if all_desc is not None and len(all_desc) == len(full_events) else None, vc.n_clips)
+            clips = _exemplar_clips(ex, rollouts, frames_cache, vc.image_scale)
+            instr = str(sub["instruction"].mode().iloc[0])
+            prompt = build_prompt(instr, cid, float(row.coverage), len(clips), len(clips[0]))
+            res = request_label(client, build_messages(prompt, clips), max_attempts=vc.max_attempts,
+                                backoff_s=vc.backoff_s, max_backoff_s=vc.max_backoff_s, cache_dir=cache_dir)
+            if res.label is not None:
+                labels[cid] = {**res.label, "source": f"vlm:{vc.model}"}
+            else:
+                failures[cid] = {"error": res.errors[-1] if res.errors else "no reply", "attempts": res.attempts,
+                                 "errors": res.errors}
+                log.warning("annotate: cluster %s got no label: %s", cid, failures[cid]["error"])
+                if res.connection_only:
+                    down = f"endpoint {vc.base_url} unreachable ({failures[cid]['error']})"
+    finally:
+        client.close()
+    return labels, failures
+
+
+def _exemplar_clips(ex: pd.DataFrame, rollouts: Rollouts, frames_cache: dict[int, np.ndarray],
+                    scale: int) -> list[list[np.ndarray]]:
+    """The upscaled strip frames of each exemplar keyframe (frames read once per episode, kept in frames_cache)."""
+    from eventsae.events.bundles import strip_indices, upscale
+
+    clips = []
+    for r in ex.itertuples(index=False):
+        if r.episode not in frames_cache:
+            frames_cache[r.episode] = rollouts.frames(int(r.episode))
+        fr = frames_cache[r.episode]
+        clips.append(list(upscale(fr[strip_indices(r.t, len(fr))], scale)))
+    return clips
