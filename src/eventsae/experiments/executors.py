@@ -21,7 +21,7 @@ import logging
 import os
 import socket
 from dataclasses import dataclass
-from typing import Callable, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
 from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
@@ -292,7 +292,7 @@ class RayExecutor:
     @staticmethod
     def _ray():
         try:
-            import ray
+            import ray.exceptions  # binds ray (which imports ray.exceptions itself); named so the checker knows it
         except ImportError as exc:  # pragma: no cover - exercised only without ray
             raise RuntimeError("the ray executor needs Ray: pip install 'eventsae[ray]'") from exc
         return ray
@@ -308,7 +308,8 @@ class RayExecutor:
             else:
                 ray.init(address=self.address, **self.init_kwargs)
                 connected = True
-        actors = []
+        # actor handles: Ray's ActorProxy types neither the built-in __ray_ready__ nor ray.kill's ActorHandle
+        actors: list[Any] = []
         try:
             actor_cls = ray.remote(num_cpus=self.cpus)(TrialWorker)
             actors = [actor_cls.remote(env_factory, policy_factory, sae_factory, engine, self.torch_threads)

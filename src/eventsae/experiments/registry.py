@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from pydantic import BaseModel
 
@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.study_runner import StudyExperiments
-    from eventsae.experiments.trials import EngineConfig, Request
+    from eventsae.experiments.trials import Condition, EngineConfig, Request
     from eventsae.study import ExperimentSettings, PolicyPlan
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
@@ -44,7 +44,7 @@ class ExperimentPlan:
     each with the ``condition`` id it reads and its labels)."""
 
     name: str
-    requests: list[Request]
+    requests: Sequence[Condition | Request]
     layout: list[dict]
     meta: dict = field(default_factory=dict)
 

@@ -9,7 +9,7 @@ of the end-effector path from the paired baseline rollout.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
 import pandas as pd
@@ -30,28 +30,30 @@ def paired_outcomes(trials: pd.DataFrame, conds: Sequence[str], tasks: Sequence[
     Raises when a condition lacks any (task, seed, variation) the baseline has on those tasks
     (the paired design requires every condition on every baseline seed).
     """
-    df = trials if tasks is None else trials[trials["task"].isin(list(tasks))]
-    base = df[df["condition"] == BASELINE.id].set_index(["task", "seed", "variation"])["success"].sort_index()
+    # pandas' own annotations leave a row selection's type open: each one is cast to what it is
+    df = trials if tasks is None else cast(pd.DataFrame, trials[trials["task"].isin(list(tasks))])
+    base = (cast(pd.DataFrame, df[df["condition"] == BASELINE.id])
+            .set_index(["task", "seed", "variation"])["success"].sort_index())
     if base.empty:
         raise RunDirError(f"no baseline trials on tasks {list(tasks) if tasks else 'any'}")
     rows = []
     for c in conds:
-        s = df[df["condition"] == c].set_index(["task", "seed", "variation"])["success"]
+        s = cast(pd.DataFrame, df[df["condition"] == c]).set_index(["task", "seed", "variation"])["success"]
         missing = base.index.difference(s.index)
         if len(missing):
             raise RunDirError(f"condition {c} lacks {len(missing)} of the baseline's trials (e.g. {missing[0]}); "
                               "run the experiment to completion first")
         rows.append(s.reindex(base.index).to_numpy())
     Y = np.array(rows, dtype=int).reshape(len(conds), len(base))
-    return Y, base.to_numpy().astype(int), base.index
+    return Y, base.to_numpy().astype(int), cast(pd.MultiIndex, base.index)
 
 
 def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequence[str] | None = None) -> dict:
     """Mean steps to success (successful trials), final distances, path divergence from the paired baseline."""
     conds = [cond] if isinstance(cond, str) else list(cond)
-    df = trials_p if tasks is None else trials_p[trials_p["task"].isin(list(tasks))]
-    base = df[df["condition"] == BASELINE.id].set_index(["task", "seed", "variation"])
-    sub = df[df["condition"].isin(conds)]
+    df = trials_p if tasks is None else cast(pd.DataFrame, trials_p[trials_p["task"].isin(list(tasks))])
+    base = cast(pd.DataFrame, df[df["condition"] == BASELINE.id]).set_index(["task", "seed", "variation"])
+    sub = cast(pd.DataFrame, df[df["condition"].isin(conds)])
     div = [stats.path_divergence(p, base.loc[(t, s, v), "ee_path"])[0]
            for t, s, v, p in sub[["task", "seed", "variation", "ee_path"]].itertuples(index=False)]
     dact = []
@@ -61,9 +63,10 @@ def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequ
             if a is not None and b is not None:
                 dact.append(stats.action_change(a, b))
     sts = sub["steps_to_success"].dropna()
-    return {"steps_to_success": float(sts.mean()) if len(sts) else np.nan,
-            "final_obj_goal_dist": float(sub["final_obj_goal_dist"].mean()),
-            "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),
+    # a Series' mean is a scalar (pandas annotates it as NDFrame's, Series or scalar)
+    return {"steps_to_success": float(sts.mean()) if len(sts) else np.nan,  # pyright: ignore[reportArgumentType]
+            "final_obj_goal_dist": float(sub["final_obj_goal_dist"].mean()),  # pyright: ignore[reportArgumentType]
+            "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),  # pyright: ignore[reportArgumentType]
             "path_divergence": float(np.mean(div)) if div else np.nan,
             "action_change": float(np.nanmean(dact)) if dact and np.isfinite(dact).any() else np.nan,
             **edit_reach(sub)}

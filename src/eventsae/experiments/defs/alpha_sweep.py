@@ -48,7 +48,7 @@ def tables_alpha_sweep(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict
     trials = db.trials()
     lay = pd.DataFrame(plan.layout)
     rows = []
-    for (name, a), g in lay.groupby(["ranking", "alpha"], sort=False):
+    for (name, a), g in lay.groupby(["ranking", "alpha"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
         Y, base, _ = paired_outcomes(trials, list(g["condition"]))
         rows.append({"ranking": name, "alpha": a, **sr_columns("sr", Y),
                      **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr")})
@@ -64,7 +64,8 @@ def figure_alpha_sweep(table: pd.DataFrame, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for name, g in table.groupby("ranking", sort=False):
-        ax.plot(g["alpha"], 100 * g["delta_sr"], marker="o", label=RANKING_TITLES.get(name, name))
+        ax.plot(g["alpha"], 100 * g["delta_sr"], marker="o",
+                label=RANKING_TITLES.get(name, name))  # pyright: ignore[reportCallIssue, reportArgumentType]
         ax.fill_between(g["alpha"], 100 * g["delta_sr_lo"], 100 * g["delta_sr_hi"], alpha=0.15)
     ax.axhline(0, color="gray", lw=0.8)
     ax.set_xlabel("alpha (0 = zero-out, 1 = identity)")

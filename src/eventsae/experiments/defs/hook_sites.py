@@ -4,6 +4,7 @@ layer."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
@@ -50,7 +51,7 @@ def tables_hook_sites(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.DataFra
     per, summ = [], []
     for site, g in lay.groupby("site", sort=False):
         rec = g[g["rank"] == 0]
-        zo = g[g["rank"] > 0]
+        zo = cast(pd.DataFrame, g[g["rank"] > 0])
         Yr, base, _ = paired_outcomes(trials, list(rec["condition"]))
         Y, _, _ = paired_outcomes(trials, list(zo["condition"]))
         for (r, f), y in zip(zo[["rank", "feature"]].itertuples(index=False), Y):
@@ -73,7 +74,7 @@ def figure_hook_sites(per_rank: pd.DataFrame, summary: pd.DataFrame, path: Path)
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for site, g in per_rank.groupby("site", sort=False):
         ax.errorbar(g["rank"], 100 * g["sr"], yerr=[100 * (g["sr"] - g["sr_lo"]), 100 * (g["sr_hi"] - g["sr"])],
-                    marker="o", capsize=3, label=site.split(".")[-1])
+                    marker="o", capsize=3, label=site.split(".")[-1])  # pyright: ignore[reportAttributeAccessIssue]
     ax.axhline(100 * summary["baseline_sr"].iloc[0], color="gray", ls="--", lw=1, label="no intervention")
     ax.set_xlabel("event-aligned rank")
     ax.set_ylabel("SR under zero-out (%), 95% CI")

@@ -65,7 +65,7 @@ def _study(ex) -> str:
     from eventsae.rollouts import Rollouts
 
     episodes = Rollouts.open(ex.sub).episode_table()
-    n_ok, n_fail = int(episodes["success"].sum()), int((~episodes["success"].astype(bool)).sum())
+    n_ok, n_fail = int(episodes["success"].sum()), int((~episodes["success"].astype(bool)).sum())  # pyright: ignore[reportArgumentType]
     folds = ex.x.probe_folds
     if min(n_ok, n_fail) < folds:
         raise ExperimentSkipped(f"{n_ok} successful and {n_fail} failed recorded rollouts; {folds}-fold stratified "

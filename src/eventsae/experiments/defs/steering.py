@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -44,7 +45,7 @@ def site_norm_alpha(run_dir: Path, site: str, token_kind: str | None, rho: float
 
     store = ActivationStore.open(site_dir(run_dir, site))
     idx = store.index(columns=["row", *token_set_columns(token_kind)])
-    idx = idx[token_set_mask(idx, token_kind, where=str(store.path))]
+    idx = cast(pd.DataFrame, idx[token_set_mask(idx, token_kind, where=str(store.path))])
     if idx.empty:
         raise RunDirError(f"{store.path}: no rows of token kind {token_kind!r} to scale the steering α by")
     pool = idx["row"].to_numpy()
@@ -84,7 +85,7 @@ def tables_steering(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[st
         diag = pd.DataFrame(list(sub["diagnostics"]))
 
         def m(col, diag=diag):
-            return float(diag[col].mean()) if col in diag else np.nan
+            return float(diag[col].mean()) if col in diag else np.nan  # pyright: ignore[reportArgumentType]
 
         rows.append({"intervention": name, **sr_columns("sr", Y),
                      **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr"),

@@ -43,7 +43,7 @@ def plan_target_offtarget(cfg: TargetOffTargetConfig, engine: EngineConfig, rank
     reqs, layout = [], []
     alive = np.flatnonzero(rankings.alive)
     for task in engine.tasks:
-        rows = cl.index[cl["task"].astype(str) == task].to_numpy()
+        rows = cl.index[cl["task"].astype(str) == task].to_numpy()  # pyright: ignore[reportCallIssue, reportArgumentType]
         if rows.size == 0:
             continue
         pick = np.sort(rng.choice(rows, size=min(cfg.clusters_per_task, rows.size), replace=False))

@@ -78,7 +78,7 @@ def ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[d
     out["p_vs_random_features"] = p_feat
     out["p_vs_random_seeds"] = p_seed
     if "ranking" in out:
-        out.insert(0, "ranking_title", out["ranking"].map(RANKING_TITLES))
+        out.insert(0, "ranking_title", out["ranking"].map(RANKING_TITLES))  # pyright: ignore[reportArgumentType]
     return out
 
 
