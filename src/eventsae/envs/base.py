@@ -46,7 +46,7 @@ class CameraConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     lookat: tuple[float, float, float] = (0.0, 0.7, 0.1)
-    distance: float = Field(1.0, gt=0)
+    distance: float = Field(default=1.0, gt=0)
     azimuth: float = 135.0
     elevation: float = -35.0
     name: str | None = None

@@ -33,10 +33,10 @@ log = logging.getLogger(__name__)
 class DescriptorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    weight_visual: float = Field(1.0, ge=0)
-    weight_state: float = Field(0.5, ge=0)
-    weight_progress: float = Field(0.4, ge=0)
-    strip_pooling: Literal["concat", "mean"] = Field("concat", description="concat keeps the strip's frame order")
+    weight_visual: float = Field(default=1.0, ge=0)
+    weight_state: float = Field(default=0.5, ge=0)
+    weight_progress: float = Field(default=0.4, ge=0)
+    strip_pooling: Literal["concat", "mean"] = Field(default="concat", description="concat keeps the strip's frame order")
     state_columns: list[str] = Field(default_factory=lambda: ["ee_x", "ee_y", "ee_z", "gripper"])
     state_transform: Literal["standardize", "raw"] = "standardize"
     progress_encoding: Literal["angle", "raw"] = "angle"
@@ -45,9 +45,9 @@ class DescriptorConfig(BaseModel):
 class ClusterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    distance_threshold: float = Field(0.18, gt=0, description="cosine distance at which the dendrogram is cut")
+    distance_threshold: float = Field(default=0.18, gt=0, description="cosine distance at which the dendrogram is cut")
     linkage: Literal["average", "complete", "single"] = "average"
-    coverage_threshold: float = Field(0.5, ge=0, le=1, description="recurring: fraction of the task's episodes covered")
+    coverage_threshold: float = Field(default=0.5, ge=0, le=1, description="recurring: fraction of the task's episodes covered")
 
 
 def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:

@@ -688,10 +688,10 @@ class KeyframesConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    eta: float = Field(0.05, ge=0, description="AWE error budget (m), paper tab:hparams-clustering")
+    eta: float = Field(default=0.05, ge=0, description="AWE error budget (m), paper tab:hparams-clustering")
     metric: Metric = "geometric"
-    gripper_waypoints: bool = Field(False, description="force waypoints where the commanded gripper action flips")
-    strict: bool = Field(False, description="fail the stage on any bad episode instead of recording it and going on")
+    gripper_waypoints: bool = Field(default=False, description="force waypoints where the commanded gripper action flips")
+    strict: bool = Field(default=False, description="fail the stage on any bad episode instead of recording it and going on")
 
 
 def gripper_changes(gripper_action: np.ndarray) -> np.ndarray:

@@ -70,11 +70,11 @@ PHASE_TEXT = {
 class KinematicConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    window: int = Field(5, ge=0, description="steps around the keyframe that count as 'at' the event")
-    contact_radius: float = Field(0.05, ge=0, description="end effector within this of the object: contact (m)")
-    approach_eps: float = Field(0.005, ge=0, description="distance drop over the window that counts as approaching (m)")
-    min_speed: float = Field(1e-4, ge=0, description="speed (m/step) below which the arm counts as still")
-    lift_eps: float = Field(0.01, ge=0, description="object height above its start that counts as lifted (m)")
+    window: int = Field(default=5, ge=0, description="steps around the keyframe that count as 'at' the event")
+    contact_radius: float = Field(default=0.05, ge=0, description="end effector within this of the object: contact (m)")
+    approach_eps: float = Field(default=0.005, ge=0, description="distance drop over the window that counts as approaching (m)")
+    min_speed: float = Field(default=1e-4, ge=0, description="speed (m/step) below which the arm counts as still")
+    lift_eps: float = Field(default=0.01, ge=0, description="object height above its start that counts as lifted (m)")
 
 
 class VLMConfig(BaseModel):
@@ -82,16 +82,16 @@ class VLMConfig(BaseModel):
 
     base_url: str = "http://127.0.0.1:8000/v1"
     model: str = ""
-    api_key: str | None = Field(None, exclude=True, description="prefer api_key_env; never written to config.json")
+    api_key: str | None = Field(default=None, exclude=True, description="prefer api_key_env; never written to config.json")
     api_key_env: str | None = "OPENAI_API_KEY"
-    n_clips: int = Field(4, ge=1, description="exemplar sequences per cluster, from distinct episodes")
-    image_scale: int = Field(2, ge=1)
-    timeout_s: float = Field(60.0, gt=0)
-    max_attempts: int = Field(3, ge=1)
-    backoff_s: float = Field(1.0, ge=0)
-    max_backoff_s: float = Field(30.0, ge=0)
+    n_clips: int = Field(default=4, ge=1, description="exemplar sequences per cluster, from distinct episodes")
+    image_scale: int = Field(default=2, ge=1)
+    timeout_s: float = Field(default=60.0, gt=0)
+    max_attempts: int = Field(default=3, ge=1)
+    backoff_s: float = Field(default=1.0, ge=0)
+    max_backoff_s: float = Field(default=30.0, ge=0)
     temperature: float = 0.0
-    max_tokens: int = Field(200, ge=1)
+    max_tokens: int = Field(default=200, ge=1)
 
 
 class AnnotateConfig(BaseModel):
@@ -100,7 +100,7 @@ class AnnotateConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     backend: Literal["kinematic", "vlm"] = "kinematic"
-    only_recurring: bool = Field(False, description="label only recurring clusters")
+    only_recurring: bool = Field(default=False, description="label only recurring clusters")
     kinematic: KinematicConfig = Field(default_factory=KinematicConfig)
     vlm: VLMConfig = Field(default_factory=VLMConfig)
 

@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 class EncoderConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field("efficientnet-lite0", description="a registered encoder (see eventsae.events.encoders)")
+    name: str = Field(default="efficientnet-lite0", description="a registered encoder (see eventsae.events.encoders)")
     options: dict[str, Any] = Field(default_factory=dict, description='e.g. {"image_size": 128} or {"path": "/models/siglip"}')
 
 
@@ -57,15 +57,15 @@ class EventsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     offsets: list[int] = Field(default_factory=lambda: list(STRIP_OFFSETS), description="strip frame offsets")
-    clip_radius: int = Field(8, ge=0, description="the clip shows frames t - r .. t + r")
-    clip_fps: float = Field(8.0, gt=0)
-    image_scale: int = Field(2, ge=1, description="nearest-neighbour upscaling of bundle images")
+    clip_radius: int = Field(default=8, ge=0, description="the clip shows frames t - r .. t + r")
+    clip_fps: float = Field(default=8.0, gt=0)
+    image_scale: int = Field(default=2, ge=1, description="nearest-neighbour upscaling of bundle images")
     write_bundles: bool = True
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
-    batch_size: int = Field(64, ge=1, description="frames per encoder call")
+    batch_size: int = Field(default=64, ge=1, description="frames per encoder call")
     descriptor: DescriptorConfig = Field(default_factory=DescriptorConfig)
     clustering: ClusterConfig = Field(default_factory=ClusterConfig)
-    episodes: Literal["all", "success", "failure"] = Field("all", description="which rollouts feed the clusters")
+    episodes: Literal["all", "success", "failure"] = Field(default="all", description="which rollouts feed the clusters")
     figure: bool = True
 
 

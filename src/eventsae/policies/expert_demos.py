@@ -356,16 +356,16 @@ class ExpertDemoConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     suite: str = "default"
-    tasks: list[str] | None = Field(None, description="Overrides the suite's task list")
-    episodes: int = Field(40, ge=1)
-    first_variation: int = Field(0, ge=0)
-    seed: int = Field(0, ge=0)
-    noise_std: float = Field(0.3, ge=0)
-    clean_fraction: float = Field(0.25, ge=0, le=1)
-    steps_after_success: int = Field(10, ge=0)
-    image_size: int = Field(64, ge=8)
+    tasks: list[str] | None = Field(default=None, description="Overrides the suite's task list")
+    episodes: int = Field(default=40, ge=1)
+    first_variation: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0)
+    noise_std: float = Field(default=0.3, ge=0)
+    clean_fraction: float = Field(default=0.25, ge=0, le=1)
+    steps_after_success: int = Field(default=10, ge=0)
+    image_size: int = Field(default=64, ge=8)
     camera: CameraConfig | None = None
-    n_envs: int = Field(16, ge=1)
+    n_envs: int = Field(default=16, ge=1)
 
     def task_list(self) -> list[str]:
         from eventsae.envs.suites import get_suite

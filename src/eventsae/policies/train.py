@@ -51,7 +51,7 @@ class TrainConfig(BaseModel):
     eval_episodes: int = 20
     demo_cache: str | None = None
     log_every: int = 100
-    max_minutes: float | None = Field(None, description="Stop early after this many minutes of training")
+    max_minutes: float | None = Field(default=None, description="Stop early after this many minutes of training")
 
     @field_validator("policy", mode="before")
     @classmethod

@@ -125,10 +125,10 @@ class CodesConfig(BaseModel):
     site: str
     aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
     dtype: Literal["float32", "float16"] = "float32"
-    read_rows: int = Field(16384, gt=0, description="activation rows read and encoded per pass")
-    encode_batch: int = Field(4096, gt=0)
-    step_chunk: int = Field(512, gt=0, description="zarr chunk length along steps")
-    feature_chunk: int = Field(4096, gt=0, description="zarr chunk width along features")
+    read_rows: int = Field(default=16384, gt=0, description="activation rows read and encoded per pass")
+    encode_batch: int = Field(default=4096, gt=0)
+    step_chunk: int = Field(default=512, gt=0, description="zarr chunk length along steps")
+    feature_chunk: int = Field(default=4096, gt=0, description="zarr chunk width along features")
 
 
 def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:

@@ -71,14 +71,14 @@ class RankConfig(RankOptions):
     """One site's ranking: the user-facing :class:`~eventsae.ranking.RankOptions` and how to compute it."""
 
     site: str
-    k: int = Field(DEFAULT_K, gt=0, description="top-K features per ranking")
+    k: int = Field(default=DEFAULT_K, gt=0, description="top-K features per ranking")
     aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
     recurring_only: bool = True
-    block_steps: int = Field(4096, gt=0, description="steps per tile (whole episodes)")
-    block_features: int = Field(4096, gt=0)
-    event_batch: int = Field(128, gt=0, description="events projected at once inside a tile")
-    inner_features: int = Field(1024, gt=0, description="columns of a tile scored at once (cache blocking)")
-    workers: int = Field(1, gt=0, description="threads scoring feature blocks in parallel (2 was slower than 1 on the shared 2-core test machine; see docs/benchmarks.md)")
+    block_steps: int = Field(default=4096, gt=0, description="steps per tile (whole episodes)")
+    block_features: int = Field(default=4096, gt=0)
+    event_batch: int = Field(default=128, gt=0, description="events projected at once inside a tile")
+    inner_features: int = Field(default=1024, gt=0, description="columns of a tile scored at once (cache blocking)")
+    workers: int = Field(default=1, gt=0, description="threads scoring feature blocks in parallel (2 was slower than 1 on the shared 2-core test machine; see docs/benchmarks.md)")
 
 
 def templates(w: int) -> np.ndarray:

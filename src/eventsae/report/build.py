@@ -39,8 +39,8 @@ class ReportConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     title: str = "eventsae report"
-    bundle_rows: int = Field(6, ge=1, description="recurring clusters shown as keyframe-bundle strips, per policy")
-    heatmap_sites: list[str] | None = Field(None, description="sites with heatmaps (default: each policy's main site)")
+    bundle_rows: int = Field(default=6, ge=1, description="recurring clusters shown as keyframe-bundle strips, per policy")
+    heatmap_sites: list[str] | None = Field(default=None, description="sites with heatmaps (default: each policy's main site)")
 
 
 def report_dir(run_dir: Path) -> Path:

@@ -34,8 +34,8 @@ log = logging.getLogger(__name__)
 
 class GalleryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    n_features: int = Field(2, ge=0, description="strongest features shown (most negative zero-out ΔSR)")
-    n_frames: int = Field(6, ge=2, description="frames kept per rollout, evenly spaced")
+    n_features: int = Field(default=2, ge=0, description="strongest features shown (most negative zero-out ΔSR)")
+    n_frames: int = Field(default=6, ge=2, description="frames kept per rollout, evenly spaced")
 
 
 def gallery_dir(sub_run: Path) -> Path:
