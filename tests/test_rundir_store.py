@@ -18,6 +18,7 @@ def _index(n, kind="image"):
 def test_prepare_stage_resume_and_refusals(tmp_path):
     assert prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 2}}) is False
     assert prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 2}}) is True
+    (tmp_path / "s" / "part.bin").write_bytes(b"data")  # the stage wrote something: its config is pinned
     with pytest.raises(RunDirError, match="keys differ: b.c"):
         prepare_stage(tmp_path / "s", {"a": 1, "b": {"c": 3}})
     meta = json.loads((tmp_path / "s" / "config.json").read_text())
@@ -28,6 +29,17 @@ def test_prepare_stage_resume_and_refusals(tmp_path):
     (tmp_path / "s" / "config.json").write_text("{not json")
     with pytest.raises(RunDirError, match="corrupt"):
         prepare_stage(tmp_path / "s", {"a": 1})
+
+
+def test_a_config_with_no_data_behind_it_is_replaced(tmp_path):
+    stage, out = tmp_path / "s", tmp_path / "out"
+    assert prepare_stage(stage, {"episodes": -3}, data=[out]) is False  # a run that failed before writing
+    assert prepare_stage(stage, {"episodes": 4}, data=[out]) is False  # the corrected command is not refused
+    assert json.loads((stage / "config.json").read_text())["config"] == {"episodes": 4}
+    out.mkdir()
+    (out / "episode_0.parquet").write_bytes(b"x")
+    with pytest.raises(RunDirError, match="keys differ: episodes"):
+        prepare_stage(stage, {"episodes": 5}, data=[out])
 
 
 def test_store_roundtrip_and_uncommitted_rows_are_dropped(tmp_path):

@@ -16,10 +16,11 @@ import logging
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
@@ -32,21 +33,32 @@ PlannedEpisode = tuple[int, str, int, int]  # (episode id, task, variation, seed
 
 
 class RecordConfig(BaseModel):
-    """What ``eventsae record`` records."""
+    """What ``eventsae record`` records. Every value is checked here, before anything is written."""
 
+    model_config = ConfigDict(extra="forbid")
     policy: str = "token-vla"
     suite: str = "default"
-    tasks: list[str] | None = Field(None, description="Subset of the suite's tasks (default: all)")
-    episodes_per_task: int = 10
+    tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
+    episodes_per_task: int = Field(10, gt=0)
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
     token_kinds: list[str] | None = Field(None, description=(
         "Only store rows of these token sets: token kinds or predicts_action (default: all)"))
-    activation_dtype: str = "float16"
-    batch_size: int = 10
-    image_size: int = 64
-    seed: int = 0
-    max_steps: int | None = Field(None, description="Cap on episode length (default: the task's max_steps)")
-    threads: int = 2
+    activation_dtype: Literal["float16", "float32"] = "float16"
+    batch_size: int = Field(10, gt=0)
+    image_size: int = Field(64, gt=0)
+    seed: int = Field(0, ge=0)
+    max_steps: int | None = Field(None, gt=0, description="Cap on episode length (default: the task's max_steps)")
+    threads: int = Field(2, gt=0)
+
+    @field_validator("token_kinds")
+    @classmethod
+    def _known_token_sets(cls, v: list[str] | None) -> list[str] | None:
+        from eventsae.store import TOKEN_SETS
+
+        bad = [k for k in v or [] if k not in TOKEN_SETS]
+        if bad:
+            raise ValueError(f"{bad} are not token sets; valid: {', '.join(TOKEN_SETS)}")
+        return v
 
 
 def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[PlannedEpisode]:

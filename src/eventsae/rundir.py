@@ -10,10 +10,15 @@ so that a killed process never leaves a half-written file under its final name.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import subprocess
+import threading
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 from eventsae import __version__
 from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: F401 (until callers move)
@@ -23,6 +28,80 @@ FORMAT_VERSION = 1
 
 class RunDirError(RuntimeError):
     """A run directory cannot be used as asked (other version, other config, corrupt)."""
+
+
+class StageBusyError(RunDirError):
+    """Another process holds the stage's lock (two writers on one stage would corrupt it)."""
+
+
+LOCK_FILE = ".lock"
+
+
+@dataclass
+class _Lock:
+    fd: int
+    depth: int = 0  # open stage_lock blocks
+    stage: bool = False  # held from prepare_stage until mark_complete
+
+
+_held: dict[str, _Lock] = {}  # lock path -> lock: re-entrant within this process
+_held_guard = threading.Lock()
+
+
+def _lock_path(stage_dir: Path) -> str:
+    stage_dir = Path(stage_dir)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    return str((stage_dir / LOCK_FILE).resolve())
+
+
+def _acquire(stage_dir: Path) -> _Lock:
+    """This process's lock of ``stage_dir`` (taken from the OS now if it holds none yet)."""
+    path = _lock_path(stage_dir)
+    with _held_guard:
+        if path in _held:
+            return _held[path]
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise StageBusyError(f"{Path(stage_dir)} is in use by pid {holder} (one writer per stage: wait for it "
+                                 "to finish, or stop it)") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        lock = _held[path] = _Lock(fd)
+        return lock
+
+
+def _release_if_unused(stage_dir: Path) -> None:
+    path = _lock_path(stage_dir)
+    with _held_guard:
+        lock = _held.get(path)
+        if lock is None or lock.depth > 0 or lock.stage:
+            return
+        del _held[path]
+        os.ftruncate(lock.fd, 0)
+        fcntl.flock(lock.fd, fcntl.LOCK_UN)
+        os.close(lock.fd)
+
+
+@contextlib.contextmanager
+def stage_lock(stage_dir: Path) -> Iterator[None]:
+    """Hold an exclusive OS lock on ``stage_dir/.lock`` for the block.
+
+    Another process that asks for the same lock gets :class:`StageBusyError` at once, naming the pid that
+    holds it; the OS drops the lock with the process (a killed writer leaves none behind). Nested use in
+    one process is allowed. :func:`prepare_stage` takes the same lock and :func:`mark_complete` drops it,
+    so every stage holds it for its life.
+    """
+    lock = _acquire(stage_dir)
+    lock.depth += 1
+    try:
+        yield
+    finally:
+        lock.depth -= 1
+        _release_if_unused(stage_dir)
 
 
 def git_sha() -> str | None:
@@ -67,14 +146,19 @@ def prepare_stage(
     *,
     ignore_keys: Iterable[str] = (),
     seeds: dict[str, int] | None = None,
+    data: Iterable[Path] | None = None,
 ) -> bool:
     """Create or validate ``stage_dir/config.json``.
 
     Returns True when the directory already held a matching config (resume), False
     when it was new. Raises :class:`RunDirError` when it holds another format version
-    or a config that differs in any key not listed in ``ignore_keys``.
+    or a config that differs in any key not listed in ``ignore_keys`` *and* the stage
+    has written data: ``data`` names the stage's output paths (default: anything in
+    ``stage_dir`` besides its config and lock). A config left by a run that failed before
+    writing anything is replaced, so the corrected command is not refused.
     """
     stage_dir = Path(stage_dir)
+    _acquire(stage_dir).stage = True  # until mark_complete (or the process ends)
     meta_path = stage_dir / "config.json"
     ignore = set(ignore_keys)
     if meta_path.exists():
@@ -88,6 +172,9 @@ def prepare_stage(
         old = {k: v for k, v in meta.get("config", {}).items() if k not in ignore}
         new = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignore}
         diff = diff_keys(old, new)
+        if diff and not _holds_data(stage_dir, data):
+            meta_path.unlink()  # a config pinned by a run that wrote nothing: the corrected command replaces it
+            return prepare_stage(stage_dir, config, ignore_keys=ignore_keys, seeds=seeds, data=data)
         if diff:
             raise RunDirError(
                 f"{stage_dir} was written with a different config (keys differ: {', '.join(diff)}). "
@@ -107,9 +194,23 @@ def prepare_stage(
     return False
 
 
+def _holds_data(stage_dir: Path, data: Iterable[Path] | None) -> bool:
+    """Whether any of ``data`` (default: ``stage_dir``'s own entries besides config and lock) exists with content."""
+    if data is None:
+        return any(p.name not in ("config.json", LOCK_FILE) for p in stage_dir.iterdir())
+    for p in map(Path, data):
+        if p.is_file() or (p.is_dir() and any(p.iterdir())):
+            return True
+    return False
+
+
 def mark_complete(stage_dir: Path, summary: dict[str, Any] | None = None) -> None:
-    """Write ``stage_dir/COMPLETE.json``; later runs of the stage skip when it exists."""
+    """Write ``stage_dir/COMPLETE.json``; later runs of the stage skip when it exists. Drops the stage's lock."""
     atomic_write_json(Path(stage_dir) / "COMPLETE.json", summary or {})
+    lock = _held.get(_lock_path(stage_dir))
+    if lock is not None:
+        lock.stage = False
+        _release_if_unused(stage_dir)
 
 
 def is_complete(stage_dir: Path) -> bool:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import sys
 
 import typer
 
@@ -56,15 +57,75 @@ def _user_errors() -> tuple[type[BaseException], ...]:
             ExperimentError)
 
 
-def main() -> None:
-    _register_all()
+def describe_error(exc: BaseException) -> tuple[str, int] | None:
+    """One line naming what was wrong, and the exit code (2: a bad option value, 1: anything else the user can
+    fix); None for an error that is a bug (the traceback then shows)."""
+    import sqlite3
+
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        parts = []
+        for e in exc.errors():
+            where = ".".join(str(x) for x in e.get("loc", ())) or exc.title
+            parts.append(f"{where}: {e.get('msg', 'invalid')}")
+        return f"invalid value ({exc.title}): " + "; ".join(parts), 2
+    if isinstance(exc, _user_errors()):
+        return str(exc), 1
+    if isinstance(exc, OSError):
+        what = exc.strerror or str(exc)
+        where = exc.filename or ""
+        return (f"{what}: {where}" if where else what), 1
+    if isinstance(exc, sqlite3.Error):
+        return f"trial database: {exc}", 1
     try:
-        app()
+        import pyarrow as pa
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        pa = None
+    if pa is not None and isinstance(exc, pa.ArrowException):
+        return f"table file unreadable ({type(exc).__name__}): {exc}", 1
+    if isinstance(exc, ValueError):
+        return str(exc), 1
+    return None
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``) and return its exit code.
+
+    Usage errors and errors of the user's input print one line, ``error: ...``, to stderr; ``--verbose`` shows
+    the traceback instead. An error that is a bug raises.
+    """
+    # typer carries its own copy of click; its exception classes are reached through the public ones
+    usage_error = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+    _register_all()
+    verbose = any(a in ("--verbose", "-v") for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        rv = app(args=argv, standalone_mode=False)
+    except usage_error as exc:
+        ctx = getattr(exc, "ctx", None)
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `eventsae` or a group alone: typer printed its help
+            return 0
+        hint = f" (see `{ctx.command_path} --help`)" if ctx else ""
+        typer.echo(f"error: {' '.join(exc.format_message().split())}{hint}", err=True)
+        return 2
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        return 130
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        return 130
     except Exception as exc:
-        if not isinstance(exc, _user_errors()) or logging.getLogger().isEnabledFor(logging.DEBUG):
+        described = describe_error(exc)
+        if described is None or verbose:
             raise  # a bug, or --verbose: the full traceback
-        typer.echo(f"error: {exc}", err=True)
-        raise SystemExit(1) from None
+        message, code = described
+        typer.echo(f"error: {' '.join(message.split())}", err=True)
+        return code
+    return rv if isinstance(rv, int) else 0
+
+
+def main() -> None:
+    raise SystemExit(run())
 
 
 if __name__ == "__main__":
