@@ -23,7 +23,7 @@ import atexit
 import copy
 import logging
 import weakref
-from typing import Sequence
+from typing import Sequence, cast
 
 import mujoco  # noqa: E402  (after eventsae.envs.gl)
 import numpy as np
@@ -95,7 +95,8 @@ def _simplified_meshes(model: mujoco.MjModel, key: str, max_faces: int):
         va, nv, fa = int(model.mesh_vertadr[i]), int(model.mesh_vertnum[i]), int(model.mesh_faceadr[i])
         verts = model.mesh_vert[va:va + nv].astype(np.float64)
         faces = model.mesh_face[fa:fa + nf].astype(np.int64)
-        v2, f2 = fast_simplification.simplify(verts, faces, target_count=max_faces)
+        # without return_collapses, simplify returns (points, triangles); its annotation covers both forms
+        v2, f2 = cast("tuple[np.ndarray, np.ndarray]", fast_simplification.simplify(verts, faces, target_count=max_faces))
         f2 = np.asarray(f2, np.int32)
         fn = np.cross(v2[f2[:, 1]] - v2[f2[:, 0]], v2[f2[:, 2]] - v2[f2[:, 0]])  # area-weighted
         normals = np.zeros_like(v2)

@@ -13,7 +13,7 @@ a chunk run open-loop. Module paths follow openpi/LeRobot:
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -55,9 +55,9 @@ def time_features(t: torch.Tensor, dim: int) -> torch.Tensor:
 class PaliGemmaWithExpert(nn.Module):
     def __init__(self, c: FlowVLAConfig, vocab: int):
         super().__init__()
-        common = dict(num_hidden_layers=c.n_layers, num_key_value_heads=c.n_kv_heads, head_dim=c.head_dim,
-                      max_position_embeddings=256, rms_norm_eps=1e-6, attention_dropout=0.0,
-                      bos_token_id=None, eos_token_id=None, pad_token_id=None)
+        common: dict[str, Any] = dict(num_hidden_layers=c.n_layers, num_key_value_heads=c.n_kv_heads, head_dim=c.head_dim,
+                                      max_position_embeddings=256, rms_norm_eps=1e-6, attention_dropout=0.0,
+                                      bos_token_id=None, eos_token_id=None, pad_token_id=None)
         self.paligemma = GemmaModel(GemmaConfig(vocab_size=vocab, hidden_size=c.d_model, intermediate_size=c.d_ff,
                                                 num_attention_heads=c.n_heads, **common))
         self.gemma_expert = GemmaModel(GemmaConfig(vocab_size=2, hidden_size=c.flow.expert_d_model,
@@ -68,6 +68,7 @@ class PaliGemmaWithExpert(nn.Module):
 @register_policy("flow", config=FlowVLAConfig)
 class FlowVLA(Policy):
     streams = ("backbone", "expert")
+    config: FlowVLAConfig  # narrows Policy.config for the checker (set in Policy.__init__)
 
     def __init__(self, config: FlowVLAConfig, tokenizer, scaler, instructions):
         super().__init__(config, tokenizer, scaler, instructions)

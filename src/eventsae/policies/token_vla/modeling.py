@@ -35,6 +35,7 @@ def soft_bin_targets(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Ten
 @register_policy("token", config=TokenVLAConfig)
 class TokenVLA(Policy):
     streams = ("backbone",)
+    centres: torch.Tensor  # a buffer (register_buffer in __init__); nn.Module's __getattr__ is typed Tensor | Module
 
     def __init__(self, config: TokenVLAConfig, tokenizer, scaler, instructions):
         super().__init__(config, tokenizer, scaler, instructions)
