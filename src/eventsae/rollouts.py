@@ -34,7 +34,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from eventsae.layout import RunLayout
-from eventsae.rundir import RunDirError, atomic_write_bytes
+from eventsae.rundir import ZARR_CONFIG, RunDirError, atomic_write_bytes, checked_read
 
 _EP = re.compile(r"^episode_(\d+)\.parquet$")
 STEP_COLUMNS = (
@@ -77,8 +77,10 @@ class RolloutWriter:
         if states.shape != (T, self.state_dim):
             raise ValueError(f"{name}: states {states.shape}, expected ({T}, {self.state_dim})")
         H, W, C = self.frame_shape
-        self.frames.create_array(name, shape=frames.shape, chunks=(min(T, 64), H, W, C), dtype="uint8", overwrite=True)[...] = frames
-        self.states.create_array(name, shape=states.shape, chunks=(T, self.state_dim), dtype="float64", overwrite=True)[...] = states
+        self.frames.create_array(name, shape=frames.shape, chunks=(min(T, 64), H, W, C), dtype="uint8", overwrite=True,
+                                  config=ZARR_CONFIG)[...] = frames
+        self.states.create_array(name, shape=states.shape, chunks=(T, self.state_dim), dtype="float64", overwrite=True,
+                                  config=ZARR_CONFIG)[...] = states
         cols = {}
         for key in STEP_COLUMNS:
             if key not in steps:
@@ -128,9 +130,11 @@ class Rollouts:
     def frames(self, episode: int) -> np.ndarray:
         """uint8 [T, H, W, 3]."""
         g = zarr.open_group(self.root / "frames.zarr", mode="r")
-        return np.asarray(g[episode_name(episode)][...])
+        name = episode_name(episode)
+        return np.asarray(checked_read(g[name], self.root / "frames.zarr" / name, slice(None)))
 
     def states(self, episode: int) -> np.ndarray:
         """float64 [T, S] full simulator states (see eventsae.envs for restoring one)."""
         g = zarr.open_group(self.root / "states.zarr", mode="r")
-        return np.asarray(g[episode_name(episode)][...])
+        name = episode_name(episode)
+        return np.asarray(checked_read(g[name], self.root / "states.zarr" / name, slice(None)))

@@ -215,3 +215,48 @@ def mark_complete(stage_dir: Path, summary: dict[str, Any] | None = None) -> Non
 
 def is_complete(stage_dir: Path) -> bool:
     return (Path(stage_dir) / "COMPLETE.json").exists()
+
+
+# ---------------------------------------------------------------------------------------
+# Chunked arrays: a deleted or damaged chunk file must fail, never read as zeros
+
+# Arrays are created with this config so that a chunk of fill values is still written (zarr skips such
+# chunks by default, which would make a deleted chunk indistinguishable from a zero one).
+ZARR_CONFIG = {"write_empty_chunks": True}
+
+
+def missing_chunks(arr, where: Path, lo: int, hi: int) -> list[str]:
+    """Chunk files of zarr array ``arr`` (stored at ``where``) covering rows [lo, hi) that are not on disk."""
+    encoding = getattr(arr.metadata, "chunk_key_encoding", None)
+    if encoding is None or hi <= lo:  # a zarr v2 array, or nothing to read
+        return []
+    import itertools
+
+    step = int(arr.chunks[0])
+    grids = [range(lo // step, (hi - 1) // step + 1)] + [range(int(n)) for n in arr.cdata_shape[1:]]
+    keys = (encoding.encode_chunk_key(tuple(c)) for c in itertools.product(*grids))
+    return [k for k in keys if not (Path(where) / k).exists()]
+
+
+def checked_read(arr, where: Path, rows, cols=None):
+    """``arr[rows]`` (``rows``: a slice, or sorted int rows read by orthogonal selection; ``cols``: a slice of the
+    second axis), refusing with :class:`RunDirError` when a chunk file is missing or cannot be decoded."""
+    import numpy as np
+
+    if isinstance(rows, slice):
+        lo, hi = int(rows.start or 0), int(arr.shape[0] if rows.stop is None else rows.stop)
+    else:
+        rows = np.asarray(rows)
+        lo, hi = (int(rows[0]), int(rows[-1]) + 1) if rows.size else (0, 0)
+    gone = missing_chunks(arr, where, lo, hi)
+    if gone:
+        more = f" and {len(gone) - 3} more" if len(gone) > 3 else ""
+        raise RunDirError(f"{where}: rows [{lo}, {hi}) need chunk files that are missing ({', '.join(gone[:3])}{more}); "
+                          "the store is damaged (re-record it, or restore the files)")
+    try:
+        if isinstance(rows, slice):
+            return arr[rows] if cols is None else arr[rows, cols]
+        return arr.get_orthogonal_selection((rows, slice(None) if cols is None else cols))
+    except Exception as exc:
+        raise RunDirError(f"{where}: rows [{lo}, {hi}) cannot be read ({type(exc).__name__}: {exc}); "
+                          "a chunk file is damaged (re-record it, or restore the files)") from exc

@@ -43,7 +43,15 @@ import pyarrow.parquet as pq
 import zarr
 
 from eventsae.layout import RunLayout
-from eventsae.rundir import FORMAT_VERSION, RunDirError, atomic_write_bytes, atomic_write_json, read_json
+from eventsae.rundir import (
+    FORMAT_VERSION,
+    ZARR_CONFIG,
+    RunDirError,
+    atomic_write_bytes,
+    atomic_write_json,
+    checked_read,
+    read_json,
+)
 
 TOKEN_KINDS = ("image", "text", "state", "action")
 # Token sets a stage can select rows by: a token kind, or every row that predicts an action.
@@ -173,7 +181,7 @@ class ActivationStore:
         n = self.n_rows
         if not 0 <= start <= stop <= n:
             raise IndexError(f"{self.path}: rows [{start}, {stop}) outside the committed range [0, {n})")
-        return np.asarray(self._array()[start:stop], dtype=np.float32)
+        return np.asarray(checked_read(self._array(), self.path / "rows.zarr", slice(start, stop)), dtype=np.float32)
 
     def read_rows(self, rows: np.ndarray) -> np.ndarray:
         """Arbitrary rows (sorted or not) as float32, shape (len(rows), d)."""
@@ -192,7 +200,7 @@ class ActivationStore:
             b1 = min(b0 + block, hi)
             sel_end = np.searchsorted(srt, b1, side="left")
             if sel_end > pos:
-                chunk = np.asarray(arr[b0:b1], dtype=np.float32)
+                chunk = np.asarray(checked_read(arr, self.path / "rows.zarr", slice(b0, b1)), dtype=np.float32)
                 out[order[pos:sel_end]] = chunk[srt[pos:sel_end] - b0]
                 pos = sel_end
         return out
@@ -224,9 +232,10 @@ class ActivationWriter:
         (self.path / "index").mkdir(exist_ok=True)
         arr_path = self.path / "rows.zarr"
         if arr_path.exists():
-            self._arr = zarr.open_array(arr_path, mode="r+")
+            self._arr = zarr.open_array(arr_path, mode="r+").with_config(ZARR_CONFIG)
         else:
-            self._arr = zarr.create_array(arr_path, shape=(0, dim), chunks=(chunk_rows, dim), dtype=dtype)
+            self._arr = zarr.create_array(arr_path, shape=(0, dim), chunks=(chunk_rows, dim), dtype=dtype,
+                                          config=ZARR_CONFIG)
         self.dim = int(dim)
         _, self.n_rows = ActivationStore(self.path, meta).meta_rows()
         if self._arr.shape[0] != self.n_rows:

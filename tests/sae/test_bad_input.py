@@ -23,6 +23,15 @@ def _poison(store_path, row: int) -> None:
     arr[row:row + 1] = bad
 
 
+def test_a_deleted_chunk_fails_training_instead_of_reading_zeros(run_dir, make_planted, make_store, site):
+    path = _store(run_dir, make_planted, make_store)
+    chunks = sorted((path / "rows.zarr" / "c").iterdir(), key=lambda p: int(p.name))
+    (chunks[len(chunks) // 2] / "0").unlink()
+    with pytest.raises(RunDirError, match=r"rows \[\d+, \d+\) need chunk files that are missing"):
+        train_site(run_dir, site, SAETrainConfig(**SMALL))
+    assert not (run_dir / "sae" / site / "COMPLETE.json").exists()
+
+
 def test_nan_rows_name_the_store_and_row_range(run_dir, make_planted, make_store, site):
     path = _store(run_dir, make_planted, make_store)
     _poison(path, 1234)

@@ -62,7 +62,7 @@ from eventsae import rundir
 from eventsae.io import atomic_write_npz, atomic_write_parquet
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
-from eventsae.rundir import RunDirError
+from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read
 from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask
 
 log = logging.getLogger(__name__)
@@ -209,7 +209,8 @@ def _encode(sae: SAELike, x: np.ndarray, batch: int) -> torch.Tensor:
     return torch.cat(out) if out else torch.zeros((0, int(sae.d_sae)))
 
 
-def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: CodesConfig) -> tuple[np.ndarray, int]:
+def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, rows_path: Path, sae: SAELike,
+                   cfg: CodesConfig) -> tuple[np.ndarray, int]:
     import scipy.sparse as sp
 
     m = int(sae.d_sae)
@@ -221,7 +222,7 @@ def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, sae: SAELike, cfg: 
     rows, slots = plan.rows[order], plan.slots[order]
     for s in range(0, rows.size, cfg.read_rows):
         r = rows[s : s + cfg.read_rows]
-        x = np.asarray(rows_arr.get_orthogonal_selection((r, slice(None))), dtype=np.float32)
+        x = np.asarray(checked_read(rows_arr, rows_path, r), dtype=np.float32)
         z = _encode(sae, x, cfg.encode_batch).numpy()
         sl = slots[s : s + cfg.read_rows]
         ind = sp.csr_matrix((np.ones(sl.size, np.float32), (sl, np.arange(sl.size))), shape=(plan.length, sl.size))
@@ -296,7 +297,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     if tmp.exists():
         shutil.rmtree(tmp)
     arr = zarr.create_array(tmp, shape=(n_total, m), chunks=(min(cfg.step_chunk, n_total), min(cfg.feature_chunk, m)),
-                            dtype=cfg.dtype, fill_value=0)
+                            dtype=cfg.dtype, fill_value=0, config=ZARR_CONFIG)
     rows_arr = zarr.open_array(store.path / "rows.zarr", mode="r")
     fire_eps = np.zeros(m, np.int32)
     ep_rows, idx_ep, idx_t = [], [], []
@@ -323,7 +324,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
         for e in episodes:
             idx = store.index([e], cols)
             plan = _plan_episode(idx, cfg.aggregation, e, lengths[e])
-            codes, n_filled = _episode_codes(plan, rows_arr, sae, cfg)
+            codes, n_filled = _episode_codes(plan, rows_arr, store.path / "rows.zarr", sae, cfg)
             if not np.all(np.isfinite(codes)):
                 raise RunDirError(f"episode {e}: SAE codes at {cfg.site} are not finite")
             fire_eps += (codes > 0).any(axis=0)
@@ -380,7 +381,7 @@ class CodesStore:
 
     def read(self, start: int, stop: int, f0: int = 0, f1: int | None = None) -> np.ndarray:
         """Codes of steps [start, stop) and features [f0, f1) as float32."""
-        block = self.array[start:stop, f0:f1]
+        block = checked_read(self.array, self.path / "codes.zarr", slice(start, stop), slice(f0, f1))
         if block.dtype == np.float16:
             return torch.from_numpy(np.ascontiguousarray(block)).float().numpy()  # faster than numpy's half cast
         return np.asarray(block, dtype=np.float32)

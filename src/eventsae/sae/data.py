@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
+from eventsae.rundir import checked_read
 from eventsae.store import ActivationStore, episode_file, token_set_columns, token_set_mask
 
 
@@ -209,7 +210,7 @@ class SiteRows:
 
     def read_block(self, b: Block) -> tuple[np.ndarray, np.ndarray]:
         """(episode of each selected row [n], selected rows float32 [n, d]); error on NaN/inf."""
-        rows = np.asarray(self._arr[b.start:b.stop], dtype=np.float32)
+        rows = np.asarray(checked_read(self._arr, self.path / "rows.zarr", slice(b.start, b.stop)), dtype=np.float32)
         if len(b.parts) == 1 and b.parts[0].start == b.start and b.parts[0].stop == b.stop and self.token_kind is None:
             episodes = np.full(len(rows), b.parts[0].episode, dtype=np.int64)
             index = np.arange(b.start, b.stop)
