@@ -36,6 +36,7 @@ from eventsae import rundir
 from eventsae.io import atomic_write_npz, atomic_write_parquet
 from eventsae.ranking.codes import CodesStore
 from eventsae.ranking.scoring import prepare_events, score_features, templates
+from eventsae.rundir import ZARR_CONFIG
 
 
 def generate(path: Path, n_eps: int, T: int, m: int, active: int, ev_per_ep: int, dtype: str, seed: int = 0) -> pd.DataFrame:
@@ -45,7 +46,8 @@ def generate(path: Path, n_eps: int, T: int, m: int, active: int, ev_per_ep: int
     rng = np.random.default_rng(seed)
     n = n_eps * T
     path.mkdir(parents=True, exist_ok=True)
-    arr = zarr.create_array(path / "codes.zarr", shape=(n, m), chunks=(512, 4096), dtype=dtype, fill_value=0)
+    arr = zarr.create_array(path / "codes.zarr", shape=(n, m), chunks=(512, 4096), dtype=dtype, fill_value=0,
+                            config=ZARR_CONFIG)
     fire = np.zeros(m, bool)
     for s in range(0, n, 512):
         e = min(s + 512, n)

@@ -427,7 +427,7 @@ def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "fl
     if tmp.exists():
         shutil.rmtree(tmp)
     arr = zarr.create_array(tmp, shape=(n_total, m), chunks=(min(step_chunk, n_total), min(feature_chunk, m)), dtype=dtype,
-                            fill_value=0)
+                            fill_value=0, config=ZARR_CONFIG)
     start = 0
     rows, fire = [], np.zeros(m, np.int32)
     for e, z in items:
