@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from eventsae.layout import RunLayout
 from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
@@ -268,6 +269,18 @@ def _record_tasks(run: _RunRecorder, plan: list[PlannedEpisode], tasks: list[str
                 e.close()
 
 
+def _missing_episodes(run_dir: Path, root: Path, sites: list[str], plan: list[PlannedEpisode]) -> list[str]:
+    """What a complete recording of ``plan`` lacks on disk: episode tables, and each site's index files."""
+    from eventsae.rollouts import episode_name
+    from eventsae.store import episode_file, site_dir
+
+    out = [f"{episode_name(ep)}.parquet" for ep, *_ in plan if not (root / "episodes" / f"{episode_name(ep)}.parquet").exists()]
+    for s in sites:
+        index = site_dir(run_dir, s) / "index"
+        out += [f"{s}/index/{episode_file(ep)}" for ep, *_ in plan if not (index / episode_file(ep)).exists()]
+    return out
+
+
 def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: EnvFactory | None = None) -> dict:
     """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input.
 
@@ -294,12 +307,20 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: EnvF
     root = rollouts_dir(run_dir)
     stage_cfg = cfg.model_dump()
     stage_cfg["policy_name"] = policy.config.name or str(cfg.policy)
-    prepare_stage(root, stage_cfg, ignore_keys=("threads", "batch_size"))
-    if is_complete(root):
-        log.info("record: %s is complete, skipping", root)
-        return read_json(root / "COMPLETE.json")
-    env_factory = env_factory or meta_world_env_factory(cfg.image_size)
+    # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
+    # so a resume with another batch size would mix them
+    data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]
+    prepare_stage(root, stage_cfg, ignore_keys=("threads",), data=data)
     plan = episode_plan(cfg, tasks)
+    if is_complete(root):
+        missing = _missing_episodes(run_dir, root, cfg.sites, plan)
+        if not missing:
+            log.info("record: %s is complete, skipping", root)
+            return read_json(root / "COMPLETE.json")
+        log.warning("record: %s says complete but %d episodes are missing on disk (%s); recording them again",
+                    root, len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
+        (root / "COMPLETE.json").unlink()
+    env_factory = env_factory or meta_world_env_factory(cfg.image_size)
     probe = env_factory(tasks[0], 1)
     try:
         state_dim, image_size = probe.state_dim, probe.image_size
