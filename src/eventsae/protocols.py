@@ -155,8 +155,10 @@ class SAELike(Protocol):
 
 EnvFactory = Callable[[str, int], EnvLike]
 """``(task, n) -> env``; stages that record or evaluate need a :class:`RolloutEnv` from it."""
+RolloutEnvFactory = Callable[[str, int], RolloutEnv]
+"""``(task, n) -> env`` for the stages that record or evaluate (also an :data:`EnvFactory`)."""
 PolicyFactory = Callable[[], PolicyLike]
 SAEFactory = Callable[[str], SAELike]  # site -> SAE
 
 __all__ = ["ObservationLike", "EnvLike", "RolloutEnv", "BatchEnv", "HookedPolicy", "PolicyLike", "SAELike",
-           "EnvFactory", "PolicyFactory", "SAEFactory"]
+           "EnvFactory", "RolloutEnvFactory", "PolicyFactory", "SAEFactory"]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae.protocols import BatchEnv, EnvFactory
+from eventsae.protocols import BatchEnv, RolloutEnvFactory
 
 
 @dataclass
@@ -54,7 +54,7 @@ class CameraConfig(BaseModel):
     flip_vertical: bool = False
 
 
-def meta_world_env_factory(image_size: int = 64, **kwargs) -> EnvFactory:
+def meta_world_env_factory(image_size: int = 64, **kwargs) -> RolloutEnvFactory:
     """The default env factory of the stages that simulate: ``(task, n) ->`` a batch of Meta-World envs
     rendering ``image_size`` x ``image_size`` frames (``kwargs`` go to ``MetaWorldBatchEnv`` too)."""
     from eventsae.envs import make_env

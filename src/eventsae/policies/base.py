@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Callable, ClassVar, Sequence, TypeVar
 
 import numpy as np
 import torch
@@ -162,7 +162,7 @@ class Policy(nn.Module, ABC):
         return self._info[stream]
 
     # --- acting ---
-    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+    def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
         """Start new episodes in ``n`` slots (seeds make stochastic decoding reproducible)."""
 
     @abstractmethod

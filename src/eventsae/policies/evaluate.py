@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
+from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rollout_loop import run_episodes
 from eventsae.stats import wilson_interval
 
@@ -17,7 +17,7 @@ def eval_seeds(task_index: int, n_episodes: int, base_seed: int = 10_000) -> lis
 
 
 def evaluate_policy(policy: PolicyLike, tasks: list[str], n_episodes: int, *, batch_size: int = 10,
-                    image_size: int = 64, progress=None, env_factory: EnvFactory | None = None) -> dict:
+                    image_size: int = 64, progress=None, env_factory: RolloutEnvFactory | None = None) -> dict:
     """Success per task over ``n_episodes`` held-out episodes -> {"tasks": {task: {...}}, "mean_sr": ...}.
 
     ``env_factory(task, n)`` builds the batch envs; default: Meta-World rendering ``image_size`` frames.

@@ -27,7 +27,7 @@ import tempfile
 import zipfile
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence, cast
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -169,7 +169,7 @@ def _noise_schedule(n: int, noise_std: float | Sequence[float], clean_fraction: 
     """Per-episode noise std: a scalar for all, or one per episode; a ``clean_fraction`` of the
     episodes (spread evenly) gets 0."""
     if np.ndim(noise_std) == 0:
-        stds = np.full(n, float(noise_std), np.float32)
+        stds = np.full(n, float(cast(float, noise_std)), np.float32)  # a scalar (ndim 0)
     else:
         stds = np.asarray(noise_std, np.float32)
         if stds.shape != (n,):
@@ -383,8 +383,8 @@ def suite_demos(cfg: ExpertDemoConfig, cache_dir: Path | None = None,
         raise ValueError(f"variations {start}..{start + cfg.episodes - 1} leave TRAIN_VARIATIONS")
     variations = list(TRAIN_VARIATIONS[start:start + cfg.episodes])
     seeds = [cfg.seed + k for k in range(cfg.episodes)]
-    kw = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.image_size,
-              camera=cfg.camera, steps_after_success=cfg.steps_after_success, n_envs=cfg.n_envs, progress=progress)
+    kw: dict[str, Any] = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.image_size,
+                              camera=cfg.camera, steps_after_success=cfg.steps_after_success, n_envs=cfg.n_envs, progress=progress)
     sets = []
     for task in cfg.task_list():
         if cache_dir is not None:

@@ -6,11 +6,15 @@ import logging
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from eventsae.policies.train import DemoArrays, TrainConfig, chunk_indices, train_policy
 from eventsae.rundir import atomic_write_json
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +47,7 @@ def collect_suite_demos(cfg: TrainConfig, tasks: list[str], demo_cache: Path | N
         n = cfg.demos_per_task
         variations = [TRAIN_VARIATIONS[(cfg.seed * 100_003 + 1000 * ti + i) % len(TRAIN_VARIATIONS)] for i in range(n)]
         seeds = [cfg.seed * 100_003 + 1000 * ti + i for i in range(n)]
-        kwargs = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.policy.image_size)
+        kwargs: dict[str, Any] = dict(noise_std=cfg.noise_std, clean_fraction=cfg.clean_fraction, image_size=cfg.policy.image_size)
         if demo_cache is not None:
             sets.append(cached_demos(Path(demo_cache), task, variations, seeds, **kwargs))
         else:
@@ -53,7 +57,8 @@ def collect_suite_demos(cfg: TrainConfig, tasks: list[str], demo_cache: Path | N
     return sets
 
 
-def train_and_evaluate(cfg: TrainConfig, out: Path, *, demo_cache: Path | None = None, progress=None) -> dict:
+def train_and_evaluate(cfg: TrainConfig, out: Path, *, demo_cache: Path | None = None,
+                       progress: Progress | None = None) -> dict:
     """Collect demos, train, save the checkpoint to ``out`` and measure held-out success rates."""
     from eventsae.envs.suites import all_instructions, get_suite
     from eventsae.policies.evaluate import evaluate_policy
@@ -63,14 +68,15 @@ def train_and_evaluate(cfg: TrainConfig, out: Path, *, demo_cache: Path | None =
     t0 = time.time()
     bar = progress.add_task("demonstrations", total=len(tasks)) if progress is not None else None
     demo_sets = collect_suite_demos(cfg, tasks, demo_cache,
-                                    progress=(lambda i, n, t: progress.update(bar, completed=i, description=f"demos {t}")) if bar is not None else None)
+                                    progress=(lambda i, n, t: progress.update(bar, completed=i, description=f"demos {t}"))
+                                    if progress is not None and bar is not None else None)
     demos = demo_arrays(demo_sets, cfg)
     demo_seconds = time.time() - t0
     log.info("demonstrations: %d steps from %d tasks in %.0f s", len(demos.task), len(tasks), demo_seconds)
     tbar = progress.add_task("training", total=cfg.steps) if progress is not None else None
 
     def train_cb(step, total, loss):
-        if tbar is not None and (step % 20 == 0 or step == total):
+        if progress is not None and tbar is not None and (step % 20 == 0 or step == total):
             progress.update(tbar, completed=step, description=f"training loss {loss:.3f}")
 
     policy, train_log = train_policy(cfg, demos, all_instructions(tasks), progress=train_cb)
@@ -84,7 +90,7 @@ def train_and_evaluate(cfg: TrainConfig, out: Path, *, demo_cache: Path | None =
 
         def eval_cb(task, n, total):
             done[task] = n
-            if ebar is not None:
+            if progress is not None and ebar is not None:
                 progress.update(ebar, completed=sum(done.values()), description=f"eval {task}")
 
         metrics["eval"] = evaluate_policy(policy, tasks, cfg.eval_episodes, image_size=cfg.policy.image_size, progress=eval_cb)

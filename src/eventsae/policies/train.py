@@ -14,6 +14,7 @@ import logging
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -104,7 +105,9 @@ def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str
     chunk_idx = torch.from_numpy(demos.chunk_index)
     tasks = demos.task
     # Pre-tokenise every paraphrase of every task; sample one per example.
-    tok_cache = {t: encode_instructions(tokenizer, v, cfg.policy.text_len) for t, v in instruction_sets.items()}
+    # keyed by task name, looked up with the elements of the object array demos.task
+    tok_cache: dict[Any, torch.Tensor] = {t: encode_instructions(tokenizer, v, cfg.policy.text_len)
+                                          for t, v in instruction_sets.items()}
     gen = torch.Generator().manual_seed(cfg.seed)
     N = len(tasks)
     history = []

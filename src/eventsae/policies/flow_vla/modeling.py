@@ -13,7 +13,7 @@ a chunk run open-loop. Module paths follow openpi/LeRobot:
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -159,7 +159,7 @@ class FlowVLA(Policy):
         """Flow-matching loss on the batch's action chunks."""
         return self.training_loss(batch.images, batch.text_ids, batch.state, batch.action_chunks, generator=generator)
 
-    def reset(self, n: int, seeds: list[int] | None = None) -> None:
+    def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
         self._queues = {i: [] for i in range(n)}
         seeds = list(range(n)) if seeds is None else list(seeds)
         self._gens = {i: torch.Generator().manual_seed(int(s) + 7919) for i, s in enumerate(seeds)}
