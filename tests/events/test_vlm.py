@@ -232,7 +232,8 @@ def test_annotate_with_a_vlm_records_failures_and_resumes_from_cache(server, clu
     cfg = AnnotateConfig(backend="vlm", vlm={"base_url": s.base_url, "model": "tiny-vlm", "api_key_env": "TEST_VLM_KEY",
                                               "max_attempts": 2, "backoff_s": 0, "n_clips": 2})
     summary = run_annotate(run, cfg)
-    labels = json.loads((run / "events" / "labels.json").read_text())
+    assert not (run / "events" / "labels.json").exists()  # what rank reads changes only on success
+    labels = json.loads((run / "events" / "labels_vlm_tiny-vlm.json").read_text())
     fails = json.loads((run / "events" / "labels_failures.json").read_text())
     first, second = table["cluster"].iloc[0], table["cluster"].iloc[1]
     assert labels[first] == {**parse_reply(GOOD), "source": "vlm:tiny-vlm"}
@@ -265,3 +266,18 @@ def test_annotate_with_the_endpoint_down(clustered_run):
     assert len(attempted) == 1 and all("not attempted: endpoint" in f["error"] for c, f in fails.items() if c not in attempted)
     with pytest.raises(ValueError, match="model"):
         run_annotate(run, AnnotateConfig(backend="vlm"))
+
+
+def test_a_failed_vlm_annotate_leaves_the_labels_as_they_were(server, clustered_run):
+    from eventsae.events.labels import run_annotate as annotate
+
+    run = clustered_run
+    annotate(run, AnnotateConfig())  # the offline kinematic labels
+    before = (run / "events" / "labels.json").read_text()
+    assert json.loads(before)
+    s = server([("ok", "nope")] * 100)  # an endpoint that answers nothing usable
+    cfg = AnnotateConfig(backend="vlm", vlm={"base_url": s.base_url, "model": "m", "max_attempts": 1, "backoff_s": 0,
+                                              "n_clips": 1})
+    summary = annotate(run, cfg)
+    assert summary["labelled"] == 0 and summary["failed"]
+    assert (run / "events" / "labels.json").read_text() == before

@@ -285,13 +285,14 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     else:
         labels, failures = _vlm_labels(lay, config.vlm, table, rollouts)
     atomic_write_json(own, labels)
-    atomic_write_json(lay.labels, labels)
     atomic_write_json(lay.labels_failures, failures)
+    if not failures:  # labels.json (what rank and the report read) changes only when every cluster got a label
+        atomic_write_json(lay.labels, labels)
     summary = {"backend": config.backend, "source": "kinematic" if config.backend == "kinematic" else f"vlm:{config.vlm.model}",
                "clusters": int(len(table)), "labelled": len(labels), "failed": sorted(failures)}
     if failures:
-        log.warning("annotate: %d of %d clusters got no label; see %s (re-run to retry)", len(failures), len(table),
-                    lay.labels_failures)
+        log.warning("annotate: %d of %d clusters got no label; see %s (re-run to retry); %s is left as it was",
+                    len(failures), len(table), lay.labels_failures, lay.labels)
     else:
         mark_complete(sdir, summary)
     return summary
