@@ -87,7 +87,9 @@ def rank_cmd(
 
     agg = _aggregation(aggregation)
     codes = ensure_codes(run, site, agg, progress=progress)
-    cfg = RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge, seed=seed, heatmap_features=heatmap_features)
+    # RankConfig validates the --edge text (clamp | drop)
+    cfg = RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge,  # pyright: ignore[reportArgumentType]
+                     seed=seed, heatmap_features=heatmap_features)
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:

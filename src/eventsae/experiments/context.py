@@ -8,9 +8,13 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
+
+if TYPE_CHECKING:
+    from eventsae.protocols import SAELike
 
 EVALUATE_VARIATION_OFFSET = 80_000  # evaluation episodes use held-out variations apart from record (50_000) ones
 
@@ -60,7 +64,10 @@ def ensure_codes(run: Path, site: str, agg, dtype: str = "float32", progress: bo
 
     out = codes_dir(run, site, agg)
     if not rundir.is_complete(out):
-        compute_codes(run, load_site_sae(str(run), site), CodesConfig(site=site, aggregation=agg, dtype=dtype),
+        # a BatchTopKSAE is an SAELike: its W_dec is a Parameter, a Tensor (the protocol's attribute is mutable, so
+        # the checker asks for exactly Tensor); CodesConfig validates the dtype text
+        sae = cast("SAELike", load_site_sae(str(run), site))
+        compute_codes(run, sae, CodesConfig(site=site, aggregation=agg, dtype=dtype),  # pyright: ignore[reportArgumentType]
                       progress=progress)
     return CodesStore(out)
 
