@@ -101,7 +101,9 @@ def _record_run(layout: RunLayout, cfg, console) -> StageResult:
 
 
 def _record_done(layout: RunLayout, cfg) -> bool:
-    return rundir.is_complete(layout.rollouts)
+    # done only when recorded with this config (else the stage runs, and refuses naming the keys that differ)
+    return rundir.is_complete(layout.rollouts) and not rundir.config_differs(
+        layout.rollouts, cfg.model_dump(), ignore_keys=("threads", "policy_name"))
 
 
 # ---------------------------------------------------------------------------------------
@@ -164,7 +166,8 @@ def _keyframes_run(layout: RunLayout, cfg, console) -> StageResult:
 
 
 def _keyframes_done(layout: RunLayout, cfg) -> bool:
-    return rundir.is_complete(layout.events_stage("keyframes")) and layout.keyframes.exists()
+    stage = layout.events_stage("keyframes")
+    return rundir.is_complete(stage) and layout.keyframes.exists() and not rundir.config_differs(stage, cfg.model_dump())
 
 
 def _events_configure(study: StudyConfig, plan: PolicyPlan):
@@ -182,7 +185,8 @@ def _events_run(layout: RunLayout, cfg, console) -> StageResult:
 
 
 def _events_done(layout: RunLayout, cfg) -> bool:
-    return rundir.is_complete(layout.events_stage("events"))
+    stage = layout.events_stage("events")
+    return rundir.is_complete(stage) and not rundir.config_differs(stage, cfg.model_dump(), ignore_keys=("batch_size",))
 
 
 def _annotate_configure(study: StudyConfig, plan: PolicyPlan):

@@ -194,6 +194,17 @@ def prepare_stage(
     return False
 
 
+def config_differs(stage_dir: Path, config: dict[str, Any], ignore_keys: Iterable[str] = ()) -> list[str]:
+    """The keys in which ``stage_dir/config.json`` differs from ``config`` (all of them when there is none)."""
+    meta_path = Path(stage_dir) / "config.json"
+    if not meta_path.exists():
+        return ["<no config.json>"]
+    ignore = set(ignore_keys)
+    old = {k: v for k, v in read_json(meta_path).get("config", {}).items() if k not in ignore}
+    new = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignore}
+    return diff_keys(old, new)
+
+
 def _holds_data(stage_dir: Path, data: Iterable[Path] | None) -> bool:
     """Whether any of ``data`` (default: ``stage_dir``'s own entries besides config and lock) exists with content."""
     if data is None:
