@@ -89,8 +89,10 @@ def test_a_run_directory_refuses_another_config(tmp_path):
     prepare_run(tmp_path, cfg)
     prepare_run(tmp_path, cfg.model_copy(update={"threads": 1}))  # threads do not change results
     other = cfg.model_copy(update={"record": RecordSettings(episodes_per_task=1)})
+    prepare_run(tmp_path, other)  # nothing was written yet: the corrected config replaces the first
+    (tmp_path / "token-vla" / "rollouts").mkdir(parents=True)  # a stage wrote into the run: the config is pinned
     with pytest.raises(RunDirError, match="record.episodes_per_task"):
-        prepare_run(tmp_path, other)
+        prepare_run(tmp_path, cfg)
     with pytest.raises(ValueError, match="unknown stage"):
         run_demo(tmp_path, cfg, stages=["recrod"])
 

@@ -342,9 +342,13 @@ def stage_done(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, stage: str) ->
 
 
 def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
-    """Create or validate ``<run>/demo/config.json`` (a different config is refused, naming the keys)."""
-    rundir.prepare_stage(RunLayout(run_dir).study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
-                         seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed})
+    """Create or validate ``<run>/demo/config.json``: a different config is refused, naming the keys, once a stage
+    has written anything into the run (before that, the new config replaces it)."""
+    layout = RunLayout(run_dir)
+    written = [p for p in layout.root.iterdir() if p != layout.study] if layout.root.is_dir() else []
+    rundir.prepare_stage(layout.study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
+                         seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed},
+                         data=written)
 
 
 def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None, policies: list[str] | None = None,

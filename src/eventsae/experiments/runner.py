@@ -31,7 +31,7 @@ from eventsae.experiments.trials import (
     plan_batches,
     plan_groups,
 )
-from eventsae.rundir import RunDirError
+from eventsae.rundir import RunDirError, stage_lock
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,9 @@ def run_trials(path: Path, engine: EngineConfig, requests: Sequence[Condition | 
                progress: bool = True) -> SweepSummary:
     conds = [c for c, _ in normalise_requests(requests, engine)]
     batches = plan_batches(engine, requests)
-    with TrialDB.open(path, engine) as db:
+    # one writer per trial database: a second process is refused naming the first (sqlite alone would let both
+    # run the same trials and fail on the second insert)
+    with stage_lock(Path(path).parent), TrialDB.open(path, engine) as db:
         db.register(conds)
         done = db.done_keys()
         todo: list[list[Batch]] = []
