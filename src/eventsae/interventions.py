@@ -40,7 +40,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from eventsae.sites import ForwardInfo, SiteError
+from eventsae.sites import ForwardInfo, Intervention, SiteError
 from eventsae.store import TOKEN_SETS
 
 log = logging.getLogger(__name__)
@@ -117,7 +117,7 @@ class Diagnostics:
         self._sums.clear()
         self.active_slots = None
 
-    def add(self, slots: np.ndarray, **per_row: torch.Tensor) -> None:
+    def add(self, slots: np.ndarray | Sequence[int], **per_row: torch.Tensor) -> None:
         """``per_row[name]``: [B, S'] values for the edited tokens of each batch row."""
         slots = [int(s) for s in np.asarray(slots)]
         keep = [i for i, s in enumerate(slots) if self.active_slots is None or s in self.active_slots]
@@ -296,7 +296,7 @@ class SlotRouter:
     from 0, so its diagnostics are per trial of its own batch.
     """
 
-    def __init__(self, routes: Sequence[tuple[int, int, object]]):
+    def __init__(self, routes: Sequence[tuple[int, int, Intervention]]):
         self.routes = [(int(a), int(n), fn) for a, n, fn in routes]
 
     def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:

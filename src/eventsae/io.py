@@ -71,7 +71,8 @@ def atomic_write_parquet(path: Path, data, metadata: dict[str, str] | None = Non
 def atomic_write_npz(path: Path, *, compressed: bool = False, **arrays: np.ndarray) -> None:
     """Named arrays as one ``.npz`` (``np.savez``, or ``np.savez_compressed`` with ``compressed``)."""
     bio = _stdio.BytesIO()
-    (np.savez_compressed if compressed else np.savez)(bio, **arrays)
+    # the checker matches **arrays against savez's allow_pickle keyword too
+    (np.savez_compressed if compressed else np.savez)(bio, **arrays)  # pyright: ignore[reportArgumentType]
     atomic_write_bytes(Path(path), bio.getvalue())
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Sequence, cast
 
 import numpy as np
 
@@ -70,7 +70,7 @@ def run_episodes(env: RolloutEnv, policy: PolicyLike, variations: Sequence[int],
     paths = [[np.asarray(obs.ee_pos[i], np.float32).copy()] for i in range(n)]
     instructions = list(obs.instruction)
     success = np.zeros(n, bool)
-    results = np.full(n, None, dtype=object)
+    results = np.full(n, None, dtype=object)  # EpisodeResult per env once its episode ends
     last_obs = obs
     for _ in range(limit):
         active = np.flatnonzero(~done)
@@ -93,12 +93,12 @@ def run_episodes(env: RolloutEnv, policy: PolicyLike, variations: Sequence[int],
         for i in finished:
             results[i] = _result(env, variations, seeds, instructions, success, steps, paths, obs, i)
             if on_episode_end is not None:
-                on_episode_end(int(i), results[i])
+                on_episode_end(int(i), cast(EpisodeResult, results[i]))
         done[finished] = True
     for i in np.flatnonzero(results == None):  # noqa: E711 - limit of 0 steps
         results[i] = _result(env, variations, seeds, instructions, success, steps, paths, last_obs, i)
         if on_episode_end is not None:
-            on_episode_end(int(i), results[i])
+            on_episode_end(int(i), cast(EpisodeResult, results[i]))
     return list(results)
 
 

@@ -9,8 +9,12 @@ from __future__ import annotations
 import importlib
 import logging
 import sys
+from typing import TYPE_CHECKING, cast
 
 import typer
+
+if TYPE_CHECKING:
+    from typer._click.exceptions import UsageError
 
 app = typer.Typer(
     name="eventsae",
@@ -96,7 +100,7 @@ def run(argv: list[str] | None = None) -> int:
     the traceback instead. An error that is a bug raises.
     """
     # typer carries its own copy of click; its exception classes are reached through the public ones
-    usage_error = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+    usage_error = cast("type[UsageError]", next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError"))
     _register_all()
     verbose = any(a in ("--verbose", "-v") for a in (argv if argv is not None else sys.argv[1:]))
     try:

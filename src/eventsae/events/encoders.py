@@ -163,7 +163,7 @@ class HFVisionEncoder:
         import torch
         from transformers import AutoImageProcessor, AutoModel
 
-        self.processor = AutoImageProcessor.from_pretrained(path, local_files_only=True)
+        self.processor: Any = AutoImageProcessor.from_pretrained(path, local_files_only=True)
         self.model = AutoModel.from_pretrained(path, local_files_only=True, dtype=getattr(torch, dtype)).eval()
         self.name = f"hf-vision:{path}"
         with torch.inference_mode():

@@ -186,7 +186,7 @@ class SubRun:
         meta = _read_json(self.experiment_dir(experiment) / "SKIPPED.json")
         return None if meta is None else str(meta.get("reason", "skipped"))
 
-    def probe_tables(self) -> dict[str, pd.DataFrame]:
+    def probe_tables(self) -> dict[str, pd.DataFrame | None]:
         root = self.experiment_dir("probes")
         if not root.exists():
             return {}

@@ -34,8 +34,8 @@ def _chunk_rows(d_sae: int) -> int:
     return int(max(256, min(65536, 2**25 // d_sae)))
 
 
-def _rebatch(chunks: Iterable[tuple[int, np.ndarray]], size: int) -> Iterator[np.ndarray]:
-    """Re-cut (episode, rows) chunks into arrays of ``size`` rows (the last may be shorter)."""
+def _rebatch(chunks: Iterable[tuple[np.ndarray, np.ndarray]], size: int) -> Iterator[np.ndarray]:
+    """Re-cut (episode of each row, rows) chunks into arrays of ``size`` rows (the last may be shorter)."""
     buf: list[np.ndarray] = []
     n = 0
     for _, x in chunks:

@@ -30,7 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
 from eventsae.rundir import atomic_write_bytes, atomic_write_json
-from eventsae.sae.model import BatchTopKSAE
+from eventsae.sae.model import Activation, BatchTopKSAE
 
 SAELENS_CFG = "cfg.json"
 SAELENS_WEIGHTS = "sae_weights.safetensors"
@@ -111,7 +111,7 @@ def load_saelens(folder: Path, *, site: str | None = None) -> BatchTopKSAE:
     folder = Path(folder)
     cfg = _read_json(folder / SAELENS_CFG)
     arch = cfg.get("architecture", "standard")
-    acts = {"jumprelu": "jumprelu", "standard": "relu", "topk": "topk"}
+    acts: dict[str, Activation] = {"jumprelu": "jumprelu", "standard": "relu", "topk": "topk"}
     if arch not in acts:
         raise SAEFormatError(f"{folder / SAELENS_CFG}: architecture {arch!r} is not supported (only {', '.join(acts)})")
     norm = cfg.get("normalize_activations", "none")

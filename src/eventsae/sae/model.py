@@ -15,7 +15,7 @@ contribution in raw units.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import torch
 from torch import nn
@@ -82,7 +82,7 @@ class BatchTopKSAE(nn.Module):
             return pre.relu() * (pre > self.threshold)
         if self.activation == "relu":
             return pre.relu()
-        vals, idx = pre.relu().topk(self.k, dim=-1)
+        vals, idx = pre.relu().topk(cast(int, self.k), dim=-1)  # topk: k is set (checked in __init__)
         return torch.zeros_like(pre).scatter_(-1, idx, vals)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:

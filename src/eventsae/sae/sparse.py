@@ -187,7 +187,7 @@ def sparse_step(
 
     aux_loss = 0.0
     n_dead = 0 if dead is None else int(dead.sum())
-    if aux_coef > 0 and n_dead > 0 and k_aux > 0:
+    if dead is not None and aux_coef > 0 and n_dead > 0 and k_aux > 0:
         dead_idx = torch.nonzero(dead).squeeze(1)
         ka = min(k_aux, n_dead)
         a_vals, local = pre.index_select(1, dead_idx).topk(ka, dim=1, sorted=False)

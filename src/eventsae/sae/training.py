@@ -98,7 +98,8 @@ class Adam:
         names = list(params)
         if self.fused:
             steps = [torch.tensor(float(self.t)) for _ in names]  # the step count after this update
-            torch._fused_adam_([params[n] for n in names], [grads[n] for n in names], [self.m[n] for n in names],
+            # the fused kernel torch.optim.AdamW(fused=True) calls; torch does not export it
+            torch._fused_adam_([params[n] for n in names], [grads[n] for n in names], [self.m[n] for n in names],  # pyright: ignore[reportPrivateImportUsage]
                                [self.v[n] for n in names], [], steps, lr=lr, beta1=b1, beta2=b2, weight_decay=0.0,
                                eps=self.eps, amsgrad=False, maximize=False,
                                grad_scale=None if grad_scale == 1.0 else torch.tensor(1.0 / grad_scale), found_inf=None)
