@@ -52,7 +52,7 @@ def test_store_reads_refuse_a_damaged_chunk(store, how):
 
 
 def test_rollout_frames_and_states_refuse_a_deleted_chunk(tmp_path):
-    from eventsae.rollouts import STEP_COLUMNS, RolloutWriter, Rollouts
+    from eventsae.rollouts import STEP_COLUMNS, Rollouts, RolloutWriter
 
     w = RolloutWriter(tmp_path / "rollouts", frame_shape=(8, 8, 3), state_dim=4)
     T = 70  # frames are chunked 64 steps: two chunk files

@@ -12,6 +12,7 @@ import pytest
 from eventsae.recording import RecordConfig, record
 from eventsae.rollouts import Rollouts
 from eventsae.rundir import RunDirError
+from eventsae.sites import SiteError
 from eventsae.store import ActivationStore
 
 SITES = ["backbone.blocks.0.hook_resid_post", "expert.blocks.1.hook_resid_post"]
@@ -61,7 +62,7 @@ def test_a_resume_with_another_batch_size_is_refused(tmp_path, ckpt):
 
 def test_a_failed_first_attempt_does_not_pin_its_config(tmp_path, ckpt):
     run = tmp_path / "run"
-    with pytest.raises(Exception):
+    with pytest.raises(SiteError, match="blocks.99"):
         record(run, _cfg(ckpt, sites=["backbone.blocks.99.hook_resid_post"]))  # refused before any rollout
     record(run, _cfg(ckpt, episodes_per_task=2))  # the corrected command runs
     _consistent(run, 2)
