@@ -21,7 +21,7 @@ from eventsae.rundir import atomic_write_bytes, atomic_write_json
 STRIP_OFFSETS = (-4, -2, 0, 2, 4)
 
 
-def strip_indices(t: int, T: int, offsets: Sequence[int] = STRIP_OFFSETS) -> np.ndarray:
+def strip_indices(t: int, T: int, offsets: Sequence[int] | np.ndarray = STRIP_OFFSETS) -> np.ndarray:
     """Frame indices of the strip around t, clamped to [0, T-1] -> int [len(offsets)]."""
     if T < 1:
         raise ValueError(f"episode has no frames (T = {T})")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -39,7 +40,7 @@ def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, s
     return pd.DataFrame([{
         "source": source, "suite": suite, "episodes": int(n_episodes), "keyframes": int(len(events)),
         "keyframes_per_rollout": float(len(events) / max(n_episodes, 1)),
-        "clusters": int(len(clusters)), "recurring": int(clusters["recurring"].sum()) if len(clusters) else 0,
+        "clusters": int(len(clusters)), "recurring": int(clusters["recurring"].sum()) if len(clusters) else 0,  # pyright: ignore[reportArgumentType]
     }], columns=list(STATS_COLUMNS))
 
 
@@ -47,10 +48,10 @@ def event_stats_by_task(events: pd.DataFrame, clusters: pd.DataFrame, episodes_p
     rows = []
     for task in sorted(episodes_per_task):
         n = episodes_per_task[task]
-        c = clusters[clusters["task"] == task] if len(clusters) else clusters
-        rows.append({"task": task, "episodes": n, "keyframes": int((events["task"] == task).sum()),
-                     "keyframes_per_rollout": float((events["task"] == task).sum() / max(n, 1)),
-                     "clusters": int(len(c)), "recurring": int(c["recurring"].sum()) if len(c) else 0})
+        c = cast(pd.DataFrame, clusters[clusters["task"] == task]) if len(clusters) else clusters
+        rows.append({"task": task, "episodes": n, "keyframes": int((events["task"] == task).sum()),  # pyright: ignore[reportArgumentType]
+                     "keyframes_per_rollout": float((events["task"] == task).sum() / max(n, 1)),  # pyright: ignore[reportArgumentType]
+                     "clusters": int(len(c)), "recurring": int(c["recurring"].sum()) if len(c) else 0})  # pyright: ignore[reportArgumentType]
     return pd.DataFrame(rows)
 
 
@@ -83,23 +84,23 @@ def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path:
     cmap = plt.get_cmap("tab20")
     for n, task in enumerate(tasks):
         ax = fig.add_subplot(nrow, ncol, n + 1, projection="3d")
-        ev = events[events["task"] == task]
+        ev = cast(pd.DataFrame, events[events["task"] == task])
         if steps is not None:
             for e in ev["episode"].unique()[:max_paths]:
                 s = steps[steps["episode"] == e]
                 ax.plot(s["ee_x"], s["ee_y"], s["ee_z"], color="0.8", lw=0.6, zorder=0)
-        rec = ev[ev["recurring"]]
+        rec = cast(pd.DataFrame, ev[ev["recurring"]])
         for i, (cid, g) in enumerate(rec.groupby("cluster", sort=True)):
-            ax.scatter(g["ee_x"], g["ee_y"], g["ee_z"], s=14, color=cmap(i % 20), label=cid.split("/")[-1], depthshade=False)
-        other = ev[~ev["recurring"]]
+            ax.scatter(g["ee_x"], g["ee_y"], g["ee_z"], s=14, color=cmap(i % 20), label=cid.split("/")[-1], depthshade=False)  # pyright: ignore[reportArgumentType, reportAttributeAccessIssue]
+        other = cast(pd.DataFrame, ev[~ev["recurring"]])
         if len(other):
-            ax.scatter(other["ee_x"], other["ee_y"], other["ee_z"], s=10, marker="x", color="0.5", label="non-recurring", depthshade=False)
+            ax.scatter(other["ee_x"], other["ee_y"], other["ee_z"], s=10, marker="x", color="0.5", label="non-recurring", depthshade=False)  # pyright: ignore[reportArgumentType]
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("x", fontsize=7)
         ax.set_ylabel("y", fontsize=7)
         ax.set_zlabel("z", fontsize=7)
         ax.tick_params(labelsize=6)
-        if ev["cluster"].nunique() <= 12:
+        if ev["cluster"].nunique() <= 12:  # pyright: ignore[reportGeneralTypeIssues]
             ax.legend(fontsize=5, loc="upper left", ncol=2)
     fig.suptitle("Keyframe event clusters in end-effector position space", fontsize=10)
     fig.tight_layout()
