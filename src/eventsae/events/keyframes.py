@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -70,14 +70,15 @@ def _segment_errors(cols: tuple[np.ndarray, ...], i: np.ndarray, j: np.ndarray, 
     """
     if metric == "time":
         s = (k - i) / (j - i)
-        acc = None
+        acc: Any = None  # None until the first coordinate
         for c in cols:
             a = c[i]
             e = c[k] - (a + s * (c[j] - a))
             acc = e * e if acc is None else acc + e * e
         return np.sqrt(acc)
     us, ws = [], []
-    den = num = None
+    den: Any = None  # None until the first coordinate
+    num: Any = None
     for c in cols:
         a = c[i]
         u = c[j] - a
@@ -89,7 +90,7 @@ def _segment_errors(cols: tuple[np.ndarray, ...], i: np.ndarray, j: np.ndarray, 
     t = np.zeros(np.broadcast_shapes(np.shape(num), np.shape(den)))
     np.divide(num, den, out=t, where=den > 0)
     np.clip(t, 0.0, 1.0, out=t)
-    acc = None
+    acc: Any = None
     for u, w in zip(us, ws):
         e = w - t * u
         acc = e * e if acc is None else acc + e * e
@@ -648,7 +649,7 @@ def awe_waypoints(
     eta: float,
     metric: Metric = "geometric",
     *,
-    force: Sequence[int] | None = None,
+    force: Sequence[int] | np.ndarray | None = None,
 ) -> np.ndarray:
     """Exact minimal AWE waypoints of a trajectory.
 
@@ -686,7 +687,7 @@ def awe_waypoints(
 class KeyframesConfig(BaseModel):
     """Config of the ``keyframes`` stage."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     eta: float = Field(default=0.05, ge=0, description="AWE error budget (m), paper tab:hparams-clustering")
     metric: Metric = "geometric"
@@ -754,15 +755,16 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     run_dir = Path(run_dir)
     sdir = RunLayout(run_dir).events_stage("keyframes")
     out = RunLayout(run_dir).keyframes
+    rollouts = Rollouts.open(run_dir)  # refuses a run without recorded rollouts before anything is written
     prepare_stage(sdir, config.model_dump())
     if is_complete(sdir) and out.exists():
         log.info("keyframes: %s is complete, skipping", out)
         return out
-    steps = Rollouts.open(run_dir).steps()
+    steps = rollouts.steps()
     rows: list[dict] = []
     failures: list[dict] = []
     warnings: list[str] = []
-    groups = list(steps.groupby("episode", sort=True))
+    groups: list[tuple[Any, pd.DataFrame]] = list(steps.groupby("episode", sort=True))
     for e, ep in track(groups, description="AWE keyframes", transient=True):
         try:
             r, w = episode_keyframes(ep, config)

@@ -56,6 +56,14 @@ class TrialDB:
         if not path.exists() and engine is None:
             raise RunDirError(f"{path}: no trial database (run an experiment first)")
         path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            return cls._open(path, engine)
+        except sqlite3.DatabaseError as exc:
+            raise RunDirError(f"{path} is not a readable trial database ({exc}); restore it or use a new run "
+                              "directory") from exc
+
+    @classmethod
+    def _open(cls, path: Path, engine: EngineConfig | None) -> "TrialDB":
         conn = sqlite3.connect(str(path), timeout=60, isolation_level=None)
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA synchronous=NORMAL")
