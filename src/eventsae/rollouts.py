@@ -33,8 +33,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from eventsae.io import atomic_write_bytes
 from eventsae.layout import RunLayout
-from eventsae.rundir import ZARR_CONFIG, RunDirError, atomic_write_bytes, checked_read
+from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read
 
 _EP = re.compile(r"^episode_(\d+)\.parquet$")
 STEP_COLUMNS = (

@@ -42,16 +42,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.rundir import (
-    FORMAT_VERSION,
-    ZARR_CONFIG,
-    RunDirError,
-    atomic_write_bytes,
-    atomic_write_json,
-    checked_read,
-    read_json,
-)
+from eventsae.rundir import FORMAT_VERSION, ZARR_CONFIG, RunDirError, checked_read, read_json
 
 TOKEN_KINDS = ("image", "text", "state", "action")
 # Token sets a stage can select rows by: a token kind, or every row that predicts an action.

@@ -3,7 +3,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from eventsae import rundir
+from eventsae.io import atomic_write_json
 
 
 def write_events(run: Path, events: pd.DataFrame, labels: dict | None = None) -> None:
@@ -19,7 +19,7 @@ def write_events(run: Path, events: pd.DataFrame, labels: dict | None = None) ->
                                                 recurring=("recurring", "first")).reset_index()
     table["coverage"] = table["n_episodes"] / table["task"].map(n_eps_task)
     table.to_parquet(root / "cluster_table.parquet", index=False)
-    rundir.atomic_write_json(root / "labels.json", labels or {})
+    atomic_write_json(root / "labels.json", labels or {})
 
 
 @pytest.fixture

@@ -29,6 +29,7 @@ from eventsae.experiments.defs.target_offtarget import TargetOffTargetConfig, pl
 from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_D, TOY_SITE, ToyEnv, ToyPolicy, make_toy_policy, toy_engine, toy_sae
+from eventsae.io import atomic_write_json
 
 TASKS = ["reach-right", "reach-up"]
 IMG = 24
@@ -126,11 +127,11 @@ def cluster_by_rank(sub: Path) -> None:
     table.to_parquet(sub / "events" / "cluster_table.parquet", index=False)
     phases = ["pre_grasp", "contact", "post_grasp"]
     labels = {c: {"phrase": f"{c.split(':')[0]} waypoint {c[-1]}", "phase": phases[int(c[-1])]} for c in table["cluster"]}
-    rundir.atomic_write_json(sub / "events" / "labels.json", labels)
+    atomic_write_json(sub / "events" / "labels.json", labels)
 
 
 def write_sae_diagnostics(sub: Path, alive: np.ndarray) -> None:
-    rundir.atomic_write_json(sub / "sae" / TOY_SITE / "diagnostics.json", {
+    atomic_write_json(sub / "sae" / TOY_SITE / "diagnostics.json", {
         "site": TOY_SITE, "d_in": TOY_D, "d_sae": 2 * TOY_D, "k": 4, "fve": 1.0, "alive_fraction": float(alive.mean()),
         "l0_inference": 5.0, "l0_train": 5.0, "dead_fraction": 0.0})
 
@@ -178,7 +179,7 @@ def toy_run(tmp_path_factory) -> Path:
     build_toy_subrun(root / "toy-b", experiments=False)
     rundir.prepare_stage(root / "demo", {"profile": "test", "policies": [
         {"policy": "toy", "label": "toy-a", "sites": [TOY_SITE]}, {"policy": "toy", "label": "toy-b", "sites": [TOY_SITE]}]})
-    rundir.atomic_write_json(root / "demo" / "timings.json", {"stages": [
+    atomic_write_json(root / "demo" / "timings.json", {"stages": [
         {"policy": "toy-a", "stage": "record", "seconds": 1.5, "status": "ran"},
         {"policy": "toy-a", "stage": "experiments", "seconds": 4.0, "status": "ran"}]})
     return root

@@ -48,9 +48,9 @@ def eval_cmd(
     from rich.progress import Progress
 
     from eventsae.envs.suites import get_suite
+    from eventsae.io import atomic_write_json
     from eventsae.policies.base import load_policy, resolve_policy_path
     from eventsae.policies.evaluate import evaluate_policy, policies_markdown
-    from eventsae.rundir import atomic_write_json
 
     pol = load_policy(policy)
     tasks = get_suite(suite or pol.config.suite)

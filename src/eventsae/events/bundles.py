@@ -15,8 +15,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.rundir import atomic_write_bytes, atomic_write_json
 
 STRIP_OFFSETS = (-4, -2, 0, 2, 4)
 

@@ -75,7 +75,7 @@ def cluster_space_figure(events: pd.DataFrame, steps: pd.DataFrame | None, path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from eventsae.rundir import atomic_write_bytes
+    from eventsae.io import atomic_write_bytes
 
     tasks = sorted(events["task"].unique())
     ncol = min(3, max(1, len(tasks)))

@@ -231,7 +231,7 @@ def request_label(
             errors.append(f"attempt {attempt}: {exc}")
             return LabelResult(None, attempt, errors)
         if cpath is not None:
-            from eventsae.rundir import atomic_write_json
+            from eventsae.io import atomic_write_json
 
             atomic_write_json(cpath, {"model": client.model, "reply": text, "label": label})
         return LabelResult(label, attempt, errors)

@@ -34,8 +34,8 @@ from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 from torch import nn
 
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.policies.common import StateScaler
-from eventsae.rundir import atomic_write_bytes, atomic_write_json
 from eventsae.sites import STREAM_NAME, ForwardInfo, Site, SiteError, check_site
 
 if TYPE_CHECKING:

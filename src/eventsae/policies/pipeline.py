@@ -10,8 +10,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from eventsae.io import atomic_write_json
 from eventsae.policies.train import DemoArrays, TrainConfig, chunk_indices, train_policy
-from eventsae.rundir import atomic_write_json
 
 if TYPE_CHECKING:
     from rich.progress import Progress

@@ -26,6 +26,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import rundir
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
@@ -33,7 +34,7 @@ log = logging.getLogger(__name__)
 
 
 class GalleryConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     n_features: int = Field(default=2, ge=0, description="strongest features shown (most negative zero-out ΔSR)")
     n_frames: int = Field(default=6, ge=2, description="frames kept per rollout, evenly spaced")
 
@@ -126,7 +127,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
             bio = io.BytesIO()
             np.savez_compressed(bio, baseline_frames=b_frames, intervention_frames=c_frames, baseline_steps=b_steps,
                                 intervention_steps=c_steps)
-            rundir.atomic_write_bytes(out / name, bio.getvalue())
+            atomic_write_bytes(out / name, bio.getvalue())
             items.append({"file": name, "feature": int(row.feature), "ranking": str(row.ranking), "rank": int(row.rank),
                           "delta_sr": float(row.delta_sr), "site": cond.site, "condition": row.condition, "task": task,
                           "seed": seed, "variation": var, "why": why, "baseline_success": b_ok, "baseline_length": b_len,
@@ -140,7 +141,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
             if close:
                 close()
     note = "" if items else "no top-K feature lowered SR under zero-out"
-    rundir.atomic_write_json(out / "gallery.json", {"items": items, "note": note, "config": cfg.model_dump()})
+    atomic_write_json(out / "gallery.json", {"items": items, "note": note, "config": cfg.model_dump()})
     return out
 
 

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from eventsae import __version__
-from eventsae.rundir import atomic_write_bytes, atomic_write_json, atomic_write_text, git_sha
+from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from eventsae.rundir import git_sha
 from eventsae.sae.config import ResolvedSAEConfig
 from eventsae.sae.data import SiteRows
 from eventsae.sae.model import BatchTopKSAE

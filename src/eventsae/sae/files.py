@@ -29,7 +29,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
-from eventsae.rundir import atomic_write_bytes, atomic_write_json
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.sae.model import Activation, BatchTopKSAE
 
 SAELENS_CFG = "cfg.json"

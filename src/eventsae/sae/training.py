@@ -30,16 +30,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
+from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.rundir import (
-    RunDirError,
-    atomic_write_bytes,
-    atomic_write_json,
-    is_complete,
-    mark_complete,
-    prepare_stage,
-    read_json,
-)
+from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
 from eventsae.sae.config import ResolvedSAEConfig, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
 from eventsae.sae.model import BatchTopKSAE
