@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import logging
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -95,7 +96,7 @@ def heatmap_figure(sub: SubRun, site: str) -> ReportFigure | None:
     df["phrase"] = df["phrase"].fillna("").astype(str) if "phrase" in df else ""
     df["task"] = df["task"].astype(str)
     phase_rank = {p: i for i, p in enumerate(PHASES)}
-    df["_p"] = df["phase"].map(phase_rank).fillna(len(PHASES))
+    df["_p"] = df["phase"].map(phase_rank).fillna(len(PHASES))  # pyright: ignore[reportArgumentType]
     df = df.sort_values(["task", "_p", "cluster"], kind="stable").reset_index(drop=True)
     max_rows = 60
     if len(df) > max_rows:  # keep the rows with the strongest scores, in the same order
@@ -175,16 +176,16 @@ def cluster_space_figure(sub: SubRun) -> ReportFigure | None:
     cmap = plt.get_cmap("tab10")
     for i, task in enumerate(tasks):
         ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
-        e = ev[ev["task"].astype(str) == task]
-        rec = e[e["recurring"].astype(bool)]
-        other = e[~e["recurring"].astype(bool)]
+        e = cast(pd.DataFrame, ev[ev["task"].astype(str) == task])
+        rec = cast(pd.DataFrame, e[e["recurring"].astype(bool)])
+        other = cast(pd.DataFrame, e[~e["recurring"].astype(bool)])
         if len(other):
-            ax.scatter(other["ee_x"], other["ee_y"], other["ee_z"], s=5, c="#bbbbbb", marker="x", linewidths=0.6,
+            ax.scatter(other["ee_x"], other["ee_y"], other["ee_z"], s=5, c="#bbbbbb", marker="x", linewidths=0.6,  # pyright: ignore[reportArgumentType]
                        label="not recurring")
         for j, (cid, g) in enumerate(rec.groupby("cluster", sort=True)):
             lab = sub.label_of(cid)
             name = lab.get("phase") or f"cluster {cid}"
-            ax.scatter(g["ee_x"], g["ee_y"], g["ee_z"], s=10, color=cmap(j % 10), depthshade=False,
+            ax.scatter(g["ee_x"], g["ee_y"], g["ee_z"], s=10, color=cmap(j % 10), depthshade=False,  # pyright: ignore[reportArgumentType]
                        label=_short(f"{cid}: {name}", 28))
         ax.set_title(_task_short(task), pad=0)
         ax.set_xlabel("x", labelpad=-8)
@@ -205,7 +206,7 @@ def _representative_events(sub: SubRun, max_rows: int) -> pd.DataFrame | None:
     cl = sub.clusters
     if cl is None or not len(cl):
         return None
-    rec = cl[cl["recurring"].astype(bool)]
+    rec = cast(pd.DataFrame, cl[cl["recurring"].astype(bool)])
     if not len(rec):
         return None
     cov = None
@@ -214,8 +215,8 @@ def _representative_events(sub: SubRun, max_rows: int) -> pd.DataFrame | None:
         cov = {(str(t), str(c)): float(v) for t, c, v in ct[["task", "cluster", "coverage"]].itertuples(index=False)}
     n_eps = cl.groupby("task")["episode"].nunique()
     rows = []
-    for (task, cid), g in rec.groupby(["task", "cluster"], sort=True):
-        coverage = cov.get((str(task), str(cid))) if cov else g["episode"].nunique() / max(int(n_eps.get(task, 1)), 1)
+    for (task, cid), g in rec.groupby(["task", "cluster"], sort=True):  # pyright: ignore[reportGeneralTypeIssues]
+        coverage = cov.get((str(task), str(cid))) if cov else g["episode"].nunique() / max(int(n_eps.get(task, 1)), 1)  # pyright: ignore[reportArgumentType]
         med = g["t"].median()
         pick = g.iloc[int(np.argmin(np.abs(g["t"].to_numpy() - med)))]
         rows.append({"task": str(task), "cluster": cid, "coverage": coverage, "episode": int(pick["episode"]), "t": int(pick["t"]),
@@ -234,12 +235,12 @@ def bundles_figure(sub: SubRun, max_rows: int = 6) -> ReportFigure | None:
     n = len(reps)
     fig, axes = plt.subplots(n, len(BUNDLE_OFFSETS), figsize=(6.4, 1.55 * n + 0.3), squeeze=False)
     for i, r in reps.iterrows():
-        frames = sub.frames(r["episode"])
+        frames = sub.frames(r["episode"])  # pyright: ignore[reportArgumentType]
         T = len(frames)
         lab = sub.label_of(r["cluster"])
         phrase, phase = lab.get("phrase", ""), lab.get("phase", "")
         for j, off in enumerate(BUNDLE_OFFSETS):
-            ax = axes[i, j]
+            ax = axes[i, j]  # pyright: ignore[reportArgumentType, reportCallIssue]
             t = int(np.clip(r["t"] + off, 0, T - 1))
             ax.imshow(frames[t], interpolation="nearest")
             ax.set_xticks([])
@@ -250,10 +251,10 @@ def bundles_figure(sub: SubRun, max_rows: int = 6) -> ReportFigure | None:
                     s.set_edgecolor(PHASE_COLORS.get(phase, "#444444"))
                     s.set_linewidth(2)
         cid = str(r["cluster"])
-        name = cid if str(r["task"]) in cid else f"{_task_short(r['task'])} · {cid}"
+        name = cid if str(r["task"]) in cid else f"{_task_short(r['task'])} · {cid}"  # pyright: ignore[reportArgumentType]
         head = f"{name}: {phrase or 'no label'}" + (f"  [{phase}]" if phase else "")
         sub_head = f"coverage {100 * r['coverage']:.0f}% of the task's episodes · shown: episode {r['episode']}, t = {r['t']}"
-        axes[i, 0].set_title(_short(head, 95) + "\n" + sub_head, loc="left", fontsize=7, x=0, linespacing=1.4)
+        axes[i, 0].set_title(_short(head, 95) + "\n" + sub_head, loc="left", fontsize=7, x=0, linespacing=1.4)  # pyright: ignore[reportArgumentType, reportCallIssue]
     fig.subplots_adjust(hspace=0.75, wspace=0.05)
     return _render(fig, f"bundles-{sub.label}", f"Keyframe bundles of recurring clusters: {sub.label}", "events",
                    "One keyframe bundle per recurring cluster: frames at offsets −4, −2, 0, +2, +4 around the keyframe "
