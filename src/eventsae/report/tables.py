@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -101,6 +102,7 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
     out: dict[str, list[str]] = {}
     no_reach = (np.asarray(df["forward_reach"], dtype=float) == 0) if "forward_reach" in df.columns else np.zeros(len(df), bool)
     skip: set[str] = set()
+    col: str  # the tables' columns are named by strings
     for col in df.columns:
         if col in skip:
             continue
@@ -139,7 +141,7 @@ def _with_keys(df: pd.DataFrame, **keys) -> pd.DataFrame:
 def _ordered_rankings(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
     if "ranking" not in df.columns:
         return df
-    df = df.assign(_r=df["ranking"].map({r: i for i, r in enumerate(RANKING_ORDER)}).fillna(99))
+    df = df.assign(_r=df["ranking"].map({r: i for i, r in enumerate(RANKING_ORDER)}).fillna(99))  # pyright: ignore[reportArgumentType]
     return df.sort_values(by=[c for c in by if c in df.columns] + ["_r"], kind="stable").drop(columns="_r").reset_index(drop=True)
 
 
@@ -202,8 +204,8 @@ def event_stats_table(run: RunData) -> ReportTable | None:
                          "clusters": int(r["clusters"]), "recurring": int(r["recurring"])})
             continue
         eps = sub.episodes
-        n_eps = len(eps) if eps is not None else (kf["episode"].nunique() if kf is not None else cl["episode"].nunique())
-        row = {"policy": sub.label, "suite": sub.suite, "episodes": int(n_eps),
+        n_eps = len(eps) if eps is not None else (kf["episode"].nunique() if kf is not None else cast(pd.DataFrame, cl)["episode"].nunique())
+        row = {"policy": sub.label, "suite": sub.suite, "episodes": int(n_eps),  # pyright: ignore[reportArgumentType]
                "keyframes": int(len(kf)) if kf is not None else np.nan,
                "keyframes_per_rollout": len(kf) / max(n_eps, 1) if kf is not None else np.nan}
         if ct is not None and {"task", "cluster"} <= set(ct.columns):
@@ -211,7 +213,7 @@ def event_stats_table(run: RunData) -> ReportTable | None:
             row["recurring"] = int(ct.loc[ct["recurring"].astype(bool), ["task", "cluster"]].astype(str).drop_duplicates().shape[0]) \
                 if "recurring" in ct.columns else np.nan
         elif cl is not None:
-            keys = cl[["task", "cluster"]].astype(str)
+            keys = cast(pd.DataFrame, cl[["task", "cluster"]]).astype(str)
             row["clusters"] = int(keys.drop_duplicates().shape[0])
             row["recurring"] = int(keys[cl["recurring"].astype(bool).to_numpy()].drop_duplicates().shape[0])
         else:
@@ -235,7 +237,7 @@ def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd
             if df is None or not len(df):
                 continue
             found = True
-            frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label,
+            frames.append(_with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label,
                                      site=_experiment_site(sub, name) or ""))
         if not found:
             missing.append(sub.label)
@@ -338,7 +340,7 @@ def joint_dropout_table(run: RunData) -> ReportTable | None:
             missing.append(sub.label)
             continue
         cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
-        frames.append(_with_keys(df[cols], policy=sub.label))
+        frames.append(_with_keys(cast(pd.DataFrame, df[cols]), policy=sub.label))
     data = _concat(frames)
     if data is None:
         return None
@@ -359,7 +361,7 @@ def steering_table(run: RunData) -> ReportTable | None:
         plan = sub.plan("steering") or {}
         meta = plan.get("meta", {})
         feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
-        frames.append(_with_keys(df[[c for c in keep if c in df.columns]], policy=sub.label, site=meta.get("site", ""),
+        frames.append(_with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label, site=meta.get("site", ""),
                                  feature=feat if feat is not None else np.nan, alpha=meta.get("alpha", np.nan)))
     data = _concat(frames)
     if data is None:
@@ -428,6 +430,7 @@ def headline(run: RunData) -> list[dict]:
     out = []
     for sub in run.subruns:
         item: dict = {"policy": sub.label, "hooked": [], "zero_out": []}
+        r: Any  # a table row (pandas does not type its values)
         fid = sub.table("fidelity", "fidelity")
         if fid is not None and len(fid):
             r = fid.iloc[0]
