@@ -149,3 +149,12 @@ def test_a_full_disk_is_one_line_and_no_complete(toy_copy, capsys, toy_site, mon
     assert "No space left on device" in err
     assert not (toy_copy / "rankings" / toy_site / "COMPLETE.json").exists()
     assert not list((toy_copy / "rankings" / toy_site).glob(".*.tmp")), "a temporary file was left behind"
+
+
+def test_k_above_the_rankings_top_k_is_refused_before_any_trial(toy_copy, capsys, toy_site):
+    db = toy_copy / "experiments" / "trials.sqlite"
+    before = db.stat().st_size
+    err = _one_line_error(capsys, ["evaluate", "zero-out", "--world", "toy", "--run", str(toy_copy), "--site", toy_site,
+                                   "--k", "9", "--episodes", "2"])
+    assert "top-9" in err and "top-3" in err
+    assert db.stat().st_size == before
