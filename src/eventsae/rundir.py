@@ -18,10 +18,13 @@ import subprocess
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from eventsae import __version__
 from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: F401 (callers move to eventsae.io)
+
+if TYPE_CHECKING:
+    from zarr.core.array_spec import ArrayConfigParams
 
 FORMAT_VERSION = 1
 
@@ -233,7 +236,7 @@ def is_complete(stage_dir: Path) -> bool:
 
 # Arrays are created with this config so that a chunk of fill values is still written (zarr skips such
 # chunks by default, which would make a deleted chunk indistinguishable from a zero one).
-ZARR_CONFIG = {"write_empty_chunks": True}
+ZARR_CONFIG: ArrayConfigParams = {"write_empty_chunks": True}
 
 
 def missing_chunks(arr, where: Path, lo: int, hi: int) -> list[str]:
