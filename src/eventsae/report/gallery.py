@@ -20,6 +20,7 @@ import contextlib
 import io
 import logging
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -54,7 +55,7 @@ def _pick_key(trials: pd.DataFrame, cond: str) -> tuple[tuple[str, int, int], st
                       (both["b"] != both["c"], "outcomes differ"), (both["b"] == both["b"], "same outcome")):
         sel = both[mask.astype(bool)]
         if len(sel):
-            t, s, v = sel.index[0]
+            t, s, v = sel.index[0]  # pyright: ignore[reportGeneralTypeIssues]
             return (str(t), int(s), int(v)), why
     raise AssertionError("unreachable")
 
@@ -100,7 +101,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
     per = pd.read_csv(per_path)
     layout = pd.DataFrame(rundir.read_json(plan_path)["layout"])
     per = per.merge(layout[["ranking", "rank", "feature", "condition"]], on=["ranking", "rank", "feature"], how="left")
-    strongest = per[per["delta_sr"] < 0].sort_values(["delta_sr", "rank"], kind="stable").drop_duplicates("feature")
+    strongest = cast(pd.DataFrame, per[per["delta_sr"] < 0]).sort_values(["delta_sr", "rank"], kind="stable").drop_duplicates("feature")
     strongest = strongest.head(cfg.n_features)
     items = []
     with TrialDB.open(db_path(sub_run), engine) as db:
@@ -108,6 +109,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
         conds = db.conditions()
     policy = policy_factory() if len(strongest) else None
     envs: dict[str, object] = {}
+    row: Any  # a row namedtuple of strongest's columns
     try:
         for i, row in enumerate(strongest.itertuples(index=False)):
             cond = conds[row.condition]
@@ -120,9 +122,9 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
             b_ok, b_len, b_frames, b_steps = _rollout(env, policy, None, None, seed, var, engine.max_steps, cfg.n_frames)
             c_ok, c_len, c_frames, c_steps = _rollout(env, policy, iv, cond.site, seed, var, engine.max_steps, cfg.n_frames)
             db_b = trials[(trials["condition"] == "baseline") & (trials["task"] == task) & (trials["seed"] == seed)
-                          & (trials["variation"] == var)]["success"].iloc[0]
+                          & (trials["variation"] == var)]["success"].iloc[0]  # pyright: ignore[reportAttributeAccessIssue]
             db_c = trials[(trials["condition"] == row.condition) & (trials["task"] == task) & (trials["seed"] == seed)
-                          & (trials["variation"] == var)]["success"].iloc[0]
+                          & (trials["variation"] == var)]["success"].iloc[0]  # pyright: ignore[reportAttributeAccessIssue]
             name = f"item_{i}.npz"
             bio = io.BytesIO()
             np.savez_compressed(bio, baseline_frames=b_frames, intervention_frames=c_frames, baseline_steps=b_steps,
