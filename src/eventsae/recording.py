@@ -20,10 +20,10 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from eventsae.layout import RunLayout
-from eventsae.protocols import EnvFactory, PolicyLike, RolloutEnv
+from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
 
@@ -36,7 +36,7 @@ PlannedEpisode = tuple[int, str, int, int]  # (episode id, task, variation, seed
 class RecordConfig(BaseModel):
     """What ``eventsae record`` records. Every value is checked here, before anything is written."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = "token-vla"
     suite: str = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
@@ -50,6 +50,27 @@ class RecordConfig(BaseModel):
     seed: int = Field(0, ge=0)
     max_steps: int | None = Field(None, gt=0, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
+
+    @field_validator("suite")
+    @classmethod
+    def _known_suite(cls, v: str) -> str:
+        from eventsae.envs.suites import get_suite
+
+        get_suite(v)  # a ValueError naming the suites
+        return v
+
+    @field_validator("tasks")
+    @classmethod
+    def _tasks_of_the_suite(cls, v: list[str] | None, info: ValidationInfo) -> list[str] | None:
+        from eventsae.envs.suites import get_suite
+
+        if v is None or "suite" not in info.data:  # a bad suite is reported by itself
+            return v
+        suite_tasks = get_suite(info.data["suite"])
+        unknown = [t for t in v if t not in suite_tasks]
+        if unknown:
+            raise ValueError(f"tasks {unknown} are not in suite {info.data['suite']!r} ({', '.join(suite_tasks)})")
+        return v
 
     @field_validator("token_kinds")
     @classmethod
@@ -247,7 +268,7 @@ class _RunRecorder:
 
 
 def _record_tasks(run: _RunRecorder, plan: list[PlannedEpisode], tasks: list[str],
-                  env_factory: EnvFactory) -> None:
+                  env_factory: RolloutEnvFactory) -> None:
     """Every batch of every task, on envs built by ``env_factory`` (one per batch size, per task)."""
     cfg = run.cfg
     for task in tasks:
@@ -281,7 +302,7 @@ def _missing_episodes(run_dir: Path, root: Path, sites: list[str], plan: list[Pl
     return out
 
 
-def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: EnvFactory | None = None) -> dict:
+def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: RolloutEnvFactory | None = None) -> dict:
     """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input.
 
     ``env_factory(task, n)`` builds the batch envs (a :class:`~eventsae.protocols.RolloutEnv`

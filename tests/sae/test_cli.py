@@ -6,7 +6,7 @@ import numpy as np
 import typer
 from typer.testing import CliRunner
 
-from eventsae.sae import cli as sae_cli
+from eventsae.cli import sae as sae_cli
 from eventsae.sae import load_sae
 
 
@@ -42,7 +42,7 @@ def test_train_then_eval_from_the_command_line(tmp_path, run_dir, make_planted, 
     assert res.exit_code == 0, res.output
     again = json.loads(res.output.strip().splitlines()[-1])
     assert again["fve"] == diag["fve"] and again["alive_fraction"] == diag["alive_fraction"]
-    # an unknown config field is refused by the typed config
+    # an unknown config field is refused by the typed config: a usage error naming the file and the field
     conf.write_text("learning_rate: 0.1\n")
     res = runner.invoke(_app(), ["sae", "train", "--run", str(run_dir), "--site", site, "--config", str(conf)])
-    assert res.exit_code != 0 and "learning_rate" in str(res.exception)
+    assert res.exit_code == 2 and "learning_rate" in res.output and "sae.yaml" in res.output

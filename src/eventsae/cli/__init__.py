@@ -104,7 +104,7 @@ def run(argv: list[str] | None = None) -> int:
     _register_all()
     verbose = any(a in ("--verbose", "-v") for a in (argv if argv is not None else sys.argv[1:]))
     try:
-        rv = app(args=argv, standalone_mode=False)
+        rv = app(args=argv, prog_name="eventsae", standalone_mode=False)
     except usage_error as exc:
         ctx = getattr(exc, "ctx", None)
         if type(exc).__name__ == "NoArgsIsHelpError":  # `eventsae` or a group alone: typer printed its help

@@ -32,12 +32,18 @@ EVALUATE_HELP = (
 
 
 def _aggregation(text: str):
+    """The AggregationConfig of an ``--aggregation`` text (a usage error naming the option and the bad parts)."""
+    from pydantic import ValidationError
+
+    from eventsae.cli.options import config_error
     from eventsae.ranking.codes import AggregationConfig
 
     try:
         return AggregationConfig.parse(text)
+    except ValidationError as exc:
+        raise config_error(exc, option="--aggregation") from exc
     except ValueError as exc:
-        raise typer.BadParameter(f"--aggregation {text!r}: {exc}") from exc
+        raise typer.BadParameter(f"{text!r}: {exc}", param_hint=["--aggregation"]) from exc
 
 
 def _csv_list(text: str | None) -> list[str] | None:
@@ -61,7 +67,12 @@ def codes_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Per-timestep SAE codes z[episode, t, feature] from the recorded activations."""
+    from eventsae.cli.options import build
+    from eventsae.ranking.codes import CodesConfig
+
     agg = _aggregation(aggregation)
+    for s in site:  # every value is checked before the first site's codes are computed
+        build(CodesConfig, {"site": s, "aggregation": agg, "dtype": dtype}, {"site": "--site"})
     for s in site:
         store = ensure_codes(run, s, agg, dtype, progress)
         typer.echo(f"{s}: {store.n_steps} steps x {store.n_features} features ({int(store.alive.sum())} alive) "
@@ -83,13 +94,14 @@ def rank_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
+    from eventsae.cli.options import build
     from eventsae.ranking.scoring import RankConfig, rank
 
     agg = _aggregation(aggregation)
+    # RankConfig checks every value (the --edge text: clamp | drop) before the codes are computed
+    cfg = build(RankConfig, {"site": site, "k": k, "w": w, "aggregation": agg, "edge": edge, "seed": seed,
+                             "heatmap_features": heatmap_features})
     codes = ensure_codes(run, site, agg, progress=progress)
-    # RankConfig validates the --edge text (clamp | drop)
-    cfg = RankConfig(site=site, k=k, w=w, aggregation=agg, edge=edge,  # pyright: ignore[reportArgumentType]
-                     seed=seed, heatmap_features=heatmap_features)
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:
@@ -195,7 +207,8 @@ def _shared_options(spec) -> list[inspect.Parameter]:
             "Env rows stepped together: batches of several conditions on one task share one policy forward "
             "(default: one batch).")),
         _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
-        _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one)."),
+        _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one).",
+                min=1),
         _option("executor", str, "local", "--executor", help="local | ray"),
         _option("ray_address", Optional[str], None, "--ray-address", help=(
             "Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or ray://HOST:PORT; Ray's own "
@@ -207,7 +220,7 @@ def _shared_options(spec) -> list[inspect.Parameter]:
             "Run even if a service of the private local Ray listens beyond 127.0.0.1, i.e. is reachable from the "
             "network without authentication, so anyone who reaches it can run code as you (default: eventsae names "
             "the service, stops Ray and refuses).")),
-        _option("workers", int, 2, "--workers", help="Ray workers (one policy each)."),
+        _option("workers", int, 2, "--workers", help="Ray workers (one policy each).", min=1),
     ]
     return head + engine + tail
 
@@ -252,24 +265,58 @@ def _config_options(spec) -> list[inspect.Parameter]:
 
 
 def _config(spec, given: dict, sites: list[str]):
-    """The spec's Config from the options given (others keep the Config's defaults) and ``--site``."""
-    from pydantic import ValidationError
+    """The spec's Config from the options given (others keep the Config's defaults) and ``--site``; a bad value is
+    a usage error naming its option (with its earlier names)."""
+    from eventsae.cli.options import build
 
     fields = spec.Config.model_fields
     values = {k: _csv_list(v) if _is_list(fields[k]) else v for k, v in given.items() if v is not None}
+    options: dict[str, str | list[str]] = {k: [f"--{k.replace('_', '-').lower()}", *spec.cli_aliases.get(k, ())]
+                                           for k in values}
     if "sites" in fields:
-        values["sites"] = list(sites)
+        values["sites"], options["sites"] = list(sites), "--site"
     elif "site" in fields:
-        values["site"] = sites[0]
-    try:
-        return spec.Config(**values)
-    except ValidationError as exc:
-        problems = [f"--{command_name(str(e['loc'][0])).lower()}: {e['msg']}" for e in exc.errors()]
-        raise typer.BadParameter("; ".join(problems)) from exc
+        values["site"], options["site"] = sites[0], "--site"
+    return build(spec.Config, values, options)
+
+
+WORLDS = ("metaworld", "toy")
+EXECUTORS = ("local", "ray")
+# the engine options that are fields of the study's ExperimentSettings (which checks them)
+ENGINE_SETTINGS = {"episodes_per_task": "episodes", "seed_base": "seed_base", "batch_size": "batch_size",
+                   "group_rows": "group_rows", "max_steps": "max_steps"}
+
+
+def _check_engine_options(o: dict) -> None:
+    """Every engine option's value, checked before the run is read or anything is written."""
+    from eventsae.cli.options import build, choice, option_name
+    from eventsae.study import ExperimentSettings
+
+    choice(o["world"], WORLDS, "--world")
+    choice(o["executor"], EXECUTORS, "--executor")
+    build(ExperimentSettings, {f: o[name] for f, name in ENGINE_SETTINGS.items()},
+          {f: option_name(name) for f, name in ENGINE_SETTINGS.items()})
+    tasks = _csv_list(o["tasks"])
+    if tasks is not None:
+        if o["world"] == "toy":
+            from eventsae.experiments.toy import TOY_TASKS
+
+            known = sorted(TOY_TASKS)
+        else:
+            from eventsae.envs.suites import task_names
+
+            known = task_names()
+        unknown = [t for t in tasks if t not in known]
+        if unknown or not tasks:
+            raise typer.BadParameter(f"{unknown or 'no task'}: not tasks of the {o['world']} world "
+                                     f"({', '.join(sorted(known))})", param_hint=["--tasks"])
+    if o["ray_address"] and o["ray_dashboard"]:
+        raise typer.BadParameter("is for the private local Ray; a cluster has its own", param_hint=["--ray-dashboard"])
 
 
 def _trial_setting(run: Path, sites: list[str], o: dict):
     """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
+    from eventsae.cli.options import build
     from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
     from eventsae.experiments.executors import LocalExecutor, RayExecutor
     from eventsae.experiments.run import TrialSetting
@@ -299,19 +346,20 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
         saes = {s: sae_identity(run, s) for s in sites}
         variations = evaluation_variations(seeds)
     else:
-        raise typer.BadParameter(f"--world must be metaworld or toy, got {o['world']!r}")
-    engine = EngineConfig(env=env_id, policy=policy_id, saes=saes, tasks=list(task_list), seeds=seeds,
-                          variations=variations, max_steps=o["max_steps"], batch_size=o["batch_size"],
-                          group_rows=o["group_rows"])
+        raise typer.BadParameter(f"must be one of {', '.join(WORLDS)}, got {o['world']!r}", param_hint=["--world"])
+    engine = build(EngineConfig, {"env": env_id, "policy": policy_id, "saes": saes, "tasks": list(task_list),
+                                  "seeds": seeds, "variations": variations, "max_steps": o["max_steps"],
+                                  "batch_size": o["batch_size"], "group_rows": o["group_rows"]},
+                   {"seeds": ["--seed-base", "--episodes"], "tasks": "--tasks", "env": "--world", "policy": "--policy",
+                    "saes": "--site"})
     if o["executor"] == "ray":
-        if o["ray_address"] and o["ray_dashboard"]:
-            raise typer.BadParameter("--ray-dashboard is for the private local Ray; a cluster has its own")
         ex = RayExecutor(o["workers"], address=o["ray_address"], dashboard=o["ray_dashboard"],
                          allow_nonloopback=o["ray_allow_nonloopback"])
     elif o["executor"] == "local":
         ex = LocalExecutor()
     else:
-        raise typer.BadParameter(f"--executor must be local or ray, got {o['executor']!r}")
+        raise typer.BadParameter(f"must be one of {', '.join(EXECUTORS)}, got {o['executor']!r}",
+                                 param_hint=["--executor"])
     return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"])
 
 
@@ -323,6 +371,8 @@ def _run_experiment_command(spec, values: dict) -> None:
     from eventsae.layout import RunLayout
 
     run, sites = values.pop("run"), list(values.pop("site"))
+    if spec.needs_engine:
+        _check_engine_options(values)
     cfg = _config(spec, {k: values.pop(k) for k in list(values) if k in spec.Config.model_fields}, sites)
     if spec.needs_engine:
         setting = _trial_setting(run, sites, values)

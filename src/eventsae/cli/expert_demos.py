@@ -24,10 +24,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         from rich.progress import Progress
 
+        from eventsae.cli.options import build
         from eventsae.policies.expert_demos import ExpertDemoConfig, suite_demos
 
-        cfg = ExpertDemoConfig(suite=suite, episodes=episodes, noise_std=noise_std, clean_fraction=clean_fraction,
-                         image_size=image_size, seed=seed)
+        cfg = build(ExpertDemoConfig, {"suite": suite, "episodes": episodes, "noise_std": noise_std,
+                                       "clean_fraction": clean_fraction, "image_size": image_size, "seed": seed})
         with Progress() as bar:
             job = bar.add_task("demos", total=cfg.episodes * len(cfg.task_list()))
             demos = suite_demos(cfg, cache, progress=lambda k: bar.advance(job, k))
@@ -38,15 +39,20 @@ def register(app: typer.Typer) -> None:
     @demos_app.command("expert-stats")
     def stats_cmd(
         suite: str = typer.Option("default", help="Task suite"),
-        episodes: int = typer.Option(100, help="Held-out variations per task"),
-        max_steps: int = typer.Option(500, help="Step limit while measuring"),
+        episodes: int = typer.Option(100, help="Held-out variations per task", min=1),
+        max_steps: int = typer.Option(500, help="Step limit while measuring", min=1),
     ) -> None:
         from eventsae.envs.suites import EVAL_VARIATIONS, get_suite, max_steps_for, task_spec
         from eventsae.policies.expert_demos import expert_stats
 
+        try:
+            tasks = get_suite(suite)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint=["--suite"]) from exc
+
         typer.echo("| task | expert success | steps to success: median | p95 | max | rule 1.5x max | max_steps |")
         typer.echo("|---|---|---|---|---|---|---|")
-        for task in get_suite(suite):
+        for task in tasks:
             s = expert_stats(task, EVAL_VARIATIONS[:episodes], max_steps=max_steps).summary()
             rule = max_steps_for(s["steps_max"]) if s["successes"] else "-"
             typer.echo(f"| {task} | {s['successes']}/{s['episodes']} | {s['steps_median']:.0f} | "

@@ -25,12 +25,19 @@ def train_cmd(
     """Collect expert demonstrations, train a policy and measure its success rates."""
     from rich.progress import Progress
 
+    from eventsae.cli.options import build, option_name, read_config_file
+    from eventsae.policies.base import PolicyError
     from eventsae.policies.pipeline import train_and_evaluate
-    from eventsae.policies.train import load_train_config
+    from eventsae.policies.train import TrainConfig, train_config_path
 
-    cfg = load_train_config(config)
+    try:
+        path = train_config_path(config)
+    except PolicyError as exc:
+        raise typer.BadParameter(str(exc).removeprefix("--config: "), param_hint=["--config"]) from exc
     updates = {k: v for k, v in {"steps": steps, "demos_per_task": demos_per_task, "eval_episodes": eval_episodes}.items() if v is not None}
-    cfg = cfg.model_copy(update=updates)
+    # the file's fields with the options over them, every value checked before anything is collected or written
+    cfg = build(TrainConfig, {**read_config_file(path, what="TrainConfig fields"), **updates},
+                {k: option_name(k) for k in updates}, config_file=path)
     with Progress() as progress:
         metrics = train_and_evaluate(cfg, out, demo_cache=demo_cache, progress=progress)
     typer.echo(json.dumps({k: v for k, v in metrics.items() if k != "history"}, indent=2))
@@ -39,9 +46,9 @@ def train_cmd(
 @policy_app.command("eval")
 def eval_cmd(
     policy: str = typer.Option(..., "--policy", "-p", help="Built-in policy name or checkpoint folder."),
-    episodes: int = typer.Option(20, help="Held-out episodes per task."),
+    episodes: int = typer.Option(20, help="Held-out episodes per task.", min=1),
     suite: str = typer.Option(None, help="Suite (default: the policy's own)."),
-    batch_size: int = typer.Option(10, help="Environments stepped together."),
+    batch_size: int = typer.Option(10, help="Environments stepped together.", min=1),
     write: bool = typer.Option(False, help="Store the rates in the checkpoint's metrics.json."),
 ) -> None:
     """Measure per-task success rates with 95% Wilson intervals on held-out variations."""
@@ -52,6 +59,11 @@ def eval_cmd(
     from eventsae.policies.base import load_policy, resolve_policy_path
     from eventsae.policies.evaluate import evaluate_policy, policies_markdown
 
+    if suite is not None:
+        try:
+            get_suite(suite)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint=["--suite"]) from exc
     pol = load_policy(policy)
     tasks = get_suite(suite or pol.config.suite)
     with Progress() as progress:

@@ -24,16 +24,16 @@ def register(app: typer.Typer) -> None:
         """Run episodes with a policy and record rollouts and per-token activations."""
         from rich.progress import Progress
 
+        from eventsae.cli.options import build
         from eventsae.recording import RecordConfig, record
-        from eventsae.store import TOKEN_SETS
 
-        bad = [k for k in token_kind if k not in TOKEN_SETS]
-        if bad:
-            raise typer.BadParameter(f"{bad} are not token sets; valid: {', '.join(TOKEN_SETS)}", param_hint="--token-kind")
-
-        cfg = RecordConfig(policy=policy, suite=suite, tasks=tasks.split(",") if tasks else None, episodes_per_task=episodes,
-                           sites=list(site), token_kinds=list(token_kind) or None, activation_dtype=dtype,
-                           batch_size=batch_size, seed=seed)
+        # RecordConfig checks every value (and the tasks against the suite) before anything is written
+        cfg = build(RecordConfig, {"policy": policy, "suite": suite, "tasks": tasks.split(",") if tasks else None,
+                                   "episodes_per_task": episodes, "sites": list(site),
+                                   "token_kinds": list(token_kind) or None, "activation_dtype": dtype,
+                                   "batch_size": batch_size, "seed": seed},
+                    {"episodes_per_task": "--episodes", "sites": "--site", "token_kinds": "--token-kind",
+                     "activation_dtype": "--dtype"})
         with Progress() as prog:
             bar = prog.add_task("recording", total=None)
 

@@ -14,19 +14,11 @@ sae_app = typer.Typer(help="BatchTopK SAEs per hook site: train, evaluate.", no_
 
 
 def load_config_file(path: Path | None) -> dict:
-    """A YAML or JSON mapping of SAETrainConfig fields (empty without a file)."""
-    if path is None:
-        return {}
-    text = Path(path).read_text()
-    if Path(path).suffix.lower() in (".yaml", ".yml"):
-        import yaml
+    """A YAML or JSON mapping of SAETrainConfig fields (empty without a file); a usage error naming a file that
+    does not parse."""
+    from eventsae.cli.options import read_config_file
 
-        data = yaml.safe_load(text)
-    else:
-        data = json.loads(text)
-    if not isinstance(data, dict):
-        raise typer.BadParameter(f"{path} must hold a mapping of SAE config fields")
-    return data
+    return read_config_file(path, what="SAE config fields")
 
 
 def _sites(run: Path, sites: list[str] | None) -> list[str]:
@@ -36,7 +28,7 @@ def _sites(run: Path, sites: list[str] | None) -> list[str]:
         return sites
     found = list_sites(run)
     if not found:
-        raise typer.BadParameter(f"{run} has no activation stores (run `eventsae record` first)")
+        raise typer.BadParameter(f"{run} has no activation stores (run `eventsae record` first)", param_hint=["--run"])
     return found
 
 
@@ -58,14 +50,16 @@ def train_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Train (resume, or skip when complete) the BatchTopK SAE of each site."""
+    from eventsae.cli.options import build, option_name
     from eventsae.sae.config import SAETrainConfig
     from eventsae.sae.training import train_site
 
     fields = load_config_file(config)
     overrides = {"steps": steps, "batch_size": batch_size, "d_sae": d_sae, "k": k, "lr": lr, "token_kind": token_kind,
                  "preset": preset, "aux_coef": aux_coef, "seed": seed, "threads": threads}
-    fields.update({key: v for key, v in overrides.items() if v is not None})
-    cfg = SAETrainConfig(**fields)
+    given = {key: v for key, v in overrides.items() if v is not None}
+    fields.update(given)
+    cfg = build(SAETrainConfig, fields, {key: option_name(key) for key in given}, config_file=config)
     for s in _sites(run, site):
         diag = train_site(run, s, cfg, progress=progress)
         typer.echo(json.dumps({key: diag[key] for key in ("site", "d_in", "d_sae", "k", "fve", "alive_fraction", "l0_train",
@@ -80,12 +74,15 @@ def eval_cmd(
     """Recompute the diagnostics of trained SAEs (writes diagnostics.json) and print them."""
     from eventsae.sae.training import evaluate_site
 
-    sites = site
     sae_root = RunLayout(run).sae_root
-    if not sites and sae_root.exists():
-        sites = sorted(p.name for p in sae_root.iterdir() if (p / "cfg.json").exists())
+    trained = sorted(p.name for p in sae_root.iterdir() if (p / "cfg.json").exists()) if sae_root.is_dir() else []
+    sites = site or trained
     if not sites:
-        raise typer.BadParameter(f"{run} has no trained SAEs (run `eventsae sae train` first)")
+        raise typer.BadParameter(f"{run} has no trained SAEs (run `eventsae sae train` first)", param_hint=["--run"])
+    untrained = [s for s in sites if s not in trained]
+    if untrained:
+        raise typer.BadParameter(f"{untrained} have no trained SAE in {run} (trained: {', '.join(trained) or 'none'})",
+                                 param_hint=["--site"])
     for s in sites:
         typer.echo(json.dumps(evaluate_site(run, s)))
 

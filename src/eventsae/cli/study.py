@@ -10,10 +10,27 @@ import typer
 
 from eventsae import rundir
 from eventsae.layout import RunLayout
-from eventsae.study import STAGES, load_config, run_demo, summary_tables
+from eventsae.study import PROFILES, STAGES, StudyConfig, load_config, run_demo, summary_tables
 
 # ---------------------------------------------------------------------------------------
 # CLI
+
+
+def _study_config(profile: str, config: Path | None) -> StudyConfig:
+    """The profile with the ``--config`` file merged over it; a file that does not parse, or a bad or unknown field
+    in it, is a usage error naming the file."""
+    from pydantic import ValidationError
+
+    from eventsae.cli.options import config_error, read_config_file
+
+    read_config_file(config, what="demo config fields")  # unreadable, not YAML/JSON, not a mapping: named here
+    try:
+        return load_config(profile, config)
+    except ValidationError as exc:
+        raise config_error(exc, config_file=config) from exc
+    except (ValueError, OSError) as exc:
+        msg = str(exc)
+        raise typer.BadParameter(msg if str(config) in msg else f"{config}: {msg}", param_hint=["--config"]) from exc
 
 
 def register(app: typer.Typer) -> None:
@@ -31,10 +48,16 @@ def register(app: typer.Typer) -> None:
         """The whole study end to end: record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
         from rich.console import Console
 
-        try:
-            cfg = load_config(profile, config)
-        except (ValueError, OSError) as exc:
-            raise typer.BadParameter(str(exc)) from exc
+        from eventsae.cli.options import choice
+
+        choice(profile, PROFILES, "--profile")
+        for name in stage:
+            choice(name, STAGES, "--stage")
+        cfg = _study_config(profile, config)
+        unknown = sorted(set(policy) - {p.name for p in cfg.policies})
+        if unknown:
+            raise typer.BadParameter(f"{unknown} are not policies of the config ({', '.join(p.name for p in cfg.policies)})",
+                                     param_hint=["--policy"])
         if print_config:
             typer.echo(json.dumps(cfg.model_dump(mode="json"), indent=2))
             return
@@ -53,10 +76,14 @@ def register(app: typer.Typer) -> None:
     @app.command("report")
     def report_cmd(run: Path = typer.Option(..., "--run", "-r", help="Run directory.")) -> None:
         """Write <run>/report/: index.html (self-contained), tables as CSV and Markdown, figures as PNG and SVG."""
+        from eventsae.cli.options import build
         from eventsae.report import ReportConfig, build_report
 
+        if not run.is_dir():  # nothing to report on, and nothing is written
+            raise typer.BadParameter(f"{run} is not a run directory (it does not exist)", param_hint=["--run"])
         meta = RunLayout(run).study_config
         fields = rundir.read_json(meta)["config"].get("report", {}) if meta.exists() else {}
-        typer.echo(str(build_report(run, ReportConfig(**fields))))
+        cfg = build(ReportConfig, fields, config_file=meta, file_option=None)
+        typer.echo(str(build_report(run, cfg)))
 
 

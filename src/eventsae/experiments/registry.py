@@ -13,9 +13,9 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Mapping, Optional, Sequence
 
-from pydantic import BaseModel
+from pydantic import AfterValidator, BaseModel, Field
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -28,6 +28,31 @@ if TYPE_CHECKING:
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
 EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
                "steering", "hook_sites", "probes", "gallery")
+
+
+def _known_rankings(names: list[str]) -> list[str]:
+    from eventsae.ranking import RANKINGS
+
+    unknown = [n for n in names if n not in RANKINGS]
+    if unknown:
+        raise ValueError(f"{unknown} are not rankings; rankings: {', '.join(RANKINGS)}")
+    return names
+
+
+def _known_token_set(kind: str | None) -> str | None:
+    if kind is None:
+        return None
+    from eventsae.store import TOKEN_SETS
+
+    if kind not in TOKEN_SETS:
+        raise ValueError(f"{kind!r} is not a token set; token sets: {', '.join(TOKEN_SETS)}")
+    return kind
+
+
+# Field types the experiments' Configs (and the study's settings) share, each checking its values
+RankingNames = Annotated[list[str], AfterValidator(_known_rankings)]  # names of eventsae.ranking.RANKINGS
+TokenSet = Annotated[Optional[str], AfterValidator(_known_token_set)]  # a token kind, predicts_action, or None (all)
+Seed = Annotated[int, Field(ge=0)]  # numpy's generators take no negative seed
 
 
 class ExperimentError(ValueError):
@@ -114,5 +139,5 @@ def study_default(name: str):
     return ExperimentSettings.model_fields[name].get_default(call_default_factory=True)
 
 
-__all__ = ["EXPERIMENTS", "ExperimentError", "ExperimentSkipped", "ExperimentPlan", "ExperimentSpec",
+__all__ = ["RankingNames", "TokenSet", "Seed", "EXPERIMENTS", "ExperimentError", "ExperimentSkipped", "ExperimentPlan", "ExperimentSpec",
            "register_experiment", "get_experiment", "experiment_kind", "study_default"]

@@ -105,7 +105,7 @@ class EngineConfig(BaseModel):
     """What every trial of one database shares. A database written under another
     engine config is refused (see :class:`eventsae.experiments.db.TrialDB`)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     env: str = Field(description="identity of the env factory, e.g. 'metaworld' or 'toy'")
     policy: str = Field(description="identity of the policy, e.g. a checkpoint name")

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence, cast
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae.envs.base import CameraConfig
 from eventsae.envs.suites import instruction_index, task_spec
@@ -353,7 +353,7 @@ class ExpertDemoConfig(BaseModel):
     """Demonstrations for a suite: ``episodes`` per task on TRAIN_VARIATIONS[first_variation:...],
     episode seeds ``seed + k``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     suite: str = "default"
     tasks: list[str] | None = Field(default=None, description="Overrides the suite's task list")
@@ -366,6 +366,21 @@ class ExpertDemoConfig(BaseModel):
     image_size: int = Field(default=64, ge=8)
     camera: CameraConfig | None = None
     n_envs: int = Field(default=16, ge=1)
+
+    @field_validator("suite")
+    @classmethod
+    def _known_suite(cls, v: str) -> str:
+        from eventsae.envs.suites import get_suite
+
+        get_suite(v)  # a ValueError naming the suites
+        return v
+
+    @field_validator("tasks")
+    @classmethod
+    def _known_tasks(cls, v: list[str] | None) -> list[str] | None:
+        for t in v or []:
+            task_spec(t)  # a ValueError naming the tasks
+        return v
 
     def task_list(self) -> list[str]:
         from eventsae.envs.suites import get_suite

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, Field, SerializeAsAny, field_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
 
 from eventsae.policies.base import Policy, PolicyConfig, build_policy, policy_config
 from eventsae.policies.common import (
@@ -36,23 +36,25 @@ TRAIN_CONFIGS = Path(__file__).resolve().parent / "configs"  # built-in train co
 class TrainConfig(BaseModel):
     """Everything that determines a trained policy."""
 
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
     policy: SerializeAsAny[PolicyConfig]  # validated by its kind's registered config class
-    demos_per_task: int = 40
-    noise_std: float = 0.3
-    clean_fraction: float = 0.25
-    steps: int = 6000
-    batch_size: int = 64
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    warmup: int = 200
-    shift_pad: int = 3
-    label_sigma_bins: float = 1.5
-    seed: int = 0
-    threads: int = 2
-    eval_episodes: int = 20
+    demos_per_task: int = Field(default=40, gt=0)
+    noise_std: float = Field(default=0.3, ge=0)
+    clean_fraction: float = Field(default=0.25, ge=0, le=1)
+    steps: int = Field(default=6000, gt=0)
+    batch_size: int = Field(default=64, gt=0)
+    lr: float = Field(default=5e-4, gt=0)
+    weight_decay: float = Field(default=0.01, ge=0)
+    warmup: int = Field(default=200, ge=0)
+    shift_pad: int = Field(default=3, ge=0)
+    label_sigma_bins: float = Field(default=1.5, ge=0)
+    seed: int = Field(default=0, ge=0)
+    threads: int = Field(default=2, gt=0)
+    eval_episodes: int = Field(default=20, ge=0, description="held-out episodes per task for the success rates (0 = skip)")
     demo_cache: str | None = None
-    log_every: int = 100
-    max_minutes: float | None = Field(default=None, description="Stop early after this many minutes of training")
+    log_every: int = Field(default=100, gt=0)
+    max_minutes: float | None = Field(default=None, gt=0, description="Stop early after this many minutes of training")
 
     @field_validator("policy", mode="before")
     @classmethod
@@ -139,10 +141,9 @@ def train_policy(cfg: TrainConfig, demos: DemoArrays, instruction_sets: dict[str
     return policy, {"history": history, "train_seconds": time.time() - t0, "steps_done": step + 1, "n_examples": int(N)}
 
 
-def load_train_config(config: str) -> TrainConfig:
-    """A train config from a JSON/YAML file, or a built-in one by name (``token-vla``, ``flow-vla``)."""
-    import json
-
+def train_config_path(config: str) -> Path:
+    """The file of a train config: ``config`` itself, or the built-in config of that name (a PolicyError naming the
+    built-in ones otherwise)."""
     from eventsae.policies.base import PolicyError
 
     path = Path(config)
@@ -152,6 +153,14 @@ def load_train_config(config: str) -> TrainConfig:
             names = ", ".join(sorted(p.stem for p in TRAIN_CONFIGS.glob("*.json")))
             raise PolicyError(f"--config: no config file {config!r} and no built-in config of that name (built-in: {names})")
         path = builtin
+    return path
+
+
+def load_train_config(config: str) -> TrainConfig:
+    """A train config from a JSON/YAML file, or a built-in one by name (``token-vla``, ``flow-vla``)."""
+    import json
+
+    path = train_config_path(config)
     text = path.read_text()
     if path.suffix in (".yaml", ".yml"):
         import yaml

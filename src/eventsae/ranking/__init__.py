@@ -20,11 +20,11 @@ DEFAULT_K = 5  # top-K features per ranking, where a caller does not set it (a s
 class RankOptions(BaseModel):
     """The ranking options a user sets (the study's ``rank`` section, ``eventsae rank``'s options)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     w: int = Field(default=5, gt=0, description="window radius")
     edge: Literal["clamp", "drop"] = Field(default="clamp", description="events near an episode edge: clamp | drop")
     heatmap_features: int = Field(default=30, ge=0, description="columns of the heatmap (top features by R_event)")
-    seed: int = Field(default=0, description="seed of the random-alive draw")
+    seed: int = Field(default=0, ge=0, description="seed of the random-alive draw")
 
 
 __all__ = ["DEFAULT_K", "RANKINGS", "RANKING_TITLES", "RankOptions"]

@@ -21,6 +21,7 @@ import logging
 import shutil
 import tempfile
 from pathlib import Path
+from typing import cast
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 class ReportConfig(BaseModel):
     """What the report shows."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     title: str = "eventsae report"
     bundle_rows: int = Field(default=6, ge=1, description="recurring clusters shown as keyframe-bundle strips, per policy")
     heatmap_sites: list[str] | None = Field(default=None, description="sites with heatmaps (default: each policy's main site)")
@@ -81,7 +82,7 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
                 gallery_notes.append(f"{sub.label}: {g['note']}")
     heads = T.headline(run)
     has_head = any(h.get("raw_sr") or h["zero_out"] for h in heads)
-    t = lambda name: [tabs[name]] if tabs.get(name) is not None else []  # noqa: E731
+    t = lambda name: [cast(T.ReportTable, tabs[name])] if tabs.get(name) is not None else []  # noqa: E731
     secs = [
         Section("summary", "Headline numbers",
                 "Success rates (SR) with 95% Wilson intervals and changes in SR (ΔSR) with paired 95% intervals over the "

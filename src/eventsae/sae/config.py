@@ -57,7 +57,7 @@ class SAEConfigError(ValueError):
 class SAETrainConfig(BaseModel):
     """Settings of one BatchTopK SAE training run. ``None`` means "derive from the store"."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     preset: Literal["auto", "openvla", "pi05_backbone", "pi05_expert"] = "auto"
     d_sae: int | None = Field(default=None, gt=0)
@@ -83,7 +83,7 @@ class SAETrainConfig(BaseModel):
     shuffle_bytes: int = Field(default=256 * 2**20, gt=0, description="size of the in-memory shuffle buffer")
     checkpoint_every: int | None = Field(default=None, gt=0, description="steps between checkpoints (default: steps // 20, >= 10)")
     log_every: int | None = Field(default=None, gt=0)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0)
     threads: int | None = Field(default=None, gt=0)
 
 

@@ -11,7 +11,13 @@ from pydantic import Field
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.defs.zero_out import ZeroOutConfig
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment, study_default
+from eventsae.experiments.registry import (
+    ExperimentPlan,
+    ExperimentSpec,
+    RankingNames,
+    register_experiment,
+    study_default,
+)
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
     paired_outcomes,
@@ -27,7 +33,7 @@ from eventsae.ranking.scoring import RankingResult
 
 
 class AlphaSweepConfig(ZeroOutConfig):
-    rankings: list[str] = Field(default_factory=lambda: study_default("alpha_rankings"), description="rankings swept")
+    rankings: RankingNames = Field(default_factory=lambda: study_default("alpha_rankings"), description="rankings swept")
     alphas: list[float] = Field(default_factory=lambda: study_default("alphas"), description="values of α swept")
 
 

@@ -15,7 +15,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import rundir, stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment, study_default
+from eventsae.experiments.registry import (
+    ExperimentPlan,
+    ExperimentSpec,
+    Seed,
+    TokenSet,
+    register_experiment,
+    study_default,
+)
 from eventsae.experiments.run import TrialSetting, run_planned
 from eventsae.experiments.tables import paired_outcomes, power_columns, sr_columns
 from eventsae.experiments.trials import Condition, EngineConfig
@@ -25,11 +32,11 @@ from eventsae.rundir import RunDirError
 
 
 class FidelityConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str]
-    token_kind: str | None = Field(default=None, description="reconstruct only tokens of this kind (default: all)")
+    token_kind: TokenSet = Field(default=None, description="reconstruct only tokens of this kind (default: all)")
     offline_rows: int = Field(default=200_000, gt=0, description="activation rows sampled for FVE / L0 / alive")
-    seed: int = Field(default=study_default("seed"), description="seed of the sampled activation rows")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the sampled activation rows")
 
 
 def sae_offline_metrics(store, sae, *, max_rows: int = 200_000, seed: int = 0, batch: int = 8192) -> dict:

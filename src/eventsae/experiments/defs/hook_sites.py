@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment
+from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, TokenSet, register_experiment
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
     paired_outcomes,
@@ -26,10 +26,10 @@ from eventsae.ranking.scoring import RankingResult
 
 
 class HookSitesConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str] = Field(description="e.g. backbone.blocks.L.hook_resid_post and backbone.blocks.L.hook_mlp_out")
     k: int | None = Field(default=5, gt=0, description="event-aligned top-K zeroed per site")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
 
 
 def plan_hook_sites(cfg: HookSitesConfig, engine: EngineConfig, rankings: dict[str, RankingResult]) -> ExperimentPlan:

@@ -12,20 +12,27 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment, study_default
+from eventsae.experiments.registry import (
+    ExperimentPlan,
+    ExperimentSpec,
+    Seed,
+    TokenSet,
+    register_experiment,
+    study_default,
+)
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import finer_columns, paired_outcomes, power_columns, site_rankings, sr_columns
 from eventsae.experiments.trials import Condition, EngineConfig
 
 
 class JointDropoutConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str]
     n_features: int = Field(default=study_default("joint_dropout_features"), gt=0, description="features dropped together")
-    seeds: list[int] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
+    seeds: list[Seed] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
                              description="seeds of the feature draws, one condition each")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
 
 
 def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: dict[str, np.ndarray]) -> ExperimentPlan:

@@ -7,13 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae.experiments.context import ensure_codes, ensure_raw_codes
 from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentSkipped,
     ExperimentSpec,
+    Seed,
     register_experiment,
     study_default,
 )
@@ -24,14 +25,28 @@ from eventsae.rundir import RunDirError
 
 
 class ProbesConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str] = Field(default_factory=list, description="sites whose codes are probed")
-    folds: int = Field(default=study_default("probe_folds"), description="stratified cross-validation folds")
-    C: float = Field(default=1.0, description="inverse L2 strength of the logistic regression")
-    seed: int = Field(default=study_default("seed"), description="seed of the folds and of the shuffled-label reference")
+    folds: int = Field(default=study_default("probe_folds"), ge=2, description="stratified cross-validation folds")
+    C: float = Field(default=1.0, gt=0, description="inverse L2 strength of the logistic regression")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the folds and of the shuffled-label reference")
     aggregation: str = Field(default="kind_mean:action", description=(
         "token aggregation of the codes (see `eventsae codes`); the study uses each site's aggregation of its rank "
         "stage"))
+
+    @field_validator("aggregation")
+    @classmethod
+    def _parses(cls, v: str) -> str:
+        from pydantic import ValidationError
+
+        from eventsae.ranking.codes import AggregationConfig
+
+        try:
+            AggregationConfig.parse(v)
+        except ValidationError as exc:  # one line naming the parts of the text that are wrong
+            raise ValueError("; ".join(f"{'.'.join(map(str, e['loc'])) or 'aggregation'}: {e['msg']}"
+                                       for e in exc.errors())) from None
+        return v
 
 
 def run_probes(run_dir: Path, name: str, sae_codes, raw_codes, episodes: pd.DataFrame, cfg: ProbesConfig

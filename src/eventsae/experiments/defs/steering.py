@@ -15,6 +15,8 @@ from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
     ExperimentSpec,
+    Seed,
+    TokenSet,
     register_experiment,
     study_default,
 )
@@ -26,17 +28,17 @@ from eventsae.rundir import RunDirError
 
 
 class SteeringConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
-    feature: int | None = Field(default=None, description="default: the top event-aligned feature")
+    feature: int | None = Field(default=None, ge=0, description="default: the top event-aligned feature")
     alpha: float | None = Field(default=study_default("steering_alpha"), description="a fixed α (default: rho × mean ‖x‖)")
     rho: float = Field(default=study_default("steering_rho"), gt=0, description=(
         "α = rho × mean ‖x‖ of the site's recorded activations (of the edited token kind), so that the update is "
         "rho times the typical hidden-state norm"))
-    random_seeds: list[int] = Field(default_factory=lambda: study_default("steering_random_seeds"),
+    random_seeds: list[Seed] = Field(default_factory=lambda: study_default("steering_random_seeds"),
                                     description="seeds of the random unit vectors, one control each")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(default=study_default("seed"), description="seed of the norm sample and of the bootstrap")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the norm sample and of the bootstrap")
 
 
 def site_norm_alpha(run_dir: Path, site: str, token_kind: str | None, rho: float, seed: int) -> float:

@@ -16,6 +16,8 @@ from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSkipped,
     ExperimentSpec,
+    Seed,
+    TokenSet,
     register_experiment,
     study_default,
 )
@@ -27,12 +29,12 @@ from eventsae.rundir import RunDirError
 
 
 class TargetOffTargetConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
     clusters_per_task: int = Field(default=study_default("target_offtarget_clusters_per_task"), gt=0,
                                    description="event clusters drawn per task")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(default=study_default("seed"), description="seed of the cluster and off-task draws")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the cluster and off-task draws")
 
 
 def plan_target_offtarget(cfg: TargetOffTargetConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:

@@ -11,7 +11,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, register_experiment, study_default
+from eventsae.experiments.registry import (
+    ExperimentPlan,
+    ExperimentSpec,
+    RankingNames,
+    Seed,
+    TokenSet,
+    register_experiment,
+    study_default,
+)
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
     finer_columns,
@@ -28,12 +36,12 @@ from eventsae.ranking.scoring import RankingResult
 
 
 class ZeroOutConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
     k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
-    rankings: list[str] = Field(default_factory=lambda: list(RANKINGS), description="rankings whose top-K are zeroed")
-    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    rankings: RankingNames = Field(default_factory=lambda: list(RANKINGS), description="rankings whose top-K are zeroed")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
 
 
 def plan_zero_out(cfg: ZeroOutConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:

@@ -14,6 +14,8 @@ from eventsae.experiments.defs import zero_out
 from eventsae.experiments.registry import (
     ExperimentSkipped,
     ExperimentSpec,
+    Seed,
+    TokenSet,
     get_experiment,
     register_experiment,
     study_default,
@@ -24,10 +26,10 @@ from eventsae.rundir import RunDirError
 
 
 class ZeroOutStreamsConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
-    token_kind: str | None = Field(default=None, description="edit only tokens of this kind (default: all)")
-    seed: int = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
 
 
 def other_stream_sites(run_dir) -> dict[str, str]:
