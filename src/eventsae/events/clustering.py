@@ -155,7 +155,7 @@ def cluster_events(events: pd.DataFrame, desc: np.ndarray, cfg: ClusterConfig) -
     events["cluster"] = cluster.astype(str)
     table = pd.DataFrame(rows)
     rec = dict(zip(table["cluster"], table["recurring"])) if len(table) else {}
-    events["recurring"] = events["cluster"].map(rec).astype(bool)
+    events["recurring"] = events["cluster"].map(rec).astype(bool)  # pyright: ignore[reportArgumentType]
     for w in warnings:
         log.warning("events: %s", w)
     return events, table, warnings

@@ -43,7 +43,7 @@ import os
 import re
 from collections import Counter
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 import pandas as pd
@@ -125,7 +125,7 @@ def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> l
     dist = np.linalg.norm(ee - obj, axis=1) if have_obj else None
     w = cfg.window
     if have_obj:
-        near = dist <= cfg.contact_radius
+        near = cast(np.ndarray, dist) <= cfg.contact_radius  # have_obj: dist is set
 
         def near_window(t: int) -> bool:
             return bool(near[max(0, t - w) : t + w + 1].any())
@@ -148,7 +148,8 @@ def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> l
         elif contact[t]:
             out.append("contact")
         elif t < first_engage and (
-            (dist[a] - dist[b] > cfg.approach_eps) if have_obj else (speed[a : b + 1].max() > cfg.min_speed)
+            (cast(np.ndarray, dist)[a] - cast(np.ndarray, dist)[b] > cfg.approach_eps) if have_obj
+            else (speed[a : b + 1].max() > cfg.min_speed)
         ):
             out.append("pre_grasp")
         elif t > last_release >= 0:
@@ -274,8 +275,8 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     table = pd.read_parquet(lay.cluster_table)
     if config.only_recurring:
         keep = set(table.loc[table["recurring"], "cluster"])
-        events = events[events["cluster"].isin(keep)]
-        table = table[table["recurring"]]
+        events = cast(pd.DataFrame, events[events["cluster"].isin(keep)])  # pyright: ignore[reportArgumentType] (isin takes a set)
+        table = cast(pd.DataFrame, table[table["recurring"]])
     rollouts = Rollouts.open(run_dir)
     labels: dict[str, dict[str, Any]] = {}
     failures: dict[str, dict[str, Any]] = {}
@@ -317,6 +318,7 @@ def _vlm_labels(lay: RunLayout, vc: VLMConfig, table: pd.DataFrame,
     cache_dir = lay.events / "vlm_cache"
     down: str | None = None
     frames_cache: dict[int, np.ndarray] = {}
+    row: Any  # a row namedtuple of the cluster table
     try:
         for row in track(list(table.itertuples(index=False)), description="VLM cluster labels", transient=True):
             cid = row.cluster
@@ -324,7 +326,7 @@ def _vlm_labels(lay: RunLayout, vc: VLMConfig, table: pd.DataFrame,
                 failures[cid] = {"error": f"not attempted: {down}", "attempts": 0}
                 continue
             m = (full_events["cluster"] == cid).to_numpy()
-            sub = full_events[m]
+            sub = cast(pd.DataFrame, full_events[m])
             ex = _exemplars(sub, all_desc[m] if all_desc is not None and len(all_desc) == len(full_events) else None, vc.n_clips)
             clips = _exemplar_clips(ex, rollouts, frames_cache, vc.image_scale)
             instr = str(sub["instruction"].mode().iloc[0])
@@ -350,6 +352,7 @@ def _exemplar_clips(ex: pd.DataFrame, rollouts: Rollouts, frames_cache: dict[int
     from eventsae.events.bundles import strip_indices, upscale
 
     clips = []
+    r: Any  # a row namedtuple of ex
     for r in ex.itertuples(index=False):
         if r.episode not in frames_cache:
             frames_cache[r.episode] = rollouts.frames(int(r.episode))

@@ -19,7 +19,7 @@ from __future__ import annotations
 import io
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 import pandas as pd
@@ -102,20 +102,20 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
         atomic_write_json(sdir / "failures.json", {"failures": failures})
         raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / 'failures.json'}")
     frame_emb = strips.queue.embeddings()
-    kf = kf[strips.keep].reset_index(drop=True)
+    kf = cast(pd.DataFrame, kf[strips.keep]).reset_index(drop=True)
     strip_rows = strips.strip_rows[strips.keep]
     bundles = [b for b, k in zip(strips.bundles, strips.keep) if k]
 
     desc, events, table, cwarn = _describe_and_cluster(kf, frame_emb, strip_rows, config, kf_path)
     warnings.extend(cwarn)
     events["bundle"] = bundles
-    events = events[[c for c in _EVENT_COLUMNS if c in events.columns]]
+    events = cast(pd.DataFrame, events[[c for c in _EVENT_COLUMNS if c in events.columns]])
     _write_clusters(lay, events, table, desc, config.write_bundles)
     source, suite = _write_stats(run_dir, lay, events, table, rollouts, config.figure)
     atomic_write_json(sdir / "warnings.json", {"warnings": warnings})
     atomic_write_json(sdir / "failures.json", {"failures": failures})
-    summary = {"events": int(len(events)), "episodes": int(events["episode"].nunique()), "clusters": int(len(table)),
-               "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,
+    summary = {"events": int(len(events)), "episodes": int(events["episode"].nunique()), "clusters": int(len(table)),  # pyright: ignore[reportArgumentType]
+               "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,  # pyright: ignore[reportArgumentType]
                "source": source, "suite": suite, "failed_episodes": [f["episode"] for f in failures],
                "warnings": len(warnings)}
     mark_complete(sdir, summary)
@@ -129,7 +129,7 @@ def _read_keyframes(kf_path: Path, config: EventsConfig) -> pd.DataFrame:
 
     kf = pd.read_parquet(kf_path)
     if config.episodes != "all":
-        kf = kf[kf["success"] == (config.episodes == "success")]
+        kf = cast(pd.DataFrame, kf[kf["success"] == (config.episodes == "success")])
     if kf.empty:
         raise RunDirError(f"{kf_path}: no keyframes among the {config.episodes!r} episodes")
     return kf.sort_values(["task", "episode", "t"], kind="stable").reset_index(drop=True)
@@ -284,6 +284,7 @@ def _write_clusters(lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, d
     atomic_write_bytes(lay.descriptors, buf.getvalue())
 
     if write_bundles:  # give each bundle its cluster
+        row: Any  # a row namedtuple of events' columns
         for row in events.itertuples(index=False):
             mp = out / row.bundle / "meta.json"
             if mp.exists():
@@ -302,7 +303,7 @@ def _write_stats(run_dir: Path, lay: RunLayout, events: pd.DataFrame, table: pd.
     out = lay.events
     source, suite = run_source(run_dir)
     eps_per_task = events.groupby("task")["episode"].nunique().to_dict()
-    stats = event_stats(events, table, events["episode"].nunique(), source, suite)
+    stats = event_stats(events, table, events["episode"].nunique(), source, suite)  # pyright: ignore[reportArgumentType]
     atomic_write_text(lay.event_stats, stats.to_csv(index=False))
     atomic_write_text(out / "event_stats.md", markdown_table(stats, ".2f", right_align_numbers=True))
     atomic_write_text(out / "event_stats_by_task.csv", event_stats_by_task(events, table, eps_per_task).to_csv(index=False))

@@ -167,7 +167,7 @@ class _EpisodePlan:
 
 
 def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int, length: int | None = None) -> _EpisodePlan:
-    last = int(idx["step"].max())
+    last = int(idx["step"].max())  # pyright: ignore[reportArgumentType]
     length = last + 1 if length is None else int(length)
     if last >= length:
         raise RunDirError(f"episode {episode}: activation rows at step {last} but the recorded episode has {length} steps")
@@ -290,7 +290,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     if cfg.aggregation.mode == "kind_mean" and cfg.aggregation.token_kind == PREDICTS_ACTION:
         cols.append(PREDICTS_ACTION)
     recorded = _recorded_lengths(run_dir)
-    lengths = {e: recorded.get(e, int(store.index([e], ["step"])["step"].max()) + 1) for e in episodes}
+    lengths = {e: recorded.get(e, int(store.index([e], ["step"])["step"].max()) + 1) for e in episodes}  # pyright: ignore[reportArgumentType]
     n_total = sum(lengths.values())
     m = int(sae.d_sae)
     tmp = out / "codes.zarr.tmp"
@@ -348,7 +348,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
         shutil.rmtree(final)
     tmp.rename(final)
     summary = {"n_steps": n_total, "n_episodes": len(episodes), "n_features": m, "n_alive": int((fire_eps > 0).sum()),
-               "n_rows_dropped": int(ep_df["n_rows_dropped"].sum()), "n_steps_filled": int(ep_df["n_steps_filled"].sum())}
+               "n_rows_dropped": int(ep_df["n_rows_dropped"].sum()), "n_steps_filled": int(ep_df["n_steps_filled"].sum())}  # pyright: ignore[reportArgumentType]
     rundir.mark_complete(out, summary)
     log.info("codes %s: %s", cfg.site, summary)
     return out

@@ -49,7 +49,7 @@ import threading
 from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import pandas as pd
@@ -155,7 +155,7 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     ev = events.copy()
     n_all = len(ev)
     if recurring_only:
-        ev = ev[ev["recurring"].astype(bool)]
+        ev = cast(pd.DataFrame, ev[ev["recurring"].astype(bool)])
     n_not_recurring = n_all - len(ev)
     if ev.empty:
         raise RunDirError("no events to score: every event belongs to a non-recurring cluster" if n_all else "no events")
@@ -175,7 +175,7 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     n_near = int(near.sum())
     if edge == "drop":
         keep = ~near
-        ev, start, length, t = ev[keep], start[keep], length[keep], t[keep]
+        ev, start, length, t = cast(pd.DataFrame, ev[keep]), start[keep], length[keep], t[keep]
         if ev.empty:
             raise RunDirError(f"every event lies within w={w} steps of an episode edge; use edge='clamp'")
     elif edge != "clamp":
@@ -183,9 +183,9 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     ev = ev.assign(episode=ev["episode"].astype(int), task=ev["task"].astype(str), cluster=ev["cluster"].astype(str),
                    _start=start, _t=t)
     blocks, block_of = _step_blocks(codes.episodes, block_steps)
-    ev["block"] = ev["episode"].map(block_of).to_numpy()
+    ev["block"] = ev["episode"].map(block_of).to_numpy()  # pyright: ignore[reportArgumentType]
     # Clusters in a fixed order: by task, then cluster id.
-    keys = ev[["task", "cluster"]].drop_duplicates().sort_values(["task", "cluster"]).reset_index(drop=True)
+    keys = cast(pd.DataFrame, ev[["task", "cluster"]]).drop_duplicates().sort_values(["task", "cluster"]).reset_index(drop=True)
     keys["r"] = np.arange(len(keys))
     ev = ev.merge(keys, on=["task", "cluster"], how="left")
     ev = ev.sort_values(["block", "r", "episode", "_t"], kind="stable").reset_index(drop=True)
@@ -194,13 +194,13 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     ln = ep_tab.loc[ev["episode"].to_numpy(), "length"].to_numpy()[:, None]
     local = np.clip(local, 0, ln - 1)
     rows = ev["_start"].to_numpy()[:, None] + local
-    gkey = ev["r"].to_numpy() * (int(ev["episode"].max()) + 1) + ev["episode"].to_numpy()
+    gkey = ev["r"].to_numpy() * (int(ev["episode"].max()) + 1) + ev["episode"].to_numpy()  # pyright: ignore[reportArgumentType]
     new_group = np.r_[True, gkey[1:] != gkey[:-1]]
     ev["g"] = np.cumsum(new_group) - 1
     grp = ev.groupby("g", sort=True).agg(r=("r", "first"), n=("t", "size"))
     cl = ev.groupby("r", sort=True).agg(task=("task", "first"), cluster=("cluster", "first"), n_events=("t", "size"),
                                         n_episodes=("episode", "nunique")).reset_index()
-    table = ev[["episode", "task", "cluster", "t", "r", "g", "block"]].copy()
+    table = cast(pd.DataFrame, ev[["episode", "task", "cluster", "t", "r", "g", "block"]]).copy()
     return PreparedEvents(table=table, rows=rows.astype(np.int64), clusters=cl, group_cluster=grp["r"].to_numpy(),
                           group_count=grp["n"].to_numpy(), blocks=blocks,
                           n_dropped_edge=n_near if edge == "drop" else 0, n_clamped_edge=n_near if edge == "clamp" else 0,
@@ -229,6 +229,7 @@ def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: i
     with ThreadPoolExecutor(max_workers=1) as pool:
         nxt = pool.submit(codes.read, *blocks[0], f0, f1) if blocks else None
         for b in range(len(blocks)):
+            assert nxt is not None  # submitted for every block
             tile = nxt.result()
             nxt = pool.submit(codes.read, *blocks[b + 1], f0, f1) if b + 1 < len(blocks) else None
             yield b, tile
@@ -351,7 +352,7 @@ class _TileScorer:
 
 
 def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
-                     *, w: int, edge: str = "clamp", features: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                     *, w: int, edge: str = "clamp", features: np.ndarray | None = None) -> dict[str, Any]:
     """The Appendix D formulas applied literally, one feature at a time (slow; a reference).
 
     ``z`` [n_steps, m] dense codes; ``events`` with episode, task, cluster, t (already
