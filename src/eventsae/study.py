@@ -32,11 +32,12 @@ import time
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from eventsae import rundir
 
 # the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
+from eventsae.experiments.registry import RankingNames, Seed
 from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
 from eventsae.layout import RunLayout
 from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
@@ -55,7 +56,7 @@ STAGES = STAGE_NAMES  # the stage table is eventsae.pipeline.STAGES
 class PolicyPlan(BaseModel):
     """One policy of the study and where it is probed."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = Field(description="built-in policy name or checkpoint folder")
     label: str | None = Field(default=None, description="sub-run folder name (default: the policy's name)")
     sites: list[str] = Field(min_length=1, description=(
@@ -92,14 +93,14 @@ class PolicyPlan(BaseModel):
 
 
 class RecordSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     episodes_per_task: int = Field(default=50, gt=0)
     batch_size: int = Field(default=10, gt=0)
-    image_size: int = 64
+    image_size: int = Field(default=64, gt=0)
     activation_dtype: Literal["float16", "float32"] = "float16"
     token_kinds: list[str] | None = None
     max_steps: int | None = Field(default=None, gt=0)
-    seed: int = 0
+    seed: Seed = 0
 
 
 RankSettings = RankOptions  # the study's rank section is eventsae rank's options
@@ -108,10 +109,10 @@ RankSettings = RankOptions  # the study's rank section is eventsae rank's option
 class ExperimentSettings(BaseModel):
     """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     episodes_per_task: int = Field(default=50, gt=0, description="episode seeds per task, shared by every condition")
     tasks: list[str] | None = Field(default=None, description="tasks of the closed-loop trials (default: every recorded task)")
-    seed_base: int = 0
+    seed_base: Seed = 0
     batch_size: int = Field(default=10, gt=0, description="trials of one condition on one task per batch")
     group_rows: int | None = Field(default=None, gt=0, description=(
         "env rows stepped together: batches of several conditions on one task share one policy forward per step "
@@ -121,28 +122,36 @@ class ExperimentSettings(BaseModel):
     fidelity: bool = True
     zero_out: bool = True
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
-    alpha_rankings: list[str] = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
+    alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
     joint_dropout_features: int = Field(default=16, gt=0)
-    joint_dropout_seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
+    joint_dropout_seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
     steering: bool = True
     steering_rho: float = Field(default=1.54, gt=0, description=(
         "α = rho × mean ‖x‖ at the site, so that the update is rho times the typical hidden-state norm (the paper's "
         "α = 150 gave rho = 1.54 on OpenVLA)"))
     steering_alpha: float | None = Field(default=None, description="a fixed α instead of steering_rho")
-    steering_random_seeds: list[int] = Field(default_factory=lambda: [0])
+    steering_random_seeds: list[Seed] = Field(default_factory=lambda: [0])
     hook_sites: bool = False
     probes: bool = True
     probe_folds: int = Field(default=5, ge=2)
     gallery_features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
     gallery_frames: int = Field(default=6, ge=2)
-    seed: int = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
+    seed: Seed = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
+
+    @field_validator("group_rows")
+    @classmethod
+    def _rows_hold_a_batch(cls, v: int | None, info: ValidationInfo) -> int | None:
+        batch = info.data.get("batch_size")
+        if v is not None and batch is not None and v < batch:
+            raise ValueError(f"group_rows = {v} is smaller than batch_size = {batch}")
+        return v
 
 
 class StudyConfig(BaseModel):
     """Everything ``eventsae demo`` does. Sub-configs of stages are those stages' own typed configs."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     profile: str = "quick"
     suite: str = "default"
     tasks: list[str] | None = Field(default=None, description="subset of the suite's tasks (default: all)")

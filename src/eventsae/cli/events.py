@@ -12,31 +12,8 @@ from typing import Any, Optional
 
 import typer
 
+from eventsae.cli.options import ConfigFields
 from eventsae.layout import RunLayout
-
-
-def _load(path: Path | None) -> dict[str, Any]:
-    if path is None:
-        return {}
-    text = Path(path).read_text()
-    if Path(path).suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
-        data = yaml.safe_load(text) or {}
-    else:
-        data = json.loads(text)
-    if not isinstance(data, dict):
-        raise typer.BadParameter(f"{path} must hold a mapping of config fields")
-    return data
-
-
-def _set(d: dict[str, Any], dotted: str, value: Any) -> None:
-    if value is None:
-        return
-    *head, last = dotted.split(".")
-    for k in head:
-        d = d.setdefault(k, {})
-    d[last] = value
 
 
 def _parse_value(v: str) -> Any:
@@ -60,10 +37,12 @@ def keyframes_cmd(
 
     from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 
-    d = _load(config)
-    for k, v in (("eta", eta), ("metric", metric), ("gripper_waypoints", gripper_waypoints), ("strict", strict)):
-        _set(d, k, v)
-    out = run_keyframes(run, KeyframesConfig(**d))
+    d = ConfigFields(config, what="KeyframesConfig fields")
+    d.set("eta", eta)
+    d.set("metric", metric)
+    d.set("gripper_waypoints", gripper_waypoints, "--gripper-waypoints/--no-gripper-waypoints")
+    d.set("strict", strict, "--strict/--no-strict")
+    out = run_keyframes(run, d.build(KeyframesConfig))
     df = pd.read_parquet(out)
     typer.echo(f"{len(df)} keyframes over {df.episode.nunique()} episodes "
                f"({len(df) / max(df.episode.nunique(), 1):.2f} per rollout) -> {out}")
@@ -83,21 +62,27 @@ def events_cmd(
     batch_size: Optional[int] = typer.Option(None, help="Frames per encoder call."),
 ) -> None:
     """Keyframe bundles, descriptors and task-local event clusters; tab:event-stats and fig:cluster-space."""
+    from eventsae.events.encoders import available_encoders
     from eventsae.events.stage import EventsConfig, run_events
 
-    d = _load(config)
-    _set(d, "encoder.name", encoder)
+    d = ConfigFields(config, what="EventsConfig fields")
+    d.set("encoder.name", encoder, "--encoder")
     for opt in encoder_option:
         if "=" not in opt:
-            raise typer.BadParameter(f"--encoder-option expects KEY=VALUE, got {opt!r}")
+            raise typer.BadParameter(f"expects KEY=VALUE, got {opt!r}", param_hint=["--encoder-option"])
         k, v = opt.split("=", 1)
-        _set(d, f"encoder.options.{k}", _parse_value(v))
-    _set(d, "clustering.distance_threshold", threshold)
-    _set(d, "clustering.coverage_threshold", coverage)
-    _set(d, "episodes", episodes)
-    _set(d, "write_bundles", bundles)
-    _set(d, "batch_size", batch_size)
-    s = run_events(run, EventsConfig(**d))
+        d.set(f"encoder.options.{k}", _parse_value(v), "--encoder-option")
+    d.set("clustering.distance_threshold", threshold, "--threshold")
+    d.set("clustering.coverage_threshold", coverage, "--coverage")
+    d.set("episodes", episodes)
+    d.set("write_bundles", bundles, "--bundles/--no-bundles")
+    d.set("batch_size", batch_size)
+    cfg = d.build(EventsConfig)
+    if cfg.encoder.name not in available_encoders():  # checked before the stage writes anything
+        msg = f"unknown visual encoder {cfg.encoder.name!r}; registered: {', '.join(available_encoders())}"
+        raise typer.BadParameter(msg if encoder is not None else f"{config}: encoder.name: {msg}",
+                                 param_hint=["--encoder" if encoder is not None else "--config"])
+    s = run_events(run, cfg)
     typer.echo(f"{s['events']} events in {s['clusters']} clusters ({s['recurring']} recurring) "
                f"over {s['episodes']} episodes -> {RunLayout(run).events}")
 
@@ -115,13 +100,13 @@ def annotate_cmd(
     """A phrase and phase per event cluster -> <run>/events/labels.json."""
     from eventsae.events.labels import AnnotateConfig, run_annotate
 
-    d = _load(config)
-    _set(d, "backend", backend)
-    _set(d, "vlm.base_url", base_url)
-    _set(d, "vlm.model", model)
-    _set(d, "vlm.api_key_env", api_key_env)
-    _set(d, "only_recurring", only_recurring)
-    s = run_annotate(run, AnnotateConfig(**d))
+    d = ConfigFields(config, what="AnnotateConfig fields")
+    d.set("backend", backend)
+    d.set("vlm.base_url", base_url, "--base-url")
+    d.set("vlm.model", model, "--model")
+    d.set("vlm.api_key_env", api_key_env, "--api-key-env")
+    d.set("only_recurring", only_recurring, "--only-recurring/--all-clusters")
+    s = run_annotate(run, d.build(AnnotateConfig))
     typer.echo(f"labelled {s['labelled']} of {s['clusters']} clusters ({s['source']})"
                + (f"; {len(s['failed'])} failed, see {RunLayout(run).labels_failures}" if s["failed"] else ""))
     if s["failed"]:
@@ -138,6 +123,11 @@ def event_stats_cmd(
     from eventsae.io import markdown_table
     from eventsae.rundir import atomic_write_text
 
+    if out is not None and out.suffix not in (".csv", ".md"):
+        raise typer.BadParameter(f"{out}: the table is written as .csv or .md", param_hint=["--out"])
+    missing = [str(r) for r in run if not r.is_dir()]
+    if missing:
+        raise typer.BadParameter(f"{', '.join(missing)}: no such run directory", param_hint=["--run"])
     df = combine_event_stats(list(run))
     text = markdown_table(df, ".2f", right_align_numbers=True)
     if out is not None:

@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 
 
 class DescriptorConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     weight_visual: float = Field(default=1.0, ge=0)
     weight_state: float = Field(default=0.5, ge=0)
@@ -43,7 +43,7 @@ class DescriptorConfig(BaseModel):
 
 
 class ClusterConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     distance_threshold: float = Field(default=0.18, gt=0, description="cosine distance at which the dendrogram is cut")
     linkage: Literal["average", "complete", "single"] = "average"

@@ -68,7 +68,7 @@ PHASE_TEXT = {
 
 
 class KinematicConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     window: int = Field(default=5, ge=0, description="steps around the keyframe that count as 'at' the event")
     contact_radius: float = Field(default=0.05, ge=0, description="end effector within this of the object: contact (m)")
@@ -78,7 +78,7 @@ class KinematicConfig(BaseModel):
 
 
 class VLMConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     base_url: str = "http://127.0.0.1:8000/v1"
     model: str = ""
@@ -97,7 +97,7 @@ class VLMConfig(BaseModel):
 class AnnotateConfig(BaseModel):
     """Config of the ``annotate`` stage."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     backend: Literal["kinematic", "vlm"] = "kinematic"
     only_recurring: bool = Field(default=False, description="label only recurring clusters")

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 
 class EncoderConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str = Field(default="efficientnet-lite0", description="a registered encoder (see eventsae.events.encoders)")
     options: dict[str, Any] = Field(default_factory=dict, description='e.g. {"image_size": 128} or {"path": "/models/siglip"}')
@@ -54,7 +54,7 @@ class EncoderConfig(BaseModel):
 class EventsConfig(BaseModel):
     """Config of the ``events`` stage (paper tab:hparams-clustering defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     offsets: list[int] = Field(default_factory=lambda: list(STRIP_OFFSETS), description="strip frame offsets")
     clip_radius: int = Field(default=8, ge=0, description="the clip shows frames t - r .. t + r")

@@ -71,7 +71,7 @@ log = logging.getLogger(__name__)
 class AggregationConfig(BaseModel):
     """How per-token codes become one code per env step (see the module docstring)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     mode: Literal["kind_mean", "mean", "last"] = "kind_mean"
     token_kind: str | None = "action"
@@ -120,7 +120,7 @@ class AggregationConfig(BaseModel):
 
 
 class CodesConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     site: str
     aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
