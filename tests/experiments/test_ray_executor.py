@@ -196,7 +196,8 @@ def test_cli_documents_and_passes_the_ray_flags(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     for flag in ("--ray-address", "--ray-dashboard", "--ray-allow-nonloopback"):
         assert flag in res.output
-    assert "127.0.0.1" in res.output and "run code as you" in res.output
+    text = " ".join(res.output.replace("│", " ").split())  # help wraps with the width of the option column
+    assert "127.0.0.1" in text and "run code as you" in text
 
     made = []
 
