@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from eventsae import __version__
-from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: F401 (callers move to eventsae.io)
+from eventsae.io import atomic_write_json
 
 if TYPE_CHECKING:
     from zarr.core.array_spec import ArrayConfigParams

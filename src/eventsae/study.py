@@ -39,6 +39,7 @@ from eventsae import rundir
 # the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
 from eventsae.experiments.registry import RankingNames, Seed
 from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
+from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
 from eventsae.ranking import RankOptions
@@ -328,7 +329,7 @@ class Timings:
     def save(self) -> None:
         stages = [self.entries[k] for k in self.order]
         total = sum(e["seconds"] or 0 for e in stages if e["status"] == "ran")
-        rundir.atomic_write_json(self.path, {"stages": stages, "seconds_ran_total": round(total, 2)})
+        atomic_write_json(self.path, {"stages": stages, "seconds_ran_total": round(total, 2)})
 
 
 # ---------------------------------------------------------------------------------------

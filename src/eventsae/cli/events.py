@@ -120,8 +120,7 @@ def event_stats_cmd(
 ) -> None:
     """tab:event-stats over several runs (source policy x suite rows)."""
     from eventsae.events.summary import combine_event_stats
-    from eventsae.io import markdown_table
-    from eventsae.rundir import atomic_write_text
+    from eventsae.io import atomic_write_text, markdown_table
 
     if out is not None and out.suffix not in (".csv", ".md"):
         raise typer.BadParameter(f"{out}: the table is written as .csv or .md", param_hint=["--out"])

@@ -748,8 +748,9 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     import pandas as pd
     from rich.progress import track
 
+    from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
 
     config = config or KeyframesConfig()
     run_dir = Path(run_dir)

@@ -247,8 +247,9 @@ def annotate_stage_dir(run_dir: Path, config: AnnotateConfig) -> Path:
 
 def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[str, Any]:
     """The ``annotate`` stage: a phrase and phase per event cluster -> labels.json."""
+    from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or AnnotateConfig()
     run_dir = Path(run_dir)

@@ -77,8 +77,9 @@ _EVENT_COLUMNS = ["episode", "task", "instruction", "success", "t", "rank", "T",
 def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, Any]:
     """Run the ``events`` stage on a run directory; returns the completion summary."""
     from eventsae.events.encoders import make_encoder
+    from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, atomic_write_json, is_complete, mark_complete, prepare_stage, read_json
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
 
     config = config or EventsConfig()
     run_dir = Path(run_dir)
@@ -272,8 +273,8 @@ def _describe_and_cluster(kf: pd.DataFrame, frame_emb: np.ndarray, strip_rows: n
 def _write_clusters(lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, desc: np.ndarray,
                     write_bundles: bool) -> None:
     """clusters.parquet, cluster_table.parquet/.csv, descriptors.npy, and each bundle's cluster in its meta.json."""
-    from eventsae.io import atomic_write_parquet
-    from eventsae.rundir import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+    from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_parquet, atomic_write_text
+    from eventsae.rundir import read_json
 
     out = lay.events
     atomic_write_parquet(lay.clusters, events)
@@ -297,8 +298,7 @@ def _write_stats(run_dir: Path, lay: RunLayout, events: pd.DataFrame, table: pd.
                  figure: bool) -> tuple[str, str]:
     """event_stats.csv/.md, event_stats_by_task.csv and (when figure) cluster_space.png; returns (source, suite)."""
     from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
-    from eventsae.io import markdown_table
-    from eventsae.rundir import atomic_write_text
+    from eventsae.io import atomic_write_text, markdown_table
 
     out = lay.events
     source, suite = run_source(run_dir)

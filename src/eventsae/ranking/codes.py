@@ -59,7 +59,7 @@ import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae import rundir
-from eventsae.io import atomic_write_npz, atomic_write_parquet
+from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parquet
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
 from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read
@@ -447,7 +447,7 @@ def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "fl
     if (path / "codes.zarr").exists():
         shutil.rmtree(path / "codes.zarr")
     tmp.rename(path / "codes.zarr")
-    rundir.atomic_write_json(path / "config.json", {"config": config or {"source": "write_codes"}})
+    atomic_write_json(path / "config.json", {"config": config or {"source": "write_codes"}})
     rundir.mark_complete(path, {"n_steps": n_total, "n_features": m})
     return path
 

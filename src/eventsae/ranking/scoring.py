@@ -56,7 +56,7 @@ import pandas as pd
 from pydantic import Field
 
 from eventsae import rundir
-from eventsae.io import atomic_write_npz, atomic_write_parquet, markdown_table
+from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, markdown_table
 from eventsae.layout import RunLayout
 from eventsae.ranking import DEFAULT_K, RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
@@ -505,11 +505,11 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
                      R_task=scores.R_task, alive=scores.alive)
     atomic_write_parquet(out / "clusters.parquet", clusters.drop(columns=["r"], errors="ignore"))
     atomic_write_parquet(out / "features.parquet", feats)
-    rundir.atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
+    atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
     ov = overlap_table(ranks, cfg.k)
-    rundir.atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
-    rundir.atomic_write_text(out / "overlap.md", markdown_table(ov))
-    rundir.atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
+    atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
+    atomic_write_text(out / "overlap.md", markdown_table(ov))
+    atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
     summary = {"n_events_scored": len(prep.table), "n_events_not_recurring": prep.n_not_recurring,
                "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
