@@ -115,3 +115,14 @@ def test_evaluate_keeps_earlier_option_names_and_refuses_bad_values(cli, toy_run
     assert "Joint dropout of random active features" in res.output
     res = cli.invoke(app, ["evaluate", "zero-out", *base, "--k", "0"])
     assert res.exit_code == 2 and "--k" in res.output
+
+
+def test_experiment_options_show_their_defaults():
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    res = CliRunner().invoke(app, ["evaluate", "steering", "--help"], env={"COLUMNS": "250", "TERM": "dumb"})
+    text = " ".join(res.output.replace("│", " ").split())
+    assert res.exit_code == 0 and "[default: 1.54]" in text, text

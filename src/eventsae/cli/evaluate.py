@@ -258,7 +258,7 @@ def _config_options(spec) -> list[inspect.Parameter]:
         default = None if field.is_required() else field.get_default(call_default_factory=True)
         shown = ",".join(map(str, default)) if isinstance(default, list) else default
         help = (field.description or name.replace("_", " ")) + (" (comma-separated)" if _is_list(field) else "")
-        help += "" if shown is None else f" [default: {shown}]"
+        help += "" if shown is None else f" \\[default: {shown}]"  # escaped: rich would read [..] as markup
         out.append(_option(name, annotation, ... if field.is_required() else None, *decls, help=help,
                            panel=command_name(spec.name), show_default=False))
     return out
