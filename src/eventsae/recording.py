@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from eventsae.envs.suites import SuiteName
 from eventsae.layout import RunLayout
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
@@ -38,7 +39,7 @@ class RecordConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = "token-vla"
-    suite: str = "default"
+    suite: SuiteName = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = Field(10, gt=0)
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
@@ -50,14 +51,6 @@ class RecordConfig(BaseModel):
     seed: int = Field(0, ge=0)
     max_steps: int | None = Field(None, gt=0, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
-
-    @field_validator("suite")
-    @classmethod
-    def _known_suite(cls, v: str) -> str:
-        from eventsae.envs.suites import get_suite
-
-        get_suite(v)  # a ValueError naming the suites
-        return v
 
     @field_validator("tasks")
     @classmethod

@@ -20,6 +20,9 @@ the same placement on every machine. Indices are split into disjoint ranges:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from pydantic import AfterValidator
 
 TRAIN_VARIATIONS = range(0, 100_000)
 """Variation indices used for demonstrations and training."""
@@ -148,6 +151,15 @@ def get_suite(name: str) -> list[str]:
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}; valid suites: {', '.join(sorted(SUITES))}")
     return list(SUITES[name])
+
+
+def known_suite(name: str) -> str:
+    """``name`` when it is a suite (a ValueError listing the suites otherwise): a pydantic ``AfterValidator``."""
+    get_suite(name)
+    return name
+
+
+SuiteName = Annotated[str, AfterValidator(known_suite)]
 
 
 def task_spec(task: str) -> TaskSpec:

@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from eventsae.envs.base import CameraConfig
-from eventsae.envs.suites import instruction_index, task_spec
+from eventsae.envs.suites import SuiteName, instruction_index, task_spec
 
 log = logging.getLogger(__name__)
 
@@ -355,7 +355,7 @@ class ExpertDemoConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    suite: str = "default"
+    suite: SuiteName = "default"
     tasks: list[str] | None = Field(default=None, description="Overrides the suite's task list")
     episodes: int = Field(default=40, ge=1)
     first_variation: int = Field(default=0, ge=0)
@@ -366,14 +366,6 @@ class ExpertDemoConfig(BaseModel):
     image_size: int = Field(default=64, ge=8)
     camera: CameraConfig | None = None
     n_envs: int = Field(default=16, ge=1)
-
-    @field_validator("suite")
-    @classmethod
-    def _known_suite(cls, v: str) -> str:
-        from eventsae.envs.suites import get_suite
-
-        get_suite(v)  # a ValueError naming the suites
-        return v
 
     @field_validator("tasks")
     @classmethod
