@@ -247,9 +247,10 @@ def missing_chunks(arr, where: Path, lo: int, hi: int) -> list[str]:
     import itertools
 
     step = int(arr.chunks[0])
+    folder = str(where)
     grids = [range(lo // step, (hi - 1) // step + 1)] + [range(int(n)) for n in arr.cdata_shape[1:]]
-    keys = (encoding.encode_chunk_key(tuple(c)) for c in itertools.product(*grids))
-    return [k for k in keys if not (Path(where) / k).exists()]
+    keys = (encoding.encode_chunk_key(c) for c in itertools.product(*grids))
+    return [k for k in keys if not os.path.exists(os.path.join(folder, k))]
 
 
 def checked_read(arr, where: Path, rows, cols=None):
