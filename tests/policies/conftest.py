@@ -24,8 +24,9 @@ def tiny_policy(kind: str, seed: int = 0, **over):
 
     torch.manual_seed(seed)
     inputs = ["proprio", "goal_pos"] if kind == "token" else ["proprio", "obj_pos", "goal_pos"]
-    cfg = policy_config(dict(kind=kind, name=f"tiny-{kind}", d_model=32, n_layers=2, n_heads=2,
-                             n_kv_heads=1 if kind == "flow" else 2, head_dim=16, d_ff=64, state_inputs=inputs, **over))
+    fields = dict(kind=kind, name=f"tiny-{kind}", d_model=32, n_layers=2, n_heads=2,
+                  n_kv_heads=1 if kind == "flow" else 2, head_dim=16, d_ff=64, state_inputs=inputs)
+    cfg = policy_config({**fields, **over})
     if kind == "flow":
         cfg.flow.expert_d_model = 16
         cfg.flow.expert_d_ff = 32

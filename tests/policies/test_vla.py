@@ -4,7 +4,7 @@ import torch
 
 from eventsae.policies.base import PolicyError, load_policy
 from eventsae.policies.common import discretise, encode_instructions
-from eventsae.sites import SiteError, SiteRecorder, capture, patch
+from eventsae.sites import ForwardInfo, SiteError, SiteRecorder, capture, patch
 
 
 def test_token_vla_site_contract(obs4, tiny_policy):
@@ -77,6 +77,36 @@ def test_token_vla_kv_cache_decoding_matches_full_forward(tiny_policy, make_obs)
     with torch.no_grad():
         logits = pol.training_logits(torch.from_numpy(obs.image), text, pol.state_tensor(obs), bins)
     assert torch.equal(logits.argmax(-1), bins)
+
+
+@pytest.mark.parametrize("n_kv_heads", [2, 1])
+def test_token_vla_lean_decode_hidden_states_match_the_hugging_face_forward(tiny_policy, make_obs, n_kv_heads):
+    """Acting runs the lean decode path (policies/token_vla/decoding.py); every site's hidden states of
+    its four calls equal the rows of one teacher-forced Hugging Face forward over prefix + action tokens."""
+    pol = tiny_policy("token", seed=5, n_kv_heads=n_kv_heads)
+    obs = make_obs(5, seed=2)
+    sites = pol.sites()
+    got: dict[str, list[torch.Tensor]] = {s: [] for s in sites}
+    with capture(pol, sites, lambda site, h, info: got[site].append(h.clone())):
+        actions = pol.act(obs)
+    bins = discretise(torch.from_numpy(actions), 256)
+    text = encode_instructions(pol.tokenizer, obs.instruction, pol.config.text_len)
+    full: dict[str, torch.Tensor] = {}
+
+    def keep(site, h, info):
+        full[site] = h.clone()
+
+    pol._info["backbone"] = ForwardInfo("backbone", 0, 0, np.array(["x"] * (pol.prefix_len + 3)),
+                                        np.full(pol.prefix_len + 3, -1), np.arange(5))
+    try:
+        with capture(pol, sites, keep), torch.no_grad():
+            pol.training_logits(torch.from_numpy(obs.image), text, pol.state_tensor(obs), bins)
+    finally:
+        pol._info.pop("backbone")
+    for site in sites:
+        assert [tuple(h.shape[:2]) for h in got[site]] == [(5, pol.prefix_len), (5, 1), (5, 1), (5, 1)]
+        lean = torch.cat(got[site], dim=1)
+        torch.testing.assert_close(lean, full[site], rtol=1e-5, atol=1e-5)
 
 
 def test_patch_changes_actions_and_identity_patch_does_not(obs4, tiny_policy):

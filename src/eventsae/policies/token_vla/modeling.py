@@ -2,9 +2,12 @@
 
 Sequence of one forward: [16 image patch tokens][text_len instruction tokens][1 state token]
 then the action tokens. Actions are 4 discrete tokens (256 bins over [-1, 1] per
-dimension), decoded greedily one token per forward call with the KV cache:
+dimension), decoded greedily one token per forward call with a KV cache:
 call 0 runs the prefix and predicts action token 0; call j (1..3) feeds action token j-1
 and predicts token j. Module paths follow OpenVLA: ``language_model.model.layers.<L>``.
+Acting runs the decoder through :mod:`eventsae.policies.token_vla.decoding` (the same layers
+and weights without the Hugging Face forward's per-call overhead); training runs the
+Hugging Face forward.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from eventsae.policies.base import Policy, register_policy
 from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
 from eventsae.policies.token_vla.configuration import TokenVLAConfig
+from eventsae.policies.token_vla.decoding import DecodeCache, decode_call, use_decoding_layers
 from eventsae.sites import ForwardInfo
 
 if TYPE_CHECKING:
@@ -49,6 +53,7 @@ class TokenVLA(Policy):
             head_dim=c.head_dim, max_position_embeddings=256, rms_norm_eps=1e-5, tie_word_embeddings=False,
             attention_dropout=0.0, bos_token_id=None, eos_token_id=None, pad_token_id=None,
         ))
+        use_decoding_layers(self.language_model.model)
         kinds = ["image"] * self.vision.n_tokens + ["text"] * c.text_len + ["state"]
         self.prefix_kinds = np.array(kinds)
         # The prefix's last position predicts action token 0 (dx); every action call predicts the next token.
@@ -102,19 +107,20 @@ class TokenVLA(Policy):
         step = int(obs.step)
         self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots,
                                              predicts_action=self.prefix_predicts)
+        model, lm_head = self.language_model.model, self.language_model.lm_head
+        cache = DecodeCache()
         try:
-            out = self.language_model(inputs_embeds=prefix, use_cache=True)
-            cache = out.cache if hasattr(out, "cache") else out.past_key_values
+            last = decode_call(model, prefix, cache, 0)
             bins = []
             for j in range(self.config.action_dim):
-                b = self.action_logits(out.logits[:, -1]).argmax(-1)
+                b = self.action_logits(lm_head(last)).argmax(-1)
                 bins.append(b)
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
                                                          token_positions=np.array([self.prefix_len + j]),
                                                          predicts_action=np.array([True]))
-                    tok = self.language_model.model.embed_tokens(self.action_token_ids(b))[:, None]
-                    out = self.language_model(inputs_embeds=tok, cache=cache, use_cache=True)
+                    tok = model.embed_tokens(self.action_token_ids(b))[:, None]
+                    last = decode_call(model, tok, cache, self.prefix_len + j)
         finally:
             self._info.pop("backbone", None)
         return self.centres[torch.stack(bins, 1)].numpy().astype(np.float32)
