@@ -61,6 +61,7 @@ def test_outputs_and_diagnostics_keys(planted_run):
     assert on_disk["n_train_rows"] + on_disk["n_calib_rows"] + on_disk["n_eval_rows"] == 12_000
     # 96 planted features in a 192-wide dictionary: about half the latents stay unused
     assert 0.4 <= on_disk["alive_fraction"] <= 0.75
+    assert on_disk["alive_fraction"] <= on_disk["alive_fraction_batch_topk"] <= 1.0
     import pandas as pd
 
     stats = pd.read_parquet(out / "feature_stats.parquet")
@@ -148,3 +149,30 @@ def test_default_lr_recovers_a_planted_dictionary(tmp_path, make_planted, make_s
     recovered = float(((torch.from_numpy(D) @ sae.W_dec.T).max(1).values > 0.9).float().mean())
     assert recovered >= 0.85, recovered
     assert diag["fve"] >= 0.90, diag["fve"]
+
+
+def test_alive_under_batch_topk_counts_features_the_global_threshold_cuts(tmp_path, make_store):
+    """Planted: episodes of type A rows (latent 0 at 1.0, latent 1 at 0.9) and type B rows (latent 2 at 0.3).
+    Batches of one episode select latent 0 (A) and latent 2 (B) under batch top-k with k = 1; the global
+    threshold 0.95 keeps latent 0 only. alive_fraction = 1/4, alive_fraction_batch_topk = 2/4."""
+    from eventsae.sae.data import SiteRows
+    from eventsae.sae.diagnostics import evaluate
+    from eventsae.sae.model import BatchTopKSAE
+    from eventsae.store import ActivationStore
+
+    a = np.tile(np.array([1.0, 0.9, 0.0, 0.0], np.float32), (100, 1))
+    b = np.tile(np.array([0.0, 0.0, 0.3, 0.0], np.float32), (100, 1))
+    store_dir = make_store(tmp_path / "run", np.concatenate([a, b, a, b, a, b]), episode_len=100)
+    sae = BatchTopKSAE(4, 4, k=1, metadata={"site": SITE})
+    with torch.no_grad():
+        sae.W_enc.copy_(torch.eye(4))
+        sae.W_dec.copy_(torch.eye(4))
+        sae.b_enc.zero_()
+        sae.b_dec.zero_()
+        sae.threshold.fill_(0.95)
+    store = ActivationStore.open(store_dir)
+    rows = SiteRows(store)
+    cfg = resolve_config(SAETrainConfig(d_sae=4, k=1, batch_size=100, steps=1), site=SITE, d_in=4, n_train=rows.n_train)
+    diag = evaluate(sae, rows, cfg, store)
+    assert diag["alive_fraction"] == pytest.approx(0.25)
+    assert diag["alive_fraction_batch_topk"] == pytest.approx(0.5)

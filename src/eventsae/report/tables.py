@@ -26,7 +26,8 @@ RANKING_ORDER = list(RANKING_TITLES)
 
 # Column -> displayed header.
 HEADERS = {
-    "policy": "Policy", "site": "Site", "sae_size": "SAE size", "fve": "FVE", "alive_pct": "Alive %", "l0": "Avg L0",
+    "policy": "Policy", "site": "Site", "sae_size": "SAE size", "fve": "FVE", "alive_pct": "Alive %",
+    "alive_topk_pct": "Alive % (batch top-k)", "l0": "Avg L0",
     "raw_sr": "Raw SR (%)", "hooked_sr": "Hooked SR (%)", "delta_sr": "ΔSR (pp)", "n_trials": "Trials/condition",
     "suite": "Suite", "episodes": "Rollouts", "keyframes": "Keyframes", "keyframes_per_rollout": "Keyframes/rollout",
     "clusters": "Clusters", "recurring": "Recurring", "ranking": "Ranking", "K": "K", "baseline_sr": "Baseline SR (%)",
@@ -83,7 +84,7 @@ def _fmt_scalar(col: str, v) -> str:
             return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
         if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std"):
             return f"{v:.3f}"
-        if col in ("alive_pct", "l0", "keyframes_per_rollout", "seconds"):
+        if col in ("alive_pct", "alive_topk_pct", "l0", "keyframes_per_rollout", "seconds"):
             return f"{v:.1f}" if col != "keyframes_per_rollout" else f"{v:.2f}"
         if col == "alpha":
             return f"{v:g}"
@@ -170,6 +171,7 @@ def fidelity_table(run: RunData) -> ReportTable | None:
             row = {"policy": sub.label, "site": site,
                    "sae_size": f"{diag['d_in']}→{diag['d_sae']}" if "d_in" in diag else "",
                    "fve": diag.get("fve", np.nan), "alive_pct": 100 * diag["alive_fraction"] if "alive_fraction" in diag else np.nan,
+                   "alive_topk_pct": 100 * diag.get("alive_fraction_batch_topk", np.nan),
                    "l0": diag.get("l0_inference", np.nan)}
             c = closed.loc[site] if closed is not None and site in closed.index else None
             if c is not None and not np.isfinite(row["fve"]):
@@ -183,7 +185,8 @@ def fidelity_table(run: RunData) -> ReportTable | None:
         return None
     return ReportTable("sae_fidelity", "SAE fidelity", pd.DataFrame(rows), missing=missing, caption=(
         "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
-        "row, average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
+        "row at the inference threshold; alive (batch top-k) = selected by batch top-k on batches of the training "
+        "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
         "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
 

@@ -7,6 +7,9 @@ fve_batch_topk  the same with batch top-k codes (k * batch rows kept per batch)
 l0_inference    mean number of active features per evaluation row at the threshold
 l0_train        mean L0 of the training batches (batch top-k) over the last 10% of steps
 alive_fraction  features active in at least one row of at least one episode of the store
+alive_fraction_batch_topk  the same with batch top-k codes on batches of the training batch size:
+                the features training uses; far above alive_fraction when the one global
+                threshold cuts features whose activations stay below it
 dead_fraction   features that did not fire in training's last dead window (AuxK's notion)
 """
 
@@ -166,14 +169,19 @@ def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *
             l0_b += int(v.numel())
         # Alive features: active at the threshold in some row of some episode (all episodes of the store).
         fires = torch.zeros(m, dtype=torch.int64)
+        selected = torch.zeros(m, dtype=torch.int64)
         episodes_fired = torch.zeros(m, dtype=torch.int64)
         act_sum = torch.zeros(m, dtype=torch.float64)
         n_all = 0
         current, seen = None, torch.zeros(m, dtype=torch.bool)
         for eps, x in rows.iter_spans(rows.episode_spans, chunk):
-            z = sae.encode(torch.from_numpy(x))
+            xt = torch.from_numpy(x)
+            z = sae.encode(xt)
             active = z > 0
             fires += active.sum(0)
+            for i in range(0, len(xt), cfg.batch_size):
+                pre = sae.pre_activations(xt[i:i + cfg.batch_size])
+                selected += torch.bincount(batch_topk_select(pre, cfg.k * len(pre))[1], minlength=m)
             act_sum += z.sum(0, dtype=torch.float64)
             # rows come in store order, so each episode is one contiguous segment
             cuts = np.flatnonzero(np.diff(eps)) + 1
@@ -198,6 +206,7 @@ def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *
         "fve_batch_topk": 1.0 - sse_b / total_ss if total_ss > 0 else float("nan"),
         "alive_fraction": float(alive.float().mean()),
         "n_alive": int(alive.sum()),
+        "alive_fraction_batch_topk": float((selected > 0).float().mean()),
         "l0_train": float(np.mean([h["l0"] for h in tail])) if tail else float("nan"),
         "l0_eval_batch_topk": l0_b / max(n_eval, 1),
         "l0_inference": l0_sum / max(n_eval, 1),
