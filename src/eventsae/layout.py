@@ -10,6 +10,7 @@ A run (or, in a study, each policy's sub-run ``<run>/<label>/``) holds::
     codes/<site>/<agg>/         per-step SAE codes                              (eventsae.ranking.codes)
     rankings/<site>/            rankings.json, features.parquet, heatmap.csv    (eventsae.ranking.scoring)
     experiments/                trials.sqlite, site_choice.json, <experiment>/  (eventsae.experiments)
+    serve/                      config.json, requests.jsonl, interventions.jsonl (eventsae.serve)
 
 and a study's top level adds ``demo/`` (config.json, timings.json) and ``report/``.
 :class:`RunLayout` is the only place these paths are joined.
@@ -175,3 +176,29 @@ class RunLayout:
     @property
     def gallery(self) -> Path:
         return self.experiment("gallery")
+
+    # -- serve (a policy server's own files; its episodes go to rollouts/) ---------------------------
+
+    @property
+    def serve(self) -> Path:
+        """``eventsae serve``: config.json, requests.jsonl, interventions.jsonl, api_key."""
+        return self.root / "serve"
+
+    @property
+    def serve_config(self) -> Path:
+        return self.serve / "config.json"
+
+    @property
+    def serve_requests(self) -> Path:
+        """One JSON line per request and response (appended as they happen)."""
+        return self.serve / "requests.jsonl"
+
+    @property
+    def serve_interventions(self) -> Path:
+        """One JSON line per intervention id: its spec and when it was set."""
+        return self.serve / "interventions.jsonl"
+
+    @property
+    def serve_api_key(self) -> Path:
+        """The key a server generated for control messages when none was given (mode 0600)."""
+        return self.serve / "api_key"

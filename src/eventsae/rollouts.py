@@ -67,8 +67,12 @@ class RolloutWriter:
     def has_episode(self, episode: int) -> bool:
         return (self.root / "episodes" / f"{episode_name(episode)}.parquet").exists()
 
-    def write_episode(self, episode: int, steps: dict[str, np.ndarray | list], frames: np.ndarray, states: np.ndarray) -> None:
-        """Write one finished episode: ``steps`` columns of length T, frames [T,H,W,3], states [T,S]."""
+    def write_episode(self, episode: int, steps: dict[str, np.ndarray | list], frames: np.ndarray, states: np.ndarray,
+                      extra_columns: dict[str, np.ndarray | list] | None = None) -> None:
+        """Write one finished episode: ``steps`` columns of length T, frames [T,H,W,3], states [T,S].
+
+        ``extra_columns``: more per-step columns (length T) after the standard ones (e.g. a served episode's
+        chunk alignment, see :mod:`eventsae.serve.steplog`)."""
         name = episode_name(episode)
         if self.has_episode(episode):
             raise RunDirError(f"{self.root}: {name} is already recorded")
@@ -92,6 +96,10 @@ class RolloutWriter:
                 cols[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
             else:
                 cols[key] = pa.array(np.asarray(val) if not isinstance(val, list) else val)
+        for key, val in (extra_columns or {}).items():
+            if key in cols or len(val) != T:
+                raise ValueError(f"{name}: extra column {key!r} is a standard column or not of length {T}")
+            cols[key] = pa.array(np.asarray(val) if not isinstance(val, list) else val)
         sink = pa.BufferOutputStream()
         pq.write_table(pa.table(cols), sink)
         atomic_write_bytes(self.root / "episodes" / f"{name}.parquet", sink.getvalue().to_pybytes())

@@ -33,6 +33,7 @@ COMMAND_MODULES = [
     "eventsae.cli.events",
     "eventsae.cli.evaluate",
     "eventsae.cli.study",
+    "eventsae.cli.serve",
 ]
 
 
@@ -55,10 +56,11 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from eventsae.sae.config import SAEConfigError
     from eventsae.sae.data import SAEDataError
     from eventsae.sae.files import SAEFormatError
+    from eventsae.serve.server import ServeError
     from eventsae.sites import SiteError
 
     return (RunDirError, SiteError, PolicyError, InterventionError, SAEConfigError, SAEDataError, SAEFormatError,
-            ExperimentError)
+            ExperimentError, ServeError)
 
 
 def describe_error(exc: BaseException) -> tuple[str, int] | None:

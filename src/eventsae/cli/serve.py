@@ -1,0 +1,125 @@
+"""``eventsae serve`` (the policy server) and ``eventsae intervene`` (its control messages)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+API_KEY_ENV = "EVENTSAE_API_KEY"
+
+
+def _read_key(key_file: Path | None, option: str) -> str | None:
+    """The API key from ``key_file`` or, without one, from $EVENTSAE_API_KEY (never from the command line, where
+    other users of the machine could read it)."""
+    if key_file is not None:
+        try:
+            key = key_file.read_text().strip()
+        except OSError as exc:
+            raise typer.BadParameter(f"cannot read {key_file}: {exc.strerror or exc}", param_hint=[option]) from exc
+        if not key:
+            raise typer.BadParameter(f"{key_file} is empty", param_hint=[option])
+        return key
+    return os.environ.get(API_KEY_ENV) or None
+
+
+def _floats(text: str | None, option: str) -> float | list[float] | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError as exc:
+        raise typer.BadParameter(f"expected a number or comma-separated numbers, got {text!r}",
+                                 param_hint=[option]) from exc
+    return vals[0] if len(vals) == 1 else vals
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("serve")
+    def serve_cmd(
+        policy: str = typer.Option("token-vla", "--policy", help="Built-in policy name or checkpoint folder."),
+        run: Path = typer.Option(..., "--run", "-r", help="Run directory for the per-step logs (rollouts/, serve/)."),
+        sae: list[Path] = typer.Option([], "--sae", help="SAE folder, e.g. RUN/sae/SITE (repeatable, one per site)."),
+        host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but loopback needs an API key."),
+        port: int = typer.Option(8000, help="Port (0: any free port)."),
+        api_key_file: Optional[Path] = typer.Option(None, "--api-key-file", help=(
+            f"File holding the API key every connection must send (default: ${API_KEY_ENV}; without either, "
+            "a key for control messages is generated into RUN/serve/api_key).")),
+        rho_max: Optional[float] = typer.Option(None, "--rho-max", help="Bound on ||x'-x||/||x|| of an edit (default 0.5)."),
+        edit_bound: Optional[str] = typer.Option(None, "--edit-bound", help="refuse | clip an edit over --rho-max "
+                                                                           "(default refuse)."),
+        action_low: Optional[str] = typer.Option(None, "--action-low", help="Lower action limit(s), comma-separated "
+                                                                           "(default -1)."),
+        action_high: Optional[str] = typer.Option(None, "--action-high", help="Upper action limit(s) (default 1)."),
+        max_delta: Optional[str] = typer.Option(None, "--max-delta", help="Largest per-step action change(s) (default 1)."),
+        deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms", help="Answer deadline per request (default 1000)."),
+        max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
+        batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests."),
+        max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
+        threads: int = typer.Option(2, help="torch threads of the inference worker."),
+    ) -> None:
+        """Serve a policy over the openpi websocket protocol, with live interventions and a safety governor."""
+        from eventsae.cli.options import ConfigFields
+        from eventsae.serve.config import ServeConfig
+        from eventsae.serve.server import serve_forever
+
+        fields = ConfigFields()
+        for dotted, value, option in (
+                ("policy", policy, "--policy"), ("run", str(run), "--run"), ("saes", [str(p) for p in sae], "--sae"),
+                ("host", host, "--host"), ("port", port, "--port"),
+                ("api_key", _read_key(api_key_file, "--api-key-file"), "--api-key-file"),
+                ("max_batch", max_batch, "--max-batch"), ("batch_window_ms", batch_window_ms, "--batch-window-ms"),
+                ("max_frame_bytes", int(max_frame_mb * 1024 * 1024), "--max-frame-mb"), ("threads", threads, "--threads"),
+                ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
+                ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
+                ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),
+                ("governor.max_delta", _floats(max_delta, "--max-delta"), "--max-delta"),
+                ("governor.deadline_s", None if deadline_ms is None else deadline_ms / 1000, "--deadline-ms")):
+            fields.set(dotted, value, option)
+        cfg = fields.build(ServeConfig)
+
+        def ready(server) -> None:
+            host_, port_ = server.address[:2]
+            typer.echo(f"serving {server.metadata()['policy']} on ws://{host_}:{port_} (logs in {run})")
+            if server.key_file is not None:
+                typer.echo(f"control messages need the key in {server.key_file}")
+
+        serve_forever(cfg, on_ready=ready)
+
+    @app.command("intervene")
+    def intervene_cmd(
+        url: str = typer.Option("ws://127.0.0.1:8000", help="The server's address."),
+        api_key_file: Optional[Path] = typer.Option(None, "--api-key-file", help=(
+            f"File holding the API key (e.g. RUN/serve/api_key; default: ${API_KEY_ENV}).")),
+        site: Optional[str] = typer.Option(None, help="Hook site of a --sae the server loaded."),
+        features: Optional[str] = typer.Option(None, help="Comma-separated SAE feature indices."),
+        alpha: float = typer.Option(0.0, help="latent: z'_S = alpha z_S (0: zero-out); steer: steering strength."),
+        mode: str = typer.Option("latent", help="latent | steer."),
+        token_kind: Optional[str] = typer.Option(None, "--token-kind", help="Edit only this token set."),
+        shadow: bool = typer.Option(False, "--shadow", help="Compute the edit beside the unedited chunk, return the "
+                                                            "unedited, log the difference."),
+        off: bool = typer.Option(False, "--off", help="Switch the current edit off."),
+        status: bool = typer.Option(False, "--status", help="Print the current intervention."),
+    ) -> None:
+        """Switch a running server's intervention (applies from the next chunk) and print its new id."""
+        from eventsae.serve.control import send_control
+
+        if sum([off, status, site is not None]) != 1:
+            raise typer.BadParameter("give exactly one of --site (with --features), --off or --status",
+                                     param_hint=["--site"])
+        if off or status:
+            message: dict = {"op": "off" if off else "status"}
+        else:
+            if not features:
+                raise typer.BadParameter("--site needs --features", param_hint=["--features"])
+            try:
+                feats = [int(f) for f in features.split(",")]
+            except ValueError as exc:
+                raise typer.BadParameter(f"not integers: {features!r}", param_hint=["--features"]) from exc
+            message = {"op": "set", "site": site, "features": feats, "alpha": alpha, "mode": mode,
+                       "token_kind": token_kind, "shadow": shadow}
+        reply = send_control(url, message, api_key=_read_key(api_key_file, "--api-key-file"))
+        typer.echo(json.dumps(reply, default=str))

@@ -1,0 +1,69 @@
+"""The configs of ``eventsae serve``: the server and its safety governor (checked before anything binds)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
+
+# The paper measured decoder steering at rho = ||alpha d_i|| / ||x|| = 1.54 destroying the policy (App. steering
+# safety diagnostics); the default bound sits well below it.
+DEFAULT_RHO_MAX = 0.5
+MAX_FRAME_BYTES = 16 * 1024 * 1024
+
+
+class GovernorConfig(BaseModel):
+    """The safety governor: always on; these are its bounds."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    rho_max: float = Field(default=DEFAULT_RHO_MAX, gt=0, description=(
+        "bound on an edit's relative update ||x' - x|| / ||x|| at the site, per token"))
+    edit_bound: Literal["refuse", "clip"] = Field(default="refuse", description=(
+        "refuse: a chunk whose edit exceeds rho_max anywhere is computed unedited; clip: scale each token's update "
+        "down to rho_max"))
+    action_low: float | list[float] = Field(default=-1.0, description="lower action limit (one value, or one per dimension)")
+    action_high: float | list[float] = Field(default=1.0, description="upper action limit (one value, or one per dimension)")
+    max_delta: float | list[float] = Field(default=1.0, description=(
+        "largest change of an action dimension from one step to the next (within a chunk and from the last action "
+        "returned to the episode)"))
+    deadline_s: float = Field(default=1.0, gt=0, description="a request not answered within this many seconds gets an error")
+
+    @field_validator("max_delta")
+    @classmethod
+    def _positive(cls, v: float | list[float]) -> float | list[float]:
+        if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
+            raise ValueError("max_delta must be positive")
+        return v
+
+
+class ServeConfig(BaseModel):
+    """What ``eventsae serve`` serves, where, and under which limits."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    policy: str = Field(default="token-vla", description="built-in policy name or checkpoint folder")
+    run: Path = Field(description="run directory the per-step logs go to")
+    saes: list[Path] = Field(default_factory=list, description="SAE folders (e.g. RUN/sae/SITE), one per site")
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535, description="0: any free port")
+    api_key: SecretStr | None = Field(default=None, exclude=True, description=(
+        "required on every connection when given (and to bind anything but loopback)"))
+    max_frame_bytes: int = Field(default=MAX_FRAME_BYTES, gt=0, le=1 << 30)
+    max_connections: int = Field(default=16, gt=0)
+    max_batch: int = Field(default=8, gt=0, description="requests run in one forward pass at most")
+    batch_window_ms: float = Field(default=2.0, ge=0, le=1000, description=(
+        "how long the first request of a batch waits for others to arrive"))
+    threads: int = Field(default=2, gt=0, description="torch threads of the inference worker")
+    governor: GovernorConfig = Field(default_factory=GovernorConfig)
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        if not v or any(c.isspace() for c in v):
+            raise ValueError(f"not a host address: {v!r}")
+        return v
+
+
+__all__ = ["GovernorConfig", "ServeConfig", "DEFAULT_RHO_MAX", "MAX_FRAME_BYTES"]

@@ -1,0 +1,149 @@
+"""Live interventions of ``eventsae serve``: the control messages and the current intervention.
+
+A control message is a binary msgpack frame ``{"eventsae": {"op": ..., ...}}`` on the policy socket, from a
+connection that presented the API key (``Authorization: Api-Key <key>``):
+
+* ``{"op": "set", "site": S, "features": [i, ...], "mode": "latent" | "steer", "alpha": a, "token_kind": k,
+  "shadow": false}``: ``latent`` is the residual-preserving edit z'_S = alpha z_S (alpha = 0: zero-out);
+  ``steer`` adds alpha times the decoder row of the one feature given. ``shadow``: compute the edited chunk beside
+  the unedited one, return the unedited, log the difference.
+* ``{"op": "off"}``: no edit.
+* ``{"op": "status"}``: the current intervention, unchanged.
+* ``{"op": "end_episode", ...}``: see :mod:`eventsae.serve.steplog` (handled by the server).
+
+``set`` and ``off`` give the new state the next intervention id (0 is "none" at start); it applies from the next
+chunk computed, and every response and log row names the id it was computed under. The SAEs are the ones the
+server was started with (``--sae``): a control message cannot make the server read a file.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from eventsae.interventions import DecoderSteering, InterventionError, LatentEdit, validate_for_policy
+from eventsae.protocols import SAELike
+from eventsae.serve.protocol import RequestError
+from eventsae.sites import Intervention
+
+MAX_FEATURES = 4096
+
+
+class InterventionSpec(BaseModel):
+    """The edit a ``set`` control message asks for."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    site: str
+    features: list[int] = Field(min_length=1, max_length=MAX_FEATURES)
+    mode: Literal["latent", "steer"] = "latent"
+    alpha: float = 0.0
+    token_kind: str | None = None
+    shadow: bool = False
+
+
+@dataclass(frozen=True)
+class ActiveIntervention:
+    """One intervention state: ``id``, its spec (None: no edit), and when it was set."""
+
+    id: int
+    spec: InterventionSpec | None
+    set_at: float
+
+    def describe(self) -> dict[str, Any]:
+        return {"id": self.id, "spec": None if self.spec is None else self.spec.model_dump(), "set_at": self.set_at}
+
+
+def build_intervention(spec: InterventionSpec, sae: SAELike) -> Intervention:
+    """The intervention callable of ``spec`` on ``sae`` (InterventionError for a bad feature, alpha or token set)."""
+    if spec.mode == "steer":
+        if len(spec.features) != 1:
+            raise InterventionError(f"decoder steering takes exactly one feature, got {len(spec.features)}")
+        return DecoderSteering(sae, spec.features[0], spec.alpha, spec.token_kind)
+    return LatentEdit(sae, spec.features, spec.alpha, spec.token_kind)
+
+
+class ControlState:
+    """The served policy's SAEs and the current intervention (thread-safe; read by the inference worker)."""
+
+    def __init__(self, policy: Any, saes: dict[str, SAELike], on_change=None):
+        for site, sae in saes.items():
+            validate_for_policy(sae, policy, site)
+        self.saes = dict(saes)
+        self._lock = threading.Lock()
+        self._current = ActiveIntervention(0, None, time.time())
+        self._on_change = on_change
+
+    @property
+    def current(self) -> ActiveIntervention:
+        with self._lock:
+            return self._current
+
+    def snapshot(self) -> tuple[ActiveIntervention, Intervention | None]:
+        """The current state and a fresh intervention callable for it (None when no edit is on)."""
+        cur = self.current
+        if cur.spec is None:
+            return cur, None
+        return cur, build_intervention(cur.spec, self.saes[cur.spec.site])
+
+    def handle(self, message: dict) -> dict[str, Any]:
+        """Apply a ``set`` / ``off`` / ``status`` message; RequestError naming what is wrong (nothing changes)."""
+        op = message.get("op")
+        if op == "status":
+            return {"ok": True, "intervention_id": self.current.id, "intervention": self.current.describe()}
+        if op == "off":
+            return self._switch(None)
+        if op != "set":
+            raise RequestError(f"unknown control op {op!r}; valid: set, off, status, end_episode")
+        try:
+            spec = InterventionSpec(**{k: v for k, v in message.items() if k != "op"})
+        except ValidationError as exc:
+            parts = [f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
+            raise RequestError("bad control message: " + "; ".join(parts)[:500]) from None
+        if spec.site not in self.saes:
+            raise RequestError(f"no SAE loaded for site {spec.site!r}; loaded: {', '.join(self.saes) or 'none'} "
+                               "(start the server with --sae RUN/sae/SITE)")
+        try:
+            build_intervention(spec, self.saes[spec.site])
+        except InterventionError as exc:
+            raise RequestError(f"bad control message: {exc}") from None
+        return self._switch(spec)
+
+    def _switch(self, spec: InterventionSpec | None) -> dict[str, Any]:
+        with self._lock:
+            self._current = ActiveIntervention(self._current.id + 1, spec, time.time())
+            cur = self._current
+        if self._on_change is not None:
+            self._on_change(cur)
+        return {"ok": True, "intervention_id": cur.id, "intervention": cur.describe()}
+
+
+def send_control(uri: str, message: dict, *, api_key: str | None, timeout: float = 10.0) -> dict:
+    """Send one control message to a running server and return its answer (RequestError on an error frame)."""
+    from websockets.exceptions import InvalidStatus, WebSocketException
+    from websockets.sync.client import connect
+
+    from eventsae.serve.frames import pack, unpack
+    from eventsae.serve.protocol import CONTROL_KEY
+
+    headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+    try:
+        with connect(uri, additional_headers=headers, compression=None, open_timeout=timeout, max_size=None) as ws:
+            ws.recv(timeout=timeout)  # the metadata frame
+            ws.send(pack({CONTROL_KEY: message}))
+            reply = ws.recv(timeout=timeout)
+    except InvalidStatus as exc:
+        raise RequestError(f"{uri} refused the connection: HTTP {exc.response.status_code} "
+                           f"{exc.response.body.decode(errors='replace').strip() if exc.response.body else ''}") from None
+    except (WebSocketException, TimeoutError) as exc:
+        raise RequestError(f"{uri}: {type(exc).__name__}: {exc}") from None
+    if isinstance(reply, str):
+        raise RequestError(reply)
+    return unpack(reply)
+
+
+__all__ = ["InterventionSpec", "ActiveIntervention", "ControlState", "build_intervention", "send_control"]

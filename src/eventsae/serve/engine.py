@@ -1,0 +1,219 @@
+"""The inference engine of ``eventsae serve``: batched forwards in a worker thread, under the governor.
+
+Requests wait in a queue on the event loop. The batcher takes the first one, waits ``batch_window_ms`` for others,
+and runs up to ``max_batch`` of them (grouped by their ``step``, since a batched observation has one step) in one
+forward on a single worker thread, so the event loop keeps answering metadata, pings and control messages while a
+forward runs; requests that arrive during a forward form the next batch.
+
+Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
+a sampling policy's chunk does not depend on the batch it ran in and the edited and unedited forwards of shadow
+mode see the same noise. A policy with ``sample_chunks(obs, slots)`` (the flow VLA) gives its chunk's first
+``action_horizon`` actions; any other :class:`~eventsae.protocols.PolicyLike` gives ``act(obs)`` as a chunk of one.
+
+Per row the engine picks what to return (:class:`RowResult.status`):
+
+* ``ok``: no edit is on; ``edited`` / ``edit_clipped``: the edit, within ``rho_max`` (clipped to it);
+* ``edit_refused``: the edit exceeded ``rho_max`` somewhere (``refuse`` bound): the unedited chunk;
+* ``fail_closed``: the edit met NaN/Inf in the activations or gave non-finite actions: the unedited chunk;
+* ``shadow``: edited and unedited computed, the unedited returned, their difference logged;
+* ``stop``: the chunk to return is itself non-finite: no actions at all.
+
+Every returned chunk then goes through the :class:`~eventsae.serve.governor.ActionGovernor`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from eventsae.envs.base import Observation
+from eventsae.serve.config import GovernorConfig
+from eventsae.serve.control import ActiveIntervention, ControlState
+from eventsae.serve.governor import ActionGovernor, EditGovernor, RowEditReport
+from eventsae.serve.protocol import ParsedRequest
+from eventsae.sites import Intervention, patch
+
+log = logging.getLogger(__name__)
+
+
+def action_horizon(policy: Any) -> int:
+    """How many actions of a chunk the served policy means to execute open-loop."""
+    h = getattr(policy, "action_horizon", None)
+    if isinstance(h, int) and h > 0:
+        return h
+    flow = getattr(getattr(policy, "config", None), "flow", None)
+    if flow is not None and callable(getattr(policy, "sample_chunks", None)):
+        return int(flow.execute_steps)
+    return 1
+
+
+def policy_chunks(policy: Any, obs: Observation, seeds: list[int], horizon: int) -> np.ndarray:
+    """float32 [B, horizon, action_dim]: one chunk per row of ``obs`` (see the module docstring)."""
+    B = len(seeds)
+    policy.reset(B, seeds=seeds)
+    sample = getattr(policy, "sample_chunks", None)
+    if callable(sample):
+        return np.asarray(sample(obs, np.arange(B)), np.float32)[:, :horizon]
+    return np.asarray(policy.act(obs, slots=np.arange(B)), np.float32)[:, None, :]
+
+
+def stack_observations(rows: list[Observation]) -> Observation:
+    """One batched observation of one-row observations (the first row's step and task)."""
+    return Observation(
+        image=np.concatenate([o.image for o in rows]), proprio=np.concatenate([o.proprio for o in rows]),
+        ee_pos=np.concatenate([o.ee_pos for o in rows]), gripper=np.concatenate([o.gripper for o in rows]),
+        obj_pos=np.concatenate([o.obj_pos for o in rows]), goal_pos=np.concatenate([o.goal_pos for o in rows]),
+        success=np.concatenate([o.success for o in rows]), step=rows[0].step,
+        instruction=[i for o in rows for i in o.instruction], task=rows[0].task)
+
+
+@dataclass
+class Job:
+    """One inference request waiting for the engine."""
+
+    parsed: ParsedRequest
+    seed: int
+    previous: np.ndarray | None  # the last action the episode executed (for the per-step change limit)
+    received: float  # time.perf_counter() when the frame arrived
+    future: asyncio.Future
+    expired: bool = False
+
+
+@dataclass
+class RowResult:
+    status: str
+    actions: np.ndarray | None  # float32 [H, A]; None for stop (and errors)
+    intervention_id: int
+    batch_size: int
+    queue_ms: float
+    infer_ms: float
+    edit: RowEditReport | None = None
+    limited: int = 0
+    rate_limited: int = 0
+    shadow_diff: float | None = None
+    shadow_actions: np.ndarray | None = None
+    error: str | None = None
+    reasons: list[str] = field(default_factory=list)
+
+
+class Engine:
+    """The batcher (a task on the event loop) and the forward pass (on one worker thread)."""
+
+    def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig, action_governor: ActionGovernor,
+                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int):
+        self.policy = policy
+        self.control = control
+        self.governor = governor
+        self.actions = action_governor
+        self.max_batch = max_batch
+        self.window = batch_window_s
+        self.horizon = horizon
+        self.queue: asyncio.Queue[Job] = asyncio.Queue()
+        self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eventsae-serve-infer",
+                                                          initializer=torch.set_num_threads, initargs=(threads,))
+        self.batches = 0
+        self._task: asyncio.Task | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="eventsae-serve-batcher")
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = [await self.queue.get()]
+            if self.window > 0 and self.queue.empty():
+                await asyncio.sleep(self.window)
+            while len(batch) < self.max_batch and not self.queue.empty():
+                batch.append(self.queue.get_nowait())
+            live = [j for j in batch if not j.expired]
+            groups: dict[int, list[Job]] = {}
+            for j in live:
+                groups.setdefault(j.parsed.obs.step, []).append(j)
+            for jobs in groups.values():
+                active, edit = self.control.snapshot()
+                started = time.perf_counter()
+                try:
+                    results = await loop.run_in_executor(self.pool, self.forward, jobs, active, edit, started)
+                except Exception as exc:  # a policy that raises: every request of the batch gets an error frame
+                    log.exception("serve: the policy's forward failed")
+                    results = [RowResult("error", None, active.id, len(jobs), 0.0, 0.0,
+                                         error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500])
+                               for _ in jobs]
+                self.batches += 1
+                for j, r in zip(jobs, results):
+                    if not j.future.done():
+                        j.future.set_result(r)
+
+    def forward(self, jobs: list[Job], active: ActiveIntervention, edit: Intervention | None,
+                started: float) -> list[RowResult]:
+        """The chunks of one batch (runs on the worker thread)."""
+        t0 = time.perf_counter()
+        obs = stack_observations([j.parsed.obs for j in jobs])
+        seeds = [j.seed for j in jobs]
+        B = len(jobs)
+        reports: list[RowEditReport | None] = [None] * B
+        edited = base = None
+        spec = active.spec
+        if edit is None or spec is None:
+            base = policy_chunks(self.policy, obs, seeds, self.horizon)
+        else:
+            gov = EditGovernor(edit, self.governor.rho_max, self.governor.edit_bound)
+            with patch(self.policy, spec.site, gov):
+                edited = policy_chunks(self.policy, obs, seeds, self.horizon)
+            reports = [gov.report(i) for i in range(B)]
+            finite = np.isfinite(edited).reshape(B, -1).all(1)
+            if spec.shadow or not finite.all() or any(r.refused or r.nonfinite for r in reports if r is not None):
+                base = policy_chunks(self.policy, obs, seeds, self.horizon)
+        infer_ms = 1000 * (time.perf_counter() - t0)
+        queue_ms = [1000 * (started - j.received) for j in jobs]
+        return [self._row(i, j, active, edited, base, reports[i], B, queue_ms[i], infer_ms) for i, j in enumerate(jobs)]
+
+    def _row(self, i: int, job: Job, active: ActiveIntervention, edited: np.ndarray | None, base: np.ndarray | None,
+             rep: RowEditReport | None, B: int, queue_ms: float, infer_ms: float) -> RowResult:
+        res = RowResult("ok", None, active.id, B, queue_ms, infer_ms, edit=rep)
+        if edited is None:
+            assert base is not None
+            cand = base[i]
+        elif active.spec is not None and active.spec.shadow:
+            assert base is not None
+            cand, res.status = base[i], "shadow"
+            diff = edited[i].astype(np.float64) - base[i]
+            res.shadow_diff = float(np.abs(diff).max()) if np.isfinite(diff).all() else float("nan")
+            res.shadow_actions = edited[i]
+        elif rep is not None and rep.refused:
+            assert base is not None
+            cand, res.status = base[i], "edit_refused"
+            res.reasons.append(f"edit exceeded rho_max={self.governor.rho_max} (max rho {rep.max_rho:.3g})")
+        elif (rep is not None and rep.nonfinite) or not np.isfinite(edited[i]).all():
+            assert base is not None
+            cand, res.status = base[i], "fail_closed"
+            res.reasons.append("NaN/Inf in the edited activations or actions: unedited chunk returned")
+        else:
+            cand = edited[i]
+            res.status = "edit_clipped" if rep is not None and rep.clipped_tokens else "edited"
+        if not np.isfinite(cand).all():
+            res.status, res.actions = "stop", None
+            res.reasons.append("the policy's actions are NaN/Inf")
+            return res
+        res.actions, arep = self.actions.apply(cand, job.previous)
+        res.limited, res.rate_limited = arep.limited, arep.rate_limited
+        return res
+
+
+__all__ = ["Engine", "Job", "RowResult", "action_horizon", "policy_chunks", "stack_observations"]

@@ -1,0 +1,216 @@
+"""The messages of ``eventsae serve`` (openpi-compatible) and the checks on what a client sends.
+
+A connection gets one binary metadata frame (:func:`metadata`), then sends binary msgpack-numpy frames:
+
+* an **observation** (a map without the key ``"eventsae"``), answered by a map with ``actions`` (the chunk,
+  float32 [H, action_dim]) and ``intervention_id``; keys in :data:`OBSERVATION_KEYS`;
+* a **control message** ``{"eventsae": {"op": ...}}`` (see :mod:`eventsae.serve.control`), answered by a map.
+
+An error is answered by a text frame (what openpi_client raises on). :func:`parse_observation` turns an observation
+into a one-row :class:`~eventsae.envs.base.Observation` and the logging fields around it, or raises
+:class:`RequestError` naming the key that is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from eventsae.envs.base import Observation
+
+PROTOCOL = "eventsae-serve/1"
+CONTROL_KEY = "eventsae"
+MAX_PROMPT = 1000
+MAX_PATH_STEPS = 10_000
+
+OBSERVATION_KEYS = {
+    "image": "uint8 [H, W, 3], upright, H = W = the policy's image_size (resize on the robot side)",
+    "prompt": "str, the instruction (alias: instruction)",
+    "proprio": "float [4]: end-effector xyz (m) and gripper opening in [0, 1] (alias: state)",
+    "obj_pos": "float [3], when the policy's state_inputs use it",
+    "goal_pos": "float [3], when the policy's state_inputs use it",
+    "step": "int, optional: t_env of this observation (default: the previous one plus the previous chunk's length)",
+    "episode": "int, optional: the client's episode key; a new value starts a new episode",
+    "ee_pos": "float [3], optional: end-effector position from forward kinematics (default proprio[:3])",
+    "gripper": "float, optional (default proprio[3])",
+    "ee_path": "float [n, 3], optional: end-effector positions at the n steps executed since the previous request "
+               "after its first one (t_prev + 1 .. t - 1)",
+    "gripper_path": "float [n], optional: gripper openings at those steps",
+    "success": "bool, optional: the task has succeeded (latched in the log)",
+    "task": "str, optional: task name in the log",
+    "seed": "int, optional: episode seed (seeds a sampling policy's noise, per chunk)",
+    "variation": "int, optional: logged as is",
+}
+
+
+class RequestError(ValueError):
+    """An observation or control message the server cannot use (names the key and what is wrong)."""
+
+
+@dataclass
+class ObservationSpec:
+    """What the served policy needs from an observation."""
+
+    image_size: int
+    state_inputs: tuple[str, ...]
+    action_dim: int
+
+
+@dataclass
+class ParsedRequest:
+    """One checked observation: the policy's one-row input and the per-step log fields."""
+
+    obs: Observation
+    step: int | None
+    episode_key: int | None
+    ee_pos: np.ndarray  # float64 [3] (NaN when unknown)
+    gripper: float
+    proprio: np.ndarray  # float64 [P]
+    obj_pos: np.ndarray  # float64 [3] as sent (NaN when not sent)
+    goal_pos: np.ndarray  # float64 [3] as sent (NaN when not sent)
+    ee_path: np.ndarray | None  # float64 [n, 3]
+    gripper_path: np.ndarray | None  # float64 [n]
+    success: bool | None
+    task: str
+    seed: int | None
+    variation: int | None
+
+
+def _float_array(msg: dict, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    v = msg[key]
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        v = [v]
+    if isinstance(v, list):
+        try:
+            v = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise RequestError(f"observation key {key!r}: not a list of numbers") from exc
+    if not isinstance(v, np.ndarray) or v.dtype.kind not in "iuf":
+        raise RequestError(f"observation key {key!r}: expected a float array of shape {shape}, got {type(v).__name__}")
+    if v.ndim != len(shape) or any(s is not None and n != s for n, s in zip(v.shape, shape)):
+        raise RequestError(f"observation key {key!r}: expected shape {shape}, got {tuple(v.shape)}")
+    out = v.astype(np.float64)
+    if not np.isfinite(out).all():
+        raise RequestError(f"observation key {key!r}: holds NaN or Inf")
+    return out
+
+
+def _int(msg: dict, key: str, *, low: int = 0) -> int | None:
+    if key not in msg:
+        return None
+    v = msg[key]
+    if isinstance(v, np.generic) and v.dtype.kind in "iu":
+        v = int(v)
+    if not isinstance(v, int) or isinstance(v, bool) or not low <= v < 2**62:
+        raise RequestError(f"observation key {key!r}: expected an integer >= {low}, got {v!r}")
+    return v
+
+
+def _text(msg: dict, key: str, default: str) -> str:
+    v = msg.get(key, default)
+    if not isinstance(v, str) or len(v) > MAX_PROMPT:
+        raise RequestError(f"observation key {key!r}: expected a string of at most {MAX_PROMPT} characters")
+    return v
+
+
+def _image(msg: dict, size: int) -> np.ndarray:
+    if "image" not in msg:
+        raise RequestError("observation lacks 'image' (uint8 [H, W, 3])")
+    img = msg["image"]
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (size, size, 3):
+        got = f"{img.dtype} {tuple(img.shape)}" if isinstance(img, np.ndarray) else type(img).__name__
+        raise RequestError(f"observation key 'image': expected uint8 ({size}, {size}, 3), got {got} "
+                           "(resize on the robot side)")
+    return img
+
+
+def _alias(msg: dict, key: str, alias: str) -> Any:
+    return msg[key] if key in msg else msg.get(alias)
+
+
+def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
+    """Check one observation map against ``spec``; RequestError naming the first bad key."""
+    unknown = sorted(str(k) for k in msg if k not in OBSERVATION_KEYS and k not in ("state", "instruction"))
+    if unknown:
+        raise RequestError(f"unknown observation keys {unknown[:5]}; known: {', '.join(OBSERVATION_KEYS)}")
+    image = _image(msg, spec.image_size)
+    prompt = _alias(msg, "prompt", "instruction")
+    if not isinstance(prompt, str) or not prompt or len(prompt) > MAX_PROMPT:
+        raise RequestError(f"observation needs 'prompt': a non-empty string of at most {MAX_PROMPT} characters")
+    fields: dict[str, np.ndarray] = {}
+    proprio_key = "proprio" if "proprio" in msg else "state"
+    if proprio_key in msg:
+        fields["proprio"] = _float_array(msg, proprio_key, (4,))
+    for key in ("obj_pos", "goal_pos", "ee_pos"):
+        if key in msg:
+            fields[key] = _float_array(msg, key, (3,))
+    missing = [k for k in spec.state_inputs if k not in fields]
+    if missing:
+        raise RequestError(f"observation lacks {missing} (the policy's state inputs: {', '.join(spec.state_inputs)})")
+    proprio = fields.get("proprio", np.full(4, math.nan))
+    ee_pos = fields.get("ee_pos", proprio[:3])
+    gripper = float(_float_array(msg, "gripper", (1,))[0]) if "gripper" in msg else float(proprio[3])
+    ee_path = _float_array(msg, "ee_path", (None, 3)) if "ee_path" in msg else None
+    gripper_path = _float_array(msg, "gripper_path", (None,)) if "gripper_path" in msg else None
+    for name, path in (("ee_path", ee_path), ("gripper_path", gripper_path)):
+        if path is not None and len(path) > MAX_PATH_STEPS:
+            raise RequestError(f"observation key {name!r}: more than {MAX_PATH_STEPS} steps")
+    if ee_path is not None and gripper_path is not None and len(ee_path) != len(gripper_path):
+        raise RequestError(f"'ee_path' has {len(ee_path)} steps, 'gripper_path' {len(gripper_path)}")
+    success = msg.get("success")
+    if isinstance(success, np.generic):
+        success = success.item()
+    if success is not None and not isinstance(success, bool):
+        raise RequestError(f"observation key 'success': expected a bool, got {success!r}")
+    task = _text(msg, "task", "serve")
+    step = _int(msg, "step")
+
+    def row(key: str, n: int) -> np.ndarray:
+        return np.asarray(fields.get(key, np.zeros(n)), np.float32)[None]
+
+    obs = Observation(image=np.ascontiguousarray(image)[None].copy(), proprio=row("proprio", 4),
+                      ee_pos=np.asarray(ee_pos, np.float32)[None], gripper=np.asarray([gripper], np.float32),
+                      obj_pos=row("obj_pos", 3), goal_pos=row("goal_pos", 3), success=np.asarray([bool(success)]),
+                      step=step or 0, instruction=[prompt], task=task)
+    return ParsedRequest(obs=obs, step=step, episode_key=_int(msg, "episode"), ee_pos=np.asarray(ee_pos, np.float64),
+                         gripper=gripper, proprio=np.asarray(proprio, np.float64),
+                         obj_pos=fields.get("obj_pos", np.full(3, math.nan)),
+                         goal_pos=fields.get("goal_pos", np.full(3, math.nan)), ee_path=ee_path,
+                         gripper_path=gripper_path, success=success, task=task, seed=_int(msg, "seed"),
+                         variation=_int(msg, "variation"))
+
+
+def observation_spec(policy: Any) -> ObservationSpec:
+    """The served policy's observation needs (from its config, as the built-ins and checkpoints carry it)."""
+    cfg = getattr(policy, "config", None)
+    return ObservationSpec(image_size=int(getattr(cfg, "image_size", 64)),
+                           state_inputs=tuple(getattr(cfg, "state_inputs", ("proprio",))),
+                           action_dim=int(getattr(cfg, "action_dim", 4)))
+
+
+def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], intervention_id: int) -> dict:
+    """The metadata frame every connection gets first."""
+    spec = observation_spec(policy)
+    cfg = getattr(policy, "config", None)
+    return {
+        "protocol": PROTOCOL,
+        "policy": str(getattr(cfg, "name", "") or type(policy).__name__),
+        "kind": str(getattr(cfg, "kind", "")),
+        "action_dim": spec.action_dim,
+        "action_horizon": horizon,
+        "image_size": spec.image_size,
+        "state_inputs": list(spec.state_inputs),
+        "observation_keys": OBSERVATION_KEYS,
+        "sae_sites": sites,
+        "intervention_id": intervention_id,
+        "governor": governor,
+        "control": f"send {{'{CONTROL_KEY}': {{'op': 'set' | 'off' | 'status' | 'end_episode', ...}}}} on a "
+                   "connection that presented the API key",
+    }
+
+
+__all__ = ["PROTOCOL", "CONTROL_KEY", "OBSERVATION_KEYS", "RequestError", "ObservationSpec", "ParsedRequest",
+           "parse_observation", "observation_spec", "metadata"]

@@ -1,0 +1,469 @@
+"""``eventsae serve``: an openpi-compatible websocket policy server with live interventions and a safety governor.
+
+:func:`start_server` is the one way a server starts (the command calls it through :func:`serve_forever`; tests and
+the benchmark through :class:`BackgroundServer`). It checks the bind address before anything listens: loopback
+(127.0.0.0/8, ::1, localhost) by default, any other address only with an API key. With a key, every connection
+must send ``Authorization: Api-Key <key>`` (as ``openpi_client.WebsocketClientPolicy(api_key=...)`` does),
+compared in constant time; without one, the server generates a key for control messages and writes it to
+``<run>/serve/api_key`` (mode 0600): inference connections on loopback need no key, control messages always do.
+
+A connection gets the metadata frame, then each binary frame is answered in order (one request in flight per
+connection): an observation by its chunk, a control message by its answer, anything malformed (not msgpack, not a
+map, bad keys or arrays, a text frame) by a text frame naming the problem; frames over ``max_frame_bytes`` close
+the connection (1009). A request not answered within the governor's deadline gets a text frame, and its chunk, if
+it comes later, is dropped. No request can stop the server or reach another connection's episode.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import itertools
+import logging
+import os
+import secrets
+import signal
+import socket
+import threading
+import time
+from http import HTTPStatus
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eventsae.io import atomic_write_json, atomic_write_text
+from eventsae.layout import RunLayout
+from eventsae.protocols import SAELike
+from eventsae.serve.config import ServeConfig
+from eventsae.serve.control import ControlState
+from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
+from eventsae.serve.frames import FrameError, pack, unpack
+from eventsae.serve.governor import ActionGovernor
+from eventsae.serve.protocol import (
+    CONTROL_KEY,
+    ParsedRequest,
+    RequestError,
+    metadata,
+    observation_spec,
+    parse_observation,
+)
+from eventsae.serve.steplog import Entry, Episode, EpisodeEnd, StepLog
+
+log = logging.getLogger(__name__)
+
+
+class ServeError(RuntimeError):
+    """The server cannot start as asked (bind address without a key, bad SAE set, busy port, ...)."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only loopback addresses (a literal address, or a name all of whose addresses are)."""
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        pass
+    if host != "localhost":
+        return False
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(str(i[4][0]).split("%")[0]).is_loopback for i in infos)
+
+
+def check_bind(host: str, api_key: str | None) -> None:
+    """ServeError unless ``host`` is loopback or an API key is set."""
+    if not is_loopback(host) and not api_key:
+        raise ServeError(f"refusing to listen on {host!r} without an API key: only loopback addresses (127.0.0.1, ::1, "
+                         "localhost) may be served without one (set EVENTSAE_API_KEY or --api-key-file)")
+
+
+def load_saes(paths: list[Path]) -> dict[str, SAELike]:
+    """The SAEs of ``--sae`` folders, by the site each was trained at."""
+    from eventsae.sae import load_sae
+
+    out: dict[str, SAELike] = {}
+    for p in paths:
+        sae: Any = load_sae(p)  # a BatchTopKSAE, typed as the SAELike it is (its weights are Parameters)
+        site = sae.site
+        if not site:
+            raise ServeError(f"{p}: the SAE does not record its site (cfg.json metadata hook_name)")
+        if site in out:
+            raise ServeError(f"two SAEs for site {site!r} ({p}); give one per site")
+        out[site] = sae
+    return out
+
+
+def _presented_key(request: Any) -> tuple[str | None, bool]:
+    """(the key in the Authorization header or None, whether the header is malformed)."""
+    values = request.headers.get_all("Authorization")
+    if not values:
+        return None, False
+    if len(values) > 1:
+        return None, True
+    scheme, _, key = values[0].partition(" ")
+    if scheme != "Api-Key" or not key.strip():
+        return None, True
+    return key.strip(), False
+
+
+class PolicyServer:
+    """A running server (see the module docstring); made by :func:`start_server`."""
+
+    def __init__(self, cfg: ServeConfig, policy: Any, saes: dict[str, SAELike]):
+        self.cfg = cfg
+        self.policy = policy
+        self.layout = RunLayout(cfg.run)
+        given = cfg.api_key.get_secret_value() if cfg.api_key is not None else None
+        self.require_auth = bool(given)
+        self._key = (given or secrets.token_urlsafe(32)).encode()
+        self.key_file: Path | None = None
+        self.spec = observation_spec(policy)
+        self.horizon = action_horizon(policy)
+        try:
+            self.action_governor = ActionGovernor(cfg.governor, self.spec.action_dim)
+        except ValueError as exc:
+            raise ServeError(str(exc)) from exc
+        self.steplog = StepLog(cfg.run, image_size=self.spec.image_size, action_dim=self.spec.action_dim)
+        self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()))
+        self.steplog.intervention(self.control.current.describe())
+        self.engine: Engine | None = None
+        self._server: Any = None
+        self._connections: set[int] = set()
+        self._ids = itertools.count()
+        self._request_ids = itertools.count()
+        self.rejected = 0
+
+    # -- lifecycle ----------------------------------------------------------------------------------
+
+    async def start(self) -> PolicyServer:
+        from websockets.asyncio.server import serve
+
+        cfg = self.cfg
+        if not self.require_auth:
+            atomic_write_text(self.layout.serve_api_key, self._key.decode() + "\n")
+            os.chmod(self.layout.serve_api_key, 0o600)
+            self.key_file = self.layout.serve_api_key
+        self.engine = Engine(self.policy, self.control, cfg.governor, self.action_governor, max_batch=cfg.max_batch,
+                             batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon)
+        self.engine.start()
+        try:
+            self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
+                                       max_size=cfg.max_frame_bytes, compression=None, max_queue=4, open_timeout=10,
+                                       ping_interval=20, ping_timeout=20, close_timeout=2)
+        except OSError as exc:
+            await self.engine.stop()
+            raise ServeError(f"cannot listen on {cfg.host}:{cfg.port}: {exc.strerror or exc}") from exc
+        atomic_write_json(self.layout.serve_config, {
+            **cfg.model_dump(mode="json"), "address": list(self.address), "policy_name": self.metadata()["policy"],
+            "auth": "api key on every connection" if self.require_auth else "api key for control messages",
+            "started": time.time()})
+        log.info("serve: %s on ws://%s:%d", self.metadata()["policy"], *self.address[:2])
+        return self
+
+    @property
+    def address(self) -> tuple:
+        """The bound socket address (host, port[, ...]) of the first listening socket."""
+        return tuple(self._server.sockets[0].getsockname())
+
+    @property
+    def sockets(self) -> list[socket.socket]:
+        return list(self._server.sockets)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+        if self.engine is not None:
+            await self.engine.stop()
+        for cid in list(self.steplog.open):
+            ep = self.steplog.close(cid)
+            if ep is not None:
+                self._write(ep, None)
+        self.steplog.close_files()
+
+    def metadata(self) -> dict:
+        g = self.cfg.governor
+        return metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
+                        intervention_id=self.control.current.id,
+                        governor={"rho_max": g.rho_max, "edit_bound": g.edit_bound, "deadline_s": g.deadline_s,
+                                  **self.action_governor.describe()})
+
+    # -- connections --------------------------------------------------------------------------------
+
+    def _authorized(self, request: Any) -> bool:
+        key, _ = _presented_key(request)
+        return key is not None and hmac.compare_digest(key.encode(), self._key)
+
+    def _process_request(self, connection: Any, request: Any) -> Any:
+        if request.path == "/healthz":
+            return connection.respond(HTTPStatus.OK, "OK\n")
+        key, malformed = _presented_key(request)
+        if malformed or (key is not None and not self._authorized(request)):
+            self.rejected += 1
+            self.steplog.line(kind="connection", status="rejected", error="invalid API key")
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "invalid API key\n")
+        if self.require_auth and key is None:
+            self.rejected += 1
+            self.steplog.line(kind="connection", status="rejected", error="API key required")
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "API key required (Authorization: Api-Key <key>)\n")
+        if len(self._connections) >= self.cfg.max_connections:
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
+        return None
+
+    async def _handler(self, ws: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        cid = next(self._ids)
+        self._connections.add(cid)
+        authed = self._authorized(ws.request)
+        try:
+            await ws.send(pack(self.metadata()))
+            async for message in ws:
+                await ws.send(await self._reply(cid, authed, message))
+        except ConnectionClosed:
+            pass
+        finally:
+            self._connections.discard(cid)
+            ep = self.steplog.close(cid)
+            if ep is not None:
+                await self._write_async(ep, None)
+
+    async def _reply(self, cid: int, authed: bool, message: Any) -> bytes | str:
+        try:
+            if isinstance(message, str):
+                return self._reject(cid, "text frames are not requests: send binary msgpack frames")
+            try:
+                msg = unpack(message)
+            except FrameError as exc:
+                return self._reject(cid, f"malformed frame: {exc}")
+            if not isinstance(msg, dict):
+                return self._reject(cid, f"a request is a map, got {type(msg).__name__}")
+            if CONTROL_KEY in msg:
+                return await self._control(cid, authed, msg[CONTROL_KEY])
+            return await self._infer(cid, msg)
+        except Exception:  # a bug must not end the server or other connections
+            log.exception("serve: unexpected error on connection %d", cid)
+            return self._reject(cid, "internal server error (see the server's log)")
+
+    def _reject(self, cid: int, error: str, kind: str = "rejected") -> str:
+        self.rejected += 1
+        self.steplog.line(kind=kind, connection=cid, status="rejected", error=error)
+        return f"error: {error}"
+
+    async def _control(self, cid: int, authed: bool, body: Any) -> bytes | str:
+        if not isinstance(body, dict) or not isinstance(body.get("op"), str):
+            return self._reject(cid, "a control message is {'eventsae': {'op': ...}}", "control")
+        if body["op"] == "end_episode":
+            return await self._end_episode(cid, body)
+        if not authed:
+            return self._reject(cid, "control messages need a connection that presented the API key "
+                                     "(Authorization: Api-Key <key>)", "control")
+        try:
+            reply = self.control.handle(body)
+        except RequestError as exc:
+            return self._reject(cid, str(exc), "control")
+        self.steplog.line(kind="control", connection=cid, status="ok", op=body["op"],
+                          intervention_id=reply["intervention_id"])
+        return pack(reply)
+
+    async def _end_episode(self, cid: int, body: dict) -> bytes | str:
+        try:
+            end = _episode_end(body)
+        except RequestError as exc:
+            return self._reject(cid, str(exc), "control")
+        ep = self.steplog.close(cid)
+        written = await self._write_async(ep, end) if ep is not None else None
+        self.steplog.line(kind="control", connection=cid, status="ok", op="end_episode", episode=written)
+        return pack({"ok": True, "episode": -1 if written is None else written})
+
+    # -- inference ----------------------------------------------------------------------------------
+
+    async def _infer(self, cid: int, msg: dict) -> bytes | str:
+        received = time.perf_counter()
+        try:
+            parsed = parse_observation(msg, self.spec)
+        except RequestError as exc:
+            return self._reject(cid, str(exc), "infer")
+        ended, ep = self.steplog.place(cid, parsed)
+        if ended is not None:
+            await self._write_async(ended, None)
+        assert parsed.step is not None and self.engine is not None
+        rid = next(self._request_ids)
+        base_seed = ep.id if parsed.seed is None else parsed.seed
+        job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), _previous_action(ep, parsed.step), received,
+                  asyncio.get_running_loop().create_future())
+        await self.engine.queue.put(job)
+        remaining = self.cfg.governor.deadline_s - (time.perf_counter() - received)
+        try:
+            res: RowResult = await asyncio.wait_for(asyncio.shield(job.future), max(remaining, 0.0))
+        except TimeoutError:
+            job.expired = True
+            return self._failed(cid, rid, ep, parsed, received, "deadline",
+                                f"deadline exceeded: no chunk within {self.cfg.governor.deadline_s:g} s")
+        if res.error is not None:
+            return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
+        if res.actions is None:
+            return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
+        self.steplog.add(ep, Entry(parsed.step, rid, parsed, res.actions, res.intervention_id))
+        total_ms = 1000 * (time.perf_counter() - received)
+        governor = {"status": res.status, "max_rho": res.edit.max_rho if res.edit else 0.0,
+                    "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": res.limited,
+                    "actions_rate_limited": res.rate_limited, "reasons": res.reasons}
+        timing = {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": total_ms, "batch_size": res.batch_size}
+        response: dict[str, Any] = {"actions": res.actions, "intervention_id": res.intervention_id, "request_id": rid,
+                                    "episode": ep.id, "t": parsed.step, "governor": governor, "server_timing": timing}
+        if res.status == "shadow":
+            response["shadow"] = {"max_abs_diff": res.shadow_diff, "edited_actions": res.shadow_actions}
+        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step, status=res.status,
+                          intervention_id=res.intervention_id, actions=res.actions, proprio=parsed.proprio,
+                          governor=governor, shadow_max_abs_diff=res.shadow_diff, shadow_actions=res.shadow_actions,
+                          **timing)
+        return pack(response)
+
+    def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
+                error: str, res: RowResult | None = None, prefix: str = "error") -> str:
+        assert parsed.step is not None
+        iid = res.intervention_id if res is not None else self.control.current.id
+        self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid))
+        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step, status=status,
+                          error=error, intervention_id=iid, proprio=parsed.proprio,
+                          total_ms=1000 * (time.perf_counter() - received))
+        return f"{prefix}: {error} (request {rid}, intervention {iid})"
+
+    # -- episodes -----------------------------------------------------------------------------------
+
+    def _write(self, ep: Episode, end: EpisodeEnd | None) -> int | None:
+        try:
+            return self.steplog.write(ep, end)
+        except Exception as exc:  # a full disk must not end the server; the request lines are still there
+            log.exception("serve: episode %d could not be written", ep.id)
+            self.steplog.line(kind="episode", episode=ep.id, status="write_failed", error=str(exc)[:300])
+            return None
+
+    async def _write_async(self, ep: Episode, end: EpisodeEnd | None) -> int | None:
+        return await asyncio.get_running_loop().run_in_executor(None, self._write, ep, end)
+
+
+def _previous_action(ep: Episode, t: int) -> np.ndarray | None:
+    """The action the episode executed just before step ``t`` (from its last chunk), or None."""
+    for e in reversed(ep.entries):
+        if e.t >= t:
+            continue
+        if e.chunk is None or not len(e.chunk):
+            return None
+        return e.chunk[min(t - e.t, len(e.chunk)) - 1]
+    return None
+
+
+def _episode_end(body: dict) -> EpisodeEnd:
+    from eventsae.serve.protocol import MAX_PATH_STEPS
+
+    unknown = sorted(set(body) - {"op", "executed", "ee_path", "gripper_path", "success"})
+    if unknown:
+        raise RequestError(f"end_episode: unknown keys {unknown}")
+
+    def path(key: str, width: int | None) -> np.ndarray | None:
+        if key not in body:
+            return None
+        arr = np.asarray(body[key], dtype=np.float64) if isinstance(body[key], (list, np.ndarray)) else None
+        if arr is None or arr.ndim != (2 if width else 1) or (width and arr.shape[1] != width) or len(arr) > MAX_PATH_STEPS:
+            raise RequestError(f"end_episode: {key!r} must be a float array [n{', ' + str(width) if width else ''}]")
+        if not np.isfinite(arr).all():
+            raise RequestError(f"end_episode: {key!r} holds NaN or Inf")
+        return arr
+
+    executed = body.get("executed")
+    if executed is not None and (not isinstance(executed, int) or isinstance(executed, bool) or executed < 1):
+        raise RequestError(f"end_episode: 'executed' must be a positive integer, got {executed!r}")
+    success = body.get("success")
+    if success is not None and not isinstance(success, bool):
+        raise RequestError(f"end_episode: 'success' must be a bool, got {success!r}")
+    return EpisodeEnd(executed=executed, ee_path=path("ee_path", 3), gripper_path=path("gripper_path", None),
+                      success=success)
+
+
+async def start_server(cfg: ServeConfig, policy: Any = None, saes: dict[str, SAELike] | None = None) -> PolicyServer:
+    """Check the bind address, load the policy (``cfg.policy``) and SAEs (``cfg.saes``) unless given, and listen."""
+    from eventsae.policies.base import load_policy
+
+    check_bind(cfg.host, cfg.api_key.get_secret_value() if cfg.api_key is not None else None)
+    policy = load_policy(cfg.policy) if policy is None else policy
+    saes = load_saes(cfg.saes) if saes is None else saes
+    server = PolicyServer(cfg, policy, saes)
+    return await server.start()
+
+
+def serve_forever(cfg: ServeConfig, on_ready=None) -> None:
+    """Run the server until SIGINT or SIGTERM (what ``eventsae serve`` calls); ``on_ready(server)`` once listening."""
+
+    async def main() -> None:
+        server = await start_server(cfg)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        if on_ready is not None:
+            on_ready(server)
+        try:
+            await stop.wait()
+        finally:
+            await server.close()
+
+    asyncio.run(main())
+
+
+class BackgroundServer:
+    """A server on its own event loop in a background thread (tests, the benchmark): ``with BackgroundServer(cfg,
+    policy=...) as srv: srv.uri``. It starts through :func:`start_server`, as the command does."""
+
+    def __init__(self, cfg: ServeConfig, policy: Any = None, saes: dict[str, SAELike] | None = None,
+                 timeout: float = 60.0):
+        self.cfg, self._policy, self._saes, self.timeout = cfg, policy, saes, timeout
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="eventsae-serve-loop", daemon=True)
+        self.server: PolicyServer | None = None
+
+    def __enter__(self) -> BackgroundServer:
+        self.thread.start()
+        fut = asyncio.run_coroutine_threadsafe(start_server(self.cfg, self._policy, self._saes), self.loop)
+        try:
+            self.server = fut.result(self.timeout)
+        except BaseException:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self.thread.join(self.timeout)
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.server is not None:
+            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(self.timeout)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(self.timeout)
+        self.loop.close()
+
+    @property
+    def port(self) -> int:
+        assert self.server is not None
+        return int(self.server.address[1])
+
+    @property
+    def uri(self) -> str:
+        assert self.server is not None
+        host = self.server.address[0]
+        return f"ws://{'[' + host + ']' if ':' in host else host}:{self.port}"
+
+    def call(self, fn, *args):
+        """Run ``fn(*args)`` on the server's loop (a coroutine function or a plain one) and return its result."""
+
+        async def run():
+            out = fn(*args)
+            return await out if asyncio.iscoroutine(out) else out
+
+        return asyncio.run_coroutine_threadsafe(run(), self.loop).result(self.timeout)
+
+
+__all__ = ["ServeError", "PolicyServer", "start_server", "serve_forever", "BackgroundServer", "check_bind",
+           "is_loopback", "load_saes"]
