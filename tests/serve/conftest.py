@@ -1,0 +1,43 @@
+"""Fixtures of the `eventsae serve` tests (helpers live in serve_helpers.py)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from eventsae.policies.base import load_policy
+from eventsae.serve import BackgroundServer
+
+# the tests run with --import-mode=importlib: make the helper module importable
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from serve_helpers import config  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def token_vla():
+    torch.set_num_threads(2)
+    return load_policy("token-vla")
+
+
+@pytest.fixture(scope="session")
+def flow_vla():
+    return load_policy("flow-vla")
+
+
+@pytest.fixture
+def serve(tmp_path):
+    """``serve(policy, saes=None, **config)`` -> a started BackgroundServer (closed after the test)."""
+    started = []
+
+    def start(policy, saes=None, **over) -> BackgroundServer:
+        srv = BackgroundServer(config(tmp_path, **over), policy=policy, saes=saes or {})
+        srv.__enter__()
+        started.append(srv)
+        return srv
+
+    yield start
+    for srv in started:
+        srv.__exit__(None, None, None)

@@ -1,0 +1,101 @@
+"""Helpers of the `eventsae serve` tests: observations as a client sends them, plain policy calls, SAEs."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from eventsae.sae import BatchTopKSAE, save_saelens
+from eventsae.serve import BackgroundServer, ServeConfig
+from eventsae.sites import capture
+
+SITE = "backbone.blocks.1.hook_resid_post"
+PROMPT = "reach the red goal"
+
+
+def obs_msg(k: int = 0, **extra) -> dict:
+    """Observation number ``k`` as a client sends it (every state input of both built-ins), with ``extra`` keys."""
+    rng = np.random.default_rng(k)
+    msg = {"image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "prompt": PROMPT,
+           "proprio": np.array([rng.uniform(-0.1, 0.1), rng.uniform(0.5, 0.7), 0.15, 1.0], np.float32),
+           "obj_pos": np.array([0.0, 0.65, 0.02], np.float32),
+           "goal_pos": np.array([rng.uniform(-0.1, 0.1), 0.85, 0.2], np.float32)}
+    msg.update(extra)
+    return msg
+
+
+def as_observation(msg: dict):
+    """The one-row Observation the server makes of ``msg`` (for calling the policy directly)."""
+    from eventsae.serve.protocol import ObservationSpec, parse_observation
+
+    return parse_observation(msg, ObservationSpec(64, ("proprio", "obj_pos", "goal_pos"), 4)).obs
+
+
+def plain_chunk(policy, msg: dict, seed: int) -> np.ndarray:
+    """The chunk a plain policy call gives for ``msg`` (the server's seed for it)."""
+    from eventsae.serve.engine import action_horizon, policy_chunks
+
+    return policy_chunks(policy, as_observation(msg), [seed], action_horizon(policy))[0]
+
+
+def served_seed(episode_seed: int, t: int) -> int:
+    return (episode_seed * 1_000_003 + t) % (2**62)
+
+
+def hidden_at(policy, msg: dict, site: str = SITE) -> torch.Tensor:
+    """The site's hidden state [S, d] at the first forward call for ``msg``."""
+    seen = []
+    with capture(policy, [site], lambda _s, h, _i: seen.append(h[0].clone())):
+        plain_chunk(policy, msg, 0)
+    return seen[0]
+
+
+def aligned_sae(policy, msg: dict, gain: float, site: str = SITE, m: int = 64, seed: int = 0) -> BatchTopKSAE:
+    """An SAE whose feature 0 reads and writes the direction of the last token's hidden state at ``site``: zeroing
+    it moves a token x by gain * cos(x, d_0) ||x|| (so rho = gain on that token); the other features are random."""
+    h = hidden_at(policy, msg, site)
+    d = h.shape[-1]
+    g = torch.Generator().manual_seed(seed)
+    sae = BatchTopKSAE(d, m, 4, metadata={"site": site, "policy": "token-vla"})
+    d0 = h[-1] / h[-1].norm()
+    with torch.no_grad():
+        W = torch.nn.functional.normalize(torch.randn(m, d, generator=g), dim=1)
+        W[0] = d0
+        sae.W_dec.copy_(W)
+        sae.W_enc.copy_(W.T * 0.01)
+        sae.W_enc[:, 0] = gain * d0
+        sae.threshold.fill_(0.0)
+    return sae
+
+
+def saved_sae(sae: BatchTopKSAE, run: Path, site: str = SITE) -> Path:
+    from eventsae.layout import RunLayout
+
+    return save_saelens(sae, RunLayout(run).sae(site))
+
+
+def config(tmp_path: Path, **over) -> ServeConfig:
+    governor = over.pop("governor", {})
+    return ServeConfig(run=tmp_path / "run", port=0, **over, governor=governor)
+
+
+class Slow:
+    """A policy that sleeps ``delay`` seconds in every act (and otherwise is ``inner``)."""
+
+    def __init__(self, inner, delay: float):
+        self.inner, self.delay = inner, delay
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def act(self, obs, slots=None):
+        time.sleep(self.delay)
+        return self.inner.act(obs, slots=slots)
+
+
+def control_key(srv: BackgroundServer) -> str:
+    assert srv.server is not None and srv.server.key_file is not None
+    return srv.server.key_file.read_text().strip()
