@@ -20,9 +20,10 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from eventsae.envs.suites import SuiteName
+from eventsae.envs.worlds import WorldName
 from eventsae.layout import RunLayout
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
@@ -39,6 +40,7 @@ class RecordConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = "token-vla"
+    world: WorldName = Field("metaworld", description="Simulated world: metaworld or libero (eventsae.envs.worlds)")
     suite: SuiteName = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = Field(10, gt=0)
@@ -64,6 +66,13 @@ class RecordConfig(BaseModel):
         if unknown:
             raise ValueError(f"tasks {unknown} are not in suite {info.data['suite']!r} ({', '.join(suite_tasks)})")
         return v
+
+    @model_validator(mode="after")
+    def _suite_of_the_world(self) -> "RecordConfig":
+        from eventsae.envs.worlds import check_suite_world
+
+        check_suite_world(self.world, self.suite)  # ValueError naming the world's suites
+        return self
 
     @field_validator("token_kinds")
     @classmethod
@@ -299,10 +308,11 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     """Record the run; returns a summary. Raises RunDirError/SiteError before any rollout on bad input.
 
     ``env_factory(task, n)`` builds the batch envs (a :class:`~eventsae.protocols.RolloutEnv`
-    rendering ``cfg.image_size`` frames); default: Meta-World (:func:`~eventsae.envs.base.meta_world_env_factory`).
+    rendering ``cfg.image_size`` frames); default: the envs of ``cfg.world``
+    (:func:`~eventsae.envs.worlds.world_env_factory`, sending the policy's action width).
     """
-    from eventsae.envs.base import meta_world_env_factory
     from eventsae.envs.suites import get_suite
+    from eventsae.envs.worlds import policy_action_dim, world_env_factory
     from eventsae.policies.base import load_policy
     from eventsae.rollouts import RolloutWriter, rollouts_dir
     from eventsae.rundir import read_json
@@ -320,6 +330,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
     stage_cfg = cfg.model_dump()
+    if cfg.world == "metaworld":
+        del stage_cfg["world"]  # the default world is left out, so runs recorded before worlds existed resume
     stage_cfg["policy_name"] = policy.config.name or str(cfg.policy)
     # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
     # so a resume with another batch size would mix them
@@ -334,7 +346,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
         log.warning("record: %s says complete but %d episodes are missing on disk (%s); recording them again",
                     root, len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
         (root / "COMPLETE.json").unlink()
-    env_factory = env_factory or meta_world_env_factory(cfg.image_size)
+    env_factory = env_factory or world_env_factory(cfg.world, image_size=cfg.image_size,
+                                                   action_dim=policy_action_dim(policy))
     probe = env_factory(tasks[0], 1)
     try:
         state_dim, image_size = probe.state_dim, probe.image_size

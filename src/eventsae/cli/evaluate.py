@@ -195,7 +195,8 @@ def _shared_options(spec) -> list[inspect.Parameter]:
     if not spec.needs_engine:
         return head + tail
     engine = [
-        _option("world", str, "metaworld", "--world", help="metaworld | toy (the engine's built-in test world)."),
+        _option("world", str, "metaworld", "--world", help=(
+            "metaworld | libero (the run's recorded world must match) | toy (the engine's built-in test world).")),
         _option("policy", Optional[str], None, "--policy", help="Policy (default: the one the run recorded with)."),
         _option("tasks", Optional[str], None, "--tasks", help="Comma-separated tasks (default: the recorded ones)."),
         _option("episodes", int, study_default("episodes_per_task"), "--episodes",
@@ -280,7 +281,7 @@ def _config(spec, given: dict, sites: list[str]):
     return build(spec.Config, values, options)
 
 
-WORLDS = ("metaworld", "toy")
+WORLDS = ("metaworld", "libero", "toy")
 EXECUTORS = ("local", "ray")
 # the engine options that are fields of the study's ExperimentSettings (which checks them)
 ENGINE_SETTINGS = {"episodes_per_task": "episodes", "seed_base": "seed_base", "batch_size": "batch_size",
@@ -303,9 +304,9 @@ def _check_engine_options(o: dict) -> None:
 
             known = sorted(TOY_TASKS)
         else:
-            from eventsae.envs.suites import task_names
+            from eventsae.envs.worlds import world_tasks
 
-            known = task_names()
+            known = world_tasks(o["world"])
         unknown = [t for t in tasks if t not in known]
         if unknown or not tasks:
             raise typer.BadParameter(f"{unknown or 'no task'}: not tasks of the {o['world']} world "
@@ -330,18 +331,22 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
         task_list = _csv_list(o["tasks"]) or ["reach-right"]
         saes = {s: "toy-signed-basis" for s in sites}
         variations = None
-    elif o["world"] == "metaworld":
-        from eventsae.envs import make_env
+    elif o["world"] in ("metaworld", "libero"):
         from eventsae.envs.suites import get_suite
+        from eventsae.envs.worlds import env_identity, world_env_factory
         from eventsae.policies.base import load_policy
 
         rec = recorded_config(run)
+        recorded_world = rec.get("world", "metaworld") if rec else o["world"]
+        if recorded_world != o["world"]:
+            raise typer.BadParameter(f"{o['world']!r}, but {run} was recorded in the {recorded_world} world "
+                                     f"(pass --world {recorded_world})", param_hint=["--world"])
         pol = o["policy"] or rec.get("policy") or "token-vla"
         size = o["image_size"] or int(rec.get("image_size", 64))
-        facts = {"env_factory": functools.partial(make_env, image_size=size),
+        facts = {"env_factory": world_env_factory(o["world"], image_size=size),
                  "policy_factory": functools.partial(load_policy, pol),
                  "sae_factory": functools.partial(load_site_sae, str(run))}
-        env_id, policy_id = f"metaworld:image_size={size}", str(pol)
+        env_id, policy_id = env_identity(o["world"], size), str(pol)
         task_list = _csv_list(o["tasks"]) or rec.get("tasks") or get_suite(rec.get("suite", "default"))
         saes = {s: sae_identity(run, s) for s in sites}
         variations = evaluation_variations(seeds)

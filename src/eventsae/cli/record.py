@@ -12,7 +12,9 @@ def register(app: typer.Typer) -> None:
     def record_cmd(
         run: Path = typer.Option(..., "--run", "-r", help="Run directory."),
         policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder."),
-        suite: str = typer.Option("default", help="Task suite: default or mt10."),
+        world: str = typer.Option("metaworld", help="Simulated world: metaworld or libero (the libero extra)."),
+        suite: str = typer.Option("default", help=(
+            "Task suite: default or mt10 (metaworld); libero_spatial, libero_object, libero_goal or libero_10 (libero).")),
         tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
         episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
         site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
@@ -20,6 +22,8 @@ def register(app: typer.Typer) -> None:
         dtype: str = typer.Option("float16", help="Activation dtype on disk: float16 or float32."),
         batch_size: int = typer.Option(10, help="Environments stepped together."),
         seed: int = typer.Option(0, help="Seed of the episode plan."),
+        max_steps: int = typer.Option(None, "--max-steps", help="Cap on episode length (default: the task's).",
+                                      min=1),
     ) -> None:
         """Run episodes with a policy and record rollouts and per-token activations."""
         from rich.progress import Progress
@@ -28,12 +32,12 @@ def register(app: typer.Typer) -> None:
         from eventsae.recording import RecordConfig, record
 
         # RecordConfig checks every value (and the tasks against the suite) before anything is written
-        cfg = build(RecordConfig, {"policy": policy, "suite": suite, "tasks": tasks.split(",") if tasks else None,
+        cfg = build(RecordConfig, {"policy": policy, "world": world, "suite": suite, "tasks": tasks.split(",") if tasks else None,
                                    "episodes_per_task": episodes, "sites": list(site),
                                    "token_kinds": list(token_kind) or None, "activation_dtype": dtype,
-                                   "batch_size": batch_size, "seed": seed},
+                                   "batch_size": batch_size, "seed": seed, "max_steps": max_steps},
                     {"episodes_per_task": "--episodes", "sites": "--site", "token_kinds": "--token-kind",
-                     "activation_dtype": "--dtype"})
+                     "activation_dtype": "--dtype", "max_steps": "--max-steps"})
         with Progress() as prog:
             bar = prog.add_task("recording", total=None)
 

@@ -143,7 +143,9 @@ class BatchRenderer:
     """Renders env i of a batch (its model and data) into uint8 [size, size, 3], upright."""
 
     def __init__(self, model: mujoco.MjModel, size: int, camera: CameraConfig, *, key: str,
-                 mesh_max_faces: int | None = 1000):
+                 mesh_max_faces: int | None = 1000, geom_groups: Sequence[int] | None = None):
+        """``geom_groups``: the geom groups drawn (None: MuJoCo's default, groups 0-2); robosuite scenes
+        draw (1, 2), leaving out the collision geoms of group 0."""
         self.size = int(size)
         self.camera = camera
         self._closed = False
@@ -158,6 +160,8 @@ class BatchRenderer:
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
             self._scene.flags[flag] = 0
         self._opt = mujoco.MjvOption()
+        if geom_groups is not None:
+            self._opt.geomgroup[:] = [1 if g in set(geom_groups) else 0 for g in range(len(self._opt.geomgroup))]
         self._cam = mujoco.MjvCamera()
         if camera.name is None:
             self._cam.type = mujoco.mjtCamera.mjCAMERA_FREE

@@ -1,5 +1,9 @@
 """Task suites of the embedded Meta-World world, with language instructions.
 
+:func:`get_suite` and :func:`task_spec` also answer for the LIBERO world's suites and tasks
+(:mod:`eventsae.envs.libero_suites`: LIBERO's own instruction, one per task, and its suite's
+evaluation horizon); :data:`SUITES` and :func:`task_names` are Meta-World's alone.
+
 Each task has a :class:`TaskSpec`: a few paraphrased instructions, the episode length
 ``max_steps`` and a skill label. ``max_steps`` was chosen from the clean scripted
 expert on held-out variations (docs/benchmarks.md, section "Simulator"): a margin over
@@ -142,14 +146,19 @@ SUITES: dict[str, list[str]] = {
 
 
 def task_names() -> list[str]:
-    """Every task of the embedded world, sorted."""
+    """Every task of the embedded (Meta-World) world, sorted (the LIBERO tasks: ``libero_suites.LIBERO_SUITES``)."""
     return sorted(_SPECS)
 
 
 def get_suite(name: str) -> list[str]:
-    """Task names of suite ``name``; an unknown suite is a ValueError listing the valid ones."""
+    """Task names of suite ``name`` (a Meta-World suite or a LIBERO one); an unknown suite is a ValueError listing
+    the valid ones."""
+    from eventsae.envs.libero_suites import LIBERO_SUITES
+
+    if name in LIBERO_SUITES:
+        return list(LIBERO_SUITES[name])
     if name not in SUITES:
-        raise ValueError(f"unknown suite {name!r}; valid suites: {', '.join(sorted(SUITES))}")
+        raise ValueError(f"unknown suite {name!r}; valid suites: {', '.join(sorted([*SUITES, *LIBERO_SUITES]))}")
     return list(SUITES[name])
 
 
@@ -164,10 +173,23 @@ SuiteName = Annotated[str, AfterValidator(known_suite)]
 
 def task_spec(task: str) -> TaskSpec:
     """The :class:`TaskSpec` of ``task``; an unknown task is a ValueError listing the valid ones."""
-    try:
+    from eventsae.envs.libero_suites import LIBERO_TASK_SUITE
+
+    if task in _SPECS:
         return _SPECS[task]
-    except KeyError:
-        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(task_names())}") from None
+    if task in LIBERO_TASK_SUITE:
+        return _libero_spec(task)
+    raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(task_names())} (and the tasks of the LIBERO "
+                     "suites libero_spatial, libero_object, libero_goal, libero_10)")
+
+
+def _libero_spec(task: str) -> TaskSpec:
+    """A LIBERO task's spec: its one instruction, its suite's evaluation horizon, and the suite as the skill."""
+    from eventsae.envs.libero_suites import LIBERO_MAX_STEPS, LIBERO_TASK_SUITE, LIBERO_TASKS
+
+    suite = LIBERO_TASK_SUITE[task]
+    instruction = dict(LIBERO_TASKS[suite])[task]
+    return TaskSpec(task, (instruction,), LIBERO_MAX_STEPS[suite], suite)
 
 
 def instruction_index(task: str, seed: int) -> int:

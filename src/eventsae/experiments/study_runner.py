@@ -63,7 +63,7 @@ class StudyExperiments:
     """
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
-        from eventsae.envs import make_env
+        from eventsae.envs.worlds import env_identity, world_env_factory
         from eventsae.experiments.context import evaluation_variations, load_site_sae, sae_identity
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
@@ -74,12 +74,13 @@ class StudyExperiments:
         self.sub, self.cfg, self.plan, self.x = sub_run(run_dir, plan), cfg, plan, cfg.experiments
         rec = rundir.read_json(RunLayout(self.sub).rollouts_config)["config"]
         size = int(rec.get("image_size", cfg.record.image_size))
+        world = rec.get("world", "metaworld")
         seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))
-        self.factories = {"env_factory": functools.partial(make_env, image_size=size),
+        self.factories = {"env_factory": world_env_factory(world, image_size=size),
                           "policy_factory": functools.partial(load_policy, plan.policy),
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
-            env=f"metaworld:image_size={size}", policy=str(plan.policy),
+            env=env_identity(world, size), policy=str(plan.policy),
             saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or cfg.task_list()),
             seeds=seeds, variations=evaluation_variations(seeds), max_steps=self.x.max_steps,
             batch_size=self.x.batch_size, group_rows=self.x.group_rows)

@@ -1,0 +1,119 @@
+"""The simulated worlds, and the one place that turns a world name into an env factory.
+
+Every stage that builds environments (``record``, ``evaluate`` and the study's experiments)
+asks :func:`world_env_factory` for its ``(task, n) -> env`` factory, so a world is chosen by
+name (``--world``) in one place:
+
+* ``metaworld`` (the default): :class:`~eventsae.envs.metaworld.MetaWorldBatchEnv`, suites
+  ``default`` and ``mt10``;
+* ``libero``: :class:`~eventsae.envs.libero.LiberoBatchEnv`, suites ``libero_spatial``,
+  ``libero_object``, ``libero_goal`` and ``libero_10`` (install the ``libero`` extra).
+
+The factories are ``functools.partial`` objects of module-level functions, so Ray workers
+rebuild them by reference.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator
+
+from eventsae.protocols import RolloutEnvFactory
+
+WORLDS = ("metaworld", "libero")
+"""The simulated worlds, default first."""
+
+DEFAULT_WORLD = "metaworld"
+
+
+def known_world(name: str) -> str:
+    """``name`` when it is a world (a ValueError listing the worlds otherwise): a pydantic ``AfterValidator``."""
+    if name not in WORLDS:
+        raise ValueError(f"unknown world {name!r}; valid worlds: {', '.join(WORLDS)}")
+    return name
+
+
+WorldName = Annotated[str, AfterValidator(known_world)]
+
+
+def world_suites(world: str) -> list[str]:
+    """The suite names of ``world``."""
+    from eventsae.envs.libero_suites import LIBERO_SUITES
+    from eventsae.envs.suites import SUITES
+
+    known_world(world)
+    return list(LIBERO_SUITES) if world == "libero" else list(SUITES)
+
+
+def suite_world(suite: str) -> str:
+    """The world a suite belongs to (a ValueError listing the suites for an unknown one)."""
+    from eventsae.envs.libero_suites import LIBERO_SUITES
+    from eventsae.envs.suites import get_suite
+
+    get_suite(suite)
+    return "libero" if suite in LIBERO_SUITES else "metaworld"
+
+
+def check_suite_world(world: str, suite: str) -> None:
+    """A ValueError when ``suite`` is not a suite of ``world`` (naming the world's suites)."""
+    if suite_world(suite) != world:
+        raise ValueError(f"suite {suite!r} is not a {world} suite; the {world} suites: {', '.join(world_suites(world))}")
+
+
+def world_tasks(world: str) -> list[str]:
+    """Every task of ``world``, sorted."""
+    from eventsae.envs.libero_suites import LIBERO_TASK_SUITE
+    from eventsae.envs.suites import task_names
+
+    known_world(world)
+    return sorted(LIBERO_TASK_SUITE) if world == "libero" else task_names()
+
+
+def task_world(task: str) -> str:
+    """The world a task belongs to (task names are disjoint across worlds); ValueError for an unknown task."""
+    from eventsae.envs.libero_suites import LIBERO_TASK_SUITE
+    from eventsae.envs.suites import task_spec
+
+    task_spec(task)
+    return "libero" if task in LIBERO_TASK_SUITE else "metaworld"
+
+
+def world_env_factory(world: str = DEFAULT_WORLD, *, image_size: int = 64,
+                      action_dim: int | None = None) -> RolloutEnvFactory:
+    """``(task, n) ->`` a batch env of ``world`` rendering ``image_size`` x ``image_size`` frames.
+
+    ``action_dim``: the width of the actions the policy sends (the env's ``action_dim``, which the
+    rollout loop allocates). LIBERO takes its own 7 (delta position, delta rotation, gripper) or
+    4 (dx, dy, dz, gripper), mapped to 7 with zero rotation (:mod:`eventsae.envs.libero`); None:
+    7. Meta-World's envs take their 4 and ignore it.
+    """
+    from eventsae.envs import make_env
+
+    known_world(world)
+    if world == "metaworld":
+        return functools.partial(make_env, image_size=image_size)
+    from eventsae.envs.libero import make_libero_env
+
+    return functools.partial(make_libero_env, image_size=image_size, action_dim=action_dim or 7)
+
+
+def env_identity(world: str, image_size: int, action_dim: int | None = None) -> str:
+    """The trial database's identity of a world's env factory, e.g. ``metaworld:image_size=64``."""
+    known_world(world)
+    ident = f"{world}:image_size={image_size}"
+    return ident if world == "metaworld" or action_dim in (None, 7) else f"{ident}:action_dim={action_dim}"
+
+
+def policy_action_dim(policy) -> int | None:
+    """The width of a policy's actions, where its config says it (``config.action_dim``), else None."""
+    value = getattr(getattr(policy, "config", None), "action_dim", None)
+    return int(value) if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+World = Literal["metaworld", "libero"]
+
+__all__ = ["WORLDS", "DEFAULT_WORLD", "World", "WorldName", "known_world", "world_suites", "suite_world",
+           "check_suite_world", "world_tasks", "task_world", "world_env_factory", "env_identity",
+           "policy_action_dim"]
