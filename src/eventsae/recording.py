@@ -313,7 +313,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     """
     from eventsae.envs.suites import get_suite
     from eventsae.envs.worlds import policy_action_dim, world_env_factory
-    from eventsae.policies.base import load_policy
+    from eventsae.policies.resolve import open_policy, policy_label
     from eventsae.rollouts import RolloutWriter, rollouts_dir
     from eventsae.rundir import read_json
     from eventsae.store import ActivationWriter, site_dir
@@ -326,13 +326,13 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
-    policy = load_policy(cfg.policy)
+    policy = open_policy(cfg.policy)
     _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
     stage_cfg = cfg.model_dump()
     if cfg.world == "metaworld":
         del stage_cfg["world"]  # the default world is left out, so runs recorded before worlds existed resume
-    stage_cfg["policy_name"] = policy.config.name or str(cfg.policy)
+    stage_cfg["policy_name"] = policy_label(policy, cfg.policy)
     # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
     # so a resume with another batch size would mix them
     data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]

@@ -334,7 +334,7 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     elif o["world"] in ("metaworld", "libero"):
         from eventsae.envs.suites import get_suite
         from eventsae.envs.worlds import env_identity, world_env_factory
-        from eventsae.policies.base import load_policy
+        from eventsae.policies.resolve import open_policy
 
         rec = recorded_config(run)
         recorded_world = rec.get("world", "metaworld") if rec else o["world"]
@@ -344,7 +344,7 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
         pol = o["policy"] or rec.get("policy") or "token-vla"
         size = o["image_size"] or int(rec.get("image_size", 64))
         facts = {"env_factory": world_env_factory(o["world"], image_size=size),
-                 "policy_factory": functools.partial(load_policy, pol),
+                 "policy_factory": functools.partial(open_policy, pol),
                  "sae_factory": functools.partial(load_site_sae, str(run))}
         env_id, policy_id = env_identity(o["world"], size), str(pol)
         task_list = _csv_list(o["tasks"]) or rec.get("tasks") or get_suite(rec.get("suite", "default"))

@@ -45,7 +45,7 @@ def train_cmd(
 
 @policy_app.command("eval")
 def eval_cmd(
-    policy: str = typer.Option(..., "--policy", "-p", help="Built-in policy name or checkpoint folder."),
+    policy: str = typer.Option(..., "--policy", "-p", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
     episodes: int = typer.Option(20, help="Held-out episodes per task.", min=1),
     suite: str = typer.Option(None, help="Suite (default: the policy's own)."),
     batch_size: int = typer.Option(10, help="Environments stepped together.", min=1),
@@ -56,16 +56,17 @@ def eval_cmd(
 
     from eventsae.envs.suites import get_suite
     from eventsae.io import atomic_write_json
-    from eventsae.policies.base import load_policy, resolve_policy_path
+    from eventsae.policies.base import resolve_policy_path
     from eventsae.policies.evaluate import evaluate_policy, policies_markdown
+    from eventsae.policies.resolve import open_policy, policy_label, policy_suite, split_policy_spec
 
     if suite is not None:
         try:
             get_suite(suite)
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint=["--suite"]) from exc
-    pol = load_policy(policy)
-    tasks = get_suite(suite or pol.config.suite)
+    pol = open_policy(policy)
+    tasks = get_suite(suite or policy_suite(pol))
     with Progress() as progress:
         bar = progress.add_task("evaluating", total=len(tasks) * episodes)
         done = {}
@@ -75,9 +76,10 @@ def eval_cmd(
             progress.update(bar, completed=sum(done.values()), description=f"{task} {n}/{total}")
 
         metrics = evaluate_policy(pol, tasks, episodes, batch_size=batch_size, progress=cb)
-    typer.echo(policies_markdown(pol.config.name or policy, metrics, f"eventsae policy eval --policy {policy} --episodes {episodes}"))
+    typer.echo(policies_markdown(policy_label(pol, policy), metrics, f"eventsae policy eval --policy {policy} --episodes {episodes}"))
     if write:
-        folder = resolve_policy_path(policy)
+        family, target = split_policy_spec(policy)
+        folder = resolve_policy_path(policy) if family is None else Path(target)
         old = json.loads((folder / "metrics.json").read_text()) if (folder / "metrics.json").exists() else {}
         old["eval"] = metrics
         atomic_write_json(folder / "metrics.json", old)

@@ -11,7 +11,7 @@ def register(app: typer.Typer) -> None:
     @app.command("record")
     def record_cmd(
         run: Path = typer.Option(..., "--run", "-r", help="Run directory."),
-        policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder."),
+        policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
         world: str = typer.Option("metaworld", help="Simulated world: metaworld or libero (the libero extra)."),
         suite: str = typer.Option("default", help=(
             "Task suite: default or mt10 (metaworld); libero_spatial, libero_object, libero_goal or libero_10 (libero).")),
@@ -48,10 +48,10 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"recorded {summary['episodes']} episodes into {run} ({summary['new_episodes']} new)")
 
     @app.command("sites")
-    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name or checkpoint folder.")) -> None:
+    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>.")) -> None:
         """List a policy's hook sites with their dimensions."""
-        from eventsae.policies.base import load_policy
+        from eventsae.policies.resolve import open_policy
 
-        pol = load_policy(policy)
+        pol = open_policy(policy)
         for s in pol.sites():
             typer.echo(f"{s}\td={pol.site_dim(s)}\t{pol.site_module_path(s)}")

@@ -68,7 +68,7 @@ class StudyExperiments:
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
         from eventsae.experiments.trials import EngineConfig
-        from eventsae.policies.base import load_policy
+        from eventsae.policies.resolve import open_policy
         from eventsae.study import sub_run
 
         self.sub, self.cfg, self.plan, self.x = sub_run(run_dir, plan), cfg, plan, cfg.experiments
@@ -77,7 +77,7 @@ class StudyExperiments:
         world = rec.get("world", "metaworld")
         seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))
         self.factories = {"env_factory": world_env_factory(world, image_size=size),
-                          "policy_factory": functools.partial(load_policy, plan.policy),
+                          "policy_factory": functools.partial(open_policy, plan.policy),
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
             env=env_identity(world, size), policy=str(plan.policy),

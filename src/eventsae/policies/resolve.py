@@ -1,0 +1,67 @@
+"""One function from a ``--policy`` value to a policy: :func:`open_policy`.
+
+Every stage that runs a policy (record, sites, policy eval, the experiments and their workers) resolves
+its ``--policy`` value here, so a new family reaches all of them at once:
+
+* ``openvla:<folder>``: a Hugging Face ``OpenVLAForActionPrediction`` checkpoint folder
+  (:mod:`eventsae.policies.openvla`);
+* ``lerobot:<folder>``: a LeRobot ``smolvla`` / ``pi0`` / ``pi05`` checkpoint folder, or
+  ``lerobot:<type>`` (one of those types) for a tiny random-initialised model of the type, to try the
+  pipeline without weights (:mod:`eventsae.policies.lerobot`; needs the LeRobot environment, see
+  docs/real_vlas.md);
+* anything else: a built-in policy name or a checkpoint folder of a registered kind
+  (:func:`eventsae.policies.base.load_policy`).
+
+The family modules are imported only when their prefix is used, so the built-in path imports nothing more.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import eventsae.policies.base as policy_base
+from eventsae.protocols import PolicyLike
+
+FAMILIES = {"openvla": "eventsae.policies.openvla", "lerobot": "eventsae.policies.lerobot"}
+"""Policy family prefix -> the module whose ``load(target)`` opens a policy of that family."""
+
+
+def split_policy_spec(spec: str | Path) -> tuple[str | None, str]:
+    """``"openvla:/ckpt"`` -> ``("openvla", "/ckpt")``; a value without a known prefix -> ``(None, value)``."""
+    text = str(spec)
+    family, sep, target = text.partition(":")
+    if sep and family in FAMILIES:
+        if not target:
+            raise policy_base.PolicyError(f"--policy {text!r}: give a folder (or a type) after '{family}:'")
+        return family, target
+    return None, text
+
+
+def open_policy(spec: str | Path) -> PolicyLike:
+    """The policy a ``--policy`` value names (see the module docstring); PolicyError if it cannot be opened."""
+    family, target = split_policy_spec(spec)
+    if family is None:
+        # looked up at call time, so that a test's replacement of load_policy is seen here too
+        return policy_base.load_policy(target)
+    try:
+        module = importlib.import_module(FAMILIES[family])
+    except ImportError as exc:
+        raise policy_base.PolicyError(f"--policy {spec}: the {family} adapter cannot be imported ({exc}); see "
+                                      "docs/real_vlas.md for its install") from exc
+    return module.load(target)
+
+
+def policy_label(policy: PolicyLike, spec: str | Path) -> str:
+    """A short name for a policy: its config's ``name`` (built-ins), its ``name`` attribute (adapters), else ``spec``."""
+    name = getattr(getattr(policy, "config", None), "name", "") or getattr(policy, "name", "")
+    return str(name) if isinstance(name, str) and name else str(spec)
+
+
+def policy_suite(policy: PolicyLike, default: str = "default") -> str:
+    """The task suite a policy was made for (built-ins record it in their config), else ``default``."""
+    suite = getattr(getattr(policy, "config", None), "suite", None)
+    return suite if isinstance(suite, str) and suite else default
+
+
+__all__ = ["FAMILIES", "open_policy", "policy_label", "policy_suite", "split_policy_spec"]
