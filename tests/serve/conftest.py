@@ -16,9 +16,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from serve_helpers import config  # noqa: E402
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Plain calls in a test use the server's default thread count, so that both compute bit for bit the same."""
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def token_vla():
-    torch.set_num_threads(2)
     return load_policy("token-vla")
 
 

@@ -57,9 +57,9 @@ def register(app: typer.Typer) -> None:
         max_delta: Optional[str] = typer.Option(None, "--max-delta", help="Largest per-step action change(s) (default 1)."),
         deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms", help="Answer deadline per request (default 1000)."),
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
-        batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests."),
+        batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
-        threads: int = typer.Option(2, help="torch threads of the inference worker."),
+        threads: int = typer.Option(1, help="torch threads of the inference worker."),
     ) -> None:
         """Serve a policy over the openpi websocket protocol, with live interventions and a safety governor."""
         from eventsae.cli.options import ConfigFields

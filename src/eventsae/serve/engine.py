@@ -1,7 +1,7 @@
 """The inference engine of ``eventsae serve``: batched forwards in a worker thread, under the governor.
 
-Requests wait in a queue on the event loop. The batcher takes the first one, waits ``batch_window_ms`` for others,
-and runs up to ``max_batch`` of them (grouped by their ``step``, since a batched observation has one step) in one
+Requests wait in a queue on the event loop. The batcher takes the first one, waits ``batch_window_ms`` for others
+(when more than one connection is open), and runs up to ``max_batch`` of them (grouped by their ``step``, since a batched observation has one step) in one
 forward on a single worker thread, so the event loop keeps answering metadata, pings and control messages while a
 forward runs; requests that arrive during a forward form the next batch.
 
@@ -107,7 +107,7 @@ class Engine:
     """The batcher (a task on the event loop) and the forward pass (on one worker thread)."""
 
     def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig, action_governor: ActionGovernor,
-                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int):
+                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2):
         self.policy = policy
         self.control = control
         self.governor = governor
@@ -115,6 +115,7 @@ class Engine:
         self.max_batch = max_batch
         self.window = batch_window_s
         self.horizon = horizon
+        self.peers = peers  # () -> open connections: with one, no other request can join a batch, so none waits
         self.queue: asyncio.Queue[Job] = asyncio.Queue()
         self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eventsae-serve-infer",
                                                           initializer=torch.set_num_threads, initargs=(threads,))
@@ -137,7 +138,7 @@ class Engine:
         loop = asyncio.get_running_loop()
         while True:
             batch = [await self.queue.get()]
-            if self.window > 0 and self.queue.empty():
+            if self.window > 0 and self.queue.empty() and self.peers() > 1:
                 await asyncio.sleep(self.window)
             while len(batch) < self.max_batch and not self.queue.empty():
                 batch.append(self.queue.get_nowait())

@@ -147,7 +147,8 @@ class PolicyServer:
             os.chmod(self.layout.serve_api_key, 0o600)
             self.key_file = self.layout.serve_api_key
         self.engine = Engine(self.policy, self.control, cfg.governor, self.action_governor, max_batch=cfg.max_batch,
-                             batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon)
+                             batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon,
+                             peers=lambda: len(self._connections))
         self.engine.start()
         try:
             self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,

@@ -1,0 +1,154 @@
+"""`eventsae serve` under a bounded loopback load test, side by side with the plain policy call.
+
+    python benchmarks/bench_serve.py [--policy token-vla] [--clients 1,4] [--requests 200] [--rounds 3] [--threads 1]
+
+Baseline: the same chunk computed in-process, one call after another (``policy_chunks``, what the server runs per
+batch), ``clients x requests`` calls. Served: ``eventsae serve`` started as a user starts it (its own process, on
+127.0.0.1, a port it picks), then N client threads each sending M observations one after another on its own
+connection (msgpack-numpy frames, as openpi_client sends them; request i of a client is its step i), timing each
+round trip (packing the frame included); once with batching
+(``--max-batch 8``) and once without (``--max-batch 1``). Every connection is to 127.0.0.1 only, every loop is
+bounded by its request count and a deadline, and the server is stopped at the end. Prints p50/p99 latency and
+throughput of each (the medians over rounds that interleave the three), and their ratios to the plain call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from eventsae.policies.base import load_policy
+from eventsae.serve.engine import action_horizon, policy_chunks
+from eventsae.serve.frames import pack, unpack
+from eventsae.serve.protocol import ObservationSpec, parse_observation
+
+DEADLINE_S = 300.0
+
+
+def observation(k: int) -> dict:
+    rng = np.random.default_rng(k)
+    return {"image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), "prompt": "reach the red goal",
+            "proprio": np.array([0.0, 0.6, 0.15, 1.0], np.float32), "obj_pos": np.array([0.0, 0.65, 0.02], np.float32),
+            "goal_pos": np.array([rng.uniform(-0.1, 0.1), 0.85, 0.2], np.float32)}
+
+
+def summary(lat_s: list[float], wall_s: float) -> tuple[float, float, float]:
+    ms = 1000 * np.asarray(lat_s)
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), len(lat_s) / wall_s
+
+
+def plain(policy_name: str, n: int, threads: int) -> tuple[float, float, float]:
+    torch.set_num_threads(threads)
+    policy = load_policy(policy_name)
+    spec = ObservationSpec(64, ("proprio", "obj_pos", "goal_pos"), 4)
+    h = action_horizon(policy)
+    obs = [parse_observation(observation(k), spec).obs for k in range(8)]
+    for o in obs:  # warm-up
+        policy_chunks(policy, o, [0], h)
+    lat = []
+    t0 = time.perf_counter()
+    for i in range(n):
+        s = time.perf_counter()
+        policy_chunks(policy, obs[i % 8], [i], h)
+        lat.append(time.perf_counter() - s)
+    return summary(lat, time.perf_counter() - t0)
+
+
+def start_server(policy_name: str, run: Path, max_batch: int, threads: int) -> tuple[subprocess.Popen, str]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("EVENTSAE_API_KEY", None)
+    proc = subprocess.Popen([sys.executable, "-m", "eventsae.cli", "serve", "--policy", policy_name, "--run", str(run),
+                             "--port", "0", "--max-batch", str(max_batch), "--threads", str(threads),
+                             "--deadline-ms", "30000"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env=env)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if "ws://127.0.0.1:" not in line:
+        proc.kill()
+        raise SystemExit(f"the server did not start: {line!r}")
+    return proc, line.split()[3]
+
+
+def served(uri: str, clients: int, requests: int) -> tuple[float, float, float, float]:
+    from websockets.sync.client import connect
+
+    lat: list[list[float]] = [[] for _ in range(clients)]
+    batch: list[list[int]] = [[] for _ in range(clients)]
+    obs = [observation(k) for k in range(8)]
+    stop_at = time.monotonic() + DEADLINE_S
+
+    def client(c: int) -> None:
+        with connect(uri, compression=None, max_size=None) as ws:
+            ws.recv()
+            for i in range(requests):
+                if time.monotonic() > stop_at:
+                    break
+                s = time.perf_counter()
+                frame = pack({**obs[(c + i) % 8], "step": i})  # clients step in lockstep, as they are answered
+                ws.send(frame)
+                reply = ws.recv(timeout=60)
+                lat[c].append(time.perf_counter() - s)
+                if isinstance(reply, str):
+                    raise RuntimeError(reply)
+                batch[c].append(unpack(reply)["server_timing"]["batch_size"])
+
+    with connect(uri, compression=None, max_size=None) as ws:  # warm-up
+        ws.recv()
+        for k in range(8):
+            ws.send(pack({**obs[k], "step": k}))
+            ws.recv(timeout=60)
+    ts = [threading.Thread(target=client, args=(c,)) for c in range(clients)]
+    t0 = time.perf_counter()
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(DEADLINE_S + 60)
+    wall = time.perf_counter() - t0
+    p50, p99, thr = summary([x for row in lat for x in row], wall)
+    return p50, p99, thr, float(np.mean([b for row in batch for b in row]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="token-vla")
+    ap.add_argument("--clients", default="1,4", help="comma-separated client counts N (at most 16)")
+    ap.add_argument("--requests", type=int, default=200, help="requests per client M (at most 2000)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (the medians are printed)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the plain call and the server worker")
+    args = ap.parse_args()
+    counts = [int(c) for c in args.clients.split(",")]
+    if not all(1 <= c <= 16 for c in counts) or not 1 <= args.requests <= 2000:
+        raise SystemExit("--clients in 1..16 and --requests in 1..2000 (a bounded load test)")
+    print(f"{args.policy}, torch threads {args.threads}, M = {args.requests} requests per client, median of "
+          f"{args.rounds} interleaved rounds; latency in ms")
+    print(f"{'':30s} {'p50':>8s} {'p99':>8s} {'req/s':>8s} {'mean batch':>10s} {'p50 ratio':>9s} {'req/s ratio':>11s}")
+    for n in counts:
+        rows: dict[str, list[tuple[float, ...]]] = {"plain call (baseline)": [], "served, max-batch 8": [],
+                                                    "served, max-batch 1": []}
+        for _ in range(args.rounds):
+            rows["plain call (baseline)"].append((*plain(args.policy, n * args.requests, args.threads), 1.0))
+            for max_batch in (8, 1):
+                with tempfile.TemporaryDirectory() as tmp:
+                    proc, uri = start_server(args.policy, Path(tmp) / "run", max_batch, args.threads)
+                    try:
+                        rows[f"served, max-batch {max_batch}"].append(served(uri, n, args.requests))
+                    finally:
+                        proc.send_signal(signal.SIGINT)
+                        proc.wait(60)
+        med = {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
+        b50, bthr = med["plain call (baseline)"][0], med["plain call (baseline)"][2]
+        for label, (p50, p99, thr, mb) in med.items():
+            print(f"N={n:<2d} {label:26s} {p50:8.2f} {p99:8.2f} {thr:8.1f} {mb:10.2f} {p50 / b50:9.2f} "
+                  f"{thr / bthr:11.2f}")
+
+if __name__ == "__main__":
+    main()
