@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The LeRobot environment: Python 3.12 + LeRobot 0.7.1 + eventsae (editable), for `--policy lerobot:...` and
+# tests/policies/test_lerobot.py. LeRobot 0.7 needs Python >= 3.12 (its code uses 3.12 syntax); 0.4.x, the last
+# release for 3.11, runs pi0/pi05 only on a transformers fork that is not on PyPI. torch 2.13.0 and torchvision
+# 0.28.0 come from PyPI as CUDA builds (they run on the CPU; the CPU-only wheel on local disk is for Python 3.11).
+# LeRobot is installed without its pins (transformers < 5.23) next to eventsae's transformers 5.27, with the
+# packages its policy code imports. Usage: scripts/lerobot_env.sh [VENV_DIR] (default .venv-lerobot)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${1:-.venv-lerobot}"
+PY="${PYTHON312:-}"
+if [ -z "$PY" ]; then
+  for c in python3.12 /root/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do
+    if command -v "$c" >/dev/null 2>&1 && "$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then
+      PY="$c"; break
+    fi
+  done
+fi
+[ -n "$PY" ] || { echo "lerobot_env.sh: no Python 3.12 found (set PYTHON312)" >&2; exit 1; }
+"$PY" -m venv "$VENV"
+. "$VENV/bin/activate"
+python -m pip install -q --upgrade pip
+python -m pip install -q torch==2.13.0 torchvision==0.28.0
+python -m pip install -q -e . pytest pytest-timeout hypothesis torch==2.13.0
+python -m pip install -q --no-deps lerobot==0.7.1
+python -m pip install -q "draccus>=0.11.6,<0.12" "einops>=0.8,<0.9" "opencv-python-headless>=4.10.0.84,<4.15" \
+  "termcolor>=2.4,<4" "num2words>=0.5.14,<0.6" "accelerate>=1.14,<2" "sentencepiece>=0.2,<0.3" \
+  "requests>=2.32.5,<3" tqdm torch==2.13.0
+python -c "import lerobot.policies.smolvla.modeling_smolvla, eventsae.policies.lerobot.adapter" \
+  && echo "LeRobot environment ready: $VENV"

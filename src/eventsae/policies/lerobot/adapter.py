@@ -1,0 +1,244 @@
+"""LeRobot SmolVLA as an eventsae policy, through LeRobot's own policy class and pre/post-processors.
+
+Sites and module paths (``model.vlm_with_expert`` = ``V``):
+
+* ``backbone.blocks.<L>.hook_mlp_out`` -> ``V.vlm.model.text_model.layers.<L>.eventsae_mlp_out``;
+* ``backbone.blocks.<L>.hook_resid_post`` -> ``V.vlm.model.text_model.layers.<L>.eventsae_resid_post``;
+* ``expert.blocks.<L>...`` -> the same under ``V.lm_expert.layers.<L>``.
+
+SmolVLA runs each decoder layer's parts by hand (``SmolVLMWithExpertModel.forward`` calls ``input_layernorm``,
+the projections, ``o_proj``, ``post_attention_layernorm`` and ``mlp`` itself), so a layer module's forward never
+runs and a hook on it would never fire. The residual stream after layer L is ``h_mid + mlp(norm(h_mid))`` with
+``h_mid`` the input of ``post_attention_layernorm``. Two parameter-free :class:`ResidualTap` modules added to each
+layer (outside the state dict) are called from hooks on those two leaf modules: the MLP tap with the MLP's output
+``m``, then the residual tap with ``h_mid + m``; the MLP then returns ``tap(h_mid + m) - h_mid``. A hook on a tap
+sees the MLP output / the residual stream, and a patch there replaces it. Without a patch the MLP's output is left
+as it was, bit for bit. ``tests/policies/lerobot`` proves that the tap's
+tensor is the next layer's input (and the final norm's, after the last layer).
+
+The backbone's last layer is not a site: the prefix pass keeps only each layer's keys and values, so its output
+never reaches the actions. ``ForwardInfo``: the backbone pass has the prefix's tokens (``image`` per camera,
+``text`` for the tokenized task padded to the batch's longest, ``state``), call 0, ``denoise_step`` -1; each
+denoising step k of the expert has the chunk's ``action`` tokens with offsets r = 0..H-1 (``t_env = t_chunk + r``,
+``t_chunk`` the env step the chunk was computed at), positions after the prefix, and ``denoise_step`` k.
+
+Observation -> LeRobot batch: every visual input feature gets the env image (float [B, 3, H, W] in [0, 1]);
+``observation.state`` gets ``proprio`` zero-padded or cut to the feature's width; ``task`` the instruction. The
+pre-processor then normalises and tokenizes as in LeRobot; the post-processor un-normalises the chunk; the env
+receives ``action[:, action_map]`` clipped to [-1, 1] (default map: the first ``env_action_dim`` dimensions).
+Chunks are replanned per env slot after ``n_action_steps`` actions, with noise from per-episode generators.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence, cast
+
+import numpy as np
+import torch
+from torch import nn
+
+from eventsae.policies.base import PolicyError
+from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site
+
+TAP = "eventsae_resid_post"
+MLP_TAP = "eventsae_mlp_out"
+SMOLVLA_STREAMS = {"backbone": "model.vlm_with_expert.vlm.model.text_model",
+                   "expert": "model.vlm_with_expert.lm_expert"}
+
+
+class ResidualTap(nn.Identity):
+    """Where a hand-run decoder layer's MLP output or residual stream passes as a module call (module docstring)."""
+
+
+def attach_residual_taps(layers: nn.ModuleList) -> None:
+    """Give each decoder layer two :class:`ResidualTap` s, ``eventsae_mlp_out`` and ``eventsae_resid_post``, fed by
+    hooks on the leaf modules the model calls (``post_attention_layernorm``'s input and ``mlp``'s output).
+
+    The MLP's output ``m`` goes through the MLP tap, then ``h_mid + m`` through the residual tap; the MLP returns
+    what makes the layer's sum the residual tap's output. Untouched taps leave the output object as it was."""
+    for layer in layers:
+        if hasattr(layer, TAP):
+            continue
+        mlp_tap, resid_tap = ResidualTap(), ResidualTap()
+        object.__setattr__(layer, "_eventsae_mid", None)
+        layer.add_module(MLP_TAP, mlp_tap)
+        layer.add_module(TAP, resid_tap)
+
+        def keep_mid(_mod, args, _layer=layer):
+            object.__setattr__(_layer, "_eventsae_mid", args[0])
+
+        def through_taps(_mod, _args, out, _layer=layer, _mlp=mlp_tap, _resid=resid_tap):
+            mid = _layer._eventsae_mid
+            object.__setattr__(_layer, "_eventsae_mid", None)
+            if mid is None:
+                return None
+            m = _mlp(out)
+            resid = mid + m
+            tapped = _resid(resid)
+            if tapped is not resid:
+                return tapped - mid
+            return None if m is out else m
+
+        cast(nn.Module, layer.post_attention_layernorm).register_forward_pre_hook(keep_mid)
+        cast(nn.Module, layer.mlp).register_forward_hook(through_taps)
+
+
+class LeRobotPolicy:
+    """A LeRobot SmolVLA policy with its processors, satisfying :class:`eventsae.protocols.PolicyLike`."""
+
+    streams = ("backbone", "expert")
+
+    def __init__(self, policy, preprocessor, postprocessor, *, name: str = "", env_action_dim: int = 4,
+                 action_map: Sequence[int] | None = None):
+        self.policy, self.pre, self.post = policy, preprocessor, postprocessor
+        cfg = policy.config
+        self.config_type = str(getattr(cfg, "type", type(cfg).__name__))
+        if self.config_type != "smolvla":
+            raise PolicyError(f"LeRobot policy type {self.config_type!r} is not supported by this adapter (smolvla)")
+        self.name = name or f"lerobot-{self.config_type}"
+        self.cfg = cfg
+        self.paths = dict(SMOLVLA_STREAMS)
+        root = self.root_module()
+        self.layers: dict[str, nn.ModuleList] = {s: cast(nn.ModuleList, root.get_submodule(p + ".layers"))
+                                                 for s, p in self.paths.items()}
+        for layers in self.layers.values():
+            attach_residual_taps(layers)
+        self.dims = {s: int(cast(Any, layers[0]).post_attention_layernorm.weight.shape[0]) for s, layers in self.layers.items()}
+        self.n_layers = {"backbone": len(self.layers["backbone"]) - 1, "expert": len(self.layers["expert"])}
+        self.action_dim = int(cfg.output_features["action"].shape[0])
+        amap = list(action_map) if action_map is not None else list(range(min(env_action_dim, self.action_dim)))
+        if any(not 0 <= i < self.action_dim for i in amap):
+            raise PolicyError(f"action_map {amap} must index the policy's {self.action_dim} action dimensions")
+        self.action_map = amap
+        self.visual_keys = [k for k, f in cfg.input_features.items() if str(getattr(f.type, "name", f.type)) == "VISUAL"]
+        state = cfg.input_features.get("observation.state")
+        self.state_width = int(state.shape[0]) if state is not None else 0
+        self.chunk = int(cfg.chunk_size)
+        self.execute = int(cfg.n_action_steps)
+        self._queues: dict[int, list[np.ndarray]] = {}
+        self._gens: dict[int, torch.Generator] = {}
+        self._info: dict[str, ForwardInfo] = {}
+        self._pass: dict[str, Any] = {}
+        model = policy.model
+        model.vlm_with_expert.vlm.model.connector.register_forward_hook(self._on_image)
+        model.action_in_proj.register_forward_pre_hook(self._on_denoise_step)
+
+    # --- hook sites ---
+    def sites(self) -> list[str]:
+        return [f"{s}.blocks.{layer}.{hook}" for s in self.streams for layer in range(self.n_layers[s]) for hook in HOOKS]
+
+    def site_module_path(self, site: str) -> str:
+        p = check_site(self, site)
+        return f"{self.paths[p.stream]}.layers.{p.layer}." + (TAP if p.hook == "hook_resid_post" else MLP_TAP)
+
+    def site_dim(self, site: str) -> int:
+        return self.dims[check_site(self, site).stream]
+
+    def root_module(self) -> nn.Module:
+        return self.policy
+
+    def forward_info(self, stream: str) -> ForwardInfo:
+        if stream == "backbone" and "backbone" not in self._info and self._pass:
+            self._info["backbone"] = self._prefix_info()
+        if stream not in self._info:
+            raise SiteError(f"no forward pass of stream {stream!r} is running")
+        return self._info[stream]
+
+    # --- ForwardInfo from the passes LeRobot runs ---
+    def _on_image(self, _mod, _args, out) -> None:
+        if self._pass:
+            extra = 2 if getattr(self.cfg, "add_image_special_tokens", False) else 0
+            self._pass["image_tokens"].append(int(out.shape[1]) + extra)
+
+    def _prefix_info(self) -> ForwardInfo:
+        n_img, n_text = sum(self._pass["image_tokens"]), self._pass["text_len"]
+        kinds = np.array(["image"] * n_img + ["text"] * n_text + ["state"])
+        self._pass["prefix_len"] = len(kinds)
+        return ForwardInfo("backbone", self._pass["step"], 0, kinds, np.full(len(kinds), -1), self._pass["slots"],
+                           predicts_action=np.zeros(len(kinds), dtype=bool))
+
+    def _on_denoise_step(self, _mod, _args) -> None:
+        if not self._pass:
+            return
+        k = self._pass["denoise"] = self._pass.get("denoise", -1) + 1
+        P = self._pass.get("prefix_len") or len(self._prefix_info().token_kinds)
+        H = self.chunk
+        self._info["expert"] = ForwardInfo("expert", self._pass["step"], 0, np.array(["action"] * H), np.arange(H),
+                                           self._pass["slots"], denoise_step=k, token_positions=np.arange(P, P + H),
+                                           predicts_action=np.ones(H, dtype=bool))
+
+    # --- acting ---
+    def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
+        self.policy.reset()
+        self._queues = {i: [] for i in range(n)}
+        seeds = list(range(n)) if seeds is None else list(seeds)
+        self._gens = {i: torch.Generator().manual_seed(int(s) + 7919) for i, s in enumerate(seeds)}
+
+    def batch(self, obs) -> dict:
+        """The raw LeRobot batch of an Observation (before the pre-processor)."""
+        img = torch.from_numpy(np.ascontiguousarray(obs.image)).permute(0, 3, 1, 2).float() / 255.0
+        out: dict[str, Any] = {k: img for k in self.visual_keys}
+        if self.state_width:
+            prop = np.asarray(obs.proprio, np.float32)
+            state = np.zeros((prop.shape[0], self.state_width), np.float32)
+            w = min(self.state_width, prop.shape[1])
+            state[:, :w] = prop[:, :w]
+            out["observation.state"] = torch.from_numpy(state)
+        out["task"] = [str(t) for t in obs.instruction]
+        return out
+
+    @torch.inference_mode()
+    def sample_chunks(self, obs, slots: np.ndarray) -> np.ndarray:
+        """One un-normalised action chunk per row, float32 [B, H, action_dim]."""
+        batch = self.pre(self.batch(obs))
+        tokens = batch.get("observation.language.tokens")
+        noise = torch.stack([torch.randn((self.chunk, int(self.cfg.max_action_dim)),
+                                         generator=self._gens.setdefault(int(s), torch.Generator().manual_seed(int(s) + 7919)))
+                             for s in slots])
+        self._pass = {"step": int(obs.step), "slots": slots, "image_tokens": [],
+                      "text_len": int(tokens.shape[1]) if tokens is not None else 0}
+        try:
+            self.policy.reset()  # LeRobot's own queues: eventsae keeps one per env slot instead
+            chunk = self.policy.predict_action_chunk(batch, noise=noise)
+        finally:
+            self._pass, self._info = {}, {}
+        return np.asarray(self.post(chunk).float().cpu().numpy(), np.float32)
+
+    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+        from eventsae.rollout_loop import take_rows
+
+        B = len(obs.instruction)
+        slots = np.arange(B) if slots is None else np.asarray(slots)
+        need = [i for i, s in enumerate(slots) if not self._queues.get(int(s))]
+        if need:
+            chunks = self.sample_chunks(take_rows(obs, need), slots[need])
+            for row, s in enumerate(slots[need]):
+                self._queues[int(s)] = list(chunks[row][: self.execute])
+        acts = np.stack([self._queues[int(s)].pop(0) for s in slots])
+        return np.clip(acts[:, self.action_map], -1.0, 1.0).astype(np.float32)
+
+
+def load_lerobot(folder: str | Path, *, env_action_dim: int = 4, device: str = "cpu") -> LeRobotPolicy:
+    """A LeRobot checkpoint folder (``config.json`` with ``type``, ``model.safetensors``, ``policy_preprocessor.json``,
+    ``policy_postprocessor.json``) through LeRobot's ``from_pretrained`` and ``make_pre_post_processors``."""
+    import json
+
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # pyright: ignore[reportMissingImports]
+
+    folder = Path(folder)
+    try:
+        kind = json.loads((folder / "config.json").read_text())["type"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise PolicyError(f"lerobot:{folder}: not a LeRobot checkpoint folder (config.json with a 'type': {exc})") from exc
+    if kind != "smolvla":
+        raise PolicyError(f"lerobot:{folder}: policy type {kind!r}; this adapter runs smolvla (pi0 / pi05: see "
+                          "docs/real_vlas.md)")
+    policy = get_policy_class(kind).from_pretrained(str(folder))
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(folder),
+                                         preprocessor_overrides={"device_processor": {"device": device}})
+    return LeRobotPolicy(policy, pre, post, name=folder.name, env_action_dim=env_action_dim)
+
+
+__all__ = ["LeRobotPolicy", "MLP_TAP", "TAP", "ResidualTap", "SMOLVLA_STREAMS", "attach_residual_taps", "load_lerobot"]
