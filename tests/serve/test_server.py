@@ -247,3 +247,32 @@ def test_per_step_log_aligns_chunks_to_env_steps(serve, flow_vla):
     frames = ro.frames(0)
     assert np.array_equal(frames[3], obs_msg(0)["image"]) and np.array_equal(frames[4], obs_msg(1)["image"])
     assert ro.steps([1])["t"].tolist() == [0]
+
+
+def test_action_chunk_broker_runs_a_flow_chunk_open_loop(serve, flow_vla):
+    broker_mod = pytest.importorskip("openpi_client.action_chunk_broker")
+    srv = serve(flow_vla)
+    client = Client(srv.uri)
+    broker = broker_mod.ActionChunkBroker(client, client.get_server_metadata()["action_horizon"])
+    steps = [broker.infer(obs_msg(0))["actions"] for _ in range(4)]
+    assert [a.shape for a in steps] == [(4,)] * 4
+    np.testing.assert_array_equal(np.stack(steps), plain_chunk(flow_vla, obs_msg(0), served_seed(0, 0)))
+    assert len(lines(srv, "infer")) == 1  # one request per chunk
+
+
+def test_intervene_command(serve, token_vla, capsys, monkeypatch):
+    from eventsae.cli import run as cli_run
+
+    monkeypatch.delenv("EVENTSAE_API_KEY", raising=False)
+    srv = serve(token_vla, saes={SITE: aligned_sae(token_vla, obs_msg(0), 0.4)})
+    key_file = str(srv.server.key_file)
+    assert cli_run(["intervene", "--url", srv.uri, "--api-key-file", key_file, "--site", SITE, "--features", "0",
+                    "--alpha", "0", "--shadow"]) == 0
+    assert json.loads(capsys.readouterr().out)["intervention_id"] == 1
+    assert srv.server.control.current.spec is not None and srv.server.control.current.spec.shadow
+    assert cli_run(["intervene", "--url", srv.uri, "--api-key-file", key_file, "--off"]) == 0
+    assert json.loads(capsys.readouterr().out)["intervention_id"] == 2
+    assert cli_run(["intervene", "--url", srv.uri, "--off"]) == 1  # no key
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "control messages need a connection that presented the API key" in err[0]
+    assert srv.server.control.current.id == 2
