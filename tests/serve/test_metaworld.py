@@ -1,5 +1,5 @@
 """`eventsae serve` on Meta-World: a recorded episode replayed through the server reproduces its actions and
-keyframes from the server's log, and openpi-client drives a closed-loop episode with a live zero-out switched on
+keyframes from the server's log (and the events stage runs on it), and openpi-client drives a closed-loop episode with a live zero-out switched on
 and off mid-episode."""
 
 import numpy as np
@@ -8,6 +8,7 @@ import pytest
 from serve_helpers import SITE, aligned_sae, plain_chunk, saved_sae
 
 from eventsae.events.keyframes import KeyframesConfig, run_keyframes
+from eventsae.events.stage import run_events
 from eventsae.layout import RunLayout
 from eventsae.recording import RecordConfig, record
 from eventsae.rollouts import Rollouts
@@ -57,6 +58,9 @@ def test_replayed_episode_reproduces_actions_and_keyframes(tmp_path, token_vla):
     assert len(want) >= 2
     cols = ["t", "rank", "T", "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "success"]
     pd.testing.assert_frame_equal(got[cols], want[cols])
+    run_events(tmp_path / "served")  # the events stage reads the served frames as it reads recorded ones
+    clusters = pd.read_parquet(RunLayout(tmp_path / "served").clusters)
+    assert sorted(clusters["t"].tolist()) == sorted(want["t"].tolist())
 
 
 def test_openpi_client_drives_metaworld_with_a_live_zero_out(tmp_path, token_vla):

@@ -276,3 +276,15 @@ def test_intervene_command(serve, token_vla, capsys, monkeypatch):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "control messages need a connection that presented the API key" in err[0]
     assert srv.server.control.current.id == 2
+
+
+def test_a_recorded_run_is_not_served_into(tmp_path, token_vla):
+    from eventsae.layout import RunLayout
+    from eventsae.serve import BackgroundServer, ServeConfig, ServeError
+
+    lay = RunLayout(tmp_path / "recorded")
+    lay.rollouts.mkdir(parents=True)
+    lay.rollouts_config.write_text("{}")
+    with pytest.raises(ServeError, match="recorded by `eventsae record`"):
+        BackgroundServer(ServeConfig(run=lay.root, port=0), policy=token_vla, saes={}).__enter__()
+    assert not lay.serve.exists()

@@ -17,6 +17,7 @@ it comes later, is dropped. No request can stop the server or reach another conn
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import ipaddress
 import itertools
@@ -36,6 +37,7 @@ import numpy as np
 from eventsae.io import atomic_write_json, atomic_write_text
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
+from eventsae.rundir import stage_lock
 from eventsae.serve.config import ServeConfig
 from eventsae.serve.control import ControlState
 from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
@@ -126,6 +128,11 @@ class PolicyServer:
             self.action_governor = ActionGovernor(cfg.governor, self.spec.action_dim)
         except ValueError as exc:
             raise ServeError(str(exc)) from exc
+        if self.layout.rollouts_config.exists():
+            raise ServeError(f"{cfg.run} holds rollouts recorded by `eventsae record` ({self.layout.rollouts_config}); "
+                             "serve into a run directory of its own")
+        self._held = contextlib.ExitStack()  # one writer of rollouts/ at a time (a second server, or a record)
+        self._held.enter_context(stage_lock(self.layout.rollouts))
         self.steplog = StepLog(cfg.run, image_size=self.spec.image_size, action_dim=self.spec.action_dim)
         self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()))
         self.steplog.intervention(self.control.current.describe())
@@ -156,6 +163,8 @@ class PolicyServer:
                                        ping_interval=20, ping_timeout=20, close_timeout=2)
         except OSError as exc:
             await self.engine.stop()
+            self.steplog.close_files()
+            self._held.close()
             raise ServeError(f"cannot listen on {cfg.host}:{cfg.port}: {exc.strerror or exc}") from exc
         atomic_write_json(self.layout.serve_config, {
             **cfg.model_dump(mode="json"), "address": list(self.address), "policy_name": self.metadata()["policy"],
@@ -184,6 +193,7 @@ class PolicyServer:
             if ep is not None:
                 self._write(ep, None)
         self.steplog.close_files()
+        self._held.close()
 
     def metadata(self) -> dict:
         g = self.cfg.governor
