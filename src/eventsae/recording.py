@@ -40,7 +40,7 @@ class RecordConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = "token-vla"
-    world: WorldName = Field("metaworld", description="Simulated world: metaworld or libero (eventsae.envs.worlds)")
+    world: WorldName = Field(default="metaworld", description="Simulated world: metaworld or libero (eventsae.envs.worlds)")
     suite: SuiteName = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = Field(10, gt=0)

@@ -57,6 +57,8 @@ reproduces the same frames and states bit for bit.
 from __future__ import annotations
 
 import contextlib
+import copy
+import hashlib
 import io
 import logging
 import zlib
@@ -84,6 +86,7 @@ AGENTVIEW = CameraConfig(name="agentview", rotate_180=True, flip_vertical=True)
 """LIBERO's front camera, oriented as OpenVLA and openpi feed it to their policies."""
 
 _INIT_STATES: dict[str, np.ndarray] = {}
+_COMPILED: dict[str, Any] = {}  # sha256 of a scene's MJCF text -> its compiled MjModel (the last scene only)
 
 
 class LiberoNotInstalledError(ValueError):
@@ -96,9 +99,9 @@ def _libero() -> Any:
         with contextlib.redirect_stdout(io.StringIO()):
             logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
             logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)  # PyOpenGL's INFO line
-            import libero.libero as libero_pkg
-            import libero.libero.benchmark  # noqa: F401
-            import libero.libero.envs  # noqa: F401
+            import libero.libero as libero_pkg  # pyright: ignore[reportMissingImports]
+            import libero.libero.benchmark  # pyright: ignore[reportMissingImports]  # noqa: F401
+            import libero.libero.envs  # pyright: ignore[reportMissingImports]  # noqa: F401
     except ImportError as exc:
         raise LiberoNotInstalledError(f"the libero world needs the libero extra ({exc}); install it with "
                                       f"`{INSTALL_HINT}`") from exc
@@ -122,6 +125,29 @@ def libero_task_files(task: str) -> tuple[Path, np.ndarray]:
                                f"not ({LIBERO_INIT_STATES}, S)")
         _INIT_STATES[task] = init
     return Path(lib.get_libero_path("bddl_files")) / info.problem_folder / info.bddl_file, _INIT_STATES[task]
+
+
+@contextlib.contextmanager
+def _compile_once():
+    """While building envs, robosuite's ``MjSim.from_xml_string`` compiles each distinct MJCF text once per process
+    and hands every env a deep copy of that model: compiling a LIBERO scene (decoding its textures) takes seconds,
+    copying the compiled model a fraction of one, and the same text compiles to the same model."""
+    from robosuite.utils.binding_utils import MjSim  # pyright: ignore[reportMissingImports]
+
+    original = MjSim.__dict__["from_xml_string"]
+
+    def from_xml_string(cls, xml):
+        key = hashlib.sha256(xml.encode()).hexdigest()
+        if key not in _COMPILED:
+            _COMPILED.clear()  # one scene's textures (~200 MB) at a time
+            _COMPILED[key] = mujoco.MjModel.from_xml_string(xml)
+        return cls(copy.deepcopy(_COMPILED[key]))
+
+    MjSim.from_xml_string = classmethod(from_xml_string)  # pyright: ignore[reportAttributeAccessIssue]
+    try:
+        yield
+    finally:
+        MjSim.from_xml_string = original
 
 
 def placement_seed(task: str, variation: int) -> int:
@@ -183,7 +209,7 @@ class LiberoBatchEnv:
         lib = _libero()
         try:
             for _ in range(self.n):
-                with contextlib.redirect_stdout(io.StringIO()):
+                with contextlib.redirect_stdout(io.StringIO()), _compile_once():
                     self._envs.append(lib.envs.env_wrapper.ControlEnv(
                         bddl_file_name=str(bddl), has_renderer=False, has_offscreen_renderer=False,
                         use_camera_obs=False, ignore_done=True, hard_reset=False, horizon=10**9))
