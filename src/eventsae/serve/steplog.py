@@ -18,8 +18,8 @@ Two things are written into the run directory:
 
 An episode ends with an ``end_episode`` control message (which may send the last chunk's ``executed`` step count,
 ``ee_path``, ``gripper_path`` and ``success``), with a request of another ``episode`` key or a ``step`` that goes
-back, when its connection closes, or when the server stops; without an ``end_episode`` the last request
-contributes its row t_chunk only. A request with the same ``step`` as the previous one (a retry) replaces it.
+back, after :data:`MAX_EPISODE_REQUESTS` requests, when its connection closes, or when the server stops; without
+an ``end_episode`` the last request contributes its row t_chunk only. A request with the same ``step`` as the previous one (a retry) replaces it.
 Episode ids continue after those already in the run.
 """
 
@@ -42,6 +42,9 @@ from eventsae.serve.protocol import ParsedRequest
 
 log = logging.getLogger(__name__)
 _EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
+# An episode is held in memory (one image per request) until it ends; a client that never ends one gets its
+# episodes cut after this many requests.
+MAX_EPISODE_REQUESTS = 5000
 
 
 @dataclass
@@ -141,7 +144,8 @@ class StepLog:
             if parsed.step is None:
                 parsed.step = last.t + (len(last.chunk) if last.chunk is not None and len(last.chunk) else 1)
             new_key = parsed.episode_key is not None and parsed.episode_key != ep.key
-            if new_key or parsed.step < last.t or (parsed.step == 0 and last.t > 0):
+            too_long = len(ep.entries) >= MAX_EPISODE_REQUESTS and parsed.step != last.t
+            if new_key or too_long or parsed.step < last.t or (parsed.step == 0 and last.t > 0):
                 ended, ep = ep, None
         if ep is None:
             ep = Episode(self._next_episode, parsed.episode_key)

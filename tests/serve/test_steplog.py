@@ -1,0 +1,49 @@
+"""Episode boundaries and step alignment of the server's per-step log, on its own."""
+
+import numpy as np
+from serve_helpers import obs_msg
+
+from eventsae.serve import steplog
+from eventsae.serve.protocol import ObservationSpec, parse_observation
+from eventsae.serve.steplog import Entry, StepLog
+
+SPEC = ObservationSpec(64, ("proprio", "obj_pos", "goal_pos"), 4)
+
+
+def request(log: StepLog, conn: int, rid: int, chunk_len: int = 2, **keys):
+    parsed = parse_observation(obs_msg(rid, **keys), SPEC)
+    ended, ep = log.place(conn, parsed)
+    assert parsed.step is not None
+    log.add(ep, Entry(parsed.step, rid, parsed, np.full((chunk_len, 4), 0.1 * rid, np.float32), 0))
+    return ended, ep, parsed.step
+
+
+def test_episode_boundaries_retries_and_default_steps(tmp_path, monkeypatch):
+    log = StepLog(tmp_path, image_size=64, action_dim=4)
+    _, ep, t = request(log, 0, 0)
+    assert (ep.id, t) == (0, 0)
+    assert request(log, 0, 1)[2] == 2  # no step sent: the previous step plus its chunk's length
+    ended, same, t = request(log, 0, 2, step=2)  # a retry of step 2 replaces it
+    assert ended is None and same is ep and t == 2 and [e.request for e in ep.entries] == [0, 2]
+    ended, other, _ = request(log, 1, 3)  # another connection has its own episode
+    assert ended is None and other.id == 1
+    ended, new, _ = request(log, 0, 4, step=1)  # a step that goes back starts a new episode
+    assert ended is ep and new.id == 2
+    ended, keyed, _ = request(log, 0, 5, step=3, episode=9)  # so does another episode key
+    assert ended is new and keyed.id == 3
+    monkeypatch.setattr(steplog, "MAX_EPISODE_REQUESTS", 2)
+    request(log, 0, 6, step=5, episode=9)
+    ended, cut, _ = request(log, 0, 7, step=7, episode=9)  # cut after MAX_EPISODE_REQUESTS requests
+    assert ended is keyed and cut.id == 4
+    log.close_files()
+
+
+def test_written_episode_ids_continue_after_those_in_the_run(tmp_path):
+    log = StepLog(tmp_path, image_size=64, action_dim=4)
+    _, ep, _ = request(log, 0, 0, step=0)
+    request(log, 0, 1, step=2, ee_path=np.array([[0.1, 0.2, 0.3]]))
+    assert log.write(ep) == 0
+    log.close_files()
+    again = StepLog(tmp_path, image_size=64, action_dim=4)
+    assert request(again, 0, 0)[1].id == 1
+    again.close_files()
