@@ -27,6 +27,23 @@ Observation -> LeRobot batch: every visual input feature gets the env image (flo
 pre-processor then normalises and tokenizes as in LeRobot; the post-processor un-normalises the chunk; the env
 receives ``action[:, action_map]`` clipped to [-1, 1] (default map: the first ``env_action_dim`` dimensions).
 Chunks are replanned per env slot after ``n_action_steps`` actions, with noise from per-episode generators.
+
+pi0 / pi0.5 (``PI0Policy`` / ``PI05Policy``; ``model.paligemma_with_expert`` = ``W``):
+
+* ``backbone.blocks.<L>...`` -> ``W.paligemma.model.language_model.layers.<L>.eventsae_mlp_out|eventsae_resid_post``
+  (all but the last layer, as for SmolVLA); ``expert.blocks.<L>...`` -> the same under ``W.gemma_expert.model.layers``.
+* At inference LeRobot runs the prefix and each denoising step through ``PiGemmaModel.forward`` (called as
+  ``.forward``, so hooks on the model never fire), which calls each decoder layer as a module; the joint layer run
+  by hand (``compute_layer_complete``) is the training path. A layer's MLP output reaches the residual stream as
+  ``h_mid + mlp(norm(h_mid)) * gate`` (``_gated_residual``), with ``gate`` the second output of
+  ``post_attention_layernorm``: None for pi0 and the PaliGemma model, the adaRMS gate of the pi0.5 expert. The taps
+  (:func:`attach_gated_taps`) are fed from hooks on ``post_attention_layernorm`` (``h_mid`` and the gate) and
+  ``mlp`` (``m``): the MLP tap sees ``m * gate`` (``m`` without a gate), the residual tap ``h_mid + m * gate``, the
+  same operations as ``_gated_residual``, so bit for bit the layer's output. A patch on a tap replaces the layer's
+  output through a hook on the layer module; without one nothing is replaced.
+* ForwardInfo: the prefix has ``image`` tokens per camera then ``text`` (the tokenized prompt padded to
+  ``tokenizer_max_length``; pi0.5's prompt holds the discretised state); the expert's suffix is pi0's ``state``
+  token then the ``action`` tokens, or pi0.5's ``action`` tokens, with offsets and ``denoise_step`` as above.
 """
 
 from __future__ import annotations
@@ -45,6 +62,9 @@ TAP = "eventsae_resid_post"
 MLP_TAP = "eventsae_mlp_out"
 SMOLVLA_STREAMS = {"backbone": "model.vlm_with_expert.vlm.model.text_model",
                    "expert": "model.vlm_with_expert.lm_expert"}
+PI_STREAMS = {"backbone": "model.paligemma_with_expert.paligemma.model.language_model",
+              "expert": "model.paligemma_with_expert.gemma_expert.model"}
+TYPES = ("smolvla", "pi0", "pi05")
 
 
 class ResidualTap(nn.Identity):
@@ -84,8 +104,51 @@ def attach_residual_taps(layers: nn.ModuleList) -> None:
         cast(nn.Module, layer.mlp).register_forward_hook(through_taps)
 
 
+def attach_gated_taps(layers: nn.ModuleList) -> None:
+    """Give each pi0/pi0.5 decoder layer the two :class:`ResidualTap` s, with the MLP's gated contribution.
+
+    Hooks: ``post_attention_layernorm`` keeps its input ``h_mid`` and its gate (None without adaRMS); ``mlp`` runs
+    the MLP tap on ``m * gate`` (``m``) and the residual tap on ``h_mid`` plus that; when a tap returned something
+    else, a hook on the layer module returns ``h_mid + mlp_tap(...)`` through the residual tap as the layer's output.
+    Untouched taps leave every output as it was (module docstring)."""
+    for layer in layers:
+        if hasattr(layer, TAP):
+            continue
+        mlp_tap, resid_tap = ResidualTap(), ResidualTap()
+        object.__setattr__(layer, "_eventsae_mid", None)
+        object.__setattr__(layer, "_eventsae_out", None)
+        layer.add_module(MLP_TAP, mlp_tap)
+        layer.add_module(TAP, resid_tap)
+
+        def keep_mid(_mod, args, out, _layer=layer):
+            object.__setattr__(_layer, "_eventsae_mid", (args[0], out[1]))
+
+        def through_taps(_mod, _args, out, _layer=layer, _mlp=mlp_tap, _resid=resid_tap):
+            kept = cast(Any, _layer.__dict__.get("_eventsae_mid"))
+            object.__setattr__(_layer, "_eventsae_mid", None)
+            if kept is None:
+                return None
+            mid, gate = kept
+            contrib = out if gate is None else out * gate
+            tapped_mlp = _mlp(contrib)
+            resid = mid + tapped_mlp
+            tapped = _resid(resid)
+            if tapped is not resid or tapped_mlp is not contrib:
+                object.__setattr__(_layer, "_eventsae_out", tapped)
+            return None
+
+        def replace_output(_mod, _args, out, _layer=layer):
+            new = _layer._eventsae_out
+            object.__setattr__(_layer, "_eventsae_out", None)
+            return new
+
+        cast(nn.Module, layer.post_attention_layernorm).register_forward_hook(keep_mid)
+        cast(nn.Module, layer.mlp).register_forward_hook(through_taps)
+        layer.register_forward_hook(replace_output)
+
+
 class LeRobotPolicy:
-    """A LeRobot SmolVLA policy with its processors, satisfying :class:`eventsae.protocols.PolicyLike`."""
+    """A LeRobot SmolVLA, pi0 or pi0.5 policy with its processors, satisfying :class:`eventsae.protocols.PolicyLike`."""
 
     streams = ("backbone", "expert")
 
@@ -94,17 +157,18 @@ class LeRobotPolicy:
         self.policy, self.pre, self.post = policy, preprocessor, postprocessor
         cfg = policy.config
         self.config_type = str(getattr(cfg, "type", type(cfg).__name__))
-        if self.config_type != "smolvla":
-            raise PolicyError(f"LeRobot policy type {self.config_type!r} is not supported by this adapter (smolvla)")
+        if self.config_type not in TYPES:
+            raise PolicyError(f"LeRobot policy type {self.config_type!r} is not supported by this adapter "
+                              f"({', '.join(TYPES)})")
         self.name = name or f"lerobot-{self.config_type}"
         self.cfg = cfg
-        self.paths = dict(SMOLVLA_STREAMS)
+        self.paths = dict(SMOLVLA_STREAMS if self.config_type == "smolvla" else PI_STREAMS)
         root = self.root_module()
         self.layers: dict[str, nn.ModuleList] = {s: cast(nn.ModuleList, root.get_submodule(p + ".layers"))
                                                  for s, p in self.paths.items()}
         for layers in self.layers.values():
-            attach_residual_taps(layers)
-        self.dims = {s: int(cast(Any, layers[0]).post_attention_layernorm.weight.shape[0]) for s, layers in self.layers.items()}
+            (attach_residual_taps if self.config_type == "smolvla" else attach_gated_taps)(layers)
+        self.dims = {s: int(cast(Any, layers[0]).mlp.down_proj.out_features) for s, layers in self.layers.items()}
         self.n_layers = {"backbone": len(self.layers["backbone"]) - 1, "expert": len(self.layers["expert"])}
         self.action_dim = int(cfg.output_features["action"].shape[0])
         amap = list(action_map) if action_map is not None else list(range(min(env_action_dim, self.action_dim)))
@@ -121,7 +185,10 @@ class LeRobotPolicy:
         self._info: dict[str, ForwardInfo] = {}
         self._pass: dict[str, Any] = {}
         model = policy.model
-        model.vlm_with_expert.vlm.model.connector.register_forward_hook(self._on_image)
+        if self.config_type == "smolvla":
+            model.vlm_with_expert.vlm.model.connector.register_forward_hook(self._on_image)
+        else:  # the prefix's length is the first backbone layer's input's
+            self.layers["backbone"][0].register_forward_pre_hook(self._on_prefix)
         model.action_in_proj.register_forward_pre_hook(self._on_denoise_step)
 
     # --- hook sites ---
@@ -151,9 +218,16 @@ class LeRobotPolicy:
             extra = 2 if getattr(self.cfg, "add_image_special_tokens", False) else 0
             self._pass["image_tokens"].append(int(out.shape[1]) + extra)
 
+    def _on_prefix(self, _mod, args) -> None:
+        if self._pass and "backbone" not in self._info:
+            n_img = int(args[0].shape[1]) - self._pass["text_len"]
+            self._pass["image_tokens"] = [n_img // len(self.visual_keys)] * len(self.visual_keys)
+            self._info["backbone"] = self._prefix_info()
+
     def _prefix_info(self) -> ForwardInfo:
         n_img, n_text = sum(self._pass["image_tokens"]), self._pass["text_len"]
-        kinds = np.array(["image"] * n_img + ["text"] * n_text + ["state"])
+        state = ["state"] if self.config_type == "smolvla" else []  # pi0: in the suffix; pi0.5: in the prompt
+        kinds = np.array(["image"] * n_img + ["text"] * n_text + state)
         self._pass["prefix_len"] = len(kinds)
         return ForwardInfo("backbone", self._pass["step"], 0, kinds, np.full(len(kinds), -1), self._pass["slots"],
                            predicts_action=np.zeros(len(kinds), dtype=bool))
@@ -164,9 +238,12 @@ class LeRobotPolicy:
         k = self._pass["denoise"] = self._pass.get("denoise", -1) + 1
         P = self._pass.get("prefix_len") or len(self._prefix_info().token_kinds)
         H = self.chunk
-        self._info["expert"] = ForwardInfo("expert", self._pass["step"], 0, np.array(["action"] * H), np.arange(H),
-                                           self._pass["slots"], denoise_step=k, token_positions=np.arange(P, P + H),
-                                           predicts_action=np.ones(H, dtype=bool))
+        n_state = 1 if self.config_type == "pi0" else 0  # pi0's expert reads the state as its first token
+        kinds = np.array(["state"] * n_state + ["action"] * H)
+        offsets = np.concatenate([np.full(n_state, -1), np.arange(H)])
+        self._info["expert"] = ForwardInfo("expert", self._pass["step"], 0, kinds, offsets, self._pass["slots"],
+                                           denoise_step=k, token_positions=np.arange(P, P + n_state + H),
+                                           predicts_action=offsets >= 0)
 
     # --- acting ---
     def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
@@ -221,24 +298,30 @@ class LeRobotPolicy:
 
 def load_lerobot(folder: str | Path, *, env_action_dim: int = 4, device: str = "cpu") -> LeRobotPolicy:
     """A LeRobot checkpoint folder (``config.json`` with ``type``, ``model.safetensors``, ``policy_preprocessor.json``,
-    ``policy_postprocessor.json``) through LeRobot's ``from_pretrained`` and ``make_pre_post_processors``."""
+    ``policy_postprocessor.json``) through LeRobot's ``from_pretrained`` and ``make_pre_post_processors``; a folder
+    with ``eventsae_tiny_pi.json`` is built under :func:`~eventsae.policies.lerobot.tiny_pi.tiny_pi_shim`."""
     import json
+    from contextlib import nullcontext
 
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # pyright: ignore[reportMissingImports]
+
+    from eventsae.policies.lerobot.tiny_pi import read_shim, tiny_pi_shim
 
     folder = Path(folder)
     try:
         kind = json.loads((folder / "config.json").read_text())["type"]
     except (OSError, ValueError, KeyError) as exc:
         raise PolicyError(f"lerobot:{folder}: not a LeRobot checkpoint folder (config.json with a 'type': {exc})") from exc
-    if kind != "smolvla":
-        raise PolicyError(f"lerobot:{folder}: policy type {kind!r}; this adapter runs smolvla (pi0 / pi05: see "
-                          "docs/real_vlas.md)")
-    policy = get_policy_class(kind).from_pretrained(str(folder))
+    if kind not in TYPES:
+        raise PolicyError(f"lerobot:{folder}: policy type {kind!r}; this adapter runs {', '.join(TYPES)}")
+    shim = read_shim(folder)  # a tiny pi0/pi05 checkpoint: built under the sizes it was written with
+    with tiny_pi_shim(shim) if shim is not None else nullcontext():
+        policy = get_policy_class(kind).from_pretrained(str(folder))
     policy.to(device).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(folder),
                                          preprocessor_overrides={"device_processor": {"device": device}})
     return LeRobotPolicy(policy, pre, post, name=folder.name, env_action_dim=env_action_dim)
 
 
-__all__ = ["LeRobotPolicy", "MLP_TAP", "TAP", "ResidualTap", "SMOLVLA_STREAMS", "attach_residual_taps", "load_lerobot"]
+__all__ = ["LeRobotPolicy", "MLP_TAP", "PI_STREAMS", "TAP", "TYPES", "ResidualTap", "SMOLVLA_STREAMS",
+           "attach_gated_taps", "attach_residual_taps", "load_lerobot"]
