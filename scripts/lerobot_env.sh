@@ -26,5 +26,5 @@ python -m pip install -q --no-deps lerobot==0.7.1
 python -m pip install -q "draccus>=0.11.6,<0.12" "einops>=0.8,<0.9" "opencv-python-headless>=4.10.0.84,<4.15" \
   "termcolor>=2.4,<4" "num2words>=0.5.14,<0.6" "accelerate>=1.14,<2" "sentencepiece>=0.2,<0.3" \
   "requests>=2.32.5,<3" tqdm torch==2.13.0
-python -c "import lerobot.policies.smolvla.modeling_smolvla, eventsae.policies.lerobot.adapter" \
+python -c "import lerobot.policies.smolvla.modeling_smolvla, lerobot.policies.pi0.modeling_pi0, lerobot.policies.pi05.modeling_pi05, eventsae.policies.lerobot.adapter" \
   && echo "LeRobot environment ready: $VENV"
