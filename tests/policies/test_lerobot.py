@@ -276,3 +276,18 @@ def test_a_tiny_pi_type_opens_without_a_folder(kind):
     pol = open_policy(f"lerobot:{kind}")
     assert isinstance(pol, LeRobotPolicy) and pol.config_type == kind
     assert pol.sites()[-1] == "expert.blocks.3.hook_mlp_out"
+
+
+def test_the_tiny_pi_shim_is_undone_on_exit(pi_ckpt):
+    from lerobot.policies.pi0 import modeling_pi0  # pyright: ignore[reportMissingImports]
+    from lerobot.policies.pi05 import modeling_pi05  # pyright: ignore[reportMissingImports]
+
+    shim = read_shim(pi_ckpt[1])
+    assert shim is not None
+    before = [(m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM)
+              for m in (modeling_pi0, modeling_pi05)]
+    with tiny_pi_shim(shim):
+        assert modeling_pi05.get_gemma_config("gemma_2b").width == 32
+    assert [(m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma, m.PiGemmaForCausalLM)
+            for m in (modeling_pi0, modeling_pi05)] == before
+    assert modeling_pi0.get_gemma_config("gemma_2b").width == 2048
