@@ -101,9 +101,11 @@ def _record_run(layout: RunLayout, cfg, console) -> StageResult:
 
 
 def _record_done(layout: RunLayout, cfg) -> bool:
+    from eventsae.recording import pinned_config
+
     # done only when recorded with this config (else the stage runs, and refuses naming the keys that differ)
     return rundir.is_complete(layout.rollouts) and not rundir.config_differs(
-        layout.rollouts, cfg.model_dump(), ignore_keys=("threads", "policy_name"))
+        layout.rollouts, pinned_config(cfg), ignore_keys=("threads", "policy_name"))
 
 
 # ---------------------------------------------------------------------------------------

@@ -85,6 +85,15 @@ class RecordConfig(BaseModel):
         return v
 
 
+def pinned_config(cfg: RecordConfig) -> dict:
+    """The config a recording pins in ``rollouts/config.json`` (and a resume or the study compares): the fields,
+    the default world left out, so that runs recorded before worlds existed still match."""
+    out = cfg.model_dump()
+    if out["world"] == "metaworld":
+        del out["world"]
+    return out
+
+
 def episode_plan(cfg: RecordConfig, tasks: list[str]) -> list[PlannedEpisode]:
     """(episode id, task, variation, seed) for every episode of the run, in order."""
     from eventsae.envs.suites import EVAL_VARIATIONS
@@ -329,9 +338,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     policy = open_policy(cfg.policy)
     _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
-    stage_cfg = cfg.model_dump()
-    if cfg.world == "metaworld":
-        del stage_cfg["world"]  # the default world is left out, so runs recorded before worlds existed resume
+    stage_cfg = pinned_config(cfg)
     stage_cfg["policy_name"] = policy_label(policy, cfg.policy)
     # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
     # so a resume with another batch size would mix them
