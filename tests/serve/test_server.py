@@ -8,10 +8,11 @@ import time
 
 import numpy as np
 import pytest
-from serve_helpers import SITE, Slow, aligned_sae, control_key, obs_msg, plain_chunk, served_seed
+from serve_helpers import SITE, Slow, aligned_sae, config, control_key, obs_msg, plain_chunk, served_seed
 from websockets.sync.client import connect
 
 from eventsae.rollouts import Rollouts
+from eventsae.serve import BackgroundServer
 from eventsae.serve.control import send_control
 
 websocket_client_policy = pytest.importorskip("openpi_client.websocket_client_policy")
@@ -288,3 +289,19 @@ def test_a_recorded_run_is_not_served_into(tmp_path, token_vla):
     with pytest.raises(ServeError, match="recorded by `eventsae record`"):
         BackgroundServer(ServeConfig(run=lay.root, port=0), policy=token_vla, saes={}).__enter__()
     assert not lay.serve.exists()
+
+
+def test_serves_an_openvla_checkpoint_named_by_its_policy_spec(tmp_path):
+    """`--policy openvla:<folder>` goes through the same resolution as every other stage: the server loads the
+    tiny OpenVLA checkpoint itself and answers with the adapter's own actions."""
+    from eventsae.policies.openvla.tiny import write_tiny_openvla
+    from eventsae.policies.resolve import open_policy
+
+    folder = write_tiny_openvla(tmp_path / "openvla-tiny")
+    with BackgroundServer(config(tmp_path, policy=f"openvla:{folder}")) as srv:
+        client = Client(srv.uri)
+        assert client.get_server_metadata()["action_horizon"] == 1
+        msg = obs_msg(3)
+        out = client.infer(msg)
+    assert out["actions"].shape == (1, 4) and out["governor"]["status"] == "ok"
+    np.testing.assert_array_equal(out["actions"], plain_chunk(open_policy(f"openvla:{folder}"), msg, 0))

@@ -40,7 +40,7 @@ def _floats(text: str | None, option: str) -> float | list[float] | None:
 def register(app: typer.Typer) -> None:
     @app.command("serve")
     def serve_cmd(
-        policy: str = typer.Option("token-vla", "--policy", help="Built-in policy name or checkpoint folder."),
+        policy: str = typer.Option("token-vla", "--policy", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
         run: Path = typer.Option(..., "--run", "-r", help="Run directory for the per-step logs (rollouts/, serve/)."),
         sae: list[Path] = typer.Option([], "--sae", help="SAE folder, e.g. RUN/sae/SITE (repeatable, one per site)."),
         host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but loopback needs an API key."),

@@ -398,10 +398,10 @@ def _episode_end(body: dict) -> EpisodeEnd:
 
 async def start_server(cfg: ServeConfig, policy: Any = None, saes: dict[str, SAELike] | None = None) -> PolicyServer:
     """Check the bind address, load the policy (``cfg.policy``) and SAEs (``cfg.saes``) unless given, and listen."""
-    from eventsae.policies.base import load_policy
+    from eventsae.policies.resolve import open_policy
 
     check_bind(cfg.host, cfg.api_key.get_secret_value() if cfg.api_key is not None else None)
-    policy = load_policy(cfg.policy) if policy is None else policy
+    policy = open_policy(cfg.policy) if policy is None else policy
     saes = load_saes(cfg.saes) if saes is None else saes
     server = PolicyServer(cfg, policy, saes)
     return await server.start()
