@@ -7,6 +7,7 @@ import pytest
 from eventsae import rundir
 from eventsae.layout import RunLayout
 from eventsae.pipeline import get_stage
+from eventsae.recording import pinned_config
 from eventsae.rundir import RunDirError
 from eventsae.study import RecordSettings, profile_config, stage_done
 
@@ -22,14 +23,14 @@ def test_a_recording_made_with_other_settings_is_not_skipped(tmp_path):
     plan = cfg.policies[0]
     st = get_stage("record")
     lay = RunLayout(tmp_path).sub_run(plan.name)
-    recorded = st.configure(cfg, plan).model_dump() | {"policy_name": "token-vla"}
+    recorded = pinned_config(st.configure(cfg, plan)) | {"policy_name": "token-vla"}  # what record writes
     _fake_complete(lay.rollouts, recorded)
     assert stage_done(tmp_path, cfg, plan, "record")
     edited = cfg.model_copy(update={"record": RecordSettings(episodes_per_task=3, batch_size=8)})
     assert not stage_done(tmp_path, edited, plan, "record")
     # running it then refuses, naming the key, instead of mixing the recordings
     with pytest.raises(RunDirError, match="keys differ: episodes_per_task"):
-        rundir.prepare_stage(lay.rollouts, st.configure(edited, plan).model_dump(), ignore_keys=("threads", "policy_name"))
+        rundir.prepare_stage(lay.rollouts, pinned_config(st.configure(edited, plan)), ignore_keys=("threads", "policy_name"))
 
 
 @pytest.mark.parametrize("stage,field,value", [("keyframes", "eta", 0.123), ("events", "clip_radius", 3)])
