@@ -103,6 +103,18 @@ def test_token_vla_lean_decode_hidden_states_match_the_hugging_face_forward(tiny
             pol.training_logits(torch.from_numpy(obs.image), text, pol.state_tensor(obs), bins)
     finally:
         pol._info.pop("backbone")
+    # hooks on the final norm and the head see [B, S, d] with the predicting row last, as in the Hugging Face forward
+    shapes = []
+    lm = pol.language_model
+    handles = [lm.model.norm.register_forward_pre_hook(lambda _m, args: shapes.append(("norm", tuple(args[0].shape)))),
+               lm.lm_head.register_forward_hook(lambda _m, _i, out: shapes.append(("head", tuple(out.shape))))]
+    try:
+        pol.act(obs)
+    finally:
+        for h in handles:
+            h.remove()
+    vocab = lm.lm_head.out_features
+    assert shapes == [("norm", (5, 1, 32)), ("head", (5, 1, vocab))] * 4
     for site in sites:
         assert [tuple(h.shape[:2]) for h in got[site]] == [(5, pol.prefix_len), (5, 1), (5, 1), (5, 1)]
         lean = torch.cat(got[site], dim=1)

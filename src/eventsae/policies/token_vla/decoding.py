@@ -109,7 +109,10 @@ def use_decoding_layers(model: LlamaModel) -> None:
 
 
 def decode_call(model: LlamaModel, embeds: torch.Tensor, cache: DecodeCache, start: int) -> torch.Tensor:
-    """Final-normed hidden state of the last position [B, d] after running ``embeds`` [B, S, d] from ``start``."""
+    """Final-normed hidden state of the last position [B, 1, d] after running ``embeds`` [B, S, d] from ``start``.
+
+    The final norm (and the head after it) get [B, 1, d], sequence axis kept, so hooks written for the
+    Hugging Face forward's [B, S, d] (reading position -1) see the same row."""
     S = embeds.shape[1]
     position_ids = torch.arange(start, start + S)[None]
     cos, sin = model.rotary_emb(embeds, position_ids)
@@ -117,4 +120,4 @@ def decode_call(model: LlamaModel, embeds: torch.Tensor, cache: DecodeCache, sta
     h = embeds
     for layer in model.layers:
         h = layer(h, decode=step)
-    return model.norm(h[:, -1])
+    return model.norm(h[:, -1:])

@@ -113,7 +113,7 @@ class TokenVLA(Policy):
             last = decode_call(model, prefix, cache, 0)
             bins = []
             for j in range(self.config.action_dim):
-                b = self.action_logits(lm_head(last)).argmax(-1)
+                b = self.action_logits(lm_head(last)[:, -1]).argmax(-1)
                 bins.append(b)
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
