@@ -16,6 +16,32 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae.protocols import BatchEnv, RolloutEnvFactory
 
+STATE_HEADER = ("variation", "seed", "t", "success")
+"""The first entries of every env state row (``get_states``), before the simulator's own state."""
+
+
+def check_state_row(env, i, state) -> tuple[np.ndarray, int, int, int]:
+    """Validate one state row for env ``i`` of a batch env (``task``, ``n``, ``state_dim``, ``max_steps``).
+
+    Returns (the row as float64 [state_dim], variation, seed, t); IndexError / ValueError naming the task,
+    the env and what is wrong otherwise.
+    """
+    if not isinstance(i, (int, np.integer)) or not 0 <= i < env.n:
+        raise IndexError(f"{env.task}: env index {i!r} out of range [0, {env.n})")
+    s = np.asarray(state, np.float64)
+    if s.shape != (env.state_dim,):
+        raise ValueError(f"{env.task} env {i}: state has shape {s.shape}, expected ({env.state_dim},) "
+                         "(a state of another task?)")
+    if not np.isfinite(s).all():
+        raise ValueError(f"{env.task} env {i}: state holds non-finite values")
+    head = s[:len(STATE_HEADER)]
+    if (head[:3] != np.round(head[:3])).any() or (head[:3] < 0).any() or head[3] not in (0.0, 1.0):
+        raise ValueError(f"{env.task} env {i}: state header {head.tolist()} is not (variation, seed, t, success)")
+    variation, seed, t = (int(x) for x in head[:3])
+    if t > env.max_steps:
+        raise ValueError(f"{env.task} env {i}: state is at step {t} > max_steps {env.max_steps}")
+    return s, variation, seed, t
+
 
 @dataclass
 class Observation:

@@ -68,7 +68,7 @@ from typing import Any, Sequence
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
-from eventsae.envs.base import CameraConfig, Observation
+from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
 from eventsae.envs.libero_suites import LIBERO_INIT_STATES, libero_task_id
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import task_spec
@@ -76,7 +76,6 @@ from eventsae.envs.suites import task_spec
 log = logging.getLogger(__name__)
 
 INSTALL_HINT = 'pip install -e ".[libero]" torch==2.13.0'
-STATE_HEADER = ("variation", "seed", "t", "success")
 _H = len(STATE_HEADER)
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 LIBERO_ACTION_DIM = 7
@@ -387,20 +386,7 @@ class LiberoBatchEnv:
         seed, step, success latch, fixture poses, gripper command and MuJoCo state; its image is
         re-rendered.
         """
-        if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n:
-            raise IndexError(f"{self.task}: env index {i!r} out of range [0, {self.n})")
-        s = np.asarray(state, np.float64)
-        if s.shape != (self.state_dim,):
-            raise ValueError(f"{self.task} env {i}: state has shape {s.shape}, expected ({self.state_dim},) "
-                             "(a state of another task?)")
-        if not np.isfinite(s).all():
-            raise ValueError(f"{self.task} env {i}: state holds non-finite values")
-        head = s[:_H]
-        if (head[:3] != np.round(head[:3])).any() or (head[:3] < 0).any() or head[3] not in (0.0, 1.0):
-            raise ValueError(f"{self.task} env {i}: state header {head.tolist()} is not (variation, seed, t, success)")
-        variation, seed, t = (int(x) for x in head[:3])
-        if t > self.max_steps:
-            raise ValueError(f"{self.task} env {i}: state is at step {t} > max_steps {self.max_steps}")
+        s, variation, seed, t = check_state_row(self, i, state)
         if self._variation[i] != variation or self._t[i] < 0:
             self._reset_env(i, variation, seed)
         inner = self._envs[i].env
@@ -421,7 +407,7 @@ class LiberoBatchEnv:
         inner.timestep, inner.cur_time = t, t * inner.control_timestep
         self._seed[i] = seed
         self._t[i] = t
-        self._success[i] = bool(head[3])
+        self._success[i] = bool(s[3])
         self._render(i)
 
     # ------------------------------------------------------------------ rendering

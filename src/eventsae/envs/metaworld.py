@@ -35,14 +35,13 @@ from typing import Sequence
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
-from eventsae.envs.base import CameraConfig, Observation
+from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import instruction_for, task_spec
 
 log = logging.getLogger(__name__)
 
 OBS_DIM = 39
-STATE_HEADER = ("variation", "seed", "t", "success")
 _H = len(STATE_HEADER)
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -260,20 +259,7 @@ class MetaWorldBatchEnv:
         The env takes the state's variation (re-created if it held another one), seed,
         step, success latch and MuJoCo state; its image is re-rendered.
         """
-        if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n:
-            raise IndexError(f"{self.task}: env index {i!r} out of range [0, {self.n})")
-        s = np.asarray(state, np.float64)
-        if s.shape != (self.state_dim,):
-            raise ValueError(f"{self.task} env {i}: state has shape {s.shape}, expected ({self.state_dim},) "
-                             "(a state of another task?)")
-        if not np.isfinite(s).all():
-            raise ValueError(f"{self.task} env {i}: state holds non-finite values")
-        head = s[:_H]
-        if (head[:3] != np.round(head[:3])).any() or (head[:3] < 0).any() or head[3] not in (0.0, 1.0):
-            raise ValueError(f"{self.task} env {i}: state header {head.tolist()} is not (variation, seed, t, success)")
-        variation, seed, t = (int(x) for x in head[:3])
-        if t > self.max_steps:
-            raise ValueError(f"{self.task} env {i}: state is at step {t} > max_steps {self.max_steps}")
+        s, variation, seed, t = check_state_row(self, i, state)
         env = self._envs[i]
         if self._variation[i] != variation or self._t[i] < 0:
             self._reset_env(i, variation, seed)
@@ -292,7 +278,7 @@ class MetaWorldBatchEnv:
         env._did_see_sim_exception = False
         self._obs[i] = obs
         self._t[i] = t
-        self._success[i] = bool(head[3])
+        self._success[i] = bool(s[3])
         self._render(i)
 
     # ------------------------------------------------------------------ rendering
