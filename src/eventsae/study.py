@@ -116,9 +116,9 @@ class ExperimentSettings(BaseModel):
     seed_base: Seed = 0
     batch_size: int = Field(default=10, gt=0, description="trials of one condition on one task per batch")
     group_rows: int | None = Field(default=None, gt=0, description=(
-        "env rows stepped together: batches of several conditions on one task share one policy forward per step "
-        "(default: one batch at a time; on 2 CPU cores grouping the built-in policies is no faster, see "
-        "docs/benchmarks.md 'Closed-loop trials')"))
+        "env rows stepped together: batches of several conditions on one task share the env thread and the policy's "
+        "forwards (default: 2 x batch_size, run as two pipelined halves on two or more cores; docs/benchmarks.md "
+        "'Closed-loop trials against the simulator alone')"))
     max_steps: int | None = Field(default=None, gt=0)
     fidelity: bool = True
     zero_out: bool = True

@@ -97,8 +97,11 @@ def test_paired_batches_share_seeds():
     assert BASELINE.id == "baseline"
 
 
-def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path):
-    """Batches of several conditions stepped together give each trial the outcome it has alone."""
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path, pipeline):
+    """Batches of several conditions stepped together give each trial the outcome it has alone
+    (in one env batch, or pipelined in two halves)."""
+    from eventsae.experiments.executors import LocalExecutor
     from eventsae.experiments.trials import plan_groups
 
     conds = [_zero(FEATURE_PLUS_X), _zero(5), Condition(kind="reconstruction", site=SITE),
@@ -122,10 +125,11 @@ def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path):
         pol.act = counted
         return pol
 
-    s = run_trials(db_path(tmp_path / "g"), grouped, conds, progress=False, **{**f, "policy_factory": counting_policy})
+    s = run_trials(db_path(tmp_path / "g"), grouped, conds, progress=False, executor=LocalExecutor(pipeline=pipeline),
+                   **{**f, "policy_factory": counting_policy})
     assert (s.n_run, s.n_batches_run) == (40, 10)
-    assert max(sizes) == 16 and min(sizes) < 8  # decided rows leave the policy batch
-    run_trials(db_path(tmp_path / "a"), alone, conds, progress=False, **factories())
+    assert max(sizes) == (8 if pipeline else 16) and min(sizes) < (4 if pipeline else 8)  # decided rows leave the batch
+    run_trials(db_path(tmp_path / "a"), alone, conds, progress=False, executor=LocalExecutor(pipeline=False), **factories())
     with TrialDB.open(db_path(tmp_path / "g")) as db:
         g = db.trials(with_paths=True)
     with TrialDB.open(db_path(tmp_path / "a")) as db:
@@ -203,3 +207,75 @@ def test_local_executor_keeps_its_worker_across_sweeps(tmp_path):
     ex.close()
     run_trials(db_path(tmp_path), engine, [_zero(7)], progress=False, executor=ex, **fac)
     assert len(built) == 2 * n_first
+
+
+def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_path):
+    """Every env call runs on the worker's one env thread; a pipelined group overlaps the two halves
+    (an env step of one half and a forward of the other at the same time), is faster when both cost
+    per row, and gives the trials of the unpipelined run."""
+    import threading
+    import time
+
+    from eventsae.experiments.executors import LocalExecutor
+    from eventsae.experiments.toy import make_toy_env, make_toy_policy, toy_sae
+
+    env_threads: set[int] = set()
+    in_step = threading.Event()
+    overlapped = []
+
+    class ObservedEnv:
+        def __init__(self, task, n):
+            env_threads.add(threading.get_ident())
+            self._env = make_toy_env(task, n)
+            self.n, self.max_steps = self._env.n, self._env.max_steps
+
+        def reset(self, variations, seeds):
+            env_threads.add(threading.get_ident())
+            return self._env.reset(variations, seeds)
+
+        def step(self, actions, active=None):
+            env_threads.add(threading.get_ident())
+            in_step.set()
+            try:
+                time.sleep(0.002 * int(np.sum(active)) if active is not None else 0.002 * self.n)  # cost per row
+                return self._env.step(actions, active=active)
+            finally:
+                in_step.clear()
+
+        def close(self):
+            env_threads.add(threading.get_ident())
+
+    def slow_policy():
+        pol = make_toy_policy()
+        act = pol.act
+
+        def timed(obs, slots=None):
+            time.sleep(0.002 * len(obs.instruction))
+            overlapped.append(in_step.is_set())
+            return act(obs, slots=slots)
+
+        pol.act = timed
+        return pol
+
+    conds = [_zero(FEATURE_PLUS_X), _zero(5), Condition(kind="reconstruction", site=SITE)]
+    engine = toy_engine(n_seeds=8, batch_size=4, group_rows=16)
+    walls, tables = {}, {}
+    for pipeline in (False, True):
+        env_threads.clear()
+        overlapped.clear()
+        ex = LocalExecutor(pipeline=pipeline)
+        t0 = time.perf_counter()
+        run_trials(db_path(tmp_path / str(pipeline)), engine, conds, progress=False, executor=ex,
+                   env_factory=ObservedEnv, policy_factory=slow_policy, sae_factory=toy_sae)
+        walls[pipeline] = time.perf_counter() - t0
+        ex.close()
+        assert len(env_threads) == 1 and threading.get_ident() not in env_threads  # one env thread, not this one
+        assert any(overlapped) == pipeline
+        with TrialDB.open(db_path(tmp_path / str(pipeline))) as db:
+            tables[pipeline] = db.trials(with_paths=True)
+    assert walls[True] < 0.8 * walls[False], walls  # measured about 0.6 on 2 cores
+    a, b = tables[False], tables[True]
+    assert list(a["condition"]) == list(b["condition"]) and list(a["success"]) == list(b["success"])
+    assert list(a["steps"]) == list(b["steps"])
+    for pa, pb in zip(a["ee_path"], b["ee_path"]):
+        np.testing.assert_allclose(pa, pb, atol=1e-6)

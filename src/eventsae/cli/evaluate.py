@@ -205,8 +205,11 @@ def _shared_options(spec) -> list[inspect.Parameter]:
         _option("batch_size", int, study_default("batch_size"), "--batch-size",
                 help="Envs per batch (trials of one condition on one task)."),
         _option("group_rows", Optional[int], study_default("group_rows"), "--group-rows", help=(
-            "Env rows stepped together: batches of several conditions on one task share one policy forward "
-            "(default: one batch).")),
+            "Env rows stepped together: batches of several conditions on one task share the env thread and the "
+            "policy's forwards (default: 2 x --batch-size).")),
+        _option("pipeline", bool, True, "--pipeline/--no-pipeline", help=(
+            "Split each group in two halves and step one while the policy acts on the other (on two or more cores; "
+            "the policy then uses one torch thread less). Same trials either way.")),
         _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
         _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one).",
                 min=1),
@@ -321,7 +324,7 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
     from eventsae.experiments.executors import LocalExecutor, RayExecutor
     from eventsae.experiments.run import TrialSetting
-    from eventsae.experiments.trials import EngineConfig
+    from eventsae.experiments.trials import EngineConfig, group_rows_for
 
     seeds = list(range(o["seed_base"], o["seed_base"] + o["episodes"]))
     if o["world"] == "toy":
@@ -354,14 +357,15 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
         raise typer.BadParameter(f"must be one of {', '.join(WORLDS)}, got {o['world']!r}", param_hint=["--world"])
     engine = build(EngineConfig, {"env": env_id, "policy": policy_id, "saes": saes, "tasks": list(task_list),
                                   "seeds": seeds, "variations": variations, "max_steps": o["max_steps"],
-                                  "batch_size": o["batch_size"], "group_rows": o["group_rows"]},
+                                  "batch_size": o["batch_size"],
+                                  "group_rows": group_rows_for(o["batch_size"], o["group_rows"])},
                    {"seeds": ["--seed-base", "--episodes"], "tasks": "--tasks", "env": "--world", "policy": "--policy",
                     "saes": "--site"})
     if o["executor"] == "ray":
         ex = RayExecutor(o["workers"], address=o["ray_address"], dashboard=o["ray_dashboard"],
                          allow_nonloopback=o["ray_allow_nonloopback"])
     elif o["executor"] == "local":
-        ex = LocalExecutor()
+        ex = LocalExecutor(pipeline=None if o["pipeline"] else False)
     else:
         raise typer.BadParameter(f"must be one of {', '.join(EXECUTORS)}, got {o['executor']!r}",
                                  param_hint=["--executor"])

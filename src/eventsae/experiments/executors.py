@@ -43,15 +43,15 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """In-process, one group at a time.
+    """In-process, one group at a time (``pipeline``: see :class:`~eventsae.experiments.worker.TrialWorker`).
 
     The worker (its policy, SAEs and vectorised envs) is kept between sweeps run with the same
     factories and engine config, so a study of several experiments builds each env batch and
     loads the policy once, not once per experiment. :meth:`close` frees it.
     """
 
-    def __init__(self, torch_threads: int | None = None):
-        self.torch_threads = torch_threads
+    def __init__(self, torch_threads: int | None = None, pipeline: bool | None = None):
+        self.torch_threads, self.pipeline = torch_threads, pipeline
         self._worker: TrialWorker | None = None
         self._key: tuple | None = None
 
@@ -59,7 +59,8 @@ class LocalExecutor:
         key = (id(env_factory), id(policy_factory), id(sae_factory), engine.model_dump_json())
         if self._worker is None or self._key != key:
             self.close()
-            self._worker = TrialWorker(env_factory, policy_factory, sae_factory, engine, self.torch_threads)
+            self._worker = TrialWorker(env_factory, policy_factory, sae_factory, engine, self.torch_threads,
+                                       pipeline=self.pipeline)
             self._key = key
             # keep the factories alive so that their ids cannot be reused by other objects
             self._factories = (env_factory, policy_factory, sae_factory)

@@ -67,7 +67,7 @@ class StudyExperiments:
         from eventsae.experiments.context import evaluation_variations, load_site_sae, sae_identity
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
-        from eventsae.experiments.trials import EngineConfig
+        from eventsae.experiments.trials import EngineConfig, group_rows_for
         from eventsae.policies.resolve import open_policy
         from eventsae.study import sub_run
 
@@ -83,7 +83,7 @@ class StudyExperiments:
             env=env_identity(world, size), policy=str(plan.policy),
             saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or cfg.task_list()),
             seeds=seeds, variations=evaluation_variations(seeds), max_steps=self.x.max_steps,
-            batch_size=self.x.batch_size, group_rows=self.x.group_rows)
+            batch_size=self.x.batch_size, group_rows=group_rows_for(self.x.batch_size, self.x.group_rows))
         self.executor = LocalExecutor()
         self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor)
 

@@ -220,12 +220,11 @@ class ToyPolicy:
     def act(self, obs, slots=None) -> np.ndarray:
         """Actions [B, 4]; ``slots``: which env slot each row is (default 0..B-1)."""
         self._slots = None if slots is None else np.asarray(slots)
+        self._t = int(obs.step)  # the env's step, as the real policies report it (acts of one step may be split)
         with torch.inference_mode():
             h = self.hidden(obs)
         move = torch.clamp(self.gain * h[:, 2, :3], -1, 1)
-        actions = torch.cat([move, torch.zeros(move.shape[0], 1)], dim=1).numpy()
-        self._t += 1
-        return actions
+        return torch.cat([move, torch.zeros(move.shape[0], 1)], dim=1).numpy()
 
 
 def make_toy_policy() -> ToyPolicy:

@@ -177,6 +177,16 @@ class TrialResult:
 
 Request = tuple[Condition, Sequence[str] | None]
 
+# Batches per group when a sweep does not set group_rows: two conditions' batches on one task, which the
+# pipelined worker runs as two halves (one stepped while the policy acts on the other; docs/benchmarks.md
+# "Closed-loop trials against the simulator alone").
+BATCHES_PER_GROUP = 2
+
+
+def group_rows_for(batch_size: int, group_rows: int | None) -> int:
+    """The env rows of a group: ``group_rows`` if set, else ``BATCHES_PER_GROUP`` batches."""
+    return int(group_rows) if group_rows is not None else BATCHES_PER_GROUP * int(batch_size)
+
 
 def normalise_requests(requests: Sequence[Condition | Request], engine: EngineConfig) -> list[tuple[Condition, tuple[str, ...]]]:
     """(condition, tasks) pairs with tasks merged per condition; the baseline always runs on every task used."""
@@ -226,5 +236,5 @@ def plan_groups(engine: EngineConfig, batches: Sequence[Batch]) -> list[list[Bat
     return groups
 
 
-__all__ = ["Condition", "ConditionKind", "BASELINE", "EngineConfig", "Batch", "TrialResult", "Request", "plan_batches",
-           "plan_groups", "normalise_requests"]
+__all__ = ["Condition", "ConditionKind", "BASELINE", "BATCHES_PER_GROUP", "EngineConfig", "Batch", "TrialResult", "Request",
+           "group_rows_for", "plan_batches", "plan_groups", "normalise_requests"]

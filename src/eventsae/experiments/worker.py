@@ -1,12 +1,17 @@
-"""Runs batches of trials: one policy instance, cached envs and SAEs (one per Ray actor)."""
+"""Runs batches of trials: one policy instance, cached envs and SAEs (one per Ray actor); the envs live on one
+env thread, so a group can step half its rows while the policy acts on the other half."""
 
 from __future__ import annotations
 
 import contextlib
 import inspect
 import logging
+import os
 import time
-from typing import cast
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from dataclasses import field as dc_field
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -40,18 +45,89 @@ def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
     raise iv.InterventionError(f"unknown condition kind {cond.kind!r}")
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
+class EnvThread:
+    """The one thread that builds, resets, steps and closes every env of a worker.
+
+    MuJoCo's EGL context is current on the thread that created it (another thread gets
+    EGL_BAD_ACCESS), so a worker's envs live their whole life on this thread; the policy
+    acts on the caller's thread, which lets a pipelined group (:meth:`TrialWorker.run_group`)
+    step one half of its rows while the policy computes the other half's actions.
+    """
+
+    def __init__(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eventsae-env")
+
+    def submit(self, fn, *args, **kwargs) -> Future:
+        return self._pool.submit(fn, *args, **kwargs)
+
+    def call(self, fn, *args, **kwargs):
+        return self._pool.submit(fn, *args, **kwargs).result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+
+
+@dataclass
+class _Part:
+    """Rows ``[start, start + n)`` of a group, run on their own env batch; arrays are [steps + 1, n, 3]."""
+
+    start: int
+    n: int
+    env: EnvLike
+    obs: Any = None  # the part's latest ObservationLike
+    ee: list = dc_field(default_factory=list)
+    obj: list = dc_field(default_factory=list)
+    goal: list = dc_field(default_factory=list)
+    acts: list = dc_field(default_factory=list)  # [n, A] per step
+    success: np.ndarray = dc_field(default_factory=lambda: np.zeros(0, bool))
+    first: np.ndarray = dc_field(default_factory=lambda: np.zeros(0, np.int64))
+    steps: int = 0
+    pending: Future | None = None
+
+    def observe(self, obs) -> None:
+        self.obs = obs
+        self.ee.append(np.asarray(obs.ee_pos, np.float64))
+        self.obj.append(np.asarray(obs.obj_pos, np.float64))
+        self.goal.append(np.asarray(obs.goal_pos, np.float64))
+
+    def stacked(self, name: str, length: int) -> np.ndarray:
+        """[length, n, ...]: the recorded rows, the last one repeated (a part that ended early keeps its state)."""
+        a = np.stack(getattr(self, name))
+        if a.shape[0] < length:
+            a = np.concatenate([a, np.repeat(a[-1:], length - a.shape[0], axis=0)])
+        return a
+
+
 class TrialWorker:
-    """Holds one policy; ``run_group`` rolls batches of one task out together on a vectorised env."""
+    """Holds one policy; ``run_group`` rolls batches of one task out together on vectorised envs.
+
+    ``pipeline`` (default: on when this worker has two or more cores): a group's rows are split in
+    two halves on two env batches, and the env thread steps one half while the policy acts on the
+    other; the policy then uses one core less. Off: one env batch, act and step in turn. A row's
+    actions depend on its own observations only, so both give the same trials (up to the float
+    rounding of batched forwards of other sizes).
+    """
 
     def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, sae_factory: SAEFactory | None,
-                 engine: EngineConfig, torch_threads: int | None = None):
+                 engine: EngineConfig, torch_threads: int | None = None, pipeline: bool | None = None):
         if torch_threads:
             torch.set_num_threads(int(torch_threads))
         self.env_factory, self.policy_factory, self.sae_factory = env_factory, policy_factory, sae_factory
         self.engine = engine
+        cores = int(torch_threads) if torch_threads else usable_cores()
+        self.pipeline = cores >= 2 if pipeline is None else bool(pipeline)
         self._policy = None
         self._saes: dict[str, SAELike] = {}
-        self._envs: dict[tuple[str, int], EnvLike] = {}
+        self._envs: dict[tuple[str, int, int], EnvLike] = {}
+        self._env_thread: EnvThread | None = None
 
     @property
     def policy(self):
@@ -72,25 +148,35 @@ class TrialWorker:
             build_intervention(c, self.sae(c.site) if c.site else None, self.policy)
         return len(conditions)
 
-    def _env(self, task: str, n: int):
-        key = (task, n)
+    @property
+    def env_thread(self) -> EnvThread:
+        if self._env_thread is None:
+            self._env_thread = EnvThread()
+        return self._env_thread
+
+    def _env(self, task: str, n: int, part: int = 0):
+        """The cached env batch of ``n`` rows of ``task`` (``part``: which of a pipelined group's two), built on the env thread."""
+        key = (task, n, part)
         if key not in self._envs:
             while len(self._envs) >= self.MAX_CACHED_ENVS:  # groups of many sizes: keep memory bounded
-                old_key = next(iter(self._envs))
-                old = self._envs.pop(old_key)
+                old = self._envs.pop(next(iter(self._envs)))
                 if hasattr(old, "close"):
-                    old.close()
-            self._envs[key] = self.env_factory(task, n)
+                    self.env_thread.call(old.close)
+            self._envs[key] = self.env_thread.call(self.env_factory, task, n)
         return self._envs[key]
 
-    # Enough for every task of the default suite at one batch size (a study reuses one worker across sweeps).
-    MAX_CACHED_ENVS = 8
+    # Enough for every task of the default suite at one batch size, two env batches each when pipelined
+    # (a study reuses one worker across sweeps).
+    MAX_CACHED_ENVS = 16
 
     def close(self) -> None:
-        """Close the cached envs."""
-        for env in self._envs.values():
-            if hasattr(env, "close"):
-                env.close()
+        """Close the cached envs (on their thread) and stop the env thread."""
+        if self._env_thread is not None:
+            for env in self._envs.values():
+                if hasattr(env, "close"):
+                    self._env_thread.call(env.close)
+            self._env_thread.close()
+            self._env_thread = None
         self._envs.clear()
 
     @staticmethod
@@ -110,9 +196,9 @@ class TrialWorker:
     def run_group(self, batches: list[Batch]) -> list[list[TrialResult]]:
         """Roll out batches of one task together (rows in order); returns each batch's results.
 
-        One vectorised env holds every row; each step is one policy forward for all of them,
+        Each step is one policy forward per part of the rows (one part, or two when pipelined),
         with each batch's intervention applied to its own rows at its site
-        (:class:`~eventsae.interventions.SlotRouter`).
+        (:class:`~eventsae.interventions.SlotRouter`, rows chosen by env slot).
         """
         t0 = time.perf_counter()
         if not batches:
@@ -131,53 +217,44 @@ class TrialWorker:
         for b, start, size, fn in zip(batches, starts, sizes, ivs):
             if fn is not None:
                 routes.setdefault(cast(str, b.condition.site), []).append((int(start), size, fn))  # not the baseline
-        env = self._env(task, n)
-        max_steps = self.engine.max_steps or int(env.max_steps)
-        obs = env.reset(variations, seeds)
-        self._reset_policy(n, seeds)
-        ee = [np.asarray(obs.ee_pos, np.float64)]
-        obj = [np.asarray(obs.obj_pos, np.float64)]
-        goal = [np.asarray(obs.goal_pos, np.float64)]
-        success = np.asarray(obs.success, bool).copy()
-        first = np.where(success, 0, -1)
-        steps_run = 0
-        acts: list[np.ndarray] = []
         # Rows whose outcome is decided (success latched) leave the policy batch and the
-        # simulation when the policy takes slots and the env an active mask.
+        # simulation when the policy takes slots and the env an active mask; a pipelined
+        # group needs slots (each half's forward names its rows).
         subset_policy = self._takes(self.policy.act, "slots")
-        subset_env = self._takes(env.step, "active")
-        with contextlib.ExitStack() as stack:
-            for site, rs in routes.items():
-                stack.enter_context(patch(self.policy, site, rs[0][2] if len(rs) == 1 and n == rs[0][1] else SlotRouter(rs)))
-            for t in range(max_steps):
-                if success.all():
-                    break
-                for start, size, fn in zip(starts, sizes, ivs):
-                    if fn is not None:
-                        fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
-                live = np.flatnonzero(~success)
-                if subset_policy and live.size < n:
-                    part = np.asarray(self.policy.act(take_rows(obs, live), slots=live))
-                    actions = np.zeros((n, part.shape[1]), part.dtype)  # decided rows: not simulated
-                    actions[live] = part
-                else:
-                    actions = np.asarray(self.policy.act(obs))
-                if not np.all(np.isfinite(actions)):
-                    bad = int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
-                    b = int(np.searchsorted(starts, bad, side="right") - 1)
-                    raise RuntimeError(f"policy returned non-finite actions under {batches[b].condition.id} on {task} "
-                                       f"(seed {seeds[bad]}, step {t})")
-                acts.append(np.asarray(actions, np.float32))
-                obs = env.step(actions, active=~success) if subset_env else env.step(actions)
-                steps_run = t + 1
-                ee.append(np.asarray(obs.ee_pos, np.float64))
-                obj.append(np.asarray(obs.obj_pos, np.float64))
-                goal.append(np.asarray(obs.goal_pos, np.float64))
-                now = np.asarray(obs.success, bool)
-                first[now & ~success] = t + 1
-                success |= now
-        ee_a, obj_a, goal_a = np.stack(ee), np.stack(obj), np.stack(goal)  # [T+1, n, 3]
-        act_a = np.stack(acts) if acts else np.zeros((0, n, int(getattr(env, "action_dim", 0) or 0)), np.float32)  # [T, n, A]
+        pipelined = self.pipeline and subset_policy and n >= 2
+        bounds = [0, (n + 1) // 2, n] if pipelined else [0, n]
+        parts = [_Part(a, b - a, self._env(task, b - a, i)) for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+        subset_env = self._takes(parts[0].env.step, "active")
+        max_steps = self.engine.max_steps or int(parts[0].env.max_steps)
+        resets = [self.env_thread.submit(p.env.reset, variations[p.start : p.start + p.n], seeds[p.start : p.start + p.n])
+                  for p in parts]
+        for p, f in zip(parts, resets):
+            p.observe(f.result())
+            p.success = np.asarray(p.obs.success, bool).copy()
+            p.first = np.where(p.success, 0, -1)
+        self._reset_policy(n, seeds)
+        threads_before = torch.get_num_threads()
+        if pipelined and threads_before > 1:
+            torch.set_num_threads(threads_before - 1)  # the env thread takes a core
+        try:
+            with contextlib.ExitStack() as stack:
+                for site, rs in routes.items():
+                    stack.enter_context(patch(self.policy, site, rs[0][2] if len(rs) == 1 and n == rs[0][1] else SlotRouter(rs)))
+                self._roll(parts, batches, starts, sizes, ivs, seeds, task, n, max_steps, subset_policy, subset_env)
+        finally:
+            for p in parts:  # an error mid-group: let the env thread finish its step before anything else
+                if p.pending is not None:
+                    with contextlib.suppress(Exception):
+                        p.pending.result()
+            torch.set_num_threads(threads_before)
+        steps_run = max(p.steps for p in parts)
+        ee_a, obj_a, goal_a = (np.concatenate([p.stacked(k, steps_run + 1) for p in parts], axis=1) for k in ("ee", "obj", "goal"))
+        A = int(getattr(parts[0].env, "action_dim", 0) or 0)
+        act_a = (np.concatenate([p.stacked("acts", steps_run) if p.acts else np.zeros((steps_run, p.n, A), np.float32)
+                                 for p in parts], axis=1)
+                 if steps_run else np.zeros((0, n, A), np.float32))  # [T, n, A]
+        first = np.concatenate([p.first for p in parts])
+        part_steps = np.concatenate([np.full(p.n, p.steps) for p in parts])
         elapsed = time.perf_counter() - t0
         out = []
         for b, start, fn in zip(batches, starts, ivs):
@@ -185,7 +262,7 @@ class TrialWorker:
             res = []
             for j, (seed, var) in enumerate(zip(b.seeds, b.variations)):
                 i = int(start) + j
-                end = int(first[i]) if first[i] >= 0 else steps_run
+                end = int(first[i]) if first[i] >= 0 else int(part_steps[i])
                 res.append(TrialResult(
                     condition=b.condition.id, task=task, seed=int(seed), variation=int(var), success=bool(first[i] >= 0),
                     steps=end, steps_to_success=int(first[i]) if first[i] >= 0 else None,
@@ -198,5 +275,49 @@ class TrialWorker:
             out.append(res)
         return out
 
+    def _roll(self, parts: list[_Part], batches, starts, sizes, ivs, seeds, task, n, max_steps, subset_policy,
+              subset_env) -> None:
+        """Step every part until all its rows succeed or ``max_steps``; with two parts, the env thread
+        steps one while the policy acts on the other."""
 
-__all__ = ["TrialWorker", "build_intervention"]
+        def finished(p: _Part) -> bool:
+            return bool(p.success.all()) or p.steps >= max_steps
+
+        while True:
+            busy = False
+            for p in parts:
+                if p.pending is not None:
+                    obs = p.pending.result()
+                    p.pending = None
+                    p.steps += 1
+                    p.observe(obs)
+                    now = np.asarray(obs.success, bool)
+                    p.first[now & ~p.success] = p.steps
+                    p.success |= now
+                if finished(p):
+                    continue
+                success = np.concatenate([q.success for q in parts])
+                for start, size, fn in zip(starts, sizes, ivs):
+                    if fn is not None:
+                        fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
+                live = np.flatnonzero(~p.success)
+                if subset_policy and (live.size < p.n or len(parts) > 1):
+                    part = np.asarray(self.policy.act(take_rows(p.obs, live), slots=p.start + live))
+                    actions = np.zeros((p.n, part.shape[1]), part.dtype)  # decided rows: not simulated
+                    actions[live] = part
+                else:
+                    actions = np.asarray(self.policy.act(p.obs))
+                if not np.all(np.isfinite(actions)):
+                    bad = p.start + int(np.flatnonzero(~np.isfinite(actions).all(axis=1))[0])
+                    b = int(np.searchsorted(starts, bad, side="right") - 1)
+                    raise RuntimeError(f"policy returned non-finite actions under {batches[b].condition.id} on {task} "
+                                       f"(seed {seeds[bad]}, step {p.steps})")
+                p.acts.append(np.asarray(actions, np.float32))
+                p.pending = (self.env_thread.submit(p.env.step, actions, active=~p.success) if subset_env
+                             else self.env_thread.submit(p.env.step, actions))
+                busy = True
+            if not busy and all(p.pending is None for p in parts):
+                return
+
+
+__all__ = ["EnvThread", "TrialWorker", "build_intervention", "usable_cores"]
