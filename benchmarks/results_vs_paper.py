@@ -7,7 +7,12 @@ over seeds), the smallest drop the pairs detect, edit reach and action change, n
 row for the matching stream (token VLA ~ OpenVLA layer 31, flow-VLA backbone ~ pi0.5 PG, flow-VLA
 expert ~ pi0.5 AE).
 
-    python benchmarks/results_vs_paper.py RUN
+    python benchmarks/results_vs_paper.py RUN [--per-task]
+
+``--per-task`` adds, per (policy, site), the baseline SR of each task and each ranking's mean SR
+over its K zero-outs on that task, with the mean steps to success: where a policy sits at 100% or
+near 0% on a task, no edit can show there, and where the steps to success do not change either, the
+edits did not change how the task was done.
 """
 
 from __future__ import annotations
@@ -43,9 +48,35 @@ def pct(v, lo, hi, signed=False) -> str:
     return f"{f.format(100 * v)} [{f.format(100 * lo)}, {f.format(100 * hi)}]"
 
 
+def per_task(sub: Path, zero_out_dir: Path) -> None:
+    """Baseline and each ranking's zero-outs per task: SR (%) and mean steps to success of the successes."""
+    from eventsae.experiments.db import TrialDB
+
+    layout = pd.DataFrame(json.loads((zero_out_dir / "plan.json").read_text())["layout"])
+    with TrialDB.open(sub / "experiments" / "trials.sqlite") as db:
+        df = db.trials()
+    rows = {"baseline": df[df["condition"] == "baseline"]}
+    for n in RANKINGS:
+        conds = set(layout.loc[layout["ranking"] == n, "condition"])
+        if conds:
+            rows[f"{n} (K = {len(conds)})"] = df[df["condition"].isin(conds)]
+    tasks = sorted(df["task"].unique())
+    print("| condition | " + " | ".join(tasks) + " |")
+    print("|---|" + "---|" * len(tasks))
+    for name, d in rows.items():
+        cells = []
+        for t in tasks:
+            x = d[d["task"] == t]
+            steps = x["steps_to_success"].dropna()
+            cells.append(f"{100 * x['success'].mean():.0f}% ({steps.mean():.0f})" if len(steps) else f"{100 * x['success'].mean():.0f}% (-)")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    print("\nCells: SR over the task's trials (mean steps to success of the successful ones).\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run", type=Path)
+    ap.add_argument("--per-task", action="store_true", help="add the per-task SR of the baseline and each ranking")
     args = ap.parse_args()
     for sub in sorted(p for p in args.run.iterdir() if (p / "experiments").is_dir()):
         for d in sorted((sub / "experiments").glob("zero_out*")):
@@ -73,6 +104,9 @@ def main() -> None:
                       f"{r['p_vs_baseline']:.3g} | {'—' if pd.isna(p_rand) else f'{p_rand:.3g}'} | {100 * reach:.1f} | "
                       f"{r['rel_update']:.3f} | {r['action_change']:.4f} | {1000 * r['path_divergence']:.1f} |")
             print()
+            if args.per_task:
+                print(f"Per task ({sub.name} at {site}):\n")
+                per_task(sub, d)
         jd = sub / "experiments" / "joint_dropout" / "joint_dropout.csv"
         if jd.exists():
             t = pd.read_csv(jd)

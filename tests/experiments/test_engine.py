@@ -222,10 +222,12 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
     env_threads: set[int] = set()
     in_step = threading.Event()
     overlapped = []
+    built = []
 
     class ObservedEnv:
         def __init__(self, task, n):
             env_threads.add(threading.get_ident())
+            built.append((task, n))
             self._env = make_toy_env(task, n)
             self.n, self.max_steps = self._env.n, self._env.max_steps
 
@@ -263,6 +265,7 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
     for pipeline in (False, True):
         env_threads.clear()
         overlapped.clear()
+        built.clear()
         ex = LocalExecutor(pipeline=pipeline)
         t0 = time.perf_counter()
         run_trials(db_path(tmp_path / str(pipeline)), engine, conds, progress=False, executor=ex,
@@ -271,6 +274,8 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
         ex.close()
         assert len(env_threads) == 1 and threading.get_ident() not in env_threads  # one env thread, not this one
         assert any(overlapped) == pipeline
+        # two groups of 16 rows: one env batch of 16, or two of 8 (the pipelined halves)
+        assert sorted(built) == sorted([(t, 8) for t in engine.tasks] * 2 if pipeline else [(t, 16) for t in engine.tasks])
         with TrialDB.open(db_path(tmp_path / str(pipeline))) as db:
             tables[pipeline] = db.trials(with_paths=True)
     assert walls[True] < 0.8 * walls[False], walls  # measured about 0.6 on 2 cores

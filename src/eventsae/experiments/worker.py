@@ -77,7 +77,9 @@ class EnvThread:
 
 @dataclass
 class _Part:
-    """Rows ``[start, start + n)`` of a group, run on their own env batch; arrays are [steps + 1, n, 3]."""
+    """Rows ``[start, start + n)`` of a group, run on their own env batch of ``env.n >= n`` rows; env rows
+    past ``n`` are padding (reset with row 0's episode, never acted on or stepped). Recorded arrays are
+    [steps + 1, env rows, 3]; :meth:`stacked` returns the part's own rows."""
 
     start: int
     n: int
@@ -100,7 +102,7 @@ class _Part:
 
     def stacked(self, name: str, length: int) -> np.ndarray:
         """[length, n, ...]: the recorded rows, the last one repeated (a part that ended early keeps its state)."""
-        a = np.stack(getattr(self, name))
+        a = np.stack(getattr(self, name))[:, : self.n]
         if a.shape[0] < length:
             a = np.concatenate([a, np.repeat(a[-1:], length - a.shape[0], axis=0)])
         return a
@@ -222,15 +224,18 @@ class TrialWorker:
         # group needs slots (each half's forward names its rows).
         subset_policy = self._takes(self.policy.act, "slots")
         pipelined = self.pipeline and subset_policy and n >= 2
-        bounds = [0, (n + 1) // 2, n] if pipelined else [0, n]
-        parts = [_Part(a, b - a, self._env(task, b - a, i)) for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+        parts = self._parts(task, n, pipelined)
         subset_env = self._takes(parts[0].env.step, "active")
         max_steps = self.engine.max_steps or int(parts[0].env.max_steps)
-        resets = [self.env_thread.submit(p.env.reset, variations[p.start : p.start + p.n], seeds[p.start : p.start + p.n])
-                  for p in parts]
+        resets = []
+        for p in parts:
+            pad = int(p.env.n) - p.n
+            resets.append(self.env_thread.submit(p.env.reset, variations[p.start : p.start + p.n] + [variations[p.start]] * pad,
+                                                 seeds[p.start : p.start + p.n] + [seeds[p.start]] * pad))
         for p, f in zip(parts, resets):
             p.observe(f.result())
             p.success = np.asarray(p.obs.success, bool).copy()
+            p.success[p.n :] = True  # padding rows: decided from the start
             p.first = np.where(p.success, 0, -1)
         self._reset_policy(n, seeds)
         threads_before = torch.get_num_threads()
@@ -253,7 +258,7 @@ class TrialWorker:
         act_a = (np.concatenate([p.stacked("acts", steps_run) if p.acts else np.zeros((steps_run, p.n, A), np.float32)
                                  for p in parts], axis=1)
                  if steps_run else np.zeros((0, n, A), np.float32))  # [T, n, A]
-        first = np.concatenate([p.first for p in parts])
+        first = np.concatenate([p.first[: p.n] for p in parts])
         part_steps = np.concatenate([np.full(p.n, p.steps) for p in parts])
         elapsed = time.perf_counter() - t0
         out = []
@@ -274,6 +279,19 @@ class TrialWorker:
                 ))
             out.append(res)
         return out
+
+    def _parts(self, task: str, n: int, pipelined: bool) -> list[_Part]:
+        """The group's rows on one env batch, or in two halves on two. Pipelined halves run on env batches of
+        half the engine's group (padded when the group is smaller and the env steps a subset), so every group
+        of a task reuses the same two batches instead of building one per group size."""
+        if not pipelined:
+            return [_Part(0, n, self._env(task, n, 0))]
+        n0 = (n + 1) // 2
+        cap = max(n0, ((self.engine.group_rows or self.engine.batch_size) + 1) // 2)
+        first = self._env(task, cap, 0)
+        if self._takes(first.step, "active"):
+            return [_Part(0, n0, first), _Part(n0, n - n0, self._env(task, cap, 1))]
+        return [_Part(0, n0, self._env(task, n0, 0)), _Part(n0, n - n0, self._env(task, n - n0, 1))]
 
     def _roll(self, parts: list[_Part], batches, starts, sizes, ivs, seeds, task, n, max_steps, subset_policy,
               subset_env) -> None:
@@ -296,14 +314,14 @@ class TrialWorker:
                     p.success |= now
                 if finished(p):
                     continue
-                success = np.concatenate([q.success for q in parts])
+                success = np.concatenate([q.success[: q.n] for q in parts])
                 for start, size, fn in zip(starts, sizes, ivs):
                     if fn is not None:
                         fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
                 live = np.flatnonzero(~p.success)
                 if subset_policy and (live.size < p.n or len(parts) > 1):
                     part = np.asarray(self.policy.act(take_rows(p.obs, live), slots=p.start + live))
-                    actions = np.zeros((p.n, part.shape[1]), part.dtype)  # decided rows: not simulated
+                    actions = np.zeros((len(p.success), part.shape[1]), part.dtype)  # decided rows: not simulated
                     actions[live] = part
                 else:
                     actions = np.asarray(self.policy.act(p.obs))
