@@ -40,3 +40,31 @@ def test_rank_and_evaluate_commands(tmp_path):
     assert res.exit_code != 0 and "different engine config" in str(res.exception)
     res = runner.invoke(app, ["evaluate", "bogus", "--run", str(tmp_path), "--site", TOY_SITE])
     assert res.exit_code != 0
+
+
+def test_evaluate_groups_two_batches_and_pipelines_unless_told_not_to(tmp_path, monkeypatch):
+    """`eventsae evaluate` gives the engine two batches per group by default (or --group-rows), and its local
+    executor pipelines unless --no-pipeline."""
+    from eventsae.experiments import executors
+    from eventsae.experiments.db import TrialDB, db_path
+
+    made = []
+
+    class RecordingExecutor(executors.LocalExecutor):
+        def __init__(self, *args, **kwargs):
+            made.append(kwargs.get("pipeline"))
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(executors, "LocalExecutor", RecordingExecutor)
+    _register_all()
+    runner = CliRunner()
+    base = ["evaluate", "fidelity", "--site", TOY_SITE, "--world", "toy", "--episodes", "4", "--batch-size", "2",
+            "--no-progress"]
+    for name, extra, rows, pipeline in (("default", [], 4, None), ("given", ["--group-rows", "6"], 6, None),
+                                        ("off", ["--no-pipeline"], 4, False)):
+        run = tmp_path / name
+        res = runner.invoke(app, base + ["--run", str(run)] + extra)
+        assert res.exit_code == 0, res.output
+        with TrialDB.open(db_path(run)) as db:
+            assert db.engine.group_rows == rows and db.engine.batch_size == 2
+        assert made[-1] is pipeline
