@@ -284,3 +284,24 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
     assert list(a["steps"]) == list(b["steps"])
     for pa, pb in zip(a["ee_path"], b["ee_path"]):
         np.testing.assert_allclose(pa, pb, atol=1e-6)
+
+
+def test_a_database_without_group_rows_opens_under_one_batch_per_group(tmp_path):
+    """An engine config stored with group_rows = None (one batch per group) is the config that names
+    group_rows = batch_size, so `--group-rows <batch size>` reopens such a database; another size is refused."""
+    from eventsae.experiments.db import config_hash
+
+    implicit, explicit = toy_engine(n_seeds=4, batch_size=2), toy_engine(n_seeds=4, batch_size=2, group_rows=2)
+    assert implicit.group_rows == 2 and config_hash(implicit) == config_hash(explicit)
+    p = db_path(tmp_path)
+    run_trials(p, implicit, [_zero(3)], progress=False, **factories())
+    import json
+    import sqlite3
+
+    with sqlite3.connect(p) as conn:  # as a database written before: group_rows stored as null
+        stored = json.loads(conn.execute("SELECT value FROM meta WHERE key = 'engine'").fetchone()[0])
+        stored["group_rows"] = None
+        conn.execute("UPDATE meta SET value = ? WHERE key = 'engine'", (json.dumps(stored, sort_keys=True),))
+    assert run_trials(p, explicit, [_zero(3)], progress=False, **factories()).n_run == 0
+    with pytest.raises(RunDirError, match="group_rows"):
+        TrialDB.open(p, toy_engine(n_seeds=4, batch_size=2, group_rows=4))

@@ -121,7 +121,11 @@ class EngineConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
-        if self.group_rows is not None and self.group_rows < self.batch_size:
+        if self.group_rows is None:
+            # one batch per group, stated: a database written before group_rows had a default opens under
+            # an engine config that names group_rows = batch_size
+            self.group_rows = self.batch_size
+        if self.group_rows < self.batch_size:
             raise ValueError(f"group_rows = {self.group_rows} is smaller than batch_size = {self.batch_size}")
         if not self.tasks:
             raise ValueError("engine config needs at least one task")
