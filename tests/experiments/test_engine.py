@@ -305,3 +305,63 @@ def test_a_database_without_group_rows_opens_under_one_batch_per_group(tmp_path)
     assert run_trials(p, explicit, [_zero(3)], progress=False, **factories()).n_run == 0
     with pytest.raises(RunDirError, match="group_rows"):
         TrialDB.open(p, toy_engine(n_seeds=4, batch_size=2, group_rows=4))
+
+
+def test_pipeline_default_threads_and_envs_without_an_active_mask(tmp_path):
+    """Pipelining is on by default only with two or more cores (one torch thread: off); a pipelined group
+    runs the policy on one torch thread less and restores it; an env whose step takes no active mask
+    gets halves of exactly its rows (no padding), with the same trials."""
+    import torch
+
+    from eventsae.experiments.toy import make_toy_env, make_toy_policy, toy_sae
+    from eventsae.experiments.worker import TrialWorker, usable_cores
+
+    engine = toy_engine(n_seeds=6, batch_size=3, group_rows=9)  # 8 batches: groups of 9, 9 and 6 rows
+    f = factories()
+    assert TrialWorker(f["env_factory"], f["policy_factory"], f["sae_factory"], engine, torch_threads=1).pipeline is False
+    assert TrialWorker(f["env_factory"], f["policy_factory"], f["sae_factory"], engine).pipeline is (usable_cores() >= 2)
+
+    threads_seen, built = [], []
+
+    class NoMaskEnv:
+        def __init__(self, task, n):
+            built.append(n)
+            self._env = make_toy_env(task, n)
+            self.n, self.max_steps = self._env.n, self._env.max_steps
+
+        def reset(self, variations, seeds):
+            return self._env.reset(variations, seeds)
+
+        def step(self, actions):
+            return self._env.step(actions)
+
+    def counting_policy():
+        pol = make_toy_policy()
+        act = pol.act
+
+        def timed(obs, slots=None):
+            threads_seen.append(torch.get_num_threads())
+            return act(obs, slots=slots)
+
+        pol.act = timed
+        return pol
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        tables = {}
+        for pipeline in (False, True):
+            threads_seen.clear()
+            built.clear()
+            w = TrialWorker(NoMaskEnv, counting_policy, toy_sae, engine, pipeline=pipeline)
+            from eventsae.experiments.trials import plan_batches, plan_groups
+
+            groups = plan_groups(engine, plan_batches(engine, [_zero(FEATURE_PLUS_X), _zero(5), _zero(7)]))
+            tables[pipeline] = [(r.condition, r.seed, r.success, r.steps) for g in groups for rs in w.run_group(g) for r in rs]
+            w.close()
+            assert torch.get_num_threads() == 2  # restored after every group
+            assert set(threads_seen) == ({1} if pipeline else {2})
+            assert sorted(set(built)) == ([3, 4, 5] if pipeline else [6, 9])  # exact halves, no padded batch
+        assert tables[False] == tables[True]
+    finally:
+        torch.set_num_threads(before)
