@@ -36,7 +36,7 @@ def test_train_then_eval_from_the_command_line(tmp_path, run_dir, make_planted, 
     stage = json.loads((run_dir / "sae" / site / "config.json").read_text())["config"]
     assert (stage["steps"], stage["batch_size"], stage["lr"], stage["token_kind"]) == (25, 128, 0.005, "action")
     diag = json.loads((run_dir / "sae" / site / "diagnostics.json").read_text())
-    assert diag["n_train_rows"] + diag["n_calib_rows"] + diag["n_eval_rows"] == 1500  # action rows only
+    assert diag["n_train_rows"] + diag["n_eval_rows"] == 1500 and diag["n_calib_rows"] == diag["n_train_rows"]  # action rows only
     assert load_sae(run_dir / "sae" / site).metadata["token_kind"] == "action"
     res = runner.invoke(_app(), ["sae", "eval", "--run", str(run_dir), "--site", site])
     assert res.exit_code == 0, res.output

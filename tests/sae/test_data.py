@@ -24,12 +24,12 @@ def test_epoch_visits_every_training_row_once_and_splits_are_disjoint(tmp_path, 
     assert np.array_equal(np.sort(ids), np.sort(np.unique(ids)))  # no row twice within an epoch
     calib = np.concatenate([r[:, 0] for _, r in rows.iter_spans(rows.calib_spans)]).astype(int)
     evals = np.concatenate([r[:, 0] for _, r in rows.iter_spans(rows.eval_spans)]).astype(int)
-    assert len(set(ids) | set(calib) | set(evals)) == 30_000
-    assert not (set(ids) & set(calib)) and not (set(ids) & set(evals)) and not (set(calib) & set(evals))
-    assert abs(len(calib) - len(evals)) <= 1
-    # held-out rows are whole episodes, except one episode that calibration and evaluation may share
+    assert len(set(ids) | set(evals)) == 30_000 and not (set(ids) & set(evals))
+    # held-out rows are whole episodes
     train_eps, eval_eps = set(ids // 700), set(evals // 700)
     assert not (train_eps & eval_eps)
+    # the threshold is calibrated on training rows (here every one: fewer than max_eval_rows), never on evaluation rows
+    assert set(calib) == set(ids) and len(calib) == rows.n_calib == n
     # shuffled: consecutive rows of a batch are not consecutive rows of the store
     assert np.mean(np.abs(np.diff(rows.batch(0, B)[:, 0])) == 1) < 0.05
     rows.close()
@@ -53,7 +53,7 @@ def test_token_kind_filter_keeps_only_that_kind(tmp_path, make_store, site):
     kinds = np.where(np.arange(9000) % 3 == 0, "action", "text")
     make_store(tmp_path, x, episode_len=450, kinds=kinds)
     rows = SiteRows(ActivationStore.open(site_dir(tmp_path, site)), token_kind="action", seed=0)
-    assert rows.n_train + rows.n_calib + rows.n_eval == 3000
+    assert rows.n_train + rows.n_eval == 3000 and rows.n_calib == rows.n_train
     got = np.concatenate([rows.batch(i, 256)[:, 0] for i in range(12)]).astype(int)
     assert np.all(got % 3 == 0)
     evals = np.concatenate([r[:, 0] for _, r in rows.iter_spans(rows.eval_spans)]).astype(int)

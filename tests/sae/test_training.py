@@ -58,7 +58,7 @@ def test_outputs_and_diagnostics_keys(planted_run):
                 "n_train_rows", "n_eval_rows"):
         assert key in on_disk, key
     assert on_disk["site"] == SITE and (on_disk["d_in"], on_disk["d_sae"]) == (D_IN, 2 * M_PLANTED)
-    assert on_disk["n_train_rows"] + on_disk["n_calib_rows"] + on_disk["n_eval_rows"] == 12_000
+    assert on_disk["n_train_rows"] + on_disk["n_eval_rows"] == 12_000 and 0 < on_disk["n_calib_rows"] <= on_disk["n_train_rows"]
     # 96 planted features in a 192-wide dictionary: about half the latents stay unused
     assert 0.4 <= on_disk["alive_fraction"] <= 0.75
     assert on_disk["alive_fraction"] <= on_disk["alive_fraction_batch_topk"] <= 1.0
@@ -74,6 +74,44 @@ def test_outputs_and_diagnostics_keys(planted_run):
     # a second run finds the stage complete and returns the same diagnostics without training
     again = train_site(run, SITE, SAETrainConfig(d_sae=2 * M_PLANTED, k=K, steps=400, batch_size=1024, lr=8e-3, threads=1))
     assert again["fve"] == on_disk["fve"]
+
+
+def test_threshold_is_calibrated_on_every_task_not_on_the_held_out_episode(tmp_path, make_store):
+    """Two tasks with their own 24 atoms, 6 active per row at exponential magnitudes (no gap between the
+    k = 3 strongest and the rest, as in recorded activations), task B at raw scale 2, in alternating episodes;
+    the seeded split holds out one episode of task B.
+
+    Calibrated on that episode, the threshold follows task B: the mean L0 over the training rows was 2.2 for
+    k = 3 (task A rows 1.5). Calibrated on training rows of both tasks it is k."""
+    rng = np.random.default_rng(0)
+    D = rng.standard_normal((48, 32))
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+
+    def task_rows(atoms: np.ndarray, scale: float) -> np.ndarray:
+        idx = np.argsort(rng.random((500, len(atoms))), axis=1)[:, :6]
+        codes = np.zeros((500, len(atoms)))
+        np.put_along_axis(codes, idx, rng.exponential(0.5, (500, 6)), axis=1)
+        return (scale * codes @ atoms + 0.01 * rng.standard_normal((500, 32))).astype(np.float32)
+
+    x = np.concatenate([task_rows(D[24:], 2.0) if e % 2 == 0 else task_rows(D[:24], 1.0) for e in range(12)])
+    run = tmp_path / "run"
+    make_store(run, x, episode_len=500)
+    diag = train_site(run, SITE, SAETrainConfig(d_sae=96, k=3, steps=400, batch_size=512, lr=8e-3, threads=1, seed=0))
+    from eventsae.sae.training import open_site, site_rows
+
+    split = site_rows(open_site(run, SITE), SAETrainConfig())
+    train_eps = {s.episode for s in split.train_spans}
+    held = {s.episode for s in split.eval_spans}
+    calib_eps = {s.episode for s in split.calib_spans}
+    split.close()
+    assert held == {0} and calib_eps == train_eps and diag["n_calib_rows"] == diag["n_train_rows"]
+    sae = load_sae(run / "sae" / SITE)
+    episode = np.repeat(np.arange(12), 500)
+    train = np.isin(episode, sorted(train_eps))
+    with torch.no_grad():
+        l0 = (sae.encode(torch.from_numpy(x)) > 0).sum(1).float().numpy()
+    assert abs(l0[train].mean() - 3) <= 0.15
+    assert l0[train & (episode % 2 == 1)].mean() >= 2.0  # task A keeps most of its k features
 
 
 def _trainer(x: np.ndarray, *, d_sae: int, k: int, steps: int, aux_coef: float, **kw) -> BatchTopKTrainer:
@@ -151,18 +189,20 @@ def test_default_lr_recovers_a_planted_dictionary(tmp_path, make_planted, make_s
     assert diag["fve"] >= 0.90, diag["fve"]
 
 
-def test_alive_under_batch_topk_counts_features_the_global_threshold_cuts(tmp_path, make_store):
-    """Planted: episodes of type A rows (latent 0 at 1.0, latent 1 at 0.9) and type B rows (latent 2 at 0.3).
-    Batches of one episode select latent 0 (A) and latent 2 (B) under batch top-k with k = 1; the global
-    threshold 0.95 keeps latent 0 only. alive_fraction = 1/4, alive_fraction_batch_topk = 2/4."""
+def test_alive_under_batch_topk_counts_the_features_shuffled_batches_select(tmp_path, make_store):
+    """Planted: five episodes of type A rows (latent 0 at 1.0, latent 1 at 0.9) to one of type B rows (latent 2
+    or latent 3 at 0.3, alternating), twice over. Shuffled training batches (B = 100, k = 1) hold far more than
+    50 A rows, whose two latents fill all 100 slots: latents 2 and 3 are never selected. Store-order batches of
+    one episode would select latent 0 (A) and latents 2 and 3 (B) instead: 3/4. The global threshold 0.95 keeps
+    latent 0 only. alive_fraction = 1/4, alive_fraction_batch_topk = 2/4."""
     from eventsae.sae.data import SiteRows
     from eventsae.sae.diagnostics import evaluate
     from eventsae.sae.model import BatchTopKSAE
     from eventsae.store import ActivationStore
 
     a = np.tile(np.array([1.0, 0.9, 0.0, 0.0], np.float32), (100, 1))
-    b = np.tile(np.array([0.0, 0.0, 0.3, 0.0], np.float32), (100, 1))
-    store_dir = make_store(tmp_path / "run", np.concatenate([a, b, a, b, a, b]), episode_len=100)
+    b = np.tile(np.array([[0.0, 0.0, 0.3, 0.0], [0.0, 0.0, 0.0, 0.3]], np.float32), (50, 1))
+    store_dir = make_store(tmp_path / "run", np.concatenate(2 * [a, a, a, a, a, b]), episode_len=100)
     sae = BatchTopKSAE(4, 4, k=1, metadata={"site": SITE})
     with torch.no_grad():
         sae.W_enc.copy_(torch.eye(4))
@@ -172,7 +212,10 @@ def test_alive_under_batch_topk_counts_features_the_global_threshold_cuts(tmp_pa
         sae.threshold.fill_(0.95)
     store = ActivationStore.open(store_dir)
     rows = SiteRows(store)
+    train_episodes = {s.episode for s in rows.train_spans}
+    assert train_episodes & {5, 11}, "a B episode must be among the training rows for the check to bite"
     cfg = resolve_config(SAETrainConfig(d_sae=4, k=1, batch_size=100, steps=1), site=SITE, d_in=4, n_train=rows.n_train)
     diag = evaluate(sae, rows, cfg, store)
-    assert diag["alive_fraction"] == pytest.approx(0.25)
-    assert diag["alive_fraction_batch_topk"] == pytest.approx(0.5)
+    rows.close()
+    assert diag["alive_fraction"] == pytest.approx(1 / 4)
+    assert diag["alive_fraction_batch_topk"] == pytest.approx(2 / 4)

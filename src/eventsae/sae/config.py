@@ -76,8 +76,8 @@ class SAETrainConfig(BaseModel):
     threshold_beta: float = Field(default=0.99, gt=0, lt=1, description="EMA factor of the inference threshold")
     threshold_start: int | None = Field(default=None, ge=0, description="step the threshold EMA starts (default: warmup_steps)")
     token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = None
-    eval_fraction: float = Field(default=0.1, gt=0, lt=1, description="fraction of episodes held out (calibration + evaluation)")
-    max_eval_rows: int = Field(default=200_000, gt=0)
+    eval_fraction: float = Field(default=0.1, gt=0, lt=1, description="fraction of episodes held out for evaluation")
+    max_eval_rows: int = Field(default=200_000, gt=0, description="cap on the evaluation rows and on the calibration rows (a sample of training rows)")
     norm_sample_rows: int = Field(default=65_536, gt=0, description="rows used for the normalisation scale and b_dec init")
     block_rows: int | None = Field(default=None, gt=0, description="rows read at once, rounded to the store's chunks (default: one chunk)")
     shuffle_bytes: int = Field(default=256 * 2**20, gt=0, description="size of the in-memory shuffle buffer")

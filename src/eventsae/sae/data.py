@@ -1,8 +1,10 @@
 """Rows of one site's activation store, streamed for SAE training and evaluation.
 
 Episodes are split (seeded) into training and held-out episodes; the held-out rows
-are cut into a calibration half (inference threshold) and an evaluation half
-(FVE, L0). Training rows come in shuffled groups: each epoch permutes the blocks
+are the evaluation rows (FVE, L0). The calibration rows (inference threshold) are a
+seeded sample of training blocks spread over the training episodes: a threshold
+calibrated on the few held-out episodes of a small store followed their tasks, not
+the store's (docs/sae.md, "Alive features"). Training rows come in shuffled groups: each epoch permutes the blocks
 (contiguous runs of training rows, cut at the store's chunk boundaries, so that
 each read decodes whole chunks), consecutive blocks
 form a group of about ``shuffle_bytes``, and a group's rows are permuted. Batch
@@ -111,16 +113,16 @@ class SiteRows:
             s = spans[0]
             cut = s.start + max(1, int(round((1 - eval_fraction) * (s.stop - s.start))))
             train, held = [self._span(s.episode, s.start, cut)], [self._span(s.episode, cut, s.stop)]
-        held = self._cap(held, max_eval_rows)
-        self.calib_spans, self.eval_spans = self._halve(held)
+        self.eval_spans = [s for s in self._cap(held, max_eval_rows) if s.n > 0]
         self.train_spans = [s for s in train if s.n > 0]
         self.n_train = sum(s.n for s in self.train_spans)
-        if self.n_train == 0 or not self.eval_spans or not self.calib_spans:
-            raise SAEDataError(f"{self.path}: too few rows to hold out calibration and evaluation rows "
+        if self.n_train == 0 or not self.eval_spans:
+            raise SAEDataError(f"{self.path}: too few rows to hold out evaluation rows "
                                f"({total} rows in {len(spans)} episodes)")
-        self.n_calib = sum(s.n for s in self.calib_spans)
         self.n_eval = sum(s.n for s in self.eval_spans)
         self.blocks = self.make_blocks(self.train_spans, self.block_rows)
+        self.calib_spans = self._calibration_spans(max_eval_rows)
+        self.n_calib = sum(s.n for s in self.calib_spans)
         self.group_rows = max(1, shuffle_bytes // (4 * self.dim))
         self._epoch_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._groups: dict[tuple[int, int], np.ndarray] = {}
@@ -160,23 +162,17 @@ class SiteRows:
             n += s.n
         return sorted(out, key=lambda s: s.start)
 
-    def _halve(self, spans: list[Span]) -> tuple[list[Span], list[Span]]:
-        """First half of the held-out rows for calibration, the rest for evaluation."""
-        total = sum(s.n for s in spans)
-        half = total // 2
-        calib, ev, n = [], [], 0
-        for s in spans:
-            if n >= half:
-                ev.append(s)
-            elif n + s.n <= half:
-                calib.append(s)
-            else:  # split this span so that calibration gets exactly `half` rows
-                mask = self._kind_mask(s.episode, s.start, s.stop)
-                cut = s.start + int(np.searchsorted(np.cumsum(mask), half - n, side="left")) + 1
-                calib.append(self._span(s.episode, s.start, cut))
-                ev.append(self._span(s.episode, cut, s.stop))
-            n += s.n
-        return [s for s in calib if s.n], [s for s in ev if s.n]
+    def _calibration_spans(self, max_rows: int) -> list[Span]:
+        """Training rows of whole blocks drawn in a seeded order until ``max_rows`` are reached
+        (every training row when there are fewer), sorted by start."""
+        order = np.random.default_rng([self.seed, 0xCA1]).permutation(len(self.blocks))
+        out, n = [], 0
+        for i in order:
+            if n >= max_rows:
+                break
+            out.extend(self.blocks[i].parts)
+            n += self.blocks[i].n
+        return sorted((s for s in out if s.n), key=lambda s: s.start)
 
     def make_blocks(self, spans: list[Span], max_rows: int) -> list[Block]:
         """Cut spans (sorted by start) into reads: adjacent spans merge into runs, and a run is
@@ -324,8 +320,8 @@ class SiteRows:
         return rows
 
     def check_heldout(self) -> None:
-        """Read every calibration and evaluation row once (NaN/inf errors before training starts)."""
-        for _ in self.iter_spans(self.calib_spans + self.eval_spans, 65536):
+        """Read every evaluation row once (NaN/inf errors before training starts)."""
+        for _ in self.iter_spans(self.eval_spans, 65536):
             pass
 
     def close(self) -> None:
@@ -342,7 +338,7 @@ class SiteRows:
             "n_calib_rows": self.n_calib,
             "n_eval_rows": self.n_eval,
             "n_train_episodes": len({s.episode for s in self.train_spans}),
-            "n_heldout_episodes": len({s.episode for s in self.calib_spans + self.eval_spans}),
+            "n_heldout_episodes": len({s.episode for s in self.eval_spans}),
             "n_blocks": len(self.blocks),
             "group_rows": self.group_rows,
         }

@@ -7,9 +7,9 @@ fve_batch_topk  the same with batch top-k codes (k * batch rows kept per batch)
 l0_inference    mean number of active features per evaluation row at the threshold
 l0_train        mean L0 of the training batches (batch top-k) over the last 10% of steps
 alive_fraction  features active in at least one row of at least one episode of the store
-alive_fraction_batch_topk  the same with batch top-k codes on batches of the training batch size:
-                the features training uses; far above alive_fraction when the one global
-                threshold cuts features whose activations stay below it
+alive_fraction_batch_topk  features batch top-k selects on the shuffled training stream (batches of
+                the training batch size, one epoch, at most BATCH_TOPK_ALIVE_ROWS rows): the
+                features training uses
 dead_fraction   features that did not fire in training's last dead window (AuxK's notion)
 """
 
@@ -31,6 +31,8 @@ from eventsae.sae.config import ResolvedSAEConfig
 from eventsae.sae.data import SiteRows
 from eventsae.sae.model import BatchTopKSAE
 from eventsae.sae.sparse import batch_topk_select
+
+BATCH_TOPK_ALIVE_ROWS = 2_000_000
 
 
 def _chunk_rows(d_sae: int) -> int:
@@ -179,9 +181,6 @@ def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *
             z = sae.encode(xt)
             active = z > 0
             fires += active.sum(0)
-            for i in range(0, len(xt), cfg.batch_size):
-                pre = sae.pre_activations(xt[i:i + cfg.batch_size])
-                selected += torch.bincount(batch_topk_select(pre, cfg.k * len(pre))[1], minlength=m)
             act_sum += z.sum(0, dtype=torch.float64)
             # rows come in store order, so each episode is one contiguous segment
             cuts = np.flatnonzero(np.diff(eps)) + 1
@@ -192,6 +191,11 @@ def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *
                 seen |= active[a:b].any(0)
             n_all += len(x)
         episodes_fired += seen
+        # Batch top-k on the shuffled training stream, as training batches it (store-order batches of one
+        # episode would hand their k * B slots to latents that no shuffled batch selects).
+        for step in range(-(-min(rows.n_train, BATCH_TOPK_ALIVE_ROWS) // cfg.batch_size)):
+            pre = sae.pre_activations(torch.from_numpy(rows.batch(step, cfg.batch_size)))
+            selected += torch.bincount(batch_topk_select(pre, cfg.k * len(pre))[1], minlength=m)
     alive = fires > 0
     tail = [h for h in (history or []) if h["step"] > 0.9 * cfg.steps] or list(history or [])
     dead_fraction = float(tail[-1]["dead_fraction"]) if tail else float("nan")

@@ -11,8 +11,8 @@ Adam with linear warm-up and linear decay to 0 from ``decay_start`` of training,
 gradient-norm clipping; the decoder gradient's component parallel to each row is
 removed before the step and rows are renormalised after it. b_dec starts at the
 geometric median of a sample. The inference threshold theta is an EMA of the
-batch's smallest kept activation after warm-up, then calibrated on held-out rows
-so that the mean L0 is k. On export, s is folded into the weights (raw inputs,
+batch's smallest kept activation after warm-up, then calibrated on a sample of
+training rows spread over the training episodes so that their mean L0 is k. On export, s is folded into the weights (raw inputs,
 z in raw units; see :mod:`eventsae.sae.model`).
 """
 
