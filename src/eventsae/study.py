@@ -231,9 +231,9 @@ def profile_config(name: str) -> StudyConfig:
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=2, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=2)],
             record=RecordSettings(episodes_per_task=8, batch_size=8),
-            # SAE sizes and batch from eventsae.sae.config's rules for a small store; 20 epochs instead of 10 (a 1k-row
-            # batch store of ~14k rows at 10 epochs left 82% of the token VLA's dictionary dead)
-            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 20},
+            # SAE sizes and batch from eventsae.sae.config's rules for a small store; 40 epochs instead of 10 (on the
+            # demo's token VLA blocks.3 store, 15.7k rows: dead 0.76 at 20 epochs, 0.10 at 40; see docs/sae.md)
+            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
             rank=RankSettings(heatmap_features=20),
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
