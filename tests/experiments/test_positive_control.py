@@ -72,7 +72,10 @@ def planted_policy():
     return pol
 
 
-AMPLITUDE = 8.0  # the dx row's own norm at this site is ~4.8 (token-vla, default suite)
+# 1.65x the dx row's own norm at this site: 6.9 on the clean-demonstration token-vla of 2026-12-22 (mean over
+# the quick demo's recorded prefix rows); the 12-21 checkpoint's 4.8 went with 8.0. Retraining the built-in
+# changes that norm, so re-measure it then.
+AMPLITUDE = 11.4
 
 
 def _LOAD(default):
