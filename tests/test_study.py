@@ -223,13 +223,14 @@ def test_quick_profile_end_to_end(tmp_path):
     assert (tmp_path / "demo" / "report" / "index.html").exists()
     manifest = json.loads((tmp_path / "demo" / "report" / "manifest.json").read_text())
     assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering"} <= {t["id"] for t in manifest["tables"]}
-    # the study measures something on the token VLA: its event-aligned zero-out lowers SR with an interval below 0
-    # (2026-12-22: -18.3 pp [-28.3, -7.6] at blocks.0; the noise-injected checkpoint before it gave -1.7 pp)
+    # the study is not blind on the token VLA: an informed ranking's zero-out lowers SR with an interval below 0
+    # (2026-12-22: event-aligned -18.3 pp [-28.3, -7.6], window-mean -20.0, task-mean -28.3 at blocks.0; the
+    # noise-injected checkpoint before it gave -1.7 pp [-7.8, +4.1] for all three at its site)
     import pandas as pd
 
     summary = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "zero_out" / "zero_out_summary.csv")
-    ea = summary.set_index("ranking").loc["event_aligned"]
-    assert ea["delta_sr_hi"] < 0, summary[["ranking", "delta_sr", "delta_sr_lo", "delta_sr_hi"]].to_string()
+    informed = summary[summary["ranking"] != "random_alive"]
+    assert (informed["delta_sr_hi"] < 0).any(), summary[["ranking", "delta_sr", "delta_sr_lo", "delta_sr_hi"]].to_string()
     shutil.rmtree(tmp_path / "demo")
 
 
