@@ -365,3 +365,30 @@ def test_pipeline_default_threads_and_envs_without_an_active_mask(tmp_path):
         assert tables[False] == tables[True]
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_copied_run_keeps_its_trial_database_and_a_changed_sae_is_refused(tmp_path):
+    """SAE identities are pinned by content: the folder part (absolute in older databases, relative to the run now)
+    may differ, the hash may not."""
+    import shutil
+
+    from eventsae.experiments.context import sae_identity
+
+    run = tmp_path / "a" / "run"
+    folder = run / "sae" / SITE
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text("{}")
+    (folder / "sae.safetensors").write_bytes(b"weights")
+    ident = sae_identity(run, SITE)
+    assert ident.startswith(f"sae/{SITE}:")
+    absolute = f"{folder}:{ident.rsplit(':', 1)[1]}"  # what older databases stored
+    p = db_path(run)
+    TrialDB.open(p, toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: absolute}})).close()
+    copy = tmp_path / "b" / "run"
+    shutil.copytree(run, copy)
+    assert sae_identity(copy, SITE) == ident
+    with TrialDB.open(db_path(copy), toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: ident}})) as db:
+        assert db.engine.saes[SITE] == ident  # the caller's (copied) folder, not the stored one
+    (copy / "sae" / SITE / "sae.safetensors").write_bytes(b"retrained")
+    with pytest.raises(RunDirError, match="keys differ: saes"):
+        TrialDB.open(db_path(copy), toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: sae_identity(copy, SITE)}}))

@@ -28,7 +28,9 @@ def load_site_sae(run_dir: str, site: str):
 
 
 def sae_identity(run_dir: Path, site: str) -> str:
-    """``<folder>:<sha256 of its SAE files>``: pins the trial database to the SAE it was run with."""
+    """``<folder>:<sha256 of its SAE files>``: pins the trial database to the SAE it was run with.
+
+    The folder is relative to ``run_dir`` so that a copied or moved run directory keeps its trial database."""
     from eventsae.sae.training import sae_dir
 
     folder = sae_dir(run_dir, site)
@@ -39,7 +41,11 @@ def sae_identity(run_dir: Path, site: str) -> str:
     for p in files:
         h.update(p.name.encode())
         h.update(p.read_bytes())
-    return f"{folder}:{h.hexdigest()[:16]}"
+    try:
+        shown = folder.relative_to(run_dir)
+    except ValueError:
+        shown = folder
+    return f"{shown}:{h.hexdigest()[:16]}"
 
 
 def recorded_config(run_dir: Path) -> dict:

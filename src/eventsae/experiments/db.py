@@ -45,6 +45,15 @@ def config_hash(engine: EngineConfig) -> str:
     return hashlib.sha256(json.dumps(engine.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _content_view(engine: EngineConfig) -> dict:
+    """The engine config with each SAE identity reduced to its content hash (``<folder>:<hash>`` -> ``<hash>``): a
+    database stays valid when its run directory is copied or moved, or was written when identities held absolute
+    folders."""
+    d = engine.model_dump(mode="json")
+    d["saes"] = {site: ident.rsplit(":", 1)[-1] for site, ident in d["saes"].items()}
+    return d
+
+
 class TrialDB:
     def __init__(self, path: Path, conn: sqlite3.Connection, engine: EngineConfig):
         self.path, self.conn, self.engine = Path(path), conn, engine
@@ -82,11 +91,11 @@ class TrialDB:
                 raise RunDirError(f"{path}: trial database format {meta.get('format')}, expected {DB_FORMAT} "
                                   "(written by an older eventsae; run the experiments in a new run directory)")
             stored = EngineConfig(**json.loads(meta["engine"]))
-            if engine is not None and config_hash(stored) != config_hash(engine):
-                diff = diff_keys(stored.model_dump(mode="json"), engine.model_dump(mode="json"))
+            if engine is not None and _content_view(stored) != _content_view(engine):
+                diff = diff_keys(_content_view(stored), _content_view(engine))
                 raise RunDirError(f"{path} was written with a different engine config (keys differ: {', '.join(diff)}); "
                                   "use a new run directory or the original config")
-            engine = stored
+            engine = engine if engine is not None else stored
         elif engine is None:
             raise RunDirError(f"{path}: trial database has no engine config")
         else:
