@@ -111,13 +111,13 @@ def main() -> None:
         if jd.exists():
             t = pd.read_csv(jd)
             print(f"### {sub.name}: joint dropout\n")
-            print("| site | features | draws | baseline SR (%) | dropout SR (%) | ΔSR (pp) | p vs baseline | edit reach (forwards %) |")
-            print("|---|---|---|---|---|---|---|---|")
+            print("| site | features | draws | baseline SR (%) | dropout SR (%) | ΔSR (pp) | p vs baseline | edit reach (forwards %) | ‖Δx‖/‖x‖ |")
+            print("|---|---|---|---|---|---|---|---|---|")
             for _, r in t.iterrows():
                 print(f"| {r['site']} | {int(r['n_features'])} | {int(r['n_seeds'])} | "
                       f"{pct(r['baseline_sr'], r['baseline_sr_lo'], r['baseline_sr_hi'])} | {100 * r['dropout_sr_mean']:.1f} | "
                       f"{pct(r['delta_sr'], r['delta_sr_lo'], r['delta_sr_hi'], signed=True)} | {r['p_vs_baseline']:.3g} | "
-                      f"{100 * r['forward_reach']:.1f} |")
+                      f"{100 * r['forward_reach']:.1f} | {r['rel_update']:.3f} |")
             print()
         fid = sub / "experiments" / "fidelity" / "fidelity.csv"
         if fid.exists():

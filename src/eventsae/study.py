@@ -30,7 +30,7 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
@@ -125,7 +125,10 @@ class ExperimentSettings(BaseModel):
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
     alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
-    joint_dropout_features: int = Field(default=16, gt=0)
+    joint_dropout_features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
+    joint_dropout_dose_features: list[Annotated[int, Field(gt=0)]] = Field(default_factory=list, description=(
+        "further feature counts dropped together at the intervention site only: a dose response beyond the paper's "
+        "probe (empty: none)"))
     joint_dropout_seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
     steering: bool = True
     steering_rho: float = Field(default=1.54, gt=0, description=(
@@ -237,7 +240,8 @@ def profile_config(name: str) -> StudyConfig:
             rank=RankSettings(heatmap_features=20),
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
-                                           target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0], probe_folds=3,
+                                           target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
+                                           joint_dropout_dose_features=[64], probe_folds=3,
                                            gallery_features=1),
         )
     if name == "standard":
@@ -251,6 +255,7 @@ def profile_config(name: str) -> StudyConfig:
             experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
+                                           joint_dropout_dose_features=[64],
                                            steering=False, probe_folds=3, gallery_features=0),
         )
     if name == "paper":

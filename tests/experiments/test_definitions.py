@@ -128,6 +128,27 @@ def test_joint_dropout_and_steering(world):
     assert dv["sr"] < 1.0  # pushing +x breaks reach-up
 
 
+def test_joint_dropout_dose_response_at_one_site(world):
+    """Dose levels run at dose_site only; dropping every alive feature removes +x and +y, so every reach fails, while
+    one random feature (seed 0 draws neither) leaves SR at 100%."""
+    alive = world["rk"].alive
+    n_alive = int(alive.sum())
+    cfg = JointDropoutConfig(sites=[MLP_SITE, TOY_SITE], n_features=1, dose_features=[n_alive, 1], dose_site=TOY_SITE,
+                             seeds=[0])
+    plan = plan_joint_dropout(cfg, world["engine"], {MLP_SITE: alive, TOY_SITE: alive})
+    assert [(i["site"], i["n_features"]) for i in plan.layout] == [(MLP_SITE, 1), (TOY_SITE, 1), (TOY_SITE, n_alive)]
+    with pytest.raises(ValueError, match="dose_site"):
+        plan_joint_dropout(cfg.model_copy(update={"dose_site": "backbone.blocks.9.hook_resid_post"}), world["engine"],
+                           {MLP_SITE: alive, TOY_SITE: alive})
+    one = plan.layout[1]["features"]
+    assert not {0, 2} & set(one)
+    plan = plan_joint_dropout(cfg.model_copy(update={"sites": [TOY_SITE]}), world["engine"], {TOY_SITE: alive})
+    jd = _run(world, plan)["joint_dropout"].set_index("n_features")
+    assert list(jd.index) == [1, n_alive]
+    assert jd.loc[1, "delta_sr"] == 0.0 and jd.loc[1, "forward_reach"] < jd.loc[n_alive, "forward_reach"]
+    assert jd.loc[n_alive, "delta_sr"] == -1.0 and jd.loc[n_alive, "delta_sr_hi"] < 0
+
+
 def test_hook_sites_and_fidelity(world):
     rks = {s: RankingResult.open(rankings_dir(world["run"], s)) for s in (TOY_SITE, MLP_SITE)}
     plan = plan_hook_sites(HookSitesConfig(sites=[TOY_SITE, MLP_SITE], k=2, token_kind="action"), world["engine"], rks)

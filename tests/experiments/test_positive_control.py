@@ -68,14 +68,28 @@ def planted_policy():
     from eventsae.policies.base import load_policy
 
     pol = _LOAD(load_policy)("token-vla")
-    PlantedDx(pol, amplitude=AMPLITUDE)
+    PlantedDx(pol, amplitude=planted_policy.amplitude)
     return pol
 
 
-# 1.65x the dx row's own norm at this site: 6.9 on the clean-demonstration token-vla of 2026-12-22 (mean over
-# the quick demo's recorded prefix rows); the 12-21 checkpoint's 4.8 went with 8.0. Retraining the built-in
-# changes that norm, so re-measure it then.
-AMPLITUDE = 11.4
+# The plant's amplitude, relative to the mean norm of the dx row (the prefix forward's last row) at SITE over whole
+# recorded episodes of the unplanted policy on TASKS: strong enough for the SAE to learn it as one decoder row, and
+# measured on the policy at hand, so a retrained built-in needs no new constant. (The first forward's row alone is
+# smaller than the episode mean and gives too weak a plant.)
+AMPLITUDE_OVER_ROW_NORM = 1.65
+
+
+def dx_row_norm(run) -> float:
+    """Mean norm of the recorded dx rows (call 0, predicting an action token) at SITE in ``run``."""
+    import numpy as np
+
+    from eventsae.store import ActivationStore, site_dir
+
+    store = ActivationStore.open(site_dir(run, SITE))
+    idx = store.index(columns=["row", "call", "predicts_action"])
+    rows = idx["row"].to_numpy()[(idx["call"].to_numpy() == 0) & (idx["predicts_action"].to_numpy() == 1)]
+    assert rows.size > 0, "no dx rows recorded"
+    return float(np.linalg.norm(store.read_rows(rows).astype(np.float32), axis=1).mean())
 
 
 def _LOAD(default):
@@ -103,6 +117,10 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     from eventsae.sae.training import train_site
 
     run = tmp_path / "run"
+    calib = tmp_path / "calibration"
+    record(calib, RecordConfig(policy="token-vla", tasks=TASKS, episodes_per_task=2, batch_size=2, sites=[SITE],
+                               token_kinds=["predicts_action"]))
+    planted_policy.amplitude = AMPLITUDE_OVER_ROW_NORM * dx_row_norm(calib)
     planted_policy.real_loader = policy_base.load_policy
     monkeypatch.setattr(policy_base, "load_policy", lambda name: planted_policy())
     record(run, RecordConfig(policy="token-vla", tasks=TASKS, episodes_per_task=4, batch_size=4, sites=[SITE],

@@ -1,10 +1,16 @@
 """Joint dropout of random active features (tab:pg-active-drop16): N features drawn from the alive set, zeroed
-together."""
+together.
+
+The paper's probe drops N = 16 features at every site. ``dose_features`` adds larger draws at one site (the
+intervention site, in the study) for a dose response: on a dictionary whose usage is heavy-tailed a uniform draw of
+16 features mostly picks rare ones and changes about 1% of the site's code, so the paper-size probe alone cannot tell
+a robust site from an edit too small to matter (docs/results.md, "Joint dropout")."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import pandas as pd
@@ -29,6 +35,10 @@ class JointDropoutConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str]
     n_features: int = Field(default=study_default("joint_dropout_features"), gt=0, description="features dropped together")
+    dose_features: list[Annotated[int, Field(gt=0)]] = Field(
+        default_factory=lambda: study_default("joint_dropout_dose_features"),
+        description="further feature counts dropped together at dose_site only (a dose response; empty: none)")
+    dose_site: str | None = Field(default=None, description="site of the dose response (default: the first site)")
     seeds: list[Seed] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
                              description="seeds of the feature draws, one condition each")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
@@ -39,13 +49,18 @@ def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: di
     """``active[site]``: bool [m], the features active in the recorded rollouts (the alive set)."""
     from eventsae.interventions import sample_active_features
 
+    dose_site = cfg.dose_site or cfg.sites[0]
+    if dose_site not in cfg.sites:
+        raise ValueError(f"dose_site {dose_site!r} is not one of the sites {cfg.sites}")
     reqs, layout = [], []
     for site in cfg.sites:
-        for s in cfg.seeds:
-            feats = tuple(sample_active_features(active[site], cfg.n_features, s))
-            c = Condition(kind="dropout", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
-            reqs.append(c)
-            layout.append({"site": site, "seed": s, "features": list(feats), "condition": c.id})
+        counts = [cfg.n_features] + [n for n in cfg.dose_features if n != cfg.n_features and site == dose_site]
+        for n in dict.fromkeys(counts):
+            for s in cfg.seeds:
+                feats = tuple(sample_active_features(active[site], n, s))
+                c = Condition(kind="dropout", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
+                reqs.append(c)
+                layout.append({"site": site, "n_features": n, "seed": s, "features": list(feats), "condition": c.id})
     return ExperimentPlan("joint_dropout", reqs, layout)
 
 
@@ -53,11 +68,13 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
     trials = db.trials()
     trials_p = db.trials(with_paths=True)
     lay = pd.DataFrame(plan.layout)
+    if "n_features" not in lay.columns:  # plans written before dose responses
+        lay["n_features"] = [len(f) for f in lay["features"]]
     rows = []
-    for site, g in lay.groupby("site", sort=False):
+    for (site, n), g in lay.groupby(["site", "n_features"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
         Y, base, _ = paired_outcomes(trials, list(g["condition"]))
         per_seed = Y.mean(axis=1)
-        rows.append({"site": site, "n_features": len(g["features"].iloc[0]), "n_seeds": len(g),
+        rows.append({"site": site, "n_features": int(n), "n_seeds": len(g),
                      **sr_columns("baseline_sr", base), "dropout_sr_mean": float(per_seed.mean()),
                      "dropout_sr_sd": float(per_seed.std(ddof=1)) if len(g) > 1 else np.nan,
                      **sr_columns("dropout_sr_pooled", Y),
@@ -70,9 +87,10 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
 def _study(ex) -> str:
     x = ex.x
     cfg = JointDropoutConfig(sites=list(ex.plan.sites), n_features=x.joint_dropout_features,
+                             dose_features=list(x.joint_dropout_dose_features), dose_site=ex.main_site,
                              seeds=list(x.joint_dropout_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
     t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
-    return ", ".join(f"{s}: ΔSR {100 * d:+.1f} pp" for s, d in zip(t["site"], t["delta_sr"]))
+    return ", ".join(f"{s} ({n} features): ΔSR {100 * d:+.1f} pp" for s, n, d in zip(t["site"], t["n_features"], t["delta_sr"]))
 
 
 def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> ExperimentPlan:
@@ -83,5 +101,5 @@ SPEC = register_experiment(ExperimentSpec(
     name="joint_dropout", title="Joint dropout of random active features (tab:pg-active-drop16).",
     Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
     table_titles={"joint_dropout": "Joint dropout of random active features"},
-    cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",)},
+    cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_features": ("--dose",)},
     enabled=lambda x, plan: bool(x.joint_dropout_seeds)))
