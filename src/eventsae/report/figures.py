@@ -92,8 +92,9 @@ def heatmap_figure(sub: SubRun, site: str) -> ReportFigure | None:
     if not fcols:
         return None
     df = df.copy()
-    df["phase"] = df["phase"].fillna("").astype(str) if "phase" in df else ""
-    df["phrase"] = df["phrase"].fillna("").astype(str) if "phrase" in df else ""
+    # object first: an all-missing column reads back as float64, which a str fill value would not fit
+    df["phase"] = df["phase"].astype(object).fillna("").astype(str) if "phase" in df else ""
+    df["phrase"] = df["phrase"].astype(object).fillna("").astype(str) if "phrase" in df else ""
     df["task"] = df["task"].astype(str)
     phase_rank = {p: i for i, p in enumerate(PHASES)}
     df["_p"] = df["phase"].map(phase_rank).fillna(len(PHASES))  # pyright: ignore[reportArgumentType]
