@@ -348,8 +348,9 @@ def joint_dropout_table(run: RunData) -> ReportTable | None:
     if data is None:
         return None
     return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
-        "All of N randomly drawn active features zeroed at once, for several draws (seeds). Dropout SR is the mean over "
-        "draws with its SD; ΔSR carries a paired interval over the shared episode seeds."))
+        "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
+        "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
+        "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds."))
 
 
 def steering_table(run: RunData) -> ReportTable | None:
