@@ -138,8 +138,7 @@ def test_joint_dropout_dose_response_at_one_site(world):
     plan = plan_joint_dropout(cfg, world["engine"], {MLP_SITE: alive, TOY_SITE: alive})
     assert [(i["site"], i["n_features"]) for i in plan.layout] == [(MLP_SITE, 1), (TOY_SITE, 1), (TOY_SITE, n_alive)]
     with pytest.raises(ValueError, match="dose_site"):
-        plan_joint_dropout(cfg.model_copy(update={"dose_site": "backbone.blocks.9.hook_resid_post"}), world["engine"],
-                           {MLP_SITE: alive, TOY_SITE: alive})
+        JointDropoutConfig(sites=[TOY_SITE], dose_features=[4], dose_site=MLP_SITE)
     one = plan.layout[1]["features"]
     assert not {0, 2} & set(one)
     plan = plan_joint_dropout(cfg.model_copy(update={"sites": [TOY_SITE]}), world["engine"], {TOY_SITE: alive})

@@ -93,6 +93,8 @@ CASES = [
     (["evaluate", "steering", "--site", SITE, "--rho", "0"], "--rho"),
     (["evaluate", "steering", "--site", SITE, "--random-seeds", "0,-2"], "--random-seeds"),
     (["evaluate", "joint-dropout", "--site", SITE, "--dropout-seeds", "-1"], "--dropout-seeds"),
+    (["evaluate", "joint-dropout", "--site", SITE, "--dose", "64,0"], "--dose"),
+    (["evaluate", "joint-dropout", "--site", SITE, "--dose-site", "backbone.blocks.9.hook_resid_post"], "--dose-site"),
     (["evaluate", "target-offtarget", "--site", SITE, "--clusters-per-task", "0"], "--clusters-per-task"),
     (["evaluate", "fidelity", "--site", SITE, "--offline-rows", "0"], "--offline-rows"),
     (["evaluate", "hook-sites", "--site", SITE, "--k", "0"], "--k"),

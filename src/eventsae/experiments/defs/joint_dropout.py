@@ -14,7 +14,7 @@ from typing import Annotated
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
@@ -43,6 +43,14 @@ class JointDropoutConfig(BaseModel):
                              description="seeds of the feature draws, one condition each")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
+
+    @field_validator("dose_site")
+    @classmethod
+    def _dose_site_is_a_site(cls, v: str | None, info: ValidationInfo) -> str | None:
+        sites = info.data.get("sites", [])
+        if v is not None and v not in sites:
+            raise ValueError(f"dose_site {v!r} is not one of the sites {sites}")
+        return v
 
 
 def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: dict[str, np.ndarray]) -> ExperimentPlan:
