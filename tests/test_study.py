@@ -40,8 +40,8 @@ def test_profiles_follow_the_protocols():
     assert paper.record.episodes_per_task == paper.experiments.episodes_per_task == 50
     assert paper.experiments.alphas == [0.0, 0.25, 0.5, 0.75, 1.0]
     assert paper.experiments.joint_dropout_features == 16 and paper.experiments.joint_dropout_seeds == [0, 1, 2]
-    assert paper.experiments.joint_dropout_dose_features == []  # the dose response is this project's addition
-    assert quick.experiments.joint_dropout_dose_features == profile_config("standard").experiments.joint_dropout_dose_features == [64]
+    assert paper.experiments.joint_dropout_dose_fractions == []  # the dose response is this project's addition
+    assert quick.experiments.joint_dropout_dose_fractions == profile_config("standard").experiments.joint_dropout_dose_fractions == [0.25]
     assert paper.sae == {}  # SAE sizes and steps from the paper's rules (eventsae.sae.config)
     assert quick.record.episodes_per_task < paper.record.episodes_per_task
     assert quick.experiments.episodes_per_task < paper.experiments.episodes_per_task
@@ -233,12 +233,13 @@ def test_quick_profile_end_to_end(tmp_path):
     summary = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "zero_out" / "zero_out_summary.csv")
     informed = summary[summary["ranking"] != "random_alive"]
     assert (informed["delta_sr_hi"] < 0).any(), summary[["ranking", "delta_sr", "delta_sr_lo", "delta_sr_hi"]].to_string()
-    # and a random multi-feature dropout at the chosen site moves SR: the dose row (64 features; 2026-12-22: -66.7 pp
-    # [-80.0, -45.7]), while the paper's 16 features gave +0.0 there
+    # and a random multi-feature dropout at the chosen site moves SR: the dose row (a quarter of the alive features),
+    # while the paper's 16 features gave +0.0 there
     site = json.loads((tmp_path / "demo" / "token-vla" / "experiments" / "site_choice.json").read_text())["site"]
     jd = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "joint_dropout" / "joint_dropout.csv")
-    dose = jd[(jd["site"] == site) & (jd["n_features"] == 64)]
-    assert len(dose) == 1 and float(dose["delta_sr_hi"].iloc[0]) < 0, jd.to_string()
+    dose = jd[(jd["site"] == site) & (jd["n_features"] != 16)]
+    assert len(dose) == 1 and abs(float(dose["fraction_of_alive"].iloc[0]) - 0.25) < 0.01, jd.to_string()
+    assert float(dose["delta_sr_hi"].iloc[0]) < 0, jd.to_string()
     shutil.rmtree(tmp_path / "demo")
 
 

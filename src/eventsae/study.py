@@ -126,9 +126,9 @@ class ExperimentSettings(BaseModel):
     alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
     joint_dropout_features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
-    joint_dropout_dose_features: list[Annotated[int, Field(gt=0)]] = Field(default_factory=list, description=(
-        "further feature counts dropped together at the intervention site only: a dose response beyond the paper's "
-        "probe (empty: none)"))
+    joint_dropout_dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list, description=(
+        "further joint-dropout draws at the intervention site only, each of this fraction of its alive features: a "
+        "dose response beyond the paper's probe (empty: none)"))
     joint_dropout_seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
     steering: bool = True
     steering_rho: float = Field(default=1.54, gt=0, description=(
@@ -241,7 +241,7 @@ def profile_config(name: str) -> StudyConfig:
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
-                                           joint_dropout_dose_features=[64], probe_folds=3,
+                                           joint_dropout_dose_fractions=[0.25], probe_folds=3,
                                            gallery_features=1),
         )
     if name == "standard":
@@ -255,7 +255,7 @@ def profile_config(name: str) -> StudyConfig:
             experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
-                                           joint_dropout_dose_features=[64],
+                                           joint_dropout_dose_fractions=[0.25],
                                            steering=False, probe_folds=3, gallery_features=0),
         )
     if name == "paper":

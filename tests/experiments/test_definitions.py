@@ -129,21 +129,26 @@ def test_joint_dropout_and_steering(world):
 
 
 def test_joint_dropout_dose_response_at_one_site(world):
-    """Dose levels run at dose_site only; dropping every alive feature removes +x and +y, so every reach fails, while
-    one random feature (seed 0 draws neither) leaves SR at 100%."""
+    """Dose levels (fractions of the alive features) run at dose_site only; dropping every alive feature removes +x
+    and +y, so every reach fails, while one random feature (seed 0 draws neither) leaves SR at 100%."""
+    from eventsae.experiments.defs.joint_dropout import dose_count
+
+    assert dose_count(0.25, 992) == 248 and dose_count(0.001, 100) == 1 and dose_count(1.0, 7) == 7
     alive = world["rk"].alive
     n_alive = int(alive.sum())
-    cfg = JointDropoutConfig(sites=[MLP_SITE, TOY_SITE], n_features=1, dose_features=[n_alive, 1], dose_site=TOY_SITE,
+    cfg = JointDropoutConfig(sites=[MLP_SITE, TOY_SITE], n_features=1, dose_fractions=[1.0], dose_site=TOY_SITE,
                              seeds=[0])
     plan = plan_joint_dropout(cfg, world["engine"], {MLP_SITE: alive, TOY_SITE: alive})
     assert [(i["site"], i["n_features"]) for i in plan.layout] == [(MLP_SITE, 1), (TOY_SITE, 1), (TOY_SITE, n_alive)]
     with pytest.raises(ValueError, match="dose_site"):
-        JointDropoutConfig(sites=[TOY_SITE], dose_features=[4], dose_site=MLP_SITE)
+        JointDropoutConfig(sites=[TOY_SITE], dose_fractions=[0.5], dose_site=MLP_SITE)
+    with pytest.raises(ValueError):
+        JointDropoutConfig(sites=[TOY_SITE], dose_fractions=[1.5])
     one = plan.layout[1]["features"]
     assert not {0, 2} & set(one)
     plan = plan_joint_dropout(cfg.model_copy(update={"sites": [TOY_SITE]}), world["engine"], {TOY_SITE: alive})
     jd = _run(world, plan)["joint_dropout"].set_index("n_features")
-    assert list(jd.index) == [1, n_alive]
+    assert list(jd.index) == [1, n_alive] and jd.loc[n_alive, "fraction_of_alive"] == 1.0
     assert jd.loc[1, "delta_sr"] == 0.0 and jd.loc[1, "forward_reach"] < jd.loc[n_alive, "forward_reach"]
     assert jd.loc[n_alive, "delta_sr"] == -1.0 and jd.loc[n_alive, "delta_sr_hi"] < 0
 

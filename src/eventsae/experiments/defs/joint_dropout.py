@@ -1,10 +1,12 @@
 """Joint dropout of random active features (tab:pg-active-drop16): N features drawn from the alive set, zeroed
 together.
 
-The paper's probe drops N = 16 features at every site. ``dose_features`` adds larger draws at one site (the
-intervention site, in the study) for a dose response: on a dictionary whose usage is heavy-tailed a uniform draw of
-16 features mostly picks rare ones and changes about 1% of the site's code, so the paper-size probe alone cannot tell
-a robust site from an edit too small to matter (docs/results.md, "Joint dropout")."""
+The paper's probe drops N = 16 features at every site. ``dose_fractions`` adds larger draws at one site (the
+intervention site, in the study), each a fraction of that site's alive features, for a dose response. On a
+dictionary whose usage is heavy-tailed a uniform draw of 16 (or 64) features mostly picks rare ones, and the code
+mass it removes depends on whether it happens to hold one of the few high-mass features (on the token VLA's
+``blocks.0``: 1.2% median, 10-90% range 0.3-3.1% for 16 features; 5.7%, 3.2-10.5% for 64), so one draw says little;
+a quarter of the alive features removes 25% (19.5-31.9%), and its draws agree (docs/results.md, "Joint dropout")."""
 
 from __future__ import annotations
 
@@ -35,9 +37,10 @@ class JointDropoutConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str]
     n_features: int = Field(default=study_default("joint_dropout_features"), gt=0, description="features dropped together")
-    dose_features: list[Annotated[int, Field(gt=0)]] = Field(
-        default_factory=lambda: study_default("joint_dropout_dose_features"),
-        description="further feature counts dropped together at dose_site only (a dose response; empty: none)")
+    dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
+        default_factory=lambda: study_default("joint_dropout_dose_fractions"),
+        description="further draws at dose_site only, each of this fraction of its alive features (a dose response; "
+                    "empty: none)")
     dose_site: str | None = Field(default=None, description="site of the dose response (default: the first site)")
     seeds: list[Seed] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
                              description="seeds of the feature draws, one condition each")
@@ -53,6 +56,11 @@ class JointDropoutConfig(BaseModel):
         return v
 
 
+def dose_count(fraction: float, n_alive: int) -> int:
+    """Features in a dose draw: ``fraction`` of the ``n_alive`` alive features, rounded, at least one."""
+    return max(1, int(round(fraction * n_alive)))
+
+
 def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: dict[str, np.ndarray]) -> ExperimentPlan:
     """``active[site]``: bool [m], the features active in the recorded rollouts (the alive set)."""
     from eventsae.interventions import sample_active_features
@@ -62,13 +70,15 @@ def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: di
         raise ValueError(f"dose_site {dose_site!r} is not one of the sites {cfg.sites}")
     reqs, layout = [], []
     for site in cfg.sites:
-        counts = [cfg.n_features] + [n for n in cfg.dose_features if n != cfg.n_features and site == dose_site]
+        n_alive = int(np.asarray(active[site], dtype=bool).sum())
+        counts = [cfg.n_features] + ([dose_count(q, n_alive) for q in cfg.dose_fractions] if site == dose_site else [])
         for n in dict.fromkeys(counts):
             for s in cfg.seeds:
                 feats = tuple(sample_active_features(active[site], n, s))
                 c = Condition(kind="dropout", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
                 reqs.append(c)
-                layout.append({"site": site, "n_features": n, "seed": s, "features": list(feats), "condition": c.id})
+                layout.append({"site": site, "n_features": n, "n_alive": n_alive, "seed": s, "features": list(feats),
+                               "condition": c.id})
     return ExperimentPlan("joint_dropout", reqs, layout)
 
 
@@ -82,7 +92,9 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
     for (site, n), g in lay.groupby(["site", "n_features"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
         Y, base, _ = paired_outcomes(trials, list(g["condition"]))
         per_seed = Y.mean(axis=1)
-        rows.append({"site": site, "n_features": int(n), "n_seeds": len(g),
+        n_alive = int(g["n_alive"].iloc[0]) if "n_alive" in g else None
+        rows.append({"site": site, "n_features": int(n), "fraction_of_alive": n / n_alive if n_alive else np.nan,
+                     "n_seeds": len(g),
                      **sr_columns("baseline_sr", base), "dropout_sr_mean": float(per_seed.mean()),
                      "dropout_sr_sd": float(per_seed.std(ddof=1)) if len(g) > 1 else np.nan,
                      **sr_columns("dropout_sr_pooled", Y),
@@ -95,7 +107,7 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
 def _study(ex) -> str:
     x = ex.x
     cfg = JointDropoutConfig(sites=list(ex.plan.sites), n_features=x.joint_dropout_features,
-                             dose_features=list(x.joint_dropout_dose_features), dose_site=ex.main_site,
+                             dose_fractions=list(x.joint_dropout_dose_fractions), dose_site=ex.main_site,
                              seeds=list(x.joint_dropout_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
     t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
     return ", ".join(f"{s} ({n} features): ΔSR {100 * d:+.1f} pp" for s, n, d in zip(t["site"], t["n_features"], t["delta_sr"]))
@@ -109,5 +121,5 @@ SPEC = register_experiment(ExperimentSpec(
     name="joint_dropout", title="Joint dropout of random active features (tab:pg-active-drop16).",
     Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
     table_titles={"joint_dropout": "Joint dropout of random active features"},
-    cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_features": ("--dose",)},
+    cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_fractions": ("--dose",)},
     enabled=lambda x, plan: bool(x.joint_dropout_seeds)))
