@@ -126,6 +126,9 @@ class ExperimentSettings(BaseModel):
     alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
     joint_dropout_features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
+    joint_dropout_sites: Literal["all", "intervention"] = Field(default="all", description=(
+        "where the paper's 16-feature joint dropout runs: every recorded site (its depth trend) or the intervention "
+        "site only"))
     joint_dropout_dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list, description=(
         "further joint-dropout draws at the intervention site only, each of this fraction of its alive features: a "
         "dose response beyond the paper's probe (empty: none)"))
@@ -238,10 +241,13 @@ def profile_config(name: str) -> StudyConfig:
             # demo's token VLA blocks.3 store, 15.7k rows: dead 0.76 at 20 epochs, 0.10 at 40; see docs/sae.md)
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
             rank=RankSettings(heatmap_features=20),
+            # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), and
+            # the joint dropout at the intervention site only (the standard profile has both sites and both curves)
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
-                                           alpha_rankings=["event_aligned", "random_alive"],
+                                           alpha_rankings=["event_aligned"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
-                                           joint_dropout_dose_fractions=[0.25], probe_folds=3,
+                                           joint_dropout_sites="intervention", joint_dropout_dose_fractions=[0.25],
+                                           probe_folds=3,
                                            gallery_features=1),
         )
     if name == "standard":

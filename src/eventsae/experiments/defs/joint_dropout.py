@@ -106,7 +106,8 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
 
 def _study(ex) -> str:
     x = ex.x
-    cfg = JointDropoutConfig(sites=list(ex.plan.sites), n_features=x.joint_dropout_features,
+    sites = list(ex.plan.sites) if x.joint_dropout_sites == "all" else [ex.main_site]
+    cfg = JointDropoutConfig(sites=sites, n_features=x.joint_dropout_features,
                              dose_fractions=list(x.joint_dropout_dose_fractions), dose_site=ex.main_site,
                              seeds=list(x.joint_dropout_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
     t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
