@@ -6,7 +6,7 @@ intervention site, in the study), each a fraction of that site's alive features,
 dictionary whose usage is heavy-tailed a uniform draw of 16 (or 64) features mostly picks rare ones, and the code
 mass it removes depends on whether it happens to hold one of the few high-mass features (on the token VLA's
 ``blocks.0``: 1.2% median, 10-90% range 0.3-3.1% for 16 features; 5.7%, 3.2-10.5% for 64), so one draw says little;
-a quarter of the alive features removes 25% (19.5-31.9%), and its draws agree (docs/results.md, "Joint dropout")."""
+a quarter of the alive features removes 24.7% (19.0-31.0%) (docs/results.md, "Joint dropout")."""
 
 from __future__ import annotations
 
