@@ -243,6 +243,20 @@ def test_quick_profile_end_to_end(tmp_path):
     shutil.rmtree(tmp_path / "demo")
 
 
+def test_profiles_joint_dropout_sites_and_dose():
+    """quick: the 16-feature probe and the dose at the intervention site only; standard: the probe at every site,
+    the dose at the intervention site; paper: the probe at every site, no dose."""
+    from eventsae.experiments.defs.joint_dropout import study_config
+
+    sites, main = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post"], "backbone.blocks.0.hook_resid_post"
+    q = study_config(profile_config("quick").experiments, sites, main, "predicts_action")
+    s = study_config(profile_config("standard").experiments, sites, main, "predicts_action")
+    p = study_config(profile_config("paper").experiments, sites, main, None)
+    assert (q.sites, q.dose_site, q.dose_fractions, q.n_features) == ([main], main, [0.25], 16)
+    assert (s.sites, s.dose_site, s.dose_fractions, s.seeds) == (sites, main, [0.25], [0, 1])
+    assert (p.sites, p.dose_fractions, p.seeds) == (sites, [], [0, 1, 2])
+
+
 def test_intervention_site_is_chosen_by_hooked_sr_with_the_stated_tie_rule():
     import pandas as pd
 

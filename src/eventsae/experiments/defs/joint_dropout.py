@@ -104,12 +104,16 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
     return {"joint_dropout": pd.DataFrame(rows)}
 
 
+def study_config(x, sites: list[str], main_site: str, token_kind: str | None) -> JointDropoutConfig:
+    """The study's joint dropout: ``x`` its ExperimentSettings, ``sites`` the recorded ones, ``main_site`` the
+    intervention site (where the dose response runs, and the only site when ``x.joint_dropout_sites`` says so)."""
+    return JointDropoutConfig(sites=list(sites) if x.joint_dropout_sites == "all" else [main_site],
+                              n_features=x.joint_dropout_features, dose_fractions=list(x.joint_dropout_dose_fractions),
+                              dose_site=main_site, seeds=list(x.joint_dropout_seeds), token_kind=token_kind, seed=x.seed)
+
+
 def _study(ex) -> str:
-    x = ex.x
-    sites = list(ex.plan.sites) if x.joint_dropout_sites == "all" else [ex.main_site]
-    cfg = JointDropoutConfig(sites=sites, n_features=x.joint_dropout_features,
-                             dose_fractions=list(x.joint_dropout_dose_fractions), dose_site=ex.main_site,
-                             seeds=list(x.joint_dropout_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
+    cfg = study_config(ex.x, list(ex.plan.sites), ex.main_site, ex.plan.token_kind)
     t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
     return ", ".join(f"{s} ({n} features): ΔSR {100 * d:+.1f} pp" for s, n, d in zip(t["site"], t["n_features"], t["delta_sr"]))
 
