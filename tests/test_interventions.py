@@ -10,7 +10,9 @@ from eventsae.interventions import (
     InterventionError,
     LatentEdit,
     Reconstruction,
+    RedirectedEdit,
     joint_dropout,
+    random_unit,
     sample_active_features,
     validate_for_policy,
 )
@@ -127,6 +129,66 @@ def test_random_control_is_norm_matched_and_seeded():
     assert torch.equal(again.direction, ctl.direction) and not torch.equal(other.direction, ctl.direction)
     cos = float(ctl.direction @ sae.W_dec[5] / (ctl.direction.norm() * sae.W_dec[5].norm()))
     assert abs(cos) < 0.7
+
+
+def _redirect_inputs(d=256, m=512, B=3, S=6):
+    """A planted SAE, random tokens [B, S, d], and the features edited; tokens (0, 0) and (1, 3) point away from
+    every edited feature, so that none of them fires there."""
+    sae = _general_sae(d=d, m=m, seed=3)
+    feats = [5, 17, 40]
+    x = torch.randn(B, S, d, generator=torch.Generator().manual_seed(4))
+    away = -3.0 * sae.W_dec[feats].sum(dim=0)
+    x[0, 0], x[1, 3] = away, away + 0.01 * x[1, 3]
+    return sae, feats, x
+
+
+def test_redirected_edit_has_the_latent_edits_size_on_the_same_tokens_in_the_seeded_direction():
+    sae, feats, x = _redirect_inputs()
+    info = _info(3, ("action",) * 6, slots=[2, 5, 9])
+    z = sae.encode(x)[..., feats]
+    off = (z == 0).all(dim=-1)  # [B, S] tokens where no edited feature is active
+    assert off[0, 0] and off[1, 3] and (~off).sum() > 10
+    for alpha in (0.0, 0.4, 2.5):
+        lat, red = LatentEdit(sae, feats, alpha), RedirectedEdit(sae, feats, alpha, seed=7)
+        d_lat = lat(x, info) - x
+        d_red = red(x, info) - x
+        torch.testing.assert_close(d_red.norm(dim=-1), d_lat.norm(dim=-1), rtol=1e-4, atol=1e-6)
+        assert torch.equal(d_red[off], torch.zeros_like(d_red[off]))  # inactive tokens are untouched, bit for bit
+        r = random_unit(sae.d_in, 7)
+        cos_r = (d_red[~off] @ r) / d_red[~off].norm(dim=-1)
+        assert torch.all(cos_r > 1 - 1e-4)  # every token moves along the one seeded r
+        cos_lat = (d_red[~off] * d_lat[~off]).sum(-1) / (d_red[~off].norm(dim=-1) * d_lat[~off].norm(dim=-1))
+        assert float(cos_lat.abs().max()) < 0.3  # not the informed direction (|cos| ~ 1/sqrt(256) by chance)
+        dl, dr = lat.diagnostics.summary(), red.diagnostics.summary()
+        assert set(dl) == set(dr) == {2, 5, 9}
+        for slot in dl:
+            assert dr[slot]["mean_rel_update"] == pytest.approx(dl[slot]["mean_rel_update"], rel=1e-5)
+            assert dr[slot]["mean_edited"] == dl[slot]["mean_edited"]
+            assert dr[slot]["forward_reach"] == dl[slot]["forward_reach"] == 1.0
+            assert dr[slot]["n_tokens"] == dl[slot]["n_tokens"] == 6
+        for i, slot in enumerate((2, 5, 9)):  # edited rows: those where an edited feature is active
+            assert dr[slot]["mean_edited"] == pytest.approx(1 - float(off[i].double().mean()))
+
+
+def test_redirected_edit_seed_identity_and_token_kind():
+    sae, feats, x = _redirect_inputs(d=64, m=128)
+    a, b, c = (RedirectedEdit(sae, feats, 0.0, seed=s) for s in (1, 1, 2))
+    assert torch.equal(a.direction, b.direction) and not torch.equal(a.direction, c.direction)
+    assert float(a.direction.norm()) == pytest.approx(1.0)
+    assert torch.equal(a(x, _info(3, ("action",) * 6)), b(x, _info(3, ("action",) * 6)))
+    one = RedirectedEdit(sae, feats, 1.0, seed=1)
+    assert one(x, _info(3, ("action",) * 6)) is x  # alpha = 1: the identity, the same tensor
+    assert one.diagnostics.summary() == {}
+    kinds = ("state", "text", "action", "action", "state", "action")
+    out = RedirectedEdit(sae, feats, 0.0, seed=1, token_kind="action")(x, _info(3, kinds))
+    keep = torch.tensor([k != "action" for k in kinds])
+    assert torch.equal(out[:, keep], x[:, keep])
+    want = RedirectedEdit(sae, feats, 0.0, seed=1)(x[:, ~keep], _info(3, ("action",) * 3))
+    torch.testing.assert_close(out[:, ~keep], want)
+    with pytest.raises(InterventionError, match="at least one feature"):
+        RedirectedEdit(sae, [], 0.0, seed=0)
+    with pytest.raises(InterventionError, match="out of range"):
+        RedirectedEdit(sae, [128], 0.0, seed=0)
 
 
 def test_joint_dropout_draws_active_features_per_seed():

@@ -164,25 +164,89 @@ def test_paired_change_pvalue_is_exact_mcnemar_for_one_condition():
     assert paired_change_pvalue(np.ones(10), np.ones(10)) == 1.0
 
 
-def test_detectable_drop_has_the_power_it_claims():
-    from eventsae.stats import detectable_drop, paired_change_pvalue, pairs_for_drop
+def _simulate_rejections(n, s, q, r, k, reps, rng, alternative="two-sided"):
+    """Rejection rate (p <= 0.05, ΔSR < 0) of paired_change_pvalue on designs drawn from the flip model: k
+    conditions, each baseline success lost with probability q, each failure gained with probability r."""
+    from eventsae.stats import paired_change_pvalue
 
-    n, s = 30, 27
-    mde = detectable_drop(n, s)
-    assert 0 < mde < 0.3
-    assert detectable_drop(60, 54) < mde < detectable_drop(15, 14)
-    # simulate the model at the claimed drop: about 80% of designs reject at 5%
-    rng = np.random.default_rng(0)
-    q = mde * n / s
     base = np.r_[np.ones(s, int), np.zeros(n - s, int)]
     hits = 0
-    for _ in range(600):
-        cond = base * (rng.random(n) >= q)
-        hits += paired_change_pvalue(cond, base) <= 0.05
-    assert 0.74 <= hits / 600 <= 0.9
-    # at half the drop the power is far lower
-    hits_half = sum(paired_change_pvalue(base * (rng.random(n) >= q / 2), base) <= 0.05 for _ in range(600))
-    assert hits_half / 600 < 0.55
-    assert detectable_drop(n, 0) == float("inf")
+    for _ in range(reps):
+        u = rng.random((k, n))
+        y = np.where(base == 1, u >= q, u < r).astype(int)
+        p = paired_change_pvalue(y, base, alternative=alternative, n_resamples=4000, seed=int(rng.integers(1 << 30)))
+        hits += p <= 0.05 and y.mean() < base.mean()
+    return hits / reps
+
+
+def test_detectable_drop_has_the_power_it_claims_for_the_two_sided_test_with_reverse_flips():
+    from eventsae.stats import detectable_drop, pairs_for_drop, power_at
+
+    # 48 pairs, 35 baseline successes: the one-sided claim the tables used to make, and the two-sided truth
+    assert detectable_drop(48, 35, alternative="less") == pytest.approx(0.1346, abs=0.002)
+    assert detectable_drop(48, 35) == pytest.approx(0.158, abs=0.003)
+    assert power_at(0.135, 48, 35) == pytest.approx(0.65, abs=0.02)
+    assert detectable_drop(48, 35, reverse_rate=0.1) > 0.19
+    rng = np.random.default_rng(0)
+    for n, s, r in ((30, 27, 0.0), (48, 35, 0.1)):
+        mde = detectable_drop(n, s, reverse_rate=r)
+        q = (mde * n + r * (n - s)) / s  # the flip probability whose expected net drop is mde
+        assert 0.74 <= _simulate_rejections(n, s, q, r, 1, 500, rng) <= 0.88, (n, s, r)
+        q_half = (mde / 2 * n + r * (n - s)) / s  # at half the drop the power is far lower
+        assert _simulate_rejections(n, s, q_half, r, 1, 500, rng) < 0.5
+    # K-feature rows: features flipping independently detect less than the same-seed (K = 1) case, and the
+    # simulated K = 3 detectable drop has the power it states when the real test runs on simulated designs
+    n, s, r = 48, 35, 0.1
+    mde3 = detectable_drop(n, s, k=3, reverse_rate=r)
+    assert mde3 < detectable_drop(n, s, reverse_rate=r)
+    q3 = (mde3 * n + r * (n - s)) / s
+    assert 0.72 <= _simulate_rejections(n, s, q3, r, 3, 300, rng) <= 0.9
+    assert detectable_drop(30, 0) == float("inf")
     k = pairs_for_drop(0.25, 1.0)
     assert detectable_drop(k, k) <= 0.25 < detectable_drop(k - 1, k - 1)
+
+
+def test_contrast_power_is_that_of_the_sign_flip_test_between_two_arms():
+    """Two rankings' single-feature zero-outs on the same seeds: the detectable difference has ~80% power when
+    the seed-level sign-flip test runs on simulated contrasts, and the test keeps its level at no difference."""
+    from eventsae.stats import detectable_drop, paired_signflip_pvalue
+
+    n, s, r, qa = 48, 36, 0.1, 0.2
+    det = detectable_drop(n, s, reverse_rate=r, against_q=qa)
+    assert 0.15 < det < 0.5
+    base = np.r_[np.ones(s, int), np.zeros(n - s, int)]
+    rng = np.random.default_rng(1)
+
+    def rate(qr, reps=300):
+        hits = 0
+        for _ in range(reps):
+            ya = np.where(base == 1, rng.random(n) >= qa, rng.random(n) < r).astype(float)
+            yr = np.where(base == 1, rng.random(n) >= qr, rng.random(n) < r).astype(float)
+            p = paired_signflip_pvalue(yr, ya, alternative="two-sided", n_resamples=2000, seed=int(rng.integers(1 << 30)))
+            hits += p <= 0.05 and yr.mean() < ya.mean()
+        return hits / reps
+
+    assert rate(qa + det * n / s) >= 0.72
+    assert rate(qa) <= 0.06  # no difference: rejections in the drop's direction stay under alpha
+
+
+def test_holm_adjustment_matches_the_step_down_definition_and_controls_the_family():
+    from eventsae.stats import holm
+
+    p = np.array([0.01, 0.04, 0.03, np.nan, 0.005, 0.5])
+    got = holm(p)
+    # sorted: 0.005 (x5), 0.01 (x4), 0.03 (x3), 0.04 (x2), 0.5 (x1), made monotone
+    assert np.isnan(got[3])
+    assert got[[4, 0, 2, 1, 5]] == pytest.approx([0.025, 0.04, 0.09, 0.09, 0.5])
+    # a planted family: 5 real effects among 45 nulls; Holm keeps the family-wise error at 5%, raw p does not
+    rng = np.random.default_rng(2)
+    any_false_raw = any_false_holm = 0
+    for _ in range(400):
+        nulls = rng.random(45)
+        adj = holm(np.r_[rng.random(5) * 1e-4, nulls])
+        any_false_raw += (nulls <= 0.05).any()
+        any_false_holm += (adj[5:] <= 0.05).any()
+        assert (adj[:5] <= 0.05).all()  # the planted effects survive
+    assert any_false_raw / 400 > 0.8 and any_false_holm / 400 <= 0.08
+    with pytest.raises(ValueError):
+        holm([0.5, 1.5])

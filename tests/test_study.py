@@ -15,6 +15,7 @@ from eventsae.study import (
     STAGES,
     ExperimentSettings,
     PolicyPlan,
+    PrimaryContrast,
     RecordSettings,
     StudyConfig,
     load_config,
@@ -52,17 +53,37 @@ def test_profiles_follow_the_protocols():
 
 
 def test_profiles_trial_every_task_with_the_power_they_claim():
+    """The profile docstring's power statements, for the two-sided test the tables run, with 10% reverse flips."""
     from eventsae.envs.suites import get_suite
     from eventsae.stats import detectable_drop
 
     n_tasks = len(get_suite("default"))
-    for name, drop in (("quick", 0.25), ("standard", 0.15)):
+    for name, drop in (("quick", 0.315), ("standard", 0.225), ("paper", 0.07)):
         cfg = profile_config(name)
         assert cfg.tasks is None and cfg.experiments.tasks is None  # trials on every task the rankings come from
         n = n_tasks * cfg.experiments.episodes_per_task
-        # the smallest drop detected with 80% power (exact McNemar, one-sided 5%), at any baseline SR >= 50%
-        assert all(detectable_drop(n, round(sr * n)) <= drop for sr in (0.5, 0.75, 1.0)), name
+        got = [detectable_drop(n, round(sr * n), reverse_rate=0.1) for sr in (0.5, 0.75, 1.0)]
+        assert max(got) <= drop < max(got) + 0.01, (name, got)  # the stated figure is the design's, not a bound
         assert {p.policy: p.token_kind for p in cfg.policies}["token-vla"] == "predicts_action"
+        prim = cfg.experiments.primary
+        assert prim is not None and (prim.policy, prim.site, prim.ranking, prim.against) == (
+            "token-vla", "backbone.blocks.3.hook_resid_post", "event_aligned", "task_mean")
+        assert cfg.policies[0].sites[0] == prim.site  # the declared site is listed first: the default intervention site
+
+
+def test_primary_contrast_is_checked_against_the_study():
+    from pydantic import ValidationError
+
+    cfg = profile_config("quick").model_dump(mode="json")
+    cfg["experiments"]["primary"]["site"] = "backbone.blocks.2.hook_resid_post"
+    with pytest.raises(ValidationError, match="not among token-vla's sites"):
+        StudyConfig(**cfg)
+    cfg["experiments"]["primary"] = {"policy": "nope", "site": "x"}
+    with pytest.raises(ValidationError, match="not a policy label"):
+        StudyConfig(**cfg)
+    cfg["experiments"]["primary"] = {"policy": "token-vla", "site": "x", "ranking": "task_mean"}
+    with pytest.raises(ValidationError, match="two different rankings"):
+        StudyConfig(**cfg)
 
 
 def test_config_file_merges_over_the_profile_and_bad_fields_are_named(tmp_path):
@@ -145,7 +166,8 @@ def tiny_config(ckpts: dict[str, Path]) -> StudyConfig:
         experiments=ExperimentSettings(episodes_per_task=2, batch_size=2, max_steps=15, alphas=[0.0, 0.5, 1.0],
                                        alpha_rankings=["event_aligned", "random_alive"], target_offtarget_clusters_per_task=1,
                                        joint_dropout_features=4, joint_dropout_seeds=[0], probe_folds=2, gallery_features=1,
-                                       gallery_frames=3),
+                                       gallery_frames=3,
+                                       primary=PrimaryContrast(policy="tiny-token", site="backbone.blocks.1.hook_resid_post")),
     )
 
 
@@ -190,6 +212,18 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     zo = pd.read_csv(run / "report" / "tables" / "zero_out.csv")
     assert set(zo[zo["policy"] == "tiny-flow"]["site"]) == set(flow_choice["per_stream"].values())
     assert {"forward_reach", "action_change", "p_vs_baseline", "detectable_drop"} <= set(zo.columns)
+    # every p-value of a policy is Holm-adjusted within its family (never below the raw p); the pre-registered
+    # contrast runs on the token policy only, on the zero-out's own trials, and heads the report
+    for col in ("p_vs_baseline", "p_vs_random_seeds"):
+        both = zo[[col, f"{col}_holm"]].dropna()
+        assert len(both) and (both[f"{col}_holm"] >= both[col] - 1e-12).all(), col
+    prim = pd.read_csv(run / "tiny-token" / "experiments" / "primary_contrast" / "primary_contrast.csv")
+    assert len(prim) == 1 and prim.iloc[0]["site"] == "backbone.blocks.1.hook_resid_post"
+    assert prim.iloc[0]["verdict"] in ("supported", "contradicted", "not detected", "no reach")
+    assert not (run / "tiny-flow" / "experiments" / "primary_contrast").exists()
+    html = (run / "report" / "index.html").read_text()
+    assert "Primary contrast (pre-registered)" in html and "p vs baseline (Holm)" in html
+    assert html.index("Primary contrast (pre-registered)") < html.index('<section id="zero-out"')
     timings = rundir.read_json(run / "demo" / "timings.json")
     assert {e["stage"] for e in timings["stages"]} == set(STAGES)
     manifest = json.loads((run / "report" / "manifest.json").read_text())
@@ -231,16 +265,28 @@ def test_quick_profile_end_to_end(tmp_path):
     import pandas as pd
 
     summary = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "zero_out" / "zero_out_summary.csv")
-    informed = summary[summary["ranking"] != "random_alive"]
+    informed = summary[summary["ranking"].isin(["event_aligned", "window_mean", "task_mean"])]
     assert (informed["delta_sr_hi"] < 0).any(), summary[["ranking", "delta_sr", "delta_sr_lo", "delta_sr_hi"]].to_string()
     # and a random multi-feature dropout at the chosen site moves SR: the dose row (a quarter of the alive features),
     # while the paper's 16 features gave +0.0 there
     site = json.loads((tmp_path / "demo" / "token-vla" / "experiments" / "site_choice.json").read_text())["site"]
     jd = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "joint_dropout" / "joint_dropout.csv")
-    dose = jd[(jd["site"] == site) & (jd["n_features"] != 16)]
+    dose = jd[(jd["site"] == site) & (jd["n_features"] != 16) & (jd["intervention"] == "dropout")]
     assert len(dose) == 1 and abs(float(dose["fraction_of_alive"].iloc[0]) - 0.25) < 0.01, jd.to_string()
     assert float(dose["delta_sr_hi"].iloc[0]) < 0, jd.to_string()
     shutil.rmtree(tmp_path / "demo")
+
+
+def test_profiles_matched_controls():
+    """Every informed ranking gets its matched controls by default; the quick demo keeps two of them."""
+    from eventsae.experiments.defs.zero_out import ZeroOutConfig
+
+    assert profile_config("quick").experiments.matched_controls == ["event_aligned", "task_mean"]
+    for name in ("standard", "paper"):
+        assert profile_config(name).experiments.matched_controls == ["event_aligned", "window_mean", "task_mean"]
+    assert ZeroOutConfig(site="s").matched_controls == ExperimentSettings().matched_controls
+    with pytest.raises(ValueError, match="not informed rankings"):
+        ExperimentSettings(matched_controls=["random_alive"])
 
 
 def test_profiles_joint_dropout_sites_and_dose():
@@ -257,17 +303,32 @@ def test_profiles_joint_dropout_sites_and_dose():
     assert (p.sites, p.dose_fractions, p.seeds) == (sites, [], [0, 1, 2])
 
 
-def test_intervention_site_is_chosen_by_hooked_sr_with_the_stated_tie_rule():
+def test_intervention_site_is_the_first_listed_that_passes_the_hooked_sr_gate():
     import pandas as pd
 
+    from eventsae.stats import wilson_interval
     from eventsae.study import choose_site
 
-    sites = ["backbone.blocks.0.hook_resid_post", "backbone.blocks.3.hook_resid_post", "expert.blocks.1.hook_resid_post"]
-    t = pd.DataFrame({"site": sites, "hooked_sr": [0.5, 0.9, 0.7], "fve": [0.99, 0.9, 0.95]})
-    c = choose_site(t, sites)
-    assert c["site"] == sites[1] and [x["site"] for x in c["candidates"]] == sites and "Hooked SR" in c["rule"]
-    # a tie in Hooked SR goes to the higher FVE, then to the first listed
-    t["hooked_sr"] = [0.9, 0.9, 0.9]
-    assert choose_site(t, sites)["site"] == sites[0]
-    t["fve"] = [0.9, 0.9, 0.9]
-    assert choose_site(t, sites[::-1])["site"] == sites[2]
+    sites = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post", "expert.blocks.1.hook_resid_post"]
+
+    def table(raw: int, hooked: list[int], n: int = 30):
+        r = wilson_interval(raw, n)
+        hs = [wilson_interval(h, n) for h in hooked]
+        return pd.DataFrame({"site": sites, "raw_sr": r.estimate, "raw_sr_lo": r.low, "raw_sr_hi": r.high,
+                             "hooked_sr": [h.estimate for h in hs], "hooked_sr_lo": [h.low for h in hs],
+                             "hooked_sr_hi": [h.high for h in hs], "fve": [0.9, 0.99, 0.95]})
+
+    # a one-trial difference in Hooked SR (20/30 against 22/30) no longer decides: the first listed site stays
+    c = choose_site(table(22, [20, 22, 21]), sites)
+    assert c["site"] == sites[0] and c["secondary"] == sites[1:] and not c["refused"] and "gate" in c["rule"]
+    assert [x["site"] for x in c["candidates"]] == sites
+    # a site whose reconstruction measurably breaks the policy is refused, with its reason, and the next one is used
+    c = choose_site(table(24, [6, 23, 24]), sites)
+    assert c["site"] == sites[1] and list(c["refused"]) == [sites[0]] and "below the raw SR" in c["refused"][sites[0]]
+    # a drop the trials cannot tell from noise is not refused (the intervals overlap)
+    assert choose_site(table(24, [17, 23, 24]), sites)["site"] == sites[0]
+    # every site refused: no intervention site, and the experiments that need one say why
+    c = choose_site(table(28, [2, 3, 4]), sites)
+    assert c["site"] is None and set(c["refused"]) == set(sites)
+
+

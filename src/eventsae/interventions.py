@@ -12,6 +12,10 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
   alpha = 1 short-circuits: the hook returns the hidden state object unchanged, so the
   policy's actions are bit-identical to running without a hook (the computed path
   gives x + 0 too; see the tests, which check both).
+* :class:`RedirectedEdit`: the latent edit's control of the same size. Per token it computes the
+  latent edit's displacement Δ = ((alpha - 1) z_S) W_dec[S] and applies ||Δ|| r instead, r a fixed
+  random unit vector (seeded): it fires on the same tokens with the same ||x' - x|| / ||x||, in a
+  direction that carries no feature.
 * :class:`DecoderSteering`: x' = x + alpha d_i with d_i the decoder row of feature i,
   recording per trial rho = ||alpha d_i|| / ||x||, cos(x, v) before and after, ||x|| and
   ||x'||; :meth:`DecoderSteering.random_control` builds the norm-matched random
@@ -229,6 +233,32 @@ class LatentEdit(_Base):
         return x + ((self.alpha - 1.0) * z_s) @ self._W
 
 
+def random_unit(d: int, seed: int) -> torch.Tensor:
+    """A unit vector [d] drawn from a standard normal with ``torch.Generator().manual_seed(seed)``."""
+    g = torch.Generator().manual_seed(int(seed))
+    r = torch.randn(int(d), generator=g)
+    return r / r.norm()
+
+
+class RedirectedEdit(LatentEdit):
+    """x' = x + ||Δ|| r with Δ = ((alpha - 1) z_S) W_dec[S] the latent edit's displacement and r a seeded unit vector.
+
+    The latent edit's size control: per token the same ||x' - x|| (hence the same rel_update, edited rows and
+    forward reach in the diagnostics), the same tokens touched (Δ = 0 where no feature of S is active), but a
+    random direction r in R^d, the same for every token (``random_unit(d_in, seed)``). alpha = 1 is the identity.
+    """
+
+    def __init__(self, sae, features: Sequence[int], alpha: float, seed: int, token_kind: str | None = None):
+        super().__init__(sae, features, alpha, token_kind)
+        self.seed = int(seed)
+        self.direction = random_unit(int(sae.d_in), self.seed)  # [d]
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:
+        z_s = self.sae.encode(x)[..., self._idx].float()  # [B, S', |S|]
+        size = (((self.alpha - 1.0) * z_s) @ self._W).norm(dim=-1, keepdim=True)  # [B, S', 1]
+        return x + size * self.direction
+
+
 def sample_active_features(active: np.ndarray, n: int, seed: int) -> list[int]:
     """n features drawn uniformly without replacement (seeded) from the boolean mask ``active``."""
     pool = np.flatnonzero(np.asarray(active, dtype=bool))
@@ -262,9 +292,7 @@ class DecoderSteering(_Base):
         """Norm-matched control: a random unit vector r (seeded), update (|alpha| ||d_i||) r."""
         alpha = check_alpha(alpha)
         feature = check_features(sae, [feature])[0]
-        g = torch.Generator().manual_seed(int(seed))
-        r = torch.randn(int(sae.d_in), generator=g)
-        r = r / r.norm()
+        r = random_unit(int(sae.d_in), seed)
         scale = abs(alpha) * float(sae.W_dec.detach()[feature].float().norm())
         ctl = cls(sae, feature, 1.0, token_kind, direction=scale * r)
         return ctl
@@ -317,5 +345,6 @@ class SlotRouter:
         return out
 
 
-__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "DecoderSteering", "joint_dropout",
-           "sample_active_features", "validate_for_policy", "check_features", "check_alpha", "check_token_kind"]
+__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "RedirectedEdit", "DecoderSteering",
+           "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
+           "check_token_kind"]

@@ -13,6 +13,7 @@ the condition lowers success).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from itertools import combinations
@@ -176,6 +177,28 @@ def paired_mean_delta_interval(cond, base, confidence: float = 0.95, method: str
     return Interval(est, float(res.confidence_interval.low), float(res.confidence_interval.high), n, "seed-bootstrap")
 
 
+def paired_contrast_interval(cond, other, confidence: float = 0.95) -> Interval:
+    """Interval for ``mean SR(cond) - mean SR(other)`` of two sets of conditions run on the same n seeds.
+
+    ``cond`` [K1, n] and ``other`` [K2, n] (e.g. two rankings' top-K features, each zeroed alone); the estimate is
+    the mean over seeds of ybar1_s - ybar2_s. Newcombe's hybrid score interval as in
+    :func:`paired_mean_delta_interval`, with the second margin the other arm's per-seed mean instead of a baseline.
+    """
+    y1 = np.atleast_2d(np.asarray(cond, dtype=np.float64))
+    y2 = np.atleast_2d(np.asarray(other, dtype=np.float64))
+    if y1.shape[1] != y2.shape[1]:
+        raise ValueError(f"both arms need the same seeds, got {y1.shape} and {y2.shape}")
+    if np.any((y1 < 0) | (y1 > 1)) or np.any((y2 < 0) | (y2 > 1)):
+        raise ValueError("outcomes must lie in [0, 1]")
+    a, b = y1.mean(axis=0), y2.mean(axis=0)
+    n = int(a.size)
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, "newcombe-paired-contrast")
+    phi = float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else 0.0
+    lo, hi = _hybrid_score(float(a.mean()), float(b.mean()), n, phi, _z(confidence))
+    return Interval(float((a - b).mean()), lo, hi, n, "newcombe-paired-contrast")
+
+
 def _n_assignments(n1: int, n2: int) -> int:
     return math.comb(n1 + n2, n1)
 
@@ -271,62 +294,207 @@ def paired_change_pvalue(cond, base, *, alternative: str = "less", n_resamples: 
     return _tail_pvalue(sums, obs, alternative, 1e-9)
 
 
-def _mcnemar_critical(n_max: int, alpha: float) -> np.ndarray:
-    """c*[m]: the fewest one-sided discordant failures among m discordant pairs significant at alpha."""
+ASSUMED_REVERSE_RATE = 0.10
+"""Reverse-flip rate (a baseline failure that succeeds under the condition) assumed where a run shows none yet:
+the rate seen in the quick and standard profiles' zero-out trials (push +20 pp under an edit)."""
+
+
+def _two_sided_threshold(n_max: int, alpha: float, alternative: str) -> np.ndarray:
+    """t[m]: the smallest harmful-minus-helpful count (c - b) among m discordant pairs that the exact
+    McNemar test (:func:`paired_change_pvalue` with K = 1) rejects at ``alpha`` (inf where none does)."""
     out = np.full(n_max + 1, np.inf)
     for m in range(1, n_max + 1):
-        tail = _st.binom.sf(np.arange(m + 1) - 1, m, 0.5)  # P(X >= c), c = 0..m
-        ok = np.flatnonzero(tail <= alpha)
-        if ok.size:
-            out[m] = ok[0]
+        x = np.arange(m + 1)
+        pmf = _st.binom.pmf(x, m, 0.5)
+        stat = np.abs(2 * x - m)  # |sum of signs| for every sign count
+        for t in range(m % 2, m + 1, 2):
+            if alternative == "two-sided":
+                p = float(pmf[stat >= t].sum())
+            elif alternative == "less":
+                p = float(pmf[(2 * x - m) >= t].sum())  # the sign pattern of the observed drop or a larger one
+            else:
+                raise ValueError(f"alternative must be 'two-sided' or 'less' for a drop, got {alternative!r}")
+            if p <= alpha + 1e-12:
+                out[m] = t
+                break
     return out
 
 
-def detectable_drop(n_pairs: int, base_successes: int, *, alpha: float = 0.05, power: float = 0.8,
-                    reverse_rate: float = 0.0) -> float:
-    """The smallest SR drop (a fraction, > 0) that a paired design detects with ``power`` at one-sided ``alpha``.
+def _exact_power_k1(n: int, s: int, q: float, r: float, alpha: float, alternative: str) -> float:
+    """P(the exact McNemar test rejects with c > b): c ~ Bin(s, q) harmful flips, b ~ Bin(n - s, r) helpful ones."""
+    t = _threshold_table(n, alpha, alternative)
+    c = np.arange(s + 1)[:, None]
+    b = np.arange(n - s + 1)[None, :]
+    pc = _st.binom.pmf(c, s, q)
+    pb = _st.binom.pmf(b, n - s, r) if n - s else np.ones((1, 1))
+    hit = (c - b) >= t[np.minimum(c + b, n)]
+    return float((pc * pb * hit).sum())
 
-    Model: the condition turns each of the ``base_successes`` baseline successes into a failure
-    independently with probability q, and each baseline failure into a success with probability
-    ``reverse_rate``; the drop is q * base_successes / n_pairs. The test is the exact McNemar
-    test (:func:`paired_change_pvalue` with K = 1). Returns inf when even q = 1 lacks the power
-    (too few baseline successes).
+
+@functools.lru_cache(maxsize=256)
+def _threshold_table(n: int, alpha: float, alternative: str) -> np.ndarray:
+    return _two_sided_threshold(n, alpha, alternative)
+
+
+def _simulated_arms(base: np.ndarray, k: int, q: float, r: float, u: np.ndarray) -> np.ndarray:
+    """Per-seed mean success [S, n] of k conditions under the flip model, from uniforms ``u`` [S, k, n]:
+    each baseline success fails with probability q, each baseline failure succeeds with probability r."""
+    y = np.where(base[None, None, :] == 1, u >= q, u < r)
+    return y.mean(axis=1)
+
+
+def _signflip_rejects(d: np.ndarray, signs: np.ndarray, alpha: float, alternative: str) -> np.ndarray:
+    """Whether the sign-flip test of :func:`paired_change_pvalue` rejects each row of d [S, n] at ``alpha`` in the
+    direction of a drop (sum < 0), with Monte Carlo signs [M, n] (the observed pattern counted once)."""
+    obs = d.sum(axis=1)
+    null = d @ signs.T  # [S, M]
+    tol = 1e-9 * np.maximum(1.0, np.abs(obs))
+    if alternative == "two-sided":
+        extreme = (np.abs(null) >= (np.abs(obs) - tol)[:, None]).sum(axis=1)
+    elif alternative == "less":
+        extreme = (null <= (obs + tol)[:, None]).sum(axis=1)
+    else:
+        raise ValueError(f"alternative must be 'two-sided' or 'less' for a drop, got {alternative!r}")
+    p = (1 + extreme) / (1 + signs.shape[0])
+    return (p <= alpha + 1e-12) & (obs < 0)
+
+
+class _PowerModel:
+    """Power of the paired test that the tables run, by exact sum (K = 1) or by simulating that test (K > 1).
+
+    Model (stated in every table caption): the baseline's ``s`` successes and ``n - s`` failures over ``n`` seeds
+    are fixed; each of the K conditions independently turns each baseline success into a failure with probability
+    q and each baseline failure into a success with probability r (the reverse-flip rate). The test is
+    :func:`paired_change_pvalue` on the per-seed K-mean (exact McNemar for K = 1), two-sided by default; power
+    counts rejections in the direction of a drop. ``against_q``: instead of the baseline, the comparison is a
+    second arm of K conditions with flip probability ``against_q`` (a contrast of two rankings, tested with
+    :func:`paired_signflip_pvalue` on the per-seed difference of the two K-means).
+    """
+
+    def __init__(self, n: int, s: int, k: int, r: float, alpha: float, alternative: str, *, against_q: float | None = None,
+                 n_sim: int = 1000, n_signs: int = 2000, seed: int = 0):
+        if n <= 0 or not 0 <= s <= n or k < 1:
+            raise ValueError(f"need n_pairs > 0, 0 <= base_successes <= n_pairs and k >= 1, got n={n}, s={s}, k={k}")
+        if not 0 <= r <= 1:
+            raise ValueError(f"reverse_rate must lie in [0, 1], got {r}")
+        if not 0 < alpha < 1:
+            raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+        self.n, self.s, self.k, self.r, self.alpha, self.alternative = n, s, k, r, alpha, alternative
+        self.against_q = against_q
+        self.exact = k == 1 and against_q is None
+        if not self.exact:
+            rng = np.random.default_rng(seed)
+            self.base = np.r_[np.ones(s, np.int64), np.zeros(n - s, np.int64)]
+            self.u = rng.random((n_sim, k, n))
+            self.u_against = rng.random((n_sim, k, n)) if against_q is not None else None
+            self.signs = rng.choice([-1.0, 1.0], size=(n_signs, n))
+
+    def power(self, q: float) -> float:
+        if self.exact:
+            return _exact_power_k1(self.n, self.s, q, self.r, self.alpha, self.alternative)
+        y = _simulated_arms(self.base, self.k, q, self.r, self.u)
+        if self.against_q is None:
+            ref = self.base[None, :].astype(np.float64)
+        else:
+            assert self.u_against is not None
+            ref = _simulated_arms(self.base, self.k, self.against_q, self.r, self.u_against)
+        return float(_signflip_rejects(y - ref, self.signs, self.alpha, self.alternative).mean())
+
+    def drop_of(self, q: float) -> float:
+        """The expected net SR drop (a fraction) at flip probability q (against the baseline or the other arm)."""
+        if self.against_q is None:
+            return (q * self.s - self.r * (self.n - self.s)) / self.n
+        return (q - self.against_q) * self.s / self.n
+
+    def q_of(self, drop: float) -> float:
+        if self.against_q is None:
+            return (drop * self.n + self.r * (self.n - self.s)) / self.s if self.s else math.inf
+        return self.against_q + drop * self.n / self.s if self.s else math.inf
+
+    def detectable(self, power: float) -> float:
+        lo_q = 0.0 if self.against_q is None else self.against_q
+        if self.s == 0 or self.power(1.0) < power:
+            return math.inf
+        lo, hi = lo_q, 1.0
+        for _ in range(30 if self.exact else 16):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if self.power(mid) >= power else (mid, hi)
+        return max(0.0, self.drop_of(hi))
+
+
+@functools.lru_cache(maxsize=512)
+def _detectable_cached(n: int, s: int, k: int, r: float, alpha: float, power: float, alternative: str,
+                       against_q: float | None, seed: int) -> float:
+    return _PowerModel(n, s, k, r, alpha, alternative, against_q=against_q, seed=seed).detectable(power)
+
+
+def detectable_drop(n_pairs: int, base_successes: int, *, k: int = 1, alpha: float = 0.05, power: float = 0.8,
+                    reverse_rate: float = 0.0, alternative: str = "two-sided", against_q: float | None = None,
+                    seed: int = 0) -> float:
+    """The smallest expected net SR drop (a fraction, >= 0) that the tables' paired test detects with ``power``.
+
+    The test is the one the tables report: :func:`paired_change_pvalue` on the per-seed mean of ``k`` conditions
+    against the paired baseline, two-sided at ``alpha`` unless ``alternative="less"``; exact for k = 1 (McNemar),
+    by simulation of that test for k > 1 (1000 simulated designs, 2000 sign patterns each, common random numbers
+    across the search). Flip model and ``against_q`` (a contrast of two K-feature arms): :class:`_PowerModel`.
+    The drop is net of the reverse flips: ``(q s - reverse_rate (n - s)) / n``. Returns inf when even q = 1 lacks
+    the power (too few baseline successes).
     """
     n, s = int(n_pairs), int(base_successes)
     if n <= 0 or not 0 <= s <= n:
         raise ValueError(f"need 0 <= base_successes <= n_pairs and n_pairs > 0, got {s} of {n}")
     if not 0 < alpha < 1 or not 0 < power < 1:
         raise ValueError(f"alpha and power must lie in (0, 1), got {alpha}, {power}")
-    f = n - s
-    crit = _mcnemar_critical(n, alpha)
-    c_vals = np.arange(s + 1)
-    b_vals = np.arange(f + 1)
-    pb = _st.binom.pmf(b_vals, f, reverse_rate) if f else np.ones(1)
-
-    def pw(q: float) -> float:
-        pc = _st.binom.pmf(c_vals, s, q)
-        m = c_vals[:, None] + b_vals[None, :]
-        need = crit[np.minimum(m, n)]
-        hit = c_vals[:, None] >= need
-        return float((pc[:, None] * pb[None, :] * hit).sum())
-
-    if s == 0 or pw(1.0) < power:
-        return math.inf
-    lo, hi = 0.0, 1.0
-    for _ in range(40):
-        mid = (lo + hi) / 2
-        lo, hi = (lo, mid) if pw(mid) >= power else (mid, hi)
-    return hi * s / n
+    aq = None if against_q is None else round(float(against_q), 4)
+    return _detectable_cached(n, s, int(k), round(float(reverse_rate), 4), float(alpha), float(power), alternative,
+                              aq, int(seed))
 
 
-def pairs_for_drop(drop: float, base_sr: float, *, alpha: float = 0.05, power: float = 0.8, max_pairs: int = 2000) -> int:
+def power_at(drop: float, n_pairs: int, base_successes: int, *, k: int = 1, alpha: float = 0.05,
+             reverse_rate: float = 0.0, alternative: str = "two-sided", against_q: float | None = None,
+             seed: int = 0) -> float:
+    """Power of the tables' paired test (see :func:`detectable_drop`) at an expected net SR drop ``drop`` (a
+    fraction > 0). NaN when the flip model cannot produce that drop (it would need q > 1)."""
+    if not drop > 0:
+        raise ValueError(f"drop must be > 0, got {drop}")
+    m = _PowerModel(int(n_pairs), int(base_successes), int(k), float(reverse_rate), float(alpha), alternative,
+                    against_q=against_q, seed=seed)
+    q = m.q_of(float(drop))
+    if not 0 <= q <= 1:
+        return math.nan
+    return m.power(q)
+
+
+def pairs_for_drop(drop: float, base_sr: float, *, k: int = 1, alpha: float = 0.05, power: float = 0.8,
+                   reverse_rate: float = 0.0, alternative: str = "two-sided", max_pairs: int = 2000) -> int:
     """The fewest paired trials whose :func:`detectable_drop` is at most ``drop`` at baseline SR ``base_sr``."""
     if not 0 < drop <= base_sr <= 1:
         raise ValueError(f"need 0 < drop <= base_sr <= 1, got drop={drop}, base_sr={base_sr}")
     for n in range(1, max_pairs + 1):
-        if detectable_drop(n, int(round(base_sr * n)), alpha=alpha, power=power) <= drop + 1e-12:
+        if detectable_drop(n, int(round(base_sr * n)), k=k, alpha=alpha, power=power, reverse_rate=reverse_rate,
+                           alternative=alternative) <= drop + 1e-12:
             return n
     raise ValueError(f"more than {max_pairs} pairs needed to detect a {drop:.3f} drop at baseline SR {base_sr:.3f}")
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjustment of a family of p-values [m] (NaNs stay NaN and do not count in the family).
+
+    Adjusted p_(i) = max_{j <= i} min(1, (m - j + 1) p_(j)) over the p-values sorted ascending; rejecting the
+    adjusted p <= alpha controls the family-wise error rate at alpha.
+    """
+    p = np.asarray(pvalues, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.flatnonzero(np.isfinite(p))
+    if ok.size == 0:
+        return out
+    if np.any((p[ok] < 0) | (p[ok] > 1)):
+        raise ValueError("p-values must lie in [0, 1]")
+    order = ok[np.argsort(p[ok], kind="stable")]
+    m = order.size
+    adj = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    out[order] = np.maximum.accumulate(adj)
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -408,11 +576,15 @@ __all__ = [
     "mean_success_rate",
     "paired_delta_interval",
     "paired_mean_delta_interval",
+    "paired_contrast_interval",
     "feature_permutation_pvalue",
     "paired_signflip_pvalue",
     "paired_change_pvalue",
     "detectable_drop",
+    "power_at",
     "pairs_for_drop",
+    "holm",
+    "ASSUMED_REVERSE_RATE",
     "steps_to_success",
     "final_distance",
     "path_divergence",

@@ -37,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from eventsae import rundir
 
 # the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
-from eventsae.experiments.registry import RankingNames, Seed
+from eventsae.experiments.registry import InformedRankingNames, RankingNames, Seed
 from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
@@ -61,8 +61,9 @@ class PolicyPlan(BaseModel):
     policy: str = Field(description="built-in policy name or checkpoint folder")
     label: str | None = Field(default=None, description="sub-run folder name (default: the policy's name)")
     sites: list[str] = Field(min_length=1, description=(
-        "recorded sites with an SAE each; the intervention site (zero-out, α sweep, target/off-target, steering) is the "
-        "one with the highest Hooked SR in the fidelity experiment (ties: higher FVE, then the first listed)"))
+        "recorded sites with an SAE each, the paper's analogue first; the intervention site (zero-out, α sweep, "
+        "target/off-target, steering) is the first listed that passes the Hooked SR gate of the fidelity experiment "
+        "(refused: a Hooked SR interval wholly below the raw SR's); the others are secondary"))
     k: int = Field(gt=0, description="top-K features per ranking")
     aggregation: dict[str, str] = Field(default_factory=dict, description=(
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
@@ -70,7 +71,8 @@ class PolicyPlan(BaseModel):
     hook_sites: list[str] = Field(default_factory=list, description="two sites of one layer for the hook-site comparison")
     token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = Field(default=None, description=(
         "train the SAEs on rows of this token kind only and edit only these tokens in the experiments (None: all); "
-        "the token VLA uses action, as the paper's OpenVLA SAEs were trained on action-token forwards"))
+        "the token VLA uses predicts_action (every row that predicts an action token: the prefix's last position and "
+        "each autoregressive action forward), as the paper's OpenVLA SAEs were trained on action-token forwards"))
     sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
 
     @property
@@ -107,6 +109,29 @@ class RecordSettings(BaseModel):
 RankSettings = RankOptions  # the study's rank section is eventsae rank's options
 
 
+class PrimaryContrast(BaseModel):
+    """The one pre-registered test of a study, declared in the config before any trial runs (paper Section 4.3's
+    claim: event-aligned features lower SR more than task-mean features at the analogue of the paper's site).
+    Tested two-sided at ``alpha``; every other p-value of the run is exploratory and Holm-adjusted per policy."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    policy: str = Field(description="label of the policy it is tested on")
+    site: str = Field(description="the declared site (must be among the policy's sites)")
+    ranking: str = "event_aligned"
+    against: str = "task_mean"
+    alpha: float = Field(default=0.05, gt=0, lt=1)
+
+    @model_validator(mode="after")
+    def _check(self):
+        from eventsae.ranking import RANKINGS
+
+        bad = [r for r in (self.ranking, self.against) if r not in RANKINGS]
+        if bad or self.ranking == self.against:
+            raise ValueError(f"primary contrast: need two different rankings of {', '.join(RANKINGS)}, got "
+                             f"{self.ranking!r} and {self.against!r}")
+        return self
+
+
 class ExperimentSettings(BaseModel):
     """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
 
@@ -122,6 +147,10 @@ class ExperimentSettings(BaseModel):
     max_steps: int | None = Field(default=None, gt=0)
     fidelity: bool = True
     zero_out: bool = True
+    matched_controls: InformedRankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean"],
+                                                   description=(
+        "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing rate, "
+        "and the same edits turned to a random direction (empty: none)"))
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
     alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
@@ -145,6 +174,8 @@ class ExperimentSettings(BaseModel):
     gallery_features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
     gallery_frames: int = Field(default=6, ge=2)
     seed: Seed = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
+    primary: PrimaryContrast | None = Field(default=None, description=(
+        "the pre-registered primary contrast (None: none; every p-value is then exploratory)"))
 
     @field_validator("group_rows")
     @classmethod
@@ -208,6 +239,14 @@ class StudyConfig(BaseModel):
             unknown = [t for t in tasks or [] if t not in suite]
             if unknown:
                 raise ValueError(f"{what}: {unknown} are not tasks of suite {self.suite!r} ({', '.join(suite)})")
+        prim = self.experiments.primary
+        if prim is not None:
+            plan = next((p for p in self.policies if p.name == prim.policy), None)
+            if plan is None:
+                raise ValueError(f"experiments.primary.policy {prim.policy!r} is not a policy label of the study "
+                                 f"({', '.join(names)})")
+            if prim.site not in plan.sites:
+                raise ValueError(f"experiments.primary.site {prim.site!r} is not among {prim.policy}'s sites {plan.sites}")
         if self.tasks and self.experiments.tasks and not set(self.experiments.tasks) <= set(self.tasks):
             raise ValueError(f"experiments.tasks {self.experiments.tasks} must be among the recorded tasks {self.tasks}")
         return self
@@ -220,16 +259,20 @@ FLOW_SITES = ["expert.blocks.3.hook_resid_post", "backbone.blocks.1.hook_resid_p
 # would miss token 0, which no edit could then reach.
 TOKEN_SET = "predicts_action"
 PROFILES = ("quick", "standard", "paper")
+# The paper's claim at the analogue of its site (OpenVLA layer 31: the token VLA's last block), declared up front.
+PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
 
 
 def profile_config(name: str) -> StudyConfig:
-    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes, powered
-    for a 15 pp drop) or ``paper`` (the paper's protocol sizes).
+    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes) or
+    ``paper`` (the paper's protocol sizes).
 
     Closed-loop trials run on every recorded task (the rankings are suite-level, so their features come from
-    every task's clusters). Seeds per task: enough pairs that the exact McNemar test detects a 25 pp (quick) or
-    15 pp (standard) drop with 80% power at one-sided 5% (:func:`eventsae.stats.pairs_for_drop`: 26 and 44
-    pairs; 6 tasks x 5 and x 8 seeds give 30 and 48).
+    every task's clusters). Power, for the two-sided exact McNemar test the tables report, at a baseline SR of 50%
+    to 100% and the 10% reverse-flip rate the zero-out trials show (:func:`eventsae.stats.detectable_drop`): 6
+    tasks x 5 seeds (quick, 30 pairs) detect a single feature's drop of 25-31 pp with 80% power, x 8 seeds
+    (standard, 48 pairs) 16-22 pp, x 50 (paper, 300 pairs) 3-7 pp. The primary contrast (:class:`PrimaryContrast`)
+    is declared in every profile.
     """
     if name == "quick":
         return StudyConfig(
@@ -244,11 +287,11 @@ def profile_config(name: str) -> StudyConfig:
             # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), and
             # the joint dropout at the intervention site only (the standard profile has both sites and both curves)
             experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
-                                           alpha_rankings=["event_aligned"],
+                                           alpha_rankings=["event_aligned"], matched_controls=["event_aligned", "task_mean"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
                                            joint_dropout_sites="intervention", joint_dropout_dose_fractions=[0.25],
                                            probe_folds=3,
-                                           gallery_features=1),
+                                           gallery_features=1, primary=PRIMARY),
         )
     if name == "standard":
         return StudyConfig(
@@ -262,7 +305,7 @@ def profile_config(name: str) -> StudyConfig:
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
                                            joint_dropout_dose_fractions=[0.25],
-                                           steering=False, probe_folds=3, gallery_features=0),
+                                           steering=False, probe_folds=3, gallery_features=0, primary=PRIMARY),
         )
     if name == "paper":
         return StudyConfig(
@@ -273,7 +316,7 @@ def profile_config(name: str) -> StudyConfig:
                       PolicyPlan(policy="flow-vla", k=3, sites=[f"expert.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + [f"backbone.blocks.{i}.hook_resid_post" for i in (0, 1, 2)])],
             record=RecordSettings(episodes_per_task=50, batch_size=10),
-            experiments=ExperimentSettings(episodes_per_task=50, batch_size=10, hook_sites=True),
+            experiments=ExperimentSettings(episodes_per_task=50, batch_size=10, hook_sites=True, primary=PRIMARY),
         )
     raise ValueError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)}")
 
@@ -450,7 +493,8 @@ def summary_tables(run_dir: Path, timings: list[dict]):
         t.add_row(e["policy"] or "(run)", e["stage"], e["status"], "" if sec is None else f"{sec:.1f} s", e.get("result", ""))
     t.caption = f"wall time of the stages run (this and earlier invocations): {total:.0f} s"
     h = Table(title="headline numbers (95% intervals)")
-    for c in ("policy", "raw SR", "hooked SR per site", "zero-out ΔSR per ranking (main site)"):
+    for c in ("policy", "raw SR", "hooked SR per site", "primary contrast (pre-registered)",
+              "zero-out ΔSR per ranking (main site, exploratory)"):
         h.add_column(c, overflow="fold")
 
     def pct(v):
@@ -466,10 +510,11 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     for it in heads:
         h.add_row(it["policy"], pct(it["raw_sr"]) if "raw_sr" in it else "not run",
                   "\n".join(f"{x['site']}: {pct(x['sr'])}" for x in it["hooked"]) or "not run",
+                  it["primary"]["text"] if it.get("primary") else "none declared",
                   "\n".join(f"{RANKING_TITLES.get(z['ranking'], z['ranking'])}: {pp(z['delta_sr'])}" for z in it["zero_out"])
                   or "not run")
     return t, h
 
 
-__all__ = ["StudyConfig", "PolicyPlan", "RecordSettings", "RankSettings", "ExperimentSettings", "STAGES",
+__all__ = ["StudyConfig", "PolicyPlan", "RecordSettings", "RankSettings", "ExperimentSettings", "PrimaryContrast", "STAGES",
            "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables"]

@@ -92,6 +92,71 @@ def test_zero_out_tables(world):
     assert json.loads((out / "plan.json").read_text())["layout"][0]["ranking"] == "event_aligned"
 
 
+def test_zero_out_matched_controls_have_the_size_they_claim(world):
+    """On the state token (whose edits at blocks.0 never reach the action, so every condition replays the baseline's
+    states) the random-direction row edits exactly as much as event-aligned's zero-outs, where random-alive never
+    fires; the matched-random row zeroes alive features outside every informed top-K."""
+    rk = world["rk"]
+    cfg = ZeroOutConfig(site=TOY_SITE, token_kind="state", rankings=["event_aligned", "task_mean", "random_alive"],
+                        matched_controls=["event_aligned"])
+    plan = plan_zero_out(cfg, world["engine"], rk)
+    rows = list(dict.fromkeys(i["ranking"] for i in plan.layout))
+    assert rows == ["event_aligned", "task_mean", "random_alive", "matched_random:event_aligned",
+                    "random_direction:event_aligned"]
+    matched = [i for i in plan.layout if i["ranking"] == "matched_random:event_aligned"]
+    informed = set().union(*(rk.rankings[r] for r in ("event_aligned", "window_mean", "task_mean")))
+    assert [i["target_feature"] for i in matched] == rk.rankings["event_aligned"]
+    assert not {i["feature"] for i in matched} & informed and rk.alive[[i["feature"] for i in matched]].all()
+    redirect = [i for i in plan.layout if i["ranking"] == "random_direction:event_aligned"]
+    assert [i["feature"] for i in redirect] == rk.rankings["event_aligned"]
+    assert all(i["condition"].startswith("redirect|") and i["matched_to"] == "event_aligned" for i in redirect)
+    t = _run(world, plan)
+    s = t["zero_out_summary"].set_index("ranking")
+    ea, rd = s.loc["event_aligned"], s.loc["random_direction:event_aligned"]
+    assert ea["rel_update"] > 1e-3 and rd["rel_update"] == pytest.approx(ea["rel_update"], rel=1e-6)
+    assert rd["forward_reach"] == ea["forward_reach"] > 0.1 and rd["row_reach"] == ea["row_reach"]
+    assert rd["path_divergence"] == 0 and ea["path_divergence"] == 0  # the same states: the sizes are comparable
+    assert s.loc["random_alive", "rel_update"] < 0.01 * ea["rel_update"]  # the uniform control barely edits
+    assert rd["matched_to"] == "event_aligned" and s.loc["event_aligned", "matched_to"] == ""
+    assert np.isnan(s.loc["task_mean", "p_vs_random_direction_seeds"])  # no controls asked for task-mean
+    assert list(t["zero_out_per_feature"]["ranking"].unique()) == ["event_aligned", "task_mean", "random_alive"]
+    ctl = t["zero_out_controls_per_feature"]
+    assert len(ctl) == 4 and set(ctl["matched_to"]) == {"event_aligned"}
+    assert list(ctl.loc[ctl["ranking"] == "random_direction:event_aligned", "target_feature"]) == rk.rankings["event_aligned"]
+
+
+def test_zero_out_lowers_sr_where_its_random_direction_of_the_same_size_does_not(world):
+    """On the action token +x and +y carry all motion: zeroing them fails every reach of their task, while the same
+    edits turned to a random direction fire on the same tokens and leave every reach successful. (Their closed-loop
+    ‖Δx‖/‖x‖ differ: the zero-out stalls the robot where its features stay large, the redirected edit reaches the
+    goal; per token the sizes are equal, as tests/test_interventions.py checks.)"""
+    cfg = ZeroOutConfig(site=TOY_SITE, token_kind="action", rankings=["event_aligned", "random_alive"],
+                        matched_controls=["event_aligned"])
+    s = _run(world, plan_zero_out(cfg, world["engine"], world["rk"]))["zero_out_summary"].set_index("ranking")
+    ea, rd, mr = s.loc["event_aligned"], s.loc["random_direction:event_aligned"], s.loc["matched_random:event_aligned"]
+    assert ea["delta_sr"] == pytest.approx(-0.5) and ea["delta_sr_hi"] < 0
+    assert rd["delta_sr"] == 0 and rd["forward_reach"] > 0.5 and rd["rel_update"] > 0.05
+    assert mr["delta_sr"] == 0
+    assert ea["p_vs_random_direction_seeds"] < 0.01 and ea["p_vs_matched_random_seeds"] < 0.01
+    assert np.isnan(rd["p_vs_random_direction_seeds"]) and np.isnan(s.loc["random_alive", "p_vs_matched_random_seeds"])
+    md = (RunLayout(world["run"]).experiment("zero_out") / "zero_out_summary.md").read_text()
+    assert "Random-direction (event-aligned)" in md and "Matched-random (event-aligned)" in md
+
+
+def test_zero_out_controls_need_firing_rates(world):
+    import dataclasses
+
+    from eventsae.rundir import RunDirError
+
+    old = dataclasses.replace(world["rk"], rate=None)  # rankings written before firing rates were recorded
+    with pytest.raises(RunDirError, match="re-run `eventsae rank"):
+        plan_zero_out(ZeroOutConfig(site=TOY_SITE), world["engine"], old)
+    plan = plan_zero_out(ZeroOutConfig(site=TOY_SITE, matched_controls=[]), world["engine"], old)
+    assert {i["ranking"] for i in plan.layout} == {"event_aligned", "window_mean", "task_mean", "random_alive"}
+    with pytest.raises(ValueError, match="not informed rankings"):
+        ZeroOutConfig(site=TOY_SITE, matched_controls=["random_alive"])
+
+
 def test_alpha_sweep_is_monotone_and_reuses_baseline(world):
     plan = plan_alpha_sweep(AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0.0, 0.1, 0.5, 1.0],
                                              rankings=["event_aligned", "random_alive"]), world["engine"], world["rk"])
@@ -139,7 +204,13 @@ def test_joint_dropout_dose_response_at_one_site(world):
     cfg = JointDropoutConfig(sites=[MLP_SITE, TOY_SITE], n_features=1, dose_fractions=[1.0], dose_site=TOY_SITE,
                              seeds=[0])
     plan = plan_joint_dropout(cfg, world["engine"], {MLP_SITE: alive, TOY_SITE: alive})
-    assert [(i["site"], i["n_features"]) for i in plan.layout] == [(MLP_SITE, 1), (TOY_SITE, 1), (TOY_SITE, n_alive)]
+    assert [(i["site"], i["n_features"], i["intervention"]) for i in plan.layout] == [
+        (MLP_SITE, 1, "dropout"), (TOY_SITE, 1, "dropout"), (TOY_SITE, n_alive, "dropout"),
+        (TOY_SITE, n_alive, "random_direction")]  # the dose draw has its random-direction control, the probe none
+    assert plan.layout[3]["features"] == plan.layout[2]["features"] and plan.layout[3]["condition"].startswith("redirect|")
+    no_ctl = plan_joint_dropout(cfg.model_copy(update={"dose_controls": False}), world["engine"],
+                                {MLP_SITE: alive, TOY_SITE: alive})
+    assert [i["intervention"] for i in no_ctl.layout] == ["dropout"] * 3
     with pytest.raises(ValueError, match="dose_site"):
         JointDropoutConfig(sites=[TOY_SITE], dose_fractions=[0.5], dose_site=MLP_SITE)
     with pytest.raises(ValueError):
@@ -147,10 +218,19 @@ def test_joint_dropout_dose_response_at_one_site(world):
     one = plan.layout[1]["features"]
     assert not {0, 2} & set(one)
     plan = plan_joint_dropout(cfg.model_copy(update={"sites": [TOY_SITE]}), world["engine"], {TOY_SITE: alive})
-    jd = _run(world, plan)["joint_dropout"].set_index("n_features")
+    table = _run(world, plan)["joint_dropout"]
+    jd = table[table["intervention"] == "dropout"].set_index("n_features")
     assert list(jd.index) == [1, n_alive] and jd.loc[n_alive, "fraction_of_alive"] == 1.0
     assert jd.loc[1, "delta_sr"] == 0.0 and jd.loc[1, "forward_reach"] < jd.loc[n_alive, "forward_reach"]
     assert jd.loc[n_alive, "delta_sr"] == -1.0 and jd.loc[n_alive, "delta_sr_hi"] < 0
+    # the dose's control moves the same tokens by as much, in a random direction
+    ctl = table[table["intervention"] == "random_direction"].set_index("n_features")
+    assert list(ctl.index) == [n_alive]
+    assert ctl.loc[n_alive, "rel_update"] == pytest.approx(jd.loc[n_alive, "rel_update"], rel=1e-6)
+    assert ctl.loc[n_alive, "rel_update"] > 0.1
+    assert ctl.loc[n_alive, "forward_reach"] == jd.loc[n_alive, "forward_reach"]
+    assert 0 <= jd.loc[n_alive, "p_vs_control_seeds"] <= 1
+    assert np.isnan(jd.loc[1, "p_vs_control_seeds"]) and np.isnan(ctl.loc[n_alive, "p_vs_control_seeds"])
 
 
 def test_hook_sites_and_fidelity(world):

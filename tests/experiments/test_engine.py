@@ -86,6 +86,24 @@ def test_bad_input_fails_before_any_rollout(tmp_path):
         assert db.count() == 0  # nothing ran
 
 
+def test_redirect_condition_ids_are_stable_and_distinct_by_seed_and_alpha():
+    from eventsae.experiments.toy import make_toy_policy, toy_sae
+    from eventsae.experiments.worker import build_intervention
+    from eventsae.interventions import RedirectedEdit
+
+    c = Condition(kind="redirect", site=SITE, features=(0, 2), alpha=0.0, token_kind="action", seed=3)
+    assert c.id == f"redirect|{SITE}|f=0,2|a=0|s=3|tk=action"
+    assert Condition(kind="redirect", site=SITE, features=(0, 2), alpha=0.0, token_kind="action", seed=3).id == c.id
+    others = [c.model_copy(update={"seed": 4}), c.model_copy(update={"alpha": 0.5}),
+              Condition(kind="latent_edit", site=SITE, features=(0, 2), alpha=0.0, token_kind="action")]
+    assert len({c.id, *(o.id for o in others)}) == 4
+    with pytest.raises(ValueError, match="needs features"):
+        Condition(kind="redirect", site=SITE, alpha=0.0)
+    iv = build_intervention(c, toy_sae(SITE), make_toy_policy())
+    assert isinstance(iv, RedirectedEdit) and iv.features == [0, 2] and iv.alpha == 0.0 and iv.seed == 3
+    assert iv.token_kind == "action"
+
+
 def test_paired_batches_share_seeds():
     engine = toy_engine(n_seeds=10, tasks=("reach-right", "reach-up"), batch_size=4)
     batches = plan_batches(engine, [(_zero(1), ["reach-up"])])

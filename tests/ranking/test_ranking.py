@@ -9,6 +9,7 @@ from eventsae.ranking.scoring import (
     RankConfig,
     RankingResult,
     make_rankings,
+    matched_random,
     overlap_table,
     prepare_events,
     random_alive,
@@ -94,6 +95,8 @@ def test_fast_scores_match_reference_and_literal_formula(tmp_path, edge):
     np.testing.assert_allclose(s.R_event, ref["R_event"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(s.R_window, ref["R_window"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(s.R_task, ref["R_task"], rtol=1e-5)
+    np.testing.assert_allclose(s.rate, (z > 0).mean(axis=0))  # the firing rate, from the same tiles
+    assert np.array_equal(s.rate > 0, s.alive)
     if edge == "clamp":
         lit = _literal_A(z, starts, lengths, events[events["recurring"]], W, feature=5)
         for r, key in enumerate(ref["keys"]):
@@ -216,6 +219,59 @@ def test_random_alive_excludes_and_is_seeded():
         random_alive(alive, set(range(60)), 1, seed=0)
 
 
+def _planted_usage(m=2000, seed=0):
+    """Code mass log-uniform over 1e-4..1 and firing rate uniform over 0.01..0.9, independent; a tenth of the features dead."""
+    rng = np.random.default_rng(seed)
+    mass = 10 ** rng.uniform(-4, 0, m)
+    rate = rng.uniform(0.01, 0.9, m)
+    alive = np.ones(m, bool)
+    alive[rng.choice(m, m // 10, replace=False)] = False
+    mass[~alive], rate[~alive] = 0.0, 0.0
+    return mass, rate, alive
+
+
+def _standardised_distance(mass, rate, alive, a, b):
+    """Distance of features a and b in (log mass, rate), each standardised over the alive features."""
+    u, v = np.log(mass[alive]), rate[alive]
+    return np.hypot((np.log(mass[a]) - np.log(mass[b])) / u.std(), (rate[a] - rate[b]) / v.std())
+
+
+def test_matched_random_picks_features_of_the_targets_mass_and_rate():
+    mass, rate, alive = _planted_usage()
+    alive_idx = np.flatnonzero(alive)
+    targets = [int(alive_idx[i]) for i in (3, 50, 120, 200, 333, 1500)]
+    informed = set(targets) | {int(alive_idx[7]), int(alive_idx[8])}
+    picks = matched_random(mass, rate, alive, targets, informed, seed=0)
+    assert len(set(picks)) == len(targets) and not set(picks) & informed and alive[picks].all()
+    assert picks == matched_random(mass, rate, alive, targets, informed, seed=0)
+    matched = np.array([_standardised_distance(mass, rate, alive, t, p) for t, p in zip(targets, picks)])
+    uniform = random_alive(alive, informed, len(targets), seed=0)
+    unmatched = np.array([_standardised_distance(mass, rate, alive, t, p) for t, p in zip(targets, uniform)])
+    # the closeness check: every pick near its target; uniform random-alive picks fail the same check
+    assert matched.max() < 0.3, matched
+    assert not unmatched.max() < 0.3 and unmatched.mean() > 5 * matched.mean(), (matched, unmatched)
+    assert np.abs(np.log10(mass[picks] / mass[targets])).max() < 0.3 and np.abs(rate[picks] - rate[targets]).max() < 0.08
+    # random among the nearest: over seeds a target gets several picks, all among its 5 nearest free features
+    pool = np.setdiff1d(alive_idx, sorted(informed))
+    near = pool[np.argsort([_standardised_distance(mass, rate, alive, targets[2], f) for f in pool])[:5]]
+    firsts = {matched_random(mass, rate, alive, targets[2:3], informed, seed=s)[0] for s in range(60)}
+    assert firsts == set(near.tolist())
+
+
+def test_matched_random_validates():
+    mass, rate, alive = _planted_usage(m=20)
+    alive_idx = np.flatnonzero(alive)
+    with pytest.raises(ValueError, match="remain after the exclusions"):
+        matched_random(mass, rate, alive, [int(alive_idx[0])], set(alive_idx.tolist()), seed=0)
+    with pytest.raises(ValueError, match="out of range"):
+        matched_random(mass, rate, alive, [20], set(), seed=0)
+    with pytest.raises(ValueError, match="alike"):
+        matched_random(mass, rate[:-1], alive, [0], set(), seed=0)
+    # the picks of one call are distinct even when every target is the same feature
+    picks = matched_random(mass, rate, alive, [int(alive_idx[0])] * 5, {int(alive_idx[0])}, seed=1)
+    assert len(set(picks)) == 5
+
+
 def test_overlap_table():
     ranks = {"event_aligned": [1, 2, 3, 4], "window_mean": [3, 4, 5, 6], "task_mean": [3, 4, 5, 7], "random_alive": [8, 9, 10, 11]}
     ov = overlap_table(ranks).iloc[0]
@@ -243,6 +299,17 @@ def test_rank_stage_writes_outputs_and_validates(tmp_path, events_writer):
     summary = json.loads((out / "COMPLETE.json").read_text())
     assert summary["n_events_not_recurring"] == 1 and summary["n_clusters"] == 2
     assert rank(tmp_path, cfg, progress=False) == out  # complete: skipped
+    z = np.concatenate([eps[e] for e in sorted(eps)])
+    np.testing.assert_allclose(res.firing_rate(), (z > 0).mean(axis=0))
+    np.testing.assert_allclose(pd.read_parquet(out / "features.parquet")["rate"], res.rate)
+    # rankings written before firing rates were recorded open without them, and asking for them says what to do
+    with np.load(out / "scores.npz") as f:
+        old = {k: f[k] for k in f.files if k != "rate"}
+    np.savez(out / "scores.npz", **old)
+    before = RankingResult.open(out)
+    assert before.rate is None and before.rankings == res.rankings
+    with pytest.raises(RunDirError, match="re-run `eventsae rank"):
+        before.firing_rate()
     with pytest.raises(RunDirError, match="different config"):
         rank(tmp_path, cfg.model_copy(update={"k": 3}), progress=False)
 

@@ -14,7 +14,7 @@ from eventsae.report.tables import display_frame, markdown
 from eventsae.rundir import RunDirError
 
 EXPECTED_FIGURES = {"heatmap-toy-a", "heatmap-toy-b", "cluster-space-toy-a", "cluster-space-toy-b", "bundles-toy-a",
-                    "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a"}
+                    "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a", "delta-vs-size"}
 EXPECTED_TABLES = {"sae_fidelity", "event_stats", "zero_out", "ranking_overlap", "topk", "alpha_sweep", "target_offtarget",
                    "joint_dropout", "steering", "probes", "timings"}
 
@@ -151,3 +151,18 @@ def test_an_edit_that_never_fired_shows_no_reach_instead_of_a_delta():
     out = display_frame(df)
     assert out["ΔSR (pp)"].tolist() == ["no reach", "-10.0 [-20.0, +0.0]"]
     assert out["Edit reach (forwards %)"].tolist() == ["0.0", "40.0"]
+
+
+def test_control_rows_read_as_their_titles_and_the_size_figure_sits_with_the_zero_out(report):
+    df = pd.DataFrame({"ranking": ["event_aligned", "random_direction:event_aligned", "matched_random:task_mean"],
+                       "matched_to": [np.nan, "event_aligned", "task_mean"]})
+    out = display_frame(df)
+    assert out["Ranking"].tolist() == ["Event-aligned", "Random-direction (event-aligned)", "Matched-random (task-mean)"]
+    assert out["Control of"].tolist() == ["—", "Event-aligned", "Task-mean"]
+    index, manifest = report
+    section = {s["id"]: s for s in manifest["sections"]}["zero-out"]
+    assert "delta-vs-size" in section["figures"]
+    zo = pd.read_csv(index.parent / "tables" / "zero_out.csv")
+    rows = set(zo["ranking"])
+    assert {f"{c}:{r}" for c in ("matched_random", "random_direction") for r in ("event_aligned", "window_mean", "task_mean")} <= rows
+    assert list(zo["ranking"])[:4] == ["event_aligned", "window_mean", "task_mean", "random_alive"]  # controls after

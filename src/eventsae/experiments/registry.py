@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from eventsae.study import ExperimentSettings, PolicyPlan
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
-EXPERIMENTS = ("fidelity", "zero_out", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
+EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
                "steering", "hook_sites", "probes", "gallery")
 
 
@@ -36,6 +36,17 @@ def _known_rankings(names: list[str]) -> list[str]:
     unknown = [n for n in names if n not in RANKINGS]
     if unknown:
         raise ValueError(f"{unknown} are not rankings; rankings: {', '.join(RANKINGS)}")
+    return names
+
+
+def _informed_rankings(names: list[str]) -> list[str]:
+    from eventsae.ranking import INFORMED_RANKINGS
+
+    unknown = [n for n in names if n not in INFORMED_RANKINGS]
+    if unknown:
+        raise ValueError(f"{unknown} are not informed rankings; informed rankings: {', '.join(INFORMED_RANKINGS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"rankings {names} repeat")
     return names
 
 
@@ -51,6 +62,7 @@ def _known_token_set(kind: str | None) -> str | None:
 
 # Field types the experiments' Configs (and the study's settings) share, each checking its values
 RankingNames = Annotated[list[str], AfterValidator(_known_rankings)]  # names of eventsae.ranking.RANKINGS
+InformedRankingNames = Annotated[list[str], AfterValidator(_informed_rankings)]  # of eventsae.ranking.INFORMED_RANKINGS
 TokenSet = Annotated[Optional[str], AfterValidator(_known_token_set)]  # a token kind, predicts_action, or None (all)
 Seed = Annotated[int, Field(ge=0)]  # numpy's generators take no negative seed
 
@@ -139,5 +151,5 @@ def study_default(name: str):
     return ExperimentSettings.model_fields[name].get_default(call_default_factory=True)
 
 
-__all__ = ["RankingNames", "TokenSet", "Seed", "EXPERIMENTS", "ExperimentError", "ExperimentSkipped", "ExperimentPlan", "ExperimentSpec",
-           "register_experiment", "get_experiment", "experiment_kind", "study_default"]
+__all__ = ["RankingNames", "InformedRankingNames", "TokenSet", "Seed", "EXPERIMENTS", "ExperimentError", "ExperimentSkipped",
+           "ExperimentPlan", "ExperimentSpec", "register_experiment", "get_experiment", "experiment_kind", "study_default"]

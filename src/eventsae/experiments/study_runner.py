@@ -13,8 +13,6 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from eventsae import rundir
 from eventsae.experiments.registry import EXPERIMENTS, ExperimentSkipped, get_experiment
 from eventsae.io import atomic_write_json
@@ -28,8 +26,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-SITE_RULE = ("the recorded site with the highest Hooked SR (SR under the reconstruction hook); ties go to the higher "
-             "offline FVE, then to the site listed first in the config")
+SITE_RULE = ("the first recorded site in the config's order (the paper's analogue first: the last block of the stream) "
+             "that passes the Hooked SR gate: a site is refused when its Hooked SR interval lies wholly below the raw "
+             "SR's (Wilson 95%), i.e. the reconstruction hook alone measurably breaks the policy there")
 
 
 def site_stream(site: str) -> str:
@@ -37,22 +36,32 @@ def site_stream(site: str) -> str:
     return site.split(".", 1)[0]
 
 
-def choose_site(fidelity: pd.DataFrame, sites: list[str]) -> dict:
-    """The intervention site by Hooked SR (paper Section 3.1), with the tie rule of :data:`SITE_RULE`.
+def site_refusal(row) -> str | None:
+    """Why a fidelity row's site fails the Hooked SR gate (None when it passes)."""
+    hooked_hi, raw_lo = float(row["hooked_sr_hi"]), float(row["raw_sr_lo"])
+    if hooked_hi < raw_lo:
+        return (f"Hooked SR {100 * float(row['hooked_sr']):.1f}% [.., {100 * hooked_hi:.1f}] lies below the raw SR's "
+                f"interval [{100 * raw_lo:.1f}, ..]: the reconstruction hook alone breaks the policy here")
+    return None
 
-    ``fidelity``: the fidelity table (columns site, hooked_sr, fve). Returns the choice, the rule
-    and every candidate's numbers, as written to ``experiments/site_choice.json``.
+
+def choose_site(fidelity: pd.DataFrame, sites: list[str]) -> dict:
+    """The intervention site by :data:`SITE_RULE`: the config's order, gated by Hooked SR (paper Section 3.1).
+
+    A one-trial difference in Hooked SR between two sites no longer decides; the gate only refuses a site whose
+    reconstruction measurably breaks the policy. ``fidelity``: the fidelity table (columns site, hooked_sr,
+    hooked_sr_hi, raw_sr_lo, fve). Returns the choice (``site`` None when every site is refused), the rule and
+    every candidate's numbers with its refusal reason, as written to ``experiments/site_choice.json``.
     """
     t = fidelity.set_index("site")
     missing = [s for s in sites if s not in t.index]
     if missing:
         raise RunDirError(f"the fidelity table lacks sites {missing}")
-    order = {s: i for i, s in enumerate(sites)}
-    fve = lambda s: float(t.loc[s, "fve"]) if np.isfinite(t.loc[s, "fve"]) else -np.inf  # noqa: E731
-    best = sorted(sites, key=lambda s: (-float(t.loc[s, "hooked_sr"]), -fve(s), order[s]))[0]
-    return {"site": best, "rule": SITE_RULE,
-            "candidates": [{"site": s, "hooked_sr": float(t.loc[s, "hooked_sr"]), "fve": float(t.loc[s, "fve"])}
-                           for s in sites]}
+    cands = [{"site": s, "hooked_sr": float(t.loc[s, "hooked_sr"]), "fve": float(t.loc[s, "fve"]),
+              "refused": site_refusal(t.loc[s])} for s in sites]
+    ok = [c["site"] for c in cands if c["refused"] is None]
+    return {"site": ok[0] if ok else None, "rule": SITE_RULE, "candidates": cands,
+            "secondary": ok[1:], "refused": {c["site"]: c["refused"] for c in cands if c["refused"]}}
 
 
 class StudyExperiments:
@@ -92,7 +101,11 @@ class StudyExperiments:
         """The intervention site: chosen by Hooked SR once the fidelity experiment ran (see :func:`choose_site`)."""
         choice = RunLayout(self.sub).site_choice
         if choice.exists():
-            return rundir.read_json(choice)["site"]
+            got = rundir.read_json(choice)
+            if got["site"] is None:
+                raise ExperimentSkipped("every recorded site fails the Hooked SR gate: "
+                                        + "; ".join(f"{s}: {r}" for s, r in got.get("refused", {}).items()))
+            return got["site"]
         if len(self.plan.sites) == 1 or not self.x.fidelity:
             return self.plan.main_site
         raise RunDirError(f"{self.sub}: the intervention site is chosen by Hooked SR; run the fidelity experiment "
@@ -149,5 +162,5 @@ def run_study_experiments(ex: StudyExperiments, console) -> str:
     return f"{len(results)} experiments" + (f" ({'; '.join(head)})" if head else "") + tail
 
 
-__all__ = ["SITE_RULE", "site_stream", "choose_site", "StudyExperiments", "enabled_experiments", "stage_experiments",
+__all__ = ["SITE_RULE", "site_stream", "site_refusal", "choose_site", "StudyExperiments", "enabled_experiments", "stage_experiments",
            "run_study_experiments"]

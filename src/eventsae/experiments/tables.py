@@ -95,12 +95,38 @@ def edit_reach(trials: pd.DataFrame) -> dict:
     return {"forward_reach": wmean(fr, nf), "row_reach": wmean(rr, nt), "rel_update": wmean(ru, nt)}
 
 
-def power_columns(Y, base, seed: int = 0) -> dict:
-    """p-value of the change against the paired baseline (sign-flip; exact McNemar for one condition)
-    and the smallest drop the design detects (80% power, one-sided 5%)."""
+STATED_EFFECT = 0.15
+"""The SR drop (a fraction) at which every table states its power: the effect size the standard profile was
+designed around."""
+
+POWER_MODEL = ("two-sided exact McNemar (sign-flip test on the per-seed K-mean) at 5%; the K features assumed to flip "
+               "the same seeds (the least favourable case: independent features would give more power); each baseline "
+               "success lost with probability q, each baseline failure gained at the run's reverse-flip rate")
+
+
+def reverse_flip_rate(Y, base) -> tuple[float, str]:
+    """The reverse-flip rate of a table's conditions: the fraction of (condition, baseline-failure seed) pairs in
+    which the condition succeeded, pooled over the conditions Y [K, n] against base [n]; with no baseline
+    failure to observe it is :data:`eventsae.stats.ASSUMED_REVERSE_RATE` ("assumed")."""
+    Y = np.atleast_2d(np.asarray(Y))
+    fails = np.asarray(base) == 0
+    if not fails.any() or Y.size == 0:
+        return stats.ASSUMED_REVERSE_RATE, "assumed"
+    return float(Y[:, fails].mean()), "observed"
+
+
+def power_columns(Y, base, seed: int = 0, reverse_rate: float | None = None) -> dict:
+    """p-value of the change against the paired baseline (two-sided sign-flip; exact McNemar for one condition),
+    the smallest net drop that test detects with 80% power and its power at :data:`STATED_EFFECT`, under
+    :data:`POWER_MODEL` with ``reverse_rate`` (default: :func:`reverse_flip_rate` of Y itself)."""
     base = np.asarray(base)
+    if not base.size:
+        return {"p_vs_baseline": np.nan, "detectable_drop": np.nan, "power": np.nan, "reverse_rate": np.nan}
+    r = reverse_flip_rate(Y, base)[0] if reverse_rate is None else float(reverse_rate)
+    n, s = int(base.size), int(base.sum())
     return {"p_vs_baseline": stats.paired_change_pvalue(Y, base, alternative="two-sided", seed=seed),
-            "detectable_drop": stats.detectable_drop(int(base.size), int(base.sum())) if base.size else np.nan}
+            "detectable_drop": stats.detectable_drop(n, s, reverse_rate=r),
+            "power": stats.power_at(STATED_EFFECT, n, s, reverse_rate=r) if s else np.nan, "reverse_rate": r}
 
 
 def sr_columns(name: str, y) -> dict:
@@ -164,5 +190,5 @@ def top_ranked(rk: RankingResult, names: Sequence[str], k: int | None) -> dict[s
     return {n: rk.rankings[n][:kk] for n in names}
 
 
-__all__ = ["paired_outcomes", "finer_columns", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
+__all__ = ["STATED_EFFECT", "POWER_MODEL", "reverse_flip_rate", "paired_outcomes", "finer_columns", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
            "save_figure", "zero_condition", "site_rankings", "top_ranked"]

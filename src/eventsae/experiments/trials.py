@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from eventsae.store import TOKEN_SETS
 
-ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random"]
+ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random", "redirect"]
 
 
 class Condition(BaseModel):
@@ -38,7 +38,9 @@ class Condition(BaseModel):
                   x + Dec(z') - Dec(z) with z'_S = alpha z_S (latent_edit; dropout is a
                   latent edit with alpha = 0 on features drawn with ``seed``), x + alpha d_i
                   (steer, one feature), norm-matched random unit vector (steer_random,
-                  direction drawn with ``seed``).
+                  direction drawn with ``seed``), the latent edit's displacement per token
+                  turned to a random unit direction drawn with ``seed`` (redirect: same tokens,
+                  same ||x' - x||).
     token_kind    edit only tokens of this kind (None = all tokens).
     """
 
@@ -66,7 +68,7 @@ class Condition(BaseModel):
             return self
         if not self.site:
             raise ValueError(f"condition {self.kind!r} needs a site")
-        if self.kind in ("latent_edit", "dropout") and not self.features:
+        if self.kind in ("latent_edit", "dropout", "redirect") and not self.features:
             raise ValueError(f"condition {self.kind!r} needs features")
         if self.kind in ("steer", "steer_random") and len(self.features) != 1:
             raise ValueError(f"condition {self.kind!r} steers exactly one feature, got {list(self.features)}")
@@ -87,9 +89,9 @@ class Condition(BaseModel):
             if len(feats) > 60:
                 feats = f"{len(self.features)}f-" + hashlib.sha1(feats.encode()).hexdigest()[:10]
             parts.append(f"f={feats}")
-        if self.kind in ("latent_edit", "steer", "steer_random"):
+        if self.kind in ("latent_edit", "steer", "steer_random", "redirect"):
             parts.append(f"a={self.alpha:g}")
-        if self.kind in ("dropout", "steer_random"):
+        if self.kind in ("dropout", "steer_random", "redirect"):
             parts.append(f"s={self.seed}")
         parts.append(f"tk={self.token_kind or 'all'}")
         return "|".join(parts)

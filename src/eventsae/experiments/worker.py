@@ -42,6 +42,8 @@ def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
         return iv.DecoderSteering(sae, cond.features[0], cond.alpha, cond.token_kind)
     if cond.kind == "steer_random":
         return iv.DecoderSteering.random_control(sae, cond.features[0], cond.alpha, cond.seed, cond.token_kind)
+    if cond.kind == "redirect":
+        return iv.RedirectedEdit(sae, cond.features, cond.alpha, cond.seed, cond.token_kind)
     raise iv.InterventionError(f"unknown condition kind {cond.kind!r}")
 
 

@@ -21,7 +21,8 @@ Window-mean::
     B[r, f] = mean_{e in E_r} mean_{i in C_{r,e}} mean_d z_{f,d}^(i)
     R_window(f) = sum_r n_r B[r, f] / sum_r n_r          (n_r = events of cluster r)
 
-Task-mean: R_task(f) = mean over all (episode, t) of z[., t, f].
+Task-mean: R_task(f) = mean over all (episode, t) of z[., t, f] (the feature's code mass); its
+firing rate rate(f) = the fraction of those steps with z[., t, f] > 0 comes from the same pass.
 Random-alive: K features drawn uniformly (seeded) from the alive features that none of
 the other three top-K lists contains.
 
@@ -35,7 +36,7 @@ Scoring streams the codes from disk in tiles of (episodes totalling at most
 event and feature of a tile, so memory is bounded by the tile and the score matrices.
 
 Outputs, ``<run>/rankings/<site>/``: ``scores.npz`` (A, B [R, m] float32; R_event,
-R_window, R_task [m]; alive [m]), ``clusters.parquet`` (the rows of A and B with task,
+R_window, R_task, rate [m]; alive [m]), ``clusters.parquet`` (the rows of A and B with task,
 label phrase and phase, n_events, n_episodes), ``features.parquet``, ``rankings.json``,
 ``overlap.csv``/``overlap.md`` (paper tab:ranking-overlap), ``heatmap.csv`` (rows
 clusters with labels, columns top features by R_event, cells A).
@@ -220,6 +221,7 @@ class Scores:
     R_task: np.ndarray  # [m]
     alive: np.ndarray  # bool [m]
     clusters: pd.DataFrame  # rows of A and B
+    rate: np.ndarray | None = None  # [m] fraction of scored steps with code > 0
 
 
 def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: int):
@@ -238,7 +240,7 @@ def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: i
 def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_features: int = 4096, event_batch: int = 128,
                    inner_features: int = 1024, workers: int = 1,
                    progress: Callable[[int, int], None] | None = None) -> Scores:
-    """A, B, R_event, R_window, R_task for every feature, streamed tile by tile.
+    """A, B, R_event, R_window, R_task and the firing rate of every feature, streamed tile by tile.
 
     Per tile (a step block x ``block_features`` features, read while the previous tile is
     scored) and per ``inner_features`` columns of it (so a batch of windows stays in
@@ -285,7 +287,8 @@ def _progress_counter(progress: Callable[[int, int], None] | None, total: int) -
 
 
 class _TileScorer:
-    """The numeric kernel of :func:`score_features`: the sums of A and B per cluster, R_task and each feature's max."""
+    """The numeric kernel of :func:`score_features`: the sums of A and B per cluster, R_task, each feature's max and
+    its count of steps with code > 0."""
 
     def __init__(self, codes: CodesStore, prep: PreparedEvents, *, w: int, event_batch: int, inner_features: int) -> None:
         self.codes, self.prep = codes, prep
@@ -296,6 +299,7 @@ class _TileScorer:
         self.A_sum = np.zeros((self.R, m), np.float64)
         self.B_sum = np.zeros((self.R, m), np.float64)
         self.task_sum = np.zeros(m, np.float64)
+        self.fire_count = np.zeros(m, np.int64)
         self.col_max = np.full(m, -np.inf, np.float32)
         ev_block = prep.table["block"].to_numpy()
         self.ev_group = prep.table["g"].to_numpy()
@@ -306,6 +310,7 @@ class _TileScorer:
         """Columns [f0, f1) of every output: disjoint per call, so blocks can run in threads."""
         for b, tile in _iter_tiles(self.codes, self.prep.blocks, f0, f1):
             self.task_sum[f0:f1] += tile.sum(axis=0, dtype=np.float64)
+            self.fire_count[f0:f1] += np.count_nonzero(tile > 0, axis=0)
             np.maximum(self.col_max[f0:f1], tile.max(axis=0), out=self.col_max[f0:f1])
             idx = self.block_ev[b]
             if idx.size:
@@ -348,7 +353,8 @@ class _TileScorer:
         B = (self.B_sum / n_eps_r[:, None]).astype(np.float32)
         n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
         return Scores(A=A, B=B, R_event=A.astype(np.float64).mean(axis=0), R_window=(n_r[:, None] * B).sum(axis=0) / n_r.sum(),
-                      R_task=self.task_sum / self.codes.n_steps, alive=self.col_max > 0, clusters=prep.clusters)
+                      R_task=self.task_sum / self.codes.n_steps, alive=self.col_max > 0, clusters=prep.clusters,
+                      rate=self.fire_count / self.codes.n_steps)
 
 
 def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
@@ -415,6 +421,44 @@ def random_alive(alive: np.ndarray, exclude, k: int, seed: int) -> list[int]:
         raise ValueError(f"only {pool.size} alive features remain after excluding the informed rankings; need {k}")
     rng = np.random.default_rng(seed)
     return [int(f) for f in rng.choice(pool, size=k, replace=False)]
+
+
+def matched_random(R_task: np.ndarray, rate: np.ndarray, alive: np.ndarray, targets, exclude, seed: int,
+                   n_nearest: int = 5) -> list[int]:
+    """One alive feature per target, matched in code mass and firing rate; drawn at random among the nearest.
+
+    ``R_task``, ``rate``, ``alive`` [m]: each feature's code mass, firing rate and whether it is alive.
+    Features are placed at (log R_task, rate), each coordinate standardised over the alive features; for
+    each target in turn the pick is drawn uniformly (seeded) among the ``n_nearest`` alive features nearest
+    to it (Euclidean), leaving out ``exclude`` and the features picked before. Returns [len(targets)].
+    """
+    R_task, rate, alive = (np.asarray(a) for a in (R_task, rate, alive))
+    if not (R_task.shape == rate.shape == alive.shape and R_task.ndim == 1):
+        raise ValueError(f"R_task, rate and alive must be [m] alike, got {R_task.shape}, {rate.shape}, {alive.shape}")
+    if n_nearest < 1:
+        raise ValueError(f"n_nearest must be at least 1, got {n_nearest}")
+    alive = alive.astype(bool)
+    targets = [int(t) for t in targets]
+    if bad := [t for t in targets if not 0 <= t < alive.size]:
+        raise ValueError(f"targets {bad} out of range for {alive.size} features")
+    tiny = np.finfo(np.float64).tiny
+    pos = np.stack([np.log(np.maximum(R_task.astype(np.float64), tiny)), rate.astype(np.float64)], axis=1)  # [m, 2]
+    mu, sd = pos[alive].mean(axis=0), pos[alive].std(axis=0)
+    pos = (pos - mu) / np.where(sd > 0, sd, 1.0)
+    free = alive.copy()
+    free[np.asarray(sorted(set(int(f) for f in exclude)), dtype=np.int64)] = False
+    if int(free.sum()) < len(targets):
+        raise ValueError(f"only {int(free.sum())} alive features remain after the exclusions; need {len(targets)}")
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in targets:
+        pool = np.flatnonzero(free)
+        dist = np.linalg.norm(pos[pool] - pos[t], axis=1)
+        near = pool[np.lexsort((pool, dist))[:n_nearest]]
+        pick = int(rng.choice(near))
+        free[pick] = False
+        out.append(pick)
+    return out
 
 
 def make_rankings(scores: Scores, k: int, seed: int) -> dict[str, list[int]]:
@@ -500,9 +544,9 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         cov = table.assign(task=table["task"].astype(str), cluster=table["cluster"].astype(str))[["task", "cluster", "coverage"]]
         clusters = clusters.merge(cov, on=["task", "cluster"], how="left")
     feats = pd.DataFrame({"feature": np.arange(codes.n_features), "alive": scores.alive, "R_event": scores.R_event,
-                          "R_window": scores.R_window, "R_task": scores.R_task})
+                          "R_window": scores.R_window, "R_task": scores.R_task, "rate": scores.rate})
     atomic_write_npz(out / "scores.npz", A=scores.A, B=scores.B, R_event=scores.R_event, R_window=scores.R_window,
-                     R_task=scores.R_task, alive=scores.alive)
+                     R_task=scores.R_task, rate=cast(np.ndarray, scores.rate), alive=scores.alive)
     atomic_write_parquet(out / "clusters.parquet", clusters.drop(columns=["r"], errors="ignore"))
     atomic_write_parquet(out / "features.parquet", feats)
     atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
@@ -533,6 +577,7 @@ class RankingResult:
     R_task: np.ndarray
     alive: np.ndarray
     clusters: pd.DataFrame
+    rate: np.ndarray | None = None  # [m] firing rates; None in rankings written before they were recorded
 
     @classmethod
     def open(cls, path: Path) -> "RankingResult":
@@ -542,10 +587,21 @@ class RankingResult:
         meta = rundir.read_json(path / "rankings.json")
         with np.load(path / "scores.npz") as s:
             arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
+            arrays["rate"] = s["rate"] if "rate" in s.files else None
         return cls(path=path, rankings={k: meta[k] for k in RANKINGS}, k=int(meta["k"]),
                    clusters=pd.read_parquet(path / "clusters.parquet"), **arrays)
 
+    def firing_rate(self) -> np.ndarray:
+        """[m] each feature's firing rate; raises for rankings written before firing rates were recorded."""
+        if self.rate is None:
+            raise RunDirError(
+                f"{self.path} holds rankings without firing rates (scores.npz has no 'rate'; they were written by an "
+                "earlier version), and the matched-random controls need them: delete that folder and re-run "
+                "`eventsae rank --run RUN --site SITE` (or `eventsae demo`, which re-runs the rank stage), or leave "
+                "the matched controls out (matched_controls = [], `--matched-controls ''`)")
+        return self.rate
+
 
 __all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "templates", "load_events",
-           "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "make_rankings",
+           "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "matched_random", "make_rankings",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]

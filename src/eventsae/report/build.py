@@ -61,6 +61,10 @@ def _reasons(run: RunData, experiments: list[str], stage_hint: str) -> str:
 
 def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
     tabs = {name: fn(run) for name, fn in T.BUILDERS.items()}
+    family = T.holm_adjust(tabs)
+    for tab in tabs.values():
+        if tab is not None and "detectable_drop" in tab.data.columns:
+            tab.caption += " " + T.POWER_CAPTION
     figs_heat, figs_space, figs_bundle, figs_pair = [], [], [], []
     gallery_notes = []
     for sub in run.subruns:
@@ -80,14 +84,17 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
             g = rundir.read_json(sub.experiment_dir("gallery") / "gallery.json") if (sub.experiment_dir("gallery") / "gallery.json").exists() else None
             if g and g.get("note"):
                 gallery_notes.append(f"{sub.label}: {g['note']}")
-    heads = T.headline(run)
-    has_head = any(h.get("raw_sr") or h["zero_out"] for h in heads)
+    heads = T.headline(run, tabs)
+    has_head = any(h.get("raw_sr") or h["zero_out"] or h.get("primary") for h in heads)
     t = lambda name: [cast(T.ReportTable, tabs[name])] if tabs.get(name) is not None else []  # noqa: E731
     secs = [
         Section("summary", "Headline numbers",
-                "Success rates (SR) with 95% Wilson intervals and changes in SR (ΔSR) with paired 95% intervals over the "
-                "shared episode seeds; p-values test each ranking against the random-alive control.",
-                extra_html=headline_html(heads) if has_head else "",
+                "The primary contrast is the one test declared in the config before any trial ran (two-sided, at its "
+                "declared α); everything else is exploratory. Success rates (SR) carry 95% Wilson intervals and changes "
+                "in SR (ΔSR) paired 95% intervals over the shared episode seeds; p vs baseline is the two-sided "
+                "sign-flip test over seeds, Holm-adjusted within each policy's family of "
+                + (", ".join(f"{k}: {v}" for k, v in family.items()) or "no") + " p-values.",
+                extra_html=headline_html(heads) if has_head else "", tables=t("primary_contrast"),
                 not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
         Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"), notes=_site_choice_notes(run),
                 not_run=_reasons(run, ["fidelity"], "no SAEs trained (eventsae sae train)")),
@@ -96,7 +103,7 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
         Section("heatmaps", "Event-feature heatmaps", figures=figs_heat,
                 not_run="no rankings (eventsae rank)"),
         Section("overlap", "Ranking overlap", tables=t("ranking_overlap"), not_run="no rankings (eventsae rank)"),
-        Section("zero-out", "Zero-out per ranking", tables=t("zero_out"),
+        Section("zero-out", "Zero-out per ranking", tables=t("zero_out"), figures=[f for f in [F.delta_vs_size_figure(run)] if f],
                 not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
         Section("topk", "Per-feature top-K", tables=t("topk"), figures=[f for f in [F.topk_bars_figure(run)] if f],
                 not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
@@ -120,7 +127,7 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
 
 
 def _site_choice_notes(run: RunData) -> list[str]:
-    """One line per policy: which site the experiments intervene at, and why."""
+    """One line per policy: which site the experiments intervene at, why, and which sites were refused."""
     notes = []
     for sub in run.subruns:
         choice = sub.site_choice
@@ -129,8 +136,13 @@ def _site_choice_notes(run: RunData) -> list[str]:
         cands = ", ".join(f"{c['site']} {100 * c['hooked_sr']:.1f}%" for c in choice.get("candidates", []))
         per = choice.get("per_stream") or {}
         more = [s for s in per.values() if s != choice["site"]]
-        tail = f" Zero-out also runs at each other stream's best site: {', '.join(more)}." if more else ""
-        notes.append(f"{sub.label}: the experiments intervene at {choice['site']}, {choice['rule']} (Hooked SR: {cands}).{tail}")
+        tail = f" Zero-out also runs at each other stream's site: {', '.join(more)}." if more else ""
+        refused = "".join(f" Refused: {s}: {r}." for s, r in (choice.get("refused") or {}).items())
+        secondary = [s for s in choice.get("secondary") or [] if s not in more]
+        sec = f" Secondary sites (fidelity and joint dropout only): {', '.join(secondary)}." if secondary else ""
+        where = choice["site"] or "no site (every site refused)"
+        notes.append(f"{sub.label}: the experiments intervene at {where}, {choice['rule']} (Hooked SR: {cands})."
+                     f"{refused}{tail}{sec}")
     return notes
 
 

@@ -151,9 +151,9 @@ class SubRun:
 
     @property
     def primary_site(self) -> str | None:
-        """The site the closed-loop experiments centre on: the one chosen by Hooked SR, else the demo's first
+        """The site the closed-loop experiments centre on: the study's site choice, else the demo's first
         site, else the zero-out site."""
-        if self.site_choice:
+        if self.site_choice and self.site_choice.get("site"):
             return str(self.site_choice["site"])
         if self.main_site:
             return self.main_site

@@ -14,6 +14,8 @@ Every builder takes the run (or one sub-run) and returns a :class:`ReportFigure`
 ``paired_frames``   paired baseline / zero-out rollouts of the strongest features
                     (fig:zeroout-failure-cases)
 ``hook_sites``      per-rank zero-out SR at two hook sites (fig:hook-site-zeroout)
+``delta_vs_size``   ΔSR against the edit's size ‖Δx‖/‖x‖ for every zero-out ranking and control, and the
+                    joint-dropout rows at the zero-out site with their random-direction controls
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import cast
 import numpy as np
 import pandas as pd
 
+from eventsae.ranking import split_control
 from eventsae.report.collect import RunData, SubRun
 from eventsae.report.tables import RANKING_ORDER, RANKING_TITLES
 
@@ -337,6 +340,71 @@ def topk_bars_figure(run: RunData) -> ReportFigure | None:
                    "episode seeds.")
 
 
+def ranking_color(name: str) -> str:
+    """A ranking's colour; a control row (``<control>:<ranking>``) takes the colour of its informed ranking."""
+    ctl = split_control(name)
+    return RANKING_COLORS.get(ctl[1] if ctl else name, "#444444")
+
+
+# marker and whether it is filled, per kind of row of the ΔSR-against-size figure
+SIZE_MARKERS = {"ranking": ("o", True), "matched_random": ("s", False), "random_direction": ("^", False),
+                "random_alive": ("D", True), "dropout": ("P", True), "dropout_control": ("X", False)}
+
+
+def _size_points(sub: SubRun) -> tuple[str, list[dict]]:
+    """(zero-out site, points): one per zero-out summary row and per joint-dropout row at that site with an edit
+    size; each with label, x (rel_update), y/lo/hi (ΔSR in pp), colour and kind."""
+    site = str((sub.plan("zero_out") or {}).get("meta", {}).get("site", ""))
+    pts = []
+    zo = sub.table("zero_out", "zero_out_summary")
+    for r in (zo.to_dict("records") if zo is not None else []):
+        ctl = split_control(r["ranking"])
+        kind = ctl[0] if ctl else ("random_alive" if r["ranking"] == "random_alive" else "ranking")
+        pts.append({"label": RANKING_TITLES.get(r["ranking"], r["ranking"]), "color": ranking_color(r["ranking"]),
+                    "kind": kind, **r})
+    jd = sub.table("joint_dropout", "joint_dropout")
+    for r in (jd.to_dict("records") if jd is not None else []):
+        if str(r["site"]) != site:
+            continue
+        control = r.get("intervention") == "random_direction"
+        pts.append({"label": f"{'Random direction' if control else 'Joint dropout'} (N = {int(r['n_features'])})",
+                    "color": "#222222", "kind": "dropout_control" if control else "dropout", **r})
+    keep = [p for p in pts if np.isfinite(float(p.get("rel_update", np.nan))) and np.isfinite(float(p["delta_sr"]))]
+    return site, keep
+
+
+def delta_vs_size_figure(run: RunData) -> ReportFigure | None:
+    items = [(sub, *_size_points(sub)) for sub in run.subruns]
+    items = [it for it in items if it[2]]
+    if not items:
+        return None
+    fig, axes = _panels(len(items), w=5.2, h=3.2)
+    for ax, (sub, site, pts) in zip(axes, items):
+        for p in pts:
+            marker, filled = SIZE_MARKERS[p["kind"]]
+            y = 100 * float(p["delta_sr"])
+            err = np.clip([[y - 100 * float(p["delta_sr_lo"])], [100 * float(p["delta_sr_hi"]) - y]], 0, None)
+            ax.errorbar([float(p["rel_update"])], [y], yerr=err, fmt=marker, ms=5, color=p["color"],
+                        mfc=p["color"] if filled else "white", elinewidth=0.8, capsize=2, label=p["label"])
+            if p["kind"] in ("dropout", "dropout_control"):  # several draws share the marker: name their N
+                ax.annotate(f"N={int(p['n_features'])}", (float(p["rel_update"]), y), xytext=(4, 3),
+                            textcoords="offset points", fontsize=5.5, color=p["color"])
+        ax.axhline(0, color="#444444", lw=0.7)
+        ax.set_xlabel("edit size ‖Δx‖/‖x‖ (mean over the edited token rows)")
+        ax.set_ylabel("ΔSR (pp), paired 95% interval")
+        ax.set_title(f"{sub.label} · {site}")
+        ax.grid(alpha=0.25)
+        ax.legend(frameon=False, fontsize=6, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    return _render(fig, "delta-vs-size", "ΔSR against edit size", "zero-out",
+                   "Each zero-out ranking and control (filled circles: the rankings' top-K zeroed one at a time; hollow "
+                   "squares: alive features matched to a ranking's top-K in code mass and firing rate; hollow triangles: "
+                   "the ranking's own edits at their own size in a random direction; grey diamond: random-alive) and "
+                   "the joint-dropout draws at the same site (black; hollow cross: the dose's random-direction control), "
+                   "at their mean relative edit size over the token rows they act on, with paired 95% intervals of ΔSR. "
+                   "An edit that matters beyond its size lies below its same-size control.")
+
+
 def hook_sites_figure(run: RunData) -> ReportFigure | None:
     items = []
     for sub in run.subruns:
@@ -399,4 +467,4 @@ def paired_frames_figure(sub: SubRun, n_frames: int = 6) -> ReportFigure | None:
 
 
 __all__ = ["ReportFigure", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
-           "topk_bars_figure", "hook_sites_figure", "paired_frames_figure"]
+           "topk_bars_figure", "hook_sites_figure", "paired_frames_figure", "delta_vs_size_figure", "ranking_color"]

@@ -153,12 +153,17 @@ def headline_html(items: list[dict]) -> str:
         if it["hooked"]:
             rows.append('<table class="mini"><tr><th>Hooked at</th><th>SR with SAE reconstruction</th></tr>' + "".join(
                 f"<tr><td>{e(h['site'])}</td><td>{e(_sr(h['sr']))}</td></tr>" for h in it["hooked"]) + "</table>")
+        if it.get("primary"):
+            pr = it["primary"]
+            where = f" at {pr['site']}" if pr.get("site") else ""
+            rows.append(f'<div class="primary" data-verdict="{e(pr["verdict"])}"><b>Primary contrast (pre-registered)'
+                        f'{e(where)}:</b> {e(pr["text"])}</div>')
         if it["zero_out"]:
             site = it.get("zero_out_site") or ""
-            rows.append(f'<table class="mini"><tr><th>Zero-out ranking ({e(site)})</th><th>ΔSR, paired 95% interval</th>'
-                        f"<th>p vs random</th></tr>" + "".join(
+            rows.append(f'<table class="mini"><tr><th>Zero-out ranking ({e(site)}), exploratory</th>'
+                        f"<th>ΔSR, paired 95% interval</th><th>p vs baseline (Holm)</th></tr>" + "".join(
                             f"<tr><td>{e(RANKING_TITLES.get(z['ranking'], z['ranking']))}</td><td>{_dsr(z['delta_sr'])}</td>"
-                            f"<td>{_p(z.get('p_vs_random'))}</td></tr>"
+                            f"<td>{_p(z.get('p_vs_baseline'))} ({_p(z.get('p_vs_baseline_holm'))})</td></tr>"
                             for z in it["zero_out"]) + "</table>")
         if not rows:
             rows.append('<p class="note">No closed-loop results yet.</p>')

@@ -18,8 +18,9 @@ from typing import Any, cast
 import numpy as np
 import pandas as pd
 
+from eventsae import stats
 from eventsae.io import format_interval, markdown_table
-from eventsae.ranking import RANKING_TITLES
+from eventsae.ranking import RANKING_TITLES, RANKINGS
 from eventsae.report.collect import RunData, SubRun
 
 RANKING_ORDER = list(RANKING_TITLES)
@@ -44,11 +45,24 @@ HEADERS = {
     "cluster": "Cluster", "task": "Task", "off_task": "Off-target task", "score": "Score",
     "p_vs_baseline": "p vs baseline", "detectable_drop": "Detectable drop (pp)", "forward_reach": "Edit reach (forwards %)",
     "row_reach": "Edit reach (rows %)", "rel_update": "‖Δx‖/‖x‖", "action_change": "‖Δa‖ per step",
+    "matched_to": "Control of", "target_feature": "Matched feature", "p_vs_matched_random_seeds": "p vs matched-random (seeds)",
+    "p_vs_random_direction_seeds": "p vs random-direction (seeds)", "p_vs_control_seeds": "p vs random direction (seeds)",
+    "power": "Power at 15 pp", "reverse_rate": "Reverse-flip rate", "against": "Against", "sr_ranking": "SR ranking (%)",
+    "sr_against": "SR against (%)", "delta_contrast": "ΔSR ranking − against (pp)", "p_primary": "p (two-sided)",
+    "detectable_difference": "Detectable difference (pp)", "verdict": "Verdict", "n": "Seeds",
 }
+HOLM_EXCLUDED = {"p_primary"}  # the pre-registered test stands alone, at its declared alpha
 # Reach diagnostics shown with every intervention table (when the experiment recorded them).
-REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop"]
-PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop"}
-PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach"}
+REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop", "power",
+                 "reverse_rate"]
+PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
+PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
+                   "sr_ranking", "sr_against", "baseline_sr"}
+POWER_CAPTION = ("Power and detectable drop: for the two-sided test in the p vs baseline column (5%), under the model "
+                 "that each baseline success is lost with probability q and each baseline failure gained at the table's "
+                 "reverse-flip rate (observed over its conditions; 10% assumed where the baseline never failed), the K "
+                 "features of a row flipping the same seeds (the least favourable case); detectable drop: the smallest "
+                 "net drop found with 80% power; power: at a 15 pp drop.")
 
 
 @dataclass
@@ -108,13 +122,15 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
         if col in skip:
             continue
         lo, hi = f"{col}_lo", f"{col}_hi"
-        head = HEADERS.get(col, col)
+        head = f"{HEADERS.get(col[:-5], col[:-5])} (Holm)" if col.endswith("_holm") else HEADERS.get(col, col)
         if lo in df.columns and hi in df.columns:
             out[head] = [("no reach" if nr and _is_delta(col) else format_interval(v, a, b, delta=_is_delta(col), missing="not run"))
                          for v, a, b, nr in zip(df[col], df[lo], df[hi], no_reach)]
             skip |= {lo, hi}
         elif col == "ranking":
             out[head] = [RANKING_TITLES.get(str(v), str(v)) for v in df[col]]
+        elif col == "matched_to":  # a control row's informed ranking; empty (NaN once read back) on the others
+            out[head] = [RANKING_TITLES.get(v, v) if isinstance(v, str) and v else "—" for v in df[col]]
         else:
             out[head] = [_fmt_scalar(col, v) for v in df[col]]
     return pd.DataFrame(out)
@@ -250,7 +266,8 @@ def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd
 def zero_out_table(run: RunData) -> ReportTable | None:
     """tab:causal-results-summary with intervals and p-values against random-alive."""
     keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
-            "delta_sr_hi", "p_vs_random_features", "p_vs_random_seeds", "path_divergence", "steps_to_success", *REACH_COLUMNS]
+            "delta_sr_hi", "matched_to", "p_vs_random_seeds", "p_vs_matched_random_seeds", "p_vs_random_direction_seeds",
+            "path_divergence", "steps_to_success", *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
     data = _concat(frames)
     if data is None:
@@ -258,13 +275,13 @@ def zero_out_table(run: RunData) -> ReportTable | None:
     return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
         "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
-        "paired 95% interval; p-values test whether the ranking's features lower SR more than random-alive's "
-        "(permutation over features; sign-flip over seeds). Path divergence: mean distance of the end-effector path "
+        "paired 95% interval; p vs random (seeds): two-sided sign-flip test over seeds of the ranking's per-seed "
+        "K-mean against random-alive's (the feature-permutation p of the experiment's CSV, whose floor is 1/C(2K, K), "
+        "is not shown). Path divergence: mean distance of the end-effector path "
         "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
         "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
-        "action change against the paired baseline; p vs baseline: sign-flip test over seeds (exact McNemar for one "
-        "feature); detectable drop: the smallest ΔSR these pairs detect with 80% power at one-sided 5%. A ranking whose "
-        "features never fire shows \"no reach\"."))
+        "action change against the paired baseline; p vs baseline: two-sided sign-flip test over seeds of the per-seed "
+        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"."))
 
 
 def overlap_table(run: RunData) -> ReportTable | None:
@@ -350,7 +367,9 @@ def joint_dropout_table(run: RunData) -> ReportTable | None:
     return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
         "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
         "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
-        "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds."))
+        "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
+        "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
+        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."))
 
 
 def steering_table(run: RunData) -> ReportTable | None:
@@ -421,7 +440,57 @@ def timings_table(run: RunData) -> ReportTable | None:
         "show the time of the run that made them. The report's own build appears from the next build on."))
 
 
+def holm_adjust(tables: dict[str, ReportTable | None]) -> dict[str, int]:
+    """Add ``<p column>_holm`` beside every p-value column of every table: Holm's adjustment within each policy's
+    family (every p-value the report shows for that policy, the primary contrast's excepted). Returns the family
+    size per policy."""
+    cells: dict[str, list[tuple[str, int, str]]] = {}
+    for tid, t in tables.items():
+        if t is None or "policy" not in t.data.columns:
+            continue
+        for col in [c for c in t.data.columns if c.startswith("p_") and c not in HOLM_EXCLUDED and not c.endswith("_holm")]:
+            vals = np.asarray(pd.to_numeric(t.data[col], errors="coerce"), dtype=float)
+            for i in np.flatnonzero(np.isfinite(vals)):
+                cells.setdefault(str(t.data["policy"].iloc[i]), []).append((tid, int(i), col))
+    sizes = {}
+    for policy, where in cells.items():
+        adj = stats.holm([float(cast(ReportTable, tables[tid]).data[col].iloc[i]) for tid, i, col in where])
+        sizes[policy] = len(where)
+        for (tid, i, col), a in zip(where, adj):
+            t = cast(ReportTable, tables[tid])
+            hc = f"{col}_holm"
+            if hc not in t.data.columns:
+                t.data.insert(int(t.data.columns.get_loc(col)) + 1, hc, np.nan)  # pyright: ignore[reportArgumentType]
+            t.data.loc[t.data.index[i], hc] = a
+    for t in tables.values():
+        if t is not None and any(c.endswith("_holm") for c in t.data.columns):
+            t.caption += (" Columns marked (Holm) hold each p-value adjusted by Holm's method within its policy's "
+                          "family: every p-value this report shows for that policy except the primary contrast's.")
+    return sizes
+
+
+def primary_contrast_table(run: RunData) -> ReportTable | None:
+    """The pre-registered primary contrast of each sub-run that declared one."""
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("primary_contrast", "primary_contrast")
+        if df is None or not len(df):
+            continue
+        frames.append(_with_keys(df, policy=sub.label))
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("primary_contrast", "Primary contrast (pre-registered)", data, missing=missing, caption=(
+        "The one test declared in the study's config before any trial ran: the top-K zero-out of one ranking against "
+        "another's at the declared site, ΔSR = mean SR(ranking) − mean SR(against) over the shared seeds with a paired "
+        "95% interval, a two-sided sign-flip test over seeds at the declared α, outside the Holm families. Verdict: "
+        "supported (rejects, ranking lower), contradicted (rejects, ranking higher), not detected (with the difference "
+        "the test detects at 80% power, simulating this test with the against ranking's observed loss rate and the "
+        "run's reverse-flip rate), no reach (the ranking's edits never fired)."))
+
+
 BUILDERS = {
+    "primary_contrast": primary_contrast_table,
     "sae_fidelity": fidelity_table, "event_stats": event_stats_table, "zero_out": zero_out_table,
     "ranking_overlap": overlap_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
     "target_offtarget": target_offtarget_table, "joint_dropout": joint_dropout_table, "steering": steering_table,
@@ -429,8 +498,10 @@ BUILDERS = {
 }
 
 
-def headline(run: RunData) -> list[dict]:
-    """Per sub-run: raw SR, hooked SR per site and ΔSR per ranking with intervals (numbers, for the summary)."""
+def headline(run: RunData, tables: dict[str, ReportTable | None] | None = None) -> list[dict]:
+    """Per sub-run: raw SR, hooked SR per site, the primary contrast, and ΔSR per ranking with intervals and the
+    seed-level p vs baseline (Holm-adjusted where ``tables`` went through :func:`holm_adjust`)."""
+    zo_rep = (tables or {}).get("zero_out")
     out = []
     for sub in run.subruns:
         item: dict = {"policy": sub.label, "hooked": [], "zero_out": []}
@@ -442,13 +513,29 @@ def headline(run: RunData) -> list[dict]:
             item["n_trials"] = int(r["n"]) if "n" in r else None
             for _, r in fid.iterrows():
                 item["hooked"].append({"site": r["site"], "sr": [float(r["hooked_sr"]), float(r["hooked_sr_lo"]), float(r["hooked_sr_hi"])]})
+        prim = sub.table("primary_contrast", "primary_contrast")
+        if prim is not None and len(prim):
+            from eventsae.experiments.defs.primary_contrast import describe
+
+            item["primary"] = {"site": str(prim.iloc[0]["site"]), "text": describe(prim.iloc[0]),
+                               "verdict": str(prim.iloc[0]["verdict"])}
+        elif sub.skipped("primary_contrast"):
+            item["primary"] = {"site": "", "text": f"not tested: {sub.skipped('primary_contrast')}", "verdict": "not tested"}
         zo = sub.table("zero_out", "zero_out_summary")
         if zo is not None and len(zo):
-            item["zero_out_site"] = _experiment_site(sub, "zero_out")
+            site = _experiment_site(sub, "zero_out")
+            item["zero_out_site"] = site
+            holm_p: dict = {}
+            if zo_rep is not None and "p_vs_baseline_holm" in zo_rep.data.columns:
+                mine = zo_rep.data[(zo_rep.data["policy"] == sub.label) & (zo_rep.data["site"] == (site or ""))]
+                holm_p = dict(zip(mine["ranking"], mine["p_vs_baseline_holm"]))
             for _, r in _ordered_rankings(zo, []).iterrows():
+                if r["ranking"] not in RANKINGS:  # the matched controls are in the zero-out table
+                    continue
                 item["zero_out"].append({"ranking": r["ranking"], "sr": float(r["sr"]),
                                          "delta_sr": [float(r["delta_sr"]), float(r["delta_sr_lo"]), float(r["delta_sr_hi"])],
-                                         "p_vs_random": float(r["p_vs_random_features"]) if "p_vs_random_features" in r else None})
+                                         "p_vs_baseline": float(r["p_vs_baseline"]) if "p_vs_baseline" in r else None,
+                                         "p_vs_baseline_holm": holm_p.get(r["ranking"])})
         out.append(item)
     return out
 
@@ -457,4 +544,4 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "BUILDERS", "display_frame", "markdown", "headline", "RANKING_TITLES"]
+__all__ = ["ReportTable", "BUILDERS", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]

@@ -10,7 +10,7 @@ from pydantic import Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.defs.zero_out import ZeroOutConfig
+from eventsae.experiments.defs.zero_out import TopKConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
@@ -32,7 +32,7 @@ from eventsae.ranking import RANKING_TITLES
 from eventsae.ranking.scoring import RankingResult
 
 
-class AlphaSweepConfig(ZeroOutConfig):
+class AlphaSweepConfig(TopKConfig):
     rankings: RankingNames = Field(default_factory=lambda: study_default("alpha_rankings"), description="rankings swept")
     alphas: list[float] = Field(default_factory=lambda: study_default("alphas"), description="values of α swept")
 

@@ -108,12 +108,13 @@ def _study(ex) -> str:
     t = run_planned(SPEC, ex.trials, cfg, offline=offline)[1]["fidelity"]
     choice = choose_site(t, sites)
     streams = sorted({site_stream(s) for s in sites})
-    choice["per_stream"] = {st: choose_site(t, [s for s in sites if site_stream(s) == st])["site"] for st in streams}
+    per = {st: choose_site(t, [s for s in sites if site_stream(s) == st])["site"] for st in streams}
+    choice["per_stream"] = {st: s for st, s in per.items() if s is not None}
     atomic_write_json(layout.site_choice, choice)
     r = t.iloc[0]
     return (f"raw SR {100 * r['raw_sr']:.0f}%; hooked SR " +
             ", ".join(f"{s.split('.blocks.')[0]}.{s.split('.blocks.')[1].split('.')[0]} {100 * h:.0f}%"
-                      for s, h in zip(t["site"], t["hooked_sr"])) + f"; intervention site {choice['site']}")
+                      for s, h in zip(t["site"], t["hooked_sr"])) + f"; intervention site {choice['site'] or 'none (every site refused by the Hooked SR gate)'}")
 
 
 def _cli(setting: TrialSetting, cfg: FidelityConfig) -> dict[str, pd.DataFrame]:

@@ -6,7 +6,12 @@ intervention site, in the study), each a fraction of that site's alive features,
 dictionary whose usage is heavy-tailed a uniform draw of 16 (or 64) features mostly picks rare ones, and the code
 mass it removes depends on whether it happens to hold one of the few high-mass features (on the token VLA's
 ``blocks.0``: 1.2% median, 10-90% range 0.3-3.1% for 16 features; 5.7%, 3.2-10.5% for 64), so one draw says little;
-a quarter of the alive features removes 24.7% (19.0-31.0%) (docs/results.md, "Joint dropout")."""
+a quarter of the alive features removes 24.7% (19.0-31.0%) (docs/results.md, "Joint dropout").
+
+Each dose draw has a random-direction control (``dose_controls``): the ``redirect`` condition of the same features,
+which moves every token by as much as the dropout does (the same ‖Δx‖/‖x‖) but in a random direction; its row has
+``intervention`` = ``random_direction`` beside the dose row's ``dropout``, and the dose row carries the seed-level
+two-sided p of the dose against it (``p_vs_control_seeds``)."""
 
 from __future__ import annotations
 
@@ -46,6 +51,8 @@ class JointDropoutConfig(BaseModel):
                              description="seeds of the feature draws, one condition each")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
+    dose_controls: bool = Field(default=True, description=(
+        "run each dose draw's features also as a random-direction edit of the same size (its control row)"))
 
     @field_validator("dose_site")
     @classmethod
@@ -71,14 +78,20 @@ def plan_joint_dropout(cfg: JointDropoutConfig, engine: EngineConfig, active: di
     reqs, layout = [], []
     for site in cfg.sites:
         n_alive = int(np.asarray(active[site], dtype=bool).sum())
-        counts = [cfg.n_features] + ([dose_count(q, n_alive) for q in cfg.dose_fractions] if site == dose_site else [])
-        for n in dict.fromkeys(counts):
+        doses = [dose_count(q, n_alive) for q in cfg.dose_fractions] if site == dose_site else []
+        for n in dict.fromkeys([cfg.n_features] + doses):
+            controls = []
             for s in cfg.seeds:
                 feats = tuple(sample_active_features(active[site], n, s))
                 c = Condition(kind="dropout", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
                 reqs.append(c)
-                layout.append({"site": site, "n_features": n, "n_alive": n_alive, "seed": s, "features": list(feats),
-                               "condition": c.id})
+                row = {"site": site, "n_features": n, "n_alive": n_alive, "seed": s, "features": list(feats)}
+                layout.append({**row, "intervention": "dropout", "condition": c.id})
+                if cfg.dose_controls and n in doses:
+                    c = Condition(kind="redirect", site=site, features=feats, alpha=0.0, token_kind=cfg.token_kind, seed=s)
+                    reqs.append(c)
+                    controls.append({**row, "intervention": "random_direction", "condition": c.id})
+            layout += controls
     return ExperimentPlan("joint_dropout", reqs, layout)
 
 
@@ -88,12 +101,17 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
     lay = pd.DataFrame(plan.layout)
     if "n_features" not in lay.columns:  # plans written before dose responses
         lay["n_features"] = [len(f) for f in lay["features"]]
+    if "intervention" not in lay.columns:  # plans written before the dose controls
+        lay["intervention"] = "dropout"
     rows = []
-    for (site, n), g in lay.groupby(["site", "n_features"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
+    per_episode: dict[tuple, np.ndarray] = {}  # (site, n, intervention) -> [n_episodes] mean over draws
+    for (site, n, kind), g in lay.groupby(["site", "n_features", "intervention"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
         Y, base, _ = paired_outcomes(trials, list(g["condition"]))
         per_seed = Y.mean(axis=1)
+        per_episode[(site, n, kind)] = Y.mean(axis=0)
         n_alive = int(g["n_alive"].iloc[0]) if "n_alive" in g else None
-        rows.append({"site": site, "n_features": int(n), "fraction_of_alive": n / n_alive if n_alive else np.nan,
+        rows.append({"site": site, "n_features": int(n), "intervention": kind,
+                     "fraction_of_alive": n / n_alive if n_alive else np.nan,
                      "n_seeds": len(g),
                      **sr_columns("baseline_sr", base), "dropout_sr_mean": float(per_seed.mean()),
                      "dropout_sr_sd": float(per_seed.std(ddof=1)) if len(g) > 1 else np.nan,
@@ -101,6 +119,11 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
                      **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr"),
                      **power_columns(Y, base, seed), "per_seed_sr": json.dumps([round(float(v), 4) for v in per_seed]),
                      **finer_columns(trials_p, list(g["condition"]))})
+    for row in rows:
+        ctl = per_episode.get((row["site"], row["n_features"], "random_direction"))
+        row["p_vs_control_seeds"] = (stats.paired_signflip_pvalue(per_episode[(row["site"], row["n_features"], "dropout")],
+                                                                  ctl, alternative="two-sided", seed=seed)
+                                     if row["intervention"] == "dropout" and ctl is not None else np.nan)
     return {"joint_dropout": pd.DataFrame(rows)}
 
 
@@ -115,7 +138,8 @@ def study_config(x, sites: list[str], main_site: str, token_kind: str | None) ->
 def _study(ex) -> str:
     cfg = study_config(ex.x, list(ex.plan.sites), ex.main_site, ex.plan.token_kind)
     t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
-    return ", ".join(f"{s} ({n} features): ΔSR {100 * d:+.1f} pp" for s, n, d in zip(t["site"], t["n_features"], t["delta_sr"]))
+    return ", ".join(f"{s} ({n} features{', random direction' if k == 'random_direction' else ''}): ΔSR {100 * d:+.1f} pp"
+                     for s, n, k, d in zip(t["site"], t["n_features"], t["intervention"], t["delta_sr"]))
 
 
 def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> ExperimentPlan:

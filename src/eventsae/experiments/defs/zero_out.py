@@ -1,9 +1,17 @@
-"""Zero-out of each ranking's top-K features (tab:causal-results-summary) and per feature (tab:pi05-topk)."""
+"""Zero-out of each ranking's top-K features (tab:causal-results-summary) and per feature (tab:pi05-topk).
+
+Beside random-alive (uniform over the alive features, mostly rare and small ones, so it barely edits), each
+informed ranking R named in ``matched_controls`` gets two controls of its own, rows of the same summary:
+``matched_random:R`` zeroes, one at a time, K alive features matched to R's top-K in code mass and firing rate
+(:func:`eventsae.ranking.scoring.matched_random`), and ``random_direction:R`` applies each of R's zero-outs at its
+own size, token by token, in a random direction (the ``redirect`` condition): the same tokens, the same
+‖Δx‖/‖x‖, no feature. Each informed row carries a seed-level two-sided p against either control.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
 import pandas as pd
@@ -14,6 +22,7 @@ from eventsae.experiments.db import TrialDB
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
+    InformedRankingNames,
     RankingNames,
     Seed,
     TokenSet,
@@ -25,23 +34,64 @@ from eventsae.experiments.tables import (
     finer_columns,
     paired_outcomes,
     power_columns,
+    reverse_flip_rate,
     site_rankings,
     sr_columns,
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import EngineConfig
-from eventsae.ranking import RANKING_TITLES, RANKINGS
-from eventsae.ranking.scoring import RankingResult
+from eventsae.experiments.trials import Condition, EngineConfig
+from eventsae.ranking import INFORMED_RANKINGS, MATCHED_CONTROLS, RANKING_TITLES, RANKINGS, control_name, split_control
+from eventsae.ranking.scoring import RankingResult, matched_random
 
 
-class ZeroOutConfig(BaseModel):
+class TopKConfig(BaseModel):
+    """The fields of every experiment on each ranking's top-K features at one site."""
+
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
     k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     rankings: RankingNames = Field(default_factory=lambda: list(RANKINGS), description="rankings whose top-K are zeroed")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
+
+
+class ZeroOutConfig(TopKConfig):
+    matched_controls: InformedRankingNames = Field(
+        default_factory=lambda: study_default("matched_controls"), description=(
+            "informed rankings (of those zeroed) that get a matched-random row (features matched in code mass and "
+            "firing rate) and a random-direction row (the same edits in a random direction); empty: none"))
+    control_seed: Seed = Field(default=study_default("seed"), description=(
+        "seed of the matched-random draws; feature f's random direction is drawn with control_seed + f"))
+
+
+def control_plan(cfg: ZeroOutConfig, rk: RankingResult, ranked: dict[str, list[int]]
+                 ) -> tuple[list[Condition], list[dict]]:
+    """Conditions and layout of the matched controls of each ranking in both ``cfg.matched_controls`` and ``ranked``
+    (its top-K features): ``matched_random:<R>`` (alive features matched to R's top-K, outside every informed
+    top-K, zeroed one at a time) and ``random_direction:<R>`` (each of R's zero-outs redirected, alpha 0)."""
+    names = [r for r in cfg.matched_controls if r in ranked]
+    if not names:
+        return [], []
+    kk = len(ranked[names[0]])
+    informed = set().union(*(rk.rankings[r][:kk] for r in INFORMED_RANKINGS))
+    rate = rk.firing_rate()
+    reqs, layout = [], []
+    for name in names:
+        targets = ranked[name]
+        picks = matched_random(rk.R_task, rate, rk.alive, targets, informed, cfg.control_seed)
+        for r, (t, f) in enumerate(zip(targets, picks), 1):
+            c = zero_condition(cfg.site, f, cfg.token_kind)
+            reqs.append(c)
+            layout.append({"ranking": control_name("matched_random", name), "rank": r, "feature": int(f),
+                           "condition": c.id, "matched_to": name, "target_feature": int(t)})
+        for r, f in enumerate(targets, 1):
+            c = Condition(kind="redirect", site=cfg.site, features=(int(f),), alpha=0.0, token_kind=cfg.token_kind,
+                          seed=cfg.control_seed + int(f))
+            reqs.append(c)
+            layout.append({"ranking": control_name("random_direction", name), "rank": r, "feature": int(f),
+                           "condition": c.id, "matched_to": name, "target_feature": int(f)})
+    return reqs, layout
 
 
 def plan_zero_out(cfg: ZeroOutConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:
@@ -52,13 +102,15 @@ def plan_zero_out(cfg: ZeroOutConfig, engine: EngineConfig, rankings: RankingRes
             c = zero_condition(cfg.site, f, cfg.token_kind)
             reqs.append(c)
             layout.append({"ranking": name, "rank": r, "feature": int(f), "condition": c.id})
-    return ExperimentPlan("zero_out", reqs, layout, {"site": cfg.site})
+    c_reqs, c_layout = control_plan(cfg, rankings, ranked)
+    return ExperimentPlan("zero_out", reqs + c_reqs, layout + c_layout, {"site": cfg.site})
 
 
 def ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[dict], seed: int,
                     group_keys: Sequence[str] = ("ranking",)) -> pd.DataFrame:
     """One row per group of the layout (a ranking): SR, paired ΔSR, power, finer measures, p vs random-alive."""
     lay = pd.DataFrame(layout)
+    rr = reverse_flip_rate(*paired_outcomes(trials, list(lay["condition"]))[:2])[0]  # the table's pooled rate
     rows = []
     per_feature_delta: dict[tuple, np.ndarray] = {}
     per_seed_mean: dict[tuple, np.ndarray] = {}
@@ -69,7 +121,7 @@ def ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[d
         per_seed_mean[key] = Y.mean(axis=0)
         d = stats.paired_mean_delta_interval(Y, base, seed=seed)
         rows.append({**dict(zip(group_keys, key)), "K": len(g), **sr_columns("baseline_sr", base),
-                     **sr_columns("sr", Y), **d.as_dict("delta_sr"), **power_columns(Y, base, seed),
+                     **sr_columns("sr", Y), **d.as_dict("delta_sr"), **power_columns(Y, base, seed, rr),
                      **finer_columns(trials_p, list(g["condition"]))})
     out = pd.DataFrame(rows)
     # p-values against random-alive (at the same values of the other group keys)
@@ -77,31 +129,70 @@ def ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[d
     for row in rows:
         key = tuple(row[k] for k in group_keys)
         rnd = ("random_alive",) + key[1:]
-        if key[0] == "random_alive" or rnd not in per_feature_delta:
+        if key[0] == "random_alive" or split_control(key[0]) or rnd not in per_feature_delta:  # controls: none
             p_feat.append(np.nan)
             p_seed.append(np.nan)
             continue
         p_feat.append(stats.feature_permutation_pvalue(per_feature_delta[key], per_feature_delta[rnd], seed=seed))
-        p_seed.append(stats.paired_signflip_pvalue(per_seed_mean[key], per_seed_mean[rnd], seed=seed))
+        p_seed.append(stats.paired_signflip_pvalue(per_seed_mean[key], per_seed_mean[rnd], alternative="two-sided",
+                                                   seed=seed))
     out["p_vs_random_features"] = p_feat
     out["p_vs_random_seeds"] = p_seed
+    if group_keys[0] == "ranking":
+        for col, vals in control_columns(rows, per_seed_mean, group_keys, seed).items():
+            out[col] = vals
     if "ranking" in out:
         out.insert(0, "ranking_title", out["ranking"].map(RANKING_TITLES))  # pyright: ignore[reportArgumentType]
     return out
+
+
+def control_columns(rows: list[dict], per_seed_mean: dict[tuple, np.ndarray], group_keys: Sequence[str], seed: int
+                    ) -> dict[str, list]:
+    """``matched_to`` (the informed ranking a control row is matched to, "" for the rankings' own rows) and, on each
+    informed ranking's row, ``p_vs_<control>_seeds``: the seed-level two-sided sign-flip p of its per-seed mean
+    outcomes against those of its matched-random and random-direction rows (NaN where the control was not run)."""
+    cols: dict[str, list] = {"matched_to": [], **{f"p_vs_{c}_seeds": [] for c in MATCHED_CONTROLS}}
+    for row in rows:
+        key = tuple(row[k] for k in group_keys)
+        ctl = split_control(key[0])
+        cols["matched_to"].append(ctl[1] if ctl else "")
+        for c in MATCHED_CONTROLS:
+            other = (control_name(c, key[0]),) + key[1:] if key[0] in INFORMED_RANKINGS else None
+            cols[f"p_vs_{c}_seeds"].append(
+                stats.paired_signflip_pvalue(per_seed_mean[key], per_seed_mean[other], alternative="two-sided", seed=seed)
+                if other in per_seed_mean else np.nan)
+    return cols
 
 
 def tables_zero_out(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
     trials = db.trials()
     trials_p = db.trials(with_paths=True)
     summary = ranking_summary(trials, trials_p, plan.layout, seed)
+    rr = reverse_flip_rate(*paired_outcomes(trials, [it["condition"] for it in plan.layout])[:2])[0]
     per = []
     for item in plan.layout:
         Y, base, _ = paired_outcomes(trials, [item["condition"]])
         per.append({"ranking": item["ranking"], "rank": item["rank"], "feature": item["feature"],
                     **sr_columns("sr", Y[0]),
-                    **stats.paired_delta_interval(Y[0], base).as_dict("delta_sr"), **power_columns(Y[0], base, seed),
+                    **stats.paired_delta_interval(Y[0], base).as_dict("delta_sr"), **power_columns(Y[0], base, seed, rr),
                     **finer_columns(trials_p, item["condition"])})
-    return {"zero_out_summary": summary, "zero_out_per_feature": pd.DataFrame(per)}
+    return {"zero_out_summary": summary, **per_feature_tables(pd.DataFrame(per), plan.layout)}
+
+
+def per_feature_tables(per: pd.DataFrame, layout: list[dict]) -> dict[str, pd.DataFrame]:
+    """``per`` (one row per layout entry, in its order) split into ``zero_out_per_feature`` (the rankings' own rows)
+    and, when the plan has controls, ``zero_out_controls_per_feature`` (their rows, with the informed ranking and the
+    feature each is matched to)."""
+    lay = pd.DataFrame(layout)
+    ctl = lay["ranking"].map(lambda r: split_control(r) is not None).to_numpy(bool)
+    # a boolean row selection of a frame is a frame (pandas' annotations leave it open)
+    out = {"zero_out_per_feature": cast(pd.DataFrame, per[~ctl]).reset_index(drop=True)}
+    if ctl.any():
+        c = cast(pd.DataFrame, per[ctl]).copy()
+        c.insert(1, "matched_to", lay.loc[ctl, "matched_to"].to_numpy())
+        c.insert(4, "target_feature", lay.loc[ctl, "target_feature"].to_numpy().astype(int))
+        out["zero_out_controls_per_feature"] = c.reset_index(drop=True)
+    return out
 
 
 def summary_line(summary: pd.DataFrame) -> str:
@@ -111,7 +202,8 @@ def summary_line(summary: pd.DataFrame) -> str:
 
 
 def _study(ex) -> str:
-    cfg = ZeroOutConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+    cfg = ZeroOutConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
+                        matched_controls=list(ex.x.matched_controls), control_seed=ex.x.seed)
     return summary_line(run_planned(SPEC, ex.trials, cfg)[1]["zero_out_summary"])
 
 
@@ -123,5 +215,6 @@ SPEC = register_experiment(ExperimentSpec(
     name="zero_out", title="Zero-out of each ranking's top-K features (tab:causal-results-summary, tab:pi05-topk).",
     Config=ZeroOutConfig, plan=_plan, tables=tables_zero_out, seeded_tables=True, study=_study,
     table_titles={"zero_out_summary": "Zero-out per ranking (tab:causal-results-summary)",
-                  "zero_out_per_feature": "Per-feature top-K zero-out (tab:pi05-topk)"},
+                  "zero_out_per_feature": "Per-feature top-K zero-out (tab:pi05-topk)",
+                  "zero_out_controls_per_feature": "Per-feature matched controls of the zero-out"},
     enabled=lambda x, plan: x.zero_out))

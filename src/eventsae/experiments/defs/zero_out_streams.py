@@ -14,6 +14,7 @@ from eventsae.experiments.defs import zero_out
 from eventsae.experiments.registry import (
     ExperimentSkipped,
     ExperimentSpec,
+    InformedRankingNames,
     Seed,
     TokenSet,
     get_experiment,
@@ -30,16 +31,21 @@ class ZeroOutStreamsConfig(BaseModel):
     k: int | None = Field(default=None, gt=0, description="top-K per ranking (default: the rankings' K)")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
+    matched_controls: InformedRankingNames = Field(
+        default_factory=lambda: study_default("matched_controls"),
+        description="informed rankings with matched-random and random-direction rows (empty: none)")
 
 
 def other_stream_sites(run_dir) -> dict[str, str]:
-    """stream -> its best site by Hooked SR, for every stream but the intervention site's (from the site choice)."""
+    """stream -> its site by the site rule (config order, Hooked SR gate), for every stream but the intervention site's (from the site choice)."""
     from eventsae.experiments.study_runner import site_stream
 
     path = RunLayout(run_dir).site_choice
     if not path.exists():
         raise RunDirError(f"{path}: no site choice; the study's fidelity experiment writes it")
     choice = rundir.read_json(path)
+    if choice["site"] is None:
+        raise ExperimentSkipped("every recorded site fails the Hooked SR gate (experiments/site_choice.json)")
     main_stream = site_stream(choice["site"])
     return {st: s for st, s in choice.get("per_stream", {}).items() if st != main_stream}
 
@@ -52,13 +58,15 @@ def run_streams(setting: TrialSetting, cfg: ZeroOutStreamsConfig) -> dict[str, d
     spec = get_experiment("zero_out")
     out = {}
     for stream, s in sorted(others.items()):
-        site_cfg = zero_out.ZeroOutConfig(site=s, k=cfg.k, token_kind=cfg.token_kind, seed=cfg.seed)
+        site_cfg = zero_out.ZeroOutConfig(site=s, k=cfg.k, token_kind=cfg.token_kind, seed=cfg.seed,
+                                          matched_controls=list(cfg.matched_controls), control_seed=cfg.seed)
         out[s] = run_planned(spec, setting, site_cfg, name=f"zero_out__{stream}")[1]
     return out
 
 
 def _study(ex) -> str:
-    cfg = ZeroOutStreamsConfig(k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+    cfg = ZeroOutStreamsConfig(k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
+                               matched_controls=list(ex.x.matched_controls))
     tables = run_streams(ex.trials, cfg)
     return "; ".join(f"{s}: " + zero_out.summary_line(t["zero_out_summary"]) for s, t in tables.items())
 
