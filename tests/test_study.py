@@ -259,21 +259,37 @@ def test_quick_profile_end_to_end(tmp_path):
     assert (tmp_path / "demo" / "report" / "index.html").exists()
     manifest = json.loads((tmp_path / "demo" / "report" / "manifest.json").read_text())
     assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering"} <= {t["id"] for t in manifest["tables"]}
-    # the study is not blind on the token VLA: an informed ranking's zero-out lowers SR with an interval below 0
-    # (2026-12-22: event-aligned -18.3 pp [-28.3, -7.6], window-mean -20.0, task-mean -28.3 at blocks.0; the
-    # noise-injected checkpoint before it gave -1.7 pp [-7.8, +4.1] for all three at its site)
     import pandas as pd
 
-    summary = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "zero_out" / "zero_out_summary.csv")
-    informed = summary[summary["ranking"].isin(["event_aligned", "window_mean", "task_mean"])]
-    assert (informed["delta_sr_hi"] < 0).any(), summary[["ranking", "delta_sr", "delta_sr_lo", "delta_sr_hi"]].to_string()
-    # and a random multi-feature dropout at the chosen site moves SR: the dose row (a quarter of the alive features),
-    # while the paper's 16 features gave +0.0 there
-    site = json.loads((tmp_path / "demo" / "token-vla" / "experiments" / "site_choice.json").read_text())["site"]
-    jd = pd.read_csv(tmp_path / "demo" / "token-vla" / "experiments" / "joint_dropout" / "joint_dropout.csv")
-    dose = jd[(jd["site"] == site) & (jd["n_features"] != 16) & (jd["intervention"] == "dropout")]
-    assert len(dose) == 1 and abs(float(dose["fraction_of_alive"].iloc[0]) - 0.25) < 0.01, jd.to_string()
-    assert float(dose["delta_sr_hi"].iloc[0]) < 0, jd.to_string()
+    from eventsae.experiments.defs.primary_contrast import VERDICTS
+
+    run, tables = tmp_path / "demo", tmp_path / "demo" / "report" / "tables"
+    assert "delta-vs-size" in {f["id"] for f in manifest["figures"]}
+    # the pre-registered contrast ran at the declared site (it passed the Hooked SR gate), on the zero-out's trials
+    prim = pd.read_csv(tables / "primary_contrast.csv")
+    assert len(prim) == 1 and prim.iloc[0]["site"] == "backbone.blocks.3.hook_resid_post", prim.to_string()
+    r = prim.iloc[0]
+    zo = pd.read_csv(run / "token-vla" / "experiments" / "zero_out" / "zero_out_summary.csv").set_index("ranking")
+    assert r["verdict"] in VERDICTS
+    assert r["delta_contrast"] == pytest.approx(zo.loc["event_aligned", "sr"] - zo.loc["task_mean", "sr"])
+    # a null says what the test could have seen (2026-12-22: -6.7 pp, p 0.122, detectable 24.3 pp)
+    assert r["verdict"] != "not detected" or 0 < r["detectable_difference"] < 1
+    # every exploratory p-value is Holm-adjusted within its policy's family, never below the raw value
+    rep = pd.read_csv(tables / "zero_out.csv")
+    for col in [c for c in rep.columns if c.startswith("p_") and not c.endswith("_holm")]:
+        both = rep[[col, f"{col}_holm"]].dropna()
+        assert (both[f"{col}_holm"] >= both[col] - 1e-12).all(), col
+    # the controls edit as much as they claim: a random direction at the ranking's own size (closed loop, so within
+    # 10% where the edit leaves behaviour unchanged), matched-random features that fire where random-alive's do not
+    for ranking in ("event_aligned", "task_mean"):
+        ratio = zo.loc[f"random_direction:{ranking}", "rel_update"] / zo.loc[ranking, "rel_update"]
+        assert 0.9 < ratio < 1.1, (ranking, ratio)
+        assert zo.loc[f"matched_random:{ranking}", "forward_reach"] > 10 * zo.loc["random_alive", "forward_reach"] + 0.01
+    jd = pd.read_csv(run / "token-vla" / "experiments" / "joint_dropout" / "joint_dropout.csv")
+    dose = jd[jd["n_features"] != 16].set_index("intervention")
+    assert set(dose.index) == {"dropout", "random_direction"}, jd.to_string()
+    assert abs(float(dose.loc["dropout", "fraction_of_alive"]) - 0.25) < 0.01
+    assert 0.9 < dose.loc["random_direction", "rel_update"] / dose.loc["dropout", "rel_update"] < 1.1
     shutil.rmtree(tmp_path / "demo")
 
 

@@ -143,6 +143,31 @@ def test_zero_out_lowers_sr_where_its_random_direction_of_the_same_size_does_not
     assert "Random-direction (event-aligned)" in md and "Matched-random (event-aligned)" in md
 
 
+def test_primary_contrast_verdicts_on_planted_features(world):
+    """Event-aligned's top features (+x, +y) carry all motion on the action token, task-mean's (9, 13) never fire:
+    the contrast is supported; turned round it is contradicted; on the state token (edits never reach the action) it is
+    not detected, and says how large a difference its trials could have seen. Its conditions are the zero-out's."""
+    from eventsae.experiments.defs.primary_contrast import PrimaryContrastConfig, describe, plan_primary, verdict
+
+    rk, engine = world["rk"], world["engine"]
+    plan = plan_primary(PrimaryContrastConfig(site=TOY_SITE, token_kind="action"), engine, rk)
+    zero = plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk)
+    assert {i["condition"] for i in plan.layout} <= {i["condition"] for i in zero.layout}
+    row = _run(world, plan)["primary_contrast"].iloc[0]
+    assert row["verdict"] == "supported" and row["delta_contrast"] == pytest.approx(-0.5) and row["p_primary"] < 0.05
+    assert row["delta_contrast_hi"] < 0 and "supported" in describe(row)
+    back = plan_primary(PrimaryContrastConfig(site=TOY_SITE, token_kind="action", ranking="task_mean",
+                                              against="event_aligned"), engine, rk)
+    assert _run(world, back)["primary_contrast"].iloc[0]["verdict"] == "contradicted"
+    assert verdict(-0.5, 0.001, 0.05, 0.0) == "no reach"  # an arm whose edits never fired says nothing
+    state = plan_primary(PrimaryContrastConfig(site=TOY_SITE, token_kind="state"), engine, rk)
+    row = _run(world, state)["primary_contrast"].iloc[0]
+    assert row["verdict"] == "not detected" and row["delta_contrast"] == 0 and row["p_primary"] == 1
+    assert 0 < row["detectable_difference"] <= 1 and "80% power" in describe(row)
+    with pytest.raises(ValueError, match="two different rankings"):
+        PrimaryContrastConfig(site=TOY_SITE, ranking="task_mean")
+
+
 def test_zero_out_controls_need_firing_rates(world):
     import dataclasses
 

@@ -166,3 +166,27 @@ def test_control_rows_read_as_their_titles_and_the_size_figure_sits_with_the_zer
     rows = set(zo["ranking"])
     assert {f"{c}:{r}" for c in ("matched_random", "random_direction") for r in ("event_aligned", "window_mean", "task_mean")} <= rows
     assert list(zo["ranking"])[:4] == ["event_aligned", "window_mean", "task_mean", "random_alive"]  # controls after
+
+
+def test_holm_families_are_per_policy_and_leave_the_primary_contrast_alone():
+    import numpy as np
+    import pandas as pd
+
+    from eventsae.report.tables import ReportTable, holm_adjust
+    from eventsae.stats import holm
+
+    zo = ReportTable("zero_out", "z", pd.DataFrame({"policy": ["a", "a", "b"], "p_vs_baseline": [0.01, 0.04, 0.01],
+                                                    "p_vs_random_seeds": [0.02, np.nan, 0.5]}))
+    jd = ReportTable("joint_dropout", "j", pd.DataFrame({"policy": ["a"], "p_vs_baseline": [0.03]}))
+    prim = ReportTable("primary_contrast", "p", pd.DataFrame({"policy": ["a"], "p_primary": [0.01]}))
+    sizes = holm_adjust({"zero_out": zo, "joint_dropout": jd, "primary_contrast": prim, "none": None})
+    assert sizes == {"a": 4, "b": 2}
+    fam_a = holm([0.01, 0.04, 0.02, 0.03])  # a's four p-values across both tables, in the order they were collected
+    assert zo.data["p_vs_baseline_holm"].tolist()[:2] == pytest.approx([fam_a[0], fam_a[1]])
+    assert zo.data["p_vs_random_seeds_holm"].iloc[0] == pytest.approx(fam_a[2])
+    assert jd.data["p_vs_baseline_holm"].iloc[0] == pytest.approx(fam_a[3])
+    assert zo.data["p_vs_baseline_holm"].iloc[2] == pytest.approx(holm([0.01, 0.5])[0])  # b's family is its own
+    assert np.isnan(zo.data["p_vs_random_seeds_holm"].iloc[1])
+    assert list(prim.data.columns) == ["policy", "p_primary"]  # the pre-registered test stands alone
+    assert list(zo.data.columns)[:3] == ["policy", "p_vs_baseline", "p_vs_baseline_holm"]  # beside its raw column
+    assert "Holm" in zo.caption and "Holm" not in prim.caption

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
         profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
-                                                  "powered for a 15 pp drop) or paper (the paper's protocol sizes)."),
+                                                  "48 pairs per condition) or paper (the paper's protocol sizes)."),
         config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
                                                            "(a saved <run>/demo/config.json reproduces a run)."),
         stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),

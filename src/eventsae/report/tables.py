@@ -127,7 +127,7 @@ def display_frame(df: pd.DataFrame) -> pd.DataFrame:
             out[head] = [("no reach" if nr and _is_delta(col) else format_interval(v, a, b, delta=_is_delta(col), missing="not run"))
                          for v, a, b, nr in zip(df[col], df[lo], df[hi], no_reach)]
             skip |= {lo, hi}
-        elif col == "ranking":
+        elif col in ("ranking", "against"):
             out[head] = [RANKING_TITLES.get(str(v), str(v)) for v in df[col]]
         elif col == "matched_to":  # a control row's informed ranking; empty (NaN once read back) on the others
             out[head] = [RANKING_TITLES.get(v, v) if isinstance(v, str) and v else "—" for v in df[col]]
