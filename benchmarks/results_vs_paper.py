@@ -163,13 +163,13 @@ def fidelity(run: Path) -> None:
     if t is None:
         return
     print("### Fidelity and the site gate\n")
-    print("| policy | site | FVE | alive % | L0 | raw SR (%) | hooked SR (%) | ΔSR (pp) | p vs baseline (Holm) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| policy | site | FVE | alive % | L0 | raw SR (%) | hooked SR (%) | ΔSR (pp) |")
+    print("|---|---|---|---|---|---|---|---|")
     for _, r in t.iterrows():
         print(f"| {r['policy']} | `{r['site']}` | {r['fve']:.3f} | {r['alive_pct']:.1f} | {r['l0']:.1f} | "
               f"{pct(r['raw_sr'], r['raw_sr_lo'], r['raw_sr_hi'])} | "
               f"{pct(r['hooked_sr'], r['hooked_sr_lo'], r['hooked_sr_hi'])} | "
-              f"{pct(r['delta_sr'], r['delta_sr_lo'], r['delta_sr_hi'], signed=True)} | {pair(r, 'p_vs_baseline')} |")
+              f"{pct(r['delta_sr'], r['delta_sr_lo'], r['delta_sr_hi'], signed=True)} |")
     print()
     for sub in sorted(x for x in run.iterdir() if (x / "experiments" / "site_choice.json").exists()):
         c = json.loads((sub / "experiments" / "site_choice.json").read_text())
