@@ -217,6 +217,9 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     for col in ("p_vs_baseline", "p_vs_random_seeds"):
         both = zo[[col, f"{col}_holm"]].dropna()
         assert len(both) and (both[f"{col}_holm"] >= both[col] - 1e-12).all(), col
+    stab = pd.read_csv(run / "report" / "tables" / "ranking_stability.csv")  # every ranked site's split-half agreement
+    assert set(stab["ranking"]) == {"event_aligned", "window_mean", "task_mean"} and stab["agreement"].between(0, 1).all()
+    assert set(zip(stab["policy"], stab["site"])) == {(p.name, s) for p in cfg.policies for s in p.sites}
     prim = pd.read_csv(run / "tiny-token" / "experiments" / "primary_contrast" / "primary_contrast.csv")
     assert len(prim) == 1 and prim.iloc[0]["site"] == "backbone.blocks.1.hook_resid_post"
     assert prim.iloc[0]["verdict"] in ("supported", "contradicted", "not detected", "no reach")
@@ -247,7 +250,7 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("EVENTSAE_QUICK_DEMO_TEST"), reason="set EVENTSAE_QUICK_DEMO_TEST=1: the quick "
-                    "profile with the built-in policies takes ~15 minutes on 2 cores")
+                    "profile with the built-in policies takes ~20 minutes on 2 cores")
 def test_quick_profile_end_to_end(tmp_path):
     from typer.testing import CliRunner
 
@@ -258,7 +261,8 @@ def test_quick_profile_end_to_end(tmp_path):
     assert res.exit_code == 0, res.output
     assert (tmp_path / "demo" / "report" / "index.html").exists()
     manifest = json.loads((tmp_path / "demo" / "report" / "manifest.json").read_text())
-    assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering"} <= {t["id"] for t in manifest["tables"]}
+    assert {"sae_fidelity", "zero_out", "topk", "alpha_sweep", "steering", "primary_contrast",
+            "ranking_stability"} <= {t["id"] for t in manifest["tables"]}
     import pandas as pd
 
     from eventsae.experiments.defs.primary_contrast import VERDICTS

@@ -323,3 +323,67 @@ def test_events_must_match_codes(tmp_path):
         prepare_events(pd.concat([events, _ev([(0, "task", 500, "c_late", True)])]), codes, w=W)
     with pytest.raises(RunDirError, match="codes"):
         rank(tmp_path / "other", RankConfig(site="backbone.blocks.0.hook_resid_post"), progress=False)
+
+
+def test_half_scores_equal_the_formulas_on_the_half_alone(tmp_path):
+    """The split-half re-averages equal the Appendix D formulas applied to the half's events and episodes alone."""
+    from eventsae.ranking.stability import half_scores
+
+    rng = np.random.default_rng(3)
+    m, eps, rows = 23, {}, []
+    for e in range(8):
+        T = int(rng.integers(25, 45))
+        eps[e] = np.where(rng.random((T, m)) < 0.3, rng.gamma(2.0, 1.0, (T, m)), 0.0).astype(np.float32)
+        task = "a" if e < 4 else "b"
+        for _ in range(int(rng.integers(2, 5))):
+            rows.append((e, task, int(rng.integers(0, T)), f"{task}{int(rng.integers(0, 3))}", True))
+    events = _ev(rows)
+    codes = _codes_from(tmp_path, eps, step_chunk=16, feature_chunk=8)
+    prep = prepare_events(events, codes, w=W, block_steps=60)
+    s = score_features(codes, prep, w=W, block_features=8, event_batch=3, inner_features=3, keep_groups=True)
+    episodes, means = codes.episode_means()
+    lengths = codes.episodes.set_index("episode").loc[episodes, "length"].to_numpy()
+    half = np.isin(episodes, [0, 2, 5, 7])
+    got = half_scores(s, prep, means * lengths[:, None], lengths, episodes, half)
+    z = codes.read(0, codes.n_steps)
+    starts = dict(zip(codes.episodes["episode"], codes.episodes["start"]))
+    lens = dict(zip(codes.episodes["episode"], codes.episodes["length"]))
+    ref = reference_scores(z, starts, lens, events[events["episode"].isin([0, 2, 5, 7])], w=W)
+    np.testing.assert_allclose(got["event_aligned"], ref["R_event"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got["window_mean"], ref["R_window"], rtol=1e-5, atol=1e-6)
+    z_half = np.concatenate([eps[e] for e in (0, 2, 5, 7)])
+    np.testing.assert_allclose(got["task_mean"], z_half.mean(axis=0), rtol=1e-5)
+    with pytest.raises(ValueError, match="keep_groups"):
+        half_scores(score_features(codes, prep, w=W), prep, means, lengths, episodes, half)
+
+
+def test_split_half_stability_is_high_for_a_planted_feature_and_low_for_noise(tmp_path, events_writer):
+    """A pulse planted at every event of every episode tops event-aligned in every half (agreement 1); with the
+    pulse taken out, event-aligned's top-3 among pure-noise features changes from half to half (a control that
+    fails), while a constant high feature keeps task-mean's top-1 stable either way."""
+    rng = np.random.default_rng(0)
+    site = "backbone.blocks.0.hook_resid_post"
+    agg = AggregationConfig()
+
+    def run(planted: bool, root):
+        m, T, eps, rows = 40, 50, {}, []
+        for e in range(16):
+            task = "t0" if e < 8 else "t1"
+            z = (rng.random((T, m)) < 0.3) * rng.gamma(1.0, 0.3, (T, m))
+            t = np.arange(T)
+            for te in (12, 33):
+                if planted:
+                    z[:, 0] += 3.0 * np.exp(-0.5 * (t - te) ** 2)
+                rows.append((e, task, te, f"{task}-c{te}", True))
+            z[:, 1] += 5.0
+            eps[e] = z.astype(np.float32)
+        write_codes(codes_dir(root, site, agg), eps)
+        events_writer(root, _ev(rows))
+        out = rank(root, RankConfig(site=site, k=1 if planted else 3, stability_splits=20), progress=False)
+        return pd.read_csv(out / "stability.csv").set_index("ranking")
+
+    stab = run(True, tmp_path / "planted")
+    assert list(stab.index) == ["event_aligned", "window_mean", "task_mean"] and (stab["n_splits"] == 20).all()
+    assert stab.loc["event_aligned", "agreement"] == 1.0 and stab.loc["task_mean", "agreement"] == 1.0
+    noise = run(False, tmp_path / "noise")
+    assert noise.loc["event_aligned", "agreement"] < 0.6

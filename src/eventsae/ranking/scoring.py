@@ -80,6 +80,9 @@ class RankConfig(RankOptions):
     event_batch: int = Field(default=128, gt=0, description="events projected at once inside a tile")
     inner_features: int = Field(default=1024, gt=0, description="columns of a tile scored at once (cache blocking)")
     workers: int = Field(default=1, gt=0, description="threads scoring feature blocks in parallel (2 was slower than 1 on the shared 2-core test machine; see docs/benchmarks.md)")
+    stability_splits: int = Field(default=20, ge=0, description=(
+        "within-task half-splits of the episodes for the rankings' split-half top-K agreement (stability.csv; 0: "
+        "none)"))
 
 
 def templates(w: int) -> np.ndarray:
@@ -222,6 +225,10 @@ class Scores:
     alive: np.ndarray  # bool [m]
     clusters: pd.DataFrame  # rows of A and B
     rate: np.ndarray | None = None  # [m] fraction of scored steps with code > 0
+    # with keep_groups: each (cluster, episode) group's best-template score and window mean [n_groups, m] float32,
+    # whose means over a cluster's episodes are A and B (eventsae.ranking.stability re-averages them over subsets)
+    group_best: np.ndarray | None = None
+    group_mean: np.ndarray | None = None
 
 
 def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: int):
@@ -239,7 +246,7 @@ def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: i
 
 def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_features: int = 4096, event_batch: int = 128,
                    inner_features: int = 1024, workers: int = 1,
-                   progress: Callable[[int, int], None] | None = None) -> Scores:
+                   progress: Callable[[int, int], None] | None = None, keep_groups: bool = False) -> Scores:
     """A, B, R_event, R_window, R_task and the firing rate of every feature, streamed tile by tile.
 
     Per tile (a step block x ``block_features`` features, read while the previous tile is
@@ -251,11 +258,14 @@ def score_features(codes: CodesStore, prep: PreparedEvents, *, w: int, block_fea
     templates, and are added to the cluster sums of A and B. ``workers`` > 1 scores
     feature blocks in threads (memory grows by one tile and accumulator per worker).
     ``progress(done, total)``, if given, is called after each tile is scored (total: step
-    blocks x feature blocks), from the scoring threads but never two calls at once.
+    blocks x feature blocks), from the scoring threads but never two calls at once. ``keep_groups`` also keeps
+    every (cluster, episode) group's scores (``Scores.group_best``, ``group_mean``: 8 bytes per group and feature)
+    for the split-half stability of :mod:`eventsae.ranking.stability`.
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    scorer = _TileScorer(codes, prep, w=w, event_batch=event_batch, inner_features=inner_features)
+    scorer = _TileScorer(codes, prep, w=w, event_batch=event_batch, inner_features=inner_features,
+                         keep_groups=keep_groups)
     m = codes.n_features
     ranges = [(f0, min(f0 + block_features, m)) for f0 in range(0, m, block_features)]
     advance = _progress_counter(progress, len(prep.blocks) * len(ranges))
@@ -290,7 +300,8 @@ class _TileScorer:
     """The numeric kernel of :func:`score_features`: the sums of A and B per cluster, R_task, each feature's max and
     its count of steps with code > 0."""
 
-    def __init__(self, codes: CodesStore, prep: PreparedEvents, *, w: int, event_batch: int, inner_features: int) -> None:
+    def __init__(self, codes: CodesStore, prep: PreparedEvents, *, w: int, event_batch: int, inner_features: int,
+                 keep_groups: bool = False) -> None:
         self.codes, self.prep = codes, prep
         self.event_batch, self.inner_features = event_batch, inner_features
         L = 2 * w + 1
@@ -305,6 +316,9 @@ class _TileScorer:
         self.ev_group = prep.table["g"].to_numpy()
         self.block_ev = [np.flatnonzero(ev_block == b) for b in range(len(prep.blocks))]
         self.n_eps_r = prep.clusters["n_episodes"].to_numpy().astype(np.float64)
+        n_groups = len(prep.group_cluster)
+        self.group_best = np.zeros((n_groups, m), np.float32) if keep_groups else None
+        self.group_mean = np.zeros((n_groups, m), np.float32) if keep_groups else None
 
     def score_block(self, f0: int, f1: int, advance: Callable[[], None]) -> None:
         """Columns [f0, f1) of every output: disjoint per call, so blocks can run in threads."""
@@ -345,6 +359,9 @@ class _TileScorer:
         to_cluster = sp.csr_matrix((np.ones(r_of.size), (r_of, np.arange(r_of.size))), shape=(self.R, r_of.size))
         self.A_sum[:, f0:f1] += to_cluster @ best.astype(np.float64)
         self.B_sum[:, f0:f1] += to_cluster @ acc[:, 3].astype(np.float64)
+        if self.group_best is not None and self.group_mean is not None:  # a group lies in one step block
+            self.group_best[g_lo:g_hi, f0:f1] = best
+            self.group_mean[g_lo:g_hi, f0:f1] = acc[:, 3]
 
     def scores(self) -> Scores:
         """The scores from the sums, once every block is scored."""
@@ -354,7 +371,7 @@ class _TileScorer:
         n_r = prep.clusters["n_events"].to_numpy().astype(np.float64)
         return Scores(A=A, B=B, R_event=A.astype(np.float64).mean(axis=0), R_window=(n_r[:, None] * B).sum(axis=0) / n_r.sum(),
                       R_task=self.task_sum / self.codes.n_steps, alive=self.col_max > 0, clusters=prep.clusters,
-                      rate=self.fire_count / self.codes.n_steps)
+                      rate=self.fire_count / self.codes.n_steps, group_best=self.group_best, group_mean=self.group_mean)
 
 
 def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
@@ -518,7 +535,8 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     # so rankings of other codes are refused rather than silently reused.
     codes_cfg = rundir.read_json(codes.path / "config.json").get("config", {})
     rundir.prepare_stage(out, cfg.model_dump(mode="json") | {"codes": codes_cfg},
-                         ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers"),
+                         ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers",
+                                      "stability_splits"),
                          seeds={"random_alive": cfg.seed})
     if rundir.is_complete(out):
         log.info("rankings for %s are complete; skipping", cfg.site)
@@ -535,7 +553,8 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
             bar.update(task, completed=done, total=total)
 
         scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
-                                inner_features=cfg.inner_features, workers=cfg.workers, progress=show)
+                                inner_features=cfg.inner_features, workers=cfg.workers, progress=show,
+                                keep_groups=cfg.stability_splits > 0)
     ranks = make_rankings(scores, cfg.k, cfg.seed)
     clusters = scores.clusters.assign(
         phrase=[labels.get(c, {}).get("phrase", "") for c in scores.clusters["cluster"]],
@@ -554,6 +573,9 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
     atomic_write_text(out / "overlap.md", markdown_table(ov))
     atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
+    if cfg.stability_splits > 0:
+        stab = stability_table(scores, prep, codes, events, cfg)
+        atomic_write_text(out / "stability.csv", stab.to_csv(index=False))
     summary = {"n_events_scored": len(prep.table), "n_events_not_recurring": prep.n_not_recurring,
                "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
@@ -561,6 +583,20 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     rundir.mark_complete(out, summary)
     log.info("rankings %s: %s", cfg.site, json.dumps(summary))
     return out
+
+
+def stability_table(scores: Scores, prep: PreparedEvents, codes: CodesStore, events: pd.DataFrame,
+                    cfg: RankConfig) -> pd.DataFrame:
+    """The rankings' split-half top-K agreement (:mod:`eventsae.ranking.stability`); an episode's task is the one its
+    keyframe events name (episodes without events form one more group)."""
+    from eventsae.ranking.stability import split_half_stability
+
+    episodes, means = codes.episode_means()
+    lengths = codes.episodes.set_index("episode").loc[episodes, "length"].to_numpy().astype(np.int64)
+    task_of = events.drop_duplicates("episode").set_index("episode")["task"].astype(str)
+    tasks = np.array([task_of.get(int(e), "") for e in episodes], dtype=object)
+    return split_half_stability(scores, prep, means * lengths[:, None], lengths, np.asarray(episodes), tasks, cfg.k,
+                                n_splits=cfg.stability_splits, seed=cfg.seed)
 
 
 @dataclass
@@ -604,4 +640,5 @@ class RankingResult:
 
 __all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "templates", "load_events",
            "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "matched_random", "make_rankings",
+           "stability_table",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]

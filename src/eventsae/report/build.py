@@ -102,7 +102,7 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
                 not_run="no keyframes or event clusters (eventsae keyframes, eventsae events)"),
         Section("heatmaps", "Event-feature heatmaps", figures=figs_heat,
                 not_run="no rankings (eventsae rank)"),
-        Section("overlap", "Ranking overlap", tables=t("ranking_overlap"), not_run="no rankings (eventsae rank)"),
+        Section("overlap", "Ranking overlap", tables=t("ranking_overlap") + t("ranking_stability"), not_run="no rankings (eventsae rank)"),
         Section("zero-out", "Zero-out per ranking", tables=t("zero_out"), figures=[f for f in [F.delta_vs_size_figure(run)] if f],
                 not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
         Section("topk", "Per-feature top-K", tables=t("topk"), figures=[f for f in [F.topk_bars_figure(run)] if f],

@@ -144,6 +144,10 @@ class SubRun:
     def overlap(self, site: str) -> pd.DataFrame | None:
         return _read_csv(self.layout.rankings(site) / "overlap.csv")
 
+    def stability(self, site: str) -> pd.DataFrame | None:
+        """The rankings' split-half top-K agreement (``rankings/<site>/stability.csv``), if computed."""
+        return _read_csv(self.layout.rankings(site) / "stability.csv")
+
     @property
     def site_choice(self) -> dict | None:
         """The demo's choice of intervention site by Hooked SR (``experiments/site_choice.json``), if made."""

@@ -50,6 +50,7 @@ HEADERS = {
     "power": "Power at 15 pp", "reverse_rate": "Reverse-flip rate", "against": "Against", "sr_ranking": "SR ranking (%)",
     "sr_against": "SR against (%)", "delta_contrast": "ΔSR ranking − against (pp)", "p_primary": "p (two-sided)",
     "detectable_difference": "Detectable difference (pp)", "verdict": "Verdict", "n": "Seeds",
+    "agreement": "Split-half top-K agreement", "agreement_sd": "SD over splits", "n_splits": "Splits", "k": "K",
 }
 HOLM_EXCLUDED = {"p_primary"}  # the pre-registered test stands alone, at its declared alpha
 # Reach diagnostics shown with every intervention table (when the experiment recorded them).
@@ -96,7 +97,7 @@ def _fmt_scalar(col: str, v) -> str:
             return f"{100 * v:.1f}"
         if col.startswith("p_"):
             return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
-        if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std"):
+        if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std", "agreement", "agreement_sd"):
             return f"{v:.3f}"
         if col in ("alive_pct", "alive_topk_pct", "l0", "keyframes_per_rollout", "seconds"):
             return f"{v:.1f}" if col != "keyframes_per_rollout" else f"{v:.2f}"
@@ -303,6 +304,28 @@ def overlap_table(run: RunData) -> ReportTable | None:
         "Top-K features shared by two rankings, as a percentage of K. Random-alive shares none by construction."))
 
 
+def stability_table(run: RunData) -> ReportTable | None:
+    """Each ranking's split-half top-K agreement per ranked site (eventsae.ranking.stability)."""
+    frames, missing = [], []
+    for sub in run.subruns:
+        got = False
+        for site in sub.ranked_sites():
+            df = sub.stability(site)
+            if df is not None and len(df):
+                frames.append(_with_keys(df, policy=sub.label, site=site))
+                got = True
+        if not got:
+            missing.append(sub.label)
+    data = _concat(frames)
+    if data is None:
+        return None
+    return ReportTable("ranking_stability", "Ranking stability across half-splits", _ordered_rankings(data, ["policy", "site"]),
+                       missing=missing, caption=(
+        "For each of 20 splits every task's episodes are halved at random and each ranking's top-K recomputed on each "
+        "half alone; agreement is the fraction of the top-K the two halves share (mean and SD over splits). A ranking "
+        "with low agreement picks features that the recordings decide: read its zero-out ΔSR with that in mind."))
+
+
 def topk_table(run: RunData) -> ReportTable | None:
     """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
     keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
@@ -492,7 +515,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
 BUILDERS = {
     "primary_contrast": primary_contrast_table,
     "sae_fidelity": fidelity_table, "event_stats": event_stats_table, "zero_out": zero_out_table,
-    "ranking_overlap": overlap_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
+    "ranking_overlap": overlap_table, "ranking_stability": stability_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
     "target_offtarget": target_offtarget_table, "joint_dropout": joint_dropout_table, "steering": steering_table,
     "probes": probes_table, "hook_sites": hook_sites_table, "timings": timings_table,
 }
