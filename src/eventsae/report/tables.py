@@ -285,18 +285,24 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"."))
 
 
-def overlap_table(run: RunData) -> ReportTable | None:
+def _per_ranked_site(run: RunData, read) -> tuple[pd.DataFrame | None, list[str]]:
+    """``read(sub, site)``'s frame for every ranked site of every sub-run, keyed by policy and site, and the labels
+    of sub-runs without any."""
     frames, missing = [], []
     for sub in run.subruns:
         got = False
         for site in sub.ranked_sites():
-            df = sub.overlap(site)
+            df = read(sub, site)
             if df is not None and len(df):
                 frames.append(_with_keys(df, policy=sub.label, site=site))
                 got = True
         if not got:
             missing.append(sub.label)
-    data = _concat(frames)
+    return _concat(frames), missing
+
+
+def overlap_table(run: RunData) -> ReportTable | None:
+    data, missing = _per_ranked_site(run, lambda sub, site: sub.overlap(site))
     if data is None:
         return None
     data = data.rename(columns=lambda c: c if c in ("policy", "site") else f"{c} (%)")
@@ -306,17 +312,7 @@ def overlap_table(run: RunData) -> ReportTable | None:
 
 def stability_table(run: RunData) -> ReportTable | None:
     """Each ranking's split-half top-K agreement per ranked site (eventsae.ranking.stability)."""
-    frames, missing = [], []
-    for sub in run.subruns:
-        got = False
-        for site in sub.ranked_sites():
-            df = sub.stability(site)
-            if df is not None and len(df):
-                frames.append(_with_keys(df, policy=sub.label, site=site))
-                got = True
-        if not got:
-            missing.append(sub.label)
-    data = _concat(frames)
+    data, missing = _per_ranked_site(run, lambda sub, site: sub.stability(site))
     if data is None:
         return None
     return ReportTable("ranking_stability", "Ranking stability across half-splits", _ordered_rankings(data, ["policy", "site"]),
