@@ -74,6 +74,8 @@ def test_profiles_trial_every_task_with_the_power_they_claim():
 def test_primary_contrast_is_checked_against_the_study():
     from pydantic import ValidationError
 
+    from eventsae.study import TOKEN_SITES, enabled_experiments
+
     cfg = profile_config("quick").model_dump(mode="json")
     cfg["experiments"]["primary"]["site"] = "backbone.blocks.2.hook_resid_post"
     with pytest.raises(ValidationError, match="not among token-vla's sites"):
@@ -84,6 +86,14 @@ def test_primary_contrast_is_checked_against_the_study():
     cfg["experiments"]["primary"] = {"policy": "token-vla", "site": "x", "ranking": "task_mean"}
     with pytest.raises(ValidationError, match="two different rankings"):
         StudyConfig(**cfg)
+    # replicates: other policies of the study with the declared site
+    cfg["experiments"]["primary"] = {"policy": "token-vla", "site": TOKEN_SITES[0], "replicates": ["flow-vla"]}
+    with pytest.raises(ValidationError, match="replicates"):
+        StudyConfig(**cfg)
+    cfg["policies"].append({**cfg["policies"][0], "label": "token-vla-s1"})
+    cfg["experiments"]["primary"]["replicates"] = ["token-vla-s1"]
+    on = StudyConfig(**cfg)
+    assert [enabled_experiments(on, p).count("primary_contrast") for p in on.policies] == [1, 0, 1]
 
 
 def test_config_file_merges_over_the_profile_and_bad_fields_are_named(tmp_path):

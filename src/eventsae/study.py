@@ -120,6 +120,9 @@ class PrimaryContrast(BaseModel):
     ranking: str = "event_aligned"
     against: str = "task_mean"
     alpha: float = Field(default=0.05, gt=0, lt=1)
+    replicates: list[str] = Field(default_factory=list, description=(
+        "labels of further policies (e.g. other training seeds of the same recipe) on which the same contrast runs; "
+        "the report pools them with the declared policy, the replicate as a block"))
 
     @model_validator(mode="after")
     def _check(self):
@@ -247,6 +250,11 @@ class StudyConfig(BaseModel):
                                  f"({', '.join(names)})")
             if prim.site not in plan.sites:
                 raise ValueError(f"experiments.primary.site {prim.site!r} is not among {prim.policy}'s sites {plan.sites}")
+            for label in prim.replicates:
+                rep = next((p for p in self.policies if p.name == label), None)
+                if rep is None or label == prim.policy or prim.site not in rep.sites:
+                    raise ValueError(f"experiments.primary.replicates: {label!r} must be another policy label of the "
+                                     f"study with the site {prim.site}")
         if self.tasks and self.experiments.tasks and not set(self.experiments.tasks) <= set(self.tasks):
             raise ValueError(f"experiments.tasks {self.experiments.tasks} must be among the recorded tasks {self.tasks}")
         return self

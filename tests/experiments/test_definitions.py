@@ -274,3 +274,32 @@ def test_hook_sites_and_fidelity(world):
     assert not df.duplicated(["condition", "task", "seed", "variation"]).any()
     # the baseline was run once and shared by every experiment
     assert (df["condition"] == "baseline").sum() == 20
+
+
+def test_pooled_primary_contrast_finds_a_drop_no_single_replicate_can():
+    """Three replicates (training seeds) with a planted 20 pp difference on 30 pairs each: each alone is
+    underpowered, pooled the sign-flip test over all 90 pairs detects it; without the difference it does not."""
+    from eventsae.experiments.defs.primary_contrast import contrast_numbers, pooled_contrast
+
+    rng = np.random.default_rng(5)
+
+    def replicate(q_extra):
+        base = (rng.random(30) < 0.8).astype(int)
+        y_a = np.where(base == 1, rng.random(30) >= 0.05, rng.random(30) < 0.05).astype(float)
+        y_r = np.where(base == 1, rng.random(30) >= 0.05 + q_extra, rng.random(30) < 0.05).astype(float)
+        row = {"ranking": "event_aligned", "against": "task_mean", "K": 1,
+               **contrast_numbers(y_r[None], y_a[None], base, 0.05, 0, 0.3)}
+        pairs = pd.DataFrame({"task": "t", "seed": np.arange(30), "variation": 0, "y_ranking": y_r, "y_against": y_a,
+                              "base": base})
+        return row, pairs
+
+    reps = [replicate(0.25) for _ in range(3)]
+    pooled = pooled_contrast([p for _, p in reps], [r for r, _ in reps], 0.05)
+    assert pooled["replicates"] == 3 and pooled["n"] == 90
+    assert pooled["verdict"] == "supported" and pooled["delta_contrast_hi"] < 0
+    assert pooled["detectable_difference"] < min(r["detectable_difference"] for r, _ in reps)
+    assert sum(r["verdict"] == "supported" for r, _ in reps) < 3  # not every replicate alone
+    null = [replicate(0.0) for _ in range(3)]
+    assert pooled_contrast([p for _, p in null], [r for r, _ in null], 0.05)["verdict"] == "not detected"
+    with pytest.raises(ValueError, match="at least two"):
+        pooled_contrast([reps[0][1]], [reps[0][0]], 0.05)

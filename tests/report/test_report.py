@@ -190,3 +190,39 @@ def test_holm_families_are_per_policy_and_leave_the_primary_contrast_alone():
     assert list(prim.data.columns) == ["policy", "p_primary"]  # the pre-registered test stands alone
     assert list(zo.data.columns)[:3] == ["policy", "p_vs_baseline", "p_vs_baseline_holm"]  # beside its raw column
     assert "Holm" in zo.caption and "Holm" not in prim.caption
+
+
+def test_primary_contrast_table_pools_replicates():
+    """Two sub-runs that ran the contrast (training seeds of one recipe) get a pooled row over all their pairs."""
+    import numpy as np
+    import pandas as pd
+
+    from eventsae.experiments.defs.primary_contrast import contrast_numbers
+    from eventsae.report.tables import primary_contrast_table
+
+    rng = np.random.default_rng(0)
+
+    class Sub:
+        def __init__(self, label):
+            self.label = label
+            base = (rng.random(40) < 0.8).astype(int)
+            y_r = np.where(base == 1, rng.random(40) >= 0.3, 0).astype(float)
+            y_a = base.astype(float)
+            row = {"site": "s", "ranking": "event_aligned", "against": "task_mean", "K": 1,
+                   **contrast_numbers(y_r[None], y_a[None], base, 0.05, 0, 0.5)}
+            self.tabs = {"primary_contrast": pd.DataFrame([row]),
+                         "primary_contrast_pairs": pd.DataFrame({"task": "t", "seed": np.arange(40), "variation": 0,
+                                                                 "y_ranking": y_r, "y_against": y_a, "base": base})}
+
+        def table(self, experiment, name):
+            return self.tabs.get(name) if experiment == "primary_contrast" else None
+
+    class Run:
+        subruns = [Sub("seed-0"), Sub("seed-1")]
+
+    t = primary_contrast_table(Run())  # pyright: ignore[reportArgumentType]
+    assert t is not None and list(t.data["policy"]) == ["seed-0", "seed-1", "pooled (2 replicates)"]
+    pooled = t.data.iloc[2]
+    assert pooled["n"] == 80 and pooled["site"] == "s"
+    both = pd.concat([s.tabs["primary_contrast_pairs"] for s in Run.subruns])
+    assert pooled["delta_contrast"] == pytest.approx((both["y_ranking"] - both["y_against"]).mean())

@@ -489,13 +489,24 @@ def holm_adjust(tables: dict[str, ReportTable | None]) -> dict[str, int]:
 
 
 def primary_contrast_table(run: RunData) -> ReportTable | None:
-    """The pre-registered primary contrast of each sub-run that declared one."""
-    frames, missing = [], []
+    """The pre-registered primary contrast of each sub-run that ran it and, with two or more (replicates: other
+    training seeds), their pooled row."""
+    from eventsae.experiments.defs.primary_contrast import pooled_contrast
+
+    frames, missing, pairs = [], [], []
     for sub in run.subruns:
         df = sub.table("primary_contrast", "primary_contrast")
         if df is None or not len(df):
             continue
         frames.append(_with_keys(df, policy=sub.label))
+        pr = sub.table("primary_contrast", "primary_contrast_pairs")
+        if pr is not None and len(pr):
+            pairs.append(pr)
+    if len(pairs) >= 2 and len(pairs) == len(frames):
+        rows = [f.iloc[0].to_dict() for f in frames]
+        pooled = pooled_contrast(pairs, rows, float(rows[0]["alpha"]))
+        frames.append(pd.DataFrame([{"policy": f"pooled ({pooled.pop('replicates')} replicates)",
+                                     "site": rows[0]["site"], **pooled}]))
     data = _concat(frames)
     if data is None:
         return None
@@ -505,7 +516,9 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "95% interval, a two-sided sign-flip test over seeds at the declared α, outside the Holm families. Verdict: "
         "supported (rejects, ranking lower), contradicted (rejects, ranking higher), not detected (with the difference "
         "the test detects at 80% power, simulating this test with the against ranking's observed loss rate and the "
-        "run's reverse-flip rate), no reach (the ranking's edits never fired)."))
+        "run's reverse-flip rate), no reach (the ranking's edits never fired). With replicates (experiments.primary."
+        "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
+        "episode pair of every replicate in one sign-flip test, the replicate as a block."))
 
 
 BUILDERS = {

@@ -89,12 +89,9 @@ def verdict(delta: float, p: float, alpha: float, reach: float) -> str:
     return "not detected"
 
 
-def contrast_row(trials: pd.DataFrame, layout: list[dict], alpha: float, seed: int) -> dict:
-    """The contrast's numbers from the trial table and the plan's layout (see the module docstring)."""
-    lay = pd.DataFrame(layout)
-    arms = {a: list(lay.loc[lay["arm"] == a, "condition"]) for a in ("ranking", "against")}
-    y_r, base, _ = paired_outcomes(trials, arms["ranking"])
-    y_a, _, _ = paired_outcomes(trials, arms["against"])
+def contrast_numbers(y_r: np.ndarray, y_a: np.ndarray, base: np.ndarray, alpha: float, seed: int, reach: float) -> dict:
+    """The contrast's statistics from the two arms' outcomes y_r, y_a [K, n] (or per-seed means [1, n]) and the
+    paired baseline [n]: interval, two-sided sign-flip p, power under the stated model, verdict."""
     d = stats.paired_contrast_interval(y_r, y_a)
     p = stats.paired_signflip_pvalue(y_r.mean(axis=0), y_a.mean(axis=0), alternative="two-sided", seed=seed)
     n, s = int(base.size), int(base.sum())
@@ -104,19 +101,47 @@ def contrast_row(trials: pd.DataFrame, layout: list[dict], alpha: float, seed: i
     if s:
         det = stats.detectable_drop(n, s, reverse_rate=r, against_q=q_against, alpha=alpha, seed=seed)
         pow_ = stats.power_at(STATED_EFFECT, n, s, reverse_rate=r, against_q=q_against, alpha=alpha, seed=seed)
+    return {"n": n, "sr_ranking": float(y_r.mean()), "sr_against": float(y_a.mean()), "baseline_sr": float(base.mean()),
+            **d.as_dict("delta_contrast"), "p_primary": p, "alpha": alpha, "detectable_difference": det,
+            "power": pow_, "reverse_rate": r, "forward_reach": reach, "verdict": verdict(d.estimate, p, alpha, reach)}
+
+
+def contrast_tables(trials: pd.DataFrame, layout: list[dict], alpha: float, seed: int) -> tuple[dict, pd.DataFrame]:
+    """The contrast's row and its per-seed pairs (task, seed, variation; each arm's mean success over its K
+    features; the baseline), from the trial table and the plan's layout (see the module docstring)."""
+    lay = pd.DataFrame(layout)
+    arms = {a: list(lay.loc[lay["arm"] == a, "condition"]) for a in ("ranking", "against")}
+    y_r, base, keys = paired_outcomes(trials, arms["ranking"])
+    y_a, _, _ = paired_outcomes(trials, arms["against"])
     reach = edit_reach(cast(pd.DataFrame, trials[trials["condition"].isin(arms["ranking"])]))["forward_reach"]
     ranking, against = str(lay.loc[lay["arm"] == "ranking", "ranking"].iloc[0]), str(
         lay.loc[lay["arm"] == "against", "ranking"].iloc[0])
-    return {"ranking": ranking, "against": against, "K": len(arms["ranking"]), "n": n,
-            "sr_ranking": float(y_r.mean()), "sr_against": float(y_a.mean()), "baseline_sr": float(base.mean()),
-            **d.as_dict("delta_contrast"), "p_primary": p, "alpha": alpha, "detectable_difference": det,
-            "power": pow_, "reverse_rate": r, "forward_reach": reach,
-            "verdict": verdict(d.estimate, p, alpha, reach)}
+    row = {"ranking": ranking, "against": against, "K": len(arms["ranking"]),
+           **contrast_numbers(y_r, y_a, base, alpha, seed, reach)}
+    pairs = keys.to_frame(index=False).assign(y_ranking=y_r.mean(axis=0), y_against=y_a.mean(axis=0), base=base)
+    return row, pairs
+
+
+def pooled_contrast(pairs: list[pd.DataFrame], rows: list[dict], alpha: float, seed: int = 0) -> dict:
+    """The contrast pooled over replicates (policy training seeds), the replicate as a block: every pair of every
+    replicate enters the sign-flip test and the interval once (under the null each pair's sign flips on its own, so
+    the blocks need no further care); ``pairs`` are the replicates' per-seed tables, ``rows`` their contrast rows
+    (reach: the smallest replicate's)."""
+    if len(pairs) < 2:
+        raise ValueError(f"pooling needs at least two replicates, got {len(pairs)}")
+    allp = pd.concat(pairs, ignore_index=True)
+    y_r = allp["y_ranking"].to_numpy(float)[None, :]
+    y_a = allp["y_against"].to_numpy(float)[None, :]
+    base = allp["base"].to_numpy().astype(int)
+    reach = float(min(float(r["forward_reach"]) for r in rows))
+    return {"ranking": rows[0]["ranking"], "against": rows[0]["against"], "K": rows[0]["K"],
+            **contrast_numbers(y_r, y_a, base, alpha, seed, reach), "replicates": len(pairs)}
 
 
 def tables_primary(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
-    row = contrast_row(db.trials(), plan.layout, float(plan.meta.get("alpha", 0.05)), seed)
-    return {"primary_contrast": pd.DataFrame([{"site": plan.meta.get("site", ""), **row}])}
+    row, pairs = contrast_tables(db.trials(), plan.layout, float(plan.meta.get("alpha", 0.05)), seed)
+    return {"primary_contrast": pd.DataFrame([{"site": plan.meta.get("site", ""), **row}]),
+            "primary_contrast_pairs": pairs}
 
 
 def describe(row) -> str:
@@ -150,5 +175,6 @@ def _plan(run: Path, cfg: PrimaryContrastConfig, engine: EngineConfig) -> Experi
 SPEC = register_experiment(ExperimentSpec(
     name="primary_contrast", title="The pre-registered primary contrast: one ranking's zero-out against another's.",
     Config=PrimaryContrastConfig, plan=_plan, tables=tables_primary, seeded_tables=True, study=_study,
-    table_titles={"primary_contrast": "Primary contrast (pre-registered, two-sided, outside the Holm families)"},
-    enabled=lambda x, plan: x.primary is not None and x.primary.policy == plan.name))
+    table_titles={"primary_contrast": "Primary contrast (pre-registered, two-sided, outside the Holm families)",
+                  "primary_contrast_pairs": "Primary contrast: each arm's mean success per episode seed"},
+    enabled=lambda x, plan: x.primary is not None and plan.name in (x.primary.policy, *x.primary.replicates)))
