@@ -99,3 +99,14 @@ def test_predicts_action_token_set_is_stored_and_refused_when_unknown(tmp_path):
         token_set_mask(e1, "predicts_action")
     with pytest.raises(ValueError, match="token set must be one of"):
         token_set_mask(e0, "bogus")
+
+
+def test_config_diff_ignores_a_field_added_later_with_an_empty_default():
+    from eventsae.rundir import diff_keys
+
+    old = {"experiments": {"primary": {"policy": "p", "site": "s"}, "k": 2}}
+    assert diff_keys(old, {"experiments": {"primary": {"policy": "p", "site": "s", "replicates": []}, "k": 2}}) == []
+    assert diff_keys(old, {"experiments": {"primary": {"policy": "p", "site": "s", "replicates": ["q"]}, "k": 2}}) == [
+        "experiments.primary.replicates"]
+    assert diff_keys(old, {"experiments": {"primary": None, "k": 2}}) == ["experiments.primary"]
+    assert diff_keys({"a": 1}, {"a": 1, "b": 0}) == ["b"]  # a new field with a value that acts still counts

@@ -284,7 +284,9 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
 
 
 def _rank_done(layout: RunLayout, cfg: RankStageConfig) -> bool:
-    return all(rundir.is_complete(layout.rankings(s)) for s in cfg.sites)
+    from eventsae.ranking.scoring import missing_outputs
+
+    return all(rundir.is_complete(layout.rankings(s)) and not missing_outputs(layout.rankings(s)) for s in cfg.sites)
 
 
 # ---------------------------------------------------------------------------------------

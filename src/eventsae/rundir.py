@@ -130,13 +130,21 @@ def read_json(path: Path) -> Any:
         raise RunDirError(f"{path} is not valid JSON ({exc}); the file is corrupt") from exc
 
 
+def _empty(v: Any) -> bool:
+    return v is None or v == [] or v == {}
+
+
 def diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The dotted keys in which ``a`` (a stored config) and ``b`` (the new one) differ. A key only one side has
+    counts unless its value there is empty (None, [], {}): a field added later with an empty default changes
+    nothing a stored run did."""
     if isinstance(a, dict) and isinstance(b, dict):
         out: list[str] = []
         for key in sorted(set(a) | set(b)):
             sub = f"{prefix}.{key}" if prefix else str(key)
             if key not in a or key not in b:
-                out.append(sub)
+                if not _empty(a[key] if key in a else b[key]):
+                    out.append(sub)
             else:
                 out.extend(diff_keys(a[key], b[key], sub))
         return out

@@ -387,3 +387,31 @@ def test_split_half_stability_is_high_for_a_planted_feature_and_low_for_noise(tm
     assert stab.loc["event_aligned", "agreement"] == 1.0 and stab.loc["task_mean", "agreement"] == 1.0
     noise = run(False, tmp_path / "noise")
     assert noise.loc["event_aligned", "agreement"] < 0.6
+
+
+def test_rank_reruns_when_a_marked_complete_folder_lost_an_output(tmp_path, events_writer):
+    """The COMPLETE marker alone does not make the rankings complete: a deleted or emptied output is written again."""
+    from eventsae.layout import RunLayout
+    from eventsae.pipeline import get_stage
+    from eventsae.ranking.scoring import missing_outputs
+
+    _, eps, events = _planted()
+    site = "backbone.blocks.0.hook_resid_post"
+    write_codes(codes_dir(tmp_path, site, AggregationConfig()), eps)
+    events_writer(tmp_path, events)
+    cfg = RankConfig(site=site, k=2)
+    out = rank(tmp_path, cfg, progress=False)
+    first = RankingResult.open(out).rankings
+    assert missing_outputs(out, cfg.stability_splits) == []
+    for name in ("scores.npz", "stability.csv"):
+        (out / name).unlink()
+        assert missing_outputs(out, cfg.stability_splits) == [name]
+        rank(tmp_path, cfg, progress=False)
+        assert (out / name).stat().st_size > 0 and RankingResult.open(out).rankings == first
+    (out / "rankings.json").write_text("")  # truncated to nothing
+    assert missing_outputs(out) == ["rankings.json"]
+    st = get_stage("rank")
+    stage_cfg = st.config_class()(sites=[site], k=2, w=5, edge="clamp", seed=0, heatmap_features=4)
+    assert not st.is_done(RunLayout(tmp_path), stage_cfg)  # the study's skip looks at the files too
+    rank(tmp_path, cfg, progress=False)
+    assert RankingResult.open(out).rankings == first

@@ -539,8 +539,12 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
                                       "stability_splits"),
                          seeds={"random_alive": cfg.seed})
     if rundir.is_complete(out):
-        log.info("rankings for %s are complete; skipping", cfg.site)
-        return out
+        missing = missing_outputs(out, cfg.stability_splits)
+        if not missing:
+            log.info("rankings for %s are complete; skipping", cfg.site)
+            return out
+        log.warning("rankings for %s are marked complete but lack %s; ranking again", cfg.site, ", ".join(missing))
+        (out / "COMPLETE.json").unlink()
     events, table, labels = load_events(run_dir)
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
@@ -583,6 +587,16 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     rundir.mark_complete(out, summary)
     log.info("rankings %s: %s", cfg.site, json.dumps(summary))
     return out
+
+
+RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.parquet", "overlap.csv", "heatmap.csv")
+
+
+def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
+    """The files of a rankings folder that are not there (or empty): a marked-complete folder missing any of them
+    is ranked again rather than skipped."""
+    need = list(RANK_OUTPUTS) + (["stability.csv"] if stability_splits > 0 else [])
+    return [n for n in need if not (out / n).is_file() or (out / n).stat().st_size == 0]
 
 
 def stability_table(scores: Scores, prep: PreparedEvents, codes: CodesStore, events: pd.DataFrame,
@@ -640,5 +654,5 @@ class RankingResult:
 
 __all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "templates", "load_events",
            "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "matched_random", "make_rankings",
-           "stability_table",
+           "stability_table", "missing_outputs",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]
