@@ -238,7 +238,7 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     assert "Primary contrast (pre-registered)" in html and "p vs baseline (Holm)" in html
     assert html.index("Primary contrast (pre-registered)") < html.index('<section id="zero-out"')
     timings = rundir.read_json(run / "demo" / "timings.json")
-    assert {e["stage"] for e in timings["stages"]} == set(STAGES)
+    assert {e["stage"] for e in timings["stages"]} == set(STAGES) - {"train"}  # no policy here is trained in the run
     manifest = json.loads((run / "report" / "manifest.json").read_text())
     status = {s["id"]: s for s in manifest["sections"]}
     for sec in ("summary", "fidelity", "events", "heatmaps", "overlap", "zero-out", "topk", "alpha", "joint-dropout",
@@ -362,3 +362,75 @@ def test_intervention_site_is_the_first_listed_that_passes_the_hooked_sr_gate():
     assert c["site"] is None and set(c["refused"]) == set(sites)
 
 
+
+
+# ---------------------------------------------------------------------------------------
+# A policy trained in the run (another training seed of a recipe): the train stage
+
+
+def _tiny_recipe(path: Path) -> Path:
+    path.write_text(json.dumps({
+        "policy": {"kind": "token", "name": "tiny-recipe", "suite": "default", "d_model": 32, "n_layers": 2, "n_heads": 2,
+                   "n_kv_heads": 2, "head_dim": 16, "d_ff": 64, "state_inputs": ["proprio", "goal_pos"]},
+        "demos_per_task": 1, "steps": 4, "batch_size": 8, "warmup": 1, "eval_episodes": 0}))
+    return path
+
+
+def test_train_stage_trains_the_seed_and_later_stages_use_it(tmp_path):
+    from eventsae.pipeline import trained_policy_problem
+    from eventsae.policies.base import load_policy
+
+    recipe = _tiny_recipe(tmp_path / "recipe.json")
+    plan = PolicyPlan(policy=str(recipe), label="tiny-seed3", train_seed=3, train={"steps": 3}, k=1,
+                      sites=["backbone.blocks.1.hook_resid_post"])
+    cfg = StudyConfig(profile="test", tasks=["reach-v3"], policies=[plan],
+                      record=RecordSettings(episodes_per_task=2, batch_size=2, max_steps=10))
+    run = tmp_path / "run"
+    assert not stage_done(run, cfg, plan, "train")
+    out = run_demo(run, cfg, stages=["train", "record"])
+    ckpt = run / "tiny-seed3" / "policy"
+    stored = json.loads((ckpt / "config.json").read_text())["train"]
+    assert (stored["seed"], stored["steps"], stored["policy"]["name"]) == (3, 3, "tiny-seed3")  # seed and overrides
+    assert load_policy(ckpt).config.name == "tiny-seed3"
+    rec = rundir.read_json(run / "tiny-seed3" / "rollouts" / "config.json")["config"]
+    assert Path(rec["policy"]) == ckpt  # record ran the checkpoint the run trained, not the recipe's name
+    assert [e["stage"] for e in out["timings"]] == ["train", "record"]
+    assert stage_done(run, cfg, plan, "train") and stage_done(run, cfg, plan, "record")
+    again = run_demo(run, cfg, stages=["train", "record"])
+    assert all(e["status"] == "skipped" for e in again["timings"])
+    # another seed is another checkpoint: the stored one is not taken for it
+    other = plan.model_copy(update={"train_seed": 4})
+    assert "keys differ: seed" in trained_policy_problem(ckpt, other.train_config(threads=2))
+    # a damaged checkpoint is not done; with later stages run on it, training it again is refused, naming the folder
+    (ckpt / "model.safetensors").write_bytes(b"\0" * 16)
+    assert not stage_done(run, cfg, plan, "train")
+    with pytest.raises(RunDirError, match="stages after train already used it"):
+        run_demo(run, cfg, stages=["train"])
+
+
+def test_train_seed_needs_a_recipe(tmp_path):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="train_seed needs a train recipe"):
+        PolicyPlan(policy=str(tmp_path / "nowhere"), train_seed=1, k=1, sites=["backbone.blocks.1.hook_resid_post"])
+    with pytest.raises(ValidationError, match="need a train_seed"):
+        PolicyPlan(policy="token-vla", train={"steps": 5}, k=1, sites=["backbone.blocks.1.hook_resid_post"])
+    with pytest.raises(ValidationError, match="steps"):
+        PolicyPlan(policy="token-vla", train_seed=1, train={"steps": -5}, k=1, sites=["backbone.blocks.1.hook_resid_post"])
+
+
+def test_replicate_profile_trains_two_more_seeds_of_the_primary_policy():
+    cfg = profile_config("replicate")
+    prim = cfg.experiments.primary
+    assert prim is not None and prim.policy == "token-vla" and prim.replicates == ["token-vla-seed1", "token-vla-seed2"]
+    seeds = {p.name: p.train_seed for p in cfg.policies}
+    assert seeds == {"token-vla": None, "token-vla-seed1": 1, "token-vla-seed2": 2}  # the shipped checkpoint is seed 0
+    shipped = json.loads((Path(__file__).parents[1] / "src/eventsae/assets/policies/token-vla/config.json").read_text())["train"]
+    for plan in cfg.policies[1:]:
+        tc = plan.train_config(threads=2).model_dump(mode="json")
+        # the same recipe as the shipped checkpoint but for the seed and the name
+        diff = rundir.diff_keys({k: v for k, v in shipped.items() if k not in ("seed", "policy")},
+                                {k: v for k, v in tc.items() if k not in ("seed", "policy")})
+        assert diff == [], diff
+        assert {**tc["policy"], "name": "token-vla"} == shipped["policy"]
+    assert cfg.experiments.zero_out and cfg.experiments.fidelity and not cfg.experiments.alphas

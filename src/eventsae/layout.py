@@ -62,6 +62,11 @@ class RunLayout:
     # -- record ------------------------------------------------------------------------------------
 
     @property
+    def trained_policy(self) -> Path:
+        """The checkpoint a study's train stage writes for a policy trained in the run (``PolicyPlan.train_seed``)."""
+        return self.root / "policy"
+
+    @property
     def rollouts(self) -> Path:
         return self.root / "rollouts"
 

@@ -9,6 +9,7 @@ empty section.
 ==============  ===============  ==============================================================
 stage           command          writes (in the policy's sub-run)
 ==============  ===============  ==============================================================
+train           policy train     policy/ (only for a policy trained in the run: ``train_seed``)
 record          record           rollouts/, activations/<site>/
 sae             sae train        sae/<site>/
 keyframes       keyframes        events/keyframes.parquet
@@ -49,7 +50,8 @@ class Stage:
 
     ``configure(study, plan)`` builds the stage's config (an instance of :meth:`config_class`) from a study config
     and one policy's plan; ``run(layout, cfg, console)`` runs it on a sub-run; ``is_done(layout, cfg)`` says
-    whether its outputs are all there (the study then skips it).
+    whether its outputs are all there (the study then skips it); ``applies(plan)`` whether the stage is part of a
+    policy's pipeline at all (the train stage only for a policy trained in the run).
     """
 
     name: str
@@ -60,12 +62,71 @@ class Stage:
     run: Callable[[RunLayout, Any, Any], StageResult]
     is_done: Callable[[RunLayout, Any], bool]
     scope: Literal["policy", "run"] = "policy"
+    applies: Callable[[PolicyPlan], bool] = lambda plan: True
 
     def config_class(self) -> type:
         import importlib
 
         module, _, name = self.config_cls.rpartition(".")
         return getattr(importlib.import_module(module), name)
+
+
+# ---------------------------------------------------------------------------------------
+# train (a policy trained in the run: another training seed of a built-in recipe)
+
+
+def _train_configure(study: StudyConfig, plan: PolicyPlan):
+    return plan.train_config(threads=study.threads)
+
+
+# fields that change how training runs, not what it makes
+_TRAIN_RUN_KEYS = ("threads", "log_every", "demo_cache", "max_minutes")
+
+
+def _train_run(layout: RunLayout, cfg, console) -> StageResult:
+    from rich.progress import Progress
+
+    from eventsae.policies.pipeline import train_and_evaluate
+
+    problem = trained_policy_problem(layout.trained_policy, cfg)
+    used = [p for p in (layout.rollouts, layout.activations_root) if p.exists()]
+    if problem and layout.trained_policy.exists() and used:
+        # later stages ran on the checkpoint: training it again would leave their outputs from other weights
+        raise RunDirError(f"{problem}; the stages after train already used it ({', '.join(map(str, used))}). "
+                          f"Delete {layout.root} to train and run this policy again, or use a new run directory.")
+    with Progress(console=console, transient=True) as progress:
+        metrics = train_and_evaluate(cfg, layout.trained_policy, progress=progress)
+    msg = f"{metrics['steps_done']} steps in {metrics['train_seconds']:.0f} s on {metrics['demo_steps']} demo steps"
+    if "eval" in metrics:
+        msg += f"; held-out SR {100 * metrics['eval']['mean_sr']:.0f}%"
+    return StageResult(msg)
+
+
+def trained_policy_problem(folder: Path, cfg) -> str | None:
+    """Why ``folder`` is not the checkpoint ``cfg`` (a TrainConfig) trains, or None when it is: every file there,
+    its recorded train config equal to ``cfg`` (but for how training ran), its weights readable and of its shapes."""
+    from eventsae.policies.base import PolicyError, load_policy
+
+    missing = [n for n in ("config.json", "tokenizer.json", "model.safetensors", "metrics.json") if not (folder / n).is_file()]
+    if missing:
+        return f"{folder}: missing {', '.join(missing)}"
+    try:
+        stored = rundir.read_json(folder / "config.json").get("train") or {}
+    except (RunDirError, AttributeError) as exc:
+        return f"{folder}/config.json: {exc}"
+    want = {k: v for k, v in cfg.model_dump(mode="json").items() if k not in _TRAIN_RUN_KEYS}
+    diff = rundir.diff_keys({k: v for k, v in stored.items() if k not in _TRAIN_RUN_KEYS}, want)
+    if diff:
+        return f"{folder} was trained with another config (keys differ: {', '.join(diff)})"
+    try:
+        load_policy(folder)
+    except PolicyError as exc:
+        return str(exc)
+    return None
+
+
+def _train_done(layout: RunLayout, cfg) -> bool:
+    return trained_policy_problem(layout.trained_policy, cfg) is None
 
 
 # ---------------------------------------------------------------------------------------
@@ -338,6 +399,8 @@ def _report_done(layout: RunLayout, cfg) -> bool:
 
 
 STAGES: tuple[Stage, ...] = (
+    Stage("train", "policy train", "eventsae.policies.train.TrainConfig", "policy/", _train_configure, _train_run,
+          _train_done, applies=lambda plan: plan.train_seed is not None),
     Stage("record", "record", "eventsae.recording.RecordConfig",
           "rollouts/, activations/<site>/", _record_configure, _record_run, _record_done),
     Stage("sae", "sae train", f"{__name__}.SAEStageConfig", "sae/<site>/", _sae_configure, _sae_run, _sae_done),

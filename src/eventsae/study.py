@@ -74,6 +74,11 @@ class PolicyPlan(BaseModel):
         "the token VLA uses predicts_action (every row that predicts an action token: the prefix's last position and "
         "each autoregressive action forward), as the paper's OpenVLA SAEs were trained on action-token forwards"))
     sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
+    train_seed: Seed | None = Field(default=None, description=(
+        "train `policy`'s recipe (a built-in train config name such as token-vla, or a train config file) with this "
+        "seed in the run first (the train stage writes <sub-run>/policy/; every later stage uses that checkpoint): "
+        "another training seed of the same recipe, for replication (None: use `policy` as it is)"))
+    train: dict = Field(default_factory=dict, description="TrainConfig fields over the recipe's (with train_seed only)")
 
     @property
     def name(self) -> str:
@@ -92,7 +97,25 @@ class PolicyPlan(BaseModel):
             raise ValueError(f"policy {self.policy}: hook_sites {extra} are not among its sites {self.sites}")
         if self.hook_sites and len(self.hook_sites) != 2:
             raise ValueError(f"policy {self.policy}: hook_sites needs exactly two sites, got {self.hook_sites}")
+        if self.train and self.train_seed is None:
+            raise ValueError(f"policy {self.name}: `train` fields need a train_seed")
+        if self.train_seed is not None:
+            self.train_config(threads=1)  # a recipe that is not there, or a bad field, is refused now
         return self
+
+    def train_config(self, threads: int):
+        """The TrainConfig of a plan with ``train_seed``: the recipe's fields, ``train`` over them, the seed."""
+        from eventsae.policies.base import PolicyError
+        from eventsae.policies.train import TrainConfig, load_train_config
+
+        try:
+            recipe = load_train_config(self.policy).model_dump()
+        except (PolicyError, OSError) as exc:
+            raise ValueError(f"policy {self.name}: train_seed needs a train recipe: {exc}") from exc
+        fields = _deep_merge(recipe, self.train)
+        fields.update(seed=self.train_seed, threads=threads)
+        fields["policy"]["name"] = self.name  # the checkpoint is named after its label (e.g. token-vla-seed1)
+        return TrainConfig(**fields)
 
 
 class RecordSettings(BaseModel):
@@ -266,14 +289,17 @@ FLOW_SITES = ["expert.blocks.3.hook_resid_post", "backbone.blocks.1.hook_resid_p
 # (action token 0) and each autoregressive action forward (the paper's OpenVLA rows). "action" rows alone
 # would miss token 0, which no edit could then reach.
 TOKEN_SET = "predicts_action"
-PROFILES = ("quick", "standard", "paper")
+PROFILES = ("quick", "standard", "replicate", "paper")
+# The replicate profile: the shipped token VLA (training seed 0) and two more training seeds of its recipe.
+REPLICATE_SEEDS = (1, 2)
 # The paper's claim at the analogue of its site (OpenVLA layer 31: the token VLA's last block), declared up front.
 PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
 
 
 def profile_config(name: str) -> StudyConfig:
-    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes) or
-    ``paper`` (the paper's protocol sizes).
+    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes),
+    ``replicate`` (the primary contrast on three training seeds of the token VLA, two of them trained in the run;
+    2 CPU cores, about an hour) or ``paper`` (the paper's protocol sizes).
 
     Closed-loop trials run on every recorded task (the rankings are suite-level, so their features come from
     every task's clusters). Power, for the two-sided exact McNemar test the tables report, at a baseline SR of 50%
@@ -314,6 +340,24 @@ def profile_config(name: str) -> StudyConfig:
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
                                            joint_dropout_dose_fractions=[0.25],
                                            steering=False, probe_folds=3, gallery_features=0, primary=PRIMARY),
+        )
+    if name == "replicate":
+        # the primary contrast on three training seeds of the token VLA's recipe (the shipped checkpoint is seed 0),
+        # at the standard profile's sizes, with only what the contrast and its controls need
+        labels = [f"token-vla-seed{s}" for s in REPLICATE_SEEDS]
+        plans = [PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET)]
+        plans += [PolicyPlan(policy="token-vla", label=lab, train_seed=s, train={"eval_episodes": 10},
+                             sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET) for lab, s in zip(labels, REPLICATE_SEEDS)]
+        return StudyConfig(
+            profile="replicate", policies=plans,
+            record=RecordSettings(episodes_per_task=16, batch_size=8),
+            sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
+            rank=RankSettings(heatmap_features=30),
+            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[],
+                                           matched_controls=["event_aligned", "task_mean"],
+                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
+                                           probes=False, gallery_features=0,
+                                           primary=PRIMARY.model_copy(update={"replicates": labels})),
         )
     if name == "paper":
         return StudyConfig(
@@ -403,10 +447,20 @@ def sub_run(run_dir: Path, plan: PolicyPlan) -> Path:
     return RunLayout(run_dir).sub_run(plan.name).root
 
 
+def stage_plan(run_dir: Path, plan: PolicyPlan, stage: str) -> PolicyPlan:
+    """The plan a stage sees: a policy trained in the run (``train_seed``) is its checkpoint in the sub-run for every
+    stage after ``train``."""
+    if plan.train_seed is None or stage == "train":
+        return plan
+    return plan.model_copy(update={"policy": str(RunLayout(sub_run(run_dir, plan)).trained_policy)})
+
+
 def stage_done(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, stage: str) -> bool:
     """Whether a policy stage's outputs are all there (so the study skips it)."""
     st = get_stage(stage)
-    return st.is_done(RunLayout(sub_run(run_dir, plan)), st.configure(cfg, plan))
+    if not st.applies(plan):
+        return True
+    return st.is_done(RunLayout(sub_run(run_dir, plan)), st.configure(cfg, stage_plan(run_dir, plan, stage)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -448,12 +502,12 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
     torch.set_flush_denormal(True)
     timings = Timings(run_dir)
     results: dict[tuple[str, str], str] = {}
-    todo = [s for s in POLICY_STAGES if s.name in stages]
     for pi, plan in enumerate(plans):
         layout = RunLayout(sub_run(run_dir, plan))
+        todo = [s for s in POLICY_STAGES if s.name in stages and s.applies(plan)]
         for si, st in enumerate(todo):
             stage = st.name
-            stage_cfg = st.configure(cfg, plan)
+            stage_cfg = st.configure(cfg, stage_plan(run_dir, plan, stage))
             head = f"[{pi + 1}/{len(plans)}] [bold]{plan.name}[/] · stage {si + 1}/{len(todo)} [cyan]{stage}[/]"
             if st.is_done(layout, stage_cfg):
                 console.print(f"{head}  [dim]complete, skipped[/]")

@@ -38,14 +38,16 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
         profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
-                                                  "48 pairs per condition) or paper (the paper's protocol sizes)."),
+                                                  "48 pairs per condition), replicate (the primary contrast on three "
+                                                  "training seeds of the token VLA, two trained in the run; about an "
+                                                  "hour) or paper (the paper's protocol sizes)."),
         config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
                                                            "(a saved <run>/demo/config.json reproduces a run)."),
         stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),
         policy: list[str] = typer.Option([], "--policy", help="Run only these policies (their labels; repeatable)."),
         print_config: bool = typer.Option(False, "--print-config", help="Print the resolved config as JSON and exit."),
     ) -> None:
-        """The whole study end to end: record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
+        """The whole study end to end: [train ->] record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
         from rich.console import Console
 
         from eventsae.cli.options import choice
