@@ -1,4 +1,9 @@
-"""Helpers of the `eventsae serve` tests: observations as a client sends them, plain policy calls, SAEs."""
+"""Helpers of the `eventsae serve` tests: the client, observations as a client sends it, plain policy calls, SAEs.
+
+``Client`` is openpi-client's ``WebsocketClientPolicy`` where openpi-client is installed, and the project's own
+:class:`eventsae.serve.client.ServeClient` (the same calls) where it is not, so that the server's security and
+governor tests run on a plain install; ``OPENPI`` says which.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,17 @@ import torch
 
 from eventsae.sae import BatchTopKSAE, save_saelens
 from eventsae.serve import BackgroundServer, ServeConfig
+from eventsae.serve.client import ServeClient
 from eventsae.sites import capture
+
+try:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    Client = WebsocketClientPolicy
+    OPENPI = True
+except ImportError:  # a plain install: the project's own client
+    Client = ServeClient
+    OPENPI = False
 
 SITE = "backbone.blocks.1.hook_resid_post"
 PROMPT = "reach the red goal"

@@ -1,4 +1,4 @@
-"""The msgpack-numpy wire format against openpi_client's own, and the reader's refusals."""
+"""The msgpack-numpy wire format against openpi_client's own (where it is installed), and the reader's refusals."""
 
 import msgpack
 import numpy as np
@@ -6,7 +6,6 @@ import pytest
 
 from eventsae.serve.frames import FrameError, pack, unpack
 
-openpi_msgpack = pytest.importorskip("openpi_client.msgpack_numpy")
 
 
 def sample() -> dict:
@@ -27,6 +26,7 @@ def _same(a, b) -> None:
 
 
 def test_round_trip_both_ways_with_openpi_client_on_numpy_2():
+    openpi_msgpack = pytest.importorskip("openpi_client.msgpack_numpy")  # the compatibility check needs the real one
     assert int(np.__version__.split(".")[0]) >= 2
     _same(sample(), unpack(openpi_msgpack.packb(sample())))  # what the client sends, we read
     _same(sample(), openpi_msgpack.unpackb(pack(sample())))  # what we send, the client reads

@@ -5,7 +5,7 @@ and off mid-episode."""
 import numpy as np
 import pandas as pd
 import pytest
-from serve_helpers import SITE, aligned_sae, plain_chunk, saved_sae
+from serve_helpers import SITE, Client, aligned_sae, plain_chunk, saved_sae
 
 from eventsae.events.keyframes import KeyframesConfig, run_keyframes
 from eventsae.events.stage import run_events
@@ -15,8 +15,6 @@ from eventsae.rollouts import Rollouts
 from eventsae.serve import BackgroundServer, ServeConfig
 from eventsae.serve.control import send_control
 
-websocket_client_policy = pytest.importorskip("openpi_client.websocket_client_policy")
-Client = websocket_client_policy.WebsocketClientPolicy
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 TASK = "reach-v3"
 

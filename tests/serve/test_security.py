@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 import psutil
 import pytest
-from serve_helpers import SITE, aligned_sae, obs_msg, plain_chunk
+from serve_helpers import SITE, Client, aligned_sae, obs_msg, plain_chunk
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -23,8 +23,6 @@ from eventsae.serve import BackgroundServer, ServeConfig, ServeError
 from eventsae.serve.frames import pack, unpack
 from eventsae.serve.server import check_bind, is_loopback
 
-websocket_client_policy = pytest.importorskip("openpi_client.websocket_client_policy")
-Client = websocket_client_policy.WebsocketClientPolicy
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 
 

@@ -8,15 +8,13 @@ import time
 
 import numpy as np
 import pytest
-from serve_helpers import SITE, Slow, aligned_sae, config, control_key, obs_msg, plain_chunk, served_seed
+from serve_helpers import SITE, Client, Slow, aligned_sae, config, control_key, obs_msg, plain_chunk, served_seed
 from websockets.sync.client import connect
 
 from eventsae.rollouts import Rollouts
 from eventsae.serve import BackgroundServer
 from eventsae.serve.control import send_control
 
-websocket_client_policy = pytest.importorskip("openpi_client.websocket_client_policy")
-Client = websocket_client_policy.WebsocketClientPolicy
 # openpi_client 0.1.2 opens its connection outside a context manager, which websockets >= 14 warns about
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 

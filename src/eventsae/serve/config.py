@@ -51,7 +51,16 @@ class ServeConfig(BaseModel):
     api_key: SecretStr | None = Field(default=None, exclude=True, description=(
         "required on every connection when given (and to bind anything but loopback)"))
     max_frame_bytes: int = Field(default=MAX_FRAME_BYTES, gt=0, le=1 << 30)
-    max_connections: int = Field(default=16, gt=0)
+    max_connections: int = Field(default=16, gt=0, le=1024, description="connections open at once at most")
+    max_connections_per_client: int = Field(default=16, gt=0, le=1024, description=(
+        "connections open at once from one peer address at most (on loopback every client is one address)"))
+    idle_timeout_s: float = Field(default=300.0, gt=0, le=86_400, description=(
+        "a connection that sends no frame for this long is closed (pings do not count)"))
+    evict_idle_s: float = Field(default=5.0, gt=0, le=86_400, description=(
+        "when a connection limit is reached, the connection idle longest (at least this long; connections without "
+        "the API key first) is closed to admit the new one, so that idle sockets cannot lock a robot out"))
+    max_episode_mb: float = Field(default=64.0, gt=0, le=4096, description=(
+        "an open episode keeps at most about this much (images included) before it is cut, one per connection"))
     max_batch: int = Field(default=8, gt=0, description="requests run in one forward pass at most")
     batch_window_ms: float = Field(default=2.0, ge=0, le=1000, description=(
         "how long the first request of a batch waits for others to arrive (only while other connections are open)"))
@@ -59,6 +68,14 @@ class ServeConfig(BaseModel):
     # another process took a core (docs/benchmarks.md, `eventsae serve`).
     threads: int = Field(default=1, gt=0, description="torch threads of the inference worker")
     governor: GovernorConfig = Field(default_factory=GovernorConfig)
+
+    @field_validator("max_connections_per_client")
+    @classmethod
+    def _per_client(cls, v: int, info) -> int:
+        total = info.data.get("max_connections")
+        if total is not None and v > total:
+            raise ValueError(f"max_connections_per_client ({v}) above max_connections ({total})")
+        return v
 
     @field_validator("host")
     @classmethod

@@ -11,9 +11,14 @@ connection that presented the API key (``Authorization: Api-Key <key>``):
 * ``{"op": "status"}``: the current intervention, unchanged.
 * ``{"op": "end_episode", ...}``: see :mod:`eventsae.serve.steplog` (handled by the server).
 
-``set`` and ``off`` give the new state the next intervention id (0 is "none" at start); it applies from the next
-chunk computed, and every response and log row names the id it was computed under. The SAEs are the ones the
-server was started with (``--sae``): a control message cannot make the server read a file.
+``set`` and ``off`` give the new state the next intervention id (0 is "none" at the first start; a server restarted
+on the same run starts at "none" with the id after the last one in ``serve/interventions.jsonl``); it applies from
+the next chunk computed, and every response and log row names the id it was computed under. The SAEs are the ones
+the server was started with (``--sae``): a control message cannot make the server read a file.
+
+Types are strict: ``features`` are integers (not ``True``), ``alpha`` a number (not ``"1e3"``), ``shadow`` a bool
+(not ``"yes"``), ``site`` and ``token_kind`` strings; numpy scalars and integer arrays count as the Python values
+they hold. A field an op does not take (``status`` with ``site``, say) is refused.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from eventsae.interventions import DecoderSteering, InterventionError, LatentEdit, validate_for_policy
@@ -36,7 +42,7 @@ MAX_FEATURES = 4096
 class InterventionSpec(BaseModel):
     """The edit a ``set`` control message asks for."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
     site: str
     features: list[int] = Field(min_length=1, max_length=MAX_FEATURES)
@@ -67,15 +73,24 @@ def build_intervention(spec: InterventionSpec, sae: SAELike) -> Intervention:
     return LatentEdit(sae, spec.features, spec.alpha, spec.token_kind)
 
 
+def plain_value(v: Any) -> Any:
+    """A decoded control field as the Python value it holds (numpy scalars and arrays to int/float/bool/lists)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
 class ControlState:
     """The served policy's SAEs and the current intervention (thread-safe; read by the inference worker)."""
 
-    def __init__(self, policy: Any, saes: dict[str, SAELike], on_change=None):
+    def __init__(self, policy: Any, saes: dict[str, SAELike], on_change=None, first_id: int = 0):
         for site, sae in saes.items():
             validate_for_policy(sae, policy, site)
         self.saes = dict(saes)
         self._lock = threading.Lock()
-        self._current = ActiveIntervention(0, None, time.time())
+        self._current = ActiveIntervention(int(first_id), None, time.time())
         self._on_change = on_change
 
     @property
@@ -93,6 +108,10 @@ class ControlState:
     def handle(self, message: dict) -> dict[str, Any]:
         """Apply a ``set`` / ``off`` / ``status`` message; RequestError naming what is wrong (nothing changes)."""
         op = message.get("op")
+        if op in ("status", "off"):
+            extra = sorted(str(k) for k in message if k != "op")
+            if extra:
+                raise RequestError(f"bad control message: {op!r} takes no fields, got {extra}")
         if op == "status":
             return {"ok": True, "intervention_id": self.current.id, "intervention": self.current.describe()}
         if op == "off":
@@ -100,7 +119,7 @@ class ControlState:
         if op != "set":
             raise RequestError(f"unknown control op {op!r}; valid: set, off, status, end_episode")
         try:
-            spec = InterventionSpec(**{k: v for k, v in message.items() if k != "op"})
+            spec = InterventionSpec.model_validate({str(k): plain_value(v) for k, v in message.items() if k != "op"})
         except ValidationError as exc:
             parts = [f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
             raise RequestError("bad control message: " + "; ".join(parts)[:500]) from None
@@ -146,4 +165,4 @@ def send_control(uri: str, message: dict, *, api_key: str | None, timeout: float
     return unpack(reply)
 
 
-__all__ = ["InterventionSpec", "ActiveIntervention", "ControlState", "build_intervention", "send_control"]
+__all__ = ["InterventionSpec", "ActiveIntervention", "ControlState", "build_intervention", "plain_value", "send_control"]

@@ -15,10 +15,13 @@ Per row the engine picks what to return (:class:`RowResult.status`):
 * ``ok``: no edit is on; ``edited`` / ``edit_clipped``: the edit, within ``rho_max`` (clipped to it);
 * ``edit_refused``: the edit exceeded ``rho_max`` somewhere (``refuse`` bound): the unedited chunk;
 * ``fail_closed``: the edit met NaN/Inf in the activations or gave non-finite actions: the unedited chunk;
-* ``shadow``: edited and unedited computed, the unedited returned, their difference logged;
+* ``shadow``: edited and unedited computed, the unedited returned; beside it the chunk live mode would have returned
+  (the unedited one where live mode refuses the edit or fails closed) and that status;
 * ``stop``: the chunk to return is itself non-finite: no actions at all.
 
-Every returned chunk then goes through the :class:`~eventsae.serve.governor.ActionGovernor`.
+The server then puts every chunk it sends, and shadow mode's live chunk, through the
+:class:`~eventsae.serve.governor.ActionGovernor` from the arm's last sent action, just before sending (on the event
+loop, one chunk per arm at a time), so the per-step change limit holds across batches, errors and connections.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import torch
 from eventsae.envs.base import Observation
 from eventsae.serve.config import GovernorConfig
 from eventsae.serve.control import ActiveIntervention, ControlState
-from eventsae.serve.governor import ActionGovernor, EditGovernor, RowEditReport
+from eventsae.serve.governor import EditGovernor, RowEditReport
 from eventsae.serve.protocol import ParsedRequest
 from eventsae.sites import Intervention, patch
 
@@ -80,7 +83,6 @@ class Job:
 
     parsed: ParsedRequest
     seed: int
-    previous: np.ndarray | None  # the last action the episode executed (for the per-step change limit)
     received: float  # time.perf_counter() when the frame arrived
     future: asyncio.Future
     expired: bool = False
@@ -95,10 +97,10 @@ class RowResult:
     queue_ms: float
     infer_ms: float
     edit: RowEditReport | None = None
-    limited: int = 0
-    rate_limited: int = 0
-    shadow_diff: float | None = None
-    shadow_actions: np.ndarray | None = None
+    shadow_status: str | None = None  # shadow mode: the status live mode would have had
+    shadow_reasons: list[str] = field(default_factory=list)
+    shadow_actions: np.ndarray | None = None  # shadow mode: the chunk live mode would have computed (before the
+    # action governor, which the server applies to it as to the chunk it sends)
     error: str | None = None
     reasons: list[str] = field(default_factory=list)
 
@@ -106,12 +108,11 @@ class RowResult:
 class Engine:
     """The batcher (a task on the event loop) and the forward pass (on one worker thread)."""
 
-    def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig, action_governor: ActionGovernor,
+    def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig,
                  *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2):
         self.policy = policy
         self.control = control
         self.governor = governor
-        self.actions = action_governor
         self.max_batch = max_batch
         self.window = batch_window_s
         self.horizon = horizon
@@ -191,30 +192,34 @@ class Engine:
         if edited is None:
             assert base is not None
             cand = base[i]
-        elif active.spec is not None and active.spec.shadow:
-            assert base is not None
-            cand, res.status = base[i], "shadow"
-            diff = edited[i].astype(np.float64) - base[i]
-            res.shadow_diff = float(np.abs(diff).max()) if np.isfinite(diff).all() else float("nan")
-            res.shadow_actions = edited[i]
-        elif rep is not None and rep.refused:
-            assert base is not None
-            cand, res.status = base[i], "edit_refused"
-            res.reasons.append(f"edit exceeded rho_max={self.governor.rho_max} (max rho {rep.max_rho:.3g})")
-        elif (rep is not None and rep.nonfinite) or not np.isfinite(edited[i]).all():
-            assert base is not None
-            cand, res.status = base[i], "fail_closed"
-            res.reasons.append("NaN/Inf in the edited activations or actions: unedited chunk returned")
         else:
-            cand = edited[i]
-            res.status = "edit_clipped" if rep is not None and rep.clipped_tokens else "edited"
+            live, status, reasons = self._live(i, edited, base, rep)
+            if active.spec is not None and active.spec.shadow:
+                # shadow: return the unedited chunk and report what live mode would have sent (its governor included)
+                assert base is not None
+                cand, res.status = base[i], "shadow"
+                res.shadow_status, res.shadow_reasons = status, reasons
+                res.shadow_actions = live if np.isfinite(live).all() else None
+            else:
+                cand, res.status = live, status
+                res.reasons.extend(reasons)
         if not np.isfinite(cand).all():
             res.status, res.actions = "stop", None
             res.reasons.append("the policy's actions are NaN/Inf")
             return res
-        res.actions, arep = self.actions.apply(cand, job.previous)
-        res.limited, res.rate_limited = arep.limited, arep.rate_limited
+        res.actions = np.asarray(cand, np.float32)
         return res
+
+    def _live(self, i: int, edited: np.ndarray, base: np.ndarray | None,
+              rep: RowEditReport | None) -> tuple[np.ndarray, str, list[str]]:
+        """The chunk live mode returns for row ``i`` of an edited forward, its status and the reasons."""
+        if rep is not None and rep.refused:
+            assert base is not None
+            return base[i], "edit_refused", [f"edit exceeded rho_max={self.governor.rho_max} (max rho {rep.max_rho:.3g})"]
+        if (rep is not None and rep.nonfinite) or not np.isfinite(edited[i]).all():
+            assert base is not None
+            return base[i], "fail_closed", ["NaN/Inf in the edited activations or actions: unedited chunk returned"]
+        return edited[i], ("edit_clipped" if rep is not None and rep.clipped_tokens else "edited"), []
 
 
 __all__ = ["Engine", "Job", "RowResult", "action_horizon", "policy_chunks", "stack_observations"]

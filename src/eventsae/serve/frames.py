@@ -6,6 +6,13 @@ a numpy scalar as ``{b"__npgeneric__": True, b"data": <value>, b"dtype": "<f4"}`
 bool, integer and float dtypes, at most :data:`MAX_NDIM` dimensions, a data length that matches the shape, no
 msgpack extension types, map keys that are strings, and every error a :class:`FrameError` (never another exception
 and never a crash of the reader).
+
+Decoding runs on the server's event loop, so its cost is bounded before and while it runs, whatever the frame holds:
+no array longer than :data:`MAX_ARRAY_LEN` or map longer than :data:`MAX_MAP_LEN` (refused at its header, before any
+element is read), at most :data:`MAX_CONTAINERS` arrays and maps in a frame and :data:`MAX_ELEMENTS` elements in
+them together (counted as each container is completed, so at most one array past the budget is built). A 16 MiB
+frame of empty maps, which took seconds to decode, is refused after :data:`MAX_CONTAINERS` of them (well under a
+millisecond); an observation with an ``ee_path`` of 10,000 listed points is far inside every bound.
 """
 
 from __future__ import annotations
@@ -16,6 +23,10 @@ import msgpack
 import numpy as np
 
 MAX_NDIM = 8
+MAX_ARRAY_LEN = 65_536
+MAX_MAP_LEN = 1024
+MAX_CONTAINERS = 20_000
+MAX_ELEMENTS = 262_144
 ALLOWED_KINDS = frozenset("biuf")  # bool, signed and unsigned integers, floats
 
 
@@ -93,17 +104,43 @@ def _no_ext(code: int, data: bytes) -> Any:
     raise FrameError(f"msgpack extension type {code} is not allowed")
 
 
+class _Budget:
+    """Counts the containers and elements of one frame as the reader completes them (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.containers = 0
+        self.elements = 0
+
+    def _count(self, n: int) -> None:
+        self.containers += 1
+        self.elements += n
+        if self.containers > MAX_CONTAINERS:
+            raise FrameError(f"more than {MAX_CONTAINERS} arrays and maps in one frame")
+        if self.elements > MAX_ELEMENTS:
+            raise FrameError(f"more than {MAX_ELEMENTS} elements in the arrays and maps of one frame")
+
+    def map(self, obj: dict) -> Any:
+        self._count(len(obj))
+        return _decode(obj)
+
+    def list(self, obj: list) -> list:
+        self._count(len(obj))
+        return obj
+
+
 def unpack(data: bytes) -> Any:
     """The object in one binary frame; :class:`FrameError` for anything that is not well-formed msgpack-numpy."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise FrameError(f"expected a binary frame, got {type(data).__name__}")
+    budget = _Budget()
     try:
-        return msgpack.unpackb(bytes(data), object_hook=_decode, ext_hook=_no_ext, raw=False, strict_map_key=True,
-                               timestamp=0)
+        return msgpack.unpackb(bytes(data), object_hook=budget.map, list_hook=budget.list, ext_hook=_no_ext, raw=False,
+                               strict_map_key=True, timestamp=0, max_array_len=MAX_ARRAY_LEN, max_map_len=MAX_MAP_LEN)
     except FrameError:
         raise
     except Exception as exc:  # msgpack raises ExtraData, FormatError, StackError, ValueError, TypeError, ...
         raise FrameError(f"malformed msgpack ({type(exc).__name__}: {exc})"[:300]) from None
 
 
-__all__ = ["FrameError", "pack", "unpack", "MAX_NDIM", "ALLOWED_KINDS"]
+__all__ = ["FrameError", "pack", "unpack", "MAX_NDIM", "ALLOWED_KINDS", "MAX_ARRAY_LEN", "MAX_MAP_LEN", "MAX_CONTAINERS",
+           "MAX_ELEMENTS"]

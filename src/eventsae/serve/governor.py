@@ -6,7 +6,19 @@
   scales the token's update down to ``rho_max`` (``clip``). A row whose hidden state or edited hidden state holds
   NaN or Inf passes through unedited and is flagged (the engine then fails closed for it).
 * :class:`ActionGovernor` bounds a chunk to the action limits and limits each dimension's change per step, within
-  the chunk and from the last action the episode was given.
+  the chunk and from the arm's position.
+* :class:`Arms` keeps, per arm, the last chunk actually sent to it, so that the position a new chunk starts from is
+  the one the arm is at, whatever happened since: a request that got an error or missed its deadline (the arm
+  holds), a new episode, a closed and reopened connection. The arm is at action k - 1 of its last chunk when the
+  next request of the same episode comes k steps after it (before the chunk, k = 0, at the position it was sent
+  from); at a new episode or on another connection it is at the chunk's last action (a client runs a chunk to its
+  end, as openpi's ``ActionChunkBroker`` does, before it moves on). The first chunk an arm ever gets starts free.
+
+  Which arm a connection drives: the one its observations name (key ``robot``), or, naming none, the server's
+  default arm, so that one robot reconnecting keeps its arm; a second connection naming none while another
+  holds the default arm gets an arm of its own (several clients at once are several robots). One open connection
+  drives an arm at a time: another connection naming an arm in use is refused, so that no other client (on
+  loopback, any local process) can pull a robot's actions towards its own through the change limit.
 """
 
 from __future__ import annotations
@@ -107,7 +119,7 @@ class ActionGovernor:
         return {"action_low": self.low.tolist(), "action_high": self.high.tolist(), "max_delta": self.max_delta.tolist()}
 
     def apply(self, chunk: np.ndarray, previous: np.ndarray | None) -> tuple[np.ndarray, ActionReport]:
-        """``chunk`` [H, A] (finite) bounded; ``previous`` [A]: the last action the episode was given, or None."""
+        """``chunk`` [H, A] (finite) bounded; ``previous`` [A]: the arm's position (:meth:`Arms.position`), or None."""
         rep = ActionReport()
         out = np.clip(chunk.astype(np.float64), self.low, self.high)
         rep.limited = int((out != chunk).sum())
@@ -121,4 +133,70 @@ class ActionGovernor:
         return out.astype(np.float32), rep
 
 
-__all__ = ["EditGovernor", "RowEditReport", "ActionGovernor", "ActionReport"]
+@dataclass
+class ArmState:
+    """The last chunk sent to one arm: its actions, its step, the server episode, and the position it started from."""
+
+    chunk: np.ndarray  # float32 [H, A], as sent (after the governor)
+    t: int
+    episode: int
+    before: np.ndarray | None  # the arm's position the chunk was limited from
+
+
+# A named arm's state is never dropped while the server runs (dropping it would free its next chunk from the change
+# limit), so the number of names is bounded instead.
+MAX_ARMS = 256
+DEFAULT_ARM = "default"
+
+
+class Arms:
+    """The arms' last chunks and which connection drives each (see the module docstring); event loop only."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, ArmState] = {}
+        self.holders: dict[str, int] = {}  # arm -> the open connection driving it
+        self._named: set[str] = set()
+
+    def claim(self, conn: int, robot: str) -> str:
+        """The arm connection ``conn`` drives when it names ``robot`` ("" for none); ValueError when it is in use."""
+        if robot:
+            arm = f"robot:{robot}"
+            holder = self.holders.get(arm)
+            if holder is not None and holder != conn:
+                raise ValueError(f"observation key 'robot': {robot!r} is driven by another open connection "
+                                 f"({holder}); one connection drives an arm at a time")
+            if arm not in self._named and len(self._named) >= MAX_ARMS:
+                raise ValueError(f"observation key 'robot': this server already drives {MAX_ARMS} named arms")
+            self._named.add(arm)
+        else:
+            arm = DEFAULT_ARM if self.holders.get(DEFAULT_ARM, conn) == conn else f"connection:{conn}"
+        self.holders[arm] = conn
+        return arm
+
+    def release(self, conn: int) -> None:
+        """Connection ``conn`` closed: its arms are free (an arm of its own is forgotten: nobody can name it)."""
+        for arm in [a for a, c in self.holders.items() if c == conn]:
+            del self.holders[arm]
+            if arm.startswith("connection:"):
+                self._last.pop(arm, None)
+
+    def position(self, arm: str, episode: int, step: int) -> np.ndarray | None:
+        """Where ``arm`` is when a request of server episode ``episode`` at ``step`` comes (None: not known)."""
+        last = self._last.get(arm)
+        if last is None:
+            return None
+        if last.episode == episode and step >= last.t:
+            k = step - last.t
+            if k == 0:
+                return last.before
+            return last.chunk[min(k, len(last.chunk)) - 1]
+        return last.chunk[-1]
+
+    def sent(self, arm: str, chunk: np.ndarray, t: int, episode: int, before: np.ndarray | None) -> None:
+        if arm.startswith("robot:"):
+            self._named.add(arm)
+        self._last[arm] = ArmState(np.array(chunk, np.float32), int(t), int(episode),
+                                   None if before is None else np.array(before))
+
+
+__all__ = ["EditGovernor", "RowEditReport", "ActionGovernor", "ActionReport", "Arms", "ArmState", "MAX_ARMS", "DEFAULT_ARM"]

@@ -25,6 +25,9 @@ PROTOCOL = "eventsae-serve/1"
 CONTROL_KEY = "eventsae"
 MAX_PROMPT = 1000
 MAX_PATH_STEPS = 10_000
+# t_env of an observation: the rollout format stores t as int32, and a step beyond any real episode is a client bug.
+MAX_STEP = 1 << 30
+MAX_ROBOT_NAME = 100
 
 OBSERVATION_KEYS = {
     "image": "uint8 [H, W, 3], upright, H = W = the policy's image_size (resize on the robot side)",
@@ -32,8 +35,11 @@ OBSERVATION_KEYS = {
     "proprio": "float [4]: end-effector xyz (m) and gripper opening in [0, 1] (alias: state)",
     "obj_pos": "float [3], when the policy's state_inputs use it",
     "goal_pos": "float [3], when the policy's state_inputs use it",
-    "step": "int, optional: t_env of this observation (default: the previous one plus the previous chunk's length)",
+    "step": f"int in [0, {MAX_STEP}), optional: t_env of this observation (default: the previous one plus the previous "
+            "chunk's length); at most the previous chunk's length after the previous request of the episode",
     "episode": "int, optional: the client's episode key; a new value starts a new episode",
+    "robot": "str, optional: the arm this connection drives (default: the server's one arm); the per-step change "
+             "limit runs from the last action sent to that arm, across episodes, errors and reconnects",
     "ee_pos": "float [3], optional: end-effector position from forward kinematics (default proprio[:3])",
     "gripper": "float, optional (default proprio[3])",
     "ee_path": "float [n, 3], optional: end-effector positions at the n steps executed since the previous request "
@@ -71,12 +77,13 @@ class ParsedRequest:
     proprio: np.ndarray  # float64 [P]
     obj_pos: np.ndarray  # float64 [3] as sent (NaN when not sent)
     goal_pos: np.ndarray  # float64 [3] as sent (NaN when not sent)
-    ee_path: np.ndarray | None  # float64 [n, 3]
-    gripper_path: np.ndarray | None  # float64 [n]
+    ee_path: np.ndarray | None  # float32 [n, 3] (kept until the episode ends: cut to the steps it covers)
+    gripper_path: np.ndarray | None  # float32 [n]
     success: bool | None
     task: str
     seed: int | None
     variation: int | None
+    robot: str = ""
 
 
 def _float_array(msg: dict, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -98,14 +105,14 @@ def _float_array(msg: dict, key: str, shape: tuple[int | None, ...]) -> np.ndarr
     return out
 
 
-def _int(msg: dict, key: str, *, low: int = 0) -> int | None:
+def _int(msg: dict, key: str, *, low: int = 0, high: int = 2**62) -> int | None:
     if key not in msg:
         return None
     v = msg[key]
     if isinstance(v, np.generic) and v.dtype.kind in "iu":
         v = int(v)
-    if not isinstance(v, int) or isinstance(v, bool) or not low <= v < 2**62:
-        raise RequestError(f"observation key {key!r}: expected an integer >= {low}, got {v!r}")
+    if not isinstance(v, int) or isinstance(v, bool) or not low <= v < high:
+        raise RequestError(f"observation key {key!r}: expected an integer in [{low}, {high}), got {v!r}")
     return v
 
 
@@ -166,7 +173,10 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
     if success is not None and not isinstance(success, bool):
         raise RequestError(f"observation key 'success': expected a bool, got {success!r}")
     task = _text(msg, "task", "serve")
-    step = _int(msg, "step")
+    step = _int(msg, "step", high=MAX_STEP)
+    robot = msg.get("robot", "")
+    if not isinstance(robot, str) or len(robot) > MAX_ROBOT_NAME:
+        raise RequestError(f"observation key 'robot': expected a string of at most {MAX_ROBOT_NAME} characters")
 
     def row(key: str, n: int) -> np.ndarray:
         return np.asarray(fields.get(key, np.zeros(n)), np.float32)[None]
@@ -178,9 +188,11 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
     return ParsedRequest(obs=obs, step=step, episode_key=_int(msg, "episode"), ee_pos=np.asarray(ee_pos, np.float64),
                          gripper=gripper, proprio=np.asarray(proprio, np.float64),
                          obj_pos=fields.get("obj_pos", np.full(3, math.nan)),
-                         goal_pos=fields.get("goal_pos", np.full(3, math.nan)), ee_path=ee_path,
-                         gripper_path=gripper_path, success=success, task=task, seed=_int(msg, "seed"),
-                         variation=_int(msg, "variation"))
+                         goal_pos=fields.get("goal_pos", np.full(3, math.nan)),
+                         ee_path=None if ee_path is None else ee_path.astype(np.float32),
+                         gripper_path=None if gripper_path is None else gripper_path.astype(np.float32),
+                         success=success, task=task, seed=_int(msg, "seed"), variation=_int(msg, "variation"),
+                         robot=robot)
 
 
 def observation_spec(policy: Any) -> ObservationSpec:
@@ -212,5 +224,5 @@ def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], int
     }
 
 
-__all__ = ["PROTOCOL", "CONTROL_KEY", "OBSERVATION_KEYS", "RequestError", "ObservationSpec", "ParsedRequest",
+__all__ = ["PROTOCOL", "CONTROL_KEY", "MAX_STEP", "MAX_PATH_STEPS", "OBSERVATION_KEYS", "RequestError", "ObservationSpec", "ParsedRequest",
            "parse_observation", "observation_spec", "metadata"]

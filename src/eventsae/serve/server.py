@@ -28,6 +28,7 @@ import signal
 import socket
 import threading
 import time
+from dataclasses import dataclass
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,7 @@ from eventsae.serve.config import ServeConfig
 from eventsae.serve.control import ControlState
 from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
 from eventsae.serve.frames import FrameError, pack, unpack
-from eventsae.serve.governor import ActionGovernor
+from eventsae.serve.governor import DEFAULT_ARM, ActionGovernor, Arms
 from eventsae.serve.protocol import (
     CONTROL_KEY,
     ParsedRequest,
@@ -111,6 +112,26 @@ def _presented_key(request: Any) -> tuple[str | None, bool]:
     return key.strip(), False
 
 
+@dataclass
+class _Conn:
+    """One open connection: its socket, peer address, whether it presented the key, and when it last sent a frame."""
+
+    ws: Any
+    peer: str
+    authed: bool
+    last_active: float
+    busy: bool = False
+    arm: str | None = None  # the arm it drives, from its first observation
+
+
+@dataclass
+class _Outgoing:
+    """A chunk answer; once it is sent, ``on_sent`` records it as its arm's last chunk."""
+
+    frame: bytes
+    on_sent: Any
+
+
 class PolicyServer:
     """A running server (see the module docstring); made by :func:`start_server`."""
 
@@ -120,7 +141,6 @@ class PolicyServer:
         self.layout = RunLayout(cfg.run)
         given = cfg.api_key.get_secret_value() if cfg.api_key is not None else None
         self.require_auth = bool(given)
-        self._key = (given or secrets.token_urlsafe(32)).encode()
         self.key_file: Path | None = None
         self.spec = observation_spec(policy)
         self.horizon = action_horizon(policy)
@@ -133,15 +153,38 @@ class PolicyServer:
                              "serve into a run directory of its own")
         self._held = contextlib.ExitStack()  # one writer of rollouts/ at a time (a second server, or a record)
         self._held.enter_context(stage_lock(self.layout.rollouts))
-        self.steplog = StepLog(cfg.run, image_size=self.spec.image_size, action_dim=self.spec.action_dim)
-        self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()))
+        self.steplog = StepLog(cfg.run, image_size=self.spec.image_size, action_dim=self.spec.action_dim,
+                               max_episode_bytes=int(cfg.max_episode_mb * (1 << 20)))
+        resumed = self.steplog.resumed
+        self._key = (given or self._kept_key() or secrets.token_urlsafe(32)).encode()
+        self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()),
+                                    first_id=resumed.intervention)
         self.steplog.intervention(self.control.current.describe())
+        self.arms = Arms()
+        for arm, chunk in resumed.arms.items():
+            if chunk.shape[1:] == (self.spec.action_dim,) and (arm == DEFAULT_ARM or arm.startswith("robot:")):
+                self.arms.sent(arm, chunk, -1, -1, None)
         self.engine: Engine | None = None
         self._server: Any = None
-        self._connections: set[int] = set()
-        self._ids = itertools.count()
-        self._request_ids = itertools.count()
+        self._connections: dict[int, _Conn] = {}
+        self._ids = itertools.count(resumed.connection)
+        self._request_ids = itertools.count(resumed.request)
         self.rejected = 0
+        self.evicted = 0
+        self._write_errors: dict[int, str] = {}
+
+    def _kept_key(self) -> str | None:
+        """The control key a previous server generated into this run, reused so that its holders keep working."""
+        path = self.layout.serve_api_key
+        if self.require_auth or not path.exists():
+            return None
+        try:
+            key = path.read_text().strip()
+        except (OSError, UnicodeDecodeError):
+            return None
+        if len(key) < 32 or any(c.isspace() for c in key):
+            return None
+        return key
 
     # -- lifecycle ----------------------------------------------------------------------------------
 
@@ -150,10 +193,12 @@ class PolicyServer:
 
         cfg = self.cfg
         if not self.require_auth:
-            atomic_write_text(self.layout.serve_api_key, self._key.decode() + "\n")
-            os.chmod(self.layout.serve_api_key, 0o600)
-            self.key_file = self.layout.serve_api_key
-        self.engine = Engine(self.policy, self.control, cfg.governor, self.action_governor, max_batch=cfg.max_batch,
+            path = self.layout.serve_api_key
+            if not (path.exists() and path.read_text().strip() == self._key.decode()):
+                atomic_write_text(path, self._key.decode() + "\n")
+            os.chmod(path, 0o600)
+            self.key_file = path
+        self.engine = Engine(self.policy, self.control, cfg.governor, max_batch=cfg.max_batch,
                              batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon,
                              peers=lambda: len(self._connections))
         self.engine.start()
@@ -208,7 +253,7 @@ class PolicyServer:
         key, _ = _presented_key(request)
         return key is not None and hmac.compare_digest(key.encode(), self._key)
 
-    def _process_request(self, connection: Any, request: Any) -> Any:
+    async def _process_request(self, connection: Any, request: Any) -> Any:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         key, malformed = _presented_key(request)
@@ -220,29 +265,74 @@ class PolicyServer:
             self.rejected += 1
             self.steplog.line(kind="connection", status="rejected", error="API key required")
             return connection.respond(HTTPStatus.UNAUTHORIZED, "API key required (Authorization: Api-Key <key>)\n")
-        if len(self._connections) >= self.cfg.max_connections:
-            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
+        peer = _peer(connection)
+        for full, pool in ((len(self._connections) >= self.cfg.max_connections, self._connections),
+                           (sum(c.peer == peer for c in self._connections.values())
+                            >= self.cfg.max_connections_per_client,
+                            {i: c for i, c in self._connections.items() if c.peer == peer})):
+            if full and not await self._evict_idle(pool):
+                self.rejected += 1
+                self.steplog.line(kind="connection", status="rejected", error="too many connections", peer=peer)
+                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
         return None
+
+    async def _evict_idle(self, pool: dict[int, _Conn]) -> bool:
+        """Close the connection of ``pool`` idle longest (at least ``evict_idle_s``; keyless ones first)."""
+        now = time.monotonic()
+        idle = [(c.authed, c.last_active, i) for i, c in pool.items()
+                if not c.busy and now - c.last_active >= self.cfg.evict_idle_s]
+        if not idle:
+            return False
+        _, since, cid = min(idle)
+        conn = self._connections.pop(cid)
+        self.evicted += 1
+        self.steplog.line(kind="connection", connection=cid, status="closed", peer=conn.peer,
+                          error=f"idle for {now - since:.1f} s, closed to admit a new connection at the limit")
+        await conn.ws.close(1001, "idle connection closed to admit another at the connection limit")
+        return True
 
     async def _handler(self, ws: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
         cid = next(self._ids)
-        self._connections.add(cid)
-        authed = self._authorized(ws.request)
+        conn = _Conn(ws, _peer(ws), self._authorized(ws.request), time.monotonic())
+        self._connections[cid] = conn
         try:
             await ws.send(pack(self.metadata()))
-            async for message in ws:
-                await ws.send(await self._reply(cid, authed, message))
+            while True:
+                try:
+                    message = await asyncio.wait_for(ws.recv(), self.cfg.idle_timeout_s)
+                except TimeoutError:
+                    self.steplog.line(kind="connection", connection=cid, status="closed",
+                                      error=f"no frame for {self.cfg.idle_timeout_s:g} s (idle timeout)")
+                    await ws.close(1001, f"idle for {self.cfg.idle_timeout_s:g} s")
+                    break
+                conn.busy, conn.last_active = True, time.monotonic()
+                reply = await self._reply(cid, conn.authed, message)
+                if isinstance(reply, _Outgoing):
+                    await self._send_chunk(ws, reply)
+                else:
+                    await ws.send(reply)
+                conn.busy, conn.last_active = False, time.monotonic()
         except ConnectionClosed:
             pass
         finally:
-            self._connections.discard(cid)
+            self._connections.pop(cid, None)
+            self.arms.release(cid)
             ep = self.steplog.close(cid)
             if ep is not None:
                 await self._write_async(ep, None)
 
-    async def _reply(self, cid: int, authed: bool, message: Any) -> bytes | str:
+    async def _send_chunk(self, ws: Any, out: _Outgoing) -> None:
+        """Send a chunk and record it as its arm's last; a client that does not take it in time is disconnected."""
+        try:
+            await asyncio.wait_for(ws.send(out.frame), self.cfg.governor.deadline_s)
+        except TimeoutError:
+            ws.transport.abort()  # a frame cut mid-way: the connection cannot go on
+            raise
+        out.on_sent()
+
+    async def _reply(self, cid: int, authed: bool, message: Any) -> bytes | str | _Outgoing:
         try:
             if isinstance(message, str):
                 return self._reject(cid, "text frames are not requests: send binary msgpack frames")
@@ -253,7 +343,7 @@ class PolicyServer:
             if not isinstance(msg, dict):
                 return self._reject(cid, f"a request is a map, got {type(msg).__name__}")
             if CONTROL_KEY in msg:
-                return await self._control(cid, authed, msg[CONTROL_KEY])
+                return await self._control(cid, authed, msg)
             return await self._infer(cid, msg)
         except Exception:  # a bug must not end the server or other connections
             log.exception("serve: unexpected error on connection %d", cid)
@@ -264,7 +354,11 @@ class PolicyServer:
         self.steplog.line(kind=kind, connection=cid, status="rejected", error=error)
         return f"error: {error}"
 
-    async def _control(self, cid: int, authed: bool, body: Any) -> bytes | str:
+    async def _control(self, cid: int, authed: bool, msg: dict) -> bytes | str:
+        body = msg[CONTROL_KEY]
+        if len(msg) != 1:
+            return self._reject(cid, f"a control message is {{'{CONTROL_KEY}': {{...}}}} alone, got also "
+                                     f"{sorted(str(k) for k in msg if k != CONTROL_KEY)[:5]}", "control")
         if not isinstance(body, dict) or not isinstance(body.get("op"), str):
             return self._reject(cid, "a control message is {'eventsae': {'op': ...}}", "control")
         if body["op"] == "end_episode":
@@ -286,61 +380,99 @@ class PolicyServer:
         except RequestError as exc:
             return self._reject(cid, str(exc), "control")
         ep = self.steplog.close(cid)
-        written = await self._write_async(ep, end) if ep is not None else None
+        if ep is None or not ep.entries:
+            self.steplog.line(kind="control", connection=cid, status="ok", op="end_episode", episode=None)
+            return pack({"ok": True, "episode": -1})
+        written = await self._write_async(ep, end)
+        if written is None:
+            self.steplog.reopen(cid, ep, end)
+            error = (f"end_episode: episode {ep.id} could not be written to {self.layout.rollouts} "
+                     f"({self._write_errors.get(ep.id, 'see the server log')}); it is kept: send end_episode again "
+                     "once the disk has room (its requests are in serve/requests.jsonl)")
+            return self._reject(cid, error, "control")
         self.steplog.line(kind="control", connection=cid, status="ok", op="end_episode", episode=written)
-        return pack({"ok": True, "episode": -1 if written is None else written})
+        return pack({"ok": True, "episode": written})
 
     # -- inference ----------------------------------------------------------------------------------
 
-    async def _infer(self, cid: int, msg: dict) -> bytes | str:
+    async def _infer(self, cid: int, msg: dict) -> bytes | str | _Outgoing:
         received = time.perf_counter()
         try:
             parsed = parse_observation(msg, self.spec)
-        except RequestError as exc:
+            arm = self._arm(cid, parsed.robot)
+            ended, ep = self.steplog.place(cid, parsed)
+        except (RequestError, ValueError) as exc:
             return self._reject(cid, str(exc), "infer")
-        ended, ep = self.steplog.place(cid, parsed)
         if ended is not None:
             await self._write_async(ended, None)
         assert parsed.step is not None and self.engine is not None
         rid = next(self._request_ids)
         base_seed = ep.id if parsed.seed is None else parsed.seed
-        job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), _previous_action(ep, parsed.step), received,
+        job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), received,
                   asyncio.get_running_loop().create_future())
         await self.engine.queue.put(job)
-        remaining = self.cfg.governor.deadline_s - (time.perf_counter() - received)
+        deadline = self.cfg.governor.deadline_s
         try:
-            res: RowResult = await asyncio.wait_for(asyncio.shield(job.future), max(remaining, 0.0))
+            res: RowResult = await asyncio.wait_for(asyncio.shield(job.future),
+                                                    max(deadline - (time.perf_counter() - received), 0.0))
         except TimeoutError:
             job.expired = True
             return self._failed(cid, rid, ep, parsed, received, "deadline",
-                                f"deadline exceeded: no chunk within {self.cfg.governor.deadline_s:g} s")
+                                f"deadline exceeded: no chunk within {deadline:g} s")
         if res.error is not None:
             return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
         if res.actions is None:
             return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
-        self.steplog.add(ep, Entry(parsed.step, rid, parsed, res.actions, res.intervention_id))
+        return self._answer(cid, rid, ep, parsed, received, res, arm)
+
+    def _arm(self, cid: int, robot: str) -> str:
+        """The arm connection ``cid`` drives (claimed at its first observation); ValueError for another one."""
+        conn = self._connections.get(cid)
+        if conn is None:  # not through the handler (a direct call)
+            return self.arms.claim(cid, robot)
+        if conn.arm is None:
+            conn.arm = self.arms.claim(cid, robot)
+        elif robot and conn.arm != f"robot:{robot}":
+            raise ValueError(f"observation key 'robot': this connection drives {conn.arm!r}; one connection drives "
+                             "one arm (open another connection for another robot)")
+        return conn.arm
+
+    def _answer(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, res: RowResult,
+                robot: str) -> _Outgoing:
+        """The chunk after the action governor, from the arm's position."""
+        assert parsed.step is not None and res.actions is not None
+        step = parsed.step
+        before = self.arms.position(robot, ep.id, step)
+        actions, arep = self.action_governor.apply(res.actions, before)
+        self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id))
         total_ms = 1000 * (time.perf_counter() - received)
         governor = {"status": res.status, "max_rho": res.edit.max_rho if res.edit else 0.0,
-                    "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": res.limited,
-                    "actions_rate_limited": res.rate_limited, "reasons": res.reasons}
+                    "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": arep.limited,
+                    "actions_rate_limited": arep.rate_limited, "reasons": res.reasons}
         timing = {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": total_ms, "batch_size": res.batch_size}
-        response: dict[str, Any] = {"actions": res.actions, "intervention_id": res.intervention_id, "request_id": rid,
-                                    "episode": ep.id, "t": parsed.step, "governor": governor, "server_timing": timing}
+        response: dict[str, Any] = {"actions": actions, "intervention_id": res.intervention_id, "request_id": rid,
+                                    "episode": ep.id, "t": step, "governor": governor, "server_timing": timing}
+        shadow_diff = shadow_actions = None
         if res.status == "shadow":
-            response["shadow"] = {"max_abs_diff": res.shadow_diff, "edited_actions": res.shadow_actions}
-        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step, status=res.status,
-                          intervention_id=res.intervention_id, actions=res.actions, proprio=parsed.proprio,
-                          governor=governor, shadow_max_abs_diff=res.shadow_diff, shadow_actions=res.shadow_actions,
-                          **timing)
-        return pack(response)
+            # exactly what live mode would have sent in place of ``actions``: its chunk, through the same governor
+            live = None if res.shadow_actions is None else self.action_governor.apply(res.shadow_actions, before)[0]
+            shadow_actions = live
+            shadow_diff = float("nan") if live is None else float(np.abs(live.astype(np.float64) - actions).max())
+            response["shadow"] = {"status": res.shadow_status, "reasons": res.shadow_reasons,
+                                  "max_abs_diff": shadow_diff, "edited_actions": live}
+        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=step, robot=robot,
+                          status=res.status, intervention_id=res.intervention_id, actions=actions,
+                          proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
+                          shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, **timing)
+        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, ep.id, before))
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
         assert parsed.step is not None
         iid = res.intervention_id if res is not None else self.control.current.id
         self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid))
-        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step, status=status,
-                          error=error, intervention_id=iid, proprio=parsed.proprio,
+        self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step,
+                          robot=self._connections[cid].arm if cid in self._connections else None, status=status, error=error, intervention_id=iid, proprio=parsed.proprio,
                           total_ms=1000 * (time.perf_counter() - received))
         return f"{prefix}: {error} (request {rid}, intervention {iid})"
 
@@ -348,25 +480,24 @@ class PolicyServer:
 
     def _write(self, ep: Episode, end: EpisodeEnd | None) -> int | None:
         try:
-            return self.steplog.write(ep, end)
+            written = self.steplog.write(ep, end)
         except Exception as exc:  # a full disk must not end the server; the request lines are still there
             log.exception("serve: episode %d could not be written", ep.id)
-            self.steplog.line(kind="episode", episode=ep.id, status="write_failed", error=str(exc)[:300])
+            text = f"{type(exc).__name__}: {exc}"[:300]
+            self._write_errors[ep.id] = text
+            self.steplog.line(kind="episode", episode=ep.id, status="write_failed", error=text)
             return None
+        self._write_errors.pop(ep.id, None)
+        return written
 
     async def _write_async(self, ep: Episode, end: EpisodeEnd | None) -> int | None:
         return await asyncio.get_running_loop().run_in_executor(None, self._write, ep, end)
 
 
-def _previous_action(ep: Episode, t: int) -> np.ndarray | None:
-    """The action the episode executed just before step ``t`` (from its last chunk), or None."""
-    for e in reversed(ep.entries):
-        if e.t >= t:
-            continue
-        if e.chunk is None or not len(e.chunk):
-            return None
-        return e.chunk[min(t - e.t, len(e.chunk)) - 1]
-    return None
+def _peer(connection: Any) -> str:
+    """The peer's host address of a connection (``?`` when the socket does not say)."""
+    addr = getattr(connection, "remote_address", None)
+    return str(addr[0]) if isinstance(addr, tuple) and addr else "?"
 
 
 def _episode_end(body: dict) -> EpisodeEnd:

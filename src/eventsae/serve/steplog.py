@@ -18,9 +18,23 @@ Two things are written into the run directory:
 
 An episode ends with an ``end_episode`` control message (which may send the last chunk's ``executed`` step count,
 ``ee_path``, ``gripper_path`` and ``success``), with a request of another ``episode`` key or a ``step`` that goes
-back, after :data:`MAX_EPISODE_REQUESTS` requests, when its connection closes, or when the server stops; without
-an ``end_episode`` the last request contributes its row t_chunk only. A request with the same ``step`` as the previous one (a retry) replaces it.
-Episode ids continue after those already in the run.
+back, after :data:`MAX_EPISODE_REQUESTS` requests or ``max_episode_bytes`` of kept data, when its connection closes,
+or when the server stops; without an ``end_episode`` the last request contributes its row t_chunk only. A request
+with the same ``step`` as the previous one (a retry) replaces it.
+
+Bounded work per request: a request's ``step`` may come at most as far after the episode's previous request as the
+arm can have moved, the end of the last chunk it was sent (at least one step; at most :data:`MAX_STEP_GAP`), so no
+request makes the episode hold more than a chunk's rows; a larger jump is refused, naming the largest step allowed
+(a new ``episode`` key starts another episode at any step). ``ee_path`` / ``gripper_path`` are kept as float32 and
+only for the steps they cover. An episode thus holds at most about ``max_episode_bytes`` (images included), and a
+connection one open episode.
+
+A restarted server continues the run: connection, request, episode and intervention ids continue after the largest
+in ``serve/requests.jsonl``, ``serve/interventions.jsonl`` and ``rollouts/episodes/``; an episode the log shows
+answered requests of but that was never written (the server was killed, or its write failed) gets an ``episode``
+line with status ``incomplete`` (:meth:`StepLog.incomplete`); a line cut off by the kill is ended so that the next
+line starts on its own; and the last chunk each arm was sent is read back from the log's tail, so that the change
+limit holds across the restart.
 """
 
 from __future__ import annotations
@@ -38,13 +52,22 @@ from typing import Any
 import numpy as np
 
 from eventsae.layout import RunLayout
-from eventsae.serve.protocol import ParsedRequest
+from eventsae.serve.protocol import ParsedRequest, RequestError
 
 log = logging.getLogger(__name__)
 _EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
 # An episode is held in memory (one image per request) until it ends; a client that never ends one gets its
-# episodes cut after this many requests.
+# episodes cut after this many requests (or the server's max_episode_bytes of kept data).
 MAX_EPISODE_REQUESTS = 5000
+# The largest step jump between two requests of an episode, whatever the chunk length (see the module docstring).
+MAX_STEP_GAP = 1024
+# How much of requests.jsonl's end a restarted server reads for the arms' last chunks.
+ARM_TAIL_BYTES = 1 << 20
+_ID_FIELD = re.compile(rb'"(connection|request|episode)":(\d+)')
+
+
+class StepGapError(RequestError):
+    """A request's ``step`` jumps further than the arm can have moved since the episode's previous request."""
 
 
 @dataclass
@@ -57,12 +80,31 @@ class Entry:
     chunk: np.ndarray | None  # float32 [H, A] as returned; None when the request got an error
     intervention_id: int
 
+    @property
+    def nbytes(self) -> int:
+        """What this entry keeps in memory (its arrays, and a fixed allowance for the rest)."""
+        p = self.parsed
+        arrays = [p.obs.image, p.proprio, p.obj_pos, p.goal_pos, p.ee_pos, p.ee_path, p.gripper_path, self.chunk]
+        return 2048 + sum(a.nbytes for a in arrays if a is not None)
+
 
 @dataclass
 class Episode:
     id: int
     key: int | None
     entries: list[Entry] = field(default_factory=list)
+    nbytes: int = 0
+    pending_end: EpisodeEnd | None = None  # set when its write failed: the next request or end_episode retries it
+
+    def max_next_step(self) -> int:
+        """The largest step the next request may have (see the module docstring)."""
+        last = self.entries[-1]
+        reach = last.t + 1
+        for e in reversed(self.entries):
+            if e.chunk is not None and len(e.chunk):
+                reach = max(reach, e.t + len(e.chunk))
+                break
+        return min(reach, last.t + MAX_STEP_GAP)
 
     @property
     def last_t(self) -> int | None:
@@ -73,6 +115,16 @@ class Episode:
             if e.chunk is not None and len(e.chunk):
                 return e.chunk[-1]
         return None
+
+
+@dataclass
+class _Resumed:
+    connection: int = 0
+    request: int = 0
+    episode: int = 0
+    intervention: int = 0
+    incomplete: list[int] = field(default_factory=list)
+    arms: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -102,19 +154,66 @@ def _jsonable(v: Any) -> Any:
 class StepLog:
     """The request log and the episodes of one server (see the module docstring)."""
 
-    def __init__(self, run_dir: Path, *, image_size: int, action_dim: int):
+    def __init__(self, run_dir: Path, *, image_size: int, action_dim: int, max_episode_bytes: int = 64 << 20):
         self.layout = RunLayout(run_dir)
         self.layout.serve.mkdir(parents=True, exist_ok=True)
         self.image_size = int(image_size)
         self.action_dim = int(action_dim)
+        self.max_episode_bytes = int(max_episode_bytes)
         self._lock = threading.Lock()
+        self.resumed = self._resume()
         self._requests = open(self.layout.serve_requests, "a", encoding="utf-8")
         self._interventions = open(self.layout.serve_interventions, "a", encoding="utf-8")
-        eps = self.layout.episodes
-        have = [int(m.group(1)) for f in eps.iterdir() if (m := _EPISODE_FILE.match(f.name))] if eps.exists() else []
-        self._next_episode = max(have, default=-1) + 1
+        self._next_episode = self.resumed.episode
         self.open: dict[int, Episode] = {}  # connection id -> its open episode
         self.written: list[int] = []
+        for ep_id in self.resumed.incomplete:
+            self.line(kind="episode", episode=ep_id, status="incomplete", error=(
+                "the server stopped before this episode was written (killed, or its write failed); its requests "
+                "are in this log, its rows are not in rollouts/"))
+            log.warning("serve: episode %d of the previous server was never written (marked incomplete in %s)",
+                        ep_id, self.layout.serve_requests)
+
+    # -- restart ------------------------------------------------------------------------------------
+
+    def _resume(self) -> _Resumed:
+        """The counters and state a server restarted on this run continues from (see the module docstring)."""
+        out = _Resumed()
+        eps = self.layout.episodes
+        have = {int(m.group(1)) for f in eps.iterdir() if (m := _EPISODE_FILE.match(f.name))} if eps.exists() else set()
+        top = {"connection": -1, "request": -1, "episode": max(have, default=-1)}
+        answered: set[int] = set()
+        marked: set[int] = set()
+        req = self.layout.serve_requests
+        if req.exists():
+            _end_cut_line(req)
+            with open(req, "rb") as fh:
+                for raw in fh:
+                    found = {}
+                    for m in _ID_FIELD.finditer(raw):
+                        found.setdefault(m.group(1).decode(), int(m.group(2)))
+                    for k, v in found.items():
+                        top[k] = max(top[k], v)
+                    if b'"kind":"infer"' in raw and b'"status":"' in raw and "episode" in found:
+                        answered.add(found["episode"])
+                    elif b'"kind":"episode"' in raw and b'"status":"incomplete"' in raw and "episode" in found:
+                        marked.add(found["episode"])
+            out.arms = _arms_from_tail(req)
+        iv = self.layout.serve_interventions
+        if iv.exists():
+            _end_cut_line(iv)
+            ids = [-1]
+            for raw in iv.read_bytes().splitlines():
+                try:
+                    row = json.loads(raw)
+                except ValueError:
+                    continue
+                if isinstance(row, dict) and isinstance(row.get("id"), int):
+                    ids.append(row["id"])
+            out.intervention = max(ids) + 1
+        out.connection, out.request, out.episode = top["connection"] + 1, top["request"] + 1, top["episode"] + 1
+        out.incomplete = sorted(answered - have - marked)
+        return out
 
     # -- the JSON lines -----------------------------------------------------------------------------
 
@@ -136,31 +235,55 @@ class StepLog:
     def place(self, conn: int, parsed: ParsedRequest) -> tuple[Episode | None, Episode]:
         """The episode a new request belongs to and its t; returns (an episode this closed, the open one).
 
-        Sets ``parsed.step`` when the client did not send one."""
+        Sets ``parsed.step`` when the client did not send one; StepGapError (nothing changed) for a step further
+        than the arm can have moved since the episode's previous request."""
         ep = self.open.get(conn)
         ended = None
+        step = parsed.step
         if ep is not None and ep.entries:
             last = ep.entries[-1]
-            if parsed.step is None:
-                parsed.step = last.t + (len(last.chunk) if last.chunk is not None and len(last.chunk) else 1)
+            if step is None:
+                step = last.t + (len(last.chunk) if last.chunk is not None and len(last.chunk) else 1)
             new_key = parsed.episode_key is not None and parsed.episode_key != ep.key
-            too_long = len(ep.entries) >= MAX_EPISODE_REQUESTS and parsed.step != last.t
-            if new_key or too_long or parsed.step < last.t or (parsed.step == 0 and last.t > 0):
+            full = len(ep.entries) >= MAX_EPISODE_REQUESTS or ep.nbytes >= self.max_episode_bytes
+            if (new_key or (full and step != last.t) or step < last.t or (step == 0 and last.t > 0)
+                    or ep.pending_end is not None):
                 ended, ep = ep, None
+            elif step > ep.max_next_step():
+                raise StepGapError(
+                    f"observation key 'step': {step} is {step - last.t} steps after the episode's previous request "
+                    f"(t={last.t}); the arm can be at step {ep.max_next_step()} at most (the end of the last chunk "
+                    "it was sent): send the step it is at, or a new 'episode' key to start another episode")
+        elif ep is not None and ep.pending_end is not None:
+            ended, ep = ep, None
         if ep is None:
             ep = Episode(self._next_episode, parsed.episode_key)
             self._next_episode += 1
             self.open[conn] = ep
-        if parsed.step is None:
-            parsed.step = 0
+        parsed.step = 0 if step is None else step
         parsed.obs.step = parsed.step
+        # keep the paths only for the steps they cover (t_prev + 1 .. t - 1): a request's rows are bounded by its gap
+        prev_t = next((e.t for e in reversed(ep.entries) if e.t < parsed.step), None)
+        keep = 0 if prev_t is None else parsed.step - prev_t - 1
+        if parsed.ee_path is not None:
+            parsed.ee_path = parsed.ee_path[:keep].copy() if keep > 0 else None
+        if parsed.gripper_path is not None:
+            parsed.gripper_path = parsed.gripper_path[:keep].copy() if keep > 0 else None
         return ended, ep
 
     def add(self, ep: Episode, entry: Entry) -> None:
         if ep.entries and ep.entries[-1].t == entry.t:
+            ep.nbytes -= ep.entries[-1].nbytes
             ep.entries[-1] = entry  # a retry of the same step
         else:
             ep.entries.append(entry)
+        ep.nbytes += entry.nbytes
+
+    def reopen(self, conn: int, ep: Episode, end: EpisodeEnd | None) -> None:
+        """Keep an episode whose write failed on its connection: the next request or end_episode writes it."""
+        ep.pending_end = end or EpisodeEnd()
+        if conn not in self.open:
+            self.open[conn] = ep
 
     def close(self, conn: int) -> Episode | None:
         """Detach the open episode of a connection (to be written with :meth:`write`)."""
@@ -172,7 +295,7 @@ class StepLog:
 
         if not ep.entries:
             return None
-        steps, frames, states, extra = episode_rows(ep, end or EpisodeEnd(), self.action_dim)
+        steps, frames, states, extra = episode_rows(ep, end or ep.pending_end or EpisodeEnd(), self.action_dim)
         writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
                                state_dim=states.shape[1])
         writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
@@ -184,6 +307,41 @@ class StepLog:
         with self._lock:
             self._requests.close()
             self._interventions.close()
+
+
+def _end_cut_line(path: Path) -> None:
+    """End a last line cut off by a kill, so that the next line written starts on its own."""
+    with open(path, "rb+") as fh:
+        fh.seek(0, 2)
+        if fh.tell() == 0:
+            return
+        fh.seek(-1, 2)
+        if fh.read(1) != b"\n":
+            fh.write(b"\n")
+
+
+def _arms_from_tail(path: Path) -> dict[str, np.ndarray]:
+    """The last chunk sent to each arm among the infer lines of the last :data:`ARM_TAIL_BYTES` of the log."""
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        size = fh.tell()
+        fh.seek(max(0, size - ARM_TAIL_BYTES))
+        tail = fh.read().splitlines()
+    if size > ARM_TAIL_BYTES:
+        tail = tail[1:]  # the first line may start mid-line
+    arms: dict[str, np.ndarray] = {}
+    for raw in tail:
+        if b'"kind":"infer"' not in raw or b'"actions":' not in raw:
+            continue
+        try:
+            row = json.loads(raw)
+            chunk = np.asarray(row["actions"], np.float32)
+        except (ValueError, KeyError, TypeError):
+            continue
+        robot = row.get("robot", "")
+        if chunk.ndim == 2 and len(chunk) and np.isfinite(chunk).all() and isinstance(robot, str):
+            arms[robot] = chunk
+    return arms
 
 
 def _path_value(path: np.ndarray | None, r: int, width: int) -> np.ndarray:
@@ -251,4 +409,5 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int):
     return steps, np.stack(frames).astype(np.uint8), np.stack(states).astype(np.float64), extra_cols
 
 
-__all__ = ["StepLog", "Episode", "Entry", "EpisodeEnd", "episode_rows"]
+__all__ = ["StepLog", "Episode", "Entry", "EpisodeEnd", "StepGapError", "episode_rows", "MAX_EPISODE_REQUESTS",
+           "MAX_STEP_GAP"]
