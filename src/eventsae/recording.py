@@ -127,7 +127,7 @@ class SiteBuffers:
         keep = None if self.kinds is None else np.logical_or.reduce([info.kind_mask(k) for k in self.kinds])
         if keep is not None and not keep.any():
             return
-        h = hidden.detach().to(torch.float32).numpy().astype(self.dtype)  # [B, S, d]
+        h = hidden.detach().to("cpu", torch.float32).numpy().astype(self.dtype)  # [B, S, d], from any device
         pos, offs = info.positions(), np.asarray(info.action_offsets)
         if keep is not None:
             h, pos, offs, kinds, predicts = h[:, keep], pos[keep], offs[keep], kinds[keep], predicts[keep]
@@ -318,10 +318,11 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
 
     ``env_factory(task, n)`` builds the batch envs (a :class:`~eventsae.protocols.RolloutEnv`
     rendering ``cfg.image_size`` frames); default: the envs of ``cfg.world``
-    (:func:`~eventsae.envs.worlds.world_env_factory`, sending the policy's action width).
+    (:func:`~eventsae.envs.worlds.world_env_factory`, sending the policy's action width and, for a real
+    VLA, its evaluation protocol, which is logged and checked before any env is built).
     """
     from eventsae.envs.suites import get_suite
-    from eventsae.envs.worlds import policy_action_dim, world_env_factory
+    from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
     from eventsae.policies.resolve import open_policy, policy_label
     from eventsae.rollouts import RolloutWriter, rollouts_dir
     from eventsae.rundir import read_json
@@ -354,7 +355,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
                     root, len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
         (root / "COMPLETE.json").unlink()
     env_factory = env_factory or world_env_factory(cfg.world, image_size=cfg.image_size,
-                                                   action_dim=policy_action_dim(policy))
+                                                   action_dim=policy_action_dim(policy, cfg.world),
+                                                   protocol=policy_protocol(policy, cfg.world))
     probe = env_factory(tasks[0], 1)
     try:
         state_dim, image_size = probe.state_dim, probe.image_size

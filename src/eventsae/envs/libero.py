@@ -43,6 +43,16 @@ shadows, reflections and skybox off; collision geoms hidden, like robosuite's ow
 (1 = fully open), ``obj_pos`` the first object of interest of the task's BDDL file and
 ``goal_pos`` its last one (the object itself when the task names one).
 
+Evaluation protocols
+--------------------
+Built with an :class:`~eventsae.envs.libero_protocol.EvalProtocol` (a real VLA's, from its adapter), the env
+also renders each of the protocol's cameras (``agentview``, the wrist's ``robot0_eye_in_hand``) at the protocol's
+render size with full meshes, runs the protocol's image pipeline on each (JPEG round trip, resize, centre crop),
+builds the protocol's state (LIBERO's 8-d eef position + axis-angle + finger qpos) and settles for the protocol's
+steps; :meth:`LiberoBatchEnv.observe` then returns a :class:`LiberoObservation` with ``views`` and ``state``. The
+protocol's action width must be the env's (7): :func:`~eventsae.envs.libero_protocol.check_protocol` refuses
+anything else.
+
 Simulator state layout (float64 [state_dim], from :meth:`LiberoBatchEnv.get_states`)::
 
     [0:4]      variation index, episode seed, step t, latched success (0/1)
@@ -58,17 +68,19 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import hashlib
 import io
 import logging
 import zlib
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
 from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
+from eventsae.envs.libero_protocol import EvalProtocol, check_protocol, libero_state, policy_view, view_size
 from eventsae.envs.libero_suites import LIBERO_INIT_STATES, libero_task_id
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import task_spec
@@ -83,6 +95,21 @@ SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float64)  # arm still, gripp
 FINGER_TRAVEL = 0.08  # m: the Panda fingers' joint ranges are [0, 0.04] and [-0.04, 0]
 AGENTVIEW = CameraConfig(name="agentview", rotate_180=True, flip_vertical=True)
 """LIBERO's front camera, oriented as OpenVLA and openpi feed it to their policies."""
+
+
+def protocol_camera(name: str, flip_180: bool) -> CameraConfig:
+    """A named camera of the scene as a protocol views it: robosuite's frame (bottom row first) rotated by 180
+    degrees (upright, mirrored left-right: ``img[::-1, ::-1]`` of robosuite's image), or robosuite's frame as is."""
+    return CameraConfig(name=name, rotate_180=flip_180, flip_vertical=True)
+
+
+@dataclasses.dataclass
+class LiberoObservation(Observation):
+    """An Observation with a protocol's policy inputs (built by an env that has a protocol)."""
+
+    views: np.ndarray        # uint8 [B, K, S, S, 3]: the protocol's K cameras after its image pipeline
+    state: np.ndarray        # float32 [B, P]: the protocol's state (LIBERO's 8-d layout), P = 0 for "none"
+    view_keys: tuple = ()    # the policy inputs of the K views, in order (the protocol's camera keys)
 
 _INIT_STATES: dict[str, np.ndarray] = {}
 _COMPILED: dict[str, Any] = {}  # sha256 of a scene's MJCF text -> its compiled MjModel (the last scene only)
@@ -180,7 +207,7 @@ class LiberoBatchEnv:
 
     def __init__(self, task: str, n: int, *, image_size: int = 64, action_dim: int = LIBERO_ACTION_DIM,
                  max_steps: int | None = None, render: bool = True, camera: CameraConfig | None = None,
-                 settle_steps: int = 10, mesh_max_faces: int | None = 1000):
+                 settle_steps: int = 10, mesh_max_faces: int | None = 1000, protocol: EvalProtocol | None = None):
         libero_task_id(task)  # ValueError for a task that is not LIBERO's
         spec = task_spec(task)
         if not isinstance(n, (int, np.integer)) or n < 1:
@@ -193,6 +220,10 @@ class LiberoBatchEnv:
             raise ValueError(f"{task}: max_steps must be a positive integer, got {max_steps!r}")
         if not isinstance(settle_steps, (int, np.integer)) or settle_steps < 0:
             raise ValueError(f"{task}: settle_steps must be a non-negative integer, got {settle_steps!r}")
+        if protocol is not None:
+            check_protocol(protocol, world="libero", env_action_dim=int(action_dim), has_views=render)
+            settle_steps = protocol.settle_steps
+        self.protocol = protocol
         self.task = task
         self.n = int(n)
         self.image_size = int(image_size)
@@ -222,6 +253,13 @@ class LiberoBatchEnv:
             if self.rendering:
                 self._renderer = BatchRenderer(m0, self.image_size, self.camera, key=f"libero:{task}",
                                                mesh_max_faces=mesh_max_faces, geom_groups=(1, 2))
+            self._view_renderers: list[BatchRenderer] = []
+            if protocol is not None and self.rendering:
+                size = protocol.images.render_size or self.image_size
+                for cam in protocol.cameras.values():  # full meshes: what upstream's renderer draws
+                    self._view_renderers.append(BatchRenderer(m0, size, protocol_camera(cam, protocol.images.flip_180),
+                                                              key=f"libero:{task}:{cam}", mesh_max_faces=None,
+                                                              geom_groups=(1, 2)))
         except BaseException:
             self.close()
             raise
@@ -231,6 +269,10 @@ class LiberoBatchEnv:
         self._seed = np.full(self.n, -1, np.int64)
         size = self.image_size if self.rendering else 0
         self._images = np.zeros((self.n, size, size, 3), np.uint8)
+        k = len(self._view_renderers)
+        vs = view_size(protocol.images, self.image_size) if protocol is not None else 0
+        self._raw_views = [np.zeros((self.n, r.size, r.size, 3), np.uint8) for r in self._view_renderers]
+        self._views = np.zeros((self.n, k, vs, vs, 3), np.uint8)
 
     # ------------------------------------------------------------------ episodes
 
@@ -330,7 +372,7 @@ class LiberoBatchEnv:
                                np.empty((self.n, 3), np.float32), np.empty((self.n, 3), np.float32))
         for i in range(self.n):
             ee[i], grip[i], obj[i], goal[i] = self._poses(i)
-        return Observation(
+        fields: dict[str, Any] = dict(
             image=self._images.copy(),
             proprio=np.concatenate([ee, grip[:, None]], axis=1),
             ee_pos=ee,
@@ -342,6 +384,28 @@ class LiberoBatchEnv:
             instruction=[self.instruction] * self.n,
             task=self.task,
         )
+        if self.protocol is None:
+            return Observation(**fields)
+        state = self.policy_state() if self.protocol.state == "libero_eef_axisangle_gripper" else (
+            np.concatenate([ee, grip[:, None]], axis=1) if self.protocol.state == "proprio" else np.zeros((self.n, 0)))
+        return LiberoObservation(**fields, views=self._views.copy(), state=np.asarray(state, np.float32),
+                                 view_keys=tuple(self.protocol.cameras))
+
+    def policy_state(self) -> np.ndarray:
+        """float32 [B, 8]: LIBERO's state as LeRobot's processor builds it from robosuite's observation
+        (``robot0_eef_pos``, ``robot0_eef_quat`` as axis-angle, ``robot0_gripper_qpos``)."""
+        pos, quat, qpos = np.empty((self.n, 3)), np.empty((self.n, 4)), np.empty((self.n, 2))
+        for i in range(self.n):
+            inner = self._envs[i].env
+            robot = inner.robots[0]
+            data = inner.sim.data._data
+            model = inner.sim.model._model
+            pos[i] = data.site_xpos[robot.eef_site_id]
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name)
+            w, x, y, z = data.xquat[body]  # MuJoCo's (w, x, y, z) -> robosuite's (x, y, z, w)
+            quat[i] = (x, y, z, w)
+            qpos[i] = data.qpos[robot._ref_gripper_joint_pos_indexes]
+        return libero_state(pos, quat, qpos)
 
     @property
     def variations(self) -> np.ndarray:
@@ -416,6 +480,9 @@ class LiberoBatchEnv:
         if self._renderer is not None:
             model, data = self._mj(i)
             self._renderer.render(model, data, self._images[i])
+            for k, r in enumerate(self._view_renderers):
+                r.render(model, data, self._raw_views[k][i])
+                self._views[i, k] = policy_view(self._raw_views[k][i], cast(EvalProtocol, self.protocol).images)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points [..., 3] -> (column, row) pixel coordinates [..., 2] in env 0's images."""
@@ -427,6 +494,9 @@ class LiberoBatchEnv:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        for r in getattr(self, "_view_renderers", []):
+            r.close()
+        self._view_renderers = []
         for env in self._envs:
             try:
                 env.close()
@@ -446,5 +516,6 @@ def make_libero_env(task: str, n: int, **kwargs) -> LiberoBatchEnv:
     return LiberoBatchEnv(task, n, **kwargs)
 
 
-__all__ = ["LiberoBatchEnv", "LiberoNotInstalledError", "make_libero_env", "libero_task_files", "placement_seed",
-           "to_libero_actions", "AGENTVIEW", "INSTALL_HINT", "LIBERO_ACTION_DIM"]
+__all__ = ["AGENTVIEW", "INSTALL_HINT", "LIBERO_ACTION_DIM", "LiberoBatchEnv", "LiberoNotInstalledError",
+           "LiberoObservation", "libero_task_files", "make_libero_env", "placement_seed", "protocol_camera",
+           "to_libero_actions"]

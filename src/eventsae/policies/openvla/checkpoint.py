@@ -7,7 +7,7 @@ A Hugging Face ``OpenVLAForActionPrediction`` folder holds:
   (per dataset: ``action.q01`` / ``q99`` / ``mask``);
 * ``model.safetensors``, or shards ``model-0000i-of-0000n.safetensors`` named by ``model.safetensors.index.json``;
 * the Llama tokenizer (``tokenizer.json`` / ``tokenizer.model`` + ``tokenizer_config.json``);
-* optionally ``preprocessor_config.json`` (``PrismaticImageProcessor``: ``means``, ``stds``, ``image_resize_strategy``).
+* optionally ``preprocessor_config.json`` (``PrismaticImageProcessor``: ``means``, ``stds``, ``image_resize_strategy``, ``interpolations``).
 
 :func:`read_checkpoint` builds :class:`~eventsae.policies.openvla.model.OpenVLAModel` on the meta device and
 assigns the checkpoint's tensors (so a 7B model is never held twice); every missing, unexpected or mis-shaped
@@ -46,6 +46,7 @@ class OpenVLACheckpoint:
     means: list[tuple[float, ...]] = field(default_factory=list)
     stds: list[tuple[float, ...]] = field(default_factory=list)
     resize_strategy: str = "resize-naive"
+    interpolations: list[str] = field(default_factory=list)  # per tower: PIL filter names (bicubic)
 
     @property
     def n_action_bins(self) -> int:
@@ -109,8 +110,12 @@ def read_config(folder: str | Path) -> OpenVLACheckpoint:
         ckpt.means = [tuple(m) for m in p.get("means", ckpt.means)]
         ckpt.stds = [tuple(s) for s in p.get("stds", ckpt.stds)]
         ckpt.resize_strategy = p.get("image_resize_strategy", cfg.get("image_resize_strategy", ckpt.resize_strategy))
+        ckpt.interpolations = [str(x) for x in p.get("interpolations") or []]
     else:
         ckpt.resize_strategy = cfg.get("image_resize_strategy", ckpt.resize_strategy)
+    ckpt.interpolations = ckpt.interpolations or ["bicubic"] * len(specs)
+    if len(ckpt.interpolations) != len(specs):
+        raise PolicyError(f"{pre}: {len(ckpt.interpolations)} interpolations for {len(specs)} vision towers")
     return ckpt
 
 

@@ -37,8 +37,13 @@ def tiny_tokenizer(words: list[str], n_action_tokens: int = 256):
 
 
 def tiny_openvla_config(n_words: int, *, action_dim: int = 4, d_model: int = 32, n_layers: int = 2,
-                        image_size: int = 28, pad_to_multiple_of: int = 64) -> dict:
-    """config.json of a tiny checkpoint (released field names; tower sizes in ``eventsae_vision_towers``)."""
+                        image_size: int = 28, pad_to_multiple_of: int = 64, norm_key: str = "metaworld_tiny",
+                        q01: list[float] | None = None, q99: list[float] | None = None,
+                        mask: list[bool] | None = None) -> dict:
+    """config.json of a tiny checkpoint (released field names; tower sizes in ``eventsae_vision_towers``).
+
+    ``norm_stats`` has one dataset, ``norm_key``, with ``q01`` / ``q99`` / ``mask`` (default -1 / 1 / all set). A 7-d
+    LIBERO model's statistics: ``norm_key="libero_10_no_noops"`` and ``mask`` false on the gripper, as released."""
     text_vocab = n_words + 256
     towers = [TowerSpec(16, 2, 2, 32, class_token=True, reg_tokens=4, layer_scale=True, mean=IMAGENET_MEAN,
                         std=IMAGENET_STD),
@@ -51,8 +56,8 @@ def tiny_openvla_config(n_words: int, *, action_dim: int = 4, d_model: int = 32,
         "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
         "timm_override_act_layers": [None, None], "llm_max_length": 2048, "pad_token_id": text_vocab,
         "pad_to_multiple_of": pad_to_multiple_of, "n_action_bins": 256,
-        "norm_stats": {"metaworld_tiny": {"action": {"q01": [-1.0] * action_dim, "q99": [1.0] * action_dim,
-                                                     "mask": [True] * action_dim}}},
+        "norm_stats": {norm_key: {"action": {"q01": q01 or [-1.0] * action_dim, "q99": q99 or [1.0] * action_dim,
+                                             "mask": mask or [True] * action_dim}}},
         "text_config": {"model_type": "llama", "vocab_size": text_vocab + pad_to_multiple_of, "hidden_size": d_model,
                         "intermediate_size": 2 * d_model, "num_hidden_layers": n_layers, "num_attention_heads": 2,
                         "num_key_value_heads": 2, "max_position_embeddings": 512, "pad_token_id": text_vocab,
