@@ -225,12 +225,20 @@ def register_policy(kind: str, *, config: type[PolicyConfig]) -> Callable[[Polic
     return decorate
 
 
+LAZY_KINDS = {"planted-flow": "eventsae.policies.planted"}
+"""Kinds whose module registers them on first use (a saved checkpoint of that kind imports it)."""
+
+
 def registered_kinds() -> list[str]:
     return sorted(_REGISTRY)
 
 
 def policy_class(kind: str) -> type[Policy]:
     """The class registered for ``kind``; PolicyError naming the registered kinds otherwise."""
+    if kind not in _REGISTRY and kind in LAZY_KINDS:
+        import importlib
+
+        importlib.import_module(LAZY_KINDS[kind])
     if kind not in _REGISTRY:
         raise PolicyError(f"unknown policy kind {kind!r}; registered kinds: {', '.join(registered_kinds())} (a policy "
                           "of another kind registers itself with @register_policy when its module is imported)")

@@ -9,6 +9,8 @@ its ``--policy`` value here, so a new family reaches all of them at once:
   ``lerobot:<type>`` (one of those types) for a tiny random-initialised model of the type, to try the
   pipeline without weights (:mod:`eventsae.policies.lerobot`; needs the LeRobot environment, see
   docs/real_vlas.md);
+* ``planted:<flow checkpoint>[?key=value&...]``: a flow VLA with a known circuit planted in its action
+  expert, an event-locked plant and an inert decoy (:mod:`eventsae.policies.planted`; e.g. ``planted:flow-vla``);
 * anything else: a built-in policy name or a checkpoint folder of a registered kind
   (:func:`eventsae.policies.base.load_policy`).
 
@@ -23,7 +25,8 @@ from pathlib import Path
 import eventsae.policies.base as policy_base
 from eventsae.protocols import PolicyLike
 
-FAMILIES = {"openvla": "eventsae.policies.openvla", "lerobot": "eventsae.policies.lerobot"}
+FAMILIES = {"openvla": "eventsae.policies.openvla", "lerobot": "eventsae.policies.lerobot",
+            "planted": "eventsae.policies.planted"}
 """Policy family prefix -> the module whose ``load(target)`` opens a policy of that family."""
 
 
