@@ -16,17 +16,20 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
 
 * **site** ``expert.blocks.<L>.hook_resid_post``. Block L is wrapped (:class:`PlantSite`); its output is
   ``y = block(x) + a g(obs) u + b h(obs) v``, so the site's hooks (recording, SAE edits) see both.
-* **plant** ``u``: a fixed unit vector, ``normalize(randn(d))`` from ``torch.Generator().manual_seed(
-  25_000 + 2 seed)``; ``a = amplitude * reference_norm``, reference_norm the mean norm of the unplanted
-  site's hidden state over the calibration batch (below).
+* **plant** ``u``: a fixed unit vector in the site's quiet subspace: ``r = randn(d)`` from
+  ``torch.Generator().manual_seed(25_000 + 2 seed)``, projected onto the d/2 lowest-variance principal
+  directions of the unplanted site's outputs over the calibration batch (below), normalised
+  (:func:`quiet_directions`). There the base policy's own component c_u = x.u is nearly constant (on
+  flow-vla: mean 0.07 a, std 0.007 a), so the plant is the only thing that moves along u;
+  ``a = amplitude * reference_norm``, reference_norm the mean norm of those unplanted outputs.
 * **phase** ``g(obs)`` [B], from the observation alone: 1 when the gripper is open (opening >=
   ``open_min``) and the end effector is within ``radius`` metres of the object (the approach-to-grasp
   window, ending when the gripper has closed), else 0 (and 0 for tasks outside ``tasks``, when given).
   With ``phase="always"``, g = ``always_level`` at every step: the same mean code mass as the window
   plant when always_level is the window's share of the steps (0.19 on flow-vla pick-place rollouts).
-* **decoy** ``v``: a second seeded unit vector (seed 25_001 + 2 seed), orthogonalised against u, with
-  coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm`` and ``h = clip(|ee - obj| /
-  decoy_scale, 0.25, 2)``: present at every step (h >= 1/4), large (it is the site's highest-mass
+* **decoy** ``v``: a second seeded vector (seed 25_001 + 2 seed), projected the same way and
+  orthogonalised against u, with coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm``
+  and ``h = clip(|ee - obj| / decoy_scale, 0.25, 2)``: present at every step (h >= 1/4), large (it is the site's highest-mass
   direction), and varying with the state so that an SAE's decoder bias cannot absorb it.
 * **reader**, at the next module's input (block L+1, or the expert's final norm when L is the last
   block; :class:`PlantReader`). It reads p = x.u - c_u and q = x.v - c_v, where c_u, c_v [B, H] are
@@ -115,6 +118,20 @@ def plant_directions(d: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     u = torch.randn(d, generator=torch.Generator().manual_seed(PLANT_SEED_BASE + 2 * seed))
     v = torch.randn(d, generator=torch.Generator().manual_seed(PLANT_SEED_BASE + 2 * seed + 1))
     u = u / u.norm()
+    v = v - (v @ u) * u
+    return u, v / v.norm()
+
+
+def quiet_directions(hidden: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """u, v [d]: :func:`plant_directions` projected onto the d/2 lowest-variance principal directions of
+    ``hidden`` [n, d] (the unplanted site's outputs), v orthogonalised against u; unit vectors."""
+    d = hidden.shape[1]
+    _, vecs = torch.linalg.eigh(torch.cov(hidden.double().T))
+    q = vecs[:, : d // 2].float()  # [d, d/2], ascending variance
+    r_u, r_v = plant_directions(d, seed)
+    u = q @ (q.T @ r_u)
+    u = u / u.norm()
+    v = q @ (q.T @ r_v)
     v = v - (v @ u) * u
     return u, v / v.norm()
 
@@ -329,11 +346,11 @@ class PlantedFlowVLA(FlowVLA):
         """Set reference_norm and w from calibration observations ``obs`` (rows of one task), unplanted."""
         d = self.config.flow.expert_d_model
         st = self._plant_state
-        norms: list[torch.Tensor] = []
+        hidden: list[torch.Tensor] = []
         site = self._site_module()
 
         def record_norm(_mod, _inp, out):
-            norms.append(out.detach().norm(dim=-1).flatten())
+            hidden.append(out.detach().reshape(-1, out.shape[-1]).float())
 
         st.active = False
         handle = site.register_forward_hook(record_norm)
@@ -342,7 +359,9 @@ class PlantedFlowVLA(FlowVLA):
             self.reset(len(slots))
             chunks = self.sample_chunks(obs, slots)  # [B, H, A]
             handle.remove()
-            ref = float(torch.cat(norms).mean())
+            x = torch.cat(hidden)  # [n, d] unplanted site outputs
+            ref = float(x.norm(dim=1).mean())
+            u, v = quiet_directions(x, self.plant.seed)
             w = self._push_direction(obs, torch.from_numpy(chunks))
         finally:
             handle.remove()
@@ -351,7 +370,13 @@ class PlantedFlowVLA(FlowVLA):
             st.reader_input = None
         if w.shape != (d,):
             raise PolicyError(f"calibration gave a push direction of shape {tuple(w.shape)}")
+        self._set_calibration(ref, u, v, w)
+
+    def _set_calibration(self, ref: float, u: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> None:
         self.config.plant.reference_norm = ref
+        site = self._site_module()
+        site.plant_u.copy_(u)
+        site.plant_v.copy_(v)
         self._reader_module().plant_w.copy_(w)
         self._apply_scales()
 
@@ -477,20 +502,18 @@ def open_planted(base: str | Path = "flow-vla", plant: PlantConfig | None = None
     policy.load_state_dict(state)
     policy.eval()
     if plant.reference_norm is None:
-        ref, w = _calibration(str(folder), (folder / "model.safetensors").stat().st_mtime_ns, plant.layer)
-        policy.config.plant.reference_norm = ref
-        policy._reader_module().plant_w.copy_(w)
-        policy._apply_scales()
+        policy._set_calibration(*_calibration(str(folder), (folder / "model.safetensors").stat().st_mtime_ns,
+                                              plant.layer, plant.seed))
     return policy
 
 
 @functools.lru_cache(maxsize=8)
-def _calibration(folder: str, _mtime: int, layer: int) -> tuple[float, torch.Tensor]:
-    """(reference_norm, w) of the base checkpoint in ``folder`` at plant layer ``layer`` (memoised)."""
-    base = open_planted(folder, PlantConfig(layer=layer, reference_norm=1.0))
+def _calibration(folder: str, _mtime: int, layer: int, seed: int) -> tuple[float, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(reference_norm, u, v, w) of the base checkpoint in ``folder`` for a plant at ``layer`` (memoised)."""
+    base = open_planted(folder, PlantConfig(layer=layer, seed=seed, reference_norm=1.0))
     base.calibrate(calibration_observations(base.config.image_size))
     assert base.plant.reference_norm is not None
-    return base.plant.reference_norm, base.push_direction
+    return base.plant.reference_norm, base.plant_direction, base.decoy_direction, base.push_direction
 
 
 def load(target: str) -> PlantedFlowVLA:
@@ -505,7 +528,7 @@ PLANT_FEATURE, DECOY_FEATURE = 0, 1
 def oracle_sae(policy: PlantedFlowVLA):
     """A two-feature BatchTopKSAE (jumprelu) at the plant's site whose features are the plant and the decoy.
 
-    Feature 0 (PLANT_FEATURE) encodes z = x.u where x.u > a/2, decoder row u; feature 1 (DECOY_FEATURE)
+    Feature 0 (PLANT_FEATURE) encodes z = x.u where x.u > a/2 (a always_level / 2 for phase='always'), decoder row u; feature 1 (DECOY_FEATURE)
     z = x.v where x.v > b/8 (half the decoy's least coefficient), decoder row v. Zeroing a feature with
     :class:`eventsae.interventions.LatentEdit` removes that direction where it fires: what an SAE that
     learned the plant exactly would do. A reference for the study's learned SAEs and the tests' edit.
@@ -518,7 +541,8 @@ def oracle_sae(policy: PlantedFlowVLA):
     with torch.no_grad():
         sae.W_enc.copy_(torch.stack([u, v], dim=1))
         sae.W_dec.copy_(torch.stack([u, v]))
-        sae.threshold.copy_(torch.tensor([policy.plant_amplitude / 2, policy.decoy_amplitude / 8]))
+        level = policy.plant.always_level if policy.plant.phase == "always" else 1.0
+        sae.threshold.copy_(torch.tensor([policy.plant_amplitude * level / 2, policy.decoy_amplitude / 8]))
     return sae
 
 
@@ -603,6 +627,6 @@ def matching_feature(sae, direction: torch.Tensor) -> tuple[int, float]:
 
 
 __all__ = ["PlantConfig", "PlantedFlowVLA", "PlantedFlowVLAConfig", "PlantReader", "PlantSite", "calibration_observations",
-           "decoy_level", "load", "removal_check", "CONDITIONS", "matching_feature", "open_planted", "oracle_sae", "PLANT_FEATURE", "DECOY_FEATURE", "parse_target", "phase_indicator", "plant_directions",
+           "decoy_level", "load", "removal_check", "CONDITIONS", "matching_feature", "open_planted", "oracle_sae", "PLANT_FEATURE", "DECOY_FEATURE", "parse_target", "phase_indicator", "plant_directions", "quiet_directions",
            "plant_spec"]
 
