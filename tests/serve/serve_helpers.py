@@ -114,3 +114,34 @@ class Slow:
 def control_key(srv: BackgroundServer) -> str:
     assert srv.server is not None and srv.server.key_file is not None
     return srv.server.key_file.read_text().strip()
+
+
+class Scripted:
+    """A policy whose chunks the client writes into its observation, for tests of the governor: every action of
+    row b is ``proprio[b, 0] + r * goal_pos[b, 0]`` (r the chunk step), the forward sleeps ``proprio[b, 1]`` seconds
+    (a late answer) and raises when ``proprio[b, 2] > 0.5`` (a failing forward). ``config`` is ``inner``'s."""
+
+    def __init__(self, inner, horizon: int = 1):
+        self.config = inner.config
+        self.action_horizon = horizon
+        self.forwards = 0
+
+    def reset(self, B, seeds=None):
+        pass
+
+    def sample_chunks(self, obs, slots):
+        self.forwards += 1
+        p = np.asarray(obs.proprio, np.float64)
+        if p[:, 1].max() > 0:
+            time.sleep(float(p[:, 1].max()))
+        if (p[:, 2] > 0.5).any():
+            raise RuntimeError("scripted forward failure")
+        r = np.arange(self.action_horizon, dtype=np.float64)
+        vals = p[:, 0, None] + r[None] * np.asarray(obs.goal_pos, np.float64)[:, 0, None]  # [B, H]
+        return np.repeat(vals[:, :, None], self.config.action_dim, axis=2).astype(np.float32)
+
+
+def scripted_msg(value: float, *, delay: float = 0.0, fail: bool = False, ramp: float = 0.0, **extra) -> dict:
+    """An observation asking :class:`Scripted` for actions ``value`` (+ r * ``ramp``), late or failing."""
+    return obs_msg(0, proprio=np.array([value, delay, 1.0 if fail else 0.0, 1.0], np.float32),
+                   goal_pos=np.array([ramp, 0.85, 0.2], np.float32), **extra)

@@ -7,7 +7,6 @@ import pytest
 from eventsae.serve.frames import FrameError, pack, unpack
 
 
-
 def sample() -> dict:
     return {"actions": np.arange(12, dtype=np.float32).reshape(3, 4), "ids": np.array([1, -2], np.int64),
             "mask": np.array([True, False]), "scalar": np.float32(2.5), "prompt": "open the drawer",

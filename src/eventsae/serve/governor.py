@@ -10,15 +10,18 @@
 * :class:`Arms` keeps, per arm, the last chunk actually sent to it, so that the position a new chunk starts from is
   the one the arm is at, whatever happened since: a request that got an error or missed its deadline (the arm
   holds), a new episode, a closed and reopened connection. The arm is at action k - 1 of its last chunk when the
-  next request of the same episode comes k steps after it (before the chunk, k = 0, at the position it was sent
-  from); at a new episode or on another connection it is at the chunk's last action (a client runs a chunk to its
-  end, as openpi's ``ActionChunkBroker`` does, before it moves on). The first chunk an arm ever gets starts free.
+  next request of the same motion (the same connection and client episode key, no ``end_episode`` between) comes
+  k steps after it (before the chunk, k = 0, at the position it was sent from); at a new episode, after
+  ``end_episode`` or on another connection it is at the chunk's last action (a client runs a chunk to its end, as
+  openpi's ``ActionChunkBroker`` does, before it moves on). The first chunk an arm ever gets starts free.
 
   Which arm a connection drives: the one its observations name (key ``robot``), or, naming none, the server's
-  default arm, so that one robot reconnecting keeps its arm; a second connection naming none while another
-  holds the default arm gets an arm of its own (several clients at once are several robots). One open connection
-  drives an arm at a time: another connection naming an arm in use is refused, so that no other client (on
-  loopback, any local process) can pull a robot's actions towards its own through the change limit.
+  default arm, so that one robot reconnecting keeps its arm; a second connection naming none while another open
+  connection holds the default arm gets an arm of its own (several clients at once are several robots), which
+  starts from the default arm's last action (a robot whose old connection is not yet seen closed, after a network
+  drop, still ramps from where it was). One open connection drives an arm at a time: another connection naming
+  an arm in use is refused, so that no other client (on loopback, any local process) can pull a robot's actions
+  towards its own through the change limit.
 """
 
 from __future__ import annotations
@@ -135,11 +138,11 @@ class ActionGovernor:
 
 @dataclass
 class ArmState:
-    """The last chunk sent to one arm: its actions, its step, the server episode, and the position it started from."""
+    """The last chunk sent to one arm: its actions, its step, its motion, and the position it started from."""
 
     chunk: np.ndarray  # float32 [H, A], as sent (after the governor)
     t: int
-    episode: int
+    motion: object  # what identifies the motion it belongs to (None: matches none)
     before: np.ndarray | None  # the arm's position the chunk was limited from
 
 
@@ -157,8 +160,12 @@ class Arms:
         self.holders: dict[str, int] = {}  # arm -> the open connection driving it
         self._named: set[str] = set()
 
-    def claim(self, conn: int, robot: str) -> str:
-        """The arm connection ``conn`` drives when it names ``robot`` ("" for none); ValueError when it is in use."""
+    def claim(self, conn: int, robot: str, alive=lambda conn: True) -> str:
+        """The arm connection ``conn`` drives when it names ``robot`` ("" for none); ValueError when it is in use
+        (by a connection ``alive(holder)`` says is still open)."""
+        for holder in set(self.holders.values()):
+            if holder != conn and not alive(holder):
+                self.release(holder)
         if robot:
             arm = f"robot:{robot}"
             holder = self.holders.get(arm)
@@ -168,8 +175,13 @@ class Arms:
             if arm not in self._named and len(self._named) >= MAX_ARMS:
                 raise ValueError(f"observation key 'robot': this server already drives {MAX_ARMS} named arms")
             self._named.add(arm)
+        elif self.holders.get(DEFAULT_ARM, conn) == conn:
+            arm = DEFAULT_ARM
         else:
-            arm = DEFAULT_ARM if self.holders.get(DEFAULT_ARM, conn) == conn else f"connection:{conn}"
+            arm = f"connection:{conn}"
+            last = self._last.get(DEFAULT_ARM)
+            if last is not None and arm not in self._last:
+                self._last[arm] = ArmState(last.chunk, last.t, None, last.before)
         self.holders[arm] = conn
         return arm
 
@@ -180,22 +192,22 @@ class Arms:
             if arm.startswith("connection:"):
                 self._last.pop(arm, None)
 
-    def position(self, arm: str, episode: int, step: int) -> np.ndarray | None:
-        """Where ``arm`` is when a request of server episode ``episode`` at ``step`` comes (None: not known)."""
+    def position(self, arm: str, motion: object, step: int) -> np.ndarray | None:
+        """Where ``arm`` is when a request of ``motion`` at ``step`` comes (None: not known)."""
         last = self._last.get(arm)
         if last is None:
             return None
-        if last.episode == episode and step >= last.t:
+        if motion is not None and last.motion == motion and step >= last.t:
             k = step - last.t
             if k == 0:
                 return last.before
             return last.chunk[min(k, len(last.chunk)) - 1]
         return last.chunk[-1]
 
-    def sent(self, arm: str, chunk: np.ndarray, t: int, episode: int, before: np.ndarray | None) -> None:
+    def sent(self, arm: str, chunk: np.ndarray, t: int, motion: object, before: np.ndarray | None) -> None:
         if arm.startswith("robot:"):
             self._named.add(arm)
-        self._last[arm] = ArmState(np.array(chunk, np.float32), int(t), int(episode),
+        self._last[arm] = ArmState(np.array(chunk, np.float32), int(t), motion,
                                    None if before is None else np.array(before))
 
 

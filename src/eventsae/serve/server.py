@@ -122,6 +122,7 @@ class _Conn:
     last_active: float
     busy: bool = False
     arm: str | None = None  # the arm it drives, from its first observation
+    ended: int = 0  # end_episode messages so far (a motion ends with each)
 
 
 @dataclass
@@ -163,7 +164,7 @@ class PolicyServer:
         self.arms = Arms()
         for arm, chunk in resumed.arms.items():
             if chunk.shape[1:] == (self.spec.action_dim,) and (arm == DEFAULT_ARM or arm.startswith("robot:")):
-                self.arms.sent(arm, chunk, -1, -1, None)
+                self.arms.sent(arm, chunk, -1, None, None)
         self.engine: Engine | None = None
         self._server: Any = None
         self._connections: dict[int, _Conn] = {}
@@ -380,6 +381,8 @@ class PolicyServer:
         except RequestError as exc:
             return self._reject(cid, str(exc), "control")
         ep = self.steplog.close(cid)
+        if cid in self._connections:
+            self._connections[cid].ended += 1
         if ep is None or not ep.entries:
             self.steplog.line(kind="control", connection=cid, status="ok", op="end_episode", episode=None)
             return pack({"ok": True, "episode": -1})
@@ -429,20 +432,29 @@ class PolicyServer:
         """The arm connection ``cid`` drives (claimed at its first observation); ValueError for another one."""
         conn = self._connections.get(cid)
         if conn is None:  # not through the handler (a direct call)
-            return self.arms.claim(cid, robot)
+            return self.arms.claim(cid, robot, self._open)
         if conn.arm is None:
-            conn.arm = self.arms.claim(cid, robot)
+            conn.arm = self.arms.claim(cid, robot, self._open)
         elif robot and conn.arm != f"robot:{robot}":
             raise ValueError(f"observation key 'robot': this connection drives {conn.arm!r}; one connection drives "
                              "one arm (open another connection for another robot)")
         return conn.arm
+
+    def _open(self, cid: int) -> bool:
+        """Whether connection ``cid`` is still open (not closed, nor closing, though its handler has not ended)."""
+        from websockets.protocol import State
+
+        conn = self._connections.get(cid)
+        return conn is not None and conn.ws.state is State.OPEN
 
     def _answer(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, res: RowResult,
                 robot: str) -> _Outgoing:
         """The chunk after the action governor, from the arm's position."""
         assert parsed.step is not None and res.actions is not None
         step = parsed.step
-        before = self.arms.position(robot, ep.id, step)
+        conn = self._connections.get(cid)
+        motion = (cid, parsed.episode_key, conn.ended if conn is not None else 0)
+        before = self.arms.position(robot, motion, step)
         actions, arep = self.action_governor.apply(res.actions, before)
         self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id))
         total_ms = 1000 * (time.perf_counter() - received)
@@ -464,7 +476,7 @@ class PolicyServer:
                           status=res.status, intervention_id=res.intervention_id, actions=actions,
                           proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
                           shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, **timing)
-        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, ep.id, before))
+        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before))
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
