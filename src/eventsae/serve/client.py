@@ -32,7 +32,9 @@ class ServeClient:
         self.uri = uri
         self.timeout = timeout
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
-        self._ws = connect(uri, additional_headers=headers, compression=None, max_size=None, open_timeout=open_timeout)
+        # entered at once and closed by close(): the connection outlives this call, as openpi's client's does
+        self._ws = connect(uri, additional_headers=headers, compression=None, max_size=None,
+                           open_timeout=open_timeout).__enter__()
         try:
             first = self._ws.recv(timeout=timeout)
             if isinstance(first, str):
