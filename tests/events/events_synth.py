@@ -40,7 +40,9 @@ def render(ee: np.ndarray, obj: np.ndarray, gripper: np.ndarray, task_colour: tu
 
 
 def pick_place_episode(rng: np.random.Generator, jitter: float = 0.01):
-    """One pick-and-place episode with planted phases.
+    """One pick-and-place episode with planted phases: approach, descend, grasp, lift, carry, lower, release,
+    retreat, and a last move towards a rest pose that ends the episode (so every phase has a corner before the
+    episode's last step, which is never an event).
 
     Returns (ee [T,3], gripper opening [T], gripper_action [T], obj [T,3], goal [3],
     corner steps, close step, open step).
@@ -51,8 +53,9 @@ def pick_place_episode(rng: np.random.Generator, jitter: float = 0.01):
     above_goal = np.array([0.2, 0.8, 0.25]) + rng.normal(scale=jitter, size=3)
     at_goal = above_goal - np.array([0.0, 0.0, 0.2])
     retreat = above_goal + np.array([0.0, -0.2, 0.05])
-    corners = np.stack([start, above_obj, at_obj, at_obj, above_obj, above_goal, at_goal, at_goal, retreat])
-    steps = [12, 8, 4, 8, 14, 8, 4, 10]
+    home = retreat + np.array([-0.15, 0.0, 0.1])  # after the retreat, the arm turns towards its rest pose
+    corners = np.stack([start, above_obj, at_obj, at_obj, above_obj, above_goal, at_goal, at_goal, retreat, home])
+    steps = [12, 8, 4, 8, 14, 8, 4, 10, 8]
     ee = polyline(corners, steps)
     T = len(ee)
     bounds = np.cumsum([0] + steps)  # corner frame indices
@@ -89,3 +92,25 @@ TASKS = {
 }
 
 
+
+
+def grasp_in_motion_episode(rng: np.random.Generator, jitter: float = 0.005, gripper: bool = True):
+    """An episode whose gripper closes mid-way along a straight segment, where the path has no corner.
+
+    Path: start -> corner (12 steps) -> turn (20 steps; the gripper closes at step 22, half way) -> end (10 steps),
+    T = 43. AWE alone finds the corners (12, 32) and the last step (42); the grasp at 22 is a keyframe only when
+    gripper changes are forced. ``gripper=False``: it never closes. Returns (ee, opening, gripper_action, obj,
+    goal, corners (12, 32), grasp step (22 or None)).
+    """
+    start = np.array([0.0, 0.6, 0.3]) + rng.normal(scale=jitter, size=3)
+    corner = start + np.array([-0.25, 0.1, -0.1])
+    turn = corner + np.array([0.35, 0.15, 0.0])
+    end = turn + np.array([0.0, -0.2, 0.2])
+    ee = polyline(np.stack([start, corner, turn, end]), [12, 20, 10])
+    T = len(ee)
+    grasp = 22 if gripper else None
+    g_action = np.where(np.arange(T) >= (grasp if grasp is not None else T), 1.0, -1.0)
+    opening = np.where(g_action > 0, 0.0, 1.0)
+    obj = np.repeat(ee[22][None], T, axis=0)
+    obj[22:] = ee[22:] if gripper else obj[22:]
+    return ee, opening, g_action, obj, end, (12, 32), grasp

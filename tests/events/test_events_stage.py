@@ -237,7 +237,10 @@ def test_events_stage_recovers_planted_phases(pick_place_run):
     stats = pd.read_csv(run / "events" / "event_stats.csv")
     assert stats.to_dict("records")[0] == {
         "source": "token-vla", "suite": "synthetic", "episodes": 10, "keyframes": len(ev),
-        "keyframes_per_rollout": len(ev) / 10, "clusters": len(table), "recurring": int(table.recurring.sum())}
+        "keyframes_per_rollout": len(ev) / 10, "paper_keyframes_per_rollout": "3.9-6.9", "clusters": len(table),
+        "recurring": int(table.recurring.sum()), "endpoints_excluded": 10, "terminal_events": 0,
+        "terminal_clusters": 0, "recurring_near_end": 0.0}
+    assert not np.any(ev["t"].to_numpy() == ev["T"].to_numpy() - 1)  # the episodes' last steps are not events
     assert "| token-vla | synthetic |" in (run / "events" / "event_stats.md").read_text()
     desc = np.load(run / "events" / "descriptors.npy")
     assert desc.shape[0] == len(ev) and np.allclose(np.linalg.norm(desc, axis=1), 1, atol=1e-5)
@@ -259,7 +262,7 @@ def test_events_stage_figure_and_fallback_source(pick_place_run):
 
 def test_events_stage_bad_input(pick_place_run, tmp_path):
     import zarr
-    from events_synth import pick_place_episode, write_episode
+    from events_synth import pick_place_episode, polyline, write_episode
 
     from eventsae.rollouts import RolloutWriter, episode_name
 
@@ -269,7 +272,9 @@ def test_events_stage_bad_input(pick_place_run, tmp_path):
     # a short episode (fewer steps than the strip) and an episode whose frames are gone
     w = RolloutWriter(run / "rollouts", frame_shape=(32, 32, 3), state_dim=2)
     ee, op, g, obj, goal, *_ = pick_place_episode(np.random.default_rng(9))
-    write_episode(w, 100, "pick-place", "pick up the block and place it at the goal", ee[:6], op[:6], g[:6], obj[:6], goal)
+    short = polyline(np.array([[0.0, 0.6, 0.3], [-0.3, 0.6, 0.3], [-0.3, 0.8, 0.3]]), [3, 2])  # 6 steps, a corner at 3
+    write_episode(w, 100, "pick-place", "pick up the block and place it at the goal", short, op[:6], g[:6], obj[:6],
+                  goal)
     run_keyframes(run)
     zarr.open_group(run / "rollouts" / "frames.zarr", mode="a").__delitem__(episode_name(1))
     summary = run_events(run, EventsConfig(**FAST))
@@ -280,3 +285,82 @@ def test_events_stage_bad_input(pick_place_run, tmp_path):
     assert any("episode 100" in m and "clamped" in m for m in warns)
     fails = json.loads((RunLayout(run).events_stage("events") / "failures.json").read_text())["failures"]
     assert fails[0]["episode"] == 1 and "episode 1" in fails[0]["error"]
+
+
+def _grasp_run(root, n_episodes: int, n_still: int = 0):
+    """A run of one task: ``n_episodes`` paths with corners at ~12 and ~32 and a grasp at 22 mid-segment, and
+    ``n_still`` more with the same path but no grasp."""
+    from events_synth import grasp_in_motion_episode, write_episode
+
+    from eventsae.rollouts import RolloutWriter
+
+    rng = np.random.default_rng(5)
+    w = RolloutWriter(root / "rollouts", frame_shape=(32, 32, 3), state_dim=2)
+    for e in range(n_episodes + n_still):
+        ee, op, g, obj, goal, *_ = grasp_in_motion_episode(rng, gripper=e < n_episodes)
+        write_episode(w, e, "grasp", "grasp the block on the way", ee, op, g, obj, goal)
+    return root
+
+
+def test_terminal_step_is_never_an_event_and_the_grasp_is(tmp_path):
+    """Planted: two corners, a grasp half way along a straight segment and the episode's end. With the defaults the
+    events are the corners and the grasp, each a recurring cluster, and no event or cluster sits at the last
+    step; keeping the endpoints (the earlier behaviour) adds a cluster of last steps, which the stats count."""
+    run = _grasp_run(tmp_path / "run", 6)
+    run_keyframes(run)
+    summary = run_events(run, EventsConfig(**FAST))
+    ev = pd.read_parquet(RunLayout(run).clusters)
+    T = 43
+    t_all, T_all = ev["t"].to_numpy(), ev["T"].to_numpy()
+    assert not np.any(t_all == T - 1) and np.all(T_all == T)
+    for e, g in ev.groupby("episode"):
+        t = np.sort(g["t"].to_numpy())
+        assert len(t) == 3 and t[1] == 22 and abs(t[0] - 12) <= 2 and abs(t[2] - 32) <= 2, (e, t.tolist())
+        forced = g["forced"].to_numpy(dtype=bool)
+        assert forced[g["t"].to_numpy() == 22].all() and forced.sum() == 1
+    table = pd.read_parquet(RunLayout(run).cluster_table)
+    # (the grasp and the next corner may share a cluster)
+    assert 2 <= len(table) <= 3 and table["recurring"].to_numpy(dtype=bool).all()
+    assert ev.loc[ev["t"] == 22, "cluster"].nunique() == 1  # the grasp of every episode: one event type
+    stats = pd.read_csv(RunLayout(run).event_stats).iloc[0]
+    assert stats["keyframes_per_rollout"] == 3.0 and stats["endpoints_excluded"] == 6
+    assert stats["terminal_events"] == 0 and stats["terminal_clusters"] == 0
+    assert summary["terminal_events"] == 0 and summary["keyframes_per_rollout"] == 3.0
+    assert summary["paper_keyframes_per_rollout"] == "3.9-6.9"
+    by_task = pd.read_csv(RunLayout(run).events / "event_stats_by_task.csv")
+    assert len(by_task) == 1 and by_task.iloc[0]["task"] == "grasp"
+    assert by_task.iloc[0]["keyframes_per_rollout"] == 3.0 and by_task.iloc[0]["terminal_events"] == 0
+    # the earlier behaviour, for comparison: the last step becomes an event of every episode, and a cluster
+    kept = _grasp_run(tmp_path / "kept", 6)
+    run_keyframes(kept)
+    run_events(kept, EventsConfig(**FAST, terminal="keep"))
+    ev_kept = pd.read_parquet(RunLayout(kept).clusters)
+    assert np.sum(ev_kept["t"].to_numpy() == T - 1) == 6
+    old = pd.read_csv(RunLayout(kept).event_stats).iloc[0]
+    assert old["terminal_events"] == 6 and old["terminal_clusters"] == 1 and old["endpoints_excluded"] == 0
+    assert old["keyframes_per_rollout"] == 4.0 and old["recurring_near_end"] == pytest.approx(6 / 24)
+
+
+def test_recurrence_counts_the_rollouts_left_without_events(tmp_path):
+    """Rollouts whose only keyframe was their last step still count among the task's episodes: a cluster found in
+    4 of 6 rollouts covers 4/6, not 4/4."""
+    from events_synth import write_episode
+
+    from eventsae.rollouts import RolloutWriter
+
+    run = _grasp_run(tmp_path / "run", 4)
+    w = RolloutWriter(run / "rollouts", frame_shape=(32, 32, 3), state_dim=2)
+    line = np.linspace([0.0, 0.6, 0.3], [0.2, 0.7, 0.3], 30)  # straight, no grasp: AWE gives only the last step
+    for e in (10, 11):
+        write_episode(w, e, "grasp", "grasp the block on the way", line, np.ones(30), -np.ones(30),
+                      np.repeat(line[:1], 30, axis=0), line[-1])
+    run_keyframes(run)
+    summary = run_events(run, EventsConfig(**FAST, clustering=ClusterConfig(coverage_threshold=0.7)))
+    table = pd.read_parquet(RunLayout(run).cluster_table)
+    assert np.allclose(table["coverage"], 4 / 6) and not table["recurring"].to_numpy(dtype=bool).any()
+    assert summary["episodes"] == 6 and summary["endpoints_excluded"] == 6
+    stats = pd.read_csv(RunLayout(run).event_stats).iloc[0]
+    assert stats["episodes"] == 6 and stats["keyframes_per_rollout"] == pytest.approx(12 / 6)
+    with pytest.raises(ValueError, match="episodes_per_task"):
+        cluster_events(pd.read_parquet(RunLayout(run).clusters), np.load(RunLayout(run).descriptors), ClusterConfig(),
+                       episodes_per_task={"grasp": 2})

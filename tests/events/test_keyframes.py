@@ -17,6 +17,7 @@ from eventsae.events.keyframes import (
     _shortest_path,
     awe_waypoints,
     awe_waypoints_bruteforce,
+    episode_keyframes,
     feasibility_matrix,
     gripper_changes,
     max_reconstruction_error,
@@ -222,12 +223,50 @@ def test_keyframes_stage_on_planted_episodes(pick_place_run):
 
 
 def test_keyframes_stage_forces_gripper_changes(pick_place_run):
+    """By default the stage forces the grasp and the release in and flags them; the last step is flagged as the
+    endpoint, and COMPLETE.json counts keyframes per rollout with and without it."""
     run, truth = pick_place_run(n_episodes=2)
-    df = pd.read_parquet(run_keyframes(run, KeyframesConfig(gripper_waypoints=True)))
+    df = pd.read_parquet(run_keyframes(run))
     for e, info in truth.items():
         ts = set(df[df.episode == e]["t"].tolist())
         assert {info["close"], info["open"]} <= ts
         assert set(df[(df.episode == e) & df.forced]["t"]) == {info["close"], info["open"]}
+        assert df[(df.episode == e) & df.endpoint]["t"].tolist() == [info["T"] - 1]
+    done = json.loads((RunLayout(run).events_stage("keyframes") / "COMPLETE.json").read_text())
+    n = len(truth)
+    assert done["endpoints"] == n and done["gripper_keyframes"] == 2 * n
+    assert done["keyframes_per_rollout"] == pytest.approx(len(df) / n)
+    assert done["keyframes_per_rollout_without_endpoint"] == pytest.approx((len(df) - n) / n)
+
+
+def _step_table(ee, opening, g_action, episode=0):
+    T = len(ee)
+    return pd.DataFrame({"episode": episode, "task": "reach", "instruction": "reach", "variation": 0, "seed": 0,
+                         "success": np.arange(T) == T - 1, "t": np.arange(T), "ee_x": ee[:, 0], "ee_y": ee[:, 1],
+                         "ee_z": ee[:, 2], "gripper": opening, "gripper_action": g_action})
+
+
+def test_default_keyframes_recover_a_planted_polyline_and_its_grasp():
+    """Corners at 12 and 32 and a grasp at 22, half way along a straight segment: by default the grasp is a
+    keyframe (flagged forced) beside AWE's corners, and the last step is flagged as the endpoint; without gripper
+    waypoints AWE alone has nothing at the grasp."""
+    from events_synth import grasp_in_motion_episode
+
+    ee, opening, g_action, _, _, corners, grasp = grasp_in_motion_episode(np.random.default_rng(0))
+    T = len(ee)
+    ep = _step_table(ee, opening, g_action)
+    df = pd.DataFrame(episode_keyframes(ep, KeyframesConfig())[0])
+    t = df["t"].to_numpy()
+    assert len(t) == 4 and grasp in t and t[-1] == T - 1
+    for c in corners:  # one keyframe per corner, within the 2 steps that the budget eta leaves AWE to choose from
+        assert np.sum(np.abs(t - c) <= 2) == 1, (c, t.tolist())
+    assert df.loc[df["forced"], "t"].tolist() == [grasp]
+    assert df.loc[df["endpoint"], "t"].tolist() == [T - 1]
+    assert df["rank"].tolist() == [0, 1, 2, 3]
+    off = pd.DataFrame(episode_keyframes(ep, KeyframesConfig(gripper_waypoints=False))[0])
+    assert len(off) == 3 and np.min(np.abs(off["t"].to_numpy() - grasp)) > 5
+    assert not off["forced"].to_numpy(dtype=bool).any()
+    assert off.loc[off["endpoint"], "t"].tolist() == [T - 1]
 
 
 def test_keyframes_stage_records_bad_episodes_and_goes_on(tmp_path):

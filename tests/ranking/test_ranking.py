@@ -17,6 +17,7 @@ from eventsae.ranking.scoring import (
     reference_scores,
     score_features,
     templates,
+    truncated_templates,
 )
 from eventsae.rundir import RunDirError
 
@@ -40,8 +41,9 @@ def test_templates_are_centred_unit_and_shaped():
     np.testing.assert_allclose(q[2], -q[1])
 
 
-def _literal_A(z, starts, lengths, events, w, feature):
-    """Triple loop over events, templates and offsets: Eq. (per-event-score) and (score-matrix) verbatim."""
+def _literal_A(z, starts, lengths, events, w, feature, edge="clamp"):
+    """Triple loop over events, templates and offsets: Eq. (per-event-score) and (score-matrix) verbatim; with
+    edge="truncate" the sums (and the window mean) run over the offsets inside the episode only."""
     d = np.arange(-w, w + 1)
     raw = [1 - np.abs(d) / (w + 1), np.where(d < 0, -1.0, 1.0), -np.where(d < 0, -1.0, 1.0)]
     qs = []
@@ -56,16 +58,22 @@ def _literal_A(z, starts, lengths, events, w, feature):
             for q in qs:
                 vals = []
                 for t in g["t"]:
-                    win = [z[starts[e] + min(max(t + dd, 0), lengths[e] - 1), feature] for dd in d]
+                    if edge == "truncate":
+                        inside = [(dd, qq) for dd, qq in zip(d, q) if 0 <= t + dd <= lengths[e] - 1]
+                        win = [z[starts[e] + t + dd, feature] for dd, _ in inside]
+                        qv = [qq for _, qq in inside]
+                    else:
+                        win = [z[starts[e] + min(max(t + dd, 0), lengths[e] - 1), feature] for dd in d]
+                        qv = list(q)
                     mean = sum(win) / len(win)
-                    vals.append(max(sum((x - mean) * qq for x, qq in zip(win, q)), 0.0))
+                    vals.append(max(sum((x - mean) * qq for x, qq in zip(win, qv)), 0.0))
                 best = max(best, sum(vals) / len(vals))
             per_episode.append(best)
         out[(task, cl)] = sum(per_episode) / len(per_episode)
     return out
 
 
-@pytest.mark.parametrize("edge", ["clamp", "drop"])
+@pytest.mark.parametrize("edge", ["truncate", "clamp", "drop"])
 def test_fast_scores_match_reference_and_literal_formula(tmp_path, edge):
     rng = np.random.default_rng(0)
     m = 37
@@ -97,11 +105,13 @@ def test_fast_scores_match_reference_and_literal_formula(tmp_path, edge):
     np.testing.assert_allclose(s.R_task, ref["R_task"], rtol=1e-5)
     np.testing.assert_allclose(s.rate, (z > 0).mean(axis=0))  # the firing rate, from the same tiles
     assert np.array_equal(s.rate > 0, s.alive)
-    if edge == "clamp":
-        lit = _literal_A(z, starts, lengths, events[events["recurring"]], W, feature=5)
+    if edge in ("clamp", "truncate"):
+        lit = _literal_A(z, starts, lengths, events[events["recurring"]], W, feature=5, edge=edge)
         for r, key in enumerate(ref["keys"]):
             assert s.A[r, 5] == pytest.approx(lit[key], rel=1e-5, abs=1e-6)
-        assert prep.n_clamped_edge > 0 and prep.n_dropped_edge == 0
+        n_edge = prep.n_clamped_edge if edge == "clamp" else prep.n_truncated_edge
+        assert n_edge > 0 and prep.n_dropped_edge == 0 and prep.n_clamped_edge + prep.n_truncated_edge == n_edge
+        assert (prep.event_templates is None) == (edge == "clamp")
     else:
         assert prep.n_dropped_edge > 0
         assert len(prep.table) == int((events["recurring"]).sum()) - prep.n_dropped_edge
@@ -399,7 +409,7 @@ def test_rank_reruns_when_a_marked_complete_folder_lost_an_output(tmp_path, even
     site = "backbone.blocks.0.hook_resid_post"
     write_codes(codes_dir(tmp_path, site, AggregationConfig()), eps)
     events_writer(tmp_path, events)
-    cfg = RankConfig(site=site, k=2)
+    cfg = RankConfig(site=site, k=2, edge="clamp")  # the edge rule the study's stage config below names
     out = rank(tmp_path, cfg, progress=False)
     first = RankingResult.open(out).rankings
     assert missing_outputs(out, cfg.stability_splits) == []
@@ -415,3 +425,77 @@ def test_rank_reruns_when_a_marked_complete_folder_lost_an_output(tmp_path, even
     assert not st.is_done(RunLayout(tmp_path), stage_cfg)  # the study's skip looks at the files too
     rank(tmp_path, cfg, progress=False)
     assert RankingResult.open(out).rankings == first
+
+
+def _end_of_episode(T=30, n_eps=6, t_event=27):
+    """Episodes of T steps with one recurring event at t_event, within w of the end (its window runs 2 steps past
+    it), and three features: a pulse at the event (the event-locked feature), a spike at the episode's last step
+    only (a feature of the episode's end, e.g. of success, 2 steps after the event) and a constant."""
+    eps = {}
+    for e in range(n_eps):
+        z = np.zeros((T, 3), np.float32)
+        z[t_event, 0] = 1.0
+        z[T - 1, 1] = 1.0
+        z[:, 2] = 0.5
+        eps[e] = z
+    return eps, _ev([(e, "task", t_event, "c_end", True) for e in range(n_eps)])
+
+
+def test_truncated_edge_window_scores_a_pulse_near_the_end_by_the_in_episode_formula(tmp_path):
+    """An event 3 steps before the end: truncation scores each feature on its 8 in-episode steps by the paper's
+    formula, so the event-locked pulse outranks a spike at the episode's last step; repeating the last step (clamp)
+    turns that spike into a 4-step plateau, which the step-up template reads as a step, and ranks it first."""
+    T, t_event = 30, 27
+    eps, events = _end_of_episode(T=T, t_event=t_event)
+    codes = _codes_from(tmp_path, eps)
+    q = templates(W)
+    inside = slice(0, W + 1 + (T - 1 - t_event))  # offsets -w .. +2
+    s = {}
+    for edge in ("truncate", "clamp"):
+        prep = prepare_events(events, codes, w=W, edge=edge)
+        s[edge] = score_features(codes, prep, w=W)
+    # truncate: a unit pulse at d = 0 (resp. d = 2) scores max over templates of q(d) - mean over the valid d of q
+    pulse_at = lambda d: max(float(q[k, W + d] - q[k, inside].mean()) for k in range(3))  # noqa: E731
+    assert s["truncate"].A[0, 0] == pytest.approx(pulse_at(0), rel=1e-6)
+    assert s["truncate"].A[0, 1] == pytest.approx(pulse_at(2), rel=1e-6)
+    assert s["truncate"].A[0, 2] == pytest.approx(0.0, abs=1e-6)  # a constant has no shape
+    assert np.argmax(q[:, W] - q[:, inside].mean(axis=1)) == 0  # the pulse's best template is the pulse
+    # window mean over the 8 in-episode steps, not over 11 steps of which 4 repeat the last one
+    assert s["truncate"].B[0, 0] == pytest.approx(1 / 8) and s["truncate"].B[0, 1] == pytest.approx(1 / 8)
+    assert s["clamp"].B[0, 1] == pytest.approx(4 / 11)
+    # the rankings: truncation puts the event-locked pulse first, the padding the end-of-episode spike
+    assert s["truncate"].R_event[0] > s["truncate"].R_event[1]
+    assert s["clamp"].R_event[1] > s["clamp"].R_event[0]
+    assert s["clamp"].R_event[1] > 2 * s["truncate"].R_event[1]  # the padding's step-up, well above the truncated
+    # an interior event scores as before: the same pulse in longer episodes, whose end lies past the window
+    long_eps, long_events = _end_of_episode(T=40, t_event=t_event)
+    long_codes = _codes_from(tmp_path / "long", long_eps)
+    a_far = {edge: score_features(long_codes, prepare_events(long_events, long_codes, w=W, edge=edge), w=W).A[0]
+             for edge in ("truncate", "clamp")}
+    np.testing.assert_allclose(a_far["truncate"], a_far["clamp"], rtol=1e-6)
+    assert a_far["truncate"][0] == pytest.approx(float(q[0, W]), rel=1e-6) and a_far["truncate"][1] == 0.0
+    a_far = {k: v[0] for k, v in a_far.items()}
+    # truncation weighs the window by the part of the template inside the episode: less than the whole pulse
+    assert s["truncate"].A[0, 0] < a_far["truncate"]
+
+
+def test_truncated_templates_at_the_first_step_and_the_default_rule(tmp_path, events_writer):
+    """A window at the episode's first step has nothing before it: the step templates are constant on its valid part
+    and score 0 (clamping would compare the event with copies of itself). Truncation is the default of the rank
+    stage, which then ranks the end-of-episode example's event-locked pulse first and counts the truncated events."""
+    valid = np.zeros((1, 2 * W + 1), bool)
+    valid[0, W:] = True  # t = 0: offsets 0..w inside
+    tq = truncated_templates(W, valid)[0]
+    np.testing.assert_allclose(tq[1:3], 0.0, atol=1e-12)  # step-up, step-down: constant on the valid part
+    np.testing.assert_allclose(tq[:, :W], 0.0)  # nothing outside the episode
+    assert tq[3].sum() == pytest.approx(1.0) and tq[3, W:] == pytest.approx(1 / (W + 1))
+    assert tq[0].sum() == pytest.approx(0.0, abs=1e-12)  # the pulse, re-centred over the valid part
+    assert RankConfig(site="s").edge == "truncate"
+    site = "backbone.blocks.0.hook_resid_post"
+    end_eps, end_events = _end_of_episode()
+    write_codes(codes_dir(tmp_path, site, AggregationConfig()), end_eps)
+    events_writer(tmp_path, end_events)
+    out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=0), progress=False)
+    assert RankingResult.open(out).rankings["event_aligned"] == [0]
+    done = json.loads((out / "COMPLETE.json").read_text())
+    assert done["n_events_truncated_edge"] == 6 and done["n_events_clamped_edge"] == 0

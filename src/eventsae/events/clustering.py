@@ -113,13 +113,17 @@ def cluster_labels(desc: np.ndarray, threshold: float, linkage: str = "average")
     return fcluster(Z, t=threshold, criterion="distance").astype(np.int64) - 1
 
 
-def cluster_events(events: pd.DataFrame, desc: np.ndarray, cfg: ClusterConfig) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+def cluster_events(events: pd.DataFrame, desc: np.ndarray, cfg: ClusterConfig, *,
+                   episodes_per_task: dict[str, int] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
     """Task-local clusters of keyframe events.
 
     events: one row per keyframe with at least task, episode, t, progress (row order matches
-    ``desc`` [N, d]). Returns (events with ``cluster`` (global id "<task>/cNN", numbered by
-    mean progress within the task) and ``recurring``; the cluster table (cluster, task,
-    n_events, n_episodes, coverage, recurring, mean_progress, mean ee_x/y/z); warnings).
+    ``desc`` [N, d]). ``episodes_per_task``: each task's rollouts, the denominator of a cluster's
+    coverage (default: the episodes with an event; give it when some rollouts have none, e.g.
+    once the episodes' last steps are left out). Returns (events with ``cluster`` (global id
+    "<task>/cNN", numbered by mean progress within the task) and ``recurring``; the cluster
+    table (cluster, task, n_events, n_episodes, coverage, recurring, mean_progress, mean
+    ee_x/y/z); warnings).
     """
     if len(events) != len(desc):
         raise ValueError(f"{len(events)} events but {len(desc)} descriptors")
@@ -130,6 +134,13 @@ def cluster_events(events: pd.DataFrame, desc: np.ndarray, cfg: ClusterConfig) -
         sub = events.iloc[idx]
         labels = cluster_labels(desc[idx], cfg.distance_threshold, cfg.linkage)
         n_eps = sub["episode"].nunique()
+        if episodes_per_task is not None:
+            if str(task) not in episodes_per_task:
+                raise ValueError(f"episodes_per_task has no count for task {task!r}")
+            if episodes_per_task[str(task)] < n_eps:
+                raise ValueError(f"task {task!r}: {n_eps} episodes have events but episodes_per_task says "
+                                 f"{episodes_per_task[str(task)]}")
+            n_eps = episodes_per_task[str(task)]
         if n_eps == 1:
             warnings.append(f"task {task!r} has a single episode: every cluster trivially covers 100% of its episodes")
         k = int(labels.max()) + 1 if labels.size else 0

@@ -37,6 +37,19 @@ within).
 The stage ``run_keyframes`` applies this to every recorded episode and writes
 ``<run>/events/keyframes.parquet``; its bookkeeping lives in
 ``<run>/events/stages/keyframes/`` (config.json, failures.json, COMPLETE.json).
+
+Two kinds of waypoint are not kinematic findings, and the table says which:
+
+* ``forced``: a step where the commanded gripper flips open <-> closed (a grasp or a
+  release). With ``gripper_waypoints`` (on by default) these are forced into the AWE set,
+  so grasp and release moments are keyframes even where the end effector moves smoothly
+  through them.
+* ``endpoint``: the episode's last step, t = T - 1, which AWE always returns (the path
+  must end there). Episodes end at success or at the step limit, so it marks where the
+  recording stopped, not an event of the behaviour; its window cannot see past it. The
+  ``events`` stage leaves endpoints out before bundling and clustering
+  (:class:`eventsae.events.stage.EventsConfig` ``terminal``), so the terminal step is never
+  an event. The stage's COMPLETE.json gives keyframes per rollout with and without it.
 """
 
 from __future__ import annotations
@@ -691,7 +704,8 @@ class KeyframesConfig(BaseModel):
 
     eta: float = Field(default=0.05, ge=0, description="AWE error budget (m), paper tab:hparams-clustering")
     metric: Metric = "geometric"
-    gripper_waypoints: bool = Field(default=False, description="force waypoints where the commanded gripper action flips")
+    gripper_waypoints: bool = Field(default=True, description=(
+        "force waypoints where the commanded gripper action flips (grasps and releases become keyframes)"))
     strict: bool = Field(default=False, description="fail the stage on any bad episode instead of recording it and going on")
 
 
@@ -703,7 +717,7 @@ def gripper_changes(gripper_action: np.ndarray) -> np.ndarray:
 
 KEYFRAME_COLUMNS = (
     "episode", "task", "instruction", "variation", "seed", "success", "t", "rank", "T", "progress",
-    "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "forced",
+    "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "forced", "endpoint",
 )
 
 
@@ -738,7 +752,7 @@ def episode_keyframes(ep, config: KeyframesConfig) -> tuple[list[dict], list[str
             "t": int(t), "rank": rank, "T": T, "progress": t / T,
             "ee_x": float(s["ee_x"]), "ee_y": float(s["ee_y"]), "ee_z": float(s["ee_z"]),
             "gripper": float(s["gripper"]), "gripper_action": float(s["gripper_action"]),
-            "forced": t in forced,
+            "forced": t in forced, "endpoint": t == T - 1,
         })
     return rows, warnings
 
@@ -786,9 +800,15 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     atomic_write_parquet(out, df)
     atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
     n_eps = len(groups) - len(failures)
+    n_end = int(np.count_nonzero(np.asarray(df["endpoint"], dtype=bool)))
+    n_grip = int(np.count_nonzero(np.asarray(df["forced"], dtype=bool)))
+    n_kin = len(df) - n_end  # the keyframes that can become events
     mark_complete(sdir, {
         "episodes": n_eps, "keyframes": len(df), "keyframes_per_rollout": len(df) / max(n_eps, 1),
-        "failed_episodes": [f["episode"] for f in failures],
+        "endpoints": n_end, "keyframes_without_endpoint": n_kin,
+        "keyframes_per_rollout_without_endpoint": n_kin / max(n_eps, 1),
+        "gripper_keyframes": n_grip, "failed_episodes": [f["episode"] for f in failures],
     })
-    log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), out)
+    log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout; %.2f without the episode's last step, "
+             "%d at gripper changes) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), n_kin / max(n_eps, 1), n_grip, out)
     return out

@@ -8,10 +8,19 @@ and writes under ``<run>/events/``:
                                        cluster ("<task>/cNN"), recurring, bundle, ...
     cluster_table.parquet / .csv       one row per cluster: n_events, n_episodes, coverage, recurring
     descriptors.npy                    float32 [events, d], rows in clusters.parquet order
-    event_stats.csv / .md              tab:event-stats row of this run (source policy, suite)
+    event_stats.csv / .md              tab:event-stats row of this run (source policy, suite), with keyframes
+                                       per rollout beside the paper's 3.9-6.9 and the terminal-step count
     event_stats_by_task.csv
     cluster_space.png                  fig:cluster-space
     stages/events/                     config.json, warnings.json, failures.json, COMPLETE.json
+
+The episode's last step is never an event: AWE always returns it (``endpoint`` in
+keyframes.parquet), but it marks where the recording stopped (success or the step limit),
+and a cluster of last steps would make the ranking score features on windows that cannot
+look past the end. With ``terminal="exclude"`` (default) those keyframes are left out
+before bundling and clustering; the recurrence threshold still counts every rollout of the
+task, also those left without a keyframe. ``terminal="keep"`` restores the earlier
+behaviour, for comparison.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ from eventsae.events.clustering import (
     state_vectors,
     strip_vectors,
 )
+from eventsae.events.summary import PAPER_KEYFRAMES_PER_ROLLOUT
 from eventsae.layout import RunLayout
 
 if TYPE_CHECKING:
@@ -66,12 +76,15 @@ class EventsConfig(BaseModel):
     descriptor: DescriptorConfig = Field(default_factory=DescriptorConfig)
     clustering: ClusterConfig = Field(default_factory=ClusterConfig)
     episodes: Literal["all", "success", "failure"] = Field(default="all", description="which rollouts feed the clusters")
+    terminal: Literal["exclude", "keep"] = Field(default="exclude", description=(
+        "the episode's last step (AWE's forced endpoint): exclude it before bundling and clustering, or keep it as an "
+        "event (the earlier behaviour)"))
     figure: bool = True
 
 
 # columns of clusters.parquet, in this order (those the keyframes carry)
 _EVENT_COLUMNS = ["episode", "task", "instruction", "success", "t", "rank", "T", "progress", "cluster", "recurring",
-                  "bundle", "ee_x", "ee_y", "ee_z", "gripper", "gripper_action"]
+                  "bundle", "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "forced"]
 
 
 def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, Any]:
@@ -93,7 +106,11 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
         log.info("events: %s is complete, skipping", sdir)
         return read_json(sdir / "COMPLETE.json")
     out = lay.events
-    kf = _read_keyframes(kf_path, config)
+    kf_all = _read_keyframes(kf_path, config)
+    kf, n_endpoints = _event_keyframes(kf_all, config)
+    if kf.empty:
+        raise RunDirError(f"{kf_path}: every keyframe of the {config.episodes!r} episodes is an episode's last step "
+                          "(terminal='exclude' leaves those out); the rollouts hold no kinematic keyframe")
     rollouts = Rollouts.open(run_dir)
     encoder = make_encoder(config.encoder.name, **config.encoder.options)
     strips = _StripPass(run_dir, kf, config, _FrameQueue(encoder, config.batch_size))
@@ -106,21 +123,35 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     kf = cast(pd.DataFrame, kf[strips.keep]).reset_index(drop=True)
     strip_rows = strips.strip_rows[strips.keep]
     bundles = [b for b, k in zip(strips.bundles, strips.keep) if k]
+    # the rollouts behind the clusters: every selected episode whose frames could be read, with or without events
+    failed = {int(f["episode"]) for f in failures}
+    ok = ~np.isin(np.asarray(kf_all["episode"], dtype=np.int64), np.asarray(sorted(failed), dtype=np.int64))
+    task_episode = set(zip(np.asarray(kf_all["task"], dtype=str)[ok].tolist(), np.asarray(kf_all["episode"])[ok].tolist()))
+    episodes_per_task: dict[str, int] = {}
+    for task, _ in task_episode:
+        episodes_per_task[task] = episodes_per_task.get(task, 0) + 1
 
-    desc, events, table, cwarn = _describe_and_cluster(kf, frame_emb, strip_rows, config, kf_path)
+    desc, events, table, cwarn = _describe_and_cluster(kf, frame_emb, strip_rows, config, kf_path, episodes_per_task)
     warnings.extend(cwarn)
     events["bundle"] = bundles
     events = cast(pd.DataFrame, events[[c for c in _EVENT_COLUMNS if c in events.columns]])
     _write_clusters(lay, events, table, desc, config.write_bundles)
-    source, suite = _write_stats(run_dir, lay, events, table, rollouts, config.figure)
+    stats = _write_stats(run_dir, lay, events, table, rollouts, config.figure, episodes_per_task, n_endpoints)
     atomic_write_json(sdir / "warnings.json", {"warnings": warnings})
     atomic_write_json(sdir / "failures.json", {"failures": failures})
-    summary = {"events": int(len(events)), "episodes": int(events["episode"].nunique()), "clusters": int(len(table)),  # pyright: ignore[reportArgumentType]
+    summary = {"events": int(len(events)), "episodes": int(stats["episodes"]), "clusters": int(len(table)),
                "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,  # pyright: ignore[reportArgumentType]
-               "source": source, "suite": suite, "failed_episodes": [f["episode"] for f in failures],
-               "warnings": len(warnings)}
+               "source": stats["source"], "suite": stats["suite"],
+               "keyframes_per_rollout": float(stats["keyframes_per_rollout"]),
+               "paper_keyframes_per_rollout": PAPER_KEYFRAMES_PER_ROLLOUT,
+               "endpoints_excluded": int(stats["endpoints_excluded"]), "terminal_events": int(stats["terminal_events"]),
+               "terminal_clusters": int(stats["terminal_clusters"]),
+               "recurring_near_end": float(stats["recurring_near_end"]),
+               "failed_episodes": [f["episode"] for f in failures], "warnings": len(warnings)}
     mark_complete(sdir, summary)
-    log.info("events: %d events, %d clusters (%d recurring) -> %s", summary["events"], summary["clusters"], summary["recurring"], out)
+    log.info("events: %d events (%.2f per rollout; the paper: %s), %d clusters (%d recurring), %d terminal-step events "
+             "-> %s", summary["events"], summary["keyframes_per_rollout"], PAPER_KEYFRAMES_PER_ROLLOUT,
+             summary["clusters"], summary["recurring"], summary["terminal_events"], out)
     return summary
 
 
@@ -134,6 +165,18 @@ def _read_keyframes(kf_path: Path, config: EventsConfig) -> pd.DataFrame:
     if kf.empty:
         raise RunDirError(f"{kf_path}: no keyframes among the {config.episodes!r} episodes")
     return kf.sort_values(["task", "episode", "t"], kind="stable").reset_index(drop=True)
+
+
+def _event_keyframes(kf: pd.DataFrame, config: EventsConfig) -> tuple[pd.DataFrame, int]:
+    """(the keyframes that become events, how many episode endpoints were left out).
+
+    An endpoint is a keyframe at the episode's last step, t = T - 1 (the ``endpoint`` column of keyframes.parquet;
+    computed from t and T for tables written before it existed).
+    """
+    if config.terminal == "keep":
+        return kf, 0
+    end = (kf["t"].to_numpy() == kf["T"].to_numpy() - 1)
+    return cast(pd.DataFrame, kf[~end]).reset_index(drop=True), int(end.sum())
 
 
 class _FrameQueue:
@@ -254,7 +297,8 @@ class _StripPass:
 
 
 def _describe_and_cluster(kf: pd.DataFrame, frame_emb: np.ndarray, strip_rows: np.ndarray, config: EventsConfig,
-                          kf_path: Path) -> tuple[np.ndarray, pd.DataFrame, pd.DataFrame, list[str]]:
+                          kf_path: Path, episodes_per_task: dict[str, int] | None = None,
+                          ) -> tuple[np.ndarray, pd.DataFrame, pd.DataFrame, list[str]]:
     """(descriptors, events, cluster table, warnings): each keyframe's descriptor and its task-local cluster."""
     from eventsae.rundir import RunDirError
 
@@ -266,7 +310,7 @@ def _describe_and_cluster(kf: pd.DataFrame, frame_emb: np.ndarray, strip_rows: n
     s = state_vectors(kf[dcfg.state_columns].to_numpy(dtype=np.float64), kf["task"].to_numpy(), dcfg.state_transform)
     p = progress_vectors(kf["progress"].to_numpy(), dcfg.progress_encoding)
     desc = descriptors(v, s, p, dcfg)
-    events, table, cwarn = cluster_events(kf, desc, config.clustering)
+    events, table, cwarn = cluster_events(kf, desc, config.clustering, episodes_per_task=episodes_per_task)
     return desc, events, table, cwarn
 
 
@@ -295,19 +339,20 @@ def _write_clusters(lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, d
 
 
 def _write_stats(run_dir: Path, lay: RunLayout, events: pd.DataFrame, table: pd.DataFrame, rollouts: Rollouts,
-                 figure: bool) -> tuple[str, str]:
-    """event_stats.csv/.md, event_stats_by_task.csv and (when figure) cluster_space.png; returns (source, suite)."""
+                 figure: bool, episodes_per_task: dict[str, int], endpoints_excluded: int) -> dict[str, Any]:
+    """event_stats.csv/.md, event_stats_by_task.csv and (when figure) cluster_space.png; returns the event_stats row."""
     from eventsae.events.summary import cluster_space_figure, event_stats, event_stats_by_task, run_source
     from eventsae.io import atomic_write_text, markdown_table
 
     out = lay.events
     source, suite = run_source(run_dir)
-    eps_per_task = events.groupby("task")["episode"].nunique().to_dict()
-    stats = event_stats(events, table, events["episode"].nunique(), source, suite)  # pyright: ignore[reportArgumentType]
+    stats = event_stats(events, table, sum(episodes_per_task.values()), source, suite,
+                        endpoints_excluded=endpoints_excluded)
     atomic_write_text(lay.event_stats, stats.to_csv(index=False))
     atomic_write_text(out / "event_stats.md", markdown_table(stats, ".2f", right_align_numbers=True))
-    atomic_write_text(out / "event_stats_by_task.csv", event_stats_by_task(events, table, eps_per_task).to_csv(index=False))
+    atomic_write_text(out / "event_stats_by_task.csv",
+                      event_stats_by_task(events, table, episodes_per_task).to_csv(index=False))
     if figure:
         steps = rollouts.steps(sorted(events["episode"].unique().tolist()))
         cluster_space_figure(events, steps, out / "cluster_space.png")
-    return source, suite
+    return stats.to_dict("records")[0]

@@ -11,7 +11,45 @@ import pandas as pd
 
 from eventsae.layout import RunLayout
 
-STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring")
+STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "paper_keyframes_per_rollout",
+                 "clusters", "recurring", "endpoints_excluded", "terminal_events", "terminal_clusters",
+                 "recurring_near_end")
+BY_TASK_COLUMNS = ("task", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring", "terminal_events",
+                   "terminal_clusters", "recurring_near_end")
+PAPER_KEYFRAMES_PER_ROLLOUT = "3.9-6.9"  # tab:event-stats of the paper, over its policies and suites
+NEAR_END_STEPS = 5  # the paper's scoring window radius w: a window of an event this close to the end runs past it
+
+
+def terminal_mask(events: pd.DataFrame) -> np.ndarray:
+    """bool [events]: the events at their episode's last step (t = T - 1)."""
+    if not len(events):
+        return np.zeros(0, dtype=bool)
+    return np.asarray(events["t"], dtype=np.int64) == np.asarray(events["T"], dtype=np.int64) - 1
+
+
+def _recurring(events: pd.DataFrame) -> np.ndarray:
+    return np.asarray(events["recurring"], dtype=bool) if len(events) else np.zeros(0, dtype=bool)
+
+
+def terminal_clusters(events: pd.DataFrame) -> int:
+    """Recurring clusters of which at least half the events are at their episode's last step."""
+    rec = _recurring(events)
+    if not rec.any():
+        return 0
+    term = terminal_mask(events)[rec]
+    _, inv = np.unique(np.asarray(events["cluster"], dtype=str)[rec], return_inverse=True)
+    share = np.bincount(inv, weights=term.astype(np.float64)) / np.bincount(inv)
+    return int((share >= 0.5).sum())
+
+
+def near_end_fraction(events: pd.DataFrame, steps: int = NEAR_END_STEPS) -> float:
+    """The fraction of recurring events within ``steps`` of their episode's end (t + steps > T - 1; NaN if none)."""
+    rec = _recurring(events)
+    if not rec.any():
+        return float("nan")
+    t = np.asarray(events["t"], dtype=np.int64)[rec]
+    T = np.asarray(events["T"], dtype=np.int64)[rec]
+    return float(np.mean(t + steps > T - 1))
 
 
 def run_source(run_dir: Path) -> tuple[str, str]:
@@ -35,24 +73,38 @@ def run_source(run_dir: Path) -> tuple[str, str]:
     return source, suite
 
 
-def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, source: str, suite: str) -> pd.DataFrame:
-    """One row of tab:event-stats: keyframes per rollout, clusters (all tasks), recurring."""
+def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, source: str, suite: str, *,
+                endpoints_excluded: int = 0) -> pd.DataFrame:
+    """One row of tab:event-stats.
+
+    ``keyframes``: the keyframe events that were clustered, per rollout beside the paper's range
+    (``paper_keyframes_per_rollout``); ``n_episodes`` counts every rollout, also those without an event.
+    ``endpoints_excluded``: episode last steps left out before clustering. ``terminal_events``: events at their
+    episode's last step (0 unless they were kept); ``terminal_clusters``: recurring clusters made mostly of those;
+    ``recurring_near_end``: the fraction of recurring events within :data:`NEAR_END_STEPS` of the end.
+    """
     return pd.DataFrame([{
         "source": source, "suite": suite, "episodes": int(n_episodes), "keyframes": int(len(events)),
         "keyframes_per_rollout": float(len(events) / max(n_episodes, 1)),
+        "paper_keyframes_per_rollout": PAPER_KEYFRAMES_PER_ROLLOUT,
         "clusters": int(len(clusters)), "recurring": int(clusters["recurring"].sum()) if len(clusters) else 0,  # pyright: ignore[reportArgumentType]
+        "endpoints_excluded": int(endpoints_excluded), "terminal_events": int(terminal_mask(events).sum()),
+        "terminal_clusters": terminal_clusters(events), "recurring_near_end": near_end_fraction(events),
     }], columns=list(STATS_COLUMNS))
 
 
 def event_stats_by_task(events: pd.DataFrame, clusters: pd.DataFrame, episodes_per_task: dict[str, int]) -> pd.DataFrame:
+    """One row per task: the columns of :func:`event_stats` that are defined per task."""
     rows = []
     for task in sorted(episodes_per_task):
         n = episodes_per_task[task]
         c = cast(pd.DataFrame, clusters[clusters["task"] == task]) if len(clusters) else clusters
-        rows.append({"task": task, "episodes": n, "keyframes": int((events["task"] == task).sum()),  # pyright: ignore[reportArgumentType]
-                     "keyframes_per_rollout": float((events["task"] == task).sum() / max(n, 1)),  # pyright: ignore[reportArgumentType]
-                     "clusters": int(len(c)), "recurring": int(c["recurring"].sum()) if len(c) else 0})  # pyright: ignore[reportArgumentType]
-    return pd.DataFrame(rows)
+        ev = cast(pd.DataFrame, events[events["task"].to_numpy() == task])
+        rows.append({"task": task, "episodes": n, "keyframes": len(ev), "keyframes_per_rollout": len(ev) / max(n, 1),
+                     "clusters": int(len(c)), "recurring": int(c["recurring"].sum()) if len(c) else 0,  # pyright: ignore[reportArgumentType]
+                     "terminal_events": int(terminal_mask(ev).sum()), "terminal_clusters": terminal_clusters(ev),
+                     "recurring_near_end": near_end_fraction(ev)})
+    return pd.DataFrame(rows, columns=list(BY_TASK_COLUMNS))
 
 
 def combine_event_stats(run_dirs: list[Path]) -> pd.DataFrame:

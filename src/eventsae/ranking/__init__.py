@@ -48,7 +48,9 @@ class RankOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     w: int = Field(default=5, gt=0, description="window radius")
-    edge: Literal["clamp", "drop"] = Field(default="clamp", description="events near an episode edge: clamp | drop")
+    edge: Literal["truncate", "clamp", "drop"] = Field(default="truncate", description=(
+        "events whose window runs past an episode edge: truncate (score the in-episode steps only) | clamp (repeat "
+        "the edge step) | drop (leave the event out); see eventsae.ranking.scoring"))
     heatmap_features: int = Field(default=30, ge=0, description="columns of the heatmap (top features by R_event)")
     seed: int = Field(default=0, ge=0, description="seed of the random-alive draw")
 

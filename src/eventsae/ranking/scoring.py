@@ -26,10 +26,24 @@ firing rate rate(f) = the fraction of those steps with z[., t, f] > 0 comes from
 Random-alive: K features drawn uniformly (seeded) from the alive features that none of
 the other three top-K lists contains.
 
-Events near an episode edge (t - w < 0 or t + w > T_e - 1): ``edge="clamp"`` (default)
-repeats the first/last step of the episode for the offsets that fall outside, as if
-the robot held its state; ``edge="drop"`` leaves such events out. Both are counted in
-the summary; n_r counts the events actually scored.
+Events near an episode edge (t - w < 0 or t + w > T_e - 1), whose window runs past the
+episode. ``edge="truncate"`` (default) applies the formulas above to the in-episode
+offsets V_i = {d : 0 <= t_i + d <= T_e - 1} only::
+
+    s_i^q(f) = max( sum_{d in V_i} (z_{f,d}^(i) - zbar_{f,V}^(i)) q(d), 0 ),   zbar_{f,V}^(i) = mean_{d in V_i} z_{f,d}^(i)
+    window mean of B = mean_{d in V_i} z_{f,d}^(i)
+
+with q the paper's template (mean-centred and l2-normalised over the full 2w+1 window),
+not renormalised on V_i. Subtracting the in-episode mean is the same as projecting on q
+re-centred over V_i, whose norm there is at most 1: an event weighs in by how much of the
+template's shape lies inside the episode. A pulse two steps before the end keeps most of
+its weight; a step-up at the episode's first step (nothing before it to step from) scores
+0 rather than the full step that repeating step 0 would invent. An interior event
+(V_i = -w..w) scores exactly as before. ``edge="clamp"`` repeats the first/last step of
+the episode for the offsets that fall outside, as if the robot held its state (this
+turns a feature active at the episode's last step into a plateau, which the step
+templates read as a step); ``edge="drop"`` leaves such events out. The summary counts
+each; n_r counts the events actually scored.
 
 Scoring streams the codes from disk in tiles of (episodes totalling at most
 ``block_steps`` steps) x (``block_features`` features) and is vectorised over every
@@ -132,6 +146,11 @@ class PreparedEvents:
     n_dropped_edge: int
     n_clamped_edge: int
     n_not_recurring: int
+    n_truncated_edge: int = 0
+    # edge="truncate": each event's projection rows [n_events, 4, 2w+1] float32 (the three templates re-centred over
+    # its in-episode offsets, then the window-mean row), zero at offsets outside the episode; None: templates(w)
+    # and a uniform mean row serve every event
+    event_templates: np.ndarray | None = None
 
 
 def _step_blocks(episodes: pd.DataFrame, block_steps: int) -> tuple[list[tuple[int, int]], dict[int, int]]:
@@ -154,7 +173,32 @@ def _step_blocks(episodes: pd.DataFrame, block_steps: int) -> tuple[list[tuple[i
     return blocks, of_episode
 
 
-def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str = "clamp", recurring_only: bool = True,
+EDGE_MODES = ("truncate", "clamp", "drop")
+
+
+def truncated_templates(w: int, valid: np.ndarray) -> np.ndarray:
+    """Projection rows of windows with in-episode offsets ``valid`` (bool [n, 2w+1]) -> float64 [n, 4, 2w+1].
+
+    Rows 0-2: the pulse, step-up and step-down templates of :func:`templates` restricted to the valid offsets and
+    re-centred there (zero outside), so that their dot product with the raw window equals
+    sum_{d valid} (z_d - zbar_valid) q(d); row 3: 1 / |valid| at the valid offsets (the in-episode window mean).
+    """
+    valid = np.asarray(valid, dtype=bool)
+    if valid.ndim != 2 or valid.shape[1] != 2 * w + 1:
+        raise ValueError(f"valid must be [n, {2 * w + 1}], got {valid.shape}")
+    n_valid = valid.sum(axis=1)
+    if (n_valid == 0).any():
+        raise ValueError("every window holds at least its event's own step")
+    q = templates(w)  # [3, L]
+    m = valid.astype(np.float64)[:, None, :]  # [n, 1, L]
+    mean_v = (q[None] * m).sum(axis=2, keepdims=True) / n_valid[:, None, None]
+    out = np.empty((valid.shape[0], 4, valid.shape[1]))
+    out[:, :3] = (q[None] - mean_v) * m
+    out[:, 3] = m[:, 0] / n_valid[:, None]
+    return out
+
+
+def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str = "truncate", recurring_only: bool = True,
                    block_steps: int = 4096) -> PreparedEvents:
     ev = events.copy()
     n_all = len(ev)
@@ -181,9 +225,9 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
         keep = ~near
         ev, start, length, t = cast(pd.DataFrame, ev[keep]), start[keep], length[keep], t[keep]
         if ev.empty:
-            raise RunDirError(f"every event lies within w={w} steps of an episode edge; use edge='clamp'")
-    elif edge != "clamp":
-        raise ValueError(f"edge must be 'clamp' or 'drop', got {edge!r}")
+            raise RunDirError(f"every event lies within w={w} steps of an episode edge; use edge='truncate' (or 'clamp')")
+    elif edge not in EDGE_MODES:
+        raise ValueError(f"edge must be one of {', '.join(EDGE_MODES)}, got {edge!r}")
     ev = ev.assign(episode=ev["episode"].astype(int), task=ev["task"].astype(str), cluster=ev["cluster"].astype(str),
                    _start=start, _t=t)
     blocks, block_of = _step_blocks(codes.episodes, block_steps)
@@ -196,8 +240,10 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     offs = np.arange(-w, w + 1)
     local = ev["_t"].to_numpy()[:, None] + offs[None, :]
     ln = ep_tab.loc[ev["episode"].to_numpy(), "length"].to_numpy()[:, None]
-    local = np.clip(local, 0, ln - 1)
+    valid = (local >= 0) & (local <= ln - 1)
+    local = np.clip(local, 0, ln - 1)  # truncate: the rows outside the episode get weight 0 in event_templates
     rows = ev["_start"].to_numpy()[:, None] + local
+    ev_templates = truncated_templates(w, valid).astype(np.float32) if edge == "truncate" else None
     gkey = ev["r"].to_numpy() * (int(ev["episode"].max()) + 1) + ev["episode"].to_numpy()  # pyright: ignore[reportArgumentType]
     new_group = np.r_[True, gkey[1:] != gkey[:-1]]
     ev["g"] = np.cumsum(new_group) - 1
@@ -208,7 +254,8 @@ def prepare_events(events: pd.DataFrame, codes: CodesStore, *, w: int, edge: str
     return PreparedEvents(table=table, rows=rows.astype(np.int64), clusters=cl, group_cluster=grp["r"].to_numpy(),
                           group_count=grp["n"].to_numpy(), blocks=blocks,
                           n_dropped_edge=n_near if edge == "drop" else 0, n_clamped_edge=n_near if edge == "clamp" else 0,
-                          n_not_recurring=n_not_recurring)
+                          n_not_recurring=n_not_recurring, n_truncated_edge=n_near if edge == "truncate" else 0,
+                          event_templates=ev_templates)
 
 
 # ---------------------------------------------------------------------------------------
@@ -342,12 +389,14 @@ class _TileScorer:
         acc = np.zeros((g_hi - g_lo, 4, fb), np.float32)
         local_rows = prep.rows[idx] - s0
         local_g = ev_group[idx] - g_lo
+        ev_q = prep.event_templates[idx] if prep.event_templates is not None else None  # [n, 4, L] or shared q4
         for c0 in range(0, fb, self.inner_features):
             c1 = min(c0 + self.inner_features, fb)
             cols = np.ascontiguousarray(tile[:, c0:c1])
             for s in range(0, idx.size, event_batch):
                 win = cols[local_rows[s : s + event_batch]]  # [n, L, c]
-                proj = np.matmul(q4, win)  # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred
+                # [n, 4, c]; rows 0-2 = sum_d (z_d - zbar) q(d) as q is centred (over each window's valid offsets)
+                proj = np.matmul(q4 if ev_q is None else ev_q[s : s + event_batch], win)
                 np.maximum(proj[:, :3], 0.0, out=proj[:, :3])
                 gs = local_g[s : s + event_batch]
                 n = gs.size
@@ -375,7 +424,7 @@ class _TileScorer:
 
 
 def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_length: dict[int, int], events: pd.DataFrame,
-                     *, w: int, edge: str = "clamp", features: np.ndarray | None = None) -> dict[str, Any]:
+                     *, w: int, edge: str = "truncate", features: np.ndarray | None = None) -> dict[str, Any]:
     """The Appendix D formulas applied literally, one feature at a time (slow; a reference).
 
     ``z`` [n_steps, m] dense codes; ``events`` with episode, task, cluster, t (already
@@ -392,7 +441,10 @@ def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_lengt
     if edge == "drop":
         keep = (t - w >= 0) & (t + w <= L - 1)
         ev, t, L, S = ev[keep].reset_index(drop=True), t[keep], L[keep], S[keep]
-    rows = S[:, None] + np.clip(t[:, None] + np.arange(-w, w + 1)[None, :], 0, L[:, None] - 1)
+    local = t[:, None] + np.arange(-w, w + 1)[None, :]
+    rows = S[:, None] + np.clip(local, 0, L[:, None] - 1)
+    # the in-episode offsets of each window (all of them unless edge="truncate", where the rest are not summed)
+    inside = (local >= 0) & (local <= L[:, None] - 1) if edge == "truncate" else np.ones(local.shape, bool)
     keys = sorted(set(zip(ev["task"], ev["cluster"])))
     A = np.zeros((len(keys), feats.size))
     B = np.zeros((len(keys), feats.size))
@@ -400,9 +452,12 @@ def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_lengt
     groups = {key: ev.index[(ev["task"] == key[0]) & (ev["cluster"] == key[1])].to_numpy() for key in keys}
     for j, f in enumerate(feats):
         win = z[rows, f].astype(np.float64)  # [n_ev, L]
-        centred = win - win.mean(axis=1, keepdims=True)
-        s = np.maximum(centred @ q.T, 0.0)  # [n_ev, 3]
-        wmean = win.mean(axis=1)
+        s = np.zeros((len(ev), 3))
+        wmean = np.zeros(len(ev))
+        for i in range(len(ev)):  # each window's in-episode part, with the window mean taken over it
+            v = win[i, inside[i]]
+            s[i] = np.maximum((v - v.mean()) @ q[:, inside[i]].T, 0.0)
+            wmean[i] = v.mean()
         for r, key in enumerate(keys):
             idx = groups[key]
             eps = ev.loc[idx, "episode"].to_numpy()
@@ -582,6 +637,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         atomic_write_text(out / "stability.csv", stab.to_csv(index=False))
     summary = {"n_events_scored": len(prep.table), "n_events_not_recurring": prep.n_not_recurring,
                "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
+               "n_events_truncated_edge": prep.n_truncated_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
                "codes": str(codes.path)}
     rundir.mark_complete(out, summary)
@@ -652,7 +708,8 @@ class RankingResult:
         return self.rate
 
 
-__all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "templates", "load_events",
+__all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "EDGE_MODES", "templates",
+           "truncated_templates", "load_events",
            "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "matched_random", "make_rankings",
            "stability_table", "missing_outputs",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]
