@@ -59,6 +59,12 @@ def register(app: typer.Typer) -> None:
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
         batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
+        max_connections: int = typer.Option(16, help="Connections open at once at most."),
+        max_connections_per_client: int = typer.Option(16, help="Connections open at once from one address at most."),
+        idle_timeout_s: float = typer.Option(300.0, help="Close a connection that sends no frame for this long (s)."),
+        evict_idle_s: float = typer.Option(5.0, help="At a connection limit, close the connection idle longest if "
+                                                     "idle this long (s), to admit a new one."),
+        max_episode_mb: float = typer.Option(64.0, help="Cut an open episode that keeps more than this (MiB)."),
         threads: int = typer.Option(1, help="torch threads of the inference worker."),
     ) -> None:
         """Serve a policy over the openpi websocket protocol, with live interventions and a safety governor."""
@@ -73,6 +79,10 @@ def register(app: typer.Typer) -> None:
                 ("api_key", _read_key(api_key_file, "--api-key-file"), "--api-key-file"),
                 ("max_batch", max_batch, "--max-batch"), ("batch_window_ms", batch_window_ms, "--batch-window-ms"),
                 ("max_frame_bytes", int(max_frame_mb * 1024 * 1024), "--max-frame-mb"), ("threads", threads, "--threads"),
+                ("max_connections", max_connections, "--max-connections"),
+                ("max_connections_per_client", max_connections_per_client, "--max-connections-per-client"),
+                ("idle_timeout_s", idle_timeout_s, "--idle-timeout-s"), ("evict_idle_s", evict_idle_s, "--evict-idle-s"),
+                ("max_episode_mb", max_episode_mb, "--max-episode-mb"),
                 ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
                 ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
                 ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),

@@ -26,8 +26,8 @@ class GovernorConfig(BaseModel):
     action_low: float | list[float] = Field(default=-1.0, description="lower action limit (one value, or one per dimension)")
     action_high: float | list[float] = Field(default=1.0, description="upper action limit (one value, or one per dimension)")
     max_delta: float | list[float] = Field(default=1.0, description=(
-        "largest change of an action dimension from one step to the next (within a chunk and from the last action "
-        "returned to the episode)"))
+        "largest change of an action dimension from one step to the next (within a chunk, and from where the arm is "
+        "in the last chunk it was sent, across errors, deadlines, episodes, reconnects and restarts)"))
     deadline_s: float = Field(default=1.0, gt=0, description="a request not answered within this many seconds gets an error")
 
     @field_validator("max_delta")

@@ -10,8 +10,20 @@ compared in constant time; without one, the server generates a key for control m
 A connection gets the metadata frame, then each binary frame is answered in order (one request in flight per
 connection): an observation by its chunk, a control message by its answer, anything malformed (not msgpack, not a
 map, bad keys or arrays, a text frame) by a text frame naming the problem; frames over ``max_frame_bytes`` close
-the connection (1009). A request not answered within the governor's deadline gets a text frame, and its chunk, if
-it comes later, is dropped. No request can stop the server or reach another connection's episode.
+the connection (1009), and decoding a frame has a bounded cost (:mod:`eventsae.serve.frames`). A request not
+answered within the governor's deadline gets a text frame, and its chunk, if it comes later, is dropped. No request
+can stop the server or reach another connection's episode or arm.
+
+Every chunk goes through the action governor on the event loop just before it is sent, from the position of the arm
+the connection drives (:class:`~eventsae.serve.governor.Arms`), and becomes that arm's last chunk once it is sent.
+
+Connections: at most ``max_connections`` at once and ``max_connections_per_client`` from one address; at a limit,
+the connection idle longest (``evict_idle_s`` without a frame, keyless ones first) is closed to admit the new one
+(HTTP 503 when none is idle); a connection without a frame for ``idle_timeout_s`` is closed (1001).
+
+A server restarted on the same run continues its ids (:mod:`eventsae.serve.steplog`) and reuses the generated
+``serve/api_key``. A write that fails at ``end_episode`` (a full disk) is answered by an error frame and the episode
+kept for the next ``end_episode``.
 """
 
 from __future__ import annotations
