@@ -47,3 +47,33 @@ def test_written_episode_ids_continue_after_those_in_the_run(tmp_path):
     again = StepLog(tmp_path, image_size=64, action_dim=4)
     assert request(again, 0, 0)[1].id == 1
     again.close_files()
+
+
+def test_a_restarted_log_continues_its_ids_and_marks_lost_episodes(tmp_path):
+    """What a server restarted on the run continues from: the largest ids in requests.jsonl and
+    interventions.jsonl, episodes answered but never written marked incomplete (once), a cut last line ended, and
+    the arms' last chunks from the log's tail."""
+    log = StepLog(tmp_path, image_size=64, action_dim=4)
+    _, ep, _ = request(log, 0, 0, step=0)
+    assert log.write(ep) == 0
+    log.line(kind="infer", connection=3, request=7, episode=0, t=0, robot="default", status="ok",
+             actions=[[0.1, 0.2, 0.3, 0.4]])
+    log.line(kind="infer", connection=5, request=9, episode=4, t=0, robot="robot:b", status="deadline", error="late")
+    log.line(kind="infer", connection=5, request=8, episode=4, t=1, robot="robot:b", status="ok",
+             actions=[[0.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.5, 0.5]])
+    log.intervention({"id": 6, "spec": None})
+    log.close_files()
+    with open(log.layout.serve_requests, "a") as fh:
+        fh.write('{"kind":"infer","connection":99')  # cut off by a kill: its ids count too (none is used twice)
+    again = StepLog(tmp_path, image_size=64, action_dim=4)
+    r = again.resumed
+    assert (r.connection, r.request, r.episode, r.intervention) == (100, 10, 5, 7)
+    assert r.incomplete == [4]
+    assert set(r.arms) == {"default", "robot:b"} and r.arms["robot:b"].tolist() == [[0, 0, 0, 0], [0.5] * 4]
+    assert again.place(0, parse_observation(obs_msg(0), SPEC))[1].id == 5
+    again.close_files()
+    rows = [line for line in log.layout.serve_requests.read_text().splitlines()]
+    assert rows[-2] == '{"kind":"infer","connection":99' and '"status":"incomplete"' in rows[-1]
+    third = StepLog(tmp_path, image_size=64, action_dim=4)
+    assert third.resumed.incomplete == []  # marked once
+    third.close_files()

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from eventsae.layout import RunLayout
+from eventsae.serve.governor import DEFAULT_ARM
 from eventsae.serve.protocol import ParsedRequest, RequestError
 
 log = logging.getLogger(__name__)
@@ -338,7 +339,7 @@ def _arms_from_tail(path: Path) -> dict[str, np.ndarray]:
             chunk = np.asarray(row["actions"], np.float32)
         except (ValueError, KeyError, TypeError):
             continue
-        robot = row.get("robot", "")
+        robot = row.get("robot") or DEFAULT_ARM  # lines without one: written before arms were named
         if chunk.ndim == 2 and len(chunk) and np.isfinite(chunk).all() and isinstance(robot, str):
             arms[robot] = chunk
     return arms
