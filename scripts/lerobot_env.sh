@@ -16,7 +16,19 @@ if [ -z "$PY" ]; then
     fi
   done
 fi
-[ -n "$PY" ] || { echo "lerobot_env.sh: no Python 3.12 found (set PYTHON312)" >&2; exit 1; }
+if [ -z "$PY" ] && command -v uv >/dev/null 2>&1; then
+  PY="$(uv python find 3.12 2>/dev/null || true)"  # a 3.12 that uv installed earlier
+fi
+if [ -z "$PY" ]; then
+  cat >&2 <<'MSG'
+lerobot_env.sh: no Python 3.12 found (looked for python3.12 on PATH, pyenv's and /usr/bin's, and uv's).
+LeRobot 0.7 needs Python 3.12. Get one, then run this script again:
+  * with uv (no root needed):   pip install uv && uv python install 3.12
+  * on Debian/Ubuntu with 3.12 packaged:   apt-get install python3.12 python3.12-venv
+  * or point the script at one:  PYTHON312=/path/to/python3.12 scripts/lerobot_env.sh
+MSG
+  exit 1
+fi
 "$PY" -m venv "$VENV"
 . "$VENV/bin/activate"
 python -m pip install -q --upgrade pip

@@ -1,14 +1,25 @@
 """Where policies and SAEs run: ``--device cuda|cpu|auto`` and the device of a module.
 
-:func:`resolve_device` turns an option value into a torch device string; :func:`module_device` reads the device a
-policy's root module holds its parameters on, which is where its hooks' tensors live, so that captured activations
-are copied to the host and SAE edits are moved to that device (``eventsae.recording``, ``eventsae.interventions``).
+:func:`resolve_device` turns an option value into a torch device string. A stage that opens a policy does so inside
+:func:`using` (or through :func:`open_policy_on`, a picklable factory for trial workers): the real-VLA adapters
+(``openvla:``, ``lerobot:``) load on :func:`requested_device` unless told otherwise; the built-in policies run on the
+CPU. Hooks see tensors on the policy's device: captured activations are copied to the host
+(``eventsae.recording``) and interventions move their SAE and tensors to that device (``eventsae.interventions``,
+:func:`module_on`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import copy
+import weakref
+from collections.abc import Iterator
+from typing import TypeVar
+
 import torch
 
+T = TypeVar("T", torch.Tensor, torch.nn.Module)
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -29,6 +40,33 @@ def resolve_device(name: str | None = None) -> str:
     raise ValueError(f"device {name!r}; valid: {', '.join(DEVICES)} (or cuda:<index>)")
 
 
+_REQUESTED: contextvars.ContextVar[str | None] = contextvars.ContextVar("eventsae_device", default=None)
+
+
+@contextlib.contextmanager
+def using(name: str | None) -> Iterator[str]:
+    """Within the block, :func:`requested_device` is ``resolve_device(name)`` (checked on entry)."""
+    token = _REQUESTED.set(resolve_device(name))
+    try:
+        yield _REQUESTED.get() or "cpu"
+    finally:
+        _REQUESTED.reset(token)
+
+
+def requested_device() -> str:
+    """The device of the enclosing :func:`using` block, else ``auto``'s (CUDA when there is one)."""
+    return _REQUESTED.get() or resolve_device("auto")
+
+
+def open_policy_on(spec: str, device: str | None):
+    """``open_policy(spec)`` with its adapter loading on ``device`` (a module-level function: trial workers rebuild
+    ``functools.partial(open_policy_on, spec, device)`` by reference)."""
+    from eventsae.policies.resolve import open_policy
+
+    with using(device):
+        return open_policy(spec)
+
+
 def module_device(module: torch.nn.Module | None) -> torch.device:
     """The device of ``module``'s first parameter (or buffer); the CPU for a module without any, or None."""
     if module is not None:
@@ -39,4 +77,32 @@ def module_device(module: torch.nn.Module | None) -> torch.device:
     return torch.device("cpu")
 
 
-__all__ = ["DEVICES", "module_device", "resolve_device"]
+def device_of(t: torch.Tensor) -> torch.device:
+    """The device a tensor lives on (one place to read it, so tests can stand in a device they do not have)."""
+    return t.device
+
+
+def to_device(x: T, device: torch.device | str) -> T:
+    """``x.to(device)`` for a tensor or a module (one place to move things, for the same reason)."""
+    return x.to(device)
+
+
+_COPIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def module_on(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    """``module`` itself when its parameters are on ``device``, else one frozen copy of it there, shared by every
+    caller (an SAE used by many interventions is copied to the policy's GPU once; the original stays where it was,
+    so code that encodes stored activations on the host keeps working)."""
+    first = next(iter(module.parameters()), None)
+    if first is None or device_of(first) == device:
+        return module
+    per = _COPIES.setdefault(module, {})
+    key = str(device)
+    if key not in per:
+        per[key] = to_device(copy.deepcopy(module), device)
+    return per[key]
+
+
+__all__ = ["DEVICES", "device_of", "module_device", "module_on", "open_policy_on", "requested_device",
+           "resolve_device", "to_device", "using"]

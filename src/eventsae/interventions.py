@@ -31,6 +31,10 @@ quantities above. The runner reads them per trial (one env slot = one trial).
 Validation happens at construction (feature indices, alpha, token kind) and in
 :func:`validate_for_policy` (SAE site and width against the policy's site), before any
 rollout starts.
+
+Devices: an intervention runs where the hidden state is (the policy's device). On its first
+call on a device it moves its own tensors there and uses one copy of the SAE on that device
+(:func:`eventsae.devices.module_on`; the SAE object passed in is left where it was).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
+from eventsae import devices
 from eventsae.sites import ForwardInfo, Intervention, SiteError
 from eventsae.store import TOKEN_SETS
 
@@ -161,11 +166,27 @@ class Diagnostics:
 
 
 class _Base:
-    """Token selection, dtype handling and diagnostics shared by every intervention."""
+    """Token selection, dtype and device handling and diagnostics shared by every intervention."""
+
+    _tensors: tuple[str, ...] = ()  # tensor attributes that follow the hidden state's device
 
     def __init__(self, token_kind: str | None):
         self.token_kind = check_token_kind(token_kind)
         self.diagnostics = Diagnostics()
+        self.device: torch.device | None = None
+
+    def _follow(self, device: torch.device) -> None:
+        """Move this intervention's tensors (and use a copy of its SAE) on ``device``, once per device."""
+        if self.device == device:
+            return
+        for name in self._tensors:
+            t = getattr(self, name, None)
+            if isinstance(t, torch.Tensor):
+                setattr(self, name, devices.to_device(t, device))
+        sae = getattr(self, "sae", None)
+        if isinstance(sae, torch.nn.Module):
+            self.sae_here = devices.module_on(sae, device)
+        self.device = device
 
     def _edit(self, x: torch.Tensor) -> torch.Tensor:  # x float32 [B, S', d]
         raise NotImplementedError
@@ -178,6 +199,7 @@ class _Base:
 
     def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
         with torch.no_grad():
+            self._follow(devices.device_of(hidden))
             slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
             if self.token_kind is None:
                 x = hidden.float()
@@ -185,6 +207,7 @@ class _Base:
                 self._record(slots, x, new)
                 return new.to(hidden.dtype)
             mask = torch.from_numpy(np.asarray(info.kind_mask(self.token_kind), dtype=bool))
+            mask = devices.to_device(mask, devices.device_of(hidden))
             if mask.numel() != hidden.shape[1]:
                 raise SiteError(f"ForwardInfo lists {mask.numel()} tokens, the hidden state has {hidden.shape[1]}")
             if not bool(mask.any()):
@@ -202,19 +225,21 @@ class Reconstruction(_Base):
 
     def __init__(self, sae, token_kind: str | None = None):
         super().__init__(token_kind)
-        self.sae = sae
+        self.sae = self.sae_here = sae
 
     def _edit(self, x: torch.Tensor) -> torch.Tensor:
-        return self.sae.decode(self.sae.encode(x)).float()
+        return self.sae_here.decode(self.sae_here.encode(x)).float()
 
 
 class LatentEdit(_Base):
     """Residual-preserving edit x' = x + Dec(z') - Dec(z), z'_S = alpha z_S (see module docstring)."""
 
+    _tensors = ("_idx", "_W")
+
     def __init__(self, sae, features: Sequence[int], alpha: float, token_kind: str | None = None, *,
                  short_circuit_identity: bool = True):
         super().__init__(token_kind)
-        self.sae = sae
+        self.sae = self.sae_here = sae
         self.features = check_features(sae, features)
         if not self.features:
             raise InterventionError("a latent edit needs at least one feature")
@@ -229,7 +254,7 @@ class LatentEdit(_Base):
         return super().__call__(hidden, info)
 
     def _edit(self, x: torch.Tensor) -> torch.Tensor:
-        z_s = self.sae.encode(x)[..., self._idx].float()  # [B, S', |S|]
+        z_s = self.sae_here.encode(x)[..., self._idx].float()  # [B, S', |S|]
         return x + ((self.alpha - 1.0) * z_s) @ self._W
 
 
@@ -248,13 +273,15 @@ class RedirectedEdit(LatentEdit):
     random direction r in R^d, the same for every token (``random_unit(d_in, seed)``). alpha = 1 is the identity.
     """
 
+    _tensors = ("_idx", "_W", "direction")
+
     def __init__(self, sae, features: Sequence[int], alpha: float, seed: int, token_kind: str | None = None):
         super().__init__(sae, features, alpha, token_kind)
         self.seed = int(seed)
         self.direction = random_unit(int(sae.d_in), self.seed)  # [d]
 
     def _edit(self, x: torch.Tensor) -> torch.Tensor:
-        z_s = self.sae.encode(x)[..., self._idx].float()  # [B, S', |S|]
+        z_s = self.sae_here.encode(x)[..., self._idx].float()  # [B, S', |S|]
         size = (((self.alpha - 1.0) * z_s) @ self._W).norm(dim=-1, keepdim=True)  # [B, S', 1]
         return x + size * self.direction
 
@@ -276,6 +303,8 @@ def joint_dropout(sae, active: np.ndarray, n: int, seed: int, token_kind: str | 
 
 class DecoderSteering(_Base):
     """x' = x + alpha v with v a feature's decoder row (or, for the control, a scaled random unit vector)."""
+
+    _tensors = ("direction", "_unit")
 
     def __init__(self, sae, feature: int, alpha: float, token_kind: str | None = None, *, direction: torch.Tensor | None = None):
         super().__init__(token_kind)
@@ -334,7 +363,7 @@ class SlotRouter:
             rows = np.flatnonzero((slots >= start) & (slots < start + n))
             if rows.size == 0:
                 continue
-            idx = torch.from_numpy(rows)
+            idx = devices.to_device(torch.from_numpy(rows), devices.device_of(hidden))
             sub = hidden.index_select(0, idx)
             new = fn(sub, replace(info, batch_slots=slots[rows] - start))
             if new is sub:

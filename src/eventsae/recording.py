@@ -53,6 +53,8 @@ class RecordConfig(BaseModel):
     seed: int = Field(0, ge=0)
     max_steps: int | None = Field(None, gt=0, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
+    device: Literal["auto", "cpu", "cuda"] | None = Field(None, description=(
+        "Where a real VLA (openvla:, lerobot:) runs; None: auto (CUDA when there is one). Built-ins run on the CPU"))
 
     @field_validator("tasks")
     @classmethod
@@ -336,7 +338,10 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
-    policy = open_policy(cfg.policy)
+    from eventsae.devices import using
+
+    with using(cfg.device):
+        policy = open_policy(cfg.policy)
     _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
     stage_cfg = pinned_config(cfg)

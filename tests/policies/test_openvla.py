@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from safetensors import safe_open
 
 from eventsae.policies.base import PolicyError
@@ -104,7 +105,12 @@ def test_sites_in_order_with_their_shapes(policy):
     obs = make_obs(3)
     obs.instruction = ["reach the goal", "push the puck to the goal", "open the drawer"]
     rec, infos = SiteRecorder(), []
-    with capture(policy, policy.sites(), lambda s, h, i: (rec(s, h, i), infos.append((s, i)))):
+
+    def sink(s, h, i) -> None:
+        rec(s, h, i)
+        infos.append((s, i))
+
+    with capture(policy, policy.sites(), sink):
         policy.act(obs)
     n_text = max(len(r) for r in policy.prompt_ids(obs.instruction)) - 1
     S = 1 + 4 + n_text  # BOS, 4 patches (28 px, patch 14; the two towers' features side by side), the prompt
@@ -160,3 +166,240 @@ def test_pipeline_record_sae_codes_rank_zero_out(ckpt, tmp_path):
     out = run_pipeline(tmp_path / "run", f"openvla:{ckpt}", site, aggregation="kind_mean:action")
     assert "baseline" in out["conditions"] and any(c != "baseline" for c in out["conditions"])
     assert len(out["rankings"]["event_aligned"]) == 2
+
+
+# --- the LIBERO evaluation protocol on a 7-d checkpoint (upstream: openvla/openvla run_libero_eval.py) ---
+
+LIBERO_TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"  # libero_10
+Q01 = [-0.9, -0.8, -0.9, -0.1, -0.1, -0.2, 0.0]
+Q99 = [0.9, 0.8, 0.9, 0.1, 0.1, 0.2, 1.0]
+
+
+@pytest.fixture(scope="module")
+def ckpt7(tmp_path_factory) -> Path:
+    """A tiny 7-d LIBERO fine-tune: statistics under ``libero_10_no_noops`` with the gripper unmasked, as released."""
+    return write_tiny_openvla(tmp_path_factory.mktemp("openvla7") / "tiny-openvla-7d", action_dim=7, seed=3,
+                              norm_key="libero_10_no_noops", q01=Q01, q99=Q99, mask=[True] * 6 + [False])
+
+
+@pytest.fixture(scope="module")
+def policy7(ckpt7) -> OpenVLAPolicy:
+    pol = open_policy(f"openvla:{ckpt7}")
+    assert isinstance(pol, OpenVLAPolicy)
+    return pol
+
+
+def _libero_obs(B: int, seed: int = 0, task: str = LIBERO_TASK, view_size: int = 224):
+    """A LIBERO observation as an env with the OpenVLA protocol builds it (views = the prepared agent view)."""
+    from eventsae.envs.libero import LiberoObservation
+
+    base = make_obs(B, seed)
+    rng = np.random.default_rng(seed + 1)
+    fields = {f: getattr(base, f) for f in ("image", "proprio", "ee_pos", "gripper", "obj_pos", "goal_pos", "success",
+                                            "step")}
+    return LiberoObservation(**fields, instruction=["put both the alphabet soup and the tomato sauce in the basket"] * B,
+                             task=task, views=rng.integers(0, 255, (B, 1, view_size, view_size, 3), dtype=np.uint8),
+                             state=np.zeros((B, 0), np.float32), view_keys=("image",))
+
+
+def test_7d_policy_carries_the_libero_protocol_and_the_world_width(policy7, ckpt7):
+    from eventsae.envs.worlds import policy_action_dim, spec_protocol
+    from eventsae.policies.openvla.protocol import folder_protocol
+
+    proto = policy7.eval_protocol("libero")
+    assert proto.action_dim == 7 and proto.action_map == tuple(range(7)) and proto.refusals == ()
+    assert proto.gripper.unit_to_signed and proto.gripper.binarize and proto.gripper.invert
+    assert proto.images.center_crop_area == 0.9 and proto.unnorm_fallback == "_no_noops"
+    # the crash: the env was built 7 wide while the policy sent 4 columns; now both come from the protocol
+    assert policy_action_dim(policy7, "libero") == 7 and policy_action_dim(policy7, "metaworld") == 4
+    assert folder_protocol(ckpt7, "libero") == proto == spec_protocol(f"openvla:{ckpt7}", "libero")
+    assert folder_protocol(ckpt7, "metaworld") == policy7.eval_protocol("metaworld")
+
+
+def test_7d_policy_acts_on_libero_by_upstreams_arithmetic(policy7):
+    obs = _libero_obs(3, seed=4)
+    obs.instruction = ["put both the alphabet soup and the tomato sauce in the basket", "open the drawer",
+                       "push the puck to the goal"]
+    got = policy7.act(obs)
+    assert got.shape == (3, 7) and got.dtype == np.float32 and policy7.unnorm_key == "libero_10_no_noops"
+    tokens = policy7.predict_tokens(obs, np.arange(3), images=obs.views[:, 0])
+    V, centres = policy7.vocab, (np.linspace(-1, 1, 256)[:-1] + np.linspace(-1, 1, 256)[1:]) / 2
+    a = centres[np.clip(V - tokens - 1, 0, 254)]
+    q01, q99 = np.array(Q01), np.array(Q99)
+    raw = np.concatenate([0.5 * (a[:, :6] + 1) * (q99[:6] - q01[:6]) + q01[:6], a[:, 6:]], axis=1)  # mask: not gripper
+    want = raw.copy()
+    want[:, 6] = -np.sign(2 * raw[:, 6] - 1)  # normalize_gripper_action(binarize=True), then invert_gripper_action
+    np.testing.assert_allclose(got, np.clip(want, -1, 1), rtol=1e-6, atol=1e-7)
+    assert set(np.unique(got[:, 6])) <= {-1.0, 1.0}
+    # the images the model saw are the protocol's views, not the recorded frames
+    other = _libero_obs(3, seed=4)
+    other.instruction, other.image = obs.instruction, np.zeros_like(obs.image)
+    np.testing.assert_array_equal(policy7.act(other), got)
+
+
+def test_libero_refuses_what_upstream_never_ran(policy7, ckpt7, tmp_path):
+    import shutil
+
+    from eventsae.envs.libero_protocol import ProtocolError
+    from eventsae.envs.worlds import policy_protocol, world_env_factory
+
+    plain = make_obs(2)
+    plain.task = LIBERO_TASK  # an env built without the protocol: no prepared views
+    with pytest.raises(ProtocolError, match="no agent view prepared by the protocol"):
+        policy7.act(plain)
+    with pytest.raises(PolicyError, match="no action statistics for suite libero_goal"):
+        policy7.act(_libero_obs(1, task="turn_on_the_stove"))
+    with pytest.raises(ProtocolError, match="env takes 4-d actions but the protocol sends 7-d"):
+        world_env_factory("libero", action_dim=4, protocol=policy_protocol(policy7, "libero"))
+    four = tmp_path / "tiny-openvla-7d-map4"
+    shutil.copytree(ckpt7, four)
+    (four / "eventsae_adapter.json").write_text(json.dumps({"action_map": [0, 1, 2, 6]}))
+    with pytest.raises(ProtocolError, match="action_map \\[0, 1, 2, 6\\] on LIBERO"):
+        world_env_factory("libero", protocol=policy_protocol(open_policy(f"openvla:{four}"), "libero"))
+    aug = tmp_path / "openvla-7b-finetuned-libero-10-image_aug"
+    shutil.copytree(ckpt7, aug)
+    (aug / "eventsae_adapter.json").write_text(json.dumps({"center_crop": False}))
+    with pytest.raises(ProtocolError, match="image_aug.*center_crop is off"):
+        world_env_factory("libero", protocol=policy_protocol(open_policy(f"openvla:{aug}"), "libero"))
+    (aug / "eventsae_adapter.json").write_text(json.dumps({"centre_crop": False}))
+    with pytest.raises(PolicyError, match="eventsae_adapter.json: unknown keys \\['centre_crop'\\]"):
+        open_policy(f"openvla:{aug}")
+
+
+def test_dataset_statistics_json_replaces_norm_stats(ckpt7, tmp_path):
+    import shutil
+
+    folder = tmp_path / "with-stats"
+    shutil.copytree(ckpt7, folder)
+    stats = {"libero_10": {"action": {"q01": [-2.0] * 7, "q99": [2.0] * 7, "mask": [True] * 6 + [False]}}}
+    (folder / "dataset_statistics.json").write_text(json.dumps(stats))
+    pol = open_policy(f"openvla:{folder}")
+    assert isinstance(pol, OpenVLAPolicy) and set(pol.norm_stats) == {"libero_10"}
+    pol.act(_libero_obs(1))
+    assert pol.unnorm_key == "libero_10" and pol.q99[0] == 2.0  # the suite's own key, before any _no_noops
+
+
+def test_the_processor_resizes_as_pil_does(policy7):
+    from PIL import Image
+
+    imgs = np.random.default_rng(0).integers(0, 255, (2, 64, 48, 3), dtype=np.uint8)
+    got = policy7.pixels(imgs).numpy()
+    size = policy7.ckpt.image_sizes[0]
+    for tower, (mean, std) in enumerate(zip(policy7.ckpt.means, policy7.ckpt.stds)):
+        for r in range(2):
+            want = np.asarray(Image.fromarray(imgs[r]).resize((size, size), Image.Resampling.BICUBIC), np.float32)
+            want = (want / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+            np.testing.assert_allclose(got[r, 3 * tower:3 * tower + 3], want.transpose(2, 0, 1), atol=1e-6)
+    from eventsae.policies.openvla.adapter import letterbox
+
+    boxed = np.asarray(letterbox(Image.fromarray(imgs[0]), (124, 116, 104)))
+    assert boxed.shape == (64, 64, 3) and (boxed[:, :8] == (124, 116, 104)).all()
+    np.testing.assert_array_equal(boxed[:, 8:56], imgs[0])
+
+
+# --- devices: a CUDA policy's tensors, simulated (the CPU stands in; a device check catches host tensors) ---
+
+
+class FakeCuda(torch.Tensor):
+    """A tensor that says it is on cuda:0: any op mixing it with a plain (host) tensor of rank > 0 raises, as CUDA's
+    "Expected all tensors to be on the same device" does; ``numpy()`` refuses as a CUDA tensor's does."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        if name in ("to", "cpu") and (name == "cpu" or any(
+                str(a) == "cpu" for a in list(args[1:]) + [kwargs.get("device")] if a is not None)):
+            out = super().__torch_function__(func, types, args, kwargs)
+            return out.as_subclass(torch.Tensor) if isinstance(out, torch.Tensor) else out
+        if name == "numpy":
+            raise TypeError("can't convert cuda:0 device type tensor to numpy. Use Tensor.cpu() to copy the tensor "
+                            "to host memory first.")
+        if not (name.startswith("_") and not name.startswith("__")):
+            flat = []
+            for a in list(args) + list(kwargs.values()):
+                flat += list(a) if isinstance(a, (list, tuple)) else [a]
+            tensors = [a for a in flat if isinstance(a, torch.Tensor)]
+            if any(isinstance(a, FakeCuda) for a in tensors) and any(
+                    not isinstance(a, FakeCuda) and a.dim() > 0 for a in tensors):
+                raise RuntimeError(f"Expected all tensors to be on the same device, but found at least two devices, "
+                                   f"cuda:0 and cpu! ({name})")
+        return super().__torch_function__(func, types, args, kwargs)
+
+
+FAKE_CUDA = torch.device("meta")  # the device label the fake tensors report (none of them lives there)
+
+
+@pytest.fixture
+def fake_cuda(monkeypatch):
+    """eventsae.devices reads and moves devices through device_of / to_device: route them to FakeCuda."""
+    import copy
+
+    from eventsae import devices
+
+    def device_of(t):
+        return FAKE_CUDA if isinstance(t, FakeCuda) else t.device
+
+    def to_device(x, device):
+        if device != FAKE_CUDA:
+            return x.to(device)
+        if isinstance(x, torch.nn.Module):
+            for mod in x.modules():
+                for name, p in list(mod._parameters.items()):
+                    if p is not None:
+                        mod._parameters[name] = torch.nn.Parameter(p.detach().as_subclass(FakeCuda),
+                                                                   requires_grad=False)
+            return x
+        return x.as_subclass(FakeCuda)
+
+    monkeypatch.setattr(devices, "device_of", device_of)
+    monkeypatch.setattr(devices, "to_device", to_device)
+    monkeypatch.setattr(devices, "_COPIES", type(devices._COPIES)())
+    return copy
+
+
+def _sae(d: int = 8, m: int = 16):
+    from eventsae.sae.model import BatchTopKSAE
+
+    torch.manual_seed(0)
+    sae = BatchTopKSAE(d, m, k=4, activation="topk")
+    with torch.no_grad():
+        for p in sae.parameters():
+            p.normal_(0.0, 0.5)
+    return sae
+
+
+def test_a_cuda_hidden_state_is_copied_to_the_host_when_recorded(fake_cuda):
+    from eventsae.recording import SiteBuffers
+    from eventsae.sites import ForwardInfo
+
+    hidden = torch.randn(2, 3, 8).as_subclass(FakeCuda)
+    with pytest.raises(TypeError, match="Use Tensor.cpu"):
+        hidden.detach().to(torch.float32).numpy()  # the old path: .numpy() on a device tensor
+    bufs = SiteBuffers(["s"], None, np.dtype("float32"))
+    info = ForwardInfo("backbone", 0, 0, np.array(["image", "text", "action"]), np.full(3, -1), np.arange(2))
+    bufs("s", hidden, info)
+    rows, ix = bufs.pop("s", 1)
+    np.testing.assert_array_equal(rows, hidden.as_subclass(torch.Tensor)[1].numpy())
+
+
+def test_edits_follow_the_policy_device_and_leave_the_sae_where_it_was(fake_cuda):
+    from eventsae.interventions import DecoderSteering, LatentEdit, Reconstruction, RedirectedEdit, SlotRouter
+    from eventsae.sites import ForwardInfo
+
+    sae = _sae()
+    x = torch.randn(2, 3, 8)
+    info = ForwardInfo("backbone", 0, 0, np.array(["image", "text", "action"]), np.full(3, -1), np.arange(2))
+    with pytest.raises(RuntimeError, match="same device"):
+        sae.encode(x.as_subclass(FakeCuda))  # a host SAE on a device hidden state: what CUDA refuses
+    edits = [LatentEdit(sae, [0, 3], 0.0), LatentEdit(sae, [1], 0.5, token_kind="action"), Reconstruction(sae),
+             RedirectedEdit(sae, [2], 0.0, seed=1), DecoderSteering(sae, 4, 2.0, token_kind="text")]
+    for edit in edits:
+        want = edit(x, info)
+        got = edit(x.as_subclass(FakeCuda), info)
+        assert isinstance(got, FakeCuda), type(edit).__name__
+        torch.testing.assert_close(got.as_subclass(torch.Tensor), want.as_subclass(torch.Tensor))
+    router = SlotRouter([(0, 1, LatentEdit(sae, [0], 0.0)), (1, 1, LatentEdit(sae, [5], 0.0))])
+    assert isinstance(router(x.as_subclass(FakeCuda), info), FakeCuda)
+    assert not isinstance(sae.W_dec, FakeCuda)  # the SAE passed in stays on the host (stored activations use it)
+    assert sae.encode(x).shape == (2, 3, 16)

@@ -213,6 +213,9 @@ def _shared_options(spec) -> list[inspect.Parameter]:
         _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
         _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one).",
                 min=1),
+        _option("device", Optional[str], None, "--device", help=(
+            "Where a real VLA (openvla:, lerobot:) and its SAE edits run: cuda, cpu or auto (default: auto, CUDA "
+            "when there is one); the built-in policies run on the CPU.")),
         _option("executor", str, "local", "--executor", help="local | ray"),
         _option("ray_address", Optional[str], None, "--ray-address", help=(
             "Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or ray://HOST:PORT; Ray's own "
@@ -314,6 +317,13 @@ def _check_engine_options(o: dict) -> None:
         if unknown or not tasks:
             raise typer.BadParameter(f"{unknown or 'no task'}: not tasks of the {o['world']} world "
                                      f"({', '.join(sorted(known))})", param_hint=["--tasks"])
+    if o.get("device") is not None:
+        from eventsae.devices import resolve_device
+
+        try:
+            resolve_device(o["device"])
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
     if o["ray_address"] and o["ray_dashboard"]:
         raise typer.BadParameter("is for the private local Ray; a cluster has its own", param_hint=["--ray-dashboard"])
 
@@ -335,9 +345,9 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
         saes = {s: "toy-signed-basis" for s in sites}
         variations = None
     elif o["world"] in ("metaworld", "libero"):
+        from eventsae.devices import open_policy_on
         from eventsae.envs.suites import get_suite
-        from eventsae.envs.worlds import env_identity, world_env_factory
-        from eventsae.policies.resolve import open_policy
+        from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
 
         rec = recorded_config(run)
         recorded_world = rec.get("world", "metaworld") if rec else o["world"]
@@ -346,8 +356,9 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
                                      f"(pass --world {recorded_world})", param_hint=["--world"])
         pol = o["policy"] or rec.get("policy") or "token-vla"
         size = o["image_size"] or int(rec.get("image_size", 64))
-        facts = {"env_factory": world_env_factory(o["world"], image_size=size),
-                 "policy_factory": functools.partial(open_policy, pol),
+        protocol = spec_protocol(pol, o["world"])  # a real VLA's, from its folder: stated and checked here
+        facts = {"env_factory": world_env_factory(o["world"], image_size=size, protocol=protocol),
+                 "policy_factory": functools.partial(open_policy_on, pol, o.get("device")),
                  "sae_factory": functools.partial(load_site_sae, str(run))}
         env_id, policy_id = env_identity(o["world"], size), str(pol)
         task_list = _csv_list(o["tasks"]) or rec.get("tasks") or get_suite(rec.get("suite", "default"))

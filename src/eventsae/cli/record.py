@@ -24,6 +24,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, help="Seed of the episode plan."),
         max_steps: int = typer.Option(None, "--max-steps", help="Cap on episode length (default: the task's).",
                                       min=1),
+        device: str = typer.Option(None, "--device", help=(
+            "Where a real VLA (openvla:, lerobot:) runs: cuda, cpu or auto (default: auto, CUDA when there is one).")),
     ) -> None:
         """Run episodes with a policy and record rollouts and per-token activations."""
         from rich.progress import Progress
@@ -35,9 +37,9 @@ def register(app: typer.Typer) -> None:
         cfg = build(RecordConfig, {"policy": policy, "world": world, "suite": suite, "tasks": tasks.split(",") if tasks else None,
                                    "episodes_per_task": episodes, "sites": list(site),
                                    "token_kinds": list(token_kind) or None, "activation_dtype": dtype,
-                                   "batch_size": batch_size, "seed": seed, "max_steps": max_steps},
+                                   "batch_size": batch_size, "seed": seed, "max_steps": max_steps, "device": device},
                     {"episodes_per_task": "--episodes", "sites": "--site", "token_kinds": "--token-kind",
-                     "activation_dtype": "--dtype", "max_steps": "--max-steps"})
+                     "activation_dtype": "--dtype", "max_steps": "--max-steps", "device": "--device"})
         with Progress() as prog:
             bar = prog.add_task("recording", total=None)
 
@@ -48,10 +50,16 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"recorded {summary['episodes']} episodes into {run} ({summary['new_episodes']} new)")
 
     @app.command("sites")
-    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>.")) -> None:
+    def sites_cmd(policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
+                  device: str = typer.Option(None, "--device", help="Where a real VLA loads: cuda, cpu or auto (default).")
+                  ) -> None:
         """List a policy's hook sites with their dimensions."""
-        from eventsae.policies.resolve import open_policy
+        from eventsae.devices import open_policy_on, resolve_device
 
-        pol = open_policy(policy)
+        try:
+            resolve_device(device)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
+        pol = open_policy_on(policy, device)
         for s in pol.sites():
             typer.echo(f"{s}\td={pol.site_dim(s)}\t{pol.site_module_path(s)}")

@@ -149,6 +149,24 @@ def policy_protocol(policy, world: str) -> EvalProtocol | None:
     return protocol
 
 
+def spec_protocol(spec: str, world: str) -> EvalProtocol | None:
+    """The protocol of a ``--policy`` value in ``world`` without loading weights: a real VLA's from its checkpoint
+    folder's files (``openvla:<folder>``; ``lerobot:<folder>``), else None (built-ins, tiny LeRobot types)."""
+    from pathlib import Path
+
+    known_world(world)
+    family, _, target = str(spec).partition(":")
+    if family == "openvla" and Path(target).is_dir():
+        from eventsae.policies.openvla.protocol import folder_protocol
+
+        return folder_protocol(target, world)
+    if family == "lerobot" and Path(target).is_dir():
+        from eventsae.policies.lerobot.protocol import folder_protocol as lerobot_folder_protocol
+
+        return lerobot_folder_protocol(target, world)
+    return None
+
+
 def policy_action_dim(policy, world: str | None = None) -> int | None:
     """The width of a policy's actions: its protocol's for ``world`` where it carries one, else where its config
     says it (``config.action_dim``), else None."""
@@ -163,4 +181,4 @@ World = Literal["metaworld", "libero"]
 
 __all__ = ["WORLDS", "DEFAULT_WORLD", "World", "WorldName", "known_world", "world_suites", "suite_world",
            "check_suite_world", "world_tasks", "task_world", "world_env_factory", "env_identity",
-           "policy_action_dim", "policy_protocol"]
+           "policy_action_dim", "policy_protocol", "spec_protocol"]

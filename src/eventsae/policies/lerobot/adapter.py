@@ -22,11 +22,15 @@ never reaches the actions. ``ForwardInfo``: the backbone pass has the prefix's t
 denoising step k of the expert has the chunk's ``action`` tokens with offsets r = 0..H-1 (``t_env = t_chunk + r``,
 ``t_chunk`` the env step the chunk was computed at), positions after the prefix, and ``denoise_step`` k.
 
-Observation -> LeRobot batch: every visual input feature gets the env image (float [B, 3, H, W] in [0, 1]);
-``observation.state`` gets ``proprio`` zero-padded or cut to the feature's width; ``task`` the instruction. The
-pre-processor then normalises and tokenizes as in LeRobot; the post-processor un-normalises the chunk; the env
-receives ``action[:, action_map]`` clipped to [-1, 1] (default map: the first ``env_action_dim`` dimensions).
-Chunks are replanned per env slot after ``n_action_steps`` actions, with noise from per-episode generators.
+Observation -> LeRobot batch, by the evaluation protocol of the observation's world
+(:mod:`eventsae.policies.lerobot.protocol`): on LIBERO (LeRobot's ``LiberoEnv`` + ``LiberoProcessorStep``)
+``observation.images.image`` gets the agent view and ``observation.images.image2`` the wrist view, both rendered at
+256 px and flipped by 180 degrees, and ``observation.state`` the 8-d eef position + axis-angle + finger qpos; the env
+gets the policy's 7 action dimensions as they are. On Meta-World (no LeRobot evaluation) every visual input gets the
+env image, ``observation.state`` gets ``proprio`` zero-padded or cut to its width, and the env gets the first 4
+action dimensions clipped to [-1, 1]. ``task`` is the instruction. The pre-processor then normalises and tokenizes
+as in LeRobot; the post-processor un-normalises the chunk. Chunks are replanned per env slot after
+``n_action_steps`` actions, with noise from per-episode generators.
 
 pi0 / pi0.5 (``PI0Policy`` / ``PI05Policy``; ``model.paligemma_with_expert`` = ``W``):
 
@@ -55,7 +59,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from eventsae.envs.libero_protocol import EvalProtocol, env_actions
 from eventsae.policies.base import PolicyError
+from eventsae.policies.lerobot.protocol import STATE_KEY, lerobot_inputs, lerobot_protocol
 from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site
 
 TAP = "eventsae_resid_post"
@@ -175,8 +181,10 @@ class LeRobotPolicy:
         if any(not 0 <= i < self.action_dim for i in amap):
             raise PolicyError(f"action_map {amap} must index the policy's {self.action_dim} action dimensions")
         self.action_map = amap
+        self.action_map_override = None if action_map is None else list(action_map)
+        self._protocols: dict[str, EvalProtocol] = {}
         self.visual_keys = [k for k, f in cfg.input_features.items() if str(getattr(f.type, "name", f.type)) == "VISUAL"]
-        state = cfg.input_features.get("observation.state")
+        state = cfg.input_features.get(STATE_KEY)
         self.state_width = int(state.shape[0]) if state is not None else 0
         self.chunk = int(cfg.chunk_size)
         self.execute = int(cfg.n_action_steps)
@@ -245,6 +253,22 @@ class LeRobotPolicy:
                                            denoise_step=k, token_positions=np.arange(P, P + n_state + H),
                                            predicts_action=offsets >= 0)
 
+    # --- evaluation protocol ---
+    def eval_protocol(self, world: str) -> EvalProtocol:
+        """How this policy is evaluated in ``world`` (:func:`~eventsae.policies.lerobot.protocol.lerobot_protocol`)."""
+        if world not in self._protocols:
+            self._protocols[world] = lerobot_protocol(
+                world, policy_type=self.config_type, action_dim=self.action_dim, n_action_steps=self.execute,
+                visual_keys=self.visual_keys, state_dim=self.state_width, name=self.name,
+                action_map=self.action_map_override if world == "libero" else self.action_map)
+        return self._protocols[world]
+
+    def protocol_of(self, obs) -> EvalProtocol:
+        """The protocol of the world ``obs``'s task belongs to."""
+        from eventsae.envs.libero_suites import LIBERO_TASK_SUITE
+
+        return self.eval_protocol("libero" if obs.task in LIBERO_TASK_SUITE else "metaworld")
+
     # --- acting ---
     def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
         self.policy.reset()
@@ -253,15 +277,14 @@ class LeRobotPolicy:
         self._gens = {i: torch.Generator().manual_seed(int(s) + 7919) for i, s in enumerate(seeds)}
 
     def batch(self, obs) -> dict:
-        """The raw LeRobot batch of an Observation (before the pre-processor)."""
-        img = torch.from_numpy(np.ascontiguousarray(obs.image)).permute(0, 3, 1, 2).float() / 255.0
-        out: dict[str, Any] = {k: img for k in self.visual_keys}
-        if self.state_width:
-            prop = np.asarray(obs.proprio, np.float32)
-            state = np.zeros((prop.shape[0], self.state_width), np.float32)
-            w = min(self.state_width, prop.shape[1])
-            state[:, :w] = prop[:, :w]
-            out["observation.state"] = torch.from_numpy(state)
+        """The raw LeRobot batch of an Observation (before the pre-processor), by the protocol of its world."""
+        try:
+            images, state = lerobot_inputs(obs, self.protocol_of(obs), self.visual_keys, self.state_width)
+        except ValueError as exc:
+            raise PolicyError(str(exc)) from exc
+        out: dict[str, Any] = {k: torch.from_numpy(v) for k, v in images.items()}
+        if state is not None:
+            out[STATE_KEY] = torch.from_numpy(state)
         out["task"] = [str(t) for t in obs.instruction]
         return out
 
@@ -270,9 +293,12 @@ class LeRobotPolicy:
         """One un-normalised action chunk per row, float32 [B, H, action_dim]."""
         batch = self.pre(self.batch(obs))
         tokens = batch.get("observation.language.tokens")
+        from eventsae.devices import module_device
+
+        # drawn on the host from the per-episode generators (the same noise on any device), then moved to the policy's
         noise = torch.stack([torch.randn((self.chunk, int(self.cfg.max_action_dim)),
                                          generator=self._gens.setdefault(int(s), torch.Generator().manual_seed(int(s) + 7919)))
-                             for s in slots])
+                             for s in slots]).to(module_device(self.policy))
         self._pass = {"step": int(obs.step), "slots": slots, "image_tokens": [],
                       "text_len": int(tokens.shape[1]) if tokens is not None else 0}
         try:
@@ -293,18 +319,22 @@ class LeRobotPolicy:
             for row, s in enumerate(slots[need]):
                 self._queues[int(s)] = list(chunks[row][: self.execute])
         acts = np.stack([self._queues[int(s)].pop(0) for s in slots])
-        return np.clip(acts[:, self.action_map], -1.0, 1.0).astype(np.float32)
+        return env_actions(acts, self.protocol_of(obs))
 
 
-def load_lerobot(folder: str | Path, *, env_action_dim: int = 4, device: str = "cpu") -> LeRobotPolicy:
+def load_lerobot(folder: str | Path, *, env_action_dim: int = 4, device: str | None = None) -> LeRobotPolicy:
     """A LeRobot checkpoint folder (``config.json`` with ``type``, ``model.safetensors``, ``policy_preprocessor.json``,
     ``policy_postprocessor.json``) through LeRobot's ``from_pretrained`` and ``make_pre_post_processors``; a folder
-    with ``eventsae_tiny_pi.json`` is built under :func:`~eventsae.policies.lerobot.tiny_pi.tiny_pi_shim`."""
+    with ``eventsae_tiny_pi.json`` is built under :func:`~eventsae.policies.lerobot.tiny_pi.tiny_pi_shim`.
+
+    ``device``: ``cpu``, ``cuda`` or ``auto``; None: :func:`eventsae.devices.requested_device` (the stage's
+    ``--device``, else CUDA when there is one). The model and LeRobot's device processor step both go there."""
     import json
     from contextlib import nullcontext
 
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # pyright: ignore[reportMissingImports]
 
+    from eventsae.devices import requested_device, resolve_device
     from eventsae.policies.lerobot.tiny_pi import read_shim, tiny_pi_shim
 
     folder = Path(folder)
@@ -314,6 +344,7 @@ def load_lerobot(folder: str | Path, *, env_action_dim: int = 4, device: str = "
         raise PolicyError(f"lerobot:{folder}: not a LeRobot checkpoint folder (config.json with a 'type': {exc})") from exc
     if kind not in TYPES:
         raise PolicyError(f"lerobot:{folder}: policy type {kind!r}; this adapter runs {', '.join(TYPES)}")
+    device = resolve_device(device) if device is not None else requested_device()
     shim = read_shim(folder)  # a tiny pi0/pi05 checkpoint: built under the sizes it was written with
     with tiny_pi_shim(shim) if shim is not None else nullcontext():
         policy = get_policy_class(kind).from_pretrained(str(folder))

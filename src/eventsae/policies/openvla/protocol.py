@@ -19,7 +19,9 @@ Meta-World has no upstream OpenVLA evaluation: eventsae's own mapping of a 7-d m
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 
 from eventsae.envs.libero_protocol import EvalProtocol, GripperConvention, ImagePipeline
 
@@ -85,5 +87,37 @@ def openvla_protocol(world: str, *, model_action_dim: int, name: str = "", cente
                         refusals=tuple(refusals), warnings=tuple(warnings))
 
 
+def folder_protocol(folder: str | Path, world: str) -> EvalProtocol:
+    """The protocol of the checkpoint folder ``folder`` in ``world``, from its files alone (no weights read):
+    ``config.json``'s ``norm_stats`` (or ``dataset_statistics.json``) for the action width, ``eventsae_adapter.json``
+    for the overrides. The same protocol :meth:`OpenVLAPolicy.eval_protocol` gives once the folder is loaded."""
+    folder = Path(folder)
+
+    def read(name: str) -> dict:
+        path = folder / name
+        if not path.exists():
+            return {}
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot be read as JSON ({exc})") from exc
+        return data if isinstance(data, dict) else {}
+
+    stats = read("dataset_statistics.json") or read("config.json").get("norm_stats") or {}
+    if not stats:
+        raise ValueError(f"openvla:{folder}: no norm_stats in config.json nor dataset_statistics.json")
+    dims = {len(v["action"]["q01"]) for v in stats.values()}
+    if len(dims) != 1:
+        raise ValueError(f"openvla:{folder}: its statistics disagree on the action width ({sorted(dims)})")
+    extra = read("eventsae_adapter.json")
+    model_dim = dims.pop()
+    amap = extra.get("action_map")
+    if world != "libero" and amap is None:
+        amap = default_action_map(model_dim)
+    return openvla_protocol(world, model_action_dim=model_dim, name=folder.name,
+                            center_crop=bool(extra.get("center_crop", True)), action_map=amap,
+                            unnorm_key=extra.get("unnorm_key"), trained_with_image_aug="image_aug" in str(folder))
+
+
 __all__ = ["CENTER_CROP_AREA", "LIBERO_IMAGES", "METAWORLD_FROM_7D", "OPENVLA_LIBERO_GRIPPER", "UPSTREAM_LIBERO",
-           "default_action_map", "openvla_protocol"]
+           "default_action_map", "folder_protocol", "openvla_protocol"]

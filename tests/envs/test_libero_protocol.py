@@ -1,0 +1,186 @@
+"""Evaluation protocols (``eventsae.envs.libero_protocol``, ``eventsae.policies.openvla.protocol``), each step against
+values computed the way upstream computes them: PIL for JPEG and resizing, TensorFlow's ``crop_and_resize`` sampling
+points (as published) for the centre crop, the gripper and state formulas of OpenVLA's ``robot_utils.py`` and
+LeRobot's ``LiberoProcessorStep``. No simulator needed."""
+
+import io
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy.ndimage import map_coordinates
+
+from eventsae.envs.libero_protocol import (
+    EvalProtocol,
+    ImagePipeline,
+    ProtocolError,
+    center_crop_resize,
+    check_protocol,
+    env_actions,
+    libero_state,
+    policy_view,
+    resolve_unnorm_key,
+)
+from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
+from eventsae.policies.openvla.protocol import LIBERO_IMAGES, openvla_protocol
+
+
+def _scene(size: int = 256, seed: int = 0) -> np.ndarray:
+    """A textured uint8 image: smooth gradients plus blocks and noise (JPEG and the crop both change it)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size] / size
+    img = np.stack([200 * x + 30, 180 * y + 40, 120 * (x * y) + 60], axis=-1)
+    img += 60 * ((np.floor(x * 8) + np.floor(y * 8)) % 2)[..., None]
+    img += rng.normal(0, 6, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _pil_jpeg_lanczos(img: np.ndarray, size: int) -> np.ndarray:
+    """upstream's ``resize_image`` with PIL: JPEG encode (quality 95) + decode, lanczos resize."""
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=95)
+    decoded = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+    return np.asarray(decoded.resize((size, size), Image.Resampling.LANCZOS))
+
+
+def _tf_crop_reference(img: np.ndarray, area: float) -> np.ndarray:
+    """TensorFlow's ``crop_and_resize`` (bilinear) of the centred box of ``area``, output = input size, then
+    ``convert_image_dtype(saturate=True)``; the sampling points written from the published formula
+    ``in_y = y1 (H - 1) + i (y2 - y1) (H - 1) / (crop_h - 1)`` and sampled with scipy's linear interpolation."""
+    H, W = img.shape[:2]
+    side = math.sqrt(area)
+    y1 = x1 = (1 - side) / 2
+    ys = y1 * (H - 1) + np.arange(H) * side * (H - 1) / (H - 1)
+    xs = x1 * (W - 1) + np.arange(W) * side * (W - 1) / (W - 1)
+    yy, xx = np.meshgrid(ys, xs, indexing="ij")
+    f = img.astype(np.float64) / 255.0
+    out = np.stack([map_coordinates(f[..., c], [yy, xx], order=1, mode="nearest") for c in range(3)], axis=-1)
+    return np.trunc(np.clip(np.clip(out, 0, 1) * 255.5, 0, 255)).astype(np.uint8)
+
+
+def test_jpeg_round_trip_and_lanczos_resize_are_pils():
+    img = _scene(256)
+    pipe = ImagePipeline(render_size=256, jpeg_quality=95, resize=224, resize_filter="lanczos")
+    got = policy_view(img, pipe)
+    assert got.shape == (224, 224, 3) and got.dtype == np.uint8
+    np.testing.assert_array_equal(got, _pil_jpeg_lanczos(img, 224))
+    # the JPEG round trip is there: without it the image differs
+    no_jpeg = np.asarray(Image.fromarray(img).resize((224, 224), Image.Resampling.LANCZOS))
+    assert np.abs(got.astype(int) - no_jpeg).mean() > 0.5
+
+
+def test_center_crop_samples_where_tensorflow_does():
+    img = _scene(224, seed=1)
+    got = center_crop_resize(img, 0.9)
+    ref = _tf_crop_reference(img, 0.9)
+    assert got.shape == img.shape
+    assert np.abs(got.astype(int) - ref).max() <= 1  # float rounding at the truncation only
+    assert (got == ref).mean() > 0.99
+    # a linear ramp is reproduced exactly by bilinear sampling: the crop's box and sampling points are right
+    y = np.arange(224, dtype=np.float64)[:, None, None] * np.ones((1, 224, 3))
+    ramp = np.clip(y, 0, 255).astype(np.uint8)
+    side = math.sqrt(0.9)
+    want_rows = (1 - side) / 2 * 223 + np.arange(224) * side
+    np.testing.assert_allclose(center_crop_resize(ramp, 0.9)[:, 0, 0], np.trunc(want_rows / 255 * 255.5), atol=1)
+    # close to PIL's crop + bilinear resize of the same box on a smooth image (a different sampling convention)
+    box = ((1 - side) / 2 * 224, (1 - side) / 2 * 224, (1 + side) / 2 * 224, (1 + side) / 2 * 224)
+    smooth = np.asarray(Image.fromarray(img).resize((56, 56), Image.Resampling.BILINEAR).resize((224, 224)))
+    pil = np.asarray(Image.fromarray(smooth).resize((224, 224), Image.Resampling.BILINEAR, box=box))
+    assert np.abs(center_crop_resize(smooth, 0.9).astype(int) - pil).mean() < 2.0
+
+
+def test_openvla_libero_view_is_upstreams_and_a_missing_crop_fails():
+    img = _scene(256, seed=2)
+    want = _tf_crop_reference(_pil_jpeg_lanczos(img, 224), 0.9)
+    got = policy_view(img, LIBERO_IMAGES)
+    assert np.abs(got.astype(int) - want).max() <= 1
+    no_crop = policy_view(img, LIBERO_IMAGES.model_copy(update={"center_crop_area": None}))
+    assert np.abs(no_crop.astype(int) - want).mean() > 5  # the crop changes the image: its absence is caught
+    proto = openvla_protocol("libero", model_action_dim=7)
+    assert proto.images.center_crop_area == 0.9 and proto.images.flip_180 and proto.images.render_size == 256
+    assert proto.cameras == {"image": "agentview"}
+
+
+def test_openvla_gripper_is_mapped_binarised_and_inverted():
+    proto = openvla_protocol("libero", model_action_dim=7)
+    raw = np.zeros((5, 7))
+    raw[:, :6] = np.linspace(-1.5, 1.5, 30).reshape(5, 6)
+    raw[:, 6] = [0.0, 0.3, 0.5, 0.6, 1.0]  # the model's gripper: [0, 1], 1 = open (RLDS convention)
+    got = env_actions(raw, proto)
+    # robot_utils.py: normalize_gripper_action(binarize=True): sign(2 (x - 0) / (1 - 0) - 1); invert: * -1
+    want_g = -np.sign(2 * raw[:, 6] - 1)
+    np.testing.assert_array_equal(got[:, 6], want_g)
+    assert got[-1, 6] == -1.0 and got[0, 6] == 1.0  # open -> -1 (LIBERO opens at -1), closed -> +1
+    np.testing.assert_allclose(got[:, :6], np.clip(raw[:, :6], -1, 1), rtol=1e-6)
+    assert got.shape == (5, 7) and got.dtype == np.float32
+
+
+def test_libero_state_is_eef_axis_angle_and_finger_qpos():
+    theta, axis = 0.7, np.array([1.0, 2.0, -2.0]) / 3.0
+    quat = np.concatenate([axis * math.sin(theta / 2), [math.cos(theta / 2)]])  # (x, y, z, w)
+    state = libero_state(np.array([[0.1, -0.2, 1.0], [0.0, 0.0, 0.5]]), np.stack([quat, [0, 0, 0, 1.0]]),
+                         np.array([[0.03, -0.03], [0.01, -0.02]]))
+    assert state.shape == (2, 8) and state.dtype == np.float32
+    np.testing.assert_allclose(state[0], [0.1, -0.2, 1.0, *(theta * axis), 0.03, -0.03], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(state[1], [0, 0, 0.5, 0, 0, 0, 0.01, -0.02], atol=1e-7)  # no rotation: zeros
+
+
+def test_unnorm_key_suite_then_no_noops_then_refused():
+    proto = openvla_protocol("libero", model_action_dim=7)
+    keys = ["libero_spatial", "libero_10_no_noops", "bridge_orig"]
+    assert resolve_unnorm_key(keys, proto, "libero_spatial", None, "ckpt") == "libero_spatial"
+    assert resolve_unnorm_key(keys, proto, "libero_10", None, "ckpt") == "libero_10_no_noops"
+    assert resolve_unnorm_key(keys, proto, "libero_10", "bridge_orig", "ckpt") == "bridge_orig"
+    with pytest.raises(ValueError, match="ckpt: no action statistics for suite libero_goal .*libero_goal_no_noops"):
+        resolve_unnorm_key(keys, proto, "libero_goal", None, "ckpt")
+    with pytest.raises(ValueError, match="unnorm_key 'nope' is not in its statistics"):
+        resolve_unnorm_key(keys, proto, "libero_10", "nope", "ckpt")
+    assert resolve_unnorm_key(["only"], openvla_protocol("metaworld", model_action_dim=7), None, None, "c") == "only"
+
+
+def test_the_check_refuses_what_upstream_never_ran():
+    ok = openvla_protocol("libero", model_action_dim=7, name="openvla-7b-finetuned-libero-10")
+    assert check_protocol(ok, world="libero", env_action_dim=7) == []
+    with pytest.raises(ProtocolError, match="env takes 4-d actions but the protocol sends 7-d"):
+        check_protocol(ok, world="libero", env_action_dim=4)
+    with pytest.raises(ProtocolError, match="action_map \\[0, 1, 2, 6\\] on LIBERO"):
+        check_protocol(openvla_protocol("libero", model_action_dim=7, action_map=[0, 1, 2, 6]), world="libero")
+    with pytest.raises(ProtocolError, match="4-d actions; LIBERO's OpenVLA evaluation sends all 7"):
+        check_protocol(openvla_protocol("libero", model_action_dim=4), world="libero")
+    with pytest.raises(ProtocolError, match="image_aug.*center_crop is off"):
+        check_protocol(openvla_protocol("libero", model_action_dim=7, center_crop=False, trained_with_image_aug=True),
+                       world="libero")
+    warned = check_protocol(openvla_protocol("libero", model_action_dim=7, center_crop=False), world="libero")
+    assert len(warned) == 1 and "center_crop is off" in warned[0]
+    with pytest.raises(ProtocolError, match="does not render the policy's cameras"):
+        check_protocol(ok, world="libero", has_views=False)
+    with pytest.raises(ProtocolError, match="protocol is for the libero world"):
+        check_protocol(ok, world="metaworld")
+    mw = openvla_protocol("metaworld", model_action_dim=7)
+    assert mw.action_map == (0, 1, 2, 6) and "never evaluated OpenVLA on Meta-World" in check_protocol(mw, world="metaworld")[0]
+
+
+def test_world_factory_states_and_checks_the_protocol(caplog):
+    class Adapter:  # a policy that carries protocols, as the real-VLA adapters do
+        def eval_protocol(self, world):
+            return openvla_protocol(world, model_action_dim=7)
+
+    pol = Adapter()
+    assert policy_action_dim(pol, "libero") == 7 and policy_action_dim(pol, "metaworld") == 4
+    assert policy_protocol(object(), "libero") is None and policy_action_dim(object(), "libero") is None
+    with caplog.at_level("INFO", logger="eventsae.envs.worlds"):
+        f = world_env_factory("libero", image_size=32, action_dim=policy_action_dim(pol, "libero"),
+                              protocol=policy_protocol(pol, "libero"))
+    assert f.keywords["action_dim"] == 7 and f.keywords["protocol"].name == "openvla-libero"
+    text = caplog.text
+    assert "protocol openvla-libero" in text and "centre crop 0.9" in text and "gripper [0,1]->[-1,+1]" in text
+    with pytest.raises(ProtocolError, match="4-d"):
+        world_env_factory("libero", action_dim=4, protocol=policy_protocol(pol, "libero"))
+
+
+def test_protocol_data_is_checked():
+    with pytest.raises(ValueError, match="action_map \\[0, 1\\] has 2 entries for a 7-d env action"):
+        EvalProtocol(name="x", world="libero", model_action_dim=7, action_dim=7, action_map=(0, 1))
+    with pytest.raises(ValueError, match="must index the model's 4 action dimensions"):
+        EvalProtocol(name="x", world="libero", model_action_dim=4, action_dim=2, action_map=(0, 6))
