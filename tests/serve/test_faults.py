@@ -357,6 +357,10 @@ def test_control_messages_have_strict_types(serve, token_vla, body, match):
     assert srv.server.control.current.id == 0
     with pytest.raises(RuntimeError, match="alone"):
         keyed.infer({"eventsae": {"op": "status"}, "image": 1})
+    for bad in ({"ee_path": [["a", "b", "c"]]}, {"ee_path": [[1.0, 2.0], [3.0]]}, {"executed": True}):
+        with pytest.raises(RuntimeError, match="end_episode: '(ee_path|executed)'"):
+            keyed.infer({"eventsae": {"op": "end_episode", **bad}})
+    assert keyed.infer({"eventsae": {"op": "end_episode", "executed": np.int64(1), "success": np.bool_(True)}})["ok"]
     # numpy values a client may send are what they hold
     out = keyed.infer({"eventsae": {"op": "set", "site": SITE, "features": np.array([0, 1]), "alpha": np.float32(0.5),
                                     "shadow": np.bool_(True)}})

@@ -52,7 +52,7 @@ from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
 from eventsae.rundir import stage_lock
 from eventsae.serve.config import ServeConfig
-from eventsae.serve.control import ControlState
+from eventsae.serve.control import ControlState, plain_value
 from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
 from eventsae.serve.frames import FrameError, pack, unpack
 from eventsae.serve.governor import DEFAULT_ARM, ActionGovernor, Arms
@@ -527,14 +527,18 @@ def _peer(connection: Any) -> str:
 def _episode_end(body: dict) -> EpisodeEnd:
     from eventsae.serve.protocol import MAX_PATH_STEPS
 
-    unknown = sorted(set(body) - {"op", "executed", "ee_path", "gripper_path", "success"})
+    unknown = sorted(str(k) for k in set(body) - {"op", "executed", "ee_path", "gripper_path", "success"})
     if unknown:
         raise RequestError(f"end_episode: unknown keys {unknown}")
+    body = {k: v if isinstance(v, np.ndarray) else plain_value(v) for k, v in body.items()}
 
     def path(key: str, width: int | None) -> np.ndarray | None:
         if key not in body:
             return None
-        arr = np.asarray(body[key], dtype=np.float64) if isinstance(body[key], (list, np.ndarray)) else None
+        try:
+            arr = np.asarray(body[key], dtype=np.float64) if isinstance(body[key], (list, np.ndarray)) else None
+        except (TypeError, ValueError):
+            arr = None
         if arr is None or arr.ndim != (2 if width else 1) or (width and arr.shape[1] != width) or len(arr) > MAX_PATH_STEPS:
             raise RequestError(f"end_episode: {key!r} must be a float array [n{', ' + str(width) if width else ''}]")
         if not np.isfinite(arr).all():
