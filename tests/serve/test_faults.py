@@ -429,3 +429,15 @@ def test_the_project_client_fails_fast_without_a_server():
     with pytest.raises(OSError):
         ServeClient("127.0.0.1", port, open_timeout=2)
     assert time.perf_counter() - t0 < 5
+
+
+def test_a_generated_key_is_kept_across_restarts_unless_others_could_read_it(tmp_path, token_vla):
+    cfg = config(tmp_path)
+    keys = []
+    for mode in (None, None, 0o644):
+        if mode is not None:
+            os.chmod(tmp_path / "run" / "serve" / "api_key", mode)
+        with BackgroundServer(cfg, policy=token_vla, saes={}) as srv:
+            keys.append(control_key(srv))
+            assert (srv.server.layout.serve_api_key.stat().st_mode & 0o777) == 0o600
+    assert keys[0] == keys[1] != keys[2]

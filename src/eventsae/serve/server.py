@@ -185,6 +185,7 @@ class PolicyServer:
         self.rejected = 0
         self.evicted = 0
         self._write_errors: dict[int, str] = {}
+        self._closing: set[asyncio.Task] = set()  # closes of evicted connections under way
 
     def _kept_key(self) -> str | None:
         """The control key a previous server generated into this run, reused so that its holders keep working."""
@@ -196,6 +197,9 @@ class PolicyServer:
         except (OSError, UnicodeDecodeError):
             return None
         if len(key) < 32 or any(c.isspace() for c in key):
+            return None
+        if path.stat().st_mode & 0o077:
+            log.warning("serve: %s was readable by others; a new key replaces it", path)
             return None
         return key
 
@@ -279,29 +283,31 @@ class PolicyServer:
             self.steplog.line(kind="connection", status="rejected", error="API key required")
             return connection.respond(HTTPStatus.UNAUTHORIZED, "API key required (Authorization: Api-Key <key>)\n")
         peer = _peer(connection)
-        for full, pool in ((len(self._connections) >= self.cfg.max_connections, self._connections),
-                           (sum(c.peer == peer for c in self._connections.values())
-                            >= self.cfg.max_connections_per_client,
-                            {i: c for i, c in self._connections.items() if c.peer == peer})):
-            if full and not await self._evict_idle(pool):
+        for limit, admits in ((self.cfg.max_connections, lambda c: True),
+                              (self.cfg.max_connections_per_client, lambda c: c.peer == peer)):
+            if sum(map(admits, self._connections.values())) >= limit and not self._evict_idle(admits):
                 self.rejected += 1
                 self.steplog.line(kind="connection", status="rejected", error="too many connections", peer=peer)
                 return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
         return None
 
-    async def _evict_idle(self, pool: dict[int, _Conn]) -> bool:
-        """Close the connection of ``pool`` idle longest (at least ``evict_idle_s``; keyless ones first)."""
+    def _evict_idle(self, among) -> bool:
+        """Close the connection ``among`` admits that is idle longest (at least ``evict_idle_s``; keyless first)."""
         now = time.monotonic()
-        idle = [(c.authed, c.last_active, i) for i, c in pool.items()
-                if not c.busy and now - c.last_active >= self.cfg.evict_idle_s]
+        idle = [(c.authed, c.last_active, i) for i, c in self._connections.items()
+                if among(c) and not c.busy and now - c.last_active >= self.cfg.evict_idle_s]
         if not idle:
             return False
         _, since, cid = min(idle)
         conn = self._connections.pop(cid)
+        self.arms.release(cid)
         self.evicted += 1
         self.steplog.line(kind="connection", connection=cid, status="closed", peer=conn.peer,
                           error=f"idle for {now - since:.1f} s, closed to admit a new connection at the limit")
-        await conn.ws.close(1001, "idle connection closed to admit another at the connection limit")
+        task = asyncio.get_running_loop().create_task(
+            conn.ws.close(1001, "idle connection closed to admit another at the connection limit"))
+        self._closing.add(task)
+        task.add_done_callback(self._closing.discard)
         return True
 
     async def _handler(self, ws: Any) -> None:
