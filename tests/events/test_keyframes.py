@@ -20,6 +20,7 @@ from eventsae.events.keyframes import (
     episode_keyframes,
     feasibility_matrix,
     gripper_changes,
+    gripper_closed,
     max_reconstruction_error,
     run_keyframes,
 )
@@ -127,6 +128,23 @@ def test_gripper_changes():
     g = np.array([-1, -1, 1, 1, 1, -1, -1, 1])
     assert gripper_changes(g).tolist() == [2, 5, 7]
     assert gripper_changes(np.ones(5)).tolist() == []
+
+
+def test_gripper_changes_read_recorded_commands_with_hysteresis():
+    """Commands as policies record them: a token VLA's open level is the bin nearest 0 (0.0039), not below 0, so a
+    sign test never sees its grasp; a continuous policy's command hovers about 0 while open and about its grasp
+    level after closing, which a single threshold would turn into a flip per crossing."""
+    token = np.r_[np.full(10, 0.0039), np.full(8, 0.9961), np.full(6, 0.0039)]
+    assert gripper_changes(token).tolist() == [10, 18]
+    hover = np.r_[0.08, -0.05, 0.1, -0.12, 0.07, 0.3, 0.54, 0.46, 0.62, 0.41, 0.55, 0.38, 0.5, 0.2, -0.9, -0.95]
+    assert gripper_changes(hover).tolist() == [6, 13]  # closes at 0.54, holds through 0.38-0.62, opens at 0.2
+    assert gripper_closed(hover).tolist() == [False] * 6 + [True] * 7 + [False] * 3
+    assert gripper_changes(hover, close_above=0.6, open_below=0.6).tolist() == [8, 9]  # no hysteresis: flips twice
+    assert gripper_changes(np.full(5, 0.7)).tolist() == [] and gripper_closed(np.full(3, 0.7)).all()
+    with pytest.raises(ValueError, match="open_below"):
+        gripper_changes(hover, close_above=0.2, open_below=0.3)
+    with pytest.raises(ValueError, match="gripper_open_below"):
+        KeyframesConfig(gripper_close_above=0.2, gripper_open_below=0.3)
 
 
 # --------------------------------------------------------------------------- exactness against brute force

@@ -43,7 +43,11 @@ Two kinds of waypoint are not kinematic findings, and the table says which:
 * ``forced``: a step where the commanded gripper flips open <-> closed (a grasp or a
   release). With ``gripper_waypoints`` (on by default) these are forced into the AWE set,
   so grasp and release moments are keyframes even where the end effector moves smoothly
-  through them.
+  through them. The command is read with hysteresis (:func:`gripper_changes`): it closes
+  when it rises to ``gripper_close_above`` (0.5) and opens when it falls to
+  ``gripper_open_below`` (0.25), which splits both conventions in use (the Meta-World
+  experts' 0 = open .. 1 = full grasp effort, LIBERO's -1 / +1) and keeps a learnt
+  policy's command hovering about one level from flickering into a keyframe per step.
 * ``endpoint``: the episode's last step, t = T - 1, which AWE always returns (the path
   must end there). Episodes end at success or at the step limit, so it marks where the
   recording stopped, not an event of the behaviour; its window cannot see past it. The
@@ -59,7 +63,7 @@ from pathlib import Path
 from typing import Any, Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae.io import atomic_write_parquet
 from eventsae.layout import RunLayout
@@ -706,12 +710,47 @@ class KeyframesConfig(BaseModel):
     metric: Metric = "geometric"
     gripper_waypoints: bool = Field(default=True, description=(
         "force waypoints where the commanded gripper action flips (grasps and releases become keyframes)"))
+    gripper_close_above: float = Field(default=0.5, description="the command closes the gripper once it reaches this")
+    gripper_open_below: float = Field(default=0.25, description=(
+        "... and opens it again once it falls to this (hysteresis; at most gripper_close_above)"))
     strict: bool = Field(default=False, description="fail the stage on any bad episode instead of recording it and going on")
 
 
-def gripper_changes(gripper_action: np.ndarray) -> np.ndarray:
-    """Steps t >= 1 at which the commanded gripper (positive = close) flips open<->closed."""
-    closed = np.asarray(gripper_action, dtype=np.float64) > 0
+    @model_validator(mode="after")
+    def _hysteresis(self) -> "KeyframesConfig":
+        if self.gripper_open_below > self.gripper_close_above:
+            raise ValueError(f"gripper_open_below ({self.gripper_open_below}) must not exceed gripper_close_above "
+                             f"({self.gripper_close_above})")
+        return self
+
+
+GRIPPER_CLOSE_ABOVE = 0.5
+GRIPPER_OPEN_BELOW = 0.25
+
+
+def gripper_closed(gripper_action: np.ndarray, close_above: float = GRIPPER_CLOSE_ABOVE,
+                   open_below: float = GRIPPER_OPEN_BELOW) -> np.ndarray:
+    """bool [T]: whether the commanded gripper (larger = closer) is closed at each step.
+
+    Hysteresis: closed from a step whose command is >= ``close_above`` until one whose command is <= ``open_below``,
+    open otherwise (step 0 is closed when its command is >= ``close_above``).
+    """
+    a = np.asarray(gripper_action, dtype=np.float64)
+    if open_below > close_above:
+        raise ValueError(f"open_below ({open_below}) must not exceed close_above ({close_above})")
+    out = np.zeros(a.size, dtype=bool)
+    closed = False
+    for t in range(a.size):
+        if (not closed and a[t] >= close_above) or (closed and a[t] <= open_below):
+            closed = not closed
+        out[t] = closed
+    return out
+
+
+def gripper_changes(gripper_action: np.ndarray, close_above: float = GRIPPER_CLOSE_ABOVE,
+                    open_below: float = GRIPPER_OPEN_BELOW) -> np.ndarray:
+    """Steps t >= 1 at which the commanded gripper flips open <-> closed (:func:`gripper_closed`'s state changes)."""
+    closed = gripper_closed(gripper_action, close_above, open_below)
     return np.flatnonzero(closed[1:] != closed[:-1]) + 1
 
 
@@ -738,7 +777,8 @@ def episode_keyframes(ep, config: KeyframesConfig) -> tuple[list[dict], list[str
     if T < 2:
         warnings.append(f"episode {e}: only {T} step(s); it has no keyframes")
         return [], warnings
-    force = gripper_changes(ep["gripper_action"].to_numpy()) if config.gripper_waypoints else None
+    force = (gripper_changes(ep["gripper_action"].to_numpy(), config.gripper_close_above, config.gripper_open_below)
+             if config.gripper_waypoints else None)
     wps = awe_waypoints(P, config.eta, config.metric, force=force)
     forced = set(force.tolist()) if force is not None else set()
     first = ep.iloc[0]

@@ -110,11 +110,11 @@ class AnnotateConfig(BaseModel):
 
 def event_phases(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> list[str]:
     """Phase of each keyframe time in one episode's step table (sorted by t)."""
-    from eventsae.events.keyframes import gripper_changes
+    from eventsae.events.keyframes import gripper_changes, gripper_closed
 
     T = len(ep)
     g = ep["gripper_action"].to_numpy(dtype=np.float64)
-    closed = g > 0
+    closed = gripper_closed(g)  # the same reading of the command as the keyframes' gripper changes
     changes = gripper_changes(g)
     closes = changes[closed[changes]]
     opens = changes[~closed[changes]]
@@ -170,8 +170,10 @@ def _object_positions(ep: pd.DataFrame) -> np.ndarray | None:
 def event_holding(ep: pd.DataFrame, times: np.ndarray, cfg: KinematicConfig) -> np.ndarray:
     """Whether the gripper holds the object at each time: closed, in contact and the object lifted
     (without object positions: closed) -> bool [len(times)]."""
+    from eventsae.events.keyframes import gripper_closed
+
     t = np.asarray(times, dtype=np.int64)
-    closed = ep["gripper_action"].to_numpy(dtype=np.float64)[t] > 0
+    closed = gripper_closed(ep["gripper_action"].to_numpy(dtype=np.float64))[t]
     obj = _object_positions(ep)
     if obj is None:
         return closed
