@@ -7,6 +7,7 @@ built once per module and stepped a few times with scripted actions. Needs the `
 import numpy as np
 import pytest
 
+from eventsae.envs.base import CameraConfig
 from eventsae.envs.libero_suites import LIBERO_INIT_STATES, LIBERO_MAX_STEPS, LIBERO_SUITES, LIBERO_TASKS
 
 pytest.importorskip("libero.libero", reason="the libero extra is not installed")
@@ -190,3 +191,68 @@ def test_bad_inputs_are_refused(envs):
         env.expert_actions()
     with pytest.raises(ValueError, match="unknown LIBERO task"):
         make_libero_env("reach-v3", 1)
+
+
+# --- evaluation protocols applied by the env (eventsae.envs.libero_protocol) ---
+
+LEROBOT_KEYS = ["observation.images.image", "observation.images.image2"]
+
+
+def _lerobot_libero():
+    from eventsae.policies.lerobot.protocol import lerobot_protocol
+
+    return lerobot_protocol("libero", policy_type="pi0", action_dim=7, n_action_steps=2, visual_keys=LEROBOT_KEYS,
+                            state_dim=8)
+
+
+def test_a_protocol_env_renders_the_policy_views_as_upstream_prepares_them():
+    from eventsae.envs.libero import LiberoObservation
+    from eventsae.envs.libero_protocol import policy_view
+    from eventsae.envs.render import BatchRenderer
+    from eventsae.policies.openvla.protocol import openvla_protocol
+    from eventsae.rollout_loop import take_rows
+
+    proto = openvla_protocol("libero", model_action_dim=7)
+    with LiberoBatchEnv(TASK0["libero_10"], 2, image_size=64, protocol=proto) as env:
+        obs = env.reset([0, 1], [0, 0])
+        assert isinstance(obs, LiberoObservation) and obs.view_keys == ("image",)
+        assert obs.views.shape == (2, 1, 224, 224, 3) and obs.views.dtype == np.uint8 and obs.image.shape == (2, 64, 64, 3)
+        raw = env._raw_views[0]
+        assert raw.shape == (2, 256, 256, 3)
+        for i in range(2):  # the views are the protocol's pipeline (JPEG, lanczos 224, centre crop) of the 256 px render
+            np.testing.assert_array_equal(obs.views[i, 0], policy_view(raw[i], proto.images))
+        # the render is robosuite's frame rotated by 180 degrees (upstream: obs["agentview_image"][::-1, ::-1])
+        model, data = env._mj(0)
+        robosuite_frame = np.zeros((256, 256, 3), np.uint8)
+        r = BatchRenderer(model, 256, CameraConfig(name="agentview", flip_vertical=True), key="test-raw",
+                          mesh_max_faces=None, geom_groups=(1, 2))
+        try:
+            r.render(model, data, robosuite_frame)
+        finally:
+            r.close()
+        np.testing.assert_array_equal(raw[0], robosuite_frame[::-1, ::-1])
+        stepped = env.step(np.zeros((2, 7)))
+        assert take_rows(stepped, [1]).views.shape == (1, 1, 224, 224, 3)  # the views are per-row fields
+    with pytest.raises(ValueError, match="env takes 4-d actions but the protocol sends 7-d"):
+        LiberoBatchEnv(TASK0["libero_10"], 1, action_dim=4, protocol=proto)
+    with pytest.raises(ValueError, match="does not render the policy's cameras"):
+        LiberoBatchEnv(TASK0["libero_10"], 1, render=False, protocol=proto)
+
+
+def test_lerobot_protocol_env_gives_both_cameras_and_the_8d_state():
+    from robosuite.utils import transform_utils  # pyright: ignore[reportMissingImports]
+
+    proto = _lerobot_libero()
+    assert proto.cameras == dict(zip(LEROBOT_KEYS, ["agentview", "robot0_eye_in_hand"]))
+    with LiberoBatchEnv(TASK0["libero_spatial"], 1, image_size=64, protocol=proto) as env:
+        obs = env.reset([3], [0])
+        for _ in range(3):
+            obs = env.step(np.array([[0.5, 0.2, -0.3, 0.1, 0.0, 0.2, 1.0]]))
+        assert obs.views.shape == (1, 2, 256, 256, 3) and obs.view_keys == tuple(LEROBOT_KEYS)
+        assert np.abs(obs.views[0, 0].astype(int) - obs.views[0, 1]).mean() > 10  # two different cameras
+        # LeRobot's LiberoProcessorStep from robosuite's own observation
+        raw = env._envs[0].env._get_observations(force_update=True)
+        want = np.concatenate([raw["robot0_eef_pos"], transform_utils.quat2axisangle(raw["robot0_eef_quat"].copy()),
+                               raw["robot0_gripper_qpos"]])
+        assert obs.state.shape == (1, 8) and obs.state.dtype == np.float32
+        np.testing.assert_allclose(obs.state[0], want, rtol=1e-5, atol=1e-6)

@@ -184,3 +184,74 @@ def test_protocol_data_is_checked():
         EvalProtocol(name="x", world="libero", model_action_dim=7, action_dim=7, action_map=(0, 1))
     with pytest.raises(ValueError, match="must index the model's 4 action dimensions"):
         EvalProtocol(name="x", world="libero", model_action_dim=4, action_dim=2, action_map=(0, 6))
+
+
+# --- LeRobot's LIBERO protocol (huggingface/lerobot src/lerobot/envs/libero.py, processor/env_processor.py) ---
+
+PI0_LIBERO_CONFIG = {  # the features of a LeRobot LIBERO fine-tune's config.json
+    "type": "pi0", "n_action_steps": 50,
+    "input_features": {"observation.images.image": {"type": "VISUAL", "shape": [3, 256, 256]},
+                       "observation.images.image2": {"type": "VISUAL", "shape": [3, 256, 256]},
+                       "observation.state": {"type": "STATE", "shape": [8]}},
+    "output_features": {"action": {"type": "ACTION", "shape": [7]}},
+}
+
+
+def test_lerobot_libero_protocol_maps_cameras_state_and_actions():
+    from eventsae.policies.lerobot.protocol import config_protocol, libero_camera
+
+    assert libero_camera("observation.images.image") == "agentview"
+    assert libero_camera("observation.images.image2") == "robot0_eye_in_hand"
+    assert libero_camera("observation.image") is None
+    proto = config_protocol(PI0_LIBERO_CONFIG, "libero", "pi0_libero")
+    assert proto.refusals == () and proto.action_map == tuple(range(7)) and proto.actions_per_inference == 50
+    assert proto.cameras == {"observation.images.image": "agentview", "observation.images.image2": "robot0_eye_in_hand"}
+    assert proto.state == "libero_eef_axisangle_gripper" and proto.settle_steps == 10
+    assert proto.images.render_size == 256 and proto.images.flip_180 and proto.images.center_crop_area is None
+    assert proto.images.jpeg_quality is None and proto.unnorm_key is None
+    raw = np.array([[0.5, -2.0, 0.1, 0.0, 0.3, -0.3, -1.0], [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0]])
+    np.testing.assert_allclose(env_actions(raw, proto), np.clip(raw, -1, 1))  # LeRobot steps with the action as is
+
+
+def test_lerobot_refuses_what_its_libero_env_does_not_give():
+    from eventsae.policies.lerobot.protocol import config_protocol
+
+    four = {**PI0_LIBERO_CONFIG, "output_features": {"action": {"type": "ACTION", "shape": [4]}}}
+    with pytest.raises(ProtocolError, match="4-d actions; LeRobot's LIBERO env steps with 7"):
+        check_protocol(config_protocol(four, "libero"), world="libero")
+    feats = dict(PI0_LIBERO_CONFIG["input_features"])
+    feats["observation.image"] = feats.pop("observation.images.image")
+    feats["observation.state"] = {"type": "STATE", "shape": [4]}
+    with pytest.raises(ProtocolError, match="reads camera 'observation.image'.*reads a 4-d state"):
+        check_protocol(config_protocol({**PI0_LIBERO_CONFIG, "input_features": feats}, "libero"), world="libero")
+    mw = config_protocol(PI0_LIBERO_CONFIG, "metaworld")
+    assert mw.action_map == (0, 1, 2, 3) and "no Meta-World evaluation" in check_protocol(mw, world="metaworld")[0]
+
+
+def test_lerobot_inputs_take_each_camera_and_the_env_state():
+    from eventsae.envs.libero import LiberoObservation
+    from eventsae.policies.lerobot.protocol import config_protocol, lerobot_inputs
+
+    proto = config_protocol(PI0_LIBERO_CONFIG, "libero")
+    keys = list(PI0_LIBERO_CONFIG["input_features"])[:2]
+    rng = np.random.default_rng(0)
+    B = 2
+    views = rng.integers(0, 255, (B, 2, 16, 16, 3), dtype=np.uint8)
+    state = rng.normal(size=(B, 8)).astype(np.float32)
+    obs = LiberoObservation(image=np.zeros((B, 8, 8, 3), np.uint8), proprio=np.zeros((B, 4), np.float32),
+                            ee_pos=np.zeros((B, 3), np.float32), gripper=np.zeros(B, np.float32),
+                            obj_pos=np.zeros((B, 3), np.float32), goal_pos=np.zeros((B, 3), np.float32),
+                            success=np.zeros(B, bool), step=0, instruction=["x"] * B, task="turn_on_the_stove",
+                            views=views, state=state, view_keys=tuple(keys))
+    images, st = lerobot_inputs(obs, proto, keys[::-1], 8)  # the policy's order need not be the env's
+    np.testing.assert_allclose(images["observation.images.image"], views[:, 0].transpose(0, 3, 1, 2) / 255.0)
+    np.testing.assert_allclose(images["observation.images.image2"], views[:, 1].transpose(0, 3, 1, 2) / 255.0)
+    assert images["observation.images.image"].dtype == np.float32
+    np.testing.assert_array_equal(st, state)
+    with pytest.raises(ValueError, match="the env's state is 8-d, the policy reads 4"):
+        lerobot_inputs(obs, proto, keys, 4)
+    obs.view_keys = (keys[0],)
+    with pytest.raises(ValueError, match="no view for 'observation.images.image2' \\(camera robot0_eye_in_hand"):
+        lerobot_inputs(obs, proto, keys, 8)
+    mw_images, mw_state = lerobot_inputs(obs, config_protocol(PI0_LIBERO_CONFIG, "metaworld"), keys, 8)
+    assert set(mw_images) == set(keys) and mw_state is not None and mw_state.shape == (B, 8)  # proprio, zero-padded
