@@ -172,8 +172,11 @@ class StepLog:
             self.line(kind="episode", episode=ep_id, status="incomplete", error=(
                 "the server stopped before this episode was written (killed, or its write failed); its requests "
                 "are in this log, its rows are not in rollouts/"))
-            log.warning("serve: episode %d of the previous server was never written (marked incomplete in %s)",
-                        ep_id, self.layout.serve_requests)
+        if self.resumed.incomplete:
+            ids = self.resumed.incomplete
+            log.warning("serve: %d episode(s) of the previous server were never written (%s%s); marked incomplete in "
+                        "%s", len(ids), ", ".join(map(str, ids[:10])), ", ..." if len(ids) > 10 else "",
+                        self.layout.serve_requests)
 
     # -- restart ------------------------------------------------------------------------------------
 
