@@ -135,6 +135,56 @@ def test_pipeline_record_sae_codes_rank_zero_out(ckpt, tmp_path):
 def test_a_tiny_type_opens_without_a_folder():
     pol = open_policy("lerobot:smolvla")
     assert pol.sites()[0] == "backbone.blocks.0.hook_resid_post"
+    assert isinstance(pol, LeRobotPolicy) and pol.action_dim == 7 and pol.state_width == 8  # LeRobot's LIBERO layout
+    assert pol.eval_protocol("libero").refusals == ()
+
+
+# --- LeRobot's LIBERO protocol on a model with the features of a LIBERO fine-tune ---
+
+LIBERO_TASK = "turn_on_the_stove"  # libero_goal
+
+
+def _libero_obs(B: int, seed: int = 0, size: int = 64):
+    from eventsae.envs.libero import LiberoObservation
+
+    base = make_obs(B, seed)
+    rng = np.random.default_rng(seed + 1)
+    fields = {f: getattr(base, f) for f in ("image", "proprio", "ee_pos", "gripper", "obj_pos", "goal_pos", "success",
+                                            "step")}
+    return LiberoObservation(**fields, instruction=["turn on the stove"] * B, task=LIBERO_TASK,
+                             views=rng.integers(0, 255, (B, 2, size, size, 3), dtype=np.uint8),
+                             state=rng.normal(size=(B, 8)).astype(np.float32),
+                             view_keys=("observation.images.image", "observation.images.image2"))
+
+
+def test_libero_protocol_feeds_both_cameras_and_the_state_and_sends_7_dims(tmp_path):
+    from eventsae.envs.worlds import policy_action_dim
+    from eventsae.policies.lerobot.tiny import LIBERO_LAYOUT
+
+    folder = write_tiny_smolvla(tmp_path / "tiny-smolvla-libero", seed=4, **LIBERO_LAYOUT)
+    pol = open_policy(f"lerobot:{folder}")
+    assert isinstance(pol, LeRobotPolicy)
+    proto = pol.eval_protocol("libero")
+    assert proto.refusals == () and proto.action_dim == 7 and proto.state == "libero_eef_axisangle_gripper"
+    assert policy_action_dim(pol, "libero") == 7 and policy_action_dim(pol, "metaworld") == 4
+    obs = _libero_obs(2, seed=3)
+    batch = pol.batch(obs)
+    np.testing.assert_allclose(batch["observation.images.image"].numpy(), obs.views[:, 0].transpose(0, 3, 1, 2) / 255.0)
+    np.testing.assert_allclose(batch["observation.images.image2"].numpy(), obs.views[:, 1].transpose(0, 3, 1, 2) / 255.0)
+    np.testing.assert_array_equal(batch["observation.state"].numpy(), obs.state)
+    pol.reset(2, seeds=[0, 1])
+    chunks = pol.sample_chunks(obs, np.arange(2))
+    pol.reset(2, seeds=[0, 1])
+    acts = pol.act(obs)
+    assert acts.shape == (2, 7)
+    np.testing.assert_allclose(acts, np.clip(chunks[:, 0], -1, 1), rtol=1e-6)  # LeRobot sends the action as it is
+    plain = make_obs(2)
+    plain.task = LIBERO_TASK
+    from eventsae.policies.base import PolicyError
+
+    pol.reset(2, seeds=[0, 1])  # empty queues: the next act computes a chunk from the observation
+    with pytest.raises(PolicyError, match="no view for 'observation.images.image'"):
+        pol.act(plain)
 
 
 # --- pi0 / pi0.5: LeRobot's PI0Policy / PI05Policy at tiny sizes (eventsae.policies.lerobot.tiny_pi's shim) ---

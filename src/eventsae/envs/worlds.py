@@ -164,6 +164,13 @@ def spec_protocol(spec: str, world: str) -> EvalProtocol | None:
         from eventsae.policies.lerobot.protocol import folder_protocol as lerobot_folder_protocol
 
         return lerobot_folder_protocol(target, world)
+    if family == "lerobot" and target in ("smolvla", "pi0", "pi05"):  # the tiny types, in LeRobot's LIBERO features
+        from eventsae.policies.lerobot.protocol import lerobot_protocol
+        from eventsae.policies.lerobot.tiny import LIBERO_LAYOUT
+
+        return lerobot_protocol(world, policy_type=target, action_dim=LIBERO_LAYOUT["action_dim"], n_action_steps=2,
+                                visual_keys=LIBERO_LAYOUT["camera_keys"], state_dim=LIBERO_LAYOUT["state_dim"],
+                                name=f"tiny-{target}")
     return None
 
 

@@ -80,7 +80,8 @@ def lerobot_protocol(world: str, *, policy_type: str, action_dim: int, n_action_
                     "dimensions, the env image to every camera and the proprio vector as the state")
     return EvalProtocol(name=f"lerobot-{policy_type}-metaworld", world="metaworld", model_action_dim=action_dim,
                         action_dim=len(amap), action_map=tuple(amap), state="proprio",
-                        actions_per_inference=int(n_action_steps), refusals=tuple(refusals), warnings=tuple(warnings))
+                        actions_per_inference=int(n_action_steps), settle_steps=0, refusals=tuple(refusals),
+                        warnings=tuple(warnings))
 
 
 def config_protocol(cfg: dict[str, Any], world: str, name: str = "") -> EvalProtocol:

@@ -10,6 +10,7 @@ names that folder, which must stay where it was written.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -48,8 +49,11 @@ def write_tiny_smolvlm(folder: Path, words: list[str]) -> Path:
 
 
 def write_tiny_smolvla(folder: str | Path, *, action_dim: int = 4, state_dim: int = 4, image_size: int = 64,
-                       seed: int = 0) -> Path:
-    """A tiny SmolVLA checkpoint folder (and its SmolVLM folder beside it, ``<folder>-vlm``); returns the folder."""
+                       seed: int = 0, camera_keys: Sequence[str] = ("observation.image",)) -> Path:
+    """A tiny SmolVLA checkpoint folder (and its SmolVLM folder beside it, ``<folder>-vlm``); returns the folder.
+
+    ``camera_keys``: its visual inputs (:data:`LIBERO_LAYOUT` gives LeRobot's LIBERO cameras, 7-d actions and the
+    8-d state)."""
     from lerobot.configs.types import FeatureType, PolicyFeature  # pyright: ignore[reportMissingImports]
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig  # pyright: ignore[reportMissingImports]
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # pyright: ignore[reportMissingImports]
@@ -64,7 +68,8 @@ def write_tiny_smolvla(folder: str | Path, *, action_dim: int = 4, state_dim: in
         vlm_model_name=str(vlm), load_vlm_weights=False, num_vlm_layers=4, num_expert_layers=-1,
         self_attn_every_n_layers=2, expert_width_multiplier=0.5, chunk_size=4, n_action_steps=2, num_steps=3,
         resize_imgs_with_padding=(32, 32), max_state_dim=8, max_action_dim=8, tokenizer_max_length=24, device="cpu",
-        input_features={"observation.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)),
+        input_features={**{k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size))
+                           for k in camera_keys},
                         "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))},
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))})
     torch.manual_seed(seed)
@@ -82,4 +87,9 @@ def write_tiny_smolvla(folder: str | Path, *, action_dim: int = 4, state_dim: in
     return folder
 
 
-__all__ = ["write_tiny_smolvla", "write_tiny_smolvlm"]
+LIBERO_LAYOUT = {"action_dim": 7, "state_dim": 8,
+                 "camera_keys": ("observation.images.image", "observation.images.image2")}
+"""The features of a LeRobot LIBERO fine-tune (``eventsae.policies.lerobot.protocol``): 7-d actions, the 8-d state,
+the agent view and the wrist view."""
+
+__all__ = ["LIBERO_LAYOUT", "write_tiny_smolvla", "write_tiny_smolvlm"]

@@ -28,7 +28,7 @@ import re
 import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import torch
 
@@ -119,7 +119,7 @@ def write_tiny_tokenizer(folder: Path) -> tuple[Path, int]:
 
 
 def write_tiny_pi(folder: str | Path, kind: str = "pi0", *, action_dim: int = 4, state_dim: int = 4,
-                  image_size: int = 64, seed: int = 0) -> Path:
+                  image_size: int = 64, seed: int = 0, camera_keys: Sequence[str] = ("observation.image",)) -> Path:
     """A tiny ``pi0`` or ``pi05`` checkpoint folder (config.json, model.safetensors, the processors, the shim's
     sizes, the tokenizer) built with LeRobot's classes under :func:`tiny_pi_shim`; returns the folder."""
     from lerobot.configs.types import FeatureType, PolicyFeature  # pyright: ignore[reportMissingImports]
@@ -138,7 +138,8 @@ def write_tiny_pi(folder: str | Path, kind: str = "pi0", *, action_dim: int = 4,
         paligemma_variant="gemma_2b", action_expert_variant="gemma_300m", dtype=torch.float32, chunk_size=4,
         n_action_steps=2, num_inference_steps=3, max_state_dim=8, max_action_dim=8, image_resolution=(32, 32),
         tokenizer_max_length=16 if kind == "pi0" else 24, text_tokenizer_name=str(tokenizer), device="cpu",
-        input_features={"observation.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)),
+        input_features={**{k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size))
+                           for k in camera_keys},
                         "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))},
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))})
     torch.manual_seed(seed)

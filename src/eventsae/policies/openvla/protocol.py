@@ -83,7 +83,7 @@ def openvla_protocol(world: str, *, model_action_dim: int, name: str = "", cente
         warnings.append(f"{who}: upstream never evaluated OpenVLA on Meta-World; its 7-d actions are mapped to "
                         "Meta-World's 4 with map [0, 1, 2, 6] (rotation dropped, gripper as output)")
     return EvalProtocol(name="openvla-metaworld", world="metaworld", upstream="", model_action_dim=model_action_dim,
-                        action_dim=len(amap), action_map=tuple(amap), unnorm_key=unnorm_key,
+                        action_dim=len(amap), action_map=tuple(amap), unnorm_key=unnorm_key, settle_steps=0,
                         refusals=tuple(refusals), warnings=tuple(warnings))
 
 
