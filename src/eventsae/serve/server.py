@@ -19,7 +19,9 @@ the connection drives (:class:`~eventsae.serve.governor.Arms`), and becomes that
 
 Connections: at most ``max_connections`` at once and ``max_connections_per_client`` from one address; at a limit,
 the connection idle longest (``evict_idle_s`` without a frame, keyless ones first) is closed to admit the new one
-(HTTP 503 when none is idle); a connection without a frame for ``idle_timeout_s`` is closed (1001).
+(HTTP 503 when none is idle); a connection without a frame for ``idle_timeout_s`` is closed (1001). A connection
+holds at most one open episode (``max_episode_mb``) and 2 queued frames beside the one being answered (the socket
+is not read further until they are).
 
 A server restarted on the same run continues its ids (:mod:`eventsae.serve.steplog`) and reuses the generated
 ``serve/api_key``. A write that fails at ``end_episode`` (a full disk) is answered by an error frame and the episode
@@ -221,7 +223,7 @@ class PolicyServer:
         self.engine.start()
         try:
             self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
-                                       max_size=cfg.max_frame_bytes, compression=None, max_queue=4, open_timeout=10,
+                                       max_size=cfg.max_frame_bytes, compression=None, max_queue=2, open_timeout=10,
                                        ping_interval=20, ping_timeout=20, close_timeout=2)
         except OSError as exc:
             await self.engine.stop()
