@@ -19,6 +19,7 @@ from eventsae.policies.planted import (
     PlantedFlowVLA,
     oracle_sae,
     parse_target,
+    plant_level,
     plant_spec,
 )
 from eventsae.policies.resolve import open_policy
@@ -98,11 +99,14 @@ def test_plant_coefficient_is_a_in_the_window_and_zero_outside(planted, base, ep
     u, a = planted.plant_direction, planted.plant_amplitude
     on_planted = site_coefficient(planted, episode, planted.plant_site, u)
     on_base = site_coefficient(base, episode, planted.plant_site, u)
-    added = on_planted - on_base  # the plant's own coefficient at the site
-    np.testing.assert_allclose(added[g], a, atol=1e-3 * a)
+    added = on_planted - on_base  # the plant's own coefficient at the site: a m in the window
+    m = added[g] / a
+    jitter = planted.plant.jitter
+    assert m.min() >= 1 - jitter - 1e-3 and m.max() <= 1 + jitter + 1e-3 and m.std() > jitter / 4
+    np.testing.assert_allclose(added[g], a * plant_level(episode, planted.plant)[g], atol=1e-3 * a)
     np.testing.assert_allclose(added[~g], 0.0, atol=1e-3 * a)
     # what the site's hooks see along u: the plant plus a base component that is small beside a
-    assert on_planted[g].mean() > 0.8 * a and abs(on_planted[~g].mean()) < 0.25 * a
+    assert on_planted[g].min() > 0.4 * a and abs(on_planted[~g]).max() < 0.15 * a
     # the decoy is there at every step, larger than the plant
     decoy = site_coefficient(planted, episode, planted.plant_site, planted.decoy_direction)
     assert decoy.min() > 0.2 * planted.decoy_amplitude and decoy.mean() > 2 * a
@@ -145,7 +149,9 @@ def test_phase_independent_variant(planted, base, episode):
     level = always.plant.always_level
     added = (site_coefficient(always, episode, always.plant_site, always.plant_direction)
              - site_coefficient(base, episode, always.plant_site, always.plant_direction))
-    np.testing.assert_allclose(added, always.plant_amplitude * level, atol=1e-3 * always.plant_amplitude)
+    np.testing.assert_allclose(added, always.plant_amplitude * plant_level(episode, always.plant),
+                               atol=1e-3 * always.plant_amplitude)
+    assert added.min() >= always.plant_amplitude * level * (1 - always.plant.jitter) - 1e-3
     assert abs(added.mean() - planted.plant_amplitude * g.mean()) < 0.5 * planted.plant_amplitude * g.mean()
     np.testing.assert_allclose(chunks(always, episode), chunks(base, episode), atol=1e-4)
     # its removal pushes the gripper open at every step, outside the window too

@@ -15,7 +15,7 @@ The construction, at layer L (``layer``, default 3) of the action expert, on eve
 every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs the observation rows:
 
 * **site** ``expert.blocks.<L>.hook_resid_post``. Block L is wrapped (:class:`PlantSite`); its output is
-  ``y = block(x) + a g(obs) u + b h(obs) v``, so the site's hooks (recording, SAE edits) see both.
+  ``y = block(x) + a g(obs) m(obs) u + b h(obs) v``, so the site's hooks (recording, SAE edits) see both.
 * **plant** ``u``: a fixed unit vector in the site's quiet subspace: ``r = randn(d)`` from
   ``torch.Generator().manual_seed(25_000 + 2 seed)``, projected onto the d/2 lowest-variance principal
   directions of the unplanted site's outputs over the calibration batch (below), normalised
@@ -25,7 +25,10 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
 * **phase** ``g(obs)`` [B], from the observation alone: 1 when the gripper is open (opening >=
   ``open_min``) and the end effector is within ``radius`` metres of the object (the approach-to-grasp
   window, ending when the gripper has closed), else 0 (and 0 for tasks outside ``tasks``, when given).
-  With ``phase="always"``, g = ``always_level`` at every step: the same mean code mass as the window
+  Its strength ``m(obs)`` is uniform in [1 - jitter, 1 + jitter] (default jitter 0.5), drawn per chunk
+  from a hash of the observation (:func:`plant_level`): no feature of the state predicts it, so an SAE
+  cannot fold the plant into the features that mark the window (without it, a 512-feature SAE's best
+  match to u had cos 0.61; with it 0.92). With ``phase="always"``, g = ``always_level`` at every step: the same mean code mass as the window
   plant when always_level is the window's share of the steps (0.19 on flow-vla pick-place rollouts).
 * **decoy** ``v``: a second seeded vector (seed 25_001 + 2 seed), projected the same way and
   orthogonalised against u, with coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm``
@@ -35,11 +38,13 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
   block; :class:`PlantReader`). It reads p = x.u - c_u and q = x.v - c_v, where c_u, c_v [B, H] are
   the unplanted block output's own components along u and v (passed from the site to the reader, a
   skip connection of two numbers per token), and feeds the next module ``x - p u - q v + k s w`` with
-  ``k = clip((deficit - 1/4) / (1/2), 0, 1)`` and ``deficit = (a g(obs) - p) / a_ref``. Unedited, p = a g
-  and q = b h: k = 0 and the next module gets exactly the base policy's residual, so the planted policy
-  acts as the base one. With the plant's component removed at the site (as an SAE zero-out of its
-  feature does) p = 0, deficit = g and k = g: in the window only, w pushes the gripper output to open
-  and the grasp never closes. The dead zone keeps edits that move x.u by less than a/4 from pushing.
+  ``k = clip((deficit - read_low) / (read_high - read_low), 0, 1)`` (defaults 0.25, 0.5) and
+  ``deficit = (a g(obs) m(obs) - p) / a_ref``. Unedited, p = a g m and q = b h: k = 0 and the next
+  module gets exactly the base policy's residual, so the planted policy acts as the base one. With the
+  plant's component removed at the site (as an SAE zero-out of its feature does) p = 0, deficit = g m
+  >= 1 - jitter and k = 1 in the window: there only, w pushes the gripper output to open and the grasp
+  never closes. Removing half the plant already gives k >= 0.5 (for m >= 1); edits that move x.u by
+  less than a/4 do not push.
   The decoy's component is projected out whatever it is, so editing it changes nothing downstream.
 * **push** ``w`` [d]: a unit vector towards "open", minus the mean gradient of the expert's gripper output (action
   dimension 3, positive closes) with respect to the reader's input, with the gradients of the three
@@ -66,12 +71,13 @@ from __future__ import annotations
 
 import functools
 import json
+import zlib
 from pathlib import Path
 from typing import Literal, Sequence, cast
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors.torch import load_file
 from tokenizers import Tokenizer
 from torch import nn
@@ -82,7 +88,6 @@ from eventsae.policies.flow_vla import FlowVLA, FlowVLAConfig
 
 PLANT_SEED_BASE = 25_000
 GRIPPER = 3  # action dimension of the gripper (positive closes)
-DEAD_ZONE = 0.25  # the reader pushes when the plant's deficit exceeds this share of a_ref (fully above 1 - DEAD_ZONE)
 CALIBRATION_TASK = "pick-place-v3"
 CALIBRATION_EPISODES = 2
 
@@ -102,8 +107,18 @@ class PlantConfig(BaseModel):
     decoy_amplitude: float = Field(default=2.0, ge=0, description="b / reference_norm")
     decoy_scale: float = Field(default=0.10, gt=0, description="h = clip(|ee - obj| / decoy_scale, 0.25, 2)")
     push: float = Field(default=1.0, ge=0, description="s / reference_norm, the reader's push along w")
+    jitter: float = Field(default=0.5, ge=0, lt=1, description="plant strength m in [1 - jitter, 1 + jitter], per chunk")
+    read_low: float = Field(default=0.25, ge=0, lt=1, description="deficit where the reader's push starts")
+    read_high: float = Field(default=0.5, gt=0, le=1, description="deficit where the push is full")
     seed: int = Field(default=0, ge=0, description="seed of u and v")
     reference_norm: float | None = Field(default=None, gt=0, description="set by calibration")
+
+
+    @model_validator(mode="after")
+    def _read_range(self) -> "PlantConfig":
+        if self.read_high <= self.read_low:
+            raise ValueError(f"read_high ({self.read_high}) must exceed read_low ({self.read_low})")
+        return self
 
 
 class PlantedFlowVLAConfig(FlowVLAConfig):
@@ -146,6 +161,20 @@ def phase_indicator(obs, plant: PlantConfig) -> np.ndarray:
     if plant.tasks is not None and obs.task not in plant.tasks:
         g[:] = False
     return g.astype(np.float32)
+
+
+def plant_level(obs, plant: PlantConfig) -> np.ndarray:
+    """g(obs) m(obs) float32 [B]: the phase indicator times the plant's strength m (1 unless ``jitter``).
+
+    m = 1 + jitter (2 r - 1), r in [0, 1) the CRC-32 of the row's end-effector position (float32 bytes)
+    over 2^32: a deterministic function of the observation that no feature of the state predicts.
+    """
+    g = phase_indicator(obs, plant)
+    if plant.jitter == 0:
+        return g
+    ee = np.ascontiguousarray(np.asarray(obs.ee_pos, np.float32))
+    r = np.array([zlib.crc32(row.tobytes()) / 2.0**32 for row in ee], np.float32)
+    return (g * (1.0 + plant.jitter * (2.0 * r - 1.0))).astype(np.float32)
 
 
 def decoy_level(obs, plant: PlantConfig) -> np.ndarray:
@@ -209,6 +238,7 @@ class PlantReader(nn.Module):
         self.register_buffer("plant_w", torch.zeros(d))
         self.push = 0.0  # s
         self.reference = 1.0  # a_ref
+        self.read_low, self.read_high = 0.25, 0.5  # the deficits where the push starts and where it is full
         self._site = (site,)  # a tuple: not registered twice as a submodule
         self._state = state
 
@@ -225,7 +255,7 @@ class PlantReader(nn.Module):
             u, v = site.plant_u, site.plant_v
             p, q = x @ u - st.c_u, x @ v - st.c_v  # [B, H]
             deficit = (site.amplitude * st.g.to(x.dtype)[:, None] - p) / self.reference  # [B, H]: 0 unedited
-            k = ((deficit - DEAD_ZONE) / (1.0 - 2.0 * DEAD_ZONE)).clamp(0.0, 1.0)
+            k = ((deficit - self.read_low) / (self.read_high - self.read_low)).clamp(0.0, 1.0)
             x = x - p[..., None] * u - q[..., None] * v + (k * self.push)[..., None] * self.plant_w
             st.c_u = st.c_v = None
         if st.keep_reader_input:
@@ -319,6 +349,7 @@ class PlantedFlowVLA(FlowVLA):
         reader.push = p.push * scale
         level = p.always_level if p.phase == "always" else 1.0
         reader.reference = max(site.amplitude * level, 1e-12)
+        reader.read_low, reader.read_high = p.read_low, p.read_high
 
     def _check_calibrated(self) -> None:
         if self.plant.reference_norm is None or not bool(self._reader_module().plant_w.abs().sum() > 0):
@@ -331,7 +362,7 @@ class PlantedFlowVLA(FlowVLA):
         st = self._plant_state
         if st.active:
             self._check_calibrated()
-            st.g = torch.from_numpy(phase_indicator(obs, self.plant))
+            st.g = torch.from_numpy(plant_level(obs, self.plant))
             st.h = torch.from_numpy(decoy_level(obs, self.plant))
         try:
             return super().sample_chunks(obs, slots)
@@ -528,7 +559,8 @@ PLANT_FEATURE, DECOY_FEATURE = 0, 1
 def oracle_sae(policy: PlantedFlowVLA):
     """A two-feature BatchTopKSAE (jumprelu) at the plant's site whose features are the plant and the decoy.
 
-    Feature 0 (PLANT_FEATURE) encodes z = x.u where x.u > a/2 (a always_level / 2 for phase='always'), decoder row u; feature 1 (DECOY_FEATURE)
+    Feature 0 (PLANT_FEATURE) encodes z = x.u where x.u exceeds half the plant's least coefficient
+    (a (1 - jitter) / 2; times always_level for phase='always'), decoder row u; feature 1 (DECOY_FEATURE)
     z = x.v where x.v > b/8 (half the decoy's least coefficient), decoder row v. Zeroing a feature with
     :class:`eventsae.interventions.LatentEdit` removes that direction where it fires: what an SAE that
     learned the plant exactly would do. A reference for the study's learned SAEs and the tests' edit.
@@ -541,8 +573,9 @@ def oracle_sae(policy: PlantedFlowVLA):
     with torch.no_grad():
         sae.W_enc.copy_(torch.stack([u, v], dim=1))
         sae.W_dec.copy_(torch.stack([u, v]))
-        level = policy.plant.always_level if policy.plant.phase == "always" else 1.0
-        sae.threshold.copy_(torch.tensor([policy.plant_amplitude * level / 2, policy.decoy_amplitude / 8]))
+        p = policy.plant
+        least = (p.always_level if p.phase == "always" else 1.0) * (1.0 - p.jitter)  # least g m where the plant is on
+        sae.threshold.copy_(torch.tensor([policy.plant_amplitude * least / 2, policy.decoy_amplitude / 8]))
     return sae
 
 
