@@ -175,6 +175,7 @@ def test_world_factory_states_and_checks_the_protocol(caplog):
     assert f.keywords["action_dim"] == 7 and f.keywords["protocol"].name == "openvla-libero"
     text = caplog.text
     assert "protocol openvla-libero" in text and "centre crop 0.9" in text and "gripper [0,1]->[-1,+1]" in text
+    assert "the suite's statistics (else <suite>_no_noops)" in text and "7-d env actions via map [0, 1, 2, 3, 4, 5, 6]" in text
     with pytest.raises(ProtocolError, match="4-d"):
         world_env_factory("libero", action_dim=4, protocol=policy_protocol(pol, "libero"))
 

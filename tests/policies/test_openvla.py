@@ -403,3 +403,38 @@ def test_edits_follow_the_policy_device_and_leave_the_sae_where_it_was(fake_cuda
     assert isinstance(router(x.as_subclass(FakeCuda), info), FakeCuda)
     assert not isinstance(sae.W_dec, FakeCuda)  # the SAE passed in stays on the host (stored activations use it)
     assert sae.encode(x).shape == (2, 3, 16)
+
+
+def test_a_llama_sentencepiece_tokenizer_gets_openvlas_prompt_and_space_token(tmp_path):
+    """The released checkpoints' tokenizer is Llama 2's SentencePiece model (``tokenizer.model``): a tiny one trained
+    here on the prompts. predict_action appends id 29871 (``▁``) when the prompt's last id is not it."""
+    import io
+
+    import sentencepiece as spm
+
+    from eventsae.envs.libero_suites import LIBERO_TASKS
+    from eventsae.envs.suites import all_instructions
+
+    texts = [t for v in all_instructions().values() for t in v] + [d for s in LIBERO_TASKS.values() for _, d in s]
+    prompts = [PROMPT.format(instruction=t.lower()) for t in texts]
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(sentence_iterator=iter(prompts * 5), model_writer=buf, vocab_size=700,
+                                   model_type="bpe", character_coverage=1.0, byte_fallback=True, hard_vocab_limit=False,
+                                   unk_id=0, bos_id=1, eos_id=2, pad_id=-1, normalization_rule_name="identity",
+                                   remove_extra_whitespaces=False, minloglevel=2)
+    (tmp_path / "llama.model").write_bytes(buf.getvalue())
+    sp = spm.SentencePieceProcessor(model_proto=buf.getvalue())
+    folder = write_tiny_openvla(tmp_path / "tiny-openvla-llama", action_dim=7, seed=5, norm_key="libero_10_no_noops",
+                                sentencepiece_model=tmp_path / "llama.model")
+    assert (folder / "tokenizer.model").exists() or (folder / "tokenizer.json").exists()
+    pol = open_policy(f"openvla:{folder}")
+    assert isinstance(pol, OpenVLAPolicy)
+    space = sp.piece_to_id("▁")
+    assert pol.space_id == space and pol.vocab == sp.get_piece_size()
+    text = "Put both the alphabet soup and the tomato sauce in the basket"
+    ids = pol.prompt_ids([text])[0]
+    want = [1] + sp.encode(PROMPT.format(instruction=text.lower()))
+    assert want[-1] != space and ids == want + [space]
+    obs = _libero_obs(2, seed=6)
+    acts = pol.act(obs)
+    assert acts.shape == (2, 7) and set(np.unique(acts[:, 6])) <= {-1.0, 1.0}

@@ -101,6 +101,9 @@ class EvalProtocol(BaseModel):
     images: ImagePipeline = ImagePipeline(flip_180=False)
     cameras: dict[str, str] = Field(default_factory=dict, description="policy image input -> env camera (ordered)")
     state: StateLayout = "none"
+    unnorm_by: Literal["statistics", "policy"] = Field(default="statistics", description=(
+        "statistics: the adapter un-normalises with a key of the checkpoint's statistics; policy: the policy's own "
+        "post-processor does"))
     unnorm_key: str | None = None
     unnorm_fallback: str | None = None
     actions_per_inference: int = Field(default=1, gt=0)
@@ -121,9 +124,14 @@ class EvalProtocol(BaseModel):
 
     def describe(self) -> str:
         """One paragraph: every choice of the protocol, for the log before a run."""
-        unnorm = self.unnorm_key or "the suite's key"
-        if self.unnorm_fallback:
-            unnorm += f" (else <key>{self.unnorm_fallback})"
+        if self.unnorm_by == "policy":
+            unnorm = "the policy's own post-processor"
+        elif self.unnorm_key:
+            unnorm = f"statistics {self.unnorm_key!r}"
+        elif self.world == "libero":
+            unnorm = "the suite's statistics" + (f" (else <suite>{self.unnorm_fallback})" if self.unnorm_fallback else "")
+        else:
+            unnorm = "the checkpoint's only statistics"
         cams = ", ".join(f"{k} <- {v}" for k, v in self.cameras.items()) or "the env image"
         return (f"protocol {self.name} ({self.upstream or 'no upstream evaluation'}): {self.model_action_dim}-d model "
                 f"actions -> {self.action_dim}-d env actions via map {list(self.action_map)}; gripper "

@@ -70,7 +70,7 @@ def lerobot_protocol(world: str, *, policy_type: str, action_dim: int, n_action_
                             "axis-angle, gripper qpos)")
         return EvalProtocol(name=f"lerobot-{policy_type}-libero", world="libero", upstream=UPSTREAM_LIBERO,
                             model_action_dim=action_dim, action_dim=len(amap), action_map=tuple(amap),
-                            images=LIBERO_IMAGES, cameras=cameras,
+                            images=LIBERO_IMAGES, cameras=cameras, unnorm_by="policy",
                             state="libero_eef_axisangle_gripper" if state_dim else "none",
                             actions_per_inference=int(n_action_steps), settle_steps=10, refusals=tuple(refusals))
     if world != "metaworld":
@@ -79,7 +79,7 @@ def lerobot_protocol(world: str, *, policy_type: str, action_dim: int, n_action_
     warnings.append(f"{who}: LeRobot has no Meta-World evaluation; eventsae sends the first {len(amap)} action "
                     "dimensions, the env image to every camera and the proprio vector as the state")
     return EvalProtocol(name=f"lerobot-{policy_type}-metaworld", world="metaworld", model_action_dim=action_dim,
-                        action_dim=len(amap), action_map=tuple(amap), state="proprio",
+                        action_dim=len(amap), action_map=tuple(amap), state="proprio", unnorm_by="policy",
                         actions_per_inference=int(n_action_steps), settle_steps=0, refusals=tuple(refusals),
                         warnings=tuple(warnings))
 

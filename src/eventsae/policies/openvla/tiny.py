@@ -66,15 +66,34 @@ def tiny_openvla_config(n_words: int, *, action_dim: int = 4, d_model: int = 32,
     }
 
 
+def llama_tokenizer(sentencepiece_model: str | Path):
+    """The transformers ``LlamaTokenizer`` of a SentencePiece model file (BOS added, as Llama 2's and OpenVLA's)."""
+    import json
+    import shutil
+    import tempfile
+
+    from transformers import AutoTokenizer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(sentencepiece_model, Path(tmp) / "tokenizer.model")
+        (Path(tmp) / "tokenizer_config.json").write_text(json.dumps({
+            "tokenizer_class": "LlamaTokenizer", "bos_token": "<s>", "eos_token": "</s>", "unk_token": "<unk>",
+            "add_bos_token": True, "add_eos_token": False, "legacy": True}))
+        return AutoTokenizer.from_pretrained(tmp, local_files_only=True)
+
+
 def write_tiny_openvla(folder: str | Path, *, words: list[str] | None = None, action_dim: int = 4, seed: int = 0,
-                       max_shard_bytes: int = 2**16, **sizes) -> Path:
-    """A tiny OpenVLA checkpoint folder (sharded safetensors + index, config.json, tokenizer); returns it."""
+                       max_shard_bytes: int = 2**16, sentencepiece_model: str | Path | None = None, **sizes) -> Path:
+    """A tiny OpenVLA checkpoint folder (sharded safetensors + index, config.json, tokenizer); returns it.
+
+    ``sentencepiece_model``: a SentencePiece model file to use as the Llama tokenizer instead of the word-level one
+    (its last 256 ids are the action tokens, as in Llama 2's 32,000-id vocabulary)."""
     from eventsae.envs.suites import all_instructions
 
     if words is None:
         words = sorted({w for texts in all_instructions().values() for t in texts
                         for w in re.findall(r"\w+|[^\w\s]+", t.lower())})
-    tokenizer = tiny_tokenizer(words)
+    tokenizer = tiny_tokenizer(words) if sentencepiece_model is None else llama_tokenizer(sentencepiece_model)
     n_words = len(tokenizer.get_vocab()) - 256
     cfg = tiny_openvla_config(n_words, action_dim=action_dim, **sizes)
     text = {k: v for k, v in cfg["text_config"].items() if k != "model_type"}
@@ -96,4 +115,4 @@ def write_tiny_openvla(folder: str | Path, *, words: list[str] | None = None, ac
     return folder
 
 
-__all__ = ["tiny_openvla_config", "tiny_tokenizer", "write_tiny_openvla"]
+__all__ = ["llama_tokenizer", "tiny_openvla_config", "tiny_tokenizer", "write_tiny_openvla"]
