@@ -285,7 +285,7 @@ class RankStageConfig(BaseModel):
     sites: list[str] = Field(min_length=1)
     k: int = Field(gt=0)
     w: int = Field(gt=0)
-    edge: Literal["clamp", "drop"]
+    edge: Literal["truncate", "clamp", "drop"]
     seed: int
     heatmap_features: int = Field(ge=0)
     aggregation: dict[str, str] = Field(default_factory=dict, description="site -> aggregation (default: by token set)")

@@ -26,7 +26,7 @@ from eventsae.envs.suites import SuiteName
 from eventsae.envs.worlds import WorldName
 from eventsae.layout import RunLayout
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
-from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
+from eventsae.rundir import LOCK_FILE, RunDirError, completion_problem, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
 
 log = logging.getLogger(__name__)
@@ -351,11 +351,15 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]
     prepare_stage(root, stage_cfg, ignore_keys=("threads",), data=data)
     plan = episode_plan(cfg, tasks)
-    if is_complete(root):
+    if (root / "COMPLETE.json").exists():
         missing = _missing_episodes(run_dir, root, cfg.sites, plan)
-        if not missing:
+        problem = completion_problem(root)
+        if not missing and problem is None:
             log.info("record: %s is complete, skipping", root)
             return read_json(root / "COMPLETE.json")
+        if not missing:  # a file changed under a complete recording: nothing here can tell which rows are right
+            raise RunDirError(f"{problem}: the recording is damaged. Restore the file, or delete {root} and "
+                              f"{RunLayout(run_dir).activations_root} and record again.")
         log.warning("record: %s says complete but %d episodes are missing on disk (%s); recording them again",
                     root, len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
         (root / "COMPLETE.json").unlink()
@@ -379,5 +383,6 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     _record_tasks(run, plan, tasks, env_factory)
     summary = {"episodes": len(plan), "new_episodes": run.n_new, "env_steps_recorded_this_run": run.n_steps,
                "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
-    mark_complete(root, summary)
+    outputs = [p for p in root.iterdir() if p.name not in ("COMPLETE.json", "config.json", LOCK_FILE)]
+    mark_complete(root, summary, outputs=outputs + [site_dir(run_dir, s) for s in cfg.sites])
     return summary

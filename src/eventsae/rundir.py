@@ -226,17 +226,157 @@ def _holds_data(stage_dir: Path, data: Iterable[Path] | None) -> bool:
     return False
 
 
-def mark_complete(stage_dir: Path, summary: dict[str, Any] | None = None) -> None:
-    """Write ``stage_dir/COMPLETE.json``; later runs of the stage skip when it exists. Drops the stage's lock."""
-    atomic_write_json(Path(stage_dir) / "COMPLETE.json", summary or {})
+FINGERPRINTS = "verified"  # the key of COMPLETE.json holding the fingerprints of a stage's outputs and inputs
+_WHOLE = 1 << 16  # files up to this size are hashed whole; larger ones by size, head and tail
+
+
+def fingerprint(path: Path) -> dict[str, Any] | None:
+    """A cheap fingerprint of a file or folder (None when it is not there): for a file its size and a hash of its
+    content (whole up to 64 KiB, else its first and last 64 KiB); for a folder the hash of every file's relative
+    path and fingerprint. It changes when a file is deleted, added, truncated or extended, or when a small file
+    (metadata: zarr.json, meta.json, config files) or the header or tail of a large one changes."""
+    import hashlib
+
+    path = Path(path)
+    if path.is_file():
+        size = path.stat().st_size
+        h = hashlib.sha256()
+        with path.open("rb") as f:
+            if size <= 2 * _WHOLE:
+                h.update(f.read())
+            else:
+                h.update(f.read(_WHOLE))
+                f.seek(size - _WHOLE)
+                h.update(f.read(_WHOLE))
+        return {"size": size, "sha256": h.hexdigest()[:32]}
+    if path.is_dir():
+        h = hashlib.sha256()
+        entries: dict[str, str] = {}
+        size = 0
+        for sub in sorted(q for q in path.rglob("*") if q.is_file() and q.name not in (LOCK_FILE, "COMPLETE.json")):
+            fp = fingerprint(sub)
+            if fp is None:
+                continue
+            rel = sub.relative_to(path).as_posix()
+            entries[rel] = f"{fp['size']}:{fp['sha256']}"
+            h.update(f"{rel}\0{entries[rel]}\n".encode())
+            size += fp["size"]
+        return {"size": size, "files": len(entries), "sha256": h.hexdigest()[:32], "entries": entries}
+    return None
+
+
+def _folder_changes(path: Path, want: dict[str, Any], got: dict[str, Any]) -> str:
+    """The files of folder ``path`` that were deleted, added or changed between two fingerprints (the first few)."""
+    a, b = want.get("entries") or {}, got.get("entries") or {}
+    parts = [f"{path / k} is missing" for k in sorted(set(a) - set(b))]
+    parts += [f"{path / k} changed (size {a[k].split(':')[0]} -> {b[k].split(':')[0]})" for k in sorted(set(a) & set(b))
+              if a[k] != b[k]]
+    parts += [f"{path / k} was added" for k in sorted(set(b) - set(a))]
+    more = f" and {len(parts) - 3} more" if len(parts) > 3 else ""
+    return ", ".join(parts[:3]) + more
+
+
+def _rel(stage_dir: Path, path: Path) -> str:
+    return os.path.relpath(Path(path).absolute(), Path(stage_dir).absolute())
+
+
+def mark_complete(stage_dir: Path, summary: dict[str, Any] | None = None, *, outputs: Iterable[Path] = (),
+                  inputs: Iterable[Path] = ()) -> None:
+    """Write ``stage_dir/COMPLETE.json`` and drop the stage's lock. ``outputs`` (what the stage wrote) and ``inputs``
+    (what it read from other stages) are fingerprinted into the marker (paths relative to ``stage_dir``, so a moved
+    run still verifies): :func:`completion_problem` then calls the stage complete only while all of them match."""
+    summary = dict(summary or {})
+    outs, ins = list(outputs), list(inputs)
+    if outs or ins:
+        missing = [str(p) for p in outs if not Path(p).exists()]
+        if missing:
+            raise RunDirError(f"{stage_dir}: the stage is finishing without its outputs {', '.join(missing)}")
+        summary[FINGERPRINTS] = {"outputs": {_rel(stage_dir, p): fingerprint(p) for p in outs},
+                                 "inputs": {_rel(stage_dir, p): fingerprint(p) for p in ins}}
+    atomic_write_json(Path(stage_dir) / "COMPLETE.json", summary)
     lock = _held.get(_lock_path(stage_dir))
     if lock is not None:
         lock.stage = False
         _release_if_unused(stage_dir)
 
 
+def completion_problem(stage_dir: Path) -> str | None:
+    """Why ``stage_dir`` is not a complete stage (None when it is): no COMPLETE.json, an unreadable one, or an output
+    or input fingerprinted there that is missing or changed since (each named, with the sizes)."""
+    stage_dir = Path(stage_dir)
+    marker = stage_dir / "COMPLETE.json"
+    if not marker.exists():
+        return f"{stage_dir} is not complete (no COMPLETE.json)"
+    try:
+        done = json.loads(marker.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+        return f"{marker} is unreadable ({exc})"
+    prints = done.get(FINGERPRINTS) if isinstance(done, dict) else None
+    if not isinstance(prints, dict):
+        return None  # a stage that fingerprints nothing: the marker alone
+    problems = []
+    for kind in ("outputs", "inputs"):
+        for rel, want in (prints.get(kind) or {}).items():
+            path = (stage_dir / rel).resolve()
+            got = fingerprint(path)
+            if got is None:
+                problems.append(f"{'output' if kind == 'outputs' else 'input'} {path} is missing")
+            elif got != want:
+                what = "output" if kind == "outputs" else "input"
+                if want and "entries" in want and "entries" in got:
+                    problems.append(f"{what} {path} changed since the stage completed: {_folder_changes(path, want, got)}")
+                    continue
+                how = f"size {want.get('size')} -> {got['size']}" if want and want.get("size") != got["size"] else "content"
+                problems.append(f"{what} {path} changed since the stage completed ({how})")
+    return "; ".join(problems) or None
+
+
 def is_complete(stage_dir: Path) -> bool:
-    return (Path(stage_dir) / "COMPLETE.json").exists()
+    """Whether ``stage_dir`` holds a COMPLETE marker whose fingerprinted outputs and inputs all still match."""
+    return completion_problem(stage_dir) is None
+
+
+def require_complete(stage_dir: Path, command: str, *, if_started: bool = False) -> None:
+    """Refuse to run on an upstream stage that is not complete (RunDirError naming it and ``command``, the command
+    that finishes or re-runs it). ``if_started``: only when the stage's folder exists (inputs made outside the
+    pipeline, with no stage folder, pass)."""
+    if if_started and not Path(stage_dir).exists():
+        return
+    problem = completion_problem(stage_dir)
+    if problem is not None:
+        raise RunDirError(f"{problem}; run {command} first")
+
+
+def require_recording(run_dir: Path) -> None:
+    """Refuse to work on a run whose recording was started and not finished (a killed ``eventsae record``): its
+    activations and episodes would be a silent subset. Episodes not made by ``record`` (no rollouts/config.json:
+    a served run, whose episodes keep coming, or a store written directly) pass."""
+    from eventsae.layout import RunLayout
+
+    lay = RunLayout(run_dir)
+    if lay.rollouts_config.exists():
+        require_complete(lay.rollouts, f"`eventsae record --run {run_dir}` (with its original options) to finish it")
+
+
+def reopen_stage(stage_dir: Path, outputs: Iterable[Path] = (), *, force: str | None = None) -> str | None:
+    """For a stage about to run: when ``stage_dir`` has a COMPLETE marker that no longer verifies (or ``force``, the
+    reason it is stale, is given), remove the marker and ``outputs`` (the stage's own products, made from what
+    changed) so the stage runs again from scratch. Returns the reason, or None when there was nothing to reopen."""
+    import shutil
+
+    stage_dir = Path(stage_dir)
+    if not (stage_dir / "COMPLETE.json").exists():
+        return None
+    problem = force or completion_problem(stage_dir)
+    if problem is None:
+        return None
+    for p in map(Path, outputs):
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+    (stage_dir / "COMPLETE.json").unlink()
+    return problem
 
 
 # ---------------------------------------------------------------------------------------

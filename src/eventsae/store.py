@@ -166,22 +166,32 @@ class ActivationStore:
         stop = max(int(m[b"row_stop"]) for m in stops)
         return len(eps), stop
 
-    def _array(self) -> zarr.Array:
-        return zarr.open_array(self.path / "rows.zarr", mode="r")
+    def rows_array(self) -> zarr.Array:
+        """The rows array, cross-checked against meta.json (an edited zarr.json would reinterpret the bytes)."""
+        where = self.path / "rows.zarr"
+        try:
+            arr = zarr.open_array(where, mode="r")
+        except (FileNotFoundError, ValueError, KeyError, TypeError) as exc:
+            raise RunDirError(f"{where} cannot be opened as a zarr array ({exc}); the store is damaged") from exc
+        if str(arr.dtype) != str(self.dtype) or arr.ndim != 2 or int(arr.shape[1]) != self.dim:
+            raise RunDirError(f"{where}/zarr.json says dtype {arr.dtype}, shape {tuple(arr.shape)}, but {self.path}/meta.json "
+                              f"says dtype {self.dtype}, dim {self.dim}: the store's metadata was changed; restore it "
+                              "or record again")
+        return arr
 
     def read(self, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) as float32, shape (stop - start, d)."""
         n = self.n_rows
         if not 0 <= start <= stop <= n:
             raise IndexError(f"{self.path}: rows [{start}, {stop}) outside the committed range [0, {n})")
-        return np.asarray(checked_read(self._array(), self.path / "rows.zarr", slice(start, stop)), dtype=np.float32)
+        return np.asarray(checked_read(self.rows_array(), self.path / "rows.zarr", slice(start, stop)), dtype=np.float32)
 
     def read_rows(self, rows: np.ndarray) -> np.ndarray:
         """Arbitrary rows (sorted or not) as float32, shape (len(rows), d)."""
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size == 0:
             return np.zeros((0, self.dim), np.float32)
-        arr = self._array()
+        arr = self.rows_array()
         order = np.argsort(rows, kind="stable")
         srt = rows[order]
         out = np.empty((rows.size, self.dim), np.float32)

@@ -4,6 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from eventsae import rundir
 from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir, write_codes
 from eventsae.ranking.scoring import (
     RankConfig,
@@ -316,6 +317,10 @@ def test_rank_stage_writes_outputs_and_validates(tmp_path, events_writer):
     with np.load(out / "scores.npz") as f:
         old = {k: f[k] for k in f.files if k != "rate"}
     np.savez(out / "scores.npz", **old)
+    assert not rundir.is_complete(out)  # a changed output: the stage is no longer complete ...
+    marker = json.loads((out / "COMPLETE.json").read_text())
+    marker.pop(rundir.FINGERPRINTS)  # ... unless its marker predates fingerprints, as old rankings' do
+    (out / "COMPLETE.json").write_text(json.dumps(marker))
     before = RankingResult.open(out)
     assert before.rate is None and before.rankings == res.rankings
     with pytest.raises(RunDirError, match="re-run `eventsae rank"):

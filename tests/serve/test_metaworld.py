@@ -58,7 +58,8 @@ def test_replayed_episode_reproduces_actions_and_keyframes(tmp_path, token_vla):
     pd.testing.assert_frame_equal(got[cols], want[cols])
     run_events(tmp_path / "served")  # the events stage reads the served frames as it reads recorded ones
     clusters = pd.read_parquet(RunLayout(tmp_path / "served").clusters)
-    assert sorted(clusters["t"].tolist()) == sorted(want["t"].tolist())
+    # every keyframe but the episode's last step (AWE's forced endpoint, never an event) is an event
+    assert sorted(clusters["t"].tolist()) == sorted(want.loc[~want["endpoint"].astype(bool), "t"].tolist())
 
 
 def test_openpi_client_drives_metaworld_with_a_live_zero_out(tmp_path, token_vla):

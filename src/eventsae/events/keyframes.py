@@ -804,17 +804,21 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
 
     from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, reopen_stage, require_recording
 
     config = config or KeyframesConfig()
     run_dir = Path(run_dir)
     sdir = RunLayout(run_dir).events_stage("keyframes")
     out = RunLayout(run_dir).keyframes
     rollouts = Rollouts.open(run_dir)  # refuses a run without recorded rollouts before anything is written
+    require_recording(run_dir)
     prepare_stage(sdir, config.model_dump())
     if is_complete(sdir) and out.exists():
         log.info("keyframes: %s is complete, skipping", out)
         return out
+    reopened = reopen_stage(sdir, [out])
+    if reopened:
+        log.warning("keyframes: computed again: %s", reopened)
     steps = rollouts.steps()
     rows: list[dict] = []
     failures: list[dict] = []
@@ -848,7 +852,7 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
         "endpoints": n_end, "keyframes_without_endpoint": n_kin,
         "keyframes_per_rollout_without_endpoint": n_kin / max(n_eps, 1),
         "gripper_keyframes": n_grip, "failed_episodes": [f["episode"] for f in failures],
-    })
+    }, outputs=[out], inputs=[RunLayout(run_dir).episodes])
     log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout; %.2f without the episode's last step, "
              "%d at gripper changes) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), n_kin / max(n_eps, 1), n_grip, out)
     return out

@@ -89,6 +89,7 @@ _EVENT_COLUMNS = ["episode", "task", "instruction", "success", "t", "rank", "T",
 
 def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, Any]:
     """Run the ``events`` stage on a run directory; returns the completion summary."""
+    from eventsae import rundir
     from eventsae.events.encoders import make_encoder
     from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
@@ -101,10 +102,14 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     kf_path = lay.keyframes
     if not kf_path.exists():
         raise RunDirError(f"{kf_path} does not exist; run `eventsae keyframes --run {run_dir}` first")
+    rundir.require_complete(lay.events_stage("keyframes"), f"`eventsae keyframes --run {run_dir}`", if_started=True)
     prepare_stage(sdir, config.model_dump(), ignore_keys=("batch_size",))
     if is_complete(sdir):
         log.info("events: %s is complete, skipping", sdir)
         return read_json(sdir / "COMPLETE.json")
+    reopened = rundir.reopen_stage(sdir, [lay.clusters, lay.cluster_table, lay.descriptors, lay.event_stats])
+    if reopened:
+        log.warning("events: clustered again: %s", reopened)
     out = lay.events
     kf_all = _read_keyframes(kf_path, config)
     kf, n_endpoints = _event_keyframes(kf_all, config)
@@ -148,7 +153,8 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
                "terminal_clusters": int(stats["terminal_clusters"]),
                "recurring_near_end": float(stats["recurring_near_end"]),
                "failed_episodes": [f["episode"] for f in failures], "warnings": len(warnings)}
-    mark_complete(sdir, summary)
+    mark_complete(sdir, summary, outputs=[lay.clusters, lay.cluster_table, lay.descriptors, lay.event_stats],
+                  inputs=[kf_path])
     log.info("events: %d events (%.2f per rollout; the paper: %s), %d clusters (%d recurring), %d terminal-step events "
              "-> %s", summary["events"], summary["keyframes_per_rollout"], PAPER_KEYFRAMES_PER_ROLLOUT,
              summary["clusters"], summary["recurring"], summary["terminal_events"], out)

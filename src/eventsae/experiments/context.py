@@ -27,6 +27,15 @@ def load_site_sae(run_dir: str, site: str):
     return load_sae(sae_dir(Path(run_dir), site), site=site)
 
 
+def sae_files(run_dir: Path, site: str) -> list[Path]:
+    """The files of ``<run>/sae/<site>`` that define the SAE (its weights and config)."""
+    from eventsae.sae.files import SAELENS_CFG, SAELENS_WEIGHTS
+    from eventsae.sae.training import sae_dir
+
+    folder = sae_dir(Path(run_dir), site)
+    return [folder / SAELENS_WEIGHTS, folder / SAELENS_CFG]
+
+
 def sae_identity(run_dir: Path, site: str) -> str:
     """``<folder>:<sha256 of its SAE files>``: pins the trial database to the SAE it was run with.
 
@@ -63,18 +72,23 @@ def evaluation_variations(seeds) -> list[int]:
     return [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds]
 
 
-def ensure_codes(run: Path, site: str, agg, dtype: str = "float32", progress: bool = True):
-    """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read)."""
+def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: bool = True):
+    """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read). ``dtype``: of codes
+    computed now (default: that of the codes there, else float32)."""
     from eventsae import rundir
     from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
 
+    rundir.require_recording(run)
     out = codes_dir(run, site, agg)
-    if not rundir.is_complete(out):
-        # a BatchTopKSAE is an SAELike: its W_dec is a Parameter, a Tensor (the protocol's attribute is mutable, so
-        # the checker asks for exactly Tensor); CodesConfig validates the dtype text
-        sae = cast("SAELike", load_site_sae(str(run), site))
-        compute_codes(run, sae, CodesConfig(site=site, aggregation=agg, dtype=dtype),  # pyright: ignore[reportArgumentType]
-                      progress=progress)
+    if dtype is None:
+        stored = rundir.read_json(out / "config.json").get("config", {}) if (out / "config.json").exists() else {}
+        dtype = str(stored.get("dtype", "float32"))
+    # compute_codes skips codes that are complete and were made by this SAE from these activations;
+    # a BatchTopKSAE is an SAELike: its W_dec is a Parameter, a Tensor (the protocol's attribute is mutable, so
+    # the checker asks for exactly Tensor); CodesConfig validates the dtype text
+    sae = cast("SAELike", load_site_sae(str(run), site))
+    compute_codes(run, sae, CodesConfig(site=site, aggregation=agg, dtype=dtype),  # pyright: ignore[reportArgumentType]
+                  progress=progress, inputs=sae_files(run, site))
     return CodesStore(out)
 
 

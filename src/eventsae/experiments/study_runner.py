@@ -132,11 +132,29 @@ def stage_experiments(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console
         ex.executor.close()  # the worker's envs, kept across the experiments
 
 
+def _written(folder: Path) -> list[Path]:
+    """The files an experiment wrote into its folder (its tables, plan and figures)."""
+    if not folder.is_dir():  # an experiment that writes into other folders only (zero_out_streams)
+        return []
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.name not in ("COMPLETE.json", rundir.LOCK_FILE))
+
+
 def run_study_experiments(ex: StudyExperiments, console) -> str:
     """Run every enabled experiment not yet complete; returns the stage's one-line result."""
+    from eventsae.experiments.context import sae_files
+
     results = []
+    lay = RunLayout(ex.sub)
+    # what every experiment reads from the stages before it: a retrained SAE or new rankings make it run again
+    inputs = [p for s in ex.plan.sites for p in (*sae_files(ex.sub, s), lay.rankings(s) / "rankings.json",
+                                                 lay.rankings(s) / "scores.npz")]
+    for s in ex.plan.sites:
+        rundir.require_complete(lay.rankings(s), f"`eventsae rank --run {ex.sub} --site {s}`")
     for name in ex.enabled():
-        d = RunLayout(ex.sub).experiment(name)
+        d = lay.experiment(name)
+        reopened = rundir.reopen_stage(d)
+        if reopened:
+            log.warning("%s: experiment %s runs again: %s", ex.plan.name, name, reopened)
         if rundir.is_complete(d):
             done = rundir.read_json(d / "COMPLETE.json")
             result = f"not run ({done['skipped']})" if "skipped" in done else done.get("result", "done")
@@ -149,11 +167,12 @@ def run_study_experiments(ex: StudyExperiments, console) -> str:
         except ExperimentSkipped as skip:
             log.warning("%s: %s not run: %s", ex.plan.name, name, skip)
             atomic_write_json(d / "SKIPPED.json", {"reason": str(skip)})
-            rundir.mark_complete(d, {"skipped": str(skip)})
+            rundir.mark_complete(d, {"skipped": str(skip)}, outputs=_written(d), inputs=inputs)
             results.append(f"{name}: not run ({skip})")
             continue
         (d / "SKIPPED.json").unlink(missing_ok=True)
-        rundir.mark_complete(d, {"result": msg, "seconds": round(time.perf_counter() - t0, 2)})
+        rundir.mark_complete(d, {"result": msg, "seconds": round(time.perf_counter() - t0, 2)}, outputs=_written(d),
+                             inputs=inputs)
         console.print(f"      {msg}  [dim]({time.perf_counter() - t0:.0f} s)[/]")
         results.append(f"{name}: {msg}")
     head = [r for r in results if r.startswith(("fidelity:", "zero_out:"))]

@@ -48,7 +48,7 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Iterable, Literal
 
 import numpy as np
 import pandas as pd
@@ -264,21 +264,33 @@ def _recorded_lengths(run_dir: Path) -> dict[int, int]:
     return {int(e): int(n) for e, n in zip(table["episode"], table["length"])}
 
 
-def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | None = None, progress: bool = True) -> Path:
+def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | None = None, progress: bool = True,
+                  inputs: Iterable[Path] = ()) -> Path:
     """Encode and aggregate one site's activations; returns the codes folder.
 
     ``out`` overrides the folder (default :func:`codes_dir`), e.g. for raw hidden states
     through :class:`RawActivations`.
 
-    Skips when the folder is already complete with the same config; raises
-    :class:`RunDirError` when it holds another config.
+    Skips when the folder is already complete with the same config and its codes, the activations and ``inputs``
+    (the SAE's files) are those it was made from; codes made from other inputs are removed and computed again.
+    Raises :class:`RunDirError` when the folder holds another config, or the recording is unfinished.
     """
+    rundir.require_recording(run_dir)
     store = ActivationStore.open(site_dir(run_dir, cfg.site))
     check_sae_matches_store(sae, store)
     out = Path(out) if out is not None else codes_dir(run_dir, cfg.site, cfg.aggregation)
+    inputs = [store.path, *inputs]
     config = cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
                                                     "site": (getattr(sae, "metadata", None) or {}).get("site"),
                                                     "fingerprint": sae_fingerprint(sae)}}
+    products = [out / n for n in CODES_OUTPUTS] + [out / "config.json"]
+    reopened = rundir.reopen_stage(out, products)
+    if not reopened and (out / "COMPLETE.json").exists() and (out / "config.json").exists():
+        made_by = rundir.read_json(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
+        if made_by != config["sae"]["fingerprint"]:  # codes of an SAE trained again since (markers of any age)
+            reopened = rundir.reopen_stage(out, products, force=f"they were made by another SAE than {cfg.site}'s")
+    if reopened:
+        log.warning("codes for %s (%s) are computed again: %s", cfg.site, cfg.aggregation.tag, reopened)
     rundir.prepare_stage(out, config, ignore_keys=("read_rows", "encode_batch"))
     if rundir.is_complete(out):
         log.info("codes for %s (%s) are complete; skipping", cfg.site, cfg.aggregation.tag)
@@ -298,7 +310,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
         shutil.rmtree(tmp)
     arr = zarr.create_array(tmp, shape=(n_total, m), chunks=(min(cfg.step_chunk, n_total), min(cfg.feature_chunk, m)),
                             dtype=cfg.dtype, fill_value=0, config=ZARR_CONFIG)
-    rows_arr = zarr.open_array(store.path / "rows.zarr", mode="r")
+    rows_arr = store.rows_array()
     fire_eps = np.zeros(m, np.int32)
     ep_rows, idx_ep, idx_t = [], [], []
     buf: list[np.ndarray] = []
@@ -349,9 +361,12 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     tmp.rename(final)
     summary = {"n_steps": n_total, "n_episodes": len(episodes), "n_features": m, "n_alive": int((fire_eps > 0).sum()),
                "n_rows_dropped": int(ep_df["n_rows_dropped"].sum()), "n_steps_filled": int(ep_df["n_steps_filled"].sum())}  # pyright: ignore[reportArgumentType]
-    rundir.mark_complete(out, summary)
+    rundir.mark_complete(out, summary, outputs=[out / n for n in CODES_OUTPUTS], inputs=inputs)
     log.info("codes %s: %s", cfg.site, summary)
     return out
+
+
+CODES_OUTPUTS = ("codes.zarr", "index.parquet", "episodes.parquet", "features.npz")
 
 
 class CodesStore:

@@ -578,7 +578,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
 
     ``codes`` defaults to ``<run>/codes/<site>/<aggregation tag>`` (see :mod:`eventsae.ranking.codes`).
     """
-    from eventsae.ranking.codes import codes_dir
+    from eventsae.ranking.codes import CODES_OUTPUTS, codes_dir
 
     out = rankings_dir(run_dir, cfg.site)
     if codes is None:
@@ -586,6 +586,14 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         if not rundir.is_complete(cdir):
             raise RunDirError(f"no per-timestep codes at {cdir}: run `eventsae codes --run {run_dir} --site {cfg.site}` first")
         codes = CodesStore(cdir)
+    lay = RunLayout(run_dir)
+    rundir.require_complete(lay.events_stage("events"), f"`eventsae events --run {run_dir}`", if_started=True)
+    # rankings made from other codes or other events (a retrained SAE, events run again) are made again
+    reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, "overlap.md", "stability.csv", "config.json")])
+    if reopened:
+        log.warning("rankings for %s are made again: %s", cfg.site, reopened)
+    inputs = [codes.path / n for n in CODES_OUTPUTS] + [p for p in (lay.clusters, lay.cluster_table, lay.labels)
+                                                         if p.exists()]
     # The codes' own config (SAE fingerprint, aggregation) is part of this stage's config,
     # so rankings of other codes are refused rather than silently reused.
     codes_cfg = rundir.read_json(codes.path / "config.json").get("config", {})
@@ -640,7 +648,8 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
                "n_events_truncated_edge": prep.n_truncated_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
                "codes": str(codes.path)}
-    rundir.mark_complete(out, summary)
+    outputs = [out / n for n in RANK_OUTPUTS] + ([out / "stability.csv"] if cfg.stability_splits > 0 else [])
+    rundir.mark_complete(out, summary, outputs=outputs, inputs=inputs)
     log.info("rankings %s: %s", cfg.site, json.dumps(summary))
     return out
 

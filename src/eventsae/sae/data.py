@@ -25,9 +25,8 @@ from typing import Iterator
 
 import numpy as np
 import pyarrow.parquet as pq
-import zarr
 
-from eventsae.rundir import checked_read
+from eventsae.rundir import RunDirError, checked_read
 from eventsae.store import ActivationStore, episode_file, token_set_columns, token_set_mask
 
 
@@ -78,9 +77,10 @@ class SiteRows:
         arr_path = self.path / "rows.zarr"
         if not arr_path.exists():
             raise SAEDataError(f"{self.path}: activation store of site {store.site} has no rows.zarr (empty store)")
-        self._arr = zarr.open_array(arr_path, mode="r")
-        if len(self._arr.shape) != 2 or self._arr.shape[1] != self.dim:
-            raise SAEDataError(f"{self.path}: rows.zarr has shape {self._arr.shape}, but meta.json says dim {self.dim}")
+        try:
+            self._arr = store.rows_array()  # shape and dtype cross-checked against meta.json
+        except RunDirError as exc:
+            raise SAEDataError(str(exc)) from exc
         if expected_dim is not None and expected_dim != self.dim:
             raise SAEDataError(f"{self.path}: site {store.site} has dimension {self.dim}, expected {expected_dim}")
         # Reads are aligned to the store's chunks: each read costs about one chunk decode.

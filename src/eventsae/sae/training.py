@@ -32,7 +32,15 @@ import torch
 
 from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
+from eventsae.rundir import (
+    RunDirError,
+    is_complete,
+    mark_complete,
+    prepare_stage,
+    read_json,
+    reopen_stage,
+    require_recording,
+)
 from eventsae.sae.config import ResolvedSAEConfig, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
 from eventsae.sae.model import BatchTopKSAE
@@ -41,6 +49,8 @@ from eventsae.sae.sparse import sparse_step
 log = logging.getLogger("eventsae.sae")
 
 CHECKPOINT = "checkpoint.pt"
+# what a finished SAE folder holds (verified by its COMPLETE marker)
+SAE_OUTPUTS = ("sae_weights.safetensors", "cfg.json", "diagnostics.json", "feature_stats.parquet")
 CHECKPOINT_FORMAT = "eventsae-batchtopk-checkpoint"
 CHECKPOINT_VERSION = 1
 # checkpoint.pt = magic + SHA-256 of the payload + torch.save payload, so damage anywhere is detected.
@@ -344,6 +354,7 @@ def train_site(
         torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)
     run_dir = Path(run_dir)
+    require_recording(run_dir)
     store = open_site(run_dir, site)
     rows = site_rows(store, config)
     try:
@@ -353,6 +364,9 @@ def train_site(
         if is_complete(out):
             log.info("sae %s: complete, skipping", site)
             return read_json(out / "diagnostics.json")
+        reopened = reopen_stage(out, [out / n for n in SAE_OUTPUTS] + [out / CHECKPOINT])
+        if reopened:
+            log.warning("sae %s: training again from scratch: %s", site, reopened)
         if not (out / CHECKPOINT).exists():
             rows.check_heldout()
         with _log_to(out / "train.log"):
@@ -365,7 +379,8 @@ def train_site(
             diagnostics.write_outputs(out, diag, trainer.history)
             log.info("sae %s: FVE %.4f, alive %.3f, L0 %.1f (inference) / %.1f (train), dead %.3f", site, diag["fve"],
                      diag["alive_fraction"], diag["l0_inference"], diag["l0_train"], diag["dead_fraction"])
-        mark_complete(out, {"fve": diag["fve"], "alive_fraction": diag["alive_fraction"], "l0_inference": diag["l0_inference"]})
+        mark_complete(out, {"fve": diag["fve"], "alive_fraction": diag["alive_fraction"], "l0_inference": diag["l0_inference"]},
+                      outputs=[out / n for n in SAE_OUTPUTS], inputs=[store.path])
         return diag
     finally:
         rows.close()

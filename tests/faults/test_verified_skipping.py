@@ -1,0 +1,207 @@
+"""A stage is done only while what it wrote and what it read are those its COMPLETE marker fingerprinted.
+
+Each case damages a copy of the toy sub-run (or a file the case makes) the way a user would (a deleted or
+truncated output, an SAE trained again with another width, a recording left unfinished) and checks that the
+stage runs again, or refuses naming the file and the command, instead of skipping.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eventsae import rundir
+from eventsae.layout import RunLayout
+from eventsae.rundir import RunDirError
+
+SMALL_SAE = dict(d_sae=32, k=2, steps=20, batch_size=64, lr=5e-3, threads=1, checkpoint_every=10, max_eval_rows=2000,
+                 norm_sample_rows=512)
+
+
+# ---------------------------------------------------------------------------------------
+# The marker itself
+
+
+def test_fingerprint_sees_deletion_truncation_and_metadata_edits(tmp_path):
+    d = tmp_path / "store"
+    (d / "chunks").mkdir(parents=True)
+    (d / "zarr.json").write_text(json.dumps({"dtype": "float16"}))
+    (d / "chunks" / "0").write_bytes(np.arange(100_000, dtype=np.float32).tobytes())  # large: head + tail hashed
+    fp = rundir.fingerprint(d)
+    assert fp == rundir.fingerprint(d) and fp["files"] == 2
+    (d / "zarr.json").write_text(json.dumps({"dtype": "int16  "}))  # same size, other content
+    assert rundir.fingerprint(d) != fp
+    (d / "zarr.json").write_text(json.dumps({"dtype": "float16"}))
+    assert rundir.fingerprint(d) == fp
+    with (d / "chunks" / "0").open("r+b") as f:
+        f.truncate(1000)
+    assert rundir.fingerprint(d)["size"] < fp["size"]
+    assert rundir.fingerprint(tmp_path / "nothing") is None
+
+
+def test_marker_verifies_outputs_and_inputs_and_names_what_changed(tmp_path):
+    stage, upstream = tmp_path / "stage", tmp_path / "up.parquet"
+    stage.mkdir()
+    upstream.write_bytes(b"x" * 50)
+    (stage / "out.bin").write_bytes(b"y" * 50)
+    rundir.mark_complete(stage, {"n": 1}, outputs=[stage / "out.bin"], inputs=[upstream])
+    assert rundir.is_complete(stage) and json.loads((stage / "COMPLETE.json").read_text())["n"] == 1
+    upstream.write_bytes(b"x" * 49)
+    assert rundir.completion_problem(stage) == f"input {upstream.resolve()} changed since the stage completed (size 50 -> 49)"
+    upstream.write_bytes(b"x" * 50)
+    (stage / "out.bin").unlink()
+    assert "output" in rundir.completion_problem(stage) and "out.bin is missing" in rundir.completion_problem(stage)
+    with pytest.raises(RunDirError, match=r"out.bin is missing; run `eventsae thing` first"):
+        rundir.require_complete(stage, "`eventsae thing`")
+    # reopening removes the stale marker and the outputs named, so the stage runs from scratch
+    (stage / "out.bin").write_bytes(b"z")
+    assert "out.bin" in rundir.reopen_stage(stage, [stage / "out.bin"])
+    assert not (stage / "COMPLETE.json").exists() and not (stage / "out.bin").exists()
+    assert rundir.reopen_stage(stage) is None  # nothing to reopen
+    # a stage cannot claim an output it did not write
+    with pytest.raises(RunDirError, match="without its outputs"):
+        rundir.mark_complete(stage, outputs=[stage / "never.bin"])
+
+
+def test_a_moved_run_still_verifies(tmp_path):
+    run = tmp_path / "a"
+    (run / "stage").mkdir(parents=True)
+    (run / "input.txt").write_text("in")
+    (run / "stage" / "out.txt").write_text("out")
+    rundir.mark_complete(run / "stage", outputs=[run / "stage" / "out.txt"], inputs=[run / "input.txt"])
+    shutil.move(run, tmp_path / "b")
+    assert rundir.is_complete(tmp_path / "b" / "stage")
+
+
+# ---------------------------------------------------------------------------------------
+# Stages on the toy sub-run
+
+
+def test_a_truncated_sae_is_trained_again_not_skipped(toy_copy, toy_site, caplog):
+    from eventsae.pipeline import SAEStageConfig, get_stage
+    from eventsae.sae.config import SAETrainConfig
+    from eventsae.sae.training import sae_dir, train_site
+
+    shutil.rmtree(sae_dir(toy_copy, toy_site), ignore_errors=True)
+    cfg = SAETrainConfig(**SMALL_SAE)
+    train_site(toy_copy, toy_site, cfg, progress=False)
+    weights = sae_dir(toy_copy, toy_site) / "sae_weights.safetensors"
+    size = weights.stat().st_size
+    stage = get_stage("sae")
+    stage_cfg = SAEStageConfig(sites=[toy_site], train=cfg)
+    assert stage.is_done(RunLayout(toy_copy), stage_cfg)
+    with weights.open("r+b") as f:
+        f.truncate(size // 2)
+    assert not stage.is_done(RunLayout(toy_copy), stage_cfg)
+    with caplog.at_level(logging.WARNING, logger="eventsae.sae"):
+        train_site(toy_copy, toy_site, cfg, progress=False)
+    assert "training again from scratch" in caplog.text and "sae_weights.safetensors changed" in caplog.text
+    assert weights.stat().st_size == size and stage.is_done(RunLayout(toy_copy), stage_cfg)
+
+
+def test_codes_and_rankings_follow_a_retrained_sae(toy_copy, toy_site):
+    """After the SAE is trained again with another width, codes and rankings are made again from it (they were
+    reused, from the old SAE, before)."""
+    from eventsae.experiments.context import ensure_codes
+    from eventsae.ranking.codes import AggregationConfig
+    from eventsae.ranking.scoring import RankConfig, rank
+    from eventsae.sae.config import SAETrainConfig
+    from eventsae.sae.training import sae_dir, train_site
+
+    agg = AggregationConfig()
+    for d_sae in (32, 48):
+        shutil.rmtree(sae_dir(toy_copy, toy_site), ignore_errors=True)
+        train_site(toy_copy, toy_site, SAETrainConfig(**{**SMALL_SAE, "d_sae": d_sae}), progress=False)
+        codes = ensure_codes(toy_copy, toy_site, agg, progress=False)
+        assert codes.n_features == d_sae
+        assert not rundir.is_complete(RunLayout(toy_copy).rankings(toy_site))  # made from the codes before
+        out = rank(toy_copy, RankConfig(site=toy_site, k=1), codes=codes, progress=False)
+        with np.load(out / "scores.npz") as f:
+            assert f["R_task"].shape == (d_sae,)
+
+
+def test_deleted_ranking_inputs_make_the_ranking_stale(toy_copy, toy_site):
+    lay = RunLayout(toy_copy)
+    assert rundir.is_complete(lay.rankings(toy_site))
+    labels = json.loads(lay.labels.read_text())
+    labels[next(iter(labels))]["phrase"] = "another phrase"
+    lay.labels.write_text(json.dumps(labels))
+    assert "labels.json changed" in rundir.completion_problem(lay.rankings(toy_site))
+
+
+def test_an_unfinished_recording_is_refused_downstream(toy_copy, toy_site):
+    """A killed record leaves no COMPLETE marker: SAE training and codes refuse, naming the command that finishes
+    it (they ran on the episodes there so far, and were later skipped with the rest left out, before)."""
+    from eventsae.events.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.experiments.context import ensure_codes
+    from eventsae.ranking.codes import AggregationConfig
+    from eventsae.sae.config import SAETrainConfig
+    from eventsae.sae.training import train_site
+
+    lay = RunLayout(toy_copy)
+    (lay.rollouts / "COMPLETE.json").unlink()
+    shutil.rmtree(lay.root / "codes")
+    want = rf"{lay.rollouts} is not complete .*eventsae record --run {toy_copy}"
+    with pytest.raises(RunDirError, match=want):
+        train_site(toy_copy, toy_site, SAETrainConfig(**SMALL_SAE), progress=False)
+    with pytest.raises(RunDirError, match=want):
+        ensure_codes(toy_copy, toy_site, AggregationConfig(), progress=False)
+    shutil.rmtree(lay.events_stage("keyframes"))
+    with pytest.raises(RunDirError, match=want):
+        run_keyframes(toy_copy, KeyframesConfig(eta=0.01))
+
+
+def test_record_re_records_a_missing_episode_and_refuses_a_damaged_one(tmp_path, caplog):
+    """A deleted episode is recorded again; a file changed under a complete recording (which rows are right cannot
+    be told) is refused naming the file, instead of being skipped as complete."""
+    import importlib.util
+
+    from eventsae.recording import RecordConfig, record
+
+    spec = importlib.util.spec_from_file_location("policies_conftest_vs", Path(__file__).parents[1] / "policies" / "conftest.py")
+    pol = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pol)
+    ckpt = tmp_path / "tiny-token"
+    pol.tiny_policy("token", seed=1).save(ckpt)
+    run = tmp_path / "run"
+    cfg = RecordConfig(policy=str(ckpt), tasks=["reach-v3"], episodes_per_task=2, batch_size=2, max_steps=6,
+                       sites=["backbone.blocks.1.hook_resid_post"])
+    record(run, cfg)
+    lay = RunLayout(run)
+    assert rundir.is_complete(lay.rollouts)
+    first = sorted(lay.episodes.glob("*.parquet"))[0]
+    good = first.read_bytes()
+    first.unlink()
+    with caplog.at_level(logging.WARNING, logger="eventsae"):
+        record(run, cfg)
+    assert "recording them again" in caplog.text and first.exists() and rundir.is_complete(lay.rollouts)
+    first.write_bytes(good[: len(good) - 9])
+    assert not rundir.is_complete(lay.rollouts)
+    with pytest.raises(RunDirError, match=rf"changed since the stage completed: {first} changed \(size \d+ -> \d+\).*the "
+                                          "recording is damaged"):
+        record(run, cfg)
+    first.write_bytes(good)  # restored: complete again
+    assert rundir.is_complete(lay.rollouts)
+
+
+def test_store_metadata_is_cross_checked_against_meta_json(toy_copy, toy_site):
+    """rows.zarr/zarr.json edited from float32 to int32 (same width: the bytes would be reinterpreted): reads, codes
+    and SAE training refuse, naming both files (they ran on the reinterpreted bits before)."""
+    from eventsae.sae.data import SAEDataError, SiteRows
+    from eventsae.store import ActivationStore, site_dir
+
+    zjson = site_dir(toy_copy, toy_site) / "rows.zarr" / "zarr.json"
+    meta = json.loads(zjson.read_text())
+    assert meta["data_type"] == "float32"
+    meta["data_type"] = "int32"
+    zjson.write_text(json.dumps(meta))
+    store = ActivationStore.open(site_dir(toy_copy, toy_site))
+    with pytest.raises(RunDirError, match=r"zarr.json says dtype int32.*meta.json says dtype float32"):
+        store.read(0, 4)
+    with pytest.raises(SAEDataError, match="metadata was changed"):
+        SiteRows(store)
