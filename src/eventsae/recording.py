@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from eventsae.envs.suites import SuiteName
 from eventsae.envs.worlds import WorldName
 from eventsae.layout import RunLayout
+from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, Seed
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import LOCK_FILE, RunDirError, completion_problem, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
@@ -43,15 +44,15 @@ class RecordConfig(BaseModel):
     world: WorldName = Field(default="metaworld", description="Simulated world: metaworld or libero (eventsae.envs.worlds)")
     suite: SuiteName = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
-    episodes_per_task: int = Field(10, gt=0)
+    episodes_per_task: int = Field(10, gt=0, le=MAX_EPISODES_PER_TASK)
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
     token_kinds: list[str] | None = Field(None, description=(
         "Only store rows of these token sets: token kinds or predicts_action (default: all)"))
     activation_dtype: Literal["float16", "float32"] = "float16"
-    batch_size: int = Field(10, gt=0)
-    image_size: int = Field(64, gt=0)
-    seed: int = Field(0, ge=0)
-    max_steps: int | None = Field(None, gt=0, description="Cap on episode length (default: the task's max_steps)")
+    batch_size: int = Field(10, gt=0, le=MAX_BATCH)
+    image_size: int = Field(64, gt=0, le=1024)
+    seed: Seed = 0
+    max_steps: int | None = Field(None, gt=0, le=MAX_EPISODE_STEPS, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
     device: Literal["auto", "cpu", "cuda"] | None = Field(None, description=(
         "Where a real VLA (openvla:, lerobot:) runs; None: auto (CUDA when there is one). Built-ins run on the CPU"))

@@ -41,6 +41,7 @@ from eventsae.experiments.registry import InformedRankingNames, RankingNames, Se
 from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
+from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, MAX_K
 from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
 from eventsae.ranking import RankOptions
 from eventsae.rundir import RunDirError
@@ -64,7 +65,7 @@ class PolicyPlan(BaseModel):
         "recorded sites with an SAE each, the paper's analogue first; the intervention site (zero-out, α sweep, "
         "target/off-target, steering) is the first listed that passes the Hooked SR gate of the fidelity experiment "
         "(refused: a Hooked SR interval wholly below the raw SR's); the others are secondary"))
-    k: int = Field(gt=0, description="top-K features per ranking")
+    k: int = Field(gt=0, le=MAX_K, description="top-K features per ranking")
     aggregation: dict[str, str] = Field(default_factory=dict, description=(
         "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
         "where the site has action-token rows, else mean over all tokens"))
@@ -120,12 +121,12 @@ class PolicyPlan(BaseModel):
 
 class RecordSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    episodes_per_task: int = Field(default=50, gt=0)
-    batch_size: int = Field(default=10, gt=0)
-    image_size: int = Field(default=64, gt=0)
+    episodes_per_task: int = Field(default=50, gt=0, le=MAX_EPISODES_PER_TASK)
+    batch_size: int = Field(default=10, gt=0, le=MAX_BATCH)
+    image_size: int = Field(default=64, gt=0, le=1024)
     activation_dtype: Literal["float16", "float32"] = "float16"
     token_kinds: list[str] | None = None
-    max_steps: int | None = Field(default=None, gt=0)
+    max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
     seed: Seed = 0
 
 
@@ -162,15 +163,16 @@ class ExperimentSettings(BaseModel):
     """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    episodes_per_task: int = Field(default=50, gt=0, description="episode seeds per task, shared by every condition")
+    episodes_per_task: int = Field(default=50, gt=0, le=MAX_EPISODES_PER_TASK,
+                                   description="episode seeds per task, shared by every condition")
     tasks: list[str] | None = Field(default=None, description="tasks of the closed-loop trials (default: every recorded task)")
     seed_base: Seed = 0
-    batch_size: int = Field(default=10, gt=0, description="trials of one condition on one task per batch")
+    batch_size: int = Field(default=10, gt=0, le=MAX_BATCH, description="trials of one condition on one task per batch")
     group_rows: int | None = Field(default=None, gt=0, description=(
         "env rows stepped together: batches of several conditions on one task share the env thread and the policy's "
         "forwards (default: 2 x batch_size, run as two pipelined halves on two or more cores; docs/benchmarks.md "
         "'Closed-loop trials against the simulator alone')"))
-    max_steps: int | None = Field(default=None, gt=0)
+    max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
     fidelity: bool = True
     zero_out: bool = True
     matched_controls: InformedRankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean"],

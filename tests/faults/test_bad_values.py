@@ -211,3 +211,26 @@ def test_config_file_value_and_option_are_told_apart(tmp_path, capsys):
                                         "--metric", "taxicab"]), "--metric")
     assert str(conf) not in err
     assert not (tmp_path / "run").exists()
+
+
+# values past the upper bounds (eventsae.limits): refused naming the option and the largest accepted value, before
+# anything runs (they ran past 2 GB until killed, or ended in tracebacks)
+TOO_LARGE = [
+    (["record", "--episodes", "1000000000"], "--episodes", "100000"),
+    (["record", "--seed", "9223372036854775807"], "--seed", "2147483647"),
+    (["record", "--batch-size", "100000"], "--batch-size", "4096"),
+    (["rank", "--site", SITE, "--w", "100000"], "--w", "512"),
+    (["rank", "--site", SITE, "--seed", "9223372036854775807"], "--seed", "2147483647"),
+    (["sae", "train", "--site", SITE, "--d-sae", "2000000000"], "--d-sae", "1048576"),
+    (["evaluate", "zero-out", "--site", SITE, "--seed-base", "9223372036854775807"], "--seed-base", "2147483647"),
+    (["evaluate", "zero-out", "--site", SITE, "--episodes", "1000000000"], "--episodes", "100000"),
+]
+
+
+@pytest.mark.parametrize("argv,option,largest", TOO_LARGE, ids=[" ".join(c[0]) for c in TOO_LARGE])
+def test_a_value_past_its_upper_bound_names_the_largest_accepted(tmp_path, capsys, argv, option, largest):
+    run_dir = tmp_path / "run"
+    argv = argv[:1] + ["--run", str(run_dir)] + argv[1:] if argv[0] not in ("sae", "evaluate") else \
+        argv[:2] + ["--run", str(run_dir)] + argv[2:]
+    _one_line_naming(capsys, run(argv), option, largest)
+    assert not run_dir.exists()

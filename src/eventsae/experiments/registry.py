@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Callable, Mapping, Optional, Sequence
 
-from pydantic import AfterValidator, BaseModel, Field
+from pydantic import AfterValidator, BaseModel
+
+from eventsae.limits import Seed  # re-exported: configs take their seeds from here
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -64,7 +66,6 @@ def _known_token_set(kind: str | None) -> str | None:
 RankingNames = Annotated[list[str], AfterValidator(_known_rankings)]  # names of eventsae.ranking.RANKINGS
 InformedRankingNames = Annotated[list[str], AfterValidator(_informed_rankings)]  # of eventsae.ranking.INFORMED_RANKINGS
 TokenSet = Annotated[Optional[str], AfterValidator(_known_token_set)]  # a token kind, predicts_action, or None (all)
-Seed = Annotated[int, Field(ge=0)]  # numpy's generators take no negative seed
 
 
 class ExperimentError(ValueError):

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
 
+from eventsae.limits import Seed
 from eventsae.policies.base import Policy, PolicyConfig, build_policy, policy_config
 from eventsae.policies.common import (
     ImitationBatch,
@@ -49,7 +50,7 @@ class TrainConfig(BaseModel):
     warmup: int = Field(default=200, ge=0)
     shift_pad: int = Field(default=3, ge=0)
     label_sigma_bins: float = Field(default=1.5, ge=0)
-    seed: int = Field(default=0, ge=0)
+    seed: Seed = 0
     threads: int = Field(default=2, gt=0)
     eval_episodes: int = Field(default=20, ge=0, description="held-out episodes per task for the success rates (0 = skip)")
     demo_cache: str | None = None

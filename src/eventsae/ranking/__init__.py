@@ -11,6 +11,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.limits import MAX_WINDOW, Seed
+
 RANKINGS = ("event_aligned", "window_mean", "task_mean", "random_alive")
 RANKING_TITLES = {"event_aligned": "Event-aligned", "window_mean": "Window-mean", "task_mean": "Task-mean",
                   "random_alive": "Random-alive"}
@@ -47,12 +49,12 @@ class RankOptions(BaseModel):
     """The ranking options a user sets (the study's ``rank`` section, ``eventsae rank``'s options)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    w: int = Field(default=5, gt=0, description="window radius")
+    w: int = Field(default=5, gt=0, le=MAX_WINDOW, description="window radius")
     edge: Literal["truncate", "clamp", "drop"] = Field(default="truncate", description=(
         "events whose window runs past an episode edge: truncate (score the in-episode steps only) | clamp (repeat "
         "the edge step) | drop (leave the event out); see eventsae.ranking.scoring"))
     heatmap_features: int = Field(default=30, ge=0, description="columns of the heatmap (top features by R_event)")
-    seed: int = Field(default=0, ge=0, description="seed of the random-alive draw")
+    seed: Seed = Field(default=0, description="seed of the random-alive draw")
 
 
 __all__ = ["DEFAULT_K", "RANKINGS", "RANKING_TITLES", "INFORMED_RANKINGS", "MATCHED_CONTROLS", "CONTROL_TITLES", "RankOptions",

@@ -32,6 +32,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from eventsae.limits import MAX_D_SAE, MAX_K
+
 PAPER_BATCH = 40_000
 PAPER_DEAD_WINDOW = 10_000_000
 
@@ -60,9 +62,9 @@ class SAETrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     preset: Literal["auto", "openvla", "pi05_backbone", "pi05_expert"] = "auto"
-    d_sae: int | None = Field(default=None, gt=0)
-    k: int | None = Field(default=None, gt=0)
-    batch_size: int | None = Field(default=None, gt=0)
+    d_sae: int | None = Field(default=None, gt=0, le=MAX_D_SAE)
+    k: int | None = Field(default=None, gt=0, le=MAX_K)
+    batch_size: int | None = Field(default=None, gt=0, le=1 << 20)
     steps: int | None = Field(default=None, gt=0)
     epochs: float = Field(default=10.0, gt=0)
     lr: float | None = Field(default=None, gt=0)
