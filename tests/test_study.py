@@ -227,6 +227,9 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     for col in ("p_vs_baseline", "p_vs_random_seeds"):
         both = zo[[col, f"{col}_holm"]].dropna()
         assert len(both) and (both[f"{col}_holm"] >= both[col] - 1e-12).all(), col
+    ev = pd.read_csv(run / "report" / "tables" / "event_stats.csv")  # the edge-artefact counts reach the report
+    assert (ev["terminal_events"] == 0).all() and (ev["paper_keyframes_per_rollout"] == "3.9-6.9").all()
+    assert (ev["endpoints_excluded"] > 0).all()
     stab = pd.read_csv(run / "report" / "tables" / "ranking_stability.csv")  # every ranked site's split-half agreement
     assert set(stab["ranking"]) == {"event_aligned", "window_mean", "task_mean"} and stab["agreement"].between(0, 1).all()
     assert set(zip(stab["policy"], stab["site"])) == {(p.name, s) for p in cfg.policies for s in p.sites}

@@ -88,7 +88,8 @@ def rank_cmd(
     k: int = typer.Option(DEFAULT_K, "--k", help="Top-K features per ranking."),
     w: int = typer.Option(_RANK_DEFAULTS["w"], "--w", help="Window radius."),
     aggregation: str = typer.Option("kind_mean:action", help="Token aggregation of the codes (see `eventsae codes`)."),
-    edge: str = typer.Option(_RANK_DEFAULTS["edge"], help="Events near an episode edge: clamp | drop."),
+    edge: str = typer.Option(_RANK_DEFAULTS["edge"], help="Events near an episode edge: truncate (in-episode steps only, "
+                                                              "default) | clamp | drop."),
     seed: int = typer.Option(_RANK_DEFAULTS["seed"], help="Seed of the random-alive draw."),
     heatmap_features: int = typer.Option(_RANK_DEFAULTS["heatmap_features"], help="Columns of the heatmap."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
@@ -98,7 +99,7 @@ def rank_cmd(
     from eventsae.ranking.scoring import RankConfig, rank
 
     agg = _aggregation(aggregation)
-    # RankConfig checks every value (the --edge text: clamp | drop) before the codes are computed
+    # RankConfig checks every value (the --edge text: truncate | clamp | drop) before the codes are computed
     cfg = build(RankConfig, {"site": site, "k": k, "w": w, "aggregation": agg, "edge": edge, "seed": seed,
                              "heatmap_features": heatmap_features})
     codes = ensure_codes(run, site, agg, progress=progress)

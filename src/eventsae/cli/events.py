@@ -28,7 +28,8 @@ def keyframes_cmd(
     eta: Optional[float] = typer.Option(None, help="AWE error budget in metres (default 0.05)."),
     metric: Optional[str] = typer.Option(None, help="geometric (distance to the segment, default) or time."),
     gripper_waypoints: Optional[bool] = typer.Option(None, "--gripper-waypoints/--no-gripper-waypoints",
-                                                     help="Force waypoints where the gripper command flips (default off)."),
+                                                     help="Force waypoints where the gripper command changes, read with hysteresis "
+                                                          "(default on)."),
     strict: Optional[bool] = typer.Option(None, "--strict/--no-strict", help="Fail on any bad episode."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML/JSON KeyframesConfig."),
 ) -> None:

@@ -219,9 +219,15 @@ def event_stats_table(run: RunData) -> ReportTable | None:
         own = sub.event_stats
         if own is not None and len(own):  # the events stage's own tab:event-stats row
             r = own.iloc[0]
-            rows.append({"policy": sub.label, "suite": r.get("suite", sub.suite), "episodes": int(r["episodes"]),
-                         "keyframes": int(r["keyframes"]), "keyframes_per_rollout": float(r["keyframes_per_rollout"]),
-                         "clusters": int(r["clusters"]), "recurring": int(r["recurring"])})
+            row = {"policy": sub.label, "suite": r.get("suite", sub.suite), "episodes": int(r["episodes"]),
+                   "keyframes": int(r["keyframes"]), "keyframes_per_rollout": float(r["keyframes_per_rollout"]),
+                   "clusters": int(r["clusters"]), "recurring": int(r["recurring"])}
+            # the edge-artefact counts of event_stats.csv (events made before they were counted lack them)
+            for col in ("paper_keyframes_per_rollout", "endpoints_excluded", "terminal_events", "terminal_clusters",
+                        "recurring_near_end"):
+                if col in r.index:
+                    row[col] = r[col]
+            rows.append(row)
             continue
         eps = sub.episodes
         n_eps = len(eps) if eps is not None else (kf["episode"].nunique() if kf is not None else cast(pd.DataFrame, cl)["episode"].nunique())
@@ -242,8 +248,11 @@ def event_stats_table(run: RunData) -> ReportTable | None:
     if not rows:
         return None
     return ReportTable("event_stats", "Keyframes and event clusters", pd.DataFrame(rows), missing=missing, caption=(
-        "AWE keyframes per rollout, task-local event clusters of the suite, and the recurring ones (covering at least "
-        "half of the task's episodes), which feed the rankings."))
+        "AWE keyframes per rollout that can become events (the episode's last step, AWE's forced endpoint, is left "
+        "out: endpoints_excluded), beside the paper's 3.9-6.9; task-local event clusters of the suite, and the "
+        "recurring ones (covering at least half of the task's episodes), which feed the rankings; terminal_events and "
+        "terminal_clusters count events at an episode's last step (0 unless events.terminal = keep), "
+        "recurring_near_end the fraction of recurring events within the ranking window of the end."))
 
 
 def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd.DataFrame], list[str]]:
