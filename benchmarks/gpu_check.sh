@@ -7,8 +7,10 @@
 # Default policy: a tiny random 7-d OpenVLA checkpoint in the released layout, written here (LIBERO statistics
 # under libero_10_no_noops). World: libero when the libero extra is installed (upstream's protocol, 7-d actions),
 # else metaworld (the 7-d -> 4-d map, logged as never evaluated upstream). Timings:
-#   * record_s / record_nosite_s: wall time of the same `eventsae record` command with and without the site
-#     (model load and env build included in both); capture_overhead is their ratio less one;
+#   * act_s / act_with_capture_s: one policy step on a batch of 2 LIBERO / Meta-World observations, without and
+#     with the site captured to host memory (as `eventsae record` stores it), medians of CAPTURE_REPS (8)
+#     interleaved pairs in ABBA order; capture_overhead is their ratio less one (noise on a loaded machine);
+#   * record_cmd_s / record_nosite_cmd_s / zero_out_cmd_s: wall times of the commands, loading included;
 #   * sae_rows_per_s: encode + decode rows of a top-k SAE at d_in -> d_sae (SAE_DIN, SAE_DSAE; default
 #     4096 -> 32768 on CUDA, 1024 -> 8192 on the CPU, where 4096 -> 32768 needs 1 GB of weights), batches of
 #     SAE_ROWS (4096) rows, on the device.
@@ -73,22 +75,55 @@ eventsae evaluate zero-out --run "$OUT/run" --site "$SITE" --world "$WORLD" --ta
   --batch-size 1 --max-steps 3 --rankings event_aligned --k 2 --device "$DEVICE" --no-progress
 t4=$(now)
 
-"$PY" - "$OUT" "$DEVICE" "$WORLD" "$POLICY" "$t0" "$t1" "$t2" "$t3" "$t4" <<'PYCODE'
+"$PY" - "$OUT" "$DEVICE" "$WORLD" "$POLICY" "$SITE" "$TASK" "$t0" "$t1" "$t2" "$t3" "$t4" <<'PYCODE'
 import json, os, sys, time
+import numpy as np
 import torch
-from eventsae.devices import resolve_device
+from eventsae.devices import open_policy_on, resolve_device
+from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
+from eventsae.recording import SiteBuffers
 from eventsae.sae.model import BatchTopKSAE
-out, device, world, policy = sys.argv[1:5]
-t0, t1, t2, t3, t4 = map(float, sys.argv[5:10])
+from eventsae.sites import capture
+out, device, world, policy_spec, site, task = sys.argv[1:7]
+t0, t1, t2, t3, t4 = map(float, sys.argv[7:12])
 dev = resolve_device(device)
+
+def sync():
+    if dev.startswith("cuda"):
+        torch.cuda.synchronize()
+
+# capture overhead, in process: the same observations acted on with and without the site recorded to host memory
+pol = open_policy_on(policy_spec, device)
+env = world_env_factory(world, image_size=64, action_dim=policy_action_dim(pol, world),
+                        protocol=policy_protocol(pol, world))(task, 2)
+try:
+    obs = env.reset([0, 1], [0, 1])
+finally:
+    env.close()
+reps = int(os.environ.get("CAPTURE_REPS", 8))
+def one_act(with_site: bool) -> float:
+    pol.reset(2, seeds=[0, 1])
+    sync()
+    start = time.perf_counter()
+    if with_site:
+        with capture(pol, [site], SiteBuffers([site], None, np.dtype("float16"))):
+            pol.act(obs)
+    else:
+        pol.act(obs)
+    sync()
+    return time.perf_counter() - start
+one_act(False), one_act(True)  # warm-up
+times = {False: [], True: []}
+for i in range(reps):  # interleaved in ABBA order (the first of a pair runs slower), medians
+    for with_site in ((False, True) if i % 2 == 0 else (True, False)):
+        times[with_site].append(one_act(with_site))
+plain, captured = float(np.median(times[False])), float(np.median(times[True]))
+
 d_in = int(os.environ.get("SAE_DIN", 4096 if dev.startswith("cuda") else 1024))
 d_sae = int(os.environ.get("SAE_DSAE", 32768 if dev.startswith("cuda") else 8192))
 rows = int(os.environ.get("SAE_ROWS", 4096))
 sae = BatchTopKSAE(d_in, d_sae, k=64, activation="topk").to(dev).eval()
 x = torch.randn(rows, d_in, device=dev)
-def sync():
-    if dev.startswith("cuda"):
-        torch.cuda.synchronize()
 with torch.inference_mode():
     sae.decode(sae.encode(x)); sync()  # warm-up
     n, start = 0, time.perf_counter()
@@ -97,9 +132,10 @@ with torch.inference_mode():
     sync()
     secs = time.perf_counter() - start
 res = {"device": dev, "gpu": torch.cuda.get_device_name(0) if dev.startswith("cuda") else None, "world": world,
-       "policy": policy, "record_nosite_s": round(t1 - t0, 2), "record_s": round(t2 - t1, 2),
-       "capture_overhead": round((t2 - t1) / max(t1 - t0, 1e-9) - 1.0, 3), "zero_out_s": round(t4 - t3, 2),
-       "sae": f"{d_in} -> {d_sae} (top-64, float32)", "sae_rows_per_s": round(rows * n / secs)}
+       "policy": policy_spec, "site": site, "act_s": round(plain, 4), "act_with_capture_s": round(captured, 4),
+       "capture_overhead": round(captured / plain - 1.0, 3), "record_nosite_cmd_s": round(t1 - t0, 2),
+       "record_cmd_s": round(t2 - t1, 2), "zero_out_cmd_s": round(t4 - t3, 2),
+       "sae": f"{d_in} -> {d_sae} (top-64, float32, {rows} rows a batch)", "sae_rows_per_s": round(rows * n / secs)}
 with open(os.path.join(out, "gpu_check.json"), "w") as f:
     json.dump(res, f, indent=1)
 print(json.dumps(res, indent=1))
