@@ -83,3 +83,39 @@ def test_record_sae_and_evaluate_on_libero_with_the_flow_policy(tmp_path):
     assert engine_env == "libero:image_size=64"
     assert len(trials) >= 4 and set(trials.task) == {TASK}  # baseline and reconstruction, 2 seeds each
     assert (trials.steps == 3).all()
+
+
+@pytest.mark.slow
+def test_a_7d_openvla_records_trains_an_sae_and_zeroes_out_on_libero(tmp_path, caplog):
+    """A tiny 7-d OpenVLA LIBERO fine-tune (the released layout) by upstream's protocol, end to end on CPU:
+    record (7-d actions, gripper ±1) -> SAE -> codes -> rank -> one zero-out trial on LIBERO."""
+    import pandas as pd
+
+    from eventsae.cli import run as cli
+    from eventsae.layout import RunLayout
+    from eventsae.policies.openvla import write_tiny_openvla
+    from eventsae.rollouts import Rollouts
+
+    ckpt = write_tiny_openvla(tmp_path / "tiny-openvla-7d", action_dim=7, seed=3, norm_key="libero_10_no_noops",
+                              q01=[-0.9, -0.8, -0.9, -0.1, -0.1, -0.2, 0.0], q99=[0.9, 0.8, 0.9, 0.1, 0.1, 0.2, 1.0],
+                              mask=[True] * 6 + [False])
+    run, spec = tmp_path / "run", f"openvla:{ckpt}"
+    with caplog.at_level("INFO", logger="eventsae.envs.worlds"):
+        assert _record(run, spec, "--device", "cpu") == 0
+    assert "protocol openvla-libero" in caplog.text and "centre crop 0.9" in caplog.text
+    steps = Rollouts.open(run).steps()
+    act = np.stack(steps.action.to_numpy())
+    assert act.shape == (8, 7) and set(np.unique(act[:, 6])) <= {-1.0, 1.0}  # all 7 dims, the gripper binarised
+    assert cli(["sae", "train", "--run", str(run), "--site", SITE, "--steps", "30", "--batch-size", "64",
+                "--d-sae", "64", "--k", "4", "--no-progress"]) == 0
+    rows = [(int(e), TASK, t, name, True) for e in sorted(steps.episode.unique()) for t, name in ((1, "early"),
+                                                                                                 (3, "late"))]
+    RunLayout(run).clusters.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]).to_parquet(RunLayout(run).clusters,
+                                                                                            index=False)
+    assert cli(["codes", "--run", str(run), "--site", SITE, "--aggregation", "kind_mean:action", "--no-progress"]) == 0
+    assert cli(["rank", "--run", str(run), "--site", SITE, "--k", "2", "--aggregation", "kind_mean:action",
+                "--no-progress"]) == 0
+    assert cli(["evaluate", "zero-out", "--run", str(run), "--site", SITE, "--world", "libero", "--tasks", TASK,
+                "--episodes", "1", "--batch-size", "1", "--max-steps", "3", "--rankings", "event_aligned", "--k", "2",
+                "--device", "cpu", "--no-progress"]) == 0

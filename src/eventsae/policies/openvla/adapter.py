@@ -291,13 +291,14 @@ def load_openvla(folder: str | Path, *, device: str | None = None, dtype: torch.
                  center_crop: bool | None = None) -> OpenVLAPolicy:
     """Open an ``OpenVLAForActionPrediction`` checkpoint folder (config.json, safetensors, tokenizer).
 
-    ``device``: ``cuda``, ``cpu``, ``cuda:<i>`` or ``auto``/None (CUDA when there is one, else the CPU); dtype:
+    ``device``: ``cuda``, ``cpu``, ``cuda:<i>`` or ``auto``; None: :func:`eventsae.devices.requested_device` (the
+    stage's ``--device``, else CUDA when there is one); dtype:
     bfloat16 on CUDA for a bfloat16 checkpoint, else float32. ``unnorm_key`` / ``action_map`` / ``center_crop``
     default to the folder's ``eventsae_adapter.json``, if any; ``dataset_statistics.json`` replaces ``norm_stats``.
     """
     from transformers import AutoTokenizer
 
-    from eventsae.devices import resolve_device
+    from eventsae.devices import requested_device, resolve_device
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -307,7 +308,7 @@ def load_openvla(folder: str | Path, *, device: str | None = None, dtype: torch.
     if unknown:
         raise PolicyError(f"{folder / ADAPTER_FILE}: unknown keys {unknown} (unnorm_key, action_map, center_crop)")
     stats = _read_json(folder / STATS_FILE) if (folder / STATS_FILE).exists() else None
-    dev = resolve_device(device)
+    dev = resolve_device(device) if device is not None else requested_device()
     if dtype is None:
         cfg = _read_json(folder / "config.json") if (folder / "config.json").exists() else {}
         bf16 = str(cfg.get("torch_dtype", cfg.get("dtype", ""))) == "bfloat16"
