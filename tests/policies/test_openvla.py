@@ -438,3 +438,21 @@ def test_a_llama_sentencepiece_tokenizer_gets_openvlas_prompt_and_space_token(tm
     obs = _libero_obs(2, seed=6)
     acts = pol.act(obs)
     assert acts.shape == (2, 7) and set(np.unique(acts[:, 6])) <= {-1.0, 1.0}
+
+
+def test_the_device_option_is_checked_and_reaches_the_adapter(ckpt, tmp_path, capsys):
+    from eventsae import devices
+    from eventsae.cli import run as cli
+
+    with pytest.raises(ValueError, match="device 'gpu'; valid: auto, cpu, cuda"):
+        devices.resolve_device("gpu")
+    with devices.using("cpu"):
+        assert devices.requested_device() == "cpu"
+    pol = devices.open_policy_on(f"openvla:{ckpt}", "cpu")
+    assert isinstance(pol, OpenVLAPolicy) and pol.device.type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="torch sees no CUDA device"):
+            devices.resolve_device("cuda")
+        assert cli(["record", "--run", str(tmp_path / "r"), "--policy", f"openvla:{ckpt}", "--tasks", "reach-v3",
+                    "-n", "1", "--device", "cuda"]) != 0
+        assert "torch sees no CUDA device" in capsys.readouterr().err
