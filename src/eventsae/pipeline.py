@@ -252,7 +252,7 @@ def _events_run(layout: RunLayout, cfg, console) -> StageResult:
 
 def _events_done(layout: RunLayout, cfg) -> bool:
     stage = layout.events_stage("events")
-    return rundir.is_complete(stage) and not rundir.config_differs(stage, cfg.model_dump(), ignore_keys=("batch_size",))
+    return rundir.is_complete(stage) and not rundir.config_differs(stage, cfg.model_dump(), ignore_keys=("batch_size", "skip_damaged"))
 
 
 def _annotate_configure(study: StudyConfig, plan: PolicyPlan):

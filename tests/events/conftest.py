@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from eventsae import rundir
 from eventsae.rollouts import RolloutWriter
 
 # the tests run with --import-mode=importlib: make the helper module importable
@@ -34,6 +35,7 @@ def pick_place_run(tmp_path: Path):
                 e += 1
         if policy is not None:
             (run / "rollouts" / "config.json").write_text(json.dumps({"config": {"policy": policy, "suite": "synthetic"}}))
+            rundir.mark_complete(run / "rollouts", {"episodes": e})  # a finished recording, as `record` leaves it
         return run, truth
 
     return make

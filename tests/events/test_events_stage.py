@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from eventsae import rundir
 from eventsae.events.bundles import clip_indices, strip_indices, write_bundle
 from eventsae.events.clustering import (
     ClusterConfig,
@@ -277,8 +278,13 @@ def test_events_stage_bad_input(pick_place_run, tmp_path):
                   goal)
     run_keyframes(run)
     zarr.open_group(run / "rollouts" / "frames.zarr", mode="a").__delitem__(episode_name(1))
-    summary = run_events(run, EventsConfig(**FAST))
+    # a damaged input refuses the stage, naming the episode, the folder and the option that leaves it out
+    with pytest.raises(RunDirError, match=r"episode 1.*frames.zarr.*--skip-damaged"):
+        run_events(run, EventsConfig(**FAST))
+    assert not (RunLayout(run).events_stage("events") / "COMPLETE.json").exists()
+    summary = run_events(run, EventsConfig(**FAST, skip_damaged=True))  # asked for: left out and listed
     assert summary["failed_episodes"] == [1]
+    assert rundir.is_complete(RunLayout(run).events_stage("events"))
     ev = pd.read_parquet(run / "events" / "clusters.parquet")
     assert 1 not in set(ev.episode) and 100 in set(ev.episode)
     warns = json.loads((RunLayout(run).events_stage("events") / "warnings.json").read_text())["warnings"]

@@ -61,6 +61,8 @@ def events_cmd(
     episodes: Optional[str] = typer.Option(None, help="all (default), success or failure rollouts."),
     bundles: Optional[bool] = typer.Option(None, "--bundles/--no-bundles", help="Write keyframe bundles (default on)."),
     batch_size: Optional[int] = typer.Option(None, help="Frames per encoder call."),
+    skip_damaged: Optional[bool] = typer.Option(None, "--skip-damaged/--no-skip-damaged", help=(
+        "Leave out episodes whose frames cannot be read, listing them (default: refuse, naming the file).")),
 ) -> None:
     """Keyframe bundles, descriptors and task-local event clusters; tab:event-stats and fig:cluster-space."""
     from eventsae.events.encoders import available_encoders
@@ -78,6 +80,7 @@ def events_cmd(
     d.set("episodes", episodes)
     d.set("write_bundles", bundles, "--bundles/--no-bundles")
     d.set("batch_size", batch_size)
+    d.set("skip_damaged", skip_damaged, "--skip-damaged/--no-skip-damaged")
     cfg = d.build(EventsConfig)
     if cfg.encoder.name not in available_encoders():  # checked before the stage writes anything
         msg = f"unknown visual encoder {cfg.encoder.name!r}; registered: {', '.join(available_encoders())}"

@@ -80,6 +80,9 @@ class EventsConfig(BaseModel):
         "the episode's last step (AWE's forced endpoint): exclude it before bundling and clustering, or keep it as an "
         "event (the earlier behaviour)"))
     figure: bool = True
+    skip_damaged: bool = Field(default=False, description=(
+        "leave out episodes whose frames cannot be read (listed as failed_episodes in COMPLETE.json and failures.json) "
+        "instead of refusing the stage, naming the file"))
 
 
 # columns of clusters.parquet, in this order (those the keyframes carry)
@@ -103,7 +106,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     if not kf_path.exists():
         raise RunDirError(f"{kf_path} does not exist; run `eventsae keyframes --run {run_dir}` first")
     rundir.require_complete(lay.events_stage("keyframes"), f"`eventsae keyframes --run {run_dir}`", if_started=True)
-    prepare_stage(sdir, config.model_dump(), ignore_keys=("batch_size",))
+    prepare_stage(sdir, config.model_dump(), ignore_keys=("batch_size", "skip_damaged"))
     if is_complete(sdir):
         log.info("events: %s is complete, skipping", sdir)
         return read_json(sdir / "COMPLETE.json")
@@ -121,6 +124,12 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     strips = _StripPass(run_dir, kf, config, _FrameQueue(encoder, config.batch_size))
     strips.run(rollouts)
     warnings, failures = strips.warnings, strips.failures
+    if failures and not config.skip_damaged:
+        atomic_write_json(sdir / "failures.json", {"failures": failures})
+        more = f" and {len(failures) - 3} more" if len(failures) > 3 else ""
+        raise RunDirError(f"{'; '.join(f['error'] for f in failures[:3])}{more} (under {rollouts.root / 'frames.zarr'}): "
+                          "restore the recording, or run the events stage with --skip-damaged (events.skip_damaged) "
+                          f"to leave {'it' if len(failures) == 1 else 'them'} out")
     if not strips.keep.any():
         atomic_write_json(sdir / "failures.json", {"failures": failures})
         raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / 'failures.json'}")
@@ -154,7 +163,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
                "recurring_near_end": float(stats["recurring_near_end"]),
                "failed_episodes": [f["episode"] for f in failures], "warnings": len(warnings)}
     mark_complete(sdir, summary, outputs=[lay.clusters, lay.cluster_table, lay.descriptors, lay.event_stats],
-                  inputs=[kf_path])
+                  inputs=[kf_path, rollouts.root / "frames.zarr"])  # frames restored later: clustered again
     log.info("events: %d events (%.2f per rollout; the paper: %s), %d clusters (%d recurring), %d terminal-step events "
              "-> %s", summary["events"], summary["keyframes_per_rollout"], PAPER_KEYFRAMES_PER_ROLLOUT,
              summary["clusters"], summary["recurring"], summary["terminal_events"], out)
