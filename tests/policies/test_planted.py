@@ -23,7 +23,7 @@ from eventsae.policies.planted import (
     plant_spec,
 )
 from eventsae.policies.resolve import open_policy
-from eventsae.sites import capture, patch
+from eventsae.sites import capture, patch, resolve_site
 
 TASK = "pick-place-v3"
 
@@ -76,6 +76,8 @@ def window(planted: PlantedFlowVLA, episode: Observation) -> np.ndarray:
 
 def test_spec_names_a_calibrated_planted_policy(planted):
     assert planted.plant_site == "expert.blocks.3.hook_resid_post" and planted.plant_site in planted.sites()
+    for site in planted.sites():  # the wrapped modules keep every site's module path
+        resolve_site(planted, site)
     assert planted.config.name == "flow-vla+plant" and planted.kind == "planted-flow"
     u, v, w = planted.plant_direction, planted.decoy_direction, planted.push_direction
     assert abs(float(u.norm()) - 1) < 1e-5 and abs(float(v.norm()) - 1) < 1e-5 and abs(float(u @ v)) < 1e-5
