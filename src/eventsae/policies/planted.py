@@ -113,7 +113,6 @@ class PlantConfig(BaseModel):
     seed: int = Field(default=0, ge=0, description="seed of u and v")
     reference_norm: float | None = Field(default=None, gt=0, description="set by calibration")
 
-
     @model_validator(mode="after")
     def _read_range(self) -> "PlantConfig":
         if self.read_high <= self.read_low:
@@ -188,7 +187,7 @@ class _PlantState:
 
     def __init__(self) -> None:
         self.active = True  # False: the unplanted base (calibration)
-        self.g: torch.Tensor | None = None  # [B] phase indicator
+        self.g: torch.Tensor | None = None  # [B] phase indicator times the plant's strength, g m
         self.h: torch.Tensor | None = None  # [B] decoy level
         self.c_u: torch.Tensor | None = None  # [B, H] unplanted block output . u
         self.c_v: torch.Tensor | None = None  # [B, H] unplanted block output . v
