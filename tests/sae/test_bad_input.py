@@ -48,7 +48,7 @@ def test_rows_whose_width_does_not_match_the_site(run_dir, make_planted, make_st
     path = _store(run_dir, make_planted, make_store)
     arr = zarr.open_array(path / "rows.zarr", mode="r+")
     arr.resize((arr.shape[0], 17))  # meta.json still says 16
-    with pytest.raises(SAEDataError, match=r"rows.zarr has shape \(3000, 17\), but meta.json says dim 16"):
+    with pytest.raises(SAEDataError, match=r"rows.zarr/zarr.json says dtype float32, shape \(3000, 17\), but .*meta.json says dtype float32, dim 16"):
         train_site(run_dir, site, SAETrainConfig(**SMALL))
 
 

@@ -83,6 +83,8 @@ def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: 
     if dtype is None:
         stored = rundir.read_json(out / "config.json").get("config", {}) if (out / "config.json").exists() else {}
         dtype = str(stored.get("dtype", "float32"))
+    if rundir.is_complete(out) and not any(p.exists() for p in sae_files(run, site)):
+        return CodesStore(out)  # codes of an SAE kept outside the run: nothing here to check them against
     # compute_codes skips codes that are complete and were made by this SAE from these activations;
     # a BatchTopKSAE is an SAELike: its W_dec is a Parameter, a Tensor (the protocol's attribute is mutable, so
     # the checker asks for exactly Tensor); CodesConfig validates the dtype text

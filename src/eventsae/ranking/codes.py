@@ -374,8 +374,9 @@ class CodesStore:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        if not rundir.is_complete(self.path):
-            raise RunDirError(f"{self.path} holds no complete per-timestep codes (no COMPLETE.json)")
+        problem = rundir.completion_problem(self.path)
+        if problem is not None:
+            raise RunDirError(f"{self.path} holds no complete per-timestep codes ({problem})")
         self.array = zarr.open_array(self.path / "codes.zarr", mode="r")
         self.episodes = pq.read_table(self.path / "episodes.parquet").to_pandas()
         with np.load(self.path / "features.npz") as f:

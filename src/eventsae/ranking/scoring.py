@@ -697,8 +697,9 @@ class RankingResult:
     @classmethod
     def open(cls, path: Path) -> "RankingResult":
         path = Path(path)
-        if not rundir.is_complete(path):
-            raise RunDirError(f"{path} holds no complete rankings (no COMPLETE.json)")
+        problem = rundir.completion_problem(path)
+        if problem is not None:
+            raise RunDirError(f"{path} holds no complete rankings ({problem}); run `eventsae rank` on it again")
         meta = rundir.read_json(path / "rankings.json")
         with np.load(path / "scores.npz") as s:
             arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
