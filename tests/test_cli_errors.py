@@ -24,3 +24,28 @@ def test_unknown_token_set_is_refused_before_anything_is_written(tmp_path):
                     "--token-kind", "bogus", "--episodes", "1", "--tasks", "reach-v3")
     assert out.returncode == 2 and "Traceback" not in out.stderr and "--token-kind" in out.stderr
     assert "predicts_action" in out.stderr and not run.exists()
+
+
+def test_ctrl_c_says_what_is_kept_and_how_to_resume(tmp_path, capsys, monkeypatch):
+    """Typer turns KeyboardInterrupt into exit code 130 before the project's handlers: the line must still come."""
+    import eventsae.report as report
+    from eventsae.cli import run
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "build_report", interrupted)
+    (tmp_path / "run").mkdir()
+    assert run(["report", "--run", str(tmp_path / "run")]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "run the same command again to resume" in err
+
+
+def test_report_on_a_file_says_it_is_a_file(tmp_path, capsys):
+    from eventsae.cli import run
+
+    (tmp_path / "f.txt").write_text("x")
+    assert run(["report", "--run", str(tmp_path / "f.txt")]) == 2
+    assert "it is a file" in capsys.readouterr().err
+    assert run(["report", "--run", str(tmp_path / "nowhere")]) == 2
+    assert "it does not exist" in capsys.readouterr().err

@@ -357,7 +357,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
         problem = completion_problem(root)
         if not missing and problem is None:
             log.info("record: %s is complete, skipping", root)
-            return read_json(root / "COMPLETE.json")
+            return {**read_json(root / "COMPLETE.json"), "new_episodes": 0, "env_steps_recorded_this_run": 0}
         if not missing:  # a file changed under a complete recording: nothing here can tell which rows are right
             raise RunDirError(f"{problem}: the recording is damaged. Restore the file, or delete {root} and "
                               f"{RunLayout(run_dir).activations_root} and record again.")

@@ -187,6 +187,7 @@ def test_record_re_records_a_missing_episode_and_refuses_a_damaged_one(tmp_path,
         record(run, cfg)
     first.write_bytes(good)  # restored: complete again
     assert rundir.is_complete(lay.rollouts)
+    assert record(run, cfg)["new_episodes"] == 0  # a skipped record says it recorded nothing (it said "(2 new)")
 
 
 def test_store_metadata_is_cross_checked_against_meta_json(toy_copy, toy_site):

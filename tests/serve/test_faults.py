@@ -354,6 +354,10 @@ def test_control_messages_have_strict_types(serve, token_vla, body, match):
     keyed = Client(srv.uri, api_key=control_key(srv))
     with pytest.raises(RuntimeError, match=match):
         keyed.infer({"eventsae": body})
+    # `eventsae intervene`'s path: one "refused the message" line, not the server's "error: " twice
+    with pytest.raises(ValueError, match=rf"refused the message: (?!error:).*{match}") as refused:
+        send_control(srv.uri, body, api_key=control_key(srv))
+    assert str(refused.value).count("error:") == 0
     assert srv.server.control.current.id == 0
     with pytest.raises(RuntimeError, match="alone"):
         keyed.infer({"eventsae": {"op": "status"}, "image": 1})

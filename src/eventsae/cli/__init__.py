@@ -95,6 +95,10 @@ def describe_error(exc: BaseException) -> tuple[str, int] | None:
     return None
 
 
+INTERRUPTED = ("interrupted: what was written so far is kept, and no stage was marked complete; run the same command "
+               "again to resume")
+
+
 def run(argv: list[str] | None = None) -> int:
     """Run the command line ``argv`` (default: ``sys.argv[1:]``) and return its exit code.
 
@@ -118,7 +122,7 @@ def run(argv: list[str] | None = None) -> int:
         typer.echo("aborted", err=True)
         return 130
     except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
+        typer.echo(INTERRUPTED, err=True)
         return 130
     except Exception as exc:
         described = describe_error(exc)
@@ -127,6 +131,8 @@ def run(argv: list[str] | None = None) -> int:
         message, code = described
         typer.echo(f"error: {' '.join(message.split())}", err=True)
         return code
+    if rv == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130 before the handlers above see it
+        typer.echo(INTERRUPTED, err=True)
     return rv if isinstance(rv, int) else 0
 
 

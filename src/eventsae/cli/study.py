@@ -82,7 +82,8 @@ def register(app: typer.Typer) -> None:
         from eventsae.report import ReportConfig, build_report
 
         if not run.is_dir():  # nothing to report on, and nothing is written
-            raise typer.BadParameter(f"{run} is not a run directory (it does not exist)", param_hint=["--run"])
+            why = "it is a file" if run.exists() else "it does not exist"
+            raise typer.BadParameter(f"{run} is not a run directory ({why})", param_hint=["--run"])
         meta = RunLayout(run).study_config
         fields = rundir.read_json(meta)["config"].get("report", {}) if meta.exists() else {}
         cfg = build(ReportConfig, fields, config_file=meta, file_option=None)

@@ -160,8 +160,8 @@ def send_control(uri: str, message: dict, *, api_key: str | None, timeout: float
                            f"{exc.response.body.decode(errors='replace').strip() if exc.response.body else ''}") from None
     except (WebSocketException, TimeoutError) as exc:
         raise RequestError(f"{uri}: {type(exc).__name__}: {exc}") from None
-    if isinstance(reply, str):
-        raise RequestError(reply)
+    if isinstance(reply, str):  # the server's error frame, "error: ..."
+        raise RequestError(f"{uri} refused the message: {reply.removeprefix('error:').strip()}")
     return unpack(reply)
 
 
