@@ -291,17 +291,23 @@ FLOW_SITES = ["expert.blocks.3.hook_resid_post", "backbone.blocks.1.hook_resid_p
 # (action token 0) and each autoregressive action forward (the paper's OpenVLA rows). "action" rows alone
 # would miss token 0, which no edit could then reach.
 TOKEN_SET = "predicts_action"
-PROFILES = ("quick", "standard", "replicate", "paper")
+PROFILES = ("quick", "standard", "replicate", "control", "paper")
 # The replicate profile: the shipped token VLA (training seed 0) and two more training seeds of its recipe.
 REPLICATE_SEEDS = (1, 2)
 # The paper's claim at the analogue of its site (OpenVLA layer 31: the token VLA's last block), declared up front.
 PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
+# The control profile: the flow VLA with a planted, event-locked circuit (eventsae.policies.planted) and its
+# phase-independent twin, at the plant's site.
+PLANTED = "planted:flow-vla"
+PLANT_SITE = "expert.blocks.3.hook_resid_post"
 
 
 def profile_config(name: str) -> StudyConfig:
     """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes),
     ``replicate`` (the primary contrast on three training seeds of the token VLA, two of them trained in the run;
-    2 CPU cores, about an hour) or ``paper`` (the paper's protocol sizes).
+    2 CPU cores, about an hour), ``control`` (the calibration against a planted circuit: the flow VLA with an
+    event-locked plant and an inert decoy, and its phase-independent twin, which the check is expected to fail;
+    quick sizes at the plant's site) or ``paper`` (the paper's protocol sizes).
 
     Closed-loop trials run on every recorded task (the rankings are suite-level, so their features come from
     every task's clusters). Power, for the two-sided exact McNemar test the tables report, at a baseline SR of 50%
@@ -360,6 +366,20 @@ def profile_config(name: str) -> StudyConfig:
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
                                            probes=False, gallery_features=0,
                                            primary=PRIMARY.model_copy(update={"replicates": labels})),
+        )
+    if name == "control":
+        # the calibration experiment (eventsae.experiments.defs.calibration) on the planted flow VLA and on its twin
+        # whose plant is active at every step; the zero-out gives the rankings' own top-K beside the plant
+        plans = [PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3),
+                 PolicyPlan(policy=f"{PLANTED}?phase=always", label="flow-vla-planted-always", sites=[PLANT_SITE], k=3)]
+        return StudyConfig(
+            profile="control", policies=plans,
+            record=RecordSettings(episodes_per_task=8, batch_size=8),
+            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
+            rank=RankSettings(heatmap_features=20),
+            experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, matched_controls=[], alphas=[],
+                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
+                                           probes=False, gallery_features=0),
         )
     if name == "paper":
         return StudyConfig(

@@ -40,7 +40,10 @@ def register(app: typer.Typer) -> None:
         profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
                                                   "48 pairs per condition), replicate (the primary contrast on three "
                                                   "training seeds of the token VLA, two trained in the run; about an "
-                                                  "hour) or paper (the paper's protocol sizes)."),
+                                                  "hour), control (the calibration panel: the flow VLA with a planted, "
+                                                  "event-locked circuit and an inert decoy, and its phase-independent "
+                                                  "twin, which is expected to fail) or paper (the paper's protocol "
+                                                  "sizes)."),
         config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
                                                            "(a saved <run>/demo/config.json reproduces a run)."),
         stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),

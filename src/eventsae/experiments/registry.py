@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from eventsae.study import ExperimentSettings, PolicyPlan
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
-EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
+EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
                "steering", "hook_sites", "probes", "gallery")
 
 

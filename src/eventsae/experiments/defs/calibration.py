@@ -1,0 +1,300 @@
+"""The study's calibration against a known circuit: does the whole pipeline find a planted, event-locked feature?
+
+It runs on a planted policy (:mod:`eventsae.policies.planted`: ``--policy planted:flow-vla``, or a saved checkpoint
+of kind ``planted-flow``), which carries a plant u (active only in the grasp window, read downstream, so removing
+it breaks the grasp) and an inert high-mass decoy v at one site. In the run's SAE at that site it finds the
+decoder rows closest to u and v (:func:`eventsae.policies.planted.matching_feature`, with their cosines), reads
+their ranks in every ranking of ``rankings/<site>/`` (1-based over the alive features, ties by lower index as
+:func:`eventsae.ranking.scoring.top_k` orders them; random-alive: the position in its draw, else none) and zeroes
+each of them in closed loop on the study's trial engine, on the baseline's own episode seeds (paired; the
+conditions are the zero-out experiment's single-feature edits, so trials either already ran are reused). Beside
+them it gives the zero-out of the event-aligned and task-mean top-K themselves (the zero-out experiment's trials),
+since a magnitude ranking's ΔSR at this site is large too.
+
+The check passes when every criterion of :data:`CRITERIA` holds:
+
+=========================  ===============================================================================
+features_found             the decoder rows matching u and v have |cos| >= ``min_cos`` (the SAE learned them)
+plant_event_aligned_topk   the plant feature is in the event-aligned top-K
+plant_not_task_mean_topk   the plant feature is not in the task-mean top-K
+plant_lowers_sr            its zero-out's ΔSR has a paired 95% interval wholly below 0
+decoy_inert                the decoy's zero-out's ΔSR interval contains 0
+=========================  ===============================================================================
+
+With the plant made phase-independent (``planted:flow-vla?phase=always``) its removal breaks the grasp as much, but
+it is no longer event-locked: the check is expected to fail there (on the event-aligned criterion), and a pass on
+it would mean the event-aligned ranking does not need event alignment to find the plant.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
+
+from eventsae import stats
+from eventsae.experiments.db import TrialDB
+from eventsae.experiments.registry import (
+    ExperimentError,
+    ExperimentPlan,
+    ExperimentSkipped,
+    ExperimentSpec,
+    Seed,
+    TokenSet,
+    register_experiment,
+    study_default,
+)
+from eventsae.experiments.run import run_planned
+from eventsae.experiments.tables import (
+    edit_reach,
+    paired_outcomes,
+    site_rankings,
+    sr_columns,
+    top_ranked,
+    zero_condition,
+)
+from eventsae.experiments.trials import EngineConfig
+from eventsae.ranking import RANKINGS
+from eventsae.ranking.scoring import RankingResult
+
+CRITERIA = {
+    "features_found": "the SAE's decoder rows closest to the plant and the decoy have |cos| >= {min_cos:g}",
+    "plant_event_aligned_topk": "the plant feature is in the event-aligned top-{k}",
+    "plant_not_task_mean_topk": "the plant feature is not in the task-mean top-{k}",
+    "plant_lowers_sr": "the plant's zero-out lowers SR: its paired 95% ΔSR interval lies below 0",
+    "decoy_inert": "the decoy's zero-out is inert: its paired 95% ΔSR interval contains 0",
+}
+ARMS = ("plant", "decoy", "event_aligned", "task_mean")  # the zero-outs: the two features, then the two top-Ks
+
+
+class CalibrationConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    site: str = Field(description="the planted policy's plant site (expert.blocks.<L>.hook_resid_post)")
+    k: int | None = Field(default=None, gt=0, description="top-K of the rank criteria (default: the rankings' K)")
+    min_cos: float = Field(default=0.5, gt=0, le=1, description=(
+        "least |cos| between the plant (decoy) direction and its matching decoder row for the SAE to have learned it"))
+    token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
+    seed: Seed = Field(default=study_default("seed"), description="seed of the top-K mean intervals and the p-values")
+
+
+def is_planted(spec: str | Path) -> bool:
+    """Whether a ``--policy`` value opens a planted policy: ``planted:...``, or a checkpoint folder of kind
+    ``planted-flow`` (read from its config.json, without opening it)."""
+    if str(spec).startswith("planted:"):
+        return True
+    cfg = Path(spec) / "config.json"
+    try:
+        return json.loads(cfg.read_text()).get("policy", {}).get("kind") == "planted-flow"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def feature_ranks(rk: RankingResult, f: int) -> dict[str, float]:
+    """``rank_<ranking>`` of feature ``f`` in every ranking: its 1-based place among the alive features by that
+    ranking's score (ties: lower index first, as top_k), NaN for a dead feature; random-alive (a seeded draw, not a
+    score): its place in the draw, else NaN."""
+    scores = {"event_aligned": rk.R_event, "window_mean": rk.R_window, "task_mean": rk.R_task}
+    alive = np.asarray(rk.alive, bool)
+    out: dict[str, float] = {}
+    for name in RANKINGS:
+        if name in scores:
+            if not alive[f]:
+                out[f"rank_{name}"] = np.nan
+                continue
+            s = np.asarray(scores[name], np.float64)
+            cand = np.flatnonzero(alive)
+            ahead = (s[cand] > s[f]) | ((s[cand] == s[f]) & (cand < f))
+            out[f"rank_{name}"] = float(1 + int(ahead.sum()))
+        else:
+            drawn = list(rk.rankings[name])
+            out[f"rank_{name}"] = float(drawn.index(f) + 1) if f in drawn else np.nan
+    return out
+
+
+def plan_calibration(cfg: CalibrationConfig, engine: EngineConfig, rankings: RankingResult, found: dict) -> ExperimentPlan:
+    """The zero-outs of the plant and decoy features (``found``: plant/decoy feature and cos) and of the event-aligned
+    and task-mean top-K, with the ranks of the two features in the plan's meta."""
+    k = cfg.k or rankings.k
+    ranked = top_ranked(rankings, ["event_aligned", "task_mean"], k)
+    reqs, layout = [], []
+    for arm in ARMS:
+        feats = [found[f"{arm}_feature"]] if arm in ("plant", "decoy") else ranked[arm]
+        for f in feats:
+            c = zero_condition(cfg.site, f, cfg.token_kind)
+            reqs.append(c)
+            layout.append({"arm": arm, "feature": int(f), "condition": c.id})
+    meta: dict[str, Any] = {"site": cfg.site, "k": k, "min_cos": cfg.min_cos, "policy": engine.policy,
+                            "top_k": {n: [int(f) for f in v] for n, v in ranked.items()}}
+    for who in ("plant", "decoy"):
+        meta[f"{who}_feature"], meta[f"{who}_cos"] = int(found[f"{who}_feature"]), float(found[f"{who}_cos"])
+        meta[f"{who}_ranks"] = feature_ranks(rankings, int(found[f"{who}_feature"]))
+    return ExperimentPlan("calibration", reqs, layout, meta)
+
+
+def criteria(row: dict) -> list[dict]:
+    """One entry per criterion of :data:`CRITERIA` (``criterion``, ``requirement``, ``measured``, ``passed``) from a
+    calibration row (the columns of :func:`calibration_row`), then ``overall``: passed when every one passed, its
+    ``measured`` naming those that failed."""
+    k, min_cos = int(row["K"]), float(row["min_cos"])
+
+    def interval(arm: str) -> str:
+        d, lo, hi = (100 * float(row[f"delta_sr_{arm}{s}"]) for s in ("", "_lo", "_hi"))
+        return f"ΔSR {d:+.1f} pp [{lo:+.1f}, {hi:+.1f}]"
+
+    def place(x) -> str:
+        return "dead" if not np.isfinite(float(x)) else f"rank {int(x)}"
+
+    ea, tm = float(row["plant_rank_event_aligned"]), float(row["plant_rank_task_mean"])
+    checks = {
+        "features_found": (min(float(row["plant_cos"]), float(row["decoy_cos"])) >= min_cos,
+                           f"plant feature {int(row['plant_feature'])} |cos| {float(row['plant_cos']):.2f}, decoy feature "
+                           f"{int(row['decoy_feature'])} |cos| {float(row['decoy_cos']):.2f}"),
+        "plant_event_aligned_topk": (bool(np.isfinite(ea) and ea <= k), place(ea)),
+        "plant_not_task_mean_topk": (not (np.isfinite(tm) and tm <= k), place(tm)),
+        "plant_lowers_sr": (float(row["delta_sr_plant_hi"]) < 0, interval("plant")),
+        "decoy_inert": (float(row["delta_sr_decoy_lo"]) <= 0 <= float(row["delta_sr_decoy_hi"]), interval("decoy")),
+    }
+    out = [{"criterion": name, "requirement": CRITERIA[name].format(k=k, min_cos=min_cos), "measured": text,
+            "passed": bool(ok)} for name, (ok, text) in checks.items()]
+    failed = [c["criterion"] for c in out if not c["passed"]]
+    out.append({"criterion": "overall", "requirement": "every criterion above",
+                "measured": "all passed" if not failed else "failed: " + ", ".join(failed), "passed": not failed})
+    return out
+
+
+def verdict(row: dict) -> str:
+    """``pass``, or ``fail: <criteria>`` naming each criterion that failed."""
+    failed = [c["criterion"] for c in criteria(row)[:-1] if not c["passed"]]
+    return "pass" if not failed else "fail: " + ", ".join(failed)
+
+
+def arm_numbers(Y: np.ndarray, base: np.ndarray, seed: int) -> dict:
+    """SR, ΔSR with its paired 95% interval and the two-sided sign-flip p of outcomes Y [K, n] against base [n]
+    (K = 1: Newcombe's paired interval and the exact McNemar test; K > 1: the K-feature mean)."""
+    d = (stats.paired_delta_interval(Y[0], base) if len(Y) == 1
+         else stats.paired_mean_delta_interval(Y, base, seed=seed))
+    return {**sr_columns("sr", Y), **d.as_dict("delta_sr"),
+            "p_vs_baseline": stats.paired_change_pvalue(Y, base, alternative="two-sided", seed=seed)}
+
+
+def calibration_row(meta: dict, arms: dict[str, dict], n: int, baseline_sr: float) -> dict:
+    """The one-row calibration table: the two features (id, cos, rank in every ranking), each arm's SR, ΔSR
+    [lo, hi] and p (``arms``: arm -> :func:`arm_numbers` plus forward_reach), one column per criterion and the
+    verdict."""
+    row: dict[str, Any] = {"site": meta["site"], "policy_spec": meta.get("policy", ""), "K": int(meta["k"]),
+                           "min_cos": float(meta["min_cos"]), "n": int(n), "baseline_sr": float(baseline_sr)}
+    for who in ("plant", "decoy"):
+        row[f"{who}_feature"], row[f"{who}_cos"] = int(meta[f"{who}_feature"]), float(meta[f"{who}_cos"])
+        for name in RANKINGS:
+            row[f"{who}_rank_{name}"] = float(meta[f"{who}_ranks"][f"rank_{name}"])
+    for arm in ARMS:
+        a = arms[arm]
+        for col in ("sr", "delta_sr"):
+            for s in ("", "_lo", "_hi"):
+                row[f"{col}_{arm}{s}"] = float(a[f"{col}{s}"])
+        row[f"p_{arm}"] = float(a["p_vs_baseline"])
+        row[f"forward_reach_{arm}"] = float(a.get("forward_reach", np.nan))
+    for c in criteria(row)[:-1]:
+        row[f"criterion_{c['criterion']}"] = "pass" if c["passed"] else "fail"
+    row["verdict"] = verdict(row)
+    return row
+
+
+def tables_calibration(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
+    trials = db.trials()
+    lay = pd.DataFrame(plan.layout)
+    arms, per_task = {}, []
+    base = np.zeros(0, int)
+    for arm in ARMS:
+        conds = list(lay.loc[lay["arm"] == arm, "condition"])
+        Y, base, keys = paired_outcomes(trials, conds)
+        reach = edit_reach(trials[trials["condition"].isin(conds)])  # pyright: ignore[reportArgumentType]
+        arms[arm] = {**arm_numbers(Y, base, seed), "forward_reach": reach["forward_reach"]}
+        tasks = keys.get_level_values("task").to_numpy()
+        for task in dict.fromkeys(tasks):
+            m = tasks == task
+            per_task.append({"arm": arm, "task": task, "n": int(m.sum()), **sr_columns("baseline_sr", base[m]),
+                             **arm_numbers(Y[:, m], base[m], seed)})
+    row = calibration_row(plan.meta, arms, int(base.size), float(base.mean()))
+    return {"calibration": pd.DataFrame([row]), "calibration_criteria": pd.DataFrame(criteria(row)),
+            "calibration_per_task": pd.DataFrame(per_task)}
+
+
+def _found(run: Path, site: str, policy_spec: str) -> dict:
+    """The plant and decoy features of the run's SAE at ``site`` (matching_feature of the planted directions)."""
+    from eventsae.experiments.context import load_site_sae
+    from eventsae.policies.planted import PlantedFlowVLA, matching_feature
+    from eventsae.policies.resolve import open_policy
+
+    policy = open_policy(policy_spec)
+    if not isinstance(policy, PlantedFlowVLA):
+        raise ExperimentError(f"the calibration needs a planted policy (planted:<flow checkpoint>), got {policy_spec}")
+    if site != policy.plant_site:
+        raise ExperimentError(f"the calibration runs at the plant's site {policy.plant_site}, not at {site}")
+    sae = load_site_sae(str(run), site)
+    out = {}
+    for who, direction in (("plant", policy.plant_direction), ("decoy", policy.decoy_direction)):
+        out[f"{who}_feature"], out[f"{who}_cos"] = matching_feature(sae, direction)
+    return out
+
+
+def _plan(run: Path, cfg: CalibrationConfig, engine: EngineConfig) -> ExperimentPlan:
+    return plan_calibration(cfg, engine, site_rankings(run, cfg.site), _found(run, cfg.site, engine.policy))
+
+
+def summary(row) -> str:
+    """One line: the two features, the plant's ranks, the two ΔSRs and the verdict."""
+    def pp(arm):
+        return (f"{100 * row[f'delta_sr_{arm}']:+.1f} pp [{100 * row[f'delta_sr_{arm}_lo']:+.1f}, "
+                f"{100 * row[f'delta_sr_{arm}_hi']:+.1f}]")
+
+    def rank(x):
+        return "dead" if not np.isfinite(x) else str(int(x))
+
+    return (f"plant f{int(row['plant_feature'])} (cos {row['plant_cos']:.2f}) event-aligned rank "
+            f"{rank(row['plant_rank_event_aligned'])}, task-mean rank {rank(row['plant_rank_task_mean'])} (K "
+            f"{int(row['K'])}), ΔSR {pp('plant')}; decoy f{int(row['decoy_feature'])} (cos {row['decoy_cos']:.2f}) "
+            f"ΔSR {pp('decoy')}: {row['verdict']}")
+
+
+def _study(ex) -> str:
+    site = _open(str(ex.plan.policy)).plant_site
+    if site not in ex.plan.sites:
+        raise ExperimentSkipped(f"the plant's site {site} is not among the recorded sites {ex.plan.sites}")
+    refused = _refused(ex.sub, site)
+    if refused:
+        raise ExperimentSkipped(f"the plant's site {site} fails the Hooked SR gate: {refused}")
+    cfg = CalibrationConfig(site=site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+    return summary(run_planned(SPEC, ex.trials, cfg)[1]["calibration"].iloc[0])
+
+
+def _open(spec: str):
+    from eventsae.policies.planted import PlantedFlowVLA
+    from eventsae.policies.resolve import open_policy
+
+    policy = open_policy(spec)
+    if not isinstance(policy, PlantedFlowVLA):
+        raise ExperimentSkipped(f"{spec} is not a planted policy")
+    return policy
+
+
+def _refused(sub: Path, site: str) -> str | None:
+    """Why the fidelity experiment's Hooked SR gate refused ``site`` (None: not refused, or not run)."""
+    from eventsae import rundir
+    from eventsae.layout import RunLayout
+
+    path = RunLayout(sub).site_choice
+    return rundir.read_json(path).get("refused", {}).get(site) if path.exists() else None
+
+
+SPEC = register_experiment(ExperimentSpec(
+    name="calibration", title="Calibration against a planted circuit: the plant ranked and zeroed beside an inert decoy.",
+    Config=CalibrationConfig, plan=_plan, tables=tables_calibration, seeded_tables=True, study=_study,
+    table_titles={"calibration": "Calibration: the planted feature and the decoy (one row)",
+                  "calibration_criteria": "Calibration: each criterion, then the verdict",
+                  "calibration_per_task": "Calibration: each zero-out per task"},
+    enabled=lambda x, plan: is_planted(plan.policy)))
