@@ -35,7 +35,7 @@ import zarr
 
 from eventsae.io import atomic_write_bytes
 from eventsae.layout import RunLayout
-from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read
+from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read, read_tables
 
 _EP = re.compile(r"^episode_(\d+)\.parquet$")
 STEP_COLUMNS = (
@@ -125,8 +125,9 @@ class Rollouts:
         eps = self.episodes() if episodes is None else episodes
         if not eps:
             raise RunDirError(f"{self.root}: no complete episodes recorded")
-        tables = [pq.read_table(self.root / "episodes" / f"{episode_name(e)}.parquet") for e in eps]
-        return pa.concat_tables(tables).to_pandas().sort_values(["episode", "t"], kind="stable").reset_index(drop=True)
+        paths = [self.root / "episodes" / f"{episode_name(e)}.parquet" for e in eps]
+        table = read_tables(paths, required=("episode", "t", "task"))
+        return table.to_pandas().sort_values(["episode", "t"], kind="stable").reset_index(drop=True)
 
     def episode_table(self) -> pd.DataFrame:
         """One row per episode: episode, task, instruction, variation, seed, length, success."""

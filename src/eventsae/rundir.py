@@ -128,6 +128,49 @@ def read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise RunDirError(f"{path} is not valid JSON ({exc}); the file is corrupt") from exc
+    except UnicodeDecodeError as exc:
+        raise RunDirError(f"{path} is not UTF-8 text ({exc.reason}); the file is corrupt") from exc
+
+
+def read_tables(paths: Iterable[Path], columns: list[str] | None = None, *, required: Iterable[str] = ()):
+    """The parquet files ``paths`` read and concatenated (a pyarrow Table), every failure one RunDirError naming the
+    file: unreadable or truncated, missing a ``required`` (or asked-for) column, or with a schema unlike the first."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tables, first = [], None
+    need = set(required) | set(columns or [])
+    for path in map(Path, paths):
+        try:
+            schema = pq.read_schema(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise RunDirError(f"{path} is not a readable parquet file ({exc}); the file is damaged") from exc
+        missing = sorted(need - set(schema.names))
+        if missing:
+            raise RunDirError(f"{path} lacks the columns {missing} (has {schema.names}); the file is damaged or "
+                              "from another version")
+        try:
+            table = pq.read_table(path, columns=columns)
+        except (OSError, pa.ArrowException) as exc:
+            raise RunDirError(f"{path} is not a readable parquet file ({exc}); the file is damaged") from exc
+        if first is None:
+            first = (path, table.schema)
+        elif not table.schema.equals(first[1], check_metadata=False):
+            diff = sorted({f"{f.name}: {f.type}" for f in table.schema} ^ {f"{f.name}: {f.type}" for f in first[1]})
+            raise RunDirError(f"{path} has another schema than {first[0]} ({', '.join(diff[:4])}); the file is damaged "
+                              "or from another run")
+        tables.append(table)
+    return pa.concat_tables(tables)
+
+
+def read_stage_config(path: Path) -> dict[str, Any]:
+    """A stage's ``config.json``: a mapping whose ``config`` is a mapping (RunDirError naming the file otherwise)."""
+    meta = read_json(path)
+    if not isinstance(meta, dict) or not isinstance(meta.get("config", {}), dict):
+        what = type(meta).__name__ if not isinstance(meta, dict) else "a config that is not a mapping"
+        raise RunDirError(f"{path} holds {what}, not a stage config; restore it, or delete the stage's folder to run it "
+                          "again")
+    return meta
 
 
 def _empty(v: Any) -> bool:
@@ -173,7 +216,7 @@ def prepare_stage(
     meta_path = stage_dir / "config.json"
     ignore = set(ignore_keys)
     if meta_path.exists():
-        meta = read_json(meta_path)
+        meta = read_stage_config(meta_path)
         if meta.get("format_version") != FORMAT_VERSION:
             raise RunDirError(
                 f"{stage_dir} was written by eventsae format version {meta.get('format_version')} "
@@ -211,7 +254,7 @@ def config_differs(stage_dir: Path, config: dict[str, Any], ignore_keys: Iterabl
     if not meta_path.exists():
         return ["<no config.json>"]
     ignore = set(ignore_keys)
-    old = {k: v for k, v in read_json(meta_path).get("config", {}).items() if k not in ignore}
+    old = {k: v for k, v in read_stage_config(meta_path).get("config", {}).items() if k not in ignore}
     new = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignore}
     return diff_keys(old, new)
 

@@ -44,7 +44,7 @@ import zarr
 
 from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.rundir import FORMAT_VERSION, ZARR_CONFIG, RunDirError, checked_read, read_json
+from eventsae.rundir import FORMAT_VERSION, ZARR_CONFIG, RunDirError, checked_read, read_json, read_tables
 
 TOKEN_KINDS = ("image", "text", "state", "action")
 # Token sets a stage can select rows by: a token kind, or every row that predicts an action.
@@ -147,8 +147,7 @@ class ActivationStore:
         eps = self.episodes() if episodes is None else episodes
         if not eps:
             return pd.DataFrame({c: pd.Series(dtype="int64") for c in (columns or INDEX_COLUMNS)})
-        tables = [pq.read_table(self.path / "index" / episode_file(e), columns=columns) for e in eps]
-        df = pa.concat_tables(tables).to_pandas()
+        df = read_tables([self.path / "index" / episode_file(e) for e in eps], columns).to_pandas()
         if "row" in df.columns:
             df = df.sort_values("row", kind="stable").reset_index(drop=True)
         return df
@@ -162,8 +161,16 @@ class ActivationStore:
         eps = self.episodes()
         if not eps:
             return 0, 0
-        stops = [pq.read_metadata(self.path / "index" / episode_file(e)).metadata for e in eps]
-        stop = max(int(m[b"row_stop"]) for m in stops)
+        stops = []
+        for e in eps:
+            path = self.path / "index" / episode_file(e)
+            try:
+                meta = pq.read_metadata(path).metadata or {}
+                stops.append(int(meta[b"row_stop"]))
+            except (OSError, pa.ArrowException, KeyError, ValueError) as exc:
+                raise RunDirError(f"{path} has no readable row_stop in its metadata ({type(exc).__name__}: {exc}); the "
+                                  "index file is damaged or was rewritten without it") from exc
+        stop = max(stops)
         return len(eps), stop
 
     def rows_array(self) -> zarr.Array:

@@ -206,3 +206,53 @@ def test_store_metadata_is_cross_checked_against_meta_json(toy_copy, toy_site):
         store.read(0, 4)
     with pytest.raises(SAEDataError, match="metadata was changed"):
         SiteRows(store)
+
+
+# ---------------------------------------------------------------------------------------
+# Library errors as one line naming the file
+
+
+def _rewrite_parquet(path: Path, change) -> None:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    pq.write_table(change(table), path)
+
+
+def test_a_table_of_another_schema_or_without_its_metadata_is_named(toy_copy, toy_site):
+    """An episode table with a column of another type, an index file rewritten without its row metadata or without
+    the row column: one RunDirError naming the file (ArrowInvalid 'Schema at index 3 was different', KeyError
+    b'row_start' and 'No match for FieldRef' before)."""
+    import pyarrow as pa
+
+    from eventsae.rollouts import Rollouts
+    from eventsae.store import ActivationStore, episode_file, site_dir
+
+    lay = RunLayout(toy_copy)
+    ep = sorted(lay.episodes.glob("*.parquet"))[3]
+    _rewrite_parquet(ep, lambda t: t.set_column(t.schema.get_field_index("t"), "t", pa.array(
+        [float(x) for x in t.column("t").to_pylist()])))
+    with pytest.raises(RunDirError, match=rf"{ep} has another schema than .*t: double"):
+        Rollouts.open(toy_copy).steps()
+    store = ActivationStore.open(site_dir(toy_copy, toy_site))
+    idx = store.path / "index" / episode_file(store.episodes()[2])
+    _rewrite_parquet(idx, lambda t: t.replace_schema_metadata(None))
+    with pytest.raises(RunDirError, match=rf"{idx} has no readable row_stop"):
+        _ = store.n_rows
+    _rewrite_parquet(idx, lambda t: t.drop_columns(["row"]))
+    with pytest.raises(RunDirError, match=rf"{idx} lacks the columns \['row'\]"):
+        store.index(columns=["row", "step"])
+
+
+def test_a_stage_config_that_is_not_a_mapping_is_named(toy_copy, toy_site):
+    """`echo [] > rollouts/config.json`, and a config.json that is not UTF-8: one line naming the file (an
+    AttributeError before)."""
+    from eventsae.ranking.scoring import RankConfig, rank
+
+    cfg = RunLayout(toy_copy).rankings(toy_site) / "config.json"
+    cfg.write_text("[]")
+    with pytest.raises(RunDirError, match=rf"{cfg} holds list, not a stage config"):
+        rank(toy_copy, RankConfig(site=toy_site, k=3), progress=False)
+    cfg.write_bytes(b"\xff\xfe{")
+    with pytest.raises(RunDirError, match=rf"{cfg} is not UTF-8"):
+        rank(toy_copy, RankConfig(site=toy_site, k=3), progress=False)

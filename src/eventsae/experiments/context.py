@@ -81,7 +81,7 @@ def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: 
     rundir.require_recording(run)
     out = codes_dir(run, site, agg)
     if dtype is None:
-        stored = rundir.read_json(out / "config.json").get("config", {}) if (out / "config.json").exists() else {}
+        stored = rundir.read_stage_config(out / "config.json").get("config", {}) if (out / "config.json").exists() else {}
         dtype = str(stored.get("dtype", "float32"))
     if rundir.is_complete(out) and not any(p.exists() for p in sae_files(run, site)):
         return CodesStore(out)  # codes of an SAE kept outside the run: nothing here to check them against

@@ -81,7 +81,7 @@ class StudyExperiments:
         from eventsae.study import sub_run
 
         self.sub, self.cfg, self.plan, self.x = sub_run(run_dir, plan), cfg, plan, cfg.experiments
-        rec = rundir.read_json(RunLayout(self.sub).rollouts_config)["config"]
+        rec = rundir.read_stage_config(RunLayout(self.sub).rollouts_config)["config"]
         size = int(rec.get("image_size", cfg.record.image_size))
         world = rec.get("world", "metaworld")
         seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))

@@ -286,7 +286,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     products = [out / n for n in CODES_OUTPUTS] + [out / "config.json"]
     reopened = rundir.reopen_stage(out, products)
     if not reopened and (out / "COMPLETE.json").exists() and (out / "config.json").exists():
-        made_by = rundir.read_json(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
+        made_by = rundir.read_stage_config(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
         if made_by != config["sae"]["fingerprint"]:  # codes of an SAE trained again since (markers of any age)
             reopened = rundir.reopen_stage(out, products, force=f"they were made by another SAE than {cfg.site}'s")
     if reopened:

@@ -596,7 +596,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
                                                          if p.exists()]
     # The codes' own config (SAE fingerprint, aggregation) is part of this stage's config,
     # so rankings of other codes are refused rather than silently reused.
-    codes_cfg = rundir.read_json(codes.path / "config.json").get("config", {})
+    codes_cfg = rundir.read_stage_config(codes.path / "config.json").get("config", {})
     rundir.prepare_stage(out, cfg.model_dump(mode="json") | {"codes": codes_cfg},
                          ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers",
                                       "stability_splits"),
