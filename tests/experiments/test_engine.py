@@ -401,7 +401,9 @@ def test_a_copied_run_keeps_its_trial_database_and_a_changed_sae_is_refused(tmp_
     assert ident.startswith(f"sae/{SITE}:")
     absolute = f"{folder}:{ident.rsplit(':', 1)[1]}"  # what older databases stored
     p = db_path(run)
-    TrialDB.open(p, toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: absolute}})).close()
+    with TrialDB.open(p, toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: absolute}})) as db:
+        # one trial, so the database pins its engine config (an empty one is re-pinned by the next opener)
+        db.conn.execute("INSERT INTO trials (condition, task, seed, variation, success, steps) VALUES ('c', 't', 0, 0, 1, 1)")
     copy = tmp_path / "b" / "run"
     shutil.copytree(run, copy)
     assert sae_identity(copy, SITE) == ident

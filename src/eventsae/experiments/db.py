@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sqlite3
 from pathlib import Path
 from typing import Iterable
@@ -54,6 +55,53 @@ def _content_view(engine: EngineConfig) -> dict:
     return d
 
 
+OPEN_TIMEOUT_S = 10.0  # how long opening waits for another process's write transaction
+WRITE_TIMEOUT_S = 60.0  # how long a batch's write waits for one
+
+
+def _is_locked(exc: sqlite3.OperationalError) -> bool:
+    return "locked" in str(exc) or "busy" in str(exc)
+
+
+def _locked(path: Path, exc: Exception, waited: float) -> RunDirError:
+    return RunDirError(f"{path} is locked by another process ({open_holders(path) or 'no pid found'}) for more than "
+                       f"{waited:.0f} s ({exc}); let it finish, or stop it")
+
+
+def open_holders(path: Path) -> str:
+    """The pids of processes that have ``path`` (or its -wal/-shm files) open, read from /proc (Linux); "" elsewhere."""
+    want = {str(Path(path).resolve()) + s for s in ("", "-wal", "-shm")}
+    pids = set()
+    for fd_dir in Path("/proc").glob("[0-9]*/fd"):
+        try:
+            for fd in fd_dir.iterdir():
+                if os.readlink(fd) in want:
+                    pids.add(int(fd_dir.parent.name))
+                    break
+        except OSError:
+            continue
+    pids.discard(os.getpid())
+    return ", ".join(f"pid {p}" for p in sorted(pids))
+
+
+def _stored_engine(path: Path, meta: dict) -> EngineConfig:
+    """The engine config a database's meta table holds (RunDirError naming the file when it is not one)."""
+    from pydantic import ValidationError
+
+    try:
+        return EngineConfig(**json.loads(meta["engine"]))
+    except KeyError:
+        raise RunDirError(f"{path}: the trial database's meta table has no engine config; use a new run "
+                          "directory") from None
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise RunDirError(f"{path}: the trial database's meta.engine is not a JSON object ({exc}); the file is "
+                          "damaged") from exc
+    except ValidationError as exc:
+        raise RunDirError(f"{path}: the trial database's meta.engine is not an engine config "
+                          f"({'; '.join(str(e.get('loc')) + ': ' + e.get('msg', '') for e in exc.errors()[:3])}); the "
+                          "file is damaged or from another version") from exc
+
+
 class TrialDB:
     def __init__(self, path: Path, conn: sqlite3.Connection, engine: EngineConfig):
         self.path, self.conn, self.engine = Path(path), conn, engine
@@ -67,13 +115,18 @@ class TrialDB:
         path.parent.mkdir(parents=True, exist_ok=True)
         try:
             return cls._open(path, engine)
+        except sqlite3.OperationalError as exc:
+            if _is_locked(exc):
+                raise _locked(path, exc, OPEN_TIMEOUT_S) from exc
+            raise RunDirError(f"{path} is not a readable trial database ({exc}); restore it or use a new run "
+                              "directory") from exc
         except sqlite3.DatabaseError as exc:
             raise RunDirError(f"{path} is not a readable trial database ({exc}); restore it or use a new run "
                               "directory") from exc
 
     @classmethod
     def _open(cls, path: Path, engine: EngineConfig | None) -> "TrialDB":
-        conn = sqlite3.connect(str(path), timeout=60, isolation_level=None)
+        conn = sqlite3.connect(str(path), timeout=OPEN_TIMEOUT_S, isolation_level=None)
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA synchronous=NORMAL")
         conn.execute("CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT NOT NULL)")
@@ -90,7 +143,16 @@ class TrialDB:
             if int(meta.get("format", -1)) != DB_FORMAT:
                 raise RunDirError(f"{path}: trial database format {meta.get('format')}, expected {DB_FORMAT} "
                                   "(written by an older eventsae; run the experiments in a new run directory)")
-            stored = EngineConfig(**json.loads(meta["engine"]))
+            stored = _stored_engine(path, meta)
+            n_trials = conn.execute("SELECT COUNT(*) FROM trials").fetchone()[0]
+            if engine is not None and _content_view(stored) != _content_view(engine) and n_trials == 0:
+                # a database that holds no trial pins nothing: the new engine config replaces the old one
+                with conn:
+                    conn.execute("BEGIN")
+                    conn.executemany("UPDATE meta SET value = ? WHERE key = ?", [
+                        (json.dumps(engine.model_dump(mode="json"), sort_keys=True), "engine"),
+                        (config_hash(engine), "engine_hash")])
+                stored = engine
             if engine is not None and _content_view(stored) != _content_view(engine):
                 diff = diff_keys(_content_view(stored), _content_view(engine))
                 raise RunDirError(f"{path} was written with a different engine config (keys differ: {', '.join(diff)}); "
@@ -104,6 +166,10 @@ class TrialDB:
                 conn.executemany("INSERT INTO meta VALUES (?, ?)", [("format", str(DB_FORMAT)),
                                                                    ("engine", json.dumps(engine.model_dump(mode="json"), sort_keys=True)),
                                                                    ("engine_hash", config_hash(engine))])
+        if engine is not None:  # a writer: find out now, not at the first batch, whether it can write
+            conn.execute("BEGIN IMMEDIATE")
+            conn.execute("COMMIT")
+        conn.execute(f"PRAGMA busy_timeout = {int(WRITE_TIMEOUT_S * 1000)}")  # once open, writes wait longer
         return cls(path, conn, engine)
 
     def close(self) -> None:
@@ -140,7 +206,12 @@ class TrialDB:
                  None if r.actions is None else np.asarray(r.actions, np.float32).tobytes(),
                  None if r.actions is None else (int(np.shape(r.actions)[1]) if np.ndim(r.actions) == 2 else 0))
                 for r in results]
-        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            if _is_locked(exc):
+                raise _locked(self.path, exc, WRITE_TIMEOUT_S) from exc
+            raise
         try:
             self.conn.executemany("INSERT INTO trials VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
         except BaseException:
