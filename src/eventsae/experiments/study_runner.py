@@ -72,7 +72,7 @@ class StudyExperiments:
     """
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
-        from eventsae.envs.worlds import env_identity, world_env_factory
+        from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
         from eventsae.experiments.context import evaluation_variations, load_site_sae, sae_identity
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
@@ -85,7 +85,9 @@ class StudyExperiments:
         size = int(rec.get("image_size", cfg.record.image_size))
         world = rec.get("world", "metaworld")
         seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))
-        self.factories = {"env_factory": world_env_factory(world, image_size=size),
+        # a real VLA's evaluation protocol (cameras, image pipeline, action map), read from its checkpoint's files
+        self.factories = {"env_factory": world_env_factory(world, image_size=size,
+                                                           protocol=spec_protocol(plan.policy, world)),
                           "policy_factory": functools.partial(open_policy, plan.policy),
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
