@@ -100,6 +100,22 @@ def test_rebuilding_replaces_the_report_atomically(toy_run_copy):
     assert not [p for p in toy_run_copy.iterdir() if p.name.startswith(".report")]
 
 
+def test_a_killed_build_leaves_no_temporary_folder_behind(toy_run_copy):
+    """The folder of a build whose process is gone (kill -9 mid-build) is removed by the next build; one whose
+    process still runs is left alone."""
+    import os
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale, live = toy_run_copy / ".report.killed1", toy_run_copy / ".report.running"
+    for folder, pid in ((stale, gone.stdout.strip()), (live, str(os.getppid()))):
+        (folder / "tables").mkdir(parents=True)
+        (folder / ".builder_pid").write_text(pid)
+    build_report(toy_run_copy)
+    assert not stale.exists() and live.exists()
+
+
 def test_bad_input_names_what_and_where(tmp_path, toy_run_copy):
     with pytest.raises(RunDirError, match="does not exist"):
         build_report(tmp_path / "nope")

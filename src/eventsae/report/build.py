@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import logging
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -96,6 +97,8 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
                 + (", ".join(f"{k}: {v}" for k, v in family.items()) or "no") + " p-values.",
                 extra_html=headline_html(heads) if has_head else "", tables=t("primary_contrast"),
                 not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
+        Section("calibration", "Calibration against a planted circuit", tables=t("calibration") + t("calibration_criteria"),
+                not_run=_reasons(run, ["calibration"], "no planted policy in this study (eventsae demo --profile control)")),
         Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"), notes=_site_choice_notes(run),
                 not_run=_reasons(run, ["fidelity"], "no SAEs trained (eventsae sae train)")),
         Section("events", "Keyframes and event clusters", tables=t("event_stats"), figures=figs_space + figs_bundle,
@@ -146,6 +149,26 @@ def _site_choice_notes(run: RunData) -> list[str]:
     return notes
 
 
+_BUILDER = ".builder_pid"  # in a report being built: the pid of the process building it
+
+
+def _remove_stale_builds(run_dir: Path) -> None:
+    """Remove the temporary folders of report builds whose process is gone (a killed ``eventsae report``)."""
+    for tmp in run_dir.glob(".report.*"):
+        if not tmp.is_dir():
+            continue
+        try:
+            pid = int((tmp / _BUILDER).read_text())
+        except (OSError, ValueError):
+            pid = None
+        if pid is not None and pid != os.getpid() and Path(f"/proc/{pid}").exists():
+            continue  # another report is being built there now
+        if pid is None and not tmp.name.startswith(".report.old."):
+            continue  # not ours to judge (a build of an older version): left alone
+        shutil.rmtree(tmp, ignore_errors=True)
+        log.info("report: removed %s, left by a build that was stopped", tmp)
+
+
 def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:
     """Write ``<run>/report/`` (see the module docstring); returns the path of index.html."""
     cfg = cfg or ReportConfig()
@@ -153,8 +176,10 @@ def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:
     run = RunData.open(run_dir)
     sections = build_sections(run, cfg)
     final = report_dir(run_dir)
+    _remove_stale_builds(run_dir)
     tmp = Path(tempfile.mkdtemp(prefix=".report.", dir=run_dir))
     try:
+        (tmp / _BUILDER).write_text(str(os.getpid()))
         (tmp / "tables").mkdir()
         (tmp / "figures").mkdir()
         manifest = {"generated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "run": str(run_dir.resolve()),
@@ -191,6 +216,7 @@ def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:
         if final.exists():
             old = final.with_name(f".report.old.{tmp.name.split('.')[-1]}")
             final.rename(old)
+        (tmp / _BUILDER).unlink()
         tmp.rename(final)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
