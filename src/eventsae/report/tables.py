@@ -51,8 +51,17 @@ HEADERS = {
     "sr_against": "SR against (%)", "delta_contrast": "ΔSR ranking − against (pp)", "p_primary": "p (two-sided)",
     "detectable_difference": "Detectable difference (pp)", "verdict": "Verdict", "n": "Seeds",
     "agreement": "Split-half top-K agreement", "agreement_sd": "SD over splits", "n_splits": "Splits", "k": "K",
+    "policy_spec": "Policy spec", "plant_feature": "Plant feature", "plant_cos": "Plant |cos|",
+    "plant_rank_event_aligned": "Plant rank, event-aligned", "plant_rank_task_mean": "Plant rank, task-mean",
+    "decoy_feature": "Decoy feature", "decoy_cos": "Decoy |cos|", "decoy_rank_task_mean": "Decoy rank, task-mean",
+    "delta_sr_plant": "ΔSR plant zeroed (pp)", "p_plant": "p plant", "delta_sr_decoy": "ΔSR decoy zeroed (pp)",
+    "p_decoy": "p decoy", "delta_sr_event_aligned": "ΔSR event-aligned top-K (pp)",
+    "delta_sr_task_mean": "ΔSR task-mean top-K (pp)", "criterion": "Criterion", "requirement": "Requirement",
+    "measured": "Measured", "result": "Result",
 }
-HOLM_EXCLUDED = {"p_primary"}  # the pre-registered test stands alone, at its declared alpha
+# the pre-registered test stands alone, at its declared alpha; the calibration's p-values check the pipeline against
+# a planted circuit (its verdict reads the intervals), they are no finding about the policy
+HOLM_EXCLUDED = {"p_primary", "p_plant", "p_decoy"}
 # Reach diagnostics shown with every intervention table (when the experiment recorded them).
 REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop", "power",
                  "reverse_rate"]
@@ -530,8 +539,70 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "episode pair of every replicate in one sign-flip test, the replicate as a block."))
 
 
+CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "K", "n", "baseline_sr", "plant_feature", "plant_cos",
+                       "plant_rank_event_aligned", "plant_rank_task_mean", "decoy_feature", "decoy_cos",
+                       "decoy_rank_task_mean", "delta_sr_plant", "delta_sr_plant_lo", "delta_sr_plant_hi", "p_plant",
+                       "delta_sr_decoy", "delta_sr_decoy_lo", "delta_sr_decoy_hi", "p_decoy", "delta_sr_event_aligned",
+                       "delta_sr_event_aligned_lo", "delta_sr_event_aligned_hi", "delta_sr_task_mean",
+                       "delta_sr_task_mean_lo", "delta_sr_task_mean_hi", "verdict"]
+CALIBRATION_CAPTION = (
+    "The study checked against a known circuit (eventsae.policies.planted): a planted policy carries a plant, a "
+    "direction at its site active only in the grasp window and read downstream (removing it breaks the grasp), and an "
+    "inert high-mass decoy that nothing reads. The plant and decoy features are the run's SAE decoder rows closest to "
+    "the planted directions (|cos|); their ranks are 1-based among the alive features. Each ΔSR is a closed-loop "
+    "zero-out on the baseline's own episode seeds (paired 95% interval; the top-K rows: the ranking's K-feature mean), "
+    "pooled over the trial tasks. PASS means all five criteria hold: both features found (|cos| at least the "
+    "threshold), the plant in the event-aligned top-K, the plant not in the task-mean top-K, the plant's zero-out "
+    "lowering SR (interval below 0) and the decoy's inert (interval containing 0): the pipeline then recovers an "
+    "event-locked causal feature that a magnitude ranking misses and does not mistake mass for cause. FAIL names the "
+    "criteria that failed. The phase-independent twin (phase=always: the same plant at every step, its removal as "
+    "harmful) is expected to FAIL, on the event-aligned criterion: a pass there would mean the event-aligned ranking "
+    "finds the plant without its event alignment. The task-mean top-K's own zero-out stands beside it because a "
+    "high-mass feature's removal can break the policy too.")
+
+
+def calibration_tables(run: RunData) -> tuple[ReportTable | None, ReportTable | None]:
+    """The calibration panel: one row per sub-run that ran the calibration experiment (the two features, their ranks,
+    the four zero-outs, the verdict), and each criterion of each sub-run with what was measured."""
+    rows, crits, missing = [], [], []
+    for sub in run.subruns:
+        df = sub.table("calibration", "calibration")
+        if df is None or not len(df):
+            if sub.skipped("calibration"):
+                missing.append(f"{sub.label} ({sub.skipped('calibration')})")
+            continue
+        rows.append(_with_keys(df, policy=sub.label))
+        cr = sub.table("calibration", "calibration_criteria")
+        if cr is not None and len(cr):
+            cr = _with_keys(cr, policy=sub.label)
+            cr["result"] = ["PASS" if bool(v) else "FAIL" for v in cr["passed"]]
+            crits.append(cr.drop(columns=["passed"]))
+    data = _concat(rows)
+    if data is None:
+        return None, None
+    data = cast(pd.DataFrame, data[[c for c in CALIBRATION_COLUMNS if c in data.columns]]).copy()
+    data["verdict"] = [str(v).upper() if v == "pass" else "FAIL" + str(v)[4:] for v in data["verdict"]]
+    panel = ReportTable("calibration", "Calibration panel: a planted circuit and an inert decoy", data,
+                        missing=missing, caption=CALIBRATION_CAPTION)
+    cdata = _concat(crits)
+    detail = None if cdata is None else ReportTable(
+        "calibration_criteria", "Calibration: each criterion", cdata, missing=missing, caption=(
+            "Each criterion of the calibration panel with what the run measured; overall is PASS only when every "
+            "criterion passed, else it names the ones that failed."))
+    return panel, detail
+
+
+def calibration_table(run: RunData) -> ReportTable | None:
+    return calibration_tables(run)[0]
+
+
+def calibration_criteria_table(run: RunData) -> ReportTable | None:
+    return calibration_tables(run)[1]
+
+
 BUILDERS = {
     "primary_contrast": primary_contrast_table,
+    "calibration": calibration_table, "calibration_criteria": calibration_criteria_table,
     "sae_fidelity": fidelity_table, "event_stats": event_stats_table, "zero_out": zero_out_table,
     "ranking_overlap": overlap_table, "ranking_stability": stability_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
     "target_offtarget": target_offtarget_table, "joint_dropout": joint_dropout_table, "steering": steering_table,

@@ -1,7 +1,7 @@
 """The study's calibration against a known circuit: does the whole pipeline find a planted, event-locked feature?
 
 It runs on a planted policy (:mod:`eventsae.policies.planted`: ``--policy planted:flow-vla``, or a saved checkpoint
-of kind ``planted-flow``), which carries a plant u (active only in the grasp window, read downstream, so removing
+of kind ``planted-flow``; in the study every other policy records that it was not run, and why), which carries a plant u (active only in the grasp window, read downstream, so removing
 it breaks the grasp) and an inert high-mass decoy v at one site. In the run's SAE at that site it finds the
 decoder rows closest to u and v (:func:`eventsae.policies.planted.matching_feature`, with their cosines), reads
 their ranks in every ranking of ``rankings/<site>/`` (1-based over the alive features, ties by lower index as
@@ -262,6 +262,9 @@ def summary(row) -> str:
 
 
 def _study(ex) -> str:
+    if not is_planted(ex.plan.policy):
+        raise ExperimentSkipped(f"{ex.plan.policy} is not a planted policy (the calibration runs on planted:<flow "
+                                "checkpoint>, as in eventsae demo --profile control)")
     site = _open(str(ex.plan.policy)).plant_site
     if site not in ex.plan.sites:
         raise ExperimentSkipped(f"the plant's site {site} is not among the recorded sites {ex.plan.sites}")
@@ -297,4 +300,5 @@ SPEC = register_experiment(ExperimentSpec(
     table_titles={"calibration": "Calibration: the planted feature and the decoy (one row)",
                   "calibration_criteria": "Calibration: each criterion, then the verdict",
                   "calibration_per_task": "Calibration: each zero-out per task"},
-    enabled=lambda x, plan: is_planted(plan.policy)))
+    # on in every study: a policy that is not planted records the reason it was not run (SKIPPED.json)
+    enabled=lambda x, plan: True))
