@@ -141,7 +141,12 @@ class Rollouts:
         """uint8 [T, H, W, 3]."""
         g = zarr.open_group(self.root / "frames.zarr", mode="r")
         name = episode_name(episode)
-        return np.asarray(checked_read(g[name], self.root / "frames.zarr" / name, slice(None)))
+        arr = g[name]
+        if str(arr.dtype) != "uint8" or arr.ndim != 4 or arr.shape[-1] != 3:
+            raise RunDirError(f"{self.root / 'frames.zarr' / name}/zarr.json says dtype {arr.dtype}, shape "
+                              f"{tuple(arr.shape)}; frames are uint8 [T, H, W, 3]: the metadata was changed, restore it "
+                              "or record again")
+        return np.asarray(checked_read(arr, self.root / "frames.zarr" / name, slice(None)))
 
     def states(self, episode: int) -> np.ndarray:
         """float64 [T, S] full simulator states (see eventsae.envs for restoring one)."""

@@ -256,3 +256,16 @@ def test_a_stage_config_that_is_not_a_mapping_is_named(toy_copy, toy_site):
     cfg.write_bytes(b"\xff\xfe{")
     with pytest.raises(RunDirError, match=rf"{cfg} is not UTF-8"):
         rank(toy_copy, RankConfig(site=toy_site, k=3), progress=False)
+
+
+def test_a_frames_array_with_another_dtype_is_named(toy_copy):
+    from eventsae.rollouts import Rollouts, episode_name
+
+    zjson = RunLayout(toy_copy).rollouts / "frames.zarr" / episode_name(2) / "zarr.json"
+    meta = json.loads(zjson.read_text())
+    meta["data_type"] = "int8"
+    zjson.write_text(json.dumps(meta))
+    rollouts = Rollouts.open(toy_copy)
+    assert rollouts.frames(1).dtype == np.uint8
+    with pytest.raises(RunDirError, match=rf"{zjson.parent}/zarr.json says dtype int8.*frames are uint8"):
+        rollouts.frames(2)
