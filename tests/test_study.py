@@ -437,3 +437,25 @@ def test_replicate_profile_trains_two_more_seeds_of_the_primary_policy():
         assert diff == [], diff
         assert {**tc["policy"], "name": "token-vla"} == shipped["policy"]
     assert cfg.experiments.zero_out and cfg.experiments.fidelity and not cfg.experiments.alphas
+
+
+def test_study_experiments_build_their_envs_with_the_policys_protocol(tmp_path, monkeypatch):
+    """A real VLA's evaluation protocol (read from its checkpoint's files) reaches the study's env factory, as it
+    reaches record's: a LIBERO study on a 7-d OpenVLA would otherwise be refused (or run without its crop)."""
+    import eventsae.envs.worlds as worlds
+    from eventsae.experiments.study_runner import StudyExperiments
+
+    site = "backbone.blocks.1.hook_resid_post"
+    plan = PolicyPlan(policy="openvla:/ckpt/openvla-7b-libero", label="ovla", k=1, sites=[site])
+    cfg = StudyConfig(profile="test", tasks=TASKS, policies=[plan])
+    sub = tmp_path / "run" / "ovla"
+    rundir.prepare_stage(sub / "rollouts", {"world": "libero", "image_size": 64, "policy": plan.policy})
+    (sub / "sae" / site).mkdir(parents=True)
+    (sub / "sae" / site / "cfg.json").write_text("{}")
+    seen = {}
+    monkeypatch.setattr(worlds, "spec_protocol", lambda spec, world: ("protocol of", spec, world))
+    monkeypatch.setattr(worlds, "world_env_factory", lambda world, **kw: seen.setdefault("factory", (world, kw)))
+    ex = StudyExperiments(tmp_path / "run", cfg, plan)
+    ex.executor.close()
+    world, kw = seen["factory"]
+    assert world == "libero" and kw["protocol"] == ("protocol of", plan.policy, "libero")
