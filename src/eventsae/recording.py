@@ -304,6 +304,25 @@ def _record_tasks(run: _RunRecorder, plan: list[PlannedEpisode], tasks: list[str
                 e.close()
 
 
+def frame_bytes_bound(cfg: RecordConfig, plan: list[PlannedEpisode]) -> int:
+    """Bytes of the plan's frames before compression, at every episode's longest length: an upper bound on what
+    they take on disk (activations come on top)."""
+    from eventsae.envs.suites import task_spec
+
+    per_step = cfg.image_size * cfg.image_size * 3
+    return sum(per_step * (cfg.max_steps or task_spec(task).max_steps) for _, task, _, _ in plan)
+
+
+def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[PlannedEpisode]) -> None:
+    import shutil
+
+    need, free = frame_bytes_bound(cfg, plan), shutil.disk_usage(root).free
+    if need > free:
+        log.warning("record: %d episodes may need up to %.1f GB for their frames before compression, and %s has %.1f "
+                    "GB free; a full disk stops the recording (it resumes once there is room)", len(plan), need / 1e9,
+                    root, free / 1e9)
+
+
 def _missing_episodes(run_dir: Path, root: Path, sites: list[str], plan: list[PlannedEpisode]) -> list[str]:
     """What a complete recording of ``plan`` lacks on disk: episode tables, and each site's index files."""
     from eventsae.rollouts import episode_name
@@ -352,6 +371,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]
     prepare_stage(root, stage_cfg, ignore_keys=("threads",), data=data)
     plan = episode_plan(cfg, tasks)
+    _warn_if_the_disk_may_not_hold(root, cfg, plan)
     if (root / "COMPLETE.json").exists():
         missing = _missing_episodes(run_dir, root, cfg.sites, plan)
         problem = completion_problem(root)

@@ -269,3 +269,18 @@ def test_a_frames_array_with_another_dtype_is_named(toy_copy):
     assert rollouts.frames(1).dtype == np.uint8
     with pytest.raises(RunDirError, match=rf"{zjson.parent}/zarr.json says dtype int8.*frames are uint8"):
         rollouts.frames(2)
+
+
+def test_record_warns_when_the_disk_may_not_hold_the_frames(tmp_path, monkeypatch, caplog):
+    import shutil as sh
+
+    import eventsae.recording as recording
+    from eventsae.recording import RecordConfig, episode_plan, frame_bytes_bound
+
+    cfg = RecordConfig(tasks=["reach-v3"], episodes_per_task=3, image_size=32)
+    plan = episode_plan(cfg, ["reach-v3"])
+    assert frame_bytes_bound(cfg, plan) == 3 * 32 * 32 * 3 * 130  # reach-v3's 130 steps, uncompressed
+    monkeypatch.setattr(sh, "disk_usage", lambda path: sh._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    with caplog.at_level(logging.WARNING, logger="eventsae"):
+        recording._warn_if_the_disk_may_not_hold(tmp_path, cfg, plan)
+    assert "may need up to 0.0 GB" in caplog.text and "0.0 GB free" in caplog.text
