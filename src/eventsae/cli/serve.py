@@ -37,7 +37,7 @@ def _floats(text: str | None, option: str) -> float | list[float] | None:
     return vals[0] if len(vals) == 1 else vals
 
 
-def register(app: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:  # long: two commands, each with its options declared inline as typer needs
     @app.command("serve")
     def serve_cmd(
         policy: str = typer.Option("token-vla", "--policy", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),

@@ -264,13 +264,30 @@ def _recorded_lengths(run_dir: Path) -> dict[int, int]:
     return {int(e): int(n) for e, n in zip(table["episode"], table["length"])}
 
 
+def _codes_config(cfg: CodesConfig, sae: SAELike) -> dict:
+    """The codes folder's pinned config: the codes config and the SAE that makes them (its shape and fingerprint)."""
+    return cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
+                                                  "site": (getattr(sae, "metadata", None) or {}).get("site"),
+                                                  "fingerprint": sae_fingerprint(sae)}}
+
+
+def _reopen_stale_codes(out: Path, config: dict, cfg: CodesConfig) -> None:
+    """Remove codes made from inputs that changed since, or by another SAE than ``config``'s (markers of any age)."""
+    products = [out / n for n in CODES_OUTPUTS] + [out / "config.json"]
+    reopened = rundir.reopen_stage(out, products)
+    if not reopened and (out / "COMPLETE.json").exists() and (out / "config.json").exists():
+        made_by = rundir.read_stage_config(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
+        if made_by != config["sae"]["fingerprint"]:  # codes of an SAE trained again since
+            reopened = rundir.reopen_stage(out, products, force=f"they were made by another SAE than {cfg.site}'s")
+    if reopened:
+        log.warning("codes for %s (%s) are computed again: %s", cfg.site, cfg.aggregation.tag, reopened)
+
+
 def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | None = None, progress: bool = True,
                   inputs: Iterable[Path] = ()) -> Path:
     """Encode and aggregate one site's activations; returns the codes folder.
 
-    ``out`` overrides the folder (default :func:`codes_dir`), e.g. for raw hidden states
-    through :class:`RawActivations`.
-
+    ``out`` overrides the folder (default :func:`codes_dir`), e.g. for raw hidden states through :class:`RawActivations`.
     Skips when the folder is already complete with the same config and its codes, the activations and ``inputs``
     (the SAE's files) are those it was made from; codes made from other inputs are removed and computed again.
     Raises :class:`RunDirError` when the folder holds another config, or the recording is unfinished.
@@ -280,17 +297,8 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     check_sae_matches_store(sae, store)
     out = Path(out) if out is not None else codes_dir(run_dir, cfg.site, cfg.aggregation)
     inputs = [store.path, *inputs]
-    config = cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
-                                                    "site": (getattr(sae, "metadata", None) or {}).get("site"),
-                                                    "fingerprint": sae_fingerprint(sae)}}
-    products = [out / n for n in CODES_OUTPUTS] + [out / "config.json"]
-    reopened = rundir.reopen_stage(out, products)
-    if not reopened and (out / "COMPLETE.json").exists() and (out / "config.json").exists():
-        made_by = rundir.read_stage_config(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
-        if made_by != config["sae"]["fingerprint"]:  # codes of an SAE trained again since (markers of any age)
-            reopened = rundir.reopen_stage(out, products, force=f"they were made by another SAE than {cfg.site}'s")
-    if reopened:
-        log.warning("codes for %s (%s) are computed again: %s", cfg.site, cfg.aggregation.tag, reopened)
+    config = _codes_config(cfg, sae)
+    _reopen_stale_codes(out, config, cfg)
     rundir.prepare_stage(out, config, ignore_keys=("read_rows", "encode_batch"))
     if rundir.is_complete(out):
         log.info("codes for %s (%s) are complete; skipping", cfg.site, cfg.aggregation.tag)
