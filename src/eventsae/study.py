@@ -377,7 +377,9 @@ def profile_config(name: str) -> StudyConfig:
             record=RecordSettings(episodes_per_task=8, batch_size=8),
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
             rank=RankSettings(heatmap_features=20),
-            experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, matched_controls=[], alphas=[],
+            # 8 seeds per task (48 pairs, as standard): the plant's removal breaks the grasp of pick-place, one task of
+            # six, and a paired 95% interval over 30 pairs excludes 0 only from four lost successes on
+            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, matched_controls=[], alphas=[],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
                                            probes=False, gallery_features=0),
         )
