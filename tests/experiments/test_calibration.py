@@ -104,7 +104,8 @@ def test_a_plant_found_event_aligned_and_causal_beside_an_inert_decoy_passes():
     (dict(meta=_meta(plant_cos=0.3)), "features_found"),
     (dict(meta=_meta(decoy_cos=0.2)), "features_found"),
     (dict(meta=_meta(plant_ranks={"rank_event_aligned": 4.0})), "plant_event_aligned_topk"),
-    (dict(meta=_meta(plant_ranks={"rank_event_aligned": np.nan, "rank_task_mean": np.nan})), "plant_event_aligned_topk"),
+    (dict(meta=_meta(decoy_ranks={"rank_event_aligned": np.nan, "rank_window_mean": np.nan, "rank_task_mean": np.nan})),
+     "features_found"),  # a dead decoy feature was not learned
     (dict(meta=_meta(plant_ranks={"rank_task_mean": 3.0})), "plant_not_task_mean_topk"),
     (dict(plant_lost=1), "plant_lowers_sr"),  # one lost pair: the interval reaches 0
     (dict(plant_lost=0), "plant_lowers_sr"),
@@ -117,6 +118,15 @@ def test_each_criterion_fails_alone_and_the_verdict_names_it(case, failing):
     assert not crit[failing]["passed"] and not crit["overall"]["passed"]
     assert crit["overall"]["measured"] == f"failed: {failing}"
     assert all(c["passed"] for name, c in crit.items() if name not in (failing, "overall"))
+
+
+def test_a_dead_plant_feature_is_neither_found_nor_event_aligned():
+    row = _row(meta=_meta(plant_ranks={"rank_event_aligned": np.nan, "rank_window_mean": np.nan,
+                                       "rank_task_mean": np.nan}))
+    assert row["verdict"] == "fail: features_found, plant_event_aligned_topk"
+    crit = {c["criterion"]: c for c in criteria(row)}
+    assert "plant feature 11 |cos| 0.92 (dead)" in crit["features_found"]["measured"]
+    assert crit["plant_event_aligned_topk"]["measured"] == "dead" and crit["plant_not_task_mean_topk"]["passed"]
 
 
 def test_the_phase_independent_plant_fails_naming_every_failed_criterion():

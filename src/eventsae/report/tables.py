@@ -551,7 +551,7 @@ CALIBRATION_CAPTION = (
     "inert high-mass decoy that nothing reads. The plant and decoy features are the run's SAE decoder rows closest to "
     "the planted directions (|cos|); their ranks are 1-based among the alive features. Each ΔSR is a closed-loop "
     "zero-out on the baseline's own episode seeds (paired 95% interval; the top-K rows: the ranking's K-feature mean), "
-    "pooled over the trial tasks. PASS means all five criteria hold: both features found (|cos| at least the "
+    "pooled over the trial tasks. PASS means all five criteria hold: both features found (alive, |cos| at least the "
     "threshold), the plant in the event-aligned top-K, the plant not in the task-mean top-K, the plant's zero-out "
     "lowering SR (interval below 0) and the decoy's inert (interval containing 0): the pipeline then recovers an "
     "event-locked causal feature that a magnitude ranking misses and does not mistake mass for cause. FAIL names the "

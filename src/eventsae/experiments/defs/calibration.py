@@ -14,7 +14,7 @@ since a magnitude ranking's ΔSR at this site is large too.
 The check passes when every criterion of :data:`CRITERIA` holds:
 
 =========================  ===============================================================================
-features_found             the decoder rows matching u and v have |cos| >= ``min_cos`` (the SAE learned them)
+features_found             the decoder rows matching u and v are alive and have |cos| >= ``min_cos`` (the SAE learned them)
 plant_event_aligned_topk   the plant feature is in the event-aligned top-K
 plant_not_task_mean_topk   the plant feature is not in the task-mean top-K
 plant_lowers_sr            its zero-out's ΔSR has a paired 95% interval wholly below 0
@@ -62,7 +62,7 @@ from eventsae.ranking import RANKINGS
 from eventsae.ranking.scoring import RankingResult
 
 CRITERIA = {
-    "features_found": "the SAE's decoder rows closest to the plant and the decoy have |cos| >= {min_cos:g}",
+    "features_found": "the SAE's decoder rows closest to the plant and the decoy are alive and have |cos| >= {min_cos:g}",
     "plant_event_aligned_topk": "the plant feature is in the event-aligned top-{k}",
     "plant_not_task_mean_topk": "the plant feature is not in the task-mean top-{k}",
     "plant_lowers_sr": "the plant's zero-out lowers SR: its paired 95% ΔSR interval lies below 0",
@@ -148,11 +148,15 @@ def criteria(row: dict) -> list[dict]:
     def place(x) -> str:
         return "dead" if not np.isfinite(float(x)) else f"rank {int(x)}"
 
+    def alive(who: str) -> bool:  # a dead feature has no rank in the score rankings
+        return bool(np.isfinite(float(row[f"{who}_rank_task_mean"])))
+
     ea, tm = float(row["plant_rank_event_aligned"]), float(row["plant_rank_task_mean"])
     checks = {
-        "features_found": (min(float(row["plant_cos"]), float(row["decoy_cos"])) >= min_cos,
-                           f"plant feature {int(row['plant_feature'])} |cos| {float(row['plant_cos']):.2f}, decoy feature "
-                           f"{int(row['decoy_feature'])} |cos| {float(row['decoy_cos']):.2f}"),
+        "features_found": (min(float(row["plant_cos"]), float(row["decoy_cos"])) >= min_cos
+                           and all(alive(w) for w in ("plant", "decoy")),
+                           "; ".join(f"{w} feature {int(row[f'{w}_feature'])} |cos| {float(row[f'{w}_cos']):.2f}"
+                                     + ("" if alive(w) else " (dead)") for w in ("plant", "decoy"))),
         "plant_event_aligned_topk": (bool(np.isfinite(ea) and ea <= k), place(ea)),
         "plant_not_task_mean_topk": (not (np.isfinite(tm) and tm <= k), place(tm)),
         "plant_lowers_sr": (float(row["delta_sr_plant_hi"]) < 0, interval("plant")),
