@@ -578,9 +578,14 @@ def summary_tables(run_dir: Path, timings: list[dict]):
             total += sec
         t.add_row(e["policy"] or "(run)", e["stage"], e["status"], "" if sec is None else f"{sec:.1f} s", e.get("result", ""))
     t.caption = f"wall time of the stages run (this and earlier invocations): {total:.0f} s"
+    try:
+        heads = headline(RunData.open(run_dir))
+    except RunDirError:
+        heads = []
+    calibrated = any(it.get("calibration") for it in heads)
     h = Table(title="headline numbers (95% intervals)")
     for c in ("policy", "raw SR", "hooked SR per site", "primary contrast (pre-registered)",
-              "zero-out ΔSR per ranking (main site, exploratory)"):
+              "zero-out ΔSR per ranking (main site, exploratory)", *(["calibration (planted circuit)"] * calibrated)):
         h.add_column(c, overflow="fold")
 
     def pct(v):
@@ -589,16 +594,12 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     def pp(v):
         return format_interval(*v, delta=True, unit=" pp")
 
-    try:
-        heads = headline(RunData.open(run_dir))
-    except RunDirError:
-        heads = []
     for it in heads:
         h.add_row(it["policy"], pct(it["raw_sr"]) if "raw_sr" in it else "not run",
                   "\n".join(f"{x['site']}: {pct(x['sr'])}" for x in it["hooked"]) or "not run",
                   it["primary"]["text"] if it.get("primary") else "none declared",
                   "\n".join(f"{RANKING_TITLES.get(z['ranking'], z['ranking'])}: {pp(z['delta_sr'])}" for z in it["zero_out"])
-                  or "not run")
+                  or "not run", *([it["calibration"]["text"] if it.get("calibration") else "not run"] * calibrated))
     return t, h
 
 

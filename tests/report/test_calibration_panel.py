@@ -79,6 +79,12 @@ def test_the_report_shows_the_panel_after_the_primary_contrast_and_says_pass_or_
     assert shown in md and "-50.0 [" in md and "phase-independent twin" in md and "expected to FAIL" in md
     crit = pd.read_csv(index.parent / "tables" / "calibration_criteria.csv")
     assert set(crit["result"]) <= {"PASS", "FAIL"} and crit["result"].iloc[-1] == ("PASS" if shown == "PASS" else "FAIL")
+    from eventsae.report.collect import RunData
+    from eventsae.report.tables import headline
+
+    heads = {h["policy"]: h for h in headline(RunData.open(toy_run_copy))}
+    assert heads["toy-a"]["calibration"]["verdict"] == row["verdict"] and "calibration" not in heads["toy-b"]
+    assert heads["toy-a"]["calibration"]["text"].endswith(": " + row["verdict"])
     html = index.read_text()
     assert "Calibration panel" in html and html.index('<section id="calibration"') < html.index('<section id="fidelity"')
     # its p-values are not in the policy's Holm family

@@ -611,8 +611,9 @@ BUILDERS = {
 
 
 def headline(run: RunData, tables: dict[str, ReportTable | None] | None = None) -> list[dict]:
-    """Per sub-run: raw SR, hooked SR per site, the primary contrast, and ΔSR per ranking with intervals and the
-    seed-level p vs baseline (Holm-adjusted where ``tables`` went through :func:`holm_adjust`)."""
+    """Per sub-run: raw SR, hooked SR per site, the primary contrast, the calibration's verdict (planted policies),
+    and ΔSR per ranking with intervals and the seed-level p vs baseline (Holm-adjusted where ``tables`` went through
+    :func:`holm_adjust`)."""
     zo_rep = (tables or {}).get("zero_out")
     out = []
     for sub in run.subruns:
@@ -633,6 +634,11 @@ def headline(run: RunData, tables: dict[str, ReportTable | None] | None = None) 
                                "verdict": str(prim.iloc[0]["verdict"])}
         elif sub.skipped("primary_contrast"):
             item["primary"] = {"site": "", "text": f"not tested: {sub.skipped('primary_contrast')}", "verdict": "not tested"}
+        cal = sub.table("calibration", "calibration")
+        if cal is not None and len(cal):
+            from eventsae.experiments.defs.calibration import summary
+
+            item["calibration"] = {"verdict": str(cal.iloc[0]["verdict"]), "text": summary(cal.iloc[0])}
         zo = sub.table("zero_out", "zero_out_summary")
         if zo is not None and len(zo):
             site = _experiment_site(sub, "zero_out")
