@@ -368,21 +368,7 @@ def profile_config(name: str) -> StudyConfig:
                                            primary=PRIMARY.model_copy(update={"replicates": labels})),
         )
     if name == "control":
-        # the calibration experiment (eventsae.experiments.defs.calibration) on the planted flow VLA and on its twin
-        # whose plant is active at every step; the zero-out gives the rankings' own top-K beside the plant
-        plans = [PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3),
-                 PolicyPlan(policy=f"{PLANTED}?phase=always", label="flow-vla-planted-always", sites=[PLANT_SITE], k=3)]
-        return StudyConfig(
-            profile="control", policies=plans,
-            record=RecordSettings(episodes_per_task=8, batch_size=8),
-            sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
-            rank=RankSettings(heatmap_features=20),
-            # 8 seeds per task (48 pairs, as standard): the plant's removal breaks the grasp of pick-place, one task of
-            # six, and a paired 95% interval over 30 pairs excludes 0 only from four lost successes on
-            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, matched_controls=[], alphas=[],
-                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
-                                           probes=False, gallery_features=0),
-        )
+        return _control_profile()
     if name == "paper":
         return StudyConfig(
             profile="paper",
@@ -395,6 +381,24 @@ def profile_config(name: str) -> StudyConfig:
             experiments=ExperimentSettings(episodes_per_task=50, batch_size=10, hook_sites=True, primary=PRIMARY),
         )
     raise ValueError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)}")
+
+
+def _control_profile() -> StudyConfig:
+    """The control profile: the calibration experiment (eventsae.experiments.defs.calibration) on the planted flow VLA
+    and on its twin whose plant is active at every step; the zero-out gives the rankings' own top-K beside the plant."""
+    plans = [PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3),
+             PolicyPlan(policy=f"{PLANTED}?phase=always", label="flow-vla-planted-always", sites=[PLANT_SITE], k=3)]
+    return StudyConfig(
+        profile="control", policies=plans,
+        record=RecordSettings(episodes_per_task=8, batch_size=8),
+        sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
+        rank=RankSettings(heatmap_features=20),
+        # 8 seeds per task (48 pairs, as standard): the plant's removal breaks the grasp of pick-place, one task of
+        # six, and a paired 95% interval over 30 pairs excludes 0 only from four lost successes on
+        experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, matched_controls=[], alphas=[],
+                                       target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
+                                       probes=False, gallery_features=0),
+    )
 
 
 def _deep_merge(base: dict, over: dict) -> dict:
