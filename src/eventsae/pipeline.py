@@ -226,7 +226,7 @@ def _keyframes_run(layout: RunLayout, cfg, console) -> StageResult:
 
     kf = pd.read_parquet(run_keyframes(layout.root, cfg))
     n_eps = max(kf["episode"].nunique(), 1)
-    inner = int((~kf["endpoint"].astype(bool)).sum()) if "endpoint" in kf.columns else len(kf)
+    inner = len(kf) - int(kf["endpoint"].to_numpy(dtype=bool).sum()) if "endpoint" in kf.columns else len(kf)
     return StageResult(f"{inner / n_eps:.2f} keyframes per rollout besides the episode's last step (the paper: 3.9-6.9), "
                        f"{len(kf) / n_eps:.2f} with it")
 

@@ -54,7 +54,7 @@ class RecordConfig(BaseModel):
     seed: Seed = 0
     max_steps: int | None = Field(None, gt=0, le=MAX_EPISODE_STEPS, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
-    device: Literal["auto", "cpu", "cuda"] | None = Field(None, description=(
+    device: Literal["auto", "cpu", "cuda"] | None = Field(default=None, description=(
         "Where a real VLA (openvla:, lerobot:) runs; None: auto (CUDA when there is one). Built-ins run on the CPU"))
 
     @field_validator("tasks")

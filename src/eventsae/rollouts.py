@@ -142,6 +142,8 @@ class Rollouts:
         g = zarr.open_group(self.root / "frames.zarr", mode="r")
         name = episode_name(episode)
         arr = g[name]
+        if not isinstance(arr, zarr.Array):
+            raise RunDirError(f"{self.root / 'frames.zarr' / name} is not an array; the recording is damaged")
         if str(arr.dtype) != "uint8" or arr.ndim != 4 or arr.shape[-1] != 3:
             raise RunDirError(f"{self.root / 'frames.zarr' / name}/zarr.json says dtype {arr.dtype}, shape "
                               f"{tuple(arr.shape)}; frames are uint8 [T, H, W, 3]: the metadata was changed, restore it "
