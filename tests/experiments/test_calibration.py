@@ -148,6 +148,19 @@ def test_a_decoy_that_raises_sr_is_not_inert():
     assert verdict(row) == "fail: decoy_inert"
 
 
+def test_the_site_gate_is_read_not_obeyed(tmp_path):
+    """The calibration runs at a site the Hooked SR gate refused (its edits are residual-preserving) and says so."""
+    from eventsae.experiments.defs.calibration import site_gate
+    from eventsae.io import atomic_write_json
+    from eventsae.layout import RunLayout
+
+    assert site_gate(tmp_path, "s") == "not run"
+    atomic_write_json(RunLayout(tmp_path).site_choice, {"site": None, "refused": {"s": "Hooked SR 62.5% below"}})
+    assert site_gate(tmp_path, "s") == "refused: Hooked SR 62.5% below" and site_gate(tmp_path, "t") == "passed"
+    row = _row(meta=_meta(site_gate="refused: Hooked SR 62.5% below"))
+    assert row["site_gate"] == "refused: Hooked SR 62.5% below" and row["verdict"] == "pass"
+
+
 def test_planted_specs_and_checkpoints_are_recognised(tmp_path):
     assert is_planted("planted:flow-vla") and is_planted("planted:flow-vla?phase=always")
     assert not is_planted("flow-vla") and not is_planted(tmp_path / "nothing")

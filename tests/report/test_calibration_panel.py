@@ -42,7 +42,7 @@ def test_calibration_runs_on_the_engine_reusing_the_zero_out_trials(toy_run_copy
     # the plant's zero-out stops every reach-right rollout; the decoy's changes nothing
     assert row["delta_sr_plant"] == -0.5 and row["delta_sr_plant_hi"] < 0 and row["p_plant"] < 0.05
     assert row["delta_sr_decoy"] == 0 and row["delta_sr_decoy_lo"] < 0 < row["delta_sr_decoy_hi"]
-    assert row["n"] == 12 and row["K"] == rk.k
+    assert row["n"] == 12 and row["K"] == rk.k and row["site_gate"] == "not run"  # the toy run chose no site
     # the ranks are those of the rankings folder; the verdict follows its criteria
     zo = plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), toy_engine(tasks=TASKS), rk)
     in_ea = FEATURE_PLUS_X in rk.rankings["event_aligned"]

@@ -11,6 +11,11 @@ conditions are the zero-out experiment's single-feature edits, so trials either 
 them it gives the zero-out of the event-aligned and task-mean top-K themselves (the zero-out experiment's trials),
 since a magnitude ranking's ΔSR at this site is large too.
 
+It runs at the plant's site whatever the fidelity experiment's Hooked SR gate said there (the row's ``site_gate``):
+its zero-outs are residual-preserving (x + Dec(z') - Dec(z)), so the SAE's reconstruction error, which lowers Hooked
+SR at the flow VLA's last expert block with or without a plant (and which the planted reader, by construction, reads
+where it lies along u), is not part of them.
+
 The check passes when every criterion of :data:`CRITERIA` holds:
 
 =========================  ===============================================================================
@@ -189,7 +194,8 @@ def calibration_row(meta: dict, arms: dict[str, dict], n: int, baseline_sr: floa
     """The one-row calibration table: the two features (id, cos, rank in every ranking), each arm's SR, ΔSR
     [lo, hi] and p (``arms``: arm -> :func:`arm_numbers` plus forward_reach), one column per criterion and the
     verdict."""
-    row: dict[str, Any] = {"site": meta["site"], "policy_spec": meta.get("policy", ""), "K": int(meta["k"]),
+    row: dict[str, Any] = {"site": meta["site"], "site_gate": meta.get("site_gate", "not run"),
+                           "policy_spec": meta.get("policy", ""), "K": int(meta["k"]),
                            "min_cos": float(meta["min_cos"]), "n": int(n), "baseline_sr": float(baseline_sr)}
     for who in ("plant", "decoy"):
         row[f"{who}_feature"], row[f"{who}_cos"] = int(meta[f"{who}_feature"]), float(meta[f"{who}_cos"])
@@ -247,7 +253,9 @@ def _found(run: Path, site: str, policy_spec: str) -> dict:
 
 
 def _plan(run: Path, cfg: CalibrationConfig, engine: EngineConfig) -> ExperimentPlan:
-    return plan_calibration(cfg, engine, site_rankings(run, cfg.site), _found(run, cfg.site, engine.policy))
+    plan = plan_calibration(cfg, engine, site_rankings(run, cfg.site), _found(run, cfg.site, engine.policy))
+    plan.meta["site_gate"] = site_gate(run, cfg.site)
+    return plan
 
 
 def summary(row) -> str:
@@ -272,9 +280,6 @@ def _study(ex) -> str:
     site = _open(str(ex.plan.policy)).plant_site
     if site not in ex.plan.sites:
         raise ExperimentSkipped(f"the plant's site {site} is not among the recorded sites {ex.plan.sites}")
-    refused = _refused(ex.sub, site)
-    if refused:
-        raise ExperimentSkipped(f"the plant's site {site} fails the Hooked SR gate: {refused}")
     cfg = CalibrationConfig(site=site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
     return summary(run_planned(SPEC, ex.trials, cfg)[1]["calibration"].iloc[0])
 
@@ -289,13 +294,16 @@ def _open(spec: str):
     return policy
 
 
-def _refused(sub: Path, site: str) -> str | None:
-    """Why the fidelity experiment's Hooked SR gate refused ``site`` (None: not refused, or not run)."""
+def site_gate(sub: Path, site: str) -> str:
+    """The fidelity experiment's Hooked SR gate at ``site``: ``passed``, ``refused: <why>`` or ``not run``."""
     from eventsae import rundir
     from eventsae.layout import RunLayout
 
     path = RunLayout(sub).site_choice
-    return rundir.read_json(path).get("refused", {}).get(site) if path.exists() else None
+    if not path.exists():
+        return "not run"
+    why = rundir.read_json(path).get("refused", {}).get(site)
+    return f"refused: {why}" if why else "passed"
 
 
 SPEC = register_experiment(ExperimentSpec(
