@@ -116,6 +116,19 @@ def test_a_killed_build_leaves_no_temporary_folder_behind(toy_run_copy):
     assert not stale.exists() and live.exists()
 
 
+def test_the_events_table_lists_the_episodes_left_out_as_damaged(toy_run_copy):
+    import json
+
+    import pandas as pd
+
+    stage = toy_run_copy / "toy-a" / "events" / "stages" / "events"
+    stage.mkdir(parents=True, exist_ok=True)
+    (stage / "COMPLETE.json").write_text(json.dumps({"failed_episodes": [3, 7]}))  # as events --skip-damaged leaves it
+    build_report(toy_run_copy)
+    ev = pd.read_csv(toy_run_copy / "report" / "tables" / "event_stats.csv", keep_default_na=False).set_index("policy")
+    assert ev.loc["toy-a", "episodes_dropped"] == "3, 7" and ev.loc["toy-b", "episodes_dropped"] == ""
+
+
 def test_bad_input_names_what_and_where(tmp_path, toy_run_copy):
     with pytest.raises(RunDirError, match="does not exist"):
         build_report(tmp_path / "nope")

@@ -217,6 +217,16 @@ def fidelity_table(run: RunData) -> ReportTable | None:
         "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
 
 
+def _dropped_episodes(sub) -> str:
+    """The episodes the events stage left out because their frames could not be read (``--skip-damaged``)."""
+    marker = sub.layout.events_stage("events") / "COMPLETE.json"
+    try:
+        failed = json.loads(marker.read_text()).get("failed_episodes") or [] if marker.exists() else []
+    except (OSError, ValueError, AttributeError):
+        return "unknown (unreadable COMPLETE.json)"
+    return ", ".join(str(e) for e in failed)
+
+
 def event_stats_table(run: RunData) -> ReportTable | None:
     """tab:event-stats: keyframes per rollout, task-local clusters, recurring clusters."""
     rows, missing = [], []
@@ -236,6 +246,7 @@ def event_stats_table(run: RunData) -> ReportTable | None:
                         "recurring_near_end"):
                 if col in r.index:
                     row[col] = r[col]
+            row["episodes_dropped"] = _dropped_episodes(sub)
             rows.append(row)
             continue
         eps = sub.episodes
@@ -253,6 +264,7 @@ def event_stats_table(run: RunData) -> ReportTable | None:
             row["recurring"] = int(keys[cl["recurring"].astype(bool).to_numpy()].drop_duplicates().shape[0])
         else:
             row["clusters"] = row["recurring"] = np.nan
+        row["episodes_dropped"] = _dropped_episodes(sub)
         rows.append(row)
     if not rows:
         return None
@@ -261,7 +273,8 @@ def event_stats_table(run: RunData) -> ReportTable | None:
         "out: endpoints_excluded), beside the paper's 3.9-6.9; task-local event clusters of the suite, and the "
         "recurring ones (covering at least half of the task's episodes), which feed the rankings; terminal_events and "
         "terminal_clusters count events at an episode's last step (0 unless events.terminal = keep), "
-        "recurring_near_end the fraction of recurring events within the ranking window of the end."))
+        "recurring_near_end the fraction of recurring events within the ranking window of the end; episodes_dropped "
+        "the episodes left out for unreadable frames (events --skip-damaged; empty: none)."))
 
 
 def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd.DataFrame], list[str]]:
