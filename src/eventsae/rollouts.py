@@ -150,8 +150,42 @@ class Rollouts:
                               "or record again")
         return np.asarray(checked_read(arr, self.root / "frames.zarr" / name, slice(None)))
 
-    def states(self, episode: int) -> np.ndarray:
-        """float64 [T, S] full simulator states (see eventsae.envs for restoring one)."""
-        g = zarr.open_group(self.root / "states.zarr", mode="r")
+    def episode_length(self, episode: int) -> int:
+        """T, the steps of one recorded episode (rows of its step table, read from the parquet footer)."""
+        path = self.root / "episodes" / f"{episode_name(episode)}.parquet"
+        if not path.exists():
+            raise RunDirError(f"{self.root}: episode {episode} is not recorded (no {path.name})")
+        try:
+            return int(pq.read_metadata(path).num_rows)
+        except (OSError, pa.ArrowException) as exc:
+            raise RunDirError(f"{path} is not a readable parquet file ({exc}); the file is damaged") from exc
+
+    def states_array(self, episode: int, state_dim: int | None = None) -> zarr.Array:
+        """The float64 [T, S] states array of one episode, checked against the recording: T the rows of the episode's
+        step table, S its chunk width (the writer stores the whole state vector in one chunk) and ``state_dim`` when
+        given (the env's, which differs between tasks). An edited zarr.json would reinterpret the bytes, or cut steps
+        or state entries off: RunDirError naming the file and what disagrees."""
         name = episode_name(episode)
-        return np.asarray(checked_read(g[name], self.root / "states.zarr" / name, slice(None)))
+        where = self.root / "states.zarr" / name
+        T = self.episode_length(episode)
+        try:
+            arr = zarr.open_group(self.root / "states.zarr", mode="r")[name]
+        except (FileNotFoundError, KeyError, ValueError, TypeError) as exc:
+            raise RunDirError(f"{where} cannot be opened ({type(exc).__name__}: {exc}); the recording is damaged: restore "
+                              "it or record again") from exc
+        if not isinstance(arr, zarr.Array):
+            raise RunDirError(f"{where} is not an array; the recording is damaged")
+        got = f"{where}/zarr.json says dtype {arr.dtype}, shape {tuple(arr.shape)}"
+        if str(arr.dtype) != "float64" or arr.ndim != 2:
+            raise RunDirError(f"{got}; states are float64 [T, S]: the metadata was changed, restore it or record again")
+        S = int(arr.chunks[1]) if state_dim is None else int(state_dim)
+        if tuple(arr.shape) != (T, S):
+            src = "the env's state_dim" if state_dim is not None else f"its chunks {tuple(arr.chunks)}"
+            raise RunDirError(f"{got}, but the recording says ({T}, {S}): {T} steps in {self.root}/episodes/{name}.parquet"
+                              f", {S} state entries by {src}; the metadata was changed, restore it or record again")
+        return arr
+
+    def states(self, episode: int, state_dim: int | None = None) -> np.ndarray:
+        """float64 [T, S] full simulator states (see eventsae.envs for restoring one), checked as :meth:`states_array`."""
+        arr = self.states_array(episode, state_dim)
+        return np.asarray(checked_read(arr, self.root / "states.zarr" / episode_name(episode), slice(None)))

@@ -69,3 +69,66 @@ def test_rollout_frames_and_states_refuse_a_deleted_chunk(tmp_path):
     (tmp_path / "rollouts" / "states.zarr" / "episode_000000" / "c" / "0" / "0").unlink()
     with pytest.raises(RunDirError, match="states.zarr"):
         r.states(0)
+
+
+def _recorded_rollouts(tmp_path, lengths=(7, 5), state_dim=4):
+    """Rollouts of len(lengths) episodes written by the recorder's own RolloutWriter."""
+    from eventsae.rollouts import STEP_COLUMNS, Rollouts, RolloutWriter
+
+    w = RolloutWriter(tmp_path / "rollouts", frame_shape=(8, 8, 3), state_dim=state_dim)
+    for e, T in enumerate(lengths):
+        steps: dict[str, np.ndarray | list] = {c: np.zeros(T, np.float32) for c in STEP_COLUMNS}
+        steps.update(episode=np.full(T, e, np.int32), t=np.arange(T), task=["reach-v3"] * T, instruction=["reach"] * T,
+                     variation=np.zeros(T, np.int32), seed=np.zeros(T, np.int32), success=np.zeros(T, bool),
+                     action=np.zeros((T, 4), np.float32))
+        w.write_episode(e, steps, np.zeros((T, 8, 8, 3), np.uint8), np.full((T, state_dim), float(e)))
+    return Rollouts.open(tmp_path)
+
+
+def _edit_zarr_json(path, **changes):
+    import json
+
+    meta = json.loads((path / "zarr.json").read_text())
+    (path / "zarr.json").write_text(json.dumps(meta | changes))
+
+
+def test_rollout_states_match_the_recorded_episode(tmp_path):
+    r = _recorded_rollouts(tmp_path)
+    assert r.episode_length(1) == 5 and r.states(1, state_dim=4).shape == (5, 4)
+    np.testing.assert_array_equal(r.states(0), 0.0)
+    with pytest.raises(RunDirError, match=r"states.zarr/episode_000001/zarr.json says dtype float64, shape \(5, 4\), but "
+                                          r"the recording says \(5, 6\).* 6 state entries by the env's state_dim"):
+        r.states(1, state_dim=6)
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"shape": [3, 4]}, r"shape \(3, 4\), but the recording says \(5, 4\): 5 steps in .*episodes/episode_000001.parquet"),
+    ({"shape": [5, 3]}, r"shape \(5, 3\), but the recording says \(5, 4\).*4 state entries by its chunks \(5, 4\)"),
+    ({"shape": [9, 4]}, r"shape \(9, 4\), but the recording says \(5, 4\)"),
+    ({"data_type": "int64", "fill_value": 0}, r"says dtype int64, shape \(5, 4\); states are float64 \[T, S\]"),
+])
+def test_rollout_states_with_edited_metadata_are_refused(tmp_path, changes, match):
+    r = _recorded_rollouts(tmp_path)
+    where = tmp_path / "rollouts" / "states.zarr" / "episode_000001"
+    _edit_zarr_json(where, **changes)
+    assert r.states(0).shape == (7, 4)  # the other episode still reads
+    with pytest.raises(RunDirError, match=match) as exc:
+        r.states(1)
+    assert str(where) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_rollout_states_of_a_changed_or_missing_episode_are_refused(tmp_path):
+    import shutil
+
+    r = _recorded_rollouts(tmp_path)
+    states = tmp_path / "rollouts" / "states.zarr"
+    shutil.rmtree(states / "episode_000000")
+    shutil.copytree(states / "episode_000001", states / "episode_000000")  # another episode's states, 5 steps
+    with pytest.raises(RunDirError, match=r"episode_000000/zarr.json says dtype float64, shape \(5, 4\), but the "
+                                          r"recording says \(7, 4\)"):
+        r.states(0)
+    shutil.rmtree(states / "episode_000001")  # dropped from the states store, still in the step tables
+    with pytest.raises(RunDirError, match=r"states.zarr/episode_000001 cannot be opened"):
+        r.states(1)
+    with pytest.raises(RunDirError, match=r"episode 2 is not recorded \(no episode_000002.parquet\)"):
+        r.states(2)

@@ -153,3 +153,141 @@ def test_aggregation_parse_and_tag():
     assert a.tag == "kind_mean-action-step-dlast"
     with pytest.raises(ValueError):
         AggregationConfig.parse("kind_mean:pixels")
+
+
+# ---------------------------------------------------------------------------------------
+# A damaged or mismatched codes folder is refused on opening, naming the file; it never reads wrong rows
+
+LENGTHS = {0: 5, 2: 3, 7: 4}  # 12 steps
+
+
+def _written(tmp_path, dtype="float32"):
+    from eventsae.ranking.codes import write_codes
+
+    rng = np.random.default_rng(0)
+    eps = {e: rng.random((n, 6)).astype(np.float32) for e, n in LENGTHS.items()}
+    return write_codes(tmp_path / "codes", eps, dtype=dtype, step_chunk=4), eps
+
+
+def _edit_episodes(path, edit):
+    import pyarrow.parquet as pq
+
+    from eventsae.io import atomic_write_parquet
+
+    df = pq.read_table(path / "episodes.parquet").to_pandas()
+    atomic_write_parquet(path / "episodes.parquet", edit(df).reset_index(drop=True))
+
+
+def test_an_intact_codes_folder_opens_and_matches_its_recording(tmp_path):
+    path, eps = _written(tmp_path)
+    cs = CodesStore(path, recorded=dict(LENGTHS))
+    assert cs.n_steps == 12 and cs.n_features == 6
+    np.testing.assert_array_equal(cs.episode_codes(2), eps[2])
+
+
+def test_codes_cut_short_are_refused(tmp_path):
+    import zarr
+
+    path, _ = _written(tmp_path)
+    zarr.open_array(path / "codes.zarr", mode="r+").resize((10, 6))  # the last episode's last 2 steps are gone
+    with pytest.raises(RunDirError, match=r"codes.zarr/zarr.json says dtype float32, shape \(10, 6\), but "
+                                          r".*COMPLETE.json \(and config.json\) records 12 steps x 6 features"):
+        CodesStore(path)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m | {"data_type": "float16"}, r"says dtype float16, shape \(12, 6\), but .* of dtype float32"),
+    (lambda m: m | {"shape": [12, 5]}, r"shape \(12, 5\), but .*records 12 steps x 6 features"),
+    (lambda m: m | {"data_type": "int32", "fill_value": 0}, r"says dtype int32.*codes are float16\|float32 \[n_steps"),
+    (lambda m: m | {"shape": [12]}, r"codes.zarr cannot be opened as a zarr array"),
+])
+def test_an_edited_codes_zarr_json_is_refused(tmp_path, edit, match):
+    import json
+
+    path, _ = _written(tmp_path)
+    zjson = path / "codes.zarr" / "zarr.json"
+    zjson.write_text(json.dumps(edit(json.loads(zjson.read_text()))))
+    with pytest.raises(RunDirError, match=match) as exc:
+        CodesStore(path)
+    assert str(path / "codes.zarr") in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_an_edited_complete_marker_is_refused(tmp_path):
+    from eventsae.io import atomic_write_json
+
+    path, _ = _written(tmp_path)
+    atomic_write_json(path / "COMPLETE.json", rundir.read_json(path / "COMPLETE.json") | {"n_steps": 14})
+    with pytest.raises(RunDirError, match=r"shape \(12, 6\), but .*COMPLETE.json \(and config.json\) records 14 steps"):
+        CodesStore(path)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda df: df[df["episode"] != 2], r"a gap: episode 7 starts at step 8, not 5"),  # an episode dropped
+    (lambda df: df[df["episode"] != 7], r"episodes that end at step 8, but the codes array has 12 steps"),
+    (lambda df: df.assign(start=[0, 4, 8]), r"an overlap: episode 2 starts at step 4, not 5"),
+    (lambda df: df.assign(length=[5, 3, 5]), r"episodes that end at step 13, but the codes array has 12 steps"),
+    (lambda df: df.assign(episode=[0, 2, 2]), r"episode 2 more than once"),
+    (lambda df: df.assign(start=[0, 5, 5], length=[5, 0, 7]), r"episode 2 with length 0"),
+    (lambda df: df.iloc[[1, 0, 2]], r"an? (gap|overlap): episode 2 starts at step 5, not 0"),
+    (lambda df: df.iloc[:0], r"holds no episodes"),
+    (lambda df: df.drop(columns=["length"]), r"lacks the columns \['length'\]"),
+])
+def test_an_edited_episode_table_is_refused(tmp_path, edit, match):
+    path, _ = _written(tmp_path)
+    _edit_episodes(path, edit)
+    with pytest.raises(RunDirError, match=match) as exc:
+        CodesStore(path)
+    assert str(path / "episodes.parquet") in str(exc.value)
+
+
+def test_an_index_that_disagrees_with_the_episodes_is_refused(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from eventsae.io import atomic_write_parquet
+
+    path, _ = _written(tmp_path)
+    index = pq.read_table(path / "index.parquet")
+    t = index.column("t").to_numpy().copy()
+    t[6] = 0  # step 6 is t = 1 of episode 2
+    atomic_write_parquet(path / "index.parquet", index.set_column(2, "t", pa.array(t)))
+    with pytest.raises(RunDirError, match=r"index.parquet row 6 says \(row 6, episode 2, t 0\), but .*episode 2, t 1"):
+        CodesStore(path)
+    atomic_write_parquet(path / "index.parquet", index.slice(0, 11))
+    with pytest.raises(RunDirError, match=r"index.parquet has 11 rows, but .*episodes.parquet covers 12 steps"):
+        CodesStore(path)
+
+
+def test_a_features_file_of_another_width_is_refused(tmp_path):
+    from eventsae.io import atomic_write_npz
+
+    path, _ = _written(tmp_path)
+    atomic_write_npz(path / "features.npz", n_episodes_firing=np.zeros(5, np.int32), alive=np.zeros(5, bool))
+    with pytest.raises(RunDirError, match=r"features.npz holds n_episodes_firing \(5,\), alive \(5,\), but the codes "
+                                          r"array has 6 features"):
+        CodesStore(path)
+
+
+@pytest.mark.parametrize("recorded, match", [
+    ({0: 5, 2: 3, 7: 4, 9: 2}, r"no codes for recorded episodes \[9\]"),
+    ({0: 5, 2: 3}, r"codes for episodes \[7\] that the recording does not have"),
+    ({0: 5, 2: 4, 7: 4}, r"episode 2 has 3 steps of codes but 4 recorded steps"),
+])
+def test_codes_of_another_recording_are_refused(tmp_path, recorded, match):
+    path, _ = _written(tmp_path)
+    with pytest.raises(RunDirError, match=rf"episodes.parquet does not match the recording: {match}"):
+        CodesStore(path, recorded=recorded)
+    CodesStore(path)  # without the recording, the folder itself is consistent
+
+
+def test_computed_codes_match_the_recorded_rollouts(tmp_path):
+    """Codes made by compute_codes over a recorded run pass the check against that run's rollouts (recorded_lengths)."""
+    from eventsae.ranking.codes import recorded_lengths
+
+    rows, idx = _episode(4, chunk=2)
+    _write_store(tmp_path, {0: (rows, idx)})
+    out = compute_codes(tmp_path, _sae(), CodesConfig(site=SITE), progress=False)
+    assert recorded_lengths(tmp_path) == {}  # no rollouts here: nothing recorded to pass
+    CodesStore(out, recorded={0: 4})
+    with pytest.raises(RunDirError, match=r"episode 0 has 4 steps of codes but 6 recorded steps"):
+        CodesStore(out, recorded={0: 6})

@@ -48,12 +48,11 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Literal
+from typing import Iterable, Literal, Mapping
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -247,8 +246,9 @@ def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, rows_path: Path, sa
     return codes, n_filled
 
 
-def _recorded_lengths(run_dir: Path) -> dict[int, int]:
-    """{episode: T} from ``<run>/rollouts`` when the run recorded rollouts (else empty).
+def recorded_lengths(run_dir: Path) -> dict[int, int]:
+    """{episode: T} from ``<run>/rollouts`` when the run recorded rollouts (else empty); what
+    ``CodesStore(path, recorded=...)`` checks the codes' episodes against.
 
     A policy that plans every H steps (the flow VLA's action chunks) has no rows at the
     episode's last steps, so 1 + its largest row step would cut the episode short.
@@ -309,7 +309,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     cols = ["row", "step", "call", "denoise_step", "token_pos", "token_kind", "aligned_step"]
     if cfg.aggregation.mode == "kind_mean" and cfg.aggregation.token_kind == PREDICTS_ACTION:
         cols.append(PREDICTS_ACTION)
-    recorded = _recorded_lengths(run_dir)
+    recorded = recorded_lengths(run_dir)
     lengths = {e: recorded.get(e, int(store.index([e], ["step"])["step"].max()) + 1) for e in episodes}  # pyright: ignore[reportArgumentType]
     n_total = sum(lengths.values())
     m = int(sae.d_sae)
@@ -375,21 +375,146 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
 
 
 CODES_OUTPUTS = ("codes.zarr", "index.parquet", "episodes.parquet", "features.npz")
+EPISODE_COLUMNS = ("episode", "start", "length", "n_rows_used", "n_rows_dropped", "n_steps_filled")
+_RESTORE = "restore it, or delete the folder and compute the codes again"
+
+
+def _recorded_shape(path: Path) -> tuple[int | None, int | None, str | None]:
+    """(n_steps, n_features, dtype) the codes folder's COMPLETE.json (and config.json, for the dtype) records;
+    None for what a folder of an older writer does not record."""
+    summary = rundir.read_json(path / "COMPLETE.json")
+    summary = summary if isinstance(summary, dict) else {}
+    dtype = summary.get("dtype")
+    if dtype is None and (path / "config.json").exists():
+        dtype = rundir.read_stage_config(path / "config.json").get("config", {}).get("dtype")
+    n_steps, n_features = summary.get("n_steps"), summary.get("n_features")
+    return (None if n_steps is None else int(n_steps), None if n_features is None else int(n_features),
+            None if dtype is None else str(dtype))
+
+
+def open_codes_array(path: Path) -> zarr.Array:
+    """``path/codes.zarr`` checked against what ``path/COMPLETE.json`` records: a 2-D float16|float32 array
+    [n_steps, n_features] of the recorded shape and dtype (an edited zarr.json would reinterpret the bytes or cut
+    rows off). RunDirError naming the file and what disagrees otherwise."""
+    where = path / "codes.zarr"
+    try:
+        arr = zarr.open_array(where, mode="r")
+    except (FileNotFoundError, ValueError, KeyError, TypeError) as exc:
+        raise RunDirError(f"{where} cannot be opened as a zarr array ({exc}); the codes are damaged: {_RESTORE}") from exc
+    n_steps, n_features, dtype = _recorded_shape(path)
+    got = f"{where}/zarr.json says dtype {arr.dtype}, shape {tuple(arr.shape)}"
+    if arr.ndim != 2 or str(arr.dtype) not in ("float16", "float32"):
+        raise RunDirError(f"{got}; codes are float16|float32 [n_steps, n_features]: the metadata was changed, {_RESTORE}")
+    recorded = (n_steps if n_steps is not None else arr.shape[0], n_features if n_features is not None else arr.shape[1])
+    if tuple(arr.shape) != recorded or (dtype is not None and str(arr.dtype) != dtype):
+        raise RunDirError(f"{got}, but {path}/COMPLETE.json (and config.json) records {n_steps} steps x {n_features} "
+                          f"features of dtype {dtype}: the codes' metadata was changed or the array cut short, {_RESTORE}")
+    return arr
+
+
+def read_codes_episodes(path: Path, n_steps: int) -> pd.DataFrame:
+    """``path/episodes.parquet`` (one row per episode: episode, start, length, ...), checked to tile the codes'
+    steps [0, n_steps) exactly: distinct episodes of at least one step each, starts ascending from 0, each episode
+    starting where the one before it ends, the last ending at n_steps (no gap, no overlap, no step past the array)."""
+    where = path / "episodes.parquet"
+    ep = rundir.read_tables([where], required=EPISODE_COLUMNS).to_pandas()
+    starts, lengths = ep["start"].to_numpy(np.int64), ep["length"].to_numpy(np.int64)
+    ends = starts + lengths
+    problem = None
+    if ep.empty:
+        problem = "no episodes"
+    elif ep["episode"].duplicated().any():
+        problem = f"episode {int(ep.loc[ep['episode'].duplicated(), 'episode'].iloc[0])} more than once"
+    elif (lengths < 1).any():
+        i = int(np.argmax(lengths < 1))
+        problem = f"episode {int(ep['episode'].iloc[i])} with length {int(lengths[i])}"
+    elif starts[0] != 0 or (starts[1:] != ends[:-1]).any():
+        i = 0 if starts[0] != 0 else 1 + int(np.argmax(starts[1:] != ends[:-1]))
+        prev = 0 if i == 0 else int(ends[i - 1])
+        how = "a gap" if starts[i] > prev else "an overlap"
+        problem = f"{how}: episode {int(ep['episode'].iloc[i])} starts at step {int(starts[i])}, not {prev}"
+    elif ends[-1] != n_steps:
+        problem = f"episodes that end at step {int(ends[-1])}, but the codes array has {n_steps} steps"
+    if problem is not None:
+        raise RunDirError(f"{where} holds {problem}; the episodes must cover the codes' steps [0, {n_steps}) exactly "
+                          f"once: the file was changed, {_RESTORE}")
+    return ep
+
+
+def check_codes_index(path: Path, episodes: pd.DataFrame) -> None:
+    """``path/index.parquet`` (row, episode, t; one row per code step, [n_steps]) must say what ``episodes`` says:
+    row r is step t = r - start of the episode whose steps [start, start + length) hold r."""
+    where = path / "index.parquet"
+    index = rundir.read_tables([where], required=("row", "episode", "t"))
+    starts, lengths = episodes["start"].to_numpy(np.int64), episodes["length"].to_numpy(np.int64)
+    n = int(lengths.sum())
+    if index.num_rows != n:
+        raise RunDirError(f"{where} has {index.num_rows} rows, but {path}/episodes.parquet covers {n} steps: the file "
+                          f"was changed, {_RESTORE}")
+    want_ep = np.repeat(episodes["episode"].to_numpy(np.int64), lengths)
+    want_t = np.arange(n, dtype=np.int64) - np.repeat(starts, lengths)
+    cols = {c: index.column(c).to_numpy().astype(np.int64) for c in ("row", "episode", "t")}
+    bad = (cols["row"] != np.arange(n)) | (cols["episode"] != want_ep) | (cols["t"] != want_t)
+    if bad.any():
+        r = int(np.argmax(bad))
+        raise RunDirError(f"{where} row {r} says (row {cols['row'][r]}, episode {cols['episode'][r]}, t {cols['t'][r]}), "
+                          f"but {path}/episodes.parquet puts step {r} at episode {want_ep[r]}, t {want_t[r]}: the file "
+                          f"was changed, {_RESTORE}")
+
+
+def check_codes_recording(path: Path, episodes: pd.DataFrame, recorded: Mapping[int, int]) -> None:
+    """The codes' episodes and their lengths (``episodes``: episode, length) must be those of the recording
+    (``recorded``: {episode: T_e}, e.g. the rollouts' episode table): codes of another recording, or of a recording
+    that was extended or re-recorded since, would give each step another episode's code."""
+    have = {int(e): int(n) for e, n in zip(episodes["episode"], episodes["length"])}
+    want = {int(e): int(n) for e, n in recorded.items()}
+    missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    longer = sorted(e for e in set(have) & set(want) if have[e] != want[e])
+    if not (missing or extra or longer):
+        return
+    parts = [f"no codes for recorded episodes {missing[:5]}" if missing else "",
+             f"codes for episodes {extra[:5]} that the recording does not have" if extra else "",
+             (f"episode {longer[0]} has {have[longer[0]]} steps of codes but {want[longer[0]]} recorded steps"
+              + (f" (and {len(longer) - 1} more)" if len(longer) > 1 else "")) if longer else ""]
+    raise RunDirError(f"{path}/episodes.parquet does not match the recording: {'; '.join(p for p in parts if p)}; the "
+                      "codes are of another recording: delete the folder and compute the codes again")
+
+
+def read_codes_features(path: Path, n_features: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n_episodes_firing int32 [m], alive bool [m]) from ``path/features.npz``, checked to have one entry per
+    feature of the codes array (``n_features`` = m)."""
+    where = path / "features.npz"
+    try:
+        with np.load(where) as f:
+            firing, alive = np.asarray(f["n_episodes_firing"]), np.asarray(f["alive"])
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise RunDirError(f"{where} is not a readable features file ({type(exc).__name__}: {exc}); {_RESTORE}") from exc
+    if firing.shape != (n_features,) or alive.shape != (n_features,):
+        raise RunDirError(f"{where} holds n_episodes_firing {firing.shape}, alive {alive.shape}, but the codes array has "
+                          f"{n_features} features: the file was changed, {_RESTORE}")
+    return firing, alive
 
 
 class CodesStore:
-    """Read access to one folder written by :func:`compute_codes` (or :func:`write_codes`)."""
+    """Read access to one folder written by :func:`compute_codes` (or :func:`write_codes`).
 
-    def __init__(self, path: Path):
+    Opening checks the folder: its COMPLETE marker (and the fingerprints it holds), the array against the recorded
+    shape and dtype, the episodes tiling the steps, the step index and the features file against the array, and,
+    given ``recorded`` ({episode: T_e} of the recording, e.g. from its rollouts), the episodes against the recording.
+    A damaged or mismatched folder raises RunDirError naming the file and what disagrees.
+    """
+
+    def __init__(self, path: Path, recorded: Mapping[int, int] | None = None):
         self.path = Path(path)
         problem = rundir.completion_problem(self.path)
         if problem is not None:
             raise RunDirError(f"{self.path} holds no complete per-timestep codes ({problem})")
-        self.array = zarr.open_array(self.path / "codes.zarr", mode="r")
-        self.episodes = pq.read_table(self.path / "episodes.parquet").to_pandas()
-        with np.load(self.path / "features.npz") as f:
-            self.n_episodes_firing = f["n_episodes_firing"]
-            self.alive = f["alive"]
+        self.array = open_codes_array(self.path)
+        self.episodes = read_codes_episodes(self.path, int(self.array.shape[0]))
+        check_codes_index(self.path, self.episodes)
+        if recorded is not None:
+            check_codes_recording(self.path, self.episodes, recorded)
+        self.n_episodes_firing, self.alive = read_codes_features(self.path, int(self.array.shape[1]))
 
     @property
     def n_steps(self) -> int:
@@ -472,7 +597,7 @@ def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "fl
         shutil.rmtree(path / "codes.zarr")
     tmp.rename(path / "codes.zarr")
     atomic_write_json(path / "config.json", {"config": config or {"source": "write_codes"}})
-    rundir.mark_complete(path, {"n_steps": n_total, "n_features": m})
+    rundir.mark_complete(path, {"n_steps": n_total, "n_features": m, "dtype": str(np.dtype(dtype))})
     return path
 
 
@@ -493,4 +618,5 @@ class RawActivations(torch.nn.Module):
 
 
 __all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "codes_dir", "sae_fingerprint",
-           "check_sae_matches_store", "compute_codes", "write_codes"]
+           "check_sae_matches_store", "compute_codes", "write_codes", "open_codes_array", "read_codes_episodes",
+           "check_codes_index", "check_codes_recording", "read_codes_features", "recorded_lengths"]
