@@ -11,7 +11,12 @@ Tables::
     conditions(id, spec)        the JSON spec of each condition id
     trials(condition, task, seed, variation, success, steps, steps_to_success,
            final_ee_goal_dist, final_obj_goal_dist, ee_path BLOB float32 [T+1, 3],
-           diagnostics JSON, batch, elapsed_s, actions BLOB float32 [T, action_dim], action_dim)
+           diagnostics JSON, batch, elapsed_s, actions BLOB float32 [T, action_dim], action_dim,
+           phases_known, reached_step, grasped_step, lifted_step, placed_step)
+
+``<phase>_step`` (one per :data:`eventsae.envs.base.PHASES`) is the first step the env reported the phase, NULL when
+never; ``phases_known`` 0 marks trials of an env that reports no phases (every ``<phase>_step`` NULL: unknown, not
+never). A database written before these columns gains them on open, its trials unknown (``phases_known`` NULL).
 
 Opening a database written under a different engine config raises
 :class:`~eventsae.rundir.RunDirError` naming the differing keys.
@@ -29,13 +34,19 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
+from eventsae.envs.base import PHASES
 from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError, diff_keys
 
 DB_FORMAT = 2  # 2: the executed actions of every trial (actions, action_dim)
 TABLE_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "steps_to_success", "final_ee_goal_dist",
-                 "final_obj_goal_dist", "diagnostics"]
+                 "final_obj_goal_dist", "diagnostics", "phases_known", *(f"{ph}_step" for ph in PHASES)]
+PHASE_COLUMNS = {"phases_known": "INTEGER", **{f"{ph}_step": "INTEGER" for ph in PHASES}}
+"""The trials table's columns added after format 2 came out (name -> SQL type): added on open when missing."""
+INSERT_COLUMNS = ["condition", "task", "seed", "variation", "success", "steps", "steps_to_success", "final_ee_goal_dist",
+                  "final_obj_goal_dist", "ee_path", "diagnostics", "batch", "elapsed_s", "actions", "action_dim",
+                  *PHASE_COLUMNS]
 
 
 def db_path(run_dir: Path) -> Path:
@@ -102,6 +113,29 @@ def _stored_engine(path: Path, meta: dict) -> EngineConfig:
                           "file is damaged or from another version") from exc
 
 
+def _add_missing_columns(conn: sqlite3.Connection) -> None:
+    """Give a trials table written before :data:`PHASE_COLUMNS` those columns (NULL in its rows: unknown)."""
+    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)").fetchall()}
+    for col, typ in PHASE_COLUMNS.items():
+        if col in have:
+            continue
+        try:
+            conn.execute(f"ALTER TABLE trials ADD COLUMN {col} {typ}")
+        except sqlite3.OperationalError as exc:
+            if "duplicate column" in str(exc):  # another process added it first
+                continue
+            if "readonly" not in str(exc):  # a read-only file: trials() reads the missing columns as NULL
+                raise
+
+
+def _phase_cells(r: TrialResult) -> list:
+    """``phases_known`` and one ``<phase>_step`` per PHASES (None: never seen, or unknown) of a result."""
+    if r.phase_steps is None:
+        return [0] + [None] * len(PHASES)
+    steps = [r.phase_steps.get(ph) for ph in PHASES]
+    return [1] + [None if s is None else int(s) for s in steps]
+
+
 class TrialDB:
     def __init__(self, path: Path, conn: sqlite3.Connection, engine: EngineConfig):
         self.path, self.conn, self.engine = Path(path), conn, engine
@@ -136,8 +170,10 @@ class TrialDB:
             "variation INTEGER NOT NULL, success INTEGER NOT NULL, steps INTEGER NOT NULL, steps_to_success INTEGER, "
             "final_ee_goal_dist REAL, final_obj_goal_dist REAL, ee_path BLOB, diagnostics TEXT, batch TEXT, elapsed_s REAL, "
             "actions BLOB, action_dim INTEGER, "
-            "PRIMARY KEY(condition, task, seed, variation))"
+            + "".join(f"{c} {t}, " for c, t in PHASE_COLUMNS.items())
+            + "PRIMARY KEY(condition, task, seed, variation))"
         )
+        _add_missing_columns(conn)
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         if meta:
             if int(meta.get("format", -1)) != DB_FORMAT:
@@ -204,7 +240,8 @@ class TrialDB:
                  float(r.final_obj_goal_dist), np.asarray(r.ee_path, np.float32).tobytes(),
                  json.dumps(r.diagnostics, sort_keys=True), r.batch, float(r.elapsed_s),
                  None if r.actions is None else np.asarray(r.actions, np.float32).tobytes(),
-                 None if r.actions is None else (int(np.shape(r.actions)[1]) if np.ndim(r.actions) == 2 else 0))
+                 None if r.actions is None else (int(np.shape(r.actions)[1]) if np.ndim(r.actions) == 2 else 0),
+                 *_phase_cells(r))
                 for r in results]
         try:
             self.conn.execute("BEGIN IMMEDIATE")
@@ -213,7 +250,8 @@ class TrialDB:
                 raise _locked(self.path, exc, WRITE_TIMEOUT_S) from exc
             raise
         try:
-            self.conn.executemany("INSERT INTO trials VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)", rows)
+            self.conn.executemany(f"INSERT INTO trials ({', '.join(INSERT_COLUMNS)}) "
+                                  f"VALUES ({', '.join('?' * len(INSERT_COLUMNS))})", rows)
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
@@ -221,9 +259,11 @@ class TrialDB:
 
     def trials(self, conditions: Iterable[str] | None = None, *, with_paths: bool = False) -> pd.DataFrame:
         """Trial rows (sorted by condition, task, seed, variation); with ``with_paths``, ``ee_path`` as [T+1, 3]
-        and ``actions`` as [T, action_dim] arrays (None for trials recorded without them)."""
+        and ``actions`` as [T, action_dim] arrays (None for trials recorded without them). ``phases_known`` is bool
+        (False for trials recorded before phases were); ``<phase>_step`` float, NaN when never seen or unknown."""
         cols = TABLE_COLUMNS + (["ee_path", "actions", "action_dim"] if with_paths else [])
-        sql = f"SELECT {', '.join(cols)} FROM trials"
+        have = {r[1] for r in self.conn.execute("PRAGMA table_info(trials)").fetchall()}
+        sql = f"SELECT {', '.join(c if c in have else f'NULL AS {c}' for c in cols)} FROM trials"
         params: list = []
         if conditions is not None:
             conds = list(conditions)
@@ -232,6 +272,9 @@ class TrialDB:
         sql += " ORDER BY condition, task, seed, variation"
         df = pd.read_sql_query(sql, self.conn, params=params)
         df["success"] = df["success"].astype(bool)
+        df["phases_known"] = df["phases_known"].fillna(0).astype(bool)
+        for ph in PHASES:
+            df[f"{ph}_step"] = df[f"{ph}_step"].astype(float)
         df["diagnostics"] = df["diagnostics"].map(lambda s: json.loads(s) if s else {})
         if with_paths:
             df["ee_path"] = df["ee_path"].map(lambda b: np.frombuffer(b, np.float32).reshape(-1, 3))
@@ -244,4 +287,4 @@ class TrialDB:
         return int(self.conn.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
 
 
-__all__ = ["TrialDB", "db_path", "config_hash", "DB_FORMAT", "TABLE_COLUMNS"]
+__all__ = ["TrialDB", "db_path", "config_hash", "DB_FORMAT", "TABLE_COLUMNS", "PHASE_COLUMNS"]

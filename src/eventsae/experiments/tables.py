@@ -2,12 +2,14 @@
 
 Beyond the paper's bare means every success rate carries a 95% Wilson interval (``*_lo``/``*_hi`` columns),
 every delta SR a paired 95% interval over the shared episode seeds, and every ranking a p-value against
-random-alive; trials also report steps to success (successful trials), final object-goal distance and divergence
-of the end-effector path from the paired baseline rollout.
+random-alive; trials also report steps to success (successful trials), the rate of and mean step to each behavioural
+phase (:func:`phase_columns`), final object-goal distance and divergence of the end-effector path from the paired
+baseline rollout.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Sequence, cast
 
@@ -15,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from eventsae import stats
+from eventsae.envs.base import PHASES
 from eventsae.experiments.registry import ExperimentError
 from eventsae.experiments.trials import BASELINE, Condition
 from eventsae.io import atomic_write_bytes, atomic_write_text, format_interval, markdown_table
@@ -65,11 +68,49 @@ def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequ
     sts = sub["steps_to_success"].dropna()
     # a Series' mean is a scalar (pandas annotates it as NDFrame's, Series or scalar)
     return {"steps_to_success": float(sts.mean()) if len(sts) else np.nan,  # pyright: ignore[reportArgumentType]
+            **phase_columns(sub),
             "final_obj_goal_dist": float(sub["final_obj_goal_dist"].mean()),  # pyright: ignore[reportArgumentType]
             "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),  # pyright: ignore[reportArgumentType]
             "path_divergence": float(np.mean(div)) if div else np.nan,
             "action_change": float(np.nanmean(dact)) if dact and np.isfinite(dact).any() else np.nan,
             **edit_reach(sub)}
+
+
+PHASE_TABLE_COLUMNS = [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]
+"""The columns :func:`phase_columns` adds to every experiment table, per phase: its rate and mean step."""
+
+
+@functools.lru_cache(maxsize=None)
+def task_phases(task: str) -> tuple[str, ...]:
+    """The phases ``task``'s success hinges on (``TaskSpec.phases``); () for a task outside the suites (toy worlds)."""
+    from eventsae.envs.suites import task_spec
+
+    try:
+        return tuple(task_spec(task).phases)
+    except ValueError:
+        return ()
+
+
+def phase_columns(trials: pd.DataFrame) -> dict:
+    """Per phase of PHASES: ``<phase>_rate``, the fraction of trials that reached it among those whose env reported
+    phases (``phases_known``) and whose task lists it (:func:`task_phases`), and ``<phase>_step``, the mean first step
+    to it among those that reached it; NaN where no such trial (or the frame has no phase columns: older tables)."""
+    out = {c: np.nan for c in PHASE_TABLE_COLUMNS}
+    if "phases_known" not in trials.columns or not len(trials):
+        return out
+    known = np.nan_to_num(np.asarray(pd.to_numeric(trials["phases_known"], errors="coerce"), dtype=float)) > 0
+    tasks = trials["task"].to_numpy()
+    for ph in PHASES:
+        if f"{ph}_step" not in trials.columns:
+            continue
+        listed = known & np.array([ph in task_phases(str(t)) for t in tasks], bool)
+        if not listed.any():
+            continue
+        steps = np.asarray(pd.to_numeric(trials[f"{ph}_step"], errors="coerce"), dtype=float)[listed]
+        seen = np.isfinite(steps)
+        out[f"{ph}_rate"] = float(seen.mean())
+        out[f"{ph}_step"] = float(steps[seen].mean()) if seen.any() else np.nan
+    return out
 
 
 def edit_reach(trials: pd.DataFrame) -> dict:
@@ -190,5 +231,6 @@ def top_ranked(rk: RankingResult, names: Sequence[str], k: int | None) -> dict[s
     return {n: rk.rankings[n][:kk] for n in names}
 
 
-__all__ = ["STATED_EFFECT", "POWER_MODEL", "reverse_flip_rate", "paired_outcomes", "finer_columns", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
+__all__ = ["STATED_EFFECT", "POWER_MODEL", "PHASE_TABLE_COLUMNS", "reverse_flip_rate", "paired_outcomes", "finer_columns",
+           "phase_columns", "task_phases", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
            "save_figure", "zero_condition", "site_rankings", "top_ranked"]

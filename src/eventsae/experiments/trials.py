@@ -179,6 +179,9 @@ class TrialResult:
     actions: np.ndarray | None = None  # float32 [steps, action_dim], the actions executed
     batch: str = ""
     elapsed_s: float = 0.0
+    # first step each phase (eventsae.envs.base.PHASES) was seen: phase -> step, None never; the whole field None:
+    # unknown (the env reports no phases)
+    phase_steps: dict[str, int | None] | None = None
 
 
 Request = tuple[Condition, Sequence[str] | None]

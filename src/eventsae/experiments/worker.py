@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from eventsae import interventions as iv
+from eventsae.envs.base import PHASES
 from eventsae.experiments.protocol import EnvFactory, EnvLike, PolicyFactory, SAEFactory
 from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
 from eventsae.interventions import SlotRouter
@@ -93,6 +94,7 @@ class _Part:
     acts: list = dc_field(default_factory=list)  # [n, A] per step
     success: np.ndarray = dc_field(default_factory=lambda: np.zeros(0, bool))
     first: np.ndarray = dc_field(default_factory=lambda: np.zeros(0, np.int64))
+    phase_first: np.ndarray | None = None  # int64 [env rows, len(PHASES)]: first step each phase was seen, -1 never; None unknown
     steps: int = 0
     pending: Future | None = None
 
@@ -101,6 +103,27 @@ class _Part:
         self.ee.append(np.asarray(obs.ee_pos, np.float64))
         self.obj.append(np.asarray(obs.obj_pos, np.float64))
         self.goal.append(np.asarray(obs.goal_pos, np.float64))
+
+    def latch_phases(self, obs, rows: np.ndarray, reset: bool = False) -> None:
+        """Latch this step's phase flags (``obs.phases``, bool [env rows, len(PHASES)]) on ``rows`` (bool [env rows])
+        at step ``self.steps``; an env that reports none (at reset, or at any later step) leaves them unknown."""
+        ph = getattr(obs, "phases", None)
+        if ph is None or (self.phase_first is None and not reset):
+            self.phase_first = None
+            return
+        ph = np.asarray(ph, bool)
+        if ph.shape != (len(rows), len(PHASES)):
+            raise ValueError(f"observation phases have shape {ph.shape}, expected ({len(rows)}, {len(PHASES)})")
+        if self.phase_first is None:
+            self.phase_first = np.full(ph.shape, -1, np.int64)
+        new = ph & rows[:, None] & (self.phase_first < 0)
+        self.phase_first[new] = self.steps
+
+    def phase_steps(self, row: int) -> dict[str, int | None] | None:
+        """Row ``row``'s first step of each phase (None never), or None when unknown."""
+        if self.phase_first is None:
+            return None
+        return {ph: int(s) if s >= 0 else None for ph, s in zip(PHASES, self.phase_first[row])}
 
     def stacked(self, name: str, length: int) -> np.ndarray:
         """[length, n, ...]: the recorded rows, the last one repeated (a part that ended early keeps its state)."""
@@ -239,6 +262,7 @@ class TrialWorker:
             p.success = np.asarray(p.obs.success, bool).copy()
             p.success[p.n :] = True  # padding rows: decided from the start
             p.first = np.where(p.success, 0, -1)
+            p.latch_phases(p.obs, np.arange(len(p.success)) < p.n, reset=True)
         self._reset_policy(n, seeds)
         threads_before = torch.get_num_threads()
         if pipelined and threads_before > 1:
@@ -261,6 +285,7 @@ class TrialWorker:
                                  for p in parts], axis=1)
                  if steps_run else np.zeros((0, n, A), np.float32))  # [T, n, A]
         first = np.concatenate([p.first[: p.n] for p in parts])
+        phase_steps = [p.phase_steps(r) for p in parts for r in range(p.n)]
         part_steps = np.concatenate([np.full(p.n, p.steps) for p in parts])
         elapsed = time.perf_counter() - t0
         out = []
@@ -277,7 +302,7 @@ class TrialWorker:
                     final_obj_goal_dist=final_distance(obj_a[end, i], goal_a[end, i]),
                     ee_path=ee_a[: end + 1, i].astype(np.float32), diagnostics=diag.get(j, {}), batch=b.key,
                     actions=act_a[:end, i].astype(np.float32),
-                    elapsed_s=elapsed / n,
+                    elapsed_s=elapsed / n, phase_steps=phase_steps[i],
                 ))
             out.append(res)
         return out
@@ -312,6 +337,7 @@ class TrialWorker:
                     p.steps += 1
                     p.observe(obs)
                     now = np.asarray(obs.success, bool)
+                    p.latch_phases(obs, ~p.success)  # rows still running (decided ones are not stepped)
                     p.first[now & ~p.success] = p.steps
                     p.success |= now
                 if finished(p):

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from eventsae import stats
+from eventsae.envs.base import PHASES
 from eventsae.io import format_interval, markdown_table
 from eventsae.ranking import RANKING_TITLES, RANKINGS
 from eventsae.report.collect import RunData, SubRun
@@ -58,6 +59,7 @@ HEADERS = {
     "p_decoy": "p decoy", "delta_sr_event_aligned": "ΔSR event-aligned top-K (pp)",
     "delta_sr_task_mean": "ΔSR task-mean top-K (pp)", "criterion": "Criterion", "requirement": "Requirement",
     "measured": "Measured", "result": "Result",
+    **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
 }
 # the pre-registered test stands alone, at its declared alpha; the calibration's p-values check the pipeline against
 # a planted circuit (its verdict reads the intervals), they are no finding about the policy
@@ -67,7 +69,13 @@ REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p
                  "reverse_rate"]
 PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
 PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
-                   "sr_ranking", "sr_against", "baseline_sr"}
+                   "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES)}
+# the phase columns of the experiment tables (eventsae.experiments.tables.phase_columns), per phase its rate and mean step
+PHASE_COLUMNS = [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]
+PHASE_CAPTION = (" Phases (reached, grasped, lifted, placed: the env's per-step flags): the % of a row's trials that "
+                 "reached the phase, among those whose task's success hinges on it (TaskSpec.phases), and the mean first "
+                 "step to it among those that reached it; phase columns no row has (no trial's task lists the phase, or "
+                 "the env reports none) are left out.")
 POWER_CAPTION = ("Power and detectable drop: for the two-sided test in the p vs baseline column (5%), under the model "
                  "that each baseline success is lost with probability q and each baseline failure gained at the table's "
                  "reverse-flip rate (observed over its conditions; 10% assumed where the baseline never failed), the K "
@@ -170,6 +178,19 @@ def _ordered_rankings(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
         return df
     df = df.assign(_r=df["ranking"].map({r: i for i, r in enumerate(RANKING_ORDER)}).fillna(99))  # pyright: ignore[reportArgumentType]
     return df.sort_values(by=[c for c in by if c in df.columns] + ["_r"], kind="stable").drop(columns="_r").reset_index(drop=True)
+
+
+def _known_phases(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` without the phase columns (rate and mean step) of a phase whose rate no row has."""
+    drop = [c for ph in PHASES if f"{ph}_rate" not in df.columns
+            or not np.isfinite(np.asarray(pd.to_numeric(df[f"{ph}_rate"], errors="coerce"), dtype=float)).any()
+            for c in (f"{ph}_rate", f"{ph}_step") if c in df.columns]
+    return df.drop(columns=drop)
+
+
+def _phase_caption(df: pd.DataFrame) -> str:
+    """:data:`PHASE_CAPTION` when ``df`` shows a phase column, else ""."""
+    return PHASE_CAPTION if any(c in df.columns for c in PHASE_COLUMNS) else ""
 
 
 def _experiment_site(sub: SubRun, name: str) -> str | None:
@@ -299,11 +320,12 @@ def zero_out_table(run: RunData) -> ReportTable | None:
     """tab:causal-results-summary with intervals and p-values against random-alive."""
     keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
             "delta_sr_hi", "matched_to", "p_vs_random_seeds", "p_vs_matched_random_seeds", "p_vs_random_direction_seeds",
-            "path_divergence", "steps_to_success", *REACH_COLUMNS]
+            "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
         "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
@@ -313,7 +335,7 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
         "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
         "action change against the paired baseline; p vs baseline: two-sided sign-flip test over seeds of the per-seed "
-        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"."))
+        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + _phase_caption(data)))
 
 
 def _per_ranked_site(run: RunData, read) -> tuple[pd.DataFrame | None, list[str]]:
@@ -356,15 +378,16 @@ def stability_table(run: RunData) -> ReportTable | None:
 def topk_table(run: RunData) -> ReportTable | None:
     """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
     keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
-            *REACH_COLUMNS]
+            *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
     data = _concat(frames)
     if data is None:
         return None
-    data = _ordered_rankings(data, ["policy", "site"])
+    data = _ordered_rankings(_known_phases(data), ["policy", "site"])
     data = data.sort_values(["policy", "site"], kind="stable").reset_index(drop=True)
     return ReportTable("topk", "Per-feature top-K zero-out", data, missing=missing, caption=(
-        "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."))
+        "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."
+        + _phase_caption(data)))
 
 
 def alpha_sweep_table(run: RunData) -> ReportTable | None:
@@ -414,18 +437,20 @@ def joint_dropout_table(run: RunData) -> ReportTable | None:
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
         "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
         "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
         "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
         "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
-        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."))
+        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."
+        + _phase_caption(data)))
 
 
 def steering_table(run: RunData) -> ReportTable | None:
     frames, missing = [], []
     keep = ["intervention", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "rho", "cos_before", "cos_after",
-            "norm_x", "norm_x_after", "path_divergence"]
+            "norm_x", "norm_x_after", "path_divergence", *PHASE_COLUMNS]
     for sub in run.subruns:
         df = sub.table("steering", "steering")
         if df is None or not len(df):
@@ -439,9 +464,11 @@ def steering_table(run: RunData) -> ReportTable | None:
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("steering", "Decoder-vector steering against a random control", data, missing=missing, caption=(
         "x' = x + α d_i for the top event-aligned feature, against a random unit vector with the same update norm. "
-        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."))
+        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."
+        + _phase_caption(data)))
 
 
 def probes_table(run: RunData) -> ReportTable | None:
