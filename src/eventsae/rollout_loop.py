@@ -46,6 +46,8 @@ class EpisodeResult:
     ee_path: np.ndarray              # float32 [steps + 1, 3]
     final_obj_goal_dist: float
     extra: dict = field(default_factory=dict)
+    phase_steps: np.ndarray | None = None  # int64 [len(envs.base.PHASES)] first step each phase was seen (-1 never);
+    #                                        None when the env reports no phases
 
 
 StepCallback = Callable[[object, np.ndarray, np.ndarray, "np.ndarray | None", np.ndarray], None]
@@ -71,6 +73,8 @@ def run_episodes(env: RolloutEnv, policy: PolicyLike, variations: Sequence[int],
     instructions = list(obs.instruction)
     success = np.zeros(n, bool)
     results = np.full(n, None, dtype=object)  # EpisodeResult per env once its episode ends
+    flags = getattr(obs, "phases", None)
+    phase_steps = None if flags is None else np.full(np.shape(flags), -1, np.int64)
     last_obs = obs
     for _ in range(limit):
         active = np.flatnonzero(~done)
@@ -87,22 +91,28 @@ def run_episodes(env: RolloutEnv, policy: PolicyLike, variations: Sequence[int],
         for i in active:
             paths[i].append(np.asarray(obs.ee_pos[i], np.float32).copy())
         success[active] = np.asarray(obs.success)[active]
+        flags = getattr(obs, "phases", None)
+        if phase_steps is not None and flags is not None:
+            seen = np.asarray(flags, bool)[active] & (phase_steps[active] < 0)
+            rows, cols = np.nonzero(seen)
+            phase_steps[active[rows], cols] = steps[active[rows]]
         if on_step is not None:
             on_step(sub, actions_active, active, states, success[active].copy())
         finished = active[success[active] | (steps[active] >= limit)]
         for i in finished:
-            results[i] = _result(env, variations, seeds, instructions, success, steps, paths, obs, i)
+            results[i] = _result(env, variations, seeds, instructions, success, steps, paths, obs, i, phase_steps)
             if on_episode_end is not None:
                 on_episode_end(int(i), cast(EpisodeResult, results[i]))
         done[finished] = True
     for i in np.flatnonzero(results == None):  # noqa: E711 - limit of 0 steps
-        results[i] = _result(env, variations, seeds, instructions, success, steps, paths, last_obs, i)
+        results[i] = _result(env, variations, seeds, instructions, success, steps, paths, last_obs, i, phase_steps)
         if on_episode_end is not None:
             on_episode_end(int(i), cast(EpisodeResult, results[i]))
     return list(results)
 
 
-def _result(env, variations, seeds, instructions, success, steps, paths, obs, i) -> EpisodeResult:
+def _result(env, variations, seeds, instructions, success, steps, paths, obs, i, phase_steps=None) -> EpisodeResult:
     dist = float(np.linalg.norm(np.asarray(obs.obj_pos[i]) - np.asarray(obs.goal_pos[i])))
     return EpisodeResult(env.task, int(variations[i]), int(seeds[i]), instructions[i], bool(success[i]), int(steps[i]),
-                         np.stack(paths[i]), dist)
+                         np.stack(paths[i]), dist,
+                         phase_steps=None if phase_steps is None else phase_steps[i].copy())

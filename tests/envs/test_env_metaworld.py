@@ -175,3 +175,53 @@ def test_inactive_envs_hold_still(push_env):
     push_env.step(a, active=active)
     with pytest.raises(ValueError, match="active must be a bool mask"):
         push_env.step(a, active=np.array([True]))
+
+
+def _expert_phase_steps(task: str, n: int = 3, **env_kwargs):
+    """First step each phase is seen (-1 never) [n, len(PHASES)] and the success step [n] of clean-expert episodes."""
+    env = MetaWorldBatchEnv(task, n, render=False, **env_kwargs)
+    try:
+        obs = env.reset(list(EVAL_VARIATIONS[:n]), list(range(n)))
+        assert obs.phases is not None and not obs.phases.any()  # nothing has happened at reset
+        first = np.full((n, 4), -1)
+        success = np.full(n, -1)
+        while obs.step < env.max_steps and (success < 0).any():
+            obs = env.step(env.expert_actions())
+            first[obs.phases & (first < 0)] = obs.step
+            success[obs.success & (success < 0)] = obs.step
+    finally:
+        env.close()
+    return first, success
+
+
+def test_phases_follow_a_pick_and_place_in_order():
+    from eventsae.envs.base import PHASES
+
+    first, success = _expert_phase_steps("pick-place-v3")
+    reached, grasped, lifted, placed = (first[:, PHASES.index(p)] for p in ("reached", "grasped", "lifted", "placed"))
+    assert (success > 0).all() and (placed == success).all()  # placed is the (unlatched) success test
+    assert ((0 < reached) & (reached <= grasped) & (grasped <= placed)).all(), first
+    assert ((0 < lifted) & (lifted < placed)).all(), first
+
+
+def test_phases_of_a_contact_task_have_no_lift():
+    from eventsae.envs.base import PHASES
+
+    first, success = _expert_phase_steps("drawer-close-v3")
+    assert (success > 0).all() and (first[:, PHASES.index("lifted")] == -1).all()
+    assert (first[:, PHASES.index("reached")] > 0).all()
+
+
+def test_success_tolerance_replaces_metaworlds_flag(monkeypatch):
+    import dataclasses
+
+    from eventsae.envs import suites
+
+    _, own = _expert_phase_steps("pick-place-v3")
+    spec = suites.task_spec("pick-place-v3")
+    # Meta-World's own test is obj_to_target <= 0.07: a tighter tolerance succeeds later, a looser one earlier
+    monkeypatch.setitem(suites._SPECS, "pick-place-v3", dataclasses.replace(spec, success_tolerance=0.045))
+    _, tight = _expert_phase_steps("pick-place-v3")
+    monkeypatch.setitem(suites._SPECS, "pick-place-v3", dataclasses.replace(spec, success_tolerance=0.15))
+    _, loose = _expert_phase_steps("pick-place-v3")
+    assert (tight > own).all() and (loose < own).all(), (loose, own, tight)

@@ -67,3 +67,17 @@ def test_max_steps_rule():
     assert [max_steps_for(n) for n in (60, 76, 84, 20)] == [90, 120, 130, 30]
     for name in get_suite("default"):
         assert task_spec(name).max_steps % 10 == 0
+
+
+def test_phase_suite_tasks_hinge_on_a_phase():
+    from eventsae.envs.base import PHASES
+
+    tasks = get_suite("phase")
+    assert len(tasks) >= 5 and len(set(tasks)) == len(tasks)
+    for t in tasks:
+        spec = task_spec(t)
+        assert spec.phases and spec.phases[-1] == "placed" and set(spec.phases) <= set(PHASES), t
+        assert [p for p in PHASES if p in spec.phases] == list(spec.phases), f"{t}: phases out of order"
+        assert spec.success_tolerance is None or 0 < spec.success_tolerance < 0.3, t
+    # most of the suite needs a grasp: that is the phase the calibration's plant sits in
+    assert sum("grasped" in task_spec(t).phases for t in tasks) >= len(tasks) // 2

@@ -179,3 +179,25 @@ def test_closed_loop_plant_removal_breaks_grasps_and_decoy_removal_does_not(plan
     assert base["sr"] >= 0.5 and base["grasped"] >= 0.5, res
     assert plant["grasped"] <= base["grasped"] - 0.5 and plant["sr"] <= base["sr"] - 0.5, res
     assert abs(decoy["sr"] - base["sr"]) <= 0.125 and abs(decoy["grasped"] - base["grasped"]) <= 0.125, res
+
+
+def test_episode_decoy_is_constant_within_an_episode_and_differs_between_them():
+    from types import SimpleNamespace
+
+    from eventsae.policies.planted import PlantConfig, decoy_level
+
+    plant = PlantConfig()
+    goal = np.array([[0.1, 0.8, 0.2]] * 5 + [[-0.1, 0.7, 0.2]] * 5, np.float32)
+    ee = 0.05 * np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)  # the arm moves; h must not
+    obs = SimpleNamespace(goal_pos=goal, ee_pos=ee, obj_pos=ee * 0, task="pick-place-v3")
+    h = decoy_level(obs, plant)
+    assert np.ptp(h[:5]) == 0 and np.ptp(h[5:]) == 0 and h[0] != h[5]
+    assert ((h >= 1 - plant.decoy_jitter) & (h <= 1 + plant.decoy_jitter)).all()
+    other = decoy_level(SimpleNamespace(goal_pos=goal, ee_pos=ee, obj_pos=ee * 0, task="assembly-v3"), plant)
+    assert other[0] != h[0]  # the task is part of the key
+    many = decoy_level(SimpleNamespace(goal_pos=np.random.default_rng(1).uniform(size=(400, 3)).astype(np.float32),
+                                       ee_pos=np.zeros((400, 3), np.float32), obj_pos=np.zeros((400, 3), np.float32),
+                                       task="pick-place-v3"), plant)
+    assert many.std() > 0.3 * plant.decoy_jitter  # spread over the range, so no decoder bias absorbs it
+    dist = decoy_level(obs, PlantConfig(decoy="distance"))
+    assert np.ptp(dist) > 0  # the first construction follows the arm

@@ -263,3 +263,69 @@ def test_evaluate_policy_simulates_with_the_given_env_factory():
     assert all(e.closed for e in built)
     assert {t: m["episodes"] for t, m in metrics["tasks"].items()} == {"reach-v3": 3, "push-v3": 3}
     assert 0 < metrics["tasks"]["reach-v3"]["mean_steps"] <= PointEnv.max_steps
+
+
+@dataclass
+class _PhasedObs(_PointObs):
+    phases: np.ndarray | None = None
+
+
+class PhasedPointEnv(PointEnv):
+    """PointEnv reporting phases: reached within 0.18 of the goal, grasped/lifted never, placed = success."""
+
+    def _obs(self) -> _PhasedObs:  # type: ignore[override]
+        base = super()._obs()
+        near = np.linalg.norm(self.ee - [0.2, 0.0, 0.0], axis=1) < 0.18
+        phases = np.stack([near, np.zeros(self.n, bool), np.zeros(self.n, bool), self.success], axis=1)
+        return _PhasedObs(**vars(base), phases=phases)
+
+
+def test_evaluate_policy_reports_the_rates_of_the_tasks_phases():
+    from eventsae.policies.evaluate import evaluate_policy
+
+    class Forward:
+        def reset(self, n, seeds=None):
+            pass
+
+        def act(self, obs, slots=None):
+            return np.tile([1.0, 0.0, 0.0, 0.0], (len(obs.instruction), 1)).astype(np.float32)
+
+    metrics = evaluate_policy(Forward(), ["pick-place-v3", "reach-v3"], 2, env_factory=PhasedPointEnv)
+    ph = metrics["tasks"]["pick-place-v3"]["phases"]
+    # x moves 0.05 a step: 0.15 from the goal after step 1 (reached), 0.1 (float: just below) after step 2 (success)
+    assert ph["reached"] == {"rate": 1.0, "mean_step": 1.0} and ph["placed"] == {"rate": 1.0, "mean_step": 2.0}
+    assert ph["grasped"] == {"rate": 0.0, "mean_step": None} and ph["lifted"]["rate"] == 0.0
+    assert metrics["tasks"]["reach-v3"]["phases"] == {}  # reach hinges on no phase
+    plain = evaluate_policy(Forward(), ["pick-place-v3"], 2, env_factory=PointEnv)
+    assert plain["tasks"]["pick-place-v3"]["phases"] == {}  # an env without phases reports none
+
+
+def test_episode_sets_are_disjoint_and_the_study_set_is_the_trials_baseline():
+    from eventsae.experiments.context import evaluation_variations
+    from eventsae.policies.evaluate import episode_set
+
+    sets = {w: episode_set(w, 2, 50) for w in ("policy", "study", "hidden")}
+    assert sets["study"] == (evaluation_variations(range(50)), list(range(50)))
+    for a in sets:
+        for b in sets:
+            if a < b:
+                assert not set(sets[a][0]) & set(sets[b][0]), (a, b)
+    with pytest.raises(ValueError, match="hidden"):
+        episode_set("mine", 0, 1)
+
+
+def test_band_marks_tasks_outside_it():
+    import typer
+
+    from eventsae.cli.policies import _parse_band
+    from eventsae.policies.evaluate import in_band, policies_markdown
+
+    metrics = {"mean_sr": 0.6, "tasks": {t: {"episodes": 20, "sr": sr, "sr_lo": 0.0, "sr_hi": 1.0, "phases": {}}
+                                         for t, sr in (("a", 0.5), ("b", 0.9))}}
+    assert in_band(metrics, (0.5, 0.85)) == {"a": True, "b": False}
+    md = policies_markdown("p", metrics, "cmd", band=(0.5, 0.85))
+    assert "| b | 20 | 90% | [0%, 100%] | **no** |" in md and "| a | 20 | 50% | [0%, 100%] | yes |" in md
+    assert _parse_band("0.5,0.85") == (0.5, 0.85) and _parse_band(None) is None
+    for bad in ("0.9,0.5", "half", "0.5"):
+        with pytest.raises(typer.BadParameter):
+            _parse_band(bad)

@@ -50,8 +50,14 @@ def eval_cmd(
     suite: str = typer.Option(None, help="Suite (default: the policy's own)."),
     batch_size: int = typer.Option(10, help="Environments stepped together.", min=1),
     write: bool = typer.Option(False, help="Store the rates in the checkpoint's metrics.json."),
+    episodes_from: str = typer.Option("policy", help="Which held-out episodes: policy (the policies' own evaluation), "
+                                      "study (the closed-loop trials' baseline episodes) or hidden (episodes no stage "
+                                      "uses, to check a calibration on episodes it was not chosen on)."),
+    band: str = typer.Option(None, help="LO,HI: mark each task whose SR lies in [LO, HI] (fractions, e.g. 0.5,0.85); "
+                             "exit 1 when one does not."),
+    out: Path = typer.Option(None, help="Also write the metrics as JSON here."),
 ) -> None:
-    """Measure per-task success rates with 95% Wilson intervals on held-out variations."""
+    """Measure per-task success rates (95% Wilson intervals) and phase rates on held-out variations."""
     from rich.progress import Progress
 
     from eventsae.envs.suites import get_suite
@@ -65,6 +71,11 @@ def eval_cmd(
             get_suite(suite)
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint=["--suite"]) from exc
+    from eventsae.policies.evaluate import EPISODE_SETS, in_band
+
+    if episodes_from not in EPISODE_SETS:
+        raise typer.BadParameter(f"{episodes_from!r} is not one of {', '.join(EPISODE_SETS)}", param_hint=["--episodes-from"])
+    band_range = _parse_band(band)
     pol = open_policy(policy)
     tasks = get_suite(suite or policy_suite(pol))
     with Progress() as progress:
@@ -75,14 +86,32 @@ def eval_cmd(
             done[task] = n
             progress.update(bar, completed=sum(done.values()), description=f"{task} {n}/{total}")
 
-        metrics = evaluate_policy(pol, tasks, episodes, batch_size=batch_size, progress=cb)
-    typer.echo(policies_markdown(policy_label(pol, policy), metrics, f"eventsae policy eval --policy {policy} --episodes {episodes}"))
+        metrics = evaluate_policy(pol, tasks, episodes, batch_size=batch_size, progress=cb, episodes_from=episodes_from)
+    command = f"eventsae policy eval --policy {policy} --episodes {episodes} --episodes-from {episodes_from}"
+    typer.echo(policies_markdown(policy_label(pol, policy), metrics, command, band=band_range))
+    if out is not None:
+        atomic_write_json(out, metrics)
     if write:
         family, target = split_policy_spec(policy)
         folder = resolve_policy_path(policy) if family is None else Path(target)
         old = json.loads((folder / "metrics.json").read_text()) if (folder / "metrics.json").exists() else {}
         old["eval"] = metrics
         atomic_write_json(folder / "metrics.json", old)
+    if band_range is not None and not all(in_band(metrics, band_range).values()):
+        raise typer.Exit(1)
+
+
+def _parse_band(text: str | None) -> tuple[float, float] | None:
+    """``LO,HI`` -> (lo, hi) with 0 <= lo <= hi <= 1; a BadParameter otherwise."""
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: give two fractions LO,HI such as 0.5,0.85", param_hint=["--band"]) from None
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise typer.BadParameter(f"{text!r}: need 0 <= LO <= HI <= 1", param_hint=["--band"])
+    return lo, hi
 
 
 @policy_app.command("list")

@@ -9,7 +9,7 @@ actions are float [B, action_dim] in [-1, 1].
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -18,6 +18,20 @@ from eventsae.protocols import BatchEnv, RolloutEnvFactory
 
 STATE_HEADER = ("variation", "seed", "t", "success")
 """The first entries of every env state row (``get_states``), before the simulator's own state."""
+
+PHASES = ("reached", "grasped", "lifted", "placed")
+"""The behavioural phases a Meta-World env reports per step (:attr:`Observation.phases`), from Meta-World's own
+``info`` and observation: ``reached`` the end effector within :data:`REACH_RADIUS` of the object, ``grasped``
+Meta-World's grasp measure of the task (``grasp_success``; meaningless on some tasks, e.g. drawer-close, where it
+is always 1: a task's ``phases`` leave it out there), ``lifted`` the object's height at least :data:`LIFT_HEIGHT` above its height at reset,
+``placed`` the task's success test at this step (not latched). Which of them a task's success hinges on is its
+:attr:`~eventsae.envs.suites.TaskSpec.phases`."""
+
+REACH_RADIUS = 0.05
+"""metres between the end effector and the object that count as ``reached``."""
+
+LIFT_HEIGHT = 0.02
+"""metres above the object's height at reset that count as ``lifted``."""
 
 
 def check_state_row(env, i, state) -> tuple[np.ndarray, int, int, int]:
@@ -57,6 +71,9 @@ class Observation:
     step: int                # env step index t of this observation (0 after reset)
     instruction: list[str]   # per env
     task: str
+    # bool [B, len(PHASES)] at this step (not latched); None: the env has none (keyword-only, so subclasses may add
+    # fields without defaults)
+    phases: np.ndarray | None = field(default=None, kw_only=True)
 
 
 class CameraConfig(BaseModel):

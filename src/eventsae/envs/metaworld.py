@@ -7,7 +7,11 @@ the scripted experts need), split into named fields, plus a rendered image.
 Episodes are reproducible from (task, variation index, seed): the variation index fixes
 the object/goal placement (see :mod:`eventsae.envs.suites` for the mapping); the seed
 picks the instruction paraphrase (Meta-World's dynamics are deterministic once the
-placement is fixed). Success is latched: Meta-World's ``info['success']`` is per step.
+placement is fixed). Success is latched: Meta-World's ``info['success']`` is per step. A task whose
+:class:`~eventsae.envs.suites.TaskSpec` sets ``success_tolerance`` succeeds instead when Meta-World's own
+``info['obj_to_target']`` is at most that many metres (the task's calibration). Every observation after a step
+carries the step's phase flags (:data:`eventsae.envs.base.PHASES`: reached, grasped, lifted, placed; all False
+after reset and after ``set_state``, which restores no per-step info).
 
 Simulator state layout (float64 [state_dim], from :meth:`MetaWorldBatchEnv.get_states`)::
 
@@ -35,7 +39,15 @@ from typing import Sequence
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
-from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
+from eventsae.envs.base import (
+    LIFT_HEIGHT,
+    PHASES,
+    REACH_RADIUS,
+    STATE_HEADER,
+    CameraConfig,
+    Observation,
+    check_state_row,
+)
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import instruction_for, task_spec
 
@@ -86,6 +98,7 @@ class MetaWorldBatchEnv:
         self.n = int(n)
         self.image_size = int(image_size)
         self.max_steps = int(max_steps if max_steps is not None else spec.max_steps)
+        self.success_tolerance = spec.success_tolerance
         self.camera = camera if camera is not None else CameraConfig()
         self.rendering = bool(render)
         self._envs = []
@@ -115,6 +128,8 @@ class MetaWorldBatchEnv:
         self._variation = np.full(self.n, -1, np.int64)
         self._seed = np.full(self.n, -1, np.int64)
         self._instruction = [""] * self.n
+        self._phases = np.zeros((self.n, len(PHASES)), bool)
+        self._obj_z0 = np.zeros(self.n, np.float64)
         size = self.image_size if self.rendering else 0
         self._images = np.zeros((self.n, size, size, 3), np.uint8)
 
@@ -140,6 +155,8 @@ class MetaWorldBatchEnv:
         self._obs[i] = obs
         self._t[i] = 0
         self._success[i] = False
+        self._phases[i] = False
+        self._obj_z0[i] = obs[6]
         self._variation[i] = variation
         self._seed[i] = seed
         self._instruction[i] = instruction_for(self.task, seed)
@@ -182,9 +199,18 @@ class MetaWorldBatchEnv:
                 continue
             obs, _, _, _, info = env.step(a[i])
             self._obs[i] = obs
-            self._success[i] |= bool(info["success"])
+            placed = self._placed(info)
+            self._phases[i] = (np.linalg.norm(obs[0:3] - obs[4:7]) <= REACH_RADIUS, bool(info["grasp_success"]),
+                               obs[6] >= self._obj_z0[i] + LIFT_HEIGHT, placed)
+            self._success[i] |= placed
             self._render(i)
         return self.observe()
+
+    def _placed(self, info: dict) -> bool:
+        """This step's success: Meta-World's flag, or ``obj_to_target <= success_tolerance`` when the task sets one."""
+        if self.success_tolerance is None:
+            return bool(info["success"])
+        return bool(info["obj_to_target"] <= self.success_tolerance)
 
     def _common_step(self, what: str) -> int:
         if (self._t < 0).any():
@@ -211,6 +237,7 @@ class MetaWorldBatchEnv:
             step=t,
             instruction=list(self._instruction),
             task=self.task,
+            phases=self._phases.copy(),
         )
 
     @property
@@ -279,6 +306,7 @@ class MetaWorldBatchEnv:
         self._obs[i] = obs
         self._t[i] = t
         self._success[i] = bool(s[3])
+        self._phases[i] = False  # (_obj_z0[i] is this variation's: set_state resets an env holding another one)
         self._render(i)
 
     # ------------------------------------------------------------------ rendering

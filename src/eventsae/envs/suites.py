@@ -41,8 +41,10 @@ class TaskSpec:
 
     name: str                      # Meta-World task name, e.g. "push-v3"
     instructions: tuple[str, ...]  # >= 3 paraphrases; instruction_for picks one by seed
-    max_steps: int                 # episode length (env steps)
-    skill: str                     # reach / push / pick-place / drawer / button / window / door / insert
+    max_steps: int                 # episode length (env steps), the horizon
+    skill: str                     # reach / push / pick-place / drawer / button / window / door / insert / ...
+    success_tolerance: float | None = None  # success: Meta-World's obj_to_target <= this (m); None: its own flag
+    phases: tuple[str, ...] = ()   # the PHASES (envs.base) the task's success hinges on, in order
 
 
 # max_steps = max_steps_for(slowest successful clean-expert episode over 100 held-out
@@ -67,7 +69,7 @@ _SPECS: dict[str, TaskSpec] = {
             "grasp the puck and put it on the blue target",
             "lift the puck and move it to the goal",
             "pick the puck up and set it at the target",
-        ), 90, "pick-place"),
+        ), 90, "pick-place", phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("drawer-open-v3", (
             "open the drawer",
             "pull the drawer open",
@@ -79,7 +81,7 @@ _SPECS: dict[str, TaskSpec] = {
             "push the drawer shut",
             "slide the drawer closed",
             "push the open drawer back in",
-        ), 120, "drawer"),
+        ), 120, "drawer", phases=("reached", "placed")),
         TaskSpec("button-press-topdown-v3", (
             "press the button from the top",
             "push the red button down",
@@ -103,7 +105,25 @@ _SPECS: dict[str, TaskSpec] = {
             "pull the door open",
             "swing the door open by its handle",
             "grab the handle and open the door",
-        ), 190, "door"),
+        ), 190, "door", phases=("reached", "placed")),
+        TaskSpec("assembly-v3", (
+            "put the ring on the peg",
+            "pick up the nut and place it over the peg",
+            "grab the ring and drop it onto the peg",
+            "assemble the nut onto the peg",
+        ), 150, "assembly", phases=("reached", "grasped", "lifted", "placed")),
+        TaskSpec("basketball-v3", (
+            "put the ball in the hoop",
+            "pick up the ball and dunk it into the basket",
+            "grab the ball and drop it through the hoop",
+            "score with the basketball",
+        ), 190, "basketball", phases=("reached", "grasped", "lifted", "placed")),
+        TaskSpec("pick-out-of-hole-v3", (
+            "pick the peg out of the hole",
+            "lift the peg out of the hole",
+            "grab the peg and pull it out of the hole",
+            "take the peg out of its hole",
+        ), 200, "pick-out", phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("peg-insert-side-v3", (
             "insert the peg into the hole",
             "put the peg in the hole from the side",
@@ -128,6 +148,17 @@ SUITES: dict[str, list[str]] = {
         "drawer-open-v3",
         "button-press-topdown-v3",
         "window-open-v3",
+    ],
+    # Tasks whose success hinges on a phase: a grasp and lift (pick-place, assembly, basketball,
+    # pick-out-of-hole), a hooked pull (door-open) or a contact push (drawer-close); each task's
+    # TaskSpec states its calibration (horizon, success tolerance) and the phases it needs.
+    "phase": [
+        "pick-place-v3",
+        "assembly-v3",
+        "basketball-v3",
+        "pick-out-of-hole-v3",
+        "door-open-v3",
+        "drawer-close-v3",
     ],
     # Meta-World's MT10 task set.
     "mt10": [

@@ -31,9 +31,13 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
   match to u had cos 0.61; with it 0.92). With ``phase="always"``, g = ``always_level`` at every step: the same mean code mass as the window
   plant when always_level is the window's share of the steps (0.19 on flow-vla pick-place rollouts).
 * **decoy** ``v``: a second seeded vector (seed 25_001 + 2 seed), projected the same way and
-  orthogonalised against u, with coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm``
-  and ``h = clip(|ee - obj| / decoy_scale, 0.25, 2)``: present at every step (h >= 1/4), large (it is the site's highest-mass
-  direction), and varying with the state so that an SAE's decoder bias cannot absorb it.
+  orthogonalised against u, with coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm``.
+  ``decoy="episode"`` (default): ``h = 1 + decoy_jitter (2 r - 1)``, r in [0, 1) the CRC-32 of the task name and
+  the goal position (constant within an episode, so h is too): present at every step, large (the site's
+  highest-mass direction), different from episode to episode so that an SAE's decoder bias cannot absorb it, and
+  with no time course at all, so that nothing event-aligned can be read from it. ``decoy="distance"`` (the first
+  construction): ``h = clip(|ee - obj| / decoy_scale, 0.25, 2)``, which moves exactly where the events are (the
+  approach to the object) and so scores high in the event-aligned ranking by magnitude alone.
 * **reader**, at the next module's input (block L+1, or the expert's final norm when L is the last
   block; :class:`PlantReader`). It reads p = x.u - c_u and q = x.v - c_v, where c_u, c_v [B, H] are
   the unplanted block output's own components along u and v (passed from the site to the reader, a
@@ -105,7 +109,9 @@ class PlantConfig(BaseModel):
     open_min: float = Field(default=0.8, ge=0, le=1, description="window: gripper opening >= open_min")
     tasks: list[str] | None = Field(default=None, description="tasks whose observations can be in the window (None: all)")
     decoy_amplitude: float = Field(default=2.0, ge=0, description="b / reference_norm")
-    decoy_scale: float = Field(default=0.10, gt=0, description="h = clip(|ee - obj| / decoy_scale, 0.25, 2)")
+    decoy: Literal["episode", "distance"] = Field(default="episode", description="the decoy's level h (module docstring)")
+    decoy_jitter: float = Field(default=0.75, ge=0, lt=1, description="episode decoy: h in [1 - decoy_jitter, 1 + decoy_jitter]")
+    decoy_scale: float = Field(default=0.10, gt=0, description="distance decoy: h = clip(|ee - obj| / decoy_scale, 0.25, 2)")
     push: float = Field(default=1.0, ge=0, description="s / reference_norm, the reader's push along w")
     jitter: float = Field(default=0.5, ge=0, lt=1, description="plant strength m in [1 - jitter, 1 + jitter], per chunk")
     read_low: float = Field(default=0.25, ge=0, lt=1, description="deficit where the reader's push starts")
@@ -177,9 +183,15 @@ def plant_level(obs, plant: PlantConfig) -> np.ndarray:
 
 
 def decoy_level(obs, plant: PlantConfig) -> np.ndarray:
-    """h(obs) float32 [B] = clip(|ee - obj| / decoy_scale, 0.25, 2)."""
-    dist = np.linalg.norm(np.asarray(obs.ee_pos, np.float32) - np.asarray(obs.obj_pos, np.float32), axis=1)
-    return np.clip(dist / plant.decoy_scale, 0.25, 2.0).astype(np.float32)
+    """h(obs) float32 [B]: ``1 + decoy_jitter (2 r - 1)``, r from the task and goal position (``decoy="episode"``), or
+    ``clip(|ee - obj| / decoy_scale, 0.25, 2)`` (``decoy="distance"``)."""
+    if plant.decoy == "distance":
+        dist = np.linalg.norm(np.asarray(obs.ee_pos, np.float32) - np.asarray(obs.obj_pos, np.float32), axis=1)
+        return np.clip(dist / plant.decoy_scale, 0.25, 2.0).astype(np.float32)
+    goal = np.ascontiguousarray(np.asarray(obs.goal_pos, np.float32))
+    key = str(obs.task).encode()
+    r = np.array([zlib.crc32(row.tobytes(), zlib.crc32(key)) / 2.0**32 for row in goal], np.float32)
+    return (1.0 + plant.decoy_jitter * (2.0 * r - 1.0)).astype(np.float32)
 
 
 class _PlantState:
@@ -560,7 +572,7 @@ def oracle_sae(policy: PlantedFlowVLA):
 
     Feature 0 (PLANT_FEATURE) encodes z = x.u where x.u exceeds half the plant's least coefficient
     (a (1 - jitter) / 2; times always_level for phase='always'), decoder row u; feature 1 (DECOY_FEATURE)
-    z = x.v where x.v > b/8 (half the decoy's least coefficient), decoder row v. Zeroing a feature with
+    z = x.v where x.v exceeds half the decoy's least coefficient, decoder row v. Zeroing a feature with
     :class:`eventsae.interventions.LatentEdit` removes that direction where it fires: what an SAE that
     learned the plant exactly would do. A reference for the study's learned SAEs and the tests' edit.
     """
@@ -574,7 +586,8 @@ def oracle_sae(policy: PlantedFlowVLA):
         sae.W_dec.copy_(torch.stack([u, v]))
         p = policy.plant
         least = (p.always_level if p.phase == "always" else 1.0) * (1.0 - p.jitter)  # least g m where the plant is on
-        sae.threshold.copy_(torch.tensor([policy.plant_amplitude * least / 2, policy.decoy_amplitude / 8]))
+        least_decoy = 0.25 if p.decoy == "distance" else 1.0 - p.decoy_jitter
+        sae.threshold.copy_(torch.tensor([policy.plant_amplitude * least / 2, policy.decoy_amplitude * least_decoy / 2]))
     return sae
 
 
