@@ -1,6 +1,6 @@
 """``eventsae demo``: the whole study end to end on the embedded default, and ``eventsae report``.
 
-For each policy of the config (by default both built-in VLAs on the default suite)
+For each policy of the config (by default both built-in VLAs on the phase suite, :data:`eventsae.envs.suites.SUITES`)
 the demo runs, in a sub-run ``<run>/<label>/``::
 
     record       rollouts/, activations/<site>/          eventsae.recording.record
@@ -219,7 +219,9 @@ class StudyConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     profile: str = "quick"
-    suite: str = "default"
+    suite: str = Field(default="phase", description=(
+        "the task suite (default: 'phase', the tasks that hinge on a grasp, contact or release, calibrated so that the "
+        "built-in policies sit in 50-85% SR; 'default' is the first study's suite)"))
     tasks: list[str] | None = Field(default=None, description="subset of the suite's tasks (default: all)")
     threads: int = Field(default=2, gt=0, description="torch CPU threads")
     policies: list[PolicyPlan]

@@ -2,7 +2,7 @@
 action head reads for action token 0 (dx), must come out of the real pipeline (record -> SAE -> keyframes
 -> events -> rank -> closed-loop zero-out -> report) in the top-K, with a ΔSR whose interval excludes 0.
 
-The plant (:class:`PlantedDx`, permanent hooks on the built-in ``token-vla``):
+The plant (:class:`PlantedDx`, permanent hooks on the built-in ``token-vla-default`` (trained on the default suite, whose reach and button tasks it solves)):
 
 * at ``backbone.blocks.3.hook_resid_post`` the prefix forward's last row (the one that predicts dx) gets
   ``A v`` added, v a fixed unit direction and A the typical norm of that row: a sparse, strong feature on
@@ -67,7 +67,7 @@ class PlantedDx:
 def planted_policy():
     from eventsae.policies.base import load_policy
 
-    pol = _LOAD(load_policy)("token-vla")
+    pol = _LOAD(load_policy)("token-vla-default")
     PlantedDx(pol, amplitude=planted_policy.amplitude)
     return pol
 
@@ -118,12 +118,12 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
 
     run = tmp_path / "run"
     calib = tmp_path / "calibration"
-    record(calib, RecordConfig(policy="token-vla", tasks=TASKS, episodes_per_task=2, batch_size=2, sites=[SITE],
+    record(calib, RecordConfig(policy="token-vla-default", tasks=TASKS, episodes_per_task=2, batch_size=2, sites=[SITE],
                                token_kinds=["predicts_action"]))
     planted_policy.amplitude = AMPLITUDE_OVER_ROW_NORM * dx_row_norm(calib)
     planted_policy.real_loader = policy_base.load_policy
     monkeypatch.setattr(policy_base, "load_policy", lambda name: planted_policy())
-    record(run, RecordConfig(policy="token-vla", tasks=TASKS, episodes_per_task=4, batch_size=4, sites=[SITE],
+    record(run, RecordConfig(policy="token-vla-default", tasks=TASKS, episodes_per_task=4, batch_size=4, sites=[SITE],
                              token_kinds=["predicts_action"]))
     # the plant fires on the dx rows and the planted policy still solves the tasks
     from eventsae.rollouts import Rollouts

@@ -154,6 +154,7 @@ def test_phase_independent_variant(planted, base, episode):
     np.testing.assert_allclose(added, always.plant_amplitude * plant_level(episode, always.plant),
                                atol=1e-3 * always.plant_amplitude)
     assert added.min() >= always.plant_amplitude * level * (1 - always.plant.jitter) - 1e-3
+    assert np.ptp(added) < 1e-3 * always.plant_amplitude  # one strength for the whole episode: no time course
     assert abs(added.mean() - planted.plant_amplitude * g.mean()) < 0.5 * planted.plant_amplitude * g.mean()
     np.testing.assert_allclose(chunks(always, episode), chunks(base, episode), atol=1e-4)
     # its removal pushes the gripper open at every step, outside the window too

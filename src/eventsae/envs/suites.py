@@ -49,6 +49,8 @@ class TaskSpec:
 
 # max_steps = max_steps_for(slowest successful clean-expert episode over 100 held-out
 # variations, measured with `eventsae demos expert-stats`); figures in docs/benchmarks.md.
+# The tasks of the "phase" suite are calibrated instead (max_steps and success_tolerance chosen so
+# that both built-in policies' SR sits nearest 50-85% on the study's episodes; docs/suites.md).
 _SPECS: dict[str, TaskSpec] = {
     s.name: s
     for s in (
@@ -69,7 +71,7 @@ _SPECS: dict[str, TaskSpec] = {
             "grasp the puck and put it on the blue target",
             "lift the puck and move it to the goal",
             "pick the puck up and set it at the target",
-        ), 90, "pick-place", phases=("reached", "grasped", "lifted", "placed")),
+        ), 90, "pick-place", success_tolerance=0.047, phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("drawer-open-v3", (
             "open the drawer",
             "pull the drawer open",
@@ -105,19 +107,19 @@ _SPECS: dict[str, TaskSpec] = {
             "pull the door open",
             "swing the door open by its handle",
             "grab the handle and open the door",
-        ), 190, "door", phases=("reached", "placed")),
+        ), 92, "door", phases=("reached", "placed")),
         TaskSpec("assembly-v3", (
             "put the ring on the peg",
             "pick up the nut and place it over the peg",
             "grab the ring and drop it onto the peg",
             "assemble the nut onto the peg",
-        ), 150, "assembly", phases=("reached", "grasped", "lifted", "placed")),
+        ), 224, "assembly", phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("basketball-v3", (
             "put the ball in the hoop",
             "pick up the ball and dunk it into the basket",
             "grab the ball and drop it through the hoop",
             "score with the basketball",
-        ), 190, "basketball", phases=("reached", "grasped", "lifted", "placed")),
+        ), 126, "basketball", success_tolerance=0.057, phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("pick-out-of-hole-v3", (
             "pick the peg out of the hole",
             "lift the peg out of the hole",
@@ -150,15 +152,16 @@ SUITES: dict[str, list[str]] = {
         "window-open-v3",
     ],
     # Tasks whose success hinges on a phase: a grasp and lift (pick-place, assembly, basketball,
-    # pick-out-of-hole), a hooked pull (door-open) or a contact push (drawer-close); each task's
-    # TaskSpec states its calibration (horizon, success tolerance) and the phases it needs.
+    # pick-out-of-hole) or a hooked pull (door-open); each task's TaskSpec states its calibration
+    # (horizon max_steps, success tolerance) and the phases it needs; docs/suites.md gives how each
+    # was chosen. drawer-close-v3 was tried and left out: both built-ins close the drawer in 77-79
+    # steps on every variation, so no horizon or tolerance puts its SR between 0% and 100% robustly.
     "phase": [
         "pick-place-v3",
         "assembly-v3",
         "basketball-v3",
         "pick-out-of-hole-v3",
         "door-open-v3",
-        "drawer-close-v3",
     ],
     # Meta-World's MT10 task set.
     "mt10": [

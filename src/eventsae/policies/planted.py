@@ -29,7 +29,9 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
   from a hash of the observation (:func:`plant_level`): no feature of the state predicts it, so an SAE
   cannot fold the plant into the features that mark the window (without it, a 512-feature SAE's best
   match to u had cos 0.61; with it 0.92). With ``phase="always"``, g = ``always_level`` at every step: the same mean code mass as the window
-  plant when always_level is the window's share of the steps (0.19 on flow-vla pick-place rollouts).
+  plant when always_level is the window's share of the steps (0.19 on flow-vla pick-place rollouts); its m is
+  drawn once per episode (from the task and goal), so that this twin has no time course for an event-aligned
+  score to find.
 * **decoy** ``v``: a second seeded vector (seed 25_001 + 2 seed), projected the same way and
   orthogonalised against u, with coefficient ``b h(obs)``, ``b = decoy_amplitude * reference_norm``.
   ``decoy="episode"`` (default): ``h = 1 + decoy_jitter (2 r - 1)``, r in [0, 1) the CRC-32 of the task name and
@@ -168,17 +170,30 @@ def phase_indicator(obs, plant: PlantConfig) -> np.ndarray:
     return g.astype(np.float32)
 
 
+def _goal_hash(obs, salt: int) -> np.ndarray:
+    """r float32 [B] in [0, 1): the CRC-32 of the task name, ``salt`` and the row's goal position, over 2^32 (constant
+    within an episode: the goal does not move)."""
+    goal = np.ascontiguousarray(np.asarray(obs.goal_pos, np.float32))
+    key = zlib.crc32(f"{obs.task}:{salt}".encode())
+    return np.array([zlib.crc32(row.tobytes(), key) / 2.0**32 for row in goal], np.float32)
+
+
 def plant_level(obs, plant: PlantConfig) -> np.ndarray:
     """g(obs) m(obs) float32 [B]: the phase indicator times the plant's strength m (1 unless ``jitter``).
 
-    m = 1 + jitter (2 r - 1), r in [0, 1) the CRC-32 of the row's end-effector position (float32 bytes)
-    over 2^32: a deterministic function of the observation that no feature of the state predicts.
+    m = 1 + jitter (2 r - 1). In the window, r is the CRC-32 of the row's end-effector position (float32 bytes)
+    over 2^32: a deterministic function of the observation that no feature of the state predicts, new at every
+    chunk. With ``phase="always"`` r comes from the task and goal (:func:`_goal_hash`), so m is drawn once per
+    episode and the phase-independent plant has no time course at all.
     """
     g = phase_indicator(obs, plant)
     if plant.jitter == 0:
         return g
-    ee = np.ascontiguousarray(np.asarray(obs.ee_pos, np.float32))
-    r = np.array([zlib.crc32(row.tobytes()) / 2.0**32 for row in ee], np.float32)
+    if plant.phase == "always":
+        r = _goal_hash(obs, salt=1)
+    else:
+        ee = np.ascontiguousarray(np.asarray(obs.ee_pos, np.float32))
+        r = np.array([zlib.crc32(row.tobytes()) / 2.0**32 for row in ee], np.float32)
     return (g * (1.0 + plant.jitter * (2.0 * r - 1.0))).astype(np.float32)
 
 
@@ -188,10 +203,7 @@ def decoy_level(obs, plant: PlantConfig) -> np.ndarray:
     if plant.decoy == "distance":
         dist = np.linalg.norm(np.asarray(obs.ee_pos, np.float32) - np.asarray(obs.obj_pos, np.float32), axis=1)
         return np.clip(dist / plant.decoy_scale, 0.25, 2.0).astype(np.float32)
-    goal = np.ascontiguousarray(np.asarray(obs.goal_pos, np.float32))
-    key = str(obs.task).encode()
-    r = np.array([zlib.crc32(row.tobytes(), zlib.crc32(key)) / 2.0**32 for row in goal], np.float32)
-    return (1.0 + plant.decoy_jitter * (2.0 * r - 1.0)).astype(np.float32)
+    return (1.0 + plant.decoy_jitter * (2.0 * _goal_hash(obs, salt=0) - 1.0)).astype(np.float32)
 
 
 class _PlantState:
