@@ -113,6 +113,22 @@ def phase_columns(trials: pd.DataFrame) -> dict:
     return out
 
 
+def condition_trials(trials: pd.DataFrame, conds: str | Sequence[str], tasks: Sequence[str] | None = None
+                     ) -> pd.DataFrame:
+    """The trials of condition(s) ``conds`` (on ``tasks``; default: every task)."""
+    conds = [conds] if isinstance(conds, str) else list(conds)
+    keep = trials["condition"].isin(conds)
+    if tasks is not None:
+        keep &= trials["task"].isin(list(tasks))
+    return cast(pd.DataFrame, trials[keep])
+
+
+def arm_phase_columns(trials: pd.DataFrame, arm: str = "") -> dict:
+    """:func:`phase_columns` of ``trials`` (one arm of a table: a condition or a pool of them), each column named
+    ``<phase>_rate_<arm>`` / ``<phase>_step_<arm>`` (as :func:`phase_columns` without ``arm``)."""
+    return {(f"{k}_{arm}" if arm else k): v for k, v in phase_columns(trials).items()}
+
+
 def edit_reach(trials: pd.DataFrame) -> dict:
     """How far an intervention reached, over trials' per-trial diagnostics.
 
@@ -232,5 +248,5 @@ def top_ranked(rk: RankingResult, names: Sequence[str], k: int | None) -> dict[s
 
 
 __all__ = ["STATED_EFFECT", "POWER_MODEL", "PHASE_TABLE_COLUMNS", "reverse_flip_rate", "paired_outcomes", "finer_columns",
-           "phase_columns", "task_phases", "edit_reach", "power_columns", "sr_columns", "formatted", "write_table",
-           "save_figure", "zero_condition", "site_rankings", "top_ranked"]
+           "phase_columns", "task_phases", "condition_trials", "arm_phase_columns", "edit_reach", "power_columns",
+           "sr_columns", "formatted", "write_table", "save_figure", "zero_condition", "site_rankings", "top_ranked"]

@@ -25,6 +25,11 @@ from eventsae.ranking import RANKING_TITLES, RANKINGS
 from eventsae.report.collect import RunData, SubRun
 
 RANKING_ORDER = list(RANKING_TITLES)
+# the arms whose phase columns (<phase>_rate_<arm>, <phase>_step_<arm>) the two- and three-arm tables carry, titled
+PHASE_ARMS = {"raw": "raw", "hooked": "hooked", "baseline": "baseline", "topk": "top-K", "target": "target",
+              "offtarget": "off-target", "ranking": "ranking", "against": "against"}
+ARM_PHASE_HEADERS = {**{f"{ph}_rate_{a}": f"{ph}, {t} (%)" for a, t in PHASE_ARMS.items() for ph in PHASES},
+                     **{f"{ph}_step_{a}": f"Steps to {ph}, {t}" for a, t in PHASE_ARMS.items() for ph in PHASES}}
 
 # Column -> displayed header.
 HEADERS = {
@@ -60,6 +65,7 @@ HEADERS = {
     "delta_sr_task_mean": "ΔSR task-mean top-K (pp)", "criterion": "Criterion", "requirement": "Requirement",
     "measured": "Measured", "result": "Result",
     **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
+    **ARM_PHASE_HEADERS,
 }
 # the pre-registered test stands alone, at its declared alpha; the calibration's p-values check the pipeline against
 # a planted circuit (its verdict reads the intervals), they are no finding about the policy
@@ -69,7 +75,8 @@ REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p
                  "reverse_rate"]
 PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
 PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
-                   "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES)}
+                   "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES),
+                   *(c for c in ARM_PHASE_HEADERS if "_rate_" in c)}
 # the phase columns of the experiment tables (eventsae.experiments.tables.phase_columns), per phase its rate and mean step
 PHASE_COLUMNS = [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]
 PHASE_CAPTION = (" Phases (reached, grasped, lifted, placed: the env's per-step flags): the % of a row's trials that "
@@ -181,16 +188,20 @@ def _ordered_rankings(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
 
 
 def _known_phases(df: pd.DataFrame) -> pd.DataFrame:
-    """``df`` without the phase columns (rate and mean step) of a phase whose rate no row has."""
-    drop = [c for ph in PHASES if f"{ph}_rate" not in df.columns
-            or not np.isfinite(np.asarray(pd.to_numeric(df[f"{ph}_rate"], errors="coerce"), dtype=float)).any()
-            for c in (f"{ph}_rate", f"{ph}_step") if c in df.columns]
+    """``df`` without the phase columns (rate and mean step) of a phase, or of a phase of one arm
+    (``<phase>_rate_<arm>``), whose rate no row has."""
+    drop = []
+    for rate, step in [(f"{ph}_rate", f"{ph}_step") for ph in PHASES] + [
+            (c, c.replace("_rate_", "_step_")) for c in ARM_PHASE_HEADERS if "_rate_" in c]:
+        if rate not in df.columns or not np.isfinite(
+                np.asarray(pd.to_numeric(df[rate], errors="coerce"), dtype=float)).any():
+            drop += [c for c in (rate, step) if c in df.columns]
     return df.drop(columns=drop)
 
 
 def _phase_caption(df: pd.DataFrame) -> str:
-    """:data:`PHASE_CAPTION` when ``df`` shows a phase column, else ""."""
-    return PHASE_CAPTION if any(c in df.columns for c in PHASE_COLUMNS) else ""
+    """:data:`PHASE_CAPTION` when ``df`` shows a phase column (of any arm), else ""."""
+    return PHASE_CAPTION if any(c in df.columns for c in [*PHASE_COLUMNS, *ARM_PHASE_HEADERS]) else ""
 
 
 def _experiment_site(sub: SubRun, name: str) -> str | None:
@@ -200,6 +211,10 @@ def _experiment_site(sub: SubRun, name: str) -> str | None:
 
 # ---------------------------------------------------------------------------------------
 # Builders
+
+
+# the fidelity table's phase columns: without hooks (raw), then under the reconstruction hook (hooked)
+FIDELITY_PHASE_COLUMNS = [f"{c}_{a}" for a in ("raw", "hooked") for c in PHASE_COLUMNS]
 
 
 def fidelity_table(run: RunData) -> ReportTable | None:
@@ -227,15 +242,17 @@ def fidelity_table(run: RunData) -> ReportTable | None:
                 for suf in ("", "_lo", "_hi"):
                     row[key + suf] = float(c[key + suf]) if c is not None and key + suf in c else np.nan
             row["n_trials"] = int(c["n"]) if c is not None and "n" in c else np.nan
+            row.update({k: float(c[k]) if c is not None and k in c else np.nan for k in FIDELITY_PHASE_COLUMNS})
             rows.append(row)
     if not rows:
         return None
-    return ReportTable("sae_fidelity", "SAE fidelity", pd.DataFrame(rows), missing=missing, caption=(
+    data = _known_phases(pd.DataFrame(rows))
+    return ReportTable("sae_fidelity", "SAE fidelity", data, missing=missing, caption=(
         "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
         "row at the inference threshold; alive (batch top-k) = selected by batch top-k on batches of the training "
         "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
-        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
+        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + _phase_caption(data)))
 
 
 def _dropped_episodes(sub) -> str:
@@ -402,10 +419,10 @@ def alpha_sweep_table(run: RunData) -> ReportTable | None:
     if data is None:
         return None
     data = data.sort_values("alpha", kind="stable")
-    data = _ordered_rankings(data, ["policy", "site"])
+    data = _ordered_rankings(_known_phases(data), ["policy", "site"])
     return ReportTable("alpha_sweep", "Soft intervention: α sweep", data, missing=missing, caption=(
         "z'_i = α z_i on each top-K feature in turn; α = 0 is zero-out and α = 1 the identity. SR is the mean over the "
-        "K features."))
+        "K features; a row's phases pool its K features' trials." + _phase_caption(data)))
 
 
 def target_offtarget_table(run: RunData) -> ReportTable | None:
@@ -419,10 +436,12 @@ def target_offtarget_table(run: RunData) -> ReportTable | None:
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("target_offtarget", "Target / off-target zero-out", data, missing=missing, caption=(
         "For up to a few event clusters per task, the cluster's highest-scoring feature is zeroed on the task that "
         "selected it (target) and on one other task of the suite (off-target). A task-specific feature lowers target SR "
-        "more than off-target SR."))
+        "more than off-target SR. The phases are shown for the target and the off-target trials apart."
+        + _phase_caption(data)))
 
 
 def joint_dropout_table(run: RunData) -> ReportTable | None:
@@ -501,8 +520,11 @@ def hook_sites_table(run: RunData) -> ReportTable | None:
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("hook_sites", "Hook-site comparison", data, missing=missing, caption=(
-        "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer."))
+        "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer. The phases are "
+        "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."
+        + _phase_caption(data)))
 
 
 def timings_table(run: RunData) -> ReportTable | None:
@@ -568,6 +590,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
     data = _concat(frames)
     if data is None:
         return None
+    data = _known_phases(data)
     return ReportTable("primary_contrast", "Primary contrast (pre-registered)", data, missing=missing, caption=(
         "The one test declared in the study's config before any trial ran: the top-K zero-out of one ranking against "
         "another's at the declared site, ΔSR = mean SR(ranking) − mean SR(against) over the shared seeds with a paired "
@@ -576,7 +599,9 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "the test detects at 80% power, simulating this test with the against ranking's observed loss rate and the "
         "run's reverse-flip rate), no reach (the ranking's edits never fired). With replicates (experiments.primary."
         "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
-        "episode pair of every replicate in one sign-flip test, the replicate as a block."))
+        "episode pair of every replicate in one sign-flip test, the replicate as a block."
+        + (" The phases are shown for each arm (its K features' trials pooled); the pooled row has none."
+           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "") + _phase_caption(data)))
 
 
 CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "site_gate", "K", "n", "baseline_sr", "plant_feature", "plant_cos",

@@ -20,6 +20,8 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
+    arm_phase_columns,
+    condition_trials,
     paired_outcomes,
     save_figure,
     site_rankings,
@@ -51,13 +53,16 @@ def plan_alpha_sweep(cfg: AlphaSweepConfig, engine: EngineConfig, rankings: Rank
 
 
 def tables_alpha_sweep(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
+    """One row per (ranking, α): SR and ΔSR over the K features, then each phase's rate and mean step over their
+    trials."""
     trials = db.trials()
     lay = pd.DataFrame(plan.layout)
     rows = []
     for (name, a), g in lay.groupby(["ranking", "alpha"], sort=False):  # pyright: ignore[reportGeneralTypeIssues]
         Y, base, _ = paired_outcomes(trials, list(g["condition"]))
         rows.append({"ranking": name, "alpha": a, **sr_columns("sr", Y),
-                     **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr")})
+                     **stats.paired_mean_delta_interval(Y, base, seed=seed).as_dict("delta_sr"),
+                     **arm_phase_columns(condition_trials(trials, list(g["condition"])))})
     return {"alpha_sweep": pd.DataFrame(rows).sort_values(["ranking", "alpha"]).reset_index(drop=True)}
 
 

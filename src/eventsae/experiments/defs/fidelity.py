@@ -24,8 +24,14 @@ from eventsae.experiments.registry import (
     study_default,
 )
 from eventsae.experiments.run import TrialSetting, run_planned
-from eventsae.experiments.tables import paired_outcomes, power_columns, sr_columns
-from eventsae.experiments.trials import Condition, EngineConfig
+from eventsae.experiments.tables import (
+    arm_phase_columns,
+    condition_trials,
+    paired_outcomes,
+    power_columns,
+    sr_columns,
+)
+from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
@@ -80,7 +86,8 @@ def plan_fidelity(cfg: FidelityConfig, engine: EngineConfig) -> ExperimentPlan:
 
 def tables_fidelity(db: TrialDB, plan: ExperimentPlan, offline: dict[str, dict] | None = None
                     ) -> dict[str, pd.DataFrame]:
-    """One row per site; ``offline``: site -> fve, alive_frac, l0 (NaN where missing)."""
+    """One row per site; ``offline``: site -> fve, alive_frac, l0 (NaN where missing); last, each phase's rate and
+    mean step without hooks and under the reconstruction hook (``<phase>_rate_raw``, ``<phase>_rate_hooked``, ...)."""
     trials = db.trials()
     rows = []
     for item in plan.layout:
@@ -90,7 +97,9 @@ def tables_fidelity(db: TrialDB, plan: ExperimentPlan, offline: dict[str, dict] 
         rows.append({"site": item["site"], "fve": off.get("fve", np.nan),
                      "alive_pct": 100 * off.get("alive_frac", np.nan), "l0": off.get("l0", np.nan),
                      **sr_columns("raw_sr", base), **sr_columns("hooked_sr", Y[0]), **d.as_dict("delta_sr"),
-                     "n": int(base.size), **power_columns(Y, base)})
+                     "n": int(base.size), **power_columns(Y, base),
+                     **arm_phase_columns(condition_trials(trials, BASELINE.id), "raw"),
+                     **arm_phase_columns(condition_trials(trials, item["condition"]), "hooked")})
     return {"fidelity": pd.DataFrame(rows)}
 
 

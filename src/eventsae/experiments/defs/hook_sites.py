@@ -14,6 +14,8 @@ from eventsae.experiments.db import TrialDB
 from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, TokenSet, register_experiment
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
+    arm_phase_columns,
+    condition_trials,
     paired_outcomes,
     save_figure,
     site_rankings,
@@ -21,7 +23,7 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import Condition, EngineConfig
+from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking.scoring import RankingResult
 
 
@@ -46,6 +48,8 @@ def plan_hook_sites(cfg: HookSitesConfig, engine: EngineConfig, rankings: dict[s
 
 
 def tables_hook_sites(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.DataFrame]:
+    """Per site: baseline, hooked and top-K zero-out SR, then each phase's rate and mean step of each of the three
+    (``<phase>_rate_baseline``, ``_hooked``, ``_topk``: the K zero-outs pooled); per rank: SR, ΔSR and the phases."""
     trials = db.trials()
     lay = pd.DataFrame(plan.layout)
     per, summ = [], []
@@ -54,13 +58,17 @@ def tables_hook_sites(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.DataFra
         zo = cast(pd.DataFrame, g[g["rank"] > 0])
         Yr, base, _ = paired_outcomes(trials, list(rec["condition"]))
         Y, _, _ = paired_outcomes(trials, list(zo["condition"]))
-        for (r, f), y in zip(zo[["rank", "feature"]].itertuples(index=False), Y):
+        for (r, f, c), y in zip(zo[["rank", "feature", "condition"]].itertuples(index=False), Y):
             per.append({"site": site, "rank": r, "feature": f, **sr_columns("sr", y),
-                        **stats.paired_delta_interval(y, base).as_dict("delta_sr")})
+                        **stats.paired_delta_interval(y, base).as_dict("delta_sr"),
+                        **arm_phase_columns(condition_trials(trials, c))})
         feat_sr = Y.mean(axis=1)
         summ.append({"site": site, **sr_columns("baseline_sr", base), **sr_columns("hooked_sr", Yr[0]),
                      "topk_sr_mean": float(feat_sr.mean()), "topk_sr_sd_features": float(feat_sr.std(ddof=0)),
-                     **stats.paired_mean_delta_interval(Y, base).as_dict("delta_sr")})
+                     **stats.paired_mean_delta_interval(Y, base).as_dict("delta_sr"),
+                     **arm_phase_columns(condition_trials(trials, BASELINE.id), "baseline"),
+                     **arm_phase_columns(condition_trials(trials, list(rec["condition"])), "hooked"),
+                     **arm_phase_columns(condition_trials(trials, list(zo["condition"])), "topk")})
     return {"hook_sites": pd.DataFrame(summ), "hook_sites_per_rank": pd.DataFrame(per)}
 
 

@@ -34,6 +34,8 @@ from eventsae.experiments.registry import (
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
     STATED_EFFECT,
+    arm_phase_columns,
+    condition_trials,
     edit_reach,
     paired_outcomes,
     reverse_flip_rate,
@@ -107,8 +109,10 @@ def contrast_numbers(y_r: np.ndarray, y_a: np.ndarray, base: np.ndarray, alpha: 
 
 
 def contrast_tables(trials: pd.DataFrame, layout: list[dict], alpha: float, seed: int) -> tuple[dict, pd.DataFrame]:
-    """The contrast's row and its per-seed pairs (task, seed, variation; each arm's mean success over its K
-    features; the baseline), from the trial table and the plan's layout (see the module docstring)."""
+    """The contrast's row (last, each arm's phase rates and mean steps over its K features' trials:
+    ``<phase>_rate_ranking``, ``<phase>_rate_against``, ...) and its per-seed pairs (task, seed, variation; each
+    arm's mean success over its K features; the baseline), from the trial table and the plan's layout (see the
+    module docstring)."""
     lay = pd.DataFrame(layout)
     arms = {a: list(lay.loc[lay["arm"] == a, "condition"]) for a in ("ranking", "against")}
     y_r, base, keys = paired_outcomes(trials, arms["ranking"])
@@ -117,7 +121,9 @@ def contrast_tables(trials: pd.DataFrame, layout: list[dict], alpha: float, seed
     ranking, against = str(lay.loc[lay["arm"] == "ranking", "ranking"].iloc[0]), str(
         lay.loc[lay["arm"] == "against", "ranking"].iloc[0])
     row = {"ranking": ranking, "against": against, "K": len(arms["ranking"]),
-           **contrast_numbers(y_r, y_a, base, alpha, seed, reach)}
+           **contrast_numbers(y_r, y_a, base, alpha, seed, reach),
+           **arm_phase_columns(condition_trials(trials, arms["ranking"]), "ranking"),
+           **arm_phase_columns(condition_trials(trials, arms["against"]), "against")}
     pairs = keys.to_frame(index=False).assign(y_ranking=y_r.mean(axis=0), y_against=y_a.mean(axis=0), base=base)
     return row, pairs
 

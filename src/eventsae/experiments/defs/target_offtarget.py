@@ -22,7 +22,14 @@ from eventsae.experiments.registry import (
     study_default,
 )
 from eventsae.experiments.run import run_planned
-from eventsae.experiments.tables import paired_outcomes, site_rankings, sr_columns, zero_condition
+from eventsae.experiments.tables import (
+    arm_phase_columns,
+    condition_trials,
+    paired_outcomes,
+    site_rankings,
+    sr_columns,
+    zero_condition,
+)
 from eventsae.experiments.trials import EngineConfig
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
@@ -62,8 +69,10 @@ def plan_target_offtarget(cfg: TargetOffTargetConfig, engine: EngineConfig, rank
 
 
 def tables_target_offtarget(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.DataFrame]:
+    """The pooled row and one per cluster: SR and ΔSR on the target and the off-target task, then each phase's rate
+    and mean step on each (``<phase>_rate_target``, ``<phase>_rate_offtarget``, ...)."""
     trials = db.trials()
-    per, tgt_y, tgt_b, off_y, off_b = [], [], [], [], []
+    per, tgt_y, tgt_b, off_y, off_b, tgt_t, off_t = [], [], [], [], [], [], []
     for item in plan.layout:
         Yt, bt, _ = paired_outcomes(trials, [item["condition"]], [item["task"]])
         Yo, bo, _ = paired_outcomes(trials, [item["condition"]], [item["off_task"]])
@@ -71,15 +80,21 @@ def tables_target_offtarget(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.D
         tgt_b.append(bt)
         off_y.append(Yo[0])
         off_b.append(bo)
+        tgt_t.append(condition_trials(trials, item["condition"], [item["task"]]))
+        off_t.append(condition_trials(trials, item["condition"], [item["off_task"]]))
         per.append({k: item[k] for k in ("cluster", "task", "off_task", "feature", "score")}
                    | sr_columns("target_sr", Yt[0]) | sr_columns("offtarget_sr", Yo[0])
                    | stats.paired_delta_interval(Yt[0], bt).as_dict("delta_target")
-                   | stats.paired_delta_interval(Yo[0], bo).as_dict("delta_offtarget"))
+                   | stats.paired_delta_interval(Yo[0], bo).as_dict("delta_offtarget")
+                   | arm_phase_columns(tgt_t[-1], "target") | arm_phase_columns(off_t[-1], "offtarget"))
     yt, bt, yo, bo = map(np.concatenate, (tgt_y, tgt_b, off_y, off_b))
     summary = pd.DataFrame([{"event_clusters": len(plan.layout), **sr_columns("target_sr", yt),
                              **sr_columns("offtarget_sr", yo),
                              **stats.paired_delta_interval(yt, bt).as_dict("delta_target"),
-                             **stats.paired_delta_interval(yo, bo).as_dict("delta_offtarget")}])
+                             **stats.paired_delta_interval(yo, bo).as_dict("delta_offtarget"),
+                             # pooled as the outcomes are: every cluster's trials once
+                             **arm_phase_columns(pd.concat(tgt_t, ignore_index=True), "target"),
+                             **arm_phase_columns(pd.concat(off_t, ignore_index=True), "offtarget")}])
     return {"target_offtarget": summary, "target_offtarget_per_cluster": pd.DataFrame(per)}
 
 
