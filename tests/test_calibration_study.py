@@ -19,7 +19,7 @@ SITE = "expert.blocks.3.hook_resid_post"
 @pytest.mark.slow
 def test_planted_policy_through_the_whole_study(tmp_path):
     cfg = StudyConfig(
-        profile="test", tasks=["pick-place-v3", "reach-v3"],
+        profile="test", tasks=["pick-place-v3", "assembly-v3"],
         policies=[PolicyPlan(policy="planted:flow-vla", label="planted", sites=[SITE], k=3)],
         record=RecordSettings(episodes_per_task=3, batch_size=3, max_steps=60),
         sae={"steps": 300, "batch_size": 256, "max_eval_rows": 5000, "norm_sample_rows": 2048},

@@ -12,6 +12,7 @@ import pytest
 from eventsae import rundir
 from eventsae.rundir import RunDirError
 from eventsae.study import (
+    PROFILES,
     STAGES,
     ExperimentSettings,
     PolicyPlan,
@@ -163,7 +164,7 @@ def test_print_config_round_trips(tmp_path):
 
 def tiny_config(ckpts: dict[str, Path]) -> StudyConfig:
     return StudyConfig(
-        profile="test", tasks=TASKS,
+        profile="test", suite="default", tasks=TASKS,
         policies=[PolicyPlan(policy=str(ckpts["token"]), label="tiny-token", k=2, token_kind="predicts_action",
                              sites=["backbone.blocks.1.hook_resid_post", "backbone.blocks.0.hook_resid_post"]),
                   PolicyPlan(policy=str(ckpts["flow"]), label="tiny-flow", k=2,
@@ -386,7 +387,7 @@ def test_train_stage_trains_the_seed_and_later_stages_use_it(tmp_path):
     recipe = _tiny_recipe(tmp_path / "recipe.json")
     plan = PolicyPlan(policy=str(recipe), label="tiny-seed3", train_seed=3, train={"steps": 3}, k=1,
                       sites=["backbone.blocks.1.hook_resid_post"])
-    cfg = StudyConfig(profile="test", tasks=["reach-v3"], policies=[plan],
+    cfg = StudyConfig(profile="test", suite="default", tasks=["reach-v3"], policies=[plan],
                       record=RecordSettings(episodes_per_task=2, batch_size=2, max_steps=10))
     run = tmp_path / "run"
     assert not stage_done(run, cfg, plan, "train")
@@ -431,9 +432,11 @@ def test_replicate_profile_trains_two_more_seeds_of_the_primary_policy():
     shipped = json.loads((Path(__file__).parents[1] / "src/eventsae/assets/policies/token-vla/config.json").read_text())["train"]
     for plan in cfg.policies[1:]:
         tc = plan.train_config(threads=2).model_dump(mode="json")
-        # the same recipe as the shipped checkpoint but for the seed and the name
-        diff = rundir.diff_keys({k: v for k, v in shipped.items() if k not in ("seed", "policy")},
-                                {k: v for k, v in tc.items() if k not in ("seed", "policy")})
+        # the same recipe as the shipped checkpoint but for the seed and the name (and the held-out evaluation after
+        # training, which does not touch the weights)
+        skip = ("seed", "policy", "eval_episodes")
+        diff = rundir.diff_keys({k: v for k, v in shipped.items() if k not in skip},
+                                {k: v for k, v in tc.items() if k not in skip})
         assert diff == [], diff
         assert {**tc["policy"], "name": "token-vla"} == shipped["policy"]
     assert cfg.experiments.zero_out and cfg.experiments.fidelity and not cfg.experiments.alphas
@@ -447,7 +450,7 @@ def test_study_experiments_build_their_envs_with_the_policys_protocol(tmp_path, 
 
     site = "backbone.blocks.1.hook_resid_post"
     plan = PolicyPlan(policy="openvla:/ckpt/openvla-7b-libero", label="ovla", k=1, sites=[site])
-    cfg = StudyConfig(profile="test", tasks=TASKS, policies=[plan])
+    cfg = StudyConfig(profile="test", suite="default", tasks=TASKS, policies=[plan])
     sub = tmp_path / "run" / "ovla"
     rundir.prepare_stage(sub / "rollouts", {"world": "libero", "image_size": 64, "policy": plan.policy})
     (sub / "sae" / site).mkdir(parents=True)
@@ -459,3 +462,23 @@ def test_study_experiments_build_their_envs_with_the_policys_protocol(tmp_path, 
     ex.executor.close()
     world, kw = seen["factory"]
     assert world == "libero" and kw["protocol"] == ("protocol of", plan.policy, "libero")
+
+
+def test_a_plan_can_run_some_of_the_experiments_only():
+    from pydantic import ValidationError
+
+    from eventsae.experiments.study_runner import enabled_experiments
+
+    cfg = profile_config("standard")
+    planted = next(p for p in cfg.policies if p.name == "flow-vla-planted")
+    token = next(p for p in cfg.policies if p.name == "token-vla")
+    assert enabled_experiments(cfg, planted) == ["fidelity", "zero_out", "calibration"]
+    assert {"fidelity", "zero_out", "alpha_sweep", "joint_dropout"} <= set(enabled_experiments(cfg, token))
+    with pytest.raises(ValidationError, match="unknown experiments"):
+        PolicyPlan(policy="token-vla", sites=["a"], k=1, experiments=["zero_out", "telepathy"])
+
+
+def test_profiles_run_on_the_phase_suite():
+    for name in PROFILES:
+        assert profile_config(name).suite == "phase", name
+    assert StudyConfig(policies=[PolicyPlan(policy="token-vla", sites=["a"], k=1)]).suite == "phase"

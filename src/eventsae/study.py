@@ -80,6 +80,9 @@ class PolicyPlan(BaseModel):
         "seed in the run first (the train stage writes <sub-run>/policy/; every later stage uses that checkpoint): "
         "another training seed of the same recipe, for replication (None: use `policy` as it is)"))
     train: dict = Field(default_factory=dict, description="TrainConfig fields over the recipe's (with train_seed only)")
+    experiments: list[str] | None = Field(default=None, description=(
+        "only these of the experiments the study switches on run for this policy (None: all of them); e.g. the "
+        "standard profile's planted policy runs fidelity, zero_out and calibration alone"))
 
     @property
     def name(self) -> str:
@@ -98,6 +101,12 @@ class PolicyPlan(BaseModel):
             raise ValueError(f"policy {self.policy}: hook_sites {extra} are not among its sites {self.sites}")
         if self.hook_sites and len(self.hook_sites) != 2:
             raise ValueError(f"policy {self.policy}: hook_sites needs exactly two sites, got {self.hook_sites}")
+        if self.experiments is not None:
+            from eventsae.experiments.registry import EXPERIMENTS
+
+            unknown = [e for e in self.experiments if e not in EXPERIMENTS]
+            if unknown:
+                raise ValueError(f"policy {self.policy}: unknown experiments {unknown}; experiments: {', '.join(EXPERIMENTS)}")
         if self.train and self.train_seed is None:
             raise ValueError(f"policy {self.name}: `train` fields need a train_seed")
         if self.train_seed is not None:
@@ -341,7 +350,10 @@ def profile_config(name: str) -> StudyConfig:
         return StudyConfig(
             profile="standard",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
-                      PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3)],
+                      PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3),
+                      # the calibration against the planted circuit (the control profile's first policy)
+                      PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
+                                 experiments=["fidelity", "zero_out", "calibration"])],
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),

@@ -84,7 +84,7 @@ def test_spec_names_a_calibrated_planted_policy(planted):
     assert abs(float(w.norm()) - 1) < 1e-5
     ref = planted.plant.reference_norm
     assert ref is not None and 1.0 < ref < 100.0
-    assert planted.plant_amplitude == pytest.approx(0.5 * ref) and planted.decoy_amplitude == pytest.approx(2.0 * ref)
+    assert planted.plant_amplitude == pytest.approx(1.0 * ref) and planted.decoy_amplitude == pytest.approx(2.0 * ref)
     assert plant_spec(phase="always", amplitude=0.4) == "planted:flow-vla?phase=always&amplitude=0.4"
     base_name, cfg = parse_target("flow-vla?phase=always&amplitude=0.4&tasks=pick-place-v3,push-v3")
     assert base_name == "flow-vla" and cfg.phase == "always" and cfg.amplitude == 0.4
@@ -111,7 +111,7 @@ def test_plant_coefficient_is_a_in_the_window_and_zero_outside(planted, base, ep
     assert on_planted[g].min() > 0.4 * a and abs(on_planted[~g]).max() < 0.15 * a
     # the decoy is there at every step, larger than the plant
     decoy = site_coefficient(planted, episode, planted.plant_site, planted.decoy_direction)
-    assert decoy.min() > 0.2 * planted.decoy_amplitude and decoy.mean() > 2 * a
+    assert decoy.min() > 0.2 * planted.decoy_amplitude and decoy.mean() > 1.5 * a
 
 
 def test_unedited_planted_policy_acts_as_its_base(planted, base, episode):

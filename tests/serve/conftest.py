@@ -24,12 +24,12 @@ def _one_torch_thread():
 
 @pytest.fixture(scope="session")
 def token_vla():
-    return load_policy("token-vla")
+    return load_policy("token-vla-default")
 
 
 @pytest.fixture(scope="session")
 def flow_vla():
-    return load_policy("flow-vla")
+    return load_policy("flow-vla-default")
 
 
 @pytest.fixture

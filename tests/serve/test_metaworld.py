@@ -27,7 +27,7 @@ def env_msg(obs, **extra) -> dict:
 
 def test_replayed_episode_reproduces_actions_and_keyframes(tmp_path, token_vla):
     src = tmp_path / "recorded"
-    record(src, RecordConfig(policy="token-vla", tasks=[TASK], episodes_per_task=1, batch_size=1, max_steps=40))
+    record(src, RecordConfig(policy="token-vla-default", tasks=[TASK], episodes_per_task=1, batch_size=1, max_steps=40))
     recorded = Rollouts.open(src)
     steps = recorded.steps()
     frames = recorded.frames(0)
@@ -70,7 +70,7 @@ def test_openpi_client_drives_metaworld_with_a_live_zero_out(tmp_path, token_vla
         obs = env.reset([3], [5])
         # an SAE whose zero-out moves the first observation's hidden state by rho = 0.4 (within the bound)
         sae_dir = saved_sae(aligned_sae(token_vla, env_msg(obs), 0.4), tmp_path / "sae-run")
-        cfg = ServeConfig(run=tmp_path / "served", port=0, saes=[sae_dir])
+        cfg = ServeConfig(run=tmp_path / "served", port=0, saes=[sae_dir], policy="token-vla-default")
         with BackgroundServer(cfg) as srv:  # policy and SAE loaded by name and folder, as the command does
             assert srv.server is not None and list(srv.server.control.saes) == [SITE]
             key = srv.server.key_file.read_text().strip() if srv.server.key_file else None

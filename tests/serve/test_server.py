@@ -28,7 +28,7 @@ def test_round_trip_actions_and_metadata_token_and_flow(serve, token_vla, flow_v
     srv = serve(token_vla)
     client = Client(srv.uri)
     meta = client.get_server_metadata()
-    assert meta["protocol"] == "eventsae-serve/1" and meta["policy"] == "token-vla" and meta["action_horizon"] == 1
+    assert meta["protocol"] == "eventsae-serve/1" and meta["policy"] == "token-vla-default" and meta["action_horizon"] == 1
     assert meta["governor"]["rho_max"] == 0.5 and meta["intervention_id"] == 0
     msg = obs_msg(0)
     out = client.infer(msg)

@@ -122,8 +122,10 @@ class StudyExperiments:
 
 
 def enabled_experiments(cfg: StudyConfig, plan: PolicyPlan) -> list[str]:
-    """The registered experiments the config switches on for a policy, in registry (running) order."""
-    return [n for n in EXPERIMENTS if get_experiment(n).enabled(cfg.experiments, plan)]
+    """The registered experiments the config switches on for a policy, in registry (running) order (only those of
+    ``plan.experiments`` when it names some)."""
+    chosen = [n for n in EXPERIMENTS if get_experiment(n).enabled(cfg.experiments, plan)]
+    return chosen if plan.experiments is None else [n for n in chosen if n in plan.experiments]
 
 
 def stage_experiments(run_dir: Path, cfg: StudyConfig, plan: PolicyPlan, console) -> str:

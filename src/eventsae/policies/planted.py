@@ -105,8 +105,8 @@ class PlantConfig(BaseModel):
 
     layer: int = Field(default=3, ge=0, description="expert block L of the site expert.blocks.<L>.hook_resid_post")
     phase: Literal["window", "always"] = "window"
-    amplitude: float = Field(default=0.5, ge=0, description="a / reference_norm")
-    always_level: float = Field(default=0.19, gt=0, le=1, description="g of the phase='always' variant")
+    amplitude: float = Field(default=1.0, ge=0, description="a / reference_norm")
+    always_level: float = Field(default=0.5, gt=0, le=1, description="g of the phase='always' variant")
     radius: float = Field(default=0.10, gt=0, description="window: |ee - obj| <= radius (m)")
     open_min: float = Field(default=0.8, ge=0, le=1, description="window: gripper opening >= open_min")
     tasks: list[str] | None = Field(default=None, description="tasks whose observations can be in the window (None: all)")
