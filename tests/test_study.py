@@ -58,9 +58,9 @@ def test_profiles_trial_every_task_with_the_power_they_claim():
     from eventsae.envs.suites import get_suite
     from eventsae.stats import detectable_drop
 
-    n_tasks = len(get_suite("default"))
-    for name, drop in (("quick", 0.315), ("standard", 0.225), ("paper", 0.07)):
+    for name, drop in (("quick", 0.315), ("standard", 0.22), ("paper", 0.075)):
         cfg = profile_config(name)
+        n_tasks = len(get_suite(cfg.suite))
         assert cfg.tasks is None and cfg.experiments.tasks is None  # trials on every task the rankings come from
         n = n_tasks * cfg.experiments.episodes_per_task
         got = [detectable_drop(n, round(sr * n), reverse_rate=0.1) for sr in (0.5, 0.75, 1.0)]

@@ -321,11 +321,11 @@ def profile_config(name: str) -> StudyConfig:
     quick sizes at the plant's site) or ``paper`` (the paper's protocol sizes).
 
     Closed-loop trials run on every recorded task (the rankings are suite-level, so their features come from
-    every task's clusters). Power, for the two-sided exact McNemar test the tables report, at a baseline SR of 50%
-    to 100% and the 10% reverse-flip rate the zero-out trials show (:func:`eventsae.stats.detectable_drop`): 6
-    tasks x 5 seeds (quick, 30 pairs) detect a single feature's drop of 25-31 pp with 80% power, x 8 seeds
-    (standard, 48 pairs) 16-22 pp, x 50 (paper, 300 pairs) 3-7 pp. The primary contrast (:class:`PrimaryContrast`)
-    is declared in every profile.
+    every task's clusters). The profiles run the phase suite (5 tasks). Power, for the two-sided exact McNemar test
+    the tables report, at a baseline SR of 50% to 100% and the 10% reverse-flip rate the zero-out trials show
+    (:func:`eventsae.stats.detectable_drop`): 5 tasks x 6 seeds (quick, 30 pairs) detect a single feature's drop of
+    25-31 pp with 80% power, x 10 seeds (standard and control, 50 pairs) 15-22 pp, x 50 (paper, 250 pairs) 3-7 pp.
+    The primary contrast (:class:`PrimaryContrast`) is declared in every profile.
     """
     if name == "quick":
         return StudyConfig(
@@ -339,7 +339,7 @@ def profile_config(name: str) -> StudyConfig:
             rank=RankSettings(heatmap_features=20),
             # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), and
             # the joint dropout at the intervention site only (the standard profile has both sites and both curves)
-            experiments=ExperimentSettings(episodes_per_task=5, batch_size=5, alphas=[0.0, 0.5, 1.0],
+            experiments=ExperimentSettings(episodes_per_task=6, batch_size=6, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned"], matched_controls=["event_aligned", "task_mean"],
                                            target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
                                            joint_dropout_sites="intervention", joint_dropout_dose_fractions=[0.25],
@@ -357,7 +357,7 @@ def profile_config(name: str) -> StudyConfig:
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
-            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[0.0, 0.5, 1.0],
+            experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, alphas=[0.0, 0.5, 1.0],
                                            alpha_rankings=["event_aligned", "random_alive"],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
                                            joint_dropout_dose_fractions=[0.25],
@@ -375,7 +375,7 @@ def profile_config(name: str) -> StudyConfig:
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
-            experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, alphas=[],
+            experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, alphas=[],
                                            matched_controls=["event_aligned", "task_mean"],
                                            target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
                                            probes=False, gallery_features=0,
@@ -407,9 +407,8 @@ def _control_profile() -> StudyConfig:
         record=RecordSettings(episodes_per_task=8, batch_size=8),
         sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
         rank=RankSettings(heatmap_features=20),
-        # 8 seeds per task (48 pairs, as standard): the plant's removal breaks the grasp of pick-place, one task of
-        # six, and a paired 95% interval over 30 pairs excludes 0 only from four lost successes on
-        experiments=ExperimentSettings(episodes_per_task=8, batch_size=8, matched_controls=[], alphas=[],
+        # 10 seeds per task (50 pairs, as standard)
+        experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, matched_controls=[], alphas=[],
                                        target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
                                        probes=False, gallery_features=0),
     )
