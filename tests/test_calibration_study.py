@@ -6,6 +6,7 @@ baseline's seeds and that the report's calibration panel says pass or fail with 
 """
 
 import json
+import os
 
 import pandas as pd
 import pytest
@@ -50,3 +51,21 @@ def test_planted_policy_through_the_whole_study(tmp_path):
     assert panel["verdict"].iloc[0] == ("PASS" if not failed else "FAIL: " + ", ".join(failed))
     html = (run / "report" / "index.html").read_text()
     assert html.index('<section id="calibration"') < html.index('<section id="fidelity"')
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("EVENTSAE_QUICK_DEMO_TEST"), reason="set EVENTSAE_QUICK_DEMO_TEST=1: the control "
+                    "profile with the built-in flow VLA takes ~12 minutes on 2 cores")
+def test_control_profile_passes_on_the_plant_and_fails_on_its_phase_independent_twin(tmp_path):
+    """The issue's check of the method against a known answer, as a user runs it (`eventsae demo --profile control`):
+    the event-locked plant passes every criterion; the same plant at every step fails on the event-aligned one."""
+    from eventsae.study import profile_config
+
+    run = tmp_path / "control"
+    run_demo(run, profile_config("control"))
+    panel = pd.read_csv(run / "report" / "tables" / "calibration.csv").set_index("policy")
+    assert panel.loc["flow-vla-planted", "verdict"] == "PASS", panel.to_string()
+    twin = panel.loc["flow-vla-planted-always", "verdict"]
+    assert twin.startswith("FAIL") and "plant_event_aligned_topk" in twin, twin
+    crit = pd.read_csv(run / "flow-vla-planted" / "experiments" / "calibration" / "calibration_criteria.csv")
+    assert crit["passed"].all(), crit.to_string()
