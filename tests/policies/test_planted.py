@@ -155,7 +155,9 @@ def test_phase_independent_variant(planted, base, episode):
                                atol=1e-3 * always.plant_amplitude)
     assert added.min() >= always.plant_amplitude * level * (1 - always.plant.jitter) - 1e-3
     assert np.ptp(added) < 1e-3 * always.plant_amplitude  # one strength for the whole episode: no time course
-    assert abs(added.mean() - planted.plant_amplitude * g.mean()) < 0.5 * planted.plant_amplitude * g.mean()
+    # at every step at always_level of the window plant's amplitude, one strength m in [1 - jitter, 1 + jitter]
+    m = added.mean() / (always.plant_amplitude * level)
+    assert 1 - always.plant.jitter - 1e-3 <= m <= 1 + always.plant.jitter + 1e-3
     np.testing.assert_allclose(chunks(always, episode), chunks(base, episode), atol=1e-4)
     # its removal pushes the gripper open at every step, outside the window too
     with patch(always, always.plant_site, LatentEdit(oracle_sae(always), [PLANT_FEATURE], 0.0)):
