@@ -170,3 +170,6 @@ def test_finer_columns_carry_the_phase_columns_after_steps_to_success():
     assert keys[i + 1 : i + 1 + 2 * len(PHASES)] == [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]
     assert cols["reached_rate"] == 1 and cols["reached_step"] == 2 and cols["grasped_rate"] == 0
     assert finer_columns(pd.DataFrame(rows), "baseline")["grasped_rate"] == 1
+    # the paired baseline's own phase rates come last, beside the arm's
+    assert keys[-2 * len(PHASES):] == [c for ph in PHASES for c in (f"{ph}_rate_baseline", f"{ph}_step_baseline")]
+    assert cols["grasped_rate_baseline"] == 1 and cols["grasped_step_baseline"] == 3

@@ -52,7 +52,9 @@ def paired_outcomes(trials: pd.DataFrame, conds: Sequence[str], tasks: Sequence[
 
 
 def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequence[str] | None = None) -> dict:
-    """Mean steps to success (successful trials), final distances, path divergence from the paired baseline."""
+    """Mean steps to success (successful trials), the phases' rates and steps, final distances, path divergence from
+    the paired baseline, the edit's reach; last, the paired baseline's own phase rates (``<phase>_rate_baseline``, on
+    the same tasks), so that a reader compares an arm's grasp rate with the unedited one."""
     conds = [cond] if isinstance(cond, str) else list(cond)
     df = trials_p if tasks is None else cast(pd.DataFrame, trials_p[trials_p["task"].isin(list(tasks))])
     base = cast(pd.DataFrame, df[df["condition"] == BASELINE.id]).set_index(["task", "seed", "variation"])
@@ -73,7 +75,8 @@ def finer_columns(trials_p: pd.DataFrame, cond: str | Sequence[str], tasks: Sequ
             "final_ee_goal_dist": float(sub["final_ee_goal_dist"].mean()),  # pyright: ignore[reportArgumentType]
             "path_divergence": float(np.mean(div)) if div else np.nan,
             "action_change": float(np.nanmean(dact)) if dact and np.isfinite(dact).any() else np.nan,
-            **edit_reach(sub)}
+            **edit_reach(sub),
+            **arm_phase_columns(cast(pd.DataFrame, df[df["condition"] == BASELINE.id]), "baseline")}
 
 
 PHASE_TABLE_COLUMNS = [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]

@@ -337,7 +337,8 @@ def zero_out_table(run: RunData) -> ReportTable | None:
     """tab:causal-results-summary with intervals and p-values against random-alive."""
     keep = ["ranking", "K", "baseline_sr", "baseline_sr_lo", "baseline_sr_hi", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo",
             "delta_sr_hi", "matched_to", "p_vs_random_seeds", "p_vs_matched_random_seeds", "p_vs_random_direction_seeds",
-            "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS]
+            "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS,
+            *[f"{ph}_rate_baseline" for ph in PHASES]]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
     data = _concat(frames)
     if data is None:
