@@ -314,7 +314,8 @@ PLANT_SITE = "expert.blocks.3.hook_resid_post"
 
 
 def profile_config(name: str) -> StudyConfig:
-    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, at most 90 minutes),
+    """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, 30 minutes on the phase suite;
+    with the planted flow VLA's calibration as its third policy),
     ``replicate`` (the primary contrast on three training seeds of the token VLA, two of them trained in the run;
     2 CPU cores, about an hour), ``control`` (the calibration against a planted circuit: the flow VLA with an
     event-locked plant and an inert decoy, and its phase-independent twin, which the check is expected to fail;

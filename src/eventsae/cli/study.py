@@ -37,8 +37,8 @@ def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo_cmd(
         run: Path = typer.Option(Path("runs/demo"), "--run", "-r", help="Run directory."),
-        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, <= 90 min, "
-                                                  "48 pairs per condition), replicate (the primary contrast on three "
+        profile: str = typer.Option("quick", help="quick (2 CPU cores, < 20 min), standard (2 CPU cores, ~30 min, "
+                                                  "50 pairs per condition, and the calibration), replicate (the primary contrast on three "
                                                   "training seeds of the token VLA, two trained in the run; about an "
                                                   "hour), control (the calibration panel: the flow VLA with a planted, "
                                                   "event-locked circuit and an inert decoy, and its phase-independent "
