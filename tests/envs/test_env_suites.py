@@ -81,3 +81,35 @@ def test_phase_suite_tasks_hinge_on_a_phase():
         assert spec.success_tolerance is None or 0 < spec.success_tolerance < 0.3, t
     # most of the suite needs a grasp: that is the phase the calibration's plant sits in
     assert sum("grasped" in task_spec(t).phases for t in tasks) >= len(tasks) // 2
+
+
+def test_calibration_choice_puts_the_worse_policy_nearest_the_band_centre():
+    """scripts/calibrate_phase_suite.py's choice on planted traces: each episode reaches obj_to_target 0.03 m at a
+    known step (and never closer), so SR(horizon, tolerance) is known in closed form."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "calibrate_phase_suite.py"
+    spec = importlib.util.spec_from_file_location("calibrate_phase_suite", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def episodes(hit_steps, horizon=100):
+        return [{"success": True, "steps": h, "dist": [0.2] * (h - 1) + [0.03] * (horizon - h + 1)} for h in hit_steps]
+
+    # policy a reaches 3 cm at steps 40..59, policy b at 50..69 (20 episodes each)
+    traces = {"a": {"pick-place-v3": {"horizon": 100, "episodes": episodes(range(40, 60))}},
+              "b": {"pick-place-v3": {"horizon": 100, "episodes": episodes(range(50, 70))}}}
+    horizon, tol, srs = mod.choose(traces, "pick-place-v3")
+    assert tol is not None and tol >= 0.03  # a tolerance below 3 cm gives 0% to both
+    worst = max(abs(x - mod.BAND_CENTRE) for x in srs)
+    for h in range(30, 101, 2):  # no other horizon (at any tolerance the traces allow) does better
+        other = [mod.episode_sr(t["pick-place-v3"]["episodes"], h, 0.03) for t in traces.values()]
+        assert max(abs(x - mod.BAND_CENTRE) for x in other) >= worst - 1e-9, h
+    assert srs == [mod.episode_sr(t["pick-place-v3"]["episodes"], horizon, tol) for t in traces.values()]
+    assert horizon == 58 and srs == [0.95, 0.45]  # SR a = (h - 39)/20, b = (h - 49)/20: worse side balanced at 58
+    # a task that keeps its own test is chosen by horizon alone
+    own = {"a": {"assembly-v3": {"horizon": 100, "episodes": episodes(range(40, 60))}}}
+    h_own, tol_own, sr_own = mod.choose(own, "assembly-v3")
+    assert tol_own is None and abs(sr_own[0] - mod.BAND_CENTRE) <= 0.05
