@@ -201,3 +201,31 @@ def test_control_profile_names_the_planted_policy_and_its_twin():
     assert res.exit_code == 0, res.output
     assert json.loads(res.output) == cfg.model_dump(mode="json")
     assert "control" in CliRunner().invoke(app, ["demo", "--help"], terminal_width=200).output
+
+
+def test_the_calibration_tables_carry_each_arms_phase_outcomes():
+    """Planted trials: the plant's arm never grasps, the decoy's and the baseline grasp on every pick-place trial."""
+    from eventsae.envs.base import PHASES
+    from eventsae.experiments.defs.calibration import ARMS, tables_calibration
+    from eventsae.experiments.registry import ExperimentPlan
+
+    def trial(cond, seed, grasped):
+        return {"condition": cond, "task": "pick-place-v3", "seed": seed, "variation": 0, "success": int(grasped),
+                "phases_known": True, "diagnostics": {}, "reached_step": 3.0,
+                "grasped_step": 5.0 if grasped else np.nan, "lifted_step": np.nan, "placed_step": np.nan}
+
+    conds = {arm: f"latent_edit|s|f={i}|a=0|tk=all" for i, arm in enumerate(ARMS)}
+    rows = [trial("baseline", s, True) for s in range(4)]
+    rows += [trial(c, s, arm != "plant") for arm, c in conds.items() for s in range(4)]
+
+    class DB:
+        def trials(self):
+            return pd.DataFrame(rows)
+
+    plan = ExperimentPlan("calibration", [], [{"arm": a, "condition": c} for a, c in conds.items()], _meta())
+    row = tables_calibration(DB(), plan)["calibration"].iloc[0]  # pyright: ignore[reportArgumentType]
+    assert row["grasped_rate_baseline"] == 1 and row["grasped_step_baseline"] == 5
+    assert row["grasped_rate_plant"] == 0 and np.isnan(row["grasped_step_plant"])
+    assert row["grasped_rate_decoy"] == 1 and row["reached_rate_plant"] == 1
+    cols = list(tables_calibration(DB(), plan)["calibration"].columns)  # pyright: ignore[reportArgumentType]
+    assert cols.index("verdict") < cols.index(f"{PHASES[0]}_rate_baseline")  # appended after the verdict

@@ -55,6 +55,8 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
+    arm_phase_columns,
+    condition_trials,
     edit_reach,
     paired_outcomes,
     site_rankings,
@@ -62,7 +64,7 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import EngineConfig
+from eventsae.experiments.trials import BASELINE, EngineConfig
 from eventsae.ranking import RANKINGS
 from eventsae.ranking.scoring import RankingResult
 
@@ -230,6 +232,11 @@ def tables_calibration(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict
             per_task.append({"arm": arm, "task": task, "n": int(m.sum()), **sr_columns("baseline_sr", base[m]),
                              **arm_numbers(Y[:, m], base[m], seed)})
     row = calibration_row(plan.meta, arms, int(base.size), float(base.mean()))
+    # each arm's phase outcomes and the baseline's (a plant that breaks the grasp shows as grasped_rate_plant), after
+    # the verdict so that the columns before it keep their places
+    row.update(arm_phase_columns(condition_trials(trials, BASELINE.id), "baseline"))
+    for arm in ARMS:
+        row.update(arm_phase_columns(condition_trials(trials, list(lay.loc[lay["arm"] == arm, "condition"])), arm))
     return {"calibration": pd.DataFrame([row]), "calibration_criteria": pd.DataFrame(criteria(row)),
             "calibration_per_task": pd.DataFrame(per_task)}
 
