@@ -229,3 +229,6 @@ def test_the_calibration_tables_carry_each_arms_phase_outcomes():
     assert row["grasped_rate_decoy"] == 1 and row["reached_rate_plant"] == 1
     cols = list(tables_calibration(DB(), plan)["calibration"].columns)  # pyright: ignore[reportArgumentType]
     assert cols.index("verdict") < cols.index(f"{PHASES[0]}_rate_baseline")  # appended after the verdict
+    per_task = tables_calibration(DB(), plan)["calibration_per_task"].set_index("arm")  # pyright: ignore[reportArgumentType]
+    assert per_task.loc["plant", "grasped_rate_arm"] == 0 and per_task.loc["plant", "grasped_rate_baseline"] == 1
+    assert per_task.loc["decoy", "grasped_rate_arm"] == 1 and per_task.loc["decoy", "grasped_step_arm"] == 5

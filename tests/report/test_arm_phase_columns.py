@@ -9,6 +9,7 @@ import pandas as pd
 from eventsae.envs.base import PHASES
 from eventsae.report.tables import (
     alpha_sweep_table,
+    calibration_table,
     fidelity_table,
     hook_sites_table,
     primary_contrast_table,
@@ -184,3 +185,19 @@ def test_primary_contrast_table_shows_each_arms_phases_and_runs_without_them_kee
     assert (
         t is not None and not any(c.endswith(("_raw", "_hooked")) for c in t.data.columns) and "Phases" not in t.caption
     )
+
+
+def test_calibration_panel_shows_each_arms_phase_rates_after_the_verdict():
+    """The plant's arm never grasps, the decoy's always does: the panel shows both rates, titled, after the verdict,
+    and leaves out the phases no arm has."""
+    row = {"site": "s", "K": 3, "n": 4, "plant_feature": 7, "verdict": "pass"}
+    cols = {**{k: [v] for k, v in row.items()}, **_phases("baseline", grasped=(1.0, 5.0)),
+            **_phases("plant", grasped=(0.0, np.nan)), **_phases("decoy", grasped=(1.0, 6.0))}
+    t = calibration_table(FakeRun(FakeSub("p", {("calibration", "calibration"): pd.DataFrame(cols)})))
+    assert t is not None
+    shown = list(t.data.columns)
+    rates = [f"{ph}_rate_{a}" for a in ("baseline", "plant", "decoy") for ph in ("reached", "grasped")]
+    assert shown[shown.index("verdict") + 1:] == rates
+    out = t.display()
+    assert out["grasped, plant zeroed (%)"].tolist() == ["0.0"] and out["grasped, decoy zeroed (%)"].tolist() == ["100.0"]
+    assert "Phases" in t.caption and t.data["verdict"].tolist() == ["PASS"]

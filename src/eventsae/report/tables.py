@@ -27,7 +27,8 @@ from eventsae.report.collect import RunData, SubRun
 RANKING_ORDER = list(RANKING_TITLES)
 # the arms whose phase columns (<phase>_rate_<arm>, <phase>_step_<arm>) the two- and three-arm tables carry, titled
 PHASE_ARMS = {"raw": "raw", "hooked": "hooked", "baseline": "baseline", "topk": "top-K", "target": "target",
-              "offtarget": "off-target", "ranking": "ranking", "against": "against"}
+              "offtarget": "off-target", "ranking": "ranking", "against": "against", "plant": "plant zeroed",
+              "decoy": "decoy zeroed", "event_aligned": "event-aligned top-K zeroed", "task_mean": "task-mean top-K zeroed"}
 ARM_PHASE_HEADERS = {**{f"{ph}_rate_{a}": f"{ph}, {t} (%)" for a, t in PHASE_ARMS.items() for ph in PHASES},
                      **{f"{ph}_step_{a}": f"Steps to {ph}, {t}" for a, t in PHASE_ARMS.items() for ph in PHASES}}
 
@@ -647,10 +648,13 @@ def calibration_tables(run: RunData) -> tuple[ReportTable | None, ReportTable | 
     data = _concat(rows)
     if data is None:
         return None, None
-    data = cast(pd.DataFrame, data[[c for c in CALIBRATION_COLUMNS if c in data.columns]]).copy()
+    # each arm's and the baseline's phase rates after the verdict (how the plant's removal breaks the grasp)
+    phase_rates = [c for c in data.columns if any(c.startswith(f"{ph}_rate_") for ph in PHASES)]
+    data = _known_phases(cast(pd.DataFrame, data[[c for c in CALIBRATION_COLUMNS if c in data.columns] + phase_rates]))
+    data = data.copy()
     data["verdict"] = [str(v).upper() if v == "pass" else "FAIL" + str(v)[4:] for v in data["verdict"]]
     panel = ReportTable("calibration", "Calibration panel: a planted circuit and an inert decoy", data,
-                        missing=missing, caption=CALIBRATION_CAPTION)
+                        missing=missing, caption=CALIBRATION_CAPTION + _phase_caption(data))
     cdata = _concat(crits)
     detail = None if cdata is None else ReportTable(
         "calibration_criteria", "Calibration: each criterion", cdata, missing=missing, caption=(

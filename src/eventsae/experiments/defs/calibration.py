@@ -230,7 +230,9 @@ def tables_calibration(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict
         for task in dict.fromkeys(tasks):
             m = tasks == task
             per_task.append({"arm": arm, "task": task, "n": int(m.sum()), **sr_columns("baseline_sr", base[m]),
-                             **arm_numbers(Y[:, m], base[m], seed)})
+                             **arm_numbers(Y[:, m], base[m], seed),
+                             **arm_phase_columns(condition_trials(trials, BASELINE.id, [task]), "baseline"),
+                             **arm_phase_columns(condition_trials(trials, conds, [task]), "arm")})
     row = calibration_row(plan.meta, arms, int(base.size), float(base.mean()))
     # each arm's phase outcomes and the baseline's (a plant that breaks the grasp shows as grasped_rate_plant), after
     # the verdict so that the columns before it keep their places
