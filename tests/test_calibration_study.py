@@ -11,8 +11,9 @@ import os
 import pandas as pd
 import pytest
 
+from eventsae.config import ExperimentSettings, PolicyPlan, RecordSettings, StudyConfig
 from eventsae.experiments.defs.calibration import CRITERIA
-from eventsae.study import ExperimentSettings, PolicyPlan, RecordSettings, StudyConfig, run_demo
+from eventsae.study import run_demo
 
 SITE = "expert.blocks.3.hook_resid_post"
 

@@ -10,20 +10,9 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
+from eventsae.config import ExperimentSettings, PolicyPlan, PrimaryContrast, RecordSettings, StudyConfig
 from eventsae.rundir import RunDirError
-from eventsae.study import (
-    PROFILES,
-    STAGES,
-    ExperimentSettings,
-    PolicyPlan,
-    PrimaryContrast,
-    RecordSettings,
-    StudyConfig,
-    load_config,
-    profile_config,
-    run_demo,
-    stage_done,
-)
+from eventsae.study import PROFILES, STAGES, load_config, profile_config, run_demo, stage_done
 
 TASKS = ["reach-v3", "drawer-open-v3"]
 
@@ -75,7 +64,8 @@ def test_profiles_trial_every_task_with_the_power_they_claim():
 def test_primary_contrast_is_checked_against_the_study():
     from pydantic import ValidationError
 
-    from eventsae.study import TOKEN_SITES, enabled_experiments
+    from eventsae.experiments.study_runner import enabled_experiments
+    from eventsae.study import TOKEN_SITES
 
     cfg = profile_config("quick").model_dump(mode="json")
     cfg["experiments"]["primary"]["site"] = "backbone.blocks.2.hook_resid_post"
@@ -340,8 +330,8 @@ def test_profiles_joint_dropout_sites_and_dose():
 def test_intervention_site_is_the_first_listed_that_passes_the_hooked_sr_gate():
     import pandas as pd
 
+    from eventsae.experiments.study_runner import choose_site
     from eventsae.stats import wilson_interval
-    from eventsae.study import choose_site
 
     sites = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post", "expert.blocks.1.hook_resid_post"]
 

@@ -34,7 +34,7 @@ from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
 if TYPE_CHECKING:
-    from eventsae.study import PolicyPlan, StudyConfig
+    from eventsae.config import PolicyPlan, StudyConfig
 
 
 @dataclass(frozen=True)

@@ -30,20 +30,20 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Annotated, Literal
-
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from eventsae import rundir
-
-# the experiments stage (the pipeline's "experiments" entry and callers of eventsae.study use these names)
-from eventsae.experiments.registry import InformedRankingNames, RankingNames, Seed
-from eventsae.experiments.study_runner import choose_site, enabled_experiments, stage_experiments  # noqa: F401
+from eventsae.config import (
+    ExperimentSettings,
+    PolicyPlan,
+    PrimaryContrast,
+    RankSettings,
+    RecordSettings,
+    StudyConfig,
+    deep_merge,
+)
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
-from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, MAX_K
 from eventsae.pipeline import POLICY_STAGES, STAGE_NAMES, get_stage
-from eventsae.ranking import RankOptions
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -53,247 +53,6 @@ STAGES = STAGE_NAMES  # the stage table is eventsae.pipeline.STAGES
 
 # ---------------------------------------------------------------------------------------
 # Config
-
-
-class PolicyPlan(BaseModel):
-    """One policy of the study and where it is probed."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    policy: str = Field(description="built-in policy name or checkpoint folder")
-    label: str | None = Field(default=None, description="sub-run folder name (default: the policy's name)")
-    sites: list[str] = Field(min_length=1, description=(
-        "recorded sites with an SAE each, the paper's analogue first; the intervention site (zero-out, α sweep, "
-        "target/off-target, steering) is the first listed that passes the Hooked SR gate of the fidelity experiment "
-        "(refused: a Hooked SR interval wholly below the raw SR's); the others are secondary"))
-    k: int = Field(gt=0, le=MAX_K, description="top-K features per ranking")
-    aggregation: dict[str, str] = Field(default_factory=dict, description=(
-        "site -> token aggregation of the per-step codes (eventsae codes --aggregation); default: kind_mean:action "
-        "where the site has action-token rows, else mean over all tokens"))
-    hook_sites: list[str] = Field(default_factory=list, description="two sites of one layer for the hook-site comparison")
-    token_kind: Literal["image", "text", "state", "action", "predicts_action"] | None = Field(default=None, description=(
-        "train the SAEs on rows of this token kind only and edit only these tokens in the experiments (None: all); "
-        "the token VLA uses predicts_action (every row that predicts an action token: the prefix's last position and "
-        "each autoregressive action forward), as the paper's OpenVLA SAEs were trained on action-token forwards"))
-    sae: dict = Field(default_factory=dict, description="SAETrainConfig fields for this policy, over the demo's `sae`")
-    train_seed: Seed | None = Field(default=None, description=(
-        "train `policy`'s recipe (a built-in train config name such as token-vla, or a train config file) with this "
-        "seed in the run first (the train stage writes <sub-run>/policy/; every later stage uses that checkpoint): "
-        "another training seed of the same recipe, for replication (None: use `policy` as it is)"))
-    train: dict = Field(default_factory=dict, description="TrainConfig fields over the recipe's (with train_seed only)")
-    experiments: list[str] | None = Field(default=None, description=(
-        "only these of the experiments the study switches on run for this policy (None: all of them); e.g. the "
-        "standard profile's planted policy runs fidelity, zero_out and calibration alone"))
-
-    @property
-    def name(self) -> str:
-        return self.label or Path(self.policy).name
-
-    @property
-    def main_site(self) -> str:
-        return self.sites[0]
-
-    @model_validator(mode="after")
-    def _check(self):
-        if len(set(self.sites)) != len(self.sites):
-            raise ValueError(f"policy {self.policy}: sites repeat: {self.sites}")
-        extra = [s for s in self.hook_sites if s not in self.sites]
-        if extra:
-            raise ValueError(f"policy {self.policy}: hook_sites {extra} are not among its sites {self.sites}")
-        if self.hook_sites and len(self.hook_sites) != 2:
-            raise ValueError(f"policy {self.policy}: hook_sites needs exactly two sites, got {self.hook_sites}")
-        if self.experiments is not None:
-            from eventsae.experiments.registry import EXPERIMENTS
-
-            unknown = [e for e in self.experiments if e not in EXPERIMENTS]
-            if unknown:
-                raise ValueError(f"policy {self.policy}: unknown experiments {unknown}; experiments: {', '.join(EXPERIMENTS)}")
-        if self.train and self.train_seed is None:
-            raise ValueError(f"policy {self.name}: `train` fields need a train_seed")
-        if self.train_seed is not None:
-            self.train_config(threads=1)  # a recipe that is not there, or a bad field, is refused now
-        return self
-
-    def train_config(self, threads: int):
-        """The TrainConfig of a plan with ``train_seed``: the recipe's fields, ``train`` over them, the seed."""
-        from eventsae.policies.base import PolicyError
-        from eventsae.policies.train import TrainConfig, load_train_config
-
-        try:
-            recipe = load_train_config(self.policy).model_dump()
-        except (PolicyError, OSError) as exc:
-            raise ValueError(f"policy {self.name}: train_seed needs a train recipe: {exc}") from exc
-        fields = _deep_merge(recipe, self.train)
-        fields.update(seed=self.train_seed, threads=threads)
-        fields["policy"]["name"] = self.name  # the checkpoint is named after its label (e.g. token-vla-seed1)
-        return TrainConfig(**fields)
-
-
-class RecordSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    episodes_per_task: int = Field(default=50, gt=0, le=MAX_EPISODES_PER_TASK)
-    batch_size: int = Field(default=10, gt=0, le=MAX_BATCH)
-    image_size: int = Field(default=64, gt=0, le=1024)
-    activation_dtype: Literal["float16", "float32"] = "float16"
-    token_kinds: list[str] | None = None
-    max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
-    seed: Seed = 0
-
-
-RankSettings = RankOptions  # the study's rank section is eventsae rank's options
-
-
-class PrimaryContrast(BaseModel):
-    """The one pre-registered test of a study, declared in the config before any trial runs (paper Section 4.3's
-    claim: event-aligned features lower SR more than task-mean features at the analogue of the paper's site).
-    Tested two-sided at ``alpha``; every other p-value of the run is exploratory and Holm-adjusted per policy."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    policy: str = Field(description="label of the policy it is tested on")
-    site: str = Field(description="the declared site (must be among the policy's sites)")
-    ranking: str = "event_aligned"
-    against: str = "task_mean"
-    alpha: float = Field(default=0.05, gt=0, lt=1)
-    replicates: list[str] = Field(default_factory=list, description=(
-        "labels of further policies (e.g. other training seeds of the same recipe) on which the same contrast runs; "
-        "the report pools them with the declared policy, the replicate as a block"))
-
-    @model_validator(mode="after")
-    def _check(self):
-        from eventsae.ranking import RANKINGS
-
-        bad = [r for r in (self.ranking, self.against) if r not in RANKINGS]
-        if bad or self.ranking == self.against:
-            raise ValueError(f"primary contrast: need two different rankings of {', '.join(RANKINGS)}, got "
-                             f"{self.ranking!r} and {self.against!r}")
-        return self
-
-
-class ExperimentSettings(BaseModel):
-    """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    episodes_per_task: int = Field(default=50, gt=0, le=MAX_EPISODES_PER_TASK,
-                                   description="episode seeds per task, shared by every condition")
-    tasks: list[str] | None = Field(default=None, description="tasks of the closed-loop trials (default: every recorded task)")
-    seed_base: Seed = 0
-    batch_size: int = Field(default=10, gt=0, le=MAX_BATCH, description="trials of one condition on one task per batch")
-    group_rows: int | None = Field(default=None, gt=0, description=(
-        "env rows stepped together: batches of several conditions on one task share the env thread and the policy's "
-        "forwards (default: 2 x batch_size, run as two pipelined halves on two or more cores; docs/benchmarks.md "
-        "'Closed-loop trials against the simulator alone')"))
-    max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
-    fidelity: bool = True
-    zero_out: bool = True
-    matched_controls: InformedRankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean"],
-                                                   description=(
-        "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing rate, "
-        "and the same edits turned to a random direction (empty: none)"))
-    alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
-    alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
-    target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
-    joint_dropout_features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
-    joint_dropout_sites: Literal["all", "intervention"] = Field(default="all", description=(
-        "where the paper's 16-feature joint dropout runs: every recorded site (its depth trend) or the intervention "
-        "site only"))
-    joint_dropout_dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list, description=(
-        "further joint-dropout draws at the intervention site only, each of this fraction of its alive features: a "
-        "dose response beyond the paper's probe (empty: none)"))
-    joint_dropout_seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
-    steering: bool = True
-    steering_rho: float = Field(default=1.54, gt=0, description=(
-        "α = rho × mean ‖x‖ at the site, so that the update is rho times the typical hidden-state norm (the paper's "
-        "α = 150 gave rho = 1.54 on OpenVLA)"))
-    steering_alpha: float | None = Field(default=None, description="a fixed α instead of steering_rho")
-    steering_random_seeds: list[Seed] = Field(default_factory=lambda: [0])
-    hook_sites: bool = False
-    probes: bool = True
-    probe_folds: int = Field(default=5, ge=2)
-    gallery_features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
-    gallery_frames: int = Field(default=6, ge=2)
-    seed: Seed = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
-    primary: PrimaryContrast | None = Field(default=None, description=(
-        "the pre-registered primary contrast (None: none; every p-value is then exploratory)"))
-
-    @field_validator("group_rows")
-    @classmethod
-    def _rows_hold_a_batch(cls, v: int | None, info: ValidationInfo) -> int | None:
-        batch = info.data.get("batch_size")
-        if v is not None and batch is not None and v < batch:
-            raise ValueError(f"group_rows = {v} is smaller than batch_size = {batch}")
-        return v
-
-
-class StudyConfig(BaseModel):
-    """Everything ``eventsae demo`` does. Sub-configs of stages are those stages' own typed configs."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    profile: str = "quick"
-    suite: str = Field(default="phase", description=(
-        "the task suite (default: 'phase', the tasks that hinge on a grasp, contact or release, calibrated so that the "
-        "built-in policies sit in 50-85% SR; 'default' is the first study's suite)"))
-    tasks: list[str] | None = Field(default=None, description="subset of the suite's tasks (default: all)")
-    threads: int = Field(default=2, gt=0, description="torch CPU threads")
-    policies: list[PolicyPlan]
-    record: RecordSettings = Field(default_factory=RecordSettings)
-    sae: dict = Field(default_factory=dict, description="eventsae.sae.SAETrainConfig fields")
-    keyframes: dict = Field(default_factory=dict, description="eventsae.events.keyframes.KeyframesConfig fields")
-    events: dict = Field(default_factory=dict, description="eventsae.events.stage.EventsConfig fields")
-    labels: dict = Field(default_factory=dict, description="eventsae.events.labels.AnnotateConfig fields (default: the "
-                                                           "offline kinematic labeller)")
-    rank: RankSettings = Field(default_factory=RankSettings)
-    experiments: ExperimentSettings = Field(default_factory=ExperimentSettings)
-    report: dict = Field(default_factory=dict, description="eventsae.report.ReportConfig fields")
-
-    def task_list(self) -> list[str]:
-        """The recorded tasks: ``tasks``, else every task of the suite."""
-        from eventsae.envs.suites import get_suite
-
-        return list(self.tasks or get_suite(self.suite))
-
-    @model_validator(mode="after")
-    def _check(self):
-        from eventsae.events.keyframes import KeyframesConfig
-        from eventsae.events.labels import AnnotateConfig
-        from eventsae.events.stage import EventsConfig
-        from eventsae.report import ReportConfig
-        from eventsae.sae.config import SAETrainConfig
-
-        SAETrainConfig(**self.sae)  # each raises naming the bad field
-        for p in self.policies:
-            SAETrainConfig(**{**self.sae, **p.sae})
-        KeyframesConfig(**self.keyframes)
-        EventsConfig(**self.events)
-        AnnotateConfig(**self.labels)
-        ReportConfig(**self.report)
-        names = [p.name for p in self.policies]
-        if len(set(names)) != len(names):
-            raise ValueError(f"policy labels repeat: {names} (give each a distinct label)")
-        bad = [n for n in names if n in ("demo", "report") or "/" in n]
-        if bad:
-            raise ValueError(f"policy labels {bad} are reserved or not folder names")
-        from eventsae.envs.suites import get_suite
-
-        suite = get_suite(self.suite)
-        for what, tasks in (("tasks", self.tasks), ("experiments.tasks", self.experiments.tasks)):
-            unknown = [t for t in tasks or [] if t not in suite]
-            if unknown:
-                raise ValueError(f"{what}: {unknown} are not tasks of suite {self.suite!r} ({', '.join(suite)})")
-        prim = self.experiments.primary
-        if prim is not None:
-            plan = next((p for p in self.policies if p.name == prim.policy), None)
-            if plan is None:
-                raise ValueError(f"experiments.primary.policy {prim.policy!r} is not a policy label of the study "
-                                 f"({', '.join(names)})")
-            if prim.site not in plan.sites:
-                raise ValueError(f"experiments.primary.site {prim.site!r} is not among {prim.policy}'s sites {plan.sites}")
-            for label in prim.replicates:
-                rep = next((p for p in self.policies if p.name == label), None)
-                if rep is None or label == prim.policy or prim.site not in rep.sites:
-                    raise ValueError(f"experiments.primary.replicates: {label!r} must be another policy label of the "
-                                     f"study with the site {prim.site}")
-        if self.tasks and self.experiments.tasks and not set(self.experiments.tasks) <= set(self.tasks):
-            raise ValueError(f"experiments.tasks {self.experiments.tasks} must be among the recorded tasks {self.tasks}")
-        return self
 
 
 TOKEN_SITES = ["backbone.blocks.3.hook_resid_post", "backbone.blocks.0.hook_resid_post"]
@@ -415,13 +174,6 @@ def _control_profile() -> StudyConfig:
     )
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def load_config(profile: str = "quick", path: Path | None = None) -> StudyConfig:
     """A profile, with the fields of a YAML/JSON file (``--config``) merged over it.
 
@@ -444,7 +196,7 @@ def load_config(profile: str = "quick", path: Path | None = None) -> StudyConfig
         raise ValueError(f"{path} must hold a mapping of demo config fields")
     base = data.get("profile", profile)
     cfg = profile_config(base) if base in PROFILES else profile_config(profile)
-    return StudyConfig(**_deep_merge(cfg.model_dump(mode="json"), data))
+    return StudyConfig(**deep_merge(cfg.model_dump(mode="json"), data))
 
 
 # ---------------------------------------------------------------------------------------

@@ -43,7 +43,7 @@ def test_ranks_count_the_alive_features_ahead_with_ties_to_the_lower_index():
     assert np.isnan(got["rank_event_aligned"]) and np.isnan(got["rank_task_mean"])
     assert feature_ranks(rk, 7)["rank_random_alive"] == 1 and np.isnan(feature_ranks(rk, 0)["rank_random_alive"])
     # the ranks agree with the rankings' own order (top_k) over every alive feature
-    from eventsae.ranking.scoring import top_k
+    from eventsae.ranking.stability import top_k
 
     order = top_k(rk.R_task, rk.alive, int(rk.alive.sum()))
     assert [feature_ranks(rk, f)["rank_task_mean"] for f in order] == list(range(1, len(order) + 1))
@@ -171,7 +171,8 @@ def test_planted_specs_and_checkpoints_are_recognised(tmp_path):
 
 
 def test_control_profile_names_the_planted_policy_and_its_twin():
-    from eventsae.study import PROFILES, enabled_experiments, profile_config
+    from eventsae.experiments.study_runner import enabled_experiments
+    from eventsae.study import PROFILES, profile_config
 
     cfg = profile_config("control")
     assert "control" in PROFILES and cfg.profile == "control"

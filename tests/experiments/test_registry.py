@@ -9,6 +9,7 @@ import typer
 from typer.testing import CliRunner
 
 from eventsae.cli.evaluate import command_name, experiment_command, register
+from eventsae.config import ExperimentSettings
 from eventsae.experiments.registry import (
     EXPERIMENTS,
     ExperimentError,
@@ -16,11 +17,12 @@ from eventsae.experiments.registry import (
     get_experiment,
     register_experiment,
 )
+from eventsae.experiments.study_runner import enabled_experiments
 from eventsae.experiments.toy import TOY_SITE
 from eventsae.layout import RunLayout
 from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
 from eventsae.ranking.scoring import RankConfig, rank
-from eventsae.study import ExperimentSettings, enabled_experiments, profile_config
+from eventsae.study import profile_config
 
 app = typer.Typer(name="eventsae")
 register(app)  # codes, rank and evaluate, as `eventsae` registers them

@@ -5,11 +5,12 @@ from __future__ import annotations
 import pytest
 
 from eventsae import rundir
+from eventsae.config import RecordSettings
 from eventsae.layout import RunLayout
 from eventsae.pipeline import get_stage
 from eventsae.recording import pinned_config
 from eventsae.rundir import RunDirError
-from eventsae.study import RecordSettings, profile_config, stage_done
+from eventsae.study import profile_config, stage_done
 
 
 def _fake_complete(stage_dir, config: dict, ignore=()) -> None:

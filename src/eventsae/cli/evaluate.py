@@ -298,7 +298,7 @@ ENGINE_SETTINGS = {"episodes_per_task": "episodes", "seed_base": "seed_base", "b
 def _check_engine_options(o: dict) -> None:
     """Every engine option's value, checked before the run is read or anything is written."""
     from eventsae.cli.options import build, choice, option_name
-    from eventsae.study import ExperimentSettings
+    from eventsae.config import ExperimentSettings
 
     choice(o["world"], WORLDS, "--world")
     choice(o["executor"], EXECUTORS, "--executor")

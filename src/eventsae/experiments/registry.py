@@ -13,60 +13,20 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Callable, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
-from pydantic import AfterValidator, BaseModel
+from pydantic import BaseModel
 
-from eventsae.limits import Seed  # re-exported: configs take their seeds from here
+# the experiments' names and the field types their Configs share live with the study's config
+from eventsae.config import EXPERIMENTS, InformedRankingNames, RankingNames, Seed, TokenSet
 
 if TYPE_CHECKING:
     import pandas as pd
 
+    from eventsae.config import ExperimentSettings, PolicyPlan
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.study_runner import StudyExperiments
     from eventsae.experiments.trials import Condition, EngineConfig, Request
-    from eventsae.study import ExperimentSettings, PolicyPlan
-
-# Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
-EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
-               "steering", "hook_sites", "probes", "gallery")
-
-
-def _known_rankings(names: list[str]) -> list[str]:
-    from eventsae.ranking import RANKINGS
-
-    unknown = [n for n in names if n not in RANKINGS]
-    if unknown:
-        raise ValueError(f"{unknown} are not rankings; rankings: {', '.join(RANKINGS)}")
-    return names
-
-
-def _informed_rankings(names: list[str]) -> list[str]:
-    from eventsae.ranking import INFORMED_RANKINGS
-
-    unknown = [n for n in names if n not in INFORMED_RANKINGS]
-    if unknown:
-        raise ValueError(f"{unknown} are not informed rankings; informed rankings: {', '.join(INFORMED_RANKINGS)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"rankings {names} repeat")
-    return names
-
-
-def _known_token_set(kind: str | None) -> str | None:
-    if kind is None:
-        return None
-    from eventsae.store import TOKEN_SETS
-
-    if kind not in TOKEN_SETS:
-        raise ValueError(f"{kind!r} is not a token set; token sets: {', '.join(TOKEN_SETS)}")
-    return kind
-
-
-# Field types the experiments' Configs (and the study's settings) share, each checking its values
-RankingNames = Annotated[list[str], AfterValidator(_known_rankings)]  # names of eventsae.ranking.RANKINGS
-InformedRankingNames = Annotated[list[str], AfterValidator(_informed_rankings)]  # of eventsae.ranking.INFORMED_RANKINGS
-TokenSet = Annotated[Optional[str], AfterValidator(_known_token_set)]  # a token kind, predicts_action, or None (all)
-
 
 class ExperimentError(ValueError):
     """An experiment asked of data or options that cannot support it (named in the message)."""
@@ -143,11 +103,11 @@ def experiment_kind(name: str) -> str:
 
 
 def study_default(name: str):
-    """The default of field ``name`` of the study's :class:`~eventsae.study.ExperimentSettings`.
+    """The default of field ``name`` of the study's :class:`~eventsae.config.ExperimentSettings`.
 
     Experiment Configs take their defaults from there, so that ``eventsae evaluate`` and the study agree.
     """
-    from eventsae.study import ExperimentSettings
+    from eventsae.config import ExperimentSettings
 
     return ExperimentSettings.model_fields[name].get_default(call_default_factory=True)
 

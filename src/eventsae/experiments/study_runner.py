@@ -22,7 +22,7 @@ from eventsae.rundir import RunDirError
 if TYPE_CHECKING:
     import pandas as pd
 
-    from eventsae.study import PolicyPlan, StudyConfig
+    from eventsae.config import PolicyPlan, StudyConfig
 
 log = logging.getLogger(__name__)
 
@@ -78,9 +78,7 @@ class StudyExperiments:
         from eventsae.experiments.run import TrialSetting
         from eventsae.experiments.trials import EngineConfig, group_rows_for
         from eventsae.policies.resolve import open_policy
-        from eventsae.study import sub_run
-
-        self.sub, self.cfg, self.plan, self.x = sub_run(run_dir, plan), cfg, plan, cfg.experiments
+        self.sub, self.cfg, self.plan, self.x = RunLayout(run_dir).sub_run(plan.name).root, cfg, plan, cfg.experiments
         rec = rundir.read_stage_config(RunLayout(self.sub).rollouts_config)["config"]
         size = int(rec.get("image_size", cfg.record.image_size))
         world = rec.get("world", "metaworld")

@@ -75,6 +75,7 @@ from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parque
 from eventsae.layout import RunLayout
 from eventsae.ranking import DEFAULT_K, RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
+from eventsae.ranking.stability import split_half_stability, top_k
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -477,15 +478,6 @@ def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_lengt
 # Rankings
 
 
-def top_k(scores: np.ndarray, alive: np.ndarray, k: int) -> list[int]:
-    """Indices of the k highest-scoring alive features (ties: lower index first)."""
-    cand = np.flatnonzero(alive)
-    if cand.size < k:
-        raise ValueError(f"only {cand.size} alive features, cannot pick top {k}")
-    order = np.lexsort((cand, -np.asarray(scores, dtype=np.float64)[cand]))
-    return [int(f) for f in cand[order[:k]]]
-
-
 def random_alive(alive: np.ndarray, exclude, k: int, seed: int) -> list[int]:
     """k features drawn uniformly without replacement from alive features not in ``exclude``."""
     pool = np.setdiff1d(np.flatnonzero(alive), np.asarray(sorted(set(int(f) for f in exclude)), dtype=np.int64))
@@ -668,8 +660,6 @@ def stability_table(scores: Scores, prep: PreparedEvents, codes: CodesStore, eve
                     cfg: RankConfig) -> pd.DataFrame:
     """The rankings' split-half top-K agreement (:mod:`eventsae.ranking.stability`); an episode's task is the one its
     keyframe events name (episodes without events form one more group)."""
-    from eventsae.ranking.stability import split_half_stability
-
     episodes, means = codes.episode_means()
     lengths = codes.episodes.set_index("episode").loc[episodes, "length"].to_numpy().astype(np.int64)
     task_of = events.drop_duplicates("episode").set_index("episode")["task"].astype(str)
@@ -720,6 +710,6 @@ class RankingResult:
 
 __all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "EDGE_MODES", "templates",
            "truncated_templates", "load_events",
-           "prepare_events", "score_features", "reference_scores", "top_k", "random_alive", "matched_random", "make_rankings",
+           "prepare_events", "score_features", "reference_scores", "random_alive", "matched_random", "make_rankings",
            "stability_table", "missing_outputs",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]

@@ -20,10 +20,24 @@ Random-alive is not a function of the data and has no row.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pandas as pd
 
-from eventsae.ranking.scoring import PreparedEvents, Scores, top_k
+if TYPE_CHECKING:
+    from eventsae.ranking.scoring import PreparedEvents, Scores
+
+
+def top_k(scores: np.ndarray, alive: np.ndarray, k: int) -> list[int]:
+    """Indices of the k highest-scoring alive features (ties: lower index first)."""
+    cand = np.flatnonzero(alive)
+    if cand.size < k:
+        raise ValueError(f"only {cand.size} alive features, cannot pick top {k}")
+    order = np.lexsort((cand, -np.asarray(scores, dtype=np.float64)[cand]))
+    return [int(f) for f in cand[order[:k]]]
+
+
 
 STABLE_RANKINGS = ("event_aligned", "window_mean", "task_mean")
 
@@ -94,4 +108,4 @@ def split_half_stability(scores: Scores, prep: PreparedEvents, episode_sum: np.n
     return pd.DataFrame(rows)
 
 
-__all__ = ["STABLE_RANKINGS", "half_scores", "split_halves", "split_half_stability"]
+__all__ = ["top_k", "STABLE_RANKINGS", "half_scores", "split_halves", "split_half_stability"]

@@ -7,6 +7,7 @@ See :mod:`eventsae.report.build` for the layout of ``<run>/report/``,
 :mod:`eventsae.report.tables` and :mod:`eventsae.report.figures` for what it shows.
 """
 
-from eventsae.report.build import ReportConfig, build_report, report_dir
+from eventsae.config import ReportConfig
+from eventsae.report.build import build_report, report_dir
 
 __all__ = ["ReportConfig", "build_report", "report_dir"]

@@ -24,9 +24,8 @@ import tempfile
 from pathlib import Path
 from typing import cast
 
-from pydantic import BaseModel, ConfigDict, Field
-
 from eventsae import __version__, rundir
+from eventsae.config import ReportConfig
 from eventsae.layout import RunLayout
 from eventsae.report import figures as F
 from eventsae.report import tables as T
@@ -34,15 +33,6 @@ from eventsae.report.collect import RunData
 from eventsae.report.html import Section, headline_html, page
 
 log = logging.getLogger(__name__)
-
-
-class ReportConfig(BaseModel):
-    """What the report shows."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    title: str = "eventsae report"
-    bundle_rows: int = Field(default=6, ge=1, description="recurring clusters shown as keyframe-bundle strips, per policy")
-    heatmap_sites: list[str] | None = Field(default=None, description="sites with heatmaps (default: each policy's main site)")
 
 
 def report_dir(run_dir: Path) -> Path:

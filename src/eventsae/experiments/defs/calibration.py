@@ -5,7 +5,7 @@ of kind ``planted-flow``; in the study every other policy records that it was no
 it breaks the grasp) and an inert high-mass decoy v at one site. In the run's SAE at that site it finds the
 decoder rows closest to u and v (:func:`eventsae.policies.planted.matching_feature`, with their cosines), reads
 their ranks in every ranking of ``rankings/<site>/`` (1-based over the alive features, ties by lower index as
-:func:`eventsae.ranking.scoring.top_k` orders them; random-alive: the position in its draw, else none) and zeroes
+:func:`eventsae.ranking.stability.top_k` orders them; random-alive: the position in its draw, else none) and zeroes
 each of them in closed loop on the study's trial engine, on the baseline's own episode seeds (paired; the
 conditions are the zero-out experiment's single-feature edits, so trials either already ran are reused). Beside
 them it gives the zero-out of the event-aligned and task-mean top-K themselves (the zero-out experiment's trials),
