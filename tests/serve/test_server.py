@@ -47,7 +47,8 @@ def test_round_trip_actions_and_metadata_token_and_flow(serve, token_vla, flow_v
 
 @pytest.mark.parametrize("bad, match", [
     ({"prompt": None}, "prompt"),
-    ({"image": np.zeros((32, 32, 3), np.uint8)}, "image"),
+    ({"image": np.zeros((32, 32, 4), np.uint8)}, "image"),
+    ({"image": np.zeros((64, 64, 3), np.float32)}, "image"),
     ({"proprio": np.array([np.nan, 0, 0, 1], np.float32)}, "NaN"),
     ({"goal_pos": np.zeros(2, np.float32)}, "goal_pos"),
     ({"colour": 1}, "unknown observation keys"),

@@ -3,8 +3,10 @@
 ``ServeClient(uri, api_key=None)`` connects (``ws://host:port``, or ``host`` and ``port`` as openpi's client takes
 them), reads the metadata frame, and then ``infer(obs)`` sends one msgpack-numpy frame and returns the decoded
 answer; an error answer (a text frame, ``error: ...`` or ``stop: ...``) raises ``RuntimeError`` holding its text, as
-openpi's client does. ``get_server_metadata()``, ``reset()`` (nothing to do) and ``close()`` complete the API, and
-the client is a context manager. Unlike openpi's client it does not wait forever for a server that is not there: a
+openpi's client does. ``get_server_metadata()``, ``reset()`` and ``close()`` complete the API, and the client is a
+context manager. Where openpi's ``reset()`` sends nothing, this one ends the connection's episode on the server
+(an ``end_episode`` control message, which needs no key), so that the next observation starts a new episode at
+t = 0. Unlike openpi's client it does not wait forever for a server that is not there: a
 refused connection raises after ``open_timeout`` seconds, and ``infer`` gives up after ``timeout`` seconds.
 
 The server's tests drive it with this client where openpi-client is not installed, so that its security and governor
@@ -56,7 +58,8 @@ class ServeClient:
         return unpack(reply)
 
     def reset(self) -> None:
-        pass
+        """End the connection's episode on the server (the next observation starts another at t = 0)."""
+        self.infer({"eventsae": {"op": "end_episode"}})
 
     def close(self) -> None:
         self._ws.close()

@@ -68,6 +68,17 @@ class ServeConfig(BaseModel):
     # another process took a core (docs/benchmarks.md, `eventsae serve`).
     threads: int = Field(default=1, gt=0, description="torch threads of the inference worker")
     governor: GovernorConfig = Field(default_factory=GovernorConfig)
+    inputs: Literal["eventsae", "libero", "droid", "aloha"] = Field(default="eventsae", description=(
+        "the clients' observation keys and state layout: the server's own, or those of openpi's LIBERO, DROID or "
+        "ALOHA example clients (eventsae.serve.inputs)"))
+    default_prompt: str | None = Field(default=None, min_length=1, max_length=1000, description=(
+        "the instruction of observations that carry none (openpi's ALOHA client sends none)"))
+    episode_gap_s: float = Field(default=0.0, ge=0, le=86_400, description=(
+        "a request without 'step' that comes this long after its connection's previous answer starts a new "
+        "episode (0: never); for clients whose reset() sends nothing, such as openpi's"))
+    action_path_scale: float = Field(default=0.01, ge=0, le=1, description=(
+        "metres of end-effector motion per unit of the actions' first three (delta xyz) dimensions; steps whose "
+        "position the client did not send get the position integrated from the chunk's actions (0: left NaN)"))
 
     @field_validator("max_connections_per_client")
     @classmethod

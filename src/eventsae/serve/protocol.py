@@ -28,9 +28,10 @@ MAX_PATH_STEPS = 10_000
 # t_env of an observation: the rollout format stores t as int32, and a step beyond any real episode is a client bug.
 MAX_STEP = 1 << 30
 MAX_ROBOT_NAME = 100
+MAX_IMAGE_SIDE = 4096
 
 OBSERVATION_KEYS = {
-    "image": "uint8 [H, W, 3], upright, H = W = the policy's image_size (resize on the robot side)",
+    "image": "uint8 [H, W, 3], upright, of any size: centre-cropped to a square and resized to the policy's image_size",
     "prompt": "str, the instruction (alias: instruction)",
     "proprio": "float [4]: end-effector xyz (m) and gripper opening in [0, 1] (alias: state)",
     "obj_pos": "float [3], when the policy's state_inputs use it",
@@ -38,6 +39,7 @@ OBSERVATION_KEYS = {
     "step": f"int in [0, {MAX_STEP}), optional: t_env of this observation (default: the previous one plus the previous "
             "chunk's length); at most the previous chunk's length after the previous request of the episode",
     "episode": "int, optional: the client's episode key; a new value starts a new episode",
+    "reset": "bool, optional: true on the first observation of an episode (starts a new one at t = 0)",
     "robot": "str, optional: the arm this connection drives (default: the server's one arm); the per-step change "
              "limit runs from the last action sent to that arm, across episodes, errors and reconnects",
     "ee_pos": "float [3], optional: end-effector position from forward kinematics (default proprio[:3])",
@@ -84,6 +86,7 @@ class ParsedRequest:
     seed: int | None
     variation: int | None
     robot: str = ""
+    reset: bool = False  # the client marked this observation as the first of a new episode
 
 
 def _float_array(msg: dict, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -123,15 +126,39 @@ def _text(msg: dict, key: str, default: str) -> str:
     return v
 
 
+def fit_image(img: np.ndarray, size: int) -> np.ndarray:
+    """uint8 [H, W, 3] -> uint8 [size, size, 3]: the centred square crop (the longer side cut evenly), resized with
+    PIL's bilinear filter (which widens its support when shrinking, so a 224-pixel image is averaged, not aliased)."""
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    from PIL import Image
+
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    square = np.ascontiguousarray(img[top:top + side, left:left + side])
+    return np.asarray(Image.fromarray(square).resize((size, size), Image.Resampling.BILINEAR), np.uint8)
+
+
 def _image(msg: dict, size: int) -> np.ndarray:
     if "image" not in msg:
         raise RequestError("observation lacks 'image' (uint8 [H, W, 3])")
     img = msg["image"]
-    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (size, size, 3):
+    if (not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3
+            or min(img.shape[:2]) < 1 or max(img.shape[:2]) > MAX_IMAGE_SIDE):
         got = f"{img.dtype} {tuple(img.shape)}" if isinstance(img, np.ndarray) else type(img).__name__
-        raise RequestError(f"observation key 'image': expected uint8 ({size}, {size}, 3), got {got} "
-                           "(resize on the robot side)")
-    return img
+        raise RequestError(f"observation key 'image': expected uint8 [H, W, 3] with sides of 1 to {MAX_IMAGE_SIDE} "
+                           f"pixels, got {got}")
+    return fit_image(img, size)
+
+
+def _flag(msg: dict, key: str) -> bool | None:
+    v = msg.get(key)
+    if isinstance(v, np.generic):
+        v = v.item()
+    if v is not None and not isinstance(v, bool):
+        raise RequestError(f"observation key {key!r}: expected a bool, got {v!r}")
+    return v
 
 
 def _alias(msg: dict, key: str, alias: str) -> Any:
@@ -167,11 +194,7 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
             raise RequestError(f"observation key {name!r}: more than {MAX_PATH_STEPS} steps")
     if ee_path is not None and gripper_path is not None and len(ee_path) != len(gripper_path):
         raise RequestError(f"'ee_path' has {len(ee_path)} steps, 'gripper_path' {len(gripper_path)}")
-    success = msg.get("success")
-    if isinstance(success, np.generic):
-        success = success.item()
-    if success is not None and not isinstance(success, bool):
-        raise RequestError(f"observation key 'success': expected a bool, got {success!r}")
+    success, reset = _flag(msg, "success"), bool(_flag(msg, "reset"))
     task = _text(msg, "task", "serve")
     step = _int(msg, "step", high=MAX_STEP)
     robot = msg.get("robot", "")
@@ -192,7 +215,7 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
                          ee_path=None if ee_path is None else ee_path.astype(np.float32),
                          gripper_path=None if gripper_path is None else gripper_path.astype(np.float32),
                          success=success, task=task, seed=_int(msg, "seed"), variation=_int(msg, "variation"),
-                         robot=robot)
+                         robot=robot, reset=reset)
 
 
 def observation_spec(policy: Any) -> ObservationSpec:
@@ -203,8 +226,10 @@ def observation_spec(policy: Any) -> ObservationSpec:
                            action_dim=int(getattr(cfg, "action_dim", 4)))
 
 
-def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], intervention_id: int) -> dict:
-    """The metadata frame every connection gets first."""
+def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], intervention_id: int,
+             inputs: str = "eventsae", observation_keys: dict[str, str] | None = None) -> dict:
+    """The metadata frame every connection gets first (``observation_keys``: the input map's, default the server's
+    own)."""
     spec = observation_spec(policy)
     cfg = getattr(policy, "config", None)
     return {
@@ -215,7 +240,8 @@ def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], int
         "action_horizon": horizon,
         "image_size": spec.image_size,
         "state_inputs": list(spec.state_inputs),
-        "observation_keys": OBSERVATION_KEYS,
+        "inputs": inputs,
+        "observation_keys": OBSERVATION_KEYS if observation_keys is None else observation_keys,
         "sae_sites": sites,
         "intervention_id": intervention_id,
         "governor": governor,
@@ -225,4 +251,4 @@ def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], int
 
 
 __all__ = ["PROTOCOL", "CONTROL_KEY", "MAX_STEP", "MAX_PATH_STEPS", "OBSERVATION_KEYS", "RequestError", "ObservationSpec", "ParsedRequest",
-           "parse_observation", "observation_spec", "metadata"]
+           "parse_observation", "observation_spec", "metadata", "fit_image", "MAX_IMAGE_SIDE"]

@@ -58,6 +58,7 @@ from eventsae.serve.control import ControlState, plain_value
 from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
 from eventsae.serve.frames import FrameError, pack, unpack
 from eventsae.serve.governor import DEFAULT_ARM, ActionGovernor, Arms
+from eventsae.serve.inputs import input_map, translate
 from eventsae.serve.protocol import (
     CONTROL_KEY,
     ParsedRequest,
@@ -136,7 +137,8 @@ class _Conn:
     last_active: float
     busy: bool = False
     arm: str | None = None  # the arm it drives, from its first observation
-    ended: int = 0  # end_episode messages so far (a motion ends with each)
+    ended: int = 0  # end_episode messages and client resets so far (a motion ends with each)
+    gap: float = 0.0  # seconds between the previous answer (or the connect) and the frame being answered
 
 
 @dataclass
@@ -158,6 +160,7 @@ class PolicyServer:
         self.require_auth = bool(given)
         self.key_file: Path | None = None
         self.spec = observation_spec(policy)
+        self.inputs = input_map(cfg.inputs)
         self.horizon = action_horizon(policy)
         try:
             self.action_governor = ActionGovernor(cfg.governor, self.spec.action_dim)
@@ -169,7 +172,8 @@ class PolicyServer:
         self._held = contextlib.ExitStack()  # one writer of rollouts/ at a time (a second server, or a record)
         self._held.enter_context(stage_lock(self.layout.rollouts))
         self.steplog = StepLog(cfg.run, image_size=self.spec.image_size, action_dim=self.spec.action_dim,
-                               max_episode_bytes=int(cfg.max_episode_mb * (1 << 20)))
+                               max_episode_bytes=int(cfg.max_episode_mb * (1 << 20)),
+                               path_scale=cfg.action_path_scale)
         resumed = self.steplog.resumed
         self._key = (given or self._kept_key() or secrets.token_urlsafe(32)).encode()
         self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()),
@@ -262,7 +266,8 @@ class PolicyServer:
     def metadata(self) -> dict:
         g = self.cfg.governor
         return metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
-                        intervention_id=self.control.current.id,
+                        intervention_id=self.control.current.id, inputs=self.cfg.inputs,
+                        observation_keys=None if self.inputs is None else self.inputs.keys(),
                         governor={"rho_max": g.rho_max, "edit_bound": g.edit_bound, "deadline_s": g.deadline_s,
                                   **self.action_governor.describe()})
 
@@ -328,7 +333,8 @@ class PolicyServer:
                                       error=f"no frame for {self.cfg.idle_timeout_s:g} s (idle timeout)")
                     await ws.close(1001, f"idle for {self.cfg.idle_timeout_s:g} s")
                     break
-                conn.busy, conn.last_active = True, time.monotonic()
+                now = time.monotonic()
+                conn.busy, conn.gap, conn.last_active = True, now - conn.last_active, now
                 reply = await self._reply(cid, conn.authed, message)
                 if isinstance(reply, _Outgoing):
                     await self._send_chunk(ws, reply)
@@ -421,13 +427,15 @@ class PolicyServer:
     async def _infer(self, cid: int, msg: dict) -> bytes | str | _Outgoing:
         received = time.perf_counter()
         try:
-            parsed = parse_observation(msg, self.spec)
+            parsed = parse_observation(translate(msg, self.inputs, self.cfg.default_prompt), self.spec)
             arm = self._arm(cid, parsed.robot)
+            reset = self._client_reset(cid, parsed)
             ended, ep = self.steplog.place(cid, parsed)
         except (RequestError, ValueError) as exc:
             return self._reject(cid, str(exc), "infer")
-        if ended is not None:
-            await self._write_async(ended, None)
+        for done in (reset, ended):
+            if done is not None:
+                await self._write_async(done, None)
         assert parsed.step is not None and self.engine is not None
         rid = next(self._request_ids)
         base_seed = ep.id if parsed.seed is None else parsed.seed
@@ -447,6 +455,26 @@ class PolicyServer:
         if res.actions is None:
             return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
         return self._answer(cid, rid, ep, parsed, received, res, arm)
+
+    def _client_reset(self, cid: int, parsed: ParsedRequest) -> Episode | None:
+        """Close the connection's open episode when this request starts another by the reset rules (docs/serve.md,
+        "Episodes"): a ``reset`` marker; or, on a request with neither ``step`` nor ``episode``, another prompt than
+        the episode's, or ``episode_gap_s`` since the previous answer. Returns the closed episode (to be written)."""
+        ep = self.steplog.open.get(cid)
+        if ep is None or not ep.entries or ep.pending_end is not None:
+            return None
+        conn = self._connections.get(cid)
+        if not parsed.reset:
+            if parsed.step is not None or parsed.episode_key is not None:
+                return None  # the client's own fields decide (StepLog.place)
+            gap = self.cfg.episode_gap_s
+            late = gap > 0 and conn is not None and conn.gap >= gap
+            if not late and ep.entries[-1].parsed.obs.instruction[0] == parsed.obs.instruction[0]:
+                return None
+        self.steplog.close(cid)
+        if conn is not None:
+            conn.ended += 1  # a new motion: the arm ran its last chunk to the end
+        return ep
 
     def _arm(self, cid: int, robot: str) -> str:
         """The arm connection ``cid`` drives (claimed at its first observation); ValueError for another one."""

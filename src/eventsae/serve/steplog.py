@@ -155,12 +155,14 @@ def _jsonable(v: Any) -> Any:
 class StepLog:
     """The request log and the episodes of one server (see the module docstring)."""
 
-    def __init__(self, run_dir: Path, *, image_size: int, action_dim: int, max_episode_bytes: int = 64 << 20):
+    def __init__(self, run_dir: Path, *, image_size: int, action_dim: int, max_episode_bytes: int = 64 << 20,
+                 path_scale: float = 0.0):
         self.layout = RunLayout(run_dir)
         self.layout.serve.mkdir(parents=True, exist_ok=True)
         self.image_size = int(image_size)
         self.action_dim = int(action_dim)
         self.max_episode_bytes = int(max_episode_bytes)
+        self.path_scale = float(path_scale)
         self._lock = threading.Lock()
         self.resumed = self._resume()
         self._requests = open(self.layout.serve_requests, "a", encoding="utf-8")
@@ -299,7 +301,8 @@ class StepLog:
 
         if not ep.entries:
             return None
-        steps, frames, states, extra = episode_rows(ep, end or ep.pending_end or EpisodeEnd(), self.action_dim)
+        steps, frames, states, extra = episode_rows(ep, end or ep.pending_end or EpisodeEnd(), self.action_dim,
+                                                    self.path_scale)
         writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
                                state_dim=states.shape[1])
         writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
@@ -355,10 +358,21 @@ def _path_value(path: np.ndarray | None, r: int, width: int) -> np.ndarray:
     return np.asarray(path[r - 1], np.float64).reshape(width)
 
 
-def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int):
-    """The step table, frames, states and alignment columns of a finished episode."""
+def _integrated(e: Entry, r: int, scale: float) -> np.ndarray | None:
+    """The end-effector position r steps into entry ``e``'s chunk by integrating its commanded deltas from the
+    observed position: ee(t_chunk) + scale * (a_0 + ... + a_{r-1})[:3]; None when it cannot be (no scale, no chunk,
+    fewer than three action dimensions, or a non-finite start)."""
+    c = e.chunk
+    if scale <= 0 or c is None or r > len(c) or c.shape[1] < 3 or not np.isfinite(e.parsed.ee_pos).all():
+        return None
+    return np.asarray(e.parsed.ee_pos, np.float64) + scale * np.asarray(c[:r, :3], np.float64).sum(axis=0)
+
+
+def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: float = 0.0):
+    """The step table, frames, states and alignment columns of a finished episode (``path_scale``: metres per action
+    unit for the positions the client did not send, see :func:`_integrated`; 0 leaves them NaN)."""
     cols: dict[str, list] = {k: [] for k in ("t", "ee", "gripper", "action", "success", "obj", "goal")}
-    extra: dict[str, list] = {"t_chunk": [], "r": [], "request": [], "intervention_id": []}
+    extra: dict[str, list] = {"t_chunk": [], "r": [], "request": [], "intervention_id": [], "ee_from_actions": []}
     frames, states = [], []
     success = False
     for i, e in enumerate(ep.entries):
@@ -378,6 +392,9 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int):
             else:
                 ee = _path_value(ee_path, r, 3)
                 grip = float(_path_value(gr_path, r, 1)[0]) if gr_path is not None else math.nan
+            integrated = _integrated(e, r, path_scale) if r > 0 and not np.isfinite(ee).all() else None
+            if integrated is not None:
+                ee = integrated
             have = e.chunk is not None and r < len(e.chunk)
             cols["t"].append(e.t + r)
             cols["ee"].append(ee)
@@ -393,6 +410,7 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int):
             extra["r"].append(r)
             extra["request"].append(e.request)
             extra["intervention_id"].append(e.intervention_id)
+            extra["ee_from_actions"].append(integrated is not None)
     T = len(cols["t"])
     first = ep.entries[0].parsed
     ee = np.asarray(cols["ee"], np.float64).reshape(T, 3)
@@ -409,7 +427,8 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int):
              "goal_x": goal[:, 0], "goal_y": goal[:, 1], "goal_z": goal[:, 2]}
     extra_cols = {"t_chunk": np.asarray(extra["t_chunk"], np.int32), "r": np.asarray(extra["r"], np.int32),
                   "request": np.asarray(extra["request"], np.int64),
-                  "intervention_id": np.asarray(extra["intervention_id"], np.int64)}
+                  "intervention_id": np.asarray(extra["intervention_id"], np.int64),
+                  "ee_from_actions": np.asarray(extra["ee_from_actions"], bool)}
     return steps, np.stack(frames).astype(np.uint8), np.stack(states).astype(np.float64), extra_cols
 
 
