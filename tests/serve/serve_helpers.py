@@ -145,3 +145,36 @@ def scripted_msg(value: float, *, delay: float = 0.0, fail: bool = False, ramp: 
     """An observation asking :class:`Scripted` for actions ``value`` (+ r * ``ramp``), late or failing."""
     return obs_msg(0, proprio=np.array([value, delay, 1.0 if fail else 0.0, 1.0], np.float32),
                    goal_pos=np.array([ramp, 0.85, 0.2], np.float32), **extra)
+
+
+class ChunkBroker:
+    """Hands out one action per call from the chunk of its inner client's last answer, and asks the inner client
+    for a new chunk once ``horizon`` actions are used (the way openpi's ``ActionChunkBroker`` consumes chunks): array
+    fields are sliced at the current row, other fields (``t``, ``episode``, ...) passed as they are. ``reset()``
+    resets the inner client and drops the chunk."""
+
+    def __init__(self, inner, horizon: int):
+        self.inner, self.horizon = inner, horizon
+        self.chunk: dict | None = None
+        self.row = 0
+
+    def infer(self, obs: dict) -> dict:
+        if self.chunk is None:
+            self.chunk = self.inner.infer(obs)
+            self.row = 0
+        out = {k: v[self.row] if isinstance(v, np.ndarray) else v for k, v in self.chunk.items()}
+        self.row += 1
+        if self.row >= self.horizon:
+            self.chunk = None
+        return out
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.chunk = None
+        self.row = 0
+
+
+try:
+    from openpi_client.action_chunk_broker import ActionChunkBroker as Broker
+except ImportError:  # a plain install: the same consumption of chunks
+    Broker = ChunkBroker

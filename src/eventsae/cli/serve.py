@@ -66,11 +66,23 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                                                      "idle this long (s), to admit a new one."),
         max_episode_mb: float = typer.Option(64.0, help="Cut an open episode that keeps more than this (MiB)."),
         threads: int = typer.Option(1, help="torch threads of the inference worker."),
+        inputs: str = typer.Option("eventsae", "--inputs", help=(
+            "The clients' observation keys: eventsae (the server's own), or libero, droid, aloha (those of openpi's "
+            "example clients; docs/serve.md).")),
+        default_prompt: Optional[str] = typer.Option(None, "--default-prompt", help=(
+            "Instruction for observations that carry none (openpi's ALOHA client sends none).")),
+        episode_gap_s: float = typer.Option(0.0, "--episode-gap-s", help=(
+            "A request without 'step' this long after the previous answer starts a new episode (0: never).")),
+        action_path_scale: float = typer.Option(0.01, "--action-path-scale", help=(
+            "Metres per unit of the actions' delta xyz, for positions the client did not send (0: leave them NaN).")),
     ) -> None:
         """Serve a policy over the openpi websocket protocol, with live interventions and a safety governor."""
-        from eventsae.cli.options import ConfigFields
+        from eventsae.cli.options import ConfigFields, choice
         from eventsae.serve.config import ServeConfig
+        from eventsae.serve.inputs import INPUT_MAPS
         from eventsae.serve.server import serve_forever
+
+        choice(inputs, INPUT_MAPS, "--inputs")
 
         fields = ConfigFields()
         for dotted, value, option in (
@@ -82,7 +94,9 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                 ("max_connections", max_connections, "--max-connections"),
                 ("max_connections_per_client", max_connections_per_client, "--max-connections-per-client"),
                 ("idle_timeout_s", idle_timeout_s, "--idle-timeout-s"), ("evict_idle_s", evict_idle_s, "--evict-idle-s"),
-                ("max_episode_mb", max_episode_mb, "--max-episode-mb"),
+                ("max_episode_mb", max_episode_mb, "--max-episode-mb"), ("inputs", inputs, "--inputs"),
+                ("default_prompt", default_prompt, "--default-prompt"), ("episode_gap_s", episode_gap_s, "--episode-gap-s"),
+                ("action_path_scale", action_path_scale, "--action-path-scale"),
                 ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
                 ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
                 ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),

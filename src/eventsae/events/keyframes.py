@@ -847,7 +847,14 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
     n_end = int(np.count_nonzero(np.asarray(df["endpoint"], dtype=bool)))
     n_grip = int(np.count_nonzero(np.asarray(df["forced"], dtype=bool)))
     n_kin = len(df) - n_end  # the keyframes that can become events
+    # served episodes: steps whose position the server integrated from the commanded actions (eventsae serve)
+    n_integrated = int(np.asarray(steps["ee_from_actions"], dtype=bool).sum()) if "ee_from_actions" in steps else 0
+    if n_integrated:
+        log.warning("keyframes: %d of %d steps have end-effector positions integrated from the commanded actions, "
+                    "not measured (column ee_from_actions)", n_integrated, len(steps))
     mark_complete(sdir, {
+        "ee_path": "integrated from actions at some steps" if n_integrated else "as recorded",
+        "ee_from_actions_steps": n_integrated,
         "episodes": n_eps, "keyframes": len(df), "keyframes_per_rollout": len(df) / max(n_eps, 1),
         "endpoints": n_end, "keyframes_without_endpoint": n_kin,
         "keyframes_per_rollout_without_endpoint": n_kin / max(n_eps, 1),
