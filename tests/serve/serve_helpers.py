@@ -175,6 +175,8 @@ class ChunkBroker:
 
 
 try:
-    from openpi_client.action_chunk_broker import ActionChunkBroker as Broker
+    from openpi_client.action_chunk_broker import ActionChunkBroker
+
+    Broker = ActionChunkBroker
 except ImportError:  # a plain install: the same consumption of chunks
     Broker = ChunkBroker

@@ -121,6 +121,7 @@ def test_a_client_whose_reset_sends_nothing_marks_the_first_observation(tmp_path
             marked = [run_episode(env, broker, 0, 0, mark_reset=True) for _ in range(2)]
             unmarked = run_episode(env, broker, 0, 0)  # same prompt, no marker, no step: the episode goes on
             client.close()
+            assert srv.server is not None
             deadline = time.time() + 10
             while len(srv.server.steplog.written) < 2 and time.time() < deadline:
                 time.sleep(0.05)
@@ -264,6 +265,7 @@ def test_positions_stay_unknown_without_a_path_scale(serve, flow_vla):
     srv = serve(flow_vla, action_path_scale=0.0)
     from serve_helpers import obs_msg
 
+    assert srv.server is not None
     client = Client(srv.uri)
     client.infer(obs_msg(0, step=0))
     client.infer({"eventsae": {"op": "end_episode", "executed": 4}})

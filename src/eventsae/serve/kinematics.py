@@ -14,6 +14,7 @@ ALOHA's the ViperX 300 6DOF's 6 joint angles per arm, so the server computes the
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # (a, d, alpha) per joint, then the flange (Franka's documentation, modified DH: a and alpha of the link before).
 PANDA_MDH = ((0.0, 0.333, 0.0), (0.0, 0.0, -np.pi / 2), (0.0, 0.316, np.pi / 2), (0.0825, 0.0, np.pi / 2),
@@ -35,7 +36,7 @@ def _mdh(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
                      [0.0, 0.0, 0.0, 1.0]])
 
 
-def panda_flange_position(q: np.ndarray) -> np.ndarray:
+def panda_flange_position(q: ArrayLike) -> np.ndarray:
     """float64 [3]: the Panda's flange position (m) for joint angles ``q`` [7] (rad)."""
     T = np.eye(4)
     for (a, d, alpha), theta in zip(PANDA_MDH, np.asarray(q, np.float64).reshape(7)):
@@ -50,7 +51,7 @@ def _rotation(axis: np.ndarray, theta: float) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
-def vx300s_gripper_position(q: np.ndarray) -> np.ndarray:
+def vx300s_gripper_position(q: ArrayLike) -> np.ndarray:
     """float64 [3]: the ViperX 300s' gripper link position (m) for joint angles ``q`` [6] (rad)."""
     R, p = np.eye(3), np.zeros(3)  # the rigid motion of the joints so far, applied to points at q = 0
     for (axis, point), theta in zip(VX300S_JOINTS, np.asarray(q, np.float64).reshape(6)):
