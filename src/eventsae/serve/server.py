@@ -8,7 +8,7 @@ compared in constant time; without one, the server generates a key for control m
 ``<run>/serve/api_key`` (mode 0600): inference connections on loopback need no key, control messages always do.
 
 A connection gets the metadata frame, then each binary frame is answered in order (one request in flight per
-connection): an observation by its chunk, a control message by its answer, anything malformed (not msgpack, not a
+connection): an observation (in the keys of the server's input map, :mod:`eventsae.serve.inputs`) by its chunk, a control message by its answer, anything malformed (not msgpack, not a
 map, bad keys or arrays, a text frame) by a text frame naming the problem; frames over ``max_frame_bytes`` close
 the connection (1009), and decoding a frame has a bounded cost (:mod:`eventsae.serve.frames`). A request not
 answered within the governor's deadline gets a text frame, and its chunk, if it comes later, is dropped. No request

@@ -11,10 +11,12 @@ Two things are written into the run directory:
   written when an episode ends. One row per executed env step t_env = t_chunk + r: row t_chunk carries the
   request's observation (``ee_pos`` as sent, else proprio[:3]) and the chunk's action r = 0; rows t_chunk + r for
   r >= 1 carry action r of that chunk, and the end-effector position and gripper the *next* request sends in
-  ``ee_path`` / ``gripper_path`` (NaN when it sends none: ``keyframes`` then reports the episode). Their frame and
-  state repeat the chunk's observation (the client sends one image per chunk); ``states.zarr`` holds the proprio
-  the client sent (a robot has no simulator state). Extra columns: ``t_chunk``, ``r``, ``request``,
-  ``intervention_id``.
+  ``ee_path`` / ``gripper_path``; where it sends none, the position integrated from the chunk's actions (the
+  request's position plus ``path_scale`` times the sum of the actions' first three dimensions so far, column
+  ``ee_from_actions`` true; NaN with ``path_scale`` 0, and ``keyframes`` then reports the episode) and a NaN
+  gripper. Their frame and state repeat the chunk's observation (the client sends one image per chunk);
+  ``states.zarr`` holds the proprio the client sent (a robot has no simulator state). Extra columns: ``t_chunk``,
+  ``r``, ``request``, ``intervention_id``, ``ee_from_actions``.
 
 An episode ends with an ``end_episode`` control message (which may send the last chunk's ``executed`` step count,
 ``ee_path``, ``gripper_path`` and ``success``), with a request of another ``episode`` key or a ``step`` that goes
