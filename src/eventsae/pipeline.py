@@ -315,14 +315,6 @@ def site_aggregation(layout: RunLayout, site: str, aggregation: dict[str, str], 
     return AggregationConfig(mode="mean", token_kind=None)
 
 
-def plan_codes(layout: RunLayout, plan: PolicyPlan, site: str):
-    """(codes store, aggregation) of one site of a policy's plan, computing the codes once."""
-    from eventsae.experiments.context import ensure_codes
-
-    agg = site_aggregation(layout, site, plan.aggregation, plan.token_kind)
-    return ensure_codes(layout.root, site, agg), agg
-
-
 def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
     r = study.rank
     return RankStageConfig(sites=list(plan.sites), k=plan.k, w=r.w, edge=r.edge, seed=r.seed,

@@ -555,20 +555,6 @@ def action_change(actions, baseline_actions) -> float:
     return float(np.linalg.norm(a[:n] - b[:n], axis=1).mean())
 
 
-def mean_interval(values, confidence: float = 0.95, n_resamples: int = 4000, seed: int = 0) -> Interval:
-    """Mean of a continuous metric with a percentile-bootstrap interval (NaNs dropped)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return Interval(math.nan, math.nan, math.nan, 0, "bootstrap")
-    est = float(v.mean())
-    if v.size == 1 or np.all(v == v[0]):
-        return Interval(est, est, est, int(v.size), "bootstrap")
-    res = _st.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples, method="percentile",
-                        rng=np.random.default_rng(seed))
-    return Interval(est, float(res.confidence_interval.low), float(res.confidence_interval.high), int(v.size), "bootstrap")
-
-
 __all__ = [
     "Interval",
     "wilson_interval",
@@ -589,5 +575,4 @@ __all__ = [
     "final_distance",
     "path_divergence",
     "action_change",
-    "mean_interval",
 ]

@@ -30,7 +30,6 @@ Index columns (all int32 unless noted):
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -293,11 +292,5 @@ def list_sites(run_dir: Path) -> list[str]:
     return sorted(p.name for p in root.iterdir() if (p / "meta.json").exists())
 
 
-def site_summary(store: ActivationStore) -> dict:
-    idx = store.index(columns=["token_kind"])
-    return {"site": store.site, "dim": store.dim, "rows": store.n_rows, "episodes": len(store.episodes()),
-            "token_kinds": {k: int(v) for k, v in idx["token_kind"].value_counts().items()} if len(idx) else {}}
-
-
 __all__ = ["ActivationStore", "ActivationWriter", "INDEX_COLUMNS", "TOKEN_KINDS", "TOKEN_SETS", "PREDICTS_ACTION",
-           "token_set_mask", "token_set_columns", "site_dir", "list_sites", "site_summary", "json"]
+           "token_set_mask", "token_set_columns", "site_dir", "list_sites"]

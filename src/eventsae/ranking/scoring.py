@@ -115,10 +115,6 @@ def templates(w: int) -> np.ndarray:
 # Events
 
 
-def events_dir(run_dir: Path) -> Path:
-    return RunLayout(run_dir).events
-
-
 def load_events(run_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
     """(events, cluster_table or None, labels) from ``<run>/events``."""
     lay = RunLayout(run_dir)
