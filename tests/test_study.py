@@ -11,8 +11,9 @@ import pytest
 
 from eventsae import rundir
 from eventsae.config import ExperimentSettings, PolicyPlan, PrimaryContrast, RecordSettings, StudyConfig
+from eventsae.pipeline import STAGE_NAMES as STAGES
 from eventsae.rundir import RunDirError
-from eventsae.study import PROFILES, STAGES, load_config, profile_config, run_demo, stage_done
+from eventsae.study import PROFILES, load_config, profile_config, run_demo, stage_done
 
 TASKS = ["reach-v3", "drawer-open-v3"]
 

@@ -16,7 +16,7 @@ is a function call in this process; each one skips when its COMPLETE marker is
 there, so re-running the demo resumes where it stopped. ``--stage`` runs chosen
 stages only, with the same config.
 
-Configs are typed (:class:`StudyConfig`); ``quick`` and ``paper`` are the two
+Configs are typed (:class:`eventsae.config.StudyConfig`); ``quick`` and ``paper`` are the two
 profiles (:func:`profile_config`). The resolved config is saved to
 ``<run>/demo/config.json``; a later run of the same directory must use the same
 config (else it is refused, naming the keys that differ). Wall time per stage goes to
@@ -48,7 +48,6 @@ from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
 
-STAGES = STAGE_NAMES  # the stage table is eventsae.pipeline.STAGES
 
 
 # ---------------------------------------------------------------------------------------
@@ -282,7 +281,7 @@ def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None
 
     console = console or Console()
     run_dir = Path(run_dir)
-    stages = list(stages or STAGES)
+    stages = list(stages or STAGE_NAMES)
     for name in stages:
         get_stage(name)  # a ValueError naming the stages
     plans = cfg.policies
@@ -373,5 +372,4 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     return t, h
 
 
-__all__ = ["StudyConfig", "PolicyPlan", "RecordSettings", "RankSettings", "ExperimentSettings", "PrimaryContrast", "STAGES",
-           "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables"]
+__all__ = ["PROFILES", "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables"]

@@ -9,8 +9,10 @@ from pathlib import Path
 import typer
 
 from eventsae import rundir
+from eventsae.config import StudyConfig
 from eventsae.layout import RunLayout
-from eventsae.study import PROFILES, STAGES, StudyConfig, load_config, run_demo, summary_tables
+from eventsae.pipeline import STAGE_NAMES
+from eventsae.study import PROFILES, load_config, run_demo, summary_tables
 
 # ---------------------------------------------------------------------------------------
 # CLI
@@ -46,7 +48,7 @@ def register(app: typer.Typer) -> None:
                                                   "sizes)."),
         config: Path = typer.Option(None, "--config", help="YAML/JSON file of demo config fields, merged over the profile "
                                                            "(a saved <run>/demo/config.json reproduces a run)."),
-        stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGES)}."),
+        stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGE_NAMES)}."),
         policy: list[str] = typer.Option([], "--policy", help="Run only these policies (their labels; repeatable)."),
         print_config: bool = typer.Option(False, "--print-config", help="Print the resolved config as JSON and exit."),
     ) -> None:
@@ -57,7 +59,7 @@ def register(app: typer.Typer) -> None:
 
         choice(profile, PROFILES, "--profile")
         for name in stage:
-            choice(name, STAGES, "--stage")
+            choice(name, STAGE_NAMES, "--stage")
         cfg = _study_config(profile, config)
         unknown = sorted(set(policy) - {p.name for p in cfg.policies})
         if unknown:
