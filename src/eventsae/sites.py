@@ -65,7 +65,7 @@ class Site:
 class ForwardInfo:
     """What one forward pass of one stream is computing.
 
-    token_kinds: length-S array of "image" | "text" | "state" | "action".
+    token_kinds: length-S array of "image" | "text" | "state" | "action" | "pad" (a padding position).
     action_offsets: length-S int array, offset j in the action chunk or -1.
     batch_slots: length-B int array, which environment slot each batch row is.
     predicts_action: length-S bool array, whether a token's output predicts an action (the

@@ -19,7 +19,7 @@ Index columns (all int32 unless noted):
                    token VLA; 0 for one-shot passes)
     denoise_step   flow-matching denoising step (-1 when not applicable)
     token_pos      position of the token in the sequence of that call
-    token_kind     "image" | "text" | "state" | "action" (string)
+    token_kind     "image" | "text" | "state" | "action" | "pad" (string)
     action_offset  offset j inside an action chunk (-1 when not applicable)
     predicts_action  1 when the row's output predicts an action (an autoregressive position
                    whose next token is an action token, the prefix's last one included; an
@@ -46,7 +46,8 @@ from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.rundir import FORMAT_VERSION, ZARR_CONFIG, RunDirError, checked_read, read_json, read_tables
 
-TOKEN_KINDS = ("image", "text", "state", "action")
+TOKEN_KINDS = ("image", "text", "state", "action", "pad")
+"""``pad``: a position that holds no input (SmolVLA's prefix padded to ``prefix_length``, masked out of attention)."""
 # Token sets a stage can select rows by: a token kind, or every row that predicts an action.
 PREDICTS_ACTION = "predicts_action"
 TOKEN_SETS = TOKEN_KINDS + (PREDICTS_ACTION,)

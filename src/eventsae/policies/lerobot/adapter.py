@@ -18,7 +18,8 @@ tensor is the next layer's input (and the final norm's, after the last layer).
 
 The backbone's last layer is not a site: the prefix pass keeps only each layer's keys and values, so its output
 never reaches the actions. ``ForwardInfo``: the backbone pass has the prefix's tokens (``image`` per camera,
-``text`` for the tokenized task padded to the batch's longest, ``state``), call 0, ``denoise_step`` -1; each
+``text`` for the tokenized task padded to the batch's longest, ``state``, then ``pad`` for the zero embeddings
+SmolVLA appends up to ``prefix_length`` when that is longer), call 0, ``denoise_step`` -1; each
 denoising step k of the expert has the chunk's ``action`` tokens with offsets r = 0..H-1 (``t_env = t_chunk + r``,
 ``t_chunk`` the env step the chunk was computed at), positions after the prefix, and ``denoise_step`` k.
 
@@ -30,7 +31,10 @@ gets the policy's 7 action dimensions as they are. On Meta-World (no LeRobot eva
 env image, ``observation.state`` gets ``proprio`` zero-padded or cut to its width, and the env gets the first 4
 action dimensions clipped to [-1, 1]. ``task`` is the instruction. The pre-processor then normalises and tokenizes
 as in LeRobot; the post-processor un-normalises the chunk. Chunks are replanned per env slot after
-``n_action_steps`` actions, with noise from per-episode generators.
+``n_action_steps`` actions, with noise from per-episode generators. LeRobot's ``policy.reset()`` runs once per
+episode (in :meth:`LeRobotPolicy.reset`), never between chunks, so what a policy keeps across an episode survives;
+a pi0.5 with MEM observation memory is refused (LeRobot feeds it every env step of a batch sharing its episodes'
+boundaries, which per-slot replanning does not).
 
 pi0 / pi0.5 (``PI0Policy`` / ``PI05Policy``; ``model.paligemma_with_expert`` = ``W``):
 
@@ -187,6 +191,12 @@ class LeRobotPolicy:
         state = cfg.input_features.get(STATE_KEY)
         self.state_width = int(state.shape[0]) if state is not None else 0
         self.chunk = int(cfg.chunk_size)
+        self.prefix_length = int(getattr(cfg, "prefix_length", -1) or -1)
+        if getattr(cfg, "use_visual_memory", False) or getattr(cfg, "use_proprioceptive_memory", False):
+            raise PolicyError(
+                f"{self.name}: a pi0.5 with MEM observation memory (use_visual_memory / use_proprioceptive_memory) is "
+                "not supported: LeRobot records one observation per env step for the whole batch, with every row "
+                "sharing its episode's boundaries, and this adapter replans each env slot on its own")
         self.execute = int(cfg.n_action_steps)
         self._queues: dict[int, list[np.ndarray]] = {}
         self._gens: dict[int, torch.Generator] = {}
@@ -235,7 +245,10 @@ class LeRobotPolicy:
     def _prefix_info(self) -> ForwardInfo:
         n_img, n_text = sum(self._pass["image_tokens"]), self._pass["text_len"]
         state = ["state"] if self.config_type == "smolvla" else []  # pi0: in the suffix; pi0.5: in the prompt
-        kinds = np.array(["image"] * n_img + ["text"] * n_text + state)
+        n = n_img + n_text + len(state)
+        # SmolVLA's prefix_length > 0: embed_prefix pads a shorter prefix with zero embeddings (masked out of attention)
+        pad = max(0, self.prefix_length - n) if self.config_type == "smolvla" else 0
+        kinds = np.array(["image"] * n_img + ["text"] * n_text + state + ["pad"] * pad)
         self._pass["prefix_len"] = len(kinds)
         return ForwardInfo("backbone", self._pass["step"], 0, kinds, np.full(len(kinds), -1), self._pass["slots"],
                            predicts_action=np.zeros(len(kinds), dtype=bool))
@@ -271,6 +284,8 @@ class LeRobotPolicy:
 
     # --- acting ---
     def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
+        """A new batch of ``n`` episodes: LeRobot's own reset (its queues and any state it keeps across an episode)
+        once here, at the episode boundary, never between chunks; empty action queues and the noise generators."""
         self.policy.reset()
         self._queues = {i: [] for i in range(n)}
         seeds = list(range(n)) if seeds is None else list(seeds)
@@ -301,8 +316,7 @@ class LeRobotPolicy:
                              for s in slots]).to(module_device(self.policy))
         self._pass = {"step": int(obs.step), "slots": slots, "image_tokens": [],
                       "text_len": int(tokens.shape[1]) if tokens is not None else 0}
-        try:
-            self.policy.reset()  # LeRobot's own queues: eventsae keeps one per env slot instead
+        try:  # no reset here: LeRobot's policy is reset once per episode (reset), eventsae keeps the per-slot queues
             chunk = self.policy.predict_action_chunk(batch, noise=noise)
         finally:
             self._pass, self._info = {}, {}
