@@ -47,19 +47,27 @@ def train_cmd(
     aux_coef: Optional[float] = typer.Option(None, "--aux-coef", help="lambda_aux (0 switches AuxK off)."),
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads."),
+    device: Optional[str] = typer.Option(None, "--device", help=(
+        "Where the SAE trains: cuda, cpu or auto (default: auto, CUDA when there is one); a checkpoint resumes on "
+        "any device; diagnostics run on the CPU.")),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Train (resume, or skip when complete) the BatchTopK SAE of each site."""
     from eventsae.cli.options import build, option_name
+    from eventsae.devices import resolve_device
     from eventsae.sae.config import SAETrainConfig
     from eventsae.sae.training import train_site
 
     fields = load_config_file(config)
     overrides = {"steps": steps, "batch_size": batch_size, "d_sae": d_sae, "k": k, "lr": lr, "token_kind": token_kind,
-                 "preset": preset, "aux_coef": aux_coef, "seed": seed, "threads": threads}
+                 "preset": preset, "aux_coef": aux_coef, "seed": seed, "threads": threads, "device": device}
     given = {key: v for key, v in overrides.items() if v is not None}
     fields.update(given)
     cfg = build(SAETrainConfig, fields, {key: option_name(key) for key in given}, config_file=config)
+    try:
+        resolve_device(cfg.device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
     for s in _sites(run, site):
         diag = train_site(run, s, cfg, progress=progress)
         typer.echo(json.dumps({key: diag[key] for key in ("site", "d_in", "d_sae", "k", "fve", "alive_fraction", "l0_train",

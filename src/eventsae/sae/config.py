@@ -87,6 +87,9 @@ class SAETrainConfig(BaseModel):
     log_every: int | None = Field(default=None, gt=0)
     seed: int = Field(default=0, ge=0)
     threads: int | None = Field(default=None, gt=0)
+    device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
+        "where the SAE trains: cuda, cuda:<i>, cpu or auto (None: auto, CUDA when torch sees one); not part of the "
+        "SAE's identity (a checkpoint resumes on any device); diagnostics run on the CPU"))
 
 
 class ResolvedSAEConfig(BaseModel):

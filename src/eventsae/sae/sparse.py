@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
+from eventsae import devices
+
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
     with warnings.catch_warnings():  # torch flags CSR as "beta"; the CPU ops used here are stable
@@ -46,7 +48,7 @@ def batch_topk_select(pre: torch.Tensor, n_keep: int) -> tuple[torch.Tensor, tor
     flat = pre.reshape(-1)
     n = flat.numel()
     if n_keep <= 0:
-        e = torch.zeros(0, dtype=torch.int64)
+        e = pre.new_zeros(0, dtype=torch.int64)
         return e, e, pre.new_zeros(0)
     stride = _sample_stride(m)
     sample = flat[::stride]
@@ -67,6 +69,11 @@ def batch_topk_select(pre: torch.Tensor, n_keep: int) -> tuple[torch.Tensor, tor
             keep |= eq & (torch.cumsum(eq, 0) <= need)
         idx, vals = idx[keep], vals[keep]
     return idx // m, idx % m, vals
+
+
+def _arange_like(t: torch.Tensor, n: int) -> torch.Tensor:
+    """``torch.arange(n)`` (int64) made from ``t``, so it lives wherever ``t`` does (a GPU batch's device)."""
+    return t.new_ones(n, dtype=torch.int64).cumsum(0) - 1
 
 
 def _index_dtype(nnz: int) -> torch.dtype:
@@ -98,10 +105,10 @@ class SparseCode:
             order = torch.argsort(rows * m + cols)
             rows, cols, vals = rows[order], cols[order], vals[order]
         it = _index_dtype(vals.numel())
-        crow = torch.zeros(B + 1, dtype=it)
+        crow = rows.new_zeros(B + 1, dtype=it)  # every index tensor on the code's device
         crow[1:] = torch.cumsum(torch.bincount(rows, minlength=B), 0)
         to_t = torch.sort(cols.to(torch.int32), stable=True).indices
-        t_crow = torch.zeros(m + 1, dtype=it)
+        t_crow = rows.new_zeros(m + 1, dtype=it)
         t_crow[1:] = torch.cumsum(torch.bincount(cols, minlength=m), 0)
         return cls(rows, cols, vals, (B, m), crow, cols.to(it), t_crow, rows[to_t].to(it), to_t)
 
@@ -127,11 +134,12 @@ class SparseCode:
     def sampled_dot(self, left: torch.Tensor, right_t: torch.Tensor) -> torch.Tensor:
         """(left @ right_t.T) at the code's entries: [nnz], left [B, n], right_t [m, n]."""
         out = torch.sparse.sampled_addmm(self.csr(), left, right_t.t(), beta=0.0)
-        return out.values()
+        # the values of a sparse result, named on left's device (where they are; a simulated device needs telling)
+        return devices.to_device(out.values(), devices.device_of(left))
 
     def feature_sum(self, vals: torch.Tensor) -> torch.Tensor:
         """Sum of ``vals`` per feature, [m]."""
-        return torch.zeros(self.shape[1], dtype=vals.dtype).index_add_(0, self.cols, vals)
+        return vals.new_zeros(self.shape[1]).index_add_(0, self.cols, vals)
 
 
 @dataclass
@@ -182,7 +190,7 @@ def sparse_step(
     gW_dec = code.t_matmul(vals, G)
     gW_enc = code.t_matmul(g_vals, xc)
     gb_enc = code.feature_sum(g_vals)
-    fired = torch.zeros(m, dtype=torch.bool)
+    fired = cols.new_zeros(m, dtype=torch.bool)  # on the parameters' device, as every tensor below
     fired[cols] = True
 
     aux_loss = 0.0
@@ -193,7 +201,7 @@ def sparse_step(
         a_vals, local = pre.index_select(1, dead_idx).topk(ka, dim=1, sorted=False)
         a_feat, order = dead_idx[local].sort(dim=1)
         a_vals = a_vals.gather(1, order)
-        a_rows = torch.arange(B).repeat_interleave(ka)
+        a_rows = _arange_like(pre, B).repeat_interleave(ka)
         aux = SparseCode.build(a_rows, a_feat.reshape(-1), a_vals.reshape(-1), (B, m), row_sorted=True)
         e_hat = aux.matmul(W_dec)
         diff = e_hat + err.detach()  # e_hat - e with e = -err

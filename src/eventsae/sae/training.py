@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
+from eventsae import devices
 from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.rundir import (
@@ -100,12 +101,13 @@ class Adam:
         self.t += 1
         names = list(params)
         if self.fused:
-            steps = [torch.tensor(float(self.t)) for _ in names]  # the step count after this update
+            first = params[names[0]]  # the fused kernel wants its step counts and scale on the parameters' device
+            steps = [first.new_tensor(float(self.t)) for _ in names]  # the step count after this update
             # the fused kernel torch.optim.AdamW(fused=True) calls; torch does not export it
             torch._fused_adam_([params[n] for n in names], [grads[n] for n in names], [self.m[n] for n in names],  # pyright: ignore[reportPrivateImportUsage]
                                [self.v[n] for n in names], [], steps, lr=lr, beta1=b1, beta2=b2, weight_decay=0.0,
                                eps=self.eps, amsgrad=False, maximize=False,
-                               grad_scale=None if grad_scale == 1.0 else torch.tensor(1.0 / grad_scale), found_inf=None)
+                               grad_scale=None if grad_scale == 1.0 else first.new_tensor(1.0 / grad_scale), found_inf=None)
             return
         c1, c2 = 1 - b1**self.t, 1 - b2**self.t
         for n in names:
@@ -118,7 +120,8 @@ class Adam:
             params[n].addcdiv_(self.m[n], denom, value=-lr / c1)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"t": self.t, "m": {n: t.clone() for n, t in self.m.items()}, "v": {n: t.clone() for n, t in self.v.items()}}
+        return {"t": self.t, "m": {n: t.detach().cpu().clone() for n, t in self.m.items()},
+                "v": {n: t.detach().cpu().clone() for n, t in self.v.items()}}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.t = int(state["t"])
@@ -126,14 +129,19 @@ class Adam:
             for n, t in getattr(self, key).items():
                 if tuple(state[key][n].shape) != tuple(t.shape):
                     raise ValueError(f"Adam state {key}[{n}] has shape {tuple(state[key][n].shape)}, expected {tuple(t.shape)}")
-                t.copy_(state[key][n])
+                t.copy_(devices.to_device(state[key][n], devices.device_of(t)))
 
 
 class BatchTopKTrainer:
-    """Parameters, optimiser and running statistics of one SAE; ``step`` trains on a raw batch."""
+    """Parameters, optimiser and running statistics of one SAE; ``step`` trains on a raw batch.
 
-    def __init__(self, cfg: ResolvedSAEConfig, *, scale: float, b_dec_init: torch.Tensor | None = None):
+    ``device``: where the parameters, the optimiser state and each batch live (initialised on the CPU from the seed,
+    then moved, so every device starts from the same SAE); checkpoints and the exported SAE are host tensors."""
+
+    def __init__(self, cfg: ResolvedSAEConfig, *, scale: float, b_dec_init: torch.Tensor | None = None,
+                 device: str | torch.device = "cpu"):
         self.cfg = cfg
+        self.device = torch.device(device)
         self.scale = float(scale)
         m, d = cfg.d_sae, cfg.d_in
         gen = torch.Generator().manual_seed(cfg.seed)
@@ -145,9 +153,10 @@ class BatchTopKTrainer:
             "W_dec": W_dec,
             "b_dec": torch.zeros(d) if b_dec_init is None else b_dec_init.to(torch.float32).clone(),
         }
+        self.params = {n: devices.to_device(t, self.device) for n, t in self.params.items()}
         self.optimizer = Adam(self.params, cfg.adam_betas)
         self.step_count = 0
-        self.tokens_since_fired = torch.zeros(m, dtype=torch.int64)
+        self.tokens_since_fired = devices.to_device(torch.zeros(m, dtype=torch.int64), self.device)
         self.threshold_ema = -1.0  # normalised units; < 0 until the EMA starts
         self.history: list[dict[str, float]] = []
         self.pending: list[dict[str, float]] = []  # per-step stats since the last history row
@@ -165,7 +174,7 @@ class BatchTopKTrainer:
     def step(self, x_raw: torch.Tensor | np.ndarray) -> dict[str, float]:
         """One optimiser step on a raw batch [B, d]; returns the batch's statistics."""
         c = self.cfg
-        x = torch.as_tensor(x_raw, dtype=torch.float32) / self.scale
+        x = devices.to_device(torch.as_tensor(x_raw, dtype=torch.float32), self.device) / self.scale
         B = x.shape[0]
         p = self.params
         dead = self.dead_mask()
@@ -212,23 +221,24 @@ class BatchTopKTrainer:
             "config": self.cfg.model_dump(mode="json"),
             "step": self.step_count,
             "scale": self.scale,
-            "params": {n: self.params[n].clone() for n in PARAM_NAMES},
+            "params": {n: self.params[n].detach().cpu().clone() for n in PARAM_NAMES},
             "optimizer": self.optimizer.state_dict(),
-            "tokens_since_fired": self.tokens_since_fired.clone(),
+            "tokens_since_fired": self.tokens_since_fired.cpu().clone(),
             "threshold_ema": self.threshold_ema,
             "history": list(self.history),
             "pending": list(self.pending),
         }
 
     @classmethod
-    def from_state_dict(cls, state: dict[str, Any], cfg: ResolvedSAEConfig, where: Path) -> "BatchTopKTrainer":
+    def from_state_dict(cls, state: dict[str, Any], cfg: ResolvedSAEConfig, where: Path, *,
+                        device: str | torch.device = "cpu") -> "BatchTopKTrainer":
         try:
             if state.get("format") != CHECKPOINT_FORMAT or state.get("version") != CHECKPOINT_VERSION:
                 raise CheckpointError(f"{where} is not an eventsae SAE checkpoint (format {state.get('format')!r})")
             if state["config"] != cfg.model_dump(mode="json"):
                 diff = sorted(k for k in cfg.model_dump(mode="json") if state["config"].get(k) != cfg.model_dump(mode="json")[k])
                 raise CheckpointError(f"{where} was written with another config (keys differ: {', '.join(diff)})")
-            trainer = cls(cfg, scale=float(state["scale"]))
+            trainer = cls(cfg, scale=float(state["scale"]), device=device)
             shapes = {"W_enc": (cfg.d_sae, cfg.d_in), "b_enc": (cfg.d_sae,), "W_dec": (cfg.d_sae, cfg.d_in), "b_dec": (cfg.d_in,)}
             for n, shape in shapes.items():
                 t = state["params"][n]
@@ -236,10 +246,10 @@ class BatchTopKTrainer:
                     raise CheckpointError(f"{where}: {n} has shape {tuple(t.shape)}, the site needs {shape}")
                 if not torch.isfinite(t).all():
                     raise CheckpointError(f"{where}: {n} holds NaN or inf")
-                trainer.params[n].copy_(t)
+                trainer.params[n].copy_(devices.to_device(t, trainer.device))
             trainer.optimizer.load_state_dict(state["optimizer"])
             trainer.step_count = int(state["step"])
-            trainer.tokens_since_fired = state["tokens_since_fired"].to(torch.int64).clone()
+            trainer.tokens_since_fired = devices.to_device(state["tokens_since_fired"].to(torch.int64).clone(), trainer.device)
             trainer.threshold_ema = float(state["threshold_ema"])
             trainer.history = list(state["history"])
             trainer.pending = list(state["pending"])
@@ -256,7 +266,7 @@ class BatchTopKTrainer:
         atomic_write_bytes(path, CHECKPOINT_MAGIC + hashlib.sha256(payload).digest() + payload)
 
     @classmethod
-    def load(cls, path: Path, cfg: ResolvedSAEConfig) -> "BatchTopKTrainer":
+    def load(cls, path: Path, cfg: ResolvedSAEConfig, *, device: str | torch.device = "cpu") -> "BatchTopKTrainer":
         data = Path(path).read_bytes()
         head = len(CHECKPOINT_MAGIC)
         payload = data[head + 32:]
@@ -270,7 +280,7 @@ class BatchTopKTrainer:
                                   "delete it to restart training") from exc
         if not isinstance(state, dict):
             raise CheckpointError(f"{path} is damaged: holds {type(state).__name__}, not a checkpoint")
-        return cls.from_state_dict(state, cfg, path)
+        return cls.from_state_dict(state, cfg, path, device=device)
 
     # ---- export ----------------------------------------------------------------
 
@@ -279,10 +289,11 @@ class BatchTopKTrainer:
         c, s = self.cfg, self.scale
         sae = BatchTopKSAE(c.d_in, c.d_sae, c.k, metadata=metadata)
         with torch.no_grad():
-            sae.W_enc.copy_(self.params["W_enc"].t())
-            sae.b_enc.copy_(self.params["b_enc"] * s)
-            sae.W_dec.copy_(self.params["W_dec"])
-            sae.b_dec.copy_(self.params["b_dec"] * s)
+            host = {n: t.detach().cpu() for n, t in self.params.items()}
+            sae.W_enc.copy_(host["W_enc"].t())
+            sae.b_enc.copy_(host["b_enc"] * s)
+            sae.W_dec.copy_(host["W_dec"])
+            sae.b_dec.copy_(host["b_dec"] * s)
             sae.threshold.fill_(max(threshold_norm, 0.0) * s)
         return sae.eval()
 
@@ -350,6 +361,7 @@ def train_site(
     from eventsae.sae.files import save_saelens
 
     config = config or SAETrainConfig()
+    device = devices.resolve_device(config.device)  # a ValueError for cuda where torch sees no GPU, before anything is read
     if config.threads:
         torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)
@@ -370,7 +382,7 @@ def train_site(
         if not (out / CHECKPOINT).exists():
             rows.check_heldout()
         with _log_to(out / "train.log"):
-            trainer = _train(rows, cfg, out, progress=progress, callback=callback)
+            trainer = _train(rows, cfg, out, progress=progress, callback=callback, device=device)
             t0 = time.perf_counter()
             sae = diagnostics.finalize(trainer, rows, cfg, store, out)
             save_saelens(sae, out)
@@ -386,26 +398,26 @@ def train_site(
         rows.close()
 
 
-def _initial_trainer(rows: SiteRows, cfg: ResolvedSAEConfig) -> BatchTopKTrainer:
+def _initial_trainer(rows: SiteRows, cfg: ResolvedSAEConfig, device: str = "cpu") -> BatchTopKTrainer:
     sample = torch.from_numpy(rows.sample_rows(cfg.norm_sample_rows))
     ms = float(sample.pow(2).sum(1).mean())
     if ms <= 0:
         raise SAEDataError(f"{rows.path}: sampled activations are all zero; nothing to train on")
     scale = math.sqrt(ms / cfg.d_in)
     b_dec = geometric_median(sample / scale)
-    return BatchTopKTrainer(cfg, scale=scale, b_dec_init=b_dec)
+    return BatchTopKTrainer(cfg, scale=scale, b_dec_init=b_dec, device=device)
 
 
 def _train(rows: SiteRows, cfg: ResolvedSAEConfig, out: Path, *, progress: bool,
-           callback: Callable[[int, dict[str, float]], None] | None) -> BatchTopKTrainer:
+           callback: Callable[[int, dict[str, float]], None] | None, device: str = "cpu") -> BatchTopKTrainer:
     ckpt = out / CHECKPOINT
     if ckpt.exists():
-        trainer = BatchTopKTrainer.load(ckpt, cfg)
-        log.info("sae %s: resuming from step %d of %d", cfg.site, trainer.step_count, cfg.steps)
+        trainer = BatchTopKTrainer.load(ckpt, cfg, device=device)
+        log.info("sae %s: resuming from step %d of %d on %s", cfg.site, trainer.step_count, cfg.steps, device)
     else:
-        trainer = _initial_trainer(rows, cfg)
-        log.info("sae %s: training d=%d -> m=%d, k=%d, batch %d, %d steps on %d rows (scale %.4g)", cfg.site, cfg.d_in,
-                 cfg.d_sae, cfg.k, cfg.batch_size, cfg.steps, rows.n_train, trainer.scale)
+        trainer = _initial_trainer(rows, cfg, device)
+        log.info("sae %s: training d=%d -> m=%d, k=%d, batch %d, %d steps on %d rows (scale %.4g) on %s", cfg.site,
+                 cfg.d_in, cfg.d_sae, cfg.k, cfg.batch_size, cfg.steps, rows.n_train, trainer.scale, device)
     t_start, rows_done = time.perf_counter(), 0
     with _progress_display(progress) as bar:
         task = bar.add_task(f"SAE {cfg.site}", total=cfg.steps, completed=trainer.step_count, stats="")

@@ -1,0 +1,144 @@
+"""SAE training on ``--device``: the option is checked, and a CUDA run is simulated on the CPU by a tensor type that
+says it is on a device and refuses any op with a host tensor (as CUDA does), so a host tensor left on the training
+path fails here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from eventsae.sae import SAETrainConfig, train_site
+from eventsae.sae.config import resolve_config
+from eventsae.sae.training import BatchTopKTrainer
+
+SITE = "backbone.blocks.1.hook_resid_post"
+
+
+class OnDevice(torch.Tensor):
+    """A tensor on a simulated device: mixing it with a host tensor of rank > 0 raises like CUDA, ``numpy()``
+    refuses; ``.cpu()`` / ``.to("cpu")`` give a host tensor. A sparse tensor built from device index tensors is on
+    their device, so sparse layouts are not checked."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        if name == "cpu" or (name == "to" and any(str(a) == "cpu" for a in list(args[1:]) + [kwargs.get("device")])):
+            out = super().__torch_function__(func, types, args, kwargs)
+            return out.as_subclass(torch.Tensor) if isinstance(out, torch.Tensor) else out
+        if name == "numpy":
+            raise TypeError("can't convert cuda:0 device type tensor to numpy")
+        if not (name.startswith("_") and not name.startswith("__")):
+            flat = []
+            for a in list(args) + list(kwargs.values()):
+                flat += list(a) if isinstance(a, (list, tuple)) else [a]
+            with torch._C.DisableTorchFunctionSubclass():
+                dense = [a for a in flat if isinstance(a, torch.Tensor) and a.layout == torch.strided]
+            if any(isinstance(a, OnDevice) for a in dense) and any(
+                    not isinstance(a, OnDevice) and a.dim() > 0 for a in dense):
+                raise RuntimeError(f"Expected all tensors to be on the same device, cuda:0 and cpu! ({name})")
+        with torch._C.DisableTorchFunctionSubclass():
+            return _on_device(func(*args, **kwargs))
+
+
+def _on_device(out):
+    """Results on the simulated device: dense tensors become OnDevice (sparse ones stay as they are)."""
+    if isinstance(out, torch.Tensor):
+        return out.as_subclass(OnDevice) if out.layout == torch.strided else out
+    if isinstance(out, (tuple, list)):
+        return type(out)([_on_device(o) for o in out])
+    return out
+
+
+DEVICE = torch.device("meta")  # the label the simulated device's tensors report (none lives there)
+
+
+@pytest.fixture
+def simulated_device(monkeypatch):
+    from eventsae import devices
+
+    def device_of(t):
+        return DEVICE if isinstance(t, OnDevice) else t.device
+
+    def to_device(x, device):
+        return x.as_subclass(OnDevice) if device == DEVICE else x.to(device)
+
+    monkeypatch.setattr(devices, "device_of", device_of)
+    monkeypatch.setattr(devices, "to_device", to_device)
+
+
+def resolved(d: int = 12, m: int = 48, k: int = 3):
+    return resolve_config(SAETrainConfig(d_sae=m, k=k, steps=30, batch_size=64, lr=5e-3, aux_coef=1 / 32, seed=0),
+                          site=SITE, d_in=d, n_train=4096)
+
+
+def batches(make_planted, n: int = 12):
+    x, _, _ = make_planted(n * 64, 12, 24, 3, seed=1)
+    return [x[i * 64:(i + 1) * 64] for i in range(n)]
+
+
+def test_a_simulated_device_refuses_a_host_tensor():
+    with pytest.raises(RuntimeError, match="same device"):
+        _ = torch.zeros(3).as_subclass(OnDevice) + torch.ones(3)
+
+
+def test_training_on_a_device_keeps_every_tensor_there_and_matches_the_cpu(simulated_device, make_planted):
+    cfg = resolved()
+    cpu, dev = BatchTopKTrainer(cfg, scale=1.0), BatchTopKTrainer(cfg, scale=1.0, device=DEVICE)
+    assert all(isinstance(t, OnDevice) for t in dev.params.values()) and isinstance(dev.tokens_since_fired, OnDevice)
+    for x in batches(make_planted):  # dead latents appear (AuxK's path runs too)
+        want, got = cpu.step(x), dev.step(x)
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-7)
+    assert all(isinstance(t, OnDevice) for t in list(dev.params.values()) + list(dev.optimizer.m.values()))
+    for n, t in dev.params.items():
+        torch.testing.assert_close(t.as_subclass(torch.Tensor), cpu.params[n], rtol=1e-5, atol=1e-6)
+    state = dev.state_dict()  # host tensors: a checkpoint resumes on any device
+    tensors = list(state["params"].values()) + list(state["optimizer"]["m"].values()) + [state["tokens_since_fired"]]
+    assert not any(isinstance(t, OnDevice) for t in tensors)
+    back = BatchTopKTrainer.from_state_dict(state, cfg, where=SITE, device=DEVICE)  # pyright: ignore[reportArgumentType]
+    assert isinstance(back.params["W_dec"], OnDevice) and back.step_count == dev.step_count
+    on_host = BatchTopKTrainer.from_state_dict(cpu.state_dict(), cfg, where=SITE)  # pyright: ignore[reportArgumentType]
+    x = batches(make_planted, 13)[-1]
+    assert back.step(x) == pytest.approx(on_host.step(x), rel=1e-5, abs=1e-7)
+    sae = dev.export(0.1)
+    assert not isinstance(sae.W_enc, OnDevice)
+    torch.testing.assert_close(sae.W_dec.detach(), cpu.export(0.1).W_dec.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_train_site_takes_the_device_and_refuses_an_absent_gpu(tmp_path, make_planted, make_store, monkeypatch):
+    run = tmp_path / "run"
+    make_store(run, make_planted(2000, 12, 24, 3)[0])
+    diag = train_site(run, SITE, SAETrainConfig(d_sae=48, k=3, steps=20, batch_size=128, threads=1, device="cpu"))
+    assert np.isfinite(diag["fve"])
+    log = (run / "sae" / SITE / "train.log").read_text()
+    assert "on cpu" in log
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="no CUDA device"):
+        train_site(tmp_path / "other", SITE, SAETrainConfig(device="cuda"))
+    with pytest.raises(ValueError, match="device"):
+        SAETrainConfig(device="gpu")
+
+
+def test_sae_train_device_option(tmp_path, make_planted, make_store, monkeypatch):
+    import typer
+
+    from eventsae.cli import sae as sae_cli
+
+    app = typer.Typer()
+    app.callback()(lambda: None)
+    sae_cli.register(app)
+    run = tmp_path / "run"
+    make_store(run, make_planted(2000, 12, 24, 3)[0])
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    runner = CliRunner()
+    res = runner.invoke(app, ["sae", "train", "--run", str(run), "--device", "cuda", "--no-progress"])
+    assert res.exit_code == 2 and "--device" in res.output and "no CUDA device" in res.output
+    res = runner.invoke(app, ["sae", "train", "--run", str(run), "--device", "gpu", "--no-progress"])
+    assert res.exit_code == 2 and "--device" in res.output
+    assert not (run / "sae").exists() or not any((run / "sae").iterdir())
+    res = runner.invoke(app, ["sae", "train", "--run", str(run), "--device", "auto", "--steps", "20", "--d-sae", "48",
+                              "--k", "3", "--batch-size", "128", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "on cpu" in (run / "sae" / SITE / "train.log").read_text()
