@@ -214,6 +214,7 @@ def test_a_protocol_env_renders_the_policy_views_as_upstream_prepares_them():
 
     proto = openvla_protocol("libero", model_action_dim=7)
     with LiberoBatchEnv(TASK0["libero_10"], 2, image_size=64, protocol=proto) as env:
+        assert env.max_steps == 520
         obs = env.reset([0, 1], [0, 0])
         assert isinstance(obs, LiberoObservation) and obs.view_keys == ("image",)
         assert obs.views.shape == (2, 1, 224, 224, 3) and obs.views.dtype == np.uint8 and obs.image.shape == (2, 64, 64, 3)
@@ -245,6 +246,7 @@ def test_lerobot_protocol_env_gives_both_cameras_and_the_8d_state():
     proto = _lerobot_libero()
     assert proto.cameras == dict(zip(LEROBOT_KEYS, ["agentview", "robot0_eye_in_hand"]))
     with LiberoBatchEnv(TASK0["libero_spatial"], 1, image_size=64, protocol=proto) as env:
+        assert env.max_steps == 280  # LeRobot's libero_spatial horizon (OpenVLA's is 220)
         obs = env.reset([3], [0])
         for _ in range(3):
             obs = env.step(np.array([[0.5, 0.2, -0.3, 0.1, 0.0, 0.2, 1.0]]))

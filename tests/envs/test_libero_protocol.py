@@ -256,3 +256,28 @@ def test_lerobot_inputs_take_each_camera_and_the_env_state():
         lerobot_inputs(obs, proto, keys, 8)
     mw_images, mw_state = lerobot_inputs(obs, config_protocol(PI0_LIBERO_CONFIG, "metaworld"), keys, 8)
     assert set(mw_images) == set(keys) and mw_state is not None and mw_state.shape == (B, 8)  # proprio, zero-padded
+
+
+# --- horizons: each family's episode length per suite, as its upstream evaluation sets it ---
+
+
+def test_each_family_runs_libero_episodes_for_its_upstreams_horizons():
+    """OpenVLA's run_libero_eval.py: max_steps 220 / 280 / 300 / 520 (libero_90: 400) after the 10 waits; LeRobot's
+    TASK_SUITE_MAX_STEPS (lerobot 0.7.1 sim/integrations/libero.py): the same except libero_spatial, 280."""
+    from eventsae.envs.libero_protocol import episode_steps
+    from eventsae.envs.libero_suites import LIBERO_MAX_STEPS
+    from eventsae.policies.lerobot.protocol import config_protocol
+
+    openvla = openvla_protocol("libero", model_action_dim=7)
+    lerobot = config_protocol(PI0_LIBERO_CONFIG, "libero", "pi0_libero")
+    upstream = {"openvla": {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520},
+                "lerobot": {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520}}
+    for suite, table in LIBERO_MAX_STEPS.items():
+        assert table == upstream["openvla"][suite]  # the world's own table is OpenVLA's
+        assert episode_steps(openvla, suite, table) == upstream["openvla"][suite]
+        assert episode_steps(lerobot, suite, table) == upstream["lerobot"][suite]
+        assert episode_steps(None, suite, table) == table  # no protocol: the table
+        assert episode_steps(lerobot, suite, table, max_steps=17) == 17  # the user's cap wins
+    assert openvla.horizons["libero_90"] == lerobot.horizons["libero_90"] == 400
+    assert "horizons libero_spatial 280" in lerobot.describe()
+    assert "horizons libero_spatial 220" in openvla.describe()

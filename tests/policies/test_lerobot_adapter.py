@@ -3,6 +3,7 @@ object with LeRobot's module layout, so it runs without LeRobot (tests/policies/
 classes in the LeRobot environment)."""
 
 from types import SimpleNamespace
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -51,8 +52,9 @@ class StandInSmolVLA(nn.Module):
             prefix_length=prefix_length, output_features={"action": feature("ACTION", 7)},
             input_features={"observation.images.image": feature("VISUAL", 3, 64, 64),
                             "observation.state": feature("STATE", 8)}, **extra)
-        self.model = nn.Module()
-        vlm_with_expert, vlm, inner = nn.Module(), nn.Module(), nn.Module()
+        self.model: Any = nn.Module()
+        vlm_with_expert: Any = nn.Module()
+        vlm, inner = nn.Module(), cast(Any, nn.Module())
         inner.add_module("text_model", nn.Module())
         inner.text_model.add_module("layers", nn.ModuleList(Layer(D) for _ in range(3)))
         inner.add_module("connector", nn.Linear(3, D))
@@ -76,7 +78,7 @@ class StandInSmolVLA(nn.Module):
 
     def predict_action_chunk(self, batch: dict, *, noise: torch.Tensor) -> torch.Tensor:
         self.chunks_since_reset += 1
-        vwe = self.model.vlm_with_expert
+        vwe: Any = self.model.vlm_with_expert
         img = batch["observation.images.image"]  # [B, 3, 64, 64] -> N_IMG patch means
         patches = img.reshape(img.shape[0], 3, 2, 32, 2, 32).mean(dim=(3, 5)).flatten(2).transpose(1, 2)
         parts = [vwe.vlm.model.connector(patches), self.embed(batch["observation.language.tokens"]),

@@ -80,8 +80,15 @@ import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
 from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
-from eventsae.envs.libero_protocol import EvalProtocol, check_protocol, libero_state, policy_view, view_size
-from eventsae.envs.libero_suites import LIBERO_INIT_STATES, libero_task_id
+from eventsae.envs.libero_protocol import (
+    EvalProtocol,
+    check_protocol,
+    episode_steps,
+    libero_state,
+    policy_view,
+    view_size,
+)
+from eventsae.envs.libero_suites import LIBERO_INIT_STATES, LIBERO_TASK_SUITE, libero_task_id
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import task_spec
 
@@ -228,7 +235,7 @@ class LiberoBatchEnv:
         self.n = int(n)
         self.image_size = int(image_size)
         self.action_dim = int(action_dim)
-        self.max_steps = int(max_steps if max_steps is not None else spec.max_steps)
+        self.max_steps = episode_steps(protocol, LIBERO_TASK_SUITE[task], spec.max_steps, max_steps)
         self.settle_steps = int(settle_steps)
         self.camera = camera if camera is not None else AGENTVIEW
         self.rendering = bool(render)

@@ -15,7 +15,10 @@ prepared them, and steps the simulator with its actions converted the way that e
   axis-angle (3), the two finger joint positions (2) = 8-d);
 * ``unnorm_key`` / ``unnorm_fallback``: which dataset statistics un-normalise the actions, and the suffix tried when
   the suite's own key is missing (OpenVLA's ``<suite>_no_noops``);
-* ``actions_per_inference`` (open-loop steps of a chunk) and ``settle_steps`` (no-op steps after the initial state).
+* ``actions_per_inference`` (open-loop steps of a chunk) and ``settle_steps`` (no-op steps after the initial state);
+* ``horizons``: the policy steps of an episode per suite, after the settle steps (OpenVLA's ``run_libero_eval.py``:
+  220 / 280 / 300 / 520; LeRobot's ``TASK_SUITE_MAX_STEPS``: 280 for libero_spatial, the rest the same); a suite not
+  named keeps the LIBERO table's (:data:`~eventsae.envs.libero_suites.LIBERO_MAX_STEPS`).
 
 The world (:class:`~eventsae.envs.libero.LiberoBatchEnv`) applies the observation side (cameras, render size, flip,
 image pipeline, state); the adapter the action side (map, gripper, un-normalisation key), so that a recorded action
@@ -108,6 +111,8 @@ class EvalProtocol(BaseModel):
     unnorm_fallback: str | None = None
     actions_per_inference: int = Field(default=1, gt=0)
     settle_steps: int = Field(default=10, ge=0)
+    horizons: dict[str, int] = Field(default_factory=dict, description=(
+        "suite -> policy steps per episode after the settle steps (a suite not named: the world's table)"))
     refusals: tuple[str, ...] = Field(default=(), description="why this combination is refused (empty: it runs)")
     warnings: tuple[str, ...] = ()
 
@@ -121,6 +126,10 @@ class EvalProtocol(BaseModel):
             raise ValueError(f"{self.name}: action_map {list(self.action_map)} must index the model's "
                              f"{self.model_action_dim} action dimensions")
         return self
+
+    def horizon(self, suite: str, default: int) -> int:
+        """The episode length (policy steps) upstream gives a task of ``suite``; ``default`` where it names none."""
+        return int(self.horizons.get(suite, default))
 
     def describe(self) -> str:
         """One paragraph: every choice of the protocol, for the log before a run."""
@@ -137,7 +146,16 @@ class EvalProtocol(BaseModel):
                 f"actions -> {self.action_dim}-d env actions via map {list(self.action_map)}; gripper "
                 f"{self.gripper.describe()}; images: {self.images.describe()}; cameras: {cams}; state: {self.state}; "
                 f"un-normalisation: {unnorm}; {self.actions_per_inference} action(s) per inference; "
-                f"{self.settle_steps} settle steps")
+                f"{self.settle_steps} settle steps"
+                + ("; horizons " + ", ".join(f"{k} {v}" for k, v in self.horizons.items()) if self.horizons else ""))
+
+
+def episode_steps(protocol: EvalProtocol | None, suite: str, default: int, max_steps: int | None = None) -> int:
+    """An episode's policy steps: ``max_steps`` when given (the user's cap), else the protocol's horizon for
+    ``suite`` (upstream's), else ``default`` (the world's table)."""
+    if max_steps is not None:
+        return int(max_steps)
+    return protocol.horizon(suite, default) if protocol is not None else int(default)
 
 
 # ---------------------------------------------------------------------------------------------------- actions
@@ -323,5 +341,5 @@ def check_protocol(protocol: EvalProtocol, *, world: str, env_action_dim: int | 
 
 
 __all__ = ["EvalProtocol", "GripperConvention", "ImagePipeline", "LIBERO_STATE_DIM", "ProtocolError", "StateLayout",
-           "center_crop_resize", "check_protocol", "env_actions", "jpeg_round_trip", "libero_state", "pil_filter",
+           "center_crop_resize", "check_protocol", "env_actions", "episode_steps", "jpeg_round_trip", "libero_state", "pil_filter",
            "policy_view", "quat_to_axis_angle", "resize_uint8", "resolve_unnorm_key", "view_size"]

@@ -27,14 +27,18 @@ import numpy as np
 
 from eventsae.envs.libero_protocol import LIBERO_STATE_DIM, EvalProtocol, ImagePipeline
 
-UPSTREAM_LIBERO = ("huggingface/lerobot src/lerobot/envs/libero.py (LiberoEnv) + "
-                   "src/lerobot/processor/env_processor.py (LiberoProcessorStep)")
+UPSTREAM_LIBERO = ("huggingface/lerobot 0.7.1 src/lerobot/sim/integrations/libero.py (LiberoEnv; "
+                   "src/lerobot/envs/libero.py before 0.7) + src/lerobot/processor/env_processor.py (LiberoProcessorStep)")
 LIBERO_ACTION_DIM = 7
 LIBERO_CAMERAS = {"image": "agentview", "image2": "robot0_eye_in_hand"}
 """LeRobot's camera names (after ``observation.images.``) -> the LIBERO scene's cameras."""
 LIBERO_IMAGES = ImagePipeline(render_size=256, flip_180=True)
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
+LEROBOT_LIBERO_HORIZONS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
+                           "libero_90": 400}
+"""LeRobot's ``TASK_SUITE_MAX_STEPS`` (its LIBERO env's episode length per suite; 280 for libero_spatial where
+OpenVLA's evaluation uses 220)."""
 
 
 def libero_camera(key: str) -> str | None:
@@ -72,7 +76,8 @@ def lerobot_protocol(world: str, *, policy_type: str, action_dim: int, n_action_
                             model_action_dim=action_dim, action_dim=len(amap), action_map=tuple(amap),
                             images=LIBERO_IMAGES, cameras=cameras, unnorm_by="policy",
                             state="libero_eef_axisangle_gripper" if state_dim else "none",
-                            actions_per_inference=int(n_action_steps), settle_steps=10, refusals=tuple(refusals))
+                            actions_per_inference=int(n_action_steps), settle_steps=10,
+                            horizons=dict(LEROBOT_LIBERO_HORIZONS), refusals=tuple(refusals))
     if world != "metaworld":
         raise ValueError(f"no LeRobot protocol for world {world!r} (metaworld, libero)")
     amap = list(action_map) if action_map is not None else list(range(min(4, action_dim)))
@@ -144,5 +149,5 @@ def lerobot_inputs(obs, protocol: EvalProtocol, visual_keys: Sequence[str], stat
     return images, state
 
 
-__all__ = ["IMAGE_PREFIX", "LIBERO_CAMERAS", "LIBERO_IMAGES", "STATE_KEY", "UPSTREAM_LIBERO", "config_protocol",
+__all__ = ["IMAGE_PREFIX", "LEROBOT_LIBERO_HORIZONS", "LIBERO_CAMERAS", "LIBERO_IMAGES", "STATE_KEY", "UPSTREAM_LIBERO", "config_protocol",
            "folder_protocol", "lerobot_inputs", "lerobot_protocol", "libero_camera"]

@@ -25,6 +25,10 @@ from pathlib import Path
 
 from eventsae.envs.libero_protocol import EvalProtocol, GripperConvention, ImagePipeline
 
+OPENVLA_LIBERO_HORIZONS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
+                           "libero_90": 400}
+"""``max_steps`` per suite in ``experiments/robot/libero/run_libero_eval.py`` (policy steps after the 10 waits)."""
+
 UPSTREAM_LIBERO = "openvla/openvla experiments/robot/libero/run_libero_eval.py"
 LIBERO_ACTION_DIM = 7
 CENTER_CROP_AREA = 0.9
@@ -74,8 +78,8 @@ def openvla_protocol(world: str, *, model_action_dim: int, name: str = "", cente
                             model_action_dim=model_action_dim, action_dim=len(amap), action_map=tuple(amap),
                             gripper=OPENVLA_LIBERO_GRIPPER, images=images, cameras={"image": "agentview"},
                             state="none", unnorm_key=unnorm_key, unnorm_fallback="_no_noops",
-                            actions_per_inference=1, settle_steps=10, refusals=tuple(refusals),
-                            warnings=tuple(warnings))
+                            actions_per_inference=1, settle_steps=10, horizons=dict(OPENVLA_LIBERO_HORIZONS),
+                            refusals=tuple(refusals), warnings=tuple(warnings))
     if world != "metaworld":
         raise ValueError(f"no OpenVLA protocol for world {world!r} (metaworld, libero)")
     amap = list(action_map) if action_map is not None else default_action_map(model_action_dim)
@@ -119,5 +123,5 @@ def folder_protocol(folder: str | Path, world: str) -> EvalProtocol:
                             unnorm_key=extra.get("unnorm_key"), trained_with_image_aug="image_aug" in str(folder))
 
 
-__all__ = ["CENTER_CROP_AREA", "LIBERO_IMAGES", "METAWORLD_FROM_7D", "OPENVLA_LIBERO_GRIPPER", "UPSTREAM_LIBERO",
-           "default_action_map", "folder_protocol", "openvla_protocol"]
+__all__ = ["CENTER_CROP_AREA", "LIBERO_IMAGES", "METAWORLD_FROM_7D", "OPENVLA_LIBERO_GRIPPER", "OPENVLA_LIBERO_HORIZONS",
+           "UPSTREAM_LIBERO", "default_action_map", "folder_protocol", "openvla_protocol"]
