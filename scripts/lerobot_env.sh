@@ -3,8 +3,12 @@
 # tests/policies/test_lerobot.py. LeRobot 0.7 needs Python >= 3.12 (its code uses 3.12 syntax); 0.4.x, the last
 # release for 3.11, runs pi0/pi05 only on a transformers fork that is not on PyPI. torch 2.13.0 and torchvision
 # 0.28.0 come from PyPI as CUDA builds (they run on the CPU; the CPU-only wheel on local disk is for Python 3.11).
-# LeRobot is installed without its pins (transformers < 5.23) next to eventsae's transformers 5.27, with the
-# packages its policy code imports. Usage: scripts/lerobot_env.sh [VENV_DIR] (default .venv-lerobot)
+# LeRobot's own pins are honoured: lerobot[pi,smolvla]==0.7.1 is installed with its dependencies (transformers
+# >=5.22,<5.23, accelerate, sentencepiece, num2words, scipy, draccus, ...), then eventsae's other dependencies under a
+# constraints file of what LeRobot installed, then eventsae itself without dependencies. The one override, stated and
+# checked (`pip check` may report nothing else): eventsae's own transformers range (>=5.27) gives way to LeRobot's
+# pin; tests/policies/test_lerobot.py runs eventsae on it here. Usage: scripts/lerobot_env.sh [VENV_DIR]
+# (default .venv-lerobot)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${1:-.venv-lerobot}"
@@ -33,10 +37,15 @@ fi
 . "$VENV/bin/activate"
 python -m pip install -q --upgrade pip
 python -m pip install -q torch==2.13.0 torchvision==0.28.0
-python -m pip install -q -e . pytest pytest-timeout hypothesis torch==2.13.0
-python -m pip install -q --no-deps lerobot==0.7.1
-python -m pip install -q "draccus>=0.11.6,<0.12" "einops>=0.8,<0.9" "opencv-python-headless>=4.10.0.84,<4.15" \
-  "termcolor>=2.4,<4" "num2words>=0.5.14,<0.6" "accelerate>=1.14,<2" "sentencepiece>=0.2,<0.3" \
-  "requests>=2.32.5,<3" tqdm torch==2.13.0
+# LeRobot with its own pins (the pi and smolvla extras: the policies' code and LeRobot's transformers pin)
+python -m pip install -q "lerobot[pi,smolvla]==0.7.1" torch==2.13.0 torchvision==0.28.0
+CONSTRAINTS="$(mktemp -t lerobot-constraints-XXXXXX.txt)"
+REQS="$(mktemp -t eventsae-requirements-XXXXXX.txt)"
+trap 'rm -f "$CONSTRAINTS" "$REQS"' EXIT
+python -m pip list --format=freeze --exclude-editable > "$CONSTRAINTS"  # what LeRobot installed stays as it is
+python scripts/lerobot_pins.py requirements > "$REQS"                     # eventsae's dependencies less transformers
+python -m pip install -q -c "$CONSTRAINTS" -r "$REQS" pytest pytest-timeout hypothesis
+python -m pip install -q --no-deps -e .
+python -m pip check | python scripts/lerobot_pins.py check  # any broken requirement but the stated override stops here
 python -c "import lerobot.policies.smolvla.modeling_smolvla, lerobot.policies.pi0.modeling_pi0, lerobot.policies.pi05.modeling_pi05, eventsae.policies.lerobot.adapter" \
-  && echo "LeRobot environment ready: $VENV"
+  && echo "LeRobot environment ready: $VENV (transformers $(python -c 'import transformers; print(transformers.__version__)'), LeRobot's pin)"

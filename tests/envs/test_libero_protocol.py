@@ -187,7 +187,7 @@ def test_protocol_data_is_checked():
         EvalProtocol(name="x", world="libero", model_action_dim=4, action_dim=2, action_map=(0, 6))
 
 
-# --- LeRobot's LIBERO protocol (huggingface/lerobot src/lerobot/envs/libero.py, processor/env_processor.py) ---
+# --- LeRobot's LIBERO protocol (huggingface/lerobot 0.7.1 sim/integrations/libero.py, processor/env_processor.py) ---
 
 PI0_LIBERO_CONFIG = {  # the features of a LeRobot LIBERO fine-tune's config.json
     "type": "pi0", "n_action_steps": 50,

@@ -18,7 +18,7 @@ def register(app: typer.Typer) -> None:
         tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
         episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
         site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
-        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token sets (repeatable): image, text, state, action, predicts_action."),
+        token_kind: list[str] = typer.Option([], "--token-kind", help="Store only rows of these token sets (repeatable): image, text, state, action, pad, predicts_action."),
         dtype: str = typer.Option("float16", help="Activation dtype on disk: float16 or float32."),
         batch_size: int = typer.Option(10, help="Environments stepped together."),
         seed: int = typer.Option(0, help="Seed of the episode plan."),
