@@ -61,6 +61,23 @@ def test_sites_in_order_with_their_shapes_and_forward_info(policy):
     assert list(last.token_positions) == list(range(P, P + 4)) and last.predicts_action.all() and last.step == 0
 
 
+def test_a_padded_prefix_gives_every_position_a_kind(tmp_path):
+    """SmolVLA with prefix_length > 0 pads its prefix with zero embeddings: the pad positions are 'pad' tokens, and
+    the expert's positions follow the padded prefix (tests/policies/test_lerobot_adapter.py checks the same on a
+    stand-in without LeRobot)."""
+    pol = open_policy(f"lerobot:{write_tiny_smolvla(tmp_path / 'padded', seed=2, prefix_length=40)}")
+    pol.reset(2, seeds=[0, 1])
+    got = {}
+    with capture(pol, ["backbone.blocks.0.hook_resid_post", "expert.blocks.0.hook_resid_post"],
+                 lambda s, h, i: got.setdefault(i.stream, (tuple(h.shape), i))):
+        pol.act(make_obs(2))
+    (shape, back), (_, expert) = got["backbone"], got["expert"]
+    n_text = int((back.token_kinds == "text").sum())
+    assert shape[1] == 40 == len(back.token_kinds)
+    assert list(back.token_kinds) == ["image"] * 4 + ["text"] * n_text + ["state"] + ["pad"] * (40 - 5 - n_text)
+    assert list(expert.token_positions) == list(range(40, 44))
+
+
 def test_chunks_replan_per_slot_and_align_to_env_steps(policy):
     policy.reset(2, seeds=[0, 1])
     steps = []

@@ -49,11 +49,12 @@ def write_tiny_smolvlm(folder: Path, words: list[str]) -> Path:
 
 
 def write_tiny_smolvla(folder: str | Path, *, action_dim: int = 4, state_dim: int = 4, image_size: int = 64,
-                       seed: int = 0, camera_keys: Sequence[str] = ("observation.image",)) -> Path:
+                       seed: int = 0, camera_keys: Sequence[str] = ("observation.image",),
+                       prefix_length: int = -1) -> Path:
     """A tiny SmolVLA checkpoint folder (and its SmolVLM folder beside it, ``<folder>-vlm``); returns the folder.
 
     ``camera_keys``: its visual inputs (:data:`LIBERO_LAYOUT` gives LeRobot's LIBERO cameras, 7-d actions and the
-    8-d state)."""
+    8-d state). ``prefix_length`` > 0: SmolVLA pads a shorter prefix to that many positions."""
     from lerobot.configs.types import FeatureType, PolicyFeature  # pyright: ignore[reportMissingImports]
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig  # pyright: ignore[reportMissingImports]
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # pyright: ignore[reportMissingImports]
@@ -68,6 +69,7 @@ def write_tiny_smolvla(folder: str | Path, *, action_dim: int = 4, state_dim: in
         vlm_model_name=str(vlm), load_vlm_weights=False, num_vlm_layers=4, num_expert_layers=-1,
         self_attn_every_n_layers=2, expert_width_multiplier=0.5, chunk_size=4, n_action_steps=2, num_steps=3,
         resize_imgs_with_padding=(32, 32), max_state_dim=8, max_action_dim=8, tokenizer_max_length=24, device="cpu",
+        prefix_length=prefix_length,
         input_features={**{k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size))
                            for k in camera_keys},
                         "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))},
