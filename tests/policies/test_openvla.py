@@ -456,3 +456,21 @@ def test_the_device_option_is_checked_and_reaches_the_adapter(ckpt, tmp_path, ca
         assert cli(["record", "--run", str(tmp_path / "r"), "--policy", f"openvla:{ckpt}", "--tasks", "reach-v3",
                     "-n", "1", "--device", "cuda"]) != 0
         assert "torch sees no CUDA device" in capsys.readouterr().err
+        assert cli(["policy", "eval", "--policy", f"openvla:{ckpt}", "--episodes", "1", "--device", "cuda"]) != 0
+        assert "torch sees no CUDA device" in capsys.readouterr().err
+
+
+def test_policy_eval_opens_the_policy_on_its_device(ckpt, monkeypatch, capsys):
+    from eventsae import devices
+    from eventsae.cli import run as cli
+    from eventsae.policies.base import PolicyError
+
+    seen = []
+
+    def opened(spec, device):  # where the command opens its policy; stops it there
+        seen.append((spec, device))
+        raise PolicyError("opened")
+
+    monkeypatch.setattr(devices, "open_policy_on", opened)
+    assert cli(["policy", "eval", "--policy", f"openvla:{ckpt}", "--episodes", "1", "--device", "cpu"]) != 0
+    assert seen == [(f"openvla:{ckpt}", "cpu")] and "opened" in capsys.readouterr().err

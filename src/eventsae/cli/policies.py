@@ -56,6 +56,8 @@ def eval_cmd(
     band: str = typer.Option(None, help="LO,HI: mark each task whose SR lies in [LO, HI] (fractions, e.g. 0.5,0.85); "
                              "exit 1 when one does not."),
     out: Path = typer.Option(None, help="Also write the metrics as JSON here."),
+    device: str = typer.Option(None, "--device", help=(
+        "Where a real VLA (openvla:, lerobot:) runs: cuda, cpu or auto (default: auto, CUDA when there is one).")),
 ) -> None:
     """Measure per-task success rates (95% Wilson intervals) and phase rates on held-out variations."""
     from rich.progress import Progress
@@ -64,7 +66,7 @@ def eval_cmd(
     from eventsae.io import atomic_write_json
     from eventsae.policies.base import resolve_policy_path
     from eventsae.policies.evaluate import evaluate_policy, policies_markdown
-    from eventsae.policies.resolve import open_policy, policy_label, policy_suite, split_policy_spec
+    from eventsae.policies.resolve import policy_label, policy_suite, split_policy_spec
 
     if suite is not None:
         try:
@@ -76,7 +78,13 @@ def eval_cmd(
     if episodes_from not in EPISODE_SETS:
         raise typer.BadParameter(f"{episodes_from!r} is not one of {', '.join(EPISODE_SETS)}", param_hint=["--episodes-from"])
     band_range = _parse_band(band)
-    pol = open_policy(policy)
+    from eventsae.devices import open_policy_on, resolve_device
+
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
+    pol = open_policy_on(policy, device)
     tasks = get_suite(suite or policy_suite(pol))
     with Progress() as progress:
         bar = progress.add_task("evaluating", total=len(tasks) * episodes)
