@@ -291,3 +291,43 @@ def test_computed_codes_match_the_recorded_rollouts(tmp_path):
     CodesStore(out, recorded={0: 4})
     with pytest.raises(RunDirError, match=r"episode 0 has 4 steps of codes but 6 recorded steps"):
         CodesStore(out, recorded={0: 6})
+
+
+def test_codes_encoded_on_a_device_come_back_to_the_host_unchanged(tmp_path, simulated_device, monkeypatch):
+    """--device cuda, simulated (tests/conftest.py): the SAE's copy and each batch on the device, the codes on the
+    host and equal to the CPU's; the SAE passed in stays on the host; the device is not part of the codes' config."""
+    from eventsae import devices
+
+    rows, idx = _episode(6, chunk=3)
+    _write_store(tmp_path / "cpu", {0: (rows, idx)})
+    _write_store(tmp_path / "dev", {0: (rows, idx)})
+    sae = _sae()
+    cpu = CodesStore(compute_codes(tmp_path / "cpu", sae, CodesConfig(site=SITE, device="cpu"), progress=False))
+    monkeypatch.setattr(devices, "resolve_device", lambda name=None: simulated_device.device if name == "cuda" else "cpu")
+    encoded = []
+    real_encode = type(sae).encode
+
+    def encode(self, x):
+        encoded.append((self is sae, isinstance(x, simulated_device.tensor), isinstance(self.W_dec, simulated_device.tensor)))
+        return real_encode(self, x)
+
+    monkeypatch.setattr(type(sae), "encode", encode)
+    out = compute_codes(tmp_path / "dev", sae, CodesConfig(site=SITE, device="cuda", encode_batch=5), progress=False)
+    assert encoded and all(e == (False, True, True) for e in encoded)  # a device copy of the SAE, device batches
+    np.testing.assert_array_equal(CodesStore(out).episode_codes(0), cpu.episode_codes(0))
+    assert not isinstance(sae.W_dec, simulated_device.tensor)
+    assert "device" not in rundir.read_stage_config(out / "config.json")["config"]
+    with pytest.raises(ValueError, match="device"):
+        CodesConfig(site=SITE, device="gpu")
+
+
+@pytest.mark.parametrize("command", ["codes", "rank"])
+def test_codes_and_rank_refuse_an_absent_gpu_naming_the_option(tmp_path, monkeypatch, capsys, command):
+    from eventsae.cli import run as cli
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    rows, idx = _episode(4)
+    _write_store(tmp_path, {0: (rows, idx)})
+    assert cli([command, "--run", str(tmp_path), "--site", SITE, "--device", "cuda", "--no-progress"]) != 0
+    err = capsys.readouterr().err
+    assert "--device" in err and "no CUDA device" in err

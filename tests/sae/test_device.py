@@ -1,6 +1,6 @@
-"""SAE training on ``--device``: the option is checked, and a CUDA run is simulated on the CPU by a tensor type that
-says it is on a device and refuses any op with a host tensor (as CUDA does), so a host tensor left on the training
-path fails here."""
+"""SAE training on ``--device``: the option is checked, and a CUDA run is simulated on the CPU (tests/conftest.py's
+``simulated_device``: a tensor type that says it is on a device and refuses any op with a host tensor, as CUDA does),
+so a host tensor left on the training path fails here."""
 
 from __future__ import annotations
 
@@ -16,59 +16,6 @@ from eventsae.sae.training import BatchTopKTrainer
 SITE = "backbone.blocks.1.hook_resid_post"
 
 
-class OnDevice(torch.Tensor):
-    """A tensor on a simulated device: mixing it with a host tensor of rank > 0 raises like CUDA, ``numpy()``
-    refuses; ``.cpu()`` / ``.to("cpu")`` give a host tensor. A sparse tensor built from device index tensors is on
-    their device, so sparse layouts are not checked."""
-
-    @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        name = getattr(func, "__name__", "")
-        if name == "cpu" or (name == "to" and any(str(a) == "cpu" for a in list(args[1:]) + [kwargs.get("device")])):
-            out = super().__torch_function__(func, types, args, kwargs)
-            return out.as_subclass(torch.Tensor) if isinstance(out, torch.Tensor) else out
-        if name == "numpy":
-            raise TypeError("can't convert cuda:0 device type tensor to numpy")
-        if not (name.startswith("_") and not name.startswith("__")):
-            flat = []
-            for a in list(args) + list(kwargs.values()):
-                flat += list(a) if isinstance(a, (list, tuple)) else [a]
-            with torch._C.DisableTorchFunctionSubclass():
-                dense = [a for a in flat if isinstance(a, torch.Tensor) and a.layout == torch.strided]
-            if any(isinstance(a, OnDevice) for a in dense) and any(
-                    not isinstance(a, OnDevice) and a.dim() > 0 for a in dense):
-                raise RuntimeError(f"Expected all tensors to be on the same device, cuda:0 and cpu! ({name})")
-        with torch._C.DisableTorchFunctionSubclass():
-            return _on_device(func(*args, **kwargs))
-
-
-def _on_device(out):
-    """Results on the simulated device: dense tensors become OnDevice (sparse ones stay as they are)."""
-    if isinstance(out, torch.Tensor):
-        return out.as_subclass(OnDevice) if out.layout == torch.strided else out
-    if isinstance(out, (tuple, list)):
-        return type(out)([_on_device(o) for o in out])
-    return out
-
-
-DEVICE = torch.device("meta")  # the label the simulated device's tensors report (none lives there)
-
-
-@pytest.fixture
-def simulated_device(monkeypatch):
-    from eventsae import devices
-
-    def device_of(t):
-        return DEVICE if isinstance(t, OnDevice) else t.device
-
-    def to_device(x, device):
-        return x.as_subclass(OnDevice) if device == DEVICE else x.to(device)
-
-    monkeypatch.setattr(devices, "device_of", device_of)
-    monkeypatch.setattr(devices, "to_device", to_device)
-
-
 def resolved(d: int = 12, m: int = 48, k: int = 3):
     return resolve_config(SAETrainConfig(d_sae=m, k=k, steps=30, batch_size=64, lr=5e-3, aux_coef=1 / 32, seed=0),
                           site=SITE, d_in=d, n_train=4096)
@@ -79,12 +26,13 @@ def batches(make_planted, n: int = 12):
     return [x[i * 64:(i + 1) * 64] for i in range(n)]
 
 
-def test_a_simulated_device_refuses_a_host_tensor():
+def test_a_simulated_device_refuses_a_host_tensor(simulated_device):
     with pytest.raises(RuntimeError, match="same device"):
-        _ = torch.zeros(3).as_subclass(OnDevice) + torch.ones(3)
+        _ = torch.zeros(3).as_subclass(simulated_device.tensor) + torch.ones(3)
 
 
 def test_training_on_a_device_keeps_every_tensor_there_and_matches_the_cpu(simulated_device, make_planted):
+    OnDevice, DEVICE = simulated_device.tensor, simulated_device.device
     cfg = resolved()
     cpu, dev = BatchTopKTrainer(cfg, scale=1.0), BatchTopKTrainer(cfg, scale=1.0, device=DEVICE)
     assert all(isinstance(t, OnDevice) for t in dev.params.values()) and isinstance(dev.tokens_since_fired, OnDevice)

@@ -58,12 +58,27 @@ def register(app: typer.Typer) -> None:
     app.add_typer(evaluate_app, name="evaluate")
 
 
+_CODES_DEVICE_HELP = ("Where the SAE encodes the activations: cuda, cpu or auto (default: auto, CUDA when there is "
+                      "one); codes already computed are read, not encoded again.")
+
+
+def _check_device(device: str | None) -> None:
+    """A usage error naming --device for a device torch cannot use here (cuda without a GPU, a bad name)."""
+    from eventsae.devices import resolve_device
+
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
+
+
 def codes_cmd(
     run: Path = typer.Option(..., "--run", help="Run directory."),
     site: list[str] = typer.Option(..., "--site", help="Hook site (repeatable)."),
     aggregation: str = typer.Option("kind_mean:action",
                                     help="kind_mean:<kind> | mean | last [,align=step,denoise=last,missing=error]"),
     dtype: str = typer.Option("float32", help="float32 | float16"),
+    device: Optional[str] = typer.Option(None, "--device", help=_CODES_DEVICE_HELP),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Per-timestep SAE codes z[episode, t, feature] from the recorded activations."""
@@ -72,9 +87,11 @@ def codes_cmd(
 
     agg = _aggregation(aggregation)
     for s in site:  # every value is checked before the first site's codes are computed
-        build(CodesConfig, {"site": s, "aggregation": agg, "dtype": dtype}, {"site": "--site"})
+        build(CodesConfig, {"site": s, "aggregation": agg, "dtype": dtype, "device": device},
+              {"site": "--site", "device": "--device"})
+    _check_device(device)
     for s in site:
-        store = ensure_codes(run, s, agg, dtype, progress)
+        store = ensure_codes(run, s, agg, dtype, progress, device=device)
         typer.echo(f"{s}: {store.n_steps} steps x {store.n_features} features ({int(store.alive.sum())} alive) "
                    f"-> {store.path}")
 
@@ -92,6 +109,7 @@ def rank_cmd(
                                                               "default) | clamp | drop."),
     seed: int = typer.Option(_RANK_DEFAULTS["seed"], help="Seed of the random-alive draw."),
     heatmap_features: int = typer.Option(_RANK_DEFAULTS["heatmap_features"], help="Columns of the heatmap."),
+    device: Optional[str] = typer.Option(None, "--device", help=_CODES_DEVICE_HELP),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
@@ -102,7 +120,8 @@ def rank_cmd(
     # RankConfig checks every value (the --edge text: truncate | clamp | drop) before the codes are computed
     cfg = build(RankConfig, {"site": site, "k": k, "w": w, "aggregation": agg, "edge": edge, "seed": seed,
                              "heatmap_features": heatmap_features})
-    codes = ensure_codes(run, site, agg, progress=progress)
+    _check_device(device)
+    codes = ensure_codes(run, site, agg, progress=progress, device=device)
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:

@@ -72,9 +72,9 @@ def evaluation_variations(seeds) -> list[int]:
     return [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds]
 
 
-def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: bool = True):
+def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: bool = True, device: str | None = None):
     """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read). ``dtype``: of codes
-    computed now (default: that of the codes there, else float32)."""
+    computed now (default: that of the codes there, else float32); ``device``: where the SAE encodes them."""
     from eventsae import rundir
     from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
 
@@ -89,7 +89,7 @@ def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: 
     # a BatchTopKSAE is an SAELike: its W_dec is a Parameter, a Tensor (the protocol's attribute is mutable, so
     # the checker asks for exactly Tensor); CodesConfig validates the dtype text
     sae = cast("SAELike", load_site_sae(str(run), site))
-    compute_codes(run, sae, CodesConfig(site=site, aggregation=agg, dtype=dtype),  # pyright: ignore[reportArgumentType]
+    compute_codes(run, sae, CodesConfig(site=site, aggregation=agg, dtype=dtype, device=device),  # pyright: ignore[reportArgumentType]
                   progress=progress, inputs=sae_files(run, site))
     return CodesStore(out)
 

@@ -48,7 +48,7 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Literal, Mapping
+from typing import Iterable, Literal, Mapping, cast
 
 import numpy as np
 import pandas as pd
@@ -57,7 +57,7 @@ import torch
 import zarr
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from eventsae import rundir
+from eventsae import devices, rundir
 from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parquet
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
@@ -128,6 +128,8 @@ class CodesConfig(BaseModel):
     encode_batch: int = Field(default=4096, gt=0)
     step_chunk: int = Field(default=512, gt=0, description="zarr chunk length along steps")
     feature_chunk: int = Field(default=4096, gt=0, description="zarr chunk width along features")
+    device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
+        "where the SAE encodes: cuda, cuda:<i>, cpu or auto (None: auto); not part of the codes' identity"))
 
 
 def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:
@@ -199,17 +201,24 @@ def _plan_episode(idx: pd.DataFrame, agg: AggregationConfig, episode: int, lengt
     return _EpisodePlan(episode, length, rows, slots, n_dropped)
 
 
-def _encode(sae: SAELike, x: np.ndarray, batch: int) -> torch.Tensor:
+def _encode(sae: SAELike, x: np.ndarray, batch: int, device: str | torch.device = "cpu") -> torch.Tensor:
+    """The codes of host rows ``x`` as a host float32 tensor, encoded on ``device`` (off the CPU: a copy of the SAE
+    moved there once, :func:`eventsae.devices.module_on`, and each batch moved to it)."""
+    device = torch.device(device)
+    here: SAELike = sae
+    if device.type != "cpu" and isinstance(sae, torch.nn.Module):
+        here = cast(SAELike, devices.module_on(sae, device))
     out = []
     with torch.inference_mode():
         for s in range(0, len(x), batch):
-            z = sae.encode(torch.from_numpy(np.ascontiguousarray(x[s : s + batch], dtype=np.float32)))
-            out.append(z.float())
+            xt = torch.from_numpy(np.ascontiguousarray(x[s : s + batch], dtype=np.float32))
+            z = here.encode(xt if device.type == "cpu" else devices.to_device(xt, device))
+            out.append(z.float().cpu())
     return torch.cat(out) if out else torch.zeros((0, int(sae.d_sae)))
 
 
 def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, rows_path: Path, sae: SAELike,
-                   cfg: CodesConfig) -> tuple[np.ndarray, int]:
+                   cfg: CodesConfig, device: str = "cpu") -> tuple[np.ndarray, int]:
     import scipy.sparse as sp
 
     m = int(sae.d_sae)
@@ -222,7 +231,7 @@ def _episode_codes(plan: _EpisodePlan, rows_arr: zarr.Array, rows_path: Path, sa
     for s in range(0, rows.size, cfg.read_rows):
         r = rows[s : s + cfg.read_rows]
         x = np.asarray(checked_read(rows_arr, rows_path, r), dtype=np.float32)
-        z = _encode(sae, x, cfg.encode_batch).numpy()
+        z = _encode(sae, x, cfg.encode_batch, device).numpy()
         sl = slots[s : s + cfg.read_rows]
         ind = sp.csr_matrix((np.ones(sl.size, np.float32), (sl, np.arange(sl.size))), shape=(plan.length, sl.size))
         total += ind @ z
@@ -266,7 +275,7 @@ def recorded_lengths(run_dir: Path) -> dict[int, int]:
 
 def _codes_config(cfg: CodesConfig, sae: SAELike) -> dict:
     """The codes folder's pinned config: the codes config and the SAE that makes them (its shape and fingerprint)."""
-    return cfg.model_dump(mode="json") | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
+    return cfg.model_dump(mode="json", exclude={"device"}) | {"sae": {"d_in": int(sae.d_in), "d_sae": int(sae.d_sae),
                                                   "site": (getattr(sae, "metadata", None) or {}).get("site"),
                                                   "fingerprint": sae_fingerprint(sae)}}
 
@@ -292,6 +301,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
     (the SAE's files) are those it was made from; codes made from other inputs are removed and computed again.
     Raises :class:`RunDirError` when the folder holds another config, or the recording is unfinished.
     """
+    device = devices.resolve_device(cfg.device)  # a ValueError for cuda where torch sees no GPU
     rundir.require_recording(run_dir)
     store = ActivationStore.open(site_dir(run_dir, cfg.site))
     check_sae_matches_store(sae, store)
@@ -344,7 +354,7 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
         for e in episodes:
             idx = store.index([e], cols)
             plan = _plan_episode(idx, cfg.aggregation, e, lengths[e])
-            codes, n_filled = _episode_codes(plan, rows_arr, store.path / "rows.zarr", sae, cfg)
+            codes, n_filled = _episode_codes(plan, rows_arr, store.path / "rows.zarr", sae, cfg, device)
             if not np.all(np.isfinite(codes)):
                 raise RunDirError(f"episode {e}: SAE codes at {cfg.site} are not finite")
             fire_eps += (codes > 0).any(axis=0)
