@@ -134,7 +134,8 @@ class SiteBuffers:
         pos, offs = info.positions(), np.asarray(info.action_offsets)
         if keep is not None:
             h, pos, offs, kinds, predicts = h[:, keep], pos[keep], offs[keep], kinds[keep], predicts[keep]
-        self.blocks[site].append((np.asarray(info.batch_slots), h, pos, kinds, offs, predicts, info.step, info.call,
+        step = info.step if info.row_steps is None else np.asarray(info.row_steps)  # per row when rows differ
+        self.blocks[site].append((np.asarray(info.batch_slots), h, pos, kinds, offs, predicts, step, info.call,
                                   info.denoise_step))
 
     def pop(self, site: str, slot: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -145,6 +146,8 @@ class SiteBuffers:
             hit = np.flatnonzero(slots == slot)
             if hit.size:
                 S = len(kinds)
+                if np.ndim(step):
+                    step = int(step[hit[0]])
                 rows.append(h[hit[0]])
                 ix["step"].append(np.full(S, step))
                 ix["call"].append(np.full(S, call))

@@ -71,6 +71,8 @@ class ForwardInfo:
     predicts_action: length-S bool array, whether a token's output predicts an action (the
       position whose next token is an action token, the prefix's last one included; an
       action-expert token); None when the policy does not say.
+    row_steps: length-B int array, each row's env step when the rows are at different steps
+      (:attr:`eventsae.envs.base.Observation.steps`); None: every row is at ``step``.
     """
 
     stream: str
@@ -82,6 +84,11 @@ class ForwardInfo:
     denoise_step: int = -1
     token_positions: np.ndarray | None = None
     predicts_action: np.ndarray | None = None
+    row_steps: np.ndarray | None = None
+
+    def step_of_row(self, row: int) -> int:
+        """The env step of batch row ``row``."""
+        return self.step if self.row_steps is None else int(self.row_steps[row])
 
     def positions(self) -> np.ndarray:
         if self.token_positions is not None:
@@ -98,6 +105,12 @@ class ForwardInfo:
                                 "(ForwardInfo.predicts_action), so the token set 'predicts_action' cannot be selected")
             return np.asarray(self.predicts_action, dtype=bool)
         return np.asarray(self.token_kinds) == kind
+
+
+def row_steps(obs) -> np.ndarray | None:
+    """An observation's per-row steps (int64 [B]) when its rows are at different steps, else None."""
+    steps = getattr(obs, "steps", None)
+    return None if steps is None else np.asarray(steps, dtype=np.int64)
 
 
 def declared_streams(policy: HookedPolicy) -> tuple[str, ...]:

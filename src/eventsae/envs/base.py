@@ -74,6 +74,9 @@ class Observation:
     # bool [B, len(PHASES)] at this step (not latched); None: the env has none (keyword-only, so subclasses may add
     # fields without defaults)
     phases: np.ndarray | None = field(default=None, kw_only=True)
+    # int64 [B]: each row's own step, when the rows are at different steps (a served batch gathers requests of
+    # different clients); None: every row is at ``step``. Policies pass it on as ForwardInfo.row_steps.
+    steps: np.ndarray | None = field(default=None, kw_only=True)
 
 
 class CameraConfig(BaseModel):

@@ -464,12 +464,12 @@ class PlantedFlowVLA(FlowVLA):
         return (-grip / grip.norm().clamp_min(1e-12)).detach().float()  # minus: towards open
 
     def _expert_info(self, obs, B: int, H: int):
-        from eventsae.sites import ForwardInfo
+        from eventsae.sites import ForwardInfo, row_steps
 
         P = self.prefix_len
         return ForwardInfo("expert", int(obs.step), 0, np.array(["action"] * H), np.arange(H), np.arange(B),
                            denoise_step=self.config.flow.denoise_steps - 1, token_positions=np.arange(P, P + H),
-                           predicts_action=np.ones(H, dtype=bool))
+                           predicts_action=np.ones(H, dtype=bool), row_steps=row_steps(obs))
 
 
 def calibration_observations(image_size: int = 64):

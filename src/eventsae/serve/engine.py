@@ -1,9 +1,11 @@
 """The inference engine of ``eventsae serve``: batched forwards in a worker thread, under the governor.
 
 Requests wait in a queue on the event loop. The batcher takes the first one, waits ``batch_window_ms`` for others
-(when more than one connection is open), and runs up to ``max_batch`` of them (grouped by their ``step``, since a batched observation has one step) in one
-forward on a single worker thread, so the event loop keeps answering metadata, pings and control messages while a
-forward runs; requests that arrive during a forward form the next batch.
+(when more than one connection is open), and runs up to ``max_batch`` of them, whatever their steps, in one forward
+on a single worker thread, so the event loop keeps answering metadata, pings and control messages while a forward
+runs; requests that arrive during a forward form the next batch. A batch of rows at different steps carries each
+row's step (:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
+(:attr:`~eventsae.sites.ForwardInfo.row_steps`).
 
 Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
 a sampling policy's chunk does not depend on the batch it ran in and the edited and unedited forwards of shadow
@@ -68,13 +70,17 @@ def policy_chunks(policy: Any, obs: Observation, seeds: list[int], horizon: int)
 
 
 def stack_observations(rows: list[Observation]) -> Observation:
-    """One batched observation of one-row observations (the first row's step and task)."""
+    """One batched observation of observations (the first row's step and task; each row's step in ``steps`` when
+    they differ, else ``steps`` None)."""
+    per_row = np.concatenate([np.full(len(o.instruction), o.step, np.int64) if o.steps is None
+                              else np.asarray(o.steps, np.int64) for o in rows])
+    steps = None if (per_row == rows[0].step).all() else per_row
     return Observation(
         image=np.concatenate([o.image for o in rows]), proprio=np.concatenate([o.proprio for o in rows]),
         ee_pos=np.concatenate([o.ee_pos for o in rows]), gripper=np.concatenate([o.gripper for o in rows]),
         obj_pos=np.concatenate([o.obj_pos for o in rows]), goal_pos=np.concatenate([o.goal_pos for o in rows]),
         success=np.concatenate([o.success for o in rows]), step=rows[0].step,
-        instruction=[i for o in rows for i in o.instruction], task=rows[0].task)
+        instruction=[i for o in rows for i in o.instruction], task=rows[0].task, steps=steps)
 
 
 @dataclass
@@ -143,24 +149,22 @@ class Engine:
                 await asyncio.sleep(self.window)
             while len(batch) < self.max_batch and not self.queue.empty():
                 batch.append(self.queue.get_nowait())
-            live = [j for j in batch if not j.expired]
-            groups: dict[int, list[Job]] = {}
-            for j in live:
-                groups.setdefault(j.parsed.obs.step, []).append(j)
-            for jobs in groups.values():
-                active, edit = self.control.snapshot()
-                started = time.perf_counter()
-                try:
-                    results = await loop.run_in_executor(self.pool, self.forward, jobs, active, edit, started)
-                except Exception as exc:  # a policy that raises: every request of the batch gets an error frame
-                    log.exception("serve: the policy's forward failed")
-                    results = [RowResult("error", None, active.id, len(jobs), 0.0, 0.0,
-                                         error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500])
-                               for _ in jobs]
-                self.batches += 1
-                for j, r in zip(jobs, results):
-                    if not j.future.done():
-                        j.future.set_result(r)
+            jobs = [j for j in batch if not j.expired]  # one forward, whatever the rows' steps
+            if not jobs:
+                continue
+            active, edit = self.control.snapshot()
+            started = time.perf_counter()
+            try:
+                results = await loop.run_in_executor(self.pool, self.forward, jobs, active, edit, started)
+            except Exception as exc:  # a policy that raises: every request of the batch gets an error frame
+                log.exception("serve: the policy's forward failed")
+                results = [RowResult("error", None, active.id, len(jobs), 0.0, 0.0,
+                                     error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500])
+                           for _ in jobs]
+            self.batches += 1
+            for j, r in zip(jobs, results):
+                if not j.future.done():
+                    j.future.set_result(r)
 
     def forward(self, jobs: list[Job], active: ActiveIntervention, edit: Intervention | None,
                 started: float) -> list[RowResult]:

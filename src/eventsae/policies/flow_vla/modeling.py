@@ -24,7 +24,7 @@ from eventsae.policies.base import Policy, register_policy
 from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
 from eventsae.policies.flow_vla.configuration import FlowVLAConfig
 from eventsae.rollout_loop import take_rows
-from eventsae.sites import ForwardInfo
+from eventsae.sites import ForwardInfo, row_steps
 
 if TYPE_CHECKING:
     from eventsae.policies.train import TrainConfig
@@ -171,11 +171,11 @@ class FlowVLA(Policy):
         B = len(slots)
         images = torch.from_numpy(np.ascontiguousarray(obs.image))
         text = encode_instructions(self.tokenizer, list(obs.instruction), c.text_len)
-        step = int(obs.step)
+        step, steps = int(obs.step), row_steps(obs)  # steps: each row's, when a served batch's rows differ
         H, N = c.flow.chunk_len, c.flow.denoise_steps
         # No backbone token predicts an action directly (the expert reads the prefix's KV cache).
         self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots,
-                                             predicts_action=np.zeros(self.prefix_len, dtype=bool))
+                                             predicts_action=np.zeros(self.prefix_len, dtype=bool), row_steps=steps)
         try:
             state = self.state_tensor(obs)
             cache = self.prefix_cache(self.embed_prefix(images, text, state))
@@ -187,7 +187,8 @@ class FlowVLA(Policy):
             for k in range(N):
                 t = torch.full((B,), 1.0 - k / N)
                 self._info["expert"] = ForwardInfo("expert", step, 0, kinds, offsets, slots, denoise_step=k,
-                                                   token_positions=np.arange(P, P + H), predicts_action=np.ones(H, dtype=bool))
+                                                   token_positions=np.arange(P, P + H), predicts_action=np.ones(H, dtype=bool),
+                                                   row_steps=steps)
                 v = self.velocity(x, t, cache, state)
                 cache.crop(-H)  # drop the chunk tokens, keep the prefix
                 x = x - v / N

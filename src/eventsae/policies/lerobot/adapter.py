@@ -62,7 +62,7 @@ from torch import nn
 from eventsae.envs.libero_protocol import EvalProtocol, env_actions
 from eventsae.policies.base import PolicyError
 from eventsae.policies.lerobot.protocol import STATE_KEY, lerobot_inputs, lerobot_protocol
-from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site
+from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site, row_steps
 
 TAP = "eventsae_resid_post"
 MLP_TAP = "eventsae_mlp_out"
@@ -238,7 +238,7 @@ class LeRobotPolicy:
         kinds = np.array(["image"] * n_img + ["text"] * n_text + state)
         self._pass["prefix_len"] = len(kinds)
         return ForwardInfo("backbone", self._pass["step"], 0, kinds, np.full(len(kinds), -1), self._pass["slots"],
-                           predicts_action=np.zeros(len(kinds), dtype=bool))
+                           predicts_action=np.zeros(len(kinds), dtype=bool), row_steps=self._pass["row_steps"])
 
     def _on_denoise_step(self, _mod, _args) -> None:
         if not self._pass:
@@ -251,7 +251,7 @@ class LeRobotPolicy:
         offsets = np.concatenate([np.full(n_state, -1), np.arange(H)])
         self._info["expert"] = ForwardInfo("expert", self._pass["step"], 0, kinds, offsets, self._pass["slots"],
                                            denoise_step=k, token_positions=np.arange(P, P + n_state + H),
-                                           predicts_action=offsets >= 0)
+                                           predicts_action=offsets >= 0, row_steps=self._pass["row_steps"])
 
     # --- evaluation protocol ---
     def eval_protocol(self, world: str) -> EvalProtocol:
@@ -299,7 +299,7 @@ class LeRobotPolicy:
         noise = torch.stack([torch.randn((self.chunk, int(self.cfg.max_action_dim)),
                                          generator=self._gens.setdefault(int(s), torch.Generator().manual_seed(int(s) + 7919)))
                              for s in slots]).to(module_device(self.policy))
-        self._pass = {"step": int(obs.step), "slots": slots, "image_tokens": [],
+        self._pass = {"step": int(obs.step), "row_steps": row_steps(obs), "slots": slots, "image_tokens": [],
                       "text_len": int(tokens.shape[1]) if tokens is not None else 0}
         try:
             self.policy.reset()  # LeRobot's own queues: eventsae keeps one per env slot instead

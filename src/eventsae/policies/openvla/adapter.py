@@ -47,7 +47,7 @@ from eventsae.policies.base import PolicyError
 from eventsae.policies.openvla.checkpoint import OpenVLACheckpoint, read_checkpoint
 from eventsae.policies.openvla.model import OpenVLAModel
 from eventsae.policies.openvla.protocol import METAWORLD_FROM_7D, default_action_map, openvla_protocol
-from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site
+from eventsae.sites import HOOKS, ForwardInfo, SiteError, check_site, row_steps
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 SPACE_TOKEN = "▁"
@@ -202,9 +202,9 @@ class OpenVLAPolicy:
         positions = (mask.cumsum(1) - 1).clamp_min(0)
         S = embeds.shape[1]
         kinds = np.array(["text"] + ["image"] * P + ["text"] * T)
-        step = int(obs.step)
+        step, steps = int(obs.step), row_steps(obs)
         self._info["backbone"] = ForwardInfo("backbone", step, 0, kinds, np.full(S, -1), slots,
-                                             predicts_action=np.arange(S) == S - 1)
+                                             predicts_action=np.arange(S) == S - 1, row_steps=steps)
         out_ids = []
         try:
             out = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=True, logits_to_keep=1)
@@ -217,7 +217,7 @@ class OpenVLAPolicy:
                     break
                 self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]),
                                                      slots, token_positions=np.array([S + j]),
-                                                     predicts_action=np.array([True]))
+                                                     predicts_action=np.array([True]), row_steps=steps)
                 mask = torch.cat([mask, torch.ones((B, 1), dtype=mask.dtype, device=self.device)], dim=1)
                 out = lm(input_ids=tok[:, None], attention_mask=mask, position_ids=(last + j + 1)[:, None],
                          use_cache=True, logits_to_keep=1, **{self._cache_kw: cache})

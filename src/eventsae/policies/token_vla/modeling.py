@@ -23,7 +23,7 @@ from eventsae.policies.base import Policy, register_policy
 from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
 from eventsae.policies.token_vla.configuration import TokenVLAConfig
 from eventsae.policies.token_vla.decoding import DecodeCache, decode_call, use_decoding_layers
-from eventsae.sites import ForwardInfo
+from eventsae.sites import ForwardInfo, row_steps
 
 if TYPE_CHECKING:
     from eventsae.policies.train import TrainConfig
@@ -104,9 +104,9 @@ class TokenVLA(Policy):
         images = torch.from_numpy(np.ascontiguousarray(obs.image))
         text = encode_instructions(self.tokenizer, list(obs.instruction), self.config.text_len)
         prefix = self.embed_prefix(images, text, self.state_tensor(obs))
-        step = int(obs.step)
+        step, steps = int(obs.step), row_steps(obs)  # steps: each row's, when a served batch's rows differ
         self._info["backbone"] = ForwardInfo("backbone", step, 0, self.prefix_kinds, np.full(self.prefix_len, -1), slots,
-                                             predicts_action=self.prefix_predicts)
+                                             predicts_action=self.prefix_predicts, row_steps=steps)
         model, lm_head = self.language_model.model, self.language_model.lm_head
         cache = DecodeCache()
         try:
@@ -118,7 +118,7 @@ class TokenVLA(Policy):
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
                                                          token_positions=np.array([self.prefix_len + j]),
-                                                         predicts_action=np.array([True]))
+                                                         predicts_action=np.array([True]), row_steps=steps)
                     tok = model.embed_tokens(self.action_token_ids(b))[:, None]
                     last = decode_call(model, tok, cache, self.prefix_len + j)
         finally:

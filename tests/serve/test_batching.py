@@ -1,0 +1,111 @@
+"""Batching across steps: requests at different steps share one forward, and a row's chunk is the one it gets alone.
+
+The token VLA decodes greedily, so its rows are bit for bit the same alone and batched. The flow VLA's noise is seeded
+per row (the episode's seed and t), so its rows see the same noise in any batch; its batched matmuls round differently
+from the one-row ones (measured: at most 3e-7 on actions in [-1, 1]), so its rows are compared to ``FLOW_ATOL``.
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from serve_helpers import SITE, Client, Slow, as_observation, obs_msg, plain_chunk, served_seed
+
+from eventsae.recording import SiteBuffers
+from eventsae.serve.engine import action_horizon, policy_chunks, stack_observations
+from eventsae.sites import ForwardInfo, capture
+
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
+
+STEPS = [0, 3, 7, 12, 20, 33, 41, 50]  # eight clients, each at its own step
+FLOW_ATOL = 1e-5
+
+
+def rows_at(steps: list[int]):
+    rows = []
+    for i, t in enumerate(steps):
+        o = as_observation(obs_msg(10 + i))
+        o.step = t
+        rows.append(o)
+    return rows
+
+
+def assert_same_chunks(name: str, got: np.ndarray, want: np.ndarray) -> None:
+    if name == "token_vla":
+        np.testing.assert_array_equal(got, want)
+    else:
+        np.testing.assert_allclose(got, want, rtol=0, atol=FLOW_ATOL)
+
+
+@pytest.mark.parametrize("name", ["token_vla", "flow_vla"])
+def test_a_rows_chunk_is_the_same_alone_and_batched_with_rows_at_other_steps(request, name):
+    policy = request.getfixturevalue(name)
+    h = action_horizon(policy)
+    rows = rows_at(STEPS)
+    seeds = [served_seed(i, t) for i, t in enumerate(STEPS)]
+    batched = policy_chunks(policy, stack_observations(rows), seeds, h)
+    alone = np.stack([policy_chunks(policy, r, [s], h)[0] for r, s in zip(rows, seeds)])
+    assert batched.shape == (len(STEPS), h, 4)
+    assert_same_chunks(name, batched, alone)
+    # and in another order, beside other rows: the same chunk for each row
+    order = [5, 0, 7, 2]
+    mixed = policy_chunks(policy, stack_observations([rows[i] for i in order]), [seeds[i] for i in order], h)
+    assert_same_chunks(name, mixed, alone[order])
+
+
+@pytest.mark.parametrize("name", ["token_vla", "flow_vla"])
+def test_the_policies_hooks_see_each_rows_step(request, name):
+    policy = request.getfixturevalue(name)
+    seen: list[ForwardInfo] = []
+    obs = stack_observations(rows_at([4, 9, 4]))
+    assert obs.step == 4 and obs.steps is not None and obs.steps.tolist() == [4, 9, 4]
+    with capture(policy, [SITE], lambda _s, _h, info: seen.append(info)):
+        policy_chunks(policy, obs, [1, 2, 3], action_horizon(policy))
+    assert seen and all(i.row_steps is not None and i.row_steps.tolist() == [4, 9, 4] for i in seen)
+    assert [seen[0].step_of_row(r) for r in range(3)] == [4, 9, 4]
+    same = stack_observations(rows_at([6, 6]))  # one step: as a batch of the closed loop, no per-row steps
+    assert same.steps is None and same.step == 6
+
+
+def test_recorded_rows_carry_their_own_step():
+    buf = SiteBuffers([SITE], None, np.dtype(np.float32))
+    info = ForwardInfo("backbone", 4, 0, np.array(["image", "action"]), np.array([-1, 0]), np.array([0, 1]),
+                       row_steps=np.array([4, 9]))
+    buf(SITE, torch.zeros(2, 2, 3), info)
+    _, ix = buf.pop(SITE, 1)
+    assert ix["step"].tolist() == [9, 9] and ix["aligned_step"].tolist() == [9, 9]
+    _, ix = buf.pop(SITE, 0)
+    assert ix["step"].tolist() == [4, 4]
+
+
+class SlowChunks(Slow):
+    """A flow policy that sleeps ``delay`` seconds in every ``sample_chunks``."""
+
+    def sample_chunks(self, obs, slots):
+        time.sleep(self.delay)
+        return self.inner.sample_chunks(obs, slots)
+
+
+@pytest.mark.parametrize("name", ["token_vla", "flow_vla"])
+def test_requests_at_different_steps_are_batched(serve, request, name):
+    policy = request.getfixturevalue(name)
+    slow = (SlowChunks if name == "flow_vla" else Slow)(policy, 0.3)
+    srv = serve(slow, governor={"deadline_s": 20})
+    steps = STEPS[:4]
+    clients = [Client(srv.uri) for _ in steps]
+    outs: dict[int, dict] = {}
+
+    def run(i):
+        outs[i] = clients[i].infer(obs_msg(10 + i, step=steps[i], seed=100 + i))
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(steps))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(20)
+    sizes = [outs[i]["server_timing"]["batch_size"] for i in range(len(steps))]
+    assert max(sizes) >= 2, sizes
+    for i, t in enumerate(steps):
+        assert_same_chunks(name, outs[i]["actions"], plain_chunk(policy, obs_msg(10 + i), served_seed(100 + i, t)))
