@@ -15,10 +15,13 @@ machine's changing load hits each implementation alike:
 Rows/s is the batch size over the median timed step (``best``: over the fastest
 step), after warm-up steps. Peak memory is the
 worker's peak RSS (ru_maxrss) and its growth over the RSS before the first step.
-For eventsae, a breakdown of one step shows where the time goes.
+For eventsae, a breakdown of one step shows where the time goes, and the step is set against one dense
+encoder matmul of the same batch (``torch.addmm`` of B x d by d x m, what the step's encoder runs), timed in
+the same worker right after each step: the ratio of the medians is the step's cost in encoder matmuls.
 
     .venv/bin/python benchmarks/bench_sae.py                      # all three sizes
     .venv/bin/python benchmarks/bench_sae.py --sizes 256x2048     # one size
+    .venv/bin/python benchmarks/bench_sae.py --sizes 256x2048,1024x8192 --impls eventsae --threads 1
 """
 
 from __future__ import annotations
@@ -86,6 +89,13 @@ class EventsaeWorker:
 
     def step(self, i: int) -> None:
         self.tr.step(self.batches[i % len(self.batches)])
+
+    def matmul(self, i: int) -> None:
+        """One dense encoder matmul of a batch: [B, d] @ [d, m] plus the bias, as the step's encoder runs it."""
+        import torch
+
+        p = self.tr.params
+        torch.addmm(p["b_enc"], self.batches[i % len(self.batches)], p["W_enc"].t())
 
     def extra(self) -> dict:
         return {"breakdown": breakdown_eventsae(self.tr, self.batches[-1])}
@@ -177,11 +187,11 @@ def run_worker(args) -> None:
     print("READY", flush=True)
     i = 0
     for line in sys.stdin:
-        if line.strip() == "step":
+        if line.strip() in ("step", "matmul"):
             t = time.perf_counter()
-            w.step(i)
+            (w.step if line.strip() == "step" else w.matmul)(i)
             print(f"T {time.perf_counter() - t}", flush=True)
-            i += 1
+            i += line.strip() == "step"
         elif line.strip() == "end":
             print("RESULT " + json.dumps({"base_mb": base, "peak_mb": _peak_mb(), **w.extra()}), flush=True)
             return
@@ -216,10 +226,11 @@ class Worker:
             return None
         return line[len(prefix):].strip()
 
-    def step(self) -> float | None:
+    def step(self, what: str = "step") -> float | None:
+        """Seconds of one training step (``what="matmul"``: of one dense encoder matmul, eventsae only)."""
         if self.error:
             return None
-        self.proc.stdin.write("step\n")
+        self.proc.stdin.write(what + "\n")
         self.proc.stdin.flush()
         got = self._expect("T ")
         return None if got is None else float(got)
@@ -242,9 +253,73 @@ def peer_available(python: str, module: str) -> str | None:
     return None if res.returncode == 0 else (res.stderr.strip().splitlines() or ["import failed"])[-1]
 
 
+def time_size(size: str, tmp: Path, peers: dict[str, str], skip: dict[str, str], threads: int) -> tuple[dict, list]:
+    """Each implementation's results at one size (a dict, or why there is none) and eventsae's matmul times."""
+    d, m, B, warm, steps = SIZES[size]
+    data = tmp / f"rows_{size}.npy"
+    make_rows(data, B * (warm + steps), d)
+    results: dict[str, dict | str] = {}
+    workers = {}
+    for name in peers:
+        if name in skip:
+            results[name] = f"skipped ({skip[name]})"
+        else:
+            workers[name] = Worker(peers[name], name, size, data, threads)
+    times: dict[str, list[float]] = {n: [] for n in workers}
+    matmul: list[float] = []
+    order = list(workers)
+    for step in range(warm + steps):  # one step each in turn; the order rotates
+        for name in order[step % len(order):] + order[:step % len(order)]:
+            t = workers[name].step()
+            if t is not None and step >= warm:
+                times[name].append(t)
+            if name == "eventsae":  # the same batch's dense encoder matmul, right after the step
+                t = workers[name].step("matmul")
+                if t is not None and step >= warm:
+                    matmul.append(t)
+    for name, w in workers.items():
+        res = w.end()
+        results[name] = {**res, "times": times[name]} if res and times[name] else (w.error or "no result")
+    return results, matmul
+
+
+def print_size(size: str, results: dict, matmul: list[float]) -> list[dict]:
+    d, m, B, warm, steps = SIZES[size]
+    rps = {n: B / statistics.median(r["times"]) for n, r in results.items() if isinstance(r, dict)}
+    best = {n: B / min(r["times"]) for n, r in results.items() if isinstance(r, dict)}
+    peer_best = max((v for n, v in rps.items() if n != "eventsae"), default=None)
+    print(f"\n== d={d}, m={m}, batch {B}, k {K}: {steps} timed steps after {warm} warm-up; "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'implementation':<22}{'rows/s':>10}{'best':>8}{'s/step':>9}{'vs faster peer':>16}{'peak RSS MB':>13}"
+          f"{'growth MB':>11}")
+    rows = []
+    for name, r in results.items():
+        if not isinstance(r, dict):
+            print(f"{name:<22}{r}")
+            continue
+        ratio = f"{rps[name] / peer_best:.2f}x" if peer_best else "-"
+        print(f"{name:<22}{rps[name]:>10.0f}{best[name]:>8.0f}{1 / rps[name] * B:>9.2f}{ratio:>16}{r['peak_mb']:>13.0f}"
+              f"{r['peak_mb'] - r['base_mb']:>11.0f}")
+        rows.append({"size": size, "impl": name, "rows_per_s": rps[name], "best_rows_per_s": best[name], "peak_mb": r["peak_mb"],
+                     "growth_mb": r["peak_mb"] - r["base_mb"], "vs_faster_peer": rps[name] / peer_best if peer_best else None})
+    ev = results.get("eventsae")
+    if isinstance(ev, dict):
+        bd = ev["breakdown"]
+        print("eventsae step breakdown: " + ", ".join(f"{k} {v / bd['total']:.0%}" for k, v in bd.items() if k != "total")
+              + f" (of {bd['total']:.3f} s)")
+        if matmul:
+            step_s, mm_s = statistics.median(ev["times"]), statistics.median(matmul)
+            print(f"eventsae step / dense encoder matmul ({B} x {d} x {m}): {step_s * 1000:.1f} ms / {mm_s * 1000:.1f} ms "
+                  f"= {step_s / mm_s:.2f}x (medians of {len(matmul)}; best {min(ev['times']) / min(matmul):.2f}x)")
+            next(r for r in rows if r["impl"] == "eventsae").update(step_s=step_s, matmul_s=mm_s,
+                                                                    step_over_matmul=step_s / mm_s)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default=",".join(SIZES), help="comma-separated, from " + ", ".join(SIZES))
+    ap.add_argument("--impls", default=",".join(WORKERS), help="comma-separated, from " + ", ".join(WORKERS))
     ap.add_argument("--dl-python", default="/tmp/dlvenv/bin/python", help="python of a venv with dictionary-learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per worker")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -255,10 +330,14 @@ def main() -> None:
         run_worker(args)
         return
 
-    peers = {"eventsae": sys.executable, "dictionary_learning": args.dl_python, "sae_lens": sys.executable}
+    impls = args.impls.split(",")
+    if not set(impls) <= set(WORKERS):
+        raise SystemExit(f"--impls: from {', '.join(WORKERS)}")
+    peers = {n: p for n, p in (("eventsae", sys.executable), ("dictionary_learning", args.dl_python),
+                                ("sae_lens", sys.executable)) if n in impls}
     skip = {}
     for name, module in (("dictionary_learning", "dictionary_learning.trainers.batch_top_k"), ("sae_lens", "sae_lens")):
-        why = peer_available(peers[name], module)
+        why = peer_available(peers[name], module) if name in peers else None
         if why:
             skip[name] = why
             print(f"skipping {name}: {why}")
@@ -267,47 +346,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
-            d, m, B, warm, steps = SIZES[size]
-            data = Path(tmp) / f"rows_{size}.npy"
-            make_rows(data, B * (warm + steps), d)
-            results: dict[str, dict | str] = {}
-            workers = {}
-            for name in WORKERS:
-                if name in skip:
-                    results[name] = f"skipped ({skip[name]})"
-                else:
-                    workers[name] = Worker(peers[name], name, size, data, args.threads)
-            times: dict[str, list[float]] = {n: [] for n in workers}
-            order = list(workers)
-            for step in range(warm + steps):  # one step each in turn; the order rotates
-                for name in order[step % len(order):] + order[:step % len(order)]:
-                    t = workers[name].step()
-                    if t is not None and step >= warm:
-                        times[name].append(t)
-            for name, w in workers.items():
-                res = w.end()
-                results[name] = {**res, "times": times[name]} if res and times[name] else (w.error or "no result")
-            rps = {n: B / statistics.median(r["times"]) for n, r in results.items() if isinstance(r, dict)}
-            best = {n: B / min(r["times"]) for n, r in results.items() if isinstance(r, dict)}
-            peer_best = max((v for n, v in rps.items() if n != "eventsae"), default=None)
-            print(f"\n== d={d}, m={m}, batch {B}, k {K}: {steps} timed steps after {warm} warm-up; "
-                  f"load average {os.getloadavg()[0]:.1f}")
-            print(f"{'implementation':<22}{'rows/s':>10}{'best':>8}{'s/step':>9}{'vs faster peer':>16}{'peak RSS MB':>13}"
-                  f"{'growth MB':>11}")
-            for name, r in results.items():
-                if not isinstance(r, dict):
-                    print(f"{name:<22}{r}")
-                    continue
-                ratio = f"{rps[name] / peer_best:.2f}x" if peer_best else "-"
-                print(f"{name:<22}{rps[name]:>10.0f}{best[name]:>8.0f}{1 / rps[name] * B:>9.2f}{ratio:>16}{r['peak_mb']:>13.0f}"
-                      f"{r['peak_mb'] - r['base_mb']:>11.0f}")
-                rows.append({"size": size, "impl": name, "rows_per_s": rps[name], "best_rows_per_s": best[name], "peak_mb": r["peak_mb"],
-                             "growth_mb": r["peak_mb"] - r["base_mb"], "vs_faster_peer": rps[name] / peer_best if peer_best else None})
-            ev = results.get("eventsae")
-            if isinstance(ev, dict):
-                bd = ev["breakdown"]
-                print("eventsae step breakdown: " + ", ".join(f"{k} {v / bd['total']:.0%}" for k, v in bd.items() if k != "total")
-                      + f" (of {bd['total']:.3f} s)")
+            rows += print_size(size, *time_size(size, Path(tmp), peers, skip, args.threads))
     print("\nJSON " + json.dumps(rows))
 
 
