@@ -16,8 +16,11 @@ Rows/s is the batch size over the median timed step (``best``: over the fastest
 step), after warm-up steps. Peak memory is the
 worker's peak RSS (ru_maxrss) and its growth over the RSS before the first step.
 For eventsae, a breakdown of one step shows where the time goes, and the step is set against one dense
-encoder matmul of the same batch (``torch.addmm`` of B x d by d x m, what the step's encoder runs), timed in
-the same worker right after each step: the ratio of the medians is the step's cost in encoder matmuls.
+encoder matmul of the same batch (``torch.addmm`` of B x d by d x m plus the bias, what the step's encoder
+runs), timed in the same worker right after each step, twice: as a plain call (a new [B, m] output each time)
+and into an output buffer kept from call to call (as the step's encoder writes its pre-activations). The
+ratios of the medians are the step's cost in encoder matmuls. ``--timed N`` times N steps instead of the
+size's default (the batches repeat).
 
     .venv/bin/python benchmarks/bench_sae.py                      # all three sizes
     .venv/bin/python benchmarks/bench_sae.py --sizes 256x2048     # one size
@@ -90,12 +93,17 @@ class EventsaeWorker:
     def step(self, i: int) -> None:
         self.tr.step(self.batches[i % len(self.batches)])
 
-    def matmul(self, i: int) -> None:
-        """One dense encoder matmul of a batch: [B, d] @ [d, m] plus the bias, as the step's encoder runs it."""
+    def matmul(self, i: int, reuse: bool) -> None:
+        """One dense encoder matmul of a batch: [B, d] @ [d, m] plus the bias (into a kept buffer: ``reuse``)."""
         import torch
 
-        p = self.tr.params
-        torch.addmm(p["b_enc"], self.batches[i % len(self.batches)], p["W_enc"].t())
+        p, x = self.tr.params, self.batches[i % len(self.batches)]
+        if not reuse:
+            torch.addmm(p["b_enc"], x, p["W_enc"].t())
+            return
+        if getattr(self, "_out", None) is None or self._out.shape[0] != x.shape[0]:
+            self._out = torch.empty(x.shape[0], p["W_enc"].shape[0])
+        torch.addmm(p["b_enc"], x, p["W_enc"].t(), out=self._out)
 
     def extra(self) -> dict:
         return {"breakdown": breakdown_eventsae(self.tr, self.batches[-1])}
@@ -118,13 +126,15 @@ def breakdown_eventsae(tr, x) -> dict:
         return r
 
     xc = timed("other", lambda: x - p["b_dec"])
-    pre = timed("encoder matmul", lambda: torch.addmm(p["b_enc"], xc, p["W_enc"].t()))
+    bufs = tr.buffers  # the step's own output buffers, as BatchTopKTrainer.step passes them
+    pre = timed("encoder matmul", lambda: torch.addmm(p["b_enc"], xc, p["W_enc"].t(), out=bufs.get("pre", (B, m))))
     rows, cols, vals = timed("batch top-k selection", lambda: batch_topk_select(pre, K * B))
     code = timed("sparse layout (CSR, transpose)", lambda: SparseCode.build(rows, cols, vals, (B, m), row_sorted=True))
     x_hat = timed("decoder (sparse)", lambda: code.matmul(p["W_dec"]) + p["b_dec"])
     G = timed("other", lambda: (x_hat - x) * (2.0 / B))
     g_vals = timed("backward dL/dz (sampled)", lambda: code.sampled_dot(G, p["W_dec"]))
-    timed("backward W_dec, W_enc (sparse)", lambda: (code.t_matmul(vals, G), code.t_matmul(g_vals, xc)))
+    timed("backward W_dec, W_enc (sparse)", lambda: (code.t_matmul(vals, G, bufs.get("W_dec", tuple(p["W_dec"].shape))),
+                                                     code.t_matmul(g_vals, xc, bufs.get("W_enc", tuple(p["W_enc"].shape)))))
     t = time.perf_counter()
     tr.step(x)
     total = time.perf_counter() - t
@@ -135,7 +145,7 @@ def breakdown_eventsae(tr, x) -> dict:
 class DictionaryLearningWorker:
     def __init__(self, x, d, m, B):
         import torch
-        from dictionary_learning.trainers.batch_top_k import BatchTopKTrainer
+        from dictionary_learning.trainers.batch_top_k import BatchTopKTrainer  # pyright: ignore[reportMissingImports]
 
         self.tr = BatchTopKTrainer(steps=10_000, activation_dim=d, dict_size=m, k=K, layer=0, lm_name="bench", lr=1e-4,
                                    warmup_steps=1000, device="cpu", seed=0)
@@ -187,11 +197,12 @@ def run_worker(args) -> None:
     print("READY", flush=True)
     i = 0
     for line in sys.stdin:
-        if line.strip() in ("step", "matmul"):
+        what = line.strip()
+        if what in ("step", "matmul", "matmul_out"):
             t = time.perf_counter()
-            (w.step if line.strip() == "step" else w.matmul)(i)
+            w.step(i) if what == "step" else w.matmul(i, what == "matmul_out")
             print(f"T {time.perf_counter() - t}", flush=True)
-            i += line.strip() == "step"
+            i += what == "step"
         elif line.strip() == "end":
             print("RESULT " + json.dumps({"base_mb": base, "peak_mb": _peak_mb(), **w.extra()}), flush=True)
             return
@@ -211,11 +222,13 @@ class Worker:
         self.stderr = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty worker cannot block
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr, text=True,
                                      env=env, bufsize=1)
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.stdin, self.stdout = self.proc.stdin, self.proc.stdout
         self.error: str | None = None
         self._expect("READY")
 
     def _expect(self, prefix: str) -> str | None:
-        line = self.proc.stdout.readline() if self.error is None else ""
+        line = self.stdout.readline() if self.error is None else ""
         if not line.startswith(prefix):
             if self.error is None:
                 self.proc.kill()
@@ -227,19 +240,20 @@ class Worker:
         return line[len(prefix):].strip()
 
     def step(self, what: str = "step") -> float | None:
-        """Seconds of one training step (``what="matmul"``: of one dense encoder matmul, eventsae only)."""
+        """Seconds of one training step (``what="matmul"`` / ``"matmul_out"``: of one dense encoder matmul, a plain
+        call / into a kept buffer; eventsae only)."""
         if self.error:
             return None
-        self.proc.stdin.write(what + "\n")
-        self.proc.stdin.flush()
+        self.stdin.write(what + "\n")
+        self.stdin.flush()
         got = self._expect("T ")
         return None if got is None else float(got)
 
     def end(self) -> dict | None:
         if self.error:
             return None
-        self.proc.stdin.write("end\n")
-        self.proc.stdin.flush()
+        self.stdin.write("end\n")
+        self.stdin.flush()
         got = self._expect("RESULT ")
         self.proc.wait()
         return None if got is None else json.loads(got)
@@ -253,9 +267,11 @@ def peer_available(python: str, module: str) -> str | None:
     return None if res.returncode == 0 else (res.stderr.strip().splitlines() or ["import failed"])[-1]
 
 
-def time_size(size: str, tmp: Path, peers: dict[str, str], skip: dict[str, str], threads: int) -> tuple[dict, list]:
+def time_size(size: str, tmp: Path, peers: dict[str, str], skip: dict[str, str], threads: int,
+              timed: int | None) -> tuple[dict, dict]:
     """Each implementation's results at one size (a dict, or why there is none) and eventsae's matmul times."""
     d, m, B, warm, steps = SIZES[size]
+    n_steps = warm + (timed or steps)
     data = tmp / f"rows_{size}.npy"
     make_rows(data, B * (warm + steps), d)
     results: dict[str, dict | str] = {}
@@ -266,25 +282,26 @@ def time_size(size: str, tmp: Path, peers: dict[str, str], skip: dict[str, str],
         else:
             workers[name] = Worker(peers[name], name, size, data, threads)
     times: dict[str, list[float]] = {n: [] for n in workers}
-    matmul: list[float] = []
+    matmul: dict[str, list[float]] = {"matmul": [], "matmul_out": []}
     order = list(workers)
-    for step in range(warm + steps):  # one step each in turn; the order rotates
+    for step in range(n_steps):  # one step each in turn; the order rotates
         for name in order[step % len(order):] + order[:step % len(order)]:
             t = workers[name].step()
             if t is not None and step >= warm:
                 times[name].append(t)
-            if name == "eventsae":  # the same batch's dense encoder matmul, right after the step
-                t = workers[name].step("matmul")
+            for what in matmul if name == "eventsae" else ():  # the same batch's encoder matmul, after the step
+                t = workers[name].step(what)
                 if t is not None and step >= warm:
-                    matmul.append(t)
+                    matmul[what].append(t)
     for name, w in workers.items():
         res = w.end()
         results[name] = {**res, "times": times[name]} if res and times[name] else (w.error or "no result")
     return results, matmul
 
 
-def print_size(size: str, results: dict, matmul: list[float]) -> list[dict]:
-    d, m, B, warm, steps = SIZES[size]
+def print_size(size: str, results: dict, matmul: dict[str, list[float]]) -> list[dict]:
+    d, m, B, warm, _ = SIZES[size]
+    steps = max((len(r["times"]) for r in results.values() if isinstance(r, dict)), default=0)
     rps = {n: B / statistics.median(r["times"]) for n, r in results.items() if isinstance(r, dict)}
     best = {n: B / min(r["times"]) for n, r in results.items() if isinstance(r, dict)}
     peer_best = max((v for n, v in rps.items() if n != "eventsae"), default=None)
@@ -307,12 +324,15 @@ def print_size(size: str, results: dict, matmul: list[float]) -> list[dict]:
         bd = ev["breakdown"]
         print("eventsae step breakdown: " + ", ".join(f"{k} {v / bd['total']:.0%}" for k, v in bd.items() if k != "total")
               + f" (of {bd['total']:.3f} s)")
-        if matmul:
-            step_s, mm_s = statistics.median(ev["times"]), statistics.median(matmul)
-            print(f"eventsae step / dense encoder matmul ({B} x {d} x {m}): {step_s * 1000:.1f} ms / {mm_s * 1000:.1f} ms "
-                  f"= {step_s / mm_s:.2f}x (medians of {len(matmul)}; best {min(ev['times']) / min(matmul):.2f}x)")
-            next(r for r in rows if r["impl"] == "eventsae").update(step_s=step_s, matmul_s=mm_s,
-                                                                    step_over_matmul=step_s / mm_s)
+        step_s, row = statistics.median(ev["times"]), next(r for r in rows if r["impl"] == "eventsae")
+        for what, label in (("matmul", "a plain call"), ("matmul_out", "into a kept buffer")):
+            if matmul[what]:
+                mm_s = statistics.median(matmul[what])
+                print(f"eventsae step / dense encoder matmul ({B} x {d} x {m}, {label}): {step_s * 1000:.1f} ms / "
+                      f"{mm_s * 1000:.1f} ms = {step_s / mm_s:.2f}x (medians of {len(matmul[what])}; "
+                      f"best {min(ev['times']) / min(matmul[what]):.2f}x)")
+                row.update({f"{what}_s": mm_s, f"step_over_{what}": step_s / mm_s})
+        row["step_s"] = step_s
     return rows
 
 
@@ -322,6 +342,7 @@ def main() -> None:
     ap.add_argument("--impls", default=",".join(WORKERS), help="comma-separated, from " + ", ".join(WORKERS))
     ap.add_argument("--dl-python", default="/tmp/dlvenv/bin/python", help="python of a venv with dictionary-learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per worker")
+    ap.add_argument("--timed", type=int, help="timed steps per size (default: the size's own, 8 / 4 / 2)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--size", help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
@@ -346,7 +367,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
-            rows += print_size(size, *time_size(size, Path(tmp), peers, skip, args.threads))
+            rows += print_size(size, *time_size(size, Path(tmp), peers, skip, args.threads, args.timed))
     print("\nJSON " + json.dumps(rows))
 
 

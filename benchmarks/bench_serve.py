@@ -1,12 +1,14 @@
 """`eventsae serve` under a bounded loopback load test, side by side with the plain policy call.
 
     python benchmarks/bench_serve.py [--policy token-vla] [--clients 1,4] [--requests 200] [--rounds 3] [--threads 1]
+                                     [--offset K]
 
 Baseline: the same chunk computed in-process, one call after another (``policy_chunks``, what the server runs per
 batch), ``clients x requests`` calls. Served: ``eventsae serve`` started as a user starts it (its own process, on
 127.0.0.1, a port it picks), then N client threads each sending M observations one after another on its own
-connection (msgpack-numpy frames, as openpi_client sends them; request i of a client is its step i), timing each
-round trip (packing the frame included); once with batching
+connection (msgpack-numpy frames, as openpi_client sends them; request i of a client is its step i, or with
+``--offset K`` its step c*K + i for client c, so that no two clients are at the same step, as real robots' are not),
+timing each round trip (packing the frame included); once with batching
 (``--max-batch 8``) and once without (``--max-batch 1``). Every connection is to 127.0.0.1 only, every loop is
 bounded by its request count and a deadline, and the server is stopped at the end. Prints p50/p99 latency and
 throughput of each (the medians over rounds that interleave the three), and their ratios to the plain call.
@@ -78,7 +80,7 @@ def start_server(policy_name: str, run: Path, max_batch: int, threads: int) -> t
     return proc, line.split()[3]
 
 
-def served(uri: str, clients: int, requests: int) -> tuple[float, float, float, float]:
+def served(uri: str, clients: int, requests: int, offset: int = 0) -> tuple[float, float, float, float]:
     from websockets.sync.client import connect
 
     lat: list[list[float]] = [[] for _ in range(clients)]
@@ -93,7 +95,7 @@ def served(uri: str, clients: int, requests: int) -> tuple[float, float, float, 
                 if time.monotonic() > stop_at:
                     break
                 s = time.perf_counter()
-                frame = pack({**obs[(c + i) % 8], "step": i})  # clients step in lockstep, as they are answered
+                frame = pack({**obs[(c + i) % 8], "step": c * offset + i})  # offset 0: the clients step in lockstep
                 ws.send(frame)
                 reply = ws.recv(timeout=60)
                 lat[c].append(time.perf_counter() - s)
@@ -124,12 +126,15 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=200, help="requests per client M (at most 2000)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (the medians are printed)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the plain call and the server worker")
+    ap.add_argument("--offset", type=int, default=0,
+                    help="client c sends its request i at step c*offset + i (0: every client at step i)")
     args = ap.parse_args()
     counts = [int(c) for c in args.clients.split(",")]
-    if not all(1 <= c <= 16 for c in counts) or not 1 <= args.requests <= 2000:
-        raise SystemExit("--clients in 1..16 and --requests in 1..2000 (a bounded load test)")
-    print(f"{args.policy}, torch threads {args.threads}, M = {args.requests} requests per client, median of "
-          f"{args.rounds} interleaved rounds; latency in ms")
+    if not all(1 <= c <= 16 for c in counts) or not 1 <= args.requests <= 2000 or not 0 <= args.offset <= 10_000:
+        raise SystemExit("--clients in 1..16, --requests in 1..2000 and --offset in 0..10000 (a bounded load test)")
+    steps = f"client c at step c*{args.offset} + i" if args.offset else "every client at step i"
+    print(f"{args.policy}, torch threads {args.threads}, M = {args.requests} requests per client ({steps}), median "
+          f"of {args.rounds} interleaved rounds; latency in ms")
     print(f"{'':30s} {'p50':>8s} {'p99':>8s} {'req/s':>8s} {'mean batch':>10s} {'p50 ratio':>9s} {'req/s ratio':>11s}")
     for n in counts:
         rows: dict[str, list[tuple[float, ...]]] = {"plain call (baseline)": [], "served, max-batch 8": [],
@@ -140,7 +145,7 @@ def main() -> None:
                 with tempfile.TemporaryDirectory() as tmp:
                     proc, uri = start_server(args.policy, Path(tmp) / "run", max_batch, args.threads)
                     try:
-                        rows[f"served, max-batch {max_batch}"].append(served(uri, n, args.requests))
+                        rows[f"served, max-batch {max_batch}"].append(served(uri, n, args.requests, args.offset))
                     finally:
                         proc.send_signal(signal.SIGINT)
                         proc.wait(60)

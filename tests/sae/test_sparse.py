@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from eventsae.sae.sparse import batch_topk_select, dense_reference_loss, sparse_step
+from eventsae.sae.sparse import StepBuffers, batch_topk_select, dense_reference_loss, sparse_step
 
 
 def _params(m: int, d: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -52,6 +52,25 @@ def test_sparse_gradients_match_autograd_with_and_without_auxk():
             torch.testing.assert_close(res.grads[n], q[n].grad, rtol=1e-4, atol=1e-4)
         assert res.nnz == k * B
         assert (res.aux_loss > 0) == (aux > 0)
+
+
+def test_a_step_into_reused_buffers_gives_the_same_bits_as_into_new_tensors():
+    B, d, m, k = 128, 24, 256, 4
+    p = _params(m, d, seed=3)
+    x = torch.randn(B, d, generator=torch.Generator().manual_seed(4))
+    dead = torch.zeros(m, dtype=torch.bool)
+    dead[::3] = True
+    bufs = StepBuffers()
+    for name, shape in (("pre", (B, m)), ("W_enc", (m, d)), ("W_dec", (m, d))):
+        bufs.get(name, shape).fill_(float("nan"))  # whatever the buffers held before is ignored
+    for aux in (0.0, 0.25):
+        new = sparse_step(p, x, k, dead=dead, aux_coef=aux, k_aux=4)
+        into = sparse_step(p, x, k, dead=dead, aux_coef=aux, k_aux=4, buffers=bufs)
+        for n in p:
+            assert torch.equal(into.grads[n], new.grads[n]), n
+        assert into.grads["W_enc"].data_ptr() == bufs.get("W_enc", (m, d)).data_ptr()
+        assert (into.sse, into.aux_loss, into.min_kept) == (new.sse, new.aux_loss, new.min_kept)
+        assert (into.aux_loss > 0) == (aux > 0)
 
 
 @pytest.mark.parametrize("fused", [True, False])

@@ -9,6 +9,13 @@ backward pass); this one runs one.
 
 Gradients are written out by hand (checked against autograd in the tests): the
 selection is piecewise constant, so gradients flow only through the kept values.
+
+The sparse products write straight into their outputs (``addmm`` with ``beta=0``
+and ``out=``, which skips the zero fill and the copy of ``torch.sparse.mm``), and a
+trainer can pass the buffers of the dense outputs it needs every step
+(:class:`StepBuffers`): a new buffer of tens of MB is mapped fresh from the OS and
+page-faulted on every step, which at d = 1024, m = 8192 costs more than the sparse
+products themselves. The results are the same bits either way.
 """
 
 from __future__ import annotations
@@ -69,6 +76,13 @@ def batch_topk_select(pre: torch.Tensor, n_keep: int) -> tuple[torch.Tensor, tor
     return idx // m, idx % m, vals
 
 
+def _mm_into(sparse: torch.Tensor, dense: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
+    """sparse @ dense written into ``out`` (a new tensor when None); ``out``'s old values are ignored."""
+    if out is None:
+        out = torch.empty(sparse.shape[0], dense.shape[1], dtype=dense.dtype)
+    return torch.addmm(out, sparse, dense, beta=0.0, out=out)
+
+
 def _index_dtype(nnz: int) -> torch.dtype:
     return torch.int32 if nnz < 2**31 - 1 else torch.int64
 
@@ -116,13 +130,13 @@ class SparseCode:
     def transposed(self, vals: torch.Tensor) -> torch.Tensor:
         return _csr(self.t_crow, self.t_col_idx, vals[self.to_t], (self.shape[1], self.shape[0]))
 
-    def matmul(self, dense: torch.Tensor) -> torch.Tensor:
-        """Z @ dense, [B, m] @ [m, n] -> [B, n]."""
-        return torch.sparse.mm(self.csr(), dense)
+    def matmul(self, dense: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Z @ dense, [B, m] @ [m, n] -> [B, n] (into ``out`` when given)."""
+        return _mm_into(self.csr(), dense, out)
 
-    def t_matmul(self, vals: torch.Tensor, dense: torch.Tensor) -> torch.Tensor:
-        """Z(vals)^T @ dense, [m, B] @ [B, n] -> [m, n]."""
-        return torch.sparse.mm(self.transposed(vals), dense)
+    def t_matmul(self, vals: torch.Tensor, dense: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Z(vals)^T @ dense, [m, B] @ [B, n] -> [m, n] (into ``out`` when given)."""
+        return _mm_into(self.transposed(vals), dense, out)
 
     def sampled_dot(self, left: torch.Tensor, right_t: torch.Tensor) -> torch.Tensor:
         """(left @ right_t.T) at the code's entries: [nnz], left [B, n], right_t [m, n]."""
@@ -132,6 +146,21 @@ class SparseCode:
     def feature_sum(self, vals: torch.Tensor) -> torch.Tensor:
         """Sum of ``vals`` per feature, [m]."""
         return torch.zeros(self.shape[1], dtype=vals.dtype).index_add_(0, self.cols, vals)
+
+
+class StepBuffers:
+    """Reusable outputs of :func:`sparse_step`: the pre-activations [B, m] and the weight gradients [m, d].
+
+    The gradients a step returns live in these buffers until the next step with the same buffers overwrites them."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, torch.Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        buf = self._bufs.get(name)
+        if buf is None or tuple(buf.shape) != shape:
+            buf = self._bufs[name] = torch.empty(shape)
+        return buf
 
 
 @dataclass
@@ -156,6 +185,7 @@ def sparse_step(
     dead: torch.Tensor | None = None,
     aux_coef: float = 0.0,
     k_aux: int = 0,
+    buffers: StepBuffers | None = None,
 ) -> StepResult:
     """Loss gradients of a BatchTopK SAE on a normalised batch ``x`` [B, d].
 
@@ -166,12 +196,19 @@ def sparse_step(
     squared L2 norms per row in the same normalised units (E||x||^2 = d), so
     aux_coef is a plain ratio; the pre-activations enter AuxK before the ReLU so
     that latents whose pre-activations are all negative still get a gradient.
+    ``buffers``: where to write the pre-activations and the weight gradients (see
+    :class:`StepBuffers`); None: new tensors.
     """
     W_enc, b_enc, W_dec, b_dec = params["W_enc"], params["b_enc"], params["W_dec"], params["b_dec"]
     B = x.shape[0]
-    m = W_enc.shape[0]
+    m, d = W_enc.shape
     xc = x - b_dec
-    pre = torch.addmm(b_enc, xc, W_enc.t())  # [B, m]
+    if buffers is None:
+        pre = torch.addmm(b_enc, xc, W_enc.t())  # [B, m]
+        gW_dec = gW_enc = None
+    else:
+        pre = torch.addmm(b_enc, xc, W_enc.t(), out=buffers.get("pre", (B, m)))
+        gW_dec, gW_enc = buffers.get("W_dec", (m, d)), buffers.get("W_enc", (m, d))
     rows, cols, vals = batch_topk_select(pre, k * B)
     code = SparseCode.build(rows, cols, vals, (B, m), row_sorted=True)
     x_hat = code.matmul(W_dec) + b_dec
@@ -179,8 +216,8 @@ def sparse_step(
     sse = float(err.pow(2).sum())
     G = err * (2.0 / B)  # dL/dx_hat
     g_vals = code.sampled_dot(G, W_dec)  # dL/dz at the kept entries (ReLU slope 1 there)
-    gW_dec = code.t_matmul(vals, G)
-    gW_enc = code.t_matmul(g_vals, xc)
+    gW_dec = code.t_matmul(vals, G, gW_dec)
+    gW_enc = code.t_matmul(g_vals, xc, gW_enc)
     gb_enc = code.feature_sum(g_vals)
     fired = torch.zeros(m, dtype=torch.bool)
     fired[cols] = True

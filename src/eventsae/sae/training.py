@@ -44,7 +44,7 @@ from eventsae.rundir import (
 from eventsae.sae.config import ResolvedSAEConfig, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
 from eventsae.sae.model import BatchTopKSAE
-from eventsae.sae.sparse import sparse_step
+from eventsae.sae.sparse import StepBuffers, sparse_step
 
 log = logging.getLogger("eventsae.sae")
 
@@ -151,6 +151,7 @@ class BatchTopKTrainer:
         self.threshold_ema = -1.0  # normalised units; < 0 until the EMA starts
         self.history: list[dict[str, float]] = []
         self.pending: list[dict[str, float]] = []  # per-step stats since the last history row
+        self.buffers = StepBuffers()  # the step's pre-activations and weight gradients, reused from step to step
 
     def lr_at(self, step: int) -> float:
         c = self.cfg
@@ -169,7 +170,7 @@ class BatchTopKTrainer:
         B = x.shape[0]
         p = self.params
         dead = self.dead_mask()
-        res = sparse_step(p, x, c.k, dead=dead, aux_coef=c.aux_coef, k_aux=c.k_aux)
+        res = sparse_step(p, x, c.k, dead=dead, aux_coef=c.aux_coef, k_aux=c.k_aux, buffers=self.buffers)
         loss = res.sse / B + res.aux_loss
         if not math.isfinite(loss):
             raise FloatingPointError(f"site {c.site}: training loss became {loss} at step {self.step_count}; lower the lr")
