@@ -5,6 +5,7 @@ per row (the episode's seed and t), so its rows see the same noise in any batch;
 from the one-row ones (measured: at most 3e-7 on actions in [-1, 1]), so its rows are compared to ``FLOW_ATOL``.
 """
 
+import asyncio
 import threading
 import time
 
@@ -14,7 +15,7 @@ import torch
 from serve_helpers import SITE, Client, Slow, as_observation, obs_msg, plain_chunk, served_seed
 
 from eventsae.recording import SiteBuffers
-from eventsae.serve.engine import action_horizon, policy_chunks, stack_observations
+from eventsae.serve.engine import Engine, Job, action_horizon, policy_chunks, stack_observations
 from eventsae.sites import ForwardInfo, capture
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
@@ -109,3 +110,49 @@ def test_requests_at_different_steps_are_batched(serve, request, name):
     assert max(sizes) >= 2, sizes
     for i, t in enumerate(steps):
         assert_same_chunks(name, outs[i]["actions"], plain_chunk(policy, obs_msg(10 + i), served_seed(100 + i, t)))
+
+
+def _engine(peers: int, window_s: float):
+    from eventsae.serve.config import GovernorConfig
+    from eventsae.serve.control import ControlState
+
+    return Engine(object(), ControlState(object(), {}), GovernorConfig(), max_batch=8, batch_window_s=window_s,
+                  threads=1, horizon=1, peers=lambda: peers)
+
+
+def _job(loop) -> Job:
+    return Job(None, 0, time.perf_counter(), loop.create_future())  # type: ignore[arg-type]
+
+
+def test_a_batch_goes_once_every_open_connection_has_a_request_in_it():
+    async def run():
+        loop = asyncio.get_running_loop()
+        eng = _engine(peers=3, window_s=5.0)
+        for delay in (0.05, 0.1):  # the other two connections' requests come within the window
+            loop.call_later(delay, eng.queue.put_nowait, _job(loop))
+        t0 = time.perf_counter()
+        batch = await eng._gather(_job(loop))
+        took = time.perf_counter() - t0
+        eng.pool.shutdown()
+        return len(batch), took
+
+    n, took = asyncio.run(run())
+    assert n == 3 and took < 2.0, (n, took)  # full: it did not wait out the 5 s window
+
+
+def test_a_batch_waits_at_most_the_window_and_one_connection_never_waits():
+    async def run(peers: int, window_s: float):
+        loop = asyncio.get_running_loop()
+        eng = _engine(peers=peers, window_s=window_s)
+        eng.queue.put_nowait(_job(loop))  # already queued: joins at once
+        loop.call_later(3.0, eng.queue.put_nowait, _job(loop))  # too late for the window
+        t0 = time.perf_counter()
+        batch = await eng._gather(_job(loop))
+        took = time.perf_counter() - t0
+        eng.pool.shutdown()
+        return len(batch), took
+
+    n, took = asyncio.run(run(peers=4, window_s=0.2))
+    assert n == 2 and 0.15 < took < 2.0, (n, took)
+    n, took = asyncio.run(run(peers=1, window_s=5.0))
+    assert n == 2 and took < 1.0, (n, took)  # one connection: the queued request joins, nothing is waited for

@@ -1,10 +1,11 @@
 """The inference engine of ``eventsae serve``: batched forwards in a worker thread, under the governor.
 
-Requests wait in a queue on the event loop. The batcher takes the first one, waits ``batch_window_ms`` for others
-(when more than one connection is open), and runs up to ``max_batch`` of them, whatever their steps, in one forward
-on a single worker thread, so the event loop keeps answering metadata, pings and control messages while a forward
-runs; requests that arrive during a forward form the next batch. A batch of rows at different steps carries each
-row's step (:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
+Requests wait in a queue on the event loop. The batcher takes the first one and those queued behind it, waits up
+to ``batch_window_ms`` for others until it has one from every open connection (with one connection open it does
+not wait), and runs up to ``max_batch`` of them, whatever their steps, in one forward on a single worker thread,
+so the event loop keeps answering metadata, pings and control messages while a forward runs; requests that
+arrive during a forward form the next batch. A batch of rows at different steps carries each row's step
+(:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
 (:attr:`~eventsae.sites.ForwardInfo.row_steps`).
 
 Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
@@ -144,11 +145,7 @@ class Engine:
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
-            batch = [await self.queue.get()]
-            if self.window > 0 and self.queue.empty() and self.peers() > 1:
-                await asyncio.sleep(self.window)
-            while len(batch) < self.max_batch and not self.queue.empty():
-                batch.append(self.queue.get_nowait())
+            batch = await self._gather(await self.queue.get())
             jobs = [j for j in batch if not j.expired]  # one forward, whatever the rows' steps
             if not jobs:
                 continue
@@ -165,6 +162,22 @@ class Engine:
             for j, r in zip(jobs, results):
                 if not j.future.done():
                     j.future.set_result(r)
+
+    async def _gather(self, first: Job) -> list[Job]:
+        """``first`` and the requests that join it: those queued, then those that come within the window, until
+        the batch has ``max_batch`` requests or one from every open connection (with one connection: none waits)."""
+        loop = asyncio.get_running_loop()
+        batch, until = [first], loop.time() + self.window
+        while True:
+            while len(batch) < self.max_batch and not self.queue.empty():
+                batch.append(self.queue.get_nowait())
+            left = until - loop.time()
+            if len(batch) >= min(self.max_batch, self.peers()) or left <= 0:
+                return batch
+            try:
+                batch.append(await asyncio.wait_for(self.queue.get(), left))
+            except TimeoutError:
+                return batch
 
     def forward(self, jobs: list[Job], active: ActiveIntervention, edit: Intervention | None,
                 started: float) -> list[RowResult]:
