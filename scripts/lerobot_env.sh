@@ -46,6 +46,7 @@ python -m pip list --format=freeze --exclude-editable > "$CONSTRAINTS"  # what L
 python scripts/lerobot_pins.py requirements > "$REQS"                     # eventsae's dependencies less transformers
 python -m pip install -q -c "$CONSTRAINTS" -r "$REQS" pytest pytest-timeout hypothesis
 python -m pip install -q --no-deps -e .
-python -m pip check | python scripts/lerobot_pins.py check  # any broken requirement but the stated override stops here
+# pip check exits 1 on the stated override itself (and pipefail would stop on it): the pins script decides instead
+{ python -m pip check || true; } | python scripts/lerobot_pins.py check  # any other broken requirement stops here
 python -c "import lerobot.policies.smolvla.modeling_smolvla, lerobot.policies.pi0.modeling_pi0, lerobot.policies.pi05.modeling_pi05, eventsae.policies.lerobot.adapter" \
   && echo "LeRobot environment ready: $VENV (transformers $(python -c 'import transformers; print(transformers.__version__)'), LeRobot's pin)"
