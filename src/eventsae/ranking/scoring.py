@@ -73,7 +73,14 @@ from pydantic import Field
 from eventsae import rundir
 from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, markdown_table
 from eventsae.layout import RunLayout
-from eventsae.ranking import DEFAULT_K, RANKING_TITLES, RANKINGS, RankOptions  # noqa: F401 (re-exported)
+from eventsae.ranking import (  # noqa: F401 (re-exported)
+    DEFAULT_K,
+    RANKING_TITLES,
+    RANKINGS,
+    RankOptions,
+    random_alive,
+    ranking_defs,
+)
 from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.ranking.stability import split_half_stability, top_k
 from eventsae.rundir import RunDirError
@@ -474,15 +481,6 @@ def reference_scores(z: np.ndarray, episode_start: dict[int, int], episode_lengt
 # Rankings
 
 
-def random_alive(alive: np.ndarray, exclude, k: int, seed: int) -> list[int]:
-    """k features drawn uniformly without replacement from alive features not in ``exclude``."""
-    pool = np.setdiff1d(np.flatnonzero(alive), np.asarray(sorted(set(int(f) for f in exclude)), dtype=np.int64))
-    if pool.size < k:
-        raise ValueError(f"only {pool.size} alive features remain after excluding the informed rankings; need {k}")
-    rng = np.random.default_rng(seed)
-    return [int(f) for f in rng.choice(pool, size=k, replace=False)]
-
-
 def matched_random(R_task: np.ndarray, rate: np.ndarray, alive: np.ndarray, targets, exclude, seed: int,
                    n_nearest: int = 5) -> list[int]:
     """One alive feature per target, matched in code mass and firing rate; drawn at random among the nearest.
@@ -522,11 +520,13 @@ def matched_random(R_task: np.ndarray, rate: np.ndarray, alive: np.ndarray, targ
 
 
 def make_rankings(scores: Scores, k: int, seed: int) -> dict[str, list[int]]:
-    out = {"event_aligned": top_k(scores.R_event, scores.alive, k),
-           "window_mean": top_k(scores.R_window, scores.alive, k),
-           "task_mean": top_k(scores.R_task, scores.alive, k)}
-    out["random_alive"] = random_alive(scores.alive, set().union(*out.values()), k, seed)
-    return out
+    """Every ranking's top-``k`` (the table of :mod:`eventsae.ranking`, in its order): each informed ranking's K
+    alive features of highest score, then each uninformed one's draw, which excludes every informed top-K."""
+    defs = ranking_defs()
+    informed = {d.name: top_k(d.score(scores), scores.alive, k) for d in defs if d.score is not None}
+    exclude = set().union(*informed.values())
+    drawn = {d.name: d.draw(scores, exclude, k, seed) for d in defs if d.draw is not None}
+    return {d.name: informed[d.name] if d.name in informed else drawn[d.name] for d in defs}
 
 
 def overlap_table(rankings: dict[str, list[int]], k: int | None = None) -> pd.DataFrame:
@@ -690,8 +690,13 @@ class RankingResult:
         with np.load(path / "scores.npz") as s:
             arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
             arrays["rate"] = s["rate"] if "rate" in s.files else None
-        return cls(path=path, rankings={k: meta[k] for k in RANKINGS}, k=int(meta["k"]),
+        return cls(path=path, rankings={k: meta[k] for k in RANKINGS if k in meta}, k=int(meta["k"]),
                    clusters=pd.read_parquet(path / "clusters.parquet"), **arrays)
+
+    def scores(self) -> Scores:
+        """The folder's scores as the :class:`Scores` a ranking's score function reads."""
+        return Scores(A=self.A, B=self.B, R_event=self.R_event, R_window=self.R_window, R_task=self.R_task,
+                      alive=self.alive, clusters=self.clusters, rate=self.rate)
 
     def firing_rate(self) -> np.ndarray:
         """[m] each feature's firing rate; raises for rankings written before firing rates were recorded."""

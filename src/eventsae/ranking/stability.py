@@ -14,16 +14,20 @@ for a subset H of episodes
     R_window_H = sum_r n_r^H B_H[r, f] / sum_r n_r^H        (n_r^H: the events of r in H)
     R_task_H = (sum of the codes over H's steps) / (H's steps)
 
-which the tests check against the Appendix D formulas applied to the half's events alone.
-Random-alive is not a function of the data and has no row.
+which the tests check against the Appendix D formulas applied to the half's events alone. Every informed ranking
+of :mod:`eventsae.ranking` has a row: its score function is applied to each half's scores (whose ``rate`` is the
+full recording's). Random-alive (an uninformed draw) is not a function of the data and has no row.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
+
+from eventsae.ranking import INFORMED_RANKINGS, ranking_defs
 
 if TYPE_CHECKING:
     from eventsae.ranking.scoring import PreparedEvents, Scores
@@ -38,13 +42,13 @@ def top_k(scores: np.ndarray, alive: np.ndarray, k: int) -> list[int]:
     return [int(f) for f in cand[order[:k]]]
 
 
-
-STABLE_RANKINGS = ("event_aligned", "window_mean", "task_mean")
+STABLE_RANKINGS = INFORMED_RANKINGS  # the rankings with a stability row (a live view of the informed rankings)
 
 
 def half_scores(scores: Scores, prep: PreparedEvents, episode_sum: np.ndarray, episode_len: np.ndarray,
                 episodes: np.ndarray, half: np.ndarray) -> dict[str, np.ndarray]:
-    """R_event, R_window, R_task [m] of the episodes in ``half`` (bool [E] over ``episodes`` [E]).
+    """Each informed ranking's score [m] of the episodes in ``half`` (bool [E] over ``episodes`` [E]): its score
+    function applied to the half's A, B, R_event, R_window and R_task.
 
     ``episode_sum`` [E, m]: each episode's summed codes; ``episode_len`` [E] its steps.
     """
@@ -68,7 +72,9 @@ def half_scores(scores: Scores, prep: PreparedEvents, episode_sum: np.ndarray, e
     r_event = A[present].mean(axis=0) if present.any() else np.zeros(A.shape[1])
     r_window = (n_r[:, None] * B).sum(axis=0) / n_r.sum() if n_r.sum() > 0 else np.zeros(A.shape[1])
     r_task = episode_sum[half].sum(axis=0) / max(int(episode_len[half].sum()), 1)
-    return {"event_aligned": r_event, "window_mean": r_window, "task_mean": r_task}
+    half_s = dataclasses.replace(scores, A=A, B=B, R_event=r_event, R_window=r_window, R_task=r_task, group_best=None,
+                                 group_mean=None)
+    return {d.name: d.score(half_s) for d in ranking_defs() if d.score is not None}
 
 
 def split_halves(episode_task: np.ndarray, n_splits: int, seed: int) -> list[np.ndarray]:

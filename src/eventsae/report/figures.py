@@ -28,13 +28,12 @@ from typing import cast
 import numpy as np
 import pandas as pd
 
-from eventsae.ranking import split_control
+from eventsae.ranking import RANKING_COLORS, split_control
 from eventsae.report.collect import RunData, SubRun
 from eventsae.report.tables import RANKING_ORDER, RANKING_TITLES
 
 log = logging.getLogger(__name__)
 
-RANKING_COLORS = {"event_aligned": "#c8102e", "window_mean": "#1f6fb4", "task_mean": "#2e8b57", "random_alive": "#7a7a7a"}
 PHASES = ("pre_grasp", "immobilization", "contact", "detach", "post_grasp", "transition")
 PHASE_COLORS = {"pre_grasp": "#4e79a7", "immobilization": "#f28e2b", "contact": "#e15759", "detach": "#76b7b2",
                 "post_grasp": "#59a14f", "transition": "#b07aa1", "": "#d9d9d9"}

@@ -24,7 +24,7 @@ from eventsae.io import format_interval, markdown_table
 from eventsae.ranking import RANKING_TITLES, RANKINGS
 from eventsae.report.collect import RunData, SubRun
 
-RANKING_ORDER = list(RANKING_TITLES)
+RANKING_ORDER = RANKING_TITLES.keys()  # the rankings, then their controls (a live view of the ranking table)
 # the arms whose phase columns (<phase>_rate_<arm>, <phase>_step_<arm>) the two- and three-arm tables carry, titled
 PHASE_ARMS = {"raw": "raw", "hooked": "hooked", "baseline": "baseline", "topk": "top-K", "target": "target",
               "offtarget": "off-target", "ranking": "ranking", "against": "against", "plant": "plant zeroed",

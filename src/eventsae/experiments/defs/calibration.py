@@ -65,7 +65,7 @@ from eventsae.experiments.tables import (
     zero_condition,
 )
 from eventsae.experiments.trials import BASELINE, EngineConfig
-from eventsae.ranking import RANKINGS
+from eventsae.ranking import RANKINGS, ranking_def
 from eventsae.ranking.scoring import RankingResult
 
 CRITERIA = {
@@ -104,20 +104,21 @@ def feature_ranks(rk: RankingResult, f: int) -> dict[str, float]:
     """``rank_<ranking>`` of feature ``f`` in every ranking: its 1-based place among the alive features by that
     ranking's score (ties: lower index first, as top_k), NaN for a dead feature; random-alive (a seeded draw, not a
     score): its place in the draw, else NaN."""
-    scores = {"event_aligned": rk.R_event, "window_mean": rk.R_window, "task_mean": rk.R_task}
+    every = rk.scores()
     alive = np.asarray(rk.alive, bool)
     out: dict[str, float] = {}
     for name in RANKINGS:
-        if name in scores:
+        score = ranking_def(name).score
+        if score is not None:
             if not alive[f]:
                 out[f"rank_{name}"] = np.nan
                 continue
-            s = np.asarray(scores[name], np.float64)
+            s = np.asarray(score(every), np.float64)
             cand = np.flatnonzero(alive)
             ahead = (s[cand] > s[f]) | ((s[cand] == s[f]) & (cand < f))
             out[f"rank_{name}"] = float(1 + int(ahead.sum()))
         else:
-            drawn = list(rk.rankings[name])
+            drawn = list(rk.rankings.get(name, []))
             out[f"rank_{name}"] = float(drawn.index(f) + 1) if f in drawn else np.nan
     return out
 
@@ -202,7 +203,7 @@ def calibration_row(meta: dict, arms: dict[str, dict], n: int, baseline_sr: floa
     for who in ("plant", "decoy"):
         row[f"{who}_feature"], row[f"{who}_cos"] = int(meta[f"{who}_feature"]), float(meta[f"{who}_cos"])
         for name in RANKINGS:
-            row[f"{who}_rank_{name}"] = float(meta[f"{who}_ranks"][f"rank_{name}"])
+            row[f"{who}_rank_{name}"] = float(meta[f"{who}_ranks"].get(f"rank_{name}", np.nan))
     for arm in ARMS:
         a = arms[arm]
         for col in ("sr", "delta_sr"):

@@ -74,7 +74,7 @@ def control_plan(cfg: ZeroOutConfig, rk: RankingResult, ranked: dict[str, list[i
     if not names:
         return [], []
     kk = len(ranked[names[0]])
-    informed = set().union(*(rk.rankings[r][:kk] for r in INFORMED_RANKINGS))
+    informed = set().union(*(rk.rankings[r][:kk] for r in INFORMED_RANKINGS if r in rk.rankings))
     rate = rk.firing_rate()
     reqs, layout = [], []
     for name in names:
