@@ -22,8 +22,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from eventsae.envs.suites import SuiteName
-from eventsae.envs.worlds import WorldName
+from eventsae.envs.worlds import WorldName, WorldSuiteName
 from eventsae.layout import RunLayout
 from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, Seed
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
@@ -41,8 +40,9 @@ class RecordConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     policy: str = "token-vla"
-    world: WorldName = Field(default="metaworld", description="Simulated world: metaworld or libero (eventsae.envs.worlds)")
-    suite: SuiteName = "default"
+    world: WorldName = Field(default="metaworld", description="Simulated world: metaworld, libero, or another of the "
+                                                              "table of eventsae.envs.worlds")
+    suite: WorldSuiteName = "default"
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = Field(10, gt=0, le=MAX_EPISODES_PER_TASK)
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
@@ -60,11 +60,11 @@ class RecordConfig(BaseModel):
     @field_validator("tasks")
     @classmethod
     def _tasks_of_the_suite(cls, v: list[str] | None, info: ValidationInfo) -> list[str] | None:
-        from eventsae.envs.suites import get_suite
+        from eventsae.envs.worlds import suite_tasks as tasks_of
 
         if v is None or "suite" not in info.data:  # a bad suite is reported by itself
             return v
-        suite_tasks = get_suite(info.data["suite"])
+        suite_tasks = tasks_of(info.data["suite"])
         unknown = [t for t in v if t not in suite_tasks]
         if unknown:
             raise ValueError(f"tasks {unknown} are not in suite {info.data['suite']!r} ({', '.join(suite_tasks)})")
@@ -309,8 +309,14 @@ def frame_bytes_bound(cfg: RecordConfig, plan: list[PlannedEpisode]) -> int:
     they take on disk (activations come on top)."""
     from eventsae.envs.suites import task_spec
 
+    def longest(task: str) -> int:
+        try:
+            return task_spec(task).max_steps
+        except ValueError:  # a task of a registered world without a spec here: the cap on any episode
+            return MAX_EPISODE_STEPS
+
     per_step = cfg.image_size * cfg.image_size * 3
-    return sum(per_step * (cfg.max_steps or task_spec(task).max_steps) for _, task, _, _ in plan)
+    return sum(per_step * (cfg.max_steps or longest(task)) for _, task, _, _ in plan)
 
 
 def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[PlannedEpisode]) -> None:
@@ -343,8 +349,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     (:func:`~eventsae.envs.worlds.world_env_factory`, sending the policy's action width and, for a real
     VLA, its evaluation protocol, which is logged and checked before any env is built).
     """
-    from eventsae.envs.suites import get_suite
     from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
+    from eventsae.envs.worlds import suite_tasks as tasks_of
     from eventsae.policies.resolve import open_policy, policy_label
     from eventsae.rollouts import RolloutWriter, rollouts_dir
     from eventsae.rundir import read_json
@@ -353,7 +359,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     torch.set_num_threads(cfg.threads)
     torch.set_flush_denormal(True)
     run_dir = Path(run_dir)
-    suite_tasks = get_suite(cfg.suite)
+    suite_tasks = tasks_of(cfg.suite)
     tasks = cfg.tasks or suite_tasks
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:

@@ -186,6 +186,14 @@ def _site_help(spec) -> str:
     return "Hook site (repeatable): the engine's SAEs, as in the experiments whose trials this one reads."
 
 
+def _world_help() -> str:
+    from eventsae.envs.worlds import WORLDS, get_world
+
+    rows = [f"{w} ({get_world(w).summary})" if get_world(w).summary else w for w in WORLDS]
+    return ("Simulated world: " + " | ".join(rows) + ". A world whose runs are recorded must be the run's; a "
+            "self-contained one (toy) brings its own policy and SAEs.")
+
+
 def _shared_options(spec) -> list[inspect.Parameter]:
     """The options every experiment command has; the engine's defaults are the study's ExperimentSettings'."""
     from eventsae.experiments.registry import study_default
@@ -196,8 +204,7 @@ def _shared_options(spec) -> list[inspect.Parameter]:
     if not spec.needs_engine:
         return head + tail
     engine = [
-        _option("world", str, "metaworld", "--world", help=(
-            "metaworld | libero (the run's recorded world must match) | toy (the engine's built-in test world).")),
+        _option("world", str, "metaworld", "--world", help=_world_help()),
         _option("policy", Optional[str], None, "--policy", help="Policy (default: the one the run recorded with)."),
         _option("tasks", Optional[str], None, "--tasks", help="Comma-separated tasks (default: the recorded ones)."),
         _option("episodes", int, study_default("episodes_per_task"), "--episodes",
@@ -288,7 +295,6 @@ def _config(spec, given: dict, sites: list[str]):
     return build(spec.Config, values, options)
 
 
-WORLDS = ("metaworld", "libero", "toy")
 EXECUTORS = ("local", "ray")
 # the engine options that are fields of the study's ExperimentSettings (which checks them)
 ENGINE_SETTINGS = {"episodes_per_task": "episodes", "seed_base": "seed_base", "batch_size": "batch_size",
@@ -299,6 +305,7 @@ def _check_engine_options(o: dict) -> None:
     """Every engine option's value, checked before the run is read or anything is written."""
     from eventsae.cli.options import build, choice, option_name
     from eventsae.config import ExperimentSettings
+    from eventsae.envs.worlds import WORLDS, world_tasks
 
     choice(o["world"], WORLDS, "--world")
     choice(o["executor"], EXECUTORS, "--executor")
@@ -306,14 +313,7 @@ def _check_engine_options(o: dict) -> None:
           {f: option_name(name) for f, name in ENGINE_SETTINGS.items()})
     tasks = _csv_list(o["tasks"])
     if tasks is not None:
-        if o["world"] == "toy":
-            from eventsae.experiments.toy import TOY_TASKS
-
-            known = sorted(TOY_TASKS)
-        else:
-            from eventsae.envs.worlds import world_tasks
-
-            known = world_tasks(o["world"])
+        known = world_tasks(o["world"])
         unknown = [t for t in tasks if t not in known]
         if unknown or not tasks:
             raise typer.BadParameter(f"{unknown or 'no task'}: not tasks of the {o['world']} world "
@@ -332,24 +332,22 @@ def _check_engine_options(o: dict) -> None:
 def _trial_setting(run: Path, sites: list[str], o: dict):
     """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
     from eventsae.cli.options import build
+    from eventsae.devices import open_policy_on
+    from eventsae.envs.worlds import env_identity, get_world, resolve_ref, spec_protocol, suite_tasks, world_env_factory
     from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
     from eventsae.experiments.executors import LocalExecutor, RayExecutor
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.trials import EngineConfig, group_rows_for
 
     seeds = list(range(o["seed_base"], o["seed_base"] + o["episodes"]))
-    if o["world"] == "toy":
-        from eventsae.experiments.toy import toy_factories
-
-        facts, env_id, policy_id = toy_factories(), "toy", "toy"
-        task_list = _csv_list(o["tasks"]) or ["reach-right"]
-        saes = {s: "toy-signed-basis" for s in sites}
+    world = get_world(o["world"])
+    if world.kit is not None:  # a self-contained world: its own policy and SAEs, no recorded activations
+        kit = resolve_ref(world.kit)()
+        facts, env_id, policy_id = kit.factories, env_identity(world.name, 0), kit.policy
+        task_list = _csv_list(o["tasks"]) or kit.tasks
+        saes = {s: kit.sae for s in sites}
         variations = None
-    elif o["world"] in ("metaworld", "libero"):
-        from eventsae.devices import open_policy_on
-        from eventsae.envs.suites import get_suite
-        from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
-
+    else:
         rec = recorded_config(run)
         recorded_world = rec.get("world", "metaworld") if rec else o["world"]
         if recorded_world != o["world"]:
@@ -362,11 +360,9 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
                  "policy_factory": functools.partial(open_policy_on, pol, o.get("device")),
                  "sae_factory": functools.partial(load_site_sae, str(run))}
         env_id, policy_id = env_identity(o["world"], size), str(pol)
-        task_list = _csv_list(o["tasks"]) or rec.get("tasks") or get_suite(rec.get("suite", "default"))
+        task_list = _csv_list(o["tasks"]) or rec.get("tasks") or suite_tasks(rec.get("suite", "default"))
         saes = {s: sae_identity(run, s) for s in sites}
         variations = evaluation_variations(seeds)
-    else:
-        raise typer.BadParameter(f"must be one of {', '.join(WORLDS)}, got {o['world']!r}", param_hint=["--world"])
     engine = build(EngineConfig, {"env": env_id, "policy": policy_id, "saes": saes, "tasks": list(task_list),
                                   "seeds": seeds, "variations": variations, "max_steps": o["max_steps"],
                                   "batch_size": o["batch_size"],

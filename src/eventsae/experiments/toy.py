@@ -52,16 +52,19 @@ class ToyObservation:
 class ToyEnv:
     """Vectorised point-robot reaching; see the module docstring."""
 
+    action_dim = 4  # (dx, dy, dz, gripper)
+    state_dim = 6  # end effector and goal positions (get_states)
+
     def __init__(self, task: str, n: int, *, max_steps: int = 30, speed: float = 0.05, radius: float = 0.04,
-                 noise: float = 0.003, step_delay: float = 0.0):
+                 noise: float = 0.003, step_delay: float = 0.0, image_size: int = 8):
         if task not in TOY_TASKS:
             raise ValueError(f"unknown toy task {task!r}; tasks: {sorted(TOY_TASKS)}")
-        self.task, self.n, self.max_steps = task, int(n), int(max_steps)
+        self.task, self.n, self.max_steps, self.image_size = task, int(n), int(max_steps), int(image_size)
         self.speed, self.radius, self.noise, self.step_delay = speed, radius, noise, step_delay
         self._rngs: list[np.random.Generator] = []
 
     def _obs(self) -> ToyObservation:
-        img = np.zeros((self.n, 8, 8, 3), np.uint8)
+        img = np.zeros((self.n, self.image_size, self.image_size, 3), np.uint8)
         return ToyObservation(
             image=img,
             proprio=np.concatenate([self.ee, self.grip[:, None]], axis=1).astype(np.float32),
@@ -90,6 +93,13 @@ class ToyEnv:
         self.success = np.zeros(self.n, bool)
         self.t = 0
         return self._obs()
+
+    def get_states(self) -> np.ndarray:
+        """float64 [n, 6]: each env's end effector and goal."""
+        return np.concatenate([self.ee, self.goal], axis=1)
+
+    def close(self) -> None:
+        pass
 
     def step(self, actions, active=None) -> ToyObservation:
         """``active`` (bool [n], optional): only these envs move (the others hold still)."""
@@ -195,7 +205,7 @@ class ToyPolicy:
                            batch_slots=np.arange(self._n) if self._slots is None else self._slots)
 
     # Runner protocol
-    def reset(self, n: int) -> None:
+    def reset(self, n: int, seeds=None) -> None:
         self._n, self._t = int(n), 0
 
     def embed(self, obs) -> torch.Tensor:
@@ -264,7 +274,7 @@ def toy_sae(site: str = "backbone.blocks.0.hook_resid_post") -> ToySAE:
 
 __all__ = ["ToyEnv", "ToyObservation", "ToyPolicy", "ToySAE", "make_toy_env", "make_toy_policy", "signed_basis", "toy_sae",
            "TOY_D", "TOY_TASKS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y",
-           "TOY_SITE", "toy_engine", "toy_factories"]
+           "TOY_SITE", "toy_engine", "toy_factories", "toy_kit"]
 
 
 TOY_SITE = "backbone.blocks.0.hook_resid_post"
@@ -284,3 +294,10 @@ def toy_factories(step_delay: float = 0.0) -> dict:
 
     env = functools.partial(make_toy_env, step_delay=step_delay) if step_delay else make_toy_env
     return {"env_factory": env, "policy_factory": make_toy_policy, "sae_factory": toy_sae}
+
+
+def toy_kit():
+    """The toy world's own policy and SAE (its row in :mod:`eventsae.envs.worlds`): ``evaluate --world toy``."""
+    from eventsae.envs.worlds import WorldKit
+
+    return WorldKit(factories=toy_factories(), policy="toy", sae="toy-signed-basis", tasks=["reach-right"])
