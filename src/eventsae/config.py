@@ -9,6 +9,7 @@ check names against the rankings and token sets when a config is read.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -18,8 +19,53 @@ from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK,
 from eventsae.ranking import RankOptions
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
-EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep", "target_offtarget", "joint_dropout",
-               "steering", "hook_sites", "probes", "gallery")
+BUILTIN_EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep",
+                       "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes", "gallery")
+_ADDED_EXPERIMENTS: list[str] = []  # experiments registered from outside the package, in registration order
+
+
+class _ExperimentNames(Sequence[str]):
+    """The experiments' names in running order: the built-in ones, then those registered from outside the package
+    (:func:`eventsae.experiments.registry.register_experiment`); a live view."""
+
+    def _names(self) -> tuple[str, ...]:
+        return BUILTIN_EXPERIMENTS + tuple(_ADDED_EXPERIMENTS)
+
+    def __getitem__(self, i):  # pyright: ignore[reportIncompatibleMethodOverride]
+        return self._names()[i]
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names()
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Sequence) and tuple(self) == tuple(other)
+
+    def __hash__(self) -> int:
+        return hash(self._names())
+
+    def __repr__(self) -> str:
+        return repr(self._names())
+
+
+EXPERIMENTS: Sequence[str] = _ExperimentNames()
+
+
+def add_experiment_name(name: str) -> None:
+    """List experiment ``name`` after the others (the registry calls this for an experiment of another package)."""
+    if name not in EXPERIMENTS:
+        _ADDED_EXPERIMENTS.append(name)
+
+
+def remove_experiment_name(name: str) -> None:
+    """Take a name :func:`add_experiment_name` listed off the list again (built-in names stay)."""
+    if name in _ADDED_EXPERIMENTS:
+        _ADDED_EXPERIMENTS.remove(name)
 
 
 def _known_rankings(names: list[str]) -> list[str]:
@@ -312,5 +358,5 @@ class ReportConfig(BaseModel):
     heatmap_sites: list[str] | None = Field(default=None, description="sites with heatmaps (default: each policy's main site)")
 
 
-__all__ = ["EXPERIMENTS", "RankingNames", "InformedRankingNames", "TokenSet", "Seed", "PolicyPlan",
+__all__ = ["EXPERIMENTS", "BUILTIN_EXPERIMENTS", "add_experiment_name", "remove_experiment_name", "RankingNames", "InformedRankingNames", "TokenSet", "Seed", "PolicyPlan",
            "RecordSettings", "RankSettings", "PrimaryContrast", "ExperimentSettings", "StudyConfig", "ReportConfig"]

@@ -75,11 +75,23 @@ def test_an_unknown_experiment_is_a_one_line_usage_error_naming_the_experiments(
         get_experiment("bogus")
 
 
-def test_only_listed_experiments_register():
+def test_an_experiment_of_another_package_is_listed_after_the_built_in_ones():
+    from eventsae.config import BUILTIN_EXPERIMENTS
+    from eventsae.experiments.registry import unregister_experiment
+
     spec = get_experiment("zero_out")
-    with pytest.raises(ExperimentError, match="not listed"):
-        register_experiment(ExperimentSpec(name="unlisted", title="t", Config=spec.Config, study=spec.study,
+    other = ExperimentSpec(name="unlisted", title="t", Config=spec.Config, study=spec.study, enabled=spec.enabled)
+    try:
+        assert register_experiment(other) is other
+        assert list(EXPERIMENTS) == [*BUILTIN_EXPERIMENTS, "unlisted"] and get_experiment("unlisted") is other
+    finally:
+        unregister_experiment("unlisted")
+    assert list(EXPERIMENTS) == list(BUILTIN_EXPERIMENTS)
+    with pytest.raises(ExperimentError, match="without '__'"):
+        register_experiment(ExperimentSpec(name="a__b", title="t", Config=spec.Config, study=spec.study,
                                            enabled=spec.enabled))
+    with pytest.raises(ExperimentError, match="built-in"):
+        unregister_experiment("zero_out")
     assert register_experiment(spec) is spec  # re-registering the same spec is harmless
 
 

@@ -333,11 +333,12 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
     from eventsae.cli.options import build
     from eventsae.devices import open_policy_on
-    from eventsae.envs.worlds import env_identity, get_world, resolve_ref, spec_protocol, suite_tasks, world_env_factory
+    from eventsae.envs.worlds import env_identity, get_world, spec_protocol, suite_tasks, world_env_factory
     from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
     from eventsae.experiments.executors import LocalExecutor, RayExecutor
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.trials import EngineConfig, group_rows_for
+    from eventsae.refs import resolve_ref
 
     seeds = list(range(o["seed_base"], o["seed_base"] + o["episodes"]))
     world = get_world(o["world"])

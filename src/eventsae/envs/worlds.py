@@ -26,31 +26,20 @@ LIBERO fine-tune without its centre crop) and builds envs that apply it where th
 from __future__ import annotations
 
 import functools
-import importlib
 import logging
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Annotated, Any, Callable
+from typing import TYPE_CHECKING, Annotated, Callable
 
 from pydantic import AfterValidator
 
 from eventsae.protocols import RolloutEnvFactory
+from eventsae.refs import Ref, resolve_ref
 
 if TYPE_CHECKING:
     from eventsae.envs.libero_protocol import EvalProtocol
 
 log = logging.getLogger(__name__)
-
-Ref = Any  # a callable, or "module:attribute" naming one (imported on first use)
-
-
-def resolve_ref(ref: Ref) -> Any:
-    """The object a :data:`Ref` names: ``"pkg.mod:name"`` is imported on use, anything else is itself."""
-    if isinstance(ref, str):
-        module, _, attr = ref.partition(":")
-        return getattr(importlib.import_module(module), attr)
-    return ref
-
 
 @dataclass(frozen=True)
 class WorldKit:
@@ -324,6 +313,6 @@ def policy_action_dim(policy, world: str | None = None) -> int | None:
 
 
 __all__ = ["WORLDS", "DEFAULT_WORLD", "World", "WorldKit", "WorldName", "WorldSuiteName", "register_world", "unregister_world", "get_world",
-           "resolve_ref", "known_world", "known_world_suite", "world_suites", "suite_tasks", "suite_world",
+           "known_world", "known_world_suite", "world_suites", "suite_tasks", "suite_world",
            "check_suite_world", "world_tasks", "task_world", "world_env_factory", "env_identity",
            "policy_action_dim", "policy_protocol", "spec_protocol"]

@@ -4,8 +4,12 @@ Each experiment is a module ``eventsae.experiments.defs.<name>`` that registers 
 :func:`register_experiment`: its typed ``Config``, how it plans trials in a run (``plan``), turns the trial database
 into tables (``tables``), draws its figure (``figure``), runs inside the study (``study``: the Config from the
 study's settings) and from ``eventsae evaluate <name>`` (``cli``: the Config from the command's options, which are
-generated from the Config's fields). :func:`get_experiment` imports the module on first use, so importing this
-registry (as the study and the CLI do) stays cheap.
+generated from the Config's fields) and shows in the report (``report``: its :class:`ReportSection` rows, each
+with its title, tables, figures and the hint shown when it did not run). :func:`get_experiment` imports the module
+on first use, so importing this registry (as the study and the CLI do) stays cheap.
+
+An experiment of another package registers its spec the same way (from its own module); its name is then listed
+after the built-in ones (:data:`EXPERIMENTS`), and the CLI, the study and the report take it up.
 """
 
 from __future__ import annotations
@@ -18,7 +22,17 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 from pydantic import BaseModel
 
 # the experiments' names and the field types their Configs share live with the study's config
-from eventsae.config import EXPERIMENTS, InformedRankingNames, RankingNames, Seed, TokenSet
+from eventsae.config import (
+    BUILTIN_EXPERIMENTS,
+    EXPERIMENTS,
+    InformedRankingNames,
+    RankingNames,
+    Seed,
+    TokenSet,
+    add_experiment_name,
+    remove_experiment_name,
+)
+from eventsae.refs import Ref
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -48,6 +62,31 @@ class ExperimentPlan:
 
 
 @dataclass(frozen=True)
+class ReportSection:
+    """One section of the report that an experiment fills (:func:`eventsae.report.build.build_sections`).
+
+    ``id`` and ``title``: the section's anchor and heading; ``order``: where it stands among the report's sections
+    (the built-in ones: 0 summary, 10 calibration, 20 fidelity, 30 events, 40 heatmaps, 50 ranking overlap, 60
+    zero-out, ..., 140 gallery, 1000 timings; ties keep registration order). ``tables``: (table id, builder) pairs,
+    a builder ``(run: RunData) -> ReportTable | None`` (a function or its ``"module:name"``; see
+    :mod:`eventsae.report.tables`); ``figures``: builders ``(run) -> ReportFigure | list | None``; ``notes``:
+    ``(run) -> list[str]``; ``not_run``: the hint when the section is empty and no sub-run recorded why (the reasons
+    recorded for the experiments in ``skips``, default the spec's own name, come first); ``explain``: ``(run) ->
+    str``, a note that replaces both when it says something.
+    """
+
+    id: str
+    title: str
+    order: float
+    tables: Sequence[tuple[str, Ref]] = ()
+    figures: Sequence[Ref] = ()
+    not_run: str = ""
+    notes: Ref | None = None
+    skips: Sequence[str] = ()
+    explain: Ref | None = None
+
+
+@dataclass(frozen=True)
 class ExperimentSpec:
     """One experiment: what it is configured by, how it plans, tabulates and runs (see the module docstring).
 
@@ -56,7 +95,8 @@ class ExperimentSpec:
     ``figure(tables, out_dir)``: optional. ``study(ex)``: runs it in the study, returns a one-line result (raises
     :class:`ExperimentSkipped`). ``enabled(settings, policy_plan)``: whether the study's config switches it on.
     ``cli(setting, cfg)``: runs it from ``eventsae evaluate``, returns its tables (default: plan, trials, tables).
-    ``cli_aliases``: field -> extra option names kept from earlier versions of the command.
+    ``cli_aliases``: field -> extra option names kept from earlier versions of the command. ``report``: the
+    :class:`ReportSection` rows it fills.
     """
 
     name: str
@@ -72,19 +112,31 @@ class ExperimentSpec:
     cli: Callable[[TrialSetting, Any], dict[str, pd.DataFrame]] | None = None
     needs_engine: bool = True  # False: `eventsae evaluate` runs it without an engine config (no SAE identities)
     cli_aliases: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    report: Sequence[ReportSection] = ()  # its sections of the report
 
 
 _SPECS: dict[str, ExperimentSpec] = {}
 
 
 def register_experiment(spec: ExperimentSpec) -> ExperimentSpec:
-    """Add ``spec`` under its name, which must be listed in :data:`EXPERIMENTS` (and is its module's name)."""
-    if spec.name not in EXPERIMENTS:
-        raise ExperimentError(f"experiment {spec.name!r} is not listed in eventsae.experiments.registry.EXPERIMENTS")
+    """Add ``spec`` under its name. A built-in experiment is listed in :data:`~eventsae.config.BUILTIN_EXPERIMENTS`
+    (and is its module's name); another name is an experiment of another package, listed after the built-in ones."""
     if spec.name in _SPECS and _SPECS[spec.name] is not spec:
         raise ExperimentError(f"experiment {spec.name!r} is registered twice")
+    if spec.name not in BUILTIN_EXPERIMENTS:
+        if not spec.name.isidentifier() or "__" in spec.name:
+            raise ExperimentError(f"experiment name {spec.name!r}: an identifier without '__' (instance names use it)")
+        add_experiment_name(spec.name)
     _SPECS[spec.name] = spec
     return spec
+
+
+def unregister_experiment(name: str) -> None:
+    """Take an experiment of another package off the registry again (a plugin's or a test's own experiment)."""
+    if name in BUILTIN_EXPERIMENTS:
+        raise ExperimentError(f"{name!r} is a built-in experiment")
+    _SPECS.pop(name, None)
+    remove_experiment_name(name)
 
 
 def get_experiment(name: str) -> ExperimentSpec:
@@ -113,4 +165,4 @@ def study_default(name: str):
 
 
 __all__ = ["RankingNames", "InformedRankingNames", "TokenSet", "Seed", "EXPERIMENTS", "ExperimentError", "ExperimentSkipped",
-           "ExperimentPlan", "ExperimentSpec", "register_experiment", "get_experiment", "experiment_kind", "study_default"]
+           "ExperimentPlan", "ExperimentSpec", "ReportSection", "register_experiment", "unregister_experiment", "get_experiment", "experiment_kind", "study_default"]

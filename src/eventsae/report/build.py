@@ -22,11 +22,13 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import cast
+from typing import Sequence, cast
 
 from eventsae import __version__, rundir
 from eventsae.config import ReportConfig
+from eventsae.experiments.registry import ReportSection
 from eventsae.layout import RunLayout
+from eventsae.refs import resolve_ref
 from eventsae.report import figures as F
 from eventsae.report import tables as T
 from eventsae.report.collect import RunData
@@ -39,7 +41,7 @@ def report_dir(run_dir: Path) -> Path:
     return RunLayout(run_dir).report
 
 
-def _reasons(run: RunData, experiments: list[str], stage_hint: str) -> str:
+def _reasons(run: RunData, experiments: Sequence[str], stage_hint: str) -> str:
     """Why a section is empty: recorded skip reasons, else which stage to run."""
     notes = []
     for sub in run.subruns:
@@ -50,93 +52,95 @@ def _reasons(run: RunData, experiments: list[str], stage_hint: str) -> str:
     return "; ".join(notes) if notes else stage_hint
 
 
-def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
-    tabs = {name: fn(run) for name, fn in T.BUILDERS.items()}
-    family = T.holm_adjust(tabs)
-    for tab in tabs.values():
-        if tab is not None and "detectable_drop" in tab.data.columns:
-            tab.caption += " " + T.POWER_CAPTION
-    figs_heat, figs_space, figs_bundle, figs_pair = [], [], [], []
-    gallery_notes = []
+_T = "eventsae.report.tables:"
+# The report's own sections, around those of the experiments (each experiment's spec carries its sections:
+# eventsae.experiments.registry.ReportSection); their figures are drawn in _own_figures.
+OWN_SECTIONS = (
+    ReportSection("summary", "Headline numbers", 0, tables=(("primary_contrast", _T + "primary_contrast_table"),),
+                  not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
+    ReportSection("events", "Keyframes and event clusters", 30, tables=(("event_stats", _T + "event_stats_table"),),
+                  not_run="no keyframes or event clusters (eventsae keyframes, eventsae events)"),
+    ReportSection("heatmaps", "Event-feature heatmaps", 40, not_run="no rankings (eventsae rank)"),
+    ReportSection("overlap", "Ranking overlap", 50, tables=(("ranking_overlap", _T + "overlap_table"),
+                                                             ("ranking_stability", _T + "stability_table")),
+                  not_run="no rankings (eventsae rank)"),
+    ReportSection("timings", "Wall time per stage", 1000, tables=(("timings", _T + "timings_table"),),
+                  not_run="no timings (the run was not made by eventsae demo)"),
+)
+
+
+def report_sections() -> list[tuple[ReportSection, str | None]]:
+    """Every section of the report in order, each with the experiment whose spec carries it (None: the report's
+    own)."""
+    from eventsae.experiments.registry import EXPERIMENTS, get_experiment
+
+    rows: list[tuple[ReportSection, str | None]] = [(sec, None) for sec in OWN_SECTIONS]
+    rows += [(sec, name) for name in EXPERIMENTS for sec in get_experiment(name).report]
+    ids = [sec.id for sec, _ in rows]
+    if len(ids) != len(set(ids)):
+        raise RuntimeError(f"duplicate section ids in the report: {ids}")
+    return sorted(rows, key=lambda row: row[0].order)
+
+
+def _own_figures(run: RunData, cfg: ReportConfig) -> dict[str, list]:
+    """The figures of the report's own sections: the heatmaps, the cluster space and the bundles."""
+    heat, space, bundle = [], [], []
     for sub in run.subruns:
         sites = cfg.heatmap_sites or ([sub.primary_site] if sub.primary_site else sub.ranked_sites()[:1])
         for site in sites:
             if site in sub.ranked_sites():
                 f = F.heatmap_figure(sub, site)
                 if f:
-                    figs_heat.append(f)
+                    heat.append(f)
         if (f := F.cluster_space_figure(sub)):
-            figs_space.append(f)
+            space.append(f)
         if (f := F.bundles_figure(sub, cfg.bundle_rows)):
-            figs_bundle.append(f)
-        if (f := F.paired_frames_figure(sub)):
-            figs_pair.append(f)
-        else:
-            g = rundir.read_json(sub.experiment_dir("gallery") / "gallery.json") if (sub.experiment_dir("gallery") / "gallery.json").exists() else None
-            if g and g.get("note"):
-                gallery_notes.append(f"{sub.label}: {g['note']}")
+            bundle.append(f)
+    return {"heatmaps": heat, "events": space + bundle}
+
+
+def _figures(run: RunData, refs: Sequence) -> list:
+    out = []
+    for ref in refs:
+        got = resolve_ref(ref)(run)
+        out += [f for f in got if f] if isinstance(got, list) else [got] if got else []
+    return out
+
+
+def _section(run: RunData, sec: ReportSection, owner: str | None, tabs: dict, own_figs: dict) -> Section:
+    """One section of the page from its row: its tables (of ``tabs``), figures, notes and the hint when empty."""
+    tables = [cast(T.ReportTable, tabs[tid]) for tid, _ in sec.tables if tabs.get(tid) is not None]
+    explained = resolve_ref(sec.explain)(run) if sec.explain is not None else ""
+    skips = list(sec.skips) or ([owner] if owner else [])
+    not_run = explained or (_reasons(run, skips, sec.not_run) if skips else sec.not_run)
+    return Section(sec.id, sec.title, tables=tables, figures=own_figs.get(sec.id, []) + _figures(run, sec.figures),
+                   notes=resolve_ref(sec.notes)(run) if sec.notes is not None else [], not_run=not_run)
+
+
+def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
+    rows = report_sections()
+    tabs: dict[str, T.ReportTable | None] = {}
+    for sec, _ in rows:
+        for tid, ref in sec.tables:
+            if tid not in tabs:
+                tabs[tid] = resolve_ref(ref)(run)
+    family = T.holm_adjust(tabs)
+    for tab in tabs.values():
+        if tab is not None and "detectable_drop" in tab.data.columns:
+            tab.caption += " " + T.POWER_CAPTION
+    own_figs = _own_figures(run, cfg)
+    secs = [_section(run, sec, owner, tabs, own_figs) for sec, owner in rows]
     heads = T.headline(run, tabs)
     has_head = any(h.get("raw_sr") or h["zero_out"] or h.get("primary") for h in heads)
-    t = lambda name: [cast(T.ReportTable, tabs[name])] if tabs.get(name) is not None else []  # noqa: E731
-    secs = [
-        Section("summary", "Headline numbers",
-                "The primary contrast is the one test declared in the config before any trial ran (two-sided, at its "
-                "declared α); everything else is exploratory. Success rates (SR) carry 95% Wilson intervals and changes "
-                "in SR (ΔSR) paired 95% intervals over the shared episode seeds; p vs baseline is the two-sided "
-                "sign-flip test over seeds, Holm-adjusted within each policy's family of "
-                + (", ".join(f"{k}: {v}" for k, v in family.items()) or "no") + " p-values.",
-                extra_html=headline_html(heads) if has_head else "", tables=t("primary_contrast"),
-                not_run="no closed-loop experiments in this run (eventsae demo --stage experiments)"),
-        Section("calibration", "Calibration against a planted circuit", tables=t("calibration") + t("calibration_criteria"),
-                not_run=_reasons(run, ["calibration"], "no planted policy in this study (eventsae demo --profile control)")),
-        Section("fidelity", "SAE fidelity", tables=t("sae_fidelity"), notes=_site_choice_notes(run),
-                not_run=_reasons(run, ["fidelity"], "no SAEs trained (eventsae sae train)")),
-        Section("events", "Keyframes and event clusters", tables=t("event_stats"), figures=figs_space + figs_bundle,
-                not_run="no keyframes or event clusters (eventsae keyframes, eventsae events)"),
-        Section("heatmaps", "Event-feature heatmaps", figures=figs_heat,
-                not_run="no rankings (eventsae rank)"),
-        Section("overlap", "Ranking overlap", tables=t("ranking_overlap") + t("ranking_stability"), not_run="no rankings (eventsae rank)"),
-        Section("zero-out", "Zero-out per ranking", tables=t("zero_out"), figures=[f for f in [F.delta_vs_size_figure(run)] if f],
-                not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
-        Section("topk", "Per-feature top-K", tables=t("topk"), figures=[f for f in [F.topk_bars_figure(run)] if f],
-                not_run=_reasons(run, ["zero_out"], "no zero-out experiment (eventsae evaluate zero-out)")),
-        Section("alpha", "Dose-response (α sweep)", figures=[f for f in [F.alpha_sweep_figure(run)] if f], tables=t("alpha_sweep"),
-                not_run=_reasons(run, ["alpha_sweep"], "no α sweep (eventsae evaluate alpha-sweep)")),
-        Section("target-offtarget", "Target / off-target", tables=t("target_offtarget"),
-                not_run=_reasons(run, ["target_offtarget"], "no target/off-target probe (eventsae evaluate target-offtarget)")),
-        Section("joint-dropout", "Joint dropout", tables=t("joint_dropout"),
-                not_run=_reasons(run, ["joint_dropout"], "no joint dropout (eventsae evaluate joint-dropout)")),
-        Section("steering", "Decoder steering vs random control", tables=t("steering"),
-                not_run=_reasons(run, ["steering"], "no steering experiment (eventsae evaluate steering)")),
-        Section("probes", "Success-prediction probes", tables=t("probes"),
-                not_run=_reasons(run, ["probes"], "no probes (eventsae evaluate probes)")),
-        Section("hook-sites", "Hook-site comparison", tables=t("hook_sites"), figures=[f for f in [F.hook_sites_figure(run)] if f],
-                not_run=_reasons(run, ["hook_sites"], "no hook-site comparison (eventsae evaluate hook-sites)")),
-        Section("gallery", "Paired rollouts of the strongest features", figures=figs_pair,
-                not_run="; ".join(gallery_notes) or _reasons(run, ["gallery"], "no paired rollouts (eventsae demo --stage experiments)")),
-        Section("timings", "Wall time per stage", tables=t("timings"), not_run="no timings (the run was not made by eventsae demo)"),
-    ]
+    summary = next(s for s in secs if s.id == "summary")
+    summary.lead = (
+        "The primary contrast is the one test declared in the config before any trial ran (two-sided, at its "
+        "declared α); everything else is exploratory. Success rates (SR) carry 95% Wilson intervals and changes "
+        "in SR (ΔSR) paired 95% intervals over the shared episode seeds; p vs baseline is the two-sided "
+        "sign-flip test over seeds, Holm-adjusted within each policy's family of "
+        + (", ".join(f"{k}: {v}" for k, v in family.items()) or "no") + " p-values.")
+    summary.extra_html = headline_html(heads) if has_head else ""
     return secs
-
-
-def _site_choice_notes(run: RunData) -> list[str]:
-    """One line per policy: which site the experiments intervene at, why, and which sites were refused."""
-    notes = []
-    for sub in run.subruns:
-        choice = sub.site_choice
-        if not choice:
-            continue
-        cands = ", ".join(f"{c['site']} {100 * c['hooked_sr']:.1f}%" for c in choice.get("candidates", []))
-        per = choice.get("per_stream") or {}
-        more = [s for s in per.values() if s != choice["site"]]
-        tail = f" Zero-out also runs at each other stream's site: {', '.join(more)}." if more else ""
-        refused = "".join(f" Refused: {s}: {r}." for s, r in (choice.get("refused") or {}).items())
-        secondary = [s for s in choice.get("secondary") or [] if s not in more]
-        sec = f" Secondary sites (fidelity and joint dropout only): {', '.join(secondary)}." if secondary else ""
-        where = choice["site"] or "no site (every site refused)"
-        notes.append(f"{sub.label}: the experiments intervene at {where}, {choice['rule']} (Hooked SR: {cands})."
-                     f"{refused}{tail}{sec}")
-    return notes
 
 
 _BUILDER = ".builder_pid"  # in a report being built: the pid of the process building it
@@ -217,4 +221,4 @@ def build_report(run_dir: Path, cfg: ReportConfig | None = None) -> Path:
     return final / "index.html"
 
 
-__all__ = ["ReportConfig", "build_report", "build_sections", "report_dir"]
+__all__ = ["ReportConfig", "OWN_SECTIONS", "build_report", "build_sections", "report_sections", "report_dir"]

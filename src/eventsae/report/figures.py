@@ -465,5 +465,22 @@ def paired_frames_figure(sub: SubRun, n_frames: int = 6) -> ReportFigure | None:
                    "with the feature zeroed, frames evenly spaced over each rollout.")
 
 
-__all__ = ["ReportFigure", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
+def paired_frames_figures(run: RunData) -> list[ReportFigure]:
+    """The gallery section's figures: each sub-run's paired rollouts."""
+    return [f for f in (paired_frames_figure(sub) for sub in run.subruns) if f]
+
+
+def gallery_notes(run: RunData) -> str:
+    """Why sub-runs without paired rollouts have none, where their gallery says (its ``note``)."""
+    from eventsae import rundir
+
+    notes = []
+    for sub in run.subruns:
+        path = sub.experiment_dir("gallery") / "gallery.json"
+        if not sub.gallery() and path.exists() and (note := rundir.read_json(path).get("note")):
+            notes.append(f"{sub.label}: {note}")
+    return "; ".join(notes)
+
+
+__all__ = ["ReportFigure", "paired_frames_figures", "gallery_notes", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
            "topk_bars_figure", "hook_sites_figure", "paired_frames_figure", "delta_vs_size_figure", "ranking_color"]

@@ -671,14 +671,24 @@ def calibration_criteria_table(run: RunData) -> ReportTable | None:
     return calibration_tables(run)[1]
 
 
-BUILDERS = {
-    "primary_contrast": primary_contrast_table,
-    "calibration": calibration_table, "calibration_criteria": calibration_criteria_table,
-    "sae_fidelity": fidelity_table, "event_stats": event_stats_table, "zero_out": zero_out_table,
-    "ranking_overlap": overlap_table, "ranking_stability": stability_table, "topk": topk_table, "alpha_sweep": alpha_sweep_table,
-    "target_offtarget": target_offtarget_table, "joint_dropout": joint_dropout_table, "steering": steering_table,
-    "probes": probes_table, "hook_sites": hook_sites_table, "timings": timings_table,
-}
+def site_choice_notes(run: RunData) -> list[str]:
+    """One line per policy: which site the experiments intervene at, why, and which sites were refused."""
+    notes = []
+    for sub in run.subruns:
+        choice = sub.site_choice
+        if not choice:
+            continue
+        cands = ", ".join(f"{c['site']} {100 * c['hooked_sr']:.1f}%" for c in choice.get("candidates", []))
+        per = choice.get("per_stream") or {}
+        more = [s for s in per.values() if s != choice["site"]]
+        tail = f" Zero-out also runs at each other stream's site: {', '.join(more)}." if more else ""
+        refused = "".join(f" Refused: {s}: {r}." for s, r in (choice.get("refused") or {}).items())
+        secondary = [s for s in choice.get("secondary") or [] if s not in more]
+        sec = f" Secondary sites (fidelity and joint dropout only): {', '.join(secondary)}." if secondary else ""
+        where = choice["site"] or "no site (every site refused)"
+        notes.append(f"{sub.label}: the experiments intervene at {where}, {choice['rule']} (Hooked SR: {cands})."
+                     f"{refused}{tail}{sec}")
+    return notes
 
 
 def headline(run: RunData, tables: dict[str, ReportTable | None] | None = None) -> list[dict]:
@@ -733,4 +743,4 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "BUILDERS", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]
+__all__ = ["ReportTable", "site_choice_notes", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]

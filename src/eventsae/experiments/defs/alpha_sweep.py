@@ -15,6 +15,7 @@ from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
     RankingNames,
+    ReportSection,
     register_experiment,
     study_default,
 )
@@ -102,4 +103,7 @@ SPEC = register_experiment(ExperimentSpec(
     name="alpha_sweep", title="Soft sweep of α: top-K features scaled by α (fig:ae-libero10-alpha-sweep).",
     Config=AlphaSweepConfig, plan=_plan, tables=tables_alpha_sweep, seeded_tables=True, study=_study,
     figure=lambda tables, out: figure_alpha_sweep(tables["alpha_sweep"], out / "alpha_sweep.png"),
-    table_titles={"alpha_sweep": "Soft sweep of alpha"}, enabled=lambda x, plan: bool(x.alphas)))
+    table_titles={"alpha_sweep": "Soft sweep of alpha"}, enabled=lambda x, plan: bool(x.alphas),
+    report=[ReportSection("alpha", "Dose-response (α sweep)", 80, tables=[("alpha_sweep", "eventsae.report.tables:alpha_sweep_table")],
+                          figures=["eventsae.report.figures:alpha_sweep_figure"],
+                          not_run="no α sweep (eventsae evaluate alpha-sweep)")]))

@@ -48,6 +48,7 @@ from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSkipped,
     ExperimentSpec,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -323,4 +324,8 @@ SPEC = register_experiment(ExperimentSpec(
                   "calibration_criteria": "Calibration: each criterion, then the verdict",
                   "calibration_per_task": "Calibration: each zero-out per task"},
     # on in every study: a policy that is not planted records the reason it was not run (SKIPPED.json)
-    enabled=lambda x, plan: True))
+    enabled=lambda x, plan: True,
+    report=[ReportSection("calibration", "Calibration against a planted circuit", 10,
+                          tables=[("calibration", "eventsae.report.tables:calibration_table"),
+                                  ("calibration_criteria", "eventsae.report.tables:calibration_criteria_table")],
+                          not_run="no planted policy in this study (eventsae demo --profile control)")]))

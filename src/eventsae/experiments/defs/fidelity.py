@@ -18,6 +18,7 @@ from eventsae.experiments.db import TrialDB
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -147,4 +148,6 @@ def _plan(run: Path, cfg: FidelityConfig, engine: EngineConfig) -> ExperimentPla
 SPEC = register_experiment(ExperimentSpec(
     name="fidelity", title="SAE fidelity: FVE, alive %, L0, raw and hooked SR per site (tab:setup).",
     Config=FidelityConfig, plan=_plan, tables=tables_fidelity, table_titles={"fidelity": "SAE fidelity (tab:setup)"},
-    study=_study, cli=_cli, enabled=lambda x, plan: x.fidelity))
+    study=_study, cli=_cli, enabled=lambda x, plan: x.fidelity,
+    report=[ReportSection("fidelity", "SAE fidelity", 20, tables=[("sae_fidelity", "eventsae.report.tables:fidelity_table")],
+                          notes="eventsae.report.tables:site_choice_notes", not_run="no SAEs trained (eventsae sae train)")]))

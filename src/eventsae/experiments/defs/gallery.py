@@ -8,7 +8,7 @@ from __future__ import annotations
 import pandas as pd
 
 from eventsae import rundir
-from eventsae.experiments.registry import ExperimentSpec, register_experiment
+from eventsae.experiments.registry import ExperimentSpec, ReportSection, register_experiment
 from eventsae.experiments.run import TrialSetting
 from eventsae.report.gallery import GalleryConfig, build_gallery
 
@@ -29,4 +29,7 @@ SPEC = register_experiment(ExperimentSpec(
     name="gallery",
     title="Paired baseline / zero-out replays of the strongest features (reads the zero-out experiment).",
     Config=GalleryConfig, study=_study, cli=_cli, table_titles={"gallery": "Paired rollouts (frames in the folder)"},
-    enabled=lambda x, plan: x.zero_out and x.gallery_features > 0))
+    enabled=lambda x, plan: x.zero_out and x.gallery_features > 0,
+    report=[ReportSection("gallery", "Paired rollouts of the strongest features", 140,
+                          figures=["eventsae.report.figures:paired_frames_figures"], explain="eventsae.report.figures:gallery_notes",
+                          not_run="no paired rollouts (eventsae demo --stage experiments)")]))

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
-from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, TokenSet, register_experiment
+from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, ReportSection, TokenSet, register_experiment
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
     arm_phase_columns,
@@ -109,4 +109,7 @@ SPEC = register_experiment(ExperimentSpec(
     figure=lambda tables, out: figure_hook_sites(tables["hook_sites_per_rank"], tables["hook_sites"],
                                                  out / "hook_sites.png"),
     table_titles={"hook_sites": "Hook-site comparison", "hook_sites_per_rank": "Hook-site comparison per rank"},
-    enabled=lambda x, plan: x.hook_sites and len(plan.hook_sites) == 2))
+    enabled=lambda x, plan: x.hook_sites and len(plan.hook_sites) == 2,
+    report=[ReportSection("hook-sites", "Hook-site comparison", 130, tables=[("hook_sites", "eventsae.report.tables:hook_sites_table")],
+                          figures=["eventsae.report.figures:hook_sites_figure"],
+                          not_run="no hook-site comparison (eventsae evaluate hook-sites)")]))

@@ -28,6 +28,7 @@ from eventsae.experiments.db import TrialDB
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -151,4 +152,6 @@ SPEC = register_experiment(ExperimentSpec(
     Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
     table_titles={"joint_dropout": "Joint dropout of random active features"},
     cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_fractions": ("--dose",)},
-    enabled=lambda x, plan: bool(x.joint_dropout_seeds)))
+    enabled=lambda x, plan: bool(x.joint_dropout_seeds),
+    report=[ReportSection("joint-dropout", "Joint dropout", 100, tables=[("joint_dropout", "eventsae.report.tables:joint_dropout_table")],
+                          not_run="no joint dropout (eventsae evaluate joint-dropout)")]))

@@ -14,6 +14,7 @@ from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentSkipped,
     ExperimentSpec,
+    ReportSection,
     Seed,
     register_experiment,
     study_default,
@@ -111,4 +112,6 @@ def _cli(setting: TrialSetting, cfg: ProbesConfig) -> dict[str, pd.DataFrame]:
 SPEC = register_experiment(ExperimentSpec(
     name="probes",
     title="Success-prediction probes: SAE codes vs raw hidden states, no trials (tab:predictive-fidelity).",
-    Config=ProbesConfig, study=_study, cli=_cli, needs_engine=False, enabled=lambda x, plan: x.probes))
+    Config=ProbesConfig, study=_study, cli=_cli, needs_engine=False, enabled=lambda x, plan: x.probes,
+    report=[ReportSection("probes", "Success-prediction probes", 120, tables=[("probes", "eventsae.report.tables:probes_table")],
+                          not_run="no probes (eventsae evaluate probes)")]))

@@ -15,6 +15,7 @@ from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
     ExperimentSpec,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -121,4 +122,7 @@ SPEC = register_experiment(ExperimentSpec(
     name="steering",
     title="Decoder-vector steering against a random unit vector of the same α (tab:dvec-random-control).",
     Config=SteeringConfig, plan=_plan, tables=tables_steering, seeded_tables=True, study=_study,
-    table_titles={"steering": "Decoder-vector steering vs random control"}, enabled=lambda x, plan: x.steering))
+    table_titles={"steering": "Decoder-vector steering vs random control"}, enabled=lambda x, plan: x.steering,
+    report=[ReportSection("steering", "Decoder steering vs random control", 110,
+                          tables=[("steering", "eventsae.report.tables:steering_table")],
+                          not_run="no steering experiment (eventsae evaluate steering)")]))

@@ -16,6 +16,7 @@ from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSkipped,
     ExperimentSpec,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -118,4 +119,7 @@ SPEC = register_experiment(ExperimentSpec(
     Config=TargetOffTargetConfig, plan=_plan, tables=tables_target_offtarget, study=_study,
     table_titles={"target_offtarget": "Target / off-target zero-out",
                   "target_offtarget_per_cluster": "Target / off-target per cluster"},
-    enabled=lambda x, plan: x.target_offtarget_clusters_per_task > 0))
+    enabled=lambda x, plan: x.target_offtarget_clusters_per_task > 0,
+    report=[ReportSection("target-offtarget", "Target / off-target", 90,
+                          tables=[("target_offtarget", "eventsae.report.tables:target_offtarget_table")],
+                          not_run="no target/off-target probe (eventsae evaluate target-offtarget)")]))

@@ -24,6 +24,7 @@ from eventsae.experiments.registry import (
     ExperimentSpec,
     InformedRankingNames,
     RankingNames,
+    ReportSection,
     Seed,
     TokenSet,
     register_experiment,
@@ -217,4 +218,10 @@ SPEC = register_experiment(ExperimentSpec(
     table_titles={"zero_out_summary": "Zero-out per ranking (tab:causal-results-summary)",
                   "zero_out_per_feature": "Per-feature top-K zero-out (tab:pi05-topk)",
                   "zero_out_controls_per_feature": "Per-feature matched controls of the zero-out"},
-    enabled=lambda x, plan: x.zero_out))
+    enabled=lambda x, plan: x.zero_out,
+    report=[ReportSection("zero-out", "Zero-out per ranking", 60, tables=[("zero_out", "eventsae.report.tables:zero_out_table")],
+                          figures=["eventsae.report.figures:delta_vs_size_figure"],
+                          not_run="no zero-out experiment (eventsae evaluate zero-out)"),
+            ReportSection("topk", "Per-feature top-K", 70, tables=[("topk", "eventsae.report.tables:topk_table")],
+                          figures=["eventsae.report.figures:topk_bars_figure"],
+                          not_run="no zero-out experiment (eventsae evaluate zero-out)")]))
