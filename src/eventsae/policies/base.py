@@ -16,6 +16,10 @@ and a checkpoint is a folder::
     metrics.json       measured success rates (written by ``eventsae policy eval``)
 
 :func:`load_policy` builds the class registered for ``config.json``'s ``policy.kind``.
+
+The same registry holds the adapter families (:data:`FAMILIES`, :func:`register_family`): a ``--policy`` value
+``<family>:<target>`` opens ``load(target)`` of its family (a real VLA's adapter, ``openvla:<folder>``), which only
+has to satisfy :class:`eventsae.protocols.PolicyLike` (:mod:`eventsae.policies.resolve`).
 This module imports no policy: the built-ins register themselves when
 :mod:`eventsae.policies` is imported (which importing this module always does first).
 """
@@ -25,7 +29,8 @@ from __future__ import annotations
 import json
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, ClassVar, Sequence, TypeVar
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Callable, ClassVar, Mapping, Sequence, TypeVar
 
 import numpy as np
 import torch
@@ -36,6 +41,7 @@ from torch import nn
 
 from eventsae.io import atomic_write_bytes, atomic_write_json
 from eventsae.policies.common import StateScaler
+from eventsae.refs import Ref
 from eventsae.sites import STREAM_NAME, ForwardInfo, Site, SiteError, check_site
 
 if TYPE_CHECKING:
@@ -227,6 +233,29 @@ def register_policy(kind: str, *, config: type[PolicyConfig]) -> Callable[[Polic
 
 LAZY_KINDS = {"planted-flow": "eventsae.policies.planted"}
 """Kinds whose module registers them on first use (a saved checkpoint of that kind imports it)."""
+
+
+# --- adapter families: ``--policy <family>:<target>`` opens a policy that is no checkpoint of a kind above ---
+
+_FAMILIES: dict[str, Ref] = {"openvla": "eventsae.policies.openvla:load", "lerobot": "eventsae.policies.lerobot:load",
+                             "planted": "eventsae.policies.planted:load"}
+FAMILIES: Mapping[str, Ref] = MappingProxyType(_FAMILIES)
+"""Policy family prefix -> its ``load(target) -> PolicyLike`` (a function or its ``"module:name"``, imported when
+the prefix is first used): a live read-only view of the families :func:`register_family` adds."""
+
+
+def register_family(prefix: str, load: Ref) -> None:
+    """Let ``--policy <prefix>:<target>`` open ``load(target)`` in every stage (record, sites, evaluate, serve)."""
+    if not prefix.isidentifier():
+        raise PolicyError(f"policy family {prefix!r}: an identifier (it is the text before ':' in --policy)")
+    if prefix in _FAMILIES and _FAMILIES[prefix] != load:
+        raise PolicyError(f"policy family {prefix!r} is registered already")
+    _FAMILIES[prefix] = load
+
+
+def unregister_family(prefix: str) -> None:
+    """Take a family :func:`register_family` added off again (a plugin's or a test's own)."""
+    _FAMILIES.pop(prefix, None)
 
 
 def registered_kinds() -> list[str]:

@@ -14,20 +14,19 @@ its ``--policy`` value here, so a new family reaches all of them at once:
 * anything else: a built-in policy name or a checkpoint folder of a registered kind
   (:func:`eventsae.policies.base.load_policy`).
 
-The family modules are imported only when their prefix is used, so the built-in path imports nothing more.
+The families are rows of the one policy registry (:data:`eventsae.policies.base.FAMILIES`; another package adds
+one with :func:`eventsae.policies.base.register_family`). Their modules are imported only when their prefix is
+used, so the built-in path imports nothing more.
 """
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 import eventsae.policies.base as policy_base
+from eventsae.policies.base import FAMILIES
 from eventsae.protocols import PolicyLike
-
-FAMILIES = {"openvla": "eventsae.policies.openvla", "lerobot": "eventsae.policies.lerobot",
-            "planted": "eventsae.policies.planted"}
-"""Policy family prefix -> the module whose ``load(target)`` opens a policy of that family."""
+from eventsae.refs import resolve_ref
 
 
 def split_policy_spec(spec: str | Path) -> tuple[str | None, str]:
@@ -48,11 +47,11 @@ def open_policy(spec: str | Path) -> PolicyLike:
         # looked up at call time, so that a test's replacement of load_policy is seen here too
         return policy_base.load_policy(target)
     try:
-        module = importlib.import_module(FAMILIES[family])
+        load = resolve_ref(FAMILIES[family])
     except ImportError as exc:
         raise policy_base.PolicyError(f"--policy {spec}: the {family} adapter cannot be imported ({exc}); see "
                                       "docs/real_vlas.md for its install") from exc
-    return module.load(target)
+    return load(target)
 
 
 def policy_label(policy: PolicyLike, spec: str | Path) -> str:
