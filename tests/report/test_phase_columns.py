@@ -5,7 +5,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from eventsae.report.tables import joint_dropout_table, zero_out_table
+from eventsae.experiments.defs.joint_dropout import joint_dropout_table
+from eventsae.report.tables import zero_out_table
 
 
 class FakeSub:

@@ -167,12 +167,12 @@ def markdown(df: pd.DataFrame) -> str:
     return markdown_table(df, floatfmt=None)
 
 
-def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame | None:
+def concat_frames(frames: list[pd.DataFrame]) -> pd.DataFrame | None:
     frames = [f for f in frames if f is not None and len(f)]
     return pd.concat(frames, ignore_index=True) if frames else None
 
 
-def _with_keys(df: pd.DataFrame, **keys) -> pd.DataFrame:
+def with_keys(df: pd.DataFrame, **keys) -> pd.DataFrame:
     df = df.copy()
     for i, (k, v) in enumerate(keys.items()):
         if k in df.columns:
@@ -188,7 +188,7 @@ def _ordered_rankings(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
     return df.sort_values(by=[c for c in by if c in df.columns] + ["_r"], kind="stable").drop(columns="_r").reset_index(drop=True)
 
 
-def _known_phases(df: pd.DataFrame) -> pd.DataFrame:
+def known_phases(df: pd.DataFrame) -> pd.DataFrame:
     """``df`` without the phase columns (rate and mean step) of a phase, or of a phase of one arm
     (``<phase>_rate_<arm>``), whose rate no row has."""
     drop = []
@@ -200,7 +200,7 @@ def _known_phases(df: pd.DataFrame) -> pd.DataFrame:
     return df.drop(columns=drop)
 
 
-def _phase_caption(df: pd.DataFrame) -> str:
+def phase_caption(df: pd.DataFrame) -> str:
     """:data:`PHASE_CAPTION` when ``df`` shows a phase column (of any arm), else ""."""
     return PHASE_CAPTION if any(c in df.columns for c in [*PHASE_COLUMNS, *ARM_PHASE_HEADERS]) else ""
 
@@ -247,13 +247,13 @@ def fidelity_table(run: RunData) -> ReportTable | None:
             rows.append(row)
     if not rows:
         return None
-    data = _known_phases(pd.DataFrame(rows))
+    data = known_phases(pd.DataFrame(rows))
     return ReportTable("sae_fidelity", "SAE fidelity", data, missing=missing, caption=(
         "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
         "row at the inference threshold; alive (batch top-k) = selected by batch top-k on batches of the training "
         "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
-        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + _phase_caption(data)))
+        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + phase_caption(data)))
 
 
 def _dropped_episodes(sub) -> str:
@@ -327,7 +327,7 @@ def _zero_out_frames(run: RunData, table: str, keep: list[str]) -> tuple[list[pd
             if df is None or not len(df):
                 continue
             found = True
-            frames.append(_with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label,
+            frames.append(with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label,
                                      site=_experiment_site(sub, name) or ""))
         if not found:
             missing.append(sub.label)
@@ -341,10 +341,10 @@ def zero_out_table(run: RunData) -> ReportTable | None:
             "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS,
             *[f"{ph}_rate_baseline" for ph in PHASES]]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
-    data = _concat(frames)
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _known_phases(data)
+    data = known_phases(data)
     return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
         "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
@@ -354,7 +354,7 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
         "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
         "action change against the paired baseline; p vs baseline: two-sided sign-flip test over seeds of the per-seed "
-        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + _phase_caption(data)))
+        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + phase_caption(data)))
 
 
 def _per_ranked_site(run: RunData, read) -> tuple[pd.DataFrame | None, list[str]]:
@@ -366,11 +366,11 @@ def _per_ranked_site(run: RunData, read) -> tuple[pd.DataFrame | None, list[str]
         for site in sub.ranked_sites():
             df = read(sub, site)
             if df is not None and len(df):
-                frames.append(_with_keys(df, policy=sub.label, site=site))
+                frames.append(with_keys(df, policy=sub.label, site=site))
                 got = True
         if not got:
             missing.append(sub.label)
-    return _concat(frames), missing
+    return concat_frames(frames), missing
 
 
 def overlap_table(run: RunData) -> ReportTable | None:
@@ -399,14 +399,14 @@ def topk_table(run: RunData) -> ReportTable | None:
     keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
             *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
-    data = _concat(frames)
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _ordered_rankings(_known_phases(data), ["policy", "site"])
+    data = _ordered_rankings(known_phases(data), ["policy", "site"])
     data = data.sort_values(["policy", "site"], kind="stable").reset_index(drop=True)
     return ReportTable("topk", "Per-feature top-K zero-out", data, missing=missing, caption=(
         "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."
-        + _phase_caption(data)))
+        + phase_caption(data)))
 
 
 def alpha_sweep_table(run: RunData) -> ReportTable | None:
@@ -416,15 +416,15 @@ def alpha_sweep_table(run: RunData) -> ReportTable | None:
         if df is None or not len(df):
             missing.append(sub.label)
             continue
-        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "alpha_sweep") or ""))
-    data = _concat(frames)
+        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "alpha_sweep") or ""))
+    data = concat_frames(frames)
     if data is None:
         return None
     data = data.sort_values("alpha", kind="stable")
-    data = _ordered_rankings(_known_phases(data), ["policy", "site"])
+    data = _ordered_rankings(known_phases(data), ["policy", "site"])
     return ReportTable("alpha_sweep", "Soft intervention: α sweep", data, missing=missing, caption=(
         "z'_i = α z_i on each top-K feature in turn; α = 0 is zero-out and α = 1 the identity. SR is the mean over the "
-        "K features; a row's phases pool its K features' trials." + _phase_caption(data)))
+        "K features; a row's phases pool its K features' trials." + phase_caption(data)))
 
 
 def target_offtarget_table(run: RunData) -> ReportTable | None:
@@ -434,38 +434,16 @@ def target_offtarget_table(run: RunData) -> ReportTable | None:
         if df is None or not len(df):
             missing.append(sub.label)
             continue
-        frames.append(_with_keys(df, policy=sub.label, site=_experiment_site(sub, "target_offtarget") or ""))
-    data = _concat(frames)
+        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "target_offtarget") or ""))
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _known_phases(data)
+    data = known_phases(data)
     return ReportTable("target_offtarget", "Target / off-target zero-out", data, missing=missing, caption=(
         "For up to a few event clusters per task, the cluster's highest-scoring feature is zeroed on the task that "
         "selected it (target) and on one other task of the suite (off-target). A task-specific feature lowers target SR "
         "more than off-target SR. The phases are shown for the target and the off-target trials apart."
-        + _phase_caption(data)))
-
-
-def joint_dropout_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("joint_dropout", "joint_dropout")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
-        frames.append(_with_keys(cast(pd.DataFrame, df[cols]), policy=sub.label))
-    data = _concat(frames)
-    if data is None:
-        return None
-    data = _known_phases(data)
-    return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
-        "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
-        "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
-        "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
-        "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
-        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."
-        + _phase_caption(data)))
+        + phase_caption(data)))
 
 
 def steering_table(run: RunData) -> ReportTable | None:
@@ -480,16 +458,16 @@ def steering_table(run: RunData) -> ReportTable | None:
         plan = sub.plan("steering") or {}
         meta = plan.get("meta", {})
         feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
-        frames.append(_with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label, site=meta.get("site", ""),
+        frames.append(with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label, site=meta.get("site", ""),
                                  feature=feat if feat is not None else np.nan, alpha=meta.get("alpha", np.nan)))
-    data = _concat(frames)
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _known_phases(data)
+    data = known_phases(data)
     return ReportTable("steering", "Decoder-vector steering against a random control", data, missing=missing, caption=(
         "x' = x + α d_i for the top event-aligned feature, against a random unit vector with the same update norm. "
         "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."
-        + _phase_caption(data)))
+        + phase_caption(data)))
 
 
 def probes_table(run: RunData) -> ReportTable | None:
@@ -501,8 +479,8 @@ def probes_table(run: RunData) -> ReportTable | None:
             continue
         for site, df in tabs.items():
             if df is not None and len(df):
-                frames.append(_with_keys(df, policy=sub.label, site=site))
-    data = _concat(frames)
+                frames.append(with_keys(df, policy=sub.label, site=site))
+    data = concat_frames(frames)
     if data is None:
         return None
     return ReportTable("probes", "Success-prediction probes", data, missing=missing, caption=(
@@ -518,15 +496,15 @@ def hook_sites_table(run: RunData) -> ReportTable | None:
         if df is None or not len(df):
             missing.append(sub.label)
             continue
-        frames.append(_with_keys(df, policy=sub.label))
-    data = _concat(frames)
+        frames.append(with_keys(df, policy=sub.label))
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _known_phases(data)
+    data = known_phases(data)
     return ReportTable("hook_sites", "Hook-site comparison", data, missing=missing, caption=(
         "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer. The phases are "
         "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."
-        + _phase_caption(data)))
+        + phase_caption(data)))
 
 
 def timings_table(run: RunData) -> ReportTable | None:
@@ -580,7 +558,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         df = sub.table("primary_contrast", "primary_contrast")
         if df is None or not len(df):
             continue
-        frames.append(_with_keys(df, policy=sub.label))
+        frames.append(with_keys(df, policy=sub.label))
         pr = sub.table("primary_contrast", "primary_contrast_pairs")
         if pr is not None and len(pr):
             pairs.append(pr)
@@ -589,10 +567,10 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         pooled = pooled_contrast(pairs, rows, float(rows[0]["alpha"]))
         frames.append(pd.DataFrame([{"policy": f"pooled ({pooled.pop('replicates')} replicates)",
                                      "site": rows[0]["site"], **pooled}]))
-    data = _concat(frames)
+    data = concat_frames(frames)
     if data is None:
         return None
-    data = _known_phases(data)
+    data = known_phases(data)
     return ReportTable("primary_contrast", "Primary contrast (pre-registered)", data, missing=missing, caption=(
         "The one test declared in the study's config before any trial ran: the top-K zero-out of one ranking against "
         "another's at the declared site, ΔSR = mean SR(ranking) − mean SR(against) over the shared seeds with a paired "
@@ -603,7 +581,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
         "episode pair of every replicate in one sign-flip test, the replicate as a block."
         + (" The phases are shown for each arm (its K features' trials pooled); the pooled row has none."
-           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "") + _phase_caption(data)))
+           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "") + phase_caption(data)))
 
 
 CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "site_gate", "K", "n", "baseline_sr", "plant_feature", "plant_cos",
@@ -639,23 +617,23 @@ def calibration_tables(run: RunData) -> tuple[ReportTable | None, ReportTable | 
             if sub.skipped("calibration"):
                 missing.append(f"{sub.label} ({sub.skipped('calibration')})")
             continue
-        rows.append(_with_keys(df, policy=sub.label))
+        rows.append(with_keys(df, policy=sub.label))
         cr = sub.table("calibration", "calibration_criteria")
         if cr is not None and len(cr):
-            cr = _with_keys(cr, policy=sub.label)
+            cr = with_keys(cr, policy=sub.label)
             cr["result"] = ["PASS" if bool(v) else "FAIL" for v in cr["passed"]]
             crits.append(cr.drop(columns=["passed"]))
-    data = _concat(rows)
+    data = concat_frames(rows)
     if data is None:
         return None, None
     # each arm's and the baseline's phase rates after the verdict (how the plant's removal breaks the grasp)
     phase_rates = [c for c in data.columns if any(c.startswith(f"{ph}_rate_") for ph in PHASES)]
-    data = _known_phases(cast(pd.DataFrame, data[[c for c in CALIBRATION_COLUMNS if c in data.columns] + phase_rates]))
+    data = known_phases(cast(pd.DataFrame, data[[c for c in CALIBRATION_COLUMNS if c in data.columns] + phase_rates]))
     data = data.copy()
     data["verdict"] = [str(v).upper() if v == "pass" else "FAIL" + str(v)[4:] for v in data["verdict"]]
     panel = ReportTable("calibration", "Calibration panel: a planted circuit and an inert decoy", data,
-                        missing=missing, caption=CALIBRATION_CAPTION + _phase_caption(data))
-    cdata = _concat(crits)
+                        missing=missing, caption=CALIBRATION_CAPTION + phase_caption(data))
+    cdata = concat_frames(crits)
     detail = None if cdata is None else ReportTable(
         "calibration_criteria", "Calibration: each criterion", cdata, missing=missing, caption=(
             "Each criterion of the calibration panel with what the run measured; overall is PASS only when every "
@@ -743,4 +721,4 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "site_choice_notes", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]
+__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]

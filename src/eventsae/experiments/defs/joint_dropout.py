@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, cast
 
 import numpy as np
 import pandas as pd
@@ -37,6 +37,10 @@ from eventsae.experiments.registry import (
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import finer_columns, paired_outcomes, power_columns, site_rankings, sr_columns
 from eventsae.experiments.trials import Condition, EngineConfig
+
+if TYPE_CHECKING:
+    from eventsae.report.collect import RunData
+    from eventsae.report.tables import ReportTable
 
 
 class JointDropoutConfig(BaseModel):
@@ -147,11 +151,36 @@ def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> Experimen
     return plan_joint_dropout(cfg, engine, {s: site_rankings(run, s).alive for s in cfg.sites})
 
 
+def joint_dropout_table(run: RunData) -> ReportTable | None:
+    """The report's joint-dropout table: every sub-run's rows (the pooled dropout SR columns left out)."""
+    from eventsae.report.tables import ReportTable, concat_frames, known_phases, phase_caption, with_keys
+
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table("joint_dropout", "joint_dropout")
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
+        frames.append(with_keys(cast(pd.DataFrame, df[cols]), policy=sub.label))
+    data = concat_frames(frames)
+    if data is None:
+        return None
+    data = known_phases(data)
+    return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
+        "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
+        "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
+        "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
+        "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
+        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."
+        + phase_caption(data)))
+
+
 SPEC = register_experiment(ExperimentSpec(
     name="joint_dropout", title="Joint dropout of random active features (tab:pg-active-drop16).",
     Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
     table_titles={"joint_dropout": "Joint dropout of random active features"},
     cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_fractions": ("--dose",)},
     enabled=lambda x, plan: bool(x.joint_dropout_seeds),
-    report=[ReportSection("joint-dropout", "Joint dropout", 100, tables=[("joint_dropout", "eventsae.report.tables:joint_dropout_table")],
+    report=[ReportSection("joint-dropout", "Joint dropout", 100, tables=[("joint_dropout", joint_dropout_table)],
                           not_run="no joint dropout (eventsae evaluate joint-dropout)")]))
