@@ -7,6 +7,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -96,6 +97,29 @@ def test_a_ranking_an_experiment_and_a_world_from_outside_run_through_the_cli_an
     assert "Event-aligned ∩ Event − task" in (report / "tables" / "ranking_overlap.md").read_text()
     assert "Toy probe: the toy ranking's top feature zeroed" in tables_md
     assert "Toy probe" in index.read_text()
+
+
+def test_rankings_made_before_a_ranking_was_registered_are_made_again(plugin, tmp_path):
+    from eventsae.ranking import RankingDef, register_ranking, unregister_ranking
+    from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
+    from eventsae.ranking.scoring import RankConfig, missing_outputs, rank
+
+    rng = np.random.default_rng(0)
+    eps = {e: ((rng.random((20, 8)) < 0.3) * rng.gamma(1.0, 0.1, (20, 8))).astype(np.float32) for e in range(4)}
+    write_codes(codes_dir(tmp_path, TOY_SITE, AggregationConfig()), eps)
+    (tmp_path / "events").mkdir()
+    events = pd.DataFrame([(e, "reach-right", 10, "c0", True) for e in range(4)],
+                          columns=["episode", "task", "t", "cluster", "recurring"])
+    events.to_parquet(tmp_path / "events" / "clusters.parquet")
+    out = rank(tmp_path, RankConfig(site=TOY_SITE, k=2, stability_splits=0), progress=False)
+    assert missing_outputs(out) == []
+    register_ranking(RankingDef("task_minus_event", "Task − event", "#000000", score=lambda s: s.R_task - s.R_event))
+    try:
+        assert missing_outputs(out) == ["rankings.json"]  # a ranking of the table that the folder lacks
+        rank(tmp_path, RankConfig(site=TOY_SITE, k=2, stability_splits=0), progress=False)
+        assert len(json.loads((out / "rankings.json").read_text())["task_minus_event"]) == 2
+    finally:
+        unregister_ranking("task_minus_event")
 
 
 def test_the_registries_are_back_to_the_built_in_rows_after_the_plugin_goes():

@@ -12,7 +12,8 @@ def register(app: typer.Typer) -> None:
     def record_cmd(
         run: Path = typer.Option(..., "--run", "-r", help="Run directory."),
         policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
-        world: str = typer.Option("metaworld", help="Simulated world: metaworld or libero (the libero extra)."),
+        world: str = typer.Option("metaworld", help=(
+            "Simulated world: metaworld, libero (the libero extra), or another row of eventsae.envs.worlds.")),
         suite: str = typer.Option("default", help=(
             "Task suite: default or mt10 (metaworld); libero_spatial, libero_object, libero_goal or libero_10 (libero).")),
         tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),

@@ -646,10 +646,19 @@ RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.par
 
 
 def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
-    """The files of a rankings folder that are not there (or empty): a marked-complete folder missing any of them
-    is ranked again rather than skipped."""
+    """The files of a rankings folder that are not there (or empty), and ``rankings.json`` when it lacks a ranking
+    of the table (one registered after the folder was made): a marked-complete folder missing any of them is
+    ranked again rather than skipped."""
     need = list(RANK_OUTPUTS) + (["stability.csv"] if stability_splits > 0 else [])
-    return [n for n in need if not (out / n).is_file() or (out / n).stat().st_size == 0]
+    missing = [n for n in need if not (out / n).is_file() or (out / n).stat().st_size == 0]
+    if "rankings.json" not in missing:
+        try:
+            ranked = rundir.read_json(out / "rankings.json")
+        except (OSError, ValueError, RunDirError):
+            ranked = {}
+        if any(name not in ranked for name in RANKINGS):
+            missing.append("rankings.json")
+    return missing
 
 
 def stability_table(scores: Scores, prep: PreparedEvents, codes: CodesStore, events: pd.DataFrame,
