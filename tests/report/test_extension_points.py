@@ -71,6 +71,8 @@ def test_a_ranking_an_experiment_and_a_world_from_outside_run_through_the_cli_an
     assert not set(top) & set(ranks["random_alive"])  # the draw excludes every informed top-K, the toy one's too
     overlap = pd.read_csv(run / "rankings" / TOY_SITE / "overlap.csv")
     assert "Event-aligned ∩ Event − task" in overlap.columns
+    stability = pd.read_csv(run / "rankings" / TOY_SITE / "stability.csv")  # an informed ranking: a stability row
+    assert list(stability["ranking"]) == ["event_aligned", "window_mean", "task_mean", plugin.TOY_RANKING]
     # the world in evaluate (its kit: the toy policy and SAE), and the toy ranking's top-K zeroed by zero-out
     common = ["--run", run, "--site", TOY_SITE, "--world", "dots", "--episodes", "4", "--batch-size", "4",
               "--max-steps", "9", "--no-progress"]
