@@ -28,13 +28,12 @@ from typing import cast
 import numpy as np
 import pandas as pd
 
-from eventsae.ranking import split_control
+from eventsae.ranking import RANKING_COLORS, split_control
 from eventsae.report.collect import RunData, SubRun
 from eventsae.report.tables import RANKING_ORDER, RANKING_TITLES
 
 log = logging.getLogger(__name__)
 
-RANKING_COLORS = {"event_aligned": "#c8102e", "window_mean": "#1f6fb4", "task_mean": "#2e8b57", "random_alive": "#7a7a7a"}
 PHASES = ("pre_grasp", "immobilization", "contact", "detach", "post_grasp", "transition")
 PHASE_COLORS = {"pre_grasp": "#4e79a7", "immobilization": "#f28e2b", "contact": "#e15759", "detach": "#76b7b2",
                 "post_grasp": "#59a14f", "transition": "#b07aa1", "": "#d9d9d9"}
@@ -466,5 +465,22 @@ def paired_frames_figure(sub: SubRun, n_frames: int = 6) -> ReportFigure | None:
                    "with the feature zeroed, frames evenly spaced over each rollout.")
 
 
-__all__ = ["ReportFigure", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
+def paired_frames_figures(run: RunData) -> list[ReportFigure]:
+    """The gallery section's figures: each sub-run's paired rollouts."""
+    return [f for f in (paired_frames_figure(sub) for sub in run.subruns) if f]
+
+
+def gallery_notes(run: RunData) -> str:
+    """Why sub-runs without paired rollouts have none, where their gallery says (its ``note``)."""
+    from eventsae import rundir
+
+    notes = []
+    for sub in run.subruns:
+        path = sub.experiment_dir("gallery") / "gallery.json"
+        if not sub.gallery() and path.exists() and (note := rundir.read_json(path).get("note")):
+            notes.append(f"{sub.label}: {note}")
+    return "; ".join(notes)
+
+
+__all__ = ["ReportFigure", "paired_frames_figures", "gallery_notes", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
            "topk_bars_figure", "hook_sites_figure", "paired_frames_figure", "delta_vs_size_figure", "ranking_color"]
