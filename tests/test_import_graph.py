@@ -4,6 +4,9 @@ Every import counts, the ones inside functions too (a deferred import hides a cy
 except those under ``if TYPE_CHECKING:``, which never run. A package's ``__init__`` importing its own submodules is
 no cycle: Python imports a package before its submodules, so the edge from a submodule to its own packages is not
 drawn; an import of ``a.b.c`` from outside ``a`` is an edge to ``a`` and ``a.b`` as well (their ``__init__`` runs).
+A registry row's ``"package.module:name"`` reference (:mod:`eventsae.refs`: a built-in world, policy family or report
+builder named by its registry) is not an import and not an edge: the registry lists its plugins without depending on
+them.
 """
 
 from __future__ import annotations
