@@ -56,6 +56,11 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         action_high: Optional[str] = typer.Option(None, "--action-high", help="Upper action limit(s) (default 1)."),
         max_delta: Optional[str] = typer.Option(None, "--max-delta", help="Largest per-step action change(s) (default 1)."),
         deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms", help="Answer deadline per request (default 1000)."),
+        edit_switch: str = typer.Option("blend", "--edit-switch", help=(
+            "How a switched intervention reaches an arm executing a chunk: blend (default; from the previous "
+            "intervention's actions to the new one's within half the per-step change limit), boundary (at the end "
+            "of the chunk being executed) or immediate (docs/serve.md).")),
+        edit_blend_steps: int = typer.Option(4, "--edit-blend-steps", help="Executed steps a blend takes at least."),
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
         batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
@@ -81,8 +86,10 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         from eventsae.serve.config import ServeConfig
         from eventsae.serve.inputs import INPUT_MAPS
         from eventsae.serve.server import serve_forever
+        from eventsae.serve.switch import SWITCH_MODES
 
         choice(inputs, INPUT_MAPS, "--inputs")
+        choice(edit_switch, SWITCH_MODES, "--edit-switch")
 
         fields = ConfigFields()
         for dotted, value, option in (
@@ -97,6 +104,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                 ("max_episode_mb", max_episode_mb, "--max-episode-mb"), ("inputs", inputs, "--inputs"),
                 ("default_prompt", default_prompt, "--default-prompt"), ("episode_gap_s", episode_gap_s, "--episode-gap-s"),
                 ("action_path_scale", action_path_scale, "--action-path-scale"),
+                ("edit_switch", edit_switch, "--edit-switch"), ("edit_blend_steps", edit_blend_steps, "--edit-blend-steps"),
                 ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
                 ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
                 ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),

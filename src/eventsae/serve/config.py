@@ -10,6 +10,10 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 # The paper measured decoder steering at rho = ||alpha d_i|| / ||x|| = 1.54 destroying the policy (App. steering
 # safety diagnostics); the default bound sits well below it.
 DEFAULT_RHO_MAX = 0.5
+# In a blend, the edit's share of the per-step change limit: the blend term moves an action by at most this fraction
+# of max_delta per step, so that a policy whose own chunks move at most (1 - BLEND_SHARE) * max_delta per step keeps
+# within the limit through a switch (eventsae.serve.switch).
+BLEND_SHARE = 0.5
 MAX_FRAME_BYTES = 16 * 1024 * 1024
 
 
@@ -76,6 +80,15 @@ class ServeConfig(BaseModel):
     episode_gap_s: float = Field(default=0.0, ge=0, le=86_400, description=(
         "a request without 'step' that comes this long after its connection's previous answer starts a new "
         "episode (0: never); for clients whose reset() sends nothing, such as openpi's"))
+    edit_switch: Literal["blend", "boundary", "immediate"] = Field(default="blend", description=(
+        "how an intervention switched on, changed or off reaches an arm that is executing a chunk: blend (from the "
+        "actions under the previous intervention to those under the new one, at most 1/edit_blend_steps and at most "
+        "half the per-step change limit per step, across chunks if need be), boundary (the chunk being executed runs "
+        "to its end under the previous intervention, the new one takes over where it ends), immediate (the new one "
+        "from the next chunk computed, leftover actions replaced; the governor then limits any jump)"))
+    edit_blend_steps: int = Field(default=4, ge=1, le=1024, description=(
+        "a blend takes at least this many executed steps (more where the edit changes the actions by more than "
+        "half the per-step change limit times this)"))
     action_path_scale: float = Field(default=0.01, ge=0, le=1, description=(
         "metres of end-effector motion per unit of the actions' first three (delta xyz) dimensions; steps whose "
         "position the client did not send get the position integrated from the chunk's actions (0: left NaN)"))
@@ -96,4 +109,4 @@ class ServeConfig(BaseModel):
         return v
 
 
-__all__ = ["GovernorConfig", "ServeConfig", "DEFAULT_RHO_MAX", "MAX_FRAME_BYTES"]
+__all__ = ["GovernorConfig", "ServeConfig", "DEFAULT_RHO_MAX", "MAX_FRAME_BYTES", "BLEND_SHARE"]

@@ -101,9 +101,13 @@ class ControlState:
     def snapshot(self) -> tuple[ActiveIntervention, Intervention | None]:
         """The current state and a fresh intervention callable for it (None when no edit is on)."""
         cur = self.current
-        if cur.spec is None:
-            return cur, None
-        return cur, build_intervention(cur.spec, self.saes[cur.spec.site])
+        return cur, self.build(cur)
+
+    def build(self, state: ActiveIntervention) -> Intervention | None:
+        """A fresh intervention callable of an intervention state (None when it is no edit)."""
+        if state.spec is None:
+            return None
+        return build_intervention(state.spec, self.saes[state.spec.site])
 
     def handle(self, message: dict) -> dict[str, Any]:
         """Apply a ``set`` / ``off`` / ``status`` message; RequestError naming what is wrong (nothing changes)."""

@@ -93,6 +93,8 @@ class Job:
     received: float  # time.perf_counter() when the frame arrived
     future: asyncio.Future
     expired: bool = False
+    target: ActiveIntervention | None = None  # the intervention to compute under (None: the current one)
+    source: ActiveIntervention | None = None  # also compute under this one (a switch under way, eventsae.serve.switch)
 
 
 @dataclass
@@ -110,6 +112,7 @@ class RowResult:
     # action governor, which the server applies to it as to the chunk it sends)
     error: str | None = None
     reasons: list[str] = field(default_factory=list)
+    source_actions: np.ndarray | None = None  # the live chunk under the job's ``source`` (None: not asked, or failed)
 
 
 class Engine:
@@ -149,19 +152,44 @@ class Engine:
             jobs = [j for j in batch if not j.expired]  # one forward, whatever the rows' steps
             if not jobs:
                 continue
-            active, edit = self.control.snapshot()
-            started = time.perf_counter()
-            try:
-                results = await loop.run_in_executor(self.pool, self.forward, jobs, active, edit, started)
-            except Exception as exc:  # a policy that raises: every request of the batch gets an error frame
-                log.exception("serve: the policy's forward failed")
-                results = [RowResult("error", None, active.id, len(jobs), 0.0, 0.0,
-                                     error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500])
-                           for _ in jobs]
+            results = await self._compute(loop, jobs)
             self.batches += 1
             for j, r in zip(jobs, results):
                 if not j.future.done():
                     j.future.set_result(r)
+
+    async def _compute(self, loop: asyncio.AbstractEventLoop, jobs: list[Job]) -> list[RowResult]:
+        """Each job's result under its target intervention, with the live chunk under its source where it has one:
+        one forward per intervention the batch needs (one, unless a switch is under way)."""
+        current = self.control.current
+        groups: dict[int, tuple[ActiveIntervention, list[tuple[int, bool]]]] = {}
+        for i, j in enumerate(jobs):
+            target = j.target or current
+            groups.setdefault(target.id, (target, []))[1].append((i, False))
+            if j.source is not None and j.source.id != target.id:
+                groups.setdefault(j.source.id, (j.source, []))[1].append((i, True))
+        results: list[RowResult | None] = [None] * len(jobs)
+        sources: dict[int, np.ndarray | None] = {}
+        started = time.perf_counter()
+        for active, members in groups.values():
+            rows = [jobs[i] for i, _ in members]
+            try:
+                out = await loop.run_in_executor(self.pool, self.forward, rows, active, self.control.build(active),
+                                                 started)
+            except Exception as exc:  # a policy that raises: every request of the group gets an error frame
+                log.exception("serve: the policy's forward failed")
+                out = [RowResult("error", None, active.id, len(rows), 0.0, 0.0,
+                                 error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500]) for _ in rows]
+            for (i, is_source), r in zip(members, out):
+                if is_source:
+                    sources[i] = r.actions
+                else:
+                    results[i] = r
+        for i, src in sources.items():
+            res = results[i]
+            if res is not None:
+                res.source_actions = src
+        return [r for r in results if r is not None]
 
     async def _gather(self, first: Job) -> list[Job]:
         """``first`` and the requests that join it: those queued, then those that come within the window, until

@@ -144,6 +144,7 @@ class ArmState:
     t: int
     motion: object  # what identifies the motion it belongs to (None: matches none)
     before: np.ndarray | None  # the arm's position the chunk was limited from
+    switch: object = None  # the intervention each row is under (eventsae.serve.switch.ChunkSwitch); None: unknown
 
 
 # A named arm's state is never dropped while the server runs (dropping it would free its next chunk from the change
@@ -181,7 +182,7 @@ class Arms:
             arm = f"connection:{conn}"
             last = self._last.get(DEFAULT_ARM)
             if last is not None and arm not in self._last:
-                self._last[arm] = ArmState(last.chunk, last.t, None, last.before)
+                self._last[arm] = ArmState(last.chunk, last.t, None, last.before, last.switch)
         self.holders[arm] = conn
         return arm
 
@@ -192,23 +193,29 @@ class Arms:
             if arm.startswith("connection:"):
                 self._last.pop(arm, None)
 
-    def position(self, arm: str, motion: object, step: int) -> np.ndarray | None:
-        """Where ``arm`` is when a request of ``motion`` at ``step`` comes (None: not known)."""
+    def executed(self, arm: str, motion: object, step: int) -> tuple[ArmState | None, int]:
+        """The arm's last chunk and how many of its actions the arm has executed when a request of ``motion`` at
+        ``step`` comes (all of them for another motion; (None, 0) when the arm got none)."""
         last = self._last.get(arm)
         if last is None:
-            return None
+            return None, 0
         if motion is not None and last.motion == motion and step >= last.t:
-            k = step - last.t
-            if k == 0:
-                return last.before
-            return last.chunk[min(k, len(last.chunk)) - 1]
-        return last.chunk[-1]
+            return last, min(step - last.t, len(last.chunk))
+        return last, len(last.chunk)
 
-    def sent(self, arm: str, chunk: np.ndarray, t: int, motion: object, before: np.ndarray | None) -> None:
+    def position(self, arm: str, motion: object, step: int) -> np.ndarray | None:
+        """Where ``arm`` is when a request of ``motion`` at ``step`` comes (None: not known)."""
+        last, k = self.executed(arm, motion, step)
+        if last is None:
+            return None
+        return last.before if k == 0 else last.chunk[k - 1]
+
+    def sent(self, arm: str, chunk: np.ndarray, t: int, motion: object, before: np.ndarray | None,
+             switch: object = None) -> None:
         if arm.startswith("robot:"):
             self._named.add(arm)
         self._last[arm] = ArmState(np.array(chunk, np.float32), int(t), motion,
-                                   None if before is None else np.array(before))
+                                   None if before is None else np.array(before), switch)
 
 
 __all__ = ["EditGovernor", "RowEditReport", "ActionGovernor", "ActionReport", "Arms", "ArmState", "MAX_ARMS", "DEFAULT_ARM"]

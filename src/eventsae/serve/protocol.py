@@ -29,6 +29,7 @@ MAX_PATH_STEPS = 10_000
 MAX_STEP = 1 << 30
 MAX_ROBOT_NAME = 100
 MAX_IMAGE_SIDE = 4096
+MAX_INFERENCE_DELAY = 1024
 
 OBSERVATION_KEYS = {
     "image": "uint8 [H, W, 3], upright, of any size: centre-cropped to a square and resized to the policy's image_size",
@@ -51,6 +52,13 @@ OBSERVATION_KEYS = {
     "task": "str, optional: task name in the log",
     "seed": "int, optional: episode seed (seeds a sampling policy's noise, per chunk)",
     "variation": "int, optional: logged as is",
+    "inference_delay": f"int in [0, {MAX_INFERENCE_DELAY}], optional (real-time chunking): how many of the previous "
+                       "chunk's leftover actions the arm executes before this request's chunk takes over; the answer's "
+                       "rows before it repeat those actions, and the arm executes its rows from this index on "
+                       "(default 0)",
+    "leftover_actions": "float [n, action_dim], optional (real-time chunking): the previous chunk's actions not yet "
+                        "executed at this observation, as the client holds them; checked against the chunk the arm "
+                        "was sent (the server uses its own record)",
 }
 
 
@@ -87,6 +95,8 @@ class ParsedRequest:
     variation: int | None
     robot: str = ""
     reset: bool = False  # the client marked this observation as the first of a new episode
+    inference_delay: int = 0  # real-time chunking: leftover actions the arm executes before this chunk takes over
+    leftover: np.ndarray | None = None  # float64 [n, A]: the client's leftover actions (real-time chunking)
 
 
 def _float_array(msg: dict, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -204,6 +214,11 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
     def row(key: str, n: int) -> np.ndarray:
         return np.asarray(fields.get(key, np.zeros(n)), np.float32)[None]
 
+    leftover = _float_array(msg, "leftover_actions", (None, spec.action_dim)) if "leftover_actions" in msg else None
+    if leftover is not None and len(leftover) > MAX_PATH_STEPS:
+        raise RequestError(f"observation key 'leftover_actions': more than {MAX_PATH_STEPS} steps")
+    delay = _int(msg, "inference_delay", high=MAX_INFERENCE_DELAY + 1) or 0
+
     obs = Observation(image=np.ascontiguousarray(image)[None].copy(), proprio=row("proprio", 4),
                       ee_pos=np.asarray(ee_pos, np.float32)[None], gripper=np.asarray([gripper], np.float32),
                       obj_pos=row("obj_pos", 3), goal_pos=row("goal_pos", 3), success=np.asarray([bool(success)]),
@@ -215,7 +230,7 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
                          ee_path=None if ee_path is None else ee_path.astype(np.float32),
                          gripper_path=None if gripper_path is None else gripper_path.astype(np.float32),
                          success=success, task=task, seed=_int(msg, "seed"), variation=_int(msg, "variation"),
-                         robot=robot, reset=reset)
+                         robot=robot, reset=reset, inference_delay=delay, leftover=leftover)
 
 
 def observation_spec(policy: Any) -> ObservationSpec:
@@ -251,4 +266,5 @@ def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], int
 
 
 __all__ = ["PROTOCOL", "CONTROL_KEY", "MAX_STEP", "MAX_PATH_STEPS", "OBSERVATION_KEYS", "RequestError", "ObservationSpec", "ParsedRequest",
-           "parse_observation", "observation_spec", "metadata", "fit_image", "MAX_IMAGE_SIDE"]
+           "parse_observation", "observation_spec", "metadata", "fit_image", "MAX_IMAGE_SIDE",
+           "MAX_INFERENCE_DELAY"]

@@ -68,6 +68,9 @@ from eventsae.serve.protocol import (
     parse_observation,
 )
 from eventsae.serve.steplog import Entry, Episode, EpisodeEnd, StepLog
+from eventsae.serve.switch import SwitchPlan
+from eventsae.serve.switch import compose as compose_switch
+from eventsae.serve.switch import plan as plan_switch
 
 log = logging.getLogger(__name__)
 
@@ -269,7 +272,8 @@ class PolicyServer:
                         intervention_id=self.control.current.id, inputs=self.cfg.inputs,
                         observation_keys=None if self.inputs is None else self.inputs.keys(),
                         governor={"rho_max": g.rho_max, "edit_bound": g.edit_bound, "deadline_s": g.deadline_s,
-                                  **self.action_governor.describe()})
+                                  **self.action_governor.describe(), "edit_switch": self.cfg.edit_switch,
+                                  "edit_blend_steps": self.cfg.edit_blend_steps})
 
     # -- connections --------------------------------------------------------------------------------
 
@@ -438,9 +442,15 @@ class PolicyServer:
                 await self._write_async(done, None)
         assert parsed.step is not None and self.engine is not None
         rid = next(self._request_ids)
+        last, k0 = self.arms.executed(arm, self._motion(cid, parsed), parsed.step)
+        try:
+            sw = plan_switch(self.cfg.edit_switch, self.control.current, last, k0, parsed, self.horizon)
+        except RequestError as exc:
+            return self._failed(cid, rid, ep, parsed, received, "error", str(exc))
         base_seed = ep.id if parsed.seed is None else parsed.seed
         job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), received,
-                  asyncio.get_running_loop().create_future())
+                  asyncio.get_running_loop().create_future(), target=sw.target,
+                  source=sw.source if sw.switching else None)
         await self.engine.queue.put(job)
         deadline = self.cfg.governor.deadline_s
         try:
@@ -454,7 +464,12 @@ class PolicyServer:
             return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
         if res.actions is None:
             return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
-        return self._answer(cid, rid, ep, parsed, received, res, arm)
+        return self._answer(cid, rid, ep, parsed, received, res, arm, sw)
+
+    def _motion(self, cid: int, parsed: ParsedRequest) -> tuple:
+        """What identifies the motion a request belongs to (see :class:`~eventsae.serve.governor.Arms`)."""
+        conn = self._connections.get(cid)
+        return cid, parsed.episode_key, conn.ended if conn is not None else 0
 
     def _client_reset(self, cid: int, parsed: ParsedRequest) -> Episode | None:
         """Close the connection's open episode when this request starts another by the reset rules (docs/serve.md,
@@ -495,27 +510,40 @@ class PolicyServer:
         conn = self._connections.get(cid)
         return conn is not None and conn.ws.state is State.OPEN
 
+    def _governed(self, chunk: np.ndarray, delay: int, start: np.ndarray | None):
+        """``chunk`` with its rows from ``delay`` on through the action governor from ``start`` (the rows before
+        are leftovers the arm executes meanwhile, sent before)."""
+        governed, arep = self.action_governor.apply(chunk[delay:], start)
+        return np.concatenate([np.asarray(chunk[:delay], np.float32), governed]), arep
+
     def _answer(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, res: RowResult,
-                robot: str) -> _Outgoing:
-        """The chunk after the action governor, from the arm's position."""
+                robot: str, sw: SwitchPlan) -> _Outgoing:
+        """The chunk composed across a switch (:mod:`eventsae.serve.switch`), after the action governor from the
+        arm's position where it takes over."""
         assert parsed.step is not None and res.actions is not None
         step = parsed.step
-        conn = self._connections.get(cid)
-        motion = (cid, parsed.episode_key, conn.ended if conn is not None else 0)
+        motion = self._motion(cid, parsed)
         before = self.arms.position(robot, motion, step)
-        actions, arep = self.action_governor.apply(res.actions, before)
+        composed, chunk_switch = compose_switch(self.cfg.edit_switch, sw, res.actions, res.source_actions,
+                                                blend_steps=self.cfg.edit_blend_steps,
+                                                max_delta=self.action_governor.max_delta)
+        actions, arep = self._governed(composed, sw.delay, self.arms.position(robot, motion, step + sw.delay))
         self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id))
         total_ms = 1000 * (time.perf_counter() - received)
         governor = {"status": res.status, "max_rho": res.edit.max_rho if res.edit else 0.0,
                     "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": arep.limited,
                     "actions_rate_limited": arep.rate_limited, "reasons": res.reasons}
         timing = {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": total_ms, "batch_size": res.batch_size}
+        switch = {"mode": self.cfg.edit_switch, **chunk_switch.describe()}
         response: dict[str, Any] = {"actions": actions, "intervention_id": res.intervention_id, "request_id": rid,
-                                    "episode": ep.id, "t": step, "governor": governor, "server_timing": timing}
+                                    "episode": ep.id, "t": step, "governor": governor, "server_timing": timing,
+                                    "execute_from": sw.delay, "switch": switch}
         shadow_diff = shadow_actions = None
         if res.status == "shadow":
             # exactly what live mode would have sent in place of ``actions``: its chunk, through the same governor
-            live = None if res.shadow_actions is None else self.action_governor.apply(res.shadow_actions, before)[0]
+            live = None if res.shadow_actions is None else self._governed(
+                np.concatenate([composed[:sw.delay], res.shadow_actions[sw.delay:]]), sw.delay,
+                self.arms.position(robot, motion, step + sw.delay))[0]
             shadow_actions = live
             shadow_diff = float("nan") if live is None else float(np.abs(live.astype(np.float64) - actions).max())
             response["shadow"] = {"status": res.shadow_status, "reasons": res.shadow_reasons,
@@ -523,8 +551,9 @@ class PolicyServer:
         self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=step, robot=robot,
                           status=res.status, intervention_id=res.intervention_id, actions=actions,
                           proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
-                          shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, **timing)
-        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before))
+                          shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, execute_from=sw.delay,
+                          switch=switch, **timing)
+        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before, chunk_switch))
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
