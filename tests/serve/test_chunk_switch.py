@@ -131,3 +131,14 @@ def test_real_time_chunking_fields_are_checked(serve, flow_vla):
                               leftover_actions=first["actions"][2:]))
     np.testing.assert_array_equal(ok["actions"][:2], first["actions"][2:])
     assert ok["execute_from"] == 2
+
+
+def test_a_switch_back_during_a_blend_reverses_it_without_a_jump(serve, flow_vla, steered):
+    sae, max_delta = steered
+    srv = _served(serve, flow_vla, sae, max_delta, "blend")
+    executed, answers = _drive(srv, {2: STEER, 3: {"op": "off"}}, 40, rtc=True)
+    assert 0 < answers[2]["switch"]["weight"] < 1  # the blend had started when it was switched off
+    assert answers[3]["switch"]["source_id"] == 1 and answers[3]["switch"]["target_id"] == 2
+    assert np.abs(np.diff(executed, axis=0)).max() <= max_delta + 1e-6
+    assert sum(a["governor"]["actions_rate_limited"] for a in answers) == 0
+    assert answers[-1]["switch"] == {"mode": "blend", "source_id": 2, "target_id": 2, "weight": 1.0}

@@ -293,9 +293,9 @@ def test_shadow_mode_reports_a_refused_edit_as_refused(serve, token_vla, gain, e
 def test_shadow_edited_actions_are_what_live_mode_sends_within_the_limits(serve, token_vla):
     """edited_actions skipped the action limits (here the steered chunk starts at -0.082, under an action_low of
     -0.05); they go through the governor from the same arm position, so the live answer to the same step is exactly
-    them."""
+    them (switched immediately; a blend reaches them over the next steps)."""
     msg = obs_msg(0)
-    srv = serve(token_vla, saes={SITE: aligned_sae(token_vla, msg, 0.4)},
+    srv = serve(token_vla, saes={SITE: aligned_sae(token_vla, msg, 0.4)}, edit_switch="immediate",
                 governor={"action_low": -0.05, "max_delta": 0.01, "rho_max": 1.0})
     client = Client(srv.uri)
     first = client.infer({**msg, "step": 0})["actions"]

@@ -70,7 +70,9 @@ def test_openpi_client_drives_metaworld_with_a_live_zero_out(tmp_path, token_vla
         obs = env.reset([3], [5])
         # an SAE whose zero-out moves the first observation's hidden state by rho = 0.4 (within the bound)
         sae_dir = saved_sae(aligned_sae(token_vla, env_msg(obs), 0.4), tmp_path / "sae-run")
-        cfg = ServeConfig(run=tmp_path / "served", port=0, saes=[sae_dir], policy="token-vla-default")
+        # immediate switching: each step's chunk is the plain or the edited one (a blend is test_chunk_switch.py's)
+        cfg = ServeConfig(run=tmp_path / "served", port=0, saes=[sae_dir], policy="token-vla-default",
+                          edit_switch="immediate")
         with BackgroundServer(cfg) as srv:  # policy and SAE loaded by name and folder, as the command does
             assert srv.server is not None and list(srv.server.control.saes) == [SITE]
             key = srv.server.key_file.read_text().strip() if srv.server.key_file else None
