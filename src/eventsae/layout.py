@@ -182,6 +182,12 @@ class RunLayout:
     def gallery(self) -> Path:
         return self.experiment("gallery")
 
+    # -- monitors (per-step failure probes on a site's codes) ------------------------------------------
+
+    def monitor(self, site: str) -> Path:
+        """``eventsae monitor train``: monitor.json, probe.npz, metrics.{csv,md}, scores.parquet."""
+        return self.root / "monitor" / site
+
     # -- serve (a policy server's own files; its episodes go to rollouts/) ---------------------------
 
     @property

@@ -34,6 +34,7 @@ COMMAND_MODULES = [
     "eventsae.cli.evaluate",
     "eventsae.cli.study",
     "eventsae.cli.serve",
+    "eventsae.cli.monitor",
 ]
 
 

@@ -61,6 +61,11 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
             "intervention's actions to the new one's within half the per-step change limit), boundary (at the end "
             "of the chunk being executed) or immediate (docs/serve.md).")),
         edit_blend_steps: int = typer.Option(4, "--edit-blend-steps", help="Executed steps a blend takes at least."),
+        monitor: Optional[Path] = typer.Option(None, "--monitor", help=(
+            "Failure monitor folder (eventsae monitor train: RUN/monitor/SITE) scored on every request; its site's "
+            "SAE must be a --sae.")),
+        monitor_action: str = typer.Option("log", "--monitor-action", help=(
+            "When the monitor fires: log, hold (error frame: the arm holds) or edit-off (switch the edit off).")),
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
         batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
@@ -85,11 +90,13 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         from eventsae.cli.options import ConfigFields, choice
         from eventsae.serve.config import ServeConfig
         from eventsae.serve.inputs import INPUT_MAPS
+        from eventsae.serve.monitor import MONITOR_ACTIONS
         from eventsae.serve.server import serve_forever
         from eventsae.serve.switch import SWITCH_MODES
 
         choice(inputs, INPUT_MAPS, "--inputs")
         choice(edit_switch, SWITCH_MODES, "--edit-switch")
+        choice(monitor_action, MONITOR_ACTIONS, "--monitor-action")
 
         fields = ConfigFields()
         for dotted, value, option in (
@@ -105,6 +112,8 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                 ("default_prompt", default_prompt, "--default-prompt"), ("episode_gap_s", episode_gap_s, "--episode-gap-s"),
                 ("action_path_scale", action_path_scale, "--action-path-scale"),
                 ("edit_switch", edit_switch, "--edit-switch"), ("edit_blend_steps", edit_blend_steps, "--edit-blend-steps"),
+                ("monitor", None if monitor is None else str(monitor), "--monitor"),
+                ("monitor_action", monitor_action, "--monitor-action"),
                 ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
                 ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
                 ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),

@@ -89,6 +89,12 @@ class ServeConfig(BaseModel):
     edit_blend_steps: int = Field(default=4, ge=1, le=1024, description=(
         "a blend takes at least this many executed steps (more where the edit changes the actions by more than "
         "half the per-step change limit times this)"))
+    monitor: Path | None = Field(default=None, description=(
+        "a failure monitor folder (eventsae monitor train: RUN/monitor/SITE) scored on every request; its site's SAE "
+        "must be among saes"))
+    monitor_action: Literal["log", "hold", "edit-off"] = Field(default="log", description=(
+        "when the monitor fires: log only; hold (answer an error frame, the arm holds, while it fires); edit-off "
+        "(switch the intervention off, as --edit-switch says)"))
     action_path_scale: float = Field(default=0.01, ge=0, le=1, description=(
         "metres of end-effector motion per unit of the actions' first three (delta xyz) dimensions; steps whose "
         "position the client did not send get the position integrated from the chunk's actions (0: left NaN)"))

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ from eventsae.serve.config import GovernorConfig
 from eventsae.serve.control import ActiveIntervention, ControlState
 from eventsae.serve.governor import EditGovernor, RowEditReport
 from eventsae.serve.protocol import ParsedRequest
-from eventsae.sites import Intervention, patch
+from eventsae.sites import Intervention, capture, patch
 
 log = logging.getLogger(__name__)
 
@@ -113,14 +114,17 @@ class RowResult:
     error: str | None = None
     reasons: list[str] = field(default_factory=list)
     source_actions: np.ndarray | None = None  # the live chunk under the job's ``source`` (None: not asked, or failed)
+    monitor_score: float | None = None  # the failure monitor's score of the live forward (eventsae.serve.monitor)
 
 
 class Engine:
     """The batcher (a task on the event loop) and the forward pass (on one worker thread)."""
 
     def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig,
-                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2):
+                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2,
+                 monitor: Any = None):
         self.policy = policy
+        self.monitor = monitor  # a ServedMonitor, or None
         self.control = control
         self.governor = governor
         self.max_batch = max_batch
@@ -217,19 +221,32 @@ class Engine:
         reports: list[RowEditReport | None] = [None] * B
         edited = base = None
         spec = active.spec
+        tap = None if self.monitor is None else self.monitor.tap()
         if edit is None or spec is None:
-            base = policy_chunks(self.policy, obs, seeds, self.horizon)
+            with self._monitored(tap):
+                base = policy_chunks(self.policy, obs, seeds, self.horizon)
         else:
             gov = EditGovernor(edit, self.governor.rho_max, self.governor.edit_bound)
-            with patch(self.policy, spec.site, gov):
+            with patch(self.policy, spec.site, gov), self._monitored(None if spec.shadow else tap):
                 edited = policy_chunks(self.policy, obs, seeds, self.horizon)
             reports = [gov.report(i) for i in range(B)]
             finite = np.isfinite(edited).reshape(B, -1).all(1)
             if spec.shadow or not finite.all() or any(r.refused or r.nonfinite for r in reports if r is not None):
-                base = policy_chunks(self.policy, obs, seeds, self.horizon)
+                with self._monitored(tap if spec.shadow else None):
+                    base = policy_chunks(self.policy, obs, seeds, self.horizon)
         infer_ms = 1000 * (time.perf_counter() - t0)
         queue_ms = [1000 * (started - j.received) for j in jobs]
-        return [self._row(i, j, active, edited, base, reports[i], B, queue_ms[i], infer_ms) for i, j in enumerate(jobs)]
+        rows = [self._row(i, j, active, edited, base, reports[i], B, queue_ms[i], infer_ms) for i, j in enumerate(jobs)]
+        if tap is not None:
+            for r, score in zip(rows, tap.scores(B)):
+                r.monitor_score = score
+        return rows
+
+    def _monitored(self, tap: Any) -> contextlib.AbstractContextManager:
+        """The monitor's hook at its site during a forward (``tap`` None: none)."""
+        if tap is None or self.monitor is None:
+            return contextlib.nullcontext()
+        return capture(self.policy, [self.monitor.site], tap)
 
     def _row(self, i: int, job: Job, active: ActiveIntervention, edited: np.ndarray | None, base: np.ndarray | None,
              rep: RowEditReport | None, B: int, queue_ms: float, infer_ms: float) -> RowResult:

@@ -36,6 +36,7 @@ import hmac
 import ipaddress
 import itertools
 import logging
+import math
 import os
 import secrets
 import signal
@@ -59,6 +60,7 @@ from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
 from eventsae.serve.frames import FrameError, pack, unpack
 from eventsae.serve.governor import DEFAULT_ARM, ActionGovernor, Arms
 from eventsae.serve.inputs import input_map, translate
+from eventsae.serve.monitor import MonitorError, ServedMonitor
 from eventsae.serve.protocol import (
     CONTROL_KEY,
     ParsedRequest,
@@ -182,6 +184,13 @@ class PolicyServer:
         self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()),
                                     first_id=resumed.intervention)
         self.steplog.intervention(self.control.current.describe())
+        try:
+            self.monitor = None if cfg.monitor is None else ServedMonitor.load(cfg.monitor, saes)
+        except (MonitorError, OSError, KeyError, ValueError) as exc:
+            self.steplog.close_files()
+            self._held.close()
+            raise ServeError(str(exc) if isinstance(exc, MonitorError) else
+                             f"{cfg.monitor}: not a monitor folder ({type(exc).__name__}: {exc})") from exc
         self.arms = Arms()
         for arm, chunk in resumed.arms.items():
             if chunk.shape[1:] == (self.spec.action_dim,) and (arm == DEFAULT_ARM or arm.startswith("robot:")):
@@ -226,7 +235,7 @@ class PolicyServer:
             self.key_file = path
         self.engine = Engine(self.policy, self.control, cfg.governor, max_batch=cfg.max_batch,
                              batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon,
-                             peers=lambda: len(self._connections))
+                             peers=lambda: len(self._connections), monitor=self.monitor)
         self.engine.start()
         try:
             self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
@@ -268,12 +277,15 @@ class PolicyServer:
 
     def metadata(self) -> dict:
         g = self.cfg.governor
-        return metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
+        meta = metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
                         intervention_id=self.control.current.id, inputs=self.cfg.inputs,
                         observation_keys=None if self.inputs is None else self.inputs.keys(),
                         governor={"rho_max": g.rho_max, "edit_bound": g.edit_bound, "deadline_s": g.deadline_s,
                                   **self.action_governor.describe(), "edit_switch": self.cfg.edit_switch,
                                   "edit_blend_steps": self.cfg.edit_blend_steps})
+        meta["monitor"] = None if self.monitor is None else {**self.monitor.describe(),
+                                                             "action": self.cfg.monitor_action}
+        return meta
 
     # -- connections --------------------------------------------------------------------------------
 
@@ -464,7 +476,27 @@ class PolicyServer:
             return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
         if res.actions is None:
             return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
-        return self._answer(cid, rid, ep, parsed, received, res, arm, sw)
+        monitor = self._monitor_check(cid, res)
+        if monitor is not None and monitor["fired"] and self.cfg.monitor_action == "hold":
+            return self._failed(cid, rid, ep, parsed, received, "monitor_hold",
+                                f"monitor: failure score {monitor['score']:.3f} above its threshold "
+                                f"{monitor['threshold']:.3f}: hold", res)
+        return self._answer(cid, rid, ep, parsed, received, res, arm, sw, monitor)
+
+    def _monitor_check(self, cid: int, res: RowResult) -> dict | None:
+        """The monitor's report of a result (None without a monitor); with ``edit-off``, a firing monitor switches
+        an edit that is on off (logged as a control line of the monitor)."""
+        if self.monitor is None or res.monitor_score is None:
+            return None
+        fired = res.monitor_score > self.monitor.threshold
+        report = {"score": res.monitor_score, "threshold": self.monitor.threshold, "fired": fired,
+                  "action": self.cfg.monitor_action}
+        if fired and self.cfg.monitor_action == "edit-off" and self.control.current.spec is not None:
+            reply = self.control.handle({"op": "off"})
+            self.steplog.line(kind="control", connection=cid, status="ok", op="off", by="monitor",
+                              monitor_score=res.monitor_score, intervention_id=reply["intervention_id"])
+            report["switched_off"] = reply["intervention_id"]
+        return report
 
     def _motion(self, cid: int, parsed: ParsedRequest) -> tuple:
         """What identifies the motion a request belongs to (see :class:`~eventsae.serve.governor.Arms`)."""
@@ -517,7 +549,7 @@ class PolicyServer:
         return np.concatenate([np.asarray(chunk[:delay], np.float32), governed]), arep
 
     def _answer(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, res: RowResult,
-                robot: str, sw: SwitchPlan) -> _Outgoing:
+                robot: str, sw: SwitchPlan, monitor: dict | None = None) -> _Outgoing:
         """The chunk composed across a switch (:mod:`eventsae.serve.switch`), after the action governor from the
         arm's position where it takes over."""
         assert parsed.step is not None and res.actions is not None
@@ -528,7 +560,8 @@ class PolicyServer:
                                                 blend_steps=self.cfg.edit_blend_steps,
                                                 max_delta=self.action_governor.max_delta)
         actions, arep = self._governed(composed, sw.delay, self.arms.position(robot, motion, step + sw.delay))
-        self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id))
+        self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id,
+                                   math.nan if monitor is None else float(monitor["score"])))
         total_ms = 1000 * (time.perf_counter() - received)
         governor = {"status": res.status, "max_rho": res.edit.max_rho if res.edit else 0.0,
                     "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": arep.limited,
@@ -538,6 +571,8 @@ class PolicyServer:
         response: dict[str, Any] = {"actions": actions, "intervention_id": res.intervention_id, "request_id": rid,
                                     "episode": ep.id, "t": step, "governor": governor, "server_timing": timing,
                                     "execute_from": sw.delay, "switch": switch}
+        if monitor is not None:
+            response["monitor"] = monitor
         shadow_diff = shadow_actions = None
         if res.status == "shadow":
             # exactly what live mode would have sent in place of ``actions``: its chunk, through the same governor
@@ -552,16 +587,19 @@ class PolicyServer:
                           status=res.status, intervention_id=res.intervention_id, actions=actions,
                           proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
                           shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, execute_from=sw.delay,
-                          switch=switch, **timing)
+                          switch=switch, monitor=monitor, **timing)
         return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before, chunk_switch))
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
         assert parsed.step is not None
         iid = res.intervention_id if res is not None else self.control.current.id
-        self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid))
+        score = math.nan if res is None or res.monitor_score is None else res.monitor_score
+        self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid, score))
         self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step,
-                          robot=self._connections[cid].arm if cid in self._connections else None, status=status, error=error, intervention_id=iid, proprio=parsed.proprio,
+                          robot=self._connections[cid].arm if cid in self._connections else None, status=status,
+                          error=error, intervention_id=iid, proprio=parsed.proprio,
+                          monitor_score=None if math.isnan(score) else score,
                           total_ms=1000 * (time.perf_counter() - received))
         return f"{prefix}: {error} (request {rid}, intervention {iid})"
 

@@ -82,6 +82,7 @@ class Entry:
     parsed: ParsedRequest
     chunk: np.ndarray | None  # float32 [H, A] as returned; None when the request got an error
     intervention_id: int
+    monitor_score: float = math.nan  # the failure monitor's score of the request (NaN: no monitor)
 
     @property
     def nbytes(self) -> int:
@@ -374,7 +375,8 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: floa
     """The step table, frames, states and alignment columns of a finished episode (``path_scale``: metres per action
     unit for the positions the client did not send, see :func:`_integrated`; 0 leaves them NaN)."""
     cols: dict[str, list] = {k: [] for k in ("t", "ee", "gripper", "action", "success", "obj", "goal")}
-    extra: dict[str, list] = {"t_chunk": [], "r": [], "request": [], "intervention_id": [], "ee_from_actions": []}
+    extra: dict[str, list] = {"t_chunk": [], "r": [], "request": [], "intervention_id": [], "ee_from_actions": [],
+                              "monitor_score": []}
     frames, states = [], []
     success = False
     for i, e in enumerate(ep.entries):
@@ -413,6 +415,7 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: floa
             extra["request"].append(e.request)
             extra["intervention_id"].append(e.intervention_id)
             extra["ee_from_actions"].append(integrated is not None)
+            extra["monitor_score"].append(e.monitor_score)
     T = len(cols["t"])
     first = ep.entries[0].parsed
     ee = np.asarray(cols["ee"], np.float64).reshape(T, 3)
@@ -430,7 +433,8 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: floa
     extra_cols = {"t_chunk": np.asarray(extra["t_chunk"], np.int32), "r": np.asarray(extra["r"], np.int32),
                   "request": np.asarray(extra["request"], np.int64),
                   "intervention_id": np.asarray(extra["intervention_id"], np.int64),
-                  "ee_from_actions": np.asarray(extra["ee_from_actions"], bool)}
+                  "ee_from_actions": np.asarray(extra["ee_from_actions"], bool),
+                  "monitor_score": np.asarray(extra["monitor_score"], np.float32)}
     return steps, np.stack(frames).astype(np.uint8), np.stack(states).astype(np.float64), extra_cols
 
 
