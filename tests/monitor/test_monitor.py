@@ -106,3 +106,12 @@ def test_split_prefix_means_and_first_alarm():
         assert ok.any() and (~ok).any()
     np.testing.assert_allclose(prefix_means(np.array([[1.0], [3.0], [5.0]]))[:, 0], [1, 2, 3])
     assert first_alarm(np.array([0.1, 0.5, 0.9]), 0.4) == 1 and first_alarm(np.array([0.1]), 0.4) is None
+
+
+def test_too_few_failures_are_refused_with_what_to_do():
+    from eventsae.rundir import RunDirError
+
+    codes, episodes = _planted(n_episodes=12)
+    episodes["success"] = [True] * 10 + [False] * 2
+    with pytest.raises(RunDirError, match="at least 3 successful and 3 failed episodes; got 10 and 2"):
+        fit_monitors(codes, episodes, MonitorConfig(site="s"))

@@ -115,7 +115,9 @@ def write_monitor(out: Path, cfg: MonitorConfig, fitted: dict[str, FittedMonitor
                                                    f"{cfg.false_alarm:g}), test episodes")
     scores = [pd.DataFrame({"episode": e, "t": np.arange(len(s)), "probe": name, "score": s, "failed": failed[e]})
               for name, fm in fitted.items() for e, s in fm.test_scores.items()]
-    atomic_write_parquet(out / "scores.parquet", pd.concat(scores, ignore_index=True))
+    atomic_write_parquet(out / "scores.parquet", pd.concat(scores, ignore_index=True) if scores else pd.DataFrame(
+        {"episode": np.zeros(0, np.int64), "t": np.zeros(0, np.int64), "probe": np.zeros(0, str),
+         "score": np.zeros(0), "failed": np.zeros(0, bool)}))
     sae = fitted["sae"]
     atomic_write_json(out / MONITOR_FILE, {
         "site": cfg.site, "aggregation": cfg.aggregation, "false_alarm": cfg.false_alarm, "calibrate": cfg.calibrate,
