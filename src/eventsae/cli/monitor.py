@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -22,6 +23,8 @@ def train_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the episode split."),
     calibration: float = typer.Option(0.25, "--calibration", help="Share of episodes calibrating the threshold."),
     test: float = typer.Option(0.25, "--test", help="Share of episodes held out for the metrics."),
+    tasks: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks whose episodes are used "
+                                                              "(default: all)."),
 ) -> None:
     """Fit the monitor into RUN/monitor/SITE and print its held-out metrics against the raw-activation and App. L
     probes."""
@@ -33,7 +36,8 @@ def train_cmd(
                                   ("calibrate", calibrate, "--calibrate"),
                                   ("aggregation", aggregation, "--aggregation"), ("C", C, "--C"),
                                   ("seed", seed, "--seed"), ("calibration", calibration, "--calibration"),
-                                  ("test", test, "--test")):
+                                  ("test", test, "--test"),
+                                  ("tasks", None if tasks is None else tasks.split(","), "--tasks")):
         fields.set(dotted, value, option)
     out = train_monitor(run, fields.build(MonitorConfig))
     typer.echo((out / "metrics.md").read_text())

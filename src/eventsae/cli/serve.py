@@ -145,7 +145,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         off: bool = typer.Option(False, "--off", help="Switch the current edit off."),
         status: bool = typer.Option(False, "--status", help="Print the current intervention."),
     ) -> None:
-        """Switch a running server's intervention (applies from the next chunk) and print its new id."""
+        """Switch a running server's intervention (reaches the arm as its --edit-switch says) and print its new id."""
         from eventsae.serve.control import send_control
 
         if sum([off, status, site is not None]) != 1:

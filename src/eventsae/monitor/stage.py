@@ -51,6 +51,7 @@ class MonitorConfig(BaseModel):
                                                                      "that calibrates the threshold")
     test: float = Field(default=0.25, gt=0, lt=1, description="share held out for the metrics")
     max_train_steps: int = Field(default=20000, gt=0, description="training steps per probe at most (drawn evenly)")
+    tasks: list[str] | None = Field(default=None, description="only the episodes of these tasks (default: all)")
 
 
 def monitor_dir(run: Path, site: str) -> Path:
@@ -70,7 +71,13 @@ def _inputs(run: Path, cfg: MonitorConfig) -> tuple[dict[str, dict[int, np.ndarr
     codes = {name: {int(e): s.episode_codes(int(e)) for e in s.episodes["episode"]} for name, s in stores.items()}
     if set(codes["sae"]) != set(codes["raw"]):
         raise RunDirError(f"{run}: the SAE codes and the raw activations of {cfg.site} cover different episodes")
-    kept = pd.DataFrame(episodes[episodes["episode"].isin(list(codes["sae"]))]).reset_index(drop=True)
+    keep = episodes["episode"].isin(list(codes["sae"]))
+    if cfg.tasks is not None:
+        unknown = sorted(set(cfg.tasks) - set(episodes["task"]))
+        if unknown:
+            raise RunDirError(f"{run}: no episodes of tasks {unknown}; recorded: {sorted(set(episodes['task']))}")
+        keep &= episodes["task"].isin(cfg.tasks)
+    kept = pd.DataFrame(episodes[keep]).reset_index(drop=True)
     sae: Any = load_site_sae(str(run), cfg.site)  # a BatchTopKSAE, the SAELike it is (its weights are Parameters)
     return codes, kept, sae_fingerprint(sae)
 
