@@ -142,3 +142,16 @@ def test_a_switch_back_during_a_blend_reverses_it_without_a_jump(serve, flow_vla
     assert np.abs(np.diff(executed, axis=0)).max() <= max_delta + 1e-6
     assert sum(a["governor"]["actions_rate_limited"] for a in answers) == 0
     assert answers[-1]["switch"] == {"mode": "blend", "source_id": 2, "target_id": 2, "weight": 1.0}
+
+
+@pytest.mark.parametrize("option, value, valid", [("--edit-switch", "smooth", "blend, boundary, immediate"),
+                                                  ("--monitor-action", "stop", "log, hold, edit-off")])
+def test_the_command_refuses_an_unknown_switch_mode_or_monitor_action(option, value, valid):
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    res = CliRunner().invoke(app, ["serve", "--run", "/nonexistent/run", option, value], terminal_width=200)
+    text = " ".join(res.output.replace("│", " ").split())
+    assert res.exit_code == 2 and f"'{value}' is not one of {valid}" in text, res.output
