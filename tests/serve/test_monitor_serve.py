@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -93,7 +95,7 @@ def test_a_firing_monitor_switches_the_edit_off(serve, token_vla, tmp_path):
 
 def test_a_monitor_needs_the_sae_it_was_trained_on(tmp_path, token_vla):
     sae = aligned_sae(token_vla, obs_msg(0), 1.0)
-    other = aligned_sae(token_vla, obs_msg(0), 1.0, seed=5)
+    other: Any = aligned_sae(token_vla, obs_msg(0), 1.0, seed=5)  # a BatchTopKSAE, the SAELike it is
     folder, _ = _monitor(tmp_path / "mon", sae, threshold=0.0)
     with pytest.raises(ServeError, match="start the server with --sae"):
         with BackgroundServer(ServeConfig(run=tmp_path / "a", port=0, monitor=folder), policy=token_vla, saes={}):

@@ -13,7 +13,8 @@ connection that presented the API key (``Authorization: Api-Key <key>``):
 
 ``set`` and ``off`` give the new state the next intervention id (0 is "none" at the first start; a server restarted
 on the same run starts at "none" with the id after the last one in ``serve/interventions.jsonl``); it applies from
-the next chunk computed, and every response and log row names the id it was computed under. The SAEs are the ones
+the next request, reaching an arm that is executing a chunk as ``--edit-switch`` says (:mod:`eventsae.serve.switch`),
+and every response and log row names the id it was computed under. The SAEs are the ones
 the server was started with (``--sae``): a control message cannot make the server read a file.
 
 Types are strict: ``features`` are integers (not ``True``), ``alpha`` a number (not ``"1e3"``), ``shadow`` a bool

@@ -8,6 +8,11 @@ arrive during a forward form the next batch. A batch of rows at different steps 
 (:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
 (:attr:`~eventsae.sites.ForwardInfo.row_steps`).
 
+Each request names the intervention its chunk is computed under (its ``target``; the current one when it names
+none) and, while a switch reaches its arm (:mod:`eventsae.serve.switch`), a ``source`` intervention whose live
+chunk is computed beside it: a batch runs one forward per intervention its requests need (one, unless a switch is
+under way). With a failure monitor (:mod:`eventsae.serve.monitor`), a hook at its site scores the live forward.
+
 Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
 a sampling policy's chunk does not depend on the batch it ran in and the edited and unedited forwards of shadow
 mode see the same noise. A policy with ``sample_chunks(obs, slots)`` (the flow VLA) gives its chunk's first

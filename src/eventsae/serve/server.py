@@ -14,8 +14,11 @@ the connection (1009), and decoding a frame has a bounded cost (:mod:`eventsae.s
 answered within the governor's deadline gets a text frame, and its chunk, if it comes later, is dropped. No request
 can stop the server or reach another connection's episode or arm.
 
-Every chunk goes through the action governor on the event loop just before it is sent, from the position of the arm
-the connection drives (:class:`~eventsae.serve.governor.Arms`), and becomes that arm's last chunk once it is sent.
+Every chunk is composed across an intervention switch (:mod:`eventsae.serve.switch`: blend, boundary or immediate,
+and the leftovers of real-time chunking) and goes through the action governor on the event loop just before it is
+sent, from the position of the arm the connection drives where the chunk takes over
+(:class:`~eventsae.serve.governor.Arms`), and becomes that arm's last chunk once it is sent. With ``--monitor``, each
+answer carries the failure monitor's score, and a firing monitor can hold the arm or switch the edit off.
 
 Connections: at most ``max_connections`` at once and ``max_connections_per_client`` from one address; at a limit,
 the connection idle longest (``evict_idle_s`` without a frame, keyless ones first) is closed to admit the new one
