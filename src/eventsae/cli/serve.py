@@ -56,6 +56,16 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         action_high: Optional[str] = typer.Option(None, "--action-high", help="Upper action limit(s) (default 1)."),
         max_delta: Optional[str] = typer.Option(None, "--max-delta", help="Largest per-step action change(s) (default 1)."),
         deadline_ms: Optional[float] = typer.Option(None, "--deadline-ms", help="Answer deadline per request (default 1000)."),
+        edit_switch: str = typer.Option("blend", "--edit-switch", help=(
+            "How a switched intervention reaches an arm executing a chunk: blend (default; from the previous "
+            "intervention's actions to the new one's within half the per-step change limit), boundary (at the end "
+            "of the chunk being executed) or immediate (docs/serve.md).")),
+        edit_blend_steps: int = typer.Option(4, "--edit-blend-steps", help="Executed steps a blend takes at least."),
+        monitor: Optional[Path] = typer.Option(None, "--monitor", help=(
+            "Failure monitor folder (eventsae monitor train: RUN/monitor/SITE) scored on every request; its site's "
+            "SAE must be a --sae.")),
+        monitor_action: str = typer.Option("log", "--monitor-action", help=(
+            "When the monitor fires: log, hold (error frame: the arm holds) or edit-off (switch the edit off).")),
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
         batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
@@ -80,9 +90,13 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         from eventsae.cli.options import ConfigFields, choice
         from eventsae.serve.config import ServeConfig
         from eventsae.serve.inputs import INPUT_MAPS
+        from eventsae.serve.monitor import MONITOR_ACTIONS
         from eventsae.serve.server import serve_forever
+        from eventsae.serve.switch import SWITCH_MODES
 
         choice(inputs, INPUT_MAPS, "--inputs")
+        choice(edit_switch, SWITCH_MODES, "--edit-switch")
+        choice(monitor_action, MONITOR_ACTIONS, "--monitor-action")
 
         fields = ConfigFields()
         for dotted, value, option in (
@@ -97,6 +111,9 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                 ("max_episode_mb", max_episode_mb, "--max-episode-mb"), ("inputs", inputs, "--inputs"),
                 ("default_prompt", default_prompt, "--default-prompt"), ("episode_gap_s", episode_gap_s, "--episode-gap-s"),
                 ("action_path_scale", action_path_scale, "--action-path-scale"),
+                ("edit_switch", edit_switch, "--edit-switch"), ("edit_blend_steps", edit_blend_steps, "--edit-blend-steps"),
+                ("monitor", None if monitor is None else str(monitor), "--monitor"),
+                ("monitor_action", monitor_action, "--monitor-action"),
                 ("governor.rho_max", rho_max, "--rho-max"), ("governor.edit_bound", edit_bound, "--edit-bound"),
                 ("governor.action_low", _floats(action_low, "--action-low"), "--action-low"),
                 ("governor.action_high", _floats(action_high, "--action-high"), "--action-high"),
@@ -128,7 +145,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         off: bool = typer.Option(False, "--off", help="Switch the current edit off."),
         status: bool = typer.Option(False, "--status", help="Print the current intervention."),
     ) -> None:
-        """Switch a running server's intervention (applies from the next chunk) and print its new id."""
+        """Switch a running server's intervention (reaches the arm as its --edit-switch says) and print its new id."""
         from eventsae.serve.control import send_control
 
         if sum([off, status, site is not None]) != 1:

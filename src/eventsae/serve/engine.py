@@ -8,6 +8,11 @@ arrive during a forward form the next batch. A batch of rows at different steps 
 (:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
 (:attr:`~eventsae.sites.ForwardInfo.row_steps`).
 
+Each request names the intervention its chunk is computed under (its ``target``; the current one when it names
+none) and, while a switch reaches its arm (:mod:`eventsae.serve.switch`), a ``source`` intervention whose live
+chunk is computed beside it: a batch runs one forward per intervention its requests need (one, unless a switch is
+under way). With a failure monitor (:mod:`eventsae.serve.monitor`), a hook at its site scores the live forward.
+
 Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
 a sampling policy's chunk does not depend on the batch it ran in and the edited and unedited forwards of shadow
 mode see the same noise. A policy with ``sample_chunks(obs, slots)`` (the flow VLA) gives its chunk's first
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -44,7 +50,7 @@ from eventsae.serve.config import GovernorConfig
 from eventsae.serve.control import ActiveIntervention, ControlState
 from eventsae.serve.governor import EditGovernor, RowEditReport
 from eventsae.serve.protocol import ParsedRequest
-from eventsae.sites import Intervention, patch
+from eventsae.sites import Intervention, capture, patch
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +99,8 @@ class Job:
     received: float  # time.perf_counter() when the frame arrived
     future: asyncio.Future
     expired: bool = False
+    target: ActiveIntervention | None = None  # the intervention to compute under (None: the current one)
+    source: ActiveIntervention | None = None  # also compute under this one (a switch under way, eventsae.serve.switch)
 
 
 @dataclass
@@ -110,14 +118,18 @@ class RowResult:
     # action governor, which the server applies to it as to the chunk it sends)
     error: str | None = None
     reasons: list[str] = field(default_factory=list)
+    source_actions: np.ndarray | None = None  # the live chunk under the job's ``source`` (None: not asked, or failed)
+    monitor_score: float | None = None  # the failure monitor's score of the live forward (eventsae.serve.monitor)
 
 
 class Engine:
     """The batcher (a task on the event loop) and the forward pass (on one worker thread)."""
 
     def __init__(self, policy: Any, control: ControlState, governor: GovernorConfig,
-                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2):
+                 *, max_batch: int, batch_window_s: float, threads: int, horizon: int, peers=lambda: 2,
+                 monitor: Any = None):
         self.policy = policy
+        self.monitor = monitor  # a ServedMonitor, or None
         self.control = control
         self.governor = governor
         self.max_batch = max_batch
@@ -149,19 +161,44 @@ class Engine:
             jobs = [j for j in batch if not j.expired]  # one forward, whatever the rows' steps
             if not jobs:
                 continue
-            active, edit = self.control.snapshot()
-            started = time.perf_counter()
-            try:
-                results = await loop.run_in_executor(self.pool, self.forward, jobs, active, edit, started)
-            except Exception as exc:  # a policy that raises: every request of the batch gets an error frame
-                log.exception("serve: the policy's forward failed")
-                results = [RowResult("error", None, active.id, len(jobs), 0.0, 0.0,
-                                     error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500])
-                           for _ in jobs]
+            results = await self._compute(loop, jobs)
             self.batches += 1
             for j, r in zip(jobs, results):
                 if not j.future.done():
                     j.future.set_result(r)
+
+    async def _compute(self, loop: asyncio.AbstractEventLoop, jobs: list[Job]) -> list[RowResult]:
+        """Each job's result under its target intervention, with the live chunk under its source where it has one:
+        one forward per intervention the batch needs (one, unless a switch is under way)."""
+        current = self.control.current
+        groups: dict[int, tuple[ActiveIntervention, list[tuple[int, bool]]]] = {}
+        for i, j in enumerate(jobs):
+            target = j.target or current
+            groups.setdefault(target.id, (target, []))[1].append((i, False))
+            if j.source is not None and j.source.id != target.id:
+                groups.setdefault(j.source.id, (j.source, []))[1].append((i, True))
+        results: list[RowResult | None] = [None] * len(jobs)
+        sources: dict[int, np.ndarray | None] = {}
+        started = time.perf_counter()
+        for active, members in groups.values():
+            rows = [jobs[i] for i, _ in members]
+            try:
+                out = await loop.run_in_executor(self.pool, self.forward, rows, active, self.control.build(active),
+                                                 started)
+            except Exception as exc:  # a policy that raises: every request of the group gets an error frame
+                log.exception("serve: the policy's forward failed")
+                out = [RowResult("error", None, active.id, len(rows), 0.0, 0.0,
+                                 error=f"policy forward failed: {type(exc).__name__}: {exc}"[:500]) for _ in rows]
+            for (i, is_source), r in zip(members, out):
+                if is_source:
+                    sources[i] = r.actions
+                else:
+                    results[i] = r
+        for i, src in sources.items():
+            res = results[i]
+            if res is not None:
+                res.source_actions = src
+        return [r for r in results if r is not None]
 
     async def _gather(self, first: Job) -> list[Job]:
         """``first`` and the requests that join it: those queued, then those that come within the window, until
@@ -189,19 +226,32 @@ class Engine:
         reports: list[RowEditReport | None] = [None] * B
         edited = base = None
         spec = active.spec
+        tap = None if self.monitor is None else self.monitor.tap()
         if edit is None or spec is None:
-            base = policy_chunks(self.policy, obs, seeds, self.horizon)
+            with self._monitored(tap):
+                base = policy_chunks(self.policy, obs, seeds, self.horizon)
         else:
             gov = EditGovernor(edit, self.governor.rho_max, self.governor.edit_bound)
-            with patch(self.policy, spec.site, gov):
+            with patch(self.policy, spec.site, gov), self._monitored(None if spec.shadow else tap):
                 edited = policy_chunks(self.policy, obs, seeds, self.horizon)
             reports = [gov.report(i) for i in range(B)]
             finite = np.isfinite(edited).reshape(B, -1).all(1)
             if spec.shadow or not finite.all() or any(r.refused or r.nonfinite for r in reports if r is not None):
-                base = policy_chunks(self.policy, obs, seeds, self.horizon)
+                with self._monitored(tap if spec.shadow else None):
+                    base = policy_chunks(self.policy, obs, seeds, self.horizon)
         infer_ms = 1000 * (time.perf_counter() - t0)
         queue_ms = [1000 * (started - j.received) for j in jobs]
-        return [self._row(i, j, active, edited, base, reports[i], B, queue_ms[i], infer_ms) for i, j in enumerate(jobs)]
+        rows = [self._row(i, j, active, edited, base, reports[i], B, queue_ms[i], infer_ms) for i, j in enumerate(jobs)]
+        if tap is not None:
+            for r, score in zip(rows, tap.scores(B)):
+                r.monitor_score = score
+        return rows
+
+    def _monitored(self, tap: Any) -> contextlib.AbstractContextManager:
+        """The monitor's hook at its site during a forward (``tap`` None: none)."""
+        if tap is None or self.monitor is None:
+            return contextlib.nullcontext()
+        return capture(self.policy, [self.monitor.site], tap)
 
     def _row(self, i: int, job: Job, active: ActiveIntervention, edited: np.ndarray | None, base: np.ndarray | None,
              rep: RowEditReport | None, B: int, queue_ms: float, infer_ms: float) -> RowResult:

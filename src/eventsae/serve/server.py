@@ -14,8 +14,11 @@ the connection (1009), and decoding a frame has a bounded cost (:mod:`eventsae.s
 answered within the governor's deadline gets a text frame, and its chunk, if it comes later, is dropped. No request
 can stop the server or reach another connection's episode or arm.
 
-Every chunk goes through the action governor on the event loop just before it is sent, from the position of the arm
-the connection drives (:class:`~eventsae.serve.governor.Arms`), and becomes that arm's last chunk once it is sent.
+Every chunk is composed across an intervention switch (:mod:`eventsae.serve.switch`: blend, boundary or immediate,
+and the leftovers of real-time chunking) and goes through the action governor on the event loop just before it is
+sent, from the position of the arm the connection drives where the chunk takes over
+(:class:`~eventsae.serve.governor.Arms`), and becomes that arm's last chunk once it is sent. With ``--monitor``, each
+answer carries the failure monitor's score, and a firing monitor can hold the arm or switch the edit off.
 
 Connections: at most ``max_connections`` at once and ``max_connections_per_client`` from one address; at a limit,
 the connection idle longest (``evict_idle_s`` without a frame, keyless ones first) is closed to admit the new one
@@ -36,6 +39,7 @@ import hmac
 import ipaddress
 import itertools
 import logging
+import math
 import os
 import secrets
 import signal
@@ -59,6 +63,7 @@ from eventsae.serve.engine import Engine, Job, RowResult, action_horizon
 from eventsae.serve.frames import FrameError, pack, unpack
 from eventsae.serve.governor import DEFAULT_ARM, ActionGovernor, Arms
 from eventsae.serve.inputs import input_map, translate
+from eventsae.serve.monitor import MonitorError, ServedMonitor
 from eventsae.serve.protocol import (
     CONTROL_KEY,
     ParsedRequest,
@@ -68,6 +73,9 @@ from eventsae.serve.protocol import (
     parse_observation,
 )
 from eventsae.serve.steplog import Entry, Episode, EpisodeEnd, StepLog
+from eventsae.serve.switch import SwitchPlan
+from eventsae.serve.switch import compose as compose_switch
+from eventsae.serve.switch import plan as plan_switch
 
 log = logging.getLogger(__name__)
 
@@ -179,6 +187,13 @@ class PolicyServer:
         self.control = ControlState(policy, saes, on_change=lambda a: self.steplog.intervention(a.describe()),
                                     first_id=resumed.intervention)
         self.steplog.intervention(self.control.current.describe())
+        try:
+            self.monitor = None if cfg.monitor is None else ServedMonitor.load(cfg.monitor, saes)
+        except (MonitorError, OSError, KeyError, ValueError) as exc:
+            self.steplog.close_files()
+            self._held.close()
+            raise ServeError(str(exc) if isinstance(exc, MonitorError) else
+                             f"{cfg.monitor}: not a monitor folder ({type(exc).__name__}: {exc})") from exc
         self.arms = Arms()
         for arm, chunk in resumed.arms.items():
             if chunk.shape[1:] == (self.spec.action_dim,) and (arm == DEFAULT_ARM or arm.startswith("robot:")):
@@ -223,7 +238,7 @@ class PolicyServer:
             self.key_file = path
         self.engine = Engine(self.policy, self.control, cfg.governor, max_batch=cfg.max_batch,
                              batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon,
-                             peers=lambda: len(self._connections))
+                             peers=lambda: len(self._connections), monitor=self.monitor)
         self.engine.start()
         try:
             self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
@@ -265,11 +280,15 @@ class PolicyServer:
 
     def metadata(self) -> dict:
         g = self.cfg.governor
-        return metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
+        meta = metadata(self.policy, horizon=self.horizon, sites=sorted(self.control.saes),
                         intervention_id=self.control.current.id, inputs=self.cfg.inputs,
                         observation_keys=None if self.inputs is None else self.inputs.keys(),
                         governor={"rho_max": g.rho_max, "edit_bound": g.edit_bound, "deadline_s": g.deadline_s,
-                                  **self.action_governor.describe()})
+                                  **self.action_governor.describe(), "edit_switch": self.cfg.edit_switch,
+                                  "edit_blend_steps": self.cfg.edit_blend_steps})
+        meta["monitor"] = None if self.monitor is None else {**self.monitor.describe(),
+                                                             "action": self.cfg.monitor_action}
+        return meta
 
     # -- connections --------------------------------------------------------------------------------
 
@@ -438,9 +457,15 @@ class PolicyServer:
                 await self._write_async(done, None)
         assert parsed.step is not None and self.engine is not None
         rid = next(self._request_ids)
+        last, k0 = self.arms.executed(arm, self._motion(cid, parsed), parsed.step)
+        try:
+            sw = plan_switch(self.cfg.edit_switch, self.control.current, last, k0, parsed, self.horizon)
+        except RequestError as exc:
+            return self._failed(cid, rid, ep, parsed, received, "error", str(exc))
         base_seed = ep.id if parsed.seed is None else parsed.seed
         job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), received,
-                  asyncio.get_running_loop().create_future())
+                  asyncio.get_running_loop().create_future(), target=sw.target,
+                  source=sw.source if sw.switching else None)
         await self.engine.queue.put(job)
         deadline = self.cfg.governor.deadline_s
         try:
@@ -454,7 +479,32 @@ class PolicyServer:
             return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
         if res.actions is None:
             return self._failed(cid, rid, ep, parsed, received, "stop", "; ".join(res.reasons), res, prefix="stop")
-        return self._answer(cid, rid, ep, parsed, received, res, arm)
+        monitor = self._monitor_check(cid, res)
+        if monitor is not None and monitor["fired"] and self.cfg.monitor_action == "hold":
+            return self._failed(cid, rid, ep, parsed, received, "monitor_hold",
+                                f"monitor: failure score {monitor['score']:.3f} above its threshold "
+                                f"{monitor['threshold']:.3f}: hold", res)
+        return self._answer(cid, rid, ep, parsed, received, res, arm, sw, monitor)
+
+    def _monitor_check(self, cid: int, res: RowResult) -> dict | None:
+        """The monitor's report of a result (None without a monitor); with ``edit-off``, a firing monitor switches
+        an edit that is on off (logged as a control line of the monitor)."""
+        if self.monitor is None or res.monitor_score is None:
+            return None
+        fired = res.monitor_score > self.monitor.threshold
+        report = {"score": res.monitor_score, "threshold": self.monitor.threshold, "fired": fired,
+                  "action": self.cfg.monitor_action}
+        if fired and self.cfg.monitor_action == "edit-off" and self.control.current.spec is not None:
+            reply = self.control.handle({"op": "off"})
+            self.steplog.line(kind="control", connection=cid, status="ok", op="off", by="monitor",
+                              monitor_score=res.monitor_score, intervention_id=reply["intervention_id"])
+            report["switched_off"] = reply["intervention_id"]
+        return report
+
+    def _motion(self, cid: int, parsed: ParsedRequest) -> tuple:
+        """What identifies the motion a request belongs to (see :class:`~eventsae.serve.governor.Arms`)."""
+        conn = self._connections.get(cid)
+        return cid, parsed.episode_key, conn.ended if conn is not None else 0
 
     def _client_reset(self, cid: int, parsed: ParsedRequest) -> Episode | None:
         """Close the connection's open episode when this request starts another by the reset rules (docs/serve.md,
@@ -495,27 +545,43 @@ class PolicyServer:
         conn = self._connections.get(cid)
         return conn is not None and conn.ws.state is State.OPEN
 
+    def _governed(self, chunk: np.ndarray, delay: int, start: np.ndarray | None):
+        """``chunk`` with its rows from ``delay`` on through the action governor from ``start`` (the rows before
+        are leftovers the arm executes meanwhile, sent before)."""
+        governed, arep = self.action_governor.apply(chunk[delay:], start)
+        return np.concatenate([np.asarray(chunk[:delay], np.float32), governed]), arep
+
     def _answer(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, res: RowResult,
-                robot: str) -> _Outgoing:
-        """The chunk after the action governor, from the arm's position."""
+                robot: str, sw: SwitchPlan, monitor: dict | None = None) -> _Outgoing:
+        """The chunk composed across a switch (:mod:`eventsae.serve.switch`), after the action governor from the
+        arm's position where it takes over."""
         assert parsed.step is not None and res.actions is not None
         step = parsed.step
-        conn = self._connections.get(cid)
-        motion = (cid, parsed.episode_key, conn.ended if conn is not None else 0)
+        motion = self._motion(cid, parsed)
         before = self.arms.position(robot, motion, step)
-        actions, arep = self.action_governor.apply(res.actions, before)
-        self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id))
+        composed, chunk_switch = compose_switch(self.cfg.edit_switch, sw, res.actions, res.source_actions,
+                                                blend_steps=self.cfg.edit_blend_steps,
+                                                max_delta=self.action_governor.max_delta)
+        actions, arep = self._governed(composed, sw.delay, self.arms.position(robot, motion, step + sw.delay))
+        self.steplog.add(ep, Entry(step, rid, parsed, actions, res.intervention_id,
+                                   math.nan if monitor is None else float(monitor["score"])))
         total_ms = 1000 * (time.perf_counter() - received)
         governor = {"status": res.status, "max_rho": res.edit.max_rho if res.edit else 0.0,
                     "clipped_tokens": res.edit.clipped_tokens if res.edit else 0, "actions_limited": arep.limited,
                     "actions_rate_limited": arep.rate_limited, "reasons": res.reasons}
         timing = {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": total_ms, "batch_size": res.batch_size}
+        switch = {"mode": self.cfg.edit_switch, **chunk_switch.describe()}
         response: dict[str, Any] = {"actions": actions, "intervention_id": res.intervention_id, "request_id": rid,
-                                    "episode": ep.id, "t": step, "governor": governor, "server_timing": timing}
+                                    "episode": ep.id, "t": step, "governor": governor, "server_timing": timing,
+                                    "execute_from": sw.delay, "switch": switch}
+        if monitor is not None:
+            response["monitor"] = monitor
         shadow_diff = shadow_actions = None
         if res.status == "shadow":
             # exactly what live mode would have sent in place of ``actions``: its chunk, through the same governor
-            live = None if res.shadow_actions is None else self.action_governor.apply(res.shadow_actions, before)[0]
+            live = None if res.shadow_actions is None else self._governed(
+                np.concatenate([composed[:sw.delay], res.shadow_actions[sw.delay:]]), sw.delay,
+                self.arms.position(robot, motion, step + sw.delay))[0]
             shadow_actions = live
             shadow_diff = float("nan") if live is None else float(np.abs(live.astype(np.float64) - actions).max())
             response["shadow"] = {"status": res.shadow_status, "reasons": res.shadow_reasons,
@@ -523,16 +589,20 @@ class PolicyServer:
         self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=step, robot=robot,
                           status=res.status, intervention_id=res.intervention_id, actions=actions,
                           proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
-                          shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, **timing)
-        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before))
+                          shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, execute_from=sw.delay,
+                          switch=switch, monitor=monitor, **timing)
+        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before, chunk_switch))
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
         assert parsed.step is not None
         iid = res.intervention_id if res is not None else self.control.current.id
-        self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid))
+        score = math.nan if res is None or res.monitor_score is None else res.monitor_score
+        self.steplog.add(ep, Entry(parsed.step, rid, parsed, None, iid, score))
         self.steplog.line(kind="infer", connection=cid, request=rid, episode=ep.id, t=parsed.step,
-                          robot=self._connections[cid].arm if cid in self._connections else None, status=status, error=error, intervention_id=iid, proprio=parsed.proprio,
+                          robot=self._connections[cid].arm if cid in self._connections else None, status=status,
+                          error=error, intervention_id=iid, proprio=parsed.proprio,
+                          monitor_score=None if math.isnan(score) else score,
                           total_ms=1000 * (time.perf_counter() - received))
         return f"{prefix}: {error} (request {rid}, intervention {iid})"
 
