@@ -71,7 +71,7 @@ _SPECS: dict[str, TaskSpec] = {
             "grasp the puck and put it on the blue target",
             "lift the puck and move it to the goal",
             "pick the puck up and set it at the target",
-        ), 90, "pick-place", success_tolerance=0.047, phases=("reached", "grasped", "lifted", "placed")),
+        ), 58, "pick-place", success_tolerance=0.065, phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("drawer-open-v3", (
             "open the drawer",
             "pull the drawer open",
@@ -107,25 +107,25 @@ _SPECS: dict[str, TaskSpec] = {
             "pull the door open",
             "swing the door open by its handle",
             "grab the handle and open the door",
-        ), 92, "door", phases=("reached", "placed")),
+        ), 82, "door", phases=("reached", "placed")),
         TaskSpec("assembly-v3", (
             "put the ring on the peg",
             "pick up the nut and place it over the peg",
             "grab the ring and drop it onto the peg",
             "assemble the nut onto the peg",
-        ), 224, "assembly", phases=("reached", "grasped", "lifted", "placed")),
+        ), 94, "assembly", phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("basketball-v3", (
             "put the ball in the hoop",
             "pick up the ball and dunk it into the basket",
             "grab the ball and drop it through the hoop",
             "score with the basketball",
-        ), 126, "basketball", success_tolerance=0.057, phases=("reached", "grasped", "lifted", "placed")),
+        ), 126, "basketball", success_tolerance=0.037, phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("pick-out-of-hole-v3", (
             "pick the peg out of the hole",
             "lift the peg out of the hole",
             "grab the peg and pull it out of the hole",
             "take the peg out of its hole",
-        ), 200, "pick-out", phases=("reached", "grasped", "lifted", "placed")),
+        ), 164, "pick-out", success_tolerance=0.052, phases=("reached", "grasped", "lifted", "placed")),
         TaskSpec("peg-insert-side-v3", (
             "insert the peg into the hole",
             "put the peg in the hole from the side",
