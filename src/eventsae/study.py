@@ -67,7 +67,7 @@ REPLICATE_SEEDS = (1, 2)
 PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
 # The control profile: the flow VLA with a planted, event-locked circuit (eventsae.policies.planted) and its
 # phase-independent twin, at the plant's site.
-PLANTED = "planted:flow-vla"
+PLANTED = "planted:flow-vla-v1"  # the first phase-suite flow VLA: the planted construction was made on it (docs/policies.md)
 PLANT_SITE = "expert.blocks.3.hook_resid_post"
 
 
