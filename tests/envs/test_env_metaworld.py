@@ -217,7 +217,7 @@ def test_success_tolerance_replaces_metaworlds_flag(monkeypatch):
 
     from eventsae.envs import suites
 
-    spec = suites.task_spec("pick-place-v3")
+    spec = dataclasses.replace(suites.task_spec("pick-place-v3"), max_steps=90)  # room for the expert at every tolerance
     monkeypatch.setitem(suites._SPECS, "pick-place-v3", dataclasses.replace(spec, success_tolerance=None))
     _, own = _expert_phase_steps("pick-place-v3")
     # Meta-World's own test is obj_to_target <= 0.07: a tighter tolerance succeeds later, a looser one earlier

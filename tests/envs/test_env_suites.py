@@ -65,8 +65,9 @@ def test_train_and_eval_variations_are_disjoint():
 
 def test_max_steps_rule():
     assert [max_steps_for(n) for n in (60, 76, 84, 20)] == [90, 120, 130, 30]
+    calibrated = set(get_suite("phase"))  # horizons chosen by the phase suite's calibration (docs/suites.md)
     for name in get_suite("default"):
-        assert task_spec(name).max_steps % 10 == 0
+        assert name in calibrated or task_spec(name).max_steps % 10 == 0, name
 
 
 def test_phase_suite_tasks_hinge_on_a_phase():

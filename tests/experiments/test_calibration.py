@@ -176,8 +176,9 @@ def test_control_profile_names_the_planted_policy_and_its_twin():
 
     cfg = profile_config("control")
     assert "control" in PROFILES and cfg.profile == "control"
-    assert [(p.name, p.policy) for p in cfg.policies] == [("flow-vla-planted", "planted:flow-vla"),
-                                                           ("flow-vla-planted-always", "planted:flow-vla?phase=always")]
+    # on the first phase-suite flow VLA, on which the planted construction was made (docs/policies.md)
+    assert [(p.name, p.policy) for p in cfg.policies] == [("flow-vla-planted", "planted:flow-vla-v1"),
+                                                           ("flow-vla-planted-always", "planted:flow-vla-v1?phase=always")]
     assert all(p.sites[0] == "expert.blocks.3.hook_resid_post" for p in cfg.policies)
     assert cfg.experiments.primary is None
     for p in cfg.policies:
