@@ -9,7 +9,7 @@ check names against the rankings and token sets when a config is read.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -17,6 +17,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInf
 
 from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, MAX_K, Seed
 from eventsae.ranking import RankOptions
+from eventsae.refs import LiveNames
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
 BUILTIN_EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep",
@@ -24,36 +25,9 @@ BUILTIN_EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration"
 _ADDED_EXPERIMENTS: list[str] = []  # experiments registered from outside the package, in registration order
 
 
-class _ExperimentNames(Sequence[str]):
-    """The experiments' names in running order: the built-in ones, then those registered from outside the package
-    (:func:`eventsae.experiments.registry.register_experiment`); a live view."""
-
-    def _names(self) -> tuple[str, ...]:
-        return BUILTIN_EXPERIMENTS + tuple(_ADDED_EXPERIMENTS)
-
-    def __getitem__(self, i):  # pyright: ignore[reportIncompatibleMethodOverride]
-        return self._names()[i]
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names())
-
-    def __contains__(self, name: object) -> bool:
-        return name in self._names()
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, Sequence) and tuple(self) == tuple(other)
-
-    def __hash__(self) -> int:
-        return hash(self._names())
-
-    def __repr__(self) -> str:
-        return repr(self._names())
-
-
-EXPERIMENTS: Sequence[str] = _ExperimentNames()
+# the experiments' names in running order: the built-in ones, then those registered from outside the package
+# (eventsae.experiments.registry.register_experiment); a live view
+EXPERIMENTS: Sequence[str] = LiveNames(lambda: BUILTIN_EXPERIMENTS + tuple(_ADDED_EXPERIMENTS))
 
 
 def add_experiment_name(name: str) -> None:

@@ -4,6 +4,7 @@ importing it at once would be slow or would make the importing module depend on 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 Ref = Any
@@ -20,4 +21,33 @@ def resolve_ref(ref: Ref) -> Any:
     return ref
 
 
-__all__ = ["Ref", "resolve_ref"]
+class LiveNames(Sequence[str]):
+    """A tuple of names read from a registry each time it is used (``names()``), so that a row registered after
+    import is seen by every module that imported the view."""
+
+    def __init__(self, names: Callable[[], tuple[str, ...]]):
+        self._names = names
+
+    def __getitem__(self, i):  # pyright: ignore[reportIncompatibleMethodOverride]
+        return self._names()[i]
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names()
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Sequence) and tuple(self) == tuple(other)
+
+    def __hash__(self) -> int:
+        return hash(self._names())
+
+    def __repr__(self) -> str:
+        return repr(self._names())
+
+
+__all__ = ["Ref", "resolve_ref", "LiveNames"]

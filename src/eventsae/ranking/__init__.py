@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae.limits import MAX_WINDOW, Seed
+from eventsae.refs import LiveNames
 
 if TYPE_CHECKING:
     from eventsae.ranking.scoring import Scores
@@ -83,35 +84,9 @@ def ranking_defs() -> list[RankingDef]:
     return list(_DEFS.values())
 
 
-class _Names(Sequence[str]):
+def _names(informed_only: bool) -> LiveNames:
     """A live tuple of ranking names (every ranking, or the informed ones) in the table's order."""
-
-    def __init__(self, informed_only: bool):
-        self._informed_only = informed_only
-
-    def _names(self) -> tuple[str, ...]:
-        return tuple(n for n, d in _DEFS.items() if d.informed or not self._informed_only)
-
-    def __getitem__(self, i):  # pyright: ignore[reportIncompatibleMethodOverride]
-        return self._names()[i]
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names())
-
-    def __contains__(self, name: object) -> bool:
-        return name in self._names()
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, Sequence) and tuple(self) == tuple(other)
-
-    def __hash__(self) -> int:
-        return hash(self._names())
-
-    def __repr__(self) -> str:
-        return repr(self._names())
+    return LiveNames(lambda: tuple(n for n, d in _DEFS.items() if d.informed or not informed_only))
 
 
 class _LiveMap(Mapping[str, str]):
@@ -133,9 +108,9 @@ class _LiveMap(Mapping[str, str]):
         return repr(self._build())
 
 
-RANKINGS: Sequence[str] = _Names(informed_only=False)
+RANKINGS: Sequence[str] = _names(informed_only=False)
 """Every ranking's name, in the table's order (a live view)."""
-INFORMED_RANKINGS: Sequence[str] = _Names(informed_only=True)
+INFORMED_RANKINGS: Sequence[str] = _names(informed_only=True)
 """The informed rankings' names (those with a score), in the table's order (a live view)."""
 # Controls matched to one informed ranking R, named "<control>:<R>": matched_random zeroes alive features matched
 # to R's top-K in code mass and firing rate; random_direction applies each of R's top-K zero-outs at its own size
