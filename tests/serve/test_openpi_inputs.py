@@ -120,7 +120,7 @@ def test_a_client_whose_reset_sends_nothing_marks_the_first_observation(tmp_path
             broker = Broker(client, 4)
             marked = [run_episode(env, broker, 0, 0, mark_reset=True) for _ in range(2)]
             unmarked = run_episode(env, broker, 0, 0)  # same prompt, no marker, no step: the episode goes on
-            client.close()
+            client._ws.close()  # openpi's client has no close()
             assert srv.server is not None
             deadline = time.time() + 10
             while len(srv.server.steplog.written) < 2 and time.time() < deadline:
