@@ -238,7 +238,8 @@ def test_events_stage_recovers_planted_phases(pick_place_run):
     stats = pd.read_csv(run / "events" / "event_stats.csv")
     assert stats.to_dict("records")[0] == {
         "source": "token-vla", "suite": "synthetic", "episodes": 10, "keyframes": len(ev),
-        "keyframes_per_rollout": len(ev) / 10, "paper_keyframes_per_rollout": "3.9-6.9", "clusters": len(table),
+        "keyframes_per_rollout": len(ev) / 10, "waypoints_per_rollout": (len(ev) + 10) / 10,
+        "paper_keyframes_per_rollout": "3.9-6.9", "clusters": len(table),
         "recurring": int(table.recurring.sum()), "endpoints_excluded": 10, "terminal_events": 0,
         "terminal_clusters": 0, "recurring_near_end": 0.0}
     assert not np.any(ev["t"].to_numpy() == ev["T"].to_numpy() - 1)  # the episodes' last steps are not events
@@ -330,6 +331,7 @@ def test_terminal_step_is_never_an_event_and_the_grasp_is(tmp_path):
     assert ev.loc[ev["t"] == 22, "cluster"].nunique() == 1  # the grasp of every episode: one event type
     stats = pd.read_csv(RunLayout(run).event_stats).iloc[0]
     assert stats["keyframes_per_rollout"] == 3.0 and stats["endpoints_excluded"] == 6
+    assert stats["waypoints_per_rollout"] == 4.0  # the paper's count: AWE's waypoints, its forced last one included
     assert stats["terminal_events"] == 0 and stats["terminal_clusters"] == 0
     assert summary["terminal_events"] == 0 and summary["keyframes_per_rollout"] == 3.0
     assert summary["paper_keyframes_per_rollout"] == "3.9-6.9"
@@ -345,6 +347,7 @@ def test_terminal_step_is_never_an_event_and_the_grasp_is(tmp_path):
     old = pd.read_csv(RunLayout(kept).event_stats).iloc[0]
     assert old["terminal_events"] == 6 and old["terminal_clusters"] == 1 and old["endpoints_excluded"] == 0
     assert old["keyframes_per_rollout"] == 4.0 and old["recurring_near_end"] == pytest.approx(6 / 24)
+    assert old["waypoints_per_rollout"] == 4.0  # the same waypoints, whether or not the last becomes an event
 
 
 def test_recurrence_counts_the_rollouts_left_without_events(tmp_path):

@@ -11,7 +11,8 @@ import pandas as pd
 
 from eventsae.layout import RunLayout
 
-STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "paper_keyframes_per_rollout",
+STATS_COLUMNS = ("source", "suite", "episodes", "keyframes", "keyframes_per_rollout", "waypoints_per_rollout",
+                 "paper_keyframes_per_rollout",
                  "clusters", "recurring", "endpoints_excluded", "terminal_events", "terminal_clusters",
                  "recurring_near_end")
 BY_TASK_COLUMNS = ("task", "episodes", "keyframes", "keyframes_per_rollout", "clusters", "recurring", "terminal_events",
@@ -78,7 +79,9 @@ def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, s
     """One row of tab:event-stats.
 
     ``keyframes``: the keyframe events that were clustered, per rollout beside the paper's range
-    (``paper_keyframes_per_rollout``); ``n_episodes`` counts every rollout, also those without an event.
+    (``paper_keyframes_per_rollout``); ``waypoints_per_rollout``: every AWE waypoint per rollout, the forced last
+    step included, which is what the paper counts (it treats AWE's waypoints as the keyframes); ``n_episodes`` counts
+    every rollout, also those without an event.
     ``endpoints_excluded``: episode last steps left out before clustering. ``terminal_events``: events at their
     episode's last step (0 unless they were kept); ``terminal_clusters``: recurring clusters made mostly of those;
     ``recurring_near_end``: the fraction of recurring events within :data:`NEAR_END_STEPS` of the end.
@@ -86,6 +89,7 @@ def event_stats(events: pd.DataFrame, clusters: pd.DataFrame, n_episodes: int, s
     return pd.DataFrame([{
         "source": source, "suite": suite, "episodes": int(n_episodes), "keyframes": int(len(events)),
         "keyframes_per_rollout": float(len(events) / max(n_episodes, 1)),
+        "waypoints_per_rollout": float((len(events) + endpoints_excluded) / max(n_episodes, 1)),
         "paper_keyframes_per_rollout": PAPER_KEYFRAMES_PER_ROLLOUT,
         "clusters": int(len(clusters)), "recurring": int(clusters["recurring"].sum()) if len(clusters) else 0,  # pyright: ignore[reportArgumentType]
         "endpoints_excluded": int(endpoints_excluded), "terminal_events": int(terminal_mask(events).sum()),

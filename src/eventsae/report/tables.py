@@ -38,6 +38,7 @@ HEADERS = {
     "alive_topk_pct": "Alive % (batch top-k)", "l0": "Avg L0",
     "raw_sr": "Raw SR (%)", "hooked_sr": "Hooked SR (%)", "delta_sr": "ΔSR (pp)", "n_trials": "Trials/condition",
     "suite": "Suite", "episodes": "Rollouts", "keyframes": "Keyframes", "keyframes_per_rollout": "Keyframes/rollout",
+    "waypoints_per_rollout": "AWE waypoints/rollout",
     "clusters": "Clusters", "recurring": "Recurring", "ranking": "Ranking", "K": "K", "baseline_sr": "Baseline SR (%)",
     "sr": "SR (%)", "p_vs_random_features": "p vs random (features)", "p_vs_random_seeds": "p vs random (seeds)",
     "path_divergence": "Path divergence (m)", "steps_to_success": "Steps to success", "rank": "Rank", "feature": "Feature",
@@ -124,8 +125,8 @@ def _fmt_scalar(col: str, v) -> str:
             return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
         if col in ("fve", "cos_before", "cos_after", "balanced_accuracy", "std", "agreement", "agreement_sd"):
             return f"{v:.3f}"
-        if col in ("alive_pct", "alive_topk_pct", "l0", "keyframes_per_rollout", "seconds"):
-            return f"{v:.1f}" if col != "keyframes_per_rollout" else f"{v:.2f}"
+        if col in ("alive_pct", "alive_topk_pct", "l0", "keyframes_per_rollout", "waypoints_per_rollout", "seconds"):
+            return f"{v:.2f}" if col in ("keyframes_per_rollout", "waypoints_per_rollout") else f"{v:.1f}"
         if col == "alpha":
             return f"{v:g}"
         if v.is_integer() and abs(v) < 1e6 and col not in ("rho", "seconds"):
@@ -281,7 +282,7 @@ def event_stats_table(run: RunData) -> ReportTable | None:
                    "keyframes": int(r["keyframes"]), "keyframes_per_rollout": float(r["keyframes_per_rollout"]),
                    "clusters": int(r["clusters"]), "recurring": int(r["recurring"])}
             # the edge-artefact counts of event_stats.csv (events made before they were counted lack them)
-            for col in ("paper_keyframes_per_rollout", "endpoints_excluded", "terminal_events", "terminal_clusters",
+            for col in ("waypoints_per_rollout", "paper_keyframes_per_rollout", "endpoints_excluded", "terminal_events", "terminal_clusters",
                         "recurring_near_end"):
                 if col in r.index:
                     row[col] = r[col]
@@ -309,7 +310,8 @@ def event_stats_table(run: RunData) -> ReportTable | None:
         return None
     return ReportTable("event_stats", "Keyframes and event clusters", pd.DataFrame(rows), missing=missing, caption=(
         "AWE keyframes per rollout that can become events (the episode's last step, AWE's forced endpoint, is left "
-        "out: endpoints_excluded), beside the paper's 3.9-6.9; task-local event clusters of the suite, and the "
+        "out: endpoints_excluded); AWE waypoints per rollout with that endpoint, which is what the paper counts, "
+        "beside its 3.9-6.9; task-local event clusters of the suite, and the "
         "recurring ones (covering at least half of the task's episodes), which feed the rankings; terminal_events and "
         "terminal_clusters count events at an episode's last step (0 unless events.terminal = keep), "
         "recurring_near_end the fraction of recurring events within the ranking window of the end; episodes_dropped "
