@@ -227,7 +227,7 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     assert set(zip(stab["policy"], stab["site"])) == {(p.name, s) for p in cfg.policies for s in p.sites}
     prim = pd.read_csv(run / "tiny-token" / "experiments" / "primary_contrast" / "primary_contrast.csv")
     assert len(prim) == 1 and prim.iloc[0]["site"] == "backbone.blocks.1.hook_resid_post"
-    assert prim.iloc[0]["verdict"] in ("supported", "contradicted", "not detected", "no reach")
+    assert prim.iloc[0]["verdict"] in ("supported", "contradicted", "not detected", "no reach", "same features")
     assert not (run / "tiny-flow" / "experiments" / "primary_contrast").exists()
     html = (run / "report" / "index.html").read_text()
     assert "Primary contrast (pre-registered)" in html and "p vs baseline (Holm)" in html

@@ -164,6 +164,14 @@ def test_primary_contrast_verdicts_on_planted_features(world):
     row = _run(world, state)["primary_contrast"].iloc[0]
     assert row["verdict"] == "not detected" and row["delta_contrast"] == 0 and row["p_primary"] == 1
     assert 0 < row["detectable_difference"] <= 1 and "80% power" in describe(row)
+    assert row["overlap"] == 0
+    # window-mean and task-mean pick the same two features (9, 13): both arms run the same edits, a contrast of
+    # zero by construction, which must not read as a null result with power
+    same = plan_primary(PrimaryContrastConfig(site=TOY_SITE, token_kind="action", ranking="window_mean"), engine, rk)
+    row = _run(world, same)["primary_contrast"].iloc[0]
+    assert row["overlap"] == 1 and row["delta_contrast"] == 0 and row["verdict"] == "same features"
+    assert "cannot test the claim" in describe(row) and "80% power" not in describe(row)
+    assert verdict(0.0, 1.0, 0.05, 0.3, overlap=0.5) == "not detected"  # a partial overlap still tests something
     with pytest.raises(ValueError, match="two different rankings"):
         PrimaryContrastConfig(site=TOY_SITE, ranking="task_mean")
 
@@ -301,5 +309,9 @@ def test_pooled_primary_contrast_finds_a_drop_no_single_replicate_can():
     assert sum(r["verdict"] == "supported" for r, _ in reps) < 3  # not every replicate alone
     null = [replicate(0.0) for _ in range(3)]
     assert pooled_contrast([p for _, p in null], [r for r, _ in null], 0.05)["verdict"] == "not detected"
+    same = [({**r, "overlap": 1.0}, p) for r, p in null]
+    assert pooled_contrast([p for _, p in same], [r for r, _ in same], 0.05)["verdict"] == "same features"
+    mixed = [same[0], *null[1:]]  # one replicate's rankings coincide, the others' do not: still a test
+    assert pooled_contrast([p for _, p in mixed], [r for r, _ in mixed], 0.05)["verdict"] == "not detected"
     with pytest.raises(ValueError, match="at least two"):
         pooled_contrast([reps[0][1]], [reps[0][0]], 0.05)

@@ -58,6 +58,7 @@ HEADERS = {
     "power": "Power at 15 pp", "reverse_rate": "Reverse-flip rate", "against": "Against", "sr_ranking": "SR ranking (%)",
     "sr_against": "SR against (%)", "delta_contrast": "ΔSR ranking − against (pp)", "p_primary": "p (two-sided)",
     "detectable_difference": "Detectable difference (pp)", "verdict": "Verdict", "n": "Seeds",
+    "overlap": "Top-K overlap",
     "agreement": "Split-half top-K agreement", "agreement_sd": "SD over splits", "n_splits": "Splits", "k": "K",
     "policy_spec": "Policy spec", "site_gate": "Hooked SR gate at the site", "plant_feature": "Plant feature", "plant_cos": "Plant |cos|",
     "plant_rank_event_aligned": "Plant rank, event-aligned", "plant_rank_task_mean": "Plant rank, task-mean",
@@ -76,7 +77,7 @@ HOLM_EXCLUDED = {"p_primary", "p_plant", "p_decoy"}
 REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop", "power",
                  "reverse_rate"]
 PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
-PERCENT_COLUMNS = {"dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
+PERCENT_COLUMNS = {"overlap", "dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
                    "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES),
                    *(c for c in ARM_PHASE_HEADERS if "_rate_" in c)}
 # the phase columns of the experiment tables (eventsae.experiments.tables.phase_columns), per phase its rate and mean step
@@ -579,7 +580,9 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "95% interval, a two-sided sign-flip test over seeds at the declared α, outside the Holm families. Verdict: "
         "supported (rejects, ranking lower), contradicted (rejects, ranking higher), not detected (with the difference "
         "the test detects at 80% power, simulating this test with the against ranking's observed loss rate and the "
-        "run's reverse-flip rate), no reach (the ranking's edits never fired). With replicates (experiments.primary."
+        "run's reverse-flip rate), no reach (the ranking's edits never fired), same features (the two top-K are the same "
+        "features: both arms ran the same edits, so the contrast is zero by construction and tests nothing; overlap: "
+        "the share of the top-K the two rankings share). With replicates (experiments.primary."
         "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
         "episode pair of every replicate in one sign-flip test, the replicate as a block."
         + (" The phases are shown for each arm (its K features' trials pooled); the pooled row has none."

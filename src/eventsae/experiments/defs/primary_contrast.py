@@ -46,7 +46,7 @@ from eventsae.experiments.tables import (
 from eventsae.experiments.trials import EngineConfig
 from eventsae.ranking import RANKING_TITLES, RANKINGS
 
-VERDICTS = ("supported", "contradicted", "not detected", "no reach")
+VERDICTS = ("supported", "contradicted", "not detected", "no reach", "same features")
 
 
 class PrimaryContrastConfig(BaseModel):
@@ -81,9 +81,13 @@ def plan_primary(cfg: PrimaryContrastConfig, engine: EngineConfig, rankings) -> 
                           {"site": cfg.site, "ranking": cfg.ranking, "against": cfg.against, "alpha": cfg.alpha})
 
 
-def verdict(delta: float, p: float, alpha: float, reach: float) -> str:
+def verdict(delta: float, p: float, alpha: float, reach: float, overlap: float = 0.0) -> str:
     """One of :data:`VERDICTS`: the claim (``ranking`` lowers SR more than ``against``) is supported when the
-    two-sided test rejects with a negative difference, contradicted when it rejects with a positive one."""
+    two-sided test rejects with a negative difference, contradicted when it rejects with a positive one. When the two
+    rankings' top-K are the same features (``overlap`` 1) both arms run the same edits, so the difference is zero by
+    construction and the test is no test: "same features", whatever the trials gave."""
+    if overlap >= 1:
+        return "same features"
     if not reach > 0:
         return "no reach"
     if p <= alpha:
@@ -91,9 +95,11 @@ def verdict(delta: float, p: float, alpha: float, reach: float) -> str:
     return "not detected"
 
 
-def contrast_numbers(y_r: np.ndarray, y_a: np.ndarray, base: np.ndarray, alpha: float, seed: int, reach: float) -> dict:
+def contrast_numbers(y_r: np.ndarray, y_a: np.ndarray, base: np.ndarray, alpha: float, seed: int, reach: float,
+                     overlap: float = 0.0) -> dict:
     """The contrast's statistics from the two arms' outcomes y_r, y_a [K, n] (or per-seed means [1, n]) and the
-    paired baseline [n]: interval, two-sided sign-flip p, power under the stated model, verdict."""
+    paired baseline [n]: interval, two-sided sign-flip p, power under the stated model, verdict. ``overlap``: the
+    share of the ranking's top-K that the against ranking's top-K holds too (1: the same features)."""
     d = stats.paired_contrast_interval(y_r, y_a)
     p = stats.paired_signflip_pvalue(y_r.mean(axis=0), y_a.mean(axis=0), alternative="two-sided", seed=seed)
     n, s = int(base.size), int(base.sum())
@@ -105,7 +111,8 @@ def contrast_numbers(y_r: np.ndarray, y_a: np.ndarray, base: np.ndarray, alpha: 
         pow_ = stats.power_at(STATED_EFFECT, n, s, reverse_rate=r, against_q=q_against, alpha=alpha, seed=seed)
     return {"n": n, "sr_ranking": float(y_r.mean()), "sr_against": float(y_a.mean()), "baseline_sr": float(base.mean()),
             **d.as_dict("delta_contrast"), "p_primary": p, "alpha": alpha, "detectable_difference": det,
-            "power": pow_, "reverse_rate": r, "forward_reach": reach, "verdict": verdict(d.estimate, p, alpha, reach)}
+            "power": pow_, "reverse_rate": r, "forward_reach": reach, "overlap": float(overlap),
+            "verdict": verdict(d.estimate, p, alpha, reach, overlap)}
 
 
 def contrast_tables(trials: pd.DataFrame, layout: list[dict], alpha: float, seed: int) -> tuple[dict, pd.DataFrame]:
@@ -120,8 +127,9 @@ def contrast_tables(trials: pd.DataFrame, layout: list[dict], alpha: float, seed
     reach = edit_reach(cast(pd.DataFrame, trials[trials["condition"].isin(arms["ranking"])]))["forward_reach"]
     ranking, against = str(lay.loc[lay["arm"] == "ranking", "ranking"].iloc[0]), str(
         lay.loc[lay["arm"] == "against", "ranking"].iloc[0])
+    overlap = len(set(arms["ranking"]) & set(arms["against"])) / max(len(arms["ranking"]), 1)
     row = {"ranking": ranking, "against": against, "K": len(arms["ranking"]),
-           **contrast_numbers(y_r, y_a, base, alpha, seed, reach),
+           **contrast_numbers(y_r, y_a, base, alpha, seed, reach, overlap),
            **arm_phase_columns(condition_trials(trials, arms["ranking"]), "ranking"),
            **arm_phase_columns(condition_trials(trials, arms["against"]), "against")}
     pairs = keys.to_frame(index=False).assign(y_ranking=y_r.mean(axis=0), y_against=y_a.mean(axis=0), base=base)
@@ -140,8 +148,11 @@ def pooled_contrast(pairs: list[pd.DataFrame], rows: list[dict], alpha: float, s
     y_a = allp["y_against"].to_numpy(float)[None, :]
     base = allp["base"].to_numpy().astype(int)
     reach = float(min(float(r["forward_reach"]) for r in rows))
+    # pairs of replicates whose rankings pick the same features are zero by construction: the pooled test is a test
+    # only through the others, so it is "same features" only when every replicate's are
+    overlap = float(min(float(r.get("overlap", 0.0)) for r in rows))
     return {"ranking": rows[0]["ranking"], "against": rows[0]["against"], "K": rows[0]["K"],
-            **contrast_numbers(y_r, y_a, base, alpha, seed, reach), "replicates": len(pairs)}
+            **contrast_numbers(y_r, y_a, base, alpha, seed, reach, overlap), "replicates": len(pairs)}
 
 
 def tables_primary(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str, pd.DataFrame]:
@@ -156,7 +167,10 @@ def describe(row) -> str:
     head = (f"{title(row['ranking'])} − {title(row['against'])} ΔSR {100 * row['delta_contrast']:+.1f} pp "
             f"[{100 * row['delta_contrast_lo']:+.1f}, {100 * row['delta_contrast_hi']:+.1f}], two-sided p "
             f"{row['p_primary']:.3g} (α {row['alpha']:g}): {row['verdict']}")
-    if row["verdict"] == "not detected":
+    if row["verdict"] == "same features":
+        head += ("; the two rankings' top-K are the same features, so both arms ran the same edits and the contrast "
+                 "cannot test the claim at this site")
+    elif row["verdict"] == "not detected":
         det = row["detectable_difference"]
         head += (f"; the test detects a difference of {100 * det:.1f} pp with 80% power" if np.isfinite(det)
                  else "; too few baseline successes for 80% power at any difference")
