@@ -42,7 +42,8 @@ class RecordConfig(BaseModel):
     policy: str = "token-vla"
     world: WorldName = Field(default="metaworld", description="Simulated world: metaworld, libero, or another of the "
                                                               "table of eventsae.envs.worlds")
-    suite: WorldSuiteName = "default"
+    suite: WorldSuiteName | None = Field(default=None, description=(
+        "Task suite (default: the policy's own, the suite a built-in was trained on; else the world's first suite)"))
     tasks: list[str] | None = Field(None, min_length=1, description="Subset of the suite's tasks (default: all)")
     episodes_per_task: int = Field(10, gt=0, le=MAX_EPISODES_PER_TASK)
     sites: list[str] = Field(default_factory=list, description="Hook sites to capture (empty: none)")
@@ -62,7 +63,7 @@ class RecordConfig(BaseModel):
     def _tasks_of_the_suite(cls, v: list[str] | None, info: ValidationInfo) -> list[str] | None:
         from eventsae.envs.worlds import suite_tasks as tasks_of
 
-        if v is None or "suite" not in info.data:  # a bad suite is reported by itself
+        if v is None or info.data.get("suite") is None:  # a bad suite is reported by itself; none: see with_suite
             return v
         suite_tasks = tasks_of(info.data["suite"])
         unknown = [t for t in v if t not in suite_tasks]
@@ -74,8 +75,24 @@ class RecordConfig(BaseModel):
     def _suite_of_the_world(self) -> "RecordConfig":
         from eventsae.envs.worlds import check_suite_world
 
-        check_suite_world(self.world, self.suite)  # ValueError naming the world's suites
+        if self.suite is not None:
+            check_suite_world(self.world, self.suite)  # ValueError naming the world's suites
         return self
+
+    def with_suite(self, policy) -> "RecordConfig":
+        """This config with its suite settled: the given one, else the policy's own (:func:`policy_suite`; a policy
+        made for another world's suite, or without one, gets the world's first suite); validated again."""
+        from eventsae.envs.worlds import suite_world, world_suites
+        from eventsae.policies.resolve import policy_suite
+
+        if self.suite is not None:
+            return self
+        own = policy_suite(policy, default="")
+        try:
+            fits = bool(own) and suite_world(own) == self.world
+        except ValueError:
+            fits = False
+        return RecordConfig.model_validate({**self.model_dump(), "suite": own if fits else world_suites(self.world)[0]})
 
     @field_validator("token_kinds")
     @classmethod
@@ -352,6 +369,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     (:func:`~eventsae.envs.worlds.world_env_factory`, sending the policy's action width and, for a real
     VLA, its evaluation protocol, which is logged and checked before any env is built).
     """
+    from eventsae.devices import using
     from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
     from eventsae.envs.worlds import suite_tasks as tasks_of
     from eventsae.policies.resolve import open_policy, policy_label
@@ -362,15 +380,15 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     torch.set_num_threads(cfg.threads)
     torch.set_flush_denormal(True)
     run_dir = Path(run_dir)
+    with using(cfg.device):
+        policy = open_policy(cfg.policy)
+    cfg = cfg.with_suite(policy)  # pinned with the suite it settled on, so a resume compares like with like
+    assert cfg.suite is not None
     suite_tasks = tasks_of(cfg.suite)
     tasks = cfg.tasks or suite_tasks
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
-    from eventsae.devices import using
-
-    with using(cfg.device):
-        policy = open_policy(cfg.policy)
     _check_inputs(cfg, policy)
     root = rollouts_dir(run_dir)
     stage_cfg = pinned_config(cfg)

@@ -35,8 +35,28 @@ def test_record_config_checks_the_suite_against_the_world():
     cfg = RecordConfig(world="libero", suite="libero_goal", tasks=[TASK0["libero_goal"]])
     assert cfg.tasks == ["open_the_middle_drawer_of_the_cabinet"]
     with pytest.raises(ValidationError, match="not a libero suite; the libero suites: libero_spatial"):
-        RecordConfig(world="libero")
+        RecordConfig(world="libero", suite="default")
     with pytest.raises(ValidationError, match="not a metaworld suite"):
         RecordConfig(suite="libero_10")
     with pytest.raises(ValidationError, match="not in suite"):
         RecordConfig(world="libero", suite="libero_goal", tasks=[TASK0["libero_10"]])
+
+
+def test_record_defaults_to_the_policy_s_own_suite():
+    """`eventsae record --policy token-vla` records the suite the built-in was trained on (phase), not the first
+    study's; a policy made for another world's suite, or without one, gets the world's first; a given suite stays."""
+    from types import SimpleNamespace
+
+    from eventsae.policies.resolve import open_policy
+    from eventsae.recording import RecordConfig
+
+    token = open_policy("token-vla")
+    assert token.config.suite == "phase"
+    assert RecordConfig().suite is None
+    assert RecordConfig().with_suite(token).suite == "phase"
+    assert RecordConfig(policy="token-vla-default").with_suite(open_policy("token-vla-default")).suite == "default"
+    assert RecordConfig(suite="mt10").with_suite(token).suite == "mt10"
+    assert RecordConfig(world="libero").with_suite(token).suite == "libero_spatial"  # phase is no libero suite
+    assert RecordConfig().with_suite(SimpleNamespace()).suite == "default"  # an adapter without a suite
+    with pytest.raises(ValueError, match="not in suite 'phase'"):
+        RecordConfig(tasks=["reach-v3"]).with_suite(token)  # the tasks are checked once the suite is known

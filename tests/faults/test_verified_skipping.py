@@ -277,7 +277,7 @@ def test_record_warns_when_the_disk_may_not_hold_the_frames(tmp_path, monkeypatc
     import eventsae.recording as recording
     from eventsae.recording import RecordConfig, episode_plan, frame_bytes_bound
 
-    cfg = RecordConfig(tasks=["reach-v3"], episodes_per_task=3, image_size=32)
+    cfg = RecordConfig(suite="default", tasks=["reach-v3"], episodes_per_task=3, image_size=32)
     plan = episode_plan(cfg, ["reach-v3"])
     assert frame_bytes_bound(cfg, plan) == 3 * 32 * 32 * 3 * 130  # reach-v3's 130 steps, uncompressed
     monkeypatch.setattr(sh, "disk_usage", lambda path: sh._ntuple_diskusage(10**9, 10**9 - 1000, 1000))

@@ -14,8 +14,9 @@ def register(app: typer.Typer) -> None:
         policy: str = typer.Option("token-vla", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
         world: str = typer.Option("metaworld", help=(
             "Simulated world: metaworld, libero (the libero extra), or another row of eventsae.envs.worlds.")),
-        suite: str = typer.Option("default", help=(
-            "Task suite: default or mt10 (metaworld); libero_spatial, libero_object, libero_goal or libero_10 (libero).")),
+        suite: str = typer.Option(None, help=(
+            "Task suite (default: the policy's own; a built-in's is the suite it was trained on): phase, default or "
+            "mt10 (metaworld); libero_spatial, libero_object, libero_goal or libero_10 (libero).")),
         tasks: str = typer.Option(None, help="Comma-separated subset of the suite's tasks."),
         episodes: int = typer.Option(10, "--episodes", "-n", help="Episodes per task."),
         site: list[str] = typer.Option([], "--site", "-s", help="Hook site to capture (repeatable); see `eventsae sites`."),
