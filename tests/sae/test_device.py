@@ -90,3 +90,73 @@ def test_sae_train_device_option(tmp_path, make_planted, make_store, monkeypatch
                               "--k", "3", "--batch-size", "128", "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "on cpu" in (run / "sae" / SITE / "train.log").read_text()
+
+
+def _encodes_on(monkeypatch, simulated_device) -> list[bool]:
+    """``cuda`` resolves to the simulated device; returns a list that gets, per SAE encoder call, whether its input
+    and the SAE's weights were on it."""
+    from eventsae import devices
+    from eventsae.sae.model import BatchTopKSAE
+
+    monkeypatch.setattr(devices, "resolve_device", lambda name=None: simulated_device.device if name == "cuda" else "cpu")
+    seen: list[bool] = []
+    real = BatchTopKSAE.pre_activations
+
+    def pre_activations(self, x):
+        seen.append(isinstance(x, simulated_device.tensor) and isinstance(self.W_enc, simulated_device.tensor))
+        return real(self, x)
+
+    monkeypatch.setattr(BatchTopKSAE, "pre_activations", pre_activations)
+    return seen
+
+
+DIAG_KEYS = ("fve", "fve_batch_topk", "alive_fraction", "alive_fraction_batch_topk", "l0_inference",
+             "l0_eval_batch_topk", "threshold", "n_eval_rows", "n_store_rows")
+
+
+def test_the_end_of_training_calibration_and_diagnostics_run_on_the_training_device(tmp_path, make_planted, make_store,
+                                                                                    monkeypatch, simulated_device):
+    import json
+
+    x = make_planted(2000, 12, 24, 3)[0]
+    cfg = dict(d_sae=48, k=3, steps=20, batch_size=128, threads=1)
+    make_store(tmp_path / "cpu", x)
+    make_store(tmp_path / "dev", x)
+    want = train_site(tmp_path / "cpu", SITE, SAETrainConfig(**cfg, device="cpu"))
+    seen = _encodes_on(monkeypatch, simulated_device)
+    got = train_site(tmp_path / "dev", SITE, SAETrainConfig(**cfg, device="cuda"))
+    assert seen and all(seen)  # the threshold's calibration and every diagnostic encode on the device
+    for key in DIAG_KEYS:
+        assert got[key] == pytest.approx(want[key], rel=1e-4, abs=1e-6), key
+    pinned = [json.loads((tmp_path / r / "sae" / SITE / "config.json").read_text())["config"] for r in ("cpu", "dev")]
+    assert pinned[0] == pinned[1]  # the SAE stage's identity does not name where it trained
+
+
+def test_sae_eval_device_gives_the_cpus_diagnostics_and_refuses_an_absent_gpu(tmp_path, make_planted, make_store,
+                                                                            monkeypatch, simulated_device):
+    import typer
+
+    from eventsae.cli import sae as sae_cli
+    from eventsae.sae.training import evaluate_site
+
+    run = tmp_path / "run"
+    make_store(run, make_planted(2000, 12, 24, 3)[0])
+    train_site(run, SITE, SAETrainConfig(d_sae=48, k=3, steps=20, batch_size=128, threads=1, device="cpu"))
+    want = evaluate_site(run, SITE)
+    app = typer.Typer()
+    app.callback()(lambda: None)
+    sae_cli.register(app)
+    runner = CliRunner()
+    with monkeypatch.context() as m:
+        m.setattr(torch.cuda, "is_available", lambda: False)
+        for bad in ("cuda", "gpu"):
+            res = runner.invoke(app, ["sae", "eval", "--run", str(run), "--device", bad])
+            assert res.exit_code == 2 and "--device" in res.output, res.output
+        res = runner.invoke(app, ["sae", "eval", "--run", str(run), "--device", "cpu"])
+        assert res.exit_code == 0, res.output
+    seen = _encodes_on(monkeypatch, simulated_device)
+    got = evaluate_site(run, SITE, device="cuda")
+    assert seen and all(seen)
+    for key in DIAG_KEYS:
+        assert got[key] == pytest.approx(want[key], rel=1e-6, abs=1e-9), key
+    assert got["feature_stats"] == want["feature_stats"]

@@ -48,8 +48,9 @@ def train_cmd(
     seed: Optional[int] = typer.Option(None, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads."),
     device: Optional[str] = typer.Option(None, "--device", help=(
-        "Where the SAE trains: cuda, cpu or auto (default: auto, CUDA when there is one); a checkpoint resumes on "
-        "any device; diagnostics run on the CPU.")),
+        "Where the SAE trains, calibrates its threshold and computes its diagnostics: cuda, cpu or auto (default: auto, "
+        "CUDA when there is one); a checkpoint resumes on any device, and the device is not part of the SAE's "
+        "identity.")),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Train (resume, or skip when complete) the BatchTopK SAE of each site."""
@@ -78,9 +79,18 @@ def train_cmd(
 def eval_cmd(
     run: Path = typer.Option(..., "--run", help="Run directory."),
     site: Optional[list[str]] = typer.Option(None, "--site", help="Hook site (repeatable; default: every trained site)."),
+    device: str = typer.Option("cpu", "--device", help=(
+        "Where the diagnostics are computed: cpu (default), cuda or auto (CUDA when there is one); the numbers are "
+        "the same up to float rounding.")),
 ) -> None:
     """Recompute the diagnostics of trained SAEs (writes diagnostics.json) and print them."""
+    from eventsae.devices import resolve_device
     from eventsae.sae.training import evaluate_site
+
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
 
     sae_root = RunLayout(run).sae_root
     trained = sorted(p.name for p in sae_root.iterdir() if (p / "cfg.json").exists()) if sae_root.is_dir() else []
@@ -92,7 +102,7 @@ def eval_cmd(
         raise typer.BadParameter(f"{untrained} have no trained SAE in {run} (trained: {', '.join(trained) or 'none'})",
                                  param_hint=["--site"])
     for s in sites:
-        typer.echo(json.dumps(evaluate_site(run, s)))
+        typer.echo(json.dumps(evaluate_site(run, s, device=device)))
 
 
 def register(app: typer.Typer) -> None:

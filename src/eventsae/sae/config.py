@@ -89,7 +89,7 @@ class SAETrainConfig(BaseModel):
     threads: int | None = Field(default=None, gt=0)
     device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
         "where the SAE trains: cuda, cuda:<i>, cpu or auto (None: auto, CUDA when torch sees one); not part of the "
-        "SAE's identity (a checkpoint resumes on any device); diagnostics run on the CPU"))
+        "SAE's identity (a checkpoint resumes on any device); the threshold calibration and diagnostics at the end run there too"))
 
 
 class ResolvedSAEConfig(BaseModel):

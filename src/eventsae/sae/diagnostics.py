@@ -11,20 +11,25 @@ alive_fraction_batch_topk  features batch top-k selects on the shuffled training
                 the training batch size, one epoch, at most BATCH_TOPK_ALIVE_ROWS rows): the
                 features training uses
 dead_fraction   features that did not fire in training's last dead window (AuxK's notion)
+
+Both the calibration and the diagnostics run where ``device`` says (the training device at the end of
+``sae train``, ``sae eval --device``): a copy of the SAE and each batch move there, the sums and the per-feature
+counts come back to the host; the SAE passed in stays where it is.
 """
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import math
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, cast
 
 import numpy as np
 import torch
 
-from eventsae import __version__
+from eventsae import __version__, devices
 from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from eventsae.rundir import git_sha
 from eventsae.sae.config import ResolvedSAEConfig
@@ -56,6 +61,20 @@ def _rebatch(chunks: Iterable[tuple[np.ndarray, np.ndarray]], size: int) -> Iter
         yield np.concatenate(buf)
 
 
+def sae_on(sae: BatchTopKSAE, device: str | torch.device) -> BatchTopKSAE:
+    """``sae`` on the CPU, else a fresh copy of it on ``device`` (not :func:`eventsae.devices.module_on`'s shared
+    copy: the threshold is set on the host SAE after calibration, and the diagnostics must see it)."""
+    if torch.device(device).type == "cpu":
+        return sae
+    return cast(BatchTopKSAE, devices.to_device(copy.deepcopy(sae), torch.device(device)))
+
+
+def _rows_on(x: np.ndarray, device: str | torch.device) -> torch.Tensor:
+    """Host rows as a tensor on ``device``."""
+    xt = torch.from_numpy(x)
+    return xt if torch.device(device).type == "cpu" else devices.to_device(xt, torch.device(device))
+
+
 def calibrate_threshold(pre_chunks: Callable[[], Iterator[torch.Tensor]], k: int, guess: float, *, bins: int = 4096) -> float:
     """The threshold t with mean_rows #(pre > t) = k over the rows ``pre_chunks()`` yields.
 
@@ -77,13 +96,15 @@ def calibrate_threshold(pre_chunks: Callable[[], Iterator[torch.Tensor]], k: int
     half = 4.0
     while True:
         lo, hi = center - half, center + half
-        hist = torch.zeros(bins, dtype=torch.float64)
+        hist = None  # on the chunks' device
         above = 0
         for pre in pre_chunks():
             v = pre[pre > 0].log()
             above += int((v >= hi).sum())
             inside = v[(v >= lo) & (v < hi)]
-            hist += torch.histc(inside, bins=bins, min=lo, max=hi).to(torch.float64)
+            h = torch.histc(inside, bins=bins, min=lo, max=hi).to(torch.float64)
+            hist = h if hist is None else hist + h
+        assert hist is not None  # n_rows > 0: at least one chunk
         # cum_from_top[j] = number of values >= left edge of bin j
         cum_from_top = above + torch.flip(torch.cumsum(torch.flip(hist, [0]), 0), [0])
         if above >= target:
@@ -110,8 +131,10 @@ def calibrate_threshold(pre_chunks: Callable[[], Iterator[torch.Tensor]], k: int
         return float(in_bin[need])  # exactly `need` in-bin values are strictly greater
 
 
-def finalize(trainer, rows: SiteRows, cfg: ResolvedSAEConfig, store, out: Path) -> BatchTopKSAE:
-    """Export the trained SAE in raw units with its threshold calibrated on the calibration rows."""
+def finalize(trainer, rows: SiteRows, cfg: ResolvedSAEConfig, store, out: Path,
+             device: str | torch.device = "cpu") -> BatchTopKSAE:
+    """Export the trained SAE (a host module) in raw units with its threshold calibrated on the calibration rows (on
+    ``device``)."""
     metadata = {
         "site": cfg.site,
         "policy": store.meta.get("policy"),
@@ -128,11 +151,12 @@ def finalize(trainer, rows: SiteRows, cfg: ResolvedSAEConfig, store, out: Path) 
     sae = trainer.export(max(trainer.threshold_ema, 0.0), metadata)
     guess = float(sae.threshold[0]) if float(sae.threshold[0]) > 0 else 1.0
     chunk = _chunk_rows(sae.d_sae)
+    here = sae_on(sae, device)
 
     def pre_chunks() -> Iterator[torch.Tensor]:
         for x in _rebatch(rows.iter_spans(rows.calib_spans, chunk), chunk):
             with torch.no_grad():
-                yield sae.pre_activations(torch.from_numpy(x))
+                yield here.pre_activations(_rows_on(x, device))
 
     thr = calibrate_threshold(pre_chunks, cfg.k, guess)
     with torch.no_grad():
@@ -141,19 +165,51 @@ def finalize(trainer, rows: SiteRows, cfg: ResolvedSAEConfig, store, out: Path) 
     return sae
 
 
-def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *, history: list[dict] | None = None) -> dict[str, Any]:
-    """Diagnostics of ``sae`` on the site's rows (module docstring)."""
+def _feature_counts(sae: BatchTopKSAE, rows: SiteRows, chunk: int, device: str | torch.device
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Over every row of every episode of the store: each feature's active rows, the episodes it fires in and its
+    summed activation (host tensors), and the number of rows. ``sae`` is already on ``device``."""
+    m = sae.d_sae
+
+    def zeros(dtype: torch.dtype) -> torch.Tensor:
+        z = torch.zeros(m, dtype=dtype)
+        return z if torch.device(device).type == "cpu" else devices.to_device(z, torch.device(device))
+
+    fires, episodes_fired, act_sum = zeros(torch.int64), zeros(torch.int64), zeros(torch.float64)
+    n_all = 0
+    current, seen = None, zeros(torch.bool)
+    for eps, x in rows.iter_spans(rows.episode_spans, chunk):
+        z = sae.encode(_rows_on(x, device))
+        active = z > 0
+        fires += active.sum(0)
+        act_sum += z.sum(0, dtype=torch.float64)
+        # rows come in store order, so each episode is one contiguous segment
+        cuts = np.flatnonzero(np.diff(eps)) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(eps)]):
+            if eps[a] != current:
+                episodes_fired += seen
+                current, seen = int(eps[a]), zeros(torch.bool)
+            seen |= active[a:b].any(0)
+        n_all += len(x)
+    episodes_fired += seen
+    return fires.cpu(), episodes_fired.cpu(), act_sum.cpu(), n_all
+
+
+def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *, history: list[dict] | None = None,
+             device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Diagnostics of ``sae`` on the site's rows (module docstring), computed on ``device``."""
     m = sae.d_sae
     chunk = _chunk_rows(m)
+    here = sae_on(sae, device)
     sse = 0.0
     sum_x = np.zeros(sae.d_in, np.float64)
     sum_sq = 0.0
     n_eval, l0_sum = 0, 0
     with torch.no_grad():
         for x in _rebatch(rows.iter_spans(rows.eval_spans, chunk), chunk):
-            xt = torch.from_numpy(x)
-            z = sae.encode(xt)
-            sse += float((sae.decode(z) - xt).double().pow(2).sum())
+            xt = _rows_on(x, device)
+            z = here.encode(xt)
+            sse += float((here.decode(z) - xt).double().pow(2).sum())
             sum_x += x.sum(0, dtype=np.float64)
             sum_sq += float(np.square(x, dtype=np.float64).sum())
             l0_sum += int((z > 0).sum())
@@ -162,40 +218,21 @@ def evaluate(sae: BatchTopKSAE, rows: SiteRows, cfg: ResolvedSAEConfig, store, *
         # Batch top-k on evaluation batches of the training batch size.
         sse_b, l0_b = 0.0, 0
         for x in _rebatch(rows.iter_spans(rows.eval_spans, chunk), cfg.batch_size):
-            xt = torch.from_numpy(x)
-            pre = sae.pre_activations(xt)
+            xt = _rows_on(x, device)
+            pre = here.pre_activations(xt)
             r, c, v = batch_topk_select(pre, cfg.k * len(x))
             z = torch.zeros_like(pre)
             z[r, c] = v
-            sse_b += float((sae.decode(z) - xt).double().pow(2).sum())
+            sse_b += float((here.decode(z) - xt).double().pow(2).sum())
             l0_b += int(v.numel())
         # Alive features: active at the threshold in some row of some episode (all episodes of the store).
-        fires = torch.zeros(m, dtype=torch.int64)
-        selected = torch.zeros(m, dtype=torch.int64)
-        episodes_fired = torch.zeros(m, dtype=torch.int64)
-        act_sum = torch.zeros(m, dtype=torch.float64)
-        n_all = 0
-        current, seen = None, torch.zeros(m, dtype=torch.bool)
-        for eps, x in rows.iter_spans(rows.episode_spans, chunk):
-            xt = torch.from_numpy(x)
-            z = sae.encode(xt)
-            active = z > 0
-            fires += active.sum(0)
-            act_sum += z.sum(0, dtype=torch.float64)
-            # rows come in store order, so each episode is one contiguous segment
-            cuts = np.flatnonzero(np.diff(eps)) + 1
-            for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(eps)]):
-                if eps[a] != current:
-                    episodes_fired += seen
-                    current, seen = int(eps[a]), torch.zeros(m, dtype=torch.bool)
-                seen |= active[a:b].any(0)
-            n_all += len(x)
-        episodes_fired += seen
+        fires, episodes_fired, act_sum, n_all = _feature_counts(here, rows, chunk, device)
         # Batch top-k on the shuffled training stream, as training batches it (store-order batches of one
         # episode would hand their k * B slots to latents that no shuffled batch selects).
+        selected = torch.zeros(m, dtype=torch.int64)
         for step in range(-(-min(rows.n_train, BATCH_TOPK_ALIVE_ROWS) // cfg.batch_size)):
-            pre = sae.pre_activations(torch.from_numpy(rows.batch(step, cfg.batch_size)))
-            selected += torch.bincount(batch_topk_select(pre, cfg.k * len(pre))[1], minlength=m)
+            pre = here.pre_activations(_rows_on(rows.batch(step, cfg.batch_size), device))
+            selected += torch.bincount(batch_topk_select(pre, cfg.k * len(pre))[1], minlength=m).cpu()
     alive = fires > 0
     tail = [h for h in (history or []) if h["step"] > 0.9 * cfg.steps] or list(history or [])
     dead_fraction = float(tail[-1]["dead_fraction"]) if tail else float("nan")

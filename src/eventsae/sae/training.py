@@ -385,9 +385,9 @@ def train_site(
         with _log_to(out / "train.log"):
             trainer = _train(rows, cfg, out, progress=progress, callback=callback, device=device)
             t0 = time.perf_counter()
-            sae = diagnostics.finalize(trainer, rows, cfg, store, out)
+            sae = diagnostics.finalize(trainer, rows, cfg, store, out, device=device)
             save_saelens(sae, out)
-            diag = diagnostics.evaluate(sae, rows, cfg, store, history=trainer.history)
+            diag = diagnostics.evaluate(sae, rows, cfg, store, history=trainer.history, device=device)
             diag["seconds_eval"] = time.perf_counter() - t0
             diagnostics.write_outputs(out, diag, trainer.history)
             log.info("sae %s: FVE %.4f, alive %.3f, L0 %.1f (inference) / %.1f (train), dead %.3f", site, diag["fve"],
@@ -448,11 +448,13 @@ def _train(rows: SiteRows, cfg: ResolvedSAEConfig, out: Path, *, progress: bool,
     return trainer
 
 
-def evaluate_site(run_dir: Path, site: str, *, progress: bool = False) -> dict[str, Any]:
-    """Recompute the diagnostics of the trained SAE of ``site`` (rewrites diagnostics.json)."""
+def evaluate_site(run_dir: Path, site: str, *, progress: bool = False, device: str | None = "cpu") -> dict[str, Any]:
+    """Recompute the diagnostics of the trained SAE of ``site`` on ``device`` (cuda | cpu | auto; rewrites
+    diagnostics.json)."""
     from eventsae.sae import diagnostics
     from eventsae.sae.files import load_sae
 
+    where = devices.resolve_device(device)  # a ValueError for cuda where torch sees no GPU, before anything is read
     out = sae_dir(Path(run_dir), site)
     if not (out / "config.json").exists():
         raise RunDirError(f"{out}: no SAE for site {site!r} (run `eventsae sae train` first)")
@@ -466,7 +468,7 @@ def evaluate_site(run_dir: Path, site: str, *, progress: bool = False) -> dict[s
             import json
 
             history = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines() if line.strip()]
-        diag = diagnostics.evaluate(sae, rows, cfg, store, history=history)
+        diag = diagnostics.evaluate(sae, rows, cfg, store, history=history, device=where)
         atomic_write_json(out / "diagnostics.json", diag)
         return diag
     finally:
