@@ -179,3 +179,15 @@ def test_full_disk_mid_episode_is_reported_and_resumable(tmp_path, flow_ckpt, mo
         b = ActivationStore.open(tmp_path / "ref" / "activations" / site)
         assert a.episodes() == b.episodes() == [0, 1] and a.n_rows == b.n_rows
         np.testing.assert_array_equal(a.read(0, a.n_rows), b.read(0, b.n_rows))
+
+
+def test_the_device_is_not_part_of_the_recordings_identity(tmp_path, flow_ckpt):
+    """A recording resumes (or is found complete) under another --device, as an SAE does; other keys still count."""
+    record(tmp_path / "run", _cfg(flow_ckpt, device="cpu"))
+    again = record(tmp_path / "run", _cfg(flow_ckpt, device="auto"))
+    assert again["new_episodes"] == 0
+    assert record(tmp_path / "run", _cfg(flow_ckpt))["new_episodes"] == 0
+    with pytest.raises(RunDirError, match="keys differ: episodes_per_task"):
+        record(tmp_path / "run", _cfg(flow_ckpt, episodes_per_task=3, device="cpu"))
+    with pytest.raises(ValueError, match="device"):
+        _cfg(flow_ckpt, device="gpu")

@@ -261,6 +261,11 @@ class StudyConfig(BaseModel):
         "built-in policies sit in 50-85% SR; 'default' is the first study's suite)"))
     tasks: list[str] | None = Field(default=None, description="subset of the suite's tasks (default: all)")
     threads: int = Field(default=2, gt=0, description="torch CPU threads")
+    device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
+        "where a real VLA (openvla:, lerobot:) and the SAEs run in every stage: recording, SAE training (unless the "
+        "sae fields name a device), codes, and the experiments' trials, SAE edits and codes; cuda, cuda:<i>, cpu or "
+        "auto (None: auto, CUDA when torch sees one). The built-in policies run on the CPU. Not part of any stage's "
+        "identity: a study resumes on another device"))
     policies: list[PolicyPlan]
     record: RecordSettings = Field(default_factory=RecordSettings)
     sae: dict = Field(default_factory=dict, description="eventsae.sae.SAETrainConfig fields")

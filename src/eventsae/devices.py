@@ -3,9 +3,15 @@
 :func:`resolve_device` turns an option value into a torch device string. A stage that opens a policy does so inside
 :func:`using` (or through :func:`open_policy_on`, a picklable factory for trial workers): the real-VLA adapters
 (``openvla:``, ``lerobot:``) load on :func:`requested_device` unless told otherwise; the built-in policies run on the
-CPU. Hooks see tensors on the policy's device: captured activations are copied to the host
-(``eventsae.recording``) and interventions move their SAE and tensors to that device (``eventsae.interventions``,
-:func:`module_on`).
+CPU, whatever the device asked for (only an adapter reads :func:`requested_device`). Hooks see tensors on the
+policy's device: captured activations are copied to the host (``eventsae.recording``) and interventions move their
+SAE and tensors to that device (``eventsae.interventions``, :func:`module_on`).
+
+Every stage that runs a policy or an SAE takes the option: ``record``, ``sites``, ``policy eval``, ``sae train`` (its
+calibration and diagnostics too), ``sae eval``, ``codes``, ``rank``, every ``evaluate <experiment>`` (the trial
+workers open the policy through :func:`open_policy_on`; the experiment's own codes and offline metrics run there) and
+the study (``StudyConfig.device`` / ``demo --device``, passed to each of these stages). The device is part of no
+stage's identity: a stage's pinned config leaves it out or does not compare it, so a run resumes on another device.
 """
 
 from __future__ import annotations

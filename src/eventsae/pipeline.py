@@ -140,7 +140,7 @@ def _record_configure(study: StudyConfig, plan: PolicyPlan):
     return RecordConfig(policy=plan.policy, suite=study.suite, tasks=study.tasks, episodes_per_task=r.episodes_per_task,
                         sites=list(plan.sites), token_kinds=r.token_kinds, activation_dtype=r.activation_dtype,
                         batch_size=r.batch_size, image_size=r.image_size, seed=r.seed, max_steps=r.max_steps,
-                        threads=study.threads)
+                        threads=study.threads, device=study.device)
 
 
 def _record_run(layout: RunLayout, cfg, console) -> StageResult:
@@ -162,11 +162,11 @@ def _record_run(layout: RunLayout, cfg, console) -> StageResult:
 
 
 def _record_done(layout: RunLayout, cfg) -> bool:
-    from eventsae.recording import pinned_config
+    from eventsae.recording import RECORD_RUN_KEYS, pinned_config
 
     # done only when recorded with this config (else the stage runs, and refuses naming the keys that differ)
     return rundir.is_complete(layout.rollouts) and not rundir.config_differs(
-        layout.rollouts, pinned_config(cfg), ignore_keys=("threads", "policy_name"))
+        layout.rollouts, pinned_config(cfg), ignore_keys=RECORD_RUN_KEYS + ("policy_name",))
 
 
 # ---------------------------------------------------------------------------------------
@@ -185,7 +185,7 @@ def sae_train_config(study: StudyConfig, plan: PolicyPlan):
     """The SAETrainConfig of a policy's sites: the study's ``sae``, the policy's token set, the policy's ``sae``."""
     from eventsae.sae.config import SAETrainConfig
 
-    fields = {"threads": study.threads, **study.sae}
+    fields = {"threads": study.threads, **({"device": study.device} if study.device else {}), **study.sae}
     if plan.token_kind:
         fields["token_kind"] = plan.token_kind
     return SAETrainConfig(**{**fields, **plan.sae})
@@ -293,6 +293,7 @@ class RankStageConfig(BaseModel):
     heatmap_features: int = Field(ge=0)
     aggregation: dict[str, str] = Field(default_factory=dict, description="site -> aggregation (default: by token set)")
     token_kind: str | None = None
+    device: str | None = Field(default=None, description="where the SAE encodes the codes (not part of their config)")
 
 
 def site_aggregation(layout: RunLayout, site: str, aggregation: dict[str, str], token_kind: str | None):
@@ -319,7 +320,7 @@ def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
     r = study.rank
     return RankStageConfig(sites=list(plan.sites), k=plan.k, w=r.w, edge=r.edge, seed=r.seed,
                            heatmap_features=r.heatmap_features, aggregation=dict(plan.aggregation),
-                           token_kind=plan.token_kind)
+                           token_kind=plan.token_kind, device=study.device)
 
 
 def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
@@ -329,7 +330,7 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
     out = []
     for site in cfg.sites:
         agg = site_aggregation(layout, site, cfg.aggregation, cfg.token_kind)
-        codes = ensure_codes(layout.root, site, agg)
+        codes = ensure_codes(layout.root, site, agg, device=cfg.device)
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:

@@ -16,7 +16,7 @@ import logging
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -28,6 +28,9 @@ from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK,
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import LOCK_FILE, RunDirError, completion_problem, mark_complete, prepare_stage
 from eventsae.sites import ForwardInfo, SiteError
+
+if TYPE_CHECKING:
+    from eventsae.envs.libero_protocol import EvalProtocol
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +57,9 @@ class RecordConfig(BaseModel):
     seed: Seed = 0
     max_steps: int | None = Field(None, gt=0, le=MAX_EPISODE_STEPS, description="Cap on episode length (default: the task's max_steps)")
     threads: int = Field(2, gt=0)
-    device: Literal["auto", "cpu", "cuda"] | None = Field(default=None, description=(
-        "Where a real VLA (openvla:, lerobot:) runs; None: auto (CUDA when there is one). Built-ins run on the CPU"))
+    device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
+        "Where a real VLA (openvla:, lerobot:) runs: cuda, cuda:<i>, cpu or auto (None: auto, CUDA when there is one). "
+        "Built-ins run on the CPU. Not part of the recording's identity: a resume may run on another device"))
 
     @field_validator("tasks")
     @classmethod
@@ -86,6 +90,10 @@ class RecordConfig(BaseModel):
         if bad:
             raise ValueError(f"{bad} are not token sets; valid: {', '.join(TOKEN_SETS)}")
         return v
+
+
+RECORD_RUN_KEYS = ("threads", "device")
+"""Fields of a RecordConfig that say how a recording runs, not what it records: a resume may change them."""
 
 
 def pinned_config(cfg: RecordConfig) -> dict:
@@ -307,25 +315,22 @@ def _record_tasks(run: _RunRecorder, plan: list[PlannedEpisode], tasks: list[str
                 e.close()
 
 
-def frame_bytes_bound(cfg: RecordConfig, plan: list[PlannedEpisode]) -> int:
-    """Bytes of the plan's frames before compression, at every episode's longest length: an upper bound on what
+def frame_bytes_bound(cfg: RecordConfig, plan: list[PlannedEpisode], protocol: EvalProtocol | None = None) -> int:
+    """Bytes of the plan's frames before compression, at every episode's longest length (the horizon its env runs,
+    :func:`eventsae.envs.worlds.episode_horizon`: ``protocol``'s per-suite horizon on LIBERO): an upper bound on what
     they take on disk (activations come on top)."""
-    from eventsae.envs.suites import task_spec
-
-    def longest(task: str) -> int:
-        try:
-            return task_spec(task).max_steps
-        except ValueError:  # a task of a registered world without a spec here: the cap on any episode
-            return MAX_EPISODE_STEPS
+    from eventsae.envs.worlds import episode_horizon
 
     per_step = cfg.image_size * cfg.image_size * 3
-    return sum(per_step * (cfg.max_steps or longest(task)) for _, task, _, _ in plan)
+    longest = {task: episode_horizon(task, protocol, cfg.max_steps) for task in {p[1] for p in plan}}
+    return sum(per_step * longest[task] for _, task, _, _ in plan)
 
 
-def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[PlannedEpisode]) -> None:
+def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[PlannedEpisode],
+                                   protocol: EvalProtocol | None = None) -> None:
     import shutil
 
-    need, free = frame_bytes_bound(cfg, plan), shutil.disk_usage(root).free
+    need, free = frame_bytes_bound(cfg, plan, protocol), shutil.disk_usage(root).free
     if need > free:
         log.warning("record: %d episodes may need up to %.1f GB for their frames before compression, and %s has %.1f "
                     "GB free; a full disk stops the recording (it resumes once there is room)", len(plan), need / 1e9,
@@ -378,9 +383,10 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
     # so a resume with another batch size would mix them
     data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]
-    prepare_stage(root, stage_cfg, ignore_keys=("threads",), data=data)
+    prepare_stage(root, stage_cfg, ignore_keys=RECORD_RUN_KEYS, data=data)
     plan = episode_plan(cfg, tasks)
-    _warn_if_the_disk_may_not_hold(root, cfg, plan)
+    protocol = policy_protocol(policy, cfg.world)
+    _warn_if_the_disk_may_not_hold(root, cfg, plan, protocol)  # at the horizons the envs will run (the protocol's)
     if (root / "COMPLETE.json").exists():
         missing = _missing_episodes(run_dir, root, cfg.sites, plan)
         problem = completion_problem(root)
@@ -395,7 +401,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
         (root / "COMPLETE.json").unlink()
     env_factory = env_factory or world_env_factory(cfg.world, image_size=cfg.image_size,
                                                    action_dim=policy_action_dim(policy, cfg.world),
-                                                   protocol=policy_protocol(policy, cfg.world))
+                                                   protocol=protocol)
     probe = env_factory(tasks[0], 1)
     try:
         state_dim, image_size = probe.state_dim, probe.image_size

@@ -265,7 +265,7 @@ def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
     has written anything into the run (before that, the new config replaces it)."""
     layout = RunLayout(run_dir)
     written = [p for p in layout.root.iterdir() if p != layout.study] if layout.root.is_dir() else []
-    rundir.prepare_stage(layout.study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads"),
+    rundir.prepare_stage(layout.study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads", "device"),
                          seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed},
                          data=written)
 

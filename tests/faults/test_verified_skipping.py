@@ -284,3 +284,46 @@ def test_record_warns_when_the_disk_may_not_hold_the_frames(tmp_path, monkeypatc
     with caplog.at_level(logging.WARNING, logger="eventsae"):
         recording._warn_if_the_disk_may_not_hold(tmp_path, cfg, plan)
     assert "may need up to 0.0 GB" in caplog.text and "0.0 GB free" in caplog.text
+
+
+def test_the_disk_estimate_uses_the_horizon_the_envs_will_run(tmp_path, monkeypatch):
+    """On LIBERO a real VLA's protocol sets the episode length per suite (LeRobot's 280 steps on libero_spatial, where
+    the table says OpenVLA's 220): the estimate counts those; a --max-steps cap counts instead; record() passes the
+    policy's protocol."""
+    import eventsae.recording as recording
+    from eventsae.envs.libero_suites import LIBERO_TASKS
+    from eventsae.envs.worlds import spec_protocol
+    from eventsae.recording import RecordConfig, episode_plan, frame_bytes_bound
+
+    task = LIBERO_TASKS["libero_spatial"][0][0]
+    cfg = RecordConfig(world="libero", suite="libero_spatial", tasks=[task], episodes_per_task=2, image_size=32)
+    plan = episode_plan(cfg, [task])
+    lerobot, openvla = spec_protocol("lerobot:pi0", "libero"), None
+    assert lerobot is not None and lerobot.horizons["libero_spatial"] == 280
+    frame = 32 * 32 * 3
+    assert frame_bytes_bound(cfg, plan, openvla) == 2 * frame * 220  # the table's horizon
+    assert frame_bytes_bound(cfg, plan, lerobot) == 2 * frame * 280  # the protocol's, as the env runs it
+    capped = cfg.model_copy(update={"max_steps": 50})
+    assert frame_bytes_bound(capped, plan, lerobot) == 2 * frame * 50
+    mw = RecordConfig(tasks=["reach-v3"], episodes_per_task=1, image_size=32)  # Meta-World applies no protocol
+    assert frame_bytes_bound(mw, episode_plan(mw, ["reach-v3"]), lerobot) == frame * 130
+
+    seen = []
+
+    def bound(cfg, plan, protocol=None):
+        seen.append(protocol)
+        raise RuntimeError("stop here")
+
+    class Policy:  # stands in for a real VLA: record() reads its protocol before the estimate
+        def eval_protocol(self, world):
+            return lerobot
+
+    import eventsae.policies.resolve as resolve
+
+    monkeypatch.setattr(resolve, "open_policy", lambda spec: Policy())
+    monkeypatch.setattr(resolve, "policy_label", lambda policy, spec: "stand-in")
+    monkeypatch.setattr(recording, "_check_inputs", lambda cfg, policy: None)
+    monkeypatch.setattr(recording, "frame_bytes_bound", bound)
+    with pytest.raises(RuntimeError, match="stop here"):
+        recording.record(tmp_path / "run", cfg)
+    assert seen == [lerobot]

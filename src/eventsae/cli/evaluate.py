@@ -213,13 +213,20 @@ def _world_help() -> str:
             "self-contained one (toy) brings its own policy and SAEs.")
 
 
+_EVALUATE_DEVICE_HELP = (
+    "Where a real VLA (openvla:, lerobot:) runs with its SAE edits, and where the experiment's own SAE work runs (its "
+    "codes, the offline FVE): cuda, cpu or auto (default: auto, CUDA when there is one); the built-in policies run on "
+    "the CPU. Not part of the trials' identity: a resumed experiment may run on another device.")
+
+
 def _shared_options(spec) -> list[inspect.Parameter]:
     """The options every experiment command has; the engine's defaults are the study's ExperimentSettings'."""
     from eventsae.experiments.registry import study_default
 
     head = [_option("run", Path, ..., "--run", help="Run directory."),
             _option("site", list[str], ..., "--site", help=_site_help(spec))]
-    tail = [_option("progress", bool, True, "--progress/--no-progress", help="Progress bars.")]
+    tail = [_option("device", Optional[str], None, "--device", help=_EVALUATE_DEVICE_HELP),
+            _option("progress", bool, True, "--progress/--no-progress", help="Progress bars.")]
     if not spec.needs_engine:
         return head + tail
     engine = [
@@ -240,9 +247,6 @@ def _shared_options(spec) -> list[inspect.Parameter]:
         _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
         _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one).",
                 min=1),
-        _option("device", Optional[str], None, "--device", help=(
-            "Where a real VLA (openvla:, lerobot:) and its SAE edits run: cuda, cpu or auto (default: auto, CUDA "
-            "when there is one); the built-in policies run on the CPU.")),
         _option("executor", str, "local", "--executor", help="local | ray"),
         _option("ray_address", Optional[str], None, "--ray-address", help=(
             "Connect to an existing Ray cluster that you run and secure (auto, HOST:PORT or ray://HOST:PORT; Ray's own "
@@ -337,13 +341,6 @@ def _check_engine_options(o: dict) -> None:
         if unknown or not tasks:
             raise typer.BadParameter(f"{unknown or 'no task'}: not tasks of the {o['world']} world "
                                      f"({', '.join(sorted(known))})", param_hint=["--tasks"])
-    if o.get("device") is not None:
-        from eventsae.devices import resolve_device
-
-        try:
-            resolve_device(o["device"])
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
     if o["ray_address"] and o["ray_dashboard"]:
         raise typer.BadParameter("is for the private local Ray; a cluster has its own", param_hint=["--ray-dashboard"])
 
@@ -397,7 +394,8 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     else:
         raise typer.BadParameter(f"must be one of {', '.join(EXECUTORS)}, got {o['executor']!r}",
                                  param_hint=["--executor"])
-    return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"])
+    return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"],
+                        device=o.get("device"))
 
 
 def _run_experiment_command(spec, values: dict) -> None:
@@ -408,13 +406,14 @@ def _run_experiment_command(spec, values: dict) -> None:
     from eventsae.layout import RunLayout
 
     run, sites = values.pop("run"), list(values.pop("site"))
+    _check_device(values["device"])
     if spec.needs_engine:
         _check_engine_options(values)
     cfg = _config(spec, {k: values.pop(k) for k in list(values) if k in spec.Config.model_fields}, sites)
     if spec.needs_engine:
         setting = _trial_setting(run, sites, values)
     else:
-        setting = TrialSetting(run=run, engine=None, progress=values["progress"])
+        setting = TrialSetting(run=run, engine=None, progress=values["progress"], device=values["device"])
     try:
         tables = spec.cli(setting, cfg) if spec.cli is not None else run_planned(spec, setting, cfg)[1]
     finally:

@@ -35,6 +35,19 @@ def _study_config(profile: str, config: Path | None) -> StudyConfig:
         raise typer.BadParameter(msg if str(config) in msg else f"{config}: {msg}", param_hint=["--config"]) from exc
 
 
+def _with_device(cfg: StudyConfig, device: str | None, config: Path | None) -> StudyConfig:
+    """``cfg`` with ``--device`` over its own device; a device torch cannot use here (cuda without a GPU, a bad name)
+    is a usage error naming --device (or the config file that names it)."""
+    from eventsae.devices import resolve_device
+
+    try:
+        resolve_device(device if device is not None else cfg.device)
+    except ValueError as exc:
+        hint = "--device" if device is not None or config is None else "--config"
+        raise typer.BadParameter(str(exc), param_hint=[hint]) from exc
+    return cfg if device is None else cfg.model_copy(update={"device": device.strip().lower()})
+
+
 def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo_cmd(
@@ -51,6 +64,10 @@ def register(app: typer.Typer) -> None:
         stage: list[str] = typer.Option([], "--stage", help=f"Run only these stages (repeatable): {', '.join(STAGE_NAMES)}."),
         policy: list[str] = typer.Option([], "--policy", help="Run only these policies (their labels; repeatable)."),
         print_config: bool = typer.Option(False, "--print-config", help="Print the resolved config as JSON and exit."),
+        device: str = typer.Option(None, "--device", help=(
+            "Where a real VLA (openvla:, lerobot:) and the SAEs run in every stage: cuda, cpu or auto (default: the "
+            "config's device, else auto: CUDA when there is one); the built-in policies run on the CPU. Not part of "
+            "any stage's identity.")),
     ) -> None:
         """The whole study end to end: [train ->] record -> SAE -> keyframes -> events -> labels -> rankings -> experiments -> report."""
         from rich.console import Console
@@ -60,7 +77,7 @@ def register(app: typer.Typer) -> None:
         choice(profile, PROFILES, "--profile")
         for name in stage:
             choice(name, STAGE_NAMES, "--stage")
-        cfg = _study_config(profile, config)
+        cfg = _with_device(_study_config(profile, config), device, config)
         unknown = sorted(set(policy) - {p.name for p in cfg.policies})
         if unknown:
             raise typer.BadParameter(f"{unknown} are not policies of the config ({', '.join(p.name for p in cfg.policies)})",

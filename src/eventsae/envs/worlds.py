@@ -277,6 +277,26 @@ def policy_protocol(policy, world: str) -> EvalProtocol | None:
     return protocol
 
 
+def episode_horizon(task: str, protocol: EvalProtocol | None = None, max_steps: int | None = None) -> int:
+    """The policy steps an episode of ``task`` runs at most, as its env runs it: ``max_steps`` when given (the user's
+    cap), else, for a task of a LIBERO suite, the protocol's horizon for that suite (upstream's, e.g. LeRobot's 280
+    for libero_spatial), else the task's table horizon (its spec's ``max_steps``); ``MAX_EPISODE_STEPS`` for a task of
+    a registered world without a spec. Meta-World's envs do not apply a protocol, so its table horizon holds."""
+    from eventsae.envs.libero_protocol import episode_steps
+    from eventsae.envs.libero_suites import LIBERO_TASK_SUITE
+    from eventsae.envs.suites import task_spec
+    from eventsae.limits import MAX_EPISODE_STEPS
+
+    if max_steps is not None:
+        return int(max_steps)
+    try:
+        table = task_spec(task).max_steps
+    except ValueError:  # a task of a registered world without a spec here: the cap on any episode
+        return MAX_EPISODE_STEPS
+    suite = LIBERO_TASK_SUITE.get(task)
+    return table if suite is None else episode_steps(protocol, suite, table)
+
+
 def spec_protocol(spec: str, world: str) -> EvalProtocol | None:
     """The protocol of a ``--policy`` value in ``world`` without loading weights: a real VLA's from its checkpoint
     folder's files (``openvla:<folder>``; ``lerobot:<folder>``), else None (built-ins, tiny LeRobot types)."""
@@ -315,4 +335,4 @@ def policy_action_dim(policy, world: str | None = None) -> int | None:
 __all__ = ["WORLDS", "DEFAULT_WORLD", "World", "WorldKit", "WorldName", "WorldSuiteName", "register_world", "unregister_world", "get_world",
            "known_world", "known_world_suite", "world_suites", "suite_tasks", "suite_world",
            "check_suite_world", "world_tasks", "task_world", "world_env_factory", "env_identity",
-           "policy_action_dim", "policy_protocol", "spec_protocol"]
+           "episode_horizon", "policy_action_dim", "policy_protocol", "spec_protocol"]

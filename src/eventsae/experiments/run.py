@@ -37,6 +37,7 @@ class TrialSetting:
     executor: Executor | None = None
     progress: bool = True
     world: str = "metaworld"  # metaworld | toy (the engine's built-in test world: no recorded activations)
+    device: str | None = None  # where the experiment's own SAE work runs (its codes, offline metrics): cuda | cpu | auto
 
 
 def run_experiment(run_dir: Path, plan: ExperimentPlan, engine: EngineConfig, *, env_factory, policy_factory,

@@ -72,12 +72,12 @@ class StudyExperiments:
     """
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
+        from eventsae.devices import open_policy_on
         from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
         from eventsae.experiments.context import evaluation_variations, load_site_sae, sae_identity
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
         from eventsae.experiments.trials import EngineConfig, group_rows_for
-        from eventsae.policies.resolve import open_policy
         self.sub, self.cfg, self.plan, self.x = RunLayout(run_dir).sub_run(plan.name).root, cfg, plan, cfg.experiments
         rec = rundir.read_stage_config(RunLayout(self.sub).rollouts_config)["config"]
         size = int(rec.get("image_size", cfg.record.image_size))
@@ -86,7 +86,7 @@ class StudyExperiments:
         # a real VLA's evaluation protocol (cameras, image pipeline, action map), read from its checkpoint's files
         self.factories = {"env_factory": world_env_factory(world, image_size=size,
                                                            protocol=spec_protocol(plan.policy, world)),
-                          "policy_factory": functools.partial(open_policy, plan.policy),
+                          "policy_factory": functools.partial(open_policy_on, plan.policy, cfg.device),
                           "sae_factory": functools.partial(load_site_sae, str(self.sub))}
         self.engine = EngineConfig(
             env=env_identity(world, size), policy=str(plan.policy),
@@ -94,7 +94,8 @@ class StudyExperiments:
             seeds=seeds, variations=evaluation_variations(seeds), max_steps=self.x.max_steps,
             batch_size=self.x.batch_size, group_rows=group_rows_for(self.x.batch_size, self.x.group_rows))
         self.executor = LocalExecutor()
-        self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor)
+        self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor,
+                                   device=cfg.device)
 
     @property
     def main_site(self) -> str:

@@ -7,13 +7,14 @@ and written to ``experiments/site_choice.json``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae import rundir, stats
+from eventsae import devices, rundir, stats
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.registry import (
     ExperimentPlan,
@@ -46,31 +47,38 @@ class FidelityConfig(BaseModel):
     seed: Seed = Field(default=study_default("seed"), description="seed of the sampled activation rows")
 
 
-def sae_offline_metrics(store, sae, *, max_rows: int = 200_000, seed: int = 0, batch: int = 8192) -> dict:
+def sae_offline_metrics(store, sae, *, max_rows: int = 200_000, seed: int = 0, batch: int = 8192,
+                        device: str | None = "cpu") -> dict:
     """FVE, alive fraction and mean L0 of ``sae`` on (a seeded sample of) a store's rows.
 
-    FVE = 1 - sum ||x - x_hat||^2 / sum ||x - mean(x)||^2; alive = fires on >= 1 sampled row.
+    FVE = 1 - sum ||x - x_hat||^2 / sum ||x - mean(x)||^2; alive = fires on >= 1 sampled row. ``device``: where the
+    SAE encodes and decodes (cuda | cpu | auto; off the CPU a copy of the SAE, :func:`eventsae.devices.module_on`,
+    and each batch move there; the sums come back to the host).
     """
     n = store.n_rows
     if n == 0:
         raise RunDirError(f"{store.path}: no activation rows")
+    dev = torch.device(devices.resolve_device(device))
+    on_host = dev.type == "cpu" or not isinstance(sae, torch.nn.Module)
+    here: Any = sae if on_host else devices.module_on(sae, dev)  # an SAELike: encode, decode
     rows = np.arange(n) if n <= max_rows else np.sort(np.random.default_rng(seed).choice(n, max_rows, replace=False))
     sse = 0.0
     s1 = np.zeros(store.dim)
     s2 = 0.0
     l0 = 0.0
-    fired = np.zeros(int(sae.d_sae), bool)
+    fired = np.zeros(int(here.d_sae), bool)
     with torch.inference_mode():
         for i in range(0, rows.size, batch):
             x = torch.from_numpy(store.read_rows(rows[i : i + batch]))
-            z = sae.encode(x)
-            xh = sae.decode(z)
-            sse += float(((x - xh) ** 2).sum())
+            xd = x if on_host else devices.to_device(x, dev)
+            z = here.encode(xd)
+            xh = here.decode(z)
+            sse += float(((xd - xh) ** 2).sum())
             s1 += x.double().sum(0).numpy()
             s2 += float((x.double() ** 2).sum())
             nz = z > 0
             l0 += float(nz.sum())
-            fired |= nz.any(0).numpy()
+            fired |= nz.any(0).cpu().numpy()
     sst = s2 - float((s1 ** 2).sum()) / rows.size
     return {"fve": 1.0 - sse / sst if sst > 0 else np.nan, "alive_frac": float(fired.mean()), "l0": l0 / rows.size,
             "n_rows": int(rows.size)}
@@ -136,7 +144,7 @@ def _cli(setting: TrialSetting, cfg: FidelityConfig) -> dict[str, pd.DataFrame]:
         layout = RunLayout(setting.run)
         sae_factory = setting.factories["sae_factory"]
         offline = {s: sae_offline_metrics(ActivationStore.open(layout.activations(s)), sae_factory(s),
-                                          max_rows=cfg.offline_rows, seed=cfg.seed)
+                                          max_rows=cfg.offline_rows, seed=cfg.seed, device=setting.device)
                    for s in cfg.sites if (layout.activations(s) / "meta.json").exists()}
     return run_planned(SPEC, setting, cfg, offline=offline)[1]
 

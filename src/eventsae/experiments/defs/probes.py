@@ -69,9 +69,9 @@ def run_probes(run_dir: Path, name: str, sae_codes, raw_codes, episodes: pd.Data
 
 
 def probe_site(run_dir: Path, site: str, agg, episodes: pd.DataFrame, cfg: ProbesConfig,
-               progress: bool = True) -> pd.DataFrame:
-    """The probes of one site on its codes under aggregation ``agg`` (computed once, then read)."""
-    codes = ensure_codes(run_dir, site, agg, progress=progress)
+               progress: bool = True, device: str | None = None) -> pd.DataFrame:
+    """The probes of one site on its codes under aggregation ``agg`` (computed once, on ``device``, then read)."""
+    codes = ensure_codes(run_dir, site, agg, progress=progress, device=device)
     raw = ensure_raw_codes(run_dir, site, agg, progress=progress)
     return run_probes(run_dir, site, codes, raw, episodes, cfg)
 
@@ -90,7 +90,7 @@ def _study(ex) -> str:
     out = []
     for site in cfg.sites:
         agg = site_aggregation(RunLayout(ex.sub), site, ex.plan.aggregation, ex.plan.token_kind)
-        df = probe_site(ex.sub, site, agg, episodes, cfg).set_index("input")
+        df = probe_site(ex.sub, site, agg, episodes, cfg, device=ex.trials.device).set_index("input")
         sae, raw = df.loc["SAE", "balanced_accuracy"], df.loc["Raw hidden", "balanced_accuracy"]
         out.append(f"{site}: SAE {sae:.2f} vs raw {raw:.2f}")
     return "; ".join(out)
@@ -105,7 +105,8 @@ def _cli(setting: TrialSetting, cfg: ProbesConfig) -> dict[str, pd.DataFrame]:
     except ValueError as exc:
         raise ExperimentError(f"aggregation {cfg.aggregation!r}: {exc}") from exc
     episodes = Rollouts.open(setting.run).episode_table()
-    return {f"Success probes at {s}": probe_site(setting.run, s, agg, episodes, cfg, setting.progress)
+    return {f"Success probes at {s}": probe_site(setting.run, s, agg, episodes, cfg, setting.progress,
+                                                         device=setting.device)
             for s in cfg.sites}
 
 
