@@ -196,6 +196,29 @@ class PrimaryContrast(BaseModel):
         return self
 
 
+# The parity check's tolerance on the largest |action difference| between the unhooked policy and the policy hooked
+# with the identity edit (eventsae.experiments.parity), in the policy's action units ([-1, 1]). Measured on the
+# built-ins (3 seeds x 5 steps of pick-place-v3, every hook_resid_post site, a trained and a random SAE; the command is
+# in docs/experiments.md "Parity check"): the float32 rounding of Dec(Enc(x)) + (x - Dec(Enc(x))) moves the flow
+# policy's denoised chunk by at most 3.4e-7 and leaves the token policy's action tokens unchanged (0). 1e-4 sits ~300x
+# above that rounding, with room for a real VLA's nondeterministic GPU kernels, and far below one flipped action token
+# (a 2/256 bin) or the reconstruction hook without its error term (0.1 to 1.6).
+PARITY_TOLERANCE = 1e-4
+
+
+class ParitySettings(BaseModel):
+    """The open-loop parity check every sweep runs first at each site it edits (:mod:`eventsae.experiments.parity`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    tolerance: float = Field(default=PARITY_TOLERANCE, gt=0, description=(
+        "largest |action difference| allowed between the unhooked policy and the policy hooked with the identity edit "
+        "(reconstruction plus the SAE error term), in action units"))
+    skip: bool = Field(default=False, description=(
+        "skip the parity check (explicit, and recorded in the report as skipped); default: the check runs"))
+    seeds: int = Field(default=3, gt=0, le=MAX_BATCH, description="episode seeds of the check (the engine's first)")
+    steps: int = Field(default=5, gt=0, le=MAX_EPISODE_STEPS, description="env steps of the check per seed")
+
+
 class ExperimentSettings(BaseModel):
     """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
 
@@ -241,6 +264,9 @@ class ExperimentSettings(BaseModel):
     seed: Seed = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
     primary: PrimaryContrast | None = Field(default=None, description=(
         "the pre-registered primary contrast (None: none; every p-value is then exploratory)"))
+    parity: ParitySettings = Field(default_factory=ParitySettings, description=(
+        "the open-loop parity check each sweep runs first at every site it edits (a sweep whose hook does not "
+        "reproduce the unhooked policy within the tolerance is refused)"))
 
     @field_validator("group_rows")
     @classmethod

@@ -5,6 +5,8 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
 (``token_kind``; other tokens pass through unchanged):
 
 * :class:`Reconstruction`: x' = Dec(Enc(x)) (the "Hooked SR" fidelity hook).
+* :class:`IdentityEdit`: x' = Dec(Enc(x)) + (x - Dec(Enc(x))), the reconstruction with its error term: the parity
+  check's edit, x up to float32 rounding.
 * :class:`LatentEdit`: residual-preserving edit, z'_i = alpha z_i for i in S,
   x' = x + Dec(z') - Dec(z). For the affine SAE decoder Dec(z) = z W_dec + b_dec the
   difference is computed exactly as ((alpha - 1) z_S) W_dec[S], which touches only the
@@ -231,6 +233,21 @@ class Reconstruction(_Base):
         return self.sae_here.decode(self.sae_here.encode(x)).float()
 
 
+class IdentityEdit(_Base):
+    """The parity check's edit: x' = Dec(Enc(x)) + (x - Dec(Enc(x))), the reconstruction with the SAE error term added
+    back, computed in float32 (no short cut), so x' = x up to float32 rounding (:mod:`eventsae.experiments.parity`).
+
+    ``x`` [B, S', d] -> x' [B, S', d]."""
+
+    def __init__(self, sae, token_kind: str | None = None):
+        super().__init__(token_kind)
+        self.sae = self.sae_here = sae
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:
+        x_hat = self.sae_here.decode(self.sae_here.encode(x)).float()
+        return x_hat + (x - x_hat)
+
+
 class LatentEdit(_Base):
     """Residual-preserving edit x' = x + Dec(z') - Dec(z), z'_S = alpha z_S (see module docstring)."""
 
@@ -374,6 +391,6 @@ class SlotRouter:
         return out
 
 
-__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "LatentEdit", "RedirectedEdit", "DecoderSteering",
+__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
            "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
            "check_token_kind"]

@@ -9,7 +9,8 @@ A run (or, in a study, each policy's sub-run ``<run>/<label>/``) holds::
                                 event_stats.csv, labels.json, stages/<stage>/   (eventsae.events)
     codes/<site>/<agg>/         per-step SAE codes                              (eventsae.ranking.codes)
     rankings/<site>/            rankings.json, features.parquet, heatmap.csv    (eventsae.ranking.scoring)
-    experiments/                trials.sqlite, site_choice.json, <experiment>/  (eventsae.experiments)
+    experiments/                trials.sqlite, site_choice.json, <experiment>/, parity/<site>/
+                                                                                (eventsae.experiments)
     serve/                      config.json, requests.jsonl, interventions.jsonl (eventsae.serve)
 
 and a study's top level adds ``demo/`` (config.json, timings.json) and ``report/``.
@@ -177,6 +178,15 @@ class RunLayout:
     @property
     def site_choice(self) -> Path:
         return self.experiments / "site_choice.json"
+
+    @property
+    def parity_root(self) -> Path:
+        """The parity checks of the run's sites (eventsae.experiments.parity): ``experiments/parity/``."""
+        return self.experiments / "parity"
+
+    def parity(self, site: str) -> Path:
+        """One site's parity check: ``experiments/parity/<site>/`` (config.json, parity.json, COMPLETE.json)."""
+        return self.parity_root / site
 
     @property
     def gallery(self) -> Path:

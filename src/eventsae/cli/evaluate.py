@@ -238,6 +238,12 @@ def _shared_options(spec) -> list[inspect.Parameter]:
             "Split each group in two halves and step one while the policy acts on the other (on two or more cores; "
             "the policy then uses one torch thread less). Same trials either way.")),
         _option("max_steps", Optional[int], study_default("max_steps"), "--max-steps", help="Cap on episode length."),
+        _option("parity_tolerance", float, study_default("parity").tolerance, "--parity-tolerance", help=(
+            "Largest |action difference| allowed between the unhooked policy and the policy hooked with the identity "
+            "edit (reconstruction plus the SAE error term) at each edited site, checked before the trials "
+            "(eventsae.experiments.parity); a larger one refuses the sweep.")),
+        _option("skip_parity", bool, False, "--skip-parity", help=(
+            "Skip that parity check (recorded in <run>/experiments/parity/ and the report as skipped).")),
         _option("image_size", Optional[int], None, "--image-size", help="Image size (default: the recorded one).",
                 min=1),
         _option("device", Optional[str], None, "--device", help=(
@@ -344,6 +350,10 @@ def _check_engine_options(o: dict) -> None:
             resolve_device(o["device"])
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
+    from eventsae.config import ParitySettings
+
+    build(ParitySettings, {"tolerance": o["parity_tolerance"], "skip": o["skip_parity"]},
+          {"tolerance": "--parity-tolerance", "skip": "--skip-parity"})
     if o["ray_address"] and o["ray_dashboard"]:
         raise typer.BadParameter("is for the private local Ray; a cluster has its own", param_hint=["--ray-dashboard"])
 
@@ -351,6 +361,7 @@ def _check_engine_options(o: dict) -> None:
 def _trial_setting(run: Path, sites: list[str], o: dict):
     """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
     from eventsae.cli.options import build
+    from eventsae.config import ParitySettings
     from eventsae.devices import open_policy_on
     from eventsae.envs.worlds import env_identity, get_world, spec_protocol, suite_tasks, world_env_factory
     from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
@@ -397,7 +408,10 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     else:
         raise typer.BadParameter(f"must be one of {', '.join(EXECUTORS)}, got {o['executor']!r}",
                                  param_hint=["--executor"])
-    return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"])
+    parity = build(ParitySettings, {"tolerance": o["parity_tolerance"], "skip": o["skip_parity"]},
+                   {"tolerance": "--parity-tolerance", "skip": "--skip-parity"})
+    return TrialSetting(run=run, engine=engine, factories=facts, executor=ex, progress=o["progress"], world=o["world"],
+                        parity=parity)
 
 
 def _run_experiment_command(spec, values: dict) -> None:
@@ -423,5 +437,11 @@ def _run_experiment_command(spec, values: dict) -> None:
     for name, df in tables.items():
         typer.echo(f"\n{spec.table_titles.get(name, name)}\n")
         typer.echo(markdown_table(formatted(df), floatfmt=".3g"))
+    if spec.needs_engine:
+        from eventsae.experiments.parity import read_parity
+
+        for r in read_parity(run):
+            typer.echo(f"parity at {r['site']}: {r['status']} (max |action difference| {r['max_abs_diff']}, "
+                       f"tolerance {r['tolerance']:g})")
     layout = RunLayout(run)
     typer.echo(f"tables in {layout.experiment(spec.name) if spec.plan is not None else layout.experiments}")

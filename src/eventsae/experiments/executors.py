@@ -55,7 +55,8 @@ class LocalExecutor:
         self._worker: TrialWorker | None = None
         self._key: tuple | None = None
 
-    def _worker_for(self, env_factory, policy_factory, sae_factory, engine) -> TrialWorker:
+    def worker_for(self, env_factory, policy_factory, sae_factory, engine) -> TrialWorker:
+        """The kept worker of these factories and engine config (a new one, the old closed, when they changed)."""
         key = (id(env_factory), id(policy_factory), id(sae_factory), engine.model_dump_json())
         if self._worker is None or self._key != key:
             self.close()
@@ -67,7 +68,7 @@ class LocalExecutor:
         return self._worker
 
     def run(self, groups, conditions, on_done, *, env_factory, policy_factory, sae_factory, engine) -> None:
-        worker = self._worker_for(env_factory, policy_factory, sae_factory, engine)
+        worker = self.worker_for(env_factory, policy_factory, sae_factory, engine)
         worker.validate(list(conditions))
         for g in groups:
             on_done(g, worker.run_group(g))

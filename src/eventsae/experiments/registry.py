@@ -123,6 +123,8 @@ def register_experiment(spec: ExperimentSpec) -> ExperimentSpec:
     (and is its module's name); another name is an experiment of another package, listed after the built-in ones."""
     if spec.name in _SPECS and _SPECS[spec.name] is not spec:
         raise ExperimentError(f"experiment {spec.name!r} is registered twice")
+    if spec.name == "parity":
+        raise ExperimentError("experiment name 'parity' is taken by the parity checks' folder (experiments/parity/)")
     if spec.name not in BUILTIN_EXPERIMENTS:
         if not spec.name.isidentifier() or "__" in spec.name:
             raise ExperimentError(f"experiment name {spec.name!r}: an identifier without '__' (instance names use it)")

@@ -1,6 +1,7 @@
-"""Running an experiment: its plan's trials into ``<run>/experiments/trials.sqlite`` (resumably, on the given
-executor), then ``<run>/experiments/<name>/plan.json``, its tables as CSV (numbers) and Markdown (formatted) and
-its figure."""
+"""Running an experiment: first the parity check of every site it edits (:mod:`eventsae.experiments.parity`, cached
+per site; a failed check refuses the sweep), then its plan's trials into ``<run>/experiments/trials.sqlite``
+(resumably, on the given executor), then ``<run>/experiments/<name>/plan.json`` (with the parity results), its
+tables as CSV (numbers) and Markdown (formatted) and its figure."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from typing import Any
 
 import pandas as pd
 
+from eventsae.config import ParitySettings
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.executors import Executor
 from eventsae.experiments.registry import (
@@ -19,6 +21,7 @@ from eventsae.experiments.registry import (
     experiment_kind,
     get_experiment,
 )
+from eventsae.experiments.parity import check_parity
 from eventsae.experiments.runner import run_trials
 from eventsae.experiments.tables import write_table
 from eventsae.experiments.trials import EngineConfig
@@ -37,23 +40,32 @@ class TrialSetting:
     executor: Executor | None = None
     progress: bool = True
     world: str = "metaworld"  # metaworld | toy (the engine's built-in test world: no recorded activations)
+    parity: ParitySettings = field(default_factory=ParitySettings)  # the parity check before the trials
 
 
 def run_experiment(run_dir: Path, plan: ExperimentPlan, engine: EngineConfig, *, env_factory, policy_factory,
                    sae_factory=None, executor: Executor | None = None, progress: bool = True,
-                   table_kwargs: dict | None = None, offline: dict | None = None) -> dict[str, pd.DataFrame]:
-    """Run a plan's trials into ``<run>/experiments/trials.sqlite`` and write its tables (and figure).
+                   table_kwargs: dict | None = None, offline: dict | None = None,
+                   parity: ParitySettings | None = None) -> dict[str, pd.DataFrame]:
+    """Check parity at every site the plan edits (``parity``: its settings, default on), run the plan's trials into
+    ``<run>/experiments/trials.sqlite`` and write its tables (and figure).
 
-    ``offline``: the fidelity experiment's offline metrics per site (fve, alive_frac, l0).
+    ``offline``: the fidelity experiment's offline metrics per site (fve, alive_frac, l0). Raises
+    :class:`~eventsae.experiments.parity.ParityError` before any trial when a site fails the parity check.
     """
     spec = get_experiment(experiment_kind(plan.name))
     if spec.tables is None:
         raise ExperimentError(f"experiment {spec.name} has no trial tables")
     layout = RunLayout(run_dir)
     out = layout.experiment(plan.name)
+    checked = check_parity(run_dir, engine, plan.requests, env_factory=env_factory, policy_factory=policy_factory,
+                           sae_factory=sae_factory, executor=executor, settings=parity)
     run_trials(layout.trials_db, engine, plan.requests, env_factory=env_factory, policy_factory=policy_factory,
                sae_factory=sae_factory, executor=executor, progress=progress)
-    atomic_write_json(out / "plan.json", {"name": plan.name, "layout": plan.layout, "meta": plan.meta})
+    atomic_write_json(out / "plan.json", {"name": plan.name, "layout": plan.layout, "meta": plan.meta,
+                                          "parity": [r.row() for r in checked]})
+    if checked:
+        write_table(out, "parity", pd.DataFrame([r.row() for r in checked]), "Parity check of the hook (identity edit)")
     with TrialDB.open(layout.trials_db, engine) as db:
         kw = dict(table_kwargs or {})
         if offline is not None:
@@ -77,7 +89,7 @@ def run_planned(spec: ExperimentSpec, setting: TrialSetting, cfg: Any, *, offlin
         plan.name = name
     tables = run_experiment(setting.run, plan, setting.engine, executor=setting.executor, progress=setting.progress,
                             offline=offline, table_kwargs={"seed": cfg.seed} if spec.seeded_tables else None,
-                            **setting.factories)
+                            parity=setting.parity, **setting.factories)
     return plan, tables
 
 

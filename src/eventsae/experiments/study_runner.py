@@ -94,7 +94,8 @@ class StudyExperiments:
             seeds=seeds, variations=evaluation_variations(seeds), max_steps=self.x.max_steps,
             batch_size=self.x.batch_size, group_rows=group_rows_for(self.x.batch_size, self.x.group_rows))
         self.executor = LocalExecutor()
-        self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor)
+        self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor,
+                                   parity=self.x.parity)
 
     @property
     def main_site(self) -> str:

@@ -167,6 +167,12 @@ class SubRun:
         ranked = self.ranked_sites()
         return ranked[0] if ranked else None
 
+    def parity(self) -> list[dict]:
+        """The recorded parity check of every site (``experiments/parity/<site>/parity.json``), in site order."""
+        from eventsae.experiments.parity import read_parity
+
+        return read_parity(self.root)
+
     # ------------------------------------------------------------------ experiments
     def experiment_dir(self, name: str) -> Path:
         return self.layout.experiment(name)

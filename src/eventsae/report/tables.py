@@ -66,6 +66,7 @@ HEADERS = {
     "p_decoy": "p decoy", "delta_sr_event_aligned": "ΔSR event-aligned top-K (pp)",
     "delta_sr_task_mean": "ΔSR task-mean top-K (pp)", "criterion": "Criterion", "requirement": "Requirement",
     "measured": "Measured", "result": "Result",
+    "max_abs_diff": "Max |Δ action|", "tolerance": "Tolerance", "output": "Compared", "parity_steps": "Steps",
     **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
     **ARM_PHASE_HEADERS,
 }
@@ -255,6 +256,31 @@ def fidelity_table(run: RunData) -> ReportTable | None:
         "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
         "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + phase_caption(data)))
+
+
+def parity_table(run: RunData) -> ReportTable | None:
+    """The parity check of every edited site: the largest |action difference| between the unhooked policy and the
+    policy hooked with the identity edit, the tolerance and whether the sweep went on."""
+    rows, missing = [], []
+    for sub in run.subruns:
+        got = sub.parity()
+        if not got:
+            missing.append(sub.label)
+        for r in got:
+            rows.append({"policy": sub.label, "site": r["site"], "status": r["status"],
+                         "max_abs_diff": np.nan if r.get("max_abs_diff") is None else float(r["max_abs_diff"]),
+                         "tolerance": float(r["tolerance"]), "output": r.get("output") or "—",
+                         "task": r.get("task", ""), "n_seeds": len(r.get("seeds") or []),
+                         "parity_steps": int(r.get("steps") or 0)})
+    if not rows:
+        return None
+    return ReportTable("parity", "Parity check of the hook", pd.DataFrame(rows), missing=missing, caption=(
+        "Before any sweep edits a site, the policy hooked there with the identity edit (the SAE reconstruction plus "
+        "its error term, Dec(Enc(x)) + (x − Dec(Enc(x))), in float32) replays the observations of a few freshly reset "
+        "episodes against the unhooked policy, with the sampler's noise seeded identically; compared is the denoised "
+        "action chunk (flow policies) or the decoded action tokens (token policies). A site whose largest absolute "
+        "difference exceeds the tolerance refuses the sweep (status 'refused'); 'skipped' means the config skipped "
+        "the check explicitly, so the hook's transparency there is unverified."))
 
 
 def _dropped_episodes(sub) -> str:
