@@ -16,7 +16,7 @@ from eventsae.rundir import RunDirError
 EXPECTED_FIGURES = {"heatmap-toy-a", "heatmap-toy-b", "cluster-space-toy-a", "cluster-space-toy-b", "bundles-toy-a",
                     "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a", "delta-vs-size"}
 EXPECTED_TABLES = {"sae_fidelity", "event_stats", "zero_out", "ranking_overlap", "ranking_stability", "topk", "alpha_sweep", "target_offtarget",
-                   "joint_dropout", "steering", "probes", "timings"}
+                   "joint_dropout", "steering", "probes", "timings", "parity"}
 
 
 @pytest.fixture(scope="module")

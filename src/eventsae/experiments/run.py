@@ -14,6 +14,7 @@ import pandas as pd
 from eventsae.config import ParitySettings
 from eventsae.experiments.db import TrialDB
 from eventsae.experiments.executors import Executor
+from eventsae.experiments.parity import check_parity
 from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
@@ -21,7 +22,6 @@ from eventsae.experiments.registry import (
     experiment_kind,
     get_experiment,
 )
-from eventsae.experiments.parity import check_parity
 from eventsae.experiments.runner import run_trials
 from eventsae.experiments.tables import write_table
 from eventsae.experiments.trials import EngineConfig
