@@ -21,7 +21,7 @@ import torch
 
 from eventsae.envs.worlds import world_env_factory
 from eventsae.experiments.context import recorded_config
-from eventsae.experiments.parity import abs_difference, measure_parity, record_observations
+from eventsae.experiments.parity import max_difference, measure_parity, output_differences, record_observations
 from eventsae.interventions import IdentityEdit, Reconstruction, random_unit
 from eventsae.layout import RunLayout
 from eventsae.policies.resolve import open_policy
@@ -75,9 +75,10 @@ def main() -> None:
                 edits = {"identity": None, "no error term": Reconstruction(sae),
                          **{f"identity + {r:g}||x||": Nudged(sae, r) for r in (1e-5, 1e-4, 1e-3)}}
                 for label, edit in edits.items():
-                    base, hooked, out = measure_parity(pol, sae, site, obs, seeds, edit=edit)
-                    print(f"{name} {a.task} {site} sae={kind} {out}{list(base.shape)} {label}: "
-                          f"max|d| = {abs_difference(base, hooked).max():.3g}", flush=True)
+                    diffs = output_differences(*measure_parity(pol, sae, site, obs, seeds, edit=edit))
+                    per = ", ".join(f"{k}{list(d.shape)} {d.max():.3g}" for k, d in diffs.items())
+                    print(f"{name} {a.task} {site} sae={kind} {label}: max|d| = {max_difference(diffs):.3g} ({per})",
+                          flush=True)
         print(f"{name}: {time.perf_counter() - t0:.1f} s", flush=True)
 
 

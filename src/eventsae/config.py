@@ -197,12 +197,13 @@ class PrimaryContrast(BaseModel):
 
 
 # The parity check's tolerance on the largest |action difference| between the unhooked policy and the policy hooked
-# with the identity edit (eventsae.experiments.parity), in the policy's action units ([-1, 1]). Measured on the
-# built-ins (3 seeds x 5 steps of pick-place-v3, every hook_resid_post site, a trained and a random SAE; the command is
-# in docs/reliability.md "Parity check"): the float32 rounding of Dec(Enc(x)) + (x - Dec(Enc(x))) moves the flow
-# policy's denoised chunk by at most 3.8e-7 and leaves the token policy's action tokens unchanged (0). 1e-4 sits ~250x
-# above that rounding, with room for a real VLA's nondeterministic GPU kernels, and far below one flipped action token
-# (a 2/256 bin) or the reconstruction hook without its error term (0.1 to 1.6).
+# with the identity edit (eventsae.experiments.parity), in the policy's action units ([-1, 1]; for a token policy also
+# its action-bin probabilities). Measured on the built-ins (3 seeds x 5 steps of pick-place-v3, every hook_resid_post
+# site, random and trained SAEs; benchmarks/parity_builtins.py, numbers in docs/reliability.md "Parity check"): the
+# float32 rounding of Dec(Enc(x)) + (x - Dec(Enc(x))) moves the flow policy's denoised chunk and the token policy's bin
+# probabilities by at most 3.8e-7 and leaves the token policy's action tokens unchanged. 1e-4 sits ~250x above that
+# rounding, with room for a real VLA's nondeterministic GPU kernels, and far below one flipped action token (a 2/256
+# bin) or the reconstruction hook without its error term (0.14 to 1.6).
 PARITY_TOLERANCE = 1e-4
 
 

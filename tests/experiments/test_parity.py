@@ -11,7 +11,13 @@ import torch
 from eventsae import rundir
 from eventsae.config import PARITY_TOLERANCE, ExperimentSettings, ParitySettings
 from eventsae.experiments.defs.fidelity import FidelityConfig, plan_fidelity
-from eventsae.experiments.parity import ParityError, abs_difference, measure_parity, record_observations
+from eventsae.experiments.parity import (
+    ParityError,
+    max_difference,
+    measure_parity,
+    output_differences,
+    record_observations,
+)
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_SITE, ToyEnv, ToyPolicy, toy_engine, toy_factories, toy_sae
 from eventsae.interventions import IdentityEdit, Reconstruction
@@ -43,11 +49,11 @@ def _sweep(run, parity: ParitySettings | None = None):
 def test_identity_edit_reproduces_the_toy_policy_and_a_lossy_edit_does_not():
     pol, sae = ToyPolicy(), toy_sae(TOY_SITE)
     obs = record_observations(pol, ToyEnv("reach-right", 3), SEEDS, [0, 0, 0], 5)
-    base, hooked, kind = measure_parity(pol, sae, TOY_SITE, obs, SEEDS)
-    assert kind == "action" and base.shape == (5, 3, 4)
-    assert abs_difference(base, hooked).max() <= PARITY_TOLERANCE
-    base, lossy, _ = measure_parity(pol, sae, TOY_SITE, obs, SEEDS, edit=Reconstruction(sae))
-    assert abs_difference(base, lossy).max() > PARITY_TOLERANCE
+    base, hooked = measure_parity(pol, sae, TOY_SITE, obs, SEEDS)
+    assert list(base) == ["action"] and base["action"].shape == (5, 3, 4)
+    assert max_difference(output_differences(base, hooked)) <= PARITY_TOLERANCE
+    base, lossy = measure_parity(pol, sae, TOY_SITE, obs, SEEDS, edit=Reconstruction(sae))
+    assert max_difference(output_differences(base, lossy)) > PARITY_TOLERANCE
 
 
 def test_the_sweep_checks_parity_first_and_records_it(tmp_path):
@@ -56,6 +62,7 @@ def test_the_sweep_checks_parity_first_and_records_it(tmp_path):
     got = rundir.read_json(stage / "parity.json")
     assert got["status"] == "pass" and got["passed"] and got["max_abs_diff"] <= got["tolerance"] == PARITY_TOLERANCE
     assert got["policy"] == "toy" and got["seeds"] == SEEDS and got["steps"] == 5 and got["n_over"] == 0
+    assert got["output"] == "action" and got["n_values"] == 3 * 5 * 4
     assert rundir.is_complete(stage)
     plan = json.loads((RunLayout(tmp_path).experiment("fidelity") / "plan.json").read_text())
     assert [(r["site"], r["status"]) for r in plan["parity"]] == [(TOY_SITE, "pass")]

@@ -254,3 +254,35 @@ def test_predicts_action_token_set_reaches_action_token_0(obs4, tiny_policy):
         with patch(pol, "backbone.blocks.1.hook_resid_post", edit):
             moved = pol.act(obs4)
         assert (not np.array_equal(moved[:, 0], base[:, 0])) == reaches_dx, kind
+
+
+@pytest.mark.parametrize("kind", ["token", "flow"])
+def test_parity_of_the_identity_edit_and_of_a_slightly_lossy_one(obs4, tiny_policy, kind):
+    """The parity check's outputs on the built-in VLAs: the identity edit stays within the tolerance; a nudge of
+    0.2 ||x|| exceeds it (this untrained token VLA's bin probabilities are near uniform, so move little)."""
+    from eventsae.config import PARITY_TOLERANCE
+    from eventsae.experiments.parity import max_difference, measure_parity, output_differences
+    from eventsae.interventions import IdentityEdit, random_unit
+    from eventsae.sae.model import BatchTopKSAE
+
+    pol = tiny_policy(kind, seed=1)
+    site = pol.sites()[0]
+    d = pol.site_dim(site)
+    sae = BatchTopKSAE(d, 4 * d, 8, metadata={"site": site})
+    with torch.no_grad():
+        sae.W_enc.copy_(torch.randn(d, 4 * d) / d ** 0.5)
+        sae.W_dec.copy_(torch.randn(4 * d, d) / d ** 0.5)
+    if kind == "token":
+        a, p = pol.act_and_probabilities(obs4)
+        np.testing.assert_array_equal(a, pol.act(obs4))
+        assert p.shape == (4, pol.config.action_dim, pol.config.action_bins) and np.allclose(p.sum(-1), 1, atol=1e-5)
+    base, hooked = measure_parity(pol, sae, site, [obs4, obs4], [0, 1, 2, 3])
+    assert set(base) == ({"action", "action_probs"} if kind == "token" else {"chunk"})
+    assert max_difference(output_differences(base, hooked)) <= PARITY_TOLERANCE
+
+    class Nudged(IdentityEdit):
+        def _edit(self, x):
+            return super()._edit(x) + 0.2 * x.norm(dim=-1, keepdim=True) * random_unit(d, 0)
+
+    base, lossy = measure_parity(pol, sae, site, [obs4, obs4], [0, 1, 2, 3], edit=Nudged(sae))
+    assert max_difference(output_differences(base, lossy)) > PARITY_TOLERANCE

@@ -5,10 +5,11 @@ policy within a stated tolerance, or the sweep is refused.
 The check (:func:`measure_parity`, :func:`run_parity`): the unhooked policy rolls ``steps`` env steps from a fresh
 reset of the engine's first task on its first ``seeds`` episode seeds, and the observations are kept; the policy is
 then reset with the same seeds (so a flow policy's sampler draws the same noise) and replays them twice, unhooked and
-hooked, and the two outputs are compared. The output is the denoised chunk where the policy exposes
-``sample_chunks(obs, slots)`` (the flow VLAs: float [B, H, A]), else its actions ``act(obs)`` (float [B, A]; for a
-token policy the decoded action tokens, so one flipped token shows as a whole bin). The largest absolute difference
-over every value is compared with the tolerance (:class:`~eventsae.config.ParitySettings`, default
+hooked, and their outputs are compared (:func:`policy_outputs`): the denoised chunk where the policy exposes
+``sample_chunks(obs, slots)`` (the flow VLAs: float [B, H, A]); the decoded actions and the action-bin probabilities
+that chose each token where it exposes ``act_and_probabilities(obs, slots)`` (the token VLA: [B, A] and [B, A, bins],
+so a flipped token shows as a whole bin and a lossy hook below the quantisation still shows in the probabilities);
+else its actions ``act(obs)`` (float [B, A]). The largest absolute difference over every value is compared with the tolerance (:class:`~eventsae.config.ParitySettings`, default
 :data:`~eventsae.config.PARITY_TOLERANCE`); above it the sweep is refused with :class:`ParityError`, naming the site,
 the policy, the difference, the tolerance and how to override.
 
@@ -23,11 +24,10 @@ from __future__ import annotations
 
 import inspect
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence, cast
 
 import numpy as np
 
@@ -59,7 +59,8 @@ class ParityError(ExperimentError):
 @dataclass
 class ParityResult:
     """One site's parity check. ``max_abs_diff``: the largest |unhooked - hooked| over every output value (None when
-    skipped); ``n_over``: values that differ by more than ``tolerance``; ``output``: ``chunk`` or ``action``."""
+    skipped), ``max_by_output`` the same per output; ``n_over``: values that differ by more than ``tolerance``;
+    ``output``: the outputs compared (:func:`policy_outputs`, joined by ``+``)."""
 
     site: str
     policy: str
@@ -73,6 +74,7 @@ class ParityResult:
     steps: int = 0
     n_values: int = 0
     n_over: int = 0
+    max_by_output: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
 
     @property
@@ -123,25 +125,35 @@ def record_observations(policy, env, seeds: Sequence[int], variations: Sequence[
     return out
 
 
-def policy_outputs(policy, observations: Sequence, seeds: Sequence[int]) -> tuple[np.ndarray, str]:
-    """The policy's outputs on ``observations`` after a reset with ``seeds``: float64 [T, B, H, A] chunks and
-    ``"chunk"`` where it has ``sample_chunks(obs, slots)``, else float64 [T, B, A] actions and ``"action"``."""
+def policy_outputs(policy, observations: Sequence, seeds: Sequence[int]) -> dict[str, np.ndarray]:
+    """The policy's action-head outputs on ``observations`` after a reset with ``seeds``, each float64 [T, B, ...]:
+    ``chunk`` [T, B, H, A] where it has ``sample_chunks(obs, slots)`` (a flow policy's denoised chunk); ``action``
+    [T, B, A] and ``action_probs`` [T, B, A, bins] where it has ``act_and_probabilities(obs, slots)`` (a token policy's
+    decoded action tokens and the bin probabilities that chose them); else ``action`` (``act(obs)``)."""
     reset_policy(policy, len(seeds), seeds)
-    sample = getattr(policy, "sample_chunks", None)
     slots = np.arange(len(seeds))
-    outs = [np.asarray(sample(o, slots) if callable(sample) else policy.act(o), np.float64) for o in observations]
-    return np.stack(outs), "chunk" if callable(sample) else "action"
+    sample, probs = getattr(policy, "sample_chunks", None), getattr(policy, "act_and_probabilities", None)
+    steps: list[dict[str, np.ndarray]] = []
+    for o in observations:
+        if callable(sample):
+            steps.append({"chunk": np.asarray(sample(o, slots))})
+        elif callable(probs):
+            a, p = cast("tuple[np.ndarray, np.ndarray]", probs(o, slots))
+            steps.append({"action": np.asarray(a), "action_probs": np.asarray(p)})
+        else:
+            steps.append({"action": np.asarray(policy.act(o))})
+    return {k: np.stack([np.asarray(st[k], np.float64) for st in steps]) for k in steps[0]} if steps else {}
 
 
 def measure_parity(policy, sae, site: str, observations: Sequence, seeds: Sequence[int], edit=None
-                   ) -> tuple[np.ndarray, np.ndarray, str]:
-    """(unhooked, hooked, output kind): the outputs of :func:`policy_outputs` without a hook and with ``edit`` at
-    ``site`` (default: the identity edit on every token), arrays of one shape."""
+                   ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(unhooked, hooked): the outputs of :func:`policy_outputs` without a hook and with ``edit`` at ``site``
+    (default: the identity edit on every token)."""
     validate_for_policy(sae, policy, site)
-    base, kind = policy_outputs(policy, observations, seeds)
+    base = policy_outputs(policy, observations, seeds)
     with patch(policy, site, edit if edit is not None else IdentityEdit(sae)):
-        hooked, _ = policy_outputs(policy, observations, seeds)
-    return base, hooked, kind
+        hooked = policy_outputs(policy, observations, seeds)
+    return base, hooked
 
 
 def abs_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -151,6 +163,16 @@ def abs_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = np.abs(a - b)
     d[~np.isfinite(d)] = np.inf
     return d
+
+
+def output_differences(base: dict[str, np.ndarray], hooked: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """:func:`abs_difference` per output of :func:`measure_parity` (an output missing on one side: +inf)."""
+    return {k: abs_difference(base[k], hooked[k]) if k in hooked else np.array([np.inf]) for k in base}
+
+
+def max_difference(diffs: dict[str, np.ndarray]) -> float:
+    """The largest value of every output's difference (0 when there is none)."""
+    return max((float(d.max()) for d in diffs.values() if d.size), default=0.0)
 
 
 def parity_config(engine: EngineConfig, site: str, cfg: ParitySettings) -> dict[str, Any]:
@@ -175,13 +197,14 @@ def run_parity(worker, config: dict[str, Any]) -> ParityResult:
     finally:
         if hasattr(env, "close"):
             env_thread.call(env.close)
-    base, hooked, kind = measure_parity(policy, sae, site, obs, seeds)
-    d = abs_difference(base, hooked)
-    diff, tol = float(d.max()) if d.size else 0.0, float(config["tolerance"])
-    return ParityResult(site=site, policy=config["policy"], tolerance=tol, passed=bool(diff <= tol),
-                        max_abs_diff=diff if math.isfinite(diff) else float("inf"), output=kind, task=config["task"],
-                        seeds=list(seeds), steps=int(config["steps"]), n_values=int(base.size),
-                        n_over=int((d > tol).sum()), seconds=round(time.perf_counter() - t0, 3))
+    diffs = output_differences(*measure_parity(policy, sae, site, obs, seeds))
+    diff, tol = max_difference(diffs), float(config["tolerance"])
+    return ParityResult(site=site, policy=config["policy"], tolerance=tol, passed=bool(diff <= tol), max_abs_diff=diff,
+                        output="+".join(diffs), task=config["task"], seeds=list(seeds), steps=int(config["steps"]),
+                        n_values=sum(int(d.size) for d in diffs.values()),
+                        n_over=sum(int((d > tol).sum()) for d in diffs.values()),
+                        max_by_output={k: float(d.max()) if d.size else 0.0 for k, d in diffs.items()},
+                        seconds=round(time.perf_counter() - t0, 3))
 
 
 def _stage_meta(config: dict[str, Any]) -> dict[str, Any]:
@@ -249,5 +272,6 @@ def read_parity(run_dir: Path) -> list[dict[str, Any]]:
 
 
 __all__ = ["PARITY_FILE", "ParityError", "ParityResult", "abs_difference", "check_parity", "edited_sites",
-           "ensure_parity", "measure_parity", "parity_config", "policy_outputs", "read_parity", "record_observations",
+           "ensure_parity", "max_difference", "measure_parity",
+           "output_differences", "parity_config", "policy_outputs", "read_parity", "record_observations",
            "reset_policy", "run_parity"]

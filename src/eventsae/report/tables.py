@@ -277,8 +277,9 @@ def parity_table(run: RunData) -> ReportTable | None:
     return ReportTable("parity", "Parity check of the hook", pd.DataFrame(rows), missing=missing, caption=(
         "Before any sweep edits a site, the policy hooked there with the identity edit (the SAE reconstruction plus "
         "its error term, Dec(Enc(x)) + (x − Dec(Enc(x))), in float32) replays the observations of a few freshly reset "
-        "episodes against the unhooked policy, with the sampler's noise seeded identically; compared is the denoised "
-        "action chunk (flow policies) or the decoded action tokens (token policies). A site whose largest absolute "
+        "episodes against the unhooked policy, with the sampler's noise seeded identically; compared are the denoised "
+        "action chunk (flow policies) or the decoded action tokens and their bin probabilities (token policies), else "
+        "the actions. A site whose largest absolute "
         "difference exceeds the tolerance refuses the sweep (status 'refused'); 'skipped' means the config skipped "
         "the check explicitly, so the hook's transparency there is unverified."))
 

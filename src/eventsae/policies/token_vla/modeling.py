@@ -97,8 +97,14 @@ class TokenVLA(Policy):
         target = soft_bin_targets(bins, self.config.action_bins, train.label_sigma_bins)
         return -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
 
-    @torch.inference_mode()
     def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+        return self.act_and_probabilities(obs, slots)[0]
+
+    @torch.inference_mode()
+    def act_and_probabilities(self, obs, slots: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Greedy decoding: actions float32 [B, action_dim] and the softmax over the action bins that chose each
+        action token, float32 [B, action_dim, action_bins] (what the parity check compares,
+        :mod:`eventsae.experiments.parity`)."""
         B = len(obs.instruction)
         slots = np.arange(B) if slots is None else np.asarray(slots)
         images = torch.from_numpy(np.ascontiguousarray(obs.image))
@@ -111,10 +117,12 @@ class TokenVLA(Policy):
         cache = DecodeCache()
         try:
             last = decode_call(model, prefix, cache, 0)
-            bins = []
+            bins, probs = [], []
             for j in range(self.config.action_dim):
-                b = self.action_logits(lm_head(last)[:, -1]).argmax(-1)
+                logits = self.action_logits(lm_head(last)[:, -1])
+                b = logits.argmax(-1)
                 bins.append(b)
+                probs.append(torch.softmax(logits.float(), -1))
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
                                                          token_positions=np.array([self.prefix_len + j]),
@@ -123,4 +131,5 @@ class TokenVLA(Policy):
                     last = decode_call(model, tok, cache, self.prefix_len + j)
         finally:
             self._info.pop("backbone", None)
-        return self.centres[torch.stack(bins, 1)].numpy().astype(np.float32)
+        return (self.centres[torch.stack(bins, 1)].numpy().astype(np.float32),
+                torch.stack(probs, 1).numpy().astype(np.float32))
