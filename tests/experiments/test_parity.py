@@ -112,3 +112,20 @@ def test_the_check_is_cached_and_runs_again_when_its_output_or_inputs_change(tmp
     assert len(calls) == 2  # its output deleted
     _sweep(tmp_path, ParitySettings(tolerance=1e-3))
     assert len(calls) == 3 and calls[-1]["tolerance"] == 1e-3  # its settings changed
+
+
+def test_evaluate_prints_the_parity_and_takes_its_options(tmp_path):
+    from typer.testing import CliRunner
+
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    base = ["evaluate", "fidelity", "--run", str(tmp_path), "--site", TOY_SITE, "--world", "toy", "--episodes", "2",
+            "--batch-size", "2", "--no-progress"]
+    res = CliRunner().invoke(app, [*base, "--parity-tolerance", "0"])
+    assert res.exit_code == 2 and "--parity-tolerance" in res.output  # a tolerance must be > 0
+    res = CliRunner().invoke(app, [*base, "--parity-tolerance", "1e-3"])
+    assert res.exit_code == 0, res.output
+    assert f"parity at {TOY_SITE}: pass" in res.output and "tolerance 0.001" in res.output
+    res = CliRunner().invoke(app, [*base, "--skip-parity"])
+    assert res.exit_code == 0 and f"parity at {TOY_SITE}: skipped" in res.output
