@@ -95,7 +95,7 @@ class StudyExperiments:
             batch_size=self.x.batch_size, group_rows=group_rows_for(self.x.batch_size, self.x.group_rows))
         self.executor = LocalExecutor()
         self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor,
-                                   device=cfg.device)
+                                   device=cfg.device, parity=self.x.parity)
 
     @property
     def main_site(self) -> str:
