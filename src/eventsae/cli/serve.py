@@ -45,6 +45,11 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         sae: list[Path] = typer.Option([], "--sae", help="SAE folder, e.g. RUN/sae/SITE (repeatable, one per site)."),
         host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but loopback needs an API key."),
         port: int = typer.Option(8000, help="Port (0: any free port)."),
+        grpc_port: Optional[int] = typer.Option(None, "--grpc-port", help=(
+            "Also serve LeRobot's async-inference gRPC service (its RobotClient) on this port of --host "
+            "(0: any free port; docs/serve.md).")),
+        lerobot_fps: float = typer.Option(30.0, "--lerobot-fps", help=(
+            "The gRPC endpoint's control rate: chunk timestamps step by 1/fps (LeRobot's --fps).")),
         api_key_file: Optional[Path] = typer.Option(None, "--api-key-file", help=(
             f"File holding the API key every connection must send (default: ${API_KEY_ENV}; without either, "
             "a key for control messages is generated into RUN/serve/api_key).")),
@@ -101,7 +106,8 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         fields = ConfigFields()
         for dotted, value, option in (
                 ("policy", policy, "--policy"), ("run", str(run), "--run"), ("saes", [str(p) for p in sae], "--sae"),
-                ("host", host, "--host"), ("port", port, "--port"),
+                ("host", host, "--host"), ("port", port, "--port"), ("grpc_port", grpc_port, "--grpc-port"),
+                ("lerobot_fps", lerobot_fps, "--lerobot-fps"),
                 ("api_key", _read_key(api_key_file, "--api-key-file"), "--api-key-file"),
                 ("max_batch", max_batch, "--max-batch"), ("batch_window_ms", batch_window_ms, "--batch-window-ms"),
                 ("max_frame_bytes", int(max_frame_mb * 1024 * 1024), "--max-frame-mb"), ("threads", threads, "--threads"),
@@ -125,6 +131,8 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         def ready(server) -> None:
             host_, port_ = server.address[:2]
             typer.echo(f"serving {server.metadata()['policy']} on ws://{host_}:{port_} (logs in {run})")
+            if server.grpc is not None:
+                typer.echo(f"LeRobot async inference (gRPC) on {host_}:{server.grpc.port}")
             if server.key_file is not None:
                 typer.echo(f"control messages need the key in {server.key_file}")
 

@@ -52,6 +52,15 @@ class ServeConfig(BaseModel):
     saes: list[Path] = Field(default_factory=list, description="SAE folders (e.g. RUN/sae/SITE), one per site")
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535, description="0: any free port")
+    grpc_port: int | None = Field(default=None, ge=0, le=65535, description=(
+        "also serve LeRobot's async-inference gRPC service (transport.AsyncInference) on this port of the same host "
+        "(0: any free port; None: not)"))
+    lerobot_fps: float = Field(default=30.0, gt=0, le=10_000, description=(
+        "the gRPC endpoint's control rate: an action chunk's timestamps are the observation's plus i / lerobot_fps "
+        "(LeRobot's policy server's fps)"))
+    lerobot_obs_wait_s: float = Field(default=2.0, gt=0, le=60, description=(
+        "GetActions waits this long for an observation before it answers an empty message (LeRobot's "
+        "obs_queue_timeout)"))
     api_key: SecretStr | None = Field(default=None, exclude=True, description=(
         "required on every connection when given (and to bind anything but loopback)"))
     max_frame_bytes: int = Field(default=MAX_FRAME_BYTES, gt=0, le=1 << 30)

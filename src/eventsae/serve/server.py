@@ -139,11 +139,12 @@ def _presented_key(request: Any) -> tuple[str | None, bool]:
 class _Conn:
     """One open connection: its socket, peer address, whether it presented the key, and when it last sent a frame."""
 
-    ws: Any
+    ws: Any  # None for a session of another transport (the LeRobot gRPC endpoint)
     peer: str
     authed: bool
     last_active: float
     busy: bool = False
+    closed: bool = False  # a session of another transport closed by the server (evicted)
     arm: str | None = None  # the arm it drives, from its first observation
     ended: int = 0  # end_episode messages and client resets so far (a motion ends with each)
     gap: float = 0.0  # seconds between the previous answer (or the connect) and the frame being answered
@@ -155,6 +156,7 @@ class _Outgoing:
 
     frame: bytes
     on_sent: Any
+    response: dict | None = None  # the answer before packing (for the other transports)
 
 
 class PolicyServer:
@@ -200,6 +202,7 @@ class PolicyServer:
                 self.arms.sent(arm, chunk, -1, None, None)
         self.engine: Engine | None = None
         self._server: Any = None
+        self.grpc: Any = None  # the LeRobot async-inference endpoint (eventsae.serve.lerobot_grpc), with --grpc-port
         self._connections: dict[int, _Conn] = {}
         self._ids = itertools.count(resumed.connection)
         self._request_ids = itertools.count(resumed.request)
@@ -249,8 +252,17 @@ class PolicyServer:
             self.steplog.close_files()
             self._held.close()
             raise ServeError(f"cannot listen on {cfg.host}:{cfg.port}: {exc.strerror or exc}") from exc
+        if cfg.grpc_port is not None:
+            from eventsae.serve.lerobot_grpc import LeRobotEndpoint
+
+            try:
+                self.grpc = await LeRobotEndpoint(self).start()
+            except ServeError:
+                await self.close()
+                raise
         atomic_write_json(self.layout.serve_config, {
             **cfg.model_dump(mode="json"), "address": list(self.address), "policy_name": self.metadata()["policy"],
+            "grpc_address": None if self.grpc is None else list(self.grpc.address),
             "auth": "api key on every connection" if self.require_auth else "api key for control messages",
             "started": time.time()})
         log.info("serve: %s on ws://%s:%d", self.metadata()["policy"], *self.address[:2])
@@ -266,6 +278,8 @@ class PolicyServer:
         return list(self._server.sockets)
 
     async def close(self) -> None:
+        if self.grpc is not None:
+            await self.grpc.stop()
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
@@ -292,6 +306,10 @@ class PolicyServer:
 
     # -- connections --------------------------------------------------------------------------------
 
+    def key_matches(self, presented: str) -> bool:
+        """Whether ``presented`` is the server's API key (constant time)."""
+        return bool(presented) and hmac.compare_digest(presented.encode(), self._key)
+
     def _authorized(self, request: Any) -> bool:
         key, _ = _presented_key(request)
         return key is not None and hmac.compare_digest(key.encode(), self._key)
@@ -308,14 +326,19 @@ class PolicyServer:
             self.rejected += 1
             self.steplog.line(kind="connection", status="rejected", error="API key required")
             return connection.respond(HTTPStatus.UNAUTHORIZED, "API key required (Authorization: Api-Key <key>)\n")
-        peer = _peer(connection)
+        if not self._admit(_peer(connection)):
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
+        return None
+
+    def _admit(self, peer: str) -> bool:
+        """Whether a new connection from ``peer`` fits the connection limits (evicting an idle one if need be)."""
         for limit, admits in ((self.cfg.max_connections, lambda c: True),
                               (self.cfg.max_connections_per_client, lambda c: c.peer == peer)):
             if sum(map(admits, self._connections.values())) >= limit and not self._evict_idle(admits):
                 self.rejected += 1
                 self.steplog.line(kind="connection", status="rejected", error="too many connections", peer=peer)
-                return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections\n")
-        return None
+                return False
+        return True
 
     def _evict_idle(self, among) -> bool:
         """Close the connection ``among`` admits that is idle longest (at least ``evict_idle_s``; keyless first)."""
@@ -330,6 +353,12 @@ class PolicyServer:
         self.evicted += 1
         self.steplog.line(kind="connection", connection=cid, status="closed", peer=conn.peer,
                           error=f"idle for {now - since:.1f} s, closed to admit a new connection at the limit")
+        if conn.ws is None:  # a session of another transport: its next call opens a new one
+            conn.closed = True
+            ep = self.steplog.close(cid)
+            if ep is not None:
+                self._write(ep, None)
+            return True
         task = asyncio.get_running_loop().create_task(
             conn.ws.close(1001, "idle connection closed to admit another at the connection limit"))
         self._closing.add(task)
@@ -543,6 +572,8 @@ class PolicyServer:
         from websockets.protocol import State
 
         conn = self._connections.get(cid)
+        if conn is not None and conn.ws is None:
+            return not conn.closed
         return conn is not None and conn.ws.state is State.OPEN
 
     def _governed(self, chunk: np.ndarray, delay: int, start: np.ndarray | None):
@@ -591,7 +622,8 @@ class PolicyServer:
                           proprio=parsed.proprio, governor=governor, shadow_status=res.shadow_status,
                           shadow_max_abs_diff=shadow_diff, shadow_actions=shadow_actions, execute_from=sw.delay,
                           switch=switch, monitor=monitor, **timing)
-        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before, chunk_switch))
+        return _Outgoing(pack(response), lambda: self.arms.sent(robot, actions, step, motion, before, chunk_switch),
+                         response)
 
     def _failed(self, cid: int, rid: int, ep: Episode, parsed: ParsedRequest, received: float, status: str,
                 error: str, res: RowResult | None = None, prefix: str = "error") -> str:
@@ -605,6 +637,54 @@ class PolicyServer:
                           monitor_score=None if math.isnan(score) else score,
                           total_ms=1000 * (time.perf_counter() - received))
         return f"{prefix}: {error} (request {rid}, intervention {iid})"
+
+    # -- sessions of other transports (eventsae.serve.lerobot_grpc) -----------------------------------
+
+    def open_session(self, peer: str, authed: bool, transport: str) -> int | None:
+        """A connection id for a session of another transport, under the same connection limits as a websocket
+        (None at a limit with none idle to evict); its requests go through :meth:`session_request`."""
+        if not self._admit(peer):
+            return None
+        cid = next(self._ids)
+        self._connections[cid] = _Conn(None, peer, authed, time.monotonic())
+        self.steplog.line(kind="connection", connection=cid, status="open", peer=peer, transport=transport)
+        return cid
+
+    def session_alive(self, cid: int) -> bool:
+        conn = self._connections.get(cid)
+        return conn is not None and conn.ws is None and not conn.closed
+
+    async def session_request(self, cid: int, msg: dict) -> _Outgoing | str:
+        """An observation of session ``cid`` answered as a websocket frame is (the same parsing, episodes, switch,
+        governor, monitor and logs): its chunk (``response``; call ``on_sent`` once it is sent) or the error text."""
+        conn = self._connections[cid]
+        now = time.monotonic()
+        conn.busy, conn.gap, conn.last_active = True, now - conn.last_active, now
+        try:
+            return await self._infer(cid, msg)
+        except Exception:  # a bug must not end the server or other sessions
+            log.exception("serve: unexpected error on connection %d", cid)
+            return self._reject(cid, "internal server error (see the server's log)")
+        finally:
+            conn.busy, conn.last_active = False, time.monotonic()
+
+    def touch_session(self, cid: int) -> None:
+        conn = self._connections.get(cid)
+        if conn is not None:
+            conn.last_active = time.monotonic()
+
+    async def end_session_episode(self, cid: int) -> None:
+        """End the session's open episode (written as ``end_episode`` writes it; the next request starts another)."""
+        await self._end_episode(cid, {"op": "end_episode"})
+
+    async def close_session(self, cid: int, reason: str = "") -> None:
+        conn = self._connections.pop(cid, None)
+        self.arms.release(cid)
+        if conn is not None:
+            self.steplog.line(kind="connection", connection=cid, status="closed", peer=conn.peer, error=reason or None)
+        ep = self.steplog.close(cid)
+        if ep is not None:
+            await self._write_async(ep, None)
 
     # -- episodes -----------------------------------------------------------------------------------
 
