@@ -118,6 +118,10 @@ def _bytes_field(fields: dict[int, int | bytes], number: int) -> bytes:
     return v
 
 
+class EndpointError(RuntimeError):
+    """The gRPC endpoint cannot start (its port is taken, ...)."""
+
+
 # -- sessions -------------------------------------------------------------------------------------------------------
 
 @dataclass
@@ -158,8 +162,6 @@ class LeRobotEndpoint:
     async def start(self) -> LeRobotEndpoint:
         import grpc
 
-        from eventsae.serve.server import ServeError
-
         handlers = {
             "Ready": grpc.unary_unary_rpc_method_handler(self.ready),
             "SendPolicyInstructions": grpc.unary_unary_rpc_method_handler(self.send_policy_instructions),
@@ -176,9 +178,9 @@ class LeRobotEndpoint:
         try:
             self.port = self._grpc.add_insecure_port(target)
         except RuntimeError as exc:
-            raise ServeError(f"cannot listen on {target} (gRPC): {exc}") from exc
+            raise EndpointError(f"cannot listen on {target} (gRPC): {exc}") from exc
         if not self.port:
-            raise ServeError(f"cannot listen on {target} (gRPC)")
+            raise EndpointError(f"cannot listen on {target} (gRPC)")
         await self._grpc.start()
         return self
 
@@ -217,6 +219,7 @@ class LeRobotEndpoint:
             cid = self.server.open_session(_peer_host(peer), authed, TRANSPORT)
             if cid is None:
                 await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too many connections")
+                raise AssertionError("unreachable")  # abort raises
             sess = self.sessions[peer] = _Session(cid)
         self.server.touch_session(sess.cid)
         return sess
@@ -367,5 +370,5 @@ def _features(setup: RemotePolicyConfigData) -> tuple[list[str], list[str]]:
     return names, cams
 
 
-__all__ = ["LeRobotEndpoint", "SERVICE", "STATE_WIDTHS", "split_state", "state_layout", "TRANSFER_BEGIN", "TRANSFER_MIDDLE", "TRANSFER_END", "decode_message",
+__all__ = ["EndpointError", "LeRobotEndpoint", "SERVICE", "STATE_WIDTHS", "split_state", "state_layout", "TRANSFER_BEGIN", "TRANSFER_MIDDLE", "TRANSFER_END", "decode_message",
            "encode_message"]

@@ -253,13 +253,13 @@ class PolicyServer:
             self._held.close()
             raise ServeError(f"cannot listen on {cfg.host}:{cfg.port}: {exc.strerror or exc}") from exc
         if cfg.grpc_port is not None:
-            from eventsae.serve.lerobot_grpc import LeRobotEndpoint
+            from eventsae.serve.lerobot_grpc import EndpointError, LeRobotEndpoint
 
             try:
                 self.grpc = await LeRobotEndpoint(self).start()
-            except ServeError:
+            except EndpointError as exc:
                 await self.close()
-                raise
+                raise ServeError(str(exc)) from exc
         atomic_write_json(self.layout.serve_config, {
             **cfg.model_dump(mode="json"), "address": list(self.address), "policy_name": self.metadata()["policy"],
             "grpc_address": None if self.grpc is None else list(self.grpc.address),
@@ -661,7 +661,8 @@ class PolicyServer:
         now = time.monotonic()
         conn.busy, conn.gap, conn.last_active = True, now - conn.last_active, now
         try:
-            return await self._infer(cid, msg)
+            out = await self._infer(cid, msg)
+            return out.decode() if isinstance(out, bytes) else out
         except Exception:  # a bug must not end the server or other sessions
             log.exception("serve: unexpected error on connection %d", cid)
             return self._reject(cid, "internal server error (see the server's log)")
