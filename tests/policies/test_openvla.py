@@ -300,62 +300,6 @@ def test_the_processor_resizes_as_pil_does(policy7):
 # --- devices: a CUDA policy's tensors, simulated (the CPU stands in; a device check catches host tensors) ---
 
 
-class FakeCuda(torch.Tensor):
-    """A tensor that says it is on cuda:0: any op mixing it with a plain (host) tensor of rank > 0 raises, as CUDA's
-    "Expected all tensors to be on the same device" does; ``numpy()`` refuses as a CUDA tensor's does."""
-
-    @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        name = getattr(func, "__name__", "")
-        if name in ("to", "cpu") and (name == "cpu" or any(
-                str(a) == "cpu" for a in list(args[1:]) + [kwargs.get("device")] if a is not None)):
-            out = super().__torch_function__(func, types, args, kwargs)
-            return out.as_subclass(torch.Tensor) if isinstance(out, torch.Tensor) else out
-        if name == "numpy":
-            raise TypeError("can't convert cuda:0 device type tensor to numpy. Use Tensor.cpu() to copy the tensor "
-                            "to host memory first.")
-        if not (name.startswith("_") and not name.startswith("__")):
-            flat = []
-            for a in list(args) + list(kwargs.values()):
-                flat += list(a) if isinstance(a, (list, tuple)) else [a]
-            tensors = [a for a in flat if isinstance(a, torch.Tensor)]
-            if any(isinstance(a, FakeCuda) for a in tensors) and any(
-                    not isinstance(a, FakeCuda) and a.dim() > 0 for a in tensors):
-                raise RuntimeError(f"Expected all tensors to be on the same device, but found at least two devices, "
-                                   f"cuda:0 and cpu! ({name})")
-        return super().__torch_function__(func, types, args, kwargs)
-
-
-FAKE_CUDA = torch.device("meta")  # the device label the fake tensors report (none of them lives there)
-
-
-@pytest.fixture
-def fake_cuda(monkeypatch):
-    """eventsae.devices reads and moves devices through device_of / to_device: route them to FakeCuda."""
-    import copy
-
-    from eventsae import devices
-
-    def device_of(t):
-        return FAKE_CUDA if isinstance(t, FakeCuda) else t.device
-
-    def to_device(x, device):
-        if device != FAKE_CUDA:
-            return x.to(device)
-        if isinstance(x, torch.nn.Module):
-            for mod in x.modules():
-                for name, p in list(mod._parameters.items()):
-                    if p is not None:
-                        mod._parameters[name] = torch.nn.Parameter(p.detach().as_subclass(FakeCuda),
-                                                                   requires_grad=False)
-            return x
-        return x.as_subclass(FakeCuda)
-
-    monkeypatch.setattr(devices, "device_of", device_of)
-    monkeypatch.setattr(devices, "to_device", to_device)
-    monkeypatch.setattr(devices, "_COPIES", type(devices._COPIES)())
-    return copy
 
 
 def _sae(d: int = 8, m: int = 16):
@@ -369,12 +313,12 @@ def _sae(d: int = 8, m: int = 16):
     return sae
 
 
-def test_a_cuda_hidden_state_is_copied_to_the_host_when_recorded(fake_cuda):
+def test_a_cuda_hidden_state_is_copied_to_the_host_when_recorded(simulated_device):
     from eventsae.recording import SiteBuffers
     from eventsae.sites import ForwardInfo
 
-    hidden = torch.randn(2, 3, 8).as_subclass(FakeCuda)
-    with pytest.raises(TypeError, match="Use Tensor.cpu"):
+    hidden = torch.randn(2, 3, 8).as_subclass(simulated_device.tensor)
+    with pytest.raises(TypeError, match="can't convert"):
         hidden.detach().to(torch.float32).numpy()  # the old path: .numpy() on a device tensor
     bufs = SiteBuffers(["s"], None, np.dtype("float32"))
     info = ForwardInfo("backbone", 0, 0, np.array(["image", "text", "action"]), np.full(3, -1), np.arange(2))
@@ -383,7 +327,7 @@ def test_a_cuda_hidden_state_is_copied_to_the_host_when_recorded(fake_cuda):
     np.testing.assert_array_equal(rows, hidden.as_subclass(torch.Tensor)[1].numpy())
 
 
-def test_edits_follow_the_policy_device_and_leave_the_sae_where_it_was(fake_cuda):
+def test_edits_follow_the_policy_device_and_leave_the_sae_where_it_was(simulated_device):
     from eventsae.interventions import DecoderSteering, LatentEdit, Reconstruction, RedirectedEdit, SlotRouter
     from eventsae.sites import ForwardInfo
 
@@ -391,17 +335,17 @@ def test_edits_follow_the_policy_device_and_leave_the_sae_where_it_was(fake_cuda
     x = torch.randn(2, 3, 8)
     info = ForwardInfo("backbone", 0, 0, np.array(["image", "text", "action"]), np.full(3, -1), np.arange(2))
     with pytest.raises(RuntimeError, match="same device"):
-        sae.encode(x.as_subclass(FakeCuda))  # a host SAE on a device hidden state: what CUDA refuses
+        sae.encode(x.as_subclass(simulated_device.tensor))  # a host SAE on a device hidden state: what CUDA refuses
     edits = [LatentEdit(sae, [0, 3], 0.0), LatentEdit(sae, [1], 0.5, token_kind="action"), Reconstruction(sae),
              RedirectedEdit(sae, [2], 0.0, seed=1), DecoderSteering(sae, 4, 2.0, token_kind="text")]
     for edit in edits:
         want = edit(x, info)
-        got = edit(x.as_subclass(FakeCuda), info)
-        assert isinstance(got, FakeCuda), type(edit).__name__
+        got = edit(x.as_subclass(simulated_device.tensor), info)
+        assert isinstance(got, simulated_device.tensor), type(edit).__name__
         torch.testing.assert_close(got.as_subclass(torch.Tensor), want.as_subclass(torch.Tensor))
     router = SlotRouter([(0, 1, LatentEdit(sae, [0], 0.0)), (1, 1, LatentEdit(sae, [5], 0.0))])
-    assert isinstance(router(x.as_subclass(FakeCuda), info), FakeCuda)
-    assert not isinstance(sae.W_dec, FakeCuda)  # the SAE passed in stays on the host (stored activations use it)
+    assert isinstance(router(x.as_subclass(simulated_device.tensor), info), simulated_device.tensor)
+    assert not isinstance(sae.W_dec, simulated_device.tensor)  # the SAE passed in stays on the host (stored activations use it)
     assert sae.encode(x).shape == (2, 3, 16)
 
 
