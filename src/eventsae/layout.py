@@ -8,6 +8,7 @@ A run (or, in a study, each policy's sub-run ``<run>/<label>/``) holds::
     events/                     keyframes.parquet, bundles/, clusters.parquet, cluster_table.parquet,
                                 event_stats.csv, labels.json, stages/<stage>/   (eventsae.events)
     codes/<site>/<agg>/         per-step SAE codes                              (eventsae.ranking.codes)
+    attribution/<site>/         attribution.npz (per-feature action change)     (eventsae.ranking.attribution)
     rankings/<site>/            rankings.json, features.parquet, heatmap.csv    (eventsae.ranking.scoring)
     experiments/                trials.sqlite, site_choice.json, <experiment>/  (eventsae.experiments)
     serve/                      config.json, requests.jsonl, interventions.jsonl (eventsae.serve)
@@ -160,6 +161,10 @@ class RunLayout:
 
     def rankings(self, site: str) -> Path:
         return self.rankings_root / site
+
+    def attribution(self, site: str) -> Path:
+        """The action-space attribution of a site's features (eventsae.ranking.attribution)."""
+        return self.root / "attribution" / site
 
     # -- experiments -------------------------------------------------------------------------------
 

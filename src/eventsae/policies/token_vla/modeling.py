@@ -98,7 +98,13 @@ class TokenVLA(Policy):
         return -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
 
     @torch.inference_mode()
-    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+    def decode_logits(self, obs, slots: np.ndarray | None = None, forced_bins: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits over the action bins float32 [B, action_dim, bins], bins int64 [B, action_dim]) of one greedy
+        decode, the forward calls that :meth:`act` makes (the same ForwardInfo, so a hooked site sees the same
+        calls). ``forced_bins`` [B, action_dim]: feed these tokens instead of the greedy ones (teacher forcing: the
+        action-space attribution compares each action token's distribution under an edit given the same earlier
+        tokens); the returned bins are then the greedy ones of each call all the same."""
         B = len(obs.instruction)
         slots = np.arange(B) if slots is None else np.asarray(slots)
         images = torch.from_numpy(np.ascontiguousarray(obs.image))
@@ -109,18 +115,25 @@ class TokenVLA(Policy):
                                              predicts_action=self.prefix_predicts, row_steps=steps)
         model, lm_head = self.language_model.model, self.language_model.lm_head
         cache = DecodeCache()
+        logits, bins = [], []
         try:
             last = decode_call(model, prefix, cache, 0)
-            bins = []
             for j in range(self.config.action_dim):
-                b = self.action_logits(lm_head(last)[:, -1]).argmax(-1)
-                bins.append(b)
+                lg = self.action_logits(lm_head(last)[:, -1]).float()
+                logits.append(lg)
+                bins.append(lg.argmax(-1))
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
                                                          token_positions=np.array([self.prefix_len + j]),
                                                          predicts_action=np.array([True]), row_steps=steps)
-                    tok = model.embed_tokens(self.action_token_ids(b))[:, None]
+                    fed = bins[-1] if forced_bins is None else forced_bins[:, j]
+                    tok = model.embed_tokens(self.action_token_ids(fed))[:, None]
                     last = decode_call(model, tok, cache, self.prefix_len + j)
         finally:
             self._info.pop("backbone", None)
-        return self.centres[torch.stack(bins, 1)].numpy().astype(np.float32)
+        return torch.stack(logits, 1), torch.stack(bins, 1)
+
+    @torch.inference_mode()
+    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+        _, bins = self.decode_logits(obs, slots)
+        return self.centres[bins].numpy().astype(np.float32)

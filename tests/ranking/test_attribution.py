@@ -1,0 +1,140 @@
+"""Action-space attribution on the toy world, whose planted effect it must recover: the action reads dims 0..2 of the
+action token, so features +x (0) and +y (2) carry the action on reach-right and reach-up; the busy dims 5..8 and the
+constant action-query dim 4 fire but nothing reads them, and dims 9..15 never fire at block 0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eventsae import rundir
+from eventsae.experiments.toy import FEATURE_PLUS_X, FEATURE_PLUS_Y, TOY_D, TOY_SITE, ToyEnv, ToyPolicy, toy_sae
+from eventsae.layout import RunLayout
+from eventsae.ranking.attribution import (
+    Attribution,
+    AttributionConfig,
+    feature_changes,
+    recorded_observations,
+    run_attribution,
+    sample_rows,
+)
+from eventsae.rollouts import Rollouts, RolloutWriter
+
+TASKS = ("reach-right", "reach-up")
+UNREAD = [2 * 4] + [2 * k for k in range(5, 9)] + [2 * k + 1 for k in range(5, 9)]  # fire, nothing reads them
+NEVER = [2 * k + s for k in range(9, TOY_D) for s in (0, 1)]  # dims 9..15 are empty at block 0
+
+
+def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8) -> None:
+    """Toy rollouts of both tasks -> <run>/rollouts (episode tables, frames, states), as `record` writes them."""
+    lay = RunLayout(run)
+    rundir.prepare_stage(lay.rollouts, {"policy": "toy", "suite": "toy", "tasks": list(TASKS)})
+    writer = RolloutWriter(lay.rollouts, frame_shape=(8, 8, 3), state_dim=6)
+    ep = 0
+    for task in TASKS:
+        env, pol = ToyEnv(task, n_eps, max_steps=max_steps), ToyPolicy()
+        obs = env.reset([0] * n_eps, list(range(n_eps)))
+        pol.reset(n_eps)
+        hist = []
+        for _ in range(max_steps):
+            a = pol.act(obs)
+            hist.append((obs, a, env.get_states()))
+            obs = env.step(a)
+            hist[-1] += (obs.success.copy(),)
+        for i in range(n_eps):
+            T = max_steps
+            o = [h[0] for h in hist]
+            steps = {"episode": np.full(T, ep, np.int32), "task": [task] * T, "instruction": [o[0].instruction[i]] * T,
+                     "variation": np.zeros(T, np.int64), "seed": np.full(T, i, np.int64), "t": np.arange(T, dtype=np.int32),
+                     **{f"ee_{c}": np.array([x.ee_pos[i, j] for x in o]) for j, c in enumerate("xyz")},
+                     "gripper": np.array([x.gripper[i] for x in o], np.float32),
+                     "gripper_action": np.array([h[1][i, 3] for h in hist], np.float32),
+                     "action": np.stack([h[1][i] for h in hist]).astype(np.float32),
+                     "success": np.array([h[3][i] for h in hist]),
+                     **{f"obj_{c}": np.array([x.obj_pos[i, j] for x in o]) for j, c in enumerate("xyz")},
+                     **{f"goal_{c}": np.array([x.goal_pos[i, j] for x in o]) for j, c in enumerate("xyz")}}
+            writer.write_episode(ep, steps, np.stack([x.image[i] for x in o]), np.stack([h[2][i] for h in hist]))
+            ep += 1
+    rundir.mark_complete(lay.rollouts, {"episodes": ep})
+
+
+@pytest.fixture(scope="module")
+def toy_rollouts(tmp_path_factory):
+    run = tmp_path_factory.mktemp("attr")
+    record_toy_rollouts(run)
+    return run
+
+
+def test_recorded_observations_reproduce_the_recorded_actions(toy_rollouts):
+    ro = Rollouts.open(toy_rollouts)
+    rows = sample_rows(ro.steps(), 40, seed=0)
+    assert set(rows["task"]) == set(TASKS) and (rows.groupby("task").size() == 20).all()
+    obs = recorded_observations(ro, rows)
+    pol = ToyPolicy()
+    pol.reset(len(rows))
+    np.testing.assert_allclose(pol.act(obs), np.stack(rows["action"].to_numpy()), atol=1e-6)
+
+
+def test_attribution_recovers_the_planted_action_features(toy_rollouts):
+    cfg = AttributionConfig(site=TOY_SITE, rows=48, row_batch=10, feature_batch=7)
+    alive = np.ones(2 * TOY_D, bool)
+    out = run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive)
+    a = Attribution.open(out)
+    assert a.summary["measure"] == "action_l2" and a.rows.shape == (48, 2 * TOY_D)
+    order = list(np.argsort(-a.score, kind="stable"))
+    assert set(order[:2]) == {FEATURE_PLUS_X, FEATURE_PLUS_Y}
+    assert a.score[FEATURE_PLUS_X] > 0.3 and a.score[FEATURE_PLUS_Y] > 0.3
+    # the edit is applied where the feature fires, and only there: features that fire unread change nothing
+    assert np.all(a.score[UNREAD] < 1e-6) and np.all(a.score[NEVER] == 0)
+    # +x carries reach-right's action, +y reach-up's
+    right = np.isin(a.episode, range(6))
+    assert a.rows[right, FEATURE_PLUS_X].mean() > 5 * a.rows[right, FEATURE_PLUS_Y].mean()
+    assert a.rows[~right, FEATURE_PLUS_Y].mean() > 5 * a.rows[~right, FEATURE_PLUS_X].mean()
+    # complete: skipped; its output deleted: made again
+    mtime = (out / "attribution.npz").stat().st_mtime_ns
+    assert run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive) == out
+    assert (out / "attribution.npz").stat().st_mtime_ns == mtime
+    (out / "attribution.npz").unlink()
+    run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive)
+    np.testing.assert_allclose(Attribution.open(out).score, a.score)
+
+
+def test_batched_changes_match_one_feature_at_a_time(toy_rollouts):
+    ro = Rollouts.open(toy_rollouts)
+    rows = sample_rows(ro.steps(), 12, seed=3)
+    obs, seeds = recorded_observations(ro, rows), np.arange(12)
+    feats = [0, 1, 2, 3, 6, 8]
+    batched, _, n_fw = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=5,
+                                       feature_batch=4)
+    single, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=1,
+                                   feature_batch=1)
+    np.testing.assert_allclose(batched, single, atol=1e-6)
+    assert n_fw < 3 * 4  # three row batches, each one base and at most two feature batches
+
+
+def test_without_the_edit_every_score_is_zero(toy_rollouts, monkeypatch):
+    """The check that fails were the edit not applied: with the patch a no-op, +x scores 0 too."""
+    import contextlib
+
+    import eventsae.ranking.attribution as attr
+
+    monkeypatch.setattr(attr, "patch", lambda *a, **k: contextlib.nullcontext())
+    ro = Rollouts.open(toy_rollouts)
+    rows = sample_rows(ro.steps(), 8, seed=0)
+    ch, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, recorded_observations(ro, rows), np.arange(8),
+                               [FEATURE_PLUS_X, FEATURE_PLUS_Y])
+    assert np.all(ch == 0)
+
+
+def test_token_kind_restricts_the_edit(toy_rollouts):
+    """On the state token alone (read by nothing after block 0), zeroing +x changes nothing."""
+    ro = Rollouts.open(toy_rollouts)
+    rows = sample_rows(ro.steps(), 8, seed=0)
+    obs = recorded_observations(ro, rows)
+    ch, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, np.arange(8), [FEATURE_PLUS_X],
+                               token_kind="state")
+    act, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, np.arange(8), [FEATURE_PLUS_X],
+                                token_kind="action")
+    assert np.all(ch == 0) and act.mean() > 0.3
+    assert isinstance(rows, pd.DataFrame)
