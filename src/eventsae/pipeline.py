@@ -15,7 +15,7 @@ sae             sae train        sae/<site>/
 keyframes       keyframes        events/keyframes.parquet
 events          events           events/bundles/, clusters.parquet, cluster_table.parquet, ...
 annotate        annotate         events/labels.json
-rank            codes, rank      codes/<site>/<agg>/, rankings/<site>/
+rank            codes, rank      codes/<site>/<agg>/, attribution/<site>/, rankings/<site>/
 experiments     evaluate         experiments/trials.sqlite, experiments/<experiment>/
 report          report           report/ (at the run's top level)
 ==============  ===============  ==============================================================
@@ -293,6 +293,8 @@ class RankStageConfig(BaseModel):
     heatmap_features: int = Field(ge=0)
     aggregation: dict[str, str] = Field(default_factory=dict, description="site -> aggregation (default: by token set)")
     token_kind: str | None = None
+    policy: str = Field(default="", description="the policy's spec (the action-space attribution re-runs it)")
+    attribution_rows: int = Field(default=0, ge=0, description="rows of the action-space attribution (0: none)")
 
 
 def site_aggregation(layout: RunLayout, site: str, aggregation: dict[str, str], token_kind: str | None):
@@ -319,7 +321,29 @@ def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
     r = study.rank
     return RankStageConfig(sites=list(plan.sites), k=plan.k, w=r.w, edge=r.edge, seed=r.seed,
                            heatmap_features=r.heatmap_features, aggregation=dict(plan.aggregation),
-                           token_kind=plan.token_kind)
+                           token_kind=plan.token_kind, policy=plan.policy, attribution_rows=r.attribution_rows)
+
+
+def site_attribution(layout: RunLayout, cfg: RankStageConfig, site: str, codes, policy_box: list) -> str:
+    """Run the action-space attribution of ``site`` (eventsae.ranking.attribution) unless it is complete; the
+    policy is opened once, when first needed, for every site (``policy_box``). Returns a line for the summary."""
+    from eventsae.experiments.context import load_site_sae, sae_files
+    from eventsae.policies.resolve import open_policy
+    from eventsae.ranking.attribution import Attribution, AttributionConfig, run_attribution
+    from eventsae.ranking.codes import CODES_OUTPUTS
+
+    acfg = AttributionConfig(site=site, policy=cfg.policy, rows=cfg.attribution_rows, token_kind=cfg.token_kind,
+                             seed=cfg.seed)
+
+    def policy():
+        if not policy_box:
+            policy_box.append(open_policy(cfg.policy))
+        return policy_box[0]
+
+    inputs = [p for p in sae_files(layout.root, site) if p.exists()] + [codes.path / n for n in CODES_OUTPUTS]
+    path = run_attribution(layout.root, acfg, policy, load_site_sae(str(layout.root), site), codes.alive, inputs=inputs)
+    done = Attribution.open(path).summary
+    return f"attribution {done['measure']} over {done['n_rows']} rows in {done['seconds']:.0f} s"
 
 
 def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
@@ -327,22 +351,35 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
     from eventsae.ranking.scoring import RankConfig, rank
 
     out = []
+    policy_box: list = []
     for site in cfg.sites:
         agg = site_aggregation(layout, site, cfg.aggregation, cfg.token_kind)
         codes = ensure_codes(layout.root, site, agg)
+        attr = site_attribution(layout, cfg, site, codes, policy_box) if cfg.attribution_rows > 0 else ""
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:
             done = rundir.read_json(path / "COMPLETE.json")
             ranks = rundir.read_json(path / "rankings.json")
-            out.append(f"{site}: {done.get('n_alive')} alive, event-aligned top-{cfg.k} {ranks['event_aligned']}")
+            out.append(f"{site}: {done.get('n_alive')} alive, event-aligned top-{cfg.k} {ranks['event_aligned']}"
+                       + (f", {attr}" if attr else ""))
     return StageResult("; ".join(out))
 
 
 def _rank_done(layout: RunLayout, cfg: RankStageConfig) -> bool:
-    from eventsae.ranking.scoring import missing_outputs
+    from eventsae.ranking.attribution import attribution_ready
+    from eventsae.ranking.scoring import missing_outputs, read_attribution, stale_without_attribution
 
-    return all(rundir.is_complete(layout.rankings(s)) and not missing_outputs(layout.rankings(s)) for s in cfg.sites)
+    def done(site: str) -> bool:
+        out = layout.rankings(site)
+        if not rundir.is_complete(out) or missing_outputs(out):
+            return False
+        if cfg.attribution_rows == 0:
+            return True
+        return attribution_ready(layout.root, site) and stale_without_attribution(
+            out, read_attribution(layout, site)) is None
+
+    return all(done(s) for s in cfg.sites)
 
 
 # ---------------------------------------------------------------------------------------
@@ -406,8 +443,8 @@ STAGES: tuple[Stage, ...] = (
           _events_configure, _events_run, _events_done),
     Stage("annotate", "annotate", "eventsae.events.labels.AnnotateConfig",
           "events/labels.json", _annotate_configure, _annotate_run, _annotate_done),
-    Stage("rank", "rank", f"{__name__}.RankStageConfig", "codes/<site>/<agg>/, rankings/<site>/", _rank_configure, _rank_run,
-          _rank_done),
+    Stage("rank", "rank", f"{__name__}.RankStageConfig", "codes/<site>/<agg>/, attribution/<site>/, rankings/<site>/",
+          _rank_configure, _rank_run, _rank_done),
     Stage("experiments", "evaluate", f"{__name__}.ExperimentsStageConfig", "experiments/trials.sqlite, experiments/<experiment>/",
           _experiments_configure, _experiments_run, _experiments_done),
     Stage("report", "report", "eventsae.report.ReportConfig",

@@ -79,7 +79,7 @@ def test_recorded_observations_reproduce_the_recorded_actions(toy_rollouts):
 def test_attribution_recovers_the_planted_action_features(toy_rollouts):
     cfg = AttributionConfig(site=TOY_SITE, rows=48, row_batch=10, feature_batch=7)
     alive = np.ones(2 * TOY_D, bool)
-    out = run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive)
+    out = run_attribution(toy_rollouts, cfg, ToyPolicy, toy_sae(TOY_SITE), alive)
     a = Attribution.open(out)
     assert a.summary["measure"] == "action_l2" and a.rows.shape == (48, 2 * TOY_D)
     order = list(np.argsort(-a.score, kind="stable"))
@@ -93,10 +93,10 @@ def test_attribution_recovers_the_planted_action_features(toy_rollouts):
     assert a.rows[~right, FEATURE_PLUS_Y].mean() > 5 * a.rows[~right, FEATURE_PLUS_X].mean()
     # complete: skipped; its output deleted: made again
     mtime = (out / "attribution.npz").stat().st_mtime_ns
-    assert run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive) == out
+    assert run_attribution(toy_rollouts, cfg, ToyPolicy, toy_sae(TOY_SITE), alive) == out
     assert (out / "attribution.npz").stat().st_mtime_ns == mtime
     (out / "attribution.npz").unlink()
-    run_attribution(toy_rollouts, cfg, ToyPolicy(), toy_sae(TOY_SITE), alive)
+    run_attribution(toy_rollouts, cfg, ToyPolicy, toy_sae(TOY_SITE), alive)
     np.testing.assert_allclose(Attribution.open(out).score, a.score)
 
 

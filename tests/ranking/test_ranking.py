@@ -398,8 +398,12 @@ def test_split_half_stability_is_high_for_a_planted_feature_and_low_for_noise(tm
         return pd.read_csv(out / "stability.csv").set_index("ranking")
 
     stab = run(True, tmp_path / "planted")
-    assert list(stab.index) == ["event_aligned", "window_mean", "task_mean"] and (stab["n_splits"] == 20).all()
+    paper = ["event_aligned", "window_mean", "task_mean"]
+    assert list(stab.index) == [*paper, "attribution"] and (stab.loc[paper, "n_splits"] == 20).all()
     assert stab.loc["event_aligned", "agreement"] == 1.0 and stab.loc["task_mean", "agreement"] == 1.0
+    # a run without an action-space attribution: its row says so, with no agreement made up
+    assert stab.loc["attribution", "n_splits"] == 0 and np.isnan(stab.loc["attribution", "agreement"])
+    assert "not applicable" in stab.loc["attribution", "note"]
     noise = run(False, tmp_path / "noise")
     assert noise.loc["event_aligned", "agreement"] < 0.6
 
@@ -504,3 +508,42 @@ def test_truncated_templates_at_the_first_step_and_the_default_rule(tmp_path, ev
     assert RankingResult.open(out).rankings["event_aligned"] == [0]
     done = json.loads((out / "COMPLETE.json").read_text())
     assert done["n_events_truncated_edge"] == 6 and done["n_events_clamped_edge"] == 0
+
+
+def test_rank_reads_a_complete_attribution_and_halves_it_for_stability(tmp_path, events_writer):
+    """With ``<run>/attribution/<site>`` complete, rank adds the attribution ranking (the top-K of the mean per-row
+    action change), keeps its rows in scores.npz and re-averages them over each half's episodes for its stability
+    row; rankings made before the attribution are made again once it is there."""
+    from eventsae.io import atomic_write_npz
+    from eventsae.layout import RunLayout
+    from eventsae.ranking.scoring import RankingResult
+
+    _, eps, events = _planted()
+    site = "backbone.blocks.0.hook_resid_post"
+    write_codes(codes_dir(tmp_path, site, AggregationConfig()), eps)
+    events_writer(tmp_path, events)
+    out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
+    assert "attribution" not in json.loads((out / "rankings.json").read_text())
+    m = next(iter(eps.values())).shape[1]
+    rng = np.random.default_rng(0)
+    episodes = np.repeat(sorted(eps), 4)
+    rows = rng.random((episodes.size, m)).astype(np.float32) * 0.1
+    rows[:, 3] += 1.0
+    rows[:, 5] += 0.6
+    folder = RunLayout(tmp_path).attribution(site)
+    atomic_write_npz(folder / "attribution.npz", score=rows.mean(0), rows=rows, episode=episodes, t=np.zeros_like(episodes),
+                     alive=np.ones(m, bool))
+    rundir.mark_complete(folder, {"measure": "kl", "n_rows": int(episodes.size), "n_features": m, "seconds": 1.5},
+                         outputs=[folder / "attribution.npz"])
+    out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
+    rk = RankingResult.open(out)
+    assert rk.rankings["attribution"] == [3] and rk.attribution_info["measure"] == "kl"
+    assert rk.attribution is not None and rk.attribution.values.shape == rows.shape
+    assert rk.rankings["random_alive"] != [3]
+    stab = pd.read_csv(out / "stability.csv").set_index("ranking")
+    assert stab.loc["attribution", "n_splits"] == 6 and stab.loc["attribution", "agreement"] == 1.0
+    assert pd.read_parquet(out / "features.parquet")["attribution"].idxmax() == 3
+    # the attribution deleted: the rankings' input is gone, so they are made again without it
+    (folder / "attribution.npz").unlink()
+    out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
+    assert "attribution" not in json.loads((out / "rankings.json").read_text())

@@ -125,7 +125,8 @@ def rank_cmd(
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:
-        typer.echo(f"{name:14s} {ranks[name]}")
+        if name in ranks:  # an optional ranking (the attribution) is there only when it was computed
+            typer.echo(f"{name:14s} {ranks[name]}")
     typer.echo((out / "overlap.md").read_text())
 
 

@@ -257,6 +257,14 @@ class TrialDB:
             raise
         self.conn.execute("COMMIT")
 
+    def mean_elapsed(self, conditions: Iterable[str]) -> float:
+        """The mean wall time of one trial (its group's wall time over its trials: ``elapsed_s``) of ``conditions``,
+        NaN when none has run."""
+        conds = list(conditions)
+        row = self.conn.execute(f"SELECT AVG(elapsed_s) FROM trials WHERE condition IN ({', '.join('?' * len(conds))})",
+                                conds).fetchone()
+        return float(row[0]) if row and row[0] is not None else float("nan")
+
     def trials(self, conditions: Iterable[str] | None = None, *, with_paths: bool = False) -> pd.DataFrame:
         """Trial rows (sorted by condition, task, seed, variation); with ``with_paths``, ``ee_path`` as [T+1, 3]
         and ``actions`` as [T, action_dim] arrays (None for trials recorded without them). ``phases_known`` is bool

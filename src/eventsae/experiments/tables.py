@@ -10,6 +10,7 @@ baseline rollout.
 from __future__ import annotations
 
 import functools
+import logging
 from pathlib import Path
 from typing import Sequence, cast
 
@@ -22,8 +23,11 @@ from eventsae.experiments.registry import ExperimentError
 from eventsae.experiments.trials import BASELINE, Condition
 from eventsae.io import atomic_write_bytes, atomic_write_text, format_interval, markdown_table
 from eventsae.layout import RunLayout
+from eventsae.ranking import ranking_def
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
+
+log = logging.getLogger(__name__)
 
 
 def paired_outcomes(trials: pd.DataFrame, conds: Sequence[str], tasks: Sequence[str] | None = None
@@ -247,7 +251,12 @@ def top_ranked(rk: RankingResult, names: Sequence[str], k: int | None) -> dict[s
     kk = k or rk.k
     if kk > rk.k:
         raise ExperimentError(f"asked for top-{kk} but {rk.path} holds top-{rk.k} rankings")
-    return {n: rk.rankings[n][:kk] for n in names}
+    absent = [n for n in names if n not in rk.rankings]
+    if bad := [n for n in absent if not ranking_def(n).optional]:
+        raise ExperimentError(f"{rk.path} holds no {', '.join(bad)} ranking; rank the site again")
+    if absent:  # an optional ranking (the attribution) that this run does not have
+        log.info("%s has no %s ranking; left out", rk.path, ", ".join(absent))
+    return {n: rk.rankings[n][:kk] for n in names if n in rk.rankings}
 
 
 __all__ = ["STATED_EFFECT", "POWER_MODEL", "PHASE_TABLE_COLUMNS", "reverse_flip_rate", "paired_outcomes", "finer_columns",

@@ -39,13 +39,19 @@ class RankingDef:
     gets matched controls, an overlap column and a split-half stability row (the stability re-scores each half's
     ``Scores``; ``rate`` there is the full recording's). ``draw(scores, exclude, k, seed) -> [k]``: an uninformed
     ranking's features, drawn after every informed top-K is known (``exclude``: their union).
+
+    ``optional``: the score needs an input a run may lack (the action-space attribution needs the policy re-run
+    offline) and returns None when the scores do not have it; the ranking is then left out of ``rankings.json``, of
+    the experiments that zero every ranking and of the overlaps, its stability row says why, and a rankings folder
+    without it is not stale.
     """
 
     name: str
     title: str
     color: str
-    score: Callable[[Scores], np.ndarray] | None = None
+    score: Callable[[Scores], np.ndarray | None] | None = None
     draw: Callable[[Scores, set[int], int, int], list[int]] | None = None
+    optional: bool = False
 
     @property
     def informed(self) -> bool:
@@ -174,11 +180,18 @@ def _draw_random_alive(s: Scores, exclude: set[int], k: int, seed: int) -> list[
     return random_alive(s.alive, exclude, k, seed)
 
 
+def _attribution(s: Scores) -> np.ndarray | None:
+    return None if s.attribution is None else s.attribution.mean()
+
+
 # the paper's four rankings (Section 3.4, Appendix D; eventsae.ranking.scoring has the formulas)
 register_ranking(RankingDef("event_aligned", "Event-aligned", "#c8102e", score=_r_event))
 register_ranking(RankingDef("window_mean", "Window-mean", "#1f6fb4", score=_r_window))
 register_ranking(RankingDef("task_mean", "Task-mean", "#2e8b57", score=_r_task))
 register_ranking(RankingDef("random_alive", "Random-alive", "#7a7a7a", draw=_draw_random_alive))
+# beyond the paper: the expected change of the action when the feature is zeroed, offline over recorded rows
+# (eventsae.ranking.attribution; issue 30); only where the rank stage ran the policy offline
+register_ranking(RankingDef("attribution", "Action attribution", "#d68910", score=_attribution, optional=True))
 
 
 class RankOptions(BaseModel):
@@ -191,6 +204,9 @@ class RankOptions(BaseModel):
         "the edge step) | drop (leave the event out); see eventsae.ranking.scoring"))
     heatmap_features: int = Field(default=30, ge=0, description="columns of the heatmap (top features by R_event)")
     seed: Seed = Field(default=0, description="seed of the random-alive draw")
+    attribution_rows: int = Field(default=256, ge=0, description=(
+        "recorded steps on which the rank stage of a study re-runs the policy to score every alive feature's "
+        "action-space attribution (the attribution ranking; eventsae.ranking.attribution); 0: no attribution"))
 
 
 __all__ = ["DEFAULT_K", "RANKINGS", "RANKING_TITLES", "RANKING_COLORS", "INFORMED_RANKINGS", "MATCHED_CONTROLS",

@@ -254,11 +254,12 @@ def attribution_ready(run_dir: Path, site: str) -> bool:
     return rundir.is_complete(RunLayout(run_dir).attribution(site))
 
 
-def run_attribution(run_dir: Path, cfg: AttributionConfig, policy, sae, alive: np.ndarray, *,
+def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Callable[[], Any], sae, alive: np.ndarray, *,
                     inputs: Sequence[Path] = (), progress: Callable[[int, int], None] | None = None) -> Path:
     """Score every alive feature of ``cfg.site`` (``alive`` [m], the codes' mask); writes and returns
     ``<run>/attribution/<site>/``, skipping when it is complete and its ``inputs`` (what the caller fingerprints: the
-    SAE, the codes) and the episode tables are unchanged."""
+    SAE, the codes) and the episode tables are unchanged. ``policy_factory()`` opens the policy, only when the
+    attribution is computed."""
     lay = RunLayout(run_dir)
     out = lay.attribution(cfg.site)
     rundir.require_recording(run_dir)
@@ -275,6 +276,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy, sae, alive: n
     obs = recorded_observations(rollouts, rows)
     seeds = cfg.seed * 1_000_003 + np.arange(len(rows), dtype=np.int64)  # one sampler seed per row, both runs alike
     alive = np.asarray(alive, bool)
+    policy = policy_factory()
     t0 = time.perf_counter()
     changes, measure, n_forwards = feature_changes(
         policy, sae, cfg.site, obs, seeds, np.flatnonzero(alive), token_kind=cfg.token_kind, row_batch=cfg.row_batch,

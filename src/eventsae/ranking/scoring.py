@@ -79,6 +79,7 @@ from eventsae.ranking import (  # noqa: F401 (re-exported)
     RANKINGS,
     RankOptions,
     random_alive,
+    ranking_def,
     ranking_defs,
 )
 from eventsae.ranking.codes import AggregationConfig, CodesStore
@@ -280,6 +281,25 @@ class Scores:
     # whose means over a cluster's episodes are A and B (eventsae.ranking.stability re-averages them over subsets)
     group_best: np.ndarray | None = None
     group_mean: np.ndarray | None = None
+    # the action-space attribution's per-row changes (eventsae.ranking.attribution), when the run has one
+    attribution: RowScores | None = None
+
+
+@dataclass
+class RowScores:
+    """A per-feature score that is a mean over sampled rows (recorded steps): ``values`` [n, m] float32, ``episode``
+    [n] each row's episode. :meth:`mean` is the score; :meth:`of_episodes` the score of a subset of the episodes (the
+    split-half stability re-averages it over each half's rows)."""
+
+    values: np.ndarray
+    episode: np.ndarray
+
+    def mean(self) -> np.ndarray:
+        return self.values.astype(np.float64).mean(axis=0)
+
+    def of_episodes(self, episodes: np.ndarray) -> RowScores:
+        keep = np.isin(self.episode, np.asarray(episodes))
+        return RowScores(self.values[keep], self.episode[keep])
 
 
 def _iter_tiles(codes: CodesStore, blocks: list[tuple[int, int]], f0: int, f1: int):
@@ -523,10 +543,17 @@ def make_rankings(scores: Scores, k: int, seed: int) -> dict[str, list[int]]:
     """Every ranking's top-``k`` (the table of :mod:`eventsae.ranking`, in its order): each informed ranking's K
     alive features of highest score, then each uninformed one's draw, which excludes every informed top-K."""
     defs = ranking_defs()
-    informed = {d.name: top_k(d.score(scores), scores.alive, k) for d in defs if d.score is not None}
+    informed = {}
+    for d in defs:
+        s = d.score(scores) if d.score is not None else None
+        if s is not None:
+            informed[d.name] = top_k(s, scores.alive, k)
+        elif d.score is not None and not d.optional:
+            raise ValueError(f"ranking {d.name!r} scored None, and it is not optional")
     exclude = set().union(*informed.values())
     drawn = {d.name: d.draw(scores, exclude, k, seed) for d in defs if d.draw is not None}
-    return {d.name: informed[d.name] if d.name in informed else drawn[d.name] for d in defs}
+    return {d.name: informed[d.name] if d.name in informed else drawn[d.name] for d in defs
+            if d.name in informed or d.name in drawn}
 
 
 def overlap_table(rankings: dict[str, list[int]], k: int | None = None) -> pd.DataFrame:
@@ -576,18 +603,23 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         codes = CodesStore(cdir)
     lay = RunLayout(run_dir)
     rundir.require_complete(lay.events_stage("events"), f"`eventsae events --run {run_dir}`", if_started=True)
-    # rankings made from other codes or other events (a retrained SAE, events run again) are made again
-    reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, "overlap.md", "stability.csv", "config.json")])
+    attribution = read_attribution(lay, cfg.site)
+    # rankings made from other codes or other events (a retrained SAE, events run again) are made again, and so are
+    # rankings made before the site's attribution was
+    reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, "overlap.md", "stability.csv", "config.json")],
+                                   force=stale_without_attribution(out, attribution))
     if reopened:
         log.warning("rankings for %s are made again: %s", cfg.site, reopened)
     inputs = [codes.path / n for n in CODES_OUTPUTS] + [p for p in (lay.clusters, lay.cluster_table, lay.labels)
                                                          if p.exists()]
+    if attribution is not None:
+        inputs.append(lay.attribution(cfg.site) / "attribution.npz")
     # The codes' own config (SAE fingerprint, aggregation) is part of this stage's config,
     # so rankings of other codes are refused rather than silently reused.
     codes_cfg = rundir.read_stage_config(codes.path / "config.json").get("config", {})
     rundir.prepare_stage(out, cfg.model_dump(mode="json") | {"codes": codes_cfg},
                          ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers",
-                                      "stability_splits"),
+                                      "stability_splits", "attribution_rows"),
                          seeds={"random_alive": cfg.seed})
     if rundir.is_complete(out):
         missing = missing_outputs(out, cfg.stability_splits)
@@ -610,6 +642,8 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
                                 inner_features=cfg.inner_features, workers=cfg.workers, progress=show,
                                 keep_groups=cfg.stability_splits > 0)
+    if attribution is not None:
+        scores.attribution = RowScores(attribution["rows"], attribution["episode"])
     ranks = make_rankings(scores, cfg.k, cfg.seed)
     clusters = scores.clusters.assign(
         phrase=[labels.get(c, {}).get("phrase", "") for c in scores.clusters["cluster"]],
@@ -617,13 +651,10 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     if table is not None and {"task", "cluster", "coverage"} <= set(table.columns):
         cov = table.assign(task=table["task"].astype(str), cluster=table["cluster"].astype(str))[["task", "cluster", "coverage"]]
         clusters = clusters.merge(cov, on=["task", "cluster"], how="left")
-    feats = pd.DataFrame({"feature": np.arange(codes.n_features), "alive": scores.alive, "R_event": scores.R_event,
-                          "R_window": scores.R_window, "R_task": scores.R_task, "rate": scores.rate})
-    atomic_write_npz(out / "scores.npz", A=scores.A, B=scores.B, R_event=scores.R_event, R_window=scores.R_window,
-                     R_task=scores.R_task, rate=cast(np.ndarray, scores.rate), alive=scores.alive)
+    write_scores(out, scores)
     atomic_write_parquet(out / "clusters.parquet", clusters.drop(columns=["r"], errors="ignore"))
-    atomic_write_parquet(out / "features.parquet", feats)
-    atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks})
+    info = {} if attribution is None else {"attribution_info": attribution["summary"]}
+    atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks, **info})
     ov = overlap_table(ranks, cfg.k)
     atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
     atomic_write_text(out / "overlap.md", markdown_table(ov))
@@ -642,6 +673,20 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     return out
 
 
+def write_scores(out: Path, scores: Scores) -> None:
+    """``scores.npz`` (with the attribution's rows where there is one) and ``features.parquet`` of a rankings folder."""
+    feats = pd.DataFrame({"feature": np.arange(scores.alive.size), "alive": scores.alive, "R_event": scores.R_event,
+                          "R_window": scores.R_window, "R_task": scores.R_task, "rate": scores.rate})
+    extra = {}
+    if scores.attribution is not None:
+        feats["attribution"] = scores.attribution.mean()
+        extra = {"attribution": scores.attribution.mean(), "attribution_rows": scores.attribution.values,
+                 "attribution_episode": scores.attribution.episode}
+    atomic_write_npz(out / "scores.npz", A=scores.A, B=scores.B, R_event=scores.R_event, R_window=scores.R_window,
+                     R_task=scores.R_task, rate=cast(np.ndarray, scores.rate), alive=scores.alive, **extra)
+    atomic_write_parquet(out / "features.parquet", feats)
+
+
 RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.parquet", "overlap.csv", "heatmap.csv")
 
 
@@ -656,9 +701,33 @@ def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
             ranked = rundir.read_json(out / "rankings.json")
         except (OSError, ValueError, RunDirError):
             ranked = {}
-        if any(name not in ranked for name in RANKINGS):
+        if any(name not in ranked for name in RANKINGS if not ranking_def(name).optional):
             missing.append("rankings.json")
     return missing
+
+
+def read_attribution(lay: RunLayout, site: str) -> dict | None:
+    """The site's action-space attribution (``rows`` [n, m], ``episode`` [n], ``summary``: its COMPLETE marker's
+    measure, rows, wall time) when ``<run>/attribution/<site>`` is complete, else None."""
+    path = lay.attribution(site)
+    if not rundir.is_complete(path):
+        return None
+    with np.load(path / "attribution.npz") as a:
+        rows, episode = a["rows"], a["episode"]
+    summary = {k: v for k, v in rundir.read_json(path / "COMPLETE.json").items() if k != rundir.FINGERPRINTS}
+    return {"rows": rows, "episode": episode, "summary": summary}
+
+
+def stale_without_attribution(out: Path, attribution: dict | None) -> str | None:
+    """Why a complete rankings folder must be made again although its inputs verify: the site's attribution is
+    complete now and the folder's rankings were made without it (None otherwise)."""
+    if attribution is None or not (out / "rankings.json").is_file():
+        return None
+    try:
+        ranked = rundir.read_json(out / "rankings.json")
+    except (OSError, ValueError, RunDirError):
+        return None
+    return None if "attribution" in ranked else "the site's action-space attribution was made after these rankings"
 
 
 def stability_table(scores: Scores, prep: PreparedEvents, codes: CodesStore, events: pd.DataFrame,
@@ -688,6 +757,8 @@ class RankingResult:
     alive: np.ndarray
     clusters: pd.DataFrame
     rate: np.ndarray | None = None  # [m] firing rates; None in rankings written before they were recorded
+    attribution: RowScores | None = None  # the action-space attribution's rows; None where the run has none
+    attribution_info: dict | None = None  # its measure, rows, wall time (the attribution's COMPLETE summary)
 
     @classmethod
     def open(cls, path: Path) -> "RankingResult":
@@ -699,13 +770,16 @@ class RankingResult:
         with np.load(path / "scores.npz") as s:
             arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
             arrays["rate"] = s["rate"] if "rate" in s.files else None
+            attribution = (RowScores(s["attribution_rows"], s["attribution_episode"])
+                           if "attribution_rows" in s.files else None)
         return cls(path=path, rankings={k: meta[k] for k in RANKINGS if k in meta}, k=int(meta["k"]),
-                   clusters=pd.read_parquet(path / "clusters.parquet"), **arrays)
+                   clusters=pd.read_parquet(path / "clusters.parquet"), attribution=attribution,
+                   attribution_info=meta.get("attribution_info"), **arrays)
 
     def scores(self) -> Scores:
         """The folder's scores as the :class:`Scores` a ranking's score function reads."""
         return Scores(A=self.A, B=self.B, R_event=self.R_event, R_window=self.R_window, R_task=self.R_task,
-                      alive=self.alive, clusters=self.clusters, rate=self.rate)
+                      alive=self.alive, clusters=self.clusters, rate=self.rate, attribution=self.attribution)
 
     def firing_rate(self) -> np.ndarray:
         """[m] each feature's firing rate; raises for rankings written before firing rates were recorded."""
@@ -718,8 +792,8 @@ class RankingResult:
         return self.rate
 
 
-__all__ = ["RankConfig", "RankingResult", "Scores", "PreparedEvents", "RANKINGS", "EDGE_MODES", "templates",
+__all__ = ["RankConfig", "RankingResult", "Scores", "RowScores", "PreparedEvents", "RANKINGS", "EDGE_MODES", "templates",
            "truncated_templates", "load_events",
            "prepare_events", "score_features", "reference_scores", "random_alive", "matched_random", "make_rankings",
-           "stability_table", "missing_outputs",
+           "stability_table", "missing_outputs", "write_scores", "read_attribution", "stale_without_attribution",
            "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]

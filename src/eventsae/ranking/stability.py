@@ -16,7 +16,9 @@ for a subset H of episodes
 
 which the tests check against the Appendix D formulas applied to the half's events alone. Every informed ranking
 of :mod:`eventsae.ranking` has a row: its score function is applied to each half's scores (whose ``rate`` is the
-full recording's). Random-alive (an uninformed draw) is not a function of the data and has no row.
+full recording's). Random-alive (an uninformed draw) is not a function of the data and has no row. The action-space
+attribution (a mean over sampled recorded rows) is re-averaged over the rows of each half's episodes; in a run without
+an attribution its row says so (``note``) with no agreement.
 """
 
 from __future__ import annotations
@@ -72,8 +74,9 @@ def half_scores(scores: Scores, prep: PreparedEvents, episode_sum: np.ndarray, e
     r_event = A[present].mean(axis=0) if present.any() else np.zeros(A.shape[1])
     r_window = (n_r[:, None] * B).sum(axis=0) / n_r.sum() if n_r.sum() > 0 else np.zeros(A.shape[1])
     r_task = episode_sum[half].sum(axis=0) / max(int(episode_len[half].sum()), 1)
+    attribution = None if scores.attribution is None else scores.attribution.of_episodes(episodes[half])
     half_s = dataclasses.replace(scores, A=A, B=B, R_event=r_event, R_window=r_window, R_task=r_task, group_best=None,
-                                 group_mean=None)
+                                 group_mean=None, attribution=attribution)
     return {d.name: d.score(half_s) for d in ranking_defs() if d.score is not None}
 
 
@@ -101,16 +104,23 @@ def split_half_stability(scores: Scores, prep: PreparedEvents, episode_sum: np.n
     if n_splits < 1:
         raise ValueError(f"n_splits must be at least 1, got {n_splits}")
     agree: dict[str, list[float]] = {r: [] for r in STABLE_RANKINGS}
+    note = {r: "" for r in STABLE_RANKINGS}
     for mask in split_halves(np.asarray(episode_task), n_splits, seed):
         if mask.all() or not mask.any():
             continue  # a recording too small to halve
         one = half_scores(scores, prep, episode_sum, episode_len, episodes, mask)
         two = half_scores(scores, prep, episode_sum, episode_len, episodes, ~mask)
         for r in STABLE_RANKINGS:
+            if one[r] is None or two[r] is None:  # an optional ranking without its input: not applicable
+                note[r] = "not applicable: the run has no input for this ranking (see eventsae.ranking)"
+                continue
             a, b = top_k(one[r], scores.alive, k), top_k(two[r], scores.alive, k)
             agree[r].append(len(set(a) & set(b)) / k)
+    if scores.attribution is not None and "attribution" in note:
+        note["attribution"] = "halves of the attribution's sampled rows"
     rows = [{"ranking": r, "k": k, "n_splits": len(v), "agreement": float(np.mean(v)) if v else np.nan,
-             "agreement_sd": float(np.std(v, ddof=1)) if len(v) > 1 else np.nan} for r, v in agree.items()]
+             "agreement_sd": float(np.std(v, ddof=1)) if len(v) > 1 else np.nan, "note": note[r]}
+            for r, v in agree.items()]
     return pd.DataFrame(rows)
 
 

@@ -66,7 +66,11 @@ HEADERS = {
     "delta_sr_plant": "ΔSR plant zeroed (pp)", "p_plant": "p plant", "delta_sr_decoy": "ΔSR decoy zeroed (pp)",
     "p_decoy": "p decoy", "delta_sr_event_aligned": "ΔSR event-aligned top-K (pp)",
     "delta_sr_task_mean": "ΔSR task-mean top-K (pp)", "criterion": "Criterion", "requirement": "Requirement",
-    "measured": "Measured", "result": "Result",
+    "measured": "Measured", "result": "Result", "note": "Note", "attribution": "Attribution score",
+    "measure": "Measure", "n_rows": "Recorded rows", "n_features_scored": "Features scored",
+    "n_features_zeroed": "Features zeroed (n)", "spearman_rho": "Spearman ρ with ΔSR", "spearman_p": "p (Spearman)",
+    "attribution_s": "Attribution wall time (s)", "rollout_s": "One rollout (s)",
+    "one_rollout_per_feature_s": "One rollout per feature (s)",
     **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
     **ARM_PHASE_HEADERS,
 }
@@ -360,6 +364,24 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + phase_caption(data)))
 
 
+def attribution_screen_table(run: RunData) -> ReportTable | None:
+    """The action-space attribution beside the closed-loop zero-out: its Spearman correlation with the per-feature
+    ΔSR and its cost against one rollout per feature (zero_out_attribution; eventsae.ranking.attribution)."""
+    keep = ["measure", "n_rows", "n_features_scored", "n_features_zeroed", "spearman_rho", "spearman_p", "attribution_s",
+            "rollout_s", "one_rollout_per_feature_s"]
+    frames, missing = _zero_out_frames(run, "zero_out_attribution", keep)
+    data = concat_frames(frames)
+    if data is None:
+        return None
+    return ReportTable("zero_out_attribution", "Action-space attribution as a screen", data, missing=missing, caption=(
+        "The attribution ranking scores every alive feature offline by the mean change of the action output when it "
+        "is zeroed (the zero-out's edit) on recorded steps (measure: KL over action bins for token policies, L2 change "
+        "of the denoised chunk for flow policies, L2 change of the action otherwise), without simulating. Spearman ρ: "
+        "its rank correlation with the closed-loop ΔSR over the distinct features the zero-out zeroed (n; a useful "
+        "screen has ρ < 0), with the two-sided p. Its wall time is shown beside the measured time of one closed-loop "
+        "rollout (the zero-out's trials' mean) and of one rollout per scored feature."))
+
+
 def _per_ranked_site(run: RunData, read) -> tuple[pd.DataFrame | None, list[str]]:
     """``read(sub, site)``'s frame for every ranked site of every sub-run, keyed by policy and site, and the labels
     of sub-runs without any."""
@@ -399,8 +421,8 @@ def stability_table(run: RunData) -> ReportTable | None:
 
 def topk_table(run: RunData) -> ReportTable | None:
     """tab:pi05-topk: per-feature ΔSR of each ranking's top-K."""
-    keep = ["ranking", "rank", "feature", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "path_divergence",
-            *PHASE_COLUMNS, *REACH_COLUMNS]
+    keep = ["ranking", "rank", "feature", "attribution", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi",
+            "path_divergence", *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
     data = concat_frames(frames)
     if data is None:

@@ -114,7 +114,11 @@ def feature_ranks(rk: RankingResult, f: int) -> dict[str, float]:
             if not alive[f]:
                 out[f"rank_{name}"] = np.nan
                 continue
-            s = np.asarray(score(every), np.float64)
+            got = score(every)
+            if got is None:  # an optional ranking this run lacks (the attribution)
+                out[f"rank_{name}"] = np.nan
+                continue
+            s = np.asarray(got, np.float64)
             cand = np.flatnonzero(alive)
             ahead = (s[cand] > s[f]) | ((s[cand] == s[f]) & (cand < f))
             out[f"rank_{name}"] = float(1 + int(ahead.sum()))

@@ -41,7 +41,7 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import Condition, EngineConfig
+from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking import INFORMED_RANKINGS, MATCHED_CONTROLS, RANKING_TITLES, RANKINGS, control_name, split_control
 from eventsae.ranking.scoring import RankingResult, matched_random
 
@@ -104,7 +104,13 @@ def plan_zero_out(cfg: ZeroOutConfig, engine: EngineConfig, rankings: RankingRes
             reqs.append(c)
             layout.append({"ranking": name, "rank": r, "feature": int(f), "condition": c.id})
     c_reqs, c_layout = control_plan(cfg, rankings, ranked)
-    return ExperimentPlan("zero_out", reqs + c_reqs, layout + c_layout, {"site": cfg.site})
+    meta: dict = {"site": cfg.site}
+    if rankings.attribution is not None:  # each zeroed feature's attribution score, for its rank correlation
+        score = rankings.attribution.mean()
+        for item in layout + c_layout:
+            item["attribution"] = float(score[int(item["feature"])])
+        meta["attribution"] = dict(rankings.attribution_info or {})
+    return ExperimentPlan("zero_out", reqs + c_reqs, layout + c_layout, meta)
 
 
 def ranking_summary(trials: pd.DataFrame, trials_p: pd.DataFrame, layout: list[dict], seed: int,
@@ -174,10 +180,42 @@ def tables_zero_out(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[st
     for item in plan.layout:
         Y, base, _ = paired_outcomes(trials, [item["condition"]])
         per.append({"ranking": item["ranking"], "rank": item["rank"], "feature": item["feature"],
+                    **({"attribution": item["attribution"]} if "attribution" in item else {}),
                     **sr_columns("sr", Y[0]),
                     **stats.paired_delta_interval(Y[0], base).as_dict("delta_sr"), **power_columns(Y[0], base, seed, rr),
                     **finer_columns(trials_p, item["condition"])})
-    return {"zero_out_summary": summary, **per_feature_tables(pd.DataFrame(per), plan.layout)}
+    out = {"zero_out_summary": summary, **per_feature_tables(pd.DataFrame(per), plan.layout)}
+    if "attribution" in plan.meta:
+        conds = [BASELINE.id] + [it["condition"] for it in plan.layout]
+        out["zero_out_attribution"] = attribution_screen(out["zero_out_per_feature"], plan.meta["attribution"],
+                                                         db.mean_elapsed(conds))
+    return out
+
+
+def attribution_screen(per: pd.DataFrame, info: dict, rollout_s: float) -> pd.DataFrame:
+    """One row: the action-space attribution as a screen for the closed-loop zero-out. ``spearman_rho`` (and its
+    two-sided ``spearman_p``) is the rank correlation between each zeroed feature's attribution score and its
+    closed-loop ΔSR over the ``n_features_zeroed`` distinct features of the rankings' own rows (``per``:
+    zero_out_per_feature; a good screen has rho < 0: the larger the action change, the more SR falls), NaN under 3
+    features or when either side is constant. Beside it the attribution's wall time (``attribution_s``, over
+    ``n_rows`` recorded rows and ``n_features_scored`` alive features), ``rollout_s`` (the measured wall time of one
+    closed-loop rollout of this experiment: its trials' mean, batched as the engine runs them) and
+    ``one_rollout_per_feature_s`` (one rollout per scored feature: the cheapest closed-loop screen)."""
+    from scipy.stats import spearmanr
+
+    own = per.drop_duplicates("feature")
+    x, y = own["attribution"].to_numpy(np.float64), own["delta_sr"].to_numpy(np.float64)
+    ok = np.isfinite(x) & np.isfinite(y)
+    n = int(ok.sum())
+    rho = p = np.nan
+    if n >= 3 and np.ptp(x[ok]) > 0 and np.ptp(y[ok]) > 0:
+        res = spearmanr(x[ok], y[ok])
+        rho, p = float(res[0]), float(res[1])  # pyright: ignore[reportArgumentType]
+    n_scored = int(info.get("n_features", 0))
+    return pd.DataFrame([{
+        "measure": str(info.get("measure", "")), "n_rows": int(info.get("n_rows", 0)), "n_features_scored": n_scored,
+        "n_features_zeroed": n, "spearman_rho": rho, "spearman_p": p, "attribution_s": float(info.get("seconds", np.nan)),
+        "rollout_s": rollout_s, "one_rollout_per_feature_s": rollout_s * n_scored}])
 
 
 def per_feature_tables(per: pd.DataFrame, layout: list[dict]) -> dict[str, pd.DataFrame]:
@@ -217,9 +255,12 @@ SPEC = register_experiment(ExperimentSpec(
     Config=ZeroOutConfig, plan=_plan, tables=tables_zero_out, seeded_tables=True, study=_study,
     table_titles={"zero_out_summary": "Zero-out per ranking (tab:causal-results-summary)",
                   "zero_out_per_feature": "Per-feature top-K zero-out (tab:pi05-topk)",
-                  "zero_out_controls_per_feature": "Per-feature matched controls of the zero-out"},
+                  "zero_out_controls_per_feature": "Per-feature matched controls of the zero-out",
+                  "zero_out_attribution": "Action-space attribution as a screen: its rank correlation with ΔSR, its cost"},
     enabled=lambda x, plan: x.zero_out,
-    report=[ReportSection("zero-out", "Zero-out per ranking", 60, tables=[("zero_out", "eventsae.report.tables:zero_out_table")],
+    report=[ReportSection("zero-out", "Zero-out per ranking", 60, tables=[("zero_out", "eventsae.report.tables:zero_out_table"),
+                                                                          ("zero_out_attribution",
+                                                                           "eventsae.report.tables:attribution_screen_table")],
                           figures=["eventsae.report.figures:delta_vs_size_figure"],
                           not_run="no zero-out experiment (eventsae evaluate zero-out)"),
             ReportSection("topk", "Per-feature top-K", 70, tables=[("topk", "eventsae.report.tables:topk_table")],
