@@ -223,7 +223,12 @@ def test_tiny_demo_end_to_end_resumes_and_reports(tmp_path, tiny_ckpts):
     assert (ev["terminal_events"] == 0).all() and (ev["paper_keyframes_per_rollout"] == "3.9-6.9").all()
     assert (ev["endpoints_excluded"] > 0).all()
     stab = pd.read_csv(run / "report" / "tables" / "ranking_stability.csv")  # every ranked site's split-half agreement
-    assert set(stab["ranking"]) == {"event_aligned", "window_mean", "task_mean"} and stab["agreement"].between(0, 1).all()
+    assert set(stab["ranking"]) == {"event_aligned", "window_mean", "task_mean", "attribution"}
+    assert stab["agreement"].between(0, 1).all()  # the rank stage ran the attribution at every site: a real row each
+    # the attribution ranking (rank stage) is zeroed with the others, and screened against the closed-loop ΔSR
+    screen = pd.read_csv(run / "report" / "tables" / "zero_out_attribution.csv")
+    assert set(screen["measure"]) == {"kl", "chunk_l2"} and (screen["attribution_s"] > 0).all()
+    assert "attribution" in set(zo["ranking"])
     assert set(zip(stab["policy"], stab["site"])) == {(p.name, s) for p in cfg.policies for s in p.sites}
     prim = pd.read_csv(run / "tiny-token" / "experiments" / "primary_contrast" / "primary_contrast.csv")
     assert len(prim) == 1 and prim.iloc[0]["site"] == "backbone.blocks.1.hook_resid_post"

@@ -282,7 +282,8 @@ def _annotate_done(layout: RunLayout, cfg) -> bool:
 
 
 class RankStageConfig(BaseModel):
-    """The rank stage of a study: codes and the four rankings at every recorded site."""
+    """The rank stage of a study: codes, the action-space attribution (``attribution_rows`` > 0) and the rankings at
+    every recorded site."""
 
     model_config = ConfigDict(extra="forbid")
     sites: list[str] = Field(min_length=1)
@@ -324,24 +325,26 @@ def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
                            token_kind=plan.token_kind, policy=plan.policy, attribution_rows=r.attribution_rows)
 
 
-def site_attribution(layout: RunLayout, cfg: RankStageConfig, site: str, codes, policy_box: list) -> str:
-    """Run the action-space attribution of ``site`` (eventsae.ranking.attribution) unless it is complete; the
-    policy is opened once, when first needed, for every site (``policy_box``). Returns a line for the summary."""
+def site_attribution(layout: RunLayout, site: str, codes, *, policy: str, rows: int, token_kind: str | None, seed: int,
+                     policy_box: list | None = None) -> str:
+    """Run the action-space attribution of ``site`` (eventsae.ranking.attribution: ``rows`` recorded steps, the edit
+    on ``token_kind``, ``policy`` re-run offline) unless it is complete. The policy is opened when first needed, once
+    for every site that shares ``policy_box``. Returns a line for the summary."""
     from eventsae.experiments.context import load_site_sae, sae_files
     from eventsae.policies.resolve import open_policy
     from eventsae.ranking.attribution import Attribution, AttributionConfig, run_attribution
     from eventsae.ranking.codes import CODES_OUTPUTS
 
-    acfg = AttributionConfig(site=site, policy=cfg.policy, rows=cfg.attribution_rows, token_kind=cfg.token_kind,
-                             seed=cfg.seed)
+    acfg = AttributionConfig(site=site, policy=policy, rows=rows, token_kind=token_kind, seed=seed)
+    box = [] if policy_box is None else policy_box
 
-    def policy():
-        if not policy_box:
-            policy_box.append(open_policy(cfg.policy))
-        return policy_box[0]
+    def opened():
+        if not box:
+            box.append(open_policy(policy))
+        return box[0]
 
     inputs = [p for p in sae_files(layout.root, site) if p.exists()] + [codes.path / n for n in CODES_OUTPUTS]
-    path = run_attribution(layout.root, acfg, policy, load_site_sae(str(layout.root), site), codes.alive, inputs=inputs)
+    path = run_attribution(layout.root, acfg, opened, load_site_sae(str(layout.root), site), codes.alive, inputs=inputs)
     done = Attribution.open(path).summary
     return f"attribution {done['measure']} over {done['n_rows']} rows in {done['seconds']:.0f} s"
 
@@ -355,7 +358,8 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
     for site in cfg.sites:
         agg = site_aggregation(layout, site, cfg.aggregation, cfg.token_kind)
         codes = ensure_codes(layout.root, site, agg)
-        attr = site_attribution(layout, cfg, site, codes, policy_box) if cfg.attribution_rows > 0 else ""
+        attr = site_attribution(layout, site, codes, policy=cfg.policy, rows=cfg.attribution_rows, token_kind=cfg.token_kind,
+                                seed=cfg.seed, policy_box=policy_box) if cfg.attribution_rows > 0 else ""
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:

@@ -5,7 +5,6 @@ constant action-query dim 4 fire but nothing reads them, and dims 9..15 never fi
 from __future__ import annotations
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from eventsae import rundir
@@ -20,6 +19,8 @@ from eventsae.ranking.attribution import (
     sample_rows,
 )
 from eventsae.rollouts import Rollouts, RolloutWriter
+from eventsae.sites import capture
+from eventsae.store import ActivationWriter, site_dir
 
 TASKS = ("reach-right", "reach-up")
 UNREAD = [2 * 4] + [2 * k for k in range(5, 9)] + [2 * k + 1 for k in range(5, 9)]  # fire, nothing reads them
@@ -27,22 +28,30 @@ NEVER = [2 * k + s for k in range(9, TOY_D) for s in (0, 1)]  # dims 9..15 are e
 
 
 def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8) -> None:
-    """Toy rollouts of both tasks -> <run>/rollouts (episode tables, frames, states), as `record` writes them."""
+    """Toy rollouts of both tasks -> <run>/rollouts (episode tables, frames, states) and the activations at TOY_SITE,
+    as `record` writes them."""
     lay = RunLayout(run)
     rundir.prepare_stage(lay.rollouts, {"policy": "toy", "suite": "toy", "tasks": list(TASKS)})
     writer = RolloutWriter(lay.rollouts, frame_shape=(8, 8, 3), state_dim=6)
+    acts = ActivationWriter(site_dir(run, TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32")
     ep = 0
     for task in TASKS:
         env, pol = ToyEnv(task, n_eps, max_steps=max_steps), ToyPolicy()
         obs = env.reset([0] * n_eps, list(range(n_eps)))
         pol.reset(n_eps)
-        hist = []
-        for _ in range(max_steps):
-            a = pol.act(obs)
-            hist.append((obs, a, env.get_states()))
-            obs = env.step(a)
-            hist[-1] += (obs.success.copy(),)
+        hist, hidden = [], []
+        with capture(pol, [TOY_SITE], lambda site, h, info, _buf=hidden: _buf.append(h.numpy().copy())):
+            for _ in range(max_steps):
+                a = pol.act(obs)
+                hist.append((obs, a, env.get_states()))
+                obs = env.step(a)
+                hist[-1] += (obs.success.copy(),)
         for i in range(n_eps):
+            st = np.repeat(np.arange(max_steps), 3)
+            acts.write_episode(ep, np.concatenate([h[i] for h in hidden]), {
+                "step": st, "call": np.zeros_like(st), "denoise_step": np.full_like(st, -1),
+                "token_pos": np.tile(np.arange(3), max_steps), "token_kind": np.tile(["state", "text", "action"], max_steps),
+                "action_offset": np.full_like(st, -1), "aligned_step": st})
             T = max_steps
             o = [h[0] for h in hist]
             steps = {"episode": np.full(T, ep, np.int32), "task": [task] * T, "instruction": [o[0].instruction[i]] * T,
@@ -137,4 +146,39 @@ def test_token_kind_restricts_the_edit(toy_rollouts):
     act, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, np.arange(8), [FEATURE_PLUS_X],
                                 token_kind="action")
     assert np.all(ch == 0) and act.mean() > 0.3
-    assert isinstance(rows, pd.DataFrame)
+
+
+def test_attribution_ranking_in_the_zero_out_tables(tmp_path):
+    """rank reads the attribution (the fifth ranking, +x and +y first); the zero-out zeroes its top-K and reports its
+    rank correlation with the per-feature closed-loop ΔSR and its cost beside one rollout."""
+    from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+    from eventsae.experiments.run import run_experiment
+    from eventsae.experiments.toy import toy_engine, toy_factories
+    from eventsae.ranking.codes import CodesConfig, CodesStore, compute_codes
+    from eventsae.ranking.scoring import RankConfig, RankingResult, rank
+
+    run = tmp_path
+    record_toy_rollouts(run)
+    codes = CodesStore(compute_codes(run, toy_sae(TOY_SITE), CodesConfig(site=TOY_SITE), progress=False))
+    run_attribution(run, AttributionConfig(site=TOY_SITE, rows=40, token_kind="action"), ToyPolicy, toy_sae(TOY_SITE),
+                    codes.alive)
+    steps = Rollouts.open(run).steps()
+    ev = steps[steps["t"].isin([1, 6])][["episode", "task", "t"]].assign(recurring=True)
+    ev["cluster"] = ev["task"] + ":" + ev["t"].astype(str)
+    (run / "events").mkdir(exist_ok=True)
+    ev.to_parquet(run / "events" / "clusters.parquet", index=False)
+    rk = RankingResult.open(rank(run, RankConfig(site=TOY_SITE, k=3), progress=False))
+    assert set(rk.rankings["attribution"][:2]) == {FEATURE_PLUS_X, FEATURE_PLUS_Y}
+    engine = toy_engine(n_seeds=6, tasks=TASKS, batch_size=6, max_steps=12)
+    t = run_experiment(run, plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), engine,
+                       progress=False, **toy_factories())
+    summary = t["zero_out_summary"].set_index("ranking")
+    assert "attribution" in summary.index and summary.loc["attribution", "ranking_title"] == "Action attribution"
+    per = t["zero_out_per_feature"]
+    assert per["attribution"].notna().all()
+    screen = t["zero_out_attribution"].iloc[0]
+    assert screen["measure"] == "action_l2" and screen["n_rows"] == 40
+    assert screen["n_features_zeroed"] == per["feature"].nunique() >= 3
+    assert screen["spearman_rho"] < 0  # the features that move the action most are the ones whose zero-out fails
+    assert screen["attribution_s"] > 0 and screen["rollout_s"] > 0
+    assert screen["one_rollout_per_feature_s"] == pytest.approx(screen["rollout_s"] * int(codes.alive.sum()))

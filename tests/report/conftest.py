@@ -138,6 +138,7 @@ def write_sae_diagnostics(sub: Path, alive: np.ndarray) -> None:
 
 def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     from eventsae.events.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.ranking.attribution import AttributionConfig, run_attribution
     from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
     from eventsae.report.gallery import GalleryConfig, build_gallery
@@ -149,6 +150,9 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     cluster_by_rank(sub)
     codes = CodesStore(compute_codes(sub, toy_sae(TOY_SITE), CodesConfig(site=TOY_SITE), progress=False))
     write_sae_diagnostics(sub, codes.alive)
+    # the action-space attribution ranking (the rank stage of a study runs it beside the codes)
+    run_attribution(sub, AttributionConfig(site=TOY_SITE, rows=48, token_kind="action"), make_toy_policy, toy_sae(TOY_SITE),
+                    codes.alive)
     rank(sub, RankConfig(site=TOY_SITE, k=3), progress=False)
     if not experiments:
         return

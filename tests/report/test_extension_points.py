@@ -72,7 +72,8 @@ def test_a_ranking_an_experiment_and_a_world_from_outside_run_through_the_cli_an
     overlap = pd.read_csv(run / "rankings" / TOY_SITE / "overlap.csv")
     assert "Event-aligned ∩ Event − task" in overlap.columns
     stability = pd.read_csv(run / "rankings" / TOY_SITE / "stability.csv")  # an informed ranking: a stability row
-    assert list(stability["ranking"]) == ["event_aligned", "window_mean", "task_mean", plugin.TOY_RANKING]
+    # the attribution ranking (optional: this run has none) keeps its row, saying it does not apply
+    assert list(stability["ranking"]) == ["event_aligned", "window_mean", "task_mean", "attribution", plugin.TOY_RANKING]
     # the world in evaluate (its kit: the toy policy and SAE), and the toy ranking's top-K zeroed by zero-out
     common = ["--run", run, "--site", TOY_SITE, "--world", "dots", "--episodes", "4", "--batch-size", "4",
               "--max-steps", "9", "--no-progress"]
@@ -134,7 +135,7 @@ def test_the_registries_are_back_to_the_built_in_rows_after_the_plugin_goes():
     mod = _load("toy_plugin")
     mod.register()
     mod.unregister()
-    assert list(RANKINGS) == ["event_aligned", "window_mean", "task_mean", "random_alive"]
+    assert list(RANKINGS) == ["event_aligned", "window_mean", "task_mean", "random_alive", "attribution"]
     assert list(WORLDS) == ["metaworld", "libero", "toy"]
     assert list(EXPERIMENTS) == list(BUILTIN_EXPERIMENTS)
     assert sorted(FAMILIES) == ["lerobot", "openvla", "planted"]

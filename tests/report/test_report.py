@@ -16,7 +16,7 @@ from eventsae.rundir import RunDirError
 EXPECTED_FIGURES = {"heatmap-toy-a", "heatmap-toy-b", "cluster-space-toy-a", "cluster-space-toy-b", "bundles-toy-a",
                     "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a", "delta-vs-size"}
 EXPECTED_TABLES = {"sae_fidelity", "event_stats", "zero_out", "ranking_overlap", "ranking_stability", "topk", "alpha_sweep", "target_offtarget",
-                   "joint_dropout", "steering", "probes", "timings"}
+                   "joint_dropout", "steering", "probes", "timings", "zero_out_attribution"}
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +194,24 @@ def test_control_rows_read_as_their_titles_and_the_size_figure_sits_with_the_zer
     zo = pd.read_csv(index.parent / "tables" / "zero_out.csv")
     rows = set(zo["ranking"])
     assert {f"{c}:{r}" for c in ("matched_random", "random_direction") for r in ("event_aligned", "window_mean", "task_mean")} <= rows
-    assert list(zo["ranking"])[:4] == ["event_aligned", "window_mean", "task_mean", "random_alive"]  # controls after
+    assert list(zo["ranking"])[:5] == ["event_aligned", "window_mean", "task_mean", "random_alive", "attribution"]
+
+
+def test_the_attribution_ranking_is_in_the_zero_out_tables_and_the_report(report):
+    """The fifth ranking: zeroed like the others, its screen table (Spearman with the per-feature ΔSR, its cost beside
+    one rollout) in the zero-out section, and a real split-half stability row."""
+    index, manifest = report
+    section = {s["id"]: s for s in manifest["sections"]}["zero-out"]
+    assert "zero_out_attribution" in section["tables"]
+    screen = pd.read_csv(index.parent / "tables" / "zero_out_attribution.csv")
+    assert list(screen["policy"]) == ["toy-a"] and (screen["n_features_zeroed"] >= 3).all()
+    assert screen["spearman_rho"].between(-1, 1).all() and (screen["attribution_s"] > 0).all()
+    assert (screen["rollout_s"] > 0).all() and (screen["one_rollout_per_feature_s"] > screen["rollout_s"]).all()
+    topk = pd.read_csv(index.parent / "tables" / "topk.csv")
+    assert topk["attribution"].notna().all()
+    stab = pd.read_csv(index.parent / "tables" / "ranking_stability.csv").set_index(["policy", "ranking"])
+    assert (stab.loc[(slice(None), "attribution"), "n_splits"] > 0).all()
+    assert "Action-space attribution as a screen" in index.read_text()
 
 
 def test_holm_families_are_per_policy_and_leave_the_primary_contrast_alone():

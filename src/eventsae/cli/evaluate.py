@@ -110,9 +110,19 @@ def rank_cmd(
     seed: int = typer.Option(_RANK_DEFAULTS["seed"], help="Seed of the random-alive draw."),
     heatmap_features: int = typer.Option(_RANK_DEFAULTS["heatmap_features"], help="Columns of the heatmap."),
     device: Optional[str] = typer.Option(None, "--device", help=_CODES_DEVICE_HELP),
+    attribution_rows: int = typer.Option(0, "--attribution-rows", min=0, help=(
+        "Also rank by action-space attribution: re-run the policy offline on this many recorded steps and score each "
+        "alive feature by the change of its action when the feature is zeroed (0: not; a study's rank stage uses "
+        f"{_RANK_DEFAULTS['attribution_rows']})."), show_default=True),
+    policy: Optional[str] = typer.Option(None, "--policy", help=(
+        "The policy the attribution re-runs (default: the recorded one)."), show_default=False),
+    token_kind: Optional[str] = typer.Option(None, "--token-kind", help=(
+        "Token set the attribution's zero-out edits (the zero-out's --token-kind; default: all tokens)."),
+        show_default=False),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
-    """Score every alive feature against the recurring events: the four rankings, overlaps, heatmap."""
+    """Score every alive feature against the recurring events: the rankings (the attribution one with
+    --attribution-rows), overlaps, heatmap."""
     from eventsae.cli.options import build
     from eventsae.ranking.scoring import RankConfig, rank
 
@@ -122,6 +132,16 @@ def rank_cmd(
                              "heatmap_features": heatmap_features})
     _check_device(device)
     codes = ensure_codes(run, site, agg, progress=progress, device=device)
+    if attribution_rows > 0:
+        from eventsae.experiments.context import recorded_config
+        from eventsae.layout import RunLayout
+        from eventsae.pipeline import site_attribution
+
+        spec = policy or str(recorded_config(run).get("policy") or "")
+        if not spec:
+            raise typer.BadParameter("the run records no policy: name the one to re-run", param_hint="--policy")
+        typer.echo(site_attribution(RunLayout(run), site, codes, policy=spec, rows=attribution_rows,
+                                    token_kind=token_kind, seed=seed))
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:

@@ -47,8 +47,8 @@ from eventsae.io import atomic_write_npz
 from eventsae.layout import RunLayout
 from eventsae.rollout_loop import take_rows
 from eventsae.rollouts import Rollouts
-from eventsae.sites import ForwardInfo, capture, patch
 from eventsae.rundir import RunDirError
+from eventsae.sites import ForwardInfo, capture, patch
 
 log = logging.getLogger(__name__)
 
@@ -92,16 +92,18 @@ def recorded_observations(rollouts: Rollouts, rows: pd.DataFrame) -> Observation
     """The observations the policy saw at ``rows`` (of :meth:`Rollouts.steps`): the recorded frame, end effector,
     gripper, object and goal, proprio (end effector, gripper: every world's), instruction and step (each row's own
     in ``steps``). ``success`` is the latch before the step (the row's recorded success is after it)."""
-    frames = {int(e): rollouts.frames(int(e)) for e in pd.unique(rows["episode"])}
+    episode = rows["episode"].to_numpy(np.int64)
+    frames = {int(e): rollouts.frames(int(e)) for e in np.unique(episode)}
     ee = rows[["ee_x", "ee_y", "ee_z"]].to_numpy(np.float32, copy=True)
     grip = rows["gripper"].to_numpy(np.float32)
     t = rows["t"].to_numpy(np.int64)
     steps = rollouts.steps(sorted(frames))
     before = steps.groupby("episode")["success"].shift(1, fill_value=False).astype(bool).to_numpy()
-    latch = pd.Series(before, index=pd.MultiIndex.from_frame(steps[["episode", "t"]]))
-    success = latch.loc[list(zip(rows["episode"].astype(int), t.tolist()))].to_numpy(bool)
+    latch = pd.Series(before, index=pd.MultiIndex.from_arrays([steps["episode"].to_numpy(np.int64),
+                                                               steps["t"].to_numpy(np.int64)]))
+    success = latch.loc[list(zip(episode.tolist(), t.tolist()))].to_numpy(bool)
     return Observation(
-        image=np.stack([frames[int(e)][int(s)] for e, s in zip(rows["episode"], t)]),
+        image=np.stack([frames[int(e)][int(s)] for e, s in zip(episode, t)]),
         proprio=np.concatenate([ee, grip[:, None]], axis=1), ee_pos=ee, gripper=grip,
         obj_pos=rows[["obj_x", "obj_y", "obj_z"]].to_numpy(np.float32, copy=True),
         goal_pos=rows[["goal_x", "goal_y", "goal_z"]].to_numpy(np.float32, copy=True), success=success, step=int(t[0]),
@@ -279,7 +281,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
     policy = policy_factory()
     t0 = time.perf_counter()
     changes, measure, n_forwards = feature_changes(
-        policy, sae, cfg.site, obs, seeds, np.flatnonzero(alive), token_kind=cfg.token_kind, row_batch=cfg.row_batch,
+        policy, sae, cfg.site, obs, seeds, [int(f) for f in np.flatnonzero(alive)], token_kind=cfg.token_kind, row_batch=cfg.row_batch,
         feature_batch=cfg.feature_batch, progress=progress)
     seconds = time.perf_counter() - t0
     full = np.zeros((len(rows), alive.size), np.float32)
@@ -288,7 +290,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
     atomic_write_npz(out / "attribution.npz", score=score, rows=full, episode=rows["episode"].to_numpy(np.int64),
                      t=rows["t"].to_numpy(np.int64), alive=alive)
     summary = {"measure": measure, "measure_title": MEASURES[measure], "n_rows": len(rows),
-               "n_episodes": int(rows["episode"].nunique()), "n_features": int(alive.sum()), "n_forwards": n_forwards,
+               "n_episodes": int(np.unique(rows["episode"].to_numpy()).size), "n_features": int(alive.sum()), "n_forwards": n_forwards,
                "seconds": seconds}
     rundir.mark_complete(out, summary, outputs=[out / n for n in ATTRIBUTION_OUTPUTS], inputs=inputs)
     log.info("attribution %s: %s over %d rows of %d features in %.1f s", cfg.site, measure, len(rows),

@@ -677,13 +677,15 @@ def write_scores(out: Path, scores: Scores) -> None:
     """``scores.npz`` (with the attribution's rows where there is one) and ``features.parquet`` of a rankings folder."""
     feats = pd.DataFrame({"feature": np.arange(scores.alive.size), "alive": scores.alive, "R_event": scores.R_event,
                           "R_window": scores.R_window, "R_task": scores.R_task, "rate": scores.rate})
-    extra = {}
+    extra: dict[str, np.ndarray] = {}
     if scores.attribution is not None:
         feats["attribution"] = scores.attribution.mean()
         extra = {"attribution": scores.attribution.mean(), "attribution_rows": scores.attribution.values,
                  "attribution_episode": scores.attribution.episode}
-    atomic_write_npz(out / "scores.npz", A=scores.A, B=scores.B, R_event=scores.R_event, R_window=scores.R_window,
-                     R_task=scores.R_task, rate=cast(np.ndarray, scores.rate), alive=scores.alive, **extra)
+    arrays = {"A": scores.A, "B": scores.B, "R_event": scores.R_event, "R_window": scores.R_window,
+              "R_task": scores.R_task, "rate": cast(np.ndarray, scores.rate), "alive": scores.alive, **extra}
+    # (the checker matches a **dict against the keyword `compressed` too; the names here are arrays only)
+    atomic_write_npz(out / "scores.npz", **arrays)  # pyright: ignore[reportArgumentType]
     atomic_write_parquet(out / "features.parquet", feats)
 
 

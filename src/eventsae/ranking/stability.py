@@ -48,8 +48,9 @@ STABLE_RANKINGS = INFORMED_RANKINGS  # the rankings with a stability row (a live
 
 
 def half_scores(scores: Scores, prep: PreparedEvents, episode_sum: np.ndarray, episode_len: np.ndarray,
-                episodes: np.ndarray, half: np.ndarray) -> dict[str, np.ndarray]:
-    """Each informed ranking's score [m] of the episodes in ``half`` (bool [E] over ``episodes`` [E]): its score
+                episodes: np.ndarray, half: np.ndarray) -> dict[str, np.ndarray | None]:
+    """Each informed ranking's score [m] of the episodes in ``half`` (bool [E] over ``episodes`` [E]; None for an
+    optional ranking whose input the scores lack): its score
     function applied to the half's A, B, R_event, R_window and R_task.
 
     ``episode_sum`` [E, m]: each episode's summed codes; ``episode_len`` [E] its steps.
@@ -111,10 +112,11 @@ def split_half_stability(scores: Scores, prep: PreparedEvents, episode_sum: np.n
         one = half_scores(scores, prep, episode_sum, episode_len, episodes, mask)
         two = half_scores(scores, prep, episode_sum, episode_len, episodes, ~mask)
         for r in STABLE_RANKINGS:
-            if one[r] is None or two[r] is None:  # an optional ranking without its input: not applicable
+            s1, s2 = one[r], two[r]
+            if s1 is None or s2 is None:  # an optional ranking without its input: not applicable
                 note[r] = "not applicable: the run has no input for this ranking (see eventsae.ranking)"
                 continue
-            a, b = top_k(one[r], scores.alive, k), top_k(two[r], scores.alive, k)
+            a, b = top_k(s1, scores.alive, k), top_k(s2, scores.alive, k)
             agree[r].append(len(set(a) & set(b)) / k)
     if scores.attribution is not None and "attribution" in note:
         note["attribution"] = "halves of the attribution's sampled rows"
