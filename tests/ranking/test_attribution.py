@@ -13,6 +13,7 @@ from eventsae.layout import RunLayout
 from eventsae.ranking.attribution import (
     Attribution,
     AttributionConfig,
+    edit_packs,
     feature_changes,
     recorded_observations,
     run_attribution,
@@ -86,7 +87,7 @@ def test_recorded_observations_reproduce_the_recorded_actions(toy_rollouts):
 
 
 def test_attribution_recovers_the_planted_action_features(toy_rollouts):
-    cfg = AttributionConfig(site=TOY_SITE, rows=48, row_batch=10, feature_batch=7)
+    cfg = AttributionConfig(site=TOY_SITE, rows=48, row_batch=10, pack_rows=7)
     alive = np.ones(2 * TOY_D, bool)
     out = run_attribution(toy_rollouts, cfg, ToyPolicy, toy_sae(TOY_SITE), alive)
     a = Attribution.open(out)
@@ -109,17 +110,26 @@ def test_attribution_recovers_the_planted_action_features(toy_rollouts):
     np.testing.assert_allclose(Attribution.open(out).score, a.score)
 
 
-def test_batched_changes_match_one_feature_at_a_time(toy_rollouts):
+def test_packed_changes_match_one_pair_at_a_time(toy_rollouts):
+    """Packing (row, feature) pairs into one forward (and skipping the pairs whose feature is zero on the row) gives
+    the changes of running each pair alone."""
     ro = Rollouts.open(toy_rollouts)
     rows = sample_rows(ro.steps(), 12, seed=3)
     obs, seeds = recorded_observations(ro, rows), np.arange(12)
     feats = [0, 1, 2, 3, 6, 8]
-    batched, _, n_fw = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=5,
-                                       feature_batch=4)
-    single, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=1,
-                                   feature_batch=1)
-    np.testing.assert_allclose(batched, single, atol=1e-6)
-    assert n_fw < 3 * 4  # three row batches, each one base and at most two feature batches
+    packed, _, n_fw = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=5,
+                                      pack_rows=9)
+    single, _, _ = feature_changes(ToyPolicy(), toy_sae(TOY_SITE), TOY_SITE, obs, seeds, feats, row_batch=1, pack_rows=1)
+    np.testing.assert_allclose(packed, single, atol=1e-6)
+    assert n_fw <= 3 + int(np.ceil(12 * len(feats) / 9))
+
+
+def test_edit_packs_cover_every_active_pair_once():
+    active = np.zeros((5, 4), bool)
+    active[[0, 2, 4], 1] = True
+    active[:, 3] = True
+    packs = edit_packs(active, np.array([1, 2, 3]), 3)
+    assert [[(f, r.tolist()) for f, r in p] for p in packs] == [[(1, [0, 2, 4])], [(3, [0, 1, 2])], [(3, [3, 4])]]
 
 
 def test_without_the_edit_every_score_is_zero(toy_rollouts, monkeypatch):

@@ -152,7 +152,7 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     write_sae_diagnostics(sub, codes.alive)
     # the action-space attribution ranking (the rank stage of a study runs it beside the codes)
     run_attribution(sub, AttributionConfig(site=TOY_SITE, rows=48, token_kind="action"), make_toy_policy, toy_sae(TOY_SITE),
-                    codes.alive)
+                    codes.alive, inputs=[codes.path / "features.npz"])
     rank(sub, RankConfig(site=TOY_SITE, k=3), progress=False)
     if not experiments:
         return

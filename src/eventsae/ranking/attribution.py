@@ -14,11 +14,13 @@ the same token set). The feature's score is the mean over the rows of the change
   same seeds, one per row);
 * any other policy (``act``): the L2 norm of the change of the action, both runs from the same ``reset`` seeds.
 
-Nothing is simulated: one forward per (row batch, feature batch), each forward holding ``feature_batch`` copies of
-``row_batch`` rows, copy j edited at feature j only (a :class:`~eventsae.interventions.SlotRouter` over the
-copies' slots). A feature that is zero on every edited token of a row batch is not run there: zeroing it adds
-exactly 0 to the hidden state, so its change is exactly 0. Rows are drawn (seeded) evenly over the recorded tasks,
-uniformly among each task's steps.
+Nothing is simulated, and nothing is run whose change is known: the unedited pass (``row_batch`` rows per forward)
+also notes which features are non-zero on an edited token of each row; a (row, feature) pair where the feature is
+zero there changes nothing (zeroing a zero code adds exactly 0 to the hidden state, at every call), so its change is
+exactly 0 and it is not run. Every other pair is one row of an edited forward of up to ``pack_rows`` rows, the rows
+of each feature edited at that feature only (a :class:`~eventsae.interventions.SlotRouter` over their slots). With
+a sparse SAE (L0 of ~10 of ~1000 features per token) that is a few dozen forwards for a few hundred rows. Rows are
+drawn (seeded) evenly over the recorded tasks, uniformly among each task's steps.
 
 Output ``<run>/attribution/<site>/``: ``attribution.npz`` (``score`` [m], the mean over rows, NaN for a feature not
 alive; ``rows`` [n, m] float32 per-row changes; ``episode``, ``t`` [n]: the rows; ``alive`` [m]) with the stage's
@@ -64,8 +66,8 @@ class AttributionConfig(BaseModel):
     policy: str = Field(default="", description="the policy's spec (recorded: attributions of another policy are made again)")
     rows: int = Field(default=256, gt=0, description="recorded steps scored, drawn evenly over the tasks (seeded)")
     token_kind: str | None = Field(default=None, description="edit only tokens of this set (the zero-out's; None: all)")
-    row_batch: int = Field(default=32, gt=0, description="rows per forward")
-    feature_batch: int = Field(default=16, gt=0, description="features per forward (copies of the rows)")
+    row_batch: int = Field(default=64, gt=0, description="rows per forward of the unedited pass")
+    pack_rows: int = Field(default=512, gt=0, description="(row, feature) pairs per forward of the edited pass")
     seed: int = Field(default=0, description="seed of the row sample and of the samplers' noise")
 
 
@@ -159,13 +161,22 @@ def policy_readout(policy) -> Readout:
     return Readout("action_l2", _act_run, _l2_distance)
 
 
-def tile_reference(ref, copies: int):
-    """A reference output of B rows repeated for ``copies`` copies of the rows (copy-major)."""
+def take_reference(ref, rows: np.ndarray):
+    """The rows ``rows`` of a reference output (a tensor, an array or a tuple of them, rows first)."""
     if isinstance(ref, tuple):
-        return tuple(tile_reference(r, copies) for r in ref)
+        return tuple(take_reference(r, rows) for r in ref)
     if isinstance(ref, torch.Tensor):
-        return ref.repeat(copies, *([1] * (ref.dim() - 1)))
-    return np.tile(ref, (copies,) + (1,) * (np.ndim(ref) - 1))
+        return ref[torch.from_numpy(np.asarray(rows, np.int64)).to(ref.device)]
+    return np.asarray(ref)[np.asarray(rows, np.int64)]
+
+
+def join_references(parts: list):
+    """The reference outputs of consecutive row batches as one (rows first)."""
+    if isinstance(parts[0], tuple):
+        return tuple(join_references([p[i] for p in parts]) for i in range(len(parts[0])))
+    if isinstance(parts[0], torch.Tensor):
+        return torch.cat(parts)
+    return np.concatenate(parts)
 
 
 # ---------------------------------------------------------------------------------------
@@ -173,11 +184,11 @@ def tile_reference(ref, copies: int):
 
 
 class _ActiveSink:
-    """Capture sink: which features are non-zero on some edited token of the batch."""
+    """Capture sink: which features are non-zero on some edited token of each row (OR over the forward's calls)."""
 
-    def __init__(self, sae, token_kind: str | None):
+    def __init__(self, sae, token_kind: str | None, n_rows: int):
         self.sae, self.token_kind = sae, token_kind
-        self.active: torch.Tensor | None = None
+        self.active = np.zeros((n_rows, int(sae.W_dec.shape[0])), bool)
 
     def __call__(self, site: str, hidden: torch.Tensor, info: ForwardInfo) -> None:
         mask = torch.from_numpy(np.asarray(info.kind_mask(self.token_kind), dtype=bool))
@@ -185,46 +196,72 @@ class _ActiveSink:
             return
         with torch.no_grad():
             z = self.sae.encode(hidden[:, mask.to(hidden.device)].float())
-        hit = (z > 0).reshape(-1, z.shape[-1]).any(0).cpu()
-        self.active = hit if self.active is None else self.active | hit
+        self.active |= (z > 0).any(dim=1).cpu().numpy()
+
+
+def reference_pass(policy, sae, site: str, readout: Readout, obs: Observation, seeds: np.ndarray, *,
+                   token_kind: str | None, row_batch: int) -> tuple[Any, np.ndarray, int]:
+    """(the unedited outputs of every row, active bool [B, m]: the features non-zero on an edited token of each row,
+    forwards) in batches of ``row_batch`` rows."""
+    refs, active = [], []
+    for b0 in range(0, len(seeds), row_batch):
+        rows = np.arange(b0, min(b0 + row_batch, len(seeds)))
+        sink = _ActiveSink(sae, token_kind, rows.size)
+        with torch.inference_mode(), capture(policy, [site], sink):
+            refs.append(readout.run(policy, take_rows(obs, rows), seeds[rows], None))
+        active.append(sink.active)
+    return join_references(refs), np.concatenate(active), len(refs)
+
+
+def edit_packs(active: np.ndarray, features: np.ndarray, size: int) -> list[list[tuple[int, np.ndarray]]]:
+    """The (feature, its rows) groups of every forward: each (row, feature) pair with the feature active on the row,
+    grouped by feature and packed in order into forwards of at most ``size`` rows (a feature's rows may be split
+    over two forwards)."""
+    packs: list[list[tuple[int, np.ndarray]]] = [[]]
+    room = size
+    for f in features:
+        rows = np.flatnonzero(active[:, int(f)])
+        while rows.size:
+            if room == 0:
+                packs.append([])
+                room = size
+            take, rows = rows[:room], rows[room:]
+            packs[-1].append((int(f), take))
+            room -= take.size
+    return [p for p in packs if p]
 
 
 def feature_changes(policy, sae, site: str, obs: Observation, seeds: np.ndarray, features: Sequence[int], *,
-                    token_kind: str | None = None, row_batch: int = 32, feature_batch: int = 16,
+                    token_kind: str | None = None, row_batch: int = 64, pack_rows: int = 512,
                     progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, str, int]:
     """(changes float32 [B, len(features)], measure, forwards): each row's action change when each feature is zeroed
-    at ``site`` (the module docstring); ``seeds`` [B]: each row's sampler seed."""
+    at ``site`` (the module docstring); ``seeds`` [B]: each row's sampler seed. The unedited pass runs ``row_batch``
+    rows per forward; then every (row, feature) pair whose feature is non-zero on an edited token of the row runs as
+    one row of a forward of up to ``pack_rows`` rows (a SlotRouter gives each feature's rows its own edit); every
+    other pair's change is exactly 0 (zeroing a zero code adds nothing) and is not run."""
     readout = policy_readout(policy)
     token_kind = check_token_kind(token_kind)
     feats = np.asarray(list(features), np.int64)
     col = {int(f): j for j, f in enumerate(feats)}
     out = np.zeros((len(seeds), feats.size), np.float32)
+    ref, active, n_forwards = reference_pass(policy, sae, site, readout, obs, seeds, token_kind=token_kind,
+                                             row_batch=row_batch)
     edits: dict[int, LatentEdit] = {}
-    n_forwards = 0
-    starts = range(0, len(seeds), row_batch)
-    for i, b0 in enumerate(starts):
-        rows = np.arange(b0, min(b0 + row_batch, len(seeds)))
-        sub, sd = take_rows(obs, rows), seeds[rows]
-        sink = _ActiveSink(sae, token_kind)
-        with torch.inference_mode(), capture(policy, [site], sink):
-            ref = readout.run(policy, sub, sd, None)
+    packs = edit_packs(active, feats, pack_rows)
+    for i, pack in enumerate(packs):
+        rows = np.concatenate([r for _, r in pack])
+        routes, start = [], 0
+        for f, r in pack:
+            routes.append((start, r.size, edits.setdefault(f, LatentEdit(sae, [f], 0.0, token_kind))))
+            start += r.size
+        want = take_reference(ref, rows)
+        with torch.inference_mode(), patch(policy, site, SlotRouter(routes)):
+            got = readout.run(policy, take_rows(obs, rows), seeds[rows], want)
         n_forwards += 1
-        active = sink.active.numpy() if sink.active is not None else np.zeros(int(sae.W_dec.shape[0]), bool)
-        todo = [int(f) for f in feats if active[int(f)]]
-        for c0 in range(0, len(todo), feature_batch):
-            chunk = todo[c0:c0 + feature_batch]
-            routes = []
-            for j, f in enumerate(chunk):
-                edit = edits.setdefault(f, LatentEdit(sae, [f], 0.0, token_kind))
-                routes.append((j * rows.size, rows.size, edit))
-            tiled = take_rows(sub, np.tile(np.arange(rows.size), len(chunk)))
-            with torch.inference_mode(), patch(policy, site, SlotRouter(routes)):
-                got = readout.run(policy, tiled, np.tile(sd, len(chunk)), tile_reference(ref, len(chunk)))
-            n_forwards += 1
-            d = readout.distance(tile_reference(ref, len(chunk)), got).reshape(len(chunk), rows.size)
-            out[rows[:, None], [col[f] for f in chunk]] = d.T
+        d = readout.distance(want, got)
+        out[rows, np.concatenate([np.full(r.size, col[f]) for f, r in pack])] = d
         if progress is not None:
-            progress(i + 1, len(starts))
+            progress(i + 1, len(packs))
     return out, readout.measure, n_forwards
 
 
@@ -269,7 +306,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
     reopened = rundir.reopen_stage(out, [out / n for n in ATTRIBUTION_OUTPUTS])
     if reopened:
         log.warning("the attribution of %s is made again: %s", cfg.site, reopened)
-    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("row_batch", "feature_batch"),
+    rundir.prepare_stage(out, cfg.model_dump(mode="json"), ignore_keys=("row_batch", "pack_rows"),
                          seeds={"rows": cfg.seed})
     if rundir.is_complete(out):
         return out
@@ -282,7 +319,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
     t0 = time.perf_counter()
     changes, measure, n_forwards = feature_changes(
         policy, sae, cfg.site, obs, seeds, [int(f) for f in np.flatnonzero(alive)], token_kind=cfg.token_kind, row_batch=cfg.row_batch,
-        feature_batch=cfg.feature_batch, progress=progress)
+        pack_rows=cfg.pack_rows, progress=progress)
     seconds = time.perf_counter() - t0
     full = np.zeros((len(rows), alive.size), np.float32)
     full[:, alive] = changes
@@ -299,5 +336,5 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
 
 
 __all__ = ["AttributionConfig", "Attribution", "Readout", "MEASURES", "ATTRIBUTION_OUTPUTS", "sample_rows",
-           "recorded_observations", "policy_readout", "tile_reference", "feature_changes", "run_attribution",
-           "attribution_ready"]
+           "recorded_observations", "policy_readout", "take_reference", "join_references", "reference_pass",
+           "edit_packs", "feature_changes", "run_attribution", "attribution_ready"]

@@ -603,7 +603,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         codes = CodesStore(cdir)
     lay = RunLayout(run_dir)
     rundir.require_complete(lay.events_stage("events"), f"`eventsae events --run {run_dir}`", if_started=True)
-    attribution = read_attribution(lay, cfg.site)
+    attribution = read_attribution(lay, cfg.site, codes.alive)
     # rankings made from other codes or other events (a retrained SAE, events run again) are made again, and so are
     # rankings made before the site's attribution was
     reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, "overlap.md", "stability.csv", "config.json")],
@@ -708,14 +708,19 @@ def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
     return missing
 
 
-def read_attribution(lay: RunLayout, site: str) -> dict | None:
+def read_attribution(lay: RunLayout, site: str, alive: np.ndarray | None = None) -> dict | None:
     """The site's action-space attribution (``rows`` [n, m], ``episode`` [n], ``summary``: its COMPLETE marker's
-    measure, rows, wall time) when ``<run>/attribution/<site>`` is complete, else None."""
+    measure, rows, wall time) when ``<run>/attribution/<site>`` is complete, else None; None too (with a warning)
+    when it scored other features than ``alive`` [m] (the codes' alive mask: an attribution of another SAE)."""
     path = lay.attribution(site)
     if not rundir.is_complete(path):
         return None
     with np.load(path / "attribution.npz") as a:
-        rows, episode = a["rows"], a["episode"]
+        rows, episode, scored = a["rows"], a["episode"], a["alive"]
+    if alive is not None and (scored.shape != np.shape(alive) or not np.array_equal(scored, np.asarray(alive, bool))):
+        log.warning("%s scored other features than the codes' alive ones (another SAE?); it is left out: run the rank "
+                    "stage (or eventsae rank --attribution-rows N) to make it again", path)
+        return None
     summary = {k: v for k, v in rundir.read_json(path / "COMPLETE.json").items() if k != rundir.FINGERPRINTS}
     return {"rows": rows, "episode": episode, "summary": summary}
 
