@@ -313,7 +313,8 @@ def test_profiles_matched_controls():
 
     assert profile_config("quick").experiments.matched_controls == ["event_aligned", "task_mean"]
     for name in ("standard", "paper"):
-        assert profile_config(name).experiments.matched_controls == ["event_aligned", "window_mean", "task_mean"]
+        assert profile_config(name).experiments.matched_controls == ["event_aligned", "window_mean", "task_mean",
+                                                                       "attribution"]
     assert ZeroOutConfig(site="s").matched_controls == ExperimentSettings().matched_controls
     with pytest.raises(ValueError, match="not informed rankings"):
         ExperimentSettings(matched_controls=["random_alive"])

@@ -212,10 +212,11 @@ class ExperimentSettings(BaseModel):
     max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
     fidelity: bool = True
     zero_out: bool = True
-    matched_controls: InformedRankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean"],
-                                                   description=(
-        "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing rate, "
-        "and the same edits turned to a random direction (empty: none)"))
+    matched_controls: InformedRankingNames = Field(
+        default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "attribution"], description=(
+            "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing "
+            "rate, and the same edits turned to a random direction (empty: none; a ranking the run lacks, such as the "
+            "attribution without its rank-stage pass, is left out)"))
     alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
     alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
     target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")

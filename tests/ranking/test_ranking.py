@@ -531,8 +531,9 @@ def test_rank_reads_a_complete_attribution_and_halves_it_for_stability(tmp_path,
     rows[:, 3] += 1.0
     rows[:, 5] += 0.6
     folder = RunLayout(tmp_path).attribution(site)
+    alive = CodesStore(codes_dir(tmp_path, site, AggregationConfig())).alive  # the features the codes call alive
     atomic_write_npz(folder / "attribution.npz", score=rows.mean(0), rows=rows, episode=episodes, t=np.zeros_like(episodes),
-                     alive=np.ones(m, bool))
+                     alive=alive)
     rundir.mark_complete(folder, {"measure": "kl", "n_rows": int(episodes.size), "n_features": m, "seconds": 1.5},
                          outputs=[folder / "attribution.npz"])
     out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
@@ -543,6 +544,12 @@ def test_rank_reads_a_complete_attribution_and_halves_it_for_stability(tmp_path,
     stab = pd.read_csv(out / "stability.csv").set_index("ranking")
     assert stab.loc["attribution", "n_splits"] == 6 and stab.loc["attribution", "agreement"] == 1.0
     assert pd.read_parquet(out / "features.parquet")["attribution"].idxmax() == 3
+    # an attribution of other features (another SAE's) is left out rather than ranked
+    atomic_write_npz(folder / "attribution.npz", score=rows.mean(0), rows=rows, episode=episodes, t=np.zeros_like(episodes),
+                     alive=~alive)
+    rundir.mark_complete(folder, {"measure": "kl"}, outputs=[folder / "attribution.npz"])
+    out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
+    assert "attribution" not in json.loads((out / "rankings.json").read_text())
     # the attribution deleted: the rankings' input is gone, so they are made again without it
     (folder / "attribution.npz").unlink()
     out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)

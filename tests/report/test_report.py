@@ -203,6 +203,10 @@ def test_the_attribution_ranking_is_in_the_zero_out_tables_and_the_report(report
     index, manifest = report
     section = {s["id"]: s for s in manifest["sections"]}["zero-out"]
     assert "zero_out_attribution" in section["tables"]
+    zo = set(pd.read_csv(index.parent / "tables" / "zero_out.csv")["ranking"])
+    assert {"attribution", "matched_random:attribution", "random_direction:attribution"} <= zo  # its matched controls
+    overlap = pd.read_csv(index.parent / "tables" / "ranking_overlap.csv")
+    assert "Event-aligned ∩ Action attribution (%)" in overlap.columns
     screen = pd.read_csv(index.parent / "tables" / "zero_out_attribution.csv")
     assert list(screen["policy"]) == ["toy-a"] and (screen["n_features_zeroed"] >= 3).all()
     assert screen["spearman_rho"].between(-1, 1).all() and (screen["attribution_s"] > 0).all()

@@ -42,7 +42,7 @@ import pandas as pd
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from eventsae import rundir
+from eventsae import devices, rundir
 from eventsae.envs.base import Observation
 from eventsae.interventions import LatentEdit, SlotRouter, check_token_kind
 from eventsae.io import atomic_write_npz
@@ -194,9 +194,9 @@ class _ActiveSink:
         mask = torch.from_numpy(np.asarray(info.kind_mask(self.token_kind), dtype=bool))
         if not bool(mask.any()):
             return
-        with torch.no_grad():
-            z = self.sae.encode(hidden[:, mask.to(hidden.device)].float())
-        self.active |= (z > 0).any(dim=1).cpu().numpy()
+        with torch.no_grad():  # the SAE where the hidden state is, as the edit runs it (eventsae.interventions)
+            z = devices.module_on(self.sae, hidden.device).encode(hidden[:, mask.to(hidden.device)].float())
+        self.active |= (z != 0).any(dim=1).cpu().numpy()
 
 
 def reference_pass(policy, sae, site: str, readout: Readout, obs: Observation, seeds: np.ndarray, *,
