@@ -194,8 +194,9 @@ class _ActiveSink:
         mask = torch.from_numpy(np.asarray(info.kind_mask(self.token_kind), dtype=bool))
         if not bool(mask.any()):
             return
-        with torch.no_grad():  # the SAE where the hidden state is, as the edit runs it (eventsae.interventions)
-            z = devices.module_on(self.sae, hidden.device).encode(hidden[:, mask.to(hidden.device)].float())
+        sae: Any = devices.module_on(self.sae, hidden.device)  # where the hidden state is, as the edit runs it
+        with torch.no_grad():
+            z = sae.encode(hidden[:, mask.to(hidden.device)].float())
         self.active |= (z != 0).any(dim=1).cpu().numpy()
 
 
