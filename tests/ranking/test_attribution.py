@@ -192,3 +192,42 @@ def test_attribution_ranking_in_the_zero_out_tables(tmp_path):
     assert screen["spearman_rho"] < 0  # the features that move the action most are the ones whose zero-out fails
     assert screen["attribution_s"] > 0 and screen["rollout_s"] > 0
     assert screen["one_rollout_per_feature_s"] == pytest.approx(screen["rollout_s"] * int(codes.alive.sum()))
+
+
+def test_rank_command_runs_the_attribution_with_the_recorded_policy(tmp_path, monkeypatch):
+    """`eventsae rank --attribution-rows N` re-runs the recorded policy (here the toy one, opened by a stand-in for
+    open_policy) and ranks by the attribution beside the paper's rankings."""
+    import json
+
+    from typer.testing import CliRunner
+
+    import eventsae.cli.evaluate as cli_evaluate
+    import eventsae.experiments.context as context
+    import eventsae.policies.resolve as resolve
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    run = tmp_path
+    record_toy_rollouts(run)
+    opened = []
+    monkeypatch.setattr(resolve, "open_policy", lambda spec: opened.append(spec) or ToyPolicy())
+    monkeypatch.setattr(context, "load_site_sae", lambda run_dir, site: toy_sae(site))
+    monkeypatch.setattr(cli_evaluate, "ensure_codes", _toy_codes)  # the toy SAE has no folder in the run
+    steps = Rollouts.open(run).steps()
+    ev = steps[steps["t"].isin([1, 6])][["episode", "task", "t"]].assign(recurring=True)
+    ev["cluster"] = ev["task"] + ":" + ev["t"].astype(str)
+    (run / "events").mkdir()
+    ev.to_parquet(run / "events" / "clusters.parquet", index=False)
+    res = CliRunner().invoke(app, ["rank", "--run", str(run), "--site", TOY_SITE, "--k", "2", "--aggregation", "mean",
+                                   "--attribution-rows", "30", "--token-kind", "action", "--no-progress"],
+                             terminal_width=200)
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert opened == ["toy"] and "attribution action_l2 over 30 rows" in res.output
+    ranks = json.loads((RunLayout(run).rankings(TOY_SITE) / "rankings.json").read_text())
+    assert set(ranks["attribution"]) == {FEATURE_PLUS_X, FEATURE_PLUS_Y}
+
+
+def _toy_codes(run, site, agg, **kwargs):
+    from eventsae.ranking.codes import CodesConfig, CodesStore, compute_codes
+
+    return CodesStore(compute_codes(run, toy_sae(site), CodesConfig(site=site, aggregation=agg), progress=False))
