@@ -97,14 +97,14 @@ class TokenVLA(Policy):
         target = soft_bin_targets(bins, self.config.action_bins, train.label_sigma_bins)
         return -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
 
-    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
-        return self.act_and_probabilities(obs, slots)[0]
-
     @torch.inference_mode()
-    def act_and_probabilities(self, obs, slots: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Greedy decoding: actions float32 [B, action_dim] and the softmax over the action bins that chose each
-        action token, float32 [B, action_dim, action_bins] (what the parity check compares,
-        :mod:`eventsae.experiments.parity`)."""
+    def decode_logits(self, obs, slots: np.ndarray | None = None, forced_bins: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits over the action bins float32 [B, action_dim, bins], bins int64 [B, action_dim]) of one greedy
+        decode, the forward calls that :meth:`act` makes (the same ForwardInfo, so a hooked site sees the same
+        calls). ``forced_bins`` [B, action_dim]: feed these tokens instead of the greedy ones (teacher forcing: the
+        action-space attribution compares each action token's distribution under an edit given the same earlier
+        tokens); the returned bins are then the greedy ones of each call all the same."""
         B = len(obs.instruction)
         slots = np.arange(B) if slots is None else np.asarray(slots)
         images = torch.from_numpy(np.ascontiguousarray(obs.image))
@@ -115,21 +115,33 @@ class TokenVLA(Policy):
                                              predicts_action=self.prefix_predicts, row_steps=steps)
         model, lm_head = self.language_model.model, self.language_model.lm_head
         cache = DecodeCache()
+        logits, bins = [], []
         try:
             last = decode_call(model, prefix, cache, 0)
-            bins, probs = [], []
             for j in range(self.config.action_dim):
-                logits = self.action_logits(lm_head(last)[:, -1])
-                b = logits.argmax(-1)
-                bins.append(b)
-                probs.append(torch.softmax(logits.float(), -1))
+                lg = self.action_logits(lm_head(last)[:, -1]).float()
+                logits.append(lg)
+                bins.append(lg.argmax(-1))
                 if j + 1 < self.config.action_dim:
                     self._info["backbone"] = ForwardInfo("backbone", step, j + 1, np.array(["action"]), np.array([-1]), slots,
                                                          token_positions=np.array([self.prefix_len + j]),
                                                          predicts_action=np.array([True]), row_steps=steps)
-                    tok = model.embed_tokens(self.action_token_ids(b))[:, None]
+                    fed = bins[-1] if forced_bins is None else forced_bins[:, j]
+                    tok = model.embed_tokens(self.action_token_ids(fed))[:, None]
                     last = decode_call(model, tok, cache, self.prefix_len + j)
         finally:
             self._info.pop("backbone", None)
-        return (self.centres[torch.stack(bins, 1)].numpy().astype(np.float32),
-                torch.stack(probs, 1).numpy().astype(np.float32))
+        return torch.stack(logits, 1), torch.stack(bins, 1)
+
+    @torch.inference_mode()
+    def act(self, obs, slots: np.ndarray | None = None) -> np.ndarray:
+        _, bins = self.decode_logits(obs, slots)
+        return self.centres[bins].numpy().astype(np.float32)
+
+    def act_and_probabilities(self, obs, slots: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Greedy decoding: actions float32 [B, action_dim] and the softmax over the action bins that chose each
+        action token, float32 [B, action_dim, action_bins] (what the parity check compares,
+        :mod:`eventsae.experiments.parity`)."""
+        logits, bins = self.decode_logits(obs, slots)
+        return (self.centres[bins].numpy().astype(np.float32),
+                torch.softmax(logits, -1).numpy().astype(np.float32))
