@@ -220,6 +220,12 @@ class LeRobotPolicy:
     def site_dim(self, site: str) -> int:
         return self.dims[check_site(self, site).stream]
 
+    @property
+    def action_horizon(self) -> int:
+        """The actions of a chunk meant to run open-loop (LeRobot's ``n_action_steps``): what ``eventsae serve`` sends
+        per request."""
+        return self.execute
+
     def root_module(self) -> nn.Module:
         return self.policy
 
