@@ -194,9 +194,14 @@ class RunLayout:
 
     # -- monitors (per-step failure probes on a site's codes) ------------------------------------------
 
+    @property
+    def monitors(self) -> Path:
+        """The folder of every site's monitor (``monitor/<site>/``)."""
+        return self.root / "monitor"
+
     def monitor(self, site: str) -> Path:
         """``eventsae monitor train``: monitor.json, probe.npz, metrics.{csv,md}, scores.parquet."""
-        return self.root / "monitor" / site
+        return self.monitors / site
 
     # -- serve (a policy server's own files; its episodes go to rollouts/) ---------------------------
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -104,3 +105,30 @@ def test_a_monitor_needs_the_sae_it_was_trained_on(tmp_path, token_vla):
         with BackgroundServer(ServeConfig(run=tmp_path / "b", port=0, monitor=folder), policy=token_vla,
                               saes={SITE: other}):
             pass
+
+
+def test_the_report_of_a_served_run_shows_the_score_over_steps(tmp_path, token_vla):
+    from eventsae.report import build_report
+    from eventsae.report.collect import RunData
+
+    sae = aligned_sae(token_vla, obs_msg(0), 1.0)
+    folder, _ = _monitor(tmp_path / "mon", sae, threshold=0.0)
+    cfg = ServeConfig(run=tmp_path / "run", port=0, saes=[saved_sae(sae, tmp_path / "sae-run")],
+                      policy="token-vla-default", monitor=folder)
+    with BackgroundServer(cfg) as srv:
+        client = Client(srv.uri)
+        for episode in (1, 2):
+            for t in range(4):
+                client.infer(obs_msg(10 * episode + t, step=t, episode=episode))
+            client.infer({"eventsae": {"op": "end_episode"}})
+    served = RunData.open(tmp_path / "run").subruns[0].served_monitor
+    assert served is not None and served["threshold"] == 0.0 and served["action"] == "log"
+    steps = Rollouts.open(tmp_path / "run").steps()
+    np.testing.assert_allclose(served["steps"]["score"], steps["monitor_score"], rtol=1e-6)
+    assert served["steps"]["episode"].nunique() == 2
+    index = build_report(tmp_path / "run")
+    manifest = json.loads(index.with_name("manifest.json").read_text())
+    section = next(s for s in manifest["sections"] if s["id"] == "monitor")
+    assert section["status"] == "ok" and section["figures"] == ["monitor-scores"] and section["tables"] == []
+    assert (index.parent / "figures" / "monitor-scores.png").stat().st_size > 1000
+    assert "Failure monitor score over the served steps" in index.read_text()

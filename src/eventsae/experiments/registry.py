@@ -72,7 +72,8 @@ class ReportSection:
     :mod:`eventsae.report.tables`); ``figures``: builders ``(run) -> ReportFigure | list | None``; ``notes``:
     ``(run) -> list[str]``; ``not_run``: the hint when the section is empty and no sub-run recorded why (the reasons
     recorded for the experiments in ``skips``, default the spec's own name, come first); ``explain``: ``(run) ->
-    str``, a note that replaces both when it says something.
+    str``, a note that replaces both when it says something. ``optional``: an empty section is left out of the report
+    (for outputs only some runs have, such as a served run's monitor) instead of shown as not run.
     """
 
     id: str
@@ -84,6 +85,7 @@ class ReportSection:
     notes: Ref | None = None
     skips: Sequence[str] = ()
     explain: Ref | None = None
+    optional: bool = False
 
 
 @dataclass(frozen=True)

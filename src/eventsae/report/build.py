@@ -66,6 +66,9 @@ OWN_SECTIONS = (
     ReportSection("overlap", "Ranking overlap", 50, tables=(("ranking_overlap", _T + "overlap_table"),
                                                              ("ranking_stability", _T + "stability_table")),
                   not_run="no rankings (eventsae rank)"),
+    ReportSection("monitor", "Failure monitor", 125, tables=(("monitor", _T + "monitor_table"),),
+                  figures=("eventsae.report.figures:monitor_scores_figure",), optional=True,
+                  not_run="no failure monitor (eventsae monitor train; eventsae serve --monitor)"),
     ReportSection("timings", "Wall time per stage", 1000, tables=(("timings", _T + "timings_table"),),
                   not_run="no timings (the run was not made by eventsae demo)"),
 )
@@ -131,7 +134,11 @@ def build_sections(run: RunData, cfg: ReportConfig) -> list[Section]:
         if tab is not None and "detectable_drop" in tab.data.columns:
             tab.caption += " " + T.POWER_CAPTION
     own_figs = _own_figures(run, cfg)
-    secs = [_section(run, sec, owner, tabs, own_figs) for sec, owner in rows]
+    secs = []
+    for sec, owner in rows:
+        s = _section(run, sec, owner, tabs, own_figs)
+        if not (sec.optional and s.empty):  # an optional section only where the run has its outputs
+            secs.append(s)
     heads = T.headline(run, tabs)
     has_head = any(h.get("raw_sr") or h["zero_out"] or h.get("primary") for h in heads)
     summary = next(s for s in secs if s.id == "summary")

@@ -202,6 +202,56 @@ class SubRun:
             return {}
         return {p.stem: _read_csv(p) for p in sorted(root.glob("*.csv"))}
 
+    # ------------------------------------------------------------------ failure monitors
+    def monitors(self) -> dict[str, dict]:
+        """{site: monitor.json} of the monitors ``eventsae monitor train`` wrote into this sub-run (their held-out
+        metrics, per probe: the SAE-code monitor, the raw-activation probe, App. L's success probe)."""
+        from eventsae.monitor.stage import MONITOR_FILE
+
+        root = self.layout.monitors
+        if not root.is_dir():
+            return {}
+        out = {}
+        for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+            meta = _read_json(self.layout.monitor(folder.name) / MONITOR_FILE)
+            if meta:
+                out[str(meta.get("site", folder.name))] = meta
+        return out
+
+    @cached_property
+    def served_monitor(self) -> dict | None:
+        """A served run's per-step failure scores (``eventsae serve --monitor``): ``steps`` (episode, t, score,
+        intervention_id, success of the logged episodes' scored steps), ``threshold`` and ``action`` (from the first
+        scored request of serve/requests.jsonl) and ``folder`` (the monitor served, from serve/config.json); None for a
+        run that was not served with a monitor."""
+        requests = self.layout.serve_requests
+        if not requests.exists() or not self.layout.episodes.exists():
+            return None
+        described = None
+        with open(requests, encoding="utf-8") as f:
+            for line in f:
+                row = json.loads(line)
+                mon = row.get("monitor") if row.get("kind") == "infer" else None
+                if isinstance(mon, dict) and mon.get("threshold") is not None:
+                    described = mon
+                    break
+        if described is None:
+            return None
+        from eventsae.rollouts import Rollouts
+
+        steps = Rollouts.open(self.root).steps()
+        if "monitor_score" not in steps.columns:
+            return None
+        scored = np.isfinite(steps["monitor_score"].to_numpy(np.float64))
+        if not scored.any():
+            return None
+        keep = [c for c in ("episode", "t", "monitor_score", "intervention_id", "success") if c in steps.columns]
+        table = pd.DataFrame(steps.loc[scored, keep]).rename(columns={"monitor_score": "score"}).reset_index(drop=True)
+        config = _read_json(self.layout.serve_config) or {}
+        return {"steps": table,
+                "threshold": float(described["threshold"]), "action": described.get("action"),
+                "folder": config.get("monitor")}
+
     def gallery(self) -> list[dict]:
         """Paired baseline / intervention rollouts saved by :mod:`eventsae.report.gallery`."""
         root = self.experiment_dir("gallery")

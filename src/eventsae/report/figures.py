@@ -274,6 +274,41 @@ def _panels(n: int, w: float = 3.6, h: float = 2.8):
     return fig, axes[0]
 
 
+MONITOR_EPISODES = 8  # served episodes drawn per panel at most (the first ones logged)
+LINE_COLORS = ["#4e79a7", "#f28e2b", "#59a14f", "#b07aa1", "#76b7b2", "#edc948", "#9c755f", "#bab0ac"]
+
+
+def monitor_scores_figure(run: RunData) -> ReportFigure | None:
+    """A served run's failure score over the steps of its logged episodes, with the monitor's threshold."""
+    items = [(sub, got) for sub in run.subruns if (got := sub.served_monitor) is not None]
+    if not items:
+        return None
+    fig, axes = _panels(len(items), w=4.4)
+    for ax, (sub, got) in zip(axes, items):
+        steps = got["steps"]
+        episodes = sorted(int(e) for e in steps["episode"].unique())
+        for k, e in enumerate(episodes[:MONITOR_EPISODES]):
+            g = steps[steps["episode"] == e].sort_values("t")
+            above = g["score"] > got["threshold"]
+            ok = "success" in g.columns and bool(g["success"].any())
+            color = LINE_COLORS[k % len(LINE_COLORS)]
+            ax.plot(g["t"], g["score"], lw=1, color=color, label=f"episode {e}" + (" (success)" if ok else ""))
+            ax.scatter(g["t"][above], g["score"][above], s=8, color=color, zorder=3)
+        ax.axhline(got["threshold"], color="#c0392b", ls="--", lw=1, label="threshold")
+        ax.set_xlabel("step t")
+        ax.set_ylabel("failure score (log-odds)")
+        shown = f"{min(len(episodes), MONITOR_EPISODES)} of {len(episodes)} episodes"
+        ax.set_title(f"{sub.label} · {shown}")
+        ax.grid(alpha=0.25)
+        ax.legend(frameon=False)
+    fig.tight_layout()
+    return _render(fig, "monitor-scores", "Failure monitor score over the served steps", "monitor",
+                   "The failure monitor's score (eventsae serve --monitor) at every executed step of the logged episodes "
+                   "(rollouts/, each step carrying its request's score), dots where it is above the threshold (dashed: "
+                   "the monitor fires; what it then does is --monitor-action: "
+                   + ", ".join(sorted({str(got.get("action")) for _, got in items})) + ").")
+
+
 def alpha_sweep_figure(run: RunData) -> ReportFigure | None:
     items = []
     for sub in run.subruns:
@@ -483,4 +518,5 @@ def gallery_notes(run: RunData) -> str:
 
 
 __all__ = ["ReportFigure", "paired_frames_figures", "gallery_notes", "heatmap_figure", "cluster_space_figure", "bundles_figure", "alpha_sweep_figure",
-           "topk_bars_figure", "hook_sites_figure", "paired_frames_figure", "delta_vs_size_figure", "ranking_color"]
+           "topk_bars_figure", "hook_sites_figure", "paired_frames_figure", "delta_vs_size_figure", "ranking_color",
+           "monitor_scores_figure"]

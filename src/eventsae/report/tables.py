@@ -70,6 +70,11 @@ HEADERS = {
     "max_abs_diff": "Max |Δ action|", "tolerance": "Tolerance", "output": "Compared", "parity_steps": "Steps",
     **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
     **ARM_PHASE_HEADERS,
+    "probe": "Probe", "calibrated_on": "Calibrated on", "auroc_step": "AUROC (steps)",
+    "auroc_episode": "AUROC (episodes)", "lead_steps_median": "Lead, median (steps)",
+    "lead_steps_mean": "Lead, mean (steps)", "detection_rate": "Failures detected (%)",
+    "false_alarm": "False alarms, measured (%)", "false_alarm_target": "False alarms, target (%)",
+    "threshold": "Threshold (log-odds)", "n_test_episodes": "Test episodes", "n_test_failed": "Failed",
 }
 # the pre-registered test stands alone, at its declared alpha; the calibration's p-values check the pipeline against
 # a planted circuit (its verdict reads the intervals), they are no finding about the policy
@@ -78,7 +83,7 @@ HOLM_EXCLUDED = {"p_primary", "p_plant", "p_decoy"}
 REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p_vs_baseline", "detectable_drop", "power",
                  "reverse_rate"]
 PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
-PERCENT_COLUMNS = {"overlap", "dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
+PERCENT_COLUMNS = {"detection_rate", "false_alarm", "false_alarm_target", "overlap", "dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
                    "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES),
                    *(c for c in ARM_PHASE_HEADERS if "_rate_" in c)}
 # the phase columns of the experiment tables (eventsae.experiments.tables.phase_columns), per phase its rate and mean step
@@ -519,6 +524,46 @@ def probes_table(run: RunData) -> ReportTable | None:
         "codes with shuffled labels (chance reference)."))
 
 
+# the probes ``eventsae monitor train`` fits (eventsae.monitor.probe.PROBES), as the monitor table names them
+MONITOR_PROBES = {"sae": "SAE codes (the monitor)", "raw": "raw activations",
+                  "app_l": "App. L success probe (episode means so far)"}
+MONITOR_METRICS = ("auroc_step", "auroc_episode", "lead_steps_median", "lead_steps_mean", "detection_rate")
+
+
+def monitor_table(run: RunData) -> ReportTable | None:
+    """The trained failure monitors' held-out numbers, as ``eventsae monitor train`` stored them in monitor.json: per
+    probe its AUROC, lead time, detection rate and measured false-alarm rate against the target."""
+    rows, missing = [], []
+    for sub in run.subruns:
+        monitors = sub.monitors()
+        if not monitors:
+            missing.append(sub.label)
+        for site, meta in monitors.items():
+            unit = str(meta.get("calibrate", "episode"))
+            probes = meta.get("probes") or {}
+            for name in [*[p for p in MONITOR_PROBES if p in probes], *[p for p in probes if p not in MONITOR_PROBES]]:
+                m = probes[name]
+                rows.append({"policy": sub.label, "site": site, "probe": MONITOR_PROBES.get(name, name),
+                             **{k: m.get(k) for k in MONITOR_METRICS}, "calibrated_on": unit,
+                             "false_alarm": m.get(f"false_alarm_{unit}"), "false_alarm_target": meta.get("false_alarm"),
+                             "threshold": m.get("threshold"), "n_test_episodes": m.get("n_test_episodes"),
+                             "n_test_failed": m.get("n_test_failed")})
+    if not rows:
+        return None
+    data = pd.DataFrame(rows)
+    for col in (*MONITOR_METRICS, "false_alarm", "false_alarm_target", "threshold"):
+        data[col] = np.asarray([np.nan if v is None else float(v) for v in data[col]], np.float64)
+    return ReportTable("monitor", "Failure monitor on held-out rollouts", data, missing=missing, caption=(
+        "Linear probes scoring impending failure at every step (every step of an episode that does not succeed counts "
+        "as failing), from RUN/monitor/SITE/monitor.json (eventsae monitor train): on the SAE codes (what eventsae "
+        "serve --monitor scores with), on the raw activations aggregated the same way, and App. L's success probe "
+        "(fitted on episode means, scored on the mean so far). Thresholds are split-conformal on the calibration "
+        "episodes' successful rollouts for the target false-alarm rate, counted per successful episode with an alarm "
+        "or per successful step (calibrated on); the measured rate is the same count on the test episodes. AUROC: "
+        "steps, or episodes by their highest score; lead: steps from the first alarm to the end of a failed episode; "
+        "failures detected: failed test episodes with an alarm."))
+
+
 def hook_sites_table(run: RunData) -> ReportTable | None:
     frames, missing = [], []
     for sub in run.subruns:
@@ -753,4 +798,5 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES"]
+__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
+           "monitor_table", "MONITOR_PROBES"]
