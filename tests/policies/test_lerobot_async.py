@@ -2,7 +2,8 @@
 --grpc-port`: its threads, its pickles, its gRPC stub, its action queue. Runs only where that package is importable
 (the LeRobot async environment, scripts/lerobot_async_env.sh; LeRobot 0.5+ replaced this client, so the LeRobot 0.7
 environment alone skips it). The robot is a stand-in (no hardware): LeRobot's client is given it in place of the one
-its config would build; everything else is LeRobot's code as released."""
+its config would build; everything else is LeRobot's code as released. The slow test serves a `lerobot:` policy (a tiny
+pi0) from the LeRobot 0.7 environment underneath, as a separate `eventsae serve` process (see below)."""
 
 from __future__ import annotations
 
