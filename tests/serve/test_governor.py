@@ -78,3 +78,16 @@ def test_action_limits_and_per_step_changes():
         ActionGovernor(GovernorConfig(max_delta=[0.1, 0.1, 0.1]), 4)
     with pytest.raises(ValueError, match="below its high"):
         ActionGovernor(GovernorConfig(action_low=1.0, action_high=0.5), 4)
+
+
+def test_the_served_action_width_is_the_policy_s_own_where_it_states_one():
+    """A LeRobot policy states its width (7 on LIBERO) on the adapter, not on its LeRobot config: the governor and the
+    log must be that wide, or its chunks would be refused or cut to Meta-World's 4."""
+    from types import SimpleNamespace
+
+    from eventsae.serve.protocol import observation_spec
+
+    assert observation_spec(SimpleNamespace(action_dim=7, config=SimpleNamespace(image_size=224))).action_dim == 7
+    assert observation_spec(SimpleNamespace(config=SimpleNamespace(action_dim=6))).action_dim == 6
+    assert observation_spec(SimpleNamespace(config=None)).action_dim == 4
+    assert observation_spec(SimpleNamespace(action_dim=True, config=None)).action_dim == 4  # not a width

@@ -234,11 +234,15 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
 
 
 def observation_spec(policy: Any) -> ObservationSpec:
-    """The served policy's observation needs (from its config, as the built-ins and checkpoints carry it)."""
+    """The served policy's observation needs (from its config, as the built-ins and checkpoints carry it). The
+    action width is the policy's own ``action_dim`` where it states one (the real-VLA adapters: a LeRobot policy's
+    chunks keep its width, 7 on LIBERO), else its config's, else 4 (Meta-World)."""
     cfg = getattr(policy, "config", None)
+    own = getattr(policy, "action_dim", None)
+    width = own if isinstance(own, int) and not isinstance(own, bool) else getattr(cfg, "action_dim", 4)
     return ObservationSpec(image_size=int(getattr(cfg, "image_size", 64)),
                            state_inputs=tuple(getattr(cfg, "state_inputs", ("proprio",))),
-                           action_dim=int(getattr(cfg, "action_dim", 4)))
+                           action_dim=int(width))
 
 
 def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], intervention_id: int,
