@@ -67,7 +67,15 @@ class RecordConfig(BaseModel):
     def _tasks_of_the_suite(cls, v: list[str] | None, info: ValidationInfo) -> list[str] | None:
         from eventsae.envs.worlds import suite_tasks as tasks_of
 
-        if v is None or info.data.get("suite") is None:  # a bad suite is reported by itself; none: see with_suite
+        if v is None or "suite" not in info.data:  # a bad suite is reported by itself
+            return v
+        if info.data["suite"] is None:  # settled later (with_suite); a task of no suite of the world is wrong already
+            from eventsae.envs.worlds import world_tasks
+
+            known = world_tasks(info.data.get("world", "metaworld"))
+            unknown = [t for t in v if t not in known]
+            if unknown:
+                raise ValueError(f"tasks {unknown} are not tasks of the {info.data.get('world', 'metaworld')} world")
             return v
         suite_tasks = tasks_of(info.data["suite"])
         unknown = [t for t in v if t not in suite_tasks]
@@ -86,7 +94,7 @@ class RecordConfig(BaseModel):
     def with_suite(self, policy) -> "RecordConfig":
         """This config with its suite settled: the given one, else the policy's own (:func:`policy_suite`; a policy
         made for another world's suite, or without one, gets the world's first suite); validated again."""
-        from eventsae.envs.worlds import suite_world, world_suites
+        from eventsae.envs.worlds import suite_tasks, suite_world, world_suites
         from eventsae.policies.resolve import policy_suite
 
         if self.suite is not None:
@@ -96,7 +104,12 @@ class RecordConfig(BaseModel):
             fits = bool(own) and suite_world(own) == self.world
         except ValueError:
             fits = False
-        return RecordConfig.model_validate({**self.model_dump(), "suite": own if fits else world_suites(self.world)[0]})
+        suite = own if fits else world_suites(self.world)[0]
+        unknown = [t for t in self.tasks or [] if t not in suite_tasks(suite)]
+        if unknown:
+            raise ValueError(f"tasks {unknown} are not in suite {suite!r}, the policy's own "
+                             f"({', '.join(suite_tasks(suite))}); name their suite with --suite")
+        return RecordConfig.model_validate({**self.model_dump(), "suite": suite})
 
     @field_validator("token_kinds")
     @classmethod

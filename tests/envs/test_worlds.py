@@ -58,5 +58,7 @@ def test_record_defaults_to_the_policy_s_own_suite():
     assert RecordConfig(suite="mt10").with_suite(token).suite == "mt10"
     assert RecordConfig(world="libero").with_suite(token).suite == "libero_spatial"  # phase is no libero suite
     assert RecordConfig().with_suite(SimpleNamespace()).suite == "default"  # an adapter without a suite
-    with pytest.raises(ValueError, match="not in suite 'phase'"):
+    with pytest.raises(ValueError, match="not in suite 'phase', the policy's own .*--suite"):
         RecordConfig(tasks=["reach-v3"]).with_suite(token)  # the tasks are checked once the suite is known
+    with pytest.raises(ValueError, match="not tasks of the metaworld world"):
+        RecordConfig(tasks=["no-such-task"])  # ... and a task of no suite at once
