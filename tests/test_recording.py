@@ -73,8 +73,10 @@ def test_rerun_skips_and_other_config_is_refused(tmp_path, flow_ckpt):
 def test_unknown_site_and_task_fail_before_any_rollout(tmp_path, flow_ckpt):
     with pytest.raises(SiteError, match="valid sites"):
         record(tmp_path / "run", _cfg(flow_ckpt, sites=["expert.blocks.9.hook_resid_post"]))
-    with pytest.raises(ValueError, match="not in suite"):
+    with pytest.raises(ValueError, match="not tasks of the metaworld world"):  # refused by the config itself
         record(tmp_path / "run2", _cfg(flow_ckpt, tasks=["fly-v3"]))
+    with pytest.raises(ValueError, match="not in suite 'default'"):  # a task of the world, not of the policy's suite
+        record(tmp_path / "run2", _cfg(flow_ckpt, tasks=["basketball-v3"]))
     assert not (tmp_path / "run" / "rollouts").exists()
 
 
