@@ -412,3 +412,18 @@ def test_a_copied_run_keeps_its_trial_database_and_a_changed_sae_is_refused(tmp_
     (copy / "sae" / SITE / "sae.safetensors").write_bytes(b"retrained")
     with pytest.raises(RunDirError, match="keys differ: saes"):
         TrialDB.open(db_path(copy), toy_engine(n_seeds=2).model_copy(update={"saes": {SITE: sae_identity(copy, SITE)}}))
+
+
+def test_an_engine_max_steps_beyond_the_envs_horizon_stops_at_the_horizon(tmp_path):
+    """A study's max_steps above a task's own horizon (pick-place's 58 under 60) caps, as record's does; the env
+    refuses a step past its horizon, so running the engine's count would fail the group."""
+    import functools
+
+    from eventsae.experiments.toy import make_toy_env
+
+    f = factories()
+    f["env_factory"] = functools.partial(make_toy_env, max_steps=5, speed=0.0)  # never reaches: every trial runs out
+    run_trials(db_path(tmp_path), toy_engine(n_seeds=4, batch_size=4, max_steps=40), [_zero(3)], progress=False, **f)
+    with TrialDB.open(db_path(tmp_path)) as db:
+        df = db.trials()
+    assert len(df) == 8 and not df["success"].any() and (df["steps"] == 5).all()

@@ -106,6 +106,8 @@ class ToyEnv:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.n, 4) or not np.all(np.isfinite(a)):
             raise ValueError(f"ToyEnv.step: actions must be finite [{self.n}, 4], got {a.shape}")
+        if self.t >= self.max_steps:  # as the real worlds' envs do
+            raise RuntimeError(f"{self.task}: episode is over (t = {self.t} = max_steps); call reset")
         run = np.ones(self.n, bool) if active is None else np.asarray(active, bool)
         if self.step_delay:
             time.sleep(self.step_delay)

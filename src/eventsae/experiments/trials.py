@@ -115,7 +115,7 @@ class EngineConfig(BaseModel):
     tasks: list[str]
     seeds: list[int] = Field(description="episode seeds, shared by every task and condition")
     variations: list[int] | None = Field(default=None, description="variation of each seed (default: 0 for all)")
-    max_steps: int | None = Field(default=None, gt=0, description="steps per episode (default: the env's max_steps)")
+    max_steps: int | None = Field(default=None, gt=0, description="cap on steps per episode (default and at most: the env's max_steps)")
     batch_size: int = Field(default=16, gt=0)
     group_rows: int | None = Field(default=None, gt=0, description=(
         "env rows stepped together: batches of one task (several conditions) share one vectorised env and one "

@@ -251,7 +251,9 @@ class TrialWorker:
         pipelined = self.pipeline and subset_policy and n >= 2
         parts = self._parts(task, n, pipelined)
         subset_env = self._takes(parts[0].env.step, "active")
-        max_steps = self.engine.max_steps or int(parts[0].env.max_steps)
+        # the engine's max_steps caps the env's horizon (a task's own, e.g. 58 for pick-place), as record's does
+        env_steps = int(parts[0].env.max_steps)
+        max_steps = min(self.engine.max_steps, env_steps) if self.engine.max_steps else env_steps
         resets = []
         for p in parts:
             pad = int(p.env.n) - p.n

@@ -69,7 +69,7 @@ def _rollout(env, policy, intervention, site, seed: int, variation: int, max_ste
         policy.reset(1, seeds=[seed])
     except TypeError:
         policy.reset(1)
-    limit = max_steps or int(env.max_steps)
+    limit = min(max_steps, int(env.max_steps)) if max_steps else int(env.max_steps)  # a cap, as the engine's
     frames = [np.asarray(obs.image[0]).copy()]
     success = bool(np.asarray(obs.success)[0])
     ctx = patch(policy, site, intervention) if intervention is not None else contextlib.nullcontext()
