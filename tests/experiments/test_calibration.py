@@ -234,3 +234,72 @@ def test_the_calibration_tables_carry_each_arms_phase_outcomes():
     per_task = tables_calibration(DB(), plan)["calibration_per_task"].set_index("arm")  # pyright: ignore[reportArgumentType]
     assert per_task.loc["plant", "grasped_rate_arm"] == 0 and per_task.loc["plant", "grasped_rate_baseline"] == 1
     assert per_task.loc["decoy", "grasped_rate_arm"] == 1 and per_task.loc["decoy", "grasped_step_arm"] == 5
+
+
+class _Dictionary:
+    """An SAE stand-in: only its decoder rows W_dec [m, d]."""
+
+    def __init__(self, rows):
+        import torch
+
+        self.W_dec = torch.as_tensor(np.asarray(rows, np.float32))
+
+
+def _tiled(d=16):
+    """A plant u = e_0 tiled by rows 1, 2, 3 (0.6 u + 0.8 r_i, the r_i at 120 degrees in the e_1, e_2 plane, so the three
+    sum to 1.8 u), a dead row 4 along u, a natural row 5 at cos 0.2, a row 6 at cos -0.7 and a row 0 orthogonal to u."""
+    u = np.eye(d)[0]
+    rows = [np.eye(d)[5]]
+    for a in (0, 2 * np.pi / 3, 4 * np.pi / 3):
+        rows.append(0.6 * u + 0.8 * (np.cos(a) * np.eye(d)[1] + np.sin(a) * np.eye(d)[2]))
+    rows.append(u)  # dead
+    rows.append(0.2 * u + np.sqrt(1 - 0.04) * np.eye(d)[3])
+    rows[2] = rows[2] * 3.0  # a row's norm does not change its |cos|
+    rows[3] = 0.59 * u + np.sqrt(1 - 0.59**2) * (np.cos(4 * np.pi / 3) * np.eye(d)[1] + np.sin(4 * np.pi / 3) * np.eye(d)[2])
+    rows.append(-0.7 * u + np.sqrt(1 - 0.49) * np.eye(d)[4])  # subtracts u: not a feature of its presence
+    alive = np.array([1, 1, 1, 1, 0, 1, 1], bool)
+    return _Dictionary(rows), u, alive
+
+
+def test_the_saes_features_for_a_tiled_direction_are_its_alive_rows_above_the_threshold_best_first():
+    import torch
+
+    from eventsae.policies.planted import matching_feature, matching_features, span_cos
+
+    sae, u, alive = _tiled()
+    direction = torch.tensor(u, dtype=torch.float32)
+    got = matching_features(sae, direction, alive, 0.4)
+    assert [f for f, _ in got] == [1, 2, 3] and [round(c, 2) for _, c in got] == [0.6, 0.6, 0.59]
+    assert matching_feature(sae, direction) == (4, pytest.approx(1.0))  # the best row is dead: not a feature
+    assert [f for f, _ in matching_features(sae, direction, alive, 0.15)] == [1, 2, 3, 5]
+    assert span_cos(sae, [1, 2, 3], direction) == pytest.approx(1.0, abs=1e-6)  # together they hold all of u
+    assert span_cos(sae, [1], direction) == pytest.approx(0.6, abs=1e-6) and span_cos(sae, [], direction) == 0.0
+
+
+def test_a_tiled_plant_is_ranked_by_its_best_member_and_zeroed_as_one_set():
+    from eventsae.experiments.defs.calibration import CalibrationConfig, plan_calibration
+    from eventsae.experiments.toy import toy_engine
+
+    #                 f0   f1   f2   f3   f4   f5   f6   f7
+    R_event = [3.0, 0.9, 2.0, 0.1, 0.2, 2.5, 0.0, 0.3]
+    R_task = [9.0, 0.5, 0.6, 0.4, 5.0, 8.0, 7.0, 3.0]
+    rk = _rankings(R_event, R_task, [1] * 8)
+    found = {"plant_feature": 1, "plant_cos": 0.6, "plant_features": [1, 2, 3], "plant_span_cos": 0.99,
+             "decoy_feature": 4, "decoy_cos": 0.98}
+    plan = plan_calibration(CalibrationConfig(site="s", k=3), toy_engine(), rk, found)
+    plant = [it for it in plan.layout if it["arm"] == "plant"]
+    assert len(plant) == 1 and plant[0]["features"] == [1, 2, 3]  # one condition zeroes the whole set
+    cond = next(c for c in plan.requests if c.id == plant[0]["condition"])
+    assert tuple(cond.features) == (1, 2, 3) and cond.alpha == 0.0
+    # the set's ranks are its best member's: f2 is 3rd event-aligned (after f0, f5) and 6th task-mean
+    assert plan.meta["plant_ranks"]["rank_event_aligned"] == 3 and plan.meta["plant_ranks"]["rank_task_mean"] == 6
+    assert plan.meta["decoy_features"] == [4]  # no set given: the best match alone
+    row = _row(meta={**_meta(), **{k: plan.meta[k] for k in ("plant_features", "plant_span_cos", "plant_ranks")}})
+    assert row["verdict"] == "pass" and row["plant_features"] == "1 2 3" and row["plant_span_cos"] == 0.99
+    assert "with features 2 3 (span |cos| 0.99)" in criteria(row)[0]["measured"]
+    # a member in the task-mean top-K fails the magnitude criterion even when the best match is not there
+    heavy = plan_calibration(CalibrationConfig(site="s", k=3), toy_engine(), rk, {**found, "plant_features": [1, 2, 7]})
+    row = _row(meta={**_meta(), "plant_features": [1, 2, 7], "plant_ranks": heavy.meta["plant_ranks"]})
+    assert heavy.meta["plant_ranks"]["rank_task_mean"] == 5 and row["verdict"] == "pass"  # f7 is 5th: out of a top-3
+    row = _row(meta={**_meta(k=5), "plant_features": [1, 2, 7], "plant_ranks": heavy.meta["plant_ranks"]})
+    assert row["verdict"] == "fail: plant_not_task_mean_topk"

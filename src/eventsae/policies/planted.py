@@ -683,7 +683,31 @@ def matching_feature(sae, direction: torch.Tensor) -> tuple[int, float]:
     return i, float(cos[i])
 
 
+def matching_features(sae, direction: torch.Tensor, alive: np.ndarray, min_cos: float) -> list[tuple[int, float]]:
+    """[(index, cos)] of every alive SAE decoder row with cos >= ``min_cos`` to ``direction`` [d] (signed: rows that
+    add the direction, as a feature marking the plant's presence does), best first.
+
+    An SAE can tile one large direction with several features that fire together, each a part of it plus a
+    component the others cancel (the plant at amplitude 1 on the flow VLA's standard-profile recording: three
+    features of cos 0.48-0.63 on SAE seed 0, two on seed 1); these are the SAE's features for the direction."""
+    rows = sae.W_dec.detach().float()
+    cos = ((rows @ direction.float()) / rows.norm(dim=1).clamp_min(1e-12) / direction.float().norm()).numpy()
+    keep = np.flatnonzero(np.asarray(alive, bool) & (cos >= min_cos))
+    return [(int(i), float(cos[i])) for i in keep[np.argsort(-cos[keep], kind="stable")]]
+
+
+def span_cos(sae, features: Sequence[int], direction: torch.Tensor) -> float:
+    """|cos| between ``direction`` [d] and its projection on the span of the decoder rows ``features`` (1: the rows
+    together hold all of it; 0 for no rows)."""
+    if not len(features):
+        return 0.0
+    rows = sae.W_dec.detach().double()[list(features)]  # [n, d]
+    q, _ = torch.linalg.qr(rows.T)
+    d = direction.double() / direction.double().norm()
+    return float((q.T @ d).norm())
+
+
 __all__ = ["PlantConfig", "PlantedFlowVLA", "PlantedFlowVLAConfig", "PlantReader", "PlantSite", "calibration_observations",
-           "decoy_level", "load", "removal_check", "CONDITIONS", "matching_feature", "open_planted", "oracle_sae", "PLANT_FEATURE", "DECOY_FEATURE", "parse_target", "phase_indicator", "plant_directions", "quiet_directions",
+           "decoy_level", "load", "removal_check", "CONDITIONS", "matching_feature", "matching_features", "span_cos", "open_planted", "oracle_sae", "PLANT_FEATURE", "DECOY_FEATURE", "parse_target", "phase_indicator", "plant_directions", "quiet_directions",
            "plant_spec"]
 

@@ -61,6 +61,7 @@ HEADERS = {
     "overlap": "Top-K overlap",
     "agreement": "Split-half top-K agreement", "agreement_sd": "SD over splits", "n_splits": "Splits", "k": "K",
     "policy_spec": "Policy spec", "site_gate": "Hooked SR gate at the site", "plant_feature": "Plant feature", "plant_cos": "Plant |cos|",
+    "plant_features": "Plant's features", "plant_span_cos": "Plant |cos| with their span", "decoy_features": "Decoy's features",
     "plant_rank_event_aligned": "Plant rank, event-aligned", "plant_rank_task_mean": "Plant rank, task-mean",
     "decoy_feature": "Decoy feature", "decoy_cos": "Decoy |cos|", "decoy_rank_task_mean": "Decoy rank, task-mean",
     "delta_sr_plant": "ΔSR plant zeroed (pp)", "p_plant": "p plant", "delta_sr_decoy": "ΔSR decoy zeroed (pp)",
@@ -684,8 +685,8 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
 
 
 CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "site_gate", "K", "n", "baseline_sr", "plant_feature", "plant_cos",
-                       "plant_rank_event_aligned", "plant_rank_task_mean", "decoy_feature", "decoy_cos",
-                       "decoy_rank_task_mean", "delta_sr_plant", "delta_sr_plant_lo", "delta_sr_plant_hi", "p_plant",
+                       "plant_features", "plant_span_cos", "plant_rank_event_aligned", "plant_rank_task_mean", "decoy_feature", "decoy_cos",
+                       "decoy_features", "decoy_rank_task_mean", "delta_sr_plant", "delta_sr_plant_lo", "delta_sr_plant_hi", "p_plant",
                        "delta_sr_decoy", "delta_sr_decoy_lo", "delta_sr_decoy_hi", "p_decoy", "delta_sr_event_aligned",
                        "delta_sr_event_aligned_lo", "delta_sr_event_aligned_hi", "delta_sr_task_mean",
                        "delta_sr_task_mean_lo", "delta_sr_task_mean_hi", "verdict"]
@@ -693,10 +694,13 @@ CALIBRATION_CAPTION = (
     "The study checked against a known circuit (eventsae.policies.planted): a planted policy carries a plant, a "
     "direction at its site active only in the grasp window and read downstream (removing it breaks the grasp), and an "
     "inert high-mass decoy that nothing reads. The plant and decoy features are the run's SAE decoder rows closest to "
-    "the planted directions (|cos|); their ranks are 1-based among the alive features. Each ΔSR is a closed-loop "
+    "the planted directions (|cos|); an SAE can tile one large direction with several features that fire together, so the "
+    "plant's features are every alive decoder row with cos at least 0.4 to it (with the |cos| of the plant with their "
+    "span): their rank is the best member's, 1-based among the alive features, and their zero-out zeroes them all at "
+    "once; the decoy is its best match alone. Each ΔSR is a closed-loop "
     "zero-out on the baseline's own episode seeds (paired 95% interval; the top-K rows: the ranking's K-feature mean), "
     "pooled over the trial tasks; they run whatever the Hooked SR gate said at the site (shown), since the edits "
-    "are residual-preserving: the SAE's reconstruction error, which the gate measures, is not part of them. PASS means all five criteria hold: both features found (alive, |cos| at least the "
+    "are residual-preserving: the SAE's reconstruction error, which the gate measures, is not part of them. PASS means all five criteria hold: both features found (alive, best |cos| at least the "
     "threshold), the plant in the event-aligned top-K, the plant not in the task-mean top-K, the plant's zero-out "
     "lowering SR (interval below 0) and the decoy's inert (interval containing 0): the pipeline then recovers an "
     "event-locked causal feature that a magnitude ranking misses and does not mistake mass for cause. FAIL names the "

@@ -3,11 +3,15 @@
 It runs on a planted policy (:mod:`eventsae.policies.planted`: ``--policy planted:flow-vla``, or a saved checkpoint
 of kind ``planted-flow``; in the study every other policy records that it was not run, and why), which carries a plant u (active only in the grasp window, read downstream, so removing
 it breaks the grasp) and an inert high-mass decoy v at one site. In the run's SAE at that site it finds the
-decoder rows closest to u and v (:func:`eventsae.policies.planted.matching_feature`, with their cosines), reads
-their ranks in every ranking of ``rankings/<site>/`` (1-based over the alive features, ties by lower index as
-:func:`eventsae.ranking.stability.top_k` orders them; random-alive: the position in its draw, else none) and zeroes
-each of them in closed loop on the study's trial engine, on the baseline's own episode seeds (paired; the
-conditions are the zero-out experiment's single-feature edits, so trials either already ran are reused). Beside
+decoder rows closest to u and v (:func:`eventsae.policies.planted.matching_feature`, with their cosines) and the
+SAE's features for the plant: every alive decoder row with cos >= ``member_cos`` (default 0.4;
+:func:`~eventsae.policies.planted.matching_features`). An SAE can tile one large direction with several features that
+fire together, each holding part of it (the plant on the standard profile's recordings: 1 to 4 such features, the
+best at cos 0.59-0.88), so the plant is read as that set: its rank in every ranking of
+``rankings/<site>/`` is its best member's (1-based over the alive features, ties by lower index as
+:func:`eventsae.ranking.stability.top_k` orders them; random-alive: the position in its draw, else none), and its
+zero-out zeroes every member at once, in closed loop on the study's trial engine, on the baseline's own episode seeds
+(paired; a one-member set is the zero-out experiment's single-feature edit, so trials already run are reused). Beside
 them it gives the zero-out of the event-aligned and task-mean top-K themselves (the zero-out experiment's trials),
 since a magnitude ranking's ΔSR at this site is large too.
 
@@ -20,10 +24,10 @@ The check passes when every criterion of :data:`CRITERIA` holds:
 
 =========================  ===============================================================================
 features_found             the decoder rows matching u and v are alive and have |cos| >= ``min_cos`` (the SAE learned them)
-plant_event_aligned_topk   the plant feature is in the event-aligned top-K
-plant_not_task_mean_topk   the plant feature is not in the task-mean top-K
-plant_lowers_sr            its zero-out's ΔSR has a paired 95% interval wholly below 0
-decoy_inert                the decoy's zero-out's ΔSR interval contains 0
+plant_event_aligned_topk   one of the plant's features is in the event-aligned top-K
+plant_not_task_mean_topk   none of the plant's features is in the task-mean top-K
+plant_lowers_sr            the zero-out of the plant's features has a paired 95% ΔSR interval wholly below 0
+decoy_inert                the decoy feature's zero-out has a ΔSR interval that contains 0
 =========================  ===============================================================================
 
 With the plant made phase-independent (``planted:flow-vla?phase=always``) its removal breaks the grasp as much, but
@@ -65,16 +69,16 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import BASELINE, EngineConfig
+from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking import RANKINGS, ranking_def
 from eventsae.ranking.scoring import RankingResult
 
 CRITERIA = {
     "features_found": "the SAE's decoder rows closest to the plant and the decoy are alive and have |cos| >= {min_cos:g}",
-    "plant_event_aligned_topk": "the plant feature is in the event-aligned top-{k}",
-    "plant_not_task_mean_topk": "the plant feature is not in the task-mean top-{k}",
-    "plant_lowers_sr": "the plant's zero-out lowers SR: its paired 95% ΔSR interval lies below 0",
-    "decoy_inert": "the decoy's zero-out is inert: its paired 95% ΔSR interval contains 0",
+    "plant_event_aligned_topk": "one of the plant's features is in the event-aligned top-{k}",
+    "plant_not_task_mean_topk": "none of the plant's features is in the task-mean top-{k}",
+    "plant_lowers_sr": "the zero-out of the plant's features lowers SR: its paired 95% ΔSR interval lies below 0",
+    "decoy_inert": "the decoy feature's zero-out is inert: its paired 95% ΔSR interval contains 0",
 }
 ARMS = ("plant", "decoy", "event_aligned", "task_mean")  # the zero-outs: the two features, then the two top-Ks
 
@@ -85,6 +89,9 @@ class CalibrationConfig(BaseModel):
     k: int | None = Field(default=None, gt=0, description="top-K of the rank criteria (default: the rankings' K)")
     min_cos: float = Field(default=0.5, gt=0, le=1, description=(
         "least |cos| between the plant (decoy) direction and its matching decoder row for the SAE to have learned it"))
+    member_cos: float = Field(default=0.4, gt=0, le=1, description=(
+        "least cos between the plant direction and an alive decoder row for the row to be one of the plant's "
+        "features (ranked by the best, zeroed together)"))
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the top-K mean intervals and the p-values")
 
@@ -128,23 +135,46 @@ def feature_ranks(rk: RankingResult, f: int) -> dict[str, float]:
     return out
 
 
+def set_ranks(rk: RankingResult, features: list[int]) -> dict[str, float]:
+    """``rank_<ranking>`` of a set of features: its best member's (:func:`feature_ranks`; NaN when none ranks)."""
+    per = [feature_ranks(rk, f) for f in features]
+    out = {}
+    for name in RANKINGS:
+        got = [r[f"rank_{name}"] for r in per if np.isfinite(r[f"rank_{name}"])]
+        out[f"rank_{name}"] = float(min(got)) if got else np.nan
+    return out
+
+
+def members(found: dict, who: str) -> list[int]:
+    """The features of ``who`` (plant / decoy) in ``found``: its ``<who>_features`` when given, else its best match."""
+    return [int(f) for f in found.get(f"{who}_features") or [found[f"{who}_feature"]]]
+
+
 def plan_calibration(cfg: CalibrationConfig, engine: EngineConfig, rankings: RankingResult, found: dict) -> ExperimentPlan:
-    """The zero-outs of the plant and decoy features (``found``: plant/decoy feature and cos) and of the event-aligned
-    and task-mean top-K, with the ranks of the two features in the plan's meta."""
+    """The zero-outs of the plant's and the decoy's features (``found``: ``<who>_feature`` and ``<who>_cos``, the best
+    match, and ``<who>_features``, the SAE's features for it, default the best match alone; each set zeroed at once)
+    and of the event-aligned and task-mean top-K, with each set's ranks (its best member's) in the plan's meta."""
     k = cfg.k or rankings.k
     ranked = top_ranked(rankings, ["event_aligned", "task_mean"], k)
     reqs, layout = [], []
     for arm in ARMS:
-        feats = [found[f"{arm}_feature"]] if arm in ("plant", "decoy") else ranked[arm]
-        for f in feats:
+        if arm in ("plant", "decoy"):
+            feats = members(found, arm)
+            c = Condition(kind="latent_edit", site=cfg.site, features=tuple(feats), alpha=0.0, token_kind=cfg.token_kind)
+            reqs.append(c)
+            layout.append({"arm": arm, "feature": int(found[f"{arm}_feature"]), "features": feats, "condition": c.id})
+            continue
+        for f in ranked[arm]:
             c = zero_condition(cfg.site, f, cfg.token_kind)
             reqs.append(c)
             layout.append({"arm": arm, "feature": int(f), "condition": c.id})
-    meta: dict[str, Any] = {"site": cfg.site, "k": k, "min_cos": cfg.min_cos, "policy": engine.policy,
-                            "top_k": {n: [int(f) for f in v] for n, v in ranked.items()}}
+    meta: dict[str, Any] = {"site": cfg.site, "k": k, "min_cos": cfg.min_cos, "member_cos": cfg.member_cos,
+                            "policy": engine.policy, "top_k": {n: [int(f) for f in v] for n, v in ranked.items()}}
     for who in ("plant", "decoy"):
         meta[f"{who}_feature"], meta[f"{who}_cos"] = int(found[f"{who}_feature"]), float(found[f"{who}_cos"])
-        meta[f"{who}_ranks"] = feature_ranks(rankings, int(found[f"{who}_feature"]))
+        meta[f"{who}_features"] = members(found, who)
+        meta[f"{who}_span_cos"] = float(found.get(f"{who}_span_cos", found[f"{who}_cos"]))
+        meta[f"{who}_ranks"] = set_ranks(rankings, meta[f"{who}_features"])
     return ExperimentPlan("calibration", reqs, layout, meta)
 
 
@@ -169,7 +199,7 @@ def criteria(row: dict) -> list[dict]:
         "features_found": (min(float(row["plant_cos"]), float(row["decoy_cos"])) >= min_cos
                            and all(alive(w) for w in ("plant", "decoy")),
                            "; ".join(f"{w} feature {int(row[f'{w}_feature'])} |cos| {float(row[f'{w}_cos']):.2f}"
-                                     + ("" if alive(w) else " (dead)") for w in ("plant", "decoy"))),
+                                     + ("" if alive(w) else " (dead)") + _others(row, w) for w in ("plant", "decoy"))),
         "plant_event_aligned_topk": (bool(np.isfinite(ea) and ea <= k), place(ea)),
         "plant_not_task_mean_topk": (not (np.isfinite(tm) and tm <= k), place(tm)),
         "plant_lowers_sr": (float(row["delta_sr_plant_hi"]) < 0, interval("plant")),
@@ -181,6 +211,14 @@ def criteria(row: dict) -> list[dict]:
     out.append({"criterion": "overall", "requirement": "every criterion above",
                 "measured": "all passed" if not failed else "failed: " + ", ".join(failed), "passed": not failed})
     return out
+
+
+def _others(row: dict, who: str) -> str:
+    """", with features a b (span |cos| x)" when ``who``'s set has more than its best match."""
+    feats = str(row.get(f"{who}_features", "")).split()
+    if len(feats) < 2:
+        return ""
+    return f", with features {' '.join(feats[1:])} (span |cos| {float(row[f'{who}_span_cos']):.2f})"
 
 
 def verdict(row: dict) -> str:
@@ -207,6 +245,9 @@ def calibration_row(meta: dict, arms: dict[str, dict], n: int, baseline_sr: floa
                            "min_cos": float(meta["min_cos"]), "n": int(n), "baseline_sr": float(baseline_sr)}
     for who in ("plant", "decoy"):
         row[f"{who}_feature"], row[f"{who}_cos"] = int(meta[f"{who}_feature"]), float(meta[f"{who}_cos"])
+        feats = meta.get(f"{who}_features") or [meta[f"{who}_feature"]]
+        row[f"{who}_features"] = " ".join(str(int(f)) for f in feats)
+        row[f"{who}_span_cos"] = float(meta.get(f"{who}_span_cos", meta[f"{who}_cos"]))
         for name in RANKINGS:
             row[f"{who}_rank_{name}"] = float(meta[f"{who}_ranks"].get(f"rank_{name}", np.nan))
     for arm in ARMS:
@@ -249,10 +290,12 @@ def tables_calibration(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict
             "calibration_per_task": pd.DataFrame(per_task)}
 
 
-def _found(run: Path, site: str, policy_spec: str) -> dict:
-    """The plant and decoy features of the run's SAE at ``site`` (matching_feature of the planted directions)."""
+def _found(run: Path, site: str, policy_spec: str, alive: np.ndarray, member_cos: float) -> dict:
+    """The plant and decoy features of the run's SAE at ``site``: the best match of each planted direction
+    (matching_feature), the SAE's features for it (the alive rows with |cos| >= ``member_cos``, the best match first
+    when alive) and the |cos| of the direction with their span."""
     from eventsae.experiments.context import load_site_sae
-    from eventsae.policies.planted import PlantedFlowVLA, matching_feature
+    from eventsae.policies.planted import PlantedFlowVLA, matching_feature, matching_features, span_cos
     from eventsae.policies.resolve import open_policy
 
     policy = open_policy(policy_spec)
@@ -261,14 +304,21 @@ def _found(run: Path, site: str, policy_spec: str) -> dict:
     if site != policy.plant_site:
         raise ExperimentError(f"the calibration runs at the plant's site {policy.plant_site}, not at {site}")
     sae = load_site_sae(str(run), site)
-    out = {}
-    for who, direction in (("plant", policy.plant_direction), ("decoy", policy.decoy_direction)):
-        out[f"{who}_feature"], out[f"{who}_cos"] = matching_feature(sae, direction)
+    matched = matching_features(sae, policy.plant_direction, alive, member_cos)
+    best, cos = matched[0] if matched else matching_feature(sae, policy.plant_direction)  # none: the best row, maybe dead
+    feats = [f for f, _ in matched] or [best]
+    out = {"plant_feature": best, "plant_cos": cos, "plant_features": feats,
+           "plant_span_cos": span_cos(sae, feats, policy.plant_direction)}
+    # the decoy: its best match alone. Its level moves both ways about its mean, so the SAE learns it as a +v and a -v
+    # feature, and rows at |cos| 0.4-0.6 to v can be the policy's own event features (on the retrained flow VLA's
+    # standard recording, its event-aligned first at cos -0.48): zeroing those is not an edit of the decoy.
+    out["decoy_feature"], out["decoy_cos"] = matching_feature(sae, policy.decoy_direction)
     return out
 
 
 def _plan(run: Path, cfg: CalibrationConfig, engine: EngineConfig) -> ExperimentPlan:
-    plan = plan_calibration(cfg, engine, site_rankings(run, cfg.site), _found(run, cfg.site, engine.policy))
+    rk = site_rankings(run, cfg.site)
+    plan = plan_calibration(cfg, engine, rk, _found(run, cfg.site, engine.policy, np.asarray(rk.alive, bool), cfg.member_cos))
     plan.meta["site_gate"] = site_gate(run, cfg.site)
     return plan
 
@@ -282,7 +332,7 @@ def summary(row) -> str:
     def rank(x):
         return "dead" if not np.isfinite(x) else str(int(x))
 
-    return (f"plant f{int(row['plant_feature'])} (cos {row['plant_cos']:.2f}) event-aligned rank "
+    return (f"plant f{row.get('plant_features', row['plant_feature'])} (best cos {row['plant_cos']:.2f}) event-aligned rank "
             f"{rank(row['plant_rank_event_aligned'])}, task-mean rank {rank(row['plant_rank_task_mean'])} (K "
             f"{int(row['K'])}), ΔSR {pp('plant')}; decoy f{int(row['decoy_feature'])} (cos {row['decoy_cos']:.2f}) "
             f"ΔSR {pp('decoy')}: {row['verdict']}")
