@@ -14,6 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+# Classes with LeRobot's names, module and fields, so that pickle writes what LeRobot's client writes (where LeRobot
+# is installed, its own classes are pickled instead by the LeRobot-environment test).
+from lerobot_helpers import HELPERS, RemotePolicyConfig, TimedObservation
+
 from eventsae.serve.pickles import (
     MAX_DEPTH,
     PickleRefused,
@@ -24,31 +28,6 @@ from eventsae.serve.pickles import (
     load_timed_observation,
     restricted_loads,
 )
-
-HELPERS = "lerobot.async_inference.helpers"
-
-
-# Classes with LeRobot's names, module and fields, so that pickle writes what LeRobot's client writes (where LeRobot
-# is installed, its own classes are pickled instead by the LeRobot-environment test).
-@dataclass
-class TimedObservation:
-    timestamp: float
-    timestep: int
-    observation: dict
-    must_go: bool = False
-
-
-@dataclass
-class RemotePolicyConfig:
-    policy_type: str
-    pretrained_name_or_path: str
-    lerobot_features: dict
-    actions_per_chunk: int
-    device: str = "cpu"
-    rename_map: dict | None = None
-
-
-TimedObservation.__module__ = RemotePolicyConfig.__module__ = HELPERS
 
 
 @pytest.fixture
