@@ -380,9 +380,8 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     """Engine config, factories and executor from the shared options ``o`` (world, policy, tasks, episodes, ...)."""
     from eventsae.cli.options import build
     from eventsae.config import ParitySettings
-    from eventsae.devices import open_policy_on
-    from eventsae.envs.worlds import env_identity, get_world, spec_protocol, suite_tasks, world_env_factory
-    from eventsae.experiments.context import evaluation_variations, load_site_sae, recorded_config, sae_identity
+    from eventsae.envs.worlds import env_identity, get_world, suite_tasks
+    from eventsae.experiments.context import recorded_config, recorded_trials
     from eventsae.experiments.executors import LocalExecutor, RayExecutor
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.trials import EngineConfig, group_rows_for
@@ -404,14 +403,9 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
                                      f"(pass --world {recorded_world})", param_hint=["--world"])
         pol = o["policy"] or rec.get("policy") or "token-vla"
         size = o["image_size"] or int(rec.get("image_size", 64))
-        protocol = spec_protocol(pol, o["world"])  # a real VLA's, from its folder: stated and checked here
-        facts = {"env_factory": world_env_factory(o["world"], image_size=size, protocol=protocol),
-                 "policy_factory": functools.partial(open_policy_on, pol, o.get("device")),
-                 "sae_factory": functools.partial(load_site_sae, str(run))}
-        env_id, policy_id = env_identity(o["world"], size), str(pol)
+        got = recorded_trials(run, pol, sites, seeds, world=o["world"], image_size=size, device=o.get("device"))
+        facts, env_id, policy_id, saes, variations = (got[k] for k in ("factories", "env", "policy", "saes", "variations"))
         task_list = _csv_list(o["tasks"]) or rec.get("tasks") or suite_tasks(rec.get("suite", "default"))
-        saes = {s: sae_identity(run, s) for s in sites}
-        variations = evaluation_variations(seeds)
     engine = build(EngineConfig, {"env": env_id, "policy": policy_id, "saes": saes, "tasks": list(task_list),
                                   "seeds": seeds, "variations": variations, "max_steps": o["max_steps"],
                                   "batch_size": o["batch_size"],

@@ -72,6 +72,25 @@ def evaluation_variations(seeds) -> list[int]:
     return [int(EVAL_VARIATIONS[(EVALUATE_VARIATION_OFFSET + s) % len(EVAL_VARIATIONS)]) for s in seeds]
 
 
+def recorded_trials(run: Path, policy: str, sites, seeds, *, world: str = "metaworld", image_size: int = 64,
+                    device: str | None = None) -> dict:
+    """What the trials of a recorded (sub-)run need besides the episode counts: ``factories`` (env, policy and SAE
+    factories: the world's envs at ``image_size`` under ``policy``'s evaluation protocol, the policy opened on
+    ``device``, the run's SAEs) and the engine identities ``env``, ``policy``, ``saes`` (one per site) and
+    ``variations`` (the held-out variation of each seed). One recipe for ``eventsae evaluate`` and the study."""
+    import functools
+
+    from eventsae.devices import open_policy_on
+    from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
+
+    protocol = spec_protocol(policy, world)  # a real VLA's, from its folder: stated and checked here
+    return {"factories": {"env_factory": world_env_factory(world, image_size=image_size, protocol=protocol),
+                          "policy_factory": functools.partial(open_policy_on, policy, device),
+                          "sae_factory": functools.partial(load_site_sae, str(run))},
+            "env": env_identity(world, image_size), "policy": str(policy),
+            "saes": {s: sae_identity(Path(run), s) for s in sites}, "variations": evaluation_variations(seeds)}
+
+
 def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: bool = True, device: str | None = None):
     """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read). ``dtype``: of codes
     computed now (default: that of the codes there, else float32); ``device``: where the SAE encodes them."""

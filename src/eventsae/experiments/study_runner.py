@@ -7,7 +7,6 @@ once the fidelity experiment ran (:func:`choose_site`, ``experiments/site_choice
 
 from __future__ import annotations
 
-import functools
 import logging
 import time
 from pathlib import Path
@@ -72,9 +71,7 @@ class StudyExperiments:
     """
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
-        from eventsae.devices import open_policy_on
-        from eventsae.envs.worlds import env_identity, spec_protocol, world_env_factory
-        from eventsae.experiments.context import evaluation_variations, load_site_sae, sae_identity
+        from eventsae.experiments.context import recorded_trials
         from eventsae.experiments.executors import LocalExecutor
         from eventsae.experiments.run import TrialSetting
         from eventsae.experiments.trials import EngineConfig, group_rows_for
@@ -84,14 +81,11 @@ class StudyExperiments:
         world = rec.get("world", "metaworld")
         seeds = list(range(self.x.seed_base, self.x.seed_base + self.x.episodes_per_task))
         # a real VLA's evaluation protocol (cameras, image pipeline, action map), read from its checkpoint's files
-        self.factories = {"env_factory": world_env_factory(world, image_size=size,
-                                                           protocol=spec_protocol(plan.policy, world)),
-                          "policy_factory": functools.partial(open_policy_on, plan.policy, cfg.device),
-                          "sae_factory": functools.partial(load_site_sae, str(self.sub))}
+        got = recorded_trials(self.sub, plan.policy, plan.sites, seeds, world=world, image_size=size, device=cfg.device)
+        self.factories = got["factories"]
         self.engine = EngineConfig(
-            env=env_identity(world, size), policy=str(plan.policy),
-            saes={s: sae_identity(self.sub, s) for s in plan.sites}, tasks=list(self.x.tasks or cfg.task_list()),
-            seeds=seeds, variations=evaluation_variations(seeds), max_steps=self.x.max_steps,
+            env=got["env"], policy=got["policy"], saes=got["saes"], tasks=list(self.x.tasks or cfg.task_list()),
+            seeds=seeds, variations=got["variations"], max_steps=self.x.max_steps,
             batch_size=self.x.batch_size, group_rows=group_rows_for(self.x.batch_size, self.x.group_rows))
         self.executor = LocalExecutor()
         self.trials = TrialSetting(run=self.sub, engine=self.engine, factories=self.factories, executor=self.executor,
