@@ -158,7 +158,7 @@ class Engine:
         loop = asyncio.get_running_loop()
         while True:
             batch = await self._gather(await self.queue.get())
-            jobs = [j for j in batch if not j.expired]  # one forward, whatever the rows' steps
+            jobs = [j for j in batch if not (j.expired or j.future.done())]  # one forward, whatever the steps
             if not jobs:
                 continue
             results = await self._compute(loop, jobs)
@@ -212,7 +212,8 @@ class Engine:
             if len(batch) >= min(self.max_batch, self.peers()) or left <= 0:
                 return batch
             try:
-                batch.append(await asyncio.wait_for(self.queue.get(), left))
+                async with asyncio.timeout(left):  # no task per wait, as wait_for makes
+                    batch.append(await self.queue.get())
             except TimeoutError:
                 return batch
 

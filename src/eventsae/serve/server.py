@@ -375,7 +375,8 @@ class PolicyServer:
             await ws.send(pack(self.metadata()))
             while True:
                 try:
-                    message = await asyncio.wait_for(ws.recv(), self.cfg.idle_timeout_s)
+                    async with asyncio.timeout(self.cfg.idle_timeout_s):  # no task per frame, as wait_for makes
+                        message = await ws.recv()
                 except TimeoutError:
                     self.steplog.line(kind="connection", connection=cid, status="closed",
                                       error=f"no frame for {self.cfg.idle_timeout_s:g} s (idle timeout)")
@@ -401,7 +402,8 @@ class PolicyServer:
     async def _send_chunk(self, ws: Any, out: _Outgoing) -> None:
         """Send a chunk and record it as its arm's last; a client that does not take it in time is disconnected."""
         try:
-            await asyncio.wait_for(ws.send(out.frame), self.cfg.governor.deadline_s)
+            async with asyncio.timeout(self.cfg.governor.deadline_s):
+                await ws.send(out.frame)
         except TimeoutError:
             ws.transport.abort()  # a frame cut mid-way: the connection cannot go on
             raise
@@ -495,15 +497,19 @@ class PolicyServer:
         job = Job(parsed, (base_seed * 1_000_003 + parsed.step) % (2**62), received,
                   asyncio.get_running_loop().create_future(), target=sw.target,
                   source=sw.source if sw.switching else None)
-        await self.engine.queue.put(job)
         deadline = self.cfg.governor.deadline_s
+        # the deadline ends the wait by failing the job's future (the engine skips an expired job, and a result
+        # that comes later finds its future done and is dropped): no task, shield or waiter per request
+        timer = asyncio.get_running_loop().call_later(max(deadline - (time.perf_counter() - received), 0.0),
+                                                      _expire, job)
+        self.engine.queue.put_nowait(job)
         try:
-            res: RowResult = await asyncio.wait_for(asyncio.shield(job.future),
-                                                    max(deadline - (time.perf_counter() - received), 0.0))
+            res: RowResult = await job.future
         except TimeoutError:
-            job.expired = True
             return self._failed(cid, rid, ep, parsed, received, "deadline",
                                 f"deadline exceeded: no chunk within {deadline:g} s")
+        finally:
+            timer.cancel()
         if res.error is not None:
             return self._failed(cid, rid, ep, parsed, received, "error", res.error, res)
         if res.actions is None:
@@ -703,6 +709,13 @@ class PolicyServer:
 
     async def _write_async(self, ep: Episode, end: EpisodeEnd | None) -> int | None:
         return await asyncio.get_running_loop().run_in_executor(None, self._write, ep, end)
+
+
+def _expire(job: Job) -> None:
+    """A request's deadline: the engine skips the job, and its waiter gets TimeoutError."""
+    job.expired = True
+    if not job.future.done():
+        job.future.set_exception(TimeoutError())
 
 
 def _peer(connection: Any) -> str:

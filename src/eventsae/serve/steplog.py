@@ -155,6 +155,29 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _plain(v: Any) -> Any:
+    """An array or numpy scalar as the plain value json writes (the encoder's ``default``)."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_plain)
+
+
+def _dumps(row: dict) -> str:
+    """``row`` as one JSON line, NaN and Inf written as null: encoded in one pass, and through :func:`_jsonable`
+    only when a value is not finite (or a key is not a string), which the one-pass encoder refuses."""
+    if all(type(k) is str for k in row):
+        try:
+            return _ENCODER.encode(row)
+        except (ValueError, TypeError):
+            pass
+    return json.dumps(_jsonable(row), allow_nan=False, separators=(",", ":"))
+
+
 class StepLog:
     """The request log and the episodes of one server (see the module docstring)."""
 
@@ -228,7 +251,7 @@ class StepLog:
 
     def line(self, **row: Any) -> None:
         """Append one line to requests.jsonl (and flush it)."""
-        text = json.dumps(_jsonable({"time": time.time(), **row}), allow_nan=False, separators=(",", ":"))
+        text = _dumps({"time": time.time(), **row})
         with self._lock:
             self._requests.write(text + "\n")
             self._requests.flush()
