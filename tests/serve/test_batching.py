@@ -156,3 +156,62 @@ def test_a_batch_waits_at_most_the_window_and_one_connection_never_waits():
     assert n == 2 and 0.15 < took < 2.0, (n, took)
     n, took = asyncio.run(run(peers=1, window_s=5.0))
     assert n == 2 and took < 1.0, (n, took)  # one connection: the queued request joins, nothing is waited for
+
+
+def _serve_alone(policy, run, msgs: list[list[dict]]) -> list[list[dict]]:
+    """Each client's requests served one at a time (``max_batch`` 1, one request in the server at a time), each
+    client on its own connection, the clients taking turns."""
+    from eventsae.serve import BackgroundServer, ServeConfig
+
+    cfg = ServeConfig(run=run, port=0, max_batch=1, governor={"deadline_s": 20})
+    outs: list[list[dict]] = [[] for _ in msgs]
+    with BackgroundServer(cfg, policy=policy) as srv:
+        clients = [Client(srv.uri) for _ in msgs]
+        for k in range(len(msgs[0])):
+            for i, c in enumerate(clients):
+                outs[i].append(c.infer(msgs[i][k]))
+    return outs
+
+
+@pytest.mark.parametrize("name", ["token_vla", "flow_vla"])
+def test_each_clients_actions_in_mixed_step_batches_are_those_it_is_served_alone(request, tmp_path, name):
+    """Four clients at different steps, three requests each, sent at once through a slow forward so that they meet
+    in batches of rows at different steps: every answer's actions (after the switch and the action governor, as
+    sent) are those the same request gets from a server that runs one request at a time."""
+    from eventsae.serve import BackgroundServer, ServeConfig
+
+    policy = request.getfixturevalue(name)
+    steps = STEPS[:4]
+    rounds = 3
+    # each client drives its own named arm, so that the governor's change limit runs from its own last chunk
+    msgs = [[obs_msg(10 + 4 * k + i, step=t + k, seed=100 + i, robot=f"arm{i}") for k in range(rounds)]
+            for i, t in enumerate(steps)]
+    slow = (SlowChunks if name == "flow_vla" else Slow)(policy, 0.2)
+    cfg = ServeConfig(run=tmp_path / "batched", port=0, max_batch=8, governor={"deadline_s": 20})
+    batched: list[list[dict]] = [[] for _ in steps]
+    with BackgroundServer(cfg, policy=slow) as srv:
+        clients = [Client(srv.uri) for _ in steps]
+
+        def run(i):
+            for m in msgs[i]:
+                batched[i].append(clients[i].infer(m))
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(len(steps))]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(60)
+    assert all(len(b) == rounds for b in batched), [len(b) for b in batched]
+    # the four connections closed at once with the server: each episode written (one rollouts writer at a time)
+    assert srv.server is not None
+    assert sorted(srv.server.steplog.written) == sorted({b[0]["episode"] for b in batched})
+    sizes = [o["server_timing"]["batch_size"] for b in batched for o in b]
+    assert max(sizes) >= 2, sizes  # rows at different steps met in one forward (every client is at its own step)
+    alone = _serve_alone(policy, tmp_path / "alone", msgs)
+    assert {o["server_timing"]["batch_size"] for b in alone for o in b} == {1}
+    for i in range(len(steps)):
+        for k in range(rounds):
+            got, want = batched[i][k], alone[i][k]
+            assert got["t"] == want["t"] == steps[i] + k
+            assert got["governor"]["status"] == want["governor"]["status"] == "ok"
+            assert_same_chunks(name, np.asarray(got["actions"]), np.asarray(want["actions"]))

@@ -190,6 +190,7 @@ class StepLog:
         self.max_episode_bytes = int(max_episode_bytes)
         self.path_scale = float(path_scale)
         self._lock = threading.Lock()
+        self._write_lock = threading.Lock()
         self.resumed = self._resume()
         self._requests = open(self.layout.serve_requests, "a", encoding="utf-8")
         self._interventions = open(self.layout.serve_interventions, "a", encoding="utf-8")
@@ -329,10 +330,11 @@ class StepLog:
             return None
         steps, frames, states, extra = episode_rows(ep, end or ep.pending_end or EpisodeEnd(), self.action_dim,
                                                     self.path_scale)
-        writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
-                               state_dim=states.shape[1])
-        writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
-        self.written.append(ep.id)
+        with self._write_lock:  # connections closing at once write on executor threads: one rollouts writer at a time
+            writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
+                                   state_dim=states.shape[1])
+            writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
+            self.written.append(ep.id)
         log.info("serve: episode %d written (%d steps)", ep.id, len(steps["t"]))
         return ep.id
 
