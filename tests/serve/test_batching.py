@@ -12,7 +12,17 @@ import time
 import numpy as np
 import pytest
 import torch
-from serve_helpers import SITE, Client, Slow, as_observation, obs_msg, plain_chunk, served_seed
+from serve_helpers import (
+    SITE,
+    Client,
+    Scripted,
+    Slow,
+    as_observation,
+    control_key,
+    obs_msg,
+    plain_chunk,
+    served_seed,
+)
 
 from eventsae.recording import SiteBuffers
 from eventsae.serve.engine import Engine, Job, action_horizon, policy_chunks, stack_observations
@@ -215,3 +225,19 @@ def test_each_clients_actions_in_mixed_step_batches_are_those_it_is_served_alone
             assert got["t"] == want["t"] == steps[i] + k
             assert got["governor"]["status"] == want["governor"]["status"] == "ok"
             assert_same_chunks(name, np.asarray(got["actions"]), np.asarray(want["actions"]))
+
+
+def test_a_connection_that_only_sends_control_messages_is_not_waited_for(serve, token_vla):
+    """An operator's connection that never sends an observation never joins a batch: with it open, a robot's
+    requests go at once. Were the batcher to wait for it, each request would wait the whole window (1 s) and miss
+    its deadline (0.5 s; a scripted forward takes well under a millisecond)."""
+    srv = serve(Scripted(token_vla), batch_window_ms=1000, governor={"deadline_s": 0.5})
+    operator = Client(srv.uri, api_key=control_key(srv))
+    assert operator.infer({"eventsae": {"op": "status"}})["intervention_id"] == 0
+    robot = Client(srv.uri)
+    value = np.array([0.1, 0.0, 0.0, 1.0], np.float32)  # actions 0.1, no delay, no failure
+    for t in range(3):
+        out = robot.infer(obs_msg(t, step=t, proprio=value))
+        assert out["server_timing"]["batch_size"] == 1
+        np.testing.assert_allclose(out["actions"], 0.1, rtol=0, atol=1e-6)
+    assert operator.infer({"eventsae": {"op": "status"}})["intervention_id"] == 0

@@ -1,8 +1,8 @@
 """The inference engine of ``eventsae serve``: batched forwards in a worker thread, under the governor.
 
 Requests wait in a queue on the event loop. The batcher takes the first one and those queued behind it, waits up
-to ``batch_window_ms`` for others until it has one from every open connection (with one connection open it does
-not wait), and runs up to ``max_batch`` of them, whatever their steps, in one forward on a single worker thread,
+to ``batch_window_ms`` for others until it has one from every open connection that sends observations (with one
+such connection open it does not wait; connections that only send control messages are not waited for), and runs up to ``max_batch`` of them, whatever their steps, in one forward on a single worker thread,
 so the event loop keeps answering metadata, pings and control messages while a forward runs; requests that
 arrive during a forward form the next batch. A batch of rows at different steps carries each row's step
 (:attr:`~eventsae.envs.base.Observation.steps`), which the policies pass on to their hooks
@@ -135,7 +135,8 @@ class Engine:
         self.max_batch = max_batch
         self.window = batch_window_s
         self.horizon = horizon
-        self.peers = peers  # () -> open connections: with one, no other request can join a batch, so none waits
+        self.peers = peers  # () -> open connections that send observations: with one, no other request can join
+        # a batch, so none waits
         self.queue: asyncio.Queue[Job] = asyncio.Queue()
         self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eventsae-serve-infer",
                                                           initializer=torch.set_num_threads, initargs=(threads,))

@@ -211,6 +211,11 @@ class PolicyServer:
         self._write_errors: dict[int, str] = {}
         self._closing: set[asyncio.Task] = set()  # closes of evicted connections under way
 
+    def _inferring(self) -> int:
+        """Open connections that have sent an observation (a connection that only sends control messages, such as
+        an operator's, never joins a batch: the batcher does not wait for it)."""
+        return sum(c.arm is not None for c in self._connections.values())
+
     def _kept_key(self) -> str | None:
         """The control key a previous server generated into this run, reused so that its holders keep working."""
         path = self.layout.serve_api_key
@@ -241,7 +246,7 @@ class PolicyServer:
             self.key_file = path
         self.engine = Engine(self.policy, self.control, cfg.governor, max_batch=cfg.max_batch,
                              batch_window_s=cfg.batch_window_ms / 1000, threads=cfg.threads, horizon=self.horizon,
-                             peers=lambda: len(self._connections), monitor=self.monitor)
+                             peers=self._inferring, monitor=self.monitor)
         self.engine.start()
         try:
             self._server = await serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
