@@ -11,12 +11,16 @@ connection (msgpack-numpy frames, as openpi_client sends them; request i of a cl
 timing each round trip (packing the frame included); once with batching
 (``--max-batch 8``) and once without (``--max-batch 1``). Every connection is to 127.0.0.1 only, every loop is
 bounded by its request count and a deadline, and the server is stopped at the end. Prints p50/p99 latency and
-throughput of each (the medians over rounds that interleave the three), and their ratios to the plain call.
+throughput of each (the medians over rounds that interleave the three), their ratios to the plain call, the mean
+batch and the served p50 less the plain call's; then where a served request's time goes, from the server's own
+``server_timing`` of each answer (the wait before the forward, the forward, the rest in the server, and outside it).
+Both sides warm up with the same number of calls.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import subprocess
@@ -35,6 +39,7 @@ from eventsae.serve.frames import pack, unpack
 from eventsae.serve.protocol import ObservationSpec, parse_observation
 
 DEADLINE_S = 300.0
+WARMUP = 24  # calls before the timed ones, plain and served alike
 
 
 def observation(k: int) -> dict:
@@ -55,8 +60,8 @@ def plain(policy_name: str, n: int, threads: int) -> tuple[float, float, float]:
     spec = ObservationSpec(64, ("proprio", "obj_pos", "goal_pos"), 4)
     h = action_horizon(policy)
     obs = [parse_observation(observation(k), spec).obs for k in range(8)]
-    for o in obs:  # warm-up
-        policy_chunks(policy, o, [0], h)
+    for k in range(WARMUP):
+        policy_chunks(policy, obs[k % 8], [0], h)
     lat = []
     t0 = time.perf_counter()
     for i in range(n):
@@ -80,11 +85,14 @@ def start_server(policy_name: str, run: Path, max_batch: int, threads: int) -> t
     return proc, line.split()[3]
 
 
-def served(uri: str, clients: int, requests: int, offset: int = 0) -> tuple[float, float, float, float]:
+def served(uri: str, clients: int, requests: int, offset: int = 0) -> tuple[float, ...]:
+    """(p50, p99, req/s, mean batch, and the medians of the server's own timing: the wait before the forward, the
+    forward, the whole time in the server; ms)."""
     from websockets.sync.client import connect
 
     lat: list[list[float]] = [[] for _ in range(clients)]
     batch: list[list[int]] = [[] for _ in range(clients)]
+    timing: list[list[tuple[float, float, float]]] = [[] for _ in range(clients)]
     obs = [observation(k) for k in range(8)]
     stop_at = time.monotonic() + DEADLINE_S
 
@@ -101,12 +109,14 @@ def served(uri: str, clients: int, requests: int, offset: int = 0) -> tuple[floa
                 lat[c].append(time.perf_counter() - s)
                 if isinstance(reply, str):
                     raise RuntimeError(reply)
-                batch[c].append(unpack(reply)["server_timing"]["batch_size"])
+                st = unpack(reply)["server_timing"]
+                batch[c].append(st["batch_size"])
+                timing[c].append((st["queue_ms"], st["infer_ms"], st["total_ms"]))
 
-    with connect(uri, compression=None, max_size=None) as ws:  # warm-up
+    with connect(uri, compression=None, max_size=None) as ws:  # warm-up (as many calls as the plain call's)
         ws.recv()
-        for k in range(8):
-            ws.send(pack({**obs[k], "step": k}))
+        for k in range(WARMUP):
+            ws.send(pack({**obs[k % 8], "step": k}))
             ws.recv(timeout=60)
     ts = [threading.Thread(target=client, args=(c,)) for c in range(clients)]
     t0 = time.perf_counter()
@@ -116,7 +126,8 @@ def served(uri: str, clients: int, requests: int, offset: int = 0) -> tuple[floa
         t.join(DEADLINE_S + 60)
     wall = time.perf_counter() - t0
     p50, p99, thr = summary([x for row in lat for x in row], wall)
-    return p50, p99, thr, float(np.mean([b for row in batch for b in row]))
+    server = np.median(np.asarray([x for row in timing for x in row]), axis=0)
+    return p50, p99, thr, float(np.mean([b for row in batch for b in row])), *map(float, server)
 
 
 def main() -> None:
@@ -135,12 +146,15 @@ def main() -> None:
     steps = f"client c at step c*{args.offset} + i" if args.offset else "every client at step i"
     print(f"{args.policy}, torch threads {args.threads}, M = {args.requests} requests per client ({steps}), median "
           f"of {args.rounds} interleaved rounds; latency in ms")
-    print(f"{'':30s} {'p50':>8s} {'p99':>8s} {'req/s':>8s} {'mean batch':>10s} {'p50 ratio':>9s} {'req/s ratio':>11s}")
+    print(f"{'':30s} {'p50':>8s} {'p99':>8s} {'req/s':>8s} {'mean batch':>10s} {'p50 ratio':>9s} {'req/s ratio':>11s} "
+          f"{'p50 - plain':>11s}")
+    split: list[str] = []
     for n in counts:
         rows: dict[str, list[tuple[float, ...]]] = {"plain call (baseline)": [], "served, max-batch 8": [],
                                                     "served, max-batch 1": []}
         for _ in range(args.rounds):
-            rows["plain call (baseline)"].append((*plain(args.policy, n * args.requests, args.threads), 1.0))
+            rows["plain call (baseline)"].append((*plain(args.policy, n * args.requests, args.threads), 1.0,
+                                                  *[math.nan] * 3))
             for max_batch in (8, 1):
                 with tempfile.TemporaryDirectory() as tmp:
                     proc, uri = start_server(args.policy, Path(tmp) / "run", max_batch, args.threads)
@@ -151,9 +165,20 @@ def main() -> None:
                         proc.wait(60)
         med = {k: np.median(np.asarray(v), axis=0) for k, v in rows.items()}
         b50, bthr = med["plain call (baseline)"][0], med["plain call (baseline)"][2]
-        for label, (p50, p99, thr, mb) in med.items():
+        for label, (p50, p99, thr, mb, queue, infer, total) in med.items():
             print(f"N={n:<2d} {label:26s} {p50:8.2f} {p99:8.2f} {thr:8.1f} {mb:10.2f} {p50 / b50:9.2f} "
-                  f"{thr / bthr:11.2f}")
+                  f"{thr / bthr:11.2f} {p50 - b50:11.2f}")
+            if not math.isnan(total):
+                split.append(f"N={n:<2d} {label:26s} {p50:8.2f} {total:10.2f} {queue:8.2f} {infer:8.2f} "
+                             f"{total - queue - infer:8.2f} {p50 - total:9.2f}")
+    print("\nwhere a served request's time goes (ms; medians over requests, then over rounds): its round trip p50; the\n"
+          "server's total; within it the wait before the forward (parse, batch), the forward, and the rest (the\n"
+          "hand-offs to the worker thread and back, the governor, the logs, packing); outside the server (round trip\n"
+          "p50 - total: the frames, the sockets, the client)")
+    print(f"{'':30s} {'p50':>8s} {'in server':>10s} {'before':>8s} {'forward':>8s} {'after':>8s} {'outside':>9s}")
+    for line in split:
+        print(line)
+
 
 if __name__ == "__main__":
     main()
