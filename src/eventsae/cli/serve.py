@@ -72,7 +72,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         monitor_action: str = typer.Option("log", "--monitor-action", help=(
             "When the monitor fires: log, hold (error frame: the arm holds) or edit-off (switch the edit off).")),
         max_batch: int = typer.Option(8, help="Requests batched into one forward at most."),
-        batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections are open)."),
+        batch_window_ms: float = typer.Option(2.0, help="How long a batch waits for more requests (while other connections that send observations are open)."),
         max_frame_mb: float = typer.Option(16.0, help="Largest frame accepted (MiB)."),
         max_connections: int = typer.Option(16, help="Connections open at once at most."),
         max_connections_per_client: int = typer.Option(16, help="Connections open at once from one address at most."),

@@ -76,7 +76,8 @@ class ServeConfig(BaseModel):
         "an open episode keeps at most about this much (images included) before it is cut, one per connection"))
     max_batch: int = Field(default=8, gt=0, description="requests run in one forward pass at most")
     batch_window_ms: float = Field(default=2.0, ge=0, le=1000, description=(
-        "how long the first request of a batch waits for others to arrive (only while other connections are open)"))
+        "how long the first request of a batch waits for others to arrive (only while other connections that send "
+        "observations are open)"))
     # One thread: on 2 shared cores, two OpenMP threads stalled forwards of the built-ins for up to a second when
     # another process took a core (docs/benchmarks.md, `eventsae serve`).
     threads: int = Field(default=1, gt=0, description="torch threads of the inference worker")

@@ -203,7 +203,8 @@ class Engine:
 
     async def _gather(self, first: Job) -> list[Job]:
         """``first`` and the requests that join it: those queued, then those that come within the window, until
-        the batch has ``max_batch`` requests or one from every open connection (with one connection: none waits)."""
+        the batch has ``max_batch`` requests or one from every open connection that sends observations (with one
+        such connection, none waits)."""
         loop = asyncio.get_running_loop()
         batch, until = [first], loop.time() + self.window
         while True:
