@@ -208,12 +208,12 @@ def main() -> None:
         rows: dict[str, list[tuple[float, ...]]] = {"plain call (baseline)": [], "served, max-batch 8": [],
                                                     "served, max-batch 1": []}
         if n == 1:
-            rows[f"plain call, idle {IDLE_MS:g} ms before"] = []
+            rows[f"plain call, {IDLE_MS:g} ms idle"] = []
         for _ in range(args.rounds):
             rows["plain call (baseline)"].append((*plain(args.policy, n * args.requests, args.threads), 1.0,
                                                   *[math.nan] * 3))
             if n == 1:
-                rows[f"plain call, idle {IDLE_MS:g} ms before"].append(
+                rows[f"plain call, {IDLE_MS:g} ms idle"].append(
                     (*plain(args.policy, args.requests, args.threads, IDLE_MS / 1000), 1.0, *[math.nan] * 3))
             for max_batch in (8, 1):
                 with tempfile.TemporaryDirectory() as tmp:
