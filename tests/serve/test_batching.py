@@ -172,8 +172,9 @@ def _serve_alone(policy, run, msgs: list[list[dict]]) -> list[list[dict]]:
     """Each client's requests served one at a time (``max_batch`` 1, one request in the server at a time), each
     client on its own connection, the clients taking turns."""
     from eventsae.serve import BackgroundServer, ServeConfig
+    from eventsae.serve.config import GovernorConfig
 
-    cfg = ServeConfig(run=run, port=0, max_batch=1, governor={"deadline_s": 20})
+    cfg = ServeConfig(run=run, port=0, max_batch=1, governor=GovernorConfig(deadline_s=20))
     outs: list[list[dict]] = [[] for _ in msgs]
     with BackgroundServer(cfg, policy=policy) as srv:
         clients = [Client(srv.uri) for _ in msgs]
@@ -189,6 +190,7 @@ def test_each_clients_actions_in_mixed_step_batches_are_those_it_is_served_alone
     in batches of rows at different steps: every answer's actions (after the switch and the action governor, as
     sent) are those the same request gets from a server that runs one request at a time."""
     from eventsae.serve import BackgroundServer, ServeConfig
+    from eventsae.serve.config import GovernorConfig
 
     policy = request.getfixturevalue(name)
     steps = STEPS[:4]
@@ -197,7 +199,7 @@ def test_each_clients_actions_in_mixed_step_batches_are_those_it_is_served_alone
     msgs = [[obs_msg(10 + 4 * k + i, step=t + k, seed=100 + i, robot=f"arm{i}") for k in range(rounds)]
             for i, t in enumerate(steps)]
     slow = (SlowChunks if name == "flow_vla" else Slow)(policy, 0.2)
-    cfg = ServeConfig(run=tmp_path / "batched", port=0, max_batch=8, governor={"deadline_s": 20})
+    cfg = ServeConfig(run=tmp_path / "batched", port=0, max_batch=8, governor=GovernorConfig(deadline_s=20))
     batched: list[list[dict]] = [[] for _ in steps]
     with BackgroundServer(cfg, policy=slow) as srv:
         clients = [Client(srv.uri) for _ in steps]

@@ -77,3 +77,19 @@ def test_a_restarted_log_continues_its_ids_and_marks_lost_episodes(tmp_path):
     third = StepLog(tmp_path, image_size=64, action_dim=4)
     assert third.resumed.incomplete == []  # marked once
     third.close_files()
+
+
+def test_a_request_line_is_the_same_in_one_pass_and_through_the_nan_conversion():
+    """The one-pass encoding of a log line writes what the NaN-to-null conversion writes; a line with a non-finite
+    value (anywhere, arrays and numpy scalars included) is written with null in its place."""
+    import json
+
+    row = {"time": 1.5, "kind": "infer", "connection": 3, "actions": np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 4),
+           "proprio": np.array([0.1, 0.6, 0.15, 1.0]), "t": np.int64(7), "ok": np.bool_(True), "score": np.float32(0.25),
+           "governor": {"status": "ok", "reasons": [], "limited": False, "nested": (1, 2.5)}, "monitor": None}
+    slow = json.dumps(steplog._jsonable(row), allow_nan=False, separators=(",", ":"))
+    assert steplog._dumps(row) == slow
+    assert json.loads(slow)["actions"][1][3] == 1.0 and json.loads(slow)["t"] == 7
+    for bad, want in ((float("nan"), None), (np.array([1.0, np.inf]), [1.0, None]),
+                      ({"y": [np.float32("nan")]}, {"y": [None]})):
+        assert json.loads(steplog._dumps({"kind": "infer", "x": bad})) == {"kind": "infer", "x": want}
