@@ -155,6 +155,29 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _plain(v: Any) -> Any:
+    """An array or numpy scalar as the plain value json writes (the encoder's ``default``)."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_plain)
+
+
+def _dumps(row: dict) -> str:
+    """``row`` as one JSON line, NaN and Inf written as null: encoded in one pass, and through :func:`_jsonable`
+    only when a value is not finite (or a key is not a string), which the one-pass encoder refuses."""
+    if all(type(k) is str for k in row):
+        try:
+            return _ENCODER.encode(row)
+        except (ValueError, TypeError):
+            pass
+    return json.dumps(_jsonable(row), allow_nan=False, separators=(",", ":"))
+
+
 class StepLog:
     """The request log and the episodes of one server (see the module docstring)."""
 
@@ -167,6 +190,7 @@ class StepLog:
         self.max_episode_bytes = int(max_episode_bytes)
         self.path_scale = float(path_scale)
         self._lock = threading.Lock()
+        self._write_lock = threading.Lock()
         self.resumed = self._resume()
         self._requests = open(self.layout.serve_requests, "a", encoding="utf-8")
         self._interventions = open(self.layout.serve_interventions, "a", encoding="utf-8")
@@ -228,7 +252,7 @@ class StepLog:
 
     def line(self, **row: Any) -> None:
         """Append one line to requests.jsonl (and flush it)."""
-        text = json.dumps(_jsonable({"time": time.time(), **row}), allow_nan=False, separators=(",", ":"))
+        text = _dumps({"time": time.time(), **row})
         with self._lock:
             self._requests.write(text + "\n")
             self._requests.flush()
@@ -306,10 +330,11 @@ class StepLog:
             return None
         steps, frames, states, extra = episode_rows(ep, end or ep.pending_end or EpisodeEnd(), self.action_dim,
                                                     self.path_scale)
-        writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
-                               state_dim=states.shape[1])
-        writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
-        self.written.append(ep.id)
+        with self._write_lock:  # connections closing at once write on executor threads: one rollouts writer at a time
+            writer = RolloutWriter(self.layout.rollouts, frame_shape=(self.image_size, self.image_size, 3),
+                                   state_dim=states.shape[1])
+            writer.write_episode(ep.id, steps, frames, states, extra_columns=extra)
+            self.written.append(ep.id)
         log.info("serve: episode %d written (%d steps)", ep.id, len(steps["t"]))
         return ep.id
 
