@@ -469,7 +469,7 @@ def test_a_plan_can_run_some_of_the_experiments_only():
     cfg = profile_config("standard")
     planted = next(p for p in cfg.policies if p.name == "flow-vla-planted")
     token = next(p for p in cfg.policies if p.name == "token-vla")
-    assert enabled_experiments(cfg, planted) == ["fidelity", "zero_out", "calibration"]
+    assert enabled_experiments(cfg, planted) == ["fidelity", "calibration"]
     assert {"fidelity", "zero_out", "alpha_sweep", "joint_dropout"} <= set(enabled_experiments(cfg, token))
     with pytest.raises(ValidationError, match="unknown experiments"):
         PolicyPlan(policy="token-vla", sites=["a"], k=1, experiments=["zero_out", "telepathy"])

@@ -111,8 +111,10 @@ def profile_config(name: str) -> StudyConfig:
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3),
                       # the calibration against the planted circuit (the control profile's first policy)
+                      # (the calibration runs the event-aligned and task-mean top-K zero-outs itself; the planted
+                      # policy's full zero-out table, 1,300 trials, would double the profile's time for no verdict)
                       PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
-                                 experiments=["fidelity", "zero_out", "calibration"])],
+                                 experiments=["fidelity", "calibration"])],
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
