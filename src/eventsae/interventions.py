@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 from eventsae import devices
+from eventsae.protocols import SiteWidths, supports
 from eventsae.sites import ForwardInfo, Intervention, SiteError
 from eventsae.store import TOKEN_SETS
 
@@ -81,9 +82,8 @@ def validate_for_policy(sae, policy, site: str) -> None:
         log.warning("SAE for %s does not record its site; only its width is checked", site)
     elif sae_site != site:
         raise InterventionError(f"SAE was trained at site {sae_site!r} but is being applied at {site!r}")
-    site_dim = getattr(policy, "site_dim", None)
-    if site_dim is not None:
-        d = int(site_dim(site))
+    if supports(policy, SiteWidths):
+        d = int(policy.site_dim(site))
         if int(sae.d_in) != d:
             raise InterventionError(f"SAE d_in={sae.d_in} does not match the width {d} of site {site!r}")
 

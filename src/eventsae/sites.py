@@ -25,7 +25,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from eventsae.protocols import HookedPolicy
+from eventsae.protocols import DeclaredStreams, HookedPolicy, policy_name, supports
 
 HOOKS = ("hook_resid_post", "hook_mlp_out")
 _STREAM = r"[a-z][a-z0-9_]*"
@@ -115,7 +115,7 @@ def row_steps(obs) -> np.ndarray | None:
 
 def declared_streams(policy: HookedPolicy) -> tuple[str, ...]:
     """The streams a policy declares (``policy.streams``), else the streams its site names use, in order."""
-    streams = getattr(policy, "streams", None)
+    streams = policy.streams if supports(policy, DeclaredStreams) else None
     if streams:
         return tuple(streams)
     return tuple(dict.fromkeys(Site.parse(s).stream for s in policy.sites()))
@@ -126,7 +126,7 @@ def check_site(policy: HookedPolicy, site: str) -> Site:
     parsed = Site.parse(site)
     valid = policy.sites()
     streams = declared_streams(policy)
-    name = getattr(getattr(policy, "config", None), "name", "") or type(policy).__name__
+    name = policy_name(policy)
     if parsed.stream not in streams:
         raise SiteError(f"policy {name} has no stream {parsed.stream!r} (site {site!r}); declared streams: "
                         f"{', '.join(streams)}; valid sites: {', '.join(valid)}")

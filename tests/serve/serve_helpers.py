@@ -119,10 +119,12 @@ def control_key(srv: BackgroundServer) -> str:
 class Scripted:
     """A policy whose chunks the client writes into its observation, for tests of the governor: every action of
     row b is ``proprio[b, 0] + r * goal_pos[b, 0]`` (r the chunk step), the forward sleeps ``proprio[b, 1]`` seconds
-    (a late answer) and raises when ``proprio[b, 2] > 0.5`` (a failing forward). ``config`` is ``inner``'s."""
+    (a late answer) and raises when ``proprio[b, 2] > 0.5`` (a failing forward). ``config``, ``name`` and
+    ``action_dim`` are ``inner``'s."""
 
     def __init__(self, inner, horizon: int = 1):
         self.config = inner.config
+        self.name, self.action_dim = inner.name, inner.action_dim
         self.action_horizon = horizon
         self.forwards = 0
 

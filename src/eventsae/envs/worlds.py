@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING, Annotated, Callable
 
 from pydantic import AfterValidator
 
-from eventsae.protocols import RolloutEnvFactory
+from eventsae.protocols import EvalProtocolCarrier, RolloutEnvFactory, supports
+from eventsae.protocols import policy_action_dim as declared_action_dim
 from eventsae.refs import Ref, resolve_ref
 
 if TYPE_CHECKING:
@@ -269,8 +270,7 @@ def policy_protocol(policy, world: str) -> EvalProtocol | None:
     known_world(world)
     from eventsae.envs.libero_protocol import EvalProtocol
 
-    get = getattr(policy, "eval_protocol", None)
-    protocol = get(world) if callable(get) else None
+    protocol = policy.eval_protocol(world) if supports(policy, EvalProtocolCarrier) else None
     if protocol is not None and not isinstance(protocol, EvalProtocol):
         raise TypeError(f"{type(policy).__name__}.eval_protocol({world!r}) returned a {type(protocol).__name__}, "
                         "not an EvalProtocol")
@@ -323,13 +323,13 @@ def spec_protocol(spec: str, world: str) -> EvalProtocol | None:
 
 
 def policy_action_dim(policy, world: str | None = None) -> int | None:
-    """The width of a policy's actions: its protocol's for ``world`` where it carries one, else where its config
-    says it (``config.action_dim``), else None."""
+    """The width of a policy's actions: its protocol's for ``world`` where it carries one, else its declared
+    ``action_dim`` (:func:`eventsae.protocols.policy_action_dim`: an object that declares none, its config's), else
+    None."""
     protocol = policy_protocol(policy, world) if world is not None else None
     if protocol is not None:
         return int(protocol.action_dim)
-    value = getattr(getattr(policy, "config", None), "action_dim", None)
-    return int(value) if isinstance(value, int) and not isinstance(value, bool) else None
+    return declared_action_dim(policy)
 
 
 __all__ = ["WORLDS", "DEFAULT_WORLD", "World", "WorldKit", "WorldName", "WorldSuiteName", "register_world", "unregister_world", "get_world",

@@ -27,7 +27,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence, cast
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from eventsae.experiments.trials import Condition, EngineConfig, Request
 from eventsae.interventions import IdentityEdit, validate_for_policy
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
+from eventsae.protocols import ActionProbabilities, ChunkSampler, supports
 from eventsae.sites import patch
 
 if TYPE_CHECKING:
@@ -132,13 +133,12 @@ def policy_outputs(policy, observations: Sequence, seeds: Sequence[int]) -> dict
     decoded action tokens and the bin probabilities that chose them); else ``action`` (``act(obs)``)."""
     reset_policy(policy, len(seeds), seeds)
     slots = np.arange(len(seeds))
-    sample, probs = getattr(policy, "sample_chunks", None), getattr(policy, "act_and_probabilities", None)
     steps: list[dict[str, np.ndarray]] = []
     for o in observations:
-        if callable(sample):
-            steps.append({"chunk": np.asarray(sample(o, slots))})
-        elif callable(probs):
-            a, p = cast("tuple[np.ndarray, np.ndarray]", probs(o, slots))
+        if supports(policy, ChunkSampler):
+            steps.append({"chunk": np.asarray(policy.sample_chunks(o, slots))})
+        elif supports(policy, ActionProbabilities):
+            a, p = policy.act_and_probabilities(o, slots)
             steps.append({"action": np.asarray(a), "action_probs": np.asarray(p)})
         else:
             steps.append({"action": np.asarray(policy.act(o))})

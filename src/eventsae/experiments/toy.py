@@ -179,6 +179,9 @@ class ToyPolicy:
     """The hooked toy policy (see the module docstring); deterministic, batched."""
 
     TOKEN_KINDS = np.array(["state", "text", "action"])
+    name = "toy"
+    action_dim = 4  # (dx, dy, dz, gripper), the toy env's
+    action_horizon = 1
 
     def __init__(self, gain: float = 10.0):
         self.net = _Net().eval()

@@ -135,6 +135,21 @@ class Policy(nn.Module, ABC):
         self.instructions = list(instructions)
         self._info: dict[str, ForwardInfo] = {}
 
+    # --- declared members (eventsae.protocols.PolicyLike) ---
+    @property
+    def name(self) -> str:
+        """The config's ``name`` (``""`` for an unnamed policy)."""
+        return self.config.name
+
+    @property
+    def action_dim(self) -> int:
+        return self.config.action_dim
+
+    @property
+    def action_horizon(self) -> int:
+        """Actions executed open-loop per sampled chunk: 1 (a kind that samples chunks overrides it)."""
+        return 1
+
     # --- hook-site protocol (eventsae.protocols.HookedPolicy) ---
     @abstractmethod
     def layer_paths(self, stream: str) -> str:

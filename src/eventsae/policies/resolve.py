@@ -25,7 +25,7 @@ from pathlib import Path
 
 import eventsae.policies.base as policy_base
 from eventsae.policies.base import FAMILIES
-from eventsae.protocols import PolicyLike
+from eventsae.protocols import PolicyLike, config_field, policy_name
 from eventsae.refs import resolve_ref
 
 
@@ -55,14 +55,13 @@ def open_policy(spec: str | Path) -> PolicyLike:
 
 
 def policy_label(policy: PolicyLike, spec: str | Path) -> str:
-    """A short name for a policy: its config's ``name`` (built-ins), its ``name`` attribute (adapters), else ``spec``."""
-    name = getattr(getattr(policy, "config", None), "name", "") or getattr(policy, "name", "")
-    return str(name) if isinstance(name, str) and name else str(spec)
+    """A short name for a policy: its declared ``name`` (a built-in's config's, an adapter's), else ``spec``."""
+    return policy_name(policy, str(spec))
 
 
 def policy_suite(policy: PolicyLike, default: str = "default") -> str:
     """The task suite a policy was made for (built-ins record it in their config), else ``default``."""
-    suite = getattr(getattr(policy, "config", None), "suite", None)
+    suite = config_field(policy, "suite")
     return suite if isinstance(suite, str) and suite else default
 
 

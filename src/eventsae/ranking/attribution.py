@@ -47,6 +47,7 @@ from eventsae.envs.base import Observation
 from eventsae.interventions import LatentEdit, SlotRouter, check_token_kind
 from eventsae.io import atomic_write_npz
 from eventsae.layout import RunLayout
+from eventsae.protocols import ChunkSampler, TokenLogits, supports
 from eventsae.rollout_loop import take_rows
 from eventsae.rollouts import Rollouts
 from eventsae.rundir import RunDirError
@@ -154,9 +155,9 @@ def _l2_distance(ref, out) -> np.ndarray:
 def policy_readout(policy) -> Readout:
     """The readout of ``policy``: action-token KL where it exposes ``decode_logits``, the denoised chunk's L2 where
     it has ``sample_chunks``, else the L2 of ``act``'s action (see the module docstring)."""
-    if callable(getattr(policy, "decode_logits", None)):
+    if supports(policy, TokenLogits):
         return Readout("kl", _token_run, _token_distance)
-    if callable(getattr(policy, "sample_chunks", None)):
+    if supports(policy, ChunkSampler):
         return Readout("chunk_l2", _chunk_run, _l2_distance)
     return Readout("action_l2", _act_run, _l2_distance)
 

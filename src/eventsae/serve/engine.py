@@ -15,7 +15,7 @@ under way). With a failure monitor (:mod:`eventsae.serve.monitor`), a hook at it
 
 Each chunk is computed from ``policy.reset(B, seeds)`` with a seed per request (the episode's seed and t), so that
 a sampling policy's chunk does not depend on the batch it ran in and the edited and unedited forwards of shadow
-mode see the same noise. A policy with ``sample_chunks(obs, slots)`` (the flow VLA) gives its chunk's first
+mode see the same noise. A :class:`~eventsae.protocols.ChunkSampler` (the flow VLA) gives its chunk's first
 ``action_horizon`` actions; any other :class:`~eventsae.protocols.PolicyLike` gives ``act(obs)`` as a chunk of one.
 
 Per row the engine picks what to return (:class:`RowResult.status`):
@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from eventsae.envs.base import Observation
+from eventsae.protocols import ChunkSampler, policy_action_horizon, supports
 from eventsae.serve.config import GovernorConfig
 from eventsae.serve.control import ActiveIntervention, ControlState
 from eventsae.serve.governor import EditGovernor, RowEditReport
@@ -56,23 +57,17 @@ log = logging.getLogger(__name__)
 
 
 def action_horizon(policy: Any) -> int:
-    """How many actions of a chunk the served policy means to execute open-loop."""
-    h = getattr(policy, "action_horizon", None)
-    if isinstance(h, int) and h > 0:
-        return h
-    flow = getattr(getattr(policy, "config", None), "flow", None)
-    if flow is not None and callable(getattr(policy, "sample_chunks", None)):
-        return int(flow.execute_steps)
-    return 1
+    """How many actions of a chunk the served policy means to execute open-loop (its declared ``action_horizon``,
+    1 where it declares none)."""
+    return policy_action_horizon(policy)
 
 
 def policy_chunks(policy: Any, obs: Observation, seeds: list[int], horizon: int) -> np.ndarray:
     """float32 [B, horizon, action_dim]: one chunk per row of ``obs`` (see the module docstring)."""
     B = len(seeds)
     policy.reset(B, seeds=seeds)
-    sample = getattr(policy, "sample_chunks", None)
-    if callable(sample):
-        return np.asarray(sample(obs, np.arange(B)), np.float32)[:, :horizon]
+    if supports(policy, ChunkSampler):
+        return np.asarray(policy.sample_chunks(obs, np.arange(B)), np.float32)[:, :horizon]
     return np.asarray(policy.act(obs, slots=np.arange(B)), np.float32)[:, None, :]
 
 

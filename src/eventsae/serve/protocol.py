@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from eventsae.envs.base import Observation
+from eventsae.protocols import config_field, policy_action_dim, policy_name
 
 PROTOCOL = "eventsae-serve/1"
 CONTROL_KEY = "eventsae"
@@ -235,14 +236,12 @@ def parse_observation(msg: dict, spec: ObservationSpec) -> ParsedRequest:
 
 def observation_spec(policy: Any) -> ObservationSpec:
     """The served policy's observation needs (from its config, as the built-ins and checkpoints carry it). The
-    action width is the policy's own ``action_dim`` where it states one (the real-VLA adapters: a LeRobot policy's
-    chunks keep its width, 7 on LIBERO), else its config's, else 4 (Meta-World)."""
-    cfg = getattr(policy, "config", None)
-    own = getattr(policy, "action_dim", None)
-    width = own if isinstance(own, int) and not isinstance(own, bool) else getattr(cfg, "action_dim", 4)
-    return ObservationSpec(image_size=int(getattr(cfg, "image_size", 64)),
-                           state_inputs=tuple(getattr(cfg, "state_inputs", ("proprio",))),
-                           action_dim=int(width))
+    action width is the policy's declared ``action_dim`` (:func:`~eventsae.protocols.policy_action_dim`: a LeRobot
+    policy's chunks keep its width, 7 on LIBERO), else its config's, else 4 (Meta-World)."""
+    width = policy_action_dim(policy)
+    return ObservationSpec(image_size=int(config_field(policy, "image_size", 64)),
+                           state_inputs=tuple(config_field(policy, "state_inputs", ("proprio",))),
+                           action_dim=4 if width is None else width)
 
 
 def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], intervention_id: int,
@@ -250,11 +249,10 @@ def metadata(policy: Any, *, horizon: int, governor: dict, sites: list[str], int
     """The metadata frame every connection gets first (``observation_keys``: the input map's, default the server's
     own)."""
     spec = observation_spec(policy)
-    cfg = getattr(policy, "config", None)
     return {
         "protocol": PROTOCOL,
-        "policy": str(getattr(cfg, "name", "") or type(policy).__name__),
-        "kind": str(getattr(cfg, "kind", "")),
+        "policy": policy_name(policy),
+        "kind": str(config_field(policy, "kind", "")),
         "action_dim": spec.action_dim,
         "action_horizon": horizon,
         "image_size": spec.image_size,

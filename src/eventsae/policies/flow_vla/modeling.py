@@ -159,6 +159,11 @@ class FlowVLA(Policy):
         """Flow-matching loss on the batch's action chunks."""
         return self.training_loss(batch.images, batch.text_ids, batch.state, batch.action_chunks, generator=generator)
 
+    @property
+    def action_horizon(self) -> int:
+        """The first ``execute_steps`` actions of each sampled chunk run open-loop."""
+        return self.config.flow.execute_steps
+
     def reset(self, n: int, seeds: Sequence[int] | None = None) -> None:
         self._queues = {i: [] for i in range(n)}
         seeds = list(range(n)) if seeds is None else list(seeds)

@@ -59,6 +59,7 @@ class OpenVLAPolicy:
     """A loaded OpenVLA checkpoint that satisfies :class:`eventsae.protocols.PolicyLike` (stream ``backbone``)."""
 
     streams = ("backbone",)
+    action_horizon = 1  # greedy decoding of one action per call
 
     def __init__(self, ckpt: OpenVLACheckpoint, model: OpenVLAModel, tokenizer, *, unnorm_key: str | None = None,
                  action_map: Sequence[int] | None = None, name: str = "", center_crop: bool = True,
@@ -109,6 +110,11 @@ class OpenVLAPolicy:
         self.q01, self.q99 = q01, np.asarray(st["q99"], np.float64)
         self.mask = np.asarray(st.get("mask", np.ones_like(self.q01, dtype=bool)), bool)
         self.unnorm_key = key
+
+    @property
+    def action_dim(self) -> int:
+        """The width of :meth:`act`'s actions on Meta-World (the default world): its action map's."""
+        return len(self.action_map)
 
     # --- evaluation protocol ---
     def eval_protocol(self, world: str) -> EvalProtocol:
