@@ -44,8 +44,11 @@ def check_members(policy, *, name: str, action_dim: int, action_horizon: int) ->
 
 def test_every_registered_kind_is_a_built_in_under_test():
     import eventsae.policies.planted  # noqa: F401  (registers planted-flow)
+    from eventsae.policies.base import policy_class
 
-    assert set(registered_kinds()) == {"token", "flow", "planted-flow"}
+    # the package's own kinds (a test elsewhere registers one of its own, which this one need not cover)
+    own = {k for k in registered_kinds() if policy_class(k).__module__.startswith("eventsae.")}
+    assert own == {"token", "flow", "planted-flow"}
 
 
 def test_token_vla_declares_a_one_step_policy_of_four_actions():
