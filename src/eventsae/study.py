@@ -112,7 +112,7 @@ def profile_config(name: str) -> StudyConfig:
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3),
                       # the calibration against the planted circuit (the control profile's first policy)
                       # (the calibration runs the event-aligned and task-mean top-K zero-outs itself; the planted
-                      # policy's full zero-out table, 1,300 trials, about 10 min on 2 cores, gives no verdict)
+                      # policy's full zero-out table, 1,300 trials, most of its 661 s of experiments at 3426fd2, gives no verdict)
                       PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
                                  experiments=["fidelity", "calibration"])],
             record=RecordSettings(episodes_per_task=16, batch_size=8),
