@@ -129,3 +129,9 @@ def test_evaluate_prints_the_parity_and_takes_its_options(tmp_path):
     assert f"parity at {TOY_SITE}: pass" in res.output and "tolerance 0.001" in res.output
     res = CliRunner().invoke(app, [*base, "--skip-parity"])
     assert res.exit_code == 0 and f"parity at {TOY_SITE}: skipped" in res.output
+
+
+def test_the_check_records_no_step_past_the_envs_horizon():
+    """Steps asked beyond a task's own horizon (pick-place's 58) stop at it: the env refuses a step past its end."""
+    obs = record_observations(ToyPolicy(), ToyEnv("reach-right", 3, max_steps=3), SEEDS, [0, 0, 0], 10)
+    assert len(obs) == 3 and [int(o.step) for o in obs] == [0, 1, 2]

@@ -116,11 +116,12 @@ def reset_policy(policy, n: int, seeds: Sequence[int]) -> None:
 def record_observations(policy, env, seeds: Sequence[int], variations: Sequence[int], steps: int,
                         call: Callable = lambda fn, *a: fn(*a)) -> list:
     """``steps`` observations (each of B = len(seeds) rows) of the unhooked policy acting from a fresh reset of
-    ``env``; ``call(fn, *args)`` runs the env's methods (on a worker's env thread)."""
+    ``env``; ``call(fn, *args)`` runs the env's methods (on a worker's env thread). At most the env's horizon: a
+    task's own (pick-place's 58) can be shorter than the steps asked for, and an env refuses a step past it."""
     obs = call(env.reset, list(variations), list(seeds))
     reset_policy(policy, len(seeds), seeds)
     out = []
-    for _ in range(steps):
+    for _ in range(min(int(steps), int(env.max_steps))):
         out.append(obs)
         obs = call(env.step, np.asarray(policy.act(obs)))
     return out
