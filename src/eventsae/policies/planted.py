@@ -677,10 +677,15 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 def matching_feature(sae, direction: torch.Tensor) -> tuple[int, float]:
     """(index, |cos|) of the SAE decoder row most aligned with ``direction`` [d] (e.g. u or v)."""
-    rows = sae.W_dec.detach().float()
-    cos = (rows @ direction.float()).abs() / rows.norm(dim=1).clamp_min(1e-12) / direction.float().norm()
+    cos = decoder_cos(sae, direction).abs()
     i = int(cos.argmax())
     return i, float(cos[i])
+
+
+def decoder_cos(sae, direction: torch.Tensor) -> torch.Tensor:
+    """float [d_sae]: the signed cosine of every SAE decoder row with ``direction`` [d]."""
+    rows = sae.W_dec.detach().float()
+    return (rows @ direction.float()) / rows.norm(dim=1).clamp_min(1e-12) / direction.float().norm()
 
 
 def matching_features(sae, direction: torch.Tensor, alive: np.ndarray, min_cos: float) -> list[tuple[int, float]]:
@@ -690,8 +695,7 @@ def matching_features(sae, direction: torch.Tensor, alive: np.ndarray, min_cos: 
     An SAE can tile one large direction with several features that fire together, each a part of it plus a
     component the others cancel (the plant at amplitude 1 on the flow VLA's standard-profile recording: three
     features of cos 0.48-0.63 on SAE seed 0, two on seed 1); these are the SAE's features for the direction."""
-    rows = sae.W_dec.detach().float()
-    cos = ((rows @ direction.float()) / rows.norm(dim=1).clamp_min(1e-12) / direction.float().norm()).numpy()
+    cos = decoder_cos(sae, direction).numpy()
     keep = np.flatnonzero(np.asarray(alive, bool) & (cos >= min_cos))
     return [(int(i), float(cos[i])) for i in keep[np.argsort(-cos[keep], kind="stable")]]
 
