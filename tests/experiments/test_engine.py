@@ -49,6 +49,21 @@ def test_alpha_one_rollouts_equal_baseline(tmp_path):
         assert np.array_equal(pa, pb)
 
 
+def test_two_rankings_with_the_same_feature_set_share_one_condition_and_its_trials(tmp_path):
+    engine = toy_engine(n_seeds=4)
+    first = Condition(kind="latent_edit", site=SITE, features=(FEATURE_PLUS_X, 4), alpha=0.0, token_kind="action")
+    second = Condition(kind="latent_edit", site=SITE, features=(4, FEATURE_PLUS_X), alpha=0.0, token_kind="action")
+    assert first == second and first.id == second.id
+    # order still matters where it means something: a steer is of one feature, and a different set is another edit
+    assert Condition(kind="latent_edit", site=SITE, features=(4, 5), alpha=0.0).id != first.id
+    s = run_trials(db_path(tmp_path), engine, [first, second], progress=False, **factories())
+    assert s.n_run == 2 * 4  # the baseline and one edit, not two
+    with TrialDB.open(db_path(tmp_path)) as db:
+        df = db.trials()
+    assert set(df["condition"]) == {"baseline", first.id}
+    assert df.loc[df["condition"] == second.id, "success"].mean() == 0.0
+
+
 def test_resume_skips_done_batches_and_rejects_other_config(tmp_path):
     engine = toy_engine(n_seeds=8, batch_size=4)
     p = db_path(tmp_path)

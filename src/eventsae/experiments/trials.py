@@ -24,11 +24,12 @@ from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from eventsae.store import TOKEN_SETS
 
 ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random", "redirect"]
+SET_KINDS = ("latent_edit", "dropout", "redirect")  # edits of a feature set, whose order does not matter
 
 
 class Condition(BaseModel):
@@ -42,6 +43,10 @@ class Condition(BaseModel):
                   turned to a random unit direction drawn with ``seed`` (redirect: same tokens,
                   same ||x' - x||).
     token_kind    edit only tokens of this kind (None = all tokens).
+
+    The features of an edit of a feature set (latent_edit, dropout, redirect) are stored sorted: the edit is the
+    same whatever order a ranking lists them in, so two rankings with the same top-K share one condition (and its
+    trials) instead of running the same edit twice.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -52,6 +57,13 @@ class Condition(BaseModel):
     alpha: float = 1.0
     token_kind: str | None = None
     seed: int = 0
+
+    @field_validator("features")
+    @classmethod
+    def _feature_set_order(cls, v: tuple[int, ...], info: ValidationInfo) -> tuple[int, ...]:
+        if info.data.get("kind") in SET_KINDS:
+            return tuple(sorted(v))
+        return v
 
     @field_validator("token_kind")
     @classmethod
