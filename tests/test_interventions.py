@@ -228,3 +228,67 @@ def test_validation_errors():
         validate_for_policy(ToySAE(signed_basis(8), site=SITE), pol, SITE)
     with pytest.raises(InterventionError, match="no site"):
         validate_for_policy(sae, pol, "backbone.blocks.7.hook_resid_post")
+
+
+@pytest.mark.parametrize("message, condition", [
+    ({"features": [FEATURE_PLUS_X], "alpha": 0.0}, {"kind": "latent_edit", "features": (FEATURE_PLUS_X,), "alpha": 0.0}),
+    ({"features": [FEATURE_PLUS_X]}, {"kind": "dropout", "features": (FEATURE_PLUS_X,), "seed": 5}),
+    ({"features": [FEATURE_PLUS_X], "mode": "steer", "alpha": 0.7},
+     {"kind": "steer", "features": (FEATURE_PLUS_X,), "alpha": 0.7}),
+    ({"features": [FEATURE_PLUS_X], "alpha": 2.5, "token_kind": "action"},
+     {"kind": "latent_edit", "features": (FEATURE_PLUS_X,), "alpha": 2.5, "token_kind": "action"}),
+])
+def test_a_server_message_and_an_engine_condition_build_the_same_hook(message, condition):
+    """One spec, one builder: the server's ``set`` message and the engine's condition give the same edit of a
+    hidden state [B, S, d] with the +x feature planted (zeroed, steered, scaled on the action tokens)."""
+    from eventsae.experiments.trials import Condition
+    from eventsae.experiments.worker import condition_hook
+    from eventsae.serve.control import ControlState
+
+    sae, pol = toy_sae(SITE), ToyPolicy()
+    state = ControlState(pol, {SITE: sae})
+    state.handle({"op": "set", "site": SITE, **message})
+    served = state.snapshot()[1]
+    cond = Condition(site=SITE, **condition)
+    engine = condition_hook(cond, sae, pol)
+    assert served is not None and engine is not None and type(served) is type(engine)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, TOY_D, generator=g) * 0.1
+    x[..., 0] = 1.5  # the planted feature, active on every token
+    info = _info(2, ("state", "text", "action"))
+    got_served, got_engine = served(x.clone(), info), engine(x.clone(), info)
+    assert torch.equal(got_served, got_engine)
+    spec = cond.edit()
+    assert spec is not None
+    alpha = spec.alpha
+    want = x.clone()
+    if cond.kind == "steer":
+        want = x + alpha * sae.W_dec[FEATURE_PLUS_X]
+    else:
+        tokens = slice(2, 3) if cond.token_kind == "action" else slice(None)
+        want[:, tokens, 0] = alpha * 1.5
+    torch.testing.assert_close(got_engine, want)
+
+
+def test_an_invalid_spec_is_refused_naming_the_field():
+    from pydantic import ValidationError
+
+    from eventsae.interventions import InterventionSpec, build_intervention
+    from eventsae.serve.control import ControlState
+    from eventsae.serve.protocol import RequestError
+
+    cases = [({"features": [0, 1], "mode": "steer"}, "features"), ({"features": [0], "alpha": math.nan}, "alpha"),
+             ({"features": [0], "token_kind": "pixels"}, "token_kind"), ({"features": [True]}, "features.0"),
+             ({"features": [0], "mode": "redirect"}, "seed"), ({"features": [0], "seed": 3}, "seed"),
+             ({"features": [], "mode": "latent"}, "features"), ({"features": [0], "colour": 1}, "colour")]
+    for bad, field in cases:
+        with pytest.raises(ValidationError, match=field):
+            InterventionSpec.model_validate({"site": SITE, **bad})
+        # the server takes two of the modes and no seed: a redirect is refused for its mode
+        served = "mode" if bad.get("mode") == "redirect" else field
+        with pytest.raises(RequestError, match=f"bad control message: .*{served}"):
+            ControlState(ToyPolicy(), {SITE: toy_sae(SITE)}).handle({"op": "set", "site": SITE, **bad})
+    with pytest.raises(InterventionError, match="out of range"):
+        build_intervention(InterventionSpec(site=SITE, features=[2 * TOY_D]), toy_sae(SITE))
+    spec = InterventionSpec(site=SITE, features=[0, 2], mode="redirect", alpha=0.0, seed=3)
+    assert isinstance(build_intervention(spec, toy_sae(SITE), ToyPolicy()), RedirectedEdit)

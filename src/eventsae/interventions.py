@@ -26,6 +26,11 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
 * :class:`SlotRouter`: several interventions at one site in one batch, each on its own
   env slots (grouped trials of several conditions share one policy forward).
 
+:class:`InterventionSpec` names one edit (mode, site, features, alpha, token kind, seed) and
+:func:`build_intervention` turns it into its hook: the trial engine's conditions
+(``Condition.edit``) and the server's ``set`` messages (``eventsae.serve.control``) both go
+through them.
+
 Every intervention records per-slot diagnostics (:class:`Diagnostics`): the number of
 tokens it edited and the mean relative update ||x' - x|| / ||x||, plus the steering
 quantities above. The runner reads them per trial (one env slot = one trial).
@@ -45,10 +50,11 @@ import logging
 import math
 from collections import defaultdict
 from dataclasses import replace
-from typing import Iterable, Sequence
+from typing import Iterable, Literal, Sequence
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from eventsae import devices
 from eventsae.protocols import SiteWidths, supports
@@ -113,6 +119,56 @@ def check_token_kind(kind: str | None) -> str | None:
     if kind is not None and kind not in TOKEN_SETS:
         raise InterventionError(f"token_kind must be one of {TOKEN_SETS} or None (all tokens), got {kind!r}")
     return kind
+
+
+EditMode = Literal["latent", "steer", "steer_random", "redirect", "reconstruction"]
+SEEDED_MODES = ("steer_random", "redirect")
+
+
+class InterventionSpec(BaseModel):
+    """One edit at a site: what :func:`build_intervention` turns into its hook.
+
+    mode        ``latent``: z'_S = alpha z_S, residual kept (:class:`LatentEdit`; alpha = 0 zeroes);
+                ``steer``: x + alpha d_i, one feature (:class:`DecoderSteering`); ``steer_random``: its
+                norm-matched random direction drawn with ``seed``; ``redirect``: the latent edit's displacement
+                turned to a random direction drawn with ``seed`` (:class:`RedirectedEdit`);
+                ``reconstruction``: Dec(Enc(x)), no features (:class:`Reconstruction`).
+    token_kind  edit only tokens of this kind (None: all tokens).
+
+    Types are strict (features ints, alpha a finite number); an invalid spec raises a
+    ``pydantic.ValidationError`` naming the field.
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+    site: str
+    features: list[int] = Field(default_factory=list)
+    mode: EditMode = "latent"
+    alpha: float = 0.0
+    token_kind: str | None = None
+    seed: int | None = None
+
+    @field_validator("token_kind")
+    @classmethod
+    def _token_kind(cls, v):
+        if v is not None and v not in TOKEN_SETS:
+            raise ValueError(f"must be one of {TOKEN_SETS} or None (all tokens), got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _fits_mode(self):
+        n = len(self.features)
+        if self.mode == "reconstruction" and n:
+            raise ValueError(f"features: a reconstruction takes no features, got {self.features}")
+        if self.mode in ("latent", "redirect") and not n:
+            raise ValueError(f"features: a {self.mode} edit needs at least one feature")
+        if self.mode in ("steer", "steer_random") and n != 1:
+            raise ValueError(f"features: decoder steering takes exactly one feature, got {n}")
+        if self.mode in SEEDED_MODES and self.seed is None:
+            raise ValueError(f"seed: a {self.mode} edit draws its direction with a seed; none given")
+        if self.mode not in SEEDED_MODES and self.seed is not None:
+            raise ValueError(f"seed: only {' and '.join(SEEDED_MODES)} edits take a seed, not {self.mode}")
+        return self
 
 
 class Diagnostics:
@@ -391,6 +447,24 @@ class SlotRouter:
         return out
 
 
-__all__ = ["SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
+def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
+    """The hook of ``spec`` on ``sae`` (checked against ``policy``'s site when given); InterventionError for a
+    feature out of range, a duplicate feature or an SAE that does not fit the site."""
+    if policy is not None:
+        validate_for_policy(sae, policy, spec.site)
+    if spec.mode == "reconstruction":
+        return Reconstruction(sae, spec.token_kind)
+    if spec.mode == "latent":
+        return LatentEdit(sae, spec.features, spec.alpha, spec.token_kind)
+    if spec.mode == "steer":
+        return DecoderSteering(sae, spec.features[0], spec.alpha, spec.token_kind)
+    if spec.mode == "steer_random":
+        return DecoderSteering.random_control(sae, spec.features[0], spec.alpha, int(spec.seed or 0), spec.token_kind)
+    if spec.mode == "redirect":
+        return RedirectedEdit(sae, spec.features, spec.alpha, int(spec.seed or 0), spec.token_kind)
+    raise InterventionError(f"unknown edit mode {spec.mode!r}")
+
+
+__all__ = ["InterventionSpec", "EditMode", "build_intervention", "SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
            "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
            "check_token_kind"]

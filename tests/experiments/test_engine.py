@@ -88,7 +88,7 @@ def test_bad_input_fails_before_any_rollout(tmp_path):
 
 def test_redirect_condition_ids_are_stable_and_distinct_by_seed_and_alpha():
     from eventsae.experiments.toy import make_toy_policy, toy_sae
-    from eventsae.experiments.worker import build_intervention
+    from eventsae.experiments.worker import condition_hook
     from eventsae.interventions import RedirectedEdit
 
     c = Condition(kind="redirect", site=SITE, features=(0, 2), alpha=0.0, token_kind="action", seed=3)
@@ -99,7 +99,7 @@ def test_redirect_condition_ids_are_stable_and_distinct_by_seed_and_alpha():
     assert len({c.id, *(o.id for o in others)}) == 4
     with pytest.raises(ValueError, match="needs features"):
         Condition(kind="redirect", site=SITE, alpha=0.0)
-    iv = build_intervention(c, toy_sae(SITE), make_toy_policy())
+    iv = condition_hook(c, toy_sae(SITE), make_toy_policy())
     assert isinstance(iv, RedirectedEdit) and iv.features == [0, 2] and iv.alpha == 0.0 and iv.seed == 3
     assert iv.token_kind == "action"
 

@@ -21,12 +21,15 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import TYPE_CHECKING, Literal, Sequence, cast
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from eventsae.store import TOKEN_SETS
+
+if TYPE_CHECKING:
+    from eventsae.interventions import EditMode, InterventionSpec
 
 ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random", "redirect"]
 
@@ -98,6 +101,17 @@ class Condition(BaseModel):
 
     def spec(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)
+
+    def edit(self) -> InterventionSpec | None:
+        """The edit this condition applies at its site (None: the baseline); a dropout is a latent edit at alpha = 0."""
+        from eventsae.interventions import InterventionSpec
+
+        if self.kind == "baseline":
+            return None
+        mode = cast("EditMode", {"latent_edit": "latent", "dropout": "latent"}.get(self.kind, self.kind))
+        return InterventionSpec(site=str(self.site), features=list(self.features), mode=mode,
+                                alpha=0.0 if self.kind == "dropout" else float(self.alpha), token_kind=self.token_kind,
+                                seed=self.seed if mode in ("steer_random", "redirect") else None)
 
 
 BASELINE = Condition(kind="baseline")

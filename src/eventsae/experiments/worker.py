@@ -29,23 +29,10 @@ from eventsae.stats import final_distance
 log = logging.getLogger(__name__)
 
 
-def build_intervention(cond: Condition, sae, policy) -> iv._Base | None:
+def condition_hook(cond: Condition, sae, policy) -> iv._Base | None:
     """The intervention callable of a condition, validated against the policy (None for the baseline)."""
-    if cond.kind == "baseline":
-        return None
-    iv.validate_for_policy(sae, policy, cast(str, cond.site))  # every condition but the baseline has a site
-    if cond.kind == "reconstruction":
-        return iv.Reconstruction(sae, cond.token_kind)
-    if cond.kind in ("latent_edit", "dropout"):
-        alpha = 0.0 if cond.kind == "dropout" else cond.alpha
-        return iv.LatentEdit(sae, cond.features, alpha, cond.token_kind)
-    if cond.kind == "steer":
-        return iv.DecoderSteering(sae, cond.features[0], cond.alpha, cond.token_kind)
-    if cond.kind == "steer_random":
-        return iv.DecoderSteering.random_control(sae, cond.features[0], cond.alpha, cond.seed, cond.token_kind)
-    if cond.kind == "redirect":
-        return iv.RedirectedEdit(sae, cond.features, cond.alpha, cond.seed, cond.token_kind)
-    raise iv.InterventionError(f"unknown condition kind {cond.kind!r}")
+    spec = cond.edit()
+    return None if spec is None else iv.build_intervention(spec, sae, policy)
 
 
 def usable_cores() -> int:
@@ -172,7 +159,7 @@ class TrialWorker:
     def validate(self, conditions: list[Condition]) -> int:
         """Build every condition's intervention once (raises on bad input); returns how many."""
         for c in conditions:
-            build_intervention(c, self.sae(c.site) if c.site else None, self.policy)
+            condition_hook(c, self.sae(c.site) if c.site else None, self.policy)
         return len(conditions)
 
     @property
@@ -238,7 +225,7 @@ class TrialWorker:
         n = int(sum(sizes))
         seeds = [int(s) for b in batches for s in b.seeds]
         variations = [int(v) for b in batches for v in b.variations]
-        ivs = [build_intervention(b.condition, self.sae(b.condition.site) if b.condition.site else None, self.policy)
+        ivs = [condition_hook(b.condition, self.sae(b.condition.site) if b.condition.site else None, self.policy)
                for b in batches]
         routes: dict[str, list] = {}
         for b, start, size, fn in zip(batches, starts, sizes, ivs):
@@ -368,4 +355,4 @@ class TrialWorker:
                 return
 
 
-__all__ = ["EnvThread", "TrialWorker", "build_intervention", "usable_cores"]
+__all__ = ["EnvThread", "TrialWorker", "condition_hook", "usable_cores"]

@@ -90,7 +90,7 @@ def _rollout(env, policy, intervention, site, seed: int, variation: int, max_ste
 def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, policy_factory, sae_factory) -> Path:
     """Replay baseline and zero-out rollouts of the strongest features; returns the gallery folder."""
     from eventsae.experiments.db import TrialDB, db_path
-    from eventsae.experiments.worker import build_intervention
+    from eventsae.experiments.worker import condition_hook
 
     sub_run = Path(sub_run)
     out = gallery_dir(sub_run)
@@ -118,7 +118,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
                 envs[task] = env_factory(task, 1)
             env = envs[task]
             sae = sae_factory(cond.site)
-            iv = build_intervention(cond, sae, policy)
+            iv = condition_hook(cond, sae, policy)
             b_ok, b_len, b_frames, b_steps = _rollout(env, policy, None, None, seed, var, engine.max_steps, cfg.n_frames)
             c_ok, c_len, c_frames, c_steps = _rollout(env, policy, iv, cond.site, seed, var, engine.max_steps, cfg.n_frames)
             db_b = trials[(trials["condition"] == "baseline") & (trials["task"] == task) & (trials["seed"] == seed)

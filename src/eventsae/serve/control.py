@@ -19,7 +19,9 @@ the server was started with (``--sae``): a control message cannot make the serve
 
 Types are strict: ``features`` are integers (not ``True``), ``alpha`` a number (not ``"1e3"``), ``shadow`` a bool
 (not ``"yes"``), ``site`` and ``token_kind`` strings; numpy scalars and integer arrays count as the Python values
-they hold. A field an op does not take (``status`` with ``site``, say) is refused.
+they hold. A field an op does not take (``status`` with ``site``, say) is refused. A ``set`` message is a
+:class:`ControlSpec`, the :class:`~eventsae.interventions.InterventionSpec` of the trial engine narrowed to these
+fields, and becomes its hook through the same :func:`~eventsae.interventions.build_intervention`.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
+from pydantic_core import ErrorDetails
 
-from eventsae.interventions import DecoderSteering, InterventionError, LatentEdit, validate_for_policy
+from eventsae.interventions import InterventionError, InterventionSpec, build_intervention, validate_for_policy
 from eventsae.protocols import SAELike
 from eventsae.serve.protocol import RequestError
 from eventsae.sites import Intervention
@@ -40,16 +43,13 @@ from eventsae.sites import Intervention
 MAX_FEATURES = 4096
 
 
-class InterventionSpec(BaseModel):
-    """The edit a ``set`` control message asks for."""
+class ControlSpec(InterventionSpec):
+    """The edit a ``set`` control message asks for: an :class:`~eventsae.interventions.InterventionSpec` of mode
+    ``latent`` or ``steer`` (no seed), at most ``MAX_FEATURES`` features, and ``shadow``."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
-
-    site: str
     features: list[int] = Field(min_length=1, max_length=MAX_FEATURES)
     mode: Literal["latent", "steer"] = "latent"
-    alpha: float = 0.0
-    token_kind: str | None = None
+    seed: None = Field(default=None, exclude=True)
     shadow: bool = False
 
 
@@ -58,20 +58,17 @@ class ActiveIntervention:
     """One intervention state: ``id``, its spec (None: no edit), and when it was set."""
 
     id: int
-    spec: InterventionSpec | None
+    spec: ControlSpec | None
     set_at: float
 
     def describe(self) -> dict[str, Any]:
         return {"id": self.id, "spec": None if self.spec is None else self.spec.model_dump(), "set_at": self.set_at}
 
 
-def build_intervention(spec: InterventionSpec, sae: SAELike) -> Intervention:
-    """The intervention callable of ``spec`` on ``sae`` (InterventionError for a bad feature, alpha or token set)."""
-    if spec.mode == "steer":
-        if len(spec.features) != 1:
-            raise InterventionError(f"decoder steering takes exactly one feature, got {len(spec.features)}")
-        return DecoderSteering(sae, spec.features[0], spec.alpha, spec.token_kind)
-    return LatentEdit(sae, spec.features, spec.alpha, spec.token_kind)
+def error_line(e: ErrorDetails) -> str:
+    """One validation error as ``field: message`` (a check of several fields names them in its message)."""
+    msg = e["msg"].removeprefix("Value error, ")
+    return f"{'.'.join(str(x) for x in e['loc'])}: {msg}" if e["loc"] else msg
 
 
 def plain_value(v: Any) -> Any:
@@ -124,10 +121,9 @@ class ControlState:
         if op != "set":
             raise RequestError(f"unknown control op {op!r}; valid: set, off, status, end_episode")
         try:
-            spec = InterventionSpec.model_validate({str(k): plain_value(v) for k, v in message.items() if k != "op"})
+            spec = ControlSpec.model_validate({str(k): plain_value(v) for k, v in message.items() if k != "op"})
         except ValidationError as exc:
-            parts = [f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
-            raise RequestError("bad control message: " + "; ".join(parts)[:500]) from None
+            raise RequestError("bad control message: " + "; ".join(map(error_line, exc.errors()))[:500]) from None
         if spec.site not in self.saes:
             raise RequestError(f"no SAE loaded for site {spec.site!r}; loaded: {', '.join(self.saes) or 'none'} "
                                "(start the server with --sae RUN/sae/SITE)")
@@ -137,7 +133,7 @@ class ControlState:
             raise RequestError(f"bad control message: {exc}") from None
         return self._switch(spec)
 
-    def _switch(self, spec: InterventionSpec | None) -> dict[str, Any]:
+    def _switch(self, spec: ControlSpec | None) -> dict[str, Any]:
         with self._lock:
             self._current = ActiveIntervention(self._current.id + 1, spec, time.time())
             cur = self._current
@@ -170,4 +166,4 @@ def send_control(uri: str, message: dict, *, api_key: str | None, timeout: float
     return unpack(reply)
 
 
-__all__ = ["InterventionSpec", "ActiveIntervention", "ControlState", "build_intervention", "plain_value", "send_control"]
+__all__ = ["ControlSpec", "ActiveIntervention", "ControlState", "plain_value", "send_control"]
