@@ -47,8 +47,8 @@ def random_sae(d_in: int, d_sae: int, site: str, seed: int = 0):
 
 
 def sweep(path: Path, engine, conds, factories, executor) -> tuple[float, object]:
-    from eventsae.experiments.db import TrialDB
-    from eventsae.experiments.runner import run_trials
+    from eventsae.experiments.engine.db import TrialDB
+    from eventsae.experiments.engine.runner import run_trials
 
     t0 = time.perf_counter()
     run_trials(path, engine, conds, progress=False, executor=executor, **factories)
@@ -93,8 +93,8 @@ def main() -> None:
 
     from eventsae.envs import make_env
     from eventsae.envs.suites import EVAL_VARIATIONS
-    from eventsae.experiments.executors import LocalExecutor
-    from eventsae.experiments.trials import Condition, EngineConfig
+    from eventsae.experiments.engine.executors import LocalExecutor
+    from eventsae.experiments.engine.trials import Condition, EngineConfig
     from eventsae.policies.base import load_policy
 
     tasks = args.tasks.split(",")

@@ -69,7 +69,7 @@ def read(run: Path, name: str) -> pd.DataFrame | None:
 
 def per_task(sub: Path, zero_out_dir: Path) -> None:
     """Baseline and each ranking's zero-outs per task: SR (%) and mean steps to success of the successes."""
-    from eventsae.experiments.db import TrialDB
+    from eventsae.experiments.engine.db import TrialDB
 
     layout = pd.DataFrame(json.loads((zero_out_dir / "plan.json").read_text())["layout"])
     with TrialDB.open(sub / "experiments" / "trials.sqlite") as db:

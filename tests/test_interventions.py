@@ -241,8 +241,8 @@ def test_validation_errors():
 def test_a_server_message_and_an_engine_condition_build_the_same_hook(message, condition):
     """One spec, one builder: the server's ``set`` message and the engine's condition give the same edit of a
     hidden state [B, S, d] with the +x feature planted (zeroed, steered, scaled on the action tokens)."""
-    from eventsae.experiments.trials import Condition
-    from eventsae.experiments.worker import condition_hook
+    from eventsae.experiments.engine.trials import Condition
+    from eventsae.experiments.engine.worker import condition_hook
     from eventsae.serve.control import ControlState
 
     sae, pol = toy_sae(SITE), ToyPolicy()

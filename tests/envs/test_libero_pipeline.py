@@ -67,7 +67,7 @@ def test_record_world_libero_with_a_builtin_policy(tmp_path, capsys):
 @pytest.mark.slow
 def test_record_sae_and_evaluate_on_libero_with_the_flow_policy(tmp_path):
     from eventsae.cli import run as cli
-    from eventsae.experiments.db import TrialDB
+    from eventsae.experiments.engine.db import TrialDB
     from eventsae.layout import RunLayout
 
     run = tmp_path / "run"

@@ -45,8 +45,8 @@ def test_rank_and_evaluate_commands(tmp_path):
 def test_evaluate_groups_two_batches_and_pipelines_unless_told_not_to(tmp_path, monkeypatch):
     """`eventsae evaluate` gives the engine two batches per group by default (or --group-rows), and its local
     executor pipelines unless --no-pipeline."""
-    from eventsae.experiments import executors
-    from eventsae.experiments.db import TrialDB, db_path
+    from eventsae.experiments.engine import executors
+    from eventsae.experiments.engine.db import TrialDB, db_path
 
     made = []
 

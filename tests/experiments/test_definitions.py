@@ -13,7 +13,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eventsae.experiments.db import TrialDB, db_path
 from eventsae.experiments.defs.alpha_sweep import AlphaSweepConfig, plan_alpha_sweep
 from eventsae.experiments.defs.fidelity import FidelityConfig, plan_fidelity
 from eventsae.experiments.defs.hook_sites import HookSitesConfig, plan_hook_sites
@@ -21,6 +20,7 @@ from eventsae.experiments.defs.joint_dropout import JointDropoutConfig, plan_joi
 from eventsae.experiments.defs.steering import SteeringConfig, plan_steering
 from eventsae.experiments.defs.target_offtarget import TargetOffTargetConfig, plan_target_offtarget
 from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+from eventsae.experiments.engine.db import TrialDB, db_path
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
 from eventsae.layout import RunLayout

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from eventsae.experiments.db import TrialDB, db_path
-from eventsae.experiments.runner import run_trials
+from eventsae.experiments.engine.db import TrialDB, db_path
+from eventsae.experiments.engine.runner import run_trials
+from eventsae.experiments.engine.trials import BASELINE, Condition, plan_batches
 from eventsae.experiments.toy import FEATURE_PLUS_X, toy_engine
 from eventsae.experiments.toy import TOY_SITE as SITE
 from eventsae.experiments.toy import toy_factories as factories
-from eventsae.experiments.trials import BASELINE, Condition, plan_batches
 from eventsae.interventions import InterventionError
 from eventsae.rundir import RunDirError
 
@@ -87,8 +87,8 @@ def test_bad_input_fails_before_any_rollout(tmp_path):
 
 
 def test_redirect_condition_ids_are_stable_and_distinct_by_seed_and_alpha():
+    from eventsae.experiments.engine.worker import condition_hook
     from eventsae.experiments.toy import make_toy_policy, toy_sae
-    from eventsae.experiments.worker import condition_hook
     from eventsae.interventions import RedirectedEdit
 
     c = Condition(kind="redirect", site=SITE, features=(0, 2), alpha=0.0, token_kind="action", seed=3)
@@ -119,8 +119,8 @@ def test_paired_batches_share_seeds():
 def test_grouped_sweep_matches_one_batch_at_a_time(tmp_path, pipeline):
     """Batches of several conditions stepped together give each trial the outcome it has alone
     (in one env batch, or pipelined in two halves)."""
-    from eventsae.experiments.executors import LocalExecutor
-    from eventsae.experiments.trials import plan_groups
+    from eventsae.experiments.engine.executors import LocalExecutor
+    from eventsae.experiments.engine.trials import plan_groups
 
     conds = [_zero(FEATURE_PLUS_X), _zero(5), Condition(kind="reconstruction", site=SITE),
              Condition(kind="steer", site=SITE, features=(FEATURE_PLUS_X,), alpha=-3.0, token_kind="action")]
@@ -205,7 +205,7 @@ def test_reach_and_action_change_are_recorded_and_zero_for_a_feature_that_never_
 
 
 def test_local_executor_keeps_its_worker_across_sweeps(tmp_path):
-    from eventsae.experiments.executors import LocalExecutor
+    from eventsae.experiments.engine.executors import LocalExecutor
 
     engine = toy_engine(n_seeds=4)
     fac = factories()
@@ -234,7 +234,7 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
     import threading
     import time
 
-    from eventsae.experiments.executors import LocalExecutor
+    from eventsae.experiments.engine.executors import LocalExecutor
     from eventsae.experiments.toy import make_toy_env, make_toy_policy, toy_sae
 
     env_threads: set[int] = set()
@@ -307,7 +307,7 @@ def test_pipelined_group_steps_one_half_while_the_policy_acts_on_the_other(tmp_p
 def test_a_database_without_group_rows_opens_under_one_batch_per_group(tmp_path):
     """An engine config stored with group_rows = None (one batch per group) is the config that names
     group_rows = batch_size, so `--group-rows <batch size>` reopens such a database; another size is refused."""
-    from eventsae.experiments.db import config_hash
+    from eventsae.experiments.engine.db import config_hash
 
     implicit, explicit = toy_engine(n_seeds=4, batch_size=2), toy_engine(n_seeds=4, batch_size=2, group_rows=2)
     assert implicit.group_rows == 2 and config_hash(implicit) == config_hash(explicit)
@@ -331,8 +331,8 @@ def test_pipeline_default_threads_and_envs_without_an_active_mask(tmp_path):
     gets halves of exactly its rows (no padding), with the same trials."""
     import torch
 
+    from eventsae.experiments.engine.worker import TrialWorker, usable_cores
     from eventsae.experiments.toy import make_toy_env, make_toy_policy, toy_sae
-    from eventsae.experiments.worker import TrialWorker, usable_cores
 
     engine = toy_engine(n_seeds=6, batch_size=3, group_rows=9)  # 8 batches: groups of 9, 9 and 6 rows
     f = factories()
@@ -372,7 +372,7 @@ def test_pipeline_default_threads_and_envs_without_an_active_mask(tmp_path):
             threads_seen.clear()
             built.clear()
             w = TrialWorker(NoMaskEnv, counting_policy, toy_sae, engine, pipeline=pipeline)
-            from eventsae.experiments.trials import plan_batches, plan_groups
+            from eventsae.experiments.engine.trials import plan_batches, plan_groups
 
             groups = plan_groups(engine, plan_batches(engine, [_zero(FEATURE_PLUS_X), _zero(5), _zero(7)]))
             tables[pipeline] = [(r.condition, r.seed, r.success, r.steps) for g in groups for rs in w.run_group(g) for r in rs]

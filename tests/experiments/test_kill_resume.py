@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from eventsae.experiments.db import TrialDB, db_path
+from eventsae.experiments.engine.db import TrialDB, db_path
 
 SWEEP = r"""
 import json, sys
-from eventsae.experiments.db import db_path
-from eventsae.experiments.runner import run_trials
+from eventsae.experiments.engine.db import db_path
+from eventsae.experiments.engine.runner import run_trials
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
-from eventsae.experiments.trials import Condition
+from eventsae.experiments.engine.trials import Condition
 run, delay = sys.argv[1], float(sys.argv[2])
 engine = toy_engine(n_seeds=8, tasks=("reach-right", "reach-up"), batch_size=4, group_rows=12)
 conds = [Condition(kind="latent_edit", site=TOY_SITE, features=(f,), alpha=a, token_kind="action")

@@ -10,12 +10,12 @@ import pandas as pd
 import pytest
 
 from eventsae.envs.base import PHASES
-from eventsae.experiments.db import TrialDB, db_path
-from eventsae.experiments.runner import run_trials
+from eventsae.experiments.engine.db import TrialDB, db_path
+from eventsae.experiments.engine.runner import run_trials
+from eventsae.experiments.engine.trials import BASELINE, TrialResult, plan_batches, plan_groups
+from eventsae.experiments.engine.worker import TrialWorker
 from eventsae.experiments.tables import finer_columns, phase_columns
 from eventsae.experiments.toy import ToyObservation, make_toy_env, toy_engine, toy_factories
-from eventsae.experiments.trials import BASELINE, TrialResult, plan_batches, plan_groups
-from eventsae.experiments.worker import TrialWorker
 
 # episode seed -> phase -> the steps its flag is True at (not latched); the toy baseline succeeds at step 7-9
 PLANT = {100: {"reached": (0, 2), "grasped": (3, 5)},  # reached at reset, grasped first at 3

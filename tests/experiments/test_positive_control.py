@@ -106,8 +106,8 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     from eventsae.events.stage import EventsConfig, run_events
     from eventsae.experiments.context import load_site_sae, sae_identity
     from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+    from eventsae.experiments.engine.trials import EngineConfig
     from eventsae.experiments.run import run_experiment
-    from eventsae.experiments.trials import EngineConfig
     from eventsae.policies import base as policy_base
     from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, codes_dir, compute_codes
     from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir

@@ -17,12 +17,12 @@ import pytest
 ray = pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")
 
-from eventsae.experiments import executors  # noqa: E402
-from eventsae.experiments.db import TrialDB, db_path  # noqa: E402
-from eventsae.experiments.executors import Listener, RayExecutor, RayExposureError  # noqa: E402
-from eventsae.experiments.runner import run_trials  # noqa: E402
+from eventsae.experiments.engine import executors  # noqa: E402
+from eventsae.experiments.engine.db import TrialDB, db_path  # noqa: E402
+from eventsae.experiments.engine.executors import Listener, RayExecutor, RayExposureError  # noqa: E402
+from eventsae.experiments.engine.runner import run_trials  # noqa: E402
+from eventsae.experiments.engine.trials import Condition  # noqa: E402
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories  # noqa: E402
-from eventsae.experiments.trials import Condition  # noqa: E402
 from eventsae.interventions import InterventionError  # noqa: E402
 
 RAY_ENV = ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_USAGE_STATS_ENABLED", "RAY_ADDRESS")

@@ -109,7 +109,7 @@ def test_codes_over_a_deleted_activation_chunk(toy_copy, capsys, toy_site):
 
 def test_report_over_a_garbage_trial_database(toy_copy, capsys):
     (toy_copy / "experiments" / "trials.sqlite").write_bytes(b"this is not a database" * 100)
-    from eventsae.experiments.db import TrialDB
+    from eventsae.experiments.engine.db import TrialDB
     from eventsae.rundir import RunDirError
 
     with pytest.raises(RunDirError, match="trials.sqlite is not a readable trial database"):

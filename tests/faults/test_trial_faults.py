@@ -7,17 +7,17 @@ import sys
 
 import pytest
 
-from eventsae.experiments.db import db_path
-from eventsae.experiments.runner import run_trials
+from eventsae.experiments.engine.db import db_path
+from eventsae.experiments.engine.runner import run_trials
+from eventsae.experiments.engine.trials import Condition
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_SITE, toy_engine, toy_factories
-from eventsae.experiments.trials import Condition
 from eventsae.rundir import StageBusyError
 
 SWEEP = """
 import sys
-from eventsae.experiments.runner import run_trials
+from eventsae.experiments.engine.runner import run_trials
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_SITE, toy_engine, toy_factories
-from eventsae.experiments.trials import Condition
+from eventsae.experiments.engine.trials import Condition
 from eventsae.rundir import stage_lock
 from pathlib import Path
 path = Path(sys.argv[1])
@@ -58,8 +58,8 @@ sys.stdin.readline()
 def test_a_database_locked_by_another_process_names_it_and_its_pid(tmp_path, monkeypatch):
     """A trial database held by another process: refused within the open timeout, naming the file and the pid
     (69 s of silence and a bare 'database is locked' before)."""
-    import eventsae.experiments.db as db
-    from eventsae.experiments.db import TrialDB
+    import eventsae.experiments.engine.db as db
+    from eventsae.experiments.engine.db import TrialDB
     from eventsae.rundir import RunDirError
 
     monkeypatch.setattr(db, "OPEN_TIMEOUT_S", 0.5)
@@ -78,7 +78,7 @@ def test_a_database_locked_by_another_process_names_it_and_its_pid(tmp_path, mon
 def test_a_damaged_engine_config_is_named_and_an_empty_database_pins_nothing(tmp_path):
     import sqlite3
 
-    from eventsae.experiments.db import TrialDB
+    from eventsae.experiments.engine.db import TrialDB
     from eventsae.rundir import RunDirError
 
     path = db_path(tmp_path)

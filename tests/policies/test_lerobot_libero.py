@@ -43,7 +43,7 @@ def _synthetic_events(run, steps) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["pi0", "pi05", "smolvla"])
 def test_a_lerobot_policy_records_trains_an_sae_and_zeroes_out_on_libero(kind, tmp_path, caplog):
-    from eventsae.experiments.db import TrialDB
+    from eventsae.experiments.engine.db import TrialDB
     from eventsae.layout import RunLayout
     from eventsae.rollouts import Rollouts
 

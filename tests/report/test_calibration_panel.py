@@ -10,9 +10,9 @@ import json
 import numpy as np
 import pandas as pd
 
-from eventsae.experiments.db import TrialDB
 from eventsae.experiments.defs.calibration import CRITERIA, CalibrationConfig, plan_calibration
 from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
+from eventsae.experiments.engine.db import TrialDB
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_SITE, make_toy_env, make_toy_policy, toy_engine, toy_sae
 from eventsae.layout import RunLayout

@@ -19,7 +19,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict
 
 from eventsae.envs.worlds import World, WorldKit, register_world, unregister_world
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSkipped,
@@ -30,7 +31,6 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.tables import site_rankings, zero_condition
 from eventsae.experiments.toy import ToyEnv, ToyPolicy, toy_sae
-from eventsae.experiments.trials import BASELINE, EngineConfig
 from eventsae.policies.base import register_family, unregister_family
 from eventsae.ranking import RankingDef, register_ranking, unregister_ranking
 from eventsae.report.collect import RunData

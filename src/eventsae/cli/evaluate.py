@@ -382,9 +382,9 @@ def _trial_setting(run: Path, sites: list[str], o: dict):
     from eventsae.config import ParitySettings
     from eventsae.envs.worlds import env_identity, get_world, suite_tasks
     from eventsae.experiments.context import recorded_config, recorded_trials
-    from eventsae.experiments.executors import LocalExecutor, RayExecutor
+    from eventsae.experiments.engine.executors import LocalExecutor, RayExecutor
+    from eventsae.experiments.engine.trials import EngineConfig, group_rows_for
     from eventsae.experiments.run import TrialSetting
-    from eventsae.experiments.trials import EngineConfig, group_rows_for
     from eventsae.refs import resolve_ref
 
     seeds = list(range(o["seed_base"], o["seed_base"] + o["episodes"]))

@@ -34,8 +34,8 @@ import numpy as np
 from eventsae import __version__, rundir
 from eventsae.config import ParitySettings
 from eventsae.experiments.context import sae_files
+from eventsae.experiments.engine.trials import Condition, EngineConfig, Request
 from eventsae.experiments.registry import ExperimentError
-from eventsae.experiments.trials import Condition, EngineConfig, Request
 from eventsae.interventions import IdentityEdit, validate_for_policy
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
@@ -43,7 +43,7 @@ from eventsae.protocols import ActionProbabilities, ChunkSampler, supports
 from eventsae.sites import patch
 
 if TYPE_CHECKING:
-    from eventsae.experiments.executors import Executor
+    from eventsae.experiments.engine.executors import Executor
 
 log = logging.getLogger(__name__)
 
@@ -241,8 +241,8 @@ def check_parity(run_dir: Path, engine: EngineConfig, requests: Sequence[Conditi
                  settings: ParitySettings | None = None) -> list[ParityResult]:
     """The parity of every site ``requests`` edit (:func:`ensure_parity`), on the local executor's kept worker (else
     a worker of its own, closed after); raises :class:`ParityError` naming the first site that fails."""
-    from eventsae.experiments.executors import LocalExecutor
-    from eventsae.experiments.worker import TrialWorker
+    from eventsae.experiments.engine.executors import LocalExecutor
+    from eventsae.experiments.engine.worker import TrialWorker
 
     cfg = settings or ParitySettings()
     sites = edited_sites(requests)

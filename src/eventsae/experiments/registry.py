@@ -38,9 +38,9 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from eventsae.config import ExperimentSettings, PolicyPlan
+    from eventsae.experiments.engine.trials import Condition, EngineConfig, Request
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.study_runner import StudyExperiments
-    from eventsae.experiments.trials import Condition, EngineConfig, Request
 
 class ExperimentError(ValueError):
     """An experiment asked of data or options that cannot support it (named in the message)."""

@@ -12,8 +12,10 @@ from typing import Any
 import pandas as pd
 
 from eventsae.config import ParitySettings
-from eventsae.experiments.db import TrialDB
-from eventsae.experiments.executors import Executor
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.executors import Executor
+from eventsae.experiments.engine.runner import run_trials
+from eventsae.experiments.engine.trials import EngineConfig
 from eventsae.experiments.parity import check_parity
 from eventsae.experiments.registry import (
     ExperimentError,
@@ -22,9 +24,7 @@ from eventsae.experiments.registry import (
     experiment_kind,
     get_experiment,
 )
-from eventsae.experiments.runner import run_trials
 from eventsae.experiments.tables import write_table
-from eventsae.experiments.trials import EngineConfig
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
 

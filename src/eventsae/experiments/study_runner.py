@@ -72,9 +72,9 @@ class StudyExperiments:
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
         from eventsae.experiments.context import recorded_trials
-        from eventsae.experiments.executors import LocalExecutor
+        from eventsae.experiments.engine.executors import LocalExecutor
+        from eventsae.experiments.engine.trials import EngineConfig, group_rows_for
         from eventsae.experiments.run import TrialSetting
-        from eventsae.experiments.trials import EngineConfig, group_rows_for
         self.sub, self.cfg, self.plan, self.x = RunLayout(run_dir).sub_run(plan.name).root, cfg, plan, cfg.experiments
         rec = rundir.read_stage_config(RunLayout(self.sub).rollouts_config)["config"]
         size = int(rec.get("image_size", cfg.record.image_size))

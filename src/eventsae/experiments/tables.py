@@ -19,8 +19,8 @@ import pandas as pd
 
 from eventsae import stats
 from eventsae.envs.base import PHASES
+from eventsae.experiments.engine.trials import BASELINE, Condition
 from eventsae.experiments.registry import ExperimentError
-from eventsae.experiments.trials import BASELINE, Condition
 from eventsae.io import atomic_write_bytes, atomic_write_text, format_interval, markdown_table
 from eventsae.layout import RunLayout
 from eventsae.ranking import ranking_def

@@ -287,7 +287,7 @@ TOY_SITE = "backbone.blocks.0.hook_resid_post"
 
 def toy_engine(n_seeds: int = 12, tasks=("reach-right",), batch_size: int = 6, **kw):
     """An EngineConfig for the toy world (seeds 100, 101, ...)."""
-    from eventsae.experiments.trials import EngineConfig
+    from eventsae.experiments.engine.trials import EngineConfig
 
     return EngineConfig(env="toy", policy="toy", saes={TOY_SITE: "toy-signed-basis"}, tasks=list(tasks),
                         seeds=list(range(100, 100 + n_seeds)), batch_size=batch_size, **kw)

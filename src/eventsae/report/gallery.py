@@ -89,8 +89,8 @@ def _rollout(env, policy, intervention, site, seed: int, variation: int, max_ste
 
 def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, policy_factory, sae_factory) -> Path:
     """Replay baseline and zero-out rollouts of the strongest features; returns the gallery folder."""
-    from eventsae.experiments.db import TrialDB, db_path
-    from eventsae.experiments.worker import condition_hook
+    from eventsae.experiments.engine.db import TrialDB, db_path
+    from eventsae.experiments.engine.worker import condition_hook
 
     sub_run = Path(sub_run)
     out = gallery_dir(sub_run)

@@ -9,8 +9,9 @@ import pandas as pd
 from pydantic import Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
 from eventsae.experiments.defs.zero_out import TopKConfig
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
@@ -30,7 +31,6 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import BASELINE, EngineConfig
 from eventsae.ranking import RANKING_TITLES
 from eventsae.ranking.scoring import RankingResult
 

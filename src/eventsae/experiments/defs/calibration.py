@@ -46,7 +46,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, Condition, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
@@ -69,7 +70,6 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking import RANKINGS, ranking_def
 from eventsae.ranking.scoring import RankingResult
 

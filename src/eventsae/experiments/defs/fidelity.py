@@ -15,7 +15,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import devices, rundir, stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, Condition, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
@@ -33,7 +34,6 @@ from eventsae.experiments.tables import (
     power_columns,
     sr_columns,
 )
-from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError

@@ -10,7 +10,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, Condition, EngineConfig
 from eventsae.experiments.registry import ExperimentPlan, ExperimentSpec, ReportSection, TokenSet, register_experiment
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import (
@@ -23,7 +24,6 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking.scoring import RankingResult
 
 

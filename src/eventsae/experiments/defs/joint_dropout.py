@@ -24,7 +24,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import Condition, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
@@ -36,7 +37,6 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import finer_columns, paired_outcomes, power_columns, site_rankings, sr_columns
-from eventsae.experiments.trials import Condition, EngineConfig
 
 if TYPE_CHECKING:
     from eventsae.report.collect import RunData

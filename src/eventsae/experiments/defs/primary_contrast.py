@@ -21,7 +21,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSkipped,
@@ -43,7 +44,6 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import EngineConfig
 from eventsae.ranking import RANKING_TITLES, RANKINGS
 
 VERDICTS = ("supported", "contradicted", "not detected", "no reach", "same features")

@@ -10,7 +10,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import Condition, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
@@ -23,7 +24,6 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import finer_columns, paired_outcomes, site_rankings, sr_columns
-from eventsae.experiments.trials import Condition, EngineConfig
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
 

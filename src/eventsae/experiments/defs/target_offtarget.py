@@ -10,7 +10,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import EngineConfig
 from eventsae.experiments.registry import (
     ExperimentError,
     ExperimentPlan,
@@ -31,7 +32,6 @@ from eventsae.experiments.tables import (
     sr_columns,
     zero_condition,
 )
-from eventsae.experiments.trials import EngineConfig
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
 

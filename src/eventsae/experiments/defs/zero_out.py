@@ -18,7 +18,8 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
-from eventsae.experiments.db import TrialDB
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.trials import BASELINE, Condition, EngineConfig
 from eventsae.experiments.registry import (
     ExperimentPlan,
     ExperimentSpec,
@@ -41,7 +42,6 @@ from eventsae.experiments.tables import (
     top_ranked,
     zero_condition,
 )
-from eventsae.experiments.trials import BASELINE, Condition, EngineConfig
 from eventsae.ranking import INFORMED_RANKINGS, MATCHED_CONTROLS, RANKING_TITLES, RANKINGS, control_name, split_control
 from eventsae.ranking.scoring import RankingResult, matched_random
 

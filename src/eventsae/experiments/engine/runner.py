@@ -6,7 +6,7 @@
 ``requests`` are conditions (run on every task of the engine) or (condition, tasks)
 pairs; the baseline is added on every task used. Batches whose trials are all in the
 database are skipped; the rest run (locally or on Ray) in groups
-(:func:`~eventsae.experiments.trials.plan_groups`), each group committed in one
+(:func:`~eventsae.experiments.engine.trials.plan_groups`), each group committed in one
 transaction, so killing the sweep at any moment and running it again loses no finished
 group, repeats none, and ends with the same table as an uninterrupted sweep.
 """
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from eventsae.experiments.db import TrialDB
-from eventsae.experiments.executors import Executor, LocalExecutor
-from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
-from eventsae.experiments.trials import (
+from eventsae.experiments.engine.db import TrialDB
+from eventsae.experiments.engine.executors import Executor, LocalExecutor
+from eventsae.experiments.engine.protocol import EnvFactory, PolicyFactory, SAEFactory
+from eventsae.experiments.engine.trials import (
     Batch,
     Condition,
     EngineConfig,

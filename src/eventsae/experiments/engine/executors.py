@@ -1,12 +1,12 @@
 """Executors: where batches of trials run.
 
-Executors take groups of batches (:func:`~eventsae.experiments.trials.plan_groups`;
+Executors take groups of batches (:func:`~eventsae.experiments.engine.trials.plan_groups`;
 a group's batches share one vectorised env) and call ``on_done(group, results per batch)``
 as each group finishes.
 
 ``LocalExecutor`` runs groups in this process on one worker (the default).
 ``RayExecutor`` runs the same groups on a Ray cluster (``pip install eventsae[ray]``):
-one :class:`~eventsae.experiments.worker.TrialWorker` actor per worker, each with its
+one :class:`~eventsae.experiments.engine.worker.TrialWorker` actor per worker, each with its
 own policy instance, kept busy with up to ``inflight`` groups; results come back to
 the driver, which alone writes the database, group by group as they finish.
 
@@ -23,9 +23,9 @@ import socket
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
-from eventsae.experiments.protocol import EnvFactory, PolicyFactory, SAEFactory
-from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
-from eventsae.experiments.worker import TrialWorker
+from eventsae.experiments.engine.protocol import EnvFactory, PolicyFactory, SAEFactory
+from eventsae.experiments.engine.trials import Batch, Condition, EngineConfig, TrialResult
+from eventsae.experiments.engine.worker import TrialWorker
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """In-process, one group at a time (``pipeline``: see :class:`~eventsae.experiments.worker.TrialWorker`).
+    """In-process, one group at a time (``pipeline``: see :class:`~eventsae.experiments.engine.worker.TrialWorker`).
 
     The worker (its policy, SAEs and vectorised envs) is kept between sweeps run with the same
     factories and engine config, so a study of several experiments builds each env batch and

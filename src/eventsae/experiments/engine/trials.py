@@ -119,7 +119,7 @@ BASELINE = Condition(kind="baseline")
 
 class EngineConfig(BaseModel):
     """What every trial of one database shares. A database written under another
-    engine config is refused (see :class:`eventsae.experiments.db.TrialDB`)."""
+    engine config is refused (see :class:`eventsae.experiments.engine.db.TrialDB`)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 

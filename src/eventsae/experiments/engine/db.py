@@ -35,7 +35,7 @@ import numpy as np
 import pandas as pd
 
 from eventsae.envs.base import PHASES
-from eventsae.experiments.trials import Condition, EngineConfig, TrialResult
+from eventsae.experiments.engine.trials import Condition, EngineConfig, TrialResult
 from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError, diff_keys
 

@@ -18,8 +18,8 @@ import torch
 
 from eventsae import interventions as iv
 from eventsae.envs.base import PHASES
-from eventsae.experiments.protocol import EnvFactory, EnvLike, PolicyFactory, SAEFactory
-from eventsae.experiments.trials import Batch, Condition, EngineConfig, TrialResult
+from eventsae.experiments.engine.protocol import EnvFactory, EnvLike, PolicyFactory, SAEFactory
+from eventsae.experiments.engine.trials import Batch, Condition, EngineConfig, TrialResult
 from eventsae.interventions import SlotRouter
 from eventsae.protocols import SAELike
 from eventsae.rollout_loop import take_rows
