@@ -50,7 +50,7 @@ import logging
 import math
 from collections import defaultdict
 from dataclasses import replace
-from typing import Iterable, Literal, Sequence
+from typing import Iterable, Literal, Sequence, cast
 
 import numpy as np
 import torch
@@ -458,13 +458,14 @@ def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
         return LatentEdit(sae, spec.features, spec.alpha, spec.token_kind)
     if spec.mode == "steer":
         return DecoderSteering(sae, spec.features[0], spec.alpha, spec.token_kind)
-    if spec.mode == "steer_random":
-        return DecoderSteering.random_control(sae, spec.features[0], spec.alpha, int(spec.seed or 0), spec.token_kind)
+    if spec.mode == "steer_random":  # a seeded mode: the spec has its seed
+        return DecoderSteering.random_control(sae, spec.features[0], spec.alpha, cast(int, spec.seed), spec.token_kind)
     if spec.mode == "redirect":
-        return RedirectedEdit(sae, spec.features, spec.alpha, int(spec.seed or 0), spec.token_kind)
+        return RedirectedEdit(sae, spec.features, spec.alpha, cast(int, spec.seed), spec.token_kind)
     raise InterventionError(f"unknown edit mode {spec.mode!r}")
 
 
-__all__ = ["InterventionSpec", "EditMode", "build_intervention", "SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
+__all__ = ["InterventionSpec", "EditMode", "SEEDED_MODES", "build_intervention",
+           "SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
            "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
            "check_token_kind"]

@@ -104,14 +104,14 @@ class Condition(BaseModel):
 
     def edit(self) -> InterventionSpec | None:
         """The edit this condition applies at its site (None: the baseline); a dropout is a latent edit at alpha = 0."""
-        from eventsae.interventions import InterventionSpec
+        from eventsae.interventions import SEEDED_MODES, InterventionSpec
 
         if self.kind == "baseline":
             return None
         mode = cast("EditMode", {"latent_edit": "latent", "dropout": "latent"}.get(self.kind, self.kind))
         return InterventionSpec(site=str(self.site), features=list(self.features), mode=mode,
                                 alpha=0.0 if self.kind == "dropout" else float(self.alpha), token_kind=self.token_kind,
-                                seed=self.seed if mode in ("steer_random", "redirect") else None)
+                                seed=self.seed if mode in SEEDED_MODES else None)
 
 
 BASELINE = Condition(kind="baseline")
