@@ -74,12 +74,12 @@ import io
 import logging
 import zlib
 from pathlib import Path
-from typing import Any, Sequence, cast
+from typing import Any, cast
 
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
 
-from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, check_state_row
+from eventsae.envs.base import STATE_HEADER, CameraConfig, Observation, SimBatchEnv
 from eventsae.envs.libero_protocol import (
     EvalProtocol,
     check_protocol,
@@ -188,12 +188,6 @@ def placement_seed(task: str, variation: int) -> int:
     return int(np.random.SeedSequence([zlib.crc32(task.encode()), int(variation)]).generate_state(1)[0])
 
 
-def _check_index(kind: str, value, where: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or int(value) < 0:
-        raise ValueError(f"{where}: {kind} must be a non-negative integer, got {value!r}")
-    return int(value)
-
-
 def to_libero_actions(actions: np.ndarray) -> np.ndarray:
     """float [B, 4] (dx, dy, dz, gripper; positive closes) or [B, 7] -> LIBERO's float64 [B, 7], clipped to [-1, 1]."""
     a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
@@ -205,7 +199,7 @@ def to_libero_actions(actions: np.ndarray) -> np.ndarray:
     return out
 
 
-class LiberoBatchEnv:
+class LiberoBatchEnv(SimBatchEnv):
     """A batch of ``n`` LIBERO environments of ``task`` (see the module docstring).
 
     ``render=False`` skips rendering (images then have shape [B, 0, 0, 3]); ``camera`` replaces
@@ -217,14 +211,9 @@ class LiberoBatchEnv:
                  settle_steps: int = 10, mesh_max_faces: int | None = 1000, protocol: EvalProtocol | None = None):
         libero_task_id(task)  # ValueError for a task that is not LIBERO's
         spec = task_spec(task)
-        if not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"{task}: number of environments must be a positive integer, got {n!r}")
-        if not isinstance(image_size, (int, np.integer)) or image_size < 8:
-            raise ValueError(f"{task}: image_size must be an integer >= 8, got {image_size!r}")
+        self._check_sizes(task, n, image_size, max_steps)
         if action_dim not in (4, LIBERO_ACTION_DIM):
             raise ValueError(f"{task}: action_dim must be 4 (dx, dy, dz, gripper) or 7 (LIBERO's), got {action_dim!r}")
-        if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-            raise ValueError(f"{task}: max_steps must be a positive integer, got {max_steps!r}")
         if not isinstance(settle_steps, (int, np.integer)) or settle_steps < 0:
             raise ValueError(f"{task}: settle_steps must be a non-negative integer, got {settle_steps!r}")
         if protocol is not None:
@@ -270,12 +259,7 @@ class LiberoBatchEnv:
         except BaseException:
             self.close()
             raise
-        self._t = np.full(self.n, -1, np.int64)  # -1: not reset yet
-        self._success = np.zeros(self.n, bool)
-        self._variation = np.full(self.n, -1, np.int64)
-        self._seed = np.full(self.n, -1, np.int64)
-        size = self.image_size if self.rendering else 0
-        self._images = np.zeros((self.n, size, size, 3), np.uint8)
+        self._init_episodes()
         k = len(self._view_renderers)
         vs = view_size(protocol.images, self.image_size) if protocol is not None else 0
         self._raw_views = [np.zeros((self.n, r.size, r.size, 3), np.uint8) for r in self._view_renderers]
@@ -309,55 +293,19 @@ class LiberoBatchEnv:
         self._variation[i] = variation
         self._seed[i] = seed
 
-    def reset(self, variations: Sequence[int], seeds: Sequence[int]) -> Observation:
-        """Start an episode in every env: env i gets variation ``variations[i]`` and ``seeds[i]``."""
-        variations, seeds = list(variations), list(seeds)
-        if len(variations) != self.n or len(seeds) != self.n:
-            raise ValueError(f"{self.task}: reset needs {self.n} variations and seeds, got {len(variations)} and {len(seeds)}")
-        v = [_check_index("variation", x, f"{self.task} env {i}") for i, x in enumerate(variations)]
-        s = [_check_index("seed", x, f"{self.task} env {i}") for i, x in enumerate(seeds)]
-        for i in range(self.n):
-            self._reset_env(i, v[i], s[i])
-            self._render(i)
-        return self.observe()
+    @property
+    def _action_widths(self) -> tuple[int, ...]:
+        return (LIBERO_ACTION_DIM, 4)
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Observation:
-        """Apply ``actions`` float [B, 7] (LIBERO's) or [B, 4] (dx, dy, dz, gripper; mapped with zero rotation),
-        clipped to [-1, 1].
+    def _env_actions(self, a: np.ndarray, run: np.ndarray) -> np.ndarray:
+        """float [B, 7] (LIBERO's) or [B, 4] (dx, dy, dz, gripper; mapped with zero rotation) -> LIBERO's float64
+        [B, 7], clipped to [-1, 1] (rows not in ``run`` zero)."""
+        return to_libero_actions(np.where(run[:, None], a, 0.0))
 
-        ``active`` (bool [B], optional): only these envs are simulated and rendered; the others keep
-        their state and image while the step counter of every env advances.
-        """
-        t = self._common_step("step")
-        if t >= self.max_steps:
-            raise RuntimeError(f"{self.task}: episode is over (t = {t} = max_steps); call reset")
-        a = np.asarray(actions, np.float64)
-        if a.ndim != 2 or a.shape[0] != self.n or a.shape[1] not in (4, LIBERO_ACTION_DIM):
-            raise ValueError(f"{self.task}: actions must have shape ({self.n}, 7) or ({self.n}, 4), got {a.shape}")
-        run = np.ones(self.n, bool) if active is None else np.asarray(active, bool)
-        if run.shape != (self.n,):
-            raise ValueError(f"{self.task}: active must be a bool mask of shape ({self.n},), got {run.shape}")
-        bad = ~np.isfinite(a).all(axis=1) & run
-        if bad.any():
-            raise ValueError(f"{self.task}: non-finite actions for envs {np.flatnonzero(bad).tolist()} at t = {t}")
-        a = to_libero_actions(np.where(run[:, None], a, 0.0))
-        for i, env in enumerate(self._envs):
-            self._t[i] += 1
-            if not run[i]:
-                continue
-            inner = env.env
-            inner.step(a[i])
-            self._success[i] |= bool(inner._check_success())
-            self._render(i)
-        return self.observe()
-
-    def _common_step(self, what: str) -> int:
-        if (self._t < 0).any():
-            raise RuntimeError(f"{self.task}: {what} before reset (envs {np.flatnonzero(self._t < 0).tolist()})")
-        if (self._t != self._t[0]).any():
-            raise RuntimeError(f"{self.task}: envs are at different steps {self._t.tolist()} (after set_state); "
-                               "restore every env to the same step before stepping")
-        return int(self._t[0])
+    def _step_env(self, i: int, action: np.ndarray) -> None:
+        inner = self._envs[i].env
+        inner.step(action)
+        self._success[i] |= bool(inner._check_success())
 
     def _poses(self, i: int) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
         """(end-effector xyz, gripper opening, object xyz, goal xyz) of env i now."""
@@ -414,16 +362,6 @@ class LiberoBatchEnv:
             qpos[i] = data.qpos[robot._ref_gripper_joint_pos_indexes]
         return libero_state(pos, quat, qpos)
 
-    @property
-    def variations(self) -> np.ndarray:
-        """int64 [B] variation index of each env's episode (-1 before reset)."""
-        return self._variation.copy()
-
-    @property
-    def seeds(self) -> np.ndarray:
-        """int64 [B] episode seed of each env (-1 before reset)."""
-        return self._seed.copy()
-
     def check_success(self, i: int) -> bool:
         """LIBERO's own success predicate for env i's current state (not latched)."""
         return bool(self._envs[i].env._check_success())
@@ -434,41 +372,26 @@ class LiberoBatchEnv:
 
     # ------------------------------------------------------------------ state
 
-    def get_states(self) -> np.ndarray:
-        """float64 [B, state_dim] full simulator state of every env (layout: module docstring)."""
-        if (self._t < 0).any():
-            raise RuntimeError(f"{self.task}: get_states before reset")
-        out = np.empty((self.n, self.state_dim), np.float64)
+    def _write_state(self, i: int, out: np.ndarray) -> None:
+        model, data = self._mj(i)
         f = 7 * len(self._fixture_bodies)
-        for i in range(self.n):
-            model, data = self._mj(i)
-            out[i, :_H] = (self._variation[i], self._seed[i], self._t[i], float(self._success[i]))
-            b = self._fixture_bodies
-            out[i, _H:_H + f] = np.concatenate([model.body_pos[b], model.body_quat[b]], axis=1).ravel()
-            grip = self._envs[i].env.robots[0].gripper.current_action
-            out[i, _H + f:_H + f + self._grip_dim] = np.ravel(grip)
-            mujoco.mj_getState(model, data, out[i, _H + f + self._grip_dim:], _STATE_SPEC)
-        return out
+        b = self._fixture_bodies
+        out[:f] = np.concatenate([model.body_pos[b], model.body_quat[b]], axis=1).ravel()
+        grip = self._envs[i].env.robots[0].gripper.current_action
+        out[f:f + self._grip_dim] = np.ravel(grip)
+        mujoco.mj_getState(model, data, out[f + self._grip_dim:], _STATE_SPEC)
 
-    def set_state(self, i: int, state: np.ndarray) -> None:
-        """Restore env ``i`` to ``state`` (one row of :meth:`get_states` of a ``task`` env).
-
-        The env takes the state's variation (its episode is reset first when it held another one),
-        seed, step, success latch, fixture poses, gripper command and MuJoCo state; its image is
-        re-rendered.
-        """
-        s, variation, seed, t = check_state_row(self, i, state)
-        if self._variation[i] != variation or self._t[i] < 0:
-            self._reset_env(i, variation, seed)
+    def _set_env_state(self, i: int, sim: np.ndarray, t: int) -> None:
+        """The fixture poses, gripper command and MuJoCo state of env i."""
         inner = self._envs[i].env
         model, data = self._mj(i)
         f = 7 * len(self._fixture_bodies)
-        poses = s[_H:_H + f].reshape(-1, 7)
+        poses = sim[:f].reshape(-1, 7)
         model.body_pos[self._fixture_bodies] = poses[:, :3]
         model.body_quat[self._fixture_bodies] = poses[:, 3:]
         grip = inner.robots[0].gripper
-        grip.current_action = s[_H + f:_H + f + self._grip_dim].reshape(np.shape(grip.current_action)).copy()
-        mj_state = s[_H + f + self._grip_dim:]
+        grip.current_action = sim[f:f + self._grip_dim].reshape(np.shape(grip.current_action)).copy()
+        mj_state = sim[f + self._grip_dim:]
         mujoco.mj_setState(model, data, mj_state, _STATE_SPEC)
         mujoco.mj_forward(model, data)  # derived quantities (poses for rendering, contacts)
         # mj_forward's constraint solver rewrites the warm start, which the next step starts from; set the
@@ -476,26 +399,17 @@ class LiberoBatchEnv:
         mujoco.mj_setState(model, data, mj_state, _STATE_SPEC)
         inner._post_process()  # LIBERO's state-dependent visuals (a stove's flame)
         inner.timestep, inner.cur_time = t, t * inner.control_timestep
-        self._seed[i] = seed
-        self._t[i] = t
-        self._success[i] = bool(s[3])
-        self._render(i)
 
     # ------------------------------------------------------------------ rendering
 
     def _render(self, i: int) -> None:
+        """The agentview image and the protocol's views (uint8 [K, S, S, 3] after its image pipeline) of env i."""
+        super()._render(i)
         if self._renderer is not None:
             model, data = self._mj(i)
-            self._renderer.render(model, data, self._images[i])
             for k, r in enumerate(self._view_renderers):
                 r.render(model, data, self._raw_views[k][i])
                 self._views[i, k] = policy_view(self._raw_views[k][i], cast(EvalProtocol, self.protocol).images)
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """World points [..., 3] -> (column, row) pixel coordinates [..., 2] in env 0's images."""
-        if self._renderer is None:
-            raise RuntimeError(f"{self.task}: rendering is off")
-        return self._renderer.project(points, self._mj(0)[1])
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -510,12 +424,6 @@ class LiberoBatchEnv:
             except Exception as exc:  # robosuite's close may fail on a half-built env
                 log.debug("closing a LIBERO env failed: %r", exc)
         self._envs = []
-
-    def __enter__(self) -> "LiberoBatchEnv":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def make_libero_env(task: str, n: int, **kwargs) -> LiberoBatchEnv:

@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 import warnings
 import zlib
-from typing import Sequence
+from typing import Any, Sequence
 
 import mujoco  # noqa: E402  (after render: MUJOCO_GL)
 import numpy as np
@@ -46,7 +46,7 @@ from eventsae.envs.base import (
     STATE_HEADER,
     CameraConfig,
     Observation,
-    check_state_row,
+    SimBatchEnv,
 )
 from eventsae.envs.render import BatchRenderer  # sets MUJOCO_GL before mujoco is imported
 from eventsae.envs.suites import instruction_for, task_spec
@@ -65,13 +65,7 @@ def variation_rng(task: str, variation: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([zlib.crc32(task.encode()), int(variation)])))
 
 
-def _check_index(kind: str, value, where: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or int(value) < 0:
-        raise ValueError(f"{where}: {kind} must be a non-negative integer, got {value!r}")
-    return int(value)
-
-
-class MetaWorldBatchEnv:
+class MetaWorldBatchEnv(SimBatchEnv):
     """A batch of ``n`` Meta-World environments of ``task`` (see module docstring).
 
     ``render=False`` skips rendering (images then have shape [B, 0, 0, 3]);
@@ -88,12 +82,7 @@ class MetaWorldBatchEnv:
         spec = task_spec(task)  # ValueError listing valid tasks
         if task not in ALL_V3_ENVIRONMENTS or task not in ENV_POLICY_MAP:
             raise ValueError(f"task {task!r} has no Meta-World environment or scripted expert in this metaworld version")
-        if not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"{task}: number of environments must be a positive integer, got {n!r}")
-        if not isinstance(image_size, (int, np.integer)) or image_size < 8:
-            raise ValueError(f"{task}: image_size must be an integer >= 8, got {image_size!r}")
-        if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-            raise ValueError(f"{task}: max_steps must be a positive integer, got {max_steps!r}")
+        self._check_sizes(task, n, image_size, max_steps)
         self.task = task
         self.n = int(n)
         self.image_size = int(image_size)
@@ -122,16 +111,11 @@ class MetaWorldBatchEnv:
         except BaseException:
             self.close()
             raise
+        self._init_episodes()
         self._obs = np.zeros((self.n, OBS_DIM), np.float64)
-        self._t = np.full(self.n, -1, np.int64)  # -1: not reset yet
-        self._success = np.zeros(self.n, bool)
-        self._variation = np.full(self.n, -1, np.int64)
-        self._seed = np.full(self.n, -1, np.int64)
         self._instruction = [""] * self.n
         self._phases = np.zeros((self.n, len(PHASES)), bool)
         self._obj_z0 = np.zeros(self.n, np.float64)
-        size = self.image_size if self.rendering else 0
-        self._images = np.zeros((self.n, size, size, 3), np.uint8)
 
     # ------------------------------------------------------------------ episodes
 
@@ -161,64 +145,23 @@ class MetaWorldBatchEnv:
         self._seed[i] = seed
         self._instruction[i] = instruction_for(self.task, seed)
 
-    def reset(self, variations: Sequence[int], seeds: Sequence[int]) -> Observation:
-        """Start an episode in every env: env i gets variation ``variations[i]`` and ``seeds[i]``."""
-        variations, seeds = list(variations), list(seeds)
-        if len(variations) != self.n or len(seeds) != self.n:
-            raise ValueError(f"{self.task}: reset needs {self.n} variations and seeds, got {len(variations)} and {len(seeds)}")
-        v = [_check_index("variation", x, f"{self.task} env {i}") for i, x in enumerate(variations)]
-        s = [_check_index("seed", x, f"{self.task} env {i}") for i, x in enumerate(seeds)]
-        for i in range(self.n):
-            self._reset_env(i, v[i], s[i])
-            self._render(i)
-        return self.observe()
+    def _env_actions(self, a: np.ndarray, run: np.ndarray) -> np.ndarray:
+        """float [B, 4] (dx, dy, dz, gripper; positive closes) clipped to [-1, 1]."""
+        return np.clip(a, -1.0, 1.0)
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Observation:
-        """Apply ``actions`` float [B, 4] (clipped to [-1, 1]: dx, dy, dz, gripper; positive closes).
-
-        ``active`` (bool [B], optional): only these envs are simulated and rendered; the others
-        keep their state and image (an episode whose outcome is already decided) while the
-        step counter of every env advances.
-        """
-        t = self._common_step("step")
-        if t >= self.max_steps:
-            raise RuntimeError(f"{self.task}: episode is over (t = {t} = max_steps); call reset")
-        a = np.asarray(actions, np.float64)
-        if a.shape != (self.n, self.action_dim):
-            raise ValueError(f"{self.task}: actions must have shape ({self.n}, {self.action_dim}), got {a.shape}")
-        run = np.ones(self.n, bool) if active is None else np.asarray(active, bool)
-        if run.shape != (self.n,):
-            raise ValueError(f"{self.task}: active must be a bool mask of shape ({self.n},), got {run.shape}")
-        bad = ~np.isfinite(a).all(axis=1) & run
-        if bad.any():
-            raise ValueError(f"{self.task}: non-finite actions for envs {np.flatnonzero(bad).tolist()} at t = {t}")
-        a = np.clip(a, -1.0, 1.0)
-        for i, env in enumerate(self._envs):
-            self._t[i] += 1
-            if not run[i]:
-                continue
-            obs, _, _, _, info = env.step(a[i])
-            self._obs[i] = obs
-            placed = self._placed(info)
-            self._phases[i] = (np.linalg.norm(obs[0:3] - obs[4:7]) <= REACH_RADIUS, bool(info["grasp_success"]),
-                               obs[6] >= self._obj_z0[i] + LIFT_HEIGHT, placed)
-            self._success[i] |= placed
-            self._render(i)
-        return self.observe()
+    def _step_env(self, i: int, action: np.ndarray) -> None:
+        obs, _, _, _, info = self._envs[i].step(action)
+        self._obs[i] = obs
+        placed = self._placed(info)
+        self._phases[i] = (np.linalg.norm(obs[0:3] - obs[4:7]) <= REACH_RADIUS, bool(info["grasp_success"]),
+                           obs[6] >= self._obj_z0[i] + LIFT_HEIGHT, placed)
+        self._success[i] |= placed
 
     def _placed(self, info: dict) -> bool:
         """This step's success: Meta-World's flag, or ``obj_to_target <= success_tolerance`` when the task sets one."""
         if self.success_tolerance is None:
             return bool(info["success"])
         return bool(info["obj_to_target"] <= self.success_tolerance)
-
-    def _common_step(self, what: str) -> int:
-        if (self._t < 0).any():
-            raise RuntimeError(f"{self.task}: {what} before reset (envs {np.flatnonzero(self._t < 0).tolist()})")
-        if (self._t != self._t[0]).any():
-            raise RuntimeError(f"{self.task}: envs are at different steps {self._t.tolist()} (after set_state); "
-                               "restore every env to the same step before stepping")
-        return int(self._t[0])
 
     def observe(self) -> Observation:
         """The observation at the current step (after reset, step or set_state)."""
@@ -241,16 +184,6 @@ class MetaWorldBatchEnv:
         )
 
     @property
-    def variations(self) -> np.ndarray:
-        """int64 [B] variation index of each env's episode (-1 before reset)."""
-        return self._variation.copy()
-
-    @property
-    def seeds(self) -> np.ndarray:
-        """int64 [B] episode seed of each env (-1 before reset)."""
-        return self._seed.copy()
-
-    @property
     def raw_observations(self) -> np.ndarray:
         """float64 [B, 39] Meta-World observation vectors at the current step."""
         return self._obs.copy()
@@ -269,52 +202,34 @@ class MetaWorldBatchEnv:
 
     # ------------------------------------------------------------------ state
 
-    def get_states(self) -> np.ndarray:
-        """float64 [B, state_dim] full simulator state of every env (layout: module docstring)."""
-        if (self._t < 0).any():
-            raise RuntimeError(f"{self.task}: get_states before reset")
-        out = np.empty((self.n, self.state_dim), np.float64)
-        for i, env in enumerate(self._envs):
-            out[i, :_H] = (self._variation[i], self._seed[i], self._t[i], float(self._success[i]))
-            out[i, _H:_H + OBS_DIM] = self._obs[i]
-            mujoco.mj_getState(env.model, env.data, out[i, _H + OBS_DIM:], _STATE_SPEC)
-        return out
-
-    def set_state(self, i: int, state: np.ndarray) -> None:
-        """Restore env ``i`` to ``state`` (one row of :meth:`get_states` of a ``task`` env).
-
-        The env takes the state's variation (re-created if it held another one), seed,
-        step, success latch and MuJoCo state; its image is re-rendered.
-        """
-        s, variation, seed, t = check_state_row(self, i, state)
+    def _write_state(self, i: int, out: np.ndarray) -> None:
         env = self._envs[i]
-        if self._variation[i] != variation or self._t[i] < 0:
-            self._reset_env(i, variation, seed)
-        self._seed[i] = seed
-        self._instruction[i] = instruction_for(self.task, seed)
-        mj_state = s[_H + OBS_DIM:]
+        out[:OBS_DIM] = self._obs[i]
+        mujoco.mj_getState(env.model, env.data, out[OBS_DIM:], _STATE_SPEC)
+
+    def _set_env_state(self, i: int, sim: np.ndarray, t: int) -> None:
+        """Meta-World's observation and MuJoCo state of env i (its instruction follows its restored seed)."""
+        env = self._envs[i]
+        self._instruction[i] = instruction_for(self.task, int(self._seed[i]))
+        mj_state = sim[OBS_DIM:]
         mujoco.mj_setState(env.model, env.data, mj_state, _STATE_SPEC)
         mujoco.mj_forward(env.model, env.data)  # derived quantities (poses for rendering, contacts)
         # mj_forward's constraint solver rewrites the warm start, which the next step starts
         # from; set the state again so the continuation is bit-for-bit the original one.
         mujoco.mj_setState(env.model, env.data, mj_state, _STATE_SPEC)
-        obs = s[_H:_H + OBS_DIM].copy()
+        obs = sim[:OBS_DIM].copy()
         env.curr_path_length = t
         env._prev_obs = obs[:18].copy()  # Meta-World frame-stacks the previous step's first 18 entries
         env._last_stable_obs = obs.copy()
         env._did_see_sim_exception = False
         self._obs[i] = obs
-        self._t[i] = t
-        self._success[i] = bool(s[3])
         self._phases[i] = False  # (_obj_z0[i] is this variation's: set_state resets an env holding another one)
-        self._render(i)
 
     # ------------------------------------------------------------------ rendering
 
-    def _render(self, i: int) -> None:
-        if self._renderer is not None:
-            env = self._envs[i]
-            self._renderer.render(env.model, env.data, self._images[i])
+    def _mj(self, i: int) -> tuple[Any, Any]:
+        env = self._envs[i]
+        return env.model, env.data
 
     def render_markers(self, i: int, points: np.ndarray, *, radius: float = 0.012,
                        rgba: Sequence[float] = (0.0, 1.0, 0.0, 1.0)) -> np.ndarray:
@@ -326,12 +241,6 @@ class MetaWorldBatchEnv:
         pts = np.asarray(points, np.float64).reshape(-1, 3)
         return self._renderer.render(env.model, env.data, out, [(p, radius, rgba) for p in pts])
 
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """World points [..., 3] -> (column, row) pixel coordinates [..., 2] in this env's images."""
-        if self._renderer is None:
-            raise RuntimeError(f"{self.task}: rendering is off")
-        return self._renderer.project(points, self._envs[0].data)
-
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
@@ -339,9 +248,3 @@ class MetaWorldBatchEnv:
         for env in self._envs:
             env.close()
         self._envs = []
-
-    def __enter__(self) -> "MetaWorldBatchEnv":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
