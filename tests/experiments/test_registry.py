@@ -25,7 +25,7 @@ from eventsae.ranking.scoring import RankConfig, rank
 from eventsae.study import profile_config
 
 app = typer.Typer(name="eventsae")
-register(app)  # codes, rank and evaluate, as `eventsae` registers them
+register(app)  # evaluate, as `eventsae` registers it
 
 
 @pytest.fixture(scope="module")

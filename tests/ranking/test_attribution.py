@@ -201,7 +201,7 @@ def test_rank_command_runs_the_attribution_with_the_recorded_policy(tmp_path, mo
 
     from typer.testing import CliRunner
 
-    import eventsae.cli.evaluate as cli_evaluate
+    import eventsae.cli.rank as cli_rank
     import eventsae.experiments.context as context
     import eventsae.policies.resolve as resolve
     from eventsae.cli import _register_all, app
@@ -212,7 +212,7 @@ def test_rank_command_runs_the_attribution_with_the_recorded_policy(tmp_path, mo
     opened = []
     monkeypatch.setattr(resolve, "open_policy", lambda spec: opened.append(spec) or ToyPolicy())
     monkeypatch.setattr(context, "load_site_sae", lambda run_dir, site: toy_sae(site))
-    monkeypatch.setattr(cli_evaluate, "ensure_codes", _toy_codes)  # the toy SAE has no folder in the run
+    monkeypatch.setattr(cli_rank, "ensure_codes", _toy_codes)  # the toy SAE has no folder in the run
     steps = Rollouts.open(run).steps()
     ev = steps[steps["t"].isin([1, 6])][["episode", "task", "t"]].assign(recurring=True)
     ev["cluster"] = ev["task"] + ":" + ev["t"].astype(str)

@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "eventsae.cli.record",
     "eventsae.cli.sae",
     "eventsae.cli.events",
+    "eventsae.cli.rank",
     "eventsae.cli.evaluate",
     "eventsae.cli.study",
     "eventsae.cli.serve",

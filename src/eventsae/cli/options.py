@@ -190,4 +190,16 @@ def choice(value: str, valid: Iterable[str], option: Hint) -> str:
     return value
 
 
-__all__ = ["option_name", "read_config_file", "parse_config_text", "config_error", "build", "ConfigFields", "choice"]
+def check_device(device: str | None) -> None:
+    """A usage error naming --device for a device torch cannot use here (cuda without a GPU, a bad name)."""
+    from eventsae.devices import resolve_device
+
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
+
+
+__all__ = ["option_name", "read_config_file", "parse_config_text", "config_error", "build", "ConfigFields", "choice",
+           "check_device"]
+
