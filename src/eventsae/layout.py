@@ -20,8 +20,27 @@ and a study's top level adds ``demo/`` (config.json, timings.json) and ``report/
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
+
+_EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
+
+
+def episode_name(episode: int) -> str:
+    """The name of an episode's entries: ``episode_000042`` (its zarr groups; its parquet files' stem)."""
+    return f"episode_{episode:06d}"
+
+
+def episode_file(episode: int) -> str:
+    """The file name of an episode's parquet table: ``episode_000042.parquet``."""
+    return f"{episode_name(episode)}.parquet"
+
+
+def episode_ids(folder: Path) -> list[int]:
+    """The ids of the episode tables (``episode_<id>.parquet``) in ``folder``, sorted (FileNotFoundError when the
+    folder is missing)."""
+    return sorted(int(m.group(1)) for f in Path(folder).iterdir() if (m := _EPISODE_FILE.match(f.name)))
 
 
 @dataclass(frozen=True)

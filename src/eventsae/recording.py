@@ -23,7 +23,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from eventsae.envs.worlds import WorldName, WorldSuiteName
-from eventsae.layout import RunLayout
+from eventsae.layout import RunLayout, episode_file
 from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, Seed
 from eventsae.protocols import PolicyLike, RolloutEnv, RolloutEnvFactory
 from eventsae.rundir import LOCK_FILE, RunDirError, completion_problem, mark_complete, prepare_stage
@@ -369,10 +369,9 @@ def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[Pla
 
 def _missing_episodes(run_dir: Path, root: Path, sites: list[str], plan: list[PlannedEpisode]) -> list[str]:
     """What a complete recording of ``plan`` lacks on disk: episode tables, and each site's index files."""
-    from eventsae.rollouts import episode_name
-    from eventsae.store import episode_file, site_dir
+    from eventsae.store import site_dir
 
-    out = [f"{episode_name(ep)}.parquet" for ep, *_ in plan if not (root / "episodes" / f"{episode_name(ep)}.parquet").exists()]
+    out = [episode_file(ep) for ep, *_ in plan if not (root / "episodes" / episode_file(ep)).exists()]
     for s in sites:
         index = site_dir(run_dir, s) / "index"
         out += [f"{s}/index/{episode_file(ep)}" for ep, *_ in plan if not (index / episode_file(ep)).exists()]

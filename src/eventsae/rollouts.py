@@ -24,7 +24,6 @@ taken from it):
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -34,19 +33,14 @@ import pyarrow.parquet as pq
 import zarr
 
 from eventsae.io import atomic_write_bytes
-from eventsae.layout import RunLayout
+from eventsae.layout import RunLayout, episode_file, episode_ids, episode_name
 from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read, read_tables
 
-_EP = re.compile(r"^episode_(\d+)\.parquet$")
 STEP_COLUMNS = (
     "episode", "task", "instruction", "variation", "seed", "t",
     "ee_x", "ee_y", "ee_z", "gripper", "gripper_action", "action", "success",
     "obj_x", "obj_y", "obj_z", "goal_x", "goal_y", "goal_z",
 )
-
-
-def episode_name(episode: int) -> str:
-    return f"episode_{episode:06d}"
 
 
 def rollouts_dir(run_dir: Path) -> Path:
@@ -65,7 +59,7 @@ class RolloutWriter:
         self.state_dim = int(state_dim)
 
     def has_episode(self, episode: int) -> bool:
-        return (self.root / "episodes" / f"{episode_name(episode)}.parquet").exists()
+        return (self.root / "episodes" / episode_file(episode)).exists()
 
     def write_episode(self, episode: int, steps: dict[str, np.ndarray | list], frames: np.ndarray, states: np.ndarray,
                       extra_columns: dict[str, np.ndarray | list] | None = None) -> None:
@@ -118,14 +112,14 @@ class Rollouts:
         return cls(rollouts_dir(run_dir))
 
     def episodes(self) -> list[int]:
-        return sorted(int(m.group(1)) for f in (self.root / "episodes").iterdir() if (m := _EP.match(f.name)))
+        return episode_ids(self.root / "episodes")
 
     def steps(self, episodes: list[int] | None = None) -> pd.DataFrame:
         """Per-step table of the given (default: all committed) episodes, sorted by (episode, t)."""
         eps = self.episodes() if episodes is None else episodes
         if not eps:
             raise RunDirError(f"{self.root}: no complete episodes recorded")
-        paths = [self.root / "episodes" / f"{episode_name(e)}.parquet" for e in eps]
+        paths = [self.root / "episodes" / episode_file(e) for e in eps]
         table = read_tables(paths, required=("episode", "t", "task"))
         return table.to_pandas().sort_values(["episode", "t"], kind="stable").reset_index(drop=True)
 
@@ -152,7 +146,7 @@ class Rollouts:
 
     def episode_length(self, episode: int) -> int:
         """T, the steps of one recorded episode (rows of its step table, read from the parquet footer)."""
-        path = self.root / "episodes" / f"{episode_name(episode)}.parquet"
+        path = self.root / "episodes" / episode_file(episode)
         if not path.exists():
             raise RunDirError(f"{self.root}: episode {episode} is not recorded (no {path.name})")
         try:

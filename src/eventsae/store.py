@@ -30,7 +30,6 @@ Index columns (all int32 unless noted):
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -42,7 +41,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from eventsae.io import atomic_write_bytes, atomic_write_json
-from eventsae.layout import RunLayout
+from eventsae.layout import RunLayout, episode_file, episode_ids
 from eventsae.rundir import FORMAT_VERSION, ZARR_CONFIG, RunDirError, checked_read, read_json, read_tables
 
 TOKEN_KINDS = ("image", "text", "state", "action", "pad")
@@ -62,7 +61,6 @@ INDEX_COLUMNS = (
     "aligned_step",
     "predicts_action",
 )
-_EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
 
 
 def token_set_columns(token_set: str | None) -> list[str]:
@@ -95,10 +93,6 @@ def token_set_mask(index: "pd.DataFrame | pa.Table", token_set: str | None, wher
                               f"(predicts_action = -1); cannot select {token_set!r} rows")
         return values.astype(bool)
     return np.asarray(values) == token_set
-
-
-def episode_file(episode: int) -> str:
-    return f"episode_{episode:06d}.parquet"
 
 
 def site_dir(run_dir: Path, site: str) -> Path:
@@ -139,8 +133,7 @@ class ActivationStore:
         idx = self.path / "index"
         if not idx.exists():
             return []
-        out = [int(m.group(1)) for f in idx.iterdir() if (m := _EPISODE_FILE.match(f.name))]
-        return sorted(out)
+        return episode_ids(idx)
 
     def index(self, episodes: list[int] | None = None, columns: list[str] | None = None) -> pd.DataFrame:
         """Index rows of the committed episodes (all, or those listed), sorted by row."""

@@ -266,7 +266,8 @@ def test_events_stage_bad_input(pick_place_run, tmp_path):
     import zarr
     from events_synth import pick_place_episode, polyline, write_episode
 
-    from eventsae.rollouts import RolloutWriter, episode_name
+    from eventsae.layout import episode_name
+    from eventsae.rollouts import RolloutWriter
 
     with pytest.raises(RunDirError, match="eventsae keyframes"):
         run_events(tmp_path / "nothing", EventsConfig(**FAST))

@@ -225,8 +225,9 @@ def test_a_table_of_another_schema_or_without_its_metadata_is_named(toy_copy, to
     b'row_start' and 'No match for FieldRef' before)."""
     import pyarrow as pa
 
+    from eventsae.layout import episode_file
     from eventsae.rollouts import Rollouts
-    from eventsae.store import ActivationStore, episode_file, site_dir
+    from eventsae.store import ActivationStore, site_dir
 
     lay = RunLayout(toy_copy)
     ep = sorted(lay.episodes.glob("*.parquet"))[3]
@@ -259,7 +260,8 @@ def test_a_stage_config_that_is_not_a_mapping_is_named(toy_copy, toy_site):
 
 
 def test_a_frames_array_with_another_dtype_is_named(toy_copy):
-    from eventsae.rollouts import Rollouts, episode_name
+    from eventsae.layout import episode_name
+    from eventsae.rollouts import Rollouts
 
     zjson = RunLayout(toy_copy).rollouts / "frames.zarr" / episode_name(2) / "zarr.json"
     meta = json.loads(zjson.read_text())

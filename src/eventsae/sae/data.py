@@ -26,8 +26,9 @@ from typing import Iterator
 import numpy as np
 import pyarrow.parquet as pq
 
+from eventsae.layout import episode_file
 from eventsae.rundir import RunDirError, checked_read
-from eventsae.store import ActivationStore, episode_file, token_set_columns, token_set_mask
+from eventsae.store import ActivationStore, token_set_columns, token_set_mask
 
 
 class SAEDataError(ValueError):

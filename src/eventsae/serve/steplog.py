@@ -53,12 +53,11 @@ from typing import Any
 
 import numpy as np
 
-from eventsae.layout import RunLayout
+from eventsae.layout import RunLayout, episode_ids
 from eventsae.serve.governor import DEFAULT_ARM
 from eventsae.serve.protocol import ParsedRequest, RequestError
 
 log = logging.getLogger(__name__)
-_EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
 # An episode is held in memory (one image per request) until it ends; a client that never ends one gets its
 # episodes cut after this many requests (or the server's max_episode_bytes of kept data).
 MAX_EPISODE_REQUESTS = 5000
@@ -213,7 +212,7 @@ class StepLog:
         """The counters and state a server restarted on this run continues from (see the module docstring)."""
         out = _Resumed()
         eps = self.layout.episodes
-        have = {int(m.group(1)) for f in eps.iterdir() if (m := _EPISODE_FILE.match(f.name))} if eps.exists() else set()
+        have = set(episode_ids(eps)) if eps.exists() else set()
         top = {"connection": -1, "request": -1, "episode": max(have, default=-1)}
         answered: set[int] = set()
         marked: set[int] = set()
