@@ -23,8 +23,8 @@ import torch
 def _policy(name: str):
     from eventsae.envs.suites import all_instructions, get_suite
     from eventsae.policies.base import build_policy, builtin_policy_names, load_policy
-    from eventsae.policies.common import StateScaler, build_instruction_tokenizer
-    from eventsae.policies.train import load_train_config
+    from eventsae.policies.builtin.common import StateScaler, build_instruction_tokenizer
+    from eventsae.policies.builtin.train import load_train_config
 
     if name in builtin_policy_names():
         return load_policy(name), "trained checkpoint"

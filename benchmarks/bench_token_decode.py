@@ -1,7 +1,7 @@
 """The token VLA's acting call: the lean decode path against the Hugging Face forward, side by side.
 
 Baseline: the greedy decode through ``LlamaForCausalLM.forward`` with its own KV cache (what
-``TokenVLA.act`` ran before :mod:`eventsae.policies.token_vla.decoding`). Both run on the same
+``TokenVLA.act`` ran before :mod:`eventsae.policies.builtin.token_vla.decoding`). Both run on the same
 observations of a Meta-World batch; the actions must agree on every step.
 
     MUJOCO_GL=egl python benchmarks/bench_token_decode.py [--batch 5] [--threads 1] [--repeat 8]
@@ -22,7 +22,7 @@ import torch
 @torch.inference_mode()
 def hf_act(policy, obs) -> np.ndarray:
     """The greedy decode through the Hugging Face forward (the baseline)."""
-    from eventsae.policies.common import encode_instructions
+    from eventsae.policies.builtin.common import encode_instructions
 
     images = torch.from_numpy(np.ascontiguousarray(obs.image))
     text = encode_instructions(policy.tokenizer, list(obs.instruction), policy.config.text_len)

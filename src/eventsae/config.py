@@ -144,7 +144,7 @@ class PolicyPlan(BaseModel):
     def train_config(self, threads: int):
         """The TrainConfig of a plan with ``train_seed``: the recipe's fields, ``train`` over them, the seed."""
         from eventsae.policies.base import PolicyError
-        from eventsae.policies.train import TrainConfig, load_train_config
+        from eventsae.policies.builtin.train import TrainConfig, load_train_config
 
         try:
             recipe = load_train_config(self.policy).model_dump()

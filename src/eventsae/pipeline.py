@@ -86,7 +86,7 @@ _TRAIN_RUN_KEYS = ("threads", "log_every", "demo_cache", "max_minutes")
 def _train_run(layout: RunLayout, cfg, console) -> StageResult:
     from rich.progress import Progress
 
-    from eventsae.policies.pipeline import train_and_evaluate
+    from eventsae.policies.builtin.train import train_and_evaluate
 
     problem = trained_policy_problem(layout.trained_policy, cfg)
     used = [p for p in (layout.rollouts, layout.activations_root) if p.exists()]
@@ -437,8 +437,8 @@ def _report_done(layout: RunLayout, cfg) -> bool:
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("train", "policy train", "eventsae.policies.train.TrainConfig", "policy/", _train_configure, _train_run,
-          _train_done, applies=lambda plan: plan.train_seed is not None),
+    Stage("train", "policy train", "eventsae.policies.builtin.train.TrainConfig", "policy/", _train_configure,
+          _train_run, _train_done, applies=lambda plan: plan.train_seed is not None),
     Stage("record", "record", "eventsae.recording.RecordConfig",
           "rollouts/, activations/<site>/", _record_configure, _record_run, _record_done),
     Stage("sae", "sae train", f"{__name__}.SAEStageConfig", "sae/<site>/", _sae_configure, _sae_run, _sae_done),

@@ -3,7 +3,7 @@ import pytest
 
 from eventsae.envs.base import Observation
 from eventsae.policies.base import build_policy, policy_config
-from eventsae.policies.common import StateScaler, build_instruction_tokenizer
+from eventsae.policies.builtin.common import StateScaler, build_instruction_tokenizer
 
 INSTR = ["reach the goal", "push the puck to the goal", "open the drawer"]
 

@@ -22,7 +22,7 @@ from eventsae.policies.base import (
     register_policy,
     registered_kinds,
 )
-from eventsae.policies.common import StateScaler, build_instruction_tokenizer
+from eventsae.policies.builtin.common import StateScaler, build_instruction_tokenizer
 from eventsae.protocols import PolicyLike, RolloutEnv
 from eventsae.sites import ForwardInfo, SiteError, SiteRecorder, capture, declared_streams, patch
 
@@ -118,7 +118,7 @@ def test_a_checkpoint_of_an_unregistered_kind_names_the_registered_ones(tmp_path
 
 
 def test_train_policy_trains_a_registered_kind_through_its_own_loss():
-    from eventsae.policies.train import DemoArrays, TrainConfig, chunk_indices, train_policy
+    from eventsae.policies.builtin.train import DemoArrays, TrainConfig, chunk_indices, train_policy
 
     cfg = TrainConfig(policy={"kind": "tiny-mlp", "hidden": 6, "n_layers": 1}, steps=3, batch_size=4,
                       threads=torch.get_num_threads(), log_every=1)
@@ -137,8 +137,8 @@ def test_train_policy_trains_a_registered_kind_through_its_own_loss():
 
 
 def test_built_in_configs_are_their_kinds_config_classes():
-    from eventsae.policies.flow_vla import FlowVLA, FlowVLAConfig
-    from eventsae.policies.token_vla import TokenVLA, TokenVLAConfig
+    from eventsae.policies.builtin.flow_vla import FlowVLA, FlowVLAConfig
+    from eventsae.policies.builtin.token_vla import TokenVLA, TokenVLAConfig
 
     assert type(policy_config({"kind": "flow"})) is FlowVLAConfig and FlowVLA.config_class is FlowVLAConfig
     assert type(policy_config({"kind": "token"})) is TokenVLAConfig and TokenVLA.config_class is TokenVLAConfig
@@ -175,10 +175,10 @@ def test_a_policy_class_without_streams_or_methods_fails_when_created():
 def test_register_policy_refuses_mismatched_config_and_a_taken_kind():
     with pytest.raises(TypeError, match="TinyMLPConfig.kind must default to 'other'"):
         register_policy("other", config=TinyMLPConfig)
-    from eventsae.policies.token_vla import TokenVLAConfig
+    from eventsae.policies.builtin.token_vla import TokenVLAConfig
 
     impostor = type("TinyMLPImpostor", (TinyMLPPolicy,), {})
-    with pytest.raises(PolicyError, match="'token' is already registered to eventsae.policies.token_vla.modeling"):
+    with pytest.raises(PolicyError, match="'token' is already registered to eventsae.policies.builtin.token_vla.modeling"):
         register_policy("token", config=TokenVLAConfig)(impostor)
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from eventsae.policies.base import PolicyError, load_policy
-from eventsae.policies.common import discretise, encode_instructions
+from eventsae.policies.builtin.common import discretise, encode_instructions
 from eventsae.sites import ForwardInfo, SiteError, SiteRecorder, capture, patch
 
 
@@ -81,7 +81,7 @@ def test_token_vla_kv_cache_decoding_matches_full_forward(tiny_policy, make_obs)
 
 @pytest.mark.parametrize("n_kv_heads", [2, 1])
 def test_token_vla_lean_decode_hidden_states_match_the_hugging_face_forward(tiny_policy, make_obs, n_kv_heads):
-    """Acting runs the lean decode path (policies/token_vla/decoding.py); every site's hidden states of
+    """Acting runs the lean decode path (policies/builtin/token_vla/decoding.py); every site's hidden states of
     its four calls equal the rows of one teacher-forced Hugging Face forward over prefix + action tokens."""
     pol = tiny_policy("token", seed=5, n_kv_heads=n_kv_heads)
     obs = make_obs(5, seed=2)
@@ -191,7 +191,7 @@ def test_unknown_policy_error():
 
 def test_flow_vla_state_paths(obs4, tiny_policy, tmp_path):
     """Fourier state-token embeddings are smooth in the bin value; state_to_expert feeds the state to the expert."""
-    from eventsae.policies.common import discretise
+    from eventsae.policies.builtin.common import discretise
 
     pol = tiny_policy("flow", seed=6, state_token_embedding="fourier")
     pol.config.flow.state_to_expert = True

@@ -27,8 +27,7 @@ def train_cmd(
 
     from eventsae.cli.options import build, option_name, read_config_file
     from eventsae.policies.base import PolicyError
-    from eventsae.policies.pipeline import train_and_evaluate
-    from eventsae.policies.train import TrainConfig, train_config_path
+    from eventsae.policies.builtin.train import TrainConfig, train_and_evaluate, train_config_path
 
     try:
         path = train_config_path(config)

@@ -40,13 +40,13 @@ from tokenizers import Tokenizer
 from torch import nn
 
 from eventsae.io import atomic_write_bytes, atomic_write_json
-from eventsae.policies.common import StateScaler
+from eventsae.policies.builtin.common import StateScaler
 from eventsae.refs import Ref
 from eventsae.sites import STREAM_NAME, ForwardInfo, Site, SiteError, check_site
 
 if TYPE_CHECKING:
-    from eventsae.policies.common import ImitationBatch
-    from eventsae.policies.train import TrainConfig
+    from eventsae.policies.builtin.common import ImitationBatch
+    from eventsae.policies.builtin.train import TrainConfig
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "policies"
 STATE_INPUTS = {"proprio": 4, "obj_pos": 3, "goal_pos": 3}
@@ -193,7 +193,7 @@ class Policy(nn.Module, ABC):
     def state_tensor(self, obs) -> torch.Tensor:
         return torch.from_numpy(self.scaler(state_vector(obs, self.config.state_inputs)))
 
-    # --- training (eventsae.policies.train) ---
+    # --- training (eventsae.policies.builtin.train) ---
     @abstractmethod
     def imitation_loss(self, batch: ImitationBatch, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
         """Scalar behaviour-cloning loss of one batch of demonstration steps."""

@@ -89,8 +89,8 @@ from tokenizers import Tokenizer
 from torch import nn
 
 from eventsae.policies.base import PolicyError, register_policy, resolve_policy_path
-from eventsae.policies.common import StateScaler, encode_instructions
-from eventsae.policies.flow_vla import FlowVLA, FlowVLAConfig
+from eventsae.policies.builtin.common import StateScaler, encode_instructions
+from eventsae.policies.builtin.flow_vla import FlowVLA, FlowVLAConfig
 
 PLANT_SEED_BASE = 25_000
 GRIPPER = 3  # action dimension of the gripper (positive closes)

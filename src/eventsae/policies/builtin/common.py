@@ -110,7 +110,7 @@ def bin_centres(bins: int = 256) -> torch.Tensor:
 
 @dataclass
 class ImitationBatch:
-    """One behaviour-cloning batch of B demonstration steps (see :mod:`eventsae.policies.train`)."""
+    """One behaviour-cloning batch of B demonstration steps (see :mod:`eventsae.policies.builtin.train`)."""
 
     images: torch.Tensor  # uint8 [B, H, W, 3], augmented
     text_ids: torch.Tensor  # int64 [B, text_len]

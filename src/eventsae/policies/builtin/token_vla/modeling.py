@@ -5,7 +5,7 @@ then the action tokens. Actions are 4 discrete tokens (256 bins over [-1, 1] per
 dimension), decoded greedily one token per forward call with a KV cache:
 call 0 runs the prefix and predicts action token 0; call j (1..3) feeds action token j-1
 and predicts token j. Module paths follow OpenVLA: ``language_model.model.layers.<L>``.
-Acting runs the decoder through :mod:`eventsae.policies.token_vla.decoding` (the same layers
+Acting runs the decoder through :mod:`eventsae.policies.builtin.token_vla.decoding` (the same layers
 and weights without the Hugging Face forward's per-call overhead); training runs the
 Hugging Face forward.
 """
@@ -20,13 +20,13 @@ from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
 from eventsae.policies.base import Policy, register_policy
-from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
-from eventsae.policies.token_vla.configuration import TokenVLAConfig
-from eventsae.policies.token_vla.decoding import DecodeCache, decode_call, use_decoding_layers
+from eventsae.policies.builtin.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
+from eventsae.policies.builtin.token_vla.configuration import TokenVLAConfig
+from eventsae.policies.builtin.token_vla.decoding import DecodeCache, decode_call, use_decoding_layers
 from eventsae.sites import ForwardInfo, row_steps
 
 if TYPE_CHECKING:
-    from eventsae.policies.train import TrainConfig
+    from eventsae.policies.builtin.train import TrainConfig
 
 
 def soft_bin_targets(bins: torch.Tensor, n_bins: int, sigma: float) -> torch.Tensor:

@@ -21,13 +21,13 @@ from torch import nn
 from transformers import GemmaConfig, GemmaModel
 
 from eventsae.policies.base import Policy, register_policy
-from eventsae.policies.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
-from eventsae.policies.flow_vla.configuration import FlowVLAConfig
+from eventsae.policies.builtin.common import ImageStem, ImitationBatch, bin_centres, discretise, encode_instructions
+from eventsae.policies.builtin.flow_vla.configuration import FlowVLAConfig
 from eventsae.rollout_loop import take_rows
 from eventsae.sites import ForwardInfo, row_steps
 
 if TYPE_CHECKING:
-    from eventsae.policies.train import TrainConfig
+    from eventsae.policies.builtin.train import TrainConfig
 
 
 STATE_FOURIER_FREQS = 16
