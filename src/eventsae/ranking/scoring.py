@@ -53,7 +53,9 @@ Outputs, ``<run>/rankings/<site>/``: ``scores.npz`` (A, B [R, m] float32; R_even
 R_window, R_task, rate [m]; alive [m]), ``clusters.parquet`` (the rows of A and B with task,
 label phrase and phase, n_events, n_episodes), ``features.parquet``, ``rankings.json``,
 ``overlap.csv``/``overlap.md`` (paper tab:ranking-overlap), ``heatmap.csv`` (rows
-clusters with labels, columns top features by R_event, cells A).
+clusters with labels, columns top features by R_event, cells A), ``phase_rankings.json`` and
+``phase_scores.parquet`` (R_event restricted to the clusters of each phase, its top-K and overlaps;
+:mod:`eventsae.ranking.phases`).
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ from eventsae.ranking import (  # noqa: F401 (re-exported)
     ranking_defs,
 )
 from eventsae.ranking.codes import AggregationConfig, CodesStore
+from eventsae.ranking.phases import PHASE_OUTPUTS, write_phase_rankings
 from eventsae.ranking.stability import split_half_stability, top_k
 from eventsae.rundir import RunDirError
 
@@ -659,6 +662,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
     atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
     atomic_write_text(out / "overlap.md", markdown_table(ov))
     atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
+    phased = write_phase_rankings(out, scores.A, scores.alive, clusters, ranks, cfg.k)
     if cfg.stability_splits > 0:
         stab = stability_table(scores, prep, codes, events, cfg)
         atomic_write_text(out / "stability.csv", stab.to_csv(index=False))
@@ -666,7 +670,7 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
                "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
                "n_events_truncated_edge": prep.n_truncated_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
-               "codes": str(codes.path)}
+               "phases_ranked": list(phased["phases"]), "codes": str(codes.path)}
     outputs = [out / n for n in RANK_OUTPUTS] + ([out / "stability.csv"] if cfg.stability_splits > 0 else [])
     rundir.mark_complete(out, summary, outputs=outputs, inputs=inputs)
     log.info("rankings %s: %s", cfg.site, json.dumps(summary))
@@ -689,7 +693,8 @@ def write_scores(out: Path, scores: Scores) -> None:
     atomic_write_parquet(out / "features.parquet", feats)
 
 
-RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.parquet", "overlap.csv", "heatmap.csv")
+RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.parquet", "overlap.csv", "heatmap.csv",
+                *PHASE_OUTPUTS)
 
 
 def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
