@@ -64,8 +64,9 @@ def test_a_cluster_without_a_phase_is_an_error_unless_skipped():
         phase_event_scores(A, phases, alive)
     scores, rows, unlabelled = phase_event_scores(A, phases, alive, skip_unlabelled=True)
     assert unlabelled.tolist() == [3] and 3 not in np.concatenate(list(rows.values()))
-    with pytest.raises(PhaseLabelError, match="not of the labeller's set"):
-        phase_event_scores(A, ["grasping"] * len(phases), alive)
+    # a hand-written label outside the labeller's set is a phase of its own, after the labeller's
+    scores, rows, _ = phase_event_scores(A, ["grasping"] * 2 + phases[2:], alive, skip_unlabelled=True)
+    assert list(scores)[-1] == "grasping" and rows["grasping"].tolist() == [0, 1]
     # no label at all: a skip with its reason, never an empty table that looks like a result
     doc, _ = phase_rankings(A, alive, clusters.assign(phase=""), {}, 5)
     assert doc["phases"] == {} and doc["skipped"] == NO_LABELS and len(doc["unlabelled"]) == 30
@@ -102,6 +103,7 @@ def test_the_rank_stage_writes_and_verifies_the_phase_rankings(tmp_path, events_
     assert ranks["event_aligned"] == [0]
     assert doc["phases"]["pre_grasp"]["top_k"] == [1] and doc["phases"]["contact"]["top_k"] == [0]
     assert doc["phases"]["pre_grasp"]["overlap"] == {"event_aligned": 0.0, "task_mean": 100.0 * (ranks["task_mean"] == [1])}
+    assert phase_summary(doc)["phase"].tolist() == ["pre_grasp", "contact"]  # the labeller's order, not the JSON's
     table = pd.read_parquet(out / "phase_scores.parquet")
     assert list(table.columns) == ["feature", "alive", "R_event", "R_event_pre_grasp", "R_event_contact"]
     assert rundir.read_json(out / "COMPLETE.json")["phases_ranked"] == ["pre_grasp", "contact"]

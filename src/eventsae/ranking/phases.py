@@ -9,10 +9,11 @@ phase and ranks below features that respond a little at many events. Per phase p
 
 and its top-K, with the share of it (% of K) that the suite-level event-aligned and task-mean top-K hold. A cluster's
 phase is its label's (``<run>/events/labels.json``, the ``phase`` column of ``clusters.parquet``). Computed from the
-score matrix A the rank stage already has; no second pass over the codes.
+score matrix A the rank stage already has; no second pass over the codes. A phase name outside the labeller's set
+(a hand-written ``labels.json``) is ranked as a phase of its own, after the labeller's.
 
 Outputs (``<run>/rankings/<site>/``, written by :func:`write_phase_rankings`; verified with the stage's other
-outputs): ``phase_rankings.json`` = {k, phases: {p: {n_clusters, clusters [{task, cluster}], top_k, scores (R_event^p
+outputs): ``phase_rankings.json`` = {k, order (the ranked phases), phases: {p: {n_clusters, clusters [{task, cluster}], top_k, scores (R_event^p
 of the top-K), overlap {event_aligned, task_mean} (% of K)}}, unlabelled [{task, cluster}], skipped (a reason, or
 null)} and ``phase_scores.parquet`` (feature, alive, R_event, one column ``R_event_<phase>`` per ranked phase).
 
@@ -43,7 +44,14 @@ NO_LABELS = "no retained cluster has a phase label: run `eventsae annotate --run
 
 
 class PhaseLabelError(ValueError):
-    """A retained cluster has no phase (or one outside the labeller's set)."""
+    """A retained cluster has no phase label."""
+
+
+def phase_order(phases) -> list[str]:
+    """The distinct non-empty phases of ``phases``: the labeller's (:data:`PHASES`) in its order, then any other
+    name a hand-written ``labels.json`` uses, sorted."""
+    present = {str(p) for p in phases if p}
+    return [p for p in PHASES if p in present] + sorted(present - set(PHASES))
 
 
 def phase_event_scores(A: np.ndarray, phases: Sequence[str], alive: np.ndarray, *,
@@ -52,23 +60,20 @@ def phase_event_scores(A: np.ndarray, phases: Sequence[str], alive: np.ndarray, 
 
     ``A`` [R, m] event-aligned cluster scores, ``phases`` [R] each cluster's phase ("" / None: none), ``alive`` [m].
     Returns ({phase: R_event^p [m] float64, NaN where not alive}, {phase: its cluster rows [n_p] int}, the rows
-    without a phase [n_u] int), phases in the labeller's order. A cluster without a phase, or with one outside
-    :data:`PHASES`, raises :class:`PhaseLabelError` unless ``skip_unlabelled`` (then it is left out and returned).
+    without a phase [n_u] int), phases in :func:`phase_order`. A cluster without a phase raises
+    :class:`PhaseLabelError` unless ``skip_unlabelled`` (then it is left out and returned).
     """
     A = np.asarray(A)
     ph = np.array(["" if p is None or (isinstance(p, float) and np.isnan(p)) else str(p) for p in phases], dtype=object)
     if A.ndim != 2 or ph.shape != (A.shape[0],) or np.shape(alive) != (A.shape[1],):
         raise ValueError(f"A must be [R, m] with phases [R] and alive [m], got {A.shape}, {ph.shape}, {np.shape(alive)}")
-    unknown = sorted({p for p in ph if p and p not in PHASES})
-    if unknown:
-        raise PhaseLabelError(f"phases {unknown} are not of the labeller's set {', '.join(PHASES)}")
     unlabelled = np.flatnonzero(ph == "")
     if unlabelled.size and not skip_unlabelled:
         raise PhaseLabelError(f"{unlabelled.size} of {ph.size} retained clusters have no phase label (rows "
                               f"{unlabelled[:10].tolist()}): {NO_LABELS}")
     dead = ~np.asarray(alive, dtype=bool)
     scores, rows = {}, {}
-    for p in PHASES:
+    for p in phase_order(ph):
         r = np.flatnonzero(ph == p)
         if r.size:
             s = A[r].astype(np.float64).mean(axis=0)
@@ -93,7 +98,7 @@ def phase_rankings(A: np.ndarray, alive: np.ndarray, clusters: pd.DataFrame, sui
     def named(r: np.ndarray) -> list[dict[str, str]]:
         return [{"task": t, "cluster": c} for t, c in keys.iloc[r].itertuples(index=False)]
 
-    doc: dict[str, Any] = {"k": k, "phases": {}, "unlabelled": named(unlabelled),
+    doc: dict[str, Any] = {"k": k, "phases": {}, "order": list(scores), "unlabelled": named(unlabelled),
                            "skipped": NO_LABELS if not scores else None}
     for p, s in scores.items():
         top = top_k(np.nan_to_num(s, nan=-np.inf), alive, k)
@@ -124,7 +129,9 @@ def phase_summary(doc: dict[str, Any]) -> pd.DataFrame:
     rows = []
     n_unlab = len(doc.get("unlabelled") or [])
     note = f"{n_unlab} clusters without a phase left out" if n_unlab else ""
-    for p, d in (doc.get("phases") or {}).items():
+    phases = doc.get("phases") or {}
+    for p in doc.get("order") or phase_order(phases):
+        d = phases[p]
         rows.append({"phase": p, "n_clusters": d["n_clusters"], "top_k": ", ".join(f"f{f}" for f in d["top_k"]),
                      "top_score": d["scores"][0] if d["scores"] else float("nan"),
                      **{f"overlap_{n}": d["overlap"].get(n, float("nan")) for n in SUITE_RANKINGS}, "note": note})
@@ -135,5 +142,5 @@ def phase_summary(doc: dict[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-__all__ = ["PHASE_OUTPUTS", "SUITE_RANKINGS", "NO_LABELS", "PhaseLabelError", "phase_event_scores", "phase_rankings",
+__all__ = ["PHASE_OUTPUTS", "SUITE_RANKINGS", "NO_LABELS", "PhaseLabelError", "phase_order", "phase_event_scores", "phase_rankings",
            "write_phase_rankings", "phase_summary"]
