@@ -126,3 +126,18 @@ def test_the_rank_stage_records_why_it_ranked_no_phase(tmp_path, events_writer):
     assert doc["phases"] == {} and doc["skipped"] == NO_LABELS
     assert {c["cluster"] for c in doc["unlabelled"]} == {"c_pre", "c_contact"}
     assert missing_outputs(out) == [] and rundir.is_complete(out)
+
+
+def test_the_report_shows_each_phase_beside_the_rankings(tmp_path, events_writer):
+    from eventsae.report.collect import RunData
+    from eventsae.report.tables import phase_ranking_table
+
+    labels = {"c_pre": {"phrase": "approaching", "phase": "pre_grasp"}, "c_contact": {"phrase": "x", "phase": "contact"}}
+    _run(tmp_path / "labelled", events_writer, labels)
+    _run(tmp_path / "unlabelled", events_writer, {})
+    tab = phase_ranking_table(RunData.open(tmp_path))
+    assert tab is not None and tab.id == "phase_rankings"
+    shown = tab.display()
+    assert shown["Policy"].tolist() == ["labelled", "labelled", "unlabelled"]
+    assert shown["Phase"].tolist() == ["pre_grasp", "contact", "—"] and shown["Top-K"].tolist()[:2] == ["f1", "f0"]
+    assert shown["∩ event-aligned top-K (%)"].tolist()[:2] == ["0", "100"] and shown["Note"].iloc[2] == NO_LABELS

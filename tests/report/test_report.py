@@ -16,7 +16,8 @@ from eventsae.rundir import RunDirError
 EXPECTED_FIGURES = {"heatmap-toy-a", "heatmap-toy-b", "cluster-space-toy-a", "cluster-space-toy-b", "bundles-toy-a",
                     "bundles-toy-b", "alpha-sweep", "topk-bars", "paired-frames-toy-a", "delta-vs-size"}
 EXPECTED_TABLES = {"sae_fidelity", "event_stats", "zero_out", "ranking_overlap", "ranking_stability", "topk", "alpha_sweep", "target_offtarget",
-                   "joint_dropout", "steering", "probes", "timings", "parity", "zero_out_attribution"}
+                   "joint_dropout", "steering", "probes", "timings", "parity", "zero_out_attribution",
+                   "phase_rankings"}
 
 
 @pytest.fixture(scope="module")

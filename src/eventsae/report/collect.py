@@ -144,6 +144,14 @@ class SubRun:
     def overlap(self, site: str) -> pd.DataFrame | None:
         return _read_csv(self.layout.rankings(site) / "overlap.csv")
 
+    def phase_rankings(self, site: str) -> pd.DataFrame | None:
+        """One row per ranked phase of ``rankings/<site>/phase_rankings.json`` (``ranking.phases.phase_summary``;
+        a skipped one: a row with the reason), if written."""
+        from eventsae.ranking.phases import phase_summary
+
+        doc = _read_json(self.layout.rankings(site) / "phase_rankings.json")
+        return None if doc is None else phase_summary(doc)
+
     def stability(self, site: str) -> pd.DataFrame | None:
         """The rankings' split-half top-K agreement (``rankings/<site>/stability.csv``), if computed."""
         return _read_csv(self.layout.rankings(site) / "stability.csv")

@@ -58,7 +58,9 @@ HEADERS = {
     "power": "Power at 15 pp", "reverse_rate": "Reverse-flip rate", "against": "Against", "sr_ranking": "SR ranking (%)",
     "sr_against": "SR against (%)", "delta_contrast": "ΔSR ranking − against (pp)", "p_primary": "p (two-sided)",
     "detectable_difference": "Detectable difference (pp)", "verdict": "Verdict", "n": "Seeds",
-    "overlap": "Top-K overlap",
+    "overlap": "Top-K overlap", "phase": "Phase", "n_clusters": "Clusters", "top_k": "Top-K",
+    "top_score": "Top score", "overlap_event_aligned": "∩ event-aligned top-K (%)",
+    "overlap_task_mean": "∩ task-mean top-K (%)",
     "agreement": "Split-half top-K agreement", "agreement_sd": "SD over splits", "n_splits": "Splits", "k": "K",
     "policy_spec": "Policy spec", "site_gate": "Hooked SR gate at the site", "plant_feature": "Plant feature", "plant_cos": "Plant |cos|",
     "plant_features": "Plant's features", "plant_span_cos": "Plant |cos| with their span", "decoy_features": "Decoy's features",
@@ -438,6 +440,18 @@ def overlap_table(run: RunData) -> ReportTable | None:
     data = data.rename(columns=lambda c: c if c in ("policy", "site") else f"{c} (%)")
     return ReportTable("ranking_overlap", "Ranking overlap", data, missing=missing, caption=(
         "Top-K features shared by two rankings, as a percentage of K. Random-alive shares none by construction."))
+
+
+def phase_ranking_table(run: RunData) -> ReportTable | None:
+    """The phase-aware event-aligned top-K per ranked site and phase (eventsae.ranking.phases)."""
+    data, missing = _per_ranked_site(run, lambda sub, site: sub.phase_rankings(site))
+    if data is None:
+        return None
+    return ReportTable("phase_rankings", "Phase-aware event-aligned ranking", data, missing=missing, caption=(
+        "R_event restricted to the retained clusters of one phase (the mean of their event-aligned cluster scores), "
+        "its top-K and the share of it (% of K) that the suite-level event-aligned and task-mean top-K hold. A "
+        "feature that responds at the events of one phase only is diluted in the suite-level mean over every "
+        "cluster; here it leads its phase. Top score: R_event of the phase's first feature."))
 
 
 def stability_table(run: RunData) -> ReportTable | None:
