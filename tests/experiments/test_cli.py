@@ -29,6 +29,7 @@ def test_rank_and_evaluate_commands(tmp_path):
     assert res.exit_code == 0, res.output
     ranks = json.loads((tmp_path / "rankings" / TOY_SITE / "rankings.json").read_text())
     assert ranks["event_aligned"][0] == 0 and ranks["task_mean"][0] == 9
+    assert "phase-aware rankings skipped: no retained cluster has a phase label" in res.output  # no annotate stage
     res = runner.invoke(app, ["evaluate", "zero-out", "--run", str(tmp_path), "--site", TOY_SITE, "--world", "toy",
                               "--episodes", "6", "--batch-size", "6", "--token-kind", "action", "--no-progress"])
     assert res.exit_code == 0, res.output

@@ -148,6 +148,11 @@ def rank_cmd(
         if name in ranks:  # an optional ranking (the attribution) is there only when it was computed
             typer.echo(f"{name:14s} {ranks[name]}")
     typer.echo((out / "overlap.md").read_text())
+    phased = json.loads((out / "phase_rankings.json").read_text())  # the event-aligned top-K per phase
+    for p in phased["order"]:
+        typer.echo(f"event_aligned@{p} {phased['phases'][p]['top_k']} ({phased['phases'][p]['n_clusters']} clusters)")
+    if phased["skipped"]:
+        typer.echo(f"phase-aware rankings skipped: {phased['skipped']}")
 
 
 # ---------------------------------------------------------------------------------------
