@@ -3,7 +3,8 @@
 Stages (commands): ``keyframes`` (eventsae.events.keyframes), ``events`` (events.stage),
 ``annotate`` (events.labels). Parts: bundles (strips, clips, metadata), encoders
 (pluggable visual encoders), clustering (descriptors, clusters), summary (tab:event-stats,
-fig:cluster-space), vlm (OpenAI-compatible labelling client).
+fig:cluster-space), vlm (OpenAI-compatible labelling client), online_phase (the labeller's phases, causally,
+step by step over an env batch).
 """
 
 from eventsae.events.clustering import ClusterConfig, DescriptorConfig, cluster_events, descriptors

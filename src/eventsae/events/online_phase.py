@@ -31,7 +31,8 @@ Where it must differ from the offline labeller, which sees the future:
 * immobilization and detach: offline they cover the w steps on both sides of the change, online only the change
   and the w steps after it (the steps before a close are pre_grasp or contact online);
 * pre_grasp: "approaching" compares the distance now with w steps ago (offline: w steps ahead with w steps ago),
-  and "not yet engaged" is the past's (offline: before the episode's first engagement, which may lie ahead);
+  and "not yet engaged" is the past's: no near close and no contact so far (offline: before the episode's first
+  near close, or without one its first contact, which may lie ahead; a contact before the close ends it online);
 * post_grasp: after any release not followed by a new close (offline: after the episode's *last* release, so the
   steps between a release and a re-grasp are transition offline and post_grasp online);
 * the near-the-object test of a gripper change extrapolates, or waits, for the w steps after it (see above): an

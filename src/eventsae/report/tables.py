@@ -451,7 +451,8 @@ def phase_ranking_table(run: RunData) -> ReportTable | None:
         "R_event restricted to the retained clusters of one phase (the mean of their event-aligned cluster scores), "
         "its top-K and the share of it (% of K) that the suite-level event-aligned and task-mean top-K hold. A "
         "feature that responds at the events of one phase only is diluted in the suite-level mean over every "
-        "cluster; here it leads its phase. Top score: R_event of the phase's first feature."))
+        "cluster; here it is ranked among that phase's clusters alone. Top score: R_event over the phase's clusters of "
+        "its first feature. Clusters without a phase label are left out (the note says how many)."))
 
 
 def stability_table(run: RunData) -> ReportTable | None:
