@@ -1,28 +1,40 @@
 """The study's configuration models, on the ground floor: they import no stage at module level.
 
 :class:`StudyConfig` is everything ``eventsae demo`` does (``eventsae.study`` runs it); :class:`PolicyPlan` one policy
-of it; :class:`ExperimentSettings` its closed-loop experiments (each experiment's own ``Config`` takes its defaults
-from here, :func:`eventsae.experiments.registry.study_default`); :class:`ReportConfig` what the report shows.
+of it; :class:`ExperimentSettings` its closed-loop experiments: the shared trial settings and one section per
+experiment, validated by the settings model its spec declares (:func:`section_model`); :class:`ReportConfig` what
+the report shows.
 :data:`EXPERIMENTS` names the experiments in running order, and the annotated name types (:data:`RankingNames`, ...)
 check names against the rankings and token sets when a config is read.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, MAX_K, Seed
 from eventsae.ranking import RankOptions
-from eventsae.refs import LiveNames
+from eventsae.refs import LiveNames, resolve_ref
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
 BUILTIN_EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep",
                        "target_offtarget", "joint_dropout", "steering", "hook_sites", "probes", "gallery")
 _ADDED_EXPERIMENTS: list[str] = []  # experiments registered from outside the package, in registration order
+# the settings model of each experiment's section of the study config, by name (ExperimentSpec.settings)
+_SECTION_MODELS: dict[str, type[BaseModel]] = {}
 
 
 # the experiments' names in running order: the built-in ones, then those registered from outside the package
@@ -40,6 +52,7 @@ def remove_experiment_name(name: str) -> None:
     """Take a name :func:`add_experiment_name` listed off the list again (built-in names stay)."""
     if name in _ADDED_EXPERIMENTS:
         _ADDED_EXPERIMENTS.remove(name)
+        _SECTION_MODELS.pop(name, None)
 
 
 def _known_rankings(names: list[str]) -> list[str]:
@@ -220,10 +233,98 @@ class ParitySettings(BaseModel):
     steps: int = Field(default=5, gt=0, le=MAX_EPISODE_STEPS, description="env steps of the check per seed")
 
 
-class ExperimentSettings(BaseModel):
-    """Closed-loop experiments; every condition runs on the same episode seeds as the baseline."""
+class NoSettings(BaseModel):
+    """The section of an experiment whose spec declares no settings: no fields."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid")
+
+
+# Flat keys of earlier configs, each read as a field of an experiment's section: key -> (section, field)
+FLAT_KEYS: dict[str, tuple[str, str]] = {
+    "fidelity": ("fidelity", "enabled"), "zero_out": ("zero_out", "enabled"),
+    "matched_controls": ("zero_out", "matched_controls"),
+    "alphas": ("alpha_sweep", "alphas"), "alpha_rankings": ("alpha_sweep", "rankings"),
+    "target_offtarget_clusters_per_task": ("target_offtarget", "clusters_per_task"),
+    "joint_dropout_features": ("joint_dropout", "features"), "joint_dropout_sites": ("joint_dropout", "sites"),
+    "joint_dropout_dose_fractions": ("joint_dropout", "dose_fractions"), "joint_dropout_seeds": ("joint_dropout", "seeds"),
+    "steering": ("steering", "enabled"), "steering_rho": ("steering", "rho"), "steering_alpha": ("steering", "alpha"),
+    "steering_random_seeds": ("steering", "random_seeds"),
+    "hook_sites": ("hook_sites", "enabled"),
+    "probes": ("probes", "enabled"), "probe_folds": ("probes", "folds"),
+    "gallery_features": ("gallery", "features"), "gallery_frames": ("gallery", "frames"),
+}
+
+
+def set_section_model(name: str, model: type[BaseModel]) -> None:
+    """Validate section ``experiments.<name>`` by ``model`` (the registry calls this for every experiment)."""
+    _SECTION_MODELS[name] = model
+
+
+def section_model(name: str) -> type[BaseModel]:
+    """The model of experiment ``name``'s section (a built-in experiment's module is imported on first use)."""
+    if name not in _SECTION_MODELS and name in BUILTIN_EXPERIMENTS:
+        resolve_ref(f"eventsae.experiments.defs.{name}:SPEC")  # registering its spec sets its model
+    if name not in _SECTION_MODELS:
+        raise ValueError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
+    return _SECTION_MODELS[name]
+
+
+def nest_flat_keys(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` (an experiments section) with its flat keys of earlier configs moved into their sections
+    (:data:`FLAT_KEYS`); a key set both flat and in its section is refused, naming both."""
+    out = {k: v for k, v in data.items() if not _is_flat(k, v)}
+    for key, value in data.items():
+        if not _is_flat(key, value):
+            continue
+        name, field = FLAT_KEYS[key]
+        section = out.get(name)
+        if isinstance(section, BaseModel):
+            given = field in section.model_fields_set
+            section = {**section.model_dump(exclude_unset=True), **section.model_dump(include={field})}
+        else:
+            section = dict(section or {})
+            given = field in section
+        if given:
+            raise ValueError(f"experiments.{key} and experiments.{name}.{field} are both set (the flat key of earlier "
+                             f"configs and its section's field): set only experiments.{name}.{field}")
+        out[name] = {**section, field: value}
+    return out
+
+
+def _is_flat(key: str, value: Any) -> bool:
+    # zero_out, steering, ... are both a flat switch (a bool) and a section (a mapping)
+    return key in FLAT_KEYS and not isinstance(value, (Mapping, BaseModel))
+
+
+def _validate_section(name: str, value: Any) -> BaseModel:
+    model = section_model(name)
+    if isinstance(value, model):
+        return value
+    if isinstance(value, BaseModel):
+        value = value.model_dump(exclude_unset=True)
+    if not isinstance(value, Mapping):
+        raise ValueError(f"experiments.{name} must be a mapping of its fields, got {value!r}")
+    unknown = [k for k in value if k not in model.model_fields]
+    if unknown:
+        raise ValueError(f"experiments.{name}: unknown fields {unknown}; its fields: "
+                         f"{', '.join(model.model_fields) or '(none)'}")
+    try:
+        return model.model_validate(dict(value))
+    except ValidationError as exc:
+        raise ValueError(f"experiments.{name}: " + "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or 'value'}: {e['msg']}" for e in exc.errors())) from None
+
+
+class ExperimentSettings(BaseModel):
+    """Closed-loop experiments; every condition runs on the same episode seeds as the baseline.
+
+    The trial settings every experiment shares, then one section per registered experiment (``experiments.<name>``,
+    :data:`EXPERIMENTS`), validated by the settings its spec declares (``ExperimentSpec.settings``) and read with
+    :meth:`section`. The flat keys of earlier configs (:data:`FLAT_KEYS`: ``alphas``, ``joint_dropout_seeds``, ...)
+    are read into their sections, and read back as attributes (``x.alphas``, ``x.zero_out``: the switch).
+    """
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)  # the extra keys are the sections, checked
     episodes_per_task: int = Field(default=50, gt=0, le=MAX_EPISODES_PER_TASK,
                                    description="episode seeds per task, shared by every condition")
     tasks: list[str] | None = Field(default=None, description="tasks of the closed-loop trials (default: every recorded task)")
@@ -234,41 +335,25 @@ class ExperimentSettings(BaseModel):
         "forwards (default: 2 x batch_size, run as two pipelined halves on two or more cores; docs/benchmarks.md "
         "'Closed-loop trials against the simulator alone')"))
     max_steps: int | None = Field(default=None, gt=0, le=MAX_EPISODE_STEPS)
-    fidelity: bool = True
-    zero_out: bool = True
-    matched_controls: InformedRankingNames = Field(
-        default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "attribution"], description=(
-            "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing "
-            "rate, and the same edits turned to a random direction (empty: none; a ranking the run lacks, such as the "
-            "attribution without its rank-stage pass, is left out)"))
-    alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
-    alpha_rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
-    target_offtarget_clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
-    joint_dropout_features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
-    joint_dropout_sites: Literal["all", "intervention"] = Field(default="all", description=(
-        "where the paper's 16-feature joint dropout runs: every recorded site (its depth trend) or the intervention "
-        "site only"))
-    joint_dropout_dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list, description=(
-        "further joint-dropout draws at the intervention site only, each of this fraction of its alive features: a "
-        "dose response beyond the paper's probe (empty: none)"))
-    joint_dropout_seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
-    steering: bool = True
-    steering_rho: float = Field(default=1.54, gt=0, description=(
-        "α = rho × mean ‖x‖ at the site, so that the update is rho times the typical hidden-state norm (the paper's "
-        "α = 150 gave rho = 1.54 on OpenVLA)"))
-    steering_alpha: float | None = Field(default=None, description="a fixed α instead of steering_rho")
-    steering_random_seeds: list[Seed] = Field(default_factory=lambda: [0])
-    hook_sites: bool = False
-    probes: bool = True
-    probe_folds: int = Field(default=5, ge=2)
-    gallery_features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
-    gallery_frames: int = Field(default=6, ge=2)
     seed: Seed = Field(default=0, description="seed of the bootstrap, permutation tests and samplings")
     primary: PrimaryContrast | None = Field(default=None, description=(
         "the pre-registered primary contrast (None: none; every p-value is then exploratory)"))
     parity: ParitySettings = Field(default_factory=ParitySettings, description=(
         "the open-loop parity check each sweep runs first at every site it edits (a sweep whose hook does not "
         "reproduce the unhooked policy within the tolerance is refused)"))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _sections(cls, data: Any) -> Any:
+        if not isinstance(data, Mapping):
+            return data
+        data = nest_flat_keys(data)
+        unknown = [k for k in data if k not in cls.model_fields and k not in EXPERIMENTS]
+        if unknown:
+            raise ValueError(f"experiments: unknown keys {unknown}; shared settings: {', '.join(cls.model_fields)}; "
+                             f"sections: {', '.join(EXPERIMENTS)}")
+        shared = {k: v for k, v in data.items() if k in cls.model_fields}
+        return shared | {name: _validate_section(name, data.get(name, {})) for name in EXPERIMENTS}
 
     @field_validator("group_rows")
     @classmethod
@@ -277,6 +362,19 @@ class ExperimentSettings(BaseModel):
         if v is not None and batch is not None and v < batch:
             raise ValueError(f"group_rows = {v} is smaller than batch_size = {batch}")
         return v
+
+    def section(self, name: str) -> Any:
+        """Experiment ``name``'s section: an instance of its spec's settings model."""
+        sections = self.__pydantic_extra__ or {}
+        if name not in sections:
+            raise ValueError(f"no section {name!r} in these settings; sections: {', '.join(sections)}")
+        return sections[name]
+
+    def __getattr__(self, name: str) -> Any:
+        flat = FLAT_KEYS.get(name)
+        if flat is not None:  # a flat key of earlier configs: its section's field
+            return getattr(self.section(flat[0]), flat[1])
+        return super().__getattr__(name)  # pyright: ignore[reportAttributeAccessIssue]
 
 
 class StudyConfig(BaseModel):
@@ -366,4 +464,5 @@ class ReportConfig(BaseModel):
 
 
 __all__ = ["EXPERIMENTS", "BUILTIN_EXPERIMENTS", "add_experiment_name", "remove_experiment_name", "RankingNames", "InformedRankingNames", "TokenSet", "Seed", "PolicyPlan",
-           "RecordSettings", "RankSettings", "PrimaryContrast", "ExperimentSettings", "StudyConfig", "ReportConfig"]
+           "RecordSettings", "RankSettings", "PrimaryContrast", "NoSettings", "FLAT_KEYS", "set_section_model",
+           "section_model", "nest_flat_keys", "ExperimentSettings", "StudyConfig", "ReportConfig"]

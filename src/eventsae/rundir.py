@@ -18,7 +18,7 @@ import subprocess
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
 from eventsae import __version__
 from eventsae.io import atomic_write_json
@@ -201,6 +201,7 @@ def prepare_stage(
     ignore_keys: Iterable[str] = (),
     seeds: dict[str, int] | None = None,
     data: Iterable[Path] | None = None,
+    upgrade: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> bool:
     """Create or validate ``stage_dir/config.json``.
 
@@ -209,7 +210,8 @@ def prepare_stage(
     or a config that differs in any key not listed in ``ignore_keys`` *and* the stage
     has written data: ``data`` names the stage's output paths (default: anything in
     ``stage_dir`` besides its config and lock). A config left by a run that failed before
-    writing anything is replaced, so the corrected command is not refused.
+    writing anything is replaced, so the corrected command is not refused. ``upgrade``: reads
+    a stored config written in an earlier shape as this version writes it, before comparing.
     """
     stage_dir = Path(stage_dir)
     _acquire(stage_dir).stage = True  # until mark_complete (or the process ends)
@@ -223,12 +225,13 @@ def prepare_stage(
                 f"(package {meta.get('eventsae_version')}); this is format {FORMAT_VERSION}. "
                 "Use a new run directory."
             )
-        old = {k: v for k, v in meta.get("config", {}).items() if k not in ignore}
+        stored = meta.get("config", {})
+        old = {k: v for k, v in (upgrade(stored) if upgrade else stored).items() if k not in ignore}
         new = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignore}
         diff = diff_keys(old, new)
         if diff and not _holds_data(stage_dir, data):
             meta_path.unlink()  # a config pinned by a run that wrote nothing: the corrected command replaces it
-            return prepare_stage(stage_dir, config, ignore_keys=ignore_keys, seeds=seeds, data=data)
+            return prepare_stage(stage_dir, config, ignore_keys=ignore_keys, seeds=seeds, data=data, upgrade=upgrade)
         if diff:
             raise RunDirError(
                 f"{stage_dir} was written with a different config (keys differ: {', '.join(diff)}). "

@@ -40,6 +40,7 @@ from eventsae.config import (
     RecordSettings,
     StudyConfig,
     deep_merge,
+    nest_flat_keys,
 )
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
@@ -98,12 +99,13 @@ def profile_config(name: str) -> StudyConfig:
             rank=RankSettings(heatmap_features=20),
             # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), and
             # the joint dropout at the intervention site only (the standard profile has both sites and both curves)
-            experiments=ExperimentSettings(episodes_per_task=6, batch_size=6, alphas=[0.0, 0.5, 1.0],
-                                           alpha_rankings=["event_aligned"], matched_controls=["event_aligned", "task_mean"],
-                                           target_offtarget_clusters_per_task=1, joint_dropout_seeds=[0],
-                                           joint_dropout_sites="intervention", joint_dropout_dose_fractions=[0.25],
-                                           probe_folds=3,
-                                           gallery_features=1, primary=PRIMARY),
+            experiments=ExperimentSettings.model_validate({
+                "episodes_per_task": 6, "batch_size": 6, "primary": PRIMARY,
+                "zero_out": {"matched_controls": ["event_aligned", "task_mean"]},
+                "alpha_sweep": {"alphas": [0.0, 0.5, 1.0], "rankings": ["event_aligned"]},
+                "target_offtarget": {"clusters_per_task": 1},
+                "joint_dropout": {"seeds": [0], "sites": "intervention", "dose_fractions": [0.25]},
+                "probes": {"folds": 3}, "gallery": {"features": 1}}),
         )
     if name == "standard":
         return StudyConfig(
@@ -118,11 +120,12 @@ def profile_config(name: str) -> StudyConfig:
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
-            experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, alphas=[0.0, 0.5, 1.0],
-                                           alpha_rankings=["event_aligned", "random_alive"],
-                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[0, 1],
-                                           joint_dropout_dose_fractions=[0.25],
-                                           steering=False, probe_folds=3, gallery_features=0, primary=PRIMARY),
+            experiments=ExperimentSettings.model_validate({
+                "episodes_per_task": 10, "batch_size": 10, "primary": PRIMARY,
+                "alpha_sweep": {"alphas": [0.0, 0.5, 1.0], "rankings": ["event_aligned", "random_alive"]},
+                "target_offtarget": {"clusters_per_task": 0},
+                "joint_dropout": {"seeds": [0, 1], "dose_fractions": [0.25]},
+                "steering": {"enabled": False}, "probes": {"folds": 3}, "gallery": {"features": 0}}),
         )
     if name == "replicate":
         # the primary contrast on three training seeds of the token VLA's recipe (the shipped checkpoint is seed 0),
@@ -136,11 +139,11 @@ def profile_config(name: str) -> StudyConfig:
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},
             rank=RankSettings(heatmap_features=30),
-            experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, alphas=[],
-                                           matched_controls=["event_aligned", "task_mean"],
-                                           target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
-                                           probes=False, gallery_features=0,
-                                           primary=PRIMARY.model_copy(update={"replicates": labels})),
+            experiments=ExperimentSettings.model_validate({
+                "episodes_per_task": 10, "batch_size": 10, "primary": PRIMARY.model_copy(update={"replicates": labels}),
+                "zero_out": {"matched_controls": ["event_aligned", "task_mean"]}, "alpha_sweep": {"alphas": []},
+                "target_offtarget": {"clusters_per_task": 0}, "joint_dropout": {"seeds": []},
+                "steering": {"enabled": False}, "probes": {"enabled": False}, "gallery": {"features": 0}}),
         )
     if name == "control":
         return _control_profile()
@@ -153,7 +156,8 @@ def profile_config(name: str) -> StudyConfig:
                       PolicyPlan(policy="flow-vla", k=3, sites=[f"expert.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + [f"backbone.blocks.{i}.hook_resid_post" for i in (0, 1, 2)])],
             record=RecordSettings(episodes_per_task=50, batch_size=10),
-            experiments=ExperimentSettings(episodes_per_task=50, batch_size=10, hook_sites=True, primary=PRIMARY),
+            experiments=ExperimentSettings.model_validate({"episodes_per_task": 50, "batch_size": 10, "primary": PRIMARY,
+                                                           "hook_sites": {"enabled": True}}),
         )
     raise ValueError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)}")
 
@@ -169,9 +173,10 @@ def _control_profile() -> StudyConfig:
         sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
         rank=RankSettings(heatmap_features=20),
         # 10 seeds per task (50 pairs, as standard)
-        experiments=ExperimentSettings(episodes_per_task=10, batch_size=10, matched_controls=[], alphas=[],
-                                       target_offtarget_clusters_per_task=0, joint_dropout_seeds=[], steering=False,
-                                       probes=False, gallery_features=0),
+        experiments=ExperimentSettings.model_validate({
+            "episodes_per_task": 10, "batch_size": 10, "zero_out": {"matched_controls": []}, "alpha_sweep": {"alphas": []},
+            "target_offtarget": {"clusters_per_task": 0}, "joint_dropout": {"seeds": []},
+            "steering": {"enabled": False}, "probes": {"enabled": False}, "gallery": {"features": 0}}),
     )
 
 
@@ -195,6 +200,8 @@ def load_config(profile: str = "quick", path: Path | None = None) -> StudyConfig
         data = data["config"]  # a saved <run>/demo/config.json
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping of demo config fields")
+    if isinstance(data.get("experiments"), dict):  # flat keys of earlier configs into their sections, then merged
+        data = {**data, "experiments": nest_flat_keys(data["experiments"])}
     base = data.get("profile", profile)
     cfg = profile_config(base) if base in PROFILES else profile_config(profile)
     return StudyConfig(**deep_merge(cfg.model_dump(mode="json"), data))
@@ -269,7 +276,20 @@ def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
     written = [p for p in layout.root.iterdir() if p != layout.study] if layout.root.is_dir() else []
     rundir.prepare_stage(layout.study, cfg.model_dump(mode="json"), ignore_keys=("report", "threads", "device"),
                          seeds={"record": cfg.record.seed, "rank": cfg.rank.seed, "experiments": cfg.experiments.seed},
-                         data=written)
+                         data=written, upgrade=read_saved_experiments)
+
+
+def read_saved_experiments(config: dict) -> dict:
+    """A saved study config with its experiments section read by this version (the flat keys of earlier configs in
+    their sections, a section it lacks at its defaults), so that an unchanged study resumes."""
+    x = config.get("experiments")
+    if not isinstance(x, dict):
+        return config
+    try:
+        x = ExperimentSettings(**x).model_dump(mode="json")
+    except ValueError:  # not readable: compared as written, and the keys that differ are named
+        return config
+    return {**config, "experiments": x}
 
 
 def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None, policies: list[str] | None = None,
@@ -374,4 +394,4 @@ def summary_tables(run_dir: Path, timings: list[dict]):
     return t, h
 
 
-__all__ = ["PROFILES", "profile_config", "load_config", "run_demo", "prepare_run", "stage_done", "summary_tables"]
+__all__ = ["PROFILES", "profile_config", "load_config", "run_demo", "prepare_run", "read_saved_experiments", "stage_done", "summary_tables"]

@@ -5,11 +5,14 @@ Each experiment is a module ``eventsae.experiments.defs.<name>`` that registers 
 into tables (``tables``), draws its figure (``figure``), runs inside the study (``study``: the Config from the
 study's settings) and from ``eventsae evaluate <name>`` (``cli``: the Config from the command's options, which are
 generated from the Config's fields) and shows in the report (``report``: its :class:`ReportSection` rows, each
-with its title, tables, figures and the hint shown when it did not run). :func:`get_experiment` imports the module
+with its title, tables, figures and the hint shown when it did not run). ``settings`` is its section of the study
+config, ``experiments.<name>`` (e.g. ``alpha_sweep: {alphas: [0, 0.5, 1]}``), and ``study_config`` the Config the
+study builds from that section, the shared trial settings and the policy's plan. :func:`get_experiment` imports the module
 on first use, so importing this registry (as the study and the CLI do) stays cheap.
 
 An experiment of another package registers its spec the same way (from its own module); its name is then listed
-after the built-in ones (:data:`EXPERIMENTS`), and the CLI, the study and the report take it up.
+after the built-in ones (:data:`EXPERIMENTS`), and the CLI, the study (its config section too) and the report take
+it up.
 """
 
 from __future__ import annotations
@@ -25,19 +28,24 @@ from pydantic import BaseModel
 from eventsae.config import (
     BUILTIN_EXPERIMENTS,
     EXPERIMENTS,
+    FLAT_KEYS,
+    ExperimentSettings,
     InformedRankingNames,
+    NoSettings,
     RankingNames,
     Seed,
     TokenSet,
     add_experiment_name,
     remove_experiment_name,
+    section_model,
+    set_section_model,
 )
 from eventsae.refs import Ref
 
 if TYPE_CHECKING:
     import pandas as pd
 
-    from eventsae.config import ExperimentSettings, PolicyPlan
+    from eventsae.config import PolicyPlan
     from eventsae.experiments.run import TrialSetting
     from eventsae.experiments.study_runner import StudyExperiments
     from eventsae.experiments.trials import Condition, EngineConfig, Request
@@ -98,7 +106,10 @@ class ExperimentSpec:
     :class:`ExperimentSkipped`). ``enabled(settings, policy_plan)``: whether the study's config switches it on.
     ``cli(setting, cfg)``: runs it from ``eventsae evaluate``, returns its tables (default: plan, trials, tables).
     ``cli_aliases``: field -> extra option names kept from earlier versions of the command. ``report``: the
-    :class:`ReportSection` rows it fills.
+    :class:`ReportSection` rows it fills. ``settings``: the model of its section of the study config,
+    ``experiments.<name>`` (its Config where every field has a default, or a model of the study's own knobs; None: a
+    section without fields); ``enabled`` and ``study`` read it as ``settings.section(name)``. ``study_config(ex)``:
+    the Config ``study`` runs, built without running it.
     """
 
     name: str
@@ -115,6 +126,8 @@ class ExperimentSpec:
     needs_engine: bool = True  # False: `eventsae evaluate` runs it without an engine config (no SAE identities)
     cli_aliases: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     report: Sequence[ReportSection] = ()  # its sections of the report
+    settings: type[BaseModel] | None = None  # its section of the study config (None: no fields)
+    study_config: Callable[[StudyExperiments], BaseModel] | None = None  # the Config the study runs
 
 
 _SPECS: dict[str, ExperimentSpec] = {}
@@ -130,7 +143,10 @@ def register_experiment(spec: ExperimentSpec) -> ExperimentSpec:
     if spec.name not in BUILTIN_EXPERIMENTS:
         if not spec.name.isidentifier() or "__" in spec.name:
             raise ExperimentError(f"experiment name {spec.name!r}: an identifier without '__' (instance names use it)")
+        if spec.name in ExperimentSettings.model_fields or spec.name in FLAT_KEYS:
+            raise ExperimentError(f"experiment name {spec.name!r} is a key of the study's experiments settings")
         add_experiment_name(spec.name)
+    set_section_model(spec.name, spec.settings or NoSettings)
     _SPECS[spec.name] = spec
     return spec
 
@@ -158,14 +174,16 @@ def experiment_kind(name: str) -> str:
     return name.split("__", 1)[0]
 
 
-def study_default(name: str):
-    """The default of field ``name`` of the study's :class:`~eventsae.config.ExperimentSettings`.
+def study_default(name: str, settings: type[BaseModel] | None = None):
+    """The default of field ``name`` of ``settings`` (an experiment's section model), else of the study's shared
+    :class:`~eventsae.config.ExperimentSettings` (a flat key of earlier configs: of its section).
 
     Experiment Configs take their defaults from there, so that ``eventsae evaluate`` and the study agree.
     """
-    from eventsae.config import ExperimentSettings
-
-    return ExperimentSettings.model_fields[name].get_default(call_default_factory=True)
+    if settings is None and name in FLAT_KEYS:
+        section, name = FLAT_KEYS[name]
+        settings = section_model(section)
+    return (settings or ExperimentSettings).model_fields[name].get_default(call_default_factory=True)
 
 
 __all__ = ["RankingNames", "InformedRankingNames", "TokenSet", "Seed", "EXPERIMENTS", "ExperimentError", "ExperimentSkipped",

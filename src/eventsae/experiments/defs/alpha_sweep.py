@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pandas as pd
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import stats
 from eventsae.experiments.db import TrialDB
@@ -35,9 +35,19 @@ from eventsae.ranking import RANKING_TITLES
 from eventsae.ranking.scoring import RankingResult
 
 
+class AlphaSweepSettings(BaseModel):
+    """The study's ``experiments.alpha_sweep`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    alphas: list[float] = Field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0], description="α sweep (empty: no sweep)")
+    rankings: RankingNames = Field(default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "random_alive"])
+
+
 class AlphaSweepConfig(TopKConfig):
-    rankings: RankingNames = Field(default_factory=lambda: study_default("alpha_rankings"), description="rankings swept")
-    alphas: list[float] = Field(default_factory=lambda: study_default("alphas"), description="values of α swept")
+    rankings: RankingNames = Field(default_factory=lambda: study_default("rankings", AlphaSweepSettings),
+                                   description="rankings swept")
+    alphas: list[float] = Field(default_factory=lambda: study_default("alphas", AlphaSweepSettings),
+                                description="values of α swept")
 
 
 def plan_alpha_sweep(cfg: AlphaSweepConfig, engine: EngineConfig, rankings: RankingResult) -> ExperimentPlan:
@@ -87,11 +97,14 @@ def figure_alpha_sweep(table: pd.DataFrame, path: Path) -> None:
     save_figure(fig, path)
 
 
+def _config(ex) -> AlphaSweepConfig:
+    own = ex.x.section("alpha_sweep")
+    return AlphaSweepConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
+                            alphas=list(own.alphas), rankings=list(own.rankings))
+
+
 def _study(ex) -> str:
-    x = ex.x
-    cfg = AlphaSweepConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=x.seed,
-                           alphas=list(x.alphas), rankings=list(x.alpha_rankings))
-    t = run_planned(SPEC, ex.trials, cfg)[1]["alpha_sweep"]
+    t = run_planned(SPEC, ex.trials, _config(ex))[1]["alpha_sweep"]
     return f"{t['alpha'].nunique()} α values × {t['ranking'].nunique()} rankings"
 
 
@@ -101,9 +114,9 @@ def _plan(run: Path, cfg: AlphaSweepConfig, engine: EngineConfig) -> ExperimentP
 
 SPEC = register_experiment(ExperimentSpec(
     name="alpha_sweep", title="Soft sweep of α: top-K features scaled by α (fig:ae-libero10-alpha-sweep).",
-    Config=AlphaSweepConfig, plan=_plan, tables=tables_alpha_sweep, seeded_tables=True, study=_study,
+    Config=AlphaSweepConfig, settings=AlphaSweepSettings, study_config=_config, plan=_plan, tables=tables_alpha_sweep, seeded_tables=True, study=_study,
     figure=lambda tables, out: figure_alpha_sweep(tables["alpha_sweep"], out / "alpha_sweep.png"),
-    table_titles={"alpha_sweep": "Soft sweep of alpha"}, enabled=lambda x, plan: bool(x.alphas),
+    table_titles={"alpha_sweep": "Soft sweep of alpha"}, enabled=lambda x, plan: bool(x.section("alpha_sweep").alphas),
     report=[ReportSection("alpha", "Dose-response (α sweep)", 80, tables=[("alpha_sweep", "eventsae.report.tables:alpha_sweep_table")],
                           figures=["eventsae.report.figures:alpha_sweep_figure"],
                           not_run="no α sweep (eventsae evaluate alpha-sweep)")]))

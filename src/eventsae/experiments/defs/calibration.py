@@ -338,15 +338,19 @@ def summary(row) -> str:
             f"ΔSR {pp('decoy')}: {row['verdict']}")
 
 
-def _study(ex) -> str:
+def _config(ex) -> CalibrationConfig:
+    """At the planted policy's plant site (a policy that is not planted, or not recorded there, is skipped)."""
     if not is_planted(ex.plan.policy):
         raise ExperimentSkipped(f"{ex.plan.policy} is not a planted policy (the calibration runs on planted:<flow "
                                 "checkpoint>, as in eventsae demo --profile control)")
     site = _open(str(ex.plan.policy)).plant_site
     if site not in ex.plan.sites:
         raise ExperimentSkipped(f"the plant's site {site} is not among the recorded sites {ex.plan.sites}")
-    cfg = CalibrationConfig(site=site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
-    return summary(run_planned(SPEC, ex.trials, cfg)[1]["calibration"].iloc[0])
+    return CalibrationConfig(site=site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+
+
+def _study(ex) -> str:
+    return summary(run_planned(SPEC, ex.trials, _config(ex))[1]["calibration"].iloc[0])
 
 
 def _open(spec: str):
@@ -373,7 +377,7 @@ def site_gate(sub: Path, site: str) -> str:
 
 SPEC = register_experiment(ExperimentSpec(
     name="calibration", title="Calibration against a planted circuit: the plant ranked and zeroed beside an inert decoy.",
-    Config=CalibrationConfig, plan=_plan, tables=tables_calibration, seeded_tables=True, study=_study,
+    Config=CalibrationConfig, study_config=_config, plan=_plan, tables=tables_calibration, seeded_tables=True, study=_study,
     table_titles={"calibration": "Calibration: the planted feature and the decoy (one row)",
                   "calibration_criteria": "Calibration: each criterion, then the verdict",
                   "calibration_per_task": "Calibration: each zero-out per task"},

@@ -112,6 +112,17 @@ def tables_fidelity(db: TrialDB, plan: ExperimentPlan, offline: dict[str, dict] 
     return {"fidelity": pd.DataFrame(rows)}
 
 
+class FidelitySettings(BaseModel):
+    """The study's ``experiments.fidelity`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    enabled: bool = True
+
+
+def _config(ex) -> FidelityConfig:
+    return FidelityConfig(sites=list(ex.plan.sites), token_kind=ex.plan.token_kind, seed=ex.x.seed)
+
+
 def _study(ex) -> str:
     from eventsae.experiments.study_runner import choose_site, site_stream
 
@@ -122,7 +133,7 @@ def _study(ex) -> str:
     for s in sites:
         d = rundir.read_json(layout.sae_diagnostics(s))
         offline[s] = {"fve": d["fve"], "alive_frac": d["alive_fraction"], "l0": d["l0_inference"]}
-    cfg = FidelityConfig(sites=sites, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+    cfg = _config(ex)
     t = run_planned(SPEC, ex.trials, cfg, offline=offline)[1]["fidelity"]
     choice = choose_site(t, sites)
     streams = sorted({site_stream(s) for s in sites})
@@ -155,7 +166,7 @@ def _plan(run: Path, cfg: FidelityConfig, engine: EngineConfig) -> ExperimentPla
 
 SPEC = register_experiment(ExperimentSpec(
     name="fidelity", title="SAE fidelity: FVE, alive %, L0, raw and hooked SR per site (tab:setup).",
-    Config=FidelityConfig, plan=_plan, tables=tables_fidelity, table_titles={"fidelity": "SAE fidelity (tab:setup)"},
-    study=_study, cli=_cli, enabled=lambda x, plan: x.fidelity,
+    Config=FidelityConfig, settings=FidelitySettings, study_config=_config, plan=_plan, tables=tables_fidelity, table_titles={"fidelity": "SAE fidelity (tab:setup)"},
+    study=_study, cli=_cli, enabled=lambda x, plan: x.section("fidelity").enabled,
     report=[ReportSection("fidelity", "SAE fidelity", 20, tables=[("sae_fidelity", "eventsae.report.tables:fidelity_table")],
                           notes="eventsae.report.tables:site_choice_notes", not_run="no SAEs trained (eventsae sae train)")]))

@@ -6,6 +6,7 @@ No trials of its own: it reads the zero-out experiment's tables and trials (see 
 from __future__ import annotations
 
 import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import rundir
 from eventsae.experiments.registry import ExperimentSpec, ReportSection, register_experiment
@@ -13,9 +14,21 @@ from eventsae.experiments.run import TrialSetting
 from eventsae.report.gallery import GalleryConfig, build_gallery
 
 
+class GallerySettings(BaseModel):
+    """The study's ``experiments.gallery`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    features: int = Field(default=2, ge=0, description="paired baseline / zero-out rollouts for the strongest features")
+    frames: int = Field(default=6, ge=2)
+
+
+def _config(ex) -> GalleryConfig:
+    own = ex.x.section("gallery")
+    return GalleryConfig(n_features=own.features, n_frames=own.frames)
+
+
 def _study(ex) -> str:
-    cfg = GalleryConfig(n_features=ex.x.gallery_features, n_frames=ex.x.gallery_frames)
-    out = build_gallery(ex.sub, ex.engine, cfg, **ex.factories)
+    out = build_gallery(ex.sub, ex.engine, _config(ex), **ex.factories)
     g = rundir.read_json(out / "gallery.json")
     return f"{len(g['items'])} paired rollouts" + (f" ({g['note']})" if g.get("note") else "")
 
@@ -28,8 +41,8 @@ def _cli(setting: TrialSetting, cfg: GalleryConfig) -> dict[str, pd.DataFrame]:
 SPEC = register_experiment(ExperimentSpec(
     name="gallery",
     title="Paired baseline / zero-out replays of the strongest features (reads the zero-out experiment).",
-    Config=GalleryConfig, study=_study, cli=_cli, table_titles={"gallery": "Paired rollouts (frames in the folder)"},
-    enabled=lambda x, plan: x.zero_out and x.gallery_features > 0,
+    Config=GalleryConfig, settings=GallerySettings, study_config=_config, study=_study, cli=_cli, table_titles={"gallery": "Paired rollouts (frames in the folder)"},
+    enabled=lambda x, plan: x.section("zero_out").enabled and x.section("gallery").features > 0,
     report=[ReportSection("gallery", "Paired rollouts of the strongest features", 140,
                           figures=["eventsae.report.figures:paired_frames_figures"], explain="eventsae.report.figures:gallery_notes",
                           not_run="no paired rollouts (eventsae demo --stage experiments)")]))

@@ -91,10 +91,19 @@ def figure_hook_sites(per_rank: pd.DataFrame, summary: pd.DataFrame, path: Path)
     save_figure(fig, path)
 
 
+class HookSitesSettings(BaseModel):
+    """The study's ``experiments.hook_sites`` section (the two sites are each policy's ``hook_sites``)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    enabled: bool = False
+
+
+def _config(ex) -> HookSitesConfig:
+    return HookSitesConfig(sites=list(ex.plan.hook_sites), k=ex.plan.k, token_kind=ex.plan.token_kind)
+
+
 def _study(ex) -> str:
-    sites = list(ex.plan.hook_sites)
-    cfg = HookSitesConfig(sites=sites, k=ex.plan.k, token_kind=ex.plan.token_kind)
-    t = run_planned(SPEC, ex.trials, cfg)[1]["hook_sites"]
+    t = run_planned(SPEC, ex.trials, _config(ex))[1]["hook_sites"]
     return ", ".join(f"{s}: top-K SR {100 * v:.0f}%" for s, v in zip(t["site"], t["topk_sr_mean"]))
 
 
@@ -105,11 +114,11 @@ def _plan(run: Path, cfg: HookSitesConfig, engine: EngineConfig) -> ExperimentPl
 SPEC = register_experiment(ExperimentSpec(
     name="hook_sites",
     title="Hook-site comparison: reconstruction and top-K zero-out at each site (fig:hook-site-zeroout).",
-    Config=HookSitesConfig, plan=_plan, tables=tables_hook_sites, study=_study,
+    Config=HookSitesConfig, settings=HookSitesSettings, study_config=_config, plan=_plan, tables=tables_hook_sites, study=_study,
     figure=lambda tables, out: figure_hook_sites(tables["hook_sites_per_rank"], tables["hook_sites"],
                                                  out / "hook_sites.png"),
     table_titles={"hook_sites": "Hook-site comparison", "hook_sites_per_rank": "Hook-site comparison per rank"},
-    enabled=lambda x, plan: x.hook_sites and len(plan.hook_sites) == 2,
+    enabled=lambda x, plan: x.section("hook_sites").enabled and len(plan.hook_sites) == 2,
     report=[ReportSection("hook-sites", "Hook-site comparison", 130, tables=[("hook_sites", "eventsae.report.tables:hook_sites_table")],
                           figures=["eventsae.report.figures:hook_sites_figure"],
                           not_run="no hook-site comparison (eventsae evaluate hook-sites)")]))

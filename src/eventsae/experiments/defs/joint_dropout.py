@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, cast
+from typing import TYPE_CHECKING, Annotated, Literal, cast
 
 import numpy as np
 import pandas as pd
@@ -43,16 +43,31 @@ if TYPE_CHECKING:
     from eventsae.report.tables import ReportTable
 
 
+class JointDropoutSettings(BaseModel):
+    """The study's ``experiments.joint_dropout`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    features: int = Field(default=16, gt=0, description="features dropped together at every site (the paper's 16)")
+    sites: Literal["all", "intervention"] = Field(default="all", description=(
+        "where the paper's 16-feature joint dropout runs: every recorded site (its depth trend) or the intervention "
+        "site only"))
+    dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(default_factory=list, description=(
+        "further joint-dropout draws at the intervention site only, each of this fraction of its alive features: a "
+        "dose response beyond the paper's probe (empty: none)"))
+    seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], description="empty: no joint dropout")
+
+
 class JointDropoutConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str]
-    n_features: int = Field(default=study_default("joint_dropout_features"), gt=0, description="features dropped together")
+    n_features: int = Field(default=study_default("features", JointDropoutSettings), gt=0,
+                            description="features dropped together")
     dose_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
-        default_factory=lambda: study_default("joint_dropout_dose_fractions"),
+        default_factory=lambda: study_default("dose_fractions", JointDropoutSettings),
         description="further draws at dose_site only, each of this fraction of its alive features (a dose response; "
                     "empty: none)")
     dose_site: str | None = Field(default=None, description="site of the dose response (default: the first site)")
-    seeds: list[Seed] = Field(default_factory=lambda: study_default("joint_dropout_seeds"),
+    seeds: list[Seed] = Field(default_factory=lambda: study_default("seeds", JointDropoutSettings),
                              description="seeds of the feature draws, one condition each")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and sign-flip tests")
@@ -134,15 +149,19 @@ def tables_joint_dropout(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> di
 
 def study_config(x, sites: list[str], main_site: str, token_kind: str | None) -> JointDropoutConfig:
     """The study's joint dropout: ``x`` its ExperimentSettings, ``sites`` the recorded ones, ``main_site`` the
-    intervention site (where the dose response runs, and the only site when ``x.joint_dropout_sites`` says so)."""
-    return JointDropoutConfig(sites=list(sites) if x.joint_dropout_sites == "all" else [main_site],
-                              n_features=x.joint_dropout_features, dose_fractions=list(x.joint_dropout_dose_fractions),
-                              dose_site=main_site, seeds=list(x.joint_dropout_seeds), token_kind=token_kind, seed=x.seed)
+    intervention site (where the dose response runs, and the only site when the section's ``sites`` says so)."""
+    own = x.section("joint_dropout")
+    return JointDropoutConfig(sites=list(sites) if own.sites == "all" else [main_site],
+                              n_features=own.features, dose_fractions=list(own.dose_fractions),
+                              dose_site=main_site, seeds=list(own.seeds), token_kind=token_kind, seed=x.seed)
+
+
+def _config(ex) -> JointDropoutConfig:
+    return study_config(ex.x, list(ex.plan.sites), ex.main_site, ex.plan.token_kind)
 
 
 def _study(ex) -> str:
-    cfg = study_config(ex.x, list(ex.plan.sites), ex.main_site, ex.plan.token_kind)
-    t = run_planned(SPEC, ex.trials, cfg)[1]["joint_dropout"]
+    t = run_planned(SPEC, ex.trials, _config(ex))[1]["joint_dropout"]
     return ", ".join(f"{s} ({n} features{', random direction' if k == 'random_direction' else ''}): ΔSR {100 * d:+.1f} pp"
                      for s, n, k, d in zip(t["site"], t["n_features"], t["intervention"], t["delta_sr"]))
 
@@ -178,9 +197,9 @@ def joint_dropout_table(run: RunData) -> ReportTable | None:
 
 SPEC = register_experiment(ExperimentSpec(
     name="joint_dropout", title="Joint dropout of random active features (tab:pg-active-drop16).",
-    Config=JointDropoutConfig, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
+    Config=JointDropoutConfig, settings=JointDropoutSettings, study_config=_config, plan=_plan, tables=tables_joint_dropout, seeded_tables=True, study=_study,
     table_titles={"joint_dropout": "Joint dropout of random active features"},
     cli_aliases={"n_features": ("--n-drop",), "seeds": ("--dropout-seeds",), "dose_fractions": ("--dose",)},
-    enabled=lambda x, plan: bool(x.joint_dropout_seeds),
+    enabled=lambda x, plan: bool(x.section("joint_dropout").seeds),
     report=[ReportSection("joint-dropout", "Joint dropout", 100, tables=[("joint_dropout", joint_dropout_table)],
                           not_run="no joint dropout (eventsae evaluate joint-dropout)")]))

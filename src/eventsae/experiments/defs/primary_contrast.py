@@ -177,14 +177,19 @@ def describe(row) -> str:
     return head
 
 
+def _config(ex) -> PrimaryContrastConfig:
+    """The contrast the study's shared ``primary`` declares (its section has no fields)."""
+    prim = ex.x.primary
+    return PrimaryContrastConfig(site=prim.site, ranking=prim.ranking, against=prim.against, alpha=prim.alpha,
+                                 k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
+
+
 def _study(ex) -> str:
     prim = ex.x.primary
     if ex.main_site != prim.site:
         raise ExperimentSkipped(f"the pre-registered site {prim.site} is not the intervention site ({ex.main_site}): "
                                 "it was refused by the Hooked SR gate (experiments/site_choice.json)")
-    cfg = PrimaryContrastConfig(site=prim.site, ranking=prim.ranking, against=prim.against, alpha=prim.alpha,
-                                k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed)
-    row = run_planned(SPEC, ex.trials, cfg)[1]["primary_contrast"].iloc[0]
+    row = run_planned(SPEC, ex.trials, _config(ex))[1]["primary_contrast"].iloc[0]
     return describe(row)
 
 
@@ -194,7 +199,7 @@ def _plan(run: Path, cfg: PrimaryContrastConfig, engine: EngineConfig) -> Experi
 
 SPEC = register_experiment(ExperimentSpec(
     name="primary_contrast", title="The pre-registered primary contrast: one ranking's zero-out against another's.",
-    Config=PrimaryContrastConfig, plan=_plan, tables=tables_primary, seeded_tables=True, study=_study,
+    Config=PrimaryContrastConfig, study_config=_config, plan=_plan, tables=tables_primary, seeded_tables=True, study=_study,
     table_titles={"primary_contrast": "Primary contrast (pre-registered, two-sided, outside the Holm families)",
                   "primary_contrast_pairs": "Primary contrast: each arm's mean success per episode seed"},
     enabled=lambda x, plan: x.primary is not None and plan.name in (x.primary.policy, *x.primary.replicates)))

@@ -25,10 +25,18 @@ from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 
 
+class ProbesSettings(BaseModel):
+    """The study's ``experiments.probes`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    enabled: bool = True
+    folds: int = Field(default=5, ge=2)
+
+
 class ProbesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     sites: list[str] = Field(default_factory=list, description="sites whose codes are probed")
-    folds: int = Field(default=study_default("probe_folds"), ge=2, description="stratified cross-validation folds")
+    folds: int = Field(default=study_default("folds", ProbesSettings), ge=2, description="stratified cross-validation folds")
     C: float = Field(default=1.0, gt=0, description="inverse L2 strength of the logistic regression")
     seed: Seed = Field(default=study_default("seed"), description="seed of the folds and of the shuffled-label reference")
     aggregation: str = Field(default="kind_mean:action", description=(
@@ -76,17 +84,21 @@ def probe_site(run_dir: Path, site: str, agg, episodes: pd.DataFrame, cfg: Probe
     return run_probes(run_dir, site, codes, raw, episodes, cfg)
 
 
+def _config(ex) -> ProbesConfig:
+    return ProbesConfig(sites=list(ex.plan.sites), folds=ex.x.section("probes").folds, seed=ex.x.seed)
+
+
 def _study(ex) -> str:
     from eventsae.pipeline import site_aggregation
     from eventsae.rollouts import Rollouts
 
     episodes = Rollouts.open(ex.sub).episode_table()
     n_ok, n_fail = int(episodes["success"].sum()), int((~episodes["success"].astype(bool)).sum())  # pyright: ignore[reportArgumentType]
-    folds = ex.x.probe_folds
+    cfg = _config(ex)
+    folds = cfg.folds
     if min(n_ok, n_fail) < folds:
         raise ExperimentSkipped(f"{n_ok} successful and {n_fail} failed recorded rollouts; {folds}-fold stratified "
                                 f"probes need at least {folds} of each (record more episodes)")
-    cfg = ProbesConfig(sites=list(ex.plan.sites), folds=folds, seed=ex.x.seed)
     out = []
     for site in cfg.sites:
         agg = site_aggregation(RunLayout(ex.sub), site, ex.plan.aggregation, ex.plan.token_kind)
@@ -113,6 +125,7 @@ def _cli(setting: TrialSetting, cfg: ProbesConfig) -> dict[str, pd.DataFrame]:
 SPEC = register_experiment(ExperimentSpec(
     name="probes",
     title="Success-prediction probes: SAE codes vs raw hidden states, no trials (tab:predictive-fidelity).",
-    Config=ProbesConfig, study=_study, cli=_cli, needs_engine=False, enabled=lambda x, plan: x.probes,
+    Config=ProbesConfig, settings=ProbesSettings, study_config=_config, study=_study, cli=_cli, needs_engine=False,
+    enabled=lambda x, plan: x.section("probes").enabled,
     report=[ReportSection("probes", "Success-prediction probes", 120, tables=[("probes", "eventsae.report.tables:probes_table")],
                           not_run="no probes (eventsae evaluate probes)")]))

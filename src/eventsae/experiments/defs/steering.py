@@ -28,15 +28,28 @@ from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
 
 
+class SteeringSettings(BaseModel):
+    """The study's ``experiments.steering`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    enabled: bool = True
+    rho: float = Field(default=1.54, gt=0, description=(
+        "α = rho × mean ‖x‖ at the site, so that the update is rho times the typical hidden-state norm (the paper's "
+        "α = 150 gave rho = 1.54 on OpenVLA)"))
+    alpha: float | None = Field(default=None, description="a fixed α instead of rho")
+    random_seeds: list[Seed] = Field(default_factory=lambda: [0])
+
+
 class SteeringConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
     feature: int | None = Field(default=None, ge=0, description="default: the top event-aligned feature")
-    alpha: float | None = Field(default=study_default("steering_alpha"), description="a fixed α (default: rho × mean ‖x‖)")
-    rho: float = Field(default=study_default("steering_rho"), gt=0, description=(
+    alpha: float | None = Field(default=study_default("alpha", SteeringSettings),
+                                description="a fixed α (default: rho × mean ‖x‖)")
+    rho: float = Field(default=study_default("rho", SteeringSettings), gt=0, description=(
         "α = rho × mean ‖x‖ of the site's recorded activations (of the edited token kind), so that the update is "
         "rho times the typical hidden-state norm"))
-    random_seeds: list[Seed] = Field(default_factory=lambda: study_default("steering_random_seeds"),
+    random_seeds: list[Seed] = Field(default_factory=lambda: study_default("random_seeds", SteeringSettings),
                                     description="seeds of the random unit vectors, one control each")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the norm sample and of the bootstrap")
@@ -98,11 +111,14 @@ def tables_steering(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[st
     return {"steering": pd.DataFrame(rows)}
 
 
+def _config(ex) -> SteeringConfig:
+    own = ex.x.section("steering")
+    return SteeringConfig(site=ex.main_site, alpha=own.alpha, rho=own.rho, random_seeds=list(own.random_seeds),
+                          token_kind=ex.plan.token_kind, seed=ex.x.seed)
+
+
 def _study(ex) -> str:
-    x = ex.x
-    cfg = SteeringConfig(site=ex.main_site, alpha=x.steering_alpha, rho=x.steering_rho,
-                         random_seeds=list(x.steering_random_seeds), token_kind=ex.plan.token_kind, seed=x.seed)
-    plan, tables = run_planned(SPEC, ex.trials, cfg)
+    plan, tables = run_planned(SPEC, ex.trials, _config(ex))
     t = tables["steering"]
     return f"α = {plan.meta['alpha']:.3g}: " + ", ".join(f"{i} SR {100 * s:.0f}%"
                                                        for i, s in zip(t["intervention"], t["sr"]))
@@ -121,8 +137,8 @@ def _plan(run: Path, cfg: SteeringConfig, engine: EngineConfig) -> ExperimentPla
 SPEC = register_experiment(ExperimentSpec(
     name="steering",
     title="Decoder-vector steering against a random unit vector of the same α (tab:dvec-random-control).",
-    Config=SteeringConfig, plan=_plan, tables=tables_steering, seeded_tables=True, study=_study,
-    table_titles={"steering": "Decoder-vector steering vs random control"}, enabled=lambda x, plan: x.steering,
+    Config=SteeringConfig, settings=SteeringSettings, study_config=_config, plan=_plan, tables=tables_steering, seeded_tables=True, study=_study,
+    table_titles={"steering": "Decoder-vector steering vs random control"}, enabled=lambda x, plan: x.section("steering").enabled,
     report=[ReportSection("steering", "Decoder steering vs random control", 110,
                           tables=[("steering", "eventsae.report.tables:steering_table")],
                           not_run="no steering experiment (eventsae evaluate steering)")]))

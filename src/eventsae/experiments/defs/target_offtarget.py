@@ -36,10 +36,17 @@ from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
 
 
+class TargetOffTargetSettings(BaseModel):
+    """The study's ``experiments.target_offtarget`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    clusters_per_task: int = Field(default=3, ge=0, description="0: no target/off-target probe")
+
+
 class TargetOffTargetConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     site: str
-    clusters_per_task: int = Field(default=study_default("target_offtarget_clusters_per_task"), gt=0,
+    clusters_per_task: int = Field(default=study_default("clusters_per_task", TargetOffTargetSettings), gt=0,
                                    description="event clusters drawn per task")
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the cluster and off-task draws")
@@ -99,12 +106,15 @@ def tables_target_offtarget(db: TrialDB, plan: ExperimentPlan) -> dict[str, pd.D
     return {"target_offtarget": summary, "target_offtarget_per_cluster": pd.DataFrame(per)}
 
 
+def _config(ex) -> TargetOffTargetConfig:
+    return TargetOffTargetConfig(site=ex.main_site, clusters_per_task=ex.x.section("target_offtarget").clusters_per_task,
+                                 token_kind=ex.plan.token_kind, seed=ex.x.seed)
+
+
 def _study(ex) -> str:
     if len(ex.engine.tasks) < 2:
         raise ExperimentSkipped("the target/off-target probe needs at least two tasks")
-    cfg = TargetOffTargetConfig(site=ex.main_site, clusters_per_task=ex.x.target_offtarget_clusters_per_task,
-                                token_kind=ex.plan.token_kind, seed=ex.x.seed)
-    t = run_planned(SPEC, ex.trials, cfg)[1]["target_offtarget"].iloc[0]
+    t = run_planned(SPEC, ex.trials, _config(ex))[1]["target_offtarget"].iloc[0]
     return (f"{int(t['event_clusters'])} clusters: target SR {100 * t['target_sr']:.0f}%, "
             f"off-target {100 * t['offtarget_sr']:.0f}%")
 
@@ -116,10 +126,10 @@ def _plan(run: Path, cfg: TargetOffTargetConfig, engine: EngineConfig) -> Experi
 SPEC = register_experiment(ExperimentSpec(
     name="target_offtarget",
     title="Target / off-target zero-out of event clusters' top features (tab:target-offtarget-zeroout).",
-    Config=TargetOffTargetConfig, plan=_plan, tables=tables_target_offtarget, study=_study,
+    Config=TargetOffTargetConfig, settings=TargetOffTargetSettings, study_config=_config, plan=_plan, tables=tables_target_offtarget, study=_study,
     table_titles={"target_offtarget": "Target / off-target zero-out",
                   "target_offtarget_per_cluster": "Target / off-target per cluster"},
-    enabled=lambda x, plan: x.target_offtarget_clusters_per_task > 0,
+    enabled=lambda x, plan: x.section("target_offtarget").clusters_per_task > 0,
     report=[ReportSection("target-offtarget", "Target / off-target", 90,
                           tables=[("target_offtarget", "eventsae.report.tables:target_offtarget_table")],
                           not_run="no target/off-target probe (eventsae evaluate target-offtarget)")]))

@@ -57,9 +57,21 @@ class TopKConfig(BaseModel):
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
 
 
+class ZeroOutSettings(BaseModel):
+    """The study's ``experiments.zero_out`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    enabled: bool = True
+    matched_controls: InformedRankingNames = Field(
+        default_factory=lambda: ["event_aligned", "window_mean", "task_mean", "attribution"], description=(
+            "informed rankings whose zero-out gets two controls of its own: features matched in code mass and firing "
+            "rate, and the same edits turned to a random direction (empty: none; a ranking the run lacks, such as the "
+            "attribution without its rank-stage pass, is left out)"))
+
+
 class ZeroOutConfig(TopKConfig):
     matched_controls: InformedRankingNames = Field(
-        default_factory=lambda: study_default("matched_controls"), description=(
+        default_factory=lambda: study_default("matched_controls", ZeroOutSettings), description=(
             "informed rankings (of those zeroed) that get a matched-random row (features matched in code mass and "
             "firing rate) and a random-direction row (the same edits in a random direction); empty: none"))
     control_seed: Seed = Field(default=study_default("seed"), description=(
@@ -240,10 +252,14 @@ def summary_line(summary: pd.DataFrame) -> str:
     return ", ".join(f"{n} ΔSR {100 * t.loc[n, 'delta_sr']:+.1f} pp" for n in t.index)
 
 
+def _config(ex) -> ZeroOutConfig:
+    own = ex.x.section("zero_out")
+    return ZeroOutConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
+                         matched_controls=list(own.matched_controls), control_seed=ex.x.seed)
+
+
 def _study(ex) -> str:
-    cfg = ZeroOutConfig(site=ex.main_site, k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
-                        matched_controls=list(ex.x.matched_controls), control_seed=ex.x.seed)
-    return summary_line(run_planned(SPEC, ex.trials, cfg)[1]["zero_out_summary"])
+    return summary_line(run_planned(SPEC, ex.trials, _config(ex))[1]["zero_out_summary"])
 
 
 def _plan(run: Path, cfg: ZeroOutConfig, engine: EngineConfig) -> ExperimentPlan:
@@ -252,12 +268,13 @@ def _plan(run: Path, cfg: ZeroOutConfig, engine: EngineConfig) -> ExperimentPlan
 
 SPEC = register_experiment(ExperimentSpec(
     name="zero_out", title="Zero-out of each ranking's top-K features (tab:causal-results-summary, tab:pi05-topk).",
-    Config=ZeroOutConfig, plan=_plan, tables=tables_zero_out, seeded_tables=True, study=_study,
+    Config=ZeroOutConfig, settings=ZeroOutSettings, study_config=_config, plan=_plan, tables=tables_zero_out,
+    seeded_tables=True, study=_study,
     table_titles={"zero_out_summary": "Zero-out per ranking (tab:causal-results-summary)",
                   "zero_out_per_feature": "Per-feature top-K zero-out (tab:pi05-topk)",
                   "zero_out_controls_per_feature": "Per-feature matched controls of the zero-out",
                   "zero_out_attribution": "Action-space attribution as a screen: its rank correlation with ΔSR, its cost"},
-    enabled=lambda x, plan: x.zero_out,
+    enabled=lambda x, plan: x.section("zero_out").enabled,
     report=[ReportSection("zero-out", "Zero-out per ranking", 60, tables=[("zero_out", "eventsae.report.tables:zero_out_table"),
                                                                           ("zero_out_attribution",
                                                                            "eventsae.report.tables:attribution_screen_table")],

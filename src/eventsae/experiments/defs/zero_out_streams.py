@@ -32,7 +32,7 @@ class ZeroOutStreamsConfig(BaseModel):
     token_kind: TokenSet = Field(default=None, description="edit only tokens of this kind (default: all)")
     seed: Seed = Field(default=study_default("seed"), description="seed of the bootstrap and permutation tests")
     matched_controls: InformedRankingNames = Field(
-        default_factory=lambda: study_default("matched_controls"),
+        default_factory=lambda: study_default("matched_controls", zero_out.ZeroOutSettings),
         description="informed rankings with matched-random and random-direction rows (empty: none)")
 
 
@@ -64,10 +64,14 @@ def run_streams(setting: TrialSetting, cfg: ZeroOutStreamsConfig) -> dict[str, d
     return out
 
 
+def _config(ex) -> ZeroOutStreamsConfig:
+    """The zero-out's own settings (its section's matched controls) at the other streams' sites."""
+    return ZeroOutStreamsConfig(k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
+                                matched_controls=list(ex.x.section("zero_out").matched_controls))
+
+
 def _study(ex) -> str:
-    cfg = ZeroOutStreamsConfig(k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
-                               matched_controls=list(ex.x.matched_controls))
-    tables = run_streams(ex.trials, cfg)
+    tables = run_streams(ex.trials, _config(ex))
     return "; ".join(f"{s}: " + zero_out.summary_line(t["zero_out_summary"]) for s, t in tables.items())
 
 
@@ -78,10 +82,11 @@ def _cli(setting: TrialSetting, cfg: ZeroOutStreamsConfig) -> dict[str, pd.DataF
 def _enabled(x, plan) -> bool:
     from eventsae.experiments.study_runner import site_stream
 
-    return x.zero_out and x.fidelity and len({site_stream(s) for s in plan.sites}) > 1
+    return (x.section("zero_out").enabled and x.section("fidelity").enabled
+            and len({site_stream(s) for s in plan.sites}) > 1)
 
 
 SPEC = register_experiment(ExperimentSpec(
     name="zero_out_streams",
     title="Zero-out at every other stream's best site by Hooked SR (needs the study's site choice).",
-    Config=ZeroOutStreamsConfig, study=_study, cli=_cli, enabled=_enabled))
+    Config=ZeroOutStreamsConfig, study_config=_config, study=_study, cli=_cli, enabled=_enabled))
