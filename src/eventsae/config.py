@@ -280,7 +280,7 @@ def nest_flat_keys(data: Mapping[str, Any]) -> dict[str, Any]:
         section = out.get(name)
         if isinstance(section, BaseModel):
             given = field in section.model_fields_set
-            section = {**section.model_dump(exclude_unset=True), **section.model_dump(include={field})}
+            section = section.model_dump(exclude_unset=True)
         else:
             section = dict(section or {})
             given = field in section

@@ -66,8 +66,8 @@ def choose_site(fidelity: pd.DataFrame, sites: list[str]) -> dict:
 class StudyExperiments:
     """The closed-loop experiments of one sub-run, sharing one engine config and trial database.
 
-    Each experiment's spec builds its Config from :attr:`x` (the study's ExperimentSettings) and :attr:`plan`
-    (the PolicyPlan) and runs it on :attr:`trials`.
+    Each experiment's spec builds its Config from :attr:`x` (the study's ExperimentSettings: the shared trial
+    settings and its section, ``x.section(name)``) and :attr:`plan` (the PolicyPlan) and runs it on :attr:`trials`.
     """
 
     def __init__(self, run_dir: Path, cfg: StudyConfig, plan: PolicyPlan):
