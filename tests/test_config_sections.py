@@ -432,10 +432,12 @@ TOY = ExperimentSpec(name="toy_dial", title="A toy experiment of another package
 
 
 def test_an_experiment_of_another_package_takes_its_section():
+    before = ExperimentSettings()
     register_experiment(TOY)
     try:
         cfg = profile_config("quick")  # built after the registration: its section at its defaults
-        assert cfg.experiments.section("toy_dial") == ToySettings()
+        assert cfg.experiments.section("toy_dial") == ToySettings() == before.section("toy_dial")
+        assert "toy_dial" not in before.model_dump()
         assert "toy_dial" not in enabled_experiments(cfg, cfg.policies[0])
         data = cfg.model_dump(mode="json")
         data["experiments"]["toy_dial"] = {"level": 3, "on": True}

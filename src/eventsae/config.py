@@ -364,11 +364,10 @@ class ExperimentSettings(BaseModel):
         return v
 
     def section(self, name: str) -> Any:
-        """Experiment ``name``'s section: an instance of its spec's settings model."""
+        """Experiment ``name``'s section: an instance of its spec's settings model (its defaults for an experiment
+        registered after these settings were read)."""
         sections = self.__pydantic_extra__ or {}
-        if name not in sections:
-            raise ValueError(f"no section {name!r} in these settings; sections: {', '.join(sections)}")
-        return sections[name]
+        return sections[name] if name in sections else section_model(name)()
 
     def __getattr__(self, name: str) -> Any:
         flat = FLAT_KEYS.get(name)
