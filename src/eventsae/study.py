@@ -33,6 +33,7 @@ from pathlib import Path
 
 from eventsae import rundir
 from eventsae.config import (
+    EXPERIMENTS,
     ExperimentSettings,
     PolicyPlan,
     PrimaryContrast,
@@ -41,6 +42,7 @@ from eventsae.config import (
     StudyConfig,
     deep_merge,
     nest_flat_keys,
+    section_model,
 )
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
@@ -280,16 +282,18 @@ def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
 
 
 def read_saved_experiments(config: dict) -> dict:
-    """A saved study config with its experiments section read by this version (the flat keys of earlier configs in
-    their sections, a section it lacks at its defaults), so that an unchanged study resumes."""
+    """A saved study config with its experiments section in this version's shape: the flat keys of earlier configs
+    in their sections, and a section it lacks wholly (an experiment registered since) at its defaults, so that an
+    unchanged study resumes. The fields it has are compared as written."""
     x = config.get("experiments")
     if not isinstance(x, dict):
         return config
     try:
-        x = ExperimentSettings(**x).model_dump(mode="json")
-    except ValueError:  # not readable: compared as written, and the keys that differ are named
+        x = nest_flat_keys(x)
+    except ValueError:  # set both ways: compared as written, and the keys that differ are named
         return config
-    return {**config, "experiments": x}
+    missing = {name: section_model(name)().model_dump(mode="json") for name in EXPERIMENTS if name not in x}
+    return {**config, "experiments": {**x, **missing}}
 
 
 def run_demo(run_dir: Path, cfg: StudyConfig, *, stages: list[str] | None = None, policies: list[str] | None = None,
