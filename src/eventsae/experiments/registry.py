@@ -5,10 +5,11 @@ Each experiment is a module ``eventsae.experiments.defs.<name>`` that registers 
 into tables (``tables``), draws its figure (``figure``), runs inside the study (``study``: the Config from the
 study's settings) and from ``eventsae evaluate <name>`` (``cli``: the Config from the command's options, which are
 generated from the Config's fields) and shows in the report (``report``: its :class:`ReportSection` rows, each
-with its title, tables, figures and the hint shown when it did not run). ``settings`` is its section of the study
-config, ``experiments.<name>`` (e.g. ``alpha_sweep: {alphas: [0, 0.5, 1]}``), and ``study_config`` the Config the
-study builds from that section, the shared trial settings and the policy's plan. :func:`get_experiment` imports the module
-on first use, so importing this registry (as the study and the CLI do) stays cheap.
+with its title, tables, figures and the hint shown when it did not run). ``settings`` is the model of its section
+of the study config, ``experiments.<name>`` (e.g. ``alpha_sweep: {alphas: [0, 0.5, 1]}``), and ``study_config``
+the Config the study builds from that section, the shared trial settings and the policy's plan.
+:func:`get_experiment` imports the module on first use, so importing this registry (as the study and the CLI do)
+stays cheap.
 
 An experiment of another package registers its spec the same way (from its own module); its name is then listed
 after the built-in ones (:data:`EXPERIMENTS`), and the CLI, the study (its config section too) and the report take
@@ -108,8 +109,8 @@ class ExperimentSpec:
     ``cli_aliases``: field -> extra option names kept from earlier versions of the command. ``report``: the
     :class:`ReportSection` rows it fills. ``settings``: the model of its section of the study config,
     ``experiments.<name>`` (its Config where every field has a default, or a model of the study's own knobs; None: a
-    section without fields); ``enabled`` and ``study`` read it as ``settings.section(name)``. ``study_config(ex)``:
-    the Config ``study`` runs, built without running it.
+    section without fields), which ``enabled`` and ``study`` read as ``x.section(name)`` of the study's
+    ExperimentSettings ``x``. ``study_config(ex)``: the Config ``study`` runs, built without running it.
     """
 
     name: str
