@@ -26,7 +26,7 @@ from eventsae.study import PROFILES, load_config, prepare_run, profile_config
 
 # The resolved Config of each enabled experiment of each profile's policy under HEAD 6b44b10 (before the sections),
 # in running order, the intervention site being the policy's first site; "skipped": the calibration on a policy
-# that is not planted.
+# that is not planted. The phase-gated zero-out came after (NEW_SECTIONS): its rows are its own.
 OLD_CONFIGS = {
     ("quick", "flow-vla", "fidelity"):
         {"offline_rows": 200000, "seed": 0, "sites": ["expert.blocks.3.hook_resid_post",
@@ -100,6 +100,8 @@ OLD_CONFIGS = {
     ("standard", "flow-vla", "alpha_sweep"):
         {"alphas": [0.0, 0.5, 1.0], "k": 3, "rankings": ["event_aligned", "random_alive"], "seed": 0, "site":
          "expert.blocks.3.hook_resid_post", "token_kind": None},
+    ("standard", "flow-vla", "phase_gated"):
+        {"k": 3, "phases": 2, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("standard", "flow-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [0.25], "dose_site": "expert.blocks.3.hook_resid_post",
          "n_features": 16, "seed": 0, "seeds": [0, 1], "sites": ["expert.blocks.3.hook_resid_post",
@@ -127,6 +129,8 @@ OLD_CONFIGS = {
     ("standard", "token-vla", "alpha_sweep"):
         {"alphas": [0.0, 0.5, 1.0], "k": 3, "rankings": ["event_aligned", "random_alive"], "seed": 0, "site":
          "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
+    ("standard", "token-vla", "phase_gated"):
+        {"k": 3, "phases": 2, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
     ("standard", "token-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [0.25], "dose_site": "backbone.blocks.3.hook_resid_post",
          "n_features": 16, "seed": 0, "seeds": [0, 1], "sites": ["backbone.blocks.3.hook_resid_post",
@@ -205,6 +209,8 @@ OLD_CONFIGS = {
          "random_alive"], "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("paper", "flow-vla", "target_offtarget"):
         {"clusters_per_task": 3, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
+    ("paper", "flow-vla", "phase_gated"):
+        {"k": 3, "phases": 2, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("paper", "flow-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [], "dose_site": "expert.blocks.3.hook_resid_post", "n_features":
          16, "seed": 0, "seeds": [0, 1, 2], "sites": ["expert.blocks.3.hook_resid_post",
@@ -240,6 +246,8 @@ OLD_CONFIGS = {
     ("paper", "token-vla", "target_offtarget"):
         {"clusters_per_task": 3, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind":
          "predicts_action"},
+    ("paper", "token-vla", "phase_gated"):
+        {"k": 5, "phases": 2, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
     ("paper", "token-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [], "dose_site": "backbone.blocks.3.hook_resid_post", "n_features":
          16, "seed": 0, "seeds": [0, 1, 2], "sites": ["backbone.blocks.3.hook_resid_post",
@@ -258,6 +266,9 @@ OLD_CONFIGS = {
     ("paper", "token-vla", "gallery"):
         {"n_features": 2, "n_frames": 6},
 }
+# Sections of experiments registered after HEAD 6b44b10, and where each profile sets them
+NEW_SECTIONS = {"phase_gated": {"quick": {"enabled": False}, "replicate": {"enabled": False},
+                                "control": {"enabled": False}}}
 # Each profile's experiments settings under HEAD 6b44b10, in the flat shape (ExperimentSettings.model_dump(mode="json"))
 OLD_FLAT = {
     "quick":
@@ -340,7 +351,8 @@ def test_every_profile_resolves_the_configs_it_did(profile):
     for key, value in old.items():
         got_value = getattr(cfg.experiments, key)
         assert (got_value.model_dump(mode="json") if isinstance(got_value, BaseModel) else got_value) == value, key
-    assert ExperimentSettings(**old).model_dump(mode="json") == cfg.experiments.model_dump(mode="json")
+    new = {name: by_profile.get(profile, {}) for name, by_profile in NEW_SECTIONS.items()}
+    assert ExperimentSettings(**old, **new).model_dump(mode="json") == cfg.experiments.model_dump(mode="json")
 
 
 def test_the_flat_keys_map_to_fields_of_their_sections():

@@ -25,6 +25,8 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
 * :func:`joint_dropout`: zero N features drawn (seeded) among the active ones together.
 * :class:`SlotRouter`: several interventions at one site in one batch, each on its own
   env slots (grouped trials of several conditions share one policy forward).
+* :class:`GatedIntervention`: an intervention switched on per env slot, step by step (the trial engine's phase
+  gate: on only in the steps a row is in one phase); rows gated off pass through untouched.
 
 :class:`InterventionSpec` names one edit (mode, site, features, alpha, token kind, seed) and
 :func:`build_intervention` turns it into its hook: the trial engine's conditions
@@ -447,6 +449,60 @@ class SlotRouter:
         return out
 
 
+class GatedIntervention:
+    """An intervention switched on per env slot: rows whose slot's gate is on get ``inner``'s edit, the others pass
+    through untouched (the hidden state object itself when no row is on, so those forwards are bit-identical to an
+    unhooked one).
+
+    ``on``: bool [slots] (slots of its own batch, as :class:`SlotRouter` renumbers them; a slot past its end is off),
+    set by its caller before each forward: the trial worker sets it from the online phase of each row
+    (:class:`eventsae.events.online_phase.OnlinePhaseDetector`) and counts in ``steps_on`` [slots] the env steps
+    each slot's gate was on while its trial ran. The gate is read when a forward runs: a policy acting from an action
+    chunk (a flow VLA) runs its forward only when a chunk starts, so a chunk computed while the gate was on is
+    executed to its end, and one computed while it was off is not edited. ``diagnostics`` are the inner edit's
+    (recorded for the rows it edited only).
+    """
+
+    def __init__(self, inner: Intervention, n_slots: int = 0):
+        self.inner = inner
+        self.on = np.zeros(int(n_slots), bool)  # [slots]
+        self.steps_on = np.zeros(int(n_slots), np.int64)  # [slots]
+        self.diagnostics: Diagnostics = getattr(inner, "diagnostics", None) or Diagnostics()
+
+    def set_gate(self, slots: np.ndarray, on: np.ndarray, running: np.ndarray | None = None) -> None:
+        """Gate slots ``slots`` [n] to ``on`` (bool [n]); the slots among them whose trial is ``running`` (bool [n],
+        default all) count one step on where on."""
+        slots, on = np.asarray(slots, np.int64), np.asarray(on, bool)
+        need = int(slots.max()) + 1 if slots.size else 0
+        if need > self.on.size:
+            self.on = np.concatenate([self.on, np.zeros(need - self.on.size, bool)])
+            self.steps_on = np.concatenate([self.steps_on, np.zeros(need - self.steps_on.size, np.int64)])
+        self.on[slots] = on
+        counted = on if running is None else on & np.asarray(running, bool)
+        np.add.at(self.steps_on, slots[counted], 1)
+
+    def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
+        slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
+        on = np.zeros(slots.shape, bool)
+        inside = slots < self.on.size
+        on[inside] = self.on[slots[inside]]
+        if not on.any():
+            return hidden
+        if on.all():
+            return self.inner(hidden, info)
+        rows = np.flatnonzero(on)
+        idx = devices.to_device(torch.from_numpy(rows), devices.device_of(hidden))
+        sub = hidden.index_select(0, idx)
+        sub_info = replace(info, batch_slots=slots[rows],
+                           row_steps=None if info.row_steps is None else np.asarray(info.row_steps)[rows])
+        new = self.inner(sub, sub_info)
+        if new is sub:
+            return hidden
+        out = hidden.clone()
+        out[idx] = new.to(hidden.dtype)
+        return out
+
+
 def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
     """The hook of ``spec`` on ``sae`` (checked against ``policy``'s site when given); InterventionError for a
     feature out of range, a duplicate feature or an SAE that does not fit the site."""
@@ -466,6 +522,6 @@ def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
 
 
 __all__ = ["InterventionSpec", "EditMode", "SEEDED_MODES", "build_intervention",
-           "SlotRouter", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
+           "SlotRouter", "GatedIntervention", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
            "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
            "check_token_kind"]

@@ -42,7 +42,6 @@ from eventsae.config import (
     StudyConfig,
     deep_merge,
     nest_flat_keys,
-    section_model,
 )
 from eventsae.io import atomic_write_json
 from eventsae.layout import RunLayout
@@ -87,7 +86,8 @@ def profile_config(name: str) -> StudyConfig:
     the tables report, at a baseline SR of 50% to 100% and the 10% reverse-flip rate the zero-out trials show
     (:func:`eventsae.stats.detectable_drop`): 5 tasks x 6 seeds (quick, 30 pairs) detect a single feature's drop of
     25-31 pp with 80% power, x 10 seeds (standard and control, 50 pairs) 15-22 pp, x 50 (paper, 250 pairs) 3-7 pp.
-    The primary contrast (:class:`PrimaryContrast`) is declared in every profile.
+    The primary contrast (:class:`PrimaryContrast`) is declared in every profile; the phase-gated zero-out runs in
+    standard (2 phases x 3 features x 2 arms x 50 episodes: up to 600 trials per policy) and paper.
     """
     if name == "quick":
         return StudyConfig(
@@ -99,13 +99,14 @@ def profile_config(name: str) -> StudyConfig:
             # demo's token VLA blocks.3 store, 15.7k rows: dead 0.76 at 20 epochs, 0.10 at 40; see docs/sae.md)
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
             rank=RankSettings(heatmap_features=20),
-            # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), and
-            # the joint dropout at the intervention site only (the standard profile has both sites and both curves)
+            # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), the
+            # joint dropout at the intervention site only (the standard profile has both sites and both curves), no
+            # phase-gated zero-out (2 phases x 2 features x 2 arms x 30 episodes would add up to 240 trials a policy)
             experiments=ExperimentSettings.model_validate({
                 "episodes_per_task": 6, "batch_size": 6, "primary": PRIMARY,
                 "zero_out": {"matched_controls": ["event_aligned", "task_mean"]},
                 "alpha_sweep": {"alphas": [0.0, 0.5, 1.0], "rankings": ["event_aligned"]},
-                "target_offtarget": {"clusters_per_task": 1},
+                "target_offtarget": {"clusters_per_task": 1}, "phase_gated": {"enabled": False},
                 "joint_dropout": {"seeds": [0], "sites": "intervention", "dose_fractions": [0.25]},
                 "probes": {"folds": 3}, "gallery": {"features": 1}}),
         )
@@ -144,7 +145,7 @@ def profile_config(name: str) -> StudyConfig:
             experiments=ExperimentSettings.model_validate({
                 "episodes_per_task": 10, "batch_size": 10, "primary": PRIMARY.model_copy(update={"replicates": labels}),
                 "zero_out": {"matched_controls": ["event_aligned", "task_mean"]}, "alpha_sweep": {"alphas": []},
-                "target_offtarget": {"clusters_per_task": 0}, "joint_dropout": {"seeds": []},
+                "target_offtarget": {"clusters_per_task": 0}, "phase_gated": {"enabled": False}, "joint_dropout": {"seeds": []},
                 "steering": {"enabled": False}, "probes": {"enabled": False}, "gallery": {"features": 0}}),
         )
     if name == "control":
@@ -177,7 +178,7 @@ def _control_profile() -> StudyConfig:
         # 10 seeds per task (50 pairs, as standard)
         experiments=ExperimentSettings.model_validate({
             "episodes_per_task": 10, "batch_size": 10, "zero_out": {"matched_controls": []}, "alpha_sweep": {"alphas": []},
-            "target_offtarget": {"clusters_per_task": 0}, "joint_dropout": {"seeds": []},
+            "target_offtarget": {"clusters_per_task": 0}, "phase_gated": {"enabled": False}, "joint_dropout": {"seeds": []},
             "steering": {"enabled": False}, "probes": {"enabled": False}, "gallery": {"features": 0}}),
     )
 
@@ -283,8 +284,9 @@ def prepare_run(run_dir: Path, cfg: StudyConfig) -> None:
 
 def read_saved_experiments(config: dict) -> dict:
     """A saved study config with its experiments section in this version's shape: the flat keys of earlier configs
-    in their sections, and a section it lacks wholly (an experiment registered since) at its defaults, so that an
-    unchanged study resumes. The fields it has are compared as written."""
+    in their sections, and a section it lacks wholly (an experiment registered since) as its profile sets it (at its
+    defaults for a config of no known profile), so that an unchanged study resumes. The fields it has are compared as
+    written."""
     x = config.get("experiments")
     if not isinstance(x, dict):
         return config
@@ -292,7 +294,9 @@ def read_saved_experiments(config: dict) -> dict:
         x = nest_flat_keys(x)
     except ValueError:  # set both ways: compared as written, and the keys that differ are named
         return config
-    missing = {name: section_model(name)().model_dump(mode="json") for name in EXPERIMENTS if name not in x}
+    profile = config.get("profile")
+    base = profile_config(profile).experiments if profile in PROFILES else ExperimentSettings()
+    missing = {name: base.section(name).model_dump(mode="json") for name in EXPERIMENTS if name not in x}
     return {**config, "experiments": {**x, **missing}}
 
 

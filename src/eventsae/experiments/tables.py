@@ -236,9 +236,11 @@ def save_figure(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def zero_condition(site: str, f: int, token_kind: str | None, alpha: float = 0.0) -> Condition:
-    """Scale feature ``f`` at ``site`` by ``alpha`` (0: zero-out) on the edited tokens."""
-    return Condition(kind="latent_edit", site=site, features=(int(f),), alpha=float(alpha), token_kind=token_kind)
+def zero_condition(site: str, f: int, token_kind: str | None, alpha: float = 0.0, phase: str | None = None) -> Condition:
+    """Scale feature ``f`` at ``site`` by ``alpha`` (0: zero-out) on the edited tokens (``phase``: only in that
+    phase's steps, ``Condition.phase``)."""
+    return Condition(kind="latent_edit", site=site, features=(int(f),), alpha=float(alpha), token_kind=token_kind,
+                     phase=phase)
 
 
 def site_rankings(run_dir: Path, site: str) -> RankingResult:

@@ -2,7 +2,10 @@
 
 ``ToyEnv``: a batch of point robots in 3-D that must bring the end effector within
 ``radius`` of a goal. Task ``reach-right`` puts the goal ~0.35 m along +x, task
-``reach-up`` ~0.35 m along +y. Each slot draws its start, goal and process noise from
+``reach-up`` ~0.35 m along +y. Task ``fetch-up`` adds an object and a gripper: the object lies ~0.3 m along +x,
+the goal ~0.45 m along +y from the object; a gripper command >= 0.5 within ``GRASP_RADIUS`` of the object grasps
+it (one <= 0.25 releases it), a held object moves with the end effector, and success is the object within
+``radius`` of the goal. Each slot draws its start, goal and process noise from
 its own generator seeded by (seed, variation), so an episode does not depend on the
 batch it runs in.
 
@@ -10,12 +13,16 @@ batch it runs in.
 (state, text = goal, action query). Block 0 writes the goal offset (goal - ee) into
 dims 0..2 of the action token and a few irrelevant "busy" features into dims 5..8;
 block 1 writes only into dims 9..15. The action reads dims 0..2 of the action token.
-Hook sites: ``backbone.blocks.{0,1}.hook_resid_post`` and ``...hook_mlp_out``.
+Hook sites: ``backbone.blocks.{0,1}.hook_resid_post`` and ``...hook_mlp_out``. On ``fetch-up`` the text token
+holds the object until the end effector is within ``GRASP_RADIUS`` of it and the goal from then on, and the gripper
+command (outside the hooked network) closes there: +x carries the approach, +y the carry.
 
 ``toy_sae``: an SAE with a known dictionary for that hidden space: feature 2k is +e_k,
 2k+1 is -e_k for every dim k (so m = 2 d), encoder = ReLU of the projection with a
 small threshold. On ``reach-right`` zeroing feature 0 (+x) on the action token stops
-all motion towards the goal (success -> 0) while zeroing the others barely matters.
+all motion towards the goal (success -> 0) while zeroing the others barely matters. On ``fetch-up`` feature 2 (+y)
+matters only once the object is held: in the online phase detector's ``contact`` phase (after the close's
+``immobilization`` steps), not in its ``pre_grasp`` (the approach).
 """
 
 from __future__ import annotations
@@ -31,6 +38,10 @@ from eventsae.sites import ForwardInfo
 
 TOY_D = 16
 TOY_TASKS = {"reach-right": np.array([0.35, 0.0, 0.0]), "reach-up": np.array([0.0, 0.35, 0.0])}
+# pick-and-carry tasks: (object offset from the start, goal offset from the object)
+FETCH_TASKS = {"fetch-up": (np.array([0.30, 0.0, 0.0]), np.array([0.0, 0.45, 0.0]))}
+GRASP_RADIUS = 0.03  # the end effector within this of the object grasps it (m)
+GRIP_CLOSE, GRIP_OPEN = 0.5, 0.25  # gripper commands that grasp (>=) and release (<=): the keyframes' hysteresis
 FEATURE_PLUS_X = 0  # +e_0 in toy_sae
 FEATURE_PLUS_Y = 2
 
@@ -41,7 +52,7 @@ class ToyObservation:
     proprio: np.ndarray  # float32 [B, 4]
     ee_pos: np.ndarray  # [B, 3]
     gripper: np.ndarray  # [B]
-    obj_pos: np.ndarray  # [B, 3] (the carried object: the end effector)
+    obj_pos: np.ndarray  # [B, 3] (reach tasks: the end effector, as a carried object; fetch: the object)
     goal_pos: np.ndarray  # [B, 3]
     success: np.ndarray  # bool [B], latched
     step: int
@@ -55,10 +66,12 @@ class ToyEnv:
     action_dim = 4  # (dx, dy, dz, gripper)
     state_dim = 6  # end effector and goal positions (get_states)
 
-    def __init__(self, task: str, n: int, *, max_steps: int = 30, speed: float = 0.05, radius: float = 0.04,
+    def __init__(self, task: str, n: int, *, max_steps: int | None = None, speed: float = 0.05, radius: float = 0.04,
                  noise: float = 0.003, step_delay: float = 0.0, image_size: int = 8):
-        if task not in TOY_TASKS:
-            raise ValueError(f"unknown toy task {task!r}; tasks: {sorted(TOY_TASKS)}")
+        if task not in TOY_TASKS and task not in FETCH_TASKS:
+            raise ValueError(f"unknown toy task {task!r}; tasks: {sorted(TOY_TASKS) + sorted(FETCH_TASKS)}")
+        self.fetch = task in FETCH_TASKS
+        max_steps = max_steps if max_steps is not None else 40 if self.fetch else 30
         self.task, self.n, self.max_steps, self.image_size = task, int(n), int(max_steps), int(image_size)
         self.speed, self.radius, self.noise, self.step_delay = speed, radius, noise, step_delay
         self._rngs: list[np.random.Generator] = []
@@ -68,7 +81,8 @@ class ToyEnv:
         return ToyObservation(
             image=img,
             proprio=np.concatenate([self.ee, self.grip[:, None]], axis=1).astype(np.float32),
-            ee_pos=self.ee.copy(), gripper=self.grip.copy(), obj_pos=self.ee.copy(), goal_pos=self.goal.copy(),
+            ee_pos=self.ee.copy(), gripper=self.grip.copy(), obj_pos=(self.obj if self.fetch else self.ee).copy(),
+            goal_pos=self.goal.copy(),
             success=self.success.copy(), step=self.t, instruction=[f"move to the {self.task.split('-')[1]} goal"] * self.n,
             task=self.task,
         )
@@ -79,6 +93,8 @@ class ToyEnv:
         if len(seeds) != self.n or len(variations) != self.n:
             raise ValueError(f"ToyEnv({self.task}, n={self.n}) reset with {len(seeds)} seeds, {len(variations)} variations")
         self._rngs = [np.random.default_rng([int(s), int(v)]) for s, v in zip(seeds, variations)]
+        if self.fetch:
+            return self._reset_fetch()
         offset = TOY_TASKS[self.task]
         starts, goals = [], []
         for rng in self._rngs:
@@ -89,6 +105,22 @@ class ToyEnv:
             starts.append(start)
             goals.append(start + offset + jitter)
         self.ee, self.goal = np.array(starts), np.array(goals)
+        self.grip = np.ones(self.n)
+        self.success = np.zeros(self.n, bool)
+        self.t = 0
+        return self._obs()
+
+    def _reset_fetch(self) -> ToyObservation:
+        to_obj, to_goal = FETCH_TASKS[self.task]
+        starts, objs, goals = [], [], []
+        for rng in self._rngs:
+            start = rng.uniform(-0.05, 0.05, 3)
+            obj = start + to_obj + np.array([rng.uniform(0, 0.05), 0.0, 0.0])
+            starts.append(start)
+            objs.append(obj)
+            goals.append(obj + to_goal + np.array([0.0, rng.uniform(0, 0.05), 0.0]))
+        self.ee, self.obj, self.goal = np.array(starts), np.array(objs), np.array(goals)
+        self.held = np.zeros(self.n, bool)
         self.grip = np.ones(self.n)
         self.success = np.zeros(self.n, bool)
         self.t = 0
@@ -112,9 +144,17 @@ class ToyEnv:
         if self.step_delay:
             time.sleep(self.step_delay)
         for i in np.flatnonzero(run):  # per-env noise streams: an env's path does not depend on the others
+            if self.fetch:  # the gripper acts where the end effector is, before it moves
+                if not self.held[i] and a[i, 3] >= GRIP_CLOSE and np.linalg.norm(self.ee[i] - self.obj[i]) < GRASP_RADIUS:
+                    self.held[i] = True
+                elif self.held[i] and a[i, 3] <= GRIP_OPEN:
+                    self.held[i] = False
             self.ee[i] = self.ee[i] + self.speed * np.clip(a[i, :3], -1, 1) + self._rngs[i].normal(0, self.noise, 3)
             self.grip[i] = (np.clip(a[i, 3], -1, 1) + 1) / 2
-        self.success |= np.linalg.norm(self.ee - self.goal, axis=1) < self.radius
+            if self.fetch and self.held[i]:
+                self.obj[i] = self.ee[i]
+        carried = self.obj if self.fetch else self.ee
+        self.success |= np.linalg.norm(carried - self.goal, axis=1) < self.radius
         self.t += 1
         return self._obs()
 
@@ -213,9 +253,19 @@ class ToyPolicy:
     def reset(self, n: int, seeds=None) -> None:
         self._n, self._t = int(n), 0
 
+    @staticmethod
+    def _fetching(obs) -> np.ndarray | None:
+        """bool [B]: on a fetch task, whether each row's end effector is at (or holds) the object; else None."""
+        if getattr(obs, "task", None) not in FETCH_TASKS:
+            return None
+        return np.linalg.norm(np.asarray(obs.ee_pos) - np.asarray(obs.obj_pos), axis=1) < GRASP_RADIUS
+
     def embed(self, obs) -> torch.Tensor:
         ee = torch.as_tensor(np.asarray(obs.ee_pos), dtype=torch.float32)
-        goal = torch.as_tensor(np.asarray(obs.goal_pos), dtype=torch.float32)
+        at_obj = self._fetching(obs)
+        target = (np.asarray(obs.goal_pos) if at_obj is None
+                  else np.where(at_obj[:, None], np.asarray(obs.goal_pos), np.asarray(obs.obj_pos)))
+        goal = torch.as_tensor(target, dtype=torch.float32)
         b = ee.shape[0]
         h = torch.zeros(b, 3, TOY_D)
         h[:, 0, :3] = -ee
@@ -239,7 +289,10 @@ class ToyPolicy:
         with torch.inference_mode():
             h = self.hidden(obs)
         move = torch.clamp(self.gain * h[:, 2, :3], -1, 1)
-        return torch.cat([move, torch.zeros(move.shape[0], 1)], dim=1).numpy()
+        at_obj = self._fetching(obs)
+        grip = (torch.zeros(move.shape[0], 1) if at_obj is None
+                else torch.as_tensor(np.where(at_obj, 1.0, -1.0), dtype=move.dtype)[:, None])  # close at the object
+        return torch.cat([move, grip], dim=1).numpy()
 
 
 def make_toy_policy() -> ToyPolicy:
@@ -278,7 +331,7 @@ def toy_sae(site: str = "backbone.blocks.0.hook_resid_post") -> ToySAE:
 
 
 __all__ = ["ToyEnv", "ToyObservation", "ToyPolicy", "ToySAE", "make_toy_env", "make_toy_policy", "signed_basis", "toy_sae",
-           "TOY_D", "TOY_TASKS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y",
+           "TOY_D", "TOY_TASKS", "FETCH_TASKS", "GRASP_RADIUS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y",
            "TOY_SITE", "toy_engine", "toy_factories", "toy_kit"]
 
 

@@ -28,7 +28,8 @@ RANKING_ORDER = RANKING_TITLES.keys()  # the rankings, then their controls (a li
 # the arms whose phase columns (<phase>_rate_<arm>, <phase>_step_<arm>) the two- and three-arm tables carry, titled
 PHASE_ARMS = {"raw": "raw", "hooked": "hooked", "baseline": "baseline", "topk": "top-K", "target": "target",
               "offtarget": "off-target", "ranking": "ranking", "against": "against", "plant": "plant zeroed",
-              "decoy": "decoy zeroed", "event_aligned": "event-aligned top-K zeroed", "task_mean": "task-mean top-K zeroed"}
+              "decoy": "decoy zeroed", "event_aligned": "event-aligned top-K zeroed", "task_mean": "task-mean top-K zeroed",
+              "always": "always-on", "gated": "phase-gated"}
 ARM_PHASE_HEADERS = {**{f"{ph}_rate_{a}": f"{ph}, {t} (%)" for a, t in PHASE_ARMS.items() for ph in PHASES},
                      **{f"{ph}_step_{a}": f"Steps to {ph}, {t}" for a, t in PHASE_ARMS.items() for ph in PHASES}}
 
@@ -75,6 +76,12 @@ HEADERS = {
     "n_features_zeroed": "Features zeroed (n)", "spearman_rho": "Spearman ρ with ΔSR", "spearman_p": "p (Spearman)",
     "attribution_s": "Attribution wall time (s)", "rollout_s": "One rollout (s)",
     "one_rollout_per_feature_s": "One rollout per feature (s)",
+    "gate": "Gate", "sr_always": "SR always-on (%)", "sr_gated": "SR phase-gated (%)",
+    "delta_always": "ΔSR always-on (pp)", "delta_gated": "ΔSR phase-gated (pp)",
+    "delta_gated_vs_always": "ΔSR gated − always (pp)", "p_gated_vs_always": "p gated vs always",
+    "edit_steps": "Edit steps", "edit_share": "Edit share (%)", "edit_steps_always": "Edit steps, always-on",
+    "edit_steps_gated": "Edit steps, phase-gated", "edit_share_always": "Edit share, always-on (%)",
+    "edit_share_gated": "Edit share, phase-gated (%)",
     **{f"{ph}_rate": f"{ph} (%)" for ph in PHASES}, **{f"{ph}_step": f"Steps to {ph}" for ph in PHASES},
     **ARM_PHASE_HEADERS,
     "probe": "Probe", "calibrated_on": "Calibrated on", "auroc_step": "AUROC (steps)",
@@ -91,7 +98,8 @@ REACH_COLUMNS = ["forward_reach", "row_reach", "rel_update", "action_change", "p
                  "reverse_rate"]
 PERCENT_POINT_COLUMNS = {"dropout_sr_sd", "topk_sr_sd_features", "detectable_drop", "detectable_difference"}
 PERCENT_COLUMNS = {"detection_rate", "false_alarm", "false_alarm_target", "overlap", "dropout_sr_mean", "topk_sr_mean", "forward_reach", "row_reach", "power", "reverse_rate",
-                   "sr_ranking", "sr_against", "baseline_sr", *(f"{ph}_rate" for ph in PHASES),
+                   "sr_ranking", "sr_against", "baseline_sr", "sr_always", "sr_gated", "edit_share", "edit_share_always",
+                   "edit_share_gated", *(f"{ph}_rate" for ph in PHASES),
                    *(c for c in ARM_PHASE_HEADERS if "_rate_" in c)}
 # the phase columns of the experiment tables (eventsae.experiments.tables.phase_columns), per phase its rate and mean step
 PHASE_COLUMNS = [c for ph in PHASES for c in (f"{ph}_rate", f"{ph}_step")]

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Literal, Sequence, cast
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from eventsae.events.vlm import PHASES as EVENT_PHASES
 from eventsae.store import TOKEN_SETS
 
 if TYPE_CHECKING:
@@ -46,6 +47,10 @@ class Condition(BaseModel):
                   turned to a random unit direction drawn with ``seed`` (redirect: same tokens,
                   same ||x' - x||).
     token_kind    edit only tokens of this kind (None = all tokens).
+    phase         a phase gate (one of the labeller's phases, :data:`eventsae.events.vlm.PHASES`): the edit acts on a
+                  row only at the steps the online phase detector (:class:`eventsae.events.online_phase.
+                  OnlinePhaseDetector`, run by the worker) puts that row in this phase; None = every step. Part of
+                  ``id`` and ``spec`` only when set, so the ids of ungated conditions are those of before the gate.
 
     The features of an edit of a feature set (latent_edit, dropout, redirect) are stored sorted: the edit is the
     same whatever order a ranking lists them in, so two rankings with the same top-K share one condition (and its
@@ -60,6 +65,7 @@ class Condition(BaseModel):
     alpha: float = 1.0
     token_kind: str | None = None
     seed: int = 0
+    phase: str | None = None
 
     @field_validator("features")
     @classmethod
@@ -75,11 +81,19 @@ class Condition(BaseModel):
             raise ValueError(f"token_kind must be one of {TOKEN_SETS} or None, got {v!r}")
         return v
 
+    @field_validator("phase")
+    @classmethod
+    def _phase(cls, v):
+        if v is not None and v not in EVENT_PHASES:
+            raise ValueError(f"phase gate {v!r} is not a phase of the labeller; phases: {', '.join(EVENT_PHASES)} "
+                             "(or None: the edit acts at every step)")
+        return v
+
     @model_validator(mode="after")
     def _check(self):
         if self.kind == "baseline":
-            if self.site or self.features or self.token_kind:
-                raise ValueError("a baseline condition takes no site, features or token kind")
+            if self.site or self.features or self.token_kind or self.phase:
+                raise ValueError("a baseline condition takes no site, features, token kind or phase gate")
             return self
         if not self.site:
             raise ValueError(f"condition {self.kind!r} needs a site")
@@ -109,10 +123,16 @@ class Condition(BaseModel):
         if self.kind in ("dropout", "steer_random", "redirect"):
             parts.append(f"s={self.seed}")
         parts.append(f"tk={self.token_kind or 'all'}")
+        if self.phase is not None:
+            parts.append(f"ph={self.phase}")
         return "|".join(parts)
 
     def spec(self) -> str:
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        """The condition as JSON (the database's record of its id); an ungated one without the ``phase`` key."""
+        d = self.model_dump(mode="json")
+        if self.phase is None:
+            d.pop("phase")
+        return json.dumps(d, sort_keys=True)
 
     def edit(self) -> InterventionSpec | None:
         """The edit this condition applies at its site (None: the baseline); a dropout is a latent edit at alpha = 0."""

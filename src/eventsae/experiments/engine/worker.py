@@ -1,5 +1,13 @@
 """Runs batches of trials: one policy instance, cached envs and SAEs (one per Ray actor); the envs live on one
-env thread, so a group can step half its rows while the policy acts on the other half."""
+env thread, so a group can step half its rows while the policy acts on the other half.
+
+A phase-gated condition (``Condition.phase``) edits a row only at the steps the online phase detector puts it in
+that phase: each env part of a group with such a condition runs an :class:`~eventsae.events.online_phase.
+OnlinePhaseDetector` over its rows (new at each episode start), updated at every observation from the end effector,
+the object and the gripper command last sent (the action's last column; none yet at step 0: read as open), and before
+each policy forward the worker sets each gated edit's gate (:class:`~eventsae.interventions.GatedIntervention`) on
+its rows in that phase. A trial's diagnostics then carry ``gate_steps``, the steps its gate was on.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +26,8 @@ import torch
 
 from eventsae import interventions as iv
 from eventsae.envs.base import PHASES
+from eventsae.events.online_phase import OnlinePhaseDetector
+from eventsae.events.vlm import PHASES as EVENT_PHASES
 from eventsae.experiments.engine.protocol import EnvFactory, EnvLike, PolicyFactory, SAEFactory
 from eventsae.experiments.engine.trials import Batch, Condition, EngineConfig, TrialResult
 from eventsae.interventions import SlotRouter
@@ -29,10 +39,32 @@ from eventsae.stats import final_distance
 log = logging.getLogger(__name__)
 
 
-def condition_hook(cond: Condition, sae, policy) -> iv._Base | None:
-    """The intervention callable of a condition, validated against the policy (None for the baseline)."""
+def condition_hook(cond: Condition, sae, policy, n_slots: int = 0) -> iv._Base | iv.GatedIntervention | None:
+    """The intervention callable of a condition, validated against the policy (None for the baseline); a phase-gated
+    condition's edit inside a :class:`~eventsae.interventions.GatedIntervention` of ``n_slots`` slots, all off until
+    its caller switches them on."""
     spec = cond.edit()
-    return None if spec is None else iv.build_intervention(spec, sae, policy)
+    if spec is None:
+        return None
+    fn = iv.build_intervention(spec, sae, policy)
+    return fn if cond.phase is None else iv.GatedIntervention(fn, n_slots)
+
+
+def phase_gates(batches: list[Batch], starts, sizes, ivs) -> list[tuple[int, int, iv.GatedIntervention, int]]:
+    """(first row, rows, gate, phase index into :data:`eventsae.events.vlm.PHASES`) of each phase-gated condition of
+    a group."""
+    return [(int(start), int(size), fn, EVENT_PHASES.index(str(b.condition.phase)))
+            for b, start, size, fn in zip(batches, starts, sizes, ivs) if isinstance(fn, iv.GatedIntervention)]
+
+
+def trial_diagnostics(fn, n: int) -> dict[int, dict]:
+    """Per trial (slot) of a batch of ``n``: its intervention's diagnostics (none for the baseline), with
+    ``gate_steps`` (the steps its gate was on) for a phase-gated one."""
+    diag = fn.diagnostics.summary() if fn is not None else {}
+    if isinstance(fn, iv.GatedIntervention):
+        diag = {j: {**diag.get(j, {}), "gate_steps": int(fn.steps_on[j]) if j < fn.steps_on.size else 0}
+                for j in range(n)}
+    return diag
 
 
 def usable_cores() -> int:
@@ -84,6 +116,7 @@ class _Part:
     phase_first: np.ndarray | None = None  # int64 [env rows, len(PHASES)]: first step each phase was seen, -1 never; None unknown
     steps: int = 0
     pending: Future | None = None
+    detector: OnlinePhaseDetector | None = None  # over the env rows, when a phase-gated condition runs in the group
 
     def observe(self, obs) -> None:
         self.obs = obs
@@ -225,8 +258,8 @@ class TrialWorker:
         n = int(sum(sizes))
         seeds = [int(s) for b in batches for s in b.seeds]
         variations = [int(v) for b in batches for v in b.variations]
-        ivs = [condition_hook(b.condition, self.sae(b.condition.site) if b.condition.site else None, self.policy)
-               for b in batches]
+        ivs = [condition_hook(b.condition, self.sae(b.condition.site) if b.condition.site else None, self.policy,
+                              len(b.seeds)) for b in batches]
         routes: dict[str, list] = {}
         for b, start, size, fn in zip(batches, starts, sizes, ivs):
             if fn is not None:
@@ -279,7 +312,7 @@ class TrialWorker:
         elapsed = time.perf_counter() - t0
         out = []
         for b, start, fn in zip(batches, starts, ivs):
-            diag = fn.diagnostics.summary() if fn is not None else {}
+            diag = trial_diagnostics(fn, len(b.seeds))
             res = []
             for j, (seed, var) in enumerate(zip(b.seeds, b.variations)):
                 i = int(start) + j
@@ -309,10 +342,30 @@ class TrialWorker:
             return [_Part(0, n0, first), _Part(n0, n - n0, self._env(task, cap, 1))]
         return [_Part(0, n0, self._env(task, n0, 0)), _Part(n0, n - n0, self._env(task, n - n0, 1))]
 
+    @staticmethod
+    def _set_gates(p: _Part, gates: list) -> None:
+        """Update ``p``'s phase detector (made at its first step: the episodes' start) with its latest observation
+        and the gripper command last sent, then switch each gate on for its rows of ``p`` that are in its phase
+        (``gates``: (first row, rows, gate, phase index), :func:`phase_gates`)."""
+        if not gates:
+            return
+        if p.detector is None:
+            p.detector = OnlinePhaseDetector(len(p.success))
+        grip = p.acts[-1][:, -1] if p.acts else np.zeros(len(p.success))  # [env rows]; step 0: no command yet
+        obj = getattr(p.obs, "obj_pos", None)
+        phase = p.detector.update(np.asarray(p.obs.ee_pos), grip, None if obj is None else np.asarray(obj))
+        for start, size, gate, ph in gates:
+            lo, hi = max(start, p.start), min(start + size, p.start + p.n)
+            if lo >= hi:
+                continue
+            rows = np.arange(lo, hi) - p.start  # the gate's rows in this part
+            gate.set_gate(rows + p.start - start, phase[rows] == ph, running=~p.success[rows])
+
     def _roll(self, parts: list[_Part], batches, starts, sizes, ivs, seeds, task, n, max_steps, subset_policy,
               subset_env) -> None:
         """Step every part until all its rows succeed or ``max_steps``; with two parts, the env thread
-        steps one while the policy acts on the other."""
+        steps one while the policy acts on the other. Before each part's forward its phase gates are set."""
+        gates = phase_gates(batches, starts, sizes, ivs)
 
         def finished(p: _Part) -> bool:
             return bool(p.success.all()) or p.steps >= max_steps
@@ -335,6 +388,7 @@ class TrialWorker:
                 for start, size, fn in zip(starts, sizes, ivs):
                     if fn is not None:
                         fn.diagnostics.active_slots = {int(i) for i in np.flatnonzero(~success[start : start + size])}
+                self._set_gates(p, gates)
                 live = np.flatnonzero(~p.success)
                 if subset_policy and (live.size < p.n or len(parts) > 1):
                     part = np.asarray(self.policy.act(take_rows(p.obs, live), slots=p.start + live))
@@ -355,4 +409,4 @@ class TrialWorker:
                 return
 
 
-__all__ = ["EnvThread", "TrialWorker", "condition_hook", "usable_cores"]
+__all__ = ["EnvThread", "TrialWorker", "condition_hook", "phase_gates", "trial_diagnostics", "usable_cores"]
