@@ -14,7 +14,7 @@ import torch
 from pydantic import ValidationError
 
 from eventsae.events.vlm import PHASES
-from eventsae.experiments.defs.phase_gated import PhaseGatedConfig, gated_phases, plan_phase_gated
+from eventsae.experiments.defs.phase_gated import PhaseGatedConfig, gated_phases, phase_gated_table, plan_phase_gated
 from eventsae.experiments.engine.db import TrialDB, db_path
 from eventsae.experiments.engine.executors import LocalExecutor
 from eventsae.experiments.engine.runner import run_trials
@@ -24,6 +24,7 @@ from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import FEATURE_PLUS_X, FEATURE_PLUS_Y, TOY_SITE, toy_engine, toy_factories
 from eventsae.interventions import GatedIntervention
 from eventsae.layout import RunLayout
+from eventsae.report.collect import RunData
 from eventsae.sites import ForwardInfo
 
 FETCH = ("fetch-up",)
@@ -178,6 +179,11 @@ def test_phase_gated_experiment_tables_on_the_toy(tmp_path):
     out = RunLayout(run).experiment("phase_gated")
     assert {"phase_gated.csv", "phase_gated_arms.md", "phase_gated_per_feature.csv", "plan.json"} <= {
         p.name for p in out.iterdir()}
+    shown = phase_gated_table(RunData.open(run))  # the report's table, read back from the files
+    assert shown is not None and list(shown.data["phase"]) == ["contact", "pre_grasp"]
+    assert list(shown.data.columns[:3]) == ["policy", "site", "phase"] and set(shown.data["site"]) == {TOY_SITE}
+    cells = shown.display()
+    assert cells.loc[1, "ΔSR gated − always (pp)"].startswith("+100.0 [") and "Edit steps, phase-gated" in cells
 
 
 def test_phase_gated_skips_a_run_without_phase_rankings(tmp_path):
