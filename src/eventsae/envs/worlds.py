@@ -253,7 +253,8 @@ def _libero_suites() -> dict[str, list[str]]:
 
 
 def _toy_suites() -> dict[str, list[str]]:
-    return {"toy": ["reach-right", "reach-up"]}  # eventsae.experiments.toy.TOY_TASKS
+    # eventsae.experiments.toy.TOY_TASKS, and FETCH_TASKS (an object and a gripper: the phase gate's planted check)
+    return {"toy": ["reach-right", "reach-up"], "toy_fetch": ["fetch-up"]}
 
 
 register_world(World("metaworld", "eventsae.envs:make_env", _metaworld_suites, action_dim=4, tasks=_metaworld_tasks,
