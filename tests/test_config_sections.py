@@ -101,7 +101,7 @@ OLD_CONFIGS = {
         {"alphas": [0.0, 0.5, 1.0], "k": 3, "rankings": ["event_aligned", "random_alive"], "seed": 0, "site":
          "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("standard", "flow-vla", "phase_gated"):
-        {"k": 3, "phases": 2, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
+        {"k": 3, "phases": 1, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("standard", "flow-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [0.25], "dose_site": "expert.blocks.3.hook_resid_post",
          "n_features": 16, "seed": 0, "seeds": [0, 1], "sites": ["expert.blocks.3.hook_resid_post",
@@ -130,7 +130,7 @@ OLD_CONFIGS = {
         {"alphas": [0.0, 0.5, 1.0], "k": 3, "rankings": ["event_aligned", "random_alive"], "seed": 0, "site":
          "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
     ("standard", "token-vla", "phase_gated"):
-        {"k": 3, "phases": 2, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
+        {"k": 3, "phases": 1, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
     ("standard", "token-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [0.25], "dose_site": "backbone.blocks.3.hook_resid_post",
          "n_features": 16, "seed": 0, "seeds": [0, 1], "sites": ["backbone.blocks.3.hook_resid_post",
@@ -268,7 +268,7 @@ OLD_CONFIGS = {
 }
 # Sections of experiments registered after HEAD 6b44b10, and where each profile sets them
 NEW_SECTIONS = {"phase_gated": {"quick": {"enabled": False}, "replicate": {"enabled": False},
-                                "control": {"enabled": False}}}
+                                "control": {"enabled": False}, "standard": {"phases": 1}}}
 # Each profile's experiments settings under HEAD 6b44b10, in the flat shape (ExperimentSettings.model_dump(mode="json"))
 OLD_FLAT = {
     "quick":

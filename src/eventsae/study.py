@@ -128,7 +128,9 @@ def profile_config(name: str) -> StudyConfig:
                 "alpha_sweep": {"alphas": [0.0, 0.5, 1.0], "rankings": ["event_aligned", "random_alive"]},
                 "target_offtarget": {"clusters_per_task": 0},
                 "joint_dropout": {"seeds": [0, 1], "dose_fractions": [0.25]},
-                "steering": {"enabled": False}, "probes": {"folds": 3}, "gallery": {"features": 0}}),
+                "steering": {"enabled": False}, "probes": {"folds": 3}, "gallery": {"features": 0},
+                # one phase (the one with most clusters): 3 features x 2 arms x 50 pairs, at most 300 trials a policy
+                "phase_gated": {"phases": 1}}),
         )
     if name == "replicate":
         # the primary contrast on three training seeds of the token VLA's recipe (the shipped checkpoint is seed 0),
