@@ -16,9 +16,11 @@ from eventsae.policies.base import PolicyError, load_policy
 from eventsae.policies.planted import (
     DECOY_FEATURE,
     PLANT_FEATURE,
+    PlantConfig,
     PlantedFlowVLA,
     oracle_sae,
     parse_target,
+    phase_indicator,
     plant_level,
     plant_spec,
 )
@@ -206,3 +208,17 @@ def test_episode_decoy_is_constant_within_an_episode_and_differs_between_them():
     assert many.std() > 0.3 * plant.decoy_jitter  # spread over the range, so no decoder bias absorbs it
     dist = decoy_level(obs, PlantConfig(decoy="distance"))
     assert np.ptp(dist) > 0  # the first construction follows the arm
+
+
+def test_closing_window_marks_the_gripper_between_its_band_edges_in_any_task():
+    from types import SimpleNamespace
+
+    plant = PlantConfig(window="closing", closing_low=0.5, closing_high=0.98)
+    opening = np.array([1.0, 0.99, 0.97, 0.7, 0.51, 0.5, 0.45, 0.2], np.float32)
+    far = np.zeros((8, 3), np.float32)  # the object far from the hand: the closing window does not look at it
+    obs = SimpleNamespace(instruction=["x"] * 8, task="door-open-v3", gripper=opening, ee_pos=far, obj_pos=far + 1.0)
+    assert phase_indicator(obs, plant).tolist() == [0, 0, 1, 1, 1, 0, 0, 0]
+    approach = PlantConfig()  # the approach window needs the hand within radius of the object
+    assert phase_indicator(obs, approach).sum() == 0
+    with pytest.raises(ValueError, match="closing_high"):
+        PlantConfig(window="closing", closing_low=0.9, closing_high=0.8)

@@ -107,6 +107,12 @@ class PlantConfig(BaseModel):
     phase: Literal["window", "always"] = "window"
     amplitude: float = Field(default=1.0, ge=0, description="a / reference_norm")
     always_level: float = Field(default=0.5, gt=0, le=1, description="g of the phase='always' variant")
+    window: Literal["approach", "closing"] = Field(default="approach", description=(
+        "the phase g marks: 'approach' (gripper open within radius of the object, ending when it closes) or 'closing' "
+        "(the gripper's opening inside closing_band: while it closes or opens, in every task, wherever the object is)"))
+    closing_low: float = Field(default=0.5, ge=0, lt=1, description=(
+        "window='closing': opening > closing_low (holding the pick-place puck reads 0.44-0.47)"))
+    closing_high: float = Field(default=0.98, gt=0, le=1, description="window='closing': opening < closing_high (open: 1)")
     radius: float = Field(default=0.10, gt=0, description="window: |ee - obj| <= radius (m)")
     open_min: float = Field(default=0.8, ge=0, le=1, description="window: gripper opening >= open_min")
     tasks: list[str] | None = Field(default=None, description="tasks whose observations can be in the window (None: all)")
@@ -125,6 +131,8 @@ class PlantConfig(BaseModel):
     def _read_range(self) -> "PlantConfig":
         if self.read_high <= self.read_low:
             raise ValueError(f"read_high ({self.read_high}) must exceed read_low ({self.read_low})")
+        if self.closing_high <= self.closing_low:
+            raise ValueError(f"closing_high ({self.closing_high}) must exceed closing_low ({self.closing_low})")
         return self
 
 
@@ -159,12 +167,17 @@ def quiet_directions(hidden: torch.Tensor, seed: int) -> tuple[torch.Tensor, tor
 
 
 def phase_indicator(obs, plant: PlantConfig) -> np.ndarray:
-    """g(obs) float32 [B]: the grasp window (1/0), or ``always_level`` everywhere for phase='always'."""
+    """g(obs) float32 [B]: the window (1/0: ``window`` 'approach' or 'closing'), or ``always_level`` everywhere for
+    phase='always'."""
     n = len(obs.instruction)
     if plant.phase == "always":
         return np.full(n, plant.always_level, np.float32)
-    dist = np.linalg.norm(np.asarray(obs.ee_pos, np.float32) - np.asarray(obs.obj_pos, np.float32), axis=1)
-    g = (dist <= plant.radius) & (np.asarray(obs.gripper, np.float32) >= plant.open_min)
+    opening = np.asarray(obs.gripper, np.float32)
+    if plant.window == "closing":
+        g = (opening > plant.closing_low) & (opening < plant.closing_high)
+    else:
+        dist = np.linalg.norm(np.asarray(obs.ee_pos, np.float32) - np.asarray(obs.obj_pos, np.float32), axis=1)
+        g = (dist <= plant.radius) & (opening >= plant.open_min)
     if plant.tasks is not None and obs.task not in plant.tasks:
         g[:] = False
     return g.astype(np.float32)
