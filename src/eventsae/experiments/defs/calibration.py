@@ -350,7 +350,8 @@ def _config(ex) -> CalibrationConfig:
 
 
 def _study(ex) -> str:
-    return summary(run_planned(SPEC, ex.trials, _config(ex))[1]["calibration"].iloc[0])
+    cfg = _config(ex)  # first: a policy that is not planted is skipped before any trial setting is built
+    return summary(run_planned(SPEC, ex.trials, cfg)[1]["calibration"].iloc[0])
 
 
 def _open(spec: str):

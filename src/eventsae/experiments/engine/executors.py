@@ -16,6 +16,7 @@ real policy and SAEs) before the first rollout, so bad input fails fast.
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
 import os
@@ -84,6 +85,7 @@ class RayExposureError(RuntimeError):
 
 
 LOOPBACK = "127.0.0.1"
+STOP_WAIT_S = 15.0  # how long a private Ray's processes get to exit after shutdown before they are killed
 # Ray reads these from the environment (its children inherit them): RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 makes
 # `_node_ip_address="127.0.0.1"` stick (otherwise Ray rewrites a loopback node IP into the machine's routable
 # address, and gcs_server, raylet and every core worker then listen on all interfaces); RAY_USAGE_STATS_ENABLED=0
@@ -232,12 +234,26 @@ class _PrivateRay:
             f"{what}:{names}\n{risk} eventsae stopped Ray and did not run anything. Run on a cluster that "
             "you secure (--ray-address), or accept the exposure with --ray-allow-nonloopback.")
 
-    def stop(self) -> None:
+    def stop(self, wait_s: float = STOP_WAIT_S) -> None:
+        """Shut Ray down and wait up to ``wait_s`` for every process it started to exit (``ray.shutdown`` only
+        signals them; on busy cores they can outlive it by seconds, still listening), then kill the rest."""
         try:
             if self.ray.is_initialized():
+                started = [p for p in self.started_processes() if p.pid != self._me.pid]
                 self.ray.shutdown()
+                self._reap(started, wait_s)
         finally:
             self._restore()
+
+    @staticmethod
+    def _reap(procs, wait_s: float) -> None:
+        psutil = _psutil()
+        _, alive = psutil.wait_procs(procs, timeout=wait_s)
+        for p in alive:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                log.warning("Ray process %s (pid %d) still running %.0f s after shutdown: killed", p.name(), p.pid, wait_s)
+                p.kill()
+        psutil.wait_procs(alive, timeout=5.0)
 
     def _restore(self) -> None:
         for k, v in self._saved_env.items():
