@@ -73,7 +73,7 @@ PLANTED = "planted:flow-vla-v1"  # the first phase-suite flow VLA: the planted c
 PLANT_SITE = "expert.blocks.3.hook_resid_post"
 
 
-def profile_config(name: str) -> StudyConfig:
+def profile_config(name: str) -> StudyConfig:  # long: one table of five profiles, each a literal config
     """A profile: ``quick`` (2 CPU cores, under 20 minutes), ``standard`` (2 CPU cores, 30 minutes on the phase suite;
     with the planted flow VLA's calibration as its third policy),
     ``replicate`` (the primary contrast on three training seeds of the token VLA, two of them trained in the run;
@@ -129,8 +129,7 @@ def profile_config(name: str) -> StudyConfig:
                 "target_offtarget": {"clusters_per_task": 0},
                 "joint_dropout": {"seeds": [0, 1], "dose_fractions": [0.25]},
                 "steering": {"enabled": False}, "probes": {"folds": 3}, "gallery": {"features": 0},
-                # one phase (the one with most clusters): 3 features x 2 arms x 50 pairs, at most 300 trials a policy
-                "phase_gated": {"phases": 1}}),
+                "phase_gated": {"phases": 1}}),  # one phase: 3 features x 2 arms x 50 pairs, <= 300 trials a policy
         )
     if name == "replicate":
         # the primary contrast on three training seeds of the token VLA's recipe (the shipped checkpoint is seed 0),
