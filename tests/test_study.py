@@ -470,6 +470,12 @@ def test_a_plan_can_run_some_of_the_experiments_only():
     planted = next(p for p in cfg.policies if p.name == "flow-vla-planted")
     token = next(p for p in cfg.policies if p.name == "token-vla")
     assert enabled_experiments(cfg, planted) == ["fidelity", "calibration"]
+    # the construction that passed on three SAE seeds at these sizes: the plant on while the gripper closes or opens
+    from eventsae.policies.planted import parse_target
+
+    base, plant = parse_target(planted.policy.removeprefix("planted:"))
+    assert (base, plant.window, plant.closing_low, plant.closing_high) == ("flow-vla", "closing", 0.7, 0.97)
+    assert (plant.amplitude, plant.decoy_amplitude, plant.phase) == (0.6, 1.0, "window")
     assert {"fidelity", "zero_out", "alpha_sweep", "joint_dropout"} <= set(enabled_experiments(cfg, token))
     with pytest.raises(ValidationError, match="unknown experiments"):
         PolicyPlan(policy="token-vla", sites=["a"], k=1, experiments=["zero_out", "telepathy"])

@@ -71,6 +71,11 @@ PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="even
 # phase-independent twin, at the plant's site.
 PLANTED = "planted:flow-vla-v1"  # the first phase-suite flow VLA: the planted construction was made on it (docs/policies.md)
 PLANT_SITE = "expert.blocks.3.hook_resid_post"
+# The standard profile's calibration: on the study's own flow VLA, the plant on at the gripper-change events of every
+# task (the closing window) and the decoy at half amplitude: the calibration passed on 3 of 3 SAE seeds at these sizes
+# (docs/results.md, "The plant's window against the suite-level score"), where the approach window's plant ranked
+# 3rd to 5th event-aligned over bases and seeds.
+STANDARD_PLANTED = "planted:flow-vla?window=closing&closing_low=0.7&closing_high=0.97&amplitude=0.6&decoy_amplitude=1.0"
 
 
 def profile_config(name: str) -> StudyConfig:  # long: one table of five profiles, each a literal config
@@ -115,10 +120,10 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
             profile="standard",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3),
-                      # the calibration against the planted circuit (the control profile's first policy)
+                      # the calibration against a planted circuit (STANDARD_PLANTED; the control profile keeps PLANTED)
                       # (the calibration runs the event-aligned and task-mean top-K zero-outs itself; the planted
                       # policy's full zero-out table, 1,300 trials, most of its 661 s of experiments at 3426fd2, gives no verdict)
-                      PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
+                      PolicyPlan(policy=STANDARD_PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
                                  experiments=["fidelity", "calibration"])],
             record=RecordSettings(episodes_per_task=16, batch_size=8),
             sae={"max_eval_rows": 100_000, "norm_sample_rows": 32_768, "epochs": 30},

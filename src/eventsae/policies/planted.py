@@ -24,7 +24,11 @@ every denoising step; x [B, H, d] is the expert's residual stream (d = 64), obs 
   ``a = amplitude * reference_norm``, reference_norm the mean norm of those unplanted outputs.
 * **phase** ``g(obs)`` [B], from the observation alone: 1 when the gripper is open (opening >=
   ``open_min``) and the end effector is within ``radius`` metres of the object (the approach-to-grasp
-  window, ending when the gripper has closed), else 0 (and 0 for tasks outside ``tasks``, when given).
+  window, ending when the gripper has closed), else 0 (and 0 for tasks outside ``tasks``, when given). With
+  ``window="closing"``, g = 1 while the gripper's opening lies strictly between ``closing_low`` and ``closing_high``
+  (it closes or opens there), in every task and wherever the object is: the plant is then on at the gripper-change
+  events of every task, the events every task of the phase suite has (docs/results.md, "The plant's window against
+  the suite-level score").
   Its strength ``m(obs)`` is uniform in [1 - jitter, 1 + jitter] (default jitter 0.5), drawn per chunk
   from a hash of the observation (:func:`plant_level`): no feature of the state predicts it, so an SAE
   cannot fold the plant into the features that mark the window (without it, a 512-feature SAE's best
