@@ -14,8 +14,9 @@
 #   * sae_rows_per_s: encode + decode rows of a top-k SAE at d_in -> d_sae (SAE_DIN, SAE_DSAE; default
 #     4096 -> 32768 on CUDA, 1024 -> 8192 on the CPU, where 4096 -> 32768 needs 1 GB of weights), batches of
 #     SAE_ROWS (4096) rows, on the device.
-# The SAE of the pipeline trains where `eventsae sae train` trains (the CPU). Results: DIR/gpu_check.json
-# (default DIR: a new temporary folder, printed).
+# Every stage of the pipeline runs on --device: the record commands' policy, the SAE's training, calibration and
+# diagnostics (`sae train`), the codes' encoding (`codes`, `rank`) and the zero-out's policy and edits. Results:
+# DIR/gpu_check.json (default DIR: a new temporary folder, printed).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEVICE=auto POLICY="" OUT=""
@@ -56,7 +57,8 @@ common=(--policy "$POLICY" --world "$WORLD" --suite "$SUITE" --tasks "$TASK" -n 
 now() { "$PY" -c "import time; print(time.time())"; }
 t0=$(now); eventsae record --run "$OUT/run-nosite" "${common[@]}"; t1=$(now)
 eventsae record --run "$OUT/run" "${common[@]}" --site "$SITE"; t2=$(now)
-eventsae sae train --run "$OUT/run" --site "$SITE" --steps 30 --batch-size 64 --d-sae 64 --k 4 --no-progress
+eventsae sae train --run "$OUT/run" --site "$SITE" --steps 30 --batch-size 64 --d-sae 64 --k 4 --device "$DEVICE" \
+  --no-progress
 "$PY" - "$OUT/run" "$TASK" <<'PYCODE'
 import sys
 import pandas as pd
@@ -68,8 +70,8 @@ rows = [(int(e), task, t, name, True) for e in sorted(steps.episode.unique()) fo
 RunLayout(run).clusters.parent.mkdir(parents=True, exist_ok=True)
 pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]).to_parquet(RunLayout(run).clusters, index=False)
 PYCODE
-eventsae codes --run "$OUT/run" --site "$SITE" --aggregation kind_mean:action --no-progress
-eventsae rank --run "$OUT/run" --site "$SITE" --k 2 --aggregation kind_mean:action --no-progress
+eventsae codes --run "$OUT/run" --site "$SITE" --aggregation kind_mean:action --device "$DEVICE" --no-progress
+eventsae rank --run "$OUT/run" --site "$SITE" --k 2 --aggregation kind_mean:action --device "$DEVICE" --no-progress
 t3=$(now)
 eventsae evaluate zero-out --run "$OUT/run" --site "$SITE" --world "$WORLD" --tasks "$TASK" --episodes 1 \
   --batch-size 1 --max-steps 3 --rankings event_aligned --k 2 --device "$DEVICE" --no-progress
