@@ -8,9 +8,11 @@ policy's device: captured activations are copied to the host (``eventsae.recordi
 SAE and tensors to that device (``eventsae.interventions``, :func:`module_on`).
 
 Every stage that runs a policy or an SAE takes the option: ``record``, ``sites``, ``policy eval``, ``sae train`` (its
-calibration and diagnostics too), ``sae eval``, ``codes``, ``rank``, every ``evaluate <experiment>`` (the trial
-workers open the policy through :func:`open_policy_on`; the experiment's own codes and offline metrics run there) and
-the study (``StudyConfig.device`` / ``demo --device``, passed to each of these stages). The device is part of no
+calibration and diagnostics too), ``sae eval``, ``codes``, ``rank`` (its codes, and the policy its
+``--attribution-rows`` re-runs), ``monitor train`` (its codes), ``serve`` (the policy; the served SAEs, their edits and
+the monitor on the policy's device, :func:`policy_device`), every ``evaluate <experiment>`` (the trial workers open the
+policy through :func:`open_policy_on`; the experiment's own codes and offline metrics run there) and the study
+(``StudyConfig.device`` / ``demo --device``, passed to each of these stages). The device is part of no
 stage's identity: a stage's pinned config leaves it out or does not compare it, so a run resumes on another device.
 """
 
@@ -83,6 +85,20 @@ def module_device(module: torch.nn.Module | None) -> torch.device:
     return torch.device("cpu")
 
 
+def policy_device(policy) -> torch.device:
+    """Where ``policy`` runs: its ``device`` attribute where it has one (the real-VLA adapters), else the device of
+    its modules' first parameter (``root_module()``, or the policy itself when it is a module), else the CPU."""
+    dev = getattr(policy, "device", None)
+    if isinstance(dev, (torch.device, str)):
+        return torch.device(dev)
+    root = getattr(policy, "root_module", None)
+    module = root() if callable(root) else policy if isinstance(policy, torch.nn.Module) else None
+    if isinstance(module, torch.nn.Module):
+        for t in module.parameters():
+            return device_of(t)
+    return torch.device("cpu")
+
+
 def device_of(t: torch.Tensor) -> torch.device:
     """The device a tensor lives on (one place to read it, so tests can stand in a device they do not have)."""
     return t.device
@@ -110,5 +126,5 @@ def module_on(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     return per[key]
 
 
-__all__ = ["DEVICES", "device_of", "module_device", "module_on", "open_policy_on", "requested_device",
+__all__ = ["DEVICES", "device_of", "module_device", "module_on", "open_policy_on", "policy_device", "requested_device",
            "resolve_device", "to_device", "using"]

@@ -328,12 +328,12 @@ def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
 
 
 def site_attribution(layout: RunLayout, site: str, codes, *, policy: str, rows: int, token_kind: str | None, seed: int,
-                     policy_box: list | None = None) -> str:
+                     policy_box: list | None = None, device: str | None = None) -> str:
     """Run the action-space attribution of ``site`` (eventsae.ranking.attribution: ``rows`` recorded steps, the edit
-    on ``token_kind``, ``policy`` re-run offline) unless it is complete. The policy is opened when first needed, once
-    for every site that shares ``policy_box``. Returns a line for the summary."""
+    on ``token_kind``, ``policy`` re-run offline, on ``device``) unless it is complete. The policy is opened when first
+    needed, once for every site that shares ``policy_box``. Returns a line for the summary."""
+    from eventsae.devices import open_policy_on
     from eventsae.experiments.context import load_site_sae, sae_files
-    from eventsae.policies.resolve import open_policy
     from eventsae.ranking.attribution import Attribution, AttributionConfig, run_attribution
     from eventsae.ranking.codes import CODES_OUTPUTS
 
@@ -342,7 +342,7 @@ def site_attribution(layout: RunLayout, site: str, codes, *, policy: str, rows: 
 
     def opened():
         if not box:
-            box.append(open_policy(policy))
+            box.append(open_policy_on(policy, device))
         return box[0]
 
     inputs = [p for p in sae_files(layout.root, site) if p.exists()] + [codes.path / n for n in CODES_OUTPUTS]
@@ -361,7 +361,7 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
         agg = site_aggregation(layout, site, cfg.aggregation, cfg.token_kind)
         codes = ensure_codes(layout.root, site, agg, device=cfg.device)
         attr = site_attribution(layout, site, codes, policy=cfg.policy, rows=cfg.attribution_rows, token_kind=cfg.token_kind,
-                                seed=cfg.seed, policy_box=policy_box) if cfg.attribution_rows > 0 else ""
+                                seed=cfg.seed, policy_box=policy_box, device=cfg.device) if cfg.attribution_rows > 0 else ""
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:

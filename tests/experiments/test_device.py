@@ -190,3 +190,41 @@ def test_demo_device_option(tmp_path, monkeypatch):
     res = runner.invoke(app, ["demo", "--run", str(tmp_path / "r"), "--device", "gpu"])
     assert res.exit_code == 2 and "--device" in res.output
     assert not (tmp_path / "r").exists()
+
+
+def test_monitor_train_encodes_its_codes_on_the_device_with_the_cpus_codes(recorded, tmp_path, monkeypatch,
+                                                                         simulated_device):
+    from eventsae.monitor import stage
+    from eventsae.ranking.codes import AggregationConfig
+
+    src, _ = recorded
+    cpu_run, dev_run = _copy(src, tmp_path / "cpu"), _copy(src, tmp_path / "dev")
+    cpu = ensure_codes(cpu_run, SITE, AggregationConfig.parse("mean"), progress=False, device="cpu")
+    seen = _on_the_device(monkeypatch, simulated_device)
+    got = {}
+
+    def fit_monitors(codes, episodes, cfg):  # the codes the monitor would be fitted on; stops there
+        got["codes"] = codes["sae"]
+        raise RunDirError("stopped after the codes")
+
+    monkeypatch.setattr(stage, "fit_monitors", fit_monitors)
+    _register_all()
+    res = CliRunner().invoke(app, ["monitor", "train", "--run", str(dev_run), "--site", SITE, "--aggregation", "mean",
+                                   "--device", "cuda"])
+    assert "stopped after the codes" in str(res.exception) + res.output, res.output
+    assert seen and all(seen)  # every batch of the monitor's codes was encoded on the device
+    assert sorted(got["codes"]) == sorted(int(e) for e in cpu.episodes["episode"])
+    for e in cpu.episodes["episode"]:
+        np.testing.assert_array_equal(got["codes"][int(e)], cpu.episode_codes(int(e)))
+
+
+@pytest.mark.parametrize("device", ["cuda", "gpu"])
+def test_monitor_train_refuses_a_device_it_cannot_use_naming_the_option(recorded, tmp_path, monkeypatch, device):
+    run = _copy(recorded[0], tmp_path / "run")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    _register_all()
+    res = CliRunner().invoke(app, ["monitor", "train", "--run", str(run), "--site", SITE, "--aggregation", "mean",
+                                   "--device", device])
+    assert res.exit_code == 2, res.output
+    assert "--device" in res.output and ("no CUDA device" in res.output if device == "cuda" else "'gpu'" in res.output)
+    assert not RunLayout(run).monitor(SITE).exists() and not (run / "codes").exists()

@@ -104,6 +104,10 @@ CASES = [
     (["evaluate", "probes", "--site", SITE, "--c", "inf"], "--c"),
     (["evaluate", "probes", "--site", SITE, "--aggregation", "median"], "--aggregation"),
     (["demo", "--policy", "nobody"], "--policy"),
+    # --device on the stages that run a policy or an SAE (a name that is not a device)
+    (["serve", "--device", "gpu"], "--device"),
+    (["rank", "--site", SITE, "--attribution-rows", "4", "--device", "gpu"], "--device"),
+    (["monitor", "train", "--site", SITE, "--device", "gpu"], "--device"),
 ]
 
 # commands without a run directory: {tmp} is the test's folder, where nothing may be created
@@ -142,7 +146,7 @@ def _one_line_naming(capsys, code: int, *names: str) -> str:
 def test_bad_value_is_one_line_naming_the_option(tmp_path, capsys, argv, option):
     run_dir = tmp_path / "run"
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
-    argv = argv[:1] + ["--run", str(run_dir)] + argv[1:] if argv[0] not in ("sae", "evaluate") else \
+    argv = argv[:1] + ["--run", str(run_dir)] + argv[1:] if argv[0] not in ("sae", "evaluate", "monitor") else \
         argv[:2] + ["--run", str(run_dir)] + argv[2:]
     _one_line_naming(capsys, run(argv), option)
     assert not run_dir.exists(), f"a refused value created {run_dir}: {sorted(p.name for p in run_dir.rglob('*'))}"
@@ -233,7 +237,7 @@ TOO_LARGE = [
 @pytest.mark.parametrize("argv,option,largest", TOO_LARGE, ids=[" ".join(c[0]) for c in TOO_LARGE])
 def test_a_value_past_its_upper_bound_names_the_largest_accepted(tmp_path, capsys, argv, option, largest):
     run_dir = tmp_path / "run"
-    argv = argv[:1] + ["--run", str(run_dir)] + argv[1:] if argv[0] not in ("sae", "evaluate") else \
+    argv = argv[:1] + ["--run", str(run_dir)] + argv[1:] if argv[0] not in ("sae", "evaluate", "monitor") else \
         argv[:2] + ["--run", str(run_dir)] + argv[2:]
     _one_line_naming(capsys, run(argv), option, largest)
     assert not run_dir.exists()

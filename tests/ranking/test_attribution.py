@@ -231,3 +231,73 @@ def _toy_codes(run, site, agg, **kwargs):
     from eventsae.ranking.codes import CodesConfig, CodesStore, compute_codes
 
     return CodesStore(compute_codes(run, toy_sae(site), CodesConfig(site=site, aggregation=agg), progress=False))
+
+
+def test_rank_attribution_opens_the_policy_on_ranks_device(tmp_path, monkeypatch):
+    """`eventsae rank --device D --attribution-rows N` re-runs the policy opened on D (the device its codes use), and
+    `--device cuda` where torch sees no GPU is refused naming the option before anything is computed."""
+    import torch
+    from typer.testing import CliRunner
+
+    import eventsae.cli.rank as cli_rank
+    import eventsae.experiments.context as context
+    import eventsae.policies.resolve as resolve
+    from eventsae import devices
+    from eventsae.cli import _register_all, app
+
+    _register_all()
+    run = tmp_path
+    record_toy_rollouts(run)
+    argv = ["rank", "--run", str(run), "--site", TOY_SITE, "--k", "2", "--aggregation", "mean", "--attribution-rows",
+            "30", "--token-kind", "action", "--no-progress"]
+    with monkeypatch.context() as m:
+        m.setattr(torch.cuda, "is_available", lambda: False)
+        res = CliRunner().invoke(app, [*argv, "--device", "cuda"], terminal_width=200)
+        assert res.exit_code == 2 and "--device" in res.output and "no CUDA device" in res.output, res.output
+        assert not RunLayout(run).attribution(TOY_SITE).exists()
+    # "cuda" stands for a device this machine has (the toy policy and its SAE run on the host whatever is asked)
+    monkeypatch.setattr(devices, "resolve_device", lambda name=None: "cuda" if name == "cuda" else "cpu")
+    opened = []
+    monkeypatch.setattr(resolve, "open_policy", lambda spec: opened.append((spec, devices.requested_device()))
+                        or ToyPolicy())
+    monkeypatch.setattr(context, "load_site_sae", lambda run_dir, site: toy_sae(site))
+    monkeypatch.setattr(cli_rank, "ensure_codes", _toy_codes)
+    _toy_clusters(run)
+    res = CliRunner().invoke(app, [*argv, "--device", "cuda"], terminal_width=200)
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert opened == [("toy", "cuda")] and "attribution action_l2 over 30 rows" in res.output
+
+
+def test_the_study_rank_stage_opens_the_attribution_policy_on_its_device(tmp_path, monkeypatch):
+    """The study's rank stage passes its device to the policy its attribution re-runs, as to its codes."""
+    import eventsae.experiments.context as context
+    import eventsae.policies.resolve as resolve
+    from eventsae import devices
+    from eventsae.pipeline import RankStageConfig, _rank_run
+
+    record_toy_rollouts(tmp_path)
+    _toy_clusters(tmp_path)
+    monkeypatch.setattr(devices, "resolve_device", lambda name=None: "cuda" if name == "cuda" else "cpu")
+    opened, coded = [], []
+    monkeypatch.setattr(resolve, "open_policy", lambda spec: opened.append((spec, devices.requested_device()))
+                        or ToyPolicy())
+    monkeypatch.setattr(context, "load_site_sae", lambda run_dir, site: toy_sae(site))
+    monkeypatch.setattr(context, "ensure_codes", lambda run, site, agg, **kw: coded.append(kw.get("device"))
+                        or _toy_codes(run, site, agg))
+    cfg = RankStageConfig(sites=[TOY_SITE], k=2, w=2, edge="truncate", seed=0, heatmap_features=0,
+                          aggregation={TOY_SITE: "mean"}, token_kind="action", device="cuda", policy="toy",
+                          attribution_rows=10)
+    out = _rank_run(RunLayout(tmp_path), cfg, None)
+    assert coded == ["cuda"] and opened == [("toy", "cuda")]
+    assert "attribution action_l2 over 10 rows" in str(out)
+
+
+def _toy_clusters(run) -> None:
+    """Recurring events at t = 1 and t = 6 of every toy episode (one cluster per task and step)."""
+    import pandas as pd
+
+    steps = Rollouts.open(run).steps()
+    ev = pd.DataFrame(steps.loc[steps["t"].isin([1, 6]), ["episode", "task", "t"]]).assign(recurring=True)
+    ev["cluster"] = ev["task"] + ":" + ev["t"].astype(str)
+    (run / "events").mkdir()
+    ev.to_parquet(run / "events" / "clusters.parquet", index=False)

@@ -25,10 +25,13 @@ def train_cmd(
     test: float = typer.Option(0.25, "--test", help="Share of episodes held out for the metrics."),
     tasks: Optional[str] = typer.Option(None, "--tasks", help="Comma-separated tasks whose episodes are used "
                                                               "(default: all)."),
+    device: Optional[str] = typer.Option(None, "--device", help=(
+        "Where the SAE encodes the codes not yet computed: cuda, cpu or auto (default: auto, CUDA when there is one); "
+        "codes already computed are read.")),
 ) -> None:
     """Fit the monitor into RUN/monitor/SITE and print its held-out metrics against the raw-activation and App. L
     probes."""
-    from eventsae.cli.options import ConfigFields
+    from eventsae.cli.options import ConfigFields, check_device
     from eventsae.monitor.stage import MonitorConfig, train_monitor
 
     fields = ConfigFields()
@@ -39,7 +42,9 @@ def train_cmd(
                                   ("test", test, "--test"),
                                   ("tasks", None if tasks is None else tasks.split(","), "--tasks")):
         fields.set(dotted, value, option)
-    out = train_monitor(run, fields.build(MonitorConfig))
+    cfg = fields.build(MonitorConfig)
+    check_device(device)
+    out = train_monitor(run, cfg, device=device)
     typer.echo((out / "metrics.md").read_text())
     typer.echo(f"monitor written to {out} (serve it with: eventsae serve --monitor {out} --sae RUN/sae/{site})")
 

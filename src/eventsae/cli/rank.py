@@ -78,7 +78,9 @@ def rank_cmd(
                                                               "default) | clamp | drop."),
     seed: int = typer.Option(_RANK_DEFAULTS["seed"], help="Seed of the random-alive draw."),
     heatmap_features: int = typer.Option(_RANK_DEFAULTS["heatmap_features"], help="Columns of the heatmap."),
-    device: Optional[str] = typer.Option(None, "--device", help=_CODES_DEVICE_HELP),
+    device: Optional[str] = typer.Option(None, "--device", help=(
+        "Where the SAE encodes the activations and the policy --attribution-rows re-runs loads: cuda, cpu or auto "
+        "(default: auto, CUDA when there is one); codes already computed are read, not encoded again.")),
     attribution_rows: int = typer.Option(0, "--attribution-rows", min=0, help=(
         "Also rank by action-space attribution: re-run the policy offline on this many recorded steps and score each "
         "alive feature by the change of its action when the feature is zeroed (0: not; a study's rank stage uses "
@@ -110,7 +112,7 @@ def rank_cmd(
         if not spec:
             raise typer.BadParameter("the run records no policy: name the one to re-run", param_hint="--policy")
         typer.echo(site_attribution(RunLayout(run), site, codes, policy=spec, rows=attribution_rows,
-                                    token_kind=token_kind, seed=seed))
+                                    token_kind=token_kind, seed=seed, device=device))
     out = rank(run, cfg, codes=codes, progress=progress)
     ranks = json.loads((out / "rankings.json").read_text())
     for name in RANKINGS:

@@ -41,6 +41,9 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
     @app.command("serve")
     def serve_cmd(
         policy: str = typer.Option("token-vla", "--policy", help="Built-in policy name, checkpoint folder, openvla:<folder> or lerobot:<folder-or-type>."),
+        device: Optional[str] = typer.Option(None, "--device", help=(
+            "Where a real VLA loads: cuda, cpu or auto (default: auto, CUDA when there is one); the --sae SAEs, their "
+            "edits and the --monitor run on the policy's device. The built-in policies run on the CPU.")),
         run: Path = typer.Option(..., "--run", "-r", help="Run directory for the per-step logs (rollouts/, serve/)."),
         sae: list[Path] = typer.Option([], "--sae", help="SAE folder, e.g. RUN/sae/SITE (repeatable, one per site)."),
         host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but loopback needs an API key."),
@@ -92,7 +95,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
             "Metres per unit of the actions' delta xyz, for positions the client did not send (0: leave them NaN).")),
     ) -> None:
         """Serve a policy over the openpi websocket protocol, with live interventions and a safety governor."""
-        from eventsae.cli.options import ConfigFields, choice
+        from eventsae.cli.options import ConfigFields, check_device, choice
         from eventsae.serve.config import ServeConfig
         from eventsae.serve.inputs import INPUT_MAPS
         from eventsae.serve.monitor import MONITOR_ACTIONS
@@ -102,10 +105,12 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
         choice(inputs, INPUT_MAPS, "--inputs")
         choice(edit_switch, SWITCH_MODES, "--edit-switch")
         choice(monitor_action, MONITOR_ACTIONS, "--monitor-action")
+        check_device(device)
 
         fields = ConfigFields()
         for dotted, value, option in (
-                ("policy", policy, "--policy"), ("run", str(run), "--run"), ("saes", [str(p) for p in sae], "--sae"),
+                ("policy", policy, "--policy"), ("device", None if device is None else device.strip().lower(), "--device"),
+                ("run", str(run), "--run"), ("saes", [str(p) for p in sae], "--sae"),
                 ("host", host, "--host"), ("port", port, "--port"), ("grpc_port", grpc_port, "--grpc-port"),
                 ("lerobot_fps", lerobot_fps, "--lerobot-fps"),
                 ("api_key", _read_key(api_key_file, "--api-key-file"), "--api-key-file"),

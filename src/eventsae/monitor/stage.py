@@ -58,15 +58,17 @@ def monitor_dir(run: Path, site: str) -> Path:
     return RunLayout(run).monitor(site)
 
 
-def _inputs(run: Path, cfg: MonitorConfig) -> tuple[dict[str, dict[int, np.ndarray]], pd.DataFrame, str]:
-    """({probe input: {episode: codes [T, m]}}, the episode table, the SAE's fingerprint)."""
+def _inputs(run: Path, cfg: MonitorConfig, device: str | None = None
+            ) -> tuple[dict[str, dict[int, np.ndarray]], pd.DataFrame, str]:
+    """({probe input: {episode: codes [T, m]}}, the episode table, the SAE's fingerprint); SAE codes not yet computed
+    are encoded on ``device``."""
     from eventsae.experiments.context import ensure_codes, ensure_raw_codes, load_site_sae
     from eventsae.ranking.codes import AggregationConfig, sae_fingerprint
     from eventsae.rollouts import Rollouts
 
     agg = AggregationConfig.parse(cfg.aggregation)
     episodes = Rollouts.open(run).episode_table()
-    stores = {"sae": ensure_codes(run, cfg.site, agg, progress=False),
+    stores = {"sae": ensure_codes(run, cfg.site, agg, progress=False, device=device),
               "raw": ensure_raw_codes(run, cfg.site, agg, progress=False)}
     codes = {name: {int(e): s.episode_codes(int(e)) for e in s.episodes["episode"]} for name, s in stores.items()}
     if set(codes["sae"]) != set(codes["raw"]):
@@ -137,9 +139,10 @@ def write_monitor(out: Path, cfg: MonitorConfig, fitted: dict[str, FittedMonitor
     return out
 
 
-def train_monitor(run: Path, cfg: MonitorConfig) -> Path:
-    """Fit and write the monitor of ``cfg.site`` in ``run`` (see the module docstring); returns its folder."""
-    codes, episodes, fingerprint = _inputs(Path(run), cfg)
+def train_monitor(run: Path, cfg: MonitorConfig, device: str | None = None) -> Path:
+    """Fit and write the monitor of ``cfg.site`` in ``run`` (see the module docstring); returns its folder. SAE codes
+    not yet computed are encoded on ``device`` (cuda | cpu | auto; not part of the monitor's config)."""
+    codes, episodes, fingerprint = _inputs(Path(run), cfg, device)
     fitted, split = fit_monitors(codes, episodes, cfg)
     for name, fm in fitted.items():
         log.info("monitor %s: %s", name, {k: round(v, 3) for k, v in fm.metrics.items()})

@@ -48,6 +48,9 @@ class ServeConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     policy: str = Field(default="token-vla", description="built-in policy name or checkpoint folder")
+    device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
+        "where a real VLA loads (cuda, cuda:<i>, cpu; None or auto: CUDA when torch sees one); the served SAEs, their "
+        "edits and the monitor run on the policy's device. Built-ins run on the CPU"))
     run: Path = Field(description="run directory the per-step logs go to")
     saes: list[Path] = Field(default_factory=list, description="SAE folders (e.g. RUN/sae/SITE), one per site")
     host: str = "127.0.0.1"

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from eventsae import devices
 from eventsae.serve.config import GovernorConfig
 from eventsae.sites import ForwardInfo, Intervention
 
@@ -72,7 +73,7 @@ class EditGovernor:
             rho = dx.norm(dim=-1) / x.norm(dim=-1).clamp_min(1e-12)  # [B, S]
             rho = torch.where(bad[:, None], torch.zeros_like(rho), rho)
             over = rho > self.rho_max  # [B, S]
-            keep = torch.ones(hidden.shape[0], dtype=torch.bool)
+            keep = devices.to_device(torch.ones(hidden.shape[0], dtype=torch.bool), devices.device_of(hidden))
             for i, s in enumerate(slots):
                 rep = self.report(s)
                 rep.max_rho = max(rep.max_rho, float(rho[i].max()) if rho.shape[1] else 0.0)

@@ -20,10 +20,12 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from eventsae import devices
 from eventsae.monitor.probe import LinearProbe
 from eventsae.protocols import SAELike
 from eventsae.sites import ForwardInfo
@@ -48,9 +50,13 @@ class MonitorTap:
         if not mask.any():
             return
         slots = info.batch_slots if info.batch_slots is not None else np.arange(hidden.shape[0])
-        with torch.no_grad():
-            x = hidden[:, torch.from_numpy(mask)].float()  # [B, S', d]
-            z = self.monitor.sae.encode(x.reshape(-1, x.shape[-1])).float().reshape(x.shape[0], x.shape[1], -1)
+        with torch.no_grad():  # on the hidden state's device (the policy's), the codes then summed on the host
+            where = devices.device_of(hidden)
+            sae: Any = self.monitor.sae
+            if isinstance(sae, torch.nn.Module):
+                sae = devices.module_on(sae, where)
+            x = hidden[:, devices.to_device(torch.from_numpy(mask), where)].float()  # [B, S', d]
+            z = sae.encode(x.reshape(-1, x.shape[-1])).float().reshape(x.shape[0], x.shape[1], -1).cpu()
         for b, slot in enumerate(slots):
             key = (int(slot), int(info.denoise_step))
             if self.monitor.mode == "last":

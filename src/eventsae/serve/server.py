@@ -52,7 +52,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from eventsae import devices
 from eventsae.io import atomic_write_json, atomic_write_text
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
@@ -165,6 +167,12 @@ class PolicyServer:
     def __init__(self, cfg: ServeConfig, policy: Any, saes: dict[str, SAELike]):
         self.cfg = cfg
         self.policy = policy
+        # the served SAEs run on the policy's device: one copy of each is made there now (devices.module_on), which
+        # the edits and the monitor then share; the SAEs passed in stay where they were
+        self.device = devices.policy_device(policy)
+        for sae in saes.values():
+            if isinstance(sae, torch.nn.Module):
+                devices.module_on(sae, self.device)
         self.layout = RunLayout(cfg.run)
         given = cfg.api_key.get_secret_value() if cfg.api_key is not None else None
         self.require_auth = bool(given)
@@ -307,6 +315,7 @@ class PolicyServer:
                                   "edit_blend_steps": self.cfg.edit_blend_steps})
         meta["monitor"] = None if self.monitor is None else {**self.monitor.describe(),
                                                              "action": self.cfg.monitor_action}
+        meta["device"] = str(self.device)
         return meta
 
     # -- connections --------------------------------------------------------------------------------
@@ -762,10 +771,8 @@ def _episode_end(body: dict) -> EpisodeEnd:
 
 async def start_server(cfg: ServeConfig, policy: Any = None, saes: dict[str, SAELike] | None = None) -> PolicyServer:
     """Check the bind address, load the policy (``cfg.policy``) and SAEs (``cfg.saes``) unless given, and listen."""
-    from eventsae.policies.resolve import open_policy
-
     check_bind(cfg.host, cfg.api_key.get_secret_value() if cfg.api_key is not None else None)
-    policy = open_policy(cfg.policy) if policy is None else policy
+    policy = devices.open_policy_on(cfg.policy, cfg.device) if policy is None else policy
     saes = load_saes(cfg.saes) if saes is None else saes
     server = PolicyServer(cfg, policy, saes)
     return await server.start()
