@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -231,6 +232,36 @@ def phase_caption(df: pd.DataFrame) -> str:
 def _experiment_site(sub: SubRun, name: str) -> str | None:
     plan = sub.plan(name)
     return (plan or {}).get("meta", {}).get("site")
+
+
+def plan_site(sub: SubRun, experiment: str) -> str:
+    """The site ``experiment``'s plan.json (its ``meta``) names in ``sub``; "" when it names none."""
+    return _experiment_site(sub, experiment) or ""
+
+
+def subrun_rows(run: RunData, experiment: str, table: str | None = None, *,
+                site_of: Callable[[SubRun, str], Any] | None = plan_site,
+                keys: Callable[[SubRun], dict[str, Any]] | None = None,
+                columns: Callable[[pd.DataFrame], list[str]] | None = None) -> tuple[pd.DataFrame | None, list[str]]:
+    """Every sub-run's ``table`` (default: named like ``experiment``) of ``experiment``, in sub-run order, as one
+    frame, and the labels of the sub-runs whose table is absent or empty (``missing``, in sub-run order).
+
+    Each sub-run's rows get key columns in front, in this order (a column of the table with a key's name is
+    replaced): ``policy``, the sub-run's label; ``site``, ``site_of(sub, experiment)`` (by default the site of
+    the experiment's plan.json, "" when none), left out when ``site_of`` is None; then ``keys(sub)``'s, in its
+    order. ``columns(df)``, when given, picks (and orders) the table's columns kept behind the keys. The frame is
+    None when no sub-run has rows."""
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table(experiment, table or experiment)
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        if columns is not None:
+            df = cast(pd.DataFrame, df[columns(df)])
+        site = {} if site_of is None else {"site": site_of(sub, experiment)}
+        frames.append(with_keys(df, policy=sub.label, **site, **(keys(sub) if keys is not None else {})))
+    return concat_frames(frames), missing
 
 
 # ---------------------------------------------------------------------------------------
@@ -491,14 +522,7 @@ def topk_table(run: RunData) -> ReportTable | None:
 
 
 def alpha_sweep_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("alpha_sweep", "alpha_sweep")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "alpha_sweep") or ""))
-    data = concat_frames(frames)
+    data, missing = subrun_rows(run, "alpha_sweep")
     if data is None:
         return None
     data = data.sort_values("alpha", kind="stable")
@@ -509,14 +533,7 @@ def alpha_sweep_table(run: RunData) -> ReportTable | None:
 
 
 def target_offtarget_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("target_offtarget", "target_offtarget")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "target_offtarget") or ""))
-    data = concat_frames(frames)
+    data, missing = subrun_rows(run, "target_offtarget")
     if data is None:
         return None
     data = known_phases(data)
@@ -527,21 +544,19 @@ def target_offtarget_table(run: RunData) -> ReportTable | None:
         + phase_caption(data)))
 
 
+def _steering_keys(sub: SubRun) -> dict[str, Any]:
+    """The steering plan's site (kept as the plan has it), steered feature (NaN: none) and α (NaN: none)."""
+    plan = sub.plan("steering") or {}
+    meta = plan.get("meta", {})
+    feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
+    return {"site": meta.get("site", ""), "feature": feat if feat is not None else np.nan, "alpha": meta.get("alpha", np.nan)}
+
+
 def steering_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
     keep = ["intervention", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "rho", "cos_before", "cos_after",
             "norm_x", "norm_x_after", "path_divergence", *PHASE_COLUMNS]
-    for sub in run.subruns:
-        df = sub.table("steering", "steering")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        plan = sub.plan("steering") or {}
-        meta = plan.get("meta", {})
-        feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
-        frames.append(with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label, site=meta.get("site", ""),
-                                 feature=feat if feat is not None else np.nan, alpha=meta.get("alpha", np.nan)))
-    data = concat_frames(frames)
+    data, missing = subrun_rows(run, "steering", site_of=None, keys=_steering_keys,
+                                columns=lambda df: [c for c in keep if c in df.columns])
     if data is None:
         return None
     data = known_phases(data)
@@ -611,14 +626,7 @@ def monitor_table(run: RunData) -> ReportTable | None:
 
 
 def hook_sites_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("hook_sites", "hook_sites")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label))
-    data = concat_frames(frames)
+    data, missing = subrun_rows(run, "hook_sites", site_of=None)  # the table holds its two sites itself
     if data is None:
         return None
     data = known_phases(data)
@@ -847,5 +855,5 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
+__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "subrun_rows", "plan_site", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
            "monitor_table", "MONITOR_PROBES"]

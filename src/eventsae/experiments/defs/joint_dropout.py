@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 import pandas as pd
@@ -172,17 +172,11 @@ def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> Experimen
 
 def joint_dropout_table(run: RunData) -> ReportTable | None:
     """The report's joint-dropout table: every sub-run's rows (the pooled dropout SR columns left out)."""
-    from eventsae.report.tables import ReportTable, concat_frames, known_phases, phase_caption, with_keys
+    from eventsae.report.tables import ReportTable, known_phases, phase_caption, subrun_rows
 
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("joint_dropout", "joint_dropout")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
-        frames.append(with_keys(cast(pd.DataFrame, df[cols]), policy=sub.label))
-    data = concat_frames(frames)
+    # the rows hold their own site; no site key
+    data, missing = subrun_rows(run, "joint_dropout", site_of=None,
+                                columns=lambda df: [c for c in df.columns if not c.startswith("dropout_sr_pooled")])
     if data is None:
         return None
     data = known_phases(data)

@@ -22,7 +22,7 @@ read when the chunk's forward runs (:class:`eventsae.interventions.GatedInterven
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -55,7 +55,7 @@ from eventsae.experiments.tables import (
 from eventsae.layout import RunLayout
 
 if TYPE_CHECKING:
-    from eventsae.report.collect import RunData
+    from eventsae.report.collect import RunData, SubRun
     from eventsae.report.tables import ReportTable
 
 ARMS = ("always", "gated")
@@ -194,19 +194,16 @@ def _plan(run: Path, cfg: PhaseGatedConfig, engine: EngineConfig) -> ExperimentP
     return plan_phase_gated(cfg, engine, read_phase_rankings(run, cfg.site))
 
 
+def _plan_meta_site(sub: SubRun, experiment: str) -> Any:
+    """The site in ``experiment``'s plan.json meta as written there (a null meta reads as none: "")."""
+    return ((sub.plan(experiment) or {}).get("meta") or {}).get("site", "")
+
+
 def phase_gated_table(run: RunData) -> ReportTable | None:
     """The report's phase-gated table: every sub-run's rows of ``phase_gated``."""
-    from eventsae.report.tables import ReportTable, concat_frames, known_phases, phase_caption, with_keys
+    from eventsae.report.tables import ReportTable, known_phases, phase_caption, subrun_rows
 
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("phase_gated", "phase_gated")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        site = ((sub.plan("phase_gated") or {}).get("meta") or {}).get("site", "")
-        frames.append(with_keys(cast(pd.DataFrame, df), policy=sub.label, site=site))
-    data = concat_frames(frames)
+    data, missing = subrun_rows(run, "phase_gated", site_of=_plan_meta_site)
     if data is None:
         return None
     data = known_phases(data)
