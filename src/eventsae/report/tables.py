@@ -229,6 +229,21 @@ def phase_caption(df: pd.DataFrame) -> str:
     return PHASE_CAPTION if any(c in df.columns for c in [*PHASE_COLUMNS, *ARM_PHASE_HEADERS]) else ""
 
 
+def phase_table(tid: str, title: str, data: pd.DataFrame | None, missing: list[str],
+                caption: str | Callable[[pd.DataFrame], str],
+                arrange: Callable[[pd.DataFrame], pd.DataFrame] | None = None) -> ReportTable | None:
+    """The report table ``tid`` of ``data`` without the phase columns that no row has (:func:`known_phases`), its
+    rows put in order by ``arrange`` when given, its caption followed by :func:`phase_caption`'s note when a phase
+    column is left; None when ``data`` is None. ``caption`` may be a function of the frame that is left."""
+    if data is None:
+        return None
+    data = known_phases(data)
+    if arrange is not None:
+        data = arrange(data)
+    text = caption(data) if callable(caption) else caption
+    return ReportTable(tid, title, data, missing=missing, caption=text + phase_caption(data))
+
+
 def _experiment_site(sub: SubRun, name: str) -> str | None:
     plan = sub.plan(name)
     return (plan or {}).get("meta", {}).get("site")
@@ -299,15 +314,12 @@ def fidelity_table(run: RunData) -> ReportTable | None:
             row["n_trials"] = int(c["n"]) if c is not None and "n" in c else np.nan
             row.update({k: float(c[k]) if c is not None and k in c else np.nan for k in FIDELITY_PHASE_COLUMNS})
             rows.append(row)
-    if not rows:
-        return None
-    data = known_phases(pd.DataFrame(rows))
-    return ReportTable("sae_fidelity", "SAE fidelity", data, missing=missing, caption=(
+    return phase_table("sae_fidelity", "SAE fidelity", pd.DataFrame(rows) if rows else None, missing, caption=(
         "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
         "row at the inference threshold; alive (batch top-k) = selected by batch top-k on batches of the training "
         "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
-        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + phase_caption(data)))
+        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
 
 
 def parity_table(run: RunData) -> ReportTable | None:
@@ -422,11 +434,8 @@ def zero_out_table(run: RunData) -> ReportTable | None:
             "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS,
             *[f"{ph}_rate_baseline" for ph in PHASES]]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
+    return phase_table("zero_out", "Zero-out per ranking", concat_frames(frames), missing,
+                       arrange=lambda data: _ordered_rankings(data, ["policy", "site"]), caption=(
         "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
         "paired 95% interval; p vs random (seeds): two-sided sign-flip test over seeds of the ranking's per-seed "
@@ -435,7 +444,7 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
         "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
         "action change against the paired baseline; p vs baseline: two-sided sign-flip test over seeds of the per-seed "
-        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + phase_caption(data)))
+        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"."))
 
 
 def attribution_screen_table(run: RunData) -> ReportTable | None:
@@ -511,37 +520,24 @@ def topk_table(run: RunData) -> ReportTable | None:
     keep = ["ranking", "rank", "feature", "attribution", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi",
             "path_divergence", *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = _ordered_rankings(known_phases(data), ["policy", "site"])
-    data = data.sort_values(["policy", "site"], kind="stable").reset_index(drop=True)
-    return ReportTable("topk", "Per-feature top-K zero-out", data, missing=missing, caption=(
-        "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."
-        + phase_caption(data)))
+    return phase_table("topk", "Per-feature top-K zero-out", concat_frames(frames), missing, arrange=lambda data: (
+        _ordered_rankings(data, ["policy", "site"]).sort_values(["policy", "site"], kind="stable").reset_index(drop=True)),
+        caption="Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline.")
 
 
 def alpha_sweep_table(run: RunData) -> ReportTable | None:
-    data, missing = subrun_rows(run, "alpha_sweep")
-    if data is None:
-        return None
-    data = data.sort_values("alpha", kind="stable")
-    data = _ordered_rankings(known_phases(data), ["policy", "site"])
-    return ReportTable("alpha_sweep", "Soft intervention: α sweep", data, missing=missing, caption=(
+    return phase_table("alpha_sweep", "Soft intervention: α sweep", *subrun_rows(run, "alpha_sweep"),
+                       arrange=lambda data: _ordered_rankings(data.sort_values("alpha", kind="stable"), ["policy", "site"]),
+                       caption=(
         "z'_i = α z_i on each top-K feature in turn; α = 0 is zero-out and α = 1 the identity. SR is the mean over the "
-        "K features; a row's phases pool its K features' trials." + phase_caption(data)))
+        "K features; a row's phases pool its K features' trials."))
 
 
 def target_offtarget_table(run: RunData) -> ReportTable | None:
-    data, missing = subrun_rows(run, "target_offtarget")
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("target_offtarget", "Target / off-target zero-out", data, missing=missing, caption=(
+    return phase_table("target_offtarget", "Target / off-target zero-out", *subrun_rows(run, "target_offtarget"), caption=(
         "For up to a few event clusters per task, the cluster's highest-scoring feature is zeroed on the task that "
         "selected it (target) and on one other task of the suite (off-target). A task-specific feature lowers target SR "
-        "more than off-target SR. The phases are shown for the target and the off-target trials apart."
-        + phase_caption(data)))
+        "more than off-target SR. The phases are shown for the target and the off-target trials apart."))
 
 
 def _steering_keys(sub: SubRun) -> dict[str, Any]:
@@ -557,13 +553,9 @@ def steering_table(run: RunData) -> ReportTable | None:
             "norm_x", "norm_x_after", "path_divergence", *PHASE_COLUMNS]
     data, missing = subrun_rows(run, "steering", site_of=None, keys=_steering_keys,
                                 columns=lambda df: [c for c in keep if c in df.columns])
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("steering", "Decoder-vector steering against a random control", data, missing=missing, caption=(
+    return phase_table("steering", "Decoder-vector steering against a random control", data, missing, caption=(
         "x' = x + α d_i for the top event-aligned feature, against a random unit vector with the same update norm. "
-        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."
-        + phase_caption(data)))
+        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."))
 
 
 def probes_table(run: RunData) -> ReportTable | None:
@@ -627,13 +619,9 @@ def monitor_table(run: RunData) -> ReportTable | None:
 
 def hook_sites_table(run: RunData) -> ReportTable | None:
     data, missing = subrun_rows(run, "hook_sites", site_of=None)  # the table holds its two sites itself
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("hook_sites", "Hook-site comparison", data, missing=missing, caption=(
+    return phase_table("hook_sites", "Hook-site comparison", data, missing, caption=(
         "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer. The phases are "
-        "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."
-        + phase_caption(data)))
+        "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."))
 
 
 def timings_table(run: RunData) -> ReportTable | None:
@@ -696,11 +684,8 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         pooled = pooled_contrast(pairs, rows, float(rows[0]["alpha"]))
         frames.append(pd.DataFrame([{"policy": f"pooled ({pooled.pop('replicates')} replicates)",
                                      "site": rows[0]["site"], **pooled}]))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("primary_contrast", "Primary contrast (pre-registered)", data, missing=missing, caption=(
+    return phase_table("primary_contrast", "Primary contrast (pre-registered)", concat_frames(frames), missing,
+                       caption=lambda data: (
         "The one test declared in the study's config before any trial ran: the top-K zero-out of one ranking against "
         "another's at the declared site, ΔSR = mean SR(ranking) − mean SR(against) over the shared seeds with a paired "
         "95% interval, a two-sided sign-flip test over seeds at the declared α, outside the Holm families. Verdict: "
@@ -712,7 +697,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
         "episode pair of every replicate in one sign-flip test, the replicate as a block."
         + (" The phases are shown for each arm (its K features' trials pooled); the pooled row has none."
-           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "") + phase_caption(data)))
+           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "")))
 
 
 CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "site_gate", "K", "n", "baseline_sr", "plant_feature", "plant_cos",
@@ -855,5 +840,5 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "subrun_rows", "plan_site", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
+__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "subrun_rows", "plan_site", "phase_table", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
            "monitor_table", "MONITOR_PROBES"]

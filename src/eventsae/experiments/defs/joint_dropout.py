@@ -172,21 +172,17 @@ def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> Experimen
 
 def joint_dropout_table(run: RunData) -> ReportTable | None:
     """The report's joint-dropout table: every sub-run's rows (the pooled dropout SR columns left out)."""
-    from eventsae.report.tables import ReportTable, known_phases, phase_caption, subrun_rows
+    from eventsae.report.tables import phase_table, subrun_rows
 
     # the rows hold their own site; no site key
     data, missing = subrun_rows(run, "joint_dropout", site_of=None,
                                 columns=lambda df: [c for c in df.columns if not c.startswith("dropout_sr_pooled")])
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
+    return phase_table("joint_dropout", "Joint dropout of random active features", data, missing, caption=(
         "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
         "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
         "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
         "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
-        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."
-        + phase_caption(data)))
+        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."))
 
 
 SPEC = register_experiment(ExperimentSpec(

@@ -201,13 +201,10 @@ def _plan_meta_site(sub: SubRun, experiment: str) -> Any:
 
 def phase_gated_table(run: RunData) -> ReportTable | None:
     """The report's phase-gated table: every sub-run's rows of ``phase_gated``."""
-    from eventsae.report.tables import ReportTable, known_phases, phase_caption, subrun_rows
+    from eventsae.report.tables import phase_table, subrun_rows
 
     data, missing = subrun_rows(run, "phase_gated", site_of=_plan_meta_site)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("phase_gated", "Phase-gated zero-out", data, missing=missing, caption=(
+    return phase_table("phase_gated", "Phase-gated zero-out", data, missing, caption=(
         "For each ranked phase (those with the most clusters), its phase-aware top-K features zeroed one at a time "
         "(α = 0) at every step (always) and only at the steps the online phase detector puts the row in that phase "
         "(gated; from the end effector, the object and the gripper command, causally; a chunked policy's gate is read "
@@ -215,7 +212,7 @@ def phase_gated_table(run: RunData) -> ReportTable | None:
         "interval; gated − always: the paired contrast of the two arms, p its two-sided sign-flip test over seeds. "
         "Edit steps: the mean steps per trial at which the edit acted (edit share: of the trial's steps). Each arm's "
         "phase columns beside the baseline's show the off-target effects: the phases outside the gated one that an "
-        "arm changes." + phase_caption(data)))
+        "arm changes."))
 
 
 SPEC = register_experiment(ExperimentSpec(
