@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -228,9 +229,54 @@ def phase_caption(df: pd.DataFrame) -> str:
     return PHASE_CAPTION if any(c in df.columns for c in [*PHASE_COLUMNS, *ARM_PHASE_HEADERS]) else ""
 
 
+def phase_table(tid: str, title: str, data: pd.DataFrame | None, missing: list[str],
+                caption: str | Callable[[pd.DataFrame], str],
+                arrange: Callable[[pd.DataFrame], pd.DataFrame] | None = None) -> ReportTable | None:
+    """The report table ``tid`` of ``data`` without the phase columns that no row has (:func:`known_phases`), its
+    rows put in order by ``arrange`` when given, its caption followed by :func:`phase_caption`'s note when a phase
+    column is left; None when ``data`` is None. ``caption`` may be a function of the frame that is left."""
+    if data is None:
+        return None
+    data = known_phases(data)
+    if arrange is not None:
+        data = arrange(data)
+    text = caption(data) if callable(caption) else caption
+    return ReportTable(tid, title, data, missing=missing, caption=text + phase_caption(data))
+
+
 def _experiment_site(sub: SubRun, name: str) -> str | None:
     plan = sub.plan(name)
     return (plan or {}).get("meta", {}).get("site")
+
+
+def plan_site(sub: SubRun, experiment: str) -> str:
+    """The site ``experiment``'s plan.json (its ``meta``) names in ``sub``; "" when it names none."""
+    return _experiment_site(sub, experiment) or ""
+
+
+def subrun_rows(run: RunData, experiment: str, table: str | None = None, *,
+                site_of: Callable[[SubRun, str], Any] | None = plan_site,
+                keys: Callable[[SubRun], dict[str, Any]] | None = None,
+                columns: Callable[[pd.DataFrame], list[str]] | None = None) -> tuple[pd.DataFrame | None, list[str]]:
+    """Every sub-run's ``table`` (default: named like ``experiment``) of ``experiment``, in sub-run order, as one
+    frame, and the labels of the sub-runs whose table is absent or empty (``missing``, in sub-run order).
+
+    Each sub-run's rows get key columns in front, in this order (a column of the table with a key's name is
+    replaced): ``policy``, the sub-run's label; ``site``, ``site_of(sub, experiment)`` (by default the site of
+    the experiment's plan.json, "" when none), left out when ``site_of`` is None; then ``keys(sub)``'s, in its
+    order. ``columns(df)``, when given, picks (and orders) the table's columns kept behind the keys. The frame is
+    None when no sub-run has rows."""
+    frames, missing = [], []
+    for sub in run.subruns:
+        df = sub.table(experiment, table or experiment)
+        if df is None or not len(df):
+            missing.append(sub.label)
+            continue
+        if columns is not None:
+            df = cast(pd.DataFrame, df[columns(df)])
+        site = {} if site_of is None else {"site": site_of(sub, experiment)}
+        frames.append(with_keys(df, policy=sub.label, **site, **(keys(sub) if keys is not None else {})))
+    return concat_frames(frames), missing
 
 
 # ---------------------------------------------------------------------------------------
@@ -268,15 +314,12 @@ def fidelity_table(run: RunData) -> ReportTable | None:
             row["n_trials"] = int(c["n"]) if c is not None and "n" in c else np.nan
             row.update({k: float(c[k]) if c is not None and k in c else np.nan for k in FIDELITY_PHASE_COLUMNS})
             rows.append(row)
-    if not rows:
-        return None
-    data = known_phases(pd.DataFrame(rows))
-    return ReportTable("sae_fidelity", "SAE fidelity", data, missing=missing, caption=(
+    return phase_table("sae_fidelity", "SAE fidelity", pd.DataFrame(rows) if rows else None, missing, caption=(
         "Offline diagnostics of each BatchTopK SAE (FVE on held-out episodes, alive = fires on at least one recorded "
         "row at the inference threshold; alive (batch top-k) = selected by batch top-k on batches of the training "
         "batch size, the features training uses, which one global threshold can cut; average L0 at the inference threshold) and closed-loop fidelity: raw SR is the policy without hooks, "
         "hooked SR replaces the hidden state at the site by its SAE reconstruction, on the same episode seeds. "
-        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)." + phase_caption(data)))
+        "Intervals: 95% Wilson (SR), paired 95% (ΔSR)."))
 
 
 def parity_table(run: RunData) -> ReportTable | None:
@@ -391,11 +434,8 @@ def zero_out_table(run: RunData) -> ReportTable | None:
             "path_divergence", "steps_to_success", *PHASE_COLUMNS, *REACH_COLUMNS,
             *[f"{ph}_rate_baseline" for ph in PHASES]]
     frames, missing = _zero_out_frames(run, "zero_out_summary", keep)
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("zero_out", "Zero-out per ranking", _ordered_rankings(data, ["policy", "site"]), missing=missing, caption=(
+    return phase_table("zero_out", "Zero-out per ranking", concat_frames(frames), missing,
+                       arrange=lambda data: _ordered_rankings(data, ["policy", "site"]), caption=(
         "Single-feature zero-out (α = 0, residual-preserving latent edit) of each ranking's top-K features, one at a "
         "time. SR is the mean over the K features (Wilson interval at the shared seeds); ΔSR = SR − baseline with a "
         "paired 95% interval; p vs random (seeds): two-sided sign-flip test over seeds of the ranking's per-seed "
@@ -404,7 +444,7 @@ def zero_out_table(run: RunData) -> ReportTable | None:
         "from the paired baseline rollout. Edit reach: the fraction of intervened forward passes (and of edited token "
         "rows) in which an edited feature was active; ‖Δx‖/‖x‖ the edit's mean relative size; ‖Δa‖ the mean per-step "
         "action change against the paired baseline; p vs baseline: two-sided sign-flip test over seeds of the per-seed "
-        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"." + phase_caption(data)))
+        "K-mean (exact McNemar for one feature). A ranking whose features never fire shows \"no reach\"."))
 
 
 def attribution_screen_table(run: RunData) -> ReportTable | None:
@@ -480,75 +520,42 @@ def topk_table(run: RunData) -> ReportTable | None:
     keep = ["ranking", "rank", "feature", "attribution", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi",
             "path_divergence", *PHASE_COLUMNS, *REACH_COLUMNS]
     frames, missing = _zero_out_frames(run, "zero_out_per_feature", keep)
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = _ordered_rankings(known_phases(data), ["policy", "site"])
-    data = data.sort_values(["policy", "site"], kind="stable").reset_index(drop=True)
-    return ReportTable("topk", "Per-feature top-K zero-out", data, missing=missing, caption=(
-        "Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline."
-        + phase_caption(data)))
+    return phase_table("topk", "Per-feature top-K zero-out", concat_frames(frames), missing, arrange=lambda data: (
+        _ordered_rankings(data, ["policy", "site"]).sort_values(["policy", "site"], kind="stable").reset_index(drop=True)),
+        caption="Zero-out of each top-K feature alone: SR with its Wilson interval and ΔSR against the paired baseline.")
 
 
 def alpha_sweep_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("alpha_sweep", "alpha_sweep")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "alpha_sweep") or ""))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = data.sort_values("alpha", kind="stable")
-    data = _ordered_rankings(known_phases(data), ["policy", "site"])
-    return ReportTable("alpha_sweep", "Soft intervention: α sweep", data, missing=missing, caption=(
+    return phase_table("alpha_sweep", "Soft intervention: α sweep", *subrun_rows(run, "alpha_sweep"),
+                       arrange=lambda data: _ordered_rankings(data.sort_values("alpha", kind="stable"), ["policy", "site"]),
+                       caption=(
         "z'_i = α z_i on each top-K feature in turn; α = 0 is zero-out and α = 1 the identity. SR is the mean over the "
-        "K features; a row's phases pool its K features' trials." + phase_caption(data)))
+        "K features; a row's phases pool its K features' trials."))
 
 
 def target_offtarget_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("target_offtarget", "target_offtarget")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label, site=_experiment_site(sub, "target_offtarget") or ""))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("target_offtarget", "Target / off-target zero-out", data, missing=missing, caption=(
+    return phase_table("target_offtarget", "Target / off-target zero-out", *subrun_rows(run, "target_offtarget"), caption=(
         "For up to a few event clusters per task, the cluster's highest-scoring feature is zeroed on the task that "
         "selected it (target) and on one other task of the suite (off-target). A task-specific feature lowers target SR "
-        "more than off-target SR. The phases are shown for the target and the off-target trials apart."
-        + phase_caption(data)))
+        "more than off-target SR. The phases are shown for the target and the off-target trials apart."))
+
+
+def _steering_keys(sub: SubRun) -> dict[str, Any]:
+    """The steering plan's site (kept as the plan has it), steered feature (NaN: none) and α (NaN: none)."""
+    plan = sub.plan("steering") or {}
+    meta = plan.get("meta", {})
+    feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
+    return {"site": meta.get("site", ""), "feature": feat if feat is not None else np.nan, "alpha": meta.get("alpha", np.nan)}
 
 
 def steering_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
     keep = ["intervention", "sr", "sr_lo", "sr_hi", "delta_sr", "delta_sr_lo", "delta_sr_hi", "rho", "cos_before", "cos_after",
             "norm_x", "norm_x_after", "path_divergence", *PHASE_COLUMNS]
-    for sub in run.subruns:
-        df = sub.table("steering", "steering")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        plan = sub.plan("steering") or {}
-        meta = plan.get("meta", {})
-        feat = next((it.get("feature") for it in plan.get("layout", []) if "feature" in it), None)
-        frames.append(with_keys(cast(pd.DataFrame, df[[c for c in keep if c in df.columns]]), policy=sub.label, site=meta.get("site", ""),
-                                 feature=feat if feat is not None else np.nan, alpha=meta.get("alpha", np.nan)))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("steering", "Decoder-vector steering against a random control", data, missing=missing, caption=(
+    data, missing = subrun_rows(run, "steering", site_of=None, keys=_steering_keys,
+                                columns=lambda df: [c for c in keep if c in df.columns])
+    return phase_table("steering", "Decoder-vector steering against a random control", data, missing, caption=(
         "x' = x + α d_i for the top event-aligned feature, against a random unit vector with the same update norm. "
-        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."
-        + phase_caption(data)))
+        "ρ = ‖α d‖ / ‖x‖; c = cos(x, v) before and cos(x', v) after the edit (v the injected direction)."))
 
 
 def probes_table(run: RunData) -> ReportTable | None:
@@ -611,21 +618,10 @@ def monitor_table(run: RunData) -> ReportTable | None:
 
 
 def hook_sites_table(run: RunData) -> ReportTable | None:
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("hook_sites", "hook_sites")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        frames.append(with_keys(df, policy=sub.label))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("hook_sites", "Hook-site comparison", data, missing=missing, caption=(
+    data, missing = subrun_rows(run, "hook_sites", site_of=None)  # the table holds its two sites itself
+    return phase_table("hook_sites", "Hook-site comparison", data, missing, caption=(
         "Reconstruction fidelity and top-K event-aligned zero-out at two hook sites of the same layer. The phases are "
-        "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."
-        + phase_caption(data)))
+        "shown for the baseline, the reconstruction hook (hooked) and the top-K zero-outs (their trials pooled)."))
 
 
 def timings_table(run: RunData) -> ReportTable | None:
@@ -688,11 +684,8 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         pooled = pooled_contrast(pairs, rows, float(rows[0]["alpha"]))
         frames.append(pd.DataFrame([{"policy": f"pooled ({pooled.pop('replicates')} replicates)",
                                      "site": rows[0]["site"], **pooled}]))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("primary_contrast", "Primary contrast (pre-registered)", data, missing=missing, caption=(
+    return phase_table("primary_contrast", "Primary contrast (pre-registered)", concat_frames(frames), missing,
+                       caption=lambda data: (
         "The one test declared in the study's config before any trial ran: the top-K zero-out of one ranking against "
         "another's at the declared site, ΔSR = mean SR(ranking) − mean SR(against) over the shared seeds with a paired "
         "95% interval, a two-sided sign-flip test over seeds at the declared α, outside the Holm families. Verdict: "
@@ -704,7 +697,7 @@ def primary_contrast_table(run: RunData) -> ReportTable | None:
         "replicates: the same contrast on other training seeds), the pooled row is the pre-registered test: every "
         "episode pair of every replicate in one sign-flip test, the replicate as a block."
         + (" The phases are shown for each arm (its K features' trials pooled); the pooled row has none."
-           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "") + phase_caption(data)))
+           if any(c in data.columns for c in ARM_PHASE_HEADERS) else "")))
 
 
 CALIBRATION_COLUMNS = ["policy", "policy_spec", "site", "site_gate", "K", "n", "baseline_sr", "plant_feature", "plant_cos",
@@ -847,5 +840,5 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o))
 
 
-__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
+__all__ = ["ReportTable", "site_choice_notes", "with_keys", "concat_frames", "subrun_rows", "plan_site", "phase_table", "known_phases", "phase_caption", "display_frame", "markdown", "headline", "holm_adjust", "RANKING_TITLES",
            "monitor_table", "MONITOR_PROBES"]

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 import pandas as pd
@@ -172,27 +172,17 @@ def _plan(run: Path, cfg: JointDropoutConfig, engine: EngineConfig) -> Experimen
 
 def joint_dropout_table(run: RunData) -> ReportTable | None:
     """The report's joint-dropout table: every sub-run's rows (the pooled dropout SR columns left out)."""
-    from eventsae.report.tables import ReportTable, concat_frames, known_phases, phase_caption, with_keys
+    from eventsae.report.tables import phase_table, subrun_rows
 
-    frames, missing = [], []
-    for sub in run.subruns:
-        df = sub.table("joint_dropout", "joint_dropout")
-        if df is None or not len(df):
-            missing.append(sub.label)
-            continue
-        cols = [c for c in df.columns if not c.startswith("dropout_sr_pooled")]
-        frames.append(with_keys(cast(pd.DataFrame, df[cols]), policy=sub.label))
-    data = concat_frames(frames)
-    if data is None:
-        return None
-    data = known_phases(data)
-    return ReportTable("joint_dropout", "Joint dropout of random active features", data, missing=missing, caption=(
+    # the rows hold their own site; no site key
+    data, missing = subrun_rows(run, "joint_dropout", site_of=None,
+                                columns=lambda df: [c for c in df.columns if not c.startswith("dropout_sr_pooled")])
+    return phase_table("joint_dropout", "Joint dropout of random active features", data, missing, caption=(
         "All of N randomly drawn active features zeroed at once, for several draws (seeds); the paper's probe is N = 16 "
         "at every site, and rows with a larger N at the intervention site are a dose response. Dropout SR is the mean "
         "over draws with its SD; ΔSR carries a paired interval over the shared episode seeds. A dose row's control "
         "(intervention random_direction) moves every token the dose edits by as much (the same ‖Δx‖/‖x‖) in a random "
-        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."
-        + phase_caption(data)))
+        "direction; p vs random direction is the seed-level two-sided sign-flip test of the dose against it."))
 
 
 SPEC = register_experiment(ExperimentSpec(
