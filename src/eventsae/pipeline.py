@@ -297,6 +297,11 @@ class RankStageConfig(BaseModel):
     device: str | None = Field(default=None, description="where the SAE encodes the codes (not part of their config)")
     policy: str = Field(default="", description="the policy's spec (the action-space attribution re-runs it)")
     attribution_rows: int = Field(default=0, ge=0, description="rows of the action-space attribution (0: none)")
+    attribution_sites: Literal["all", "first"] = Field(default="all", description="the sites it scores: all or the first")
+
+    def attributed(self, site: str) -> bool:
+        """Whether the rank stage scores the action-space attribution of ``site``."""
+        return self.attribution_rows > 0 and (self.attribution_sites == "all" or site == self.sites[0])
 
 
 def site_aggregation(layout: RunLayout, site: str, aggregation: dict[str, str], token_kind: str | None):
@@ -324,7 +329,7 @@ def _rank_configure(study: StudyConfig, plan: PolicyPlan) -> RankStageConfig:
     return RankStageConfig(sites=list(plan.sites), k=plan.k, w=r.w, edge=r.edge, seed=r.seed,
                            heatmap_features=r.heatmap_features, aggregation=dict(plan.aggregation),
                            token_kind=plan.token_kind, device=study.device, policy=plan.policy,
-                           attribution_rows=r.attribution_rows)
+                           attribution_rows=r.attribution_rows, attribution_sites=r.attribution_sites)
 
 
 def site_attribution(layout: RunLayout, site: str, codes, *, policy: str, rows: int, token_kind: str | None, seed: int,
@@ -361,7 +366,7 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
         agg = site_aggregation(layout, site, cfg.aggregation, cfg.token_kind)
         codes = ensure_codes(layout.root, site, agg, device=cfg.device)
         attr = site_attribution(layout, site, codes, policy=cfg.policy, rows=cfg.attribution_rows, token_kind=cfg.token_kind,
-                                seed=cfg.seed, policy_box=policy_box, device=cfg.device) if cfg.attribution_rows > 0 else ""
+                                seed=cfg.seed, policy_box=policy_box, device=cfg.device) if cfg.attributed(site) else ""
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:
@@ -380,7 +385,7 @@ def _rank_done(layout: RunLayout, cfg: RankStageConfig) -> bool:
         out = layout.rankings(site)
         if not rundir.is_complete(out) or missing_outputs(out):
             return False
-        if cfg.attribution_rows == 0:
+        if not cfg.attributed(site):
             return True
         return attribution_ready(layout.root, site) and stale_without_attribution(
             out, read_attribution(layout, site)) is None

@@ -103,7 +103,9 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
             # SAE sizes and batch from eventsae.sae.config's rules for a small store; 40 epochs instead of 10 (on the
             # demo's token VLA blocks.3 store, 15.7k rows: dead 0.76 at 20 epochs, 0.10 at 40; see docs/sae.md)
             sae={"max_eval_rows": 50_000, "norm_sample_rows": 16_384, "epochs": 40},
-            rank=RankSettings(heatmap_features=20),
+            # the action-space attribution at each policy's first site only: at the flow VLA's backbone.blocks.1 (1,005
+            # alive features, 256 rows) it took 241 s of a 28-minute run (2026-12-25), 4 minutes of the 20
+            rank=RankSettings(heatmap_features=20, attribution_sites="first"),
             # within 20 minutes: the α sweep on event-aligned alone (random-alive's α = 0 point is its zero-out), the
             # joint dropout at the intervention site only (the standard profile has both sites and both curves), no
             # phase-gated zero-out (2 phases x 2 features x 2 arms x 30 episodes would add up to 240 trials a policy)

@@ -28,20 +28,20 @@ UNREAD = [2 * 4] + [2 * k for k in range(5, 9)] + [2 * k + 1 for k in range(5, 9
 NEVER = [2 * k + s for k in range(9, TOY_D) for s in (0, 1)]  # dims 9..15 are empty at block 0
 
 
-def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8) -> None:
-    """Toy rollouts of both tasks -> <run>/rollouts (episode tables, frames, states) and the activations at TOY_SITE,
+def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8, sites: tuple[str, ...] = (TOY_SITE,)) -> None:
+    """Toy rollouts of both tasks -> <run>/rollouts (episode tables, frames, states) and the activations at ``sites``,
     as `record` writes them."""
     lay = RunLayout(run)
     rundir.prepare_stage(lay.rollouts, {"policy": "toy", "suite": "toy", "tasks": list(TASKS)})
     writer = RolloutWriter(lay.rollouts, frame_shape=(8, 8, 3), state_dim=6)
-    acts = ActivationWriter(site_dir(run, TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32")
+    acts = {s: ActivationWriter(site_dir(run, s), site=s, dim=TOY_D, dtype="float32") for s in sites}
     ep = 0
     for task in TASKS:
         env, pol = ToyEnv(task, n_eps, max_steps=max_steps), ToyPolicy()
         obs = env.reset([0] * n_eps, list(range(n_eps)))
         pol.reset(n_eps)
-        hist, hidden = [], []
-        with capture(pol, [TOY_SITE], lambda site, h, info, _buf=hidden: _buf.append(h.numpy().copy())):
+        hist, hidden = [], {s: [] for s in sites}
+        with capture(pol, list(sites), lambda site, h, info: hidden[site].append(h.numpy().copy())):
             for _ in range(max_steps):
                 a = pol.act(obs)
                 hist.append((obs, a, env.get_states()))
@@ -49,10 +49,11 @@ def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8) -> None:
                 hist[-1] += (obs.success.copy(),)
         for i in range(n_eps):
             st = np.repeat(np.arange(max_steps), 3)
-            acts.write_episode(ep, np.concatenate([h[i] for h in hidden]), {
-                "step": st, "call": np.zeros_like(st), "denoise_step": np.full_like(st, -1),
-                "token_pos": np.tile(np.arange(3), max_steps), "token_kind": np.tile(["state", "text", "action"], max_steps),
-                "action_offset": np.full_like(st, -1), "aligned_step": st})
+            for s in sites:
+                acts[s].write_episode(ep, np.concatenate([h[i] for h in hidden[s]]), {
+                    "step": st, "call": np.zeros_like(st), "denoise_step": np.full_like(st, -1),
+                    "token_pos": np.tile(np.arange(3), max_steps), "token_kind": np.tile(["state", "text", "action"], max_steps),
+                    "action_offset": np.full_like(st, -1), "aligned_step": st})
             T = max_steps
             o = [h[0] for h in hist]
             steps = {"episode": np.full(T, ep, np.int32), "task": [task] * T, "instruction": [o[0].instruction[i]] * T,
@@ -290,6 +291,37 @@ def test_the_study_rank_stage_opens_the_attribution_policy_on_its_device(tmp_pat
     out = _rank_run(RunLayout(tmp_path), cfg, None)
     assert coded == ["cuda"] and opened == [("toy", "cuda")]
     assert "attribution action_l2 over 10 rows" in str(out)
+
+
+def test_the_study_rank_stage_attributes_the_first_site_only_when_asked(tmp_path, monkeypatch):
+    """attribution_sites='first' (the quick profile) scores the attribution at a policy's first listed site only: the
+    second site's rankings are made without it and count as done without it; 'all' scores both."""
+    import eventsae.experiments.context as context
+    import eventsae.policies.resolve as resolve
+    from eventsae.pipeline import RankStageConfig, _rank_done, _rank_run
+    from eventsae.ranking.attribution import attribution_ready
+
+    second = "backbone.blocks.1.hook_resid_post"
+    record_toy_rollouts(tmp_path, sites=(TOY_SITE, second))
+    _toy_clusters(tmp_path)
+    monkeypatch.setattr(resolve, "open_policy", lambda spec: ToyPolicy())
+    monkeypatch.setattr(context, "load_site_sae", lambda run_dir, site: toy_sae(site))
+    monkeypatch.setattr(context, "ensure_codes", _toy_codes)
+    base = dict(sites=[TOY_SITE, second], k=2, w=2, edge="truncate", seed=0, heatmap_features=0,
+                aggregation={TOY_SITE: "mean", second: "mean"}, token_kind="action", policy="toy", attribution_rows=10)
+    first = RankStageConfig(**base, attribution_sites="first")
+    assert (first.attributed(TOY_SITE), first.attributed(second)) == (True, False)
+    out = _rank_run(RunLayout(tmp_path), first, None)
+    assert "attribution action_l2 over 10 rows" in str(out)
+    assert attribution_ready(tmp_path, TOY_SITE) and not attribution_ready(tmp_path, second)
+    ranks = {s: rundir.read_json(RunLayout(tmp_path).rankings(s) / "rankings.json") for s in (TOY_SITE, second)}
+    assert "attribution" in ranks[TOY_SITE] and "attribution" not in ranks[second]
+    assert _rank_done(RunLayout(tmp_path), first)
+    every = RankStageConfig(**base, attribution_sites="all")
+    assert not _rank_done(RunLayout(tmp_path), every)  # the second site's attribution is missing
+    _rank_run(RunLayout(tmp_path), every, None)
+    assert attribution_ready(tmp_path, second) and _rank_done(RunLayout(tmp_path), every)
+    assert "attribution" in rundir.read_json(RunLayout(tmp_path).rankings(second) / "rankings.json")
 
 
 def _toy_clusters(run) -> None:

@@ -207,6 +207,10 @@ class RankOptions(BaseModel):
     attribution_rows: int = Field(default=256, ge=0, description=(
         "recorded steps on which the rank stage of a study re-runs the policy to score every alive feature's "
         "action-space attribution (the attribution ranking; eventsae.ranking.attribution); 0: no attribution"))
+    attribution_sites: Literal["all", "first"] = Field(default="all", description=(
+        "the sites of a policy the attribution scores: all of them, or the first listed only (the paper's analogue, "
+        "the site the Hooked SR gate tries first); a site without it has no attribution ranking, and experiments "
+        "there leave that arm out"))
 
 
 __all__ = ["DEFAULT_K", "RANKINGS", "RANKING_TITLES", "RANKING_COLORS", "INFORMED_RANKINGS", "MATCHED_CONTROLS",
