@@ -85,6 +85,33 @@ def test_typer_lives_in_the_cli_package():
     assert hits == [], "library modules import typer (raise the project's own errors instead):\n" + "\n".join(hits)
 
 
+# what runs a policy, an env or a trial: the report package reads a run's outputs and opens none of these
+RUNNERS = ("eventsae.experiments.engine", "eventsae.rollout_loop", "eventsae.policies", "eventsae.envs.metaworld",
+           "eventsae.envs.libero", "eventsae.envs.worlds")
+
+
+def runner_imports(files) -> list[str]:
+    hits = []
+    for p in files:
+        for node in ast.walk(_tree(p)):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            hits += [f"{p.name}:{node.lineno}: {n}" for n in names if any(n == r or n.startswith(r + ".") for r in RUNNERS)]
+    return hits
+
+
+def test_the_report_runs_no_policy_env_or_trial():
+    """Rollouts (the gallery's replays too) belong to experiments; the report only reads what they wrote."""
+    report = [p for p in FILES if p.relative_to(SRC).parts[0] == "report"]
+    assert report and runner_imports(report) == []
+
+
+def test_runner_import_check_catches_one(tmp_path):
+    bad = tmp_path / "gallery.py"
+    bad.write_text("def f():\n    from eventsae.experiments.engine.worker import TrialWorker\n")
+    assert runner_imports([bad]) == ["gallery.py:2: eventsae.experiments.engine.worker"]
+
+
 def long_functions(path: Path, root: Path = SRC) -> list[str]:
     lines = path.read_text().splitlines()
     out = []

@@ -141,7 +141,7 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     from eventsae.ranking.attribution import AttributionConfig, run_attribution
     from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
-    from eventsae.report.gallery import GalleryConfig, build_gallery
+    from eventsae.experiments.defs.gallery import GalleryConfig, build_gallery
     from eventsae.rollouts import Rollouts
     from eventsae.store import ActivationStore, site_dir
 

@@ -261,7 +261,7 @@ class SubRun:
                 "folder": config.get("monitor")}
 
     def gallery(self) -> list[dict]:
-        """Paired baseline / intervention rollouts saved by :mod:`eventsae.report.gallery`."""
+        """Paired baseline / intervention rollouts saved by the gallery experiment (:mod:`eventsae.experiments.defs.gallery`)."""
         root = self.experiment_dir("gallery")
         index = _read_json(root / "gallery.json")
         if not index:
