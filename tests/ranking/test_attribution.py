@@ -41,7 +41,7 @@ def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8, sites: tuple[st
         obs = env.reset([0] * n_eps, list(range(n_eps)))
         pol.reset(n_eps)
         hist, hidden = [], {s: [] for s in sites}
-        with capture(pol, list(sites), lambda site, h, info: hidden[site].append(h.numpy().copy())):
+        with capture(pol, list(sites), lambda site, h, info, _buf=hidden: _buf[site].append(h.numpy().copy())):
             for _ in range(max_steps):
                 a = pol.act(obs)
                 hist.append((obs, a, env.get_states()))

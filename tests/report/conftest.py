@@ -138,10 +138,10 @@ def write_sae_diagnostics(sub: Path, alive: np.ndarray) -> None:
 
 def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     from eventsae.events.keyframes import KeyframesConfig, run_keyframes
+    from eventsae.experiments.defs.gallery import GalleryConfig, build_gallery
     from eventsae.ranking.attribution import AttributionConfig, run_attribution
     from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
     from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
-    from eventsae.experiments.defs.gallery import GalleryConfig, build_gallery
     from eventsae.rollouts import Rollouts
     from eventsae.store import ActivationStore, site_dir
 

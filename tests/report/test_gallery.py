@@ -1,5 +1,5 @@
-from eventsae.experiments.toy import make_toy_env, make_toy_policy
 from eventsae.experiments.defs import gallery
+from eventsae.experiments.toy import make_toy_env, make_toy_policy
 
 
 def test_a_gallery_rollout_stops_at_the_envs_horizon_under_a_larger_cap():
