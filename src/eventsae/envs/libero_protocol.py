@@ -27,15 +27,28 @@ is what the env executed. :func:`check_protocol` refuses a combination upstream 
 The image steps follow ``openvla/openvla``'s ``experiments/robot/libero/libero_utils.py`` (``get_libero_image``,
 ``resize_image``: 256 px render, flip, JPEG encode/decode, lanczos3 resize to 224) and
 ``experiments/robot/openvla_utils.py`` (``crop_and_resize``: a centre crop of 0.9 of the area, bilinear back to 224,
-as TensorFlow's ``crop_and_resize`` samples). Upstream runs these in TensorFlow; here JPEG and the lanczos resize are
-PIL's (the same codec family and filter, not bit-identical to TensorFlow's), and the crop is TensorFlow's sampling
-formula written out in numpy.
+as TensorFlow's ``crop_and_resize`` samples). Upstream runs these in TensorFlow; here each is TensorFlow's
+arithmetic without TensorFlow:
+
+* the JPEG round trip (``jpeg_decode="fast"``) encodes with PIL (libjpeg-turbo at ``quality``, 4:2:0, as
+  ``tf.image.encode_jpeg``'s defaults) and decodes with libjpeg-turbo's integer-fast IDCT and fancy upsampling
+  (simplejpeg), as ``tf.io.decode_image`` does; PIL's decoder (``"accurate"``: the slow integer IDCT) cannot select
+  that IDCT;
+* the resize (``resize_filter="lanczos3"``) is ``tf.image.resize(method="lanczos3", antialias=True)``'s separable
+  resampling (TensorFlow's ``scale_and_translate`` kernel weights in float32, rows then columns) then round, clip,
+  uint8, written out in numpy;
+* the crop is TensorFlow's ``crop_and_resize`` sampling formula written out in numpy.
+
+On rendered frames (``scripts/tf_image_parity.py``, docs/real_vlas.md) the JPEG round trip equals TensorFlow's
+exactly and the resize and the whole chain are within one uint8 level of it; PIL's lanczos and PIL's decode (kept as
+``"lanczos"`` / ``"accurate"`` for other uses) are up to 29 and 18 levels away.
 """
 
 from __future__ import annotations
 
 import io
 import math
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -43,7 +56,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 LIBERO_STATE_DIM = 8
 StateLayout = Literal["none", "proprio", "libero_eef_axisangle_gripper"]
-ResizeFilter = Literal["lanczos", "bicubic", "bilinear", "nearest"]
+ResizeFilter = Literal["lanczos3", "lanczos", "bicubic", "bilinear", "nearest"]
+"""``lanczos3``: TensorFlow's antialiased lanczos3 (:func:`tf_lanczos3_resize`); the others PIL's filters."""
+JpegDecode = Literal["accurate", "fast"]
+"""``accurate``: PIL's decoder (libjpeg's slow integer IDCT); ``fast``: libjpeg's integer-fast IDCT with fancy
+upsampling, as TensorFlow's ``decode_image`` decodes by default."""
 
 
 class ProtocolError(ValueError):
@@ -73,8 +90,11 @@ class ImagePipeline(BaseModel):
     flip_180: bool = Field(default=True, description=(
         "rotate robosuite's frame by 180 degrees (LIBERO's policies see it so)"))
     jpeg_quality: int | None = Field(default=None, ge=1, le=100, description="JPEG encode + decode at this quality")
+    jpeg_decode: JpegDecode = Field(default="accurate", description=(
+        "accurate: PIL's decoder; fast: libjpeg's integer-fast IDCT with fancy upsampling (TensorFlow's decode_image)"))
     resize: int | None = Field(default=None, gt=0, description="resize to resize x resize with resize_filter")
-    resize_filter: ResizeFilter = "lanczos"
+    resize_filter: ResizeFilter = Field(default="lanczos", description=(
+        "lanczos3: TensorFlow's antialiased lanczos3 (numpy); lanczos, bicubic, bilinear, nearest: PIL's"))
     center_crop_area: float | None = Field(default=None, gt=0, le=1, description=(
         "centre crop of this fraction of the area (side sqrt(area)), resized back bilinearly"))
 
@@ -83,9 +103,13 @@ class ImagePipeline(BaseModel):
         if self.flip_180:
             steps.append("180-degree flip")
         if self.jpeg_quality is not None:
-            steps.append(f"JPEG round trip (quality {self.jpeg_quality})")
+            decoder = ("libjpeg's fast integer IDCT decode, as TensorFlow's" if self.jpeg_decode == "fast"
+                       else "PIL's decode")
+            steps.append(f"JPEG round trip (quality {self.jpeg_quality}, {decoder})")
         if self.resize is not None:
-            steps.append(f"{self.resize_filter} resize to {self.resize}")
+            how = ("TensorFlow's antialiased lanczos3" if self.resize_filter == "lanczos3"
+                   else f"PIL {self.resize_filter}")
+            steps.append(f"{how} resize to {self.resize}")
         steps.append(f"centre crop {self.center_crop_area:g} of the area" if self.center_crop_area else "no centre crop")
         return ", ".join(steps)
 
@@ -249,25 +273,101 @@ def pil_filter(name: str):
     return getattr(Image.Resampling, _PIL_FILTERS[name])
 
 
-def jpeg_round_trip(image: np.ndarray, quality: int = 95) -> np.ndarray:
-    """uint8 [H, W, 3] -> the same image JPEG-encoded at ``quality`` and decoded (uint8 [H, W, 3])."""
+def jpeg_round_trip(image: np.ndarray, quality: int = 95, decode: JpegDecode = "accurate") -> np.ndarray:
+    """uint8 [H, W, 3] -> the same image JPEG-encoded at ``quality`` and decoded (uint8 [H, W, 3]).
+
+    Encoded by PIL (libjpeg-turbo, 4:2:0 chroma, as ``tf.image.encode_jpeg``'s defaults).
+    ``decode="accurate"``: PIL's decoder (slow integer IDCT, fancy upsampling); ``"fast"``: libjpeg-turbo's
+    integer-fast IDCT with fancy upsampling (simplejpeg), as ``tf.io.decode_image`` decodes, which equals
+    TensorFlow's round trip exactly on rendered frames (``scripts/tf_image_parity.py``).
+    """
     from PIL import Image
 
+    if decode not in ("accurate", "fast"):
+        raise ValueError(f"JPEG decode {decode!r}; valid: accurate, fast")
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(image)).save(buf, format="JPEG", quality=int(quality))
+    if decode == "fast":
+        import simplejpeg
+
+        return np.asarray(simplejpeg.decode_jpeg(buf.getvalue(), colorspace="RGB", fastdct=True, fastupsample=False))
     buf.seek(0)
     with Image.open(buf) as im:
         return np.asarray(im.convert("RGB")).copy()
 
 
+_PI32 = np.float32(3.14159265359)  # TensorFlow's kernel's pi (sampling_kernels.h), in float32
+_LANCZOS_RADIUS = 3
+
+
+@lru_cache(maxsize=32)
+def lanczos3_weights(n_in: int, n_out: int) -> np.ndarray:
+    """float32 [n_out, n_in]: TensorFlow's antialiased lanczos3 weights resampling ``n_in`` samples to ``n_out``
+    (``scale_and_translate``'s ``ComputeSpansCore`` with ``LanczosKernelFunc(3)``), read-only and cached.
+
+    Output ``x`` samples ``s = (x + 0.5) / scale`` (``scale = n_out / n_in``) with the kernel widened by
+    ``ks = max(1 / scale, 1)`` (antialiasing when shrinking) over inputs ``ceil(s - 3 ks - 0.5)`` to
+    ``floor(s + 3 ks - 0.5)`` clamped to the image; input ``j`` weighs ``lanczos3(|j + 0.5 - s| / ks)``
+    (``0`` beyond 3, ``1`` at ``<= 1e-3``, else ``3 sin(pi t) sin(pi t / 3) / (pi^2 t^2)``), the weights of a row
+    summed in order and multiplied by the sum's inverse; all in float32, as TensorFlow computes them.
+    """
+    f32 = np.float32
+    radius = f32(_LANCZOS_RADIUS)
+    scale = f32(n_out) / f32(n_in)
+    inv = f32(1.0) / scale
+    ks = max(inv, f32(1.0))
+    inv_ks = f32(1.0) / ks
+    s = (np.arange(n_out, dtype=np.float32) + f32(0.5)) * inv
+    lo = np.clip(np.ceil(s - radius * ks - f32(0.5)).astype(np.int64), 0, n_in - 1)
+    hi = np.clip(np.floor(s + radius * ks - f32(0.5)).astype(np.int64), 0, n_in - 1) + 1
+    width = int((hi - lo).max())
+    src = lo[:, None] + np.arange(width)[None, :]  # [n_out, width]: the span, padded past hi
+    inside = src < hi[:, None]
+    t = np.abs((src.astype(np.float32) + f32(0.5) - s[:, None]) * inv_ks).astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lz = (radius * np.sin(_PI32 * t) * np.sin(_PI32 * t / radius) / (_PI32 * _PI32 * t * t)).astype(np.float32)
+    w = np.where(t > radius, f32(0.0), np.where(t <= f32(1e-3), f32(1.0), lz)).astype(np.float32)
+    w = np.where(inside, w, f32(0.0))
+    total = np.zeros(n_out, np.float32)
+    for k in range(width):  # summed in span order, as TensorFlow's loop sums
+        total = (total + w[:, k]).astype(np.float32)
+    scale_w = np.where(np.abs(total) > 0, f32(1.0) / np.where(total == 0, f32(1.0), total), f32(0.0)).astype(np.float32)
+    w = (w * scale_w[:, None]).astype(np.float32)
+    out = np.zeros((n_out, n_in), np.float32)
+    rows = np.broadcast_to(np.arange(n_out)[:, None], src.shape)
+    out[rows[inside], src[inside]] = w[inside]
+    out.setflags(write=False)
+    return out
+
+
+def tf_lanczos3_resize(image: np.ndarray, height: int, width: int) -> np.ndarray:
+    """uint8 [H, W, C] -> uint8 [height, width, C] as upstream's ``tf.image.resize(img, (height, width),
+    method="lanczos3", antialias=True)`` then ``tf.cast(tf.clip_by_value(tf.round(x), 0, 255), tf.uint8)``:
+    :func:`lanczos3_weights` applied in float32 to the rows, then the columns (two float32 matrix products: the sums'
+    order is BLAS's, not TensorFlow's), rounded half to even as ``tf.round``. On 40 rendered 256 px frames resized
+    to 224: 0.0009% of the values one level off TensorFlow 2.22's, none more (``scripts/tf_image_parity.py``)."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    H, W, C = img.shape
+    h, w = int(height), int(width)
+    rows = lanczos3_weights(H, h) @ img.astype(np.float32).reshape(H, W * C)  # [h, W * C]
+    out = np.matmul(lanczos3_weights(W, w), rows.reshape(h, W, C))  # [h, w, C]
+    out = np.clip(np.round(out), 0, 255).astype(np.uint8)
+    return out[..., 0] if np.asarray(image).ndim == 2 else out
+
+
 def resize_uint8(image: np.ndarray, size: int, filter_name: str = "lanczos") -> np.ndarray:
-    """uint8 [H, W, 3] -> uint8 [size, size, 3], resized by PIL with the named filter (a copy when already that size)."""
+    """uint8 [H, W, 3] -> uint8 [size, size, 3], resized with the named filter (a copy when already that size):
+    ``lanczos3`` TensorFlow's antialiased lanczos3 (:func:`tf_lanczos3_resize`), the others by PIL."""
     from PIL import Image
 
-    im = Image.fromarray(np.ascontiguousarray(image))
-    if im.size == (size, size):
-        return np.asarray(im).copy()
-    return np.asarray(im.resize((size, size), pil_filter(filter_name))).copy()
+    img = np.ascontiguousarray(image)
+    if img.shape[:2] == (size, size):
+        return img.copy()
+    if filter_name == "lanczos3":
+        return tf_lanczos3_resize(img, size, size)
+    return np.asarray(Image.fromarray(img).resize((size, size), pil_filter(filter_name))).copy()
 
 
 def center_crop_resize(image: np.ndarray, area: float) -> np.ndarray:
@@ -302,7 +402,7 @@ def policy_view(render: np.ndarray, pipeline: ImagePipeline) -> np.ndarray:
     processor gets: JPEG round trip, resize, centre crop, as ``pipeline`` says (uint8 [S, S, 3])."""
     img = np.ascontiguousarray(render)
     if pipeline.jpeg_quality is not None:
-        img = jpeg_round_trip(img, pipeline.jpeg_quality)
+        img = jpeg_round_trip(img, pipeline.jpeg_quality, pipeline.jpeg_decode)
     if pipeline.resize is not None:
         img = resize_uint8(img, pipeline.resize, pipeline.resize_filter)
     if pipeline.center_crop_area is not None:
@@ -340,6 +440,7 @@ def check_protocol(protocol: EvalProtocol, *, world: str, env_action_dim: int | 
     return list(protocol.warnings)
 
 
-__all__ = ["EvalProtocol", "GripperConvention", "ImagePipeline", "LIBERO_STATE_DIM", "ProtocolError", "StateLayout",
-           "center_crop_resize", "check_protocol", "env_actions", "episode_steps", "jpeg_round_trip", "libero_state", "pil_filter",
-           "policy_view", "quat_to_axis_angle", "resize_uint8", "resolve_unnorm_key", "view_size"]
+__all__ = ["EvalProtocol", "GripperConvention", "ImagePipeline", "JpegDecode", "LIBERO_STATE_DIM", "ProtocolError",
+           "ResizeFilter", "StateLayout", "center_crop_resize", "check_protocol", "env_actions", "episode_steps",
+           "jpeg_round_trip", "lanczos3_weights", "libero_state", "pil_filter", "policy_view", "quat_to_axis_angle",
+           "resize_uint8", "resolve_unnorm_key", "tf_lanczos3_resize", "view_size"]
