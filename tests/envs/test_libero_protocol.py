@@ -1,10 +1,13 @@
 """Evaluation protocols (``eventsae.envs.libero_protocol``, ``eventsae.policies.openvla.protocol``), each step against
-values computed the way upstream computes them: PIL for JPEG and resizing, TensorFlow's ``crop_and_resize`` sampling
-points (as published) for the centre crop, the gripper and state formulas of OpenVLA's ``robot_utils.py`` and
-LeRobot's ``LiberoProcessorStep``. No simulator needed."""
+values computed the way upstream computes them: TensorFlow's own outputs for the JPEG round trip, the lanczos3
+resize and the whole image chain (a fixture written with TensorFlow 2.22 by ``scripts/tf_image_parity.py fixture``,
+``tests/data/tf_image_reference.npz``), TensorFlow's ``crop_and_resize`` sampling points (as published) for the
+centre crop, PIL for PIL's filters, the gripper and state formulas of OpenVLA's ``robot_utils.py`` and LeRobot's
+``LiberoProcessorStep``. No simulator and no TensorFlow needed."""
 
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +21,11 @@ from eventsae.envs.libero_protocol import (
     center_crop_resize,
     check_protocol,
     env_actions,
+    jpeg_round_trip,
+    lanczos3_weights,
     libero_state,
     policy_view,
+    resize_uint8,
     resolve_unnorm_key,
 )
 from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
@@ -34,6 +40,21 @@ def _scene(size: int = 256, seed: int = 0) -> np.ndarray:
     img += 60 * ((np.floor(x * 8) + np.floor(y * 8)) % 2)[..., None]
     img += rng.normal(0, 6, img.shape)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+TF_REFERENCE = Path(__file__).resolve().parents[1] / "data" / "tf_image_reference.npz"
+TF_SETS = ("small", "frame")  # 4 images 64 px -> 56 (3 frames block-averaged, 1 of sharp edges); 1 frame 128 -> 112
+
+
+def _tf_reference() -> dict[str, np.ndarray]:
+    with np.load(TF_REFERENCE) as d:
+        return {k: d[k] for k in d.files}
+
+
+def _within_one(pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[int, float]:
+    """(largest absolute difference, share of values within one uint8 level) over all the (ours, TensorFlow's)."""
+    d = np.concatenate([np.abs(a.astype(int) - b.astype(int)).ravel() for a, b in pairs])
+    return int(d.max()), float((d <= 1).mean())
 
 
 def _pil_jpeg_lanczos(img: np.ndarray, size: int) -> np.ndarray:
@@ -59,15 +80,45 @@ def _tf_crop_reference(img: np.ndarray, area: float) -> np.ndarray:
     return np.trunc(np.clip(np.clip(out, 0, 1) * 255.5, 0, 255)).astype(np.uint8)
 
 
-def test_jpeg_round_trip_and_lanczos_resize_are_pils():
-    img = _scene(256)
-    pipe = ImagePipeline(render_size=256, jpeg_quality=95, resize=224, resize_filter="lanczos")
-    got = policy_view(img, pipe)
-    assert got.shape == (224, 224, 3) and got.dtype == np.uint8
-    np.testing.assert_array_equal(got, _pil_jpeg_lanczos(img, 224))
-    # the JPEG round trip is there: without it the image differs
-    no_jpeg = np.asarray(Image.fromarray(img).resize((224, 224), Image.Resampling.LANCZOS))
-    assert np.abs(got.astype(int) - no_jpeg).mean() > 0.5
+def test_fast_jpeg_round_trip_is_tensorflows_and_pils_decode_is_not():
+    """``tf.io.decode_image(tf.image.encode_jpeg(x, quality=95))`` is PIL's encode decoded with libjpeg's integer-fast
+    IDCT and fancy upsampling: equal on every value of the fixture. PIL's decoder (the slow integer IDCT) is up to 14
+    levels away on about 68% of the values (measured)."""
+    ref = _tf_reference()
+    for name in TF_SETS:
+        for img, want in zip(ref[f"{name}_input"], ref[f"{name}_jpeg"]):
+            np.testing.assert_array_equal(jpeg_round_trip(img, 95, "fast"), want)
+    pil = [(jpeg_round_trip(img, 95, "accurate"), want) for name in TF_SETS
+           for img, want in zip(ref[f"{name}_input"], ref[f"{name}_jpeg"])]
+    worst, share = _within_one(pil)
+    assert worst > 5 and share < 0.999  # the accurate decode fails the bound the fast one passes exactly
+    with pytest.raises(ValueError, match="JPEG decode 'slow'"):
+        jpeg_round_trip(ref["small_input"][0], 95, "slow")  # type: ignore[arg-type]
+
+
+def test_lanczos3_is_tensorflows_and_pils_lanczos_is_not():
+    """``tf.image.resize(method="lanczos3", antialias=True)``, rounded and clipped, against ``resize_filter="lanczos3"``
+    on the fixture (64 -> 56 and 128 -> 112): measured 2 of 75,264 values one level off (0.003%), none more, so
+    >= 99.9% within one level holds with room. PIL's LANCZOS on the same inputs: up to 23 levels, 98.7% within one."""
+    ref = _tf_reference()
+    ours, pil = [], []
+    for name in TF_SETS:
+        size = int(ref[f"{name}_size"])
+        for img, want in zip(ref[f"{name}_input"], ref[f"{name}_lanczos3"]):
+            got = resize_uint8(img, size, "lanczos3")
+            assert got.shape == want.shape and got.dtype == np.uint8
+            ours.append((got, want))
+            pil.append((resize_uint8(img, size, "lanczos"), want))
+    worst, share = _within_one(ours)
+    assert worst <= 1 and share >= 0.999
+    worst, share = _within_one(pil)
+    assert worst > 5 and share < 0.999
+    # the weights: each output's sum to 1 (float32), cached and read-only; an upscale widens nothing
+    w = lanczos3_weights(256, 224)
+    assert w.dtype == np.float32 and w.shape == (224, 256) and not w.flags.writeable
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-5)
+    assert lanczos3_weights(256, 224) is w
+    assert (lanczos3_weights(56, 64) != 0).sum(axis=1).max() <= 6 < (w != 0).sum(axis=1).max()
 
 
 def test_center_crop_samples_where_tensorflow_does():
@@ -90,16 +141,51 @@ def test_center_crop_samples_where_tensorflow_does():
     assert np.abs(center_crop_resize(smooth, 0.9).astype(int) - pil).mean() < 2.0
 
 
-def test_openvla_libero_view_is_upstreams_and_a_missing_crop_fails():
-    img = _scene(256, seed=2)
-    want = _tf_crop_reference(_pil_jpeg_lanczos(img, 224), 0.9)
-    got = policy_view(img, LIBERO_IMAGES)
-    assert np.abs(got.astype(int) - want).max() <= 1
-    no_crop = policy_view(img, LIBERO_IMAGES.model_copy(update={"center_crop_area": None}))
-    assert np.abs(no_crop.astype(int) - want).mean() > 5  # the crop changes the image: its absence is caught
+def test_openvla_libero_view_is_tensorflows_and_a_missing_crop_fails():
+    """OpenVLA's LIBERO pipeline (``LIBERO_IMAGES``: fast decode, lanczos3, 0.9 crop), at the fixture's sizes, against
+    TensorFlow's whole chain (``resize_image`` then ``crop_and_resize``): measured 7 of 75,264 values one level off
+    (0.009%, the crop's truncation), none more. PIL's decode and lanczos in its place: 65% within one level."""
     proto = openvla_protocol("libero", model_action_dim=7)
+    assert proto.images == LIBERO_IMAGES
+    assert LIBERO_IMAGES.jpeg_quality == 95 and LIBERO_IMAGES.jpeg_decode == "fast"
+    assert LIBERO_IMAGES.resize == 224 and LIBERO_IMAGES.resize_filter == "lanczos3"
     assert proto.images.center_crop_area == 0.9 and proto.images.flip_180 and proto.images.render_size == 256
     assert proto.cameras == {"image": "agentview"}
+    ref = _tf_reference()
+    ours, pil, no_crop = [], [], []
+    for name in TF_SETS:
+        pipe = LIBERO_IMAGES.model_copy(update={"resize": int(ref[f"{name}_size"])})
+        for img, want in zip(ref[f"{name}_input"], ref[f"{name}_chain"]):
+            ours.append((policy_view(img, pipe), want))
+            pil.append((policy_view(img, pipe.model_copy(update={"jpeg_decode": "accurate", "resize_filter": "lanczos"})),
+                        want))
+            no_crop.append((policy_view(img, pipe.model_copy(update={"center_crop_area": None})), want))
+    worst, share = _within_one(ours)
+    assert worst <= 1 and share >= 0.999
+    assert _within_one(pil)[1] < 0.999
+    # the crop changes the image: its absence is caught
+    assert np.mean([np.abs(a.astype(int) - b).mean() for a, b in no_crop]) > 5
+    # a 256 px render comes out at 224, as upstream's does
+    img = _scene(256, seed=2)
+    got = policy_view(img, LIBERO_IMAGES)
+    assert got.shape == (224, 224, 3) and got.dtype == np.uint8
+    want = center_crop_resize(resize_uint8(jpeg_round_trip(img, 95, "fast"), 224, "lanczos3"), 0.9)
+    np.testing.assert_array_equal(got, want)
+    assert "libjpeg's fast integer IDCT" in proto.describe() and "TensorFlow's antialiased lanczos3 resize to 224" in (
+        proto.describe())
+
+
+def test_pils_steps_stay_available():
+    """``jpeg_decode="accurate"`` and ``resize_filter="lanczos"`` (the defaults) are PIL's decode and LANCZOS."""
+    img = _scene(256)
+    pipe = ImagePipeline(render_size=256, jpeg_quality=95, resize=224)
+    assert pipe.jpeg_decode == "accurate" and pipe.resize_filter == "lanczos"
+    got = policy_view(img, pipe)
+    np.testing.assert_array_equal(got, _pil_jpeg_lanczos(img, 224))
+    # the JPEG round trip is there: without it the image differs
+    no_jpeg = np.asarray(Image.fromarray(img).resize((224, 224), Image.Resampling.LANCZOS))
+    assert np.abs(got.astype(int) - no_jpeg).mean() > 0.5
+    assert "PIL's decode" in pipe.describe() and "PIL lanczos resize to 224" in pipe.describe()
 
 
 def test_openvla_gripper_is_mapped_binarised_and_inverted():

@@ -20,8 +20,9 @@ token kinds are the same for all rows: ``text`` (BOS), ``image`` (patches), ``te
 Evaluation protocols (:mod:`eventsae.policies.openvla.protocol`): :meth:`OpenVLAPolicy.eval_protocol` gives the
 protocol of a world; the policy acts by the protocol of the world its observation's task belongs to. On LIBERO
 (upstream's ``run_libero_eval.py``) the env renders the agent view as upstream prepares it (256 px, flipped, JPEG,
-lanczos 224, centre crop) into ``obs.views``, and the env gets all 7 dimensions with the gripper mapped from [0, 1]
-to [-1, +1], binarised and inverted; the un-normalisation key is the task's suite, else ``<suite>_no_noops``.
+lanczos3 224, centre crop, each as TensorFlow computes it) into ``obs.views``, and the env gets all 7 dimensions with
+the gripper mapped from [0, 1] to [-1, +1], binarised and inverted; the un-normalisation key is the task's suite,
+else ``<suite>_no_noops``.
 On Meta-World (no upstream evaluation) the env gets ``action[action_map]`` clipped to [-1, 1], default map the
 identity except a 7-d model on the 4-d action: ``[0, 1, 2, 6]``. ``eventsae_adapter.json`` in the checkpoint folder
 may set ``action_map``, ``unnorm_key`` and ``center_crop`` (default true). ``dataset_statistics.json`` in the folder,

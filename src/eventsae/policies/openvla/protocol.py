@@ -6,9 +6,10 @@ LIBERO follows ``openvla/openvla``'s ``experiments/robot/libero/run_libero_eval.
 * 7-d actions, all sent to the env; the gripper (last dimension, [0, 1] with 1 = open after the RLDS loader's flip)
   mapped to [-1, +1], binarised and inverted (``normalize_gripper_action(binarize=True)``,
   ``invert_gripper_action``);
-* the agent view rendered at 256 px, flipped by 180 degrees, JPEG-encoded and decoded, lanczos-resized to 224, then
+* the agent view rendered at 256 px, flipped by 180 degrees, JPEG-encoded and decoded, lanczos3-resized to 224, then
   (``center_crop=True``, upstream's default and required for the ``image_aug`` fine-tunes) a centre crop of 0.9 of
-  the area resized back to 224; the processor then resizes (bicubic, PIL) and normalises per tower;
+  the area resized back to 224, each step as TensorFlow computes it (the decode with libjpeg's fast integer IDCT,
+  TensorFlow's antialiased lanczos3 weights); the processor then resizes (bicubic, PIL) and normalises per tower;
 * no proprioceptive state; one action per inference; 10 no-op steps after the initial state;
 * un-normalisation with the suite's ``norm_stats`` key, else ``<suite>_no_noops``; ``dataset_statistics.json`` in the
   checkpoint folder replaces ``config.json``'s ``norm_stats`` when present (``get_vla``).
@@ -34,9 +35,11 @@ LIBERO_ACTION_DIM = 7
 CENTER_CROP_AREA = 0.9
 METAWORLD_FROM_7D = (0, 1, 2, 6)  # Δx, Δy, Δz, gripper of a (Δxyz, Δrpy, gripper) action
 
-LIBERO_IMAGES = ImagePipeline(render_size=256, flip_180=True, jpeg_quality=95, resize=224, resize_filter="lanczos",
-                              center_crop_area=CENTER_CROP_AREA)
-"""Upstream's LIBERO image steps before the processor (``tf.image.encode_jpeg``'s default quality is 95)."""
+LIBERO_IMAGES = ImagePipeline(render_size=256, flip_180=True, jpeg_quality=95, jpeg_decode="fast", resize=224,
+                              resize_filter="lanczos3", center_crop_area=CENTER_CROP_AREA)
+"""Upstream's LIBERO image steps before the processor, as TensorFlow computes them (``tf.image.encode_jpeg``'s
+default quality is 95; ``tf.io.decode_image`` decodes with libjpeg's fast integer IDCT; ``tf.image.resize``'s
+antialiased lanczos3)."""
 
 OPENVLA_LIBERO_GRIPPER = GripperConvention(unit_to_signed=True, binarize=True, invert=True)
 
