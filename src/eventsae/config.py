@@ -31,7 +31,8 @@ from eventsae.refs import LiveNames, resolve_ref
 
 # Running order in the study; ``eventsae evaluate`` lists them in this order too (with hyphens: zero-out).
 BUILTIN_EXPERIMENTS = ("fidelity", "zero_out", "primary_contrast", "calibration", "zero_out_streams", "alpha_sweep",
-                       "target_offtarget", "phase_gated", "joint_dropout", "steering", "hook_sites", "probes", "gallery")
+                       "target_offtarget", "phase_gated", "inject", "joint_dropout", "steering", "hook_sites", "probes",
+                       "gallery")
 _ADDED_EXPERIMENTS: list[str] = []  # experiments registered from outside the package, in registration order
 # the settings model of each experiment's section of the study config, by name (ExperimentSpec.settings)
 _SECTION_MODELS: dict[str, type[BaseModel]] = {}

@@ -27,6 +27,10 @@ for :func:`eventsae.sites.patch`, acting on all tokens or on one token kind
   env slots (grouped trials of several conditions share one policy forward).
 * :class:`GatedIntervention`: an intervention switched on per env slot, step by step (the trial engine's phase
   gate: on only in the steps a row is in one phase); rows gated off pass through untouched.
+* :class:`InjectEdit`: cross-task activation injection. Each row's edited tokens are replaced by another task's
+  recorded mean hidden state at the row's matching phase (an :class:`InjectionSource`: one vector per phase bin
+  and token position of the token set), or, given features S, only S's SAE codes are swapped for the codes of that
+  vector, x' = x + (Enc(v_A)_S - Enc(x)_S) W_dec[S] (the latent edit's residual-preserving form, error term kept).
 
 :class:`InterventionSpec` names one edit (mode, site, features, alpha, token kind, seed) and
 :func:`build_intervention` turns it into its hook: the trial engine's conditions
@@ -48,10 +52,14 @@ call on a device it moves its own tensors there and uses one copy of the SAE on 
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import io
 import logging
 import math
 from collections import defaultdict
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Iterable, Literal, Sequence, cast
 
 import numpy as np
@@ -123,7 +131,7 @@ def check_token_kind(kind: str | None) -> str | None:
     return kind
 
 
-EditMode = Literal["latent", "steer", "steer_random", "redirect", "reconstruction"]
+EditMode = Literal["latent", "steer", "steer_random", "redirect", "reconstruction", "inject"]
 SEEDED_MODES = ("steer_random", "redirect")
 
 
@@ -134,8 +142,11 @@ class InterventionSpec(BaseModel):
                 ``steer``: x + alpha d_i, one feature (:class:`DecoderSteering`); ``steer_random``: its
                 norm-matched random direction drawn with ``seed``; ``redirect``: the latent edit's displacement
                 turned to a random direction drawn with ``seed`` (:class:`RedirectedEdit`);
-                ``reconstruction``: Dec(Enc(x)), no features (:class:`Reconstruction`).
+                ``reconstruction``: Dec(Enc(x)), no features (:class:`Reconstruction`); ``inject``: another task's
+                recorded activations from ``source`` at the row's phase, every edited token's hidden state (no
+                features) or the codes of ``features`` only (:class:`InjectEdit`).
     token_kind  edit only tokens of this kind (None: all tokens).
+    source      an ``inject`` edit's source file (:func:`write_injection_source`); no other mode takes one.
 
     Types are strict (features ints, alpha a finite number); an invalid spec raises a
     ``pydantic.ValidationError`` naming the field.
@@ -149,6 +160,7 @@ class InterventionSpec(BaseModel):
     alpha: float = 0.0
     token_kind: str | None = None
     seed: int | None = None
+    source: str | None = None
 
     @field_validator("token_kind")
     @classmethod
@@ -170,6 +182,8 @@ class InterventionSpec(BaseModel):
             raise ValueError(f"seed: a {self.mode} edit draws its direction with a seed; none given")
         if self.mode not in SEEDED_MODES and self.seed is not None:
             raise ValueError(f"seed: only {' and '.join(SEEDED_MODES)} edits take a seed, not {self.mode}")
+        if (self.mode == "inject") != (self.source is not None):
+            raise ValueError(f"source: an inject edit needs its source file and no other mode takes one ({self.mode})")
         return self
 
 
@@ -503,6 +517,130 @@ class GatedIntervention:
         return out
 
 
+INJECT_ALIGNS = ("phase", "progress")
+
+
+@dataclass(frozen=True)
+class InjectionSource:
+    """Another task's recorded activations at one site, per phase bin: what an :class:`InjectEdit` writes in.
+
+    ``vectors`` float32 [n_bins + 1, n_tok, d]: the mean hidden state of the source task's recorded rows of the token
+    set in each bin, per position within the token set (row ``n_bins``: over every bin, for a row whose bin is not
+    known); ``counts`` [n_bins + 1] the recorded rows (steps) behind each. ``align``: ``phase`` (bin = the online
+    phase detector's phase index, :data:`eventsae.events.vlm.PHASES`; the trial worker sets each row's phase) or
+    ``progress`` (bin b of ``n_bins`` equal parts of the time-normalised step: a source step t of an episode of T
+    steps is at t / T, a target row at env step t at t / ``horizon``, the target task's median recorded length, past
+    1 in the last bin). ``task``: the source task; ``target``: the task it is written into.
+    """
+
+    vectors: np.ndarray
+    counts: np.ndarray
+    align: str
+    horizon: int
+    task: str
+    target: str
+    site: str
+    token_kind: str | None
+
+    @property
+    def n_bins(self) -> int:
+        return int(self.vectors.shape[0]) - 1
+
+    def bins(self, steps: np.ndarray | None = None, phases: np.ndarray | None = None) -> np.ndarray:
+        """int64 [B]: each row's bin from its env step (``progress``) or its phase index (``phase``; -1: unknown,
+        the all-bins row)."""
+        if self.align == "progress":
+            u = np.asarray(steps, np.float64) / max(int(self.horizon), 1)
+            return np.minimum((u * self.n_bins).astype(np.int64), self.n_bins - 1)
+        ph = np.asarray(phases if phases is not None else np.full(np.shape(steps), -1), np.int64)
+        return np.where((ph >= 0) & (ph < self.n_bins), ph, self.n_bins)
+
+
+def write_injection_source(folder: Path, source: InjectionSource) -> Path:
+    """Write ``source`` as ``<folder>/<task>__<target>__<hash>.npz`` (the hash of its content, so a source recorded
+    again differently is a new condition) and return the path."""
+    buf = io.BytesIO()
+    np.savez(buf, vectors=source.vectors.astype(np.float32), counts=source.counts.astype(np.int64),
+             align=np.array(source.align), horizon=np.array(int(source.horizon)), task=np.array(source.task),
+             target=np.array(source.target), site=np.array(source.site), token_kind=np.array(source.token_kind or ""))
+    data = buf.getvalue()
+    digest = hashlib.sha1(data).hexdigest()[:10]
+    path = Path(folder) / f"{source.task}__{source.target}__{digest}.npz"
+    if not path.exists():
+        from eventsae.io import atomic_write_bytes
+
+        atomic_write_bytes(path, data)
+    return path
+
+
+@functools.lru_cache(maxsize=64)
+def load_injection_source(path: str) -> InjectionSource:
+    """The :class:`InjectionSource` in ``path`` (cached per path: the stem's hash names its content)."""
+    if not Path(path).exists():
+        raise InterventionError(f"injection source {path} is missing: plan the inject experiment again")
+    with np.load(path) as f:
+        return InjectionSource(vectors=f["vectors"].astype(np.float32), counts=f["counts"], align=str(f["align"]),
+                               horizon=int(f["horizon"]), task=str(f["task"]), target=str(f["target"]),
+                               site=str(f["site"]), token_kind=str(f["token_kind"]) or None)
+
+
+class InjectEdit(_Base):
+    """Cross-task activation injection from an :class:`InjectionSource` (see the module docstring).
+
+    ``features`` empty ("all" mode): each edited token's hidden state becomes the source's vector of the row's bin
+    (per token position of the set; a token set of another length than the source's gets the mean over the
+    source's positions). ``features`` S ("features" mode): x' = x + (Enc(v)_S - Enc(x)_S) W_dec[S], v the source's
+    vector: the codes of S are those of the source task's state, everything else (the other codes, the SAE error
+    term) the row's own. A row's bin: from its env step (``progress``) or from the phase its caller last set for its
+    slot (:meth:`set_phases`; ``phase``; a slot never set: the all-bins vector).
+    """
+
+    _tensors = ("_vec", "_idx", "_W")
+
+    def __init__(self, sae, source: InjectionSource, features: Sequence[int] = (), token_kind: str | None = None):
+        super().__init__(token_kind)
+        self.source = source
+        self.sae = self.sae_here = sae
+        self._vec = torch.as_tensor(source.vectors, dtype=torch.float32)  # [n_bins + 1, n_tok, d]
+        if sae is not None and int(sae.d_in) != int(self._vec.shape[-1]):
+            raise InterventionError(f"injection source has width {self._vec.shape[-1]}, the SAE d_in={sae.d_in}")
+        if features and sae is None:
+            raise InterventionError("a features-mode injection needs the site's SAE")
+        self.features = check_features(sae, features) if features else []
+        self._idx = torch.tensor(self.features, dtype=torch.long)
+        self._W = sae.W_dec.detach()[self._idx].float() if self.features else None  # [|S|, d]
+        self.phases = np.full(0, -1, np.int64)  # [slots] phase index last set per slot (-1 unknown)
+        self._rows: np.ndarray = np.zeros(0, np.int64)
+
+    def set_phases(self, slots: np.ndarray, phases: np.ndarray) -> None:
+        """Slots ``slots`` [n] (of its own batch) are in phases ``phases`` [n] (indices into the labeller's PHASES)."""
+        slots = np.asarray(slots, np.int64)
+        need = int(slots.max()) + 1 if slots.size else 0
+        if need > self.phases.size:
+            self.phases = np.concatenate([self.phases, np.full(need - self.phases.size, -1, np.int64)])
+        self.phases[slots] = np.asarray(phases, np.int64)
+
+    def __call__(self, hidden: torch.Tensor, info: ForwardInfo) -> torch.Tensor:
+        slots = np.asarray(info.batch_slots) if info.batch_slots is not None else np.arange(hidden.shape[0])
+        steps = np.array([info.step_of_row(i) for i in range(hidden.shape[0])], np.int64)
+        ph = np.full(slots.shape, -1, np.int64)
+        inside = slots < self.phases.size
+        ph[inside] = self.phases[slots[inside]]
+        self._rows = self.source.bins(steps, ph)
+        return super().__call__(hidden, info)
+
+    def _edit(self, x: torch.Tensor) -> torch.Tensor:  # x [B, S', d]
+        src = self._vec[devices.to_device(torch.from_numpy(self._rows), self._vec.device)]  # [B, n_tok, d]
+        if src.shape[1] != x.shape[1]:
+            src = src.mean(dim=1, keepdim=True)
+        src = src.expand(x.shape[0], x.shape[1], x.shape[2])
+        if not self.features:
+            return src.clone()
+        enc = self.sae_here.encode
+        dz = enc(src)[..., self._idx].float() - enc(x)[..., self._idx].float()  # [B, S', |S|]
+        return x + dz @ cast(torch.Tensor, self._W)
+
+
 def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
     """The hook of ``spec`` on ``sae`` (checked against ``policy``'s site when given); InterventionError for a
     feature out of range, a duplicate feature or an SAE that does not fit the site."""
@@ -518,10 +656,16 @@ def build_intervention(spec: InterventionSpec, sae, policy=None) -> _Base:
         return DecoderSteering.random_control(sae, spec.features[0], spec.alpha, cast(int, spec.seed), spec.token_kind)
     if spec.mode == "redirect":
         return RedirectedEdit(sae, spec.features, spec.alpha, cast(int, spec.seed), spec.token_kind)
+    if spec.mode == "inject":
+        src = load_injection_source(str(spec.source))
+        if src.site != spec.site:
+            raise InterventionError(f"injection source {spec.source} was recorded at {src.site!r}, not {spec.site!r}")
+        return InjectEdit(sae, src, spec.features, spec.token_kind)
     raise InterventionError(f"unknown edit mode {spec.mode!r}")
 
 
-__all__ = ["InterventionSpec", "EditMode", "SEEDED_MODES", "build_intervention",
+__all__ = ["InterventionSpec", "EditMode", "SEEDED_MODES", "build_intervention", "InjectEdit", "InjectionSource",
+           "INJECT_ALIGNS", "write_injection_source", "load_injection_source",
            "SlotRouter", "GatedIntervention", "InterventionError", "Diagnostics", "Reconstruction", "IdentityEdit", "LatentEdit", "RedirectedEdit", "DecoderSteering",
            "joint_dropout", "random_unit", "sample_active_features", "validate_for_policy", "check_features", "check_alpha",
            "check_token_kind"]

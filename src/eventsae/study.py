@@ -167,8 +167,10 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
                       PolicyPlan(policy="flow-vla", k=3, sites=[f"expert.blocks.{i}.hook_resid_post" for i in (3, 0, 1, 2)]
                                  + [f"backbone.blocks.{i}.hook_resid_post" for i in (0, 1, 2)])],
             record=RecordSettings(episodes_per_task=50, batch_size=10),
+            # the cross-task injection only here: off elsewhere for time (each task pair and mode runs its target's
+            # episodes again)
             experiments=ExperimentSettings.model_validate({"episodes_per_task": 50, "batch_size": 10, "primary": PRIMARY,
-                                                           "hook_sites": {"enabled": True}}),
+                                                           "hook_sites": {"enabled": True}, "inject": {"enabled": True}}),
         )
     raise ValueError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)}")
 

@@ -332,7 +332,7 @@ def toy_sae(site: str = "backbone.blocks.0.hook_resid_post") -> ToySAE:
 
 __all__ = ["ToyEnv", "ToyObservation", "ToyPolicy", "ToySAE", "make_toy_env", "make_toy_policy", "signed_basis", "toy_sae",
            "TOY_D", "TOY_TASKS", "FETCH_TASKS", "GRASP_RADIUS", "FEATURE_PLUS_X", "FEATURE_PLUS_Y",
-           "TOY_SITE", "toy_engine", "toy_factories", "toy_kit"]
+           "TOY_SITE", "toy_engine", "toy_factories", "toy_kit", "record_toy_run"]
 
 
 TOY_SITE = "backbone.blocks.0.hook_resid_post"
@@ -359,3 +359,63 @@ def toy_kit():
     from eventsae.envs.worlds import WorldKit
 
     return WorldKit(factories=toy_factories(), policy="toy", sae="toy-signed-basis", tasks=["reach-right"])
+
+
+def record_toy_run(run, tasks=("reach-right", "reach-up"), n_eps: int = 8, max_steps: int = 12, seed0: int = 0,
+                   sites=(TOY_SITE,)) -> None:
+    """Record toy rollouts into ``<run>/rollouts`` (episode tables, frames, states) and ``<run>/activations/<site>``
+    (three tokens a step: state, text, action), as ``eventsae record`` lays them out; an episode ends at its success.
+    For experiments that read a run's recorded activations (the cross-task injection) on the toy world."""
+    from pathlib import Path
+
+    from eventsae import rundir
+    from eventsae.rollouts import RolloutWriter, rollouts_dir
+    from eventsae.sites import capture
+    from eventsae.store import ActivationWriter, site_dir
+
+    run = Path(run)
+    img = 8
+    rundir.prepare_stage(rollouts_dir(run), {"policy": "toy", "policy_name": "toy", "suite": "toy", "tasks": list(tasks),
+                                             "image_size": img, "world": "toy"})
+    writer = RolloutWriter(rollouts_dir(run), frame_shape=(img, img, 3), state_dim=3)
+    acts = {s: ActivationWriter(site_dir(run, s), site=s, dim=TOY_D, dtype="float32", extra_meta={"policy": "toy"})
+            for s in sites}
+    kinds = ToyPolicy.TOKEN_KINDS
+    ep = 0
+    for task in tasks:
+        env, pol = ToyEnv(task, n_eps, max_steps=max_steps, image_size=img), ToyPolicy()
+        seeds = list(range(seed0, seed0 + n_eps))
+        per_step: dict[str, list] = {s: [] for s in sites}
+
+        def sink(site, hidden, info, _buf=per_step):
+            _buf[site].append(hidden.numpy().copy())
+
+        obs = env.reset([0] * n_eps, seeds)
+        pol.reset(n_eps)
+        hist: dict[str, list] = {k: [] for k in ("ee", "obj", "goal", "act", "succ")}
+        with capture(pol, list(sites), sink):
+            for _ in range(max_steps):
+                a = pol.act(obs)
+                for k, v in (("ee", obs.ee_pos), ("obj", obs.obj_pos), ("goal", obs.goal_pos), ("act", a)):
+                    hist[k].append(np.array(v, copy=True))
+                obs = env.step(a)
+                hist["succ"].append(obs.success.copy())
+        H = {k: np.stack(v) for k, v in hist.items()}  # [T, B, ...]
+        for i in range(n_eps):
+            done = np.flatnonzero(H["succ"][:, i])
+            T = int(done[0]) + 1 if done.size else max_steps
+            steps = {"episode": np.full(T, ep, np.int32), "task": [task] * T, "instruction": [obs.instruction[i]] * T,
+                     "variation": np.zeros(T, np.int64), "seed": np.full(T, seeds[i], np.int64),
+                     "t": np.arange(T, dtype=np.int32), "gripper": np.ones(T, np.float32),
+                     "gripper_action": H["act"][:T, i, 3], "action": H["act"][:T, i], "success": H["succ"][:T, i],
+                     **{f"{k}_{c}": H[k][:T, i, j] for k in ("ee", "obj", "goal") for j, c in enumerate("xyz")}}
+            writer.write_episode(ep, steps, np.zeros((T, img, img, 3), np.uint8), H["ee"][:T, i].astype(np.float64))
+            st = np.repeat(np.arange(T), 3)
+            for s in sites:
+                x = np.concatenate([per_step[s][t][i] for t in range(T)])
+                acts[s].write_episode(ep, x, {"step": st, "call": np.zeros_like(st), "denoise_step": np.full_like(st, -1),
+                                              "token_pos": np.tile(np.arange(3), T), "token_kind": np.tile(kinds, T),
+                                              "action_offset": np.full_like(st, -1), "aligned_step": st,
+                                              "predicts_action": np.tile((kinds == "action").astype(np.int8), T)})
+            ep += 1
+    rundir.mark_complete(rollouts_dir(run), {"episodes": ep})

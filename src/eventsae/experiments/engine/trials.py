@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Literal, Sequence, cast
 
 import numpy as np
@@ -32,8 +33,9 @@ from eventsae.store import TOKEN_SETS
 if TYPE_CHECKING:
     from eventsae.interventions import EditMode, InterventionSpec
 
-ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random", "redirect"]
-SET_KINDS = ("latent_edit", "dropout", "redirect")  # edits of a feature set, whose order does not matter
+ConditionKind = Literal["baseline", "reconstruction", "latent_edit", "dropout", "steer", "steer_random", "redirect",
+                        "inject"]
+SET_KINDS = ("latent_edit", "dropout", "redirect", "inject")  # edits of a feature set, whose order does not matter
 
 
 class Condition(BaseModel):
@@ -45,12 +47,17 @@ class Condition(BaseModel):
                   (steer, one feature), norm-matched random unit vector (steer_random,
                   direction drawn with ``seed``), the latent edit's displacement per token
                   turned to a random unit direction drawn with ``seed`` (redirect: same tokens,
-                  same ||x' - x||).
+                  same ||x' - x||), another task's recorded activations at the row's matching phase (inject:
+                  every edited token replaced by the source's vector, or with ``features`` only those features' SAE
+                  codes swapped for the source's, error term kept; :class:`eventsae.interventions.InjectEdit`).
     token_kind    edit only tokens of this kind (None = all tokens).
     phase         a phase gate (one of the labeller's phases, :data:`eventsae.events.vlm.PHASES`): the edit acts on a
                   row only at the steps the online phase detector (:class:`eventsae.events.online_phase.
                   OnlinePhaseDetector`, run by the worker) puts that row in this phase; None = every step. Part of
                   ``id`` and ``spec`` only when set, so the ids of ungated conditions are those of before the gate.
+    source        an inject condition's source file (``.npz`` written by :func:`eventsae.interventions.
+                  write_injection_source`; its stem, which ends in a hash of its content, is part of ``id``); None
+                  for every other kind (and then absent from ``spec``).
 
     The features of an edit of a feature set (latent_edit, dropout, redirect) are stored sorted: the edit is the
     same whatever order a ranking lists them in, so two rankings with the same top-K share one condition (and its
@@ -66,6 +73,7 @@ class Condition(BaseModel):
     token_kind: str | None = None
     seed: int = 0
     phase: str | None = None
+    source: str | None = None
 
     @field_validator("features")
     @classmethod
@@ -103,6 +111,8 @@ class Condition(BaseModel):
             raise ValueError(f"condition {self.kind!r} steers exactly one feature, got {list(self.features)}")
         if self.kind == "reconstruction" and self.features:
             raise ValueError("a reconstruction condition takes no features")
+        if (self.kind == "inject") != (self.source is not None):
+            raise ValueError("an inject condition needs its source file; no other kind takes one")
         if not np.isfinite(self.alpha):
             raise ValueError(f"alpha must be finite, got {self.alpha}")
         return self
@@ -122,6 +132,8 @@ class Condition(BaseModel):
             parts.append(f"a={self.alpha:g}")
         if self.kind in ("dropout", "steer_random", "redirect"):
             parts.append(f"s={self.seed}")
+        if self.source is not None:
+            parts.append(f"src={Path(self.source).stem}")
         parts.append(f"tk={self.token_kind or 'all'}")
         if self.phase is not None:
             parts.append(f"ph={self.phase}")
@@ -132,6 +144,8 @@ class Condition(BaseModel):
         d = self.model_dump(mode="json")
         if self.phase is None:
             d.pop("phase")
+        if self.source is None:
+            d.pop("source")
         return json.dumps(d, sort_keys=True)
 
     def edit(self) -> InterventionSpec | None:
@@ -143,7 +157,7 @@ class Condition(BaseModel):
         mode = cast("EditMode", {"latent_edit": "latent", "dropout": "latent"}.get(self.kind, self.kind))
         return InterventionSpec(site=str(self.site), features=list(self.features), mode=mode,
                                 alpha=0.0 if self.kind == "dropout" else float(self.alpha), token_kind=self.token_kind,
-                                seed=self.seed if mode in SEEDED_MODES else None)
+                                seed=self.seed if mode in SEEDED_MODES else None, source=self.source)
 
 
 BASELINE = Condition(kind="baseline")

@@ -6,7 +6,9 @@ that phase: each env part of a group with such a condition runs an :class:`~even
 OnlinePhaseDetector` over its rows (new at each episode start), updated at every observation from the end effector,
 the object and the gripper command last sent (the action's last column; none yet at step 0: read as open), and before
 each policy forward the worker sets each gated edit's gate (:class:`~eventsae.interventions.GatedIntervention`) on
-its rows in that phase. A trial's diagnostics then carry ``gate_steps``, the steps its gate was on.
+its rows in that phase. A trial's diagnostics then carry ``gate_steps``, the steps its gate was on. An injection
+aligned by phase (:class:`~eventsae.interventions.InjectEdit` whose source has ``align == "phase"``) is told each
+of its rows' phase from the same detector before each forward.
 """
 
 from __future__ import annotations
@@ -55,6 +57,13 @@ def phase_gates(batches: list[Batch], starts, sizes, ivs) -> list[tuple[int, int
     a group."""
     return [(int(start), int(size), fn, EVENT_PHASES.index(str(b.condition.phase)))
             for b, start, size, fn in zip(batches, starts, sizes, ivs) if isinstance(fn, iv.GatedIntervention)]
+
+
+def phase_injects(starts, sizes, ivs) -> list[tuple[int, int, iv.InjectEdit, int]]:
+    """(first row, rows, injection, -1) of each injection of a group aligned by phase (its rows' phases are set like
+    a gate's; the -1 stands where a gate has its phase)."""
+    return [(int(start), int(size), fn, -1) for start, size, fn in zip(starts, sizes, ivs)
+            if isinstance(fn, iv.InjectEdit) and fn.source.align == "phase"]
 
 
 def trial_diagnostics(fn, n: int) -> dict[int, dict]:
@@ -346,7 +355,8 @@ class TrialWorker:
     def _set_gates(p: _Part, gates: list) -> None:
         """Update ``p``'s phase detector (made at its first step: the episodes' start) with its latest observation
         and the gripper command last sent, then switch each gate on for its rows of ``p`` that are in its phase
-        (``gates``: (first row, rows, gate, phase index), :func:`phase_gates`)."""
+        (``gates``: (first row, rows, gate, phase index), :func:`phase_gates`) and tell each phase-aligned injection
+        (:func:`phase_injects`, phase index -1) its rows' phases."""
         if not gates:
             return
         if p.detector is None:
@@ -359,13 +369,16 @@ class TrialWorker:
             if lo >= hi:
                 continue
             rows = np.arange(lo, hi) - p.start  # the gate's rows in this part
+            if isinstance(gate, iv.InjectEdit):
+                gate.set_phases(rows + p.start - start, phase[rows])
+                continue
             gate.set_gate(rows + p.start - start, phase[rows] == ph, running=~p.success[rows])
 
     def _roll(self, parts: list[_Part], batches, starts, sizes, ivs, seeds, task, n, max_steps, subset_policy,
               subset_env) -> None:
         """Step every part until all its rows succeed or ``max_steps``; with two parts, the env thread
         steps one while the policy acts on the other. Before each part's forward its phase gates are set."""
-        gates = phase_gates(batches, starts, sizes, ivs)
+        gates = phase_gates(batches, starts, sizes, ivs) + phase_injects(starts, sizes, ivs)
 
         def finished(p: _Part) -> bool:
             return bool(p.success.all()) or p.steps >= max_steps
@@ -409,4 +422,4 @@ class TrialWorker:
                 return
 
 
-__all__ = ["EnvThread", "TrialWorker", "condition_hook", "phase_gates", "trial_diagnostics", "usable_cores"]
+__all__ = ["EnvThread", "TrialWorker", "condition_hook", "phase_gates", "phase_injects", "trial_diagnostics", "usable_cores"]
