@@ -211,6 +211,9 @@ OLD_CONFIGS = {
         {"clusters_per_task": 3, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("paper", "flow-vla", "phase_gated"):
         {"k": 3, "phases": 2, "seed": 0, "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
+    ("paper", "flow-vla", "inject"):
+        {"align": "auto", "bins": 10, "features": None, "k": 3, "modes": ["all", "features"], "pairs": None, "seed": 0,
+         "site": "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("paper", "flow-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [], "dose_site": "expert.blocks.3.hook_resid_post", "n_features":
          16, "seed": 0, "seeds": [0, 1, 2], "sites": ["expert.blocks.3.hook_resid_post",
@@ -248,6 +251,9 @@ OLD_CONFIGS = {
          "predicts_action"},
     ("paper", "token-vla", "phase_gated"):
         {"k": 5, "phases": 2, "seed": 0, "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
+    ("paper", "token-vla", "inject"):
+        {"align": "auto", "bins": 10, "features": None, "k": 5, "modes": ["all", "features"], "pairs": None, "seed": 0,
+         "site": "backbone.blocks.3.hook_resid_post", "token_kind": "predicts_action"},
     ("paper", "token-vla", "joint_dropout"):
         {"dose_controls": True, "dose_fractions": [], "dose_site": "backbone.blocks.3.hook_resid_post", "n_features":
          16, "seed": 0, "seeds": [0, 1, 2], "sites": ["backbone.blocks.3.hook_resid_post",
@@ -268,7 +274,8 @@ OLD_CONFIGS = {
 }
 # Sections of experiments registered after HEAD 6b44b10, and where each profile sets them
 NEW_SECTIONS = {"phase_gated": {"quick": {"enabled": False}, "replicate": {"enabled": False},
-                                "control": {"enabled": False}, "standard": {"phases": 1}}}
+                                "control": {"enabled": False}, "standard": {"phases": 1}},
+                "inject": {"paper": {"enabled": True}}}  # off by default (time), on in the paper profile only
 # Each profile's experiments settings under HEAD 6b44b10, in the flat shape (ExperimentSettings.model_dump(mode="json"))
 OLD_FLAT = {
     "quick":
