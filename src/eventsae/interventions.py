@@ -526,7 +526,7 @@ class InjectionSource:
 
     ``vectors`` float32 [n_bins + 1, n_tok, d]: the mean hidden state of the source task's recorded rows of the token
     set in each bin, per position within the token set (row ``n_bins``: over every bin, for a row whose bin is not
-    known); ``counts`` [n_bins + 1] the recorded rows (steps) behind each. ``align``: ``phase`` (bin = the online
+    known); ``counts`` [n_bins + 1] the recorded rows behind each. ``align``: ``phase`` (bin = the online
     phase detector's phase index, :data:`eventsae.events.vlm.PHASES`; the trial worker sets each row's phase) or
     ``progress`` (bin b of ``n_bins`` equal parts of the time-normalised step: a source step t of an episode of T
     steps is at t / T, a target row at env step t at t / ``horizon``, the target task's median recorded length, past
@@ -552,7 +552,7 @@ class InjectionSource:
         if self.align == "progress":
             u = np.asarray(steps, np.float64) / max(int(self.horizon), 1)
             return np.minimum((u * self.n_bins).astype(np.int64), self.n_bins - 1)
-        ph = np.asarray(phases if phases is not None else np.full(np.shape(steps), -1), np.int64)
+        ph = np.asarray(phases if phases is not None else np.full(np.shape(np.asarray(steps)), -1), np.int64)
         return np.where((ph >= 0) & (ph < self.n_bins), ph, self.n_bins)
 
 
@@ -608,7 +608,7 @@ class InjectEdit(_Base):
             raise InterventionError("a features-mode injection needs the site's SAE")
         self.features = check_features(sae, features) if features else []
         self._idx = torch.tensor(self.features, dtype=torch.long)
-        self._W = sae.W_dec.detach()[self._idx].float() if self.features else None  # [|S|, d]
+        self._W = sae.W_dec.detach()[self._idx].float() if self.features and sae is not None else None  # [|S|, d]
         self.phases = np.full(0, -1, np.int64)  # [slots] phase index last set per slot (-1 unknown)
         self._rows: np.ndarray = np.zeros(0, np.int64)
 

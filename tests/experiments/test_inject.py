@@ -99,7 +99,7 @@ def test_the_injection_replaces_the_token_set_or_swaps_only_the_chosen_codes():
 
 def test_the_source_is_the_recorded_mean_of_task_a_per_progress_bin(recorded):
     plan = plan_inject(recorded, _cfg(modes=["all"], bins=4), toy_engine(tasks=TASKS))
-    src = load_injection_source(plan.requests[1][0].source)
+    src = load_injection_source(str(plan.requests[1][0].source))  # pyright: ignore[reportIndexIssue]
     assert src.align == "progress"  # the reach tasks' online phase never changes (contact: the "object" is the ee)
     assert src.task == "reach-right" and src.target == "reach-up" and src.vectors.shape == (5, 1, 16)
     x = src.vectors[:4, 0, 0]

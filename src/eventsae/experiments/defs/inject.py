@@ -151,7 +151,7 @@ def source_vectors(run: Path, site: str, task: str, token_kind: str | None, alig
     if mine.empty:
         raise ExperimentSkipped(f"no recorded episode of task {task!r} in {run}")
     steps = rollouts.steps([int(e) for e in mine["episode"]]).sort_values(["episode", "t"])
-    phase = {int(e): _step_phases(g) for e, g in steps.groupby("episode", sort=True)}
+    phase = {int(cast(int, e)): _step_phases(g) for e, g in steps.groupby("episode", sort=True)}
     if align == "auto":
         seen = np.unique(np.concatenate(list(phase.values())))
         align = "phase" if seen.size >= 2 else "progress"
@@ -162,8 +162,8 @@ def source_vectors(run: Path, site: str, task: str, token_kind: str | None, alig
     idx = idx[token_set_mask(idx, token_kind, str(store_dir))].reset_index(drop=True)
     if idx.empty:
         raise ExperimentSkipped(f"no recorded row of task {task!r} at {site} in token set {token_kind or 'all'}")
-    pos = idx.groupby(["episode", "step", "call", "denoise_step"], sort=False).cumcount().to_numpy()
-    ep, st = idx["episode"].to_numpy(), idx["step"].to_numpy()
+    pos = np.asarray(idx.groupby(["episode", "step", "call", "denoise_step"], sort=False).cumcount())
+    ep, st = np.asarray(idx["episode"]), np.asarray(idx["step"])
     if align == "phase":
         b = np.array([phase[int(e)][min(int(t), len(phase[int(e)]) - 1)] for e, t in zip(ep, st)], np.int64)
     else:
@@ -172,7 +172,7 @@ def source_vectors(run: Path, site: str, task: str, token_kind: str | None, alig
     n_tok, d = int(pos.max()) + 1, store.dim
     sums = np.zeros((nb + 1, n_tok, d))
     cnt = np.zeros((nb + 1, n_tok))
-    rows = idx["row"].to_numpy(np.int64)
+    rows = np.asarray(idx["row"], np.int64)
     order = np.argsort(rows, kind="stable")
     for i in range(0, len(order), chunk_rows):
         sel = order[i:i + chunk_rows]
@@ -190,7 +190,7 @@ def source_vectors(run: Path, site: str, task: str, token_kind: str | None, alig
         if cnt[j].sum() == 0:
             vec[j] = vec[filled[np.argmin(np.abs(filled - j))]] if align == "progress" and filled.size else vec[nb]
     steps_per_bin = pd.Series(b).groupby(b).size()
-    counts = np.array([int(steps_per_bin.get(j, 0)) for j in range(nb)] + [len(b)], np.int64)
+    counts = np.array([int(cast(int, steps_per_bin.get(j, 0))) for j in range(nb)] + [len(b)], np.int64)
     return vec.astype(np.float32), counts, align
 
 
@@ -249,7 +249,7 @@ def plan_inject(run: Path, cfg: InjectConfig, engine: EngineConfig) -> Experimen
     return ExperimentPlan("inject", reqs, layout, {"site": cfg.site, "align": aligns})
 
 
-def _displacement(paths: pd.Series) -> np.ndarray:
+def _displacement(paths) -> np.ndarray:
     return np.stack([np.asarray(p, np.float64)[-1] - np.asarray(p, np.float64)[0] for p in paths])  # [n, 3]
 
 
@@ -317,8 +317,8 @@ def tables_inject(db: TrialDB, plan: ExperimentPlan, seed: int = 0) -> dict[str,
             row |= {"follows_a_events": np.nan}
         row |= sr_columns("target_sr", o["success"]) | sr_columns("baseline_target_sr", o["success_base"])
         row |= stats.paired_delta_interval(o["success"], o["success_base"]).as_dict("delta_target_sr")
-        row["final_dist_to_a_mean"] = float(o["final_to_a"].mean())
-        row["shift_to_a"] = float(o["shift"].mean())
+        row["final_dist_to_a_mean"] = round(float(o["final_to_a"].mean()), 4)
+        row["shift_to_a"] = round(float(o["shift"].mean()), 3)
         rows.append(row)
     return {"inject": pd.DataFrame(rows)}
 
