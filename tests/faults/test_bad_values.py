@@ -106,6 +106,7 @@ CASES = [
     (["demo", "--policy", "nobody"], "--policy"),
     # --device on the stages that run a policy or an SAE (a name that is not a device)
     (["serve", "--device", "gpu"], "--device"),
+    (["serve", "--episode-jump", "-0.1"], "--episode-jump"),
     (["rank", "--site", SITE, "--attribution-rows", "4", "--device", "gpu"], "--device"),
     (["monitor", "train", "--site", SITE, "--device", "gpu"], "--device"),
 ]

@@ -40,13 +40,16 @@ def libero_element(obs) -> dict:
             "goal_pos": obs.goal_pos[0]}
 
 
-def run_episode(env, broker, seed: int, variation: int, mark_reset: bool = False) -> dict:
-    """One whole episode (to success or the env's last step), one action per env step from the broker."""
+def run_episode(env, broker, seed: int, variation: int, mark_reset: bool = False, prompt: str | None = None) -> dict:
+    """One whole episode (to success or the env's last step), one action per env step from the broker; ``prompt``
+    instead of the env's instruction (openpi's LIBERO example sends its task's one description every episode)."""
     obs = env.reset([variation], [seed])
     broker.reset()
     ts, true_ee, first = [], [], None
     for step in range(env.max_steps):
         element = libero_element(obs)
+        if prompt is not None:
+            element["prompt"] = prompt
         if mark_reset and step == 0:
             element["reset"] = True
         first = element if first is None else first
@@ -130,6 +133,62 @@ def test_a_client_whose_reset_sends_nothing_marks_the_first_observation(tmp_path
     assert marked[0]["t"] == marked[1]["t"] == [4 * (i // 4) for i in range(12)]
     assert unmarked["t"][0] == 12
     assert Rollouts.open(tmp_path / "run").episodes() == [0, 1]
+
+
+@pytest.mark.parametrize("jump", [0.05, 0.0])
+def test_an_unmodified_openpi_client_gets_an_episode_per_reset_from_the_arms_jump(tmp_path, flow_vla, jump):
+    """openpi's own ``WebsocketClientPolicy`` and ``ActionChunkBroker`` as its LIBERO example uses them (its keys,
+    224x224 images, ``reset()`` between episodes, which sends nothing), whole Meta-World episodes, no marker, no step:
+    with ``--episode-jump`` the server starts an episode where the arm jumps back to its start, and only there; the
+    served log then gives keyframes and events. Without it the episodes run together (the control)."""
+    from eventsae.envs import make_env
+    from eventsae.serve.steplog import arm_jump
+
+    env = make_env(TASK, 1, image_size=224)
+    jumps: list[float] = []
+    try:
+        with BackgroundServer(config(tmp_path, inputs="libero", episode_jump_m=jump), policy=flow_vla, saes={}) as srv:
+            assert srv.server is not None
+            log = srv.server.steplog
+            seen = srv.server._client_reset  # record each request's jump as the server measures it
+
+            def measured(cid, parsed, _orig=seen):
+                ep = log.open.get(cid)
+                if ep is not None and ep.entries and parsed.step is None:
+                    jumps.append(arm_jump(ep, parsed, srv.server.cfg.action_path_scale))
+                return _orig(cid, parsed)
+
+            srv.server._client_reset = measured
+            client = Client(srv.uri) if OPENPI else _SilentReset(srv.uri)
+            broker = Broker(client, 4)
+            # one prompt for the task, as openpi's LIBERO example sends (another would start an episode by itself)
+            episodes = [run_episode(env, broker, seed, seed, prompt="reach the goal") for seed in (2, 0, 5)]
+            assert len({ep["first"]["prompt"] for ep in episodes}) == 1
+            client._ws.close()  # openpi's client has no close()
+            deadline = time.time() + 10
+            while len(log.written) < (3 if jump else 1) and time.time() < deadline:
+                time.sleep(0.05)
+    finally:
+        env.close()
+    n = [len(ep["t"]) for ep in episodes]
+    requests = np.cumsum([-(-k // 4) for k in n])  # one per 4 env steps; the run's first has no episode to jump from
+    at_resets = np.asarray([jumps[r - 1] for r in requests[:-1]])  # each later episode's first request
+    within = np.delete(np.asarray(jumps), requests[:-1] - 1)
+    print(f"arm jump within episodes: max {1000 * within.max():.1f} mm; at the resets: "
+          f"{', '.join(f'{1000 * j:.0f} mm' for j in at_resets)}")
+    assert within.max() < 0.05 < at_resets.min()
+    ro = Rollouts.open(tmp_path / "run")
+    if not jump:  # the control: same prompt, no marker, no gap: one episode
+        assert episodes[1]["t"][0] == 4 * int(requests[0]) and ro.episodes() == [0]
+        return
+    for ep in episodes:
+        assert ep["t"] == [4 * (i // 4) for i in range(len(ep["t"]))], ep["t"][:12]
+    assert ro.episodes() == [0, 1, 2]
+    run_keyframes(tmp_path / "run", KeyframesConfig(eta=0.005))
+    lay = RunLayout(tmp_path / "run")
+    assert sorted(set(pd.read_parquet(lay.keyframes)["episode"])) == [0, 1, 2]
+    run_events(tmp_path / "run")
+    assert len(pd.read_parquet(lay.clusters)) > 0
 
 
 class _SilentReset(ServeClient):

@@ -91,6 +91,9 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
             "Instruction for observations that carry none (openpi's ALOHA client sends none).")),
         episode_gap_s: float = typer.Option(0.0, "--episode-gap-s", help=(
             "A request without 'step' this long after the previous answer starts a new episode (0: never).")),
+        episode_jump: float = typer.Option(0.0, "--episode-jump", help=(
+            "A request without 'step' whose end-effector position is more than this many metres from where the last "
+            "chunk could have taken the arm starts a new episode (0: never); for clients whose reset() sends nothing.")),
         action_path_scale: float = typer.Option(0.01, "--action-path-scale", help=(
             "Metres per unit of the actions' delta xyz, for positions the client did not send (0: leave them NaN).")),
     ) -> None:
@@ -121,6 +124,7 @@ def register(app: typer.Typer) -> None:  # long: two commands, each with its opt
                 ("idle_timeout_s", idle_timeout_s, "--idle-timeout-s"), ("evict_idle_s", evict_idle_s, "--evict-idle-s"),
                 ("max_episode_mb", max_episode_mb, "--max-episode-mb"), ("inputs", inputs, "--inputs"),
                 ("default_prompt", default_prompt, "--default-prompt"), ("episode_gap_s", episode_gap_s, "--episode-gap-s"),
+                ("episode_jump_m", episode_jump, "--episode-jump"),
                 ("action_path_scale", action_path_scale, "--action-path-scale"),
                 ("edit_switch", edit_switch, "--edit-switch"), ("edit_blend_steps", edit_blend_steps, "--edit-blend-steps"),
                 ("monitor", None if monitor is None else str(monitor), "--monitor"),

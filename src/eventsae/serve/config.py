@@ -93,6 +93,11 @@ class ServeConfig(BaseModel):
     episode_gap_s: float = Field(default=0.0, ge=0, le=86_400, description=(
         "a request without 'step' that comes this long after its connection's previous answer starts a new "
         "episode (0: never); for clients whose reset() sends nothing, such as openpi's"))
+    episode_jump_m: float = Field(default=0.0, ge=0, le=10, description=(
+        "a request without 'step' whose end-effector position is farther than this (metres) from every position "
+        "the arm could have reached by executing 1 to all of the last chunk's actions (integrated with "
+        "action_path_scale; the last observed position when that is 0) starts a new episode (0: never); for "
+        "clients whose reset() sends nothing, such as openpi's: a reset moves the arm back to its start"))
     edit_switch: Literal["blend", "boundary", "immediate"] = Field(default="blend", description=(
         "how an intervention switched on, changed or off reaches an arm that is executing a chunk: blend (from the "
         "actions under the previous intervention to those under the new one, at most 1/edit_blend_steps and at most "

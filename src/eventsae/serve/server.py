@@ -74,7 +74,7 @@ from eventsae.serve.protocol import (
     observation_spec,
     parse_observation,
 )
-from eventsae.serve.steplog import Entry, Episode, EpisodeEnd, StepLog
+from eventsae.serve.steplog import Entry, Episode, EpisodeEnd, StepLog, arm_jump
 from eventsae.serve.switch import SwitchPlan
 from eventsae.serve.switch import compose as compose_switch
 from eventsae.serve.switch import plan as plan_switch
@@ -558,7 +558,8 @@ class PolicyServer:
     def _client_reset(self, cid: int, parsed: ParsedRequest) -> Episode | None:
         """Close the connection's open episode when this request starts another by the reset rules (docs/serve.md,
         "Episodes"): a ``reset`` marker; or, on a request with neither ``step`` nor ``episode``, another prompt than
-        the episode's, or ``episode_gap_s`` since the previous answer. Returns the closed episode (to be written)."""
+        the episode's, ``episode_gap_s`` since the previous answer, or an end-effector jump of more than ``episode_jump_m``
+        (:func:`~eventsae.serve.steplog.arm_jump`). Returns the closed episode (to be written)."""
         ep = self.steplog.open.get(cid)
         if ep is None or not ep.entries or ep.pending_end is not None:
             return None
@@ -568,7 +569,8 @@ class PolicyServer:
                 return None  # the client's own fields decide (StepLog.place)
             gap = self.cfg.episode_gap_s
             late = gap > 0 and conn is not None and conn.gap >= gap
-            if not late and ep.entries[-1].parsed.obs.instruction[0] == parsed.obs.instruction[0]:
+            jumped = self.cfg.episode_jump_m > 0 and arm_jump(ep, parsed, self.cfg.action_path_scale) > self.cfg.episode_jump_m
+            if not late and not jumped and ep.entries[-1].parsed.obs.instruction[0] == parsed.obs.instruction[0]:
                 return None
         self.steplog.close(cid)
         if conn is not None:

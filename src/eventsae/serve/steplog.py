@@ -395,6 +395,21 @@ def _integrated(e: Entry, r: int, scale: float) -> np.ndarray | None:
     return np.asarray(e.parsed.ee_pos, np.float64) + scale * np.asarray(c[:r, :3], np.float64).sum(axis=0)
 
 
+def arm_jump(ep: Episode, parsed: ParsedRequest, scale: float) -> float:
+    """How far (metres) the request's end-effector position is from every position the arm could have reached since
+    the episode's last answered request: executing 1 to all of its chunk's actions (:func:`_integrated`; a client
+    may replan before a chunk's end), or staying where it was observed when the motion cannot be integrated. 0 when
+    either position is unknown. A reset that teleports the arm back to its start shows as a jump; motion within an
+    episode stays within the integration's error."""
+    new = np.asarray(parsed.ee_pos, np.float64)
+    last = next((e for e in reversed(ep.entries) if e.chunk is not None), None)
+    if last is None or not np.isfinite(new).all() or not np.isfinite(last.parsed.ee_pos).all():
+        return 0.0
+    reach = [np.asarray(last.parsed.ee_pos, np.float64)]
+    reach += [p for r in range(1, len(last.chunk) + 1) if (p := _integrated(last, r, scale)) is not None]
+    return float(min(np.linalg.norm(new - p) for p in reach))
+
+
 def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: float = 0.0):
     """The step table, frames, states and alignment columns of a finished episode (``path_scale``: metres per action
     unit for the positions the client did not send, see :func:`_integrated`; 0 leaves them NaN)."""
@@ -462,5 +477,5 @@ def episode_rows(ep: Episode, end: EpisodeEnd, action_dim: int, path_scale: floa
     return steps, np.stack(frames).astype(np.uint8), np.stack(states).astype(np.float64), extra_cols
 
 
-__all__ = ["StepLog", "Episode", "Entry", "EpisodeEnd", "StepGapError", "episode_rows", "MAX_EPISODE_REQUESTS",
+__all__ = ["StepLog", "Episode", "Entry", "EpisodeEnd", "StepGapError", "episode_rows", "arm_jump", "MAX_EPISODE_REQUESTS",
            "MAX_STEP_GAP"]
