@@ -54,3 +54,31 @@ def test_monitor_train_fits_and_writes_its_probes_on_a_recorded_run(recorded):
     assert np.isfinite(scores["score"]).all()
     for probe in ("probe.npz", "probe_raw.npz", "probe_app_l.npz"):
         assert (out / probe).exists()
+
+
+def test_split_seed_metrics_are_each_seeds_fit_and_the_table_their_spread(recorded, capsys):
+    """benchmarks/monitor_seeds.py: one row per seed and probe, each seed's row equal to a monitor fitted on that
+    seed; the table's cells are the mean ± SD over the seeds; nothing is written."""
+    import importlib.util
+    from pathlib import Path
+
+    from eventsae.monitor.stage import MonitorConfig, split_seed_metrics
+
+    cfg = MonitorConfig(site=SITE, false_alarm=0.2)
+    before = sorted(p.name for p in RunLayout(recorded).monitor(SITE).parent.rglob("*")) \
+        if RunLayout(recorded).monitor(SITE).parent.exists() else []
+    df = split_seed_metrics(recorded, cfg, [0, 1, 2])
+    assert list(df["seed"]) == [0, 0, 0, 1, 1, 1, 2, 2, 2] and set(df["probe"]) == {"sae", "raw", "app_l"}
+    assert df.groupby("probe")["auroc_step"].nunique().max() > 1  # the split moves the figures
+    again = split_seed_metrics(recorded, cfg, [1])
+    pd.testing.assert_frame_equal(again.reset_index(drop=True), df[df["seed"] == 1].reset_index(drop=True))
+    after = sorted(p.name for p in RunLayout(recorded).monitor(SITE).parent.rglob("*")) \
+        if RunLayout(recorded).monitor(SITE).parent.exists() else []
+    assert after == before
+    spec = importlib.util.spec_from_file_location("monitor_seeds", Path(__file__).parents[2] / "benchmarks" / "monitor_seeds.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sae = df[df["probe"] == "sae"]["auroc_step"].to_numpy()
+    row = [ln for ln in mod.table(df).splitlines() if ln.startswith("| SAE codes")][0]
+    assert row.split(" | ")[1] == f"{sae.mean():.3f} ± {sae.std(ddof=1):.3f}"

@@ -149,5 +149,16 @@ def train_monitor(run: Path, cfg: MonitorConfig, device: str | None = None) -> P
     return write_monitor(monitor_dir(Path(run), cfg.site), cfg, fitted, split, episodes, fingerprint)
 
 
-__all__ = ["MonitorConfig", "fit_monitors", "write_monitor", "train_monitor", "monitor_dir", "MONITOR_FILE",
-           "PROBE_FILE"]
+def split_seed_metrics(run: Path, cfg: MonitorConfig, seeds: list[int], device: str | None = None) -> pd.DataFrame:
+    """Every probe's test metrics on each split seed (one row per seed and probe; ``cfg`` with its ``seed`` replaced),
+    the inputs read once and nothing written: how much a small recording's figures move with the split."""
+    codes, episodes, _ = _inputs(Path(run), cfg, device)
+    rows = []
+    for seed in seeds:
+        fitted, _ = fit_monitors(codes, episodes, cfg.model_copy(update={"seed": int(seed)}))
+        rows += [{"seed": int(seed), "probe": name, "threshold": fm.threshold, **fm.metrics} for name, fm in fitted.items()]
+    return pd.DataFrame(rows)
+
+
+__all__ = ["MonitorConfig", "fit_monitors", "write_monitor", "train_monitor", "split_seed_metrics", "monitor_dir",
+           "MONITOR_FILE", "PROBE_FILE"]
