@@ -94,9 +94,10 @@ OLD_CONFIGS = {
          "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("standard", "flow-vla", "calibration"):
         "skipped",
+    # since 2026-12-25 the standard profile sets no matched controls at the other stream (its zero_out_streams
+    # section); under 6b44b10 they were the zero-out's: ["event_aligned", "window_mean", "task_mean", "attribution"]
     ("standard", "flow-vla", "zero_out_streams"):
-        {"k": 3, "matched_controls": ["event_aligned", "window_mean", "task_mean", "attribution"], "seed": 0,
-         "token_kind": None},
+        {"k": 3, "matched_controls": [], "seed": 0, "token_kind": None},
     ("standard", "flow-vla", "alpha_sweep"):
         {"alphas": [0.0, 0.5, 1.0], "k": 3, "rankings": ["event_aligned", "random_alive"], "seed": 0, "site":
          "expert.blocks.3.hook_resid_post", "token_kind": None},
@@ -275,7 +276,9 @@ OLD_CONFIGS = {
 # Sections of experiments registered after HEAD 6b44b10, and where each profile sets them
 NEW_SECTIONS = {"phase_gated": {"quick": {"enabled": False}, "replicate": {"enabled": False},
                                 "control": {"enabled": False}, "standard": {"phases": 1}},
-                "inject": {"paper": {"enabled": True}}}  # off by default (time), on in the paper profile only
+                "inject": {"paper": {"enabled": True}},  # off by default (time), on in the paper profile only
+                # a section since 2026-12-25 (the zero-out's controls unless set); standard sets none there
+                "zero_out_streams": {"standard": {"matched_controls": []}}}
 # Each profile's experiments settings under HEAD 6b44b10, in the flat shape (ExperimentSettings.model_dump(mode="json"))
 OLD_FLAT = {
     "quick":
@@ -496,3 +499,25 @@ def test_a_study_saved_with_flat_keys_resumes(tmp_path):
     changed = cfg.model_copy(update={"experiments": ExperimentSettings(**{**OLD_FLAT["quick"], "alphas": [0.0]})})
     with pytest.raises(RunDirError, match=r"keys differ: experiments\.alpha_sweep\.alphas"):
         prepare_run(tmp_path, changed)
+
+
+def test_the_other_streams_controls_are_their_sections_else_the_zero_outs():
+    """experiments.zero_out_streams.matched_controls: unset, the zero-out section's; [] (the standard profile),
+    none; a list, that list."""
+    base = profile_config("quick").model_dump(mode="json")
+    flow = [p for p in profile_config("quick").policies if p.name == "flow-vla"][0]
+
+    def streams(section: dict | None) -> list[str]:
+        exp = dict(base["experiments"])
+        exp["zero_out"] = {**exp["zero_out"], "matched_controls": ["event_aligned", "window_mean"]}
+        if section is not None:
+            exp["zero_out_streams"] = section
+        cfg = StudyConfig.model_validate({**base, "experiments": exp})
+        ex = SimpleNamespace(x=cfg.experiments, plan=flow, main_site=flow.main_site)
+        return get_experiment("zero_out_streams").study_config(ex).matched_controls  # pyright: ignore[reportOptionalCall]
+
+    assert streams(None) == ["event_aligned", "window_mean"]
+    assert streams({"matched_controls": []}) == []
+    assert streams({"matched_controls": ["task_mean"]}) == ["task_mean"]
+    assert [p for p in profile_config("standard").policies if p.name == "flow-vla"]
+    assert profile_config("standard").experiments.section("zero_out_streams").matched_controls == []

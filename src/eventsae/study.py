@@ -136,6 +136,9 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
                 "target_offtarget": {"clusters_per_task": 0},
                 "joint_dropout": {"seeds": [0, 1], "dose_fractions": [0.25]},
                 "steering": {"enabled": False}, "probes": {"folds": 3}, "gallery": {"features": 0},
+                # no matched controls at the flow VLA's other stream, where no ranking's zero-out moves SR: they were
+                # 750 of its 1,500 trials there, the largest sweep of the profile (2026-12-25)
+                "zero_out_streams": {"matched_controls": []},
                 "phase_gated": {"phases": 1}}),  # one phase: 3 features x 2 arms x 50 pairs, <= 300 trials a policy
         )
     if name == "replicate":

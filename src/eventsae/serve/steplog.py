@@ -403,7 +403,7 @@ def arm_jump(ep: Episode, parsed: ParsedRequest, scale: float) -> float:
     episode stays within the integration's error."""
     new = np.asarray(parsed.ee_pos, np.float64)
     last = next((e for e in reversed(ep.entries) if e.chunk is not None), None)
-    if last is None or not np.isfinite(new).all() or not np.isfinite(last.parsed.ee_pos).all():
+    if last is None or last.chunk is None or not np.isfinite(new).all() or not np.isfinite(last.parsed.ee_pos).all():
         return 0.0
     reach = [np.asarray(last.parsed.ee_pos, np.float64)]
     reach += [p for r in range(1, len(last.chunk) + 1) if (p := _integrated(last, r, scale)) is not None]

@@ -36,6 +36,15 @@ class ZeroOutStreamsConfig(BaseModel):
         description="informed rankings with matched-random and random-direction rows (empty: none)")
 
 
+class ZeroOutStreamsSettings(BaseModel):
+    """The study's ``experiments.zero_out_streams`` section."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    matched_controls: InformedRankingNames | None = Field(default=None, description=(
+        "informed rankings with matched-random and random-direction rows at the other streams' sites (None: the "
+        "zero_out section's; empty: none)"))
+
+
 def other_stream_sites(run_dir) -> dict[str, str]:
     """stream -> its site by the site rule (config order, Hooked SR gate), for every stream but the intervention site's (from the site choice)."""
     from eventsae.experiments.study_runner import site_stream
@@ -65,9 +74,11 @@ def run_streams(setting: TrialSetting, cfg: ZeroOutStreamsConfig) -> dict[str, d
 
 
 def _config(ex) -> ZeroOutStreamsConfig:
-    """The zero-out's own settings (its section's matched controls) at the other streams' sites."""
+    """The zero-out's settings at the other streams' sites: this section's matched controls, else the zero-out's."""
+    own = ex.x.section("zero_out_streams").matched_controls
+    controls = own if own is not None else ex.x.section("zero_out").matched_controls
     return ZeroOutStreamsConfig(k=ex.plan.k, token_kind=ex.plan.token_kind, seed=ex.x.seed,
-                                matched_controls=list(ex.x.section("zero_out").matched_controls))
+                                matched_controls=list(controls))
 
 
 def _study(ex) -> str:
@@ -89,4 +100,5 @@ def _enabled(x, plan) -> bool:
 SPEC = register_experiment(ExperimentSpec(
     name="zero_out_streams",
     title="Zero-out at every other stream's best site by Hooked SR (needs the study's site choice).",
-    Config=ZeroOutStreamsConfig, study_config=_config, study=_study, cli=_cli, enabled=_enabled))
+    Config=ZeroOutStreamsConfig, settings=ZeroOutStreamsSettings, study_config=_config, study=_study, cli=_cli,
+    enabled=_enabled))
