@@ -154,7 +154,7 @@ def main() -> None:
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_ranking_"))
     cpath = root / f"codes_m{m}_e{n_eps}_{args.dtype}"
     t0 = time.perf_counter()
-    if (cpath / "COMPLETE.json").exists() and (cpath / "events.parquet").exists():
+    if rundir.marker(cpath).exists() and (cpath / "events.parquet").exists():
         events = pd.read_parquet(cpath / "events.parquet")
     else:
         if cpath.exists():

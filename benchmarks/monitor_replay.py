@@ -16,7 +16,7 @@ import torch
 from eventsae.layout import RunLayout
 from eventsae.monitor.probe import LinearProbe
 from eventsae.monitor.stage import PROBE_FILE
-from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir
+from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.rollouts import Rollouts
 from eventsae.serve import BackgroundServer, ServeConfig
 from eventsae.serve.client import ServeClient
@@ -50,7 +50,7 @@ def main() -> None:
     torch.set_num_threads(1)
     layout = RunLayout(args.run)
     probe = LinearProbe.load(layout.monitor(args.site) / PROBE_FILE)
-    codes = CodesStore(codes_dir(args.run, args.site, AggregationConfig.parse(args.aggregation)))
+    codes = CodesStore(RunLayout(args.run).codes(args.site, AggregationConfig.parse(args.aggregation).tag))
     rec = Rollouts.open(args.run)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = ServeConfig(run=Path(tmp) / "served", port=0, saes=[layout.sae(args.site)], policy=args.policy,

@@ -16,17 +16,19 @@ import json
 from pathlib import Path
 
 from eventsae.io import atomic_write_text
-from eventsae.layout import RunLayout
-from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir
+from eventsae.layout import STABILITY_FILE, RunLayout
+from eventsae.ranking.codes import AggregationConfig, CodesStore
 from eventsae.ranking.scoring import RankConfig, load_events, prepare_events, score_features, stability_table
+from eventsae.rundir import STAGE_CONFIG, marker
 
 
 def site_stability(sub: Path, site: str, splits: int):
-    cfg_all = json.loads((RunLayout(sub).rankings(site) / "config.json").read_text())["config"]
+    lay = RunLayout(sub)
+    cfg_all = json.loads((lay.rankings(site) / STAGE_CONFIG).read_text())["config"]
     keep = {k: v for k, v in cfg_all.items() if k in RankConfig.model_fields and k != "codes"}
     cfg = RankConfig(**{**keep, "stability_splits": splits})
-    codes = CodesStore(codes_dir(sub, site, AggregationConfig(**cfg_all["aggregation"])))
-    events, _, _ = load_events(sub)
+    codes = CodesStore(lay.codes(site, AggregationConfig(**cfg_all["aggregation"]).tag))
+    events, _, _ = load_events(lay)
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
     scores = score_features(codes, prep, w=cfg.w, block_features=cfg.block_features, event_batch=cfg.event_batch,
@@ -44,11 +46,11 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for sub in sorted(p for p in args.run.iterdir() if RunLayout(p).rankings_root.is_dir()):
         for site_dir in sorted(RunLayout(sub).rankings_root.iterdir()):
-            if not (site_dir / "COMPLETE.json").exists():
+            if not marker(site_dir).exists():
                 continue
             t = site_stability(sub, site_dir.name, args.splits)
             if args.write:
-                atomic_write_text(site_dir / "stability.csv", t.to_csv(index=False))
+                atomic_write_text(site_dir / STABILITY_FILE, t.to_csv(index=False))
             for r in t.itertuples(index=False):
                 print(f"| {sub.name} | `{site_dir.name}` | {r.ranking} | {r.k} | {r.agreement:.2f} ± {r.agreement_sd:.2f} |")
 

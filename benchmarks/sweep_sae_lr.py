@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eventsae.layout import RunLayout
+
 SITE = "backbone.blocks.3.hook_resid_post"
 POLICY = "token-vla"
 
@@ -84,13 +86,13 @@ def old_rule_lr(batch: int, steps: int, paper_lr: float = 5e-5, paper_steps: int
 
 def write_planted_store(run: Path, s: Shape, *, seed: int, episode_len: int = 5000) -> np.ndarray:
     """Write the rows of shape ``s`` into <run>/activations/<SITE>; returns the planted directions D [atoms, d]."""
-    from eventsae.store import INDEX_COLUMNS, ActivationWriter, site_dir
+    from eventsae.store import INDEX_COLUMNS, ActivationWriter
 
     rng = np.random.default_rng(seed)
     D = rng.standard_normal((s.atoms, s.d))
     D /= np.linalg.norm(D, axis=1, keepdims=True)
     D32 = D.astype(np.float32)
-    w = ActivationWriter(site_dir(run, SITE), site=SITE, dim=s.d, dtype="float32", extra_meta={"policy": POLICY})
+    w = ActivationWriter(RunLayout(run).activations(SITE), site=SITE, dim=s.d, dtype="float32", extra_meta={"policy": POLICY})
     for e, start in enumerate(range(0, s.rows, episode_len)):
         n = min(episode_len, s.rows - start)
         idx = np.argpartition(rng.random((n, s.atoms)), s.active, axis=1)[:, :s.active]  # `active` distinct atoms per row
@@ -116,9 +118,8 @@ def train_one(run: Path, s: Shape, D: np.ndarray, lr: float | None, *, seed: int
     import torch
 
     from eventsae.sae import SAETrainConfig, load_sae, train_site
-    from eventsae.sae.training import sae_dir
 
-    out = sae_dir(run, SITE)
+    out = RunLayout(run).sae(SITE)
     shutil.rmtree(out, ignore_errors=True)
     cfg = SAETrainConfig(d_sae=s.d_sae, k=s.k, batch_size=s.batch, steps=s.steps, lr=lr, threads=1, seed=seed,
                          **(extra or {}))

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from eventsae.layout import RunLayout
+from eventsae.layout import CLUSTERS_FILE, RANKINGS_FILE, SCORES_FILE, RunLayout
 from eventsae.ranking.phases import phase_rankings
 from eventsae.ranking.stability import top_k
 
@@ -30,11 +30,11 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=None, help="top-K (default: the folder's)")
     args = ap.parse_args()
     d = RunLayout(args.run).rankings(args.site)
-    ranks = json.loads((d / "rankings.json").read_text())
+    ranks = json.loads((d / RANKINGS_FILE).read_text())
     k = args.k or int(ranks["k"])
-    with np.load(d / "scores.npz") as s:
+    with np.load(d / SCORES_FILE) as s:
         A, alive = s["A"], s["alive"]
-    clusters = pd.read_parquet(d / "clusters.parquet")
+    clusters = pd.read_parquet(d / CLUSTERS_FILE)
     doc, table = phase_rankings(A, alive, clusters, ranks, k)
     f = args.feature
 

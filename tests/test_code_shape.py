@@ -72,6 +72,64 @@ def test_run_paths_are_joined_only_in_the_layout():
     assert hits == [], "run paths joined by hand (use eventsae.layout.RunLayout):\n" + "\n".join(hits)
 
 
+def file_constants(path: Path) -> dict[str, str]:
+    """{NAME: "file.ext"} of the module-level constants of ``path`` whose value is a file name."""
+    out = {}
+    for node in _tree(path).body:
+        if (isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name)
+                and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str)
+                and re.fullmatch(r"[\w-]+\.\w+", node.value.value)):
+            out[node.targets[0].id] = node.value.value
+    return out
+
+
+def stage_file_owners(root: Path = SRC) -> dict[str, str]:
+    """{file name: the module that names it}: the files inside stage folders named by eventsae.layout, and the
+    COMPLETE marker named by eventsae.rundir (a stage's config.json is rundir.STAGE_CONFIG too, but a policy
+    checkpoint's config.json is another file of the same name, so that name is not checked)."""
+    owners = {name: "layout.py" for name in file_constants(root / "layout.py").values()}
+    owners[file_constants(root / "rundir.py")["COMPLETE_FILE"]] = "rundir.py"
+    return owners
+
+
+def stage_file_literals(files, root: Path = SRC) -> list[str]:
+    """Quoted stage file names (``"rankings.json"``) outside the module that names them (comments not counted)."""
+    owners = stage_file_owners(root)
+    quoted = re.compile(r"[\"'](" + "|".join(map(re.escape, owners)) + r")[\"']")
+    hits = []
+    for p in files:
+        rel = p.relative_to(root).as_posix()
+        for i, line in enumerate(p.read_text().splitlines(), 1):
+            if any(owners[m.group(1)] != rel for m in quoted.finditer(line.split("#", 1)[0])):
+                hits.append(f"{rel}:{i}: {line.strip()}")
+    return hits
+
+
+def test_stage_file_names_are_named_only_in_the_layout():
+    owners = stage_file_owners()
+    assert {"COMPLETE.json", "rankings.json", "scores.npz", "clusters.parquet", "keyframes.parquet",
+            "attribution.npz", "diagnostics.json", "phase_rankings.json"} <= set(owners)
+    hits = stage_file_literals(FILES)
+    assert hits == [], ("stage file names written out by hand (use the constants of eventsae.layout, and "
+                        "eventsae.rundir.COMPLETE_FILE / rundir.marker for the marker):\n" + "\n".join(hits))
+
+
+def test_stage_file_check_catches_one(tmp_path):
+    root = tmp_path / "eventsae"
+    (root / "ranking").mkdir(parents=True)
+    (root / "layout.py").write_text('RANKINGS_FILE = "rankings.json"\nSCORES_FILE = "scores.npz"\nNOT_A_FILE = "x"\n')
+    (root / "rundir.py").write_text('COMPLETE_FILE = "COMPLETE.json"\n\n\ndef marker(d):\n    return d / COMPLETE_FILE\n')
+    (root / "ranking" / "probe.py").write_text(
+        "from eventsae.layout import RANKINGS_FILE\n"
+        "a = out / RANKINGS_FILE  # fine: the constant (and rankings.json named in a comment)\n"
+        "b = out / 'scores.npz'\n"
+        'c = (out / "COMPLETE.json").exists()\n')
+    assert set(stage_file_owners(root)) == {"rankings.json", "scores.npz", "COMPLETE.json"}
+    files = sorted(root.rglob("*.py"))
+    assert stage_file_literals(files, root) == ["ranking/probe.py:3: b = out / 'scores.npz'",
+                                                'ranking/probe.py:4: c = (out / "COMPLETE.json").exists()']
+
+
 def test_typer_lives_in_the_cli_package():
     hits = []
     for p in FILES:

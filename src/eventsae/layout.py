@@ -15,7 +15,10 @@ A run (or, in a study, each policy's sub-run ``<run>/<label>/``) holds::
     serve/                      config.json, requests.jsonl, interventions.jsonl (eventsae.serve)
 
 and a study's top level adds ``demo/`` (config.json, timings.json) and ``report/``.
-:class:`RunLayout` is the only place these paths are joined.
+:class:`RunLayout` is the only place these paths are joined, and the names of the files inside the stage folders
+that more than one module opens are the constants below (a stage's ``config.json`` and ``COMPLETE.json`` are
+:data:`eventsae.rundir.STAGE_CONFIG` and :data:`eventsae.rundir.COMPLETE_FILE`). The names are the ones on disk:
+changing one makes the runs already recorded unreadable.
 """
 
 from __future__ import annotations
@@ -23,6 +26,31 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
+
+# rankings/<site>/ (eventsae.ranking.scoring, eventsae.ranking.phases)
+RANKINGS_FILE = "rankings.json"  # the top-K of each ranking and the ranking's settings
+SCORES_FILE = "scores.npz"  # every alive feature's score under each ranking
+FEATURES_FILE = "features.parquet"
+CLUSTERS_FILE = "clusters.parquet"  # also events/clusters.parquet (the events stage's clustered events)
+OVERLAP_CSV = "overlap.csv"
+OVERLAP_MD = "overlap.md"
+HEATMAP_FILE = "heatmap.csv"
+STABILITY_FILE = "stability.csv"
+PHASE_RANKINGS_FILE = "phase_rankings.json"
+PHASE_SCORES_FILE = "phase_scores.parquet"
+# attribution/<site>/ (eventsae.ranking.attribution)
+ATTRIBUTION_FILE = "attribution.npz"
+# sae/<site>/ (eventsae.sae.diagnostics; the SAE's own files are eventsae.sae.files')
+DIAGNOSTICS_FILE = "diagnostics.json"
+FEATURE_STATS_FILE = "feature_stats.parquet"
+TRAIN_LOG_FILE = "train_log.jsonl"
+# events/ and its stages' folders (eventsae.events)
+KEYFRAMES_FILE = "keyframes.parquet"
+FAILURES_FILE = "failures.json"  # the episodes a stage could not use, and why
+# experiments/<experiment>/ (eventsae.experiments)
+PLAN_FILE = "plan.json"  # a trial experiment's plan
+SKIPPED_FILE = "SKIPPED.json"  # why a study did not run an experiment
+GALLERY_FILE = "gallery.json"  # the gallery's index of its clips
 
 _EPISODE_FILE = re.compile(r"^episode_(\d+)\.parquet$")
 
@@ -117,7 +145,7 @@ class RunLayout:
         return self.sae_root / site
 
     def sae_diagnostics(self, site: str) -> Path:
-        return self.sae(site) / "diagnostics.json"
+        return self.sae(site) / DIAGNOSTICS_FILE
 
     # -- events ------------------------------------------------------------------------------------
 
@@ -127,7 +155,7 @@ class RunLayout:
 
     @property
     def keyframes(self) -> Path:
-        return self.events / "keyframes.parquet"
+        return self.events / KEYFRAMES_FILE
 
     def events_stage(self, name: str) -> Path:
         """Bookkeeping folder of one events-family stage (keyframes, events, annotate_<backend>)."""
@@ -139,7 +167,7 @@ class RunLayout:
 
     @property
     def clusters(self) -> Path:
-        return self.events / "clusters.parquet"
+        return self.events / CLUSTERS_FILE
 
     @property
     def cluster_table(self) -> Path:

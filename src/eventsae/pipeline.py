@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Callable, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from eventsae import rundir
-from eventsae.layout import RunLayout
+from eventsae.layout import RANKINGS_FILE, RunLayout
 from eventsae.rundir import RunDirError
 
 if TYPE_CHECKING:
@@ -370,8 +370,8 @@ def _rank_run(layout: RunLayout, cfg: RankStageConfig, console) -> StageResult:
         path = rank(layout.root, RankConfig(site=site, k=cfg.k, w=cfg.w, aggregation=agg, edge=cfg.edge, seed=cfg.seed,
                                             heatmap_features=cfg.heatmap_features), codes=codes, progress=True)
         if site == cfg.sites[0]:
-            done = rundir.read_json(path / "COMPLETE.json")
-            ranks = rundir.read_json(path / "rankings.json")
+            done = rundir.read_marker(path)
+            ranks = rundir.read_json(path / RANKINGS_FILE)
             out.append(f"{site}: {done.get('n_alive')} alive, event-aligned top-{cfg.k} {ranks['event_aligned']}"
                        + (f", {attr}" if attr else ""))
     return StageResult("; ".join(out))

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from eventsae import rundir
 from eventsae.envs.worlds import WorldName, WorldSuiteName
 from eventsae.layout import RunLayout, episode_file
 from eventsae.limits import MAX_BATCH, MAX_EPISODE_STEPS, MAX_EPISODES_PER_TASK, Seed
@@ -367,13 +368,11 @@ def _warn_if_the_disk_may_not_hold(root: Path, cfg: RecordConfig, plan: list[Pla
                     root, free / 1e9)
 
 
-def _missing_episodes(run_dir: Path, root: Path, sites: list[str], plan: list[PlannedEpisode]) -> list[str]:
+def _missing_episodes(lay: RunLayout, sites: list[str], plan: list[PlannedEpisode]) -> list[str]:
     """What a complete recording of ``plan`` lacks on disk: episode tables, and each site's index files."""
-    from eventsae.store import site_dir
-
-    out = [episode_file(ep) for ep, *_ in plan if not (root / "episodes" / episode_file(ep)).exists()]
+    out = [episode_file(ep) for ep, *_ in plan if not (lay.episodes / episode_file(ep)).exists()]
     for s in sites:
-        index = site_dir(run_dir, s) / "index"
+        index = lay.activations(s) / "index"
         out += [f"{s}/index/{episode_file(ep)}" for ep, *_ in plan if not (index / episode_file(ep)).exists()]
     return out
 
@@ -390,9 +389,8 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     from eventsae.envs.worlds import policy_action_dim, policy_protocol, world_env_factory
     from eventsae.envs.worlds import suite_tasks as tasks_of
     from eventsae.policies.resolve import open_policy, policy_label
-    from eventsae.rollouts import RolloutWriter, rollouts_dir
-    from eventsae.rundir import read_json
-    from eventsae.store import ActivationWriter, site_dir
+    from eventsae.rollouts import RolloutWriter
+    from eventsae.store import ActivationWriter
 
     torch.set_num_threads(cfg.threads)
     torch.set_flush_denormal(True)
@@ -407,28 +405,29 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {cfg.suite!r} ({', '.join(suite_tasks)})")
     _check_inputs(cfg, policy)
-    root = rollouts_dir(run_dir)
+    lay = RunLayout(run_dir)
+    root = lay.rollouts
     stage_cfg = pinned_config(cfg)
     stage_cfg["policy_name"] = policy_label(policy, cfg.policy)
     # batch_size is pinned: trajectories of batch sizes 1 and 2 differ in the last float bits (batched matmuls),
     # so a resume with another batch size would mix them
-    data = [RunLayout(run_dir).episodes] + [site_dir(run_dir, s) / "index" for s in cfg.sites]
+    data = [lay.episodes] + [lay.activations(s) / "index" for s in cfg.sites]
     prepare_stage(root, stage_cfg, ignore_keys=RECORD_RUN_KEYS, data=data)
     plan = episode_plan(cfg, tasks)
     protocol = policy_protocol(policy, cfg.world)
     _warn_if_the_disk_may_not_hold(root, cfg, plan, protocol)  # at the horizons the envs will run (the protocol's)
-    if (root / "COMPLETE.json").exists():
-        missing = _missing_episodes(run_dir, root, cfg.sites, plan)
+    if rundir.marker(root).exists():
+        missing = _missing_episodes(lay, cfg.sites, plan)
         problem = completion_problem(root)
         if not missing and problem is None:
             log.info("record: %s is complete, skipping", root)
-            return {**read_json(root / "COMPLETE.json"), "new_episodes": 0, "env_steps_recorded_this_run": 0}
+            return {**rundir.read_marker(root), "new_episodes": 0, "env_steps_recorded_this_run": 0}
         if not missing:  # a file changed under a complete recording: nothing here can tell which rows are right
             raise RunDirError(f"{problem}: the recording is damaged. Restore the file, or delete {root} and "
-                              f"{RunLayout(run_dir).activations_root} and record again.")
+                              f"{lay.activations_root} and record again.")
         log.warning("record: %s says complete but %d episodes are missing on disk (%s); recording them again",
                     root, len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
-        (root / "COMPLETE.json").unlink()
+        rundir.marker(root).unlink()
     env_factory = env_factory or world_env_factory(cfg.world, image_size=cfg.image_size,
                                                    action_dim=policy_action_dim(policy, cfg.world),
                                                    protocol=protocol)
@@ -441,7 +440,7 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
         raise ValueError(f"env_factory builds envs rendering {image_size}x{image_size} frames, but the record config "
                          f"asks for image_size={cfg.image_size}")
     writer = RolloutWriter(root, frame_shape=(cfg.image_size, cfg.image_size, 3), state_dim=state_dim)
-    site_writers = {s: ActivationWriter(site_dir(run_dir, s), site=s, dim=policy.site_dim(s),
+    site_writers = {s: ActivationWriter(lay.activations(s), site=s, dim=policy.site_dim(s),
                                         dtype=cfg.activation_dtype, extra_meta={"policy": stage_cfg["policy_name"]})
                     for s in cfg.sites}
     t0 = time.time()
@@ -449,6 +448,6 @@ def record(run_dir: Path, cfg: RecordConfig, progress=None, *, env_factory: Roll
     _record_tasks(run, plan, tasks, env_factory)
     summary = {"episodes": len(plan), "new_episodes": run.n_new, "env_steps_recorded_this_run": run.n_steps,
                "seconds": time.time() - t0, "sites": cfg.sites, "policy": stage_cfg["policy_name"]}
-    outputs = [p for p in root.iterdir() if p.name not in ("COMPLETE.json", "config.json", LOCK_FILE)]
-    mark_complete(root, summary, outputs=outputs + [site_dir(run_dir, s) for s in cfg.sites])
+    outputs = [p for p in root.iterdir() if p.name not in (rundir.COMPLETE_FILE, rundir.STAGE_CONFIG, LOCK_FILE)]
+    mark_complete(root, summary, outputs=outputs + [lay.activations(s) for s in cfg.sites])
     return summary

@@ -38,6 +38,8 @@ class StageBusyError(RunDirError):
 
 
 LOCK_FILE = ".lock"
+COMPLETE_FILE = "COMPLETE.json"  # the marker a stage writes last (:func:`mark_complete`)
+STAGE_CONFIG = "config.json"  # the resolved config a stage writes first (:func:`prepare_stage`)
 
 
 @dataclass
@@ -215,7 +217,7 @@ def prepare_stage(
     """
     stage_dir = Path(stage_dir)
     _acquire(stage_dir).stage = True  # until mark_complete (or the process ends)
-    meta_path = stage_dir / "config.json"
+    meta_path = stage_dir / STAGE_CONFIG
     ignore = set(ignore_keys)
     if meta_path.exists():
         meta = read_stage_config(meta_path)
@@ -253,7 +255,7 @@ def prepare_stage(
 
 def config_differs(stage_dir: Path, config: dict[str, Any], ignore_keys: Iterable[str] = ()) -> list[str]:
     """The keys in which ``stage_dir/config.json`` differs from ``config`` (all of them when there is none)."""
-    meta_path = Path(stage_dir) / "config.json"
+    meta_path = Path(stage_dir) / STAGE_CONFIG
     if not meta_path.exists():
         return ["<no config.json>"]
     ignore = set(ignore_keys)
@@ -265,7 +267,7 @@ def config_differs(stage_dir: Path, config: dict[str, Any], ignore_keys: Iterabl
 def _holds_data(stage_dir: Path, data: Iterable[Path] | None) -> bool:
     """Whether any of ``data`` (default: ``stage_dir``'s own entries besides config and lock) exists with content."""
     if data is None:
-        return any(p.name not in ("config.json", LOCK_FILE) for p in stage_dir.iterdir())
+        return any(p.name not in (STAGE_CONFIG, LOCK_FILE) for p in stage_dir.iterdir())
     for p in map(Path, data):
         if p.is_file() or (p.is_dir() and any(p.iterdir())):
             return True
@@ -299,7 +301,7 @@ def fingerprint(path: Path) -> dict[str, Any] | None:
         h = hashlib.sha256()
         entries: dict[str, str] = {}
         size = 0
-        for sub in sorted(q for q in path.rglob("*") if q.is_file() and q.name not in (LOCK_FILE, "COMPLETE.json")):
+        for sub in sorted(q for q in path.rglob("*") if q.is_file() and q.name not in (LOCK_FILE, COMPLETE_FILE)):
             fp = fingerprint(sub)
             if fp is None:
                 continue
@@ -339,7 +341,7 @@ def mark_complete(stage_dir: Path, summary: dict[str, Any] | None = None, *, out
             raise RunDirError(f"{stage_dir}: the stage is finishing without its outputs {', '.join(missing)}")
         summary[FINGERPRINTS] = {"outputs": {_rel(stage_dir, p): fingerprint(p) for p in outs},
                                  "inputs": {_rel(stage_dir, p): fingerprint(p) for p in ins}}
-    atomic_write_json(Path(stage_dir) / "COMPLETE.json", summary)
+    atomic_write_json(marker(stage_dir), summary)
     lock = _held.get(_lock_path(stage_dir))
     if lock is not None:
         lock.stage = False
@@ -350,13 +352,13 @@ def completion_problem(stage_dir: Path) -> str | None:
     """Why ``stage_dir`` is not a complete stage (None when it is): no COMPLETE.json, an unreadable one, or an output
     or input fingerprinted there that is missing or changed since (each named, with the sizes)."""
     stage_dir = Path(stage_dir)
-    marker = stage_dir / "COMPLETE.json"
-    if not marker.exists():
+    mark = marker(stage_dir)
+    if not mark.exists():
         return f"{stage_dir} is not complete (no COMPLETE.json)"
     try:
-        done = json.loads(marker.read_text())
+        done = json.loads(mark.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-        return f"{marker} is unreadable ({exc})"
+        return f"{mark} is unreadable ({exc})"
     prints = done.get(FINGERPRINTS) if isinstance(done, dict) else None
     if not isinstance(prints, dict):
         return None  # a stage that fingerprints nothing: the marker alone
@@ -375,6 +377,16 @@ def completion_problem(stage_dir: Path) -> str | None:
                 how = f"size {want.get('size')} -> {got['size']}" if want and want.get("size") != got["size"] else "content"
                 problems.append(f"{what} {path} changed since the stage completed ({how})")
     return "; ".join(problems) or None
+
+
+def marker(stage_dir: Path) -> Path:
+    """The COMPLETE marker of ``stage_dir`` (``<stage>/COMPLETE.json``; it may not exist)."""
+    return Path(stage_dir) / COMPLETE_FILE
+
+
+def read_marker(stage_dir: Path) -> Any:
+    """The summary in ``stage_dir``'s COMPLETE marker (RunDirError naming the file when it is unreadable)."""
+    return read_json(marker(stage_dir))
 
 
 def is_complete(stage_dir: Path) -> bool:
@@ -411,7 +423,7 @@ def reopen_stage(stage_dir: Path, outputs: Iterable[Path] = (), *, force: str | 
     import shutil
 
     stage_dir = Path(stage_dir)
-    if not (stage_dir / "COMPLETE.json").exists():
+    if not marker(stage_dir).exists():
         return None
     problem = force or completion_problem(stage_dir)
     if problem is None:
@@ -421,7 +433,7 @@ def reopen_stage(stage_dir: Path, outputs: Iterable[Path] = (), *, force: str | 
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
-    (stage_dir / "COMPLETE.json").unlink()
+    marker(stage_dir).unlink()
     return problem
 
 

@@ -95,10 +95,6 @@ def token_set_mask(index: "pd.DataFrame | pa.Table", token_set: str | None, wher
     return np.asarray(values) == token_set
 
 
-def site_dir(run_dir: Path, site: str) -> Path:
-    return RunLayout(run_dir).activations(site)
-
-
 @dataclass
 class ActivationStore:
     """Read access to one site's rows. ``n_rows`` counts committed rows only."""
@@ -287,4 +283,4 @@ def list_sites(run_dir: Path) -> list[str]:
 
 
 __all__ = ["ActivationStore", "ActivationWriter", "INDEX_COLUMNS", "TOKEN_KINDS", "TOKEN_SETS", "PREDICTS_ACTION",
-           "token_set_mask", "token_set_columns", "site_dir", "list_sites"]
+           "token_set_mask", "token_set_columns", "list_sites"]

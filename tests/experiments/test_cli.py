@@ -8,7 +8,8 @@ from typer.testing import CliRunner
 
 from eventsae.cli import _register_all, app
 from eventsae.experiments.toy import TOY_SITE
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.layout import RunLayout
+from eventsae.ranking.codes import AggregationConfig, write_codes
 
 
 def test_rank_and_evaluate_commands(tmp_path):
@@ -20,7 +21,7 @@ def test_rank_and_evaluate_commands(tmp_path):
         z[:, 9] += 5.0
         eps[e] = z.astype(np.float32)
         rows.append((e, "reach-right", 12, "c0", True))
-    write_codes(codes_dir(tmp_path, TOY_SITE, AggregationConfig()), eps)
+    write_codes(RunLayout(tmp_path).codes(TOY_SITE, AggregationConfig().tag), eps)
     (tmp_path / "events").mkdir()
     pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]).to_parquet(tmp_path / "events" / "clusters.parquet")
     _register_all()

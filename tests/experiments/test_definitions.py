@@ -24,8 +24,8 @@ from eventsae.experiments.engine.db import TrialDB, db_path
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_SITE, toy_engine, toy_factories
 from eventsae.layout import RunLayout
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
-from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
+from eventsae.ranking.codes import AggregationConfig, write_codes
+from eventsae.ranking.scoring import RankConfig, RankingResult, rank
 
 MLP_SITE = "backbone.blocks.0.hook_mlp_out"
 
@@ -56,9 +56,9 @@ def world(tmp_path_factory):
         eps[e] = z.astype(np.float32)
     _write_events(run, rows)
     for site in (TOY_SITE, MLP_SITE):
-        write_codes(codes_dir(run, site, AggregationConfig()), eps)
+        write_codes(RunLayout(run).codes(site, AggregationConfig().tag), eps)
         rank(run, RankConfig(site=site, k=2), progress=False)
-    rk = RankingResult.open(rankings_dir(run, TOY_SITE))
+    rk = RankingResult.open(RunLayout(run).rankings(TOY_SITE))
     assert set(rk.rankings["event_aligned"]) == {0, 2}
     assert rk.rankings["task_mean"] == [9, 13] and rk.rankings["window_mean"] == [9, 13]
     engine = toy_engine(n_seeds=10, tasks=("reach-right", "reach-up"), batch_size=10)
@@ -267,7 +267,7 @@ def test_joint_dropout_dose_response_at_one_site(world):
 
 
 def test_hook_sites_and_fidelity(world):
-    rks = {s: RankingResult.open(rankings_dir(world["run"], s)) for s in (TOY_SITE, MLP_SITE)}
+    rks = {s: RankingResult.open(RunLayout(world["run"]).rankings(s)) for s in (TOY_SITE, MLP_SITE)}
     plan = plan_hook_sites(HookSitesConfig(sites=[TOY_SITE, MLP_SITE], k=2, token_kind="action"), world["engine"], rks)
     t = _run(world, plan)
     hs = t["hook_sites"].set_index("site")

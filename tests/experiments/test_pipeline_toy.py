@@ -20,10 +20,11 @@ from eventsae.experiments.toy import (
     toy_factories,
     toy_sae,
 )
+from eventsae.layout import RunLayout
 from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
-from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
+from eventsae.ranking.scoring import RankConfig, RankingResult, rank
 from eventsae.sites import capture
-from eventsae.store import ActivationStore, ActivationWriter, site_dir
+from eventsae.store import ActivationStore, ActivationWriter
 
 
 def _record(run, n_eps=40, max_steps=7):
@@ -44,7 +45,7 @@ def _record(run, n_eps=40, max_steps=7):
             new = obs.success & ~done
             length[new] = t + 1
             done |= obs.success
-    w = ActivationWriter(site_dir(run, TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32")
+    w = ActivationWriter(RunLayout(run).activations(TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32")
     kinds = np.array(["state", "text", "action"])
     for e in range(n_eps):
         T = int(length[e])
@@ -60,7 +61,7 @@ def test_record_codes_rank_zero_out_probe(tmp_path):
     run = tmp_path
     episodes = _record(run)
     assert 8 <= episodes["success"].sum() <= 32  # both outcomes present
-    store = ActivationStore.open(site_dir(run, TOY_SITE))
+    store = ActivationStore.open(RunLayout(run).activations(TOY_SITE))
     off = sae_offline_metrics(store, toy_sae(TOY_SITE))
     assert off["fve"] > 0.999 and 0 < off["alive_frac"] < 1 and off["l0"] > 3
 
@@ -72,7 +73,7 @@ def test_record_codes_rank_zero_out_probe(tmp_path):
     (run / "events").mkdir()
     ev.to_parquet(run / "events" / "clusters.parquet", index=False)
     rank(run, RankConfig(site=TOY_SITE, k=3), progress=False)
-    rk = RankingResult.open(rankings_dir(run, TOY_SITE))
+    rk = RankingResult.open(RunLayout(run).rankings(TOY_SITE))
     assert 2 * 4 in rk.rankings["task_mean"]  # +e4: the constant action-query direction has the largest mean
     assert FEATURE_PLUS_X in rk.rankings["task_mean"]  # the goal-offset direction is the next largest
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from eventsae.layout import RunLayout
+
 SITE = "backbone.blocks.3.hook_resid_post"
 TASKS = ["reach-v3", "button-press-topdown-v3"]
 
@@ -83,9 +85,9 @@ def dx_row_norm(run) -> float:
     """Mean norm of the recorded dx rows (call 0, predicting an action token) at SITE in ``run``."""
     import numpy as np
 
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
-    store = ActivationStore.open(site_dir(run, SITE))
+    store = ActivationStore.open(RunLayout(run).activations(SITE))
     idx = store.index(columns=["row", "call", "predicts_action"])
     rows = idx["row"].to_numpy()[(idx["call"].to_numpy() == 0) & (idx["predicts_action"].to_numpy() == 1)]
     assert rows.size > 0, "no dx rows recorded"
@@ -109,8 +111,8 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     from eventsae.experiments.engine.trials import EngineConfig
     from eventsae.experiments.run import run_experiment
     from eventsae.policies import base as policy_base
-    from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, codes_dir, compute_codes
-    from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
+    from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, compute_codes
+    from eventsae.ranking.scoring import RankConfig, RankingResult, rank
     from eventsae.recording import RecordConfig, record
     from eventsae.report import build_report
     from eventsae.sae.config import SAETrainConfig
@@ -142,8 +144,8 @@ def test_planted_feature_is_found_and_its_zero_out_drops_sr(tmp_path, monkeypatc
     run_events(run, EventsConfig(write_bundles=False))
     agg = AggregationConfig(mode="kind_mean", token_kind="predicts_action")
     compute_codes(run, sae, CodesConfig(site=SITE, aggregation=agg), progress=False)
-    rank(run, RankConfig(site=SITE, k=3, aggregation=agg), codes=CodesStore(codes_dir(run, SITE, agg)), progress=False)
-    rk = RankingResult.open(rankings_dir(run, SITE))
+    rank(run, RankConfig(site=SITE, k=3, aggregation=agg), codes=CodesStore(RunLayout(run).codes(SITE, agg.tag)), progress=False)
+    rk = RankingResult.open(RunLayout(run).rankings(SITE))
     found = [n for n, feats in rk.rankings.items() if planted in feats and n != "random_alive"]
     assert found, f"planted feature {planted} not in any informed top-3: {rk.rankings}"
 

@@ -20,7 +20,7 @@ from eventsae.experiments.registry import (
 from eventsae.experiments.study_runner import enabled_experiments
 from eventsae.experiments.toy import TOY_SITE
 from eventsae.layout import RunLayout
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.ranking.codes import AggregationConfig, write_codes
 from eventsae.ranking.scoring import RankConfig, rank
 from eventsae.study import profile_config
 
@@ -45,7 +45,7 @@ def toy_run(tmp_path_factory):
         z[:, 9] += 5.0
         eps[e] = z.astype(np.float32)
         rows.append((e, "reach-right", 12, "c0", True))
-    write_codes(codes_dir(run, TOY_SITE, AggregationConfig()), eps)
+    write_codes(RunLayout(run).codes(TOY_SITE, AggregationConfig().tag), eps)
     RunLayout(run).events.mkdir()
     pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]).to_parquet(RunLayout(run).clusters)
     rank(run, RankConfig(site=TOY_SITE, k=2), progress=False)

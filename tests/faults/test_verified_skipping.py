@@ -85,12 +85,12 @@ def test_a_moved_run_still_verifies(tmp_path):
 def test_a_truncated_sae_is_trained_again_not_skipped(toy_copy, toy_site, caplog):
     from eventsae.pipeline import SAEStageConfig, get_stage
     from eventsae.sae.config import SAETrainConfig
-    from eventsae.sae.training import sae_dir, train_site
+    from eventsae.sae.training import train_site
 
-    shutil.rmtree(sae_dir(toy_copy, toy_site), ignore_errors=True)
+    shutil.rmtree(RunLayout(toy_copy).sae(toy_site), ignore_errors=True)
     cfg = SAETrainConfig(**SMALL_SAE)
     train_site(toy_copy, toy_site, cfg, progress=False)
-    weights = sae_dir(toy_copy, toy_site) / "sae_weights.safetensors"
+    weights = RunLayout(toy_copy).sae(toy_site) / "sae_weights.safetensors"
     size = weights.stat().st_size
     stage = get_stage("sae")
     stage_cfg = SAEStageConfig(sites=[toy_site], train=cfg)
@@ -111,11 +111,11 @@ def test_codes_and_rankings_follow_a_retrained_sae(toy_copy, toy_site):
     from eventsae.ranking.codes import AggregationConfig
     from eventsae.ranking.scoring import RankConfig, rank
     from eventsae.sae.config import SAETrainConfig
-    from eventsae.sae.training import sae_dir, train_site
+    from eventsae.sae.training import train_site
 
     agg = AggregationConfig()
     for d_sae in (32, 48):
-        shutil.rmtree(sae_dir(toy_copy, toy_site), ignore_errors=True)
+        shutil.rmtree(RunLayout(toy_copy).sae(toy_site), ignore_errors=True)
         train_site(toy_copy, toy_site, SAETrainConfig(**{**SMALL_SAE, "d_sae": d_sae}), progress=False)
         codes = ensure_codes(toy_copy, toy_site, agg, progress=False)
         assert codes.n_features == d_sae
@@ -194,14 +194,14 @@ def test_store_metadata_is_cross_checked_against_meta_json(toy_copy, toy_site):
     """rows.zarr/zarr.json edited from float32 to int32 (same width: the bytes would be reinterpreted): reads, codes
     and SAE training refuse, naming both files (they ran on the reinterpreted bits before)."""
     from eventsae.sae.data import SAEDataError, SiteRows
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
-    zjson = site_dir(toy_copy, toy_site) / "rows.zarr" / "zarr.json"
+    zjson = RunLayout(toy_copy).activations(toy_site) / "rows.zarr" / "zarr.json"
     meta = json.loads(zjson.read_text())
     assert meta["data_type"] == "float32"
     meta["data_type"] = "int32"
     zjson.write_text(json.dumps(meta))
-    store = ActivationStore.open(site_dir(toy_copy, toy_site))
+    store = ActivationStore.open(RunLayout(toy_copy).activations(toy_site))
     with pytest.raises(RunDirError, match=r"zarr.json says dtype int32.*meta.json says dtype float32"):
         store.read(0, 4)
     with pytest.raises(SAEDataError, match="metadata was changed"):
@@ -227,7 +227,7 @@ def test_a_table_of_another_schema_or_without_its_metadata_is_named(toy_copy, to
 
     from eventsae.layout import episode_file
     from eventsae.rollouts import Rollouts
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
     lay = RunLayout(toy_copy)
     ep = sorted(lay.episodes.glob("*.parquet"))[3]
@@ -235,7 +235,7 @@ def test_a_table_of_another_schema_or_without_its_metadata_is_named(toy_copy, to
         [float(x) for x in t.column("t").to_pylist()])))
     with pytest.raises(RunDirError, match=rf"{ep} has another schema than .*t: double"):
         Rollouts.open(toy_copy).steps()
-    store = ActivationStore.open(site_dir(toy_copy, toy_site))
+    store = ActivationStore.open(RunLayout(toy_copy).activations(toy_site))
     idx = store.path / "index" / episode_file(store.episodes()[2])
     _rewrite_parquet(idx, lambda t: t.replace_schema_metadata(None))
     with pytest.raises(RunDirError, match=rf"{idx} has no readable row_stop"):

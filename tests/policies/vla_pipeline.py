@@ -18,7 +18,6 @@ from eventsae.envs import make_env
 from eventsae.experiments.toy import ToySAE, signed_basis
 from eventsae.interventions import LatentEdit, Reconstruction
 from eventsae.layout import RunLayout
-from eventsae.ranking.scoring import rankings_dir
 from eventsae.sites import patch
 
 TASK = "reach-v3"
@@ -60,7 +59,7 @@ def run_pipeline(run: Path, spec: str, site: str, *, aggregation: str, token_kin
         "--rankings", "event_aligned", "--k", 2, "--no-progress", *(["--token-kind", token_kind] if token_kind else []))
     with sqlite3.connect(RunLayout(run).trials_db) as db:
         conditions = [r[0] for r in db.execute("select distinct condition from trials")]
-    rankings = json.loads((rankings_dir(run, site) / "rankings.json").read_text())
+    rankings = json.loads((RunLayout(run).rankings(site) / "rankings.json").read_text())
     return {"conditions": conditions, "rankings": rankings}
 
 

@@ -21,7 +21,7 @@ from eventsae.ranking.attribution import (
 )
 from eventsae.rollouts import Rollouts, RolloutWriter
 from eventsae.sites import capture
-from eventsae.store import ActivationWriter, site_dir
+from eventsae.store import ActivationWriter
 
 TASKS = ("reach-right", "reach-up")
 UNREAD = [2 * 4] + [2 * k for k in range(5, 9)] + [2 * k + 1 for k in range(5, 9)]  # fire, nothing reads them
@@ -34,7 +34,7 @@ def record_toy_rollouts(run, n_eps: int = 6, max_steps: int = 8, sites: tuple[st
     lay = RunLayout(run)
     rundir.prepare_stage(lay.rollouts, {"policy": "toy", "suite": "toy", "tasks": list(TASKS)})
     writer = RolloutWriter(lay.rollouts, frame_shape=(8, 8, 3), state_dim=6)
-    acts = {s: ActivationWriter(site_dir(run, s), site=s, dim=TOY_D, dtype="float32") for s in sites}
+    acts = {s: ActivationWriter(RunLayout(run).activations(s), site=s, dim=TOY_D, dtype="float32") for s in sites}
     ep = 0
     for task in TASKS:
         env, pol = ToyEnv(task, n_eps, max_steps=max_steps), ToyPolicy()

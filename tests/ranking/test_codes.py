@@ -4,16 +4,17 @@ import torch
 
 from eventsae import rundir
 from eventsae.experiments.toy import ToySAE, signed_basis
+from eventsae.layout import RunLayout
 from eventsae.ranking.codes import AggregationConfig, CodesConfig, CodesStore, RawActivations, compute_codes
 from eventsae.rundir import RunDirError
-from eventsae.store import ActivationWriter, site_dir
+from eventsae.store import ActivationWriter
 
 SITE = "expert.blocks.0.hook_resid_post"
 D = 4
 
 
 def _write_store(run, episodes):
-    w = ActivationWriter(site_dir(run, SITE), site=SITE, dim=D, dtype="float32", chunk_rows=16)
+    w = ActivationWriter(RunLayout(run).activations(SITE), site=SITE, dim=D, dtype="float32", chunk_rows=16)
     for e, (rows, idx) in episodes.items():
         w.write_episode(e, rows, idx)
 

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
-from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
+from eventsae.layout import RunLayout
+from eventsae.ranking.codes import AggregationConfig, write_codes
 from eventsae.ranking.phases import NO_LABELS, PhaseLabelError, phase_event_scores, phase_rankings, phase_summary
 from eventsae.ranking.scoring import RankConfig, missing_outputs, rank
 from eventsae.ranking.stability import top_k
@@ -86,7 +87,7 @@ def _run(tmp_path, events_writer, labels):
             rows += [(e, "task", te, "c_pre" if te == 15 else "c_contact", True)]
         z[:, 1] += 3.0 * np.exp(-0.5 * (t - 15) ** 2)
         eps[e] = z
-    write_codes(codes_dir(tmp_path, SITE, AggregationConfig()), eps)
+    write_codes(RunLayout(tmp_path).codes(SITE, AggregationConfig().tag), eps)
     events_writer(tmp_path, pd.DataFrame(rows, columns=["episode", "task", "t", "cluster", "recurring"]), labels)
     cfg = RankConfig(site=SITE, k=1, stability_splits=0)
     return rank(tmp_path, cfg, progress=False), cfg

@@ -5,7 +5,8 @@ import pandas as pd
 import pytest
 
 from eventsae import rundir
-from eventsae.ranking.codes import AggregationConfig, CodesStore, codes_dir, write_codes
+from eventsae.layout import RunLayout
+from eventsae.ranking.codes import AggregationConfig, CodesStore, write_codes
 from eventsae.ranking.scoring import (
     RankConfig,
     RankingResult,
@@ -294,7 +295,7 @@ def test_overlap_table():
 def test_rank_stage_writes_outputs_and_validates(tmp_path, events_writer):
     names, eps, events = _planted()
     agg = AggregationConfig()
-    write_codes(codes_dir(tmp_path, "backbone.blocks.0.hook_resid_post", agg), eps)
+    write_codes(RunLayout(tmp_path).codes("backbone.blocks.0.hook_resid_post", agg.tag), eps)
     events_writer(tmp_path, pd.concat([events, _ev([(0, "task", 2, "c_rare", False)])]),
                   labels={"c_early": {"phrase": "approach the block", "phase": "approach"}})
     cfg = RankConfig(site="backbone.blocks.0.hook_resid_post", k=2, heatmap_features=4)
@@ -392,7 +393,7 @@ def test_split_half_stability_is_high_for_a_planted_feature_and_low_for_noise(tm
                 rows.append((e, task, te, f"{task}-c{te}", True))
             z[:, 1] += 5.0
             eps[e] = z.astype(np.float32)
-        write_codes(codes_dir(root, site, agg), eps)
+        write_codes(RunLayout(root).codes(site, agg.tag), eps)
         events_writer(root, _ev(rows))
         out = rank(root, RankConfig(site=site, k=1 if planted else 3, stability_splits=20), progress=False)
         return pd.read_csv(out / "stability.csv").set_index("ranking")
@@ -416,7 +417,7 @@ def test_rank_reruns_when_a_marked_complete_folder_lost_an_output(tmp_path, even
 
     _, eps, events = _planted()
     site = "backbone.blocks.0.hook_resid_post"
-    write_codes(codes_dir(tmp_path, site, AggregationConfig()), eps)
+    write_codes(RunLayout(tmp_path).codes(site, AggregationConfig().tag), eps)
     events_writer(tmp_path, events)
     cfg = RankConfig(site=site, k=2, edge="clamp")  # the edge rule the study's stage config below names
     out = rank(tmp_path, cfg, progress=False)
@@ -502,7 +503,7 @@ def test_truncated_templates_at_the_first_step_and_the_default_rule(tmp_path, ev
     assert RankConfig(site="s").edge == "truncate"
     site = "backbone.blocks.0.hook_resid_post"
     end_eps, end_events = _end_of_episode()
-    write_codes(codes_dir(tmp_path, site, AggregationConfig()), end_eps)
+    write_codes(RunLayout(tmp_path).codes(site, AggregationConfig().tag), end_eps)
     events_writer(tmp_path, end_events)
     out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=0), progress=False)
     assert RankingResult.open(out).rankings["event_aligned"] == [0]
@@ -520,7 +521,7 @@ def test_rank_reads_a_complete_attribution_and_halves_it_for_stability(tmp_path,
 
     _, eps, events = _planted()
     site = "backbone.blocks.0.hook_resid_post"
-    write_codes(codes_dir(tmp_path, site, AggregationConfig()), eps)
+    write_codes(RunLayout(tmp_path).codes(site, AggregationConfig().tag), eps)
     events_writer(tmp_path, events)
     out = rank(tmp_path, RankConfig(site=site, k=1, stability_splits=6), progress=False)
     assert "attribution" not in json.loads((out / "rankings.json").read_text())
@@ -531,7 +532,7 @@ def test_rank_reads_a_complete_attribution_and_halves_it_for_stability(tmp_path,
     rows[:, 3] += 1.0
     rows[:, 5] += 0.6
     folder = RunLayout(tmp_path).attribution(site)
-    alive = CodesStore(codes_dir(tmp_path, site, AggregationConfig())).alive  # the features the codes call alive
+    alive = CodesStore(RunLayout(tmp_path).codes(site, AggregationConfig().tag)).alive  # the features the codes call alive
     atomic_write_npz(folder / "attribution.npz", score=rows.mean(0), rows=rows, episode=episodes, t=np.zeros_like(episodes),
                      alive=alive)
     rundir.mark_complete(folder, {"measure": "kl", "n_rows": int(episodes.size), "n_features": m, "seconds": 1.5},

@@ -30,6 +30,7 @@ from eventsae.experiments.defs.zero_out import ZeroOutConfig, plan_zero_out
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import TOY_D, TOY_SITE, ToyEnv, ToyPolicy, make_toy_policy, toy_engine, toy_sae
 from eventsae.io import atomic_write_json
+from eventsae.layout import RunLayout
 
 TASKS = ["reach-right", "reach-up"]
 IMG = 24
@@ -61,12 +62,12 @@ def record_toy(sub: Path, n_eps: int = 12, max_steps: int = 7, seed0: int = 0) -
     """Toy rollouts -> <sub>/rollouts (episode tables, frames, states) and <sub>/activations/<TOY_SITE>."""
     from eventsae.rollouts import RolloutWriter, rollouts_dir
     from eventsae.sites import capture
-    from eventsae.store import ActivationWriter, site_dir
+    from eventsae.store import ActivationWriter
 
     rundir.prepare_stage(rollouts_dir(sub), {"policy": "toy", "policy_name": "toy", "suite": "toy", "tasks": TASKS,
                                              "image_size": IMG})
     writer = RolloutWriter(rollouts_dir(sub), frame_shape=(IMG, IMG, 3), state_dim=3)
-    acts = ActivationWriter(site_dir(sub, TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32", extra_meta={"policy": "toy"})
+    acts = ActivationWriter(RunLayout(sub).activations(TOY_SITE), site=TOY_SITE, dim=TOY_D, dtype="float32", extra_meta={"policy": "toy"})
     rows = []
     ep = 0
     for task in TASKS:
@@ -141,9 +142,9 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     from eventsae.experiments.defs.gallery import GalleryConfig, build_gallery
     from eventsae.ranking.attribution import AttributionConfig, run_attribution
     from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
-    from eventsae.ranking.scoring import RankConfig, RankingResult, rank, rankings_dir
+    from eventsae.ranking.scoring import RankConfig, RankingResult, rank
     from eventsae.rollouts import Rollouts
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
     record_toy(sub)
     run_keyframes(sub, KeyframesConfig(eta=0.01))
@@ -156,11 +157,11 @@ def build_toy_subrun(sub: Path, *, experiments: bool = True) -> None:
     rank(sub, RankConfig(site=TOY_SITE, k=3), progress=False)
     if not experiments:
         return
-    rk = RankingResult.open(rankings_dir(sub, TOY_SITE))
+    rk = RankingResult.open(RunLayout(sub).rankings(TOY_SITE))
     engine = toy_engine(n_seeds=6, tasks=TASKS, batch_size=6, max_steps=9)
     facts = {"env_factory": make_dot_env, "policy_factory": make_toy_policy, "sae_factory": toy_sae}
     run = functools.partial(run_experiment, sub, engine=engine, progress=False, **facts)
-    off = {TOY_SITE: sae_offline_metrics(ActivationStore.open(site_dir(sub, TOY_SITE)), toy_sae(TOY_SITE))}
+    off = {TOY_SITE: sae_offline_metrics(ActivationStore.open(RunLayout(sub).activations(TOY_SITE)), toy_sae(TOY_SITE))}
     run(plan_fidelity(FidelityConfig(sites=[TOY_SITE]), engine), offline=off)
     run(plan_zero_out(ZeroOutConfig(site=TOY_SITE, token_kind="action"), engine, rk), table_kwargs={"seed": 0})
     run(plan_alpha_sweep(AlphaSweepConfig(site=TOY_SITE, token_kind="action", alphas=[0, 0.5, 1]), engine, rk),

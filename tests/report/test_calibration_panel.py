@@ -16,7 +16,7 @@ from eventsae.experiments.engine.db import TrialDB
 from eventsae.experiments.run import run_experiment
 from eventsae.experiments.toy import FEATURE_PLUS_X, TOY_SITE, make_toy_env, make_toy_policy, toy_engine, toy_sae
 from eventsae.layout import RunLayout
-from eventsae.ranking.scoring import RankingResult, rankings_dir
+from eventsae.ranking.scoring import RankingResult
 from eventsae.report import build_report
 
 TASKS = ["reach-right", "reach-up"]
@@ -24,7 +24,7 @@ DECOY = 3
 
 
 def _calibrate(sub, k=None, decoy=DECOY):
-    rk = RankingResult.open(rankings_dir(sub, TOY_SITE))
+    rk = RankingResult.open(RunLayout(sub).rankings(TOY_SITE))
     engine = toy_engine(n_seeds=6, tasks=TASKS, batch_size=6, max_steps=9)
     found = {"plant_feature": FEATURE_PLUS_X, "plant_cos": 1.0, "decoy_feature": decoy, "decoy_cos": 1.0}
     plan = plan_calibration(CalibrationConfig(site=TOY_SITE, token_kind="action", k=k), engine, rk, found)

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from eventsae.cli import _register_all, app
 from eventsae.experiments.toy import TOY_SITE, toy_sae
+from eventsae.layout import RunLayout
 
 HERE = Path(__file__).parent
 
@@ -104,12 +105,12 @@ def test_a_ranking_an_experiment_and_a_world_from_outside_run_through_the_cli_an
 
 def test_rankings_made_before_a_ranking_was_registered_are_made_again(plugin, tmp_path):
     from eventsae.ranking import RankingDef, register_ranking, unregister_ranking
-    from eventsae.ranking.codes import AggregationConfig, codes_dir, write_codes
+    from eventsae.ranking.codes import AggregationConfig, write_codes
     from eventsae.ranking.scoring import RankConfig, missing_outputs, rank
 
     rng = np.random.default_rng(0)
     eps = {e: ((rng.random((20, 8)) < 0.3) * rng.gamma(1.0, 0.1, (20, 8))).astype(np.float32) for e in range(4)}
-    write_codes(codes_dir(tmp_path, TOY_SITE, AggregationConfig()), eps)
+    write_codes(RunLayout(tmp_path).codes(TOY_SITE, AggregationConfig().tag), eps)
     (tmp_path / "events").mkdir()
     events = pd.DataFrame([(e, "reach-right", 10, "c0", True) for e in range(4)],
                           columns=["episode", "task", "t", "cluster", "recurring"])

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eventsae.store import ActivationWriter, site_dir
+from eventsae.layout import RunLayout
+from eventsae.store import ActivationWriter
 
 SITE = "backbone.blocks.1.hook_resid_post"
 
@@ -28,7 +29,7 @@ def planted(n: int, d: int, m: int, k: int, *, noise: float = 0.01, seed: int = 
 def write_store(run: Path, x: np.ndarray, *, site: str = SITE, episode_len: int = 200, kinds: np.ndarray | None = None,
                 dtype: str = "float32", policy: str = "token-vla") -> Path:
     """Write rows as consecutive episodes of ``episode_len`` rows into <run>/activations/<site>."""
-    w = ActivationWriter(site_dir(run, site), site=site, dim=x.shape[1], dtype=dtype, extra_meta={"policy": policy})
+    w = ActivationWriter(RunLayout(run).activations(site), site=site, dim=x.shape[1], dtype=dtype, extra_meta={"policy": policy})
     for e, s in enumerate(range(0, len(x), episode_len)):
         rows = x[s:s + episode_len]
         n = len(rows)
@@ -36,7 +37,7 @@ def write_store(run: Path, x: np.ndarray, *, site: str = SITE, episode_len: int 
         w.write_episode(e, rows, {"step": np.arange(n), "call": np.zeros(n), "denoise_step": -np.ones(n),
                                   "token_pos": np.zeros(n), "token_kind": kind, "action_offset": -np.ones(n),
                                   "aligned_step": np.arange(n)})
-    return site_dir(run, site)
+    return RunLayout(run).activations(site)
 
 
 @pytest.fixture

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import zarr
 
+from eventsae.layout import RunLayout
 from eventsae.rundir import RunDirError
 from eventsae.sae import CheckpointError, SAEConfigError, SAEDataError, SAETrainConfig, evaluate_site, train_site
-from eventsae.store import ActivationWriter, site_dir
+from eventsae.store import ActivationWriter
 
 SMALL = dict(d_sae=32, k=2, steps=20, batch_size=256, lr=5e-3, threads=1, checkpoint_every=10)
 
@@ -59,7 +60,7 @@ def test_site_re_recorded_with_another_width(run_dir, make_planted, make_store, 
     # the site's store is replaced by one of width 20
     import shutil
 
-    shutil.rmtree(site_dir(run_dir, site))
+    shutil.rmtree(RunLayout(run_dir).activations(site))
     _store(run_dir, make_planted, make_store, d=20)
     with pytest.raises(SAEDataError, match="has dimension 20, expected 16"):
         evaluate_site(run_dir, site)
@@ -78,7 +79,7 @@ def test_k_not_below_dictionary_size(run_dir, make_planted, make_store, site):
 def test_empty_and_missing_stores(run_dir, site):
     with pytest.raises(SAEDataError, match="no activation store for site"):
         train_site(run_dir, site, SAETrainConfig(**SMALL))
-    ActivationWriter(site_dir(run_dir, site), site=site, dim=16)
+    ActivationWriter(RunLayout(run_dir).activations(site), site=site, dim=16)
     with pytest.raises(SAEDataError, match="is empty"):
         train_site(run_dir, site, SAETrainConfig(**SMALL))
     assert not (run_dir / "sae").exists()

@@ -4,8 +4,9 @@ import tracemalloc
 
 import numpy as np
 
+from eventsae.layout import RunLayout
 from eventsae.sae.data import SiteRows
-from eventsae.store import ActivationStore, site_dir
+from eventsae.store import ActivationStore
 
 
 def _rows_with_ids(n: int, d: int = 8) -> np.ndarray:
@@ -18,7 +19,7 @@ def _rows_with_ids(n: int, d: int = 8) -> np.ndarray:
 def test_epoch_visits_every_training_row_once_and_splits_are_disjoint(tmp_path, make_store, site):
     x = _rows_with_ids(30_000)
     make_store(tmp_path, x, episode_len=700)
-    rows = SiteRows(ActivationStore.open(site_dir(tmp_path, site)), shuffle_bytes=4 * 8 * 3000, seed=3)
+    rows = SiteRows(ActivationStore.open(RunLayout(tmp_path).activations(site)), shuffle_bytes=4 * 8 * 3000, seed=3)
     n, B = rows.n_train, 1000
     ids = np.concatenate([rows.batch(i, B)[:, 0] for i in range(-(-n // B))])[:n].astype(int)
     assert np.array_equal(np.sort(ids), np.sort(np.unique(ids)))  # no row twice within an epoch
@@ -37,7 +38,7 @@ def test_epoch_visits_every_training_row_once_and_splits_are_disjoint(tmp_path, 
 
 def test_batches_are_a_function_of_seed_and_step(tmp_path, make_store, site):
     make_store(tmp_path, _rows_with_ids(12_000), episode_len=500)
-    store = ActivationStore.open(site_dir(tmp_path, site))
+    store = ActivationStore.open(RunLayout(tmp_path).activations(site))
     a = SiteRows(store, shuffle_bytes=4 * 8 * 2500, seed=1)
     b = SiteRows(store, shuffle_bytes=4 * 8 * 2500, seed=1)
     c = SiteRows(store, shuffle_bytes=4 * 8 * 2500, seed=2)
@@ -52,7 +53,7 @@ def test_token_kind_filter_keeps_only_that_kind(tmp_path, make_store, site):
     x = _rows_with_ids(9000)
     kinds = np.where(np.arange(9000) % 3 == 0, "action", "text")
     make_store(tmp_path, x, episode_len=450, kinds=kinds)
-    rows = SiteRows(ActivationStore.open(site_dir(tmp_path, site)), token_kind="action", seed=0)
+    rows = SiteRows(ActivationStore.open(RunLayout(tmp_path).activations(site)), token_kind="action", seed=0)
     assert rows.n_train + rows.n_eval == 3000 and rows.n_calib == rows.n_train
     got = np.concatenate([rows.batch(i, 256)[:, 0] for i in range(12)]).astype(int)
     assert np.all(got % 3 == 0)
@@ -65,7 +66,7 @@ def _peak_streaming(tmp_path, make_store, site, n: int) -> int:
     run = tmp_path / f"run{n}"
     make_store(run, np.random.default_rng(0).standard_normal((n, 32)).astype(np.float32), episode_len=5000)
     tracemalloc.start()
-    rows = SiteRows(ActivationStore.open(site_dir(run, site)), shuffle_bytes=4 * 32 * 8192, seed=0)
+    rows = SiteRows(ActivationStore.open(RunLayout(run).activations(site)), shuffle_bytes=4 * 32 * 8192, seed=0)
     for i in range(-(-rows.n_train // 4096) + 3):  # a full epoch and a bit
         rows.batch(i, 4096)
     rows.close()

@@ -14,6 +14,7 @@ import typer
 
 from eventsae.cli.options import check_device
 from eventsae.experiments.context import ensure_codes
+from eventsae.layout import OVERLAP_MD, PHASE_RANKINGS_FILE, RANKINGS_FILE
 from eventsae.ranking import DEFAULT_K, RANKINGS, RankOptions
 
 
@@ -114,12 +115,12 @@ def rank_cmd(
         typer.echo(site_attribution(RunLayout(run), site, codes, policy=spec, rows=attribution_rows,
                                     token_kind=token_kind, seed=seed, device=device))
     out = rank(run, cfg, codes=codes, progress=progress)
-    ranks = json.loads((out / "rankings.json").read_text())
+    ranks = json.loads((out / RANKINGS_FILE).read_text())
     for name in RANKINGS:
         if name in ranks:  # an optional ranking (the attribution) is there only when it was computed
             typer.echo(f"{name:14s} {ranks[name]}")
-    typer.echo((out / "overlap.md").read_text())
-    phased = json.loads((out / "phase_rankings.json").read_text())  # the event-aligned top-K per phase
+    typer.echo((out / OVERLAP_MD).read_text())
+    phased = json.loads((out / PHASE_RANKINGS_FILE).read_text())  # the event-aligned top-K per phase
     for p in phased["order"]:
         typer.echo(f"event_aligned@{p} {phased['phases'][p]['top_k']} ({phased['phases'][p]['n_clusters']} clusters)")
     if phased["skipped"]:

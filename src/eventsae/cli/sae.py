@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from eventsae.layout import RunLayout
+from eventsae.sae.files import SAELENS_CFG
 
 sae_app = typer.Typer(help="BatchTopK SAEs per hook site: train, evaluate.", no_args_is_help=True)
 
@@ -93,7 +94,7 @@ def eval_cmd(
         raise typer.BadParameter(str(exc), param_hint=["--device"]) from exc
 
     sae_root = RunLayout(run).sae_root
-    trained = sorted(p.name for p in sae_root.iterdir() if (p / "cfg.json").exists()) if sae_root.is_dir() else []
+    trained = sorted(p.name for p in sae_root.iterdir() if (p / SAELENS_CFG).exists()) if sae_root.is_dir() else []
     sites = site or trained
     if not sites:
         raise typer.BadParameter(f"{run} has no trained SAEs (run `eventsae sae train` first)", param_hint=["--run"])

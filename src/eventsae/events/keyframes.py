@@ -66,7 +66,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from eventsae.io import atomic_write_parquet
-from eventsae.layout import RunLayout
+from eventsae.layout import FAILURES_FILE, RunLayout
 
 log = logging.getLogger(__name__)
 
@@ -808,8 +808,9 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
 
     config = config or KeyframesConfig()
     run_dir = Path(run_dir)
-    sdir = RunLayout(run_dir).events_stage("keyframes")
-    out = RunLayout(run_dir).keyframes
+    lay = RunLayout(run_dir)
+    sdir = lay.events_stage("keyframes")
+    out = lay.keyframes
     rollouts = Rollouts.open(run_dir)  # refuses a run without recorded rollouts before anything is written
     require_recording(run_dir)
     prepare_stage(sdir, config.model_dump())
@@ -838,11 +839,11 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
         for msg in w:
             log.warning("keyframes: %s", msg)
     if not rows:
-        atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
-        raise RunDirError(f"{run_dir}: no episode yielded keyframes ({len(failures)} failed); see {sdir / 'failures.json'}")
+        atomic_write_json(sdir / FAILURES_FILE, {"failures": failures, "warnings": warnings})
+        raise RunDirError(f"{run_dir}: no episode yielded keyframes ({len(failures)} failed); see {sdir / FAILURES_FILE}")
     df = pd.DataFrame(rows, columns=list(KEYFRAME_COLUMNS))
     atomic_write_parquet(out, df)
-    atomic_write_json(sdir / "failures.json", {"failures": failures, "warnings": warnings})
+    atomic_write_json(sdir / FAILURES_FILE, {"failures": failures, "warnings": warnings})
     n_eps = len(groups) - len(failures)
     n_end = int(np.count_nonzero(np.asarray(df["endpoint"], dtype=bool)))
     n_grip = int(np.count_nonzero(np.asarray(df["forced"], dtype=bool)))
@@ -859,7 +860,7 @@ def run_keyframes(run_dir: Path, config: KeyframesConfig | None = None) -> Path:
         "endpoints": n_end, "keyframes_without_endpoint": n_kin,
         "keyframes_per_rollout_without_endpoint": n_kin / max(n_eps, 1),
         "gripper_keyframes": n_grip, "failed_episodes": [f["episode"] for f in failures],
-    }, outputs=[out], inputs=[RunLayout(run_dir).episodes])
+    }, outputs=[out], inputs=[lay.episodes])
     log.info("keyframes: %d keyframes over %d episodes (%.2f per rollout; %.2f without the episode's last step, "
              "%d at gripper changes) -> %s", len(df), n_eps, len(df) / max(n_eps, 1), n_kin / max(n_eps, 1), n_grip, out)
     return out

@@ -251,7 +251,7 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     """The ``annotate`` stage: a phrase and phase per event cluster -> labels.json."""
     from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json, read_marker
 
     config = config or AnnotateConfig()
     run_dir = Path(run_dir)
@@ -273,7 +273,7 @@ def run_annotate(run_dir: Path, config: AnnotateConfig | None = None) -> dict[st
     if is_complete(sdir) and own.exists():
         log.info("annotate: %s is complete, skipping", sdir)
         atomic_write_json(lay.labels, read_json(own))
-        return read_json(sdir / "COMPLETE.json")
+        return read_marker(sdir)
     events = pd.read_parquet(cpath)
     table = pd.read_parquet(lay.cluster_table)
     if config.only_recurring:

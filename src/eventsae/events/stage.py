@@ -45,7 +45,7 @@ from eventsae.events.clustering import (
     strip_vectors,
 )
 from eventsae.events.summary import PAPER_KEYFRAMES_PER_ROLLOUT
-from eventsae.layout import RunLayout
+from eventsae.layout import FAILURES_FILE, RunLayout
 
 if TYPE_CHECKING:
     from eventsae.events.encoders import VisualEncoder
@@ -96,7 +96,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     from eventsae.events.encoders import make_encoder
     from eventsae.io import atomic_write_json
     from eventsae.rollouts import Rollouts
-    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_json
+    from eventsae.rundir import RunDirError, is_complete, mark_complete, prepare_stage, read_marker
 
     config = config or EventsConfig()
     run_dir = Path(run_dir)
@@ -109,7 +109,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     prepare_stage(sdir, config.model_dump(), ignore_keys=("batch_size", "skip_damaged"))
     if is_complete(sdir):
         log.info("events: %s is complete, skipping", sdir)
-        return read_json(sdir / "COMPLETE.json")
+        return read_marker(sdir)
     reopened = rundir.reopen_stage(sdir, [lay.clusters, lay.cluster_table, lay.descriptors, lay.event_stats])
     if reopened:
         log.warning("events: clustered again: %s", reopened)
@@ -125,14 +125,14 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     strips.run(rollouts)
     warnings, failures = strips.warnings, strips.failures
     if failures and not config.skip_damaged:
-        atomic_write_json(sdir / "failures.json", {"failures": failures})
+        atomic_write_json(sdir / FAILURES_FILE, {"failures": failures})
         more = f" and {len(failures) - 3} more" if len(failures) > 3 else ""
         raise RunDirError(f"{'; '.join(f['error'] for f in failures[:3])}{more} (under {rollouts.root / 'frames.zarr'}): "
                           "restore the recording, or run the events stage with --skip-damaged (events.skip_damaged) "
                           f"to leave {'it' if len(failures) == 1 else 'them'} out")
     if not strips.keep.any():
-        atomic_write_json(sdir / "failures.json", {"failures": failures})
-        raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / 'failures.json'}")
+        atomic_write_json(sdir / FAILURES_FILE, {"failures": failures})
+        raise RunDirError(f"{run_dir}: no episode's frames could be read; see {sdir / FAILURES_FILE}")
     frame_emb = strips.queue.embeddings()
     kf = cast(pd.DataFrame, kf[strips.keep]).reset_index(drop=True)
     strip_rows = strips.strip_rows[strips.keep]
@@ -152,7 +152,7 @@ def run_events(run_dir: Path, config: EventsConfig | None = None) -> dict[str, A
     _write_clusters(lay, events, table, desc, config.write_bundles)
     stats = _write_stats(run_dir, lay, events, table, rollouts, config.figure, episodes_per_task, n_endpoints)
     atomic_write_json(sdir / "warnings.json", {"warnings": warnings})
-    atomic_write_json(sdir / "failures.json", {"failures": failures})
+    atomic_write_json(sdir / FAILURES_FILE, {"failures": failures})
     summary = {"events": int(len(events)), "episodes": int(stats["episodes"]), "clusters": int(len(table)),
                "recurring": int(table["recurring"].sum()) if len(table) else 0, "encoder": encoder.name,  # pyright: ignore[reportArgumentType]
                "source": stats["source"], "suite": stats["suite"],

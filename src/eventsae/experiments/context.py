@@ -22,17 +22,15 @@ EVALUATE_VARIATION_OFFSET = 80_000  # evaluation episodes use held-out variation
 def load_site_sae(run_dir: str, site: str):
     """The SAE trained for ``site`` in ``<run>/sae/<site>``."""
     from eventsae.sae.files import load_sae
-    from eventsae.sae.training import sae_dir
 
-    return load_sae(sae_dir(Path(run_dir), site), site=site)
+    return load_sae(RunLayout(run_dir).sae(site), site=site)
 
 
 def sae_files(run_dir: Path, site: str) -> list[Path]:
     """The files of ``<run>/sae/<site>`` that define the SAE (its weights and config)."""
     from eventsae.sae.files import SAELENS_CFG, SAELENS_WEIGHTS
-    from eventsae.sae.training import sae_dir
 
-    folder = sae_dir(Path(run_dir), site)
+    folder = RunLayout(run_dir).sae(site)
     return [folder / SAELENS_WEIGHTS, folder / SAELENS_CFG]
 
 
@@ -40,9 +38,8 @@ def sae_identity(run_dir: Path, site: str) -> str:
     """``<folder>:<sha256 of its SAE files>``: pins the trial database to the SAE it was run with.
 
     The folder is relative to ``run_dir`` so that a copied or moved run directory keeps its trial database."""
-    from eventsae.sae.training import sae_dir
 
-    folder = sae_dir(run_dir, site)
+    folder = RunLayout(run_dir).sae(site)
     h = hashlib.sha256()
     files = sorted(p for p in folder.glob("*") if p.is_file() and p.suffix in (".json", ".safetensors", ".pt"))
     if not files:
@@ -95,12 +92,12 @@ def ensure_codes(run: Path, site: str, agg, dtype: str | None = None, progress: 
     """The per-step SAE codes of ``site`` under aggregation ``agg``, computed once (then read). ``dtype``: of codes
     computed now (default: that of the codes there, else float32); ``device``: where the SAE encodes them."""
     from eventsae import rundir
-    from eventsae.ranking.codes import CodesConfig, CodesStore, codes_dir, compute_codes
+    from eventsae.ranking.codes import CodesConfig, CodesStore, compute_codes
 
     rundir.require_recording(run)
-    out = codes_dir(run, site, agg)
+    out = RunLayout(run).codes(site, agg.tag)
     if dtype is None:
-        stored = rundir.read_stage_config(out / "config.json").get("config", {}) if (out / "config.json").exists() else {}
+        stored = rundir.read_stage_config(out / rundir.STAGE_CONFIG).get("config", {}) if (out / rundir.STAGE_CONFIG).exists() else {}
         dtype = str(stored.get("dtype", "float32"))
     if rundir.is_complete(out) and not any(p.exists() for p in sae_files(run, site)):
         return CodesStore(out)  # codes of an SAE kept outside the run: nothing here to check them against
@@ -117,11 +114,12 @@ def ensure_raw_codes(run: Path, site: str, agg, progress: bool = True):
     """The raw activations aggregated like the codes (the probes' baseline input), computed once."""
     from eventsae import rundir
     from eventsae.ranking.codes import CodesConfig, CodesStore, RawActivations, compute_codes
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
-    raw_dir = RunLayout(run).raw_codes(site, agg.tag)
+    lay = RunLayout(run)
+    raw_dir = lay.raw_codes(site, agg.tag)
     if not rundir.is_complete(raw_dir):
-        dim = ActivationStore.open(site_dir(run, site)).dim
+        dim = ActivationStore.open(lay.activations(site)).dim
         compute_codes(run, RawActivations(dim, site), CodesConfig(site=site, aggregation=agg), out=raw_dir,
                       progress=progress)
     return CodesStore(raw_dir)

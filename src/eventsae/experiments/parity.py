@@ -220,9 +220,9 @@ def ensure_parity(run_dir: Path, site: str, config: dict[str, Any], worker) -> P
     with rundir.stage_lock(stage):
         if rundir.is_complete(stage) and not rundir.config_differs(stage, config):
             return ParityResult(**{k: v for k, v in rundir.read_json(out).items() if k != "status"})
-        for p in (stage / "COMPLETE.json", out):
+        for p in (rundir.marker(stage), out):
             p.unlink(missing_ok=True)
-        atomic_write_json(stage / "config.json", _stage_meta(config))
+        atomic_write_json(stage / rundir.STAGE_CONFIG, _stage_meta(config))
         if config["skip"]:
             log.warning("parity check at %s skipped by the config (recorded in the report)", site)
             res = ParityResult(site=site, policy=config["policy"], tolerance=config["tolerance"], passed=False,
@@ -231,7 +231,7 @@ def ensure_parity(run_dir: Path, site: str, config: dict[str, Any], worker) -> P
             res = run_parity(worker, config)
         atomic_write_json(out, res.row())
         if res.passed or res.skipped:
-            rundir.mark_complete(stage, {"result": res.status}, outputs=[out, stage / "config.json"],
+            rundir.mark_complete(stage, {"result": res.status}, outputs=[out, stage / rundir.STAGE_CONFIG],
                                  inputs=[p for p in sae_files(run_dir, site) if p.exists()])
     return res
 
@@ -265,11 +265,11 @@ def check_parity(run_dir: Path, engine: EngineConfig, requests: Sequence[Conditi
 
 def read_parity(run_dir: Path) -> list[dict[str, Any]]:
     """Every site's recorded parity check of a run (``experiments/parity/<site>/parity.json``), in site order."""
-    root = RunLayout(run_dir).parity_root
-    if not root.is_dir():
+    lay = RunLayout(run_dir)
+    if not lay.parity_root.is_dir():
         return []
-    return [rundir.read_json(RunLayout(run_dir).parity(p.name) / PARITY_FILE) for p in sorted(root.iterdir())
-            if (RunLayout(run_dir).parity(p.name) / PARITY_FILE).exists()]
+    return [rundir.read_json(lay.parity(p.name) / PARITY_FILE) for p in sorted(lay.parity_root.iterdir())
+            if (lay.parity(p.name) / PARITY_FILE).exists()]
 
 
 __all__ = ["PARITY_FILE", "ParityError", "ParityResult", "abs_difference", "check_parity", "edited_sites",

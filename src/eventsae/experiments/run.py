@@ -26,7 +26,7 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.tables import write_table
 from eventsae.io import atomic_write_json
-from eventsae.layout import RunLayout
+from eventsae.layout import PLAN_FILE, RunLayout
 
 
 @dataclass
@@ -63,7 +63,7 @@ def run_experiment(run_dir: Path, plan: ExperimentPlan, engine: EngineConfig, *,
                            sae_factory=sae_factory, executor=executor, settings=parity)
     run_trials(layout.trials_db, engine, plan.requests, env_factory=env_factory, policy_factory=policy_factory,
                sae_factory=sae_factory, executor=executor, progress=progress)
-    atomic_write_json(out / "plan.json", {"name": plan.name, "layout": plan.layout, "meta": plan.meta,
+    atomic_write_json(out / PLAN_FILE, {"name": plan.name, "layout": plan.layout, "meta": plan.meta,
                                           "parity": [r.row() for r in checked]})
     if checked:
         write_table(out, "parity", pd.DataFrame([r.row() for r in checked]), "Parity check of the hook (identity edit)")

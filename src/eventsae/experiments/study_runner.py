@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 from eventsae import rundir
 from eventsae.experiments.registry import EXPERIMENTS, ExperimentSkipped, get_experiment
 from eventsae.io import atomic_write_json
-from eventsae.layout import RunLayout
+from eventsae.layout import RANKINGS_FILE, SCORES_FILE, SKIPPED_FILE, RunLayout
 from eventsae.rundir import RunDirError
 
 if TYPE_CHECKING:
@@ -133,7 +133,7 @@ def _written(folder: Path) -> list[Path]:
     """The files an experiment wrote into its folder (its tables, plan and figures)."""
     if not folder.is_dir():  # an experiment that writes into other folders only (zero_out_streams)
         return []
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.name not in ("COMPLETE.json", rundir.LOCK_FILE))
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.name not in (rundir.COMPLETE_FILE, rundir.LOCK_FILE))
 
 
 def run_study_experiments(ex: StudyExperiments, console) -> str:
@@ -143,8 +143,8 @@ def run_study_experiments(ex: StudyExperiments, console) -> str:
     results = []
     lay = RunLayout(ex.sub)
     # what every experiment reads from the stages before it: a retrained SAE or new rankings make it run again
-    inputs = [p for s in ex.plan.sites for p in (*sae_files(ex.sub, s), lay.rankings(s) / "rankings.json",
-                                                 lay.rankings(s) / "scores.npz")]
+    inputs = [p for s in ex.plan.sites for p in (*sae_files(ex.sub, s), lay.rankings(s) / RANKINGS_FILE,
+                                                 lay.rankings(s) / SCORES_FILE)]
     for s in ex.plan.sites:
         rundir.require_complete(lay.rankings(s), f"`eventsae rank --run {ex.sub} --site {s}`")
     for name in ex.enabled():
@@ -153,7 +153,7 @@ def run_study_experiments(ex: StudyExperiments, console) -> str:
         if reopened:
             log.warning("%s: experiment %s runs again: %s", ex.plan.name, name, reopened)
         if rundir.is_complete(d):
-            done = rundir.read_json(d / "COMPLETE.json")
+            done = rundir.read_marker(d)
             result = f"not run ({done['skipped']})" if "skipped" in done else done.get("result", "done")
             results.append(f"{name}: {result}")
             continue
@@ -163,11 +163,11 @@ def run_study_experiments(ex: StudyExperiments, console) -> str:
             msg = ex.run(name)
         except ExperimentSkipped as skip:
             log.warning("%s: %s not run: %s", ex.plan.name, name, skip)
-            atomic_write_json(d / "SKIPPED.json", {"reason": str(skip)})
+            atomic_write_json(d / SKIPPED_FILE, {"reason": str(skip)})
             rundir.mark_complete(d, {"skipped": str(skip)}, outputs=_written(d), inputs=inputs)
             results.append(f"{name}: not run ({skip})")
             continue
-        (d / "SKIPPED.json").unlink(missing_ok=True)
+        (d / SKIPPED_FILE).unlink(missing_ok=True)
         rundir.mark_complete(d, {"result": msg, "seconds": round(time.perf_counter() - t0, 2)}, outputs=_written(d),
                              inputs=inputs)
         console.print(f"      {msg}  [dim]({time.perf_counter() - t0:.0f} s)[/]")

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from eventsae.layout import RunLayout
 from eventsae.sites import ForwardInfo
 
 TOY_D = 16
@@ -369,16 +370,17 @@ def record_toy_run(run, tasks=("reach-right", "reach-up"), n_eps: int = 8, max_s
     from pathlib import Path
 
     from eventsae import rundir
-    from eventsae.rollouts import RolloutWriter, rollouts_dir
+    from eventsae.rollouts import RolloutWriter
     from eventsae.sites import capture
-    from eventsae.store import ActivationWriter, site_dir
+    from eventsae.store import ActivationWriter
 
     run = Path(run)
+    lay = RunLayout(run)
     img = 8
-    rundir.prepare_stage(rollouts_dir(run), {"policy": "toy", "policy_name": "toy", "suite": "toy", "tasks": list(tasks),
-                                             "image_size": img, "world": "toy"})
-    writer = RolloutWriter(rollouts_dir(run), frame_shape=(img, img, 3), state_dim=3)
-    acts = {s: ActivationWriter(site_dir(run, s), site=s, dim=TOY_D, dtype="float32", extra_meta={"policy": "toy"})
+    rundir.prepare_stage(lay.rollouts, {"policy": "toy", "policy_name": "toy", "suite": "toy", "tasks": list(tasks),
+                                        "image_size": img, "world": "toy"})
+    writer = RolloutWriter(lay.rollouts, frame_shape=(img, img, 3), state_dim=3)
+    acts = {s: ActivationWriter(lay.activations(s), site=s, dim=TOY_D, dtype="float32", extra_meta={"policy": "toy"})
             for s in sites}
     kinds = ToyPolicy.TOKEN_KINDS
     ep = 0
@@ -418,4 +420,4 @@ def record_toy_run(run, tasks=("reach-right", "reach-up"), n_eps: int = 8, max_s
                                               "action_offset": np.full_like(st, -1), "aligned_step": st,
                                               "predicts_action": np.tile((kinds == "action").astype(np.int8), T)})
             ep += 1
-    rundir.mark_complete(rollouts_dir(run), {"episodes": ep})
+    rundir.mark_complete(lay.rollouts, {"episodes": ep})

@@ -46,7 +46,7 @@ from eventsae import devices, rundir
 from eventsae.envs.base import Observation
 from eventsae.interventions import LatentEdit, SlotRouter, check_token_kind
 from eventsae.io import atomic_write_npz
-from eventsae.layout import RunLayout
+from eventsae.layout import ATTRIBUTION_FILE, RunLayout
 from eventsae.protocols import ChunkSampler, TokenLogits, supports
 from eventsae.rollout_loop import take_rows
 from eventsae.rollouts import Rollouts
@@ -55,7 +55,7 @@ from eventsae.sites import ForwardInfo, capture, patch
 
 log = logging.getLogger(__name__)
 
-ATTRIBUTION_OUTPUTS = ("attribution.npz",)
+ATTRIBUTION_OUTPUTS = (ATTRIBUTION_FILE,)
 MEASURES = {"kl": "KL over action bins", "chunk_l2": "L2 change of the denoised chunk", "action_l2": "L2 change of the action"}
 
 
@@ -285,9 +285,9 @@ class Attribution:
         problem = rundir.completion_problem(path)
         if problem is not None:
             raise RunDirError(f"{path} holds no complete attribution ({problem}); run `eventsae rank` on it again")
-        with np.load(path / "attribution.npz") as a:
+        with np.load(path / ATTRIBUTION_FILE) as a:
             arrays = {k: a[k] for k in ("score", "rows", "episode", "t", "alive")}
-        return cls(path=path, summary=rundir.read_json(path / "COMPLETE.json"), **arrays)
+        return cls(path=path, summary=rundir.read_marker(path), **arrays)
 
 
 def attribution_ready(run_dir: Path, site: str) -> bool:
@@ -326,7 +326,7 @@ def run_attribution(run_dir: Path, cfg: AttributionConfig, policy_factory: Calla
     full = np.zeros((len(rows), alive.size), np.float32)
     full[:, alive] = changes
     score = np.where(alive, full.astype(np.float64).mean(axis=0), np.nan)
-    atomic_write_npz(out / "attribution.npz", score=score, rows=full, episode=rows["episode"].to_numpy(np.int64),
+    atomic_write_npz(out / ATTRIBUTION_FILE, score=score, rows=full, episode=rows["episode"].to_numpy(np.int64),
                      t=rows["t"].to_numpy(np.int64), alive=alive)
     summary = {"measure": measure, "measure_title": MEASURES[measure], "n_rows": len(rows),
                "n_episodes": int(np.unique(rows["episode"].to_numpy()).size), "n_features": int(alive.sum()), "n_forwards": n_forwards,

@@ -62,7 +62,7 @@ from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parque
 from eventsae.layout import RunLayout
 from eventsae.protocols import SAELike
 from eventsae.rundir import ZARR_CONFIG, RunDirError, checked_read
-from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, site_dir, token_set_mask
+from eventsae.store import PREDICTS_ACTION, TOKEN_SETS, ActivationStore, token_set_mask
 
 log = logging.getLogger(__name__)
 
@@ -130,10 +130,6 @@ class CodesConfig(BaseModel):
     feature_chunk: int = Field(default=4096, gt=0, description="zarr chunk width along features")
     device: str | None = Field(default=None, pattern=r"^(auto|cpu|cuda(:\d+)?)$", description=(
         "where the SAE encodes: cuda, cuda:<i>, cpu or auto (None: auto); not part of the codes' identity"))
-
-
-def codes_dir(run_dir: Path, site: str, aggregation: AggregationConfig) -> Path:
-    return RunLayout(run_dir).codes(site, aggregation.tag)
 
 
 def sae_fingerprint(sae: SAELike) -> str:
@@ -282,10 +278,10 @@ def _codes_config(cfg: CodesConfig, sae: SAELike) -> dict:
 
 def _reopen_stale_codes(out: Path, config: dict, cfg: CodesConfig) -> None:
     """Remove codes made from inputs that changed since, or by another SAE than ``config``'s (markers of any age)."""
-    products = [out / n for n in CODES_OUTPUTS] + [out / "config.json"]
+    products = [out / n for n in CODES_OUTPUTS] + [out / rundir.STAGE_CONFIG]
     reopened = rundir.reopen_stage(out, products)
-    if not reopened and (out / "COMPLETE.json").exists() and (out / "config.json").exists():
-        made_by = rundir.read_stage_config(out / "config.json").get("config", {}).get("sae", {}).get("fingerprint")
+    if not reopened and rundir.marker(out).exists() and (out / rundir.STAGE_CONFIG).exists():
+        made_by = rundir.read_stage_config(out / rundir.STAGE_CONFIG).get("config", {}).get("sae", {}).get("fingerprint")
         if made_by != config["sae"]["fingerprint"]:  # codes of an SAE trained again since
             reopened = rundir.reopen_stage(out, products, force=f"they were made by another SAE than {cfg.site}'s")
     if reopened:
@@ -296,16 +292,16 @@ def compute_codes(run_dir: Path, sae: SAELike, cfg: CodesConfig, *, out: Path | 
                   inputs: Iterable[Path] = ()) -> Path:
     """Encode and aggregate one site's activations; returns the codes folder.
 
-    ``out`` overrides the folder (default :func:`codes_dir`), e.g. for raw hidden states through :class:`RawActivations`.
+    ``out`` overrides the folder (default :meth:`RunLayout.codes <eventsae.layout.RunLayout.codes>`), e.g. for raw hidden states through :class:`RawActivations`.
     Skips when the folder is already complete with the same config and its codes, the activations and ``inputs``
     (the SAE's files) are those it was made from; codes made from other inputs are removed and computed again.
     Raises :class:`RunDirError` when the folder holds another config, or the recording is unfinished.
     """
     device = devices.resolve_device(cfg.device)  # a ValueError for cuda where torch sees no GPU
     rundir.require_recording(run_dir)
-    store = ActivationStore.open(site_dir(run_dir, cfg.site))
+    store = ActivationStore.open(RunLayout(run_dir).activations(cfg.site))
     check_sae_matches_store(sae, store)
-    out = Path(out) if out is not None else codes_dir(run_dir, cfg.site, cfg.aggregation)
+    out = Path(out) if out is not None else RunLayout(run_dir).codes(cfg.site, cfg.aggregation.tag)
     inputs = [store.path, *inputs]
     config = _codes_config(cfg, sae)
     _reopen_stale_codes(out, config, cfg)
@@ -392,11 +388,11 @@ _RESTORE = "restore it, or delete the folder and compute the codes again"
 def _recorded_shape(path: Path) -> tuple[int | None, int | None, str | None]:
     """(n_steps, n_features, dtype) the codes folder's COMPLETE.json (and config.json, for the dtype) records;
     None for what a folder of an older writer does not record."""
-    summary = rundir.read_json(path / "COMPLETE.json")
+    summary = rundir.read_marker(path)
     summary = summary if isinstance(summary, dict) else {}
     dtype = summary.get("dtype")
-    if dtype is None and (path / "config.json").exists():
-        dtype = rundir.read_stage_config(path / "config.json").get("config", {}).get("dtype")
+    if dtype is None and (path / rundir.STAGE_CONFIG).exists():
+        dtype = rundir.read_stage_config(path / rundir.STAGE_CONFIG).get("config", {}).get("dtype")
     n_steps, n_features = summary.get("n_steps"), summary.get("n_features")
     return (None if n_steps is None else int(n_steps), None if n_features is None else int(n_features),
             None if dtype is None else str(dtype))
@@ -606,7 +602,7 @@ def write_codes(path: Path, episodes: dict[int, np.ndarray], *, dtype: str = "fl
     if (path / "codes.zarr").exists():
         shutil.rmtree(path / "codes.zarr")
     tmp.rename(path / "codes.zarr")
-    atomic_write_json(path / "config.json", {"config": config or {"source": "write_codes"}})
+    atomic_write_json(path / rundir.STAGE_CONFIG, {"config": config or {"source": "write_codes"}})
     rundir.mark_complete(path, {"n_steps": n_total, "n_features": m, "dtype": str(np.dtype(dtype))})
     return path
 
@@ -627,6 +623,6 @@ class RawActivations(torch.nn.Module):
         return z
 
 
-__all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "codes_dir", "sae_fingerprint",
+__all__ = ["AggregationConfig", "CodesConfig", "CodesStore", "RawActivations", "SAELike", "sae_fingerprint",
            "check_sae_matches_store", "compute_codes", "write_codes", "open_codes_array", "read_codes_episodes",
            "check_codes_index", "check_codes_recording", "read_codes_features", "recorded_lengths"]

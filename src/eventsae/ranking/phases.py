@@ -34,11 +34,12 @@ import pandas as pd
 
 from eventsae.events.vlm import PHASES
 from eventsae.io import atomic_write_json, atomic_write_parquet
+from eventsae.layout import PHASE_RANKINGS_FILE, PHASE_SCORES_FILE
 from eventsae.ranking.stability import top_k
 
 log = logging.getLogger(__name__)
 
-PHASE_OUTPUTS = ("phase_rankings.json", "phase_scores.parquet")
+PHASE_OUTPUTS = (PHASE_RANKINGS_FILE, PHASE_SCORES_FILE)
 SUITE_RANKINGS = ("event_aligned", "task_mean")  # the suite-level top-K each phase's top-K is compared with
 NO_LABELS = "no retained cluster has a phase label: run `eventsae annotate --run RUN`, then rank again"
 
@@ -118,8 +119,8 @@ def write_phase_rankings(out: Path, A: np.ndarray, alive: np.ndarray, clusters: 
         log.warning("phase-aware rankings of %s skipped: %s", out, doc["skipped"])
     elif doc["unlabelled"]:
         log.warning("phase-aware rankings of %s leave out %d clusters without a phase label", out, len(doc["unlabelled"]))
-    atomic_write_json(out / "phase_rankings.json", doc)
-    atomic_write_parquet(out / "phase_scores.parquet", table)
+    atomic_write_json(out / PHASE_RANKINGS_FILE, doc)
+    atomic_write_parquet(out / PHASE_SCORES_FILE, table)
     return doc
 
 

@@ -74,7 +74,18 @@ from pydantic import Field
 
 from eventsae import rundir
 from eventsae.io import atomic_write_json, atomic_write_npz, atomic_write_parquet, atomic_write_text, markdown_table
-from eventsae.layout import RunLayout
+from eventsae.layout import (
+    ATTRIBUTION_FILE,
+    CLUSTERS_FILE,
+    FEATURES_FILE,
+    HEATMAP_FILE,
+    OVERLAP_CSV,
+    OVERLAP_MD,
+    RANKINGS_FILE,
+    SCORES_FILE,
+    STABILITY_FILE,
+    RunLayout,
+)
 from eventsae.ranking import (  # noqa: F401 (re-exported)
     DEFAULT_K,
     RANKING_TITLES,
@@ -126,9 +137,8 @@ def templates(w: int) -> np.ndarray:
 # Events
 
 
-def load_events(run_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
+def load_events(lay: RunLayout) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
     """(events, cluster_table or None, labels) from ``<run>/events``."""
-    lay = RunLayout(run_dir)
     path = lay.clusters
     if not path.exists():
         raise RunDirError(f"{path} not found: run the events stage first")
@@ -587,39 +597,35 @@ def heatmap_frame(scores: Scores, labels: dict, n_features: int) -> pd.DataFrame
     return pd.concat([meta, vals], axis=1)
 
 
-def rankings_dir(run_dir: Path, site: str) -> Path:
-    return RunLayout(run_dir).rankings(site)
-
-
 def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, progress: bool = True) -> Path:
     """Score and rank one site's features; writes ``<run>/rankings/<site>/`` and returns it.
 
     ``codes`` defaults to ``<run>/codes/<site>/<aggregation tag>`` (see :mod:`eventsae.ranking.codes`).
     """
-    from eventsae.ranking.codes import CODES_OUTPUTS, codes_dir
+    from eventsae.ranking.codes import CODES_OUTPUTS
 
-    out = rankings_dir(run_dir, cfg.site)
+    lay = RunLayout(run_dir)
+    out = lay.rankings(cfg.site)
     if codes is None:
-        cdir = codes_dir(run_dir, cfg.site, cfg.aggregation)
+        cdir = lay.codes(cfg.site, cfg.aggregation.tag)
         if not rundir.is_complete(cdir):
             raise RunDirError(f"no per-timestep codes at {cdir}: run `eventsae codes --run {run_dir} --site {cfg.site}` first")
         codes = CodesStore(cdir)
-    lay = RunLayout(run_dir)
     rundir.require_complete(lay.events_stage("events"), f"`eventsae events --run {run_dir}`", if_started=True)
     attribution = read_attribution(lay, cfg.site, codes.alive)
     # rankings made from other codes or other events (a retrained SAE, events run again) are made again, and so are
     # rankings made before the site's attribution was
-    reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, "overlap.md", "stability.csv", "config.json")],
+    reopened = rundir.reopen_stage(out, [out / n for n in (*RANK_OUTPUTS, OVERLAP_MD, STABILITY_FILE, rundir.STAGE_CONFIG)],
                                    force=stale_without_attribution(out, attribution))
     if reopened:
         log.warning("rankings for %s are made again: %s", cfg.site, reopened)
     inputs = [codes.path / n for n in CODES_OUTPUTS] + [p for p in (lay.clusters, lay.cluster_table, lay.labels)
                                                          if p.exists()]
     if attribution is not None:
-        inputs.append(lay.attribution(cfg.site) / "attribution.npz")
+        inputs.append(lay.attribution(cfg.site) / ATTRIBUTION_FILE)
     # The codes' own config (SAE fingerprint, aggregation) is part of this stage's config,
     # so rankings of other codes are refused rather than silently reused.
-    codes_cfg = rundir.read_stage_config(codes.path / "config.json").get("config", {})
+    codes_cfg = rundir.read_stage_config(codes.path / rundir.STAGE_CONFIG).get("config", {})
     rundir.prepare_stage(out, cfg.model_dump(mode="json") | {"codes": codes_cfg},
                          ignore_keys=("block_steps", "block_features", "event_batch", "inner_features", "workers",
                                       "stability_splits", "attribution_rows"),
@@ -630,8 +636,8 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
             log.info("rankings for %s are complete; skipping", cfg.site)
             return out
         log.warning("rankings for %s are marked complete but lack %s; ranking again", cfg.site, ", ".join(missing))
-        (out / "COMPLETE.json").unlink()
-    events, table, labels = load_events(run_dir)
+        rundir.marker(out).unlink()
+    events, table, labels = load_events(lay)
     prep = prepare_events(events, codes, w=cfg.w, edge=cfg.edge, recurring_only=cfg.recurring_only,
                           block_steps=cfg.block_steps)
     from rich.progress import Progress
@@ -655,23 +661,23 @@ def rank(run_dir: Path, cfg: RankConfig, *, codes: CodesStore | None = None, pro
         cov = table.assign(task=table["task"].astype(str), cluster=table["cluster"].astype(str))[["task", "cluster", "coverage"]]
         clusters = clusters.merge(cov, on=["task", "cluster"], how="left")
     write_scores(out, scores)
-    atomic_write_parquet(out / "clusters.parquet", clusters.drop(columns=["r"], errors="ignore"))
+    atomic_write_parquet(out / CLUSTERS_FILE, clusters.drop(columns=["r"], errors="ignore"))
     info = {} if attribution is None else {"attribution_info": attribution["summary"]}
-    atomic_write_json(out / "rankings.json", {"k": cfg.k, "seed": cfg.seed, **ranks, **info})
+    atomic_write_json(out / RANKINGS_FILE, {"k": cfg.k, "seed": cfg.seed, **ranks, **info})
     ov = overlap_table(ranks, cfg.k)
-    atomic_write_text(out / "overlap.csv", ov.to_csv(index=False))
-    atomic_write_text(out / "overlap.md", markdown_table(ov))
-    atomic_write_text(out / "heatmap.csv", heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
+    atomic_write_text(out / OVERLAP_CSV, ov.to_csv(index=False))
+    atomic_write_text(out / OVERLAP_MD, markdown_table(ov))
+    atomic_write_text(out / HEATMAP_FILE, heatmap_frame(scores, labels, cfg.heatmap_features).to_csv(index=False))
     phased = write_phase_rankings(out, scores.A, scores.alive, clusters, ranks, cfg.k)
     if cfg.stability_splits > 0:
         stab = stability_table(scores, prep, codes, events, cfg)
-        atomic_write_text(out / "stability.csv", stab.to_csv(index=False))
+        atomic_write_text(out / STABILITY_FILE, stab.to_csv(index=False))
     summary = {"n_events_scored": len(prep.table), "n_events_not_recurring": prep.n_not_recurring,
                "n_events_dropped_edge": prep.n_dropped_edge, "n_events_clamped_edge": prep.n_clamped_edge,
                "n_events_truncated_edge": prep.n_truncated_edge,
                "n_clusters": len(prep.clusters), "n_features": codes.n_features, "n_alive": int(scores.alive.sum()),
                "phases_ranked": list(phased["phases"]), "codes": str(codes.path)}
-    outputs = [out / n for n in RANK_OUTPUTS] + ([out / "stability.csv"] if cfg.stability_splits > 0 else [])
+    outputs = [out / n for n in RANK_OUTPUTS] + ([out / STABILITY_FILE] if cfg.stability_splits > 0 else [])
     rundir.mark_complete(out, summary, outputs=outputs, inputs=inputs)
     log.info("rankings %s: %s", cfg.site, json.dumps(summary))
     return out
@@ -689,11 +695,11 @@ def write_scores(out: Path, scores: Scores) -> None:
     arrays = {"A": scores.A, "B": scores.B, "R_event": scores.R_event, "R_window": scores.R_window,
               "R_task": scores.R_task, "rate": cast(np.ndarray, scores.rate), "alive": scores.alive, **extra}
     # (the checker matches a **dict against the keyword `compressed` too; the names here are arrays only)
-    atomic_write_npz(out / "scores.npz", **arrays)  # pyright: ignore[reportArgumentType]
-    atomic_write_parquet(out / "features.parquet", feats)
+    atomic_write_npz(out / SCORES_FILE, **arrays)  # pyright: ignore[reportArgumentType]
+    atomic_write_parquet(out / FEATURES_FILE, feats)
 
 
-RANK_OUTPUTS = ("scores.npz", "rankings.json", "features.parquet", "clusters.parquet", "overlap.csv", "heatmap.csv",
+RANK_OUTPUTS = (SCORES_FILE, RANKINGS_FILE, FEATURES_FILE, CLUSTERS_FILE, OVERLAP_CSV, HEATMAP_FILE,
                 *PHASE_OUTPUTS)
 
 
@@ -701,15 +707,15 @@ def missing_outputs(out: Path, stability_splits: int = 0) -> list[str]:
     """The files of a rankings folder that are not there (or empty), and ``rankings.json`` when it lacks a ranking
     of the table (one registered after the folder was made): a marked-complete folder missing any of them is
     ranked again rather than skipped."""
-    need = list(RANK_OUTPUTS) + (["stability.csv"] if stability_splits > 0 else [])
+    need = list(RANK_OUTPUTS) + ([STABILITY_FILE] if stability_splits > 0 else [])
     missing = [n for n in need if not (out / n).is_file() or (out / n).stat().st_size == 0]
-    if "rankings.json" not in missing:
+    if RANKINGS_FILE not in missing:
         try:
-            ranked = rundir.read_json(out / "rankings.json")
+            ranked = rundir.read_json(out / RANKINGS_FILE)
         except (OSError, ValueError, RunDirError):
             ranked = {}
         if any(name not in ranked for name in RANKINGS if not ranking_def(name).optional):
-            missing.append("rankings.json")
+            missing.append(RANKINGS_FILE)
     return missing
 
 
@@ -720,23 +726,23 @@ def read_attribution(lay: RunLayout, site: str, alive: np.ndarray | None = None)
     path = lay.attribution(site)
     if not rundir.is_complete(path):
         return None
-    with np.load(path / "attribution.npz") as a:
+    with np.load(path / ATTRIBUTION_FILE) as a:
         rows, episode, scored = a["rows"], a["episode"], a["alive"]
     if alive is not None and (scored.shape != np.shape(alive) or not np.array_equal(scored, np.asarray(alive, bool))):
         log.warning("%s scored other features than the codes' alive ones (another SAE?); it is left out: run the rank "
                     "stage (or eventsae rank --attribution-rows N) to make it again", path)
         return None
-    summary = {k: v for k, v in rundir.read_json(path / "COMPLETE.json").items() if k != rundir.FINGERPRINTS}
+    summary = {k: v for k, v in rundir.read_marker(path).items() if k != rundir.FINGERPRINTS}
     return {"rows": rows, "episode": episode, "summary": summary}
 
 
 def stale_without_attribution(out: Path, attribution: dict | None) -> str | None:
     """Why a complete rankings folder must be made again although its inputs verify: the site's attribution is
     complete now and the folder's rankings were made without it (None otherwise)."""
-    if attribution is None or not (out / "rankings.json").is_file():
+    if attribution is None or not (out / RANKINGS_FILE).is_file():
         return None
     try:
-        ranked = rundir.read_json(out / "rankings.json")
+        ranked = rundir.read_json(out / RANKINGS_FILE)
     except (OSError, ValueError, RunDirError):
         return None
     return None if "attribution" in ranked else "the site's action-space attribution was made after these rankings"
@@ -778,14 +784,14 @@ class RankingResult:
         problem = rundir.completion_problem(path)
         if problem is not None:
             raise RunDirError(f"{path} holds no complete rankings ({problem}); run `eventsae rank` on it again")
-        meta = rundir.read_json(path / "rankings.json")
-        with np.load(path / "scores.npz") as s:
+        meta = rundir.read_json(path / RANKINGS_FILE)
+        with np.load(path / SCORES_FILE) as s:
             arrays = {k: s[k] for k in ("A", "B", "R_event", "R_window", "R_task", "alive")}
             arrays["rate"] = s["rate"] if "rate" in s.files else None
             attribution = (RowScores(s["attribution_rows"], s["attribution_episode"])
                            if "attribution_rows" in s.files else None)
         return cls(path=path, rankings={k: meta[k] for k in RANKINGS if k in meta}, k=int(meta["k"]),
-                   clusters=pd.read_parquet(path / "clusters.parquet"), attribution=attribution,
+                   clusters=pd.read_parquet(path / CLUSTERS_FILE), attribution=attribution,
                    attribution_info=meta.get("attribution_info"), **arrays)
 
     def scores(self) -> Scores:
@@ -808,4 +814,4 @@ __all__ = ["RankConfig", "RankingResult", "Scores", "RowScores", "PreparedEvents
            "truncated_templates", "load_events",
            "prepare_events", "score_features", "reference_scores", "random_alive", "matched_random", "make_rankings",
            "stability_table", "missing_outputs", "write_scores", "read_attribution", "stale_without_attribution",
-           "overlap_table", "heatmap_frame", "rank", "rankings_dir", "markdown_table"]
+           "overlap_table", "heatmap_frame", "rank", "markdown_table"]

@@ -19,7 +19,18 @@ import numpy as np
 import pandas as pd
 
 from eventsae import rundir
-from eventsae.layout import RunLayout
+from eventsae.layout import (
+    DIAGNOSTICS_FILE,
+    GALLERY_FILE,
+    HEATMAP_FILE,
+    OVERLAP_CSV,
+    PHASE_RANKINGS_FILE,
+    PLAN_FILE,
+    RANKINGS_FILE,
+    SKIPPED_FILE,
+    STABILITY_FILE,
+    RunLayout,
+)
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -97,7 +108,7 @@ class SubRun:
         root = self.layout.sae_root
         if not root.exists():
             return []
-        return sorted(p.name for p in root.iterdir() if (p / "diagnostics.json").exists())
+        return sorted(p.name for p in root.iterdir() if (p / DIAGNOSTICS_FILE).exists())
 
     def sae_diagnostics(self, site: str) -> dict | None:
         return _read_json(self.layout.sae_diagnostics(site))
@@ -136,25 +147,25 @@ class SubRun:
         return sorted(p.name for p in root.iterdir() if rundir.is_complete(p))
 
     def rankings(self, site: str) -> dict | None:
-        return _read_json(self.layout.rankings(site) / "rankings.json")
+        return _read_json(self.layout.rankings(site) / RANKINGS_FILE)
 
     def heatmap(self, site: str) -> pd.DataFrame | None:
-        return _read_csv(self.layout.rankings(site) / "heatmap.csv")
+        return _read_csv(self.layout.rankings(site) / HEATMAP_FILE)
 
     def overlap(self, site: str) -> pd.DataFrame | None:
-        return _read_csv(self.layout.rankings(site) / "overlap.csv")
+        return _read_csv(self.layout.rankings(site) / OVERLAP_CSV)
 
     def phase_rankings(self, site: str) -> pd.DataFrame | None:
         """One row per ranked phase of ``rankings/<site>/phase_rankings.json`` (``ranking.phases.phase_summary``;
         a skipped one: a row with the reason), if written."""
         from eventsae.ranking.phases import phase_summary
 
-        doc = _read_json(self.layout.rankings(site) / "phase_rankings.json")
+        doc = _read_json(self.layout.rankings(site) / PHASE_RANKINGS_FILE)
         return None if doc is None else phase_summary(doc)
 
     def stability(self, site: str) -> pd.DataFrame | None:
         """The rankings' split-half top-K agreement (``rankings/<site>/stability.csv``), if computed."""
-        return _read_csv(self.layout.rankings(site) / "stability.csv")
+        return _read_csv(self.layout.rankings(site) / STABILITY_FILE)
 
     @property
     def site_choice(self) -> dict | None:
@@ -186,7 +197,7 @@ class SubRun:
         return self.layout.experiment(name)
 
     def plan(self, name: str) -> dict | None:
-        return _read_json(self.experiment_dir(name) / "plan.json")
+        return _read_json(self.experiment_dir(name) / PLAN_FILE)
 
     def instances(self, kind: str) -> list[str]:
         """Experiment folders of one kind: ``zero_out`` first, then ``zero_out__<stream>`` (other streams' sites)."""
@@ -201,7 +212,7 @@ class SubRun:
 
     def skipped(self, experiment: str) -> str | None:
         """The recorded reason an experiment was not run (``SKIPPED.json``), if any."""
-        meta = _read_json(self.experiment_dir(experiment) / "SKIPPED.json")
+        meta = _read_json(self.experiment_dir(experiment) / SKIPPED_FILE)
         return None if meta is None else str(meta.get("reason", "skipped"))
 
     def probe_tables(self) -> dict[str, pd.DataFrame | None]:
@@ -263,14 +274,14 @@ class SubRun:
     def gallery(self) -> list[dict]:
         """Paired baseline / intervention rollouts saved by the gallery experiment (:mod:`eventsae.experiments.defs.gallery`)."""
         root = self.experiment_dir("gallery")
-        index = _read_json(root / "gallery.json")
+        index = _read_json(root / GALLERY_FILE)
         if not index:
             return []
         out = []
         for item in index.get("items", []):
             path = root / item["file"]
             if not path.exists():
-                raise RunDirError(f"{root / 'gallery.json'} names {item['file']}, which is missing")
+                raise RunDirError(f"{root / GALLERY_FILE} names {item['file']}, which is missing")
             with np.load(path) as f:
                 out.append({**item, "baseline_frames": f["baseline_frames"], "intervention_frames": f["intervention_frames"],
                             "baseline_steps": f["baseline_steps"], "intervention_steps": f["intervention_steps"]})
@@ -294,21 +305,22 @@ class RunData:
         root = Path(run_dir)
         if not root.is_dir():
             raise RunDirError(f"{root} is not a run directory (it does not exist)")
-        demo_meta = _read_json(RunLayout(root).study_config)
+        lay = RunLayout(root)
+        demo_meta = _read_json(lay.study_config)
         demo_cfg = (demo_meta or {}).get("config")
-        timings = _read_json(RunLayout(root).study_timings)
+        timings = _read_json(lay.study_timings)
         subs: list[SubRun] = []
         if demo_cfg:
             for p in demo_cfg.get("policies", []):
                 label = p.get("label") or Path(p["policy"]).name  # as PolicyPlan.name
                 sites = p.get("sites") or []
-                subs.append(SubRun(RunLayout(root).sub_run(label).root, label, sites[0] if sites else None))
+                subs.append(SubRun(lay.sub_run(label).root, label, sites[0] if sites else None))
         else:
             own = SubRun(root, root.name)
             if own.has_any():
                 subs.append(own)
             else:
-                for child in sorted(p for p in root.iterdir() if p.is_dir() and p not in (RunLayout(root).report, RunLayout(root).study)):
+                for child in sorted(p for p in root.iterdir() if p.is_dir() and p not in (lay.report, lay.study)):
                     sub = SubRun(child, child.name)
                     if sub.has_any():
                         subs.append(sub)

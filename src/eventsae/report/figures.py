@@ -28,6 +28,7 @@ from typing import cast
 import numpy as np
 import pandas as pd
 
+from eventsae.layout import GALLERY_FILE
 from eventsae.ranking import RANKING_COLORS, split_control
 from eventsae.report.collect import RunData, SubRun
 from eventsae.report.tables import RANKING_ORDER, RANKING_TITLES
@@ -511,7 +512,7 @@ def gallery_notes(run: RunData) -> str:
 
     notes = []
     for sub in run.subruns:
-        path = sub.experiment_dir("gallery") / "gallery.json"
+        path = sub.experiment_dir("gallery") / GALLERY_FILE
         if not sub.gallery() and path.exists() and (note := rundir.read_json(path).get("note")):
             notes.append(f"{sub.label}: {note}")
     return "; ".join(notes)

@@ -19,7 +19,7 @@ from typing import Any, cast
 import numpy as np
 import pandas as pd
 
-from eventsae import stats
+from eventsae import rundir, stats
 from eventsae.envs.base import PHASES
 from eventsae.io import format_interval, markdown_table
 from eventsae.ranking import RANKING_TITLES, RANKINGS
@@ -356,7 +356,7 @@ def parity_table(run: RunData) -> ReportTable | None:
 
 def _dropped_episodes(sub) -> str:
     """The episodes the events stage left out because their frames could not be read (``--skip-damaged``)."""
-    marker = sub.layout.events_stage("events") / "COMPLETE.json"
+    marker = rundir.marker(sub.layout.events_stage("events"))
     try:
         failed = json.loads(marker.read_text()).get("failed_episodes") or [] if marker.exists() else []
     except (OSError, ValueError, AttributeError):

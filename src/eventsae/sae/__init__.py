@@ -10,7 +10,7 @@ from eventsae.sae.config import ResolvedSAEConfig, SAEConfigError, SAETrainConfi
 from eventsae.sae.data import SAEDataError, SiteRows
 from eventsae.sae.files import SAEFormatError, load_dictionary_learning, load_sae, load_saelens, save_saelens
 from eventsae.sae.model import BatchTopKSAE
-from eventsae.sae.training import BatchTopKTrainer, CheckpointError, evaluate_site, sae_dir, train_site
+from eventsae.sae.training import BatchTopKTrainer, CheckpointError, evaluate_site, train_site
 
 __all__ = [
     "BatchTopKSAE",
@@ -27,7 +27,6 @@ __all__ = [
     "load_sae",
     "load_saelens",
     "resolve_config",
-    "sae_dir",
     "save_saelens",
     "train_site",
 ]

@@ -31,6 +31,7 @@ import torch
 
 from eventsae import __version__, devices
 from eventsae.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from eventsae.layout import DIAGNOSTICS_FILE, FEATURE_STATS_FILE, TRAIN_LOG_FILE
 from eventsae.rundir import git_sha
 from eventsae.sae.config import ResolvedSAEConfig
 from eventsae.sae.data import SiteRows
@@ -279,10 +280,10 @@ def write_outputs(out: Path, diag: dict[str, Any], history: list[dict]) -> None:
     df["fire_rate"] = df["fire_count"] / max(diag["n_store_rows"], 1)
     buf = io.BytesIO()
     df.to_parquet(buf, index=False)
-    atomic_write_bytes(out / "feature_stats.parquet", buf.getvalue())
-    atomic_write_text(out / "train_log.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+    atomic_write_bytes(out / FEATURE_STATS_FILE, buf.getvalue())
+    atomic_write_text(out / TRAIN_LOG_FILE, "".join(json.dumps(h) + "\n" for h in history))
     atomic_write_bytes(out / "training_curve.png", plot_history(history, title=f"SAE {diag['site']}"))
-    atomic_write_json(out / "diagnostics.json", diag)
+    atomic_write_json(out / DIAGNOSTICS_FILE, diag)
 
 
 def plot_history(history: list[dict], *, title: str = "") -> bytes:

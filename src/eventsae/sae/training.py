@@ -30,9 +30,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from eventsae import devices
+from eventsae import devices, rundir
 from eventsae.io import atomic_write_bytes, atomic_write_json
-from eventsae.layout import RunLayout
+from eventsae.layout import DIAGNOSTICS_FILE, FEATURE_STATS_FILE, TRAIN_LOG_FILE, RunLayout
 from eventsae.rundir import (
     RunDirError,
     is_complete,
@@ -44,6 +44,7 @@ from eventsae.rundir import (
 )
 from eventsae.sae.config import ResolvedSAEConfig, SAETrainConfig, resolve_config
 from eventsae.sae.data import SAEDataError, SiteRows
+from eventsae.sae.files import SAELENS_CFG, SAELENS_WEIGHTS
 from eventsae.sae.model import BatchTopKSAE
 from eventsae.sae.sparse import StepBuffers, sparse_step
 
@@ -51,7 +52,7 @@ log = logging.getLogger("eventsae.sae")
 
 CHECKPOINT = "checkpoint.pt"
 # what a finished SAE folder holds (verified by its COMPLETE marker)
-SAE_OUTPUTS = ("sae_weights.safetensors", "cfg.json", "diagnostics.json", "feature_stats.parquet")
+SAE_OUTPUTS = (SAELENS_WEIGHTS, SAELENS_CFG, DIAGNOSTICS_FILE, FEATURE_STATS_FILE)
 CHECKPOINT_FORMAT = "eventsae-batchtopk-checkpoint"
 CHECKPOINT_VERSION = 1
 # checkpoint.pt = magic + SHA-256 of the payload + torch.save payload, so damage anywhere is detected.
@@ -61,10 +62,6 @@ PARAM_NAMES = ("W_enc", "b_enc", "W_dec", "b_dec")
 
 class CheckpointError(RunDirError):
     """A training checkpoint that cannot be resumed (corrupt, or from another config)."""
-
-
-def sae_dir(run_dir: Path, site: str) -> Path:
-    return RunLayout(run_dir).sae(site)
 
 
 def geometric_median(points: torch.Tensor, iters: int = 100, tol: float = 1e-6) -> torch.Tensor:
@@ -304,9 +301,9 @@ class BatchTopKTrainer:
 
 def open_site(run_dir: Path, site: str):
     """The activation store of ``site`` in ``run_dir``, checked against the site name."""
-    from eventsae.store import ActivationStore, site_dir
+    from eventsae.store import ActivationStore
 
-    path = site_dir(Path(run_dir), site)
+    path = RunLayout(run_dir).activations(site)
     if not (path / "meta.json").exists():
         raise SAEDataError(f"{path}: no activation store for site {site!r} (run the record stage first)")
     store = ActivationStore.open(path)
@@ -372,11 +369,11 @@ def train_site(
     rows = site_rows(store, config)
     try:
         cfg = resolve_config(config, site=site, d_in=store.dim, n_train=rows.n_train, policy=store.meta.get("policy"))
-        out = sae_dir(run_dir, site)
+        out = RunLayout(run_dir).sae(site)
         prepare_stage(out, cfg.model_dump(mode="json"), seeds={"sae": cfg.seed})
         if is_complete(out):
             log.info("sae %s: complete, skipping", site)
-            return read_json(out / "diagnostics.json")
+            return read_json(out / DIAGNOSTICS_FILE)
         reopened = reopen_stage(out, [out / n for n in SAE_OUTPUTS] + [out / CHECKPOINT])
         if reopened:
             log.warning("sae %s: training again from scratch: %s", site, reopened)
@@ -455,21 +452,21 @@ def evaluate_site(run_dir: Path, site: str, *, progress: bool = False, device: s
     from eventsae.sae.files import load_sae
 
     where = devices.resolve_device(device)  # a ValueError for cuda where torch sees no GPU, before anything is read
-    out = sae_dir(Path(run_dir), site)
-    if not (out / "config.json").exists():
+    out = RunLayout(run_dir).sae(site)
+    if not (out / rundir.STAGE_CONFIG).exists():
         raise RunDirError(f"{out}: no SAE for site {site!r} (run `eventsae sae train` first)")
-    cfg = ResolvedSAEConfig(**read_json(out / "config.json")["config"])
+    cfg = ResolvedSAEConfig(**read_json(out / rundir.STAGE_CONFIG)["config"])
     sae = load_sae(out, site=site)
     store = open_site(Path(run_dir), site)
     rows = site_rows(store, cfg, expected_dim=sae.d_in)
     try:
         history = []
-        if (out / "train_log.jsonl").exists():
+        if (out / TRAIN_LOG_FILE).exists():
             import json
 
-            history = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines() if line.strip()]
+            history = [json.loads(line) for line in (out / TRAIN_LOG_FILE).read_text().splitlines() if line.strip()]
         diag = diagnostics.evaluate(sae, rows, cfg, store, history=history, device=where)
-        atomic_write_json(out / "diagnostics.json", diag)
+        atomic_write_json(out / DIAGNOSTICS_FILE, diag)
         return diag
     finally:
         rows.close()

@@ -31,7 +31,7 @@ from eventsae import rundir
 from eventsae.experiments.registry import ExperimentSpec, ReportSection, register_experiment
 from eventsae.experiments.run import TrialSetting
 from eventsae.io import atomic_write_bytes, atomic_write_json
-from eventsae.layout import RunLayout
+from eventsae.layout import GALLERY_FILE, PLAN_FILE, RunLayout
 from eventsae.rundir import RunDirError
 
 log = logging.getLogger(__name__)
@@ -97,8 +97,9 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
 
     sub_run = Path(sub_run)
     out = gallery_dir(sub_run)
-    per_path = RunLayout(sub_run).experiment("zero_out") / "zero_out_per_feature.csv"
-    plan_path = RunLayout(sub_run).experiment("zero_out") / "plan.json"
+    zero_out = RunLayout(sub_run).experiment("zero_out")
+    per_path = zero_out / "zero_out_per_feature.csv"
+    plan_path = zero_out / PLAN_FILE
     if not per_path.exists() or not plan_path.exists():
         raise RunDirError(f"{per_path.parent}: no zero-out results to pick features from (run the zero-out experiment first)")
     per = pd.read_csv(per_path)
@@ -146,7 +147,7 @@ def build_gallery(sub_run: Path, engine, cfg: GalleryConfig, *, env_factory, pol
             if close:
                 close()
     note = "" if items else "no top-K feature lowered SR under zero-out"
-    atomic_write_json(out / "gallery.json", {"items": items, "note": note, "config": cfg.model_dump()})
+    atomic_write_json(out / GALLERY_FILE, {"items": items, "note": note, "config": cfg.model_dump()})
     return out
 
 
@@ -168,13 +169,13 @@ def _config(ex) -> GalleryConfig:
 
 def _study(ex) -> str:
     out = build_gallery(ex.sub, ex.engine, _config(ex), **ex.factories)
-    g = rundir.read_json(out / "gallery.json")
+    g = rundir.read_json(out / GALLERY_FILE)
     return f"{len(g['items'])} paired rollouts" + (f" ({g['note']})" if g.get("note") else "")
 
 
 def _cli(setting: TrialSetting, cfg: GalleryConfig) -> dict[str, pd.DataFrame]:
     out = build_gallery(setting.run, setting.engine, cfg, **setting.factories)
-    return {"gallery": pd.DataFrame(rundir.read_json(out / "gallery.json")["items"])}
+    return {"gallery": pd.DataFrame(rundir.read_json(out / GALLERY_FILE)["items"])}
 
 
 SPEC = register_experiment(ExperimentSpec(

@@ -139,9 +139,9 @@ def source_vectors(run: Path, site: str, task: str, token_kind: str | None, alig
     at ``site`` per bin and position within the token set (row n_bins': every bin), the align actually used
     (``auto`` resolved; n_bins' = len(PHASES) for ``phase``). Bins A's steps as in the module docstring."""
     from eventsae.rollouts import Rollouts
-    from eventsae.store import ActivationStore, site_dir, token_set_columns, token_set_mask
+    from eventsae.store import ActivationStore, token_set_columns, token_set_mask
 
-    store_dir = site_dir(run, site)
+    store_dir = RunLayout(run).activations(site)
     if not (store_dir / "meta.json").exists():
         raise ExperimentSkipped(f"{store_dir} holds no recorded activations: record the site first")
     store = ActivationStore.open(store_dir)

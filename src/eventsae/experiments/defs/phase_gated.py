@@ -52,7 +52,7 @@ from eventsae.experiments.tables import (
     sr_columns,
     zero_condition,
 )
-from eventsae.layout import RunLayout
+from eventsae.layout import PHASE_RANKINGS_FILE, RunLayout
 
 if TYPE_CHECKING:
     from eventsae.report.collect import RunData, SubRun
@@ -82,7 +82,7 @@ class PhaseGatedConfig(BaseModel):
 
 def read_phase_rankings(run: Path, site: str) -> dict[str, Any]:
     """``<run>/rankings/<site>/phase_rankings.json`` (ExperimentSkipped when the rank stage wrote none)."""
-    path = RunLayout(run).rankings(site) / "phase_rankings.json"
+    path = RunLayout(run).rankings(site) / PHASE_RANKINGS_FILE
     if not path.exists():
         raise ExperimentSkipped(f"{path} is missing: rank the site again (the rank stage writes the phase rankings)")
     return rundir.read_json(path)

@@ -24,6 +24,7 @@ from eventsae.experiments.registry import (
 )
 from eventsae.experiments.run import run_planned
 from eventsae.experiments.tables import finer_columns, paired_outcomes, site_rankings, sr_columns
+from eventsae.layout import RunLayout
 from eventsae.ranking.scoring import RankingResult
 from eventsae.rundir import RunDirError
 
@@ -57,9 +58,9 @@ class SteeringConfig(BaseModel):
 
 def site_norm_alpha(run_dir: Path, site: str, token_kind: str | None, rho: float, seed: int) -> float:
     """α = ``rho`` × mean ‖x‖ over up to 20,000 seeded rows of the token kind in the site's recorded activations."""
-    from eventsae.store import ActivationStore, site_dir, token_set_columns, token_set_mask
+    from eventsae.store import ActivationStore, token_set_columns, token_set_mask
 
-    store = ActivationStore.open(site_dir(run_dir, site))
+    store = ActivationStore.open(RunLayout(run_dir).activations(site))
     idx = store.index(columns=["row", *token_set_columns(token_kind)])
     idx = cast(pd.DataFrame, idx[token_set_mask(idx, token_kind, where=str(store.path))])
     if idx.empty:
