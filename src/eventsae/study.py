@@ -67,15 +67,15 @@ PROFILES = ("quick", "standard", "replicate", "control", "paper")
 REPLICATE_SEEDS = (1, 2)
 # The paper's claim at the analogue of its site (OpenVLA layer 31: the token VLA's last block), declared up front.
 PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
-# The calibration's planted circuit (eventsae.policies.planted), in the standard and control profiles: on the study's
-# own flow VLA, the plant on at the gripper-change events of every task (the closing window), at 0.6 of its default
-# amplitude: the calibration passed on 3 of 3 SAE seeds at the standard profile's sizes (docs/results.md, "The plant's
-# window against the suite-level score"), where the approach window's plant ranked 3rd to 5th event-aligned over
-# bases and seeds. The control profile adds its phase-independent twin (PLANTED_ALWAYS), which must fail.
-STANDARD_PLANTED = "planted:flow-vla?window=closing&closing_low=0.7&closing_high=0.97&amplitude=0.6&decoy_amplitude=1.0"
-PLANTED = STANDARD_PLANTED
-PLANTED_ALWAYS = f"{PLANTED}&phase=always"
+# The control profile: the flow VLA with a planted, event-locked circuit (eventsae.policies.planted) and its
+# phase-independent twin, at the plant's site.
+PLANTED = "planted:flow-vla-v1"  # the first phase-suite flow VLA: the planted construction was made on it (docs/policies.md)
 PLANT_SITE = "expert.blocks.3.hook_resid_post"
+# The standard profile's calibration: on the study's own flow VLA, the plant on at the gripper-change events of every
+# task (the closing window) and the decoy at half amplitude: the calibration passed on 3 of 3 SAE seeds at these sizes
+# (docs/results.md, "The plant's window against the suite-level score"), where the approach window's plant ranked
+# 3rd to 5th event-aligned over bases and seeds.
+STANDARD_PLANTED = "planted:flow-vla?window=closing&closing_low=0.7&closing_high=0.97&amplitude=0.6&decoy_amplitude=1.0"
 
 
 def profile_config(name: str) -> StudyConfig:  # long: one table of five profiles, each a literal config
@@ -122,7 +122,7 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
             profile="standard",
             policies=[PolicyPlan(policy="token-vla", sites=TOKEN_SITES, k=3, token_kind=TOKEN_SET),
                       PolicyPlan(policy="flow-vla", sites=FLOW_SITES, k=3),
-                      # the calibration against a planted circuit (STANDARD_PLANTED)
+                      # the calibration against a planted circuit (STANDARD_PLANTED; the control profile keeps PLANTED)
                       # (the calibration runs the event-aligned and task-mean top-K zero-outs itself; the planted
                       # policy's full zero-out table, 1,300 trials, most of its 661 s of experiments at 3426fd2, gives no verdict)
                       PolicyPlan(policy=STANDARD_PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3,
@@ -182,7 +182,7 @@ def _control_profile() -> StudyConfig:
     """The control profile: the calibration experiment (eventsae.experiments.defs.calibration) on the planted flow VLA
     and on its twin whose plant is active at every step; the zero-out gives the rankings' own top-K beside the plant."""
     plans = [PolicyPlan(policy=PLANTED, label="flow-vla-planted", sites=[PLANT_SITE], k=3),
-             PolicyPlan(policy=PLANTED_ALWAYS, label="flow-vla-planted-always", sites=[PLANT_SITE], k=3)]
+             PolicyPlan(policy=f"{PLANTED}?phase=always", label="flow-vla-planted-always", sites=[PLANT_SITE], k=3)]
     return StudyConfig(
         profile="control", policies=plans,
         record=RecordSettings(episodes_per_task=8, batch_size=8),

@@ -176,13 +176,9 @@ def test_control_profile_names_the_planted_policy_and_its_twin():
 
     cfg = profile_config("control")
     assert "control" in PROFILES and cfg.profile == "control"
-    # the standard profile's closing-window plant on the study's flow VLA, and the same plant at every step
-    closing = "planted:flow-vla?window=closing&closing_low=0.7&closing_high=0.97&amplitude=0.6&decoy_amplitude=1.0"
-    assert [(p.name, p.policy) for p in cfg.policies] == [("flow-vla-planted", closing),
-                                                           ("flow-vla-planted-always", f"{closing}&phase=always")]
-    from eventsae.policies.planted import parse_target
-    _, twin = parse_target(cfg.policies[1].policy.removeprefix("planted:"))
-    assert (twin.phase, twin.window, twin.amplitude) == ("always", "closing", 0.6)
+    # on the first phase-suite flow VLA, on which the planted construction was made (docs/policies.md)
+    assert [(p.name, p.policy) for p in cfg.policies] == [("flow-vla-planted", "planted:flow-vla-v1"),
+                                                           ("flow-vla-planted-always", "planted:flow-vla-v1?phase=always")]
     assert all(p.sites[0] == "expert.blocks.3.hook_resid_post" for p in cfg.policies)
     assert cfg.experiments.primary is None
     for p in cfg.policies:
