@@ -69,7 +69,10 @@ REPLICATE_SEEDS = (1, 2)
 PRIMARY = PrimaryContrast(policy="token-vla", site=TOKEN_SITES[0], ranking="event_aligned", against="task_mean")
 # The control profile: the flow VLA with a planted, event-locked circuit (eventsae.policies.planted) and its
 # phase-independent twin, at the plant's site.
-PLANTED = "planted:flow-vla-v1"  # the first phase-suite flow VLA: the planted construction was made on it (docs/policies.md)
+# The first phase-suite flow VLA, on which the approach-window construction was made (docs/policies.md). The standard
+# profile's closing-window plant (below) failed at this profile's sizes (8 recorded rollouts per task: event-aligned
+# rank 4, decoy cos 0.95 and its zero-out -24 pp; docs/results.md, 2026-12-25), so the control profile keeps this one.
+PLANTED = "planted:flow-vla-v1"
 PLANT_SITE = "expert.blocks.3.hook_resid_post"
 # The standard profile's calibration: on the study's own flow VLA, the plant on at the gripper-change events of every
 # task (the closing window) and the decoy at half amplitude: the calibration passed on 3 of 3 SAE seeds at these sizes
