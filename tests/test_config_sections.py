@@ -37,8 +37,10 @@ OLD_CONFIGS = {
          "expert.blocks.3.hook_resid_post", "token_kind": None},
     ("quick", "flow-vla", "calibration"):
         "skipped",
+    # since 2026-12-25 no matched controls at the other stream (its zero_out_streams section), as in standard; under
+    # 6b44b10 they were the zero-out's ["event_aligned", "task_mean"]
     ("quick", "flow-vla", "zero_out_streams"):
-        {"k": 2, "matched_controls": ["event_aligned", "task_mean"], "seed": 0, "token_kind": None},
+        {"k": 2, "matched_controls": [], "seed": 0, "token_kind": None},
     ("quick", "flow-vla", "alpha_sweep"):
         {"alphas": [0.0, 0.5, 1.0], "k": 2, "rankings": ["event_aligned"], "seed": 0, "site":
          "expert.blocks.3.hook_resid_post", "token_kind": None},
@@ -278,7 +280,7 @@ NEW_SECTIONS = {"phase_gated": {"quick": {"enabled": False}, "replicate": {"enab
                                 "control": {"enabled": False}, "standard": {"phases": 1}},
                 "inject": {"paper": {"enabled": True}},  # off by default (time), on in the paper profile only
                 # a section since 2026-12-25 (the zero-out's controls unless set); standard sets none there
-                "zero_out_streams": {"standard": {"matched_controls": []}}}
+                "zero_out_streams": {"standard": {"matched_controls": []}, "quick": {"matched_controls": []}}}
 # Each profile's experiments settings under HEAD 6b44b10, in the flat shape (ExperimentSettings.model_dump(mode="json"))
 OLD_FLAT = {
     "quick":
@@ -520,4 +522,5 @@ def test_the_other_streams_controls_are_their_sections_else_the_zero_outs():
     assert streams({"matched_controls": []}) == []
     assert streams({"matched_controls": ["task_mean"]}) == ["task_mean"]
     assert [p for p in profile_config("standard").policies if p.name == "flow-vla"]
-    assert profile_config("standard").experiments.section("zero_out_streams").matched_controls == []
+    for name in ("quick", "standard"):
+        assert profile_config(name).experiments.section("zero_out_streams").matched_controls == []

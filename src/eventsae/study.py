@@ -117,6 +117,9 @@ def profile_config(name: str) -> StudyConfig:  # long: one table of five profile
                 "zero_out": {"matched_controls": ["event_aligned", "task_mean"]},
                 "alpha_sweep": {"alphas": [0.0, 0.5, 1.0], "rankings": ["event_aligned"]},
                 "target_offtarget": {"clusters_per_task": 1}, "phase_gated": {"enabled": False},
+                # no matched controls at the flow VLA's other stream, as in standard (the largest sweep, 216 s of a
+                # 20 min 21 s run on idle cores, 2026-12-25)
+                "zero_out_streams": {"matched_controls": []},
                 "joint_dropout": {"seeds": [0], "sites": "intervention", "dose_fractions": [0.25]},
                 "probes": {"folds": 3}, "gallery": {"features": 1}}),
         )
