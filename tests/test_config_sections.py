@@ -512,8 +512,7 @@ def test_the_other_streams_controls_are_their_sections_else_the_zero_outs():
     def streams(section: dict | None) -> list[str]:
         exp = dict(base["experiments"])
         exp["zero_out"] = {**exp["zero_out"], "matched_controls": ["event_aligned", "window_mean"]}
-        if section is not None:
-            exp["zero_out_streams"] = section
+        exp["zero_out_streams"] = section if section is not None else {"matched_controls": None}
         cfg = StudyConfig.model_validate({**base, "experiments": exp})
         ex = SimpleNamespace(x=cfg.experiments, plan=flow, main_site=flow.main_site)
         return get_experiment("zero_out_streams").study_config(ex).matched_controls  # pyright: ignore[reportOptionalCall]
